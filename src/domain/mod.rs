@@ -1,0 +1,15 @@
+//! Plain types of the service and their validation. A value of one of these types has been
+//! checked: a [`RunSpec`] is consistent, a [`Step`] fits its run. Transports parse into these
+//! types and never pass unchecked wire data further in.
+
+pub mod error;
+pub mod run;
+pub mod space;
+pub mod step;
+
+pub use error::{ApiError, FieldError};
+pub use run::{
+    Algorithm, BetaSchedule, Evaluation, IterationSummary, Quota, Run, RunSpec, RunStatus,
+};
+pub use space::{Action, ActionSpace};
+pub use step::Step;

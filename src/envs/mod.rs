@@ -1,0 +1,180 @@
+//! Built-in simulators that the service can run imitation learning against.
+//!
+//! Each simulator implements [`Env`]: it hands the learner an observation, takes an action,
+//! advances one step, and can be asked what its built-in expert would do in the current state.
+//! The expert may look at privileged state the learner never sees (the track's centre line,
+//! cartpole's exact dynamics), which is exactly the DAgger setting: the expert labels whatever
+//! states the learner visits. Everything is deterministic given the [`EnvSpec`] seed and the
+//! episode seed, so runs can be replayed and compared.
+
+pub mod cartpole;
+pub mod track;
+
+use crate::domain::space::{Action, ActionSpace};
+
+/// What one step returns.
+pub struct Transition {
+    /// The learner's observation after the step (`observation_dim()` finite entries).
+    pub observation: Vec<f32>,
+    /// The reward earned by this step.
+    pub reward: f32,
+    /// True on the episode's last step (horizon reached or terminal state).
+    pub done: bool,
+}
+
+/// Per-episode measures, reported so far in the current episode.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeReport {
+    /// Steps taken since the last reset.
+    pub steps: u32,
+    /// Sum of the rewards since the last reset.
+    pub total_return: f64,
+    /// times the car left the track (0 for cartpole)
+    pub falls: u32,
+    /// laps driven as a fraction (progress along the centre line / track length; 0 for cartpole)
+    pub laps: f64,
+}
+
+/// Smallest lap count [`EpisodeReport::falls_per_lap`] divides by: a hundredth of a lap.
+pub const LAPS_FLOOR: f64 = 0.01;
+
+impl EpisodeReport {
+    /// Falls per lap driven: `falls / max(laps, LAPS_FLOOR)`.
+    ///
+    /// The floor keeps the ratio finite and makes a car that crashes without getting anywhere
+    /// (falls over and over at the same bend, or drives backwards) score badly: one fall in less
+    /// than a hundredth of a lap counts as 100 falls per lap. A car that neither moves nor falls
+    /// scores 0, so read this together with [`EpisodeReport::laps`]. Cartpole always reports 0.
+    pub fn falls_per_lap(&self) -> f64 {
+        f64::from(self.falls) / self.laps.max(LAPS_FLOOR)
+    }
+}
+
+/// A simulator with a built-in expert, as the imitation-learning loop sees it.
+pub trait Env: Send {
+    /// Short name, the one [`make`] accepts.
+    fn name(&self) -> &'static str;
+    /// Number of entries in every observation.
+    fn observation_dim(&self) -> usize;
+    /// The actions [`Env::step`] accepts.
+    fn action_space(&self) -> ActionSpace;
+    /// Steps per episode (episodes end at the horizon, or earlier on a terminal state).
+    fn horizon(&self) -> u32;
+    /// Starts an episode; `episode_seed` perturbs the start state. Returns the learner's observation.
+    fn reset(&mut self, episode_seed: u64) -> Vec<f32>;
+    /// Applies an action (already inside the action space) and advances one step. `done` is true on the last step.
+    fn step(&mut self, action: &Action) -> Transition;
+    /// The expert's action in the current state; may use privileged state the learner doesn't see.
+    fn expert_action(&self) -> Action;
+    /// Whether the expert would judge the current state unsafe and take over (rule on privileged state; used later by HG-DAgger).
+    fn expert_would_intervene(&self) -> bool;
+    /// Measures of the current episode so far.
+    fn report(&self) -> EpisodeReport;
+}
+
+/// Which simulator to build, as a run's configuration names it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvSpec {
+    /// `"track"` or `"cartpole"`.
+    pub name: String,
+    /// Seeds what the simulator generates once (the track's shape); episode seeds perturb starts.
+    #[serde(default)]
+    pub seed: u64,
+    /// Overrides the simulator's default horizon when set.
+    #[serde(default)]
+    pub horizon: Option<u32>,
+}
+
+/// Names [`make`] knows.
+pub const KNOWN_ENVS: [&str; 2] = ["track", "cartpole"];
+
+/// Builds the simulator `spec` names; an unknown name is an error that lists the known ones,
+/// and a horizon of 0 steps is an error too (an episode must have a last step).
+pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
+    if spec.horizon == Some(0) {
+        return Err("horizon must be at least 1 step".into());
+    }
+    match spec.name.as_str() {
+        "track" => Ok(Box::new(track::TrackEnv::new(spec.seed, spec.horizon))),
+        "cartpole" => Ok(Box::new(cartpole::CartPole::new(spec.seed, spec.horizon))),
+        other => Err(format!(
+            "unknown environment {other:?}; known environments: {}",
+            KNOWN_ENVS.join(", ")
+        )),
+    }
+}
+
+/// Mixes the simulator seed and an episode seed into one well-spread 64-bit seed.
+///
+/// SplitMix64 finaliser on `seed ⊕ (episode · 0x9E3779B97F4A7C15)`, so that neighbouring
+/// episode seeds give unrelated start states.
+pub(crate) fn mix_seed(seed: u64, episode_seed: u64) -> u64 {
+    let mut z = seed ^ episode_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn make_rejects_unknown_names_and_lists_known_ones() {
+        let spec = EnvSpec {
+            name: "mountaincar".into(),
+            seed: 0,
+            horizon: None,
+        };
+        let err = make(&spec).err().expect("unknown name must fail");
+        assert!(err.contains("mountaincar"), "{err}");
+        assert!(err.contains("track") && err.contains("cartpole"), "{err}");
+    }
+
+    #[test]
+    fn make_builds_both_and_honours_horizon() {
+        for name in KNOWN_ENVS {
+            let spec = EnvSpec {
+                name: name.into(),
+                seed: 3,
+                horizon: Some(17),
+            };
+            let env = make(&spec).expect("known name");
+            assert_eq!(env.name(), name);
+            assert_eq!(env.horizon(), 17);
+        }
+    }
+
+    #[test]
+    fn spec_defaults_seed_and_horizon() {
+        let spec: EnvSpec = serde_json_like("track");
+        assert_eq!(spec.seed, 0);
+        assert_eq!(spec.horizon, None);
+    }
+
+    /// Builds a spec as serde would from `{"name": ...}` alone (no JSON crate in the deps).
+    fn serde_json_like(name: &str) -> EnvSpec {
+        use serde::de::value::{Error, MapDeserializer};
+        use serde::Deserialize;
+        let map = MapDeserializer::<_, Error>::new(std::iter::once(("name", name)));
+        EnvSpec::deserialize(map).expect("name alone is a valid spec")
+    }
+
+    #[test]
+    fn falls_per_lap_floors_laps() {
+        let r = EpisodeReport {
+            steps: 10,
+            total_return: 0.0,
+            falls: 1,
+            laps: 0.0,
+        };
+        assert!((r.falls_per_lap() - 100.0).abs() < 1e-9);
+        let r = EpisodeReport {
+            falls: 2,
+            laps: 1.0,
+            ..r
+        };
+        assert!((r.falls_per_lap() - 2.0).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,750 @@
+//! A procedurally generated race track with a kinematic car: the service's DAgger showcase.
+//!
+//! Why it exists: imitation learning's classic failure is compounding error. A learner
+//! trained only on the expert's own trajectories (behaviour cloning) never sees the states
+//! the expert never gets into (off-centre, heading wrong), so once it drifts a little it is
+//! off its training distribution, drifts more, and leaves the track. DAgger labels the states
+//! the learner itself visits and so learns to recover. This simulator is built so that the gap
+//! shows up, in the spirit of the SuperTuxKart experiment of Ross, Gordon & Bagnell (2011):
+//!
+//! * The track is a closed loop generated from a seed: a circle whose radius wobbles with a
+//!   few random low harmonics, `r(φ) = R·(1 + Σₖ aₖ·cos(kφ + pₖ))`, sampled into a closed
+//!   centre-line polyline of a few hundred points, with a fixed half-width. Bends of varying
+//!   sharpness come from the harmonics.
+//! * The car is a kinematic bicycle with a fixed time step. Action `[steer, throttle]` in
+//!   `[-1, 1] × [0, 1]`: steer scales the front-wheel angle, throttle is a speed command
+//!   (the speed relaxes towards `v_min + throttle · (v_max − v_min)`).
+//! * The learner sees only the car's own sensors: range-finder rays to the track edges at
+//!   fixed angles around the heading (distance / ray range, in `[0, 1]`) and the speed
+//!   (`v / v_max`). Never the centre line or its pose relative to it.
+//! * The expert sees the centre line: pure pursuit on a point a speed-dependent distance
+//!   ahead for steering, and a speed chosen from the sharpest curvature in a preview window
+//!   (`v = √(a_lat / κ)`) for throttle, as a PID/pure-pursuit driver in CarRacing setups.
+//! * Leaving the track (|cross-track| > half-width) is a *fall*: counted, penalised, and the
+//!   car is rescued (put on the nearest centre-line point, facing along the track, slowed
+//!   down), like SuperTuxKart's rescue; the episode continues to the horizon.
+//! * Reward per step: progress along the centre line this step (metres), minus
+//!   [`TrackConfig::fall_penalty`] per fall.
+
+use super::{mix_seed, Env, EpisodeReport, Transition};
+use crate::domain::space::{Action, ActionSpace};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::f64::consts::PI;
+
+/// Every tunable number of the track, the car, the sensors and the expert.
+///
+/// The defaults are the tuned values for which behaviour cloning shows compounding errors and
+/// DAgger does not (see the crate's `bc_vs_dagger` example).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackConfig {
+    /// Mean radius `R` of the loop, m.
+    pub mean_radius: f64,
+    /// Largest relative amplitude of the radial wobble: harmonic `k` gets `aₖ ~ U(0, wobble/√k)`
+    /// before the whole wobble is scaled so that its peak is at most this.
+    pub radius_wobble: f64,
+    /// Harmonics `2..=max_harmonic` shape the loop.
+    pub max_harmonic: u32,
+    /// Points of the closed centre-line polyline.
+    pub points: usize,
+    /// Half the track's width, m.
+    pub half_width: f64,
+    /// Bicycle wheelbase `L`, m.
+    pub wheelbase: f64,
+    /// Front-wheel angle at steer = ±1, rad.
+    pub max_steer_angle: f64,
+    /// Speed at throttle = 1, m/s.
+    pub max_speed: f64,
+    /// Speed at throttle = 0, m/s: the car never stops, so a learner cannot "win" by parking
+    /// (it would never fall), and a slow learner still shows up as less progress.
+    pub min_speed: f64,
+    /// Time constant of the speed's first-order lag towards the throttle command, s.
+    pub speed_time_constant: f64,
+    /// Integration step, s.
+    pub dt: f64,
+    /// Ray directions relative to the heading, degrees (positive = left).
+    pub ray_angles_deg: Vec<f64>,
+    /// Length of each range-finder ray, m (a ray that hits nothing reads 1).
+    pub ray_range: f64,
+    /// Default steps per episode.
+    pub horizon: u32,
+    /// Pure-pursuit lookahead at standstill, m.
+    pub lookahead_base: f64,
+    /// Extra lookahead per m/s of speed, s.
+    pub lookahead_per_speed: f64,
+    /// Lateral acceleration the expert allows in bends, m/s²: `v = √(a_lat / κ)`.
+    pub lateral_accel: f64,
+    /// How far ahead the expert looks for the sharpest bend when choosing speed, m.
+    pub speed_preview: f64,
+    /// Largest start offset from the centre line, m (uniform on ±).
+    pub start_offset: f64,
+    /// Largest start heading error, rad (uniform on ±).
+    pub start_heading: f64,
+    /// Reward lost per fall, m of progress.
+    pub fall_penalty: f64,
+    /// Speed after a rescue, as a fraction of `max_speed`.
+    pub rescue_speed_fraction: f64,
+    /// The expert takes over when |cross-track| exceeds this fraction of the half-width ...
+    pub intervene_fraction: f64,
+    /// ... or the heading differs from the track's by more than this, rad.
+    pub intervene_heading: f64,
+}
+
+impl Default for TrackConfig {
+    fn default() -> Self {
+        TrackConfig {
+            mean_radius: 50.0,
+            radius_wobble: 0.5,
+            max_harmonic: 5,
+            points: 400,
+            half_width: 1.75,
+            wheelbase: 2.5,
+            max_steer_angle: 0.5,
+            max_speed: 14.0,
+            min_speed: 4.0,
+            speed_time_constant: 1.0,
+            dt: 0.1,
+            ray_angles_deg: vec![-90.0, -50.0, -25.0, -10.0, 0.0, 10.0, 25.0, 50.0, 90.0],
+            ray_range: 30.0,
+            horizon: 450,
+            lookahead_base: 3.0,
+            lookahead_per_speed: 0.5,
+            lateral_accel: 5.0,
+            speed_preview: 25.0,
+            start_offset: 0.5,
+            start_heading: 0.05,
+            fall_penalty: 20.0,
+            rescue_speed_fraction: 0.2,
+            intervene_fraction: 0.6,
+            intervene_heading: 0.5,
+        }
+    }
+}
+
+/// A closed centre line with its arc lengths, curvatures and edges.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Track {
+    /// Centre-line points; segment `i` runs from point `i` to point `(i + 1) % n`.
+    pub centre: Vec<[f64; 2]>,
+    /// Arc length from point 0 to point `i`; `cum_s[n]` is the track length.
+    pub cum_s: Vec<f64>,
+    /// Signed curvature at each point, 1/m (positive = bending left).
+    pub curvature: Vec<f64>,
+    /// Left edge, `centre + w·n̂` with `n̂` the left unit normal.
+    pub left: Vec<[f64; 2]>,
+    /// Right edge, `centre − w·n̂`.
+    pub right: Vec<[f64; 2]>,
+    /// Half-width `w`, m.
+    pub half_width: f64,
+}
+
+/// Where a point sits relative to the centre line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Projection {
+    /// Index of the nearest segment.
+    pub segment: usize,
+    /// Arc length of the nearest centre-line point, m, in `[0, length)`.
+    pub s: f64,
+    /// Signed distance from the centre line, m (positive = left of it).
+    pub cross: f64,
+    /// Direction of the nearest segment, rad.
+    pub heading: f64,
+}
+
+fn sub(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
+    [a[0] - b[0], a[1] - b[1]]
+}
+
+fn cross2(a: [f64; 2], b: [f64; 2]) -> f64 {
+    a[0] * b[1] - a[1] * b[0]
+}
+
+fn dot2(a: [f64; 2], b: [f64; 2]) -> f64 {
+    a[0] * b[0] + a[1] * b[1]
+}
+
+/// Wraps an angle into `(-π, π]`.
+fn wrap_angle(a: f64) -> f64 {
+    let mut a = a % (2.0 * PI);
+    if a > PI {
+        a -= 2.0 * PI;
+    } else if a <= -PI {
+        a += 2.0 * PI;
+    }
+    a
+}
+
+impl Track {
+    /// Generates the loop for `seed`: random harmonic amplitudes and phases, sampled at
+    /// `points` equally spaced polar angles. If a bend is too sharp — the inner edge would fold
+    /// over (radius of curvature below twice the half-width), or the car could not take it
+    /// with 2/3 of its steering (radius below `1.5 · L / tan δ_max`) — the wobble is shrunk by
+    /// 20 % and the same harmonics are tried again, so every seed yields a drivable track.
+    pub fn generate(seed: u64, config: &TrackConfig) -> Track {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let harmonics: Vec<(f64, f64, f64)> = (2..=config.max_harmonic.max(2))
+            .map(|k| {
+                let k = f64::from(k);
+                let amp = rng.gen_range(0.0..1.0) / k.sqrt();
+                let phase = rng.gen_range(0.0..2.0 * PI);
+                (k, amp, phase)
+            })
+            .collect();
+        let peak: f64 = harmonics.iter().map(|h| h.1).sum::<f64>().max(1e-9);
+        let mut wobble = config.radius_wobble;
+        let turning_radius = config.wheelbase / config.max_steer_angle.tan();
+        let limit = (1.0 / (2.0 * config.half_width)).min(1.0 / (1.5 * turning_radius));
+        loop {
+            let track = Track::from_harmonics(&harmonics, wobble / peak, config);
+            let sharpest = track.curvature.iter().fold(0.0f64, |m, k| m.max(k.abs()));
+            if sharpest <= limit || wobble < 1e-3 {
+                return track;
+            }
+            wobble *= 0.8;
+        }
+    }
+
+    fn from_harmonics(harmonics: &[(f64, f64, f64)], scale: f64, config: &TrackConfig) -> Track {
+        let n = config.points.max(16);
+        let centre: Vec<[f64; 2]> = (0..n)
+            .map(|i| {
+                let phi = 2.0 * PI * i as f64 / n as f64;
+                let wobble: f64 = harmonics
+                    .iter()
+                    .map(|&(k, a, p)| a * (k * phi + p).cos())
+                    .sum();
+                let r = config.mean_radius * (1.0 + scale * wobble);
+                [r * phi.cos(), r * phi.sin()]
+            })
+            .collect();
+        let seg_len: Vec<f64> = (0..n)
+            .map(|i| {
+                let d = sub(centre[(i + 1) % n], centre[i]);
+                dot2(d, d).sqrt()
+            })
+            .collect();
+        let mut cum_s = Vec::with_capacity(n + 1);
+        cum_s.push(0.0);
+        for len in &seg_len {
+            let last = *cum_s.last().expect("starts non-empty");
+            cum_s.push(last + len);
+        }
+        let seg_dir: Vec<f64> = (0..n)
+            .map(|i| {
+                let d = sub(centre[(i + 1) % n], centre[i]);
+                d[1].atan2(d[0])
+            })
+            .collect();
+        let mut curvature = Vec::with_capacity(n);
+        let mut left = Vec::with_capacity(n);
+        let mut right = Vec::with_capacity(n);
+        let w = config.half_width;
+        for i in 0..n {
+            let prev = (i + n - 1) % n;
+            // κ ≈ turning angle / mean length of the two segments meeting at point i.
+            let turn = wrap_angle(seg_dir[i] - seg_dir[prev]);
+            curvature.push(turn / (0.5 * (seg_len[i] + seg_len[prev])));
+            let mid = seg_dir[prev] + 0.5 * turn;
+            let normal = [-mid.sin(), mid.cos()];
+            let p = centre[i];
+            left.push([p[0] + w * normal[0], p[1] + w * normal[1]]);
+            right.push([p[0] - w * normal[0], p[1] - w * normal[1]]);
+        }
+        Track {
+            centre,
+            cum_s,
+            curvature,
+            left,
+            right,
+            half_width: w,
+        }
+    }
+
+    /// Number of centre-line points (and segments).
+    pub fn len(&self) -> usize {
+        self.centre.len()
+    }
+
+    /// Always false: a track has at least 16 points.
+    pub fn is_empty(&self) -> bool {
+        self.centre.is_empty()
+    }
+
+    /// Length of the centre line, m.
+    pub fn length(&self) -> f64 {
+        self.cum_s[self.len()]
+    }
+
+    /// Nearest point of the centre line to `q`, searching segments within `window` of `hint`
+    /// (the whole loop when `window` covers it).
+    pub fn project(&self, q: [f64; 2], hint: usize, window: usize) -> Projection {
+        let n = self.len();
+        let window = window.min(n / 2);
+        let mut best = (f64::INFINITY, 0usize, 0.0f64);
+        for off in 0..=2 * window {
+            let i = (hint + n + off - window) % n;
+            let a = self.centre[i];
+            let d = sub(self.centre[(i + 1) % n], a);
+            let len2 = dot2(d, d).max(1e-12);
+            let t = (dot2(sub(q, a), d) / len2).clamp(0.0, 1.0);
+            let foot = [a[0] + t * d[0], a[1] + t * d[1]];
+            let e = sub(q, foot);
+            let dist2 = dot2(e, e);
+            if dist2 < best.0 {
+                best = (dist2, i, t);
+            }
+        }
+        let (dist2, i, t) = best;
+        let a = self.centre[i];
+        let d = sub(self.centre[(i + 1) % n], a);
+        let side = cross2(d, sub(q, a));
+        let len = self.cum_s[i + 1] - self.cum_s[i];
+        Projection {
+            segment: i,
+            s: (self.cum_s[i] + t * len) % self.length(),
+            cross: dist2.sqrt().copysign(if side == 0.0 { 1.0 } else { side }),
+            heading: d[1].atan2(d[0]),
+        }
+    }
+
+    /// Index of the segment containing arc length `s` (taken modulo the length).
+    pub fn segment_at(&self, s: f64) -> usize {
+        let s = s.rem_euclid(self.length());
+        let idx = self.cum_s.partition_point(|&c| c <= s);
+        idx.saturating_sub(1).min(self.len() - 1)
+    }
+
+    /// The centre-line point at arc length `s` (modulo the length), linearly interpolated.
+    pub fn point_at(&self, s: f64) -> [f64; 2] {
+        let s = s.rem_euclid(self.length());
+        let i = self.segment_at(s);
+        let a = self.centre[i];
+        let b = self.centre[(i + 1) % self.len()];
+        let len = (self.cum_s[i + 1] - self.cum_s[i]).max(1e-12);
+        let t = ((s - self.cum_s[i]) / len).clamp(0.0, 1.0);
+        [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
+    }
+
+    /// Distance along direction `dir` (unit) from `q` to the first edge crossing, looking at
+    /// edge segments within `window` of segment `hint`; `None` when nothing is hit.
+    ///
+    /// Ray `q + t·d` meets edge segment `a + u·r` where, with `w = a − q`,
+    /// `t = (w × r) / (d × r)` and `u = (w × d) / (d × r)`; a hit needs `t ≥ 0`, `0 ≤ u ≤ 1`.
+    pub fn ray_distance(
+        &self,
+        q: [f64; 2],
+        dir: [f64; 2],
+        hint: usize,
+        window: usize,
+    ) -> Option<f64> {
+        let n = self.len();
+        let window = window.min(n / 2);
+        let mut best: Option<f64> = None;
+        for edge in [&self.left, &self.right] {
+            for off in 0..=2 * window {
+                let i = (hint + n + off - window) % n;
+                let a = edge[i];
+                let r = sub(edge[(i + 1) % n], a);
+                let denom = cross2(dir, r);
+                if denom.abs() < 1e-12 {
+                    continue;
+                }
+                let w = sub(a, q);
+                let t = cross2(w, r) / denom;
+                let u = cross2(w, dir) / denom;
+                if t >= 0.0 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b) {
+                    best = Some(t);
+                }
+            }
+        }
+        best
+    }
+}
+
+/// The race-track simulator: track, car, sensors, expert and episode bookkeeping.
+pub struct TrackEnv {
+    config: TrackConfig,
+    seed: u64,
+    horizon: u32,
+    track: Track,
+    /// Segments searched either side of the last known one, for projection and rays.
+    window: usize,
+    x: f64,
+    y: f64,
+    heading: f64,
+    speed: f64,
+    proj: Projection,
+    steps: u32,
+    total_return: f64,
+    falls: u32,
+    progress: f64,
+}
+
+impl TrackEnv {
+    /// The default-configured track for `seed`; `horizon` overrides the default.
+    pub fn new(seed: u64, horizon: Option<u32>) -> Self {
+        TrackEnv::with_config(seed, horizon, TrackConfig::default())
+    }
+
+    /// A track built from `config` (used by tuning experiments); `horizon` overrides
+    /// `config.horizon`.
+    pub fn with_config(seed: u64, horizon: Option<u32>, config: TrackConfig) -> Self {
+        let track = Track::generate(seed, &config);
+        let shortest = (0..track.len())
+            .map(|i| track.cum_s[i + 1] - track.cum_s[i])
+            .fold(f64::INFINITY, f64::min)
+            .max(1e-3);
+        let reach = config.ray_range.max(config.half_width * 2.0);
+        let window = ((reach / shortest).ceil() as usize + 2).min(track.len() / 2);
+        let horizon = horizon.unwrap_or(config.horizon).max(1);
+        let proj = track.project(track.centre[0], 0, track.len());
+        let mut env = TrackEnv {
+            config,
+            seed,
+            horizon,
+            track,
+            window,
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            speed: 0.0,
+            proj,
+            steps: 0,
+            total_return: 0.0,
+            falls: 0,
+            progress: 0.0,
+        };
+        env.reset(0);
+        env
+    }
+
+    /// The generated track.
+    pub fn track(&self) -> &Track {
+        &self.track
+    }
+
+    /// The configuration in force.
+    pub fn config(&self) -> &TrackConfig {
+        &self.config
+    }
+
+    /// Car pose `(x, y, heading, speed)`: privileged, for tests and visualisation.
+    pub fn pose(&self) -> (f64, f64, f64, f64) {
+        (self.x, self.y, self.heading, self.speed)
+    }
+
+    /// Where the car is relative to the centre line: privileged.
+    pub fn projection(&self) -> Projection {
+        self.proj
+    }
+
+    /// Heading error against the track direction, rad in `(-π, π]`.
+    pub fn heading_error(&self) -> f64 {
+        wrap_angle(self.heading - self.proj.heading)
+    }
+
+    /// Puts the car at arc length `s`, offset `offset` to the left, heading `heading_error`
+    /// off the track direction, at speed `speed`.
+    fn place(&mut self, s: f64, offset: f64, heading_error: f64, speed: f64) {
+        let seg = self.track.segment_at(s);
+        let p = self.track.point_at(s);
+        let d = sub(
+            self.track.centre[(seg + 1) % self.track.len()],
+            self.track.centre[seg],
+        );
+        let dir = d[1].atan2(d[0]);
+        self.x = p[0] - offset * dir.sin();
+        self.y = p[1] + offset * dir.cos();
+        self.speed = speed;
+        self.proj = self.track.project([self.x, self.y], seg, self.window);
+        // Face along the segment the car now projects onto (at a segment joint this may be
+        // the neighbour of `seg`), so a rescue leaves no heading error at all.
+        self.heading = wrap_angle(self.proj.heading + heading_error);
+    }
+
+    fn observation(&self) -> Vec<f32> {
+        let q = [self.x, self.y];
+        let range = self.config.ray_range;
+        let mut obs: Vec<f32> = self
+            .config
+            .ray_angles_deg
+            .iter()
+            .map(|deg| {
+                let a = self.heading + deg.to_radians();
+                let dir = [a.cos(), a.sin()];
+                let d = self
+                    .track
+                    .ray_distance(q, dir, self.proj.segment, self.window)
+                    .unwrap_or(range);
+                (d.min(range) / range) as f32
+            })
+            .collect();
+        obs.push((self.speed / self.config.max_speed) as f32);
+        obs
+    }
+}
+
+impl Env for TrackEnv {
+    fn name(&self) -> &'static str {
+        "track"
+    }
+
+    fn observation_dim(&self) -> usize {
+        self.config.ray_angles_deg.len() + 1
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        ActionSpace::Continuous {
+            low: vec![-1.0, 0.0],
+            high: vec![1.0, 1.0],
+        }
+    }
+
+    fn horizon(&self) -> u32 {
+        self.horizon
+    }
+
+    /// Starts at a seeded random point of the loop, a little off the centre line and off the
+    /// track direction, at 30–60 % of the top speed.
+    fn reset(&mut self, episode_seed: u64) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(self.seed, episode_seed));
+        let s = rng.gen_range(0.0..self.track.length());
+        let offset = self.config.start_offset * rng.gen_range(-1.0..=1.0);
+        let heading = self.config.start_heading * rng.gen_range(-1.0..=1.0);
+        let speed = self.config.max_speed * rng.gen_range(0.3..=0.6);
+        self.place(s, offset, heading, speed);
+        self.steps = 0;
+        self.total_return = 0.0;
+        self.falls = 0;
+        self.progress = 0.0;
+        self.observation()
+    }
+
+    /// Kinematic bicycle, semi-implicit Euler with step `dt`:
+    /// `v ← v + dt·(v_min + throttle·(v_max − v_min) − v)/τ`, `ψ ← ψ + dt·v·tan(steer·δ_max)/L`,
+    /// `x ← x + dt·v·cos ψ`, `y ← y + dt·v·sin ψ`. A non-continuous or short action counts
+    /// as zeros; values are clipped to the bounds.
+    fn step(&mut self, action: &Action) -> Transition {
+        let (steer, throttle) = match action {
+            Action::Continuous(v) => (
+                f64::from(v.first().copied().unwrap_or(0.0)).clamp(-1.0, 1.0),
+                f64::from(v.get(1).copied().unwrap_or(0.0)).clamp(0.0, 1.0),
+            ),
+            Action::Discrete(_) => (0.0, 0.0),
+        };
+        let c = &self.config;
+        let command = c.min_speed + throttle * (c.max_speed - c.min_speed);
+        self.speed += c.dt * (command - self.speed) / c.speed_time_constant;
+        let yaw_rate = self.speed * (steer * c.max_steer_angle).tan() / c.wheelbase;
+        self.heading = wrap_angle(self.heading + c.dt * yaw_rate);
+        self.x += c.dt * self.speed * self.heading.cos();
+        self.y += c.dt * self.speed * self.heading.sin();
+
+        let old_s = self.proj.s;
+        self.proj = self
+            .track
+            .project([self.x, self.y], self.proj.segment, self.window);
+        let length = self.track.length();
+        // Progress, wrapped into [-L/2, L/2) so crossing the start line counts as forward.
+        let ds = (self.proj.s - old_s + 0.5 * length).rem_euclid(length) - 0.5 * length;
+        self.progress += ds;
+        let mut reward = ds;
+        if self.proj.cross.abs() > self.track.half_width {
+            self.falls += 1;
+            reward -= self.config.fall_penalty;
+            let rescue_speed = self.config.max_speed * self.config.rescue_speed_fraction;
+            self.place(self.proj.s, 0.0, 0.0, rescue_speed);
+        }
+        self.steps += 1;
+        self.total_return += reward;
+        Transition {
+            observation: self.observation(),
+            reward: reward as f32,
+            done: self.steps >= self.horizon,
+        }
+    }
+
+    /// Pure pursuit on the centre line plus curvature-limited speed.
+    ///
+    /// Target `T` = centre-line point `ℓ = ℓ₀ + k·v` ahead of the car's projection; with `α`
+    /// the angle of `T` in the car's frame and `d = |T − car|`, the wheel angle is
+    /// `δ = atan(2·L·sin α / d)` and steer = `δ / δ_max` clipped to ±1. Throttle is
+    /// the command for speed `clamp(√(a_lat / κ_max), v_min, v_max)`, i.e.
+    /// `(v − v_min) / (v_max − v_min)`, `κ_max` the sharpest |curvature| within the preview
+    /// distance ahead.
+    fn expert_action(&self) -> Action {
+        let c = &self.config;
+        let lookahead = c.lookahead_base + c.lookahead_per_speed * self.speed;
+        let target = self.track.point_at(self.proj.s + lookahead);
+        let rel = sub(target, [self.x, self.y]);
+        let (sin, cos) = self.heading.sin_cos();
+        let local = [cos * rel[0] + sin * rel[1], -sin * rel[0] + cos * rel[1]];
+        let alpha = local[1].atan2(local[0]);
+        let dist = dot2(local, local).sqrt().max(1e-6);
+        let delta = (2.0 * c.wheelbase * alpha.sin() / dist).atan();
+        let steer = (delta / c.max_steer_angle).clamp(-1.0, 1.0);
+
+        let n = self.track.len();
+        let first = self.proj.segment;
+        let last = self.track.segment_at(self.proj.s + c.speed_preview);
+        let count = (last + n - first) % n + 1;
+        let sharpest = (0..count)
+            .map(|k| self.track.curvature[(first + k) % n].abs())
+            .fold(1e-9f64, f64::max);
+        let speed = (c.lateral_accel / sharpest).sqrt();
+        let span = (c.max_speed - c.min_speed).max(1e-9);
+        let throttle = ((speed - c.min_speed) / span).clamp(0.0, 1.0);
+        Action::Continuous(vec![steer as f32, throttle as f32])
+    }
+
+    fn expert_would_intervene(&self) -> bool {
+        self.proj.cross.abs() > self.config.intervene_fraction * self.track.half_width
+            || self.heading_error().abs() > self.config.intervene_heading
+    }
+
+    fn report(&self) -> EpisodeReport {
+        EpisodeReport {
+            steps: self.steps,
+            total_return: self.total_return,
+            falls: self.falls,
+            laps: self.progress / self.track.length(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Drives one episode with `policy`; returns the report and every observation.
+    fn drive(
+        env: &mut TrackEnv,
+        episode_seed: u64,
+        policy: impl Fn(&TrackEnv) -> Action,
+    ) -> (EpisodeReport, Vec<Vec<f32>>) {
+        let mut obs = vec![env.reset(episode_seed)];
+        loop {
+            let action = policy(env);
+            let t = env.step(&action);
+            obs.push(t.observation);
+            if t.done {
+                return (env.report(), obs);
+            }
+        }
+    }
+
+    #[test]
+    fn same_seed_same_track_and_trajectory_different_seed_differs() {
+        let a = TrackEnv::new(5, None);
+        let b = TrackEnv::new(5, None);
+        let c = TrackEnv::new(6, None);
+        assert_eq!(a.track(), b.track());
+        assert_ne!(a.track().centre, c.track().centre);
+        assert!((a.track().length() - c.track().length()).abs() > 1e-6);
+
+        let expert = |e: &TrackEnv| e.expert_action();
+        let (mut a, mut b) = (a, b);
+        let (ra, oa) = drive(&mut a, 3, expert);
+        let (rb, ob) = drive(&mut b, 3, expert);
+        assert_eq!(ra, rb);
+        assert_eq!(oa, ob);
+        let (rc, oc) = drive(&mut a, 4, expert);
+        assert_ne!(oa, oc);
+        assert_ne!(ra, rc);
+    }
+
+    #[test]
+    fn track_is_a_valid_loop() {
+        for seed in 0..20 {
+            let env = TrackEnv::new(seed, None);
+            let t = env.track();
+            assert!(t.len() >= 300);
+            let sharpest = t.curvature.iter().fold(0.0f64, |m, k| m.max(k.abs()));
+            assert!(sharpest * 2.0 * t.half_width <= 1.0, "seed {seed}");
+            let c = env.config();
+            assert!(sharpest * 1.5 * c.wheelbase / c.max_steer_angle.tan() <= 1.0);
+            // Curvature varies: the sharpest bend is much tighter than the mean radius.
+            assert!(sharpest > 1.5 / env.config().mean_radius, "seed {seed}");
+            // The loop closes: total turning is one full turn to the left.
+            let n = t.len();
+            let seg = |i: usize| t.cum_s[i + 1] - t.cum_s[i];
+            let total: f64 = (0..n)
+                .map(|i| t.curvature[i] * 0.5 * (seg(i) + seg((i + n - 1) % n)))
+                .sum();
+            assert!((total - 2.0 * PI).abs() < 1e-6, "seed {seed}: {total}");
+        }
+    }
+
+    #[test]
+    fn expert_drives_a_lap_without_falls() {
+        for seed in [0, 1, 7] {
+            let mut env = TrackEnv::new(seed, None);
+            for episode in 0..5 {
+                let (report, _) = drive(&mut env, episode, |e| e.expert_action());
+                assert_eq!(report.falls, 0, "seed {seed} episode {episode}: {report:?}");
+                assert!(
+                    report.laps >= 1.0,
+                    "seed {seed} episode {episode}: {report:?}"
+                );
+                assert!(
+                    report.laps <= 2.5,
+                    "seed {seed} episode {episode}: {report:?}"
+                );
+                assert_eq!(report.steps, env.horizon());
+            }
+        }
+    }
+
+    #[test]
+    fn straight_driving_falls_and_is_rescued() {
+        let mut env = TrackEnv::new(2, Some(300));
+        env.reset(0);
+        let straight = Action::Continuous(vec![0.0, 1.0]);
+        let mut first_fall = None;
+        for step in 0..300 {
+            let before = env.report().falls;
+            let t = env.step(&straight);
+            assert_eq!(t.observation.len(), env.observation_dim());
+            assert!(t.observation.iter().all(|v| v.is_finite()));
+            if env.report().falls > before {
+                first_fall.get_or_insert(step);
+                // Rescued: on the centre line, facing along the track, slowed down.
+                assert!(env.projection().cross.abs() < 1e-6);
+                assert!(env.heading_error().abs() < 1e-6);
+                assert!(t.reward < 0.0, "fall penalty: {}", t.reward);
+            }
+            assert!(env.projection().cross.abs() <= env.track().half_width);
+        }
+        let report = env.report();
+        assert!(first_fall.is_some(), "{report:?}");
+        assert!(report.falls >= 2, "{report:?}");
+        assert!(report.falls_per_lap() > 1.0, "{report:?}");
+    }
+
+    #[test]
+    fn observations_have_the_right_size_and_range() {
+        let mut env = TrackEnv::new(9, Some(200));
+        let obs = env.reset(1);
+        assert_eq!(obs.len(), env.observation_dim());
+        let (_, all) = drive(&mut env, 1, |e| e.expert_action());
+        for o in all {
+            assert_eq!(o.len(), env.observation_dim());
+            assert!(o.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)));
+        }
+    }
+
+    #[test]
+    fn expert_actions_are_in_the_space_and_intervention_triggers_off_centre() {
+        let mut env = TrackEnv::new(4, None);
+        env.reset(0);
+        let space = env.action_space();
+        assert!(space.check(&env.expert_action()).is_ok());
+        assert!(!env.expert_would_intervene());
+        let s = env.projection().s;
+        env.place(s, 0.9 * env.track().half_width, 0.0, 5.0);
+        assert!(env.expert_would_intervene());
+        env.place(s, 0.0, 1.0, 5.0);
+        assert!(env.expert_would_intervene());
+        assert!(space.check(&env.expert_action()).is_ok());
+    }
+}

@@ -1,0 +1,465 @@
+//! Feature maps φ(x): what the linear learners actually see of an observation.
+//!
+//! A linear model on the raw observation can only draw straight decision boundaries and flat
+//! regression surfaces. Random Fourier features (Rahimi & Recht, 2007) approximate a Gaussian
+//! kernel with a fixed random projection, so the same cheap linear learners (ridge, softmax)
+//! can fit smooth non-linear policies while keeping the sufficient-statistics trick of ridge.
+//!
+//! Both maps keep the raw observation and a constant 1 at the front, so the linear part and the
+//! bias are always available to the learner:
+//!
+//! - identity with bias: φ(x) = [x₁, …, xₙ, 1], dimension n + 1;
+//! - random Fourier: φ(x) = [x₁, …, xₙ, 1, s·cos(ω₁·x + b₁), …, s·cos(ω_D·x + b_D)],
+//!   s = √(2/D), dimension n + 1 + D.
+//!
+//! A [`FeatureMapSpec`] is what a client asks for; a [`FeatureMap`] is the built map holding the
+//! concrete frequencies and phases, so a published policy carries everything needed to evaluate
+//! it without re-running the random number generator.
+
+use std::f64::consts::PI;
+
+use nalgebra::DVector;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{StandardNormal, Uniform};
+use serde::{Deserialize, Serialize};
+
+use super::LearnError;
+
+/// Largest number of random Fourier features a spec may ask for; a guard against a client
+/// request that would exhaust memory.
+pub const MAX_RANDOM_FEATURES: usize = 65_536;
+
+/// Largest size of the frequency matrix (features × input dimension), 16 Mi values = 128 MiB;
+/// the same guard for wide observations.
+pub const MAX_RANDOM_FOURIER_WEIGHTS: usize = 1 << 24;
+
+/// What feature map a run wants, as the client writes it.
+///
+/// Serialized with a `kind` tag: `{"kind":"identity"}` or
+/// `{"kind":"random_fourier","features":256,"bandwidth":1.0,"seed":7}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum FeatureMapSpec {
+    /// φ(x) = [x, 1].
+    Identity,
+    /// φ(x) = [x, 1, √(2/D)·cos(Ωx + b)] with D = `features` random frequencies of kernel
+    /// bandwidth σ = `bandwidth`, drawn from `seed`.
+    RandomFourier {
+        /// D, the number of cosine features (1 ..= [`MAX_RANDOM_FEATURES`]).
+        features: usize,
+        /// σ, the length scale of the approximated Gaussian kernel exp(−‖x−y‖²/(2σ²)); finite
+        /// and above zero. Larger values give smoother policies.
+        bandwidth: f64,
+        /// Seed of the ChaCha8 generator that draws the frequencies and phases.
+        seed: u64,
+    },
+}
+
+/// The identity map with bias: the default, and the one that shows DAgger's advantage most
+/// plainly on the built-in track.
+impl Default for FeatureMapSpec {
+    fn default() -> Self {
+        FeatureMapSpec::Identity
+    }
+}
+
+/// A built feature map: the spec turned into concrete numbers (the RFF frequencies and phases),
+/// so a policy carries everything needed to evaluate it.
+///
+/// Serde validates shapes on deserialization, so a map read back from storage is as usable as
+/// one built by [`FeatureMap::new`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "FeatureMapRepr", into = "FeatureMapRepr")]
+pub struct FeatureMap {
+    input_dim: usize,
+    random_fourier: Option<RandomFourier>,
+}
+
+/// The concrete numbers of a random Fourier map.
+#[derive(Debug, Clone, PartialEq)]
+struct RandomFourier {
+    /// Ω, `features` rows × `input_dim` columns, row-major: row k is ωₖ.
+    omega: Vec<f64>,
+    /// b, one phase per feature.
+    phase: Vec<f64>,
+    /// s, the factor in front of every cosine (√(2/D) when built from a spec).
+    scale: f64,
+}
+
+/// The stored form of a [`FeatureMap`], with a `kind` tag like the spec.
+#[derive(Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+enum FeatureMapRepr {
+    Identity {
+        input_dim: usize,
+    },
+    RandomFourier {
+        input_dim: usize,
+        omega: Vec<f64>,
+        phase: Vec<f64>,
+        scale: f64,
+    },
+}
+
+impl TryFrom<FeatureMapRepr> for FeatureMap {
+    type Error = LearnError;
+
+    fn try_from(repr: FeatureMapRepr) -> Result<Self, LearnError> {
+        match repr {
+            FeatureMapRepr::Identity { input_dim } => {
+                FeatureMap::new(&FeatureMapSpec::Identity, input_dim)
+            }
+            FeatureMapRepr::RandomFourier {
+                input_dim,
+                omega,
+                phase,
+                scale,
+            } => FeatureMap::from_random_fourier_parts(input_dim, omega, phase, scale),
+        }
+    }
+}
+
+impl From<FeatureMap> for FeatureMapRepr {
+    fn from(map: FeatureMap) -> Self {
+        match map.random_fourier {
+            None => FeatureMapRepr::Identity {
+                input_dim: map.input_dim,
+            },
+            Some(rff) => FeatureMapRepr::RandomFourier {
+                input_dim: map.input_dim,
+                omega: rff.omega,
+                phase: rff.phase,
+                scale: rff.scale,
+            },
+        }
+    }
+}
+
+fn check_input_dim(input_dim: usize) -> Result<(), LearnError> {
+    if input_dim == 0 {
+        return Err(LearnError::InvalidFeatureMap(
+            "the observation dimension is 0; observations need at least one value".into(),
+        ));
+    }
+    Ok(())
+}
+
+impl FeatureMap {
+    /// Builds the map a spec describes for observations of `input_dim` values.
+    ///
+    /// For random Fourier features the numbers are drawn from
+    /// `ChaCha8Rng::seed_from_u64(seed)` in this order: first all of Ω row by row
+    /// (ω₁₁, ω₁₂, …, ω₁ₙ, ω₂₁, …), each ωₖⱼ = z/σ with z from `rand_distr::StandardNormal`;
+    /// then all phases b₁ … b_D from `rand_distr::Uniform::new(0, 2π)`. The draw is only
+    /// reproducible with the same crate versions (rand 0.8, rand_distr 0.4); other clients
+    /// should use [`FeatureMap::random_fourier_parts`] rather than re-drawing.
+    ///
+    /// Errors: `input_dim` = 0, `features` = 0 or above [`MAX_RANDOM_FEATURES`], a frequency
+    /// matrix above [`MAX_RANDOM_FOURIER_WEIGHTS`] values, `bandwidth` ≤ 0 or not finite.
+    pub fn new(spec: &FeatureMapSpec, input_dim: usize) -> Result<Self, LearnError> {
+        check_input_dim(input_dim)?;
+        match *spec {
+            FeatureMapSpec::Identity => Ok(FeatureMap {
+                input_dim,
+                random_fourier: None,
+            }),
+            FeatureMapSpec::RandomFourier {
+                features,
+                bandwidth,
+                seed,
+            } => {
+                if features == 0 {
+                    return Err(LearnError::InvalidFeatureMap(
+                        "random Fourier features need at least 1 feature, got 0".into(),
+                    ));
+                }
+                if features > MAX_RANDOM_FEATURES {
+                    return Err(LearnError::InvalidFeatureMap(format!(
+                        "{features} random Fourier features requested, at most {MAX_RANDOM_FEATURES} allowed"
+                    )));
+                }
+                let weights = features
+                    .checked_mul(input_dim)
+                    .filter(|&w| w <= MAX_RANDOM_FOURIER_WEIGHTS)
+                    .ok_or_else(|| {
+                        LearnError::InvalidFeatureMap(format!(
+                            "{features} features × {input_dim} inputs exceeds {MAX_RANDOM_FOURIER_WEIGHTS} frequency values"
+                        ))
+                    })?;
+                if !(bandwidth.is_finite() && bandwidth > 0.0) {
+                    return Err(LearnError::InvalidFeatureMap(format!(
+                        "bandwidth is {bandwidth}; it must be a finite number above zero"
+                    )));
+                }
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let omega: Vec<f64> = (0..weights)
+                    .map(|_| rng.sample::<f64, _>(StandardNormal) / bandwidth)
+                    .collect();
+                let uniform = Uniform::new(0.0, 2.0 * PI);
+                let phase: Vec<f64> = (0..features).map(|_| rng.sample(uniform)).collect();
+                let scale = (2.0 / features as f64).sqrt();
+                Ok(FeatureMap {
+                    input_dim,
+                    random_fourier: Some(RandomFourier {
+                        omega,
+                        phase,
+                        scale,
+                    }),
+                })
+            }
+        }
+    }
+
+    /// n, the number of values an observation must have.
+    pub fn input_dim(&self) -> usize {
+        self.input_dim
+    }
+
+    /// The length of φ(x): n + 1 for identity, n + 1 + D for random Fourier features.
+    pub fn dim(&self) -> usize {
+        self.input_dim + 1 + self.random_fourier.as_ref().map_or(0, |r| r.phase.len())
+    }
+
+    /// Writes φ(obs) into `out` without allocating; this is the hot path of acting and of
+    /// accumulating statistics.
+    ///
+    /// out = [x₁, …, xₙ, 1, s·cos(ω₁·x + b₁), …, s·cos(ω_D·x + b_D)], where x is `obs` widened
+    /// to `f64` and each ωₖ·x is summed in f64 over j = 1 … n in order, then bₖ is added.
+    ///
+    /// `obs.len()` must be [`input_dim`](Self::input_dim) and `out.len()` must be
+    /// [`dim`](Self::dim); this is checked in debug builds only (release builds panic on a
+    /// too-short slice and ignore extra values).
+    pub fn apply_into(&self, obs: &[f32], out: &mut [f64]) {
+        debug_assert_eq!(obs.len(), self.input_dim, "observation length");
+        debug_assert_eq!(out.len(), self.dim(), "feature buffer length");
+        let n = self.input_dim;
+        let (head, tail) = out.split_at_mut(n + 1);
+        for (o, &x) in head.iter_mut().zip(&obs[..n]) {
+            *o = f64::from(x);
+        }
+        head[n] = 1.0;
+        if let Some(rff) = &self.random_fourier {
+            let x = &head[..n];
+            for ((o, row), &b) in tail
+                .iter_mut()
+                .zip(rff.omega.chunks_exact(n))
+                .zip(&rff.phase)
+            {
+                let dot: f64 = row.iter().zip(x).map(|(w, v)| w * v).sum();
+                *o = rff.scale * (dot + b).cos();
+            }
+        }
+    }
+
+    /// φ(obs) as a fresh vector; see [`apply_into`](Self::apply_into) for the formula.
+    pub fn apply(&self, obs: &[f32]) -> DVector<f64> {
+        let mut out = DVector::zeros(self.dim());
+        self.apply_into(obs, out.as_mut_slice());
+        out
+    }
+
+    /// The concrete numbers of a random Fourier map, borrowed, for the wire format:
+    /// `Some((omega, phase, scale))` where `omega` is row-major with D rows (one per feature)
+    /// and n columns, `phase` has D values and `scale` is s. `None` for the identity map.
+    pub fn random_fourier_parts(&self) -> Option<(&[f64], &[f64], f64)> {
+        self.random_fourier
+            .as_ref()
+            .map(|r| (r.omega.as_slice(), r.phase.as_slice(), r.scale))
+    }
+
+    /// Rebuilds a random Fourier map from the numbers of
+    /// [`random_fourier_parts`](Self::random_fourier_parts), e.g. received from a client.
+    ///
+    /// Errors: `input_dim` = 0, no phases, more than [`MAX_RANDOM_FEATURES`] phases,
+    /// `omega.len()` ≠ D·n, or any value (including `scale`) not finite.
+    pub fn from_random_fourier_parts(
+        input_dim: usize,
+        omega: Vec<f64>,
+        phase: Vec<f64>,
+        scale: f64,
+    ) -> Result<Self, LearnError> {
+        check_input_dim(input_dim)?;
+        let features = phase.len();
+        if features == 0 {
+            return Err(LearnError::InvalidFeatureMap(
+                "random Fourier parts have no phases, so no features".into(),
+            ));
+        }
+        if features > MAX_RANDOM_FEATURES {
+            return Err(LearnError::InvalidFeatureMap(format!(
+                "{features} random Fourier features given, at most {MAX_RANDOM_FEATURES} allowed"
+            )));
+        }
+        let expected = features.checked_mul(input_dim).ok_or_else(|| {
+            LearnError::InvalidFeatureMap("features × input dimension overflows".into())
+        })?;
+        if omega.len() != expected {
+            return Err(LearnError::ShapeMismatch {
+                what: "random Fourier omega length (features × input dimension)",
+                expected,
+                found: omega.len(),
+            });
+        }
+        if !omega.iter().all(|v| v.is_finite()) {
+            return Err(LearnError::NonFinite("random Fourier omega"));
+        }
+        if !phase.iter().all(|v| v.is_finite()) {
+            return Err(LearnError::NonFinite("random Fourier phase"));
+        }
+        if !scale.is_finite() {
+            return Err(LearnError::NonFinite("random Fourier scale"));
+        }
+        Ok(FeatureMap {
+            input_dim,
+            random_fourier: Some(RandomFourier {
+                omega,
+                phase,
+                scale,
+            }),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rff(features: usize, bandwidth: f64, seed: u64) -> FeatureMapSpec {
+        FeatureMapSpec::RandomFourier {
+            features,
+            bandwidth,
+            seed,
+        }
+    }
+
+    #[test]
+    fn identity_appends_bias() {
+        let map = FeatureMap::new(&FeatureMapSpec::Identity, 3).expect("valid spec");
+        assert_eq!(map.input_dim(), 3);
+        assert_eq!(map.dim(), 4);
+        assert!(map.random_fourier_parts().is_none());
+        let phi = map.apply(&[1.5, -2.0, 0.25]);
+        assert_eq!(phi.as_slice(), &[1.5, -2.0, 0.25, 1.0]);
+    }
+
+    #[test]
+    fn same_seed_same_map_different_seed_different_map() {
+        let a = FeatureMap::new(&rff(16, 0.7, 42), 3).expect("valid spec");
+        let b = FeatureMap::new(&rff(16, 0.7, 42), 3).expect("valid spec");
+        let c = FeatureMap::new(&rff(16, 0.7, 43), 3).expect("valid spec");
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        let obs = [0.3f32, -1.2, 2.0];
+        assert_eq!(a.apply(&obs), b.apply(&obs));
+        assert_ne!(a.apply(&obs), c.apply(&obs));
+    }
+
+    #[test]
+    fn rff_dimension_and_draw_statistics() {
+        let (n, d, sigma) = (4, 2000, 0.5);
+        let map = FeatureMap::new(&rff(d, sigma, 1), n).expect("valid spec");
+        assert_eq!(map.dim(), n + 1 + d);
+        let (omega, phase, scale) = map.random_fourier_parts().expect("rff map");
+        assert_eq!(omega.len(), d * n);
+        assert_eq!(phase.len(), d);
+        assert!((scale - (2.0 / d as f64).sqrt()).abs() < 1e-15);
+        // ω ~ N(0, 1/σ²): the sample variance should be near 4 (8000 draws, ±5%).
+        let var = omega.iter().map(|w| w * w).sum::<f64>() / omega.len() as f64;
+        assert!((var - 1.0 / (sigma * sigma)).abs() < 0.2, "variance {var}");
+        assert!(phase.iter().all(|&b| (0.0..2.0 * PI).contains(&b)));
+    }
+
+    #[test]
+    fn rff_approximates_gaussian_kernel() {
+        // φ_rff(x)·φ_rff(y) ≈ exp(−‖x−y‖²/(2σ²)) for large D.
+        let map = FeatureMap::new(&rff(4000, 1.0, 9), 2).expect("valid spec");
+        let (x, y) = ([0.2f32, -0.4], [0.9f32, 0.1]);
+        let (px, py) = (map.apply(&x), map.apply(&y));
+        let k: f64 = px.rows(3, 4000).dot(&py.rows(3, 4000));
+        let d2 = (0.7f64).powi(2) + (0.5f64).powi(2);
+        let exact = (-d2 / 2.0).exp();
+        assert!((k - exact).abs() < 0.05, "approx {k} exact {exact}");
+    }
+
+    #[test]
+    fn parts_round_trip() {
+        let map = FeatureMap::new(&rff(8, 2.0, 5), 3).expect("valid spec");
+        let (omega, phase, scale) = map.random_fourier_parts().expect("rff map");
+        let back = FeatureMap::from_random_fourier_parts(3, omega.to_vec(), phase.to_vec(), scale)
+            .expect("valid parts");
+        assert_eq!(back, map);
+        // Shape and value checks.
+        assert!(matches!(
+            FeatureMap::from_random_fourier_parts(3, omega[..23].to_vec(), phase.to_vec(), scale),
+            Err(LearnError::ShapeMismatch {
+                expected: 24,
+                found: 23,
+                ..
+            })
+        ));
+        assert!(FeatureMap::from_random_fourier_parts(3, vec![], vec![], scale).is_err());
+        assert!(FeatureMap::from_random_fourier_parts(0, vec![], vec![1.0], scale).is_err());
+        let mut nan_phase = phase.to_vec();
+        nan_phase[0] = f64::NAN;
+        assert!(
+            FeatureMap::from_random_fourier_parts(3, omega.to_vec(), nan_phase, scale).is_err()
+        );
+    }
+
+    #[test]
+    fn hand_computed_rff_matches_apply() {
+        // D = 2, n = 2, s = √(2/2) = 1.
+        let omega = vec![0.5, -1.0, 2.0, 0.25];
+        let phase = vec![0.1, 3.0];
+        let map = FeatureMap::from_random_fourier_parts(2, omega, phase, 1.0).expect("valid parts");
+        let x = [0.5f32, -2.0];
+        let z1 = 0.5 * 0.5 + (-1.0) * (-2.0) + 0.1; // 2.35
+        let z2 = 2.0 * 0.5 + 0.25 * (-2.0) + 3.0; // 3.5
+        let expected = [0.5, -2.0, 1.0, f64::cos(z1), f64::cos(z2)];
+        let phi = map.apply(&x);
+        assert_eq!(map.dim(), 5);
+        for (a, b) in phi.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-15, "{a} vs {b}");
+        }
+        // The spec-built map uses s = √(2/D) too.
+        let built = FeatureMap::new(&rff(2, 1.0, 3), 2).expect("valid spec");
+        let (o, p, s) = built.random_fourier_parts().expect("rff map");
+        assert_eq!(s, 1.0);
+        let phi = built.apply(&x);
+        for k in 0..2 {
+            let z = o[2 * k] * 0.5 + o[2 * k + 1] * -2.0 + p[k];
+            assert!((phi[3 + k] - s * z.cos()).abs() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn bad_specs_are_rejected() {
+        assert!(FeatureMap::new(&rff(0, 1.0, 0), 2).is_err());
+        assert!(FeatureMap::new(&rff(4, 0.0, 0), 2).is_err());
+        assert!(FeatureMap::new(&rff(4, -1.0, 0), 2).is_err());
+        assert!(FeatureMap::new(&rff(4, f64::NAN, 0), 2).is_err());
+        assert!(FeatureMap::new(&rff(4, f64::INFINITY, 0), 2).is_err());
+        assert!(FeatureMap::new(&rff(MAX_RANDOM_FEATURES + 1, 1.0, 0), 2).is_err());
+        assert!(FeatureMap::new(&FeatureMapSpec::Identity, 0).is_err());
+    }
+
+    #[test]
+    fn serde_round_trips_and_validates() {
+        let spec: FeatureMapSpec = serde_json::from_str(
+            r#"{"kind":"random_fourier","features":4,"bandwidth":1.5,"seed":3}"#,
+        )
+        .expect("valid json");
+        assert_eq!(spec, rff(4, 1.5, 3));
+        let map = FeatureMap::new(&spec, 2).expect("valid spec");
+        let text = serde_json::to_string(&map).expect("serializable");
+        let back: FeatureMap = serde_json::from_str(&text).expect("round trip");
+        assert_eq!(back, map);
+        let id = FeatureMap::new(&FeatureMapSpec::Identity, 5).expect("valid spec");
+        let text = serde_json::to_string(&id).expect("serializable");
+        assert_eq!(text, r#"{"kind":"identity","input_dim":5}"#);
+        let bad =
+            r#"{"kind":"random_fourier","input_dim":2,"omega":[1.0],"phase":[0.0],"scale":1.0}"#;
+        assert!(serde_json::from_str::<FeatureMap>(bad).is_err());
+    }
+}

@@ -1,0 +1,70 @@
+//! How observations and actions are packed into SQLite BLOBs: little-endian f32 values, or for
+//! a discrete action a single little-endian u32. The run's action space says which.
+
+use crate::domain::{Action, ActionSpace};
+
+pub fn encode_f32s(values: &[f32]) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(values.len() * 4);
+    for v in values {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    bytes
+}
+
+/// Reads back [`encode_f32s`]; `None` when the length is not a multiple of 4.
+pub fn decode_f32s(bytes: &[u8]) -> Option<Vec<f32>> {
+    if bytes.len() % 4 != 0 {
+        return None;
+    }
+    Some(
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+    )
+}
+
+pub fn encode_action(action: &Action) -> Vec<u8> {
+    match action {
+        Action::Continuous(values) => encode_f32s(values),
+        Action::Discrete(index) => index.to_le_bytes().to_vec(),
+    }
+}
+
+/// Reads back [`encode_action`] for a run with `space`; `None` when the bytes don't fit it.
+pub fn decode_action(bytes: &[u8], space: &ActionSpace) -> Option<Action> {
+    match space {
+        ActionSpace::Continuous { low, .. } => {
+            let values = decode_f32s(bytes)?;
+            (values.len() == low.len()).then_some(Action::Continuous(values))
+        }
+        ActionSpace::Discrete { .. } => {
+            let raw: [u8; 4] = bytes.try_into().ok()?;
+            Some(Action::Discrete(u32::from_le_bytes(raw)))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn actions_round_trip_through_their_space() {
+        let continuous = ActionSpace::Continuous {
+            low: vec![-1.0, 0.0],
+            high: vec![1.0, 1.0],
+        };
+        let action = Action::Continuous(vec![-0.25, 0.75]);
+        assert_eq!(
+            decode_action(&encode_action(&action), &continuous),
+            Some(action)
+        );
+        let discrete = ActionSpace::Discrete { n: 3 };
+        assert_eq!(
+            decode_action(&encode_action(&Action::Discrete(2)), &discrete),
+            Some(Action::Discrete(2))
+        );
+        assert_eq!(decode_action(&[1, 2, 3], &continuous), None);
+    }
+}
