@@ -10,9 +10,9 @@
 //! Run: `cargo run --release --example bc_vs_dagger [key=value ...]`, keys as in
 //! [`Params`] (e.g. `features=200 sigma=0.5 lambda=1 episodes=3 horizon=400`).
 
+use apprentice::domain::space::{Action, ActionSpace};
 use apprentice::envs::track::{TrackConfig, TrackEnv};
 use apprentice::envs::Env;
-use apprentice::domain::space::{Action, ActionSpace};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};

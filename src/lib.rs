@@ -2,18 +2,33 @@
 //!
 //! Workers roll out the β-mixture of an expert and the current learner (DAgger, Ross, Gordon &
 //! Bagnell 2011), stream every step over gRPC, and the server aggregates the dataset in SQLite,
-//! refits in the background and publishes policy versions. See `DESIGN` notes in README.md.
+//! refits in the background and publishes policy versions.
+//!
+//! Rooms: `domain` (checked plain types), `learn` and `algo` (pure computation), `envs`
+//! (built-in simulators), `store` (the only SQL), `service` and `trainer` (the core joining
+//! store and learners), `server` (gRPC and HTTP transports), `worker` (the rollout client),
+//! `demo`, `bench` and `report` (what the command line runs for people).
 
 pub mod algo;
+pub mod bench;
+pub mod config;
+pub mod demo;
 pub mod domain;
 pub mod envs;
 pub mod learn;
+pub mod metrics;
+pub mod report;
+pub mod server;
+pub mod service;
 pub mod store;
+pub mod trainer;
+pub mod worker;
 
 /// Code generated from `proto/apprentice/v1/*.proto`.
 pub mod proto {
     tonic::include_proto!("apprentice.v1");
 
     /// The encoded file descriptor set, served by gRPC reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("apprentice_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("apprentice_descriptor");
 }

@@ -1,1 +1,173 @@
-fn main() {}
+//! The `apprentice` command line: serve, worker, demo, bench.
+
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use tokio_util::sync::CancellationToken;
+use tracing_subscriber::EnvFilter;
+
+use apprentice::config::ServeArgs;
+use apprentice::envs::EnvSpec;
+use apprentice::worker::{WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
+
+/// Interactive imitation learning as a service.
+///
+/// A server keeps DAgger's aggregated dataset in SQLite, refits the learner in the background
+/// and publishes policy versions; rollout workers stream every step to it over gRPC.
+/// Start with `apprentice demo`.
+#[derive(Parser)]
+#[command(name = "apprentice", version, about, long_about)]
+struct Cli {
+    /// Log format: text or json. Levels come from RUST_LOG (default: info; warn for demo and bench).
+    #[arg(
+        long,
+        global = true,
+        default_value = "text",
+        env = "APPRENTICE_LOG_FORMAT"
+    )]
+    log_format: LogFormat,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the server: gRPC (rollouts, runs, policies, health, reflection) and HTTP (JSON API,
+    /// /metrics). Stops cleanly on SIGINT or SIGTERM.
+    Serve(ServeArgs),
+    /// Run K rollout workers for a run on a built-in simulator.
+    Worker(WorkerArgs),
+    /// BC vs DAgger on the built-in track, server and workers in this process; prints a table
+    /// and writes a CSV and an SVG plot.
+    Demo(apprentice::demo::DemoArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(apprentice::bench::BenchCommand),
+}
+
+#[derive(clap::Args)]
+struct WorkerArgs {
+    /// The server's gRPC URL.
+    #[arg(
+        long,
+        env = "APPRENTICE_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    server: String,
+    /// The run to collect for.
+    #[arg(long, env = "APPRENTICE_RUN")]
+    run: String,
+    /// Built-in environment (track or cartpole); defaults to the run's.
+    #[arg(long)]
+    env: Option<String>,
+    /// Parallel workers, each with its own session and simulator.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Steps per batch.
+    #[arg(long, default_value_t = DEFAULT_BATCH_STEPS)]
+    batch_steps: usize,
+    /// Name prefix reported to the server.
+    #[arg(long, default_value = "worker")]
+    name: String,
+}
+
+fn init_tracing(format: LogFormat, default_level: &str) {
+    let filter =
+        EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default_level));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+/// Cancels `token` on SIGINT or SIGTERM.
+fn cancel_on_signal(token: CancellationToken) {
+    tokio::spawn(async move {
+        let ctrl_c = tokio::signal::ctrl_c();
+        #[cfg(unix)]
+        {
+            let mut term =
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                    Ok(term) => term,
+                    Err(err) => {
+                        tracing::error!(error = %err, "cannot listen for SIGTERM");
+                        let _ = ctrl_c.await;
+                        token.cancel();
+                        return;
+                    }
+                };
+            tokio::select! {
+                _ = ctrl_c => {}
+                _ = term.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = ctrl_c.await;
+        tracing::info!("shutdown requested: draining");
+        token.cancel();
+    });
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(args) => {
+            init_tracing(cli.log_format, "info");
+            let options = args.resolve()?;
+            let shutdown = CancellationToken::new();
+            cancel_on_signal(shutdown.clone());
+            let server = apprentice::server::start(options, shutdown).await?;
+            server.wait().await
+        }
+        Command::Worker(args) => {
+            init_tracing(cli.log_format, "info");
+            let shutdown = CancellationToken::new();
+            cancel_on_signal(shutdown.clone());
+            let options = WorkerOptions {
+                server: args.server,
+                run_id: args.run,
+                env: args.env.map(|name| EnvSpec {
+                    name,
+                    seed: 0,
+                    horizon: None,
+                }),
+                workers: args.workers,
+                batch_steps: args.batch_steps.max(1),
+                name: args.name,
+            };
+            let stats = Arc::new(WorkerStats::default());
+            apprentice::worker::run_workers(options, shutdown, stats.clone())
+                .await
+                .context("the workers stopped")?;
+            let load =
+                |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+            println!(
+                "workers done: {} episodes, {} steps, {} batches resent after {} reconnects",
+                load(&stats.episodes),
+                load(&stats.steps),
+                load(&stats.resent_batches),
+                load(&stats.reconnects)
+            );
+            Ok(())
+        }
+        Command::Demo(args) => {
+            init_tracing(cli.log_format, "warn");
+            apprentice::demo::run(args).await
+        }
+        Command::Bench(command) => {
+            init_tracing(cli.log_format, "warn");
+            apprentice::bench::run(command).await
+        }
+    }
+}

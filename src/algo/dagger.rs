@@ -62,7 +62,12 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(
-            best_version(&[(2, eval(1.0)), (3, eval(5.0)), (4, eval(5.0)), (5, eval(2.0))]),
+            best_version(&[
+                (2, eval(1.0)),
+                (3, eval(5.0)),
+                (4, eval(5.0)),
+                (5, eval(2.0))
+            ]),
             Some(3)
         );
         assert_eq!(best_version(&[]), None);

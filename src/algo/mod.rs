@@ -4,5 +4,6 @@
 
 pub mod beta;
 pub mod dagger;
+pub mod evaluate;
 
 pub use beta::BetaSchedule;

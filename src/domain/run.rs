@@ -104,8 +104,7 @@ impl RunSpec {
                 ),
             ));
         }
-        validate_action_space(&self.action_space)
-            .map_err(|e| e.within("action_space"))?;
+        validate_action_space(&self.action_space).map_err(|e| e.within("action_space"))?;
         self.beta.validate().map_err(|e| e.within("beta"))?;
         match (&self.learner, &self.action_space) {
             (LearnerSpec::Ridge { lambda }, ActionSpace::Continuous { .. }) => {
@@ -175,7 +174,10 @@ impl RunSpec {
             ));
         }
         if self.evaluation_episodes > 1000 {
-            return Err(FieldError::new("evaluation_episodes", "must be at most 1000"));
+            return Err(FieldError::new(
+                "evaluation_episodes",
+                "must be at most 1000",
+            ));
         }
         if let Some(env_spec) = &self.environment {
             let env = crate::envs::make(env_spec)

@@ -61,7 +61,9 @@ impl ActionSpace {
             }
             (ActionSpace::Discrete { n }, Action::Discrete(index)) => {
                 if *index >= *n {
-                    Err(format!("index {index} is not below the {n} discrete actions"))
+                    Err(format!(
+                        "index {index} is not below the {n} discrete actions"
+                    ))
                 } else {
                     Ok(())
                 }

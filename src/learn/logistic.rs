@@ -485,17 +485,15 @@ mod tests {
             Err(LearnError::InvalidWeight { index: 0, .. })
         ));
         assert!(fit_logistic(&phis, &labels, 0, None, &config, None).is_err());
-        assert!(
-            fit_logistic(
-                &phis,
-                &labels,
-                2,
-                None,
-                &config,
-                Some(&DMatrix::zeros(2, 4))
-            )
-            .is_err()
-        );
+        assert!(fit_logistic(
+            &phis,
+            &labels,
+            2,
+            None,
+            &config,
+            Some(&DMatrix::zeros(2, 4))
+        )
+        .is_err());
         let bad = LogisticConfig {
             l2: f64::NAN,
             ..config

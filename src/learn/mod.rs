@@ -22,9 +22,9 @@ pub mod policy;
 pub mod ridge;
 
 pub use features::{FeatureMap, FeatureMapSpec, MAX_RANDOM_FEATURES, MAX_RANDOM_FOURIER_WEIGHTS};
-pub use logistic::{LogisticConfig, fit_logistic};
+pub use logistic::{fit_logistic, LogisticConfig};
 pub use policy::LinearPolicy;
-pub use ridge::{DEFAULT_RIDGE_LAMBDA, RidgeStats};
+pub use ridge::{RidgeStats, DEFAULT_RIDGE_LAMBDA};
 
 use serde::{Deserialize, Serialize};
 

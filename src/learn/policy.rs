@@ -8,8 +8,8 @@
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
-use super::LearnError;
 use super::features::FeatureMap;
+use super::LearnError;
 use crate::domain::space::{Action, ActionSpace};
 
 /// A linear policy on features: scores = W φ(x). Continuous: action = clip(scores) to the bounds.

@@ -210,9 +210,10 @@ impl Store {
         created_at_ms: i64,
         initial_policy: &LinearPolicy,
     ) -> Result<RunRow, StoreError> {
-        let spec_json = serde_json::to_string(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
-        let policy_json =
-            serde_json::to_string(initial_policy).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let spec_json =
+            serde_json::to_string(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let policy_json = serde_json::to_string(initial_policy)
+            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
         let mut tx = self.writer.begin().await?;
         let key: i64 = sqlx::query_scalar(
             "INSERT INTO runs (id, name, spec, created_at_ms) VALUES (?, ?, ?, ?) RETURNING key",
@@ -382,11 +383,12 @@ impl Store {
         steps: &[Step],
     ) -> Result<AppendOutcome, StoreError> {
         let mut tx = self.writer.begin().await?;
-        let cursor = sqlx::query("SELECT last_sequence, last_episode, last_t FROM sessions WHERE key = ?")
-            .bind(session_key)
-            .fetch_optional(&mut *tx)
-            .await?
-            .ok_or(StoreError::UnknownSession(session_key))?;
+        let cursor =
+            sqlx::query("SELECT last_sequence, last_episode, last_t FROM sessions WHERE key = ?")
+                .bind(session_key)
+                .fetch_optional(&mut *tx)
+                .await?
+                .ok_or(StoreError::UnknownSession(session_key))?;
         let last_sequence: i64 = cursor.try_get("last_sequence")?;
         if sequence <= last_sequence as u64 {
             return Ok(AppendOutcome::Duplicate);
@@ -576,7 +578,10 @@ fn policy_meta(row: &sqlx::sqlite::SqliteRow) -> Result<PolicyMeta, StoreError> 
 fn count_by_iteration(steps: &[Step]) -> Vec<IterationStats> {
     let mut counts: Vec<IterationStats> = Vec::new();
     for step in steps {
-        let entry = match counts.iter_mut().find(|c| c.iteration == step.policy_version) {
+        let entry = match counts
+            .iter_mut()
+            .find(|c| c.iteration == step.policy_version)
+        {
             Some(entry) => entry,
             None => {
                 counts.push(IterationStats {

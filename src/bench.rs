@@ -1,0 +1,248 @@
+//! `apprentice bench ingest`: how many steps per second the server commits when K workers
+//! stream over loopback gRPC, against inserting the same rows straight into SQLite through the
+//! store, measured in the same run.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio_util::sync::CancellationToken;
+
+use crate::domain::{Action, ActionSpace, Algorithm, BetaSchedule, Quota, RunSpec, Step};
+use crate::learn::{FeatureMap, FeatureMapSpec, LearnerSpec, LinearPolicy};
+use crate::proto as pb;
+use crate::server::convert::{run_spec_to_proto, step_to_proto};
+use crate::server::{self, ServeOptions};
+use crate::store::{Durability, Store};
+use crate::worker::uplink::Uplink;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct IngestArgs {
+    /// Concurrent workers streaming steps.
+    #[arg(long, default_value_t = 4)]
+    pub workers: usize,
+    /// Steps in all (split over the workers).
+    #[arg(long, default_value_t = 400_000)]
+    pub steps: usize,
+    /// Steps per batch.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// Observation dimension.
+    #[arg(long, default_value_t = 32)]
+    pub obs_dim: u32,
+    /// Commit durability of both measurements.
+    #[arg(long, default_value = "normal")]
+    pub durability: Durability,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    /// Steps per second committed over gRPC vs straight into SQLite.
+    Ingest(IngestArgs),
+}
+
+fn bench_spec(obs_dim: u32) -> RunSpec {
+    RunSpec {
+        name: "bench-ingest".into(),
+        observation_dim: obs_dim,
+        action_space: ActionSpace::Continuous {
+            low: vec![-1.0, 0.0],
+            high: vec![1.0, 1.0],
+        },
+        algorithm: Algorithm::Dagger,
+        beta: BetaSchedule::FirstThenZero,
+        learner: LearnerSpec::Ridge { lambda: 1.0 },
+        feature_map: FeatureMapSpec::Identity,
+        // Never met, so no fit competes with ingestion.
+        quota: Quota {
+            episodes: 0,
+            steps: u32::MAX,
+        },
+        iterations: 1,
+        seed: 0,
+        environment: None,
+        evaluation_episodes: 0,
+    }
+}
+
+/// Synthetic labeled steps: episodes of 500 steps, seeded.
+fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
+    let mut rng = ChaCha8Rng::seed_from_u64(worker as u64);
+    (0..n)
+        .map(|i| {
+            let action =
+                Action::Continuous(vec![rng.gen_range(-1.0..1.0), rng.gen_range(0.0..1.0)]);
+            Step {
+                episode: (i / 500) as u64 + 1,
+                t: (i % 500) as u32,
+                observation: (0..obs_dim).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+                executed_action: action.clone(),
+                learner_action: Some(action.clone()),
+                expert_label: Some(action),
+                reward: 1.0,
+                done: i % 500 == 499,
+                policy_version: 1,
+                beta: 1.0,
+                expert_executed: true,
+            }
+        })
+        .collect()
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!(
+        "apprentice-bench-{tag}-{}-{}",
+        std::process::id(),
+        crate::service::now_ms()
+    ))
+}
+
+pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
+    let BenchCommand::Ingest(args) = command;
+    anyhow::ensure!(
+        args.workers > 0 && args.batch > 0 && args.steps > 0,
+        "workers, batch and steps must be positive"
+    );
+    let per_worker = args.steps / args.workers;
+    println!(
+        "bench ingest: {} workers x {} steps, batches of {}, observation dimension {}, durability {:?}",
+        args.workers, per_worker, args.batch, args.obs_dim, args.durability
+    );
+    let data: Vec<Vec<Step>> = (0..args.workers)
+        .map(|w| synthetic_steps(w, per_worker, args.obs_dim))
+        .collect();
+    let total = (per_worker * args.workers) as f64;
+
+    // 1. Over gRPC: a real server on loopback, K sessions streaming concurrently.
+    let grpc_dir = temp_dir("grpc");
+    let shutdown = CancellationToken::new();
+    let server = server::start(
+        ServeOptions {
+            grpc_addr: "127.0.0.1:0".parse().expect("a valid address"),
+            http_addr: "127.0.0.1:0".parse().expect("a valid address"),
+            data_dir: grpc_dir.clone(),
+            durability: args.durability,
+            max_batch_steps: args
+                .batch
+                .max(crate::service::DEFAULT_MAX_BATCH_STEPS as usize)
+                as u32,
+        },
+        shutdown,
+    )
+    .await?;
+    let channel = crate::worker::channel(&server.grpc_url())?;
+    let run = pb::runs_client::RunsClient::new(channel.clone())
+        .create_run(pb::CreateRunRequest {
+            spec: Some(run_spec_to_proto(&bench_spec(args.obs_dim))),
+        })
+        .await?
+        .into_inner();
+    let mut uplinks = Vec::new();
+    for w in 0..args.workers {
+        let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        let opened = rollouts
+            .open_session(pb::OpenSessionRequest {
+                run_id: run.id.clone(),
+                worker: format!("bench-{w}"),
+                session_id: String::new(),
+            })
+            .await?
+            .into_inner();
+        let mut uplink = Uplink::new(rollouts, run.id.clone(), opened.session_id);
+        uplink.connect().await?;
+        uplinks.push(uplink);
+    }
+    let encoded: Vec<Vec<Vec<pb::Step>>> = data
+        .iter()
+        .map(|steps| {
+            steps
+                .chunks(args.batch)
+                .map(|c| c.iter().map(step_to_proto).collect())
+                .collect()
+        })
+        .collect();
+    let started = Instant::now();
+    let mut tasks = tokio::task::JoinSet::new();
+    for (mut uplink, batches) in uplinks.into_iter().zip(encoded) {
+        tasks.spawn(async move {
+            for batch in batches {
+                uplink.send(batch).await?;
+            }
+            uplink.flush().await?;
+            Ok::<_, tonic::Status>(())
+        });
+    }
+    while let Some(joined) = tasks.join_next().await {
+        joined.context("a bench worker panicked")??;
+    }
+    let grpc_seconds = started.elapsed().as_secs_f64();
+    let handle = server.service.run(&run.id)?;
+    let committed = server.service.store.count_steps(handle.key).await?;
+    anyhow::ensure!(
+        committed as f64 == total,
+        "committed {committed} of {total} steps"
+    );
+    server.shutdown().await?;
+
+    // 2. Straight into SQLite: the same rows through the store, one transaction per batch.
+    let direct_dir = temp_dir("direct");
+    let store = Store::open(&direct_dir, args.durability).await?;
+    let spec = bench_spec(args.obs_dim);
+    let map = FeatureMap::new(&spec.feature_map, args.obs_dim as usize)?;
+    let row = store
+        .create_run(
+            "bench-direct",
+            &spec,
+            0,
+            &LinearPolicy::initial(map, spec.action_space.clone()),
+        )
+        .await?;
+    let mut sessions = Vec::new();
+    for w in 0..args.workers {
+        sessions.push(
+            store
+                .open_session(row.key, &format!("direct-{w}"), "bench", 0)
+                .await?,
+        );
+    }
+    let started = Instant::now();
+    for (session, steps) in sessions.iter().zip(&data) {
+        for (k, batch) in steps.chunks(args.batch).enumerate() {
+            store
+                .append_batch(row.key, session.key, k as u64 + 1, batch)
+                .await?;
+        }
+    }
+    let direct_seconds = started.elapsed().as_secs_f64();
+    anyhow::ensure!(
+        store.count_steps(row.key).await? as f64 == total,
+        "the direct insert lost rows"
+    );
+    store.close().await;
+
+    let grpc_rate = total / grpc_seconds;
+    let direct_rate = total / direct_seconds;
+    println!();
+    println!("path                      steps      seconds   steps/s");
+    println!(
+        "gRPC, {:>2} workers      {:>9}   {:>8.3}   {:>9.0}",
+        args.workers, total, grpc_seconds, grpc_rate
+    );
+    println!(
+        "SQLite direct (store)   {:>9}   {:>8.3}   {:>9.0}",
+        total, direct_seconds, direct_rate
+    );
+    println!();
+    println!(
+        "gRPC / direct = {:.2}   (targets: >= 100000 steps/s and >= 0.50 of direct)",
+        grpc_rate / direct_rate
+    );
+    for dir in [grpc_dir, direct_dir] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    Ok(())
+}

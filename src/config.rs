@@ -1,0 +1,131 @@
+//! Settings of `apprentice serve`, merged from three places: a TOML config file, environment
+//! variables (`APPRENTICE_*`) and command-line flags. Flags win over the environment (clap
+//! reads both), and both win over the file; what none of them sets takes the default.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::Deserialize;
+
+use crate::server::ServeOptions;
+use crate::service::DEFAULT_MAX_BATCH_STEPS;
+use crate::store::Durability;
+
+pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
+pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
+pub const DEFAULT_DATA_DIR: &str = "apprentice-data";
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// A TOML file with any of: grpc_addr, http_addr, data_dir, durability, max_batch_steps.
+    #[arg(long, env = "APPRENTICE_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Address of the gRPC API (rollouts, runs, policies, health, reflection)
+    /// [default: 127.0.0.1:50051].
+    #[arg(long, env = "APPRENTICE_GRPC_ADDR")]
+    pub grpc_addr: Option<SocketAddr>,
+    /// Address of the HTTP API (JSON runs and policies, /metrics, /healthz)
+    /// [default: 127.0.0.1:8080].
+    #[arg(long, env = "APPRENTICE_HTTP_ADDR")]
+    pub http_addr: Option<SocketAddr>,
+    /// Folder of the SQLite dataset (apprentice.sqlite, WAL) [default: ./apprentice-data].
+    #[arg(long, env = "APPRENTICE_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// normal: a commit survives a crash of the process; full: it also survives a power loss
+    /// (an fsync per commit) [default: normal].
+    #[arg(long, env = "APPRENTICE_DURABILITY")]
+    pub durability: Option<Durability>,
+    /// The largest batch of steps accepted [default: 4096].
+    #[arg(long, env = "APPRENTICE_MAX_BATCH_STEPS")]
+    pub max_batch_steps: Option<u32>,
+}
+
+/// The config file's shape; unknown keys are an error, so a typo does not pass silently.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    pub grpc_addr: Option<SocketAddr>,
+    pub http_addr: Option<SocketAddr>,
+    pub data_dir: Option<PathBuf>,
+    pub durability: Option<Durability>,
+    pub max_batch_steps: Option<u32>,
+}
+
+impl FileConfig {
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading the config file {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("parsing the config file {}", path.display()))
+    }
+}
+
+impl ServeArgs {
+    /// Flags and environment over the file over the defaults.
+    pub fn resolve(&self) -> anyhow::Result<ServeOptions> {
+        let file = match &self.config {
+            Some(path) => FileConfig::load(path)?,
+            None => FileConfig::default(),
+        };
+        let max_batch_steps = self
+            .max_batch_steps
+            .or(file.max_batch_steps)
+            .unwrap_or(DEFAULT_MAX_BATCH_STEPS);
+        anyhow::ensure!(
+            (1..=1_000_000).contains(&max_batch_steps),
+            "max_batch_steps must be in 1..=1000000, not {max_batch_steps}"
+        );
+        Ok(ServeOptions {
+            grpc_addr: self
+                .grpc_addr
+                .or(file.grpc_addr)
+                .unwrap_or_else(|| DEFAULT_GRPC_ADDR.parse().expect("a valid default address")),
+            http_addr: self
+                .http_addr
+                .or(file.http_addr)
+                .unwrap_or_else(|| DEFAULT_HTTP_ADDR.parse().expect("a valid default address")),
+            data_dir: self
+                .data_dir
+                .clone()
+                .or(file.data_dir)
+                .unwrap_or_else(|| PathBuf::from(DEFAULT_DATA_DIR)),
+            durability: self.durability.or(file.durability).unwrap_or_default(),
+            max_batch_steps,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_win_over_the_file_and_the_file_over_defaults() {
+        let dir = std::env::temp_dir().join(format!("apprentice-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("apprentice.toml");
+        std::fs::write(
+            &path,
+            "grpc_addr = \"0.0.0.0:6000\"\nhttp_addr = \"0.0.0.0:6001\"\nmax_batch_steps = 512\n",
+        )
+        .expect("write config");
+        let args = ServeArgs {
+            config: Some(path.clone()),
+            grpc_addr: Some("127.0.0.1:7000".parse().expect("addr")),
+            http_addr: None,
+            data_dir: None,
+            durability: None,
+            max_batch_steps: None,
+        };
+        let options = args.resolve().expect("resolves");
+        assert_eq!(options.grpc_addr.port(), 7000);
+        assert_eq!(options.http_addr.port(), 6001);
+        assert_eq!(options.max_batch_steps, 512);
+        assert_eq!(options.data_dir, PathBuf::from(DEFAULT_DATA_DIR));
+
+        std::fs::write(&path, "grpc_adr = \"0.0.0.0:6000\"\n").expect("write config");
+        let err = args.resolve().expect_err("a typo is an error");
+        assert!(format!("{err:#}").contains("grpc_adr"), "{err:#}");
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}

@@ -1,0 +1,375 @@
+//! Wire ↔ domain conversions. Every message from the wire becomes a checked domain value here
+//! or an INVALID_ARGUMENT naming the field; nothing unchecked goes further in.
+
+use crate::domain::{
+    Action, ActionSpace, Algorithm, BetaSchedule, Evaluation, FieldError, IterationSummary, Quota,
+    Run, RunSpec, RunStatus, Step,
+};
+use crate::envs::EnvSpec;
+use crate::learn::{FeatureMap, FeatureMapSpec, LearnerSpec, LinearPolicy, LogisticConfig};
+use crate::proto as pb;
+use crate::service::PublishedPolicy;
+
+fn missing(field: &str) -> FieldError {
+    FieldError::new(field, "is required")
+}
+
+pub fn action_space_from_proto(space: Option<pb::ActionSpace>) -> Result<ActionSpace, FieldError> {
+    match space.and_then(|s| s.kind) {
+        Some(pb::action_space::Kind::Continuous(c)) => Ok(ActionSpace::Continuous {
+            low: c.low,
+            high: c.high,
+        }),
+        Some(pb::action_space::Kind::Discrete(d)) => Ok(ActionSpace::Discrete { n: d.n }),
+        None => Err(FieldError::new("", "set continuous or discrete")),
+    }
+}
+
+pub fn action_space_to_proto(space: &ActionSpace) -> pb::ActionSpace {
+    let kind = match space {
+        ActionSpace::Continuous { low, high } => {
+            pb::action_space::Kind::Continuous(pb::ContinuousSpace {
+                low: low.clone(),
+                high: high.clone(),
+            })
+        }
+        ActionSpace::Discrete { n } => {
+            pb::action_space::Kind::Discrete(pb::DiscreteSpace { n: *n })
+        }
+    };
+    pb::ActionSpace { kind: Some(kind) }
+}
+
+/// An action read the way the run's space says: `values` for continuous, `index` for discrete.
+pub fn action_from_proto(action: &pb::Action, space: &ActionSpace) -> Result<Action, FieldError> {
+    match space {
+        ActionSpace::Continuous { .. } => Ok(Action::Continuous(action.values.clone())),
+        ActionSpace::Discrete { .. } => {
+            if !action.values.is_empty() {
+                return Err(FieldError::new(
+                    "values",
+                    "must be empty for a discrete action space; put the action in index",
+                ));
+            }
+            Ok(Action::Discrete(action.index))
+        }
+    }
+}
+
+pub fn action_to_proto(action: &Action) -> pb::Action {
+    match action {
+        Action::Continuous(values) => pb::Action {
+            values: values.clone(),
+            index: 0,
+        },
+        Action::Discrete(index) => pb::Action {
+            values: Vec::new(),
+            index: *index,
+        },
+    }
+}
+
+pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
+    let action_space =
+        action_space_from_proto(spec.action_space).map_err(|e| e.within("action_space"))?;
+    let algorithm = match pb::Algorithm::try_from(spec.algorithm) {
+        Ok(pb::Algorithm::Bc) => Algorithm::Bc,
+        Ok(pb::Algorithm::Dagger) => Algorithm::Dagger,
+        _ => {
+            return Err(FieldError::new(
+                "algorithm",
+                "set ALGORITHM_BC or ALGORITHM_DAGGER",
+            ))
+        }
+    };
+    let beta = match spec.beta.and_then(|b| b.kind) {
+        Some(pb::beta_schedule::Kind::Constant(c)) => BetaSchedule::Constant { beta: c.beta },
+        Some(pb::beta_schedule::Kind::Exponential(e)) => BetaSchedule::Exponential { p: e.p },
+        Some(pb::beta_schedule::Kind::FirstThenZero(_)) | None => BetaSchedule::FirstThenZero,
+    };
+    let learner = match spec.learner.and_then(|l| l.kind) {
+        Some(pb::learner::Kind::Ridge(r)) => LearnerSpec::Ridge { lambda: r.lambda },
+        Some(pb::learner::Kind::Logistic(l)) => {
+            let default = LogisticConfig::default();
+            LearnerSpec::Logistic(LogisticConfig {
+                l2: l.l2,
+                epochs: if l.epochs == 0 {
+                    default.epochs
+                } else {
+                    l.epochs as usize
+                },
+                learning_rate: if l.learning_rate == 0.0 {
+                    default.learning_rate
+                } else {
+                    l.learning_rate
+                },
+                seed: spec.seed,
+            })
+        }
+        None => match action_space {
+            ActionSpace::Continuous { .. } => LearnerSpec::default(),
+            ActionSpace::Discrete { .. } => LearnerSpec::Logistic(LogisticConfig::default()),
+        },
+    };
+    let feature_map = match spec.feature_map.and_then(|f| f.kind) {
+        Some(pb::feature_map_spec::Kind::RandomFourier(r)) => FeatureMapSpec::RandomFourier {
+            features: r.features as usize,
+            bandwidth: r.bandwidth,
+            seed: r.seed,
+        },
+        Some(pb::feature_map_spec::Kind::Identity(_)) | None => FeatureMapSpec::Identity,
+    };
+    let quota = spec.quota.ok_or_else(|| missing("quota"))?;
+    let environment = spec
+        .environment
+        .filter(|e| !e.name.is_empty())
+        .map(|e| EnvSpec {
+            name: e.name,
+            seed: e.seed,
+            horizon: (e.horizon > 0).then_some(e.horizon),
+        });
+    Ok(RunSpec {
+        name: spec.name,
+        observation_dim: spec.observation_dim,
+        action_space,
+        algorithm,
+        beta,
+        learner,
+        feature_map,
+        quota: Quota {
+            episodes: quota.episodes,
+            steps: quota.steps,
+        },
+        iterations: spec.iterations,
+        seed: spec.seed,
+        environment,
+        evaluation_episodes: spec.evaluation_episodes,
+    })
+}
+
+pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
+    use pb::beta_schedule::Kind as B;
+    let beta = match spec.beta {
+        BetaSchedule::Constant { beta } => B::Constant(pb::ConstantBeta { beta }),
+        BetaSchedule::Exponential { p } => B::Exponential(pb::ExponentialBeta { p }),
+        BetaSchedule::FirstThenZero => B::FirstThenZero(pb::FirstThenZero {}),
+    };
+    let learner = match &spec.learner {
+        LearnerSpec::Ridge { lambda } => {
+            pb::learner::Kind::Ridge(pb::RidgeLearner { lambda: *lambda })
+        }
+        LearnerSpec::Logistic(c) => pb::learner::Kind::Logistic(pb::LogisticLearner {
+            l2: c.l2,
+            epochs: c.epochs as u32,
+            learning_rate: c.learning_rate,
+        }),
+    };
+    let feature_map = match spec.feature_map {
+        FeatureMapSpec::Identity => pb::feature_map_spec::Kind::Identity(pb::IdentitySpec {}),
+        FeatureMapSpec::RandomFourier {
+            features,
+            bandwidth,
+            seed,
+        } => pb::feature_map_spec::Kind::RandomFourier(pb::RandomFourierSpec {
+            features: features as u32,
+            bandwidth,
+            seed,
+        }),
+    };
+    pb::RunSpec {
+        name: spec.name.clone(),
+        observation_dim: spec.observation_dim,
+        action_space: Some(action_space_to_proto(&spec.action_space)),
+        algorithm: match spec.algorithm {
+            Algorithm::Bc => pb::Algorithm::Bc,
+            Algorithm::Dagger => pb::Algorithm::Dagger,
+        } as i32,
+        beta: Some(pb::BetaSchedule { kind: Some(beta) }),
+        learner: Some(pb::Learner {
+            kind: Some(learner),
+        }),
+        feature_map: Some(pb::FeatureMapSpec {
+            kind: Some(feature_map),
+        }),
+        quota: Some(pb::Quota {
+            episodes: spec.quota.episodes,
+            steps: spec.quota.steps,
+        }),
+        iterations: spec.iterations,
+        seed: spec.seed,
+        environment: spec.environment.as_ref().map(|e| pb::Environment {
+            name: e.name.clone(),
+            seed: e.seed,
+            horizon: e.horizon.unwrap_or(0),
+        }),
+        evaluation_episodes: spec.evaluation_episodes,
+    }
+}
+
+pub fn status_to_proto(status: RunStatus) -> pb::RunStatus {
+    match status {
+        RunStatus::Collecting => pb::RunStatus::Collecting,
+        RunStatus::Fitting => pb::RunStatus::Fitting,
+        RunStatus::Completed => pb::RunStatus::Completed,
+    }
+}
+
+pub fn evaluation_to_proto(e: &Evaluation) -> pb::Evaluation {
+    pb::Evaluation {
+        episodes: e.episodes,
+        mean_return: e.mean_return,
+        falls_per_lap: e.falls_per_lap,
+        laps: e.laps,
+        mean_steps: e.mean_steps,
+    }
+}
+
+fn iteration_to_proto(s: &IterationSummary) -> pb::IterationSummary {
+    pb::IterationSummary {
+        iteration: s.iteration,
+        beta: s.beta,
+        steps: s.steps,
+        labeled_steps: s.labeled_steps,
+        dataset_size: s.dataset_size,
+        policy_version: s.policy_version,
+        fit_seconds: s.fit_seconds,
+        evaluation: s.evaluation.as_ref().map(evaluation_to_proto),
+    }
+}
+
+pub fn run_to_proto(run: &Run) -> pb::Run {
+    pb::Run {
+        id: run.id.clone(),
+        spec: Some(run_spec_to_proto(&run.spec)),
+        status: status_to_proto(run.status) as i32,
+        iteration: run.iteration,
+        policy_version: run.policy_version,
+        beta: run.beta,
+        steps: run.steps,
+        labeled_steps: run.labeled_steps,
+        episodes: run.episodes,
+        iterations: run.iterations.iter().map(iteration_to_proto).collect(),
+        best_version: run.best_version,
+        created_at_ms: run.created_at_ms,
+    }
+}
+
+/// A step as the run's spec reads it; field errors name the field inside the step.
+pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, FieldError> {
+    let executed = step
+        .executed_action
+        .ok_or_else(|| missing("executed_action"))?;
+    let read =
+        |a: &pb::Action, field: &str| action_from_proto(a, space).map_err(|e| e.within(field));
+    Ok(Step {
+        episode: step.episode,
+        t: step.t,
+        executed_action: read(&executed, "executed_action")?,
+        learner_action: step
+            .learner_action
+            .as_ref()
+            .map(|a| read(a, "learner_action"))
+            .transpose()?,
+        expert_label: step
+            .expert_label
+            .as_ref()
+            .map(|a| read(a, "expert_label"))
+            .transpose()?,
+        observation: step.observation,
+        reward: step.reward,
+        done: step.done,
+        policy_version: step.policy_version,
+        beta: step.beta,
+        expert_executed: step.expert_executed,
+    })
+}
+
+pub fn step_to_proto(step: &Step) -> pb::Step {
+    pb::Step {
+        episode: step.episode,
+        t: step.t,
+        observation: step.observation.clone(),
+        executed_action: Some(action_to_proto(&step.executed_action)),
+        learner_action: step.learner_action.as_ref().map(action_to_proto),
+        expert_label: step.expert_label.as_ref().map(action_to_proto),
+        reward: step.reward,
+        done: step.done,
+        policy_version: step.policy_version,
+        beta: step.beta,
+        expert_executed: step.expert_executed,
+    }
+}
+
+fn feature_map_to_proto(map: &FeatureMap) -> pb::FeatureMap {
+    let kind = match map.random_fourier_parts() {
+        None => pb::feature_map::Kind::Identity(pb::IdentityFeatures {}),
+        Some((omega, phase, scale)) => {
+            pb::feature_map::Kind::RandomFourier(pb::RandomFourierFeatures {
+                features: phase.len() as u32,
+                omega: omega.to_vec(),
+                phase: phase.to_vec(),
+                scale,
+            })
+        }
+    };
+    pb::FeatureMap {
+        input_dim: map.input_dim() as u32,
+        kind: Some(kind),
+    }
+}
+
+/// The documented, evaluatable policy message.
+pub fn policy_to_proto(run_id: &str, published: &PublishedPolicy) -> pb::Policy {
+    let policy = &published.policy;
+    let (rows, cols) = policy.weights.shape();
+    let mut weights = Vec::with_capacity(rows * cols);
+    for r in 0..rows {
+        for c in 0..cols {
+            weights.push(policy.weights[(r, c)]);
+        }
+    }
+    pb::Policy {
+        run_id: run_id.to_string(),
+        version: published.meta.version,
+        feature_map: Some(feature_map_to_proto(&policy.feature_map)),
+        outputs: rows as u32,
+        features: cols as u32,
+        weights,
+        action_space: Some(action_space_to_proto(&policy.action_space)),
+        trained_after_iteration: published.meta.trained_after_iteration,
+        dataset_size: published.meta.dataset_size,
+        evaluation: published.meta.evaluation.as_ref().map(evaluation_to_proto),
+        created_at_ms: published.meta.created_at_ms,
+    }
+}
+
+/// Reads a policy message back into an evaluatable policy (used by workers).
+pub fn policy_from_proto(policy: pb::Policy) -> Result<LinearPolicy, FieldError> {
+    let space =
+        action_space_from_proto(policy.action_space).map_err(|e| e.within("action_space"))?;
+    let map = policy.feature_map.ok_or_else(|| missing("feature_map"))?;
+    let input_dim = map.input_dim as usize;
+    let feature_map = match map.kind {
+        Some(pb::feature_map::Kind::RandomFourier(r)) => {
+            FeatureMap::from_random_fourier_parts(input_dim, r.omega, r.phase, r.scale)
+                .map_err(|e| FieldError::new("feature_map", e.to_string()))?
+        }
+        Some(pb::feature_map::Kind::Identity(_)) | None => {
+            FeatureMap::new(&FeatureMapSpec::Identity, input_dim)
+                .map_err(|e| FieldError::new("feature_map", e.to_string()))?
+        }
+    };
+    let (rows, cols) = (policy.outputs as usize, policy.features as usize);
+    if rows.checked_mul(cols) != Some(policy.weights.len()) {
+        return Err(FieldError::new(
+            "weights",
+            format!(
+                "has {} values, not outputs x features = {rows} x {cols}",
+                policy.weights.len()
+            ),
+        ));
+    }
+    let weights = nalgebra::DMatrix::from_row_slice(rows, cols, &policy.weights);
+    LinearPolicy::new(feature_map, weights, space)
+        .map_err(|e| FieldError::new("weights", e.to_string()))
+}

@@ -1,0 +1,316 @@
+//! The gRPC services: `Runs`, `Rollouts` and `Policies`. Each handler decodes, calls the
+//! service core and encodes; errors become statuses through `From<ApiError> for Status`.
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use futures::Stream;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::convert::{
+    action_to_proto, policy_to_proto, run_spec_from_proto, run_to_proto, status_to_proto,
+    step_from_proto,
+};
+use crate::domain::{ApiError, FieldError, RunStatus};
+use crate::proto as pb;
+use crate::service::{BatchReceipt, Service};
+
+/// The most states one `Act` call may ask about.
+const MAX_ACT_STATES: usize = 65_536;
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+
+#[derive(Clone)]
+pub struct Grpc {
+    service: Arc<Service>,
+}
+
+impl Grpc {
+    pub fn new(service: Arc<Service>) -> Self {
+        Grpc { service }
+    }
+}
+
+fn invalid(err: FieldError) -> Status {
+    ApiError::InvalidArgument(err).into()
+}
+
+#[tonic::async_trait]
+impl pb::runs_server::Runs for Grpc {
+    async fn create_run(
+        &self,
+        request: Request<pb::CreateRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        let spec = request
+            .into_inner()
+            .spec
+            .ok_or_else(|| invalid(FieldError::new("spec", "is required")))?;
+        let spec = run_spec_from_proto(spec).map_err(|e| invalid(e.within("spec")))?;
+        let run = self.service.create_run(spec).await?;
+        Ok(Response::new(run_to_proto(&run)))
+    }
+
+    async fn get_run(
+        &self,
+        request: Request<pb::GetRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        let run = self.service.run(&request.into_inner().run_id)?;
+        Ok(Response::new(run_to_proto(&run.snapshot())))
+    }
+
+    async fn list_runs(
+        &self,
+        _request: Request<pb::ListRunsRequest>,
+    ) -> Result<Response<pb::ListRunsResponse>, Status> {
+        let runs = self
+            .service
+            .runs()
+            .iter()
+            .map(|r| run_to_proto(&r.snapshot()))
+            .collect();
+        Ok(Response::new(pb::ListRunsResponse { runs }))
+    }
+}
+
+fn ack(receipt: &BatchReceipt) -> pb::BatchAck {
+    pb::BatchAck {
+        sequence: receipt.sequence,
+        committed_steps: receipt.committed_steps,
+        duplicate: receipt.duplicate,
+        policy_version: receipt.state.policy_version,
+        beta: receipt.state.beta,
+        iteration: receipt.state.iteration,
+        collecting: receipt.collecting,
+        run_completed: receipt.state.status == RunStatus::Completed,
+    }
+}
+
+/// Decrements the connected-sessions gauge when a stream ends, however it ends.
+struct Connected(Arc<Service>);
+
+impl Drop for Connected {
+    fn drop(&mut self) {
+        self.0.metrics.session_connected(-1.0);
+    }
+}
+
+#[tonic::async_trait]
+impl pb::rollouts_server::Rollouts for Grpc {
+    async fn open_session(
+        &self,
+        request: Request<pb::OpenSessionRequest>,
+    ) -> Result<Response<pb::OpenSessionResponse>, Status> {
+        let request = request.into_inner();
+        let resume = (!request.session_id.is_empty()).then_some(request.session_id.as_str());
+        let worker = if request.worker.is_empty() {
+            "anonymous"
+        } else {
+            &request.worker
+        };
+        let (session, last_sequence) = self
+            .service
+            .open_session(&request.run_id, worker, resume)
+            .await?;
+        let state = session.run.state();
+        tracing::info!(run = %session.run.id, session = %session.id, worker, resumed = resume.is_some(), "session opened");
+        Ok(Response::new(pb::OpenSessionResponse {
+            session_id: session.id.clone(),
+            run: Some(run_to_proto(&session.run.snapshot())),
+            policy_version: state.policy_version,
+            beta: state.beta,
+            iteration: state.iteration,
+            last_sequence,
+            max_batch_steps: self.service.max_batch_steps,
+        }))
+    }
+
+    type StreamStepsStream = BoxStream<pb::BatchAck>;
+
+    /// Commits batches in the order they arrive and acks each after its commit. The first bad
+    /// batch ends the stream with its status; nothing of that batch is stored.
+    async fn stream_steps(
+        &self,
+        request: Request<Streaming<pb::StepBatch>>,
+    ) -> Result<Response<Self::StreamStepsStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(32);
+        let service = self.service.clone();
+        service.metrics.session_connected(1.0);
+        tokio::spawn(async move {
+            let _connected = Connected(service.clone());
+            loop {
+                let next = tokio::select! {
+                    next = inbound.message() => next,
+                    _ = service.shutdown.cancelled() => {
+                        let _ = tx.send(Err(Status::unavailable("the server is shutting down; reconnect and resend unacknowledged batches"))).await;
+                        return;
+                    }
+                };
+                let batch = match next {
+                    Ok(Some(batch)) => batch,
+                    Ok(None) => return,
+                    Err(status) => {
+                        tracing::debug!(%status, "step stream ended by the client");
+                        return;
+                    }
+                };
+                let result = commit_batch(&service, batch).await;
+                let failed = result.is_err();
+                if tx.send(result).await.is_err() || failed {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}
+
+async fn commit_batch(service: &Service, batch: pb::StepBatch) -> Result<pb::BatchAck, Status> {
+    let session = service.session(&batch.session_id).await?;
+    let space = &session.run.spec.action_space;
+    if batch.steps.len() > service.max_batch_steps as usize {
+        service.metrics.batch_rejected(&session.run.id);
+        return Err(invalid(FieldError::new(
+            "steps",
+            format!(
+                "the batch has {} steps, more than the limit of {}",
+                batch.steps.len(),
+                service.max_batch_steps
+            ),
+        )));
+    }
+    let mut steps = Vec::with_capacity(batch.steps.len());
+    for (i, step) in batch.steps.into_iter().enumerate() {
+        match step_from_proto(step, space) {
+            Ok(step) => steps.push(step),
+            Err(err) => {
+                service.metrics.batch_rejected(&session.run.id);
+                return Err(invalid(err.within(&format!("steps[{i}]"))));
+            }
+        }
+    }
+    let receipt = service
+        .append_batch(&session, batch.sequence, steps)
+        .await?;
+    Ok(ack(&receipt))
+}
+
+#[tonic::async_trait]
+impl pb::policies_server::Policies for Grpc {
+    async fn get_policy(
+        &self,
+        request: Request<pb::GetPolicyRequest>,
+    ) -> Result<Response<pb::GetPolicyResponse>, Status> {
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let state = run.state();
+        if request.version == 0 && request.known_version == state.policy_version {
+            return Ok(Response::new(pb::GetPolicyResponse {
+                version: state.policy_version,
+                unchanged: true,
+                policy: None,
+                best_version: state.best_version,
+            }));
+        }
+        let published = self.service.policy(&run, request.version).await?;
+        Ok(Response::new(pb::GetPolicyResponse {
+            version: published.meta.version,
+            unchanged: false,
+            policy: Some(policy_to_proto(&run.id, &published)),
+            best_version: state.best_version,
+        }))
+    }
+
+    type WatchPolicyStream = BoxStream<pb::PolicyUpdate>;
+
+    /// Sends an update whenever a new version is published (and the current one first when
+    /// `after_version` is older); ends after the run completes or at shutdown.
+    async fn watch_policy(
+        &self,
+        request: Request<pb::WatchPolicyRequest>,
+    ) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let mut changes = run.subscribe();
+        let (tx, rx) = mpsc::channel(8);
+        let shutdown = self.service.shutdown.clone();
+        tokio::spawn(async move {
+            let mut sent = request.after_version;
+            loop {
+                let state = *changes.borrow_and_update();
+                if state.policy_version > sent {
+                    let policy = request
+                        .include_weights
+                        .then(|| policy_to_proto(&run.id, &run.newest_policy()));
+                    let update = pb::PolicyUpdate {
+                        version: state.policy_version,
+                        beta: state.beta,
+                        iteration: state.iteration,
+                        status: status_to_proto(state.status) as i32,
+                        policy,
+                        best_version: state.best_version,
+                    };
+                    if tx.send(Ok(update)).await.is_err() {
+                        return;
+                    }
+                    sent = state.policy_version;
+                }
+                if state.status == RunStatus::Completed {
+                    return;
+                }
+                tokio::select! {
+                    changed = changes.changed() => if changed.is_err() { return },
+                    _ = shutdown.cancelled() => {
+                        let _ = tx.send(Err(Status::unavailable("the server is shutting down"))).await;
+                        return;
+                    }
+                    _ = tx.closed() => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn act(
+        &self,
+        request: Request<pb::ActRequest>,
+    ) -> Result<Response<pb::ActResponse>, Status> {
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let dim = run.spec.observation_dim as usize;
+        if request.observations.len() % dim != 0 {
+            return Err(invalid(FieldError::new(
+                "observations",
+                format!(
+                    "has {} values, not a multiple of observation_dim {dim}",
+                    request.observations.len()
+                ),
+            )));
+        }
+        let count = request.observations.len() / dim;
+        if count > MAX_ACT_STATES {
+            return Err(invalid(FieldError::new(
+                "observations",
+                format!("holds {count} states, more than the limit of {MAX_ACT_STATES}"),
+            )));
+        }
+        if let Some(k) = request.observations.iter().position(|v| !v.is_finite()) {
+            return Err(invalid(FieldError::new(
+                format!("observations[{k}]"),
+                "is not a finite number",
+            )));
+        }
+        let published = self.service.policy(&run, request.version).await?;
+        let actions = request
+            .observations
+            .chunks_exact(dim)
+            .map(|obs| action_to_proto(&published.policy.act(obs)))
+            .collect();
+        Ok(Response::new(pb::ActResponse {
+            version: published.meta.version,
+            actions,
+        }))
+    }
+}

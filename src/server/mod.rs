@@ -1,0 +1,166 @@
+//! The transports: gRPC (tonic) and HTTP JSON (axum), both thin layers over
+//! [`crate::service::Service`], and the function that serves them until shutdown.
+
+pub mod convert;
+pub mod grpc;
+pub mod http;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+
+use crate::metrics::Metrics;
+use crate::proto as pb;
+use crate::service::Service;
+use crate::store::{Durability, Store};
+
+/// gRPC messages up to this size are accepted (a batch of 4096 steps of a 1000-dimensional
+/// observation, or a large policy).
+const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// How long shutdown waits for background fits to finish.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// What `serve` needs.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub data_dir: PathBuf,
+    pub durability: Durability,
+    pub max_batch_steps: u32,
+}
+
+/// A server started in this process.
+pub struct RunningServer {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub service: Arc<Service>,
+    shutdown: CancellationToken,
+    handle: JoinHandle<anyhow::Result<()>>,
+}
+
+impl RunningServer {
+    /// The gRPC endpoint as a URL, e.g. `http://127.0.0.1:50051`.
+    pub fn grpc_url(&self) -> String {
+        format!("http://{}", self.grpc_addr)
+    }
+
+    pub fn http_url(&self) -> String {
+        format!("http://{}", self.http_addr)
+    }
+
+    /// A token that stops the server when cancelled.
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.shutdown.clone()
+    }
+
+    /// Stops accepting, ends open streams, waits for running fits, flushes the database.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        self.shutdown.cancel();
+        self.wait().await
+    }
+
+    /// Waits until the server has stopped (after its shutdown token is cancelled).
+    pub async fn wait(self) -> anyhow::Result<()> {
+        self.handle.await.context("the server task panicked")?
+    }
+}
+
+/// Binds both listeners, opens the store, loads the runs and serves until `shutdown`.
+pub async fn start(
+    options: ServeOptions,
+    shutdown: CancellationToken,
+) -> anyhow::Result<RunningServer> {
+    let store = Store::open(&options.data_dir, options.durability).await?;
+    tracing::info!(database = %store.path().display(), "opened the dataset");
+    let metrics = Arc::new(Metrics::default());
+    let service = Service::start(store, metrics, options.max_batch_steps, shutdown.clone()).await?;
+
+    let grpc_listener = TcpListener::bind(options.grpc_addr)
+        .await
+        .with_context(|| format!("binding the gRPC address {}", options.grpc_addr))?;
+    let http_listener = TcpListener::bind(options.http_addr)
+        .await
+        .with_context(|| format!("binding the HTTP address {}", options.http_addr))?;
+    let grpc_addr = grpc_listener.local_addr()?;
+    let http_addr = http_listener.local_addr()?;
+
+    let grpc = grpc::Grpc::new(service.clone());
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
+        .await;
+    health_reporter
+        .set_serving::<pb::runs_server::RunsServer<grpc::Grpc>>()
+        .await;
+    health_reporter
+        .set_serving::<pb::policies_server::PoliciesServer<grpc::Grpc>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .context("building gRPC reflection")?;
+
+    let grpc_server = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(
+            pb::runs_server::RunsServer::new(grpc.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .add_service(
+            pb::rollouts_server::RolloutsServer::new(grpc.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .add_service(
+            pb::policies_server::PoliciesServer::new(grpc)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .serve_with_incoming_shutdown(
+            TcpListenerStream::new(grpc_listener),
+            shutdown.clone().cancelled_owned(),
+        );
+    let http_server = axum::serve(http_listener, http::router(service.clone()))
+        .with_graceful_shutdown(shutdown.clone().cancelled_owned());
+    tracing::info!(%grpc_addr, %http_addr, "serving");
+
+    let drain = service.clone();
+    let handle = tokio::spawn(async move {
+        let (grpc_result, http_result) = tokio::join!(grpc_server, async { http_server.await });
+        grpc_result.context("the gRPC server failed")?;
+        http_result.context("the HTTP server failed")?;
+        health_reporter
+            .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
+            .await;
+        drain.tasks.close();
+        if tokio::time::timeout(DRAIN_TIMEOUT, drain.tasks.wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!("background fits did not finish within {DRAIN_TIMEOUT:?}; their iterations will refit at the next start");
+        }
+        drain.store.close().await;
+        tracing::info!("stopped");
+        Ok(())
+    });
+    Ok(RunningServer {
+        grpc_addr,
+        http_addr,
+        service,
+        shutdown,
+        handle,
+    })
+}

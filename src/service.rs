@@ -1,0 +1,559 @@
+//! The service core that both transports call: the registry of runs with their live state,
+//! sessions, batch ingestion and policy lookup. gRPC and HTTP handlers decode, call one method
+//! here and encode; the trainer (see `trainer.rs`) is woken from here when data arrives.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, RwLock};
+
+use tokio::sync::{watch, Notify};
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+use crate::domain::{
+    ApiError, Evaluation, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
+};
+use crate::learn::{FeatureMap, LinearPolicy};
+use crate::metrics::Metrics;
+use crate::store::{AppendOutcome, IterationStats, PolicyMeta, Store, StoreError};
+
+/// The largest batch accepted by default.
+pub const DEFAULT_MAX_BATCH_STEPS: u32 = 4096;
+
+/// What workers need to know about a run, changing once per iteration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunState {
+    /// The iteration being collected (= `policy_version`).
+    pub iteration: u32,
+    pub policy_version: u32,
+    /// βᵢ of that iteration.
+    pub beta: f32,
+    pub status: RunStatus,
+    pub best_version: u32,
+}
+
+/// A published version with its weights.
+#[derive(Debug, Clone)]
+pub struct PublishedPolicy {
+    pub meta: PolicyMeta,
+    pub policy: LinearPolicy,
+}
+
+/// A run held in memory: its spec, its live state and counters, and the newest policy.
+pub struct RunHandle {
+    pub key: i64,
+    pub id: String,
+    pub spec: RunSpec,
+    pub created_at_ms: i64,
+    state: watch::Sender<RunState>,
+    /// Counters per iteration, mirrored from the store after every commit.
+    counts: Mutex<HashMap<u32, IterationStats>>,
+    newest: RwLock<Arc<PublishedPolicy>>,
+    /// Versions without weights, for reports.
+    history: Mutex<Vec<PolicyMeta>>,
+    /// Wakes the run's trainer when steps of the current iteration were committed.
+    pub(crate) wake: Notify,
+}
+
+impl RunHandle {
+    pub fn state(&self) -> RunState {
+        *self.state.borrow()
+    }
+
+    pub fn subscribe(&self) -> watch::Receiver<RunState> {
+        self.state.subscribe()
+    }
+
+    pub fn newest_policy(&self) -> Arc<PublishedPolicy> {
+        self.newest
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    pub fn iteration_counts(&self, iteration: u32) -> IterationStats {
+        self.counts
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&iteration)
+            .copied()
+            .unwrap_or(IterationStats {
+                iteration,
+                ..Default::default()
+            })
+    }
+
+    pub fn history(&self) -> Vec<PolicyMeta> {
+        self.history
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// True while the current iteration still needs data.
+    pub fn collecting(&self) -> bool {
+        let state = self.state();
+        if state.status == RunStatus::Completed {
+            return false;
+        }
+        let counts = self.iteration_counts(state.iteration);
+        !self
+            .spec
+            .quota
+            .is_met(counts.labeled_steps, counts.episodes)
+    }
+
+    pub(crate) fn set_status(&self, status: RunStatus) {
+        self.state.send_modify(|s| s.status = status);
+    }
+
+    /// Installs a newly published version and moves the live state on.
+    pub(crate) fn publish(&self, published: PublishedPolicy, next: RunState) {
+        self.history
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(published.meta.clone());
+        *self.newest.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(published);
+        self.state.send_replace(next);
+    }
+
+    fn record_batch(&self, steps: &[Step]) {
+        let mut counts = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        for step in steps {
+            let c = counts.entry(step.policy_version).or_insert(IterationStats {
+                iteration: step.policy_version,
+                ..Default::default()
+            });
+            c.steps += 1;
+            c.labeled_steps += u64::from(step.expert_label.is_some());
+            c.episodes += u64::from(step.done);
+        }
+    }
+
+    /// The run as clients see it.
+    pub fn snapshot(&self) -> Run {
+        let state = self.state();
+        let counts = self
+            .counts
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
+        let history = self.history();
+        let iterations = history
+            .iter()
+            .filter(|meta| meta.trained_after_iteration > 0)
+            .map(|meta| {
+                let c = counts
+                    .get(&meta.trained_after_iteration)
+                    .copied()
+                    .unwrap_or_default();
+                IterationSummary {
+                    iteration: meta.trained_after_iteration,
+                    beta: meta.beta,
+                    steps: c.steps,
+                    labeled_steps: c.labeled_steps,
+                    dataset_size: meta.dataset_size,
+                    policy_version: meta.version,
+                    fit_seconds: meta.fit_seconds,
+                    evaluation: meta.evaluation,
+                }
+            })
+            .collect();
+        Run {
+            id: self.id.clone(),
+            spec: self.spec.clone(),
+            status: state.status,
+            iteration: state.iteration,
+            policy_version: state.policy_version,
+            beta: state.beta,
+            steps: counts.values().map(|c| c.steps).sum(),
+            labeled_steps: counts.values().map(|c| c.labeled_steps).sum(),
+            episodes: counts.values().map(|c| c.episodes).sum(),
+            iterations,
+            best_version: state.best_version,
+            created_at_ms: self.created_at_ms,
+        }
+    }
+}
+
+/// A session as the ingest path needs it.
+pub struct Session {
+    pub key: i64,
+    pub id: String,
+    pub run: Arc<RunHandle>,
+}
+
+/// What a committed (or resent) batch tells the worker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchReceipt {
+    pub sequence: u64,
+    pub committed_steps: u32,
+    pub duplicate: bool,
+    pub state: RunState,
+    pub collecting: bool,
+}
+
+pub struct Service {
+    pub store: Store,
+    pub metrics: Arc<Metrics>,
+    pub max_batch_steps: u32,
+    pub shutdown: CancellationToken,
+    /// Background tasks (trainers) that shutdown waits for.
+    pub tasks: TaskTracker,
+    runs: RwLock<HashMap<String, Arc<RunHandle>>>,
+    sessions: RwLock<HashMap<String, Arc<Session>>>,
+}
+
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+impl Service {
+    /// Loads every run from the store and starts a trainer for each unfinished one.
+    pub async fn start(
+        store: Store,
+        metrics: Arc<Metrics>,
+        max_batch_steps: u32,
+        shutdown: CancellationToken,
+    ) -> anyhow::Result<Arc<Self>> {
+        let service = Arc::new(Service {
+            store,
+            metrics,
+            max_batch_steps,
+            shutdown,
+            tasks: TaskTracker::new(),
+            runs: RwLock::new(HashMap::new()),
+            sessions: RwLock::new(HashMap::new()),
+        });
+        for row in service.store.load_runs().await? {
+            let counts = service.store.iteration_stats(row.key).await?;
+            let history = service.store.policy_metas(row.key).await?;
+            let (meta, policy) = service
+                .store
+                .policy(row.key, row.policy_version)
+                .await?
+                .ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "run {} lost its policy version {}",
+                        row.id,
+                        row.policy_version
+                    )
+                })?;
+            // A fit that was interrupted left the status at collecting; the trainer redoes it.
+            let status = match row.status {
+                RunStatus::Completed => RunStatus::Completed,
+                RunStatus::Collecting | RunStatus::Fitting => RunStatus::Collecting,
+            };
+            let state = RunState {
+                iteration: row.iteration,
+                policy_version: row.policy_version,
+                beta: row.spec.beta(row.iteration),
+                status,
+                best_version: row.best_version,
+            };
+            let handle = Arc::new(RunHandle {
+                key: row.key,
+                id: row.id.clone(),
+                spec: row.spec,
+                created_at_ms: row.created_at_ms,
+                state: watch::Sender::new(state),
+                counts: Mutex::new(counts.into_iter().map(|c| (c.iteration, c)).collect()),
+                newest: RwLock::new(Arc::new(PublishedPolicy { meta, policy })),
+                history: Mutex::new(history),
+                wake: Notify::new(),
+            });
+            tracing::info!(run = %handle.id, iteration = state.iteration, status = status.as_str(), "loaded run");
+            service.register(handle);
+        }
+        Ok(service)
+    }
+
+    fn register(self: &Arc<Self>, handle: Arc<RunHandle>) {
+        let state = handle.state();
+        self.metrics
+            .run_progress(&handle.id, state.iteration, state.policy_version);
+        self.runs
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(handle.id.clone(), handle.clone());
+        if state.status != RunStatus::Completed {
+            crate::trainer::spawn(self.clone(), handle);
+        }
+    }
+
+    /// Validates and stores a new run with its initial policy π̂₁ (all-zero weights), and
+    /// starts its trainer.
+    pub async fn create_run(self: &Arc<Self>, spec: RunSpec) -> Result<Run, ApiError> {
+        spec.validate().map_err(|e| e.within("spec"))?;
+        let feature_map = FeatureMap::new(&spec.feature_map, spec.observation_dim as usize)
+            .map_err(|e| FieldError::new("spec.feature_map", e.to_string()))?;
+        let initial = LinearPolicy::initial(feature_map, spec.action_space.clone());
+        let id = format!("run-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
+        let created = now_ms();
+        let row = self
+            .store
+            .create_run(&id, &spec, created, &initial)
+            .await
+            .map_err(store_error)?;
+        let state = RunState {
+            iteration: 1,
+            policy_version: 1,
+            beta: spec.beta(1),
+            status: RunStatus::Collecting,
+            best_version: 0,
+        };
+        let meta = PolicyMeta {
+            version: 1,
+            created_at_ms: created,
+            trained_after_iteration: 0,
+            beta: spec.beta(1),
+            dataset_size: 0,
+            fit_seconds: 0.0,
+            evaluation: None,
+        };
+        let handle = Arc::new(RunHandle {
+            key: row.key,
+            id: id.clone(),
+            spec,
+            created_at_ms: created,
+            state: watch::Sender::new(state),
+            counts: Mutex::new(HashMap::new()),
+            newest: RwLock::new(Arc::new(PublishedPolicy {
+                meta: meta.clone(),
+                policy: initial,
+            })),
+            history: Mutex::new(vec![meta]),
+            wake: Notify::new(),
+        });
+        tracing::info!(run = %id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");
+        let run = handle.snapshot();
+        self.register(handle);
+        Ok(run)
+    }
+
+    pub fn run(&self, id: &str) -> Result<Arc<RunHandle>, ApiError> {
+        self.runs
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(id)
+            .cloned()
+            .ok_or_else(|| ApiError::NotFound(format!("run_id: no run {id:?}")))
+    }
+
+    pub fn runs(&self) -> Vec<Arc<RunHandle>> {
+        let mut runs: Vec<_> = self
+            .runs
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .values()
+            .cloned()
+            .collect();
+        runs.sort_by_key(|r| r.key);
+        runs
+    }
+
+    /// Opens a session on a run, or resumes `resume` (its last committed sequence tells the
+    /// worker which batches it may drop).
+    pub async fn open_session(
+        &self,
+        run_id: &str,
+        worker: &str,
+        resume: Option<&str>,
+    ) -> Result<(Arc<Session>, u64), ApiError> {
+        let run = self.run(run_id)?;
+        if let Some(id) = resume {
+            let session = self.session(id).await?;
+            if session.run.id != run.id {
+                return Err(FieldError::new(
+                    "session_id",
+                    format!("session {id:?} belongs to another run"),
+                )
+                .into());
+            }
+            let row = self
+                .store
+                .session(id)
+                .await
+                .map_err(store_error)?
+                .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {id:?}")))?;
+            return Ok((session, row.last_sequence));
+        }
+        let id = format!("ses-{}", uuid::Uuid::new_v4().simple());
+        let row = self
+            .store
+            .open_session(run.key, &id, worker, now_ms())
+            .await
+            .map_err(store_error)?;
+        let session = Arc::new(Session {
+            key: row.key,
+            id: id.clone(),
+            run,
+        });
+        self.sessions
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(id, session.clone());
+        Ok((session, 0))
+    }
+
+    /// Finds a session, also one opened before a restart.
+    pub async fn session(&self, id: &str) -> Result<Arc<Session>, ApiError> {
+        if let Some(session) = self
+            .sessions
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(id)
+        {
+            return Ok(session.clone());
+        }
+        let row = self
+            .store
+            .session(id)
+            .await
+            .map_err(store_error)?
+            .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {id:?}")))?;
+        let run = self
+            .runs()
+            .into_iter()
+            .find(|r| r.key == row.run_key)
+            .ok_or_else(|| ApiError::NotFound(format!("session_id: session {id:?} has no run")))?;
+        let session = Arc::new(Session {
+            key: row.key,
+            id: row.id,
+            run,
+        });
+        self.sessions
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(id.to_string(), session.clone());
+        Ok(session)
+    }
+
+    /// Validates a batch against its run and commits it in one transaction, or stores
+    /// nothing of it. A sequence at or below the session's last is a resend and stores nothing.
+    #[tracing::instrument(skip(self, session, steps), fields(run = %session.run.id, session = %session.id, steps = steps.len()))]
+    pub async fn append_batch(
+        &self,
+        session: &Session,
+        sequence: u64,
+        steps: Vec<Step>,
+    ) -> Result<BatchReceipt, ApiError> {
+        let run = &session.run;
+        let result = self.validate_and_append(session, sequence, &steps).await;
+        match result {
+            Ok(AppendOutcome::Committed { steps: n }) => {
+                run.record_batch(&steps);
+                let labeled = steps.iter().filter(|s| s.expert_label.is_some()).count() as u64;
+                self.metrics.batch_committed(&run.id, u64::from(n), labeled);
+                let current = run.state().iteration;
+                if steps.iter().any(|s| s.policy_version == current) {
+                    run.wake.notify_one();
+                }
+                Ok(self.receipt(run, sequence, n, false))
+            }
+            Ok(AppendOutcome::Duplicate) => {
+                self.metrics.batch_duplicate(&run.id);
+                Ok(self.receipt(run, sequence, 0, true))
+            }
+            Err(err) => {
+                self.metrics.batch_rejected(&run.id);
+                tracing::warn!(error = %err, "rejected batch");
+                Err(err)
+            }
+        }
+    }
+
+    async fn validate_and_append(
+        &self,
+        session: &Session,
+        sequence: u64,
+        steps: &[Step],
+    ) -> Result<AppendOutcome, ApiError> {
+        if sequence == 0 {
+            return Err(FieldError::new("sequence", "must start at 1 and increase").into());
+        }
+        if steps.len() > self.max_batch_steps as usize {
+            return Err(FieldError::new(
+                "steps",
+                format!(
+                    "the batch has {} steps, more than the limit of {}",
+                    steps.len(),
+                    self.max_batch_steps
+                ),
+            )
+            .into());
+        }
+        let run = &session.run;
+        let version = run.state().policy_version;
+        for (i, step) in steps.iter().enumerate() {
+            step.validate(&run.spec, version)
+                .map_err(|e| e.within(&format!("steps[{i}]")))?;
+        }
+        self.store
+            .append_batch(run.key, session.key, sequence, steps)
+            .await
+            .map_err(store_error)
+    }
+
+    fn receipt(
+        &self,
+        run: &RunHandle,
+        sequence: u64,
+        committed: u32,
+        duplicate: bool,
+    ) -> BatchReceipt {
+        BatchReceipt {
+            sequence,
+            committed_steps: committed,
+            duplicate,
+            state: run.state(),
+            collecting: run.collecting(),
+        }
+    }
+
+    /// A stored version of a run with its weights; `version` 0 is the newest.
+    pub async fn policy(
+        &self,
+        run: &RunHandle,
+        version: u32,
+    ) -> Result<Arc<PublishedPolicy>, ApiError> {
+        let newest = run.newest_policy();
+        if version == 0 || version == newest.meta.version {
+            return Ok(newest);
+        }
+        let (meta, policy) = self
+            .store
+            .policy(run.key, version)
+            .await
+            .map_err(store_error)?
+            .ok_or_else(|| {
+                ApiError::NotFound(format!(
+                    "version: run {} has no policy version {version} (newest is {})",
+                    run.id, newest.meta.version
+                ))
+            })?;
+        Ok(Arc::new(PublishedPolicy { meta, policy }))
+    }
+
+    /// Scores of evaluated versions, for picking the best.
+    pub fn evaluated_versions(run: &RunHandle) -> Vec<(u32, Evaluation)> {
+        run.history()
+            .iter()
+            .filter_map(|m| m.evaluation.map(|e| (m.version, e)))
+            .collect()
+    }
+}
+
+/// Store errors as the core reports them: order violations are the caller's fault.
+pub fn store_error(err: StoreError) -> ApiError {
+    match err {
+        StoreError::Order(field) => ApiError::InvalidArgument(field),
+        StoreError::UnknownSession(key) => {
+            ApiError::NotFound(format!("session_id: no session {key}"))
+        }
+        StoreError::Sql(e) => ApiError::Internal(e.into()),
+        StoreError::Corrupt(message) => ApiError::Internal(anyhow::anyhow!(message)),
+    }
+}

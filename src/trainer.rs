@@ -1,0 +1,304 @@
+//! The background trainer of one run: "Train classifier π̂ᵢ₊₁ on D" whenever iteration i's
+//! quota of labeled steps is committed.
+//!
+//! One task per unfinished run. It sleeps until the ingest path wakes it, checks the quota, and
+//! then fits on the aggregated dataset of all iterations (numeric work on the blocking pool),
+//! scores the new version with β = 0 episodes of the run's built-in simulator, and publishes
+//! version i + 1 with its score and the learner's state in one transaction. Workers see the
+//! new version in their next ack or through `WatchPolicy`.
+//!
+//! Ridge regression keeps ΦᵀΦ and ΦᵀY with the id of the last step folded in, so a refit
+//! reads only the steps committed since the previous fit; after a restart it resumes from the
+//! statistics saved with the newest version. Logistic regression is refit on the whole
+//! dataset, read in pages, warm-started from the previous weights.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use nalgebra::DMatrix;
+
+use crate::algo::dagger::best_version;
+use crate::algo::evaluate::evaluate;
+use crate::domain::{Action, Evaluation, RunStatus};
+use crate::learn::{fit_logistic, FeatureMap, LearnerSpec, LinearPolicy, RidgeStats};
+use crate::service::{now_ms, PublishedPolicy, RunHandle, RunState, Service};
+use crate::store::codec::{decode_action, decode_f32s};
+use crate::store::{LabeledRow, NewVersion, PolicyMeta};
+
+/// Steps read from SQLite per page while folding new data into a fit.
+const PAGE: u32 = 8192;
+
+/// Starts the trainer of `run` on the service's task tracker.
+pub fn spawn(service: Arc<Service>, run: Arc<RunHandle>) {
+    let tasks = service.tasks.clone();
+    tasks.spawn(async move {
+        if let Err(err) = train(service, run.clone()).await {
+            tracing::error!(run = %run.id, error = format!("{err:#}"), "trainer stopped");
+        }
+    });
+}
+
+/// The learner's state between fits.
+enum Learner {
+    /// ΦᵀΦ, ΦᵀY and the last step id they include.
+    Ridge { stats: RidgeStats, through: i64 },
+    /// Refit on all of D each time; the previous weights warm-start the next fit.
+    Logistic,
+}
+
+async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()> {
+    let feature_map = run.newest_policy().policy.feature_map.clone();
+    let mut learner = match &run.spec.learner {
+        LearnerSpec::Ridge { .. } => {
+            let outputs = run.spec.action_space.outputs();
+            match service.store.fit_state(run.key).await? {
+                Some((through, bytes)) => Learner::Ridge {
+                    stats: RidgeStats::from_bytes(&bytes)
+                        .context("reading the saved ridge statistics")?,
+                    through,
+                },
+                None => Learner::Ridge {
+                    stats: RidgeStats::new(feature_map.dim(), outputs),
+                    through: 0,
+                },
+            }
+        }
+        LearnerSpec::Logistic(_) => Learner::Logistic,
+    };
+    loop {
+        let state = run.state();
+        if state.status == RunStatus::Completed || service.shutdown.is_cancelled() {
+            return Ok(());
+        }
+        if !run.collecting() {
+            fit_iteration(&service, &run, &feature_map, &mut learner, state).await?;
+            continue;
+        }
+        tokio::select! {
+            _ = run.wake.notified() => {}
+            _ = service.shutdown.cancelled() => return Ok(()),
+        }
+    }
+}
+
+/// Fits π̂ᵢ₊₁ on everything aggregated so far and publishes it.
+#[tracing::instrument(skip_all, fields(run = %run.id, iteration = state.iteration))]
+async fn fit_iteration(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    feature_map: &FeatureMap,
+    learner: &mut Learner,
+    state: RunState,
+) -> anyhow::Result<()> {
+    run.set_status(RunStatus::Fitting);
+    let started = Instant::now();
+    let spec = &run.spec;
+    let (policy, dataset_size, fit_state) = match (&*learner, &spec.learner) {
+        (Learner::Ridge { stats, through }, LearnerSpec::Ridge { lambda }) => {
+            let mut stats = stats.clone();
+            let mut through = *through;
+            loop {
+                let rows = service
+                    .store
+                    .labeled_steps_after(run.key, through, PAGE)
+                    .await?;
+                let Some(last) = rows.last() else { break };
+                through = last.id;
+                let map = feature_map.clone();
+                let space = spec.action_space.clone();
+                stats = tokio::task::spawn_blocking(move || fold_ridge(stats, &map, &space, &rows))
+                    .await??;
+            }
+            let (lambda, map, space) = (*lambda, feature_map.clone(), spec.action_space.clone());
+            let solve_stats = stats.clone();
+            let policy = tokio::task::spawn_blocking(move || -> anyhow::Result<LinearPolicy> {
+                let weights = solve_stats.solve(lambda)?;
+                Ok(LinearPolicy::new(map, weights, space)?)
+            })
+            .await??;
+            let n = stats.count();
+            (policy, n, Some((stats, through)))
+        }
+        (Learner::Logistic, LearnerSpec::Logistic(config)) => {
+            let mut rows = Vec::new();
+            let mut through = 0;
+            loop {
+                let page = service
+                    .store
+                    .labeled_steps_after(run.key, through, PAGE)
+                    .await?;
+                let Some(last) = page.last() else { break };
+                through = last.id;
+                rows.extend(page);
+            }
+            let n = rows.len() as u64;
+            let (config, map, space) = (
+                config.clone(),
+                feature_map.clone(),
+                spec.action_space.clone(),
+            );
+            let warm = run.newest_policy().policy.weights.clone();
+            let policy = tokio::task::spawn_blocking(move || {
+                fit_discrete(&rows, &map, &space, &config, &warm)
+            })
+            .await??;
+            (policy, n, None)
+        }
+        _ => anyhow::bail!("the learner state does not match the run's learner"),
+    };
+    let fit_seconds = started.elapsed().as_secs_f64();
+
+    let evaluation = match &spec.environment {
+        Some(env_spec) if spec.evaluation_episodes > 0 => {
+            let (env_spec, policy, seed, episodes) = (
+                env_spec.clone(),
+                policy.clone(),
+                spec.seed,
+                spec.evaluation_episodes,
+            );
+            Some(
+                tokio::task::spawn_blocking(move || -> anyhow::Result<Evaluation> {
+                    let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+                    Ok(evaluate(env.as_mut(), &policy, seed, episodes))
+                })
+                .await??,
+            )
+        }
+        _ => None,
+    };
+
+    let version = state.policy_version + 1;
+    let mut evaluated = Service::evaluated_versions(run);
+    if let Some(e) = evaluation {
+        evaluated.push((version, e));
+    }
+    // Without a simulator to validate on, the newest version (trained on the most data) is
+    // reported as the best.
+    let best = best_version(&evaluated).unwrap_or(version);
+    let completed = state.iteration >= spec.iterations;
+    let next = RunState {
+        iteration: state.iteration + 1,
+        policy_version: version,
+        beta: spec.beta(state.iteration + 1),
+        status: if completed {
+            RunStatus::Completed
+        } else {
+            RunStatus::Collecting
+        },
+        best_version: best,
+    };
+    let meta = PolicyMeta {
+        version,
+        created_at_ms: now_ms(),
+        trained_after_iteration: state.iteration,
+        beta: state.beta,
+        dataset_size,
+        fit_seconds,
+        evaluation,
+    };
+    let saved_state = fit_state
+        .as_ref()
+        .map(|(stats, through)| (*through, stats.to_bytes()));
+    service
+        .store
+        .publish_version(NewVersion {
+            run_key: run.key,
+            version,
+            created_at_ms: meta.created_at_ms,
+            trained_after_iteration: state.iteration,
+            beta: state.beta,
+            dataset_size,
+            fit_seconds,
+            policy: &policy,
+            evaluation,
+            fit_state: saved_state,
+            next_iteration: next.iteration,
+            status: next.status,
+            best_version: best,
+        })
+        .await?;
+    if let Some((stats, through)) = fit_state {
+        *learner = Learner::Ridge { stats, through };
+    }
+
+    service.metrics.fit(&run.id, fit_seconds, dataset_size);
+    service
+        .metrics
+        .run_progress(&run.id, next.iteration, version);
+    if let Some(e) = evaluation {
+        service
+            .metrics
+            .iteration_score(&run.id, state.iteration, "mean_return", e.mean_return);
+        service
+            .metrics
+            .iteration_score(&run.id, state.iteration, "falls_per_lap", e.falls_per_lap);
+        service
+            .metrics
+            .iteration_score(&run.id, state.iteration, "laps", e.laps);
+    }
+    tracing::info!(
+        version,
+        dataset_size,
+        fit_seconds,
+        falls_per_lap = evaluation.map(|e| e.falls_per_lap),
+        mean_return = evaluation.map(|e| e.mean_return),
+        best_version = best,
+        "published policy version"
+    );
+    run.publish(PublishedPolicy { meta, policy }, next);
+    Ok(())
+}
+
+/// Folds labeled rows into ridge statistics: ΦᵀΦ += φφᵀ, ΦᵀY += φyᵀ.
+fn fold_ridge(
+    mut stats: RidgeStats,
+    map: &FeatureMap,
+    space: &crate::domain::ActionSpace,
+    rows: &[LabeledRow],
+) -> anyhow::Result<RidgeStats> {
+    let mut phi = vec![0.0; map.dim()];
+    let mut y = Vec::with_capacity(space.outputs());
+    for row in rows {
+        let observation = decode_f32s(&row.observation)
+            .filter(|o| o.len() == map.input_dim())
+            .with_context(|| format!("step {} has a malformed observation", row.id))?;
+        let Some(Action::Continuous(label)) = decode_action(&row.expert_label, space) else {
+            anyhow::bail!("step {} has a malformed expert label", row.id);
+        };
+        map.apply_into(&observation, &mut phi);
+        y.clear();
+        y.extend(label.iter().map(|&v| f64::from(v)));
+        stats.add(&phi, &y);
+    }
+    Ok(stats)
+}
+
+/// Multinomial logistic regression on every labeled step.
+fn fit_discrete(
+    rows: &[LabeledRow],
+    map: &FeatureMap,
+    space: &crate::domain::ActionSpace,
+    config: &crate::learn::LogisticConfig,
+    warm: &DMatrix<f64>,
+) -> anyhow::Result<LinearPolicy> {
+    let d = map.dim();
+    let mut phis = DMatrix::zeros(rows.len(), d);
+    let mut labels = Vec::with_capacity(rows.len());
+    let mut phi = vec![0.0; d];
+    for (i, row) in rows.iter().enumerate() {
+        let observation = decode_f32s(&row.observation)
+            .filter(|o| o.len() == map.input_dim())
+            .with_context(|| format!("step {} has a malformed observation", row.id))?;
+        let Some(Action::Discrete(label)) = decode_action(&row.expert_label, space) else {
+            anyhow::bail!("step {} has a malformed expert label", row.id);
+        };
+        map.apply_into(&observation, &mut phi);
+        for (j, v) in phi.iter().enumerate() {
+            phis[(i, j)] = *v;
+        }
+        labels.push(label);
+    }
+    let weights = fit_logistic(&phis, &labels, space.outputs(), None, config, Some(warm))?;
+    Ok(LinearPolicy::new(map.clone(), weights, space.clone())?)
+}

@@ -1,0 +1,193 @@
+//! The worker's end of `StreamSteps`: numbered batches, a window of batches in flight, and
+//! reconnects that lose nothing and send nothing twice.
+//!
+//! Every batch stays in `unacked` until its ack arrives (an ack means committed). When the
+//! stream breaks, the uplink waits with exponential backoff, resumes the session with
+//! `OpenSession(session_id)` — whose `last_sequence` says which batches did commit — drops
+//! those, and resends the rest in order on a new stream. The server treats a sequence at or
+//! below the session's last as a resend, so a batch whose ack was lost is not stored twice.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+use tonic::{Code, Status, Streaming};
+
+use crate::proto as pb;
+use crate::proto::rollouts_client::RolloutsClient;
+
+/// Batches sent ahead of their acks.
+const WINDOW: usize = 8;
+const BACKOFF_START: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(5);
+/// Reconnect attempts before giving up on a dead server.
+const MAX_RECONNECTS: u32 = 40;
+
+/// Errors that end the worker: the server refused the data itself.
+fn is_retryable(status: &Status) -> bool {
+    matches!(
+        status.code(),
+        Code::Unavailable
+            | Code::Unknown
+            | Code::Cancelled
+            | Code::DeadlineExceeded
+            | Code::Aborted
+            | Code::Internal
+    )
+}
+
+pub struct Uplink {
+    client: RolloutsClient<Channel>,
+    run_id: String,
+    pub session_id: String,
+    next_sequence: u64,
+    unacked: VecDeque<pb::StepBatch>,
+    stream: Option<(mpsc::Sender<pb::StepBatch>, Streaming<pb::BatchAck>)>,
+    /// Batches resent after reconnects (for reports and tests).
+    pub resent: u64,
+    pub reconnects: u64,
+}
+
+impl Uplink {
+    pub fn new(client: RolloutsClient<Channel>, run_id: String, session_id: String) -> Self {
+        Uplink {
+            client,
+            run_id,
+            session_id,
+            next_sequence: 1,
+            unacked: VecDeque::new(),
+            stream: None,
+            resent: 0,
+            reconnects: 0,
+        }
+    }
+
+    /// Queues a batch, sends it, and returns the acks that arrived while keeping at most
+    /// `WINDOW` batches in flight.
+    pub async fn send(&mut self, steps: Vec<pb::Step>) -> Result<Vec<pb::BatchAck>, Status> {
+        let batch = pb::StepBatch {
+            session_id: self.session_id.clone(),
+            sequence: self.next_sequence,
+            steps,
+        };
+        self.next_sequence += 1;
+        self.unacked.push_back(batch.clone());
+        let mut acks = Vec::new();
+        if self.transmit(batch).await.is_err() {
+            self.reconnect().await?;
+        }
+        while self.unacked.len() > WINDOW {
+            acks.push(self.next_ack().await?);
+        }
+        Ok(acks)
+    }
+
+    /// Waits until every sent batch is acknowledged.
+    pub async fn flush(&mut self) -> Result<Vec<pb::BatchAck>, Status> {
+        let mut acks = Vec::new();
+        while !self.unacked.is_empty() {
+            acks.push(self.next_ack().await?);
+        }
+        Ok(acks)
+    }
+
+    async fn transmit(&mut self, batch: pb::StepBatch) -> Result<(), ()> {
+        let Some((tx, _)) = &self.stream else {
+            return Err(());
+        };
+        tx.send(batch).await.map_err(|_| ())
+    }
+
+    async fn next_ack(&mut self) -> Result<pb::BatchAck, Status> {
+        loop {
+            let received = match &mut self.stream {
+                Some((_, acks)) => acks.message().await,
+                None => Err(Status::unavailable("not connected")),
+            };
+            match received {
+                Ok(Some(ack)) => {
+                    if self
+                        .unacked
+                        .front()
+                        .is_some_and(|b| b.sequence <= ack.sequence)
+                    {
+                        while self
+                            .unacked
+                            .front()
+                            .is_some_and(|b| b.sequence <= ack.sequence)
+                        {
+                            self.unacked.pop_front();
+                        }
+                    }
+                    return Ok(ack);
+                }
+                Ok(None) => {
+                    tracing::warn!(session = %self.session_id, "step stream closed by the server; reconnecting");
+                    self.reconnect().await?;
+                }
+                Err(status) if is_retryable(&status) => {
+                    tracing::warn!(session = %self.session_id, %status, "step stream broke; reconnecting");
+                    self.reconnect().await?;
+                }
+                Err(status) => return Err(status),
+            }
+        }
+    }
+
+    /// Opens the stream for the first time.
+    pub async fn connect(&mut self) -> Result<(), Status> {
+        let (tx, rx) = mpsc::channel(WINDOW * 2);
+        let response = self.client.stream_steps(ReceiverStream::new(rx)).await?;
+        self.stream = Some((tx, response.into_inner()));
+        Ok(())
+    }
+
+    /// Backs off, resumes the session, and resends every batch the server has not committed.
+    async fn reconnect(&mut self) -> Result<(), Status> {
+        self.stream = None;
+        let mut delay = BACKOFF_START;
+        let mut last_error = Status::unavailable("no reconnect attempted");
+        for _ in 0..MAX_RECONNECTS {
+            tokio::time::sleep(delay).await;
+            delay = (delay * 2).min(BACKOFF_MAX);
+            match self.resume().await {
+                Ok(()) => {
+                    self.reconnects += 1;
+                    return Ok(());
+                }
+                Err(status) if is_retryable(&status) => last_error = status,
+                Err(status) => return Err(status),
+            }
+        }
+        Err(last_error)
+    }
+
+    async fn resume(&mut self) -> Result<(), Status> {
+        let opened = self
+            .client
+            .open_session(pb::OpenSessionRequest {
+                run_id: self.run_id.clone(),
+                worker: String::new(),
+                session_id: self.session_id.clone(),
+            })
+            .await?
+            .into_inner();
+        while self
+            .unacked
+            .front()
+            .is_some_and(|b| b.sequence <= opened.last_sequence)
+        {
+            self.unacked.pop_front();
+        }
+        self.connect().await?;
+        for batch in self.unacked.clone() {
+            self.resent += 1;
+            if self.transmit(batch).await.is_err() {
+                return Err(Status::unavailable("the new stream closed while resending"));
+            }
+        }
+        Ok(())
+    }
+}
