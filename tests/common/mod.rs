@@ -1,0 +1,232 @@
+//! Shared test support: a real server on 127.0.0.1:0 with a fresh SQLite file, and builders for
+//! wire messages. Set TEST_LOG=1 to see the server's logs.
+#![allow(dead_code)]
+
+use std::path::Path;
+use std::time::Duration;
+
+use apprentice::proto as pb;
+use apprentice::server::{self, RunningServer, ServeOptions};
+use apprentice::store::Durability;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::Channel;
+
+pub struct TestApp {
+    pub server: RunningServer,
+    pub channel: Channel,
+}
+
+impl TestApp {
+    pub fn runs(&self) -> pb::runs_client::RunsClient<Channel> {
+        pb::runs_client::RunsClient::new(self.channel.clone())
+    }
+    pub fn rollouts(&self) -> pb::rollouts_client::RolloutsClient<Channel> {
+        pb::rollouts_client::RolloutsClient::new(self.channel.clone())
+    }
+    pub fn policies(&self) -> pb::policies_client::PoliciesClient<Channel> {
+        pb::policies_client::PoliciesClient::new(self.channel.clone())
+    }
+}
+
+fn init_logs() {
+    if std::env::var_os("TEST_LOG").is_some() {
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter("info")
+            .with_test_writer()
+            .try_init();
+    }
+}
+
+/// Starts a server on `data_dir` with ports chosen by the OS.
+pub async fn spawn_app_in(data_dir: &Path, max_batch_steps: u32) -> TestApp {
+    spawn_app_at(data_dir, max_batch_steps, "127.0.0.1:0").await
+}
+
+pub async fn spawn_app_at(data_dir: &Path, max_batch_steps: u32, grpc_addr: &str) -> TestApp {
+    init_logs();
+    let server = server::start(
+        ServeOptions {
+            grpc_addr: grpc_addr.parse().expect("a valid address"),
+            http_addr: "127.0.0.1:0".parse().expect("a valid address"),
+            data_dir: data_dir.to_path_buf(),
+            durability: Durability::Normal,
+            max_batch_steps,
+        },
+        CancellationToken::new(),
+    )
+    .await
+    .expect("the server starts");
+    let channel = apprentice::worker::channel(&server.grpc_url()).expect("a valid URL");
+    TestApp { server, channel }
+}
+
+/// A spec for a run without a built-in simulator: continuous actions in [-1,1] x [0,1].
+pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) -> pb::RunSpec {
+    pb::RunSpec {
+        name: "test-continuous".into(),
+        observation_dim,
+        action_space: Some(pb::ActionSpace {
+            kind: Some(pb::action_space::Kind::Continuous(pb::ContinuousSpace {
+                low: vec![-1.0, 0.0],
+                high: vec![1.0, 1.0],
+            })),
+        }),
+        algorithm: pb::Algorithm::Dagger as i32,
+        beta: Some(pb::BetaSchedule {
+            kind: Some(pb::beta_schedule::Kind::FirstThenZero(pb::FirstThenZero {})),
+        }),
+        learner: Some(pb::Learner {
+            kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner { lambda: 1e-6 })),
+        }),
+        feature_map: None,
+        quota: Some(pb::Quota {
+            episodes: 0,
+            steps: quota_steps,
+        }),
+        iterations,
+        seed: 7,
+        environment: None,
+        evaluation_episodes: 0,
+    }
+}
+
+pub fn discrete_spec(observation_dim: u32, n: u32) -> pb::RunSpec {
+    let mut spec = continuous_spec(observation_dim, 10, 1);
+    spec.name = "test-discrete".into();
+    spec.action_space = Some(pb::ActionSpace {
+        kind: Some(pb::action_space::Kind::Discrete(pb::DiscreteSpace { n })),
+    });
+    spec.learner = None;
+    spec
+}
+
+pub fn continuous(values: &[f32]) -> pb::Action {
+    pb::Action {
+        values: values.to_vec(),
+        index: 0,
+    }
+}
+
+/// The expert of the test runs: a fixed linear map of the observation, inside the bounds.
+pub fn linear_expert(observation: &[f32]) -> [f32; 2] {
+    let s: f32 = observation.iter().sum();
+    [
+        (0.5 * s).clamp(-1.0, 1.0),
+        (0.25 + 0.1 * observation[0]).clamp(0.0, 1.0),
+    ]
+}
+
+/// A labeled step acting under `policy_version`.
+pub fn step(episode: u64, t: u32, observation: Vec<f32>, policy_version: u32) -> pb::Step {
+    let label = linear_expert(&observation);
+    pb::Step {
+        episode,
+        t,
+        executed_action: Some(continuous(&label)),
+        learner_action: Some(continuous(&[0.0, 0.0])),
+        expert_label: Some(continuous(&label)),
+        observation,
+        reward: 1.0,
+        done: false,
+        policy_version,
+        beta: 1.0,
+        expert_executed: true,
+    }
+}
+
+/// `n` labeled steps of one episode starting at `t0`, with observations spread over [-1, 1].
+pub fn steps(episode: u64, t0: u32, n: u32, dim: u32, policy_version: u32) -> Vec<pb::Step> {
+    (0..n)
+        .map(|k| {
+            let t = t0 + k;
+            let observation = (0..dim)
+                .map(|j| (((t * 7 + j * 13) % 17) as f32 / 8.5 - 1.0) * 0.8)
+                .collect();
+            step(episode, t, observation, policy_version)
+        })
+        .collect()
+}
+
+pub async fn create_run(app: &TestApp, spec: pb::RunSpec) -> pb::Run {
+    app.runs()
+        .create_run(pb::CreateRunRequest { spec: Some(spec) })
+        .await
+        .expect("the run is created")
+        .into_inner()
+}
+
+pub async fn open_session(app: &TestApp, run_id: &str) -> pb::OpenSessionResponse {
+    app.rollouts()
+        .open_session(pb::OpenSessionRequest {
+            run_id: run_id.to_string(),
+            worker: "test".into(),
+            session_id: String::new(),
+        })
+        .await
+        .expect("the session opens")
+        .into_inner()
+}
+
+/// Sends `batches` on one stream and collects the reply to each: an ack, or the status that
+/// ended the stream.
+pub async fn stream(
+    app: &TestApp,
+    batches: Vec<pb::StepBatch>,
+) -> Vec<Result<pb::BatchAck, tonic::Status>> {
+    let count = batches.len();
+    let outbound = tokio_stream::iter(batches);
+    let mut replies = Vec::new();
+    let mut inbound = match app.rollouts().stream_steps(outbound).await {
+        Ok(response) => response.into_inner(),
+        Err(status) => return vec![Err(status)],
+    };
+    while replies.len() < count {
+        match inbound.message().await {
+            Ok(Some(ack)) => replies.push(Ok(ack)),
+            Ok(None) => break,
+            Err(status) => {
+                replies.push(Err(status));
+                break;
+            }
+        }
+    }
+    replies
+}
+
+pub fn batch(session_id: &str, sequence: u64, steps: Vec<pb::Step>) -> pb::StepBatch {
+    pb::StepBatch {
+        session_id: session_id.to_string(),
+        sequence,
+        steps,
+    }
+}
+
+/// Waits (through WatchPolicy, not by polling time) until `run_id` publishes a version above
+/// `after`. The timeout only turns a hang into a failure.
+pub async fn wait_for_version(app: &TestApp, run_id: &str, after: u32) -> pb::PolicyUpdate {
+    let mut updates = app
+        .policies()
+        .watch_policy(pb::WatchPolicyRequest {
+            run_id: run_id.to_string(),
+            after_version: after,
+            include_weights: true,
+        })
+        .await
+        .expect("watch starts")
+        .into_inner();
+    tokio::time::timeout(Duration::from_secs(120), updates.message())
+        .await
+        .expect("a new version within the guard timeout")
+        .expect("the watch stream is healthy")
+        .expect("an update arrives")
+}
+
+pub async fn get_run(app: &TestApp, run_id: &str) -> pb::Run {
+    app.runs()
+        .get_run(pb::GetRunRequest {
+            run_id: run_id.to_string(),
+        })
+        .await
+        .expect("the run exists")
+        .into_inner()
+}
