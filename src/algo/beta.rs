@@ -5,21 +5,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::domain::FieldError;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum BetaSchedule {
     /// βᵢ = β for every iteration. β = 1 is behaviour cloning's data collection.
     Constant { beta: f32 },
     /// βᵢ = pⁱ⁻¹: the expert's share decays geometrically (Ross et al. use p = 0.5 on Mario).
     Exponential { p: f32 },
-    /// β₁ = 1 and βᵢ = 0 for i > 1, "often performs best in practice" (Section 3 of the paper).
+    /// β₁ = 1 and βᵢ = 0 for i > 1, "often performs best in practice" (Section 3 of the paper);
+    /// the default.
+    #[default]
     FirstThenZero,
-}
-
-impl Default for BetaSchedule {
-    fn default() -> Self {
-        BetaSchedule::FirstThenZero
-    }
 }
 
 impl BetaSchedule {

@@ -38,10 +38,11 @@ pub const MAX_RANDOM_FOURIER_WEIGHTS: usize = 1 << 24;
 ///
 /// Serialized with a `kind` tag: `{"kind":"identity"}` or
 /// `{"kind":"random_fourier","features":256,"bandwidth":1.0,"seed":7}`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum FeatureMapSpec {
     /// φ(x) = [x, 1].
+    #[default]
     Identity,
     /// φ(x) = [x, 1, √(2/D)·cos(Ωx + b)] with D = `features` random frequencies of kernel
     /// bandwidth σ = `bandwidth`, drawn from `seed`.
@@ -54,14 +55,6 @@ pub enum FeatureMapSpec {
         /// Seed of the ChaCha8 generator that draws the frequencies and phases.
         seed: u64,
     },
-}
-
-/// The identity map with bias: the default, and the one that shows DAgger's advantage most
-/// plainly on the built-in track.
-impl Default for FeatureMapSpec {
-    fn default() -> Self {
-        FeatureMapSpec::Identity
-    }
 }
 
 /// A built feature map: the spec turned into concrete numbers (the RFF frequencies and phases),

@@ -522,35 +522,4 @@ mod tests {
             .count();
         assert!(correct >= 98, "{correct} / 100");
     }
-
-    /// Timing check, not run by default: `cargo test --release -- --ignored --nocapture`.
-    #[test]
-    #[ignore = "timing only"]
-    fn fit_timing() {
-        let (n, d, classes) = (10_000, 300, 5);
-        let mut rng = ChaCha8Rng::seed_from_u64(6);
-        let truth = DMatrix::from_fn(classes, d, |_, _| rng.sample::<f64, _>(StandardNormal));
-        let phis = DMatrix::from_fn(n, d, |_, _| {
-            rng.sample::<f64, _>(StandardNormal) / (d as f64).sqrt()
-        });
-        let labels = predict(&truth, &phis);
-        let start = std::time::Instant::now();
-        let w = fit_logistic(
-            &phis,
-            &labels,
-            classes,
-            None,
-            &LogisticConfig::default(),
-            None,
-        )
-        .expect("fit");
-        let elapsed = start.elapsed();
-        let predicted = predict(&w, &phis);
-        let correct = predicted
-            .iter()
-            .zip(&labels)
-            .filter(|(p, l)| p == l)
-            .count();
-        println!("fit {n}×{d}, {classes} classes: {elapsed:?}, training accuracy {correct}/{n}");
-    }
 }

@@ -556,28 +556,4 @@ mod tests {
         stats.add(&[f64::NAN, 1.0], &[1.0]);
         assert!(stats.solve(1.0).is_err());
     }
-
-    /// Timing check, not run by default: `cargo test --release -- --ignored --nocapture`.
-    #[test]
-    #[ignore = "timing only"]
-    fn add_timing() {
-        let d = 256;
-        let mut rng = ChaCha8Rng::seed_from_u64(17);
-        let phi: Vec<f64> = (0..d)
-            .map(|_| rng.sample::<f64, _>(StandardNormal))
-            .collect();
-        let mut stats = RidgeStats::new(d, 2);
-        let start = std::time::Instant::now();
-        for i in 0..100_000 {
-            stats.add(&phi, &[i as f64, 1.0]);
-        }
-        let added = start.elapsed();
-        let w = stats.solve(1.0).expect("solvable");
-        println!(
-            "add ×100 000 at d = 256: {added:?}; solve: {:?}",
-            start.elapsed() - added
-        );
-        assert_eq!(stats.count(), 100_000);
-        assert_eq!(w.shape(), (2, 256));
-    }
 }
