@@ -128,6 +128,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
                 .batch
                 .max(crate::service::DEFAULT_MAX_BATCH_STEPS as usize)
                 as u32,
+            announce: false,
         },
         shutdown,
     )

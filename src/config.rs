@@ -91,6 +91,7 @@ impl ServeArgs {
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_DATA_DIR)),
             durability: self.durability.or(file.durability).unwrap_or_default(),
             max_batch_steps,
+            announce: true,
         })
     }
 }

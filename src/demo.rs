@@ -150,6 +150,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             data_dir: args.data_dir.clone(),
             durability: Durability::Normal,
             max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
+            announce: false,
         },
         shutdown.clone(),
     )
@@ -303,10 +304,19 @@ fn csv(finished: &[(Run, &str)]) -> String {
 }
 
 fn plot(finished: &[(Run, &str)], expert_falls: f64) -> Plot {
-    let mut series: Vec<Series> = finished
+    let x_max = finished
         .iter()
-        .enumerate()
-        .map(|(k, (run, label))| Series {
+        .flat_map(|(run, _)| run.iterations.iter().map(|s| s.dataset_size as f64))
+        .fold(0.0, f64::max);
+    // The expert first, so the learners' lines are drawn over it.
+    let mut series = vec![Series {
+        name: "expert".into(),
+        color: PALETTE[2],
+        points: vec![(0.0, expert_falls), (x_max, expert_falls)],
+        reference: true,
+    }];
+    series.extend(finished.iter().enumerate().map(|(k, (run, label))| {
+        Series {
             name: label.to_string(),
             color: PALETTE[k % PALETTE.len()],
             points: run
@@ -314,17 +324,9 @@ fn plot(finished: &[(Run, &str)], expert_falls: f64) -> Plot {
                 .iter()
                 .map(|s| (s.dataset_size as f64, falls(s)))
                 .collect(),
-        })
-        .collect();
-    let x_max = series
-        .iter()
-        .flat_map(|s| s.points.iter().map(|p| p.0))
-        .fold(0.0, f64::max);
-    series.push(Series {
-        name: "expert".into(),
-        color: PALETTE[2],
-        points: vec![(0.0, expert_falls), (x_max, expert_falls)],
-    });
+            reference: false,
+        }
+    }));
     Plot {
         title: "Falls per lap on the track (BC vs DAgger)".into(),
         x_label: "Number of training data (labeled steps)".into(),

@@ -7,6 +7,8 @@ pub struct Series {
     pub name: String,
     pub color: &'static str,
     pub points: Vec<(f64, f64)>,
+    /// Drawn dashed and without markers: a reference level rather than measurements.
+    pub reference: bool,
 }
 
 pub struct Plot {
@@ -149,13 +151,23 @@ impl Plot {
                 .iter()
                 .map(|&(x, y)| format!("{:.1},{:.1}", sx(x), sy(y)))
                 .collect();
+            let dash = if series.reference {
+                r#" stroke-dasharray="6 4""#
+            } else {
+                ""
+            };
             let _ = writeln!(
                 svg,
-                r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"/>"#,
+                r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"{dash}/>"#,
                 path.join(" "),
                 series.color
             );
-            for &(x, y) in &series.points {
+            let markers = if series.reference {
+                &[][..]
+            } else {
+                &series.points[..]
+            };
+            for &(x, y) in markers {
                 let _ = writeln!(
                     svg,
                     r#"<circle cx="{:.1}" cy="{:.1}" r="3.5" fill="{}"/>"#,
@@ -203,6 +215,7 @@ mod tests {
                 name: "a<b".into(),
                 color: PALETTE[0],
                 points: vec![(0.0, 0.0), (5.0, 3.0), (10.0, 1.0)],
+                reference: false,
             }],
         };
         let svg = plot.to_svg();

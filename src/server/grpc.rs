@@ -170,17 +170,6 @@ impl pb::rollouts_server::Rollouts for Grpc {
 async fn commit_batch(service: &Service, batch: pb::StepBatch) -> Result<pb::BatchAck, Status> {
     let session = service.session(&batch.session_id).await?;
     let space = &session.run.spec.action_space;
-    if batch.steps.len() > service.max_batch_steps as usize {
-        service.metrics.batch_rejected(&session.run.id);
-        return Err(invalid(FieldError::new(
-            "steps",
-            format!(
-                "the batch has {} steps, more than the limit of {}",
-                batch.steps.len(),
-                service.max_batch_steps
-            ),
-        )));
-    }
     let mut steps = Vec::with_capacity(batch.steps.len());
     for (i, step) in batch.steps.into_iter().enumerate() {
         match step_from_proto(step, space) {

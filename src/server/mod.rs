@@ -25,6 +25,9 @@ use crate::store::{Durability, Store};
 /// observation, or a large policy).
 const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
+/// How long shutdown waits for clients to finish their calls and close their connections.
+const CONNECTION_GRACE: Duration = Duration::from_secs(10);
+
 /// How long shutdown waits for background fits to finish.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(30);
 
@@ -36,6 +39,8 @@ pub struct ServeOptions {
     pub data_dir: PathBuf,
     pub durability: Durability,
     pub max_batch_steps: u32,
+    /// Print `apprentice listening: grpc=ADDR http=ADDR` on stdout once bound.
+    pub announce: bool,
 }
 
 /// A server started in this process.
@@ -136,12 +141,32 @@ pub async fn start(
     let http_server = axum::serve(http_listener, http::router(service.clone()))
         .with_graceful_shutdown(shutdown.clone().cancelled_owned());
     tracing::info!(%grpc_addr, %http_addr, "serving");
+    if options.announce {
+        // One plain line on stdout for scripts and supervisors that start us on port 0.
+        println!("apprentice listening: grpc={grpc_addr} http={http_addr}");
+    }
 
     let drain = service.clone();
+    let stop = shutdown.clone();
     let handle = tokio::spawn(async move {
-        let (grpc_result, http_result) = tokio::join!(grpc_server, async { http_server.await });
-        grpc_result.context("the gRPC server failed")?;
-        http_result.context("the HTTP server failed")?;
+        let shutdown = stop;
+        let servers = async { tokio::join!(grpc_server, async { http_server.await }) };
+        tokio::pin!(servers);
+        // Clients get CONNECTION_GRACE after the shutdown signal to finish their calls; a
+        // client that holds its connection open longer does not hold up the exit.
+        let grace = async {
+            shutdown.cancelled().await;
+            tokio::time::sleep(CONNECTION_GRACE).await;
+        };
+        tokio::select! {
+            (grpc_result, http_result) = &mut servers => {
+                grpc_result.context("the gRPC server failed")?;
+                http_result.context("the HTTP server failed")?;
+            }
+            _ = grace => {
+                tracing::warn!("connections still open {CONNECTION_GRACE:?} after the shutdown signal; closing them");
+            }
+        }
         health_reporter
             .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
             .await;

@@ -51,6 +51,7 @@ pub async fn spawn_app_at(data_dir: &Path, max_batch_steps: u32, grpc_addr: &str
             data_dir: data_dir.to_path_buf(),
             durability: Durability::Normal,
             max_batch_steps,
+            announce: false,
         },
         CancellationToken::new(),
     )

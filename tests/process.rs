@@ -1,0 +1,180 @@
+//! The real binary: `apprentice serve` exits 0 on SIGTERM after draining, and an acknowledged
+//! step survives the process being killed with SIGKILL.
+#![cfg(unix)]
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use apprentice::proto as pb;
+use common::*;
+
+const DIM: u32 = 3;
+
+struct Served {
+    child: Child,
+    grpc_url: String,
+    http_url: String,
+}
+
+/// Starts `apprentice serve` on ports the OS picks and reads the addresses it announces.
+fn serve(data_dir: &Path) -> Served {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        .args([
+            "serve",
+            "--grpc-addr",
+            "127.0.0.1:0",
+            "--http-addr",
+            "127.0.0.1:0",
+            "--data-dir",
+        ])
+        .arg(data_dir)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("the binary starts");
+    let stdout = child.stdout.take().expect("piped stdout");
+    let mut line = String::new();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("the server announces its addresses");
+    let field = |name: &str| {
+        line.split_whitespace()
+            .find_map(|part| part.strip_prefix(name))
+            .unwrap_or_else(|| panic!("no {name} in {line:?}"))
+            .to_string()
+    };
+    Served {
+        grpc_url: format!("http://{}", field("grpc=")),
+        http_url: format!("http://{}", field("http=")),
+        child,
+    }
+}
+
+fn signal(child: &Child, name: &str) {
+    let status = Command::new("kill")
+        .args([format!("-{name}"), child.id().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(status.success());
+}
+
+async fn client(
+    url: &str,
+) -> (
+    pb::runs_client::RunsClient<tonic::transport::Channel>,
+    pb::rollouts_client::RolloutsClient<tonic::transport::Channel>,
+) {
+    let channel = apprentice::worker::channel(url).expect("a valid URL");
+    (
+        pb::runs_client::RunsClient::new(channel.clone()),
+        pb::rollouts_client::RolloutsClient::new(channel),
+    )
+}
+
+/// Creates a run, opens a session and commits `batches` batches of 50 steps; returns the run id.
+async fn commit_batches(url: &str, batches: u64) -> String {
+    let (mut runs, mut rollouts) = client(url).await;
+    let run = runs
+        .create_run(pb::CreateRunRequest {
+            spec: Some(continuous_spec(DIM, 1_000_000, 1)),
+        })
+        .await
+        .expect("create")
+        .into_inner();
+    let session = rollouts
+        .open_session(pb::OpenSessionRequest {
+            run_id: run.id.clone(),
+            worker: "process-test".into(),
+            session_id: String::new(),
+        })
+        .await
+        .expect("open")
+        .into_inner();
+    let outbound: Vec<_> = (0..batches)
+        .map(|k| {
+            batch(
+                &session.session_id,
+                k + 1,
+                steps(1, (k * 50) as u32, 50, DIM, 1),
+            )
+        })
+        .collect();
+    let mut acks = rollouts
+        .stream_steps(tokio_stream::iter(outbound))
+        .await
+        .expect("stream")
+        .into_inner();
+    for k in 0..batches {
+        let ack = acks.message().await.expect("healthy").expect("an ack");
+        assert_eq!(ack.sequence, k + 1);
+        assert_eq!(ack.committed_steps, 50);
+    }
+    run.id
+}
+
+async fn stored_steps(url: &str, run_id: &str) -> u64 {
+    let (mut runs, _) = client(url).await;
+    runs.get_run(pb::GetRunRequest {
+        run_id: run_id.to_string(),
+    })
+    .await
+    .expect("get run")
+    .into_inner()
+    .steps
+}
+
+/// Polls for the exit without blocking the runtime, whose tasks still drive our client
+/// connections (they must see the server's GOAWAY for it to finish draining).
+async fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
+    for _ in 0..600 {
+        if let Some(status) = child.try_wait().expect("wait") {
+            return status;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let _ = child.kill();
+    panic!("the server did not exit within the guard time");
+}
+
+#[tokio::test]
+async fn sigterm_drains_and_exits_zero_keeping_the_data() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut served = serve(dir.path());
+    let health = reqwest::get(format!("{}/healthz", served.http_url))
+        .await
+        .expect("healthz");
+    assert_eq!(health.status(), reqwest::StatusCode::OK);
+    let run_id = commit_batches(&served.grpc_url, 4).await;
+    signal(&served.child, "TERM");
+    let status = wait_exit(&mut served.child).await;
+    assert!(status.success(), "exit status {status:?}");
+
+    let mut again = serve(dir.path());
+    assert_eq!(stored_steps(&again.grpc_url, &run_id).await, 200);
+    signal(&again.child, "TERM");
+    assert!(wait_exit(&mut again.child).await.success());
+}
+
+#[tokio::test]
+async fn acknowledged_steps_survive_sigkill() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut served = serve(dir.path());
+    let run_id = commit_batches(&served.grpc_url, 6).await;
+    signal(&served.child, "KILL");
+    let status = wait_exit(&mut served.child).await;
+    assert!(!status.success(), "SIGKILL ends the process abruptly");
+
+    let mut again = serve(dir.path());
+    assert_eq!(
+        stored_steps(&again.grpc_url, &run_id).await,
+        300,
+        "every acked step is there"
+    );
+    signal(&again.child, "TERM");
+    assert!(wait_exit(&mut again.child).await.success());
+}
