@@ -13,7 +13,7 @@
 //! dataset, read in pages, warm-started from the previous weights.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use nalgebra::DMatrix;
@@ -28,6 +28,10 @@ use crate::store::{LabeledRow, NewVersion, PolicyMeta};
 
 /// Steps read from SQLite per page while folding new data into a fit.
 const PAGE: u32 = 8192;
+
+/// Backoff between attempts at a fit that failed (a full disk, a locked file).
+const RETRY_START: Duration = Duration::from_secs(1);
+const RETRY_MAX: Duration = Duration::from_secs(60);
 
 /// Starts the trainer of `run` on the service's task tracker.
 pub fn spawn(service: Arc<Service>, run: Arc<RunHandle>) {
@@ -66,13 +70,27 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
         }
         LearnerSpec::Logistic(_) => Learner::Logistic,
     };
+    let mut retry = RETRY_START;
     loop {
         let state = run.state();
         if state.status == RunStatus::Completed || service.shutdown.is_cancelled() {
             return Ok(());
         }
         if !run.collecting() {
-            fit_iteration(&service, &run, &feature_map, &mut learner, state).await?;
+            match fit_iteration(&service, &run, &feature_map, &mut learner, state).await {
+                Ok(()) => retry = RETRY_START,
+                Err(err) => {
+                    // Nothing of a failed fit was published; the iteration is fit again, so
+                    // workers waiting for the next version are not left waiting forever.
+                    tracing::error!(run = %run.id, iteration = state.iteration, error = format!("{err:#}"), retry_in = ?retry, "fit failed");
+                    run.set_status(RunStatus::Collecting);
+                    tokio::select! {
+                        _ = tokio::time::sleep(retry) => {}
+                        _ = service.shutdown.cancelled() => return Ok(()),
+                    }
+                    retry = (retry * 2).min(RETRY_MAX);
+                }
+            }
             continue;
         }
         tokio::select! {

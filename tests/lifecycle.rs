@@ -329,3 +329,59 @@ async fn grpc_health_reports_serving() {
     );
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let spec = pb::RunSpec {
+        name: "cartpole-test".into(),
+        observation_dim: 4,
+        action_space: Some(pb::ActionSpace {
+            kind: Some(pb::action_space::Kind::Discrete(pb::DiscreteSpace { n: 2 })),
+        }),
+        algorithm: pb::Algorithm::Dagger as i32,
+        beta: None,
+        learner: None,
+        feature_map: None,
+        quota: Some(pb::Quota {
+            episodes: 2,
+            steps: 0,
+        }),
+        iterations: 3,
+        seed: 5,
+        environment: Some(pb::Environment {
+            name: "cartpole".into(),
+            seed: 0,
+            horizon: 0,
+        }),
+        evaluation_episodes: 3,
+    };
+    let run = create_run(&app, spec).await;
+    let options = WorkerOptions {
+        server: app.server.grpc_url(),
+        run_id: run.id.clone(),
+        env: None,
+        workers: 1,
+        batch_steps: 128,
+        name: "cartpole".into(),
+    };
+    let stats = Arc::new(WorkerStats::default());
+    worker::run_workers(options, CancellationToken::new(), stats)
+        .await
+        .expect("the run completes");
+    let finished = get_run(&app, &run.id).await;
+    assert_eq!(finished.status, pb::RunStatus::Completed as i32);
+    let best = finished
+        .iterations
+        .iter()
+        .find(|s| s.policy_version == finished.best_version)
+        .and_then(|s| s.evaluation.clone())
+        .expect("the best version was evaluated");
+    assert!(
+        best.mean_return >= 195.0,
+        "the learner should balance like the expert (500 steps), got {}",
+        best.mean_return
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}

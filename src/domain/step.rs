@@ -27,6 +27,16 @@ impl Step {
     /// that exists (`1..=current_version`). Errors name the field without the `steps[i]`
     /// prefix, which the caller adds.
     pub fn validate(&self, spec: &RunSpec, current_version: u32) -> Result<(), FieldError> {
+        if self.episode > i64::MAX as u64 {
+            return Err(FieldError::new(
+                "episode",
+                format!(
+                    "{} is above the largest episode number {}",
+                    self.episode,
+                    i64::MAX
+                ),
+            ));
+        }
         if self.observation.len() != spec.observation_dim as usize {
             return Err(FieldError::new(
                 "observation",

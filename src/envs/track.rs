@@ -35,7 +35,7 @@ use std::f64::consts::PI;
 /// Every tunable number of the track, the car, the sensors and the expert.
 ///
 /// The defaults are the tuned values for which behaviour cloning shows compounding errors and
-/// DAgger does not (see the crate's `bc_vs_dagger` example).
+/// DAgger does not: `apprentice demo` shows the gap through the whole service.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackConfig {
     /// Mean radius `R` of the loop, m.
