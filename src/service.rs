@@ -386,16 +386,7 @@ impl Service {
             .open_session(run.key, &id, worker, now_ms())
             .await
             .map_err(store_error)?;
-        let session = Arc::new(Session {
-            key: row.key,
-            id: id.clone(),
-            run,
-        });
-        self.sessions
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .insert(id, session.clone());
-        Ok((session, 0))
+        Ok((self.cache_session(row.key, id, run), 0))
     }
 
     /// Finds a session, also one opened before a restart.
@@ -419,16 +410,20 @@ impl Service {
             .into_iter()
             .find(|r| r.key == row.run_key)
             .ok_or_else(|| ApiError::NotFound(format!("session_id: session {id:?} has no run")))?;
+        Ok(self.cache_session(row.key, row.id, run))
+    }
+
+    fn cache_session(&self, key: i64, id: String, run: Arc<RunHandle>) -> Arc<Session> {
         let session = Arc::new(Session {
-            key: row.key,
-            id: row.id,
+            key,
+            id: id.clone(),
             run,
         });
         self.sessions
             .write()
             .unwrap_or_else(|p| p.into_inner())
-            .insert(id.to_string(), session.clone());
-        Ok(session)
+            .insert(id, session.clone());
+        session
     }
 
     /// Validates a batch against its run and commits it in one transaction, or stores

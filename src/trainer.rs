@@ -268,6 +268,20 @@ async fn fit_iteration(
     Ok(())
 }
 
+/// A stored step's observation and expert label, read as the run's spaces say.
+fn decode_row(
+    row: &LabeledRow,
+    map: &FeatureMap,
+    space: &crate::domain::ActionSpace,
+) -> anyhow::Result<(Vec<f32>, Action)> {
+    let observation = decode_f32s(&row.observation)
+        .filter(|o| o.len() == map.input_dim())
+        .with_context(|| format!("step {} has a malformed observation", row.id))?;
+    let label = decode_action(&row.expert_label, space)
+        .with_context(|| format!("step {} has a malformed expert label", row.id))?;
+    Ok((observation, label))
+}
+
 /// Folds labeled rows into ridge statistics: ΦᵀΦ += φφᵀ, ΦᵀY += φyᵀ.
 fn fold_ridge(
     mut stats: RidgeStats,
@@ -278,11 +292,9 @@ fn fold_ridge(
     let mut phi = vec![0.0; map.dim()];
     let mut y = Vec::with_capacity(space.outputs());
     for row in rows {
-        let observation = decode_f32s(&row.observation)
-            .filter(|o| o.len() == map.input_dim())
-            .with_context(|| format!("step {} has a malformed observation", row.id))?;
-        let Some(Action::Continuous(label)) = decode_action(&row.expert_label, space) else {
-            anyhow::bail!("step {} has a malformed expert label", row.id);
+        let (observation, label) = decode_row(row, map, space)?;
+        let Action::Continuous(label) = label else {
+            anyhow::bail!("step {} has a discrete label in a continuous run", row.id);
         };
         map.apply_into(&observation, &mut phi);
         y.clear();
@@ -305,11 +317,9 @@ fn fit_discrete(
     let mut labels = Vec::with_capacity(rows.len());
     let mut phi = vec![0.0; d];
     for (i, row) in rows.iter().enumerate() {
-        let observation = decode_f32s(&row.observation)
-            .filter(|o| o.len() == map.input_dim())
-            .with_context(|| format!("step {} has a malformed observation", row.id))?;
-        let Some(Action::Discrete(label)) = decode_action(&row.expert_label, space) else {
-            anyhow::bail!("step {} has a malformed expert label", row.id);
+        let (observation, label) = decode_row(row, map, space)?;
+        let Action::Discrete(label) = label else {
+            anyhow::bail!("step {} has a continuous label in a discrete run", row.id);
         };
         map.apply_into(&observation, &mut phi);
         for (j, v) in phi.iter().enumerate() {
