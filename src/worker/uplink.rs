@@ -10,6 +10,7 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
+use futures::FutureExt;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
@@ -81,7 +82,36 @@ impl Uplink {
         while self.unacked.len() > WINDOW {
             acks.push(self.next_ack().await?);
         }
+        // Acks that have already arrived are taken now, so the worker hears promptly that a
+        // new version is out or that the iteration's quota is met.
+        while !self.unacked.is_empty() {
+            let ready = match &mut self.stream {
+                Some((_, inbound)) => inbound.message().now_or_never(),
+                None => None,
+            };
+            match ready {
+                Some(Ok(Some(ack))) => {
+                    self.settle(&ack);
+                    acks.push(ack);
+                }
+                Some(Ok(None)) => self.reconnect().await?,
+                Some(Err(status)) if is_retryable(&status) => self.reconnect().await?,
+                Some(Err(status)) => return Err(status),
+                None => break,
+            }
+        }
         Ok(acks)
+    }
+
+    /// Forgets every batch up to the acknowledged one: they are committed.
+    fn settle(&mut self, ack: &pb::BatchAck) {
+        while self
+            .unacked
+            .front()
+            .is_some_and(|b| b.sequence <= ack.sequence)
+        {
+            self.unacked.pop_front();
+        }
     }
 
     /// Waits until every sent batch is acknowledged.
@@ -108,19 +138,7 @@ impl Uplink {
             };
             match received {
                 Ok(Some(ack)) => {
-                    if self
-                        .unacked
-                        .front()
-                        .is_some_and(|b| b.sequence <= ack.sequence)
-                    {
-                        while self
-                            .unacked
-                            .front()
-                            .is_some_and(|b| b.sequence <= ack.sequence)
-                        {
-                            self.unacked.pop_front();
-                        }
-                    }
+                    self.settle(&ack);
                     return Ok(ack);
                 }
                 Ok(None) => {
