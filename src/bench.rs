@@ -64,6 +64,7 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         seed: 0,
         environment: None,
         evaluation_episodes: 0,
+        labeling: Default::default(),
     }
 }
 
@@ -214,7 +215,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     for (session, steps) in sessions.iter().zip(&data) {
         for (k, batch) in steps.chunks(args.batch).enumerate() {
             store
-                .append_batch(row.key, session.key, k as u64 + 1, batch)
+                .append_batch(row.key, session.key, k as u64 + 1, batch, &[], 0)
                 .await?;
         }
     }

@@ -87,6 +87,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm) -> anyhow::Result<RunSpec> {
         seed: args.seed,
         environment: Some(environment),
         evaluation_episodes: args.evaluation_episodes,
+        labeling: Default::default(),
     })
 }
 

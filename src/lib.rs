@@ -17,6 +17,7 @@ pub mod domain;
 pub mod envs;
 pub mod learn;
 pub mod metrics;
+pub mod queue;
 pub mod report;
 pub mod server;
 pub mod service;

@@ -6,6 +6,7 @@
 //! | `apprentice_steps_ingested_total` | counter | `run` | steps committed |
 //! | `apprentice_labeled_steps_ingested_total` | counter | `run` | committed steps with an expert label |
 //! | `apprentice_batches_total` | counter | `run`, `outcome` (`committed`, `duplicate`, `rejected`) | batches received |
+//! | `apprentice_labels_submitted_total` | counter | `run` | labels given over the labeling API to unlabeled steps |
 //! | `apprentice_acks_total` | counter | `run` | acks sent (committed and duplicate) |
 //! | `apprentice_sessions_connected` | gauge | | open `StreamSteps` streams |
 //! | `apprentice_policy_version` | gauge | `run` | newest published version |
@@ -133,6 +134,14 @@ impl Metrics {
         );
         self.batch(run, "committed");
         self.add("apprentice_acks_total", run_label(run), 1.0);
+    }
+
+    pub fn labels_submitted(&self, run: &str, labels: u64) {
+        self.add(
+            "apprentice_labels_submitted_total",
+            run_label(run),
+            labels as f64,
+        );
     }
 
     pub fn batch_duplicate(&self, run: &str) {

@@ -10,7 +10,7 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use crate::domain::{
-    ApiError, Evaluation, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
+    ApiError, Evaluation, ExpertKind, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
 };
 use crate::learn::{FeatureMap, LinearPolicy};
 use crate::metrics::Metrics;
@@ -89,17 +89,44 @@ impl RunHandle {
             .clone()
     }
 
-    /// True while the current iteration still needs data.
+    /// True while the current iteration still needs rollouts. With the workers' expert that
+    /// means labeled steps; when labels come later (people, a webhook) it means collected
+    /// steps, and the quota of labels is awaited by the trainer alone.
     pub fn collecting(&self) -> bool {
         let state = self.state();
         if state.status == RunStatus::Completed {
             return false;
         }
         let counts = self.iteration_counts(state.iteration);
-        !self
-            .spec
-            .quota
-            .is_met(counts.labeled_steps, counts.episodes)
+        let collected = match self.spec.labeling.expert {
+            ExpertKind::Worker => counts.labeled_steps,
+            ExpertKind::Human => counts.steps,
+        };
+        !self.spec.quota.is_met(collected, counts.episodes)
+    }
+
+    /// True when the current iteration's quota of labeled steps is in: time to fit.
+    pub fn ready_to_fit(&self) -> bool {
+        let state = self.state();
+        let counts = self.iteration_counts(state.iteration);
+        state.status != RunStatus::Completed
+            && self
+                .spec
+                .quota
+                .is_met(counts.labeled_steps, counts.episodes)
+    }
+
+    pub(crate) fn record_labels(&self, newly_labeled: &[(u32, u64)]) {
+        let mut counts = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        for &(iteration, n) in newly_labeled {
+            counts
+                .entry(iteration)
+                .or_insert(IterationStats {
+                    iteration,
+                    ..Default::default()
+                })
+                .labeled_steps += n;
+        }
     }
 
     pub(crate) fn set_status(&self, status: RunStatus) {
@@ -194,6 +221,8 @@ pub struct BatchReceipt {
 
 pub struct Service {
     pub store: Store,
+    /// The time leases are measured by.
+    pub clock: Arc<dyn crate::queue::Clock>,
     pub metrics: Arc<Metrics>,
     pub max_batch_steps: u32,
     pub shutdown: CancellationToken,
@@ -217,9 +246,11 @@ impl Service {
         metrics: Arc<Metrics>,
         max_batch_steps: u32,
         shutdown: CancellationToken,
+        clock: Arc<dyn crate::queue::Clock>,
     ) -> anyhow::Result<Arc<Self>> {
         let service = Arc::new(Service {
             store,
+            clock,
             metrics,
             max_batch_steps,
             shutdown,
@@ -486,10 +517,42 @@ impl Service {
             step.validate(&run.spec, version)
                 .map_err(|e| e.within(&format!("steps[{i}]")))?;
         }
+        let uncertainty = self.uncertainty(run, steps);
         self.store
-            .append_batch(run.key, session.key, sequence, steps)
+            .append_batch(
+                run.key,
+                session.key,
+                sequence,
+                steps,
+                &uncertainty,
+                self.clock.now_ms(),
+            )
             .await
             .map_err(store_error)
+    }
+
+    /// For unlabeled steps of a discrete run: 1 − (p₁ − p₂), the margin between the current
+    /// learner's two likeliest actions, turned into "how unsure": the queue's
+    /// most-uncertain-first order. Empty when nothing would use it.
+    fn uncertainty(&self, run: &RunHandle, steps: &[Step]) -> Vec<Option<f64>> {
+        if run.spec.labeling.order != crate::domain::QueueOrder::MostUncertainFirst
+            || steps.iter().all(|s| s.expert_label.is_some())
+        {
+            return Vec::new();
+        }
+        let newest = run.newest_policy();
+        steps
+            .iter()
+            .map(|step| {
+                if step.expert_label.is_some() {
+                    return None;
+                }
+                let p = newest.policy.probabilities(&step.observation)?;
+                let mut sorted: Vec<f64> = p.iter().copied().collect();
+                sorted.sort_by(|a, b| b.total_cmp(a));
+                Some(1.0 - (sorted[0] - sorted.get(1).copied().unwrap_or(0.0)))
+            })
+            .collect()
     }
 
     fn receipt(

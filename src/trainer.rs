@@ -24,7 +24,8 @@ use crate::domain::{Action, Evaluation, RunStatus};
 use crate::learn::{fit_logistic, FeatureMap, LearnerSpec, LinearPolicy, RidgeStats};
 use crate::service::{now_ms, PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::{decode_action, decode_f32s};
-use crate::store::{LabeledRow, NewVersion, PolicyMeta};
+use crate::store::queue::NewLabels;
+use crate::store::{FitState, LabeledRow, NewVersion, PolicyMeta};
 
 /// Steps read from SQLite per page while folding new data into a fit.
 const PAGE: u32 = 8192;
@@ -45,8 +46,12 @@ pub fn spawn(service: Arc<Service>, run: Arc<RunHandle>) {
 
 /// The learner's state between fits.
 enum Learner {
-    /// ΦᵀΦ, ΦᵀY and the last step id they include.
-    Ridge { stats: RidgeStats, through: i64 },
+    /// ΦᵀΦ, ΦᵀY and the last step id and label id they include.
+    Ridge {
+        stats: RidgeStats,
+        through_step: i64,
+        through_label: i64,
+    },
     /// Refit on all of D each time; the previous weights warm-start the next fit.
     Logistic,
 }
@@ -57,14 +62,16 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
         LearnerSpec::Ridge { .. } => {
             let outputs = run.spec.action_space.outputs();
             match service.store.fit_state(run.key).await? {
-                Some((through, bytes)) => Learner::Ridge {
-                    stats: RidgeStats::from_bytes(&bytes)
+                Some(saved) => Learner::Ridge {
+                    stats: RidgeStats::from_bytes(&saved.state)
                         .context("reading the saved ridge statistics")?,
-                    through,
+                    through_step: saved.through_step,
+                    through_label: saved.through_label,
                 },
                 None => Learner::Ridge {
                     stats: RidgeStats::new(feature_map.dim(), outputs),
-                    through: 0,
+                    through_step: 0,
+                    through_label: 0,
                 },
             }
         }
@@ -76,7 +83,7 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
         if state.status == RunStatus::Completed || service.shutdown.is_cancelled() {
             return Ok(());
         }
-        if !run.collecting() {
+        if run.ready_to_fit() {
             match fit_iteration(&service, &run, &feature_map, &mut learner, state).await {
                 Ok(()) => retry = RETRY_START,
                 Err(err) => {
@@ -113,30 +120,43 @@ async fn fit_iteration(
     let started = Instant::now();
     let spec = &run.spec;
     let (policy, dataset_size, fit_state) = match (&*learner, &spec.learner) {
-        (Learner::Ridge { stats, through }, LearnerSpec::Ridge { lambda }) => {
-            let mut stats = stats.clone();
-            let mut through = *through;
-            loop {
-                let rows = service
-                    .store
-                    .labeled_steps_after(run.key, through, PAGE)
-                    .await?;
-                let Some(last) = rows.last() else { break };
-                through = last.id;
-                let map = feature_map.clone();
-                let space = spec.action_space.clone();
-                stats = tokio::task::spawn_blocking(move || fold_ridge(stats, &map, &space, &rows))
-                    .await??;
-            }
-            let (lambda, map, space) = (*lambda, feature_map.clone(), spec.action_space.clone());
-            let solve_stats = stats.clone();
-            let policy = tokio::task::spawn_blocking(move || -> anyhow::Result<LinearPolicy> {
-                let weights = solve_stats.solve(lambda)?;
-                Ok(LinearPolicy::new(map, weights, space)?)
-            })
+        (
+            Learner::Ridge {
+                stats,
+                through_step,
+                through_label,
+            },
+            LearnerSpec::Ridge { lambda },
+        ) => {
+            // One snapshot: the labeled steps the statistics have not seen, and the labels
+            // that arrived (or were overridden) for steps they had already passed over.
+            let new = service
+                .store
+                .new_labels(run.key, *through_step, *through_label)
+                .await?;
+            let (stats, map, space, lambda) = (
+                stats.clone(),
+                feature_map.clone(),
+                spec.action_space.clone(),
+                *lambda,
+            );
+            let (through_step, through_label, dataset_size) =
+                (new.through_step, new.through_label, new.dataset_size);
+            let (stats, policy) = tokio::task::spawn_blocking(
+                move || -> anyhow::Result<(RidgeStats, LinearPolicy)> {
+                    let stats = fold_ridge(stats, &map, &space, &new)?;
+                    let weights = stats.solve(lambda)?;
+                    let policy = LinearPolicy::new(map, weights, space)?;
+                    Ok((stats, policy))
+                },
+            )
             .await??;
-            let n = stats.count();
-            (policy, n, Some((stats, through)))
+            let learner_state = Learner::Ridge {
+                stats,
+                through_step,
+                through_label,
+            };
+            (policy, dataset_size, Some(learner_state))
         }
         (Learner::Logistic, LearnerSpec::Logistic(config)) => {
             let mut rows = Vec::new();
@@ -215,9 +235,18 @@ async fn fit_iteration(
         fit_seconds,
         evaluation,
     };
-    let saved_state = fit_state
-        .as_ref()
-        .map(|(stats, through)| (*through, stats.to_bytes()));
+    let saved_state = match &fit_state {
+        Some(Learner::Ridge {
+            stats,
+            through_step,
+            through_label,
+        }) => Some(FitState {
+            through_step: *through_step,
+            through_label: *through_label,
+            state: stats.to_bytes(),
+        }),
+        _ => None,
+    };
     service
         .store
         .publish_version(NewVersion {
@@ -236,8 +265,8 @@ async fn fit_iteration(
             best_version: best,
         })
         .await?;
-    if let Some((stats, through)) = fit_state {
-        *learner = Learner::Ridge { stats, through };
+    if let Some(state) = fit_state {
+        *learner = state;
     }
 
     service.metrics.fit(&run.id, fit_seconds, dataset_size);
@@ -282,24 +311,42 @@ fn decode_row(
     Ok((observation, label))
 }
 
-/// Folds labeled rows into ridge statistics: ΦᵀΦ += φφᵀ, ΦᵀY += φyᵀ.
+/// Folds new data into ridge statistics: ΦᵀΦ += φφᵀ, ΦᵀY += φyᵀ for each newly labeled
+/// step; for a label that replaces one already folded in, the old sample is taken out first.
 fn fold_ridge(
     mut stats: RidgeStats,
     map: &FeatureMap,
     space: &crate::domain::ActionSpace,
-    rows: &[LabeledRow],
+    new: &NewLabels,
 ) -> anyhow::Result<RidgeStats> {
     let mut phi = vec![0.0; map.dim()];
-    let mut y = Vec::with_capacity(space.outputs());
-    for row in rows {
+    let target = |label: Action, id: i64| -> anyhow::Result<Vec<f64>> {
+        match label {
+            Action::Continuous(values) => Ok(values.iter().map(|&v| f64::from(v)).collect()),
+            Action::Discrete(_) => {
+                anyhow::bail!("step {id} has a discrete label in a continuous run")
+            }
+        }
+    };
+    for row in &new.steps {
         let (observation, label) = decode_row(row, map, space)?;
-        let Action::Continuous(label) = label else {
-            anyhow::bail!("step {} has a discrete label in a continuous run", row.id);
-        };
         map.apply_into(&observation, &mut phi);
-        y.clear();
-        y.extend(label.iter().map(|&v| f64::from(v)));
-        stats.add(&phi, &y);
+        stats.add(&phi, &target(label, row.id)?);
+    }
+    for late in &new.late {
+        let row = LabeledRow {
+            id: late.step_id,
+            observation: late.observation.clone(),
+            expert_label: late.label.clone(),
+        };
+        let (observation, label) = decode_row(&row, map, space)?;
+        map.apply_into(&observation, &mut phi);
+        if let Some(previous) = &late.previous_label {
+            let previous = decode_action(previous, space)
+                .with_context(|| format!("label {} replaces a malformed label", late.label_id))?;
+            stats.remove(&phi, &target(previous, late.step_id)?);
+        }
+        stats.add(&phi, &target(label, late.step_id)?);
     }
     Ok(stats)
 }

@@ -109,6 +109,7 @@ fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
             horizon: 120,
         }),
         evaluation_episodes: 2,
+        labeling: None,
     }
 }
 
@@ -356,6 +357,7 @@ async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
             horizon: 0,
         }),
         evaluation_episodes: 3,
+        labeling: None,
     };
     let run = create_run(&app, spec).await;
     let options = WorkerOptions {

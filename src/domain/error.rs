@@ -41,6 +41,9 @@ pub enum ApiError {
     NotFound(String),
     #[error("{0}")]
     FailedPrecondition(String),
+    /// The request clashes with the state another client holds (a lease).
+    #[error("{0}")]
+    Conflict(String),
     #[error("the server is shutting down")]
     Unavailable,
     #[error("internal error: {0}")]
@@ -60,6 +63,7 @@ impl From<ApiError> for tonic::Status {
             ApiError::InvalidArgument(_) => tonic::Status::invalid_argument(message),
             ApiError::NotFound(_) => tonic::Status::not_found(message),
             ApiError::FailedPrecondition(_) => tonic::Status::failed_precondition(message),
+            ApiError::Conflict(_) => tonic::Status::aborted(message),
             ApiError::Unavailable => tonic::Status::unavailable(message),
             ApiError::Internal(ref inner) => {
                 tracing::error!(error = %inner, "internal error");
@@ -74,7 +78,8 @@ impl IntoResponse for ApiError {
         let (status, field) = match &self {
             ApiError::InvalidArgument(e) => (StatusCode::BAD_REQUEST, Some(e.field.clone())),
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, None),
-            ApiError::FailedPrecondition(_) => (StatusCode::CONFLICT, None),
+            ApiError::FailedPrecondition(_) => (StatusCode::PRECONDITION_FAILED, None),
+            ApiError::Conflict(_) => (StatusCode::CONFLICT, None),
             ApiError::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, None),
             ApiError::Internal(inner) => {
                 tracing::error!(error = %inner, "internal error");

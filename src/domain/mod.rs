@@ -3,11 +3,13 @@
 //! types and never pass unchecked wire data further in.
 
 pub mod error;
+pub mod labeling;
 pub mod run;
 pub mod space;
 pub mod step;
 
 pub use error::{ApiError, FieldError};
+pub use labeling::{ExpertKind, Labeling, QueueOrder};
 pub use run::{
     Algorithm, BetaSchedule, Evaluation, IterationSummary, Quota, Run, RunSpec, RunStatus,
 };

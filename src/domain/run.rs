@@ -76,6 +76,9 @@ pub struct RunSpec {
     /// Episodes with β = 0 that score each new version (built-in environments only).
     #[serde(default = "default_evaluation_episodes")]
     pub evaluation_episodes: u32,
+    /// Where labels come from and how the queue orders its requests.
+    #[serde(default)]
+    pub labeling: super::labeling::Labeling,
 }
 
 impl RunSpec {

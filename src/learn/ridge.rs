@@ -153,6 +153,16 @@ impl RidgeStats {
         }
     }
 
+    /// Takes back a sample added before — an expert label that was overridden:
+    /// ΦᵀΦ −= φφᵀ, ΦᵀY −= φyᵀ, and one sample fewer.
+    ///
+    /// # Panics
+    /// If `phi.len()` ≠ d or `y.len()` ≠ m.
+    pub fn remove(&mut self, phi: &[f64], y: &[f64]) {
+        self.add_weighted(phi, y, -1.0);
+        self.n = self.n.saturating_sub(2);
+    }
+
     /// Folds the buffered samples into the Gram matrix: gram += P·diag(w)·Pᵀ, then mirrors the
     /// upper triangle onto the lower one so it stays exactly symmetric.
     fn flush(&mut self) {
@@ -555,5 +565,24 @@ mod tests {
         );
         stats.add(&[f64::NAN, 1.0], &[1.0]);
         assert!(stats.solve(1.0).is_err());
+    }
+
+    #[test]
+    fn removing_a_sample_undoes_adding_it() {
+        let mut stats = RidgeStats::new(3, 1);
+        let mut reference = RidgeStats::new(3, 1);
+        for k in 0..50 {
+            let phi = [1.0, k as f64 / 10.0, (k % 7) as f64];
+            stats.add(&phi, &[k as f64]);
+            reference.add(&phi, &[k as f64]);
+        }
+        stats.add(&[1.0, 2.0, 3.0], &[9.0]);
+        stats.remove(&[1.0, 2.0, 3.0], &[9.0]);
+        assert_eq!(stats.count(), 50);
+        let (a, b) = (
+            stats.solve(0.1).expect("solves"),
+            reference.solve(0.1).expect("solves"),
+        );
+        assert!((a - b).abs().max() < 1e-9);
     }
 }

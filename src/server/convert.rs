@@ -2,8 +2,8 @@
 //! or an INVALID_ARGUMENT naming the field; nothing unchecked goes further in.
 
 use crate::domain::{
-    Action, ActionSpace, Algorithm, BetaSchedule, Evaluation, FieldError, IterationSummary, Quota,
-    Run, RunSpec, RunStatus, Step,
+    Action, ActionSpace, Algorithm, BetaSchedule, Evaluation, ExpertKind, FieldError,
+    IterationSummary, Labeling, QueueOrder, Quota, Run, RunSpec, RunStatus, Step,
 };
 use crate::envs::EnvSpec;
 use crate::learn::{FeatureMap, FeatureMapSpec, LearnerSpec, LinearPolicy, LogisticConfig};
@@ -144,6 +144,7 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
         seed: spec.seed,
         environment,
         evaluation_episodes: spec.evaluation_episodes,
+        labeling: labeling_from_proto(spec.labeling),
     })
 }
 
@@ -203,6 +204,34 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             horizon: e.horizon.unwrap_or(0),
         }),
         evaluation_episodes: spec.evaluation_episodes,
+        labeling: Some(labeling_to_proto(&spec.labeling)),
+    }
+}
+
+fn labeling_from_proto(labeling: Option<pb::Labeling>) -> Labeling {
+    let labeling = labeling.unwrap_or_default();
+    Labeling {
+        expert: match pb::ExpertKind::try_from(labeling.expert) {
+            Ok(pb::ExpertKind::Human) => ExpertKind::Human,
+            _ => ExpertKind::Worker,
+        },
+        order: match pb::QueueOrder::try_from(labeling.order) {
+            Ok(pb::QueueOrder::MostUncertainFirst) => QueueOrder::MostUncertainFirst,
+            _ => QueueOrder::OldestFirst,
+        },
+    }
+}
+
+fn labeling_to_proto(labeling: &Labeling) -> pb::Labeling {
+    pb::Labeling {
+        expert: match labeling.expert {
+            ExpertKind::Worker => pb::ExpertKind::Worker,
+            ExpertKind::Human => pb::ExpertKind::Human,
+        } as i32,
+        order: match labeling.order {
+            QueueOrder::OldestFirst => pb::QueueOrder::OldestFirst,
+            QueueOrder::MostUncertainFirst => pb::QueueOrder::MostUncertainFirst,
+        } as i32,
     }
 }
 

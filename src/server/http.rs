@@ -7,6 +7,12 @@
 //! | GET | `/v1/runs` | every run |
 //! | GET | `/v1/runs/{id}` | one run with its iterations and scores |
 //! | GET | `/v1/runs/{id}/policy?version=N` | a policy version with its weights (newest by default) |
+//! | POST | `/v1/runs/{id}/queue/lease` | lease up to `max` requests for `ttl_seconds` to `labeler` |
+//! | POST | `/v1/runs/{id}/labels` | submit labels, all or none; 409 if a request is leased to someone else |
+//! | POST | `/v1/runs/{id}/queue/release` | return a lease's requests to the queue |
+//! | POST | `/v1/runs/{id}/queue/skip` | set a lease's requests aside; they are not offered again |
+//! | GET | `/v1/runs/{id}/queue?state=&after=&limit=` | a page of the queue |
+//! | GET | `/v1/runs/{id}/queue/stats` | depth, oldest waiting request, labels per labeler |
 //! | GET | `/metrics` | Prometheus text format |
 //! | GET | `/healthz` | 200 "ok" while serving |
 
@@ -16,28 +22,42 @@ use axum::extract::rejection::JsonRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::IntoResponse;
-use axum::routing::get;
+use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::Deserialize;
 
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
+use crate::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::service::Service;
+use crate::store::queue::{QueueStats, RequestRow};
 
 pub fn router(service: Arc<Service>) -> Router {
     Router::new()
         .route("/v1/runs", get(list_runs).post(create_run))
         .route("/v1/runs/{id}", get(get_run))
         .route("/v1/runs/{id}/policy", get(get_policy))
+        .route("/v1/runs/{id}/queue", get(list_queue))
+        .route("/v1/runs/{id}/queue/stats", get(queue_stats))
+        .route("/v1/runs/{id}/queue/lease", post(lease))
+        .route("/v1/runs/{id}/queue/release", post(release))
+        .route("/v1/runs/{id}/queue/skip", post(skip))
+        .route("/v1/runs/{id}/labels", post(submit_labels))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
         .with_state(service)
 }
 
+/// A JSON body, or a 400 that says what is wrong with it.
+fn body<T>(body: Result<Json<T>, JsonRejection>) -> Result<T, ApiError> {
+    body.map(|Json(value)| value)
+        .map_err(|e| FieldError::new("body", e.body_text()).into())
+}
+
 async fn create_run(
     State(service): State<Arc<Service>>,
-    body: Result<Json<RunSpec>, JsonRejection>,
+    spec: Result<Json<RunSpec>, JsonRejection>,
 ) -> Result<(StatusCode, Json<Run>), ApiError> {
-    let Json(spec) = body.map_err(|e| FieldError::new("body", e.body_text()))?;
+    let spec = body(spec)?;
     let run = service.create_run(spec).await?;
     Ok((StatusCode::CREATED, Json(run)))
 }
@@ -81,4 +101,69 @@ async fn metrics(State(service): State<Arc<Service>>) -> impl IntoResponse {
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
         service.metrics.render(),
     )
+}
+
+async fn lease(
+    State(service): State<Arc<Service>>,
+    Path(id): Path<String>,
+    request: Result<Json<LeaseRequest>, JsonRejection>,
+) -> Result<Json<Lease>, ApiError> {
+    Ok(Json(service.lease_labels(&id, body(request)?).await?))
+}
+
+async fn submit_labels(
+    State(service): State<Arc<Service>>,
+    Path(id): Path<String>,
+    submission: Result<Json<Submission>, JsonRejection>,
+) -> Result<Json<SubmissionReceipt>, ApiError> {
+    Ok(Json(service.submit_labels(&id, body(submission)?).await?))
+}
+
+async fn release(
+    State(service): State<Arc<Service>>,
+    Path(id): Path<String>,
+    end: Result<Json<EndLease>, JsonRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let released = service.end_lease(&id, body(end)?, false).await?;
+    Ok(Json(serde_json::json!({ "released": released })))
+}
+
+async fn skip(
+    State(service): State<Arc<Service>>,
+    Path(id): Path<String>,
+    end: Result<Json<EndLease>, JsonRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let skipped = service.end_lease(&id, body(end)?, true).await?;
+    Ok(Json(serde_json::json!({ "skipped": skipped })))
+}
+
+#[derive(Deserialize)]
+struct QueueQuery {
+    state: Option<String>,
+    #[serde(default)]
+    after: i64,
+    #[serde(default = "default_page")]
+    limit: u32,
+}
+
+fn default_page() -> u32 {
+    100
+}
+
+async fn list_queue(
+    State(service): State<Arc<Service>>,
+    Path(id): Path<String>,
+    Query(query): Query<QueueQuery>,
+) -> Result<Json<Vec<RequestRow>>, ApiError> {
+    let page = service
+        .queue(&id, query.state.as_deref(), query.after, query.limit)
+        .await?;
+    Ok(Json(page))
+}
+
+async fn queue_stats(
+    State(service): State<Arc<Service>>,
+    Path(id): Path<String>,
+) -> Result<Json<QueueStats>, ApiError> {
+    Ok(Json(service.queue_stats(&id).await?))
 }

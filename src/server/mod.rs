@@ -18,6 +18,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::metrics::Metrics;
 use crate::proto as pb;
+use crate::queue::{Clock, SystemClock};
 use crate::service::Service;
 use crate::store::{Durability, Store};
 
@@ -84,10 +85,26 @@ pub async fn start(
     options: ServeOptions,
     shutdown: CancellationToken,
 ) -> anyhow::Result<RunningServer> {
+    start_with_clock(options, shutdown, Arc::new(SystemClock)).await
+}
+
+/// [`start`] with the clock leases are measured by (tests move a [`crate::queue::ManualClock`]).
+pub async fn start_with_clock(
+    options: ServeOptions,
+    shutdown: CancellationToken,
+    clock: Arc<dyn Clock>,
+) -> anyhow::Result<RunningServer> {
     let store = Store::open(&options.data_dir, options.durability).await?;
     tracing::info!(database = %store.path().display(), "opened the dataset");
     let metrics = Arc::new(Metrics::default());
-    let service = Service::start(store, metrics, options.max_batch_steps, shutdown.clone()).await?;
+    let service = Service::start(
+        store,
+        metrics,
+        options.max_batch_steps,
+        shutdown.clone(),
+        clock,
+    )
+    .await?;
 
     let grpc_listener = TcpListener::bind(options.grpc_addr)
         .await

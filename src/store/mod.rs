@@ -7,6 +7,7 @@
 //! cursor and the iteration counters commit together or not at all.
 
 pub mod codec;
+pub mod queue;
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -126,6 +127,14 @@ pub struct LabeledRow {
     pub expert_label: Vec<u8>,
 }
 
+/// The learner's saved state: its bytes and the step and label ids folded into it.
+#[derive(Debug, Clone)]
+pub struct FitState {
+    pub through_step: i64,
+    pub through_label: i64,
+    pub state: Vec<u8>,
+}
+
 /// A new version with everything that is written with it.
 pub struct NewVersion<'a> {
     pub run_key: i64,
@@ -137,8 +146,8 @@ pub struct NewVersion<'a> {
     pub fit_seconds: f64,
     pub policy: &'a LinearPolicy,
     pub evaluation: Option<Evaluation>,
-    /// The learner's running state and the last step id folded into it.
-    pub fit_state: Option<(i64, Vec<u8>)>,
+    /// The learner's running state and the cursors folded into it.
+    pub fit_state: Option<FitState>,
     pub next_iteration: u32,
     pub status: RunStatus,
     pub best_version: u32,
@@ -375,12 +384,17 @@ impl Store {
     /// from the session's last step ([`check_order`]); the rows, the session's cursor and the
     /// per-iteration counters (iteration = the policy version a step acted under) are written
     /// together.
+    ///
+    /// Steps without an expert label also get a labeling request, with the learner's
+    /// `uncertainty[i]` about step i when known (the slice may be shorter than the batch).
     pub async fn append_batch(
         &self,
         run_key: i64,
         session_key: i64,
         sequence: u64,
         steps: &[Step],
+        uncertainty: &[Option<f64>],
+        now_ms: i64,
     ) -> Result<AppendOutcome, StoreError> {
         let mut tx = self.writer.begin().await?;
         let cursor =
@@ -398,7 +412,9 @@ impl Store {
         let last = last_episode.zip(last_t).map(|(e, t)| (e as u64, t as u32));
         check_order(steps, last)?;
 
+        let mut offset = 0;
         for chunk in steps.chunks(ROWS_PER_INSERT) {
+            let unlabeled = chunk.iter().any(|s| s.expert_label.is_none());
             let mut insert = QueryBuilder::new(
                 "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation, executed_action, \
                  learner_action, expert_label, reward, done, policy_version, beta, expert_executed) ",
@@ -419,7 +435,38 @@ impl Store {
                     .push_bind(step.beta)
                     .push_bind(step.expert_executed);
             });
-            insert.build().persistent(true).execute(&mut *tx).await?;
+            if unlabeled {
+                // Every step stored without a label enters the queue in this transaction.
+                insert.push(" RETURNING id");
+                let ids: Vec<i64> = insert
+                    .build_query_scalar()
+                    .persistent(true)
+                    .fetch_all(&mut *tx)
+                    .await?;
+                let requests: Vec<(i64, &Step, Option<f64>)> = ids
+                    .iter()
+                    .zip(chunk)
+                    .enumerate()
+                    .filter(|(_, (_, step))| step.expert_label.is_none())
+                    .map(|(k, (&id, step))| {
+                        (id, step, uncertainty.get(offset + k).copied().flatten())
+                    })
+                    .collect();
+                let mut enqueue = QueryBuilder::new(
+                    "INSERT INTO label_requests (step_id, run_key, iteration, created_at_ms, uncertainty) ",
+                );
+                enqueue.push_values(requests, |mut row, (id, step, score)| {
+                    row.push_bind(id)
+                        .push_bind(run_key)
+                        .push_bind(step.policy_version)
+                        .push_bind(now_ms)
+                        .push_bind(score);
+                });
+                enqueue.build().persistent(true).execute(&mut *tx).await?;
+            } else {
+                insert.build().persistent(true).execute(&mut *tx).await?;
+            }
+            offset += chunk.len();
         }
 
         let (episode, t) = steps
@@ -488,13 +535,21 @@ impl Store {
 
     /// The learner state saved with the newest version: the last step id folded in, and the
     /// state's bytes.
-    pub async fn fit_state(&self, run_key: i64) -> Result<Option<(i64, Vec<u8>)>, StoreError> {
-        let row = sqlx::query("SELECT through_step_id, state FROM fit_state WHERE run_key = ?")
-            .bind(run_key)
-            .fetch_optional(&self.reader)
-            .await?;
-        row.map(|row| Ok((row.try_get("through_step_id")?, row.try_get("state")?)))
-            .transpose()
+    pub async fn fit_state(&self, run_key: i64) -> Result<Option<FitState>, StoreError> {
+        let row = sqlx::query(
+            "SELECT through_step_id, through_label_id, state FROM fit_state WHERE run_key = ?",
+        )
+        .bind(run_key)
+        .fetch_optional(&self.reader)
+        .await?;
+        row.map(|row| {
+            Ok(FitState {
+                through_step: row.try_get("through_step_id")?,
+                through_label: row.try_get("through_label_id")?,
+                state: row.try_get("state")?,
+            })
+        })
+        .transpose()
     }
 
     /// Publishes a fitted version: the policy, the learner state, and the run's move to the
@@ -523,14 +578,16 @@ impl Store {
         .bind(evaluation_json)
         .execute(&mut *tx)
         .await?;
-        if let Some((through, state)) = &new.fit_state {
+        if let Some(fit) = &new.fit_state {
             sqlx::query(
-                "INSERT INTO fit_state (run_key, through_step_id, state) VALUES (?, ?, ?)
-                 ON CONFLICT (run_key) DO UPDATE SET through_step_id = excluded.through_step_id, state = excluded.state",
+                "INSERT INTO fit_state (run_key, through_step_id, through_label_id, state) VALUES (?, ?, ?, ?)
+                 ON CONFLICT (run_key) DO UPDATE SET through_step_id = excluded.through_step_id,
+                   through_label_id = excluded.through_label_id, state = excluded.state",
             )
             .bind(new.run_key)
-            .bind(through)
-            .bind(state)
+            .bind(fit.through_step)
+            .bind(fit.through_label)
+            .bind(&fit.state)
             .execute(&mut *tx)
             .await?;
         }

@@ -3,9 +3,11 @@
 #![allow(dead_code)]
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Duration;
 
 use apprentice::proto as pb;
+use apprentice::queue::{Clock, SystemClock};
 use apprentice::server::{self, RunningServer, ServeOptions};
 use apprentice::store::Durability;
 use tokio_util::sync::CancellationToken;
@@ -43,8 +45,18 @@ pub async fn spawn_app_in(data_dir: &Path, max_batch_steps: u32) -> TestApp {
 }
 
 pub async fn spawn_app_at(data_dir: &Path, max_batch_steps: u32, grpc_addr: &str) -> TestApp {
+    spawn_app_with_clock(data_dir, max_batch_steps, grpc_addr, Arc::new(SystemClock)).await
+}
+
+/// A server whose leases are measured by `clock`.
+pub async fn spawn_app_with_clock(
+    data_dir: &Path,
+    max_batch_steps: u32,
+    grpc_addr: &str,
+    clock: Arc<dyn Clock>,
+) -> TestApp {
     init_logs();
-    let server = server::start(
+    let server = server::start_with_clock(
         ServeOptions {
             grpc_addr: grpc_addr.parse().expect("a valid address"),
             http_addr: "127.0.0.1:0".parse().expect("a valid address"),
@@ -54,6 +66,7 @@ pub async fn spawn_app_at(data_dir: &Path, max_batch_steps: u32, grpc_addr: &str
             announce: false,
         },
         CancellationToken::new(),
+        clock,
     )
     .await
     .expect("the server starts");
@@ -88,6 +101,7 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
         seed: 7,
         environment: None,
         evaluation_episodes: 0,
+        labeling: None,
     }
 }
 

@@ -1,0 +1,308 @@
+//! The labeling queue as both transports see it: leases, label submissions, releases and
+//! skips, listings and counts. Steps stored without an expert label wait here until a labeler
+//! (a person over HTTP, later a webhook expert) labels them; each label moves the quota of
+//! its iteration, and the trainer fits once the quota of labeled steps is in.
+
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::domain::labeling::{
+    check_labeler, DEFAULT_LEASE_REQUESTS, DEFAULT_LEASE_SECONDS, MAX_LEASE_REQUESTS,
+    MAX_LEASE_SECONDS,
+};
+use crate::domain::{Action, ApiError, FieldError};
+use crate::service::{now_ms, store_error, RunHandle, Service};
+use crate::store::codec::{decode_action, decode_f32s, encode_action};
+use crate::store::queue::{LabelItem, QueueStats, RequestRow, SubmitError};
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct LeaseRequest {
+    pub labeler: String,
+    /// How many requests at most [default: 10, at most 1000].
+    #[serde(default)]
+    pub max: Option<u32>,
+    /// How long the lease holds [default: 300 s, at most a day].
+    #[serde(default)]
+    pub ttl_seconds: Option<u32>,
+}
+
+/// A state to label, as a labeler sees it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LabelRequest {
+    pub request_id: i64,
+    pub iteration: u32,
+    pub episode: i64,
+    pub t: u32,
+    pub created_at_ms: i64,
+    pub uncertainty: Option<f64>,
+    pub observation: Vec<f32>,
+    /// What the learner proposed in this state.
+    pub learner_action: Option<Action>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Lease {
+    pub lease_id: String,
+    pub labeler: String,
+    pub expires_at_ms: i64,
+    pub requests: Vec<LabelRequest>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Submission {
+    pub labeler: String,
+    /// The lease the labels answer; may be omitted for requests nobody holds.
+    #[serde(default)]
+    pub lease_id: Option<String>,
+    pub labels: Vec<SubmittedLabel>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct SubmittedLabel {
+    pub request_id: i64,
+    pub action: Action,
+    /// Replace a label the step already has; the old one stays in the history.
+    #[serde(default, rename = "override")]
+    pub replace: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
+pub struct SubmissionReceipt {
+    pub accepted: u32,
+    pub unchanged: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct EndLease {
+    pub lease_id: String,
+    /// Which requests of the lease; empty means all of them.
+    #[serde(default)]
+    pub request_ids: Vec<i64>,
+}
+
+/// The most labels one submission may carry.
+pub const MAX_SUBMISSION: usize = 10_000;
+
+impl Service {
+    /// Leases requests of a run to a labeler for a while.
+    pub async fn lease_labels(
+        &self,
+        run_id: &str,
+        request: LeaseRequest,
+    ) -> Result<Lease, ApiError> {
+        let run = self.run(run_id)?;
+        check_labeler(&request.labeler)?;
+        let max = request.max.unwrap_or(DEFAULT_LEASE_REQUESTS);
+        if max == 0 || max > MAX_LEASE_REQUESTS {
+            return Err(FieldError::new(
+                "max",
+                format!("{max} is not in 1..={MAX_LEASE_REQUESTS}"),
+            )
+            .into());
+        }
+        let ttl = request.ttl_seconds.unwrap_or(DEFAULT_LEASE_SECONDS);
+        if ttl == 0 || ttl > MAX_LEASE_SECONDS {
+            return Err(FieldError::new(
+                "ttl_seconds",
+                format!("{ttl} is not in 1..={MAX_LEASE_SECONDS}"),
+            )
+            .into());
+        }
+        let now = self.clock.now_ms();
+        let expires_at_ms = now + i64::from(ttl) * 1000;
+        let lease_id = format!("lease-{}", uuid::Uuid::new_v4().simple());
+        let rows = self
+            .store
+            .lease(
+                run.key,
+                &lease_id,
+                &request.labeler,
+                max,
+                now,
+                expires_at_ms,
+                run.spec.labeling.order,
+            )
+            .await
+            .map_err(store_error)?;
+        let space = &run.spec.action_space;
+        let requests = rows
+            .into_iter()
+            .map(|row| {
+                Ok(LabelRequest {
+                    request_id: row.step_id,
+                    iteration: row.iteration,
+                    episode: row.episode,
+                    t: row.t,
+                    created_at_ms: row.created_at_ms,
+                    uncertainty: row.uncertainty,
+                    observation: decode_f32s(&row.observation).ok_or_else(|| {
+                        ApiError::Internal(anyhow::anyhow!(
+                            "step {} has a malformed observation",
+                            row.step_id
+                        ))
+                    })?,
+                    learner_action: row
+                        .learner_action
+                        .and_then(|bytes| decode_action(&bytes, space)),
+                })
+            })
+            .collect::<Result<Vec<_>, ApiError>>()?;
+        tracing::info!(run = %run.id, labeler = %request.labeler, lease = %lease_id, requests = requests.len(), "leased");
+        Ok(Lease {
+            lease_id,
+            labeler: request.labeler,
+            expires_at_ms,
+            requests,
+        })
+    }
+
+    /// Stores labels, all or none; a request leased to someone else is a 409 conflict.
+    pub async fn submit_labels(
+        &self,
+        run_id: &str,
+        submission: Submission,
+    ) -> Result<SubmissionReceipt, ApiError> {
+        let run = self.run(run_id)?;
+        check_labeler(&submission.labeler)?;
+        if submission.labels.is_empty() || submission.labels.len() > MAX_SUBMISSION {
+            return Err(FieldError::new(
+                "labels",
+                format!("must hold 1 to {MAX_SUBMISSION} labels"),
+            )
+            .into());
+        }
+        let mut items = Vec::with_capacity(submission.labels.len());
+        for (i, label) in submission.labels.iter().enumerate() {
+            run.spec
+                .action_space
+                .check(&label.action)
+                .map_err(|m| FieldError::new(format!("labels[{i}].action"), m))?;
+            items.push(LabelItem {
+                step_id: label.request_id,
+                label: encode_action(&label.action),
+                allow_override: label.replace,
+            });
+        }
+        let outcome = self
+            .store
+            .submit_labels(
+                run.key,
+                submission.lease_id.as_deref(),
+                &submission.labeler,
+                &items,
+                self.clock.now_ms(),
+            )
+            .await
+            .map_err(|err| match err {
+                SubmitError::NotFound { .. } => ApiError::NotFound(err.to_string()),
+                SubmitError::Conflict { .. } => ApiError::Conflict(err.to_string()),
+                SubmitError::Store(e) => store_error(e),
+            })?;
+        self.labels_committed(&run, &outcome.newly_labeled);
+        Ok(SubmissionReceipt {
+            accepted: outcome.accepted,
+            unchanged: outcome.unchanged,
+        })
+    }
+
+    /// Counts new labels and wakes the trainer when they belong to the current iteration.
+    fn labels_committed(&self, run: &Arc<RunHandle>, newly_labeled: &[(u32, u64)]) {
+        if newly_labeled.is_empty() {
+            return;
+        }
+        run.record_labels(newly_labeled);
+        let labeled: u64 = newly_labeled.iter().map(|(_, n)| n).sum();
+        self.metrics.labels_submitted(&run.id, labeled);
+        let current = run.state().iteration;
+        if newly_labeled.iter().any(|(i, _)| *i == current) {
+            run.wake.notify_one();
+        }
+    }
+
+    /// Returns a lease's requests to the queue, or (`skip`) sets them aside for good.
+    pub async fn end_lease(
+        &self,
+        run_id: &str,
+        end: EndLease,
+        skip: bool,
+    ) -> Result<u64, ApiError> {
+        let run = self.run(run_id)?;
+        if end.lease_id.is_empty() {
+            return Err(FieldError::new("lease_id", "is required").into());
+        }
+        self.store
+            .end_lease(run.key, &end.lease_id, &end.request_ids, skip)
+            .await
+            .map_err(store_error)
+    }
+
+    /// A page of the queue, optionally of one state (pending, leased, labeled, skipped).
+    pub async fn queue(
+        &self,
+        run_id: &str,
+        state: Option<&str>,
+        after: i64,
+        limit: u32,
+    ) -> Result<Vec<RequestRow>, ApiError> {
+        let run = self.run(run_id)?;
+        if let Some(state) = state {
+            if !["pending", "leased", "labeled", "skipped"].contains(&state) {
+                return Err(FieldError::new(
+                    "state",
+                    format!("{state:?} is not one of pending, leased, labeled, skipped"),
+                )
+                .into());
+            }
+        }
+        if limit == 0 || limit > 10_000 {
+            return Err(FieldError::new("limit", "must be in 1..=10000").into());
+        }
+        self.store
+            .list_requests(run.key, state, after, limit, self.clock.now_ms())
+            .await
+            .map_err(store_error)
+    }
+
+    pub async fn queue_stats(&self, run_id: &str) -> Result<QueueStats, ApiError> {
+        let run = self.run(run_id)?;
+        self.store
+            .queue_stats(run.key, self.clock.now_ms())
+            .await
+            .map_err(store_error)
+    }
+}
+
+/// Where the service reads the time for leases: the system clock, or in tests a clock they
+/// move by hand, so that lease expiry is tested without waiting.
+pub trait Clock: Send + Sync {
+    fn now_ms(&self) -> i64;
+}
+
+pub struct SystemClock;
+
+impl Clock for SystemClock {
+    fn now_ms(&self) -> i64 {
+        now_ms()
+    }
+}
+
+/// A clock that only moves when told to.
+#[derive(Default)]
+pub struct ManualClock(std::sync::atomic::AtomicI64);
+
+impl ManualClock {
+    pub fn new(start_ms: i64) -> Self {
+        ManualClock(std::sync::atomic::AtomicI64::new(start_ms))
+    }
+
+    pub fn advance(&self, ms: i64) {
+        self.0.fetch_add(ms, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+impl Clock for ManualClock {
+    fn now_ms(&self) -> i64 {
+        self.0.load(std::sync::atomic::Ordering::SeqCst)
+    }
+}

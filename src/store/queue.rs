@@ -1,0 +1,478 @@
+//! The labeling queue's SQL: leases, label submissions, releases and skips, listings, and the
+//! trainer's consistent read of everything labeled since its last fit.
+//!
+//! A request's *effective* state counts an expired lease as no lease: a request leased until
+//! a time already past is offered again as if it were pending. Nothing needs to sweep.
+
+use sqlx::{QueryBuilder, Row};
+
+use super::{Store, StoreError};
+use crate::domain::QueueOrder;
+
+/// The SQL for "this request may be leased now" (bind: now).
+const AVAILABLE: &str = "(state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= ?))";
+
+/// A request handed to a labeler, with what the labeler needs to see.
+#[derive(Debug, Clone)]
+pub struct LeasedRequest {
+    pub step_id: i64,
+    pub iteration: u32,
+    pub episode: i64,
+    pub t: u32,
+    pub created_at_ms: i64,
+    pub uncertainty: Option<f64>,
+    pub observation: Vec<u8>,
+    pub learner_action: Option<Vec<u8>>,
+}
+
+/// One label of a submission.
+#[derive(Debug, Clone)]
+pub struct LabelItem {
+    pub step_id: i64,
+    pub label: Vec<u8>,
+    /// Replace a label the step already has (the old one stays in the history).
+    pub allow_override: bool,
+}
+
+/// Why a submission was refused as a whole.
+#[derive(Debug, thiserror::Error)]
+pub enum SubmitError {
+    #[error("labels[{index}].request_id: no labeling request {step_id} in this run")]
+    NotFound { index: usize, step_id: i64 },
+    #[error("labels[{index}].request_id: {message}")]
+    Conflict { index: usize, message: String },
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+impl From<sqlx::Error> for SubmitError {
+    fn from(err: sqlx::Error) -> Self {
+        SubmitError::Store(StoreError::Sql(err))
+    }
+}
+
+/// What a submission did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SubmitOutcome {
+    /// Labels stored (first labels and overrides).
+    pub accepted: u32,
+    /// Resubmissions of the label the step already had: nothing changed.
+    pub unchanged: u32,
+    /// Steps that had no label before, by iteration: the quota counters moved by these.
+    pub newly_labeled: Vec<(u32, u64)>,
+}
+
+/// A request as listings show it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RequestRow {
+    pub request_id: i64,
+    pub iteration: u32,
+    pub created_at_ms: i64,
+    pub uncertainty: Option<f64>,
+    /// pending, leased, labeled or skipped (an expired lease shows as pending).
+    pub state: String,
+    pub leased_by: Option<String>,
+    pub lease_expires_at_ms: Option<i64>,
+}
+
+/// Counts of a run's queue.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct QueueStats {
+    pub pending: u64,
+    pub leased: u64,
+    pub labeled: u64,
+    pub skipped: u64,
+    /// Age of the oldest request still waiting (pending or leased), in milliseconds.
+    pub oldest_waiting_age_ms: Option<i64>,
+    /// Labels given over the API, by labeler.
+    pub labels_by_labeler: Vec<(String, u64)>,
+}
+
+/// A label given after the trainer had passed over its step.
+#[derive(Debug, Clone)]
+pub struct LateLabel {
+    pub label_id: i64,
+    pub step_id: i64,
+    pub observation: Vec<u8>,
+    pub label: Vec<u8>,
+    /// The label the step held before, already in the trainer's statistics.
+    pub previous_label: Option<Vec<u8>>,
+}
+
+/// Everything new for the trainer, read in one snapshot.
+#[derive(Debug, Clone, Default)]
+pub struct NewLabels {
+    /// Labeled steps with id above the step cursor.
+    pub steps: Vec<super::LabeledRow>,
+    /// Labels given since the label cursor to steps at or below the step cursor.
+    pub late: Vec<LateLabel>,
+    /// The new cursors: the run's highest step id and label id in the snapshot.
+    pub through_step: i64,
+    pub through_label: i64,
+    /// Labeled steps of the run in the snapshot: |D|.
+    pub dataset_size: u64,
+}
+
+impl Store {
+    /// Leases up to `max` available requests of a run to `labeler` until `expires_at_ms`.
+    /// One transaction on the single writer: two labelers never get the same request.
+    pub async fn lease(
+        &self,
+        run_key: i64,
+        lease_id: &str,
+        labeler: &str,
+        max: u32,
+        now_ms: i64,
+        expires_at_ms: i64,
+        order: QueueOrder,
+    ) -> Result<Vec<LeasedRequest>, StoreError> {
+        let order_by = match order {
+            QueueOrder::OldestFirst => "step_id",
+            QueueOrder::MostUncertainFirst => "uncertainty IS NULL, uncertainty DESC, step_id",
+        };
+        let mut tx = self.writer.begin().await?;
+        let sql = format!(
+            "UPDATE label_requests SET state = 'leased', lease_id = ?, leased_by = ?, lease_expires_at_ms = ?
+             WHERE step_id IN (SELECT step_id FROM label_requests WHERE run_key = ? AND {AVAILABLE}
+                               ORDER BY {order_by} LIMIT ?)"
+        );
+        sqlx::query(&sql)
+            .bind(lease_id)
+            .bind(labeler)
+            .bind(expires_at_ms)
+            .bind(run_key)
+            .bind(now_ms)
+            .bind(max)
+            .execute(&mut *tx)
+            .await?;
+        let sql = format!(
+            "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action
+             FROM label_requests r JOIN steps s ON s.id = r.step_id
+             WHERE r.lease_id = ? ORDER BY {}",
+            order_by.replace("step_id", "r.step_id").replace("uncertainty", "r.uncertainty")
+        );
+        let rows = sqlx::query(&sql).bind(lease_id).fetch_all(&mut *tx).await?;
+        tx.commit().await?;
+        rows.into_iter()
+            .map(|row| {
+                Ok(LeasedRequest {
+                    step_id: row.try_get("step_id")?,
+                    iteration: row.try_get("iteration")?,
+                    episode: row.try_get("episode")?,
+                    t: row.try_get("t")?,
+                    created_at_ms: row.try_get("created_at_ms")?,
+                    uncertainty: row.try_get("uncertainty")?,
+                    observation: row.try_get("observation")?,
+                    learner_action: row.try_get("learner_action")?,
+                })
+            })
+            .collect()
+    }
+
+    /// Stores a submission of labels, all or nothing.
+    ///
+    /// Per label: a request that is pending, skipped, leased under `lease_id`, or whose lease
+    /// has expired, takes the label; the same label again is harmless (`unchanged`); a request
+    /// leased to someone else is a conflict; a request already labeled differently is a
+    /// conflict unless `allow_override`, which stores the new label and keeps the old in the
+    /// history. Every stored label records who gave it, when, under which lease, and what the
+    /// learner had proposed.
+    pub async fn submit_labels(
+        &self,
+        run_key: i64,
+        lease_id: Option<&str>,
+        labeler: &str,
+        items: &[LabelItem],
+        now_ms: i64,
+    ) -> Result<SubmitOutcome, SubmitError> {
+        let mut tx = self.writer.begin().await?;
+        let mut outcome = SubmitOutcome::default();
+        for (index, item) in items.iter().enumerate() {
+            let row = sqlx::query(
+                "SELECT r.state, r.lease_id, r.leased_by, r.lease_expires_at_ms, r.iteration, s.expert_label, s.learner_action
+                 FROM label_requests r JOIN steps s ON s.id = r.step_id
+                 WHERE r.step_id = ? AND r.run_key = ?",
+            )
+            .bind(item.step_id)
+            .bind(run_key)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or(SubmitError::NotFound {
+                index,
+                step_id: item.step_id,
+            })?;
+            let state: String = row.try_get("state")?;
+            let holder: Option<String> = row.try_get("lease_id")?;
+            let holder_name: Option<String> = row.try_get("leased_by")?;
+            let expires: Option<i64> = row.try_get("lease_expires_at_ms")?;
+            let iteration: u32 = row.try_get("iteration")?;
+            let previous: Option<Vec<u8>> = row.try_get("expert_label")?;
+            let learner_action: Option<Vec<u8>> = row.try_get("learner_action")?;
+            if let Some(previous) = &previous {
+                if *previous == item.label {
+                    outcome.unchanged += 1;
+                    continue;
+                }
+                if !item.allow_override {
+                    return Err(SubmitError::Conflict {
+                        index,
+                        message: format!(
+                            "request {} is already labeled with another action; set override to replace it",
+                            item.step_id
+                        ),
+                    });
+                }
+            } else if state == "leased"
+                && expires.is_some_and(|t| t > now_ms)
+                && holder.as_deref() != lease_id
+            {
+                return Err(SubmitError::Conflict {
+                    index,
+                    message: format!(
+                        "request {} is leased to {} until {} ms",
+                        item.step_id,
+                        holder_name.unwrap_or_default(),
+                        expires.unwrap_or_default()
+                    ),
+                });
+            }
+            sqlx::query("UPDATE steps SET expert_label = ? WHERE id = ?")
+                .bind(&item.label)
+                .bind(item.step_id)
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query(
+                "INSERT INTO labels (step_id, run_key, labeler, lease_id, given_at_ms, label, previous_label, learner_action)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(item.step_id)
+            .bind(run_key)
+            .bind(labeler)
+            .bind(lease_id)
+            .bind(now_ms)
+            .bind(&item.label)
+            .bind(&previous)
+            .bind(&learner_action)
+            .execute(&mut *tx)
+            .await?;
+            sqlx::query(
+                "UPDATE label_requests SET state = 'labeled', lease_id = ?, leased_by = ?, lease_expires_at_ms = NULL WHERE step_id = ?",
+            )
+            .bind(lease_id)
+            .bind(labeler)
+            .bind(item.step_id)
+            .execute(&mut *tx)
+            .await?;
+            outcome.accepted += 1;
+            if previous.is_none() {
+                match outcome
+                    .newly_labeled
+                    .iter_mut()
+                    .find(|(i, _)| *i == iteration)
+                {
+                    Some((_, n)) => *n += 1,
+                    None => outcome.newly_labeled.push((iteration, 1)),
+                }
+            }
+        }
+        for (iteration, n) in &outcome.newly_labeled {
+            sqlx::query(
+                "UPDATE iteration_stats SET labeled_steps = labeled_steps + ? WHERE run_key = ? AND iteration = ?",
+            )
+            .bind(*n as i64)
+            .bind(run_key)
+            .bind(iteration)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    /// Returns leased requests to the queue (`skip` = false) or sets them aside as skipped, so
+    /// they are not offered again. `step_ids` empty means every request of the lease.
+    pub async fn end_lease(
+        &self,
+        run_key: i64,
+        lease_id: &str,
+        step_ids: &[i64],
+        skip: bool,
+    ) -> Result<u64, StoreError> {
+        let mut update = QueryBuilder::new(if skip {
+            "UPDATE label_requests SET state = 'skipped', lease_expires_at_ms = NULL WHERE run_key = "
+        } else {
+            "UPDATE label_requests SET state = 'pending', lease_id = NULL, leased_by = NULL, lease_expires_at_ms = NULL WHERE run_key = "
+        });
+        update.push_bind(run_key);
+        update.push(" AND state = 'leased' AND lease_id = ");
+        update.push_bind(lease_id);
+        if !step_ids.is_empty() {
+            update.push(" AND step_id IN (");
+            let mut ids = update.separated(", ");
+            for id in step_ids {
+                ids.push_bind(*id);
+            }
+            update.push(")");
+        }
+        Ok(update.build().execute(&self.writer).await?.rows_affected())
+    }
+
+    /// A page of a run's requests in id order after `after`, optionally in one effective
+    /// state.
+    pub async fn list_requests(
+        &self,
+        run_key: i64,
+        state: Option<&str>,
+        after: i64,
+        limit: u32,
+        now_ms: i64,
+    ) -> Result<Vec<RequestRow>, StoreError> {
+        let effective = "CASE WHEN state = 'leased' AND lease_expires_at_ms <= ?1 THEN 'pending' ELSE state END";
+        let sql = format!(
+            "SELECT step_id, iteration, created_at_ms, uncertainty, {effective} AS effective, leased_by, lease_expires_at_ms
+             FROM label_requests WHERE run_key = ?2 AND step_id > ?3 AND (?4 IS NULL OR {effective} = ?4)
+             ORDER BY step_id LIMIT ?5"
+        );
+        let rows = sqlx::query(&sql)
+            .bind(now_ms)
+            .bind(run_key)
+            .bind(after)
+            .bind(state)
+            .bind(limit)
+            .fetch_all(&self.reader)
+            .await?;
+        rows.into_iter()
+            .map(|row| {
+                let state: String = row.try_get("effective")?;
+                let leased = state == "leased";
+                Ok(RequestRow {
+                    request_id: row.try_get("step_id")?,
+                    iteration: row.try_get("iteration")?,
+                    created_at_ms: row.try_get("created_at_ms")?,
+                    uncertainty: row.try_get("uncertainty")?,
+                    leased_by: if leased {
+                        row.try_get("leased_by")?
+                    } else {
+                        None
+                    },
+                    lease_expires_at_ms: if leased {
+                        row.try_get("lease_expires_at_ms")?
+                    } else {
+                        None
+                    },
+                    state,
+                })
+            })
+            .collect()
+    }
+
+    pub async fn queue_stats(&self, run_key: i64, now_ms: i64) -> Result<QueueStats, StoreError> {
+        let row = sqlx::query(
+            "SELECT
+               COUNT(*) FILTER (WHERE state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= ?1)) AS pending,
+               COUNT(*) FILTER (WHERE state = 'leased' AND lease_expires_at_ms > ?1) AS leased,
+               COUNT(*) FILTER (WHERE state = 'labeled') AS labeled,
+               COUNT(*) FILTER (WHERE state = 'skipped') AS skipped,
+               MIN(created_at_ms) FILTER (WHERE state IN ('pending', 'leased')) AS oldest
+             FROM label_requests WHERE run_key = ?2",
+        )
+        .bind(now_ms)
+        .bind(run_key)
+        .fetch_one(&self.reader)
+        .await?;
+        let by_labeler = sqlx::query(
+            "SELECT labeler, COUNT(*) AS n FROM labels WHERE run_key = ? GROUP BY labeler ORDER BY labeler",
+        )
+        .bind(run_key)
+        .fetch_all(&self.reader)
+        .await?;
+        let oldest: Option<i64> = row.try_get("oldest")?;
+        Ok(QueueStats {
+            pending: row.try_get::<i64, _>("pending")? as u64,
+            leased: row.try_get::<i64, _>("leased")? as u64,
+            labeled: row.try_get::<i64, _>("labeled")? as u64,
+            skipped: row.try_get::<i64, _>("skipped")? as u64,
+            oldest_waiting_age_ms: oldest.map(|t| (now_ms - t).max(0)),
+            labels_by_labeler: by_labeler
+                .into_iter()
+                .map(|r| Ok((r.try_get("labeler")?, r.try_get::<i64, _>("n")? as u64)))
+                .collect::<Result<_, sqlx::Error>>()?,
+        })
+    }
+
+    /// The trainer's read: labeled steps above `after_step` and labels above `after_label`
+    /// given to steps at or below it, in one snapshot, so each label is seen exactly once.
+    pub async fn new_labels(
+        &self,
+        run_key: i64,
+        after_step: i64,
+        after_label: i64,
+    ) -> Result<NewLabels, StoreError> {
+        let mut tx = self.reader.begin().await?;
+        let through_step: Option<i64> =
+            sqlx::query_scalar("SELECT MAX(id) FROM steps WHERE run_key = ?")
+                .bind(run_key)
+                .fetch_one(&mut *tx)
+                .await?;
+        let through_label: Option<i64> =
+            sqlx::query_scalar("SELECT MAX(id) FROM labels WHERE run_key = ?")
+                .bind(run_key)
+                .fetch_one(&mut *tx)
+                .await?;
+        let through_step = through_step.unwrap_or(0).max(after_step);
+        let through_label = through_label.unwrap_or(0).max(after_label);
+        let steps = sqlx::query(
+            "SELECT id, observation, expert_label FROM steps
+             WHERE run_key = ? AND id > ? AND id <= ? AND expert_label IS NOT NULL ORDER BY id",
+        )
+        .bind(run_key)
+        .bind(after_step)
+        .bind(through_step)
+        .fetch_all(&mut *tx)
+        .await?
+        .into_iter()
+        .map(|row| {
+            Ok(super::LabeledRow {
+                id: row.try_get("id")?,
+                observation: row.try_get("observation")?,
+                expert_label: row.try_get("expert_label")?,
+            })
+        })
+        .collect::<Result<Vec<_>, sqlx::Error>>()?;
+        let late = sqlx::query(
+            "SELECT l.id, l.step_id, s.observation, l.label, l.previous_label
+             FROM labels l JOIN steps s ON s.id = l.step_id
+             WHERE l.run_key = ? AND l.id > ? AND l.id <= ? AND l.step_id <= ? ORDER BY l.id",
+        )
+        .bind(run_key)
+        .bind(after_label)
+        .bind(through_label)
+        .bind(after_step)
+        .fetch_all(&mut *tx)
+        .await?
+        .into_iter()
+        .map(|row| {
+            Ok(LateLabel {
+                label_id: row.try_get("id")?,
+                step_id: row.try_get("step_id")?,
+                observation: row.try_get("observation")?,
+                label: row.try_get("label")?,
+                previous_label: row.try_get("previous_label")?,
+            })
+        })
+        .collect::<Result<Vec<_>, sqlx::Error>>()?;
+        let dataset_size: Option<i64> =
+            sqlx::query_scalar("SELECT SUM(labeled_steps) FROM iteration_stats WHERE run_key = ?")
+                .bind(run_key)
+                .fetch_one(&mut *tx)
+                .await?;
+        tx.commit().await?;
+        Ok(NewLabels {
+            steps,
+            late,
+            through_step,
+            through_label,
+            dataset_size: dataset_size.unwrap_or(0) as u64,
+        })
+    }
+}

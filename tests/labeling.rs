@@ -1,0 +1,523 @@
+//! The labeling queue over HTTP against a real server: leases that never overlap, leases that
+//! expire by themselves, conflicts, resubmissions, overrides that keep their history, a queue
+//! that survives a restart, and training that waits for the labels.
+
+mod common;
+
+use std::collections::HashSet;
+use std::sync::Arc;
+
+use apprentice::proto as pb;
+use apprentice::queue::ManualClock;
+use common::*;
+use serde_json::{json, Value};
+
+const DIM: u32 = 3;
+
+fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
+    let mut spec = continuous_spec(DIM, quota_steps, iterations);
+    spec.name = "human-labels".into();
+    spec.labeling = Some(pb::Labeling {
+        expert: pb::ExpertKind::Human as i32,
+        order: pb::QueueOrder::OldestFirst as i32,
+    });
+    spec
+}
+
+/// Steps as a worker without an expert sends them.
+fn unlabeled(episode: u64, t0: u32, n: u32) -> Vec<pb::Step> {
+    steps(episode, t0, n, DIM, 1)
+        .into_iter()
+        .map(|mut s| {
+            s.expert_label = None;
+            s
+        })
+        .collect()
+}
+
+async fn post(base: &str, path: &str, body: Value) -> (reqwest::StatusCode, Value) {
+    let response = reqwest::Client::new()
+        .post(format!("{base}{path}"))
+        .json(&body)
+        .send()
+        .await
+        .expect("request");
+    let status = response.status();
+    (status, response.json().await.unwrap_or(Value::Null))
+}
+
+async fn get(base: &str, path: &str) -> Value {
+    reqwest::get(format!("{base}{path}"))
+        .await
+        .expect("request")
+        .json()
+        .await
+        .expect("json")
+}
+
+async fn lease(base: &str, run: &str, labeler: &str, max: u32, ttl: u32) -> Value {
+    let (status, body) = post(
+        base,
+        &format!("/v1/runs/{run}/queue/lease"),
+        json!({"labeler": labeler, "max": max, "ttl_seconds": ttl}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{body}");
+    body
+}
+
+fn request_ids(lease: &Value) -> Vec<i64> {
+    lease["requests"]
+        .as_array()
+        .expect("requests")
+        .iter()
+        .map(|r| r["request_id"].as_i64().expect("id"))
+        .collect()
+}
+
+/// Labels every request of a lease with the linear test expert (or `expert`).
+fn labels_for(lease: &Value, expert: impl Fn(&[f32]) -> [f32; 2]) -> Value {
+    let labels: Vec<Value> = lease["requests"]
+        .as_array()
+        .expect("requests")
+        .iter()
+        .map(|r| {
+            let observation: Vec<f32> = r["observation"]
+                .as_array()
+                .expect("observation")
+                .iter()
+                .map(|v| v.as_f64().expect("number") as f32)
+                .collect();
+            json!({"request_id": r["request_id"], "action": {"continuous": expert(&observation)}})
+        })
+        .collect();
+    json!(labels)
+}
+
+async fn stream_unlabeled(app: &TestApp, run_id: &str, n: u32) {
+    let session = open_session(app, run_id).await;
+    let replies = stream(app, vec![batch(&session.session_id, 1, unlabeled(1, 0, n))]).await;
+    let ack = replies[0].as_ref().expect("acked");
+    assert_eq!(ack.committed_steps, n);
+}
+
+#[tokio::test]
+async fn people_label_over_http_and_training_waits_for_their_labels() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(20, 2)).await;
+    let session = open_session(&app, &run.id).await;
+    let replies = stream(
+        &app,
+        vec![batch(&session.session_id, 1, unlabeled(1, 0, 20))],
+    )
+    .await;
+    let ack = replies[0].as_ref().expect("acked");
+    assert!(
+        !ack.collecting,
+        "20 collected steps fill the quota; the labels are awaited"
+    );
+
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(
+        stats["pending"], 20,
+        "every unlabeled step entered the queue: {stats}"
+    );
+    assert_eq!(
+        get_run(&app, &run.id).await.policy_version,
+        1,
+        "no fit without labels"
+    );
+
+    let alice = lease(&base, &run.id, "alice", 10, 300).await;
+    let bob = lease(&base, &run.id, "bob", 10, 300).await;
+    let carol = lease(&base, &run.id, "carol", 10, 300).await;
+    assert_eq!(request_ids(&alice).len(), 10);
+    assert_eq!(request_ids(&bob).len(), 10);
+    assert!(request_ids(&carol).is_empty(), "everything is leased");
+    let first = &alice["requests"][0];
+    assert_eq!(
+        first["learner_action"],
+        json!({"continuous": [0.0, 0.0]}),
+        "what the learner proposed"
+    );
+
+    // Alice may not answer Bob's requests while Bob holds them: 409, and nothing is stored.
+    let labels = labels_for(&bob, linear_expert);
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::CONFLICT, "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .expect("message")
+            .contains("leased to bob"),
+        "{body}"
+    );
+
+    let labels = labels_for(&alice, linear_expert);
+    let submission = json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels});
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        submission.clone(),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{body}");
+    assert_eq!(body, json!({"accepted": 10, "unchanged": 0}));
+    let (status, body) = post(&base, &format!("/v1/runs/{}/labels", run.id), submission).await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    assert_eq!(
+        body,
+        json!({"accepted": 0, "unchanged": 10}),
+        "a resubmission is harmless"
+    );
+    assert_eq!(
+        get_run(&app, &run.id).await.policy_version,
+        1,
+        "10 of 20 labels: still waiting"
+    );
+
+    let labels = labels_for(&bob, linear_expert);
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "bob", "lease_id": bob["lease_id"], "labels": labels}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+
+    let update = wait_for_version(&app, &run.id, 1).await;
+    assert_eq!(update.version, 2);
+    assert_eq!(update.policy.expect("weights").dataset_size, 20);
+    let probe = vec![0.2f32, 0.1, -0.3];
+    let acted = app
+        .policies()
+        .act(pb::ActRequest {
+            run_id: run.id.clone(),
+            version: 0,
+            observations: probe.clone(),
+        })
+        .await
+        .expect("act")
+        .into_inner();
+    for (got, want) in acted.actions[0].values.iter().zip(linear_expert(&probe)) {
+        assert!(
+            (got - want).abs() < 1e-3,
+            "fit on the people's labels: {got} vs {want}"
+        );
+    }
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(stats["labeled"], 20);
+    assert_eq!(
+        stats["labels_by_labeler"],
+        json!([["alice", 10], ["bob", 10]])
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn sixteen_concurrent_labelers_never_receive_the_same_request() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(1000, 1)).await;
+    stream_unlabeled(&app, &run.id, 400).await;
+
+    let mut labelers = tokio::task::JoinSet::new();
+    for k in 0..16 {
+        let (base, run_id) = (base.clone(), run.id.clone());
+        labelers.spawn(async move {
+            let mut mine = Vec::new();
+            loop {
+                let lease = lease(&base, &run_id, &format!("labeler-{k}"), 7, 300).await;
+                let ids = request_ids(&lease);
+                if ids.is_empty() {
+                    return mine;
+                }
+                mine.extend(ids);
+            }
+        });
+    }
+    let mut seen = HashSet::new();
+    let mut total = 0;
+    while let Some(joined) = labelers.join_next().await {
+        for id in joined.expect("labeler") {
+            total += 1;
+            assert!(seen.insert(id), "request {id} was handed to two labelers");
+        }
+    }
+    assert_eq!(total, 400, "every request was leased exactly once");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn an_expired_lease_returns_its_requests_to_the_queue() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let clock = Arc::new(ManualClock::new(1_000_000));
+    let app = spawn_app_with_clock(dir.path(), 4096, "127.0.0.1:0", clock.clone()).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(1000, 1)).await;
+    stream_unlabeled(&app, &run.id, 5).await;
+
+    let alice = lease(&base, &run.id, "alice", 5, 60).await;
+    assert_eq!(request_ids(&alice).len(), 5);
+    assert!(request_ids(&lease(&base, &run.id, "bob", 5, 60).await).is_empty());
+
+    clock.advance(59_000);
+    assert!(
+        request_ids(&lease(&base, &run.id, "bob", 5, 60).await).is_empty(),
+        "not yet expired"
+    );
+    clock.advance(2_000);
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(
+        (stats["pending"].as_u64(), stats["leased"].as_u64()),
+        (Some(5), Some(0)),
+        "{stats}"
+    );
+    let bob = lease(&base, &run.id, "bob", 5, 60).await;
+    assert_eq!(
+        request_ids(&bob),
+        request_ids(&alice),
+        "the expired requests are offered again"
+    );
+
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels_for(&alice, linear_expert)}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::CONFLICT, "Bob holds them now");
+    let queue = get(&base, &format!("/v1/runs/{}/queue?state=leased", run.id)).await;
+    assert_eq!(queue.as_array().map(Vec::len), Some(5));
+    assert_eq!(queue[0]["leased_by"], "bob");
+
+    // Released requests are offered at once; skipped ones never again.
+    let ids = request_ids(&bob);
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/queue/release", run.id),
+        json!({"lease_id": bob["lease_id"], "request_ids": &ids[..2]}),
+    )
+    .await;
+    assert_eq!(
+        (status, body["released"].as_u64()),
+        (reqwest::StatusCode::OK, Some(2))
+    );
+    let (_, body) = post(
+        &base,
+        &format!("/v1/runs/{}/queue/skip", run.id),
+        json!({"lease_id": bob["lease_id"]}),
+    )
+    .await;
+    assert_eq!(body["skipped"], 3);
+    let carol = lease(&base, &run.id, "carol", 10, 60).await;
+    assert_eq!(request_ids(&carol), ids[..2].to_vec());
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn the_queue_and_its_leases_survive_a_restart() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(30, 2)).await;
+    stream_unlabeled(&app, &run.id, 30).await;
+    let alice = lease(&base, &run.id, "alice", 12, 3600).await;
+    app.server.shutdown().await.expect("clean shutdown");
+
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(
+        (stats["pending"].as_u64(), stats["leased"].as_u64()),
+        (Some(18), Some(12)),
+        "{stats}"
+    );
+    // Alice's lease still holds after the restart and her labels are taken.
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels_for(&alice, linear_expert)}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{body}");
+    let rest = lease(&base, &run.id, "bob", 100, 300).await;
+    assert_eq!(request_ids(&rest).len(), 18);
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "bob", "lease_id": rest["lease_id"], "labels": labels_for(&rest, linear_expert)}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    assert_eq!(wait_for_version(&app, &run.id, 1).await.version, 2);
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+/// A second expert, to tell overridden labels from the originals.
+fn other_expert(observation: &[f32]) -> [f32; 2] {
+    [(-0.3 * observation[1]).clamp(-1.0, 1.0), 0.7]
+}
+
+#[tokio::test]
+async fn an_override_replaces_the_label_in_the_fit_and_keeps_the_history() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(20, 3)).await;
+    stream_unlabeled(&app, &run.id, 20).await;
+    let first = lease(&base, &run.id, "alice", 20, 300).await;
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "lease_id": first["lease_id"], "labels": labels_for(&first, linear_expert)}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    assert_eq!(wait_for_version(&app, &run.id, 1).await.version, 2);
+
+    // Without `override`, a different label for a labeled request is refused.
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "bob", "labels": labels_for(&first, other_expert)}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::CONFLICT);
+    let mut overrides = labels_for(&first, other_expert);
+    for label in overrides.as_array_mut().expect("array") {
+        label["override"] = json!(true);
+    }
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "bob", "labels": overrides}),
+    )
+    .await;
+    assert_eq!(
+        (status, body["accepted"].as_u64()),
+        (reqwest::StatusCode::OK, Some(20))
+    );
+
+    // Iteration 2's data, labeled by the second expert, triggers the next fit. The ridge
+    // statistics must have traded the 20 old labels for the new ones: the fit is the second
+    // expert exactly, not a blend.
+    let session = open_session(&app, &run.id).await;
+    let mut next = unlabeled(1, 0, 20);
+    for s in &mut next {
+        s.policy_version = 2;
+    }
+    let replies = stream(&app, vec![batch(&session.session_id, 1, next)]).await;
+    assert!(replies[0].is_ok());
+    let second = lease(&base, &run.id, "bob", 20, 300).await;
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "bob", "lease_id": second["lease_id"], "labels": labels_for(&second, other_expert)}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    let update = wait_for_version(&app, &run.id, 2).await;
+    assert_eq!(update.version, 3);
+    assert_eq!(
+        update.policy.expect("weights").dataset_size,
+        40,
+        "overrides add no samples"
+    );
+    let probe = vec![0.4f32, -0.5, 0.1];
+    let acted = app
+        .policies()
+        .act(pb::ActRequest {
+            run_id: run.id.clone(),
+            version: 0,
+            observations: probe.clone(),
+        })
+        .await
+        .expect("act")
+        .into_inner();
+    for (got, want) in acted.actions[0].values.iter().zip(other_expert(&probe)) {
+        assert!(
+            (got - want).abs() < 1e-3,
+            "the overridden labels left the fit: {got} vs {want}"
+        );
+    }
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(
+        stats["labels_by_labeler"],
+        json!([["alice", 20], ["bob", 40]]),
+        "history kept"
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn bad_label_requests_name_the_field() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(100, 1)).await;
+    stream_unlabeled(&app, &run.id, 3).await;
+    let held = lease(&base, &run.id, "alice", 3, 300).await;
+    let id = request_ids(&held)[0];
+
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "lease_id": held["lease_id"],
+               "labels": [{"request_id": id, "action": {"continuous": [0.0, 0.5]}},
+                          {"request_id": id, "action": {"continuous": [3.0, 0.5]}}]}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::BAD_REQUEST);
+    assert_eq!(body["field"], "labels[1].action", "{body}");
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "labels": [{"request_id": 999_999, "action": {"continuous": [0.0, 0.5]}}]}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::NOT_FOUND);
+    assert!(body["error"]
+        .as_str()
+        .expect("message")
+        .contains("labels[0].request_id"));
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/queue/lease", run.id),
+        json!({"labeler": "alice", "max": 0}),
+    )
+    .await;
+    assert_eq!(
+        (status, body["field"].as_str()),
+        (reqwest::StatusCode::BAD_REQUEST, Some("max"))
+    );
+    let (status, body) = post(
+        &base,
+        "/v1/runs/run-nope/queue/lease",
+        json!({"labeler": "alice"}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::NOT_FOUND, "{body}");
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/queue/lease", run.id),
+        json!({"labeler": ""}),
+    )
+    .await;
+    assert_eq!(
+        (status, body["field"].as_str()),
+        (reqwest::StatusCode::BAD_REQUEST, Some("labeler"))
+    );
+    // Nothing of the refused submission was stored.
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(stats["labeled"], 0);
+    app.server.shutdown().await.expect("clean shutdown");
+}
