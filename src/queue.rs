@@ -14,7 +14,7 @@ use crate::domain::labeling::{
 use crate::domain::{Action, ApiError, FieldError};
 use crate::service::{now_ms, store_error, RunHandle, Service};
 use crate::store::codec::{decode_action, decode_f32s, encode_action};
-use crate::store::queue::{LabelItem, QueueStats, RequestRow, SubmitError};
+use crate::store::queue::{LabelItem, NewLease, QueueStats, RequestRow, SubmitError};
 
 #[derive(Debug, Clone, Deserialize)]
 pub struct LeaseRequest {
@@ -116,12 +116,14 @@ impl Service {
             .store
             .lease(
                 run.key,
-                &lease_id,
-                &request.labeler,
-                max,
-                now,
-                expires_at_ms,
-                run.spec.labeling.order,
+                &NewLease {
+                    lease_id: &lease_id,
+                    labeler: &request.labeler,
+                    max,
+                    now_ms: now,
+                    expires_at_ms,
+                    order: run.spec.labeling.order,
+                },
             )
             .await
             .map_err(store_error)?;

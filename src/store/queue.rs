@@ -25,6 +25,18 @@ pub struct LeasedRequest {
     pub learner_action: Option<Vec<u8>>,
 }
 
+/// What a lease asks for.
+#[derive(Debug, Clone, Copy)]
+pub struct NewLease<'a> {
+    pub lease_id: &'a str,
+    pub labeler: &'a str,
+    /// How many requests at most.
+    pub max: u32,
+    pub now_ms: i64,
+    pub expires_at_ms: i64,
+    pub order: QueueOrder,
+}
+
 /// One label of a submission.
 #[derive(Debug, Clone)]
 pub struct LabelItem {
@@ -119,13 +131,16 @@ impl Store {
     pub async fn lease(
         &self,
         run_key: i64,
-        lease_id: &str,
-        labeler: &str,
-        max: u32,
-        now_ms: i64,
-        expires_at_ms: i64,
-        order: QueueOrder,
+        lease: &NewLease<'_>,
     ) -> Result<Vec<LeasedRequest>, StoreError> {
+        let NewLease {
+            lease_id,
+            labeler,
+            max,
+            now_ms,
+            expires_at_ms,
+            order,
+        } = *lease;
         let order_by = match order {
             QueueOrder::OldestFirst => "step_id",
             QueueOrder::MostUncertainFirst => "uncertainty IS NULL, uncertainty DESC, step_id",
