@@ -93,7 +93,12 @@ impl RunHandle {
     /// means labeled steps; when labels come later (people, a webhook) it means collected
     /// steps, and the quota of labels is awaited by the trainer alone.
     pub fn collecting(&self) -> bool {
-        let state = self.state();
+        self.collecting_in(self.state())
+    }
+
+    /// [`collecting`](Self::collecting) for a state read before, so an ack's version and its
+    /// `collecting` describe the same iteration.
+    pub fn collecting_in(&self, state: RunState) -> bool {
         if state.status == RunStatus::Completed {
             return false;
         }
@@ -497,8 +502,12 @@ impl Service {
         sequence: u64,
         steps: &[Step],
     ) -> Result<AppendOutcome, ApiError> {
-        if sequence == 0 {
-            return Err(FieldError::new("sequence", "must start at 1 and increase").into());
+        if sequence == 0 || sequence > i64::MAX as u64 {
+            return Err(FieldError::new(
+                "sequence",
+                format!("{sequence} is not in 1..={}", i64::MAX),
+            )
+            .into());
         }
         if steps.len() > self.max_batch_steps as usize {
             return Err(FieldError::new(
@@ -562,12 +571,13 @@ impl Service {
         committed: u32,
         duplicate: bool,
     ) -> BatchReceipt {
+        let state = run.state();
         BatchReceipt {
             sequence,
             committed_steps: committed,
             duplicate,
-            state: run.state(),
-            collecting: run.collecting(),
+            state,
+            collecting: run.collecting_in(state),
         }
     }
 

@@ -284,7 +284,7 @@ async fn a_t_going_backwards_across_batches_rejects_only_the_later_batch() {
     );
     let mut earlier_episode = steps(3, 0, 5, DIM, 1);
     earlier_episode[0].done = false;
-    let replies = stream(&app, vec![batch(&session.session_id, 3, earlier_episode)]).await;
+    let replies = stream(&app, vec![batch(&session.session_id, 2, earlier_episode)]).await;
     assert_status(
         replies[0].as_ref().expect_err("rejected"),
         Code::InvalidArgument,
@@ -407,5 +407,62 @@ async fn bad_run_specs_and_act_requests_name_the_field() {
         .into_inner()
         .runs;
     assert_eq!(runs.len(), 1, "rejected specs created nothing");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn a_skipped_sequence_number_is_refused() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, continuous_spec(DIM, 100_000, 1)).await;
+    let session = open_session(&app, &run.id).await;
+    let replies = stream(
+        &app,
+        vec![
+            batch(&session.session_id, 1, steps(1, 0, 5, DIM, 1)),
+            batch(&session.session_id, 3, steps(1, 5, 5, DIM, 1)),
+        ],
+    )
+    .await;
+    assert!(replies[0].is_ok());
+    let status = replies[1].as_ref().expect_err("3 after 1 skips 2");
+    assert_status(status, Code::InvalidArgument, "sequence");
+    assert!(
+        status.message().contains("expected 2"),
+        "{}",
+        status.message()
+    );
+    assert_eq!(get_run(&app, &run.id).await.steps, 5);
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn batches_larger_than_one_insert_statement_commit_whole_or_not_at_all() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, continuous_spec(DIM, 100_000, 1)).await;
+    // 2500 steps span three multi-row INSERTs; a bad step in the second one rejects them all.
+    let mut bad = steps(1, 0, 2500, DIM, 1);
+    bad[1500].observation[0] = f32::INFINITY;
+    let status = rejected(&app, &run.id, bad).await;
+    assert_status(&status, Code::InvalidArgument, "steps[1500].observation[0]");
+
+    let session = open_session(&app, &run.id).await;
+    let replies = stream(
+        &app,
+        vec![batch(&session.session_id, 1, steps(1, 0, 2500, DIM, 1))],
+    )
+    .await;
+    assert_eq!(replies[0].as_ref().expect("acked").committed_steps, 2500);
+    let handle = app.server.service.run(&run.id).expect("run");
+    assert_eq!(
+        app.server
+            .service
+            .store
+            .count_steps(handle.key)
+            .await
+            .expect("count"),
+        2500
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }

@@ -13,6 +13,15 @@ use crate::learn::{FeatureMapSpec, LearnerSpec};
 pub const MAX_OBSERVATION_DIM: u32 = 1 << 16;
 pub const MAX_ITERATIONS: u32 = 10_000;
 pub const MAX_RANDOM_FEATURES: usize = 4096;
+/// The largest feature dimension d of a ridge learner: its ΦᵀΦ is d × d (128 MiB at 4096).
+pub const MAX_RIDGE_FEATURES: usize = 4096;
+/// The most numbers a policy's weights and feature map may hold (32 MiB of f64), so that
+/// every version fits in one gRPC message.
+pub const MAX_POLICY_NUMBERS: usize = 1 << 22;
+/// The longest episode a built-in simulator may be asked for, and the most evaluation steps
+/// per version, so that scoring a version stays a matter of seconds.
+pub const MAX_HORIZON: u32 = 100_000;
+pub const MAX_EVALUATION_STEPS: u64 = 2_000_000;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -164,6 +173,32 @@ impl RunSpec {
                 ));
             }
         }
+        let input = self.observation_dim as usize;
+        let features = match self.feature_map {
+            FeatureMapSpec::Identity => input + 1,
+            FeatureMapSpec::RandomFourier { features, .. } => input + 1 + features,
+        };
+        if matches!(self.learner, LearnerSpec::Ridge { .. }) && features > MAX_RIDGE_FEATURES {
+            return Err(FieldError::new(
+                "observation_dim",
+                format!(
+                    "gives {features} features; ridge regression keeps a d x d matrix and allows at most {MAX_RIDGE_FEATURES}"
+                ),
+            ));
+        }
+        let omega = match self.feature_map {
+            FeatureMapSpec::Identity => 0,
+            FeatureMapSpec::RandomFourier { features, .. } => features * input,
+        };
+        let numbers = self.action_space.outputs() * features + omega;
+        if numbers > MAX_POLICY_NUMBERS {
+            return Err(FieldError::new(
+                "feature_map",
+                format!(
+                    "a policy would hold {numbers} numbers, more than the limit of {MAX_POLICY_NUMBERS}"
+                ),
+            ));
+        }
         if self.quota.episodes == 0 && self.quota.steps == 0 {
             return Err(FieldError::new(
                 "quota",
@@ -183,6 +218,14 @@ impl RunSpec {
             ));
         }
         if let Some(env_spec) = &self.environment {
+            if let Some(horizon) = env_spec.horizon {
+                if horizon == 0 || horizon > MAX_HORIZON {
+                    return Err(FieldError::new(
+                        "environment.horizon",
+                        format!("{horizon} is not in 1..={MAX_HORIZON}"),
+                    ));
+                }
+            }
             let env = crate::envs::make(env_spec)
                 .map_err(|message| FieldError::new("environment.name", message))?;
             if env.observation_dim() != self.observation_dim as usize {
@@ -193,6 +236,17 @@ impl RunSpec {
                         self.observation_dim,
                         env_spec.name,
                         env.observation_dim()
+                    ),
+                ));
+            }
+            let evaluation_steps = u64::from(self.evaluation_episodes) * u64::from(env.horizon());
+            if evaluation_steps > MAX_EVALUATION_STEPS {
+                return Err(FieldError::new(
+                    "evaluation_episodes",
+                    format!(
+                        "{} episodes of {} steps is more than {MAX_EVALUATION_STEPS} evaluation steps per version",
+                        self.evaluation_episodes,
+                        env.horizon()
                     ),
                 ));
             }

@@ -230,21 +230,24 @@ impl pb::policies_server::Policies for Grpc {
             loop {
                 let state = *changes.borrow_and_update();
                 if state.policy_version > sent {
-                    let policy = request
-                        .include_weights
-                        .then(|| policy_to_proto(&run.id, &run.newest_policy()));
+                    // The version, its β and its weights all come from one published policy,
+                    // so an update never pairs one version's number with another's weights.
+                    let published = run.newest_policy();
+                    let version = published.meta.version;
                     let update = pb::PolicyUpdate {
-                        version: state.policy_version,
-                        beta: state.beta,
-                        iteration: state.iteration,
+                        version,
+                        beta: run.spec.beta(version),
+                        iteration: version,
                         status: status_to_proto(state.status) as i32,
-                        policy,
+                        policy: request
+                            .include_weights
+                            .then(|| policy_to_proto(&run.id, &published)),
                         best_version: state.best_version,
                     };
                     if tx.send(Ok(update)).await.is_err() {
                         return;
                     }
-                    sent = state.policy_version;
+                    sent = version;
                 }
                 if state.status == RunStatus::Completed {
                     return;

@@ -24,7 +24,7 @@ use crate::store::{Durability, Store};
 
 /// gRPC messages up to this size are accepted (a batch of 4096 steps of a 1000-dimensional
 /// observation, or a large policy).
-const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
 /// How long shutdown waits for clients to finish their calls and close their connections.
 const CONNECTION_GRACE: Duration = Duration::from_secs(10);

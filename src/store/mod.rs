@@ -407,6 +407,15 @@ impl Store {
         if sequence <= last_sequence as u64 {
             return Ok(AppendOutcome::Duplicate);
         }
+        let expected = last_sequence as u64 + 1;
+        if sequence != expected {
+            return Err(StoreError::Order(FieldError::new(
+                "sequence",
+                format!(
+                    "is {sequence}, expected {expected}: a session numbers its batches 1, 2, 3, ... without gaps"
+                ),
+            )));
+        }
         let last_episode: Option<i64> = cursor.try_get("last_episode")?;
         let last_t: Option<i64> = cursor.try_get("last_t")?;
         let last = last_episode.zip(last_t).map(|(e, t)| (e as u64, t as u32));

@@ -26,6 +26,7 @@ use crate::proto as pb;
 use crate::proto::policies_client::PoliciesClient;
 use crate::proto::rollouts_client::RolloutsClient;
 use crate::server::convert::{action_to_proto, policy_from_proto, run_spec_from_proto};
+use crate::server::MAX_MESSAGE_BYTES;
 use uplink::Uplink;
 
 /// Steps per batch by default: a few hundred keeps both the per-batch overhead and the loss
@@ -128,8 +129,10 @@ async fn worker(
     channel: Channel,
     stats: Arc<WorkerStats>,
 ) -> anyhow::Result<()> {
-    let mut rollouts = RolloutsClient::new(channel.clone());
-    let mut policies = PoliciesClient::new(channel);
+    let mut rollouts = RolloutsClient::new(channel.clone())
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let mut policies = PoliciesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
     let name = format!("{}-{index}", options.name);
     let opened = open_with_retry(&mut rollouts, &options.run_id, &name).await?;
     let run = opened.run.context("the server sent no run")?;
