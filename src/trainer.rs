@@ -38,8 +38,21 @@ const RETRY_MAX: Duration = Duration::from_secs(60);
 pub fn spawn(service: Arc<Service>, run: Arc<RunHandle>) {
     let tasks = service.tasks.clone();
     tasks.spawn(async move {
-        if let Err(err) = train(service, run.clone()).await {
-            tracing::error!(run = %run.id, error = format!("{err:#}"), "trainer stopped");
+        // A trainer that cannot even start (the saved state unreadable for a moment) tries
+        // again, so a run is never left waiting for a fit that will not come.
+        let mut retry = RETRY_START;
+        loop {
+            match train(service.clone(), run.clone()).await {
+                Ok(()) => return,
+                Err(err) => {
+                    tracing::error!(run = %run.id, error = format!("{err:#}"), retry_in = ?retry, "trainer failed")
+                }
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(retry) => {}
+                _ = service.shutdown.cancelled() => return,
+            }
+            retry = (retry * 2).min(RETRY_MAX);
         }
     });
 }
@@ -62,12 +75,23 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
         LearnerSpec::Ridge { .. } => {
             let outputs = run.spec.action_space.outputs();
             match service.store.fit_state(run.key).await? {
-                Some(saved) => Learner::Ridge {
-                    stats: RidgeStats::from_bytes(&saved.state)
-                        .context("reading the saved ridge statistics")?,
-                    through_step: saved.through_step,
-                    through_label: saved.through_label,
-                },
+                Some(saved) => {
+                    let stats = RidgeStats::from_bytes(&saved.state)
+                        .context("reading the saved ridge statistics")?;
+                    anyhow::ensure!(
+                        stats.feature_dim() == feature_map.dim() && stats.outputs() == outputs,
+                        "the saved ridge statistics are {}x{}, the run needs {}x{}",
+                        stats.feature_dim(),
+                        stats.outputs(),
+                        feature_map.dim(),
+                        outputs
+                    );
+                    Learner::Ridge {
+                        stats,
+                        through_step: saved.through_step,
+                        through_label: saved.through_label,
+                    }
+                }
                 None => Learner::Ridge {
                     stats: RidgeStats::new(feature_map.dim(), outputs),
                     through_step: 0,

@@ -73,8 +73,20 @@ async fn a_restarted_server_continues_the_run_where_it_stopped() {
     );
     let v3 = wait_for_version(&app, &run.id, 2).await;
     assert_eq!(v3.version, 3);
-    // The ridge statistics were saved with version 2 and resumed, not rebuilt or counted twice.
     assert_eq!(v3.policy.expect("weights").dataset_size, 80);
+    // The ridge statistics were saved with version 2 and resumed from there: the 40 steps
+    // folded before the restart are in them once, not twice.
+    let handle = app.server.service.run(&run.id).expect("run");
+    let saved = app
+        .server
+        .service
+        .store
+        .fit_state(handle.key)
+        .await
+        .expect("read")
+        .expect("saved with version 3");
+    let stats = apprentice::learn::RidgeStats::from_bytes(&saved.state).expect("valid bytes");
+    assert_eq!(stats.count(), 80, "every labeled step folded exactly once");
     let run = get_run(&app, &run.id).await;
     assert_eq!(run.steps, 80);
     assert_eq!(run.status, pb::RunStatus::Collecting as i32);
@@ -94,7 +106,9 @@ fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
         algorithm: algorithm as i32,
         beta: None,
         learner: Some(pb::Learner {
-            kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner { lambda: 0.01 })),
+            kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
+                lambda: Some(0.01),
+            })),
         }),
         feature_map: None,
         quota: Some(pb::Quota {
@@ -108,7 +122,7 @@ fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
             seed: 1,
             horizon: 120,
         }),
-        evaluation_episodes: 2,
+        evaluation_episodes: Some(2),
         labeling: None,
     }
 }
@@ -244,6 +258,27 @@ async fn the_http_api_creates_lists_and_reports_runs() {
         .await
         .expect("json");
     assert_eq!(policy["version"], 1);
+    assert_eq!(
+        policy["outputs"], 3,
+        "one row of scores per discrete action"
+    );
+    assert_eq!(policy["features"], 5, "4 observations and the bias");
+    assert_eq!(policy["weights"].as_array().map(Vec::len), Some(15));
+    assert_eq!(policy["feature_map"]["kind"], "identity");
+    let unknown = http
+        .get(format!("{base}/v1/runs/{id}/policy?version=7"))
+        .send()
+        .await
+        .expect("policy");
+    assert_eq!(unknown.status(), reqwest::StatusCode::NOT_FOUND);
+    let garbled = http
+        .get(format!("{base}/v1/runs/{id}/policy?version=abc"))
+        .send()
+        .await
+        .expect("policy");
+    assert_eq!(garbled.status(), reqwest::StatusCode::BAD_REQUEST);
+    let body: serde_json::Value = garbled.json().await.expect("a JSON error");
+    assert_eq!(body["field"], "version");
 
     let mut bad = spec.clone();
     bad["beta"] = serde_json::json!({"kind": "exponential", "p": 2.0});
@@ -265,6 +300,17 @@ async fn the_http_api_creates_lists_and_reports_runs() {
         .await
         .expect("post");
     assert_eq!(malformed.status(), reqwest::StatusCode::BAD_REQUEST);
+    let body: serde_json::Value = malformed.json().await.expect("a JSON error");
+    assert!(
+        body["error"].as_str().is_some_and(|e| e.contains("name")),
+        "the error says what is wrong: {body}"
+    );
+    let nowhere = http
+        .get(format!("{base}/v2/nothing"))
+        .send()
+        .await
+        .expect("get");
+    assert_eq!(nowhere.status(), reqwest::StatusCode::NOT_FOUND);
 
     let missing = http
         .get(format!("{base}/v1/runs/run-nope"))
@@ -356,7 +402,7 @@ async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
             seed: 0,
             horizon: 0,
         }),
-        evaluation_episodes: 3,
+        evaluation_episodes: Some(3),
         labeling: None,
     };
     let run = create_run(&app, spec).await;

@@ -58,8 +58,11 @@ impl Quota {
     }
 }
 
+/// Evaluation episodes per version when a spec does not say.
+pub const DEFAULT_EVALUATION_EPISODES: u32 = 5;
+
 fn default_evaluation_episodes() -> u32 {
-    5
+    DEFAULT_EVALUATION_EPISODES
 }
 
 /// Everything that defines a run. Created once; the server never changes it.

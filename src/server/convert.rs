@@ -88,7 +88,9 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
         Some(pb::beta_schedule::Kind::FirstThenZero(_)) | None => BetaSchedule::FirstThenZero,
     };
     let learner = match spec.learner.and_then(|l| l.kind) {
-        Some(pb::learner::Kind::Ridge(r)) => LearnerSpec::Ridge { lambda: r.lambda },
+        Some(pb::learner::Kind::Ridge(r)) => LearnerSpec::Ridge {
+            lambda: r.lambda.unwrap_or(crate::learn::DEFAULT_RIDGE_LAMBDA),
+        },
         Some(pb::learner::Kind::Logistic(l)) => {
             let default = LogisticConfig::default();
             LearnerSpec::Logistic(LogisticConfig {
@@ -143,7 +145,9 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
         iterations: spec.iterations,
         seed: spec.seed,
         environment,
-        evaluation_episodes: spec.evaluation_episodes,
+        evaluation_episodes: spec
+            .evaluation_episodes
+            .unwrap_or(crate::domain::run::DEFAULT_EVALUATION_EPISODES),
         labeling: labeling_from_proto(spec.labeling),
     })
 }
@@ -156,9 +160,9 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
         BetaSchedule::FirstThenZero => B::FirstThenZero(pb::FirstThenZero {}),
     };
     let learner = match &spec.learner {
-        LearnerSpec::Ridge { lambda } => {
-            pb::learner::Kind::Ridge(pb::RidgeLearner { lambda: *lambda })
-        }
+        LearnerSpec::Ridge { lambda } => pb::learner::Kind::Ridge(pb::RidgeLearner {
+            lambda: Some(*lambda),
+        }),
         LearnerSpec::Logistic(c) => pb::learner::Kind::Logistic(pb::LogisticLearner {
             l2: c.l2,
             epochs: c.epochs as u32,
@@ -203,7 +207,7 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             seed: e.seed,
             horizon: e.horizon.unwrap_or(0),
         }),
-        evaluation_episodes: spec.evaluation_episodes,
+        evaluation_episodes: Some(spec.evaluation_episodes),
         labeling: Some(labeling_to_proto(&spec.labeling)),
     }
 }

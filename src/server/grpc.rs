@@ -295,14 +295,17 @@ impl pb::policies_server::Policies for Grpc {
             )));
         }
         let published = self.service.policy(&run, request.version).await?;
-        let actions = request
-            .observations
-            .chunks_exact(dim)
-            .map(|obs| action_to_proto(&published.policy.act(obs)))
-            .collect();
-        Ok(Response::new(pb::ActResponse {
-            version: published.meta.version,
-            actions,
-        }))
+        let version = published.meta.version;
+        // Evaluating many states is numeric work: off the async threads that serve ingest.
+        let actions = tokio::task::spawn_blocking(move || {
+            request
+                .observations
+                .chunks_exact(dim)
+                .map(|obs| action_to_proto(&published.policy.act(obs)))
+                .collect::<Vec<_>>()
+        })
+        .await
+        .map_err(|e| Status::internal(format!("acting failed: {e}")))?;
+        Ok(Response::new(pb::ActResponse { version, actions }))
     }
 }

@@ -18,7 +18,7 @@
 
 use std::sync::Arc;
 
-use axum::extract::rejection::JsonRejection;
+use axum::extract::rejection::{JsonRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::IntoResponse;
@@ -28,6 +28,7 @@ use serde::Deserialize;
 
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
 use crate::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
+use crate::server::convert::{action_space_from_proto, policy_to_proto};
 use crate::service::Service;
 use crate::store::queue::{QueueStats, RequestRow};
 
@@ -44,6 +45,9 @@ pub fn router(service: Arc<Service>) -> Router {
         .route("/v1/runs/{id}/labels", post(submit_labels))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
+        .fallback(|| async {
+            ApiError::NotFound("no such path; see the API table in README.md".into())
+        })
         .with_state(service)
 }
 
@@ -82,18 +86,55 @@ struct PolicyQuery {
 async fn get_policy(
     State(service): State<Arc<Service>>,
     Path(id): Path<String>,
-    Query(query): Query<PolicyQuery>,
+    query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
+    let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
     let run = service.run(&id)?;
     let published = service.policy(&run, query.version).await?;
-    Ok(Json(serde_json::json!({
-        "run_id": run.id,
-        "version": published.meta.version,
-        "trained_after_iteration": published.meta.trained_after_iteration,
-        "dataset_size": published.meta.dataset_size,
-        "evaluation": published.meta.evaluation,
-        "policy": published.policy,
-    })))
+    Ok(Json(policy_json(&policy_to_proto(&run.id, &published))))
+}
+
+/// The `Policy` message of `types.proto` as JSON: the same row-major weights and concrete
+/// feature map, so an HTTP client evaluates it exactly as a gRPC one does.
+fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
+    use crate::proto::feature_map::Kind;
+    let feature_map = policy.feature_map.as_ref().map(|map| match &map.kind {
+        Some(Kind::RandomFourier(rff)) => serde_json::json!({
+            "kind": "random_fourier",
+            "input_dim": map.input_dim,
+            "features": rff.features,
+            "omega": rff.omega,
+            "phase": rff.phase,
+            "scale": rff.scale,
+        }),
+        _ => serde_json::json!({"kind": "identity", "input_dim": map.input_dim}),
+    });
+    let action_space = policy
+        .action_space
+        .clone()
+        .and_then(|space| action_space_from_proto(Some(space)).ok());
+    let evaluation = policy.evaluation.as_ref().map(|e| {
+        serde_json::json!({
+            "episodes": e.episodes,
+            "mean_return": e.mean_return,
+            "falls_per_lap": e.falls_per_lap,
+            "laps": e.laps,
+            "mean_steps": e.mean_steps,
+        })
+    });
+    serde_json::json!({
+        "run_id": policy.run_id,
+        "version": policy.version,
+        "trained_after_iteration": policy.trained_after_iteration,
+        "dataset_size": policy.dataset_size,
+        "created_at_ms": policy.created_at_ms,
+        "feature_map": feature_map,
+        "outputs": policy.outputs,
+        "features": policy.features,
+        "weights": policy.weights,
+        "action_space": action_space,
+        "evaluation": evaluation,
+    })
 }
 
 async fn metrics(State(service): State<Arc<Service>>) -> impl IntoResponse {
@@ -153,8 +194,9 @@ fn default_page() -> u32 {
 async fn list_queue(
     State(service): State<Arc<Service>>,
     Path(id): Path<String>,
-    Query(query): Query<QueueQuery>,
+    query: Result<Query<QueueQuery>, QueryRejection>,
 ) -> Result<Json<Vec<RequestRow>>, ApiError> {
+    let Query(query) = query.map_err(|e| FieldError::new("query", e.body_text()))?;
     let page = service
         .queue(&id, query.state.as_deref(), query.after, query.limit)
         .await?;

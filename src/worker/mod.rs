@@ -106,21 +106,42 @@ struct Acting {
     completed: bool,
 }
 
+/// Fetches a version's weights, retrying with backoff while the server is restarting.
 async fn fetch_policy(
     policies: &mut PoliciesClient<Channel>,
     run_id: &str,
     version: u32,
 ) -> anyhow::Result<LinearPolicy> {
-    let response = policies
-        .get_policy(pb::GetPolicyRequest {
+    let mut delay = Duration::from_millis(100);
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
+        let request = pb::GetPolicyRequest {
             run_id: run_id.to_string(),
             known_version: 0,
             version,
-        })
-        .await?
-        .into_inner();
-    let policy = response.policy.context("the server sent no policy")?;
-    policy_from_proto(policy).map_err(|e| anyhow::anyhow!("the server's policy is malformed: {e}"))
+        };
+        match policies.get_policy(request).await {
+            Ok(response) => {
+                let policy = response
+                    .into_inner()
+                    .policy
+                    .context("the server sent no policy")?;
+                return policy_from_proto(policy)
+                    .map_err(|e| anyhow::anyhow!("the server's policy is malformed: {e}"));
+            }
+            Err(status) if uplink::is_retryable(&status) && attempt < 40 => {
+                tracing::warn!(%status, "fetching policy version {version} failed; retrying");
+                tokio::time::sleep(delay).await;
+                delay = (delay * 2).min(Duration::from_secs(5));
+            }
+            Err(status) => {
+                return Err(anyhow::anyhow!(
+                    "fetching policy version {version}: {status}"
+                ))
+            }
+        }
+    }
 }
 
 async fn worker(
@@ -276,7 +297,7 @@ async fn wait_for_next_version(
             .await;
         let mut stream = match watched {
             Ok(response) => response.into_inner(),
-            Err(status) if status.code() == tonic::Code::Unavailable => {
+            Err(status) if uplink::is_retryable(&status) => {
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
                 continue;
@@ -299,7 +320,7 @@ async fn wait_for_next_version(
                 acting.completed = true;
                 return Ok(());
             }
-            Err(status) if status.code() == tonic::Code::Unavailable => {
+            Err(status) if uplink::is_retryable(&status) => {
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
             }

@@ -27,7 +27,7 @@ const BACKOFF_MAX: Duration = Duration::from_secs(5);
 const MAX_RECONNECTS: u32 = 40;
 
 /// Errors that end the worker: the server refused the data itself.
-fn is_retryable(status: &Status) -> bool {
+pub fn is_retryable(status: &Status) -> bool {
     matches!(
         status.code(),
         Code::Unavailable

@@ -90,7 +90,9 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
             kind: Some(pb::beta_schedule::Kind::FirstThenZero(pb::FirstThenZero {})),
         }),
         learner: Some(pb::Learner {
-            kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner { lambda: 1e-6 })),
+            kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
+                lambda: Some(1e-6),
+            })),
         }),
         feature_map: None,
         quota: Some(pb::Quota {
@@ -100,7 +102,7 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
         iterations,
         seed: 7,
         environment: None,
-        evaluation_episodes: 0,
+        evaluation_episodes: Some(0),
         labeling: None,
     }
 }
