@@ -110,15 +110,31 @@ impl RunHandle {
         !self.spec.quota.is_met(collected, counts.episodes)
     }
 
-    /// True when the current iteration's quota of labeled steps is in: time to fit.
-    pub fn ready_to_fit(&self) -> bool {
+    /// True when it is time to fit: the current iteration's quota of labeled steps is in, or
+    /// the run's fit deadline has passed with its rollouts collected and some of them labeled.
+    pub fn ready_to_fit(&self, now_ms: i64) -> bool {
         let state = self.state();
+        if state.status == RunStatus::Completed {
+            return false;
+        }
         let counts = self.iteration_counts(state.iteration);
-        state.status != RunStatus::Completed
-            && self
-                .spec
-                .quota
-                .is_met(counts.labeled_steps, counts.episodes)
+        if self
+            .spec
+            .quota
+            .is_met(counts.labeled_steps, counts.episodes)
+        {
+            return true;
+        }
+        self.fit_deadline_ms().is_some_and(|deadline| {
+            now_ms >= deadline && counts.labeled_steps > 0 && !self.collecting_in(state)
+        })
+    }
+
+    /// When the current iteration is fit on whatever is labeled, if the run has a deadline.
+    pub fn fit_deadline_ms(&self) -> Option<i64> {
+        self.spec
+            .labeling
+            .deadline_ms(self.newest_policy().meta.created_at_ms)
     }
 
     pub(crate) fn record_labels(&self, newly_labeled: &[(u32, u64)]) {

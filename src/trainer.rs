@@ -107,7 +107,7 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
         if state.status == RunStatus::Completed || service.shutdown.is_cancelled() {
             return Ok(());
         }
-        if run.ready_to_fit() {
+        if run.ready_to_fit(service.clock.now_ms()) {
             match fit_iteration(&service, &run, &feature_map, &mut learner, state).await {
                 Ok(()) => retry = RETRY_START,
                 Err(err) => {
@@ -124,8 +124,16 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
             }
             continue;
         }
+        // Sleep until new data arrives, or until the fit deadline if the run has one.
+        let until_deadline = run
+            .fit_deadline_ms()
+            .map(|deadline| {
+                Duration::from_millis((deadline - service.clock.now_ms()).max(0) as u64 + 1)
+            })
+            .unwrap_or(Duration::from_secs(3600));
         tokio::select! {
             _ = run.wake.notified() => {}
+            _ = tokio::time::sleep(until_deadline) => {}
             _ = service.shutdown.cancelled() => return Ok(()),
         }
     }

@@ -20,6 +20,7 @@ fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
     spec.labeling = Some(pb::Labeling {
         expert: pb::ExpertKind::Human as i32,
         order: pb::QueueOrder::OldestFirst as i32,
+        fit_deadline_seconds: None,
     });
     spec
 }
@@ -519,5 +520,43 @@ async fn bad_label_requests_name_the_field() {
     // Nothing of the refused submission was stored.
     let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
     assert_eq!(stats["labeled"], 0);
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn with_a_deadline_the_fit_uses_what_is_labeled_when_it_passes() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let clock = Arc::new(ManualClock::new(apprentice::service::now_ms()));
+    let app = spawn_app_with_clock(dir.path(), 4096, "127.0.0.1:0", clock.clone()).await;
+    let base = app.server.http_url();
+    let mut spec = human_spec(20, 2);
+    if let Some(labeling) = spec.labeling.as_mut() {
+        labeling.fit_deadline_seconds = Some(600);
+    }
+    let run = create_run(&app, spec).await;
+    stream_unlabeled(&app, &run.id, 20).await;
+    let held = lease(&base, &run.id, "alice", 6, 3600).await;
+    let all = labels_for(&held, linear_expert);
+    let labels = all.as_array().expect("array").clone();
+    let path = format!("/v1/runs/{}/labels", run.id);
+    let submit = |labels: &[Value]| json!({"labeler": "alice", "lease_id": held["lease_id"], "labels": labels});
+    let (status, _) = post(&base, &path, submit(&labels[..5])).await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    assert_eq!(
+        get_run(&app, &run.id).await.policy_version,
+        1,
+        "before the deadline: waiting"
+    );
+    clock.advance(601_000);
+    // The next label wakes the trainer, which now finds the deadline passed.
+    let (status, _) = post(&base, &path, submit(&labels[5..6])).await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    let update = wait_for_version(&app, &run.id, 1).await;
+    assert_eq!(update.version, 2);
+    assert_eq!(
+        update.policy.expect("weights").dataset_size,
+        6,
+        "fit on the 6 labels in"
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }

@@ -34,6 +34,19 @@ pub struct Labeling {
     pub expert: ExpertKind,
     #[serde(default)]
     pub order: QueueOrder,
+    /// Fit on what is labeled once this many seconds have passed since the iteration began
+    /// (and at least one of its steps is labeled), instead of waiting for the whole quota.
+    #[serde(default)]
+    pub fit_deadline_seconds: Option<u32>,
+}
+
+impl Labeling {
+    /// The time (ms) after which iteration data is fit on whatever is labeled, given when the
+    /// iteration began.
+    pub fn deadline_ms(&self, iteration_started_ms: i64) -> Option<i64> {
+        self.fit_deadline_seconds
+            .map(|s| iteration_started_ms + i64::from(s) * 1000)
+    }
 }
 
 /// The longest lease a labeler may take, and the default.

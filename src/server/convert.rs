@@ -223,6 +223,7 @@ fn labeling_from_proto(labeling: Option<pb::Labeling>) -> Labeling {
             Ok(pb::QueueOrder::MostUncertainFirst) => QueueOrder::MostUncertainFirst,
             _ => QueueOrder::OldestFirst,
         },
+        fit_deadline_seconds: labeling.fit_deadline_seconds,
     }
 }
 
@@ -236,6 +237,7 @@ fn labeling_to_proto(labeling: &Labeling) -> pb::Labeling {
             QueueOrder::OldestFirst => pb::QueueOrder::OldestFirst,
             QueueOrder::MostUncertainFirst => pb::QueueOrder::MostUncertainFirst,
         } as i32,
+        fit_deadline_seconds: labeling.fit_deadline_seconds,
     }
 }
 
