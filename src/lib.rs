@@ -23,6 +23,7 @@ pub mod server;
 pub mod service;
 pub mod store;
 pub mod trainer;
+pub mod webhook;
 pub mod worker;
 
 /// Code generated from `proto/apprentice/v1/*.proto`.

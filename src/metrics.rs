@@ -7,6 +7,8 @@
 //! | `apprentice_labeled_steps_ingested_total` | counter | `run` | committed steps with an expert label |
 //! | `apprentice_batches_total` | counter | `run`, `outcome` (`committed`, `duplicate`, `rejected`) | batches received |
 //! | `apprentice_labels_submitted_total` | counter | `run` | labels given over the labeling API to unlabeled steps |
+//! | `apprentice_webhook_calls_total` | counter | `run`, `outcome` (`answered`, `failed`) | calls to the expert service |
+//! | `apprentice_webhook_breaker_open` | gauge | `run` | 1 while the breaker to the expert service is open |
 //! | `apprentice_acks_total` | counter | `run` | acks sent (committed and duplicate) |
 //! | `apprentice_sessions_connected` | gauge | | open `StreamSteps` streams |
 //! | `apprentice_policy_version` | gauge | `run` | newest published version |
@@ -65,6 +67,21 @@ const HELP: &[(&str, &str, &str)] = &[
         "apprentice_acks_total",
         "counter",
         "Batch acknowledgements sent.",
+    ),
+    (
+        "apprentice_labels_submitted_total",
+        "counter",
+        "Expert labels submitted over the labeling API for steps that had none.",
+    ),
+    (
+        "apprentice_webhook_calls_total",
+        "counter",
+        "Calls to a run's expert service, by outcome (answered, failed).",
+    ),
+    (
+        "apprentice_webhook_breaker_open",
+        "gauge",
+        "1 while the circuit breaker to a run's expert service is open.",
     ),
     (
         "apprentice_sessions_connected",
@@ -141,6 +158,19 @@ impl Metrics {
             "apprentice_labels_submitted_total",
             run_label(run),
             labels as f64,
+        );
+    }
+
+    pub fn webhook_call(&self, run: &str, outcome: &'static str) {
+        let labels = vec![("run", run.to_string()), ("outcome", outcome.to_string())];
+        self.add("apprentice_webhook_calls_total", labels, 1.0);
+    }
+
+    pub fn webhook_breaker(&self, run: &str, open: bool) {
+        self.set(
+            "apprentice_webhook_breaker_open",
+            run_label(run),
+            f64::from(u8::from(open)),
         );
     }
 
@@ -305,5 +335,38 @@ mod tests {
             m.value("apprentice_labeled_steps_ingested_total", &[("run", "r1")]),
             256.0
         );
+    }
+
+    #[test]
+    fn every_family_the_code_writes_is_rendered() {
+        let m = Metrics::default();
+        m.batch_committed("r", 1, 1);
+        m.batch_rejected("r");
+        m.labels_submitted("r", 2);
+        m.webhook_call("r", "failed");
+        m.webhook_breaker("r", true);
+        m.session_connected(1.0);
+        m.run_progress("r", 1, 1);
+        m.fit("r", 0.1, 1);
+        m.iteration_score("r", 1, "laps", 1.0);
+        let text = m.render();
+        let families = m.with(|f| {
+            f.counters
+                .keys()
+                .chain(f.gauges.keys())
+                .chain(f.histograms.keys())
+                .map(|(name, _)| *name)
+                .collect::<Vec<_>>()
+        });
+        for name in families {
+            assert!(
+                text.contains(&format!("# TYPE {name} ")),
+                "{name} has no HELP entry"
+            );
+            assert!(
+                text.contains(&format!("\n{name}")),
+                "{name} is not rendered"
+            );
+        }
     }
 }

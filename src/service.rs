@@ -10,7 +10,7 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use crate::domain::{
-    ApiError, Evaluation, ExpertKind, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
+    ApiError, Evaluation, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
 };
 use crate::learn::{FeatureMap, LinearPolicy};
 use crate::metrics::Metrics;
@@ -52,6 +52,8 @@ pub struct RunHandle {
     history: Mutex<Vec<PolicyMeta>>,
     /// Wakes the run's trainer when steps of the current iteration were committed.
     pub(crate) wake: Notify,
+    /// Wakes the run's webhook expert when unlabeled steps entered the queue.
+    pub(crate) queue_wake: Notify,
 }
 
 impl RunHandle {
@@ -103,9 +105,10 @@ impl RunHandle {
             return false;
         }
         let counts = self.iteration_counts(state.iteration);
-        let collected = match self.spec.labeling.expert {
-            ExpertKind::Worker => counts.labeled_steps,
-            ExpertKind::Human => counts.steps,
+        let collected = if self.spec.labeling.labels_arrive_later() {
+            counts.steps
+        } else {
+            counts.labeled_steps
         };
         !self.spec.quota.is_met(collected, counts.episodes)
     }
@@ -315,6 +318,7 @@ impl Service {
                 newest: RwLock::new(Arc::new(PublishedPolicy { meta, policy })),
                 history: Mutex::new(history),
                 wake: Notify::new(),
+                queue_wake: Notify::new(),
             });
             tracing::info!(run = %handle.id, iteration = state.iteration, status = status.as_str(), "loaded run");
             service.register(handle);
@@ -331,6 +335,9 @@ impl Service {
             .unwrap_or_else(|p| p.into_inner())
             .insert(handle.id.clone(), handle.clone());
         if state.status != RunStatus::Completed {
+            if handle.spec.labeling.expert == crate::domain::ExpertKind::Webhook {
+                crate::webhook::spawn(self.clone(), handle.clone());
+            }
             crate::trainer::spawn(self.clone(), handle);
         }
     }
@@ -378,6 +385,7 @@ impl Service {
             })),
             history: Mutex::new(vec![meta]),
             wake: Notify::new(),
+            queue_wake: Notify::new(),
         });
         tracing::info!(run = %id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");
         let run = handle.snapshot();
@@ -497,6 +505,9 @@ impl Service {
                 let current = run.state().iteration;
                 if steps.iter().any(|s| s.policy_version == current) {
                     run.wake.notify_one();
+                }
+                if steps.iter().any(|s| s.expert_label.is_none()) {
+                    run.queue_wake.notify_one();
                 }
                 Ok(self.receipt(run, sequence, n, false))
             }

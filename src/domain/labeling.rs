@@ -13,6 +13,30 @@ pub enum ExpertKind {
     Worker,
     /// People label over HTTP: steps arrive unlabeled and wait in the queue.
     Human,
+    /// An HTTP expert service labels the queue: the server posts it batches of states.
+    Webhook,
+}
+
+/// How the server calls an HTTP expert.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WebhookSpec {
+    /// Where the server POSTs `{"run_id", "requests": [{"request_id", "observation",
+    /// "learner_action"}]}`; the answer is `{"labels": [{"request_id", "action"}]}`.
+    pub url: String,
+    /// States per call [default: 64].
+    #[serde(default = "default_webhook_batch")]
+    pub batch: u32,
+    /// How long one call may take [default: 10000 ms].
+    #[serde(default = "default_webhook_timeout")]
+    pub timeout_ms: u32,
+}
+
+fn default_webhook_batch() -> u32 {
+    64
+}
+
+fn default_webhook_timeout() -> u32 {
+    10_000
 }
 
 /// In which order the queue offers its requests.
@@ -28,7 +52,7 @@ pub enum QueueOrder {
     MostUncertainFirst,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub struct Labeling {
     #[serde(default)]
     pub expert: ExpertKind,
@@ -38,9 +62,64 @@ pub struct Labeling {
     /// (and at least one of its steps is labeled), instead of waiting for the whole quota.
     #[serde(default)]
     pub fit_deadline_seconds: Option<u32>,
+    /// The expert service, for `expert = webhook`.
+    #[serde(default)]
+    pub webhook: Option<WebhookSpec>,
 }
 
 impl Labeling {
+    pub fn validate(&self) -> Result<(), FieldError> {
+        match (&self.expert, &self.webhook) {
+            (ExpertKind::Webhook, None) => {
+                return Err(FieldError::new(
+                    "webhook",
+                    "is required when expert is webhook",
+                ))
+            }
+            (ExpertKind::Webhook, Some(hook)) => {
+                if !(hook.url.starts_with("http://") || hook.url.starts_with("https://"))
+                    || reqwest::Url::parse(&hook.url).is_err()
+                {
+                    return Err(FieldError::new(
+                        "webhook.url",
+                        format!("{:?} is not an http(s) URL", hook.url),
+                    ));
+                }
+                if hook.batch == 0 || hook.batch > super::labeling::MAX_LEASE_REQUESTS {
+                    return Err(FieldError::new(
+                        "webhook.batch",
+                        format!("{} is not in 1..={MAX_LEASE_REQUESTS}", hook.batch),
+                    ));
+                }
+                if hook.timeout_ms == 0 || hook.timeout_ms > 600_000 {
+                    return Err(FieldError::new(
+                        "webhook.timeout_ms",
+                        "must be in 1..=600000",
+                    ));
+                }
+            }
+            (_, Some(_)) => {
+                return Err(FieldError::new(
+                    "webhook",
+                    "is only used when expert is webhook",
+                ))
+            }
+            (_, None) => {}
+        }
+        if self.fit_deadline_seconds == Some(0) {
+            return Err(FieldError::new(
+                "fit_deadline_seconds",
+                "must be at least 1",
+            ));
+        }
+        Ok(())
+    }
+
+    /// True when steps arrive without labels and wait in the queue.
+    pub fn labels_arrive_later(&self) -> bool {
+        self.expert != ExpertKind::Worker
+    }
+
     /// The time (ms) after which iteration data is fit on whatever is labeled, given when the
     /// iteration began.
     pub fn deadline_ms(&self, iteration_started_ms: i64) -> Option<i64> {

@@ -9,7 +9,7 @@ pub mod space;
 pub mod step;
 
 pub use error::{ApiError, FieldError};
-pub use labeling::{ExpertKind, Labeling, QueueOrder};
+pub use labeling::{ExpertKind, Labeling, QueueOrder, WebhookSpec};
 pub use run::{
     Algorithm, BetaSchedule, Evaluation, IterationSummary, Quota, Run, RunSpec, RunStatus,
 };

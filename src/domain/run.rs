@@ -202,6 +202,7 @@ impl RunSpec {
                 ),
             ));
         }
+        self.labeling.validate().map_err(|e| e.within("labeling"))?;
         if self.quota.episodes == 0 && self.quota.steps == 0 {
             return Err(FieldError::new(
                 "quota",

@@ -3,7 +3,7 @@
 
 use crate::domain::{
     Action, ActionSpace, Algorithm, BetaSchedule, Evaluation, ExpertKind, FieldError,
-    IterationSummary, Labeling, QueueOrder, Quota, Run, RunSpec, RunStatus, Step,
+    IterationSummary, Labeling, QueueOrder, Quota, Run, RunSpec, RunStatus, Step, WebhookSpec,
 };
 use crate::envs::EnvSpec;
 use crate::learn::{FeatureMap, FeatureMapSpec, LearnerSpec, LinearPolicy, LogisticConfig};
@@ -217,6 +217,7 @@ fn labeling_from_proto(labeling: Option<pb::Labeling>) -> Labeling {
     Labeling {
         expert: match pb::ExpertKind::try_from(labeling.expert) {
             Ok(pb::ExpertKind::Human) => ExpertKind::Human,
+            Ok(pb::ExpertKind::Webhook) => ExpertKind::Webhook,
             _ => ExpertKind::Worker,
         },
         order: match pb::QueueOrder::try_from(labeling.order) {
@@ -224,6 +225,15 @@ fn labeling_from_proto(labeling: Option<pb::Labeling>) -> Labeling {
             _ => QueueOrder::OldestFirst,
         },
         fit_deadline_seconds: labeling.fit_deadline_seconds,
+        webhook: labeling.webhook.map(|hook| WebhookSpec {
+            url: hook.url,
+            batch: if hook.batch == 0 { 64 } else { hook.batch },
+            timeout_ms: if hook.timeout_ms == 0 {
+                10_000
+            } else {
+                hook.timeout_ms
+            },
+        }),
     }
 }
 
@@ -232,12 +242,18 @@ fn labeling_to_proto(labeling: &Labeling) -> pb::Labeling {
         expert: match labeling.expert {
             ExpertKind::Worker => pb::ExpertKind::Worker,
             ExpertKind::Human => pb::ExpertKind::Human,
+            ExpertKind::Webhook => pb::ExpertKind::Webhook,
         } as i32,
         order: match labeling.order {
             QueueOrder::OldestFirst => pb::QueueOrder::OldestFirst,
             QueueOrder::MostUncertainFirst => pb::QueueOrder::MostUncertainFirst,
         } as i32,
         fit_deadline_seconds: labeling.fit_deadline_seconds,
+        webhook: labeling.webhook.as_ref().map(|hook| pb::Webhook {
+            url: hook.url.clone(),
+            batch: hook.batch,
+            timeout_ms: hook.timeout_ms,
+        }),
     }
 }
 

@@ -190,6 +190,7 @@ async fn worker(
     uplink.connect().await?;
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (0xA5A5_0000 + index as u64));
     let mut episode: u64 = 0;
+    let labels_later = spec.labeling.labels_arrive_later();
     tracing::info!(worker = %name, session = %opened.session_id, env = env_spec.name, "worker started");
 
     while !acting.completed {
@@ -223,7 +224,8 @@ async fn worker(
                 observation: std::mem::replace(&mut observation, transition.observation),
                 executed_action: Some(action_to_proto(&executed)),
                 learner_action: Some(action_to_proto(&learner_action)),
-                expert_label: Some(action_to_proto(&expert_label)),
+                // When labels come from people or an expert service, the step waits for them.
+                expert_label: (!labels_later).then(|| action_to_proto(&expert_label)),
                 reward: transition.reward,
                 done,
                 policy_version: acting.version,
