@@ -21,6 +21,7 @@ fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
         expert: pb::ExpertKind::Human as i32,
         order: pb::QueueOrder::OldestFirst as i32,
         fit_deadline_seconds: None,
+        webhook: None,
     });
     spec
 }
