@@ -119,6 +119,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     // 1. Over gRPC: a real server on loopback, K sessions streaming concurrently.
     let grpc_dir = temp_dir("grpc");
     let shutdown = CancellationToken::new();
+    let (tokens, admin_token, worker_token) = crate::auth::Tokens::generate();
     let server = server::start(
         ServeOptions {
             grpc_addr: "127.0.0.1:0".parse().expect("a valid address"),
@@ -130,12 +131,14 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
                 .max(crate::service::DEFAULT_MAX_BATCH_STEPS as usize)
                 as u32,
             announce: false,
+            tokens,
         },
         shutdown,
     )
     .await?;
-    let channel = crate::worker::channel(&server.grpc_url())?;
-    let run = pb::runs_client::RunsClient::new(channel.clone())
+    let admin = crate::worker::channel(&server.grpc_url(), Some(&admin_token))?;
+    let channel = crate::worker::channel(&server.grpc_url(), Some(&worker_token))?;
+    let run = pb::runs_client::RunsClient::new(admin)
         .create_run(pb::CreateRunRequest {
             spec: Some(run_spec_to_proto(&bench_spec(args.obs_dim))),
         })

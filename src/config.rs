@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Deserialize;
 
+use crate::auth::Tokens;
 use crate::server::ServeOptions;
 use crate::service::DEFAULT_MAX_BATCH_STEPS;
 use crate::store::Durability;
@@ -39,6 +40,11 @@ pub struct ServeArgs {
     /// The largest batch of steps accepted [default: 4096].
     #[arg(long, env = "APPRENTICE_MAX_BATCH_STEPS")]
     pub max_batch_steps: Option<u32>,
+    /// Access tokens as `role:token` entries separated by commas (roles: worker, labeler,
+    /// admin). Only from the environment or the config file, never a flag: other users of the
+    /// machine can read command lines.
+    #[arg(skip)]
+    pub tokens_env: Option<String>,
 }
 
 /// The config file's shape; unknown keys are an error, so a typo does not pass silently.
@@ -50,6 +56,8 @@ pub struct FileConfig {
     pub data_dir: Option<PathBuf>,
     pub durability: Option<Durability>,
     pub max_batch_steps: Option<u32>,
+    /// `["admin:…", "worker:…", "labeler:…"]`
+    pub tokens: Option<Vec<String>>,
 }
 
 impl FileConfig {
@@ -75,6 +83,16 @@ impl ServeArgs {
             (1..=1_000_000).contains(&max_batch_steps),
             "max_batch_steps must be in 1..=1000000, not {max_batch_steps}"
         );
+        let tokens_env = self
+            .tokens_env
+            .clone()
+            .or_else(|| std::env::var("APPRENTICE_TOKENS").ok());
+        let tokens = match (&tokens_env, &file.tokens) {
+            (Some(env), _) => Tokens::parse(env.split(',')),
+            (None, Some(list)) => Tokens::parse(list.iter().map(String::as_str)),
+            (None, None) => Ok(Tokens::default()),
+        }
+        .map_err(|e| anyhow::anyhow!("access tokens: {e}"))?;
         Ok(ServeOptions {
             grpc_addr: self
                 .grpc_addr
@@ -92,6 +110,7 @@ impl ServeArgs {
             durability: self.durability.or(file.durability).unwrap_or_default(),
             max_batch_steps,
             announce: true,
+            tokens,
         })
     }
 }
@@ -117,12 +136,14 @@ mod tests {
             data_dir: None,
             durability: None,
             max_batch_steps: None,
+            tokens_env: Some("admin:0123456789abcdef".into()),
         };
         let options = args.resolve().expect("resolves");
         assert_eq!(options.grpc_addr.port(), 7000);
         assert_eq!(options.http_addr.port(), 6001);
         assert_eq!(options.max_batch_steps, 512);
         assert_eq!(options.data_dir, PathBuf::from(DEFAULT_DATA_DIR));
+        assert!(!options.tokens.is_empty());
 
         std::fs::write(&path, "grpc_adr = \"0.0.0.0:6000\"\n").expect("write config");
         let err = args.resolve().expect_err("a typo is an error");

@@ -94,11 +94,12 @@ fn spec(args: &DemoArgs, algorithm: Algorithm) -> anyhow::Result<RunSpec> {
 /// Follows a run's versions over `WatchPolicy` and moves its progress bar.
 async fn follow(
     grpc_url: String,
+    token: String,
     run_id: String,
     label: &'static str,
     bar: ProgressBar,
 ) -> anyhow::Result<()> {
-    let channel = worker::channel(&grpc_url)?;
+    let channel = worker::channel(&grpc_url, Some(&token))?;
     let mut policies = pb::policies_client::PoliciesClient::new(channel.clone());
     let mut runs = pb::runs_client::RunsClient::new(channel);
     let mut updates = policies
@@ -144,6 +145,9 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         }
     }
     let shutdown = CancellationToken::new();
+    // The demo runs with access control on, as a deployment should: an admin token creates
+    // the runs, a worker token streams the rollouts.
+    let (tokens, admin_token, worker_token) = crate::auth::Tokens::generate();
     let server = server::start(
         ServeOptions {
             grpc_addr: "127.0.0.1:0".parse().expect("a valid address"),
@@ -152,6 +156,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             durability: Durability::Normal,
             max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
             announce: false,
+            tokens,
         },
         shutdown.clone(),
     )
@@ -168,7 +173,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         server.service.store.path().display()
     );
 
-    let mut runs_client = pb::runs_client::RunsClient::new(worker::channel(&grpc_url)?);
+    let mut runs_client =
+        pb::runs_client::RunsClient::new(worker::channel(&grpc_url, Some(&admin_token))?);
     let mut created = Vec::new();
     for (algorithm, label) in [(Algorithm::Bc, "BC"), (Algorithm::Dagger, "DAgger")] {
         let run = runs_client
@@ -194,7 +200,13 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         bar.set_style(style.clone());
         bar.set_message(format!("{label:<6} collecting"));
         bar.enable_steady_tick(Duration::from_millis(200));
-        tasks.spawn(follow(grpc_url.clone(), run_id.clone(), label, bar));
+        tasks.spawn(follow(
+            grpc_url.clone(),
+            admin_token.clone(),
+            run_id.clone(),
+            label,
+            bar,
+        ));
         let options = WorkerOptions {
             server: grpc_url.clone(),
             run_id: run_id.clone(),
@@ -202,6 +214,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             workers: args.workers_per_run,
             batch_steps: DEFAULT_BATCH_STEPS,
             name: format!("demo-{}", label.to_lowercase()),
+            token: Some(worker_token.clone()),
         };
         let (shutdown, stats) = (shutdown.clone(), stats.clone());
         tasks.spawn(async move { worker::run_workers(options, shutdown, stats).await });

@@ -10,6 +10,7 @@
 //! `demo`, `bench` and `report` (what the command line runs for people).
 
 pub mod algo;
+pub mod auth;
 pub mod bench;
 pub mod config;
 pub mod demo;

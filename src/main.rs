@@ -42,7 +42,8 @@ enum Command {
     /// Run the server: gRPC (rollouts, runs, policies, health, reflection) and HTTP (JSON API,
     /// /metrics). Stops cleanly on SIGINT or SIGTERM.
     Serve(ServeArgs),
-    /// Run K rollout workers for a run on a built-in simulator.
+    /// Run K rollout workers for a run on a built-in simulator. A server with access control
+    /// wants a worker token in APPRENTICE_TOKEN.
     Worker(WorkerArgs),
     /// BC vs DAgger on the built-in track, server and workers in this process; prints a table
     /// and writes a CSV and an SVG plot.
@@ -77,6 +78,10 @@ struct WorkerArgs {
     #[arg(long, default_value = "worker")]
     name: String,
 }
+
+/// The worker's bearer token, from the environment only (command lines are visible to other
+/// users of the machine).
+const WORKER_TOKEN_ENV: &str = "APPRENTICE_TOKEN";
 
 fn init_tracing(format: LogFormat, default_level: &str) {
     let filter =
@@ -155,6 +160,9 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 workers: args.workers,
                 batch_steps: args.batch_steps.max(1),
                 name: args.name,
+                token: std::env::var(WORKER_TOKEN_ENV)
+                    .ok()
+                    .filter(|t| !t.is_empty()),
             };
             let stats = Arc::new(WorkerStats::default());
             apprentice::worker::run_workers(options, shutdown, stats.clone())

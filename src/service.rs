@@ -247,6 +247,8 @@ pub struct Service {
     pub store: Store,
     /// The time leases are measured by.
     pub clock: Arc<dyn crate::queue::Clock>,
+    /// Who may call what.
+    pub tokens: crate::auth::Tokens,
     pub metrics: Arc<Metrics>,
     pub max_batch_steps: u32,
     pub shutdown: CancellationToken,
@@ -271,10 +273,12 @@ impl Service {
         max_batch_steps: u32,
         shutdown: CancellationToken,
         clock: Arc<dyn crate::queue::Clock>,
+        tokens: crate::auth::Tokens,
     ) -> anyhow::Result<Arc<Self>> {
         let service = Arc::new(Service {
             store,
             clock,
+            tokens,
             metrics,
             max_batch_steps,
             shutdown,

@@ -38,7 +38,7 @@ fn unlabeled(episode: u64, t0: u32, n: u32) -> Vec<pb::Step> {
 }
 
 async fn post(base: &str, path: &str, body: Value) -> (reqwest::StatusCode, Value) {
-    let response = reqwest::Client::new()
+    let response = http()
         .post(format!("{base}{path}"))
         .json(&body)
         .send()
@@ -49,7 +49,9 @@ async fn post(base: &str, path: &str, body: Value) -> (reqwest::StatusCode, Valu
 }
 
 async fn get(base: &str, path: &str) -> Value {
-    reqwest::get(format!("{base}{path}"))
+    http()
+        .get(format!("{base}{path}"))
+        .send()
         .await
         .expect("request")
         .json()

@@ -142,6 +142,7 @@ async fn built_in_workers_drive_a_run_to_completion_through_a_server_restart() {
         workers: 2,
         batch_steps: 50,
         name: "test".into(),
+        token: Some(WORKER_TOKEN.into()),
     };
     let workers = tokio::spawn(worker::run_workers(
         options,
@@ -199,7 +200,7 @@ async fn built_in_workers_drive_a_run_to_completion_through_a_server_restart() {
 async fn the_http_api_creates_lists_and_reports_runs() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
-    let http = reqwest::Client::new();
+    let http = http();
     let base = app.server.http_url();
 
     let spec = serde_json::json!({
@@ -413,6 +414,7 @@ async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
         workers: 1,
         batch_steps: 128,
         name: "cartpole".into(),
+        token: Some(WORKER_TOKEN.into()),
     };
     let stats = Arc::new(WorkerStats::default());
     worker::run_workers(options, CancellationToken::new(), stats)

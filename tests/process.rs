@@ -33,6 +33,10 @@ fn serve(data_dir: &Path) -> Served {
         ])
         .arg(data_dir)
         .env("RUST_LOG", "warn")
+        .env(
+            "APPRENTICE_TOKENS",
+            format!("admin:{ADMIN_TOKEN},worker:{WORKER_TOKEN}"),
+        )
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -66,10 +70,10 @@ fn signal(child: &Child, name: &str) {
 async fn client(
     url: &str,
 ) -> (
-    pb::runs_client::RunsClient<tonic::transport::Channel>,
-    pb::rollouts_client::RolloutsClient<tonic::transport::Channel>,
+    pb::runs_client::RunsClient<apprentice::worker::AuthChannel>,
+    pb::rollouts_client::RolloutsClient<apprentice::worker::AuthChannel>,
 ) {
-    let channel = apprentice::worker::channel(url).expect("a valid URL");
+    let channel = apprentice::worker::channel(url, Some(ADMIN_TOKEN)).expect("a valid URL");
     (
         pb::runs_client::RunsClient::new(channel.clone()),
         pb::rollouts_client::RolloutsClient::new(channel),
@@ -145,7 +149,9 @@ async fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
 async fn sigterm_drains_and_exits_zero_keeping_the_data() {
     let dir = tempfile::tempdir().expect("temp dir");
     let mut served = serve(dir.path());
-    let health = reqwest::get(format!("{}/healthz", served.http_url))
+    let health = http()
+        .get(format!("{}/healthz", served.http_url))
+        .send()
         .await
         .expect("healthz");
     assert_eq!(health.status(), reqwest::StatusCode::OK);

@@ -86,7 +86,9 @@ fn unlabeled(n: u32) -> Vec<pb::Step> {
 }
 
 async fn queue_stats(base: &str, run_id: &str) -> Value {
-    reqwest::get(format!("{base}/v1/runs/{run_id}/queue/stats"))
+    http()
+        .get(format!("{base}/v1/runs/{run_id}/queue/stats"))
+        .send()
         .await
         .expect("stats")
         .json()
@@ -126,7 +128,9 @@ async fn a_webhook_outage_loses_nothing_and_the_queue_drains_when_it_returns() {
         40,
         "every request is still queued: {stats}"
     );
-    let metrics = reqwest::get(format!("{base}/metrics"))
+    let metrics = http()
+        .get(format!("{base}/metrics"))
+        .send()
         .await
         .expect("metrics")
         .text()

@@ -46,6 +46,10 @@ pub enum ApiError {
     Conflict(String),
     #[error("the server is shutting down")]
     Unavailable,
+    #[error("a valid bearer token is required (authorization: Bearer <token>)")]
+    Unauthenticated,
+    #[error("{0}")]
+    PermissionDenied(String),
     #[error("internal error: {0}")]
     Internal(#[from] anyhow::Error),
 }
@@ -65,6 +69,8 @@ impl From<ApiError> for tonic::Status {
             ApiError::FailedPrecondition(_) => tonic::Status::failed_precondition(message),
             ApiError::Conflict(_) => tonic::Status::aborted(message),
             ApiError::Unavailable => tonic::Status::unavailable(message),
+            ApiError::Unauthenticated => tonic::Status::unauthenticated(message),
+            ApiError::PermissionDenied(_) => tonic::Status::permission_denied(message),
             ApiError::Internal(ref inner) => {
                 tracing::error!(error = %inner, "internal error");
                 tonic::Status::internal("internal error; see the server log")
@@ -81,6 +87,8 @@ impl IntoResponse for ApiError {
             ApiError::FailedPrecondition(_) => (StatusCode::PRECONDITION_FAILED, None),
             ApiError::Conflict(_) => (StatusCode::CONFLICT, None),
             ApiError::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, None),
+            ApiError::Unauthenticated => (StatusCode::UNAUTHORIZED, None),
+            ApiError::PermissionDenied(_) => (StatusCode::FORBIDDEN, None),
             ApiError::Internal(inner) => {
                 tracing::error!(error = %inner, "internal error");
                 (StatusCode::INTERNAL_SERVER_ERROR, None)

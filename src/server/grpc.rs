@@ -13,6 +13,7 @@ use super::convert::{
     action_to_proto, policy_to_proto, run_spec_from_proto, run_to_proto, status_to_proto,
     step_from_proto,
 };
+use crate::auth::Permission;
 use crate::domain::{ApiError, FieldError, RunStatus};
 use crate::proto as pb;
 use crate::service::{BatchReceipt, Service};
@@ -31,6 +32,15 @@ impl Grpc {
     pub fn new(service: Arc<Service>) -> Self {
         Grpc { service }
     }
+
+    /// Checks the call's bearer token against what it needs.
+    fn authorize<T>(&self, request: &Request<T>, needed: Permission) -> Result<(), Status> {
+        let header = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
+        Ok(self.service.tokens.authorize(header, needed)?)
+    }
 }
 
 fn invalid(err: FieldError) -> Status {
@@ -43,6 +53,7 @@ impl pb::runs_server::Runs for Grpc {
         &self,
         request: Request<pb::CreateRunRequest>,
     ) -> Result<Response<pb::Run>, Status> {
+        self.authorize(&request, Permission::Administer)?;
         let spec = request
             .into_inner()
             .spec
@@ -56,14 +67,16 @@ impl pb::runs_server::Runs for Grpc {
         &self,
         request: Request<pb::GetRunRequest>,
     ) -> Result<Response<pb::Run>, Status> {
+        self.authorize(&request, Permission::Read)?;
         let run = self.service.run(&request.into_inner().run_id)?;
         Ok(Response::new(run_to_proto(&run.snapshot())))
     }
 
     async fn list_runs(
         &self,
-        _request: Request<pb::ListRunsRequest>,
+        request: Request<pb::ListRunsRequest>,
     ) -> Result<Response<pb::ListRunsResponse>, Status> {
+        self.authorize(&request, Permission::Read)?;
         let runs = self
             .service
             .runs()
@@ -102,6 +115,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
         &self,
         request: Request<pb::OpenSessionRequest>,
     ) -> Result<Response<pb::OpenSessionResponse>, Status> {
+        self.authorize(&request, Permission::Rollout)?;
         let request = request.into_inner();
         let resume = (!request.session_id.is_empty()).then_some(request.session_id.as_str());
         let worker = if request.worker.is_empty() {
@@ -134,6 +148,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
         &self,
         request: Request<Streaming<pb::StepBatch>>,
     ) -> Result<Response<Self::StreamStepsStream>, Status> {
+        self.authorize(&request, Permission::Rollout)?;
         let mut inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(32);
         let service = self.service.clone();
@@ -192,6 +207,7 @@ impl pb::policies_server::Policies for Grpc {
         &self,
         request: Request<pb::GetPolicyRequest>,
     ) -> Result<Response<pb::GetPolicyResponse>, Status> {
+        self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
         let run = self.service.run(&request.run_id)?;
         let state = run.state();
@@ -220,6 +236,7 @@ impl pb::policies_server::Policies for Grpc {
         &self,
         request: Request<pb::WatchPolicyRequest>,
     ) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
         let run = self.service.run(&request.run_id)?;
         let mut changes = run.subscribe();
@@ -269,6 +286,7 @@ impl pb::policies_server::Policies for Grpc {
         &self,
         request: Request<pb::ActRequest>,
     ) -> Result<Response<pb::ActResponse>, Status> {
+        self.authorize(&request, Permission::Rollout)?;
         let request = request.into_inner();
         let run = self.service.run(&request.run_id)?;
         let dim = run.spec.observation_dim as usize;

@@ -13,19 +13,22 @@
 //! | POST | `/v1/runs/{id}/queue/skip` | set a lease's requests aside; they are not offered again |
 //! | GET | `/v1/runs/{id}/queue?state=&after=&limit=` | a page of the queue |
 //! | GET | `/v1/runs/{id}/queue/stats` | depth, oldest waiting request, labels per labeler |
-//! | GET | `/metrics` | Prometheus text format |
+//! | GET | `/metrics` | Prometheus text format (no token needed) |
 //! | GET | `/healthz` | 200 "ok" while serving |
 
+use std::marker::PhantomData;
 use std::sync::Arc;
 
 use axum::extract::rejection::{JsonRejection, QueryRejection};
-use axum::extract::{Path, Query, State};
+use axum::extract::{FromRequestParts, Path, Query, State};
+use axum::http::request::Parts;
 use axum::http::{header, StatusCode};
 use axum::response::IntoResponse;
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::Deserialize;
 
+use crate::auth::Permission;
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
 use crate::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
@@ -59,6 +62,7 @@ fn body<T>(body: Result<Json<T>, JsonRejection>) -> Result<T, ApiError> {
 
 async fn create_run(
     State(service): State<Arc<Service>>,
+    _auth: Auth<AdministerNeed>,
     spec: Result<Json<RunSpec>, JsonRejection>,
 ) -> Result<(StatusCode, Json<Run>), ApiError> {
     let spec = body(spec)?;
@@ -66,12 +70,13 @@ async fn create_run(
     Ok((StatusCode::CREATED, Json(run)))
 }
 
-async fn list_runs(State(service): State<Arc<Service>>) -> Json<Vec<Run>> {
+async fn list_runs(State(service): State<Arc<Service>>, _auth: Auth<ReadNeed>) -> Json<Vec<Run>> {
     Json(service.runs().iter().map(|r| r.snapshot()).collect())
 }
 
 async fn get_run(
     State(service): State<Arc<Service>>,
+    _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Run>, ApiError> {
     Ok(Json(service.run(&id)?.snapshot()))
@@ -85,6 +90,7 @@ struct PolicyQuery {
 
 async fn get_policy(
     State(service): State<Arc<Service>>,
+    _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
@@ -146,6 +152,7 @@ async fn metrics(State(service): State<Arc<Service>>) -> impl IntoResponse {
 
 async fn lease(
     State(service): State<Arc<Service>>,
+    _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     request: Result<Json<LeaseRequest>, JsonRejection>,
 ) -> Result<Json<Lease>, ApiError> {
@@ -154,6 +161,7 @@ async fn lease(
 
 async fn submit_labels(
     State(service): State<Arc<Service>>,
+    _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     submission: Result<Json<Submission>, JsonRejection>,
 ) -> Result<Json<SubmissionReceipt>, ApiError> {
@@ -162,6 +170,7 @@ async fn submit_labels(
 
 async fn release(
     State(service): State<Arc<Service>>,
+    _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     end: Result<Json<EndLease>, JsonRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
@@ -171,6 +180,7 @@ async fn release(
 
 async fn skip(
     State(service): State<Arc<Service>>,
+    _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     end: Result<Json<EndLease>, JsonRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
@@ -193,6 +203,7 @@ fn default_page() -> u32 {
 
 async fn list_queue(
     State(service): State<Arc<Service>>,
+    _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     query: Result<Query<QueueQuery>, QueryRejection>,
 ) -> Result<Json<Vec<RequestRow>>, ApiError> {
@@ -205,7 +216,48 @@ async fn list_queue(
 
 async fn queue_stats(
     State(service): State<Arc<Service>>,
+    _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<QueueStats>, ApiError> {
     Ok(Json(service.queue_stats(&id).await?))
+}
+
+/// A handler argument that admits the request only with a token allowing `P`.
+pub struct Auth<P>(PhantomData<P>);
+
+/// What a route needs, as a type.
+pub trait Need {
+    const PERMISSION: Permission;
+}
+
+pub struct ReadNeed;
+pub struct LabelNeed;
+pub struct AdministerNeed;
+
+impl Need for ReadNeed {
+    const PERMISSION: Permission = Permission::Read;
+}
+
+impl Need for LabelNeed {
+    const PERMISSION: Permission = Permission::Label;
+}
+
+impl Need for AdministerNeed {
+    const PERMISSION: Permission = Permission::Administer;
+}
+
+impl<P: Need + Send> FromRequestParts<Arc<Service>> for Auth<P> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut Parts,
+        service: &Arc<Service>,
+    ) -> Result<Self, ApiError> {
+        let header = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok());
+        service.tokens.authorize(header, P::PERMISSION)?;
+        Ok(Auth(PhantomData))
+    }
 }

@@ -16,6 +16,7 @@ use tokio::task::JoinHandle;
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 
+use crate::auth::Tokens;
 use crate::metrics::Metrics;
 use crate::proto as pb;
 use crate::queue::{Clock, SystemClock};
@@ -42,6 +43,8 @@ pub struct ServeOptions {
     pub max_batch_steps: u32,
     /// Print `apprentice listening: grpc=ADDR http=ADDR` on stdout once bound.
     pub announce: bool,
+    /// Bearer tokens and their roles; none configured means an open server.
+    pub tokens: Tokens,
 }
 
 /// A server started in this process.
@@ -97,12 +100,18 @@ pub async fn start_with_clock(
     let store = Store::open(&options.data_dir, options.durability).await?;
     tracing::info!(database = %store.path().display(), "opened the dataset");
     let metrics = Arc::new(Metrics::default());
+    if options.tokens.is_empty() {
+        tracing::warn!(
+            "no access tokens configured: anyone who reaches the ports may use every API"
+        );
+    }
     let service = Service::start(
         store,
         metrics,
         options.max_batch_steps,
         shutdown.clone(),
         clock,
+        options.tokens.clone(),
     )
     .await?;
 

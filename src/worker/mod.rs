@@ -17,6 +17,8 @@ use anyhow::Context;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
 use crate::algo::dagger::expert_executes;
@@ -44,6 +46,8 @@ pub struct WorkerOptions {
     pub batch_steps: usize,
     /// Prefix of the worker names reported to the server.
     pub name: String,
+    /// The bearer token of a worker (or admin) role, when the server requires one.
+    pub token: Option<String>,
 }
 
 /// Counters shared by the workers of one `run_workers` call.
@@ -55,13 +59,43 @@ pub struct WorkerStats {
     pub reconnects: AtomicU64,
 }
 
-/// Connects lazily: the channel dials on first use and redials after a drop.
-pub fn channel(server: &str) -> anyhow::Result<Channel> {
-    Ok(Endpoint::from_shared(server.to_string())
+/// Adds `authorization: Bearer <token>` to every call when a token is set.
+#[derive(Clone)]
+pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+impl tonic::service::Interceptor for BearerToken {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// A channel that presents the caller's token.
+pub type AuthChannel = InterceptedService<Channel, BearerToken>;
+
+/// Connects lazily (the channel dials on first use and redials after a drop), presenting
+/// `token` as a bearer token when one is given.
+pub fn channel(server: &str, token: Option<&str>) -> anyhow::Result<AuthChannel> {
+    let inner = Endpoint::from_shared(server.to_string())
         .with_context(|| format!("{server:?} is not a valid server URL"))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
-        .connect_lazy())
+        .connect_lazy();
+    let header = token
+        .map(|t| {
+            format!("Bearer {t}")
+                .parse::<MetadataValue<Ascii>>()
+                .context("the token has characters a header cannot carry")
+        })
+        .transpose()?;
+    Ok(InterceptedService::new(inner, BearerToken(header)))
 }
 
 /// Runs `options.workers` workers until the run completes or `shutdown` fires.
@@ -70,7 +104,7 @@ pub async fn run_workers(
     shutdown: CancellationToken,
     stats: Arc<WorkerStats>,
 ) -> anyhow::Result<()> {
-    let channel = channel(&options.server)?;
+    let channel = channel(&options.server, options.token.as_deref())?;
     let mut tasks = tokio::task::JoinSet::new();
     for index in 0..options.workers.max(1) {
         let (options, channel, shutdown, stats) = (
@@ -108,7 +142,7 @@ struct Acting {
 
 /// Fetches a version's weights, retrying with backoff while the server is restarting.
 async fn fetch_policy(
-    policies: &mut PoliciesClient<Channel>,
+    policies: &mut PoliciesClient<AuthChannel>,
     run_id: &str,
     version: u32,
 ) -> anyhow::Result<LinearPolicy> {
@@ -147,7 +181,7 @@ async fn fetch_policy(
 async fn worker(
     index: usize,
     options: WorkerOptions,
-    channel: Channel,
+    channel: AuthChannel,
     stats: Arc<WorkerStats>,
 ) -> anyhow::Result<()> {
     let mut rollouts = RolloutsClient::new(channel.clone())
@@ -284,7 +318,7 @@ fn observe_acks(acks: &[pb::BatchAck], acting: &mut Acting) {
 
 /// Blocks on `WatchPolicy` until a version newer than the one acting is published.
 async fn wait_for_next_version(
-    policies: &mut PoliciesClient<Channel>,
+    policies: &mut PoliciesClient<AuthChannel>,
     run_id: &str,
     acting: &mut Acting,
 ) -> anyhow::Result<()> {
@@ -332,7 +366,7 @@ async fn wait_for_next_version(
 }
 
 async fn open_with_retry(
-    rollouts: &mut RolloutsClient<Channel>,
+    rollouts: &mut RolloutsClient<AuthChannel>,
     run_id: &str,
     worker: &str,
 ) -> anyhow::Result<pb::OpenSessionResponse> {

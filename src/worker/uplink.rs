@@ -13,7 +13,6 @@ use std::time::Duration;
 use futures::FutureExt;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
 use tonic::{Code, Status, Streaming};
 
 use crate::proto as pb;
@@ -40,7 +39,7 @@ pub fn is_retryable(status: &Status) -> bool {
 }
 
 pub struct Uplink {
-    client: RolloutsClient<Channel>,
+    client: RolloutsClient<super::AuthChannel>,
     run_id: String,
     pub session_id: String,
     next_sequence: u64,
@@ -52,7 +51,11 @@ pub struct Uplink {
 }
 
 impl Uplink {
-    pub fn new(client: RolloutsClient<Channel>, run_id: String, session_id: String) -> Self {
+    pub fn new(
+        client: RolloutsClient<super::AuthChannel>,
+        run_id: String,
+        session_id: String,
+    ) -> Self {
         Uplink {
             client,
             run_id,

@@ -10,22 +10,45 @@ use apprentice::proto as pb;
 use apprentice::queue::{Clock, SystemClock};
 use apprentice::server::{self, RunningServer, ServeOptions};
 use apprentice::store::Durability;
+use apprentice::worker::AuthChannel;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::Channel;
+
+/// The servers of the tests run with access control on, with one token of each role.
+pub const ADMIN_TOKEN: &str = "test-admin-token-0001";
+pub const WORKER_TOKEN: &str = "test-worker-token-0001";
+pub const LABELER_TOKEN: &str = "test-labeler-token-001";
+
+/// An HTTP client that presents `token`.
+pub fn http_as(token: &str) -> reqwest::Client {
+    let mut headers = reqwest::header::HeaderMap::new();
+    headers.insert(
+        reqwest::header::AUTHORIZATION,
+        format!("Bearer {token}").parse().expect("a valid header"),
+    );
+    reqwest::Client::builder()
+        .default_headers(headers)
+        .build()
+        .expect("a client")
+}
+
+/// An HTTP client with the admin token.
+pub fn http() -> reqwest::Client {
+    http_as(ADMIN_TOKEN)
+}
 
 pub struct TestApp {
     pub server: RunningServer,
-    pub channel: Channel,
+    pub channel: AuthChannel,
 }
 
 impl TestApp {
-    pub fn runs(&self) -> pb::runs_client::RunsClient<Channel> {
+    pub fn runs(&self) -> pb::runs_client::RunsClient<AuthChannel> {
         pb::runs_client::RunsClient::new(self.channel.clone())
     }
-    pub fn rollouts(&self) -> pb::rollouts_client::RolloutsClient<Channel> {
+    pub fn rollouts(&self) -> pb::rollouts_client::RolloutsClient<AuthChannel> {
         pb::rollouts_client::RolloutsClient::new(self.channel.clone())
     }
-    pub fn policies(&self) -> pb::policies_client::PoliciesClient<Channel> {
+    pub fn policies(&self) -> pb::policies_client::PoliciesClient<AuthChannel> {
         pb::policies_client::PoliciesClient::new(self.channel.clone())
     }
 }
@@ -64,13 +87,20 @@ pub async fn spawn_app_with_clock(
             durability: Durability::Normal,
             max_batch_steps,
             announce: false,
+            tokens: apprentice::auth::Tokens::parse([
+                &*format!("admin:{ADMIN_TOKEN}"),
+                &*format!("worker:{WORKER_TOKEN}"),
+                &*format!("labeler:{LABELER_TOKEN}"),
+            ])
+            .expect("valid tokens"),
         },
         CancellationToken::new(),
         clock,
     )
     .await
     .expect("the server starts");
-    let channel = apprentice::worker::channel(&server.grpc_url()).expect("a valid URL");
+    let channel =
+        apprentice::worker::channel(&server.grpc_url(), Some(ADMIN_TOKEN)).expect("a valid URL");
     TestApp { server, channel }
 }
 

@@ -1,0 +1,224 @@
+//! Access control: bearer tokens with roles, on gRPC and HTTP alike.
+//!
+//! | role | may |
+//! | --- | --- |
+//! | `worker` | open sessions and stream rollouts, fetch and watch policies, act, read runs |
+//! | `labeler` | lease and submit labels, read the queue, read runs and policies |
+//! | `admin` | everything, including creating runs |
+//!
+//! Tokens come from the config file (`tokens = ["admin:…", "worker:…"]`) or the environment
+//! (`APPRENTICE_TOKENS="admin:…,worker:…"`), never from the command line, where other users of
+//! the machine could read them. They are compared in constant time and never logged. With no
+//! token configured the server is open, and says so at start. Health checks, reflection,
+//! `/healthz` and `/metrics` need no token.
+
+use std::fmt;
+
+use crate::domain::ApiError;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Worker,
+    Labeler,
+    Admin,
+}
+
+/// What a call needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Permission {
+    /// Read runs and policies.
+    Read,
+    /// Stream rollouts, act.
+    Rollout,
+    /// Lease and submit labels, read the queue.
+    Label,
+    /// Create and change runs.
+    Administer,
+}
+
+impl Role {
+    pub fn allows(self, permission: Permission) -> bool {
+        matches!(
+            (self, permission),
+            (Role::Admin, _)
+                | (_, Permission::Read)
+                | (Role::Worker, Permission::Rollout)
+                | (Role::Labeler, Permission::Label)
+        )
+    }
+
+    fn parse(text: &str) -> Option<Role> {
+        match text {
+            "worker" => Some(Role::Worker),
+            "labeler" => Some(Role::Labeler),
+            "admin" => Some(Role::Admin),
+            _ => None,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Worker => "worker",
+            Role::Labeler => "labeler",
+            Role::Admin => "admin",
+        }
+    }
+}
+
+/// The configured tokens. `Debug` shows the roles only.
+#[derive(Clone, Default)]
+pub struct Tokens {
+    entries: Vec<(Vec<u8>, Role)>,
+}
+
+impl fmt::Debug for Tokens {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let roles: Vec<&str> = self.entries.iter().map(|(_, r)| r.as_str()).collect();
+        write!(f, "Tokens({} configured: {roles:?})", self.entries.len())
+    }
+}
+
+/// Equal in time that depends only on the lengths, not on where the bytes differ.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+impl Tokens {
+    /// Parses `role:token` entries. Tokens must be at least 16 characters.
+    pub fn parse<'a>(entries: impl IntoIterator<Item = &'a str>) -> Result<Tokens, String> {
+        let mut tokens = Tokens::default();
+        for (k, entry) in entries.into_iter().enumerate() {
+            let entry = entry.trim();
+            if entry.is_empty() {
+                continue;
+            }
+            let Some((role, token)) = entry.split_once(':') else {
+                return Err(format!(
+                    "token {k}: write it as role:token (role is worker, labeler or admin)"
+                ));
+            };
+            let role = Role::parse(role.trim()).ok_or_else(|| {
+                format!("token {k}: role {role:?} is not worker, labeler or admin")
+            })?;
+            if token.len() < 16 {
+                return Err(format!(
+                    "token {k} ({}): use at least 16 characters",
+                    role.as_str()
+                ));
+            }
+            tokens.entries.push((token.as_bytes().to_vec(), role));
+        }
+        Ok(tokens)
+    }
+
+    /// Fresh random tokens for a server and its clients in one process (the demo, the
+    /// benchmark): `(tokens, admin token, worker token)`.
+    pub fn generate() -> (Tokens, String, String) {
+        let admin = uuid::Uuid::new_v4().simple().to_string();
+        let worker = uuid::Uuid::new_v4().simple().to_string();
+        let tokens = Tokens {
+            entries: vec![
+                (admin.as_bytes().to_vec(), Role::Admin),
+                (worker.as_bytes().to_vec(), Role::Worker),
+            ],
+        };
+        (tokens, admin, worker)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Checks an `authorization` header value against what the call needs.
+    pub fn authorize(&self, header: Option<&str>, needed: Permission) -> Result<(), ApiError> {
+        if self.entries.is_empty() {
+            return Ok(());
+        }
+        let presented = header
+            .and_then(|h| {
+                h.strip_prefix("Bearer ")
+                    .or_else(|| h.strip_prefix("bearer "))
+            })
+            .ok_or(ApiError::Unauthenticated)?
+            .trim()
+            .as_bytes();
+        // Every entry is compared, so the time taken does not tell which one matched.
+        let mut role = None;
+        for (token, r) in &self.entries {
+            if constant_time_eq(token, presented) {
+                role = Some(*r);
+            }
+        }
+        let role = role.ok_or(ApiError::Unauthenticated)?;
+        if role.allows(needed) {
+            Ok(())
+        } else {
+            Err(ApiError::PermissionDenied(format!(
+                "a {} token may not {}",
+                role.as_str(),
+                match needed {
+                    Permission::Read => "read",
+                    Permission::Rollout => "stream rollouts",
+                    Permission::Label => "label",
+                    Permission::Administer => "create or change runs",
+                }
+            )))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn roles_grant_what_the_table_says() {
+        let tokens = Tokens::parse([
+            "worker:wwwwwwwwwwwwwwww",
+            "labeler:llllllllllllllll",
+            "admin:aaaaaaaaaaaaaaaa",
+        ])
+        .expect("valid");
+        let check =
+            |token: &str, needed| tokens.authorize(Some(&format!("Bearer {token}")), needed);
+        assert!(check("wwwwwwwwwwwwwwww", Permission::Rollout).is_ok());
+        assert!(matches!(
+            check("wwwwwwwwwwwwwwww", Permission::Label),
+            Err(ApiError::PermissionDenied(_))
+        ));
+        assert!(check("llllllllllllllll", Permission::Label).is_ok());
+        assert!(matches!(
+            check("llllllllllllllll", Permission::Administer),
+            Err(ApiError::PermissionDenied(_))
+        ));
+        assert!(check("aaaaaaaaaaaaaaaa", Permission::Administer).is_ok());
+        assert!(check("llllllllllllllll", Permission::Read).is_ok());
+        assert!(matches!(
+            check("nope-nope-nope-nope", Permission::Read),
+            Err(ApiError::Unauthenticated)
+        ));
+        assert!(matches!(
+            tokens.authorize(None, Permission::Read),
+            Err(ApiError::Unauthenticated)
+        ));
+        assert!(matches!(
+            tokens.authorize(Some("Basic abc"), Permission::Read),
+            Err(ApiError::Unauthenticated)
+        ));
+        assert!(
+            !format!("{tokens:?}").contains("aaaa"),
+            "Debug never shows a token"
+        );
+    }
+
+    #[test]
+    fn malformed_entries_are_refused() {
+        assert!(Tokens::parse(["wizard:aaaaaaaaaaaaaaaa"]).is_err());
+        assert!(Tokens::parse(["admin:short"]).is_err());
+        assert!(Tokens::parse(["just-a-token-without-role"]).is_err());
+        assert!(Tokens::parse([]).expect("empty is fine").is_empty());
+    }
+}

@@ -1,0 +1,192 @@
+//! Access control on both transports: no token or a wrong one is UNAUTHENTICATED / 401, a
+//! token of the wrong role is PERMISSION_DENIED / 403, and each role can do its work.
+
+mod common;
+
+use apprentice::proto as pb;
+use apprentice::worker::channel;
+use common::*;
+use tonic::Code;
+
+#[tokio::test]
+async fn grpc_calls_need_a_token_of_the_right_role() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let url = app.server.grpc_url();
+    let runs_as =
+        |token: Option<&str>| pb::runs_client::RunsClient::new(channel(&url, token).expect("url"));
+    let rollouts_as = |token: Option<&str>| {
+        pb::rollouts_client::RolloutsClient::new(channel(&url, token).expect("url"))
+    };
+    let create = || pb::CreateRunRequest {
+        spec: Some(continuous_spec(3, 10, 1)),
+    };
+
+    let status = runs_as(None)
+        .create_run(create())
+        .await
+        .expect_err("no token");
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let status = runs_as(Some("not-a-token-of-ours"))
+        .list_runs(pb::ListRunsRequest {})
+        .await
+        .expect_err("wrong token");
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let status = runs_as(Some(WORKER_TOKEN))
+        .create_run(create())
+        .await
+        .expect_err("workers don't create runs");
+    assert_eq!(status.code(), Code::PermissionDenied);
+    assert!(status.message().contains("worker"), "{}", status.message());
+
+    let run = runs_as(Some(ADMIN_TOKEN))
+        .create_run(create())
+        .await
+        .expect("admin creates")
+        .into_inner();
+    let open = |run_id: String| pb::OpenSessionRequest {
+        run_id,
+        worker: "auth-test".into(),
+        session_id: String::new(),
+    };
+    let status = rollouts_as(Some(LABELER_TOKEN))
+        .open_session(open(run.id.clone()))
+        .await
+        .expect_err("labelers don't stream rollouts");
+    assert_eq!(status.code(), Code::PermissionDenied);
+    let session = rollouts_as(Some(WORKER_TOKEN))
+        .open_session(open(run.id.clone()))
+        .await
+        .expect("a worker opens a session")
+        .into_inner();
+    let batches = vec![batch(&session.session_id, 1, steps(1, 0, 5, 3, 1))];
+    let status = rollouts_as(None)
+        .stream_steps(tokio_stream::iter(batches.clone()))
+        .await
+        .expect_err("no token, no stream");
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let mut acks = rollouts_as(Some(WORKER_TOKEN))
+        .stream_steps(tokio_stream::iter(batches))
+        .await
+        .expect("a worker streams")
+        .into_inner();
+    assert_eq!(
+        acks.message()
+            .await
+            .expect("healthy")
+            .expect("ack")
+            .committed_steps,
+        5
+    );
+    assert_eq!(
+        get_run(&app, &run.id).await.steps,
+        5,
+        "only the authorised batch is stored"
+    );
+
+    // Health and reflection stay open for probes.
+    let mut health =
+        tonic_health::pb::health_client::HealthClient::new(channel(&url, None).expect("url"));
+    health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .expect("health needs no token");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn http_calls_need_a_token_of_the_right_role() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let spec = serde_json::json!({
+        "name": "auth", "observation_dim": 3,
+        "action_space": {"continuous": {"low": [-1, 0], "high": [1, 1]}},
+        "algorithm": "dagger", "learner": {"kind": "ridge", "lambda": 1.0},
+        "quota": {"steps": 10}, "iterations": 1
+    });
+    let anonymous = reqwest::Client::new();
+    let response = anonymous
+        .post(format!("{base}/v1/runs"))
+        .json(&spec)
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(response.status(), reqwest::StatusCode::UNAUTHORIZED);
+    let body: serde_json::Value = response.json().await.expect("json");
+    assert!(
+        body["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("bearer token")),
+        "{body}"
+    );
+    let response = http_as("wrong-token-wrong-token")
+        .get(format!("{base}/v1/runs"))
+        .send()
+        .await
+        .expect("get");
+    assert_eq!(response.status(), reqwest::StatusCode::UNAUTHORIZED);
+    let response = http_as(WORKER_TOKEN)
+        .post(format!("{base}/v1/runs"))
+        .json(&spec)
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(response.status(), reqwest::StatusCode::FORBIDDEN);
+
+    let run: serde_json::Value = http_as(ADMIN_TOKEN)
+        .post(format!("{base}/v1/runs"))
+        .json(&spec)
+        .send()
+        .await
+        .expect("post")
+        .json()
+        .await
+        .expect("json");
+    let id = run["id"].as_str().expect("id");
+    let lease = serde_json::json!({"labeler": "alice"});
+    let response = http_as(WORKER_TOKEN)
+        .post(format!("{base}/v1/runs/{id}/queue/lease"))
+        .json(&lease)
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(
+        response.status(),
+        reqwest::StatusCode::FORBIDDEN,
+        "workers don't label"
+    );
+    let response = http_as(LABELER_TOKEN)
+        .post(format!("{base}/v1/runs/{id}/queue/lease"))
+        .json(&lease)
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(response.status(), reqwest::StatusCode::OK, "labelers lease");
+    let response = http_as(LABELER_TOKEN)
+        .get(format!("{base}/v1/runs/{id}"))
+        .send()
+        .await
+        .expect("get");
+    assert_eq!(
+        response.status(),
+        reqwest::StatusCode::OK,
+        "every role reads runs"
+    );
+
+    for open in ["/metrics", "/healthz"] {
+        let response = anonymous
+            .get(format!("{base}{open}"))
+            .send()
+            .await
+            .expect("get");
+        assert_eq!(
+            response.status(),
+            reqwest::StatusCode::OK,
+            "{open} needs no token"
+        );
+    }
+    app.server.shutdown().await.expect("clean shutdown");
+}
