@@ -19,7 +19,9 @@ pub const DEFAULT_DATA_DIR: &str = "apprentice-data";
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
-    /// A TOML file with any of: grpc_addr, http_addr, data_dir, durability, max_batch_steps.
+    /// A TOML file with any of: grpc_addr, http_addr, data_dir, durability, max_batch_steps,
+    /// tokens. Access tokens otherwise come from APPRENTICE_TOKENS="role:token,..." (roles:
+    /// worker, labeler, admin); without any the server is open.
     #[arg(long, env = "APPRENTICE_CONFIG")]
     pub config: Option<PathBuf>,
     /// Address of the gRPC API (rollouts, runs, policies, health, reflection)
