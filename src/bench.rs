@@ -87,6 +87,7 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
                 policy_version: 1,
                 beta: 1.0,
                 expert_executed: true,
+                simulator_state: Vec::new(),
             }
         })
         .collect()

@@ -39,6 +39,9 @@ pub struct LabelRequest {
     pub observation: Vec<f32>,
     /// What the learner proposed in this state.
     pub learner_action: Option<Action>,
+    /// The simulator's privileged state, when the worker sent one.
+    #[serde(default)]
+    pub simulator_state: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -147,6 +150,10 @@ impl Service {
                     learner_action: row
                         .learner_action
                         .and_then(|bytes| decode_action(&bytes, space)),
+                    simulator_state: row
+                        .simulator_state
+                        .and_then(|bytes| decode_f32s(&bytes))
+                        .unwrap_or_default(),
                 })
             })
             .collect::<Result<Vec<_>, ApiError>>()?;

@@ -10,7 +10,8 @@
 //! and the logs say so; when the service answers again the queue drains.
 //!
 //! The protocol: `POST url` with
-//! `{"run_id": "...", "requests": [{"request_id": 7, "observation": [...], "learner_action": {...}}]}`;
+//! `{"run_id": "...", "requests": [{"request_id": 7, "observation": [...], "learner_action": {...},
+//! "simulator_state": [...]}]}`;
 //! the answer is `{"labels": [{"request_id": 7, "action": {"continuous": [...]}}]}` (or
 //! `{"discrete": 2}`). Answers for requests not asked about are refused; requests left out
 //! of the answer return to the queue.
@@ -49,6 +50,7 @@ struct ExpertState<'a> {
     request_id: i64,
     observation: &'a [f32],
     learner_action: &'a Option<Action>,
+    simulator_state: &'a [f32],
 }
 
 #[derive(Deserialize)]
@@ -210,6 +212,7 @@ async fn ask(
                 request_id: r.request_id,
                 observation: &r.observation,
                 learner_action: &r.learner_action,
+                simulator_state: &r.simulator_state,
             })
             .collect(),
     };

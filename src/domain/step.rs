@@ -19,7 +19,12 @@ pub struct Step {
     pub policy_version: u32,
     pub beta: f32,
     pub expert_executed: bool,
+    /// The simulator's privileged state, for experts outside the worker (may be empty).
+    pub simulator_state: Vec<f32>,
 }
+
+/// The most values a step's simulator state may hold.
+pub const MAX_SIMULATOR_STATE: usize = 1024;
 
 impl Step {
     /// Checks the step against the run: the observation's dimension and finiteness, every
@@ -65,6 +70,21 @@ impl Step {
             spec.action_space
                 .check(action)
                 .map_err(|m| FieldError::new("expert_label", m))?;
+        }
+        if self.simulator_state.len() > MAX_SIMULATOR_STATE {
+            return Err(FieldError::new(
+                "simulator_state",
+                format!(
+                    "has {} values, more than {MAX_SIMULATOR_STATE}",
+                    self.simulator_state.len()
+                ),
+            ));
+        }
+        if let Some(k) = self.simulator_state.iter().position(|v| !v.is_finite()) {
+            return Err(FieldError::new(
+                format!("simulator_state[{k}]"),
+                "is not a finite number",
+            ));
         }
         if !self.reward.is_finite() {
             return Err(FieldError::new(

@@ -167,6 +167,21 @@ impl Env for CartPole {
         Action::Discrete(u32::from(u > 0.0))
     }
 
+    /// `[x, ẋ, θ, θ̇]`: the observation is the whole state already.
+    fn simulator_state(&self) -> Vec<f32> {
+        self.state.iter().map(|&v| v as f32).collect()
+    }
+
+    fn restore(&mut self, state: &[f32]) -> Result<(), String> {
+        if state.len() != 4 || !state.iter().all(|v| v.is_finite()) {
+            return Err("a cartpole state has 4 finite values (x, x_dot, theta, theta_dot)".into());
+        }
+        for (k, v) in state.iter().enumerate() {
+            self.state[k] = f64::from(*v);
+        }
+        Ok(())
+    }
+
     fn expert_would_intervene(&self) -> bool {
         self.state[2].abs() > INTERVENE_THETA || self.state[0].abs() > INTERVENE_X
     }

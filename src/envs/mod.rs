@@ -68,6 +68,12 @@ pub trait Env: Send {
     fn expert_action(&self) -> Action;
     /// Whether the expert would judge the current state unsafe and take over (rule on privileged state; used later by HG-DAgger).
     fn expert_would_intervene(&self) -> bool;
+    /// The simulator's full, privileged state: what an expert outside the worker (a webhook
+    /// service, a person looking at a drawing) needs to label a step.
+    fn simulator_state(&self) -> Vec<f32>;
+    /// Puts the simulator into a state read from [`simulator_state`](Env::simulator_state),
+    /// so that [`expert_action`](Env::expert_action) labels it. Errors on a malformed state.
+    fn restore(&mut self, state: &[f32]) -> Result<(), String>;
     /// Measures of the current episode so far.
     fn report(&self) -> EpisodeReport;
 }
@@ -176,5 +182,35 @@ mod tests {
             ..r
         };
         assert!((r.falls_per_lap() - 2.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn an_expert_elsewhere_labels_a_restored_state_like_the_original() {
+        for name in KNOWN_ENVS {
+            let spec = EnvSpec {
+                name: name.to_string(),
+                seed: 3,
+                horizon: None,
+            };
+            let mut original = make(&spec).expect("known");
+            let mut elsewhere = make(&spec).expect("known");
+            original.reset(5);
+            for _ in 0..37 {
+                let action = original.expert_action();
+                original.step(&action);
+            }
+            elsewhere
+                .restore(&original.simulator_state())
+                .expect("a state of the right shape");
+            match (original.expert_action(), elsewhere.expert_action()) {
+                (Action::Continuous(a), Action::Continuous(b)) => {
+                    for (x, y) in a.iter().zip(&b) {
+                        assert!((x - y).abs() < 1e-3, "{name}: {a:?} vs {b:?}");
+                    }
+                }
+                (a, b) => assert_eq!(a, b, "{name}"),
+            }
+            assert!(elsewhere.restore(&[1.0]).is_err());
+        }
     }
 }

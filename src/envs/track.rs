@@ -597,6 +597,35 @@ impl Env for TrackEnv {
         Action::Continuous(vec![steer as f32, throttle as f32])
     }
 
+    /// `[x, y, heading, speed]` of the car.
+    fn simulator_state(&self) -> Vec<f32> {
+        vec![
+            self.x as f32,
+            self.y as f32,
+            self.heading as f32,
+            self.speed as f32,
+        ]
+    }
+
+    fn restore(&mut self, state: &[f32]) -> Result<(), String> {
+        let [x, y, heading, speed] = state else {
+            return Err(format!(
+                "a track state has 4 values (x, y, heading, speed), not {}",
+                state.len()
+            ));
+        };
+        if !state.iter().all(|v| v.is_finite()) {
+            return Err("a track state must be finite".into());
+        }
+        self.x = f64::from(*x);
+        self.y = f64::from(*y);
+        self.heading = f64::from(*heading);
+        self.speed = f64::from(*speed);
+        // No hint survives a restore: search the whole centre line.
+        self.proj = self.track.project([self.x, self.y], 0, self.track.len());
+        Ok(())
+    }
+
     fn expert_would_intervene(&self) -> bool {
         self.proj.cross.abs() > self.config.intervene_fraction * self.track.half_width
             || self.heading_error().abs() > self.config.intervene_heading

@@ -332,6 +332,7 @@ pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, Fiel
         policy_version: step.policy_version,
         beta: step.beta,
         expert_executed: step.expert_executed,
+        simulator_state: step.simulator_state,
     })
 }
 
@@ -348,6 +349,7 @@ pub fn step_to_proto(step: &Step) -> pb::Step {
         policy_version: step.policy_version,
         beta: step.beta,
         expert_executed: step.expert_executed,
+        simulator_state: step.simulator_state.clone(),
     }
 }
 

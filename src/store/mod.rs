@@ -21,7 +21,7 @@ use crate::domain::step::check_order;
 use crate::domain::{Evaluation, FieldError, RunSpec, RunStatus, Step};
 use crate::learn::LinearPolicy;
 
-/// Rows per INSERT statement: 14 parameters a row stays far below SQLite's 32766 limit.
+/// Rows per INSERT statement: 15 parameters a row stays far below SQLite's 32766 limit.
 const ROWS_PER_INSERT: usize = 1000;
 
 /// The database file inside the data folder.
@@ -426,7 +426,7 @@ impl Store {
             let unlabeled = chunk.iter().any(|s| s.expert_label.is_none());
             let mut insert = QueryBuilder::new(
                 "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation, executed_action, \
-                 learner_action, expert_label, reward, done, policy_version, beta, expert_executed) ",
+                 learner_action, expert_label, reward, done, policy_version, beta, expert_executed, simulator_state) ",
             );
             insert.push_values(chunk, |mut row, step| {
                 row.push_bind(run_key)
@@ -442,7 +442,11 @@ impl Store {
                     .push_bind(step.done)
                     .push_bind(step.policy_version)
                     .push_bind(step.beta)
-                    .push_bind(step.expert_executed);
+                    .push_bind(step.expert_executed)
+                    .push_bind(
+                        (!step.simulator_state.is_empty())
+                            .then(|| codec::encode_f32s(&step.simulator_state)),
+                    );
             });
             if unlabeled {
                 // Every step stored without a label enters the queue in this transaction.

@@ -23,6 +23,7 @@ pub struct LeasedRequest {
     pub uncertainty: Option<f64>,
     pub observation: Vec<u8>,
     pub learner_action: Option<Vec<u8>>,
+    pub simulator_state: Option<Vec<u8>>,
 }
 
 /// What a lease asks for.
@@ -161,7 +162,8 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         let sql = format!(
-            "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action
+            "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action,
+                    s.simulator_state
              FROM label_requests r JOIN steps s ON s.id = r.step_id
              WHERE r.lease_id = ? ORDER BY {}",
             order_by.replace("step_id", "r.step_id").replace("uncertainty", "r.uncertainty")
@@ -179,6 +181,7 @@ impl Store {
                     uncertainty: row.try_get("uncertainty")?,
                     observation: row.try_get("observation")?,
                     learner_action: row.try_get("learner_action")?,
+                    simulator_state: row.try_get("simulator_state")?,
                 })
             })
             .collect()

@@ -243,6 +243,11 @@ async fn worker(
         let horizon = env.horizon();
         for t in 0..horizon {
             let learner_action = acting.policy.act(&observation);
+            let state_before = if labels_later {
+                env.simulator_state()
+            } else {
+                Vec::new()
+            };
             let expert_label = env.expert_action();
             let expert_executed = expert_executes(acting.beta, &mut rng);
             let executed = if expert_executed {
@@ -265,6 +270,11 @@ async fn worker(
                 policy_version: acting.version,
                 beta: acting.beta,
                 expert_executed,
+                simulator_state: if labels_later {
+                    state_before
+                } else {
+                    Vec::new()
+                },
             });
             if batch.len() >= options.batch_steps || done {
                 let n = batch.len() as u64;

@@ -178,6 +178,7 @@ pub fn step(episode: u64, t: u32, observation: Vec<f32>, policy_version: u32) ->
         policy_version,
         beta: 1.0,
         expert_executed: true,
+        simulator_state: Vec::new(),
     }
 }
 
