@@ -113,19 +113,24 @@ impl RunHandle {
         !self.spec.quota.is_met(collected, counts.episodes)
     }
 
-    /// True when it is time to fit: the current iteration's quota of labeled steps is in, or
-    /// the run's fit deadline has passed with its rollouts collected and some of them labeled.
+    /// True when it is time to fit: the current iteration's quota of labeled steps is in (for
+    /// runs whose labels come later: its rollouts are collected and all of their steps are
+    /// labeled), or the run's fit deadline has passed with the rollouts collected and some of
+    /// them labeled (skipped requests are never labeled: give such runs a deadline).
     pub fn ready_to_fit(&self, now_ms: i64) -> bool {
         let state = self.state();
         if state.status == RunStatus::Completed {
             return false;
         }
         let counts = self.iteration_counts(state.iteration);
-        if self
-            .spec
-            .quota
-            .is_met(counts.labeled_steps, counts.episodes)
-        {
+        let labels_in = if self.spec.labeling.labels_arrive_later() {
+            // The rollouts are collected and every step of them is labeled.
+            !self.collecting_in(state)
+                && counts.labeled_steps >= counts.steps.max(u64::from(self.spec.quota.steps))
+        } else {
+            self.spec.quota.is_met(counts.labeled_steps, counts.episodes)
+        };
+        if labels_in {
             return true;
         }
         self.fit_deadline_ms().is_some_and(|deadline| {
