@@ -65,6 +65,13 @@ impl Role {
     }
 }
 
+/// Tokens made by [`Tokens::generate`], one per role.
+pub struct Generated {
+    pub admin: String,
+    pub worker: String,
+    pub labeler: String,
+}
+
 /// The configured tokens. `Debug` shows the roles only.
 #[derive(Clone, Default)]
 pub struct Tokens {
@@ -114,18 +121,23 @@ impl Tokens {
         Ok(tokens)
     }
 
-    /// Fresh random tokens for a server and its clients in one process (the demo, the
-    /// benchmark): `(tokens, admin token, worker token)`.
-    pub fn generate() -> (Tokens, String, String) {
-        let admin = uuid::Uuid::new_v4().simple().to_string();
-        let worker = uuid::Uuid::new_v4().simple().to_string();
+    /// Fresh random tokens, one per role, for a server and its clients in one process (the
+    /// demo, the benchmark).
+    pub fn generate() -> (Tokens, Generated) {
+        let fresh = || uuid::Uuid::new_v4().simple().to_string();
+        let generated = Generated {
+            admin: fresh(),
+            worker: fresh(),
+            labeler: fresh(),
+        };
         let tokens = Tokens {
             entries: vec![
-                (admin.as_bytes().to_vec(), Role::Admin),
-                (worker.as_bytes().to_vec(), Role::Worker),
+                (generated.admin.as_bytes().to_vec(), Role::Admin),
+                (generated.worker.as_bytes().to_vec(), Role::Worker),
+                (generated.labeler.as_bytes().to_vec(), Role::Labeler),
             ],
         };
-        (tokens, admin, worker)
+        (tokens, generated)
     }
 
     pub fn is_empty(&self) -> bool {

@@ -120,7 +120,8 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     // 1. Over gRPC: a real server on loopback, K sessions streaming concurrently.
     let grpc_dir = temp_dir("grpc");
     let shutdown = CancellationToken::new();
-    let (tokens, admin_token, worker_token) = crate::auth::Tokens::generate();
+    let (tokens, generated) = crate::auth::Tokens::generate();
+    let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
     let server = server::start(
         ServeOptions {
             grpc_addr: "127.0.0.1:0".parse().expect("a valid address"),

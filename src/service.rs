@@ -128,7 +128,9 @@ impl RunHandle {
             !self.collecting_in(state)
                 && counts.labeled_steps >= counts.steps.max(u64::from(self.spec.quota.steps))
         } else {
-            self.spec.quota.is_met(counts.labeled_steps, counts.episodes)
+            self.spec
+                .quota
+                .is_met(counts.labeled_steps, counts.episodes)
         };
         if labels_in {
             return true;

@@ -8,6 +8,8 @@
 //! iteration. When both are complete the demo prints a table per iteration, and writes a CSV
 //! and an SVG plot.
 
+pub mod experts;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -17,7 +19,9 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tokio_util::sync::CancellationToken;
 
 use crate::algo::evaluate::evaluate_expert;
-use crate::domain::{Algorithm, BetaSchedule, Quota, Run, RunSpec};
+use crate::domain::{
+    Algorithm, BetaSchedule, ExpertKind, Labeling, Quota, Run, RunSpec, WebhookSpec,
+};
 use crate::envs::EnvSpec;
 use crate::learn::{FeatureMapSpec, LearnerSpec};
 use crate::proto as pb;
@@ -57,9 +61,23 @@ pub struct DemoArgs {
     /// Ridge regularisation λ of both learners.
     #[arg(long, default_value_t = 0.01)]
     pub lambda: f64,
+    /// Who labels: the workers' own expert (worker), an HTTP expert service the server calls
+    /// (webhook), or a simulated person labeling over the HTTP API (human-sim).
+    #[arg(long, value_enum, default_value_t = DemoExpert::Worker)]
+    pub expert: DemoExpert,
+    /// With --expert human-sim: the person's time per label.
+    #[arg(long, default_value_t = 1)]
+    pub label_delay_ms: u64,
 }
 
-fn spec(args: &DemoArgs, algorithm: Algorithm) -> anyhow::Result<RunSpec> {
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DemoExpert {
+    Worker,
+    Webhook,
+    HumanSim,
+}
+
+fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow::Result<RunSpec> {
     let environment = EnvSpec {
         name: "track".into(),
         seed: args.track_seed,
@@ -87,7 +105,19 @@ fn spec(args: &DemoArgs, algorithm: Algorithm) -> anyhow::Result<RunSpec> {
         seed: args.seed,
         environment: Some(environment),
         evaluation_episodes: args.evaluation_episodes,
-        labeling: Default::default(),
+        labeling: Labeling {
+            expert: match args.expert {
+                DemoExpert::Worker => ExpertKind::Worker,
+                DemoExpert::Webhook => ExpertKind::Webhook,
+                DemoExpert::HumanSim => ExpertKind::Human,
+            },
+            webhook: webhook.map(|url| WebhookSpec {
+                url: url.to_string(),
+                batch: 256,
+                timeout_ms: 10_000,
+            }),
+            ..Labeling::default()
+        },
     })
 }
 
@@ -147,7 +177,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let shutdown = CancellationToken::new();
     // The demo runs with access control on, as a deployment should: an admin token creates
     // the runs, a worker token streams the rollouts.
-    let (tokens, admin_token, worker_token) = crate::auth::Tokens::generate();
+    let (tokens, generated) = crate::auth::Tokens::generate();
+    let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
     let server = server::start(
         ServeOptions {
             grpc_addr: "127.0.0.1:0".parse().expect("a valid address"),
@@ -173,13 +204,36 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         server.service.store.path().display()
     );
 
+    let track = EnvSpec {
+        name: "track".into(),
+        seed: args.track_seed,
+        horizon: None,
+    };
+    let webhook = match args.expert {
+        DemoExpert::Webhook => Some(experts::start_expert_service(&track).await?),
+        DemoExpert::Worker | DemoExpert::HumanSim => None,
+    };
+    if args.expert != DemoExpert::Worker {
+        println!(
+            "labels: {}",
+            match args.expert {
+                DemoExpert::Webhook =>
+                    "an HTTP expert service labels the queue (the server calls it)",
+                _ => "a simulated person labels the queue over the HTTP API",
+            }
+        );
+    }
     let mut runs_client =
         pb::runs_client::RunsClient::new(worker::channel(&grpc_url, Some(&admin_token))?);
     let mut created = Vec::new();
     for (algorithm, label) in [(Algorithm::Bc, "BC"), (Algorithm::Dagger, "DAgger")] {
         let run = runs_client
             .create_run(pb::CreateRunRequest {
-                spec: Some(run_spec_to_proto(&spec(&args, algorithm)?)),
+                spec: Some(run_spec_to_proto(&spec(
+                    &args,
+                    algorithm,
+                    webhook.as_deref(),
+                )?)),
             })
             .await
             .with_context(|| format!("creating the {label} run"))?
@@ -216,6 +270,16 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             name: format!("demo-{}", label.to_lowercase()),
             token: Some(worker_token.clone()),
         };
+        if args.expert == DemoExpert::HumanSim {
+            let person = experts::simulated_person(
+                server.http_url(),
+                generated.labeler.clone(),
+                run_id.clone(),
+                track.clone(),
+                Duration::from_millis(args.label_delay_ms),
+            );
+            tasks.spawn(async move { person.await.map(|_| ()) });
+        }
         let (shutdown, stats) = (shutdown.clone(), stats.clone());
         tasks.spawn(async move { worker::run_workers(options, shutdown, stats).await });
     }
