@@ -126,6 +126,7 @@ impl Service {
                     now_ms: now,
                     expires_at_ms,
                     order: run.spec.labeling.order,
+                    budget_per_iteration: run.spec.labeling.budget_per_iteration,
                 },
             )
             .await

@@ -125,8 +125,12 @@ impl RunHandle {
         let counts = self.iteration_counts(state.iteration);
         let labels_in = if self.spec.labeling.labels_arrive_later() {
             // The rollouts are collected and every step of them is labeled.
-            !self.collecting_in(state)
-                && counts.labeled_steps >= counts.steps.max(u64::from(self.spec.quota.steps))
+            let wanted = counts.steps.max(u64::from(self.spec.quota.steps));
+            let wanted = match self.spec.labeling.budget_per_iteration {
+                Some(budget) => wanted.min(u64::from(budget)),
+                None => wanted,
+            };
+            !self.collecting_in(state) && counts.labeled_steps >= wanted
         } else {
             self.spec
                 .quota

@@ -21,6 +21,7 @@ fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
         expert: pb::ExpertKind::Human as i32,
         order: pb::QueueOrder::OldestFirst as i32,
         fit_deadline_seconds: None,
+        budget_per_iteration: None,
         webhook: None,
     });
     spec
@@ -560,6 +561,130 @@ async fn with_a_deadline_the_fit_uses_what_is_labeled_when_it_passes() {
         update.policy.expect("weights").dataset_size,
         6,
         "fit on the 6 labels in"
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn a_label_budget_caps_the_requests_asked_per_iteration() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let mut spec = human_spec(30, 2);
+    if let Some(labeling) = spec.labeling.as_mut() {
+        labeling.budget_per_iteration = Some(10);
+    }
+    let run = create_run(&app, spec).await;
+    stream_unlabeled(&app, &run.id, 30).await;
+    let first = lease(&base, &run.id, "alice", 100, 300).await;
+    assert_eq!(
+        request_ids(&first).len(),
+        10,
+        "the budget, not the 30 waiting"
+    );
+    assert!(request_ids(&lease(&base, &run.id, "bob", 100, 300).await).is_empty());
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "lease_id": first["lease_id"], "labels": labels_for(&first, linear_expert)}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    let update = wait_for_version(&app, &run.id, 1).await;
+    assert_eq!(
+        update.policy.expect("weights").dataset_size,
+        10,
+        "the iteration fits on its budget"
+    );
+    assert!(
+        request_ids(&lease(&base, &run.id, "bob", 100, 300).await).is_empty(),
+        "iteration 1's budget is spent"
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn most_uncertain_first_offers_the_states_nearest_the_learners_decision_boundary() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let mut spec = discrete_spec(DIM, 2);
+    spec.quota = Some(pb::Quota {
+        episodes: 0,
+        steps: 40,
+    });
+    spec.iterations = 2;
+    spec.labeling = Some(pb::Labeling {
+        expert: pb::ExpertKind::Human as i32,
+        order: pb::QueueOrder::MostUncertainFirst as i32,
+        fit_deadline_seconds: None,
+        webhook: None,
+        budget_per_iteration: None,
+    });
+    let run = create_run(&app, spec).await;
+    let discrete = |index| pb::Action {
+        values: vec![],
+        index,
+    };
+    let step_at = |t: u32, x: f32, version: u32| pb::Step {
+        episode: 1,
+        t,
+        observation: vec![x, 0.0, 0.0],
+        executed_action: Some(discrete(0)),
+        learner_action: Some(discrete(0)),
+        expert_label: None,
+        reward: 0.0,
+        done: false,
+        policy_version: version,
+        beta: 1.0,
+        expert_executed: true,
+        simulator_state: vec![],
+    };
+    // Iteration 1: 40 states spread over [-1, 1]; the expert's class is the sign of x.
+    let session = open_session(&app, &run.id).await;
+    let first: Vec<pb::Step> = (0..40)
+        .map(|t| step_at(t, t as f32 / 19.5 - 1.0, 1))
+        .collect();
+    assert!(stream(&app, vec![batch(&session.session_id, 1, first)]).await[0].is_ok());
+    let held = lease(&base, &run.id, "alice", 40, 300).await;
+    let labels: Vec<Value> = held["requests"]
+        .as_array()
+        .expect("requests")
+        .iter()
+        .map(|r| {
+            let x = r["observation"][0].as_f64().expect("x");
+            json!({"request_id": r["request_id"], "action": {"discrete": u32::from(x > 0.0)}})
+        })
+        .collect();
+    let (status, _) = post(
+        &base,
+        &format!("/v1/runs/{}/labels", run.id),
+        json!({"labeler": "alice", "lease_id": held["lease_id"], "labels": labels}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    assert_eq!(wait_for_version(&app, &run.id, 1).await.version, 2);
+
+    // Iteration 2: states far from the boundary first, two near it last; the near ones are
+    // offered first.
+    let xs = [0.95f32, -0.9, 0.8, -0.85, 0.02, -0.03];
+    let second: Vec<pb::Step> = xs
+        .iter()
+        .enumerate()
+        .map(|(k, &x)| step_at(100 + k as u32, x, 2))
+        .collect();
+    assert!(stream(&app, vec![batch(&session.session_id, 2, second)]).await[0].is_ok());
+    let offered = lease(&base, &run.id, "bob", 2, 300).await;
+    let near: Vec<f64> = offered["requests"]
+        .as_array()
+        .expect("requests")
+        .iter()
+        .map(|r| r["observation"][0].as_f64().expect("x").abs())
+        .collect();
+    assert_eq!(near.len(), 2);
+    assert!(
+        near.iter().all(|x| *x < 0.05),
+        "the two most uncertain states come first: {near:?}"
     );
     app.server.shutdown().await.expect("clean shutdown");
 }

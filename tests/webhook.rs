@@ -66,6 +66,7 @@ fn webhook_spec(url: &str, quota: u32) -> pb::RunSpec {
         expert: pb::ExpertKind::Webhook as i32,
         order: pb::QueueOrder::OldestFirst as i32,
         fit_deadline_seconds: None,
+        budget_per_iteration: None,
         webhook: Some(pb::Webhook {
             url: url.to_string(),
             batch: 16,

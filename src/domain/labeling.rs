@@ -65,6 +65,10 @@ pub struct Labeling {
     /// The expert service, for `expert = webhook`.
     #[serde(default)]
     pub webhook: Option<WebhookSpec>,
+    /// Label at most this many steps of each iteration; the rest stay unlabeled (and
+    /// unasked). An iteration then fits once its budget is labeled.
+    #[serde(default)]
+    pub budget_per_iteration: Option<u32>,
 }
 
 impl Labeling {
@@ -105,6 +109,12 @@ impl Labeling {
                 ))
             }
             (_, None) => {}
+        }
+        if self.budget_per_iteration == Some(0) {
+            return Err(FieldError::new(
+                "budget_per_iteration",
+                "must be at least 1",
+            ));
         }
         if self.fit_deadline_seconds == Some(0) {
             return Err(FieldError::new(

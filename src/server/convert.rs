@@ -224,6 +224,7 @@ fn labeling_from_proto(labeling: Option<pb::Labeling>) -> Labeling {
             Ok(pb::QueueOrder::MostUncertainFirst) => QueueOrder::MostUncertainFirst,
             _ => QueueOrder::OldestFirst,
         },
+        budget_per_iteration: labeling.budget_per_iteration,
         fit_deadline_seconds: labeling.fit_deadline_seconds,
         webhook: labeling.webhook.map(|hook| WebhookSpec {
             url: hook.url,
@@ -248,6 +249,7 @@ fn labeling_to_proto(labeling: &Labeling) -> pb::Labeling {
             QueueOrder::OldestFirst => pb::QueueOrder::OldestFirst,
             QueueOrder::MostUncertainFirst => pb::QueueOrder::MostUncertainFirst,
         } as i32,
+        budget_per_iteration: labeling.budget_per_iteration,
         fit_deadline_seconds: labeling.fit_deadline_seconds,
         webhook: labeling.webhook.as_ref().map(|hook| pb::Webhook {
             url: hook.url.clone(),

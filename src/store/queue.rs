@@ -36,6 +36,8 @@ pub struct NewLease<'a> {
     pub now_ms: i64,
     pub expires_at_ms: i64,
     pub order: QueueOrder,
+    /// At most this many requests of one iteration are labeled or under a live lease.
+    pub budget_per_iteration: Option<u32>,
 }
 
 /// One label of a submission.
@@ -141,6 +143,7 @@ impl Store {
             now_ms,
             expires_at_ms,
             order,
+            budget_per_iteration,
         } = *lease;
         let order_by = match order {
             QueueOrder::OldestFirst => "step_id",
@@ -152,15 +155,39 @@ impl Store {
              WHERE step_id IN (SELECT step_id FROM label_requests WHERE run_key = ? AND {AVAILABLE}
                                ORDER BY {order_by} LIMIT ?)"
         );
-        sqlx::query(&sql)
-            .bind(lease_id)
-            .bind(labeler)
-            .bind(expires_at_ms)
-            .bind(run_key)
-            .bind(now_ms)
-            .bind(max)
-            .execute(&mut *tx)
-            .await?;
+        match budget_per_iteration {
+            None => {
+                sqlx::query(&sql)
+                    .bind(lease_id)
+                    .bind(labeler)
+                    .bind(expires_at_ms)
+                    .bind(run_key)
+                    .bind(now_ms)
+                    .bind(max)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            Some(budget) => {
+                let chosen = within_budget(&mut tx, run_key, now_ms, max, budget, order_by).await?;
+                if !chosen.is_empty() {
+                    let mut update = QueryBuilder::new(
+                        "UPDATE label_requests SET state = 'leased', lease_id = ",
+                    );
+                    update.push_bind(lease_id);
+                    update.push(", leased_by = ");
+                    update.push_bind(labeler);
+                    update.push(", lease_expires_at_ms = ");
+                    update.push_bind(expires_at_ms);
+                    update.push(" WHERE step_id IN (");
+                    let mut ids = update.separated(", ");
+                    for id in &chosen {
+                        ids.push_bind(*id);
+                    }
+                    update.push(")");
+                    update.build().execute(&mut *tx).await?;
+                }
+            }
+        }
         let sql = format!(
             "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action,
                     s.simulator_state
@@ -493,4 +520,64 @@ impl Store {
             dataset_size: dataset_size.unwrap_or(0) as u64,
         })
     }
+}
+
+/// The available requests to lease, in queue order, skipping iterations whose budget is spent
+/// (their labels plus the requests under a live lease).
+async fn within_budget(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    run_key: i64,
+    now_ms: i64,
+    max: u32,
+    budget: u32,
+    order_by: &str,
+) -> Result<Vec<i64>, StoreError> {
+    let spent_rows = sqlx::query(
+        "SELECT iteration, COUNT(*) AS n FROM label_requests
+         WHERE run_key = ? AND (state = 'labeled' OR (state = 'leased' AND lease_expires_at_ms > ?))
+         GROUP BY iteration",
+    )
+    .bind(run_key)
+    .bind(now_ms)
+    .fetch_all(&mut **tx)
+    .await?;
+    let mut spent = std::collections::HashMap::new();
+    for row in spent_rows {
+        spent.insert(
+            row.try_get::<u32, _>("iteration")?,
+            row.try_get::<i64, _>("n")? as u64,
+        );
+    }
+    let mut chosen = Vec::new();
+    let page = 1000;
+    let mut offset = 0;
+    let sql = format!(
+        "SELECT step_id, iteration FROM label_requests WHERE run_key = ? AND {AVAILABLE}
+         ORDER BY {order_by} LIMIT ? OFFSET ?"
+    );
+    while chosen.len() < max as usize {
+        let rows = sqlx::query(&sql)
+            .bind(run_key)
+            .bind(now_ms)
+            .bind(page)
+            .bind(offset)
+            .fetch_all(&mut **tx)
+            .await?;
+        if rows.is_empty() {
+            break;
+        }
+        offset += page;
+        for row in rows {
+            let iteration: u32 = row.try_get("iteration")?;
+            let used = spent.entry(iteration).or_insert(0);
+            if *used < u64::from(budget) {
+                *used += 1;
+                chosen.push(row.try_get::<i64, _>("step_id")?);
+                if chosen.len() == max as usize {
+                    break;
+                }
+            }
+        }
+    }
+    Ok(chosen)
 }
