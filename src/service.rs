@@ -360,9 +360,9 @@ impl Service {
     /// Validates and stores a new run with its initial policy π̂₁ (all-zero weights), and
     /// starts its trainer.
     pub async fn create_run(self: &Arc<Self>, spec: RunSpec) -> Result<Run, ApiError> {
-        spec.validate().map_err(|e| e.within("spec"))?;
+        spec.validate()?;
         let feature_map = FeatureMap::new(&spec.feature_map, spec.observation_dim as usize)
-            .map_err(|e| FieldError::new("spec.feature_map", e.to_string()))?;
+            .map_err(|e| FieldError::new("feature_map", e.to_string()))?;
         let initial = LinearPolicy::initial(feature_map, spec.action_space.clone());
         let id = format!("run-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
         let created = now_ms();

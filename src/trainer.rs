@@ -247,10 +247,16 @@ async fn fit_iteration(
     // reported as the best.
     let best = best_version(&evaluated).unwrap_or(version);
     let completed = state.iteration >= spec.iterations;
+    // A completed run stays at its last iteration; only a running one moves on.
+    let next_iteration = if completed {
+        state.iteration
+    } else {
+        state.iteration + 1
+    };
     let next = RunState {
-        iteration: state.iteration + 1,
+        iteration: next_iteration,
         policy_version: version,
-        beta: spec.beta(state.iteration + 1),
+        beta: spec.beta(next_iteration),
         status: if completed {
             RunStatus::Completed
         } else {

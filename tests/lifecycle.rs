@@ -291,7 +291,7 @@ async fn the_http_api_creates_lists_and_reports_runs() {
         .expect("post");
     assert_eq!(refused.status(), reqwest::StatusCode::BAD_REQUEST);
     let body: serde_json::Value = refused.json().await.expect("json");
-    assert_eq!(body["field"], "spec.beta.p");
+    assert_eq!(body["field"], "beta.p", "named as in the JSON body");
 
     let malformed = http
         .post(format!("{base}/v1/runs"))

@@ -59,7 +59,15 @@ impl pb::runs_server::Runs for Grpc {
             .spec
             .ok_or_else(|| invalid(FieldError::new("spec", "is required")))?;
         let spec = run_spec_from_proto(spec).map_err(|e| invalid(e.within("spec")))?;
-        let run = self.service.create_run(spec).await?;
+        // Field paths name the spec inside the request, as the message nests it.
+        let run = self
+            .service
+            .create_run(spec)
+            .await
+            .map_err(|err| match err {
+                ApiError::InvalidArgument(field) => ApiError::InvalidArgument(field.within("spec")),
+                other => other,
+            })?;
         Ok(Response::new(run_to_proto(&run)))
     }
 
@@ -254,7 +262,7 @@ impl pb::policies_server::Policies for Grpc {
                     let update = pb::PolicyUpdate {
                         version,
                         beta: run.spec.beta(version),
-                        iteration: version,
+                        iteration: version.min(run.spec.iterations),
                         status: status_to_proto(state.status) as i32,
                         policy: request
                             .include_weights
