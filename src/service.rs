@@ -538,6 +538,25 @@ impl Service {
         }
     }
 
+    fn validate_batch(&self, run: &RunHandle, steps: &[Step]) -> Result<(), FieldError> {
+        if steps.len() > self.max_batch_steps as usize {
+            return Err(FieldError::new(
+                "steps",
+                format!(
+                    "the batch has {} steps, more than the limit of {}",
+                    steps.len(),
+                    self.max_batch_steps
+                ),
+            ));
+        }
+        let version = run.state().policy_version;
+        for (i, step) in steps.iter().enumerate() {
+            step.validate(&run.spec, version)
+                .map_err(|e| e.within(&format!("steps[{i}]")))?;
+        }
+        Ok(())
+    }
+
     async fn validate_and_append(
         &self,
         session: &Session,
@@ -551,22 +570,21 @@ impl Service {
             )
             .into());
         }
-        if steps.len() > self.max_batch_steps as usize {
-            return Err(FieldError::new(
-                "steps",
-                format!(
-                    "the batch has {} steps, more than the limit of {}",
-                    steps.len(),
-                    self.max_batch_steps
-                ),
-            )
-            .into());
-        }
         let run = &session.run;
-        let version = run.state().policy_version;
-        for (i, step) in steps.iter().enumerate() {
-            step.validate(&run.spec, version)
-                .map_err(|e| e.within(&format!("steps[{i}]")))?;
+        if let Err(err) = self.validate_batch(run, steps) {
+            // A resend of a batch committed before is acked as such even if it no longer
+            // passes (a smaller max_batch_steps after a restart): it was valid when stored.
+            // Checked only on failure, so the hot path pays nothing for it.
+            let last = self
+                .store
+                .session_by_key(session.key)
+                .await
+                .map_err(store_error)?
+                .map_or(0, |row| row.last_sequence);
+            if sequence <= last {
+                return Ok(AppendOutcome::Duplicate);
+            }
+            return Err(err.into());
         }
         let uncertainty = self.uncertainty(run, steps);
         self.store

@@ -91,6 +91,30 @@ async fn a_restarted_server_continues_the_run_where_it_stopped() {
     assert_eq!(run.steps, 80);
     assert_eq!(run.status, pb::RunStatus::Collecting as i32);
     app.server.shutdown().await.expect("clean shutdown");
+
+    // Restarted with a smaller batch limit, a resend of a committed batch is still a resend,
+    // not a refusal.
+    let app = spawn_app_in(dir.path(), 10).await;
+    let replies = stream(
+        &app,
+        vec![batch(&session.session_id, 3, steps(1, 65, 15, DIM, 2))],
+    )
+    .await;
+    assert!(replies[0].as_ref().expect("acked, not refused").duplicate);
+    let replies = stream(
+        &app,
+        vec![batch(&session.session_id, 4, steps(1, 80, 15, DIM, 3))],
+    )
+    .await;
+    let status = replies[0]
+        .as_ref()
+        .expect_err("a new batch over the limit is refused");
+    assert!(
+        status.message().contains("limit of 10"),
+        "{}",
+        status.message()
+    );
+    app.server.shutdown().await.expect("clean shutdown");
 }
 
 fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {

@@ -361,6 +361,23 @@ impl Store {
         })
     }
 
+    /// A session by its key (read from the writer, so it sees the latest commit).
+    pub async fn session_by_key(&self, key: i64) -> Result<Option<SessionRow>, StoreError> {
+        let row = sqlx::query("SELECT key, id, run_key, last_sequence FROM sessions WHERE key = ?")
+            .bind(key)
+            .fetch_optional(&self.writer)
+            .await?;
+        row.map(|row| {
+            Ok(SessionRow {
+                key: row.try_get("key")?,
+                id: row.try_get("id")?,
+                run_key: row.try_get("run_key")?,
+                last_sequence: row.try_get::<i64, _>("last_sequence")? as u64,
+            })
+        })
+        .transpose()
+    }
+
     pub async fn session(&self, id: &str) -> Result<Option<SessionRow>, StoreError> {
         let row = sqlx::query("SELECT key, id, run_key, last_sequence FROM sessions WHERE id = ?")
             .bind(id)
