@@ -200,23 +200,14 @@ async fn people_label_over_http_and_training_waits_for_their_labels() {
     let update = wait_for_version(&app, &run.id, 1).await;
     assert_eq!(update.version, 2);
     assert_eq!(update.policy.expect("weights").dataset_size, 20);
-    let probe = vec![0.2f32, 0.1, -0.3];
-    let acted = app
-        .policies()
-        .act(pb::ActRequest {
-            run_id: run.id.clone(),
-            version: 0,
-            observations: probe.clone(),
-        })
-        .await
-        .expect("act")
-        .into_inner();
-    for (got, want) in acted.actions[0].values.iter().zip(linear_expert(&probe)) {
-        assert!(
-            (got - want).abs() < 1e-3,
-            "fit on the people's labels: {got} vs {want}"
-        );
-    }
+    assert_acts_like(
+        &app,
+        &run.id,
+        &[0.2f32, 0.1, -0.3],
+        linear_expert,
+        "fit on the people's labels",
+    )
+    .await;
     let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
     assert_eq!(stats["labeled"], 20);
     assert_eq!(
@@ -437,23 +428,14 @@ async fn an_override_replaces_the_label_in_the_fit_and_keeps_the_history() {
         40,
         "overrides add no samples"
     );
-    let probe = vec![0.4f32, -0.5, 0.1];
-    let acted = app
-        .policies()
-        .act(pb::ActRequest {
-            run_id: run.id.clone(),
-            version: 0,
-            observations: probe.clone(),
-        })
-        .await
-        .expect("act")
-        .into_inner();
-    for (got, want) in acted.actions[0].values.iter().zip(other_expert(&probe)) {
-        assert!(
-            (got - want).abs() < 1e-3,
-            "the overridden labels left the fit: {got} vs {want}"
-        );
-    }
+    assert_acts_like(
+        &app,
+        &run.id,
+        &[0.4f32, -0.5, 0.1],
+        other_expert,
+        "the overridden labels left the fit",
+    )
+    .await;
     let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
     assert_eq!(
         stats["labels_by_labeler"],

@@ -158,23 +158,14 @@ async fn a_webhook_outage_loses_nothing_and_the_queue_drains_when_it_returns() {
     let stats = queue_stats(&base, &run.id).await;
     assert_eq!(stats["labeled"], 40);
     assert_eq!(stats["labels_by_labeler"], json!([["webhook", 40]]));
-    let probe = vec![0.3f32, -0.1, 0.2];
-    let acted = app
-        .policies()
-        .act(pb::ActRequest {
-            run_id: run.id.clone(),
-            version: 0,
-            observations: probe.clone(),
-        })
-        .await
-        .expect("act")
-        .into_inner();
-    for (got, want) in acted.actions[0].values.iter().zip(linear_expert(&probe)) {
-        assert!(
-            (got - want).abs() < 1e-3,
-            "fit on the service's labels: {got} vs {want}"
-        );
-    }
+    assert_acts_like(
+        &app,
+        &run.id,
+        &[0.3f32, -0.1, 0.2],
+        linear_expert,
+        "fit on the service's labels",
+    )
+    .await;
     app.server.shutdown().await.expect("clean shutdown");
 }
 

@@ -363,35 +363,19 @@ impl Store {
 
     /// A session by its key (read from the writer, so it sees the latest commit).
     pub async fn session_by_key(&self, key: i64) -> Result<Option<SessionRow>, StoreError> {
-        let row = sqlx::query("SELECT key, id, run_key, last_sequence FROM sessions WHERE key = ?")
+        let row = sqlx::query(SESSION_BY_KEY)
             .bind(key)
             .fetch_optional(&self.writer)
             .await?;
-        row.map(|row| {
-            Ok(SessionRow {
-                key: row.try_get("key")?,
-                id: row.try_get("id")?,
-                run_key: row.try_get("run_key")?,
-                last_sequence: row.try_get::<i64, _>("last_sequence")? as u64,
-            })
-        })
-        .transpose()
+        row.as_ref().map(session_row).transpose()
     }
 
     pub async fn session(&self, id: &str) -> Result<Option<SessionRow>, StoreError> {
-        let row = sqlx::query("SELECT key, id, run_key, last_sequence FROM sessions WHERE id = ?")
+        let row = sqlx::query(SESSION_BY_ID)
             .bind(id)
             .fetch_optional(&self.reader)
             .await?;
-        row.map(|row| {
-            Ok(SessionRow {
-                key: row.try_get("key")?,
-                id: row.try_get("id")?,
-                run_key: row.try_get("run_key")?,
-                last_sequence: row.try_get::<i64, _>("last_sequence")? as u64,
-            })
-        })
-        .transpose()
+        row.as_ref().map(session_row).transpose()
     }
 
     /// Commits one batch of a session in one transaction, or nothing of it.
@@ -643,6 +627,18 @@ impl Store {
             .await?;
         Ok(n as u64)
     }
+}
+
+const SESSION_BY_KEY: &str = "SELECT key, id, run_key, last_sequence FROM sessions WHERE key = ?";
+const SESSION_BY_ID: &str = "SELECT key, id, run_key, last_sequence FROM sessions WHERE id = ?";
+
+fn session_row(row: &sqlx::sqlite::SqliteRow) -> Result<SessionRow, StoreError> {
+    Ok(SessionRow {
+        key: row.try_get("key")?,
+        id: row.try_get("id")?,
+        run_key: row.try_get("run_key")?,
+        last_sequence: row.try_get::<i64, _>("last_sequence")? as u64,
+    })
 }
 
 fn policy_meta(row: &sqlx::sqlite::SqliteRow) -> Result<PolicyMeta, StoreError> {

@@ -278,3 +278,30 @@ pub async fn get_run(app: &TestApp, run_id: &str) -> pb::Run {
         .expect("the run exists")
         .into_inner()
 }
+
+/// Asks the newest policy of `run_id` to act in `probe` and checks it matches `expert` there,
+/// which a ridge fit on that expert's (linear) labels does to within 1e-3.
+pub async fn assert_acts_like(
+    app: &TestApp,
+    run_id: &str,
+    probe: &[f32],
+    expert: impl Fn(&[f32]) -> [f32; 2],
+    why: &str,
+) {
+    let acted = app
+        .policies()
+        .act(pb::ActRequest {
+            run_id: run_id.to_string(),
+            version: 0,
+            observations: probe.to_vec(),
+        })
+        .await
+        .expect("act")
+        .into_inner();
+    for (got, want) in acted.actions[0].values.iter().zip(expert(probe)) {
+        assert!(
+            (got - want).abs() < 1e-3,
+            "{why}: acted {got}, expected {want}"
+        );
+    }
+}
