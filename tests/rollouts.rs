@@ -466,3 +466,50 @@ async fn batches_larger_than_one_insert_statement_commit_whole_or_not_at_all() {
     );
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn watching_from_version_zero_sends_the_current_version_and_act_serves_discrete_runs() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, discrete_spec(DIM, 3)).await;
+    let first = wait_for_version(&app, &run.id, 0).await;
+    assert_eq!(
+        first.version, 1,
+        "after_version = 0 sends the current version first"
+    );
+    let policy = first.policy.expect("weights were asked for");
+    assert_eq!((policy.outputs, policy.features), (3, DIM + 1));
+
+    let acted = app
+        .policies()
+        .act(pb::ActRequest {
+            run_id: run.id.clone(),
+            version: 1,
+            observations: vec![0.1, 0.2, 0.3, -0.5, 0.0, 0.5],
+        })
+        .await
+        .expect("act")
+        .into_inner();
+    assert_eq!(acted.actions.len(), 2);
+    for action in &acted.actions {
+        assert!(
+            action.values.is_empty(),
+            "a discrete action travels as an index"
+        );
+        assert_eq!(
+            action.index, 0,
+            "the initial policy's scores tie; the lowest index wins"
+        );
+    }
+    let status = app
+        .policies()
+        .get_policy(pb::GetPolicyRequest {
+            run_id: run.id.clone(),
+            known_version: 0,
+            version: 9,
+        })
+        .await
+        .expect_err("no version 9");
+    assert_status(&status, Code::NotFound, "version");
+    app.server.shutdown().await.expect("clean shutdown");
+}
