@@ -74,6 +74,11 @@ pub trait Env: Send {
     /// Puts the simulator into a state read from [`simulator_state`](Env::simulator_state),
     /// so that [`expert_action`](Env::expert_action) labels it. Errors on a malformed state.
     fn restore(&mut self, state: &[f32]) -> Result<(), String>;
+    /// What a drawing of the world needs besides the simulator state (for the track: its
+    /// edges and the car's sensor rays); `None` when the simulator has nothing to draw.
+    fn scene(&self) -> Option<serde_json::Value> {
+        None
+    }
     /// Measures of the current episode so far.
     fn report(&self) -> EpisodeReport;
 }

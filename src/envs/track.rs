@@ -597,6 +597,19 @@ impl Env for TrackEnv {
         Action::Continuous(vec![steer as f32, throttle as f32])
     }
 
+    /// The track's edges and the rays: observation k < rays is the distance along ray k, at
+    /// `ray_angles_deg[k]` from the heading (counter-clockwise), as a fraction of `ray_range`.
+    fn scene(&self) -> Option<serde_json::Value> {
+        Some(serde_json::json!({
+            "kind": "track",
+            "left": self.track.left,
+            "right": self.track.right,
+            "ray_angles_deg": self.config.ray_angles_deg,
+            "ray_range": self.config.ray_range,
+            "state": ["x", "y", "heading", "speed"],
+        }))
+    }
+
     /// `[x, y, heading, speed]` of the car.
     fn simulator_state(&self) -> Vec<f32> {
         vec![

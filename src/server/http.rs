@@ -13,6 +13,8 @@
 //! | POST | `/v1/runs/{id}/queue/skip` | set a lease's requests aside; they are not offered again |
 //! | GET | `/v1/runs/{id}/queue?state=&after=&limit=` | a page of the queue |
 //! | GET | `/v1/runs/{id}/queue/stats` | depth, oldest waiting request, labels per labeler |
+//! | GET | `/v1/runs/{id}/scene` | what a drawing of the run's built-in simulator needs |
+//! | GET | `/label` | the labeling page (its API calls carry the labeler's token) |
 //! | GET | `/metrics` | Prometheus text format (no token needed) |
 //! | GET | `/healthz` | 200 "ok" while serving |
 
@@ -46,6 +48,8 @@ pub fn router(service: Arc<Service>) -> Router {
         .route("/v1/runs/{id}/queue/release", post(release))
         .route("/v1/runs/{id}/queue/skip", post(skip))
         .route("/v1/runs/{id}/labels", post(submit_labels))
+        .route("/v1/runs/{id}/scene", get(scene))
+        .route("/label", get(label_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
         .fallback(|| async {
@@ -260,4 +264,33 @@ impl<P: Need + Send> FromRequestParts<Arc<Service>> for Auth<P> {
         service.tokens.authorize(header, P::PERMISSION)?;
         Ok(Auth(PhantomData))
     }
+}
+
+/// The run's built-in simulator's scene, for drawings (404 when it has none).
+async fn scene(
+    State(service): State<Arc<Service>>,
+    _auth: Auth<ReadNeed>,
+    Path(id): Path<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let run = service.run(&id)?;
+    let env_spec = run.spec.environment.as_ref().ok_or_else(|| {
+        ApiError::NotFound(format!("run {id} has no built-in environment to draw"))
+    })?;
+    let env = crate::envs::make(env_spec).map_err(|e| ApiError::Internal(anyhow::anyhow!(e)))?;
+    env.scene().map(Json).ok_or_else(|| {
+        ApiError::NotFound(format!(
+            "the {} environment has nothing to draw",
+            env_spec.name
+        ))
+    })
+}
+
+/// The labeling page: one file with its script and styles, embedded in the binary. It asks
+/// for its run, token and name (or reads them from the URL fragment) and talks to the same
+/// HTTP API as any other labeler.
+async fn label_page() -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        include_str!("label.html"),
+    )
 }
