@@ -124,16 +124,12 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
     let server = server::start(
         ServeOptions {
-            grpc_addr: "127.0.0.1:0".parse().expect("a valid address"),
-            http_addr: "127.0.0.1:0".parse().expect("a valid address"),
-            data_dir: grpc_dir.clone(),
             durability: args.durability,
             max_batch_steps: args
                 .batch
                 .max(crate::service::DEFAULT_MAX_BATCH_STEPS as usize)
                 as u32,
-            announce: false,
-            tokens,
+            ..ServeOptions::loopback(grpc_dir.clone(), tokens)
         },
         shutdown,
     )

@@ -28,7 +28,6 @@ use crate::proto as pb;
 use crate::report::plot::{Plot, Series, PALETTE};
 use crate::server::convert::run_spec_to_proto;
 use crate::server::{self, ServeOptions};
-use crate::store::Durability;
 use crate::worker::{self, WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -180,15 +179,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let (tokens, generated) = crate::auth::Tokens::generate();
     let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
     let server = server::start(
-        ServeOptions {
-            grpc_addr: "127.0.0.1:0".parse().expect("a valid address"),
-            http_addr: "127.0.0.1:0".parse().expect("a valid address"),
-            data_dir: args.data_dir.clone(),
-            durability: Durability::Normal,
-            max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
-            announce: false,
-            tokens,
-        },
+        ServeOptions::loopback(args.data_dir.clone(), tokens),
         shutdown.clone(),
     )
     .await?;

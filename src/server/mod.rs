@@ -47,6 +47,23 @@ pub struct ServeOptions {
     pub tokens: Tokens,
 }
 
+impl ServeOptions {
+    /// A server for this process alone: both APIs on loopback ports the OS picks, default
+    /// limits, no announcement on stdout. The demo, the benchmark and the tests start one.
+    pub fn loopback(data_dir: PathBuf, tokens: Tokens) -> Self {
+        let any_port = "127.0.0.1:0".parse().expect("a valid address");
+        ServeOptions {
+            grpc_addr: any_port,
+            http_addr: any_port,
+            data_dir,
+            durability: Durability::Normal,
+            max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
+            announce: false,
+            tokens,
+        }
+    }
+}
+
 /// A server started in this process.
 pub struct RunningServer {
     pub grpc_addr: SocketAddr,

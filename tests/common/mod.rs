@@ -9,7 +9,6 @@ use std::time::Duration;
 use apprentice::proto as pb;
 use apprentice::queue::{Clock, SystemClock};
 use apprentice::server::{self, RunningServer, ServeOptions};
-use apprentice::store::Durability;
 use apprentice::worker::AuthChannel;
 use tokio_util::sync::CancellationToken;
 
@@ -82,17 +81,16 @@ pub async fn spawn_app_with_clock(
     let server = server::start_with_clock(
         ServeOptions {
             grpc_addr: grpc_addr.parse().expect("a valid address"),
-            http_addr: "127.0.0.1:0".parse().expect("a valid address"),
-            data_dir: data_dir.to_path_buf(),
-            durability: Durability::Normal,
             max_batch_steps,
-            announce: false,
-            tokens: apprentice::auth::Tokens::parse([
-                &*format!("admin:{ADMIN_TOKEN}"),
-                &*format!("worker:{WORKER_TOKEN}"),
-                &*format!("labeler:{LABELER_TOKEN}"),
-            ])
-            .expect("valid tokens"),
+            ..ServeOptions::loopback(
+                data_dir.to_path_buf(),
+                apprentice::auth::Tokens::parse([
+                    &*format!("admin:{ADMIN_TOKEN}"),
+                    &*format!("worker:{WORKER_TOKEN}"),
+                    &*format!("labeler:{LABELER_TOKEN}"),
+                ])
+                .expect("valid tokens"),
+            )
         },
         CancellationToken::new(),
         clock,
