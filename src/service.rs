@@ -178,16 +178,17 @@ impl RunHandle {
         self.state.send_replace(next);
     }
 
-    fn record_batch(&self, steps: &[Step]) {
+    /// Adds a committed batch's per-iteration counts (as the store counted them).
+    fn record_batch(&self, by_iteration: &[IterationStats]) {
         let mut counts = self.counts.lock().unwrap_or_else(|p| p.into_inner());
-        for step in steps {
-            let c = counts.entry(step.policy_version).or_insert(IterationStats {
-                iteration: step.policy_version,
+        for delta in by_iteration {
+            let c = counts.entry(delta.iteration).or_insert(IterationStats {
+                iteration: delta.iteration,
                 ..Default::default()
             });
-            c.steps += 1;
-            c.labeled_steps += u64::from(step.expert_label.is_some());
-            c.episodes += u64::from(step.done);
+            c.steps += delta.steps;
+            c.labeled_steps += delta.labeled_steps;
+            c.episodes += delta.episodes;
         }
     }
 
@@ -439,7 +440,13 @@ impl Service {
     ) -> Result<(Arc<Session>, u64), ApiError> {
         let run = self.run(run_id)?;
         if let Some(id) = resume {
-            let session = self.session(id).await?;
+            // One read: the row gives both the session and its last committed sequence.
+            let row = self.session_row(id).await?;
+            let last_sequence = row.last_sequence;
+            let session = match self.cached_session(id) {
+                Some(session) => session,
+                None => self.session_from_row(row)?,
+            };
             if session.run.id != run.id {
                 return Err(FieldError::new(
                     "session_id",
@@ -447,13 +454,7 @@ impl Service {
                 )
                 .into());
             }
-            let row = self
-                .store
-                .session(id)
-                .await
-                .map_err(store_error)?
-                .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {id:?}")))?;
-            return Ok((session, row.last_sequence));
+            return Ok((session, last_sequence));
         }
         let id = format!("ses-{}", uuid::Uuid::new_v4().simple());
         let row = self
@@ -466,25 +467,37 @@ impl Service {
 
     /// Finds a session, also one opened before a restart.
     pub async fn session(&self, id: &str) -> Result<Arc<Session>, ApiError> {
-        if let Some(session) = self
-            .sessions
+        if let Some(session) = self.cached_session(id) {
+            return Ok(session);
+        }
+        let row = self.session_row(id).await?;
+        self.session_from_row(row)
+    }
+
+    fn cached_session(&self, id: &str) -> Option<Arc<Session>> {
+        self.sessions
             .read()
             .unwrap_or_else(|p| p.into_inner())
             .get(id)
-        {
-            return Ok(session.clone());
-        }
-        let row = self
-            .store
+            .cloned()
+    }
+
+    async fn session_row(&self, id: &str) -> Result<crate::store::SessionRow, ApiError> {
+        self.store
             .session(id)
             .await
             .map_err(store_error)?
-            .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {id:?}")))?;
+            .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {id:?}")))
+    }
+
+    fn session_from_row(&self, row: crate::store::SessionRow) -> Result<Arc<Session>, ApiError> {
         let run = self
             .runs()
             .into_iter()
             .find(|r| r.key == row.run_key)
-            .ok_or_else(|| ApiError::NotFound(format!("session_id: session {id:?} has no run")))?;
+            .ok_or_else(|| {
+                ApiError::NotFound(format!("session_id: session {:?} has no run", row.id))
+            })?;
         Ok(self.cache_session(row.key, row.id, run))
     }
 
@@ -513,15 +526,18 @@ impl Service {
         let run = &session.run;
         let result = self.validate_and_append(session, sequence, &steps).await;
         match result {
-            Ok(AppendOutcome::Committed { steps: n }) => {
-                run.record_batch(&steps);
-                let labeled = steps.iter().filter(|s| s.expert_label.is_some()).count() as u64;
+            Ok(AppendOutcome::Committed {
+                steps: n,
+                by_iteration,
+            }) => {
+                run.record_batch(&by_iteration);
+                let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
                 self.metrics.batch_committed(&run.id, u64::from(n), labeled);
                 let current = run.state().iteration;
-                if steps.iter().any(|s| s.policy_version == current) {
+                if by_iteration.iter().any(|c| c.iteration == current) {
                     run.wake.notify_one();
                 }
-                if steps.iter().any(|s| s.expert_label.is_none()) {
+                if labeled < u64::from(n) {
                     run.queue_wake.notify_one();
                 }
                 Ok(self.receipt(run, sequence, n, false))

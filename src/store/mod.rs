@@ -111,10 +111,13 @@ pub struct SessionRow {
 }
 
 /// What committing a batch did.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum AppendOutcome {
-    /// Stored; `current_iteration` counts now hold these values.
-    Committed { steps: u32 },
+    /// Stored: `steps` rows, which added `by_iteration` to the per-iteration counters.
+    Committed {
+        steps: u32,
+        by_iteration: Vec<IterationStats>,
+    },
     /// The session had committed this sequence before; nothing was written.
     Duplicate,
 }
@@ -498,7 +501,8 @@ impl Store {
         .execute(&mut *tx)
         .await?;
 
-        for stats in count_by_iteration(steps) {
+        let by_iteration = count_by_iteration(steps);
+        for stats in &by_iteration {
             sqlx::query(
                 "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes) VALUES (?, ?, ?, ?, ?)
                  ON CONFLICT (run_key, iteration) DO UPDATE SET
@@ -517,6 +521,7 @@ impl Store {
         tx.commit().await?;
         Ok(AppendOutcome::Committed {
             steps: steps.len() as u32,
+            by_iteration,
         })
     }
 
