@@ -49,6 +49,11 @@ async fn post(base: &str, path: &str, body: Value) -> (reqwest::StatusCode, Valu
     (status, response.json().await.unwrap_or(Value::Null))
 }
 
+/// POSTs a label submission to the run's `/labels`.
+async fn submit(base: &str, run_id: &str, body: Value) -> (reqwest::StatusCode, Value) {
+    post(base, &format!("/v1/runs/{run_id}/labels"), body).await
+}
+
 async fn get(base: &str, path: &str) -> Value {
     http()
         .get(format!("{base}{path}"))
@@ -150,9 +155,9 @@ async fn people_label_over_http_and_training_waits_for_their_labels() {
 
     // Alice may not answer Bob's requests while Bob holds them: 409, and nothing is stored.
     let labels = labels_for(&bob, linear_expert);
-    let (status, body) = post(
+    let (status, body) = submit(
         &base,
-        &format!("/v1/runs/{}/labels", run.id),
+        &run.id,
         json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels}),
     )
     .await;
@@ -167,15 +172,10 @@ async fn people_label_over_http_and_training_waits_for_their_labels() {
 
     let labels = labels_for(&alice, linear_expert);
     let submission = json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels});
-    let (status, body) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
-        submission.clone(),
-    )
-    .await;
+    let (status, body) = submit(&base, &run.id, submission.clone()).await;
     assert_eq!(status, reqwest::StatusCode::OK, "{body}");
     assert_eq!(body, json!({"accepted": 10, "unchanged": 0}));
-    let (status, body) = post(&base, &format!("/v1/runs/{}/labels", run.id), submission).await;
+    let (status, body) = submit(&base, &run.id, submission).await;
     assert_eq!(status, reqwest::StatusCode::OK);
     assert_eq!(
         body,
@@ -189,9 +189,9 @@ async fn people_label_over_http_and_training_waits_for_their_labels() {
     );
 
     let labels = labels_for(&bob, linear_expert);
-    let (status, _) = post(
+    let (status, _) = submit(
         &base,
-        &format!("/v1/runs/{}/labels", run.id),
+        &run.id,
         json!({"labeler": "bob", "lease_id": bob["lease_id"], "labels": labels}),
     )
     .await;
@@ -284,9 +284,7 @@ async fn an_expired_lease_returns_its_requests_to_the_queue() {
         "the expired requests are offered again"
     );
 
-    let (status, _) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
+    let (status, _) = submit(&base, &run.id,
         json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels_for(&alice, linear_expert)}),
     )
     .await;
@@ -338,18 +336,14 @@ async fn the_queue_and_its_leases_survive_a_restart() {
         "{stats}"
     );
     // Alice's lease still holds after the restart and her labels are taken.
-    let (status, body) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
+    let (status, body) = submit(&base, &run.id,
         json!({"labeler": "alice", "lease_id": alice["lease_id"], "labels": labels_for(&alice, linear_expert)}),
     )
     .await;
     assert_eq!(status, reqwest::StatusCode::OK, "{body}");
     let rest = lease(&base, &run.id, "bob", 100, 300).await;
     assert_eq!(request_ids(&rest).len(), 18);
-    let (status, _) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
+    let (status, _) = submit(&base, &run.id,
         json!({"labeler": "bob", "lease_id": rest["lease_id"], "labels": labels_for(&rest, linear_expert)}),
     )
     .await;
@@ -371,9 +365,7 @@ async fn an_override_replaces_the_label_in_the_fit_and_keeps_the_history() {
     let run = create_run(&app, human_spec(20, 3)).await;
     stream_unlabeled(&app, &run.id, 20).await;
     let first = lease(&base, &run.id, "alice", 20, 300).await;
-    let (status, _) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
+    let (status, _) = submit(&base, &run.id,
         json!({"labeler": "alice", "lease_id": first["lease_id"], "labels": labels_for(&first, linear_expert)}),
     )
     .await;
@@ -381,9 +373,9 @@ async fn an_override_replaces_the_label_in_the_fit_and_keeps_the_history() {
     assert_eq!(wait_for_version(&app, &run.id, 1).await.version, 2);
 
     // Without `override`, a different label for a labeled request is refused.
-    let (status, _) = post(
+    let (status, _) = submit(
         &base,
-        &format!("/v1/runs/{}/labels", run.id),
+        &run.id,
         json!({"labeler": "bob", "labels": labels_for(&first, other_expert)}),
     )
     .await;
@@ -392,9 +384,9 @@ async fn an_override_replaces_the_label_in_the_fit_and_keeps_the_history() {
     for label in overrides.as_array_mut().expect("array") {
         label["override"] = json!(true);
     }
-    let (status, body) = post(
+    let (status, body) = submit(
         &base,
-        &format!("/v1/runs/{}/labels", run.id),
+        &run.id,
         json!({"labeler": "bob", "labels": overrides}),
     )
     .await;
@@ -414,9 +406,7 @@ async fn an_override_replaces_the_label_in_the_fit_and_keeps_the_history() {
     let replies = stream(&app, vec![batch(&session.session_id, 1, next)]).await;
     assert!(replies[0].is_ok());
     let second = lease(&base, &run.id, "bob", 20, 300).await;
-    let (status, _) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
+    let (status, _) = submit(&base, &run.id,
         json!({"labeler": "bob", "lease_id": second["lease_id"], "labels": labels_for(&second, other_expert)}),
     )
     .await;
@@ -455,9 +445,9 @@ async fn bad_label_requests_name_the_field() {
     let held = lease(&base, &run.id, "alice", 3, 300).await;
     let id = request_ids(&held)[0];
 
-    let (status, body) = post(
+    let (status, body) = submit(
         &base,
-        &format!("/v1/runs/{}/labels", run.id),
+        &run.id,
         json!({"labeler": "alice", "lease_id": held["lease_id"],
                "labels": [{"request_id": id, "action": {"continuous": [0.0, 0.5]}},
                           {"request_id": id, "action": {"continuous": [3.0, 0.5]}}]}),
@@ -465,9 +455,7 @@ async fn bad_label_requests_name_the_field() {
     .await;
     assert_eq!(status, reqwest::StatusCode::BAD_REQUEST);
     assert_eq!(body["field"], "labels[1].action", "{body}");
-    let (status, body) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
+    let (status, body) = submit(&base, &run.id,
         json!({"labeler": "alice", "labels": [{"request_id": 999_999, "action": {"continuous": [0.0, 0.5]}}]}),
     )
     .await;
@@ -565,9 +553,7 @@ async fn a_label_budget_caps_the_requests_asked_per_iteration() {
         "the budget, not the 30 waiting"
     );
     assert!(request_ids(&lease(&base, &run.id, "bob", 100, 300).await).is_empty());
-    let (status, _) = post(
-        &base,
-        &format!("/v1/runs/{}/labels", run.id),
+    let (status, _) = submit(&base, &run.id,
         json!({"labeler": "alice", "lease_id": first["lease_id"], "labels": labels_for(&first, linear_expert)}),
     )
     .await;
@@ -638,9 +624,9 @@ async fn most_uncertain_first_offers_the_states_nearest_the_learners_decision_bo
             json!({"request_id": r["request_id"], "action": {"discrete": u32::from(x > 0.0)}})
         })
         .collect();
-    let (status, _) = post(
+    let (status, _) = submit(
         &base,
-        &format!("/v1/runs/{}/labels", run.id),
+        &run.id,
         json!({"labeler": "alice", "lease_id": held["lease_id"], "labels": labels}),
     )
     .await;
