@@ -269,7 +269,12 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
         .expect("json");
     assert_eq!(stats["labeled"], 3, "{stats}");
     assert_eq!(stats["labels_by_labeler"], json!([["web-person", 3]]));
-    let mut ids: Vec<String> = labeled.clone();
+    let distinct: std::collections::HashSet<&String> = labeled.iter().collect();
+    assert_eq!(
+        distinct.len(),
+        3,
+        "three different requests were shown: {labeled:?}"
+    );
     ids.dedup();
     assert_eq!(
         ids.len(),
