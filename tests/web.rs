@@ -275,11 +275,5 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
         3,
         "three different requests were shown: {labeled:?}"
     );
-    ids.dedup();
-    assert_eq!(
-        ids.len(),
-        3,
-        "three different requests were shown: {labeled:?}"
-    );
     app.server.shutdown().await.expect("clean shutdown");
 }
