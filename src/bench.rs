@@ -65,6 +65,9 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         environment: None,
         evaluation_episodes: 0,
         labeling: Default::default(),
+        options: Default::default(),
+        ensemble: 0,
+        online: false,
     }
 }
 
@@ -88,6 +91,8 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
                 beta: 1.0,
                 expert_executed: true,
                 simulator_state: Vec::new(),
+                aggregate: true,
+                takeover: false,
             }
         })
         .collect()
@@ -201,7 +206,10 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
             "bench-direct",
             &spec,
             0,
-            &LinearPolicy::initial(map, spec.action_space.clone()),
+            &crate::learn::model::Policy::linear(LinearPolicy::initial(
+                map,
+                spec.action_space.clone(),
+            )),
         )
         .await?;
     let mut sessions = Vec::new();
@@ -216,7 +224,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     for (session, steps) in sessions.iter().zip(&data) {
         for (k, batch) in steps.chunks(args.batch).enumerate() {
             store
-                .append_batch(row.key, session.key, k as u64 + 1, batch, &[], 0)
+                .append_batch(row.key, session.key, k as u64 + 1, batch, &[], None, 0)
                 .await?;
         }
     }

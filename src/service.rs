@@ -10,8 +10,9 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use crate::domain::{
-    ApiError, Evaluation, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
+    Action, ApiError, Evaluation, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
 };
+use crate::learn::model::{ActContext, Policy};
 use crate::learn::{FeatureMap, LinearPolicy};
 use crate::metrics::Metrics;
 use crate::store::{AppendOutcome, IterationStats, PolicyMeta, Store, StoreError};
@@ -35,7 +36,7 @@ pub struct RunState {
 #[derive(Debug, Clone)]
 pub struct PublishedPolicy {
     pub meta: PolicyMeta,
-    pub policy: LinearPolicy,
+    pub policy: Policy,
 }
 
 /// A run held in memory: its spec, its live state and counters, and the newest policy.
@@ -54,6 +55,16 @@ pub struct RunHandle {
     pub(crate) wake: Notify,
     /// Wakes the run's webhook expert when unlabeled steps entered the queue.
     pub(crate) queue_wake: Notify,
+    /// Online mode: labeled steps committed but not yet folded into the learner.
+    pub(crate) online_inbox: Mutex<Vec<OnlineSample>>,
+}
+
+/// A committed labeled step handed to an online learner without a trip through the store.
+#[derive(Debug, Clone)]
+pub struct OnlineSample {
+    pub step_id: i64,
+    pub observation: Vec<f32>,
+    pub label: Action,
 }
 
 impl RunHandle {
@@ -70,6 +81,16 @@ impl RunHandle {
             .read()
             .unwrap_or_else(|p| p.into_inner())
             .clone()
+    }
+
+    /// Labeled steps over all iterations: |D|.
+    pub fn labeled_total(&self) -> u64 {
+        self.counts
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .values()
+            .map(|c| c.labeled_steps)
+            .sum()
     }
 
     pub fn iteration_counts(&self, iteration: u32) -> IterationStats {
@@ -106,11 +127,11 @@ impl RunHandle {
         }
         let counts = self.iteration_counts(state.iteration);
         let collected = if self.spec.labeling.labels_arrive_later() {
-            counts.steps
+            counts.aggregated
         } else {
             counts.labeled_steps
         };
-        !self.spec.quota.is_met(collected, counts.episodes)
+        !self.spec.labeled_quota().is_met(collected, counts.episodes)
     }
 
     /// True when it is time to fit: the current iteration's quota of labeled steps is in (for
@@ -125,7 +146,7 @@ impl RunHandle {
         let counts = self.iteration_counts(state.iteration);
         let labels_in = if self.spec.labeling.labels_arrive_later() {
             // The rollouts are collected and every step of them is labeled.
-            let wanted = counts.steps.max(u64::from(self.spec.quota.steps));
+            let wanted = counts.aggregated.max(u64::from(self.spec.quota.steps));
             let wanted = match self.spec.labeling.budget_per_iteration {
                 Some(budget) => wanted.min(u64::from(budget)),
                 None => wanted,
@@ -133,7 +154,7 @@ impl RunHandle {
             !self.collecting_in(state) && counts.labeled_steps >= wanted
         } else {
             self.spec
-                .quota
+                .labeled_quota()
                 .is_met(counts.labeled_steps, counts.episodes)
         };
         if labels_in {
@@ -189,6 +210,8 @@ impl RunHandle {
             c.steps += delta.steps;
             c.labeled_steps += delta.labeled_steps;
             c.episodes += delta.episodes;
+            c.aggregated += delta.aggregated;
+            c.takeovers += delta.takeovers;
         }
     }
 
@@ -218,6 +241,7 @@ impl RunHandle {
                     policy_version: meta.version,
                     fit_seconds: meta.fit_seconds,
                     evaluation: meta.evaluation,
+                    takeovers: c.takeovers,
                 }
             })
             .collect();
@@ -335,6 +359,7 @@ impl Service {
                 history: Mutex::new(history),
                 wake: Notify::new(),
                 queue_wake: Notify::new(),
+                online_inbox: Mutex::new(Vec::new()),
             });
             tracing::info!(run = %handle.id, iteration = state.iteration, status = status.as_str(), "loaded run");
             service.register(handle);
@@ -364,7 +389,10 @@ impl Service {
         spec.validate()?;
         let feature_map = FeatureMap::new(&spec.feature_map, spec.observation_dim as usize)
             .map_err(|e| FieldError::new("feature_map", e.to_string()))?;
-        let initial = LinearPolicy::initial(feature_map, spec.action_space.clone());
+        let initial = Policy::linear(LinearPolicy::initial(
+            feature_map,
+            spec.action_space.clone(),
+        ));
         let id = format!("run-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
         let created = now_ms();
         let row = self
@@ -402,6 +430,7 @@ impl Service {
             history: Mutex::new(vec![meta]),
             wake: Notify::new(),
             queue_wake: Notify::new(),
+            online_inbox: Mutex::new(Vec::new()),
         });
         tracing::info!(run = %id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");
         let run = handle.snapshot();
@@ -529,7 +558,26 @@ impl Service {
             Ok(AppendOutcome::Committed {
                 steps: n,
                 by_iteration,
+                last_step_id,
+                capped,
             }) => {
+                if run.spec.online {
+                    // Handed over before the counters move, so a trainer that sees the quota
+                    // met finds every counted step in its inbox.
+                    let stored = capped.unwrap_or(steps);
+                    let first_id = last_step_id - stored.len() as i64 + 1;
+                    let samples = stored.into_iter().enumerate().filter_map(|(k, step)| {
+                        step.expert_label.map(|label| OnlineSample {
+                            step_id: first_id + k as i64,
+                            observation: step.observation,
+                            label,
+                        })
+                    });
+                    run.online_inbox
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .extend(samples);
+                }
                 run.record_batch(&by_iteration);
                 let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
                 self.metrics.batch_committed(&run.id, u64::from(n), labeled);
@@ -603,6 +651,13 @@ impl Service {
             return Err(err.into());
         }
         let uncertainty = self.uncertainty(run, steps);
+        // Labels the workers give count against the budget as they arrive; labels from the
+        // queue are held to it when they are handed out.
+        let label_budget = if run.spec.labeling.labels_arrive_later() {
+            None
+        } else {
+            run.spec.labeling.budget_per_iteration
+        };
         self.store
             .append_batch(
                 run.key,
@@ -610,6 +665,7 @@ impl Service {
                 sequence,
                 steps,
                 &uncertainty,
+                label_budget,
                 self.clock.now_ms(),
             )
             .await
@@ -632,7 +688,11 @@ impl Service {
                 if step.expert_label.is_some() {
                     return None;
                 }
-                let p = newest.policy.probabilities(&step.observation)?;
+                let context = ActContext {
+                    t: step.t,
+                    draw: 0.0,
+                };
+                let p = newest.policy.probabilities(&step.observation, context)?;
                 let mut sorted: Vec<f64> = p.iter().copied().collect();
                 sorted.sort_by(|a, b| b.total_cmp(a));
                 Some(1.0 - (sorted[0] - sorted.get(1).copied().unwrap_or(0.0)))

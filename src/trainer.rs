@@ -7,10 +7,22 @@
 //! version i + 1 with its score and the learner's state in one transaction. Workers see the
 //! new version in their next ack or through `WatchPolicy`.
 //!
-//! Ridge regression keeps ΦᵀΦ and ΦᵀY with the id of the last step folded in, so a refit
-//! reads only the steps committed since the previous fit; after a restart it resumes from the
-//! statistics saved with the newest version. Logistic regression is refit on the whole
-//! dataset, read in pages, warm-started from the previous weights.
+//! What is fit, and on which data, follows the algorithm:
+//! - DAgger, BC, HG-DAgger, the query-efficient variant and DART fit on all of D; SMILe and
+//!   Forward Training fit a new part on iteration i's data only and add it to the previous
+//!   version's parts (a mixture, or the next timestep block).
+//! - Ridge regression on all of D keeps ΦᵀΦ and ΦᵀY (one pair per ensemble member) with the
+//!   id of the last step folded in, so a refit reads only the steps committed since the
+//!   previous fit; after a restart it resumes from the statistics saved with the newest
+//!   version. Other fits read their rows in pages, logistic regression warm-started from the
+//!   previous weights.
+//! - An ensemble of K members fits each on a bootstrap resample of D: step s counts
+//!   Poisson(1)-many times in member k, drawn from a hash of (seed, k, s), so every refit sees
+//!   the same resample.
+//! - Online mode folds each labeled step into the learner as it is committed and never reads D
+//!   back (it replays only steps committed after the last saved state when it restarts).
+//! - DART fits the noise of the next iteration's rollouts to the new learner's error on the
+//!   iteration's data.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -20,12 +32,14 @@ use nalgebra::DMatrix;
 
 use crate::algo::dagger::best_version;
 use crate::algo::evaluate::evaluate;
-use crate::domain::{Action, Evaluation, RunStatus};
+use crate::domain::{Action, ActionSpace, Algorithm, Evaluation, RunSpec, RunStatus};
+use crate::learn::model::{ActContext, ExpertNoise, Part, Policy, Structure};
+use crate::learn::online::OnlineLogistic;
 use crate::learn::{fit_logistic, FeatureMap, LearnerSpec, LinearPolicy, RidgeStats};
-use crate::service::{now_ms, PublishedPolicy, RunHandle, RunState, Service};
+use crate::service::{now_ms, OnlineSample, PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::{decode_action, decode_f32s};
 use crate::store::queue::NewLabels;
-use crate::store::{FitState, LabeledRow, NewVersion, PolicyMeta};
+use crate::store::{FitState, LabeledRow, NewVersion, PolicyMeta, Scope};
 
 /// Steps read from SQLite per page while folding new data into a fit.
 const PAGE: u32 = 8192;
@@ -59,55 +73,272 @@ pub fn spawn(service: Arc<Service>, run: Arc<RunHandle>) {
 
 /// The learner's state between fits.
 enum Learner {
-    /// ΦᵀΦ, ΦᵀY and the last step id and label id they include.
+    /// Ridge on all of D: ΦᵀΦ and ΦᵀY per ensemble member, and the last step and label ids
+    /// they include.
     Ridge {
-        stats: RidgeStats,
+        members: Vec<RidgeStats>,
         through_step: i64,
         through_label: i64,
     },
-    /// Refit on all of D each time; the previous weights warm-start the next fit.
-    Logistic,
+    /// Refit from the stored rows each time.
+    Refit,
+    /// Online mode: updated from the run's inbox as steps are committed.
+    Online {
+        state: OnlineState,
+        through_step: i64,
+    },
+}
+
+#[derive(Clone)]
+enum OnlineState {
+    Ridge(RidgeStats),
+    Logistic(OnlineLogistic),
+}
+
+impl OnlineState {
+    fn to_bytes(&self) -> Vec<u8> {
+        match self {
+            OnlineState::Ridge(stats) => stats.to_bytes(),
+            OnlineState::Logistic(ogd) => ogd.to_bytes(),
+        }
+    }
+}
+
+/// First bytes of the saved statistics of a ridge ensemble.
+const ENSEMBLE_MAGIC: &[u8; 8] = b"APRENSEM";
+
+fn members_to_bytes(members: &[RidgeStats]) -> Vec<u8> {
+    if let [one] = members {
+        return one.to_bytes();
+    }
+    let mut out = ENSEMBLE_MAGIC.to_vec();
+    out.extend_from_slice(&(members.len() as u32).to_le_bytes());
+    for member in members {
+        let bytes = member.to_bytes();
+        out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+        out.extend_from_slice(&bytes);
+    }
+    out
+}
+
+fn members_from_bytes(bytes: &[u8]) -> anyhow::Result<Vec<RidgeStats>> {
+    if !bytes.starts_with(ENSEMBLE_MAGIC) {
+        return Ok(vec![RidgeStats::from_bytes(bytes)?]);
+    }
+    let mut rest = &bytes[ENSEMBLE_MAGIC.len()..];
+    let mut take = |n: usize| -> anyhow::Result<&[u8]> {
+        anyhow::ensure!(
+            rest.len() >= n,
+            "the saved ensemble statistics are truncated"
+        );
+        let (head, tail) = rest.split_at(n);
+        rest = tail;
+        Ok(head)
+    };
+    let count = u32::from_le_bytes(take(4)?.try_into()?) as usize;
+    let mut members = Vec::with_capacity(count);
+    for _ in 0..count {
+        let len = u64::from_le_bytes(take(8)?.try_into()?) as usize;
+        members.push(RidgeStats::from_bytes(take(len)?)?);
+    }
+    Ok(members)
+}
+
+/// How many times step `step_id` counts in ensemble member `member`: 1 without an ensemble,
+/// else a Poisson(1) draw from a hash of (seed, member, step), the online bootstrap.
+pub fn bootstrap_weight(seed: u64, member: usize, members: usize, step_id: i64) -> f64 {
+    if members <= 1 {
+        return 1.0;
+    }
+    let mut z = seed ^ (member as u64).wrapping_mul(0xD1B5_4A32_D192_ED03) ^ (step_id as u64);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    let u = (z >> 11) as f64 / (1u64 << 53) as f64;
+    // Inverse CDF of Poisson(1): P(k) = e⁻¹ / k!.
+    let mut k = 0u32;
+    let mut p = (-1.0f64).exp();
+    let mut cdf = p;
+    while u > cdf && k < 12 {
+        k += 1;
+        p /= f64::from(k);
+        cdf += p;
+    }
+    f64::from(k)
+}
+
+/// The feature map every linear part of the run uses: the initial policy's.
+fn run_feature_map(run: &RunHandle) -> anyhow::Result<FeatureMap> {
+    match run.newest_policy().policy.parts.first() {
+        Some(Part::Linear(p)) => Ok(p.feature_map.clone()),
+        None => anyhow::bail!("the run's policy has no parts"),
+    }
+}
+
+/// Reads the learner state saved with the newest version, or starts a fresh one.
+async fn restore_learner(
+    service: &Service,
+    run: &RunHandle,
+    feature_map: &FeatureMap,
+) -> anyhow::Result<Learner> {
+    let spec = &run.spec;
+    let outputs = spec.action_space.outputs();
+    let saved = service.store.fit_state(run.key).await?;
+    if spec.online {
+        let (state, through_step) = match (&spec.learner, saved) {
+            (LearnerSpec::Ridge { .. }, Some(saved)) => (
+                OnlineState::Ridge(RidgeStats::from_bytes(&saved.state)?),
+                saved.through_step,
+            ),
+            (LearnerSpec::Logistic(_), Some(saved)) => (
+                OnlineState::Logistic(OnlineLogistic::from_bytes(&saved.state)?),
+                saved.through_step,
+            ),
+            (LearnerSpec::Ridge { .. }, None) => (
+                OnlineState::Ridge(RidgeStats::new(feature_map.dim(), outputs)),
+                0,
+            ),
+            (LearnerSpec::Logistic(config), None) => (
+                OnlineState::Logistic(OnlineLogistic::new(
+                    outputs,
+                    feature_map.dim(),
+                    config.learning_rate,
+                    config.l2,
+                )),
+                0,
+            ),
+        };
+        let mut learner = Learner::Online {
+            state,
+            through_step,
+        };
+        // Steps acknowledged after the saved state but before a restart are folded in
+        // once; in steady state nothing is read back.
+        let mut after = through_step;
+        loop {
+            let page = service
+                .store
+                .labeled_steps_after(run.key, Scope::All, after, PAGE)
+                .await?;
+            let Some(last) = page.last() else { break };
+            after = last.id;
+            let samples = page
+                .iter()
+                .map(|row| {
+                    let (observation, label) = decode_row(row, feature_map, &spec.action_space)?;
+                    Ok(OnlineSample {
+                        step_id: row.id,
+                        observation,
+                        label,
+                    })
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            fold_online(&mut learner, feature_map, &samples)?;
+        }
+        return Ok(learner);
+    }
+    let incremental_ridge = matches!(spec.learner, LearnerSpec::Ridge { .. })
+        && !spec.algorithm.fits_on_own_iteration();
+    if !incremental_ridge {
+        return Ok(Learner::Refit);
+    }
+    let k = spec.ensemble_size() as usize;
+    Ok(match saved {
+        Some(saved) => {
+            let members =
+                members_from_bytes(&saved.state).context("reading the saved ridge statistics")?;
+            anyhow::ensure!(
+                members.len() == k
+                    && members
+                        .iter()
+                        .all(|m| m.feature_dim() == feature_map.dim() && m.outputs() == outputs),
+                "the saved ridge statistics do not fit the run's {k} members of {}x{}",
+                feature_map.dim(),
+                outputs
+            );
+            Learner::Ridge {
+                members,
+                through_step: saved.through_step,
+                through_label: saved.through_label,
+            }
+        }
+        None => Learner::Ridge {
+            members: vec![RidgeStats::new(feature_map.dim(), outputs); k],
+            through_step: 0,
+            through_label: 0,
+        },
+    })
+}
+
+/// Folds samples the online learner has not seen into it.
+fn fold_online(
+    learner: &mut Learner,
+    map: &FeatureMap,
+    samples: &[OnlineSample],
+) -> anyhow::Result<()> {
+    let Learner::Online {
+        state,
+        through_step,
+    } = learner
+    else {
+        return Ok(());
+    };
+    let mut phi = vec![0.0; map.dim()];
+    for sample in samples {
+        if sample.step_id <= *through_step {
+            continue;
+        }
+        map.apply_into(&sample.observation, &mut phi);
+        match (&mut *state, &sample.label) {
+            (OnlineState::Ridge(stats), Action::Continuous(values)) => {
+                let y: Vec<f64> = values.iter().map(|&v| f64::from(v)).collect();
+                stats.add(&phi, &y);
+            }
+            (OnlineState::Logistic(ogd), Action::Discrete(label)) => ogd.update(&phi, *label)?,
+            _ => anyhow::bail!("step {} has a label of the wrong kind", sample.step_id),
+        }
+        *through_step = sample.step_id;
+    }
+    Ok(())
+}
+
+/// Takes the online inbox and folds it into the learner, off the async threads.
+async fn drain_inbox(
+    run: &RunHandle,
+    feature_map: &FeatureMap,
+    learner: &mut Learner,
+) -> anyhow::Result<()> {
+    if !matches!(learner, Learner::Online { .. }) {
+        return Ok(());
+    }
+    let samples = std::mem::take(&mut *run.online_inbox.lock().unwrap_or_else(|p| p.into_inner()));
+    if samples.is_empty() {
+        return Ok(());
+    }
+    let mut moved = std::mem::replace(learner, Learner::Refit);
+    let map = feature_map.clone();
+    let (back, result) = tokio::task::spawn_blocking(move || {
+        let result = fold_online(&mut moved, &map, &samples);
+        (moved, result)
+    })
+    .await?;
+    *learner = back;
+    result
 }
 
 async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()> {
-    let feature_map = run.newest_policy().policy.feature_map.clone();
-    let mut learner = match &run.spec.learner {
-        LearnerSpec::Ridge { .. } => {
-            let outputs = run.spec.action_space.outputs();
-            match service.store.fit_state(run.key).await? {
-                Some(saved) => {
-                    let stats = RidgeStats::from_bytes(&saved.state)
-                        .context("reading the saved ridge statistics")?;
-                    anyhow::ensure!(
-                        stats.feature_dim() == feature_map.dim() && stats.outputs() == outputs,
-                        "the saved ridge statistics are {}x{}, the run needs {}x{}",
-                        stats.feature_dim(),
-                        stats.outputs(),
-                        feature_map.dim(),
-                        outputs
-                    );
-                    Learner::Ridge {
-                        stats,
-                        through_step: saved.through_step,
-                        through_label: saved.through_label,
-                    }
-                }
-                None => Learner::Ridge {
-                    stats: RidgeStats::new(feature_map.dim(), outputs),
-                    through_step: 0,
-                    through_label: 0,
-                },
-            }
-        }
-        LearnerSpec::Logistic(_) => Learner::Logistic,
-    };
+    let feature_map = run_feature_map(&run)?;
+    let mut learner = restore_learner(&service, &run, &feature_map).await?;
     let mut retry = RETRY_START;
     loop {
         let state = run.state();
         if state.status == RunStatus::Completed || service.shutdown.is_cancelled() {
             return Ok(());
         }
+        drain_inbox(&run, &feature_map, &mut learner).await?;
         if run.ready_to_fit(service.clock.now_ms()) {
+            drain_inbox(&run, &feature_map, &mut learner).await?;
             match fit_iteration(&service, &run, &feature_map, &mut learner, state).await {
                 Ok(()) => retry = RETRY_START,
                 Err(err) => {
@@ -139,22 +370,47 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
     }
 }
 
-/// Fits π̂ᵢ₊₁ on everything aggregated so far and publishes it.
-#[tracing::instrument(skip_all, fields(run = %run.id, iteration = state.iteration))]
-async fn fit_iteration(
+/// Reads every labeled row of `scope`, page by page.
+async fn read_rows(
+    service: &Service,
+    run: &RunHandle,
+    scope: Scope,
+) -> anyhow::Result<Vec<LabeledRow>> {
+    let mut rows = Vec::new();
+    let mut through = 0;
+    loop {
+        let page = service
+            .store
+            .labeled_steps_after(run.key, scope, through, PAGE)
+            .await?;
+        let Some(last) = page.last() else { break };
+        through = last.id;
+        rows.extend(page);
+    }
+    Ok(rows)
+}
+
+/// The fitted members, |D| they saw, and the learner state to keep if the version is
+/// published.
+struct Fitted {
+    members: Vec<Part>,
+    dataset_size: u64,
+    learner: Option<Learner>,
+}
+
+/// Fits the iteration's learner(s) on the data its algorithm reads.
+async fn fit_members(
     service: &Service,
     run: &Arc<RunHandle>,
     feature_map: &FeatureMap,
-    learner: &mut Learner,
+    learner: &Learner,
     state: RunState,
-) -> anyhow::Result<()> {
-    run.set_status(RunStatus::Fitting);
-    let started = Instant::now();
+) -> anyhow::Result<Fitted> {
     let spec = &run.spec;
-    let (policy, dataset_size, fit_state) = match (&*learner, &spec.learner) {
+    match (learner, &spec.learner) {
         (
             Learner::Ridge {
-                stats,
+                members,
                 through_step,
                 through_label,
             },
@@ -166,59 +422,304 @@ async fn fit_iteration(
                 .store
                 .new_labels(run.key, *through_step, *through_label)
                 .await?;
-            let (stats, map, space, lambda) = (
-                stats.clone(),
+            let (members, map, space, lambda, seed) = (
+                members.clone(),
                 feature_map.clone(),
                 spec.action_space.clone(),
                 *lambda,
+                spec.seed,
             );
             let (through_step, through_label, dataset_size) =
                 (new.through_step, new.through_label, new.dataset_size);
-            let (stats, policy) = tokio::task::spawn_blocking(
-                move || -> anyhow::Result<(RidgeStats, LinearPolicy)> {
-                    let stats = fold_ridge(stats, &map, &space, &new)?;
-                    let weights = stats.solve(lambda)?;
-                    let policy = LinearPolicy::new(map, weights, space)?;
-                    Ok((stats, policy))
+            let (members, parts) = tokio::task::spawn_blocking(
+                move || -> anyhow::Result<(Vec<RidgeStats>, Vec<Part>)> {
+                    let k = members.len();
+                    let mut folded = Vec::with_capacity(k);
+                    let mut parts = Vec::with_capacity(k);
+                    for (member, stats) in members.into_iter().enumerate() {
+                        let weight = |id| bootstrap_weight(seed, member, k, id);
+                        let stats = fold_ridge(stats, &map, &space, &new, weight)?;
+                        let weights = stats.solve(lambda)?;
+                        parts.push(Part::Linear(LinearPolicy::new(
+                            map.clone(),
+                            weights,
+                            space.clone(),
+                        )?));
+                        folded.push(stats);
+                    }
+                    Ok((folded, parts))
                 },
             )
             .await??;
-            let learner_state = Learner::Ridge {
-                stats,
-                through_step,
-                through_label,
-            };
-            (policy, dataset_size, Some(learner_state))
+            Ok(Fitted {
+                members: parts,
+                dataset_size,
+                learner: Some(Learner::Ridge {
+                    members,
+                    through_step,
+                    through_label,
+                }),
+            })
         }
-        (Learner::Logistic, LearnerSpec::Logistic(config)) => {
-            let mut rows = Vec::new();
-            let mut through = 0;
-            loop {
-                let page = service
-                    .store
-                    .labeled_steps_after(run.key, through, PAGE)
-                    .await?;
-                let Some(last) = page.last() else { break };
-                through = last.id;
-                rows.extend(page);
-            }
-            let n = rows.len() as u64;
-            let (config, map, space) = (
-                config.clone(),
+        (
+            Learner::Online {
+                state: online,
+                through_step,
+            },
+            _,
+        ) => {
+            let weights = match (online, &spec.learner) {
+                (OnlineState::Ridge(stats), LearnerSpec::Ridge { lambda }) => {
+                    stats.solve(*lambda)?
+                }
+                (OnlineState::Logistic(ogd), _) => ogd.weights.clone(),
+                _ => anyhow::bail!("the online state does not match the run's learner"),
+            };
+            let dataset_size = run.labeled_total();
+            let part = Part::Linear(LinearPolicy::new(
                 feature_map.clone(),
+                weights,
                 spec.action_space.clone(),
-            );
-            let warm = run.newest_policy().policy.weights.clone();
-            let policy = tokio::task::spawn_blocking(move || {
-                fit_discrete(&rows, &map, &space, &config, &warm)
+            )?);
+            Ok(Fitted {
+                members: vec![part],
+                dataset_size,
+                learner: Some(Learner::Online {
+                    state: online.clone(),
+                    through_step: *through_step,
+                }),
+            })
+        }
+        (Learner::Refit, _) => {
+            let scope = if spec.algorithm.fits_on_own_iteration() {
+                Scope::Iteration(state.iteration)
+            } else {
+                Scope::All
+            };
+            let rows = read_rows(service, run, scope).await?;
+            let dataset_size = rows.len() as u64;
+            let k = spec.ensemble_size() as usize;
+            let newest = run.newest_policy();
+            // Warm starts: member j from the previous version's member j, where it has one.
+            let warm: Vec<Option<DMatrix<f64>>> = (0..k)
+                .map(
+                    |j| match (&newest.policy.structure, newest.policy.parts.get(j)) {
+                        (Structure::Single | Structure::Ensemble, Some(Part::Linear(p))) => {
+                            Some(p.weights.clone())
+                        }
+                        _ => None,
+                    },
+                )
+                .collect();
+            let (spec, map) = (spec.clone(), feature_map.clone());
+            let members = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<Part>> {
+                (0..k)
+                    .map(|member| {
+                        let weights: Vec<f64> = rows
+                            .iter()
+                            .map(|row| bootstrap_weight(spec.seed, member, k, row.id))
+                            .collect();
+                        refit_linear(&spec, &rows, &weights, &map, warm[member].as_ref())
+                            .map(Part::Linear)
+                    })
+                    .collect()
             })
             .await??;
-            (policy, n, None)
+            Ok(Fitted {
+                members,
+                dataset_size,
+                learner: None,
+            })
         }
         _ => anyhow::bail!("the learner state does not match the run's learner"),
-    };
-    let fit_seconds = started.elapsed().as_secs_f64();
+    }
+}
 
+/// One linear part on `rows`, each counted `weights[i]` times.
+fn refit_linear(
+    spec: &RunSpec,
+    rows: &[LabeledRow],
+    weights: &[f64],
+    map: &FeatureMap,
+    warm: Option<&DMatrix<f64>>,
+) -> anyhow::Result<LinearPolicy> {
+    let space = &spec.action_space;
+    match &spec.learner {
+        LearnerSpec::Ridge { lambda } => {
+            let mut stats = RidgeStats::new(map.dim(), space.outputs());
+            let mut phi = vec![0.0; map.dim()];
+            for (row, &w) in rows.iter().zip(weights) {
+                let (observation, label) = decode_row(row, map, space)?;
+                map.apply_into(&observation, &mut phi);
+                stats.add_weighted(&phi, &continuous_target(label, row.id)?, w);
+            }
+            Ok(LinearPolicy::new(
+                map.clone(),
+                stats.solve(*lambda)?,
+                space.clone(),
+            )?)
+        }
+        LearnerSpec::Logistic(config) => {
+            if rows.is_empty() || weights.iter().all(|&w| w == 0.0) {
+                // Nothing to fit on (an iteration whose episodes all ended before its block):
+                // the part keeps the initial weights.
+                return Ok(LinearPolicy::initial(map.clone(), space.clone()));
+            }
+            let warm = warm.filter(|w| w.shape() == (space.outputs(), map.dim()));
+            fit_discrete(rows, weights, map, space, config, warm)
+        }
+    }
+}
+
+/// Combines the fitted members with the previous version as the algorithm says.
+fn assemble(
+    spec: &RunSpec,
+    previous: &PublishedPolicy,
+    members: Vec<Part>,
+) -> anyhow::Result<Policy> {
+    let space = spec.action_space.clone();
+    // The initial version (trained after no iteration) holds no learned part.
+    let learned_before = previous.meta.trained_after_iteration > 0;
+    let policy = match spec.algorithm {
+        Algorithm::Smile => {
+            // πᵢ = (1 − α)πᵢ₋₁ + α π̂ᵢ with π₀ = π*: the learned parts hold the share
+            // Lᵢ = 1 − (1 − α)ⁱ; renormalised, old parts scale by (1 − α)Lᵢ₋₁/Lᵢ and the new
+            // part gets α/Lᵢ. The expert's share is what β of the next iteration executes.
+            let alpha = spec.options.smile_alpha;
+            let (mut parts, old_weights, i) = if learned_before {
+                let weights = match &previous.policy.structure {
+                    Structure::Mixture { weights } => weights.clone(),
+                    _ => vec![1.0; previous.policy.parts.len()],
+                };
+                (
+                    previous.policy.parts.clone(),
+                    weights,
+                    previous.meta.trained_after_iteration + 1,
+                )
+            } else {
+                (Vec::new(), Vec::new(), 1)
+            };
+            let share = |i: u32| 1.0 - (1.0 - alpha).powi(i as i32);
+            let (before, now) = (share(i - 1), share(i));
+            let mut weights: Vec<f64> = old_weights
+                .iter()
+                .map(|w| w * (1.0 - alpha) * before / now)
+                .collect();
+            weights.push(alpha / now);
+            let total: f64 = weights.iter().sum();
+            weights.iter_mut().for_each(|w| *w /= total);
+            parts.extend(members);
+            Policy::new(Structure::Mixture { weights }, parts, space, None)?
+        }
+        Algorithm::Forward => {
+            let mut parts = if learned_before {
+                previous.policy.parts.clone()
+            } else {
+                Vec::new()
+            };
+            parts.extend(members);
+            Policy::new(
+                Structure::PerTimestep {
+                    steps_per_part: spec.options.forward_steps_per_part,
+                },
+                parts,
+                space,
+                None,
+            )?
+        }
+        _ if members.len() == 1 => Policy::new(Structure::Single, members, space, None)?,
+        _ => Policy::new(Structure::Ensemble, members, space, None)?,
+    };
+    Ok(policy)
+}
+
+/// DART: the noise of the next rollouts, fitted to the new learner's error on the
+/// iteration's data: Σ = scale · mean (π̂(s) − π*(s))(π̂(s) − π*(s))ᵀ for continuous
+/// actions; for discrete ones the probability of a random action is scale · the error rate.
+fn fit_expert_noise(
+    policy: &Policy,
+    rows: &[LabeledRow],
+    map: &FeatureMap,
+    scale: f64,
+) -> anyhow::Result<Option<ExpertNoise>> {
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    let space = &policy.action_space;
+    let context = ActContext::default();
+    match space {
+        ActionSpace::Continuous { low, .. } => {
+            let k = low.len();
+            let mut covariance = DMatrix::<f64>::zeros(k, k);
+            for row in rows {
+                let (observation, label) = decode_row(row, map, space)?;
+                let (Action::Continuous(a), Action::Continuous(y)) =
+                    (policy.act(&observation, context), label)
+                else {
+                    anyhow::bail!("step {} has a discrete label in a continuous run", row.id);
+                };
+                let e = nalgebra::DVector::from_iterator(
+                    k,
+                    a.iter().zip(&y).map(|(&a, &y)| f64::from(a - y)),
+                );
+                covariance += &e * e.transpose();
+            }
+            covariance *= scale / rows.len() as f64;
+            // A little jitter keeps the Cholesky factor of an error that vanished defined.
+            for j in 0..k {
+                covariance[(j, j)] += 1e-9;
+            }
+            let mut flat = Vec::with_capacity(k * k);
+            for r in 0..k {
+                for c in 0..k {
+                    flat.push(covariance[(r, c)]);
+                }
+            }
+            Ok(Some(ExpertNoise::Gaussian { covariance: flat }))
+        }
+        ActionSpace::Discrete { .. } => {
+            let mut wrong = 0usize;
+            for row in rows {
+                let (observation, label) = decode_row(row, map, space)?;
+                wrong += usize::from(policy.act(&observation, context) != label);
+            }
+            let probability = (scale * wrong as f64 / rows.len() as f64).clamp(0.0, 1.0);
+            Ok(Some(ExpertNoise::RandomAction { probability }))
+        }
+    }
+}
+
+/// Fits π̂ᵢ₊₁ on the data the algorithm reads and publishes it.
+#[tracing::instrument(skip_all, fields(run = %run.id, iteration = state.iteration))]
+async fn fit_iteration(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    feature_map: &FeatureMap,
+    learner: &mut Learner,
+    state: RunState,
+) -> anyhow::Result<()> {
+    run.set_status(RunStatus::Fitting);
+    let started = Instant::now();
+    let spec = &run.spec;
+    let Fitted {
+        members,
+        dataset_size,
+        learner: fit_state,
+    } = fit_members(service, run, feature_map, learner, state).await?;
+    let previous = run.newest_policy();
+    let mut policy = assemble(spec, &previous, members)?;
+    if spec.algorithm == Algorithm::Dart {
+        let rows = read_rows(service, run, Scope::Iteration(state.iteration)).await?;
+        let (fitted, map, scale) = (
+            policy.clone(),
+            feature_map.clone(),
+            spec.options.dart_noise_scale,
+        );
+        policy.expert_noise =
+            tokio::task::spawn_blocking(move || fit_expert_noise(&fitted, &rows, &map, scale))
+                .await??;
+    }
+    let fit_seconds = started.elapsed().as_secs_f64();
     let evaluation = match &spec.environment {
         Some(env_spec) if spec.evaluation_episodes > 0 => {
             let (env_spec, policy, seed, episodes) = (
@@ -275,13 +776,21 @@ async fn fit_iteration(
     };
     let saved_state = match &fit_state {
         Some(Learner::Ridge {
-            stats,
+            members,
             through_step,
             through_label,
         }) => Some(FitState {
             through_step: *through_step,
             through_label: *through_label,
-            state: stats.to_bytes(),
+            state: members_to_bytes(members),
+        }),
+        Some(Learner::Online {
+            state,
+            through_step,
+        }) => Some(FitState {
+            through_step: *through_step,
+            through_label: 0,
+            state: state.to_bytes(),
         }),
         _ => None,
     };
@@ -349,27 +858,29 @@ fn decode_row(
     Ok((observation, label))
 }
 
-/// Folds new data into ridge statistics: ΦᵀΦ += φφᵀ, ΦᵀY += φyᵀ for each newly labeled
-/// step; for a label that replaces one already folded in, the old sample is taken out first.
+/// A continuous label as a regression target.
+fn continuous_target(label: Action, id: i64) -> anyhow::Result<Vec<f64>> {
+    match label {
+        Action::Continuous(values) => Ok(values.iter().map(|&v| f64::from(v)).collect()),
+        Action::Discrete(_) => anyhow::bail!("step {id} has a discrete label in a continuous run"),
+    }
+}
+
+/// Folds new data into ridge statistics: ΦᵀΦ += w φφᵀ, ΦᵀY += w φyᵀ for each newly labeled
+/// step (w its bootstrap weight); for a label that replaces one already folded in, the old
+/// sample is taken out first.
 fn fold_ridge(
     mut stats: RidgeStats,
     map: &FeatureMap,
-    space: &crate::domain::ActionSpace,
+    space: &ActionSpace,
     new: &NewLabels,
+    weight: impl Fn(i64) -> f64,
 ) -> anyhow::Result<RidgeStats> {
     let mut phi = vec![0.0; map.dim()];
-    let target = |label: Action, id: i64| -> anyhow::Result<Vec<f64>> {
-        match label {
-            Action::Continuous(values) => Ok(values.iter().map(|&v| f64::from(v)).collect()),
-            Action::Discrete(_) => {
-                anyhow::bail!("step {id} has a discrete label in a continuous run")
-            }
-        }
-    };
     for row in &new.steps {
         let (observation, label) = decode_row(row, map, space)?;
         map.apply_into(&observation, &mut phi);
-        stats.add(&phi, &target(label, row.id)?);
+        stats.add_weighted(&phi, &continuous_target(label, row.id)?, weight(row.id));
     }
     for late in &new.late {
         let row = LabeledRow {
@@ -379,23 +890,25 @@ fn fold_ridge(
         };
         let (observation, label) = decode_row(&row, map, space)?;
         map.apply_into(&observation, &mut phi);
+        let w = weight(late.step_id);
         if let Some(previous) = &late.previous_label {
             let previous = decode_action(previous, space)
                 .with_context(|| format!("label {} replaces a malformed label", late.label_id))?;
-            stats.remove(&phi, &target(previous, late.step_id)?);
+            stats.add_weighted(&phi, &continuous_target(previous, late.step_id)?, -w);
         }
-        stats.add(&phi, &target(label, late.step_id)?);
+        stats.add_weighted(&phi, &continuous_target(label, late.step_id)?, w);
     }
     Ok(stats)
 }
 
-/// Multinomial logistic regression on every labeled step.
+/// Multinomial logistic regression on the labeled steps, step i counted `weights[i]` times.
 fn fit_discrete(
     rows: &[LabeledRow],
+    weights: &[f64],
     map: &FeatureMap,
-    space: &crate::domain::ActionSpace,
+    space: &ActionSpace,
     config: &crate::learn::LogisticConfig,
-    warm: &DMatrix<f64>,
+    warm: Option<&DMatrix<f64>>,
 ) -> anyhow::Result<LinearPolicy> {
     let d = map.dim();
     let mut phis = DMatrix::zeros(rows.len(), d);
@@ -412,6 +925,6 @@ fn fit_discrete(
         }
         labels.push(label);
     }
-    let weights = fit_logistic(&phis, &labels, space.outputs(), None, config, Some(warm))?;
+    let weights = fit_logistic(&phis, &labels, space.outputs(), Some(weights), config, warm)?;
     Ok(LinearPolicy::new(map.clone(), weights, space.clone())?)
 }

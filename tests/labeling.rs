@@ -607,6 +607,7 @@ async fn most_uncertain_first_offers_the_states_nearest_the_learners_decision_bo
         beta: 1.0,
         expert_executed: true,
         simulator_state: vec![],
+        ..Default::default()
     };
     // Iteration 1: 40 states spread over [-1, 1]; the expert's class is the sign of x.
     let session = open_session(&app, &run.id).await;

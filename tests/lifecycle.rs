@@ -148,6 +148,7 @@ fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
         }),
         evaluation_episodes: Some(2),
         labeling: None,
+        ..Default::default()
     }
 }
 
@@ -429,6 +430,7 @@ async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
         }),
         evaluation_episodes: Some(3),
         labeling: None,
+        ..Default::default()
     };
     let run = create_run(&app, spec).await;
     let options = WorkerOptions {

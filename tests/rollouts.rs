@@ -57,6 +57,7 @@ async fn a_dagger_iteration_turns_committed_labels_into_a_new_policy_version() {
             run_id: run.id.clone(),
             version: 0,
             observations: probe.clone(),
+            ..Default::default()
         })
         .await
         .expect("act")
@@ -379,6 +380,7 @@ async fn bad_run_specs_and_act_requests_name_the_field() {
             run_id: run.id.clone(),
             version: 0,
             observations: vec![0.0; 4],
+            ..Default::default()
         })
         .await
         .expect_err("4 is not a multiple of 3");
@@ -389,6 +391,7 @@ async fn bad_run_specs_and_act_requests_name_the_field() {
             run_id: run.id.clone(),
             version: 0,
             observations: vec![0.5; 6],
+            ..Default::default()
         })
         .await
         .expect("two states")
@@ -486,6 +489,7 @@ async fn watching_from_version_zero_sends_the_current_version_and_act_serves_dis
             run_id: run.id.clone(),
             version: 1,
             observations: vec![0.1, 0.2, 0.3, -0.5, 0.0, 0.5],
+            ..Default::default()
         })
         .await
         .expect("act")

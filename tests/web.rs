@@ -205,6 +205,7 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
             beta: 1.0,
             expert_executed: true,
             simulator_state,
+            ..Default::default()
         });
     }
     let session = open_session(&app, &run.id).await;

@@ -16,6 +16,8 @@ pub enum BetaSchedule {
     /// the default.
     #[default]
     FirstThenZero,
+    /// βᵢ = max(0, 1 − (i − 1)/n): a linear ramp from 1 at i = 1 down to 0 at i = n + 1.
+    Linear { iterations: u32 },
 }
 
 impl BetaSchedule {
@@ -32,6 +34,9 @@ impl BetaSchedule {
                     0.0
                 }
             }
+            BetaSchedule::Linear { iterations } => {
+                (1.0 - (i - 1) as f32 / iterations.max(1) as f32).max(0.0)
+            }
         }
     }
 
@@ -40,6 +45,12 @@ impl BetaSchedule {
             BetaSchedule::Constant { beta } => ("beta", beta),
             BetaSchedule::Exponential { p } => ("p", p),
             BetaSchedule::FirstThenZero => return Ok(()),
+            BetaSchedule::Linear { iterations } => {
+                if iterations == 0 {
+                    return Err(FieldError::new("iterations", "must be at least 1"));
+                }
+                return Ok(());
+            }
         };
         if !(0.0..=1.0).contains(&value) {
             return Err(FieldError::new(
@@ -69,6 +80,12 @@ mod tests {
         );
         let constant = BetaSchedule::Constant { beta: 0.3 };
         assert_eq!(constant.beta(7), 0.3);
+        let ramp = BetaSchedule::Linear { iterations: 4 };
+        assert_eq!(
+            (1..=6).map(|i| ramp.beta(i)).collect::<Vec<_>>(),
+            [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+        );
+        assert!(BetaSchedule::Linear { iterations: 0 }.validate().is_err());
     }
 
     #[test]

@@ -3,7 +3,9 @@
 
 use crate::domain::Evaluation;
 use crate::envs::{Env, EpisodeReport, LAPS_FLOOR};
-use crate::learn::LinearPolicy;
+use rand::{Rng, SeedableRng};
+
+use crate::learn::model::{ActContext, Policy};
 
 /// Episode seeds of evaluation episodes: the same for every version, so versions are compared
 /// on the same start states, and far from the seeds workers use for training rollouts.
@@ -13,11 +15,14 @@ pub fn evaluation_seed(run_seed: u64, episode: u32) -> u64 {
         .wrapping_add(0xE7A1_0000_0000 + u64::from(episode))
 }
 
-/// Runs `episodes` episodes of `env` with `policy` acting at every step.
-pub fn run_episode(env: &mut dyn Env, policy: &LinearPolicy, episode_seed: u64) -> EpisodeReport {
+/// Runs one episode of `env` with `policy` acting at every step (a mixture draws its part
+/// from a generator seeded by the episode seed).
+pub fn run_episode(env: &mut dyn Env, policy: &Policy, episode_seed: u64) -> EpisodeReport {
     let mut observation = env.reset(episode_seed);
-    for _ in 0..env.horizon() {
-        let action = policy.act(&observation);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(episode_seed);
+    for t in 0..env.horizon() {
+        let context = ActContext { t, draw: rng.gen() };
+        let action = policy.act(&observation, context);
         let transition = env.step(&action);
         observation = transition.observation;
         if transition.done {
@@ -29,12 +34,7 @@ pub fn run_episode(env: &mut dyn Env, policy: &LinearPolicy, episode_seed: u64) 
 
 /// Mean return and steps per episode; falls per lap pooled over all episodes
 /// (Σ falls / Σ laps), the SuperTuxKart measure.
-pub fn evaluate(
-    env: &mut dyn Env,
-    policy: &LinearPolicy,
-    run_seed: u64,
-    episodes: u32,
-) -> Evaluation {
+pub fn evaluate(env: &mut dyn Env, policy: &Policy, run_seed: u64, episodes: u32) -> Evaluation {
     let reports: Vec<EpisodeReport> = (0..episodes)
         .map(|k| run_episode(env, policy, evaluation_seed(run_seed, k)))
         .collect();

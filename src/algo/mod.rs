@@ -5,5 +5,6 @@
 pub mod beta;
 pub mod dagger;
 pub mod evaluate;
+pub mod rollout;
 
 pub use beta::BetaSchedule;

@@ -90,7 +90,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         algorithm,
         beta: match algorithm {
             Algorithm::Bc => BetaSchedule::Constant { beta: 1.0 },
-            Algorithm::Dagger => BetaSchedule::FirstThenZero,
+            _ => BetaSchedule::FirstThenZero,
         },
         learner: LearnerSpec::Ridge {
             lambda: args.lambda,
@@ -117,6 +117,9 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
             }),
             ..Labeling::default()
         },
+        options: Default::default(),
+        ensemble: 0,
+        online: false,
     })
 }
 

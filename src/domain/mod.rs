@@ -11,7 +11,8 @@ pub mod step;
 pub use error::{ApiError, FieldError};
 pub use labeling::{ExpertKind, Labeling, QueueOrder, WebhookSpec};
 pub use run::{
-    Algorithm, BetaSchedule, Evaluation, IterationSummary, Quota, Run, RunSpec, RunStatus,
+    Algorithm, AlgorithmOptions, BetaSchedule, Evaluation, IterationSummary, Quota, Run, RunSpec,
+    RunStatus,
 };
 pub use space::{Action, ActionSpace};
 pub use step::Step;

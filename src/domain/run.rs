@@ -30,16 +30,128 @@ pub enum Algorithm {
     Bc,
     /// DAgger (Algorithm 3.1 of Ross, Gordon & Bagnell 2011).
     Dagger,
+    /// Forward Training: a non-stationary policy learned one block of timesteps per iteration.
+    Forward,
+    /// SMILe (Algorithm 4.1 of the DAgger paper): a stochastic mixture of per-iteration parts.
+    Smile,
+    /// HG-DAgger: the expert takes over when it judges the state unsafe; only takeovers are
+    /// aggregated.
+    HgDagger,
+    /// Query-efficient DAgger: an ensemble drives, and the expert is asked where its members
+    /// disagree beyond a running quantile (ThriftyDAgger's rule).
+    QueryEfficient,
+    /// DART: the expert drives with noise fitted to the learner's error.
+    Dart,
 }
 
 impl Algorithm {
+    pub const ALL: [Algorithm; 7] = [
+        Algorithm::Bc,
+        Algorithm::Dagger,
+        Algorithm::Forward,
+        Algorithm::Smile,
+        Algorithm::HgDagger,
+        Algorithm::QueryEfficient,
+        Algorithm::Dart,
+    ];
+
     pub fn as_str(self) -> &'static str {
         match self {
             Algorithm::Bc => "bc",
             Algorithm::Dagger => "dagger",
+            Algorithm::Forward => "forward",
+            Algorithm::Smile => "smile",
+            Algorithm::HgDagger => "hg_dagger",
+            Algorithm::QueryEfficient => "query_efficient",
+            Algorithm::Dart => "dart",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Self> {
+        Algorithm::ALL.into_iter().find(|a| a.as_str() == text)
+    }
+
+    /// Whether iteration i learns from its own data only (SMILe's parts, Forward's blocks)
+    /// instead of from everything aggregated so far.
+    pub fn fits_on_own_iteration(self) -> bool {
+        matches!(self, Algorithm::Smile | Algorithm::Forward)
+    }
+}
+
+/// The parameters of the algorithms that have any.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AlgorithmOptions {
+    /// SMILe's α in (0, 1]: πᵢ = (1 − α)πᵢ₋₁ + α π̂ᵢ.
+    pub smile_alpha: f64,
+    /// Forward Training: timesteps per learned part.
+    pub forward_steps_per_part: u32,
+    /// Query-efficient: the target fraction of steps to ask the expert about.
+    pub query_fraction: f64,
+    /// Query-efficient: how many recent disagreements the threshold's quantile is taken over.
+    pub query_window: u32,
+    /// HG-DAgger: consecutive calm steps after which the expert hands control back.
+    pub takeover_release: u32,
+    /// DART: factor on the covariance fitted to the learner's error.
+    pub dart_noise_scale: f64,
+}
+
+impl Default for AlgorithmOptions {
+    fn default() -> Self {
+        AlgorithmOptions {
+            smile_alpha: 0.3,
+            forward_steps_per_part: 1,
+            query_fraction: 0.1,
+            query_window: 2000,
+            takeover_release: 5,
+            dart_noise_scale: 1.0,
         }
     }
 }
+
+impl AlgorithmOptions {
+    fn validate(&self) -> Result<(), FieldError> {
+        if !(self.smile_alpha > 0.0 && self.smile_alpha <= 1.0) {
+            return Err(FieldError::new(
+                "smile_alpha",
+                format!("{} is not in (0, 1]", self.smile_alpha),
+            ));
+        }
+        if self.forward_steps_per_part == 0 {
+            return Err(FieldError::new(
+                "forward_steps_per_part",
+                "must be at least 1",
+            ));
+        }
+        if !(self.query_fraction > 0.0 && self.query_fraction < 1.0) {
+            return Err(FieldError::new(
+                "query_fraction",
+                format!("{} is not in (0, 1)", self.query_fraction),
+            ));
+        }
+        if !(10..=1_000_000).contains(&self.query_window) {
+            return Err(FieldError::new(
+                "query_window",
+                format!("{} is not in 10..=1000000", self.query_window),
+            ));
+        }
+        if self.takeover_release == 0 || self.takeover_release > 100_000 {
+            return Err(FieldError::new("takeover_release", "must be in 1..=100000"));
+        }
+        if !(self.dart_noise_scale.is_finite() && self.dart_noise_scale >= 0.0) {
+            return Err(FieldError::new(
+                "dart_noise_scale",
+                "must be finite and >= 0",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Ensemble members of a query-efficient run that does not say.
+pub const DEFAULT_QUERY_ENSEMBLE: u32 = 5;
+/// The most members an ensemble may have.
+pub const MAX_ENSEMBLE: u32 = 32;
 
 /// When an iteration has collected enough. Every non-zero bound must be met.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -91,14 +203,109 @@ pub struct RunSpec {
     /// Where labels come from and how the queue orders its requests.
     #[serde(default)]
     pub labeling: super::labeling::Labeling,
+    #[serde(default)]
+    pub options: AlgorithmOptions,
+    /// Bootstrapped copies of the learner (0 or 1: one).
+    #[serde(default)]
+    pub ensemble: u32,
+    /// The learner is updated as labeled steps arrive and never reads D back.
+    #[serde(default)]
+    pub online: bool,
 }
 
 impl RunSpec {
-    /// βᵢ as executed by workers: the schedule's for DAgger, always 1 for behaviour cloning.
+    /// βᵢ as executed by workers, the probability that a step executes the expert:
+    /// - DAgger: the schedule's;
+    /// - behaviour cloning and DART: 1 (the expert drives; DART adds noise);
+    /// - SMILe: (1 − α)ⁱ⁻¹, the expert's share of the mixture πᵢ₋₁;
+    /// - HG-DAgger and query-efficient: 1 in iteration 1 (expert data to start from), then 0
+    ///   (the learner drives, and the expert takes over by its own rule);
+    /// - Forward Training: 0, meaning the learned parts drive up to the iteration's block
+    ///   and the expert after it.
     pub fn beta(&self, iteration: u32) -> f32 {
+        let i = iteration.max(1);
         match self.algorithm {
-            Algorithm::Bc => 1.0,
-            Algorithm::Dagger => self.beta.beta(iteration),
+            Algorithm::Bc | Algorithm::Dart => 1.0,
+            Algorithm::Dagger => self.beta.beta(i),
+            Algorithm::Smile => (1.0 - self.options.smile_alpha).powi(i as i32 - 1) as f32,
+            Algorithm::HgDagger | Algorithm::QueryEfficient => {
+                if i == 1 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Algorithm::Forward => 0.0,
+        }
+    }
+
+    /// Members of the learner's ensemble: 1 unless the spec asks for more (the
+    /// query-efficient variant defaults to [`DEFAULT_QUERY_ENSEMBLE`]).
+    pub fn ensemble_size(&self) -> u32 {
+        match (self.algorithm, self.ensemble) {
+            (Algorithm::QueryEfficient, 0 | 1) => DEFAULT_QUERY_ENSEMBLE,
+            (_, 0) => 1,
+            (_, k) => k,
+        }
+    }
+
+    /// Forward Training's block of timesteps for `iteration`: `[start, end)`.
+    pub fn forward_block(&self, iteration: u32) -> (u32, u32) {
+        let k = self.options.forward_steps_per_part.max(1);
+        let start = iteration.saturating_sub(1).saturating_mul(k);
+        (start, start.saturating_add(k))
+    }
+
+    /// A spec for a built-in environment with the defaults a first run wants: ridge on the
+    /// identity features for continuous actions (logistic for discrete), 3 episodes per
+    /// iteration, 10 iterations (Forward Training: one per part), β₁ = 1 then 0.
+    pub fn for_env(environment: EnvSpec, algorithm: Algorithm) -> anyhow::Result<RunSpec> {
+        let env = crate::envs::make(&environment).map_err(anyhow::Error::msg)?;
+        let action_space = env.action_space();
+        let learner = match action_space {
+            ActionSpace::Continuous { .. } => LearnerSpec::default(),
+            ActionSpace::Discrete { .. } => {
+                LearnerSpec::Logistic(crate::learn::LogisticConfig::default())
+            }
+        };
+        let options = AlgorithmOptions::default();
+        let iterations = match algorithm {
+            Algorithm::Forward => env.horizon().div_ceil(options.forward_steps_per_part),
+            _ => 10,
+        };
+        Ok(RunSpec {
+            name: format!("{}-{}", environment.name, algorithm.as_str()),
+            observation_dim: env.observation_dim() as u32,
+            action_space,
+            algorithm,
+            beta: BetaSchedule::FirstThenZero,
+            learner,
+            feature_map: FeatureMapSpec::Identity,
+            quota: Quota {
+                episodes: 3,
+                steps: 0,
+            },
+            iterations,
+            seed: 0,
+            environment: Some(environment),
+            evaluation_episodes: DEFAULT_EVALUATION_EPISODES,
+            labeling: Default::default(),
+            options,
+            ensemble: 0,
+            online: false,
+        })
+    }
+
+    /// The quota with its labeled steps held to the label budget, if the run has one: an
+    /// iteration that has spent its budget needs no more labels.
+    pub fn labeled_quota(&self) -> Quota {
+        let steps = match self.labeling.budget_per_iteration {
+            Some(budget) => self.quota.steps.min(budget),
+            None => self.quota.steps,
+        };
+        Quota {
+            steps,
+            ..self.quota
         }
     }
 
@@ -203,6 +410,8 @@ impl RunSpec {
             ));
         }
         self.labeling.validate().map_err(|e| e.within("labeling"))?;
+        self.options.validate().map_err(|e| e.within("options"))?;
+        self.validate_algorithm()?;
         if self.quota.episodes == 0 && self.quota.steps == 0 {
             return Err(FieldError::new(
                 "quota",
@@ -254,6 +463,20 @@ impl RunSpec {
                     ),
                 ));
             }
+            if self.algorithm == Algorithm::Forward {
+                let k = self.options.forward_steps_per_part;
+                let blocks = env.horizon().div_ceil(k);
+                if self.iterations != blocks {
+                    return Err(FieldError::new(
+                        "iterations",
+                        format!(
+                            "is {}, but Forward Training learns one part per {k} steps of the {}-step horizon: set iterations to {blocks}",
+                            self.iterations,
+                            env.horizon()
+                        ),
+                    ));
+                }
+            }
             if env.action_space() != self.action_space {
                 return Err(FieldError::new(
                     "action_space",
@@ -262,6 +485,64 @@ impl RunSpec {
                         env_spec.name,
                         env.action_space()
                     ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl RunSpec {
+    /// The combinations the algorithms allow.
+    fn validate_algorithm(&self) -> Result<(), FieldError> {
+        let ensemble = self.ensemble_size();
+        if ensemble > MAX_ENSEMBLE {
+            return Err(FieldError::new(
+                "ensemble",
+                format!("{ensemble} is more than {MAX_ENSEMBLE} members"),
+            ));
+        }
+        if self.algorithm == Algorithm::QueryEfficient && ensemble < 2 {
+            return Err(FieldError::new(
+                "ensemble",
+                "the query-efficient algorithm measures disagreement between at least 2 members",
+            ));
+        }
+        if matches!(self.algorithm, Algorithm::Forward | Algorithm::Smile) && ensemble > 1 {
+            return Err(FieldError::new(
+                "ensemble",
+                format!(
+                    "{} learns one part per iteration; ensembles are for the other algorithms",
+                    self.algorithm.as_str()
+                ),
+            ));
+        }
+        if self.algorithm == Algorithm::HgDagger && self.labeling.labels_arrive_later() {
+            return Err(FieldError::new(
+                "labeling.expert",
+                "HG-DAgger needs the expert in the loop to take over: use the worker expert",
+            ));
+        }
+        if self.online {
+            if self.algorithm.fits_on_own_iteration() {
+                return Err(FieldError::new(
+                    "online",
+                    format!(
+                        "{} fits each part on its own iteration's data; online mode is for bc, dagger, dart, hg_dagger and query_efficient",
+                        self.algorithm.as_str()
+                    ),
+                ));
+            }
+            if ensemble > 1 {
+                return Err(FieldError::new(
+                    "online",
+                    "online mode keeps one learner; it cannot bootstrap an ensemble",
+                ));
+            }
+            if self.labeling.labels_arrive_later() {
+                return Err(FieldError::new(
+                    "online",
+                    "online mode learns from labels as steps arrive: use the worker expert",
                 ));
             }
         }
@@ -349,6 +630,9 @@ pub struct IterationSummary {
     pub policy_version: u32,
     pub fit_seconds: f64,
     pub evaluation: Option<Evaluation>,
+    /// Times control passed from the learner to the expert.
+    #[serde(default)]
+    pub takeovers: u64,
 }
 
 /// A run as clients see it.

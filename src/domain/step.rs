@@ -21,6 +21,11 @@ pub struct Step {
     pub expert_executed: bool,
     /// The simulator's privileged state, for experts outside the worker (may be empty).
     pub simulator_state: Vec<f32>,
+    /// Whether the step belongs in the aggregated dataset D. A step outside it carries no
+    /// label and never enters the labeling queue.
+    pub aggregate: bool,
+    /// Control passed from the learner to the expert at this step.
+    pub takeover: bool,
 }
 
 /// The most values a step's simulator state may hold.
@@ -67,6 +72,12 @@ impl Step {
                 .map_err(|m| FieldError::new("learner_action", m))?;
         }
         if let Some(action) = &self.expert_label {
+            if !self.aggregate {
+                return Err(FieldError::new(
+                    "expert_label",
+                    "is set on a step with aggregate = false; a step outside the dataset carries no label",
+                ));
+            }
             spec.action_space
                 .check(action)
                 .map_err(|m| FieldError::new("expert_label", m))?;

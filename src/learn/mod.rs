@@ -18,6 +18,8 @@
 
 pub mod features;
 pub mod logistic;
+pub mod model;
+pub mod online;
 pub mod policy;
 pub mod ridge;
 

@@ -2,10 +2,12 @@
 //! or an INVALID_ARGUMENT naming the field; nothing unchecked goes further in.
 
 use crate::domain::{
-    Action, ActionSpace, Algorithm, BetaSchedule, Evaluation, ExpertKind, FieldError,
-    IterationSummary, Labeling, QueueOrder, Quota, Run, RunSpec, RunStatus, Step, WebhookSpec,
+    Action, ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, Evaluation, ExpertKind,
+    FieldError, IterationSummary, Labeling, QueueOrder, Quota, Run, RunSpec, RunStatus, Step,
+    WebhookSpec,
 };
 use crate::envs::EnvSpec;
+use crate::learn::model::{ExpertNoise, Part, Policy, Structure};
 use crate::learn::{FeatureMap, FeatureMapSpec, LearnerSpec, LinearPolicy, LogisticConfig};
 use crate::proto as pb;
 use crate::service::PublishedPolicy;
@@ -75,16 +77,38 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
     let algorithm = match pb::Algorithm::try_from(spec.algorithm) {
         Ok(pb::Algorithm::Bc) => Algorithm::Bc,
         Ok(pb::Algorithm::Dagger) => Algorithm::Dagger,
+        Ok(pb::Algorithm::Forward) => Algorithm::Forward,
+        Ok(pb::Algorithm::Smile) => Algorithm::Smile,
+        Ok(pb::Algorithm::HgDagger) => Algorithm::HgDagger,
+        Ok(pb::Algorithm::QueryEfficient) => Algorithm::QueryEfficient,
+        Ok(pb::Algorithm::Dart) => Algorithm::Dart,
         _ => {
             return Err(FieldError::new(
                 "algorithm",
-                "set ALGORITHM_BC or ALGORITHM_DAGGER",
+                "set one of ALGORITHM_BC, _DAGGER, _FORWARD, _SMILE, _HG_DAGGER, _QUERY_EFFICIENT, _DART",
             ))
+        }
+    };
+    let options = {
+        let given = spec.options.unwrap_or_default();
+        let d = AlgorithmOptions::default();
+        AlgorithmOptions {
+            smile_alpha: given.smile_alpha.unwrap_or(d.smile_alpha),
+            forward_steps_per_part: given
+                .forward_steps_per_part
+                .unwrap_or(d.forward_steps_per_part),
+            query_fraction: given.query_fraction.unwrap_or(d.query_fraction),
+            query_window: given.query_window.unwrap_or(d.query_window),
+            takeover_release: given.takeover_release.unwrap_or(d.takeover_release),
+            dart_noise_scale: given.dart_noise_scale.unwrap_or(d.dart_noise_scale),
         }
     };
     let beta = match spec.beta.and_then(|b| b.kind) {
         Some(pb::beta_schedule::Kind::Constant(c)) => BetaSchedule::Constant { beta: c.beta },
         Some(pb::beta_schedule::Kind::Exponential(e)) => BetaSchedule::Exponential { p: e.p },
+        Some(pb::beta_schedule::Kind::Linear(l)) => BetaSchedule::Linear {
+            iterations: l.iterations,
+        },
         Some(pb::beta_schedule::Kind::FirstThenZero(_)) | None => BetaSchedule::FirstThenZero,
     };
     let learner = match spec.learner.and_then(|l| l.kind) {
@@ -149,6 +173,9 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
             .evaluation_episodes
             .unwrap_or(crate::domain::run::DEFAULT_EVALUATION_EPISODES),
         labeling: labeling_from_proto(spec.labeling),
+        options,
+        ensemble: spec.ensemble,
+        online: spec.online,
     })
 }
 
@@ -158,6 +185,7 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
         BetaSchedule::Constant { beta } => B::Constant(pb::ConstantBeta { beta }),
         BetaSchedule::Exponential { p } => B::Exponential(pb::ExponentialBeta { p }),
         BetaSchedule::FirstThenZero => B::FirstThenZero(pb::FirstThenZero {}),
+        BetaSchedule::Linear { iterations } => B::Linear(pb::LinearBeta { iterations }),
     };
     let learner = match &spec.learner {
         LearnerSpec::Ridge { lambda } => pb::learner::Kind::Ridge(pb::RidgeLearner {
@@ -188,6 +216,11 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
         algorithm: match spec.algorithm {
             Algorithm::Bc => pb::Algorithm::Bc,
             Algorithm::Dagger => pb::Algorithm::Dagger,
+            Algorithm::Forward => pb::Algorithm::Forward,
+            Algorithm::Smile => pb::Algorithm::Smile,
+            Algorithm::HgDagger => pb::Algorithm::HgDagger,
+            Algorithm::QueryEfficient => pb::Algorithm::QueryEfficient,
+            Algorithm::Dart => pb::Algorithm::Dart,
         } as i32,
         beta: Some(pb::BetaSchedule { kind: Some(beta) }),
         learner: Some(pb::Learner {
@@ -209,6 +242,16 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
         }),
         evaluation_episodes: Some(spec.evaluation_episodes),
         labeling: Some(labeling_to_proto(&spec.labeling)),
+        options: Some(pb::AlgorithmOptions {
+            smile_alpha: Some(spec.options.smile_alpha),
+            forward_steps_per_part: Some(spec.options.forward_steps_per_part),
+            query_fraction: Some(spec.options.query_fraction),
+            query_window: Some(spec.options.query_window),
+            takeover_release: Some(spec.options.takeover_release),
+            dart_noise_scale: Some(spec.options.dart_noise_scale),
+        }),
+        ensemble: spec.ensemble,
+        online: spec.online,
     }
 }
 
@@ -287,6 +330,7 @@ fn iteration_to_proto(s: &IterationSummary) -> pb::IterationSummary {
         policy_version: s.policy_version,
         fit_seconds: s.fit_seconds,
         evaluation: s.evaluation.as_ref().map(evaluation_to_proto),
+        takeovers: s.takeovers,
     }
 }
 
@@ -335,6 +379,8 @@ pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, Fiel
         beta: step.beta,
         expert_executed: step.expert_executed,
         simulator_state: step.simulator_state,
+        aggregate: step.aggregate.unwrap_or(true),
+        takeover: step.takeover,
     })
 }
 
@@ -352,6 +398,8 @@ pub fn step_to_proto(step: &Step) -> pb::Step {
         beta: step.beta,
         expert_executed: step.expert_executed,
         simulator_state: step.simulator_state.clone(),
+        aggregate: (!step.aggregate).then_some(false),
+        takeover: step.takeover,
     }
 }
 
@@ -373,9 +421,7 @@ fn feature_map_to_proto(map: &FeatureMap) -> pb::FeatureMap {
     }
 }
 
-/// The documented, evaluatable policy message.
-pub fn policy_to_proto(run_id: &str, published: &PublishedPolicy) -> pb::Policy {
-    let policy = &published.policy;
+fn linear_part_to_proto(policy: &LinearPolicy) -> pb::LinearPart {
     let (rows, cols) = policy.weights.shape();
     let mut weights = Vec::with_capacity(rows * cols);
     for r in 0..rows {
@@ -383,26 +429,68 @@ pub fn policy_to_proto(run_id: &str, published: &PublishedPolicy) -> pb::Policy 
             weights.push(policy.weights[(r, c)]);
         }
     }
-    pb::Policy {
-        run_id: run_id.to_string(),
-        version: published.meta.version,
+    pb::LinearPart {
         feature_map: Some(feature_map_to_proto(&policy.feature_map)),
         outputs: rows as u32,
         features: cols as u32,
         weights,
+    }
+}
+
+fn part_to_proto(part: &Part) -> pb::PolicyPart {
+    let kind = match part {
+        Part::Linear(p) => pb::policy_part::Kind::Linear(linear_part_to_proto(p)),
+    };
+    pb::PolicyPart { kind: Some(kind) }
+}
+
+/// The documented, evaluatable policy message.
+pub fn policy_to_proto(run_id: &str, published: &PublishedPolicy) -> pb::Policy {
+    let policy = &published.policy;
+    let (structure, mixture_weights, steps_per_part) = match &policy.structure {
+        Structure::Single => (pb::PolicyStructure::Single, Vec::new(), 0),
+        Structure::Ensemble => (pb::PolicyStructure::Ensemble, Vec::new(), 0),
+        Structure::Mixture { weights } => (pb::PolicyStructure::Mixture, weights.clone(), 0),
+        Structure::PerTimestep { steps_per_part } => (
+            pb::PolicyStructure::PerTimestep,
+            Vec::new(),
+            *steps_per_part,
+        ),
+    };
+    // A single linear policy is also spelled out in the top-level fields.
+    let top = match (&policy.structure, policy.parts.as_slice()) {
+        (Structure::Single, [Part::Linear(p)]) => linear_part_to_proto(p),
+        _ => pb::LinearPart::default(),
+    };
+    pb::Policy {
+        run_id: run_id.to_string(),
+        version: published.meta.version,
+        feature_map: top.feature_map,
+        outputs: top.outputs,
+        features: top.features,
+        weights: top.weights,
         action_space: Some(action_space_to_proto(&policy.action_space)),
         trained_after_iteration: published.meta.trained_after_iteration,
         dataset_size: published.meta.dataset_size,
         evaluation: published.meta.evaluation.as_ref().map(evaluation_to_proto),
         created_at_ms: published.meta.created_at_ms,
+        structure: structure as i32,
+        parts: policy.parts.iter().map(part_to_proto).collect(),
+        mixture_weights,
+        steps_per_part,
+        expert_noise: match &policy.expert_noise {
+            None => Vec::new(),
+            Some(ExpertNoise::Gaussian { covariance }) => covariance.clone(),
+            Some(ExpertNoise::RandomAction { probability }) => vec![*probability],
+        },
     }
 }
 
-/// Reads a policy message back into an evaluatable policy (used by workers).
-pub fn policy_from_proto(policy: pb::Policy) -> Result<LinearPolicy, FieldError> {
-    let space =
-        action_space_from_proto(policy.action_space).map_err(|e| e.within("action_space"))?;
-    let map = policy.feature_map.ok_or_else(|| missing("feature_map"))?;
+fn linear_part_from_proto(
+    part: pb::LinearPart,
+    space: &ActionSpace,
+) -> Result<LinearPolicy, FieldError> {
+    let map = part.feature_map.ok_or_else(|| missing("feature_map"))?;
     let input_dim = map.input_dim as usize;
     let feature_map = match map.kind {
         Some(pb::feature_map::Kind::RandomFourier(r)) => {
@@ -414,17 +502,76 @@ pub fn policy_from_proto(policy: pb::Policy) -> Result<LinearPolicy, FieldError>
                 .map_err(|e| FieldError::new("feature_map", e.to_string()))?
         }
     };
-    let (rows, cols) = (policy.outputs as usize, policy.features as usize);
-    if rows.checked_mul(cols) != Some(policy.weights.len()) {
+    let (rows, cols) = (part.outputs as usize, part.features as usize);
+    if rows.checked_mul(cols) != Some(part.weights.len()) {
         return Err(FieldError::new(
             "weights",
             format!(
                 "has {} values, not outputs x features = {rows} x {cols}",
-                policy.weights.len()
+                part.weights.len()
             ),
         ));
     }
-    let weights = nalgebra::DMatrix::from_row_slice(rows, cols, &policy.weights);
-    LinearPolicy::new(feature_map, weights, space)
+    let weights = nalgebra::DMatrix::from_row_slice(rows, cols, &part.weights);
+    LinearPolicy::new(feature_map, weights, space.clone())
         .map_err(|e| FieldError::new("weights", e.to_string()))
+}
+
+/// Reads a policy message back into an evaluatable policy (used by workers).
+pub fn policy_from_proto(policy: pb::Policy) -> Result<Policy, FieldError> {
+    let space =
+        action_space_from_proto(policy.action_space).map_err(|e| e.within("action_space"))?;
+    if policy.parts.is_empty() {
+        // The top-level fields alone: one linear policy.
+        let part = linear_part_from_proto(
+            pb::LinearPart {
+                feature_map: policy.feature_map,
+                outputs: policy.outputs,
+                features: policy.features,
+                weights: policy.weights,
+            },
+            &space,
+        )?;
+        return Ok(Policy::linear(part));
+    }
+    let mut parts = Vec::with_capacity(policy.parts.len());
+    for (j, part) in policy.parts.into_iter().enumerate() {
+        let part = match part.kind {
+            Some(pb::policy_part::Kind::Linear(p)) => Part::Linear(
+                linear_part_from_proto(p, &space).map_err(|e| e.within(&format!("parts[{j}]")))?,
+            ),
+            None => return Err(missing(&format!("parts[{j}].kind"))),
+        };
+        parts.push(part);
+    }
+    let structure = match pb::PolicyStructure::try_from(policy.structure) {
+        Ok(pb::PolicyStructure::Ensemble) => Structure::Ensemble,
+        Ok(pb::PolicyStructure::Mixture) => Structure::Mixture {
+            weights: policy.mixture_weights,
+        },
+        Ok(pb::PolicyStructure::PerTimestep) => Structure::PerTimestep {
+            steps_per_part: policy.steps_per_part,
+        },
+        _ => Structure::Single,
+    };
+    let expert_noise = match (&space, policy.expert_noise.as_slice()) {
+        (_, []) => None,
+        (ActionSpace::Discrete { .. }, [p]) => Some(ExpertNoise::RandomAction { probability: *p }),
+        (ActionSpace::Continuous { low, .. }, values) if values.len() == low.len().pow(2) => {
+            Some(ExpertNoise::Gaussian {
+                covariance: values.to_vec(),
+            })
+        }
+        (_, values) => {
+            return Err(FieldError::new(
+                "expert_noise",
+                format!(
+                    "{} values fit neither a k x k covariance nor one probability",
+                    values.len()
+                ),
+            ))
+        }
+    };
+    Policy::new(structure, parts, space, expert_noise)
+        .map_err(|e| FieldError::new("parts", e.to_string()))
 }

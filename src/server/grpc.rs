@@ -320,6 +320,16 @@ impl pb::policies_server::Policies for Grpc {
                 "is not a finite number",
             )));
         }
+        if !(0.0..1.0).contains(&request.draw) {
+            return Err(invalid(FieldError::new(
+                "draw",
+                format!("{} is not in [0, 1)", request.draw),
+            )));
+        }
+        let context = crate::learn::model::ActContext {
+            t: request.t,
+            draw: request.draw,
+        };
         let published = self.service.policy(&run, request.version).await?;
         let version = published.meta.version;
         // Evaluating many states is numeric work: off the async threads that serve ingest.
@@ -327,7 +337,7 @@ impl pb::policies_server::Policies for Grpc {
             request
                 .observations
                 .chunks_exact(dim)
-                .map(|obs| action_to_proto(&published.policy.act(obs)))
+                .map(|obs| action_to_proto(&published.policy.act(obs, context)))
                 .collect::<Vec<_>>()
         })
         .await

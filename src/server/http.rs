@@ -106,9 +106,9 @@ async fn get_policy(
 
 /// The `Policy` message of `types.proto` as JSON: the same row-major weights and concrete
 /// feature map, so an HTTP client evaluates it exactly as a gRPC one does.
-fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
+fn feature_map_json(map: &crate::proto::FeatureMap) -> serde_json::Value {
     use crate::proto::feature_map::Kind;
-    let feature_map = policy.feature_map.as_ref().map(|map| match &map.kind {
+    match &map.kind {
         Some(Kind::RandomFourier(rff)) => serde_json::json!({
             "kind": "random_fourier",
             "input_dim": map.input_dim,
@@ -118,7 +118,32 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
             "scale": rff.scale,
         }),
         _ => serde_json::json!({"kind": "identity", "input_dim": map.input_dim}),
-    });
+    }
+}
+
+fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
+    use crate::proto::policy_part::Kind as PartKind;
+    let feature_map = policy.feature_map.as_ref().map(feature_map_json);
+    let parts: Vec<serde_json::Value> = policy
+        .parts
+        .iter()
+        .map(|part| match &part.kind {
+            Some(PartKind::Linear(p)) => serde_json::json!({
+                "kind": "linear",
+                "feature_map": p.feature_map.as_ref().map(feature_map_json),
+                "outputs": p.outputs,
+                "features": p.features,
+                "weights": p.weights,
+            }),
+            None => serde_json::Value::Null,
+        })
+        .collect();
+    let structure = match crate::proto::PolicyStructure::try_from(policy.structure) {
+        Ok(crate::proto::PolicyStructure::Ensemble) => "ensemble",
+        Ok(crate::proto::PolicyStructure::Mixture) => "mixture",
+        Ok(crate::proto::PolicyStructure::PerTimestep) => "per_timestep",
+        _ => "single",
+    };
     let action_space = policy
         .action_space
         .clone()
@@ -144,6 +169,11 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
         "weights": policy.weights,
         "action_space": action_space,
         "evaluation": evaluation,
+        "structure": structure,
+        "parts": parts,
+        "mixture_weights": policy.mixture_weights,
+        "steps_per_part": policy.steps_per_part,
+        "expert_noise": policy.expert_noise,
     })
 }
 

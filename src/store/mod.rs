@@ -11,6 +11,8 @@ pub mod queue;
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -19,7 +21,7 @@ use sqlx::{QueryBuilder, Row, SqlitePool};
 
 use crate::domain::step::check_order;
 use crate::domain::{Evaluation, FieldError, RunSpec, RunStatus, Step};
-use crate::learn::LinearPolicy;
+use crate::learn::model::Policy;
 
 /// Rows per INSERT statement: 15 parameters a row stays far below SQLite's 32766 limit.
 const ROWS_PER_INSERT: usize = 1000;
@@ -66,6 +68,18 @@ pub struct Store {
     writer: SqlitePool,
     reader: SqlitePool,
     path: PathBuf,
+    /// Labeled rows read back for fits since the store was opened (online mode reads none).
+    dataset_rows_read: Arc<AtomicU64>,
+}
+
+/// Which labeled steps a fit reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    /// All of the aggregated dataset D.
+    All,
+    /// The steps collected under one iteration's policy (SMILe, Forward Training, DART's
+    /// noise estimate).
+    Iteration(u32),
 }
 
 /// A run's row.
@@ -88,6 +102,10 @@ pub struct IterationStats {
     pub steps: u64,
     pub labeled_steps: u64,
     pub episodes: u64,
+    /// Steps that belong in the aggregated dataset (labeled, or waiting for a label).
+    pub aggregated: u64,
+    /// Times control passed from the learner to the expert.
+    pub takeovers: u64,
 }
 
 /// A version's facts without its weights.
@@ -111,12 +129,16 @@ pub struct SessionRow {
 }
 
 /// What committing a batch did.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum AppendOutcome {
     /// Stored: `steps` rows, which added `by_iteration` to the per-iteration counters.
     Committed {
         steps: u32,
         by_iteration: Vec<IterationStats>,
+        /// The id of the batch's last row; its rows have the ids up to it, in order.
+        last_step_id: i64,
+        /// The steps as stored (labels beyond a budget taken off), when any were changed.
+        capped: Option<Vec<Step>>,
     },
     /// The session had committed this sequence before; nothing was written.
     Duplicate,
@@ -147,7 +169,7 @@ pub struct NewVersion<'a> {
     pub beta: f32,
     pub dataset_size: u64,
     pub fit_seconds: f64,
-    pub policy: &'a LinearPolicy,
+    pub policy: &'a Policy,
     pub evaluation: Option<Evaluation>,
     /// The learner's running state and the cursors folded into it.
     pub fit_state: Option<FitState>,
@@ -194,11 +216,22 @@ impl Store {
             writer,
             reader,
             path,
+            dataset_rows_read: Arc::new(AtomicU64::new(0)),
         })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Labeled rows read back for fits since the store was opened.
+    pub fn dataset_rows_read(&self) -> u64 {
+        self.dataset_rows_read.load(Ordering::Relaxed)
+    }
+
+    pub(crate) fn count_rows_read(&self, n: usize) {
+        self.dataset_rows_read
+            .fetch_add(n as u64, Ordering::Relaxed);
     }
 
     /// Flushes the WAL into the main file and closes every connection.
@@ -220,7 +253,7 @@ impl Store {
         id: &str,
         spec: &RunSpec,
         created_at_ms: i64,
-        initial_policy: &LinearPolicy,
+        initial_policy: &Policy,
     ) -> Result<RunRow, StoreError> {
         let spec_json =
             serde_json::to_string(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
@@ -289,7 +322,7 @@ impl Store {
     /// Per-iteration counters of a run, by iteration.
     pub async fn iteration_stats(&self, run_key: i64) -> Result<Vec<IterationStats>, StoreError> {
         let rows = sqlx::query(
-            "SELECT iteration, steps, labeled_steps, episodes FROM iteration_stats WHERE run_key = ? ORDER BY iteration",
+            "SELECT iteration, steps, labeled_steps, episodes, aggregated, takeovers FROM iteration_stats WHERE run_key = ? ORDER BY iteration",
         )
         .bind(run_key)
         .fetch_all(&self.reader)
@@ -301,6 +334,8 @@ impl Store {
                     steps: row.try_get::<i64, _>("steps")? as u64,
                     labeled_steps: row.try_get::<i64, _>("labeled_steps")? as u64,
                     episodes: row.try_get::<i64, _>("episodes")? as u64,
+                    aggregated: row.try_get::<i64, _>("aggregated")? as u64,
+                    takeovers: row.try_get::<i64, _>("takeovers")? as u64,
                 })
             })
             .collect()
@@ -323,7 +358,7 @@ impl Store {
         &self,
         run_key: i64,
         version: u32,
-    ) -> Result<Option<(PolicyMeta, LinearPolicy)>, StoreError> {
+    ) -> Result<Option<(PolicyMeta, Policy)>, StoreError> {
         let row = sqlx::query(
             "SELECT version, created_at_ms, trained_after_iteration, beta, dataset_size, fit_seconds, evaluation, policy
              FROM policies WHERE run_key = ? AND version = ?",
@@ -389,8 +424,13 @@ impl Store {
     /// per-iteration counters (iteration = the policy version a step acted under) are written
     /// together.
     ///
-    /// Steps without an expert label also get a labeling request, with the learner's
-    /// `uncertainty[i]` about step i when known (the slice may be shorter than the batch).
+    /// Steps of the dataset without an expert label also get a labeling request, with the
+    /// learner's `uncertainty[i]` about step i when known (the slice may be shorter than the
+    /// batch).
+    ///
+    /// With a `label_budget`, an iteration aggregates at most that many labeled steps: a
+    /// labeled step beyond it is stored without its label and outside the dataset.
+    #[allow(clippy::too_many_arguments)]
     pub async fn append_batch(
         &self,
         run_key: i64,
@@ -398,6 +438,7 @@ impl Store {
         sequence: u64,
         steps: &[Step],
         uncertainty: &[Option<f64>],
+        label_budget: Option<u32>,
         now_ms: i64,
     ) -> Result<AppendOutcome, StoreError> {
         let mut tx = self.writer.begin().await?;
@@ -424,13 +465,23 @@ impl Store {
         let last_t: Option<i64> = cursor.try_get("last_t")?;
         let last = last_episode.zip(last_t).map(|(e, t)| (e as u64, t as u32));
         check_order(steps, last)?;
+        let capped = match label_budget {
+            Some(budget) if steps.iter().any(|s| s.expert_label.is_some()) => {
+                Some(cap_labels(&mut tx, run_key, steps, budget).await?)
+            }
+            _ => None,
+        };
+        let steps = capped.as_deref().unwrap_or(steps);
 
         let mut offset = 0;
+        let mut last_step_id = 0;
         for chunk in steps.chunks(ROWS_PER_INSERT) {
-            let unlabeled = chunk.iter().any(|s| s.expert_label.is_none());
+            let unlabeled = chunk
+                .iter()
+                .any(|s| s.expert_label.is_none() && s.aggregate);
             let mut insert = QueryBuilder::new(
                 "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation, executed_action, \
-                 learner_action, expert_label, reward, done, policy_version, beta, expert_executed, simulator_state) ",
+                 learner_action, expert_label, reward, done, policy_version, beta, expert_executed, simulator_state, aggregated, takeover) ",
             );
             insert.push_values(chunk, |mut row, step| {
                 row.push_bind(run_key)
@@ -450,7 +501,9 @@ impl Store {
                     .push_bind(
                         (!step.simulator_state.is_empty())
                             .then(|| codec::encode_f32s(&step.simulator_state)),
-                    );
+                    )
+                    .push_bind(step.aggregate)
+                    .push_bind(step.takeover);
             });
             if unlabeled {
                 // Every step stored without a label enters the queue in this transaction.
@@ -460,11 +513,12 @@ impl Store {
                     .persistent(true)
                     .fetch_all(&mut *tx)
                     .await?;
+                last_step_id = ids.last().copied().unwrap_or(last_step_id);
                 let requests: Vec<(i64, &Step, Option<f64>)> = ids
                     .iter()
                     .zip(chunk)
                     .enumerate()
-                    .filter(|(_, (_, step))| step.expert_label.is_none())
+                    .filter(|(_, (_, step))| step.expert_label.is_none() && step.aggregate)
                     .map(|(k, (&id, step))| {
                         (id, step, uncertainty.get(offset + k).copied().flatten())
                     })
@@ -481,7 +535,8 @@ impl Store {
                 });
                 enqueue.build().persistent(true).execute(&mut *tx).await?;
             } else {
-                insert.build().persistent(true).execute(&mut *tx).await?;
+                let done = insert.build().persistent(true).execute(&mut *tx).await?;
+                last_step_id = done.last_insert_rowid();
             }
             offset += chunk.len();
         }
@@ -504,17 +559,22 @@ impl Store {
         let by_iteration = count_by_iteration(steps);
         for stats in &by_iteration {
             sqlx::query(
-                "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes) VALUES (?, ?, ?, ?, ?)
+                "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
+                 VALUES (?, ?, ?, ?, ?, ?, ?)
                  ON CONFLICT (run_key, iteration) DO UPDATE SET
                    steps = steps + excluded.steps,
                    labeled_steps = labeled_steps + excluded.labeled_steps,
-                   episodes = episodes + excluded.episodes",
+                   episodes = episodes + excluded.episodes,
+                   aggregated = aggregated + excluded.aggregated,
+                   takeovers = takeovers + excluded.takeovers",
             )
             .bind(run_key)
             .bind(stats.iteration)
             .bind(stats.steps as i64)
             .bind(stats.labeled_steps as i64)
             .bind(stats.episodes as i64)
+            .bind(stats.aggregated as i64)
+            .bind(stats.takeovers as i64)
             .execute(&mut *tx)
             .await?;
         }
@@ -522,25 +582,47 @@ impl Store {
         Ok(AppendOutcome::Committed {
             steps: steps.len() as u32,
             by_iteration,
+            last_step_id,
+            capped,
         })
     }
 
-    /// Labeled steps of a run with id above `after_id`, in id order, at most `limit`.
+    /// Labeled steps of a run in `scope` with id above `after_id`, in id order, at most
+    /// `limit`.
     pub async fn labeled_steps_after(
         &self,
         run_key: i64,
+        scope: Scope,
         after_id: i64,
         limit: u32,
     ) -> Result<Vec<LabeledRow>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT id, observation, expert_label FROM steps
-             WHERE run_key = ? AND id > ? AND expert_label IS NOT NULL ORDER BY id LIMIT ?",
-        )
-        .bind(run_key)
-        .bind(after_id)
-        .bind(limit)
-        .fetch_all(&self.reader)
-        .await?;
+        let rows = match scope {
+            Scope::All => {
+                sqlx::query(
+                    "SELECT id, observation, expert_label FROM steps
+                     WHERE run_key = ? AND id > ? AND expert_label IS NOT NULL ORDER BY id LIMIT ?",
+                )
+                .bind(run_key)
+                .bind(after_id)
+                .bind(limit)
+                .fetch_all(&self.reader)
+                .await?
+            }
+            Scope::Iteration(iteration) => {
+                sqlx::query(
+                    "SELECT id, observation, expert_label FROM steps
+                     WHERE run_key = ? AND id > ? AND iteration = ? AND expert_label IS NOT NULL
+                     ORDER BY id LIMIT ?",
+                )
+                .bind(run_key)
+                .bind(after_id)
+                .bind(iteration)
+                .bind(limit)
+                .fetch_all(&self.reader)
+                .await?
+            }
+        };
+        self.count_rows_read(rows.len());
         rows.into_iter()
             .map(|row| {
                 Ok(LabeledRow {
@@ -682,6 +764,47 @@ fn count_by_iteration(steps: &[Step]) -> Vec<IterationStats> {
         entry.steps += 1;
         entry.labeled_steps += u64::from(step.expert_label.is_some());
         entry.episodes += u64::from(step.done);
+        entry.aggregated += u64::from(step.aggregate);
+        entry.takeovers += u64::from(step.takeover);
     }
     counts
+}
+
+/// The batch with every label beyond its iteration's `budget` taken off (those steps leave
+/// the dataset), counting the labels the iterations already hold.
+async fn cap_labels(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    run_key: i64,
+    steps: &[Step],
+    budget: u32,
+) -> Result<Vec<Step>, StoreError> {
+    let mut used: Vec<(u32, u64)> = Vec::new();
+    let mut capped = Vec::with_capacity(steps.len());
+    for step in steps {
+        let mut step = step.clone();
+        if step.expert_label.is_some() {
+            let index = match used.iter().position(|(i, _)| *i == step.policy_version) {
+                Some(index) => index,
+                None => {
+                    let held: Option<i64> = sqlx::query_scalar(
+                        "SELECT labeled_steps FROM iteration_stats WHERE run_key = ? AND iteration = ?",
+                    )
+                    .bind(run_key)
+                    .bind(step.policy_version)
+                    .fetch_optional(&mut **tx)
+                    .await?;
+                    used.push((step.policy_version, held.unwrap_or(0) as u64));
+                    used.len() - 1
+                }
+            };
+            if used[index].1 >= u64::from(budget) {
+                step.expert_label = None;
+                step.aggregate = false;
+            } else {
+                used[index].1 += 1;
+            }
+        }
+        capped.push(step);
+    }
+    Ok(capped)
 }

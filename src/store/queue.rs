@@ -484,6 +484,7 @@ impl Store {
             })
         })
         .collect::<Result<Vec<_>, sqlx::Error>>()?;
+        self.count_rows_read(steps.len());
         let late = sqlx::query(
             "SELECT l.id, l.step_id, s.observation, l.label, l.previous_label
              FROM labels l JOIN steps s ON s.id = l.step_id

@@ -1,8 +1,10 @@
 //! `apprentice worker`: rollout workers that drive a built-in simulator for a run.
 //!
-//! Each worker opens a session, then runs episodes of the β-mixture πᵢ = βᵢπ* + (1 − βᵢ)π̂ᵢ:
-//! at every step the learner proposes an action, the local expert labels the state, and a coin
-//! with probability βᵢ picks which of the two is executed. Steps go to the server in batches
+//! Each worker opens a session, then runs episodes of the run's rollout policy: for DAgger the
+//! β-mixture πᵢ = βᵢπ* + (1 − βᵢ)π̂ᵢ, where at every step the learner proposes an action, the
+//! local expert labels the state, and a coin with probability βᵢ picks which of the two is
+//! executed; for the other algorithms the [`Gate`] of `algo::rollout` decides who acts and
+//! which steps are aggregated. Steps go to the server in batches
 //! through the [`uplink::Uplink`], which survives reconnects. When an ack names a newer policy
 //! version the worker fetches it and starts a fresh episode under it; when the iteration's
 //! quota is met it waits on `WatchPolicy` for the next version; it stops when the run completes.
@@ -21,9 +23,12 @@ use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
-use crate::algo::dagger::expert_executes;
+use rand::Rng;
+
+use crate::algo::rollout::{Gate, Signals};
+use crate::domain::{Algorithm, RunSpec};
 use crate::envs::{Env, EnvSpec};
-use crate::learn::LinearPolicy;
+use crate::learn::model::{ActContext, Policy};
 use crate::proto as pb;
 use crate::proto::policies_client::PoliciesClient;
 use crate::proto::rollouts_client::RolloutsClient;
@@ -135,7 +140,7 @@ pub async fn run_workers(
 struct Acting {
     version: u32,
     beta: f32,
-    policy: LinearPolicy,
+    policy: Policy,
     collecting: bool,
     completed: bool,
 }
@@ -145,7 +150,7 @@ async fn fetch_policy(
     policies: &mut PoliciesClient<AuthChannel>,
     run_id: &str,
     version: u32,
-) -> anyhow::Result<LinearPolicy> {
+) -> anyhow::Result<Policy> {
     let mut delay = Duration::from_millis(100);
     let mut attempt = 0;
     loop {
@@ -225,6 +230,8 @@ async fn worker(
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (0xA5A5_0000 + index as u64));
     let mut episode: u64 = 0;
     let labels_later = spec.labeling.labels_arrive_later();
+    let mut gate = Gate::new(&spec, acting.version, acting.beta);
+    let mut gate_version = acting.version;
     tracing::info!(worker = %name, session = %opened.session_id, env = env_spec.name, "worker started");
 
     while !acting.completed {
@@ -240,41 +247,40 @@ async fn worker(
         let mut observation = env.reset(episode_seed);
         let mut batch = Vec::with_capacity(options.batch_steps);
         let version_at_start = acting.version;
+        if gate_version != acting.version {
+            gate = Gate::new(&spec, acting.version, acting.beta);
+            gate_version = acting.version;
+        }
+        gate.start_episode();
         let horizon = env.horizon();
         for t in 0..horizon {
-            let learner_action = acting.policy.act(&observation);
-            let state_before = if labels_later {
-                env.simulator_state()
-            } else {
-                Vec::new()
-            };
-            let expert_label = env.expert_action();
-            let expert_executed = expert_executes(acting.beta, &mut rng);
-            let executed = if expert_executed {
-                expert_label.clone()
-            } else {
-                learner_action.clone()
-            };
-            let transition = env.step(&executed);
-            let done = transition.done || t + 1 == horizon;
+            let step = rollout_step(
+                &spec,
+                env.as_mut(),
+                &acting,
+                &mut gate,
+                &mut rng,
+                &observation,
+                t,
+                labels_later,
+            );
+            let transition = env.step(&step.executed);
+            let done = transition.done || t + 1 == horizon || step.decision.last;
             batch.push(pb::Step {
                 episode,
                 t,
                 observation: std::mem::replace(&mut observation, transition.observation),
-                executed_action: Some(action_to_proto(&executed)),
-                learner_action: Some(action_to_proto(&learner_action)),
-                // When labels come from people or an expert service, the step waits for them.
-                expert_label: (!labels_later).then(|| action_to_proto(&expert_label)),
+                executed_action: Some(action_to_proto(&step.executed)),
+                learner_action: Some(action_to_proto(&step.learner_action)),
+                expert_label: step.expert_label.as_ref().map(action_to_proto),
                 reward: transition.reward,
                 done,
                 policy_version: acting.version,
                 beta: acting.beta,
-                expert_executed,
-                simulator_state: if labels_later {
-                    state_before
-                } else {
-                    Vec::new()
-                },
+                expert_executed: step.decision.expert_executes,
+                simulator_state: step.simulator_state,
+                aggregate: (!step.decision.aggregate).then_some(false),
+                takeover: step.decision.takeover,
             });
             if batch.len() >= options.batch_steps || done {
                 let n = batch.len() as u64;
@@ -313,6 +319,79 @@ async fn worker(
         .fetch_add(uplink.reconnects, Ordering::Relaxed);
     tracing::info!(worker = %name, episodes = episode, "run completed; worker stopping");
     Ok(())
+}
+
+/// One step's choices: what the learner proposes, what the gate decides, what executes.
+struct RolloutStep {
+    learner_action: crate::domain::Action,
+    decision: crate::algo::rollout::Decision,
+    executed: crate::domain::Action,
+    /// The expert's label when the step is aggregated and the worker is the expert.
+    expert_label: Option<crate::domain::Action>,
+    /// The simulator's state when the step waits for an expert elsewhere.
+    simulator_state: Vec<f32>,
+}
+
+/// The gate's view of the worker's simulator and learner.
+struct WorkerSignals<'a> {
+    env: &'a dyn Env,
+    policy: &'a Policy,
+    observation: &'a [f32],
+}
+
+impl Signals for WorkerSignals<'_> {
+    fn expert_would_intervene(&mut self) -> bool {
+        self.env.expert_would_intervene()
+    }
+    fn disagreement(&mut self) -> f64 {
+        self.policy.disagreement(self.observation)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn rollout_step(
+    spec: &RunSpec,
+    env: &mut dyn Env,
+    acting: &Acting,
+    gate: &mut Gate,
+    rng: &mut ChaCha8Rng,
+    observation: &[f32],
+    t: u32,
+    labels_later: bool,
+) -> RolloutStep {
+    let context = ActContext { t, draw: rng.gen() };
+    let learner_action = acting.policy.act(observation, context);
+    let decision = gate.decide(
+        t,
+        rng,
+        &mut WorkerSignals {
+            env: &*env,
+            policy: &acting.policy,
+            observation,
+        },
+    );
+    let expert = env.expert_action();
+    let executed = if decision.expert_executes {
+        match (&acting.policy.expert_noise, spec.algorithm) {
+            (Some(noise), Algorithm::Dart) => noise.perturb(&expert, &spec.action_space, rng),
+            _ => expert.clone(),
+        }
+    } else {
+        learner_action.clone()
+    };
+    let (expert_label, simulator_state) = match (decision.aggregate, labels_later) {
+        // When labels come from people or an expert service, the step waits for them.
+        (true, true) => (None, env.simulator_state()),
+        (true, false) => (Some(expert), Vec::new()),
+        (false, _) => (None, Vec::new()),
+    };
+    RolloutStep {
+        learner_action,
+        decision,
+        executed,
+        expert_label,
+        simulator_state,
+    }
 }
 
 fn observe_acks(acks: &[pb::BatchAck], acting: &mut Acting) {

@@ -132,6 +132,7 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
         environment: None,
         evaluation_episodes: Some(0),
         labeling: None,
+        ..Default::default()
     }
 }
 
@@ -177,6 +178,7 @@ pub fn step(episode: u64, t: u32, observation: Vec<f32>, policy_version: u32) ->
         beta: 1.0,
         expert_executed: true,
         simulator_state: Vec::new(),
+        ..Default::default()
     }
 }
 
@@ -292,6 +294,7 @@ pub async fn assert_acts_like(
             run_id: run_id.to_string(),
             version: 0,
             observations: probe.to_vec(),
+            ..Default::default()
         })
         .await
         .expect("act")

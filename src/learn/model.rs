@@ -1,0 +1,521 @@
+//! The published policy of every algorithm: one or more fitted parts and how they combine.
+//!
+//! - DAgger, behaviour cloning, HG-DAgger and DART publish a [`Structure::Single`] part.
+//! - A bootstrapped ensemble ([`Structure::Ensemble`]) acts with the members' mean (continuous)
+//!   or their mean probabilities (discrete), and reports how much its members disagree, which
+//!   the query-efficient variant uses to decide when to ask the expert.
+//! - SMILe's πᴺ is a stochastic mixture ([`Structure::Mixture`]): each step executes part j
+//!   with probability `weights[j]`. The expert's share is not part of the published policy;
+//!   rollouts execute the expert with probability βᵢ = (1 − α)ⁱ⁻¹ instead.
+//! - Forward Training's policy is non-stationary ([`Structure::PerTimestep`]): part ⌊t / k⌋
+//!   acts at step t.
+
+use nalgebra::DVector;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::policy::LinearPolicy;
+use super::LearnError;
+use crate::domain::space::{Action, ActionSpace};
+
+/// One fitted map from observation to action scores.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Part {
+    /// Scores W φ(x) on a feature map.
+    Linear(LinearPolicy),
+}
+
+impl Part {
+    /// The raw scores, one per output (action dimension or discrete action).
+    pub fn scores(&self, obs: &[f32]) -> DVector<f64> {
+        match self {
+            Part::Linear(p) => p.scores(obs),
+        }
+    }
+
+    pub fn input_dim(&self) -> usize {
+        match self {
+            Part::Linear(p) => p.feature_map.input_dim(),
+        }
+    }
+
+    pub fn outputs(&self) -> usize {
+        match self {
+            Part::Linear(p) => p.weights.nrows(),
+        }
+    }
+
+    /// How many numbers the part holds (for message-size limits).
+    pub fn numbers(&self) -> usize {
+        match self {
+            Part::Linear(p) => p.weights.len() + p.feature_map.input_dim() * p.feature_map.dim(),
+        }
+    }
+}
+
+/// How a policy's parts combine into one action.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Structure {
+    /// One part.
+    Single,
+    /// A bootstrapped ensemble: every part votes.
+    Ensemble,
+    /// SMILe: part j acts with probability `weights[j]` (they sum to 1).
+    Mixture { weights: Vec<f64> },
+    /// Forward Training: part ⌊t / steps_per_part⌋ acts at step t; the last part acts beyond.
+    PerTimestep { steps_per_part: u32 },
+}
+
+/// DART's noise on the expert's executed actions, fitted to the learner's error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ExpertNoise {
+    /// Continuous actions: add ε ~ N(0, Σ), Σ row-major k × k, then clip to the bounds.
+    Gaussian { covariance: Vec<f64> },
+    /// Discrete actions: with this probability execute a uniformly random action instead.
+    RandomAction { probability: f64 },
+}
+
+impl ExpertNoise {
+    /// Perturbs the expert's action as DART executes it.
+    pub fn perturb(&self, action: &Action, space: &ActionSpace, rng: &mut impl Rng) -> Action {
+        match (self, action, space) {
+            (
+                ExpertNoise::Gaussian { covariance },
+                Action::Continuous(values),
+                ActionSpace::Continuous { low, high },
+            ) => {
+                let k = values.len();
+                let Some(chol) = nalgebra::DMatrix::from_row_slice(k, k, covariance)
+                    .cholesky()
+                    .map(|c| c.l())
+                else {
+                    return action.clone();
+                };
+                let z =
+                    DVector::from_fn(k, |_, _| rng.sample::<f64, _>(rand_distr::StandardNormal));
+                let eps = chol * z;
+                Action::Continuous(
+                    values
+                        .iter()
+                        .zip(eps.iter())
+                        .zip(low.iter().zip(high))
+                        .map(|((&v, &e), (&lo, &hi))| (v + e as f32).max(lo).min(hi))
+                        .collect(),
+                )
+            }
+            (
+                ExpertNoise::RandomAction { probability },
+                Action::Discrete(_),
+                ActionSpace::Discrete { n },
+            ) if rng.gen::<f64>() < *probability => Action::Discrete(rng.gen_range(0..*n)),
+            _ => action.clone(),
+        }
+    }
+}
+
+/// What acting needs besides the observation: the step within the episode (Forward
+/// Training) and a uniform draw in [0, 1) (SMILe's choice of part).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ActContext {
+    pub t: u32,
+    pub draw: f64,
+}
+
+/// A published policy version.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Policy {
+    pub structure: Structure,
+    pub parts: Vec<Part>,
+    pub action_space: ActionSpace,
+    /// DART's noise for the next iteration's rollouts; `None` for other algorithms.
+    #[serde(default)]
+    pub expert_noise: Option<ExpertNoise>,
+}
+
+impl Policy {
+    /// One part acting alone.
+    pub fn single(part: Part, action_space: ActionSpace) -> Self {
+        Policy {
+            structure: Structure::Single,
+            parts: vec![part],
+            action_space,
+            expert_noise: None,
+        }
+    }
+
+    /// One linear policy acting alone.
+    pub fn linear(policy: LinearPolicy) -> Self {
+        let space = policy.action_space.clone();
+        Policy::single(Part::Linear(policy), space)
+    }
+
+    /// Checks that the parts agree with each other and with the structure.
+    pub fn new(
+        structure: Structure,
+        parts: Vec<Part>,
+        action_space: ActionSpace,
+        expert_noise: Option<ExpertNoise>,
+    ) -> Result<Self, LearnError> {
+        let Some(first) = parts.first() else {
+            return Err(LearnError::InvalidConfig(
+                "a policy needs at least one part".into(),
+            ));
+        };
+        for part in &parts {
+            if part.input_dim() != first.input_dim() {
+                return Err(LearnError::ShapeMismatch {
+                    what: "part input dimension",
+                    expected: first.input_dim(),
+                    found: part.input_dim(),
+                });
+            }
+            if part.outputs() != action_space.outputs() {
+                return Err(LearnError::ShapeMismatch {
+                    what: "part outputs (one per action output)",
+                    expected: action_space.outputs(),
+                    found: part.outputs(),
+                });
+            }
+        }
+        match &structure {
+            Structure::Single if parts.len() != 1 => {
+                return Err(LearnError::InvalidConfig(format!(
+                    "a single policy has exactly one part, not {}",
+                    parts.len()
+                )))
+            }
+            Structure::Mixture { weights } => {
+                if weights.len() != parts.len() {
+                    return Err(LearnError::ShapeMismatch {
+                        what: "mixture weights (one per part)",
+                        expected: parts.len(),
+                        found: weights.len(),
+                    });
+                }
+                let total: f64 = weights.iter().sum();
+                if weights.iter().any(|w| !w.is_finite() || *w < 0.0) || (total - 1.0).abs() > 1e-6
+                {
+                    return Err(LearnError::InvalidConfig(format!(
+                        "mixture weights must be non-negative and sum to 1 (they sum to {total})"
+                    )));
+                }
+            }
+            Structure::PerTimestep { steps_per_part: 0 } => {
+                return Err(LearnError::InvalidConfig(
+                    "steps_per_part must be at least 1".into(),
+                ))
+            }
+            _ => {}
+        }
+        Ok(Policy {
+            structure,
+            parts,
+            action_space,
+            expert_noise,
+        })
+    }
+
+    pub fn input_dim(&self) -> usize {
+        self.parts.first().map_or(0, Part::input_dim)
+    }
+
+    /// How many numbers the policy holds.
+    pub fn numbers(&self) -> usize {
+        self.parts.iter().map(Part::numbers).sum()
+    }
+
+    /// The part that acts at step t under a draw (Single, Mixture, PerTimestep); `None` for
+    /// an ensemble, where every part acts.
+    pub fn acting_part(&self, context: ActContext) -> Option<&Part> {
+        match &self.structure {
+            Structure::Single => self.parts.first(),
+            Structure::Ensemble => None,
+            Structure::Mixture { weights } => {
+                let mut cumulative = 0.0;
+                for (part, w) in self.parts.iter().zip(weights) {
+                    cumulative += w;
+                    if context.draw < cumulative {
+                        return Some(part);
+                    }
+                }
+                self.parts.last()
+            }
+            Structure::PerTimestep { steps_per_part } => {
+                let index = (context.t / steps_per_part) as usize;
+                self.parts
+                    .get(index.min(self.parts.len().saturating_sub(1)))
+            }
+        }
+    }
+
+    /// The action the policy takes in state `obs` at `context`.
+    pub fn act(&self, obs: &[f32], context: ActContext) -> Action {
+        match self.acting_part(context) {
+            Some(part) => action_from_scores(&part.scores(obs), &self.action_space),
+            None => self.ensemble_action(obs),
+        }
+    }
+
+    fn ensemble_action(&self, obs: &[f32]) -> Action {
+        match &self.action_space {
+            ActionSpace::Continuous { .. } => {
+                let members = self.member_actions(obs);
+                let k = members.first().map_or(0, Vec::len);
+                let mean: Vec<f64> = (0..k)
+                    .map(|j| members.iter().map(|m| m[j]).sum::<f64>() / members.len() as f64)
+                    .collect();
+                action_from_scores(&DVector::from_vec(mean), &self.action_space)
+            }
+            ActionSpace::Discrete { .. } => {
+                let p = self
+                    .probabilities(obs, ActContext::default())
+                    .unwrap_or_else(|| DVector::zeros(self.action_space.outputs()));
+                action_from_scores(&p, &self.action_space)
+            }
+        }
+    }
+
+    /// Each part's action as numbers: clipped continuous actions, or discrete probabilities.
+    fn member_actions(&self, obs: &[f32]) -> Vec<Vec<f64>> {
+        self.parts
+            .iter()
+            .map(|part| {
+                let scores = part.scores(obs);
+                match &self.action_space {
+                    ActionSpace::Continuous { low, high } => scores
+                        .iter()
+                        .zip(low.iter().zip(high))
+                        .map(|(&s, (&lo, &hi))| {
+                            let s = if s.is_nan() { f64::from(lo) } else { s };
+                            s.max(f64::from(lo)).min(f64::from(hi))
+                        })
+                        .collect(),
+                    ActionSpace::Discrete { .. } => softmax(&scores).iter().copied().collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// Discrete policies: p(a | x), averaged over an ensemble's members or a mixture's parts
+    /// (by weight); the acting part's for the rest. `None` for continuous policies.
+    pub fn probabilities(&self, obs: &[f32], context: ActContext) -> Option<DVector<f64>> {
+        if !matches!(self.action_space, ActionSpace::Discrete { .. }) {
+            return None;
+        }
+        let weighted: Vec<(f64, &Part)> = match &self.structure {
+            Structure::Ensemble => {
+                let w = 1.0 / self.parts.len() as f64;
+                self.parts.iter().map(|p| (w, p)).collect()
+            }
+            Structure::Mixture { weights } => weights.iter().copied().zip(&self.parts).collect(),
+            _ => vec![(1.0, self.acting_part(context)?)],
+        };
+        let mut total = DVector::zeros(self.action_space.outputs());
+        for (w, part) in weighted {
+            total += softmax(&part.scores(obs)) * w;
+        }
+        Some(total)
+    }
+
+    /// How much an ensemble's members disagree in state `obs`: the trace of the covariance of
+    /// their actions (continuous, each dimension scaled by its range; discrete, of their
+    /// probability vectors). 0 for a policy that is not an ensemble.
+    pub fn disagreement(&self, obs: &[f32]) -> f64 {
+        if self.structure != Structure::Ensemble || self.parts.len() < 2 {
+            return 0.0;
+        }
+        let members = self.member_actions(obs);
+        let scale: Vec<f64> = match &self.action_space {
+            ActionSpace::Continuous { low, high } => low
+                .iter()
+                .zip(high)
+                .map(|(&lo, &hi)| {
+                    let range = f64::from(hi - lo);
+                    if range.is_finite() && range > 0.0 {
+                        1.0 / range
+                    } else {
+                        1.0
+                    }
+                })
+                .collect(),
+            ActionSpace::Discrete { n } => vec![1.0; *n as usize],
+        };
+        let n = members.len() as f64;
+        (0..scale.len())
+            .map(|j| {
+                let mean = members.iter().map(|m| m[j]).sum::<f64>() / n;
+                let var = members.iter().map(|m| (m[j] - mean).powi(2)).sum::<f64>() / n;
+                var * scale[j] * scale[j]
+            })
+            .sum()
+    }
+}
+
+/// Continuous: clip each score to its bounds (a NaN score becomes `low`). Discrete: the
+/// largest score's index, the lowest on ties.
+pub fn action_from_scores(scores: &DVector<f64>, space: &ActionSpace) -> Action {
+    match space {
+        ActionSpace::Continuous { low, high } => Action::Continuous(
+            scores
+                .iter()
+                .zip(low.iter().zip(high))
+                .map(|(&s, (&lo, &hi))| (s as f32).max(lo).min(hi))
+                .collect(),
+        ),
+        ActionSpace::Discrete { .. } => {
+            let mut best = 0usize;
+            for (k, &s) in scores.iter().enumerate().skip(1) {
+                if s > scores[best] || scores[best].is_nan() {
+                    best = k;
+                }
+            }
+            Action::Discrete(best as u32)
+        }
+    }
+}
+
+/// Numerically stable softmax.
+pub fn softmax(scores: &DVector<f64>) -> DVector<f64> {
+    let max = scores.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let mut p = scores.map(|z| (z - max).exp());
+    let total = p.sum();
+    p /= total;
+    p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::{FeatureMap, FeatureMapSpec};
+    use nalgebra::DMatrix;
+
+    fn constant_part(value: f64, space: &ActionSpace) -> Part {
+        let map = FeatureMap::new(&FeatureMapSpec::Identity, 1).expect("valid");
+        // φ = [x, 1]: score = value (the bias column).
+        let w = DMatrix::from_fn(space.outputs(), 2, |r, c| {
+            if c == 1 {
+                value + r as f64
+            } else {
+                0.0
+            }
+        });
+        Part::Linear(LinearPolicy::new(map, w, space.clone()).expect("valid"))
+    }
+
+    fn box1() -> ActionSpace {
+        ActionSpace::Continuous {
+            low: vec![-10.0],
+            high: vec![10.0],
+        }
+    }
+
+    #[test]
+    fn a_mixture_acts_with_each_part_in_proportion_to_its_weight() {
+        let space = box1();
+        let policy = Policy::new(
+            Structure::Mixture {
+                weights: vec![0.25, 0.75],
+            },
+            vec![constant_part(1.0, &space), constant_part(2.0, &space)],
+            space,
+            None,
+        )
+        .expect("valid");
+        let act = |draw| policy.act(&[0.0], ActContext { t: 0, draw });
+        assert_eq!(act(0.1), Action::Continuous(vec![1.0]));
+        assert_eq!(act(0.3), Action::Continuous(vec![2.0]));
+        assert_eq!(act(0.99), Action::Continuous(vec![2.0]));
+    }
+
+    #[test]
+    fn a_per_timestep_policy_switches_part_every_k_steps() {
+        let space = box1();
+        let parts = (0..3).map(|j| constant_part(j as f64, &space)).collect();
+        let policy = Policy::new(
+            Structure::PerTimestep { steps_per_part: 2 },
+            parts,
+            space,
+            None,
+        )
+        .expect("valid");
+        let at = |t| policy.act(&[0.0], ActContext { t, draw: 0.0 });
+        let actions: Vec<Action> = (0..8).map(at).collect();
+        let expect = [0.0, 0.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0];
+        for (a, e) in actions.iter().zip(expect) {
+            assert_eq!(*a, Action::Continuous(vec![e]));
+        }
+    }
+
+    #[test]
+    fn an_ensemble_averages_and_measures_disagreement() {
+        let space = box1();
+        let agree = Policy::new(
+            Structure::Ensemble,
+            vec![constant_part(1.0, &space), constant_part(1.0, &space)],
+            space.clone(),
+            None,
+        )
+        .expect("valid");
+        assert_eq!(agree.disagreement(&[0.0]), 0.0);
+        let split = Policy::new(
+            Structure::Ensemble,
+            vec![constant_part(-2.0, &space), constant_part(4.0, &space)],
+            space,
+            None,
+        )
+        .expect("valid");
+        assert_eq!(
+            split.act(&[0.0], ActContext::default()),
+            Action::Continuous(vec![1.0])
+        );
+        // Variance 9 over a range of 20: 9 / 400.
+        assert!((split.disagreement(&[0.0]) - 9.0 / 400.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn mixture_weights_must_sum_to_one() {
+        let space = box1();
+        let err = Policy::new(
+            Structure::Mixture {
+                weights: vec![0.5, 0.2],
+            },
+            vec![constant_part(1.0, &space), constant_part(2.0, &space)],
+            space,
+            None,
+        );
+        assert!(err.is_err());
+    }
+
+    #[test]
+    fn gaussian_expert_noise_has_the_fitted_covariance() {
+        use rand::SeedableRng;
+        let space = ActionSpace::Continuous {
+            low: vec![-100.0, -100.0],
+            high: vec![100.0, 100.0],
+        };
+        let noise = ExpertNoise::Gaussian {
+            covariance: vec![4.0, 1.0, 1.0, 1.0],
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let n = 20_000;
+        let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+        for _ in 0..n {
+            let Action::Continuous(v) =
+                noise.perturb(&Action::Continuous(vec![0.0, 0.0]), &space, &mut rng)
+            else {
+                panic!("continuous");
+            };
+            let (x, y) = (f64::from(v[0]), f64::from(v[1]));
+            sxx += x * x;
+            sxy += x * y;
+            syy += y * y;
+        }
+        let n = f64::from(n);
+        assert!((sxx / n - 4.0).abs() < 0.15, "{}", sxx / n);
+        assert!((sxy / n - 1.0).abs() < 0.08, "{}", sxy / n);
+        assert!((syy / n - 1.0).abs() < 0.05, "{}", syy / n);
+    }
+}
