@@ -7,7 +7,7 @@
 //! Rooms: `domain` (checked plain types), `learn` and `algo` (pure computation), `envs`
 //! (built-in simulators), `store` (the only SQL), `service` and `trainer` (the core joining
 //! store and learners), `server` (gRPC and HTTP transports), `worker` (the rollout client),
-//! `demo`, `bench` and `report` (what the command line runs for people).
+//! `demo`, `experiment`, `bench` and `report` (what the command line runs for people).
 
 pub mod algo;
 pub mod auth;
@@ -16,6 +16,7 @@ pub mod config;
 pub mod demo;
 pub mod domain;
 pub mod envs;
+pub mod experiment;
 pub mod learn;
 pub mod metrics;
 pub mod queue;

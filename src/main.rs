@@ -48,6 +48,11 @@ enum Command {
     /// BC vs DAgger on the built-in track, server and workers in this process; prints a table
     /// and writes a CSV and an SVG plot.
     Demo(apprentice::demo::DemoArgs),
+    /// Reproduce the papers' comparisons through the real server and workers, over several
+    /// seeds: `falls` (DAgger, SMILe, BC, Forward Training), `horizon` (cost against T),
+    /// `beta` (DAgger's β schedules), `gating` (DAgger, HG-DAgger, query-efficient). Writes
+    /// CSV, SVG and a markdown table.
+    Experiment(apprentice::experiment::ExperimentArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(apprentice::bench::BenchCommand),
@@ -182,6 +187,10 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(args) => {
             init_tracing(cli.log_format, "warn");
             apprentice::demo::run(args).await
+        }
+        Command::Experiment(args) => {
+            init_tracing(cli.log_format, "warn");
+            apprentice::experiment::run(args).await
         }
         Command::Bench(command) => {
             init_tracing(cli.log_format, "warn");

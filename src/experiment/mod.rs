@@ -1,0 +1,774 @@
+//! `apprentice experiment NAME`: the papers' comparisons, run through the real server and
+//! workers (one process, loopback gRPC, one SQLite file), over several seeds, written as CSV,
+//! SVG plots and a markdown table.
+//!
+//! - `falls`: falls per lap against the number of training data on `track` for DAgger, SMILe,
+//!   BC and Forward Training (Figure 2 of the DAgger paper).
+//! - `horizon`: total cost over T steps against the horizon T for BC and DAgger, with the
+//!   log-log slope: the reduction argument bounds BC's cost by O(εT²) and DAgger's by O(εT).
+//! - `beta`: DAgger with several β schedules (Figure 4 of the DAgger paper).
+//! - `gating`: return against labels asked for DAgger, HG-DAgger and the query-efficient
+//!   variant.
+//!
+//! Every trial is one run created over gRPC and driven by `apprentice worker` code; the
+//! numbers are the server's own evaluations (β = 0 episodes of each version), except the
+//! horizon experiment's cost, which rolls out the final published policy here.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use tokio_util::sync::CancellationToken;
+
+use crate::domain::{Action, Algorithm, BetaSchedule, Labeling, Run, RunSpec};
+use crate::envs::EnvSpec;
+use crate::learn::model::{ActContext, Policy};
+use crate::learn::LearnerSpec;
+use crate::proto as pb;
+use crate::report::plot::{Plot, Series, PALETTE};
+use crate::server::convert::run_spec_to_proto;
+use crate::server::{self, ServeOptions};
+use crate::worker::{self, WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExperimentName {
+    /// Falls per lap against training data: DAgger, SMILe, BC, Forward Training.
+    Falls,
+    /// Total cost against horizon T for BC and DAgger, with log-log slopes.
+    Horizon,
+    /// DAgger with several β schedules.
+    Beta,
+    /// Return against labels asked: DAgger, HG-DAgger, query-efficient DAgger.
+    Gating,
+    /// All four, one after another.
+    All,
+}
+
+impl ExperimentName {
+    fn as_str(self) -> &'static str {
+        match self {
+            ExperimentName::Falls => "falls",
+            ExperimentName::Horizon => "horizon",
+            ExperimentName::Beta => "beta",
+            ExperimentName::Gating => "gating",
+            ExperimentName::All => "all",
+        }
+    }
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExperimentArgs {
+    /// Which comparison to run.
+    #[arg(value_enum)]
+    pub name: ExperimentName,
+    /// Seeds per algorithm; seed s drives both the track's shape and the run.
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u32,
+    /// Iterations per run (Forward Training always learns 10 parts).
+    #[arg(long, default_value_t = 10)]
+    pub iterations: u32,
+    /// Episodes rolled out per iteration.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: u32,
+    /// Evaluation episodes (β = 0) per version.
+    #[arg(long, default_value_t = 5)]
+    pub evaluation_episodes: u32,
+    /// Runs collected at the same time.
+    #[arg(long, default_value_t = 2)]
+    pub parallel: usize,
+    /// Folder for the SQLite file (replaced at every start).
+    #[arg(long, default_value = "experiment-data")]
+    pub data_dir: PathBuf,
+    /// Folder for CSV, SVG and markdown results.
+    #[arg(long, default_value = "experiments")]
+    pub out: PathBuf,
+}
+
+/// One run of a comparison.
+#[derive(Debug, Clone)]
+struct Trial {
+    /// The curve it belongs to ("DAgger", "β = 0.5", ...).
+    group: String,
+    seed: u64,
+    /// The horizon experiment's T; 0 elsewhere.
+    horizon: u32,
+    spec: RunSpec,
+}
+
+/// A finished trial: its run as the server reports it, and its final policy.
+struct Outcome {
+    trial: Trial,
+    run: Run,
+    policy: Policy,
+}
+
+fn track(seed: u64, horizon: Option<u32>) -> EnvSpec {
+    EnvSpec {
+        name: "track".into(),
+        seed,
+        horizon,
+    }
+}
+
+/// The shared settings of every trial: ridge (λ = 0.01) on the track's rays and speed.
+fn base_spec(
+    args: &ExperimentArgs,
+    algorithm: Algorithm,
+    seed: u64,
+    horizon: Option<u32>,
+) -> anyhow::Result<RunSpec> {
+    let mut spec = RunSpec::for_env(track(seed, horizon), algorithm)?;
+    spec.name = format!("experiment-{}-{seed}", algorithm.as_str());
+    spec.learner = LearnerSpec::Ridge { lambda: 0.01 };
+    spec.seed = seed;
+    spec.quota.episodes = args.episodes;
+    spec.evaluation_episodes = args.evaluation_episodes;
+    if algorithm != Algorithm::Forward {
+        spec.iterations = args.iterations;
+    }
+    Ok(spec)
+}
+
+fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Trial>> {
+    let mut out = Vec::new();
+    for seed in 1..=u64::from(args.seeds) {
+        let mut add = |group: &str, horizon: u32, spec: RunSpec| {
+            out.push(Trial {
+                group: group.to_string(),
+                seed,
+                horizon,
+                spec,
+            })
+        };
+        match name {
+            ExperimentName::Falls => {
+                add("DAgger", 0, base_spec(args, Algorithm::Dagger, seed, None)?);
+                add("SMILe", 0, base_spec(args, Algorithm::Smile, seed, None)?);
+                add("BC", 0, base_spec(args, Algorithm::Bc, seed, None)?);
+                let mut forward = base_spec(args, Algorithm::Forward, seed, None)?;
+                // Ten parts of 45 steps over the 450-step lap.
+                forward.options.forward_steps_per_part = 45;
+                forward.iterations = 10;
+                add("Forward", 0, forward);
+            }
+            ExperimentName::Horizon => {
+                for horizon in [50, 100, 200, 400, 800] {
+                    for (group, algorithm) in [("BC", Algorithm::Bc), ("DAgger", Algorithm::Dagger)]
+                    {
+                        let mut spec = base_spec(args, algorithm, seed, Some(horizon))?;
+                        spec.iterations = args.iterations.min(5);
+                        add(group, horizon, spec);
+                    }
+                }
+            }
+            ExperimentName::Beta => {
+                let n = args.iterations;
+                for (group, schedule) in [
+                    ("β₁ = 1, then 0", BetaSchedule::FirstThenZero),
+                    ("βᵢ = 0.5ⁱ⁻¹", BetaSchedule::Exponential { p: 0.5 }),
+                    ("βᵢ = 0.5", BetaSchedule::Constant { beta: 0.5 }),
+                    ("linear ramp", BetaSchedule::Linear { iterations: n / 2 }),
+                    ("β = 1 (BC)", BetaSchedule::Constant { beta: 1.0 }),
+                ] {
+                    let mut spec = base_spec(args, Algorithm::Dagger, seed, None)?;
+                    spec.beta = schedule;
+                    add(group, 0, spec);
+                }
+            }
+            ExperimentName::Gating => {
+                add("DAgger", 0, base_spec(args, Algorithm::Dagger, seed, None)?);
+                add(
+                    "HG-DAgger",
+                    0,
+                    base_spec(args, Algorithm::HgDagger, seed, None)?,
+                );
+                let mut thrifty = base_spec(args, Algorithm::QueryEfficient, seed, None)?;
+                thrifty.options.query_fraction = 0.1;
+                thrifty.labeling = Labeling {
+                    budget_per_iteration: Some(400),
+                    ..Labeling::default()
+                };
+                add("query-efficient", 0, thrifty);
+            }
+            ExperimentName::All => anyhow::bail!("`all` is run one experiment at a time"),
+        }
+    }
+    Ok(out)
+}
+
+pub async fn run(args: ExperimentArgs) -> anyhow::Result<()> {
+    let names = match args.name {
+        ExperimentName::All => vec![
+            ExperimentName::Falls,
+            ExperimentName::Horizon,
+            ExperimentName::Beta,
+            ExperimentName::Gating,
+        ],
+        one => vec![one],
+    };
+    anyhow::ensure!(args.seeds >= 1, "--seeds must be at least 1");
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    for name in names {
+        run_one(&args, name).await?;
+    }
+    Ok(())
+}
+
+async fn run_one(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let trials = trials(args, name)?;
+    println!(
+        "apprentice experiment {}: {} runs ({} seeds) through a loopback server",
+        name.as_str(),
+        trials.len(),
+        args.seeds
+    );
+    let outcomes = run_trials(args, trials).await?;
+    let report = match name {
+        ExperimentName::Falls => iteration_report(
+            &outcomes,
+            "Falls per lap on the track against training data",
+            "Number of training data (labeled steps)",
+            "Average falls per lap",
+            falls_per_lap,
+        ),
+        ExperimentName::Beta => iteration_report(
+            &outcomes,
+            "DAgger's β schedules: falls per lap against training data",
+            "Number of training data (labeled steps)",
+            "Average falls per lap",
+            falls_per_lap,
+        ),
+        ExperimentName::Gating => gating_report(&outcomes),
+        ExperimentName::Horizon => horizon_report(&outcomes)?,
+        ExperimentName::All => unreachable!("split above"),
+    };
+    let stem = args.out.join(name.as_str());
+    let csv = stem.with_extension("csv");
+    std::fs::write(&csv, &report.csv).with_context(|| format!("writing {}", csv.display()))?;
+    let md = stem.with_extension("md");
+    std::fs::write(&md, &report.markdown).with_context(|| format!("writing {}", md.display()))?;
+    let mut written = vec![csv.display().to_string(), md.display().to_string()];
+    for (suffix, plot) in &report.plots {
+        let path = args.out.join(format!("{}{suffix}.svg", name.as_str()));
+        std::fs::write(&path, plot.to_svg())
+            .with_context(|| format!("writing {}", path.display()))?;
+        written.push(path.display().to_string());
+    }
+    println!("\n{}", report.markdown);
+    println!("wrote {}", written.join(", "));
+    println!("done in {:.1} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Runs every trial to completion on one server, `args.parallel` at a time.
+async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result<Vec<Outcome>> {
+    for suffix in ["", "-wal", "-shm"] {
+        let path = args
+            .data_dir
+            .join(format!("{}{suffix}", crate::store::DATABASE_FILE));
+        if path.exists() {
+            std::fs::remove_file(&path)
+                .with_context(|| format!("removing the old database {}", path.display()))?;
+        }
+    }
+    let shutdown = CancellationToken::new();
+    let (tokens, generated) = crate::auth::Tokens::generate();
+    let server = server::start(
+        ServeOptions::loopback(args.data_dir.clone(), tokens),
+        shutdown.clone(),
+    )
+    .await?;
+    let grpc_url = server.grpc_url();
+    let bar = ProgressBar::new(trials.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30.cyan/blue} {pos}/{len} runs  {msg}  [{elapsed}]")
+            .expect("a valid progress template")
+            .progress_chars("=> "),
+    );
+    bar.enable_steady_tick(Duration::from_millis(200));
+    let permits = Arc::new(tokio::sync::Semaphore::new(args.parallel.max(1)));
+    let mut tasks = tokio::task::JoinSet::new();
+    for (index, trial) in trials.into_iter().enumerate() {
+        let (grpc_url, admin, worker_token, permits, bar, shutdown) = (
+            grpc_url.clone(),
+            generated.admin.clone(),
+            generated.worker.clone(),
+            permits.clone(),
+            bar.clone(),
+            shutdown.clone(),
+        );
+        tasks.spawn(async move {
+            let _permit = permits.acquire_owned().await?;
+            bar.set_message(format!("{} seed {}", trial.group, trial.seed));
+            let mut runs =
+                pb::runs_client::RunsClient::new(worker::channel(&grpc_url, Some(&admin))?);
+            let created = runs
+                .create_run(pb::CreateRunRequest {
+                    spec: Some(run_spec_to_proto(&trial.spec)),
+                })
+                .await
+                .with_context(|| format!("creating the {} run (seed {})", trial.group, trial.seed))?
+                .into_inner();
+            let options = WorkerOptions {
+                server: grpc_url.clone(),
+                run_id: created.id.clone(),
+                env: None,
+                workers: 1,
+                batch_steps: DEFAULT_BATCH_STEPS,
+                name: format!("experiment-{index}"),
+                token: Some(worker_token),
+            };
+            worker::run_workers(options, shutdown, Arc::new(WorkerStats::default())).await?;
+            bar.inc(1);
+            anyhow::Ok((index, trial, created.id))
+        });
+    }
+    let mut finished = Vec::new();
+    while let Some(joined) = tasks.join_next().await {
+        finished.push(joined.context("an experiment task panicked")??);
+    }
+    bar.finish_and_clear();
+    finished.sort_by_key(|(index, _, _)| *index);
+    let mut outcomes = Vec::with_capacity(finished.len());
+    for (_, trial, run_id) in finished {
+        let handle = server.service.run(&run_id)?;
+        let run = handle.snapshot();
+        let policy = handle.newest_policy().policy.clone();
+        outcomes.push(Outcome { trial, run, policy });
+    }
+    server.shutdown().await?;
+    Ok(outcomes)
+}
+
+struct Report {
+    csv: String,
+    markdown: String,
+    plots: Vec<(&'static str, Plot)>,
+}
+
+/// Mean and sample standard deviation.
+fn mean_std(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    if values.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = values.iter().sum::<f64>() / n;
+    let var = if values.len() > 1 {
+        values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (mean, var.sqrt())
+}
+
+/// The groups in the order the trials named them.
+fn groups(outcomes: &[Outcome]) -> Vec<String> {
+    let mut groups: Vec<String> = Vec::new();
+    for o in outcomes {
+        if !groups.contains(&o.trial.group) {
+            groups.push(o.trial.group.clone());
+        }
+    }
+    groups
+}
+
+/// Per group and iteration, the seeds' mean training data and mean ± std of `metric`.
+fn iteration_curves(
+    outcomes: &[Outcome],
+    metric: impl Fn(&crate::domain::IterationSummary) -> f64,
+) -> Vec<(String, Vec<(u32, f64, f64, f64)>)> {
+    groups(outcomes)
+        .into_iter()
+        .map(|group| {
+            let runs: Vec<&Run> = outcomes
+                .iter()
+                .filter(|o| o.trial.group == group)
+                .map(|o| &o.run)
+                .collect();
+            let iterations = runs.iter().map(|r| r.iterations.len()).min().unwrap_or(0);
+            let curve = (0..iterations)
+                .map(|k| {
+                    // Labels collected so far: the data DAgger's fit sees, and what SMILe's
+                    // and Forward Training's parts were trained on together.
+                    let data: Vec<f64> = runs
+                        .iter()
+                        .map(|r| {
+                            r.iterations[..=k]
+                                .iter()
+                                .map(|s| s.labeled_steps as f64)
+                                .sum()
+                        })
+                        .collect();
+                    let values: Vec<f64> = runs.iter().map(|r| metric(&r.iterations[k])).collect();
+                    let (mean, std) = mean_std(&values);
+                    (k as u32 + 1, mean_std(&data).0, mean, std)
+                })
+                .collect();
+            (group, curve)
+        })
+        .collect()
+}
+
+fn raw_csv(outcomes: &[Outcome]) -> String {
+    let mut out = String::from(
+        "group,seed,horizon,iteration,beta,steps,labeled_steps,takeovers,dataset_size,falls_per_lap,laps,mean_return,fit_seconds\n",
+    );
+    for o in outcomes {
+        for s in &o.run.iterations {
+            let e = s.evaluation.unwrap_or_default();
+            out.push_str(&format!(
+                "{},{},{},{},{:.4},{},{},{},{},{:.4},{:.4},{:.3},{:.6}\n",
+                o.trial.group,
+                o.trial.seed,
+                o.trial.horizon,
+                s.iteration,
+                s.beta,
+                s.steps,
+                s.labeled_steps,
+                s.takeovers,
+                s.dataset_size,
+                e.falls_per_lap,
+                e.laps,
+                e.mean_return,
+                s.fit_seconds
+            ));
+        }
+    }
+    out
+}
+
+fn curve_plot(
+    curves: &[(String, Vec<(u32, f64, f64, f64)>)],
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+) -> Plot {
+    Plot {
+        title: title.into(),
+        x_label: x_label.into(),
+        y_label: y_label.into(),
+        series: curves
+            .iter()
+            .enumerate()
+            .map(|(k, (group, curve))| Series {
+                name: group.clone(),
+                color: PALETTE[k % PALETTE.len()],
+                points: curve.iter().map(|&(_, x, y, _)| (x, y)).collect(),
+                reference: false,
+            })
+            .collect(),
+    }
+}
+
+/// Markdown: one row per iteration, per group "mean ± std (data)".
+fn curve_table(curves: &[(String, Vec<(u32, f64, f64, f64)>)], what: &str) -> String {
+    let mut md = format!(
+        "| iteration | {} |\n|---|{}\n",
+        curves
+            .iter()
+            .map(|(g, _)| g.as_str())
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(curves.len())
+    );
+    let rows = curves.iter().map(|(_, c)| c.len()).max().unwrap_or(0);
+    for k in 0..rows {
+        md.push_str(&format!("| {} |", k + 1));
+        for (_, curve) in curves {
+            match curve.get(k) {
+                Some(&(_, data, mean, std)) => {
+                    md.push_str(&format!(" {mean:.2} ± {std:.2} ({data:.0}) |"))
+                }
+                None => md.push_str(" |"),
+            }
+        }
+        md.push('\n');
+    }
+    md.push_str(&format!(
+        "\nEach cell: {what}, mean ± standard deviation over seeds, with the mean number of training data (expert labels collected so far) in parentheses.\n"
+    ));
+    md
+}
+
+fn falls_per_lap(s: &crate::domain::IterationSummary) -> f64 {
+    s.evaluation.map_or(f64::NAN, |e| e.falls_per_lap)
+}
+
+fn iteration_report(
+    outcomes: &[Outcome],
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    metric: impl Fn(&crate::domain::IterationSummary) -> f64,
+) -> Report {
+    let curves = iteration_curves(outcomes, metric);
+    Report {
+        csv: raw_csv(outcomes),
+        markdown: curve_table(
+            &curves,
+            "falls per lap of the version fit after the iteration",
+        ),
+        plots: vec![("", curve_plot(&curves, title, x_label, y_label))],
+    }
+}
+
+fn gating_report(outcomes: &[Outcome]) -> Report {
+    let returns = iteration_curves(outcomes, |s| {
+        s.evaluation.map(|e| e.mean_return).unwrap_or(f64::NAN)
+    });
+    let falls = iteration_curves(outcomes, falls_per_lap);
+    let mut md = String::from("Return per episode against labels asked:\n\n");
+    md.push_str(&curve_table(
+        &returns,
+        "mean return of the version fit after the iteration",
+    ));
+    md.push_str("\nWhat each algorithm asked for, totals over all iterations (mean over seeds):\n\n| algorithm | steps rolled out | labels asked | fraction asked | labels saved vs DAgger | takeovers | final falls/lap |\n|---|---|---|---|---|---|---|\n");
+    let dagger_labels = mean_of(outcomes, "DAgger", |r| r.labeled_steps as f64);
+    for group in groups(outcomes) {
+        let steps = mean_of(outcomes, &group, |r| r.steps as f64);
+        let labels = mean_of(outcomes, &group, |r| r.labeled_steps as f64);
+        let takeovers = mean_of(outcomes, &group, |r| {
+            r.iterations.iter().map(|s| s.takeovers as f64).sum()
+        });
+        let final_falls = mean_of(outcomes, &group, |r| {
+            r.iterations
+                .last()
+                .and_then(|s| s.evaluation)
+                .map_or(f64::NAN, |e| e.falls_per_lap)
+        });
+        md.push_str(&format!(
+            "| {group} | {steps:.0} | {labels:.0} | {:.3} | {:.0} | {takeovers:.1} | {final_falls:.2} |\n",
+            labels / steps.max(1.0),
+            dagger_labels - labels,
+        ));
+    }
+    Report {
+        csv: raw_csv(outcomes),
+        markdown: md,
+        plots: vec![
+            (
+                "",
+                curve_plot(
+                    &returns,
+                    "Return against labels asked",
+                    "Labels asked (labeled steps in D)",
+                    "Mean return per episode",
+                ),
+            ),
+            (
+                "_falls",
+                curve_plot(
+                    &falls,
+                    "Falls per lap against labels asked",
+                    "Labels asked (labeled steps in D)",
+                    "Average falls per lap",
+                ),
+            ),
+        ],
+    }
+}
+
+fn mean_of(outcomes: &[Outcome], group: &str, f: impl Fn(&Run) -> f64) -> f64 {
+    let values: Vec<f64> = outcomes
+        .iter()
+        .filter(|o| o.trial.group == group)
+        .map(|o| f(&o.run))
+        .collect();
+    mean_std(&values).0
+}
+
+/// The horizon experiment's cost of a policy over T steps: the steps where the learner,
+/// driving alone, acts differently from the expert in the state it reached (steering off by
+/// more than 0.1 or throttle off by more than 0.1), the 0-1 surrogate loss the reduction
+/// bounds, summed over the episode; averaged over `episodes` evaluation starts.
+fn total_cost(
+    policy: &Policy,
+    env_spec: &EnvSpec,
+    seed: u64,
+    episodes: u32,
+) -> anyhow::Result<f64> {
+    let mut env = crate::envs::make(env_spec).map_err(anyhow::Error::msg)?;
+    let mut total = 0.0;
+    for k in 0..episodes {
+        let mut observation = env.reset(crate::algo::evaluate::evaluation_seed(seed, k));
+        for t in 0..env.horizon() {
+            let action = policy.act(&observation, ActContext { t, draw: 0.0 });
+            let mistake = match (&action, env.expert_action()) {
+                (Action::Continuous(a), Action::Continuous(e)) => {
+                    a.iter().zip(&e).any(|(a, e)| (a - e).abs() > 0.1)
+                }
+                (a, e) => *a != e,
+            };
+            total += f64::from(u8::from(mistake));
+            let transition = env.step(&action);
+            observation = transition.observation;
+            if transition.done {
+                break;
+            }
+        }
+    }
+    Ok(total / f64::from(episodes.max(1)))
+}
+
+/// Least-squares slope of log y against log x.
+fn log_log_slope(points: &[(f64, f64)]) -> f64 {
+    let logs: Vec<(f64, f64)> = points
+        .iter()
+        .filter(|(x, y)| *x > 0.0 && *y > 0.0)
+        .map(|(x, y)| (x.ln(), y.ln()))
+        .collect();
+    let n = logs.len() as f64;
+    if logs.len() < 2 {
+        return f64::NAN;
+    }
+    let mx = logs.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = logs.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxy: f64 = logs.iter().map(|(x, y)| (x - mx) * (y - my)).sum();
+    let sxx: f64 = logs.iter().map(|(x, _)| (x - mx).powi(2)).sum();
+    sxy / sxx
+}
+
+fn horizon_report(outcomes: &[Outcome]) -> anyhow::Result<Report> {
+    let mut csv = String::from("group,seed,horizon,cost,final_falls_per_lap,dataset_size\n");
+    let mut by_group: Vec<(String, Vec<(u32, f64)>)> = Vec::new();
+    for o in outcomes {
+        let env_spec = o
+            .run
+            .spec
+            .environment
+            .clone()
+            .context("horizon trials run on the track")?;
+        let cost = total_cost(&o.policy, &env_spec, o.trial.seed, 10)?;
+        let last = o.run.iterations.last();
+        csv.push_str(&format!(
+            "{},{},{},{cost:.2},{:.4},{}\n",
+            o.trial.group,
+            o.trial.seed,
+            o.trial.horizon,
+            last.and_then(|s| s.evaluation)
+                .map_or(f64::NAN, |e| e.falls_per_lap),
+            last.map_or(0, |s| s.dataset_size)
+        ));
+        match by_group.iter_mut().find(|(g, _)| *g == o.trial.group) {
+            Some((_, costs)) => costs.push((o.trial.horizon, cost)),
+            None => by_group.push((o.trial.group.clone(), vec![(o.trial.horizon, cost)])),
+        }
+    }
+    let mut md = String::from("Total cost over T steps of the final policy driving alone (steps where it acts differently from the expert), mean ± std over seeds:\n\n| T |");
+    let horizons: Vec<u32> = {
+        let mut h: Vec<u32> = outcomes.iter().map(|o| o.trial.horizon).collect();
+        h.sort_unstable();
+        h.dedup();
+        h
+    };
+    for (group, _) in &by_group {
+        md.push_str(&format!(" {group} |"));
+    }
+    md.push_str(&format!("\n|---|{}\n", "---|".repeat(by_group.len())));
+    let mut series = Vec::new();
+    let mut slopes = Vec::new();
+    for (k, (group, costs)) in by_group.iter().enumerate() {
+        let points: Vec<(f64, f64)> = horizons
+            .iter()
+            .map(|&h| {
+                let values: Vec<f64> = costs
+                    .iter()
+                    .filter(|(t, _)| *t == h)
+                    .map(|(_, c)| *c)
+                    .collect();
+                (f64::from(h), mean_std(&values).0)
+            })
+            .collect();
+        slopes.push((group.clone(), log_log_slope(&points)));
+        series.push(Series {
+            name: group.clone(),
+            color: PALETTE[k % PALETTE.len()],
+            points: points
+                .iter()
+                .filter(|(_, y)| *y > 0.0)
+                .map(|(x, y)| (x.log10(), y.log10()))
+                .collect(),
+            reference: false,
+        });
+    }
+    for &h in &horizons {
+        md.push_str(&format!("| {h} |"));
+        for (_, costs) in &by_group {
+            let values: Vec<f64> = costs
+                .iter()
+                .filter(|(t, _)| *t == h)
+                .map(|(_, c)| *c)
+                .collect();
+            let (mean, std) = mean_std(&values);
+            md.push_str(&format!(" {mean:.1} ± {std:.1} |"));
+        }
+        md.push('\n');
+    }
+    md.push_str("\nLog-log slope of cost against T (2 means εT², 1 means εT):\n\n");
+    for (group, slope) in &slopes {
+        md.push_str(&format!("- {group}: {slope:.2}\n"));
+        println!("log-log slope of {group}: {slope:.2}");
+    }
+    Ok(Report {
+        csv,
+        markdown: md,
+        plots: vec![(
+            "",
+            Plot {
+                title: "Total cost against horizon (log-log)".into(),
+                x_label: "log10 T".into(),
+                y_label: "log10 total cost".into(),
+                series,
+            },
+        )],
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn slopes_of_power_laws() {
+        let quadratic: Vec<(f64, f64)> = [10.0, 20.0, 40.0]
+            .iter()
+            .map(|&t| (t, 3.0 * t * t))
+            .collect();
+        assert!((log_log_slope(&quadratic) - 2.0).abs() < 1e-9);
+        let linear: Vec<(f64, f64)> = [10.0, 20.0, 40.0].iter().map(|&t| (t, 0.5 * t)).collect();
+        assert!((log_log_slope(&linear) - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn every_experiment_builds_valid_specs() {
+        let args = ExperimentArgs {
+            name: ExperimentName::Falls,
+            seeds: 3,
+            iterations: 10,
+            episodes: 3,
+            evaluation_episodes: 5,
+            parallel: 2,
+            data_dir: PathBuf::from("unused"),
+            out: PathBuf::from("unused"),
+        };
+        for name in [
+            ExperimentName::Falls,
+            ExperimentName::Horizon,
+            ExperimentName::Beta,
+            ExperimentName::Gating,
+        ] {
+            let trials = trials(&args, name).expect("specs");
+            assert!(trials.len() >= 3 * 2, "{name:?}");
+            for trial in trials {
+                trial
+                    .spec
+                    .validate()
+                    .unwrap_or_else(|e| panic!("{name:?} {}: {e}", trial.group));
+            }
+        }
+    }
+}
