@@ -376,11 +376,21 @@ fn groups(outcomes: &[Outcome]) -> Vec<String> {
     groups
 }
 
+/// One iteration of a curve: the seeds' mean training data, and mean ± std of a metric.
+struct Point {
+    data: f64,
+    mean: f64,
+    std: f64,
+}
+
+/// A group's points, one per iteration.
+type Curve = (String, Vec<Point>);
+
 /// Per group and iteration, the seeds' mean training data and mean ± std of `metric`.
 fn iteration_curves(
     outcomes: &[Outcome],
     metric: impl Fn(&crate::domain::IterationSummary) -> f64,
-) -> Vec<(String, Vec<(u32, f64, f64, f64)>)> {
+) -> Vec<Curve> {
     groups(outcomes)
         .into_iter()
         .map(|group| {
@@ -405,7 +415,11 @@ fn iteration_curves(
                         .collect();
                     let values: Vec<f64> = runs.iter().map(|r| metric(&r.iterations[k])).collect();
                     let (mean, std) = mean_std(&values);
-                    (k as u32 + 1, mean_std(&data).0, mean, std)
+                    Point {
+                        data: mean_std(&data).0,
+                        mean,
+                        std,
+                    }
                 })
                 .collect();
             (group, curve)
@@ -442,7 +456,7 @@ fn raw_csv(outcomes: &[Outcome]) -> String {
 }
 
 fn curve_plot(
-    curves: &[(String, Vec<(u32, f64, f64, f64)>)],
+    curves: &[Curve],
     title: &str,
     x_label: &str,
     y_label: &str,
@@ -457,7 +471,7 @@ fn curve_plot(
             .map(|(k, (group, curve))| Series {
                 name: group.clone(),
                 color: PALETTE[k % PALETTE.len()],
-                points: curve.iter().map(|&(_, x, y, _)| (x, y)).collect(),
+                points: curve.iter().map(|p| (p.data, p.mean)).collect(),
                 reference: false,
             })
             .collect(),
@@ -465,7 +479,7 @@ fn curve_plot(
 }
 
 /// Markdown: one row per iteration, per group "mean ± std (data)".
-fn curve_table(curves: &[(String, Vec<(u32, f64, f64, f64)>)], what: &str) -> String {
+fn curve_table(curves: &[Curve], what: &str) -> String {
     let mut md = format!(
         "| iteration | {} |\n|---|{}\n",
         curves
@@ -480,9 +494,10 @@ fn curve_table(curves: &[(String, Vec<(u32, f64, f64, f64)>)], what: &str) -> St
         md.push_str(&format!("| {} |", k + 1));
         for (_, curve) in curves {
             match curve.get(k) {
-                Some(&(_, data, mean, std)) => {
-                    md.push_str(&format!(" {mean:.2} ± {std:.2} ({data:.0}) |"))
-                }
+                Some(p) => md.push_str(&format!(
+                    " {:.2} ± {:.2} ({:.0}) |",
+                    p.mean, p.std, p.data
+                )),
                 None => md.push_str(" |"),
             }
         }
