@@ -161,6 +161,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                     name,
                     seed: 0,
                     horizon: None,
+                    image: None,
                 }),
                 workers: args.workers,
                 batch_steps: args.batch_steps.max(1),

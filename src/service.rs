@@ -12,8 +12,10 @@ use tokio_util::task::TaskTracker;
 use crate::domain::{
     Action, ApiError, Evaluation, FieldError, IterationSummary, Run, RunSpec, RunStatus, Step,
 };
-use crate::learn::model::{ActContext, Policy};
-use crate::learn::{FeatureMap, LinearPolicy};
+use crate::learn::cnn::Cnn;
+use crate::learn::mlp::Mlp;
+use crate::learn::model::{ActContext, Part, Policy};
+use crate::learn::{FeatureMap, LearnerSpec, LinearPolicy};
 use crate::metrics::Metrics;
 use crate::store::{AppendOutcome, IterationStats, PolicyMeta, Store, StoreError};
 
@@ -387,12 +389,7 @@ impl Service {
     /// starts its trainer.
     pub async fn create_run(self: &Arc<Self>, spec: RunSpec) -> Result<Run, ApiError> {
         spec.validate()?;
-        let feature_map = FeatureMap::new(&spec.feature_map, spec.observation_dim as usize)
-            .map_err(|e| FieldError::new("feature_map", e.to_string()))?;
-        let initial = Policy::linear(LinearPolicy::initial(
-            feature_map,
-            spec.action_space.clone(),
-        ));
+        let initial = initial_policy(&spec)?;
         let id = format!("run-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
         let created = now_ms();
         let row = self
@@ -748,6 +745,37 @@ impl Service {
             .filter_map(|m| m.evaluation.map(|e| (m.version, e)))
             .collect()
     }
+}
+
+/// π̂₁, "any policy in Π": all-zero weights for the linear learners, a seeded fresh network
+/// for the neural ones.
+fn initial_policy(spec: &RunSpec) -> Result<Policy, ApiError> {
+    let input = spec.observation_dim as usize;
+    let outputs = spec.action_space.outputs();
+    let part = match &spec.learner {
+        LearnerSpec::Mlp(config) => Part::Mlp(
+            Mlp::new(input, &config.hidden, outputs, spec.seed)
+                .map_err(|e| FieldError::new("learner", e.to_string()))?,
+        ),
+        LearnerSpec::Cnn(config) => {
+            let architecture = config
+                .cnn(input)
+                .map_err(|m| FieldError::new("learner.image_height", m))?;
+            Part::Cnn(Box::new(
+                Cnn::new(architecture, outputs, spec.seed)
+                    .map_err(|e| FieldError::new("learner", e.to_string()))?,
+            ))
+        }
+        LearnerSpec::Ridge { .. } | LearnerSpec::Logistic(_) => {
+            let feature_map = FeatureMap::new(&spec.feature_map, input)
+                .map_err(|e| FieldError::new("feature_map", e.to_string()))?;
+            Part::Linear(LinearPolicy::initial(
+                feature_map,
+                spec.action_space.clone(),
+            ))
+        }
+    };
+    Ok(Policy::single(part, spec.action_space.clone()))
 }
 
 /// Store errors as the core reports them: order violations are the caller's fault.

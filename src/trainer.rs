@@ -29,11 +29,17 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use nalgebra::DMatrix;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 use crate::algo::dagger::best_version;
 use crate::algo::evaluate::evaluate;
 use crate::domain::{Action, ActionSpace, Algorithm, Evaluation, RunSpec, RunStatus};
+use crate::learn::adam::inverse_frequency_weights;
+use crate::learn::cnn::Cnn;
+use crate::learn::mlp::{InputStats, Mlp};
 use crate::learn::model::{ActContext, ExpertNoise, Part, Policy, Structure};
+use crate::learn::neural::{train_page, Net, NetTrainer, NeuralConfig, Page, PageTargets};
 use crate::learn::online::OnlineLogistic;
 use crate::learn::{fit_logistic, FeatureMap, LearnerSpec, LinearPolicy, RidgeStats};
 use crate::service::{now_ms, OnlineSample, PublishedPolicy, RunHandle, RunState, Service};
@@ -172,6 +178,11 @@ pub fn bootstrap_weight(seed: u64, member: usize, members: usize, step_id: i64) 
 fn run_feature_map(run: &RunHandle) -> anyhow::Result<FeatureMap> {
     match run.newest_policy().policy.parts.first() {
         Some(Part::Linear(p)) => Ok(p.feature_map.clone()),
+        // Networks read the observation itself.
+        Some(Part::Mlp(_) | Part::Cnn(_)) => Ok(FeatureMap::new(
+            &crate::learn::FeatureMapSpec::Identity,
+            run.spec.observation_dim as usize,
+        )?),
         None => anyhow::bail!("the run's policy has no parts"),
     }
 }
@@ -208,6 +219,9 @@ async fn restore_learner(
                 )),
                 0,
             ),
+            (LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_), _) => {
+                anyhow::bail!("online mode needs a ridge or logistic learner")
+            }
         };
         let mut learner = Learner::Online {
             state,
@@ -226,7 +240,8 @@ async fn restore_learner(
             let samples = page
                 .iter()
                 .map(|row| {
-                    let (observation, label) = decode_row(row, feature_map, &spec.action_space)?;
+                    let (observation, label) =
+                        decode_row(row, feature_map.input_dim(), &spec.action_space)?;
                     Ok(OnlineSample {
                         step_id: row.id,
                         observation,
@@ -490,13 +505,17 @@ async fn fit_members(
                 }),
             })
         }
+        (Learner::Refit, LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config)) => {
+            let (members, dataset_size) =
+                fit_neural(service, run, config, fit_scope(spec, state), state).await?;
+            Ok(Fitted {
+                members,
+                dataset_size,
+                learner: None,
+            })
+        }
         (Learner::Refit, _) => {
-            let scope = if spec.algorithm.fits_on_own_iteration() {
-                Scope::Iteration(state.iteration)
-            } else {
-                Scope::All
-            };
-            let rows = read_rows(service, run, scope).await?;
+            let rows = read_rows(service, run, fit_scope(spec, state)).await?;
             let dataset_size = rows.len() as u64;
             let k = spec.ensemble_size() as usize;
             let newest = run.newest_policy();
@@ -535,6 +554,181 @@ async fn fit_members(
     }
 }
 
+/// The data iteration `state.iteration`'s fit reads.
+fn fit_scope(spec: &RunSpec, state: RunState) -> Scope {
+    if spec.algorithm.fits_on_own_iteration() {
+        Scope::Iteration(state.iteration)
+    } else {
+        Scope::All
+    }
+}
+
+/// Decodes a page of stored rows into observations and targets for minibatch training.
+fn decode_page(rows: &[LabeledRow], spec: &RunSpec) -> anyhow::Result<Page> {
+    let dim = spec.observation_dim as usize;
+    let space = &spec.action_space;
+    let mut x = DMatrix::<f32>::zeros(rows.len(), dim);
+    let mut classes = Vec::new();
+    let mut continuous = DMatrix::<f32>::zeros(
+        if matches!(space, ActionSpace::Continuous { .. }) {
+            rows.len()
+        } else {
+            0
+        },
+        space.outputs(),
+    );
+    for (i, row) in rows.iter().enumerate() {
+        let (observation, label) = decode_row(row, dim, space)?;
+        for (j, v) in observation.iter().enumerate() {
+            x[(i, j)] = *v;
+        }
+        match label {
+            Action::Continuous(values) => {
+                for (j, v) in values.iter().enumerate() {
+                    continuous[(i, j)] = *v;
+                }
+            }
+            Action::Discrete(label) => classes.push(label),
+        }
+    }
+    let targets = match space {
+        ActionSpace::Continuous { .. } => PageTargets::Continuous(continuous),
+        ActionSpace::Discrete { .. } => PageTargets::Classes(classes),
+    };
+    Ok(Page { x, targets })
+}
+
+/// Neural members, trained with Adam on minibatches that stream from the store one page of
+/// [`PAGE`] rows at a time (shuffled within the page), `epochs` passes per fit. Networks
+/// warm-start from the previous version's where the algorithm refits the same policy; new
+/// networks get the input normalisation of one streaming pass over the data, which also
+/// counts the classes for the inverse-frequency weights.
+async fn fit_neural(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    config: &NeuralConfig,
+    scope: Scope,
+    state: RunState,
+) -> anyhow::Result<(Vec<Part>, u64)> {
+    let spec = &run.spec;
+    let dim = spec.observation_dim as usize;
+    let outputs = spec.action_space.outputs();
+    let k = spec.ensemble_size() as usize;
+    let mut stats = InputStats::new(dim);
+    let mut counts = vec![0u64; outputs];
+    let mut n = 0u64;
+    let mut after = 0;
+    loop {
+        let page = service
+            .store
+            .labeled_steps_after(run.key, scope, after, PAGE)
+            .await?;
+        let Some(last) = page.last() else { break };
+        after = last.id;
+        for row in &page {
+            let (observation, label) = decode_row(row, dim, &spec.action_space)?;
+            stats.add(&observation)?;
+            if let Action::Discrete(label) = label {
+                counts[label as usize] += 1;
+            }
+            n += 1;
+        }
+    }
+    let newest = run.newest_policy();
+    let warm = !spec.algorithm.fits_on_own_iteration() && newest.meta.trained_after_iteration > 0;
+    let (mean, scale) = stats.normalisation();
+    let mut members: Vec<(Net, NetTrainer)> = Vec::with_capacity(k);
+    for member in 0..k {
+        let previous = match (warm, newest.policy.parts.get(member)) {
+            (true, Some(Part::Mlp(m))) => Some(Net::Mlp(m.clone())),
+            (true, Some(Part::Cnn(c))) => Some(Net::Cnn(c.clone())),
+            _ => None,
+        };
+        let net = match previous {
+            Some(net) => net,
+            None => {
+                let seed = spec.seed
+                    ^ (u64::from(state.iteration) << 32)
+                    ^ (member as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                match &spec.learner {
+                    LearnerSpec::Cnn(_) => {
+                        let architecture = config.cnn(dim).map_err(anyhow::Error::msg)?;
+                        let extra = architecture.extra;
+                        let mut cnn = Cnn::new(architecture, outputs, seed)?;
+                        cnn.set_extra_normalisation(
+                            mean[dim - extra..].to_vec(),
+                            scale[dim - extra..].to_vec(),
+                        )?;
+                        Net::Cnn(Box::new(cnn))
+                    }
+                    _ => {
+                        let mut mlp = Mlp::new(dim, &config.hidden, outputs, seed)?;
+                        mlp.set_normalisation(mean.clone(), scale.clone())?;
+                        Net::Mlp(mlp)
+                    }
+                }
+            }
+        };
+        let trainer = net.trainer(config.adam());
+        members.push((net, trainer));
+    }
+    let class_weights = (config.class_weighted
+        && matches!(spec.action_space, ActionSpace::Discrete { .. }))
+    .then(|| inverse_frequency_weights(&counts));
+    if n > 0 {
+        for epoch in 0..config.epochs {
+            let mut after = 0;
+            let mut page_index = 0u64;
+            loop {
+                let rows = service
+                    .store
+                    .labeled_steps_after(run.key, scope, after, PAGE)
+                    .await?;
+                let Some(last) = rows.last() else { break };
+                after = last.id;
+                let (spec, batch, class_weights) =
+                    (spec.clone(), config.batch_size, class_weights.clone());
+                let seed = spec.seed
+                    ^ (u64::from(state.iteration) << 40)
+                    ^ (u64::from(epoch) << 20)
+                    ^ page_index;
+                page_index += 1;
+                members = tokio::task::spawn_blocking(
+                    move || -> anyhow::Result<Vec<(Net, NetTrainer)>> {
+                        let page = decode_page(&rows, &spec)?;
+                        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                        for (member, (net, trainer)) in members.iter_mut().enumerate() {
+                            let copies: Vec<u32> = rows
+                                .iter()
+                                .map(|row| bootstrap_weight(spec.seed, member, k, row.id) as u32)
+                                .collect();
+                            train_page(
+                                net,
+                                trainer,
+                                &page,
+                                &copies,
+                                batch,
+                                class_weights.as_deref(),
+                                &mut rng,
+                            )?;
+                        }
+                        Ok(members)
+                    },
+                )
+                .await??;
+            }
+        }
+    }
+    let parts = members
+        .into_iter()
+        .map(|(net, _)| match net {
+            Net::Mlp(m) => Part::Mlp(m),
+            Net::Cnn(c) => Part::Cnn(c),
+        })
+        .collect();
+    Ok((parts, n))
+}
+
 /// One linear part on `rows`, each counted `weights[i]` times.
 fn refit_linear(
     spec: &RunSpec,
@@ -549,7 +743,7 @@ fn refit_linear(
             let mut stats = RidgeStats::new(map.dim(), space.outputs());
             let mut phi = vec![0.0; map.dim()];
             for (row, &w) in rows.iter().zip(weights) {
-                let (observation, label) = decode_row(row, map, space)?;
+                let (observation, label) = decode_row(row, map.input_dim(), space)?;
                 map.apply_into(&observation, &mut phi);
                 stats.add_weighted(&phi, &continuous_target(label, row.id)?, w);
             }
@@ -567,6 +761,9 @@ fn refit_linear(
             }
             let warm = warm.filter(|w| w.shape() == (space.outputs(), map.dim()));
             fit_discrete(rows, weights, map, space, config, warm)
+        }
+        LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_) => {
+            anyhow::bail!("neural learners are fit by fit_neural")
         }
     }
 }
@@ -639,7 +836,7 @@ fn assemble(
 fn fit_expert_noise(
     policy: &Policy,
     rows: &[LabeledRow],
-    map: &FeatureMap,
+    input_dim: usize,
     scale: f64,
 ) -> anyhow::Result<Option<ExpertNoise>> {
     if rows.is_empty() {
@@ -652,7 +849,7 @@ fn fit_expert_noise(
             let k = low.len();
             let mut covariance = DMatrix::<f64>::zeros(k, k);
             for row in rows {
-                let (observation, label) = decode_row(row, map, space)?;
+                let (observation, label) = decode_row(row, input_dim, space)?;
                 let (Action::Continuous(a), Action::Continuous(y)) =
                     (policy.act(&observation, context), label)
                 else {
@@ -680,7 +877,7 @@ fn fit_expert_noise(
         ActionSpace::Discrete { .. } => {
             let mut wrong = 0usize;
             for row in rows {
-                let (observation, label) = decode_row(row, map, space)?;
+                let (observation, label) = decode_row(row, input_dim, space)?;
                 wrong += usize::from(policy.act(&observation, context) != label);
             }
             let probability = (scale * wrong as f64 / rows.len() as f64).clamp(0.0, 1.0);
@@ -710,13 +907,13 @@ async fn fit_iteration(
     let mut policy = assemble(spec, &previous, members)?;
     if spec.algorithm == Algorithm::Dart {
         let rows = read_rows(service, run, Scope::Iteration(state.iteration)).await?;
-        let (fitted, map, scale) = (
+        let (fitted, input_dim, scale) = (
             policy.clone(),
-            feature_map.clone(),
+            spec.observation_dim as usize,
             spec.options.dart_noise_scale,
         );
         policy.expert_noise =
-            tokio::task::spawn_blocking(move || fit_expert_noise(&fitted, &rows, &map, scale))
+            tokio::task::spawn_blocking(move || fit_expert_noise(&fitted, &rows, input_dim, scale))
                 .await??;
     }
     let fit_seconds = started.elapsed().as_secs_f64();
@@ -847,11 +1044,11 @@ async fn fit_iteration(
 /// A stored step's observation and expert label, read as the run's spaces say.
 fn decode_row(
     row: &LabeledRow,
-    map: &FeatureMap,
+    input_dim: usize,
     space: &crate::domain::ActionSpace,
 ) -> anyhow::Result<(Vec<f32>, Action)> {
     let observation = decode_f32s(&row.observation)
-        .filter(|o| o.len() == map.input_dim())
+        .filter(|o| o.len() == input_dim)
         .with_context(|| format!("step {} has a malformed observation", row.id))?;
     let label = decode_action(&row.expert_label, space)
         .with_context(|| format!("step {} has a malformed expert label", row.id))?;
@@ -878,7 +1075,7 @@ fn fold_ridge(
 ) -> anyhow::Result<RidgeStats> {
     let mut phi = vec![0.0; map.dim()];
     for row in &new.steps {
-        let (observation, label) = decode_row(row, map, space)?;
+        let (observation, label) = decode_row(row, map.input_dim(), space)?;
         map.apply_into(&observation, &mut phi);
         stats.add_weighted(&phi, &continuous_target(label, row.id)?, weight(row.id));
     }
@@ -888,7 +1085,7 @@ fn fold_ridge(
             observation: late.observation.clone(),
             expert_label: late.label.clone(),
         };
-        let (observation, label) = decode_row(&row, map, space)?;
+        let (observation, label) = decode_row(&row, map.input_dim(), space)?;
         map.apply_into(&observation, &mut phi);
         let w = weight(late.step_id);
         if let Some(previous) = &late.previous_label {
@@ -915,7 +1112,7 @@ fn fit_discrete(
     let mut labels = Vec::with_capacity(rows.len());
     let mut phi = vec![0.0; d];
     for (i, row) in rows.iter().enumerate() {
-        let (observation, label) = decode_row(row, map, space)?;
+        let (observation, label) = decode_row(row, map.input_dim(), space)?;
         let Action::Discrete(label) = label else {
             anyhow::bail!("step {} has a continuous label in a discrete run", row.id);
         };

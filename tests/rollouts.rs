@@ -365,6 +365,7 @@ async fn bad_run_specs_and_act_requests_name_the_field() {
         name: "track".into(),
         seed: 1,
         horizon: 0,
+        image: 0,
     });
     let status = app
         .runs()

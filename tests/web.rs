@@ -169,6 +169,7 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
         name: "track".into(),
         seed: 1,
         horizon: 0,
+        image: 0,
     });
     spec.labeling = Some(pb::Labeling {
         expert: pb::ExpertKind::Human as i32,
@@ -184,6 +185,7 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
         name: "track".into(),
         seed: 1,
         horizon: None,
+        image: None,
     })
     .expect("track");
     let mut observation = env.reset(3);

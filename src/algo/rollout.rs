@@ -191,6 +191,7 @@ mod tests {
             name: "track".into(),
             seed: 0,
             horizon: None,
+            image: None,
         };
         let mut spec = RunSpec::for_env(track, algorithm).expect("a built-in environment");
         spec.options.takeover_release = 2;

@@ -81,6 +81,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         name: "track".into(),
         seed: args.track_seed,
         horizon: None,
+        image: None,
     };
     let env = crate::envs::make(&environment).map_err(anyhow::Error::msg)?;
     Ok(RunSpec {
@@ -202,6 +203,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         name: "track".into(),
         seed: args.track_seed,
         horizon: None,
+        image: None,
     };
     let webhook = match args.expert {
         DemoExpert::Webhook => Some(experts::start_expert_service(&track).await?),

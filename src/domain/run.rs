@@ -363,6 +363,43 @@ impl RunSpec {
                     "logistic regression needs a discrete action space; use ridge for continuous actions",
                 ))
             }
+            (LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config), _) => {
+                config
+                    .validate()
+                    .map_err(|m| FieldError::new("learner", m))?;
+                if self.feature_map != FeatureMapSpec::Identity {
+                    return Err(FieldError::new(
+                        "feature_map",
+                        "neural learners read the observation itself; leave the feature map as identity",
+                    ));
+                }
+                if self.online {
+                    return Err(FieldError::new(
+                        "online",
+                        "online mode updates ridge or logistic learners; neural learners train on minibatches of D",
+                    ));
+                }
+                if let LearnerSpec::Cnn(config) = &self.learner {
+                    config
+                        .cnn(self.observation_dim as usize)
+                        .map_err(|m| FieldError::new("learner.image_height", m))?;
+                }
+                if let LearnerSpec::Mlp(config) = &self.learner {
+                    let mut sizes = vec![self.observation_dim as usize];
+                    sizes.extend(&config.hidden);
+                    sizes.push(self.action_space.outputs());
+                    let numbers: usize = sizes.windows(2).map(|w| (w[0] + 1) * w[1]).sum();
+                    let total = numbers.saturating_mul(self.ensemble_size() as usize);
+                    if total > MAX_POLICY_NUMBERS {
+                        return Err(FieldError::new(
+                            "learner.hidden",
+                            format!(
+                                "the networks would hold {total} numbers, more than the limit of {MAX_POLICY_NUMBERS}"
+                            ),
+                        ));
+                    }
+                }
+            }
         }
         if let FeatureMapSpec::RandomFourier {
             features,

@@ -8,6 +8,7 @@
 //! episode seed, so runs can be replayed and compared.
 
 pub mod cartpole;
+pub mod render;
 pub mod track;
 
 use crate::domain::space::{Action, ActionSpace};
@@ -94,6 +95,10 @@ pub struct EnvSpec {
     /// Overrides the simulator's default horizon when set.
     #[serde(default)]
     pub horizon: Option<u32>,
+    /// `track` only: observe a `side` × `side` egocentric image of the road and the speed
+    /// instead of the range rays (for the CNN learner).
+    #[serde(default)]
+    pub image: Option<u32>,
 }
 
 /// Names [`make`] knows.
@@ -104,6 +109,22 @@ pub const KNOWN_ENVS: [&str; 2] = ["track", "cartpole"];
 pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
     if spec.horizon == Some(0) {
         return Err("horizon must be at least 1 step".into());
+    }
+    if let Some(side) = spec.image {
+        if spec.name != "track" {
+            return Err(format!(
+                "only the track has an image observation, not {:?}",
+                spec.name
+            ));
+        }
+        if !(16..=128).contains(&side) {
+            return Err(format!("image side {side} is not in 16..=128 pixels"));
+        }
+        return Ok(Box::new(track::TrackEnv::with_image(
+            spec.seed,
+            spec.horizon,
+            side as usize,
+        )));
     }
     match spec.name.as_str() {
         "track" => Ok(Box::new(track::TrackEnv::new(spec.seed, spec.horizon))),
@@ -137,6 +158,7 @@ mod tests {
             name: "mountaincar".into(),
             seed: 0,
             horizon: None,
+            image: None,
         };
         let err = make(&spec).err().expect("unknown name must fail");
         assert!(err.contains("mountaincar"), "{err}");
@@ -150,6 +172,7 @@ mod tests {
                 name: name.into(),
                 seed: 3,
                 horizon: Some(17),
+                image: None,
             };
             let env = make(&spec).expect("known name");
             assert_eq!(env.name(), name);
@@ -196,6 +219,7 @@ mod tests {
                 name: name.to_string(),
                 seed: 3,
                 horizon: None,
+                image: None,
             };
             let mut original = make(&spec).expect("known");
             let mut elsewhere = make(&spec).expect("known");

@@ -378,9 +378,20 @@ pub struct TrackEnv {
     total_return: f64,
     falls: u32,
     progress: f64,
+    /// Observe an egocentric image (and the speed) instead of the rays.
+    image: Option<super::render::ViewConfig>,
 }
 
 impl TrackEnv {
+    /// The track observed through a `side` × `side` egocentric image of the road (the car at
+    /// the bottom centre, facing up, like CarRacing's screen) followed by the speed, instead
+    /// of the range rays: the input of the CNN learner.
+    pub fn with_image(seed: u64, horizon: Option<u32>, side: usize) -> Self {
+        let mut env = TrackEnv::new(seed, horizon);
+        env.image = Some(super::render::ViewConfig::square(side));
+        env
+    }
+
     /// The default-configured track for `seed`; `horizon` overrides the default.
     pub fn new(seed: u64, horizon: Option<u32>) -> Self {
         TrackEnv::with_config(seed, horizon, TrackConfig::default())
@@ -413,6 +424,7 @@ impl TrackEnv {
             total_return: 0.0,
             falls: 0,
             progress: 0.0,
+            image: None,
         };
         env.reset(0);
         env
@@ -463,6 +475,11 @@ impl TrackEnv {
     }
 
     fn observation(&self) -> Vec<f32> {
+        if let Some(view) = &self.image {
+            let mut obs = super::render::render_env(self, view);
+            obs.push((self.speed / self.config.max_speed) as f32);
+            return obs;
+        }
         let q = [self.x, self.y];
         let range = self.config.ray_range;
         let mut obs: Vec<f32> = self
@@ -490,7 +507,10 @@ impl Env for TrackEnv {
     }
 
     fn observation_dim(&self) -> usize {
-        self.config.ray_angles_deg.len() + 1
+        match &self.image {
+            Some(view) => view.width * view.height + 1,
+            None => self.config.ray_angles_deg.len() + 1,
+        }
     }
 
     fn action_space(&self) -> ActionSpace {

@@ -109,6 +109,7 @@ fn track(seed: u64, horizon: Option<u32>) -> EnvSpec {
         name: "track".into(),
         seed,
         horizon,
+        image: None,
     }
 }
 
@@ -455,12 +456,7 @@ fn raw_csv(outcomes: &[Outcome]) -> String {
     out
 }
 
-fn curve_plot(
-    curves: &[Curve],
-    title: &str,
-    x_label: &str,
-    y_label: &str,
-) -> Plot {
+fn curve_plot(curves: &[Curve], title: &str, x_label: &str, y_label: &str) -> Plot {
     Plot {
         title: title.into(),
         x_label: x_label.into(),
@@ -494,10 +490,7 @@ fn curve_table(curves: &[Curve], what: &str) -> String {
         md.push_str(&format!("| {} |", k + 1));
         for (_, curve) in curves {
             match curve.get(k) {
-                Some(p) => md.push_str(&format!(
-                    " {:.2} ± {:.2} ({:.0}) |",
-                    p.mean, p.std, p.data
-                )),
+                Some(p) => md.push_str(&format!(" {:.2} ± {:.2} ({:.0}) |", p.mean, p.std, p.data)),
                 None => md.push_str(" |"),
             }
         }

@@ -16,9 +16,13 @@
 //! All arithmetic is `f64`; observations arrive as `&[f32]` because that is what the wire
 //! carries.
 
+pub mod adam;
+pub mod cnn;
 pub mod features;
 pub mod logistic;
+pub mod mlp;
 pub mod model;
+pub mod neural;
 pub mod online;
 pub mod policy;
 pub mod ridge;
@@ -110,6 +114,10 @@ pub enum LearnerSpec {
     },
     /// Multinomial logistic regression; the natural choice for discrete actions.
     Logistic(LogisticConfig),
+    /// A multilayer perceptron trained with Adam, either action kind.
+    Mlp(neural::NeuralConfig),
+    /// A small CNN over an image observation, either action kind.
+    Cnn(neural::NeuralConfig),
 }
 
 fn default_ridge_lambda() -> f64 {
@@ -126,12 +134,20 @@ impl Default for LearnerSpec {
 }
 
 impl LearnerSpec {
+    /// Whether the learner is a neural network (MLP or CNN).
+    pub fn is_neural(&self) -> bool {
+        matches!(self, LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_))
+    }
+
     /// Checks the numbers in the spec up front, so a bad choice is refused when a run is created
     /// rather than at its first refit.
     pub fn validate(&self) -> Result<(), LearnError> {
         match self {
             LearnerSpec::Ridge { lambda } => ridge::check_lambda(*lambda),
             LearnerSpec::Logistic(config) => config.validate(),
+            LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config) => {
+                config.validate().map_err(LearnError::InvalidConfig)
+            }
         }
     }
 }

@@ -14,6 +14,8 @@ use nalgebra::DVector;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::cnn::Cnn;
+use super::mlp::Mlp;
 use super::policy::LinearPolicy;
 use super::LearnError;
 use crate::domain::space::{Action, ActionSpace};
@@ -24,25 +26,41 @@ use crate::domain::space::{Action, ActionSpace};
 pub enum Part {
     /// Scores W φ(x) on a feature map.
     Linear(LinearPolicy),
+    /// A multilayer perceptron's outputs.
+    Mlp(Mlp),
+    /// A convolutional network's outputs, for image observations.
+    Cnn(Box<Cnn>),
 }
 
 impl Part {
     /// The raw scores, one per output (action dimension or discrete action).
+    /// A network that cannot read the observation (wrong length, not finite) scores NaN,
+    /// which acts as the lower bounds or action 0.
     pub fn scores(&self, obs: &[f32]) -> DVector<f64> {
-        match self {
-            Part::Linear(p) => p.scores(obs),
+        let net = match self {
+            Part::Linear(p) => return p.scores(obs),
+            Part::Mlp(m) => m.forward(obs),
+            Part::Cnn(c) => c.forward(obs),
+        };
+        match net {
+            Ok(out) => DVector::from_iterator(out.len(), out.iter().map(|&v| f64::from(v))),
+            Err(_) => DVector::from_element(self.outputs(), f64::NAN),
         }
     }
 
     pub fn input_dim(&self) -> usize {
         match self {
             Part::Linear(p) => p.feature_map.input_dim(),
+            Part::Mlp(m) => m.input_dim(),
+            Part::Cnn(c) => c.input_dim(),
         }
     }
 
     pub fn outputs(&self) -> usize {
         match self {
             Part::Linear(p) => p.weights.nrows(),
+            Part::Mlp(m) => m.outputs(),
+            Part::Cnn(c) => c.outputs(),
         }
     }
 
@@ -50,6 +68,8 @@ impl Part {
     pub fn numbers(&self) -> usize {
         match self {
             Part::Linear(p) => p.weights.len() + p.feature_map.input_dim() * p.feature_map.dim(),
+            Part::Mlp(m) => m.parameter_count(),
+            Part::Cnn(c) => c.parameter_count(),
         }
     }
 }

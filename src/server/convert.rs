@@ -7,7 +7,10 @@ use crate::domain::{
     WebhookSpec,
 };
 use crate::envs::EnvSpec;
+use crate::learn::cnn::{Cnn, CnnConfig};
+use crate::learn::mlp::{Dense, Mlp};
 use crate::learn::model::{ExpertNoise, Part, Policy, Structure};
+use crate::learn::neural::NeuralConfig;
 use crate::learn::{FeatureMap, FeatureMapSpec, LearnerSpec, LinearPolicy, LogisticConfig};
 use crate::proto as pb;
 use crate::service::PublishedPolicy;
@@ -132,6 +135,8 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
                 seed: spec.seed,
             })
         }
+        Some(pb::learner::Kind::Mlp(n)) => LearnerSpec::Mlp(neural_from_proto(n)),
+        Some(pb::learner::Kind::Cnn(n)) => LearnerSpec::Cnn(neural_from_proto(n)),
         None => match action_space {
             ActionSpace::Continuous { .. } => LearnerSpec::default(),
             ActionSpace::Discrete { .. } => LearnerSpec::Logistic(LogisticConfig::default()),
@@ -153,6 +158,7 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
             name: e.name,
             seed: e.seed,
             horizon: (e.horizon > 0).then_some(e.horizon),
+            image: (e.image > 0).then_some(e.image),
         });
     Ok(RunSpec {
         name: spec.name,
@@ -196,6 +202,8 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             epochs: c.epochs as u32,
             learning_rate: c.learning_rate,
         }),
+        LearnerSpec::Mlp(n) => pb::learner::Kind::Mlp(neural_to_proto(n)),
+        LearnerSpec::Cnn(n) => pb::learner::Kind::Cnn(neural_to_proto(n)),
     };
     let feature_map = match spec.feature_map {
         FeatureMapSpec::Identity => pb::feature_map_spec::Kind::Identity(pb::IdentitySpec {}),
@@ -239,6 +247,7 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             name: e.name.clone(),
             seed: e.seed,
             horizon: e.horizon.unwrap_or(0),
+            image: e.image.unwrap_or(0),
         }),
         evaluation_episodes: Some(spec.evaluation_episodes),
         labeling: Some(labeling_to_proto(&spec.labeling)),
@@ -252,6 +261,43 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
         }),
         ensemble: spec.ensemble,
         online: spec.online,
+    }
+}
+
+fn neural_from_proto(n: pb::NeuralLearner) -> NeuralConfig {
+    let d = NeuralConfig::default();
+    NeuralConfig {
+        hidden: if n.hidden.is_empty() {
+            d.hidden
+        } else {
+            n.hidden.iter().map(|&h| h as usize).collect()
+        },
+        epochs: if n.epochs == 0 { d.epochs } else { n.epochs },
+        batch_size: if n.batch_size == 0 {
+            d.batch_size
+        } else {
+            n.batch_size as usize
+        },
+        learning_rate: if n.learning_rate == 0.0 {
+            d.learning_rate
+        } else {
+            n.learning_rate
+        },
+        class_weighted: n.class_weighted,
+        image_height: n.image_height as usize,
+        image_width: n.image_width as usize,
+    }
+}
+
+fn neural_to_proto(n: &NeuralConfig) -> pb::NeuralLearner {
+    pb::NeuralLearner {
+        hidden: n.hidden.iter().map(|&h| h as u32).collect(),
+        epochs: n.epochs,
+        batch_size: n.batch_size as u32,
+        learning_rate: n.learning_rate,
+        class_weighted: n.class_weighted,
+        image_height: n.image_height as u32,
+        image_width: n.image_width as u32,
     }
 }
 
@@ -437,11 +483,97 @@ fn linear_part_to_proto(policy: &LinearPolicy) -> pb::LinearPart {
     }
 }
 
+fn dense_to_proto(layer: &Dense) -> pb::DenseLayer {
+    pb::DenseLayer {
+        inputs: layer.inputs() as u32,
+        outputs: layer.outputs() as u32,
+        weights: layer.weights_row_major(),
+        bias: layer.bias().iter().copied().collect(),
+    }
+}
+
+fn dense_from_proto(layer: Option<pb::DenseLayer>, field: &str) -> Result<Dense, FieldError> {
+    let layer = layer.ok_or_else(|| missing(field))?;
+    Dense::from_row_major(
+        layer.outputs as usize,
+        layer.inputs as usize,
+        &layer.weights,
+        &layer.bias,
+    )
+    .map_err(|e| FieldError::new(field, e.to_string()))
+}
+
 fn part_to_proto(part: &Part) -> pb::PolicyPart {
     let kind = match part {
         Part::Linear(p) => pb::policy_part::Kind::Linear(linear_part_to_proto(p)),
+        Part::Mlp(m) => pb::policy_part::Kind::Mlp(pb::MlpPart {
+            layers: m.layers().iter().map(dense_to_proto).collect(),
+            input_mean: m.input_mean().to_vec(),
+            input_scale: m.input_scale().to_vec(),
+        }),
+        Part::Cnn(c) => {
+            let config = c.config();
+            pb::policy_part::Kind::Cnn(pb::CnnPart {
+                height: config.height as u32,
+                width: config.width as u32,
+                extra: config.extra as u32,
+                kernels: config.kernels.iter().map(|&k| k as u32).collect(),
+                strides: config.strides.iter().map(|&s| s as u32).collect(),
+                conv: c.conv_layers().iter().map(dense_to_proto).collect(),
+                hidden: Some(dense_to_proto(c.hidden_layer())),
+                output: Some(dense_to_proto(c.output_layer())),
+                extra_mean: c.extra_mean().to_vec(),
+                extra_scale: c.extra_scale().to_vec(),
+            })
+        }
     };
     pb::PolicyPart { kind: Some(kind) }
+}
+
+fn mlp_from_proto(part: pb::MlpPart) -> Result<Mlp, FieldError> {
+    let layers = part
+        .layers
+        .into_iter()
+        .enumerate()
+        .map(|(k, layer)| dense_from_proto(Some(layer), &format!("layers[{k}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    Mlp::from_layers(layers, part.input_mean, part.input_scale)
+        .map_err(|e| FieldError::new("layers", e.to_string()))
+}
+
+fn cnn_from_proto(part: pb::CnnPart) -> Result<Cnn, FieldError> {
+    let pair = |values: &[u32], field: &str| -> Result<[usize; 2], FieldError> {
+        match values {
+            [a, b] => Ok([*a as usize, *b as usize]),
+            _ => Err(FieldError::new(
+                field,
+                "must have 2 values, one per convolution",
+            )),
+        }
+    };
+    let mut conv = part.conv.into_iter();
+    let first = dense_from_proto(conv.next(), "conv[0]")?;
+    let second = dense_from_proto(conv.next(), "conv[1]")?;
+    let hidden = dense_from_proto(part.hidden, "hidden")?;
+    let output = dense_from_proto(part.output, "output")?;
+    let config = CnnConfig {
+        height: part.height as usize,
+        width: part.width as usize,
+        extra: part.extra as usize,
+        channels: [first.outputs(), second.outputs()],
+        kernels: pair(&part.kernels, "kernels")?,
+        strides: pair(&part.strides, "strides")?,
+        dense: hidden.outputs(),
+    };
+    Cnn::from_parts(
+        config,
+        [first, second],
+        hidden,
+        output,
+        part.extra_mean,
+        part.extra_scale,
+    )
+    .map_err(|e| FieldError::new("conv", e.to_string()))
 }
 
 /// The documented, evaluatable policy message.
@@ -540,6 +672,14 @@ pub fn policy_from_proto(policy: pb::Policy) -> Result<Policy, FieldError> {
             Some(pb::policy_part::Kind::Linear(p)) => Part::Linear(
                 linear_part_from_proto(p, &space).map_err(|e| e.within(&format!("parts[{j}]")))?,
             ),
+            Some(pb::policy_part::Kind::Mlp(p)) => {
+                Part::Mlp(mlp_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?)
+            }
+            Some(pb::policy_part::Kind::Cnn(p)) => {
+                Part::Cnn(Box::new(
+                    cnn_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?,
+                ))
+            }
             None => return Err(missing(&format!("parts[{j}].kind"))),
         };
         parts.push(part);

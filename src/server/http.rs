@@ -121,6 +121,15 @@ fn feature_map_json(map: &crate::proto::FeatureMap) -> serde_json::Value {
     }
 }
 
+fn dense_json(layer: &crate::proto::DenseLayer) -> serde_json::Value {
+    serde_json::json!({
+        "inputs": layer.inputs,
+        "outputs": layer.outputs,
+        "weights": layer.weights,
+        "bias": layer.bias,
+    })
+}
+
 fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
     use crate::proto::policy_part::Kind as PartKind;
     let feature_map = policy.feature_map.as_ref().map(feature_map_json);
@@ -134,6 +143,25 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
                 "outputs": p.outputs,
                 "features": p.features,
                 "weights": p.weights,
+            }),
+            Some(PartKind::Mlp(p)) => serde_json::json!({
+                "kind": "mlp",
+                "layers": p.layers.iter().map(dense_json).collect::<Vec<_>>(),
+                "input_mean": p.input_mean,
+                "input_scale": p.input_scale,
+            }),
+            Some(PartKind::Cnn(p)) => serde_json::json!({
+                "kind": "cnn",
+                "height": p.height,
+                "width": p.width,
+                "extra": p.extra,
+                "kernels": p.kernels,
+                "strides": p.strides,
+                "conv": p.conv.iter().map(dense_json).collect::<Vec<_>>(),
+                "hidden": p.hidden.as_ref().map(dense_json),
+                "output": p.output.as_ref().map(dense_json),
+                "extra_mean": p.extra_mean,
+                "extra_scale": p.extra_scale,
             }),
             None => serde_json::Value::Null,
         })
