@@ -675,11 +675,9 @@ pub fn policy_from_proto(policy: pb::Policy) -> Result<Policy, FieldError> {
             Some(pb::policy_part::Kind::Mlp(p)) => {
                 Part::Mlp(mlp_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?)
             }
-            Some(pb::policy_part::Kind::Cnn(p)) => {
-                Part::Cnn(Box::new(
-                    cnn_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?,
-                ))
-            }
+            Some(pb::policy_part::Kind::Cnn(p)) => Part::Cnn(Box::new(
+                cnn_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?,
+            )),
             None => return Err(missing(&format!("parts[{j}].kind"))),
         };
         parts.push(part);
