@@ -1,6 +1,8 @@
-//! `apprentice bench ingest`: how many steps per second the server commits when K workers
+//! `apprentice bench ingest` (and `bench fit`, in [`fit`]): how many steps per second the server commits when K workers
 //! stream over loopback gRPC, against inserting the same rows straight into SQLite through the
 //! store, measured in the same run.
+
+pub mod fit;
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -41,6 +43,9 @@ pub struct IngestArgs {
 pub enum BenchCommand {
     /// Steps per second committed over gRPC vs straight into SQLite.
     Ingest(IngestArgs),
+    /// Ridge refit time against dataset size and MLP epoch time, against scikit-learn on the
+    /// same data (a Python virtual environment is created under bench/ on first use).
+    Fit(fit::FitArgs),
 }
 
 fn bench_spec(obs_dim: u32) -> RunSpec {
@@ -107,7 +112,12 @@ fn temp_dir(tag: &str) -> PathBuf {
 }
 
 pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
-    let BenchCommand::Ingest(args) = command;
+    let args = match command {
+        BenchCommand::Ingest(args) => args,
+        BenchCommand::Fit(args) => {
+            return tokio::task::spawn_blocking(move || fit::run(args)).await?
+        }
+    };
     anyhow::ensure!(
         args.workers > 0 && args.batch > 0 && args.steps > 0,
         "workers, batch and steps must be positive"
