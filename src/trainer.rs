@@ -760,12 +760,42 @@ fn refit_linear(
                 return Ok(LinearPolicy::initial(map.clone(), space.clone()));
             }
             let warm = warm.filter(|w| w.shape() == (space.outputs(), map.dim()));
-            fit_discrete(rows, weights, map, space, config, warm)
+            let weights = if config.class_weighted {
+                class_weighted(rows, weights, space)?
+            } else {
+                weights.to_vec()
+            };
+            fit_discrete(rows, &weights, map, space, config, warm)
         }
         LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_) => {
             anyhow::bail!("neural learners are fit by fit_neural")
         }
     }
+}
+
+/// Sample weights times the inverse frequency of each sample's class.
+fn class_weighted(
+    rows: &[LabeledRow],
+    weights: &[f64],
+    space: &ActionSpace,
+) -> anyhow::Result<Vec<f64>> {
+    let labels = rows
+        .iter()
+        .map(|row| match decode_action(&row.expert_label, space) {
+            Some(Action::Discrete(label)) => Ok(label as usize),
+            _ => anyhow::bail!("step {} has no discrete label", row.id),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut counts = vec![0u64; space.outputs()];
+    for &label in &labels {
+        counts[label] += 1;
+    }
+    let class = inverse_frequency_weights(&counts);
+    Ok(labels
+        .iter()
+        .zip(weights)
+        .map(|(&label, &w)| w * f64::from(class[label]))
+        .collect())
 }
 
 /// Combines the fitted members with the previous version as the algorithm says.
@@ -1124,4 +1154,73 @@ fn fit_discrete(
     }
     let weights = fit_logistic(&phis, &labels, space.outputs(), Some(weights), config, warm)?;
     Ok(LinearPolicy::new(map.clone(), weights, space.clone())?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::codec::encode_action;
+
+    #[test]
+    fn bootstrap_weights_are_poisson_one_and_repeatable() {
+        let n = 20_000;
+        let weights: Vec<f64> = (0..n).map(|id| bootstrap_weight(7, 2, 5, id)).collect();
+        let mean = weights.iter().sum::<f64>() / n as f64;
+        let zeros = weights.iter().filter(|&&w| w == 0.0).count() as f64 / n as f64;
+        assert!((mean - 1.0).abs() < 0.03, "mean {mean}");
+        assert!((zeros - (-1.0f64).exp()).abs() < 0.02, "P(0) = {zeros}");
+        assert_eq!(
+            bootstrap_weight(7, 2, 5, 123),
+            bootstrap_weight(7, 2, 5, 123)
+        );
+        assert_ne!(
+            (0..50)
+                .map(|id| bootstrap_weight(7, 0, 5, id))
+                .collect::<Vec<_>>(),
+            (0..50)
+                .map(|id| bootstrap_weight(7, 1, 5, id))
+                .collect::<Vec<_>>(),
+            "members resample differently"
+        );
+        assert_eq!(
+            bootstrap_weight(7, 0, 1, 99),
+            1.0,
+            "no ensemble, no resampling"
+        );
+    }
+
+    #[test]
+    fn class_weights_even_out_a_rare_action() {
+        let space = ActionSpace::Discrete { n: 3 };
+        let rows: Vec<LabeledRow> = [0u32, 0, 0, 1]
+            .iter()
+            .enumerate()
+            .map(|(id, &label)| LabeledRow {
+                id: id as i64,
+                observation: Vec::new(),
+                expert_label: encode_action(&Action::Discrete(label)),
+            })
+            .collect();
+        let weights = class_weighted(&rows, &[1.0; 4], &space).expect("discrete labels");
+        // N / (C · n_c) with N = 4, C = 2 present classes: 4/6 for class 0, 2 for class 1.
+        assert!((weights[0] - 4.0 / 6.0).abs() < 1e-6);
+        assert!((weights[3] - 2.0).abs() < 1e-6);
+        let class_0: f64 = weights[..3].iter().sum();
+        assert!(
+            (class_0 - weights[3]).abs() < 1e-6,
+            "each class weighs the same"
+        );
+    }
+
+    #[test]
+    fn ensemble_statistics_round_trip() {
+        let mut members = vec![RidgeStats::new(3, 1); 2];
+        members[0].add(&[1.0, 2.0, 1.0], &[0.5]);
+        members[1].add_weighted(&[0.0, 1.0, 1.0], &[1.5], 2.0);
+        let back = members_from_bytes(&members_to_bytes(&members)).expect("round trip");
+        assert_eq!(back, members);
+        let one = members_from_bytes(&members_to_bytes(&members[..1])).expect("one member");
+        assert_eq!(one, members[..1].to_vec());
+        assert!(members_from_bytes(&members_to_bytes(&members)[..20]).is_err());
+    }
 }

@@ -28,7 +28,7 @@ const MAX_BACKTRACKS: usize = 50;
 /// Settings of [`fit_logistic`].
 ///
 /// Serialized as a plain object; missing fields take their default values:
-/// `l2` = 1e-3, `epochs` = 200, `learning_rate` = 1.0, `seed` = 0.
+/// `l2` = 1e-3, `epochs` = 200, `learning_rate` = 1.0, `seed` = 0, `class_weighted` = false.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct LogisticConfig {
@@ -50,6 +50,9 @@ pub struct LogisticConfig {
     /// full-batch and draws no random numbers, so the result does not depend on the seed;
     /// default 0.
     pub seed: u64,
+    /// Weigh each sample by the inverse frequency of its class in the data (w_c = N / (C·n_c)),
+    /// so that rare actions count as much as common ones; default false.
+    pub class_weighted: bool,
 }
 
 impl Default for LogisticConfig {
@@ -59,6 +62,7 @@ impl Default for LogisticConfig {
             epochs: 200,
             learning_rate: 1.0,
             seed: 0,
+            class_weighted: false,
         }
     }
 }

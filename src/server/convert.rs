@@ -133,6 +133,7 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
                     l.learning_rate
                 },
                 seed: spec.seed,
+                class_weighted: l.class_weighted,
             })
         }
         Some(pb::learner::Kind::Mlp(n)) => LearnerSpec::Mlp(neural_from_proto(n)),
@@ -201,6 +202,7 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             l2: c.l2,
             epochs: c.epochs as u32,
             learning_rate: c.learning_rate,
+            class_weighted: c.class_weighted,
         }),
         LearnerSpec::Mlp(n) => pb::learner::Kind::Mlp(neural_to_proto(n)),
         LearnerSpec::Cnn(n) => pb::learner::Kind::Cnn(neural_to_proto(n)),
