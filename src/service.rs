@@ -59,6 +59,9 @@ pub struct RunHandle {
     pub(crate) queue_wake: Notify,
     /// Online mode: labeled steps committed but not yet folded into the learner.
     pub(crate) online_inbox: Mutex<Vec<OnlineSample>>,
+    /// Online mode: held across a batch's commit and its hand-over to the inbox, so samples
+    /// reach the learner in step-id order.
+    pub(crate) append_lock: tokio::sync::Mutex<()>,
 }
 
 /// A committed labeled step handed to an online learner without a trip through the store.
@@ -362,6 +365,7 @@ impl Service {
                 wake: Notify::new(),
                 queue_wake: Notify::new(),
                 online_inbox: Mutex::new(Vec::new()),
+                append_lock: tokio::sync::Mutex::new(()),
             });
             tracing::info!(run = %handle.id, iteration = state.iteration, status = status.as_str(), "loaded run");
             service.register(handle);
@@ -428,6 +432,7 @@ impl Service {
             wake: Notify::new(),
             queue_wake: Notify::new(),
             online_inbox: Mutex::new(Vec::new()),
+            append_lock: tokio::sync::Mutex::new(()),
         });
         tracing::info!(run = %id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");
         let run = handle.snapshot();
@@ -550,6 +555,11 @@ impl Service {
         steps: Vec<Step>,
     ) -> Result<BatchReceipt, ApiError> {
         let run = &session.run;
+        let _in_order = if run.spec.online {
+            Some(run.append_lock.lock().await)
+        } else {
+            None
+        };
         let result = self.validate_and_append(session, sequence, &steps).await;
         match result {
             Ok(AppendOutcome::Committed {

@@ -198,14 +198,27 @@ async fn restore_learner(
     let saved = service.store.fit_state(run.key).await?;
     if spec.online {
         let (state, through_step) = match (&spec.learner, saved) {
-            (LearnerSpec::Ridge { .. }, Some(saved)) => (
-                OnlineState::Ridge(RidgeStats::from_bytes(&saved.state)?),
-                saved.through_step,
-            ),
-            (LearnerSpec::Logistic(_), Some(saved)) => (
-                OnlineState::Logistic(OnlineLogistic::from_bytes(&saved.state)?),
-                saved.through_step,
-            ),
+            (LearnerSpec::Ridge { .. }, Some(saved)) => {
+                let stats = RidgeStats::from_bytes(&saved.state)?;
+                anyhow::ensure!(
+                    stats.feature_dim() == feature_map.dim() && stats.outputs() == outputs,
+                    "the saved online statistics are {}x{}, the run needs {}x{}",
+                    stats.feature_dim(),
+                    stats.outputs(),
+                    feature_map.dim(),
+                    outputs
+                );
+                (OnlineState::Ridge(stats), saved.through_step)
+            }
+            (LearnerSpec::Logistic(_), Some(saved)) => {
+                let ogd = OnlineLogistic::from_bytes(&saved.state)?;
+                anyhow::ensure!(
+                    ogd.weights.shape() == (outputs, feature_map.dim()),
+                    "the saved online weights do not fit the run's {outputs} classes x {} features",
+                    feature_map.dim()
+                );
+                (OnlineState::Logistic(ogd), saved.through_step)
+            }
             (LearnerSpec::Ridge { .. }, None) => (
                 OnlineState::Ridge(RidgeStats::new(feature_map.dim(), outputs)),
                 0,
@@ -490,7 +503,11 @@ async fn fit_members(
                 (OnlineState::Logistic(ogd), _) => ogd.weights.clone(),
                 _ => anyhow::bail!("the online state does not match the run's learner"),
             };
-            let dataset_size = run.labeled_total();
+            // |D| as folded in: the steps the statistics (or gradient steps) have seen.
+            let dataset_size = match online {
+                OnlineState::Ridge(stats) => stats.count(),
+                OnlineState::Logistic(ogd) => ogd.n,
+            };
             let part = Part::Linear(LinearPolicy::new(
                 feature_map.clone(),
                 weights,
@@ -629,7 +646,9 @@ async fn fit_neural(
             let (observation, label) = decode_row(row, dim, &spec.action_space)?;
             stats.add(&observation)?;
             if let Action::Discrete(label) = label {
-                counts[label as usize] += 1;
+                *counts.get_mut(label as usize).with_context(|| {
+                    format!("step {} has label {label} out of range", row.id)
+                })? += 1;
             }
             n += 1;
         }
@@ -788,7 +807,9 @@ fn class_weighted(
         .collect::<anyhow::Result<Vec<_>>>()?;
     let mut counts = vec![0u64; space.outputs()];
     for &label in &labels {
-        counts[label] += 1;
+        *counts
+            .get_mut(label)
+            .with_context(|| format!("label {label} is out of range"))? += 1;
     }
     let class = inverse_frequency_weights(&counts);
     Ok(labels

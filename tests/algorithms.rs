@@ -39,12 +39,16 @@ fn spec(algorithm: Algorithm, horizon: u32, iterations: u32) -> RunSpec {
 
 /// Creates the run, drives it to completion with one built-in worker, and returns it.
 async fn complete(app: &TestApp, spec: RunSpec) -> pb::Run {
+    complete_with(app, spec, 1).await
+}
+
+async fn complete_with(app: &TestApp, spec: RunSpec, workers: usize) -> pb::Run {
     let run = create_run(app, run_spec_to_proto(&spec)).await;
     let options = WorkerOptions {
         server: app.server.grpc_url(),
         run_id: run.id.clone(),
         env: None,
-        workers: 1,
+        workers,
         batch_steps: 64,
         name: "algorithm-test".into(),
         token: Some(WORKER_TOKEN.into()),
@@ -82,6 +86,7 @@ async fn newest_policy(app: &TestApp, run_id: &str) -> pb::Policy {
 /// A stored step as the tests read it back.
 #[derive(Debug)]
 struct Stored {
+    id: i64,
     iteration: u32,
     t: u32,
     observation: Vec<f32>,
@@ -103,7 +108,7 @@ async fn stored_steps(app: &TestApp, run_id: &str, spec: &RunSpec) -> Vec<Stored
         .await
         .expect("open read-only");
     let rows = sqlx::query(
-        "SELECT iteration, t, observation, executed_action, expert_label, expert_executed,
+        "SELECT id, iteration, t, observation, executed_action, expert_label, expert_executed,
                 aggregated, takeover FROM steps WHERE run_key = ? ORDER BY id",
     )
     .bind(key)
@@ -115,6 +120,7 @@ async fn stored_steps(app: &TestApp, run_id: &str, spec: &RunSpec) -> Vec<Stored
         .map(|row| {
             let label: Option<Vec<u8>> = row.get("expert_label");
             Stored {
+                id: row.get("id"),
                 iteration: row.get::<i64, _>("iteration") as u32,
                 t: row.get::<i64, _>("t") as u32,
                 observation: decode_f32s(&row.get::<Vec<u8>, _>("observation")).expect("f32s"),
@@ -311,16 +317,32 @@ async fn online_ridge_never_reads_the_dataset_back_and_equals_the_batch_fit() {
     let app = spawn_app_in(dir.path(), 4096).await;
     let mut spec = spec(Algorithm::Dagger, 120, 3);
     spec.online = true;
-    let run = complete(&app, spec.clone()).await;
+    spec.quota.episodes = 8;
+    // Four workers commit concurrently: every labeled step must still be folded in once.
+    let run = complete_with(&app, spec.clone(), 4).await;
     assert_eq!(
         app.server.service.store.dataset_rows_read(),
         0,
         "the fits read no stored step"
     );
 
-    // The online statistics give exactly the ridge fit on everything stored.
+    // The online statistics give exactly the ridge fit on every stored step they include
+    // (workers may commit a few more after the last fit; the saved state says up to where).
+    let key = app.server.service.run(&run.id).expect("run").key;
+    let through = app
+        .server
+        .service
+        .store
+        .fit_state(key)
+        .await
+        .expect("fit state")
+        .expect("saved with the last version")
+        .through_step;
     let steps = stored_steps(&app, &run.id, &spec).await;
-    let labeled: Vec<&Stored> = steps.iter().filter(|s| s.label.is_some()).collect();
+    let labeled: Vec<&Stored> = steps
+        .iter()
+        .filter(|s| s.label.is_some() && s.id <= through)
+        .collect();
     assert_eq!(labeled.len() as u64, run.iterations[2].dataset_size);
     let mut stats = apprentice::learn::RidgeStats::new(11, 2);
     for step in &labeled {

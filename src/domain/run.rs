@@ -582,6 +582,12 @@ impl RunSpec {
                     "online mode learns from labels as steps arrive: use the worker expert",
                 ));
             }
+            if self.algorithm == Algorithm::Dart {
+                return Err(FieldError::new(
+                    "online",
+                    "DART fits its noise on the iteration's stored steps; online mode never reads them",
+                ));
+            }
         }
         Ok(())
     }

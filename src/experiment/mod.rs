@@ -534,7 +534,7 @@ fn gating_report(outcomes: &[Outcome]) -> Report {
         &returns,
         "mean return of the version fit after the iteration",
     ));
-    md.push_str("\nWhat each algorithm asked for, totals over all iterations (mean over seeds):\n\n| algorithm | steps rolled out | labels asked | fraction asked | labels saved vs DAgger | takeovers | final falls/lap |\n|---|---|---|---|---|---|---|\n");
+    md.push_str("\nWhat each algorithm asked for, totals over all iterations (mean over seeds):\n\n| algorithm | steps rolled out | labels asked | fraction asked | labels saved vs DAgger | takeovers | final falls/lap | final return |\n|---|---|---|---|---|---|---|---|\n");
     let dagger_labels = mean_of(outcomes, "DAgger", |r| r.labeled_steps as f64);
     for group in groups(outcomes) {
         let steps = mean_of(outcomes, &group, |r| r.steps as f64);
@@ -548,8 +548,20 @@ fn gating_report(outcomes: &[Outcome]) -> Report {
                 .and_then(|s| s.evaluation)
                 .map_or(f64::NAN, |e| e.falls_per_lap)
         });
+        let finals: Vec<f64> = outcomes
+            .iter()
+            .filter(|o| o.trial.group == group)
+            .map(|o| {
+                o.run
+                    .iterations
+                    .last()
+                    .and_then(|s| s.evaluation)
+                    .map_or(f64::NAN, |e| e.mean_return)
+            })
+            .collect();
+        let (final_return, final_std) = mean_std(&finals);
         md.push_str(&format!(
-            "| {group} | {steps:.0} | {labels:.0} | {:.3} | {:.0} | {takeovers:.1} | {final_falls:.2} |\n",
+            "| {group} | {steps:.0} | {labels:.0} | {:.3} | {:.0} | {takeovers:.1} | {final_falls:.2} | {final_return:.1} ± {final_std:.1} |\n",
             labels / steps.max(1.0),
             dagger_labels - labels,
         ));

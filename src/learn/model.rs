@@ -38,7 +38,10 @@ impl Part {
     /// which acts as the lower bounds or action 0.
     pub fn scores(&self, obs: &[f32]) -> DVector<f64> {
         let net = match self {
-            Part::Linear(p) => return p.scores(obs),
+            Part::Linear(p) if obs.len() == p.feature_map.input_dim() => return p.scores(obs),
+            Part::Linear(p) => {
+                return DVector::from_element(p.weights.nrows(), f64::NAN);
+            }
             Part::Mlp(m) => m.forward(obs),
             Part::Cnn(c) => c.forward(obs),
         };
@@ -144,8 +147,9 @@ pub struct ActContext {
     pub draw: f64,
 }
 
-/// A published policy version.
+/// A published policy version. Deserialising runs the checks of [`Policy::new`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "PolicyRepr")]
 pub struct Policy {
     pub structure: Structure,
     pub parts: Vec<Part>,
@@ -153,6 +157,24 @@ pub struct Policy {
     /// DART's noise for the next iteration's rollouts; `None` for other algorithms.
     #[serde(default)]
     pub expert_noise: Option<ExpertNoise>,
+}
+
+/// The unchecked stored form of a [`Policy`].
+#[derive(Deserialize)]
+struct PolicyRepr {
+    structure: Structure,
+    parts: Vec<Part>,
+    action_space: ActionSpace,
+    #[serde(default)]
+    expert_noise: Option<ExpertNoise>,
+}
+
+impl TryFrom<PolicyRepr> for Policy {
+    type Error = LearnError;
+
+    fn try_from(r: PolicyRepr) -> Result<Self, LearnError> {
+        Policy::new(r.structure, r.parts, r.action_space, r.expert_noise)
+    }
 }
 
 impl Policy {
@@ -227,6 +249,32 @@ impl Policy {
                 return Err(LearnError::InvalidConfig(
                     "steps_per_part must be at least 1".into(),
                 ))
+            }
+            _ => {}
+        }
+        match (&expert_noise, &action_space) {
+            (Some(ExpertNoise::Gaussian { covariance }), ActionSpace::Continuous { low, .. })
+                if covariance.len() != low.len() * low.len()
+                    || covariance.iter().any(|v| !v.is_finite()) =>
+            {
+                return Err(LearnError::ShapeMismatch {
+                    what: "expert noise covariance (k x k finite values)",
+                    expected: low.len() * low.len(),
+                    found: covariance.len(),
+                })
+            }
+            (Some(ExpertNoise::Gaussian { .. }), ActionSpace::Discrete { .. })
+            | (Some(ExpertNoise::RandomAction { .. }), ActionSpace::Continuous { .. }) => {
+                return Err(LearnError::InvalidConfig(
+                    "the expert noise does not match the action space".into(),
+                ))
+            }
+            (Some(ExpertNoise::RandomAction { probability }), _)
+                if !(0.0..=1.0).contains(probability) =>
+            {
+                return Err(LearnError::InvalidConfig(format!(
+                    "a random-action probability of {probability} is not in [0, 1]"
+                )))
             }
             _ => {}
         }

@@ -513,7 +513,8 @@ impl Store {
                     .persistent(true)
                     .fetch_all(&mut *tx)
                     .await?;
-                last_step_id = ids.last().copied().unwrap_or(last_step_id);
+                // RETURNING promises no order; the chunk's ids are contiguous, its last the largest.
+                last_step_id = ids.iter().copied().max().unwrap_or(last_step_id);
                 let requests: Vec<(i64, &Step, Option<f64>)> = ids
                     .iter()
                     .zip(chunk)
