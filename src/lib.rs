@@ -17,6 +17,7 @@ pub mod demo;
 pub mod domain;
 pub mod envs;
 pub mod experiment;
+pub mod irl;
 pub mod learn;
 pub mod metrics;
 pub mod queue;

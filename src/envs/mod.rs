@@ -8,6 +8,7 @@
 //! episode seed, so runs can be replayed and compared.
 
 pub mod cartpole;
+pub mod maze;
 pub mod render;
 pub mod track;
 
@@ -87,7 +88,7 @@ pub trait Env: Send {
 /// Which simulator to build, as a run's configuration names it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EnvSpec {
-    /// `"track"` or `"cartpole"`.
+    /// `"track"`, `"cartpole"` or `"maze"`.
     pub name: String,
     /// Seeds what the simulator generates once (the track's shape); episode seeds perturb starts.
     #[serde(default)]
@@ -102,7 +103,7 @@ pub struct EnvSpec {
 }
 
 /// Names [`make`] knows.
-pub const KNOWN_ENVS: [&str; 2] = ["track", "cartpole"];
+pub const KNOWN_ENVS: [&str; 3] = ["track", "cartpole", "maze"];
 
 /// Builds the simulator `spec` names; an unknown name is an error that lists the known ones,
 /// and a horizon of 0 steps is an error too (an episode must have a last step).
@@ -129,6 +130,7 @@ pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
     match spec.name.as_str() {
         "track" => Ok(Box::new(track::TrackEnv::new(spec.seed, spec.horizon))),
         "cartpole" => Ok(Box::new(cartpole::CartPole::new(spec.seed, spec.horizon))),
+        "maze" => Ok(Box::new(maze::Maze::new(spec.seed, spec.horizon))),
         other => Err(format!(
             "unknown environment {other:?}; known environments: {}",
             KNOWN_ENVS.join(", ")
@@ -239,7 +241,7 @@ mod tests {
                 }
                 (a, b) => assert_eq!(a, b, "{name}"),
             }
-            assert!(elsewhere.restore(&[1.0]).is_err());
+            assert!(elsewhere.restore(&[1.0; 7]).is_err());
         }
     }
 }
