@@ -150,13 +150,22 @@ fn members_from_bytes(bytes: &[u8]) -> anyhow::Result<Vec<RidgeStats>> {
     Ok(members)
 }
 
-/// How many times step `step_id` counts in ensemble member `member`: 1 without an ensemble,
-/// else a Poisson(1) draw from a hash of (seed, member, step), the online bootstrap.
-pub fn bootstrap_weight(seed: u64, member: usize, members: usize, step_id: i64) -> f64 {
+/// A step's identity for the bootstrap: a hash (FNV-1a) of its stored observation, so the
+/// resample depends on the data alone, not on the row ids other runs' steps interleave with.
+pub fn step_key(observation: &[u8]) -> u64 {
+    observation.iter().fold(0xCBF2_9CE4_8422_2325u64, |h, &b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3)
+    })
+}
+
+/// How many times the step with key `key` ([`step_key`]) counts in ensemble member
+/// `member`: 1 without an ensemble, else a Poisson(1) draw from a hash of (seed, member,
+/// step), the online bootstrap.
+pub fn bootstrap_weight(seed: u64, member: usize, members: usize, key: u64) -> f64 {
     if members <= 1 {
         return 1.0;
     }
-    let mut z = seed ^ (member as u64).wrapping_mul(0xD1B5_4A32_D192_ED03) ^ (step_id as u64);
+    let mut z = seed ^ (member as u64).wrapping_mul(0xD1B5_4A32_D192_ED03) ^ key;
     z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
@@ -553,7 +562,9 @@ async fn fit_members(
                     .map(|member| {
                         let weights: Vec<f64> = rows
                             .iter()
-                            .map(|row| bootstrap_weight(spec.seed, member, k, row.id))
+                            .map(|row| {
+                                bootstrap_weight(spec.seed, member, k, step_key(&row.observation))
+                            })
                             .collect();
                         refit_linear(&spec, &rows, &weights, &map, warm[member].as_ref())
                             .map(Part::Linear)
@@ -719,7 +730,14 @@ async fn fit_neural(
                         for (member, (net, trainer)) in members.iter_mut().enumerate() {
                             let copies: Vec<u32> = rows
                                 .iter()
-                                .map(|row| bootstrap_weight(spec.seed, member, k, row.id) as u32)
+                                .map(|row| {
+                                    bootstrap_weight(
+                                        spec.seed,
+                                        member,
+                                        k,
+                                        step_key(&row.observation),
+                                    ) as u32
+                                })
                                 .collect();
                             train_page(
                                 net,
@@ -1122,13 +1140,17 @@ fn fold_ridge(
     map: &FeatureMap,
     space: &ActionSpace,
     new: &NewLabels,
-    weight: impl Fn(i64) -> f64,
+    weight: impl Fn(u64) -> f64,
 ) -> anyhow::Result<RidgeStats> {
     let mut phi = vec![0.0; map.dim()];
     for row in &new.steps {
         let (observation, label) = decode_row(row, map.input_dim(), space)?;
         map.apply_into(&observation, &mut phi);
-        stats.add_weighted(&phi, &continuous_target(label, row.id)?, weight(row.id));
+        stats.add_weighted(
+            &phi,
+            &continuous_target(label, row.id)?,
+            weight(step_key(&row.observation)),
+        );
     }
     for late in &new.late {
         let row = LabeledRow {
@@ -1138,7 +1160,7 @@ fn fold_ridge(
         };
         let (observation, label) = decode_row(&row, map.input_dim(), space)?;
         map.apply_into(&observation, &mut phi);
-        let w = weight(late.step_id);
+        let w = weight(step_key(&late.observation));
         if let Some(previous) = &late.previous_label {
             let previous = decode_action(previous, space)
                 .with_context(|| format!("label {} replaces a malformed label", late.label_id))?;
