@@ -62,6 +62,10 @@ pub struct RunHandle {
     /// Online mode: held across a batch's commit and its hand-over to the inbox, so samples
     /// reach the learner in step-id order.
     pub(crate) append_lock: tokio::sync::Mutex<()>,
+    /// Inverse RL: every version of the learned reward, oldest (version 0) first.
+    pub(crate) discriminators: RwLock<Vec<Arc<crate::irl::Discriminator>>>,
+    /// The newest discriminator version, for watchers.
+    pub(crate) discriminator_watch: watch::Sender<u32>,
 }
 
 /// A committed labeled step handed to an online learner without a trip through the store.
@@ -353,6 +357,14 @@ impl Service {
                 status,
                 best_version: row.best_version,
             };
+            let discriminators = crate::irl::service::load_discriminators(
+                &service.store,
+                row.key,
+                &row.spec,
+                row.created_at_ms,
+            )
+            .await?;
+            let newest_discriminator = discriminators.last().map_or(0, |d| d.version);
             let handle = Arc::new(RunHandle {
                 key: row.key,
                 id: row.id.clone(),
@@ -366,6 +378,8 @@ impl Service {
                 queue_wake: Notify::new(),
                 online_inbox: Mutex::new(Vec::new()),
                 append_lock: tokio::sync::Mutex::new(()),
+                discriminators: RwLock::new(discriminators),
+                discriminator_watch: watch::Sender::new(newest_discriminator),
             });
             tracing::info!(run = %handle.id, iteration = state.iteration, status = status.as_str(), "loaded run");
             service.register(handle);
@@ -417,6 +431,7 @@ impl Service {
             fit_seconds: 0.0,
             evaluation: None,
         };
+        let (spec_dim, irl_options) = (spec.observation_dim as usize, spec.irl);
         let handle = Arc::new(RunHandle {
             key: row.key,
             id: id.clone(),
@@ -433,6 +448,12 @@ impl Service {
             queue_wake: Notify::new(),
             online_inbox: Mutex::new(Vec::new()),
             append_lock: tokio::sync::Mutex::new(()),
+            discriminators: RwLock::new(vec![Arc::new(crate::irl::Discriminator::initial(
+                spec_dim,
+                &irl_options,
+                created,
+            ))]),
+            discriminator_watch: watch::Sender::new(0),
         });
         tracing::info!(run = %id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");
         let run = handle.snapshot();
@@ -797,5 +818,6 @@ pub fn store_error(err: StoreError) -> ApiError {
         }
         StoreError::Sql(e) => ApiError::Internal(e.into()),
         StoreError::Corrupt(message) => ApiError::Internal(anyhow::anyhow!(message)),
+        StoreError::Exists(message) => ApiError::Conflict(message),
     }
 }

@@ -276,7 +276,8 @@ async fn restore_learner(
         return Ok(learner);
     }
     let incremental_ridge = matches!(spec.learner, LearnerSpec::Ridge { .. })
-        && !spec.algorithm.fits_on_own_iteration();
+        && !spec.algorithm.fits_on_own_iteration()
+        && !spec.algorithm.uses_datasets();
     if !incremental_ridge {
         return Ok(Learner::Refit);
     }
@@ -582,6 +583,132 @@ async fn fit_members(
     }
 }
 
+/// MM, FILTER, GUITAR and the BC baselines, which learn from the uploaded datasets.
+///
+/// The BC baselines fit the run's learner on the expert data (and the offline data). The
+/// inverse-RL algorithms take one no-regret step of the reward against the learner's visits
+/// in this iteration, publish the new discriminator version, and answer it with PSDP from
+/// their reset distribution: MM the learner's own visits from the start states, FILTER the
+/// expert's states, GUITAR the expert's and the offline data's. PSDP runs exactly on tabular
+/// built-in environments; on any other the policy is left to the client's own RL (the version
+/// republishes the previous policy).
+async fn fit_from_datasets(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    state: RunState,
+) -> anyhow::Result<(Policy, u64)> {
+    use crate::domain::DatasetKind;
+    let spec = &run.spec;
+    let space = &spec.action_space;
+    let expert = service
+        .store
+        .dataset_transitions(run.key, DatasetKind::Expert, space)
+        .await?;
+    anyhow::ensure!(
+        !expert.is_empty(),
+        "run {} has no expert dataset: upload one (Rewards.UploadDataset or POST /v1/runs/{}/datasets) before its first fit",
+        run.id,
+        run.id
+    );
+    let needs_offline = matches!(spec.algorithm, Algorithm::Guitar | Algorithm::BcMixed);
+    let offline = if needs_offline {
+        service
+            .store
+            .dataset_transitions(run.key, DatasetKind::Offline, space)
+            .await?
+    } else {
+        Vec::new()
+    };
+    anyhow::ensure!(
+        !needs_offline || !offline.is_empty(),
+        "run {} ({}) needs an offline dataset as well",
+        run.id,
+        spec.algorithm.as_str()
+    );
+    if matches!(spec.algorithm, Algorithm::BcExpert | Algorithm::BcMixed) {
+        let mut data = expert;
+        data.extend(offline);
+        let n = data.len() as u64;
+        let spec = spec.clone();
+        let policy = tokio::task::spawn_blocking(move || {
+            crate::irl::service::behaviour_cloning(&spec, &data)
+        })
+        .await??;
+        return Ok((policy, n));
+    }
+
+    // The reward player: one step against this iteration's learner, unless an interrupted
+    // fit of the same iteration already took it.
+    let dim = spec.observation_dim as usize;
+    let learner = service
+        .store
+        .iteration_states(run.key, state.iteration)
+        .await?;
+    anyhow::ensure!(
+        !learner.is_empty(),
+        "iteration {} has no rollouts",
+        state.iteration
+    );
+    let previous = run.newest_discriminator();
+    let discriminator = if previous.iteration == state.iteration && previous.version > 0 {
+        previous
+    } else {
+        let expert_mean =
+            crate::irl::mean_features(expert.iter().map(|t| t.observation.as_slice()), dim);
+        let learner_mean =
+            crate::irl::mean_features(learner.iter().map(|(_, o)| o.as_slice()), dim);
+        let mut reward = previous.reward.clone();
+        let report = reward.step(&expert_mean, &learner_mean);
+        let next = crate::irl::Discriminator {
+            version: previous.version + 1,
+            iteration: state.iteration,
+            reward,
+            report: Some(report),
+            created_at_ms: now_ms(),
+        };
+        tracing::info!(
+            version = next.version,
+            ipm_gap = report.ipm_gap,
+            loss = report.loss,
+            "reward step"
+        );
+        service.publish_discriminator(run, next.clone()).await?;
+        Arc::new(next)
+    };
+
+    // The RL player.
+    let newest = run.newest_policy();
+    let Some(env_spec) = spec.environment.as_ref().filter(|e| e.name == "maze") else {
+        return Ok((newest.policy.clone(), expert.len() as u64));
+    };
+    let model = crate::envs::maze::Maze::new(env_spec.seed, env_spec.horizon);
+    let horizon = crate::envs::Env::horizon(&model) as usize;
+    let states = crate::envs::maze::Tabular::states(&model);
+    let mut support = vec![vec![false; states]; horizon];
+    let mut mark = |t: u32, observation: &[f32]| {
+        if let (Some(row), Some(s)) = (
+            support.get_mut(t as usize),
+            crate::envs::maze::Tabular::state_of(&model, observation),
+        ) {
+            row[s] = true;
+        }
+    };
+    match spec.algorithm {
+        Algorithm::Mm => learner.iter().for_each(|(t, o)| mark(*t, o)),
+        Algorithm::Filter => expert.iter().for_each(|t| mark(t.t, &t.observation)),
+        _ => expert
+            .iter()
+            .chain(&offline)
+            .for_each(|t| mark(t.t, &t.observation)),
+    }
+    let previous_policy =
+        crate::irl::psdp::TabularPolicy::from_policy(&newest.policy, &model, horizon);
+    let reward =
+        |s: usize| discriminator.reward_of(&crate::envs::maze::Tabular::observation_of(&model, s));
+    let improved = crate::irl::psdp::psdp(&model, reward, &support, &previous_policy);
+    Ok((improved.to_policy(&model)?, expert.len() as u64))
+}
+
 /// The data iteration `state.iteration`'s fit reads.
 fn fit_scope(spec: &RunSpec, state: RunState) -> Scope {
     if spec.algorithm.fits_on_own_iteration() {
@@ -767,7 +894,7 @@ async fn fit_neural(
 }
 
 /// One linear part on `rows`, each counted `weights[i]` times.
-fn refit_linear(
+pub(crate) fn refit_linear(
     spec: &RunSpec,
     rows: &[LabeledRow],
     weights: &[f64],
@@ -967,24 +1094,31 @@ async fn fit_iteration(
     run.set_status(RunStatus::Fitting);
     let started = Instant::now();
     let spec = &run.spec;
-    let Fitted {
-        members,
-        dataset_size,
-        learner: fit_state,
-    } = fit_members(service, run, feature_map, learner, state).await?;
-    let previous = run.newest_policy();
-    let mut policy = assemble(spec, &previous, members)?;
-    if spec.algorithm == Algorithm::Dart {
-        let rows = read_rows(service, run, Scope::Iteration(state.iteration)).await?;
-        let (fitted, input_dim, scale) = (
-            policy.clone(),
-            spec.observation_dim as usize,
-            spec.options.dart_noise_scale,
-        );
-        policy.expert_noise =
-            tokio::task::spawn_blocking(move || fit_expert_noise(&fitted, &rows, input_dim, scale))
-                .await??;
-    }
+    let (policy, dataset_size, fit_state) = if spec.algorithm.uses_datasets() {
+        let (policy, dataset_size) = fit_from_datasets(service, run, state).await?;
+        (policy, dataset_size, None)
+    } else {
+        let Fitted {
+            members,
+            dataset_size,
+            learner: fit_state,
+        } = fit_members(service, run, feature_map, learner, state).await?;
+        let previous = run.newest_policy();
+        let mut policy = assemble(spec, &previous, members)?;
+        if spec.algorithm == Algorithm::Dart {
+            let rows = read_rows(service, run, Scope::Iteration(state.iteration)).await?;
+            let (fitted, input_dim, scale) = (
+                policy.clone(),
+                spec.observation_dim as usize,
+                spec.options.dart_noise_scale,
+            );
+            policy.expert_noise = tokio::task::spawn_blocking(move || {
+                fit_expert_noise(&fitted, &rows, input_dim, scale)
+            })
+            .await??;
+        }
+        (policy, dataset_size, fit_state)
+    };
     let fit_seconds = started.elapsed().as_secs_f64();
     let evaluation = match &spec.environment {
         Some(env_spec) if spec.evaluation_episodes > 0 => {

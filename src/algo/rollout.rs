@@ -117,6 +117,14 @@ impl Gate {
             Algorithm::Bc | Algorithm::Dagger | Algorithm::Smile | Algorithm::Dart => {
                 decision.expert_executes = expert_executes(self.beta, rng);
             }
+            // Inverse RL: the learner's own visits, which nobody labels.
+            Algorithm::Mm
+            | Algorithm::Filter
+            | Algorithm::Guitar
+            | Algorithm::BcExpert
+            | Algorithm::BcMixed => {
+                decision.aggregate = false;
+            }
             Algorithm::Forward => {
                 let (start, end) = self.block;
                 decision.expert_executes = t >= start;

@@ -73,6 +73,7 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         options: Default::default(),
         ensemble: 0,
         online: false,
+        irl: Default::default(),
     }
 }
 

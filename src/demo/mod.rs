@@ -121,6 +121,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         options: Default::default(),
         ensemble: 0,
         online: false,
+        irl: Default::default(),
     })
 }
 

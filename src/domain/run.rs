@@ -42,10 +42,20 @@ pub enum Algorithm {
     QueryEfficient,
     /// DART: the expert drives with noise fitted to the learner's error.
     Dart,
+    /// Inverse RL resetting to the start states μ.
+    Mm,
+    /// Inverse RL resetting to the expert's states ρ_E.
+    Filter,
+    /// Inverse RL resetting to the mixture ρ_mix of expert and offline states.
+    Guitar,
+    /// Behaviour cloning on the uploaded expert data.
+    BcExpert,
+    /// Behaviour cloning on the uploaded expert and offline data.
+    BcMixed,
 }
 
 impl Algorithm {
-    pub const ALL: [Algorithm; 7] = [
+    pub const ALL: [Algorithm; 12] = [
         Algorithm::Bc,
         Algorithm::Dagger,
         Algorithm::Forward,
@@ -53,6 +63,11 @@ impl Algorithm {
         Algorithm::HgDagger,
         Algorithm::QueryEfficient,
         Algorithm::Dart,
+        Algorithm::Mm,
+        Algorithm::Filter,
+        Algorithm::Guitar,
+        Algorithm::BcExpert,
+        Algorithm::BcMixed,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -64,7 +79,22 @@ impl Algorithm {
             Algorithm::HgDagger => "hg_dagger",
             Algorithm::QueryEfficient => "query_efficient",
             Algorithm::Dart => "dart",
+            Algorithm::Mm => "mm",
+            Algorithm::Filter => "filter",
+            Algorithm::Guitar => "guitar",
+            Algorithm::BcExpert => "bc_expert",
+            Algorithm::BcMixed => "bc_mixed",
         }
+    }
+
+    /// The inverse-RL algorithms, whose workers roll out the learner alone and label nothing.
+    pub fn is_irl(self) -> bool {
+        matches!(self, Algorithm::Mm | Algorithm::Filter | Algorithm::Guitar)
+    }
+
+    /// The algorithms that learn from uploaded datasets rather than from labeled rollouts.
+    pub fn uses_datasets(self) -> bool {
+        self.is_irl() || matches!(self, Algorithm::BcExpert | Algorithm::BcMixed)
     }
 
     pub fn parse(text: &str) -> Option<Self> {
@@ -148,6 +178,53 @@ impl AlgorithmOptions {
     }
 }
 
+/// The reward player's settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct IrlOptions {
+    pub reward_update: crate::irl::reward::Update,
+    /// B, the ℓ1 radius of the linear reward class.
+    pub bound: f64,
+    /// η₀ of the reward steps η_i = η₀/√i.
+    pub learning_rate: f64,
+    /// GUITAR's share of expert states in ρ_mix; `None`: the expert share of the data.
+    pub expert_weight: Option<f64>,
+}
+
+impl Default for IrlOptions {
+    fn default() -> Self {
+        IrlOptions {
+            reward_update: Default::default(),
+            bound: 1.0,
+            learning_rate: 1.0,
+            expert_weight: None,
+        }
+    }
+}
+
+impl IrlOptions {
+    fn validate(&self) -> Result<(), FieldError> {
+        if !(self.bound.is_finite() && self.bound > 0.0) {
+            return Err(FieldError::new("bound", "must be a positive finite number"));
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return Err(FieldError::new(
+                "learning_rate",
+                "must be a positive finite number",
+            ));
+        }
+        if let Some(w) = self.expert_weight {
+            if !(0.0..=1.0).contains(&w) {
+                return Err(FieldError::new(
+                    "expert_weight",
+                    format!("{w} is not a probability in [0, 1]"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Ensemble members of a query-efficient run that does not say.
 pub const DEFAULT_QUERY_ENSEMBLE: u32 = 5;
 /// The most members an ensemble may have.
@@ -211,6 +288,9 @@ pub struct RunSpec {
     /// The learner is updated as labeled steps arrive and never reads D back.
     #[serde(default)]
     pub online: bool,
+    /// The reward player of MM, FILTER and GUITAR.
+    #[serde(default)]
+    pub irl: IrlOptions,
 }
 
 impl RunSpec {
@@ -226,6 +306,13 @@ impl RunSpec {
         let i = iteration.max(1);
         match self.algorithm {
             Algorithm::Bc | Algorithm::Dart => 1.0,
+            // The learner alone rolls out: its visits are the learner side of the reward's
+            // loss (and MM's resets).
+            Algorithm::Mm
+            | Algorithm::Filter
+            | Algorithm::Guitar
+            | Algorithm::BcExpert
+            | Algorithm::BcMixed => 0.0,
             Algorithm::Dagger => self.beta.beta(i),
             Algorithm::Smile => (1.0 - self.options.smile_alpha).powi(i as i32 - 1) as f32,
             Algorithm::HgDagger | Algorithm::QueryEfficient => {
@@ -293,6 +380,7 @@ impl RunSpec {
             options,
             ensemble: 0,
             online: false,
+            irl: IrlOptions::default(),
         })
     }
 
@@ -448,6 +536,7 @@ impl RunSpec {
         }
         self.labeling.validate().map_err(|e| e.within("labeling"))?;
         self.options.validate().map_err(|e| e.within("options"))?;
+        self.irl.validate().map_err(|e| e.within("irl"))?;
         self.validate_algorithm()?;
         if self.quota.episodes == 0 && self.quota.steps == 0 {
             return Err(FieldError::new(
@@ -553,6 +642,23 @@ impl RunSpec {
                     self.algorithm.as_str()
                 ),
             ));
+        }
+        if self.algorithm.uses_datasets() {
+            if ensemble > 1 || self.online {
+                return Err(FieldError::new(
+                    "algorithm",
+                    format!(
+                        "{} learns from uploaded datasets; it takes no ensemble and no online mode",
+                        self.algorithm.as_str()
+                    ),
+                ));
+            }
+            if self.labeling.labels_arrive_later() {
+                return Err(FieldError::new(
+                    "labeling.expert",
+                    "the expert's part comes from uploaded datasets; leave labeling at the worker default",
+                ));
+            }
         }
         if self.algorithm == Algorithm::HgDagger && self.labeling.labels_arrive_later() {
             return Err(FieldError::new(

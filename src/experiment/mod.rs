@@ -42,6 +42,8 @@ pub enum ExperimentName {
     Beta,
     /// Return against labels asked: DAgger, HG-DAgger, query-efficient DAgger.
     Gating,
+    /// The blocked-path maze: MM, FILTER, GUITAR, BC(πE), BC(πE+πB) (GUITAR paper, Fig. 3).
+    Guitar,
     /// All four, one after another.
     All,
 }
@@ -53,6 +55,7 @@ impl ExperimentName {
             ExperimentName::Horizon => "horizon",
             ExperimentName::Beta => "beta",
             ExperimentName::Gating => "gating",
+            ExperimentName::Guitar => "guitar",
             ExperimentName::All => "all",
         }
     }
@@ -95,6 +98,12 @@ struct Trial {
     /// The horizon experiment's T; 0 elsewhere.
     horizon: u32,
     spec: RunSpec,
+    /// Datasets uploaded before the workers start (inverse RL and its BC baselines).
+    datasets: Vec<(
+        String,
+        crate::domain::DatasetKind,
+        Vec<crate::domain::Transition>,
+    )>,
 }
 
 /// A finished trial: its run as the server reports it, and its final policy.
@@ -141,6 +150,7 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                 seed,
                 horizon,
                 spec,
+                datasets: Vec::new(),
             })
         };
         match name {
@@ -193,10 +203,94 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                 };
                 add("query-efficient", 0, thrifty);
             }
+            ExperimentName::Guitar => {
+                let datasets = maze_datasets(seed);
+                for (group, algorithm) in [
+                    ("MM", Algorithm::Mm),
+                    ("FILTER", Algorithm::Filter),
+                    ("GUITAR", Algorithm::Guitar),
+                    ("BC(πE)", Algorithm::BcExpert),
+                    ("BC(πE+πB)", Algorithm::BcMixed),
+                ] {
+                    let maze = EnvSpec {
+                        name: "maze".into(),
+                        seed,
+                        horizon: None,
+                        image: None,
+                    };
+                    let mut spec = RunSpec::for_env(maze, algorithm)?;
+                    spec.name = format!("experiment-{}-{seed}", algorithm.as_str());
+                    spec.seed = seed;
+                    spec.quota.episodes = 2;
+                    spec.evaluation_episodes = 1;
+                    spec.iterations = if algorithm.is_irl() { 10 } else { 1 };
+                    out.push(Trial {
+                        group: group.to_string(),
+                        seed,
+                        horizon: 0,
+                        spec,
+                        datasets: datasets.clone(),
+                    });
+                }
+            }
             ExperimentName::All => anyhow::bail!("`all` is run one experiment at a time"),
         }
     }
     Ok(out)
+}
+
+/// The maze's datasets: 20 expert demonstrations (the expert's world, through the door) and
+/// 20 episodes of the behaviour policy (the learner's world, the way round) trembling with
+/// probability 0.5.
+pub fn maze_datasets(
+    seed: u64,
+) -> Vec<(
+    String,
+    crate::domain::DatasetKind,
+    Vec<crate::domain::Transition>,
+)> {
+    use crate::domain::{DatasetKind, Transition};
+    use crate::envs::maze::{Maze, World};
+    use crate::envs::Env;
+    use rand::SeedableRng;
+    let record = |world: World, episodes: u64, tremble: f64| {
+        let mut maze = Maze::in_world(seed, None, world);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xB0B);
+        let mut out = Vec::new();
+        for episode in 0..episodes {
+            let mut observation = maze.reset(episode);
+            for t in 0..maze.horizon() {
+                let action = match world {
+                    World::Expert => maze.expert_action(),
+                    World::Learner => {
+                        Action::Discrete(maze.behaviour_action(tremble, &mut rng) as u32)
+                    }
+                };
+                let state = maze.simulator_state();
+                let next = maze.step(&action).observation;
+                out.push(Transition {
+                    episode,
+                    t,
+                    observation: std::mem::replace(&mut observation, next),
+                    action,
+                    simulator_state: state,
+                });
+            }
+        }
+        out
+    };
+    vec![
+        (
+            "expert".to_string(),
+            DatasetKind::Expert,
+            record(World::Expert, 20, 0.0),
+        ),
+        (
+            "offline".to_string(),
+            DatasetKind::Offline,
+            record(World::Learner, 20, 0.5),
+        ),
+    ]
 }
 
 pub async fn run(args: ExperimentArgs) -> anyhow::Result<()> {
@@ -206,6 +300,7 @@ pub async fn run(args: ExperimentArgs) -> anyhow::Result<()> {
             ExperimentName::Horizon,
             ExperimentName::Beta,
             ExperimentName::Gating,
+            ExperimentName::Guitar,
         ],
         one => vec![one],
     };
@@ -245,6 +340,7 @@ async fn run_one(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<
         ),
         ExperimentName::Gating => gating_report(&outcomes),
         ExperimentName::Horizon => horizon_report(&outcomes)?,
+        ExperimentName::Guitar => guitar_report(&outcomes),
         ExperimentName::All => unreachable!("split above"),
     };
     let stem = args.out.join(name.as_str());
@@ -314,6 +410,15 @@ async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result
                 .await
                 .with_context(|| format!("creating the {} run (seed {})", trial.group, trial.seed))?
                 .into_inner();
+            if !trial.datasets.is_empty() {
+                let mut rewards = pb::rewards_client::RewardsClient::new(worker::channel(
+                    &grpc_url,
+                    Some(&admin),
+                )?);
+                for (name, kind, transitions) in &trial.datasets {
+                    upload(&mut rewards, &created.id, name, *kind, transitions).await?;
+                }
+            }
             let options = WorkerOptions {
                 server: grpc_url.clone(),
                 run_id: created.id.clone(),
@@ -343,6 +448,48 @@ async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result
     }
     server.shutdown().await?;
     Ok(outcomes)
+}
+
+/// Streams a dataset to a run over `Rewards.UploadDataset`, 1,000 transitions a chunk.
+pub async fn upload(
+    rewards: &mut pb::rewards_client::RewardsClient<worker::AuthChannel>,
+    run_id: &str,
+    name: &str,
+    kind: crate::domain::DatasetKind,
+    transitions: &[crate::domain::Transition],
+) -> anyhow::Result<pb::DatasetInfo> {
+    let kind = match kind {
+        crate::domain::DatasetKind::Expert => pb::DatasetKind::Expert,
+        crate::domain::DatasetKind::Offline => pb::DatasetKind::Offline,
+    } as i32;
+    let chunks: Vec<pb::DatasetChunk> = transitions
+        .chunks(1000)
+        .enumerate()
+        .map(|(k, chunk)| pb::DatasetChunk {
+            run_id: run_id.to_string(),
+            name: if k == 0 {
+                name.to_string()
+            } else {
+                String::new()
+            },
+            kind,
+            transitions: chunk
+                .iter()
+                .map(|t| pb::Transition {
+                    episode: t.episode,
+                    t: t.t,
+                    observation: t.observation.clone(),
+                    action: Some(crate::server::convert::action_to_proto(&t.action)),
+                    simulator_state: t.simulator_state.clone(),
+                })
+                .collect(),
+        })
+        .collect();
+    Ok(rewards
+        .upload_dataset(tokio_stream::iter(chunks))
+        .await
+        .with_context(|| format!("uploading dataset {name:?} to {run_id}"))?
+        .into_inner())
 }
 
 struct Report {
@@ -476,6 +623,11 @@ fn curve_plot(curves: &[Curve], title: &str, x_label: &str, y_label: &str) -> Pl
 
 /// Markdown: one row per iteration, per group "mean ± std (data)".
 fn curve_table(curves: &[Curve], what: &str) -> String {
+    curve_table_with(curves, what, true)
+}
+
+/// [`curve_table`], with the training data in parentheses or not.
+fn curve_table_with(curves: &[Curve], what: &str, show_data: bool) -> String {
     let mut md = format!(
         "| iteration | {} |\n|---|{}\n",
         curves
@@ -490,15 +642,24 @@ fn curve_table(curves: &[Curve], what: &str) -> String {
         md.push_str(&format!("| {} |", k + 1));
         for (_, curve) in curves {
             match curve.get(k) {
-                Some(p) => md.push_str(&format!(" {:.2} ± {:.2} ({:.0}) |", p.mean, p.std, p.data)),
+                Some(p) if show_data => {
+                    md.push_str(&format!(" {:.2} ± {:.2} ({:.0}) |", p.mean, p.std, p.data))
+                }
+                Some(p) => md.push_str(&format!(" {:.2} ± {:.2} |", p.mean, p.std)),
                 None => md.push_str(" |"),
             }
         }
         md.push('\n');
     }
-    md.push_str(&format!(
-        "\nEach cell: {what}, mean ± standard deviation over seeds, with the mean number of training data (expert labels collected so far) in parentheses.\n"
-    ));
+    if show_data {
+        md.push_str(&format!(
+            "\nEach cell: {what}, mean ± standard deviation over seeds, with the mean number of training data (expert labels collected so far) in parentheses.\n"
+        ));
+    } else {
+        md.push_str(&format!(
+            "\nEach cell: {what}, mean ± standard deviation over seeds.\n"
+        ));
+    }
     md
 }
 
@@ -589,6 +750,67 @@ fn gating_report(outcomes: &[Outcome]) -> Report {
                 ),
             ),
         ],
+    }
+}
+
+fn guitar_report(outcomes: &[Outcome]) -> Report {
+    let returns = iteration_curves(outcomes, |s| {
+        s.evaluation.map_or(f64::NAN, |e| e.mean_return)
+    });
+    let mut md = String::from(
+        "True return on the blocked-path maze (the expert's 6-step route is closed to the learner; the way round pays at most 11), mean ± std over seeds:\n\n| algorithm | final return | solved (return > 0) |\n|---|---|---|\n",
+    );
+    for group in groups(outcomes) {
+        let finals: Vec<f64> = outcomes
+            .iter()
+            .filter(|o| o.trial.group == group)
+            .map(|o| {
+                o.run
+                    .iterations
+                    .last()
+                    .and_then(|s| s.evaluation)
+                    .map_or(f64::NAN, |e| e.mean_return)
+            })
+            .collect();
+        let solved = finals.iter().filter(|&&r| r > 0.0).count();
+        let (mean, std) = mean_std(&finals);
+        md.push_str(&format!(
+            "| {group} | {mean:.2} ± {std:.2} | {solved} of {} |\n",
+            finals.len()
+        ));
+    }
+    md.push_str("\nBy iteration (inverse RL; the BC baselines fit once):\n\n");
+    md.push_str(&curve_table_with(
+        &returns,
+        "true return of the version fit after the iteration",
+        false,
+    ));
+    let curves: Vec<Curve> = returns
+        .into_iter()
+        .map(|(group, points)| {
+            let points = points
+                .into_iter()
+                .enumerate()
+                .map(|(k, p)| Point {
+                    data: (k + 1) as f64,
+                    ..p
+                })
+                .collect();
+            (group, points)
+        })
+        .collect();
+    Report {
+        csv: raw_csv(outcomes),
+        markdown: md,
+        plots: vec![(
+            "",
+            curve_plot(
+                &curves,
+                "Blocked-path maze: true return by iteration",
+                "Outer iteration",
+                "True return",
+            ),
+        )],
     }
 }
 

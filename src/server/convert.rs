@@ -3,8 +3,8 @@
 
 use crate::domain::{
     Action, ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, Evaluation, ExpertKind,
-    FieldError, IterationSummary, Labeling, QueueOrder, Quota, Run, RunSpec, RunStatus, Step,
-    WebhookSpec,
+    FieldError, IrlOptions, IterationSummary, Labeling, QueueOrder, Quota, Run, RunSpec, RunStatus,
+    Step, WebhookSpec,
 };
 use crate::envs::EnvSpec;
 use crate::learn::cnn::{Cnn, CnnConfig};
@@ -85,11 +85,31 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
         Ok(pb::Algorithm::HgDagger) => Algorithm::HgDagger,
         Ok(pb::Algorithm::QueryEfficient) => Algorithm::QueryEfficient,
         Ok(pb::Algorithm::Dart) => Algorithm::Dart,
+        Ok(pb::Algorithm::Mm) => Algorithm::Mm,
+        Ok(pb::Algorithm::Filter) => Algorithm::Filter,
+        Ok(pb::Algorithm::Guitar) => Algorithm::Guitar,
+        Ok(pb::Algorithm::BcExpert) => Algorithm::BcExpert,
+        Ok(pb::Algorithm::BcMixed) => Algorithm::BcMixed,
         _ => {
             return Err(FieldError::new(
                 "algorithm",
-                "set one of ALGORITHM_BC, _DAGGER, _FORWARD, _SMILE, _HG_DAGGER, _QUERY_EFFICIENT, _DART",
+                "set one of ALGORITHM_BC, _DAGGER, _FORWARD, _SMILE, _HG_DAGGER, _QUERY_EFFICIENT, _DART, _MM, _FILTER, _GUITAR, _BC_EXPERT, _BC_MIXED",
             ))
+        }
+    };
+    let irl = {
+        let given = spec.irl.unwrap_or_default();
+        let d = IrlOptions::default();
+        IrlOptions {
+            reward_update: match pb::RewardUpdate::try_from(given.reward_update) {
+                Ok(pb::RewardUpdate::GradientDescent) => {
+                    crate::irl::reward::Update::GradientDescent
+                }
+                _ => crate::irl::reward::Update::MirrorDescent,
+            },
+            bound: given.bound.unwrap_or(d.bound),
+            learning_rate: given.learning_rate.unwrap_or(d.learning_rate),
+            expert_weight: given.expert_weight,
         }
     };
     let options = {
@@ -183,6 +203,7 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
         options,
         ensemble: spec.ensemble,
         online: spec.online,
+        irl,
     })
 }
 
@@ -231,6 +252,11 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             Algorithm::HgDagger => pb::Algorithm::HgDagger,
             Algorithm::QueryEfficient => pb::Algorithm::QueryEfficient,
             Algorithm::Dart => pb::Algorithm::Dart,
+            Algorithm::Mm => pb::Algorithm::Mm,
+            Algorithm::Filter => pb::Algorithm::Filter,
+            Algorithm::Guitar => pb::Algorithm::Guitar,
+            Algorithm::BcExpert => pb::Algorithm::BcExpert,
+            Algorithm::BcMixed => pb::Algorithm::BcMixed,
         } as i32,
         beta: Some(pb::BetaSchedule { kind: Some(beta) }),
         learner: Some(pb::Learner {
@@ -263,6 +289,15 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
         }),
         ensemble: spec.ensemble,
         online: spec.online,
+        irl: Some(pb::IrlOptions {
+            reward_update: match spec.irl.reward_update {
+                crate::irl::reward::Update::MirrorDescent => pb::RewardUpdate::MirrorDescent,
+                crate::irl::reward::Update::GradientDescent => pb::RewardUpdate::GradientDescent,
+            } as i32,
+            bound: Some(spec.irl.bound),
+            learning_rate: Some(spec.irl.learning_rate),
+            expert_weight: spec.irl.expert_weight,
+        }),
     }
 }
 

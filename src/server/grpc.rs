@@ -21,11 +21,11 @@ use crate::service::{BatchReceipt, Service};
 /// The most states one `Act` call may ask about.
 const MAX_ACT_STATES: usize = 65_536;
 
-type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+pub(crate) type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
 #[derive(Clone)]
 pub struct Grpc {
-    service: Arc<Service>,
+    pub(crate) service: Arc<Service>,
 }
 
 impl Grpc {
@@ -34,7 +34,11 @@ impl Grpc {
     }
 
     /// Checks the call's bearer token against what it needs.
-    fn authorize<T>(&self, request: &Request<T>, needed: Permission) -> Result<(), Status> {
+    pub(crate) fn authorize<T>(
+        &self,
+        request: &Request<T>,
+        needed: Permission,
+    ) -> Result<(), Status> {
         let header = request
             .metadata()
             .get("authorization")

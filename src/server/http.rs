@@ -26,7 +26,7 @@ use axum::extract::{FromRequestParts, Path, Query, State};
 use axum::http::request::Parts;
 use axum::http::{header, StatusCode};
 use axum::response::IntoResponse;
-use axum::routing::{get, post};
+use axum::routing::{delete, get, post};
 use axum::{Json, Router};
 use serde::Deserialize;
 
@@ -49,6 +49,12 @@ pub fn router(service: Arc<Service>) -> Router {
         .route("/v1/runs/{id}/queue/skip", post(skip))
         .route("/v1/runs/{id}/labels", post(submit_labels))
         .route("/v1/runs/{id}/scene", get(scene))
+        .route(
+            "/v1/runs/{id}/datasets",
+            get(list_datasets).post(upload_dataset),
+        )
+        .route("/v1/runs/{id}/datasets/{name}", delete(delete_dataset))
+        .route("/v1/runs/{id}/discriminator", get(get_discriminator))
         .route("/label", get(label_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
@@ -72,6 +78,71 @@ async fn create_run(
     let spec = body(spec)?;
     let run = service.create_run(spec).await?;
     Ok((StatusCode::CREATED, Json(run)))
+}
+
+/// `{"name": …, "kind": "expert" | "offline", "transitions": [{"episode", "t", "observation",
+/// "action": {"discrete": 2} | {"continuous": […]}, "simulator_state"}]}`.
+#[derive(Deserialize)]
+struct DatasetUpload {
+    name: String,
+    kind: crate::domain::DatasetKind,
+    transitions: Vec<crate::domain::Transition>,
+}
+
+async fn upload_dataset(
+    State(service): State<Arc<Service>>,
+    _auth: Auth<AdministerNeed>,
+    Path(id): Path<String>,
+    upload: Result<Json<DatasetUpload>, JsonRejection>,
+) -> Result<(StatusCode, Json<crate::domain::DatasetInfo>), ApiError> {
+    let upload = body(upload)?;
+    let run = service.run(&id)?;
+    let info = service
+        .upload_dataset(&run, &upload.name, upload.kind, upload.transitions)
+        .await?;
+    Ok((StatusCode::CREATED, Json(info)))
+}
+
+async fn list_datasets(
+    State(service): State<Arc<Service>>,
+    _auth: Auth<ReadNeed>,
+    Path(id): Path<String>,
+) -> Result<Json<Vec<crate::domain::DatasetInfo>>, ApiError> {
+    let run = service.run(&id)?;
+    Ok(Json(service.list_datasets(&run).await?))
+}
+
+async fn delete_dataset(
+    State(service): State<Arc<Service>>,
+    _auth: Auth<AdministerNeed>,
+    Path((id, name)): Path<(String, String)>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let run = service.run(&id)?;
+    let transitions = service.delete_dataset(&run, &name).await?;
+    Ok(Json(
+        serde_json::json!({ "deleted": name, "transitions": transitions }),
+    ))
+}
+
+async fn get_discriminator(
+    State(service): State<Arc<Service>>,
+    _auth: Auth<ReadNeed>,
+    Path(id): Path<String>,
+    query: Result<Query<PolicyQuery>, QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
+    let run = service.run(&id)?;
+    let d = run.discriminator(query.version)?;
+    Ok(Json(serde_json::json!({
+        "run_id": run.id,
+        "version": d.version,
+        "iteration": d.iteration,
+        "update": d.reward.update,
+        "bound": d.reward.bound,
+        "weights": d.reward.weights,
+        "report": d.report,
+        "created_at_ms": d.created_at_ms,
+    })))
 }
 
 async fn list_runs(State(service): State<Arc<Service>>, _auth: Auth<ReadNeed>) -> Json<Vec<Run>> {

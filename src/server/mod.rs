@@ -4,6 +4,7 @@
 pub mod convert;
 pub mod grpc;
 pub mod http;
+pub mod rewards;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -152,6 +153,9 @@ pub async fn start_with_clock(
     health_reporter
         .set_serving::<pb::policies_server::PoliciesServer<grpc::Grpc>>()
         .await;
+    health_reporter
+        .set_serving::<pb::rewards_server::RewardsServer<grpc::Grpc>>()
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -173,7 +177,12 @@ pub async fn start_with_clock(
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )
         .add_service(
-            pb::policies_server::PoliciesServer::new(grpc)
+            pb::policies_server::PoliciesServer::new(grpc.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .add_service(
+            pb::rewards_server::RewardsServer::new(grpc)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )

@@ -7,6 +7,7 @@
 //! cursor and the iteration counters commit together or not at all.
 
 pub mod codec;
+pub mod datasets;
 pub mod queue;
 
 use std::path::{Path, PathBuf};
@@ -40,6 +41,9 @@ pub enum StoreError {
     Sql(#[from] sqlx::Error),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    /// Something with that name exists already.
+    #[error("{0}")]
+    Exists(String),
 }
 
 /// How durable a commit is. `Normal` (WAL) survives a crash of the process; `Full` also

@@ -1,0 +1,287 @@
+//! The gRPC `Rewards` service: datasets, the learned reward and reset states.
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::convert::action_from_proto;
+use super::grpc::{BoxStream, Grpc};
+use crate::auth::Permission;
+use crate::domain::{ApiError, DatasetInfo, DatasetKind, FieldError, Transition};
+use crate::irl::service::{ResetDistribution, ResetRequest};
+use crate::irl::Discriminator;
+use crate::proto as pb;
+
+fn invalid(err: FieldError) -> Status {
+    ApiError::InvalidArgument(err).into()
+}
+
+fn kind_to_proto(kind: DatasetKind) -> pb::DatasetKind {
+    match kind {
+        DatasetKind::Expert => pb::DatasetKind::Expert,
+        DatasetKind::Offline => pb::DatasetKind::Offline,
+    }
+}
+
+fn info_to_proto(info: &DatasetInfo) -> pb::DatasetInfo {
+    pb::DatasetInfo {
+        name: info.name.clone(),
+        kind: kind_to_proto(info.kind) as i32,
+        transitions: info.transitions,
+        episodes: info.episodes,
+        created_at_ms: info.created_at_ms,
+    }
+}
+
+pub fn discriminator_to_proto(run_id: &str, d: &Discriminator) -> pb::Discriminator {
+    let report = d.report.unwrap_or(crate::irl::reward::StepReport {
+        expert_value: 0.0,
+        learner_value: 0.0,
+        ipm_gap: 0.0,
+        loss: 0.0,
+        learning_rate: d.reward.learning_rate,
+    });
+    pb::Discriminator {
+        run_id: run_id.to_string(),
+        version: d.version,
+        iteration: d.iteration,
+        update: match d.reward.update {
+            crate::irl::reward::Update::MirrorDescent => pb::RewardUpdate::MirrorDescent,
+            crate::irl::reward::Update::GradientDescent => pb::RewardUpdate::GradientDescent,
+        } as i32,
+        bound: d.reward.bound,
+        weights: d.reward.weights.clone(),
+        expert_value: report.expert_value,
+        learner_value: report.learner_value,
+        ipm_gap: report.ipm_gap,
+        loss: report.loss,
+        learning_rate: report.learning_rate,
+        created_at_ms: d.created_at_ms,
+    }
+}
+
+#[tonic::async_trait]
+impl pb::rewards_server::Rewards for Grpc {
+    async fn upload_dataset(
+        &self,
+        request: Request<Streaming<pb::DatasetChunk>>,
+    ) -> Result<Response<pb::DatasetInfo>, Status> {
+        self.authorize(&request, Permission::Administer)?;
+        let mut chunks = request.into_inner();
+        let mut header: Option<(String, String, DatasetKind)> = None;
+        let mut transitions = Vec::new();
+        let mut run = None;
+        while let Some(chunk) = chunks.message().await? {
+            if header.is_none() {
+                let kind =
+                    match pb::DatasetKind::try_from(chunk.kind) {
+                        Ok(pb::DatasetKind::Expert) => DatasetKind::Expert,
+                        Ok(pb::DatasetKind::Offline) => DatasetKind::Offline,
+                        _ => return Err(invalid(FieldError::new(
+                            "kind",
+                            "set DATASET_KIND_EXPERT or DATASET_KIND_OFFLINE in the first chunk",
+                        ))),
+                    };
+                run = Some(self.service.run(&chunk.run_id)?);
+                header = Some((chunk.run_id.clone(), chunk.name.clone(), kind));
+            }
+            let handle = run.as_ref().ok_or_else(|| Status::internal("no run"))?;
+            let space = &handle.spec.action_space;
+            for t in chunk.transitions {
+                let at = transitions.len();
+                let action = t.action.as_ref().ok_or_else(|| {
+                    invalid(FieldError::new(
+                        format!("transitions[{at}].action"),
+                        "is required",
+                    ))
+                })?;
+                let action = action_from_proto(action, space)
+                    .map_err(|e| invalid(e.within(&format!("transitions[{at}].action"))))?;
+                transitions.push(Transition {
+                    episode: t.episode,
+                    t: t.t,
+                    observation: t.observation,
+                    action,
+                    simulator_state: t.simulator_state,
+                });
+                if transitions.len() > crate::domain::dataset::MAX_DATASET_TRANSITIONS {
+                    return Err(invalid(FieldError::new(
+                        "transitions",
+                        "the dataset is over the limit of 1000000 transitions",
+                    )));
+                }
+            }
+        }
+        let (Some((_, name, kind)), Some(run)) = (header, run) else {
+            return Err(invalid(FieldError::new(
+                "chunks",
+                "the stream sent no chunk",
+            )));
+        };
+        let info = self
+            .service
+            .upload_dataset(&run, &name, kind, transitions)
+            .await?;
+        Ok(Response::new(info_to_proto(&info)))
+    }
+
+    async fn list_datasets(
+        &self,
+        request: Request<pb::ListDatasetsRequest>,
+    ) -> Result<Response<pb::ListDatasetsResponse>, Status> {
+        self.authorize(&request, Permission::Read)?;
+        let run = self.service.run(&request.get_ref().run_id)?;
+        let datasets = self.service.list_datasets(&run).await?;
+        Ok(Response::new(pb::ListDatasetsResponse {
+            datasets: datasets.iter().map(info_to_proto).collect(),
+        }))
+    }
+
+    async fn delete_dataset(
+        &self,
+        request: Request<pb::DeleteDatasetRequest>,
+    ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
+        self.authorize(&request, Permission::Administer)?;
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let transitions = self.service.delete_dataset(&run, &request.name).await?;
+        Ok(Response::new(pb::DeleteDatasetResponse { transitions }))
+    }
+
+    async fn reward(
+        &self,
+        request: Request<pb::RewardRequest>,
+    ) -> Result<Response<pb::RewardResponse>, Status> {
+        self.authorize(&request, Permission::Rollout)?;
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let actions = request
+            .actions
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                action_from_proto(a, &run.spec.action_space)
+                    .map_err(|e| invalid(e.within(&format!("actions[{i}]"))))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let (version, rewards) =
+            self.service
+                .rewards(&run, &request.observations, &actions, request.version)?;
+        Ok(Response::new(pb::RewardResponse { version, rewards }))
+    }
+
+    async fn get_discriminator(
+        &self,
+        request: Request<pb::GetDiscriminatorRequest>,
+    ) -> Result<Response<pb::Discriminator>, Status> {
+        self.authorize(&request, Permission::Read)?;
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let d = run.discriminator(request.version)?;
+        Ok(Response::new(discriminator_to_proto(&run.id, &d)))
+    }
+
+    type WatchDiscriminatorStream = BoxStream<pb::Discriminator>;
+
+    async fn watch_discriminator(
+        &self,
+        request: Request<pb::WatchDiscriminatorRequest>,
+    ) -> Result<Response<Self::WatchDiscriminatorStream>, Status> {
+        self.authorize(&request, Permission::Read)?;
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let mut changes = run.subscribe_discriminator();
+        let mut states = run.subscribe();
+        let (tx, rx) = mpsc::channel(8);
+        let shutdown = self.service.shutdown.clone();
+        tokio::spawn(async move {
+            // From 0: the current version first; else every version after the one given.
+            let mut sent = request.after_version;
+            let mut current_first = request.after_version == 0;
+            loop {
+                let newest = *changes.borrow_and_update();
+                let versions: Vec<u32> = if current_first {
+                    vec![newest]
+                } else {
+                    (sent + 1..=newest).collect()
+                };
+                current_first = false;
+                for version in versions {
+                    let found = if version == newest {
+                        Ok(run.newest_discriminator())
+                    } else {
+                        run.discriminator(version)
+                    };
+                    if let Ok(d) = found {
+                        if tx
+                            .send(Ok(discriminator_to_proto(&run.id, &d)))
+                            .await
+                            .is_err()
+                        {
+                            return;
+                        }
+                    }
+                    sent = version;
+                }
+                if states.borrow_and_update().status == crate::domain::RunStatus::Completed {
+                    return;
+                }
+                tokio::select! {
+                    changed = changes.changed() => if changed.is_err() { return },
+                    changed = states.changed() => if changed.is_err() { return },
+                    _ = shutdown.cancelled() => {
+                        let _ = tx.send(Err(Status::unavailable("the server is shutting down"))).await;
+                        return;
+                    }
+                    _ = tx.closed() => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn sample_resets(
+        &self,
+        request: Request<pb::SampleResetsRequest>,
+    ) -> Result<Response<pb::SampleResetsResponse>, Status> {
+        self.authorize(&request, Permission::Rollout)?;
+        let request = request.into_inner();
+        let run = self.service.run(&request.run_id)?;
+        let distribution = match pb::ResetDistribution::try_from(request.distribution) {
+            Ok(pb::ResetDistribution::Start) => ResetDistribution::Start,
+            Ok(pb::ResetDistribution::Expert) => ResetDistribution::Expert,
+            Ok(pb::ResetDistribution::Mixture) => ResetDistribution::Mixture,
+            _ => {
+                return Err(invalid(FieldError::new(
+                    "distribution",
+                    "set RESET_DISTRIBUTION_START, _EXPERT or _MIXTURE",
+                )))
+            }
+        };
+        let (states, expert_weight) = self
+            .service
+            .sample_resets(
+                &run,
+                &ResetRequest {
+                    n: request.n,
+                    distribution,
+                    expert_weight: request.expert_weight,
+                    seed: request.seed,
+                    roll_in: request.roll_in,
+                },
+            )
+            .await?;
+        Ok(Response::new(pb::SampleResetsResponse {
+            states: states
+                .into_iter()
+                .map(|s| pb::ResetState {
+                    observation: s.observation,
+                    simulator_state: s.simulator_state,
+                    t: s.t,
+                    source: s.source.map_or(pb::DatasetKind::Unspecified, kind_to_proto) as i32,
+                })
+                .collect(),
+            expert_weight,
+        }))
+    }
+}

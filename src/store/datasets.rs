@@ -1,0 +1,242 @@
+//! The uploaded datasets of GUITAR, FILTER, MM and the BC baselines, and the versions of a
+//! run's learned reward.
+
+use sqlx::{QueryBuilder, Row};
+
+use super::codec::{decode_action, decode_f32s, encode_action, encode_f32s};
+use super::{Store, StoreError};
+use crate::domain::{ActionSpace, DatasetInfo, DatasetKind, Transition};
+
+/// Rows per multi-row INSERT (7 values each, well under SQLite's variable limit).
+const ROWS_PER_INSERT: usize = 1000;
+
+/// A stored discriminator version, as JSON.
+#[derive(Debug, Clone)]
+pub struct StoredDiscriminator {
+    pub version: u32,
+    pub iteration: u32,
+    pub state: String,
+    pub report: String,
+    pub created_at_ms: i64,
+}
+
+fn info(row: &sqlx::sqlite::SqliteRow) -> Result<DatasetInfo, StoreError> {
+    let kind: String = row.try_get("kind")?;
+    Ok(DatasetInfo {
+        name: row.try_get("name")?,
+        kind: DatasetKind::parse(&kind)
+            .ok_or_else(|| StoreError::Corrupt(format!("dataset kind {kind:?}")))?,
+        transitions: row.try_get::<i64, _>("transitions")? as u64,
+        episodes: row.try_get::<i64, _>("episodes")? as u64,
+        created_at_ms: row.try_get("created_at_ms")?,
+    })
+}
+
+impl Store {
+    /// Stores a dataset and all its transitions in one transaction; a name the run already
+    /// uses is refused.
+    pub async fn create_dataset(
+        &self,
+        run_key: i64,
+        name: &str,
+        kind: DatasetKind,
+        transitions: &[Transition],
+        now_ms: i64,
+    ) -> Result<DatasetInfo, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let taken: Option<i64> =
+            sqlx::query_scalar("SELECT key FROM datasets WHERE run_key = ? AND name = ?")
+                .bind(run_key)
+                .bind(name)
+                .fetch_optional(&mut *tx)
+                .await?;
+        if taken.is_some() {
+            return Err(StoreError::Exists(format!(
+                "name: the run already has a dataset {name:?}; delete it first or pick another name"
+            )));
+        }
+        let mut episodes: Vec<u64> = transitions.iter().map(|t| t.episode).collect();
+        episodes.sort_unstable();
+        episodes.dedup();
+        let key: i64 = sqlx::query_scalar(
+            "INSERT INTO datasets (run_key, name, kind, transitions, episodes, created_at_ms)
+             VALUES (?, ?, ?, ?, ?, ?) RETURNING key",
+        )
+        .bind(run_key)
+        .bind(name)
+        .bind(kind.as_str())
+        .bind(transitions.len() as i64)
+        .bind(episodes.len() as i64)
+        .bind(now_ms)
+        .fetch_one(&mut *tx)
+        .await?;
+        for chunk in transitions.chunks(ROWS_PER_INSERT) {
+            let mut insert = QueryBuilder::new(
+                "INSERT INTO dataset_rows (dataset_key, episode, t, observation, action, simulator_state) ",
+            );
+            insert.push_values(chunk, |mut row, t| {
+                row.push_bind(key)
+                    .push_bind(t.episode as i64)
+                    .push_bind(t.t)
+                    .push_bind(encode_f32s(&t.observation))
+                    .push_bind(encode_action(&t.action))
+                    .push_bind(
+                        (!t.simulator_state.is_empty()).then(|| encode_f32s(&t.simulator_state)),
+                    );
+            });
+            insert.build().execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok(DatasetInfo {
+            name: name.to_string(),
+            kind,
+            transitions: transitions.len() as u64,
+            episodes: episodes.len() as u64,
+            created_at_ms: now_ms,
+        })
+    }
+
+    pub async fn list_datasets(&self, run_key: i64) -> Result<Vec<DatasetInfo>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT name, kind, transitions, episodes, created_at_ms FROM datasets
+             WHERE run_key = ? ORDER BY key",
+        )
+        .bind(run_key)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter().map(info).collect()
+    }
+
+    /// Removes a dataset and its transitions; `None` when the run has no such dataset.
+    pub async fn delete_dataset(
+        &self,
+        run_key: i64,
+        name: &str,
+    ) -> Result<Option<u64>, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let found: Option<(i64, i64)> =
+            sqlx::query_as("SELECT key, transitions FROM datasets WHERE run_key = ? AND name = ?")
+                .bind(run_key)
+                .bind(name)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((key, transitions)) = found else {
+            return Ok(None);
+        };
+        sqlx::query("DELETE FROM dataset_rows WHERE dataset_key = ?")
+            .bind(key)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM datasets WHERE key = ?")
+            .bind(key)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(Some(transitions as u64))
+    }
+
+    /// Every transition of the run's datasets of `kind`, in upload order.
+    pub async fn dataset_transitions(
+        &self,
+        run_key: i64,
+        kind: DatasetKind,
+        space: &ActionSpace,
+    ) -> Result<Vec<Transition>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT r.episode, r.t, r.observation, r.action, r.simulator_state
+             FROM dataset_rows r JOIN datasets d ON d.key = r.dataset_key
+             WHERE d.run_key = ? AND d.kind = ? ORDER BY r.id",
+        )
+        .bind(run_key)
+        .bind(kind.as_str())
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                let observation: Vec<u8> = row.try_get("observation")?;
+                let action: Vec<u8> = row.try_get("action")?;
+                let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
+                Ok(Transition {
+                    episode: row.try_get::<i64, _>("episode")? as u64,
+                    t: row.try_get::<i64, _>("t")? as u32,
+                    observation: decode_f32s(&observation)
+                        .ok_or_else(|| StoreError::Corrupt("a dataset observation".into()))?,
+                    action: decode_action(&action, space)
+                        .ok_or_else(|| StoreError::Corrupt("a dataset action".into()))?,
+                    simulator_state: state.as_deref().and_then(decode_f32s).unwrap_or_default(),
+                })
+            })
+            .collect()
+    }
+
+    /// The time step and observation of every step collected under `iteration`'s policy
+    /// (labeled or not): the learner's side of the reward's loss.
+    pub async fn iteration_states(
+        &self,
+        run_key: i64,
+        iteration: u32,
+    ) -> Result<Vec<(u32, Vec<f32>)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT t, observation FROM steps WHERE run_key = ? AND iteration = ? ORDER BY id",
+        )
+        .bind(run_key)
+        .bind(iteration)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                let observation: Vec<u8> = row.try_get("observation")?;
+                Ok((
+                    row.try_get::<i64, _>("t")? as u32,
+                    decode_f32s(&observation)
+                        .ok_or_else(|| StoreError::Corrupt("a step observation".into()))?,
+                ))
+            })
+            .collect()
+    }
+
+    pub async fn save_discriminator(
+        &self,
+        run_key: i64,
+        stored: &StoredDiscriminator,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT OR REPLACE INTO discriminators (run_key, version, iteration, state, report, created_at_ms)
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(run_key)
+        .bind(stored.version)
+        .bind(stored.iteration)
+        .bind(&stored.state)
+        .bind(&stored.report)
+        .bind(stored.created_at_ms)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    /// Every stored discriminator version of a run, oldest first.
+    pub async fn discriminators(
+        &self,
+        run_key: i64,
+    ) -> Result<Vec<StoredDiscriminator>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT version, iteration, state, report, created_at_ms FROM discriminators
+             WHERE run_key = ? ORDER BY version",
+        )
+        .bind(run_key)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                Ok(StoredDiscriminator {
+                    version: row.try_get::<i64, _>("version")? as u32,
+                    iteration: row.try_get::<i64, _>("iteration")? as u32,
+                    state: row.try_get("state")?,
+                    report: row.try_get("report")?,
+                    created_at_ms: row.try_get("created_at_ms")?,
+                })
+            })
+            .collect()
+    }
+}
