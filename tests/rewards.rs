@@ -1,0 +1,492 @@
+//! GUITAR, FILTER and MM through a real server: datasets over gRPC and HTTP, the learned
+//! reward, reset sampling, the server's own RL player, and a client that runs its own RL.
+
+mod common;
+
+use std::sync::Arc;
+
+use apprentice::domain::{Action, Algorithm, DatasetKind, RunSpec};
+use apprentice::envs::maze::{Maze, Tabular, CELLS};
+use apprentice::envs::{Env, EnvSpec};
+use apprentice::experiment::{maze_datasets, upload};
+use apprentice::proto as pb;
+use apprentice::server::convert::{action_to_proto, run_spec_to_proto};
+use apprentice::worker::{self, AuthChannel, WorkerOptions, WorkerStats};
+use common::*;
+use tokio_util::sync::CancellationToken;
+use tonic::Code;
+
+fn maze_spec(algorithm: Algorithm, iterations: u32) -> RunSpec {
+    let maze = EnvSpec {
+        name: "maze".into(),
+        seed: 1,
+        horizon: None,
+        image: None,
+    };
+    let mut spec = RunSpec::for_env(maze, algorithm).expect("the maze is built in");
+    spec.iterations = iterations;
+    spec.quota.episodes = 2;
+    spec.evaluation_episodes = 1;
+    spec.seed = 1;
+    spec
+}
+
+fn rewards(app: &TestApp) -> pb::rewards_client::RewardsClient<AuthChannel> {
+    pb::rewards_client::RewardsClient::new(app.channel.clone())
+}
+
+async fn with_datasets(app: &TestApp, spec: RunSpec) -> pb::Run {
+    let run = create_run(app, run_spec_to_proto(&spec)).await;
+    let mut client = rewards(app);
+    for (name, kind, transitions) in maze_datasets(1) {
+        upload(&mut client, &run.id, &name, kind, &transitions)
+            .await
+            .expect("the dataset uploads");
+    }
+    run
+}
+
+async fn drive(app: &TestApp, run_id: &str) -> pb::Run {
+    let options = WorkerOptions {
+        server: app.server.grpc_url(),
+        run_id: run_id.to_string(),
+        env: None,
+        workers: 1,
+        batch_steps: 64,
+        name: "irl-test".into(),
+        token: Some(WORKER_TOKEN.into()),
+    };
+    tokio::time::timeout(
+        std::time::Duration::from_secs(120),
+        worker::run_workers(
+            options,
+            CancellationToken::new(),
+            Arc::new(WorkerStats::default()),
+        ),
+    )
+    .await
+    .expect("the run completes within the guard timeout")
+    .expect("the workers finish");
+    get_run(app, run_id).await
+}
+
+fn final_return(run: &pb::Run) -> f64 {
+    run.iterations
+        .last()
+        .and_then(|s| s.evaluation.as_ref())
+        .map_or(f64::NAN, |e| e.mean_return)
+}
+
+#[tokio::test]
+async fn datasets_upload_list_and_delete_over_grpc_and_http_and_bad_ones_leave_nothing() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, run_spec_to_proto(&maze_spec(Algorithm::Guitar, 1))).await;
+    let mut client = rewards(&app);
+    let data = maze_datasets(1);
+    let (_, _, expert) = &data[0];
+    let info = upload(&mut client, &run.id, "demos", DatasetKind::Expert, expert)
+        .await
+        .expect("uploads");
+    assert_eq!(info.transitions, expert.len() as u64);
+    assert_eq!(info.episodes, 20);
+
+    // The same name again is a conflict; a bad transition names its field; neither stores.
+    let status = upload(&mut client, &run.id, "demos", DatasetKind::Expert, expert)
+        .await
+        .expect_err("the name is taken");
+    assert!(
+        format!("{status:#}").contains("already has a dataset"),
+        "{status:#}"
+    );
+    let mut bad = expert.clone();
+    bad[3].observation.pop();
+    let status = upload(&mut client, &run.id, "broken", DatasetKind::Offline, &bad)
+        .await
+        .expect_err("a short observation");
+    let message = format!("{status:#}");
+    assert!(message.contains("transitions[3].observation"), "{message}");
+    bad[3].observation.push(0.0);
+    bad[5].action = Action::Discrete(9);
+    let status = upload(&mut client, &run.id, "broken", DatasetKind::Offline, &bad)
+        .await
+        .expect_err("an action outside the space");
+    assert!(format!("{status:#}").contains("transitions[5].action"));
+
+    // HTTP sees the same datasets and can add and remove one.
+    let http = http();
+    let base = format!("{}/v1/runs/{}/datasets", app.server.http_url(), run.id);
+    let listed: serde_json::Value = http
+        .get(&base)
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json");
+    assert_eq!(listed.as_array().map(Vec::len), Some(1));
+    let (_, _, offline) = &data[1];
+    let created = http
+        .post(&base)
+        .json(&serde_json::json!({"name": "wander", "kind": "offline", "transitions": offline}))
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(created.status(), 201);
+    let listed = rewards(&app)
+        .list_datasets(pb::ListDatasetsRequest {
+            run_id: run.id.clone(),
+        })
+        .await
+        .expect("list")
+        .into_inner();
+    let names: Vec<&str> = listed.datasets.iter().map(|d| d.name.as_str()).collect();
+    assert_eq!(names, ["demos", "wander"]);
+    let deleted = http
+        .delete(format!("{base}/wander"))
+        .send()
+        .await
+        .expect("delete");
+    assert_eq!(deleted.status(), 200);
+    let missing = http
+        .delete(format!("{base}/wander"))
+        .send()
+        .await
+        .expect("delete");
+    assert_eq!(missing.status(), 404);
+    let listed = rewards(&app)
+        .list_datasets(pb::ListDatasetsRequest {
+            run_id: run.id.clone(),
+        })
+        .await
+        .expect("list")
+        .into_inner();
+    assert_eq!(listed.datasets.len(), 1);
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn sample_resets_draws_from_the_right_pools_in_the_right_proportions() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = with_datasets(&app, maze_spec(Algorithm::Guitar, 1)).await;
+    let sample = |distribution: pb::ResetDistribution, weight: Option<f64>, roll_in: bool| {
+        let mut client = rewards(&app);
+        let run_id = run.id.clone();
+        async move {
+            client
+                .sample_resets(pb::SampleResetsRequest {
+                    run_id,
+                    n: 4000,
+                    distribution: distribution as i32,
+                    expert_weight: weight,
+                    seed: 3,
+                    roll_in,
+                })
+                .await
+        }
+    };
+    let share = |states: &[pb::ResetState]| {
+        states
+            .iter()
+            .filter(|s| s.source == pb::DatasetKind::Expert as i32)
+            .count() as f64
+            / states.len() as f64
+    };
+
+    // 20 expert and 20 offline episodes of 20 steps: the pooled share is one half.
+    let pooled = sample(pb::ResetDistribution::Mixture, None, false)
+        .await
+        .expect("mixture")
+        .into_inner();
+    assert_eq!(pooled.expert_weight, 0.5);
+    assert!(
+        (share(&pooled.states) - 0.5).abs() < 0.03,
+        "{}",
+        share(&pooled.states)
+    );
+    let quarter = sample(pb::ResetDistribution::Mixture, Some(0.25), false)
+        .await
+        .expect("mixture")
+        .into_inner();
+    assert!(
+        (share(&quarter.states) - 0.25).abs() < 0.03,
+        "{}",
+        share(&quarter.states)
+    );
+    let expert = sample(pb::ResetDistribution::Expert, None, false)
+        .await
+        .expect("expert")
+        .into_inner();
+    assert_eq!(share(&expert.states), 1.0);
+    // Expert states lie on the expert's route: the top corridor and the goal.
+    let maze = Maze::new(1, None);
+    for state in &expert.states {
+        let cell = maze.state_of(&state.observation).expect("a maze cell");
+        assert!(cell < 7, "cell {cell} is off the expert's top-row route");
+    }
+    let starts = sample(pb::ResetDistribution::Start, None, false)
+        .await
+        .expect("start")
+        .into_inner();
+    assert!(starts
+        .states
+        .iter()
+        .all(|s| s.t == 0 && maze.state_of(&s.observation) == Some(maze.start())));
+    // The BC roll-in reaches states of the learner's world at random steps.
+    let rolled = sample(pb::ResetDistribution::Mixture, None, true)
+        .await
+        .expect("roll-in")
+        .into_inner();
+    assert!(rolled
+        .states
+        .iter()
+        .all(|s| maze.state_of(&s.observation).is_some() && s.t < 20));
+    assert!(rolled.states.iter().any(|s| s.t > 0));
+
+    // Bad requests name their field.
+    let status = rewards(&app)
+        .sample_resets(pb::SampleResetsRequest {
+            run_id: run.id.clone(),
+            n: 0,
+            distribution: pb::ResetDistribution::Expert as i32,
+            ..Default::default()
+        })
+        .await
+        .expect_err("n = 0");
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().starts_with("n:"), "{}", status.message());
+    let lonely = create_run(&app, run_spec_to_proto(&maze_spec(Algorithm::Guitar, 1))).await;
+    let status = rewards(&app)
+        .sample_resets(pb::SampleResetsRequest {
+            run_id: lonely.id.clone(),
+            n: 10,
+            distribution: pb::ResetDistribution::Mixture as i32,
+            ..Default::default()
+        })
+        .await
+        .expect_err("no datasets");
+    assert!(
+        status.message().starts_with("distribution:"),
+        "{}",
+        status.message()
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn guitar_finds_the_way_round_that_filter_and_mm_miss() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let mut returns = Vec::new();
+    for algorithm in [Algorithm::Mm, Algorithm::Filter, Algorithm::Guitar] {
+        let run = with_datasets(&app, maze_spec(algorithm, 2)).await;
+        let finished = drive(&app, &run.id).await;
+        returns.push((algorithm, final_return(&finished)));
+
+        // The reward after two outer iterations, as GetDiscriminator reports it.
+        let d = rewards(&app)
+            .get_discriminator(pb::GetDiscriminatorRequest {
+                run_id: run.id.clone(),
+                version: 0,
+            })
+            .await
+            .expect("discriminator")
+            .into_inner();
+        assert_eq!((d.version, d.iteration), (2, 2));
+        assert_eq!(d.weights.len(), CELLS);
+        assert!(d.weights.iter().map(|w| w.abs()).sum::<f64>() <= d.bound + 1e-9);
+        assert!(
+            d.loss <= d.ipm_gap + 1e-9,
+            "no reward in the class beats the IPM"
+        );
+        assert!((d.loss - (d.expert_value - d.learner_value)).abs() < 1e-9);
+        // The goal, where the expert spends most of its time, pays the most.
+        let goal = 6;
+        let best = (0..CELLS)
+            .max_by(|&a, &b| d.weights[a].total_cmp(&d.weights[b]))
+            .expect("cells");
+        assert_eq!(best, goal, "{:?}", d.weights);
+        // Reward answers with the same weights.
+        let maze = Maze::new(1, None);
+        let probe: Vec<f32> = [goal, maze.start()]
+            .iter()
+            .flat_map(|&s| maze.observation_of(s))
+            .collect();
+        let answer = rewards(&app)
+            .reward(pb::RewardRequest {
+                run_id: run.id.clone(),
+                observations: probe,
+                actions: vec![],
+                version: 0,
+            })
+            .await
+            .expect("reward")
+            .into_inner();
+        assert_eq!(answer.version, 2);
+        assert_eq!(answer.rewards, [d.weights[goal], d.weights[maze.start()]]);
+    }
+    let by = |a: Algorithm| returns.iter().find(|(b, _)| *b == a).map(|(_, r)| *r);
+    assert!(by(Algorithm::Guitar) > Some(9.0), "{returns:?}");
+    assert_eq!(by(Algorithm::Filter), Some(0.0), "{returns:?}");
+    assert_eq!(by(Algorithm::Mm), Some(0.0), "{returns:?}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+/// Streams `episodes` episodes of the maze under `actions[t][s]` as a worker would.
+async fn stream_rollouts(app: &TestApp, run_id: &str, actions: &[Vec<usize>], episodes: u64) {
+    let session = app
+        .rollouts()
+        .open_session(pb::OpenSessionRequest {
+            run_id: run_id.to_string(),
+            worker: "client-rl".into(),
+            session_id: String::new(),
+        })
+        .await
+        .expect("session")
+        .into_inner();
+    let mut maze = Maze::new(1, None);
+    let mut steps = Vec::new();
+    for episode in 1..=episodes {
+        let mut observation = maze.reset(episode);
+        for t in 0..maze.horizon() {
+            let action = Action::Discrete(actions[t as usize][maze.cell()] as u32);
+            let transition = maze.step(&action);
+            steps.push(pb::Step {
+                episode,
+                t,
+                observation: std::mem::replace(&mut observation, transition.observation),
+                executed_action: Some(action_to_proto(&action)),
+                reward: transition.reward,
+                done: transition.done,
+                policy_version: session.policy_version,
+                aggregate: Some(false),
+                ..Default::default()
+            });
+        }
+    }
+    let acks = stream(app, vec![batch(&session.session_id, 1, steps)]).await;
+    assert!(acks[0].is_ok(), "{:?}", acks[0]);
+}
+
+#[tokio::test]
+async fn a_client_running_its_own_rl_with_reward_and_sample_resets_improves_the_true_return() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = with_datasets(&app, maze_spec(Algorithm::Guitar, 3)).await;
+    let maze = Maze::new(1, None);
+    let horizon = maze.horizon() as usize;
+    let true_return = |actions: &[Vec<usize>]| {
+        let mut s = maze.start();
+        let mut total = 0.0;
+        for row in actions {
+            s = maze.next(s, row[s]);
+            total += maze.reward(s);
+        }
+        total
+    };
+    // The client's own policy, "up" everywhere: it never leaves S.
+    let mut policy = vec![vec![0usize; CELLS]; horizon];
+    assert_eq!(true_return(&policy), 0.0);
+
+    // Its rollouts drive the reward player: one outer iteration.
+    stream_rollouts(&app, &run.id, &policy, 2).await;
+    wait_for_version(&app, &run.id, 1).await;
+
+    // Its RL: the reward of every cell from Reward, reset states from GUITAR's mixture, and a
+    // backward sweep over the sampled (t, state) pairs with the client's own simulator.
+    let cells: Vec<f32> = (0..CELLS).flat_map(|s| maze.observation_of(s)).collect();
+    let reward = rewards(&app)
+        .reward(pb::RewardRequest {
+            run_id: run.id.clone(),
+            observations: cells,
+            actions: vec![],
+            version: 0,
+        })
+        .await
+        .expect("reward")
+        .into_inner();
+    assert_eq!(reward.version, 1);
+    let resets = rewards(&app)
+        .sample_resets(pb::SampleResetsRequest {
+            run_id: run.id.clone(),
+            n: 2000,
+            distribution: pb::ResetDistribution::Mixture as i32,
+            seed: 11,
+            ..Default::default()
+        })
+        .await
+        .expect("resets")
+        .into_inner();
+    let mut support = vec![vec![false; CELLS]; horizon];
+    let mut sim = Maze::new(1, None);
+    for state in &resets.states {
+        sim.restore(&state.simulator_state).expect("a maze state");
+        support[state.t as usize][sim.cell()] = true;
+    }
+    let mut next_value = vec![0.0; CELLS];
+    for t in (0..horizon).rev() {
+        let q = |s: usize, a: usize| {
+            let n = maze.next(s, a);
+            reward.rewards[n] + next_value[n]
+        };
+        for s in 0..CELLS {
+            if support[t][s] {
+                policy[t][s] = (0..4)
+                    .max_by(|&a, &b| q(s, a).total_cmp(&q(s, b)))
+                    .unwrap_or(0);
+            }
+        }
+        next_value = (0..CELLS).map(|s| q(s, policy[t][s])).collect();
+    }
+    let improved = true_return(&policy);
+    assert!(
+        improved > 9.0,
+        "the client's policy reaches the goal the way round: {improved}"
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn watch_discriminator_streams_new_versions_and_a_restart_keeps_them() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = with_datasets(&app, maze_spec(Algorithm::Guitar, 2)).await;
+    let mut watch = rewards(&app)
+        .watch_discriminator(pb::WatchDiscriminatorRequest {
+            run_id: run.id.clone(),
+            after_version: 0,
+        })
+        .await
+        .expect("watch")
+        .into_inner();
+    let first = watch.message().await.expect("stream").expect("version 0");
+    assert_eq!(first.version, 0);
+    assert!(first.weights.iter().all(|&w| w == 0.0));
+    drive(&app, &run.id).await;
+    let second = watch.message().await.expect("stream").expect("version 1");
+    assert_eq!(second.version, 1);
+    assert!(second.ipm_gap > 0.0);
+    app.server.shutdown().await.expect("clean shutdown");
+
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let again = rewards(&app)
+        .get_discriminator(pb::GetDiscriminatorRequest {
+            run_id: run.id.clone(),
+            version: 1,
+        })
+        .await
+        .expect("stored")
+        .into_inner();
+    assert_eq!(again.weights, second.weights);
+    let newest = rewards(&app)
+        .get_discriminator(pb::GetDiscriminatorRequest {
+            run_id: run.id.clone(),
+            version: 0,
+        })
+        .await
+        .expect("stored")
+        .into_inner();
+    assert_eq!(newest.version, 2);
+    app.server.shutdown().await.expect("clean shutdown");
+}
