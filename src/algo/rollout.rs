@@ -9,6 +9,7 @@
 //! | Forward Training | learned parts before block i, then expert  | block i only; episode ends  |
 //! | HG-DAgger        | learner; expert from takeover until calm   | takeover steps only         |
 //! | query-efficient  | learner; expert while the ensemble is unsure | the steps asked about     |
+//! | MM, FILTER, GUITAR, BC baselines | the learner | none (the reward player reads them) |
 //!
 //! HG-DAgger and the query-efficient variant roll out the expert alone in iteration 1
 //! (β₁ = 1), so the first learner starts from expert data as in both papers.
