@@ -658,12 +658,44 @@ async fn fit_from_datasets(
         let learner_mean =
             crate::irl::mean_features(learner.iter().map(|(_, o)| o.as_slice()), dim);
         let mut reward = previous.reward.clone();
-        let report = reward.step(&expert_mean, &learner_mean);
+        let (mlp, report, penalty) = match &previous.mlp {
+            None => (None, reward.step(&expert_mean, &learner_mean), None),
+            Some(net) => {
+                let mut net = net.clone();
+                let expert_states: Vec<Vec<f32>> =
+                    expert.iter().map(|t| t.observation.clone()).collect();
+                let learner_states: Vec<Vec<f32>> =
+                    learner.iter().map(|(_, o)| o.clone()).collect();
+                let (iteration, iterations, seed) = (
+                    state.iteration,
+                    spec.iterations,
+                    spec.seed ^ u64::from(state.iteration),
+                );
+                let (net, trained) = tokio::task::spawn_blocking(move || {
+                    let trained =
+                        net.train(&expert_states, &learner_states, iteration, iterations, seed);
+                    (net, trained)
+                })
+                .await?;
+                let trained = trained?;
+                // r = −f: the expert's and the learner's mean rewards, and the gap between.
+                let report = crate::irl::reward::StepReport {
+                    expert_value: -trained.expert_mean,
+                    learner_value: -trained.learner_mean,
+                    ipm_gap: trained.learner_mean - trained.expert_mean,
+                    loss: trained.expert_mean - trained.learner_mean,
+                    learning_rate: trained.learning_rate,
+                };
+                (Some(net), report, Some(trained.penalty))
+            }
+        };
         let next = crate::irl::Discriminator {
             version: previous.version + 1,
             iteration: state.iteration,
             reward,
+            mlp,
             report: Some(report),
+            penalty,
             created_at_ms: now_ms(),
         };
         tracing::info!(

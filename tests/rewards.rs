@@ -490,3 +490,33 @@ async fn watch_discriminator_streams_new_versions_and_a_restart_keeps_them() {
     assert_eq!(newest.version, 2);
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn guitar_with_the_mlp_discriminator_also_finds_the_way_round() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let mut spec = maze_spec(Algorithm::Guitar, 2);
+    spec.irl.reward_class = apprentice::domain::run::RewardClass::Mlp;
+    spec.irl.mlp_hidden = 32;
+    let run = with_datasets(&app, spec).await;
+    let finished = drive(&app, &run.id).await;
+    let d = rewards(&app)
+        .get_discriminator(pb::GetDiscriminatorRequest {
+            run_id: run.id.clone(),
+            version: 0,
+        })
+        .await
+        .expect("discriminator")
+        .into_inner();
+    let summary = d.mlp.expect("an MLP summary");
+    assert_eq!(summary.hidden, 32);
+    assert_eq!(summary.penalty_weight, 10.0);
+    assert!((summary.target_gradient_norm - 0.4).abs() < 1e-6);
+    assert!(d.weights.is_empty());
+    assert!(
+        d.expert_value > d.learner_value,
+        "r = -f pays the expert more: {d:?}"
+    );
+    assert!(final_return(&finished) > 9.0, "{:?}", finished.iterations);
+    app.server.shutdown().await.expect("clean shutdown");
+}

@@ -189,6 +189,18 @@ pub struct IrlOptions {
     pub learning_rate: f64,
     /// GUITAR's share of expert states in ρ_mix; `None`: the expert share of the data.
     pub expert_weight: Option<f64>,
+    /// Linear (w·φ) or an MLP discriminator with a gradient penalty.
+    pub reward_class: RewardClass,
+    /// The MLP discriminator's hidden units per layer.
+    pub mlp_hidden: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardClass {
+    #[default]
+    Linear,
+    Mlp,
 }
 
 impl Default for IrlOptions {
@@ -198,6 +210,8 @@ impl Default for IrlOptions {
             bound: 1.0,
             learning_rate: 1.0,
             expert_weight: None,
+            reward_class: RewardClass::Linear,
+            mlp_hidden: 64,
         }
     }
 }
@@ -212,6 +226,9 @@ impl IrlOptions {
                 "learning_rate",
                 "must be a positive finite number",
             ));
+        }
+        if self.mlp_hidden == 0 || self.mlp_hidden > 1024 {
+            return Err(FieldError::new("mlp_hidden", "must be in 1..=1024"));
         }
         if let Some(w) = self.expert_weight {
             if !(0.0..=1.0).contains(&w) {

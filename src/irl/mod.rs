@@ -2,6 +2,7 @@
 //! separates the expert's states from the learner's ([`reward`]) and an RL player that
 //! answers it from a reset distribution ([`psdp`]).
 
+pub mod discriminator;
 pub mod psdp;
 pub mod reward;
 pub mod service;
@@ -18,9 +19,25 @@ pub struct Discriminator {
     /// The outer iteration whose learner rollouts it was fit against (0 for version 0).
     pub iteration: u32,
     pub reward: LinearReward,
+    /// The MLP reward class's network (the linear `reward` is then unused).
+    #[serde(default)]
+    pub mlp: Option<discriminator::MlpDiscriminator>,
     /// What the step that made it measured (none for version 0).
     pub report: Option<StepReport>,
+    /// The MLP's last mean gradient penalty.
+    #[serde(default)]
+    pub penalty: Option<f64>,
     pub created_at_ms: i64,
+}
+
+/// What a stored version's `state` holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StoredState {
+    pub reward: LinearReward,
+    #[serde(default)]
+    pub mlp: Option<discriminator::MlpDiscriminator>,
+    #[serde(default)]
+    pub penalty: Option<f64>,
 }
 
 impl Discriminator {
@@ -35,19 +52,38 @@ impl Discriminator {
                 options.bound,
                 options.learning_rate,
             ),
+            mlp: (options.reward_class == crate::domain::run::RewardClass::Mlp).then(|| {
+                discriminator::MlpDiscriminator::new(
+                    dim,
+                    discriminator::MlpDiscriminatorConfig {
+                        hidden: options.mlp_hidden as usize,
+                        ..Default::default()
+                    },
+                    0x5EED,
+                )
+            }),
             report: None,
+            penalty: None,
             created_at_ms,
         }
     }
 
-    /// r(s) = w · φ(s), φ(s) the observation.
+    /// r(s) = w · φ(s), φ(s) the observation; for the MLP class r(s) = −f(s), relative to
+    /// version 0's zero (an untrained network pays nothing).
     pub fn reward_of(&self, observation: &[f32]) -> f64 {
-        self.reward
-            .weights
-            .iter()
-            .zip(observation)
-            .map(|(w, &x)| w * f64::from(x))
-            .sum()
+        if self.version == 0 {
+            return 0.0;
+        }
+        match &self.mlp {
+            Some(net) => net.value(observation).map_or(0.0, |f| -f64::from(f)),
+            None => self
+                .reward
+                .weights
+                .iter()
+                .zip(observation)
+                .map(|(w, &x)| w * f64::from(x))
+                .sum(),
+        }
     }
 }
 

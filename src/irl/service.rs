@@ -60,13 +60,15 @@ pub async fn load_discriminators(
         created_at_ms,
     ))];
     for stored in store.discriminators(run_key).await? {
-        let reward = serde_json::from_str(&stored.state)?;
+        let state: super::StoredState = serde_json::from_str(&stored.state)?;
         let report = serde_json::from_str(&stored.report)?;
         versions.push(Arc::new(Discriminator {
             version: stored.version,
             iteration: stored.iteration,
-            reward,
+            reward: state.reward,
+            mlp: state.mlp,
             report,
+            penalty: state.penalty,
             created_at_ms: stored.created_at_ms,
         }));
     }
@@ -452,7 +454,11 @@ impl Service {
                 &StoredDiscriminator {
                     version: discriminator.version,
                     iteration: discriminator.iteration,
-                    state: serde_json::to_string(&discriminator.reward)?,
+                    state: serde_json::to_string(&super::StoredState {
+                        reward: discriminator.reward.clone(),
+                        mlp: discriminator.mlp.clone(),
+                        penalty: discriminator.penalty,
+                    })?,
                     report: serde_json::to_string(&discriminator.report)?,
                     created_at_ms: discriminator.created_at_ms,
                 },

@@ -110,6 +110,15 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
             bound: given.bound.unwrap_or(d.bound),
             learning_rate: given.learning_rate.unwrap_or(d.learning_rate),
             expert_weight: given.expert_weight,
+            reward_class: match pb::RewardClass::try_from(given.reward_class) {
+                Ok(pb::RewardClass::Mlp) => crate::domain::run::RewardClass::Mlp,
+                _ => crate::domain::run::RewardClass::Linear,
+            },
+            mlp_hidden: if given.mlp_hidden == 0 {
+                d.mlp_hidden
+            } else {
+                given.mlp_hidden
+            },
         }
     };
     let options = {
@@ -297,6 +306,11 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             bound: Some(spec.irl.bound),
             learning_rate: Some(spec.irl.learning_rate),
             expert_weight: spec.irl.expert_weight,
+            reward_class: match spec.irl.reward_class {
+                crate::domain::run::RewardClass::Linear => pb::RewardClass::Linear,
+                crate::domain::run::RewardClass::Mlp => pb::RewardClass::Mlp,
+            } as i32,
+            mlp_hidden: spec.irl.mlp_hidden,
         }),
     }
 }

@@ -50,13 +50,24 @@ pub fn discriminator_to_proto(run_id: &str, d: &Discriminator) -> pb::Discrimina
             crate::irl::reward::Update::GradientDescent => pb::RewardUpdate::GradientDescent,
         } as i32,
         bound: d.reward.bound,
-        weights: d.reward.weights.clone(),
+        weights: if d.mlp.is_some() {
+            Vec::new()
+        } else {
+            d.reward.weights.clone()
+        },
         expert_value: report.expert_value,
         learner_value: report.learner_value,
         ipm_gap: report.ipm_gap,
         loss: report.loss,
         learning_rate: report.learning_rate,
         created_at_ms: d.created_at_ms,
+        mlp: d.mlp.as_ref().map(|net| pb::MlpSummary {
+            hidden: net.config.hidden as u32,
+            parameters: net.parameters() as u64,
+            gradient_penalty: d.penalty.unwrap_or(0.0),
+            penalty_weight: f64::from(net.config.penalty_weight),
+            target_gradient_norm: f64::from(net.config.target_gradient_norm),
+        }),
     }
 }
 
