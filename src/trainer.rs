@@ -710,10 +710,13 @@ async fn fit_from_datasets(
 
     // The RL player.
     let newest = run.newest_policy();
-    let Some(env_spec) = spec.environment.as_ref().filter(|e| e.name == "maze") else {
+    let Some(model) = spec
+        .environment
+        .as_ref()
+        .and_then(crate::envs::maze::Maze::from_spec)
+    else {
         return Ok((newest.policy.clone(), expert.len() as u64));
     };
-    let model = crate::envs::maze::Maze::new(env_spec.seed, env_spec.horizon);
     let horizon = crate::envs::Env::horizon(&model) as usize;
     let states = crate::envs::maze::Tabular::states(&model);
     let mut support = vec![vec![false; states]; horizon];

@@ -54,6 +54,10 @@ pub trait Tabular {
 pub enum World {
     Expert,
     Learner,
+    /// The realizable variant for the finite-expert-data setting (`maze-open`): the door is
+    /// open for everyone and episodes start in a random free cell, so a few demonstrations
+    /// cover only part of the states the expert would visit.
+    Open,
 }
 
 pub struct Maze {
@@ -92,6 +96,24 @@ impl Maze {
 
     fn blocked(&self, x: usize, y: usize) -> bool {
         wall(x, y) || (self.world == World::Learner && (x, y) == DOOR)
+    }
+
+    /// The open, random-start maze of the finite-expert-data setting.
+    pub fn open(seed: u64, horizon: Option<u32>) -> Self {
+        Maze::in_world(seed, horizon, World::Open)
+    }
+
+    /// The built-in maze a spec names, if it names one.
+    pub fn from_spec(spec: &super::EnvSpec) -> Option<Self> {
+        match spec.name.as_str() {
+            "maze" => Some(Maze::new(spec.seed, spec.horizon)),
+            "maze-open" => Some(Maze::open(spec.seed, spec.horizon)),
+            _ => None,
+        }
+    }
+
+    pub fn world(&self) -> World {
+        self.world
     }
 
     /// The cell's moves towards the goal along a shortest path in `world` (ties: the lowest
@@ -217,6 +239,7 @@ impl Env for Maze {
     fn name(&self) -> &'static str {
         match self.world {
             World::Learner => "maze",
+            World::Open => "maze-open",
             World::Expert => "maze-expert",
         }
     }
@@ -233,10 +256,18 @@ impl Env for Maze {
         self.horizon
     }
 
-    /// Every episode starts at S; the episode seed is mixed in only for the record.
+    /// Episodes start at S, or in the open maze at a free cell other than G drawn from the
+    /// episode seed.
     fn reset(&mut self, episode_seed: u64) -> Vec<f32> {
-        let _ = ChaCha8Rng::seed_from_u64(mix_seed(self.seed, episode_seed));
-        self.cell = self.start();
+        self.cell = if self.world == World::Open {
+            let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(self.seed, episode_seed));
+            let free: Vec<usize> = (0..CELLS)
+                .filter(|&s| !wall(s % WIDTH, s / WIDTH) && s != index(GOAL.0, GOAL.1))
+                .collect();
+            free[rng.gen_range(0..free.len())]
+        } else {
+            self.start()
+        };
         self.steps = 0;
         self.total_return = 0.0;
         self.observation_of(self.cell)
@@ -260,7 +291,11 @@ impl Env for Maze {
 
     /// The expert's shortest path in its own world, through the door.
     fn expert_action(&self) -> Action {
-        let expert = Maze::in_world(self.seed, Some(self.horizon), World::Expert);
+        let world = match self.world {
+            World::Open => World::Open,
+            _ => World::Expert,
+        };
+        let expert = Maze::in_world(self.seed, Some(self.horizon), world);
         Action::Discrete(expert.shortest_action(self.cell) as u32)
     }
 

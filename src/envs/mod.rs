@@ -103,7 +103,7 @@ pub struct EnvSpec {
 }
 
 /// Names [`make`] knows.
-pub const KNOWN_ENVS: [&str; 3] = ["track", "cartpole", "maze"];
+pub const KNOWN_ENVS: [&str; 4] = ["track", "cartpole", "maze", "maze-open"];
 
 /// Builds the simulator `spec` names; an unknown name is an error that lists the known ones,
 /// and a horizon of 0 steps is an error too (an episode must have a last step).
@@ -131,6 +131,7 @@ pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
         "track" => Ok(Box::new(track::TrackEnv::new(spec.seed, spec.horizon))),
         "cartpole" => Ok(Box::new(cartpole::CartPole::new(spec.seed, spec.horizon))),
         "maze" => Ok(Box::new(maze::Maze::new(spec.seed, spec.horizon))),
+        "maze-open" => Ok(Box::new(maze::Maze::open(spec.seed, spec.horizon))),
         other => Err(format!(
             "unknown environment {other:?}; known environments: {}",
             KNOWN_ENVS.join(", ")

@@ -99,11 +99,9 @@ struct Trial {
     horizon: u32,
     spec: RunSpec,
     /// Datasets uploaded before the workers start (inverse RL and its BC baselines).
-    datasets: Vec<(
-        String,
-        crate::domain::DatasetKind,
-        Vec<crate::domain::Transition>,
-    )>,
+    datasets: Datasets,
+    /// The finite-expert-data setting's number of offline episodes.
+    offline_episodes: Option<u64>,
 }
 
 /// A finished trial: its run as the server reports it, and its final policy.
@@ -151,6 +149,7 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                 horizon,
                 spec,
                 datasets: Vec::new(),
+                offline_episodes: None,
             })
         };
         match name {
@@ -204,33 +203,48 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                 add("query-efficient", 0, thrifty);
             }
             ExperimentName::Guitar => {
-                let datasets = maze_datasets(seed);
-                for (group, algorithm) in [
+                let algorithms = [
                     ("MM", Algorithm::Mm),
                     ("FILTER", Algorithm::Filter),
                     ("GUITAR", Algorithm::Guitar),
                     ("BC(πE)", Algorithm::BcExpert),
                     ("BC(πE+πB)", Algorithm::BcMixed),
-                ] {
-                    let maze = EnvSpec {
-                        name: "maze".into(),
-                        seed,
-                        horizon: None,
-                        image: None,
-                    };
-                    let mut spec = RunSpec::for_env(maze, algorithm)?;
-                    spec.name = format!("experiment-{}-{seed}", algorithm.as_str());
-                    spec.seed = seed;
-                    spec.quota.episodes = 2;
-                    spec.evaluation_episodes = 1;
-                    spec.iterations = if algorithm.is_irl() { 10 } else { 1 };
-                    out.push(Trial {
-                        group: group.to_string(),
-                        seed,
-                        horizon: 0,
-                        spec,
-                        datasets: datasets.clone(),
-                    });
+                ];
+                // Figure 3: the blocked path; Figure 2: finite expert data in the open maze,
+                // with more or less offline data from a trembling expert.
+                let mut settings: Vec<(&str, Datasets, Option<u64>)> =
+                    vec![("maze", maze_datasets(seed), None)];
+                for episodes in [1, 3, 10, 30] {
+                    settings.push((
+                        "maze-open",
+                        finite_data_datasets(seed, 0.3, episodes),
+                        Some(episodes),
+                    ));
+                }
+                for (env, datasets, offline_episodes) in settings {
+                    for (group, algorithm) in algorithms {
+                        let maze = EnvSpec {
+                            name: env.into(),
+                            seed,
+                            horizon: None,
+                            image: None,
+                        };
+                        let mut spec = RunSpec::for_env(maze, algorithm)?;
+                        spec.name = format!("experiment-{env}-{}-{seed}", algorithm.as_str());
+                        spec.seed = seed;
+                        spec.quota.episodes = 2;
+                        // The open maze starts anywhere: score each version from 20 starts.
+                        spec.evaluation_episodes = if offline_episodes.is_some() { 20 } else { 1 };
+                        spec.iterations = if algorithm.is_irl() { 5 } else { 1 };
+                        out.push(Trial {
+                            group: group.to_string(),
+                            seed,
+                            horizon: 0,
+                            spec,
+                            datasets: datasets.clone(),
+                            offline_episodes,
+                        });
+                    }
                 }
             }
             ExperimentName::All => anyhow::bail!("`all` is run one experiment at a time"),
@@ -239,56 +253,85 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
     Ok(out)
 }
 
-/// The maze's datasets: 20 expert demonstrations (the expert's world, through the door) and
-/// 20 episodes of the behaviour policy (the learner's world, the way round) trembling with
-/// probability 0.5.
-pub fn maze_datasets(
-    seed: u64,
-) -> Vec<(
+type Datasets = Vec<(
     String,
     crate::domain::DatasetKind,
     Vec<crate::domain::Transition>,
-)> {
-    use crate::domain::{DatasetKind, Transition};
-    use crate::envs::maze::{Maze, World};
+)>;
+
+/// Episodes of a maze world: the expert's moves, or (in the learner's world) the behaviour
+/// policy's way round, each replaced by a uniformly random move with probability `tremble`.
+fn record_maze(
+    seed: u64,
+    world: crate::envs::maze::World,
+    episodes: u64,
+    tremble: f64,
+) -> Vec<crate::domain::Transition> {
+    use crate::envs::maze::{Maze, World, ACTIONS};
     use crate::envs::Env;
-    use rand::SeedableRng;
-    let record = |world: World, episodes: u64, tremble: f64| {
-        let mut maze = Maze::in_world(seed, None, world);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xB0B);
-        let mut out = Vec::new();
-        for episode in 0..episodes {
-            let mut observation = maze.reset(episode);
-            for t in 0..maze.horizon() {
-                let action = match world {
-                    World::Expert => maze.expert_action(),
-                    World::Learner => {
-                        Action::Discrete(maze.behaviour_action(tremble, &mut rng) as u32)
-                    }
-                };
-                let state = maze.simulator_state();
-                let next = maze.step(&action).observation;
-                out.push(Transition {
-                    episode,
-                    t,
-                    observation: std::mem::replace(&mut observation, next),
-                    action,
-                    simulator_state: state,
-                });
-            }
+    use rand::{Rng, SeedableRng};
+    let mut maze = Maze::in_world(seed, None, world);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xB0B ^ (tremble * 1e6) as u64);
+    let mut out = Vec::new();
+    for episode in 0..episodes {
+        let mut observation = maze.reset(episode);
+        for t in 0..maze.horizon() {
+            let action = match world {
+                World::Learner => Action::Discrete(maze.behaviour_action(tremble, &mut rng) as u32),
+                World::Expert | World::Open if rng.gen::<f64>() < tremble => {
+                    Action::Discrete(rng.gen_range(0..ACTIONS) as u32)
+                }
+                World::Expert | World::Open => maze.expert_action(),
+            };
+            let state = maze.simulator_state();
+            let next = maze.step(&action).observation;
+            out.push(crate::domain::Transition {
+                episode,
+                t,
+                observation: std::mem::replace(&mut observation, next),
+                action,
+                simulator_state: state,
+            });
         }
-        out
-    };
+    }
+    out
+}
+
+/// The blocked-path maze's datasets: 20 expert demonstrations (the expert's world, through the
+/// door) and 20 episodes of the behaviour policy (the learner's world, the way round)
+/// trembling with probability 0.5.
+pub fn maze_datasets(seed: u64) -> Datasets {
+    use crate::domain::DatasetKind;
+    use crate::envs::maze::World;
     vec![
         (
             "expert".to_string(),
             DatasetKind::Expert,
-            record(World::Expert, 20, 0.0),
+            record_maze(seed, World::Expert, 20, 0.0),
         ),
         (
             "offline".to_string(),
             DatasetKind::Offline,
-            record(World::Learner, 20, 0.5),
+            record_maze(seed, World::Learner, 20, 0.5),
+        ),
+    ]
+}
+
+/// The finite-expert-data setting (the open maze, random starts): 2 expert demonstrations,
+/// and `episodes` episodes of the expert trembling with probability `tremble` as offline data.
+pub fn finite_data_datasets(seed: u64, tremble: f64, episodes: u64) -> Datasets {
+    use crate::domain::DatasetKind;
+    use crate::envs::maze::World;
+    vec![
+        (
+            "expert".to_string(),
+            DatasetKind::Expert,
+            record_maze(seed, World::Open, 2, 0.0),
+        ),
+        (
+            "offline".to_string(),
+            DatasetKind::Offline,
+            record_maze(seed, World::Open, episodes, tremble),
         ),
     ]
 }
@@ -753,24 +796,78 @@ fn gating_report(outcomes: &[Outcome]) -> Report {
     }
 }
 
+/// The share of the (t, cell) pairs the expert visits from every start cell of the open maze
+/// that a reset distribution's data holds: how well it covers ρ_E, the coverage the paper's
+/// Corollary 5.1 asks of the reset distribution.
+fn coverage(datasets: &Datasets, kinds: &[crate::domain::DatasetKind]) -> f64 {
+    use crate::envs::maze::{Maze, Tabular, CELLS};
+    use crate::envs::Env;
+    let probe = Maze::open(0, None);
+    let horizon = probe.horizon() as usize;
+    let mut support = vec![vec![false; CELLS]; horizon];
+    for (_, kind, transitions) in datasets {
+        if kinds.contains(kind) {
+            for t in transitions {
+                if let (Some(row), Some(s)) = (
+                    support.get_mut(t.t as usize),
+                    probe.state_of(&t.observation),
+                ) {
+                    row[s] = true;
+                }
+            }
+        }
+    }
+    let (mut visited, mut covered) = (0usize, 0usize);
+    // Every start the open maze can draw: a free cell other than the goal.
+    let mut starts: Vec<usize> = Vec::new();
+    let mut env = Maze::open(0, None);
+    for episode in 0..2000 {
+        env.reset(episode);
+        if !starts.contains(&env.cell()) {
+            starts.push(env.cell());
+        }
+    }
+    for start in starts {
+        if env.restore(&[start as f32]).is_err() {
+            continue;
+        }
+        for row in &support {
+            visited += 1;
+            covered += usize::from(row[env.cell()]);
+            let action = env.expert_action();
+            env.step(&action);
+        }
+    }
+    covered as f64 / visited.max(1) as f64
+}
+
+fn final_return(o: &Outcome) -> f64 {
+    o.run
+        .iterations
+        .last()
+        .and_then(|s| s.evaluation)
+        .map_or(f64::NAN, |e| e.mean_return)
+}
+
 fn guitar_report(outcomes: &[Outcome]) -> Report {
-    let returns = iteration_curves(outcomes, |s| {
-        s.evaluation.map_or(f64::NAN, |e| e.mean_return)
-    });
+    use crate::domain::DatasetKind;
+    let blocked: Vec<&Outcome> = outcomes
+        .iter()
+        .filter(|o| o.trial.offline_episodes.is_none())
+        .collect();
+    let finite: Vec<&Outcome> = outcomes
+        .iter()
+        .filter(|o| o.trial.offline_episodes.is_some())
+        .collect();
+    let group_names = groups(outcomes);
     let mut md = String::from(
-        "True return on the blocked-path maze (the expert's 6-step route is closed to the learner; the way round pays at most 11), mean ± std over seeds:\n\n| algorithm | final return | solved (return > 0) |\n|---|---|---|\n",
+        "**Blocked path** (Figure 3): true return on the maze whose expert route is closed to the learner (the way round pays at most 11), mean ± std over seeds:\n\n| algorithm | final return | solved (return > 0) |\n|---|---|---|\n",
     );
-    for group in groups(outcomes) {
-        let finals: Vec<f64> = outcomes
+    for group in &group_names {
+        let finals: Vec<f64> = blocked
             .iter()
-            .filter(|o| o.trial.group == group)
-            .map(|o| {
-                o.run
-                    .iterations
-                    .last()
-                    .and_then(|s| s.evaluation)
-                    .map_or(f64::NAN, |e| e.mean_return)
-            })
+            .filter(|o| &o.trial.group == group)
+            .map(|o| final_return(o))
             .collect();
         let solved = finals.iter().filter(|&&r| r > 0.0).count();
         let (mean, std) = mean_std(&finals);
@@ -779,37 +876,93 @@ fn guitar_report(outcomes: &[Outcome]) -> Report {
             finals.len()
         ));
     }
-    md.push_str("\nBy iteration (inverse RL; the BC baselines fit once):\n\n");
-    md.push_str(&curve_table_with(
-        &returns,
-        "true return of the version fit after the iteration",
-        false,
+    md.push_str("\n**Finite expert data** (Figure 2): the open maze with random starts, 2 expert demonstrations, and M episodes of the expert trembling with probability 0.3 as offline data. Coverage is the share of the expert's (t, state) visits from every start that the reset data holds (FILTER resets to the expert data, GUITAR to expert and offline); returns are from 20 random starts:\n\n| M | coverage ρ_E | coverage ρ_mix |");
+    for group in &group_names {
+        md.push_str(&format!(" {group} |"));
+    }
+    md.push_str(&format!(
+        "\n|---|---|---|{}\n",
+        "---|".repeat(group_names.len())
     ));
-    let curves: Vec<Curve> = returns
-        .into_iter()
-        .map(|(group, points)| {
-            let points = points
-                .into_iter()
-                .enumerate()
-                .map(|(k, p)| Point {
-                    data: (k + 1) as f64,
-                    ..p
-                })
-                .collect();
-            (group, points)
-        })
+    let mut sizes: Vec<u64> = finite
+        .iter()
+        .filter_map(|o| o.trial.offline_episodes)
         .collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    let mut series: Vec<Series> = Vec::new();
+    for (k, group) in group_names.iter().enumerate() {
+        series.push(Series {
+            name: group.clone(),
+            color: PALETTE[k % PALETTE.len()],
+            points: Vec::new(),
+            reference: false,
+        });
+    }
+    for &m in &sizes {
+        let at: Vec<&&Outcome> = finite
+            .iter()
+            .filter(|o| o.trial.offline_episodes == Some(m))
+            .collect();
+        let cover = |kinds: &[DatasetKind]| {
+            let values: Vec<f64> = at
+                .iter()
+                .filter(|o| o.trial.group == "GUITAR")
+                .map(|o| coverage(&o.trial.datasets, kinds))
+                .collect();
+            mean_std(&values).0
+        };
+        let (expert_cover, mix_cover) = (
+            cover(&[DatasetKind::Expert]),
+            cover(&[DatasetKind::Expert, DatasetKind::Offline]),
+        );
+        md.push_str(&format!("| {m} | {expert_cover:.2} | {mix_cover:.2} |"));
+        for (k, group) in group_names.iter().enumerate() {
+            let finals: Vec<f64> = at
+                .iter()
+                .filter(|o| &o.trial.group == group)
+                .map(|o| final_return(o))
+                .collect();
+            let (mean, std) = mean_std(&finals);
+            md.push_str(&format!(" {mean:.2} ± {std:.2} |"));
+            // FILTER, MM and BC(πE) reset to (or learn from) the expert data alone.
+            let x = if matches!(group.as_str(), "GUITAR" | "BC(πE+πB)") {
+                mix_cover
+            } else {
+                expert_cover
+            };
+            series[k].points.push((x, mean));
+        }
+        md.push('\n');
+    }
+    let mut csv = raw_csv(outcomes);
+    csv = csv.replacen("group,", "setting,group,", 1);
+    let mut lines: Vec<String> = csv.lines().map(str::to_string).collect();
+    let mut row = 1;
+    for o in outcomes {
+        let setting = o
+            .trial
+            .offline_episodes
+            .map_or("blocked".to_string(), |m| format!("finite M={m}"));
+        for _ in &o.run.iterations {
+            if let Some(line) = lines.get_mut(row) {
+                *line = format!("{setting},{line}");
+            }
+            row += 1;
+        }
+    }
+    csv = lines.join("\n") + "\n";
     Report {
-        csv: raw_csv(outcomes),
+        csv,
         markdown: md,
         plots: vec![(
             "",
-            curve_plot(
-                &curves,
-                "Blocked-path maze: true return by iteration",
-                "Outer iteration",
-                "True return",
-            ),
+            Plot {
+                title: "Finite expert data: true return against reset coverage".into(),
+                x_label: "Coverage of the expert's visits by rho_mix".into(),
+                y_label: "True return from random starts".into(),
+                series,
+            },
         )],
     }
 }
