@@ -710,21 +710,18 @@ async fn fit_from_datasets(
 
     // The RL player.
     let newest = run.newest_policy();
-    let Some(model) = spec
+    let Some((model, horizon)) = spec
         .environment
         .as_ref()
-        .and_then(crate::envs::maze::Maze::from_spec)
+        .and_then(crate::envs::maze::tabular)
     else {
         return Ok((newest.policy.clone(), expert.len() as u64));
     };
-    let horizon = crate::envs::Env::horizon(&model) as usize;
-    let states = crate::envs::maze::Tabular::states(&model);
-    let mut support = vec![vec![false; states]; horizon];
+    let model = &*model;
+    let horizon = horizon as usize;
+    let mut support = vec![vec![false; model.states()]; horizon];
     let mut mark = |t: u32, observation: &[f32]| {
-        if let (Some(row), Some(s)) = (
-            support.get_mut(t as usize),
-            crate::envs::maze::Tabular::state_of(&model, observation),
-        ) {
+        if let (Some(row), Some(s)) = (support.get_mut(t as usize), model.state_of(observation)) {
             row[s] = true;
         }
     };
@@ -737,11 +734,10 @@ async fn fit_from_datasets(
             .for_each(|t| mark(t.t, &t.observation)),
     }
     let previous_policy =
-        crate::irl::psdp::TabularPolicy::from_policy(&newest.policy, &model, horizon);
-    let reward =
-        |s: usize| discriminator.reward_of(&crate::envs::maze::Tabular::observation_of(&model, s));
-    let improved = crate::irl::psdp::psdp(&model, reward, &support, &previous_policy);
-    Ok((improved.to_policy(&model)?, expert.len() as u64))
+        crate::irl::psdp::TabularPolicy::from_policy(&newest.policy, model, horizon);
+    let reward = |s: usize| discriminator.reward_of(&model.observation_of(s));
+    let improved = crate::irl::psdp::psdp(model, reward, &support, &previous_policy);
+    Ok((improved.to_policy(model)?, expert.len() as u64))
 }
 
 /// The data iteration `state.iteration`'s fit reads.

@@ -35,6 +35,18 @@ const DOOR: (usize, usize) = (3, 0);
 /// Actions: 0 up, 1 down, 2 left, 3 right.
 pub const ACTIONS: usize = 4;
 
+/// The tabular built-in environment a spec names (the mazes, the chain) and its horizon.
+pub fn tabular(spec: &super::EnvSpec) -> Option<(Box<dyn Tabular + Send>, u32)> {
+    let model: Box<dyn Tabular + Send> = match spec.name.as_str() {
+        "maze" => Box::new(Maze::new(spec.seed, spec.horizon)),
+        "maze-open" => Box::new(Maze::open(spec.seed, spec.horizon)),
+        "chain" => Box::new(super::chain::Chain::new(spec.horizon)),
+        _ => return None,
+    };
+    let horizon = super::make(spec).ok()?.horizon();
+    Some((model, horizon))
+}
+
 /// Exact dynamics of a small deterministic environment, for dynamic programming.
 pub trait Tabular {
     fn states(&self) -> usize;
@@ -101,15 +113,6 @@ impl Maze {
     /// The open, random-start maze of the finite-expert-data setting.
     pub fn open(seed: u64, horizon: Option<u32>) -> Self {
         Maze::in_world(seed, horizon, World::Open)
-    }
-
-    /// The built-in maze a spec names, if it names one.
-    pub fn from_spec(spec: &super::EnvSpec) -> Option<Self> {
-        match spec.name.as_str() {
-            "maze" => Some(Maze::new(spec.seed, spec.horizon)),
-            "maze-open" => Some(Maze::open(spec.seed, spec.horizon)),
-            _ => None,
-        }
     }
 
     pub fn world(&self) -> World {

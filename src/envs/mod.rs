@@ -8,6 +8,7 @@
 //! episode seed, so runs can be replayed and compared.
 
 pub mod cartpole;
+pub mod chain;
 pub mod maze;
 pub mod render;
 pub mod track;
@@ -103,7 +104,7 @@ pub struct EnvSpec {
 }
 
 /// Names [`make`] knows.
-pub const KNOWN_ENVS: [&str; 4] = ["track", "cartpole", "maze", "maze-open"];
+pub const KNOWN_ENVS: [&str; 5] = ["track", "cartpole", "maze", "maze-open", "chain"];
 
 /// Builds the simulator `spec` names; an unknown name is an error that lists the known ones,
 /// and a horizon of 0 steps is an error too (an episode must have a last step).
@@ -132,6 +133,7 @@ pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
         "cartpole" => Ok(Box::new(cartpole::CartPole::new(spec.seed, spec.horizon))),
         "maze" => Ok(Box::new(maze::Maze::new(spec.seed, spec.horizon))),
         "maze-open" => Ok(Box::new(maze::Maze::open(spec.seed, spec.horizon))),
+        "chain" => Ok(Box::new(chain::Chain::new(spec.horizon))),
         other => Err(format!(
             "unknown environment {other:?}; known environments: {}",
             KNOWN_ENVS.join(", ")

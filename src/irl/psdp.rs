@@ -32,7 +32,7 @@ impl TabularPolicy {
     }
 
     /// Reads a published per-timestep (or single) policy of one-hot linear parts back.
-    pub fn from_policy(policy: &Policy, model: &impl Tabular, horizon: usize) -> Self {
+    pub fn from_policy(policy: &Policy, model: &(impl Tabular + ?Sized), horizon: usize) -> Self {
         let states = model.states();
         let actions = (0..horizon)
             .map(|h| {
@@ -56,7 +56,7 @@ impl TabularPolicy {
     }
 
     /// The published form: one linear part per step on the one-hot observation.
-    pub fn to_policy(&self, model: &impl Tabular) -> anyhow::Result<Policy> {
+    pub fn to_policy(&self, model: &(impl Tabular + ?Sized)) -> anyhow::Result<Policy> {
         let (states, actions) = (model.states(), model.actions());
         let space = ActionSpace::Discrete { n: actions as u32 };
         let map = FeatureMap::new(&FeatureMapSpec::Identity, states)?;
@@ -85,7 +85,12 @@ impl TabularPolicy {
 
     /// The return Σ_h reward(s_{h+1}) of one walk from `start` in `model`, with the per-state
     /// reward `reward`.
-    pub fn walk(&self, model: &impl Tabular, start: usize, reward: impl Fn(usize) -> f64) -> f64 {
+    pub fn walk(
+        &self,
+        model: &(impl Tabular + ?Sized),
+        start: usize,
+        reward: impl Fn(usize) -> f64,
+    ) -> f64 {
         let mut s = start;
         let mut total = 0.0;
         for row in &self.actions {
@@ -100,7 +105,7 @@ impl TabularPolicy {
 /// of being in s (charged on the state each step arrives in, as the simulator pays it).
 /// Returns the improved policy (unchanged outside the support).
 pub fn psdp(
-    model: &impl Tabular,
+    model: &(impl Tabular + ?Sized),
     reward: impl Fn(usize) -> f64,
     support: &[Vec<bool>],
     previous: &TabularPolicy,
