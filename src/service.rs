@@ -431,7 +431,7 @@ impl Service {
             fit_seconds: 0.0,
             evaluation: None,
         };
-        let (spec_dim, irl_options) = (spec.observation_dim as usize, spec.irl);
+        let (spec_dim, irl_options) = (spec.observation_dim as usize, spec.irl_options_in_use());
         let handle = Arc::new(RunHandle {
             key: row.key,
             id: id.clone(),

@@ -683,7 +683,7 @@ async fn fit_from_datasets(
                     expert_value: -trained.expert_mean,
                     learner_value: -trained.learner_mean,
                     ipm_gap: trained.learner_mean - trained.expert_mean,
-                    loss: trained.expert_mean - trained.learner_mean,
+                    loss: trained.learner_mean - trained.expert_mean,
                     learning_rate: trained.learning_rate,
                 };
                 (Some(net), report, Some(trained.penalty))
@@ -703,6 +703,10 @@ async fn fit_from_datasets(
             ipm_gap = report.ipm_gap,
             loss = report.loss,
             "reward step"
+        );
+        anyhow::ensure!(
+            next.reward.is_finite() && report.loss.is_finite(),
+            "the reward step gave non-finite numbers (are the observations finite and of a sane scale?)"
         );
         service.publish_discriminator(run, next.clone()).await?;
         Arc::new(next)

@@ -242,7 +242,19 @@ async fn sample_resets_draws_from_the_right_pools_in_the_right_proportions() {
         .states
         .iter()
         .all(|s| maze.state_of(&s.observation).is_some() && s.t < 20));
-    assert!(rolled.states.iter().any(|s| s.t > 0));
+    // Rolled in for t steps, the cloned policy has left S, and the state it reports is where
+    // its simulator is.
+    let moved: Vec<&pb::ResetState> = rolled.states.iter().filter(|s| s.t > 2).collect();
+    assert!(!moved.is_empty());
+    assert!(moved
+        .iter()
+        .all(|s| maze.state_of(&s.observation) != Some(maze.start())));
+    for s in &rolled.states {
+        assert_eq!(
+            maze.state_of(&s.observation).map(|c| c as f32),
+            s.simulator_state.first().copied()
+        );
+    }
 
     // Bad requests name their field.
     let status = rewards(&app)
@@ -326,6 +338,78 @@ async fn guitar_finds_the_way_round_that_filter_and_mm_miss() {
         assert_eq!(answer.version, 2);
         assert_eq!(answer.rewards, [d.weights[goal], d.weights[maze.start()]]);
     }
+    // Bad reward requests name their field; unknown versions are not found.
+    let run_id = app.server.service.runs()[0].id.clone();
+    let ask = |observations: Vec<f32>, actions: Vec<pb::Action>, version: u32| {
+        let mut client = rewards(&app);
+        let run_id = run_id.clone();
+        async move {
+            client
+                .reward(pb::RewardRequest {
+                    run_id,
+                    observations,
+                    actions,
+                    version,
+                })
+                .await
+        }
+    };
+    let short = ask(vec![0.0; CELLS - 1], vec![], 0)
+        .await
+        .expect_err("short");
+    assert_eq!(short.code(), Code::InvalidArgument);
+    assert!(
+        short.message().starts_with("observations:"),
+        "{}",
+        short.message()
+    );
+    let mut nan = vec![0.0; CELLS];
+    nan[4] = f32::NAN;
+    let status = ask(nan, vec![], 0).await.expect_err("NaN");
+    assert!(
+        status.message().starts_with("observations[4]"),
+        "{}",
+        status.message()
+    );
+    let status = ask(
+        vec![0.0; CELLS],
+        vec![action_to_proto(&Action::Discrete(0)); 2],
+        0,
+    )
+    .await
+    .expect_err("two actions for one state");
+    assert!(
+        status.message().starts_with("actions:"),
+        "{}",
+        status.message()
+    );
+    let status = ask(vec![0.0; CELLS], vec![], 99)
+        .await
+        .expect_err("no version 99");
+    assert_eq!(status.code(), Code::NotFound);
+    let status = rewards(&app)
+        .get_discriminator(pb::GetDiscriminatorRequest {
+            run_id: run_id.clone(),
+            version: 99,
+        })
+        .await
+        .expect_err("no version 99");
+    assert_eq!(status.code(), Code::NotFound);
+    let over_http: serde_json::Value = http()
+        .get(format!(
+            "{}/v1/runs/{run_id}/discriminator?version=1",
+            app.server.http_url()
+        ))
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json");
+    assert_eq!(over_http["version"], 1);
+    assert_eq!(over_http["reward_class"], "linear");
+    assert_eq!(over_http["weights"].as_array().map(Vec::len), Some(CELLS));
+
     let by = |a: Algorithm| returns.iter().find(|(b, _)| *b == a).map(|(_, r)| *r);
     assert!(by(Algorithm::Guitar) > Some(9.0), "{returns:?}");
     assert_eq!(by(Algorithm::Filter), Some(0.0), "{returns:?}");
@@ -488,6 +572,21 @@ async fn watch_discriminator_streams_new_versions_and_a_restart_keeps_them() {
         .expect("stored")
         .into_inner();
     assert_eq!(newest.version, 2);
+    // Watching after version 1 of the completed run sends version 2 and ends.
+    let mut watch = rewards(&app)
+        .watch_discriminator(pb::WatchDiscriminatorRequest {
+            run_id: run.id.clone(),
+            after_version: 1,
+        })
+        .await
+        .expect("watch")
+        .into_inner();
+    let next = watch.message().await.expect("stream").expect("version 2");
+    assert_eq!(next.version, 2);
+    assert!(
+        watch.message().await.expect("stream").is_none(),
+        "the run is complete"
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }
 
@@ -516,6 +615,10 @@ async fn guitar_with_the_mlp_discriminator_also_finds_the_way_round() {
     assert!(
         d.expert_value > d.learner_value,
         "r = -f pays the expert more: {d:?}"
+    );
+    assert!(
+        (d.loss - (d.expert_value - d.learner_value)).abs() < 1e-9,
+        "{d:?}"
     );
     assert!(final_return(&finished) > 9.0, "{:?}", finished.iterations);
     app.server.shutdown().await.expect("clean shutdown");

@@ -401,6 +401,16 @@ impl RunSpec {
         })
     }
 
+    /// The reward player's options as the run uses them: an MLP discriminator only for the
+    /// inverse-RL algorithms (the others have no reward player to train).
+    pub fn irl_options_in_use(&self) -> IrlOptions {
+        let mut options = self.irl;
+        if !self.algorithm.is_irl() {
+            options.reward_class = RewardClass::Linear;
+        }
+        options
+    }
+
     /// The quota with its labeled steps held to the label budget, if the run has one: an
     /// iteration that has spent its budget needs no more labels.
     pub fn labeled_quota(&self) -> Quota {
@@ -659,6 +669,19 @@ impl RunSpec {
                     self.algorithm.as_str()
                 ),
             ));
+        }
+        if self.algorithm.is_irl() && self.irl.reward_class == RewardClass::Mlp {
+            let dim = self.observation_dim as usize;
+            let h = self.irl.mlp_hidden as usize;
+            let numbers = (dim + 1) * h + (h + 1) * h + h + 1;
+            if numbers > MAX_POLICY_NUMBERS {
+                return Err(FieldError::new(
+                    "irl.mlp_hidden",
+                    format!(
+                        "a discriminator of {numbers} numbers is more than the limit of {MAX_POLICY_NUMBERS}"
+                    ),
+                ));
+            }
         }
         if self.algorithm.uses_datasets() {
             if ensemble > 1 || self.online {

@@ -53,6 +53,7 @@ impl Discriminator {
                 options.learning_rate,
             ),
             mlp: (options.reward_class == crate::domain::run::RewardClass::Mlp).then(|| {
+                // (RunSpec::validate bounds dim × hidden for the inverse-RL algorithms.)
                 discriminator::MlpDiscriminator::new(
                     dim,
                     discriminator::MlpDiscriminatorConfig {

@@ -102,8 +102,11 @@ impl TabularPolicy {
 }
 
 /// One PSDP sweep: `support[h][s]` says whether ρ_h puts mass on s; `reward(s)` is the reward
-/// of being in s (charged on the state each step arrives in, as the simulator pays it).
-/// Returns the improved policy (unchanged outside the support).
+/// of being in s at a step, the states s₀ … s_{H−1} the learner acts in, which are the states
+/// the reward player's moments are taken over. Returns the improved policy (unchanged outside
+/// the support).
+///
+/// V_h(s) = r(s) + V_{h+1}(next(s, π_h(s))), V_H = 0.
 pub fn psdp(
     model: &(impl Tabular + ?Sized),
     reward: impl Fn(usize) -> f64,
@@ -116,13 +119,10 @@ pub fn psdp(
     // V_{h+1}: the value of following π_{h+1..H} from each state.
     let mut next_value = vec![0.0; states];
     for h in (0..horizon).rev() {
-        let q = |s: usize, a: usize| {
-            let n = model.next(s, a);
-            reward(n) + next_value[n]
-        };
+        let q = |s: usize, a: usize| reward(s) + next_value[model.next(s, a)];
         for s in 0..states {
             if support.get(h).and_then(|row| row.get(s)).copied() == Some(true) {
-                // The lowest action among the best keeps the choice deterministic.
+                // Ties keep the previous action, so an indifferent state does not flip.
                 let mut best = policy.actions[h][s];
                 for a in 0..actions {
                     if q(s, a) > q(s, best) + 1e-12 {
@@ -152,7 +152,8 @@ mod tests {
         let goal = |s: usize| maze.reward(s);
         let start = TabularPolicy::constant(20, CELLS);
         let solved = psdp(&maze, goal, &everywhere(20), &start);
-        // The way round: G after 10 moves, paid on moves 10 to 20.
+        // The way round: G after 10 moves, paid on moves 10 to 20 (the simulator pays on
+        // arrival), which maximises the steps spent on G.
         assert_eq!(solved.walk(&maze, maze.start(), goal), 11.0);
         let expert_world = Maze::in_world(0, None, World::Expert);
         let through = psdp(&expert_world, goal, &everywhere(20), &start);

@@ -100,6 +100,15 @@ impl LinearReward {
         dot(&self.weights, phi)
     }
 
+    /// Whether every number of the reward is finite (what a step on finite means keeps).
+    pub fn is_finite(&self) -> bool {
+        self.weights
+            .iter()
+            .chain(&self.plus)
+            .chain(&self.minus)
+            .all(|v| v.is_finite())
+    }
+
     /// One no-regret step against the learner whose mean features are `learner_mean`.
     pub fn step(&mut self, expert_mean: &[f64], learner_mean: &[f64]) -> StepReport {
         self.steps += 1;
@@ -111,13 +120,29 @@ impl LinearReward {
             .collect();
         match self.update {
             Update::MirrorDescent => {
-                for (j, gj) in g.iter().enumerate() {
-                    self.plus[j] *= (eta * self.bound * gj).exp();
-                    self.minus[j] *= (-eta * self.bound * gj).exp();
-                }
-                let total: f64 = self.plus.iter().chain(&self.minus).sum();
-                for v in self.plus.iter_mut().chain(self.minus.iter_mut()) {
-                    *v /= total;
+                // In log space with log-sum-exp, so a large gap cannot overflow to NaN.
+                let mut logs: Vec<f64> = self
+                    .plus
+                    .iter()
+                    .zip(&g)
+                    .map(|(p, gj)| p.ln() + eta * self.bound * gj)
+                    .chain(
+                        self.minus
+                            .iter()
+                            .zip(&g)
+                            .map(|(q, gj)| q.ln() - eta * self.bound * gj),
+                    )
+                    .collect();
+                let top = logs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                logs.iter_mut().for_each(|l| *l = (*l - top).exp());
+                let total: f64 = logs.iter().sum();
+                let d = self.plus.len();
+                for (j, v) in logs.iter().enumerate() {
+                    if j < d {
+                        self.plus[j] = v / total;
+                    } else {
+                        self.minus[j - d] = v / total;
+                    }
                 }
                 self.weights = self
                     .plus
@@ -176,6 +201,19 @@ mod tests {
         // The next step is smaller: η₂ = η₀ / √2.
         let report = r.step(&[0.75, 0.25], &[0.25, 0.5]);
         assert!((report.learning_rate - 1.0 / 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn huge_feature_gaps_do_not_overflow() {
+        let mut r = LinearReward::new(2, Update::MirrorDescent, 1.0, 1.0);
+        let report = r.step(&[1e6, 0.0], &[0.0, 1e6]);
+        assert!(r.is_finite(), "{:?}", r.weights);
+        assert!(
+            (r.weights[0] - 1.0).abs() < 1e-9 || r.weights[0] > 0.49,
+            "{:?}",
+            r.weights
+        );
+        assert!(report.loss.is_finite() && report.ipm_gap.is_finite());
     }
 
     #[test]

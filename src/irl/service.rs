@@ -56,12 +56,23 @@ pub async fn load_discriminators(
 ) -> anyhow::Result<Vec<Arc<Discriminator>>> {
     let mut versions = vec![Arc::new(Discriminator::initial(
         spec.observation_dim as usize,
-        &spec.irl,
+        &spec.irl_options_in_use(),
         created_at_ms,
     ))];
     for stored in store.discriminators(run_key).await? {
-        let state: super::StoredState = serde_json::from_str(&stored.state)?;
-        let report = serde_json::from_str(&stored.report)?;
+        // A version that cannot be read back is skipped, so one bad row cannot keep the
+        // server from starting.
+        let parsed = serde_json::from_str::<super::StoredState>(&stored.state).and_then(|state| {
+            serde_json::from_str::<Option<super::reward::StepReport>>(&stored.report)
+                .map(|report| (state, report))
+        });
+        let (state, report) = match parsed {
+            Ok(parsed) => parsed,
+            Err(err) => {
+                tracing::error!(run_key, version = stored.version, error = %err, "skipping an unreadable discriminator version");
+                continue;
+            }
+        };
         versions.push(Arc::new(Discriminator {
             version: stored.version,
             iteration: stored.iteration,
@@ -84,7 +95,7 @@ impl RunHandle {
         versions.last().cloned().unwrap_or_else(|| {
             Arc::new(Discriminator::initial(
                 self.spec.observation_dim as usize,
-                &self.spec.irl,
+                &self.spec.irl_options_in_use(),
                 self.created_at_ms,
             ))
         })
@@ -336,7 +347,11 @@ impl Service {
                 ResetDistribution::Expert => expert.clone(),
                 _ => expert.iter().chain(&offline).cloned().collect(),
             };
-            return self.roll_in(run, request, &pool).map(|s| (s, weight));
+            let (spec, request) = (run.spec.clone(), request.clone());
+            return tokio::task::spawn_blocking(move || roll_in(&spec, &request, &pool))
+                .await
+                .map_err(|e| ApiError::Internal(e.into()))?
+                .map(|s| (s, weight));
         }
         let states = (0..request.n)
             .map(|_| {
@@ -401,47 +416,6 @@ impl Service {
             .collect())
     }
 
-    /// The BC roll-in substitute for simulators that cannot be set to a state: behaviour
-    /// cloning on the pool, rolled in from a start state for t ~ U{0..H−1} steps.
-    fn roll_in(
-        &self,
-        run: &RunHandle,
-        request: &ResetRequest,
-        pool: &[Transition],
-    ) -> Result<Vec<ResetState>, ApiError> {
-        let env_spec = run.spec.environment.as_ref().ok_or_else(|| {
-            ApiError::InvalidArgument(FieldError::new(
-                "roll_in",
-                "rolling in needs the run's built-in environment",
-            ))
-        })?;
-        let policy = behaviour_cloning(&run.spec, pool).map_err(ApiError::Internal)?;
-        let mut env =
-            crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
-        let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
-        let horizon = env.horizon();
-        Ok((0..request.n)
-            .map(|k| {
-                let mut observation = env.reset(request.seed.wrapping_add(u64::from(k)));
-                let steps = rng.gen_range(0..horizon);
-                for t in 0..steps {
-                    let action = policy.act(&observation, ActContext { t, draw: rng.gen() });
-                    let transition = env.step(&action);
-                    observation = transition.observation;
-                    if transition.done {
-                        break;
-                    }
-                }
-                ResetState {
-                    observation,
-                    simulator_state: env.simulator_state(),
-                    t: steps,
-                    source: None,
-                }
-            })
-            .collect())
-    }
-
     /// Stores a new discriminator version and hands it to readers and watchers.
     pub(crate) async fn publish_discriminator(
         &self,
@@ -467,4 +441,46 @@ impl Service {
         run.install_discriminator(discriminator);
         Ok(())
     }
+}
+
+/// The BC roll-in substitute for simulators that cannot be set to a state: behaviour
+/// cloning on the pool, rolled in from a start state for t ~ U{0..H−1} steps.
+fn roll_in(
+    spec: &RunSpec,
+    request: &ResetRequest,
+    pool: &[Transition],
+) -> Result<Vec<ResetState>, ApiError> {
+    let env_spec = spec.environment.as_ref().ok_or_else(|| {
+        ApiError::InvalidArgument(FieldError::new(
+            "roll_in",
+            "rolling in needs the run's built-in environment",
+        ))
+    })?;
+    let policy = behaviour_cloning(spec, pool).map_err(ApiError::Internal)?;
+    let mut env =
+        crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
+    let horizon = env.horizon();
+    Ok((0..request.n)
+        .map(|k| {
+            let mut observation = env.reset(request.seed.wrapping_add(u64::from(k)));
+            let steps = rng.gen_range(0..horizon);
+            let mut t = 0;
+            while t < steps {
+                let action = policy.act(&observation, ActContext { t, draw: rng.gen() });
+                let transition = env.step(&action);
+                observation = transition.observation;
+                t += 1;
+                if transition.done {
+                    break;
+                }
+            }
+            ResetState {
+                observation,
+                simulator_state: env.simulator_state(),
+                t,
+                source: None,
+            }
+        })
+        .collect())
 }

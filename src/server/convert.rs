@@ -105,14 +105,26 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
                 Ok(pb::RewardUpdate::GradientDescent) => {
                     crate::irl::reward::Update::GradientDescent
                 }
-                _ => crate::irl::reward::Update::MirrorDescent,
+                Ok(_) => crate::irl::reward::Update::MirrorDescent,
+                Err(_) => {
+                    return Err(FieldError::new(
+                        "irl.reward_update",
+                        format!("{} is not a RewardUpdate", given.reward_update),
+                    ))
+                }
             },
             bound: given.bound.unwrap_or(d.bound),
             learning_rate: given.learning_rate.unwrap_or(d.learning_rate),
             expert_weight: given.expert_weight,
             reward_class: match pb::RewardClass::try_from(given.reward_class) {
                 Ok(pb::RewardClass::Mlp) => crate::domain::run::RewardClass::Mlp,
-                _ => crate::domain::run::RewardClass::Linear,
+                Ok(_) => crate::domain::run::RewardClass::Linear,
+                Err(_) => {
+                    return Err(FieldError::new(
+                        "irl.reward_class",
+                        format!("{} is not a RewardClass", given.reward_class),
+                    ))
+                }
             },
             mlp_hidden: if given.mlp_hidden == 0 {
                 d.mlp_hidden

@@ -139,7 +139,15 @@ async fn get_discriminator(
         "iteration": d.iteration,
         "update": d.reward.update,
         "bound": d.reward.bound,
-        "weights": d.reward.weights,
+        "reward_class": if d.mlp.is_some() { "mlp" } else { "linear" },
+        "weights": if d.mlp.is_some() { Vec::new() } else { d.reward.weights.clone() },
+        "mlp": d.mlp.as_ref().map(|net| serde_json::json!({
+            "hidden": net.config.hidden,
+            "parameters": net.parameters(),
+            "gradient_penalty": d.penalty,
+            "penalty_weight": net.config.penalty_weight,
+            "target_gradient_norm": net.config.target_gradient_norm,
+        })),
         "report": d.report,
         "created_at_ms": d.created_at_ms,
     })))

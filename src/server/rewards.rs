@@ -97,6 +97,12 @@ impl pb::rewards_server::Rewards for Grpc {
                 header = Some((chunk.run_id.clone(), chunk.name.clone(), kind));
             }
             let handle = run.as_ref().ok_or_else(|| Status::internal("no run"))?;
+            if chunk.run_id != handle.id {
+                return Err(invalid(FieldError::new(
+                    "run_id",
+                    "every chunk of an upload names the same run",
+                )));
+            }
             let space = &handle.spec.action_space;
             for t in chunk.transitions {
                 let at = transitions.len();
@@ -108,13 +114,18 @@ impl pb::rewards_server::Rewards for Grpc {
                 })?;
                 let action = action_from_proto(action, space)
                     .map_err(|e| invalid(e.within(&format!("transitions[{at}].action"))))?;
-                transitions.push(Transition {
+                let transition = Transition {
                     episode: t.episode,
                     t: t.t,
                     observation: t.observation,
                     action,
                     simulator_state: t.simulator_state,
-                });
+                };
+                // Checked as it arrives, so a bad stream is refused before it is held whole.
+                transition
+                    .validate(&handle.spec)
+                    .map_err(|e| invalid(e.within(&format!("transitions[{at}]"))))?;
+                transitions.push(transition);
                 if transitions.len() > crate::domain::dataset::MAX_DATASET_TRANSITIONS {
                     return Err(invalid(FieldError::new(
                         "transitions",
@@ -214,12 +225,19 @@ impl pb::rewards_server::Rewards for Grpc {
                 let versions: Vec<u32> = if current_first {
                     vec![newest]
                 } else {
-                    (sent + 1..=newest).collect()
+                    (sent.saturating_add(1)..=newest).collect()
                 };
                 current_first = false;
                 for version in versions {
-                    let found = if version == newest {
-                        Ok(run.newest_discriminator())
+                    let found = if version == 0 {
+                        // Version 0 is the zero reward, which `discriminator(0)` (the newest)
+                        // would not give once a step was taken.
+                        run.discriminators
+                            .read()
+                            .unwrap_or_else(|p| p.into_inner())
+                            .first()
+                            .cloned()
+                            .ok_or_else(|| ApiError::NotFound("version 0".into()))
                     } else {
                         run.discriminator(version)
                     };

@@ -201,7 +201,7 @@ impl Store {
         stored: &StoredDiscriminator,
     ) -> Result<(), StoreError> {
         sqlx::query(
-            "INSERT OR REPLACE INTO discriminators (run_key, version, iteration, state, report, created_at_ms)
+            "INSERT INTO discriminators (run_key, version, iteration, state, report, created_at_ms)
              VALUES (?, ?, ?, ?, ?, ?)",
         )
         .bind(run_key)
