@@ -138,6 +138,66 @@ impl MlpDiscriminator {
         self.w1.transpose() * u1
     }
 
+    /// The minibatch loss mean f(s_E) − mean f(s_π) + λ mean (‖∇f(ŝ)‖ − c)², with
+    /// ŝ = ε s_E + (1 − ε) s_π for each (s_E, s_π, ε) of `batch`; returns the loss, the mean
+    /// penalty, and the gradients of W₁, b₁, W₂, b₂, w₃, b₃ (column-major, as stored).
+    pub fn loss_and_gradients(&self, batch: &[(&[f32], &[f32], f32)]) -> (f64, f64, Vec<Vec<f32>>) {
+        let (lambda, c) = (self.config.penalty_weight, self.config.target_gradient_norm);
+        let b = batch.len().max(1) as f32;
+        let mut gw1 = DMatrix::zeros(self.w1.nrows(), self.w1.ncols());
+        let mut gb1 = DVector::zeros(self.b1.len());
+        let mut gw2 = DMatrix::zeros(self.w2.nrows(), self.w2.ncols());
+        let mut gb2 = DVector::zeros(self.b2.len());
+        let mut gw3 = DVector::zeros(self.w3.len());
+        let mut gb3 = 0.0f32;
+        let (mut loss, mut penalty) = (0.0f64, 0.0f64);
+        for &(expert, learner, eps) in batch {
+            let e = DVector::from_column_slice(expert);
+            let l = DVector::from_column_slice(learner);
+            // The moment-matching term: +f on expert states, −f on learner states.
+            for (x, sign) in [(&e, 1.0f32 / b), (&l, -1.0f32 / b)] {
+                let (f, cache) = self.forward_cached(x);
+                loss += f64::from(sign * f);
+                gw3 += &cache.a2 * sign;
+                gb3 += sign;
+                let d2 = cache.m2.component_mul(&self.w3) * sign;
+                gw2 += &d2 * cache.a1.transpose();
+                gb2 += &d2;
+                let d1 = cache.m1.component_mul(&(self.w2.transpose() * &d2));
+                gw1 += &d1 * x.transpose();
+                gb1 += &d1;
+            }
+            // The gradient penalty on the interpolate.
+            let x = &e * eps + &l * (1.0 - eps);
+            let (_, cache) = self.forward_cached(&x);
+            let u2 = cache.m2.component_mul(&self.w3);
+            let v1 = self.w2.transpose() * &u2;
+            let u1 = cache.m1.component_mul(&v1);
+            let g = self.w1.transpose() * &u1;
+            let norm = g.norm();
+            let p = f64::from((norm - c).powi(2)) / f64::from(b);
+            penalty += p;
+            loss += f64::from(lambda) * p;
+            if norm > 1e-12 {
+                let scale = lambda * 2.0 * (norm - c) / norm / b;
+                let de = &g * scale;
+                gw1 += &u1 * de.transpose();
+                let dv1 = cache.m1.component_mul(&(&self.w1 * &de));
+                gw2 += &u2 * dv1.transpose();
+                gw3 += cache.m2.component_mul(&(&self.w2 * &dv1));
+            }
+        }
+        let grads = vec![
+            gw1.as_slice().to_vec(),
+            gb1.as_slice().to_vec(),
+            gw2.as_slice().to_vec(),
+            gb2.as_slice().to_vec(),
+            gw3.as_slice().to_vec(),
+            vec![gb3],
+        ];
+        (loss, penalty, grads)
+    }
+
     /// One outer iteration of training on expert and learner states; `iteration` of
     /// `iterations` sets the linearly decayed learning rate.
     pub fn train(
@@ -158,59 +218,21 @@ impl MlpDiscriminator {
             ..AdamConfig::default()
         });
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (lambda, c) = (self.config.penalty_weight, self.config.target_gradient_norm);
         let mut penalty_mean = 0.0;
         for _ in 0..self.config.steps {
             let b = self.config.batch.max(1);
-            let mut gw1 = DMatrix::zeros(self.w1.nrows(), self.w1.ncols());
-            let mut gb1 = DVector::zeros(self.b1.len());
-            let mut gw2 = DMatrix::zeros(self.w2.nrows(), self.w2.ncols());
-            let mut gb2 = DVector::zeros(self.b2.len());
-            let mut gw3 = DVector::zeros(self.w3.len());
-            let mut gb3 = 0.0f32;
-            penalty_mean = 0.0;
-            for _ in 0..b {
-                let e = DVector::from_column_slice(&expert[rng.gen_range(0..expert.len())]);
-                let l = DVector::from_column_slice(&learner[rng.gen_range(0..learner.len())]);
-                // The moment-matching term: +f on expert states, −f on learner states.
-                for (x, sign) in [(&e, 1.0f32 / b as f32), (&l, -1.0f32 / b as f32)] {
-                    let (_, cache) = self.forward_cached(x);
-                    gw3 += &cache.a2 * sign;
-                    gb3 += sign;
-                    let d2 = cache.m2.component_mul(&self.w3) * sign;
-                    gw2 += &d2 * cache.a1.transpose();
-                    gb2 += &d2;
-                    let d1 = cache.m1.component_mul(&(self.w2.transpose() * &d2));
-                    gw1 += &d1 * x.transpose();
-                    gb1 += &d1;
-                }
-                // The gradient penalty on an interpolate.
-                let eps: f32 = rng.gen();
-                let x = &e * eps + &l * (1.0 - eps);
-                let (_, cache) = self.forward_cached(&x);
-                let u2 = cache.m2.component_mul(&self.w3);
-                let v1 = self.w2.transpose() * &u2;
-                let u1 = cache.m1.component_mul(&v1);
-                let g = self.w1.transpose() * &u1;
-                let norm = g.norm();
-                penalty_mean += f64::from((norm - c).powi(2)) / b as f64;
-                if norm > 1e-12 {
-                    let scale = lambda * 2.0 * (norm - c) / norm / b as f32;
-                    let de = &g * scale;
-                    gw1 += &u1 * de.transpose();
-                    let dv1 = cache.m1.component_mul(&(&self.w1 * &de));
-                    gw2 += &u2 * dv1.transpose();
-                    gw3 += cache.m2.component_mul(&(&self.w2 * &dv1));
-                }
-            }
-            let grads: [&[f32]; 6] = [
-                gw1.as_slice(),
-                gb1.as_slice(),
-                gw2.as_slice(),
-                gb2.as_slice(),
-                gw3.as_slice(),
-                std::slice::from_ref(&gb3),
-            ];
+            let batch: Vec<(&[f32], &[f32], f32)> = (0..b)
+                .map(|_| {
+                    (
+                        expert[rng.gen_range(0..expert.len())].as_slice(),
+                        learner[rng.gen_range(0..learner.len())].as_slice(),
+                        rng.gen::<f32>(),
+                    )
+                })
+                .collect();
+            let (_, penalty, grads) = self.loss_and_gradients(&batch);
+            penalty_mean = penalty;
+            let views: Vec<&[f32]> = grads.iter().map(Vec::as_slice).collect();
             let mut b3 = [self.b3];
             {
                 let mut params: [&mut [f32]; 6] = [
@@ -221,7 +243,7 @@ impl MlpDiscriminator {
                     self.w3.as_mut_slice(),
                     &mut b3,
                 ];
-                self.adam.step(&mut params, &grads)?;
+                self.adam.step(&mut params, &views)?;
             }
             self.b3 = b3[0];
         }
@@ -262,6 +284,54 @@ mod tests {
                 "dim {j}: {numeric} vs {}",
                 g[j]
             );
+        }
+    }
+
+    #[test]
+    fn the_loss_gradient_penalty_included_matches_finite_differences() {
+        let config = MlpDiscriminatorConfig {
+            hidden: 6,
+            ..MlpDiscriminatorConfig::default()
+        };
+        let d = MlpDiscriminator::new(3, config, 9);
+        let (e1, l1, e2, l2) = (
+            [0.5f32, -0.3, 0.8],
+            [-0.6f32, 0.2, 0.1],
+            [0.9f32, 0.4, -0.2],
+            [0.1f32, -0.7, 0.3],
+        );
+        let batch = [(&e1[..], &l1[..], 0.3f32), (&e2[..], &l2[..], 0.7f32)];
+        let (_, _, grads) = d.loss_and_gradients(&batch);
+        let loss_with = |f: &dyn Fn(&mut MlpDiscriminator)| {
+            let mut probe = d.clone();
+            f(&mut probe);
+            probe.loss_and_gradients(&batch).0
+        };
+        let h = 1e-3f32;
+        // Every entry of W₁, W₂ and w₃ (the penalty reaches these) and of b₁.
+        let checks: [(usize, usize); 4] = [
+            (0, d.w1.len()),
+            (1, d.b1.len()),
+            (2, d.w2.len()),
+            (4, d.w3.len()),
+        ];
+        for (tensor, len) in checks {
+            for k in 0..len {
+                let nudge = |probe: &mut MlpDiscriminator, by: f32| match tensor {
+                    0 => probe.w1.as_mut_slice()[k] += by,
+                    1 => probe.b1.as_mut_slice()[k] += by,
+                    2 => probe.w2.as_mut_slice()[k] += by,
+                    _ => probe.w3.as_mut_slice()[k] += by,
+                };
+                let up = loss_with(&|p| nudge(p, h));
+                let down = loss_with(&|p| nudge(p, -h));
+                let numeric = (up - down) / (2.0 * f64::from(h));
+                let analytic = f64::from(grads[tensor][k]);
+                assert!(
+                    (numeric - analytic).abs() < 2e-2 * (1.0 + analytic.abs()),
+                    "tensor {tensor}[{k}]: {numeric} vs {analytic}"
+                );
+            }
         }
     }
 

@@ -51,7 +51,10 @@ pub fn router(service: Arc<Service>) -> Router {
         .route("/v1/runs/{id}/scene", get(scene))
         .route(
             "/v1/runs/{id}/datasets",
-            get(list_datasets).post(upload_dataset),
+            // Datasets are big JSON bodies: up to 256 MiB (gRPC streams them in chunks).
+            get(list_datasets)
+                .post(upload_dataset)
+                .layer(axum::extract::DefaultBodyLimit::max(256 << 20)),
         )
         .route("/v1/runs/{id}/datasets/{name}", delete(delete_dataset))
         .route("/v1/runs/{id}/discriminator", get(get_discriminator))
