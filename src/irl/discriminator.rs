@@ -316,7 +316,7 @@ mod tests {
             (4, d.w3.len()),
         ];
         for (tensor, len) in checks {
-            for k in 0..len {
+            for (k, &analytic) in grads[tensor].iter().enumerate().take(len) {
                 let nudge = |probe: &mut MlpDiscriminator, by: f32| match tensor {
                     0 => probe.w1.as_mut_slice()[k] += by,
                     1 => probe.b1.as_mut_slice()[k] += by,
@@ -326,7 +326,7 @@ mod tests {
                 let up = loss_with(&|p| nudge(p, h));
                 let down = loss_with(&|p| nudge(p, -h));
                 let numeric = (up - down) / (2.0 * f64::from(h));
-                let analytic = f64::from(grads[tensor][k]);
+                let analytic = f64::from(analytic);
                 assert!(
                     (numeric - analytic).abs() < 2e-2 * (1.0 + analytic.abs()),
                     "tensor {tensor}[{k}]: {numeric} vs {analytic}"
