@@ -102,20 +102,11 @@ impl Tabular for Chain {
     }
 
     fn state_of(&self, observation: &[f32]) -> Option<usize> {
-        if observation.len() != STATES {
-            return None;
-        }
-        let hot: Vec<usize> = (0..STATES).filter(|&k| observation[k] > 0.5).collect();
-        match hot.as_slice() {
-            [s] => Some(*s),
-            _ => None,
-        }
+        super::one_hot_index(observation, STATES)
     }
 
     fn observation_of(&self, s: usize) -> Vec<f32> {
-        let mut o = vec![0.0; STATES];
-        o[s.min(STATES - 1)] = 1.0;
-        o
+        super::one_hot(s, STATES)
     }
 
     fn start(&self) -> usize {
@@ -177,13 +168,8 @@ impl Env for Chain {
     }
 
     fn restore(&mut self, state: &[f32]) -> Result<(), String> {
-        match state {
-            [s] if s.is_finite() && *s >= 0.0 && (*s as usize) < STATES && s.fract() == 0.0 => {
-                self.state = *s as usize;
-                Ok(())
-            }
-            _ => Err(format!("a chain state is one index below {STATES}")),
-        }
+        self.state = super::index_state(state, STATES, "chain")?;
+        Ok(())
     }
 
     fn report(&self) -> EpisodeReport {

@@ -217,20 +217,11 @@ impl Tabular for Maze {
     }
 
     fn state_of(&self, observation: &[f32]) -> Option<usize> {
-        if observation.len() != CELLS {
-            return None;
-        }
-        let hot: Vec<usize> = (0..CELLS).filter(|&k| observation[k] > 0.5).collect();
-        match hot.as_slice() {
-            [s] => Some(*s),
-            _ => None,
-        }
+        super::one_hot_index(observation, CELLS)
     }
 
     fn observation_of(&self, s: usize) -> Vec<f32> {
-        let mut o = vec![0.0; CELLS];
-        o[s.min(CELLS - 1)] = 1.0;
-        o
+        super::one_hot(s, CELLS)
     }
 
     fn start(&self) -> usize {
@@ -311,13 +302,8 @@ impl Env for Maze {
     }
 
     fn restore(&mut self, state: &[f32]) -> Result<(), String> {
-        match state {
-            [c] if c.is_finite() && *c >= 0.0 && (*c as usize) < CELLS && c.fract() == 0.0 => {
-                self.cell = *c as usize;
-                Ok(())
-            }
-            _ => Err(format!("a maze state is one cell index below {CELLS}")),
-        }
+        self.cell = super::index_state(state, CELLS, "maze")?;
+        Ok(())
     }
 
     fn report(&self) -> EpisodeReport {

@@ -141,6 +141,35 @@ pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
     }
 }
 
+/// The one-hot observation of state `s` among `n` (the tabular environments' observation).
+pub(crate) fn one_hot(s: usize, n: usize) -> Vec<f32> {
+    let mut o = vec![0.0; n];
+    o[s.min(n - 1)] = 1.0;
+    o
+}
+
+/// The state a one-hot observation of length `n` encodes; `None` for anything else.
+pub(crate) fn one_hot_index(observation: &[f32], n: usize) -> Option<usize> {
+    if observation.len() != n {
+        return None;
+    }
+    let mut hot = (0..n).filter(|&k| observation[k] > 0.5);
+    match (hot.next(), hot.next()) {
+        (Some(s), None) => Some(s),
+        _ => None,
+    }
+}
+
+/// A tabular simulator state: one whole index below `n`.
+pub(crate) fn index_state(state: &[f32], n: usize, what: &str) -> Result<usize, String> {
+    match state {
+        [s] if s.is_finite() && *s >= 0.0 && (*s as usize) < n && s.fract() == 0.0 => {
+            Ok(*s as usize)
+        }
+        _ => Err(format!("a {what} state is one index below {n}")),
+    }
+}
+
 /// Mixes the simulator seed and an episode seed into one well-spread 64-bit seed.
 ///
 /// SplitMix64 finaliser on `seed ⊕ (episode · 0x9E3779B97F4A7C15)`, so that neighbouring

@@ -78,15 +78,6 @@ fn check_action_space(space: &ActionSpace) -> Result<(), LearnError> {
     }
 }
 
-/// Numerically stable softmax: pₐ = exp(zₐ − max z) / Σ_b exp(z_b − max z).
-fn softmax(scores: &DVector<f64>) -> DVector<f64> {
-    let max = scores.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let mut p = scores.map(|z| (z - max).exp());
-    let total = p.sum();
-    p /= total;
-    p
-}
-
 impl LinearPolicy {
     /// Assembles a policy from fitted weights, checking that it can be evaluated.
     ///
@@ -152,25 +143,7 @@ impl LinearPolicy {
     /// NaN score (from a NaN observation) becomes `low`. Discrete: the index of the largest
     /// score, the lowest index on ties (a NaN score loses to any number).
     pub fn act(&self, obs: &[f32]) -> Action {
-        let scores = self.scores(obs);
-        match &self.action_space {
-            ActionSpace::Continuous { low, high } => Action::Continuous(
-                scores
-                    .iter()
-                    .zip(low.iter().zip(high))
-                    .map(|(&s, (&lo, &hi))| (s as f32).max(lo).min(hi))
-                    .collect(),
-            ),
-            ActionSpace::Discrete { .. } => {
-                let mut best = 0usize;
-                for (k, &s) in scores.iter().enumerate().skip(1) {
-                    if s > scores[best] || scores[best].is_nan() {
-                        best = k;
-                    }
-                }
-                Action::Discrete(u32::try_from(best).expect("index below n, which is a u32"))
-            }
-        }
+        super::model::action_from_scores(&self.scores(obs), &self.action_space)
     }
 
     /// Probabilities for discrete policies (softmax of the scores); None for continuous. (for uncertainty later)
@@ -180,7 +153,7 @@ impl LinearPolicy {
     pub fn probabilities(&self, obs: &[f32]) -> Option<DVector<f64>> {
         match self.action_space {
             ActionSpace::Continuous { .. } => None,
-            ActionSpace::Discrete { .. } => Some(softmax(&self.scores(obs))),
+            ActionSpace::Discrete { .. } => Some(super::model::softmax(&self.scores(obs))),
         }
     }
 }
