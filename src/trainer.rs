@@ -656,7 +656,7 @@ async fn fit_from_datasets(
         let expert_mean =
             crate::irl::mean_features(expert.iter().map(|t| t.observation.as_slice()), dim);
         let learner_mean =
-            crate::irl::mean_features(learner.iter().map(|(_, o)| o.as_slice()), dim);
+            crate::irl::mean_features(learner.iter().map(|(_, o, _)| o.as_slice()), dim);
         let mut reward = previous.reward.clone();
         let (mlp, report, penalty) = match &previous.mlp {
             None => (None, reward.step(&expert_mean, &learner_mean), None),
@@ -665,7 +665,7 @@ async fn fit_from_datasets(
                 let expert_states: Vec<Vec<f32>> =
                     expert.iter().map(|t| t.observation.clone()).collect();
                 let learner_states: Vec<Vec<f32>> =
-                    learner.iter().map(|(_, o)| o.clone()).collect();
+                    learner.iter().map(|(_, o, _)| o.clone()).collect();
                 let (iteration, iterations, seed) = (
                     state.iteration,
                     spec.iterations,
@@ -714,12 +714,15 @@ async fn fit_from_datasets(
 
     // The RL player.
     let newest = run.newest_policy();
-    let Some((model, horizon)) = spec
+    let tabular = spec
         .environment
         .as_ref()
         .and_then(crate::envs::maze::tabular)
-    else {
-        return Ok((newest.policy.clone(), expert.len() as u64));
+        .filter(|_| spec.irl.rl == crate::domain::run::RlSolver::Auto);
+    let Some((model, horizon)) = tabular else {
+        return monte_carlo_response(spec, &newest, &discriminator, &expert, &offline, &learner)
+            .await
+            .map(|policy| (policy, expert.len() as u64));
     };
     let model = &*model;
     let horizon = horizon as usize;
@@ -730,7 +733,7 @@ async fn fit_from_datasets(
         }
     };
     match spec.algorithm {
-        Algorithm::Mm => learner.iter().for_each(|(t, o)| mark(*t, o)),
+        Algorithm::Mm => learner.iter().for_each(|(t, o, _)| mark(*t, o)),
         Algorithm::Filter => expert.iter().for_each(|t| mark(t.t, &t.observation)),
         _ => expert
             .iter()
@@ -742,6 +745,55 @@ async fn fit_from_datasets(
     let reward = |s: usize| discriminator.reward_of(&model.observation_of(s));
     let improved = crate::irl::psdp::psdp(model, reward, &support, &previous_policy);
     Ok((improved.to_policy(model)?, expert.len() as u64))
+}
+
+/// Monte-Carlo PSDP's answer to the new reward on a built-in simulator with discrete
+/// actions, from the mode's reset states; the previous policy where there is no such
+/// simulator (clients then run their own RL with `Reward` and `SampleResets`).
+async fn monte_carlo_response(
+    spec: &RunSpec,
+    newest: &PublishedPolicy,
+    discriminator: &Arc<crate::irl::Discriminator>,
+    expert: &[crate::domain::Transition],
+    offline: &[crate::domain::Transition],
+    learner: &[(u32, Vec<f32>, Vec<f32>)],
+) -> anyhow::Result<Policy> {
+    use crate::irl::psdp_mc::{psdp_monte_carlo, McConfig, ResetPoint};
+    let Some(env_spec) = spec.environment.clone() else {
+        return Ok(newest.policy.clone());
+    };
+    if !matches!(spec.action_space, ActionSpace::Discrete { .. }) {
+        return Ok(newest.policy.clone());
+    }
+    let point = |t: &crate::domain::Transition| ResetPoint {
+        t: t.t,
+        observation: t.observation.clone(),
+        simulator_state: t.simulator_state.clone(),
+    };
+    let resets: Vec<ResetPoint> = match spec.algorithm {
+        Algorithm::Mm => learner
+            .iter()
+            .map(|(t, o, s)| ResetPoint {
+                t: *t,
+                observation: o.clone(),
+                simulator_state: s.clone(),
+            })
+            .collect(),
+        Algorithm::Filter => expert.iter().map(point).collect(),
+        _ => expert.iter().chain(offline).map(point).collect(),
+    };
+    let (previous, discriminator) = (newest.policy.clone(), discriminator.clone());
+    let config = McConfig {
+        steps_per_part: spec.irl.psdp_steps_per_part,
+        seed: spec.seed,
+        ..McConfig::default()
+    };
+    tokio::task::spawn_blocking(move || {
+        let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+        let reward = |o: &[f32]| discriminator.reward_of(o);
+        psdp_monte_carlo(env.as_mut(), &reward, &resets, &previous, &config)
+    })
+    .await?
 }
 
 /// The data iteration `state.iteration`'s fit reads.

@@ -623,3 +623,35 @@ async fn guitar_with_the_mlp_discriminator_also_finds_the_way_round() {
     assert!(final_return(&finished) > 9.0, "{:?}", finished.iterations);
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn monte_carlo_psdp_on_the_server_also_separates_guitar_from_filter() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let mut returns = Vec::new();
+    for algorithm in [Algorithm::Filter, Algorithm::Guitar] {
+        let mut spec = maze_spec(algorithm, 2);
+        spec.irl.rl = apprentice::domain::run::RlSolver::MonteCarlo;
+        spec.irl.psdp_steps_per_part = 1;
+        let run = with_datasets(&app, spec).await;
+        let finished = drive(&app, &run.id).await;
+        let policy = app
+            .policies()
+            .get_policy(pb::GetPolicyRequest {
+                run_id: run.id.clone(),
+                known_version: 0,
+                version: 0,
+            })
+            .await
+            .expect("policy")
+            .into_inner()
+            .policy
+            .expect("weights");
+        assert_eq!(policy.structure, pb::PolicyStructure::PerTimestep as i32);
+        assert_eq!(policy.parts.len(), 20, "one linear part per step");
+        returns.push(final_return(&finished));
+    }
+    assert_eq!(returns[0], 0.0, "FILTER: {returns:?}");
+    assert!(returns[1] > 9.0, "GUITAR: {returns:?}");
+    app.server.shutdown().await.expect("clean shutdown");
+}

@@ -193,6 +193,21 @@ pub struct IrlOptions {
     pub reward_class: RewardClass,
     /// The MLP discriminator's hidden units per layer.
     pub mlp_hidden: u32,
+    /// The RL player: exact PSDP on tabular built-in environments, Monte-Carlo PSDP on the
+    /// others (or on tabular ones too, when asked).
+    pub rl: RlSolver,
+    /// Monte-Carlo PSDP: steps per non-stationary block (0: a tenth of the horizon).
+    pub psdp_steps_per_part: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum RlSolver {
+    /// Exact PSDP where the environment is tabular, Monte-Carlo PSDP elsewhere.
+    #[default]
+    Auto,
+    /// Monte-Carlo PSDP with linear policies everywhere.
+    MonteCarlo,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -212,6 +227,8 @@ impl Default for IrlOptions {
             expert_weight: None,
             reward_class: RewardClass::Linear,
             mlp_hidden: 64,
+            rl: RlSolver::Auto,
+            psdp_steps_per_part: 0,
         }
     }
 }

@@ -4,6 +4,7 @@
 
 pub mod discriminator;
 pub mod psdp;
+pub mod psdp_mc;
 pub mod reward;
 pub mod service;
 

@@ -131,6 +131,12 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
             } else {
                 given.mlp_hidden
             },
+            rl: if given.monte_carlo_psdp {
+                crate::domain::run::RlSolver::MonteCarlo
+            } else {
+                crate::domain::run::RlSolver::Auto
+            },
+            psdp_steps_per_part: given.psdp_steps_per_part,
         }
     };
     let options = {
@@ -323,6 +329,8 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
                 crate::domain::run::RewardClass::Mlp => pb::RewardClass::Mlp,
             } as i32,
             mlp_hidden: spec.irl.mlp_hidden,
+            monte_carlo_psdp: spec.irl.rl == crate::domain::run::RlSolver::MonteCarlo,
+            psdp_steps_per_part: spec.irl.psdp_steps_per_part,
         }),
     }
 }

@@ -169,15 +169,16 @@ impl Store {
             .collect()
     }
 
-    /// The time step and observation of every step collected under `iteration`'s policy
-    /// (labeled or not): the learner's side of the reward's loss.
+    /// The time step, observation and simulator state (empty when none was sent) of every
+    /// step collected under `iteration`'s policy, labeled or not: the learner's side of the
+    /// reward's loss, and MM's resets.
     pub async fn iteration_states(
         &self,
         run_key: i64,
         iteration: u32,
-    ) -> Result<Vec<(u32, Vec<f32>)>, StoreError> {
+    ) -> Result<Vec<(u32, Vec<f32>, Vec<f32>)>, StoreError> {
         let rows = sqlx::query(
-            "SELECT t, observation FROM steps WHERE run_key = ? AND iteration = ? ORDER BY id",
+            "SELECT t, observation, simulator_state FROM steps WHERE run_key = ? AND iteration = ? ORDER BY id",
         )
         .bind(run_key)
         .bind(iteration)
@@ -186,10 +187,12 @@ impl Store {
         rows.iter()
             .map(|row| {
                 let observation: Vec<u8> = row.try_get("observation")?;
+                let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
                 Ok((
                     row.try_get::<i64, _>("t")? as u32,
                     decode_f32s(&observation)
                         .ok_or_else(|| StoreError::Corrupt("a step observation".into()))?,
+                    state.as_deref().and_then(decode_f32s).unwrap_or_default(),
                 ))
             })
             .collect()

@@ -383,6 +383,8 @@ fn rollout_step(
         // When labels come from people or an expert service, the step waits for them.
         (true, true) => (None, env.simulator_state()),
         (true, false) => (Some(expert), Vec::new()),
+        // Inverse RL resets MM's RL player to the learner's own states: keep where they were.
+        (false, _) if spec.algorithm.is_irl() => (None, env.simulator_state()),
         (false, _) => (None, Vec::new()),
     };
     RolloutStep {
