@@ -50,8 +50,9 @@ enum Command {
     Demo(apprentice::demo::DemoArgs),
     /// Reproduce the papers' comparisons through the real server and workers, over several
     /// seeds: `falls` (DAgger, SMILe, BC, Forward Training), `horizon` (cost against T),
-    /// `beta` (DAgger's β schedules), `gating` (DAgger, HG-DAgger, query-efficient). Writes
-    /// CSV, SVG and a markdown table.
+    /// `beta` (DAgger's β schedules), `gating` (DAgger, HG-DAgger, query-efficient), `guitar`
+    /// (MM, FILTER, GUITAR and BC on the blocked-path and finite-data mazes; use --seeds 5).
+    /// Writes CSV, SVG and a markdown table.
     Experiment(apprentice::experiment::ExperimentArgs),
     /// Benchmarks.
     #[command(subcommand)]

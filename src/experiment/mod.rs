@@ -42,9 +42,10 @@ pub enum ExperimentName {
     Beta,
     /// Return against labels asked: DAgger, HG-DAgger, query-efficient DAgger.
     Gating,
-    /// The blocked-path maze: MM, FILTER, GUITAR, BC(πE), BC(πE+πB) (GUITAR paper, Fig. 3).
+    /// MM, FILTER, GUITAR, BC(πE), BC(πE+πB) on the blocked-path maze and the finite-data
+    /// open maze (GUITAR paper, Figures 3 and 2).
     Guitar,
-    /// All four, one after another.
+    /// All five, one after another.
     All,
 }
 
