@@ -20,6 +20,7 @@ pub mod experiment;
 pub mod irl;
 pub mod learn;
 pub mod metrics;
+pub mod ops;
 pub mod queue;
 pub mod report;
 pub mod server;

@@ -57,6 +57,33 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(apprentice::bench::BenchCommand),
+    /// Check the server's gRPC health (grpc.health.v1): exit 0 when it is serving, 1 when not.
+    /// For container health checks.
+    Health {
+        /// The server's gRPC URL.
+        #[arg(
+            long,
+            env = "APPRENTICE_SERVER",
+            default_value = "http://127.0.0.1:50051"
+        )]
+        server: String,
+    },
+    /// Create a run from a spec file (the JSON of POST /v1/runs) and print its id. Needs an
+    /// admin token in APPRENTICE_TOKEN when the server has access control.
+    CreateRun {
+        /// The run spec, JSON.
+        spec: std::path::PathBuf,
+        /// Print the id of an existing run of the same name instead of creating another.
+        #[arg(long)]
+        if_absent: bool,
+        /// The server's gRPC URL.
+        #[arg(
+            long,
+            env = "APPRENTICE_SERVER",
+            default_value = "http://127.0.0.1:50051"
+        )]
+        server: String,
+    },
 }
 
 #[derive(clap::Args)]
@@ -69,8 +96,11 @@ struct WorkerArgs {
     )]
     server: String,
     /// The run to collect for.
-    #[arg(long, env = "APPRENTICE_RUN")]
-    run: String,
+    #[arg(long, env = "APPRENTICE_RUN", required_unless_present = "run_name")]
+    run: Option<String>,
+    /// Or: the name of the run, waiting until one of that name exists (the newest wins).
+    #[arg(long, env = "APPRENTICE_RUN_NAME", conflicts_with = "run")]
+    run_name: Option<String>,
     /// Built-in environment (track or cartpole); defaults to the run's.
     #[arg(long)]
     env: Option<String>,
@@ -155,9 +185,19 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_tracing(cli.log_format, "info");
             let shutdown = CancellationToken::new();
             cancel_on_signal(shutdown.clone());
+            let token = std::env::var(WORKER_TOKEN_ENV)
+                .ok()
+                .filter(|t| !t.is_empty());
+            let run_id = match (args.run, args.run_name) {
+                (Some(id), _) => id,
+                (None, Some(name)) => {
+                    apprentice::ops::wait_for_run(&args.server, token.as_deref(), &name).await?
+                }
+                (None, None) => anyhow::bail!("give --run or --run-name"),
+            };
             let options = WorkerOptions {
                 server: args.server,
-                run_id: args.run,
+                run_id,
                 env: args.env.map(|name| EnvSpec {
                     name,
                     seed: 0,
@@ -167,9 +207,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 workers: args.workers,
                 batch_steps: args.batch_steps.max(1),
                 name: args.name,
-                token: std::env::var(WORKER_TOKEN_ENV)
-                    .ok()
-                    .filter(|t| !t.is_empty()),
+                token,
             };
             let stats = Arc::new(WorkerStats::default());
             apprentice::worker::run_workers(options, shutdown, stats.clone())
@@ -189,6 +227,34 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(args) => {
             init_tracing(cli.log_format, "warn");
             apprentice::demo::run(args).await
+        }
+        Command::Health { server } => match apprentice::ops::health(&server).await {
+            Ok(true) => {
+                println!("serving");
+                Ok(())
+            }
+            Ok(false) => {
+                println!("not serving");
+                std::process::exit(1)
+            }
+            Err(err) => {
+                eprintln!("{err:#}");
+                std::process::exit(1)
+            }
+        },
+        Command::CreateRun {
+            spec,
+            if_absent,
+            server,
+        } => {
+            init_tracing(cli.log_format, "warn");
+            let token = std::env::var(WORKER_TOKEN_ENV)
+                .ok()
+                .filter(|t| !t.is_empty());
+            let id =
+                apprentice::ops::create_run(&server, token.as_deref(), &spec, if_absent).await?;
+            println!("{id}");
+            Ok(())
         }
         Command::Experiment(args) => {
             init_tracing(cli.log_format, "warn");

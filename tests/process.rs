@@ -184,3 +184,43 @@ async fn acknowledged_steps_survive_sigkill() {
     signal(&again.child, "TERM");
     assert!(wait_exit(&mut again.child).await.success());
 }
+
+/// Runs the binary with `args` against `served` and returns its exit status and stdout.
+fn cli(served: &Served, args: &[&str], token: &str) -> (bool, String) {
+    let output = Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        .args(args)
+        .env("APPRENTICE_SERVER", &served.grpc_url)
+        .env("APPRENTICE_TOKEN", token)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("the binary runs");
+    (
+        output.status.success(),
+        String::from_utf8_lossy(&output.stdout).trim().to_string(),
+    )
+}
+
+#[test]
+fn the_deployment_commands_check_health_create_a_run_once_and_find_it_by_name() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut served = serve(dir.path());
+    let (ok, said) = cli(&served, &["health"], "");
+    assert!(ok && said == "serving", "{said}");
+
+    let spec = concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/runs/track-dagger.json");
+    let (ok, first) = cli(&served, &["create-run", "--if-absent", spec], ADMIN_TOKEN);
+    assert!(ok && first.starts_with("run-"), "{first}");
+    let (ok, again) = cli(&served, &["create-run", "--if-absent", spec], ADMIN_TOKEN);
+    assert!(ok);
+    assert_eq!(again, first, "--if-absent finds the run by name");
+    // A worker token may not create runs.
+    let (ok, _) = cli(&served, &["create-run", spec], WORKER_TOKEN);
+    assert!(!ok);
+
+    signal(&served.child, "TERM");
+    let status = served.child.wait().expect("the server exits");
+    assert!(status.success());
+    // A server that is gone is not healthy.
+    let (ok, _) = cli(&served, &["health"], "");
+    assert!(!ok);
+}
