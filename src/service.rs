@@ -66,6 +66,9 @@ pub struct RunHandle {
     pub(crate) discriminators: RwLock<Vec<Arc<crate::irl::Discriminator>>>,
     /// The newest discriminator version, for watchers.
     pub(crate) discriminator_watch: watch::Sender<u32>,
+    /// (time ms, steps committed so far) after each batch of the last minute, for the
+    /// ingest rate.
+    ingest_log: Mutex<std::collections::VecDeque<(i64, u64)>>,
 }
 
 /// A committed labeled step handed to an online learner without a trip through the store.
@@ -208,8 +211,48 @@ impl RunHandle {
         self.state.send_replace(next);
     }
 
+    /// Steps committed per second over the last `window_ms`.
+    pub fn ingest_rate(&self, now: i64, window_ms: i64) -> f64 {
+        let log = self.ingest_log.lock().unwrap_or_else(|p| p.into_inner());
+        let Some(&(_, newest)) = log.back() else {
+            return 0.0;
+        };
+        let since = now - window_ms;
+        // The count just before the window opened (or the oldest one kept).
+        let before = log
+            .iter()
+            .rev()
+            .find(|(t, _)| *t <= since)
+            .or(log.front())
+            .map_or(0, |&(_, n)| n);
+        (newest - before) as f64 / (window_ms as f64 / 1000.0)
+    }
+
     /// Adds a committed batch's per-iteration counts (as the store counted them).
     fn record_batch(&self, by_iteration: &[IterationStats]) {
+        {
+            let total: u64 = self
+                .counts
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .values()
+                .map(|c| c.steps)
+                .sum::<u64>()
+                + by_iteration.iter().map(|c| c.steps).sum::<u64>();
+            let now = now_ms();
+            let mut log = self.ingest_log.lock().unwrap_or_else(|p| p.into_inner());
+            if log.is_empty() {
+                // The count before this batch, so the first batch shows as a rate too.
+                log.push_back((
+                    now,
+                    total - by_iteration.iter().map(|c| c.steps).sum::<u64>(),
+                ));
+            }
+            log.push_back((now, total));
+            while log.front().is_some_and(|(t, _)| *t < now - 60_000) && log.len() > 2 {
+                log.pop_front();
+            }
+        }
         let mut counts = self.counts.lock().unwrap_or_else(|p| p.into_inner());
         for delta in by_iteration {
             let c = counts.entry(delta.iteration).or_insert(IterationStats {
@@ -378,6 +421,7 @@ impl Service {
                 queue_wake: Notify::new(),
                 online_inbox: Mutex::new(Vec::new()),
                 append_lock: tokio::sync::Mutex::new(()),
+                ingest_log: Mutex::new(std::collections::VecDeque::new()),
                 discriminators: RwLock::new(discriminators),
                 discriminator_watch: watch::Sender::new(newest_discriminator),
             });
@@ -448,6 +492,7 @@ impl Service {
             queue_wake: Notify::new(),
             online_inbox: Mutex::new(Vec::new()),
             append_lock: tokio::sync::Mutex::new(()),
+            ingest_log: Mutex::new(std::collections::VecDeque::new()),
             discriminators: RwLock::new(vec![Arc::new(crate::irl::Discriminator::initial(
                 spec_dim,
                 &irl_options,

@@ -58,6 +58,7 @@ pub fn router(service: Arc<Service>) -> Router {
         )
         .route("/v1/runs/{id}/datasets/{name}", delete(delete_dataset))
         .route("/v1/runs/{id}/discriminator", get(get_discriminator))
+        .route("/v1/runs/{id}/metrics", get(run_metrics))
         .route("/label", get(label_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
@@ -153,6 +154,85 @@ async fn get_discriminator(
         })),
         "report": d.report,
         "created_at_ms": d.created_at_ms,
+    })))
+}
+
+#[derive(Deserialize)]
+struct SinceQuery {
+    /// Iterations above this one (the previous response's `cursor`).
+    #[serde(default)]
+    since: u32,
+}
+
+/// A run's numbers for dashboards that poll: the iterations finished after `since` (their
+/// scores, data, fits and versions), and the live state — counts, ingest rate, the labeling
+/// queue and the learned reward. Pass the returned `cursor` as the next `since`.
+async fn run_metrics(
+    State(service): State<Arc<Service>>,
+    _auth: Auth<ReadNeed>,
+    Path(id): Path<String>,
+    query: Result<Query<SinceQuery>, QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let Query(query) = query.map_err(|e| FieldError::new("since", e.body_text()))?;
+    let handle = service.run(&id)?;
+    let run = handle.snapshot();
+    let discriminators = handle
+        .discriminators
+        .read()
+        .unwrap_or_else(|p| p.into_inner())
+        .clone();
+    let iterations: Vec<serde_json::Value> = run
+        .iterations
+        .iter()
+        .filter(|s| s.iteration > query.since)
+        .map(|s| {
+            let gap = discriminators
+                .iter()
+                .find(|d| d.version > 0 && d.iteration == s.iteration)
+                .and_then(|d| d.report.map(|r| r.ipm_gap));
+            serde_json::json!({
+                "iteration": s.iteration,
+                "beta": s.beta,
+                "steps": s.steps,
+                "labeled_steps": s.labeled_steps,
+                "takeovers": s.takeovers,
+                "dataset_size": s.dataset_size,
+                "policy_version": s.policy_version,
+                "fit_seconds": s.fit_seconds,
+                "evaluation": s.evaluation,
+                "best": s.policy_version == run.best_version,
+                "ipm_gap": gap,
+            })
+        })
+        .collect();
+    let cursor = run
+        .iterations
+        .iter()
+        .map(|s| s.iteration)
+        .max()
+        .unwrap_or(0)
+        .max(query.since);
+    let queue = service.queue_stats(&id).await?;
+    let newest = handle.newest_discriminator();
+    Ok(Json(serde_json::json!({
+        "run_id": run.id,
+        "status": run.status,
+        "iteration": run.iteration,
+        "policy_version": run.policy_version,
+        "best_version": run.best_version,
+        "cursor": cursor,
+        "iterations": iterations,
+        "live": {
+            "steps": run.steps,
+            "labeled_steps": run.labeled_steps,
+            "episodes": run.episodes,
+            "ingest_steps_per_second": handle.ingest_rate(crate::service::now_ms(), 10_000),
+            "queue": queue,
+            "discriminator": (newest.version > 0).then(|| serde_json::json!({
+                "version": newest.version,
+                "ipm_gap": newest.report.map(|r| r.ipm_gap),
+            })),
+        },
     })))
 }
 
