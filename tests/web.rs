@@ -280,3 +280,100 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
     );
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
+    use apprentice::domain::{Algorithm, RunSpec};
+    use apprentice::server::convert::run_spec_to_proto;
+    use apprentice::worker::{self, WorkerOptions, WorkerStats};
+
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let track = EnvSpec {
+        name: "track".into(),
+        seed: 1,
+        horizon: Some(100),
+        image: None,
+    };
+    let mut spec = RunSpec::for_env(track, Algorithm::Dagger).expect("the track");
+    spec.iterations = 3;
+    spec.quota.episodes = 2;
+    spec.evaluation_episodes = 1;
+    let run = create_run(&app, run_spec_to_proto(&spec)).await;
+    worker::run_workers(
+        WorkerOptions {
+            server: app.server.grpc_url(),
+            run_id: run.id.clone(),
+            env: None,
+            workers: 1,
+            batch_steps: 64,
+            name: "dashboard-test".into(),
+            token: Some(WORKER_TOKEN.into()),
+        },
+        tokio_util::sync::CancellationToken::new(),
+        std::sync::Arc::new(WorkerStats::default()),
+    )
+    .await
+    .expect("the run completes");
+    let finished = get_run(&app, &run.id).await;
+
+    let driver = Driver::start().await;
+    let profile = tempfile::tempdir().expect("profile dir");
+    let browser = driver.session(profile.path()).await;
+    let page = format!(
+        "{}/dashboard#run={}&token={ADMIN_TOKEN}",
+        app.server.http_url(),
+        run.id
+    );
+    driver
+        .call(
+            reqwest::Method::POST,
+            &format!("/session/{browser}/url"),
+            Some(json!({"url": page})),
+        )
+        .await;
+    assert_eq!(
+        wait_for_text(&driver, &browser, "#status", "–").await,
+        "completed"
+    );
+    assert_eq!(
+        text(&driver, &browser, "#best").await,
+        finished.best_version.to_string()
+    );
+    // One table row and one chart point per iteration; the best version's row is marked.
+    let count = |css: &str| {
+        let script = format!("return document.querySelectorAll({css:?}).length");
+        let driver = &driver;
+        let browser = browser.clone();
+        async move {
+            driver
+                .call(
+                    reqwest::Method::POST,
+                    &format!("/session/{browser}/execute/sync"),
+                    Some(json!({"script": script, "args": []})),
+                )
+                .await
+                .as_u64()
+                .unwrap_or(0)
+        }
+    };
+    assert_eq!(count("#versions tr").await, 3);
+    assert_eq!(count("#chart-falls circle").await, 3);
+    assert_eq!(count("#chart-data circle").await, 3);
+    assert_eq!(
+        text(&driver, &browser, "#versions tr.best td:nth-child(2)").await,
+        finished.best_version.to_string()
+    );
+    assert_eq!(
+        text(&driver, &browser, "#steps").await,
+        finished.steps.to_string()
+    );
+    driver
+        .call(
+            reqwest::Method::DELETE,
+            &format!("/session/{browser}"),
+            None,
+        )
+        .await;
+    app.server.shutdown().await.expect("clean shutdown");
+}

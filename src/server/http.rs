@@ -60,6 +60,7 @@ pub fn router(service: Arc<Service>) -> Router {
         .route("/v1/runs/{id}/discriminator", get(get_discriminator))
         .route("/v1/runs/{id}/metrics", get(run_metrics))
         .route("/label", get(label_page))
+        .route("/dashboard", get(dashboard_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
         .fallback(|| async {
@@ -508,6 +509,14 @@ async fn scene(
 /// The labeling page: one file with its script and styles, embedded in the binary. It asks
 /// for its run, token and name (or reads them from the URL fragment) and talks to the same
 /// HTTP API as any other labeler.
+/// The dashboard: one embedded file that draws the runs from the JSON API.
+async fn dashboard_page() -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        include_str!("dashboard.html"),
+    )
+}
+
 async fn label_page() -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
