@@ -256,6 +256,35 @@ async fn sample_resets_draws_from_the_right_pools_in_the_right_proportions() {
         );
     }
 
+    // The roll-in clones the distribution it is asked for: all expert, it follows the top
+    // corridor (to the closed door); all offline, the behaviour policy's way round below.
+    let share_on_top = |states: &[pb::ResetState]| {
+        let moved: Vec<&pb::ResetState> = states.iter().filter(|s| s.t > 2).collect();
+        // Cells 1 to 5 are the top corridor between S and G.
+        let top = moved
+            .iter()
+            .filter(|s| {
+                maze.state_of(&s.observation)
+                    .is_some_and(|c| (1..=5).contains(&c))
+            })
+            .count();
+        top as f64 / moved.len().max(1) as f64
+    };
+    let expert_roll = sample(pb::ResetDistribution::Mixture, Some(1.0), true)
+        .await
+        .expect("roll-in")
+        .into_inner();
+    let offline_roll = sample(pb::ResetDistribution::Mixture, Some(0.0), true)
+        .await
+        .expect("roll-in")
+        .into_inner();
+    assert_eq!(share_on_top(&expert_roll.states), 1.0);
+    assert!(
+        share_on_top(&offline_roll.states) < 0.2,
+        "{}",
+        share_on_top(&offline_roll.states)
+    );
+
     // Bad requests name their field.
     let status = rewards(&app)
         .sample_resets(pb::SampleResetsRequest {

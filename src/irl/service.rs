@@ -152,6 +152,15 @@ pub fn as_rows(transitions: &[Transition]) -> Vec<LabeledRow> {
 
 /// Behaviour cloning with the run's (linear) learner on `transitions`.
 pub fn behaviour_cloning(spec: &RunSpec, transitions: &[Transition]) -> anyhow::Result<Policy> {
+    behaviour_cloning_weighted(spec, transitions, &vec![1.0; transitions.len()])
+}
+
+/// Behaviour cloning with transition i counted `weights[i]` times.
+pub fn behaviour_cloning_weighted(
+    spec: &RunSpec,
+    transitions: &[Transition],
+    weights: &[f64],
+) -> anyhow::Result<Policy> {
     let mut spec = spec.clone();
     if spec.learner.is_neural() {
         spec.learner = match spec.action_space {
@@ -163,8 +172,7 @@ pub fn behaviour_cloning(spec: &RunSpec, transitions: &[Transition]) -> anyhow::
     }
     let map = FeatureMap::new(&FeatureMapSpec::Identity, spec.observation_dim as usize)?;
     let rows = as_rows(transitions);
-    let weights = vec![1.0; rows.len()];
-    let linear = crate::trainer::refit_linear(&spec, &rows, &weights, &map, None)?;
+    let linear = crate::trainer::refit_linear(&spec, &rows, weights, &map, None)?;
     Ok(Policy::linear(linear))
 }
 
@@ -343,12 +351,21 @@ impl Service {
             needs(&offline, "offline")?;
         }
         if request.roll_in {
-            let pool: Vec<Transition> = match request.distribution {
-                ResetDistribution::Expert => expert.clone(),
-                _ => expert.iter().chain(&offline).cloned().collect(),
+            // Behaviour cloning on the distribution: each pool weighted by its share of it.
+            let (pool, weights): (Vec<Transition>, Vec<f64>) = match request.distribution {
+                ResetDistribution::Expert => (expert.clone(), vec![1.0; expert.len()]),
+                _ => {
+                    let per_expert = weight / expert.len().max(1) as f64;
+                    let per_offline = (1.0 - weight) / offline.len().max(1) as f64;
+                    let weights = std::iter::repeat_n(per_expert, expert.len())
+                        .chain(std::iter::repeat_n(per_offline, offline.len()))
+                        .map(|w| w * (expert.len() + offline.len()) as f64)
+                        .collect();
+                    (expert.iter().chain(&offline).cloned().collect(), weights)
+                }
             };
             let (spec, request) = (run.spec.clone(), request.clone());
-            return tokio::task::spawn_blocking(move || roll_in(&spec, &request, &pool))
+            return tokio::task::spawn_blocking(move || roll_in(&spec, &request, &pool, &weights))
                 .await
                 .map_err(|e| ApiError::Internal(e.into()))?
                 .map(|s| (s, weight));
@@ -449,6 +466,7 @@ fn roll_in(
     spec: &RunSpec,
     request: &ResetRequest,
     pool: &[Transition],
+    weights: &[f64],
 ) -> Result<Vec<ResetState>, ApiError> {
     let env_spec = spec.environment.as_ref().ok_or_else(|| {
         ApiError::InvalidArgument(FieldError::new(
@@ -456,7 +474,7 @@ fn roll_in(
             "rolling in needs the run's built-in environment",
         ))
     })?;
-    let policy = behaviour_cloning(spec, pool).map_err(ApiError::Internal)?;
+    let policy = behaviour_cloning_weighted(spec, pool, weights).map_err(ApiError::Internal)?;
     let mut env =
         crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
     let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
