@@ -69,6 +69,16 @@ pub struct RunHandle {
     /// (time ms, steps committed so far) after each batch of the last minute, for the
     /// ingest rate.
     ingest_log: Mutex<std::collections::VecDeque<(i64, u64)>>,
+    /// The expert and offline datasets as `SampleResets` draws from them, until one changes.
+    #[allow(clippy::type_complexity)]
+    pub(crate) reset_pools: Mutex<
+        Option<
+            Arc<(
+                Vec<crate::domain::Transition>,
+                Vec<crate::domain::Transition>,
+            )>,
+        >,
+    >,
 }
 
 /// A committed labeled step handed to an online learner without a trip through the store.
@@ -422,6 +432,7 @@ impl Service {
                 online_inbox: Mutex::new(Vec::new()),
                 append_lock: tokio::sync::Mutex::new(()),
                 ingest_log: Mutex::new(std::collections::VecDeque::new()),
+                reset_pools: Mutex::new(None),
                 discriminators: RwLock::new(discriminators),
                 discriminator_watch: watch::Sender::new(newest_discriminator),
             });
@@ -493,6 +504,7 @@ impl Service {
             online_inbox: Mutex::new(Vec::new()),
             append_lock: tokio::sync::Mutex::new(()),
             ingest_log: Mutex::new(std::collections::VecDeque::new()),
+            reset_pools: Mutex::new(None),
             discriminators: RwLock::new(vec![Arc::new(crate::irl::Discriminator::initial(
                 spec_dim,
                 &irl_options,

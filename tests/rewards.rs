@@ -142,12 +142,39 @@ async fn datasets_upload_list_and_delete_over_grpc_and_http_and_bad_ones_leave_n
         .into_inner();
     let names: Vec<&str> = listed.datasets.iter().map(|d| d.name.as_str()).collect();
     assert_eq!(names, ["demos", "wander"]);
+    // Resets draw from the offline data while it is there, and no longer once it is gone.
+    let mixture = |app: &TestApp| {
+        let mut client = rewards(app);
+        let run_id = run.id.clone();
+        async move {
+            client
+                .sample_resets(pb::SampleResetsRequest {
+                    run_id,
+                    n: 100,
+                    distribution: pb::ResetDistribution::Mixture as i32,
+                    expert_weight: Some(0.0),
+                    ..Default::default()
+                })
+                .await
+        }
+    };
+    let drawn = mixture(&app).await.expect("offline states").into_inner();
+    assert!(drawn
+        .states
+        .iter()
+        .all(|s| s.source == pb::DatasetKind::Offline as i32));
     let deleted = http
         .delete(format!("{base}/wander"))
         .send()
         .await
         .expect("delete");
     assert_eq!(deleted.status(), 200);
+    let status = mixture(&app).await.expect_err("no offline data left");
+    assert!(
+        status.message().starts_with("distribution:"),
+        "{}",
+        status.message()
+    );
     let missing = http
         .delete(format!("{base}/wander"))
         .send()

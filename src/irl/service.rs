@@ -177,6 +177,40 @@ pub fn behaviour_cloning_weighted(
 }
 
 impl Service {
+    /// The run's expert and offline transitions, read once and kept until a dataset is
+    /// uploaded or deleted.
+    async fn reset_pools(
+        &self,
+        run: &RunHandle,
+    ) -> Result<Arc<(Vec<Transition>, Vec<Transition>)>, ApiError> {
+        if let Some(pools) = run
+            .reset_pools
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+        {
+            return Ok(pools);
+        }
+        let space = &run.spec.action_space;
+        let expert = self
+            .store
+            .dataset_transitions(run.key, DatasetKind::Expert, space)
+            .await
+            .map_err(store_error)?;
+        let offline = self
+            .store
+            .dataset_transitions(run.key, DatasetKind::Offline, space)
+            .await
+            .map_err(store_error)?;
+        let pools = Arc::new((expert, offline));
+        *run.reset_pools.lock().unwrap_or_else(|p| p.into_inner()) = Some(pools.clone());
+        Ok(pools)
+    }
+
+    fn forget_pools(run: &RunHandle) {
+        *run.reset_pools.lock().unwrap_or_else(|p| p.into_inner()) = None;
+    }
+
     /// Validates and stores a dataset; nothing is stored if any transition is bad.
     pub async fn upload_dataset(
         &self,
@@ -211,6 +245,7 @@ impl Service {
             .create_dataset(run.key, name, kind, &transitions, now_ms())
             .await
             .map_err(store_error)?;
+        Self::forget_pools(run);
         tracing::info!(run = %run.id, dataset = name, kind = kind.as_str(), transitions = info.transitions, "stored dataset");
         run.wake.notify_one();
         Ok(info)
@@ -221,6 +256,7 @@ impl Service {
     }
 
     pub async fn delete_dataset(&self, run: &RunHandle, name: &str) -> Result<u64, ApiError> {
+        Self::forget_pools(run);
         self.store
             .delete_dataset(run.key, name)
             .await
@@ -303,17 +339,8 @@ impl Service {
                 );
             }
         }
-        let space = &run.spec.action_space;
-        let expert = self
-            .store
-            .dataset_transitions(run.key, DatasetKind::Expert, space)
-            .await
-            .map_err(store_error)?;
-        let offline = self
-            .store
-            .dataset_transitions(run.key, DatasetKind::Offline, space)
-            .await
-            .map_err(store_error)?;
+        let pools = self.reset_pools(run).await?;
+        let (expert, offline) = (pools.0.as_slice(), pools.1.as_slice());
         let pooled_share = if expert.is_empty() && offline.is_empty() {
             0.0
         } else {
@@ -341,19 +368,19 @@ impl Service {
         };
         if request.distribution == ResetDistribution::Start {
             return self
-                .start_states(run, request, &expert, &offline)
+                .start_states(run, request, expert, offline)
                 .map(|s| (s, 0.0));
         }
         if weight > 0.0 {
-            needs(&expert, "expert")?;
+            needs(expert, "expert")?;
         }
         if weight < 1.0 {
-            needs(&offline, "offline")?;
+            needs(offline, "offline")?;
         }
         if request.roll_in {
             // Behaviour cloning on the distribution: each pool weighted by its share of it.
             let (pool, weights): (Vec<Transition>, Vec<f64>) = match request.distribution {
-                ResetDistribution::Expert => (expert.clone(), vec![1.0; expert.len()]),
+                ResetDistribution::Expert => (expert.to_vec(), vec![1.0; expert.len()]),
                 _ => {
                     let per_expert = weight / expert.len().max(1) as f64;
                     let per_offline = (1.0 - weight) / offline.len().max(1) as f64;
@@ -361,7 +388,7 @@ impl Service {
                         .chain(std::iter::repeat_n(per_offline, offline.len()))
                         .map(|w| w * (expert.len() + offline.len()) as f64)
                         .collect();
-                    (expert.iter().chain(&offline).cloned().collect(), weights)
+                    (expert.iter().chain(offline).cloned().collect(), weights)
                 }
             };
             let (spec, request) = (run.spec.clone(), request.clone());
@@ -373,9 +400,9 @@ impl Service {
         let states = (0..request.n)
             .map(|_| {
                 let (pool, kind) = if rng.gen::<f64>() < weight {
-                    (&expert, DatasetKind::Expert)
+                    (expert, DatasetKind::Expert)
                 } else {
-                    (&offline, DatasetKind::Offline)
+                    (offline, DatasetKind::Offline)
                 };
                 let t = &pool[rng.gen_range(0..pool.len())];
                 ResetState {
