@@ -105,16 +105,6 @@ impl RunHandle {
             .clone()
     }
 
-    /// Labeled steps over all iterations: |D|.
-    pub fn labeled_total(&self) -> u64 {
-        self.counts
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .values()
-            .map(|c| c.labeled_steps)
-            .sum()
-    }
-
     pub fn iteration_counts(&self, iteration: u32) -> IterationStats {
         self.counts
             .lock()

@@ -115,10 +115,6 @@ impl Maze {
         Maze::in_world(seed, horizon, World::Open)
     }
 
-    pub fn world(&self) -> World {
-        self.world
-    }
-
     /// The cell's moves towards the goal along a shortest path in `world` (ties: the lowest
     /// action number), by breadth-first distances.
     fn shortest_action(&self, s: usize) -> usize {
