@@ -35,6 +35,21 @@ fn rewards(app: &TestApp) -> pb::rewards_client::RewardsClient<AuthChannel> {
     pb::rewards_client::RewardsClient::new(app.channel.clone())
 }
 
+/// The names of a run's datasets, as `ListDatasets` gives them.
+async fn dataset_names(app: &TestApp, run_id: &str) -> Vec<String> {
+    rewards(app)
+        .list_datasets(pb::ListDatasetsRequest {
+            run_id: run_id.to_string(),
+        })
+        .await
+        .expect("list")
+        .into_inner()
+        .datasets
+        .into_iter()
+        .map(|d| d.name)
+        .collect()
+}
+
 async fn with_datasets(app: &TestApp, spec: RunSpec) -> pb::Run {
     let run = create_run(app, run_spec_to_proto(&spec)).await;
     let mut client = rewards(app);
@@ -133,15 +148,7 @@ async fn datasets_upload_list_and_delete_over_grpc_and_http_and_bad_ones_leave_n
         .await
         .expect("post");
     assert_eq!(created.status(), 201);
-    let listed = rewards(&app)
-        .list_datasets(pb::ListDatasetsRequest {
-            run_id: run.id.clone(),
-        })
-        .await
-        .expect("list")
-        .into_inner();
-    let names: Vec<&str> = listed.datasets.iter().map(|d| d.name.as_str()).collect();
-    assert_eq!(names, ["demos", "wander"]);
+    assert_eq!(dataset_names(&app, &run.id).await, ["demos", "wander"]);
     // Resets draw from the offline data while it is there, and no longer once it is gone.
     let mixture = |app: &TestApp| {
         let mut client = rewards(app);
@@ -181,14 +188,7 @@ async fn datasets_upload_list_and_delete_over_grpc_and_http_and_bad_ones_leave_n
         .await
         .expect("delete");
     assert_eq!(missing.status(), 404);
-    let listed = rewards(&app)
-        .list_datasets(pb::ListDatasetsRequest {
-            run_id: run.id.clone(),
-        })
-        .await
-        .expect("list")
-        .into_inner();
-    assert_eq!(listed.datasets.len(), 1);
+    assert_eq!(dataset_names(&app, &run.id).await, ["demos"]);
     app.server.shutdown().await.expect("clean shutdown");
 }
 
