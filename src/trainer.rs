@@ -188,7 +188,7 @@ fn run_feature_map(run: &RunHandle) -> anyhow::Result<FeatureMap> {
     match run.newest_policy().policy.parts.first() {
         Some(Part::Linear(p)) => Ok(p.feature_map.clone()),
         // Networks read the observation itself.
-        Some(Part::Mlp(_) | Part::Cnn(_)) => Ok(FeatureMap::new(
+        Some(Part::Mlp(_) | Part::Cnn(_) | Part::Beta(_)) => Ok(FeatureMap::new(
             &crate::learn::FeatureMapSpec::Identity,
             run.spec.observation_dim as usize,
         )?),
@@ -720,7 +720,12 @@ async fn fit_from_datasets(
         .and_then(crate::envs::maze::tabular)
         .filter(|_| spec.irl.rl == crate::domain::run::RlSolver::Auto);
     let Some((model, horizon)) = tabular else {
-        return monte_carlo_response(spec, &newest, &discriminator, &expert, &offline, &learner)
+        let resets = ResetSets {
+            expert: &expert,
+            offline: &offline,
+            learner: &learner,
+        };
+        return rl_response(spec, state.iteration, &newest, &discriminator, resets)
             .await
             .map(|policy| (policy, expert.len() as u64));
     };
@@ -747,24 +752,34 @@ async fn fit_from_datasets(
     Ok((improved.to_policy(model)?, expert.len() as u64))
 }
 
-/// Monte-Carlo PSDP's answer to the new reward on a built-in simulator with discrete
-/// actions, from the mode's reset states; the previous policy where there is no such
-/// simulator (clients then run their own RL with `Reward` and `SampleResets`).
-async fn monte_carlo_response(
+/// Where the RL player's rollouts may start: the expert's and the offline data, and the
+/// learner's own visits this iteration.
+struct ResetSets<'a> {
+    expert: &'a [crate::domain::Transition],
+    offline: &'a [crate::domain::Transition],
+    learner: &'a [(u32, Vec<f32>, Vec<f32>)],
+}
+
+/// The RL player's answer to the new reward on a built-in simulator, from the mode's reset
+/// states: Monte-Carlo PSDP with discrete actions, PPO with continuous ones; the previous
+/// policy where there is no built-in simulator (clients then run their own RL with `Reward`
+/// and `SampleResets`).
+async fn rl_response(
     spec: &RunSpec,
+    iteration: u32,
     newest: &PublishedPolicy,
     discriminator: &Arc<crate::irl::Discriminator>,
-    expert: &[crate::domain::Transition],
-    offline: &[crate::domain::Transition],
-    learner: &[(u32, Vec<f32>, Vec<f32>)],
+    sets: ResetSets<'_>,
 ) -> anyhow::Result<Policy> {
     use crate::irl::psdp_mc::{psdp_monte_carlo, McConfig, ResetPoint};
+    let ResetSets {
+        expert,
+        offline,
+        learner,
+    } = sets;
     let Some(env_spec) = spec.environment.clone() else {
         return Ok(newest.policy.clone());
     };
-    if !matches!(spec.action_space, ActionSpace::Discrete { .. }) {
-        return Ok(newest.policy.clone());
-    }
     let point = |t: &crate::domain::Transition| ResetPoint {
         t: t.t,
         observation: t.observation.clone(),
@@ -783,6 +798,35 @@ async fn monte_carlo_response(
         _ => expert.iter().chain(offline).map(point).collect(),
     };
     let (previous, discriminator) = (newest.policy.clone(), discriminator.clone());
+    if let ActionSpace::Continuous { .. } = &spec.action_space {
+        let warm = match previous.parts.as_slice() {
+            [Part::Beta(policy)] => Some(policy.clone()),
+            _ => None,
+        };
+        let (config, seed, space) = (
+            spec.irl.ppo,
+            spec.seed ^ u64::from(iteration).wrapping_mul(0x9E37_79B9),
+            spec.action_space.clone(),
+        );
+        return tokio::task::spawn_blocking(move || {
+            let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+            let reward = |o: &[f32]| discriminator.reward_of(o);
+            let (policy, rounds) =
+                crate::irl::ppo::ppo(env.as_mut(), &reward, &resets, warm, &config, seed)?;
+            if let (Some(first), Some(last)) = (rounds.first(), rounds.last()) {
+                tracing::info!(
+                    iteration,
+                    rounds = rounds.len(),
+                    first_reward = first.mean_reward,
+                    last_reward = last.mean_reward,
+                    clip_fraction = last.clip_fraction,
+                    "PPO on the learned reward"
+                );
+            }
+            Ok(Policy::single(Part::Beta(policy), space))
+        })
+        .await?;
+    }
     let config = McConfig {
         steps_per_part: spec.irl.psdp_steps_per_part,
         seed: spec.seed,

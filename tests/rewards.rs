@@ -711,3 +711,77 @@ async fn monte_carlo_psdp_on_the_server_also_separates_guitar_from_filter() {
     assert!(returns[1] > 9.0, "GUITAR: {returns:?}");
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let reach = EnvSpec {
+        name: "reach".into(),
+        seed: 1,
+        horizon: None,
+        image: None,
+    };
+    let mut spec = RunSpec::for_env(reach.clone(), Algorithm::Guitar).expect("built in");
+    spec.iterations = 2;
+    spec.quota.episodes = 2;
+    spec.evaluation_episodes = 3;
+    spec.seed = 1;
+    spec.irl.ppo.updates = 16;
+    spec.irl.ppo.steps_per_update = 1024;
+    let run = create_run(&app, run_spec_to_proto(&spec)).await;
+    let mut client = rewards(&app);
+    let expert = apprentice::experiment::record_expert(&reach, 10, 0.0, 1).expect("records");
+    let offline = apprentice::experiment::record_expert(&reach, 10, 0.3, 2).expect("records");
+    upload(&mut client, &run.id, "expert", DatasetKind::Expert, &expert)
+        .await
+        .expect("uploads");
+    upload(
+        &mut client,
+        &run.id,
+        "offline",
+        DatasetKind::Offline,
+        &offline,
+    )
+    .await
+    .expect("uploads");
+    let finished = drive(&app, &run.id).await;
+    let policy = app
+        .policies()
+        .get_policy(pb::GetPolicyRequest {
+            run_id: run.id.clone(),
+            known_version: 0,
+            version: 0,
+        })
+        .await
+        .expect("policy")
+        .into_inner()
+        .policy
+        .expect("weights");
+    assert!(
+        matches!(
+            policy.parts.first().and_then(|p| p.kind.as_ref()),
+            Some(pb::policy_part::Kind::Beta(_))
+        ),
+        "PPO publishes its Beta policy"
+    );
+    // The initial policy stands still at about 1.9 from the goal (a return near −77); the
+    // expert's is about −14.
+    let returns: Vec<f64> = finished
+        .iterations
+        .iter()
+        .filter_map(|s| s.evaluation.as_ref().map(|e| e.mean_return))
+        .collect();
+    assert!(
+        returns.last().copied().unwrap_or(f64::NAN) > -40.0,
+        "{returns:?}"
+    );
+    // The served policy acts the same on a client.
+    let local = apprentice::server::convert::policy_from_proto(policy).expect("reads back");
+    let action = local.act(&[0.0, 0.0], Default::default());
+    match action {
+        Action::Continuous(a) => assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)), "{a:?}"),
+        other => panic!("{other:?}"),
+    }
+    app.server.shutdown().await.expect("clean shutdown");
+}

@@ -198,6 +198,8 @@ pub struct IrlOptions {
     pub rl: RlSolver,
     /// Monte-Carlo PSDP: steps per non-stationary block (0: a tenth of the horizon).
     pub psdp_steps_per_part: u32,
+    /// PPO, the RL player on built-in simulators with continuous actions.
+    pub ppo: crate::irl::ppo::PpoConfig,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -229,6 +231,7 @@ impl Default for IrlOptions {
             mlp_hidden: 64,
             rl: RlSolver::Auto,
             psdp_steps_per_part: 0,
+            ppo: Default::default(),
         }
     }
 }
@@ -255,7 +258,9 @@ impl IrlOptions {
                 ));
             }
         }
-        Ok(())
+        self.ppo
+            .validate()
+            .map_err(|(field, why)| FieldError::new(format!("ppo.{field}"), why))
     }
 }
 

@@ -10,6 +10,7 @@
 pub mod cartpole;
 pub mod chain;
 pub mod maze;
+pub mod reach;
 pub mod render;
 pub mod track;
 
@@ -104,7 +105,7 @@ pub struct EnvSpec {
 }
 
 /// Names [`make`] knows.
-pub const KNOWN_ENVS: [&str; 5] = ["track", "cartpole", "maze", "maze-open", "chain"];
+pub const KNOWN_ENVS: [&str; 6] = ["track", "cartpole", "maze", "maze-open", "chain", "reach"];
 
 /// Builds the simulator `spec` names; an unknown name is an error that lists the known ones,
 /// and a horizon of 0 steps is an error too (an episode must have a last step).
@@ -134,6 +135,7 @@ pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
         "maze" => Ok(Box::new(maze::Maze::new(spec.seed, spec.horizon))),
         "maze-open" => Ok(Box::new(maze::Maze::open(spec.seed, spec.horizon))),
         "chain" => Ok(Box::new(chain::Chain::new(spec.horizon))),
+        "reach" => Ok(Box::new(reach::Reach::new(spec.seed, spec.horizon))),
         other => Err(format!(
             "unknown environment {other:?}; known environments: {}",
             KNOWN_ENVS.join(", ")

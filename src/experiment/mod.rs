@@ -318,6 +318,55 @@ pub fn maze_datasets(seed: u64) -> Datasets {
     ]
 }
 
+/// Episodes of a built-in simulator driven by its expert, every action perturbed by Gaussian
+/// noise of standard deviation `noise` (times the action range) and clipped: demonstrations
+/// with `noise` = 0, sub-optimal offline data above. Continuous action spaces only.
+pub fn record_expert(
+    env: &crate::envs::EnvSpec,
+    episodes: u64,
+    noise: f64,
+    seed: u64,
+) -> anyhow::Result<Vec<crate::domain::Transition>> {
+    use crate::domain::{Action, ActionSpace};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut sim = crate::envs::make(env).map_err(anyhow::Error::msg)?;
+    let ActionSpace::Continuous { low, high } = sim.action_space() else {
+        anyhow::bail!(
+            "record_expert perturbs continuous actions; {} has discrete ones",
+            env.name
+        );
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (noise * 1e6) as u64);
+    let normal = Normal::new(0.0, noise.max(0.0))?;
+    let mut out = Vec::new();
+    for episode in 0..episodes {
+        let mut observation = sim.reset(seed.wrapping_mul(1_000).wrapping_add(episode));
+        for t in 0..sim.horizon() {
+            let Action::Continuous(mut a) = sim.expert_action() else {
+                anyhow::bail!("the expert of {} gave a discrete action", env.name);
+            };
+            for (v, (&lo, &hi)) in a.iter_mut().zip(low.iter().zip(&high)) {
+                let jitter = normal.sample(&mut rng) * f64::from(hi - lo);
+                *v = (f64::from(*v) + jitter).clamp(f64::from(lo), f64::from(hi)) as f32;
+            }
+            let simulator_state = sim.simulator_state();
+            let transition = sim.step(&Action::Continuous(a.clone()));
+            out.push(crate::domain::Transition {
+                episode,
+                t,
+                observation: std::mem::replace(&mut observation, transition.observation),
+                action: Action::Continuous(a),
+                simulator_state,
+            });
+            if transition.done {
+                break;
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// The finite-expert-data setting (the open maze, random starts): 2 expert demonstrations,
 /// and `episodes` episodes of the expert trembling with probability `tremble` as offline data.
 pub fn finite_data_datasets(seed: u64, tremble: f64, episodes: u64) -> Datasets {

@@ -3,6 +3,7 @@
 //! answers it from a reset distribution ([`psdp`]).
 
 pub mod discriminator;
+pub mod ppo;
 pub mod psdp;
 pub mod psdp_mc;
 pub mod reward;

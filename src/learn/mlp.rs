@@ -327,6 +327,16 @@ impl Mlp {
         Ok(())
     }
 
+    /// Multiplies the output layer's weights and bias by `factor` (a small factor makes a fresh
+    /// network's outputs start near 0).
+    pub fn scale_last_layer(&mut self, factor: f32) {
+        if let Some(last) = self.layers.last_mut() {
+            for p in last.params_mut() {
+                p.iter_mut().for_each(|v| *v *= factor);
+            }
+        }
+    }
+
     /// The normalisation mean μ.
     pub fn input_mean(&self) -> &[f32] {
         &self.input_mean
@@ -427,9 +437,27 @@ impl Mlp {
         x: &DMatrix<f32>,
         targets: &Targets,
     ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
+        self.gradients_of(x, |outputs| loss_and_gradient(outputs, targets))
+    }
+
+    /// The minibatch loss and its parameter gradients (as [`Mlp::loss_and_gradients`]) for a
+    /// loss the caller computes from the outputs: `loss` maps the batch's outputs (batch ×
+    /// outputs) to the loss and ∂loss/∂outputs of the same shape.
+    pub(crate) fn gradients_of(
+        &self,
+        x: &DMatrix<f32>,
+        loss: impl FnOnce(&DMatrix<f32>) -> Result<(f32, DMatrix<f32>), NnError>,
+    ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
         let activations = self.forward_all(x)?;
         let n = self.layers.len();
-        let (loss, mut dz) = loss_and_gradient(&activations[n], targets)?;
+        let (loss, mut dz) = loss(&activations[n])?;
+        if dz.shape() != activations[n].shape() {
+            return Err(NnError::ShapeMismatch {
+                what: "loss gradient columns",
+                expected: activations[n].ncols(),
+                found: dz.ncols(),
+            });
+        }
         let mut grads = vec![Vec::new(); 2 * n];
         for i in (0..n).rev() {
             let (dw, db, da) = self.layers[i].backward(&activations[i], &dz, i > 0);
@@ -484,6 +512,23 @@ impl MlpTrainer {
         targets: Targets,
     ) -> Result<f32, NnError> {
         let (loss, grads) = mlp.loss_and_gradients(x, &targets)?;
+        self.apply(mlp, loss, grads)
+    }
+
+    /// One Adam step on one minibatch for a loss the caller computes from the network's
+    /// outputs (see [`Mlp::gradients_of`]); returns the loss before the step. Fails, leaving
+    /// `mlp` unchanged, as [`MlpTrainer::train_batch`] does.
+    pub fn train_batch_with(
+        &mut self,
+        mlp: &mut Mlp,
+        x: &DMatrix<f32>,
+        loss: impl FnOnce(&DMatrix<f32>) -> Result<(f32, DMatrix<f32>), NnError>,
+    ) -> Result<f32, NnError> {
+        let (loss, grads) = mlp.gradients_of(x, loss)?;
+        self.apply(mlp, loss, grads)
+    }
+
+    fn apply(&mut self, mlp: &mut Mlp, loss: f32, grads: Vec<Vec<f32>>) -> Result<f32, NnError> {
         if !loss.is_finite() {
             return Err(NnError::NonFinite("minibatch loss"));
         }

@@ -17,6 +17,7 @@
 //! carries.
 
 pub mod adam;
+pub mod beta;
 pub mod cnn;
 pub mod features;
 pub mod logistic;

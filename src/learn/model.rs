@@ -14,6 +14,7 @@ use nalgebra::DVector;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::beta::BetaPolicy;
 use super::cnn::Cnn;
 use super::mlp::Mlp;
 use super::policy::LinearPolicy;
@@ -30,6 +31,8 @@ pub enum Part {
     Mlp(Mlp),
     /// A convolutional network's outputs, for image observations.
     Cnn(Box<Cnn>),
+    /// PPO's Beta policy: its scores are the mean action (already inside the box).
+    Beta(BetaPolicy),
 }
 
 impl Part {
@@ -44,6 +47,12 @@ impl Part {
             }
             Part::Mlp(m) => m.forward(obs),
             Part::Cnn(c) => c.forward(obs),
+            Part::Beta(b) => {
+                return match b.mean_action(obs) {
+                    Ok(action) => DVector::from_vec(action),
+                    Err(_) => DVector::from_element(b.dims(), f64::NAN),
+                }
+            }
         };
         match net {
             Ok(out) => DVector::from_iterator(out.len(), out.iter().map(|&v| f64::from(v))),
@@ -56,6 +65,7 @@ impl Part {
             Part::Linear(p) => p.feature_map.input_dim(),
             Part::Mlp(m) => m.input_dim(),
             Part::Cnn(c) => c.input_dim(),
+            Part::Beta(b) => b.input_dim(),
         }
     }
 
@@ -64,6 +74,7 @@ impl Part {
             Part::Linear(p) => p.weights.nrows(),
             Part::Mlp(m) => m.outputs(),
             Part::Cnn(c) => c.outputs(),
+            Part::Beta(b) => b.dims(),
         }
     }
 
@@ -73,6 +84,7 @@ impl Part {
             Part::Linear(p) => p.weights.len() + p.feature_map.input_dim() * p.feature_map.dim(),
             Part::Mlp(m) => m.parameter_count(),
             Part::Cnn(c) => c.parameter_count(),
+            Part::Beta(b) => b.network().parameter_count() + 2 * b.dims(),
         }
     }
 }
@@ -220,6 +232,15 @@ impl Policy {
                     expected: action_space.outputs(),
                     found: part.outputs(),
                 });
+            }
+            if let Part::Beta(beta) = part {
+                let same_box = matches!(&action_space, ActionSpace::Continuous { low, high }
+                    if low.as_slice() == beta.low() && high.as_slice() == beta.high());
+                if !same_box {
+                    return Err(LearnError::InvalidConfig(
+                        "a Beta part needs a continuous action space with the part's bounds".into(),
+                    ));
+                }
             }
         }
         match &structure {

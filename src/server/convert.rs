@@ -7,6 +7,7 @@ use crate::domain::{
     Step, WebhookSpec,
 };
 use crate::envs::EnvSpec;
+use crate::learn::beta::BetaPolicy;
 use crate::learn::cnn::{Cnn, CnnConfig};
 use crate::learn::mlp::{Dense, Mlp};
 use crate::learn::model::{ExpertNoise, Part, Policy, Structure};
@@ -137,6 +138,7 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
                 crate::domain::run::RlSolver::Auto
             },
             psdp_steps_per_part: given.psdp_steps_per_part,
+            ppo: ppo_from_proto(given.ppo.unwrap_or_default()),
         }
     };
     let options = {
@@ -331,7 +333,44 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             mlp_hidden: spec.irl.mlp_hidden,
             monte_carlo_psdp: spec.irl.rl == crate::domain::run::RlSolver::MonteCarlo,
             psdp_steps_per_part: spec.irl.psdp_steps_per_part,
+            ppo: Some(ppo_to_proto(&spec.irl.ppo)),
         }),
+    }
+}
+
+fn ppo_from_proto(given: pb::PpoOptions) -> crate::irl::ppo::PpoConfig {
+    let d = crate::irl::ppo::PpoConfig::default();
+    let or = |value: u32, default: u32| if value == 0 { default } else { value };
+    crate::irl::ppo::PpoConfig {
+        updates: or(given.updates, d.updates),
+        steps_per_update: or(given.steps_per_update, d.steps_per_update),
+        segment: or(given.segment, d.segment),
+        epochs: or(given.epochs, d.epochs),
+        minibatch: or(given.minibatch, d.minibatch),
+        clip: given.clip.unwrap_or(d.clip),
+        learning_rate: given.learning_rate.unwrap_or(d.learning_rate),
+        gamma: given.gamma.unwrap_or(d.gamma),
+        gae_lambda: given.gae_lambda.unwrap_or(d.gae_lambda),
+        hidden: or(given.hidden, d.hidden),
+        value_coefficient: given.value_coefficient.unwrap_or(d.value_coefficient),
+        entropy_coefficient: given.entropy_coefficient.unwrap_or(d.entropy_coefficient),
+    }
+}
+
+fn ppo_to_proto(c: &crate::irl::ppo::PpoConfig) -> pb::PpoOptions {
+    pb::PpoOptions {
+        updates: c.updates,
+        steps_per_update: c.steps_per_update,
+        segment: c.segment,
+        epochs: c.epochs,
+        minibatch: c.minibatch,
+        clip: Some(c.clip),
+        learning_rate: Some(c.learning_rate),
+        gamma: Some(c.gamma),
+        gae_lambda: Some(c.gae_lambda),
+        hidden: c.hidden,
+        value_coefficient: Some(c.value_coefficient),
+        entropy_coefficient: Some(c.entropy_coefficient),
     }
 }
 
@@ -577,10 +616,11 @@ fn dense_from_proto(layer: Option<pb::DenseLayer>, field: &str) -> Result<Dense,
 fn part_to_proto(part: &Part) -> pb::PolicyPart {
     let kind = match part {
         Part::Linear(p) => pb::policy_part::Kind::Linear(linear_part_to_proto(p)),
-        Part::Mlp(m) => pb::policy_part::Kind::Mlp(pb::MlpPart {
-            layers: m.layers().iter().map(dense_to_proto).collect(),
-            input_mean: m.input_mean().to_vec(),
-            input_scale: m.input_scale().to_vec(),
+        Part::Mlp(m) => pb::policy_part::Kind::Mlp(mlp_to_proto(m)),
+        Part::Beta(b) => pb::policy_part::Kind::Beta(pb::BetaPart {
+            network: Some(mlp_to_proto(b.network())),
+            low: b.low().to_vec(),
+            high: b.high().to_vec(),
         }),
         Part::Cnn(c) => {
             let config = c.config();
@@ -599,6 +639,21 @@ fn part_to_proto(part: &Part) -> pb::PolicyPart {
         }
     };
     pb::PolicyPart { kind: Some(kind) }
+}
+
+fn mlp_to_proto(m: &Mlp) -> pb::MlpPart {
+    pb::MlpPart {
+        layers: m.layers().iter().map(dense_to_proto).collect(),
+        input_mean: m.input_mean().to_vec(),
+        input_scale: m.input_scale().to_vec(),
+    }
+}
+
+fn beta_from_proto(part: pb::BetaPart) -> Result<BetaPolicy, FieldError> {
+    let network = part.network.ok_or_else(|| missing("network"))?;
+    let network = mlp_from_proto(network).map_err(|e| e.within("network"))?;
+    BetaPolicy::from_parts(network, part.low, part.high)
+        .map_err(|e| FieldError::new("network", e.to_string()))
 }
 
 fn mlp_from_proto(part: pb::MlpPart) -> Result<Mlp, FieldError> {
@@ -745,6 +800,9 @@ pub fn policy_from_proto(policy: pb::Policy) -> Result<Policy, FieldError> {
             ),
             Some(pb::policy_part::Kind::Mlp(p)) => {
                 Part::Mlp(mlp_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?)
+            }
+            Some(pb::policy_part::Kind::Beta(p)) => {
+                Part::Beta(beta_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?)
             }
             Some(pb::policy_part::Kind::Cnn(p)) => Part::Cnn(Box::new(
                 cnn_from_proto(p).map_err(|e| e.within(&format!("parts[{j}]")))?,

@@ -293,6 +293,15 @@ fn dense_json(layer: &crate::proto::DenseLayer) -> serde_json::Value {
     })
 }
 
+fn mlp_json(p: &crate::proto::MlpPart, kind: &str) -> serde_json::Value {
+    serde_json::json!({
+        "kind": kind,
+        "layers": p.layers.iter().map(dense_json).collect::<Vec<_>>(),
+        "input_mean": p.input_mean,
+        "input_scale": p.input_scale,
+    })
+}
+
 fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
     use crate::proto::policy_part::Kind as PartKind;
     let feature_map = policy.feature_map.as_ref().map(feature_map_json);
@@ -307,11 +316,12 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
                 "features": p.features,
                 "weights": p.weights,
             }),
-            Some(PartKind::Mlp(p)) => serde_json::json!({
-                "kind": "mlp",
-                "layers": p.layers.iter().map(dense_json).collect::<Vec<_>>(),
-                "input_mean": p.input_mean,
-                "input_scale": p.input_scale,
+            Some(PartKind::Mlp(p)) => mlp_json(p, "mlp"),
+            Some(PartKind::Beta(p)) => serde_json::json!({
+                "kind": "beta",
+                "network": p.network.as_ref().map(|n| mlp_json(n, "mlp")),
+                "low": p.low,
+                "high": p.high,
             }),
             Some(PartKind::Cnn(p)) => serde_json::json!({
                 "kind": "cnn",
