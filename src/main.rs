@@ -51,8 +51,9 @@ enum Command {
     /// Reproduce the papers' comparisons through the real server and workers, over several
     /// seeds: `falls` (DAgger, SMILe, BC, Forward Training), `horizon` (cost against T),
     /// `beta` (DAgger's β schedules), `gating` (DAgger, HG-DAgger, query-efficient), `guitar`
-    /// (MM, FILTER, GUITAR and BC on the blocked-path and finite-data mazes; use --seeds 5).
-    /// Writes CSV, SVG and a markdown table.
+    /// (MM, FILTER, GUITAR and BC on the blocked-path and finite-data mazes; use --seeds 5),
+    /// `ppo` (the same on the continuous `reach`, PPO as the RL player). Writes CSV, SVG and a
+    /// markdown table.
     Experiment(apprentice::experiment::ExperimentArgs),
     /// Benchmarks.
     #[command(subcommand)]

@@ -45,7 +45,10 @@ pub enum ExperimentName {
     /// MM, FILTER, GUITAR, BC(πE), BC(πE+πB) on the blocked-path maze and the finite-data
     /// open maze (GUITAR paper, Figures 3 and 2).
     Guitar,
-    /// All five, one after another.
+    /// MM, FILTER, GUITAR (with PPO as the RL player) and the BC baselines on the continuous
+    /// `reach` simulator.
+    Ppo,
+    /// All six, one after another.
     All,
 }
 
@@ -57,6 +60,7 @@ impl ExperimentName {
             ExperimentName::Beta => "beta",
             ExperimentName::Gating => "gating",
             ExperimentName::Guitar => "guitar",
+            ExperimentName::Ppo => "ppo",
             ExperimentName::All => "all",
         }
     }
@@ -248,6 +252,48 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                     }
                 }
             }
+            ExperimentName::Ppo => {
+                let reach = EnvSpec {
+                    name: "reach".into(),
+                    seed,
+                    horizon: None,
+                    image: None,
+                };
+                let datasets: Datasets = vec![
+                    (
+                        "expert".into(),
+                        crate::domain::DatasetKind::Expert,
+                        record_expert(&reach, 10, 0.0, seed)?,
+                    ),
+                    (
+                        "offline".into(),
+                        crate::domain::DatasetKind::Offline,
+                        record_expert(&reach, 10, 0.3, seed + 1)?,
+                    ),
+                ];
+                for (group, algorithm) in [
+                    ("MM", Algorithm::Mm),
+                    ("FILTER", Algorithm::Filter),
+                    ("GUITAR", Algorithm::Guitar),
+                    ("BC(πE)", Algorithm::BcExpert),
+                    ("BC(πE+πB)", Algorithm::BcMixed),
+                ] {
+                    let mut spec = RunSpec::for_env(reach.clone(), algorithm)?;
+                    spec.name = format!("experiment-reach-{}-{seed}", algorithm.as_str());
+                    spec.seed = seed;
+                    spec.quota.episodes = 2;
+                    spec.evaluation_episodes = args.evaluation_episodes;
+                    spec.iterations = if algorithm.is_irl() { 4 } else { 1 };
+                    out.push(Trial {
+                        group: group.to_string(),
+                        seed,
+                        horizon: 0,
+                        spec,
+                        datasets: datasets.clone(),
+                        offline_episodes: None,
+                    });
+                }
+            }
             ExperimentName::All => anyhow::bail!("`all` is run one experiment at a time"),
         }
     }
@@ -394,6 +440,7 @@ pub async fn run(args: ExperimentArgs) -> anyhow::Result<()> {
             ExperimentName::Beta,
             ExperimentName::Gating,
             ExperimentName::Guitar,
+            ExperimentName::Ppo,
         ],
         one => vec![one],
     };
@@ -434,6 +481,7 @@ async fn run_one(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<
         ExperimentName::Gating => gating_report(&outcomes),
         ExperimentName::Horizon => horizon_report(&outcomes)?,
         ExperimentName::Guitar => guitar_report(&outcomes),
+        ExperimentName::Ppo => ppo_report(&outcomes),
         ExperimentName::All => unreachable!("split above"),
     };
     let stem = args.out.join(name.as_str());
@@ -1017,6 +1065,44 @@ fn guitar_report(outcomes: &[Outcome]) -> Report {
     }
 }
 
+/// The PPO experiment: the true return of each version on `reach`, per outer iteration.
+fn ppo_report(outcomes: &[Outcome]) -> Report {
+    let curves = iteration_curves(outcomes, |s| {
+        s.evaluation.map(|e| e.mean_return).unwrap_or(f64::NAN)
+    });
+    let mut md = String::from(
+        "True return on `reach` of the policy published after each outer iteration (PPO answers the learned reward for MM, FILTER and GUITAR; BC fits once), mean ± std over seeds. Standing still scores about −77, the expert about −14.\n\n",
+    );
+    md.push_str(&curve_table_with(&curves, "mean true return", false));
+    let series = curves
+        .iter()
+        .enumerate()
+        .map(|(k, (group, curve))| Series {
+            name: group.clone(),
+            color: PALETTE[k % PALETTE.len()],
+            points: curve
+                .iter()
+                .enumerate()
+                .map(|(i, p)| ((i + 1) as f64, p.mean))
+                .collect(),
+            reference: false,
+        })
+        .collect();
+    Report {
+        csv: raw_csv(outcomes),
+        markdown: md,
+        plots: vec![(
+            "",
+            Plot {
+                title: "Continuous reach: true return per outer iteration".into(),
+                x_label: "Outer iteration".into(),
+                y_label: "True return".into(),
+                series,
+            },
+        )],
+    }
+}
+
 fn mean_of(outcomes: &[Outcome], group: &str, f: impl Fn(&Run) -> f64) -> f64 {
     let values: Vec<f64> = outcomes
         .iter()
@@ -1205,6 +1291,7 @@ mod tests {
             ExperimentName::Horizon,
             ExperimentName::Beta,
             ExperimentName::Gating,
+            ExperimentName::Ppo,
         ] {
             let trials = trials(&args, name).expect("specs");
             assert!(trials.len() >= 3 * 2, "{name:?}");
