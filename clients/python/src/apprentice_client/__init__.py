@@ -1,0 +1,50 @@
+"""Python client for apprentice: interactive imitation learning (DAgger) as a service.
+
+- :class:`Client`: runs, policies, remote ``Act``, datasets, the GUITAR reward and resets.
+- :class:`Worker`: rolls out a run's beta-mixture in any gymnasium environment with your
+  expert, streams the labeled steps, follows the policy versions until the run completes.
+- :class:`LocalPolicy`: evaluates a published policy version with numpy.
+- :class:`LocalServer`: starts an ``apprentice serve`` process on loopback ports.
+"""
+
+from ._proto import types_pb2 as types
+from .client import Client, PolicyUpdate, Transition
+from .errors import (
+    ApprenticeError,
+    Conflict,
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    PermissionDenied,
+    Unauthenticated,
+    Unavailable,
+)
+from .policy import ActionSpace, LocalPolicy
+from .server import LocalServer
+from .spec import run_spec
+from .worker import EpisodeRecord, Gate, Worker, WorkerStats
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Client",
+    "Worker",
+    "WorkerStats",
+    "EpisodeRecord",
+    "Gate",
+    "LocalPolicy",
+    "ActionSpace",
+    "LocalServer",
+    "PolicyUpdate",
+    "Transition",
+    "run_spec",
+    "types",
+    "ApprenticeError",
+    "InvalidArgument",
+    "NotFound",
+    "Unauthenticated",
+    "PermissionDenied",
+    "FailedPrecondition",
+    "Conflict",
+    "Unavailable",
+]

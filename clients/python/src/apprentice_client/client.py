@@ -1,0 +1,365 @@
+"""The gRPC client: runs, policies, remote acting, datasets, rewards and resets.
+
+::
+
+    from apprentice_client import Client
+
+    client = Client("127.0.0.1:50051", token="...")
+    run = client.create_run({...})              # the JSON of POST /v1/runs, or a RunSpec
+    policy = client.get_policy(run.id)          # a LocalPolicy (numpy)
+    actions = client.act(run.id, observations)  # Policies.Act, evaluated by the server
+
+Every call presents ``authorization: Bearer <token>`` and raises an
+:class:`~apprentice_client.errors.ApprenticeError` subclass (with the status code and the
+server's message) when it fails.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence, Union
+
+import grpc
+import numpy as np
+
+from ._proto import policies_pb2, policies_pb2_grpc
+from ._proto import rewards_pb2, rewards_pb2_grpc
+from ._proto import rollouts_pb2, rollouts_pb2_grpc
+from ._proto import runs_pb2, runs_pb2_grpc
+from ._proto import types_pb2 as pb
+from .errors import ApprenticeError, from_rpc_error
+from .policy import LocalPolicy
+from .spec import run_spec
+
+__all__ = ["Client", "Transition", "PolicyUpdate", "DATASET_KINDS", "RESET_DISTRIBUTIONS"]
+
+#: The server's message size limit (``MAX_MESSAGE_BYTES``), used for both directions.
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+
+DATASET_KINDS = {
+    "expert": rewards_pb2.DATASET_KIND_EXPERT,
+    "offline": rewards_pb2.DATASET_KIND_OFFLINE,
+}
+
+RESET_DISTRIBUTIONS = {
+    "start": rewards_pb2.RESET_DISTRIBUTION_START,
+    "expert": rewards_pb2.RESET_DISTRIBUTION_EXPERT,
+    "mixture": rewards_pb2.RESET_DISTRIBUTION_MIXTURE,
+}
+
+Observations = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray]
+ActionLike = Union[int, Sequence[float], np.ndarray, pb.Action]
+
+
+@dataclass
+class Transition:
+    """One step of a demonstration for :meth:`Client.upload_dataset`."""
+
+    episode: int
+    t: int
+    observation: Sequence[float]
+    action: ActionLike
+    simulator_state: Sequence[float] = field(default_factory=list)
+
+
+@dataclass
+class PolicyUpdate:
+    """One message of ``WatchPolicy``: a new version, the β of the iteration that rolls it out,
+    the run's status, and the policy itself when weights were asked for."""
+
+    version: int
+    beta: float
+    iteration: int
+    status: int
+    best_version: int
+    policy: Optional[LocalPolicy]
+
+    @property
+    def completed(self) -> bool:
+        return self.status == pb.RUN_STATUS_COMPLETED
+
+
+def to_action(action: ActionLike) -> pb.Action:
+    """An ``Action`` message: an integer (Python or numpy) is a discrete index; a float, a
+    sequence or an array holds the values of a continuous action."""
+    if isinstance(action, pb.Action):
+        return action
+    arr = np.asarray(action)
+    if arr.ndim == 0 and arr.dtype.kind in "biu":
+        return pb.Action(index=int(arr))
+    return pb.Action(values=arr.astype(np.float32).ravel().tolist())
+
+
+def _observations_flat(observations: Observations) -> list[float]:
+    return np.asarray(observations, dtype=np.float32).ravel().tolist()
+
+
+def _address(address: str) -> str:
+    for scheme in ("http://", "https://", "grpc://"):
+        if address.startswith(scheme):
+            return address[len(scheme) :].rstrip("/")
+    return address
+
+
+class Client:
+    """A connection to an apprentice server's gRPC API.
+
+    Args:
+        address: ``host:port`` of the gRPC API (``http://host:port`` is accepted too).
+        token: a bearer token of the admin, worker or labeler role, or ``None`` for a server
+            without access control.
+        credentials: ``grpc.ChannelCredentials`` for TLS; plaintext when ``None``.
+        timeout: default deadline in seconds of unary calls (``None``: no deadline).
+    """
+
+    def __init__(
+        self,
+        address: str,
+        token: Optional[str] = None,
+        *,
+        credentials: Optional[grpc.ChannelCredentials] = None,
+        timeout: Optional[float] = 60.0,
+    ) -> None:
+        self.address = _address(address)
+        self.token = token
+        self.timeout = timeout
+        options = [
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ]
+        if credentials is None:
+            self.channel = grpc.insecure_channel(self.address, options=options)
+        else:
+            self.channel = grpc.secure_channel(self.address, credentials, options=options)
+        self.runs = runs_pb2_grpc.RunsStub(self.channel)
+        self.rollouts = rollouts_pb2_grpc.RolloutsStub(self.channel)
+        self.policies = policies_pb2_grpc.PoliciesStub(self.channel)
+        self.rewards = rewards_pb2_grpc.RewardsStub(self.channel)
+
+    # -- plumbing -------------------------------------------------------------------------
+
+    @property
+    def metadata(self) -> list[tuple[str, str]]:
+        """The call metadata: the bearer token, when there is one."""
+        return [("authorization", f"Bearer {self.token}")] if self.token else []
+
+    def _call(self, method: str, fn, request, timeout: Optional[float] = None):
+        try:
+            return fn(request, metadata=self.metadata, timeout=timeout or self.timeout)
+        except grpc.RpcError as error:
+            raise from_rpc_error(error, method) from None
+
+    def close(self) -> None:
+        """Closes the channel."""
+        self.channel.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        """Blocks until the channel connects (raises ``Unavailable`` after ``timeout`` s)."""
+        try:
+            grpc.channel_ready_future(self.channel).result(timeout=timeout)
+        except grpc.FutureTimeoutError:
+            raise ApprenticeError(
+                grpc.StatusCode.UNAVAILABLE, f"no server answered at {self.address} within {timeout} s"
+            ) from None
+
+    # -- runs -----------------------------------------------------------------------------
+
+    def create_run(self, spec: Union[Mapping[str, Any], pb.RunSpec]) -> pb.Run:
+        """Creates a run (admin token). ``spec`` is a ``RunSpec`` or a dict in the HTTP API's
+        JSON form (see :func:`apprentice_client.spec.run_spec`)."""
+        request = runs_pb2.CreateRunRequest(spec=run_spec(spec))
+        return self._call("Runs.CreateRun", self.runs.CreateRun, request)
+
+    def get_run(self, run_id: str) -> pb.Run:
+        """The run: status, iteration, counts, per-iteration summaries, best version."""
+        return self._call("Runs.GetRun", self.runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))
+
+    def list_runs(self) -> list[pb.Run]:
+        return list(self._call("Runs.ListRuns", self.runs.ListRuns, runs_pb2.ListRunsRequest()).runs)
+
+    # -- policies -------------------------------------------------------------------------
+
+    def get_policy_message(self, run_id: str, version: int = 0, known_version: int = 0) -> policies_pb2.GetPolicyResponse:
+        """The raw ``GetPolicy`` response (``unchanged`` and no weights when ``known_version``
+        is already the newest)."""
+        request = policies_pb2.GetPolicyRequest(run_id=run_id, version=version, known_version=known_version)
+        return self._call("Policies.GetPolicy", self.policies.GetPolicy, request)
+
+    def get_policy(self, run_id: str, version: int = 0) -> LocalPolicy:
+        """A version's weights as a :class:`LocalPolicy` (0: the newest)."""
+        response = self.get_policy_message(run_id, version=version)
+        return LocalPolicy.from_proto(response.policy)
+
+    def watch_policy(
+        self, run_id: str, after_version: int = 0, include_weights: bool = True, timeout: Optional[float] = None
+    ) -> Iterator[PolicyUpdate]:
+        """Yields each new version after ``after_version`` (0: the current one first); ends
+        after the run completes. ``timeout`` bounds the whole stream."""
+        request = policies_pb2.WatchPolicyRequest(
+            run_id=run_id, after_version=after_version, include_weights=include_weights
+        )
+        stream = self.policies.WatchPolicy(request, metadata=self.metadata, timeout=timeout)
+        try:
+            for update in stream:
+                yield PolicyUpdate(
+                    version=update.version,
+                    beta=update.beta,
+                    iteration=update.iteration,
+                    status=update.status,
+                    best_version=update.best_version,
+                    policy=LocalPolicy.from_proto(update.policy) if update.HasField("policy") else None,
+                )
+        except grpc.RpcError as error:
+            raise from_rpc_error(error, "Policies.WatchPolicy") from None
+        finally:
+            stream.cancel()
+
+    def act(
+        self, run_id: str, observations: Observations, *, version: int = 0, t: int = 0, draw: float = 0.0
+    ) -> np.ndarray:
+        """The server's actions for a batch of states (``Policies.Act``).
+
+        ``observations`` is one state or a (batch, observation_dim) array. Returns (batch,)
+        int64 action indices for a discrete run, (batch, k) float32 values for a continuous
+        one. ``t`` is the step within the episode (Forward Training), ``draw`` a uniform number
+        in [0, 1) that picks a mixture's part (SMILe).
+        """
+        request = policies_pb2.ActRequest(
+            run_id=run_id, version=version, observations=_observations_flat(observations), t=t, draw=draw
+        )
+        response = self._call("Policies.Act", self.policies.Act, request)
+        actions = list(response.actions)
+        if actions and not actions[0].values:
+            return np.asarray([a.index for a in actions], dtype=np.int64)
+        if not actions:
+            return np.zeros(0)
+        return np.asarray([list(a.values) for a in actions], dtype=np.float32)
+
+    # -- sessions (used by the Worker) ----------------------------------------------------
+
+    def open_session(self, run_id: str, worker: str = "python", session_id: str = "") -> rollouts_pb2.OpenSessionResponse:
+        """Opens a rollout session (or resumes ``session_id`` after a reconnect)."""
+        request = rollouts_pb2.OpenSessionRequest(run_id=run_id, worker=worker, session_id=session_id)
+        return self._call("Rollouts.OpenSession", self.rollouts.OpenSession, request)
+
+    # -- datasets, rewards, resets (GUITAR, FILTER, MM) ------------------------------------
+
+    def upload_dataset(
+        self,
+        run_id: str,
+        name: str,
+        kind: str,
+        transitions: Iterable[Union[Transition, Mapping[str, Any]]],
+        chunk_size: int = 1024,
+    ) -> rewards_pb2.DatasetInfo:
+        """Streams a dataset of ``kind`` ``"expert"`` or ``"offline"`` into a run (admin
+        token); stored in one transaction when the stream ends. ``transitions`` are
+        :class:`Transition` objects or dicts with the same keys."""
+        if kind not in DATASET_KINDS:
+            raise ValueError(f"kind: {kind!r} is not one of {', '.join(DATASET_KINDS)}")
+
+        def proto(t: Union[Transition, Mapping[str, Any]]) -> rewards_pb2.Transition:
+            if isinstance(t, Mapping):
+                t = Transition(**t)
+            return rewards_pb2.Transition(
+                episode=int(t.episode),
+                t=int(t.t),
+                observation=np.asarray(t.observation, dtype=np.float32).ravel().tolist(),
+                action=to_action(t.action),
+                simulator_state=np.asarray(t.simulator_state, dtype=np.float32).ravel().tolist(),
+            )
+
+        def chunks() -> Iterator[rewards_pb2.DatasetChunk]:
+            first = True
+            batch: list[rewards_pb2.Transition] = []
+            for t in transitions:
+                batch.append(proto(t))
+                if len(batch) >= chunk_size:
+                    yield rewards_pb2.DatasetChunk(
+                        run_id=run_id, name=name if first else "", kind=DATASET_KINDS[kind] if first else 0, transitions=batch
+                    )
+                    first, batch = False, []
+            if batch or first:
+                yield rewards_pb2.DatasetChunk(
+                    run_id=run_id, name=name if first else "", kind=DATASET_KINDS[kind] if first else 0, transitions=batch
+                )
+
+        try:
+            return self.rewards.UploadDataset(chunks(), metadata=self.metadata, timeout=self.timeout)
+        except grpc.RpcError as error:
+            raise from_rpc_error(error, "Rewards.UploadDataset") from None
+
+    def list_datasets(self, run_id: str) -> list[rewards_pb2.DatasetInfo]:
+        request = rewards_pb2.ListDatasetsRequest(run_id=run_id)
+        return list(self._call("Rewards.ListDatasets", self.rewards.ListDatasets, request).datasets)
+
+    def delete_dataset(self, run_id: str, name: str) -> int:
+        """Removes a dataset; returns how many transitions it held."""
+        request = rewards_pb2.DeleteDatasetRequest(run_id=run_id, name=name)
+        return self._call("Rewards.DeleteDataset", self.rewards.DeleteDataset, request).transitions
+
+    def reward(
+        self,
+        run_id: str,
+        observations: Observations,
+        actions: Optional[Sequence[ActionLike]] = None,
+        version: int = 0,
+    ) -> tuple[int, np.ndarray]:
+        """The learned reward of a batch of states (and, optionally, one action each) under a
+        discriminator version (0: the newest). Returns ``(version, rewards)``."""
+        request = rewards_pb2.RewardRequest(
+            run_id=run_id,
+            observations=_observations_flat(observations),
+            actions=[to_action(a) for a in (actions or [])],
+            version=version,
+        )
+        response = self._call("Rewards.Reward", self.rewards.Reward, request)
+        return response.version, np.asarray(response.rewards, dtype=np.float64)
+
+    def get_discriminator(self, run_id: str, version: int = 0) -> rewards_pb2.Discriminator:
+        """A version of the learned reward (0: the newest): weights, E_expert[r], E_learner[r],
+        the IPM gap, the loss."""
+        request = rewards_pb2.GetDiscriminatorRequest(run_id=run_id, version=version)
+        return self._call("Rewards.GetDiscriminator", self.rewards.GetDiscriminator, request)
+
+    def watch_discriminator(
+        self, run_id: str, after_version: int = 0, timeout: Optional[float] = None
+    ) -> Iterator[rewards_pb2.Discriminator]:
+        """The current discriminator version (or those after ``after_version``), then each new
+        one; ends after the run completes."""
+        request = rewards_pb2.WatchDiscriminatorRequest(run_id=run_id, after_version=after_version)
+        stream = self.rewards.WatchDiscriminator(request, metadata=self.metadata, timeout=timeout)
+        try:
+            yield from stream
+        except grpc.RpcError as error:
+            raise from_rpc_error(error, "Rewards.WatchDiscriminator") from None
+        finally:
+            stream.cancel()
+
+    def sample_resets(
+        self,
+        run_id: str,
+        n: int,
+        distribution: str = "mixture",
+        *,
+        expert_weight: Optional[float] = None,
+        seed: int = 0,
+        roll_in: bool = False,
+    ) -> rewards_pb2.SampleResetsResponse:
+        """``n`` states drawn from one of the run's reset distributions: ``"start"`` (mu),
+        ``"expert"`` (rho_E) or ``"mixture"`` (rho_mix, with ``expert_weight`` or the run's).
+        Each state has its observation, simulator state, step t and source pool."""
+        if distribution not in RESET_DISTRIBUTIONS:
+            raise ValueError(f"distribution: {distribution!r} is not one of {', '.join(RESET_DISTRIBUTIONS)}")
+        request = rewards_pb2.SampleResetsRequest(
+            run_id=run_id, n=n, distribution=RESET_DISTRIBUTIONS[distribution], seed=seed, roll_in=roll_in
+        )
+        if expert_weight is not None:
+            request.expert_weight = expert_weight
+        return self._call("Rewards.SampleResets", self.rewards.SampleResets, request)

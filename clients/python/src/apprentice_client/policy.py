@@ -1,0 +1,653 @@
+"""Local inference: evaluate a published policy version with numpy, without the server.
+
+A :class:`LocalPolicy` is built from the ``apprentice.v1.Policy`` message
+(:meth:`LocalPolicy.from_proto`, what ``GetPolicy`` and ``WatchPolicy`` send) or from the JSON
+of ``GET /v1/runs/{id}/policy`` (:meth:`LocalPolicy.from_json`). It computes what the server's
+``Policies.Act`` computes (``src/learn/model.rs``):
+
+- parts: linear (``scores = W phi(x)``, phi the identity ``[x, 1]`` or random Fourier features
+  ``[x, 1, s cos(omega x + b)]``, all in float64), MLP (``(x - mean) * scale`` then dense layers
+  with ReLU between them, in float32) and CNN (two valid convolutions over the image, then two
+  dense layers);
+- structures: single, ensemble (continuous: the mean of the members' clipped actions; discrete:
+  the argmax of their mean softmax probabilities), mixture (SMILe: part j acts when the draw
+  falls in its share of [0, 1)), per-timestep (Forward Training: part ``t // steps_per_part``);
+- actions: continuous scores are rounded to float32 and clipped to ``[low, high]`` (a NaN score
+  becomes ``low``); a discrete action is the index of the largest score, the lowest on ties.
+
+Sums run in the order the server runs them (a dense layer adds ``W[:, 0] x[0]``, then
+``W[:, 1] x[1]``, ... to the bias), and ``cos`` and ``exp`` are the C library's, so linear and
+MLP parts give the server's numbers bit for bit. The CNN's convolutions are matrix products
+whose summation order the server leaves to its BLAS, so a CNN part agrees to float32 rounding.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import numpy as np
+
+from ._proto import types_pb2 as pb
+
+__all__ = [
+    "ActionSpace",
+    "FeatureMap",
+    "LinearPart",
+    "MlpPart",
+    "CnnPart",
+    "LocalPolicy",
+    "action_from_scores",
+    "softmax",
+]
+
+ArrayLike = Union[Sequence[float], np.ndarray]
+
+# Products held at once by the sequential matrix-vector product (about 32 MiB of float64).
+_CHUNK_NUMBERS = 1 << 22
+
+
+def _sequential_matvec(
+    weights: np.ndarray, x: np.ndarray, bias: Optional[np.ndarray] = None
+) -> np.ndarray:
+    """``x @ weights.T (+ bias)`` summed as nalgebra's gemv sums it: for each output i,
+    ``((bias_i + W_i0 x_0) + W_i1 x_1) + ...`` in the dtype of ``weights``.
+
+    ``weights`` is (outputs, inputs), ``x`` is (batch, inputs); returns (batch, outputs).
+    """
+    outputs, inputs = weights.shape
+    batch = x.shape[0]
+    out = np.empty((batch, outputs), dtype=weights.dtype)
+    if batch == 0:
+        return out
+    rows = max(1, _CHUNK_NUMBERS // max(1, outputs * (inputs + 1)))
+    for start in range(0, batch, rows):
+        xs = x[start : start + rows].astype(weights.dtype, copy=False)
+        products = xs[:, None, :] * weights[None, :, :]
+        if bias is not None:
+            products = np.concatenate(
+                [np.broadcast_to(bias, (xs.shape[0], outputs))[:, :, None], products], axis=2
+            )
+        out[start : start + rows] = np.add.accumulate(products, axis=2)[:, :, -1]
+    return out
+
+
+def _libm(fn, values: np.ndarray) -> np.ndarray:
+    """Applies a ``math`` function (the C library's, as Rust's ``f64::cos``/``exp`` are)
+    elementwise."""
+    flat = values.ravel().tolist()
+    return np.fromiter(map(fn, flat), dtype=np.float64, count=len(flat)).reshape(values.shape)
+
+
+def _libm_safe_exp(values: np.ndarray) -> np.ndarray:
+    def exp(v: float) -> float:
+        if math.isnan(v):
+            return math.nan
+        try:
+            return math.exp(v)
+        except OverflowError:
+            return math.inf
+
+    return _libm(exp, values)
+
+
+def _libm_cos(values: np.ndarray) -> np.ndarray:
+    def cos(v: float) -> float:
+        return math.cos(v) if math.isfinite(v) else math.nan
+
+    return _libm(cos, values)
+
+
+@dataclass(frozen=True)
+class ActionSpace:
+    """A run's actions: ``n`` discrete ones, or a box ``[low, high]`` per dimension."""
+
+    discrete_n: Optional[int] = None
+    low: Optional[np.ndarray] = None
+    high: Optional[np.ndarray] = None
+
+    @property
+    def is_discrete(self) -> bool:
+        return self.discrete_n is not None
+
+    @property
+    def outputs(self) -> int:
+        """Scores per state: n for discrete spaces, the dimension for continuous ones."""
+        return int(self.discrete_n) if self.is_discrete else int(len(self.low))
+
+    @classmethod
+    def discrete(cls, n: int) -> "ActionSpace":
+        return cls(discrete_n=int(n))
+
+    @classmethod
+    def continuous(cls, low: ArrayLike, high: ArrayLike) -> "ActionSpace":
+        return cls(low=np.asarray(low, dtype=np.float32), high=np.asarray(high, dtype=np.float32))
+
+    @classmethod
+    def from_proto(cls, space: pb.ActionSpace) -> "ActionSpace":
+        kind = space.WhichOneof("kind")
+        if kind == "discrete":
+            return cls.discrete(space.discrete.n)
+        if kind == "continuous":
+            return cls.continuous(space.continuous.low, space.continuous.high)
+        raise ValueError("action_space: set continuous or discrete")
+
+    @classmethod
+    def from_json(cls, space: Mapping[str, Any]) -> "ActionSpace":
+        if "discrete" in space:
+            return cls.discrete(space["discrete"]["n"])
+        if "continuous" in space:
+            return cls.continuous(space["continuous"]["low"], space["continuous"]["high"])
+        raise ValueError("action_space: set continuous or discrete")
+
+    def to_proto(self) -> pb.ActionSpace:
+        if self.is_discrete:
+            return pb.ActionSpace(discrete=pb.DiscreteSpace(n=self.outputs))
+        return pb.ActionSpace(
+            continuous=pb.ContinuousSpace(low=self.low.tolist(), high=self.high.tolist())
+        )
+
+
+@dataclass(frozen=True)
+class FeatureMap:
+    """phi(x) = [x_1 .. x_n, 1] (identity) or, with ``omega`` (D x n), ``phase`` (D) and
+    ``scale``, [x_1 .. x_n, 1, s cos(omega_1 . x + b_1), ..., s cos(omega_D . x + b_D)]."""
+
+    input_dim: int
+    omega: Optional[np.ndarray] = None
+    phase: Optional[np.ndarray] = None
+    scale: float = 0.0
+
+    @property
+    def dim(self) -> int:
+        """The length of phi(x): n + 1, plus D random features."""
+        return self.input_dim + 1 + (0 if self.phase is None else len(self.phase))
+
+    @classmethod
+    def from_proto(cls, fm: pb.FeatureMap) -> "FeatureMap":
+        n = int(fm.input_dim)
+        if fm.WhichOneof("kind") == "random_fourier":
+            rff = fm.random_fourier
+            omega = np.asarray(rff.omega, dtype=np.float64)
+            phase = np.asarray(rff.phase, dtype=np.float64)
+            return cls(n, omega.reshape(len(phase), n), phase, float(rff.scale))
+        return cls(n)
+
+    @classmethod
+    def from_json(cls, fm: Mapping[str, Any]) -> "FeatureMap":
+        n = int(fm["input_dim"])
+        if fm.get("kind") == "random_fourier":
+            phase = np.asarray(fm["phase"], dtype=np.float64)
+            omega = np.asarray(fm["omega"], dtype=np.float64).reshape(len(phase), n)
+            return cls(n, omega, phase, float(fm["scale"]))
+        return cls(n)
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """phi of a (batch, n) float32 array, as (batch, dim) float64."""
+        x64 = x.astype(np.float64)
+        parts = [x64, np.ones((x.shape[0], 1))]
+        if self.phase is not None:
+            dots = _sequential_matvec(self.omega, x64)
+            parts.append(self.scale * _libm_cos(dots + self.phase[None, :]))
+        return np.concatenate(parts, axis=1)
+
+
+@dataclass(frozen=True)
+class LinearPart:
+    """scores = W phi(x), W (outputs x features) float64."""
+
+    feature_map: FeatureMap
+    weights: np.ndarray
+
+    @property
+    def input_dim(self) -> int:
+        return self.feature_map.input_dim
+
+    @property
+    def outputs(self) -> int:
+        return self.weights.shape[0]
+
+    @classmethod
+    def from_fields(cls, feature_map: FeatureMap, outputs: int, features: int, weights) -> "LinearPart":
+        w = np.asarray(weights, dtype=np.float64)
+        if w.size != outputs * features:
+            raise ValueError(
+                f"weights: has {w.size} values, not outputs x features = {outputs} x {features}"
+            )
+        if features != feature_map.dim:
+            raise ValueError(
+                f"features: is {features}, but the feature map gives {feature_map.dim} features"
+            )
+        return cls(feature_map, w.reshape(outputs, features))
+
+    def scores(self, x: np.ndarray) -> np.ndarray:
+        """(batch, outputs) float64 scores of (batch, n) float32 observations."""
+        return _sequential_matvec(self.weights, self.feature_map.apply(x))
+
+
+def _dense_from_proto(layer: pb.DenseLayer) -> tuple[np.ndarray, np.ndarray]:
+    w = np.asarray(layer.weights, dtype=np.float32).reshape(layer.outputs, layer.inputs)
+    return w, np.asarray(layer.bias, dtype=np.float32)
+
+
+def _dense_from_json(layer: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    w = np.asarray(layer["weights"], dtype=np.float32).reshape(layer["outputs"], layer["inputs"])
+    return w, np.asarray(layer["bias"], dtype=np.float32)
+
+
+def _relu(v: np.ndarray) -> np.ndarray:
+    # f32::max(v, 0.0): a NaN becomes 0, like np.fmax.
+    return np.fmax(v, np.float32(0.0))
+
+
+@dataclass(frozen=True)
+class MlpPart:
+    """scores = L_n(relu(... relu(L_1((x - input_mean) * input_scale)))), in float32."""
+
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...]
+    input_mean: np.ndarray
+    input_scale: np.ndarray
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.input_mean)
+
+    @property
+    def outputs(self) -> int:
+        return self.layers[-1][0].shape[0]
+
+    def scores(self, x: np.ndarray) -> np.ndarray:
+        finite = np.isfinite(x).all(axis=1)
+        a = (x.astype(np.float32) - self.input_mean) * self.input_scale
+        last = len(self.layers) - 1
+        for i, (w, b) in enumerate(self.layers):
+            a = _sequential_matvec(w, a, b)
+            if i < last:
+                a = _relu(a)
+        out = a.astype(np.float64)
+        # The server's network refuses a non-finite observation and scores it NaN.
+        out[~finite] = np.nan
+        return out
+
+
+@dataclass(frozen=True)
+class CnnPart:
+    """The CNN of ``NeuralLearner``: two valid convolutions with ReLU over the image
+    (``height`` x ``width``, one channel, row-major), the flattened feature maps (channel, row,
+    column) followed by the normalised extra features, a ReLU dense layer and the outputs."""
+
+    height: int
+    width: int
+    extra: int
+    kernels: tuple[int, int]
+    strides: tuple[int, int]
+    conv: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+    hidden: tuple[np.ndarray, np.ndarray]
+    output: tuple[np.ndarray, np.ndarray]
+    extra_mean: np.ndarray
+    extra_scale: np.ndarray
+
+    @property
+    def input_dim(self) -> int:
+        return self.height * self.width + self.extra
+
+    @property
+    def outputs(self) -> int:
+        return self.output[0].shape[0]
+
+    @staticmethod
+    def _convolve(images: np.ndarray, w: np.ndarray, b: np.ndarray, k: int, s: int) -> np.ndarray:
+        """images (batch, C, H, W) -> ReLU(conv) (batch, filters, H', W'), patches ordered
+        (channel, kernel row, kernel column)."""
+        batch, channels, h, wd = images.shape
+        oh, ow = (h - k) // s + 1, (wd - k) // s + 1
+        patches = np.empty((batch, oh, ow, channels, k, k), dtype=np.float32)
+        for ky in range(k):
+            for kx in range(k):
+                patches[:, :, :, :, ky, kx] = images[
+                    :, :, ky : ky + s * (oh - 1) + 1 : s, kx : kx + s * (ow - 1) + 1 : s
+                ].transpose(0, 2, 3, 1)
+        cols = patches.reshape(batch, oh * ow, channels * k * k)
+        out = _relu(cols @ w.T + b)  # (batch, positions, filters)
+        return out.transpose(0, 2, 1).reshape(batch, w.shape[0], oh, ow)
+
+    def scores(self, x: np.ndarray) -> np.ndarray:
+        finite = np.isfinite(x).all(axis=1)
+        x = x.astype(np.float32)
+        batch = x.shape[0]
+        pixels = self.height * self.width
+        a = x[:, :pixels].reshape(batch, 1, self.height, self.width)
+        for (w, b), k, s in zip(self.conv, self.kernels, self.strides):
+            a = self._convolve(a, w, b, k, s)
+        extras = (x[:, pixels:] - self.extra_mean) * self.extra_scale
+        dense_in = np.concatenate([a.reshape(batch, -1), extras], axis=1)
+        hidden = _relu(_sequential_matvec(self.hidden[0], dense_in, self.hidden[1]))
+        out = _sequential_matvec(self.output[0], hidden, self.output[1]).astype(np.float64)
+        out[~finite] = np.nan
+        return out
+
+
+Part = Union[LinearPart, MlpPart, CnnPart]
+
+
+def softmax(scores: np.ndarray) -> np.ndarray:
+    """Row-wise softmax as the server computes it: exp(s - max s) / sum (float64)."""
+    m = np.fmax.reduce(scores, axis=1, initial=-np.inf)[:, None]
+    p = _libm_safe_exp(scores - m)
+    total = np.add.accumulate(p, axis=1)[:, -1:]
+    return p / total
+
+
+def action_from_scores(scores: np.ndarray, space: ActionSpace) -> np.ndarray:
+    """Continuous: float32(score) clipped to [low, high] (NaN becomes low), (batch, k) float32.
+    Discrete: the index of the largest score, the lowest on ties, (batch,) int64."""
+    if not space.is_discrete:
+        s = scores.astype(np.float32)
+        return np.fmin(np.fmax(s, space.low), space.high)
+    best = np.zeros(scores.shape[0], dtype=np.int64)
+    best_score = scores[:, 0].copy()
+    for k in range(1, scores.shape[1]):
+        s = scores[:, k]
+        take = (s > best_score) | np.isnan(best_score)
+        best = np.where(take, k, best)
+        best_score = np.where(take, s, best_score)
+    return best
+
+
+def _part_from_proto(part: pb.PolicyPart) -> Part:
+    kind = part.WhichOneof("kind")
+    if kind == "linear":
+        p = part.linear
+        return LinearPart.from_fields(FeatureMap.from_proto(p.feature_map), p.outputs, p.features, p.weights)
+    if kind == "mlp":
+        p = part.mlp
+        return MlpPart(
+            tuple(_dense_from_proto(layer) for layer in p.layers),
+            np.asarray(p.input_mean, dtype=np.float32),
+            np.asarray(p.input_scale, dtype=np.float32),
+        )
+    if kind == "cnn":
+        p = part.cnn
+        return CnnPart(
+            p.height,
+            p.width,
+            p.extra,
+            (int(p.kernels[0]), int(p.kernels[1])),
+            (int(p.strides[0]), int(p.strides[1])),
+            (_dense_from_proto(p.conv[0]), _dense_from_proto(p.conv[1])),
+            _dense_from_proto(p.hidden),
+            _dense_from_proto(p.output),
+            np.asarray(p.extra_mean, dtype=np.float32),
+            np.asarray(p.extra_scale, dtype=np.float32),
+        )
+    raise ValueError("parts: a part sets none of linear, mlp, cnn")
+
+
+def _part_from_json(part: Mapping[str, Any]) -> Part:
+    kind = part.get("kind")
+    if kind == "linear":
+        return LinearPart.from_fields(
+            FeatureMap.from_json(part["feature_map"]), part["outputs"], part["features"], part["weights"]
+        )
+    if kind == "mlp":
+        return MlpPart(
+            tuple(_dense_from_json(layer) for layer in part["layers"]),
+            np.asarray(part["input_mean"], dtype=np.float32),
+            np.asarray(part["input_scale"], dtype=np.float32),
+        )
+    if kind == "cnn":
+        return CnnPart(
+            int(part["height"]),
+            int(part["width"]),
+            int(part["extra"]),
+            tuple(int(k) for k in part["kernels"]),  # type: ignore[arg-type]
+            tuple(int(s) for s in part["strides"]),  # type: ignore[arg-type]
+            tuple(_dense_from_json(layer) for layer in part["conv"]),  # type: ignore[arg-type]
+            _dense_from_json(part["hidden"]),
+            _dense_from_json(part["output"]),
+            np.asarray(part["extra_mean"], dtype=np.float32),
+            np.asarray(part["extra_scale"], dtype=np.float32),
+        )
+    raise ValueError(f"parts: unknown part kind {kind!r}")
+
+
+_STRUCTURES = {
+    pb.POLICY_STRUCTURE_UNSPECIFIED: "single",
+    pb.POLICY_STRUCTURE_SINGLE: "single",
+    pb.POLICY_STRUCTURE_ENSEMBLE: "ensemble",
+    pb.POLICY_STRUCTURE_MIXTURE: "mixture",
+    pb.POLICY_STRUCTURE_PER_TIMESTEP: "per_timestep",
+}
+
+
+@dataclass
+class LocalPolicy:
+    """A policy version evaluated locally with numpy; see the module docs for the formulas.
+
+    Attributes:
+        structure: ``"single"``, ``"ensemble"``, ``"mixture"`` or ``"per_timestep"``.
+        parts: the fitted parts (:class:`LinearPart`, :class:`MlpPart`, :class:`CnnPart`).
+        action_space: where the actions live.
+        mixture_weights: a mixture's part probabilities.
+        steps_per_part: a per-timestep policy's block length.
+        expert_noise: DART's noise for the next rollouts (a k x k covariance, or one
+            random-action probability); empty otherwise.
+        version: the policy version (1 is the initial, untrained policy).
+        run_id: the run it belongs to.
+    """
+
+    structure: str
+    parts: list
+    action_space: ActionSpace
+    mixture_weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    steps_per_part: int = 0
+    expert_noise: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    version: int = 0
+    run_id: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.parts:
+            raise ValueError("a policy needs at least one part")
+        for j, part in enumerate(self.parts):
+            if part.input_dim != self.parts[0].input_dim:
+                raise ValueError(f"parts[{j}]: input dimension {part.input_dim} differs from part 0's")
+            if part.outputs != self.action_space.outputs:
+                raise ValueError(
+                    f"parts[{j}]: {part.outputs} outputs, the action space has {self.action_space.outputs}"
+                )
+        if self.structure == "single" and len(self.parts) != 1:
+            raise ValueError(f"a single policy has exactly one part, not {len(self.parts)}")
+        if self.structure == "mixture" and len(self.mixture_weights) != len(self.parts):
+            raise ValueError("mixture_weights: one per part")
+        if self.structure == "per_timestep" and self.steps_per_part < 1:
+            raise ValueError("steps_per_part: must be at least 1")
+
+    # -- construction ---------------------------------------------------------------------
+
+    @classmethod
+    def from_proto(cls, policy: pb.Policy) -> "LocalPolicy":
+        """From the ``Policy`` message of ``GetPolicy``, ``WatchPolicy`` (with weights)."""
+        space = ActionSpace.from_proto(policy.action_space)
+        if len(policy.parts) == 0:
+            parts: list = [
+                LinearPart.from_fields(
+                    FeatureMap.from_proto(policy.feature_map),
+                    policy.outputs,
+                    policy.features,
+                    policy.weights,
+                )
+            ]
+            structure = "single"
+        else:
+            parts = [_part_from_proto(p) for p in policy.parts]
+            structure = _STRUCTURES.get(policy.structure, "single")
+        return cls(
+            structure=structure,
+            parts=parts,
+            action_space=space,
+            mixture_weights=np.asarray(policy.mixture_weights, dtype=np.float64),
+            steps_per_part=int(policy.steps_per_part),
+            expert_noise=np.asarray(policy.expert_noise, dtype=np.float64),
+            version=int(policy.version),
+            run_id=policy.run_id,
+        )
+
+    @classmethod
+    def from_json(cls, policy: Mapping[str, Any]) -> "LocalPolicy":
+        """From the JSON of ``GET /v1/runs/{id}/policy``."""
+        space = ActionSpace.from_json(policy["action_space"])
+        parts_json = policy.get("parts") or []
+        if not parts_json:
+            parts: list = [
+                LinearPart.from_fields(
+                    FeatureMap.from_json(policy["feature_map"]),
+                    policy["outputs"],
+                    policy["features"],
+                    policy["weights"],
+                )
+            ]
+            structure = "single"
+        else:
+            parts = [_part_from_json(p) for p in parts_json]
+            structure = policy.get("structure", "single")
+        return cls(
+            structure=structure,
+            parts=parts,
+            action_space=space,
+            mixture_weights=np.asarray(policy.get("mixture_weights") or [], dtype=np.float64),
+            steps_per_part=int(policy.get("steps_per_part") or 0),
+            expert_noise=np.asarray(policy.get("expert_noise") or [], dtype=np.float64),
+            version=int(policy.get("version", 0)),
+            run_id=str(policy.get("run_id", "")),
+        )
+
+    # -- evaluation -----------------------------------------------------------------------
+
+    @property
+    def input_dim(self) -> int:
+        """The length of an observation."""
+        return self.parts[0].input_dim
+
+    def _observations(self, observations: ArrayLike) -> np.ndarray:
+        x = np.asarray(observations, dtype=np.float32)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[1] != self.input_dim:
+            raise ValueError(
+                f"observations: shape {np.shape(observations)}, expected (batch, {self.input_dim}) "
+                f"or ({self.input_dim},)"
+            )
+        return x
+
+    def acting_part(self, t: int = 0, draw: float = 0.0) -> Optional[Part]:
+        """The part that acts at step ``t`` under ``draw``; ``None`` for an ensemble (all act)."""
+        if self.structure == "single":
+            return self.parts[0]
+        if self.structure == "ensemble":
+            return None
+        if self.structure == "mixture":
+            cumulative = 0.0
+            for part, w in zip(self.parts, self.mixture_weights.tolist()):
+                cumulative += w
+                if draw < cumulative:
+                    return part
+            return self.parts[-1]
+        index = int(t) // self.steps_per_part
+        return self.parts[min(index, len(self.parts) - 1)]
+
+    def scores(self, observations: ArrayLike, t: int = 0, draw: float = 0.0) -> np.ndarray:
+        """The acting part's raw scores, (batch, outputs) float64 (not for ensembles)."""
+        part = self.acting_part(t, draw)
+        if part is None:
+            raise ValueError("an ensemble has no single part's scores; use member_actions")
+        return part.scores(self._observations(observations))
+
+    def member_actions(self, observations: ArrayLike) -> np.ndarray:
+        """Each part's action as numbers, (parts, batch, outputs): clipped continuous actions
+        (float64), or discrete softmax probabilities."""
+        x = self._observations(observations)
+        members = []
+        for part in self.parts:
+            s = part.scores(x)
+            if self.action_space.is_discrete:
+                members.append(softmax(s))
+            else:
+                lo = self.action_space.low.astype(np.float64)
+                hi = self.action_space.high.astype(np.float64)
+                members.append(np.fmin(np.fmax(s, lo), hi))
+        return np.stack(members)
+
+    def probabilities(self, observations: ArrayLike, t: int = 0, draw: float = 0.0) -> np.ndarray:
+        """Discrete policies: p(a | x), (batch, n), averaged over an ensemble's members or a
+        mixture's parts (by weight); the acting part's for the others."""
+        if not self.action_space.is_discrete:
+            raise ValueError("probabilities are for discrete action spaces")
+        x = self._observations(observations)
+        if self.structure == "ensemble":
+            w = 1.0 / len(self.parts)
+            weighted = [(w, p) for p in self.parts]
+        elif self.structure == "mixture":
+            weighted = list(zip(self.mixture_weights.tolist(), self.parts))
+        else:
+            weighted = [(1.0, self.acting_part(t, draw))]
+        total = np.zeros((x.shape[0], self.action_space.outputs))
+        for w, part in weighted:
+            total = total + softmax(part.scores(x)) * w
+        return total
+
+    def act_batch(self, observations: ArrayLike, t: int = 0, draw: float = 0.0) -> np.ndarray:
+        """Actions for a (batch, n) array of observations at step ``t`` under ``draw`` in
+        [0, 1): (batch,) int64 for discrete spaces, (batch, k) float32 for continuous ones."""
+        x = self._observations(observations)
+        part = self.acting_part(t, draw)
+        if part is not None:
+            return action_from_scores(part.scores(x), self.action_space)
+        if self.action_space.is_discrete:
+            return action_from_scores(self.probabilities(x), self.action_space)
+        members = self.member_actions(x)
+        mean = np.add.accumulate(members, axis=0)[-1] / len(self.parts)
+        return action_from_scores(mean, self.action_space)
+
+    def act(self, observation: ArrayLike, t: int = 0, draw: float = 0.0) -> Union[int, np.ndarray]:
+        """The action in one state: an ``int`` for discrete spaces, a float32 array for
+        continuous ones."""
+        actions = self.act_batch(np.asarray(observation, dtype=np.float32).reshape(1, -1), t, draw)
+        return int(actions[0]) if self.action_space.is_discrete else actions[0]
+
+    __call__ = act
+
+    def disagreement(self, observation: ArrayLike) -> float:
+        """How much an ensemble's members disagree in one state: the trace of the covariance of
+        their actions (continuous: each dimension scaled by its range; discrete: of their
+        probability vectors). 0 for a policy that is not an ensemble."""
+        if self.structure != "ensemble" or len(self.parts) < 2:
+            return 0.0
+        members = self.member_actions(np.asarray(observation, dtype=np.float32).reshape(1, -1))[:, 0, :]
+        if self.action_space.is_discrete:
+            scale = np.ones(members.shape[1])
+        else:
+            ranges = (self.action_space.high - self.action_space.low).astype(np.float64)
+            ok = np.isfinite(ranges) & (ranges > 0)
+            scale = np.where(ok, 1.0 / np.where(ok, ranges, 1.0), 1.0)
+        var = members.var(axis=0)
+        return float(np.sum(var * scale * scale))
+
+    def perturb_expert(self, action: Union[int, np.ndarray], rng: np.random.Generator) -> Union[int, np.ndarray]:
+        """DART: the expert's action with this version's noise (Gaussian with covariance
+        ``expert_noise``, clipped; or, discrete, a uniformly random action with probability
+        ``expert_noise[0]``). Unchanged when the version carries no noise."""
+        if self.expert_noise.size == 0:
+            return action
+        if self.action_space.is_discrete:
+            if rng.random() < float(self.expert_noise[0]):
+                return int(rng.integers(0, self.action_space.outputs))
+            return action
+        k = self.action_space.outputs
+        try:
+            chol = np.linalg.cholesky(self.expert_noise.reshape(k, k))
+        except np.linalg.LinAlgError:
+            return action
+        eps = chol @ rng.standard_normal(k)
+        values = np.asarray(action, dtype=np.float32) + eps.astype(np.float32)
+        return np.fmin(np.fmax(values, self.action_space.low), self.action_space.high)

@@ -1,0 +1,178 @@
+"""Start a local apprentice server process (for tests, notebooks and examples).
+
+::
+
+    with LocalServer("target/debug/apprentice", tokens={"admin": "AAA", "worker": "WWW"}) as server:
+        client = Client(server.grpc_address, token="AAA")
+
+The server gets a fresh data folder (a temporary one unless ``data_dir`` is given), free
+loopback ports for gRPC and HTTP, and the tokens in ``APPRENTICE_TOKENS``; :meth:`start` waits
+until ``/healthz`` answers and the gRPC port accepts connections, :meth:`stop` sends SIGTERM
+(the server drains and exits 0) and kills it if it does not exit in time.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Mapping, Optional, Union
+
+__all__ = ["LocalServer", "free_port"]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LocalServer:
+    """An ``apprentice serve`` child process on loopback ports.
+
+    Args:
+        binary: the ``apprentice`` executable.
+        tokens: role -> token (roles ``admin``, ``worker``, ``labeler``); ``None`` starts an
+            open server.
+        data_dir: the SQLite folder; a temporary one (removed by :meth:`stop`) when ``None``.
+        log_path: where the server's stdout and stderr go (``data_dir/server.log`` by default).
+        startup_timeout: seconds to wait for the server to answer.
+    """
+
+    def __init__(
+        self,
+        binary: Union[str, Path],
+        tokens: Optional[Mapping[str, str]] = None,
+        data_dir: Optional[Union[str, Path]] = None,
+        log_path: Optional[Union[str, Path]] = None,
+        startup_timeout: float = 30.0,
+    ) -> None:
+        self.binary = Path(binary)
+        if not self.binary.is_file():
+            raise FileNotFoundError(
+                f"no apprentice binary at {self.binary}; build it (cargo build) or point APPRENTICE_BIN at one"
+            )
+        self.tokens = dict(tokens or {})
+        self._own_dir = data_dir is None
+        self.data_dir = Path(data_dir) if data_dir is not None else Path(tempfile.mkdtemp(prefix="apprentice-"))
+        self.log_path = Path(log_path) if log_path else self.data_dir / "server.log"
+        self.startup_timeout = startup_timeout
+        self.grpc_port = free_port()
+        self.http_port = free_port()
+        self.process: Optional[subprocess.Popen] = None
+
+    @property
+    def grpc_address(self) -> str:
+        """``127.0.0.1:PORT`` of the gRPC API."""
+        return f"127.0.0.1:{self.grpc_port}"
+
+    @property
+    def http_url(self) -> str:
+        """``http://127.0.0.1:PORT`` of the HTTP API."""
+        return f"http://127.0.0.1:{self.http_port}"
+
+    def start(self) -> "LocalServer":
+        """Starts the process and waits until it serves (raises ``RuntimeError`` with the end
+        of its log when it does not)."""
+        env = dict(os.environ)
+        env.pop("APPRENTICE_CONFIG", None)
+        if self.tokens:
+            env["APPRENTICE_TOKENS"] = ",".join(f"{role}:{token}" for role, token in self.tokens.items())
+        else:
+            env.pop("APPRENTICE_TOKENS", None)
+        env.setdefault("RUST_LOG", "warn")
+        # Errors without anyhow's backtrace, so the first lines of the log say what went wrong.
+        env.setdefault("RUST_LIB_BACKTRACE", "0")
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        log = open(self.log_path, "ab")
+        self.process = subprocess.Popen(
+            [
+                str(self.binary),
+                "serve",
+                "--data-dir",
+                str(self.data_dir),
+                "--grpc-addr",
+                self.grpc_address,
+                "--http-addr",
+                f"127.0.0.1:{self.http_port}",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+        log.close()
+        deadline = time.monotonic() + self.startup_timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                message = f"the server exited with {self.process.returncode}:\n{self.log_tail()}"
+                self.stop()
+                raise RuntimeError(message)
+            if self._healthy():
+                return self
+            time.sleep(0.05)
+        message = f"the server did not answer within {self.startup_timeout} s:\n{self.log_tail()}"
+        self.kill()
+        self.stop()
+        raise RuntimeError(message)
+
+    def _healthy(self) -> bool:
+        try:
+            with urllib.request.urlopen(f"{self.http_url}/healthz", timeout=1) as response:
+                if response.status != 200:
+                    return False
+        except (urllib.error.URLError, ConnectionError, OSError):
+            return False
+        try:
+            with socket.create_connection(("127.0.0.1", self.grpc_port), timeout=1):
+                return True
+        except OSError:
+            return False
+
+    def log_tail(self, lines: int = 40) -> str:
+        """The last lines of the server's log."""
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return "(no log)"
+
+    def stop(self, timeout: float = 20.0, remove_data: Optional[bool] = None) -> Optional[int]:
+        """SIGTERM, then SIGKILL after ``timeout`` s; returns the exit code. Removes a
+        temporary data folder (or ``data_dir`` when ``remove_data`` is true)."""
+        code = None
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                code = self.process.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        elif self.process is not None:
+            code = self.process.returncode
+        self.process = None
+        if remove_data if remove_data is not None else self._own_dir:
+            shutil.rmtree(self.data_dir, ignore_errors=True)
+        return code
+
+    def kill(self) -> None:
+        """SIGKILL, for crash tests; the data folder stays."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+
+    def restart(self) -> "LocalServer":
+        """Stops the server (keeping its data) and starts it again on the same ports."""
+        self.stop(remove_data=False)
+        return self.start()
+
+    def __enter__(self) -> "LocalServer":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,342 @@
+"""Run specifications from plain dicts.
+
+:func:`run_spec` accepts the JSON of the HTTP API's ``POST /v1/runs`` (the form the main
+README documents)::
+
+    {
+        "name": "cartpole-dagger",
+        "observation_dim": 4,
+        "action_space": {"discrete": {"n": 2}},
+        "algorithm": "dagger",
+        "beta": {"kind": "first_then_zero"},
+        "learner": {"kind": "logistic", "l2": 0.001},
+        "feature_map": {"kind": "identity"},
+        "quota": {"episodes": 3},
+        "iterations": 10,
+        "seed": 1,
+    }
+
+and gives the ``apprentice.v1.RunSpec`` message ``Runs.CreateRun`` takes. Defaults are those of
+the HTTP API (the server applies them; a logistic learner's ``l2`` that the dict leaves out is
+set to the HTTP default 1e-3 here, because an unset ``l2`` means 0 over gRPC). A dict in
+protobuf's own JSON mapping (``"algorithm": "ALGORITHM_DAGGER"``, ``"beta": {"firstThenZero":
+{}}``) is read with ``google.protobuf.json_format`` instead. Unknown keys raise ``ValueError``
+naming them.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Union
+
+from google.protobuf import json_format
+
+from ._proto import types_pb2 as pb
+
+__all__ = ["run_spec", "action_space", "ALGORITHMS"]
+
+#: The algorithm names of the HTTP API and their enum values.
+ALGORITHMS = {
+    "bc": pb.ALGORITHM_BC,
+    "dagger": pb.ALGORITHM_DAGGER,
+    "forward": pb.ALGORITHM_FORWARD,
+    "smile": pb.ALGORITHM_SMILE,
+    "hg_dagger": pb.ALGORITHM_HG_DAGGER,
+    "query_efficient": pb.ALGORITHM_QUERY_EFFICIENT,
+    "dart": pb.ALGORITHM_DART,
+    "mm": pb.ALGORITHM_MM,
+    "filter": pb.ALGORITHM_FILTER,
+    "guitar": pb.ALGORITHM_GUITAR,
+    "bc_expert": pb.ALGORITHM_BC_EXPERT,
+    "bc_mixed": pb.ALGORITHM_BC_MIXED,
+}
+
+#: The logistic learner's l2 when the HTTP API's JSON leaves it out.
+DEFAULT_LOGISTIC_L2 = 1e-3
+
+_TOP_KEYS = {
+    "name",
+    "observation_dim",
+    "action_space",
+    "algorithm",
+    "beta",
+    "learner",
+    "feature_map",
+    "quota",
+    "iterations",
+    "seed",
+    "environment",
+    "evaluation_episodes",
+    "labeling",
+    "options",
+    "ensemble",
+    "online",
+    "irl",
+}
+
+
+def _check_keys(where: str, given: Mapping[str, Any], allowed: set[str]) -> None:
+    unknown = sorted(set(given) - allowed)
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown key(s) {', '.join(unknown)}; expected some of {', '.join(sorted(allowed))}"
+        )
+
+
+def _kind(where: str, given: Mapping[str, Any], kinds: Mapping[str, set[str]]) -> str:
+    kind = given.get("kind")
+    if kind not in kinds:
+        raise ValueError(f"{where}.kind: {kind!r} is not one of {', '.join(kinds)}")
+    _check_keys(where, given, kinds[kind] | {"kind"})
+    return kind
+
+
+def action_space(space: Union[Mapping[str, Any], pb.ActionSpace]) -> pb.ActionSpace:
+    """An ``ActionSpace`` from ``{"discrete": {"n": 2}}`` or ``{"continuous": {"low": [...],
+    "high": [...]}}`` (or a message, returned as is)."""
+    if isinstance(space, pb.ActionSpace):
+        return space
+    _check_keys("action_space", space, {"discrete", "continuous"})
+    if len(space) != 1:
+        raise ValueError("action_space: set exactly one of discrete or continuous")
+    if "discrete" in space:
+        d = space["discrete"]
+        _check_keys("action_space.discrete", d, {"n"})
+        return pb.ActionSpace(discrete=pb.DiscreteSpace(n=int(d["n"])))
+    c = space["continuous"]
+    _check_keys("action_space.continuous", c, {"low", "high"})
+    return pb.ActionSpace(
+        continuous=pb.ContinuousSpace(
+            low=[float(v) for v in c["low"]], high=[float(v) for v in c["high"]]
+        )
+    )
+
+
+def _beta(beta: Mapping[str, Any]) -> pb.BetaSchedule:
+    kind = _kind(
+        "beta",
+        beta,
+        {
+            "first_then_zero": set(),
+            "constant": {"beta"},
+            "exponential": {"p"},
+            "linear": {"iterations"},
+        },
+    )
+    if kind == "constant":
+        return pb.BetaSchedule(constant=pb.ConstantBeta(beta=float(beta["beta"])))
+    if kind == "exponential":
+        return pb.BetaSchedule(exponential=pb.ExponentialBeta(p=float(beta["p"])))
+    if kind == "linear":
+        return pb.BetaSchedule(linear=pb.LinearBeta(iterations=int(beta["iterations"])))
+    return pb.BetaSchedule(first_then_zero=pb.FirstThenZero())
+
+
+_NEURAL_KEYS = {
+    "hidden",
+    "epochs",
+    "batch_size",
+    "learning_rate",
+    "class_weighted",
+    "image_height",
+    "image_width",
+}
+
+
+def _learner(learner: Mapping[str, Any]) -> pb.Learner:
+    kind = _kind(
+        "learner",
+        learner,
+        {
+            "ridge": {"lambda"},
+            "logistic": {"l2", "epochs", "learning_rate", "seed", "class_weighted"},
+            "mlp": _NEURAL_KEYS,
+            "cnn": _NEURAL_KEYS,
+        },
+    )
+    if kind == "ridge":
+        ridge = pb.RidgeLearner()
+        if "lambda" in learner:
+            setattr(ridge, "lambda", float(learner["lambda"]))
+        return pb.Learner(ridge=ridge)
+    if kind == "logistic":
+        return pb.Learner(
+            logistic=pb.LogisticLearner(
+                l2=float(learner.get("l2", DEFAULT_LOGISTIC_L2)),
+                epochs=int(learner.get("epochs", 0)),
+                learning_rate=float(learner.get("learning_rate", 0.0)),
+                class_weighted=bool(learner.get("class_weighted", False)),
+            )
+        )
+    neural = pb.NeuralLearner(
+        hidden=[int(h) for h in learner.get("hidden", [])],
+        epochs=int(learner.get("epochs", 0)),
+        batch_size=int(learner.get("batch_size", 0)),
+        learning_rate=float(learner.get("learning_rate", 0.0)),
+        class_weighted=bool(learner.get("class_weighted", False)),
+        image_height=int(learner.get("image_height", 0)),
+        image_width=int(learner.get("image_width", 0)),
+    )
+    return pb.Learner(mlp=neural) if kind == "mlp" else pb.Learner(cnn=neural)
+
+
+def _feature_map(feature_map: Mapping[str, Any]) -> pb.FeatureMapSpec:
+    kind = _kind(
+        "feature_map",
+        feature_map,
+        {"identity": set(), "random_fourier": {"features", "bandwidth", "seed"}},
+    )
+    if kind == "random_fourier":
+        return pb.FeatureMapSpec(
+            random_fourier=pb.RandomFourierSpec(
+                features=int(feature_map["features"]),
+                bandwidth=float(feature_map["bandwidth"]),
+                seed=int(feature_map.get("seed", 0)),
+            )
+        )
+    return pb.FeatureMapSpec(identity=pb.IdentitySpec())
+
+
+def _labeling(labeling: Mapping[str, Any]) -> pb.Labeling:
+    _check_keys(
+        "labeling",
+        labeling,
+        {"expert", "order", "fit_deadline_seconds", "webhook", "budget_per_iteration"},
+    )
+    experts = {
+        "worker": pb.EXPERT_KIND_WORKER,
+        "human": pb.EXPERT_KIND_HUMAN,
+        "webhook": pb.EXPERT_KIND_WEBHOOK,
+    }
+    orders = {
+        "oldest_first": pb.QUEUE_ORDER_OLDEST_FIRST,
+        "most_uncertain_first": pb.QUEUE_ORDER_MOST_UNCERTAIN_FIRST,
+    }
+    out = pb.Labeling(
+        expert=experts[labeling.get("expert", "worker")],
+        order=orders[labeling.get("order", "oldest_first")],
+    )
+    if labeling.get("fit_deadline_seconds") is not None:
+        out.fit_deadline_seconds = int(labeling["fit_deadline_seconds"])
+    if labeling.get("budget_per_iteration") is not None:
+        out.budget_per_iteration = int(labeling["budget_per_iteration"])
+    if labeling.get("webhook") is not None:
+        hook = labeling["webhook"]
+        _check_keys("labeling.webhook", hook, {"url", "batch", "timeout_ms"})
+        out.webhook.CopyFrom(
+            pb.Webhook(
+                url=str(hook["url"]),
+                batch=int(hook.get("batch", 0)),
+                timeout_ms=int(hook.get("timeout_ms", 0)),
+            )
+        )
+    return out
+
+
+def _options(options: Mapping[str, Any]) -> pb.AlgorithmOptions:
+    fields = {
+        "smile_alpha": float,
+        "forward_steps_per_part": int,
+        "query_fraction": float,
+        "query_window": int,
+        "takeover_release": int,
+        "dart_noise_scale": float,
+    }
+    _check_keys("options", options, set(fields))
+    out = pb.AlgorithmOptions()
+    for key, cast in fields.items():
+        if options.get(key) is not None:
+            setattr(out, key, cast(options[key]))
+    return out
+
+
+def _irl(irl: Mapping[str, Any]) -> pb.IrlOptions:
+    _check_keys(
+        "irl",
+        irl,
+        {
+            "reward_update",
+            "bound",
+            "learning_rate",
+            "expert_weight",
+            "reward_class",
+            "mlp_hidden",
+            "rl",
+            "psdp_steps_per_part",
+        },
+    )
+    updates = {
+        "mirror_descent": pb.REWARD_UPDATE_MIRROR_DESCENT,
+        "gradient_descent": pb.REWARD_UPDATE_GRADIENT_DESCENT,
+    }
+    classes = {"linear": pb.REWARD_CLASS_LINEAR, "mlp": pb.REWARD_CLASS_MLP}
+    out = pb.IrlOptions(
+        reward_update=updates[irl.get("reward_update", "mirror_descent")],
+        reward_class=classes[irl.get("reward_class", "linear")],
+        mlp_hidden=int(irl.get("mlp_hidden", 0)),
+        monte_carlo_psdp=irl.get("rl", "auto") == "monte_carlo",
+        psdp_steps_per_part=int(irl.get("psdp_steps_per_part", 0)),
+    )
+    for key in ("bound", "learning_rate", "expert_weight"):
+        if irl.get(key) is not None:
+            setattr(out, key, float(irl[key]))
+    return out
+
+
+def run_spec(spec: Union[Mapping[str, Any], pb.RunSpec]) -> pb.RunSpec:
+    """The ``RunSpec`` message for a dict in the HTTP API's JSON form (or in protobuf's JSON
+    mapping), or the message itself.
+
+    Raises:
+        ValueError: an unknown key or kind, naming where it is.
+    """
+    if isinstance(spec, pb.RunSpec):
+        return spec
+    algorithm = spec.get("algorithm")
+    if isinstance(algorithm, int) or (isinstance(algorithm, str) and algorithm.startswith("ALGORITHM_")):
+        return json_format.ParseDict(dict(spec), pb.RunSpec())
+    _check_keys("spec", spec, _TOP_KEYS)
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm: {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+    out = pb.RunSpec(
+        name=str(spec.get("name", "")),
+        observation_dim=int(spec.get("observation_dim", 0)),
+        algorithm=ALGORITHMS[algorithm],
+        iterations=int(spec.get("iterations", 0)),
+        seed=int(spec.get("seed", 0)),
+        ensemble=int(spec.get("ensemble", 0)),
+        online=bool(spec.get("online", False)),
+    )
+    if "action_space" in spec:
+        out.action_space.CopyFrom(action_space(spec["action_space"]))
+    if spec.get("beta") is not None:
+        out.beta.CopyFrom(_beta(spec["beta"]))
+    if spec.get("learner") is not None:
+        out.learner.CopyFrom(_learner(spec["learner"]))
+    if spec.get("feature_map") is not None:
+        out.feature_map.CopyFrom(_feature_map(spec["feature_map"]))
+    if spec.get("quota") is not None:
+        quota = spec["quota"]
+        _check_keys("quota", quota, {"episodes", "steps"})
+        out.quota.CopyFrom(
+            pb.Quota(episodes=int(quota.get("episodes", 0)), steps=int(quota.get("steps", 0)))
+        )
+    if spec.get("environment") is not None:
+        env = spec["environment"]
+        _check_keys("environment", env, {"name", "seed", "horizon", "image"})
+        out.environment.CopyFrom(
+            pb.Environment(
+                name=str(env.get("name", "")),
+                seed=int(env.get("seed", 0)),
+                horizon=int(env.get("horizon") or 0),
+                image=int(env.get("image") or 0),
+            )
+        )
+    if spec.get("evaluation_episodes") is not None:
+        out.evaluation_episodes = int(spec["evaluation_episodes"])
+    if spec.get("labeling") is not None:
+        out.labeling.CopyFrom(_labeling(spec["labeling"]))
+    if spec.get("options") is not None:
+        out.options.CopyFrom(_options(spec["options"]))
+    if spec.get("irl") is not None:
+        out.irl.CopyFrom(_irl(spec["irl"]))
+    return out

@@ -1,0 +1,724 @@
+"""A rollout worker for any gymnasium environment and any expert.
+
+The :class:`Worker` does in Python what apprentice's Rust worker (``src/worker/``) does for the
+built-in simulators:
+
+1. it opens a session for the run (``Rollouts.OpenSession``), which names the policy version
+   to roll out and its beta, and fetches that version's weights;
+2. it runs episodes of the run's rollout policy: for DAgger the beta-mixture
+   pi_i = beta_i expert + (1 - beta_i) learner_i, where at every step the learner proposes an
+   action, a coin with probability beta_i picks whether the expert's action is executed, and
+   the expert labels the state (``expert_label``); for the other algorithms the :class:`Gate`
+   (a port of ``src/algo/rollout.rs``) decides who acts and which steps are aggregated;
+3. it streams the steps in numbered batches (``Rollouts.StreamSteps``) through an
+   :class:`Uplink` that keeps up to 8 batches in flight, forgets a batch only once its ack
+   says it is committed, and after a dropped connection resumes the session and resends what
+   the server had not committed (nothing lost, nothing stored twice);
+4. when an ack names a newer policy version it fetches it and starts a fresh episode under
+   it; when the ack says the iteration's quota is met it waits on ``Policies.WatchPolicy``
+   for the next version; it stops when the run completes.
+
+Every episode ends committed (the worker waits for its acks), so the server's quota counts
+whole episodes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional, Sequence, Union
+
+import grpc
+import numpy as np
+
+from ._proto import policies_pb2, rollouts_pb2
+from ._proto import types_pb2 as pb
+from .client import Client
+from .errors import RETRYABLE_CODES, ApprenticeError, from_rpc_error
+from .policy import LocalPolicy
+
+__all__ = ["Worker", "WorkerStats", "EpisodeRecord", "Gate", "Decision", "Uplink"]
+
+#: Steps per batch by default (as the Rust worker).
+DEFAULT_BATCH_STEPS = 256
+#: Batches sent ahead of their acks.
+WINDOW = 8
+BACKOFF_START = 0.1
+BACKOFF_MAX = 5.0
+#: Reconnect attempts before giving up on a dead server.
+MAX_RECONNECTS = 40
+
+Expert = Callable[[np.ndarray], Any]
+
+# The algorithms that learn from uploaded datasets: their workers roll out the learner alone and
+# label nothing.
+_FROM_DATASETS = {
+    pb.ALGORITHM_MM,
+    pb.ALGORITHM_FILTER,
+    pb.ALGORITHM_GUITAR,
+    pb.ALGORITHM_BC_EXPERT,
+    pb.ALGORITHM_BC_MIXED,
+}
+# Inverse RL proper: its rollouts keep the simulator state (MM resets to the learner's states).
+_INVERSE_RL = {pb.ALGORITHM_MM, pb.ALGORITHM_FILTER, pb.ALGORITHM_GUITAR}
+# Quantile window entries needed before the query-efficient threshold means anything.
+_MIN_WINDOW = 20
+
+
+def _retryable(error: grpc.RpcError) -> bool:
+    return hasattr(error, "code") and error.code() in RETRYABLE_CODES
+
+
+# ---------------------------------------------------------------------------------------------
+# Who acts: the algorithms' rollout rules (src/algo/rollout.rs)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What to do at one step."""
+
+    #: Execute the expert's action (else the learner's).
+    expert_executes: bool = False
+    #: The step belongs in the dataset D: label it (or have it labeled).
+    aggregate: bool = True
+    #: Control passed from the learner to the expert at this step.
+    takeover: bool = False
+    #: The last step worth rolling out (Forward Training's block ends here).
+    last: bool = False
+
+
+class Gate:
+    """The per-worker state of an algorithm's rollout rule for one iteration:
+
+    ============================  ==========================================  ======================
+    algorithm                     executes                                    aggregated steps
+    ============================  ==========================================  ======================
+    BC, DART                      the expert (DART: with fitted noise)        all
+    DAgger, SMILe                 the expert with probability beta_i          all
+    Forward Training              learned parts before block i, then expert   block i; episode ends
+    HG-DAgger                     learner; expert from takeover until calm    takeover steps
+    query-efficient               learner; expert while the ensemble unsure   the steps asked about
+    MM, FILTER, GUITAR, BC bases  the learner                                 none
+    ============================  ==========================================  ======================
+
+    HG-DAgger and query-efficient roll out the expert alone in iteration 1.
+    """
+
+    def __init__(self, spec: pb.RunSpec, iteration: int, beta: float) -> None:
+        self.algorithm = spec.algorithm
+        self.iteration = iteration
+        self.beta = beta
+        options = spec.options
+        k = max(1, options.forward_steps_per_part if options.HasField("forward_steps_per_part") else 1)
+        start = max(0, iteration - 1) * k
+        self.block = (start, start + k)
+        self.release = options.takeover_release if options.HasField("takeover_release") else 5
+        self.query_fraction = options.query_fraction if options.HasField("query_fraction") else 0.1
+        self.window = options.query_window if options.HasField("query_window") else 2000
+        labeling = spec.labeling
+        self.budget = labeling.budget_per_iteration if labeling.HasField("budget_per_iteration") else None
+        self.expert_in_control = False
+        self.calm = 0
+        self.recent: deque[float] = deque()
+        #: Labels asked for in this iteration by this worker.
+        self.asked = 0
+
+    def start_episode(self) -> None:
+        """A new episode starts with the learner in control (the disagreement history stays)."""
+        self.expert_in_control = False
+        self.calm = 0
+
+    def threshold(self) -> Optional[float]:
+        """The (1 - query_fraction) quantile of the recent disagreements."""
+        if len(self.recent) < _MIN_WINDOW:
+            return None
+        ordered = sorted(self.recent)
+        rank = int(np.floor((1.0 - self.query_fraction) * len(ordered)))
+        return ordered[min(rank, len(ordered) - 1)]
+
+    def _budget_left(self) -> bool:
+        return self.budget is None or self.asked < self.budget
+
+    def decide(
+        self,
+        t: int,
+        rng: np.random.Generator,
+        would_intervene: Callable[[], bool],
+        disagreement: Callable[[], float],
+    ) -> Decision:
+        """Decides step ``t`` of the current episode."""
+        expert_executes, aggregate, takeover, last = False, True, False, False
+        a = self.algorithm
+        if a in (pb.ALGORITHM_BC, pb.ALGORITHM_DAGGER, pb.ALGORITHM_SMILE, pb.ALGORITHM_DART):
+            expert_executes = self.beta >= 1.0 or (self.beta > 0.0 and rng.random() < self.beta)
+        elif a in _FROM_DATASETS:
+            aggregate = False
+        elif a == pb.ALGORITHM_FORWARD:
+            start, end = self.block
+            expert_executes = t >= start
+            aggregate = start <= t < end
+            last = t + 1 >= end
+        elif a in (pb.ALGORITHM_HG_DAGGER, pb.ALGORITHM_QUERY_EFFICIENT) and self.iteration <= 1:
+            expert_executes = True
+        elif a == pb.ALGORITHM_HG_DAGGER:
+            unsafe = bool(would_intervene())
+            if not self.expert_in_control and unsafe:
+                self.expert_in_control = True
+                self.calm = 0
+                takeover = True
+            elif self.expert_in_control:
+                self.calm = 0 if unsafe else self.calm + 1
+            expert_executes = self.expert_in_control
+            aggregate = self.expert_in_control
+            if self.expert_in_control and self.calm >= self.release:
+                self.expert_in_control = False
+        elif a == pb.ALGORITHM_QUERY_EFFICIENT:
+            d = float(disagreement())
+            tau = self.threshold()
+            self.recent.append(d)
+            if len(self.recent) > self.window:
+                self.recent.popleft()
+            ask = tau is not None and d > tau and self._budget_left()
+            takeover = ask and not self.expert_in_control
+            self.expert_in_control = ask
+            expert_executes = ask
+            aggregate = ask
+        if aggregate:
+            self.asked += 1
+        return Decision(expert_executes, aggregate, takeover, last)
+
+
+# ---------------------------------------------------------------------------------------------
+# The uplink: numbered batches, a window in flight, reconnects (src/worker/uplink.rs)
+# ---------------------------------------------------------------------------------------------
+
+
+class _Closed:
+    """Put on an ack queue when the server ends the stream."""
+
+
+class _Stream:
+    """One ``StreamSteps`` call: a request queue feeding the call and a thread that reads the
+    acks (or the error that ends it) into an ack queue."""
+
+    def __init__(self, client: Client) -> None:
+        self.requests: "queue.Queue[Optional[rollouts_pb2.StepBatch]]" = queue.Queue()
+        self.acks: "queue.Queue[Any]" = queue.Queue()
+
+        def outgoing():
+            while True:
+                batch = self.requests.get()
+                if batch is None:
+                    return
+                yield batch
+
+        self.call = client.rollouts.StreamSteps(outgoing(), metadata=client.metadata)
+        self.thread = threading.Thread(target=self._read, daemon=True, name="apprentice-acks")
+        self.thread.start()
+
+    def _read(self) -> None:
+        try:
+            for ack in self.call:
+                self.acks.put(ack)
+            self.acks.put(_Closed())
+        except grpc.RpcError as error:
+            self.acks.put(error)
+
+    def close(self) -> None:
+        self.requests.put(None)
+        self.call.cancel()
+
+
+class Uplink:
+    """The worker's end of ``StreamSteps``.
+
+    Every batch stays in :attr:`unacked` until its ack arrives (an ack means committed). When
+    the stream breaks, the uplink waits with exponential backoff, resumes the session with
+    ``OpenSession(session_id)`` (whose ``last_sequence`` says which batches did commit), drops
+    those, and resends the rest in order on a new stream; the server acknowledges a batch at
+    or below the session's last sequence as a duplicate and stores it no second time.
+    """
+
+    def __init__(self, client: Client, run_id: str, session_id: str) -> None:
+        self.client = client
+        self.run_id = run_id
+        self.session_id = session_id
+        self.next_sequence = 1
+        self.unacked: deque[rollouts_pb2.StepBatch] = deque()
+        self.stream: Optional[_Stream] = None
+        #: Batches resent after reconnects, and reconnects (for reports and tests).
+        self.resent = 0
+        self.reconnects = 0
+
+    def connect(self) -> None:
+        self.stream = _Stream(self.client)
+
+    def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
+            self.stream = None
+
+    def send(self, steps: Sequence[rollouts_pb2.Step]) -> list[rollouts_pb2.BatchAck]:
+        """Queues a batch, sends it, and returns the acks that arrived, keeping at most
+        :data:`WINDOW` batches in flight."""
+        batch = rollouts_pb2.StepBatch(session_id=self.session_id, sequence=self.next_sequence, steps=steps)
+        self.next_sequence += 1
+        self.unacked.append(batch)
+        if self.stream is None:
+            self._reconnect()
+        else:
+            self.stream.requests.put(batch)
+        acks = []
+        while len(self.unacked) > WINDOW:
+            acks.append(self._next_ack())
+        # Acks that have already arrived are taken now, so the worker hears promptly that a new
+        # version is out or that the iteration's quota is met.
+        while self.unacked and self.stream is not None:
+            try:
+                item = self.stream.acks.get_nowait()
+            except queue.Empty:
+                break
+            ack = self._handle(item)
+            if ack is not None:
+                acks.append(ack)
+        return acks
+
+    def flush(self) -> list[rollouts_pb2.BatchAck]:
+        """Waits until every sent batch is acknowledged."""
+        acks = []
+        while self.unacked:
+            acks.append(self._next_ack())
+        return acks
+
+    def _settle(self, ack: rollouts_pb2.BatchAck) -> None:
+        while self.unacked and self.unacked[0].sequence <= ack.sequence:
+            self.unacked.popleft()
+
+    def _handle(self, item: Any) -> Optional[rollouts_pb2.BatchAck]:
+        """An ack (settled and returned), or the end of the stream (reconnects, or raises a
+        non-retryable error)."""
+        if isinstance(item, rollouts_pb2.BatchAck):
+            self._settle(item)
+            return item
+        if isinstance(item, grpc.RpcError) and not _retryable(item):
+            raise from_rpc_error(item, "Rollouts.StreamSteps")
+        self._reconnect()
+        return None
+
+    def _next_ack(self) -> rollouts_pb2.BatchAck:
+        while True:
+            if self.stream is None:
+                self._reconnect()
+                continue
+            ack = self._handle(self.stream.acks.get())
+            if ack is not None:
+                return ack
+
+    def _reconnect(self) -> None:
+        """Backs off, resumes the session, and resends every batch the server has not committed."""
+        self.close()
+        delay = BACKOFF_START
+        last: Optional[ApprenticeError] = None
+        for _ in range(MAX_RECONNECTS):
+            time.sleep(delay)
+            delay = min(delay * 2, BACKOFF_MAX)
+            try:
+                self._resume()
+                self.reconnects += 1
+                return
+            except ApprenticeError as error:
+                if not error.retryable:
+                    raise
+                last = error
+        raise last or ApprenticeError(grpc.StatusCode.UNAVAILABLE, "no reconnect attempted")
+
+    def _resume(self) -> None:
+        opened = self.client.open_session(self.run_id, worker="", session_id=self.session_id)
+        while self.unacked and self.unacked[0].sequence <= opened.last_sequence:
+            self.unacked.popleft()
+        self.connect()
+        for batch in list(self.unacked):
+            self.resent += 1
+            self.stream.requests.put(batch)
+
+
+# ---------------------------------------------------------------------------------------------
+# The worker
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeRecord:
+    """One episode the worker rolled out."""
+
+    episode: int
+    #: The policy version and beta it acted under (the version is the iteration it belongs to).
+    version: int
+    beta: float
+    steps: int
+    #: The sum of the environment's rewards.
+    total_reward: float
+    #: Steps where the expert's action was executed, and steps aggregated into D.
+    expert_steps: int
+    aggregated_steps: int
+    #: Whether the episode ended by itself (done) rather than being cut at a version change.
+    finished: bool
+
+
+@dataclass
+class WorkerStats:
+    """What a :meth:`Worker.run` did."""
+
+    steps: int = 0
+    episodes: int = 0
+    batches: int = 0
+    resent_batches: int = 0
+    reconnects: int = 0
+    #: The versions the worker acted under, in order.
+    versions: list[int] = field(default_factory=list)
+    #: Every episode, in order.
+    records: list[EpisodeRecord] = field(default_factory=list)
+    completed: bool = False
+
+    def mean_return_by_version(self) -> dict[int, float]:
+        """The mean total reward of the finished episodes under each version."""
+        by: dict[int, list[float]] = {}
+        for r in self.records:
+            by.setdefault(r.version, []).append(r.total_reward)
+        return {v: float(np.mean(rs)) for v, rs in sorted(by.items())}
+
+
+@dataclass
+class _Acting:
+    """What the worker acts with: a version of the learner and its beta."""
+
+    version: int
+    beta: float
+    policy: LocalPolicy
+    collecting: bool = True
+    completed: bool = False
+
+
+def _episode_seed(seed: int, index: int, episode: int) -> int:
+    """The Rust worker's episode seeds: seed * 0x2545F4914F6CDD1D + (index << 40) + episode."""
+    return (seed * 0x2545F4914F6CDD1D + (index << 40) + episode) % (1 << 64)
+
+
+class Worker:
+    """Rolls out a run's policy in a gymnasium environment, labels with an expert, streams.
+
+    Args:
+        client: a :class:`~apprentice_client.Client` with a worker (or admin) token.
+        run_id: the run to collect for.
+        env: a gymnasium environment (anything with ``reset(seed=...) -> (obs, info)`` and
+            ``step(action) -> (obs, reward, terminated, truncated, info)``) whose observations
+            flatten to the run's ``observation_dim`` values and whose actions match the run's
+            action space.
+        expert: ``expert(observation) -> action``: an int for discrete runs, a sequence of
+            floats for continuous ones. Asked for the steps it executes or labels only.
+            ``None`` for runs whose labels come from elsewhere (human or webhook labeling,
+            inverse RL).
+        simulator_state: ``simulator_state(env) -> sequence of floats``, the privileged state
+            sent with steps that others label (human/webhook experts) and with inverse-RL
+            rollouts (for resets). Optional.
+        intervene: HG-DAgger's gate, ``intervene(observation) -> bool``: whether the expert
+            judges the state unsafe and takes over.
+        index: the worker's number (seeds its randomness and names it, as the Rust worker).
+        name: the worker's name in the server's logs; ``python-{index}`` by default.
+        batch_steps: steps per batch (at most the server's ``max_batch_steps``).
+        horizon: the longest episode; by default the environment's ``max_episode_steps``,
+            or unbounded.
+        on_episode: called with each :class:`EpisodeRecord` as it ends.
+        verbose: print a line per episode.
+    """
+
+    def __init__(
+        self,
+        client: Client,
+        run_id: str,
+        env: Any,
+        expert: Optional[Expert],
+        *,
+        simulator_state: Optional[Callable[[Any], Sequence[float]]] = None,
+        intervene: Optional[Callable[[np.ndarray], bool]] = None,
+        index: int = 0,
+        name: Optional[str] = None,
+        batch_steps: int = DEFAULT_BATCH_STEPS,
+        horizon: Optional[int] = None,
+        on_episode: Optional[Callable[[EpisodeRecord], None]] = None,
+        verbose: bool = False,
+    ) -> None:
+        self.client = client
+        self.run_id = run_id
+        self.env = env
+        self.expert = expert
+        self.simulator_state = simulator_state
+        self.intervene = intervene
+        self.index = index
+        self.name = name or f"python-{index}"
+        self.batch_steps = batch_steps
+        spec = getattr(env, "spec", None)
+        self.horizon = horizon if horizon is not None else getattr(spec, "max_episode_steps", None)
+        self.on_episode = on_episode
+        self.verbose = verbose
+        self.stats = WorkerStats()
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        """Asks :meth:`run` to return after the current episode (from another thread)."""
+        self._stop.set()
+
+    # -- helpers --------------------------------------------------------------------------
+
+    def _retrying(self, what: str, fn: Callable[[], Any], codes=RETRYABLE_CODES, attempts: int = 40) -> Any:
+        delay = BACKOFF_START
+        for attempt in itertools.count(1):
+            try:
+                return fn()
+            except ApprenticeError as error:
+                if error.code not in codes or attempt >= attempts:
+                    raise
+                time.sleep(delay)
+                delay = min(delay * 2, BACKOFF_MAX)
+        raise AssertionError(what)
+
+    def _fetch(self, version: int) -> LocalPolicy:
+        return self._retrying(f"policy {version}", lambda: self.client.get_policy(self.run_id, version))
+
+    def _wait_for_next_version(self, acting: _Acting) -> None:
+        """Blocks on ``WatchPolicy`` until a version newer than the one acting is published."""
+        delay = BACKOFF_START
+        while True:
+            request = policies_pb2.WatchPolicyRequest(
+                run_id=self.run_id, after_version=acting.version, include_weights=True
+            )
+            stream = self.client.policies.WatchPolicy(request, metadata=self.client.metadata)
+            try:
+                for update in stream:
+                    acting.completed = update.status == pb.RUN_STATUS_COMPLETED
+                    acting.collecting = not acting.completed
+                    acting.version = update.version
+                    acting.beta = update.beta
+                    if not update.HasField("policy"):
+                        raise ApprenticeError(grpc.StatusCode.INTERNAL, "the update carried no weights")
+                    acting.policy = LocalPolicy.from_proto(update.policy)
+                    return
+                # The stream ends without an update only when the run is complete.
+                acting.completed = True
+                return
+            except grpc.RpcError as error:
+                if not _retryable(error):
+                    raise from_rpc_error(error, "Policies.WatchPolicy") from None
+                time.sleep(delay)
+                delay = min(delay * 2, BACKOFF_MAX)
+            finally:
+                stream.cancel()
+
+    @staticmethod
+    def _observe(acks: Sequence[rollouts_pb2.BatchAck], acting: _Acting) -> None:
+        if acks:
+            ack = acks[-1]
+            if ack.policy_version > acting.version:
+                acting.version = ack.policy_version
+                acting.beta = ack.beta
+            acting.collecting = ack.collecting
+            acting.completed = ack.run_completed
+
+    def _observation(self, obs: Any, dim: int) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32).ravel()
+        if x.size != dim:
+            raise ValueError(
+                f"the environment's observation has {x.size} values, but run {self.run_id} "
+                f"declares observation_dim {dim}"
+            )
+        return x
+
+    def _to_action(self, action: Any, space: pb.ActionSpace, who: str) -> Union[int, np.ndarray]:
+        if space.WhichOneof("kind") == "discrete":
+            index = int(np.asarray(action).item())
+            if not 0 <= index < space.discrete.n:
+                raise ValueError(f"the {who} chose action {index}, outside 0..{space.discrete.n - 1}")
+            return index
+        values = np.asarray(action, dtype=np.float32).ravel()
+        k = len(space.continuous.low)
+        if values.size != k:
+            raise ValueError(f"the {who}'s action has {values.size} values, the run's action space {k}")
+        return values
+
+    def _env_action(self, action: Union[int, np.ndarray]) -> Any:
+        if isinstance(action, int):
+            return action
+        shape = getattr(getattr(self.env, "action_space", None), "shape", None)
+        return action.reshape(shape) if shape else action
+
+    @staticmethod
+    def _action_proto(action: Union[int, np.ndarray]) -> pb.Action:
+        if isinstance(action, int):
+            return pb.Action(index=action)
+        return pb.Action(values=action.tolist())
+
+    # -- the loop -------------------------------------------------------------------------
+
+    def run(self, max_episodes: Optional[int] = None) -> WorkerStats:
+        """Collects until the run completes (or ``max_episodes`` episodes, or :meth:`stop`).
+
+        Returns the :class:`WorkerStats`. Raises :class:`~apprentice_client.ApprenticeError`
+        when the server refuses the data (the message names the field) or stays unreachable.
+        """
+        opened = self._retrying(
+            "open session",
+            lambda: self.client.open_session(self.run_id, worker=self.name),
+            codes={grpc.StatusCode.UNAVAILABLE},
+            attempts=30,
+        )
+        run = opened.run
+        spec = run.spec
+        space = spec.action_space
+        dim = spec.observation_dim
+        labels_later = spec.labeling.expert in (pb.EXPERT_KIND_HUMAN, pb.EXPERT_KIND_WEBHOOK)
+        irl = spec.algorithm in _INVERSE_RL
+        if self.expert is None and not (labels_later or spec.algorithm in _FROM_DATASETS):
+            raise ValueError(
+                f"run {self.run_id}'s workers label every step: pass an expert(observation) -> action"
+            )
+        if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None:
+            raise ValueError("HG-DAgger's expert takes over by its own rule: pass intervene(observation) -> bool")
+        batch_steps = max(1, min(self.batch_steps, opened.max_batch_steps or self.batch_steps))
+        acting = _Acting(
+            version=opened.policy_version,
+            beta=opened.beta,
+            policy=self._fetch(opened.policy_version),
+            completed=run.status == pb.RUN_STATUS_COMPLETED,
+        )
+        uplink = Uplink(self.client, self.run_id, opened.session_id)
+        uplink.connect()
+        rng = np.random.default_rng(spec.seed ^ (0xA5A5_0000 + self.index))
+        gate = Gate(spec, acting.version, acting.beta)
+        gate_version = acting.version
+        episode = 0
+        stats = self.stats
+        try:
+            while not acting.completed and not self._stop.is_set():
+                if max_episodes is not None and stats.episodes >= max_episodes:
+                    break
+                if not acting.collecting:
+                    self._wait_for_next_version(acting)
+                    continue
+                episode += 1
+                obs, _ = self.env.reset(seed=_episode_seed(spec.seed, self.index, episode))
+                observation = self._observation(obs, dim)
+                version_at_start = acting.version
+                if not stats.versions or stats.versions[-1] != acting.version:
+                    stats.versions.append(acting.version)
+                if gate_version != acting.version:
+                    gate = Gate(spec, acting.version, acting.beta)
+                    gate_version = acting.version
+                gate.start_episode()
+                batch: list[rollouts_pb2.Step] = []
+                record = EpisodeRecord(episode, acting.version, acting.beta, 0, 0.0, 0, 0, False)
+                for t in itertools.count():
+                    if self.horizon is not None and t >= self.horizon:
+                        break
+                    draw = float(rng.random())
+                    learner_action = acting.policy.act(observation, t=t, draw=draw)
+                    x = observation
+                    decision = gate.decide(
+                        t,
+                        rng,
+                        lambda: self.intervene(x),  # type: ignore[misc]
+                        lambda: acting.policy.disagreement(x),
+                    )
+                    needs_expert = decision.expert_executes or (decision.aggregate and not labels_later)
+                    expert_action = (
+                        self._to_action(self.expert(observation), space, "expert")
+                        if needs_expert and self.expert is not None
+                        else None
+                    )
+                    if decision.expert_executes and expert_action is None:
+                        raise ValueError("the gate gave the expert control, but the worker has no expert")
+                    if decision.expert_executes:
+                        executed = expert_action
+                        if spec.algorithm == pb.ALGORITHM_DART:
+                            executed = self._to_action(acting.policy.perturb_expert(expert_action, rng), space, "noise")
+                    else:
+                        executed = learner_action
+                    label = None
+                    simulator_state: Sequence[float] = []
+                    if decision.aggregate and not labels_later:
+                        label = expert_action
+                    elif (decision.aggregate and labels_later) or irl:
+                        if self.simulator_state is not None:
+                            simulator_state = np.asarray(self.simulator_state(self.env), dtype=np.float32).ravel().tolist()
+                    next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(executed))
+                    done = bool(
+                        terminated
+                        or truncated
+                        or (self.horizon is not None and t + 1 >= self.horizon)
+                        or decision.last
+                    )
+                    step = rollouts_pb2.Step(
+                        episode=episode,
+                        t=t,
+                        observation=observation.tolist(),
+                        executed_action=self._action_proto(executed),
+                        learner_action=self._action_proto(learner_action),
+                        reward=float(reward),
+                        done=done,
+                        policy_version=acting.version,
+                        beta=acting.beta,
+                        expert_executed=decision.expert_executes,
+                        simulator_state=simulator_state,
+                        takeover=decision.takeover,
+                    )
+                    if label is not None:
+                        step.expert_label.CopyFrom(self._action_proto(label))
+                    if not decision.aggregate:
+                        step.aggregate = False
+                    batch.append(step)
+                    record.steps += 1
+                    record.total_reward += float(reward)
+                    record.expert_steps += int(decision.expert_executes)
+                    record.aggregated_steps += int(decision.aggregate)
+                    if not done:
+                        observation = self._observation(next_obs, dim)
+                    if len(batch) >= batch_steps or done:
+                        stats.steps += len(batch)
+                        stats.batches += 1
+                        self._observe(uplink.send(batch), acting)
+                        batch = []
+                    if done:
+                        record.finished = True
+                        break
+                    if acting.version != version_at_start or not acting.collecting:
+                        # A new version is out, or the iteration has its data: this episode's
+                        # remaining steps would belong to no iteration's rollouts.
+                        break
+                if batch:
+                    stats.steps += len(batch)
+                    stats.batches += 1
+                    self._observe(uplink.send(batch), acting)
+                # Every episode ends committed, so the server's quota sees whole episodes.
+                self._observe(uplink.flush(), acting)
+                stats.episodes += 1
+                stats.records.append(record)
+                if self.on_episode is not None:
+                    self.on_episode(record)
+                if self.verbose:
+                    print(
+                        f"[{self.name}] episode {episode}: version {record.version} beta {record.beta:.2f} "
+                        f"steps {record.steps} return {record.total_reward:.1f}",
+                        flush=True,
+                    )
+                if acting.version != version_at_start and not acting.completed:
+                    acting.policy = self._fetch(acting.version)
+        finally:
+            stats.resent_batches += uplink.resent
+            stats.reconnects += uplink.reconnects
+            uplink.close()
+        stats.completed = acting.completed
+        return stats
