@@ -1,0 +1,73 @@
+"""Shared helpers of the tests: run a spec to completion through the Python worker, fetch a
+policy's HTTP JSON, and a small image environment for the CNN learner."""
+
+from __future__ import annotations
+
+import json
+import urllib.request
+from typing import Any, Callable, Optional
+
+import gymnasium as gym
+import numpy as np
+
+from apprentice_client import Client, LocalServer, Worker, WorkerStats
+from apprentice_client import types as pb
+
+
+def run_to_completion(
+    admin: Client,
+    worker_client: Client,
+    spec: dict,
+    env: Any,
+    expert: Optional[Callable],
+    **worker_options: Any,
+) -> tuple[pb.Run, WorkerStats]:
+    """Creates the run, drives it with one Python worker until it completes, returns the
+    finished run and the worker's stats."""
+    run = admin.create_run(spec)
+    stats = Worker(worker_client, run.id, env, expert, **worker_options).run()
+    assert stats.completed, f"the worker stopped before run {run.id} completed"
+    return admin.get_run(run.id), stats
+
+
+def http_policy(server: LocalServer, token: str, run_id: str, version: int = 0) -> dict:
+    """``GET /v1/runs/{id}/policy`` as JSON."""
+    url = f"{server.http_url}/v1/runs/{run_id}/policy" + (f"?version={version}" if version else "")
+    request = urllib.request.Request(url, headers={"authorization": f"Bearer {token}"})
+    with urllib.request.urlopen(request, timeout=10) as response:
+        return json.load(response)
+
+
+class BrightSide(gym.Env):
+    """An 11 x 11 grayscale image plus one extra value; action 1 when the right half is the
+    brighter one. For the CNN learner."""
+
+    side = 11
+    metadata: dict = {}
+
+    def __init__(self, horizon: int = 40) -> None:
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (self.side * self.side + 1,), np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+        self.horizon = horizon
+
+    def _observe(self) -> np.ndarray:
+        image = self.np_random.random((self.side, self.side)).astype(np.float32)
+        image[:, : self.side // 2] *= self.np_random.uniform(0.5, 1.5)
+        return np.concatenate([image.ravel(), [self.np_random.random()]]).astype(np.float32)
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        super().reset(seed=seed)
+        self.t = 0
+        self.obs = self._observe()
+        return self.obs, {}
+
+    def step(self, action):
+        self.t += 1
+        self.obs = self._observe()
+        return self.obs, 0.0, False, self.t >= self.horizon, {}
+
+
+def bright_side_expert(observation: np.ndarray) -> int:
+    side = BrightSide.side
+    image = np.asarray(observation[: side * side]).reshape(side, side)
+    return int(image[:, side // 2 + 1 :].mean() > image[:, : side // 2].mean())

@@ -1,0 +1,110 @@
+"""Local numpy inference gives the server's actions (Policies.Act) on the same states, for
+every policy structure, part kind, feature map and action space."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from apprentice_client import LocalPolicy
+from conftest import ADMIN_TOKEN, cartpole_expert, pendulum_expert
+from helpers import BrightSide, bright_side_expert, http_policy, run_to_completion
+
+CARTPOLE = {"observation_dim": 4, "action_space": {"discrete": {"n": 2}}}
+PENDULUM = {"observation_dim": 3, "action_space": {"continuous": {"low": [-2.0], "high": [2.0]}}}
+RFF = {"kind": "random_fourier", "features": 32, "bandwidth": 1.5, "seed": 7}
+SMALL_MLP = {"kind": "mlp", "hidden": [16, 16], "epochs": 5}
+
+# name -> (environment, expert, spec fields, the structure and part kind it publishes)
+CASES = {
+    "discrete-linear": ("cartpole", {"learner": {"kind": "logistic"}}, "single", "linear"),
+    "discrete-linear-rff": ("cartpole", {"learner": {"kind": "logistic"}, "feature_map": RFF}, "single", "linear"),
+    "discrete-mlp": ("cartpole", {"learner": SMALL_MLP}, "single", "mlp"),
+    "continuous-linear": ("pendulum", {"learner": {"kind": "ridge", "lambda": 0.1}}, "single", "linear"),
+    "continuous-linear-rff": ("pendulum", {"learner": {"kind": "ridge", "lambda": 0.1}, "feature_map": RFF}, "single", "linear"),
+    "continuous-mlp": ("pendulum", {"learner": SMALL_MLP}, "single", "mlp"),
+    "discrete-ensemble": ("cartpole", {"learner": {"kind": "logistic"}, "ensemble": 3}, "ensemble", "linear"),
+    "continuous-ensemble-mlp": ("pendulum", {"learner": SMALL_MLP, "ensemble": 3}, "ensemble", "mlp"),
+    "discrete-mixture": ("cartpole", {"algorithm": "smile", "learner": {"kind": "logistic"}, "iterations": 3}, "mixture", "linear"),
+    "continuous-per-timestep": (
+        "pendulum",
+        {"algorithm": "forward", "learner": {"kind": "ridge"}, "iterations": 3, "options": {"forward_steps_per_part": 20}},
+        "per_timestep",
+        "linear",
+    ),
+    "discrete-cnn": (
+        "bright-side",
+        {"learner": {"kind": "cnn", "epochs": 3, "image_height": 11, "image_width": 11}},
+        "single",
+        "cnn",
+    ),
+}
+
+
+def environment(name: str):
+    if name == "cartpole":
+        return gym.make("CartPole-v1"), cartpole_expert, CARTPOLE
+    if name == "pendulum":
+        return gym.make("Pendulum-v1"), pendulum_expert, PENDULUM
+    env = BrightSide()
+    return env, bright_side_expert, {"observation_dim": env.observation_space.shape[0], "action_space": {"discrete": {"n": 2}}}
+
+
+def probe_states(name: str, rng: np.random.Generator, n: int = 200) -> np.ndarray:
+    """States spread over (and beyond) what the rollouts visit."""
+    if name == "cartpole":
+        return (rng.standard_normal((n, 4)) * [1.0, 1.5, 0.2, 1.5]).astype(np.float32)
+    if name == "pendulum":
+        angle = rng.uniform(-np.pi, np.pi, n)
+        return np.stack([np.cos(angle), np.sin(angle), rng.uniform(-8, 8, n)], axis=1).astype(np.float32)
+    return np.stack([BrightSide().reset(seed=int(s))[0] for s in rng.integers(0, 1 << 30, n)])
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_local_inference_equals_remote_act(case, server, admin, worker_client):
+    env_name, fields, structure, part_kind = CASES[case]
+    env, expert, dims = environment(env_name)
+    spec = {
+        "name": f"inference-{case}",
+        "algorithm": "dagger",
+        "quota": {"episodes": 1},
+        "iterations": 1,
+        "seed": 3,
+        **dims,
+        **fields,
+    }
+    run, _ = run_to_completion(admin, worker_client, spec, env, expert, batch_steps=128)
+    policy = worker_client.get_policy(run.id)
+    assert policy.version == spec["iterations"] + 1
+    assert policy.structure == structure
+    assert all(type(p).__name__.lower().startswith(part_kind) for p in policy.parts)
+
+    rng = np.random.default_rng(11)
+    states = probe_states(env_name, rng)
+    # t picks Forward Training's part, the draw SMILe's; other policies ignore both.
+    for t, draw in [(0, 0.0), (25, 0.35), (45, 0.7), (300, 0.999)]:
+        local = policy.act_batch(states, t=t, draw=draw)
+        remote = worker_client.act(run.id, states, t=t, draw=draw)
+        assert local.shape == remote.shape
+        if part_kind == "cnn":
+            # The server's convolutions are BLAS products: equal up to float32 rounding.
+            assert np.mean(local == remote) >= 0.98, f"t={t} draw={draw}"
+        else:
+            assert np.array_equal(local, remote), f"t={t} draw={draw}: {local[local != remote][:5]} vs {remote[local != remote][:5]}"
+        # One state at a time gives the same as the batch.
+        assert np.array_equal(np.asarray(policy.act(states[0], t=t, draw=draw)), local[0])
+
+    # The HTTP JSON of the same version evaluates the same.
+    from_json = LocalPolicy.from_json(http_policy(server, ADMIN_TOKEN, run.id))
+    assert np.array_equal(from_json.act_batch(states, t=25, draw=0.35), policy.act_batch(states, t=25, draw=0.35))
+
+
+def test_the_initial_policy_acts_like_the_server(admin, worker_client):
+    """Version 1, before any data: all weights zero (action 0, or the clipped 0)."""
+    run = admin.create_run({"name": "initial", "algorithm": "dagger", "quota": {"episodes": 1}, "iterations": 1, **PENDULUM})
+    policy = worker_client.get_policy(run.id)
+    states = probe_states("pendulum", np.random.default_rng(0), 20)
+    assert policy.version == 1
+    assert np.array_equal(policy.act_batch(states), worker_client.act(run.id, states))
+    assert np.array_equal(policy.act_batch(states), np.zeros((20, 1), dtype=np.float32))
