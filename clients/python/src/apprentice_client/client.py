@@ -126,6 +126,10 @@ class Client:
         options = [
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            # Redial a restarted server promptly (gRPC's default first backoff is 1 s).
+            ("grpc.initial_reconnect_backoff_ms", 100),
+            ("grpc.min_reconnect_backoff_ms", 100),
+            ("grpc.max_reconnect_backoff_ms", 5000),
         ]
         if credentials is None:
             self.channel = grpc.insecure_channel(self.address, options=options)
