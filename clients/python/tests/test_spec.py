@@ -1,0 +1,128 @@
+"""Run specs from dicts mean what the HTTP API's JSON means, and local action rules match the
+server's on hand-made policies (ties, NaN, clipping)."""
+
+from __future__ import annotations
+
+import json
+import math
+import urllib.request
+
+import numpy as np
+import pytest
+
+from apprentice_client import LocalPolicy, run_spec, types as pb
+from conftest import ADMIN_TOKEN
+
+SPECS = [
+    {
+        "name": "spec-dagger-rff",
+        "observation_dim": 6,
+        "action_space": {"continuous": {"low": [-1, 0], "high": [1, 1]}},
+        "algorithm": "dagger",
+        "beta": {"kind": "exponential", "p": 0.5},
+        "learner": {"kind": "ridge", "lambda": 0.25},
+        "feature_map": {"kind": "random_fourier", "features": 16, "bandwidth": 2.0, "seed": 3},
+        "quota": {"episodes": 2, "steps": 100},
+        "iterations": 7,
+        "seed": 11,
+        "ensemble": 2,
+        "labeling": {"expert": "human", "order": "oldest_first", "budget_per_iteration": 50, "fit_deadline_seconds": 30},
+    },
+    {
+        "name": "spec-hg-mlp",
+        "observation_dim": 4,
+        "action_space": {"discrete": {"n": 3}},
+        "algorithm": "hg_dagger",
+        "learner": {"kind": "mlp", "hidden": [32], "epochs": 4, "batch_size": 16, "learning_rate": 0.01, "class_weighted": True},
+        "quota": {"steps": 300},
+        "iterations": 4,
+        "options": {"takeover_release": 3},
+    },
+    {
+        "name": "spec-guitar",
+        "observation_dim": 5,
+        "action_space": {"discrete": {"n": 4}},
+        "algorithm": "guitar",
+        "learner": {"kind": "logistic", "l2": 0.01, "epochs": 50},
+        "quota": {"episodes": 1},
+        "iterations": 3,
+        "irl": {"reward_update": "gradient_descent", "bound": 2.0, "learning_rate": 0.5, "expert_weight": 0.3,
+                "reward_class": "mlp", "mlp_hidden": 16, "rl": "monte_carlo", "psdp_steps_per_part": 2},
+    },
+    {
+        "name": "spec-smile-defaults",
+        "observation_dim": 2,
+        "action_space": {"discrete": {"n": 2}},
+        "algorithm": "smile",
+        "learner": {"kind": "logistic"},
+        "quota": {"episodes": 1},
+        "iterations": 2,
+        "options": {"smile_alpha": 0.5},
+    },
+]
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=[s["name"] for s in SPECS])
+def test_a_dict_creates_the_same_run_as_the_http_api(spec, server, admin):
+    request = urllib.request.Request(
+        f"{server.http_url}/v1/runs",
+        data=json.dumps(spec).encode(),
+        headers={"authorization": f"Bearer {ADMIN_TOKEN}", "content-type": "application/json"},
+        method="POST",
+    )
+    with urllib.request.urlopen(request, timeout=10) as response:
+        over_http = json.load(response)["id"]
+    over_grpc = admin.create_run(spec).id
+    assert admin.get_run(over_grpc).spec == admin.get_run(over_http).spec
+
+
+def test_protobufs_own_json_mapping_is_accepted():
+    spec = run_spec({"name": "x", "observationDim": 2, "algorithm": "ALGORITHM_BC", "beta": {"firstThenZero": {}},
+                     "actionSpace": {"discrete": {"n": 2}}, "quota": {"episodes": 1}, "iterations": 1})
+    assert spec.algorithm == pb.ALGORITHM_BC and spec.observation_dim == 2
+    assert run_spec(spec) is spec
+
+
+def constant_policy(structure: str, values: list[list[float]], space: pb.ActionSpace, **fields) -> LocalPolicy:
+    """Parts with scores W phi(x) = the bias column: part j scores values[j] whatever x."""
+    parts = []
+    for v in values:
+        weights = [w for row in v for w in (0.0, row)]  # phi = [x, 1]
+        parts.append(pb.PolicyPart(linear=pb.LinearPart(
+            feature_map=pb.FeatureMap(input_dim=1, identity=pb.IdentityFeatures()),
+            outputs=len(v), features=2, weights=weights)))
+    structures = {"single": pb.POLICY_STRUCTURE_SINGLE, "ensemble": pb.POLICY_STRUCTURE_ENSEMBLE,
+                  "mixture": pb.POLICY_STRUCTURE_MIXTURE, "per_timestep": pb.POLICY_STRUCTURE_PER_TIMESTEP}
+    return LocalPolicy.from_proto(pb.Policy(action_space=space, structure=structures[structure], parts=parts, **fields))
+
+
+DISCRETE3 = pb.ActionSpace(discrete=pb.DiscreteSpace(n=3))
+BOX = pb.ActionSpace(continuous=pb.ContinuousSpace(low=[-1.0], high=[1.0]))
+
+
+def test_discrete_ties_go_to_the_lowest_index_and_nan_loses():
+    assert constant_policy("single", [[1.0, 3.0, 3.0]], DISCRETE3).act([0.0]) == 1
+    assert constant_policy("single", [[math.nan, 0.5, 0.2]], DISCRETE3).act([0.0]) == 1
+    # As action_from_scores in src/learn/model.rs: a NaN best is replaced by every next index.
+    assert constant_policy("single", [[math.nan, math.nan, math.nan]], DISCRETE3).act([0.0]) == 2
+
+
+def test_continuous_actions_are_clipped_and_nan_becomes_the_lower_bound():
+    assert constant_policy("single", [[5.0]], BOX).act([0.0]).tolist() == [1.0]
+    assert constant_policy("single", [[0.25]], BOX).act([0.0]).tolist() == [0.25]
+    policy = constant_policy("single", [[0.0]], BOX)
+    assert policy.act([math.nan]).tolist() == [-1.0]
+
+
+def test_structures_pick_their_parts():
+    mixture = constant_policy("mixture", [[-0.5], [0.5]], BOX, mixture_weights=[0.25, 0.75])
+    assert [float(mixture.act([0.0], draw=d)[0]) for d in (0.1, 0.3, 0.99)] == [-0.5, 0.5, 0.5]
+    timed = constant_policy("per_timestep", [[-0.5], [0.0], [0.5]], BOX, steps_per_part=2)
+    assert [float(timed.act([0.0], t=t)[0]) for t in range(8)] == [-0.5, -0.5, 0.0, 0.0, 0.5, 0.5, 0.5, 0.5]
+    # Members clipped first (5 -> 1), then averaged: (-0.5 + 1) / 2.
+    ensemble = constant_policy("ensemble", [[-0.5], [5.0]], BOX)
+    assert float(ensemble.act([0.0])[0]) == 0.25
+    assert ensemble.disagreement([0.0]) == pytest.approx(0.75 ** 2 / 4)
+    votes = constant_policy("ensemble", [[0.0, 2.0, 0.0], [3.0, 0.0, 0.0]], DISCRETE3)
+    assert votes.act([0.0]) == 0  # mean softmax: 0.51 for action 0 against 0.42 for action 1
+    assert np.allclose(votes.probabilities([0.0]).sum(), 1.0)
