@@ -6,8 +6,8 @@
 #   bash clients/python/ci.sh            # from anywhere; needs python3 with venv on PATH
 #
 # The binary is $APPRENTICE_BIN, by default the repository's target/debug/apprentice (what
-# `cargo test` builds). $PYTHON picks another interpreter than python3. Extra arguments go to
-# pytest.
+# `cargo test` builds). $PYTHON picks another interpreter than python3. Arguments, if any, are
+# passed to pytest instead of the default `tests` (e.g. `tests/test_guitar.py -x`).
 set -euo pipefail
 
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -71,4 +71,7 @@ PIP_CONSTRAINT="$CONSTRAINTS" "${PIP[@]}" install --quiet --force-reinstall --no
 
 echo "== pytest against $APPRENTICE_BIN"
 cd "$HERE"
-exec "$VENV/bin/python" -m pytest tests -q -p no:cacheprovider "$@"
+if [ "$#" -eq 0 ]; then
+    set -- tests
+fi
+exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider "$@"

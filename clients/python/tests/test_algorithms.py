@@ -95,3 +95,30 @@ def test_dart_executes_the_expert_with_the_fitted_noise(admin, worker_client):
     rng = np.random.default_rng(0)
     noisy = [float(policy.perturb_expert(np.array([0.5], np.float32), rng)[0]) for _ in range(200)]
     assert np.std(noisy) > 0 and all(-2.0 <= v <= 2.0 for v in noisy)
+
+
+def test_two_workers_share_a_run_and_every_step_counts_once(admin, worker_client):
+    import threading
+
+    from apprentice_client import Worker
+
+    run = admin.create_run(spec("dagger", quota={"episodes": 3}))
+    workers = [Worker(worker_client, run.id, gym.make("CartPole-v1"), cartpole_expert, index=i) for i in range(2)]
+    threads = [threading.Thread(target=w.run) for w in workers]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert all(w.stats.completed for w in workers)
+    assert all(w.stats.episodes > 0 for w in workers), "both workers collected"
+    finished = admin.get_run(run.id)
+    assert finished.steps == sum(w.stats.steps for w in workers)
+    assert [s.iteration for s in finished.iterations] == [1, 2, 3]
+
+
+def test_a_worker_for_a_completed_run_returns_at_once(admin, worker_client):
+    from apprentice_client import Worker
+
+    run, _ = run_to_completion(admin, worker_client, spec("dagger", iterations=1), gym.make("CartPole-v1"), cartpole_expert)
+    stats = Worker(worker_client, run.id, gym.make("CartPole-v1"), cartpole_expert).run()
+    assert stats.completed and stats.episodes == 0

@@ -73,6 +73,7 @@ def test_an_unknown_run_is_not_found(worker_client):
     with pytest.raises(NotFound) as caught:
         worker_client.get_run("run-that-does-not-exist")
     assert "run-that-does-not-exist" in caught.value.message
+    assert caught.value.field == "run_id"
 
 
 def test_a_bad_spec_names_the_field(admin):

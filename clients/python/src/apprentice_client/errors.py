@@ -1,8 +1,8 @@
 """Python exceptions for the server's gRPC statuses.
 
 Every failed call raises an :class:`ApprenticeError` (or one of its subclasses, one per status
-code a caller may want to catch) carrying the gRPC status code, the server's message and, for
-``INVALID_ARGUMENT``, the field the server names (its messages read ``field: what is wrong``,
+code a caller may want to catch) carrying the gRPC status code, the server's message and the
+field the server names, if any (its messages read ``field: what is wrong``,
 e.g. ``observations: has 3 values, not a multiple of observation_dim 4``).
 """
 
@@ -45,8 +45,9 @@ class ApprenticeError(Exception):
     Attributes:
         code: the gRPC status code (``grpc.StatusCode.INVALID_ARGUMENT``, ...).
         message: the server's message, e.g. ``observations: has 3 values, ...``.
-        field: for ``INVALID_ARGUMENT``, the field the message names (``"observations"``,
-            ``"spec.quota"``, ``"steps[3].observation"``); ``None`` otherwise.
+        field: the field the message names, for ``INVALID_ARGUMENT`` (``"observations"``,
+            ``"spec.quota"``, ``"steps[3].observation"``) and for ``NOT_FOUND`` where the
+            server names one (``"version"``, ``"run_id"``); ``None`` otherwise.
         method: the RPC that failed, e.g. ``"Policies.Act"``.
     """
 
@@ -111,7 +112,7 @@ _BY_CODE = {
 
 
 def _field_of(message: str) -> Optional[str]:
-    """The field at the front of an ``INVALID_ARGUMENT`` message (``field: what``)."""
+    """The field at the front of a message of the form ``field: what is wrong``."""
     head, sep, _ = message.partition(": ")
     if sep and head and " " not in head:
         return head
@@ -124,5 +125,5 @@ def from_rpc_error(error: grpc.RpcError, method: str = "") -> ApprenticeError:
     message = error.details() if hasattr(error, "details") else str(error)
     message = message or ""
     cls = _BY_CODE.get(code, ApprenticeError)
-    field = _field_of(message) if code == grpc.StatusCode.INVALID_ARGUMENT else None
+    field = _field_of(message)
     return cls(code, message, method=method, field=field)
