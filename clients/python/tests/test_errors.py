@@ -16,7 +16,6 @@ from apprentice_client import (
     Unauthenticated,
     Worker,
 )
-from conftest import cartpole_expert
 
 CARTPOLE_RUN = {
     "name": "errors",

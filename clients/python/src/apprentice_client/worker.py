@@ -389,7 +389,8 @@ class WorkerStats:
         """The mean total reward of the finished episodes under each version."""
         by: dict[int, list[float]] = {}
         for r in self.records:
-            by.setdefault(r.version, []).append(r.total_reward)
+            if r.finished:
+                by.setdefault(r.version, []).append(r.total_reward)
         return {v: float(np.mean(rs)) for v, rs in sorted(by.items())}
 
 
