@@ -38,7 +38,8 @@ pub enum Part {
 impl Part {
     /// The raw scores, one per output (action dimension or discrete action).
     /// A network that cannot read the observation (wrong length, not finite) scores NaN,
-    /// which acts as the lower bounds or action 0.
+    /// which acts as the lower bounds (continuous) or the last action (discrete: every
+    /// comparison with NaN fails, so [`action_from_scores`] ends on the last index).
     pub fn scores(&self, obs: &[f32]) -> DVector<f64> {
         let net = match self {
             Part::Linear(p) if obs.len() == p.feature_map.input_dim() => return p.scores(obs),

@@ -170,7 +170,7 @@ pub fn run_spec_from_proto(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
         Some(pb::learner::Kind::Logistic(l)) => {
             let default = LogisticConfig::default();
             LearnerSpec::Logistic(LogisticConfig {
-                l2: l.l2,
+                l2: l.l2.unwrap_or(default.l2),
                 epochs: if l.epochs == 0 {
                     default.epochs
                 } else {
@@ -249,7 +249,7 @@ pub fn run_spec_to_proto(spec: &RunSpec) -> pb::RunSpec {
             lambda: Some(*lambda),
         }),
         LearnerSpec::Logistic(c) => pb::learner::Kind::Logistic(pb::LogisticLearner {
-            l2: c.l2,
+            l2: Some(c.l2),
             epochs: c.epochs as u32,
             learning_rate: c.learning_rate,
             class_weighted: c.class_weighted,

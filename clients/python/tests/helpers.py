@@ -71,3 +71,35 @@ def bright_side_expert(observation: np.ndarray) -> int:
     side = BrightSide.side
     image = np.asarray(observation[: side * side]).reshape(side, side)
     return int(image[:, side // 2 + 1 :].mean() > image[:, : side // 2].mean())
+
+
+class Reach(gym.Env):
+    """The server's built-in ``reach`` as a gymnasium environment: a point in [-1, 1]^2 starts
+    near (-0.6, -0.6), each action in [-1, 1]^2 moves it by 0.1 * action, each step pays minus
+    the distance to the goal (0.8, 0.8); 40 steps."""
+
+    goal = np.array([0.8, 0.8])
+    metadata: dict = {}
+
+    def __init__(self, horizon: int = 40) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.horizon = horizon
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        super().reset(seed=seed)
+        self.t = 0
+        self.position = np.array([-0.6, -0.6]) + self.np_random.uniform(-0.2, 0.2, 2)
+        return self.position.astype(np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        velocity = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.position = np.clip(self.position + 0.1 * velocity, -1.0, 1.0)
+        reward = -float(np.linalg.norm(self.position - self.goal))
+        return self.position.astype(np.float32), reward, False, self.t >= self.horizon, {}
+
+
+def reach_expert(observation: np.ndarray) -> np.ndarray:
+    """The built-in expert: a proportional controller to the goal."""
+    return np.clip(5.0 * (Reach.goal - np.asarray(observation, dtype=np.float64)), -1.0, 1.0).astype(np.float32)

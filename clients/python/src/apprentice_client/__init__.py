@@ -19,7 +19,7 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
-from .policy import ActionSpace, LocalPolicy
+from .policy import ActionSpace, BetaPart, LocalPolicy
 from .server import LocalServer
 from .spec import run_spec
 from .worker import EpisodeRecord, Gate, Worker, WorkerStats
@@ -32,6 +32,7 @@ __all__ = [
     "WorkerStats",
     "EpisodeRecord",
     "Gate",
+    "BetaPart",
     "LocalPolicy",
     "ActionSpace",
     "LocalServer",

@@ -8,7 +8,7 @@ of ``GET /v1/runs/{id}/policy`` (:meth:`LocalPolicy.from_json`). It computes wha
 - parts: linear (``scores = W phi(x)``, phi the identity ``[x, 1]`` or random Fourier features
   ``[x, 1, s cos(omega x + b)]``, all in float64), MLP (``(x - mean) * scale`` then dense layers
   with ReLU between them, in float32) and CNN (two valid convolutions over the image, then two
-  dense layers);
+  dense layers), and Beta (PPO's network, acting with each Beta's mean mapped onto the box);
 - structures: single, ensemble (continuous: the mean of the members' clipped actions; discrete:
   the argmax of their mean softmax probabilities), mixture (SMILe: part j acts when the draw
   falls in its share of [0, 1)), per-timestep (Forward Training: part ``t // steps_per_part``);
@@ -36,6 +36,7 @@ __all__ = [
     "FeatureMap",
     "LinearPart",
     "MlpPart",
+    "BetaPart",
     "CnnPart",
     "LocalPolicy",
     "action_from_scores",
@@ -328,7 +329,43 @@ class CnnPart:
         return out
 
 
-Part = Union[LinearPart, MlpPart, CnnPart]
+@dataclass(frozen=True)
+class BetaPart:
+    """PPO's two-head network: ``network`` gives a_1..a_k, b_1..b_k and a value v; with
+    alpha = 1 + softplus(a) and beta = 1 + softplus(b), the part scores the Beta means mapped
+    onto the box, low + (high - low) * alpha / (alpha + beta) (float64)."""
+
+    network: MlpPart
+    low: np.ndarray
+    high: np.ndarray
+
+    @property
+    def input_dim(self) -> int:
+        return self.network.input_dim
+
+    @property
+    def outputs(self) -> int:
+        return len(self.low)
+
+    def scores(self, x: np.ndarray) -> np.ndarray:
+        k = self.outputs
+        raw = self.network.scores(x)  # float64 copies of the network's float32 outputs
+
+        def softplus(v: float) -> float:
+            # As the server: x above 30, else ln_1p(exp(x)), with the C library's functions.
+            if math.isnan(v):
+                return math.nan
+            return v if v > 30.0 else math.log1p(math.exp(v))
+
+        def concentration(v: np.ndarray) -> np.ndarray:
+            return 1.0 + _libm(softplus, v)
+
+        alpha, beta = concentration(raw[:, :k]), concentration(raw[:, k : 2 * k])
+        low, high = self.low.astype(np.float64), self.high.astype(np.float64)
+        return low + (high - low) * (alpha / (alpha + beta))
+
+
+Part = Union[LinearPart, MlpPart, CnnPart, BetaPart]
 
 
 def softmax(scores: np.ndarray) -> np.ndarray:
@@ -355,17 +392,35 @@ def action_from_scores(scores: np.ndarray, space: ActionSpace) -> np.ndarray:
     return best
 
 
+def _mlp_from_proto(p: pb.MlpPart) -> MlpPart:
+    return MlpPart(
+        tuple(_dense_from_proto(layer) for layer in p.layers),
+        np.asarray(p.input_mean, dtype=np.float32),
+        np.asarray(p.input_scale, dtype=np.float32),
+    )
+
+
+def _mlp_from_json(part: Mapping[str, Any]) -> MlpPart:
+    return MlpPart(
+        tuple(_dense_from_json(layer) for layer in part["layers"]),
+        np.asarray(part["input_mean"], dtype=np.float32),
+        np.asarray(part["input_scale"], dtype=np.float32),
+    )
+
+
 def _part_from_proto(part: pb.PolicyPart) -> Part:
     kind = part.WhichOneof("kind")
     if kind == "linear":
         p = part.linear
         return LinearPart.from_fields(FeatureMap.from_proto(p.feature_map), p.outputs, p.features, p.weights)
     if kind == "mlp":
-        p = part.mlp
-        return MlpPart(
-            tuple(_dense_from_proto(layer) for layer in p.layers),
-            np.asarray(p.input_mean, dtype=np.float32),
-            np.asarray(p.input_scale, dtype=np.float32),
+        return _mlp_from_proto(part.mlp)
+    if kind == "beta":
+        p = part.beta
+        return BetaPart(
+            _mlp_from_proto(p.network),
+            np.asarray(p.low, dtype=np.float32),
+            np.asarray(p.high, dtype=np.float32),
         )
     if kind == "cnn":
         p = part.cnn
@@ -381,7 +436,7 @@ def _part_from_proto(part: pb.PolicyPart) -> Part:
             np.asarray(p.extra_mean, dtype=np.float32),
             np.asarray(p.extra_scale, dtype=np.float32),
         )
-    raise ValueError("parts: a part sets none of linear, mlp, cnn")
+    raise ValueError("parts: a part sets none of linear, mlp, cnn, beta")
 
 
 def _part_from_json(part: Mapping[str, Any]) -> Part:
@@ -391,10 +446,12 @@ def _part_from_json(part: Mapping[str, Any]) -> Part:
             FeatureMap.from_json(part["feature_map"]), part["outputs"], part["features"], part["weights"]
         )
     if kind == "mlp":
-        return MlpPart(
-            tuple(_dense_from_json(layer) for layer in part["layers"]),
-            np.asarray(part["input_mean"], dtype=np.float32),
-            np.asarray(part["input_scale"], dtype=np.float32),
+        return _mlp_from_json(part)
+    if kind == "beta":
+        return BetaPart(
+            _mlp_from_json(part["network"]),
+            np.asarray(part["low"], dtype=np.float32),
+            np.asarray(part["high"], dtype=np.float32),
         )
     if kind == "cnn":
         return CnnPart(
@@ -427,7 +484,8 @@ class LocalPolicy:
 
     Attributes:
         structure: ``"single"``, ``"ensemble"``, ``"mixture"`` or ``"per_timestep"``.
-        parts: the fitted parts (:class:`LinearPart`, :class:`MlpPart`, :class:`CnnPart`).
+        parts: the fitted parts (:class:`LinearPart`, :class:`MlpPart`, :class:`CnnPart`,
+            :class:`BetaPart`).
         action_space: where the actions live.
         mixture_weights: a mixture's part probabilities.
         steps_per_part: a per-timestep policy's block length.

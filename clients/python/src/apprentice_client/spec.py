@@ -17,8 +17,7 @@ README documents)::
     }
 
 and gives the ``apprentice.v1.RunSpec`` message ``Runs.CreateRun`` takes. Defaults are those of
-the HTTP API (the server applies them; a logistic learner's ``l2`` that the dict leaves out is
-set to the HTTP default 1e-3 here, because an unset ``l2`` means 0 over gRPC). A dict in
+the HTTP API, which the server applies to unset fields over gRPC too. A dict in
 protobuf's own JSON mapping (``"algorithm": "ALGORITHM_DAGGER"``, ``"beta": {"firstThenZero":
 {}}``) is read with ``google.protobuf.json_format`` instead. Unknown keys raise ``ValueError``
 naming them.
@@ -49,9 +48,6 @@ ALGORITHMS = {
     "bc_expert": pb.ALGORITHM_BC_EXPERT,
     "bc_mixed": pb.ALGORITHM_BC_MIXED,
 }
-
-#: The logistic learner's l2 when the HTTP API's JSON leaves it out.
-DEFAULT_LOGISTIC_L2 = 1e-3
 
 _TOP_KEYS = {
     "name",
@@ -159,14 +155,14 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
             setattr(ridge, "lambda", float(learner["lambda"]))
         return pb.Learner(ridge=ridge)
     if kind == "logistic":
-        return pb.Learner(
-            logistic=pb.LogisticLearner(
-                l2=float(learner.get("l2", DEFAULT_LOGISTIC_L2)),
-                epochs=int(learner.get("epochs", 0)),
-                learning_rate=float(learner.get("learning_rate", 0.0)),
-                class_weighted=bool(learner.get("class_weighted", False)),
-            )
+        logistic = pb.LogisticLearner(
+            epochs=int(learner.get("epochs", 0)),
+            learning_rate=float(learner.get("learning_rate", 0.0)),
+            class_weighted=bool(learner.get("class_weighted", False)),
         )
+        if learner.get("l2") is not None:
+            logistic.l2 = float(learner["l2"])
+        return pb.Learner(logistic=logistic)
     neural = pb.NeuralLearner(
         hidden=[int(h) for h in learner.get("hidden", [])],
         epochs=int(learner.get("epochs", 0)),
@@ -262,6 +258,7 @@ def _irl(irl: Mapping[str, Any]) -> pb.IrlOptions:
             "mlp_hidden",
             "rl",
             "psdp_steps_per_part",
+            "ppo",
         },
     )
     updates = {
@@ -279,6 +276,21 @@ def _irl(irl: Mapping[str, Any]) -> pb.IrlOptions:
     for key in ("bound", "learning_rate", "expert_weight"):
         if irl.get(key) is not None:
             setattr(out, key, float(irl[key]))
+    if irl.get("ppo") is not None:
+        out.ppo.CopyFrom(_ppo(irl["ppo"]))
+    return out
+
+
+_PPO_COUNTS = ("updates", "steps_per_update", "segment", "epochs", "minibatch", "hidden")
+_PPO_REALS = ("clip", "learning_rate", "gamma", "gae_lambda", "value_coefficient", "entropy_coefficient")
+
+
+def _ppo(ppo: Mapping[str, Any]) -> pb.PpoOptions:
+    _check_keys("irl.ppo", ppo, set(_PPO_COUNTS) | set(_PPO_REALS))
+    out = pb.PpoOptions(**{key: int(ppo[key]) for key in _PPO_COUNTS if ppo.get(key) is not None})
+    for key in _PPO_REALS:
+        if ppo.get(key) is not None:
+            setattr(out, key, float(ppo[key]))
     return out
 
 
