@@ -85,6 +85,21 @@ async fn drive(app: &TestApp, run_id: &str) -> pb::Run {
     get_run(app, run_id).await
 }
 
+/// The run's newest policy version, with its weights.
+async fn newest_policy(app: &TestApp, run_id: &str) -> pb::Policy {
+    app.policies()
+        .get_policy(pb::GetPolicyRequest {
+            run_id: run_id.to_string(),
+            known_version: 0,
+            version: 0,
+        })
+        .await
+        .expect("policy")
+        .into_inner()
+        .policy
+        .expect("weights")
+}
+
 fn final_return(run: &pb::Run) -> f64 {
     run.iterations
         .last()
@@ -691,18 +706,7 @@ async fn monte_carlo_psdp_on_the_server_also_separates_guitar_from_filter() {
         spec.irl.psdp_steps_per_part = 1;
         let run = with_datasets(&app, spec).await;
         let finished = drive(&app, &run.id).await;
-        let policy = app
-            .policies()
-            .get_policy(pb::GetPolicyRequest {
-                run_id: run.id.clone(),
-                known_version: 0,
-                version: 0,
-            })
-            .await
-            .expect("policy")
-            .into_inner()
-            .policy
-            .expect("weights");
+        let policy = newest_policy(&app, &run.id).await;
         assert_eq!(policy.structure, pb::PolicyStructure::PerTimestep as i32);
         assert_eq!(policy.parts.len(), 20, "one linear part per step");
         returns.push(final_return(&finished));
@@ -746,18 +750,7 @@ async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
     .await
     .expect("uploads");
     let finished = drive(&app, &run.id).await;
-    let policy = app
-        .policies()
-        .get_policy(pb::GetPolicyRequest {
-            run_id: run.id.clone(),
-            known_version: 0,
-            version: 0,
-        })
-        .await
-        .expect("policy")
-        .into_inner()
-        .policy
-        .expect("weights");
+    let policy = newest_policy(&app, &run.id).await;
     assert!(
         matches!(
             policy.parts.first().and_then(|p| p.kind.as_ref()),
@@ -765,8 +758,8 @@ async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
         ),
         "PPO publishes its Beta policy"
     );
-    // The initial policy stands still at about 1.9 from the goal (a return near −77); the
-    // expert's is about −14.
+    // The initial policy stands still at about 2 from the goal (a return near −79); the
+    // expert's is about −13.
     let returns: Vec<f64> = finished
         .iterations
         .iter()
@@ -776,11 +769,11 @@ async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
         returns.last().copied().unwrap_or(f64::NAN) > -40.0,
         "{returns:?}"
     );
-    // The served policy acts the same on a client.
+    // Acting from the start corner, the served policy (evaluated as a worker would, from the
+    // message) heads up and right, towards the goal at (0.8, 0.8).
     let local = apprentice::server::convert::policy_from_proto(policy).expect("reads back");
-    let action = local.act(&[0.0, 0.0], Default::default());
-    match action {
-        Action::Continuous(a) => assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)), "{a:?}"),
+    match local.act(&[-0.6, -0.6], Default::default()) {
+        Action::Continuous(a) => assert!(a[0] > 0.3 && a[1] > 0.3, "{a:?}"),
         other => panic!("{other:?}"),
     }
     app.server.shutdown().await.expect("clean shutdown");

@@ -705,6 +705,25 @@ impl RunSpec {
                 ));
             }
         }
+        if let (true, ActionSpace::Continuous { low, .. }) =
+            (self.algorithm.is_irl(), &self.action_space)
+        {
+            // PPO's two-head network: dim → h → h → 2k + 1.
+            let (dim, h, outputs) = (
+                self.observation_dim as usize,
+                self.irl.ppo.hidden as usize,
+                2 * low.len() + 1,
+            );
+            let numbers = (dim + 1) * h + (h + 1) * h + (h + 1) * outputs;
+            if numbers > MAX_POLICY_NUMBERS {
+                return Err(FieldError::new(
+                    "irl.ppo.hidden",
+                    format!(
+                        "PPO's network of {numbers} numbers is more than the limit of {MAX_POLICY_NUMBERS}"
+                    ),
+                ));
+            }
+        }
         if self.algorithm.uses_datasets() {
             if ensemble > 1 || self.online {
                 return Err(FieldError::new(

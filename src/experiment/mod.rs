@@ -110,6 +110,7 @@ struct Trial {
 }
 
 /// A finished trial: its run as the server reports it, and its final policy.
+#[derive(Clone)]
 struct Outcome {
     trial: Trial,
     run: Run,
@@ -253,45 +254,48 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                 }
             }
             ExperimentName::Ppo => {
-                let reach = EnvSpec {
-                    name: "reach".into(),
-                    seed,
-                    horizon: None,
-                    image: None,
-                };
-                let datasets: Datasets = vec![
-                    (
-                        "expert".into(),
-                        crate::domain::DatasetKind::Expert,
-                        record_expert(&reach, 10, 0.0, seed)?,
-                    ),
-                    (
-                        "offline".into(),
-                        crate::domain::DatasetKind::Offline,
-                        record_expert(&reach, 10, 0.3, seed + 1)?,
-                    ),
-                ];
-                for (group, algorithm) in [
-                    ("MM", Algorithm::Mm),
-                    ("FILTER", Algorithm::Filter),
-                    ("GUITAR", Algorithm::Guitar),
-                    ("BC(πE)", Algorithm::BcExpert),
-                    ("BC(πE+πB)", Algorithm::BcMixed),
-                ] {
-                    let mut spec = RunSpec::for_env(reach.clone(), algorithm)?;
-                    spec.name = format!("experiment-reach-{}-{seed}", algorithm.as_str());
-                    spec.seed = seed;
-                    spec.quota.episodes = 2;
-                    spec.evaluation_episodes = args.evaluation_episodes;
-                    spec.iterations = if algorithm.is_irl() { 4 } else { 1 };
-                    out.push(Trial {
-                        group: group.to_string(),
+                for env in ["reach", "track"] {
+                    let env = EnvSpec {
+                        name: env.into(),
                         seed,
-                        horizon: 0,
-                        spec,
-                        datasets: datasets.clone(),
-                        offline_episodes: None,
-                    });
+                        horizon: None,
+                        image: None,
+                    };
+                    let datasets: Datasets = vec![
+                        (
+                            "expert".into(),
+                            crate::domain::DatasetKind::Expert,
+                            record_expert(&env, 10, 0.0, seed)?,
+                        ),
+                        (
+                            "offline".into(),
+                            crate::domain::DatasetKind::Offline,
+                            record_expert(&env, 10, 0.3, seed + 1)?,
+                        ),
+                    ];
+                    for (group, algorithm) in [
+                        ("MM", Algorithm::Mm),
+                        ("FILTER", Algorithm::Filter),
+                        ("GUITAR", Algorithm::Guitar),
+                        ("BC(πE)", Algorithm::BcExpert),
+                        ("BC(πE+πB)", Algorithm::BcMixed),
+                    ] {
+                        let mut spec = RunSpec::for_env(env.clone(), algorithm)?;
+                        spec.name =
+                            format!("experiment-{}-{}-{seed}", env.name, algorithm.as_str());
+                        spec.seed = seed;
+                        spec.quota.episodes = 2;
+                        spec.evaluation_episodes = args.evaluation_episodes;
+                        spec.iterations = if algorithm.is_irl() { 4 } else { 1 };
+                        out.push(Trial {
+                            group: group.to_string(),
+                            seed,
+                            horizon: 0,
+                            spec,
+                            datasets: datasets.clone(),
+                            offline_episodes: None,
+                        });
+                    }
                 }
             }
             ExperimentName::All => anyhow::bail!("`all` is run one experiment at a time"),
@@ -1065,41 +1069,78 @@ fn guitar_report(outcomes: &[Outcome]) -> Report {
     }
 }
 
-/// The PPO experiment: the true return of each version on `reach`, per outer iteration.
+/// The PPO experiment: per simulator, the true return (and on the track falls per lap) of the
+/// policy published after each outer iteration.
 fn ppo_report(outcomes: &[Outcome]) -> Report {
-    let curves = iteration_curves(outcomes, |s| {
-        s.evaluation.map(|e| e.mean_return).unwrap_or(f64::NAN)
-    });
-    let mut md = String::from(
-        "True return on `reach` of the policy published after each outer iteration (PPO answers the learned reward for MM, FILTER and GUITAR; BC fits once), mean ± std over seeds. Standing still scores about −77, the expert about −14.\n\n",
-    );
-    md.push_str(&curve_table_with(&curves, "mean true return", false));
-    let series = curves
-        .iter()
-        .enumerate()
-        .map(|(k, (group, curve))| Series {
-            name: group.clone(),
-            color: PALETTE[k % PALETTE.len()],
-            points: curve
-                .iter()
-                .enumerate()
-                .map(|(i, p)| ((i + 1) as f64, p.mean))
-                .collect(),
-            reference: false,
+    let on = |name: &str| -> Vec<Outcome> {
+        outcomes
+            .iter()
+            .filter(|o| o.trial.spec.environment.as_ref().map(|e| e.name.as_str()) == Some(name))
+            .cloned()
+            .collect()
+    };
+    let returns = |outcomes: &[Outcome]| {
+        iteration_curves(outcomes, |s| {
+            s.evaluation.map(|e| e.mean_return).unwrap_or(f64::NAN)
         })
-        .collect();
+    };
+    let (reach, track) = (on("reach"), on("track"));
+    let mut md = String::from(
+        "PPO answers the learned reward for MM, FILTER and GUITAR; BC fits once. Mean ± std over seeds.\n\n**reach**: true return of the policy published after each outer iteration (standing still scores about −79, the expert about −13).\n\n",
+    );
+    let reach_returns = returns(&reach);
+    md.push_str(&curve_table_with(&reach_returns, "mean true return", false));
+    let track_returns = returns(&track);
+    md.push_str("\n**track**: true return per episode:\n\n");
+    md.push_str(&curve_table_with(&track_returns, "mean true return", false));
+    md.push_str("\n**track**: falls per lap:\n\n");
+    md.push_str(&curve_table_with(
+        &iteration_curves(&track, falls_per_lap),
+        "falls per lap",
+        false,
+    ));
+    let plot = |curves: &[Curve], title: &str| Plot {
+        title: title.into(),
+        x_label: "Outer iteration".into(),
+        y_label: "True return".into(),
+        series: curves
+            .iter()
+            .enumerate()
+            .map(|(k, (group, curve))| Series {
+                name: group.clone(),
+                color: PALETTE[k % PALETTE.len()],
+                points: curve
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| ((i + 1) as f64, p.mean))
+                    .collect(),
+                reference: false,
+            })
+            .collect(),
+    };
+    let mut csv = String::new();
+    for (name, outcomes) in [("reach", &reach), ("track", &track)] {
+        for (k, line) in raw_csv(outcomes).lines().enumerate() {
+            match k {
+                0 if csv.is_empty() => csv.push_str(&format!("env,{line}\n")),
+                0 => {}
+                _ => csv.push_str(&format!("{name},{line}\n")),
+            }
+        }
+    }
     Report {
-        csv: raw_csv(outcomes),
+        csv,
         markdown: md,
-        plots: vec![(
-            "",
-            Plot {
-                title: "Continuous reach: true return per outer iteration".into(),
-                x_label: "Outer iteration".into(),
-                y_label: "True return".into(),
-                series,
-            },
-        )],
+        plots: vec![
+            (
+                "",
+                plot(&reach_returns, "reach: true return per outer iteration"),
+            ),
+            (
+                "-track",
+                plot(&track_returns, "track: true return per outer iteration"),
+            ),
+        ],
     }
 }
 

@@ -650,10 +650,32 @@ fn mlp_to_proto(m: &Mlp) -> pb::MlpPart {
 }
 
 fn beta_from_proto(part: pb::BetaPart) -> Result<BetaPolicy, FieldError> {
+    if part.low.is_empty() {
+        return Err(missing("low"));
+    }
+    if part.high.len() != part.low.len() {
+        return Err(FieldError::new(
+            "high",
+            format!(
+                "has {} values, one per low ({})",
+                part.high.len(),
+                part.low.len()
+            ),
+        ));
+    }
+    if let Some(j) = (0..part.low.len()).find(|&j| {
+        let (lo, hi) = (part.low[j], part.high[j]);
+        !(lo.is_finite() && hi.is_finite() && lo < hi)
+    }) {
+        return Err(FieldError::new(
+            format!("high[{j}]"),
+            "the bounds must be finite with low < high",
+        ));
+    }
     let network = part.network.ok_or_else(|| missing("network"))?;
     let network = mlp_from_proto(network).map_err(|e| e.within("network"))?;
     BetaPolicy::from_parts(network, part.low, part.high)
-        .map_err(|e| FieldError::new("network", e.to_string()))
+        .map_err(|e| FieldError::new("network.layers", e.to_string()))
 }
 
 fn mlp_from_proto(part: pb::MlpPart) -> Result<Mlp, FieldError> {

@@ -50,6 +50,19 @@ SPECS = [
                 "reward_class": "mlp", "mlp_hidden": 16, "rl": "monte_carlo", "psdp_steps_per_part": 2},
     },
     {
+        "name": "spec-guitar-ppo",
+        "observation_dim": 2,
+        "action_space": {"continuous": {"low": [-1, -1], "high": [1, 1]}},
+        "algorithm": "guitar",
+        "learner": {"kind": "ridge"},
+        "quota": {"episodes": 1},
+        "iterations": 2,
+        "environment": {"name": "reach", "seed": 4},
+        "irl": {"ppo": {"updates": 3, "steps_per_update": 512, "segment": 20, "epochs": 4, "minibatch": 32,
+                        "clip": 0.2, "learning_rate": 0.0003, "gamma": 0.95, "gae_lambda": 0.9, "hidden": 32,
+                        "value_coefficient": 1.0, "entropy_coefficient": 0.01}},
+    },
+    {
         "name": "spec-smile-defaults",
         "observation_dim": 2,
         "action_space": {"discrete": {"n": 2}},
@@ -126,3 +139,30 @@ def test_structures_pick_their_parts():
     votes = constant_policy("ensemble", [[0.0, 2.0, 0.0], [3.0, 0.0, 0.0]], DISCRETE3)
     assert votes.act([0.0]) == 0  # mean softmax: 0.51 for action 0 against 0.42 for action 1
     assert np.allclose(votes.probabilities([0.0]).sum(), 1.0)
+
+
+@pytest.mark.parametrize(
+    "irl, field",
+    [
+        ({"rl": "montecarlo"}, "irl.rl"),
+        ({"reward_class": "deep"}, "irl.reward_class"),
+        ({"ppo": {"updates": 0}}, "irl.ppo.updates"),
+        ({"ppo": {"clip_range": 0.2}}, "irl.ppo"),
+    ],
+)
+def test_bad_irl_settings_name_their_field(irl, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        run_spec({"name": "x", "observation_dim": 2, "algorithm": "guitar", "action_space": {"discrete": {"n": 2}},
+                  "quota": {"episodes": 1}, "iterations": 1, "irl": irl})
+
+
+def test_a_beta_part_must_match_the_action_space():
+    network = pb.MlpPart(layers=[pb.DenseLayer(inputs=1, outputs=3, weights=[0.0] * 3, bias=[0.0] * 3)],
+                         input_mean=[0.0], input_scale=[1.0])
+    beta = pb.PolicyPart(beta=pb.BetaPart(network=network, low=[-1.0], high=[1.0]))
+    policy = LocalPolicy.from_proto(pb.Policy(action_space=BOX, structure=pb.POLICY_STRUCTURE_SINGLE, parts=[beta]))
+    # All outputs 0: alpha = beta = 1 + ln 2, whose mean is the middle of the box.
+    assert policy.act([0.3]).tolist() == [0.0]
+    wider = pb.ActionSpace(continuous=pb.ContinuousSpace(low=[-2.0], high=[2.0]))
+    with pytest.raises(ValueError, match="bounds"):
+        LocalPolicy.from_proto(pb.Policy(action_space=wider, structure=pb.POLICY_STRUCTURE_SINGLE, parts=[beta]))

@@ -514,6 +514,16 @@ class LocalPolicy:
                 raise ValueError(
                     f"parts[{j}]: {part.outputs} outputs, the action space has {self.action_space.outputs}"
                 )
+            if isinstance(part, BetaPart):
+                if part.network.outputs != 2 * part.outputs + 1:
+                    raise ValueError(
+                        f"parts[{j}].network: {part.network.outputs} outputs, a Beta part over "
+                        f"{part.outputs} action dimensions needs {2 * part.outputs + 1}"
+                    )
+                if self.action_space.is_discrete or not (
+                    np.array_equal(part.low, self.action_space.low) and np.array_equal(part.high, self.action_space.high)
+                ):
+                    raise ValueError(f"parts[{j}]: a Beta part needs the policy's continuous bounds")
         if self.structure == "single" and len(self.parts) != 1:
             raise ValueError(f"a single policy has exactly one part, not {len(self.parts)}")
         if self.structure == "mixture" and len(self.mixture_weights) != len(self.parts):

@@ -78,6 +78,14 @@ def _check_keys(where: str, given: Mapping[str, Any], allowed: set[str]) -> None
         )
 
 
+def _choice(field: str, given: Mapping[str, Any], key: str, default: str, choices: Mapping[str, int]) -> int:
+    """``choices[given[key]]`` (or the default's), or a ``ValueError`` naming ``field``."""
+    value = given.get(key, default)
+    if value not in choices:
+        raise ValueError(f"{field}: {value!r} is not one of {', '.join(choices)}")
+    return choices[value]
+
+
 def _kind(where: str, given: Mapping[str, Any], kinds: Mapping[str, set[str]]) -> str:
     kind = given.get("kind")
     if kind not in kinds:
@@ -208,8 +216,8 @@ def _labeling(labeling: Mapping[str, Any]) -> pb.Labeling:
         "most_uncertain_first": pb.QUEUE_ORDER_MOST_UNCERTAIN_FIRST,
     }
     out = pb.Labeling(
-        expert=experts[labeling.get("expert", "worker")],
-        order=orders[labeling.get("order", "oldest_first")],
+        expert=_choice("labeling.expert", labeling, "expert", "worker", experts),
+        order=_choice("labeling.order", labeling, "order", "oldest_first", orders),
     )
     if labeling.get("fit_deadline_seconds") is not None:
         out.fit_deadline_seconds = int(labeling["fit_deadline_seconds"])
@@ -267,10 +275,10 @@ def _irl(irl: Mapping[str, Any]) -> pb.IrlOptions:
     }
     classes = {"linear": pb.REWARD_CLASS_LINEAR, "mlp": pb.REWARD_CLASS_MLP}
     out = pb.IrlOptions(
-        reward_update=updates[irl.get("reward_update", "mirror_descent")],
-        reward_class=classes[irl.get("reward_class", "linear")],
+        reward_update=_choice("irl.reward_update", irl, "reward_update", "mirror_descent", updates),
+        reward_class=_choice("irl.reward_class", irl, "reward_class", "linear", classes),
         mlp_hidden=int(irl.get("mlp_hidden", 0)),
-        monte_carlo_psdp=irl.get("rl", "auto") == "monte_carlo",
+        monte_carlo_psdp=_choice("irl.rl", irl, "rl", "auto", {"auto": 0, "monte_carlo": 1}) == 1,
         psdp_steps_per_part=int(irl.get("psdp_steps_per_part", 0)),
     )
     for key in ("bound", "learning_rate", "expert_weight"):
@@ -287,7 +295,12 @@ _PPO_REALS = ("clip", "learning_rate", "gamma", "gae_lambda", "value_coefficient
 
 def _ppo(ppo: Mapping[str, Any]) -> pb.PpoOptions:
     _check_keys("irl.ppo", ppo, set(_PPO_COUNTS) | set(_PPO_REALS))
-    out = pb.PpoOptions(**{key: int(ppo[key]) for key in _PPO_COUNTS if ppo.get(key) is not None})
+    counts = {key: int(ppo[key]) for key in _PPO_COUNTS if ppo.get(key) is not None}
+    for key, value in counts.items():
+        # Over the wire 0 means "the default"; the HTTP API refuses an explicit 0.
+        if value < 1:
+            raise ValueError(f"irl.ppo.{key}: {value} is not at least 1")
+    out = pb.PpoOptions(**counts)
     for key in _PPO_REALS:
         if ppo.get(key) is not None:
             setattr(out, key, float(ppo[key]))
