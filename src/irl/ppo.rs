@@ -501,7 +501,8 @@ mod tests {
         let spec = crate::domain::RunSpec::for_env(reach, crate::domain::Algorithm::Guitar)
             .expect("built in");
         assert!(spec.validate().is_ok());
-        let cases: [(fn(&mut PpoConfig), &str); 4] = [
+        type Change = fn(&mut PpoConfig);
+        let cases: [(Change, &str); 4] = [
             (|c| c.updates = 0, "irl.ppo.updates"),
             (
                 |c| c.steps_per_update = u32::MAX,
