@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from conftest import ADMIN_TOKEN
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -31,3 +33,10 @@ def test_the_ten_line_snippet_trains_a_policy_that_pushes_the_right_way(server, 
     done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "1", done.stdout
+
+
+def test_the_repository_readme_shows_the_same_snippet():
+    main = Path(__file__).resolve().parents[3] / "README.md"
+    if not main.is_file():
+        pytest.skip("not inside the repository (an sdist)")
+    assert snippet() in main.read_text(), "README.md's ten lines differ from clients/python/README.md's"
