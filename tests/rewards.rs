@@ -778,3 +778,48 @@ async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
     }
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn guitar_with_ppo_learns_to_drive_the_track_from_the_learned_reward() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let track = EnvSpec {
+        name: "track".into(),
+        seed: 1,
+        horizon: None,
+        image: None,
+    };
+    let mut spec = RunSpec::for_env(track.clone(), Algorithm::Guitar).expect("built in");
+    spec.iterations = 3;
+    spec.quota.episodes = 2;
+    spec.evaluation_episodes = 3;
+    spec.seed = 1;
+    let run = create_run(&app, run_spec_to_proto(&spec)).await;
+    let mut client = rewards(&app);
+    for (name, kind, noise) in [
+        ("expert", DatasetKind::Expert, 0.0),
+        ("offline", DatasetKind::Offline, 0.3),
+    ] {
+        let transitions =
+            apprentice::experiment::record_expert(&track, 10, noise, 1).expect("records");
+        upload(&mut client, &run.id, name, kind, &transitions)
+            .await
+            .expect("uploads");
+    }
+    let finished = drive(&app, &run.id).await;
+    let scores: Vec<(f64, f64)> = finished
+        .iterations
+        .iter()
+        .filter_map(|s| {
+            s.evaluation
+                .as_ref()
+                .map(|e| (e.mean_return, e.falls_per_lap))
+        })
+        .collect();
+    // From ten expert laps and the learned reward alone, PPO learns to drive without falling
+    // (behaviour cloning on the same laps falls about 1.7 times a lap; `experiment ppo`).
+    let (first, last) = (scores[0], scores[scores.len() - 1]);
+    assert!(last.0 > 350.0 && last.0 > first.0, "{scores:?}");
+    assert!(last.1 < 0.5, "falls per lap: {scores:?}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
