@@ -716,41 +716,65 @@ async fn monte_carlo_psdp_on_the_server_also_separates_guitar_from_filter() {
     app.server.shutdown().await.expect("clean shutdown");
 }
 
-#[tokio::test]
-async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let app = spawn_app_in(dir.path(), 4096).await;
-    let reach = EnvSpec {
-        name: "reach".into(),
+/// A GUITAR run on a continuous built-in, from 10 expert episodes and 10 of the expert with
+/// action noise (σ = 0.3 of the range), driven to completion: the finished run and its newest
+/// policy.
+async fn continuous_guitar(
+    app: &TestApp,
+    env: &str,
+    iterations: u32,
+    tweak: impl FnOnce(&mut RunSpec),
+) -> (pb::Run, pb::Policy) {
+    let env = EnvSpec {
+        name: env.into(),
         seed: 1,
         horizon: None,
         image: None,
     };
-    let mut spec = RunSpec::for_env(reach.clone(), Algorithm::Guitar).expect("built in");
-    spec.iterations = 2;
+    let mut spec = RunSpec::for_env(env.clone(), Algorithm::Guitar).expect("built in");
+    spec.iterations = iterations;
     spec.quota.episodes = 2;
     spec.evaluation_episodes = 3;
     spec.seed = 1;
-    spec.irl.ppo.updates = 16;
-    spec.irl.ppo.steps_per_update = 1024;
-    let run = create_run(&app, run_spec_to_proto(&spec)).await;
-    let mut client = rewards(&app);
-    let expert = apprentice::experiment::record_expert(&reach, 10, 0.0, 1).expect("records");
-    let offline = apprentice::experiment::record_expert(&reach, 10, 0.3, 2).expect("records");
-    upload(&mut client, &run.id, "expert", DatasetKind::Expert, &expert)
-        .await
-        .expect("uploads");
-    upload(
-        &mut client,
-        &run.id,
-        "offline",
-        DatasetKind::Offline,
-        &offline,
-    )
-    .await
-    .expect("uploads");
-    let finished = drive(&app, &run.id).await;
-    let policy = newest_policy(&app, &run.id).await;
+    tweak(&mut spec);
+    let run = create_run(app, run_spec_to_proto(&spec)).await;
+    let mut client = rewards(app);
+    for (name, kind, noise, seed) in [
+        ("expert", DatasetKind::Expert, 0.0, 1),
+        ("offline", DatasetKind::Offline, 0.3, 2),
+    ] {
+        let transitions =
+            apprentice::experiment::record_expert(&env, 10, noise, seed).expect("records");
+        upload(&mut client, &run.id, name, kind, &transitions)
+            .await
+            .expect("uploads");
+    }
+    let finished = drive(app, &run.id).await;
+    let policy = newest_policy(app, &run.id).await;
+    (finished, policy)
+}
+
+/// (return, falls per lap) of each version the run's iterations fit.
+fn evaluations(run: &pb::Run) -> Vec<(f64, f64)> {
+    run.iterations
+        .iter()
+        .filter_map(|s| {
+            s.evaluation
+                .as_ref()
+                .map(|e| (e.mean_return, e.falls_per_lap))
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let (finished, policy) = continuous_guitar(&app, "reach", 2, |spec| {
+        spec.irl.ppo.updates = 16;
+        spec.irl.ppo.steps_per_update = 1024;
+    })
+    .await;
     assert!(
         matches!(
             policy.parts.first().and_then(|p| p.kind.as_ref()),
@@ -760,14 +784,10 @@ async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
     );
     // The initial policy stands still at about 2 from the goal (a return near −79); the
     // expert's is about −13.
-    let returns: Vec<f64> = finished
-        .iterations
-        .iter()
-        .filter_map(|s| s.evaluation.as_ref().map(|e| e.mean_return))
-        .collect();
+    let scores = evaluations(&finished);
     assert!(
-        returns.last().copied().unwrap_or(f64::NAN) > -40.0,
-        "{returns:?}"
+        scores.last().map_or(f64::NAN, |s| s.0) > -40.0,
+        "{scores:?}"
     );
     // Acting from the start corner, the served policy (evaluated as a worker would, from the
     // message) heads up and right, towards the goal at (0.8, 0.8).
@@ -783,39 +803,8 @@ async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
 async fn guitar_with_ppo_learns_to_drive_the_track_from_the_learned_reward() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
-    let track = EnvSpec {
-        name: "track".into(),
-        seed: 1,
-        horizon: None,
-        image: None,
-    };
-    let mut spec = RunSpec::for_env(track.clone(), Algorithm::Guitar).expect("built in");
-    spec.iterations = 3;
-    spec.quota.episodes = 2;
-    spec.evaluation_episodes = 3;
-    spec.seed = 1;
-    let run = create_run(&app, run_spec_to_proto(&spec)).await;
-    let mut client = rewards(&app);
-    for (name, kind, noise) in [
-        ("expert", DatasetKind::Expert, 0.0),
-        ("offline", DatasetKind::Offline, 0.3),
-    ] {
-        let transitions =
-            apprentice::experiment::record_expert(&track, 10, noise, 1).expect("records");
-        upload(&mut client, &run.id, name, kind, &transitions)
-            .await
-            .expect("uploads");
-    }
-    let finished = drive(&app, &run.id).await;
-    let scores: Vec<(f64, f64)> = finished
-        .iterations
-        .iter()
-        .filter_map(|s| {
-            s.evaluation
-                .as_ref()
-                .map(|e| (e.mean_return, e.falls_per_lap))
-        })
-        .collect();
+    let (finished, _) = continuous_guitar(&app, "track", 3, |_| {}).await;
+    let scores = evaluations(&finished);
     // From ten expert laps and the learned reward alone, PPO learns to drive without falling
     // (behaviour cloning on the same laps falls about 1.7 times a lap; `experiment ppo`).
     let (first, last) = (scores[0], scores[scores.len() - 1]);
