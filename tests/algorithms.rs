@@ -3,8 +3,6 @@
 
 mod common;
 
-use std::sync::Arc;
-
 use apprentice::domain::{Action, Algorithm, Labeling, RunSpec};
 use apprentice::envs::EnvSpec;
 use apprentice::learn::neural::NeuralConfig;
@@ -12,10 +10,8 @@ use apprentice::learn::LearnerSpec;
 use apprentice::proto as pb;
 use apprentice::server::convert::{policy_from_proto, run_spec_to_proto};
 use apprentice::store::codec::{decode_action, decode_f32s};
-use apprentice::worker::{self, WorkerOptions, WorkerStats};
 use common::*;
 use sqlx::Row;
-use tokio_util::sync::CancellationToken;
 
 fn track(horizon: u32) -> EnvSpec {
     EnvSpec {
@@ -44,43 +40,16 @@ async fn complete(app: &TestApp, spec: RunSpec) -> pb::Run {
 
 async fn complete_with(app: &TestApp, spec: RunSpec, workers: usize) -> pb::Run {
     let run = create_run(app, run_spec_to_proto(&spec)).await;
-    let options = WorkerOptions {
-        server: app.server.grpc_url(),
-        run_id: run.id.clone(),
-        env: None,
+    let finished = drive_to_completion(
+        app,
+        &run.id,
         workers,
-        batch_steps: 64,
-        name: "algorithm-test".into(),
-        token: Some(WORKER_TOKEN.into()),
-    };
-    tokio::time::timeout(
+        "algorithm-test",
         std::time::Duration::from_secs(300),
-        worker::run_workers(
-            options,
-            CancellationToken::new(),
-            Arc::new(WorkerStats::default()),
-        ),
     )
-    .await
-    .expect("the run completes within the guard timeout")
-    .expect("the workers finish the run");
-    let finished = get_run(app, &run.id).await;
+    .await;
     assert_eq!(finished.status, pb::RunStatus::Completed as i32);
     finished
-}
-
-async fn newest_policy(app: &TestApp, run_id: &str) -> pb::Policy {
-    app.policies()
-        .get_policy(pb::GetPolicyRequest {
-            run_id: run_id.to_string(),
-            known_version: 0,
-            version: 0,
-        })
-        .await
-        .expect("get policy")
-        .into_inner()
-        .policy
-        .expect("weights")
 }
 
 /// A stored step as the tests read it back.
@@ -483,17 +452,7 @@ async fn an_mlp_ensemble_is_fit_on_streamed_minibatches_and_served_as_weights() 
     // A client evaluating the exported weights acts as the server does.
     let policy = policy_from_proto(newest).expect("valid weights");
     let probe: Vec<f32> = (0..10).map(|k| 0.1 * k as f32).collect();
-    let acted = app
-        .policies()
-        .act(pb::ActRequest {
-            run_id: run.id.clone(),
-            version: 0,
-            observations: probe.clone(),
-            ..Default::default()
-        })
-        .await
-        .expect("act")
-        .into_inner();
+    let acted = act_newest(&app, &run.id, &probe).await;
     let Action::Continuous(local) = policy.act(&probe, Default::default()) else {
         panic!("continuous")
     };

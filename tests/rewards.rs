@@ -3,17 +3,14 @@
 
 mod common;
 
-use std::sync::Arc;
-
 use apprentice::domain::{Action, Algorithm, DatasetKind, RunSpec};
 use apprentice::envs::maze::{Maze, Tabular, CELLS};
 use apprentice::envs::{Env, EnvSpec};
 use apprentice::experiment::{maze_datasets, upload};
 use apprentice::proto as pb;
 use apprentice::server::convert::{action_to_proto, run_spec_to_proto};
-use apprentice::worker::{self, AuthChannel, WorkerOptions, WorkerStats};
+use apprentice::worker::AuthChannel;
 use common::*;
-use tokio_util::sync::CancellationToken;
 use tonic::Code;
 
 fn maze_spec(algorithm: Algorithm, iterations: u32) -> RunSpec {
@@ -61,43 +58,29 @@ async fn with_datasets(app: &TestApp, spec: RunSpec) -> pb::Run {
     run
 }
 
-async fn drive(app: &TestApp, run_id: &str) -> pb::Run {
-    let options = WorkerOptions {
-        server: app.server.grpc_url(),
-        run_id: run_id.to_string(),
-        env: None,
-        workers: 1,
-        batch_steps: 64,
-        name: "irl-test".into(),
-        token: Some(WORKER_TOKEN.into()),
-    };
-    tokio::time::timeout(
-        std::time::Duration::from_secs(120),
-        worker::run_workers(
-            options,
-            CancellationToken::new(),
-            Arc::new(WorkerStats::default()),
-        ),
-    )
-    .await
-    .expect("the run completes within the guard timeout")
-    .expect("the workers finish");
-    get_run(app, run_id).await
-}
-
-/// The run's newest policy version, with its weights.
-async fn newest_policy(app: &TestApp, run_id: &str) -> pb::Policy {
-    app.policies()
-        .get_policy(pb::GetPolicyRequest {
+/// The newest discriminator's rewards of `observations` (row-major states), from `Reward`.
+async fn newest_reward(app: &TestApp, run_id: &str, observations: Vec<f32>) -> pb::RewardResponse {
+    rewards(app)
+        .reward(pb::RewardRequest {
             run_id: run_id.to_string(),
-            known_version: 0,
+            observations,
+            actions: vec![],
             version: 0,
         })
         .await
-        .expect("policy")
+        .expect("reward")
         .into_inner()
-        .policy
-        .expect("weights")
+}
+
+async fn drive(app: &TestApp, run_id: &str) -> pb::Run {
+    drive_to_completion(
+        app,
+        run_id,
+        1,
+        "irl-test",
+        std::time::Duration::from_secs(120),
+    )
+    .await
 }
 
 fn final_return(run: &pb::Run) -> f64 {
@@ -396,16 +379,7 @@ async fn guitar_finds_the_way_round_that_filter_and_mm_miss() {
             .iter()
             .flat_map(|&s| maze.observation_of(s))
             .collect();
-        let answer = rewards(&app)
-            .reward(pb::RewardRequest {
-                run_id: run.id.clone(),
-                observations: probe,
-                actions: vec![],
-                version: 0,
-            })
-            .await
-            .expect("reward")
-            .into_inner();
+        let answer = newest_reward(&app, &run.id, probe).await;
         assert_eq!(answer.version, 2);
         assert_eq!(answer.rewards, [d.weights[goal], d.weights[maze.start()]]);
     }
@@ -551,16 +525,7 @@ async fn a_client_running_its_own_rl_with_reward_and_sample_resets_improves_the_
     // Its RL: the reward of every cell from Reward, reset states from GUITAR's mixture, and a
     // backward sweep over the sampled (t, state) pairs with the client's own simulator.
     let cells: Vec<f32> = (0..CELLS).flat_map(|s| maze.observation_of(s)).collect();
-    let reward = rewards(&app)
-        .reward(pb::RewardRequest {
-            run_id: run.id.clone(),
-            observations: cells,
-            actions: vec![],
-            version: 0,
-        })
-        .await
-        .expect("reward")
-        .into_inner();
+    let reward = newest_reward(&app, &run.id, cells).await;
     assert_eq!(reward.version, 1);
     let resets = rewards(&app)
         .sample_resets(pb::SampleResetsRequest {

@@ -51,17 +51,7 @@ async fn a_dagger_iteration_turns_committed_labels_into_a_new_policy_version() {
 
     // The refit policy reproduces the (linear) expert on a state it never saw.
     let probe = vec![0.1f32, -0.2, 0.3];
-    let acted = app
-        .policies()
-        .act(pb::ActRequest {
-            run_id: run.id.clone(),
-            version: 0,
-            observations: probe.clone(),
-            ..Default::default()
-        })
-        .await
-        .expect("act")
-        .into_inner();
+    let acted = act_newest(&app, &run.id, &probe).await;
     assert_eq!(acted.version, 2);
     let expected = linear_expert(&probe);
     for (got, want) in acted.actions[0].values.iter().zip(expected) {

@@ -288,21 +288,72 @@ pub async fn assert_acts_like(
     expert: impl Fn(&[f32]) -> [f32; 2],
     why: &str,
 ) {
-    let acted = app
-        .policies()
-        .act(pb::ActRequest {
-            run_id: run_id.to_string(),
-            version: 0,
-            observations: probe.to_vec(),
-            ..Default::default()
-        })
-        .await
-        .expect("act")
-        .into_inner();
+    let acted = act_newest(app, run_id, probe).await;
     for (got, want) in acted.actions[0].values.iter().zip(expert(probe)) {
         assert!(
             (got - want).abs() < 1e-3,
             "{why}: acted {got}, expected {want}"
         );
     }
+}
+
+/// Drives run `run_id` to completion with `workers` built-in workers (named `name` in the
+/// server's logs), failing the test after `guard`; returns the finished run.
+pub async fn drive_to_completion(
+    app: &TestApp,
+    run_id: &str,
+    workers: usize,
+    name: &str,
+    guard: Duration,
+) -> pb::Run {
+    let options = apprentice::worker::WorkerOptions {
+        server: app.server.grpc_url(),
+        run_id: run_id.to_string(),
+        env: None,
+        workers,
+        batch_steps: 64,
+        name: name.into(),
+        token: Some(WORKER_TOKEN.into()),
+    };
+    tokio::time::timeout(
+        guard,
+        apprentice::worker::run_workers(
+            options,
+            CancellationToken::new(),
+            Arc::new(apprentice::worker::WorkerStats::default()),
+        ),
+    )
+    .await
+    .expect("the run completes within the guard timeout")
+    .expect("the workers finish the run");
+    get_run(app, run_id).await
+}
+
+/// The run's newest policy version, with its weights.
+pub async fn newest_policy(app: &TestApp, run_id: &str) -> pb::Policy {
+    app.policies()
+        .get_policy(pb::GetPolicyRequest {
+            run_id: run_id.to_string(),
+            known_version: 0,
+            version: 0,
+        })
+        .await
+        .expect("get policy")
+        .into_inner()
+        .policy
+        .expect("weights")
+}
+
+/// The newest policy's actions in `observations` (row-major states), from `Policies.Act`.
+pub async fn act_newest(app: &TestApp, run_id: &str, observations: &[f32]) -> pb::ActResponse {
+    app.policies()
+        .act(pb::ActRequest {
+            run_id: run_id.to_string(),
+            version: 0,
+            observations: observations.to_vec(),
+            ..Default::default()
+        })
+        .await
+        .expect("act")
+        .into_inner()
 }
