@@ -10,8 +10,11 @@
 //!     where w_b is the weight of sample b's class (1 when no class weights are given).
 //! - [`inverse_frequency_weights`]: class weights that make every class present in the data
 //!   contribute equally to the cross-entropy.
+//! - [`Trainer`]: minibatch Adam for any [`Trainable`] network (the MLP and the CNN).
 //!
 //! All arithmetic is `f32`; sums over a minibatch (the loss value) are accumulated in `f64`.
+
+use std::marker::PhantomData;
 
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
@@ -510,6 +513,108 @@ pub(super) fn run_epoch<R: Rng + ?Sized>(
         sum += f64::from(loss) * rows.len() as f64;
     }
     Ok((sum / n as f64) as f32)
+}
+
+/// A network that minibatch Adam can train: its parameter tensors in a fixed order, and the
+/// gradient of a minibatch loss with respect to each of them, in the same order.
+pub trait Trainable {
+    /// The length of every parameter tensor.
+    fn param_sizes(&self) -> Vec<usize>;
+    /// Every parameter tensor as a flat mutable slice.
+    fn params_mut(&mut self) -> Vec<&mut [f32]>;
+    /// The minibatch loss against `targets` and its gradients.
+    fn loss_and_gradients(
+        &self,
+        x: &DMatrix<f32>,
+        targets: &Targets,
+    ) -> Result<(f32, Vec<Vec<f32>>), NnError>;
+}
+
+/// Minibatch Adam training of a network `N`. Holds only the optimiser state, so it serializes
+/// compactly and a later fit can continue (warm start) from where the last one stopped.
+#[derive(Serialize, Deserialize)]
+pub struct Trainer<N> {
+    adam: Adam,
+    #[serde(skip)]
+    network: PhantomData<fn() -> N>,
+}
+
+impl<N> Clone for Trainer<N> {
+    fn clone(&self) -> Self {
+        Trainer {
+            adam: self.adam.clone(),
+            network: PhantomData,
+        }
+    }
+}
+
+impl<N> std::fmt::Debug for Trainer<N> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Trainer").field("adam", &self.adam).finish()
+    }
+}
+
+impl<N> PartialEq for Trainer<N> {
+    fn eq(&self, other: &Self) -> bool {
+        self.adam == other.adam
+    }
+}
+
+impl<N: Trainable> Trainer<N> {
+    /// A trainer with fresh Adam state sized for `network`.
+    pub fn new(network: &N, config: AdamConfig) -> Self {
+        Trainer {
+            adam: Adam::new(config, &network.param_sizes()),
+            network: PhantomData,
+        }
+    }
+
+    /// One Adam step on one minibatch (one sample per row of `x`); returns the minibatch loss
+    /// before the step. Fails, leaving `network` unchanged, if the inputs or targets are
+    /// malformed, if the loss or a gradient is not finite, or if `network` is not the shape
+    /// this trainer was built for.
+    pub fn train_batch(
+        &mut self,
+        network: &mut N,
+        x: &DMatrix<f32>,
+        targets: Targets,
+    ) -> Result<f32, NnError> {
+        let (loss, grads) = network.loss_and_gradients(x, &targets)?;
+        self.apply(network, loss, grads)
+    }
+
+    /// The Adam step for gradients already computed (`loss` is the minibatch loss they come
+    /// from); fails, changing nothing, as [`Trainer::train_batch`] does.
+    pub(super) fn apply(
+        &mut self,
+        network: &mut N,
+        loss: f32,
+        grads: Vec<Vec<f32>>,
+    ) -> Result<f32, NnError> {
+        if !loss.is_finite() {
+            return Err(NnError::NonFinite("minibatch loss"));
+        }
+        let mut params = network.params_mut();
+        let grads: Vec<&[f32]> = grads.iter().map(Vec::as_slice).collect();
+        self.adam.step(&mut params, &grads)?;
+        Ok(loss)
+    }
+
+    /// One epoch: the rows of `x` and `targets` in a random order drawn from `rng`, one
+    /// [`Trainer::train_batch`] per `batch_size` rows. Returns the mean minibatch loss
+    /// (weighted by minibatch size).
+    pub fn train_epoch<R: Rng + ?Sized>(
+        &mut self,
+        network: &mut N,
+        x: &DMatrix<f32>,
+        targets: Targets,
+        batch_size: usize,
+        rng: &mut R,
+    ) -> Result<f32, NnError> {
+        run_epoch(x, &targets, batch_size, rng, |xb, tb| {
+            self.train_batch(network, xb, tb)
+        })
+    }
 }
 
 #[cfg(test)]

@@ -25,11 +25,11 @@
 //! Weights start He-uniform (fan-in k·k·C for a convolution), biases at zero.
 
 use nalgebra::DMatrix;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::adam::{loss_and_gradient, run_epoch, Adam, AdamConfig, NnError, Targets};
+use super::adam::{loss_and_gradient, NnError, Targets, Trainable, Trainer};
 use super::mlp::{check_vector, relu_backward, relu_in_place, Dense};
 
 /// The largest image side accepted, to keep sizes far from overflow.
@@ -533,7 +533,7 @@ impl Cnn {
 
     /// The minibatch loss and its gradient with respect to every parameter tensor, in the order
     /// conv₁ W, b, conv₂ W, b, dense W, b, output W, b (each flattened column-major).
-    fn loss_and_gradients(
+    fn minibatch_gradients(
         &self,
         x: &DMatrix<f32>,
         targets: &Targets,
@@ -576,81 +576,37 @@ impl Cnn {
         .collect();
         Ok((loss, grads))
     }
+}
 
+/// Minibatch Adam training of a [`Cnn`].
+pub type CnnTrainer = Trainer<Cnn>;
+
+impl Trainable for Cnn {
     fn param_sizes(&self) -> Vec<usize> {
         self.layers().iter().flat_map(|l| l.param_sizes()).collect()
     }
-}
 
-/// Minibatch Adam training of a [`Cnn`]; like [`super::mlp::MlpTrainer`], it holds only the
-/// optimiser state and serializes, so training can resume across fits.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CnnTrainer {
-    adam: Adam,
-}
-
-impl CnnTrainer {
-    /// A trainer with fresh Adam state sized for `cnn`.
-    pub fn new(cnn: &Cnn, config: AdamConfig) -> Self {
-        CnnTrainer {
-            adam: Adam::new(config, &cnn.param_sizes()),
-        }
-    }
-
-    /// The optimiser state.
-    pub fn adam(&self) -> &Adam {
-        &self.adam
-    }
-
-    /// Mutable access to the optimiser, for example to change the learning rate.
-    pub fn adam_mut(&mut self) -> &mut Adam {
-        &mut self.adam
-    }
-
-    /// One Adam step on one minibatch (one observation per row of `x`); returns the minibatch
-    /// loss before the step. Fails, leaving `cnn` unchanged, if the inputs or targets are
-    /// malformed, if the loss or a gradient is not finite, or if `cnn` is not the shape this
-    /// trainer was built for.
-    pub fn train_batch(
-        &mut self,
-        cnn: &mut Cnn,
-        x: &DMatrix<f32>,
-        targets: Targets,
-    ) -> Result<f32, NnError> {
-        let (loss, grads) = cnn.loss_and_gradients(x, &targets)?;
-        if !loss.is_finite() {
-            return Err(NnError::NonFinite("minibatch loss"));
-        }
-        let mut params: Vec<&mut [f32]> = cnn
-            .layers_mut()
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        self.layers_mut()
             .into_iter()
             .flat_map(Dense::params_mut)
-            .collect();
-        let grads: Vec<&[f32]> = grads.iter().map(Vec::as_slice).collect();
-        self.adam.step(&mut params, &grads)?;
-        Ok(loss)
+            .collect()
     }
 
-    /// One epoch: the rows of `x` and `targets` in a random order drawn from `rng`, one
-    /// [`CnnTrainer::train_batch`] per `batch_size` rows. Returns the mean minibatch loss
-    /// (weighted by minibatch size).
-    pub fn train_epoch<R: Rng + ?Sized>(
-        &mut self,
-        cnn: &mut Cnn,
+    fn loss_and_gradients(
+        &self,
         x: &DMatrix<f32>,
-        targets: Targets,
-        batch_size: usize,
-        rng: &mut R,
-    ) -> Result<f32, NnError> {
-        run_epoch(x, &targets, batch_size, rng, |xb, tb| {
-            self.train_batch(cnn, xb, tb)
-        })
+        targets: &Targets,
+    ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
+        self.minibatch_gradients(x, targets)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learn::adam::AdamConfig;
+    use rand::Rng;
 
     fn random_matrix(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> DMatrix<f32> {
         DMatrix::from_fn(rows, cols, |_, _| rng.gen_range(0.0..1.0))

@@ -19,7 +19,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::adam::{loss_and_gradient, run_epoch, Adam, AdamConfig, NnError, Targets};
+use super::adam::{loss_and_gradient, NnError, Targets, Trainable, Trainer};
 
 /// Below this size in any dimension nalgebra's `gemm` does not call `sgemm` but loops over
 /// columns; for such shapes a product of the form Aᵀ·B is faster as column dot products.
@@ -431,17 +431,8 @@ impl Mlp {
     }
 
     /// The minibatch loss and its gradient with respect to every parameter tensor, in the order
-    /// W₁, b₁, W₂, b₂, … (each flattened column-major, as [`Dense::params_mut`] gives them).
-    fn loss_and_gradients(
-        &self,
-        x: &DMatrix<f32>,
-        targets: &Targets,
-    ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
-        self.gradients_of(x, |outputs| loss_and_gradient(outputs, targets))
-    }
-
-    /// The minibatch loss and its parameter gradients (as [`Mlp::loss_and_gradients`]) for a
-    /// loss the caller computes from the outputs: `loss` maps the batch's outputs (batch ×
+    /// W₁, b₁, W₂, b₂, … (each flattened column-major, as [`Dense::params_mut`] gives them),
+    /// for a loss the caller computes from the outputs: `loss` maps the batch's outputs (batch ×
     /// outputs) to the loss and ∂loss/∂outputs of the same shape.
     pub(crate) fn gradients_of(
         &self,
@@ -470,54 +461,33 @@ impl Mlp {
         }
         Ok((loss, grads))
     }
+}
 
+/// Minibatch Adam training of an [`Mlp`].
+pub type MlpTrainer = Trainer<Mlp>;
+
+impl Trainable for Mlp {
     fn param_sizes(&self) -> Vec<usize> {
         self.layers.iter().flat_map(Dense::param_sizes).collect()
     }
-}
 
-/// Minibatch Adam training of an [`Mlp`]. Holds only the optimiser state, so it serializes
-/// compactly and a later fit can continue (warm start) from where the last one stopped.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct MlpTrainer {
-    adam: Adam,
-}
-
-impl MlpTrainer {
-    /// A trainer with fresh Adam state sized for `mlp`.
-    pub fn new(mlp: &Mlp, config: AdamConfig) -> Self {
-        MlpTrainer {
-            adam: Adam::new(config, &mlp.param_sizes()),
-        }
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        self.layers.iter_mut().flat_map(Dense::params_mut).collect()
     }
 
-    /// The optimiser state.
-    pub fn adam(&self) -> &Adam {
-        &self.adam
-    }
-
-    /// Mutable access to the optimiser, for example to change the learning rate.
-    pub fn adam_mut(&mut self) -> &mut Adam {
-        &mut self.adam
-    }
-
-    /// One Adam step on one minibatch (one sample per row of `x`); returns the minibatch loss
-    /// before the step. Fails, leaving `mlp` unchanged, if the inputs or targets are malformed,
-    /// if the loss or a gradient is not finite, or if `mlp` is not the shape this trainer was
-    /// built for.
-    pub fn train_batch(
-        &mut self,
-        mlp: &mut Mlp,
+    fn loss_and_gradients(
+        &self,
         x: &DMatrix<f32>,
-        targets: Targets,
-    ) -> Result<f32, NnError> {
-        let (loss, grads) = mlp.loss_and_gradients(x, &targets)?;
-        self.apply(mlp, loss, grads)
+        targets: &Targets,
+    ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
+        self.gradients_of(x, |outputs| loss_and_gradient(outputs, targets))
     }
+}
 
+impl Trainer<Mlp> {
     /// One Adam step on one minibatch for a loss the caller computes from the network's
     /// outputs (see [`Mlp::gradients_of`]); returns the loss before the step. Fails, leaving
-    /// `mlp` unchanged, as [`MlpTrainer::train_batch`] does.
+    /// `mlp` unchanged, as [`Trainer::train_batch`] does.
     pub fn train_batch_with(
         &mut self,
         mlp: &mut Mlp,
@@ -526,33 +496,6 @@ impl MlpTrainer {
     ) -> Result<f32, NnError> {
         let (loss, grads) = mlp.gradients_of(x, loss)?;
         self.apply(mlp, loss, grads)
-    }
-
-    fn apply(&mut self, mlp: &mut Mlp, loss: f32, grads: Vec<Vec<f32>>) -> Result<f32, NnError> {
-        if !loss.is_finite() {
-            return Err(NnError::NonFinite("minibatch loss"));
-        }
-        let mut params: Vec<&mut [f32]> =
-            mlp.layers.iter_mut().flat_map(Dense::params_mut).collect();
-        let grads: Vec<&[f32]> = grads.iter().map(Vec::as_slice).collect();
-        self.adam.step(&mut params, &grads)?;
-        Ok(loss)
-    }
-
-    /// One epoch: the rows of `x` and `targets` in a random order drawn from `rng`, one
-    /// [`MlpTrainer::train_batch`] per `batch_size` rows. Returns the mean minibatch loss
-    /// (weighted by minibatch size).
-    pub fn train_epoch<R: Rng + ?Sized>(
-        &mut self,
-        mlp: &mut Mlp,
-        x: &DMatrix<f32>,
-        targets: Targets,
-        batch_size: usize,
-        rng: &mut R,
-    ) -> Result<f32, NnError> {
-        run_epoch(x, &targets, batch_size, rng, |xb, tb| {
-            self.train_batch(mlp, xb, tb)
-        })
     }
 }
 
@@ -617,6 +560,7 @@ impl InputStats {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learn::adam::AdamConfig;
 
     fn random_matrix(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> DMatrix<f32> {
         DMatrix::from_fn(rows, cols, |_, _| rng.gen_range(-1.0..1.0))
