@@ -169,15 +169,7 @@ async fn follow(
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    for suffix in ["", "-wal", "-shm"] {
-        let path = args
-            .data_dir
-            .join(format!("{}{suffix}", crate::store::DATABASE_FILE));
-        if path.exists() {
-            std::fs::remove_file(&path)
-                .with_context(|| format!("removing the old demo database {}", path.display()))?;
-        }
-    }
+    crate::store::remove_database(&args.data_dir)?;
     let shutdown = CancellationToken::new();
     // The demo runs with access control on, as a deployment should: an admin token creates
     // the runs, a worker token streams the rollouts.

@@ -508,15 +508,7 @@ async fn run_one(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<
 
 /// Runs every trial to completion on one server, `args.parallel` at a time.
 async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result<Vec<Outcome>> {
-    for suffix in ["", "-wal", "-shm"] {
-        let path = args
-            .data_dir
-            .join(format!("{}{suffix}", crate::store::DATABASE_FILE));
-        if path.exists() {
-            std::fs::remove_file(&path)
-                .with_context(|| format!("removing the old database {}", path.display()))?;
-        }
-    }
+    crate::store::remove_database(&args.data_dir)?;
     let shutdown = CancellationToken::new();
     let (tokens, generated) = crate::auth::Tokens::generate();
     let server = server::start(

@@ -293,9 +293,9 @@ fn dense_json(layer: &crate::proto::DenseLayer) -> serde_json::Value {
     })
 }
 
-fn mlp_json(p: &crate::proto::MlpPart, kind: &str) -> serde_json::Value {
+fn mlp_json(p: &crate::proto::MlpPart) -> serde_json::Value {
     serde_json::json!({
-        "kind": kind,
+        "kind": "mlp",
         "layers": p.layers.iter().map(dense_json).collect::<Vec<_>>(),
         "input_mean": p.input_mean,
         "input_scale": p.input_scale,
@@ -316,10 +316,10 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
                 "features": p.features,
                 "weights": p.weights,
             }),
-            Some(PartKind::Mlp(p)) => mlp_json(p, "mlp"),
+            Some(PartKind::Mlp(p)) => mlp_json(p),
             Some(PartKind::Beta(p)) => serde_json::json!({
                 "kind": "beta",
-                "network": p.network.as_ref().map(|n| mlp_json(n, "mlp")),
+                "network": p.network.as_ref().map(mlp_json),
                 "low": p.low,
                 "high": p.high,
             }),

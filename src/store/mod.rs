@@ -30,6 +30,19 @@ const ROWS_PER_INSERT: usize = 1000;
 /// The database file inside the data folder.
 pub const DATABASE_FILE: &str = "apprentice.sqlite";
 
+/// Deletes the database in `data_dir` with its WAL and shared-memory files, for commands that
+/// start from an empty store each time (the demo, the experiments).
+pub fn remove_database(data_dir: &Path) -> anyhow::Result<()> {
+    for suffix in ["", "-wal", "-shm"] {
+        let path = data_dir.join(format!("{DATABASE_FILE}{suffix}"));
+        if path.exists() {
+            std::fs::remove_file(&path)
+                .with_context(|| format!("removing the old database {}", path.display()))?;
+        }
+    }
+    Ok(())
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
     /// The batch's steps do not move forward from the session's last committed step.
