@@ -25,8 +25,9 @@ import json
 import os
 import secrets
 import sys
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Optional
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -40,7 +41,7 @@ def expert(observation: np.ndarray) -> int:
     return int(0.5 * x + 1.0 * x_dot + 20.0 * theta + 3.0 * theta_dot > 0.0)
 
 
-def evaluate(policy, episodes: int = 10, seed: int = 1000) -> list[float]:
+def evaluate(policy: Callable[[np.ndarray], int | np.ndarray], episodes: int = 10, seed: int = 1000) -> list[float]:
     """Returns of ``episodes`` seeded CartPole-v1 episodes driven by ``policy(obs) -> action``
     alone (a :class:`LocalPolicy`, or the expert)."""
     env = gym.make("CartPole-v1")
@@ -85,12 +86,12 @@ class Result:
 
 def run_dagger(
     admin: Client,
-    worker: Optional[Client] = None,
+    worker: Client | None = None,
     iterations: int = 6,
     episodes_per_iteration: int = 2,
     evaluation_episodes: int = 10,
     seed: int = 1,
-    learner: Optional[dict] = None,
+    learner: dict[str, Any] | None = None,
     verbose: bool = False,
 ) -> Result:
     """Creates the run, runs the Python worker until the run completes, then evaluates every
@@ -143,7 +144,7 @@ def print_table(result: Result) -> None:
         )
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--address", default=os.environ.get("APPRENTICE_ADDRESS", "127.0.0.1:50051"))
     parser.add_argument("--token", default=os.environ.get("APPRENTICE_TOKEN"), help="an admin token")
@@ -177,8 +178,15 @@ def main(argv: Optional[list[str]] = None) -> int:
         if server is not None:
             server.stop()
     if args.json:
-        print(json.dumps({"run_id": result.run_id, "expert_return": result.expert_return,
-                          "iterations": [asdict(r) for r in result.iterations]}))
+        print(
+            json.dumps(
+                {
+                    "run_id": result.run_id,
+                    "expert_return": result.expert_return,
+                    "iterations": [asdict(r) for r in result.iterations],
+                }
+            )
+        )
     else:
         print_table(result)
     return 0

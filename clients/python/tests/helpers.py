@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import json
 import urllib.request
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -17,9 +18,9 @@ from apprentice_client import types as pb
 def run_to_completion(
     admin: Client,
     worker_client: Client,
-    spec: dict,
+    spec: dict[str, Any],
     env: Any,
-    expert: Optional[Callable],
+    expert: Callable[[np.ndarray], Any] | None,
     **worker_options: Any,
 ) -> tuple[pb.Run, WorkerStats]:
     """Creates the run, drives it with one Python worker until it completes, returns the
@@ -30,23 +31,24 @@ def run_to_completion(
     return admin.get_run(run.id), stats
 
 
-def http_policy(server: LocalServer, token: str, run_id: str, version: int = 0) -> dict:
+def http_policy(server: LocalServer, token: str, run_id: str, version: int = 0) -> dict[str, Any]:
     """``GET /v1/runs/{id}/policy`` as JSON."""
     url = f"{server.http_url}/v1/runs/{run_id}/policy" + (f"?version={version}" if version else "")
     request = urllib.request.Request(url, headers={"authorization": f"Bearer {token}"})
     with urllib.request.urlopen(request, timeout=10) as response:
-        return json.load(response)
+        policy: dict[str, Any] = json.load(response)
+        return policy
 
 
-class BrightSide(gym.Env):
+class BrightSide(gym.Env[np.ndarray, np.int64]):
     """An 11 x 11 grayscale image plus one extra value; action 1 when the right half is the
     brighter one. For the CNN learner."""
 
     side = 11
-    metadata: dict = {}
+    metadata: dict[str, Any] = {}  # noqa: RUF012 (gym.Env declares it an instance attribute)
 
     def __init__(self, horizon: int = 40) -> None:
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (self.side * self.side + 1,), np.float32)
+        self.observation_space: gym.spaces.Box = gym.spaces.Box(0.0, 1.0, (self.side * self.side + 1,), np.float32)
         self.action_space = gym.spaces.Discrete(2)
         self.horizon = horizon
 
@@ -55,13 +57,15 @@ class BrightSide(gym.Env):
         image[:, : self.side // 2] *= self.np_random.uniform(0.5, 1.5)
         return np.concatenate([image.ravel(), [self.np_random.random()]]).astype(np.float32)
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self.t = 0
         self.obs = self._observe()
         return self.obs, {}
 
-    def step(self, action):
+    def step(self, action: np.int64) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.t += 1
         self.obs = self._observe()
         return self.obs, 0.0, False, self.t >= self.horizon, {}
@@ -73,26 +77,28 @@ def bright_side_expert(observation: np.ndarray) -> int:
     return int(image[:, side // 2 + 1 :].mean() > image[:, : side // 2].mean())
 
 
-class Reach(gym.Env):
+class Reach(gym.Env[np.ndarray, np.ndarray]):
     """The server's built-in ``reach`` as a gymnasium environment: a point in [-1, 1]^2 starts
     near (-0.6, -0.6), each action in [-1, 1]^2 moves it by 0.1 * action, each step pays minus
     the distance to the goal (0.8, 0.8); 40 steps."""
 
     goal = np.array([0.8, 0.8])
-    metadata: dict = {}
+    metadata: dict[str, Any] = {}  # noqa: RUF012 (gym.Env declares it an instance attribute)
 
     def __init__(self, horizon: int = 40) -> None:
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.horizon = horizon
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self.t = 0
         self.position = np.array([-0.6, -0.6]) + self.np_random.uniform(-0.2, 0.2, 2)
         return self.position.astype(np.float32), {}
 
-    def step(self, action):
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.t += 1
         velocity = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         self.position = np.clip(self.position + 0.1 * velocity, -1.0, 1.0)

@@ -3,39 +3,60 @@ aggregated) the way the server expects it, as the iteration summaries show."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 
+from apprentice_client import Client
 from conftest import cartpole_expert, pendulum_expert
 from helpers import run_to_completion
 
 CARTPOLE = {"observation_dim": 4, "action_space": {"discrete": {"n": 2}}, "learner": {"kind": "logistic"}}
 
 
-def spec(algorithm: str, **fields) -> dict:
-    return {"name": f"algo-{algorithm}", "algorithm": algorithm, "quota": {"episodes": 2}, "iterations": 3, "seed": 4, **CARTPOLE, **fields}
+def spec(algorithm: str, **fields: Any) -> dict[str, Any]:
+    return {
+        "name": f"algo-{algorithm}",
+        "algorithm": algorithm,
+        "quota": {"episodes": 2},
+        "iterations": 3,
+        "seed": 4,
+        **CARTPOLE,
+        **fields,
+    }
 
 
-def test_behaviour_cloning_lets_the_expert_drive_every_iteration(admin, worker_client):
+def test_behaviour_cloning_lets_the_expert_drive_every_iteration(admin: Client, worker_client: Client) -> None:
     run, stats = run_to_completion(admin, worker_client, spec("bc"), gym.make("CartPole-v1"), cartpole_expert)
     assert [s.beta for s in run.iterations] == [1.0, 1.0, 1.0]
     assert all(r.expert_steps == r.steps == r.aggregated_steps for r in stats.records)
     assert all(s.labeled_steps == s.steps for s in run.iterations)
 
 
-def test_dagger_with_a_constant_beta_mixes_expert_and_learner(admin, worker_client):
+def test_dagger_with_a_constant_beta_mixes_expert_and_learner(admin: Client, worker_client: Client) -> None:
     run, stats = run_to_completion(
-        admin, worker_client, spec("dagger", beta={"kind": "constant", "beta": 0.5}), gym.make("CartPole-v1"), cartpole_expert
+        admin,
+        worker_client,
+        spec("dagger", beta={"kind": "constant", "beta": 0.5}),
+        gym.make("CartPole-v1"),
+        cartpole_expert,
     )
     share = sum(r.expert_steps for r in stats.records) / stats.steps
     assert 0.4 < share < 0.6, share
     assert all(s.labeled_steps == s.steps for s in run.iterations)
 
 
-def test_forward_training_labels_only_its_block_and_ends_the_episode_there(admin, worker_client):
+def test_forward_training_labels_only_its_block_and_ends_the_episode_there(
+    admin: Client, worker_client: Client
+) -> None:
     k = 30
-    run, stats = run_to_completion(
-        admin, worker_client, spec("forward", options={"forward_steps_per_part": k}), gym.make("CartPole-v1"), cartpole_expert
+    run, _stats = run_to_completion(
+        admin,
+        worker_client,
+        spec("forward", options={"forward_steps_per_part": k}),
+        gym.make("CartPole-v1"),
+        cartpole_expert,
     )
     for summary in run.iterations:
         # Two episodes per iteration, each labeled on its block of k steps only.
@@ -45,8 +66,8 @@ def test_forward_training_labels_only_its_block_and_ends_the_episode_there(admin
     assert policy.structure == "per_timestep" and len(policy.parts) == 3
 
 
-def test_hg_dagger_aggregates_only_the_experts_takeovers(admin, worker_client):
-    run, stats = run_to_completion(
+def test_hg_dagger_aggregates_only_the_experts_takeovers(admin: Client, worker_client: Client) -> None:
+    run, _stats = run_to_completion(
         admin,
         worker_client,
         spec("hg_dagger"),
@@ -63,11 +84,13 @@ def test_hg_dagger_aggregates_only_the_experts_takeovers(admin, worker_client):
     assert all(s.labeled_steps < s.steps for s in later), [(s.labeled_steps, s.steps) for s in later]
 
 
-def test_query_efficient_asks_where_the_ensemble_disagrees(admin, worker_client):
-    run, stats = run_to_completion(
+def test_query_efficient_asks_where_the_ensemble_disagrees(admin: Client, worker_client: Client) -> None:
+    run, _stats = run_to_completion(
         admin,
         worker_client,
-        spec("query_efficient", ensemble=3, quota={"episodes": 3}, options={"query_fraction": 0.2, "query_window": 200}),
+        spec(
+            "query_efficient", ensemble=3, quota={"episodes": 3}, options={"query_fraction": 0.2, "query_window": 200}
+        ),
         gym.make("CartPole-v1"),
         cartpole_expert,
     )
@@ -76,7 +99,7 @@ def test_query_efficient_asks_where_the_ensemble_disagrees(admin, worker_client)
     assert 0.0 < asked < 0.5, asked
 
 
-def test_dart_executes_the_expert_with_the_fitted_noise(admin, worker_client):
+def test_dart_executes_the_expert_with_the_fitted_noise(admin: Client, worker_client: Client) -> None:
     pendulum = {
         "observation_dim": 3,
         "action_space": {"continuous": {"low": [-2.0], "high": [2.0]}},
@@ -93,11 +116,11 @@ def test_dart_executes_the_expert_with_the_fitted_noise(admin, worker_client):
     policy = worker_client.get_policy(run.id, version=2)
     assert policy.expert_noise.shape == (1,) and policy.expert_noise[0] > 0
     rng = np.random.default_rng(0)
-    noisy = [float(policy.perturb_expert(np.array([0.5], np.float32), rng)[0]) for _ in range(200)]
+    noisy = [float(np.asarray(policy.perturb_expert(np.array([0.5], np.float32), rng))[0]) for _ in range(200)]
     assert np.std(noisy) > 0 and all(-2.0 <= v <= 2.0 for v in noisy)
 
 
-def test_two_workers_share_a_run_and_every_step_counts_once(admin, worker_client):
+def test_two_workers_share_a_run_and_every_step_counts_once(admin: Client, worker_client: Client) -> None:
     import threading
 
     from apprentice_client import Worker
@@ -116,9 +139,11 @@ def test_two_workers_share_a_run_and_every_step_counts_once(admin, worker_client
     assert [s.iteration for s in finished.iterations] == [1, 2, 3]
 
 
-def test_a_worker_for_a_completed_run_returns_at_once(admin, worker_client):
+def test_a_worker_for_a_completed_run_returns_at_once(admin: Client, worker_client: Client) -> None:
     from apprentice_client import Worker
 
-    run, _ = run_to_completion(admin, worker_client, spec("dagger", iterations=1), gym.make("CartPole-v1"), cartpole_expert)
+    run, _ = run_to_completion(
+        admin, worker_client, spec("dagger", iterations=1), gym.make("CartPole-v1"), cartpole_expert
+    )
     stats = Worker(worker_client, run.id, gym.make("CartPole-v1"), cartpole_expert).run()
     assert stats.completed and stats.episodes == 0

@@ -3,11 +3,15 @@ the learner's rollouts through the Python worker, and read the learned reward.""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-from apprentice_client import Conflict, InvalidArgument, Transition, Worker
+from apprentice_client import Client, Conflict, InvalidArgument, Transition, Worker
+from apprentice_client import types as pb
 from apprentice_client.client import DATASET_KINDS
 from conftest import cartpole_expert
 
@@ -23,25 +27,30 @@ GUITAR_RUN = {
 }
 
 
-def record(policy, episodes: int, seed: int, horizon: int) -> list[Transition]:
+def record(policy: Callable[[np.ndarray], int], episodes: int, seed: int, horizon: int) -> list[Transition]:
     """Episodes of CartPole-v1 under ``policy``, with the simulator's state."""
     env = gym.make("CartPole-v1")
+    cartpole = env.unwrapped
+    assert isinstance(cartpole, CartPoleEnv)
     transitions = []
     for episode in range(episodes):
         observation, _ = env.reset(seed=seed + episode)
         for t in range(horizon):
             action = policy(observation)
-            transitions.append(
-                Transition(episode, t, observation.tolist(), action, list(env.unwrapped.state))
-            )
+            assert cartpole.state is not None
+            transitions.append(Transition(episode, t, observation.tolist(), action, list(cartpole.state)))
             observation, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
                 break
     return transitions
 
 
+#: The expert's and the offline transitions.
+Datasets = tuple[list[Transition], list[Transition]]
+
+
 @pytest.fixture(scope="module")
-def data():
+def data() -> Datasets:
     rng = np.random.default_rng(0)
     expert = record(cartpole_expert, episodes=6, seed=100, horizon=100)
     offline = record(lambda obs: int(rng.integers(2)), episodes=20, seed=200, horizon=100)
@@ -49,7 +58,7 @@ def data():
 
 
 @pytest.fixture(scope="module")
-def run(admin, data):
+def run(admin: Client, data: Datasets) -> pb.Run:
     run = admin.create_run(GUITAR_RUN)
     expert, offline = data
     info = admin.upload_dataset(run.id, "demos", "expert", expert, chunk_size=200)
@@ -58,7 +67,7 @@ def run(admin, data):
     return run
 
 
-def test_datasets_are_listed_and_bad_uploads_name_the_field(admin, run, data):
+def test_datasets_are_listed_and_bad_uploads_name_the_field(admin: Client, run: pb.Run, data: Datasets) -> None:
     expert, _ = data
     assert [(d.name, d.transitions) for d in admin.list_datasets(run.id)] == [
         ("demos", len(expert)),
@@ -74,12 +83,12 @@ def test_datasets_are_listed_and_bad_uploads_name_the_field(admin, run, data):
     assert [d.name for d in admin.list_datasets(run.id)] == ["demos", "wander"]
 
 
-def test_sample_resets_draws_from_the_pools(worker_client, run, data):
+def test_sample_resets_draws_from_the_pools(worker_client: Client, run: pb.Run, data: Datasets) -> None:
     expert, offline = data
-    expert_states = {tuple(np.float32(t.observation)) for t in expert}
+    expert_states = {tuple(np.asarray(t.observation, dtype=np.float32)) for t in expert}
     drawn = worker_client.sample_resets(run.id, 500, "expert", seed=1)
     assert len(drawn.states) == 500
-    assert all(tuple(np.float32(s.observation)) in expert_states for s in drawn.states)
+    assert all(tuple(np.asarray(s.observation, dtype=np.float32)) in expert_states for s in drawn.states)
     assert all(s.source == DATASET_KINDS["expert"] for s in drawn.states)
     # The simulator state travels with each state (here CartPole's own state).
     assert all(np.allclose(s.simulator_state, s.observation) for s in drawn.states)
@@ -96,7 +105,9 @@ def test_sample_resets_draws_from_the_pools(worker_client, run, data):
     assert caught.value.field == "n"
 
 
-def test_the_reward_player_learns_from_the_python_workers_rollouts(admin, worker_client, run, data):
+def test_the_reward_player_learns_from_the_python_workers_rollouts(
+    admin: Client, worker_client: Client, run: pb.Run, data: Datasets
+) -> None:
     # Before any rollout: version 0, the zero reward.
     version, rewards = worker_client.reward(run.id, [[0.1, 0.2, 0.3, 0.4]])
     assert version == 0 and rewards.tolist() == [0.0]

@@ -3,11 +3,14 @@ every policy structure, part kind, feature map and action space."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
 
-from apprentice_client import LocalPolicy
+from apprentice_client import Client, LocalPolicy, LocalServer
 from conftest import ADMIN_TOKEN, cartpole_expert, pendulum_expert
 from helpers import BrightSide, bright_side_expert, http_policy, run_to_completion
 
@@ -17,19 +20,34 @@ RFF = {"kind": "random_fourier", "features": 32, "bandwidth": 1.5, "seed": 7}
 SMALL_MLP = {"kind": "mlp", "hidden": [16, 16], "epochs": 5}
 
 # name -> (environment, expert, spec fields, the structure and part kind it publishes)
-CASES = {
+CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
     "discrete-linear": ("cartpole", {"learner": {"kind": "logistic"}}, "single", "linear"),
     "discrete-linear-rff": ("cartpole", {"learner": {"kind": "logistic"}, "feature_map": RFF}, "single", "linear"),
     "discrete-mlp": ("cartpole", {"learner": SMALL_MLP}, "single", "mlp"),
     "continuous-linear": ("pendulum", {"learner": {"kind": "ridge", "lambda": 0.1}}, "single", "linear"),
-    "continuous-linear-rff": ("pendulum", {"learner": {"kind": "ridge", "lambda": 0.1}, "feature_map": RFF}, "single", "linear"),
+    "continuous-linear-rff": (
+        "pendulum",
+        {"learner": {"kind": "ridge", "lambda": 0.1}, "feature_map": RFF},
+        "single",
+        "linear",
+    ),
     "continuous-mlp": ("pendulum", {"learner": SMALL_MLP}, "single", "mlp"),
     "discrete-ensemble": ("cartpole", {"learner": {"kind": "logistic"}, "ensemble": 3}, "ensemble", "linear"),
     "continuous-ensemble-mlp": ("pendulum", {"learner": SMALL_MLP, "ensemble": 3}, "ensemble", "mlp"),
-    "discrete-mixture": ("cartpole", {"algorithm": "smile", "learner": {"kind": "logistic"}, "iterations": 3}, "mixture", "linear"),
+    "discrete-mixture": (
+        "cartpole",
+        {"algorithm": "smile", "learner": {"kind": "logistic"}, "iterations": 3},
+        "mixture",
+        "linear",
+    ),
     "continuous-per-timestep": (
         "pendulum",
-        {"algorithm": "forward", "learner": {"kind": "ridge"}, "iterations": 3, "options": {"forward_steps_per_part": 20}},
+        {
+            "algorithm": "forward",
+            "learner": {"kind": "ridge"},
+            "iterations": 3,
+            "options": {"forward_steps_per_part": 20},
+        },
         "per_timestep",
         "linear",
     ),
@@ -42,13 +60,17 @@ CASES = {
 }
 
 
-def environment(name: str):
+def environment(name: str) -> tuple[gym.Env[Any, Any], Callable[[np.ndarray], Any], dict[str, Any]]:
     if name == "cartpole":
         return gym.make("CartPole-v1"), cartpole_expert, CARTPOLE
     if name == "pendulum":
         return gym.make("Pendulum-v1"), pendulum_expert, PENDULUM
     env = BrightSide()
-    return env, bright_side_expert, {"observation_dim": env.observation_space.shape[0], "action_space": {"discrete": {"n": 2}}}
+    return (
+        env,
+        bright_side_expert,
+        {"observation_dim": env.observation_space.shape[0], "action_space": {"discrete": {"n": 2}}},
+    )
 
 
 def probe_states(name: str, rng: np.random.Generator, n: int = 200) -> np.ndarray:
@@ -62,7 +84,9 @@ def probe_states(name: str, rng: np.random.Generator, n: int = 200) -> np.ndarra
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_local_inference_equals_remote_act(case, server, admin, worker_client):
+def test_local_inference_equals_remote_act(
+    case: str, server: LocalServer, admin: Client, worker_client: Client
+) -> None:
     env_name, fields, structure, part_kind = CASES[case]
     env, expert, dims = environment(env_name)
     spec = {
@@ -91,7 +115,9 @@ def test_local_inference_equals_remote_act(case, server, admin, worker_client):
             # The server's convolutions are BLAS products: equal up to float32 rounding.
             assert np.mean(local == remote) >= 0.98, f"t={t} draw={draw}"
         else:
-            assert np.array_equal(local, remote), f"t={t} draw={draw}: {local[local != remote][:5]} vs {remote[local != remote][:5]}"
+            assert np.array_equal(local, remote), (
+                f"t={t} draw={draw}: {local[local != remote][:5]} vs {remote[local != remote][:5]}"
+            )
         # One state at a time gives the same as the batch.
         assert np.array_equal(np.asarray(policy.act(states[0], t=t, draw=draw)), local[0])
 
@@ -100,9 +126,11 @@ def test_local_inference_equals_remote_act(case, server, admin, worker_client):
     assert np.array_equal(from_json.act_batch(states, t=25, draw=0.35), policy.act_batch(states, t=25, draw=0.35))
 
 
-def test_the_initial_policy_acts_like_the_server(admin, worker_client):
+def test_the_initial_policy_acts_like_the_server(admin: Client, worker_client: Client) -> None:
     """Version 1, before any data: all weights zero (action 0, or the clipped 0)."""
-    run = admin.create_run({"name": "initial", "algorithm": "dagger", "quota": {"episodes": 1}, "iterations": 1, **PENDULUM})
+    run = admin.create_run(
+        {"name": "initial", "algorithm": "dagger", "quota": {"episodes": 1}, "iterations": 1, **PENDULUM}
+    )
     policy = worker_client.get_policy(run.id)
     states = probe_states("pendulum", np.random.default_rng(0), 20)
     assert policy.version == 1

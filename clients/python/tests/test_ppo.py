@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from apprentice_client import BetaPart, LocalPolicy, Transition, Worker
+from apprentice_client import BetaPart, Client, LocalPolicy, LocalServer, Transition, Worker
 from conftest import ADMIN_TOKEN
 from helpers import Reach, http_policy, reach_expert
 
@@ -38,7 +38,9 @@ def record(episodes: int, noise: float, seed: int) -> list[Transition]:
     return transitions
 
 
-def test_ppo_publishes_a_beta_policy_that_acts_locally_as_on_the_server(server, admin, worker_client):
+def test_ppo_publishes_a_beta_policy_that_acts_locally_as_on_the_server(
+    server: LocalServer, admin: Client, worker_client: Client
+) -> None:
     run = admin.create_run(REACH_GUITAR)
     assert admin.get_run(run.id).spec.irl.ppo.steps_per_update == 256
     admin.upload_dataset(run.id, "expert", "expert", record(5, 0.0, 1))

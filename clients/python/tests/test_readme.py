@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from apprentice_client import LocalServer
 from conftest import ADMIN_TOKEN
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -22,11 +23,11 @@ def snippet() -> str:
     return match.group(1)
 
 
-def test_the_snippet_has_at_most_ten_lines():
+def test_the_snippet_has_at_most_ten_lines() -> None:
     assert len(snippet().rstrip("\n").splitlines()) <= 10
 
 
-def test_the_ten_line_snippet_trains_a_policy_that_pushes_the_right_way(server, tmp_path):
+def test_the_ten_line_snippet_trains_a_policy_that_pushes_the_right_way(server: LocalServer, tmp_path: Path) -> None:
     script = tmp_path / "ten_lines.py"
     script.write_text(snippet())
     env = {**os.environ, "APPRENTICE_ADDRESS": server.grpc_address, "APPRENTICE_TOKEN": ADMIN_TOKEN}
@@ -35,7 +36,7 @@ def test_the_ten_line_snippet_trains_a_policy_that_pushes_the_right_way(server, 
     assert done.stdout.strip() == "1", done.stdout
 
 
-def test_the_repository_readme_shows_the_same_snippet():
+def test_the_repository_readme_shows_the_same_snippet() -> None:
     main = Path(__file__).resolve().parents[3] / "README.md"
     if not main.is_file():
         pytest.skip("not inside the repository (an sdist)")

@@ -3,23 +3,26 @@ not committed, and the server ends up with every step exactly once."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any, SupportsFloat
+
 import gymnasium as gym
 
 from apprentice_client import Client, LocalServer, Worker
 from conftest import ADMIN_TOKEN, TOKENS, WORKER_TOKEN, cartpole_expert
 
 
-class CrashingServerDuringStep(gym.Wrapper):
+class CrashingServerDuringStep(gym.Wrapper[Any, Any, Any, Any]):
     """Kills the server (SIGKILL) and starts it again at the given global steps."""
 
-    def __init__(self, env: gym.Env, server: LocalServer, at_steps: set[int]) -> None:
+    def __init__(self, env: gym.Env[Any, Any], server: LocalServer, at_steps: set[int]) -> None:
         super().__init__(env)
         self.server = server
         self.at_steps = at_steps
         self.steps = 0
         self.crashes = 0
 
-    def step(self, action):
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         self.steps += 1
         if self.steps in self.at_steps:
             self.server.kill()
@@ -28,7 +31,7 @@ class CrashingServerDuringStep(gym.Wrapper):
         return self.env.step(action)
 
 
-def test_a_killed_server_loses_no_step_and_stores_none_twice(binary, tmp_path):
+def test_a_killed_server_loses_no_step_and_stores_none_twice(binary: Path, tmp_path: Path) -> None:
     server = LocalServer(binary, tokens=TOKENS, data_dir=tmp_path / "data").start()
     try:
         admin = Client(server.grpc_address, token=ADMIN_TOKEN)

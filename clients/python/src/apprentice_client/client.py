@@ -16,16 +16,23 @@ server's message) when it fails.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence, Union
+from typing import Any, TypeAlias, TypeVar
 
 import grpc
 import numpy as np
 
-from ._proto import policies_pb2, policies_pb2_grpc
-from ._proto import rewards_pb2, rewards_pb2_grpc
-from ._proto import rollouts_pb2, rollouts_pb2_grpc
-from ._proto import runs_pb2, runs_pb2_grpc
+from ._proto import (
+    policies_pb2,
+    policies_pb2_grpc,
+    rewards_pb2,
+    rewards_pb2_grpc,
+    rollouts_pb2,
+    rollouts_pb2_grpc,
+    runs_pb2,
+    runs_pb2_grpc,
+)
 from ._proto import types_pb2 as pb
 from .errors import ApprenticeError, from_rpc_error
 from .policy import LocalPolicy
@@ -47,8 +54,13 @@ RESET_DISTRIBUTIONS = {
     "mixture": rewards_pb2.RESET_DISTRIBUTION_MIXTURE,
 }
 
-Observations = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray]
-ActionLike = Union[int, Sequence[float], np.ndarray, pb.Action]
+_Request = TypeVar("_Request")
+_Response = TypeVar("_Response")
+
+#: One state, or a batch of them (a (batch, observation_dim) array or nested sequences).
+Observations: TypeAlias = Sequence[float] | Sequence[Sequence[float]] | np.ndarray
+#: A discrete action's index, a continuous action's values, or an ``Action`` message.
+ActionLike: TypeAlias = int | np.integer | float | Sequence[float] | np.ndarray | pb.Action
 
 
 @dataclass
@@ -72,7 +84,7 @@ class PolicyUpdate:
     iteration: int
     status: int
     best_version: int
-    policy: Optional[LocalPolicy]
+    policy: LocalPolicy | None
 
     @property
     def completed(self) -> bool:
@@ -91,7 +103,8 @@ def to_action(action: ActionLike) -> pb.Action:
 
 
 def _observations_flat(observations: Observations) -> list[float]:
-    return np.asarray(observations, dtype=np.float32).ravel().tolist()
+    flat: list[float] = np.asarray(observations, dtype=np.float32).ravel().tolist()
+    return flat
 
 
 def _address(address: str) -> str:
@@ -115,10 +128,10 @@ class Client:
     def __init__(
         self,
         address: str,
-        token: Optional[str] = None,
+        token: str | None = None,
         *,
-        credentials: Optional[grpc.ChannelCredentials] = None,
-        timeout: Optional[float] = 60.0,
+        credentials: grpc.ChannelCredentials | None = None,
+        timeout: float | None = 60.0,
     ) -> None:
         self.address = _address(address)
         self.token = token
@@ -145,11 +158,24 @@ class Client:
     @property
     def metadata(self) -> list[tuple[str, str]]:
         """The call metadata: the bearer token, when there is one."""
-        return [("authorization", f"Bearer {self.token}")] if self.token else []
+        return list(self._call_metadata)
 
-    def _call(self, method: str, fn, request, timeout: Optional[float] = None):
+    @property
+    def _call_metadata(self) -> tuple[tuple[str, str], ...]:
+        """:attr:`metadata` in the form gRPC's calls take."""
+        return (("authorization", f"Bearer {self.token}"),) if self.token else ()
+
+    def _call(
+        self,
+        method: str,
+        fn: grpc.UnaryUnaryMultiCallable[_Request, _Response],
+        request: _Request,
+        timeout: float | None = None,
+    ) -> _Response:
+        """``fn(request)`` with the token and the deadline; a failure raises the matching
+        :class:`~apprentice_client.errors.ApprenticeError` naming ``method``."""
         try:
-            return fn(request, metadata=self.metadata, timeout=timeout or self.timeout)
+            return fn(request, metadata=self._call_metadata, timeout=timeout or self.timeout)
         except grpc.RpcError as error:
             raise from_rpc_error(error, method) from None
 
@@ -157,7 +183,7 @@ class Client:
         """Closes the channel."""
         self.channel.close()
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -174,7 +200,7 @@ class Client:
 
     # -- runs -----------------------------------------------------------------------------
 
-    def create_run(self, spec: Union[Mapping[str, Any], pb.RunSpec]) -> pb.Run:
+    def create_run(self, spec: Mapping[str, Any] | pb.RunSpec) -> pb.Run:
         """Creates a run (admin token). ``spec`` is a ``RunSpec`` or a dict in the HTTP API's
         JSON form (see :func:`apprentice_client.spec.run_spec`)."""
         request = runs_pb2.CreateRunRequest(spec=run_spec(spec))
@@ -189,7 +215,9 @@ class Client:
 
     # -- policies -------------------------------------------------------------------------
 
-    def get_policy_message(self, run_id: str, version: int = 0, known_version: int = 0) -> policies_pb2.GetPolicyResponse:
+    def get_policy_message(
+        self, run_id: str, version: int = 0, known_version: int = 0
+    ) -> policies_pb2.GetPolicyResponse:
         """The raw ``GetPolicy`` response (``unchanged`` and no weights when ``known_version``
         is already the newest)."""
         request = policies_pb2.GetPolicyRequest(run_id=run_id, version=version, known_version=known_version)
@@ -201,14 +229,14 @@ class Client:
         return LocalPolicy.from_proto(response.policy)
 
     def watch_policy(
-        self, run_id: str, after_version: int = 0, include_weights: bool = True, timeout: Optional[float] = None
+        self, run_id: str, after_version: int = 0, include_weights: bool = True, timeout: float | None = None
     ) -> Iterator[PolicyUpdate]:
         """Yields each new version after ``after_version`` (0: the current one first); ends
         after the run completes. ``timeout`` bounds the whole stream."""
         request = policies_pb2.WatchPolicyRequest(
             run_id=run_id, after_version=after_version, include_weights=include_weights
         )
-        stream = self.policies.WatchPolicy(request, metadata=self.metadata, timeout=timeout)
+        stream = self.policies.WatchPolicy(request, metadata=self._call_metadata, timeout=timeout)
         try:
             for update in stream:
                 yield PolicyUpdate(
@@ -247,7 +275,9 @@ class Client:
 
     # -- sessions (used by the Worker) ----------------------------------------------------
 
-    def open_session(self, run_id: str, worker: str = "python", session_id: str = "") -> rollouts_pb2.OpenSessionResponse:
+    def open_session(
+        self, run_id: str, worker: str = "python", session_id: str = ""
+    ) -> rollouts_pb2.OpenSessionResponse:
         """Opens a rollout session (or resumes ``session_id`` after a reconnect)."""
         request = rollouts_pb2.OpenSessionRequest(run_id=run_id, worker=worker, session_id=session_id)
         return self._call("Rollouts.OpenSession", self.rollouts.OpenSession, request)
@@ -259,7 +289,7 @@ class Client:
         run_id: str,
         name: str,
         kind: str,
-        transitions: Iterable[Union[Transition, Mapping[str, Any]]],
+        transitions: Iterable[Transition | Mapping[str, Any]],
         chunk_size: int = 1024,
     ) -> rewards_pb2.DatasetInfo:
         """Streams a dataset of ``kind`` ``"expert"`` or ``"offline"`` into a run (admin
@@ -268,7 +298,7 @@ class Client:
         if kind not in DATASET_KINDS:
             raise ValueError(f"kind: {kind!r} is not one of {', '.join(DATASET_KINDS)}")
 
-        def proto(t: Union[Transition, Mapping[str, Any]]) -> rewards_pb2.Transition:
+        def proto(t: Transition | Mapping[str, Any]) -> rewards_pb2.Transition:
             if isinstance(t, Mapping):
                 t = Transition(**t)
             return rewards_pb2.Transition(
@@ -286,16 +316,22 @@ class Client:
                 batch.append(proto(t))
                 if len(batch) >= chunk_size:
                     yield rewards_pb2.DatasetChunk(
-                        run_id=run_id, name=name if first else "", kind=DATASET_KINDS[kind] if first else 0, transitions=batch
+                        run_id=run_id,
+                        name=name if first else "",
+                        kind=DATASET_KINDS[kind] if first else rewards_pb2.DATASET_KIND_UNSPECIFIED,
+                        transitions=batch,
                     )
                     first, batch = False, []
             if batch or first:
                 yield rewards_pb2.DatasetChunk(
-                    run_id=run_id, name=name if first else "", kind=DATASET_KINDS[kind] if first else 0, transitions=batch
+                    run_id=run_id,
+                    name=name if first else "",
+                    kind=DATASET_KINDS[kind] if first else rewards_pb2.DATASET_KIND_UNSPECIFIED,
+                    transitions=batch,
                 )
 
         try:
-            return self.rewards.UploadDataset(chunks(), metadata=self.metadata, timeout=self.timeout)
+            return self.rewards.UploadDataset(chunks(), metadata=self._call_metadata, timeout=self.timeout)
         except grpc.RpcError as error:
             raise from_rpc_error(error, "Rewards.UploadDataset") from None
 
@@ -312,7 +348,7 @@ class Client:
         self,
         run_id: str,
         observations: Observations,
-        actions: Optional[Sequence[ActionLike]] = None,
+        actions: Sequence[ActionLike] | None = None,
         version: int = 0,
     ) -> tuple[int, np.ndarray]:
         """The learned reward of a batch of states (and, optionally, one action each) under a
@@ -333,12 +369,12 @@ class Client:
         return self._call("Rewards.GetDiscriminator", self.rewards.GetDiscriminator, request)
 
     def watch_discriminator(
-        self, run_id: str, after_version: int = 0, timeout: Optional[float] = None
+        self, run_id: str, after_version: int = 0, timeout: float | None = None
     ) -> Iterator[rewards_pb2.Discriminator]:
         """The current discriminator version (or those after ``after_version``), then each new
         one; ends after the run completes."""
         request = rewards_pb2.WatchDiscriminatorRequest(run_id=run_id, after_version=after_version)
-        stream = self.rewards.WatchDiscriminator(request, metadata=self.metadata, timeout=timeout)
+        stream = self.rewards.WatchDiscriminator(request, metadata=self._call_metadata, timeout=timeout)
         try:
             yield from stream
         except grpc.RpcError as error:
@@ -352,7 +388,7 @@ class Client:
         n: int,
         distribution: str = "mixture",
         *,
-        expert_weight: Optional[float] = None,
+        expert_weight: float | None = None,
         seed: int = 0,
         roll_in: bool = False,
     ) -> rewards_pb2.SampleResetsResponse:

@@ -8,8 +8,6 @@ e.g. ``observations: has 3 values, not a multiple of observation_dim 4``).
 
 from __future__ import annotations
 
-from typing import Optional
-
 import grpc
 
 __all__ = [
@@ -56,7 +54,7 @@ class ApprenticeError(Exception):
         code: grpc.StatusCode,
         message: str,
         method: str = "",
-        field: Optional[str] = None,
+        field: str | None = None,
     ) -> None:
         self.code = code
         self.message = message
@@ -111,7 +109,7 @@ _BY_CODE = {
 }
 
 
-def _field_of(message: str) -> Optional[str]:
+def _field_of(message: str) -> str | None:
     """The field at the front of a message of the form ``field: what is wrong``."""
     head, sep, _ = message.partition(": ")
     if sep and head and " " not in head:

@@ -24,8 +24,9 @@ whose summation order the server leaves to its BLAS, so a CNN part agrees to flo
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional, Sequence, Union
+from typing import Any, TypeAlias
 
 import numpy as np
 
@@ -43,15 +44,14 @@ __all__ = [
     "softmax",
 ]
 
-ArrayLike = Union[Sequence[float], np.ndarray]
+#: Numbers given as a sequence or an array.
+ArrayLike: TypeAlias = Sequence[float] | np.ndarray
 
 # Products held at once by the sequential matrix-vector product (about 32 MiB of float64).
 _CHUNK_NUMBERS = 1 << 22
 
 
-def _sequential_matvec(
-    weights: np.ndarray, x: np.ndarray, bias: Optional[np.ndarray] = None
-) -> np.ndarray:
+def _sequential_matvec(weights: np.ndarray, x: np.ndarray, bias: np.ndarray | None = None) -> np.ndarray:
     """``x @ weights.T (+ bias)`` summed as nalgebra's gemv sums it: for each output i,
     ``((bias_i + W_i0 x_0) + W_i1 x_1) + ...`` in the dtype of ``weights``.
 
@@ -67,14 +67,12 @@ def _sequential_matvec(
         xs = x[start : start + rows].astype(weights.dtype, copy=False)
         products = xs[:, None, :] * weights[None, :, :]
         if bias is not None:
-            products = np.concatenate(
-                [np.broadcast_to(bias, (xs.shape[0], outputs))[:, :, None], products], axis=2
-            )
+            products = np.concatenate([np.broadcast_to(bias, (xs.shape[0], outputs))[:, :, None], products], axis=2)
         out[start : start + rows] = np.add.accumulate(products, axis=2)[:, :, -1]
     return out
 
 
-def _libm(fn, values: np.ndarray) -> np.ndarray:
+def _libm(fn: Callable[[float], float], values: np.ndarray) -> np.ndarray:
     """Applies a ``math`` function (the C library's, as Rust's ``f64::cos``/``exp`` are)
     elementwise."""
     flat = values.ravel().tolist()
@@ -104,9 +102,9 @@ def _libm_cos(values: np.ndarray) -> np.ndarray:
 class ActionSpace:
     """A run's actions: ``n`` discrete ones, or a box ``[low, high]`` per dimension."""
 
-    discrete_n: Optional[int] = None
-    low: Optional[np.ndarray] = None
-    high: Optional[np.ndarray] = None
+    discrete_n: int | None = None
+    low: np.ndarray | None = None
+    high: np.ndarray | None = None
 
     @property
     def is_discrete(self) -> bool:
@@ -115,18 +113,27 @@ class ActionSpace:
     @property
     def outputs(self) -> int:
         """Scores per state: n for discrete spaces, the dimension for continuous ones."""
-        return int(self.discrete_n) if self.is_discrete else int(len(self.low))
+        if self.discrete_n is not None:
+            return int(self.discrete_n)
+        return len(self.bounds[0])
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of a continuous space, float32; a ``ValueError`` for a discrete one."""
+        if self.low is None or self.high is None:
+            raise ValueError("a discrete action space has no bounds")
+        return self.low, self.high
 
     @classmethod
-    def discrete(cls, n: int) -> "ActionSpace":
+    def discrete(cls, n: int) -> ActionSpace:
         return cls(discrete_n=int(n))
 
     @classmethod
-    def continuous(cls, low: ArrayLike, high: ArrayLike) -> "ActionSpace":
+    def continuous(cls, low: ArrayLike, high: ArrayLike) -> ActionSpace:
         return cls(low=np.asarray(low, dtype=np.float32), high=np.asarray(high, dtype=np.float32))
 
     @classmethod
-    def from_proto(cls, space: pb.ActionSpace) -> "ActionSpace":
+    def from_proto(cls, space: pb.ActionSpace) -> ActionSpace:
         kind = space.WhichOneof("kind")
         if kind == "discrete":
             return cls.discrete(space.discrete.n)
@@ -135,7 +142,7 @@ class ActionSpace:
         raise ValueError("action_space: set continuous or discrete")
 
     @classmethod
-    def from_json(cls, space: Mapping[str, Any]) -> "ActionSpace":
+    def from_json(cls, space: Mapping[str, Any]) -> ActionSpace:
         if "discrete" in space:
             return cls.discrete(space["discrete"]["n"])
         if "continuous" in space:
@@ -145,9 +152,8 @@ class ActionSpace:
     def to_proto(self) -> pb.ActionSpace:
         if self.is_discrete:
             return pb.ActionSpace(discrete=pb.DiscreteSpace(n=self.outputs))
-        return pb.ActionSpace(
-            continuous=pb.ContinuousSpace(low=self.low.tolist(), high=self.high.tolist())
-        )
+        low, high = self.bounds
+        return pb.ActionSpace(continuous=pb.ContinuousSpace(low=low.tolist(), high=high.tolist()))
 
 
 @dataclass(frozen=True)
@@ -156,8 +162,8 @@ class FeatureMap:
     ``scale``, [x_1 .. x_n, 1, s cos(omega_1 . x + b_1), ..., s cos(omega_D . x + b_D)]."""
 
     input_dim: int
-    omega: Optional[np.ndarray] = None
-    phase: Optional[np.ndarray] = None
+    omega: np.ndarray | None = None
+    phase: np.ndarray | None = None
     scale: float = 0.0
 
     @property
@@ -166,7 +172,7 @@ class FeatureMap:
         return self.input_dim + 1 + (0 if self.phase is None else len(self.phase))
 
     @classmethod
-    def from_proto(cls, fm: pb.FeatureMap) -> "FeatureMap":
+    def from_proto(cls, fm: pb.FeatureMap) -> FeatureMap:
         n = int(fm.input_dim)
         if fm.WhichOneof("kind") == "random_fourier":
             rff = fm.random_fourier
@@ -176,7 +182,7 @@ class FeatureMap:
         return cls(n)
 
     @classmethod
-    def from_json(cls, fm: Mapping[str, Any]) -> "FeatureMap":
+    def from_json(cls, fm: Mapping[str, Any]) -> FeatureMap:
         n = int(fm["input_dim"])
         if fm.get("kind") == "random_fourier":
             phase = np.asarray(fm["phase"], dtype=np.float64)
@@ -188,7 +194,7 @@ class FeatureMap:
         """phi of a (batch, n) float32 array, as (batch, dim) float64."""
         x64 = x.astype(np.float64)
         parts = [x64, np.ones((x.shape[0], 1))]
-        if self.phase is not None:
+        if self.omega is not None and self.phase is not None:
             dots = _sequential_matvec(self.omega, x64)
             parts.append(self.scale * _libm_cos(dots + self.phase[None, :]))
         return np.concatenate(parts, axis=1)
@@ -207,19 +213,15 @@ class LinearPart:
 
     @property
     def outputs(self) -> int:
-        return self.weights.shape[0]
+        return int(self.weights.shape[0])
 
     @classmethod
-    def from_fields(cls, feature_map: FeatureMap, outputs: int, features: int, weights) -> "LinearPart":
+    def from_fields(cls, feature_map: FeatureMap, outputs: int, features: int, weights: ArrayLike) -> LinearPart:
         w = np.asarray(weights, dtype=np.float64)
         if w.size != outputs * features:
-            raise ValueError(
-                f"weights: has {w.size} values, not outputs x features = {outputs} x {features}"
-            )
+            raise ValueError(f"weights: has {w.size} values, not outputs x features = {outputs} x {features}")
         if features != feature_map.dim:
-            raise ValueError(
-                f"features: is {features}, but the feature map gives {feature_map.dim} features"
-            )
+            raise ValueError(f"features: is {features}, but the feature map gives {feature_map.dim} features")
         return cls(feature_map, w.reshape(outputs, features))
 
     def scores(self, x: np.ndarray) -> np.ndarray:
@@ -239,7 +241,8 @@ def _dense_from_json(layer: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
 
 def _relu(v: np.ndarray) -> np.ndarray:
     # f32::max(v, 0.0): a NaN becomes 0, like np.fmax.
-    return np.fmax(v, np.float32(0.0))
+    out: np.ndarray = np.fmax(v, np.float32(0.0))
+    return out
 
 
 @dataclass(frozen=True)
@@ -256,7 +259,7 @@ class MlpPart:
 
     @property
     def outputs(self) -> int:
-        return self.layers[-1][0].shape[0]
+        return int(self.layers[-1][0].shape[0])
 
     def scores(self, x: np.ndarray) -> np.ndarray:
         finite = np.isfinite(x).all(axis=1)
@@ -266,7 +269,7 @@ class MlpPart:
             a = _sequential_matvec(w, a, b)
             if i < last:
                 a = _relu(a)
-        out = a.astype(np.float64)
+        out: np.ndarray = a.astype(np.float64)
         # The server's network refuses a non-finite observation and scores it NaN.
         out[~finite] = np.nan
         return out
@@ -295,7 +298,7 @@ class CnnPart:
 
     @property
     def outputs(self) -> int:
-        return self.output[0].shape[0]
+        return int(self.output[0].shape[0])
 
     @staticmethod
     def _convolve(images: np.ndarray, w: np.ndarray, b: np.ndarray, k: int, s: int) -> np.ndarray:
@@ -311,7 +314,8 @@ class CnnPart:
                 ].transpose(0, 2, 3, 1)
         cols = patches.reshape(batch, oh * ow, channels * k * k)
         out = _relu(cols @ w.T + b)  # (batch, positions, filters)
-        return out.transpose(0, 2, 1).reshape(batch, w.shape[0], oh, ow)
+        maps: np.ndarray = out.transpose(0, 2, 1).reshape(batch, w.shape[0], oh, ow)
+        return maps
 
     def scores(self, x: np.ndarray) -> np.ndarray:
         finite = np.isfinite(x).all(axis=1)
@@ -319,7 +323,7 @@ class CnnPart:
         batch = x.shape[0]
         pixels = self.height * self.width
         a = x[:, :pixels].reshape(batch, 1, self.height, self.width)
-        for (w, b), k, s in zip(self.conv, self.kernels, self.strides):
+        for (w, b), k, s in zip(self.conv, self.kernels, self.strides, strict=True):
             a = self._convolve(a, w, b, k, s)
         extras = (x[:, pixels:] - self.extra_mean) * self.extra_scale
         dense_in = np.concatenate([a.reshape(batch, -1), extras], axis=1)
@@ -362,10 +366,11 @@ class BetaPart:
 
         alpha, beta = concentration(raw[:, :k]), concentration(raw[:, k : 2 * k])
         low, high = self.low.astype(np.float64), self.high.astype(np.float64)
-        return low + (high - low) * (alpha / (alpha + beta))
+        means: np.ndarray = low + (high - low) * (alpha / (alpha + beta))
+        return means
 
 
-Part = Union[LinearPart, MlpPart, CnnPart, BetaPart]
+Part: TypeAlias = LinearPart | MlpPart | CnnPart | BetaPart
 
 
 def softmax(scores: np.ndarray) -> np.ndarray:
@@ -380,8 +385,9 @@ def action_from_scores(scores: np.ndarray, space: ActionSpace) -> np.ndarray:
     """Continuous: float32(score) clipped to [low, high] (NaN becomes low), (batch, k) float32.
     Discrete: the index of the largest score, the lowest on ties, (batch,) int64."""
     if not space.is_discrete:
-        s = scores.astype(np.float32)
-        return np.fmin(np.fmax(s, space.low), space.high)
+        low, high = space.bounds
+        clipped: np.ndarray = np.fmin(np.fmax(scores.astype(np.float32), low), high)
+        return clipped
     best = np.zeros(scores.shape[0], dtype=np.int64)
     best_score = scores[:, 0].copy()
     for k in range(1, scores.shape[1]):
@@ -411,30 +417,32 @@ def _mlp_from_json(part: Mapping[str, Any]) -> MlpPart:
 def _part_from_proto(part: pb.PolicyPart) -> Part:
     kind = part.WhichOneof("kind")
     if kind == "linear":
-        p = part.linear
-        return LinearPart.from_fields(FeatureMap.from_proto(p.feature_map), p.outputs, p.features, p.weights)
+        linear = part.linear
+        return LinearPart.from_fields(
+            FeatureMap.from_proto(linear.feature_map), linear.outputs, linear.features, linear.weights
+        )
     if kind == "mlp":
         return _mlp_from_proto(part.mlp)
     if kind == "beta":
-        p = part.beta
+        beta = part.beta
         return BetaPart(
-            _mlp_from_proto(p.network),
-            np.asarray(p.low, dtype=np.float32),
-            np.asarray(p.high, dtype=np.float32),
+            _mlp_from_proto(beta.network),
+            np.asarray(beta.low, dtype=np.float32),
+            np.asarray(beta.high, dtype=np.float32),
         )
     if kind == "cnn":
-        p = part.cnn
+        cnn = part.cnn
         return CnnPart(
-            p.height,
-            p.width,
-            p.extra,
-            (int(p.kernels[0]), int(p.kernels[1])),
-            (int(p.strides[0]), int(p.strides[1])),
-            (_dense_from_proto(p.conv[0]), _dense_from_proto(p.conv[1])),
-            _dense_from_proto(p.hidden),
-            _dense_from_proto(p.output),
-            np.asarray(p.extra_mean, dtype=np.float32),
-            np.asarray(p.extra_scale, dtype=np.float32),
+            cnn.height,
+            cnn.width,
+            cnn.extra,
+            (int(cnn.kernels[0]), int(cnn.kernels[1])),
+            (int(cnn.strides[0]), int(cnn.strides[1])),
+            (_dense_from_proto(cnn.conv[0]), _dense_from_proto(cnn.conv[1])),
+            _dense_from_proto(cnn.hidden),
+            _dense_from_proto(cnn.output),
+            np.asarray(cnn.extra_mean, dtype=np.float32),
+            np.asarray(cnn.extra_scale, dtype=np.float32),
         )
     raise ValueError("parts: a part sets none of linear, mlp, cnn, beta")
 
@@ -454,13 +462,14 @@ def _part_from_json(part: Mapping[str, Any]) -> Part:
             np.asarray(part["high"], dtype=np.float32),
         )
     if kind == "cnn":
+        kernels, strides, conv = part["kernels"], part["strides"], part["conv"]
         return CnnPart(
             int(part["height"]),
             int(part["width"]),
             int(part["extra"]),
-            tuple(int(k) for k in part["kernels"]),  # type: ignore[arg-type]
-            tuple(int(s) for s in part["strides"]),  # type: ignore[arg-type]
-            tuple(_dense_from_json(layer) for layer in part["conv"]),  # type: ignore[arg-type]
+            (int(kernels[0]), int(kernels[1])),
+            (int(strides[0]), int(strides[1])),
+            (_dense_from_json(conv[0]), _dense_from_json(conv[1])),
             _dense_from_json(part["hidden"]),
             _dense_from_json(part["output"]),
             np.asarray(part["extra_mean"], dtype=np.float32),
@@ -496,7 +505,7 @@ class LocalPolicy:
     """
 
     structure: str
-    parts: list
+    parts: list[Part]
     action_space: ActionSpace
     mixture_weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
     steps_per_part: int = 0
@@ -520,9 +529,8 @@ class LocalPolicy:
                         f"parts[{j}].network: {part.network.outputs} outputs, a Beta part over "
                         f"{part.outputs} action dimensions needs {2 * part.outputs + 1}"
                     )
-                if self.action_space.is_discrete or not (
-                    np.array_equal(part.low, self.action_space.low) and np.array_equal(part.high, self.action_space.high)
-                ):
+                bounds = None if self.action_space.is_discrete else self.action_space.bounds
+                if bounds is None or not (np.array_equal(part.low, bounds[0]) and np.array_equal(part.high, bounds[1])):
                     raise ValueError(f"parts[{j}]: a Beta part needs the policy's continuous bounds")
         if self.structure == "single" and len(self.parts) != 1:
             raise ValueError(f"a single policy has exactly one part, not {len(self.parts)}")
@@ -534,11 +542,11 @@ class LocalPolicy:
     # -- construction ---------------------------------------------------------------------
 
     @classmethod
-    def from_proto(cls, policy: pb.Policy) -> "LocalPolicy":
+    def from_proto(cls, policy: pb.Policy) -> LocalPolicy:
         """From the ``Policy`` message of ``GetPolicy``, ``WatchPolicy`` (with weights)."""
         space = ActionSpace.from_proto(policy.action_space)
         if len(policy.parts) == 0:
-            parts: list = [
+            parts: list[Part] = [
                 LinearPart.from_fields(
                     FeatureMap.from_proto(policy.feature_map),
                     policy.outputs,
@@ -562,12 +570,12 @@ class LocalPolicy:
         )
 
     @classmethod
-    def from_json(cls, policy: Mapping[str, Any]) -> "LocalPolicy":
+    def from_json(cls, policy: Mapping[str, Any]) -> LocalPolicy:
         """From the JSON of ``GET /v1/runs/{id}/policy``."""
         space = ActionSpace.from_json(policy["action_space"])
         parts_json = policy.get("parts") or []
         if not parts_json:
-            parts: list = [
+            parts: list[Part] = [
                 LinearPart.from_fields(
                     FeatureMap.from_json(policy["feature_map"]),
                     policy["outputs"],
@@ -608,7 +616,7 @@ class LocalPolicy:
             )
         return x
 
-    def acting_part(self, t: int = 0, draw: float = 0.0) -> Optional[Part]:
+    def acting_part(self, t: int = 0, draw: float = 0.0) -> Part | None:
         """The part that acts at step ``t`` under ``draw``; ``None`` for an ensemble (all act)."""
         if self.structure == "single":
             return self.parts[0]
@@ -616,7 +624,7 @@ class LocalPolicy:
             return None
         if self.structure == "mixture":
             cumulative = 0.0
-            for part, w in zip(self.parts, self.mixture_weights.tolist()):
+            for part, w in zip(self.parts, self.mixture_weights.tolist(), strict=True):
                 cumulative += w
                 if draw < cumulative:
                     return part
@@ -641,8 +649,8 @@ class LocalPolicy:
             if self.action_space.is_discrete:
                 members.append(softmax(s))
             else:
-                lo = self.action_space.low.astype(np.float64)
-                hi = self.action_space.high.astype(np.float64)
+                low, high = self.action_space.bounds
+                lo, hi = low.astype(np.float64), high.astype(np.float64)
                 members.append(np.fmin(np.fmax(s, lo), hi))
         return np.stack(members)
 
@@ -656,9 +664,11 @@ class LocalPolicy:
             w = 1.0 / len(self.parts)
             weighted = [(w, p) for p in self.parts]
         elif self.structure == "mixture":
-            weighted = list(zip(self.mixture_weights.tolist(), self.parts))
+            weighted = list(zip(self.mixture_weights.tolist(), self.parts, strict=True))
         else:
-            weighted = [(1.0, self.acting_part(t, draw))]
+            acting = self.acting_part(t, draw)
+            assert acting is not None  # only an ensemble has no acting part
+            weighted = [(1.0, acting)]
         total = np.zeros((x.shape[0], self.action_space.outputs))
         for w, part in weighted:
             total = total + softmax(part.scores(x)) * w
@@ -677,7 +687,7 @@ class LocalPolicy:
         mean = np.add.accumulate(members, axis=0)[-1] / len(self.parts)
         return action_from_scores(mean, self.action_space)
 
-    def act(self, observation: ArrayLike, t: int = 0, draw: float = 0.0) -> Union[int, np.ndarray]:
+    def act(self, observation: ArrayLike, t: int = 0, draw: float = 0.0) -> int | np.ndarray:
         """The action in one state: an ``int`` for discrete spaces, a float32 array for
         continuous ones."""
         actions = self.act_batch(np.asarray(observation, dtype=np.float32).reshape(1, -1), t, draw)
@@ -695,13 +705,14 @@ class LocalPolicy:
         if self.action_space.is_discrete:
             scale = np.ones(members.shape[1])
         else:
-            ranges = (self.action_space.high - self.action_space.low).astype(np.float64)
+            low, high = self.action_space.bounds
+            ranges = (high - low).astype(np.float64)
             ok = np.isfinite(ranges) & (ranges > 0)
             scale = np.where(ok, 1.0 / np.where(ok, ranges, 1.0), 1.0)
         var = members.var(axis=0)
         return float(np.sum(var * scale * scale))
 
-    def perturb_expert(self, action: Union[int, np.ndarray], rng: np.random.Generator) -> Union[int, np.ndarray]:
+    def perturb_expert(self, action: int | np.ndarray, rng: np.random.Generator) -> int | np.ndarray:
         """DART: the expert's action with this version's noise (Gaussian with covariance
         ``expert_noise``, clipped; or, discrete, a uniformly random action with probability
         ``expert_noise[0]``). Unchanged when the version carries no noise."""
@@ -718,4 +729,6 @@ class LocalPolicy:
             return action
         eps = chol @ rng.standard_normal(k)
         values = np.asarray(action, dtype=np.float32) + eps.astype(np.float32)
-        return np.fmin(np.fmax(values, self.action_space.low), self.action_space.high)
+        low, high = self.action_space.bounds
+        noisy: np.ndarray = np.fmin(np.fmax(values, low), high)
+        return noisy

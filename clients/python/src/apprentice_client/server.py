@@ -22,8 +22,8 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping, Optional, Union
 
 __all__ = ["LocalServer", "free_port"]
 
@@ -32,7 +32,8 @@ def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        port: int = s.getsockname()[1]
+        return port
 
 
 class LocalServer:
@@ -49,10 +50,10 @@ class LocalServer:
 
     def __init__(
         self,
-        binary: Union[str, Path],
-        tokens: Optional[Mapping[str, str]] = None,
-        data_dir: Optional[Union[str, Path]] = None,
-        log_path: Optional[Union[str, Path]] = None,
+        binary: str | Path,
+        tokens: Mapping[str, str] | None = None,
+        data_dir: str | Path | None = None,
+        log_path: str | Path | None = None,
         startup_timeout: float = 30.0,
     ) -> None:
         self.binary = Path(binary)
@@ -67,7 +68,7 @@ class LocalServer:
         self.startup_timeout = startup_timeout
         self.grpc_port = free_port()
         self.http_port = free_port()
-        self.process: Optional[subprocess.Popen] = None
+        self.process: subprocess.Popen[bytes] | None = None
 
     @property
     def grpc_address(self) -> str:
@@ -79,7 +80,7 @@ class LocalServer:
         """``http://127.0.0.1:PORT`` of the HTTP API."""
         return f"http://127.0.0.1:{self.http_port}"
 
-    def start(self) -> "LocalServer":
+    def start(self) -> LocalServer:
         """Starts the process and waits until it serves (raises ``RuntimeError`` with the end
         of its log when it does not)."""
         env = dict(os.environ)
@@ -92,23 +93,22 @@ class LocalServer:
         # Errors without anyhow's backtrace, so the first lines of the log say what went wrong.
         env.setdefault("RUST_LIB_BACKTRACE", "0")
         self.data_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_path, "ab")
-        self.process = subprocess.Popen(
-            [
-                str(self.binary),
-                "serve",
-                "--data-dir",
-                str(self.data_dir),
-                "--grpc-addr",
-                self.grpc_address,
-                "--http-addr",
-                f"127.0.0.1:{self.http_port}",
-            ],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
-        log.close()
+        with open(self.log_path, "ab") as log:
+            self.process = subprocess.Popen(
+                [
+                    str(self.binary),
+                    "serve",
+                    "--data-dir",
+                    str(self.data_dir),
+                    "--grpc-addr",
+                    self.grpc_address,
+                    "--http-addr",
+                    f"127.0.0.1:{self.http_port}",
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+            )
         deadline = time.monotonic() + self.startup_timeout
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
@@ -143,7 +143,7 @@ class LocalServer:
         except OSError:
             return "(no log)"
 
-    def stop(self, timeout: float = 20.0, remove_data: Optional[bool] = None) -> Optional[int]:
+    def stop(self, timeout: float = 20.0, remove_data: bool | None = None) -> int | None:
         """SIGTERM, then SIGKILL after ``timeout`` s; returns the exit code. Removes a
         temporary data folder (or ``data_dir`` when ``remove_data`` is true)."""
         code = None
@@ -166,12 +166,12 @@ class LocalServer:
             self.process.kill()
             self.process.wait()
 
-    def restart(self) -> "LocalServer":
+    def restart(self) -> LocalServer:
         """Stops the server (keeping its data) and starts it again on the same ports."""
         self.stop(remove_data=False)
         return self.start()
 
-    def __enter__(self) -> "LocalServer":
+    def __enter__(self) -> LocalServer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -25,13 +25,16 @@ naming them.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Union
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 from google.protobuf import json_format
 
 from ._proto import types_pb2 as pb
 
 __all__ = ["run_spec", "action_space", "ALGORITHMS"]
+
+_Value = TypeVar("_Value")
 
 #: The algorithm names of the HTTP API and their enum values.
 ALGORITHMS = {
@@ -73,12 +76,10 @@ _TOP_KEYS = {
 def _check_keys(where: str, given: Mapping[str, Any], allowed: set[str]) -> None:
     unknown = sorted(set(given) - allowed)
     if unknown:
-        raise ValueError(
-            f"{where}: unknown key(s) {', '.join(unknown)}; expected some of {', '.join(sorted(allowed))}"
-        )
+        raise ValueError(f"{where}: unknown key(s) {', '.join(unknown)}; expected some of {', '.join(sorted(allowed))}")
 
 
-def _choice(field: str, given: Mapping[str, Any], key: str, default: str, choices: Mapping[str, int]) -> int:
+def _choice(field: str, given: Mapping[str, Any], key: str, default: str, choices: Mapping[str, _Value]) -> _Value:
     """``choices[given[key]]`` (or the default's), or a ``ValueError`` naming ``field``."""
     value = given.get(key, default)
     if value not in choices:
@@ -87,14 +88,14 @@ def _choice(field: str, given: Mapping[str, Any], key: str, default: str, choice
 
 
 def _kind(where: str, given: Mapping[str, Any], kinds: Mapping[str, set[str]]) -> str:
-    kind = given.get("kind")
-    if kind not in kinds:
+    kind: str | None = given.get("kind")
+    if kind is None or kind not in kinds:
         raise ValueError(f"{where}.kind: {kind!r} is not one of {', '.join(kinds)}")
     _check_keys(where, given, kinds[kind] | {"kind"})
     return kind
 
 
-def action_space(space: Union[Mapping[str, Any], pb.ActionSpace]) -> pb.ActionSpace:
+def action_space(space: Mapping[str, Any] | pb.ActionSpace) -> pb.ActionSpace:
     """An ``ActionSpace`` from ``{"discrete": {"n": 2}}`` or ``{"continuous": {"low": [...],
     "high": [...]}}`` (or a message, returned as is)."""
     if isinstance(space, pb.ActionSpace):
@@ -109,9 +110,7 @@ def action_space(space: Union[Mapping[str, Any], pb.ActionSpace]) -> pb.ActionSp
     c = space["continuous"]
     _check_keys("action_space.continuous", c, {"low", "high"})
     return pb.ActionSpace(
-        continuous=pb.ContinuousSpace(
-            low=[float(v) for v in c["low"]], high=[float(v) for v in c["high"]]
-        )
+        continuous=pb.ContinuousSpace(low=[float(v) for v in c["low"]], high=[float(v) for v in c["high"]])
     )
 
 
@@ -307,7 +306,7 @@ def _ppo(ppo: Mapping[str, Any]) -> pb.PpoOptions:
     return out
 
 
-def run_spec(spec: Union[Mapping[str, Any], pb.RunSpec]) -> pb.RunSpec:
+def run_spec(spec: Mapping[str, Any] | pb.RunSpec) -> pb.RunSpec:
     """The ``RunSpec`` message for a dict in the HTTP API's JSON form (or in protobuf's JSON
     mapping), or the message itself.
 
@@ -342,9 +341,7 @@ def run_spec(spec: Union[Mapping[str, Any], pb.RunSpec]) -> pb.RunSpec:
     if spec.get("quota") is not None:
         quota = spec["quota"]
         _check_keys("quota", quota, {"episodes", "steps"})
-        out.quota.CopyFrom(
-            pb.Quota(episodes=int(quota.get("episodes", 0)), steps=int(quota.get("steps", 0)))
-        )
+        out.quota.CopyFrom(pb.Quota(episodes=int(quota.get("episodes", 0)), steps=int(quota.get("steps", 0))))
     if spec.get("environment") is not None:
         env = spec["environment"]
         _check_keys("environment", env, {"name", "seed", "horizon", "image"})

@@ -24,13 +24,15 @@ whole episodes.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Sequence, Union
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
@@ -53,6 +55,7 @@ BACKOFF_MAX = 5.0
 MAX_RECONNECTS = 40
 
 Expert = Callable[[np.ndarray], Any]
+_T = TypeVar("_T")
 
 # The algorithms that learn from uploaded datasets: their workers roll out the learner alone and
 # label nothing.
@@ -133,7 +136,7 @@ class Gate:
         self.expert_in_control = False
         self.calm = 0
 
-    def threshold(self) -> Optional[float]:
+    def threshold(self) -> float | None:
         """The (1 - query_fraction) quantile of the recent disagreements."""
         if len(self.recent) < _MIN_WINDOW:
             return None
@@ -207,17 +210,17 @@ class _Stream:
     acks (or the error that ends it) into an ack queue."""
 
     def __init__(self, client: Client) -> None:
-        self.requests: "queue.Queue[Optional[rollouts_pb2.StepBatch]]" = queue.Queue()
-        self.acks: "queue.Queue[Any]" = queue.Queue()
+        self.requests: queue.Queue[rollouts_pb2.StepBatch | None] = queue.Queue()
+        self.acks: queue.Queue[Any] = queue.Queue()
 
-        def outgoing():
+        def outgoing() -> Iterator[rollouts_pb2.StepBatch]:
             while True:
                 batch = self.requests.get()
                 if batch is None:
                     return
                 yield batch
 
-        self.call = client.rollouts.StreamSteps(outgoing(), metadata=client.metadata)
+        self.call = client.rollouts.StreamSteps(outgoing(), metadata=client._call_metadata)
         self.thread = threading.Thread(target=self._read, daemon=True, name="apprentice-acks")
         self.thread.start()
 
@@ -250,13 +253,15 @@ class Uplink:
         self.session_id = session_id
         self.next_sequence = 1
         self.unacked: deque[rollouts_pb2.StepBatch] = deque()
-        self.stream: Optional[_Stream] = None
+        self.stream: _Stream | None = None
         #: Batches resent after reconnects, and reconnects (for reports and tests).
         self.resent = 0
         self.reconnects = 0
 
-    def connect(self) -> None:
+    def connect(self) -> _Stream:
+        """Opens a new ``StreamSteps`` call."""
         self.stream = _Stream(self.client)
+        return self.stream
 
     def close(self) -> None:
         if self.stream is not None:
@@ -299,7 +304,7 @@ class Uplink:
         while self.unacked and self.unacked[0].sequence <= ack.sequence:
             self.unacked.popleft()
 
-    def _handle(self, item: Any) -> Optional[rollouts_pb2.BatchAck]:
+    def _handle(self, item: Any) -> rollouts_pb2.BatchAck | None:
         """An ack (settled and returned), or the end of the stream (reconnects, or raises a
         non-retryable error)."""
         if isinstance(item, rollouts_pb2.BatchAck):
@@ -323,7 +328,7 @@ class Uplink:
         """Backs off, resumes the session, and resends every batch the server has not committed."""
         self.close()
         delay = BACKOFF_START
-        last: Optional[ApprenticeError] = None
+        last: ApprenticeError | None = None
         for _ in range(MAX_RECONNECTS):
             time.sleep(delay)
             delay = min(delay * 2, BACKOFF_MAX)
@@ -341,10 +346,10 @@ class Uplink:
         opened = self.client.open_session(self.run_id, worker="", session_id=self.session_id)
         while self.unacked and self.unacked[0].sequence <= opened.last_sequence:
             self.unacked.popleft()
-        self.connect()
+        stream = self.connect()
         for batch in list(self.unacked):
             self.resent += 1
-            self.stream.requests.put(batch)
+            stream.requests.put(batch)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -443,15 +448,15 @@ class Worker:
         client: Client,
         run_id: str,
         env: Any,
-        expert: Optional[Expert],
+        expert: Expert | None,
         *,
-        simulator_state: Optional[Callable[[Any], Sequence[float]]] = None,
-        intervene: Optional[Callable[[np.ndarray], bool]] = None,
+        simulator_state: Callable[[Any], Sequence[float]] | None = None,
+        intervene: Callable[[np.ndarray], bool] | None = None,
         index: int = 0,
-        name: Optional[str] = None,
+        name: str | None = None,
         batch_steps: int = DEFAULT_BATCH_STEPS,
-        horizon: Optional[int] = None,
-        on_episode: Optional[Callable[[EpisodeRecord], None]] = None,
+        horizon: int | None = None,
+        on_episode: Callable[[EpisodeRecord], None] | None = None,
         verbose: bool = False,
     ) -> None:
         self.client = client
@@ -476,7 +481,13 @@ class Worker:
 
     # -- helpers --------------------------------------------------------------------------
 
-    def _retrying(self, what: str, fn: Callable[[], Any], codes=RETRYABLE_CODES, attempts: int = 40) -> Any:
+    def _retrying(
+        self,
+        what: str,
+        fn: Callable[[], _T],
+        codes: Collection[grpc.StatusCode] = RETRYABLE_CODES,
+        attempts: int = 40,
+    ) -> _T:
         delay = BACKOFF_START
         for attempt in itertools.count(1):
             try:
@@ -488,6 +499,12 @@ class Worker:
                 delay = min(delay * 2, BACKOFF_MAX)
         raise AssertionError(what)
 
+    def _would_intervene(self, observation: np.ndarray) -> bool:
+        """HG-DAgger's gate in this state: ``intervene(observation)``."""
+        if self.intervene is None:
+            raise ValueError("HG-DAgger's expert takes over by its own rule: pass intervene(observation) -> bool")
+        return self.intervene(observation)
+
     def _fetch(self, version: int) -> LocalPolicy:
         return self._retrying(f"policy {version}", lambda: self.client.get_policy(self.run_id, version))
 
@@ -498,7 +515,7 @@ class Worker:
             request = policies_pb2.WatchPolicyRequest(
                 run_id=self.run_id, after_version=acting.version, include_weights=True
             )
-            stream = self.client.policies.WatchPolicy(request, metadata=self.client.metadata)
+            stream = self.client.policies.WatchPolicy(request, metadata=self.client._call_metadata)
             try:
                 for update in stream:
                     acting.completed = update.status == pb.RUN_STATUS_COMPLETED
@@ -539,7 +556,7 @@ class Worker:
             )
         return x
 
-    def _to_action(self, action: Any, space: pb.ActionSpace, who: str) -> Union[int, np.ndarray]:
+    def _to_action(self, action: Any, space: pb.ActionSpace, who: str) -> int | np.ndarray:
         if space.WhichOneof("kind") == "discrete":
             index = int(np.asarray(action).item())
             if not 0 <= index < space.discrete.n:
@@ -551,21 +568,21 @@ class Worker:
             raise ValueError(f"the {who}'s action has {values.size} values, the run's action space {k}")
         return values
 
-    def _env_action(self, action: Union[int, np.ndarray]) -> Any:
+    def _env_action(self, action: int | np.ndarray) -> Any:
         if isinstance(action, int):
             return action
         shape = getattr(getattr(self.env, "action_space", None), "shape", None)
         return action.reshape(shape) if shape else action
 
     @staticmethod
-    def _action_proto(action: Union[int, np.ndarray]) -> pb.Action:
+    def _action_proto(action: int | np.ndarray) -> pb.Action:
         if isinstance(action, int):
             return pb.Action(index=action)
         return pb.Action(values=action.tolist())
 
     # -- the loop -------------------------------------------------------------------------
 
-    def run(self, max_episodes: Optional[int] = None) -> WorkerStats:
+    def run(self, max_episodes: int | None = None) -> WorkerStats:
         """Collects until the run completes (or ``max_episodes`` episodes, or :meth:`stop`).
 
         Returns the :class:`WorkerStats`. Raises :class:`~apprentice_client.ApprenticeError`
@@ -584,9 +601,7 @@ class Worker:
         labels_later = spec.labeling.expert in (pb.EXPERT_KIND_HUMAN, pb.EXPERT_KIND_WEBHOOK)
         irl = spec.algorithm in _INVERSE_RL
         if self.expert is None and not (labels_later or spec.algorithm in _FROM_DATASETS):
-            raise ValueError(
-                f"run {self.run_id}'s workers label every step: pass an expert(observation) -> action"
-            )
+            raise ValueError(f"run {self.run_id}'s workers label every step: pass an expert(observation) -> action")
         if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None:
             raise ValueError("HG-DAgger's expert takes over by its own rule: pass intervene(observation) -> bool")
         batch_steps = max(1, min(self.batch_steps, opened.max_batch_steps or self.batch_steps))
@@ -627,12 +642,11 @@ class Worker:
                         break
                     draw = float(rng.random())
                     learner_action = acting.policy.act(observation, t=t, draw=draw)
-                    x = observation
                     decision = gate.decide(
                         t,
                         rng,
-                        lambda: self.intervene(x),  # type: ignore[misc]
-                        lambda: acting.policy.disagreement(x),
+                        functools.partial(self._would_intervene, observation),
+                        functools.partial(acting.policy.disagreement, observation),
                     )
                     needs_expert = decision.expert_executes or (decision.aggregate and not labels_later)
                     expert_action = (
@@ -640,9 +654,9 @@ class Worker:
                         if needs_expert and self.expert is not None
                         else None
                     )
-                    if decision.expert_executes and expert_action is None:
-                        raise ValueError("the gate gave the expert control, but the worker has no expert")
                     if decision.expert_executes:
+                        if expert_action is None:
+                            raise ValueError("the gate gave the expert control, but the worker has no expert")
                         executed = expert_action
                         if spec.algorithm == pb.ALGORITHM_DART:
                             executed = self._to_action(acting.policy.perturb_expert(expert_action, rng), space, "noise")
@@ -652,15 +666,11 @@ class Worker:
                     simulator_state: Sequence[float] = []
                     if decision.aggregate and not labels_later:
                         label = expert_action
-                    elif (decision.aggregate and labels_later) or irl:
-                        if self.simulator_state is not None:
-                            simulator_state = np.asarray(self.simulator_state(self.env), dtype=np.float32).ravel().tolist()
+                    elif ((decision.aggregate and labels_later) or irl) and self.simulator_state is not None:
+                        simulator_state = np.asarray(self.simulator_state(self.env), dtype=np.float32).ravel().tolist()
                     next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(executed))
                     done = bool(
-                        terminated
-                        or truncated
-                        or (self.horizon is not None and t + 1 >= self.horizon)
-                        or decision.last
+                        terminated or truncated or (self.horizon is not None and t + 1 >= self.horizon) or decision.last
                     )
                     step = rollouts_pb2.Step(
                         episode=episode,
