@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Deserialize;
 
-use crate::auth::Tokens;
 use crate::server::ServeOptions;
+use crate::service::auth::Tokens;
 use crate::service::DEFAULT_MAX_BATCH_STEPS;
 use crate::store::Durability;
 

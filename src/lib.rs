@@ -10,8 +10,8 @@
 //! `demo`, `experiment`, `bench` and `report` (what the command line runs for people).
 
 pub mod algo;
-pub mod auth;
 pub mod bench;
+pub mod clock;
 pub mod config;
 pub mod demo;
 pub mod domain;
@@ -19,9 +19,7 @@ pub mod envs;
 pub mod experiment;
 pub mod irl;
 pub mod learn;
-pub mod metrics;
 pub mod ops;
-pub mod queue;
 pub mod report;
 pub mod server;
 pub mod service;

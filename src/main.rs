@@ -8,7 +8,7 @@ use tokio_util::sync::CancellationToken;
 use tracing_subscriber::EnvFilter;
 
 use apprentice::config::ServeArgs;
-use apprentice::envs::EnvSpec;
+use apprentice::domain::EnvSpec;
 use apprentice::worker::{WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
 
 /// Interactive imitation learning as a service.

@@ -8,7 +8,6 @@ use anyhow::Context;
 
 use crate::domain::RunSpec;
 use crate::proto as pb;
-use crate::server::convert::run_spec_to_proto;
 use crate::worker::channel;
 
 /// Asks the server's `grpc.health.v1` service whether it is serving; `Ok(true)` when it is.
@@ -52,7 +51,7 @@ pub async fn create_run(
     }
     let run = runs
         .create_run(pb::CreateRunRequest {
-            spec: Some(run_spec_to_proto(&spec)),
+            spec: Some(pb::RunSpec::from(&spec)),
         })
         .await
         .map_err(|status| anyhow::anyhow!("creating run {:?}: {status}", spec.name))?

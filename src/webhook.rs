@@ -22,7 +22,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::domain::{Action, WebhookSpec};
-use crate::queue::{EndLease, LabelRequest, LeaseRequest, Submission, SubmittedLabel};
+use crate::service::queue::{EndLease, LabelRequest, LeaseRequest, Submission, SubmittedLabel};
 use crate::service::{RunHandle, Service};
 
 /// Consecutive failures that open the circuit breaker.
@@ -64,14 +64,13 @@ struct ExpertLabel {
     action: Action,
 }
 
-/// Starts the webhook expert of `run` on the service's task tracker.
-pub fn spawn(service: Arc<Service>, run: Arc<RunHandle>) {
+/// The webhook expert of `run`, until the run completes or the service shuts down.
+pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>) {
     let Some(hook) = run.spec.labeling.webhook.clone() else {
         tracing::error!(run = %run.id, "a webhook run without a webhook; no labels will come");
         return;
     };
-    let tasks = service.tasks.clone();
-    tasks.spawn(async move { label_from_webhook(service, run, hook).await });
+    label_from_webhook(service, run, hook).await
 }
 
 /// What one round of leasing and calling did.

@@ -3,12 +3,12 @@
 
 mod common;
 
-use apprentice::domain::{Action, Algorithm, Labeling, RunSpec};
-use apprentice::envs::EnvSpec;
-use apprentice::learn::neural::NeuralConfig;
-use apprentice::learn::LearnerSpec;
+use apprentice::domain::{
+    Action, Algorithm, EnvSpec, Labeling, LearnerSpec, NeuralConfig, RunSpec,
+};
+use apprentice::learn::model::Policy;
 use apprentice::proto as pb;
-use apprentice::server::convert::{policy_from_proto, run_spec_to_proto};
+
 use apprentice::store::codec::{decode_action, decode_f32s};
 use common::*;
 use sqlx::Row;
@@ -24,7 +24,8 @@ fn track(horizon: u32) -> EnvSpec {
 
 /// A track run of `algorithm` with 2 episodes per iteration and quick evaluations.
 fn spec(algorithm: Algorithm, horizon: u32, iterations: u32) -> RunSpec {
-    let mut spec = RunSpec::for_env(track(horizon), algorithm).expect("a built-in environment");
+    let mut spec =
+        apprentice::envs::run_spec(track(horizon), algorithm).expect("a built-in environment");
     spec.learner = LearnerSpec::Ridge { lambda: 0.01 };
     spec.quota.episodes = 2;
     spec.iterations = iterations;
@@ -39,7 +40,7 @@ async fn complete(app: &TestApp, spec: RunSpec) -> pb::Run {
 }
 
 async fn complete_with(app: &TestApp, spec: RunSpec, workers: usize) -> pb::Run {
-    let run = create_run(app, run_spec_to_proto(&spec)).await;
+    let run = create_run(app, pb::RunSpec::from(&spec)).await;
     let finished = drive_to_completion(
         app,
         &run.id,
@@ -174,7 +175,7 @@ async fn forward_training_learns_one_part_per_timestep_on_the_states_its_parts_r
     assert_eq!(policy.structure, pb::PolicyStructure::PerTimestep as i32);
     assert_eq!(policy.parts.len(), horizon as usize);
     assert_eq!(policy.steps_per_part, 1);
-    let policy = policy_from_proto(policy).expect("a valid policy");
+    let policy = Policy::try_from(policy).expect("a valid policy");
     let probe = &steps[0].observation;
     let actions: Vec<Action> = (0..horizon)
         .map(|t| policy.act(probe, apprentice::learn::model::ActContext { t, draw: 0.0 }))
@@ -342,7 +343,7 @@ async fn online_logistic_learns_from_steps_as_they_arrive() {
         horizon: Some(200),
         image: None,
     };
-    let mut spec = RunSpec::for_env(cartpole, Algorithm::Dagger).expect("cartpole");
+    let mut spec = apprentice::envs::run_spec(cartpole, Algorithm::Dagger).expect("cartpole");
     spec.online = true;
     spec.iterations = 3;
     spec.quota.episodes = 3;
@@ -450,7 +451,7 @@ async fn an_mlp_ensemble_is_fit_on_streamed_minibatches_and_served_as_weights() 
     assert_ne!(first.parts, newest.parts, "the second fit trained further");
 
     // A client evaluating the exported weights acts as the server does.
-    let policy = policy_from_proto(newest).expect("valid weights");
+    let policy = Policy::try_from(newest).expect("valid weights");
     let probe: Vec<f32> = (0..10).map(|k| 0.1 * k as f32).collect();
     let acted = act_newest(&app, &run.id, &probe).await;
     let Action::Continuous(local) = policy.act(&probe, Default::default()) else {
@@ -468,7 +469,7 @@ async fn a_cnn_learns_from_the_tracks_egocentric_image() {
         image: Some(32),
         ..track(60)
     };
-    let mut spec = RunSpec::for_env(env, Algorithm::Dagger).expect("track with images");
+    let mut spec = apprentice::envs::run_spec(env, Algorithm::Dagger).expect("track with images");
     assert_eq!(spec.observation_dim, 32 * 32 + 1);
     spec.learner = LearnerSpec::Cnn(NeuralConfig {
         epochs: 2,
@@ -486,6 +487,6 @@ async fn a_cnn_learns_from_the_tracks_egocentric_image() {
         newest.parts[0].kind,
         Some(pb::policy_part::Kind::Cnn(_))
     ));
-    policy_from_proto(newest).expect("the CNN's weights round-trip");
+    Policy::try_from(newest).expect("the CNN's weights round-trip");
     app.server.shutdown().await.expect("clean shutdown");
 }

@@ -210,7 +210,7 @@ fn the_grafana_dashboard_asks_only_for_metrics_the_server_exports() {
     let text = std::fs::read_to_string(deploy().join("grafana/dashboards/apprentice.json"))
         .expect("readable");
     let dashboard: serde_json::Value = serde_json::from_str(&text).expect("JSON");
-    let exported = include_str!("../src/metrics.rs");
+    let exported = include_str!("../src/service/metrics.rs");
     let mut names = 0;
     for panel in dashboard["panels"].as_array().expect("panels") {
         let expr = panel["targets"][0]["expr"].as_str().expect("an expression");

@@ -7,8 +7,8 @@ mod common;
 use std::collections::HashSet;
 use std::sync::Arc;
 
+use apprentice::clock::ManualClock;
 use apprentice::proto as pb;
-use apprentice::queue::ManualClock;
 use common::*;
 use serde_json::{json, Value};
 
@@ -500,7 +500,7 @@ async fn bad_label_requests_name_the_field() {
 #[tokio::test]
 async fn with_a_deadline_the_fit_uses_what_is_labeled_when_it_passes() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let clock = Arc::new(ManualClock::new(apprentice::service::now_ms()));
+    let clock = Arc::new(ManualClock::new(apprentice::clock::now_ms()));
     let app = spawn_app_with_clock(dir.path(), 4096, "127.0.0.1:0", clock.clone()).await;
     let base = app.server.http_url();
     let mut spec = human_spec(20, 2);

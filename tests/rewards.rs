@@ -3,12 +3,13 @@
 
 mod common;
 
-use apprentice::domain::{Action, Algorithm, DatasetKind, RunSpec};
-use apprentice::envs::maze::{Maze, Tabular, CELLS};
-use apprentice::envs::{Env, EnvSpec};
+use apprentice::domain::{Action, Algorithm, DatasetKind, EnvSpec, RunSpec};
+use apprentice::envs::maze::{Maze, CELLS};
+use apprentice::envs::tabular::Tabular;
+use apprentice::envs::Env;
 use apprentice::experiment::{maze_datasets, upload};
 use apprentice::proto as pb;
-use apprentice::server::convert::{action_to_proto, run_spec_to_proto};
+use apprentice::server::convert::action_to_proto;
 use apprentice::worker::AuthChannel;
 use common::*;
 use tonic::Code;
@@ -20,7 +21,7 @@ fn maze_spec(algorithm: Algorithm, iterations: u32) -> RunSpec {
         horizon: None,
         image: None,
     };
-    let mut spec = RunSpec::for_env(maze, algorithm).expect("the maze is built in");
+    let mut spec = apprentice::envs::run_spec(maze, algorithm).expect("the maze is built in");
     spec.iterations = iterations;
     spec.quota.episodes = 2;
     spec.evaluation_episodes = 1;
@@ -48,7 +49,7 @@ async fn dataset_names(app: &TestApp, run_id: &str) -> Vec<String> {
 }
 
 async fn with_datasets(app: &TestApp, spec: RunSpec) -> pb::Run {
-    let run = create_run(app, run_spec_to_proto(&spec)).await;
+    let run = create_run(app, pb::RunSpec::from(&spec)).await;
     let mut client = rewards(app);
     for (name, kind, transitions) in maze_datasets(1) {
         upload(&mut client, &run.id, &name, kind, &transitions)
@@ -94,7 +95,7 @@ fn final_return(run: &pb::Run) -> f64 {
 async fn datasets_upload_list_and_delete_over_grpc_and_http_and_bad_ones_leave_nothing() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
-    let run = create_run(&app, run_spec_to_proto(&maze_spec(Algorithm::Guitar, 1))).await;
+    let run = create_run(&app, pb::RunSpec::from(&maze_spec(Algorithm::Guitar, 1))).await;
     let mut client = rewards(&app);
     let data = maze_datasets(1);
     let (_, _, expert) = &data[0];
@@ -322,7 +323,7 @@ async fn sample_resets_draws_from_the_right_pools_in_the_right_proportions() {
         .expect_err("n = 0");
     assert_eq!(status.code(), Code::InvalidArgument);
     assert!(status.message().starts_with("n:"), "{}", status.message());
-    let lonely = create_run(&app, run_spec_to_proto(&maze_spec(Algorithm::Guitar, 1))).await;
+    let lonely = create_run(&app, pb::RunSpec::from(&maze_spec(Algorithm::Guitar, 1))).await;
     let status = rewards(&app)
         .sample_resets(pb::SampleResetsRequest {
             run_id: lonely.id.clone(),
@@ -631,7 +632,7 @@ async fn guitar_with_the_mlp_discriminator_also_finds_the_way_round() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
     let mut spec = maze_spec(Algorithm::Guitar, 2);
-    spec.irl.reward_class = apprentice::domain::run::RewardClass::Mlp;
+    spec.irl.reward_class = apprentice::domain::RewardClass::Mlp;
     spec.irl.mlp_hidden = 32;
     let run = with_datasets(&app, spec).await;
     let finished = drive(&app, &run.id).await;
@@ -667,7 +668,7 @@ async fn monte_carlo_psdp_on_the_server_also_separates_guitar_from_filter() {
     let mut returns = Vec::new();
     for algorithm in [Algorithm::Filter, Algorithm::Guitar] {
         let mut spec = maze_spec(algorithm, 2);
-        spec.irl.rl = apprentice::domain::run::RlSolver::MonteCarlo;
+        spec.irl.rl = apprentice::domain::RlSolver::MonteCarlo;
         spec.irl.psdp_steps_per_part = 1;
         let run = with_datasets(&app, spec).await;
         let finished = drive(&app, &run.id).await;
@@ -696,13 +697,13 @@ async fn continuous_guitar(
         horizon: None,
         image: None,
     };
-    let mut spec = RunSpec::for_env(env.clone(), Algorithm::Guitar).expect("built in");
+    let mut spec = apprentice::envs::run_spec(env.clone(), Algorithm::Guitar).expect("built in");
     spec.iterations = iterations;
     spec.quota.episodes = 2;
     spec.evaluation_episodes = 3;
     spec.seed = 1;
     tweak(&mut spec);
-    let run = create_run(app, run_spec_to_proto(&spec)).await;
+    let run = create_run(app, pb::RunSpec::from(&spec)).await;
     let mut client = rewards(app);
     for (name, kind, noise, seed) in [
         ("expert", DatasetKind::Expert, 0.0, 1),
@@ -756,7 +757,7 @@ async fn ppo_on_the_server_learns_a_continuous_task_from_the_learned_reward() {
     );
     // Acting from the start corner, the served policy (evaluated as a worker would, from the
     // message) heads up and right, towards the goal at (0.8, 0.8).
-    let local = apprentice::server::convert::policy_from_proto(policy).expect("reads back");
+    let local = apprentice::learn::model::Policy::try_from(policy).expect("reads back");
     match local.act(&[-0.6, -0.6], Default::default()) {
         Action::Continuous(a) => assert!(a[0] > 0.3 && a[1] > 0.3, "{a:?}"),
         other => panic!("{other:?}"),

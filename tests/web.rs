@@ -7,7 +7,7 @@ mod common;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use apprentice::envs::EnvSpec;
+use apprentice::domain::EnvSpec;
 use apprentice::proto as pb;
 use common::*;
 use serde_json::{json, Value};
@@ -283,8 +283,7 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
 
 #[tokio::test]
 async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
-    use apprentice::domain::{Algorithm, RunSpec};
-    use apprentice::server::convert::run_spec_to_proto;
+    use apprentice::domain::Algorithm;
     use apprentice::worker::{self, WorkerOptions, WorkerStats};
 
     let dir = tempfile::tempdir().expect("temp dir");
@@ -295,11 +294,11 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
         horizon: Some(100),
         image: None,
     };
-    let mut spec = RunSpec::for_env(track, Algorithm::Dagger).expect("the track");
+    let mut spec = apprentice::envs::run_spec(track, Algorithm::Dagger).expect("the track");
     spec.iterations = 3;
     spec.quota.episodes = 2;
     spec.evaluation_episodes = 1;
-    let run = create_run(&app, run_spec_to_proto(&spec)).await;
+    let run = create_run(&app, pb::RunSpec::from(&spec)).await;
     worker::run_workers(
         WorkerOptions {
             server: app.server.grpc_url(),

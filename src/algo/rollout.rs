@@ -196,13 +196,13 @@ mod tests {
     }
 
     fn spec(algorithm: Algorithm) -> RunSpec {
-        let track = crate::envs::EnvSpec {
+        let track = crate::domain::EnvSpec {
             name: "track".into(),
             seed: 0,
             horizon: None,
             image: None,
         };
-        let mut spec = RunSpec::for_env(track, algorithm).expect("a built-in environment");
+        let mut spec = crate::envs::run_spec(track, algorithm).expect("a built-in environment");
         spec.options.takeover_release = 2;
         spec.options.forward_steps_per_part = 10;
         spec

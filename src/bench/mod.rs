@@ -13,9 +13,10 @@ use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
 
 use crate::domain::{Action, ActionSpace, Algorithm, BetaSchedule, Quota, RunSpec, Step};
-use crate::learn::{FeatureMap, FeatureMapSpec, LearnerSpec, LinearPolicy};
+use crate::domain::{FeatureMapSpec, LearnerSpec};
+use crate::learn::{FeatureMap, LinearPolicy};
 use crate::proto as pb;
-use crate::server::convert::{run_spec_to_proto, step_to_proto};
+use crate::server::convert::step_to_proto;
 use crate::server::{self, ServeOptions};
 use crate::store::{Durability, Store};
 use crate::worker::uplink::Uplink;
@@ -108,7 +109,7 @@ fn temp_dir(tag: &str) -> PathBuf {
     std::env::temp_dir().join(format!(
         "apprentice-bench-{tag}-{}-{}",
         std::process::id(),
-        crate::service::now_ms()
+        crate::clock::now_ms()
     ))
 }
 
@@ -136,7 +137,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     // 1. Over gRPC: a real server on loopback, K sessions streaming concurrently.
     let grpc_dir = temp_dir("grpc");
     let shutdown = CancellationToken::new();
-    let (tokens, generated) = crate::auth::Tokens::generate();
+    let (tokens, generated) = crate::service::auth::Tokens::generate();
     let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
     let server = server::start(
         ServeOptions {
@@ -154,7 +155,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     let channel = crate::worker::channel(&server.grpc_url(), Some(&worker_token))?;
     let run = pb::runs_client::RunsClient::new(admin)
         .create_run(pb::CreateRunRequest {
-            spec: Some(run_spec_to_proto(&bench_spec(args.obs_dim))),
+            spec: Some(pb::RunSpec::from(&bench_spec(args.obs_dim))),
         })
         .await?
         .into_inner();

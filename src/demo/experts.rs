@@ -15,8 +15,8 @@ use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::domain::Action;
-use crate::envs::{Env, EnvSpec};
+use crate::domain::{Action, EnvSpec};
+use crate::envs::Env;
 
 /// A built-in simulator kept only to compute the expert's action in restored states.
 type Oracle = Arc<Mutex<Box<dyn Env>>>;

@@ -19,14 +19,13 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tokio_util::sync::CancellationToken;
 
 use crate::algo::evaluate::evaluate_expert;
+use crate::domain::EnvSpec;
 use crate::domain::{
     Algorithm, BetaSchedule, ExpertKind, Labeling, Quota, Run, RunSpec, WebhookSpec,
 };
-use crate::envs::EnvSpec;
-use crate::learn::{FeatureMapSpec, LearnerSpec};
+use crate::domain::{FeatureMapSpec, LearnerSpec};
 use crate::proto as pb;
 use crate::report::plot::{Plot, Series, PALETTE};
-use crate::server::convert::run_spec_to_proto;
 use crate::server::{self, ServeOptions};
 use crate::worker::{self, WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
 
@@ -173,7 +172,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let shutdown = CancellationToken::new();
     // The demo runs with access control on, as a deployment should: an admin token creates
     // the runs, a worker token streams the rollouts.
-    let (tokens, generated) = crate::auth::Tokens::generate();
+    let (tokens, generated) = crate::service::auth::Tokens::generate();
     let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
     let server = server::start(
         ServeOptions::loopback(args.data_dir.clone(), tokens),
@@ -218,7 +217,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     for (algorithm, label) in [(Algorithm::Bc, "BC"), (Algorithm::Dagger, "DAgger")] {
         let run = runs_client
             .create_run(pb::CreateRunRequest {
-                spec: Some(run_spec_to_proto(&spec(
+                spec: Some(pb::RunSpec::from(&spec(
                     &args,
                     algorithm,
                     webhook.as_deref(),

@@ -82,7 +82,7 @@ impl Labeling {
             }
             (ExpertKind::Webhook, Some(hook)) => {
                 if !(hook.url.starts_with("http://") || hook.url.starts_with("https://"))
-                    || reqwest::Url::parse(&hook.url).is_err()
+                    || url::Url::parse(&hook.url).is_err()
                 {
                     return Err(FieldError::new(
                         "webhook.url",

@@ -1,20 +1,33 @@
-//! Plain types of the service and their validation. A value of one of these types has been
-//! checked: a [`RunSpec`] is consistent, a [`Step`] fits its run. Transports parse into these
-//! types and never pass unchecked wire data further in.
+//! Plain types of the service and their validation, the bottom layer. A value of one of these
+//! types has been checked: a [`RunSpec`] is consistent, a [`Step`] fits its run. Transports
+//! parse into these types and never pass unchecked wire data further in.
+//!
+//! Everything here is data and the rules on it: no simulator, no learner, no storage, no
+//! transport. A check that needs a simulator takes what it says about itself
+//! ([`SimulatorShape`]) as an argument.
 
+pub mod algorithm;
+pub mod beta;
 pub mod dataset;
+pub mod env;
 pub mod error;
+pub mod irl;
 pub mod labeling;
+pub mod learner;
+pub mod limits;
 pub mod run;
 pub mod space;
 pub mod step;
+mod validate;
 
+pub use algorithm::{Algorithm, AlgorithmOptions};
+pub use beta::BetaSchedule;
 pub use dataset::{DatasetInfo, DatasetKind, Transition};
+pub use env::{EnvSpec, SimulatorShape};
 pub use error::{ApiError, FieldError};
+pub use irl::{IrlOptions, PpoConfig, RewardClass, RewardUpdate, RlSolver};
 pub use labeling::{ExpertKind, Labeling, QueueOrder, WebhookSpec};
-pub use run::{
-    Algorithm, AlgorithmOptions, BetaSchedule, Evaluation, IrlOptions, IterationSummary, Quota,
-    Run, RunSpec, RunStatus,
-};
+pub use learner::{FeatureMapSpec, LearnerSpec, LogisticConfig, NeuralConfig};
+pub use run::{Evaluation, IterationSummary, Quota, Run, RunSpec, RunStatus};
 pub use space::{Action, ActionSpace};
 pub use step::Step;

@@ -63,25 +63,7 @@ impl Step {
                 format!("is {}, not a finite number", self.observation[k]),
             ));
         }
-        spec.action_space
-            .check(&self.executed_action)
-            .map_err(|m| FieldError::new("executed_action", m))?;
-        if let Some(action) = &self.learner_action {
-            spec.action_space
-                .check(action)
-                .map_err(|m| FieldError::new("learner_action", m))?;
-        }
-        if let Some(action) = &self.expert_label {
-            if !self.aggregate {
-                return Err(FieldError::new(
-                    "expert_label",
-                    "is set on a step with aggregate = false; a step outside the dataset carries no label",
-                ));
-            }
-            spec.action_space
-                .check(action)
-                .map_err(|m| FieldError::new("expert_label", m))?;
-        }
+        self.validate_actions(spec)?;
         if self.simulator_state.len() > MAX_SIMULATOR_STATE {
             return Err(FieldError::new(
                 "simulator_state",
@@ -117,6 +99,31 @@ impl Step {
                     self.policy_version
                 ),
             ));
+        }
+        Ok(())
+    }
+
+    /// The executed action, the learner's proposal and the expert label fit the action
+    /// space; only a step in the dataset carries a label.
+    fn validate_actions(&self, spec: &RunSpec) -> Result<(), FieldError> {
+        spec.action_space
+            .check(&self.executed_action)
+            .map_err(|m| FieldError::new("executed_action", m))?;
+        if let Some(action) = &self.learner_action {
+            spec.action_space
+                .check(action)
+                .map_err(|m| FieldError::new("learner_action", m))?;
+        }
+        if let Some(action) = &self.expert_label {
+            if !self.aggregate {
+                return Err(FieldError::new(
+                    "expert_label",
+                    "is set on a step with aggregate = false; a step outside the dataset carries no label",
+                ));
+            }
+            spec.action_space
+                .check(action)
+                .map_err(|m| FieldError::new("expert_label", m))?;
         }
         Ok(())
     }

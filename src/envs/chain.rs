@@ -15,7 +15,7 @@
 //! the expert's states (FILTER) does not teach it the bottom route, and resetting to a
 //! behaviour policy's states (GUITAR) does.
 
-use super::maze::{Tabular, World};
+use super::tabular::{Tabular, World};
 use super::{Env, EpisodeReport, Transition};
 use crate::domain::space::{Action, ActionSpace};
 

@@ -21,6 +21,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::tabular::{Tabular, World};
 use super::{mix_seed, Env, EpisodeReport, Transition};
 use crate::domain::space::{Action, ActionSpace};
 
@@ -34,43 +35,6 @@ const DOOR: (usize, usize) = (3, 0);
 
 /// Actions: 0 up, 1 down, 2 left, 3 right.
 pub const ACTIONS: usize = 4;
-
-/// The tabular built-in environment a spec names (the mazes, the chain) and its horizon.
-pub fn tabular(spec: &super::EnvSpec) -> Option<(Box<dyn Tabular + Send>, u32)> {
-    let model: Box<dyn Tabular + Send> = match spec.name.as_str() {
-        "maze" => Box::new(Maze::new(spec.seed, spec.horizon)),
-        "maze-open" => Box::new(Maze::open(spec.seed, spec.horizon)),
-        "chain" => Box::new(super::chain::Chain::new(spec.horizon)),
-        _ => return None,
-    };
-    let horizon = super::make(spec).ok()?.horizon();
-    Some((model, horizon))
-}
-
-/// Exact dynamics of a small deterministic environment, for dynamic programming.
-pub trait Tabular {
-    fn states(&self) -> usize;
-    fn actions(&self) -> usize;
-    /// The state after action `a` in state `s`.
-    fn next(&self, s: usize, a: usize) -> usize;
-    /// The reward of arriving in state `s`.
-    fn reward(&self, s: usize) -> f64;
-    /// The state an observation encodes, if it is one.
-    fn state_of(&self, observation: &[f32]) -> Option<usize>;
-    fn observation_of(&self, s: usize) -> Vec<f32>;
-    fn start(&self) -> usize;
-}
-
-/// Who is walking the maze: the expert's world has the door open.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum World {
-    Expert,
-    Learner,
-    /// The realizable variant for the finite-expert-data setting (`maze-open`): the door is
-    /// open for everyone and episodes start in a random free cell, so a few demonstrations
-    /// cover only part of the states the expert would visit.
-    Open,
-}
 
 pub struct Maze {
     seed: u64,

@@ -11,10 +11,10 @@ pub mod cartpole;
 pub mod chain;
 pub mod maze;
 pub mod reach;
-pub mod render;
+pub mod tabular;
 pub mod track;
 
-use crate::domain::space::{Action, ActionSpace};
+use crate::domain::{Action, ActionSpace, Algorithm, EnvSpec, FieldError, RunSpec, SimulatorShape};
 
 /// What one step returns.
 pub struct Transition {
@@ -87,23 +87,6 @@ pub trait Env: Send {
     fn report(&self) -> EpisodeReport;
 }
 
-/// Which simulator to build, as a run's configuration names it.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct EnvSpec {
-    /// `"track"`, `"cartpole"` or `"maze"`.
-    pub name: String,
-    /// Seeds what the simulator generates once (the track's shape); episode seeds perturb starts.
-    #[serde(default)]
-    pub seed: u64,
-    /// Overrides the simulator's default horizon when set.
-    #[serde(default)]
-    pub horizon: Option<u32>,
-    /// `track` only: observe a `side` × `side` egocentric image of the road and the speed
-    /// instead of the range rays (for the CNN learner).
-    #[serde(default)]
-    pub image: Option<u32>,
-}
-
 /// Names [`make`] knows.
 pub const KNOWN_ENVS: [&str; 6] = ["track", "cartpole", "maze", "maze-open", "chain", "reach"];
 
@@ -141,6 +124,47 @@ pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
             KNOWN_ENVS.join(", ")
         )),
     }
+}
+
+/// The tabular built-in environment a spec names (the mazes, the chain) and its horizon.
+pub fn tabular_model(spec: &EnvSpec) -> Option<(Box<dyn tabular::Tabular + Send>, u32)> {
+    let model: Box<dyn tabular::Tabular + Send> = match spec.name.as_str() {
+        "maze" => Box::new(maze::Maze::new(spec.seed, spec.horizon)),
+        "maze-open" => Box::new(maze::Maze::open(spec.seed, spec.horizon)),
+        "chain" => Box::new(chain::Chain::new(spec.horizon)),
+        _ => return None,
+    };
+    let horizon = make(spec).ok()?.horizon();
+    Some((model, horizon))
+}
+
+/// What the simulator `spec` names says about itself: its observations, actions and horizon.
+pub fn shape(spec: &EnvSpec) -> Result<SimulatorShape, String> {
+    let env = make(spec)?;
+    Ok(SimulatorShape {
+        observation_dim: env.observation_dim(),
+        action_space: env.action_space(),
+        horizon: env.horizon(),
+    })
+}
+
+/// A spec with the defaults a first run wants for the built-in simulator `environment`
+/// ([`RunSpec::for_simulator`]).
+pub fn run_spec(environment: EnvSpec, algorithm: Algorithm) -> anyhow::Result<RunSpec> {
+    let simulator = shape(&environment).map_err(anyhow::Error::msg)?;
+    Ok(RunSpec::for_simulator(environment, &simulator, algorithm))
+}
+
+/// Checks a run spec as a whole ([`RunSpec::validate`]) and, when it names a built-in
+/// simulator, against that simulator ([`RunSpec::validate_simulator`]).
+pub fn validate_spec(spec: &RunSpec) -> Result<(), FieldError> {
+    spec.validate()?;
+    if let Some(environment) = &spec.environment {
+        let simulator =
+            shape(environment).map_err(|message| FieldError::new("environment.name", message))?;
+        spec.validate_simulator(&simulator)?;
+    }
+    Ok(())
 }
 
 /// The one-hot observation of state `s` among `n` (the tabular environments' observation).

@@ -22,13 +22,12 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use tokio_util::sync::CancellationToken;
 
+use crate::domain::EnvSpec;
+use crate::domain::LearnerSpec;
 use crate::domain::{Action, Algorithm, BetaSchedule, Labeling, Run, RunSpec};
-use crate::envs::EnvSpec;
 use crate::learn::model::{ActContext, Policy};
-use crate::learn::LearnerSpec;
 use crate::proto as pb;
 use crate::report::plot::{Plot, Series, PALETTE};
-use crate::server::convert::run_spec_to_proto;
 use crate::server::{self, ServeOptions};
 use crate::worker::{self, WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
 
@@ -133,7 +132,7 @@ fn base_spec(
     seed: u64,
     horizon: Option<u32>,
 ) -> anyhow::Result<RunSpec> {
-    let mut spec = RunSpec::for_env(track(seed, horizon), algorithm)?;
+    let mut spec = crate::envs::run_spec(track(seed, horizon), algorithm)?;
     spec.name = format!("experiment-{}-{seed}", algorithm.as_str());
     spec.learner = LearnerSpec::Ridge { lambda: 0.01 };
     spec.seed = seed;
@@ -235,7 +234,7 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                             horizon: None,
                             image: None,
                         };
-                        let mut spec = RunSpec::for_env(maze, algorithm)?;
+                        let mut spec = crate::envs::run_spec(maze, algorithm)?;
                         spec.name = format!("experiment-{env}-{}-{seed}", algorithm.as_str());
                         spec.seed = seed;
                         spec.quota.episodes = 2;
@@ -280,7 +279,7 @@ fn trials(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<Vec<Tri
                         ("BC(πE)", Algorithm::BcExpert),
                         ("BC(πE+πB)", Algorithm::BcMixed),
                     ] {
-                        let mut spec = RunSpec::for_env(env.clone(), algorithm)?;
+                        let mut spec = crate::envs::run_spec(env.clone(), algorithm)?;
                         spec.name =
                             format!("experiment-{}-{}-{seed}", env.name, algorithm.as_str());
                         spec.seed = seed;
@@ -314,11 +313,12 @@ type Datasets = Vec<(
 /// policy's way round, each replaced by a uniformly random move with probability `tremble`.
 fn record_maze(
     seed: u64,
-    world: crate::envs::maze::World,
+    world: crate::envs::tabular::World,
     episodes: u64,
     tremble: f64,
 ) -> Vec<crate::domain::Transition> {
-    use crate::envs::maze::{Maze, World, ACTIONS};
+    use crate::envs::maze::{Maze, ACTIONS};
+    use crate::envs::tabular::World;
     use crate::envs::Env;
     use rand::{Rng, SeedableRng};
     let mut maze = Maze::in_world(seed, None, world);
@@ -353,7 +353,7 @@ fn record_maze(
 /// trembling with probability 0.5.
 pub fn maze_datasets(seed: u64) -> Datasets {
     use crate::domain::DatasetKind;
-    use crate::envs::maze::World;
+    use crate::envs::tabular::World;
     vec![
         (
             "expert".to_string(),
@@ -372,7 +372,7 @@ pub fn maze_datasets(seed: u64) -> Datasets {
 /// noise of standard deviation `noise` (times the action range) and clipped: demonstrations
 /// with `noise` = 0, sub-optimal offline data above. Continuous action spaces only.
 pub fn record_expert(
-    env: &crate::envs::EnvSpec,
+    env: &crate::domain::EnvSpec,
     episodes: u64,
     noise: f64,
     seed: u64,
@@ -421,7 +421,7 @@ pub fn record_expert(
 /// and `episodes` episodes of the expert trembling with probability `tremble` as offline data.
 pub fn finite_data_datasets(seed: u64, tremble: f64, episodes: u64) -> Datasets {
     use crate::domain::DatasetKind;
-    use crate::envs::maze::World;
+    use crate::envs::tabular::World;
     vec![
         (
             "expert".to_string(),
@@ -510,7 +510,7 @@ async fn run_one(args: &ExperimentArgs, name: ExperimentName) -> anyhow::Result<
 async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result<Vec<Outcome>> {
     crate::store::remove_database(&args.data_dir)?;
     let shutdown = CancellationToken::new();
-    let (tokens, generated) = crate::auth::Tokens::generate();
+    let (tokens, generated) = crate::service::auth::Tokens::generate();
     let server = server::start(
         ServeOptions::loopback(args.data_dir.clone(), tokens),
         shutdown.clone(),
@@ -542,7 +542,7 @@ async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result
                 pb::runs_client::RunsClient::new(worker::channel(&grpc_url, Some(&admin))?);
             let created = runs
                 .create_run(pb::CreateRunRequest {
-                    spec: Some(run_spec_to_proto(&trial.spec)),
+                    spec: Some(pb::RunSpec::from(&trial.spec)),
                 })
                 .await
                 .with_context(|| format!("creating the {} run (seed {})", trial.group, trial.seed))?
@@ -894,7 +894,8 @@ fn gating_report(outcomes: &[Outcome]) -> Report {
 /// that a reset distribution's data holds: how well it covers ρ_E, the coverage the paper's
 /// Corollary 5.1 asks of the reset distribution.
 fn coverage(datasets: &Datasets, kinds: &[crate::domain::DatasetKind]) -> f64 {
-    use crate::envs::maze::{Maze, Tabular, CELLS};
+    use crate::envs::maze::{Maze, CELLS};
+    use crate::envs::tabular::Tabular;
     use crate::envs::Env;
     let probe = Maze::open(0, None);
     let horizon = probe.horizon() as usize;

@@ -1,13 +1,16 @@
-//! Inverse reinforcement learning with resets (GUITAR, FILTER, MM): a reward player that
-//! separates the expert's states from the learner's ([`reward`]) and an RL player that
-//! answers it from a reset distribution ([`psdp`]).
+//! Inverse reinforcement learning with resets (GUITAR, FILTER, MM), the maths only: a reward
+//! player that separates the expert's states from the learner's ([`reward`], [`discriminator`])
+//! and an RL player that answers it from a reset distribution ([`resets`]): exact PSDP on
+//! tabular simulators ([`psdp`]), Monte-Carlo PSDP ([`psdp_mc`]) or PPO ([`ppo`]) elsewhere.
+//! The service keeps the versions and serves them (`service::rewards`); the trainer takes the
+//! steps (`trainer::irl`).
 
 pub mod discriminator;
 pub mod ppo;
 pub mod psdp;
 pub mod psdp_mc;
+pub mod resets;
 pub mod reward;
-pub mod service;
 
 use serde::{Deserialize, Serialize};
 
@@ -54,7 +57,7 @@ impl Discriminator {
                 options.bound,
                 options.learning_rate,
             ),
-            mlp: (options.reward_class == crate::domain::run::RewardClass::Mlp).then(|| {
+            mlp: (options.reward_class == crate::domain::RewardClass::Mlp).then(|| {
                 // (RunSpec::validate bounds dim × hidden for the inverse-RL algorithms.)
                 discriminator::MlpDiscriminator::new(
                     dim,

@@ -24,97 +24,13 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Beta, Distribution};
-use serde::{Deserialize, Serialize};
 
 use super::psdp_mc::ResetPoint;
-use crate::domain::{Action, ActionSpace};
+use crate::domain::{Action, ActionSpace, PpoConfig};
 use crate::envs::Env;
 use crate::learn::adam::AdamConfig;
 use crate::learn::beta::{self, heads_of, BetaPolicy};
 use crate::learn::mlp::{InputStats, MlpTrainer};
-
-/// PPO's settings (the defaults follow the paper's CarRacing experiment where it gives them).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct PpoConfig {
-    /// Collect-then-optimise rounds per call.
-    pub updates: u32,
-    /// Steps collected per round.
-    pub steps_per_update: u32,
-    /// Longest rollout from one reset state.
-    pub segment: u32,
-    /// Passes of minibatch Adam over each round's steps.
-    pub epochs: u32,
-    pub minibatch: u32,
-    /// ε of the clipped ratio.
-    pub clip: f64,
-    pub learning_rate: f64,
-    pub gamma: f64,
-    pub gae_lambda: f64,
-    /// Units in each of the two shared hidden layers.
-    pub hidden: u32,
-    pub value_coefficient: f64,
-    pub entropy_coefficient: f64,
-}
-
-impl Default for PpoConfig {
-    fn default() -> Self {
-        PpoConfig {
-            updates: 8,
-            steps_per_update: 2048,
-            segment: 100,
-            epochs: 10,
-            minibatch: 64,
-            clip: 0.1,
-            learning_rate: 1e-3,
-            gamma: 0.99,
-            gae_lambda: 0.95,
-            hidden: 64,
-            value_coefficient: 0.5,
-            entropy_coefficient: 0.0,
-        }
-    }
-}
-
-impl PpoConfig {
-    /// Names the first setting that cannot work.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        // Upper bounds keep one run's settings from exhausting the server's memory or time.
-        let counts = [
-            ("updates", self.updates, 1_000),
-            ("steps_per_update", self.steps_per_update, 1 << 20),
-            ("segment", self.segment, crate::domain::run::MAX_HORIZON),
-            ("epochs", self.epochs, 100),
-            ("minibatch", self.minibatch, 1 << 16),
-            ("hidden", self.hidden, 1_024),
-        ];
-        for (field, value, most) in counts {
-            if !(1..=most).contains(&value) {
-                return Err((field, format!("{value} is not in 1..={most}")));
-            }
-        }
-        if !(self.clip > 0.0 && self.clip < 1.0) {
-            return Err(("clip", format!("{} is not in (0, 1)", self.clip)));
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err(("learning_rate", "must be a positive finite number".into()));
-        }
-        for (field, value) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
-            if !(0.0..=1.0).contains(&value) {
-                return Err((field, format!("{value} is not in [0, 1]")));
-            }
-        }
-        for (field, value) in [
-            ("value_coefficient", self.value_coefficient),
-            ("entropy_coefficient", self.entropy_coefficient),
-        ] {
-            if !(value.is_finite() && value >= 0.0) {
-                return Err((field, "must be a finite number, 0 or more".into()));
-            }
-        }
-        Ok(())
-    }
-}
 
 /// What one round did.
 #[derive(Debug, Clone, PartialEq)]
@@ -492,14 +408,14 @@ mod tests {
 
     #[test]
     fn run_specs_with_unworkable_ppo_settings_are_refused_naming_the_field() {
-        let reach = crate::envs::EnvSpec {
+        let reach = crate::domain::EnvSpec {
             name: "reach".into(),
             seed: 0,
             horizon: None,
             image: None,
         };
-        let spec = crate::domain::RunSpec::for_env(reach, crate::domain::Algorithm::Guitar)
-            .expect("built in");
+        let spec =
+            crate::envs::run_spec(reach, crate::domain::Algorithm::Guitar).expect("built in");
         assert!(spec.validate().is_ok());
         type Change = fn(&mut PpoConfig);
         let cases: [(Change, &str); 4] = [

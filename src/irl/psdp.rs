@@ -13,9 +13,10 @@
 use nalgebra::DMatrix;
 
 use crate::domain::ActionSpace;
-use crate::envs::maze::Tabular;
+use crate::domain::FeatureMapSpec;
+use crate::envs::tabular::Tabular;
 use crate::learn::model::{Part, Policy, Structure};
-use crate::learn::{FeatureMap, FeatureMapSpec, LinearPolicy};
+use crate::learn::{FeatureMap, LinearPolicy};
 
 /// A deterministic non-stationary tabular policy: `actions[h][s]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -140,7 +141,8 @@ pub fn psdp(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::envs::maze::{Maze, World, CELLS};
+    use crate::envs::maze::{Maze, CELLS};
+    use crate::envs::tabular::World;
 
     fn everywhere(horizon: usize) -> Vec<Vec<bool>> {
         vec![vec![true; CELLS]; horizon]

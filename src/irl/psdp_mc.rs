@@ -16,9 +16,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::domain::{Action, ActionSpace};
+use crate::domain::{FeatureMapSpec, LogisticConfig};
 use crate::envs::Env;
 use crate::learn::model::{ActContext, Part, Policy, Structure};
-use crate::learn::{fit_logistic, FeatureMap, FeatureMapSpec, LinearPolicy, LogisticConfig};
+use crate::learn::{fit_logistic, FeatureMap, LinearPolicy};
 
 /// A state of the reset distribution.
 #[derive(Debug, Clone)]
@@ -178,7 +179,8 @@ pub fn psdp_monte_carlo(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::envs::maze::{Maze, Tabular, World};
+    use crate::envs::maze::Maze;
+    use crate::envs::tabular::{Tabular, World};
 
     #[test]
     fn monte_carlo_psdp_learns_the_maze_from_resets_on_the_way_round() {

@@ -5,29 +5,23 @@
 //! The reward class is the ℓ1 ball {w : ‖w‖₁ ≤ B}, whose dual gives the integral probability
 //! metric sup_r L̂(π, r) = B ‖μ̂_E − μ̂_π‖_∞, the *IPM gap* reported with every version.
 //!
-//! - [`Update::MirrorDescent`]: Online Mirror Descent with the negative-entropy Bregman
+//! - [`RewardUpdate::MirrorDescent`]: Online Mirror Descent with the negative-entropy Bregman
 //!   divergence (Eq. 50 of the GUITAR paper), r_i = argmax_r ⟨∇L̂, r⟩ − η⁻¹ Δ_R(r ‖ r_{i−1}),
 //!   whose closed form over the simplex is the exponentiated-gradient step. Signed weights use
 //!   EG±: w = B (p − q) with (p, q) on the 2d-simplex, p_j ← p_j e^{ηB g_j}, q_j ← q_j e^{−ηB g_j},
 //!   then both renormalised together, where g = μ̂_E − μ̂_π.
-//! - [`Update::GradientDescent`]: projected online gradient ascent, w ← Π_{‖w‖₁≤B}(w + η g).
+//! - [`RewardUpdate::GradientDescent`]: projected online gradient ascent, w ← Π_{‖w‖₁≤B}(w + η g).
 //!
 //! The step size decays as η_i = η₀ / √i over outer iterations i, the no-regret schedule.
 
 use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Update {
-    #[default]
-    MirrorDescent,
-    GradientDescent,
-}
+use crate::domain::RewardUpdate;
 
 /// A linear reward and its optimiser state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LinearReward {
-    pub update: Update,
+    pub update: RewardUpdate,
     /// B, the ℓ1 radius of the reward class.
     pub bound: f64,
     /// η₀.
@@ -83,7 +77,7 @@ pub fn project_l1(w: &[f64], radius: f64) -> Vec<f64> {
 
 impl LinearReward {
     /// The zero reward over `dim` features (EG± starts at the simplex's centre).
-    pub fn new(dim: usize, update: Update, bound: f64, learning_rate: f64) -> Self {
+    pub fn new(dim: usize, update: RewardUpdate, bound: f64, learning_rate: f64) -> Self {
         let uniform = 1.0 / (2 * dim.max(1)) as f64;
         LinearReward {
             update,
@@ -119,7 +113,7 @@ impl LinearReward {
             .map(|(e, l)| e - l)
             .collect();
         match self.update {
-            Update::MirrorDescent => {
+            RewardUpdate::MirrorDescent => {
                 // In log space with log-sum-exp, so a large gap cannot overflow to NaN.
                 let mut logs: Vec<f64> = self
                     .plus
@@ -151,7 +145,7 @@ impl LinearReward {
                     .map(|(p, q)| self.bound * (p - q))
                     .collect();
             }
-            Update::GradientDescent => {
+            RewardUpdate::GradientDescent => {
                 let moved: Vec<f64> = self
                     .weights
                     .iter()
@@ -180,7 +174,7 @@ mod tests {
     #[test]
     fn the_mirror_descent_step_is_exponentiated_gradient() {
         // d = 2, B = 2, η₀ = 1: g = μ_E − μ_π = [0.5, −0.25].
-        let mut r = LinearReward::new(2, Update::MirrorDescent, 2.0, 1.0);
+        let mut r = LinearReward::new(2, RewardUpdate::MirrorDescent, 2.0, 1.0);
         let report = r.step(&[0.75, 0.25], &[0.25, 0.5]);
         let (a, b) = ((2.0f64 * 0.5).exp(), (2.0f64 * -0.25).exp());
         // p ∝ ¼[e¹, e^−½], q ∝ ¼[e⁻¹, e^½], normalised together.
@@ -205,7 +199,7 @@ mod tests {
 
     #[test]
     fn huge_feature_gaps_do_not_overflow() {
-        let mut r = LinearReward::new(2, Update::MirrorDescent, 1.0, 1.0);
+        let mut r = LinearReward::new(2, RewardUpdate::MirrorDescent, 1.0, 1.0);
         let report = r.step(&[1e6, 0.0], &[0.0, 1e6]);
         assert!(r.is_finite(), "{:?}", r.weights);
         assert!(
@@ -225,7 +219,7 @@ mod tests {
             (p[0] - 2.0).abs() < 1e-12 && p[1] == 0.0 && p[2] == 0.0,
             "{p:?}"
         );
-        let mut r = LinearReward::new(3, Update::GradientDescent, 1.0, 10.0);
+        let mut r = LinearReward::new(3, RewardUpdate::GradientDescent, 1.0, 10.0);
         r.step(&[1.0, 0.0, 0.0], &[0.0, 1.0, 0.0]);
         assert!(r.weights.iter().map(|w| w.abs()).sum::<f64>() <= 1.0 + 1e-12);
         assert!(r.weights[0] > 0.0 && r.weights[1] < 0.0);
@@ -238,7 +232,7 @@ mod tests {
         // iterate πᵢ is the best response to rᵢ (the state rᵢ pays most for). The returned
         // policy is the average of the iterates, whose gap to the expert no-regret bounds.
         let expert = [0.7, 0.2, 0.1];
-        let mut r = LinearReward::new(3, Update::MirrorDescent, 1.0, 1.0);
+        let mut r = LinearReward::new(3, RewardUpdate::MirrorDescent, 1.0, 1.0);
         let mut average = [1.0, 0.0, 0.0];
         let mut sum = [0.0; 3];
         let mut gaps = Vec::new();

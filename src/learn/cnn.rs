@@ -31,6 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use super::adam::{loss_and_gradient, NnError, Targets, Trainable, Trainer};
 use super::mlp::{check_vector, relu_backward, relu_in_place, Dense};
+use crate::domain::NeuralConfig;
 
 /// The largest image side accepted, to keep sizes far from overflow.
 const MAX_SIDE: usize = 4096;
@@ -103,6 +104,21 @@ impl ConvGeometry {
 }
 
 impl CnnConfig {
+    /// The architecture of a run's CNN learner for an observation of `observation_dim` values:
+    /// the image the learner names, the default layers, the rest of the observation as extra
+    /// features.
+    pub fn for_learner(learner: &NeuralConfig, observation_dim: usize) -> Result<Self, String> {
+        let pixels = learner.image_pixels(observation_dim)?;
+        let config = CnnConfig {
+            height: learner.image_height,
+            width: learner.image_width,
+            extra: observation_dim - pixels,
+            ..CnnConfig::default()
+        };
+        config.validate().map_err(|e| e.to_string())?;
+        Ok(config)
+    }
+
     /// Length of an observation: height·width pixels plus the extra features.
     pub fn input_dim(&self) -> usize {
         self.height * self.width + self.extra

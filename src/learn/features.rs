@@ -25,6 +25,7 @@ use rand_distr::{StandardNormal, Uniform};
 use serde::{Deserialize, Serialize};
 
 use super::LearnError;
+use crate::domain::FeatureMapSpec;
 
 /// Largest number of random Fourier features a spec may ask for; a guard against a client
 /// request that would exhaust memory.
@@ -33,29 +34,6 @@ pub const MAX_RANDOM_FEATURES: usize = 65_536;
 /// Largest size of the frequency matrix (features × input dimension), 16 Mi values = 128 MiB;
 /// the same guard for wide observations.
 pub const MAX_RANDOM_FOURIER_WEIGHTS: usize = 1 << 24;
-
-/// What feature map a run wants, as the client writes it.
-///
-/// Serialized with a `kind` tag: `{"kind":"identity"}` or
-/// `{"kind":"random_fourier","features":256,"bandwidth":1.0,"seed":7}`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum FeatureMapSpec {
-    /// φ(x) = [x, 1].
-    #[default]
-    Identity,
-    /// φ(x) = [x, 1, √(2/D)·cos(Ωx + b)] with D = `features` random frequencies of kernel
-    /// bandwidth σ = `bandwidth`, drawn from `seed`.
-    RandomFourier {
-        /// D, the number of cosine features (1 ..= [`MAX_RANDOM_FEATURES`]).
-        features: usize,
-        /// σ, the length scale of the approximated Gaussian kernel exp(−‖x−y‖²/(2σ²)); finite
-        /// and above zero. Larger values give smoother policies.
-        bandwidth: f64,
-        /// Seed of the ChaCha8 generator that draws the frequencies and phases.
-        seed: u64,
-    },
-}
 
 /// A built feature map: the spec turned into concrete numbers (the RFF frequencies and phases),
 /// so a policy carries everything needed to evaluate it.

@@ -10,9 +10,9 @@
 use std::collections::VecDeque;
 
 use nalgebra::DMatrix;
-use serde::{Deserialize, Serialize};
 
 use super::LearnError;
+use crate::domain::LogisticConfig;
 
 /// How many past steps L-BFGS remembers to approximate the curvature.
 const MEMORY: usize = 10;
@@ -24,67 +24,6 @@ const RELATIVE_DECREASE_TOLERANCE: f64 = 1e-12;
 const ARMIJO: f64 = 1e-4;
 /// How many times a step may be halved before the fit concludes it cannot make progress.
 const MAX_BACKTRACKS: usize = 50;
-
-/// Settings of [`fit_logistic`].
-///
-/// Serialized as a plain object; missing fields take their default values:
-/// `l2` = 1e-3, `epochs` = 200, `learning_rate` = 1.0, `seed` = 0, `class_weighted` = false.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct LogisticConfig {
-    /// Strength of the (l2/2)‖W‖² penalty on every weight, bias included; finite and ≥ 0.
-    /// Keeps the weights finite on separable data (which DAgger datasets often are) and the
-    /// problem strongly convex. The default 1e-3 is light next to the mean cross-entropy.
-    pub l2: f64,
-    /// Maximum number of L-BFGS iterations; each is one full pass over the data (plus one per
-    /// halved step, which is rare). 0 returns the starting weights unchanged. Default 200,
-    /// which is far more than a well-scaled problem needs: the fit usually stops earlier on the
-    /// gradient tolerance (max |∂f/∂W| ≤ 1e-6).
-    pub epochs: usize,
-    /// The first trial step length, along the negative gradient, whenever L-BFGS has no
-    /// curvature memory (the first iteration, or after a reset). Later steps start at 1, the
-    /// natural quasi-Newton step. Steps are halved until the objective decreases enough, so any
-    /// finite value above zero is safe; default 1.0.
-    pub learning_rate: f64,
-    /// Reserved for stochastic variants (sample shuffling, mini-batches). The current fit is
-    /// full-batch and draws no random numbers, so the result does not depend on the seed;
-    /// default 0.
-    pub seed: u64,
-    /// Weigh each sample by the inverse frequency of its class in the data (w_c = N / (C·n_c)),
-    /// so that rare actions count as much as common ones; default false.
-    pub class_weighted: bool,
-}
-
-impl Default for LogisticConfig {
-    fn default() -> Self {
-        LogisticConfig {
-            l2: 1e-3,
-            epochs: 200,
-            learning_rate: 1.0,
-            seed: 0,
-            class_weighted: false,
-        }
-    }
-}
-
-impl LogisticConfig {
-    /// Checks that `l2` is finite and ≥ 0 and `learning_rate` is finite and > 0.
-    pub fn validate(&self) -> Result<(), LearnError> {
-        if !(self.l2.is_finite() && self.l2 >= 0.0) {
-            return Err(LearnError::InvalidConfig(format!(
-                "logistic l2 is {}; it must be a finite number, zero or above",
-                self.l2
-            )));
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err(LearnError::InvalidConfig(format!(
-                "logistic learning_rate is {}; it must be a finite number above zero",
-                self.learning_rate
-            )));
-        }
-        Ok(())
-    }
-}
 
 /// The objective being minimised, with the data it needs.
 struct Objective<'a> {
@@ -164,7 +103,7 @@ pub fn fit_logistic(
     config: &LogisticConfig,
     warm_start: Option<&DMatrix<f64>>,
 ) -> Result<DMatrix<f64>, LearnError> {
-    config.validate()?;
+    config.validate().map_err(LearnError::InvalidConfig)?;
     let (n, d) = phis.shape();
     if classes == 0 {
         return Err(LearnError::InvalidConfig(

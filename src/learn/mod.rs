@@ -11,15 +11,21 @@
 //!   continuous actions;
 //! - [`logistic`]: multinomial logistic (softmax) regression for discrete actions;
 //! - [`policy`]: the published policy, a weight matrix over a feature map, which anyone holding
-//!   it can evaluate.
+//!   it can evaluate;
+//! - [`linear`]: one linear part fit on a set of labeled states, with sample and class weights;
+//! - [`bootstrap`]: the Poisson resample each ensemble member fits on;
+//! - [`mlp`], [`cnn`], [`adam`], [`neural`]: the neural learners and their optimiser; [`beta`]:
+//!   PPO's Beta-distribution policy; [`model`]: a published version's structure and parts.
 //!
 //! All arithmetic is `f64`; observations arrive as `&[f32]` because that is what the wire
 //! carries.
 
 pub mod adam;
 pub mod beta;
+pub mod bootstrap;
 pub mod cnn;
 pub mod features;
+pub mod linear;
 pub mod logistic;
 pub mod mlp;
 pub mod model;
@@ -27,13 +33,12 @@ pub mod neural;
 pub mod online;
 pub mod policy;
 pub mod ridge;
+pub mod scores;
 
-pub use features::{FeatureMap, FeatureMapSpec, MAX_RANDOM_FEATURES, MAX_RANDOM_FOURIER_WEIGHTS};
-pub use logistic::{fit_logistic, LogisticConfig};
+pub use features::{FeatureMap, MAX_RANDOM_FOURIER_WEIGHTS};
+pub use logistic::fit_logistic;
 pub use policy::LinearPolicy;
-pub use ridge::{RidgeStats, DEFAULT_RIDGE_LAMBDA};
-
-use serde::{Deserialize, Serialize};
+pub use ridge::RidgeStats;
 
 /// Everything that can go wrong while building features, fitting or assembling a policy.
 ///
@@ -95,95 +100,4 @@ pub enum LearnError {
     /// A learner or policy configuration value is out of range.
     #[error("invalid configuration: {0}")]
     InvalidConfig(String),
-}
-
-/// Which learner a run uses, as chosen by the client when it creates the run.
-///
-/// Serialized with a `kind` tag, e.g. `{"kind":"ridge","lambda":1.0}` or
-/// `{"kind":"logistic","l2":0.001,"epochs":200,"learning_rate":1.0,"seed":0}`. Missing fields
-/// take their defaults: `lambda` = [`DEFAULT_RIDGE_LAMBDA`] (1.0) and the fields of
-/// [`LogisticConfig::default`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum LearnerSpec {
-    /// Ridge regression on the features, refit from sufficient statistics; the natural choice
-    /// for continuous actions (and usable for discrete ones as one-hot regression).
-    Ridge {
-        /// Penalty λ of `(ΦᵀΦ + λI)⁻¹ΦᵀY`; must be finite and above zero.
-        #[serde(default = "default_ridge_lambda")]
-        lambda: f64,
-    },
-    /// Multinomial logistic regression; the natural choice for discrete actions.
-    Logistic(LogisticConfig),
-    /// A multilayer perceptron trained with Adam, either action kind.
-    Mlp(neural::NeuralConfig),
-    /// A small CNN over an image observation, either action kind.
-    Cnn(neural::NeuralConfig),
-}
-
-fn default_ridge_lambda() -> f64 {
-    DEFAULT_RIDGE_LAMBDA
-}
-
-impl Default for LearnerSpec {
-    /// Ridge with λ = [`DEFAULT_RIDGE_LAMBDA`].
-    fn default() -> Self {
-        LearnerSpec::Ridge {
-            lambda: DEFAULT_RIDGE_LAMBDA,
-        }
-    }
-}
-
-impl LearnerSpec {
-    /// Whether the learner is a neural network (MLP or CNN).
-    pub fn is_neural(&self) -> bool {
-        matches!(self, LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_))
-    }
-
-    /// Checks the numbers in the spec up front, so a bad choice is refused when a run is created
-    /// rather than at its first refit.
-    pub fn validate(&self) -> Result<(), LearnError> {
-        match self {
-            LearnerSpec::Ridge { lambda } => ridge::check_lambda(*lambda),
-            LearnerSpec::Logistic(config) => config.validate(),
-            LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config) => {
-                config.validate().map_err(LearnError::InvalidConfig)
-            }
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn learner_spec_serde_uses_kind_tag_and_defaults() {
-        let ridge: LearnerSpec = serde_json::from_str(r#"{"kind":"ridge"}"#).expect("valid json");
-        assert_eq!(ridge, LearnerSpec::Ridge { lambda: 1.0 });
-        let logistic: LearnerSpec =
-            serde_json::from_str(r#"{"kind":"logistic","l2":0.5}"#).expect("valid json");
-        assert_eq!(
-            logistic,
-            LearnerSpec::Logistic(LogisticConfig {
-                l2: 0.5,
-                ..LogisticConfig::default()
-            })
-        );
-        let text = serde_json::to_string(&logistic).expect("serializable");
-        assert!(text.contains(r#""kind":"logistic""#));
-        let back: LearnerSpec = serde_json::from_str(&text).expect("round trip");
-        assert_eq!(back, logistic);
-    }
-
-    #[test]
-    fn learner_spec_validate_rejects_bad_numbers() {
-        assert!(LearnerSpec::default().validate().is_ok());
-        assert!(LearnerSpec::Ridge { lambda: 0.0 }.validate().is_err());
-        let bad = LearnerSpec::Logistic(LogisticConfig {
-            learning_rate: -1.0,
-            ..LogisticConfig::default()
-        });
-        assert!(bad.validate().is_err());
-    }
 }

@@ -18,6 +18,7 @@ use super::beta::BetaPolicy;
 use super::cnn::Cnn;
 use super::mlp::Mlp;
 use super::policy::LinearPolicy;
+use super::scores::{action_from_scores, softmax};
 use super::LearnError;
 use crate::domain::space::{Action, ActionSpace};
 
@@ -444,42 +445,11 @@ impl Policy {
     }
 }
 
-/// Continuous: clip each score to its bounds (a NaN score becomes `low`). Discrete: the
-/// largest score's index, the lowest on ties.
-pub fn action_from_scores(scores: &DVector<f64>, space: &ActionSpace) -> Action {
-    match space {
-        ActionSpace::Continuous { low, high } => Action::Continuous(
-            scores
-                .iter()
-                .zip(low.iter().zip(high))
-                .map(|(&s, (&lo, &hi))| (s as f32).max(lo).min(hi))
-                .collect(),
-        ),
-        ActionSpace::Discrete { .. } => {
-            let mut best = 0usize;
-            for (k, &s) in scores.iter().enumerate().skip(1) {
-                if s > scores[best] || scores[best].is_nan() {
-                    best = k;
-                }
-            }
-            Action::Discrete(best as u32)
-        }
-    }
-}
-
-/// Numerically stable softmax.
-pub fn softmax(scores: &DVector<f64>) -> DVector<f64> {
-    let max = scores.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let mut p = scores.map(|z| (z - max).exp());
-    let total = p.sum();
-    p /= total;
-    p
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learn::{FeatureMap, FeatureMapSpec};
+    use crate::domain::FeatureMapSpec;
+    use crate::learn::FeatureMap;
     use nalgebra::DMatrix;
 
     fn constant_part(value: f64, space: &ActionSpace) -> Part {

@@ -10,90 +10,17 @@
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
 use rand::Rng;
-use serde::{Deserialize, Serialize};
 
 use super::adam::{AdamConfig, NnError, Targets};
-use super::cnn::{Cnn, CnnConfig, CnnTrainer};
+use super::cnn::{Cnn, CnnTrainer};
 use super::mlp::{Mlp, MlpTrainer};
+use crate::domain::NeuralConfig;
 
-/// Settings of the MLP and CNN learners. Serialized as a plain object; missing fields take
-/// the defaults: hidden [256, 256], 10 epochs per fit, minibatches of 64, learning rate 1e-3,
-/// no class weighting.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct NeuralConfig {
-    /// MLP hidden layer widths (ReLU); the CNN's layers are fixed (see [`super::cnn`]).
-    pub hidden: Vec<usize>,
-    /// Passes over the fit's data per refit (each refit warm-starts from the last version).
-    pub epochs: u32,
-    pub batch_size: usize,
-    pub learning_rate: f32,
-    /// Discrete actions: weigh each sample by the inverse frequency of its class in the data,
-    /// so rare actions (a hard brake) are not drowned by common ones.
-    pub class_weighted: bool,
-    /// CNN: the observation starts with an image of height × width pixels, row-major; the
-    /// values after it are extra features (for `track`'s image option, the speed).
-    pub image_height: usize,
-    pub image_width: usize,
-}
-
-impl Default for NeuralConfig {
-    fn default() -> Self {
-        NeuralConfig {
-            hidden: vec![256, 256],
-            epochs: 10,
-            batch_size: 64,
-            learning_rate: 1e-3,
-            class_weighted: false,
-            image_height: 0,
-            image_width: 0,
-        }
-    }
-}
-
-impl NeuralConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        if self.hidden.len() > 8 || self.hidden.iter().any(|&h| h == 0 || h > 4096) {
-            return Err(format!(
-                "hidden {:?}: at most 8 layers of 1 to 4096 units",
-                self.hidden
-            ));
-        }
-        if self.epochs == 0 || self.epochs > 1000 {
-            return Err("epochs must be in 1..=1000".into());
-        }
-        if self.batch_size == 0 || self.batch_size > 65_536 {
-            return Err("batch_size must be in 1..=65536".into());
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err("learning_rate must be a positive finite number".into());
-        }
-        Ok(())
-    }
-
-    pub fn adam(&self) -> AdamConfig {
-        AdamConfig {
-            learning_rate: self.learning_rate,
-            ..AdamConfig::default()
-        }
-    }
-
-    /// The CNN architecture for an observation of `observation_dim` values.
-    pub fn cnn(&self, observation_dim: usize) -> Result<CnnConfig, String> {
-        let pixels = self.image_height * self.image_width;
-        if pixels == 0 || pixels > observation_dim {
-            return Err(format!(
-                "image_height x image_width = {pixels} pixels must be between 1 and observation_dim {observation_dim}"
-            ));
-        }
-        let config = CnnConfig {
-            height: self.image_height,
-            width: self.image_width,
-            extra: observation_dim - pixels,
-            ..CnnConfig::default()
-        };
-        config.validate().map_err(|e| e.to_string())?;
-        Ok(config)
+/// The Adam settings of a run's neural learner.
+pub fn adam_config(learner: &NeuralConfig) -> AdamConfig {
+    AdamConfig {
+        learning_rate: learner.learning_rate,
+        ..AdamConfig::default()
     }
 }
 
@@ -214,6 +141,7 @@ pub fn train_page(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learn::cnn::CnnConfig;
     use rand::SeedableRng;
 
     #[test]
@@ -238,7 +166,7 @@ mod tests {
             learning_rate: 3e-3,
             ..NeuralConfig::default()
         };
-        let mut trainer = net.trainer(config.adam());
+        let mut trainer = net.trainer(adam_config(&config));
         let copies = vec![1; n];
         let (first, batches) =
             train_page(&mut net, &mut trainer, &page, &copies, 32, None, &mut rng).expect("trains");
@@ -264,9 +192,9 @@ mod tests {
             image_width: 48,
             ..NeuralConfig::default()
         };
-        let cnn = config.cnn(48 * 48 + 1).expect("valid");
+        let cnn = CnnConfig::for_learner(&config, 48 * 48 + 1).expect("valid");
         assert_eq!((cnn.height, cnn.width, cnn.extra), (48, 48, 1));
-        assert!(config.cnn(100).is_err());
+        assert!(CnnConfig::for_learner(&config, 100).is_err());
         assert!(NeuralConfig {
             epochs: 0,
             ..NeuralConfig::default()

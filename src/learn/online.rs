@@ -10,7 +10,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::model::softmax;
+use super::scores::softmax;
 use super::LearnError;
 
 /// First bytes of [`OnlineLogistic::to_bytes`].

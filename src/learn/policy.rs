@@ -143,7 +143,7 @@ impl LinearPolicy {
     /// NaN score (from a NaN observation) becomes `low`. Discrete: the index of the largest
     /// score, the lowest index on ties (a NaN score loses to any number).
     pub fn act(&self, obs: &[f32]) -> Action {
-        super::model::action_from_scores(&self.scores(obs), &self.action_space)
+        super::scores::action_from_scores(&self.scores(obs), &self.action_space)
     }
 
     /// Probabilities for discrete policies (softmax of the scores); None for continuous. (for uncertainty later)
@@ -153,7 +153,7 @@ impl LinearPolicy {
     pub fn probabilities(&self, obs: &[f32]) -> Option<DVector<f64>> {
         match self.action_space {
             ActionSpace::Continuous { .. } => None,
-            ActionSpace::Discrete { .. } => Some(super::model::softmax(&self.scores(obs))),
+            ActionSpace::Discrete { .. } => Some(super::scores::softmax(&self.scores(obs))),
         }
     }
 }
@@ -161,7 +161,7 @@ impl LinearPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learn::features::FeatureMapSpec;
+    use crate::domain::FeatureMapSpec;
 
     fn identity(n: usize) -> FeatureMap {
         FeatureMap::new(&FeatureMapSpec::Identity, n).expect("valid spec")

@@ -12,13 +12,6 @@ use nalgebra::{DMatrix, DMatrixView};
 
 use super::LearnError;
 
-/// The ridge penalty λ used when a client does not choose one.
-///
-/// Statistics are sums (not means), so λ = 1 acts like one pseudo-observation pulling each
-/// weight toward zero: strong enough to keep the very first refits (a handful of labels, fewer
-/// than the feature dimension) well posed, and negligible once thousands of labels are in.
-pub const DEFAULT_RIDGE_LAMBDA: f64 = 1.0;
-
 /// First bytes of [`RidgeStats::to_bytes`].
 const MAGIC: &[u8; 8] = b"APRRIDGE";
 /// Layout version of [`RidgeStats::to_bytes`].
@@ -373,6 +366,55 @@ fn fold_block(gram: &mut DMatrix<f64>, block: &[f64], weights: &[f64]) {
     }
 }
 
+/// First bytes of the saved statistics of a ridge ensemble.
+const ENSEMBLE_MAGIC: &[u8; 8] = b"APRENSEM";
+
+/// The statistics of an ensemble's members as bytes: one member's alone as
+/// [`RidgeStats::to_bytes`], several under a header with the count and each member's length.
+pub fn ensemble_to_bytes(members: &[RidgeStats]) -> Vec<u8> {
+    if let [one] = members {
+        return one.to_bytes();
+    }
+    let mut out = ENSEMBLE_MAGIC.to_vec();
+    out.extend_from_slice(&(members.len() as u32).to_le_bytes());
+    for member in members {
+        let bytes = member.to_bytes();
+        out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+        out.extend_from_slice(&bytes);
+    }
+    out
+}
+
+/// Reads back [`ensemble_to_bytes`].
+pub fn ensemble_from_bytes(bytes: &[u8]) -> Result<Vec<RidgeStats>, LearnError> {
+    if !bytes.starts_with(ENSEMBLE_MAGIC) {
+        return Ok(vec![RidgeStats::from_bytes(bytes)?]);
+    }
+    let mut rest = &bytes[ENSEMBLE_MAGIC.len()..];
+    let mut take = |n: usize| -> Result<&[u8], LearnError> {
+        if rest.len() < n {
+            return Err(LearnError::MalformedBytes(
+                "the saved ensemble statistics are truncated".into(),
+            ));
+        }
+        let (head, tail) = rest.split_at(n);
+        rest = tail;
+        Ok(head)
+    };
+    let word = |bytes: &[u8]| {
+        let mut raw = [0u8; 8];
+        raw[..bytes.len()].copy_from_slice(bytes);
+        u64::from_le_bytes(raw)
+    };
+    let count = word(take(4)?) as usize;
+    let mut members = Vec::with_capacity(count.min(1024));
+    for _ in 0..count {
+        let len = word(take(8)?) as usize;
+        members.push(RidgeStats::from_bytes(take(len)?)?);
+    }
+    Ok(members)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -584,5 +626,17 @@ mod tests {
             reference.solve(0.1).expect("solves"),
         );
         assert!((a - b).abs().max() < 1e-9);
+    }
+
+    #[test]
+    fn ensemble_statistics_round_trip() {
+        let mut members = vec![RidgeStats::new(3, 1); 2];
+        members[0].add(&[1.0, 2.0, 1.0], &[0.5]);
+        members[1].add_weighted(&[0.0, 1.0, 1.0], &[1.5], 2.0);
+        let back = ensemble_from_bytes(&ensemble_to_bytes(&members)).expect("round trip");
+        assert_eq!(back, members);
+        let one = ensemble_from_bytes(&ensemble_to_bytes(&members[..1])).expect("one member");
+        assert_eq!(one, members[..1].to_vec());
+        assert!(ensemble_from_bytes(&ensemble_to_bytes(&members)[..20]).is_err());
     }
 }

@@ -10,12 +10,11 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{
-    action_to_proto, policy_to_proto, run_spec_from_proto, run_to_proto, status_to_proto,
-    step_from_proto,
+    action_to_proto, policy_to_proto, run_to_proto, status_to_proto, step_from_proto,
 };
-use crate::auth::Permission;
-use crate::domain::{ApiError, FieldError, RunStatus};
+use crate::domain::{ApiError, FieldError, RunSpec, RunStatus};
 use crate::proto as pb;
+use crate::service::auth::Permission;
 use crate::service::{BatchReceipt, Service};
 
 /// The most states one `Act` call may ask about.
@@ -62,7 +61,7 @@ impl pb::runs_server::Runs for Grpc {
             .into_inner()
             .spec
             .ok_or_else(|| invalid(FieldError::new("spec", "is required")))?;
-        let spec = run_spec_from_proto(spec).map_err(|e| invalid(e.within("spec")))?;
+        let spec = RunSpec::try_from(spec).map_err(|e| invalid(e.within("spec")))?;
         // Field paths name the spec inside the request, as the message nests it.
         let run = self
             .service

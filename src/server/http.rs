@@ -30,10 +30,10 @@ use axum::routing::{delete, get, post};
 use axum::{Json, Router};
 use serde::Deserialize;
 
-use crate::auth::Permission;
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
-use crate::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
+use crate::service::auth::Permission;
+use crate::service::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::service::Service;
 use crate::store::queue::{QueueStats, RequestRow};
 
@@ -227,7 +227,7 @@ async fn run_metrics(
             "steps": run.steps,
             "labeled_steps": run.labeled_steps,
             "episodes": run.episodes,
-            "ingest_steps_per_second": handle.ingest_rate(crate::service::now_ms(), 10_000),
+            "ingest_steps_per_second": handle.ingest_rate(crate::clock::now_ms(), 10_000),
             "queue": queue,
             "discriminator": (newest.version > 0).then(|| serde_json::json!({
                 "version": newest.version,

@@ -2,6 +2,7 @@
 //! [`crate::service::Service`], and the function that serves them until shutdown.
 
 pub mod convert;
+mod error;
 pub mod grpc;
 pub mod http;
 pub mod rewards;
@@ -17,12 +18,19 @@ use tokio::task::JoinHandle;
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 
-use crate::auth::Tokens;
-use crate::metrics::Metrics;
+use crate::clock::{Clock, SystemClock};
 use crate::proto as pb;
-use crate::queue::{Clock, SystemClock};
-use crate::service::Service;
+use crate::service::auth::Tokens;
+use crate::service::metrics::Metrics;
+use crate::service::{RunTasks, Service, ServiceParts};
 use crate::store::{Durability, Store};
+
+/// The background tasks of every unfinished run: its trainer and, for runs labeled by an
+/// expert service, its webhook expert.
+const RUN_TASKS: RunTasks = RunTasks {
+    trainer: |service, run| Box::pin(crate::trainer::supervise(service, run)),
+    webhook_expert: |service, run| Box::pin(crate::webhook::supervise(service, run)),
+};
 
 /// gRPC messages up to this size are accepted (a batch of 4096 steps of a 1000-dimensional
 /// observation, or a large policy).
@@ -109,7 +117,7 @@ pub async fn start(
     start_with_clock(options, shutdown, Arc::new(SystemClock)).await
 }
 
-/// [`start`] with the clock leases are measured by (tests move a [`crate::queue::ManualClock`]).
+/// [`start`] with the clock leases are measured by (tests move a [`crate::clock::ManualClock`]).
 pub async fn start_with_clock(
     options: ServeOptions,
     shutdown: CancellationToken,
@@ -123,14 +131,15 @@ pub async fn start_with_clock(
             "no access tokens configured: anyone who reaches the ports may use every API"
         );
     }
-    let service = Service::start(
+    let service = Service::start(ServiceParts {
         store,
         metrics,
-        options.max_batch_steps,
-        shutdown.clone(),
+        max_batch_steps: options.max_batch_steps,
+        shutdown: shutdown.clone(),
         clock,
-        options.tokens.clone(),
-    )
+        tokens: options.tokens.clone(),
+        tasks: RUN_TASKS,
+    })
     .await?;
 
     let grpc_listener = TcpListener::bind(options.grpc_addr)
@@ -222,8 +231,9 @@ pub async fn start_with_clock(
         health_reporter
             .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
             .await;
-        drain.tasks.close();
-        if tokio::time::timeout(DRAIN_TIMEOUT, drain.tasks.wait())
+        let tasks = drain.supervisor.tracker();
+        tasks.close();
+        if tokio::time::timeout(DRAIN_TIMEOUT, tasks.wait())
             .await
             .is_err()
         {

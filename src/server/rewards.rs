@@ -6,11 +6,12 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::action_from_proto;
 use super::grpc::{BoxStream, Grpc};
-use crate::auth::Permission;
 use crate::domain::{ApiError, DatasetInfo, DatasetKind, FieldError, Transition};
-use crate::irl::service::{ResetDistribution, ResetRequest};
+use crate::irl::resets::ResetDistribution;
 use crate::irl::Discriminator;
 use crate::proto as pb;
+use crate::service::auth::Permission;
+use crate::service::rewards::ResetRequest;
 
 fn invalid(err: FieldError) -> Status {
     ApiError::InvalidArgument(err).into()
@@ -46,8 +47,8 @@ pub fn discriminator_to_proto(run_id: &str, d: &Discriminator) -> pb::Discrimina
         version: d.version,
         iteration: d.iteration,
         update: match d.reward.update {
-            crate::irl::reward::Update::MirrorDescent => pb::RewardUpdate::MirrorDescent,
-            crate::irl::reward::Update::GradientDescent => pb::RewardUpdate::GradientDescent,
+            crate::domain::RewardUpdate::MirrorDescent => pb::RewardUpdate::MirrorDescent,
+            crate::domain::RewardUpdate::GradientDescent => pb::RewardUpdate::GradientDescent,
         } as i32,
         bound: d.reward.bound,
         weights: if d.mlp.is_some() {

@@ -1,7 +1,10 @@
 //! How observations and actions are packed into SQLite BLOBs: little-endian f32 values, or for
 //! a discrete action a single little-endian u32. The run's action space says which.
 
+use anyhow::Context;
+
 use crate::domain::{Action, ActionSpace};
+use crate::learn::linear::Sample;
 
 pub fn encode_f32s(values: &[f32]) -> Vec<u8> {
     let mut bytes = Vec::with_capacity(values.len() * 4);
@@ -43,6 +46,27 @@ pub fn decode_action(bytes: &[u8], space: &ActionSpace) -> Option<Action> {
             Some(Action::Discrete(u32::from_le_bytes(raw)))
         }
     }
+}
+
+/// A stored step `id` as a learner's sample, read as the run's observation dimension and
+/// action space say.
+pub fn decode_sample(
+    id: i64,
+    observation: &[u8],
+    label: &[u8],
+    input_dim: usize,
+    space: &ActionSpace,
+) -> anyhow::Result<Sample> {
+    let observation = decode_f32s(observation)
+        .filter(|o| o.len() == input_dim)
+        .with_context(|| format!("step {id} has a malformed observation"))?;
+    let label = decode_action(label, space)
+        .with_context(|| format!("step {id} has a malformed expert label"))?;
+    Ok(Sample {
+        id,
+        observation,
+        label,
+    })
 }
 
 #[cfg(test)]

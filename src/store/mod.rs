@@ -8,7 +8,10 @@
 
 pub mod codec;
 pub mod datasets;
+mod error;
 pub mod queue;
+
+pub use error::StoreError;
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -21,7 +24,8 @@ use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, S
 use sqlx::{QueryBuilder, Row, SqlitePool};
 
 use crate::domain::step::check_order;
-use crate::domain::{Evaluation, FieldError, RunSpec, RunStatus, Step};
+use crate::domain::{ActionSpace, Evaluation, FieldError, RunSpec, RunStatus, Step};
+use crate::learn::linear::Sample;
 use crate::learn::model::Policy;
 
 /// Rows per INSERT statement: 15 parameters a row stays far below SQLite's 32766 limit.
@@ -41,22 +45,6 @@ pub fn remove_database(data_dir: &Path) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum StoreError {
-    /// The batch's steps do not move forward from the session's last committed step.
-    #[error(transparent)]
-    Order(#[from] FieldError),
-    #[error("no session {0}")]
-    UnknownSession(i64),
-    #[error("database: {0}")]
-    Sql(#[from] sqlx::Error),
-    #[error("stored data is corrupt: {0}")]
-    Corrupt(String),
-    /// Something with that name exists already.
-    #[error("{0}")]
-    Exists(String),
 }
 
 /// How durable a commit is. `Normal` (WAL) survives a crash of the process; `Full` also
@@ -167,6 +155,20 @@ pub struct LabeledRow {
     pub id: i64,
     pub observation: Vec<u8>,
     pub expert_label: Vec<u8>,
+}
+
+impl LabeledRow {
+    /// The step as a learner's sample, read as the run's observation dimension and action
+    /// space say.
+    pub fn decode(&self, input_dim: usize, space: &ActionSpace) -> anyhow::Result<Sample> {
+        codec::decode_sample(
+            self.id,
+            &self.observation,
+            &self.expert_label,
+            input_dim,
+            space,
+        )
+    }
 }
 
 /// The learner's saved state: its bytes and the step and label ids folded into it.

@@ -7,7 +7,8 @@
 use sqlx::{QueryBuilder, Row};
 
 use super::{Store, StoreError};
-use crate::domain::QueueOrder;
+use crate::domain::{ActionSpace, QueueOrder};
+use crate::learn::linear::Sample;
 
 /// The SQL for "this request may be leased now" (bind: now).
 const AVAILABLE: &str = "(state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= ?))";
@@ -112,6 +113,19 @@ pub struct LateLabel {
     pub label: Vec<u8>,
     /// The label the step held before, already in the trainer's statistics.
     pub previous_label: Option<Vec<u8>>,
+}
+
+impl LateLabel {
+    /// The step with its new label as a learner's sample.
+    pub fn decode(&self, input_dim: usize, space: &ActionSpace) -> anyhow::Result<Sample> {
+        super::codec::decode_sample(
+            self.step_id,
+            &self.observation,
+            &self.label,
+            input_dim,
+            space,
+        )
+    }
 }
 
 /// Everything new for the trainer, read in one snapshot.

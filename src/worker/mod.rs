@@ -26,13 +26,13 @@ use tonic::transport::{Channel, Endpoint};
 use rand::Rng;
 
 use crate::algo::rollout::{Gate, Signals};
-use crate::domain::{Algorithm, RunSpec};
-use crate::envs::{Env, EnvSpec};
+use crate::domain::{Algorithm, EnvSpec, RunSpec};
+use crate::envs::Env;
 use crate::learn::model::{ActContext, Policy};
 use crate::proto as pb;
 use crate::proto::policies_client::PoliciesClient;
 use crate::proto::rollouts_client::RolloutsClient;
-use crate::server::convert::{action_to_proto, policy_from_proto, run_spec_from_proto};
+use crate::server::convert::action_to_proto;
 use crate::server::MAX_MESSAGE_BYTES;
 use uplink::Uplink;
 
@@ -166,7 +166,7 @@ async fn fetch_policy(
                     .into_inner()
                     .policy
                     .context("the server sent no policy")?;
-                return policy_from_proto(policy)
+                return Policy::try_from(policy)
                     .map_err(|e| anyhow::anyhow!("the server's policy is malformed: {e}"));
             }
             Err(status) if uplink::is_retryable(&status) && attempt < 40 => {
@@ -196,7 +196,7 @@ async fn worker(
     let name = format!("{}-{index}", options.name);
     let opened = open_with_retry(&mut rollouts, &options.run_id, &name).await?;
     let run = opened.run.context("the server sent no run")?;
-    let spec = run_spec_from_proto(run.spec.context("the server sent no run spec")?)
+    let spec = RunSpec::try_from(run.spec.context("the server sent no run spec")?)
         .map_err(|e| anyhow::anyhow!("the server's run spec is malformed: {e}"))?;
     let env_spec = options
         .env
@@ -438,7 +438,7 @@ async fn wait_for_next_version(
                 acting.version = update.version;
                 acting.beta = update.beta;
                 let policy = update.policy.context("the update carried no weights")?;
-                acting.policy = policy_from_proto(policy)
+                acting.policy = Policy::try_from(policy)
                     .map_err(|e| anyhow::anyhow!("the server's policy is malformed: {e}"))?;
                 return Ok(());
             }

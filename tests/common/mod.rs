@@ -6,8 +6,8 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
+use apprentice::clock::{Clock, SystemClock};
 use apprentice::proto as pb;
-use apprentice::queue::{Clock, SystemClock};
 use apprentice::server::{self, RunningServer, ServeOptions};
 use apprentice::worker::AuthChannel;
 use tokio_util::sync::CancellationToken;
@@ -84,7 +84,7 @@ pub async fn spawn_app_with_clock(
             max_batch_steps,
             ..ServeOptions::loopback(
                 data_dir.to_path_buf(),
-                apprentice::auth::Tokens::parse([
+                apprentice::service::auth::Tokens::parse([
                     &*format!("admin:{ADMIN_TOKEN}"),
                     &*format!("worker:{WORKER_TOKEN}"),
                     &*format!("labeler:{LABELER_TOKEN}"),

@@ -36,30 +36,15 @@
 //! remaining segment's capsule (segment ⊕ disc of radius `half_width`) is rasterised over its
 //! own pixel bounding box only, with an exact point-to-segment distance test. Typically ~45
 //! segments survive and each tests ~60 pixels (48×48) or ~230 (96×96). No per-pixel search
-//! over segments, no allocation ([`render_into`] writes a caller buffer). Measured on this
-//! 2-core box in release: see the report / `examples/bench_render.rs` in the scratch crate.
+//! over segments, no allocation ([`render_into`] writes a caller buffer).
 //!
 //! The full scan over all n points is deliberate: it is a few hundred multiply-adds, and it
 //! stays exact where the loop comes back into view from far along the arc (something the
 //! env's projection window, ±~40 segments ≈ ±31 m of arc, would not see). [`render_near_into`]
-//! restricts to a window of segments around a hint for very long tracks.
-//!
-//! # What this uses from `track.rs` (all already `pub`; NO visibility change needed)
-//! * `Track` (pub struct) and its pub fields `centre: Vec<[f64; 2]>` and `half_width: f64`;
-//!   the pub method `Track::len()`.
-//! * `TrackEnv::track()` and `TrackEnv::pose()` (both pub) in [`render_env`] /
-//!   [`render_env_into`]; `TrackEnv::projection()` (pub, field `Projection::segment` is pub) in
-//!   [`render_env_near_into`].
-//! * Nothing private: not `TrackEnv`'s private fields (`x`, `y`, `heading`, `window`, `proj`)
-//!   nor the private helpers `sub`/`dot2`/`wrap_angle`. If one instead wants the windowed
-//!   variant to reuse the env's own window size, `TrackEnv::window` would need to become
-//!   `pub(crate)` (or get a `pub(crate) fn window(&self) -> usize`); the code here does not need
-//!   it (it derives a window from the view size, see [`window_for`]).
-//!
-//! Intended home: `src/envs/render.rs` with `pub mod render;` in `src/envs/mod.rs` (imports
-//! below use absolute `crate::envs::track` paths, so any place inside the crate works).
+//! restricts to a window of segments around a hint for very long tracks. `TrackEnv` draws
+//! its own car with `render_view` and `render_view_near_into`.
 
-use crate::envs::track::{Track, TrackEnv};
+use super::geometry::Track;
 
 /// Size and extent of the egocentric view.
 #[derive(Debug, Clone, PartialEq)]
@@ -190,27 +175,6 @@ pub fn window_for(track: &Track, view: &ViewConfig) -> usize {
     ((reach / shortest).ceil() as usize + 2).min(n / 2)
 }
 
-/// The env's car, all segments scanned.
-pub fn render_env(env: &TrackEnv, view: &ViewConfig) -> Vec<f32> {
-    let mut out = vec![0.0; view.len()];
-    render_env_into(env, view, &mut out);
-    out
-}
-
-/// The env's car into `out`, all segments scanned.
-pub fn render_env_into(env: &TrackEnv, view: &ViewConfig, out: &mut [f32]) {
-    let (x, y, heading, _) = env.pose();
-    render_into(env.track(), x, y, heading, view, out);
-}
-
-/// The env's car into `out`, only segments within `window` of its last projection
-/// (get `window` once from [`window_for`]).
-pub fn render_env_near_into(env: &TrackEnv, window: usize, view: &ViewConfig, out: &mut [f32]) {
-    let (x, y, heading, _) = env.pose();
-    let hint = env.projection().segment;
-    render_near_into(env.track(), x, y, heading, hint, window, view, out);
-}
-
 /// Core: `count` segments starting at `first` (mod n).
 #[allow(clippy::too_many_arguments)]
 fn raster(
@@ -316,7 +280,7 @@ pub fn to_pgm(image: &[f32], width: usize, height: usize, scale: usize) -> Vec<u
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::envs::track::TrackConfig;
+    use crate::envs::track::{TrackConfig, TrackEnv};
     use crate::envs::Env;
     use std::f64::consts::PI;
 
@@ -401,7 +365,7 @@ mod tests {
             for episode in 0..5 {
                 env.reset(episode);
                 for view in [ViewConfig::square(48), ViewConfig::square(96)] {
-                    let img = render_env(&env, &view);
+                    let img = env.render_view(&view);
                     let (w, h) = (view.width, view.height);
                     let (cr, cc) = view.car_pixel().expect("car in view");
                     // Bottom row centre, and the car's own pixel (both centre columns).
@@ -500,8 +464,8 @@ mod tests {
             let window = window_for(env.track(), &view);
             let mut near = vec![0.0; view.len()];
             for _ in 0..300 {
-                let full = render_env(&env, &view);
-                render_env_near_into(&env, window, &view, &mut near);
+                let full = env.render_view(&view);
+                env.render_view_near_into(window, &view, &mut near);
                 assert_eq!(full, near);
                 let action = env.expert_action();
                 env.step(&action);
@@ -517,7 +481,7 @@ mod tests {
             height: 30,
             ..ViewConfig::default()
         };
-        let img = render_env(&env, &view);
+        let img = env.render_view(&view);
         assert_eq!(img.len(), 1200);
         assert!(img.iter().all(|&v| v == 0.0 || v == 1.0));
         let pgm = to_pgm(&img, 40, 30, 2);

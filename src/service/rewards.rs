@@ -1,50 +1,34 @@
-//! The service side of inverse RL: datasets, rewards, discriminator versions and reset
-//! states, shared by the gRPC `Rewards` service and the HTTP API.
+//! The service side of inverse RL: uploaded datasets, the learned reward and its versions,
+//! and reset states, shared by the gRPC `Rewards` service and the HTTP API. The maths is in
+//! `irl` (the reward, the reset distributions) and `algo::bc` (the roll-in's clone).
 
 use std::sync::Arc;
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-
-use super::Discriminator;
+use super::run::{ResetPools, RunHandle};
+use super::Service;
+use crate::algo::bc::behaviour_cloning;
+use crate::clock::now_ms;
+use crate::domain::dataset::{validate_name, MAX_DATASET_TRANSITIONS};
 use crate::domain::{Action, ApiError, DatasetInfo, DatasetKind, FieldError, RunSpec, Transition};
-use crate::learn::model::{ActContext, Policy};
-use crate::learn::{FeatureMap, FeatureMapSpec};
-use crate::service::{now_ms, store_error, RunHandle, Service};
-use crate::store::codec::{encode_action, encode_f32s};
+use crate::irl::resets::{self, ResetDistribution, ResetState};
+use crate::irl::reward::StepReport;
+use crate::irl::{Discriminator, StoredState};
 use crate::store::datasets::StoredDiscriminator;
-use crate::store::{LabeledRow, Store};
+use crate::store::Store;
 
 /// The most states one `Reward` or `SampleResets` call may ask about.
 pub const MAX_STATES: usize = 65_536;
 pub const MAX_RESETS: u32 = 10_000;
 
-/// Which reset distribution to draw from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ResetDistribution {
-    /// μ, the start states.
-    Start,
-    /// ρ_E, the expert's states.
-    Expert,
-    /// ρ_mix, expert and offline states.
-    Mixture,
-}
-
+/// A `SampleResets` call.
 #[derive(Debug, Clone)]
 pub struct ResetRequest {
     pub n: u32,
     pub distribution: ResetDistribution,
     pub expert_weight: Option<f64>,
     pub seed: u64,
+    /// Roll a behaviour clone of the distribution in instead of drawing stored states.
     pub roll_in: bool,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct ResetState {
-    pub observation: Vec<f32>,
-    pub simulator_state: Vec<f32>,
-    pub t: u32,
-    pub source: Option<DatasetKind>,
 }
 
 /// The stored versions of a run's reward, with version 0 first.
@@ -62,9 +46,8 @@ pub async fn load_discriminators(
     for stored in store.discriminators(run_key).await? {
         // A version that cannot be read back is skipped, so one bad row cannot keep the
         // server from starting.
-        let parsed = serde_json::from_str::<super::StoredState>(&stored.state).and_then(|state| {
-            serde_json::from_str::<Option<super::reward::StepReport>>(&stored.report)
-                .map(|report| (state, report))
+        let parsed = serde_json::from_str::<StoredState>(&stored.state).and_then(|state| {
+            serde_json::from_str::<Option<StepReport>>(&stored.report).map(|report| (state, report))
         });
         let (state, report) = match parsed {
             Ok(parsed) => parsed,
@@ -86,103 +69,10 @@ pub async fn load_discriminators(
     Ok(versions)
 }
 
-impl RunHandle {
-    pub fn newest_discriminator(&self) -> Arc<Discriminator> {
-        let versions = self
-            .discriminators
-            .read()
-            .unwrap_or_else(|p| p.into_inner());
-        versions.last().cloned().unwrap_or_else(|| {
-            Arc::new(Discriminator::initial(
-                self.spec.observation_dim as usize,
-                &self.spec.irl_options_in_use(),
-                self.created_at_ms,
-            ))
-        })
-    }
-
-    /// A version of the reward; 0 asks for the newest.
-    pub fn discriminator(&self, version: u32) -> Result<Arc<Discriminator>, ApiError> {
-        if version == 0 {
-            return Ok(self.newest_discriminator());
-        }
-        let versions = self
-            .discriminators
-            .read()
-            .unwrap_or_else(|p| p.into_inner());
-        versions
-            .iter()
-            .find(|d| d.version == version)
-            .cloned()
-            .ok_or_else(|| {
-                ApiError::NotFound(format!(
-                    "version: run {} has no discriminator version {version} (newest is {})",
-                    self.id,
-                    versions.last().map_or(0, |d| d.version)
-                ))
-            })
-    }
-
-    pub fn subscribe_discriminator(&self) -> tokio::sync::watch::Receiver<u32> {
-        self.discriminator_watch.subscribe()
-    }
-
-    pub(crate) fn install_discriminator(&self, discriminator: Discriminator) {
-        let version = discriminator.version;
-        self.discriminators
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .push(Arc::new(discriminator));
-        self.discriminator_watch.send_replace(version);
-    }
-}
-
-/// Transitions as the trainer's rows, for fitting behaviour cloning on them.
-pub fn as_rows(transitions: &[Transition]) -> Vec<LabeledRow> {
-    transitions
-        .iter()
-        .enumerate()
-        .map(|(k, t)| LabeledRow {
-            id: k as i64 + 1,
-            observation: encode_f32s(&t.observation),
-            expert_label: encode_action(&t.action),
-        })
-        .collect()
-}
-
-/// Behaviour cloning with the run's (linear) learner on `transitions`.
-pub fn behaviour_cloning(spec: &RunSpec, transitions: &[Transition]) -> anyhow::Result<Policy> {
-    behaviour_cloning_weighted(spec, transitions, &vec![1.0; transitions.len()])
-}
-
-/// Behaviour cloning with transition i counted `weights[i]` times.
-pub fn behaviour_cloning_weighted(
-    spec: &RunSpec,
-    transitions: &[Transition],
-    weights: &[f64],
-) -> anyhow::Result<Policy> {
-    let mut spec = spec.clone();
-    if spec.learner.is_neural() {
-        spec.learner = match spec.action_space {
-            crate::domain::ActionSpace::Continuous { .. } => crate::learn::LearnerSpec::default(),
-            crate::domain::ActionSpace::Discrete { .. } => {
-                crate::learn::LearnerSpec::Logistic(Default::default())
-            }
-        };
-    }
-    let map = FeatureMap::new(&FeatureMapSpec::Identity, spec.observation_dim as usize)?;
-    let rows = as_rows(transitions);
-    let linear = crate::trainer::refit_linear(&spec, &rows, weights, &map, None)?;
-    Ok(Policy::linear(linear))
-}
-
 impl Service {
     /// The run's expert and offline transitions, read once and kept until a dataset is
     /// uploaded or deleted.
-    async fn reset_pools(
-        &self,
-        run: &RunHandle,
-    ) -> Result<Arc<(Vec<Transition>, Vec<Transition>)>, ApiError> {
+    async fn reset_pools(&self, run: &RunHandle) -> Result<Arc<ResetPools>, ApiError> {
         if let Some(pools) = run
             .reset_pools
             .lock()
@@ -195,14 +85,12 @@ impl Service {
         let expert = self
             .store
             .dataset_transitions(run.key, DatasetKind::Expert, space)
-            .await
-            .map_err(store_error)?;
+            .await?;
         let offline = self
             .store
             .dataset_transitions(run.key, DatasetKind::Offline, space)
-            .await
-            .map_err(store_error)?;
-        let pools = Arc::new((expert, offline));
+            .await?;
+        let pools = Arc::new(ResetPools { expert, offline });
         *run.reset_pools.lock().unwrap_or_else(|p| p.into_inner()) = Some(pools.clone());
         Ok(pools)
     }
@@ -219,19 +107,19 @@ impl Service {
         kind: DatasetKind,
         transitions: Vec<Transition>,
     ) -> Result<DatasetInfo, ApiError> {
-        crate::domain::dataset::validate_name(name)?;
+        validate_name(name)?;
         if transitions.is_empty() {
             return Err(
                 FieldError::new("transitions", "a dataset needs at least one transition").into(),
             );
         }
-        if transitions.len() > crate::domain::dataset::MAX_DATASET_TRANSITIONS {
+        if transitions.len() > MAX_DATASET_TRANSITIONS {
             return Err(FieldError::new(
                 "transitions",
                 format!(
                     "{} is more than the limit of {}",
                     transitions.len(),
-                    crate::domain::dataset::MAX_DATASET_TRANSITIONS
+                    MAX_DATASET_TRANSITIONS
                 ),
             )
             .into());
@@ -243,8 +131,7 @@ impl Service {
         let info = self
             .store
             .create_dataset(run.key, name, kind, &transitions, now_ms())
-            .await
-            .map_err(store_error)?;
+            .await?;
         Self::forget_pools(run);
         tracing::info!(run = %run.id, dataset = name, kind = kind.as_str(), transitions = info.transitions, "stored dataset");
         run.wake.notify_one();
@@ -252,15 +139,17 @@ impl Service {
     }
 
     pub async fn list_datasets(&self, run: &RunHandle) -> Result<Vec<DatasetInfo>, ApiError> {
-        self.store.list_datasets(run.key).await.map_err(store_error)
+        self.store
+            .list_datasets(run.key)
+            .await
+            .map_err(ApiError::from)
     }
 
     pub async fn delete_dataset(&self, run: &RunHandle, name: &str) -> Result<u64, ApiError> {
         Self::forget_pools(run);
         self.store
             .delete_dataset(run.key, name)
-            .await
-            .map_err(store_error)?
+            .await?
             .ok_or_else(|| {
                 ApiError::NotFound(format!("name: run {} has no dataset {name:?}", run.id))
             })
@@ -340,7 +229,7 @@ impl Service {
             }
         }
         let pools = self.reset_pools(run).await?;
-        let (expert, offline) = (pools.0.as_slice(), pools.1.as_slice());
+        let (expert, offline) = (pools.expert.as_slice(), pools.offline.as_slice());
         let pooled_share = if expert.is_empty() && offline.is_empty() {
             0.0
         } else {
@@ -354,7 +243,6 @@ impl Service {
                 .or(run.spec.irl.expert_weight)
                 .unwrap_or(pooled_share),
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
         let needs = |pool: &[Transition], what: &str| -> Result<(), ApiError> {
             if pool.is_empty() {
                 Err(FieldError::new(
@@ -378,41 +266,12 @@ impl Service {
             needs(offline, "offline")?;
         }
         if request.roll_in {
-            // Behaviour cloning on the distribution: each pool weighted by its share of it.
-            let (pool, weights): (Vec<Transition>, Vec<f64>) = match request.distribution {
-                ResetDistribution::Expert => (expert.to_vec(), vec![1.0; expert.len()]),
-                _ => {
-                    let per_expert = weight / expert.len().max(1) as f64;
-                    let per_offline = (1.0 - weight) / offline.len().max(1) as f64;
-                    let weights = std::iter::repeat_n(per_expert, expert.len())
-                        .chain(std::iter::repeat_n(per_offline, offline.len()))
-                        .map(|w| w * (expert.len() + offline.len()) as f64)
-                        .collect();
-                    (expert.iter().chain(offline).cloned().collect(), weights)
-                }
-            };
-            let (spec, request) = (run.spec.clone(), request.clone());
-            return tokio::task::spawn_blocking(move || roll_in(&spec, &request, &pool, &weights))
+            return self
+                .roll_in(run, request, expert, offline, weight)
                 .await
-                .map_err(|e| ApiError::Internal(e.into()))?
                 .map(|s| (s, weight));
         }
-        let states = (0..request.n)
-            .map(|_| {
-                let (pool, kind) = if rng.gen::<f64>() < weight {
-                    (expert, DatasetKind::Expert)
-                } else {
-                    (offline, DatasetKind::Offline)
-                };
-                let t = &pool[rng.gen_range(0..pool.len())];
-                ResetState {
-                    observation: t.observation.clone(),
-                    simulator_state: t.simulator_state.clone(),
-                    t: t.t,
-                    source: Some(kind),
-                }
-            })
-            .collect();
+        let states = resets::draw_mixture(expert, offline, weight, request.n, request.seed);
         Ok((states, weight))
     }
 
@@ -426,38 +285,50 @@ impl Service {
         if let Some(env_spec) = &run.spec.environment {
             let mut env =
                 crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
-            return Ok((0..request.n)
-                .map(|k| {
-                    let observation = env.reset(request.seed.wrapping_add(u64::from(k)));
-                    ResetState {
-                        observation,
-                        simulator_state: env.simulator_state(),
-                        t: 0,
-                        source: None,
-                    }
-                })
-                .collect());
+            return Ok(resets::simulator_starts(
+                env.as_mut(),
+                request.n,
+                request.seed,
+            ));
         }
-        let starts: Vec<&Transition> = expert.iter().chain(offline).filter(|t| t.t == 0).collect();
-        if starts.is_empty() {
-            return Err(FieldError::new(
+        resets::data_starts(expert, offline, request.n, request.seed).ok_or_else(|| {
+            FieldError::new(
                 "distribution",
                 "the run has no built-in environment and no t = 0 transitions to draw start states from",
             )
-            .into());
-        }
-        let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
-        Ok((0..request.n)
-            .map(|_| {
-                let t = starts[rng.gen_range(0..starts.len())];
-                ResetState {
-                    observation: t.observation.clone(),
-                    simulator_state: t.simulator_state.clone(),
-                    t: 0,
-                    source: None,
-                }
-            })
-            .collect())
+            .into()
+        })
+    }
+
+    /// The BC roll-in substitute: behaviour cloning on the distribution (each pool weighted
+    /// by its share of it), rolled in on the run's built-in simulator.
+    async fn roll_in(
+        &self,
+        run: &RunHandle,
+        request: &ResetRequest,
+        expert: &[Transition],
+        offline: &[Transition],
+        weight: f64,
+    ) -> Result<Vec<ResetState>, ApiError> {
+        let env_spec = run.spec.environment.clone().ok_or_else(|| {
+            FieldError::new("roll_in", "rolling in needs the run's built-in environment")
+        })?;
+        let (pool, weights): (Vec<Transition>, Vec<f64>) = match request.distribution {
+            ResetDistribution::Expert => (expert.to_vec(), vec![1.0; expert.len()]),
+            _ => (
+                expert.iter().chain(offline).cloned().collect(),
+                resets::mixture_weights(expert.len(), offline.len(), weight),
+            ),
+        };
+        let (spec, n, seed) = (run.spec.clone(), request.n, request.seed);
+        tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<ResetState>> {
+            let policy = behaviour_cloning(&spec, &pool, &weights)?;
+            let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+            Ok(resets::roll_in(env.as_mut(), &policy, n, seed))
+        })
+        .await
+        .map_err(|e| ApiError::Internal(e.into()))?
+        .map_err(ApiError::Internal)
     }
 
     /// Stores a new discriminator version and hands it to readers and watchers.
@@ -472,7 +343,7 @@ impl Service {
                 &StoredDiscriminator {
                     version: discriminator.version,
                     iteration: discriminator.iteration,
-                    state: serde_json::to_string(&super::StoredState {
+                    state: serde_json::to_string(&StoredState {
                         reward: discriminator.reward.clone(),
                         mlp: discriminator.mlp.clone(),
                         penalty: discriminator.penalty,
@@ -485,47 +356,4 @@ impl Service {
         run.install_discriminator(discriminator);
         Ok(())
     }
-}
-
-/// The BC roll-in substitute for simulators that cannot be set to a state: behaviour
-/// cloning on the pool, rolled in from a start state for t ~ U{0..H−1} steps.
-fn roll_in(
-    spec: &RunSpec,
-    request: &ResetRequest,
-    pool: &[Transition],
-    weights: &[f64],
-) -> Result<Vec<ResetState>, ApiError> {
-    let env_spec = spec.environment.as_ref().ok_or_else(|| {
-        ApiError::InvalidArgument(FieldError::new(
-            "roll_in",
-            "rolling in needs the run's built-in environment",
-        ))
-    })?;
-    let policy = behaviour_cloning_weighted(spec, pool, weights).map_err(ApiError::Internal)?;
-    let mut env =
-        crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
-    let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
-    let horizon = env.horizon();
-    Ok((0..request.n)
-        .map(|k| {
-            let mut observation = env.reset(request.seed.wrapping_add(u64::from(k)));
-            let steps = rng.gen_range(0..horizon);
-            let mut t = 0;
-            while t < steps {
-                let action = policy.act(&observation, ActContext { t, draw: rng.gen() });
-                let transition = env.step(&action);
-                observation = transition.observation;
-                t += 1;
-                if transition.done {
-                    break;
-                }
-            }
-            ResetState {
-                observation,
-                simulator_state: env.simulator_state(),
-                t,
-                source: None,
-            }
-        })
-        .collect())
 }

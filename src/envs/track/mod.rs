@@ -26,340 +26,20 @@
 //! * Reward per step: progress along the centre line this step (metres), minus
 //!   [`TrackConfig::fall_penalty`] per fall.
 
-use super::{mix_seed, Env, EpisodeReport, Transition};
-use crate::domain::space::{Action, ActionSpace};
+pub mod config;
+pub mod geometry;
+pub mod render;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::f64::consts::PI;
 
-/// Every tunable number of the track, the car, the sensors and the expert.
-///
-/// The defaults are the tuned values for which behaviour cloning shows compounding errors and
-/// DAgger does not: `apprentice demo` shows the gap through the whole service.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TrackConfig {
-    /// Mean radius `R` of the loop, m.
-    pub mean_radius: f64,
-    /// Largest relative amplitude of the radial wobble: harmonic `k` gets `aₖ ~ U(0, wobble/√k)`
-    /// before the whole wobble is scaled so that its peak is at most this.
-    pub radius_wobble: f64,
-    /// Harmonics `2..=max_harmonic` shape the loop.
-    pub max_harmonic: u32,
-    /// Points of the closed centre-line polyline.
-    pub points: usize,
-    /// Half the track's width, m.
-    pub half_width: f64,
-    /// Bicycle wheelbase `L`, m.
-    pub wheelbase: f64,
-    /// Front-wheel angle at steer = ±1, rad.
-    pub max_steer_angle: f64,
-    /// Speed at throttle = 1, m/s.
-    pub max_speed: f64,
-    /// Speed at throttle = 0, m/s: the car never stops, so a learner cannot "win" by parking
-    /// (it would never fall), and a slow learner still shows up as less progress.
-    pub min_speed: f64,
-    /// Time constant of the speed's first-order lag towards the throttle command, s.
-    pub speed_time_constant: f64,
-    /// Integration step, s.
-    pub dt: f64,
-    /// Ray directions relative to the heading, degrees (positive = left).
-    pub ray_angles_deg: Vec<f64>,
-    /// Length of each range-finder ray, m (a ray that hits nothing reads 1).
-    pub ray_range: f64,
-    /// Default steps per episode.
-    pub horizon: u32,
-    /// Pure-pursuit lookahead at standstill, m.
-    pub lookahead_base: f64,
-    /// Extra lookahead per m/s of speed, s.
-    pub lookahead_per_speed: f64,
-    /// Lateral acceleration the expert allows in bends, m/s²: `v = √(a_lat / κ)`.
-    pub lateral_accel: f64,
-    /// How far ahead the expert looks for the sharpest bend when choosing speed, m.
-    pub speed_preview: f64,
-    /// Largest start offset from the centre line, m (uniform on ±).
-    pub start_offset: f64,
-    /// Largest start heading error, rad (uniform on ±).
-    pub start_heading: f64,
-    /// Reward lost per fall, m of progress.
-    pub fall_penalty: f64,
-    /// Speed after a rescue, as a fraction of `max_speed`.
-    pub rescue_speed_fraction: f64,
-    /// The expert takes over when |cross-track| exceeds this fraction of the half-width ...
-    pub intervene_fraction: f64,
-    /// ... or the heading differs from the track's by more than this, rad.
-    pub intervene_heading: f64,
-}
+pub use config::TrackConfig;
+use geometry::{dot2, sub, wrap_angle};
+pub use geometry::{Projection, Track};
+use render::ViewConfig;
 
-impl Default for TrackConfig {
-    fn default() -> Self {
-        TrackConfig {
-            mean_radius: 50.0,
-            radius_wobble: 0.5,
-            max_harmonic: 5,
-            points: 400,
-            half_width: 1.75,
-            wheelbase: 2.5,
-            max_steer_angle: 0.5,
-            max_speed: 14.0,
-            min_speed: 4.0,
-            speed_time_constant: 1.0,
-            dt: 0.1,
-            ray_angles_deg: vec![-90.0, -50.0, -25.0, -10.0, 0.0, 10.0, 25.0, 50.0, 90.0],
-            ray_range: 30.0,
-            horizon: 450,
-            lookahead_base: 3.0,
-            lookahead_per_speed: 0.5,
-            lateral_accel: 5.0,
-            speed_preview: 25.0,
-            start_offset: 0.5,
-            start_heading: 0.05,
-            fall_penalty: 20.0,
-            rescue_speed_fraction: 0.2,
-            intervene_fraction: 0.6,
-            intervene_heading: 0.5,
-        }
-    }
-}
-
-/// A closed centre line with its arc lengths, curvatures and edges.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Track {
-    /// Centre-line points; segment `i` runs from point `i` to point `(i + 1) % n`.
-    pub centre: Vec<[f64; 2]>,
-    /// Arc length from point 0 to point `i`; `cum_s[n]` is the track length.
-    pub cum_s: Vec<f64>,
-    /// Signed curvature at each point, 1/m (positive = bending left).
-    pub curvature: Vec<f64>,
-    /// Left edge, `centre + w·n̂` with `n̂` the left unit normal.
-    pub left: Vec<[f64; 2]>,
-    /// Right edge, `centre − w·n̂`.
-    pub right: Vec<[f64; 2]>,
-    /// Half-width `w`, m.
-    pub half_width: f64,
-}
-
-/// Where a point sits relative to the centre line.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Projection {
-    /// Index of the nearest segment.
-    pub segment: usize,
-    /// Arc length of the nearest centre-line point, m, in `[0, length)`.
-    pub s: f64,
-    /// Signed distance from the centre line, m (positive = left of it).
-    pub cross: f64,
-    /// Direction of the nearest segment, rad.
-    pub heading: f64,
-}
-
-fn sub(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
-    [a[0] - b[0], a[1] - b[1]]
-}
-
-fn cross2(a: [f64; 2], b: [f64; 2]) -> f64 {
-    a[0] * b[1] - a[1] * b[0]
-}
-
-fn dot2(a: [f64; 2], b: [f64; 2]) -> f64 {
-    a[0] * b[0] + a[1] * b[1]
-}
-
-/// Wraps an angle into `(-π, π]`.
-fn wrap_angle(a: f64) -> f64 {
-    let mut a = a % (2.0 * PI);
-    if a > PI {
-        a -= 2.0 * PI;
-    } else if a <= -PI {
-        a += 2.0 * PI;
-    }
-    a
-}
-
-impl Track {
-    /// Generates the loop for `seed`: random harmonic amplitudes and phases, sampled at
-    /// `points` equally spaced polar angles. If a bend is too sharp — the inner edge would fold
-    /// over (radius of curvature below twice the half-width), or the car could not take it
-    /// with 2/3 of its steering (radius below `1.5 · L / tan δ_max`) — the wobble is shrunk by
-    /// 20 % and the same harmonics are tried again, so every seed yields a drivable track.
-    pub fn generate(seed: u64, config: &TrackConfig) -> Track {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let harmonics: Vec<(f64, f64, f64)> = (2..=config.max_harmonic.max(2))
-            .map(|k| {
-                let k = f64::from(k);
-                let amp = rng.gen_range(0.0..1.0) / k.sqrt();
-                let phase = rng.gen_range(0.0..2.0 * PI);
-                (k, amp, phase)
-            })
-            .collect();
-        let peak: f64 = harmonics.iter().map(|h| h.1).sum::<f64>().max(1e-9);
-        let mut wobble = config.radius_wobble;
-        let turning_radius = config.wheelbase / config.max_steer_angle.tan();
-        let limit = (1.0 / (2.0 * config.half_width)).min(1.0 / (1.5 * turning_radius));
-        loop {
-            let track = Track::from_harmonics(&harmonics, wobble / peak, config);
-            let sharpest = track.curvature.iter().fold(0.0f64, |m, k| m.max(k.abs()));
-            if sharpest <= limit || wobble < 1e-3 {
-                return track;
-            }
-            wobble *= 0.8;
-        }
-    }
-
-    fn from_harmonics(harmonics: &[(f64, f64, f64)], scale: f64, config: &TrackConfig) -> Track {
-        let n = config.points.max(16);
-        let centre: Vec<[f64; 2]> = (0..n)
-            .map(|i| {
-                let phi = 2.0 * PI * i as f64 / n as f64;
-                let wobble: f64 = harmonics
-                    .iter()
-                    .map(|&(k, a, p)| a * (k * phi + p).cos())
-                    .sum();
-                let r = config.mean_radius * (1.0 + scale * wobble);
-                [r * phi.cos(), r * phi.sin()]
-            })
-            .collect();
-        let seg_len: Vec<f64> = (0..n)
-            .map(|i| {
-                let d = sub(centre[(i + 1) % n], centre[i]);
-                dot2(d, d).sqrt()
-            })
-            .collect();
-        let mut cum_s = Vec::with_capacity(n + 1);
-        cum_s.push(0.0);
-        for len in &seg_len {
-            let last = *cum_s.last().expect("starts non-empty");
-            cum_s.push(last + len);
-        }
-        let seg_dir: Vec<f64> = (0..n)
-            .map(|i| {
-                let d = sub(centre[(i + 1) % n], centre[i]);
-                d[1].atan2(d[0])
-            })
-            .collect();
-        let mut curvature = Vec::with_capacity(n);
-        let mut left = Vec::with_capacity(n);
-        let mut right = Vec::with_capacity(n);
-        let w = config.half_width;
-        for i in 0..n {
-            let prev = (i + n - 1) % n;
-            // κ ≈ turning angle / mean length of the two segments meeting at point i.
-            let turn = wrap_angle(seg_dir[i] - seg_dir[prev]);
-            curvature.push(turn / (0.5 * (seg_len[i] + seg_len[prev])));
-            let mid = seg_dir[prev] + 0.5 * turn;
-            let normal = [-mid.sin(), mid.cos()];
-            let p = centre[i];
-            left.push([p[0] + w * normal[0], p[1] + w * normal[1]]);
-            right.push([p[0] - w * normal[0], p[1] - w * normal[1]]);
-        }
-        Track {
-            centre,
-            cum_s,
-            curvature,
-            left,
-            right,
-            half_width: w,
-        }
-    }
-
-    /// Number of centre-line points (and segments).
-    pub fn len(&self) -> usize {
-        self.centre.len()
-    }
-
-    /// Always false: a track has at least 16 points.
-    pub fn is_empty(&self) -> bool {
-        self.centre.is_empty()
-    }
-
-    /// Length of the centre line, m.
-    pub fn length(&self) -> f64 {
-        self.cum_s[self.len()]
-    }
-
-    /// Nearest point of the centre line to `q`, searching segments within `window` of `hint`
-    /// (the whole loop when `window` covers it).
-    pub fn project(&self, q: [f64; 2], hint: usize, window: usize) -> Projection {
-        let n = self.len();
-        let window = window.min(n / 2);
-        let mut best = (f64::INFINITY, 0usize, 0.0f64);
-        for off in 0..=2 * window {
-            let i = (hint + n + off - window) % n;
-            let a = self.centre[i];
-            let d = sub(self.centre[(i + 1) % n], a);
-            let len2 = dot2(d, d).max(1e-12);
-            let t = (dot2(sub(q, a), d) / len2).clamp(0.0, 1.0);
-            let foot = [a[0] + t * d[0], a[1] + t * d[1]];
-            let e = sub(q, foot);
-            let dist2 = dot2(e, e);
-            if dist2 < best.0 {
-                best = (dist2, i, t);
-            }
-        }
-        let (dist2, i, t) = best;
-        let a = self.centre[i];
-        let d = sub(self.centre[(i + 1) % n], a);
-        let side = cross2(d, sub(q, a));
-        let len = self.cum_s[i + 1] - self.cum_s[i];
-        Projection {
-            segment: i,
-            s: (self.cum_s[i] + t * len) % self.length(),
-            cross: dist2.sqrt().copysign(if side == 0.0 { 1.0 } else { side }),
-            heading: d[1].atan2(d[0]),
-        }
-    }
-
-    /// Index of the segment containing arc length `s` (taken modulo the length).
-    pub fn segment_at(&self, s: f64) -> usize {
-        let s = s.rem_euclid(self.length());
-        let idx = self.cum_s.partition_point(|&c| c <= s);
-        idx.saturating_sub(1).min(self.len() - 1)
-    }
-
-    /// The centre-line point at arc length `s` (modulo the length), linearly interpolated.
-    pub fn point_at(&self, s: f64) -> [f64; 2] {
-        let s = s.rem_euclid(self.length());
-        let i = self.segment_at(s);
-        let a = self.centre[i];
-        let b = self.centre[(i + 1) % self.len()];
-        let len = (self.cum_s[i + 1] - self.cum_s[i]).max(1e-12);
-        let t = ((s - self.cum_s[i]) / len).clamp(0.0, 1.0);
-        [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
-    }
-
-    /// Distance along direction `dir` (unit) from `q` to the first edge crossing, looking at
-    /// edge segments within `window` of segment `hint`; `None` when nothing is hit.
-    ///
-    /// Ray `q + t·d` meets edge segment `a + u·r` where, with `w = a − q`,
-    /// `t = (w × r) / (d × r)` and `u = (w × d) / (d × r)`; a hit needs `t ≥ 0`, `0 ≤ u ≤ 1`.
-    pub fn ray_distance(
-        &self,
-        q: [f64; 2],
-        dir: [f64; 2],
-        hint: usize,
-        window: usize,
-    ) -> Option<f64> {
-        let n = self.len();
-        let window = window.min(n / 2);
-        let mut best: Option<f64> = None;
-        for edge in [&self.left, &self.right] {
-            for off in 0..=2 * window {
-                let i = (hint + n + off - window) % n;
-                let a = edge[i];
-                let r = sub(edge[(i + 1) % n], a);
-                let denom = cross2(dir, r);
-                if denom.abs() < 1e-12 {
-                    continue;
-                }
-                let w = sub(a, q);
-                let t = cross2(w, r) / denom;
-                let u = cross2(w, dir) / denom;
-                if t >= 0.0 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b) {
-                    best = Some(t);
-                }
-            }
-        }
-        best
-    }
-}
+use super::{mix_seed, Env, EpisodeReport, Transition};
+use crate::domain::space::{Action, ActionSpace};
 
 /// The race-track simulator: track, car, sensors, expert and episode bookkeeping.
 pub struct TrackEnv {
@@ -379,7 +59,7 @@ pub struct TrackEnv {
     falls: u32,
     progress: f64,
     /// Observe an egocentric image (and the speed) instead of the rays.
-    image: Option<super::render::ViewConfig>,
+    image: Option<ViewConfig>,
 }
 
 impl TrackEnv {
@@ -388,7 +68,7 @@ impl TrackEnv {
     /// of the range rays: the input of the CNN learner.
     pub fn with_image(seed: u64, horizon: Option<u32>, side: usize) -> Self {
         let mut env = TrackEnv::new(seed, horizon);
-        env.image = Some(super::render::ViewConfig::square(side));
+        env.image = Some(ViewConfig::square(side));
         env
     }
 
@@ -446,6 +126,20 @@ impl TrackEnv {
     }
 
     /// Where the car is relative to the centre line: privileged.
+    /// The egocentric image of the road around the car, all segments scanned.
+    pub fn render_view(&self, view: &ViewConfig) -> Vec<f32> {
+        let (x, y, heading, _) = self.pose();
+        render::render(&self.track, x, y, heading, view)
+    }
+
+    /// [`render_view`](Self::render_view) into `out`, only the segments within `window` of
+    /// the car's last projection (get `window` once from [`render::window_for`]).
+    pub fn render_view_near_into(&self, window: usize, view: &ViewConfig, out: &mut [f32]) {
+        let (x, y, heading, _) = self.pose();
+        let hint = self.projection().segment;
+        render::render_near_into(&self.track, x, y, heading, hint, window, view, out);
+    }
+
     pub fn projection(&self) -> Projection {
         self.proj
     }
@@ -476,7 +170,7 @@ impl TrackEnv {
 
     fn observation(&self) -> Vec<f32> {
         if let Some(view) = &self.image {
-            let mut obs = super::render::render_env(self, view);
+            let mut obs = self.render_view(view);
             obs.push((self.speed / self.config.max_speed) as f32);
             return obs;
         }
@@ -677,6 +371,7 @@ impl Env for TrackEnv {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
     /// Drives one episode with `policy`; returns the report and every observation.
     fn drive(

@@ -1,18 +1,19 @@
 //! The labeling queue as both transports see it: leases, label submissions, releases and
 //! skips, listings and counts. Steps stored without an expert label wait here until a labeler
-//! (a person over HTTP, later a webhook expert) labels them; each label moves the quota of
+//! (a person over HTTP, or the webhook expert) labels them; each label moves the quota of
 //! its iteration, and the trainer fits once the quota of labeled steps is in.
 
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use super::run::RunHandle;
+use super::Service;
 use crate::domain::labeling::{
     check_labeler, DEFAULT_LEASE_REQUESTS, DEFAULT_LEASE_SECONDS, MAX_LEASE_REQUESTS,
     MAX_LEASE_SECONDS,
 };
 use crate::domain::{Action, ApiError, FieldError};
-use crate::service::{now_ms, store_error, RunHandle, Service};
 use crate::store::codec::{decode_action, decode_f32s, encode_action};
 use crate::store::queue::{LabelItem, NewLease, QueueStats, RequestRow, SubmitError};
 
@@ -129,8 +130,7 @@ impl Service {
                     budget_per_iteration: run.spec.labeling.budget_per_iteration,
                 },
             )
-            .await
-            .map_err(store_error)?;
+            .await?;
         let space = &run.spec.action_space;
         let requests = rows
             .into_iter()
@@ -207,7 +207,7 @@ impl Service {
             .map_err(|err| match err {
                 SubmitError::NotFound { .. } => ApiError::NotFound(err.to_string()),
                 SubmitError::Conflict { .. } => ApiError::Conflict(err.to_string()),
-                SubmitError::Store(e) => store_error(e),
+                SubmitError::Store(e) => e.into(),
             })?;
         self.labels_committed(&run, &outcome.newly_labeled);
         Ok(SubmissionReceipt {
@@ -244,7 +244,7 @@ impl Service {
         self.store
             .end_lease(run.key, &end.lease_id, &end.request_ids, skip)
             .await
-            .map_err(store_error)
+            .map_err(ApiError::from)
     }
 
     /// A page of the queue, optionally of one state (pending, leased, labeled, skipped).
@@ -271,7 +271,7 @@ impl Service {
         self.store
             .list_requests(run.key, state, after, limit, self.clock.now_ms())
             .await
-            .map_err(store_error)
+            .map_err(ApiError::from)
     }
 
     pub async fn queue_stats(&self, run_id: &str) -> Result<QueueStats, ApiError> {
@@ -279,40 +279,6 @@ impl Service {
         self.store
             .queue_stats(run.key, self.clock.now_ms())
             .await
-            .map_err(store_error)
-    }
-}
-
-/// Where the service reads the time for leases: the system clock, or in tests a clock they
-/// move by hand, so that lease expiry is tested without waiting.
-pub trait Clock: Send + Sync {
-    fn now_ms(&self) -> i64;
-}
-
-pub struct SystemClock;
-
-impl Clock for SystemClock {
-    fn now_ms(&self) -> i64 {
-        now_ms()
-    }
-}
-
-/// A clock that only moves when told to.
-#[derive(Default)]
-pub struct ManualClock(std::sync::atomic::AtomicI64);
-
-impl ManualClock {
-    pub fn new(start_ms: i64) -> Self {
-        ManualClock(std::sync::atomic::AtomicI64::new(start_ms))
-    }
-
-    pub fn advance(&self, ms: i64) {
-        self.0.fetch_add(ms, std::sync::atomic::Ordering::SeqCst);
-    }
-}
-
-impl Clock for ManualClock {
-    fn now_ms(&self) -> i64 {
-        self.0.load(std::sync::atomic::Ordering::SeqCst)
+            .map_err(ApiError::from)
     }
 }

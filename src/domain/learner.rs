@@ -1,0 +1,268 @@
+//! What a run asks of its learner: the learner kind and its settings, and the feature map of
+//! the linear learners. Plain data with the checks that need nothing but the numbers; the
+//! learners themselves are in `learn`.
+
+use serde::{Deserialize, Serialize};
+
+#[cfg(doc)]
+use super::limits::MAX_RANDOM_FEATURES;
+
+/// The ridge penalty λ used when a client does not choose one.
+///
+/// Statistics are sums (not means), so λ = 1 acts like one pseudo-observation pulling each
+/// weight toward zero: strong enough to keep the very first refits (a handful of labels, fewer
+/// than the feature dimension) well posed, and negligible once thousands of labels are in.
+pub const DEFAULT_RIDGE_LAMBDA: f64 = 1.0;
+
+/// Which learner a run uses, as chosen by the client when it creates the run.
+///
+/// Serialized with a `kind` tag, e.g. `{"kind":"ridge","lambda":1.0}` or
+/// `{"kind":"logistic","l2":0.001,"epochs":200,"learning_rate":1.0,"seed":0}`. Missing fields
+/// take their defaults: `lambda` = [`DEFAULT_RIDGE_LAMBDA`] (1.0) and the fields of
+/// [`LogisticConfig::default`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LearnerSpec {
+    /// Ridge regression on the features, refit from sufficient statistics; the natural choice
+    /// for continuous actions (and usable for discrete ones as one-hot regression).
+    Ridge {
+        /// Penalty λ of `(ΦᵀΦ + λI)⁻¹ΦᵀY`; must be finite and above zero.
+        #[serde(default = "default_ridge_lambda")]
+        lambda: f64,
+    },
+    /// Multinomial logistic regression; the natural choice for discrete actions.
+    Logistic(LogisticConfig),
+    /// A multilayer perceptron trained with Adam, either action kind.
+    Mlp(NeuralConfig),
+    /// A small CNN over an image observation, either action kind.
+    Cnn(NeuralConfig),
+}
+
+fn default_ridge_lambda() -> f64 {
+    DEFAULT_RIDGE_LAMBDA
+}
+
+impl Default for LearnerSpec {
+    /// Ridge with λ = [`DEFAULT_RIDGE_LAMBDA`].
+    fn default() -> Self {
+        LearnerSpec::Ridge {
+            lambda: DEFAULT_RIDGE_LAMBDA,
+        }
+    }
+}
+
+impl LearnerSpec {
+    /// Whether the learner is a neural network (MLP or CNN).
+    pub fn is_neural(&self) -> bool {
+        matches!(self, LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_))
+    }
+
+    /// Checks the numbers in the spec up front, so a bad choice is refused when a run is created
+    /// rather than at its first refit. Whether the learner suits the action space is
+    /// [`RunSpec::validate`](super::RunSpec::validate)'s to say.
+    pub fn validate(&self) -> Result<(), String> {
+        match self {
+            LearnerSpec::Ridge { lambda } => check_lambda(*lambda),
+            LearnerSpec::Logistic(config) => config.validate(),
+            LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config) => config.validate(),
+        }
+    }
+}
+
+/// λ must be finite and above zero, or (ΦᵀΦ + λI) may not be invertible.
+fn check_lambda(lambda: f64) -> Result<(), String> {
+    if lambda.is_finite() && lambda > 0.0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "ridge lambda is {lambda}; it must be a finite number above zero"
+        ))
+    }
+}
+
+/// Settings of multinomial logistic regression (`learn::logistic::fit_logistic`).
+///
+/// Serialized as a plain object; missing fields take their default values:
+/// `l2` = 1e-3, `epochs` = 200, `learning_rate` = 1.0, `seed` = 0, `class_weighted` = false.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LogisticConfig {
+    /// Strength of the (l2/2)‖W‖² penalty on every weight, bias included; finite and ≥ 0.
+    /// Keeps the weights finite on separable data (which DAgger datasets often are) and the
+    /// problem strongly convex. The default 1e-3 is light next to the mean cross-entropy.
+    pub l2: f64,
+    /// Maximum number of L-BFGS iterations; each is one full pass over the data (plus one per
+    /// halved step, which is rare). 0 returns the starting weights unchanged. Default 200,
+    /// which is far more than a well-scaled problem needs: the fit usually stops earlier on the
+    /// gradient tolerance (max |∂f/∂W| ≤ 1e-6).
+    pub epochs: usize,
+    /// The first trial step length, along the negative gradient, whenever L-BFGS has no
+    /// curvature memory (the first iteration, or after a reset). Later steps start at 1, the
+    /// natural quasi-Newton step. Steps are halved until the objective decreases enough, so any
+    /// finite value above zero is safe; default 1.0.
+    pub learning_rate: f64,
+    /// Reserved for stochastic variants (sample shuffling, mini-batches). The current fit is
+    /// full-batch and draws no random numbers, so the result does not depend on the seed;
+    /// default 0.
+    pub seed: u64,
+    /// Weigh each sample by the inverse frequency of its class in the data (w_c = N / (C·n_c)),
+    /// so that rare actions count as much as common ones; default false.
+    pub class_weighted: bool,
+}
+
+impl Default for LogisticConfig {
+    fn default() -> Self {
+        LogisticConfig {
+            l2: 1e-3,
+            epochs: 200,
+            learning_rate: 1.0,
+            seed: 0,
+            class_weighted: false,
+        }
+    }
+}
+
+impl LogisticConfig {
+    /// Checks that `l2` is finite and ≥ 0 and `learning_rate` is finite and > 0.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.l2.is_finite() && self.l2 >= 0.0) {
+            return Err(format!(
+                "logistic l2 is {}; it must be a finite number, zero or above",
+                self.l2
+            ));
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return Err(format!(
+                "logistic learning_rate is {}; it must be a finite number above zero",
+                self.learning_rate
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Settings of the MLP and CNN learners. Serialized as a plain object; missing fields take
+/// the defaults: hidden [256, 256], 10 epochs per fit, minibatches of 64, learning rate 1e-3,
+/// no class weighting.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct NeuralConfig {
+    /// MLP hidden layer widths (ReLU); the CNN's layers are fixed (see `learn::cnn`).
+    pub hidden: Vec<usize>,
+    /// Passes over the fit's data per refit (each refit warm-starts from the last version).
+    pub epochs: u32,
+    pub batch_size: usize,
+    pub learning_rate: f32,
+    /// Discrete actions: weigh each sample by the inverse frequency of its class in the data,
+    /// so rare actions (a hard brake) are not drowned by common ones.
+    pub class_weighted: bool,
+    /// CNN: the observation starts with an image of height × width pixels, row-major; the
+    /// values after it are extra features (for `track`'s image option, the speed).
+    pub image_height: usize,
+    pub image_width: usize,
+}
+
+impl Default for NeuralConfig {
+    fn default() -> Self {
+        NeuralConfig {
+            hidden: vec![256, 256],
+            epochs: 10,
+            batch_size: 64,
+            learning_rate: 1e-3,
+            class_weighted: false,
+            image_height: 0,
+            image_width: 0,
+        }
+    }
+}
+
+impl NeuralConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.hidden.len() > 8 || self.hidden.iter().any(|&h| h == 0 || h > 4096) {
+            return Err(format!(
+                "hidden {:?}: at most 8 layers of 1 to 4096 units",
+                self.hidden
+            ));
+        }
+        if self.epochs == 0 || self.epochs > 1000 {
+            return Err("epochs must be in 1..=1000".into());
+        }
+        if self.batch_size == 0 || self.batch_size > 65_536 {
+            return Err("batch_size must be in 1..=65536".into());
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return Err("learning_rate must be a positive finite number".into());
+        }
+        Ok(())
+    }
+
+    /// The CNN's image: `image_height` × `image_width` pixels at the start of an observation
+    /// of `observation_dim` values (the rest are extra features). Returns the pixel count.
+    pub fn image_pixels(&self, observation_dim: usize) -> Result<usize, String> {
+        let pixels = self.image_height.saturating_mul(self.image_width);
+        if pixels == 0 || pixels > observation_dim {
+            return Err(format!(
+                "image_height x image_width = {pixels} pixels must be between 1 and observation_dim {observation_dim}"
+            ));
+        }
+        Ok(pixels)
+    }
+}
+
+/// What feature map a run wants, as the client writes it.
+///
+/// Serialized with a `kind` tag: `{"kind":"identity"}` or
+/// `{"kind":"random_fourier","features":256,"bandwidth":1.0,"seed":7}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum FeatureMapSpec {
+    /// φ(x) = [x, 1].
+    #[default]
+    Identity,
+    /// φ(x) = [x, 1, √(2/D)·cos(Ωx + b)] with D = `features` random frequencies of kernel
+    /// bandwidth σ = `bandwidth`, drawn from `seed`.
+    RandomFourier {
+        /// D, the number of cosine features (a run allows 1 ..= [`MAX_RANDOM_FEATURES`]).
+        features: usize,
+        /// σ, the length scale of the approximated Gaussian kernel exp(−‖x−y‖²/(2σ²)); finite
+        /// and above zero. Larger values give smoother policies.
+        bandwidth: f64,
+        /// Seed of the ChaCha8 generator that draws the frequencies and phases.
+        seed: u64,
+    },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn learner_spec_serde_uses_kind_tag_and_defaults() {
+        let ridge: LearnerSpec = serde_json::from_str(r#"{"kind":"ridge"}"#).expect("valid json");
+        assert_eq!(ridge, LearnerSpec::Ridge { lambda: 1.0 });
+        let logistic: LearnerSpec =
+            serde_json::from_str(r#"{"kind":"logistic","l2":0.5}"#).expect("valid json");
+        assert_eq!(
+            logistic,
+            LearnerSpec::Logistic(LogisticConfig {
+                l2: 0.5,
+                ..LogisticConfig::default()
+            })
+        );
+        let text = serde_json::to_string(&logistic).expect("serializable");
+        assert!(text.contains(r#""kind":"logistic""#));
+        let back: LearnerSpec = serde_json::from_str(&text).expect("round trip");
+        assert_eq!(back, logistic);
+    }
+
+    #[test]
+    fn learner_spec_validate_rejects_bad_numbers() {
+        assert!(LearnerSpec::default().validate().is_ok());
+        assert!(LearnerSpec::Ridge { lambda: 0.0 }.validate().is_err());
+        let bad = LearnerSpec::Logistic(LogisticConfig {
+            learning_rate: -1.0,
+            ..LogisticConfig::default()
+        });
+        assert!(bad.validate().is_err());
+    }
+}

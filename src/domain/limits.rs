@@ -1,0 +1,23 @@
+//! Upper bounds that keep one run's memory and one fit's time sane, checked when a run is
+//! created. A leaf of `domain`: every spec type may use them.
+
+/// The widest observation a run may declare.
+pub const MAX_OBSERVATION_DIM: u32 = 1 << 16;
+/// The most iterations N a run may ask for.
+pub const MAX_ITERATIONS: u32 = 10_000;
+/// The largest feature dimension d of a ridge learner: its ΦᵀΦ is d × d (128 MiB at 4096).
+pub const MAX_RIDGE_FEATURES: usize = 4096;
+/// The most numbers a policy's weights and feature map may hold (32 MiB of f64), so that
+/// every version fits in one gRPC message.
+pub const MAX_POLICY_NUMBERS: usize = 1 << 22;
+/// The longest episode a built-in simulator may be asked for, and the most evaluation steps
+/// per version, so that scoring a version stays a matter of seconds.
+pub const MAX_HORIZON: u32 = 100_000;
+pub const MAX_EVALUATION_STEPS: u64 = 2_000_000;
+/// The most random Fourier features a run may ask for.
+pub const MAX_RANDOM_FEATURES: usize = 4096;
+
+/// Ensemble members of a query-efficient run that does not say.
+pub const DEFAULT_QUERY_ENSEMBLE: u32 = 5;
+/// The most members an ensemble may have.
+pub const MAX_ENSEMBLE: u32 = 32;

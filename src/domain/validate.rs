@@ -1,0 +1,418 @@
+//! Checking a [`RunSpec`] as a whole, so that a run the server accepts can be trained: every
+//! number in range, the learner suited to the action space, the policy small enough to
+//! publish, and the algorithm's combinations allowed. The first problem found is reported,
+//! with the path of its field.
+//!
+//! [`RunSpec::validate`] needs nothing but the spec. A spec that names a built-in simulator is
+//! also checked against what the simulator says about itself, [`RunSpec::validate_simulator`];
+//! `envs::validate_spec` builds the simulator and runs both.
+
+use super::algorithm::Algorithm;
+use super::env::SimulatorShape;
+use super::error::FieldError;
+use super::irl::RewardClass;
+use super::learner::{FeatureMapSpec, LearnerSpec, NeuralConfig};
+use super::limits::{
+    MAX_ENSEMBLE, MAX_EVALUATION_STEPS, MAX_HORIZON, MAX_ITERATIONS, MAX_OBSERVATION_DIM,
+    MAX_POLICY_NUMBERS, MAX_RANDOM_FEATURES, MAX_RIDGE_FEATURES,
+};
+use super::run::RunSpec;
+use super::space::ActionSpace;
+
+impl RunSpec {
+    /// Checks the spec as a whole; the error names the offending field.
+    pub fn validate(&self) -> Result<(), FieldError> {
+        if self.name.trim().is_empty() || self.name.len() > 200 {
+            return Err(FieldError::new(
+                "name",
+                "must be 1 to 200 characters, not blank",
+            ));
+        }
+        if self.observation_dim == 0 || self.observation_dim > MAX_OBSERVATION_DIM {
+            return Err(FieldError::new(
+                "observation_dim",
+                format!(
+                    "{} is not in 1..={MAX_OBSERVATION_DIM}",
+                    self.observation_dim
+                ),
+            ));
+        }
+        validate_action_space(&self.action_space).map_err(|e| e.within("action_space"))?;
+        self.beta.validate().map_err(|e| e.within("beta"))?;
+        self.validate_learner()?;
+        self.validate_feature_map()?;
+        self.labeling.validate().map_err(|e| e.within("labeling"))?;
+        self.options.validate().map_err(|e| e.within("options"))?;
+        self.irl.validate().map_err(|e| e.within("irl"))?;
+        self.validate_algorithm()?;
+        if self.quota.episodes == 0 && self.quota.steps == 0 {
+            return Err(FieldError::new(
+                "quota",
+                "set episodes or steps (or both) above 0, or no iteration would ever end",
+            ));
+        }
+        if self.iterations == 0 || self.iterations > MAX_ITERATIONS {
+            return Err(FieldError::new(
+                "iterations",
+                format!("{} is not in 1..={MAX_ITERATIONS}", self.iterations),
+            ));
+        }
+        if self.evaluation_episodes > 1000 {
+            return Err(FieldError::new(
+                "evaluation_episodes",
+                "must be at most 1000",
+            ));
+        }
+        if let Some(horizon) = self.environment.as_ref().and_then(|e| e.horizon) {
+            if horizon == 0 || horizon > MAX_HORIZON {
+                return Err(FieldError::new(
+                    "environment.horizon",
+                    format!("{horizon} is not in 1..={MAX_HORIZON}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the spec against the built-in simulator it names: the observations and actions
+    /// it gives, the evaluation steps per version, and Forward Training's one part per block.
+    pub fn validate_simulator(&self, simulator: &SimulatorShape) -> Result<(), FieldError> {
+        let name = self.environment.as_ref().map_or("", |e| e.name.as_str());
+        if simulator.observation_dim != self.observation_dim as usize {
+            return Err(FieldError::new(
+                "observation_dim",
+                format!(
+                    "is {}, but the {name} environment observes {} values",
+                    self.observation_dim, simulator.observation_dim
+                ),
+            ));
+        }
+        let horizon = simulator.horizon;
+        let evaluation_steps = u64::from(self.evaluation_episodes) * u64::from(horizon);
+        if evaluation_steps > MAX_EVALUATION_STEPS {
+            return Err(FieldError::new(
+                "evaluation_episodes",
+                format!(
+                    "{} episodes of {horizon} steps is more than {MAX_EVALUATION_STEPS} evaluation steps per version",
+                    self.evaluation_episodes
+                ),
+            ));
+        }
+        if self.algorithm == Algorithm::Forward {
+            let k = self.options.forward_steps_per_part;
+            let blocks = horizon.div_ceil(k);
+            if self.iterations != blocks {
+                return Err(FieldError::new(
+                    "iterations",
+                    format!(
+                        "is {}, but Forward Training learns one part per {k} steps of the {horizon}-step horizon: set iterations to {blocks}",
+                        self.iterations
+                    ),
+                ));
+            }
+        }
+        if simulator.action_space != self.action_space {
+            return Err(FieldError::new(
+                "action_space",
+                format!(
+                    "does not match the {name} environment's {:?}",
+                    simulator.action_space
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The learner's numbers, and whether it suits the action space.
+    fn validate_learner(&self) -> Result<(), FieldError> {
+        match (&self.learner, &self.action_space) {
+            (LearnerSpec::Ridge { lambda }, ActionSpace::Continuous { .. }) => {
+                if !(lambda.is_finite() && *lambda > 0.0) {
+                    return Err(FieldError::new(
+                        "learner.lambda",
+                        format!("{lambda} must be a positive finite number"),
+                    ));
+                }
+            }
+            (LearnerSpec::Logistic(config), ActionSpace::Discrete { .. }) => {
+                if !(config.l2.is_finite() && config.l2 >= 0.0) {
+                    return Err(FieldError::new("learner.l2", "must be finite and >= 0"));
+                }
+                if !(config.learning_rate.is_finite() && config.learning_rate > 0.0) {
+                    return Err(FieldError::new(
+                        "learner.learning_rate",
+                        "must be finite and > 0",
+                    ));
+                }
+                if config.epochs == 0 || config.epochs > 100_000 {
+                    return Err(FieldError::new("learner.epochs", "must be in 1..=100000"));
+                }
+            }
+            (LearnerSpec::Ridge { .. }, ActionSpace::Discrete { .. }) => {
+                return Err(FieldError::new(
+                    "learner",
+                    "ridge regression needs a continuous action space; use logistic for discrete actions",
+                ))
+            }
+            (LearnerSpec::Logistic(_), ActionSpace::Continuous { .. }) => {
+                return Err(FieldError::new(
+                    "learner",
+                    "logistic regression needs a discrete action space; use ridge for continuous actions",
+                ))
+            }
+            (LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config), _) => {
+                self.validate_network(config)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// An MLP or CNN learner: its settings, the observation it reads, and its size.
+    fn validate_network(&self, config: &NeuralConfig) -> Result<(), FieldError> {
+        config
+            .validate()
+            .map_err(|m| FieldError::new("learner", m))?;
+        if self.feature_map != FeatureMapSpec::Identity {
+            return Err(FieldError::new(
+                "feature_map",
+                "neural learners read the observation itself; leave the feature map as identity",
+            ));
+        }
+        if self.online {
+            return Err(FieldError::new(
+                "online",
+                "online mode updates ridge or logistic learners; neural learners train on minibatches of D",
+            ));
+        }
+        match &self.learner {
+            // The convolutions' geometry is checked when the network is built (the service
+            // builds π̂₁ before storing a run).
+            LearnerSpec::Cnn(config) => config
+                .image_pixels(self.observation_dim as usize)
+                .map(|_| ())
+                .map_err(|m| FieldError::new("learner.image_height", m)),
+            LearnerSpec::Mlp(config) => {
+                let mut sizes = vec![self.observation_dim as usize];
+                sizes.extend(&config.hidden);
+                sizes.push(self.action_space.outputs());
+                let numbers: usize = sizes.windows(2).map(|w| (w[0] + 1) * w[1]).sum();
+                let total = numbers.saturating_mul(self.ensemble_size() as usize);
+                if total > MAX_POLICY_NUMBERS {
+                    return Err(FieldError::new(
+                        "learner.hidden",
+                        format!(
+                            "the networks would hold {total} numbers, more than the limit of {MAX_POLICY_NUMBERS}"
+                        ),
+                    ));
+                }
+                Ok(())
+            }
+            LearnerSpec::Ridge { .. } | LearnerSpec::Logistic(_) => Ok(()),
+        }
+    }
+
+    /// The random Fourier features, and the size of the linear policy over the features.
+    fn validate_feature_map(&self) -> Result<(), FieldError> {
+        if let FeatureMapSpec::RandomFourier {
+            features,
+            bandwidth,
+            ..
+        } = self.feature_map
+        {
+            if features == 0 || features > MAX_RANDOM_FEATURES {
+                return Err(FieldError::new(
+                    "feature_map.features",
+                    format!("{features} is not in 1..={MAX_RANDOM_FEATURES}"),
+                ));
+            }
+            if !(bandwidth.is_finite() && bandwidth > 0.0) {
+                return Err(FieldError::new(
+                    "feature_map.bandwidth",
+                    format!("{bandwidth} must be a positive finite number"),
+                ));
+            }
+        }
+        let input = self.observation_dim as usize;
+        let features = match self.feature_map {
+            FeatureMapSpec::Identity => input + 1,
+            FeatureMapSpec::RandomFourier { features, .. } => input + 1 + features,
+        };
+        if matches!(self.learner, LearnerSpec::Ridge { .. }) && features > MAX_RIDGE_FEATURES {
+            return Err(FieldError::new(
+                "observation_dim",
+                format!(
+                    "gives {features} features; ridge regression keeps a d x d matrix and allows at most {MAX_RIDGE_FEATURES}"
+                ),
+            ));
+        }
+        let omega = match self.feature_map {
+            FeatureMapSpec::Identity => 0,
+            FeatureMapSpec::RandomFourier { features, .. } => features * input,
+        };
+        let numbers = self.action_space.outputs() * features + omega;
+        if numbers > MAX_POLICY_NUMBERS {
+            return Err(FieldError::new(
+                "feature_map",
+                format!(
+                    "a policy would hold {numbers} numbers, more than the limit of {MAX_POLICY_NUMBERS}"
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The combinations the algorithms allow.
+    fn validate_algorithm(&self) -> Result<(), FieldError> {
+        let ensemble = self.ensemble_size();
+        if ensemble > MAX_ENSEMBLE {
+            return Err(FieldError::new(
+                "ensemble",
+                format!("{ensemble} is more than {MAX_ENSEMBLE} members"),
+            ));
+        }
+        if self.algorithm == Algorithm::QueryEfficient && ensemble < 2 {
+            return Err(FieldError::new(
+                "ensemble",
+                "the query-efficient algorithm measures disagreement between at least 2 members",
+            ));
+        }
+        if matches!(self.algorithm, Algorithm::Forward | Algorithm::Smile) && ensemble > 1 {
+            return Err(FieldError::new(
+                "ensemble",
+                format!(
+                    "{} learns one part per iteration; ensembles are for the other algorithms",
+                    self.algorithm.as_str()
+                ),
+            ));
+        }
+        self.validate_irl_networks()?;
+        if self.algorithm.uses_datasets() {
+            if ensemble > 1 || self.online {
+                return Err(FieldError::new(
+                    "algorithm",
+                    format!(
+                        "{} learns from uploaded datasets; it takes no ensemble and no online mode",
+                        self.algorithm.as_str()
+                    ),
+                ));
+            }
+            if self.labeling.labels_arrive_later() {
+                return Err(FieldError::new(
+                    "labeling.expert",
+                    "the expert's part comes from uploaded datasets; leave labeling at the worker default",
+                ));
+            }
+        }
+        if self.algorithm == Algorithm::HgDagger && self.labeling.labels_arrive_later() {
+            return Err(FieldError::new(
+                "labeling.expert",
+                "HG-DAgger needs the expert in the loop to take over: use the worker expert",
+            ));
+        }
+        if self.online {
+            self.validate_online(ensemble)?;
+        }
+        Ok(())
+    }
+
+    /// The inverse-RL networks fit in a message: the MLP discriminator and PPO's policy.
+    fn validate_irl_networks(&self) -> Result<(), FieldError> {
+        if !self.algorithm.is_irl() {
+            return Ok(());
+        }
+        if self.irl.reward_class == RewardClass::Mlp {
+            let dim = self.observation_dim as usize;
+            let h = self.irl.mlp_hidden as usize;
+            let numbers = (dim + 1) * h + (h + 1) * h + h + 1;
+            if numbers > MAX_POLICY_NUMBERS {
+                return Err(FieldError::new(
+                    "irl.mlp_hidden",
+                    format!(
+                        "a discriminator of {numbers} numbers is more than the limit of {MAX_POLICY_NUMBERS}"
+                    ),
+                ));
+            }
+        }
+        if let ActionSpace::Continuous { low, .. } = &self.action_space {
+            // PPO's two-head network: dim → h → h → 2k + 1.
+            let (dim, h, outputs) = (
+                self.observation_dim as usize,
+                self.irl.ppo.hidden as usize,
+                2 * low.len() + 1,
+            );
+            let numbers = (dim + 1) * h + (h + 1) * h + (h + 1) * outputs;
+            if numbers > MAX_POLICY_NUMBERS {
+                return Err(FieldError::new(
+                    "irl.ppo.hidden",
+                    format!(
+                        "PPO's network of {numbers} numbers is more than the limit of {MAX_POLICY_NUMBERS}"
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Online mode keeps one learner fed from the ingest path.
+    fn validate_online(&self, ensemble: u32) -> Result<(), FieldError> {
+        if self.algorithm.fits_on_own_iteration() {
+            return Err(FieldError::new(
+                "online",
+                format!(
+                    "{} fits each part on its own iteration's data; online mode is for bc, dagger, dart, hg_dagger and query_efficient",
+                    self.algorithm.as_str()
+                ),
+            ));
+        }
+        if ensemble > 1 {
+            return Err(FieldError::new(
+                "online",
+                "online mode keeps one learner; it cannot bootstrap an ensemble",
+            ));
+        }
+        if self.labeling.labels_arrive_later() {
+            return Err(FieldError::new(
+                "online",
+                "online mode learns from labels as steps arrive: use the worker expert",
+            ));
+        }
+        if self.algorithm == Algorithm::Dart {
+            return Err(FieldError::new(
+                "online",
+                "DART fits its noise on the iteration's stored steps; online mode never reads them",
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn validate_action_space(space: &ActionSpace) -> Result<(), FieldError> {
+    match space {
+        ActionSpace::Continuous { low, high } => {
+            if low.is_empty() || low.len() > 1024 {
+                return Err(FieldError::new("low", "must have 1 to 1024 dimensions"));
+            }
+            if low.len() != high.len() {
+                return Err(FieldError::new(
+                    "high",
+                    format!("has {} bounds but low has {}", high.len(), low.len()),
+                ));
+            }
+            for (k, (l, h)) in low.iter().zip(high).enumerate() {
+                if !l.is_finite() || !h.is_finite() || l > h {
+                    return Err(FieldError::new(
+                        format!("low[{k}]"),
+                        format!("bounds [{l}, {h}] must be finite with low <= high"),
+                    ));
+                }
+            }
+            Ok(())
+        }
+        ActionSpace::Discrete { n } => {
+            if *n < 2 || *n > 65_536 {
+                return Err(FieldError::new("n", format!("{n} is not in 2..=65536")));
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,148 @@
+//! Reset distributions ρ: where the RL player's rollouts start. MM resets to the start
+//! states μ, FILTER to the expert's states ρ_E, GUITAR to the mixture ρ_mix of expert and
+//! offline states. Clients whose simulator can be set to a state draw resets with
+//! `SampleResets`; for one that cannot, the BC roll-in substitute clones the distribution and
+//! rolls the clone in from a start state.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::domain::{DatasetKind, Transition};
+use crate::envs::Env;
+use crate::learn::model::{ActContext, Policy};
+
+/// Which reset distribution to draw from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ResetDistribution {
+    /// μ, the start states.
+    Start,
+    /// ρ_E, the expert's states.
+    Expert,
+    /// ρ_mix, expert and offline states.
+    Mixture,
+}
+
+/// A state to restart a rollout from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResetState {
+    pub observation: Vec<f32>,
+    pub simulator_state: Vec<f32>,
+    pub t: u32,
+    /// The dataset it came from; `None` for start states and rolled-in states.
+    pub source: Option<DatasetKind>,
+}
+
+impl ResetState {
+    fn of(t: &Transition, source: Option<DatasetKind>) -> Self {
+        ResetState {
+            observation: t.observation.clone(),
+            simulator_state: t.simulator_state.clone(),
+            t: t.t,
+            source,
+        }
+    }
+}
+
+/// `n` states of ρ_mix: each from the expert pool with probability `expert_weight`, else from
+/// the offline pool, uniformly within the pool. A pool drawn from must not be empty.
+pub fn draw_mixture(
+    expert: &[Transition],
+    offline: &[Transition],
+    expert_weight: f64,
+    n: u32,
+    seed: u64,
+) -> Vec<ResetState> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let (pool, kind) = if rng.gen::<f64>() < expert_weight {
+                (expert, DatasetKind::Expert)
+            } else {
+                (offline, DatasetKind::Offline)
+            };
+            ResetState::of(&pool[rng.gen_range(0..pool.len())], Some(kind))
+        })
+        .collect()
+}
+
+/// `n` start states of the simulator, episode k seeded by `seed + k`.
+pub fn simulator_starts(env: &mut dyn Env, n: u32, seed: u64) -> Vec<ResetState> {
+    (0..n)
+        .map(|k| {
+            let observation = env.reset(seed.wrapping_add(u64::from(k)));
+            ResetState {
+                observation,
+                simulator_state: env.simulator_state(),
+                t: 0,
+                source: None,
+            }
+        })
+        .collect()
+}
+
+/// `n` start states drawn uniformly from the `t = 0` transitions of the data, for runs with
+/// no built-in simulator; `None` when there are none.
+pub fn data_starts(
+    expert: &[Transition],
+    offline: &[Transition],
+    n: u32,
+    seed: u64,
+) -> Option<Vec<ResetState>> {
+    let starts: Vec<&Transition> = expert.iter().chain(offline).filter(|t| t.t == 0).collect();
+    if starts.is_empty() {
+        return None;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    Some(
+        (0..n)
+            .map(|_| {
+                let mut state = ResetState::of(starts[rng.gen_range(0..starts.len())], None);
+                state.t = 0;
+                state
+            })
+            .collect(),
+    )
+}
+
+/// Sample weights that make behaviour cloning on the pooled `expert ++ offline` transitions
+/// clone ρ_mix: each pool carries its share of the mixture (`expert_weight` and
+/// 1 − `expert_weight`), spread evenly over its transitions, scaled to a mean weight of 1.
+pub fn mixture_weights(expert: usize, offline: usize, expert_weight: f64) -> Vec<f64> {
+    let per_expert = expert_weight / expert.max(1) as f64;
+    let per_offline = (1.0 - expert_weight) / offline.max(1) as f64;
+    std::iter::repeat_n(per_expert, expert)
+        .chain(std::iter::repeat_n(per_offline, offline))
+        .map(|w| w * (expert + offline) as f64)
+        .collect()
+}
+
+/// The BC roll-in substitute for simulators that cannot be set to a state: `n` rollouts of
+/// `policy` (behaviour cloning on the distribution), rollout k from the start state of
+/// episode `seed + k` for t ~ U{0..H−1} steps (or until the episode ends), each ending state
+/// a reset state.
+pub fn roll_in(env: &mut dyn Env, policy: &Policy, n: u32, seed: u64) -> Vec<ResetState> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let horizon = env.horizon();
+    (0..n)
+        .map(|k| {
+            let mut observation = env.reset(seed.wrapping_add(u64::from(k)));
+            let steps = rng.gen_range(0..horizon);
+            let mut t = 0;
+            while t < steps {
+                let action = policy.act(&observation, ActContext { t, draw: rng.gen() });
+                let transition = env.step(&action);
+                observation = transition.observation;
+                t += 1;
+                if transition.done {
+                    break;
+                }
+            }
+            ResetState {
+                observation,
+                simulator_state: env.simulator_state(),
+                t,
+                source: None,
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,163 @@
+//! Fitting one linear part π̂(s) = argmax / W φ(s) on a set of labeled states: ridge
+//! regression for continuous actions, multinomial logistic regression for discrete ones,
+//! each sample counted by its weight (a bootstrap count, a class weight, or both).
+//!
+//! The trainer's incremental ridge keeps ΦᵀΦ and ΦᵀY between fits ([`super::ridge`]); the
+//! fits here start from nothing (or, for logistic regression, from warm weights) and are the
+//! ones for data read back whole: an iteration's own steps, an ensemble member's resample,
+//! an uploaded dataset.
+
+use anyhow::Context;
+use nalgebra::DMatrix;
+
+use super::adam::inverse_frequency_weights;
+use super::{fit_logistic, FeatureMap, LinearPolicy, RidgeStats};
+use crate::domain::{Action, ActionSpace, LearnerSpec, LogisticConfig};
+
+/// A labeled state: the observation and the expert's action there. `id` names it in errors
+/// (the step's id in the store).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    pub id: i64,
+    pub observation: Vec<f32>,
+    pub label: Action,
+}
+
+/// One linear part on `samples`, sample i counted `weights[i]` times: ridge with λ on
+/// continuous labels, `(ΦᵀWΦ + λI)⁻¹ΦᵀWY`; logistic regression on discrete ones, warm-started
+/// from `warm` when its shape fits, with class weights when the learner asks for them.
+pub fn fit_linear(
+    learner: &LearnerSpec,
+    space: &ActionSpace,
+    samples: &[Sample],
+    weights: &[f64],
+    map: &FeatureMap,
+    warm: Option<&DMatrix<f64>>,
+) -> anyhow::Result<LinearPolicy> {
+    match learner {
+        LearnerSpec::Ridge { lambda } => {
+            let mut stats = RidgeStats::new(map.dim(), space.outputs());
+            let mut phi = vec![0.0; map.dim()];
+            for (sample, &w) in samples.iter().zip(weights) {
+                map.apply_into(&sample.observation, &mut phi);
+                stats.add_weighted(&phi, &continuous_target(&sample.label, sample.id)?, w);
+            }
+            Ok(LinearPolicy::new(
+                map.clone(),
+                stats.solve(*lambda)?,
+                space.clone(),
+            )?)
+        }
+        LearnerSpec::Logistic(config) => {
+            if samples.is_empty() || weights.iter().all(|&w| w == 0.0) {
+                // Nothing to fit on (an iteration whose episodes all ended before its block):
+                // the part keeps the initial weights.
+                return Ok(LinearPolicy::initial(map.clone(), space.clone()));
+            }
+            let warm = warm.filter(|w| w.shape() == (space.outputs(), map.dim()));
+            let weights = if config.class_weighted {
+                class_weighted(samples, weights, space)?
+            } else {
+                weights.to_vec()
+            };
+            fit_discrete(samples, &weights, map, space, config, warm)
+        }
+        LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_) => {
+            anyhow::bail!("neural learners are trained on minibatches, not fit as a linear part")
+        }
+    }
+}
+
+/// A continuous label as a regression target.
+pub fn continuous_target(label: &Action, id: i64) -> anyhow::Result<Vec<f64>> {
+    match label {
+        Action::Continuous(values) => Ok(values.iter().map(|&v| f64::from(v)).collect()),
+        Action::Discrete(_) => anyhow::bail!("step {id} has a discrete label in a continuous run"),
+    }
+}
+
+/// Sample weights times the inverse frequency of each sample's class, w_c = N / (C·n_c) over
+/// the C classes present.
+pub fn class_weighted(
+    samples: &[Sample],
+    weights: &[f64],
+    space: &ActionSpace,
+) -> anyhow::Result<Vec<f64>> {
+    let labels = samples
+        .iter()
+        .map(|sample| match sample.label {
+            Action::Discrete(label) => Ok(label as usize),
+            Action::Continuous(_) => anyhow::bail!("step {} has no discrete label", sample.id),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut counts = vec![0u64; space.outputs()];
+    for &label in &labels {
+        *counts
+            .get_mut(label)
+            .with_context(|| format!("label {label} is out of range"))? += 1;
+    }
+    let class = inverse_frequency_weights(&counts);
+    Ok(labels
+        .iter()
+        .zip(weights)
+        .map(|(&label, &w)| w * f64::from(class[label]))
+        .collect())
+}
+
+/// Multinomial logistic regression on the samples, sample i counted `weights[i]` times.
+fn fit_discrete(
+    samples: &[Sample],
+    weights: &[f64],
+    map: &FeatureMap,
+    space: &ActionSpace,
+    config: &LogisticConfig,
+    warm: Option<&DMatrix<f64>>,
+) -> anyhow::Result<LinearPolicy> {
+    let d = map.dim();
+    let mut phis = DMatrix::zeros(samples.len(), d);
+    let mut labels = Vec::with_capacity(samples.len());
+    let mut phi = vec![0.0; d];
+    for (i, sample) in samples.iter().enumerate() {
+        let Action::Discrete(label) = sample.label else {
+            anyhow::bail!(
+                "step {} has a continuous label in a discrete run",
+                sample.id
+            );
+        };
+        map.apply_into(&sample.observation, &mut phi);
+        for (j, v) in phi.iter().enumerate() {
+            phis[(i, j)] = *v;
+        }
+        labels.push(label);
+    }
+    let weights = fit_logistic(&phis, &labels, space.outputs(), Some(weights), config, warm)?;
+    Ok(LinearPolicy::new(map.clone(), weights, space.clone())?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn class_weights_even_out_a_rare_action() {
+        let space = ActionSpace::Discrete { n: 3 };
+        let samples: Vec<Sample> = [0u32, 0, 0, 1]
+            .iter()
+            .enumerate()
+            .map(|(id, &label)| Sample {
+                id: id as i64,
+                observation: Vec::new(),
+                label: Action::Discrete(label),
+            })
+            .collect();
+        let weights = class_weighted(&samples, &[1.0; 4], &space).expect("discrete labels");
+        // N / (C · n_c) with N = 4, C = 2 present classes: 4/6 for class 0, 2 for class 1.
+        assert!((weights[0] - 4.0 / 6.0).abs() < 1e-6);
+        assert!((weights[3] - 2.0).abs() < 1e-6);
+        let class_0: f64 = weights[..3].iter().sum();
+        assert!(
+            (class_0 - weights[3]).abs() < 1e-6,
+            "each class weighs the same"
+        );
+    }
+}

@@ -1,0 +1,190 @@
+//! Wire ↔ domain conversions. Every message from the wire becomes a domain value here or an
+//! INVALID_ARGUMENT naming the field; nothing unchecked goes further in.
+//!
+//! | file | what converts |
+//! | --- | --- |
+//! | `mod.rs` | actions and action spaces, steps, runs and their iterations, the shared rules |
+//! | [`spec`] | `RunSpec` both ways (`TryFrom<pb::RunSpec>`, `From<&RunSpec>`) |
+//! | [`policy`] | a published policy both ways, every part kind |
+
+mod policy;
+mod spec;
+
+pub use policy::policy_to_proto;
+
+use crate::domain::{
+    Action, ActionSpace, Evaluation, FieldError, IterationSummary, Run, RunStatus, Step,
+};
+use crate::proto as pb;
+
+fn missing(field: &str) -> FieldError {
+    FieldError::new(field, "is required")
+}
+
+/// An enum field as its generated type, or an error naming `field` when the value is not one
+/// of the enum's (a newer client's value, or garbage).
+fn enum_field<E: TryFrom<i32>>(value: i32, field: &str) -> Result<E, FieldError> {
+    E::try_from(value).map_err(|_| {
+        let name = std::any::type_name::<E>()
+            .rsplit("::")
+            .next()
+            .unwrap_or("enum");
+        FieldError::new(field, format!("{value} is not a {name}"))
+    })
+}
+
+pub fn action_space_from_proto(space: Option<pb::ActionSpace>) -> Result<ActionSpace, FieldError> {
+    match space.and_then(|s| s.kind) {
+        Some(pb::action_space::Kind::Continuous(c)) => Ok(ActionSpace::Continuous {
+            low: c.low,
+            high: c.high,
+        }),
+        Some(pb::action_space::Kind::Discrete(d)) => Ok(ActionSpace::Discrete { n: d.n }),
+        None => Err(FieldError::new("", "set continuous or discrete")),
+    }
+}
+
+pub fn action_space_to_proto(space: &ActionSpace) -> pb::ActionSpace {
+    let kind = match space {
+        ActionSpace::Continuous { low, high } => {
+            pb::action_space::Kind::Continuous(pb::ContinuousSpace {
+                low: low.clone(),
+                high: high.clone(),
+            })
+        }
+        ActionSpace::Discrete { n } => {
+            pb::action_space::Kind::Discrete(pb::DiscreteSpace { n: *n })
+        }
+    };
+    pb::ActionSpace { kind: Some(kind) }
+}
+
+/// An action read the way the run's space says: `values` for continuous, `index` for discrete.
+pub fn action_from_proto(action: &pb::Action, space: &ActionSpace) -> Result<Action, FieldError> {
+    match space {
+        ActionSpace::Continuous { .. } => Ok(Action::Continuous(action.values.clone())),
+        ActionSpace::Discrete { .. } => {
+            if !action.values.is_empty() {
+                return Err(FieldError::new(
+                    "values",
+                    "must be empty for a discrete action space; put the action in index",
+                ));
+            }
+            Ok(Action::Discrete(action.index))
+        }
+    }
+}
+
+pub fn action_to_proto(action: &Action) -> pb::Action {
+    match action {
+        Action::Continuous(values) => pb::Action {
+            values: values.clone(),
+            index: 0,
+        },
+        Action::Discrete(index) => pb::Action {
+            values: Vec::new(),
+            index: *index,
+        },
+    }
+}
+
+pub fn status_to_proto(status: RunStatus) -> pb::RunStatus {
+    match status {
+        RunStatus::Collecting => pb::RunStatus::Collecting,
+        RunStatus::Fitting => pb::RunStatus::Fitting,
+        RunStatus::Completed => pb::RunStatus::Completed,
+    }
+}
+
+pub fn evaluation_to_proto(e: &Evaluation) -> pb::Evaluation {
+    pb::Evaluation {
+        episodes: e.episodes,
+        mean_return: e.mean_return,
+        falls_per_lap: e.falls_per_lap,
+        laps: e.laps,
+        mean_steps: e.mean_steps,
+    }
+}
+
+fn iteration_to_proto(s: &IterationSummary) -> pb::IterationSummary {
+    pb::IterationSummary {
+        iteration: s.iteration,
+        beta: s.beta,
+        steps: s.steps,
+        labeled_steps: s.labeled_steps,
+        dataset_size: s.dataset_size,
+        policy_version: s.policy_version,
+        fit_seconds: s.fit_seconds,
+        evaluation: s.evaluation.as_ref().map(evaluation_to_proto),
+        takeovers: s.takeovers,
+    }
+}
+
+pub fn run_to_proto(run: &Run) -> pb::Run {
+    pb::Run {
+        id: run.id.clone(),
+        spec: Some(pb::RunSpec::from(&run.spec)),
+        status: status_to_proto(run.status) as i32,
+        iteration: run.iteration,
+        policy_version: run.policy_version,
+        beta: run.beta,
+        steps: run.steps,
+        labeled_steps: run.labeled_steps,
+        episodes: run.episodes,
+        iterations: run.iterations.iter().map(iteration_to_proto).collect(),
+        best_version: run.best_version,
+        created_at_ms: run.created_at_ms,
+    }
+}
+
+/// A step as the run's spec reads it; field errors name the field inside the step.
+pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, FieldError> {
+    let executed = step
+        .executed_action
+        .ok_or_else(|| missing("executed_action"))?;
+    let read =
+        |a: &pb::Action, field: &str| action_from_proto(a, space).map_err(|e| e.within(field));
+    Ok(Step {
+        episode: step.episode,
+        t: step.t,
+        executed_action: read(&executed, "executed_action")?,
+        learner_action: step
+            .learner_action
+            .as_ref()
+            .map(|a| read(a, "learner_action"))
+            .transpose()?,
+        expert_label: step
+            .expert_label
+            .as_ref()
+            .map(|a| read(a, "expert_label"))
+            .transpose()?,
+        observation: step.observation,
+        reward: step.reward,
+        done: step.done,
+        policy_version: step.policy_version,
+        beta: step.beta,
+        expert_executed: step.expert_executed,
+        simulator_state: step.simulator_state,
+        aggregate: step.aggregate.unwrap_or(true),
+        takeover: step.takeover,
+    })
+}
+
+pub fn step_to_proto(step: &Step) -> pb::Step {
+    pb::Step {
+        episode: step.episode,
+        t: step.t,
+        observation: step.observation.clone(),
+        executed_action: Some(action_to_proto(&step.executed_action)),
+        learner_action: step.learner_action.as_ref().map(action_to_proto),
+        expert_label: step.expert_label.as_ref().map(action_to_proto),
+        reward: step.reward,
+        done: step.done,
+        policy_version: step.policy_version,
+        beta: step.beta,
+        expert_executed: step.expert_executed,
+        simulator_state: step.simulator_state.clone(),
+        aggregate: (!step.aggregate).then_some(false),
+        takeover: step.takeover,
+    }
+}

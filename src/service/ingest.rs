@@ -1,0 +1,203 @@
+//! Ingest: a batch of steps validated against its run and committed in one transaction, or
+//! nothing of it stored; then the run's counters move, the online learner's inbox fills, and
+//! the trainer and the webhook expert are woken. An ack is sent only after the commit.
+
+use super::run::{OnlineSample, RunHandle, RunState};
+use super::sessions::Session;
+use super::Service;
+use crate::domain::{ApiError, FieldError, Step};
+use crate::learn::model::ActContext;
+use crate::store::AppendOutcome;
+
+/// The largest batch accepted by default.
+pub const DEFAULT_MAX_BATCH_STEPS: u32 = 4096;
+
+/// What a committed (or resent) batch tells the worker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchReceipt {
+    pub sequence: u64,
+    pub committed_steps: u32,
+    pub duplicate: bool,
+    pub state: RunState,
+    pub collecting: bool,
+}
+
+impl Service {
+    /// Validates a batch against its run and commits it in one transaction, or stores
+    /// nothing of it. A sequence at or below the session's last is a resend and stores nothing.
+    #[tracing::instrument(skip(self, session, steps), fields(run = %session.run.id, session = %session.id, steps = steps.len()))]
+    pub async fn append_batch(
+        &self,
+        session: &Session,
+        sequence: u64,
+        steps: Vec<Step>,
+    ) -> Result<BatchReceipt, ApiError> {
+        let run = &session.run;
+        let _in_order = if run.spec.online {
+            Some(run.append_lock.lock().await)
+        } else {
+            None
+        };
+        let result = self.validate_and_append(session, sequence, &steps).await;
+        match result {
+            Ok(AppendOutcome::Committed {
+                steps: n,
+                by_iteration,
+                last_step_id,
+                capped,
+            }) => {
+                if run.spec.online {
+                    // Handed over before the counters move, so a trainer that sees the quota
+                    // met finds every counted step in its inbox.
+                    let stored = capped.unwrap_or(steps);
+                    let first_id = last_step_id - stored.len() as i64 + 1;
+                    let samples = stored.into_iter().enumerate().filter_map(|(k, step)| {
+                        step.expert_label.map(|label| OnlineSample {
+                            step_id: first_id + k as i64,
+                            observation: step.observation,
+                            label,
+                        })
+                    });
+                    run.online_inbox
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .extend(samples);
+                }
+                run.record_batch(&by_iteration);
+                let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
+                self.metrics.batch_committed(&run.id, u64::from(n), labeled);
+                let current = run.state().iteration;
+                if by_iteration.iter().any(|c| c.iteration == current) {
+                    run.wake.notify_one();
+                }
+                if labeled < u64::from(n) {
+                    run.queue_wake.notify_one();
+                }
+                Ok(self.receipt(run, sequence, n, false))
+            }
+            Ok(AppendOutcome::Duplicate) => {
+                self.metrics.batch_duplicate(&run.id);
+                Ok(self.receipt(run, sequence, 0, true))
+            }
+            Err(err) => {
+                self.metrics.batch_rejected(&run.id);
+                tracing::warn!(error = %err, "rejected batch");
+                Err(err)
+            }
+        }
+    }
+
+    fn validate_batch(&self, run: &RunHandle, steps: &[Step]) -> Result<(), FieldError> {
+        if steps.len() > self.max_batch_steps as usize {
+            return Err(FieldError::new(
+                "steps",
+                format!(
+                    "the batch has {} steps, more than the limit of {}",
+                    steps.len(),
+                    self.max_batch_steps
+                ),
+            ));
+        }
+        let version = run.state().policy_version;
+        for (i, step) in steps.iter().enumerate() {
+            step.validate(&run.spec, version)
+                .map_err(|e| e.within(&format!("steps[{i}]")))?;
+        }
+        Ok(())
+    }
+
+    async fn validate_and_append(
+        &self,
+        session: &Session,
+        sequence: u64,
+        steps: &[Step],
+    ) -> Result<AppendOutcome, ApiError> {
+        if sequence == 0 || sequence > i64::MAX as u64 {
+            return Err(FieldError::new(
+                "sequence",
+                format!("{sequence} is not in 1..={}", i64::MAX),
+            )
+            .into());
+        }
+        let run = &session.run;
+        if let Err(err) = self.validate_batch(run, steps) {
+            // A resend of a batch committed before is acked as such even if it no longer
+            // passes (a smaller max_batch_steps after a restart): it was valid when stored.
+            // Checked only on failure, so the hot path pays nothing for it.
+            let last = self
+                .store
+                .session_by_key(session.key)
+                .await?
+                .map_or(0, |row| row.last_sequence);
+            if sequence <= last {
+                return Ok(AppendOutcome::Duplicate);
+            }
+            return Err(err.into());
+        }
+        let uncertainty = self.uncertainty(run, steps);
+        // Labels the workers give count against the budget as they arrive; labels from the
+        // queue are held to it when they are handed out.
+        let label_budget = if run.spec.labeling.labels_arrive_later() {
+            None
+        } else {
+            run.spec.labeling.budget_per_iteration
+        };
+        self.store
+            .append_batch(
+                run.key,
+                session.key,
+                sequence,
+                steps,
+                &uncertainty,
+                label_budget,
+                self.clock.now_ms(),
+            )
+            .await
+            .map_err(ApiError::from)
+    }
+
+    /// For unlabeled steps of a discrete run: 1 − (p₁ − p₂), the margin between the current
+    /// learner's two likeliest actions, turned into "how unsure": the queue's
+    /// most-uncertain-first order. Empty when nothing would use it.
+    fn uncertainty(&self, run: &RunHandle, steps: &[Step]) -> Vec<Option<f64>> {
+        if run.spec.labeling.order != crate::domain::QueueOrder::MostUncertainFirst
+            || steps.iter().all(|s| s.expert_label.is_some())
+        {
+            return Vec::new();
+        }
+        let newest = run.newest_policy();
+        steps
+            .iter()
+            .map(|step| {
+                if step.expert_label.is_some() {
+                    return None;
+                }
+                let context = ActContext {
+                    t: step.t,
+                    draw: 0.0,
+                };
+                let p = newest.policy.probabilities(&step.observation, context)?;
+                let mut sorted: Vec<f64> = p.iter().copied().collect();
+                sorted.sort_by(|a, b| b.total_cmp(a));
+                Some(1.0 - (sorted[0] - sorted.get(1).copied().unwrap_or(0.0)))
+            })
+            .collect()
+    }
+
+    fn receipt(
+        &self,
+        run: &RunHandle,
+        sequence: u64,
+        committed: u32,
+        duplicate: bool,
+    ) -> BatchReceipt {
+        let state = run.state();
+        BatchReceipt {
+            sequence,
+            committed_steps: committed,
+            duplicate,
+            state,
+            collecting: run.collecting_in(state),
+        }
+    }
+}

@@ -1,0 +1,127 @@
+//! The service core that both transports call. gRPC and HTTP handlers decode, call one method
+//! here and encode; the trainer and the webhook expert run against it in the background.
+//!
+//! | file | what lives there |
+//! | --- | --- |
+//! | `mod.rs` | [`Service`]: the registry of runs and what every part shares (store, clock, metrics, shutdown) |
+//! | [`run`] | [`RunHandle`], a run's live state, counters, newest policy and reward versions |
+//! | [`runs`] | creating a run with π̂₁, loading runs at start-up, reading stored versions |
+//! | [`sessions`] | workers' sessions, opened and resumed |
+//! | [`ingest`] | a batch of steps validated, committed in one transaction, acked |
+//! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
+//! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
+//! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
+//! | [`auth`] | bearer tokens and roles |
+//! | [`metrics`] | the Prometheus registry |
+//!
+//! The core imports nothing above it: the background tasks it supervises (the trainer, the
+//! webhook expert) are handed to it by whoever starts the server, as [`RunTasks`].
+
+pub mod auth;
+pub mod ingest;
+pub mod metrics;
+pub mod queue;
+pub mod rewards;
+pub mod run;
+pub mod runs;
+pub mod sessions;
+pub mod supervisor;
+
+use std::collections::HashMap;
+use std::sync::{Arc, RwLock};
+
+use tokio_util::sync::CancellationToken;
+
+use crate::clock::Clock;
+use crate::domain::ApiError;
+use crate::store::Store;
+use auth::Tokens;
+use metrics::Metrics;
+use supervisor::Supervisor;
+
+pub use ingest::{BatchReceipt, DEFAULT_MAX_BATCH_STEPS};
+pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState};
+pub use sessions::Session;
+pub use supervisor::{RunTask, RunTasks};
+
+/// What the core is made of, as the server assembles it.
+pub struct ServiceParts {
+    pub store: Store,
+    pub metrics: Arc<Metrics>,
+    pub max_batch_steps: u32,
+    pub shutdown: CancellationToken,
+    pub clock: Arc<dyn Clock>,
+    pub tokens: Tokens,
+    /// The background tasks of each unfinished run.
+    pub tasks: RunTasks,
+}
+
+pub struct Service {
+    pub store: Store,
+    /// The time leases are measured by.
+    pub clock: Arc<dyn Clock>,
+    /// Who may call what.
+    pub tokens: Tokens,
+    pub metrics: Arc<Metrics>,
+    pub max_batch_steps: u32,
+    pub shutdown: CancellationToken,
+    /// Starts each run's background tasks and tracks them, so shutdown can wait for them.
+    pub supervisor: Supervisor,
+    runs: RwLock<HashMap<String, Arc<RunHandle>>>,
+    sessions: RwLock<HashMap<String, Arc<Session>>>,
+}
+
+impl Service {
+    /// Loads every run from the store and starts the background tasks of each unfinished one.
+    pub async fn start(parts: ServiceParts) -> anyhow::Result<Arc<Self>> {
+        let service = Arc::new(Service {
+            store: parts.store,
+            clock: parts.clock,
+            tokens: parts.tokens,
+            metrics: parts.metrics,
+            max_batch_steps: parts.max_batch_steps,
+            shutdown: parts.shutdown,
+            supervisor: Supervisor::new(parts.tasks),
+            runs: RwLock::new(HashMap::new()),
+            sessions: RwLock::new(HashMap::new()),
+        });
+        for row in service.store.load_runs().await? {
+            let handle = service.load_run(row).await?;
+            service.register(Arc::new(handle));
+        }
+        Ok(service)
+    }
+
+    /// Adds a run to the registry and starts its background tasks.
+    fn register(self: &Arc<Self>, handle: Arc<RunHandle>) {
+        let state = handle.state();
+        self.metrics
+            .run_progress(&handle.id, state.iteration, state.policy_version);
+        self.runs
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(handle.id.clone(), handle.clone());
+        self.supervisor.start(self, &handle);
+    }
+
+    pub fn run(&self, id: &str) -> Result<Arc<RunHandle>, ApiError> {
+        self.runs
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(id)
+            .cloned()
+            .ok_or_else(|| ApiError::NotFound(format!("run_id: no run {id:?}")))
+    }
+
+    pub fn runs(&self) -> Vec<Arc<RunHandle>> {
+        let mut runs: Vec<_> = self
+            .runs
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .values()
+            .cloned()
+            .collect();
+        runs.sort_by_key(|r| r.key);
+        runs
+    }
+}

@@ -1,0 +1,397 @@
+//! A run held in memory: its spec, its live state and counters, its newest policy and the
+//! versions of its learned reward. Ingest, the labeling queue and the trainer move it on;
+//! transports read it.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex, RwLock};
+
+use tokio::sync::{watch, Notify};
+
+use crate::clock::now_ms;
+use crate::domain::{Action, ApiError, IterationSummary, Run, RunSpec, RunStatus, Transition};
+use crate::irl::Discriminator;
+use crate::learn::model::Policy;
+use crate::store::{IterationStats, PolicyMeta};
+
+/// What workers need to know about a run, changing once per iteration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunState {
+    /// The iteration being collected (= `policy_version`).
+    pub iteration: u32,
+    pub policy_version: u32,
+    /// βᵢ of that iteration.
+    pub beta: f32,
+    pub status: RunStatus,
+    pub best_version: u32,
+}
+
+/// A published version with its weights.
+#[derive(Debug, Clone)]
+pub struct PublishedPolicy {
+    pub meta: PolicyMeta,
+    pub policy: Policy,
+}
+
+/// A run held in memory: its spec, its live state and counters, and the newest policy.
+pub struct RunHandle {
+    pub key: i64,
+    pub id: String,
+    pub spec: RunSpec,
+    pub created_at_ms: i64,
+    state: watch::Sender<RunState>,
+    /// Counters per iteration, mirrored from the store after every commit.
+    counts: Mutex<HashMap<u32, IterationStats>>,
+    newest: RwLock<Arc<PublishedPolicy>>,
+    /// Versions without weights, for reports.
+    history: Mutex<Vec<PolicyMeta>>,
+    /// Wakes the run's trainer when steps of the current iteration were committed.
+    pub(crate) wake: Notify,
+    /// Wakes the run's webhook expert when unlabeled steps entered the queue.
+    pub(crate) queue_wake: Notify,
+    /// Online mode: labeled steps committed but not yet folded into the learner.
+    pub(crate) online_inbox: Mutex<Vec<OnlineSample>>,
+    /// Online mode: held across a batch's commit and its hand-over to the inbox, so samples
+    /// reach the learner in step-id order.
+    pub(crate) append_lock: tokio::sync::Mutex<()>,
+    /// Inverse RL: every version of the learned reward, oldest (version 0) first.
+    pub(crate) discriminators: RwLock<Vec<Arc<Discriminator>>>,
+    /// The newest discriminator version, for watchers.
+    pub(crate) discriminator_watch: watch::Sender<u32>,
+    /// (time ms, steps committed so far) after each batch of the last minute, for the
+    /// ingest rate.
+    ingest_log: Mutex<VecDeque<(i64, u64)>>,
+    /// The expert and offline datasets as `SampleResets` draws from them, until one changes.
+    pub(crate) reset_pools: Mutex<Option<Arc<ResetPools>>>,
+}
+
+/// A run's uploaded transitions, the pools reset states are drawn from.
+pub struct ResetPools {
+    pub expert: Vec<Transition>,
+    pub offline: Vec<Transition>,
+}
+
+/// What a [`RunHandle`] starts from: a run just created, or one loaded from the store.
+pub struct RunParts {
+    pub key: i64,
+    pub id: String,
+    pub spec: RunSpec,
+    pub created_at_ms: i64,
+    pub state: RunState,
+    /// Counters per iteration.
+    pub counts: Vec<IterationStats>,
+    /// Every published version, oldest first.
+    pub history: Vec<PolicyMeta>,
+    /// The newest version with its weights.
+    pub newest: PublishedPolicy,
+    /// Every version of the learned reward, version 0 first.
+    pub discriminators: Vec<Arc<Discriminator>>,
+}
+
+/// A committed labeled step handed to an online learner without a trip through the store.
+#[derive(Debug, Clone)]
+pub struct OnlineSample {
+    pub step_id: i64,
+    pub observation: Vec<f32>,
+    pub label: Action,
+}
+
+impl RunHandle {
+    pub fn new(parts: RunParts) -> Self {
+        let newest_discriminator = parts.discriminators.last().map_or(0, |d| d.version);
+        RunHandle {
+            key: parts.key,
+            id: parts.id,
+            spec: parts.spec,
+            created_at_ms: parts.created_at_ms,
+            state: watch::Sender::new(parts.state),
+            counts: Mutex::new(parts.counts.into_iter().map(|c| (c.iteration, c)).collect()),
+            newest: RwLock::new(Arc::new(parts.newest)),
+            history: Mutex::new(parts.history),
+            wake: Notify::new(),
+            queue_wake: Notify::new(),
+            online_inbox: Mutex::new(Vec::new()),
+            append_lock: tokio::sync::Mutex::new(()),
+            ingest_log: Mutex::new(VecDeque::new()),
+            reset_pools: Mutex::new(None),
+            discriminators: RwLock::new(parts.discriminators),
+            discriminator_watch: watch::Sender::new(newest_discriminator),
+        }
+    }
+
+    pub fn state(&self) -> RunState {
+        *self.state.borrow()
+    }
+
+    pub fn subscribe(&self) -> watch::Receiver<RunState> {
+        self.state.subscribe()
+    }
+
+    pub fn newest_policy(&self) -> Arc<PublishedPolicy> {
+        self.newest
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    pub fn iteration_counts(&self, iteration: u32) -> IterationStats {
+        self.counts
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&iteration)
+            .copied()
+            .unwrap_or(IterationStats {
+                iteration,
+                ..Default::default()
+            })
+    }
+
+    pub fn history(&self) -> Vec<PolicyMeta> {
+        self.history
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// True while the current iteration still needs rollouts. With the workers' expert that
+    /// means labeled steps; when labels come later (people, a webhook) it means collected
+    /// steps, and the quota of labels is awaited by the trainer alone.
+    pub fn collecting(&self) -> bool {
+        self.collecting_in(self.state())
+    }
+
+    /// [`collecting`](Self::collecting) for a state read before, so an ack's version and its
+    /// `collecting` describe the same iteration.
+    pub fn collecting_in(&self, state: RunState) -> bool {
+        if state.status == RunStatus::Completed {
+            return false;
+        }
+        let counts = self.iteration_counts(state.iteration);
+        let collected = if self.spec.labeling.labels_arrive_later() {
+            counts.aggregated
+        } else {
+            counts.labeled_steps
+        };
+        !self.spec.labeled_quota().is_met(collected, counts.episodes)
+    }
+
+    /// True when it is time to fit: the current iteration's quota of labeled steps is in (for
+    /// runs whose labels come later: its rollouts are collected and all of their steps are
+    /// labeled), or the run's fit deadline has passed with the rollouts collected and some of
+    /// them labeled (skipped requests are never labeled: give such runs a deadline).
+    pub fn ready_to_fit(&self, now_ms: i64) -> bool {
+        let state = self.state();
+        if state.status == RunStatus::Completed {
+            return false;
+        }
+        let counts = self.iteration_counts(state.iteration);
+        let labels_in = if self.spec.labeling.labels_arrive_later() {
+            // The rollouts are collected and every step of them is labeled.
+            let wanted = counts.aggregated.max(u64::from(self.spec.quota.steps));
+            let wanted = match self.spec.labeling.budget_per_iteration {
+                Some(budget) => wanted.min(u64::from(budget)),
+                None => wanted,
+            };
+            !self.collecting_in(state) && counts.labeled_steps >= wanted
+        } else {
+            self.spec
+                .labeled_quota()
+                .is_met(counts.labeled_steps, counts.episodes)
+        };
+        if labels_in {
+            return true;
+        }
+        self.fit_deadline_ms().is_some_and(|deadline| {
+            now_ms >= deadline && counts.labeled_steps > 0 && !self.collecting_in(state)
+        })
+    }
+
+    /// When the current iteration is fit on whatever is labeled, if the run has a deadline.
+    pub fn fit_deadline_ms(&self) -> Option<i64> {
+        self.spec
+            .labeling
+            .deadline_ms(self.newest_policy().meta.created_at_ms)
+    }
+
+    pub(crate) fn record_labels(&self, newly_labeled: &[(u32, u64)]) {
+        let mut counts = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        for &(iteration, n) in newly_labeled {
+            counts
+                .entry(iteration)
+                .or_insert(IterationStats {
+                    iteration,
+                    ..Default::default()
+                })
+                .labeled_steps += n;
+        }
+    }
+
+    /// Online mode: the committed labeled steps not yet folded into the learner, taken.
+    pub fn take_online_inbox(&self) -> Vec<OnlineSample> {
+        std::mem::take(&mut *self.online_inbox.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+
+    pub(crate) fn set_status(&self, status: RunStatus) {
+        self.state.send_modify(|s| s.status = status);
+    }
+
+    /// Installs a newly published version and moves the live state on.
+    pub(crate) fn publish(&self, published: PublishedPolicy, next: RunState) {
+        self.history
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(published.meta.clone());
+        *self.newest.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(published);
+        self.state.send_replace(next);
+    }
+
+    /// Steps committed per second over the last `window_ms`.
+    pub fn ingest_rate(&self, now: i64, window_ms: i64) -> f64 {
+        let log = self.ingest_log.lock().unwrap_or_else(|p| p.into_inner());
+        let Some(&(_, newest)) = log.back() else {
+            return 0.0;
+        };
+        let since = now - window_ms;
+        // The count just before the window opened (or the oldest one kept).
+        let before = log
+            .iter()
+            .rev()
+            .find(|(t, _)| *t <= since)
+            .or(log.front())
+            .map_or(0, |&(_, n)| n);
+        (newest - before) as f64 / (window_ms as f64 / 1000.0)
+    }
+
+    /// Adds a committed batch's per-iteration counts (as the store counted them).
+    pub(crate) fn record_batch(&self, by_iteration: &[IterationStats]) {
+        {
+            let total: u64 = self
+                .counts
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .values()
+                .map(|c| c.steps)
+                .sum::<u64>()
+                + by_iteration.iter().map(|c| c.steps).sum::<u64>();
+            let now = now_ms();
+            let mut log = self.ingest_log.lock().unwrap_or_else(|p| p.into_inner());
+            if log.is_empty() {
+                // The count before this batch, so the first batch shows as a rate too.
+                log.push_back((
+                    now,
+                    total - by_iteration.iter().map(|c| c.steps).sum::<u64>(),
+                ));
+            }
+            log.push_back((now, total));
+            while log.front().is_some_and(|(t, _)| *t < now - 60_000) && log.len() > 2 {
+                log.pop_front();
+            }
+        }
+        let mut counts = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        for delta in by_iteration {
+            let c = counts.entry(delta.iteration).or_insert(IterationStats {
+                iteration: delta.iteration,
+                ..Default::default()
+            });
+            c.steps += delta.steps;
+            c.labeled_steps += delta.labeled_steps;
+            c.episodes += delta.episodes;
+            c.aggregated += delta.aggregated;
+            c.takeovers += delta.takeovers;
+        }
+    }
+
+    /// The run as clients see it.
+    pub fn snapshot(&self) -> Run {
+        let state = self.state();
+        let counts = self
+            .counts
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
+        let history = self.history();
+        let iterations = history
+            .iter()
+            .filter(|meta| meta.trained_after_iteration > 0)
+            .map(|meta| {
+                let c = counts
+                    .get(&meta.trained_after_iteration)
+                    .copied()
+                    .unwrap_or_default();
+                IterationSummary {
+                    iteration: meta.trained_after_iteration,
+                    beta: meta.beta,
+                    steps: c.steps,
+                    labeled_steps: c.labeled_steps,
+                    dataset_size: meta.dataset_size,
+                    policy_version: meta.version,
+                    fit_seconds: meta.fit_seconds,
+                    evaluation: meta.evaluation,
+                    takeovers: c.takeovers,
+                }
+            })
+            .collect();
+        Run {
+            id: self.id.clone(),
+            spec: self.spec.clone(),
+            status: state.status,
+            iteration: state.iteration,
+            policy_version: state.policy_version,
+            beta: state.beta,
+            steps: counts.values().map(|c| c.steps).sum(),
+            labeled_steps: counts.values().map(|c| c.labeled_steps).sum(),
+            episodes: counts.values().map(|c| c.episodes).sum(),
+            iterations,
+            best_version: state.best_version,
+            created_at_ms: self.created_at_ms,
+        }
+    }
+
+    pub fn newest_discriminator(&self) -> Arc<Discriminator> {
+        let versions = self
+            .discriminators
+            .read()
+            .unwrap_or_else(|p| p.into_inner());
+        versions.last().cloned().unwrap_or_else(|| {
+            Arc::new(Discriminator::initial(
+                self.spec.observation_dim as usize,
+                &self.spec.irl_options_in_use(),
+                self.created_at_ms,
+            ))
+        })
+    }
+
+    /// A version of the reward; 0 asks for the newest.
+    pub fn discriminator(&self, version: u32) -> Result<Arc<Discriminator>, ApiError> {
+        if version == 0 {
+            return Ok(self.newest_discriminator());
+        }
+        let versions = self
+            .discriminators
+            .read()
+            .unwrap_or_else(|p| p.into_inner());
+        versions
+            .iter()
+            .find(|d| d.version == version)
+            .cloned()
+            .ok_or_else(|| {
+                ApiError::NotFound(format!(
+                    "version: run {} has no discriminator version {version} (newest is {})",
+                    self.id,
+                    versions.last().map_or(0, |d| d.version)
+                ))
+            })
+    }
+
+    pub fn subscribe_discriminator(&self) -> watch::Receiver<u32> {
+        self.discriminator_watch.subscribe()
+    }
+
+    pub(crate) fn install_discriminator(&self, discriminator: Discriminator) {
+        let version = discriminator.version;
+        self.discriminators
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(Arc::new(discriminator));
+        self.discriminator_watch.send_replace(version);
+    }
+}

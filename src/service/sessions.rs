@@ -1,0 +1,101 @@
+//! Sessions: a worker's connection to a run, opened once and resumable after a reconnect or a
+//! restart. The session's last committed sequence, kept in the store, tells a resuming worker
+//! which batches it may drop.
+
+use std::sync::Arc;
+
+use super::run::RunHandle;
+use super::Service;
+use crate::clock::now_ms;
+use crate::domain::{ApiError, FieldError};
+
+/// A session as the ingest path needs it.
+pub struct Session {
+    pub key: i64,
+    pub id: String,
+    pub run: Arc<RunHandle>,
+}
+
+impl Service {
+    /// Opens a session on a run, or resumes `resume` (its last committed sequence tells the
+    /// worker which batches it may drop).
+    pub async fn open_session(
+        &self,
+        run_id: &str,
+        worker: &str,
+        resume: Option<&str>,
+    ) -> Result<(Arc<Session>, u64), ApiError> {
+        let run = self.run(run_id)?;
+        if let Some(id) = resume {
+            // One read: the row gives both the session and its last committed sequence.
+            let row = self.session_row(id).await?;
+            let last_sequence = row.last_sequence;
+            let session = match self.cached_session(id) {
+                Some(session) => session,
+                None => self.session_from_row(row)?,
+            };
+            if session.run.id != run.id {
+                return Err(FieldError::new(
+                    "session_id",
+                    format!("session {id:?} belongs to another run"),
+                )
+                .into());
+            }
+            return Ok((session, last_sequence));
+        }
+        let id = format!("ses-{}", uuid::Uuid::new_v4().simple());
+        let row = self
+            .store
+            .open_session(run.key, &id, worker, now_ms())
+            .await?;
+        Ok((self.cache_session(row.key, id, run), 0))
+    }
+
+    /// Finds a session, also one opened before a restart.
+    pub async fn session(&self, id: &str) -> Result<Arc<Session>, ApiError> {
+        if let Some(session) = self.cached_session(id) {
+            return Ok(session);
+        }
+        let row = self.session_row(id).await?;
+        self.session_from_row(row)
+    }
+
+    fn cached_session(&self, id: &str) -> Option<Arc<Session>> {
+        self.sessions
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(id)
+            .cloned()
+    }
+
+    async fn session_row(&self, id: &str) -> Result<crate::store::SessionRow, ApiError> {
+        self.store
+            .session(id)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {id:?}")))
+    }
+
+    fn session_from_row(&self, row: crate::store::SessionRow) -> Result<Arc<Session>, ApiError> {
+        let run = self
+            .runs()
+            .into_iter()
+            .find(|r| r.key == row.run_key)
+            .ok_or_else(|| {
+                ApiError::NotFound(format!("session_id: session {:?} has no run", row.id))
+            })?;
+        Ok(self.cache_session(row.key, row.id, run))
+    }
+
+    fn cache_session(&self, key: i64, id: String, run: Arc<RunHandle>) -> Arc<Session> {
+        let session = Arc::new(Session {
+            key,
+            id: id.clone(),
+            run,
+        });
+        self.sessions
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(id, session.clone());
+        session
+    }
+}

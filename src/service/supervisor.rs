@@ -1,0 +1,62 @@
+//! The supervisor: which background tasks each unfinished run has, started when the run is
+//! created or loaded and tracked so that shutdown can wait for them.
+//!
+//! Every unfinished run has a trainer; a run whose labels come from an expert service also
+//! has a webhook expert. The tasks themselves live in the layer above the core (`trainer`,
+//! `webhook`); whoever starts the server hands them in as [`RunTasks`], so the core never
+//! imports them.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+
+use tokio_util::task::TaskTracker;
+
+use super::run::RunHandle;
+use super::Service;
+use crate::domain::{ExpertKind, RunStatus};
+
+/// One background task of one run, until the run completes or the service shuts down.
+pub type RunTask = fn(Arc<Service>, Arc<RunHandle>) -> Pin<Box<dyn Future<Output = ()> + Send>>;
+
+/// The background tasks a run may have.
+#[derive(Clone, Copy)]
+pub struct RunTasks {
+    /// Fits each iteration's version and publishes it.
+    pub trainer: RunTask,
+    /// Labels the run's queue by calling its expert service.
+    pub webhook_expert: RunTask,
+}
+
+pub struct Supervisor {
+    tasks: RunTasks,
+    /// Every task started, so shutdown waits for them.
+    tracker: TaskTracker,
+}
+
+impl Supervisor {
+    pub fn new(tasks: RunTasks) -> Self {
+        Supervisor {
+            tasks,
+            tracker: TaskTracker::new(),
+        }
+    }
+
+    /// Starts the background tasks of `run`, if it is unfinished.
+    pub fn start(&self, service: &Arc<Service>, run: &Arc<RunHandle>) {
+        if run.state().status == RunStatus::Completed {
+            return;
+        }
+        if run.spec.labeling.expert == ExpertKind::Webhook {
+            self.tracker
+                .spawn((self.tasks.webhook_expert)(service.clone(), run.clone()));
+        }
+        self.tracker
+            .spawn((self.tasks.trainer)(service.clone(), run.clone()));
+    }
+
+    /// The tracker of every task started, which shutdown closes and waits on.
+    pub fn tracker(&self) -> &TaskTracker {
+        &self.tracker
+    }
+}

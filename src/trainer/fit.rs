@@ -1,0 +1,456 @@
+//! One fit: "Train classifier π̂ᵢ₊₁ on D", then score the new version with β = 0 episodes of
+//! the run's built-in simulator and publish it with its score and the learner's state in one
+//! transaction.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use nalgebra::DMatrix;
+
+use super::learner::{Learner, OnlineState};
+use super::PAGE;
+use crate::algo::assemble::assemble;
+use crate::algo::dagger::best_version;
+use crate::algo::dart::fit_expert_noise;
+use crate::algo::evaluate::evaluate;
+use crate::clock::now_ms;
+use crate::domain::{ActionSpace, Algorithm, Evaluation, LearnerSpec, RunSpec, RunStatus};
+use crate::learn::bootstrap::{bootstrap_weight, step_key};
+use crate::learn::linear::{continuous_target, fit_linear, Sample};
+use crate::learn::model::{Part, Policy, Structure};
+use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
+use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
+use crate::store::codec::decode_action;
+use crate::store::queue::NewLabels;
+use crate::store::{NewVersion, PolicyMeta, Scope};
+
+/// The fitted members, |D| they saw, and the learner state to keep if the version is
+/// published.
+pub(super) struct Fitted {
+    pub members: Vec<Part>,
+    pub dataset_size: u64,
+    pub learner: Option<Learner>,
+}
+
+/// A version ready to publish.
+struct Candidate {
+    policy: Policy,
+    dataset_size: u64,
+    learner: Option<Learner>,
+    fit_seconds: f64,
+    evaluation: Option<Evaluation>,
+}
+
+/// Fits π̂ᵢ₊₁ on the data the algorithm reads and publishes it.
+#[tracing::instrument(skip_all, fields(run = %run.id, iteration = state.iteration))]
+pub(super) async fn fit_iteration(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    feature_map: &FeatureMap,
+    learner: &mut Learner,
+    state: RunState,
+) -> anyhow::Result<()> {
+    run.set_status(RunStatus::Fitting);
+    let started = Instant::now();
+    let (policy, dataset_size, fitted_learner) = if run.spec.algorithm.uses_datasets() {
+        let (policy, dataset_size) = super::irl::fit_from_datasets(service, run, state).await?;
+        (policy, dataset_size, None)
+    } else {
+        fit_policy(service, run, feature_map, learner, state).await?
+    };
+    let fit_seconds = started.elapsed().as_secs_f64();
+    let evaluation = evaluate_version(&run.spec, &policy).await?;
+    let candidate = Candidate {
+        policy,
+        dataset_size,
+        learner: fitted_learner,
+        fit_seconds,
+        evaluation,
+    };
+    if let Some(next_learner) = publish(service, run, state, candidate).await? {
+        *learner = next_learner;
+    }
+    Ok(())
+}
+
+/// The run's learner fitted and assembled into the next policy (with DART's noise).
+async fn fit_policy(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    feature_map: &FeatureMap,
+    learner: &Learner,
+    state: RunState,
+) -> anyhow::Result<(Policy, u64, Option<Learner>)> {
+    let spec = &run.spec;
+    let Fitted {
+        members,
+        dataset_size,
+        learner: fitted,
+    } = fit_members(service, run, feature_map, learner, state).await?;
+    let previous = run.newest_policy();
+    let mut policy = assemble(
+        spec,
+        &previous.policy,
+        previous.meta.trained_after_iteration,
+        members,
+    )?;
+    if spec.algorithm == Algorithm::Dart {
+        let samples = read_samples(service, run, Scope::Iteration(state.iteration)).await?;
+        let (fitted_policy, scale) = (policy.clone(), spec.options.dart_noise_scale);
+        policy.expert_noise =
+            tokio::task::spawn_blocking(move || fit_expert_noise(&fitted_policy, &samples, scale))
+                .await??;
+    }
+    Ok((policy, dataset_size, fitted))
+}
+
+/// The version's score on β = 0 episodes of the run's built-in simulator, if it has one.
+async fn evaluate_version(spec: &RunSpec, policy: &Policy) -> anyhow::Result<Option<Evaluation>> {
+    let Some(env_spec) = spec.environment.clone() else {
+        return Ok(None);
+    };
+    if spec.evaluation_episodes == 0 {
+        return Ok(None);
+    }
+    let (policy, seed, episodes) = (policy.clone(), spec.seed, spec.evaluation_episodes);
+    let evaluation = tokio::task::spawn_blocking(move || -> anyhow::Result<Evaluation> {
+        let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+        Ok(evaluate(env.as_mut(), &policy, seed, episodes))
+    })
+    .await??;
+    Ok(Some(evaluation))
+}
+
+/// Stores version i + 1 with its score and the learner's state, moves the run to the next
+/// iteration (or completes it) and hands the version to readers and watchers. Returns the
+/// learner state to keep.
+async fn publish(
+    service: &Service,
+    run: &RunHandle,
+    state: RunState,
+    candidate: Candidate,
+) -> anyhow::Result<Option<Learner>> {
+    let spec = &run.spec;
+    let Candidate {
+        policy,
+        dataset_size,
+        learner,
+        fit_seconds,
+        evaluation,
+    } = candidate;
+    let version = state.policy_version + 1;
+    let mut evaluated = Service::evaluated_versions(run);
+    if let Some(e) = evaluation {
+        evaluated.push((version, e));
+    }
+    // Without a simulator to validate on, the newest version (trained on the most data) is
+    // reported as the best.
+    let best = best_version(&evaluated).unwrap_or(version);
+    let completed = state.iteration >= spec.iterations;
+    // A completed run stays at its last iteration; only a running one moves on.
+    let next_iteration = if completed {
+        state.iteration
+    } else {
+        state.iteration + 1
+    };
+    let next = RunState {
+        iteration: next_iteration,
+        policy_version: version,
+        beta: spec.beta(next_iteration),
+        status: if completed {
+            RunStatus::Completed
+        } else {
+            RunStatus::Collecting
+        },
+        best_version: best,
+    };
+    let meta = PolicyMeta {
+        version,
+        created_at_ms: now_ms(),
+        trained_after_iteration: state.iteration,
+        beta: state.beta,
+        dataset_size,
+        fit_seconds,
+        evaluation,
+    };
+    service
+        .store
+        .publish_version(NewVersion {
+            run_key: run.key,
+            version,
+            created_at_ms: meta.created_at_ms,
+            trained_after_iteration: state.iteration,
+            beta: state.beta,
+            dataset_size,
+            fit_seconds,
+            policy: &policy,
+            evaluation,
+            fit_state: learner.as_ref().and_then(Learner::saved),
+            next_iteration: next.iteration,
+            status: next.status,
+            best_version: best,
+        })
+        .await?;
+    report(service, run, state.iteration, &next, &meta);
+    run.publish(PublishedPolicy { meta, policy }, next);
+    Ok(learner)
+}
+
+/// The metrics and the log line of the version fit after `iteration`.
+fn report(service: &Service, run: &RunHandle, iteration: u32, next: &RunState, meta: &PolicyMeta) {
+    let metrics = &service.metrics;
+    metrics.fit(&run.id, meta.fit_seconds, meta.dataset_size);
+    metrics.run_progress(&run.id, next.iteration, meta.version);
+    if let Some(e) = meta.evaluation {
+        metrics.iteration_score(&run.id, iteration, "mean_return", e.mean_return);
+        metrics.iteration_score(&run.id, iteration, "falls_per_lap", e.falls_per_lap);
+        metrics.iteration_score(&run.id, iteration, "laps", e.laps);
+    }
+    tracing::info!(
+        version = meta.version,
+        dataset_size = meta.dataset_size,
+        fit_seconds = meta.fit_seconds,
+        falls_per_lap = meta.evaluation.map(|e| e.falls_per_lap),
+        mean_return = meta.evaluation.map(|e| e.mean_return),
+        best_version = next.best_version,
+        "published policy version"
+    );
+}
+
+/// Every labeled step of `scope`, read page by page and decoded.
+pub(super) async fn read_samples(
+    service: &Service,
+    run: &RunHandle,
+    scope: Scope,
+) -> anyhow::Result<Vec<Sample>> {
+    let (dim, space) = (run.spec.observation_dim as usize, &run.spec.action_space);
+    let mut samples = Vec::new();
+    let mut through = 0;
+    loop {
+        let page = service
+            .store
+            .labeled_steps_after(run.key, scope, through, PAGE)
+            .await?;
+        let Some(last) = page.last() else { break };
+        through = last.id;
+        for row in &page {
+            samples.push(row.decode(dim, space)?);
+        }
+    }
+    Ok(samples)
+}
+
+/// The data iteration `state.iteration`'s fit reads.
+pub(super) fn fit_scope(spec: &RunSpec, state: RunState) -> Scope {
+    if spec.algorithm.fits_on_own_iteration() {
+        Scope::Iteration(state.iteration)
+    } else {
+        Scope::All
+    }
+}
+
+/// Fits the iteration's learner(s) on the data its algorithm reads.
+async fn fit_members(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    feature_map: &FeatureMap,
+    learner: &Learner,
+    state: RunState,
+) -> anyhow::Result<Fitted> {
+    let spec = &run.spec;
+    match (learner, &spec.learner) {
+        (
+            Learner::Ridge {
+                members,
+                through_step,
+                through_label,
+            },
+            LearnerSpec::Ridge { lambda },
+        ) => {
+            // One snapshot: the labeled steps the statistics have not seen, and the labels
+            // that arrived (or were overridden) for steps they had already passed over.
+            let new = service
+                .store
+                .new_labels(run.key, *through_step, *through_label)
+                .await?;
+            fit_ridge_members(spec, feature_map, members.clone(), *lambda, new).await
+        }
+        (
+            Learner::Online {
+                state: online,
+                through_step,
+            },
+            _,
+        ) => fit_online(spec, feature_map, online, *through_step),
+        (Learner::Refit, LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config)) => {
+            let (members, dataset_size) =
+                super::neural::fit_neural(service, run, config, fit_scope(spec, state), state)
+                    .await?;
+            Ok(Fitted {
+                members,
+                dataset_size,
+                learner: None,
+            })
+        }
+        (Learner::Refit, _) => {
+            let samples = read_samples(service, run, fit_scope(spec, state)).await?;
+            let newest = run.newest_policy();
+            fit_linear_members(spec, feature_map, samples, &newest.policy).await
+        }
+        _ => anyhow::bail!("the learner state does not match the run's learner"),
+    }
+}
+
+/// Incremental ridge: the new labels folded into each member's statistics, then solved.
+async fn fit_ridge_members(
+    spec: &RunSpec,
+    feature_map: &FeatureMap,
+    members: Vec<RidgeStats>,
+    lambda: f64,
+    new: NewLabels,
+) -> anyhow::Result<Fitted> {
+    let (map, space, seed) = (feature_map.clone(), spec.action_space.clone(), spec.seed);
+    let (through_step, through_label, dataset_size) =
+        (new.through_step, new.through_label, new.dataset_size);
+    let (members, parts) =
+        tokio::task::spawn_blocking(move || -> anyhow::Result<(Vec<RidgeStats>, Vec<Part>)> {
+            let k = members.len();
+            let mut folded = Vec::with_capacity(k);
+            let mut parts = Vec::with_capacity(k);
+            for (member, stats) in members.into_iter().enumerate() {
+                let weight = |key| bootstrap_weight(seed, member, k, key);
+                let stats = fold_ridge(stats, &map, &space, &new, weight)?;
+                let weights = stats.solve(lambda)?;
+                parts.push(Part::Linear(LinearPolicy::new(
+                    map.clone(),
+                    weights,
+                    space.clone(),
+                )?));
+                folded.push(stats);
+            }
+            Ok((folded, parts))
+        })
+        .await??;
+    Ok(Fitted {
+        members: parts,
+        dataset_size,
+        learner: Some(Learner::Ridge {
+            members,
+            through_step,
+            through_label,
+        }),
+    })
+}
+
+/// Online mode: the learner as the inbox left it, published as it is.
+fn fit_online(
+    spec: &RunSpec,
+    feature_map: &FeatureMap,
+    online: &OnlineState,
+    through_step: i64,
+) -> anyhow::Result<Fitted> {
+    let weights = match (online, &spec.learner) {
+        (OnlineState::Ridge(stats), LearnerSpec::Ridge { lambda }) => stats.solve(*lambda)?,
+        (OnlineState::Logistic(ogd), _) => ogd.weights.clone(),
+        _ => anyhow::bail!("the online state does not match the run's learner"),
+    };
+    // |D| as folded in: the steps the statistics (or gradient steps) have seen.
+    let dataset_size = match online {
+        OnlineState::Ridge(stats) => stats.count(),
+        OnlineState::Logistic(ogd) => ogd.n,
+    };
+    let part = Part::Linear(LinearPolicy::new(
+        feature_map.clone(),
+        weights,
+        spec.action_space.clone(),
+    )?);
+    Ok(Fitted {
+        members: vec![part],
+        dataset_size,
+        learner: Some(Learner::Online {
+            state: online.clone(),
+            through_step,
+        }),
+    })
+}
+
+/// Linear members refit on the samples, member k on its bootstrap resample, each warm-started
+/// from the previous version's member k where it has one.
+async fn fit_linear_members(
+    spec: &RunSpec,
+    feature_map: &FeatureMap,
+    samples: Vec<Sample>,
+    previous: &Policy,
+) -> anyhow::Result<Fitted> {
+    let dataset_size = samples.len() as u64;
+    let k = spec.ensemble_size() as usize;
+    let warm: Vec<Option<DMatrix<f64>>> = (0..k)
+        .map(|j| match (&previous.structure, previous.parts.get(j)) {
+            (Structure::Single | Structure::Ensemble, Some(Part::Linear(p))) => {
+                Some(p.weights.clone())
+            }
+            _ => None,
+        })
+        .collect();
+    let (spec, map) = (spec.clone(), feature_map.clone());
+    let members = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<Part>> {
+        (0..k)
+            .map(|member| {
+                let weights: Vec<f64> = samples
+                    .iter()
+                    .map(|s| bootstrap_weight(spec.seed, member, k, step_key(&s.observation)))
+                    .collect();
+                fit_linear(
+                    &spec.learner,
+                    &spec.action_space,
+                    &samples,
+                    &weights,
+                    &map,
+                    warm[member].as_ref(),
+                )
+                .map(Part::Linear)
+            })
+            .collect()
+    })
+    .await??;
+    Ok(Fitted {
+        members,
+        dataset_size,
+        learner: None,
+    })
+}
+
+/// Folds new data into ridge statistics: ΦᵀΦ += w φφᵀ, ΦᵀY += w φyᵀ for each newly labeled
+/// step (w its bootstrap weight); for a label that replaces one already folded in, the old
+/// sample is taken out first.
+fn fold_ridge(
+    mut stats: RidgeStats,
+    map: &FeatureMap,
+    space: &ActionSpace,
+    new: &NewLabels,
+    weight: impl Fn(u64) -> f64,
+) -> anyhow::Result<RidgeStats> {
+    let mut phi = vec![0.0; map.dim()];
+    for row in &new.steps {
+        let sample = row.decode(map.input_dim(), space)?;
+        map.apply_into(&sample.observation, &mut phi);
+        stats.add_weighted(
+            &phi,
+            &continuous_target(&sample.label, sample.id)?,
+            weight(step_key(&sample.observation)),
+        );
+    }
+    for late in &new.late {
+        let sample = late.decode(map.input_dim(), space)?;
+        map.apply_into(&sample.observation, &mut phi);
+        let w = weight(step_key(&sample.observation));
+        if let Some(previous) = &late.previous_label {
+            let previous = decode_action(previous, space).ok_or_else(|| {
+                anyhow::anyhow!("label {} replaces a malformed label", late.label_id)
+            })?;
+            stats.add_weighted(&phi, &continuous_target(&previous, late.step_id)?, -w);
+        }
+        stats.add_weighted(&phi, &continuous_target(&sample.label, late.step_id)?, w);
+    }
+    Ok(stats)
+}

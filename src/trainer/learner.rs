@@ -1,0 +1,271 @@
+//! The learner's state between fits: the incremental ridge statistics, the online learner,
+//! or nothing (the fit reads its data back each time). Restored from the state saved with the
+//! newest version when the trainer starts, so a restart refits nothing it had folded in.
+
+use anyhow::Context;
+
+use super::PAGE;
+use crate::domain::{Action, LearnerSpec, RunSpec};
+use crate::learn::linear::continuous_target;
+use crate::learn::model::Part;
+use crate::learn::online::OnlineLogistic;
+use crate::learn::ridge::{ensemble_from_bytes, ensemble_to_bytes};
+use crate::learn::{FeatureMap, RidgeStats};
+use crate::service::{OnlineSample, RunHandle, Service};
+use crate::store::{FitState, Scope};
+
+/// The learner's state between fits.
+pub(super) enum Learner {
+    /// Ridge on all of D: ΦᵀΦ and ΦᵀY per ensemble member, and the last step and label ids
+    /// they include.
+    Ridge {
+        members: Vec<RidgeStats>,
+        through_step: i64,
+        through_label: i64,
+    },
+    /// Refit from the stored rows each time.
+    Refit,
+    /// Online mode: updated from the run's inbox as steps are committed.
+    Online {
+        state: OnlineState,
+        through_step: i64,
+    },
+}
+
+#[derive(Clone)]
+pub(super) enum OnlineState {
+    Ridge(RidgeStats),
+    Logistic(OnlineLogistic),
+}
+
+impl Learner {
+    /// What is saved with a version, so that a restart resumes from it.
+    pub(super) fn saved(&self) -> Option<FitState> {
+        match self {
+            Learner::Ridge {
+                members,
+                through_step,
+                through_label,
+            } => Some(FitState {
+                through_step: *through_step,
+                through_label: *through_label,
+                state: ensemble_to_bytes(members),
+            }),
+            Learner::Online {
+                state,
+                through_step,
+            } => Some(FitState {
+                through_step: *through_step,
+                through_label: 0,
+                state: match state {
+                    OnlineState::Ridge(stats) => stats.to_bytes(),
+                    OnlineState::Logistic(ogd) => ogd.to_bytes(),
+                },
+            }),
+            Learner::Refit => None,
+        }
+    }
+}
+
+/// The feature map every linear part of the run uses: the initial policy's.
+pub(super) fn run_feature_map(run: &RunHandle) -> anyhow::Result<FeatureMap> {
+    match run.newest_policy().policy.parts.first() {
+        Some(Part::Linear(p)) => Ok(p.feature_map.clone()),
+        // Networks read the observation itself.
+        Some(Part::Mlp(_) | Part::Cnn(_) | Part::Beta(_)) => Ok(FeatureMap::new(
+            &crate::domain::FeatureMapSpec::Identity,
+            run.spec.observation_dim as usize,
+        )?),
+        None => anyhow::bail!("the run's policy has no parts"),
+    }
+}
+
+/// Reads the learner state saved with the newest version, or starts a fresh one.
+pub(super) async fn restore_learner(
+    service: &Service,
+    run: &RunHandle,
+    feature_map: &FeatureMap,
+) -> anyhow::Result<Learner> {
+    let spec = &run.spec;
+    let saved = service.store.fit_state(run.key).await?;
+    if spec.online {
+        let mut learner = restore_online(spec, feature_map, saved)?;
+        replay_committed(service, run, feature_map, &mut learner).await?;
+        return Ok(learner);
+    }
+    let incremental_ridge = matches!(spec.learner, LearnerSpec::Ridge { .. })
+        && !spec.algorithm.fits_on_own_iteration()
+        && !spec.algorithm.uses_datasets();
+    if !incremental_ridge {
+        return Ok(Learner::Refit);
+    }
+    let k = spec.ensemble_size() as usize;
+    let outputs = spec.action_space.outputs();
+    Ok(match saved {
+        Some(saved) => {
+            let members =
+                ensemble_from_bytes(&saved.state).context("reading the saved ridge statistics")?;
+            anyhow::ensure!(
+                members.len() == k
+                    && members
+                        .iter()
+                        .all(|m| m.feature_dim() == feature_map.dim() && m.outputs() == outputs),
+                "the saved ridge statistics do not fit the run's {k} members of {}x{}",
+                feature_map.dim(),
+                outputs
+            );
+            Learner::Ridge {
+                members,
+                through_step: saved.through_step,
+                through_label: saved.through_label,
+            }
+        }
+        None => Learner::Ridge {
+            members: vec![RidgeStats::new(feature_map.dim(), outputs); k],
+            through_step: 0,
+            through_label: 0,
+        },
+    })
+}
+
+/// The online learner as saved, or a fresh one.
+fn restore_online(
+    spec: &RunSpec,
+    feature_map: &FeatureMap,
+    saved: Option<FitState>,
+) -> anyhow::Result<Learner> {
+    let outputs = spec.action_space.outputs();
+    let (state, through_step) = match (&spec.learner, saved) {
+        (LearnerSpec::Ridge { .. }, Some(saved)) => {
+            let stats = RidgeStats::from_bytes(&saved.state)?;
+            anyhow::ensure!(
+                stats.feature_dim() == feature_map.dim() && stats.outputs() == outputs,
+                "the saved online statistics are {}x{}, the run needs {}x{}",
+                stats.feature_dim(),
+                stats.outputs(),
+                feature_map.dim(),
+                outputs
+            );
+            (OnlineState::Ridge(stats), saved.through_step)
+        }
+        (LearnerSpec::Logistic(_), Some(saved)) => {
+            let ogd = OnlineLogistic::from_bytes(&saved.state)?;
+            anyhow::ensure!(
+                ogd.weights.shape() == (outputs, feature_map.dim()),
+                "the saved online weights do not fit the run's {outputs} classes x {} features",
+                feature_map.dim()
+            );
+            (OnlineState::Logistic(ogd), saved.through_step)
+        }
+        (LearnerSpec::Ridge { .. }, None) => (
+            OnlineState::Ridge(RidgeStats::new(feature_map.dim(), outputs)),
+            0,
+        ),
+        (LearnerSpec::Logistic(config), None) => (
+            OnlineState::Logistic(OnlineLogistic::new(
+                outputs,
+                feature_map.dim(),
+                config.learning_rate,
+                config.l2,
+            )),
+            0,
+        ),
+        (LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_), _) => {
+            anyhow::bail!("online mode needs a ridge or logistic learner")
+        }
+    };
+    Ok(Learner::Online {
+        state,
+        through_step,
+    })
+}
+
+/// Folds in, once, the steps acknowledged after the saved state but before a restart; in
+/// steady state nothing is read back.
+async fn replay_committed(
+    service: &Service,
+    run: &RunHandle,
+    feature_map: &FeatureMap,
+    learner: &mut Learner,
+) -> anyhow::Result<()> {
+    let mut after = match learner {
+        Learner::Online { through_step, .. } => *through_step,
+        _ => return Ok(()),
+    };
+    loop {
+        let page = service
+            .store
+            .labeled_steps_after(run.key, Scope::All, after, PAGE)
+            .await?;
+        let Some(last) = page.last() else { break };
+        after = last.id;
+        let samples = page
+            .iter()
+            .map(|row| {
+                let sample = row.decode(feature_map.input_dim(), &run.spec.action_space)?;
+                Ok(OnlineSample {
+                    step_id: sample.id,
+                    observation: sample.observation,
+                    label: sample.label,
+                })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        fold_online(learner, feature_map, &samples)?;
+    }
+    Ok(())
+}
+
+/// Folds samples the online learner has not seen into it.
+pub(super) fn fold_online(
+    learner: &mut Learner,
+    map: &FeatureMap,
+    samples: &[OnlineSample],
+) -> anyhow::Result<()> {
+    let Learner::Online {
+        state,
+        through_step,
+    } = learner
+    else {
+        return Ok(());
+    };
+    let mut phi = vec![0.0; map.dim()];
+    for sample in samples {
+        if sample.step_id <= *through_step {
+            continue;
+        }
+        map.apply_into(&sample.observation, &mut phi);
+        match (&mut *state, &sample.label) {
+            (OnlineState::Ridge(stats), Action::Continuous(_)) => {
+                stats.add(&phi, &continuous_target(&sample.label, sample.step_id)?);
+            }
+            (OnlineState::Logistic(ogd), Action::Discrete(label)) => ogd.update(&phi, *label)?,
+            _ => anyhow::bail!("step {} has a label of the wrong kind", sample.step_id),
+        }
+        *through_step = sample.step_id;
+    }
+    Ok(())
+}
+
+/// Takes the online inbox and folds it into the learner, off the async threads.
+pub(super) async fn drain_inbox(
+    run: &RunHandle,
+    feature_map: &FeatureMap,
+    learner: &mut Learner,
+) -> anyhow::Result<()> {
+    if !matches!(learner, Learner::Online { .. }) {
+        return Ok(());
+    }
+    let samples = run.take_online_inbox();
+    if samples.is_empty() {
+        return Ok(());
+    }
+    let mut moved = std::mem::replace(learner, Learner::Refit);
+    let map = feature_map.clone();
+    let (back, result) = tokio::task::spawn_blocking(move || {
+        let result = fold_online(&mut moved, &map, &samples);
+        (moved, result)
+    })
+    .await?;
+    *learner = back;
+    result
+}

@@ -1,0 +1,121 @@
+//! The background trainer of one run: "Train classifier π̂ᵢ₊₁ on D" whenever iteration i's
+//! quota of labeled steps is committed.
+//!
+//! One task per unfinished run. It sleeps until the ingest path wakes it, checks the quota, and
+//! then fits on the aggregated dataset of all iterations (numeric work on the blocking pool),
+//! scores the new version with β = 0 episodes of the run's built-in simulator, and publishes
+//! version i + 1 with its score and the learner's state in one transaction. Workers see the
+//! new version in their next ack or through `WatchPolicy`.
+//!
+//! What is fit, and on which data, follows the algorithm:
+//! - DAgger, BC, HG-DAgger, the query-efficient variant and DART fit on all of D; SMILe and
+//!   Forward Training fit a new part on iteration i's data only and add it to the previous
+//!   version's parts (a mixture, or the next timestep block).
+//! - Ridge regression on all of D keeps ΦᵀΦ and ΦᵀY (one pair per ensemble member) with the
+//!   id of the last step folded in, so a refit reads only the steps committed since the
+//!   previous fit; after a restart it resumes from the statistics saved with the newest
+//!   version. Other fits read their rows in pages, logistic regression warm-started from the
+//!   previous weights.
+//! - An ensemble of K members fits each on a bootstrap resample of D: step s counts
+//!   Poisson(1)-many times in member k, drawn from a hash of (seed, k, s), so every refit sees
+//!   the same resample.
+//! - Online mode folds each labeled step into the learner as it is committed and never reads D
+//!   back (it replays only steps committed after the last saved state when it restarts).
+//! - DART fits the noise of the next iteration's rollouts to the new learner's error on the
+//!   iteration's data.
+//!
+//! The trainer schedules and publishes; the algorithms' own code lives below it (`algo` for
+//! SMILe's mixture, Forward's parts and DART's noise, `learn` for the fits, the bootstrap
+//! and the ridge statistics, `irl` for the reward and RL players):
+//!
+//! | file | what lives there |
+//! | --- | --- |
+//! | `mod.rs` | the task of one run: wait for data, fit when the quota is in, retry a failed fit |
+//! | [`learner`] | the learner's state between fits, restored after a restart |
+//! | [`fit`] | one fit: read D, fit the members, assemble, score, publish |
+//! | [`neural`] | the MLP and CNN fits, streaming D in pages |
+//! | [`irl`] | MM, FILTER, GUITAR and the BC baselines, from the uploaded datasets |
+
+mod fit;
+mod irl;
+mod learner;
+mod neural;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::domain::RunStatus;
+use crate::service::{RunHandle, Service};
+use learner::{drain_inbox, restore_learner, run_feature_map};
+
+/// Steps read from SQLite per page while folding new data into a fit.
+const PAGE: u32 = 8192;
+
+/// Backoff between attempts at a fit that failed (a full disk, a locked file).
+const RETRY_START: Duration = Duration::from_secs(1);
+const RETRY_MAX: Duration = Duration::from_secs(60);
+
+/// The trainer of `run`, until the run completes or the service shuts down. A trainer that
+/// cannot even start (the saved state unreadable for a moment) tries again, so a run is never
+/// left waiting for a fit that will not come.
+pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>) {
+    let mut retry = RETRY_START;
+    loop {
+        match train(service.clone(), run.clone()).await {
+            Ok(()) => return,
+            Err(err) => {
+                tracing::error!(run = %run.id, error = format!("{err:#}"), retry_in = ?retry, "trainer failed")
+            }
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(retry) => {}
+            _ = service.shutdown.cancelled() => return,
+        }
+        retry = (retry * 2).min(RETRY_MAX);
+    }
+}
+
+/// Sleeps until the ingest path wakes it (or the fit deadline passes), and fits whenever the
+/// current iteration is ready.
+async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()> {
+    let feature_map = run_feature_map(&run)?;
+    let mut learner = restore_learner(&service, &run, &feature_map).await?;
+    let mut retry = RETRY_START;
+    loop {
+        let state = run.state();
+        if state.status == RunStatus::Completed || service.shutdown.is_cancelled() {
+            return Ok(());
+        }
+        drain_inbox(&run, &feature_map, &mut learner).await?;
+        if run.ready_to_fit(service.clock.now_ms()) {
+            drain_inbox(&run, &feature_map, &mut learner).await?;
+            match fit::fit_iteration(&service, &run, &feature_map, &mut learner, state).await {
+                Ok(()) => retry = RETRY_START,
+                Err(err) => {
+                    // Nothing of a failed fit was published; the iteration is fit again, so
+                    // workers waiting for the next version are not left waiting forever.
+                    tracing::error!(run = %run.id, iteration = state.iteration, error = format!("{err:#}"), retry_in = ?retry, "fit failed");
+                    run.set_status(RunStatus::Collecting);
+                    tokio::select! {
+                        _ = tokio::time::sleep(retry) => {}
+                        _ = service.shutdown.cancelled() => return Ok(()),
+                    }
+                    retry = (retry * 2).min(RETRY_MAX);
+                }
+            }
+            continue;
+        }
+        // Sleep until new data arrives, or until the fit deadline if the run has one.
+        let until_deadline = run
+            .fit_deadline_ms()
+            .map(|deadline| {
+                Duration::from_millis((deadline - service.clock.now_ms()).max(0) as u64 + 1)
+            })
+            .unwrap_or(Duration::from_secs(3600));
+        tokio::select! {
+            _ = run.wake.notified() => {}
+            _ = tokio::time::sleep(until_deadline) => {}
+            _ = service.shutdown.cancelled() => return Ok(()),
+        }
+    }
+}

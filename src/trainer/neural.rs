@@ -1,0 +1,245 @@
+//! The neural learners' fit: Adam on minibatches that stream from the store one page of
+//! [`PAGE`] rows at a time (shuffled within the page), `epochs` passes per fit, so D is never
+//! loaded whole. Networks warm-start from the previous version's where the algorithm refits the
+//! same policy; new networks get the input normalisation of one streaming pass over the data,
+//! which also counts the classes for the inverse-frequency weights.
+
+use std::sync::Arc;
+
+use anyhow::Context;
+use nalgebra::DMatrix;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::PAGE;
+use crate::domain::{Action, ActionSpace, LearnerSpec, NeuralConfig, RunSpec};
+use crate::learn::adam::inverse_frequency_weights;
+use crate::learn::bootstrap::{bootstrap_weight, step_key};
+use crate::learn::cnn::{Cnn, CnnConfig};
+use crate::learn::mlp::{InputStats, Mlp};
+use crate::learn::model::Part;
+use crate::learn::neural::{adam_config, train_page, Net, NetTrainer, Page, PageTargets};
+use crate::service::{RunHandle, RunState, Service};
+use crate::store::{LabeledRow, Scope};
+
+/// What one streaming pass over the fit's data measured.
+struct DataStats {
+    inputs: InputStats,
+    /// Samples per class (discrete actions).
+    counts: Vec<u64>,
+    n: u64,
+}
+
+/// One fit of a run's networks: what it reads and for which iteration.
+struct NeuralFit<'a> {
+    service: &'a Service,
+    run: &'a RunHandle,
+    config: &'a NeuralConfig,
+    scope: Scope,
+    state: RunState,
+}
+
+/// Neural members trained on the fit's data; returns them and |D| they saw.
+pub(super) async fn fit_neural(
+    service: &Service,
+    run: &Arc<RunHandle>,
+    config: &NeuralConfig,
+    scope: Scope,
+    state: RunState,
+) -> anyhow::Result<(Vec<Part>, u64)> {
+    let fit = NeuralFit {
+        service,
+        run,
+        config,
+        scope,
+        state,
+    };
+    let stats = fit.data_stats().await?;
+    let mut members = fit.starting_members(&stats)?;
+    let class_weights = (config.class_weighted
+        && matches!(run.spec.action_space, ActionSpace::Discrete { .. }))
+    .then(|| inverse_frequency_weights(&stats.counts));
+    if stats.n > 0 {
+        for epoch in 0..config.epochs {
+            members = fit.train_epoch(epoch, members, &class_weights).await?;
+        }
+    }
+    let parts = members
+        .into_iter()
+        .map(|(net, _)| match net {
+            Net::Mlp(m) => Part::Mlp(m),
+            Net::Cnn(c) => Part::Cnn(c),
+        })
+        .collect();
+    Ok((parts, stats.n))
+}
+
+impl NeuralFit<'_> {
+    /// One streaming pass: the input normalisation and the class counts.
+    async fn data_stats(&self) -> anyhow::Result<DataStats> {
+        let (service, run, scope) = (self.service, self.run, self.scope);
+        let spec = &run.spec;
+        let dim = spec.observation_dim as usize;
+        let mut stats = DataStats {
+            inputs: InputStats::new(dim),
+            counts: vec![0u64; spec.action_space.outputs()],
+            n: 0,
+        };
+        let mut after = 0;
+        loop {
+            let page = service
+                .store
+                .labeled_steps_after(run.key, scope, after, PAGE)
+                .await?;
+            let Some(last) = page.last() else { break };
+            after = last.id;
+            for row in &page {
+                let sample = row.decode(dim, &spec.action_space)?;
+                stats.inputs.add(&sample.observation)?;
+                if let Action::Discrete(label) = sample.label {
+                    *stats.counts.get_mut(label as usize).with_context(|| {
+                        format!("step {} has label {label} out of range", row.id)
+                    })? += 1;
+                }
+                stats.n += 1;
+            }
+        }
+        Ok(stats)
+    }
+
+    /// Each member's network and its Adam state: the previous version's network where the
+    /// algorithm refits the same policy, else a fresh seeded one normalised by the data.
+    fn starting_members(&self, stats: &DataStats) -> anyhow::Result<Vec<(Net, NetTrainer)>> {
+        let (run, config, state) = (self.run, self.config, self.state);
+        let spec = &run.spec;
+        let dim = spec.observation_dim as usize;
+        let outputs = spec.action_space.outputs();
+        let newest = run.newest_policy();
+        let warm =
+            !spec.algorithm.fits_on_own_iteration() && newest.meta.trained_after_iteration > 0;
+        let (mean, scale) = stats.inputs.normalisation();
+        let mut members = Vec::with_capacity(spec.ensemble_size() as usize);
+        for member in 0..spec.ensemble_size() as usize {
+            let previous = match (warm, newest.policy.parts.get(member)) {
+                (true, Some(Part::Mlp(m))) => Some(Net::Mlp(m.clone())),
+                (true, Some(Part::Cnn(c))) => Some(Net::Cnn(c.clone())),
+                _ => None,
+            };
+            let net = match previous {
+                Some(net) => net,
+                None => {
+                    let seed = spec.seed
+                        ^ (u64::from(state.iteration) << 32)
+                        ^ (member as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                    if let LearnerSpec::Cnn(_) = &spec.learner {
+                        let architecture =
+                            CnnConfig::for_learner(config, dim).map_err(anyhow::Error::msg)?;
+                        let extra = architecture.extra;
+                        let mut cnn = Cnn::new(architecture, outputs, seed)?;
+                        cnn.set_extra_normalisation(
+                            mean[dim - extra..].to_vec(),
+                            scale[dim - extra..].to_vec(),
+                        )?;
+                        Net::Cnn(Box::new(cnn))
+                    } else {
+                        let mut mlp = Mlp::new(dim, &config.hidden, outputs, seed)?;
+                        mlp.set_normalisation(mean.clone(), scale.clone())?;
+                        Net::Mlp(mlp)
+                    }
+                }
+            };
+            let trainer = net.trainer(adam_config(config));
+            members.push((net, trainer));
+        }
+        Ok(members)
+    }
+
+    /// One pass over the data, page by page, every member trained on its bootstrap copies of
+    /// each page's rows.
+    async fn train_epoch(
+        &self,
+        epoch: u32,
+        mut members: Vec<(Net, NetTrainer)>,
+        class_weights: &Option<Vec<f32>>,
+    ) -> anyhow::Result<Vec<(Net, NetTrainer)>> {
+        let (service, run, scope, state) = (self.service, self.run, self.scope, self.state);
+        let spec = &run.spec;
+        let config = self.config;
+        let k = members.len();
+        let mut after = 0;
+        let mut page_index = 0u64;
+        loop {
+            let rows = service
+                .store
+                .labeled_steps_after(run.key, scope, after, PAGE)
+                .await?;
+            let Some(last) = rows.last() else { break };
+            after = last.id;
+            let (spec, batch, class_weights) =
+                (spec.clone(), config.batch_size, class_weights.clone());
+            let seed = spec.seed
+                ^ (u64::from(state.iteration) << 40)
+                ^ (u64::from(epoch) << 20)
+                ^ page_index;
+            page_index += 1;
+            members =
+                tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<(Net, NetTrainer)>> {
+                    let (page, keys) = decode_page(&rows, &spec)?;
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                    for (member, (net, trainer)) in members.iter_mut().enumerate() {
+                        let copies: Vec<u32> = keys
+                            .iter()
+                            .map(|&key| bootstrap_weight(spec.seed, member, k, key) as u32)
+                            .collect();
+                        train_page(
+                            net,
+                            trainer,
+                            &page,
+                            &copies,
+                            batch,
+                            class_weights.as_deref(),
+                            &mut rng,
+                        )?;
+                    }
+                    Ok(members)
+                })
+                .await??;
+        }
+        Ok(members)
+    }
+}
+
+/// A page of stored rows as observations and targets for minibatch training, with each
+/// row's bootstrap key.
+fn decode_page(rows: &[LabeledRow], spec: &RunSpec) -> anyhow::Result<(Page, Vec<u64>)> {
+    let dim = spec.observation_dim as usize;
+    let space = &spec.action_space;
+    let mut x = DMatrix::<f32>::zeros(rows.len(), dim);
+    let mut classes = Vec::new();
+    let continuous_rows = match space {
+        ActionSpace::Continuous { .. } => rows.len(),
+        ActionSpace::Discrete { .. } => 0,
+    };
+    let mut continuous = DMatrix::<f32>::zeros(continuous_rows, space.outputs());
+    let mut keys = Vec::with_capacity(rows.len());
+    for (i, row) in rows.iter().enumerate() {
+        let sample = row.decode(dim, space)?;
+        keys.push(step_key(&sample.observation));
+        for (j, v) in sample.observation.iter().enumerate() {
+            x[(i, j)] = *v;
+        }
+        match sample.label {
+            Action::Continuous(values) => {
+                for (j, v) in values.iter().enumerate() {
+                    continuous[(i, j)] = *v;
+                }
+            }
+            Action::Discrete(label) => classes.push(label),
+        }
+    }
+    let targets = match space {
+        ActionSpace::Continuous { .. } => PageTargets::Continuous(continuous),
+        ActionSpace::Discrete { .. } => PageTargets::Classes(classes),
+    };
+    Ok((Page { x, targets }, keys))
+}
