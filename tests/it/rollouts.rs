@@ -1,10 +1,8 @@
 //! The rollout path against a real server: a DAgger iteration from steps to a new policy
 //! version, resends, and every kind of bad input.
 
-mod common;
-
+use crate::common::*;
 use apprentice::proto as pb;
-use common::*;
 use tonic::Code;
 
 const DIM: u32 = 3;

@@ -1,8 +1,6 @@
 //! The JSON metrics of a run for dashboards that poll, with a `since` cursor.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 #[tokio::test]
 async fn run_metrics_return_new_iterations_after_the_cursor_and_the_live_state() {

@@ -2,14 +2,12 @@
 //! expire by themselves, conflicts, resubmissions, overrides that keep their history, a queue
 //! that survives a restart, and training that waits for the labels.
 
-mod common;
-
 use std::collections::HashSet;
 use std::sync::Arc;
 
+use crate::common::*;
 use apprentice::proto as pb;
 use apprentice::queue::ManualClock;
-use common::*;
 use serde_json::{json, Value};
 
 const DIM: u32 = 3;

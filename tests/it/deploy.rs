@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use apprentice::config::{DEFAULT_GRPC_ADDR, DEFAULT_HTTP_ADDR};
 use apprentice::domain::RunSpec;
-use serde_yaml::Value;
+use serde_norway::Value;
 
 const DATA_DIR: &str = "/var/lib/apprentice";
 
@@ -27,7 +27,7 @@ fn files(dir: &Path, out: &mut Vec<PathBuf>) {
 /// Every YAML document of a file.
 fn yaml_documents(path: &Path) -> Vec<Value> {
     let text = std::fs::read_to_string(path).expect("readable");
-    serde_yaml::Deserializer::from_str(&text)
+    serde_norway::Deserializer::from_str(&text)
         .map(|doc| {
             serde::Deserialize::deserialize(doc)
                 .unwrap_or_else(|e| panic!("{} does not parse: {e}", path.display()))
@@ -210,7 +210,7 @@ fn the_grafana_dashboard_asks_only_for_metrics_the_server_exports() {
     let text = std::fs::read_to_string(deploy().join("grafana/dashboards/apprentice.json"))
         .expect("readable");
     let dashboard: serde_json::Value = serde_json::from_str(&text).expect("JSON");
-    let exported = include_str!("../src/metrics.rs");
+    let exported = include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/src/metrics.rs"));
     let mut names = 0;
     for panel in dashboard["panels"].as_array().expect("panels") {
         let expr = panel["targets"][0]["expr"].as_str().expect("an expression");

@@ -2,18 +2,16 @@
 //! queue, and while it is down nothing is lost — the queue grows, the metrics say so, and it
 //! drains when the service returns.
 
-mod common;
-
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::common::*;
 use apprentice::proto as pb;
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::routing::post;
 use axum::{Json, Router};
-use common::*;
 use serde_json::{json, Value};
 
 const DIM: u32 = 3;

@@ -1,87 +1,92 @@
-//! The labeling page in a real browser: Debian's headless Chromium, driven through
-//! chromedriver's WebDriver API, labels requests by keyboard and the labels are stored.
-//! `.ci/run` installs `chromium` and `chromium-driver`.
+//! The labeling page and the dashboard in a real browser: Debian's headless Chromium, driven
+//! through chromedriver with `fantoccini`, labels requests by keyboard and the labels are stored.
+//! They run when `APPRENTICE_BROWSER_TESTS=1` (`.ci/run` sets it, and installs `chromium` and
+//! `chromium-driver`); otherwise they say they were skipped and pass.
 
-mod common;
-
-use std::process::{Child, Command, Stdio};
+use std::process::Stdio;
 use std::time::Duration;
 
+use crate::common::*;
 use apprentice::envs::EnvSpec;
 use apprentice::proto as pb;
-use common::*;
+use fantoccini::actions::{InputSource, KeyAction, KeyActions};
+use fantoccini::error::CmdError;
+use fantoccini::key::Key;
+use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
 
 const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
 const CHROMIUM: &str = "/usr/bin/chromium";
+const ENABLE: &str = "APPRENTICE_BROWSER_TESTS";
+/// What chromedriver prints on stdout once it listens, before the port it chose.
+const STARTED: &str = "ChromeDriver was started successfully on port ";
 
-struct Driver {
-    child: Child,
-    base: String,
-    http: reqwest::Client,
+/// Whether the browser tests run: only with `APPRENTICE_BROWSER_TESTS=1`, and then Chromium and
+/// chromedriver must be installed (the test fails at once if not). Otherwise the test says so on
+/// stderr (past the test harness's capture, so `cargo test` shows it) and passes.
+fn browser_tests_enabled(test: &str) -> bool {
+    if std::env::var(ENABLE).as_deref() == Ok("1") {
+        assert!(
+            std::path::Path::new(CHROMEDRIVER).exists() && std::path::Path::new(CHROMIUM).exists(),
+            "{ENABLE}=1, but the browser tests need Debian's chromium and chromium-driver \
+             ({CHROMIUM}, {CHROMEDRIVER}): apt-get install chromium chromium-driver (.ci/run does)"
+        );
+        return true;
+    }
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "web::{test}: skipped: set {ENABLE}=1 (needs chromium and chromium-driver)"
+    );
+    false
 }
 
-impl Drop for Driver {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+/// chromedriver on a port it picks itself (`--port=0`) and reports on stdout; killed on drop.
+struct Driver {
+    _child: Child,
+    url: String,
 }
 
 impl Driver {
     async fn start() -> Driver {
-        assert!(
-            std::path::Path::new(CHROMEDRIVER).exists() && std::path::Path::new(CHROMIUM).exists(),
-            "this test needs Debian's chromium and chromium-driver: apt-get install chromium chromium-driver (.ci/run does)"
-        );
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .expect("a free port")
-            .port();
-        let child = Command::new(CHROMEDRIVER)
-            .arg(format!("--port={port}"))
-            .stdout(Stdio::null())
+        let mut child = Command::new(CHROMEDRIVER)
+            .arg("--port=0")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
             .stderr(Stdio::null())
+            .kill_on_drop(true)
             .spawn()
-            .expect("chromedriver starts");
-        let driver = Driver {
-            child,
-            base: format!("http://127.0.0.1:{port}"),
-            http: reqwest::Client::new(),
-        };
-        for _ in 0..200 {
-            if let Ok(response) = driver
-                .http
-                .get(format!("{}/status", driver.base))
-                .send()
-                .await
-            {
-                if response.status().is_success() {
-                    return driver;
+            .unwrap_or_else(|e| panic!("{CHROMEDRIVER} does not start: {e}"));
+        let mut lines = BufReader::new(child.stdout.take().expect("piped stdout")).lines();
+        let mut seen = Vec::new();
+        let port = tokio::time::timeout(Duration::from_secs(30), async {
+            while let Some(line) = lines.next_line().await.expect("chromedriver's stdout") {
+                if let Some(rest) = line.strip_prefix(STARTED) {
+                    return rest.trim_end_matches('.').parse::<u16>().ok();
                 }
+                seen.push(line);
             }
-            tokio::time::sleep(Duration::from_millis(50)).await;
+            None
+        })
+        .await
+        .ok()
+        .flatten()
+        .unwrap_or_else(|| {
+            panic!("chromedriver did not report its port (\"{STARTED}N.\") within 30 s; it printed {seen:?}")
+        });
+        // chromedriver keeps logging to stdout: drain it so it never blocks on a full pipe.
+        tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+        Driver {
+            _child: child,
+            url: format!("http://127.0.0.1:{port}"),
         }
-        panic!("chromedriver did not become ready");
     }
 
-    async fn call(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> Value {
-        let mut request = self.http.request(method, format!("{}{path}", self.base));
-        if let Some(body) = body {
-            request = request.json(&body);
-        }
-        let value: Value = request
-            .send()
-            .await
-            .expect("webdriver call")
-            .json()
-            .await
-            .expect("json");
-        value["value"].clone()
-    }
-
-    async fn session(&self, profile: &std::path::Path) -> String {
-        let capabilities = json!({"capabilities": {"alwaysMatch": {
+    /// A new headless Chromium session with its own profile in `profile`.
+    async fn session(&self, profile: &std::path::Path) -> Client {
+        let capabilities = json!({
             "browserName": "chrome",
             "goog:chromeOptions": {"binary": CHROMIUM, "args": [
                 "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
@@ -89,68 +94,47 @@ impl Driver {
                 "--disable-component-update", "--disable-sync", "--window-size=1200,1000",
                 format!("--user-data-dir={}", profile.display()),
             ]}
-        }}});
-        let value = self
-            .call(reqwest::Method::POST, "/session", Some(capabilities))
-            .await;
-        value["sessionId"]
-            .as_str()
-            .unwrap_or_else(|| panic!("no session: {value}"))
-            .to_string()
+        });
+        let Value::Object(capabilities) = capabilities else {
+            unreachable!("an object")
+        };
+        ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new())
+            .capabilities(capabilities)
+            .connect(&self.url)
+            .await
+            .unwrap_or_else(|e| panic!("no session: {e}"))
     }
 }
 
-/// The text of the element `css`, or empty while it is missing.
-async fn text(driver: &Driver, session: &str, css: &str) -> String {
-    let found = driver
-        .call(
-            reqwest::Method::POST,
-            &format!("/session/{session}/element"),
-            Some(json!({"using": "css selector", "value": css})),
-        )
-        .await;
-    let Some(id) = found
-        .as_object()
-        .and_then(|o| o.values().next())
-        .and_then(Value::as_str)
-    else {
-        return String::new();
+/// The text of the element `css`, or empty while it is missing (or replaced under the lookup).
+async fn text(browser: &Client, css: &str) -> String {
+    let found = match browser.find(Locator::Css(css)).await {
+        Ok(element) => element.text().await,
+        Err(e) => Err(e),
     };
-    driver
-        .call(
-            reqwest::Method::GET,
-            &format!("/session/{session}/element/{id}/text"),
-            None,
-        )
-        .await
-        .as_str()
-        .unwrap_or_default()
-        .to_string()
+    match found {
+        Ok(text) => text,
+        Err(CmdError::Standard(_)) => String::new(),
+        Err(e) => panic!("webdriver call: {e}"),
+    }
 }
 
-async fn press(driver: &Driver, session: &str, keys: &[&str]) {
-    let actions: Vec<Value> = keys
+/// Presses and releases each key in turn on the keyboard.
+async fn press(browser: &Client, keys: &[Key]) {
+    let actions = keys
         .iter()
-        .flat_map(|k| {
-            [
-                json!({"type": "keyDown", "value": k}),
-                json!({"type": "keyUp", "value": k}),
-            ]
-        })
-        .collect();
-    driver
-        .call(
-            reqwest::Method::POST,
-            &format!("/session/{session}/actions"),
-            Some(json!({"actions": [{"type": "key", "id": "keyboard", "actions": actions}]})),
-        )
-        .await;
+        .fold(KeyActions::new("keyboard".into()), |actions, &key| {
+            actions
+                .then(KeyAction::Down { value: key.into() })
+                .then(KeyAction::Up { value: key.into() })
+        });
+    browser.perform_actions(actions).await.expect("key actions");
 }
 
 /// Waits (for an observable change, with a guard) until `css` shows text other than `not`.
-async fn wait_for_text(driver: &Driver, session: &str, css: &str, not: &str) -> String {
+async fn wait_for_text(browser: &Client, css: &str, not: &str) -> String {
     for _ in 0..300 {
-        let shown = text(driver, session, css).await;
+        let shown = text(browser, css).await;
         if !shown.is_empty() && shown != not && shown != "–" {
             return shown;
         }
@@ -161,6 +145,9 @@ async fn wait_for_text(driver: &Driver, session: &str, css: &str, not: &str) -> 
 
 #[tokio::test]
 async fn a_person_labels_requests_through_the_page_by_keyboard() {
+    if !browser_tests_enabled("a_person_labels_requests_through_the_page_by_keyboard") {
+        return;
+    }
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
     let mut spec = continuous_spec(10, 1000, 1);
@@ -221,42 +208,24 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
         app.server.http_url(),
         run.id
     );
-    driver
-        .call(
-            reqwest::Method::POST,
-            &format!("/session/{browser}/url"),
-            Some(json!({"url": page})),
-        )
-        .await;
+    browser.goto(&page).await.expect("the labeling page opens");
 
     let mut shown = String::from("–");
     let mut labeled = Vec::new();
     for _ in 0..3 {
-        shown = wait_for_text(&driver, &browser, "#request", &shown).await;
+        shown = wait_for_text(&browser, "#request", &shown).await;
         labeled.push(shown.clone());
         // Steer right twice (the learner proposed 0), then submit: all by keyboard.
-        press(&driver, &browser, &["\u{E014}", "\u{E014}", "\u{E007}"]).await;
+        press(&browser, &[Key::Right, Key::Right, Key::Enter]).await;
     }
-    let done = wait_for_text(&driver, &browser, "#mine", "2").await;
+    let done = wait_for_text(&browser, "#mine", "2").await;
     assert_eq!(done, "3", "the page counted three labels");
-    let shot = driver
-        .call(
-            reqwest::Method::GET,
-            &format!("/session/{browser}/screenshot"),
-            None,
-        )
-        .await;
+    let shot = browser.screenshot().await.expect("a screenshot");
     assert!(
-        shot.as_str().is_some_and(|png| png.len() > 1000),
+        shot.starts_with(b"\x89PNG") && shot.len() > 1000,
         "the page rendered"
     );
-    driver
-        .call(
-            reqwest::Method::DELETE,
-            &format!("/session/{browser}"),
-            None,
-        )
-        .await;
+    browser.close().await.expect("the session ends");
 
     let stats: Value = http()
         .get(format!(
@@ -283,6 +252,9 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
 
 #[tokio::test]
 async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
+    if !browser_tests_enabled("the_dashboard_draws_a_runs_iterations_and_marks_the_best_version") {
+        return;
+    }
     use apprentice::domain::{Algorithm, RunSpec};
     use apprentice::server::convert::run_spec_to_proto;
     use apprentice::worker::{self, WorkerOptions, WorkerStats};
@@ -325,34 +297,21 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
         app.server.http_url(),
         run.id
     );
-    driver
-        .call(
-            reqwest::Method::POST,
-            &format!("/session/{browser}/url"),
-            Some(json!({"url": page})),
-        )
-        .await;
+    browser.goto(&page).await.expect("the dashboard opens");
+    assert_eq!(wait_for_text(&browser, "#status", "–").await, "completed");
     assert_eq!(
-        wait_for_text(&driver, &browser, "#status", "–").await,
-        "completed"
-    );
-    assert_eq!(
-        text(&driver, &browser, "#best").await,
+        text(&browser, "#best").await,
         finished.best_version.to_string()
     );
     // One table row and one chart point per iteration; the best version's row is marked.
     let count = |css: &str| {
         let script = format!("return document.querySelectorAll({css:?}).length");
-        let driver = &driver;
-        let browser = browser.clone();
+        let browser = &browser;
         async move {
-            driver
-                .call(
-                    reqwest::Method::POST,
-                    &format!("/session/{browser}/execute/sync"),
-                    Some(json!({"script": script, "args": []})),
-                )
+            browser
+                .execute(&script, Vec::new())
                 .await
+                .expect("the script runs")
                 .as_u64()
                 .unwrap_or(0)
         }
@@ -361,19 +320,10 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
     assert_eq!(count("#chart-falls circle").await, 3);
     assert_eq!(count("#chart-data circle").await, 3);
     assert_eq!(
-        text(&driver, &browser, "#versions tr.best td:nth-child(2)").await,
+        text(&browser, "#versions tr.best td:nth-child(2)").await,
         finished.best_version.to_string()
     );
-    assert_eq!(
-        text(&driver, &browser, "#steps").await,
-        finished.steps.to_string()
-    );
-    driver
-        .call(
-            reqwest::Method::DELETE,
-            &format!("/session/{browser}"),
-            None,
-        )
-        .await;
+    assert_eq!(text(&browser, "#steps").await, finished.steps.to_string());
+    browser.close().await.expect("the session ends");
     app.server.shutdown().await.expect("clean shutdown");
 }

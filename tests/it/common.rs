@@ -1,6 +1,5 @@
 //! Shared test support: a real server on 127.0.0.1:0 with a fresh SQLite file, and builders for
 //! wire messages. Set TEST_LOG=1 to see the server's logs.
-#![allow(dead_code)]
 
 use std::path::Path;
 use std::sync::Arc;
@@ -52,13 +51,18 @@ impl TestApp {
     }
 }
 
+/// With TEST_LOG set, installs the process's one tracing subscriber, the first time a server
+/// starts (every test of the crate shares the process, and the subscriber is global).
 fn init_logs() {
-    if std::env::var_os("TEST_LOG").is_some() {
-        let _ = tracing_subscriber::fmt()
-            .with_env_filter("info")
-            .with_test_writer()
-            .try_init();
-    }
+    static LOGS: std::sync::Once = std::sync::Once::new();
+    LOGS.call_once(|| {
+        if std::env::var_os("TEST_LOG").is_some() {
+            let _ = tracing_subscriber::fmt()
+                .with_env_filter("info")
+                .with_test_writer()
+                .try_init();
+        }
+    });
 }
 
 /// Starts a server on `data_dir` with ports chosen by the OS.

@@ -1,11 +1,9 @@
 //! Access control on both transports: no token or a wrong one is UNAUTHENTICATED / 401, a
 //! token of the wrong role is PERMISSION_DENIED / 403, and each role can do its work.
 
-mod common;
-
+use crate::common::*;
 use apprentice::proto as pb;
 use apprentice::worker::channel;
-use common::*;
 use tonic::Code;
 
 #[tokio::test]

@@ -1,16 +1,13 @@
 //! The real binary: `apprentice serve` exits 0 on SIGTERM after draining, and an acknowledged
 //! step survives the process being killed with SIGKILL.
-#![cfg(unix)]
-
-mod common;
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
+use crate::common::*;
 use apprentice::proto as pb;
-use common::*;
 
 const DIM: u32 = 3;
 

@@ -1,8 +1,7 @@
 //! Each algorithm's defining property, checked on runs driven to completion by the built-in
 //! workers through a real server, with the stored steps read back from its SQLite file.
 
-mod common;
-
+use crate::common::*;
 use apprentice::domain::{Action, Algorithm, Labeling, RunSpec};
 use apprentice::envs::EnvSpec;
 use apprentice::learn::neural::NeuralConfig;
@@ -10,7 +9,6 @@ use apprentice::learn::LearnerSpec;
 use apprentice::proto as pb;
 use apprentice::server::convert::{policy_from_proto, run_spec_to_proto};
 use apprentice::store::codec::{decode_action, decode_f32s};
-use common::*;
 use sqlx::Row;
 
 fn track(horizon: u32) -> EnvSpec {

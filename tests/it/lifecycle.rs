@@ -2,14 +2,12 @@
 //! drive a whole run, surviving a server restart in the middle; the HTTP API and gRPC health
 //! answer as documented.
 
-mod common;
-
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
+use crate::common::*;
 use apprentice::proto as pb;
 use apprentice::worker::{self, WorkerOptions, WorkerStats};
-use common::*;
 use tokio_util::sync::CancellationToken;
 
 const DIM: u32 = 3;

@@ -1,8 +1,7 @@
 //! GUITAR, FILTER and MM through a real server: datasets over gRPC and HTTP, the learned
 //! reward, reset sampling, the server's own RL player, and a client that runs its own RL.
 
-mod common;
-
+use crate::common::*;
 use apprentice::domain::{Action, Algorithm, DatasetKind, RunSpec};
 use apprentice::envs::maze::{Maze, Tabular, CELLS};
 use apprentice::envs::{Env, EnvSpec};
@@ -10,7 +9,6 @@ use apprentice::experiment::{maze_datasets, upload};
 use apprentice::proto as pb;
 use apprentice::server::convert::{action_to_proto, run_spec_to_proto};
 use apprentice::worker::AuthChannel;
-use common::*;
 use tonic::Code;
 
 fn maze_spec(algorithm: Algorithm, iterations: u32) -> RunSpec {

@@ -1,0 +1,20 @@
+//! The integration tests, as one crate (`cargo test --test it`, or `cargo test --test it
+//! labeling` for one module): `common` and the dependencies link once rather than once per file.
+//! Each test starts its own server on 127.0.0.1:0 with a fresh SQLite file, so the tests run in
+//! parallel on the threads of this one process.
+
+mod common;
+
+mod algorithms;
+mod auth;
+mod demo;
+mod deploy;
+mod labeling;
+mod lifecycle;
+mod metrics_api;
+#[cfg(unix)]
+mod process;
+mod rewards;
+mod rollouts;
+mod web;
+mod webhook;
