@@ -1,5 +1,10 @@
-//! Prometheus metrics, kept by hand in a small registry: counters, gauges and one histogram
-//! family, each with a fixed label set, rendered in the text exposition format at `/metrics`.
+//! Prometheus metrics on the `prometheus-client` crate: one [`Registry`] of typed families
+//! (label sets are structs, closed label values are enums), rendered in the OpenMetrics text
+//! format at `/metrics` (served as [`CONTENT_TYPE`]; Prometheus scrapes it as it scraped the
+//! 0.0.4 text format). The encoder appends `_total` to counter samples, so counters are
+//! registered without it and the `# TYPE` line of a counter names the family without `_total`;
+//! the samples carry the names below. Every family is described (`# HELP`, `# TYPE`) from
+//! the start, before its first sample.
 //!
 //! | name | type | labels | meaning |
 //! | --- | --- | --- | --- |
@@ -14,305 +19,449 @@
 //! | `apprentice_policy_version` | gauge | `run` | newest published version |
 //! | `apprentice_iteration` | gauge | `run` | iteration being collected |
 //! | `apprentice_fit_duration_seconds` | histogram | `run` | time to refit the learner |
-//! | `apprentice_iteration_score` | gauge | `run`, `iteration`, `measure` (`mean_return`, `falls_per_lap`, `laps`) | evaluation of the version fit after an iteration |
+//! | `apprentice_iteration_score` | gauge | `run`, `measure` (`mean_return`, `falls_per_lap`, `laps`) | evaluation of the newest evaluated version (the one fit after the latest evaluated iteration) |
 //! | `apprentice_dataset_size` | gauge | `run` | labeled steps in the aggregated dataset at the last fit |
+//!
+//! No label is unbounded within a run: `apprentice_iteration_score` has no `iteration` label
+//! (one series per run and measure, overwritten after each evaluated fit); the score of every
+//! iteration stays in `GET /v1/runs/{id}/metrics`.
 
-use std::collections::BTreeMap;
-use std::fmt::Write;
-use std::sync::Mutex;
+use std::fmt::{self, Write as _};
+use std::sync::atomic::AtomicU64;
 
-/// Bucket bounds of the fit-duration histogram, in seconds.
+use prometheus_client::encoding::{
+    EncodeLabelSet, EncodeLabelValue, EncodeMetric, LabelValueEncoder, MetricEncoder,
+};
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::metrics::MetricType;
+use prometheus_client::registry::{Metric, Registry};
+
+/// The `Content-Type` of [`Metrics::render`]'s output (OpenMetrics text 1.0.0).
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+/// Bucket bounds of the fit-duration histogram, in seconds (`+Inf` is implicit).
 const FIT_BUCKETS: [f64; 10] = [0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 10.0, 60.0];
 
-type Labels = Vec<(&'static str, String)>;
+/// An enum of label values that form a closed set, encoded as the given text.
+macro_rules! label_values {
+    ($(#[$doc:meta])* $name:ident { $($variant:ident => $text:literal),+ $(,)? }) => {
+        $(#[$doc])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+        enum $name {
+            $($variant),+
+        }
 
-#[derive(Default)]
-struct Histogram {
-    buckets: [u64; FIT_BUCKETS.len()],
-    count: u64,
-    sum: f64,
+        impl $name {
+            const ALL: &'static [Self] = &[$(Self::$variant),+];
+
+            fn as_str(self) -> &'static str {
+                match self {
+                    $(Self::$variant => $text),+
+                }
+            }
+
+            /// The value `text` names; `None` (and a failed debug assertion) for any other
+            /// text, so a caller's typo drops the update instead of adding a label value.
+            // Not every set is named by callers' text (batch outcomes are set in this module).
+            #[cfg_attr(not(test), allow(dead_code))]
+            fn parse(text: &str) -> Option<Self> {
+                let value = Self::ALL.iter().copied().find(|v| v.as_str() == text);
+                if value.is_none() {
+                    tracing::error!(
+                        label = stringify!($name),
+                        value = text,
+                        "metric label value outside its documented set; update dropped"
+                    );
+                }
+                debug_assert!(value.is_some(), "{} has no value {text:?}", stringify!($name));
+                value
+            }
+        }
+
+        impl EncodeLabelValue for $name {
+            fn encode(&self, encoder: &mut LabelValueEncoder) -> fmt::Result {
+                encoder.write_str(self.as_str())
+            }
+        }
+    };
 }
 
-#[derive(Default)]
-struct Families {
-    counters: BTreeMap<(&'static str, Labels), f64>,
-    gauges: BTreeMap<(&'static str, Labels), f64>,
-    histograms: BTreeMap<(&'static str, Labels), Histogram>,
+label_values!(
+    /// How a step batch ended.
+    BatchOutcome {
+        Committed => "committed",
+        Duplicate => "duplicate",
+        Rejected => "rejected",
+    }
+);
+
+label_values!(
+    /// How a call to a run's expert service ended.
+    WebhookOutcome {
+        Answered => "answered",
+        Failed => "failed",
+    }
+);
+
+label_values!(
+    /// What an evaluation measured.
+    Measure {
+        MeanReturn => "mean_return",
+        FallsPerLap => "falls_per_lap",
+        Laps => "laps",
+    }
+);
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct RunLabels {
+    run: String,
 }
 
-/// The process's metrics. Updates are per batch or per fit, never per step, so one mutex is
-/// cheap enough.
-#[derive(Default)]
+#[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct BatchLabels {
+    run: String,
+    outcome: BatchOutcome,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct WebhookLabels {
+    run: String,
+    outcome: WebhookOutcome,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct ScoreLabels {
+    run: String,
+    measure: Measure,
+}
+
+fn run(run: &str) -> RunLabels {
+    RunLabels {
+        run: run.to_string(),
+    }
+}
+
+type PerRun<M> = Family<RunLabels, M>;
+type Score = Gauge<f64, AtomicU64>;
+type FitHistograms = Family<RunLabels, Histogram, fn() -> Histogram>;
+
+fn fit_histogram() -> Histogram {
+    Histogram::new(FIT_BUCKETS)
+}
+
+/// A metric whose `# HELP` and `# TYPE` lines are written even before its first sample
+/// (`prometheus-client` leaves empty families out), so every scrape describes every
+/// documented metric, as the hand-kept registry did.
+#[derive(Debug)]
+struct Described<M>(M);
+
+impl<M: EncodeMetric> EncodeMetric for Described<M> {
+    fn encode(&self, encoder: MetricEncoder) -> fmt::Result {
+        self.0.encode(encoder)
+    }
+
+    fn metric_type(&self) -> MetricType {
+        self.0.metric_type()
+    }
+}
+
+/// Registers `metric` under the name its samples are exposed with (a counter's `_total` is
+/// left to the encoder) and `help` (the encoder adds the final full stop).
+fn register<M: Metric + Clone>(registry: &mut Registry, name: &str, help: &str, metric: M) -> M {
+    let name = if metric.metric_type() == MetricType::Counter {
+        name.strip_suffix("_total")
+            .expect("counter names end with _total")
+    } else {
+        name
+    };
+    registry.register(name, help.trim_end_matches('.'), Described(metric.clone()));
+    metric
+}
+
+/// The process's metrics. Updates are per batch or per fit, never per step.
 pub struct Metrics {
-    families: Mutex<Families>,
+    steps_ingested: PerRun<Counter>,
+    labeled_steps_ingested: PerRun<Counter>,
+    batches: Family<BatchLabels, Counter>,
+    acks: PerRun<Counter>,
+    labels_submitted: PerRun<Counter>,
+    webhook_calls: Family<WebhookLabels, Counter>,
+    webhook_breaker_open: PerRun<Gauge>,
+    sessions_connected: Gauge,
+    policy_version: PerRun<Gauge>,
+    iteration: PerRun<Gauge>,
+    fit_duration: FitHistograms,
+    iteration_score: Family<ScoreLabels, Score>,
+    dataset_size: PerRun<Gauge>,
+    registry: Registry,
 }
 
-const HELP: &[(&str, &str, &str)] = &[
-    (
-        "apprentice_steps_ingested_total",
-        "counter",
-        "Steps committed to the dataset.",
-    ),
-    (
-        "apprentice_labeled_steps_ingested_total",
-        "counter",
-        "Committed steps that carried an expert label.",
-    ),
-    (
-        "apprentice_batches_total",
-        "counter",
-        "Step batches received, by outcome.",
-    ),
-    (
-        "apprentice_acks_total",
-        "counter",
-        "Batch acknowledgements sent.",
-    ),
-    (
-        "apprentice_labels_submitted_total",
-        "counter",
-        "Expert labels submitted over the labeling API for steps that had none.",
-    ),
-    (
-        "apprentice_webhook_calls_total",
-        "counter",
-        "Calls to a run's expert service, by outcome (answered, failed).",
-    ),
-    (
-        "apprentice_webhook_breaker_open",
-        "gauge",
-        "1 while the circuit breaker to a run's expert service is open.",
-    ),
-    (
-        "apprentice_sessions_connected",
-        "gauge",
-        "Open StreamSteps streams.",
-    ),
-    (
-        "apprentice_policy_version",
-        "gauge",
-        "Newest published policy version.",
-    ),
-    (
-        "apprentice_iteration",
-        "gauge",
-        "Iteration being collected.",
-    ),
-    (
-        "apprentice_fit_duration_seconds",
-        "histogram",
-        "Time to refit the learner on the aggregated dataset.",
-    ),
-    (
-        "apprentice_iteration_score",
-        "gauge",
-        "Evaluation (beta = 0) of the version fit after an iteration.",
-    ),
-    (
-        "apprentice_dataset_size",
-        "gauge",
-        "Labeled steps in the aggregated dataset at the last fit.",
-    ),
-];
+impl Default for Metrics {
+    fn default() -> Self {
+        let mut r = Registry::default();
+        Self {
+            steps_ingested: register(
+                &mut r,
+                "apprentice_steps_ingested_total",
+                "Steps committed to the dataset.",
+                Family::default(),
+            ),
+            labeled_steps_ingested: register(
+                &mut r,
+                "apprentice_labeled_steps_ingested_total",
+                "Committed steps that carried an expert label.",
+                Family::default(),
+            ),
+            batches: register(
+                &mut r,
+                "apprentice_batches_total",
+                "Step batches received, by outcome.",
+                Family::default(),
+            ),
+            acks: register(
+                &mut r,
+                "apprentice_acks_total",
+                "Batch acknowledgements sent.",
+                Family::default(),
+            ),
+            labels_submitted: register(
+                &mut r,
+                "apprentice_labels_submitted_total",
+                "Expert labels submitted over the labeling API for steps that had none.",
+                Family::default(),
+            ),
+            webhook_calls: register(
+                &mut r,
+                "apprentice_webhook_calls_total",
+                "Calls to a run's expert service, by outcome (answered, failed).",
+                Family::default(),
+            ),
+            webhook_breaker_open: register(
+                &mut r,
+                "apprentice_webhook_breaker_open",
+                "1 while the circuit breaker to a run's expert service is open.",
+                Family::default(),
+            ),
+            sessions_connected: register(
+                &mut r,
+                "apprentice_sessions_connected",
+                "Open StreamSteps streams.",
+                Gauge::default(),
+            ),
+            policy_version: register(
+                &mut r,
+                "apprentice_policy_version",
+                "Newest published policy version.",
+                Family::default(),
+            ),
+            iteration: register(
+                &mut r,
+                "apprentice_iteration",
+                "Iteration being collected.",
+                Family::default(),
+            ),
+            fit_duration: register(
+                &mut r,
+                "apprentice_fit_duration_seconds",
+                "Time to refit the learner on the aggregated dataset.",
+                Family::new_with_constructor(fit_histogram as fn() -> Histogram),
+            ),
+            iteration_score: register(
+                &mut r,
+                "apprentice_iteration_score",
+                "Evaluation (beta = 0) of the newest evaluated policy version.",
+                Family::default(),
+            ),
+            dataset_size: register(
+                &mut r,
+                "apprentice_dataset_size",
+                "Labeled steps in the aggregated dataset at the last fit.",
+                Family::default(),
+            ),
+            registry: r,
+        }
+    }
+}
 
-fn run_label(run: &str) -> Labels {
-    vec![("run", run.to_string())]
+fn gauge_value(n: u64) -> i64 {
+    i64::try_from(n).unwrap_or(i64::MAX)
 }
 
 impl Metrics {
-    fn with<T>(&self, f: impl FnOnce(&mut Families) -> T) -> T {
-        let mut families = self
-            .families
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner());
-        f(&mut families)
+    pub fn batch_committed(&self, run_id: &str, steps: u64, labeled: u64) {
+        self.steps_ingested
+            .get_or_create(&run(run_id))
+            .inc_by(steps);
+        self.labeled_steps_ingested
+            .get_or_create(&run(run_id))
+            .inc_by(labeled);
+        self.batch(run_id, BatchOutcome::Committed);
+        self.acks.get_or_create(&run(run_id)).inc();
     }
 
-    fn add(&self, name: &'static str, labels: Labels, value: f64) {
-        self.with(|f| *f.counters.entry((name, labels)).or_default() += value);
+    pub fn labels_submitted(&self, run_id: &str, labels: u64) {
+        self.labels_submitted
+            .get_or_create(&run(run_id))
+            .inc_by(labels);
     }
 
-    fn set(&self, name: &'static str, labels: Labels, value: f64) {
-        self.with(|f| {
-            f.gauges.insert((name, labels), value);
-        });
+    /// `outcome` is `"answered"` or `"failed"`.
+    pub fn webhook_call(&self, run_id: &str, outcome: &'static str) {
+        if let Some(outcome) = WebhookOutcome::parse(outcome) {
+            let labels = WebhookLabels {
+                run: run_id.to_string(),
+                outcome,
+            };
+            self.webhook_calls.get_or_create(&labels).inc();
+        }
     }
 
-    pub fn batch_committed(&self, run: &str, steps: u64, labeled: u64) {
-        self.add(
-            "apprentice_steps_ingested_total",
-            run_label(run),
-            steps as f64,
-        );
-        self.add(
-            "apprentice_labeled_steps_ingested_total",
-            run_label(run),
-            labeled as f64,
-        );
-        self.batch(run, "committed");
-        self.add("apprentice_acks_total", run_label(run), 1.0);
+    pub fn webhook_breaker(&self, run_id: &str, open: bool) {
+        self.webhook_breaker_open
+            .get_or_create(&run(run_id))
+            .set(i64::from(open));
     }
 
-    pub fn labels_submitted(&self, run: &str, labels: u64) {
-        self.add(
-            "apprentice_labels_submitted_total",
-            run_label(run),
-            labels as f64,
-        );
+    pub fn batch_duplicate(&self, run_id: &str) {
+        self.batch(run_id, BatchOutcome::Duplicate);
+        self.acks.get_or_create(&run(run_id)).inc();
     }
 
-    pub fn webhook_call(&self, run: &str, outcome: &'static str) {
-        let labels = vec![("run", run.to_string()), ("outcome", outcome.to_string())];
-        self.add("apprentice_webhook_calls_total", labels, 1.0);
+    pub fn batch_rejected(&self, run_id: &str) {
+        self.batch(run_id, BatchOutcome::Rejected);
     }
 
-    pub fn webhook_breaker(&self, run: &str, open: bool) {
-        self.set(
-            "apprentice_webhook_breaker_open",
-            run_label(run),
-            f64::from(u8::from(open)),
-        );
+    fn batch(&self, run_id: &str, outcome: BatchOutcome) {
+        let labels = BatchLabels {
+            run: run_id.to_string(),
+            outcome,
+        };
+        self.batches.get_or_create(&labels).inc();
     }
 
-    pub fn batch_duplicate(&self, run: &str) {
-        self.batch(run, "duplicate");
-        self.add("apprentice_acks_total", run_label(run), 1.0);
-    }
-
-    pub fn batch_rejected(&self, run: &str) {
-        self.batch(run, "rejected");
-    }
-
-    fn batch(&self, run: &str, outcome: &'static str) {
-        let labels = vec![("run", run.to_string()), ("outcome", outcome.to_string())];
-        self.add("apprentice_batches_total", labels, 1.0);
-    }
-
+    /// `delta` is a whole number of streams (+1 opened, -1 closed).
     pub fn session_connected(&self, delta: f64) {
-        self.with(|f| {
-            *f.gauges
-                .entry(("apprentice_sessions_connected", Vec::new()))
-                .or_default() += delta
-        });
+        self.sessions_connected.inc_by(delta.round() as i64);
     }
 
-    pub fn run_progress(&self, run: &str, iteration: u32, version: u32) {
-        self.set("apprentice_iteration", run_label(run), f64::from(iteration));
-        self.set(
-            "apprentice_policy_version",
-            run_label(run),
-            f64::from(version),
-        );
+    pub fn run_progress(&self, run_id: &str, iteration: u32, version: u32) {
+        self.iteration
+            .get_or_create(&run(run_id))
+            .set(i64::from(iteration));
+        self.policy_version
+            .get_or_create(&run(run_id))
+            .set(i64::from(version));
     }
 
-    pub fn fit(&self, run: &str, seconds: f64, dataset_size: u64) {
-        self.set(
-            "apprentice_dataset_size",
-            run_label(run),
-            dataset_size as f64,
-        );
-        self.with(|f| {
-            let h = f
-                .histograms
-                .entry(("apprentice_fit_duration_seconds", run_label(run)))
-                .or_default();
-            for (bucket, bound) in h.buckets.iter_mut().zip(FIT_BUCKETS) {
-                if seconds <= bound {
-                    *bucket += 1;
-                }
-            }
-            h.count += 1;
-            h.sum += seconds;
-        });
+    pub fn fit(&self, run_id: &str, seconds: f64, dataset_size: u64) {
+        self.dataset_size
+            .get_or_create(&run(run_id))
+            .set(gauge_value(dataset_size));
+        self.fit_duration
+            .get_or_create(&run(run_id))
+            .observe(seconds);
     }
 
-    pub fn iteration_score(&self, run: &str, iteration: u32, measure: &'static str, value: f64) {
-        let labels = vec![
-            ("run", run.to_string()),
-            ("iteration", iteration.to_string()),
-            ("measure", measure.to_string()),
-        ];
-        self.set("apprentice_iteration_score", labels, value);
+    /// The evaluation of the run's newest evaluated version; `measure` is `"mean_return"`,
+    /// `"falls_per_lap"` or `"laps"`.
+    pub fn iteration_score(&self, run_id: &str, measure: &'static str, value: f64) {
+        if let Some(measure) = Measure::parse(measure) {
+            let labels = ScoreLabels {
+                run: run_id.to_string(),
+                measure,
+            };
+            self.iteration_score.get_or_create(&labels).set(value);
+        }
     }
 
-    /// Reads one counter or gauge (for tests and the benchmark).
+    /// Reads one counter or gauge (for tests and the benchmark): the sum over the samples
+    /// named `name` whose labels include `labels`.
     pub fn value(&self, name: &str, labels: &[(&str, &str)]) -> f64 {
-        self.with(|f| {
-            f.counters
-                .iter()
-                .chain(f.gauges.iter())
-                .filter(|((n, l), _)| {
-                    *n == name
-                        && labels
-                            .iter()
-                            .all(|(k, v)| l.iter().any(|(lk, lv)| lk == k && lv == v))
-                })
-                .map(|(_, v)| *v)
-                .sum()
-        })
+        samples(&self.render())
+            .into_iter()
+            .filter(|s| {
+                s.name == name
+                    && labels
+                        .iter()
+                        .all(|(k, v)| s.labels.iter().any(|(lk, lv)| lk == k && lv == v))
+            })
+            .map(|s| s.value)
+            .sum()
     }
 
-    /// The text exposition format.
+    /// The OpenMetrics text format (see [`CONTENT_TYPE`]), ending in `# EOF`.
     pub fn render(&self) -> String {
         let mut out = String::new();
-        self.with(|f| {
-            for (name, kind, help) in HELP {
-                let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
-                for ((n, labels), value) in f.counters.iter().chain(f.gauges.iter()) {
-                    if n == name {
-                        let _ = writeln!(out, "{name}{} {value}", render_labels(labels, None));
-                    }
-                }
-                for ((n, labels), h) in &f.histograms {
-                    if n != name {
-                        continue;
-                    }
-                    for (count, bound) in h.buckets.iter().zip(FIT_BUCKETS) {
-                        let le = bound.to_string();
-                        let _ = writeln!(
-                            out,
-                            "{name}_bucket{} {count}",
-                            render_labels(labels, Some(&le))
-                        );
-                    }
-                    let _ = writeln!(
-                        out,
-                        "{name}_bucket{} {}",
-                        render_labels(labels, Some("+Inf")),
-                        h.count
-                    );
-                    let _ = writeln!(out, "{name}_sum{} {}", render_labels(labels, None), h.sum);
-                    let _ = writeln!(
-                        out,
-                        "{name}_count{} {}",
-                        render_labels(labels, None),
-                        h.count
-                    );
-                }
-            }
-        });
+        if let Err(error) = prometheus_client::encoding::text::encode(&mut out, &self.registry) {
+            tracing::error!(%error, "encoding the metrics failed");
+        }
         out
     }
 }
 
-fn render_labels(labels: &Labels, le: Option<&str>) -> String {
-    let mut parts: Vec<String> = labels
-        .iter()
-        .map(|(k, v)| format!("{k}=\"{}\"", v.replace('\\', "\\\\").replace('"', "\\\"")))
-        .collect();
-    if let Some(le) = le {
-        parts.push(format!("le=\"{le}\""));
+/// One sample line of the text format.
+#[derive(Debug)]
+struct Sample {
+    name: String,
+    labels: Vec<(String, String)>,
+    value: f64,
+}
+
+/// The sample lines of `text` (comments skipped); a line it cannot read is skipped.
+fn samples(text: &str) -> Vec<Sample> {
+    text.lines()
+        .filter(|line| !line.starts_with('#') && !line.is_empty())
+        .filter_map(sample)
+        .collect()
+}
+
+fn sample(line: &str) -> Option<Sample> {
+    let name_end = line.find(['{', ' '])?;
+    let name = line[..name_end].to_string();
+    let mut rest = &line[name_end..];
+    let mut labels = Vec::new();
+    if let Some(inner) = rest.strip_prefix('{') {
+        rest = inner;
+        while !rest.starts_with('}') {
+            let (key, after) = rest.split_once("=\"")?;
+            let mut value = String::new();
+            let mut chars = after.char_indices();
+            let end = loop {
+                match chars.next()? {
+                    (i, '"') => break i,
+                    (_, '\\') => match chars.next()?.1 {
+                        'n' => value.push('\n'),
+                        c => value.push(c),
+                    },
+                    (_, c) => value.push(c),
+                }
+            };
+            labels.push((key.to_string(), value));
+            rest = &after[end + 1..];
+            rest = rest.strip_prefix(',').unwrap_or(rest);
+        }
+        rest = &rest[1..];
     }
-    if parts.is_empty() {
-        String::new()
-    } else {
-        format!("{{{}}}", parts.join(","))
-    }
+    let value = rest.split_whitespace().next()?;
+    let value = match value {
+        "+Inf" => f64::INFINITY,
+        "-Inf" => f64::NEG_INFINITY,
+        v => v.parse().ok()?,
+    };
+    Some(Sample {
+        name,
+        labels,
+        value,
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::collections::{BTreeMap, BTreeSet};
 
     #[test]
     fn renders_counters_and_histograms_in_exposition_format() {
@@ -328,45 +477,329 @@ mod tests {
         );
         assert!(text.contains("apprentice_batches_total{run=\"r1\",outcome=\"duplicate\"} 1"));
         assert!(text.contains("apprentice_acks_total{run=\"r1\"} 3"));
-        assert!(text.contains("apprentice_fit_duration_seconds_bucket{run=\"r1\",le=\"0.05\"} 1"));
-        assert!(text.contains("apprentice_fit_duration_seconds_bucket{run=\"r1\",le=\"0.01\"} 0"));
+        // prometheus-client writes `le` before the family's labels (the order is not significant).
+        assert!(text.contains("apprentice_fit_duration_seconds_bucket{le=\"0.05\",run=\"r1\"} 1"));
+        assert!(text.contains("apprentice_fit_duration_seconds_bucket{le=\"0.01\",run=\"r1\"} 0"));
         assert!(text.contains("apprentice_fit_duration_seconds_count{run=\"r1\"} 1"));
+        assert!(text.contains("# HELP apprentice_steps_ingested Steps committed to the dataset.\n"));
+        assert!(!text.contains(".."), "one full stop per help text: {text}");
+        assert!(text.ends_with("# EOF\n"), "{text}");
         assert_eq!(
             m.value("apprentice_labeled_steps_ingested_total", &[("run", "r1")]),
             256.0
         );
+        assert_eq!(m.value("apprentice_batches_total", &[("run", "r1")]), 3.0);
     }
 
-    #[test]
-    fn every_family_the_code_writes_is_rendered() {
+    /// A row of the module doc's table.
+    struct Documented {
+        name: String,
+        kind: String,
+        /// Label name to its closed set of values (empty where any value goes, e.g. `run`).
+        labels: BTreeMap<String, BTreeSet<String>>,
+    }
+
+    fn backticked(text: &str) -> Vec<String> {
+        text.split('`')
+            .skip(1)
+            .step_by(2)
+            .map(str::to_string)
+            .collect()
+    }
+
+    fn documented() -> Vec<Documented> {
+        include_str!("metrics.rs")
+            .lines()
+            .filter_map(|line| line.strip_prefix("//! | `apprentice_"))
+            .map(|row| {
+                let columns: Vec<&str> = row.split('|').collect();
+                let mut labels = BTreeMap::new();
+                let mut rest = columns[2].trim();
+                while let Some(start) = rest.find('`') {
+                    let after = &rest[start + 1..];
+                    let end = after.find('`').expect("closing backtick");
+                    let key = after[..end].to_string();
+                    rest = after[end + 1..].trim_start();
+                    let mut values = BTreeSet::new();
+                    if let Some(list) = rest.strip_prefix('(') {
+                        let close = list.find(')').expect("closing parenthesis");
+                        values.extend(backticked(&list[..close]));
+                        rest = &list[close + 1..];
+                    }
+                    labels.insert(key, values);
+                }
+                Documented {
+                    name: format!("apprentice_{}", row.split('`').next().expect("name")),
+                    kind: columns[1].trim().to_string(),
+                    labels,
+                }
+            })
+            .collect()
+    }
+
+    /// Every method once, with every closed label value.
+    fn one_of_each() -> Metrics {
         let m = Metrics::default();
         m.batch_committed("r", 1, 1);
+        m.batch_duplicate("r");
         m.batch_rejected("r");
         m.labels_submitted("r", 2);
+        m.webhook_call("r", "answered");
         m.webhook_call("r", "failed");
         m.webhook_breaker("r", true);
         m.session_connected(1.0);
         m.run_progress("r", 1, 1);
         m.fit("r", 0.1, 1);
-        m.iteration_score("r", 1, "laps", 1.0);
-        let text = m.render();
-        let families = m.with(|f| {
-            f.counters
-                .keys()
-                .chain(f.gauges.keys())
-                .chain(f.histograms.keys())
-                .map(|(name, _)| *name)
-                .collect::<Vec<_>>()
-        });
-        for name in families {
+        m.iteration_score("r", "mean_return", -13.5);
+        m.iteration_score("r", "falls_per_lap", 0.25);
+        m.iteration_score("r", "laps", 2.0);
+        m
+    }
+
+    #[test]
+    fn every_documented_metric_is_rendered_with_its_type_and_labels() {
+        let table = documented();
+        assert_eq!(table.len(), 13, "the doc table lists every metric");
+        let text = one_of_each().render();
+        let rendered = samples(&text);
+        for doc in &table {
+            let family = match doc.kind.as_str() {
+                "counter" => doc
+                    .name
+                    .strip_suffix("_total")
+                    .expect("counters end in _total"),
+                _ => doc.name.as_str(),
+            };
             assert!(
-                text.contains(&format!("# TYPE {name} ")),
-                "{name} has no HELP entry"
+                text.contains(&format!("\n# TYPE {family} {}\n", doc.kind)),
+                "{} is not typed {}: {text}",
+                doc.name,
+                doc.kind
             );
             assert!(
-                text.contains(&format!("\n{name}")),
-                "{name} is not rendered"
+                text.contains(&format!("# HELP {family} ")),
+                "{family} has no help"
+            );
+            let names: Vec<String> = match doc.kind.as_str() {
+                "histogram" => ["_bucket", "_sum", "_count"]
+                    .iter()
+                    .map(|suffix| format!("{}{suffix}", doc.name))
+                    .collect(),
+                _ => vec![doc.name.clone()],
+            };
+            let mut seen: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+            for name in &names {
+                let of_name: Vec<&Sample> = rendered.iter().filter(|s| &s.name == name).collect();
+                assert!(!of_name.is_empty(), "no {name} sample: {text}");
+                for s in of_name {
+                    let keys: BTreeSet<&str> = s
+                        .labels
+                        .iter()
+                        .map(|(k, _)| k.as_str())
+                        .filter(|k| !(name.ends_with("_bucket") && *k == "le"))
+                        .collect();
+                    let documented: BTreeSet<&str> =
+                        doc.labels.keys().map(String::as_str).collect();
+                    assert_eq!(keys, documented, "labels of {name}");
+                    for (k, v) in &s.labels {
+                        seen.entry(k.clone()).or_default().insert(v.clone());
+                    }
+                }
+            }
+            for (key, values) in &doc.labels {
+                if !values.is_empty() {
+                    assert_eq!(&seen[key], values, "values of {key} on {}", doc.name);
+                }
+            }
+        }
+        // And nothing is exported that the table does not document.
+        for line in text.lines().filter_map(|l| l.strip_prefix("# TYPE ")) {
+            let (family, kind) = line.split_once(' ').expect("name and type");
+            assert!(
+                table
+                    .iter()
+                    .any(|d| d.kind == kind
+                        && (d.name == family || d.name == format!("{family}_total"))),
+                "{family} ({kind}) is not documented"
             );
         }
+    }
+
+    #[test]
+    fn every_documented_metric_is_described_before_its_first_sample() {
+        let text = Metrics::default().render();
+        for doc in documented() {
+            let family = match doc.kind.as_str() {
+                "counter" => doc
+                    .name
+                    .strip_suffix("_total")
+                    .expect("counters end in _total"),
+                _ => doc.name.as_str(),
+            };
+            assert!(text.contains(&format!("# HELP {family} ")), "{text}");
+            assert!(
+                text.contains(&format!("# TYPE {family} {}\n", doc.kind)),
+                "{text}"
+            );
+        }
+        assert_eq!(
+            samples(&text).len(),
+            1,
+            "only the unlabelled session gauge has a sample: {text}"
+        );
+        assert!(
+            text.contains("\napprentice_sessions_connected 0\n"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn sample_values_are_read_back() {
+        let m = one_of_each();
+        assert_eq!(
+            m.value("apprentice_steps_ingested_total", &[("run", "r")]),
+            1.0
+        );
+        assert_eq!(m.value("apprentice_acks_total", &[]), 2.0);
+        assert_eq!(
+            m.value("apprentice_labels_submitted_total", &[("run", "r")]),
+            2.0
+        );
+        assert_eq!(
+            m.value(
+                "apprentice_webhook_calls_total",
+                &[("run", "r"), ("outcome", "failed")]
+            ),
+            1.0
+        );
+        assert_eq!(
+            m.value("apprentice_webhook_breaker_open", &[("run", "r")]),
+            1.0
+        );
+        m.webhook_breaker("r", false);
+        assert_eq!(
+            m.value("apprentice_webhook_breaker_open", &[("run", "r")]),
+            0.0
+        );
+        assert_eq!(m.value("apprentice_sessions_connected", &[]), 1.0);
+        m.session_connected(1.0);
+        m.session_connected(-1.0);
+        m.session_connected(-1.0);
+        assert_eq!(m.value("apprentice_sessions_connected", &[]), 0.0);
+        assert_eq!(m.value("apprentice_dataset_size", &[("run", "r")]), 1.0);
+        assert_eq!(
+            m.value(
+                "apprentice_iteration_score",
+                &[("run", "r"), ("measure", "mean_return")]
+            ),
+            -13.5
+        );
+        assert_eq!(
+            m.value("apprentice_iteration_score", &[("measure", "laps")]),
+            2.0
+        );
+    }
+
+    #[test]
+    fn fit_durations_fall_into_the_documented_buckets() {
+        let m = Metrics::default();
+        m.fit("r", 0.02, 10);
+        m.fit("r", 0.5, 20);
+        m.fit("r", 120.0, 30);
+        let text = m.render();
+        let buckets: Vec<(f64, f64)> = samples(&text)
+            .into_iter()
+            .filter(|s| s.name == "apprentice_fit_duration_seconds_bucket")
+            .map(|s| {
+                assert!(s.labels.contains(&("run".to_string(), "r".to_string())));
+                assert_eq!(s.labels.len(), 2, "{s:?}");
+                let le = &s.labels.iter().find(|(k, _)| k == "le").expect("le").1;
+                let le = if le == "+Inf" {
+                    f64::INFINITY
+                } else {
+                    le.parse().expect("a bound")
+                };
+                (le, s.value)
+            })
+            .collect();
+        let bounds: Vec<f64> = buckets.iter().map(|(le, _)| *le).collect();
+        let mut expected = FIT_BUCKETS.to_vec();
+        expected.push(f64::INFINITY);
+        assert_eq!(bounds, expected);
+        for (le, count) in buckets {
+            let want = [0.02, 0.5, 120.0].iter().filter(|&&s| s <= le).count();
+            assert_eq!(count, want as f64, "bucket le={le}");
+        }
+        assert!(text.contains("apprentice_fit_duration_seconds_bucket{le=\"0.5\",run=\"r\"} 2"));
+        assert!(text.contains("apprentice_fit_duration_seconds_bucket{le=\"+Inf\",run=\"r\"} 3"));
+        assert!(text.contains("apprentice_fit_duration_seconds_count{run=\"r\"} 3"));
+        let sum = m.value("apprentice_fit_duration_seconds_sum", &[("run", "r")]);
+        assert!((sum - 120.52).abs() < 1e-9, "{text}");
+        assert_eq!(m.value("apprentice_dataset_size", &[("run", "r")]), 30.0);
+    }
+
+    #[test]
+    fn iteration_scores_have_no_iteration_label_and_keep_the_newest() {
+        let m = Metrics::default();
+        for iteration in 0..50u32 {
+            m.run_progress("r", iteration + 1, iteration + 1);
+            m.iteration_score("r", "falls_per_lap", f64::from(iteration));
+            m.iteration_score("r", "mean_return", -f64::from(iteration));
+        }
+        let text = m.render();
+        let rendered = samples(&text);
+        assert!(
+            rendered
+                .iter()
+                .all(|s| s.labels.iter().all(|(k, _)| k != "iteration")),
+            "{text}"
+        );
+        let scores: Vec<&Sample> = rendered
+            .iter()
+            .filter(|s| s.name == "apprentice_iteration_score")
+            .collect();
+        assert_eq!(scores.len(), 2, "one series per run and measure: {text}");
+        assert!(
+            text.contains("apprentice_iteration_score{run=\"r\",measure=\"falls_per_lap\"} 49.0")
+        );
+        assert!(
+            text.contains("apprentice_iteration_score{run=\"r\",measure=\"mean_return\"} -49.0")
+        );
+        assert!(text.contains("apprentice_iteration{run=\"r\"} 50\n"));
+        assert!(text.contains("apprentice_policy_version{run=\"r\"} 50\n"));
+    }
+
+    #[test]
+    fn label_values_are_escaped_and_read_back() {
+        let m = Metrics::default();
+        m.batch_rejected("a\"b\\c");
+        let text = m.render();
+        assert!(
+            text.contains(r#"apprentice_batches_total{run="a\"b\\c",outcome="rejected"} 1"#),
+            "{text}"
+        );
+        assert_eq!(
+            m.value("apprentice_batches_total", &[("run", "a\"b\\c")]),
+            1.0
+        );
+    }
+
+    #[test]
+    fn closed_label_values_round_trip() {
+        for v in BatchOutcome::ALL {
+            assert_eq!(BatchOutcome::parse(v.as_str()), Some(*v));
+        }
+        for v in WebhookOutcome::ALL {
+            assert_eq!(WebhookOutcome::parse(v.as_str()), Some(*v));
+        }
+        for v in Measure::ALL {
+            assert_eq!(Measure::parse(v.as_str()), Some(*v));
+        }
+    }
+
+    #[test]
+    fn metrics_are_shared_across_threads() {
+        fn shared<T: Send + Sync + Default>() {}
+        shared::<Metrics>();
     }
 }

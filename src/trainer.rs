@@ -1354,13 +1354,11 @@ async fn fit_iteration(
     if let Some(e) = evaluation {
         service
             .metrics
-            .iteration_score(&run.id, state.iteration, "mean_return", e.mean_return);
+            .iteration_score(&run.id, "mean_return", e.mean_return);
         service
             .metrics
-            .iteration_score(&run.id, state.iteration, "falls_per_lap", e.falls_per_lap);
-        service
-            .metrics
-            .iteration_score(&run.id, state.iteration, "laps", e.laps);
+            .iteration_score(&run.id, "falls_per_lap", e.falls_per_lap);
+        service.metrics.iteration_score(&run.id, "laps", e.laps);
     }
     tracing::info!(
         version,

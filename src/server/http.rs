@@ -15,7 +15,7 @@
 //! | GET | `/v1/runs/{id}/queue/stats` | depth, oldest waiting request, labels per labeler |
 //! | GET | `/v1/runs/{id}/scene` | what a drawing of the run's built-in simulator needs |
 //! | GET | `/label` | the labeling page (its API calls carry the labeler's token) |
-//! | GET | `/metrics` | Prometheus text format (no token needed) |
+//! | GET | `/metrics` | Prometheus metrics, OpenMetrics text format (no token needed) |
 //! | GET | `/healthz` | 200 "ok" while serving |
 
 use std::marker::PhantomData;
@@ -380,7 +380,7 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
 
 async fn metrics(State(service): State<Arc<Service>>) -> impl IntoResponse {
     (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        [(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)],
         service.metrics.render(),
     )
 }
