@@ -191,20 +191,20 @@ async fn publish(
             best_version: best,
         })
         .await?;
-    report(service, run, state.iteration, &next, &meta);
+    report(service, run, &next, &meta);
     run.publish(PublishedPolicy { meta, policy }, next);
     Ok(learner)
 }
 
-/// The metrics and the log line of the version fit after `iteration`.
-fn report(service: &Service, run: &RunHandle, iteration: u32, next: &RunState, meta: &PolicyMeta) {
+/// The metrics and the log line of a published version.
+fn report(service: &Service, run: &RunHandle, next: &RunState, meta: &PolicyMeta) {
     let metrics = &service.metrics;
     metrics.fit(&run.id, meta.fit_seconds, meta.dataset_size);
     metrics.run_progress(&run.id, next.iteration, meta.version);
     if let Some(e) = meta.evaluation {
-        metrics.iteration_score(&run.id, iteration, "mean_return", e.mean_return);
-        metrics.iteration_score(&run.id, iteration, "falls_per_lap", e.falls_per_lap);
-        metrics.iteration_score(&run.id, iteration, "laps", e.laps);
+        metrics.iteration_score(&run.id, "mean_return", e.mean_return);
+        metrics.iteration_score(&run.id, "falls_per_lap", e.falls_per_lap);
+        metrics.iteration_score(&run.id, "laps", e.laps);
     }
     tracing::info!(
         version = meta.version,
