@@ -100,26 +100,9 @@ pub fn psdp_monte_carlo(
         let mut labels = Vec::with_capacity(pool.len());
         let mut weights = Vec::with_capacity(pool.len());
         for point in pool {
-            let mut q = Vec::with_capacity(n as usize);
-            for a in 0..n {
-                env.reset(0);
-                if env.restore(&point.simulator_state).is_err() {
-                    break;
-                }
-                let mut total = reward(&point.observation);
-                let mut transition = env.step(&Action::Discrete(a));
-                let mut t = point.t + 1;
-                while t < horizon && !transition.done {
-                    total += reward(&transition.observation);
-                    let action = current.act(&transition.observation, ActContext { t, draw: 0.0 });
-                    transition = env.step(&action);
-                    t += 1;
-                }
-                q.push(total);
-            }
-            if q.len() != n as usize {
+            let Some(q) = action_values(env, reward, point, &current, n, horizon) else {
                 continue;
-            }
+            };
             let (best, top) =
                 q.iter()
                     .enumerate()
@@ -144,29 +127,14 @@ pub fn psdp_monte_carlo(
         if observations.is_empty() {
             continue;
         }
-        let mut phis = DMatrix::zeros(observations.len(), map.dim());
-        let mut phi = vec![0.0; map.dim()];
-        for (i, o) in observations.iter().enumerate() {
-            map.apply_into(o, &mut phi);
-            for (j, v) in phi.iter().enumerate() {
-                phis[(i, j)] = *v;
-            }
-        }
-        let warm = match &parts[block] {
-            Part::Linear(p) if p.weights.shape() == (n as usize, map.dim()) => {
-                Some(p.weights.clone())
-            }
-            _ => None,
-        };
-        let w = fit_logistic(
-            &phis,
+        parts[block] = fit_block(
+            &map,
+            &space,
+            &observations,
             &labels,
-            n as usize,
-            Some(&weights),
-            &LogisticConfig::default(),
-            warm.as_ref(),
+            &weights,
+            &parts[block],
         )?;
-        parts[block] = Part::Linear(LinearPolicy::new(map.clone(), w, space.clone())?);
     }
     Ok(Policy::new(
         Structure::PerTimestep { steps_per_part: k },
@@ -174,6 +142,73 @@ pub fn psdp_monte_carlo(
         space,
         None,
     )?)
+}
+
+/// Q̂(s, a) for every action a at a reset point: the learned reward of taking a there and
+/// then following `current` to the horizon, one rollout each. `None` when the simulator
+/// cannot be restored to the point.
+fn action_values(
+    env: &mut dyn Env,
+    reward: &dyn Fn(&[f32]) -> f64,
+    point: &ResetPoint,
+    current: &Policy,
+    n: u32,
+    horizon: u32,
+) -> Option<Vec<f64>> {
+    let mut q = Vec::with_capacity(n as usize);
+    for a in 0..n {
+        env.reset(0);
+        env.restore(&point.simulator_state).ok()?;
+        let mut total = reward(&point.observation);
+        let mut transition = env.step(&Action::Discrete(a));
+        let mut t = point.t + 1;
+        while t < horizon && !transition.done {
+            total += reward(&transition.observation);
+            let action = current.act(&transition.observation, ActContext { t, draw: 0.0 });
+            transition = env.step(&action);
+            t += 1;
+        }
+        q.push(total);
+    }
+    Some(q)
+}
+
+/// One block's policy: weighted logistic regression of the best action at each state, each
+/// state weighted by its value gap max_a Q̂ − min_a Q̂, warm-started from the block's part.
+fn fit_block(
+    map: &FeatureMap,
+    space: &ActionSpace,
+    observations: &[Vec<f32>],
+    labels: &[u32],
+    weights: &[f64],
+    previous: &Part,
+) -> anyhow::Result<Part> {
+    let n = space.outputs();
+    let mut phis = DMatrix::zeros(observations.len(), map.dim());
+    let mut phi = vec![0.0; map.dim()];
+    for (i, o) in observations.iter().enumerate() {
+        map.apply_into(o, &mut phi);
+        for (j, v) in phi.iter().enumerate() {
+            phis[(i, j)] = *v;
+        }
+    }
+    let warm = match previous {
+        Part::Linear(p) if p.weights.shape() == (n, map.dim()) => Some(p.weights.clone()),
+        _ => None,
+    };
+    let w = fit_logistic(
+        &phis,
+        labels,
+        n,
+        Some(weights),
+        &LogisticConfig::default(),
+        warm.as_ref(),
+    )?;
+    Ok(Part::Linear(LinearPolicy::new(
+        map.clone(),
+        w,
+        space.clone(),
+    )?))
 }
 
 #[cfg(test)]

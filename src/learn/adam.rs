@@ -345,7 +345,7 @@ pub fn loss_and_gradient(
     outputs: &DMatrix<f32>,
     targets: &Targets,
 ) -> Result<(f32, DMatrix<f32>), NnError> {
-    let (batch, classes) = outputs.shape();
+    let batch = outputs.nrows();
     if batch == 0 {
         return Err(NnError::Empty("minibatch"));
     }
@@ -360,90 +360,103 @@ pub fn loss_and_gradient(
         return Err(NnError::NonFinite("network output"));
     }
     match *targets {
-        Targets::Continuous(y) => {
-            if y.ncols() != classes {
-                return Err(NnError::ShapeMismatch {
-                    what: "columns of the continuous targets (one per network output)",
-                    expected: classes,
-                    found: y.ncols(),
-                });
-            }
-            if !y.iter().all(|x| x.is_finite()) {
-                return Err(NnError::NonFinite("continuous targets"));
-            }
-            let inv_batch = 1.0 / batch as f32;
-            let mut sum = 0.0f64;
-            let mut grad = outputs - y;
-            for g in grad.iter_mut() {
-                sum += f64::from(*g) * f64::from(*g);
-                *g *= inv_batch;
-            }
-            Ok(((0.5 * sum / batch as f64) as f32, grad))
-        }
+        Targets::Continuous(y) => squared_error(outputs, y),
         Targets::Classes {
             labels,
             class_weights,
-        } => {
-            if let Some(w) = class_weights {
-                if w.len() != classes {
-                    return Err(NnError::ShapeMismatch {
-                        what: "number of class weights (one per network output)",
-                        expected: classes,
-                        found: w.len(),
-                    });
-                }
-                if let Some((class, &value)) = w
-                    .iter()
-                    .enumerate()
-                    .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
-                {
-                    return Err(NnError::InvalidClassWeight { class, value });
-                }
-            }
-            if let Some((sample, &label)) = labels
-                .iter()
-                .enumerate()
-                .find(|(_, &l)| l as usize >= classes)
-            {
-                return Err(NnError::LabelOutOfRange {
-                    sample,
-                    label,
-                    classes,
-                });
-            }
-            let weight_of = |label: u32| class_weights.map_or(1.0, |w| w[label as usize]);
-            let total: f64 = labels.iter().map(|&l| f64::from(weight_of(l))).sum();
-            let mut grad = DMatrix::zeros(batch, classes);
-            if total <= 0.0 {
-                return Ok((0.0, grad));
-            }
-            let mut loss = 0.0f64;
-            let mut row = vec![0.0f32; classes];
-            for (b, &label) in labels.iter().enumerate() {
-                let w = weight_of(label);
-                if w == 0.0 {
-                    continue;
-                }
-                for (j, r) in row.iter_mut().enumerate() {
-                    *r = outputs[(b, j)];
-                }
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let mut sum = 0.0f32;
-                for r in row.iter_mut() {
-                    *r = (*r - max).exp();
-                    sum += *r;
-                }
-                let log_sum = sum.ln() + max;
-                loss += f64::from(w) * f64::from(log_sum - outputs[(b, label as usize)]);
-                let scale = (f64::from(w) / total) as f32;
-                for (j, r) in row.iter().enumerate() {
-                    let indicator = if j == label as usize { 1.0 } else { 0.0 };
-                    grad[(b, j)] = scale * (r / sum - indicator);
-                }
-            }
-            Ok(((loss / total) as f32, grad))
+        } => cross_entropy(outputs, labels, class_weights),
+    }
+}
+
+/// ½ mean ‖z_b − y_b‖² and its gradient (z − y)/B.
+fn squared_error(outputs: &DMatrix<f32>, y: &DMatrix<f32>) -> Result<(f32, DMatrix<f32>), NnError> {
+    let (batch, classes) = outputs.shape();
+    if y.ncols() != classes {
+        return Err(NnError::ShapeMismatch {
+            what: "columns of the continuous targets (one per network output)",
+            expected: classes,
+            found: y.ncols(),
+        });
+    }
+    if !y.iter().all(|x| x.is_finite()) {
+        return Err(NnError::NonFinite("continuous targets"));
+    }
+    let inv_batch = 1.0 / batch as f32;
+    let mut sum = 0.0f64;
+    let mut grad = outputs - y;
+    for g in grad.iter_mut() {
+        sum += f64::from(*g) * f64::from(*g);
+        *g *= inv_batch;
+    }
+    Ok(((0.5 * sum / batch as f64) as f32, grad))
+}
+
+/// The class-weighted softmax cross-entropy and its gradient w_b (p_b − e_{l_b}) / Σ w,
+/// computed stably (the row maximum subtracted first).
+fn cross_entropy(
+    outputs: &DMatrix<f32>,
+    labels: &[u32],
+    class_weights: Option<&[f32]>,
+) -> Result<(f32, DMatrix<f32>), NnError> {
+    let (batch, classes) = outputs.shape();
+    if let Some(w) = class_weights {
+        if w.len() != classes {
+            return Err(NnError::ShapeMismatch {
+                what: "number of class weights (one per network output)",
+                expected: classes,
+                found: w.len(),
+            });
+        }
+        if let Some((class, &value)) = w
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+        {
+            return Err(NnError::InvalidClassWeight { class, value });
         }
     }
+    if let Some((sample, &label)) = labels
+        .iter()
+        .enumerate()
+        .find(|(_, &l)| l as usize >= classes)
+    {
+        return Err(NnError::LabelOutOfRange {
+            sample,
+            label,
+            classes,
+        });
+    }
+    let weight_of = |label: u32| class_weights.map_or(1.0, |w| w[label as usize]);
+    let total: f64 = labels.iter().map(|&l| f64::from(weight_of(l))).sum();
+    let mut grad = DMatrix::zeros(batch, classes);
+    if total <= 0.0 {
+        return Ok((0.0, grad));
+    }
+    let mut loss = 0.0f64;
+    let mut row = vec![0.0f32; classes];
+    for (b, &label) in labels.iter().enumerate() {
+        let w = weight_of(label);
+        if w == 0.0 {
+            continue;
+        }
+        for (j, r) in row.iter_mut().enumerate() {
+            *r = outputs[(b, j)];
+        }
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0f32;
+        for r in row.iter_mut() {
+            *r = (*r - max).exp();
+            sum += *r;
+        }
+        let log_sum = sum.ln() + max;
+        loss += f64::from(w) * f64::from(log_sum - outputs[(b, label as usize)]);
+        let scale = (f64::from(w) / total) as f32;
+        for (j, r) in row.iter().enumerate() {
+            let indicator = if j == label as usize { 1.0 } else { 0.0 };
+            grad[(b, j)] = scale * (r / sum - indicator);
+        }
+    }
+    Ok(((loss / total) as f32, grad))
 }
 
 /// Class weights inversely proportional to class frequency: w_c = N / (C·n_c), where n_c is the

@@ -104,7 +104,26 @@ pub fn fit_logistic(
     warm_start: Option<&DMatrix<f64>>,
 ) -> Result<DMatrix<f64>, LearnError> {
     config.validate().map_err(LearnError::InvalidConfig)?;
-    let (n, d) = phis.shape();
+    let normalized_weights = checked_weights(phis, labels, classes, weights)?;
+    let start = starting_point(warm_start, classes, phis.ncols())?;
+    let objective = Objective {
+        phis,
+        labels,
+        normalized_weights,
+        l2: config.l2,
+    };
+    Ok(lbfgs(&objective, start, config))
+}
+
+/// The sample weights wᵢ / Σⱼ wⱼ, once the data is known to fit: one finite feature row and
+/// one label below `classes` per sample, weights finite, not negative and not all zero.
+fn checked_weights(
+    phis: &DMatrix<f64>,
+    labels: &[u32],
+    classes: usize,
+    weights: Option<&[f64]>,
+) -> Result<Vec<f64>, LearnError> {
+    let n = phis.nrows();
     if classes == 0 {
         return Err(LearnError::InvalidConfig(
             "logistic regression needs at least 1 class, got 0".into(),
@@ -158,35 +177,41 @@ pub fn fit_logistic(
     if !phis.iter().all(|v| v.is_finite()) {
         return Err(LearnError::NonFinite("the feature matrix"));
     }
-    let mut w = match warm_start {
-        None => DMatrix::zeros(classes, d),
-        Some(start) => {
-            if start.nrows() != classes {
-                return Err(LearnError::ShapeMismatch {
-                    what: "warm start rows (one per class)",
-                    expected: classes,
-                    found: start.nrows(),
-                });
-            }
-            if start.ncols() != d {
-                return Err(LearnError::ShapeMismatch {
-                    what: "warm start columns (feature dimension)",
-                    expected: d,
-                    found: start.ncols(),
-                });
-            }
-            if !start.iter().all(|v| v.is_finite()) {
-                return Err(LearnError::NonFinite("the warm start"));
-            }
-            start.clone()
-        }
+    Ok(raw_weights.iter().map(|x| x / total).collect())
+}
+
+/// The weights L-BFGS starts from: the warm start when its shape fits, else zeros.
+fn starting_point(
+    warm_start: Option<&DMatrix<f64>>,
+    classes: usize,
+    d: usize,
+) -> Result<DMatrix<f64>, LearnError> {
+    let Some(start) = warm_start else {
+        return Ok(DMatrix::zeros(classes, d));
     };
-    let objective = Objective {
-        phis,
-        labels,
-        normalized_weights: raw_weights.iter().map(|x| x / total).collect(),
-        l2: config.l2,
-    };
+    if start.nrows() != classes {
+        return Err(LearnError::ShapeMismatch {
+            what: "warm start rows (one per class)",
+            expected: classes,
+            found: start.nrows(),
+        });
+    }
+    if start.ncols() != d {
+        return Err(LearnError::ShapeMismatch {
+            what: "warm start columns (feature dimension)",
+            expected: d,
+            found: start.ncols(),
+        });
+    }
+    if !start.iter().all(|v| v.is_finite()) {
+        return Err(LearnError::NonFinite("the warm start"));
+    }
+    Ok(start.clone())
+}
+
+/// L-BFGS from `w`: at most `config.epochs` iterations, each a two-loop direction and a
+/// backtracking Armijo line search, stopping on the gradient or relative-decrease tolerance.
+fn lbfgs(objective: &Objective<'_>, mut w: DMatrix<f64>, config: &LogisticConfig) -> DMatrix<f64> {
     let (mut f, mut g) = objective.evaluate(&w);
     // (s, y, 1/⟨s, y⟩) of the most recent accepted steps, oldest first.
     let mut history: VecDeque<(DMatrix<f64>, DMatrix<f64>, f64)> = VecDeque::with_capacity(MEMORY);
@@ -202,22 +227,14 @@ pub fn fit_logistic(
             direction = -&g;
             slope = -g.norm_squared();
         }
-        let mut step = if history.is_empty() {
+        let first_step = if history.is_empty() {
             config.learning_rate
         } else {
             1.0
         };
-        let mut accepted = None;
-        for _ in 0..MAX_BACKTRACKS {
-            let candidate = &w + &direction * step;
-            let (fc, gc) = objective.evaluate(&candidate);
-            if fc.is_finite() && fc <= f + ARMIJO * step * slope {
-                accepted = Some((candidate, fc, gc));
-                break;
-            }
-            step *= 0.5;
-        }
-        let Some((candidate, fc, gc)) = accepted else {
+        let Some((candidate, fc, gc)) =
+            line_search(objective, &w, f, &direction, slope, first_step)
+        else {
             break; // No step lowers the objective measurably: numerically at the optimum.
         };
         let s = &candidate - &w;
@@ -237,7 +254,28 @@ pub fn fit_logistic(
             break;
         }
     }
-    Ok(w)
+    w
+}
+
+/// Backtracking along `direction` from `step`, halving until the Armijo condition
+/// f(W + tD) ≤ f(W) + c·t·⟨D, ∇f⟩ holds; the accepted point with its value and gradient.
+fn line_search(
+    objective: &Objective<'_>,
+    w: &DMatrix<f64>,
+    f: f64,
+    direction: &DMatrix<f64>,
+    slope: f64,
+    mut step: f64,
+) -> Option<(DMatrix<f64>, f64, DMatrix<f64>)> {
+    for _ in 0..MAX_BACKTRACKS {
+        let candidate = w + direction * step;
+        let (fc, gc) = objective.evaluate(&candidate);
+        if fc.is_finite() && fc <= f + ARMIJO * step * slope {
+            return Some((candidate, fc, gc));
+        }
+        step *= 0.5;
+    }
+    None
 }
 
 /// target += a · x, element by element (nalgebra's `axpy` is for vectors only).

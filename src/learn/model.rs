@@ -215,92 +215,9 @@ impl Policy {
         action_space: ActionSpace,
         expert_noise: Option<ExpertNoise>,
     ) -> Result<Self, LearnError> {
-        let Some(first) = parts.first() else {
-            return Err(LearnError::InvalidConfig(
-                "a policy needs at least one part".into(),
-            ));
-        };
-        for part in &parts {
-            if part.input_dim() != first.input_dim() {
-                return Err(LearnError::ShapeMismatch {
-                    what: "part input dimension",
-                    expected: first.input_dim(),
-                    found: part.input_dim(),
-                });
-            }
-            if part.outputs() != action_space.outputs() {
-                return Err(LearnError::ShapeMismatch {
-                    what: "part outputs (one per action output)",
-                    expected: action_space.outputs(),
-                    found: part.outputs(),
-                });
-            }
-            if let Part::Beta(beta) = part {
-                let same_box = matches!(&action_space, ActionSpace::Continuous { low, high }
-                    if low.as_slice() == beta.low() && high.as_slice() == beta.high());
-                if !same_box {
-                    return Err(LearnError::InvalidConfig(
-                        "a Beta part needs a continuous action space with the part's bounds".into(),
-                    ));
-                }
-            }
-        }
-        match &structure {
-            Structure::Single if parts.len() != 1 => {
-                return Err(LearnError::InvalidConfig(format!(
-                    "a single policy has exactly one part, not {}",
-                    parts.len()
-                )))
-            }
-            Structure::Mixture { weights } => {
-                if weights.len() != parts.len() {
-                    return Err(LearnError::ShapeMismatch {
-                        what: "mixture weights (one per part)",
-                        expected: parts.len(),
-                        found: weights.len(),
-                    });
-                }
-                let total: f64 = weights.iter().sum();
-                if weights.iter().any(|w| !w.is_finite() || *w < 0.0) || (total - 1.0).abs() > 1e-6
-                {
-                    return Err(LearnError::InvalidConfig(format!(
-                        "mixture weights must be non-negative and sum to 1 (they sum to {total})"
-                    )));
-                }
-            }
-            Structure::PerTimestep { steps_per_part: 0 } => {
-                return Err(LearnError::InvalidConfig(
-                    "steps_per_part must be at least 1".into(),
-                ))
-            }
-            _ => {}
-        }
-        match (&expert_noise, &action_space) {
-            (Some(ExpertNoise::Gaussian { covariance }), ActionSpace::Continuous { low, .. })
-                if covariance.len() != low.len() * low.len()
-                    || covariance.iter().any(|v| !v.is_finite()) =>
-            {
-                return Err(LearnError::ShapeMismatch {
-                    what: "expert noise covariance (k x k finite values)",
-                    expected: low.len() * low.len(),
-                    found: covariance.len(),
-                })
-            }
-            (Some(ExpertNoise::Gaussian { .. }), ActionSpace::Discrete { .. })
-            | (Some(ExpertNoise::RandomAction { .. }), ActionSpace::Continuous { .. }) => {
-                return Err(LearnError::InvalidConfig(
-                    "the expert noise does not match the action space".into(),
-                ))
-            }
-            (Some(ExpertNoise::RandomAction { probability }), _)
-                if !(0.0..=1.0).contains(probability) =>
-            {
-                return Err(LearnError::InvalidConfig(format!(
-                    "a random-action probability of {probability} is not in [0, 1]"
-                )))
-            }
-            _ => {}
-        }
+        check_parts(&parts, &action_space)?;
+        check_structure(&structure, parts.len())?;
+        check_noise(expert_noise.as_ref(), &action_space)?;
         Ok(Policy {
             structure,
             parts,
@@ -443,6 +360,111 @@ impl Policy {
             })
             .sum()
     }
+}
+
+/// Every part reads the same input and gives one output per action output; a Beta part
+/// draws inside the action space's box.
+fn check_parts(parts: &[Part], action_space: &ActionSpace) -> Result<(), LearnError> {
+    let Some(first) = parts.first() else {
+        return Err(LearnError::InvalidConfig(
+            "a policy needs at least one part".into(),
+        ));
+    };
+    for part in parts {
+        if part.input_dim() != first.input_dim() {
+            return Err(LearnError::ShapeMismatch {
+                what: "part input dimension",
+                expected: first.input_dim(),
+                found: part.input_dim(),
+            });
+        }
+        if part.outputs() != action_space.outputs() {
+            return Err(LearnError::ShapeMismatch {
+                what: "part outputs (one per action output)",
+                expected: action_space.outputs(),
+                found: part.outputs(),
+            });
+        }
+        if let Part::Beta(beta) = part {
+            let same_box = matches!(&action_space, ActionSpace::Continuous { low, high }
+                if low.as_slice() == beta.low() && high.as_slice() == beta.high());
+            if !same_box {
+                return Err(LearnError::InvalidConfig(
+                    "a Beta part needs a continuous action space with the part's bounds".into(),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A single policy has one part, a mixture one weight per part summing to 1, and a
+/// per-timestep policy blocks of at least one step.
+fn check_structure(structure: &Structure, parts: usize) -> Result<(), LearnError> {
+    match &structure {
+        Structure::Single if parts != 1 => {
+            return Err(LearnError::InvalidConfig(format!(
+                "a single policy has exactly one part, not {}",
+                parts
+            )))
+        }
+        Structure::Mixture { weights } => {
+            if weights.len() != parts {
+                return Err(LearnError::ShapeMismatch {
+                    what: "mixture weights (one per part)",
+                    expected: parts,
+                    found: weights.len(),
+                });
+            }
+            let total: f64 = weights.iter().sum();
+            if weights.iter().any(|w| !w.is_finite() || *w < 0.0) || (total - 1.0).abs() > 1e-6 {
+                return Err(LearnError::InvalidConfig(format!(
+                    "mixture weights must be non-negative and sum to 1 (they sum to {total})"
+                )));
+            }
+        }
+        Structure::PerTimestep { steps_per_part: 0 } => {
+            return Err(LearnError::InvalidConfig(
+                "steps_per_part must be at least 1".into(),
+            ))
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// DART's noise fits the action space: a k × k finite covariance, or a probability.
+fn check_noise(
+    expert_noise: Option<&ExpertNoise>,
+    action_space: &ActionSpace,
+) -> Result<(), LearnError> {
+    match (expert_noise, action_space) {
+        (Some(ExpertNoise::Gaussian { covariance }), ActionSpace::Continuous { low, .. })
+            if covariance.len() != low.len() * low.len()
+                || covariance.iter().any(|v| !v.is_finite()) =>
+        {
+            return Err(LearnError::ShapeMismatch {
+                what: "expert noise covariance (k x k finite values)",
+                expected: low.len() * low.len(),
+                found: covariance.len(),
+            })
+        }
+        (Some(ExpertNoise::Gaussian { .. }), ActionSpace::Discrete { .. })
+        | (Some(ExpertNoise::RandomAction { .. }), ActionSpace::Continuous { .. }) => {
+            return Err(LearnError::InvalidConfig(
+                "the expert noise does not match the action space".into(),
+            ))
+        }
+        (Some(ExpertNoise::RandomAction { probability }), _)
+            if !(0.0..=1.0).contains(probability) =>
+        {
+            return Err(LearnError::InvalidConfig(format!(
+                "a random-action probability of {probability} is not in [0, 1]"
+            )))
+        }
+        _ => {}
+    }
+    Ok(())
 }
 
 #[cfg(test)]

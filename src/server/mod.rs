@@ -123,25 +123,7 @@ pub async fn start_with_clock(
     shutdown: CancellationToken,
     clock: Arc<dyn Clock>,
 ) -> anyhow::Result<RunningServer> {
-    let store = Store::open(&options.data_dir, options.durability).await?;
-    tracing::info!(database = %store.path().display(), "opened the dataset");
-    let metrics = Arc::new(Metrics::default());
-    if options.tokens.is_empty() {
-        tracing::warn!(
-            "no access tokens configured: anyone who reaches the ports may use every API"
-        );
-    }
-    let service = Service::start(ServiceParts {
-        store,
-        metrics,
-        max_batch_steps: options.max_batch_steps,
-        shutdown: shutdown.clone(),
-        clock,
-        tokens: options.tokens.clone(),
-        tasks: RUN_TASKS,
-    })
-    .await?;
-
+    let service = start_core(&options, &shutdown, clock).await?;
     let grpc_listener = TcpListener::bind(options.grpc_addr)
         .await
         .with_context(|| format!("binding the gRPC address {}", options.grpc_addr))?;
@@ -151,29 +133,91 @@ pub async fn start_with_clock(
     let grpc_addr = grpc_listener.local_addr()?;
     let http_addr = http_listener.local_addr()?;
 
-    let grpc = grpc::Grpc::new(service.clone());
-    let (health_reporter, health_service) = tonic_health::server::health_reporter();
-    health_reporter
-        .set_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
-        .await;
-    health_reporter
-        .set_serving::<pb::runs_server::RunsServer<grpc::Grpc>>()
-        .await;
-    health_reporter
-        .set_serving::<pb::policies_server::PoliciesServer<grpc::Grpc>>()
-        .await;
-    health_reporter
-        .set_serving::<pb::rewards_server::RewardsServer<grpc::Grpc>>()
-        .await;
+    let (health, health_service) = tonic_health::server::health_reporter();
+    mark_serving(&health).await;
+    let grpc_server = grpc_routes(service.clone(), health_service)?.serve_with_incoming_shutdown(
+        TcpListenerStream::new(grpc_listener),
+        shutdown.clone().cancelled_owned(),
+    );
+    let http_server = axum::serve(http_listener, http::router(service.clone()))
+        .with_graceful_shutdown(shutdown.clone().cancelled_owned());
+    tracing::info!(%grpc_addr, %http_addr, "serving");
+    if options.announce {
+        // One plain line on stdout for scripts and supervisors that start us on port 0.
+        println!("apprentice listening: grpc={grpc_addr} http={http_addr}");
+    }
+    let servers = async {
+        let (grpc, http) = tokio::join!(grpc_server, async { http_server.await });
+        grpc.context("the gRPC server failed")?;
+        http.context("the HTTP server failed")
+    };
+    let handle = tokio::spawn(serve_then_drain(
+        service.clone(),
+        shutdown.clone(),
+        servers,
+        health,
+    ));
+    Ok(RunningServer {
+        grpc_addr,
+        http_addr,
+        service,
+        shutdown,
+        handle,
+    })
+}
+
+/// Opens the store and starts the core with every run's background tasks.
+async fn start_core(
+    options: &ServeOptions,
+    shutdown: &CancellationToken,
+    clock: Arc<dyn Clock>,
+) -> anyhow::Result<Arc<Service>> {
+    let store = Store::open(&options.data_dir, options.durability).await?;
+    tracing::info!(database = %store.path().display(), "opened the dataset");
+    if options.tokens.is_empty() {
+        tracing::warn!(
+            "no access tokens configured: anyone who reaches the ports may use every API"
+        );
+    }
+    Service::start(ServiceParts {
+        store,
+        metrics: Arc::new(Metrics::default()),
+        max_batch_steps: options.max_batch_steps,
+        shutdown: shutdown.clone(),
+        clock,
+        tokens: options.tokens.clone(),
+        tasks: RUN_TASKS,
+    })
+    .await
+}
+
+/// Marks the four services serving in `grpc.health.v1`.
+async fn mark_serving(health: &tonic_health::server::HealthReporter) {
+    use pb::{policies_server::PoliciesServer, rewards_server::RewardsServer};
+    use pb::{rollouts_server::RolloutsServer, runs_server::RunsServer};
+    health.set_serving::<RolloutsServer<grpc::Grpc>>().await;
+    health.set_serving::<RunsServer<grpc::Grpc>>().await;
+    health.set_serving::<PoliciesServer<grpc::Grpc>>().await;
+    health.set_serving::<RewardsServer<grpc::Grpc>>().await;
+}
+
+/// The gRPC services: health, reflection, and the four of `proto/apprentice/v1`, each with
+/// the message limit of [`MAX_MESSAGE_BYTES`].
+fn grpc_routes(
+    service: Arc<Service>,
+    health: tonic_health::pb::health_server::HealthServer<
+        impl tonic_health::pb::health_server::Health,
+    >,
+) -> anyhow::Result<tonic::transport::server::Router> {
+    let grpc = grpc::Grpc::new(service);
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .context("building gRPC reflection")?;
-
-    let grpc_server = tonic::transport::Server::builder()
+    Ok(tonic::transport::Server::builder()
         .tcp_nodelay(true)
-        .add_service(health_service)
+        .add_service(health)
         .add_service(reflection)
         .add_service(
             pb::runs_server::RunsServer::new(grpc.clone())
@@ -194,60 +238,42 @@ pub async fn start_with_clock(
             pb::rewards_server::RewardsServer::new(grpc)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
-        .serve_with_incoming_shutdown(
-            TcpListenerStream::new(grpc_listener),
-            shutdown.clone().cancelled_owned(),
-        );
-    let http_server = axum::serve(http_listener, http::router(service.clone()))
-        .with_graceful_shutdown(shutdown.clone().cancelled_owned());
-    tracing::info!(%grpc_addr, %http_addr, "serving");
-    if options.announce {
-        // One plain line on stdout for scripts and supervisors that start us on port 0.
-        println!("apprentice listening: grpc={grpc_addr} http={http_addr}");
-    }
+        ))
+}
 
-    let drain = service.clone();
-    let stop = shutdown.clone();
-    let handle = tokio::spawn(async move {
-        let shutdown = stop;
-        let servers = async { tokio::join!(grpc_server, async { http_server.await }) };
-        tokio::pin!(servers);
-        // Clients get CONNECTION_GRACE after the shutdown signal to finish their calls; a
-        // client that holds its connection open longer does not hold up the exit.
-        let grace = async {
-            shutdown.cancelled().await;
-            tokio::time::sleep(CONNECTION_GRACE).await;
-        };
-        tokio::select! {
-            (grpc_result, http_result) = &mut servers => {
-                grpc_result.context("the gRPC server failed")?;
-                http_result.context("the HTTP server failed")?;
-            }
-            _ = grace => {
-                tracing::warn!("connections still open {CONNECTION_GRACE:?} after the shutdown signal; closing them");
-            }
+/// Serves until shutdown, then drains: clients get [`CONNECTION_GRACE`] after the signal to
+/// finish their calls (one that holds its connection open longer does not hold up the exit),
+/// background fits [`DRAIN_TIMEOUT`] to finish, and the database is closed.
+async fn serve_then_drain(
+    service: Arc<Service>,
+    shutdown: CancellationToken,
+    servers: impl std::future::Future<Output = anyhow::Result<()>>,
+    health: tonic_health::server::HealthReporter,
+) -> anyhow::Result<()> {
+    tokio::pin!(servers);
+    let grace = async {
+        shutdown.cancelled().await;
+        tokio::time::sleep(CONNECTION_GRACE).await;
+    };
+    tokio::select! {
+        result = &mut servers => result?,
+        _ = grace => {
+            tracing::warn!("connections still open {CONNECTION_GRACE:?} after the shutdown signal; closing them");
         }
-        health_reporter
-            .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
-            .await;
-        let tasks = drain.supervisor.tracker();
-        tasks.close();
-        if tokio::time::timeout(DRAIN_TIMEOUT, tasks.wait())
-            .await
-            .is_err()
-        {
-            tracing::warn!("background fits did not finish within {DRAIN_TIMEOUT:?}; their iterations will refit at the next start");
-        }
-        drain.store.close().await;
-        tracing::info!("stopped");
-        Ok(())
-    });
-    Ok(RunningServer {
-        grpc_addr,
-        http_addr,
-        service,
-        shutdown,
-        handle,
-    })
+    }
+    // Workers that check health stop opening streams here.
+    health
+        .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
+        .await;
+    let tasks = service.supervisor.tracker();
+    tasks.close();
+    if tokio::time::timeout(DRAIN_TIMEOUT, tasks.wait())
+        .await
+        .is_err()
+    {
+        tracing::warn!("background fits did not finish within {DRAIN_TIMEOUT:?}; their iterations will refit at the next start");
+    }
+    service.store.close().await;
+    tracing::info!("stopped");
+    Ok(())
 }

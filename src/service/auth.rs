@@ -8,11 +8,13 @@
 //!
 //! Tokens come from the config file (`tokens = ["admin:…", "worker:…"]`) or the environment
 //! (`APPRENTICE_TOKENS="admin:…,worker:…"`), never from the command line, where other users of
-//! the machine could read them. They are compared in constant time and never logged. With no
+//! the machine could read them. They are compared in constant time (`subtle`) and never logged. With no
 //! token configured the server is open, and says so at start. Health checks, reflection,
 //! `/healthz` and `/metrics` need no token.
 
 use std::fmt;
+
+use subtle::ConstantTimeEq;
 
 use crate::domain::ApiError;
 
@@ -85,14 +87,6 @@ impl fmt::Debug for Tokens {
     }
 }
 
-/// Equal in time that depends only on the lengths, not on where the bytes differ.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
-    }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
 impl Tokens {
     /// Parses `role:token` entries. Tokens must be at least 16 characters.
     pub fn parse<'a>(entries: impl IntoIterator<Item = &'a str>) -> Result<Tokens, String> {
@@ -160,7 +154,7 @@ impl Tokens {
         // Every entry is compared, so the time taken does not tell which one matched.
         let mut role = None;
         for (token, r) in &self.entries {
-            if constant_time_eq(token, presented) {
+            if bool::from(token.as_slice().ct_eq(presented)) {
                 role = Some(*r);
             }
         }
