@@ -3,8 +3,13 @@
 //!
 //! A request's *effective* state counts an expired lease as no lease: a request leased until
 //! a time already past is offered again as if it were pending. Nothing needs to sweep.
+//!
+//! A lease and a submission are each one transaction on the single writer, the trainer's read
+//! one transaction on a reader; the free functions below are their steps and take that
+//! transaction's connection.
 
-use sqlx::{QueryBuilder, Row};
+use sqlx::sqlite::SqliteRow;
+use sqlx::{QueryBuilder, Row, SqliteConnection};
 
 use super::{Store, StoreError};
 use crate::domain::{ActionSpace, QueueOrder};
@@ -150,82 +155,15 @@ impl Store {
         run_key: i64,
         lease: &NewLease<'_>,
     ) -> Result<Vec<LeasedRequest>, StoreError> {
-        let NewLease {
-            lease_id,
-            labeler,
-            max,
-            now_ms,
-            expires_at_ms,
-            order,
-            budget_per_iteration,
-        } = *lease;
-        let order_by = match order {
+        let order_by = match lease.order {
             QueueOrder::OldestFirst => "step_id",
             QueueOrder::MostUncertainFirst => "uncertainty IS NULL, uncertainty DESC, step_id",
         };
         let mut tx = self.writer.begin().await?;
-        let sql = format!(
-            "UPDATE label_requests SET state = 'leased', lease_id = ?, leased_by = ?, lease_expires_at_ms = ?
-             WHERE step_id IN (SELECT step_id FROM label_requests WHERE run_key = ? AND {AVAILABLE}
-                               ORDER BY {order_by} LIMIT ?)"
-        );
-        match budget_per_iteration {
-            None => {
-                sqlx::query(&sql)
-                    .bind(lease_id)
-                    .bind(labeler)
-                    .bind(expires_at_ms)
-                    .bind(run_key)
-                    .bind(now_ms)
-                    .bind(max)
-                    .execute(&mut *tx)
-                    .await?;
-            }
-            Some(budget) => {
-                let chosen = within_budget(&mut tx, run_key, now_ms, max, budget, order_by).await?;
-                if !chosen.is_empty() {
-                    let mut update = QueryBuilder::new(
-                        "UPDATE label_requests SET state = 'leased', lease_id = ",
-                    );
-                    update.push_bind(lease_id);
-                    update.push(", leased_by = ");
-                    update.push_bind(labeler);
-                    update.push(", lease_expires_at_ms = ");
-                    update.push_bind(expires_at_ms);
-                    update.push(" WHERE step_id IN (");
-                    let mut ids = update.separated(", ");
-                    for id in &chosen {
-                        ids.push_bind(*id);
-                    }
-                    update.push(")");
-                    update.build().execute(&mut *tx).await?;
-                }
-            }
-        }
-        let sql = format!(
-            "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action,
-                    s.simulator_state
-             FROM label_requests r JOIN steps s ON s.id = r.step_id
-             WHERE r.lease_id = ? ORDER BY {}",
-            order_by.replace("step_id", "r.step_id").replace("uncertainty", "r.uncertainty")
-        );
-        let rows = sqlx::query(&sql).bind(lease_id).fetch_all(&mut *tx).await?;
+        mark_leased(&mut tx, run_key, lease, order_by).await?;
+        let rows = leased_rows(&mut tx, lease.lease_id, order_by).await?;
         tx.commit().await?;
-        rows.into_iter()
-            .map(|row| {
-                Ok(LeasedRequest {
-                    step_id: row.try_get("step_id")?,
-                    iteration: row.try_get("iteration")?,
-                    episode: row.try_get("episode")?,
-                    t: row.try_get("t")?,
-                    created_at_ms: row.try_get("created_at_ms")?,
-                    uncertainty: row.try_get("uncertainty")?,
-                    observation: row.try_get("observation")?,
-                    learner_action: row.try_get("learner_action")?,
-                    simulator_state: row.try_get("simulator_state")?,
-                })
-            })
-            .collect()
+        rows.iter().map(leased_request).collect()
     }
 
     /// Stores a submission of labels, all or nothing.
@@ -247,103 +185,25 @@ impl Store {
         let mut tx = self.writer.begin().await?;
         let mut outcome = SubmitOutcome::default();
         for (index, item) in items.iter().enumerate() {
-            let row = sqlx::query(
-                "SELECT r.state, r.lease_id, r.leased_by, r.lease_expires_at_ms, r.iteration, s.expert_label, s.learner_action
-                 FROM label_requests r JOIN steps s ON s.id = r.step_id
-                 WHERE r.step_id = ? AND r.run_key = ?",
-            )
-            .bind(item.step_id)
-            .bind(run_key)
-            .fetch_optional(&mut *tx)
-            .await?
-            .ok_or(SubmitError::NotFound {
-                index,
-                step_id: item.step_id,
-            })?;
-            let state: String = row.try_get("state")?;
-            let holder: Option<String> = row.try_get("lease_id")?;
-            let holder_name: Option<String> = row.try_get("leased_by")?;
-            let expires: Option<i64> = row.try_get("lease_expires_at_ms")?;
-            let iteration: u32 = row.try_get("iteration")?;
-            let previous: Option<Vec<u8>> = row.try_get("expert_label")?;
-            let learner_action: Option<Vec<u8>> = row.try_get("learner_action")?;
-            if let Some(previous) = &previous {
-                if *previous == item.label {
-                    outcome.unchanged += 1;
-                    continue;
-                }
-                if !item.allow_override {
-                    return Err(SubmitError::Conflict {
-                        index,
-                        message: format!(
-                            "request {} is already labeled with another action; set override to replace it",
-                            item.step_id
-                        ),
-                    });
-                }
-            } else if state == "leased"
-                && expires.is_some_and(|t| t > now_ms)
-                && holder.as_deref() != lease_id
-            {
-                return Err(SubmitError::Conflict {
-                    index,
-                    message: format!(
-                        "request {} is leased to {} until {} ms",
-                        item.step_id,
-                        holder_name.unwrap_or_default(),
-                        expires.unwrap_or_default()
-                    ),
-                });
+            let request = request_to_label(&mut tx, run_key, index, item.step_id).await?;
+            if !request.takes(index, item, lease_id, now_ms)? {
+                outcome.unchanged += 1;
+                continue;
             }
-            sqlx::query("UPDATE steps SET expert_label = ? WHERE id = ?")
-                .bind(&item.label)
-                .bind(item.step_id)
-                .execute(&mut *tx)
-                .await?;
-            sqlx::query(
-                "INSERT INTO labels (step_id, run_key, labeler, lease_id, given_at_ms, label, previous_label, learner_action)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            )
-            .bind(item.step_id)
-            .bind(run_key)
-            .bind(labeler)
-            .bind(lease_id)
-            .bind(now_ms)
-            .bind(&item.label)
-            .bind(&previous)
-            .bind(&learner_action)
-            .execute(&mut *tx)
-            .await?;
-            sqlx::query(
-                "UPDATE label_requests SET state = 'labeled', lease_id = ?, leased_by = ?, lease_expires_at_ms = NULL WHERE step_id = ?",
-            )
-            .bind(lease_id)
-            .bind(labeler)
-            .bind(item.step_id)
-            .execute(&mut *tx)
-            .await?;
+            store_label(&mut tx, run_key, lease_id, labeler, item, &request, now_ms).await?;
             outcome.accepted += 1;
-            if previous.is_none() {
+            if request.previous.is_none() {
                 match outcome
                     .newly_labeled
                     .iter_mut()
-                    .find(|(i, _)| *i == iteration)
+                    .find(|(i, _)| *i == request.iteration)
                 {
                     Some((_, n)) => *n += 1,
-                    None => outcome.newly_labeled.push((iteration, 1)),
+                    None => outcome.newly_labeled.push((request.iteration, 1)),
                 }
             }
         }
-        for (iteration, n) in &outcome.newly_labeled {
-            sqlx::query(
-                "UPDATE iteration_stats SET labeled_steps = labeled_steps + ? WHERE run_key = ? AND iteration = ?",
-            )
-            .bind(*n as i64)
-            .bind(run_key)
-            .bind(iteration)
-            .execute(&mut *tx)
-            .await?;
-        }
+        add_labeled_steps(&mut tx, run_key, &outcome.newly_labeled).await?;
         tx.commit().await?;
         Ok(outcome)
     }
@@ -480,47 +340,9 @@ impl Store {
                 .await?;
         let through_step = through_step.unwrap_or(0).max(after_step);
         let through_label = through_label.unwrap_or(0).max(after_label);
-        let steps = sqlx::query(
-            "SELECT id, observation, expert_label FROM steps
-             WHERE run_key = ? AND id > ? AND id <= ? AND expert_label IS NOT NULL ORDER BY id",
-        )
-        .bind(run_key)
-        .bind(after_step)
-        .bind(through_step)
-        .fetch_all(&mut *tx)
-        .await?
-        .into_iter()
-        .map(|row| {
-            Ok(super::LabeledRow {
-                id: row.try_get("id")?,
-                observation: row.try_get("observation")?,
-                expert_label: row.try_get("expert_label")?,
-            })
-        })
-        .collect::<Result<Vec<_>, sqlx::Error>>()?;
+        let steps = labeled_steps_between(&mut tx, run_key, after_step, through_step).await?;
         self.count_rows_read(steps.len());
-        let late = sqlx::query(
-            "SELECT l.id, l.step_id, s.observation, l.label, l.previous_label
-             FROM labels l JOIN steps s ON s.id = l.step_id
-             WHERE l.run_key = ? AND l.id > ? AND l.id <= ? AND l.step_id <= ? ORDER BY l.id",
-        )
-        .bind(run_key)
-        .bind(after_label)
-        .bind(through_label)
-        .bind(after_step)
-        .fetch_all(&mut *tx)
-        .await?
-        .into_iter()
-        .map(|row| {
-            Ok(LateLabel {
-                label_id: row.try_get("id")?,
-                step_id: row.try_get("step_id")?,
-                observation: row.try_get("observation")?,
-                label: row.try_get("label")?,
-                previous_label: row.try_get("previous_label")?,
-            })
-        })
-        .collect::<Result<Vec<_>, sqlx::Error>>()?;
+        let late = late_labels(&mut tx, run_key, (after_label, through_label), after_step).await?;
         let dataset_size: Option<i64> =
             sqlx::query_scalar("SELECT SUM(labeled_steps) FROM iteration_stats WHERE run_key = ?")
                 .bind(run_key)
@@ -537,10 +359,100 @@ impl Store {
     }
 }
 
+/// Marks the lease's requests: up to `max` available ones in queue order, within the
+/// iteration budget when there is one.
+async fn mark_leased(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    lease: &NewLease<'_>,
+    order_by: &str,
+) -> Result<(), StoreError> {
+    let NewLease {
+        lease_id,
+        labeler,
+        max,
+        now_ms,
+        expires_at_ms,
+        order: _,
+        budget_per_iteration,
+    } = *lease;
+    let sql = format!(
+        "UPDATE label_requests SET state = 'leased', lease_id = ?, leased_by = ?, lease_expires_at_ms = ?
+         WHERE step_id IN (SELECT step_id FROM label_requests WHERE run_key = ? AND {AVAILABLE}
+                           ORDER BY {order_by} LIMIT ?)"
+    );
+    match budget_per_iteration {
+        None => {
+            sqlx::query(&sql)
+                .bind(lease_id)
+                .bind(labeler)
+                .bind(expires_at_ms)
+                .bind(run_key)
+                .bind(now_ms)
+                .bind(max)
+                .execute(&mut *conn)
+                .await?;
+        }
+        Some(budget) => {
+            let chosen = within_budget(conn, run_key, now_ms, max, budget, order_by).await?;
+            if !chosen.is_empty() {
+                let mut update =
+                    QueryBuilder::new("UPDATE label_requests SET state = 'leased', lease_id = ");
+                update.push_bind(lease_id);
+                update.push(", leased_by = ");
+                update.push_bind(labeler);
+                update.push(", lease_expires_at_ms = ");
+                update.push_bind(expires_at_ms);
+                update.push(" WHERE step_id IN (");
+                let mut ids = update.separated(", ");
+                for id in &chosen {
+                    ids.push_bind(*id);
+                }
+                update.push(")");
+                update.build().execute(&mut *conn).await?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The requests of a lease with their steps, in queue order.
+async fn leased_rows(
+    conn: &mut SqliteConnection,
+    lease_id: &str,
+    order_by: &str,
+) -> Result<Vec<SqliteRow>, StoreError> {
+    let sql = format!(
+        "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action,
+                s.simulator_state
+         FROM label_requests r JOIN steps s ON s.id = r.step_id
+         WHERE r.lease_id = ? ORDER BY {}",
+        order_by.replace("step_id", "r.step_id").replace("uncertainty", "r.uncertainty")
+    );
+    Ok(sqlx::query(&sql)
+        .bind(lease_id)
+        .fetch_all(&mut *conn)
+        .await?)
+}
+
+fn leased_request(row: &SqliteRow) -> Result<LeasedRequest, StoreError> {
+    Ok(LeasedRequest {
+        step_id: row.try_get("step_id")?,
+        iteration: row.try_get("iteration")?,
+        episode: row.try_get("episode")?,
+        t: row.try_get("t")?,
+        created_at_ms: row.try_get("created_at_ms")?,
+        uncertainty: row.try_get("uncertainty")?,
+        observation: row.try_get("observation")?,
+        learner_action: row.try_get("learner_action")?,
+        simulator_state: row.try_get("simulator_state")?,
+    })
+}
+
 /// The available requests to lease, in queue order, skipping iterations whose budget is spent
 /// (their labels plus the requests under a live lease).
 async fn within_budget(
-    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    conn: &mut SqliteConnection,
     run_key: i64,
     now_ms: i64,
     max: u32,
@@ -554,7 +466,7 @@ async fn within_budget(
     )
     .bind(run_key)
     .bind(now_ms)
-    .fetch_all(&mut **tx)
+    .fetch_all(&mut *conn)
     .await?;
     let mut spent = std::collections::HashMap::new();
     for row in spent_rows {
@@ -576,7 +488,7 @@ async fn within_budget(
             .bind(now_ms)
             .bind(page)
             .bind(offset)
-            .fetch_all(&mut **tx)
+            .fetch_all(&mut *conn)
             .await?;
         if rows.is_empty() {
             break;
@@ -595,4 +507,207 @@ async fn within_budget(
         }
     }
     Ok(chosen)
+}
+
+/// A request a submission labels, as its transaction finds it.
+struct RequestToLabel {
+    state: String,
+    /// The lease holding it, and who holds that lease, until when.
+    holder: Option<String>,
+    holder_name: Option<String>,
+    expires: Option<i64>,
+    iteration: u32,
+    /// The step's label before this submission.
+    previous: Option<Vec<u8>>,
+    learner_action: Option<Vec<u8>>,
+}
+
+/// The request for `step_id` in the run with its step's label, or `NotFound` for
+/// `labels[index]`.
+async fn request_to_label(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    index: usize,
+    step_id: i64,
+) -> Result<RequestToLabel, SubmitError> {
+    let row = sqlx::query(
+        "SELECT r.state, r.lease_id, r.leased_by, r.lease_expires_at_ms, r.iteration, s.expert_label, s.learner_action
+         FROM label_requests r JOIN steps s ON s.id = r.step_id
+         WHERE r.step_id = ? AND r.run_key = ?",
+    )
+    .bind(step_id)
+    .bind(run_key)
+    .fetch_optional(&mut *conn)
+    .await?
+    .ok_or(SubmitError::NotFound { index, step_id })?;
+    Ok(RequestToLabel {
+        state: row.try_get("state")?,
+        holder: row.try_get("lease_id")?,
+        holder_name: row.try_get("leased_by")?,
+        expires: row.try_get("lease_expires_at_ms")?,
+        iteration: row.try_get("iteration")?,
+        previous: row.try_get("expert_label")?,
+        learner_action: row.try_get("learner_action")?,
+    })
+}
+
+impl RequestToLabel {
+    /// Whether `labels[index]` stores its label: not when the step holds that label already
+    /// (unchanged); a conflict when the step holds another label without `allow_override`,
+    /// or when someone else's lease on the request is still live.
+    fn takes(
+        &self,
+        index: usize,
+        item: &LabelItem,
+        lease_id: Option<&str>,
+        now_ms: i64,
+    ) -> Result<bool, SubmitError> {
+        if let Some(previous) = &self.previous {
+            if *previous == item.label {
+                return Ok(false);
+            }
+            if !item.allow_override {
+                return Err(SubmitError::Conflict {
+                    index,
+                    message: format!(
+                        "request {} is already labeled with another action; set override to replace it",
+                        item.step_id
+                    ),
+                });
+            }
+        } else if self.state == "leased"
+            && self.expires.is_some_and(|t| t > now_ms)
+            && self.holder.as_deref() != lease_id
+        {
+            return Err(SubmitError::Conflict {
+                index,
+                message: format!(
+                    "request {} is leased to {} until {} ms",
+                    item.step_id,
+                    self.holder_name.as_deref().unwrap_or_default(),
+                    self.expires.unwrap_or_default()
+                ),
+            });
+        }
+        Ok(true)
+    }
+}
+
+/// Writes one label: the step's new label, its row in the label history, and the request
+/// marked labeled.
+async fn store_label(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    lease_id: Option<&str>,
+    labeler: &str,
+    item: &LabelItem,
+    request: &RequestToLabel,
+    now_ms: i64,
+) -> Result<(), SubmitError> {
+    sqlx::query("UPDATE steps SET expert_label = ? WHERE id = ?")
+        .bind(&item.label)
+        .bind(item.step_id)
+        .execute(&mut *conn)
+        .await?;
+    sqlx::query(
+        "INSERT INTO labels (step_id, run_key, labeler, lease_id, given_at_ms, label, previous_label, learner_action)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(item.step_id)
+    .bind(run_key)
+    .bind(labeler)
+    .bind(lease_id)
+    .bind(now_ms)
+    .bind(&item.label)
+    .bind(&request.previous)
+    .bind(&request.learner_action)
+    .execute(&mut *conn)
+    .await?;
+    sqlx::query(
+        "UPDATE label_requests SET state = 'labeled', lease_id = ?, leased_by = ?, lease_expires_at_ms = NULL WHERE step_id = ?",
+    )
+    .bind(lease_id)
+    .bind(labeler)
+    .bind(item.step_id)
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
+}
+
+/// Adds the steps a submission labeled for the first time to the iterations' counters.
+async fn add_labeled_steps(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    newly_labeled: &[(u32, u64)],
+) -> Result<(), SubmitError> {
+    for (iteration, n) in newly_labeled {
+        sqlx::query(
+            "UPDATE iteration_stats SET labeled_steps = labeled_steps + ? WHERE run_key = ? AND iteration = ?",
+        )
+        .bind(*n as i64)
+        .bind(run_key)
+        .bind(iteration)
+        .execute(&mut *conn)
+        .await?;
+    }
+    Ok(())
+}
+
+/// The run's labeled steps with id in `(after_step, through_step]`, in id order.
+async fn labeled_steps_between(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    after_step: i64,
+    through_step: i64,
+) -> Result<Vec<super::LabeledRow>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT id, observation, expert_label FROM steps
+         WHERE run_key = ? AND id > ? AND id <= ? AND expert_label IS NOT NULL ORDER BY id",
+    )
+    .bind(run_key)
+    .bind(after_step)
+    .bind(through_step)
+    .fetch_all(&mut *conn)
+    .await?
+    .into_iter()
+    .map(|row| {
+        Ok(super::LabeledRow {
+            id: row.try_get("id")?,
+            observation: row.try_get("observation")?,
+            expert_label: row.try_get("expert_label")?,
+        })
+    })
+    .collect::<Result<Vec<_>, sqlx::Error>>()?)
+}
+
+/// The run's labels with id in `(after_label, through_label]` given to steps at or below
+/// `after_step`, in id order, with their steps' observations.
+async fn late_labels(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    (after_label, through_label): (i64, i64),
+    after_step: i64,
+) -> Result<Vec<LateLabel>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT l.id, l.step_id, s.observation, l.label, l.previous_label
+         FROM labels l JOIN steps s ON s.id = l.step_id
+         WHERE l.run_key = ? AND l.id > ? AND l.id <= ? AND l.step_id <= ? ORDER BY l.id",
+    )
+    .bind(run_key)
+    .bind(after_label)
+    .bind(through_label)
+    .bind(after_step)
+    .fetch_all(&mut *conn)
+    .await?
+    .into_iter()
+    .map(|row| {
+        Ok(LateLabel {
+            label_id: row.try_get("id")?,
+            step_id: row.try_get("step_id")?,
+            observation: row.try_get("observation")?,
+            label: row.try_get("label")?,
+            previous_label: row.try_get("previous_label")?,
+        })
+    })
+    .collect::<Result<Vec<_>, sqlx::Error>>()?)
 }
