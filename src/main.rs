@@ -1,4 +1,4 @@
-//! The `apprentice` command line: serve, worker, demo, bench.
+//! The `apprentice` command line: serve, worker, demo, experiment, bench, health, create-run.
 
 use std::sync::Arc;
 
@@ -184,74 +184,20 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Worker(args) => {
             init_tracing(cli.log_format, "info");
-            let shutdown = CancellationToken::new();
-            cancel_on_signal(shutdown.clone());
-            let token = std::env::var(WORKER_TOKEN_ENV)
-                .ok()
-                .filter(|t| !t.is_empty());
-            let run_id = match (args.run, args.run_name) {
-                (Some(id), _) => id,
-                (None, Some(name)) => {
-                    apprentice::ops::wait_for_run(&args.server, token.as_deref(), &name).await?
-                }
-                (None, None) => anyhow::bail!("give --run or --run-name"),
-            };
-            let options = WorkerOptions {
-                server: args.server,
-                run_id,
-                env: args.env.map(|name| EnvSpec {
-                    name,
-                    seed: 0,
-                    horizon: None,
-                    image: None,
-                }),
-                workers: args.workers,
-                batch_steps: args.batch_steps.max(1),
-                name: args.name,
-                token,
-            };
-            let stats = Arc::new(WorkerStats::default());
-            apprentice::worker::run_workers(options, shutdown, stats.clone())
-                .await
-                .context("the workers stopped")?;
-            let load =
-                |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
-            println!(
-                "workers done: {} episodes, {} steps, {} batches resent after {} reconnects",
-                load(&stats.episodes),
-                load(&stats.steps),
-                load(&stats.resent_batches),
-                load(&stats.reconnects)
-            );
-            Ok(())
+            worker(args).await
         }
         Command::Demo(args) => {
             init_tracing(cli.log_format, "warn");
             apprentice::demo::run(args).await
         }
-        Command::Health { server } => match apprentice::ops::health(&server).await {
-            Ok(true) => {
-                println!("serving");
-                Ok(())
-            }
-            Ok(false) => {
-                println!("not serving");
-                std::process::exit(1)
-            }
-            Err(err) => {
-                eprintln!("{err:#}");
-                std::process::exit(1)
-            }
-        },
+        Command::Health { server } => health(&server).await,
         Command::CreateRun {
             spec,
             if_absent,
             server,
         } => {
             init_tracing(cli.log_format, "warn");
-            let token = std::env::var(WORKER_TOKEN_ENV)
-                .ok()
-                .filter(|t| !t.is_empty());
+            let token = token_from_env();
             let id =
                 apprentice::ops::create_run(&server, token.as_deref(), &spec, if_absent).await?;
             println!("{id}");
@@ -264,6 +210,73 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(command) => {
             init_tracing(cli.log_format, "warn");
             apprentice::bench::run(command).await
+        }
+    }
+}
+
+/// The token in [`WORKER_TOKEN_ENV`], when it is set and not empty.
+fn token_from_env() -> Option<String> {
+    std::env::var(WORKER_TOKEN_ENV)
+        .ok()
+        .filter(|t| !t.is_empty())
+}
+
+/// `apprentice worker`: finds the run, runs the workers until it completes or a signal comes,
+/// and prints their counters.
+async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
+    let shutdown = CancellationToken::new();
+    cancel_on_signal(shutdown.clone());
+    let token = token_from_env();
+    let run_id = match (args.run, args.run_name) {
+        (Some(id), _) => id,
+        (None, Some(name)) => {
+            apprentice::ops::wait_for_run(&args.server, token.as_deref(), &name).await?
+        }
+        (None, None) => anyhow::bail!("give --run or --run-name"),
+    };
+    let options = WorkerOptions {
+        server: args.server,
+        run_id,
+        env: args.env.map(|name| EnvSpec {
+            name,
+            seed: 0,
+            horizon: None,
+            image: None,
+        }),
+        workers: args.workers,
+        batch_steps: args.batch_steps.max(1),
+        name: args.name,
+        token,
+    };
+    let stats = Arc::new(WorkerStats::default());
+    apprentice::worker::run_workers(options, shutdown, stats.clone())
+        .await
+        .context("the workers stopped")?;
+    let load = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+    println!(
+        "workers done: {} episodes, {} steps, {} batches resent after {} reconnects",
+        load(&stats.episodes),
+        load(&stats.steps),
+        load(&stats.resent_batches),
+        load(&stats.reconnects)
+    );
+    Ok(())
+}
+
+/// `apprentice health`: prints whether the server is serving; exits 1 when it is not.
+async fn health(server: &str) -> anyhow::Result<()> {
+    match apprentice::ops::health(server).await {
+        Ok(true) => {
+            println!("serving");
+            Ok(())
+        }
+        Ok(false) => {
+            println!("not serving");
+            std::process::exit(1)
+        }
+        Err(err) => {
+            eprintln!("{err:#}");
+            std::process::exit(1)
         }
     }
 }

@@ -198,18 +198,41 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     anyhow::ensure!(!args.rows.is_empty(), "--rows needs at least one size");
     let data = args.out.join("data");
     std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;
+    println!("apprentice bench fit: ridge at d = {} for N in {:?} (+{} new rows per refit), MLP 2x256 epoch on {} rows", args.features, args.rows, args.new_rows, args.mlp_rows);
+    let ours = measure_ridge(&args, &data)?;
+    let epoch = measure_mlp(&args, &data)?;
+    let reference = if args.no_sklearn {
+        None
+    } else {
+        sklearn(&args, &data)
+    };
+    let md = markdown(&args, &ours, epoch, reference.as_ref());
+    println!("\n{md}");
+    write_results(&args, &ours, epoch, reference, &md)
+}
+
+/// A ridge measurement: N, the refit's seconds, the seconds to build the statistics of N.
+type RidgeTiming = (usize, f64, f64);
+
+/// Times the ridge refit at every `--rows`, writing each dataset for scikit-learn.
+fn measure_ridge(args: &FitArgs, data: &Path) -> anyhow::Result<Vec<RidgeTiming>> {
     let d = args.features;
     let largest = args.rows.iter().copied().max().unwrap_or(0);
-    println!("apprentice bench fit: ridge at d = {d} for N in {:?} (+{} new rows per refit), MLP 2x256 epoch on {} rows", args.rows, args.new_rows, args.mlp_rows);
     let (x_all, y_all) = ridge_data(largest, d, 1);
     let mut ours = Vec::new();
     for &rows in &args.rows {
         let (x, y) = (&x_all[..rows * d], &y_all[..rows * 2]);
-        write_dataset(&data, &format!("ridge_{rows}"), x, y, d, 2)?;
+        write_dataset(data, &format!("ridge_{rows}"), x, y, d, 2)?;
         let (refit, build) = ridge_refit(x, y, d, args.new_rows, args.repeats);
         println!("  ridge N = {rows:>7}: refit {refit:.4} s (statistics of N built once in {build:.2} s)");
         ours.push((rows, refit, build));
     }
+    Ok(ours)
+}
+
+/// Times the MLP epoch on `--mlp-rows` rows of a fixed nonlinear map, writing the dataset for
+/// scikit-learn.
+fn measure_mlp(args: &FitArgs, data: &Path) -> anyhow::Result<f64> {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mlp_x: Vec<f32> = (0..args.mlp_rows * 32)
         .map(|_| rng.gen_range(-1.0..1.0))
@@ -220,36 +243,42 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
             [row[0] * row[1] + row[2], (row[3] * 3.0).sin()]
         })
         .collect();
-    write_dataset(&data, "mlp", &mlp_x, &mlp_y, 32, 2)?;
+    write_dataset(data, "mlp", &mlp_x, &mlp_y, 32, 2)?;
     let epoch = mlp_epoch(&mlp_x, &mlp_y, args.mlp_rows, args.repeats)?;
     println!("  MLP epoch: {epoch:.3} s");
+    Ok(epoch)
+}
 
-    let reference = if args.no_sklearn {
-        None
-    } else {
-        sklearn(&args, &data)
-    };
-    let sk_ridge = |rows: usize| -> Option<f64> {
-        reference.as_ref()?["ridge"]
-            .as_array()?
-            .iter()
-            .find(|r| r["rows"].as_u64() == Some(rows as u64))?["seconds"]
-            .as_f64()
-    };
-    let sk_mlp = reference
-        .as_ref()
-        .and_then(|r| r["mlp_epoch_seconds"].as_f64());
+/// scikit-learn's ridge fit at N rows, when it ran.
+fn sklearn_ridge(reference: Option<&serde_json::Value>, rows: usize) -> Option<f64> {
+    reference?["ridge"]
+        .as_array()?
+        .iter()
+        .find(|r| r["rows"].as_u64() == Some(rows as u64))?["seconds"]
+        .as_f64()
+}
+
+/// scikit-learn's MLP epoch, when it ran.
+fn sklearn_mlp(reference: Option<&serde_json::Value>) -> Option<f64> {
+    reference.and_then(|r| r["mlp_epoch_seconds"].as_f64())
+}
+
+/// The comparison as markdown: a table of ridge refits, a line on the MLP epoch.
+fn markdown(
+    args: &FitArgs,
+    ours: &[RidgeTiming],
+    epoch: f64,
+    reference: Option<&serde_json::Value>,
+) -> String {
     let version = reference
-        .as_ref()
         .and_then(|r| r["sklearn_version"].as_str().map(str::to_string))
         .unwrap_or_else(|| "not run".into());
-
     let mut md = format!(
-        "Ridge refit at d = {d} (apprentice: fold {} new rows into ΦᵀΦ, ΦᵀY and solve; scikit-learn {version}: `Ridge(solver=\"cholesky\").fit` on all N rows), one thread, median of {}:\n\n| N | apprentice refit (s) | scikit-learn fit (s) | ratio |\n|---|---|---|---|\n",
-        args.new_rows, args.repeats
+        "Ridge refit at d = {} (apprentice: fold {} new rows into ΦᵀΦ, ΦᵀY and solve; scikit-learn {version}: `Ridge(solver=\"cholesky\").fit` on all N rows), one thread, median of {}:\n\n| N | apprentice refit (s) | scikit-learn fit (s) | ratio |\n|---|---|---|---|\n",
+        args.features, args.new_rows, args.repeats
     );
-    for &(rows, refit, _) in &ours {
-        let sk = sk_ridge(rows);
+    for &(rows, refit, _) in ours {
+        let sk = sklearn_ridge(reference, rows);
         md.push_str(&format!(
             "| {rows} | {refit:.4} | {} | {} |\n",
             sk.map_or("-".into(), |s| format!("{s:.4}")),
@@ -259,26 +288,36 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     md.push_str(&format!(
         "\nOne epoch of the 32-256-256-2 ReLU MLP, Adam, minibatches of 64, {} rows: apprentice {epoch:.3} s, scikit-learn `MLPRegressor.partial_fit` {}.\n",
         args.mlp_rows,
-        sk_mlp.map_or("not run".into(), |s| format!("{s:.3} s ({:.1}x)", s / epoch))
+        sklearn_mlp(reference).map_or("not run".into(), |s| format!("{s:.3} s ({:.1}x)", s / epoch))
     ));
-    println!("\n{md}");
+    md
+}
+
+/// Writes `fit.json` (every figure, and scikit-learn's own output) and `fit.md` under `--out`.
+fn write_results(
+    args: &FitArgs,
+    ours: &[RidgeTiming],
+    epoch: f64,
+    reference: Option<serde_json::Value>,
+    md: &str,
+) -> anyhow::Result<()> {
     let json = serde_json::json!({
-        "features": d,
+        "features": args.features,
         "new_rows": args.new_rows,
         "ridge": ours.iter().map(|&(rows, refit, build)| serde_json::json!({
             "rows": rows, "refit_seconds": refit, "build_seconds": build,
-            "sklearn_seconds": sk_ridge(rows),
+            "sklearn_seconds": sklearn_ridge(reference.as_ref(), rows),
         })).collect::<Vec<_>>(),
         "mlp_rows": args.mlp_rows,
         "mlp_epoch_seconds": epoch,
-        "sklearn_mlp_epoch_seconds": sk_mlp,
+        "sklearn_mlp_epoch_seconds": sklearn_mlp(reference.as_ref()),
         "sklearn": reference,
     });
     std::fs::write(
         args.out.join("fit.json"),
         serde_json::to_string_pretty(&json)?,
     )?;
-    std::fs::write(args.out.join("fit.md"), &md)?;
+    std::fs::write(args.out.join("fit.md"), md)?;
     println!(
         "wrote {} and {}",
         args.out.join("fit.md").display(),

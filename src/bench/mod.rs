@@ -4,7 +4,7 @@
 
 pub mod fit;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -133,9 +133,25 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         .map(|w| synthetic_steps(w, per_worker, args.obs_dim))
         .collect();
     let total = (per_worker * args.workers) as f64;
-
-    // 1. Over gRPC: a real server on loopback, K sessions streaming concurrently.
     let grpc_dir = temp_dir("grpc");
+    let grpc_seconds = over_grpc(&args, &data, total, &grpc_dir).await?;
+    let direct_dir = temp_dir("direct");
+    let direct_seconds = straight_into_sqlite(&args, &data, total, &direct_dir).await?;
+    print_rates(&args, total, grpc_seconds, direct_seconds);
+    for dir in [grpc_dir, direct_dir] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    Ok(())
+}
+
+/// The first measurement, over gRPC: a real server on loopback (its database in `dir`), K
+/// sessions streaming concurrently; the seconds until every step is committed.
+async fn over_grpc(
+    args: &IngestArgs,
+    data: &[Vec<Step>],
+    total: f64,
+    dir: &Path,
+) -> anyhow::Result<f64> {
     let shutdown = CancellationToken::new();
     let (tokens, generated) = crate::service::auth::Tokens::generate();
     let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
@@ -146,7 +162,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
                 .batch
                 .max(crate::service::DEFAULT_MAX_BATCH_STEPS as usize)
                 as u32,
-            ..ServeOptions::loopback(grpc_dir.clone(), tokens)
+            ..ServeOptions::loopback(dir.to_path_buf(), tokens)
         },
         shutdown,
     )
@@ -159,23 +175,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         })
         .await?
         .into_inner();
-    let mut uplinks = Vec::new();
-    for w in 0..args.workers {
-        let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20);
-        let opened = rollouts
-            .open_session(pb::OpenSessionRequest {
-                run_id: run.id.clone(),
-                worker: format!("bench-{w}"),
-                session_id: String::new(),
-            })
-            .await?
-            .into_inner();
-        let mut uplink = Uplink::new(rollouts, run.id.clone(), opened.session_id);
-        uplink.connect().await?;
-        uplinks.push(uplink);
-    }
+    let uplinks = open_uplinks(channel, &run.id, args.workers).await?;
     let encoded: Vec<Vec<Vec<pb::Step>>> = data
         .iter()
         .map(|steps| {
@@ -186,6 +186,46 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         })
         .collect();
     let started = Instant::now();
+    stream(uplinks, encoded).await?;
+    let grpc_seconds = started.elapsed().as_secs_f64();
+    let handle = server.service.run(&run.id)?;
+    let committed = server.service.store.count_steps(handle.key).await?;
+    anyhow::ensure!(
+        committed as f64 == total,
+        "committed {committed} of {total} steps"
+    );
+    server.shutdown().await?;
+    Ok(grpc_seconds)
+}
+
+/// A connected uplink per worker, each on its own session of `run_id`.
+async fn open_uplinks(
+    channel: crate::worker::AuthChannel,
+    run_id: &str,
+    workers: usize,
+) -> anyhow::Result<Vec<Uplink>> {
+    let mut uplinks = Vec::new();
+    for w in 0..workers {
+        let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        let opened = rollouts
+            .open_session(pb::OpenSessionRequest {
+                run_id: run_id.to_string(),
+                worker: format!("bench-{w}"),
+                session_id: String::new(),
+            })
+            .await?
+            .into_inner();
+        let mut uplink = Uplink::new(rollouts, run_id.to_string(), opened.session_id);
+        uplink.connect().await?;
+        uplinks.push(uplink);
+    }
+    Ok(uplinks)
+}
+
+/// Every uplink sends its batches and flushes, all at the same time.
+async fn stream(uplinks: Vec<Uplink>, encoded: Vec<Vec<Vec<pb::Step>>>) -> anyhow::Result<()> {
     let mut tasks = tokio::task::JoinSet::new();
     for (mut uplink, batches) in uplinks.into_iter().zip(encoded) {
         tasks.spawn(async move {
@@ -199,18 +239,18 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     while let Some(joined) = tasks.join_next().await {
         joined.context("a bench worker panicked")??;
     }
-    let grpc_seconds = started.elapsed().as_secs_f64();
-    let handle = server.service.run(&run.id)?;
-    let committed = server.service.store.count_steps(handle.key).await?;
-    anyhow::ensure!(
-        committed as f64 == total,
-        "committed {committed} of {total} steps"
-    );
-    server.shutdown().await?;
+    Ok(())
+}
 
-    // 2. Straight into SQLite: the same rows through the store, one transaction per batch.
-    let direct_dir = temp_dir("direct");
-    let store = Store::open(&direct_dir, args.durability).await?;
+/// The second measurement, straight into SQLite: the same rows through the store (its
+/// database in `dir`), one transaction per batch; the seconds the inserts took.
+async fn straight_into_sqlite(
+    args: &IngestArgs,
+    data: &[Vec<Step>],
+    total: f64,
+    dir: &Path,
+) -> anyhow::Result<f64> {
+    let store = Store::open(dir, args.durability).await?;
     let spec = bench_spec(args.obs_dim);
     let map = FeatureMap::new(&spec.feature_map, args.obs_dim as usize)?;
     let row = store
@@ -233,7 +273,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         );
     }
     let started = Instant::now();
-    for (session, steps) in sessions.iter().zip(&data) {
+    for (session, steps) in sessions.iter().zip(data) {
         for (k, batch) in steps.chunks(args.batch).enumerate() {
             store
                 .append_batch(row.key, session.key, k as u64 + 1, batch, &[], None, 0)
@@ -246,7 +286,10 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         "the direct insert lost rows"
     );
     store.close().await;
+    Ok(direct_seconds)
+}
 
+fn print_rates(args: &IngestArgs, total: f64, grpc_seconds: f64, direct_seconds: f64) {
     let grpc_rate = total / grpc_seconds;
     let direct_rate = total / direct_seconds;
     println!();
@@ -264,8 +307,4 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         "gRPC / direct = {:.2}   (targets: >= 100000 steps/s and >= 0.50 of direct)",
         grpc_rate / direct_rate
     );
-    for dir in [grpc_dir, direct_dir] {
-        let _ = std::fs::remove_dir_all(dir);
-    }
-    Ok(())
 }

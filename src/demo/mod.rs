@@ -26,7 +26,8 @@ use crate::domain::{
 use crate::domain::{FeatureMapSpec, LearnerSpec};
 use crate::proto as pb;
 use crate::report::plot::{Plot, Series, PALETTE};
-use crate::server::{self, ServeOptions};
+use crate::server::{self, RunningServer, ServeOptions};
+use crate::service::auth::Generated;
 use crate::worker::{self, WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -173,13 +174,36 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     // The demo runs with access control on, as a deployment should: an admin token creates
     // the runs, a worker token streams the rollouts.
     let (tokens, generated) = crate::service::auth::Tokens::generate();
-    let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
     let server = server::start(
         ServeOptions::loopback(args.data_dir.clone(), tokens),
         shutdown.clone(),
     )
     .await?;
-    let grpc_url = server.grpc_url();
+    print_header(&args, &server);
+    let track = EnvSpec {
+        name: "track".into(),
+        seed: args.track_seed,
+        horizon: None,
+        image: None,
+    };
+    let webhook = start_labels(&args, &track).await?;
+    let created = create_runs(&args, &server.grpc_url(), &generated.admin, webhook).await?;
+    collect(&args, &server, &generated, &created, &track, &shutdown).await?;
+
+    let mut finished: Vec<(Run, &str)> = Vec::new();
+    for (run_id, label) in &created {
+        finished.push((server.service.run(run_id)?.snapshot(), label));
+    }
+    let expert = evaluate_the_expert(&args, &finished)?;
+    print_table(&finished, expert.falls_per_lap, expert.laps);
+    let (csv_path, svg_path) = write_results(&args, &finished, expert.falls_per_lap)?;
+    print_best_versions(&finished);
+    println!("wrote {} and {}", csv_path.display(), svg_path.display());
+    println!("done in {:.1} s", started.elapsed().as_secs_f64());
+    server.shutdown().await
+}
+
+fn print_header(args: &DemoArgs, server: &RunningServer) {
     println!(
         "apprentice demo: BC vs DAgger on the built-in track (seed {}), {} iterations of {} episodes each",
         args.track_seed, args.iterations, args.episodes_per_iteration
@@ -190,15 +214,13 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         server.http_url(),
         server.service.store.path().display()
     );
+}
 
-    let track = EnvSpec {
-        name: "track".into(),
-        seed: args.track_seed,
-        horizon: None,
-        image: None,
-    };
+/// Starts the HTTP expert service when the webhook labels (its URL), and says who labels when
+/// it is not the workers.
+async fn start_labels(args: &DemoArgs, track: &EnvSpec) -> anyhow::Result<Option<String>> {
     let webhook = match args.expert {
-        DemoExpert::Webhook => Some(experts::start_expert_service(&track).await?),
+        DemoExpert::Webhook => Some(experts::start_expert_service(track).await?),
         DemoExpert::Worker | DemoExpert::HumanSim => None,
     };
     if args.expert != DemoExpert::Worker {
@@ -211,14 +233,24 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             }
         );
     }
+    Ok(webhook)
+}
+
+/// Creates the BC and the DAgger run over gRPC: their ids and labels.
+async fn create_runs(
+    args: &DemoArgs,
+    grpc_url: &str,
+    admin_token: &str,
+    webhook: Option<String>,
+) -> anyhow::Result<Vec<(String, &'static str)>> {
     let mut runs_client =
-        pb::runs_client::RunsClient::new(worker::channel(&grpc_url, Some(&admin_token))?);
+        pb::runs_client::RunsClient::new(worker::channel(grpc_url, Some(admin_token))?);
     let mut created = Vec::new();
     for (algorithm, label) in [(Algorithm::Bc, "BC"), (Algorithm::Dagger, "DAgger")] {
         let run = runs_client
             .create_run(pb::CreateRunRequest {
                 spec: Some(pb::RunSpec::from(&spec(
-                    &args,
+                    args,
                     algorithm,
                     webhook.as_deref(),
                 )?)),
@@ -228,7 +260,20 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             .into_inner();
         created.push((run.id, label));
     }
+    Ok(created)
+}
 
+/// Rolls out both runs to completion: per run a progress bar following its versions, its
+/// workers, and with `--expert human-sim` the simulated person labeling its queue.
+async fn collect(
+    args: &DemoArgs,
+    server: &RunningServer,
+    generated: &Generated,
+    created: &[(String, &'static str)],
+    track: &EnvSpec,
+    shutdown: &CancellationToken,
+) -> anyhow::Result<()> {
+    let grpc_url = server.grpc_url();
     let bars = MultiProgress::new();
     let style = ProgressStyle::with_template(
         "{bar:30.cyan/blue} {pos:>2}/{len} iterations  {msg}  [{elapsed}]",
@@ -237,14 +282,14 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     .progress_chars("=> ");
     let stats = Arc::new(WorkerStats::default());
     let mut tasks = tokio::task::JoinSet::new();
-    for (run_id, label) in &created {
+    for (run_id, label) in created {
         let bar = bars.add(ProgressBar::new(u64::from(args.iterations)));
         bar.set_style(style.clone());
         bar.set_message(format!("{label:<6} collecting"));
         bar.enable_steady_tick(Duration::from_millis(200));
         tasks.spawn(follow(
             grpc_url.clone(),
-            admin_token.clone(),
+            generated.admin.clone(),
             run_id.clone(),
             label,
             bar,
@@ -256,7 +301,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             workers: args.workers_per_run,
             batch_steps: DEFAULT_BATCH_STEPS,
             name: format!("demo-{}", label.to_lowercase()),
-            token: Some(worker_token.clone()),
+            token: Some(generated.worker.clone()),
         };
         if args.expert == DemoExpert::HumanSim {
             let person = experts::simulated_person(
@@ -274,11 +319,15 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     while let Some(joined) = tasks.join_next().await {
         joined.context("a demo task panicked")??;
     }
+    Ok(())
+}
 
-    let mut finished: Vec<(Run, &str)> = Vec::new();
-    for (run_id, label) in &created {
-        finished.push((server.service.run(run_id)?.snapshot(), label));
-    }
+/// The expert's own falls per lap and laps on the runs' track, from the same evaluation
+/// starts as the versions.
+fn evaluate_the_expert(
+    args: &DemoArgs,
+    finished: &[(Run, &str)],
+) -> anyhow::Result<crate::domain::Evaluation> {
     let env_spec = finished[0]
         .0
         .spec
@@ -286,18 +335,33 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         .clone()
         .context("the demo run has a track")?;
     let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
-    let expert = evaluate_expert(env.as_mut(), args.seed, args.evaluation_episodes);
+    Ok(evaluate_expert(
+        env.as_mut(),
+        args.seed,
+        args.evaluation_episodes,
+    ))
+}
 
-    print_table(&finished, expert.falls_per_lap, expert.laps);
+/// Writes `falls_per_lap.csv` and `falls_per_lap.svg` under `--out`; their paths.
+fn write_results(
+    args: &DemoArgs,
+    finished: &[(Run, &str)],
+    expert_falls: f64,
+) -> anyhow::Result<(PathBuf, PathBuf)> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let csv_path = args.out.join("falls_per_lap.csv");
-    std::fs::write(&csv_path, csv(&finished))
+    std::fs::write(&csv_path, csv(finished))
         .with_context(|| format!("writing {}", csv_path.display()))?;
     let svg_path = args.out.join("falls_per_lap.svg");
-    std::fs::write(&svg_path, plot(&finished, expert.falls_per_lap).to_svg())
+    std::fs::write(&svg_path, plot(finished, expert_falls).to_svg())
         .with_context(|| format!("writing {}", svg_path.display()))?;
-    for (run, label) in &finished {
+    Ok((csv_path, svg_path))
+}
+
+/// Per run, the version that scored best on validation.
+fn print_best_versions(finished: &[(Run, &str)]) {
+    for (run, label) in finished {
         let best = run
             .iterations
             .iter()
@@ -310,9 +374,6 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             );
         }
     }
-    println!("wrote {} and {}", csv_path.display(), svg_path.display());
-    println!("done in {:.1} s", started.elapsed().as_secs_f64());
-    server.shutdown().await
 }
 
 fn falls(s: &crate::domain::IterationSummary) -> f64 {

@@ -67,9 +67,20 @@ fn format_tick(v: f64) -> String {
     }
 }
 
-impl Plot {
-    pub fn to_svg(&self) -> String {
-        let points = self.series.iter().flat_map(|s| s.points.iter());
+/// Where the data lands in the picture: the axes' ranges and the plot area's size.
+struct Frame {
+    x_lo: f64,
+    x_hi: f64,
+    y_hi: f64,
+    plot_w: f64,
+    plot_h: f64,
+}
+
+impl Frame {
+    /// Axes that hold every point: x from at most 0 to the largest x, y from 0 to 8% above
+    /// the largest y.
+    fn fitting(series: &[Series]) -> Frame {
+        let points = series.iter().flat_map(|s| s.points.iter());
         let (mut x_lo, mut x_hi, mut y_hi) = (f64::INFINITY, f64::NEG_INFINITY, 0.0f64);
         for &(x, y) in points {
             x_lo = x_lo.min(x);
@@ -81,25 +92,28 @@ impl Plot {
         }
         let x_lo = x_lo.min(0.0);
         let y_hi = if y_hi <= 0.0 { 1.0 } else { y_hi * 1.08 };
-        let plot_w = WIDTH - LEFT - RIGHT;
-        let plot_h = HEIGHT - TOP - BOTTOM;
-        let sx = |x: f64| LEFT + (x - x_lo) / (x_hi - x_lo).max(1e-9) * plot_w;
-        let sy = |y: f64| TOP + plot_h - y / y_hi * plot_h;
+        Frame {
+            x_lo,
+            x_hi,
+            y_hi,
+            plot_w: WIDTH - LEFT - RIGHT,
+            plot_h: HEIGHT - TOP - BOTTOM,
+        }
+    }
 
-        let mut svg = String::new();
-        let _ = writeln!(
-            svg,
-            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">"#
-        );
-        let _ = writeln!(svg, r#"<rect width="100%" height="100%" fill="white"/>"#);
-        let _ = writeln!(
-            svg,
-            r#"<text x="{}" y="22" text-anchor="middle" font-size="15">{}</text>"#,
-            LEFT + plot_w / 2.0,
-            escape(&self.title)
-        );
-        for x in ticks(x_lo, x_hi, 6) {
-            let px = sx(x);
+    fn sx(&self, x: f64) -> f64 {
+        LEFT + (x - self.x_lo) / (self.x_hi - self.x_lo).max(1e-9) * self.plot_w
+    }
+
+    fn sy(&self, y: f64) -> f64 {
+        TOP + self.plot_h - y / self.y_hi * self.plot_h
+    }
+
+    /// The vertical grid lines with the x ticks, then the horizontal ones with the y ticks.
+    fn write_grid(&self, svg: &mut String) {
+        let (plot_w, plot_h) = (self.plot_w, self.plot_h);
+        for x in ticks(self.x_lo, self.x_hi, 6) {
+            let px = self.sx(x);
             let _ = writeln!(
                 svg,
                 r##"<line x1="{px:.1}" y1="{TOP}" x2="{px:.1}" y2="{:.1}" stroke="#e5e5e5"/>"##,
@@ -112,8 +126,8 @@ impl Plot {
                 format_tick(x)
             );
         }
-        for y in ticks(0.0, y_hi, 5) {
-            let py = sy(y);
+        for y in ticks(0.0, self.y_hi, 5) {
+            let py = self.sy(y);
             let _ = writeln!(
                 svg,
                 r##"<line x1="{LEFT}" y1="{py:.1}" x2="{:.1}" y2="{py:.1}" stroke="#e5e5e5"/>"##,
@@ -127,6 +141,87 @@ impl Plot {
                 format_tick(y)
             );
         }
+    }
+
+    /// A series' line (dashed for a reference level), its markers, and its legend entry, the
+    /// `k`-th from the top.
+    fn write_series(&self, svg: &mut String, k: usize, series: &Series) {
+        let path: Vec<String> = series
+            .points
+            .iter()
+            .map(|&(x, y)| format!("{:.1},{:.1}", self.sx(x), self.sy(y)))
+            .collect();
+        let dash = if series.reference {
+            r#" stroke-dasharray="6 4""#
+        } else {
+            ""
+        };
+        let _ = writeln!(
+            svg,
+            r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"{dash}/>"#,
+            path.join(" "),
+            series.color
+        );
+        let markers = if series.reference {
+            &[][..]
+        } else {
+            &series.points[..]
+        };
+        for &(x, y) in markers {
+            let _ = writeln!(
+                svg,
+                r#"<circle cx="{:.1}" cy="{:.1}" r="3.5" fill="{}"/>"#,
+                self.sx(x),
+                self.sy(y),
+                series.color
+            );
+        }
+        let ly = TOP + 14.0 + 22.0 * k as f64;
+        let lx = LEFT + self.plot_w + 16.0;
+        let _ = writeln!(
+            svg,
+            r#"<line x1="{lx}" y1="{ly}" x2="{}" y2="{ly}" stroke="{}" stroke-width="3"/><text x="{}" y="{}">{}</text>"#,
+            lx + 24.0,
+            series.color,
+            lx + 30.0,
+            ly + 4.0,
+            escape(&series.name)
+        );
+    }
+}
+
+impl Plot {
+    pub fn to_svg(&self) -> String {
+        let frame = Frame::fitting(&self.series);
+        let mut svg = String::new();
+        self.write_head(&mut svg, &frame);
+        frame.write_grid(&mut svg);
+        self.write_axes(&mut svg, &frame);
+        for (k, series) in self.series.iter().enumerate() {
+            frame.write_series(&mut svg, k, series);
+        }
+        svg.push_str("</svg>\n");
+        svg
+    }
+
+    /// The `<svg>` element, its white background and the title.
+    fn write_head(&self, svg: &mut String, frame: &Frame) {
+        let _ = writeln!(
+            svg,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">"#
+        );
+        let _ = writeln!(svg, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        let _ = writeln!(
+            svg,
+            r#"<text x="{}" y="22" text-anchor="middle" font-size="15">{}</text>"#,
+            LEFT + frame.plot_w / 2.0,
+            escape(&self.title)
+        );
+    }
+
+    /// The plot area's border and the two axis labels.
+    fn write_axes(&self, svg: &mut String, frame: &Frame) {
+        let (plot_w, plot_h) = (frame.plot_w, frame.plot_h);
         let _ = writeln!(
             svg,
             r##"<rect x="{LEFT}" y="{TOP}" width="{plot_w}" height="{plot_h}" fill="none" stroke="#333"/>"##
@@ -145,51 +240,6 @@ impl Plot {
             TOP + plot_h / 2.0,
             escape(&self.y_label)
         );
-        for (k, series) in self.series.iter().enumerate() {
-            let path: Vec<String> = series
-                .points
-                .iter()
-                .map(|&(x, y)| format!("{:.1},{:.1}", sx(x), sy(y)))
-                .collect();
-            let dash = if series.reference {
-                r#" stroke-dasharray="6 4""#
-            } else {
-                ""
-            };
-            let _ = writeln!(
-                svg,
-                r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"{dash}/>"#,
-                path.join(" "),
-                series.color
-            );
-            let markers = if series.reference {
-                &[][..]
-            } else {
-                &series.points[..]
-            };
-            for &(x, y) in markers {
-                let _ = writeln!(
-                    svg,
-                    r#"<circle cx="{:.1}" cy="{:.1}" r="3.5" fill="{}"/>"#,
-                    sx(x),
-                    sy(y),
-                    series.color
-                );
-            }
-            let ly = TOP + 14.0 + 22.0 * k as f64;
-            let lx = LEFT + plot_w + 16.0;
-            let _ = writeln!(
-                svg,
-                r#"<line x1="{lx}" y1="{ly}" x2="{}" y2="{ly}" stroke="{}" stroke-width="3"/><text x="{}" y="{}">{}</text>"#,
-                lx + 24.0,
-                series.color,
-                lx + 30.0,
-                ly + 4.0,
-                escape(&series.name)
-            );
-        }
-        svg.push_str("</svg>\n");
-        svg
     }
 }
 

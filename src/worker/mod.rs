@@ -183,21 +183,185 @@ async fn fetch_policy(
     }
 }
 
+/// One worker: episodes under the newest version it knows of until the run completes, waiting
+/// for the next version whenever the iteration has its data.
 async fn worker(
     index: usize,
     options: WorkerOptions,
     channel: AuthChannel,
     stats: Arc<WorkerStats>,
 ) -> anyhow::Result<()> {
-    let mut rollouts = RolloutsClient::new(channel.clone())
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let mut policies = PoliciesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
-    let name = format!("{}-{index}", options.name);
-    let opened = open_with_retry(&mut rollouts, &options.run_id, &name).await?;
-    let run = opened.run.context("the server sent no run")?;
-    let spec = RunSpec::try_from(run.spec.context("the server sent no run spec")?)
-        .map_err(|e| anyhow::anyhow!("the server's run spec is malformed: {e}"))?;
+    let mut session = Session::open(index, &options, channel, stats).await?;
+    let mut episode: u64 = 0;
+    while !session.acting.completed {
+        if !session.acting.collecting {
+            wait_for_next_version(&mut session.policies, &session.run_id, &mut session.acting)
+                .await?;
+            continue;
+        }
+        episode += 1;
+        session.run_episode(episode).await?;
+    }
+    session.close(episode);
+    Ok(())
+}
+
+/// One worker's session on its run: the simulator, the uplink, the version it acts with and
+/// the gate deciding who acts.
+struct Session {
+    index: usize,
+    /// The worker's name as the server knows it.
+    name: String,
+    run_id: String,
+    batch_steps: usize,
+    spec: RunSpec,
+    env: Box<dyn Env>,
+    policies: PoliciesClient<AuthChannel>,
+    uplink: Uplink,
+    acting: Acting,
+    rng: ChaCha8Rng,
+    /// Whether labels come from people or an expert service rather than the local expert.
+    labels_later: bool,
+    gate: Gate,
+    /// The version the gate was made for.
+    gate_version: u32,
+    stats: Arc<WorkerStats>,
+}
+
+impl Session {
+    /// Opens a session on the run, builds its simulator, fetches the acting version and
+    /// connects the uplink.
+    async fn open(
+        index: usize,
+        options: &WorkerOptions,
+        channel: AuthChannel,
+        stats: Arc<WorkerStats>,
+    ) -> anyhow::Result<Session> {
+        let mut rollouts = RolloutsClient::new(channel.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let mut policies =
+            PoliciesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
+        let name = format!("{}-{index}", options.name);
+        let opened = open_with_retry(&mut rollouts, &options.run_id, &name).await?;
+        let run = opened.run.context("the server sent no run")?;
+        let spec = RunSpec::try_from(run.spec.context("the server sent no run spec")?)
+            .map_err(|e| anyhow::anyhow!("the server's run spec is malformed: {e}"))?;
+        let (env_spec, env) = simulator(options, &spec)?;
+        let acting = Acting {
+            version: opened.policy_version,
+            beta: opened.beta,
+            policy: fetch_policy(&mut policies, &options.run_id, opened.policy_version).await?,
+            collecting: true,
+            completed: run.status == pb::RunStatus::Completed as i32,
+        };
+        let mut uplink = Uplink::new(rollouts, options.run_id.clone(), opened.session_id.clone());
+        uplink.connect().await?;
+        let rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (0xA5A5_0000 + index as u64));
+        let labels_later = spec.labeling.labels_arrive_later();
+        let gate = Gate::new(&spec, acting.version, acting.beta);
+        let gate_version = acting.version;
+        tracing::info!(worker = %name, session = %opened.session_id, env = env_spec.name, "worker started");
+        Ok(Session {
+            index,
+            name,
+            run_id: options.run_id.clone(),
+            batch_steps: options.batch_steps,
+            spec,
+            env,
+            policies,
+            uplink,
+            acting,
+            rng,
+            labels_later,
+            gate,
+            gate_version,
+            stats,
+        })
+    }
+
+    /// Rolls out one episode under the acting version, sending its steps in batches; it ends
+    /// early when a new version is out or the iteration has its data, and always committed.
+    async fn run_episode(&mut self, episode: u64) -> anyhow::Result<()> {
+        let episode_seed = self
+            .spec
+            .seed
+            .wrapping_mul(0x2545_F491_4F6C_DD1D)
+            .wrapping_add(((self.index as u64) << 40) + episode);
+        let mut observation = self.env.reset(episode_seed);
+        let mut batch = Vec::with_capacity(self.batch_steps);
+        let version_at_start = self.acting.version;
+        if self.gate_version != self.acting.version {
+            self.gate = Gate::new(&self.spec, self.acting.version, self.acting.beta);
+            self.gate_version = self.acting.version;
+        }
+        self.gate.start_episode();
+        let horizon = self.env.horizon();
+        for t in 0..horizon {
+            let step = rollout_step(
+                &self.spec,
+                self.env.as_mut(),
+                &self.acting,
+                &mut self.gate,
+                &mut self.rng,
+                &observation,
+                t,
+                self.labels_later,
+            );
+            let transition = self.env.step(&step.executed);
+            let done = transition.done || t + 1 == horizon || step.decision.last;
+            let seen = std::mem::replace(&mut observation, transition.observation);
+            batch.push(step.into_message(episode, t, seen, transition.reward, done, &self.acting));
+            if batch.len() >= self.batch_steps || done {
+                self.send(std::mem::take(&mut batch)).await?;
+            }
+            if done {
+                break;
+            }
+            if self.acting.version != version_at_start || !self.acting.collecting {
+                // A new version is out, or the iteration has its data: this episode's
+                // remaining steps would belong to no iteration's rollouts.
+                break;
+            }
+        }
+        if !batch.is_empty() {
+            self.send(batch).await?;
+        }
+        // Every episode ends committed, so the server's quota sees whole episodes.
+        let acks = self.uplink.flush().await?;
+        observe_acks(&acks, &mut self.acting);
+        self.stats.episodes.fetch_add(1, Ordering::Relaxed);
+        if self.acting.version != version_at_start {
+            self.acting.policy =
+                fetch_policy(&mut self.policies, &self.run_id, self.acting.version).await?;
+        }
+        Ok(())
+    }
+
+    /// Sends a batch, counts its steps and takes in what the acks say.
+    async fn send(&mut self, batch: Vec<pb::Step>) -> anyhow::Result<()> {
+        let n = batch.len() as u64;
+        let acks = self.uplink.send(batch).await?;
+        self.stats.steps.fetch_add(n, Ordering::Relaxed);
+        observe_acks(&acks, &mut self.acting);
+        Ok(())
+    }
+
+    /// Adds the uplink's counters to the shared stats once the run is complete.
+    fn close(self, episodes: u64) {
+        self.stats
+            .resent_batches
+            .fetch_add(self.uplink.resent, Ordering::Relaxed);
+        self.stats
+            .reconnects
+            .fetch_add(self.uplink.reconnects, Ordering::Relaxed);
+        tracing::info!(worker = %self.name, episodes, "run completed; worker stopping");
+    }
+}
+
+/// The simulator a worker drives: the run's built-in environment, or `options.env` with the
+/// run's seed and horizon; it must match the run's dimensions.
+fn simulator(options: &WorkerOptions, spec: &RunSpec) -> anyhow::Result<(EnvSpec, Box<dyn Env>)> {
     let env_spec = options
         .env
         .clone()
@@ -210,7 +374,7 @@ async fn worker(
         })
         .or_else(|| spec.environment.clone())
         .context("the run names no built-in environment; pass --env")?;
-    let mut env: Box<dyn Env> = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+    let env: Box<dyn Env> = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
     anyhow::ensure!(
         env.observation_dim() == spec.observation_dim as usize
             && env.action_space() == spec.action_space,
@@ -218,107 +382,7 @@ async fn worker(
         env_spec.name,
         options.run_id
     );
-    let mut acting = Acting {
-        version: opened.policy_version,
-        beta: opened.beta,
-        policy: fetch_policy(&mut policies, &options.run_id, opened.policy_version).await?,
-        collecting: true,
-        completed: run.status == pb::RunStatus::Completed as i32,
-    };
-    let mut uplink = Uplink::new(rollouts, options.run_id.clone(), opened.session_id.clone());
-    uplink.connect().await?;
-    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (0xA5A5_0000 + index as u64));
-    let mut episode: u64 = 0;
-    let labels_later = spec.labeling.labels_arrive_later();
-    let mut gate = Gate::new(&spec, acting.version, acting.beta);
-    let mut gate_version = acting.version;
-    tracing::info!(worker = %name, session = %opened.session_id, env = env_spec.name, "worker started");
-
-    while !acting.completed {
-        if !acting.collecting {
-            wait_for_next_version(&mut policies, &options.run_id, &mut acting).await?;
-            continue;
-        }
-        episode += 1;
-        let episode_seed = spec
-            .seed
-            .wrapping_mul(0x2545_F491_4F6C_DD1D)
-            .wrapping_add(((index as u64) << 40) + episode);
-        let mut observation = env.reset(episode_seed);
-        let mut batch = Vec::with_capacity(options.batch_steps);
-        let version_at_start = acting.version;
-        if gate_version != acting.version {
-            gate = Gate::new(&spec, acting.version, acting.beta);
-            gate_version = acting.version;
-        }
-        gate.start_episode();
-        let horizon = env.horizon();
-        for t in 0..horizon {
-            let step = rollout_step(
-                &spec,
-                env.as_mut(),
-                &acting,
-                &mut gate,
-                &mut rng,
-                &observation,
-                t,
-                labels_later,
-            );
-            let transition = env.step(&step.executed);
-            let done = transition.done || t + 1 == horizon || step.decision.last;
-            batch.push(pb::Step {
-                episode,
-                t,
-                observation: std::mem::replace(&mut observation, transition.observation),
-                executed_action: Some(action_to_proto(&step.executed)),
-                learner_action: Some(action_to_proto(&step.learner_action)),
-                expert_label: step.expert_label.as_ref().map(action_to_proto),
-                reward: transition.reward,
-                done,
-                policy_version: acting.version,
-                beta: acting.beta,
-                expert_executed: step.decision.expert_executes,
-                simulator_state: step.simulator_state,
-                aggregate: (!step.decision.aggregate).then_some(false),
-                takeover: step.decision.takeover,
-            });
-            if batch.len() >= options.batch_steps || done {
-                let n = batch.len() as u64;
-                let acks = uplink.send(std::mem::take(&mut batch)).await?;
-                stats.steps.fetch_add(n, Ordering::Relaxed);
-                observe_acks(&acks, &mut acting);
-            }
-            if done {
-                break;
-            }
-            if acting.version != version_at_start || !acting.collecting {
-                // A new version is out, or the iteration has its data: this episode's
-                // remaining steps would belong to no iteration's rollouts.
-                break;
-            }
-        }
-        if !batch.is_empty() {
-            let n = batch.len() as u64;
-            let acks = uplink.send(batch).await?;
-            stats.steps.fetch_add(n, Ordering::Relaxed);
-            observe_acks(&acks, &mut acting);
-        }
-        // Every episode ends committed, so the server's quota sees whole episodes.
-        let acks = uplink.flush().await?;
-        observe_acks(&acks, &mut acting);
-        stats.episodes.fetch_add(1, Ordering::Relaxed);
-        if acting.version != version_at_start {
-            acting.policy = fetch_policy(&mut policies, &options.run_id, acting.version).await?;
-        }
-    }
-    stats
-        .resent_batches
-        .fetch_add(uplink.resent, Ordering::Relaxed);
-    stats
-        .reconnects
-        .fetch_add(uplink.reconnects, Ordering::Relaxed);
-    tracing::info!(worker = %name, episodes = episode, "run completed; worker stopping");
-    Ok(())
+    Ok((env_spec, env))
 }
 
 /// One step's choices: what the learner proposes, what the gate decides, what executes.
@@ -330,6 +394,36 @@ struct RolloutStep {
     expert_label: Option<crate::domain::Action>,
     /// The simulator's state when the step waits for an expert elsewhere.
     simulator_state: Vec<f32>,
+}
+
+impl RolloutStep {
+    /// The step as the uplink sends it: `observation` is the one the step was taken in.
+    fn into_message(
+        self,
+        episode: u64,
+        t: u32,
+        observation: Vec<f32>,
+        reward: f32,
+        done: bool,
+        acting: &Acting,
+    ) -> pb::Step {
+        pb::Step {
+            episode,
+            t,
+            observation,
+            executed_action: Some(action_to_proto(&self.executed)),
+            learner_action: Some(action_to_proto(&self.learner_action)),
+            expert_label: self.expert_label.as_ref().map(action_to_proto),
+            reward,
+            done,
+            policy_version: acting.version,
+            beta: acting.beta,
+            expert_executed: self.decision.expert_executes,
+            simulator_state: self.simulator_state,
+            aggregate: (!self.decision.aggregate).then_some(false),
+            takeover: self.decision.takeover,
+        }
+    }
 }
 
 /// The gate's view of the worker's simulator and learner.
