@@ -23,7 +23,7 @@ pub use crate::domain::Quota;
 /// The per-step β-mixture: true when this step executes the expert's action, which happens
 /// with probability βᵢ. Sampling per step (rather than per episode) is the paper's choice.
 pub fn expert_executes(beta: f32, rng: &mut impl Rng) -> bool {
-    beta >= 1.0 || (beta > 0.0 && rng.gen::<f32>() < beta)
+    beta >= 1.0 || (beta > 0.0 && rng.random::<f32>() < beta)
 }
 
 /// "Return best π̂ᵢ on validation": the evaluated version with the highest mean return; on a

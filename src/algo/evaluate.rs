@@ -21,7 +21,10 @@ pub fn run_episode(env: &mut dyn Env, policy: &Policy, episode_seed: u64) -> Epi
     let mut observation = env.reset(episode_seed);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(episode_seed);
     for t in 0..env.horizon() {
-        let context = ActContext { t, draw: rng.gen() };
+        let context = ActContext {
+            t,
+            draw: rng.random(),
+        };
         let action = policy.act(&observation, context);
         let transition = env.step(&action);
         observation = transition.observation;

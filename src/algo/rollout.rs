@@ -282,7 +282,7 @@ mod tests {
         spec.options.query_window = 500;
         let n = 5000;
         let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let disagreement: Vec<f64> = (0..n).map(|_| rng.gen::<f64>()).collect();
+        let disagreement: Vec<f64> = (0..n).map(|_| rng.random::<f64>()).collect();
         let mut signals = Scripted {
             intervene: vec![false; n],
             disagreement: disagreement.clone(),

@@ -67,12 +67,12 @@ fn median(mut values: Vec<f64>) -> f64 {
 /// Rows × d features (the last one constant 1) and 2 targets of a noisy linear map.
 fn ridge_data(rows: usize, d: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let w: Vec<f32> = (0..2 * d).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let w: Vec<f32> = (0..2 * d).map(|_| rng.random_range(-1.0..1.0)).collect();
     let mut x = Vec::with_capacity(rows * d);
     let mut y = Vec::with_capacity(rows * 2);
     for _ in 0..rows {
         let start = x.len();
-        x.extend((0..d - 1).map(|_| rng.gen_range(-1.0f32..1.0)));
+        x.extend((0..d - 1).map(|_| rng.random_range(-1.0f32..1.0)));
         x.push(1.0);
         let row = &x[start..];
         for k in 0..2 {
@@ -81,7 +81,7 @@ fn ridge_data(rows: usize, d: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
                 .zip(&w[k * d..(k + 1) * d])
                 .map(|(a, b)| a * b)
                 .sum();
-            y.push(clean + 0.1 * rng.gen_range(-1.0f32..1.0));
+            y.push(clean + 0.1 * rng.random_range(-1.0f32..1.0));
         }
     }
     (x, y)
@@ -235,7 +235,7 @@ fn measure_ridge(args: &FitArgs, data: &Path) -> anyhow::Result<Vec<RidgeTiming>
 fn measure_mlp(args: &FitArgs, data: &Path) -> anyhow::Result<f64> {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mlp_x: Vec<f32> = (0..args.mlp_rows * 32)
-        .map(|_| rng.gen_range(-1.0..1.0))
+        .map(|_| rng.random_range(-1.0..1.0))
         .collect();
     let mlp_y: Vec<f32> = (0..args.mlp_rows)
         .flat_map(|r| {

@@ -83,12 +83,14 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
     let mut rng = ChaCha8Rng::seed_from_u64(worker as u64);
     (0..n)
         .map(|i| {
-            let action =
-                Action::Continuous(vec![rng.gen_range(-1.0..1.0), rng.gen_range(0.0..1.0)]);
+            let action = Action::Continuous(vec![
+                rng.random_range(-1.0..1.0),
+                rng.random_range(0.0..1.0),
+            ]);
             Step {
                 episode: (i / 500) as u64 + 1,
                 t: (i % 500) as u32,
-                observation: (0..obs_dim).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+                observation: (0..obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
                 executed_action: action.clone(),
                 learner_action: Some(action.clone()),
                 expert_label: Some(action),

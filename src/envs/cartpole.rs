@@ -124,7 +124,7 @@ impl Env for CartPole {
     fn reset(&mut self, episode_seed: u64) -> Vec<f32> {
         let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(self.seed, episode_seed));
         for v in self.state.iter_mut() {
-            *v = rng.gen_range(-START_RANGE..=START_RANGE);
+            *v = rng.random_range(-START_RANGE..=START_RANGE);
         }
         self.steps = 0;
         self.total_return = 0.0;

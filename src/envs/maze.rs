@@ -144,8 +144,8 @@ impl Maze {
     /// The behaviour policy of the offline data: the shortest path of the learner's world,
     /// with probability `tremble` a uniformly random action instead.
     pub fn behaviour_action(&self, tremble: f64, rng: &mut impl Rng) -> usize {
-        if rng.gen::<f64>() < tremble {
-            return rng.gen_range(0..ACTIONS);
+        if rng.random::<f64>() < tremble {
+            return rng.random_range(0..ACTIONS);
         }
         let learner = Maze::in_world(self.seed, Some(self.horizon), World::Learner);
         learner.shortest_action(self.cell)
@@ -218,7 +218,7 @@ impl Env for Maze {
             let free: Vec<usize> = (0..CELLS)
                 .filter(|&s| !wall(s % WIDTH, s / WIDTH) && s != index(GOAL.0, GOAL.1))
                 .collect();
-            free[rng.gen_range(0..free.len())]
+            free[rng.random_range(0..free.len())]
         } else {
             self.start()
         };

@@ -70,8 +70,8 @@ impl Env for Reach {
     fn reset(&mut self, episode_seed: u64) -> Vec<f32> {
         let mut rng = ChaCha8Rng::seed_from_u64(super::mix_seed(self.seed, episode_seed));
         self.position = [
-            START[0] + rng.gen_range(-0.2..0.2),
-            START[1] + rng.gen_range(-0.2..0.2),
+            START[0] + rng.random_range(-0.2..0.2),
+            START[1] + rng.random_range(-0.2..0.2),
         ];
         self.steps = 0;
         self.total_return = 0.0;

@@ -79,8 +79,8 @@ fn record_maze(seed: u64, world: World, episodes: u64, tremble: f64) -> Vec<Tran
         for t in 0..maze.horizon() {
             let action = match world {
                 World::Learner => Action::Discrete(maze.behaviour_action(tremble, &mut rng) as u32),
-                World::Expert | World::Open if rng.gen::<f64>() < tremble => {
-                    Action::Discrete(rng.gen_range(0..ACTIONS) as u32)
+                World::Expert | World::Open if rng.random::<f64>() < tremble => {
+                    Action::Discrete(rng.random_range(0..ACTIONS) as u32)
                 }
                 World::Expert | World::Open => maze.expert_action(),
             };

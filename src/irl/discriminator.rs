@@ -81,7 +81,7 @@ struct Cache {
 
 fn he(rows: usize, cols: usize, rng: &mut impl Rng) -> DMatrix<f32> {
     let bound = (6.0 / cols as f32).sqrt();
-    DMatrix::from_fn(rows, cols, |_, _| rng.gen_range(-bound..bound))
+    DMatrix::from_fn(rows, cols, |_, _| rng.random_range(-bound..bound))
 }
 
 impl MlpDiscriminator {
@@ -90,7 +90,7 @@ impl MlpDiscriminator {
         let h = config.hidden.max(1);
         let w1 = he(h, input, &mut rng);
         let w2 = he(h, h, &mut rng);
-        let w3 = DVector::from_fn(h, |_, _| rng.gen_range(-0.1..0.1));
+        let w3 = DVector::from_fn(h, |_, _| rng.random_range(-0.1..0.1));
         let sizes = [h * input, h, h * h, h, h, 1];
         MlpDiscriminator {
             config,
@@ -224,9 +224,9 @@ impl MlpDiscriminator {
             let batch: Vec<(&[f32], &[f32], f32)> = (0..b)
                 .map(|_| {
                     (
-                        expert[rng.gen_range(0..expert.len())].as_slice(),
-                        learner[rng.gen_range(0..learner.len())].as_slice(),
-                        rng.gen::<f32>(),
+                        expert[rng.random_range(0..expert.len())].as_slice(),
+                        learner[rng.random_range(0..learner.len())].as_slice(),
+                        rng.random::<f32>(),
                     )
                 })
                 .collect();
@@ -341,7 +341,12 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let mut draw = |centre: f32| -> Vec<Vec<f32>> {
             (0..200)
-                .map(|_| vec![centre + rng.gen_range(-0.2..0.2), rng.gen_range(-1.0..1.0)])
+                .map(|_| {
+                    vec![
+                        centre + rng.random_range(-0.2..0.2),
+                        rng.random_range(-1.0..1.0),
+                    ]
+                })
                 .collect()
         };
         let (expert, learner) = (draw(1.0), draw(-1.0));

@@ -20,7 +20,7 @@
 //! discriminator's scale.
 
 use nalgebra::DMatrix;
-use rand::seq::SliceRandom;
+use rand::seq::{IndexedRandom, SliceRandom};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Beta, Distribution};
@@ -126,9 +126,9 @@ fn fresh_policy(
         stats.add(&point.observation)?;
     }
     for _ in 0..32 {
-        stats.add(&env.reset(rng.gen()))?;
+        stats.add(&env.reset(rng.random()))?;
     }
-    let mut policy = BetaPolicy::new(dim, config.hidden as usize, low, high, rng.gen())?;
+    let mut policy = BetaPolicy::new(dim, config.hidden as usize, low, high, rng.random())?;
     let (mean, scale) = stats.normalisation();
     policy.network_mut().set_normalisation(mean, scale)?;
     Ok(policy)
@@ -185,7 +185,7 @@ fn collect(
     let target = config.steps_per_update as usize;
     let mut samples: Vec<Sample> = Vec::with_capacity(target + config.segment as usize);
     while samples.len() < target {
-        let start = env.reset(rng.gen());
+        let start = env.reset(rng.random());
         let (mut observation, mut t) = match resets.choose(rng) {
             Some(point) if env.restore(&point.simulator_state).is_ok() => {
                 (point.observation.clone(), point.t)

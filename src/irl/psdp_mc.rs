@@ -103,26 +103,12 @@ pub fn psdp_monte_carlo(
             let Some(q) = action_values(env, reward, point, &current, n, horizon) else {
                 continue;
             };
-            let (best, top) =
-                q.iter()
-                    .enumerate()
-                    .fold(
-                        (0, f64::NEG_INFINITY),
-                        |(b, v), (a, &x)| {
-                            if x > v {
-                                (a, x)
-                            } else {
-                                (b, v)
-                            }
-                        },
-                    );
-            let bottom = q.iter().copied().fold(f64::INFINITY, f64::min);
-            if top - bottom <= 1e-12 {
+            let Some((best, gap)) = best_action(&q) else {
                 continue;
-            }
+            };
             observations.push(point.observation.clone());
-            labels.push(best as u32);
-            weights.push(top - bottom);
+            labels.push(best);
+            weights.push(gap);
         }
         if observations.is_empty() {
             continue;
@@ -142,6 +128,24 @@ pub fn psdp_monte_carlo(
         space,
         None,
     )?)
+}
+
+/// The best action by Q̂ (the first of ties) and the gap max_a Q̂ − min_a Q̂ that weighs it;
+/// `None` when every action is worth the same, so the state teaches nothing.
+fn best_action(q: &[f64]) -> Option<(u32, f64)> {
+    let (best, top) =
+        q.iter().enumerate().fold(
+            (0, f64::NEG_INFINITY),
+            |(b, v), (a, &x)| {
+                if x > v {
+                    (a, x)
+                } else {
+                    (b, v)
+                }
+            },
+        );
+    let bottom = q.iter().copied().fold(f64::INFINITY, f64::min);
+    (top - bottom > 1e-12).then_some((best as u32, top - bottom))
 }
 
 /// Q̂(s, a) for every action a at a reset point: the learned reward of taking a there and

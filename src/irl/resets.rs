@@ -55,12 +55,12 @@ pub fn draw_mixture(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n)
         .map(|_| {
-            let (pool, kind) = if rng.gen::<f64>() < expert_weight {
+            let (pool, kind) = if rng.random::<f64>() < expert_weight {
                 (expert, DatasetKind::Expert)
             } else {
                 (offline, DatasetKind::Offline)
             };
-            ResetState::of(&pool[rng.gen_range(0..pool.len())], Some(kind))
+            ResetState::of(&pool[rng.random_range(0..pool.len())], Some(kind))
         })
         .collect()
 }
@@ -96,7 +96,7 @@ pub fn data_starts(
     Some(
         (0..n)
             .map(|_| {
-                let mut state = ResetState::of(starts[rng.gen_range(0..starts.len())], None);
+                let mut state = ResetState::of(starts[rng.random_range(0..starts.len())], None);
                 state.t = 0;
                 state
             })
@@ -126,10 +126,16 @@ pub fn roll_in(env: &mut dyn Env, policy: &Policy, n: u32, seed: u64) -> Vec<Res
     (0..n)
         .map(|k| {
             let mut observation = env.reset(seed.wrapping_add(u64::from(k)));
-            let steps = rng.gen_range(0..horizon);
+            let steps = rng.random_range(0..horizon);
             let mut t = 0;
             while t < steps {
-                let action = policy.act(&observation, ActContext { t, draw: rng.gen() });
+                let action = policy.act(
+                    &observation,
+                    ActContext {
+                        t,
+                        draw: rng.random(),
+                    },
+                );
                 let transition = env.step(&action);
                 observation = transition.observation;
                 t += 1;

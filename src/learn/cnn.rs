@@ -625,7 +625,7 @@ mod tests {
     use rand::Rng;
 
     fn random_matrix(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> DMatrix<f32> {
-        DMatrix::from_fn(rows, cols, |_, _| rng.gen_range(0.0..1.0))
+        DMatrix::from_fn(rows, cols, |_, _| rng.random_range(0.0..1.0))
     }
 
     fn shifted_loss(
@@ -697,7 +697,7 @@ mod tests {
         for layer in cnn.layers_mut() {
             layer.params_mut()[1]
                 .iter_mut()
-                .for_each(|b| *b = rng.gen_range(0.0..0.2));
+                .for_each(|b| *b = rng.random_range(0.0..0.2));
         }
         let x = random_matrix(4, cnn.input_dim(), &mut rng);
         (cnn, x)
@@ -771,7 +771,7 @@ mod tests {
         };
         let batch = 3;
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let u: Vec<f32> = (0..g.input_len() * batch).map(|_| rng.gen()).collect();
+        let u: Vec<f32> = (0..g.input_len() * batch).map(|_| rng.random()).collect();
         let v = random_matrix(g.positions() * batch, g.patch_len(), &mut rng);
         let lhs: f32 = im2col(&u, &g, batch).component_mul(&v).sum();
         let rhs: f32 = u
@@ -931,15 +931,15 @@ mod tests {
         let mut labels = Vec::with_capacity(n);
         for r in 0..n {
             for p in 0..side * side {
-                x[(r, p)] = rng.gen_range(0.0..0.2);
+                x[(r, p)] = rng.random_range(0.0..0.2);
             }
-            let (top, left) = (rng.gen_range(0..side - 2), rng.gen_range(0..side - 2));
+            let (top, left) = (rng.random_range(0..side - 2), rng.random_range(0..side - 2));
             for dy in 0..3 {
                 for dx in 0..3 {
                     x[(r, (top + dy) * side + left + dx)] = 1.0;
                 }
             }
-            let extra: f32 = rng.gen_range(-1.0..1.0);
+            let extra: f32 = rng.random_range(-1.0..1.0);
             x[(r, side * side)] = extra;
             let c = left as f32 + 1.0;
             centre.push(c / 16.0);

@@ -167,7 +167,7 @@ impl FeatureMap {
                 let omega: Vec<f64> = (0..weights)
                     .map(|_| rng.sample::<f64, _>(StandardNormal) / bandwidth)
                     .collect();
-                let uniform = Uniform::new(0.0, 2.0 * PI);
+                let uniform = Uniform::new(0.0, 2.0 * PI).expect("0 < 2π");
                 let phase: Vec<f64> = (0..features).map(|_| rng.sample(uniform)).collect();
                 let scale = (2.0 / features as f64).sqrt();
                 Ok(FeatureMap {

@@ -14,7 +14,7 @@
 //! 5), so no per-sample loop runs in the hot path.
 
 use nalgebra::{DMatrix, DVector, Dyn};
-use rand::distributions::{Distribution, Uniform};
+use rand::distr::{Distribution, Uniform};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -87,8 +87,8 @@ impl Dense {
 
     /// He-uniform initialisation: W_ij ~ U(−√(6/inputs), √(6/inputs)), b = 0.
     pub(super) fn he_uniform<R: Rng + ?Sized>(inputs: usize, outputs: usize, rng: &mut R) -> Self {
-        let limit = (6.0 / inputs as f32).sqrt();
-        let dist = Uniform::new_inclusive(-limit, limit);
+        let limit = (6.0 / inputs.max(1) as f32).sqrt();
+        let dist = Uniform::new_inclusive(-limit, limit).expect("a finite range, -limit <= limit");
         Dense {
             weights: DMatrix::from_fn(outputs, inputs, |_, _| dist.sample(rng)),
             bias: DVector::zeros(outputs),
@@ -563,7 +563,7 @@ mod tests {
     use crate::learn::adam::AdamConfig;
 
     fn random_matrix(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> DMatrix<f32> {
-        DMatrix::from_fn(rows, cols, |_, _| rng.gen_range(-1.0..1.0))
+        DMatrix::from_fn(rows, cols, |_, _| rng.random_range(-1.0..1.0))
     }
 
     /// Loss of `mlp` with the parameter at flat position `index` of tensor `tensor` moved by
@@ -611,7 +611,7 @@ mod tests {
             .unwrap();
         // Non-zero biases so the bias gradients are exercised away from the initial state.
         for layer in &mut mlp.layers {
-            layer.bias = DVector::from_fn(layer.outputs(), |_, _| rng.gen_range(-0.1..0.1));
+            layer.bias = DVector::from_fn(layer.outputs(), |_, _| rng.random_range(-0.1..0.1));
         }
         let x = random_matrix(9, 4, &mut rng);
         (mlp, x)
@@ -748,7 +748,7 @@ mod tests {
         // not linearly separable. 1500 samples, 40 epochs, held-out accuracy ≥ 95 %.
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let make = |n: usize, rng: &mut ChaCha8Rng| {
-            let x = DMatrix::from_fn(n, 2, |_, _| rng.gen_range(-1.0f32..1.0));
+            let x = DMatrix::from_fn(n, 2, |_, _| rng.random_range(-1.0f32..1.0));
             let labels: Vec<u32> = (0..n)
                 .map(|r| {
                     let (a, b) = (x[(r, 0)], x[(r, 1)]);

@@ -147,7 +147,7 @@ impl ExpertNoise {
                 ExpertNoise::RandomAction { probability },
                 Action::Discrete(_),
                 ActionSpace::Discrete { n },
-            ) if rng.gen::<f64>() < *probability => Action::Discrete(rng.gen_range(0..*n)),
+            ) if rng.random::<f64>() < *probability => Action::Discrete(rng.random_range(0..*n)),
             _ => action.clone(),
         }
     }

@@ -148,7 +148,7 @@ mod tests {
     fn pages_train_an_mlp_towards_its_targets() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let n = 512;
-        let x = DMatrix::from_fn(n, 2, |_, _| rng.gen_range(-1.0f32..1.0));
+        let x = DMatrix::from_fn(n, 2, |_, _| rng.random_range(-1.0f32..1.0));
         // y = [x₀ · x₁, x₀ − x₁]: not linear, so the hidden layer has to work.
         let y = DMatrix::from_fn(n, 2, |r, c| {
             if c == 0 {

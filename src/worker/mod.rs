@@ -453,7 +453,10 @@ fn rollout_step(
     t: u32,
     labels_later: bool,
 ) -> RolloutStep {
-    let context = ActContext { t, draw: rng.gen() };
+    let context = ActContext {
+        t,
+        draw: rng.random(),
+    };
     let learner_action = acting.policy.act(observation, context);
     let decision = gate.decide(
         t,

@@ -72,8 +72,8 @@ impl Track {
         let harmonics: Vec<(f64, f64, f64)> = (2..=config.max_harmonic.max(2))
             .map(|k| {
                 let k = f64::from(k);
-                let amp = rng.gen_range(0.0..1.0) / k.sqrt();
-                let phase = rng.gen_range(0.0..2.0 * PI);
+                let amp = rng.random_range(0.0..1.0) / k.sqrt();
+                let phase = rng.random_range(0.0..2.0 * PI);
                 (k, amp, phase)
             })
             .collect();

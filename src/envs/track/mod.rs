@@ -222,10 +222,10 @@ impl Env for TrackEnv {
     /// track direction, at 30–60 % of the top speed.
     fn reset(&mut self, episode_seed: u64) -> Vec<f32> {
         let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(self.seed, episode_seed));
-        let s = rng.gen_range(0.0..self.track.length());
-        let offset = self.config.start_offset * rng.gen_range(-1.0..=1.0);
-        let heading = self.config.start_heading * rng.gen_range(-1.0..=1.0);
-        let speed = self.config.max_speed * rng.gen_range(0.3..=0.6);
+        let s = rng.random_range(0.0..self.track.length());
+        let offset = self.config.start_offset * rng.random_range(-1.0..=1.0);
+        let heading = self.config.start_heading * rng.random_range(-1.0..=1.0);
+        let speed = self.config.max_speed * rng.random_range(0.3..=0.6);
         self.place(s, offset, heading, speed);
         self.steps = 0;
         self.total_return = 0.0;
