@@ -9,6 +9,7 @@ mod common;
 mod algorithms;
 mod architecture;
 mod auth;
+mod bad_input;
 mod demo;
 mod deploy;
 mod labeling;

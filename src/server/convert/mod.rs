@@ -21,15 +21,16 @@ fn missing(field: &str) -> FieldError {
     FieldError::new(field, "is required")
 }
 
-/// An enum field as its generated type, or an error naming `field` when the value is not one
-/// of the enum's (a newer client's value, or garbage).
-fn enum_field<E: TryFrom<i32>>(value: i32, field: &str) -> Result<E, FieldError> {
+/// An enum field as its generated type, or an error naming `field` when the value is none of
+/// the enum's (a newer client's value, or garbage). The one rule every enum on the wire
+/// follows: an unknown value is refused, never read as the default.
+pub(crate) fn enum_field<E: TryFrom<i32>>(value: i32, field: &str) -> Result<E, FieldError> {
     E::try_from(value).map_err(|_| {
         let name = std::any::type_name::<E>()
             .rsplit("::")
             .next()
             .unwrap_or("enum");
-        FieldError::new(field, format!("{value} is not a {name}"))
+        FieldError::new(field, format!("{value} is not a value of {name}"))
     })
 }
 

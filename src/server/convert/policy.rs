@@ -2,7 +2,9 @@
 //! out (the format `types.proto` documents, which clients evaluate locally), and
 //! `Policy::try_from(pb::Policy)` reads one back, checking every shape.
 
-use super::{action_space_from_proto, action_space_to_proto, evaluation_to_proto, missing};
+use super::{
+    action_space_from_proto, action_space_to_proto, enum_field, evaluation_to_proto, missing,
+};
 use crate::domain::{ActionSpace, FeatureMapSpec, FieldError};
 use crate::learn::beta::BetaPolicy;
 use crate::learn::cnn::{Cnn, CnnConfig};
@@ -290,15 +292,15 @@ impl TryFrom<pb::Policy> for Policy {
             };
             parts.push(part);
         }
-        let structure = match pb::PolicyStructure::try_from(policy.structure) {
-            Ok(pb::PolicyStructure::Ensemble) => Structure::Ensemble,
-            Ok(pb::PolicyStructure::Mixture) => Structure::Mixture {
+        let structure = match enum_field::<pb::PolicyStructure>(policy.structure, "structure")? {
+            pb::PolicyStructure::Ensemble => Structure::Ensemble,
+            pb::PolicyStructure::Mixture => Structure::Mixture {
                 weights: policy.mixture_weights,
             },
-            Ok(pb::PolicyStructure::PerTimestep) => Structure::PerTimestep {
+            pb::PolicyStructure::PerTimestep => Structure::PerTimestep {
                 steps_per_part: policy.steps_per_part,
             },
-            _ => Structure::Single,
+            pb::PolicyStructure::Single | pb::PolicyStructure::Unspecified => Structure::Single,
         };
         let expert_noise = match (&space, policy.expert_noise.as_slice()) {
             (_, []) => None,

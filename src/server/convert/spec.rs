@@ -49,7 +49,8 @@ impl TryFrom<pb::RunSpec> for RunSpec {
             evaluation_episodes: spec
                 .evaluation_episodes
                 .unwrap_or(DEFAULT_EVALUATION_EPISODES),
-            labeling: labeling_from_proto(spec.labeling.unwrap_or_default()),
+            labeling: labeling_from_proto(spec.labeling.unwrap_or_default())
+                .map_err(|e| e.within("labeling"))?,
             options: options_from_proto(spec.options.unwrap_or_default()),
             ensemble: spec.ensemble,
             online: spec.online,
@@ -389,19 +390,21 @@ fn ppo_to_proto(c: &PpoConfig) -> pb::PpoOptions {
     }
 }
 
-/// Where labels come from. An unknown `expert` or `order` value reads as the default today
-/// (the lenient rule the other enums of the spec do not follow).
-fn labeling_from_proto(labeling: pb::Labeling) -> Labeling {
-    Labeling {
-        expert: match pb::ExpertKind::try_from(labeling.expert) {
-            Ok(pb::ExpertKind::Human) => ExpertKind::Human,
-            Ok(pb::ExpertKind::Webhook) => ExpertKind::Webhook,
-            _ => ExpertKind::Worker,
-        },
-        order: match pb::QueueOrder::try_from(labeling.order) {
-            Ok(pb::QueueOrder::MostUncertainFirst) => QueueOrder::MostUncertainFirst,
-            _ => QueueOrder::OldestFirst,
-        },
+/// Where labels come from; unset enums take their defaults (the workers' expert, oldest
+/// first), unknown ones are refused. Field errors are relative to `labeling`.
+fn labeling_from_proto(labeling: pb::Labeling) -> Result<Labeling, FieldError> {
+    let expert = match enum_field::<pb::ExpertKind>(labeling.expert, "expert")? {
+        pb::ExpertKind::Human => ExpertKind::Human,
+        pb::ExpertKind::Webhook => ExpertKind::Webhook,
+        pb::ExpertKind::Worker | pb::ExpertKind::Unspecified => ExpertKind::Worker,
+    };
+    let order = match enum_field::<pb::QueueOrder>(labeling.order, "order")? {
+        pb::QueueOrder::MostUncertainFirst => QueueOrder::MostUncertainFirst,
+        pb::QueueOrder::OldestFirst | pb::QueueOrder::Unspecified => QueueOrder::OldestFirst,
+    };
+    Ok(Labeling {
+        expert,
+        order,
         budget_per_iteration: labeling.budget_per_iteration,
         fit_deadline_seconds: labeling.fit_deadline_seconds,
         webhook: labeling.webhook.map(|hook| WebhookSpec {
@@ -413,7 +416,7 @@ fn labeling_from_proto(labeling: pb::Labeling) -> Labeling {
                 hook.timeout_ms
             },
         }),
-    }
+    })
 }
 
 fn labeling_to_proto(labeling: &Labeling) -> pb::Labeling {
