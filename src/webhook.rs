@@ -176,7 +176,10 @@ async fn round(
                 lease_id: Some(lease.lease_id.clone()),
                 labels,
             };
-            match service.submit_labels(&run.id, submission).await {
+            match service
+                .submit_labels(&run.id, submission, crate::service::auth::Role::Labeler)
+                .await
+            {
                 Ok(_) => {
                     service.metrics.webhook_call(&run.id, "answered");
                     Round::Answered

@@ -49,3 +49,33 @@ pub enum ApiError {
     #[error("internal error: {0}")]
     Internal(#[from] anyhow::Error),
 }
+
+/// The longest prefix of a client's value that an error message repeats.
+pub const ECHO_CHARS: usize = 64;
+
+/// A value from a request as an error message repeats it: quoted and escaped (no control
+/// character reaches a log or a terminal raw), and past [`ECHO_CHARS`] characters cut to a
+/// prefix with the value's length, so an error never carries a client's megabytes back.
+pub fn clip(value: &str) -> String {
+    let chars = value.chars().count();
+    if chars <= ECHO_CHARS {
+        return format!("{value:?}");
+    }
+    let prefix: String = value.chars().take(ECHO_CHARS).collect();
+    format!("{prefix:?}… ({} bytes)", value.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_echoed_value_is_escaped_and_cut_short() {
+        assert_eq!(clip("run-1"), "\"run-1\"");
+        assert_eq!(clip("a\u{1b}[31mred\r\n"), "\"a\\u{1b}[31mred\\r\\n\"");
+        let long = "x".repeat(1_000_000);
+        let echoed = clip(&long);
+        assert!(echoed.len() < 100, "{echoed}");
+        assert!(echoed.ends_with("… (1000000 bytes)"), "{echoed}");
+    }
+}

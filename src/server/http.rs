@@ -32,7 +32,7 @@ use serde::Deserialize;
 
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
-use crate::service::auth::Permission;
+use crate::service::auth::{Permission, Role};
 use crate::service::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::service::Service;
 use crate::store::queue::{QueueStats, RequestRow};
@@ -396,11 +396,15 @@ async fn lease(
 
 async fn submit_labels(
     State(service): State<Arc<Service>>,
-    _auth: Auth<LabelNeed>,
+    auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     submission: Result<Json<Submission>, JsonRejection>,
 ) -> Result<Json<SubmissionReceipt>, ApiError> {
-    Ok(Json(service.submit_labels(&id, body(submission)?).await?))
+    Ok(Json(
+        service
+            .submit_labels(&id, body(submission)?, auth.role)
+            .await?,
+    ))
 }
 
 async fn release(
@@ -458,7 +462,11 @@ async fn queue_stats(
 }
 
 /// A handler argument that admits the request only with a token allowing `P`.
-pub struct Auth<P>(PhantomData<P>);
+pub struct Auth<P> {
+    /// The caller's role, for the routes whose answer depends on it.
+    pub role: Role,
+    need: PhantomData<P>,
+}
 
 /// What a route needs, as a type.
 pub trait Need {
@@ -492,8 +500,11 @@ impl<P: Need + Send> FromRequestParts<Arc<Service>> for Auth<P> {
             .headers
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok());
-        service.tokens.authorize(header, P::PERMISSION)?;
-        Ok(Auth(PhantomData))
+        let role = service.tokens.role(header, P::PERMISSION)?;
+        Ok(Auth {
+            role,
+            need: PhantomData,
+        })
     }
 }
 

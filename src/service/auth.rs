@@ -140,8 +140,14 @@ impl Tokens {
 
     /// Checks an `authorization` header value against what the call needs.
     pub fn authorize(&self, header: Option<&str>, needed: Permission) -> Result<(), ApiError> {
+        self.role(header, needed).map(|_| ())
+    }
+
+    /// The role of the token in `header`, if it allows `needed`. With no token configured the
+    /// server is open and every caller is an admin.
+    pub fn role(&self, header: Option<&str>, needed: Permission) -> Result<Role, ApiError> {
         if self.entries.is_empty() {
-            return Ok(());
+            return Ok(Role::Admin);
         }
         let presented = header
             .and_then(|h| {
@@ -160,7 +166,7 @@ impl Tokens {
         }
         let role = role.ok_or(ApiError::Unauthenticated)?;
         if role.allows(needed) {
-            Ok(())
+            Ok(role)
         } else {
             Err(ApiError::PermissionDenied(format!(
                 "a {} token may not {}",

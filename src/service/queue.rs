@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use super::auth::Role;
 use super::run::RunHandle;
 use super::Service;
 use crate::domain::labeling::{
@@ -56,7 +57,8 @@ pub struct Lease {
 #[derive(Debug, Clone, Deserialize)]
 pub struct Submission {
     pub labeler: String,
-    /// The lease the labels answer; may be omitted for requests nobody holds.
+    /// The lease the labels answer, handed out to `labeler` by this run. Only an admin may
+    /// leave it out (to label or override requests nobody holds without leasing them).
     #[serde(default)]
     pub lease_id: Option<String>,
     pub labels: Vec<SubmittedLabel>,
@@ -167,14 +169,22 @@ impl Service {
         })
     }
 
-    /// Stores labels, all or none; a request leased to someone else is a 409 conflict.
+    /// Stores labels, all or none; a request leased to someone else is a 409 conflict, and so is
+    /// a lease of someone else's; a lease the run never handed out is a 404.
     pub async fn submit_labels(
         &self,
         run_id: &str,
         submission: Submission,
+        caller: Role,
     ) -> Result<SubmissionReceipt, ApiError> {
         let run = self.run(run_id)?;
         check_labeler(&submission.labeler)?;
+        if submission.lease_id.is_none() && caller != Role::Admin {
+            return Err(ApiError::PermissionDenied(format!(
+                "lease_id: a {} submits labels under a lease it holds (POST /v1/runs/{{id}}/queue/lease); only an admin submits without one",
+                caller.as_str()
+            )));
+        }
         if submission.labels.is_empty() || submission.labels.len() > MAX_SUBMISSION {
             return Err(FieldError::new(
                 "labels",
@@ -206,7 +216,10 @@ impl Service {
             .await
             .map_err(|err| match err {
                 SubmitError::NotFound { .. } => ApiError::NotFound(err.to_string()),
-                SubmitError::Conflict { .. } => ApiError::Conflict(err.to_string()),
+                SubmitError::Conflict { .. } | SubmitError::NotYourLease { .. } => {
+                    ApiError::Conflict(err.to_string())
+                }
+                SubmitError::UnknownLease(_) => ApiError::NotFound(err.to_string()),
                 SubmitError::Store(e) => e.into(),
             })?;
         self.labels_committed(&run, &outcome.newly_labeled);

@@ -12,6 +12,7 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{QueryBuilder, Row, SqliteConnection};
 
 use super::{Store, StoreError};
+use crate::domain::error::clip;
 use crate::domain::{ActionSpace, QueueOrder};
 use crate::learn::linear::Sample;
 
@@ -62,6 +63,16 @@ pub enum SubmitError {
     NotFound { index: usize, step_id: i64 },
     #[error("labels[{index}].request_id: {message}")]
     Conflict { index: usize, message: String },
+    /// The submission names a lease the run never handed out.
+    #[error("lease_id: this run has no lease {0}")]
+    UnknownLease(String),
+    /// The submission names a lease handed out to another labeler.
+    #[error("lease_id: lease {lease} is held by {holder}, not {labeler}")]
+    NotYourLease {
+        lease: String,
+        holder: String,
+        labeler: String,
+    },
     #[error(transparent)]
     Store(#[from] StoreError),
 }
@@ -162,6 +173,9 @@ impl Store {
         let mut tx = self.writer.begin().await?;
         mark_leased(&mut tx, run_key, lease, order_by).await?;
         let rows = leased_rows(&mut tx, lease.lease_id, order_by).await?;
+        if !rows.is_empty() {
+            record_lease(&mut tx, run_key, lease).await?;
+        }
         tx.commit().await?;
         rows.iter().map(leased_request).collect()
     }
@@ -183,6 +197,9 @@ impl Store {
         now_ms: i64,
     ) -> Result<SubmitOutcome, SubmitError> {
         let mut tx = self.writer.begin().await?;
+        if let Some(lease) = lease_id {
+            check_lease(&mut tx, run_key, lease, labeler).await?;
+        }
         let mut outcome = SubmitOutcome::default();
         for (index, item) in items.iter().enumerate() {
             let request = request_to_label(&mut tx, run_key, index, item.step_id).await?;
@@ -416,6 +433,25 @@ async fn mark_leased(
     Ok(())
 }
 
+/// Remembers a lease that was handed out, for the submissions that will name it.
+async fn record_lease(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    lease: &NewLease<'_>,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO leases (lease_id, run_key, labeler, created_at_ms, expires_at_ms) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(lease.lease_id)
+    .bind(run_key)
+    .bind(lease.labeler)
+    .bind(lease.now_ms)
+    .bind(lease.expires_at_ms)
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
+}
+
 /// The requests of a lease with their steps, in queue order.
 async fn leased_rows(
     conn: &mut SqliteConnection,
@@ -520,6 +556,32 @@ struct RequestToLabel {
     /// The step's label before this submission.
     previous: Option<Vec<u8>>,
     learner_action: Option<Vec<u8>>,
+}
+
+/// A submission's lease was handed out by this run to this labeler (its requests may since
+/// have been labeled under it, or have expired into another lease); any other lease id is
+/// refused.
+async fn check_lease(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    lease: &str,
+    labeler: &str,
+) -> Result<(), SubmitError> {
+    let holder: Option<String> =
+        sqlx::query_scalar("SELECT labeler FROM leases WHERE lease_id = ? AND run_key = ?")
+            .bind(lease)
+            .bind(run_key)
+            .fetch_optional(&mut *conn)
+            .await?;
+    match holder {
+        None => Err(SubmitError::UnknownLease(clip(lease))),
+        Some(holder) if holder != labeler => Err(SubmitError::NotYourLease {
+            lease: clip(lease),
+            holder: clip(&holder),
+            labeler: clip(labeler),
+        }),
+        Some(_) => Ok(()),
+    }
 }
 
 /// The request for `step_id` in the run with its step's label, or `NotFound` for

@@ -496,6 +496,92 @@ async fn bad_label_requests_name_the_field() {
 }
 
 #[tokio::test]
+async fn a_submission_names_a_lease_the_caller_holds_or_comes_from_an_admin() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(100, 1)).await;
+    stream_unlabeled(&app, &run.id, 4).await;
+    let held = lease(&base, &run.id, "alice", 2, 300).await;
+    let pending: Vec<i64> = get(&base, &format!("/v1/runs/{}/queue?state=pending", run.id))
+        .await
+        .as_array()
+        .expect("a list")
+        .iter()
+        .filter_map(|r| r["request_id"].as_i64())
+        .collect();
+    assert_eq!(pending.len(), 2, "two requests are not leased");
+    let label = |id: i64| json!([{"request_id": id, "action": {"continuous": [0.0, 0.5]}}]);
+    let as_labeler = |body: Value| {
+        let url = format!("{base}/v1/runs/{}/labels", run.id);
+        async move {
+            let response = http_as(LABELER_TOKEN)
+                .post(url)
+                .json(&body)
+                .send()
+                .await
+                .expect("request");
+            let status = response.status();
+            (
+                status,
+                response.json::<Value>().await.unwrap_or(Value::Null),
+            )
+        }
+    };
+
+    // A made-up lease id, on a pending request: refused, and nothing stored.
+    let (status, body) = as_labeler(
+        json!({"labeler": "alice", "lease_id": "lease-nope", "labels": label(pending[0])}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::NOT_FOUND, "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .expect("a message")
+            .starts_with("lease_id:"),
+        "{body}"
+    );
+    // Alice's lease named by bob: refused.
+    let (status, body) = as_labeler(
+        json!({"labeler": "bob", "lease_id": held["lease_id"], "labels": label(pending[0])}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::CONFLICT, "{body}");
+    // A labeler without a lease: refused; an admin without one: the documented exception.
+    let (status, body) = as_labeler(json!({"labeler": "bob", "labels": label(pending[0])})).await;
+    assert_eq!(status, reqwest::StatusCode::FORBIDDEN, "{body}");
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(
+        stats["labeled"], 0,
+        "nothing of the refused submissions was stored"
+    );
+    let (status, body) = submit(
+        &base,
+        &run.id,
+        json!({"labeler": "carol", "labels": label(pending[0])}),
+    )
+    .await;
+    assert_eq!(
+        (status, body["accepted"].as_u64()),
+        (reqwest::StatusCode::OK, Some(1)),
+        "{body}"
+    );
+    // Alice's own lease labels her requests.
+    let (status, body) = as_labeler(json!({"labeler": "alice", "lease_id": held["lease_id"],
+        "labels": label(request_ids(&held)[0])}))
+    .await;
+    assert_eq!(
+        (status, body["accepted"].as_u64()),
+        (reqwest::StatusCode::OK, Some(1)),
+        "{body}"
+    );
+    let stats = get(&base, &format!("/v1/runs/{}/queue/stats", run.id)).await;
+    assert_eq!(stats["labeled"], 2);
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
 async fn with_a_deadline_the_fit_uses_what_is_labeled_when_it_passes() {
     let dir = tempfile::tempdir().expect("temp dir");
     let clock = Arc::new(ManualClock::new(apprentice::clock::now_ms()));
