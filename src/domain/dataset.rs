@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::error::FieldError;
+use super::error::{clip, FieldError};
 use super::run::RunSpec;
 use super::space::Action;
 use super::step::MAX_SIMULATOR_STATE;
@@ -70,7 +70,10 @@ pub fn validate_name(name: &str) -> Result<(), FieldError> {
     } else {
         Err(FieldError::new(
             "name",
-            format!("{name:?} must be 1 to 100 characters of letters, digits, '-', '_' or '.'"),
+            format!(
+                "{} must be 1 to 100 characters of letters, digits, '-', '_' or '.'",
+                clip(name)
+            ),
         ))
     }
 }

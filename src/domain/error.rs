@@ -50,6 +50,28 @@ pub enum ApiError {
     Internal(#[from] anyhow::Error),
 }
 
+/// Checks a name that is stored and logged: not blank, at most `max_chars` characters, and no
+/// control character (NUL, escape sequences, CR/LF), so a name cannot forge log lines or hide
+/// itself from a terminal.
+pub fn check_name(field: &str, value: &str, max_chars: usize) -> Result<(), FieldError> {
+    if value.trim().is_empty() || value.chars().count() > max_chars {
+        return Err(FieldError::new(
+            field,
+            format!(
+                "must be 1 to {max_chars} printable characters, not blank (got {} bytes)",
+                value.len()
+            ),
+        ));
+    }
+    if let Some(c) = value.chars().find(|c| c.is_control()) {
+        return Err(FieldError::new(
+            field,
+            format!("holds the control character {c:?}; names must be printable"),
+        ));
+    }
+    Ok(())
+}
+
 /// The longest prefix of a client's value that an error message repeats.
 pub const ECHO_CHARS: usize = 64;
 
@@ -73,6 +95,13 @@ mod tests {
     fn an_echoed_value_is_escaped_and_cut_short() {
         assert_eq!(clip("run-1"), "\"run-1\"");
         assert_eq!(clip("a\u{1b}[31mred\r\n"), "\"a\\u{1b}[31mred\\r\\n\"");
+        assert!(check_name("name", "track-dagger 1", 200).is_ok());
+        for bad in ["", "  ", "a\u{0}b", "\u{1b}[31mred", "two\r\nlines"] {
+            let err = check_name("name", bad, 200).expect_err(bad);
+            assert_eq!(err.field, "name");
+        }
+        assert!(check_name("name", &"é".repeat(200), 200).is_ok(), "characters, not bytes");
+        assert!(check_name("name", &"x".repeat(201), 200).is_err());
         let long = "x".repeat(1_000_000);
         let echoed = clip(&long);
         assert!(echoed.len() < 100, "{echoed}");

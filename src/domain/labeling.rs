@@ -2,7 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::error::FieldError;
+use super::error::{check_name, clip, FieldError};
+use super::limits::{MAX_LABELER_CHARS, MAX_URL_CHARS};
 
 /// Who labels a run's steps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -81,12 +82,16 @@ impl Labeling {
                 ))
             }
             (ExpertKind::Webhook, Some(hook)) => {
-                if !(hook.url.starts_with("http://") || hook.url.starts_with("https://"))
+                if hook.url.len() > MAX_URL_CHARS
+                    || !(hook.url.starts_with("http://") || hook.url.starts_with("https://"))
                     || url::Url::parse(&hook.url).is_err()
                 {
                     return Err(FieldError::new(
                         "webhook.url",
-                        format!("{:?} is not an http(s) URL", hook.url),
+                        format!(
+                            "{} is not an http(s) URL of at most {MAX_URL_CHARS} characters",
+                            clip(&hook.url)
+                        ),
                     ));
                 }
                 if hook.batch == 0 || hook.batch > super::labeling::MAX_LEASE_REQUESTS {
@@ -147,11 +152,5 @@ pub const DEFAULT_LEASE_REQUESTS: u32 = 10;
 
 /// A labeler's name: 1 to 100 printable characters.
 pub fn check_labeler(labeler: &str) -> Result<(), FieldError> {
-    if labeler.trim().is_empty() || labeler.len() > 100 || labeler.chars().any(char::is_control) {
-        return Err(FieldError::new(
-            "labeler",
-            "must be 1 to 100 printable characters",
-        ));
-    }
-    Ok(())
+    check_name("labeler", labeler, MAX_LABELER_CHARS)
 }

@@ -21,3 +21,13 @@ pub const MAX_RANDOM_FEATURES: usize = 4096;
 pub const DEFAULT_QUERY_ENSEMBLE: u32 = 5;
 /// The most members an ensemble may have.
 pub const MAX_ENSEMBLE: u32 = 32;
+
+/// The longest run name, in characters.
+pub const MAX_RUN_NAME_CHARS: usize = 200;
+/// The longest worker name a session records, and a labeler's name, in characters.
+pub const MAX_WORKER_CHARS: usize = 100;
+pub const MAX_LABELER_CHARS: usize = 100;
+/// The longest id a client may name (the server's own are shorter: `ses-` and 32 hex digits).
+pub const MAX_ID_CHARS: usize = 64;
+/// The longest webhook URL.
+pub const MAX_URL_CHARS: usize = 2048;

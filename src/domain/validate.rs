@@ -9,12 +9,12 @@
 
 use super::algorithm::Algorithm;
 use super::env::SimulatorShape;
-use super::error::FieldError;
+use super::error::{check_name, FieldError};
 use super::irl::RewardClass;
 use super::learner::{FeatureMapSpec, LearnerSpec, NeuralConfig};
 use super::limits::{
     MAX_ENSEMBLE, MAX_EVALUATION_STEPS, MAX_HORIZON, MAX_ITERATIONS, MAX_OBSERVATION_DIM,
-    MAX_POLICY_NUMBERS, MAX_RANDOM_FEATURES, MAX_RIDGE_FEATURES,
+    MAX_POLICY_NUMBERS, MAX_RANDOM_FEATURES, MAX_RIDGE_FEATURES, MAX_RUN_NAME_CHARS,
 };
 use super::run::RunSpec;
 use super::space::ActionSpace;
@@ -22,12 +22,7 @@ use super::space::ActionSpace;
 impl RunSpec {
     /// Checks the spec as a whole; the error names the offending field.
     pub fn validate(&self) -> Result<(), FieldError> {
-        if self.name.trim().is_empty() || self.name.len() > 200 {
-            return Err(FieldError::new(
-                "name",
-                "must be 1 to 200 characters, not blank",
-            ));
-        }
+        check_name("name", &self.name, MAX_RUN_NAME_CHARS)?;
         if self.observation_dim == 0 || self.observation_dim > MAX_OBSERVATION_DIM {
             return Err(FieldError::new(
                 "observation_dim",

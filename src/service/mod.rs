@@ -33,6 +33,7 @@ use std::sync::{Arc, RwLock};
 use tokio_util::sync::CancellationToken;
 
 use crate::clock::Clock;
+use crate::domain::error::clip;
 use crate::domain::ApiError;
 use crate::store::Store;
 use auth::Tokens;
@@ -110,7 +111,7 @@ impl Service {
             .unwrap_or_else(|p| p.into_inner())
             .get(id)
             .cloned()
-            .ok_or_else(|| ApiError::NotFound(format!("run_id: no run {id:?}")))
+            .ok_or_else(|| ApiError::NotFound(format!("run_id: no run {}", clip(id))))
     }
 
     pub fn runs(&self) -> Vec<Arc<RunHandle>> {

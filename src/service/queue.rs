@@ -14,6 +14,8 @@ use crate::domain::labeling::{
     check_labeler, DEFAULT_LEASE_REQUESTS, DEFAULT_LEASE_SECONDS, MAX_LEASE_REQUESTS,
     MAX_LEASE_SECONDS,
 };
+use crate::domain::error::{check_name, clip};
+use crate::domain::limits::MAX_ID_CHARS;
 use crate::domain::{Action, ApiError, FieldError};
 use crate::store::codec::{decode_action, decode_f32s, encode_action};
 use crate::store::queue::{LabelItem, NewLease, QueueStats, RequestRow, SubmitError};
@@ -179,6 +181,9 @@ impl Service {
     ) -> Result<SubmissionReceipt, ApiError> {
         let run = self.run(run_id)?;
         check_labeler(&submission.labeler)?;
+        if let Some(lease) = &submission.lease_id {
+            check_name("lease_id", lease, MAX_ID_CHARS)?;
+        }
         if submission.lease_id.is_none() && caller != Role::Admin {
             return Err(ApiError::PermissionDenied(format!(
                 "lease_id: a {} submits labels under a lease it holds (POST /v1/runs/{{id}}/queue/lease); only an admin submits without one",
@@ -254,6 +259,7 @@ impl Service {
         if end.lease_id.is_empty() {
             return Err(FieldError::new("lease_id", "is required").into());
         }
+        check_name("lease_id", &end.lease_id, MAX_ID_CHARS)?;
         self.store
             .end_lease(run.key, &end.lease_id, &end.request_ids, skip)
             .await
@@ -273,7 +279,7 @@ impl Service {
             if !["pending", "leased", "labeled", "skipped"].contains(&state) {
                 return Err(FieldError::new(
                     "state",
-                    format!("{state:?} is not one of pending, leased, labeled, skipped"),
+                    format!("{} is not one of pending, leased, labeled, skipped", clip(state)),
                 )
                 .into());
             }

@@ -9,6 +9,7 @@ use super::Service;
 use crate::algo::bc::behaviour_cloning;
 use crate::clock::now_ms;
 use crate::domain::dataset::{validate_name, MAX_DATASET_TRANSITIONS};
+use crate::domain::error::clip;
 use crate::domain::{Action, ApiError, DatasetInfo, DatasetKind, FieldError, RunSpec, Transition};
 use crate::irl::resets::{self, ResetDistribution, ResetState};
 use crate::irl::reward::StepReport;
@@ -151,7 +152,7 @@ impl Service {
             .delete_dataset(run.key, name)
             .await?
             .ok_or_else(|| {
-                ApiError::NotFound(format!("name: run {} has no dataset {name:?}", run.id))
+                ApiError::NotFound(format!("name: run {} has no dataset {}", run.id, clip(name)))
             })
     }
 

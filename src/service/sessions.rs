@@ -7,6 +7,8 @@ use std::sync::Arc;
 use super::run::RunHandle;
 use super::Service;
 use crate::clock::now_ms;
+use crate::domain::error::{check_name, clip};
+use crate::domain::limits::MAX_WORKER_CHARS;
 use crate::domain::{ApiError, FieldError};
 
 /// A session as the ingest path needs it.
@@ -26,6 +28,10 @@ impl Service {
         resume: Option<&str>,
     ) -> Result<(Arc<Session>, u64), ApiError> {
         let run = self.run(run_id)?;
+        if !worker.is_empty() {
+            // Optional: a resuming worker may leave it out.
+            check_name("worker", worker, MAX_WORKER_CHARS)?;
+        }
         if let Some(id) = resume {
             // One read: the row gives both the session and its last committed sequence.
             let row = self.session_row(id).await?;
@@ -37,7 +43,7 @@ impl Service {
             if session.run.id != run.id {
                 return Err(FieldError::new(
                     "session_id",
-                    format!("session {id:?} belongs to another run"),
+                    format!("session {} belongs to another run", clip(id)),
                 )
                 .into());
             }
@@ -72,7 +78,7 @@ impl Service {
         self.store
             .session(id)
             .await?
-            .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {id:?}")))
+            .ok_or_else(|| ApiError::NotFound(format!("session_id: no session {}", clip(id))))
     }
 
     fn session_from_row(&self, row: crate::store::SessionRow) -> Result<Arc<Session>, ApiError> {
