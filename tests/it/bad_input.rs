@@ -104,3 +104,114 @@ async fn every_enum_of_a_run_spec_refuses_a_value_it_does_not_know() {
     assert!(listed.runs.is_empty(), "nothing was created: {listed:?}");
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+/// Bytes under `dir`, so a test can tell that a refused value was not written anywhere.
+fn bytes_under(dir: &std::path::Path) -> u64 {
+    std::fs::read_dir(dir)
+        .expect("the data dir lists")
+        .filter_map(Result::ok)
+        .map(|entry| match entry.metadata() {
+            Ok(meta) if meta.is_dir() => bytes_under(&entry.path()),
+            Ok(meta) => meta.len(),
+            Err(_) => 0,
+        })
+        .sum()
+}
+
+#[tokio::test]
+async fn names_that_are_stored_or_logged_are_short_and_printable() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let mut runs = app.runs();
+    for name in [
+        "\u{1b}[31mred\u{1b}[0m".to_string(),
+        "forged\r\nINFO line".to_string(),
+        "nul\u{0}byte".to_string(),
+        "x".repeat(10_000),
+        "   ".to_string(),
+    ] {
+        let mut spec = continuous_spec(2, 10, 2);
+        spec.name = name;
+        let status = runs
+            .create_run(pb::CreateRunRequest { spec: Some(spec) })
+            .await
+            .expect_err("the name is refused");
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(status.message().starts_with("spec.name:"), "{status:?}");
+        assert!(status.message().len() < 200, "{}", status.message());
+    }
+    let run = create_run(&app, continuous_spec(2, 10, 2)).await;
+
+    let before = bytes_under(dir.path());
+    let mut rollouts = app.rollouts();
+    for worker in ["w".repeat(5_000_000), "tab\there".into(), "\u{1b}]0;x".into()] {
+        let status = rollouts
+            .open_session(pb::OpenSessionRequest {
+                run_id: run.id.clone(),
+                worker,
+                session_id: String::new(),
+            })
+            .await
+            .expect_err("the worker name is refused");
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(status.message().starts_with("worker:"), "{status:?}");
+        assert!(status.message().len() < 200, "{}", status.message());
+    }
+    let grown = bytes_under(dir.path()).saturating_sub(before);
+    assert!(grown < 1 << 20, "refused names grew the data dir by {grown} bytes");
+
+    let base = app.server.http_url();
+    for labeler in ["l".repeat(101), "two\nlines".into(), String::new()] {
+        let response = http()
+            .post(format!("{base}/v1/runs/{}/queue/lease", run.id))
+            .json(&serde_json::json!({"labeler": labeler, "max": 1}))
+            .send()
+            .await
+            .expect("request");
+        assert_eq!(response.status(), reqwest::StatusCode::BAD_REQUEST);
+        let body: serde_json::Value = response.json().await.expect("json");
+        assert_eq!(body["field"], "labeler", "{body}");
+    }
+    let response = http()
+        .post(format!("{base}/v1/runs/{}/queue/release", run.id))
+        .json(&serde_json::json!({"lease_id": "z".repeat(10_000), "request_ids": []}))
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(response.status(), reqwest::StatusCode::BAD_REQUEST);
+    let body: serde_json::Value = response.json().await.expect("json");
+    assert_eq!(body["field"], "lease_id", "{body}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn an_error_repeats_at_most_a_short_prefix_of_what_it_was_sent() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    // A megabyte of run id: the answer is NOT_FOUND, and small enough for a client's default
+    // 16 KiB metadata limit.
+    let status = app
+        .runs()
+        .get_run(pb::GetRunRequest {
+            run_id: "r".repeat(1 << 20),
+        })
+        .await
+        .expect_err("no such run");
+    assert_eq!(status.code(), Code::NotFound, "{status:?}");
+    assert!(status.message().len() < 200, "{}", status.message());
+    assert!(status.message().contains("1048576 bytes"), "{}", status.message());
+
+    let response = http()
+        .get(format!(
+            "{}/v1/runs/{}/policy",
+            app.server.http_url(),
+            "p".repeat(10_000)
+        ))
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(response.status(), reqwest::StatusCode::NOT_FOUND);
+    let body = response.text().await.expect("body");
+    assert!(body.len() < 300, "{body}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
