@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
 
+use crate::domain::step::BatchDigest;
 use crate::domain::{Action, ActionSpace, Algorithm, BetaSchedule, Quota, RunSpec, Step};
 use crate::domain::{FeatureMapSpec, LearnerSpec};
 use crate::learn::{FeatureMap, LinearPolicy};
@@ -69,7 +70,7 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         iterations: 1,
         seed: 0,
         environment: None,
-        evaluation_episodes: 0,
+        evaluation_episodes: Some(0),
         labeling: Default::default(),
         options: Default::default(),
         ensemble: 0,
@@ -278,7 +279,16 @@ async fn straight_into_sqlite(
     for (session, steps) in sessions.iter().zip(data) {
         for (k, batch) in steps.chunks(args.batch).enumerate() {
             store
-                .append_batch(row.key, session.key, k as u64 + 1, batch, &[], None, 0)
+                .append_batch(
+                    row.key,
+                    session.key,
+                    k as u64 + 1,
+                    BatchDigest::of(batch),
+                    batch,
+                    &[],
+                    None,
+                    0,
+                )
                 .await?;
         }
     }

@@ -104,7 +104,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         iterations: args.iterations,
         seed: args.seed,
         environment: Some(environment),
-        evaluation_episodes: args.evaluation_episodes,
+        evaluation_episodes: Some(args.evaluation_episodes),
         labeling: Labeling {
             expert: match args.expert {
                 DemoExpert::Worker => ExpertKind::Worker,

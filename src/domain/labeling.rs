@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::error::{check_name, clip, FieldError};
-use super::limits::{MAX_LABELER_CHARS, MAX_URL_CHARS};
+use super::limits::{MAX_FIT_DEADLINE_SECONDS, MAX_LABELER_CHARS, MAX_QUOTA_STEPS, MAX_URL_CHARS};
 
 /// Who labels a run's steps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -115,17 +115,21 @@ impl Labeling {
             }
             (_, None) => {}
         }
-        if self.budget_per_iteration == Some(0) {
-            return Err(FieldError::new(
-                "budget_per_iteration",
-                "must be at least 1",
-            ));
+        if let Some(budget) = self.budget_per_iteration {
+            if budget == 0 || budget > MAX_QUOTA_STEPS {
+                return Err(FieldError::new(
+                    "budget_per_iteration",
+                    format!("{budget} is not in 1..={MAX_QUOTA_STEPS}"),
+                ));
+            }
         }
-        if self.fit_deadline_seconds == Some(0) {
-            return Err(FieldError::new(
-                "fit_deadline_seconds",
-                "must be at least 1",
-            ));
+        if let Some(deadline) = self.fit_deadline_seconds {
+            if deadline == 0 || deadline > MAX_FIT_DEADLINE_SECONDS {
+                return Err(FieldError::new(
+                    "fit_deadline_seconds",
+                    format!("{deadline} is not in 1..={MAX_FIT_DEADLINE_SECONDS} (a week)"),
+                ));
+            }
         }
         Ok(())
     }

@@ -22,6 +22,13 @@ pub const DEFAULT_QUERY_ENSEMBLE: u32 = 5;
 /// The most members an ensemble may have.
 pub const MAX_ENSEMBLE: u32 = 32;
 
+/// The most labeled steps and episodes one iteration may ask for. A client that writes −1
+/// into the wire's unsigned field sends 4,294,967,295; that is refused, not waited for.
+pub const MAX_QUOTA_STEPS: u32 = 100_000_000;
+pub const MAX_QUOTA_EPISODES: u32 = 10_000_000;
+/// The longest a fit may wait for queued labels: a week.
+pub const MAX_FIT_DEADLINE_SECONDS: u32 = 7 * 24 * 3600;
+
 /// The longest run name, in characters.
 pub const MAX_RUN_NAME_CHARS: usize = 200;
 /// The longest worker name a session records, and a labeler's name, in characters.

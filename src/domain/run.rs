@@ -32,10 +32,6 @@ impl Quota {
 /// Evaluation episodes per version when a spec does not say.
 pub const DEFAULT_EVALUATION_EPISODES: u32 = 5;
 
-fn default_evaluation_episodes() -> u32 {
-    DEFAULT_EVALUATION_EPISODES
-}
-
 /// Everything that defines a run. Created once; the server never changes it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunSpec {
@@ -56,9 +52,11 @@ pub struct RunSpec {
     /// A built-in simulator used by `apprentice worker` and to evaluate each version.
     #[serde(default)]
     pub environment: Option<EnvSpec>,
-    /// Episodes with β = 0 that score each new version (built-in environments only).
-    #[serde(default = "default_evaluation_episodes")]
-    pub evaluation_episodes: u32,
+    /// Episodes with β = 0 that score each new version in the built-in environment; unset
+    /// means [`DEFAULT_EVALUATION_EPISODES`] with one and none without. Read it through
+    /// [`RunSpec::evaluation_episodes`].
+    #[serde(default)]
+    pub evaluation_episodes: Option<u32>,
     /// Where labels come from and how the queue orders its requests.
     #[serde(default)]
     pub labeling: Labeling,
@@ -76,6 +74,17 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
+    /// β = 0 episodes that score each new version: as set, else
+    /// [`DEFAULT_EVALUATION_EPISODES`] where the server has the simulator and none where the
+    /// simulator is the user's own.
+    pub fn evaluation_episodes(&self) -> u32 {
+        match (self.evaluation_episodes, &self.environment) {
+            (Some(episodes), _) => episodes,
+            (None, Some(_)) => DEFAULT_EVALUATION_EPISODES,
+            (None, None) => 0,
+        }
+    }
+
     /// βᵢ as executed by workers, the probability that a step executes the expert:
     /// - DAgger: the schedule's;
     /// - behaviour cloning and DART: 1 (the expert drives; DART adds noise);
@@ -160,7 +169,7 @@ impl RunSpec {
             iterations,
             seed: 0,
             environment: Some(environment),
-            evaluation_episodes: DEFAULT_EVALUATION_EPISODES,
+            evaluation_episodes: None,
             labeling: Default::default(),
             options,
             ensemble: 0,

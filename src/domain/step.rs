@@ -157,3 +157,111 @@ pub fn check_order(steps: &[Step], mut last: Option<(u64, u32)>) -> Result<(), F
     }
     Ok(())
 }
+
+/// A digest of a batch's steps: what a resend of an already committed sequence is compared
+/// against, so a worker that reuses a sequence number for different steps is told so instead
+/// of getting a duplicate's ack.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchDigest(pub [u8; 16]);
+
+impl BatchDigest {
+    /// SHA-256 over every field of every step, in order, little-endian, truncated to 128 bits.
+    /// Stable across versions and platforms: it is stored with the batch.
+    pub fn of(steps: &[Step]) -> Self {
+        use sha2::{Digest, Sha256};
+        let mut hash = Sha256::new();
+        hash.update((steps.len() as u64).to_le_bytes());
+        for step in steps {
+            hash.update(step.episode.to_le_bytes());
+            hash.update(step.t.to_le_bytes());
+            floats(&mut hash, &step.observation);
+            action(&mut hash, Some(&step.executed_action));
+            action(&mut hash, step.learner_action.as_ref());
+            action(&mut hash, step.expert_label.as_ref());
+            hash.update(step.reward.to_le_bytes());
+            hash.update(step.policy_version.to_le_bytes());
+            hash.update(step.beta.to_le_bytes());
+            hash.update([
+                u8::from(step.done),
+                u8::from(step.expert_executed),
+                u8::from(step.aggregate),
+                u8::from(step.takeover),
+            ]);
+            floats(&mut hash, &step.simulator_state);
+        }
+        let full = hash.finalize();
+        let mut digest = [0u8; 16];
+        digest.copy_from_slice(&full[..16]);
+        return Self(digest);
+
+        fn floats(hash: &mut Sha256, values: &[f32]) {
+            hash.update((values.len() as u64).to_le_bytes());
+            for v in values {
+                hash.update(v.to_le_bytes());
+            }
+        }
+        fn action(hash: &mut Sha256, action: Option<&Action>) {
+            match action {
+                None => hash.update([0]),
+                Some(Action::Discrete(a)) => {
+                    hash.update([1]);
+                    hash.update(a.to_le_bytes());
+                }
+                Some(Action::Continuous(values)) => {
+                    hash.update([2]);
+                    floats(hash, values);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(t: u32) -> Step {
+        Step {
+            episode: 1,
+            t,
+            observation: vec![0.5, -1.0],
+            executed_action: Action::Discrete(1),
+            learner_action: Some(Action::Discrete(0)),
+            expert_label: Some(Action::Discrete(1)),
+            reward: 0.0,
+            done: false,
+            policy_version: 1,
+            beta: 1.0,
+            expert_executed: true,
+            simulator_state: Vec::new(),
+            aggregate: true,
+            takeover: false,
+        }
+    }
+
+    #[test]
+    fn a_batch_digest_changes_with_any_field_of_any_step() {
+        let batch = vec![step(0), step(1)];
+        let digest = BatchDigest::of(&batch);
+        assert_eq!(digest, BatchDigest::of(&batch.clone()), "deterministic");
+        type Change = fn(&mut Step);
+        let changes: [Change; 10] = [
+            |s| s.t += 1,
+            |s| s.observation[1] = -0.0,
+            |s| s.executed_action = Action::Continuous(vec![1.0]),
+            |s| s.learner_action = None,
+            |s| s.expert_label = Some(Action::Discrete(2)),
+            |s| s.reward = 1.0,
+            |s| s.done = true,
+            |s| s.beta = 0.5,
+            |s| s.aggregate = false,
+            |s| s.simulator_state = vec![0.0],
+        ];
+        for change in changes {
+            let mut changed = batch.clone();
+            change(&mut changed[1]);
+            assert_ne!(BatchDigest::of(&changed), digest);
+        }
+        assert_ne!(BatchDigest::of(&batch[..1]), digest);
+    }
+}

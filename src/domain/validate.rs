@@ -14,9 +14,10 @@ use super::irl::RewardClass;
 use super::learner::{FeatureMapSpec, LearnerSpec, NeuralConfig};
 use super::limits::{
     MAX_ENSEMBLE, MAX_EVALUATION_STEPS, MAX_HORIZON, MAX_ITERATIONS, MAX_OBSERVATION_DIM,
-    MAX_POLICY_NUMBERS, MAX_RANDOM_FEATURES, MAX_RIDGE_FEATURES, MAX_RUN_NAME_CHARS,
+    MAX_POLICY_NUMBERS, MAX_QUOTA_EPISODES, MAX_QUOTA_STEPS, MAX_RANDOM_FEATURES,
+    MAX_RIDGE_FEATURES, MAX_RUN_NAME_CHARS,
 };
-use super::run::RunSpec;
+use super::run::{Quota, RunSpec};
 use super::space::ActionSpace;
 
 impl RunSpec {
@@ -40,23 +41,27 @@ impl RunSpec {
         self.options.validate().map_err(|e| e.within("options"))?;
         self.irl.validate().map_err(|e| e.within("irl"))?;
         self.validate_algorithm()?;
-        if self.quota.episodes == 0 && self.quota.steps == 0 {
-            return Err(FieldError::new(
-                "quota",
-                "set episodes or steps (or both) above 0, or no iteration would ever end",
-            ));
-        }
         if self.iterations == 0 || self.iterations > MAX_ITERATIONS {
             return Err(FieldError::new(
                 "iterations",
                 format!("{} is not in 1..={MAX_ITERATIONS}", self.iterations),
             ));
         }
-        if self.evaluation_episodes > 1000 {
-            return Err(FieldError::new(
-                "evaluation_episodes",
-                "must be at most 1000",
-            ));
+        self.validate_quota()?;
+        match self.evaluation_episodes {
+            Some(episodes) if episodes > 1000 => {
+                return Err(FieldError::new(
+                    "evaluation_episodes",
+                    format!("{episodes} is more than 1000"),
+                ))
+            }
+            Some(episodes) if episodes > 0 && self.environment.is_none() => {
+                return Err(FieldError::new(
+                    "evaluation_episodes",
+                    "needs a built-in environment: the server scores a version by rolling it out there, and a simulator of your own is not one it can run",
+                ))
+            }
+            _ => {}
         }
         if let Some(horizon) = self.environment.as_ref().and_then(|e| e.horizon) {
             if horizon == 0 || horizon > MAX_HORIZON {
@@ -65,6 +70,30 @@ impl RunSpec {
                     format!("{horizon} is not in 1..={MAX_HORIZON}"),
                 ));
             }
+        }
+        Ok(())
+    }
+
+    /// An iteration's quota: something to wait for, and not more than a run could collect.
+    fn validate_quota(&self) -> Result<(), FieldError> {
+        let Quota { episodes, steps } = self.quota;
+        if episodes == 0 && steps == 0 {
+            return Err(FieldError::new(
+                "quota",
+                "set episodes or steps (or both) above 0, or no iteration would ever end",
+            ));
+        }
+        if steps > MAX_QUOTA_STEPS {
+            return Err(FieldError::new(
+                "quota.steps",
+                format!("{steps} is more than {MAX_QUOTA_STEPS} labeled steps per iteration"),
+            ));
+        }
+        if episodes > MAX_QUOTA_EPISODES {
+            return Err(FieldError::new(
+                "quota.episodes",
+                format!("{episodes} is more than {MAX_QUOTA_EPISODES} episodes per iteration"),
+            ));
         }
         Ok(())
     }
@@ -83,13 +112,13 @@ impl RunSpec {
             ));
         }
         let horizon = simulator.horizon;
-        let evaluation_steps = u64::from(self.evaluation_episodes) * u64::from(horizon);
+        let evaluation_steps = u64::from(self.evaluation_episodes()) * u64::from(horizon);
         if evaluation_steps > MAX_EVALUATION_STEPS {
             return Err(FieldError::new(
                 "evaluation_episodes",
                 format!(
                     "{} episodes of {horizon} steps is more than {MAX_EVALUATION_STEPS} evaluation steps per version",
-                    self.evaluation_episodes
+                    self.evaluation_episodes()
                 ),
             ));
         }

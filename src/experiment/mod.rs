@@ -199,7 +199,7 @@ fn base_spec(
     spec.learner = LearnerSpec::Ridge { lambda: 0.01 };
     spec.seed = seed;
     spec.quota.episodes = args.episodes;
-    spec.evaluation_episodes = args.evaluation_episodes;
+    spec.evaluation_episodes = Some(args.evaluation_episodes);
     if algorithm != Algorithm::Forward {
         spec.iterations = args.iterations;
     }

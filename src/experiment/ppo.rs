@@ -49,7 +49,7 @@ pub(super) fn trials(args: &ExperimentArgs, seed: u64) -> anyhow::Result<Vec<Tri
             spec.name = format!("experiment-{}-{}-{seed}", env.name, algorithm.as_str());
             spec.seed = seed;
             spec.quota.episodes = 2;
-            spec.evaluation_episodes = args.evaluation_episodes;
+            spec.evaluation_episodes = Some(args.evaluation_episodes);
             spec.iterations = if algorithm.is_irl() { 4 } else { 1 };
             out.push(Trial {
                 datasets: datasets.clone(),

@@ -5,6 +5,7 @@
 use super::run::{OnlineSample, RunHandle, RunState};
 use super::sessions::Session;
 use super::Service;
+use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::ActContext;
 use crate::store::AppendOutcome;
@@ -124,12 +125,12 @@ impl Service {
             // A resend of a batch committed before is acked as such even if it no longer
             // passes (a smaller max_batch_steps after a restart): it was valid when stored.
             // Checked only on failure, so the hot path pays nothing for it.
-            let last = self
+            let digest = BatchDigest::of(steps);
+            if self
                 .store
-                .session_by_key(session.key)
+                .is_resend_of_committed(session.key, sequence, digest)
                 .await?
-                .map_or(0, |row| row.last_sequence);
-            if sequence <= last {
+            {
                 return Ok(AppendOutcome::Duplicate);
             }
             return Err(err.into());
@@ -147,6 +148,7 @@ impl Service {
                 run.key,
                 session.key,
                 sequence,
+                BatchDigest::of(steps),
                 steps,
                 &uncertainty,
                 label_budget,

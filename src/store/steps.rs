@@ -11,7 +11,7 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
 
 use super::{codec, IterationStats, Store, StoreError};
-use crate::domain::step::check_order;
+use crate::domain::step::{check_order, BatchDigest};
 use crate::domain::{ActionSpace, FieldError, Step};
 use crate::learn::linear::Sample;
 
@@ -40,7 +40,8 @@ pub enum AppendOutcome {
         /// The steps as stored (labels beyond a budget taken off), when any were changed.
         capped: Option<Vec<Step>>,
     },
-    /// The session had committed this sequence before; nothing was written.
+    /// The session had committed this sequence before, with the same steps as far as its
+    /// digest tells; nothing was written.
     Duplicate,
 }
 
@@ -70,7 +71,8 @@ impl Store {
     /// Commits one batch of a session in one transaction, or nothing of it.
     ///
     /// A `sequence` at or below the session's last committed one is a resend: nothing is
-    /// written and [`AppendOutcome::Duplicate`] says so. Otherwise the steps must move forward
+    /// written and [`AppendOutcome::Duplicate`] says so, or an order error when the batch
+    /// committed under that sequence had another `digest`. Otherwise the steps must move forward
     /// from the session's last step ([`check_order`]); the rows, the session's cursor and the
     /// per-iteration counters (iteration = the policy version a step acted under) are written
     /// together.
@@ -91,6 +93,7 @@ impl Store {
         run_key: i64,
         session_key: i64,
         sequence: u64,
+        digest: BatchDigest,
         steps: &[Step],
         uncertainty: &[Option<f64>],
         label_budget: Option<u32>,
@@ -100,6 +103,7 @@ impl Store {
         let cursor = session_cursor(&mut tx, session_key).await?;
         let last_sequence: i64 = cursor.try_get("last_sequence")?;
         if is_resend(sequence, last_sequence)? {
+            check_resend(&mut tx, session_key, sequence, digest).await?;
             return Ok(AppendOutcome::Duplicate);
         }
         let last_episode: Option<i64> = cursor.try_get("last_episode")?;
@@ -121,6 +125,12 @@ impl Store {
             .map(|s| (Some(s.episode as i64), Some(s.t)))
             .unwrap_or((last_episode, last_t.map(|t| t as u32)));
         advance_cursor(&mut tx, session_key, sequence, (episode, t), steps.len()).await?;
+        sqlx::query("INSERT INTO batch_digests (session_key, sequence, digest) VALUES (?, ?, ?)")
+            .bind(session_key)
+            .bind(sequence as i64)
+            .bind(&digest.0[..])
+            .execute(&mut *tx)
+            .await?;
         let by_iteration = count_by_iteration(steps);
         add_to_counters(&mut tx, run_key, &by_iteration).await?;
         tx.commit().await?;
@@ -130,6 +140,27 @@ impl Store {
             last_step_id,
             capped,
         })
+    }
+
+    /// Whether `sequence` is a resend of a batch the session committed, with the same steps
+    /// as far as its digest tells (an order error when they differ).
+    pub async fn is_resend_of_committed(
+        &self,
+        session_key: i64,
+        sequence: u64,
+        digest: BatchDigest,
+    ) -> Result<bool, StoreError> {
+        let mut conn = self.reader.acquire().await?;
+        let last: Option<i64> =
+            sqlx::query_scalar("SELECT last_sequence FROM sessions WHERE key = ?")
+                .bind(session_key)
+                .fetch_optional(&mut *conn)
+                .await?;
+        if sequence > last.unwrap_or(0) as u64 {
+            return Ok(false);
+        }
+        check_resend(&mut conn, session_key, sequence, digest).await?;
+        Ok(true)
     }
 
     /// Labeled steps of a run in `scope` with id above `after_id`, in id order, at most
@@ -218,6 +249,32 @@ fn is_resend(sequence: u64, last_sequence: i64) -> Result<bool, StoreError> {
         )));
     }
     Ok(false)
+}
+
+/// Refuses a resend whose steps differ from those committed under its sequence; a batch
+/// without a stored digest (committed before digests were kept) passes.
+async fn check_resend(
+    conn: &mut SqliteConnection,
+    session_key: i64,
+    sequence: u64,
+    digest: BatchDigest,
+) -> Result<(), StoreError> {
+    let stored: Option<Vec<u8>> = sqlx::query_scalar(
+        "SELECT digest FROM batch_digests WHERE session_key = ? AND sequence = ?",
+    )
+    .bind(session_key)
+    .bind(sequence as i64)
+    .fetch_optional(&mut *conn)
+    .await?;
+    match stored {
+        Some(stored) if stored[..] != digest.0[..] => Err(StoreError::Order(FieldError::new(
+            "sequence",
+            format!(
+                "batch {sequence} was committed before with other steps; a resend carries the same steps, new steps take the next sequence"
+            ),
+        ))),
+        _ => Ok(()),
+    }
 }
 
 /// Inserts the batch's rows, [`ROWS_PER_INSERT`] to a statement, each chunk's unlabeled

@@ -109,10 +109,11 @@ async fn evaluate_version(spec: &RunSpec, policy: &Policy) -> anyhow::Result<Opt
     let Some(env_spec) = spec.environment.clone() else {
         return Ok(None);
     };
-    if spec.evaluation_episodes == 0 {
+    let episodes = spec.evaluation_episodes();
+    if episodes == 0 {
         return Ok(None);
     }
-    let (policy, seed, episodes) = (policy.clone(), spec.seed, spec.evaluation_episodes);
+    let (policy, seed) = (policy.clone(), spec.seed);
     let evaluation = tokio::task::spawn_blocking(move || -> anyhow::Result<Evaluation> {
         let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
         Ok(evaluate(env.as_mut(), &policy, seed, episodes))

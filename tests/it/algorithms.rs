@@ -27,7 +27,7 @@ fn spec(algorithm: Algorithm, horizon: u32, iterations: u32) -> RunSpec {
     spec.learner = LearnerSpec::Ridge { lambda: 0.01 };
     spec.quota.episodes = 2;
     spec.iterations = iterations;
-    spec.evaluation_episodes = 1;
+    spec.evaluation_episodes = Some(1);
     spec.seed = 5;
     spec
 }
@@ -345,7 +345,7 @@ async fn online_logistic_learns_from_steps_as_they_arrive() {
     spec.online = true;
     spec.iterations = 3;
     spec.quota.episodes = 3;
-    spec.evaluation_episodes = 3;
+    spec.evaluation_episodes = Some(3);
     let run = complete(&app, spec).await;
     assert_eq!(app.server.service.store.dataset_rows_read(), 0);
     let returns: Vec<f64> = run
@@ -477,7 +477,7 @@ async fn a_cnn_learns_from_the_tracks_egocentric_image() {
     });
     spec.iterations = 2;
     spec.quota.episodes = 2;
-    spec.evaluation_episodes = 1;
+    spec.evaluation_episodes = Some(1);
     let run = complete(&app, spec).await;
     assert!(run.iterations.iter().all(|s| s.evaluation.is_some()));
     let newest = newest_policy(&app, &run.id).await;

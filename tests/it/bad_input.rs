@@ -144,7 +144,11 @@ async fn names_that_are_stored_or_logged_are_short_and_printable() {
 
     let before = bytes_under(dir.path());
     let mut rollouts = app.rollouts();
-    for worker in ["w".repeat(5_000_000), "tab\there".into(), "\u{1b}]0;x".into()] {
+    for worker in [
+        "w".repeat(5_000_000),
+        "tab\there".into(),
+        "\u{1b}]0;x".into(),
+    ] {
         let status = rollouts
             .open_session(pb::OpenSessionRequest {
                 run_id: run.id.clone(),
@@ -158,7 +162,10 @@ async fn names_that_are_stored_or_logged_are_short_and_printable() {
         assert!(status.message().len() < 200, "{}", status.message());
     }
     let grown = bytes_under(dir.path()).saturating_sub(before);
-    assert!(grown < 1 << 20, "refused names grew the data dir by {grown} bytes");
+    assert!(
+        grown < 1 << 20,
+        "refused names grew the data dir by {grown} bytes"
+    );
 
     let base = app.server.http_url();
     for labeler in ["l".repeat(101), "two\nlines".into(), String::new()] {
@@ -199,7 +206,11 @@ async fn an_error_repeats_at_most_a_short_prefix_of_what_it_was_sent() {
         .expect_err("no such run");
     assert_eq!(status.code(), Code::NotFound, "{status:?}");
     assert!(status.message().len() < 200, "{}", status.message());
-    assert!(status.message().contains("1048576 bytes"), "{}", status.message());
+    assert!(
+        status.message().contains("1048576 bytes"),
+        "{}",
+        status.message()
+    );
 
     let response = http()
         .get(format!(
@@ -213,5 +224,43 @@ async fn an_error_repeats_at_most_a_short_prefix_of_what_it_was_sent() {
     assert_eq!(response.status(), reqwest::StatusCode::NOT_FOUND);
     let body = response.text().await.expect("body");
     assert!(body.len() < 300, "{body}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn quotas_and_evaluations_a_run_could_never_meet_are_refused() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let mut runs = app.runs();
+    type Set = fn(&mut pb::RunSpec);
+    let cases: [(&str, Set); 4] = [
+        // What a client that writes −1 into the unsigned field sends.
+        ("spec.quota.steps:", |s| {
+            s.quota.get_or_insert_with(Default::default).steps = u32::MAX
+        }),
+        ("spec.quota.episodes:", |s| {
+            s.quota.get_or_insert_with(Default::default).episodes = u32::MAX
+        }),
+        ("spec.labeling.budget_per_iteration:", |s| {
+            s.labeling
+                .get_or_insert_with(Default::default)
+                .budget_per_iteration = Some(u32::MAX)
+        }),
+        // The server cannot roll a policy out in a simulator it does not have.
+        ("spec.evaluation_episodes:", |s| {
+            s.environment = None;
+            s.evaluation_episodes = Some(5);
+        }),
+    ];
+    for (field, set) in cases {
+        let mut spec = continuous_spec(2, 10, 2);
+        set(&mut spec);
+        let status = runs
+            .create_run(pb::CreateRunRequest { spec: Some(spec) })
+            .await
+            .expect_err("refused");
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(status.message().starts_with(field), "{field}: {status:?}");
+    }
     app.server.shutdown().await.expect("clean shutdown");
 }

@@ -22,7 +22,7 @@ fn maze_spec(algorithm: Algorithm, iterations: u32) -> RunSpec {
     let mut spec = apprentice::envs::run_spec(maze, algorithm).expect("the maze is built in");
     spec.iterations = iterations;
     spec.quota.episodes = 2;
-    spec.evaluation_episodes = 1;
+    spec.evaluation_episodes = Some(1);
     spec.seed = 1;
     spec
 }
@@ -698,7 +698,7 @@ async fn continuous_guitar(
     let mut spec = apprentice::envs::run_spec(env.clone(), Algorithm::Guitar).expect("built in");
     spec.iterations = iterations;
     spec.quota.episodes = 2;
-    spec.evaluation_episodes = 3;
+    spec.evaluation_episodes = Some(3);
     spec.seed = 1;
     tweak(&mut spec);
     let run = create_run(app, pb::RunSpec::from(&spec)).await;

@@ -131,6 +131,44 @@ async fn a_resent_batch_is_acknowledged_and_stored_once() {
     app.server.shutdown().await.expect("clean shutdown");
 }
 
+#[tokio::test]
+async fn a_sequence_resent_with_other_steps_is_refused_not_acked() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, continuous_spec(DIM, 1000, 1)).await;
+    let session = open_session(&app, &run.id).await;
+    let first = batch(&session.session_id, 1, steps(1, 0, 20, DIM, 1));
+    let second = batch(&session.session_id, 2, steps(1, 20, 20, DIM, 1));
+    let acks = stream(&app, vec![first.clone(), second.clone()]).await;
+    assert!(acks.iter().all(|a| a.as_ref().is_ok_and(|a| !a.duplicate)));
+
+    // Batch 1 again, one observation changed; then batch 2 again with a step less: both are
+    // sequences reused for other steps, the older one and the last one.
+    let mut altered = first.clone();
+    altered.steps[7].observation[0] += 1.0;
+    let mut shorter = second.clone();
+    shorter.steps.pop();
+    for changed in [altered, shorter] {
+        let replies = stream(&app, vec![changed]).await;
+        let status = replies[0]
+            .as_ref()
+            .expect_err("a changed resend is refused");
+        assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+        assert!(status.message().starts_with("sequence:"), "{status:?}");
+        assert!(status.message().contains("other steps"), "{status:?}");
+    }
+    // The true resends are still acked as duplicates, and nothing was stored twice.
+    let replies = stream(&app, vec![first, second]).await;
+    assert!(
+        replies
+            .iter()
+            .all(|a| a.as_ref().is_ok_and(|a| a.duplicate)),
+        "{replies:?}"
+    );
+    assert_eq!(get_run(&app, &run.id).await.steps, 40);
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
 /// Sends one batch on a fresh session and returns the status it failed with, checking that
 /// nothing of the run was stored.
 async fn rejected(app: &TestApp, run_id: &str, steps: Vec<pb::Step>) -> tonic::Status {

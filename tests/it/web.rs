@@ -269,7 +269,7 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
     let mut spec = apprentice::envs::run_spec(track, Algorithm::Dagger).expect("the track");
     spec.iterations = 3;
     spec.quota.episodes = 2;
-    spec.evaluation_episodes = 1;
+    spec.evaluation_episodes = Some(1);
     let run = create_run(&app, pb::RunSpec::from(&spec)).await;
     worker::run_workers(
         WorkerOptions {

@@ -5,7 +5,6 @@
 
 use super::{action_space_from_proto, action_space_to_proto, enum_field, missing};
 use crate::domain::learner::DEFAULT_RIDGE_LAMBDA;
-use crate::domain::run::DEFAULT_EVALUATION_EPISODES;
 use crate::domain::{
     ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, EnvSpec, ExpertKind, FeatureMapSpec,
     FieldError, IrlOptions, Labeling, LearnerSpec, LogisticConfig, NeuralConfig, PpoConfig,
@@ -46,9 +45,7 @@ impl TryFrom<pb::RunSpec> for RunSpec {
                     horizon: (e.horizon > 0).then_some(e.horizon),
                     image: (e.image > 0).then_some(e.image),
                 }),
-            evaluation_episodes: spec
-                .evaluation_episodes
-                .unwrap_or(DEFAULT_EVALUATION_EPISODES),
+            evaluation_episodes: spec.evaluation_episodes,
             labeling: labeling_from_proto(spec.labeling.unwrap_or_default())
                 .map_err(|e| e.within("labeling"))?,
             options: options_from_proto(spec.options.unwrap_or_default()),
@@ -81,7 +78,7 @@ impl From<&RunSpec> for pb::RunSpec {
                 horizon: e.horizon.unwrap_or(0),
                 image: e.image.unwrap_or(0),
             }),
-            evaluation_episodes: Some(spec.evaluation_episodes),
+            evaluation_episodes: spec.evaluation_episodes,
             labeling: Some(labeling_to_proto(&spec.labeling)),
             options: Some(options_to_proto(&spec.options)),
             ensemble: spec.ensemble,
