@@ -19,7 +19,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         &descriptor_path,
         prost::Message::encode_to_vec(&descriptors),
     )?;
+    // Every service and client decodes with the wire layer's codec: prost's, but a message
+    // that does not decode is INVALID_ARGUMENT rather than INTERNAL.
     tonic_prost_build::configure()
+        .codec_path("crate::proto::codec::WireCodec")
         .file_descriptor_set_path(&descriptor_path)
         .skip_protoc_run()
         .compile_fds(descriptors)?;

@@ -28,9 +28,12 @@ pub mod trainer;
 pub mod webhook;
 pub mod worker;
 
-/// Code generated from `proto/apprentice/v1/*.proto`.
+/// Code generated from `proto/apprentice/v1/*.proto`, and the codec its services and
+/// clients use.
 pub mod proto {
     tonic::include_proto!("apprentice.v1");
+
+    pub mod codec;
 
     /// The encoded file descriptor set, served by gRPC reflection.
     pub const FILE_DESCRIPTOR_SET: &[u8] =

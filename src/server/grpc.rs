@@ -154,7 +154,8 @@ impl pb::rollouts_server::Rollouts for Grpc {
     type StreamStepsStream = BoxStream<pb::BatchAck>;
 
     /// Commits batches in the order they arrive and acks each after its commit. The first bad
-    /// batch ends the stream with its status; nothing of that batch is stored.
+    /// batch, or a message that is not one, ends the stream with its status; nothing of that
+    /// batch is stored.
     async fn stream_steps(
         &self,
         request: Request<Streaming<pb::StepBatch>>,
@@ -178,7 +179,13 @@ impl pb::rollouts_server::Rollouts for Grpc {
                     Ok(Some(batch)) => batch,
                     Ok(None) => return,
                     Err(status) => {
-                        tracing::debug!(%status, "step stream ended by the client");
+                        // A message that could not be read (over the size limit, or not a
+                        // StepBatch) ends the stream with its status, so the client knows the
+                        // batch was not stored. A client that went away gets it nowhere,
+                        // harmlessly (tonic reads a cancelled stream as its end).
+                        let status = pb::codec::over_limit(status);
+                        tracing::debug!(%status, "step stream ended by a message that could not be read");
+                        let _ = tx.send(Err(status)).await;
                         return;
                     }
                 };

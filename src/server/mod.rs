@@ -5,6 +5,7 @@ pub mod convert;
 mod error;
 pub mod grpc;
 pub mod http;
+mod over_limit;
 pub mod rewards;
 
 use std::net::SocketAddr;
@@ -24,6 +25,7 @@ use crate::service::auth::Tokens;
 use crate::service::metrics::Metrics;
 use crate::service::{RunTasks, Service, ServiceParts};
 use crate::store::{Durability, Store};
+use over_limit::OverLimitStatus;
 
 /// The background tasks of every unfinished run: its trainer and, for runs labeled by an
 /// expert service, its webhook expert.
@@ -202,7 +204,7 @@ async fn mark_serving(health: &tonic_health::server::HealthReporter) {
 }
 
 /// The gRPC services: health, reflection, and the four of `proto/apprentice/v1`, each with
-/// the message limit of [`MAX_MESSAGE_BYTES`].
+/// the message limit of [`MAX_MESSAGE_BYTES`] (a request over it is RESOURCE_EXHAUSTED).
 fn grpc_routes(
     service: Arc<Service>,
     health: tonic_health::pb::health_server::HealthServer<
@@ -219,26 +221,26 @@ fn grpc_routes(
         .tcp_nodelay(true)
         .add_service(health)
         .add_service(reflection)
-        .add_service(
+        .add_service(OverLimitStatus(
             pb::runs_server::RunsServer::new(grpc.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
-        .add_service(
+        ))
+        .add_service(OverLimitStatus(
             pb::rollouts_server::RolloutsServer::new(grpc.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
-        .add_service(
+        ))
+        .add_service(OverLimitStatus(
             pb::policies_server::PoliciesServer::new(grpc.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
-        .add_service(
+        ))
+        .add_service(OverLimitStatus(
             pb::rewards_server::RewardsServer::new(grpc)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        ))
+        )))
 }
 
 /// Serves until shutdown, then drains: clients get [`CONNECTION_GRACE`] after the signal to

@@ -83,7 +83,9 @@ impl pb::rewards_server::Rewards for Grpc {
         let mut header: Option<(String, String, DatasetKind)> = None;
         let mut transitions = Vec::new();
         let mut run = None;
-        while let Some(chunk) = chunks.message().await? {
+        // A chunk that could not be read (over the size limit, or not a DatasetChunk) ends the
+        // upload with its status; nothing is stored.
+        while let Some(chunk) = chunks.message().await.map_err(pb::codec::over_limit)? {
             if header.is_none() {
                 let kind =
                     match pb::DatasetKind::try_from(chunk.kind) {

@@ -11,6 +11,7 @@ mod architecture;
 mod auth;
 mod demo;
 mod deploy;
+mod hostile;
 mod labeling;
 mod lifecycle;
 mod metrics_api;
