@@ -7,12 +7,15 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use super::auth::Role;
 use super::run::RunHandle;
 use super::Service;
 use crate::domain::labeling::{
     check_labeler, DEFAULT_LEASE_REQUESTS, DEFAULT_LEASE_SECONDS, MAX_LEASE_REQUESTS,
     MAX_LEASE_SECONDS,
 };
+use crate::domain::error::{check_name, clip};
+use crate::domain::limits::MAX_ID_CHARS;
 use crate::domain::{Action, ApiError, FieldError};
 use crate::store::codec::{decode_action, decode_f32s, encode_action};
 use crate::store::queue::{LabelItem, NewLease, QueueStats, RequestRow, SubmitError};
@@ -56,7 +59,8 @@ pub struct Lease {
 #[derive(Debug, Clone, Deserialize)]
 pub struct Submission {
     pub labeler: String,
-    /// The lease the labels answer; may be omitted for requests nobody holds.
+    /// The lease the labels answer, handed out to `labeler` by this run. Only an admin may
+    /// leave it out (to label or override requests nobody holds without leasing them).
     #[serde(default)]
     pub lease_id: Option<String>,
     pub labels: Vec<SubmittedLabel>,
@@ -167,14 +171,25 @@ impl Service {
         })
     }
 
-    /// Stores labels, all or none; a request leased to someone else is a 409 conflict.
+    /// Stores labels, all or none; a request leased to someone else is a 409 conflict, and so is
+    /// a lease of someone else's; a lease the run never handed out is a 404.
     pub async fn submit_labels(
         &self,
         run_id: &str,
         submission: Submission,
+        caller: Role,
     ) -> Result<SubmissionReceipt, ApiError> {
         let run = self.run(run_id)?;
         check_labeler(&submission.labeler)?;
+        if let Some(lease) = &submission.lease_id {
+            check_name("lease_id", lease, MAX_ID_CHARS)?;
+        }
+        if submission.lease_id.is_none() && caller != Role::Admin {
+            return Err(ApiError::PermissionDenied(format!(
+                "lease_id: a {} submits labels under a lease it holds (POST /v1/runs/{{id}}/queue/lease); only an admin submits without one",
+                caller.as_str()
+            )));
+        }
         if submission.labels.is_empty() || submission.labels.len() > MAX_SUBMISSION {
             return Err(FieldError::new(
                 "labels",
@@ -206,7 +221,10 @@ impl Service {
             .await
             .map_err(|err| match err {
                 SubmitError::NotFound { .. } => ApiError::NotFound(err.to_string()),
-                SubmitError::Conflict { .. } => ApiError::Conflict(err.to_string()),
+                SubmitError::Conflict { .. } | SubmitError::NotYourLease { .. } => {
+                    ApiError::Conflict(err.to_string())
+                }
+                SubmitError::UnknownLease(_) => ApiError::NotFound(err.to_string()),
                 SubmitError::Store(e) => e.into(),
             })?;
         self.labels_committed(&run, &outcome.newly_labeled);
@@ -241,6 +259,7 @@ impl Service {
         if end.lease_id.is_empty() {
             return Err(FieldError::new("lease_id", "is required").into());
         }
+        check_name("lease_id", &end.lease_id, MAX_ID_CHARS)?;
         self.store
             .end_lease(run.key, &end.lease_id, &end.request_ids, skip)
             .await
@@ -260,7 +279,7 @@ impl Service {
             if !["pending", "leased", "labeled", "skipped"].contains(&state) {
                 return Err(FieldError::new(
                     "state",
-                    format!("{state:?} is not one of pending, leased, labeled, skipped"),
+                    format!("{} is not one of pending, leased, labeled, skipped", clip(state)),
                 )
                 .into());
             }
