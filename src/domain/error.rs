@@ -100,7 +100,10 @@ mod tests {
             let err = check_name("name", bad, 200).expect_err(bad);
             assert_eq!(err.field, "name");
         }
-        assert!(check_name("name", &"é".repeat(200), 200).is_ok(), "characters, not bytes");
+        assert!(
+            check_name("name", &"é".repeat(200), 200).is_ok(),
+            "characters, not bytes"
+        );
         assert!(check_name("name", &"x".repeat(201), 200).is_err());
         let long = "x".repeat(1_000_000);
         let echoed = clip(&long);

@@ -181,8 +181,8 @@ impl pb::rollouts_server::Rollouts for Grpc {
                     Err(status) => {
                         // A message that could not be read (over the size limit, or not a
                         // StepBatch) ends the stream with its status, so the client knows the
-                        // batch was not stored. A client that went away gets it nowhere,
-                        // harmlessly (tonic reads a cancelled stream as its end).
+                        // batch was not stored. A client that went away never reads it;
+                        // the send then fails, harmlessly.
                         let status = pb::codec::over_limit(status);
                         tracing::debug!(%status, "step stream ended by a message that could not be read");
                         let _ = tx.send(Err(status)).await;

@@ -10,11 +10,11 @@ use serde::{Deserialize, Serialize};
 use super::auth::Role;
 use super::run::RunHandle;
 use super::Service;
+use crate::domain::error::{check_name, clip};
 use crate::domain::labeling::{
     check_labeler, DEFAULT_LEASE_REQUESTS, DEFAULT_LEASE_SECONDS, MAX_LEASE_REQUESTS,
     MAX_LEASE_SECONDS,
 };
-use crate::domain::error::{check_name, clip};
 use crate::domain::limits::MAX_ID_CHARS;
 use crate::domain::{Action, ApiError, FieldError};
 use crate::store::codec::{decode_action, decode_f32s, encode_action};
@@ -279,7 +279,10 @@ impl Service {
             if !["pending", "leased", "labeled", "skipped"].contains(&state) {
                 return Err(FieldError::new(
                     "state",
-                    format!("{} is not one of pending, leased, labeled, skipped", clip(state)),
+                    format!(
+                        "{} is not one of pending, leased, labeled, skipped",
+                        clip(state)
+                    ),
                 )
                 .into());
             }

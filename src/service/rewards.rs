@@ -152,7 +152,11 @@ impl Service {
             .delete_dataset(run.key, name)
             .await?
             .ok_or_else(|| {
-                ApiError::NotFound(format!("name: run {} has no dataset {}", run.id, clip(name)))
+                ApiError::NotFound(format!(
+                    "name: run {} has no dataset {}",
+                    run.id,
+                    clip(name)
+                ))
             })
     }
 
