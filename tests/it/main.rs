@@ -12,6 +12,7 @@ mod auth;
 mod bad_input;
 mod demo;
 mod deploy;
+mod hostile;
 mod labeling;
 mod lifecycle;
 mod metrics_api;
