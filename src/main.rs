@@ -74,7 +74,9 @@ enum Command {
     CreateRun {
         /// The run spec, JSON.
         spec: std::path::PathBuf,
-        /// Print the id of an existing run of the same name instead of creating another.
+        /// Print the id of the run of this name instead of creating another, if there is one
+        /// (the newest of that name; its spec must be this one). Safe to run from several
+        /// places at once: the run is created once.
         #[arg(long)]
         if_absent: bool,
         /// The server's gRPC URL.

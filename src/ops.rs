@@ -32,7 +32,9 @@ pub async fn health(server: &str) -> anyhow::Result<bool> {
 }
 
 /// Creates the run in `spec_file` (the JSON of `POST /v1/runs`) and returns its id; with
-/// `if_absent`, a run of the same name that exists already is returned instead.
+/// `if_absent`, the newest run of that name is returned instead when there is one with this
+/// spec (the server decides, so concurrent callers create the run once; another spec under the
+/// name is an error).
 pub async fn create_run(
     server: &str,
     token: Option<&str>,
@@ -44,14 +46,10 @@ pub async fn create_run(
     let spec: RunSpec = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a run spec", spec_file.display()))?;
     let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
-    if if_absent {
-        if let Some(id) = find_run(&mut runs, &spec.name).await? {
-            return Ok(id);
-        }
-    }
     let run = runs
         .create_run(pb::CreateRunRequest {
             spec: Some(pb::RunSpec::from(&spec)),
+            if_absent,
         })
         .await
         .map_err(|status| anyhow::anyhow!("creating run {:?}: {status}", spec.name))?

@@ -175,6 +175,7 @@ async fn over_grpc(
     let run = pb::runs_client::RunsClient::new(admin)
         .create_run(pb::CreateRunRequest {
             spec: Some(pb::RunSpec::from(&bench_spec(args.obs_dim))),
+            if_absent: false,
         })
         .await?
         .into_inner();

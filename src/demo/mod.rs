@@ -254,6 +254,7 @@ async fn create_runs(
                     algorithm,
                     webhook.as_deref(),
                 )?)),
+                if_absent: false,
             })
             .await
             .with_context(|| format!("creating the {label} run"))?

@@ -40,6 +40,9 @@ pub enum ApiError {
     /// The request clashes with the state another client holds (a lease).
     #[error("{0}")]
     Conflict(String),
+    /// What the request would create exists already, in another form.
+    #[error("{0}")]
+    AlreadyExists(String),
     #[error("the server is shutting down")]
     Unavailable,
     #[error("a valid bearer token is required (authorization: Bearer <token>)")]

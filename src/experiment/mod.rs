@@ -359,6 +359,7 @@ async fn run_trial(
     let created = runs
         .create_run(pb::CreateRunRequest {
             spec: Some(pb::RunSpec::from(&trial.spec)),
+            if_absent: false,
         })
         .await
         .with_context(|| format!("creating the {} run (seed {})", trial.group, trial.seed))?

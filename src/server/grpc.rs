@@ -57,20 +57,24 @@ impl pb::runs_server::Runs for Grpc {
         request: Request<pb::CreateRunRequest>,
     ) -> Result<Response<pb::Run>, Status> {
         self.authorize(&request, Permission::Administer)?;
+        let request = request.into_inner();
         let spec = request
-            .into_inner()
             .spec
             .ok_or_else(|| invalid(FieldError::new("spec", "is required")))?;
         let spec = RunSpec::try_from(spec).map_err(|e| invalid(e.within("spec")))?;
+        let created = if request.if_absent {
+            self.service
+                .create_run_if_absent(spec)
+                .await
+                .map(|(run, _)| run)
+        } else {
+            self.service.create_run(spec).await
+        };
         // Field paths name the spec inside the request, as the message nests it.
-        let run = self
-            .service
-            .create_run(spec)
-            .await
-            .map_err(|err| match err {
-                ApiError::InvalidArgument(field) => ApiError::InvalidArgument(field.within("spec")),
-                other => other,
-            })?;
+        let run = created.map_err(|err| match err {
+            ApiError::InvalidArgument(field) => ApiError::InvalidArgument(field.within("spec")),
+            other => other,
+        })?;
         Ok(Response::new(run_to_proto(&run)))
     }
 

@@ -75,12 +75,30 @@ fn body<T>(body: Result<Json<T>, JsonRejection>) -> Result<T, ApiError> {
         .map_err(|e| FieldError::new("body", e.body_text()).into())
 }
 
+#[derive(Deserialize)]
+struct CreateRunQuery {
+    /// `?if_absent=true`: the run of that name if there is one (200), else a new one (201).
+    #[serde(default)]
+    if_absent: bool,
+}
+
 async fn create_run(
     State(service): State<Arc<Service>>,
     _auth: Auth<AdministerNeed>,
+    query: Result<Query<CreateRunQuery>, QueryRejection>,
     spec: Result<Json<RunSpec>, JsonRejection>,
 ) -> Result<(StatusCode, Json<Run>), ApiError> {
+    let Query(query) = query.map_err(|e| FieldError::new("if_absent", e.body_text()))?;
     let spec = body(spec)?;
+    if query.if_absent {
+        let (run, created) = service.create_run_if_absent(spec).await?;
+        let status = if created {
+            StatusCode::CREATED
+        } else {
+            StatusCode::OK
+        };
+        return Ok((status, Json(run)));
+    }
     let run = service.create_run(spec).await?;
     Ok((StatusCode::CREATED, Json(run)))
 }

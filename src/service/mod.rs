@@ -69,6 +69,9 @@ pub struct Service {
     /// Starts each run's background tasks and tracks them, so shutdown can wait for them.
     pub supervisor: Supervisor,
     runs: RwLock<HashMap<String, Arc<RunHandle>>>,
+    /// Held while a run is created, so that a look-up by name and the creation it decides on
+    /// are one step ([`Service::create_run_if_absent`]).
+    creating: tokio::sync::Mutex<()>,
     sessions: RwLock<HashMap<String, Arc<Session>>>,
 }
 
@@ -84,6 +87,7 @@ impl Service {
             shutdown: parts.shutdown,
             supervisor: Supervisor::new(parts.tasks),
             runs: RwLock::new(HashMap::new()),
+            creating: tokio::sync::Mutex::new(()),
             sessions: RwLock::new(HashMap::new()),
         });
         for row in service.store.load_runs().await? {

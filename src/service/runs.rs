@@ -7,6 +7,7 @@ use super::rewards::load_discriminators;
 use super::run::{PublishedPolicy, RunHandle, RunParts, RunState};
 use super::Service;
 use crate::clock::now_ms;
+use crate::domain::error::clip;
 use crate::domain::{ApiError, Evaluation, FieldError, LearnerSpec, Run, RunSpec, RunStatus};
 use crate::irl::Discriminator;
 use crate::learn::cnn::{Cnn, CnnConfig};
@@ -20,6 +21,42 @@ impl Service {
     /// starts its trainer.
     pub async fn create_run(self: &Arc<Self>, spec: RunSpec) -> Result<Run, ApiError> {
         crate::envs::validate_spec(&spec)?;
+        let _one_at_a_time = self.creating.lock().await;
+        self.create_checked_run(spec).await
+    }
+
+    /// The run named `spec.name` if there is one, else a new run. Names need not be unique:
+    /// of several runs with the name, the newest (last created) is the one found, as by every
+    /// look-up by name (`apprentice worker --run-name`, the Python client). Its spec must be
+    /// `spec`, or the answer is ALREADY_EXISTS, naming the run: a changed spec under an old
+    /// name is a mistake to report, not a run to hand back. Returns the run and whether it was
+    /// created; concurrent calls with one name create it once.
+    pub async fn create_run_if_absent(
+        self: &Arc<Self>,
+        spec: RunSpec,
+    ) -> Result<(Run, bool), ApiError> {
+        crate::envs::validate_spec(&spec)?;
+        let _one_at_a_time = self.creating.lock().await;
+        match self.run_named(&spec.name) {
+            Some(existing) if existing.spec == spec => Ok((existing.snapshot(), false)),
+            Some(existing) => Err(ApiError::AlreadyExists(format!(
+                "run {} is named {} and has another spec; give the new spec another name, or create it without if_absent",
+                existing.id,
+                clip(&spec.name)
+            ))),
+            None => Ok((self.create_checked_run(spec).await?, true)),
+        }
+    }
+
+    /// The newest run named `name`, the one every look-up by name finds.
+    pub fn run_named(&self, name: &str) -> Option<Arc<RunHandle>> {
+        self.runs()
+            .into_iter()
+            .filter(|run| run.spec.name == name)
+            .max_by_key(|run| (run.created_at_ms, run.key))
+    }
+
+    async fn create_checked_run(self: &Arc<Self>, spec: RunSpec) -> Result<Run, ApiError> {
         let initial = initial_policy(&spec)?;
         let id = format!("run-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
         let created = now_ms();

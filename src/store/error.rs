@@ -30,7 +30,7 @@ impl From<StoreError> for ApiError {
             }
             StoreError::Sql(e) => ApiError::Internal(e.into()),
             StoreError::Corrupt(message) => ApiError::Internal(anyhow::anyhow!(message)),
-            StoreError::Exists(message) => ApiError::Conflict(message),
+            StoreError::Exists(message) => ApiError::AlreadyExists(message),
         }
     }
 }

@@ -18,6 +18,7 @@ async fn grpc_calls_need_a_token_of_the_right_role() {
     };
     let create = || pb::CreateRunRequest {
         spec: Some(continuous_spec(3, 10, 1)),
+        if_absent: false,
     };
 
     let status = runs_as(None)

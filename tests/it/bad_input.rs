@@ -85,7 +85,10 @@ async fn every_enum_of_a_run_spec_refuses_a_value_it_does_not_know() {
             let mut spec = continuous_spec(2, 10, 2);
             set(&mut spec, value);
             let status = runs
-                .create_run(pb::CreateRunRequest { spec: Some(spec) })
+                .create_run(pb::CreateRunRequest {
+                    spec: Some(spec),
+                    if_absent: false,
+                })
                 .await
                 .expect_err("an unknown enum value is refused");
             assert_eq!(status.code(), Code::InvalidArgument, "{path}: {status:?}");
@@ -133,7 +136,10 @@ async fn names_that_are_stored_or_logged_are_short_and_printable() {
         let mut spec = continuous_spec(2, 10, 2);
         spec.name = name;
         let status = runs
-            .create_run(pb::CreateRunRequest { spec: Some(spec) })
+            .create_run(pb::CreateRunRequest {
+                spec: Some(spec),
+                if_absent: false,
+            })
             .await
             .expect_err("the name is refused");
         assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
@@ -256,7 +262,10 @@ async fn quotas_and_evaluations_a_run_could_never_meet_are_refused() {
         let mut spec = continuous_spec(2, 10, 2);
         set(&mut spec);
         let status = runs
-            .create_run(pb::CreateRunRequest { spec: Some(spec) })
+            .create_run(pb::CreateRunRequest {
+                spec: Some(spec),
+                if_absent: false,
+            })
             .await
             .expect_err("refused");
         assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");

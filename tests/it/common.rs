@@ -201,7 +201,10 @@ pub fn steps(episode: u64, t0: u32, n: u32, dim: u32, policy_version: u32) -> Ve
 
 pub async fn create_run(app: &TestApp, spec: pb::RunSpec) -> pb::Run {
     app.runs()
-        .create_run(pb::CreateRunRequest { spec: Some(spec) })
+        .create_run(pb::CreateRunRequest {
+            spec: Some(spec),
+            if_absent: false,
+        })
         .await
         .expect("the run is created")
         .into_inner()

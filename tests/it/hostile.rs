@@ -262,7 +262,11 @@ async fn malformed_create_run_requests_are_invalid_argument_and_create_nothing()
     const NAME: &str = "a-name-to-corrupt";
     let mut spec = continuous_spec(DIM, 10, 1);
     spec.name = NAME.into();
-    let valid = pb::CreateRunRequest { spec: Some(spec) }.encode_to_vec();
+    let valid = pb::CreateRunRequest {
+        spec: Some(spec),
+        if_absent: false,
+    }
+    .encode_to_vec();
 
     let at = valid
         .windows(NAME.len())
@@ -316,7 +320,10 @@ async fn a_unary_request_over_the_size_limit_is_resource_exhausted() {
     let status = app
         .runs()
         .max_encoding_message_size(usize::MAX)
-        .create_run(pb::CreateRunRequest { spec: Some(spec) })
+        .create_run(pb::CreateRunRequest {
+            spec: Some(spec),
+            if_absent: false,
+        })
         .await
         .expect_err("an oversized request is refused");
     assert_code(&status, Code::ResourceExhausted, "too large");

@@ -461,3 +461,74 @@ async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
     );
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn a_run_created_if_absent_is_created_once_and_found_by_the_newest_of_its_name() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let spec = continuous_spec(2, 10, 2);
+    let if_absent = |spec: pb::RunSpec| pb::CreateRunRequest {
+        spec: Some(spec),
+        if_absent: true,
+    };
+    // Eight deployments starting at once, each with `create-run --if-absent`.
+    let calls = (0..8).map(|_| {
+        let mut runs = app.runs();
+        let request = if_absent(spec.clone());
+        async move { runs.create_run(request).await.map(|r| r.into_inner().id) }
+    });
+    let ids: Vec<String> = futures_util::future::join_all(calls)
+        .await
+        .into_iter()
+        .map(|r| r.expect("created or found"))
+        .collect();
+    assert!(ids.iter().all(|id| *id == ids[0]), "{ids:?}");
+    let listed = |app: &TestApp| {
+        let mut runs = app.runs();
+        async move {
+            runs.list_runs(pb::ListRunsRequest {})
+                .await
+                .expect("list")
+                .into_inner()
+                .runs
+        }
+    };
+    assert_eq!(listed(&app).await.len(), 1);
+
+    // Another spec under the name is a mistake to report, not the old run to hand back.
+    let mut changed = spec.clone();
+    changed.iterations = 3;
+    let status = app
+        .runs()
+        .create_run(if_absent(changed))
+        .await
+        .expect_err("another spec under the name");
+    assert_eq!(status.code(), tonic::Code::AlreadyExists, "{status:?}");
+    assert!(status.message().contains(&ids[0]), "{status:?}");
+
+    // Without if_absent a second run of the name is created, and is the one found after.
+    let second = create_run(&app, spec.clone()).await;
+    assert_ne!(second.id, ids[0]);
+    let found = app
+        .runs()
+        .create_run(if_absent(spec.clone()))
+        .await
+        .expect("found")
+        .into_inner();
+    assert_eq!(found.id, second.id, "the newest run of the name");
+    let response = http()
+        .post(format!("{}/v1/runs?if_absent=true", app.server.http_url()))
+        .json(&apprentice::domain::RunSpec::try_from(spec).expect("a valid spec"))
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(
+        response.status(),
+        reqwest::StatusCode::OK,
+        "found, not created"
+    );
+    let body: serde_json::Value = response.json().await.expect("json");
+    assert_eq!(body["id"], second.id.as_str());
+    assert_eq!(listed(&app).await.len(), 2);
+    app.server.shutdown().await.expect("clean shutdown");
+}

@@ -83,6 +83,7 @@ async fn commit_batches(url: &str, batches: u64) -> String {
     let run = runs
         .create_run(pb::CreateRunRequest {
             spec: Some(continuous_spec(DIM, 1_000_000, 1)),
+            if_absent: false,
         })
         .await
         .expect("create")

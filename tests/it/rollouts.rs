@@ -381,7 +381,10 @@ async fn bad_run_specs_and_act_requests_name_the_field() {
     });
     let status = app
         .runs()
-        .create_run(pb::CreateRunRequest { spec: Some(spec) })
+        .create_run(pb::CreateRunRequest {
+            spec: Some(spec),
+            if_absent: false,
+        })
         .await
         .expect_err("no quota");
     assert_status(&status, Code::InvalidArgument, "spec.quota");
@@ -395,7 +398,10 @@ async fn bad_run_specs_and_act_requests_name_the_field() {
     });
     let status = app
         .runs()
-        .create_run(pb::CreateRunRequest { spec: Some(spec) })
+        .create_run(pb::CreateRunRequest {
+            spec: Some(spec),
+            if_absent: false,
+        })
         .await
         .expect_err("the track observes more than 3 values");
     assert_status(&status, Code::InvalidArgument, "spec.observation_dim");

@@ -175,6 +175,7 @@ async fn a_webhook_run_needs_a_valid_url() {
         .runs()
         .create_run(pb::CreateRunRequest {
             spec: Some(webhook_spec("ftp://nowhere", 10)),
+            if_absent: false,
         })
         .await
         .expect_err("not an http URL");

@@ -10,6 +10,7 @@ import pytest
 
 from apprentice_client import (
     Client,
+    Conflict,
     InvalidArgument,
     LocalServer,
     NotFound,
@@ -49,6 +50,16 @@ def test_a_wrong_token_is_unauthenticated(server: LocalServer, run: pb.Run) -> N
 def test_no_token_is_unauthenticated(server: LocalServer, run: pb.Run) -> None:
     with Client(server.grpc_address) as anonymous, pytest.raises(Unauthenticated):
         anonymous.act(run.id, [0.0, 0.0, 0.0, 0.0])
+
+
+def test_if_absent_finds_the_run_of_its_name_or_says_the_spec_differs(admin: Client) -> None:
+    spec = {**CARTPOLE_RUN, "name": "errors-if-absent"}
+    first = admin.create_run(spec, if_absent=True)
+    assert admin.create_run(spec, if_absent=True).id == first.id
+    with pytest.raises(Conflict) as caught:
+        admin.create_run({**spec, "iterations": 2}, if_absent=True)
+    assert caught.value.code == grpc.StatusCode.ALREADY_EXISTS
+    assert first.id in caught.value.message
 
 
 def test_a_worker_may_not_create_runs(worker_client: Client) -> None:

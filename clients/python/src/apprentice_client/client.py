@@ -200,10 +200,14 @@ class Client:
 
     # -- runs -----------------------------------------------------------------------------
 
-    def create_run(self, spec: Mapping[str, Any] | pb.RunSpec) -> pb.Run:
+    def create_run(self, spec: Mapping[str, Any] | pb.RunSpec, *, if_absent: bool = False) -> pb.Run:
         """Creates a run (admin token). ``spec`` is a ``RunSpec`` or a dict in the HTTP API's
-        JSON form (see :func:`apprentice_client.spec.run_spec`)."""
-        request = runs_pb2.CreateRunRequest(spec=run_spec(spec))
+        JSON form (see :func:`apprentice_client.spec.run_spec`).
+
+        With ``if_absent``, the newest run named ``spec.name`` is returned instead when there is
+        one; its spec must equal this one, else :class:`Conflict` is raised.
+        Concurrent callers create the run once."""
+        request = runs_pb2.CreateRunRequest(spec=run_spec(spec), if_absent=if_absent)
         return self._call("Runs.CreateRun", self.runs.CreateRun, request)
 
     def get_run(self, run_id: str) -> pb.Run:

@@ -91,7 +91,8 @@ class FailedPrecondition(ApprenticeError):
 
 
 class Conflict(ApprenticeError):
-    """A conflicting write, e.g. a dataset name already taken (``ABORTED``)."""
+    """A conflicting write: a dataset name already taken, a run name held by another spec
+    under ``if_absent`` (``ALREADY_EXISTS``), or someone else's lease (``ABORTED``)."""
 
 
 class Unavailable(ApprenticeError):
@@ -105,6 +106,7 @@ _BY_CODE = {
     grpc.StatusCode.PERMISSION_DENIED: PermissionDenied,
     grpc.StatusCode.FAILED_PRECONDITION: FailedPrecondition,
     grpc.StatusCode.ABORTED: Conflict,
+    grpc.StatusCode.ALREADY_EXISTS: Conflict,
     grpc.StatusCode.UNAVAILABLE: Unavailable,
 }
 
