@@ -4,11 +4,14 @@
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use anyhow::Context;
 use serde::Deserialize;
 
-use crate::server::ServeOptions;
+use crate::server::{
+    ServeOptions, DEFAULT_HEADER_READ_TIMEOUT, DEFAULT_REQUEST_TIMEOUT, DEFAULT_SHUTDOWN_GRACE,
+};
 use crate::service::auth::Tokens;
 use crate::service::DEFAULT_MAX_BATCH_STEPS;
 use crate::store::Durability;
@@ -17,11 +20,15 @@ pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
 pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
 pub const DEFAULT_DATA_DIR: &str = "apprentice-data";
 
+/// The longest shutdown grace and request timeout accepted: an hour.
+const MAX_TIMEOUT: Duration = Duration::from_secs(3600);
+
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
     /// A TOML file with any of: grpc_addr, http_addr, data_dir, durability, max_batch_steps,
-    /// tokens. Access tokens otherwise come from APPRENTICE_TOKENS="role:token,..." (roles:
-    /// worker, labeler, admin); without any the server is open.
+    /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, tokens. Access tokens
+    /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin);
+    /// without any the server is open.
     #[arg(long, env = "APPRENTICE_CONFIG")]
     pub config: Option<PathBuf>,
     /// Address of the gRPC API (rollouts, runs, policies, health, reflection)
@@ -42,6 +49,18 @@ pub struct ServeArgs {
     /// The largest batch of steps accepted [default: 4096].
     #[arg(long, env = "APPRENTICE_MAX_BATCH_STEPS")]
     pub max_batch_steps: Option<u32>,
+    /// On shutdown, how long clients get to finish their calls before their connections are
+    /// closed; 0 closes them at once [default: 10].
+    #[arg(long, env = "APPRENTICE_SHUTDOWN_GRACE_SECONDS")]
+    pub shutdown_grace_seconds: Option<u64>,
+    /// How long an HTTP request may take, its body included, before it is cut with 408
+    /// [default: 30].
+    #[arg(long, env = "APPRENTICE_REQUEST_TIMEOUT_SECONDS")]
+    pub request_timeout_seconds: Option<u64>,
+    /// A PEM file of certificates that webhook experts' https:// URLs are also trusted with
+    /// (a private CA, a self-signed certificate), besides the built-in roots.
+    #[arg(long, env = "APPRENTICE_WEBHOOK_CA_FILE")]
+    pub webhook_ca_file: Option<PathBuf>,
     /// Access tokens as `role:token` entries separated by commas (roles: worker, labeler,
     /// admin). Only from the environment or the config file, never a flag: other users of the
     /// machine can read command lines.
@@ -58,6 +77,9 @@ pub struct FileConfig {
     pub data_dir: Option<PathBuf>,
     pub durability: Option<Durability>,
     pub max_batch_steps: Option<u32>,
+    pub shutdown_grace_seconds: Option<u64>,
+    pub request_timeout_seconds: Option<u64>,
+    pub webhook_ca_file: Option<PathBuf>,
     /// `["admin:…", "worker:…", "labeler:…"]`
     pub tokens: Option<Vec<String>>,
 }
@@ -84,6 +106,26 @@ impl ServeArgs {
         anyhow::ensure!(
             (1..=1_000_000).contains(&max_batch_steps),
             "max_batch_steps must be in 1..=1000000, not {max_batch_steps}"
+        );
+        let shutdown_grace = self
+            .shutdown_grace_seconds
+            .or(file.shutdown_grace_seconds)
+            .map_or(DEFAULT_SHUTDOWN_GRACE, Duration::from_secs);
+        anyhow::ensure!(
+            shutdown_grace <= MAX_TIMEOUT,
+            "shutdown_grace_seconds must be at most {}, not {}",
+            MAX_TIMEOUT.as_secs(),
+            shutdown_grace.as_secs()
+        );
+        let request_timeout = self
+            .request_timeout_seconds
+            .or(file.request_timeout_seconds)
+            .map_or(DEFAULT_REQUEST_TIMEOUT, Duration::from_secs);
+        anyhow::ensure!(
+            (Duration::from_secs(1)..=MAX_TIMEOUT).contains(&request_timeout),
+            "request_timeout_seconds must be in 1..={}, not {}",
+            MAX_TIMEOUT.as_secs(),
+            request_timeout.as_secs()
         );
         let tokens_env = self
             .tokens_env
@@ -113,6 +155,10 @@ impl ServeArgs {
             max_batch_steps,
             announce: true,
             tokens,
+            shutdown_grace,
+            request_timeout,
+            header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
+            webhook_ca_file: self.webhook_ca_file.clone().or(file.webhook_ca_file),
         })
     }
 }
@@ -128,7 +174,9 @@ mod tests {
         let path = dir.join("apprentice.toml");
         std::fs::write(
             &path,
-            "grpc_addr = \"0.0.0.0:6000\"\nhttp_addr = \"0.0.0.0:6001\"\nmax_batch_steps = 512\n",
+            "grpc_addr = \"0.0.0.0:6000\"\nhttp_addr = \"0.0.0.0:6001\"\nmax_batch_steps = 512\n\
+             shutdown_grace_seconds = 20\nrequest_timeout_seconds = 90\n\
+             webhook_ca_file = \"/etc/apprentice/expert-ca.pem\"\n",
         )
         .expect("write config");
         let args = ServeArgs {
@@ -138,6 +186,9 @@ mod tests {
             data_dir: None,
             durability: None,
             max_batch_steps: None,
+            shutdown_grace_seconds: Some(3),
+            request_timeout_seconds: None,
+            webhook_ca_file: None,
             tokens_env: Some("admin:0123456789abcdef".into()),
         };
         let options = args.resolve().expect("resolves");
@@ -146,6 +197,13 @@ mod tests {
         assert_eq!(options.max_batch_steps, 512);
         assert_eq!(options.data_dir, PathBuf::from(DEFAULT_DATA_DIR));
         assert!(!options.tokens.is_empty());
+        assert_eq!(options.shutdown_grace, Duration::from_secs(3));
+        assert_eq!(options.request_timeout, Duration::from_secs(90));
+        assert_eq!(options.header_read_timeout, DEFAULT_HEADER_READ_TIMEOUT);
+        assert_eq!(
+            options.webhook_ca_file.as_deref(),
+            Some(Path::new("/etc/apprentice/expert-ca.pem"))
+        );
 
         std::fs::write(&path, "grpc_adr = \"0.0.0.0:6000\"\n").expect("write config");
         let err = args.resolve().expect_err("a typo is an error");

@@ -15,9 +15,17 @@
 //! the answer is `{"labels": [{"request_id": 7, "action": {"continuous": [...]}}]}` (or
 //! `{"discrete": 2}`). Answers for requests not asked about are refused; requests left out
 //! of the answer return to the queue.
+//!
+//! The URL may be `http://` or `https://`. TLS is rustls with the Mozilla roots built in; a
+//! server started with `--webhook-ca-file` also trusts the PEM certificates of that file (an
+//! expert service behind a private CA or a self-signed certificate). A certificate the client
+//! does not trust fails the call like any other failure: the requests stay queued.
 
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
+
+use anyhow::Context;
 
 use serde::{Deserialize, Serialize};
 
@@ -64,13 +72,42 @@ struct ExpertLabel {
     action: Action,
 }
 
+/// The HTTP client the webhook experts of one server call through: the built-in roots, and
+/// the certificates of the server's CA file.
+#[derive(Clone)]
+pub struct ExpertClient(reqwest::Client);
+
+impl ExpertClient {
+    /// A client that trusts the built-in roots and, with `ca_file`, every PEM certificate in
+    /// it; a file that cannot be read or holds no certificate is an error.
+    pub fn new(ca_file: Option<&Path>) -> anyhow::Result<Self> {
+        let mut builder = reqwest::Client::builder();
+        if let Some(path) = ca_file {
+            let pem = std::fs::read(path)
+                .with_context(|| format!("reading the webhook CA file {}", path.display()))?;
+            let certificates = reqwest::Certificate::from_pem_bundle(&pem)
+                .with_context(|| format!("parsing the webhook CA file {} (PEM)", path.display()))?;
+            anyhow::ensure!(
+                !certificates.is_empty(),
+                "the webhook CA file {} holds no PEM certificate",
+                path.display()
+            );
+            for certificate in certificates {
+                builder = builder.add_root_certificate(certificate);
+            }
+        }
+        let client = builder.build().context("building the webhook client")?;
+        Ok(ExpertClient(client))
+    }
+}
+
 /// The webhook expert of `run`, until the run completes or the service shuts down.
-pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>) {
+pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>, client: ExpertClient) {
     let Some(hook) = run.spec.labeling.webhook.clone() else {
         tracing::error!(run = %run.id, "a webhook run without a webhook; no labels will come");
         return;
     };
-    label_from_webhook(service, run, hook).await
+    label_from_webhook(service, run, hook, client.0).await
 }
 
 /// What one round of leasing and calling did.
@@ -81,17 +118,12 @@ enum Round {
     Failed(String),
 }
 
-async fn label_from_webhook(service: Arc<Service>, run: Arc<RunHandle>, hook: WebhookSpec) {
-    let client = match reqwest::Client::builder()
-        .timeout(Duration::from_millis(u64::from(hook.timeout_ms)))
-        .build()
-    {
-        Ok(client) => client,
-        Err(err) => {
-            tracing::error!(run = %run.id, error = %err, "cannot build the webhook client");
-            return;
-        }
-    };
+async fn label_from_webhook(
+    service: Arc<Service>,
+    run: Arc<RunHandle>,
+    hook: WebhookSpec,
+    client: reqwest::Client,
+) {
     let mut failures = 0u32;
     let mut backoff = BACKOFF_START;
     let mut cool_down = COOL_DOWN_START;
@@ -200,6 +232,30 @@ async fn round(
     result
 }
 
+/// An error with its causes (reqwest's own message hides why a TLS handshake failed).
+fn error_chain(err: &dyn std::error::Error) -> String {
+    let mut text = err.to_string();
+    let mut source = err.source();
+    while let Some(cause) = source {
+        text.push_str(": ");
+        text.push_str(&cause.to_string());
+        source = cause.source();
+    }
+    text
+}
+
+/// Why calling `url` failed, with a hint where the expert's certificate was not trusted.
+fn call_failure(url: &str, err: &reqwest::Error) -> String {
+    let chain = error_chain(err);
+    let hint = if chain.contains("certificate") {
+        " (the expert's TLS certificate is not trusted: give its CA to the server with \
+         --webhook-ca-file)"
+    } else {
+        ""
+    };
+    format!("calling {url}: {chain}{hint}")
+}
+
 async fn ask(
     run: &RunHandle,
     hook: &WebhookSpec,
@@ -220,10 +276,11 @@ async fn ask(
     };
     let response = client
         .post(&hook.url)
+        .timeout(Duration::from_millis(u64::from(hook.timeout_ms)))
         .json(&body)
         .send()
         .await
-        .map_err(|e| format!("calling {}: {e}", hook.url))?;
+        .map_err(|e| call_failure(&hook.url, &e))?;
     if !response.status().is_success() {
         return Err(format!("{} answered {}", hook.url, response.status()));
     }

@@ -20,15 +20,20 @@
 
 use std::marker::PhantomData;
 use std::sync::Arc;
+use std::time::Duration;
 
-use axum::extract::rejection::{JsonRejection, QueryRejection};
-use axum::extract::{FromRequestParts, Path, Query, State};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Query, Request, State};
 use axum::http::request::Parts;
-use axum::http::{header, StatusCode};
-use axum::response::IntoResponse;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware;
+use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post};
 use axum::{Json, Router};
+use serde::de::DeserializeOwned;
 use serde::Deserialize;
+use tower_http::limit::RequestBodyLimitLayer;
+use tower_http::timeout::TimeoutLayer;
 
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
@@ -37,8 +42,18 @@ use crate::service::queue::{EndLease, Lease, LeaseRequest, Submission, Submissio
 use crate::service::Service;
 use crate::store::queue::{QueueStats, RequestRow};
 
-pub fn router(service: Arc<Service>) -> Router {
-    Router::new()
+/// The largest body of any route but dataset uploads: a run spec, a lease request, a label
+/// submission (1000 labels of a 100-dimensional action fit in well under a MiB).
+pub const MAX_BODY_BYTES: usize = 2 << 20;
+
+/// The largest dataset upload (gRPC streams bigger ones in chunks).
+pub const MAX_DATASET_BYTES: usize = 256 << 20;
+
+/// The HTTP API. A body over its route's limit gets 413 before it is read (when its
+/// `Content-Length` says so) or as soon as the bytes read pass the limit (a chunked body); a
+/// request not answered within `request_timeout`, its body included, gets 408.
+pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
+    let api = Router::new()
         .route("/v1/runs", get(list_runs).post(create_run))
         .route("/v1/runs/{id}", get(get_run))
         .route("/v1/runs/{id}/policy", get(get_policy))
@@ -49,38 +64,101 @@ pub fn router(service: Arc<Service>) -> Router {
         .route("/v1/runs/{id}/queue/skip", post(skip))
         .route("/v1/runs/{id}/labels", post(submit_labels))
         .route("/v1/runs/{id}/scene", get(scene))
-        .route(
-            "/v1/runs/{id}/datasets",
-            // Datasets are big JSON bodies: up to 256 MiB (gRPC streams them in chunks).
-            get(list_datasets)
-                .post(upload_dataset)
-                .layer(axum::extract::DefaultBodyLimit::max(256 << 20)),
-        )
         .route("/v1/runs/{id}/datasets/{name}", delete(delete_dataset))
         .route("/v1/runs/{id}/discriminator", get(get_discriminator))
         .route("/v1/runs/{id}/metrics", get(run_metrics))
         .route("/label", get(label_page))
         .route("/dashboard", get(dashboard_page))
         .route("/metrics", get(metrics))
-        .route("/healthz", get(|| async { "ok" }))
+        .route("/healthz", get(|| async { "ok" }));
+    let datasets = Router::new().route(
+        "/v1/runs/{id}/datasets",
+        get(list_datasets).post(upload_dataset),
+    );
+    with_body_limit(api, MAX_BODY_BYTES)
+        .merge(with_body_limit(datasets, MAX_DATASET_BYTES))
         .fallback(|| async {
             ApiError::NotFound("no such path; see the API table in README.md".into())
         })
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            request_timeout,
+        ))
+        .layer(middleware::map_response(
+            move |response: Response| async move {
+                plain_error_as_json(
+                    response,
+                    StatusCode::REQUEST_TIMEOUT,
+                    format!("the request took longer than {request_timeout:?}; it was cut"),
+                )
+            },
+        ))
         .with_state(service)
 }
 
-/// A JSON body, or a 400 that says what is wrong with it.
-fn body<T>(body: Result<Json<T>, JsonRejection>) -> Result<T, ApiError> {
-    body.map(|Json(value)| value)
-        .map_err(|e| FieldError::new("body", e.body_text()).into())
+/// `routes` with bodies of at most `limit` bytes: tower-http refuses a `Content-Length` over it
+/// before a byte of the body is read and cuts a longer body as it streams in; axum's own limit
+/// for extractors is raised to the same (it would otherwise hold every body to 2 MiB).
+fn with_body_limit(routes: Router<Arc<Service>>, limit: usize) -> Router<Arc<Service>> {
+    routes
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(RequestBodyLimitLayer::new(limit))
+        .layer(middleware::map_response(
+            move |response: Response| async move {
+                plain_error_as_json(
+                    response,
+                    StatusCode::PAYLOAD_TOO_LARGE,
+                    format!("the request body is larger than this route's limit of {limit} bytes"),
+                )
+            },
+        ))
+}
+
+/// A `status` response of the layers (which send plain text or nothing) as the API's JSON
+/// error, `{"error": message, "field": null}`; any other response as it is.
+fn plain_error_as_json(response: Response, status: StatusCode, message: String) -> Response {
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
+    if response.status() != status || is_json {
+        return response;
+    }
+    let mut json = (
+        status,
+        Json(serde_json::json!({ "error": message, "field": null })),
+    )
+        .into_response();
+    // The client may still be sending the body nobody will read; tell it the connection ends.
+    json.headers_mut()
+        .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    json
+}
+
+/// A JSON body of type `T`, or the error that says why not: 413 (as plain status, turned into
+/// JSON with the route's limit by [`with_body_limit`]) past the limit, otherwise a 400 that
+/// says what is wrong with it.
+struct JsonBody<T>(T);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for JsonBody<T> {
+    type Rejection = Response;
+
+    async fn from_request(request: Request, state: &S) -> Result<Self, Response> {
+        match Json::<T>::from_request(request, state).await {
+            Ok(Json(value)) => Ok(JsonBody(value)),
+            Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+                Err(StatusCode::PAYLOAD_TOO_LARGE.into_response())
+            }
+            Err(e) => Err(ApiError::from(FieldError::new("body", e.body_text())).into_response()),
+        }
+    }
 }
 
 async fn create_run(
     State(service): State<Arc<Service>>,
     _auth: Auth<AdministerNeed>,
-    spec: Result<Json<RunSpec>, JsonRejection>,
+    JsonBody(spec): JsonBody<RunSpec>,
 ) -> Result<(StatusCode, Json<Run>), ApiError> {
-    let spec = body(spec)?;
     let run = service.create_run(spec).await?;
     Ok((StatusCode::CREATED, Json(run)))
 }
@@ -98,9 +176,8 @@ async fn upload_dataset(
     State(service): State<Arc<Service>>,
     _auth: Auth<AdministerNeed>,
     Path(id): Path<String>,
-    upload: Result<Json<DatasetUpload>, JsonRejection>,
+    JsonBody(upload): JsonBody<DatasetUpload>,
 ) -> Result<(StatusCode, Json<crate::domain::DatasetInfo>), ApiError> {
-    let upload = body(upload)?;
     let run = service.run(&id)?;
     let info = service
         .upload_dataset(&run, &upload.name, upload.kind, upload.transitions)
@@ -389,21 +466,19 @@ async fn lease(
     State(service): State<Arc<Service>>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
-    request: Result<Json<LeaseRequest>, JsonRejection>,
+    JsonBody(request): JsonBody<LeaseRequest>,
 ) -> Result<Json<Lease>, ApiError> {
-    Ok(Json(service.lease_labels(&id, body(request)?).await?))
+    Ok(Json(service.lease_labels(&id, request).await?))
 }
 
 async fn submit_labels(
     State(service): State<Arc<Service>>,
     auth: Auth<LabelNeed>,
     Path(id): Path<String>,
-    submission: Result<Json<Submission>, JsonRejection>,
+    JsonBody(submission): JsonBody<Submission>,
 ) -> Result<Json<SubmissionReceipt>, ApiError> {
     Ok(Json(
-        service
-            .submit_labels(&id, body(submission)?, auth.role)
-            .await?,
+        service.submit_labels(&id, submission, auth.role).await?,
     ))
 }
 
@@ -411,9 +486,9 @@ async fn release(
     State(service): State<Arc<Service>>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
-    end: Result<Json<EndLease>, JsonRejection>,
+    JsonBody(end): JsonBody<EndLease>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let released = service.end_lease(&id, body(end)?, false).await?;
+    let released = service.end_lease(&id, end, false).await?;
     Ok(Json(serde_json::json!({ "released": released })))
 }
 
@@ -421,9 +496,9 @@ async fn skip(
     State(service): State<Arc<Service>>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
-    end: Result<Json<EndLease>, JsonRejection>,
+    JsonBody(end): JsonBody<EndLease>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let skipped = service.end_lease(&id, body(end)?, true).await?;
+    let skipped = service.end_lease(&id, end, true).await?;
     Ok(Json(serde_json::json!({ "skipped": skipped })))
 }
 

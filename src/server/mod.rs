@@ -5,6 +5,7 @@ pub mod convert;
 mod error;
 pub mod grpc;
 pub mod http;
+mod listener;
 mod over_limit;
 pub mod rewards;
 
@@ -28,18 +29,31 @@ use crate::store::{Durability, Store};
 use over_limit::OverLimitStatus;
 
 /// The background tasks of every unfinished run: its trainer and, for runs labeled by an
-/// expert service, its webhook expert.
-const RUN_TASKS: RunTasks = RunTasks {
-    trainer: |service, run| Box::pin(crate::trainer::supervise(service, run)),
-    webhook_expert: |service, run| Box::pin(crate::webhook::supervise(service, run)),
-};
+/// expert service, its webhook expert, which calls through `experts`.
+fn run_tasks(experts: crate::webhook::ExpertClient) -> RunTasks {
+    RunTasks {
+        trainer: Arc::new(|service, run| Box::pin(crate::trainer::supervise(service, run))),
+        webhook_expert: Arc::new(move |service, run| {
+            Box::pin(crate::webhook::supervise(service, run, experts.clone()))
+        }),
+    }
+}
 
 /// gRPC messages up to this size are accepted (a batch of 4096 steps of a 1000-dimensional
 /// observation, or a large policy).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
-/// How long shutdown waits for clients to finish their calls and close their connections.
-const CONNECTION_GRACE: Duration = Duration::from_secs(10);
+/// How long shutdown waits for clients to finish their calls and close their connections,
+/// unless `--shutdown-grace-seconds` says otherwise.
+pub const DEFAULT_SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
+/// How long an HTTP request may take, body included, unless `--request-timeout-seconds` says
+/// otherwise; past it the request gets 408.
+pub const DEFAULT_REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// How long an HTTP client has to send a request's headers once it starts a request (or opens
+/// the connection); past it the connection is closed.
+pub const DEFAULT_HEADER_READ_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How long shutdown waits for background fits to finish.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(30);
@@ -56,6 +70,14 @@ pub struct ServeOptions {
     pub announce: bool,
     /// Bearer tokens and their roles; none configured means an open server.
     pub tokens: Tokens,
+    /// How long shutdown waits for clients' calls before it closes their connections.
+    pub shutdown_grace: Duration,
+    /// How long an HTTP request may take, from its headers to its response (408 past it).
+    pub request_timeout: Duration,
+    /// How long an HTTP client may take to send a request's headers.
+    pub header_read_timeout: Duration,
+    /// PEM certificates the webhook experts trust besides the built-in roots (a private CA).
+    pub webhook_ca_file: Option<PathBuf>,
 }
 
 impl ServeOptions {
@@ -71,6 +93,10 @@ impl ServeOptions {
             max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
             announce: false,
             tokens,
+            shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
+            request_timeout: DEFAULT_REQUEST_TIMEOUT,
+            header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
+            webhook_ca_file: None,
         }
     }
 }
@@ -141,24 +167,29 @@ pub async fn start_with_clock(
         TcpListenerStream::new(grpc_listener),
         shutdown.clone().cancelled_owned(),
     );
-    let http_server = axum::serve(http_listener, http::router(service.clone()))
-        .with_graceful_shutdown(shutdown.clone().cancelled_owned());
+    let http_server = listener::serve(
+        http_listener,
+        http::router(service.clone(), options.request_timeout),
+        options.header_read_timeout,
+        shutdown.clone(),
+    );
     tracing::info!(%grpc_addr, %http_addr, "serving");
     if options.announce {
         // One plain line on stdout for scripts and supervisors that start us on port 0.
         println!("apprentice listening: grpc={grpc_addr} http={http_addr}");
     }
     let servers = async {
-        let (grpc, http) = tokio::join!(grpc_server, async { http_server.await });
+        let (grpc, http) = tokio::join!(grpc_server, http_server);
         grpc.context("the gRPC server failed")?;
         http.context("the HTTP server failed")
     };
-    let handle = tokio::spawn(serve_then_drain(
-        service.clone(),
-        shutdown.clone(),
-        servers,
+    let drain = Drain {
+        service: service.clone(),
+        shutdown: shutdown.clone(),
         health,
-    ));
+        grace: options.shutdown_grace,
+    };
+    let handle = tokio::spawn(serve_then_drain(drain, servers));
     Ok(RunningServer {
         grpc_addr,
         http_addr,
@@ -168,12 +199,14 @@ pub async fn start_with_clock(
     })
 }
 
-/// Opens the store and starts the core with every run's background tasks.
+/// Opens the store and starts the core with every run's background tasks, their webhook
+/// experts calling through a client that trusts `webhook_ca_file`.
 async fn start_core(
     options: &ServeOptions,
     shutdown: &CancellationToken,
     clock: Arc<dyn Clock>,
 ) -> anyhow::Result<Arc<Service>> {
+    let experts = crate::webhook::ExpertClient::new(options.webhook_ca_file.as_deref())?;
     let store = Store::open(&options.data_dir, options.durability).await?;
     tracing::info!(database = %store.path().display(), "opened the dataset");
     if options.tokens.is_empty() {
@@ -188,7 +221,7 @@ async fn start_core(
         shutdown: shutdown.clone(),
         clock,
         tokens: options.tokens.clone(),
-        tasks: RUN_TASKS,
+        tasks: run_tasks(experts),
     })
     .await
 }
@@ -243,26 +276,42 @@ fn grpc_routes(
         )))
 }
 
-/// Serves until shutdown, then drains: clients get [`CONNECTION_GRACE`] after the signal to
-/// finish their calls (one that holds its connection open longer does not hold up the exit),
-/// background fits [`DRAIN_TIMEOUT`] to finish, and the database is closed.
-async fn serve_then_drain(
+/// What shutdown drains, and how long it waits for clients.
+struct Drain {
     service: Arc<Service>,
     shutdown: CancellationToken,
-    servers: impl std::future::Future<Output = anyhow::Result<()>>,
     health: tonic_health::server::HealthReporter,
+    /// How long clients get after the signal to finish their calls.
+    grace: Duration,
+}
+
+/// Serves until shutdown, then drains: clients get the shutdown grace after the signal to
+/// finish their calls (the connections still open then are closed, so a client that holds its
+/// connection open longer does not hold up the exit), background fits [`DRAIN_TIMEOUT`] to
+/// finish, and the database is closed.
+async fn serve_then_drain(
+    drain: Drain,
+    servers: impl std::future::Future<Output = anyhow::Result<()>>,
 ) -> anyhow::Result<()> {
-    tokio::pin!(servers);
-    let grace = async {
+    let Drain {
+        service,
+        shutdown,
+        health,
+        grace,
+    } = drain;
+    let mut servers = Box::pin(servers);
+    let grace_over = async {
         shutdown.cancelled().await;
-        tokio::time::sleep(CONNECTION_GRACE).await;
+        tokio::time::sleep(grace).await;
     };
     tokio::select! {
         result = &mut servers => result?,
-        _ = grace => {
-            tracing::warn!("connections still open {CONNECTION_GRACE:?} after the shutdown signal; closing them");
+        _ = grace_over => {
+            tracing::warn!("connections still open {grace:?} after the shutdown signal; closing them");
         }
     }
+    // Dropping the servers closes every connection still open.
+    drop(servers);
     // Workers that check health stop opening streams here.
     health
         .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()

@@ -16,11 +16,15 @@ use super::run::RunHandle;
 use super::Service;
 use crate::domain::{ExpertKind, RunStatus};
 
-/// One background task of one run, until the run completes or the service shuts down.
-pub type RunTask = fn(Arc<Service>, Arc<RunHandle>) -> Pin<Box<dyn Future<Output = ()> + Send>>;
+/// One background task of one run, until the run completes or the service shuts down. A
+/// closure, so the layer above can hand its tasks what the core does not know of (the
+/// webhook experts' HTTP client).
+pub type RunTask = Arc<
+    dyn Fn(Arc<Service>, Arc<RunHandle>) -> Pin<Box<dyn Future<Output = ()> + Send>> + Send + Sync,
+>;
 
 /// The background tasks a run may have.
-#[derive(Clone, Copy)]
+#[derive(Clone)]
 pub struct RunTasks {
     /// Fits each iteration's version and publishes it.
     pub trainer: RunTask,

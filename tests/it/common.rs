@@ -81,26 +81,34 @@ pub async fn spawn_app_with_clock(
     grpc_addr: &str,
     clock: Arc<dyn Clock>,
 ) -> TestApp {
-    init_logs();
-    let server = server::start_with_clock(
-        ServeOptions {
-            grpc_addr: grpc_addr.parse().expect("a valid address"),
-            max_batch_steps,
-            ..ServeOptions::loopback(
-                data_dir.to_path_buf(),
-                apprentice::service::auth::Tokens::parse([
-                    &*format!("admin:{ADMIN_TOKEN}"),
-                    &*format!("worker:{WORKER_TOKEN}"),
-                    &*format!("labeler:{LABELER_TOKEN}"),
-                ])
-                .expect("valid tokens"),
-            )
-        },
-        CancellationToken::new(),
-        clock,
+    let options = ServeOptions {
+        grpc_addr: grpc_addr.parse().expect("a valid address"),
+        max_batch_steps,
+        ..test_options(data_dir)
+    };
+    spawn_app_with(options, clock).await
+}
+
+/// The options of the tests' servers: loopback ports the OS picks, the three test tokens, the
+/// defaults otherwise.
+pub fn test_options(data_dir: &Path) -> ServeOptions {
+    ServeOptions::loopback(
+        data_dir.to_path_buf(),
+        apprentice::service::auth::Tokens::parse([
+            &*format!("admin:{ADMIN_TOKEN}"),
+            &*format!("worker:{WORKER_TOKEN}"),
+            &*format!("labeler:{LABELER_TOKEN}"),
+        ])
+        .expect("valid tokens"),
     )
-    .await
-    .expect("the server starts");
+}
+
+/// A server with `options` (start from [`test_options`]).
+pub async fn spawn_app_with(options: ServeOptions, clock: Arc<dyn Clock>) -> TestApp {
+    init_logs();
+    let server = server::start_with_clock(options, CancellationToken::new(), clock)
+        .await
+        .expect("the server starts");
     let channel =
         apprentice::worker::channel(&server.grpc_url(), Some(ADMIN_TOKEN)).expect("a valid URL");
     TestApp { server, channel }

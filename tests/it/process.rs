@@ -19,6 +19,11 @@ struct Served {
 
 /// Starts `apprentice serve` on ports the OS picks and reads the addresses it announces.
 fn serve(data_dir: &Path) -> Served {
+    serve_with(data_dir, &[], &[])
+}
+
+/// [`serve`] with more flags and environment variables.
+fn serve_with(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Served {
     let mut child = Command::new(env!("CARGO_BIN_EXE_apprentice"))
         .args([
             "serve",
@@ -29,6 +34,8 @@ fn serve(data_dir: &Path) -> Served {
             "--data-dir",
         ])
         .arg(data_dir)
+        .args(flags)
+        .envs(env.iter().copied())
         .env("RUST_LOG", "warn")
         .env(
             "APPRENTICE_TOKENS",
@@ -180,6 +187,128 @@ async fn acknowledged_steps_survive_sigkill() {
     );
     signal(&again.child, "TERM");
     assert!(wait_exit(&mut again.child).await.success());
+}
+
+#[tokio::test]
+async fn sigterm_with_a_stuck_client_exits_after_the_shutdown_grace() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempfile::tempdir().expect("temp dir");
+    // The grace from the environment, the request timeout from a flag (long enough not to end
+    // the stuck request first).
+    let mut served = serve_with(
+        dir.path(),
+        &["--request-timeout-seconds", "600"],
+        &[("APPRENTICE_SHUTDOWN_GRACE_SECONDS", "1")],
+    );
+    // A POST that declares 5,000 bytes and sends 9, and no more.
+    let addr = served.http_url.trim_start_matches("http://").to_string();
+    let mut stuck = tokio::net::TcpStream::connect(&addr)
+        .await
+        .expect("connect");
+    let request = format!(
+        "POST /v1/runs HTTP/1.1\r\nhost: localhost\r\nauthorization: Bearer {ADMIN_TOKEN}\r\n\
+         content-type: application/json\r\ncontent-length: 5000\r\n\r\n{{\"name\": "
+    );
+    stuck.write_all(request.as_bytes()).await.expect("write");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let started = std::time::Instant::now();
+    signal(&served.child, "TERM");
+    let status = wait_exit(&mut served.child).await;
+    let took = started.elapsed();
+    assert!(status.success(), "exit status {status:?}");
+    eprintln!("SIGTERM to exit with a stuck client and a 1 s grace: {took:?}");
+    assert!(
+        took >= Duration::from_millis(900),
+        "the grace was given: {took:?}"
+    );
+    assert!(took < Duration::from_secs(6), "held for {took:?}");
+    let mut buf = [0u8; 64];
+    let read = tokio::time::timeout(Duration::from_secs(5), stuck.read(&mut buf)).await;
+    assert!(
+        matches!(read, Ok(Ok(0) | Err(_))),
+        "the stuck connection is closed: {read:?}"
+    );
+}
+
+/// Runs `apprentice serve` with `flags` and `env`, which must stop it from starting; returns
+/// what it wrote on stderr.
+fn serve_refused(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> String {
+    let output = Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        .args([
+            "serve",
+            "--grpc-addr",
+            "127.0.0.1:0",
+            "--http-addr",
+            "127.0.0.1:0",
+        ])
+        .arg("--data-dir")
+        .arg(data_dir)
+        .args(flags)
+        .envs(env.iter().copied())
+        .env("RUST_LOG", "warn")
+        .env("APPRENTICE_TOKENS", format!("admin:{ADMIN_TOKEN}"))
+        .stdin(Stdio::null())
+        .output()
+        .expect("the binary runs");
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert!(!output.status.success(), "it started: {stderr}");
+    assert!(
+        output.stdout.is_empty(),
+        "it announced addresses: {:?}",
+        String::from_utf8_lossy(&output.stdout)
+    );
+    stderr
+}
+
+#[test]
+fn serve_takes_the_webhook_ca_file_and_the_timeouts_from_flags_and_the_environment() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let data = dir.path().join("data");
+    // `serve --help` documents the flags and their variables.
+    let help = Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        .args(["serve", "--help"])
+        .output()
+        .expect("the binary runs");
+    let help = String::from_utf8_lossy(&help.stdout);
+    for flag in [
+        "--shutdown-grace-seconds",
+        "APPRENTICE_SHUTDOWN_GRACE_SECONDS",
+        "--request-timeout-seconds",
+        "APPRENTICE_REQUEST_TIMEOUT_SECONDS",
+        "--webhook-ca-file",
+        "APPRENTICE_WEBHOOK_CA_FILE",
+    ] {
+        assert!(
+            help.contains(flag),
+            "{flag} is not in serve --help:\n{help}"
+        );
+    }
+
+    // A CA file that is not there, from the flag and from the environment: the server does
+    // not start, and says which file.
+    let missing = dir.path().join("missing-ca.pem");
+    let missing = missing.to_str().expect("a UTF-8 path");
+    let said = serve_refused(&data, &["--webhook-ca-file", missing], &[]);
+    assert!(
+        said.contains(missing) && said.contains("webhook CA file"),
+        "{said}"
+    );
+    let said = serve_refused(&data, &[], &[("APPRENTICE_WEBHOOK_CA_FILE", missing)]);
+    assert!(said.contains(missing), "{said}");
+    // One without a certificate in it.
+    let empty = dir.path().join("empty-ca.pem");
+    std::fs::write(&empty, "no certificate here\n").expect("write");
+    let empty = empty.to_str().expect("a UTF-8 path");
+    let said = serve_refused(&data, &["--webhook-ca-file", empty], &[]);
+    assert!(said.contains("holds no PEM certificate"), "{said}");
+
+    // Timeouts out of range, from the environment and from a flag.
+    let said = serve_refused(&data, &[], &[("APPRENTICE_SHUTDOWN_GRACE_SECONDS", "7200")]);
+    assert!(said.contains("shutdown_grace_seconds"), "{said}");
+    let said = serve_refused(&data, &["--request-timeout-seconds", "0"], &[]);
+    assert!(said.contains("request_timeout_seconds"), "{said}");
+    let said = serve_refused(&data, &["--shutdown-grace-seconds", "soon"], &[]);
+    assert!(said.contains("--shutdown-grace-seconds"), "{said}");
 }
 
 /// Runs the binary with `args` against `served` and returns its exit status and stdout.

@@ -17,13 +17,14 @@ use serde_json::{json, Value};
 const DIM: u32 = 3;
 
 #[derive(Default)]
-struct Expert {
-    up: AtomicBool,
-    calls: AtomicU64,
+pub(crate) struct Expert {
+    pub(crate) up: AtomicBool,
+    pub(crate) calls: AtomicU64,
 }
 
-/// The expert service: answers with the linear test expert while `up`, 503 otherwise.
-async fn expert_service(expert: Arc<Expert>) -> String {
+/// The expert service's routes: `POST /label` answers with the linear test expert while `up`,
+/// 503 otherwise.
+pub(crate) fn expert_routes(expert: Arc<Expert>) -> Router {
     async fn label(
         State(expert): State<Arc<Expert>>,
         Json(body): Json<Value>,
@@ -46,18 +47,22 @@ async fn expert_service(expert: Arc<Expert>) -> String {
             .collect();
         Ok(Json(json!({ "labels": labels })))
     }
+    Router::new()
+        .route("/label", post(label))
+        .with_state(expert)
+}
+
+/// The expert service over plain HTTP; returns its URL.
+async fn expert_service(expert: Arc<Expert>) -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind");
     let addr = listener.local_addr().expect("address");
-    let app = Router::new()
-        .route("/label", post(label))
-        .with_state(expert);
-    tokio::spawn(async move { axum::serve(listener, app).await });
+    tokio::spawn(async move { axum::serve(listener, expert_routes(expert)).await });
     format!("http://{addr}/label")
 }
 
-fn webhook_spec(url: &str, quota: u32) -> pb::RunSpec {
+pub(crate) fn webhook_spec(url: &str, quota: u32) -> pb::RunSpec {
     let mut spec = continuous_spec(DIM, quota, 2);
     spec.name = "webhook-expert".into();
     spec.labeling = Some(pb::Labeling {
@@ -74,7 +79,7 @@ fn webhook_spec(url: &str, quota: u32) -> pb::RunSpec {
     spec
 }
 
-fn unlabeled(n: u32) -> Vec<pb::Step> {
+pub(crate) fn unlabeled(n: u32) -> Vec<pb::Step> {
     steps(1, 0, n, DIM, 1)
         .into_iter()
         .map(|mut s| {
@@ -84,7 +89,7 @@ fn unlabeled(n: u32) -> Vec<pb::Step> {
         .collect()
 }
 
-async fn queue_stats(base: &str, run_id: &str) -> Value {
+pub(crate) async fn queue_stats(base: &str, run_id: &str) -> Value {
     http()
         .get(format!("{base}/v1/runs/{run_id}/queue/stats"))
         .send()
