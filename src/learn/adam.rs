@@ -13,6 +13,10 @@
 //! - [`Trainer`]: minibatch Adam for any [`Trainable`] network (the MLP and the CNN).
 //!
 //! All arithmetic is `f32`; sums over a minibatch (the loss value) are accumulated in `f64`.
+//!
+//! The file is long for its unit tests (the lower third): the update rule, weight decay, both
+//! losses with their gradients and class weights, and the batching, each checked next to the
+//! code it checks.
 
 use std::marker::PhantomData;
 

@@ -23,6 +23,9 @@
 //! flattened batch × features matrix.
 //!
 //! Weights start He-uniform (fan-in k·k·C for a convolution), biases at zero.
+//!
+//! The file is long for its unit tests (the lower part): the im2col layout and the gradients
+//! are checked against a direct convolution and finite differences.
 
 use nalgebra::DMatrix;
 use rand::SeedableRng;

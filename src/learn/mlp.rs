@@ -12,6 +12,9 @@
 //! a matrix with one sample per row; the forward and backward passes are whole-minibatch matrix
 //! products (nalgebra's `gemm`, which calls matrixmultiply's `sgemm` once every dimension is above
 //! 5), so no per-sample loop runs in the hot path.
+//!
+//! The file is long for its unit tests (the lower third): backpropagation is checked against
+//! finite differences, and a serialised network must give the same outputs and training.
 
 use nalgebra::{DMatrix, DVector, Dyn};
 use rand::distr::{Distribution, Uniform};

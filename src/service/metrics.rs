@@ -25,6 +25,9 @@
 //! No label is unbounded within a run: `apprentice_iteration_score` has no `iteration` label
 //! (one series per run and measure, overwritten after each evaluated fit); the score of every
 //! iteration stays in `GET /v1/runs/{id}/metrics`.
+//!
+//! The file is long for its unit tests (the lower part): every documented metric is rendered
+//! with its type and labels, and the exposition text is read back.
 
 use std::fmt::{self, Write as _};
 use std::sync::atomic::AtomicU64;
