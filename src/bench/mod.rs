@@ -1,7 +1,8 @@
-//! `apprentice bench ingest` (and `bench fit`, in [`fit`]): how many steps per second the server commits when K workers
+//! `apprentice bench ingest` (and `bench fit` in [`fit`], `bench act` in [`act`]): how many steps per second the server commits when K workers
 //! stream over loopback gRPC, against inserting the same rows straight into SQLite through the
 //! store, measured in the same run.
 
+pub mod act;
 pub mod fit;
 
 use std::path::{Path, PathBuf};
@@ -48,6 +49,9 @@ pub enum BenchCommand {
     /// Ridge refit time against dataset size and MLP epoch time, against scikit-learn on the
     /// same data (a Python virtual environment is created under bench/ on first use).
     Fit(fit::FitArgs),
+    /// Latency of `Act` with 1, 16, 256 and 1,024 observations per call, next to a gRPC health
+    /// check on the same channel.
+    Act(act::ActArgs),
 }
 
 fn bench_spec(obs_dim: u32) -> RunSpec {
@@ -122,6 +126,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Fit(args) => {
             return tokio::task::spawn_blocking(move || fit::run(args)).await?
         }
+        BenchCommand::Act(args) => return act::run(args).await,
     };
     anyhow::ensure!(
         args.workers > 0 && args.batch > 0 && args.steps > 0,

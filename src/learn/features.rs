@@ -107,6 +107,34 @@ impl From<FeatureMap> for FeatureMapRepr {
     }
 }
 
+/// a·b in f64 with eight partial sums s_r = Σ a_j b_j over j ≡ r (mod 8), j below the last
+/// multiple of 8, added as ((s₀ + s₁) + (s₂ + s₃)) + ((s₄ + s₅) + (s₆ + s₇)), plus the in-order sum
+/// of the remaining products. The Python client sums the same way, so its actions are bit-equal.
+///
+/// One running sum makes every multiply-add wait for the previous one; eight independent ones
+/// let the processor overlap them (and use its vector lanes), which makes random Fourier
+/// features, dominated by these dot products, several times faster to compute. The result
+/// differs from an in-order sum only by rounding.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    const LANES: usize = 8;
+    // -0.0 is the identity of addition (0.0 + -0.0 would turn a negative zero positive).
+    let mut partial = [-0.0f64; LANES];
+    let (a_chunks, b_chunks) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f64 = a_chunks
+        .remainder()
+        .iter()
+        .zip(b_chunks.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (ca, cb) in a_chunks.zip(b_chunks) {
+        for r in 0..LANES {
+            partial[r] += ca[r] * cb[r];
+        }
+    }
+    let [p0, p1, p2, p3, p4, p5, p6, p7] = partial;
+    ((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7)) + tail
+}
+
 fn check_input_dim(input_dim: usize) -> Result<(), LearnError> {
     if input_dim == 0 {
         return Err(LearnError::InvalidFeatureMap(
@@ -196,7 +224,8 @@ impl FeatureMap {
     /// accumulating statistics.
     ///
     /// out = [x₁, …, xₙ, 1, s·cos(ω₁·x + b₁), …, s·cos(ω_D·x + b_D)], where x is `obs` widened
-    /// to `f64` and each ωₖ·x is summed in f64 over j = 1 … n in order, then bₖ is added.
+    /// to `f64` and each ωₖ·x is summed in f64 (in eight interleaved partial sums, see [`dot`]),
+    /// then bₖ is added.
     ///
     /// `obs.len()` must be [`input_dim`](Self::input_dim) and `out.len()` must be
     /// [`dim`](Self::dim); this is checked in debug builds only (release builds panic on a
@@ -217,8 +246,7 @@ impl FeatureMap {
                 .zip(rff.omega.chunks_exact(n))
                 .zip(&rff.phase)
             {
-                let dot: f64 = row.iter().zip(x).map(|(w, v)| w * v).sum();
-                *o = rff.scale * (dot + b).cos();
+                *o = rff.scale * (dot(row, x) + b).cos();
             }
         }
     }

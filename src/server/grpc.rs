@@ -20,6 +20,10 @@ use crate::service::{BatchReceipt, Service};
 /// The most states one `Act` call may ask about.
 const MAX_ACT_STATES: usize = 65_536;
 
+/// `Act` calls with at most this many states are evaluated on the calling task: tens of
+/// microseconds of work, less than a hand-off to the blocking pool.
+const INLINE_ACT_STATES: usize = 8;
+
 pub(crate) type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
 #[derive(Clone)]
@@ -346,16 +350,22 @@ impl pb::policies_server::Policies for Grpc {
         };
         let published = self.service.policy(&run, request.version).await?;
         let version = published.meta.version;
-        // Evaluating many states is numeric work: off the async threads that serve ingest.
-        let actions = tokio::task::spawn_blocking(move || {
+        let evaluate = move || {
             request
                 .observations
                 .chunks_exact(dim)
                 .map(|obs| action_to_proto(&published.policy.act(obs, context)))
                 .collect::<Vec<_>>()
-        })
-        .await
-        .map_err(|e| Status::internal(format!("acting failed: {e}")))?;
+        };
+        // A few states cost less than the hop to another thread; many states are numeric work
+        // that goes off the async threads serving ingest.
+        let actions = if count <= INLINE_ACT_STATES {
+            evaluate()
+        } else {
+            tokio::task::spawn_blocking(evaluate)
+                .await
+                .map_err(|e| Status::internal(format!("acting failed: {e}")))?
+        };
         Ok(Response::new(pb::ActResponse { version, actions }))
     }
 }

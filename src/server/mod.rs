@@ -17,8 +17,8 @@ use std::time::Duration;
 use anyhow::Context;
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
+use tonic::transport::server::TcpIncoming;
 
 use crate::clock::{Clock, SystemClock};
 use crate::proto as pb;
@@ -42,6 +42,24 @@ fn run_tasks(experts: crate::webhook::ExpertClient) -> RunTasks {
 /// gRPC messages up to this size are accepted (a batch of 4096 steps of a 1000-dimensional
 /// observation, or a large policy).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// Idle time after which the kernel probes a gRPC peer that sent nothing.
+const GRPC_TCP_KEEPALIVE: Duration = Duration::from_secs(60);
+
+/// HTTP/2 PING interval on idle gRPC connections, and how long a PING may go unanswered before
+/// the connection is closed: a worker whose host vanished frees its streams within a minute.
+const GRPC_HTTP2_KEEPALIVE: Duration = Duration::from_secs(30);
+const GRPC_HTTP2_KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// Flow-control windows: bytes a client may send on one stream, and on one connection, before
+/// the server has read them. h2 also budgets small DATA frames against half the connection
+/// window (a frame of p < 256 bytes costs 256 − p while it waits), so 4 MiB lets some 8,000
+/// tiny batches wait on one connection; `rollouts.proto` tells clients to keep far fewer.
+const GRPC_STREAM_WINDOW: u32 = 1024 * 1024;
+const GRPC_CONNECTION_WINDOW: u32 = 4 * 1024 * 1024;
+
+/// Concurrent streams per connection (watchers, step streams and unary calls together).
+const GRPC_MAX_CONCURRENT_STREAMS: u32 = 1024;
 
 /// How long shutdown waits for clients to finish their calls and close their connections,
 /// unless `--shutdown-grace-seconds` says otherwise.
@@ -163,10 +181,15 @@ pub async fn start_with_clock(
 
     let (health, health_service) = tonic_health::server::health_reporter();
     mark_serving(&health).await;
-    let grpc_server = grpc_routes(service.clone(), health_service)?.serve_with_incoming_shutdown(
-        TcpListenerStream::new(grpc_listener),
-        shutdown.clone().cancelled_owned(),
-    );
+    // Accepted sockets get TCP_NODELAY here: with `serve_with_incoming` tonic ignores the
+    // builder's `tcp_nodelay`, and Nagle's algorithm meeting the client's delayed ACK holds
+    // every reply that spans more than one segment (an `Act` of 64 observations, a policy) for
+    // some 40 ms. Keepalive probes find peers that vanished without closing.
+    let grpc_incoming = TcpIncoming::from(grpc_listener)
+        .with_nodelay(Some(true))
+        .with_keepalive(Some(GRPC_TCP_KEEPALIVE));
+    let grpc_server = grpc_routes(service.clone(), health_service)?
+        .serve_with_incoming_shutdown(grpc_incoming, shutdown.clone().cancelled_owned());
     let http_server = listener::serve(
         http_listener,
         http::router(service.clone(), options.request_timeout),
@@ -251,7 +274,11 @@ fn grpc_routes(
         .build_v1()
         .context("building gRPC reflection")?;
     Ok(tonic::transport::Server::builder()
-        .tcp_nodelay(true)
+        .http2_keepalive_interval(Some(GRPC_HTTP2_KEEPALIVE))
+        .http2_keepalive_timeout(Some(GRPC_HTTP2_KEEPALIVE_TIMEOUT))
+        .initial_stream_window_size(GRPC_STREAM_WINDOW)
+        .initial_connection_window_size(GRPC_CONNECTION_WINDOW)
+        .max_concurrent_streams(GRPC_MAX_CONCURRENT_STREAMS)
         .add_service(health)
         .add_service(reflection)
         .add_service(OverLimitStatus(

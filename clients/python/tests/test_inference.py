@@ -51,6 +51,13 @@ CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
         "per_timestep",
         "linear",
     ),
+    # 121 inputs: the random Fourier dot products use all eight partial sums and a remainder.
+    "discrete-linear-rff-wide": (
+        "bright-side",
+        {"learner": {"kind": "logistic"}, "feature_map": RFF},
+        "single",
+        "linear",
+    ),
     "discrete-cnn": (
         "bright-side",
         {"learner": {"kind": "cnn", "epochs": 3, "image_height": 11, "image_width": 11}},
@@ -136,3 +143,27 @@ def test_the_initial_policy_acts_like_the_server(admin: Client, worker_client: C
     assert policy.version == 1
     assert np.array_equal(policy.act_batch(states), worker_client.act(run.id, states))
     assert np.array_equal(policy.act_batch(states), np.zeros((20, 1), dtype=np.float32))
+
+
+@pytest.mark.parametrize("inputs", [3, 8, 19])
+def test_random_fourier_dot_products_are_summed_as_the_server_documents(inputs: int) -> None:
+    """Eight partial sums over j = r mod 8, added pairwise, plus the in-order sum of the rest
+    (src/learn/features.rs), checked against the formula written out in plain floats."""
+    from apprentice_client.policy import _lane_dots
+
+    rng = np.random.default_rng(inputs)
+    omega = rng.standard_normal((5, inputs)) * 1e3
+    x = rng.standard_normal((4, inputs)) * 1e-3
+    whole = inputs - inputs % 8
+    for b in range(4):
+        for k in range(5):
+            partial = [-0.0] * 8
+            for j in range(whole):
+                partial[j % 8] += float(omega[k, j]) * float(x[b, j])
+            p = partial
+            expected = ((p[0] + p[1]) + (p[2] + p[3])) + ((p[4] + p[5]) + (p[6] + p[7]))
+            rest = -0.0
+            for j in range(whole, inputs):
+                rest += float(omega[k, j]) * float(x[b, j])
+            expected += rest
+            assert _lane_dots(omega, x)[b, k] == expected

@@ -72,6 +72,39 @@ def _sequential_matvec(weights: np.ndarray, x: np.ndarray, bias: np.ndarray | No
     return out
 
 
+# Partial sums of the random Fourier dot products (src/learn/features.rs, `dot`).
+_DOT_LANES = 8
+
+
+def _lane_dots(omega: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``x @ omega.T`` summed as the server sums random Fourier dot products: eight partial
+    sums ``p_r`` over the inputs j = r mod 8 (for j below the last multiple of 8), added as
+    ``((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7))``, plus the in-order sum of the rest.
+
+    ``omega`` is (D, n), ``x`` is (batch, n) float64; returns (batch, D).
+    """
+    features, inputs = omega.shape
+    batch = x.shape[0]
+    whole = inputs - inputs % _DOT_LANES
+    out = np.empty((batch, features), dtype=np.float64)
+    rows = max(1, _CHUNK_NUMBERS // max(1, features * inputs))
+    for start in range(0, batch, rows):
+        products = x[start : start + rows, None, :] * omega[None, :, :]
+        b = products.shape[0]
+        if whole:
+            lanes = products[:, :, :whole].reshape(b, features, whole // _DOT_LANES, _DOT_LANES)
+            p = np.add.accumulate(lanes, axis=2)[:, :, -1, :]
+        else:
+            p = np.full((b, features, _DOT_LANES), -0.0)
+        low = (p[..., 0] + p[..., 1]) + (p[..., 2] + p[..., 3])
+        high = (p[..., 4] + p[..., 5]) + (p[..., 6] + p[..., 7])
+        total = low + high
+        if whole < inputs:
+            total = total + np.add.accumulate(products[:, :, whole:], axis=2)[:, :, -1]
+        out[start : start + rows] = total
+    return out
+
+
 def _libm(fn: Callable[[float], float], values: np.ndarray) -> np.ndarray:
     """Applies a ``math`` function (the C library's, as Rust's ``f64::cos``/``exp`` are)
     elementwise."""
@@ -195,7 +228,7 @@ class FeatureMap:
         x64 = x.astype(np.float64)
         parts = [x64, np.ones((x.shape[0], 1))]
         if self.omega is not None and self.phase is not None:
-            dots = _sequential_matvec(self.omega, x64)
+            dots = _lane_dots(self.omega, x64)
             parts.append(self.scale * _libm_cos(dots + self.phase[None, :]))
         return np.concatenate(parts, axis=1)
 
