@@ -113,7 +113,7 @@ impl From<FeatureMap> for FeatureMapRepr {
 ///
 /// One running sum makes every multiply-add wait for the previous one; eight independent ones
 /// let the processor overlap them (and use its vector lanes), which makes random Fourier
-/// features, dominated by these dot products, several times faster to compute. The result
+/// features, dominated by these dot products, about twice as fast to compute. The result
 /// differs from an in-order sum only by rounding.
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     const LANES: usize = 8;
