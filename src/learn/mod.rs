@@ -27,6 +27,7 @@ pub mod cnn;
 pub mod features;
 pub mod linear;
 pub mod logistic;
+pub mod minibatch_logistic;
 pub mod mlp;
 pub mod model;
 pub mod neural;

@@ -210,6 +210,31 @@ impl Store {
             .collect()
     }
 
+    /// Counts the labeled steps of a run in `scope`: the N of a fit, known before it reads.
+    pub async fn count_labeled(&self, run_key: i64, scope: Scope) -> Result<u64, StoreError> {
+        let n: i64 = match scope {
+            Scope::All => {
+                sqlx::query_scalar(
+                    "SELECT COUNT(*) FROM steps WHERE run_key = ? AND expert_label IS NOT NULL",
+                )
+                .bind(run_key)
+                .fetch_one(&self.reader)
+                .await?
+            }
+            Scope::Iteration(iteration) => {
+                sqlx::query_scalar(
+                    "SELECT COUNT(*) FROM steps
+                 WHERE run_key = ? AND iteration = ? AND expert_label IS NOT NULL",
+                )
+                .bind(run_key)
+                .bind(iteration)
+                .fetch_one(&self.reader)
+                .await?
+            }
+        };
+        Ok(n as u64)
+    }
+
     /// Counts a run's stored steps (for tests and reports; the hot path keeps counters).
     pub async fn count_steps(&self, run_key: i64) -> Result<u64, StoreError> {
         let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM steps WHERE run_key = ?")

@@ -5,8 +5,6 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use nalgebra::DMatrix;
-
 use super::learner::{Learner, OnlineState};
 use super::PAGE;
 use crate::algo::assemble::assemble;
@@ -16,8 +14,8 @@ use crate::algo::evaluate::evaluate;
 use crate::clock::now_ms;
 use crate::domain::{ActionSpace, Algorithm, Evaluation, LearnerSpec, RunSpec, RunStatus};
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
-use crate::learn::linear::{continuous_target, fit_linear, Sample};
-use crate::learn::model::{Part, Policy, Structure};
+use crate::learn::linear::{continuous_target, Sample};
+use crate::learn::model::{Part, Policy};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
 use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::decode_action;
@@ -294,9 +292,15 @@ async fn fit_members(
             })
         }
         (Learner::Refit, _) => {
-            let samples = read_samples(service, run, fit_scope(spec, state)).await?;
-            let newest = run.newest_policy();
-            fit_linear_members(spec, feature_map, samples, &newest.policy).await
+            super::linear::LinearFit {
+                service,
+                run,
+                feature_map,
+                scope: fit_scope(spec, state),
+                state,
+            }
+            .fit()
+            .await
         }
         _ => anyhow::bail!("the learner state does not match the run's learner"),
     }
@@ -372,52 +376,6 @@ fn fit_online(
             state: online.clone(),
             through_step,
         }),
-    })
-}
-
-/// Linear members refit on the samples, member k on its bootstrap resample, each warm-started
-/// from the previous version's member k where it has one.
-async fn fit_linear_members(
-    spec: &RunSpec,
-    feature_map: &FeatureMap,
-    samples: Vec<Sample>,
-    previous: &Policy,
-) -> anyhow::Result<Fitted> {
-    let dataset_size = samples.len() as u64;
-    let k = spec.ensemble_size() as usize;
-    let warm: Vec<Option<DMatrix<f64>>> = (0..k)
-        .map(|j| match (&previous.structure, previous.parts.get(j)) {
-            (Structure::Single | Structure::Ensemble, Some(Part::Linear(p))) => {
-                Some(p.weights.clone())
-            }
-            _ => None,
-        })
-        .collect();
-    let (spec, map) = (spec.clone(), feature_map.clone());
-    let members = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<Part>> {
-        (0..k)
-            .map(|member| {
-                let weights: Vec<f64> = samples
-                    .iter()
-                    .map(|s| bootstrap_weight(spec.seed, member, k, step_key(&s.observation)))
-                    .collect();
-                fit_linear(
-                    &spec.learner,
-                    &spec.action_space,
-                    &samples,
-                    &weights,
-                    &map,
-                    warm[member].as_ref(),
-                )
-                .map(Part::Linear)
-            })
-            .collect()
-    })
-    .await??;
-    Ok(Fitted {
-        members,
-        dataset_size,
-        learner: None,
     })
 }
 

@@ -39,6 +39,7 @@
 mod fit;
 mod irl;
 mod learner;
+mod linear;
 mod neural;
 
 use std::sync::Arc;

@@ -347,7 +347,11 @@ async fn online_logistic_learns_from_steps_as_they_arrive() {
     spec.quota.episodes = 3;
     spec.evaluation_episodes = Some(3);
     let run = complete(&app, spec).await;
-    assert_eq!(app.server.service.store.dataset_rows_read(), 0);
+    // No fit reads D back: at most the trainer's start replays, once, steps committed before
+    // it was running (a refit would read D at every one of the 3 fits).
+    let labeled: u64 = run.iterations.iter().map(|s| s.labeled_steps).sum();
+    let read = app.server.service.store.dataset_rows_read();
+    assert!(read <= labeled, "{read} rows read back, D has {labeled}");
     let returns: Vec<f64> = run
         .iterations
         .iter()

@@ -21,6 +21,7 @@ mod metrics_api;
 mod process;
 mod rewards;
 mod rollouts;
+mod scale;
 mod web;
 mod webhook;
 mod webhook_https;

@@ -1,0 +1,343 @@
+//! Linear members refit from the stored rows (every algorithm whose learner keeps no
+//! statistics between fits), in memory bounded whatever |D| is.
+//!
+//! - Ridge streams D page by page into ΦᵀWΦ and ΦᵀWY, one pair per ensemble member, and
+//!   solves; memory is d² per member.
+//! - Logistic regression is fit exactly (L-BFGS on the full objective, see
+//!   [`fit_logistic`](crate::learn::fit_logistic)) while the N × d feature matrix fits
+//!   [`IN_MEMORY_FEATURE_VALUES`]; past that, by [`STREAM_EPOCHS`] epochs of minibatch Adam over
+//!   pages ([`MinibatchLogistic`]), warm-started from the previous version. Each epoch reads D
+//!   once from SQLite and computes every row's features once, on all cores; memory is two
+//!   pages of rows and one page of features.
+
+use std::sync::Arc;
+
+use anyhow::Context;
+use nalgebra::DMatrix;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::fit::{read_samples, Fitted};
+use super::PAGE;
+use crate::domain::{Action, LearnerSpec, LogisticConfig, RunSpec};
+use crate::learn::adam::inverse_frequency_weights;
+use crate::learn::bootstrap::{bootstrap_weight, step_key};
+use crate::learn::linear::{continuous_target, fit_linear, Sample};
+use crate::learn::minibatch_logistic::{MinibatchConfig, MinibatchLogistic};
+use crate::learn::model::{Part, Policy, Structure};
+use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
+use crate::service::{RunHandle, RunState, Service};
+use crate::store::{LabeledRow, Scope};
+
+/// The largest feature matrix (N × d values, 64 MiB of f64) a logistic fit holds; larger data
+/// streams.
+pub const IN_MEMORY_FEATURE_VALUES: u64 = 1 << 23;
+
+/// Passes over D of a streamed logistic fit.
+pub const STREAM_EPOCHS: u32 = 2;
+
+/// Rows per Adam step of a streamed logistic fit.
+pub const STREAM_BATCH: usize = 256;
+
+/// How far the first Adam steps of a streamed logistic fit move a score (see
+/// [`MinibatchConfig::score_step`]); the step decays to a tenth over the fit.
+pub const STREAM_SCORE_STEP: f64 = 1.0;
+
+/// One refit of a run's linear members on the labeled steps of `scope`.
+pub(super) struct LinearFit<'a> {
+    pub service: &'a Service,
+    pub run: &'a Arc<RunHandle>,
+    pub feature_map: &'a FeatureMap,
+    pub scope: Scope,
+    pub state: RunState,
+}
+
+impl LinearFit<'_> {
+    /// Linear members refit on the fit's data, member k on its bootstrap resample.
+    pub(super) async fn fit(&self) -> anyhow::Result<Fitted> {
+        let spec = &self.run.spec;
+        let n = self
+            .service
+            .store
+            .count_labeled(self.run.key, self.scope)
+            .await?;
+        let members = match &spec.learner {
+            LearnerSpec::Ridge { lambda } => self.ridge(*lambda).await?,
+            LearnerSpec::Logistic(config)
+                if n.saturating_mul(self.feature_map.dim() as u64) > IN_MEMORY_FEATURE_VALUES =>
+            {
+                self.streamed_logistic(config, n).await?
+            }
+            _ => self.in_memory().await?,
+        };
+        Ok(Fitted {
+            members,
+            dataset_size: n,
+            learner: None,
+        })
+    }
+
+    /// The previous version's member k, the warm start of member k where it has one.
+    fn warm_starts(&self) -> Vec<Option<DMatrix<f64>>> {
+        let spec = &self.run.spec;
+        let newest = self.run.newest_policy();
+        let previous: &Policy = &newest.policy;
+        let shape = (spec.action_space.outputs(), self.feature_map.dim());
+        (0..spec.ensemble_size() as usize)
+            .map(|j| match (&previous.structure, previous.parts.get(j)) {
+                (Structure::Single | Structure::Ensemble, Some(Part::Linear(p)))
+                    if p.weights.shape() == shape =>
+                {
+                    Some(p.weights.clone())
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn part(&self, weights: DMatrix<f64>) -> anyhow::Result<Part> {
+        Ok(Part::Linear(LinearPolicy::new(
+            self.feature_map.clone(),
+            weights,
+            self.run.spec.action_space.clone(),
+        )?))
+    }
+
+    /// Ridge: ΦᵀWΦ and ΦᵀWY per member, accumulated page by page, then solved.
+    async fn ridge(&self, lambda: f64) -> anyhow::Result<Vec<Part>> {
+        let spec = self.run.spec.clone();
+        let map = self.feature_map.clone();
+        let k = spec.ensemble_size() as usize;
+        let members = vec![RidgeStats::new(map.dim(), spec.action_space.outputs()); k];
+        let fold_map = map.clone();
+        let members = fold_pages(self, members, move |members, rows| {
+            let mut phi = vec![0.0; fold_map.dim()];
+            for row in rows {
+                let sample = row.decode(fold_map.input_dim(), &spec.action_space)?;
+                fold_map.apply_into(&sample.observation, &mut phi);
+                let target = continuous_target(&sample.label, sample.id)?;
+                let key = step_key(&sample.observation);
+                for (member, stats) in members.iter_mut().enumerate() {
+                    let w = bootstrap_weight(spec.seed, member, k, key);
+                    stats.add_weighted(&phi, &target, w);
+                }
+            }
+            Ok(())
+        })
+        .await?;
+        let solved = tokio::task::spawn_blocking(move || {
+            members
+                .iter()
+                .map(|stats| stats.solve(lambda))
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .await??;
+        solved.into_iter().map(|w| self.part(w)).collect()
+    }
+
+    /// Small data: the samples read whole and each member fit exactly.
+    async fn in_memory(&self) -> anyhow::Result<Vec<Part>> {
+        let samples = read_samples(self.service, self.run, self.scope).await?;
+        let warm = self.warm_starts();
+        let (spec, map) = (self.run.spec.clone(), self.feature_map.clone());
+        let k = spec.ensemble_size() as usize;
+        tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<Part>> {
+            (0..k)
+                .map(|member| {
+                    let weights: Vec<f64> = samples
+                        .iter()
+                        .map(|s| bootstrap_weight(spec.seed, member, k, step_key(&s.observation)))
+                        .collect();
+                    fit_linear(
+                        &spec.learner,
+                        &spec.action_space,
+                        &samples,
+                        &weights,
+                        &map,
+                        warm[member].as_ref(),
+                    )
+                    .map(Part::Linear)
+                })
+                .collect()
+        })
+        .await?
+    }
+
+    /// Large data: minibatch Adam over pages, [`STREAM_EPOCHS`] passes.
+    async fn streamed_logistic(
+        &self,
+        config: &LogisticConfig,
+        n: u64,
+    ) -> anyhow::Result<Vec<Part>> {
+        let spec = &self.run.spec;
+        let class_weights = if config.class_weighted {
+            Some(inverse_frequency_weights(&self.class_counts().await?))
+        } else {
+            None
+        };
+        let minibatch = MinibatchConfig {
+            score_step: STREAM_SCORE_STEP,
+            l2: config.l2,
+            batch_size: STREAM_BATCH,
+            planned_steps: u64::from(STREAM_EPOCHS) * n.div_ceil(STREAM_BATCH as u64),
+        };
+        let shape = (spec.action_space.outputs(), self.feature_map.dim());
+        let members = self
+            .warm_starts()
+            .into_iter()
+            .map(|warm| {
+                let start = warm.unwrap_or_else(|| DMatrix::zeros(shape.0, shape.1));
+                MinibatchLogistic::new(start, minibatch)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut pass = StreamPass {
+            members,
+            class_weights,
+            epoch: 0,
+            page: 0,
+        };
+        for epoch in 0..STREAM_EPOCHS {
+            pass.epoch = epoch;
+            pass.page = 0;
+            let (spec, map, iteration) =
+                (spec.clone(), self.feature_map.clone(), self.state.iteration);
+            pass = fold_pages(self, pass, move |pass, rows| {
+                pass.train_page(rows, &spec, &map, iteration)
+            })
+            .await?;
+        }
+        pass.members
+            .into_iter()
+            .map(|m| self.part(m.into_weights()))
+            .collect()
+    }
+
+    /// Samples per class in the fit's data, for inverse-frequency weights.
+    async fn class_counts(&self) -> anyhow::Result<Vec<u64>> {
+        let space = self.run.spec.action_space.clone();
+        let counts = vec![0u64; space.outputs()];
+        fold_pages(self, counts, move |counts, rows| {
+            for row in rows {
+                let label = crate::store::codec::decode_action(&row.expert_label, &space)
+                    .with_context(|| format!("step {} has a malformed label", row.id))?;
+                let Action::Discrete(label) = label else {
+                    anyhow::bail!("step {} has a continuous label in a discrete run", row.id);
+                };
+                *counts.get_mut(label as usize).with_context(|| {
+                    format!("step {} has label {label} out of range", row.id)
+                })? += 1;
+            }
+            Ok(())
+        })
+        .await
+    }
+}
+
+/// The state of a streamed logistic fit between pages.
+struct StreamPass {
+    members: Vec<MinibatchLogistic>,
+    class_weights: Option<Vec<f32>>,
+    epoch: u32,
+    page: u64,
+}
+
+impl StreamPass {
+    /// One page: its features computed once (on all cores), then every member's Adam steps
+    /// on its bootstrap copies of the rows.
+    fn train_page(
+        &mut self,
+        rows: &[LabeledRow],
+        spec: &RunSpec,
+        map: &FeatureMap,
+        iteration: u32,
+    ) -> anyhow::Result<()> {
+        let samples = rows
+            .iter()
+            .map(|row| row.decode(map.input_dim(), &spec.action_space))
+            .collect::<anyhow::Result<Vec<Sample>>>()?;
+        let labels = samples
+            .iter()
+            .map(|s| match s.label {
+                Action::Discrete(label) => Ok(label),
+                Action::Continuous(_) => {
+                    anyhow::bail!("step {} has a continuous label in a discrete run", s.id)
+                }
+            })
+            .collect::<anyhow::Result<Vec<u32>>>()?;
+        let phis = page_features(map, &samples);
+        let keys: Vec<u64> = samples.iter().map(|s| step_key(&s.observation)).collect();
+        let k = self.members.len();
+        for (member, fit) in self.members.iter_mut().enumerate() {
+            let weights: Vec<f64> = keys
+                .iter()
+                .zip(&labels)
+                .map(|(&key, &label)| {
+                    let class = self
+                        .class_weights
+                        .as_ref()
+                        .map_or(1.0, |c| f64::from(c[label as usize]));
+                    bootstrap_weight(spec.seed, member, k, key) * class
+                })
+                .collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                spec.seed
+                    ^ (u64::from(iteration) << 40)
+                    ^ (u64::from(self.epoch) << 32)
+                    ^ (self.page << 8)
+                    ^ member as u64,
+            );
+            fit.train_page(&phis, &labels, &weights, &mut rng)?;
+        }
+        self.page += 1;
+        Ok(())
+    }
+}
+
+/// φ of every sample, row-major (one row of d per sample), computed in parallel chunks.
+fn page_features(map: &FeatureMap, samples: &[Sample]) -> Vec<f64> {
+    let d = map.dim();
+    let mut phis = vec![0.0; samples.len() * d];
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let rows_per_thread = samples.len().div_ceil(threads).max(1);
+    std::thread::scope(|scope| {
+        for (out, chunk) in phis
+            .chunks_mut(rows_per_thread * d)
+            .zip(samples.chunks(rows_per_thread))
+        {
+            scope.spawn(move || {
+                for (phi, sample) in out.chunks_exact_mut(d).zip(chunk) {
+                    map.apply_into(&sample.observation, phi);
+                }
+            });
+        }
+    });
+    phis
+}
+
+/// Feeds the labeled rows of the fit's scope to `fold`, one page of [`PAGE`] rows at a time in
+/// id order, off the async threads, reading the next page while the current one is folded.
+/// The state moves into each blocking task and back.
+async fn fold_pages<S, F>(fit: &LinearFit<'_>, mut state: S, fold: F) -> anyhow::Result<S>
+where
+    S: Send + 'static,
+    F: Fn(&mut S, &[LabeledRow]) -> anyhow::Result<()> + Send + Sync + 'static,
+{
+    let store = &fit.service.store;
+    let (run_key, scope) = (fit.run.key, fit.scope);
+    let fold = Arc::new(fold);
+    let mut rows = store.labeled_steps_after(run_key, scope, 0, PAGE).await?;
+    while let Some(last) = rows.last() {
+        let after = last.id;
+        let task_fold = Arc::clone(&fold);
+        let task = tokio::task::spawn_blocking(move || {
+            let result = task_fold(&mut state, &rows);
+            (state, result)
+        });
+        let next = store.labeled_steps_after(run_key, scope, after, PAGE).await;
+        let (back, result) = task.await?;
+        state = back;
+        result?;
+        rows = next?;
+    }
+    Ok(state)
+}
