@@ -13,7 +13,7 @@ use crate::server::{
     ServeOptions, DEFAULT_HEADER_READ_TIMEOUT, DEFAULT_REQUEST_TIMEOUT, DEFAULT_SHUTDOWN_GRACE,
 };
 use crate::service::auth::Tokens;
-use crate::service::DEFAULT_MAX_BATCH_STEPS;
+use crate::service::{DEFAULT_MAX_BATCH_STEPS, DEFAULT_MAX_FIT_PANICS};
 use crate::store::Durability;
 
 pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
@@ -26,7 +26,8 @@ const MAX_TIMEOUT: Duration = Duration::from_secs(3600);
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
     /// A TOML file with any of: grpc_addr, http_addr, data_dir, durability, max_batch_steps,
-    /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, tokens. Access tokens
+    /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, max_fit_panics,
+    /// tokens. Access tokens
     /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin);
     /// without any the server is open.
     #[arg(long, env = "APPRENTICE_CONFIG")]
@@ -61,6 +62,10 @@ pub struct ServeArgs {
     /// (a private CA, a self-signed certificate), besides the built-in roots.
     #[arg(long, env = "APPRENTICE_WEBHOOK_CA_FILE")]
     pub webhook_ca_file: Option<PathBuf>,
+    /// Panics of a run's fits in a row after which the run is marked failed (a failed fit is
+    /// retried with backoff until then) [default: 5].
+    #[arg(long, env = "APPRENTICE_MAX_FIT_PANICS")]
+    pub max_fit_panics: Option<u32>,
     /// Access tokens as `role:token` entries separated by commas (roles: worker, labeler,
     /// admin). Only from the environment or the config file, never a flag: other users of the
     /// machine can read command lines.
@@ -80,6 +85,7 @@ pub struct FileConfig {
     pub shutdown_grace_seconds: Option<u64>,
     pub request_timeout_seconds: Option<u64>,
     pub webhook_ca_file: Option<PathBuf>,
+    pub max_fit_panics: Option<u32>,
     /// `["admin:…", "worker:…", "labeler:…"]`
     pub tokens: Option<Vec<String>>,
 }
@@ -127,6 +133,14 @@ impl ServeArgs {
             MAX_TIMEOUT.as_secs(),
             request_timeout.as_secs()
         );
+        let max_fit_panics = self
+            .max_fit_panics
+            .or(file.max_fit_panics)
+            .unwrap_or(DEFAULT_MAX_FIT_PANICS);
+        anyhow::ensure!(
+            (1..=1000).contains(&max_fit_panics),
+            "max_fit_panics must be in 1..=1000, not {max_fit_panics}"
+        );
         let tokens_env = self
             .tokens_env
             .clone()
@@ -159,6 +173,8 @@ impl ServeArgs {
             request_timeout,
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
             webhook_ca_file: self.webhook_ca_file.clone().or(file.webhook_ca_file),
+            max_fit_panics,
+            faults: Default::default(),
         })
     }
 }
@@ -176,7 +192,7 @@ mod tests {
             &path,
             "grpc_addr = \"0.0.0.0:6000\"\nhttp_addr = \"0.0.0.0:6001\"\nmax_batch_steps = 512\n\
              shutdown_grace_seconds = 20\nrequest_timeout_seconds = 90\n\
-             webhook_ca_file = \"/etc/apprentice/expert-ca.pem\"\n",
+             webhook_ca_file = \"/etc/apprentice/expert-ca.pem\"\nmax_fit_panics = 3\n",
         )
         .expect("write config");
         let args = ServeArgs {
@@ -189,6 +205,7 @@ mod tests {
             shutdown_grace_seconds: Some(3),
             request_timeout_seconds: None,
             webhook_ca_file: None,
+            max_fit_panics: None,
             tokens_env: Some("admin:0123456789abcdef".into()),
         };
         let options = args.resolve().expect("resolves");
@@ -200,6 +217,7 @@ mod tests {
         assert_eq!(options.shutdown_grace, Duration::from_secs(3));
         assert_eq!(options.request_timeout, Duration::from_secs(90));
         assert_eq!(options.header_read_timeout, DEFAULT_HEADER_READ_TIMEOUT);
+        assert_eq!(options.max_fit_panics, 3);
         assert_eq!(
             options.webhook_ca_file.as_deref(),
             Some(Path::new("/etc/apprentice/expert-ca.pem"))

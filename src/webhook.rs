@@ -128,9 +128,7 @@ async fn label_from_webhook(
     let mut backoff = BACKOFF_START;
     let mut cool_down = COOL_DOWN_START;
     loop {
-        if service.shutdown.is_cancelled()
-            || run.state().status == crate::domain::RunStatus::Completed
-        {
+        if service.shutdown.is_cancelled() || run.state().status.is_finished() {
             return;
         }
         let pause = match round(&service, &run, &hook, &client).await {

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::algorithm::{Algorithm, AlgorithmOptions};
 use super::beta::BetaSchedule;
 use super::env::{EnvSpec, SimulatorShape};
+use super::failure::Failures;
 use super::irl::{IrlOptions, RewardClass};
 use super::labeling::Labeling;
 use super::learner::{FeatureMapSpec, LearnerSpec, LogisticConfig};
@@ -208,6 +209,9 @@ pub enum RunStatus {
     Collecting,
     Fitting,
     Completed,
+    /// Its fits panicked too many times in a row; the run has no trainer any more and its
+    /// `failed_reason` says why. Its data and versions stay readable.
+    Failed,
 }
 
 impl RunStatus {
@@ -216,6 +220,7 @@ impl RunStatus {
             RunStatus::Collecting => "collecting",
             RunStatus::Fitting => "fitting",
             RunStatus::Completed => "completed",
+            RunStatus::Failed => "failed",
         }
     }
 
@@ -224,7 +229,16 @@ impl RunStatus {
             "collecting" => Some(RunStatus::Collecting),
             "fitting" => Some(RunStatus::Fitting),
             "completed" => Some(RunStatus::Completed),
+            "failed" => Some(RunStatus::Failed),
             _ => None,
+        }
+    }
+
+    /// No version will follow: the run completed, or it failed.
+    pub fn is_finished(self) -> bool {
+        match self {
+            RunStatus::Completed | RunStatus::Failed => true,
+            RunStatus::Collecting | RunStatus::Fitting => false,
         }
     }
 }
@@ -273,4 +287,10 @@ pub struct Run {
     /// The best version on validation so far (0 before the first fit).
     pub best_version: u32,
     pub created_at_ms: i64,
+    /// Fits that failed since the server started, and the newest failure.
+    #[serde(default)]
+    pub failures: Failures,
+    /// Why the run failed, when its status is [`RunStatus::Failed`].
+    #[serde(default)]
+    pub failed_reason: Option<String>,
 }

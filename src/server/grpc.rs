@@ -12,10 +12,11 @@ use tonic::{Request, Response, Status, Streaming};
 use super::convert::{
     action_to_proto, policy_to_proto, run_to_proto, status_to_proto, step_from_proto,
 };
+use super::panics::spawn_stream;
 use crate::domain::{ApiError, FieldError, RunSpec, RunStatus};
 use crate::proto as pb;
 use crate::service::auth::Permission;
-use crate::service::{BatchReceipt, Service};
+use crate::service::{BatchReceipt, RunHandle, Service};
 
 /// The most states one `Act` call may ask about.
 const MAX_ACT_STATES: usize = 65_536;
@@ -115,6 +116,13 @@ fn ack(receipt: &BatchReceipt) -> pb::BatchAck {
     }
 }
 
+/// The status a watch of `run` ends with when the run has failed: FAILED_PRECONDITION with
+/// the reason, so a worker waiting for the next version stops and says why.
+pub(crate) fn failed_status(run: &RunHandle) -> Option<Status> {
+    let reason = run.failed_reason()?;
+    Some(ApiError::FailedPrecondition(format!("run {} failed: {reason}", run.id)).into())
+}
+
 /// Decrements the connected-sessions gauge when a stream ends, however it ends.
 struct Connected(Arc<Service>);
 
@@ -169,7 +177,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
         let (tx, rx) = mpsc::channel(32);
         let service = self.service.clone();
         service.metrics.session_connected(1.0);
-        tokio::spawn(async move {
+        spawn_stream(tx.clone(), async move {
             let _connected = Connected(service.clone());
             loop {
                 let next = tokio::select! {
@@ -264,7 +272,7 @@ impl pb::policies_server::Policies for Grpc {
         let mut changes = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
         let shutdown = self.service.shutdown.clone();
-        tokio::spawn(async move {
+        spawn_stream(tx.clone(), async move {
             let mut sent = request.after_version;
             loop {
                 let state = *changes.borrow_and_update();
@@ -288,7 +296,10 @@ impl pb::policies_server::Policies for Grpc {
                     }
                     sent = version;
                 }
-                if state.status == RunStatus::Completed {
+                if state.status.is_finished() {
+                    if let Some(failed) = failed_status(&run) {
+                        let _ = tx.send(Err(failed)).await;
+                    }
                     return;
                 }
                 tokio::select! {

@@ -37,6 +37,7 @@ use tower_http::timeout::TimeoutLayer;
 
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
+use crate::server::panics::{http_guard, InjectFaultsLayer};
 use crate::service::auth::{Permission, Role};
 use crate::service::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::service::Service;
@@ -51,8 +52,10 @@ pub const MAX_DATASET_BYTES: usize = 256 << 20;
 
 /// The HTTP API. A body over its route's limit gets 413 before it is read (when its
 /// `Content-Length` says so) or as soon as the bytes read pass the limit (a chunked body); a
-/// request not answered within `request_timeout`, its body included, gets 408.
+/// request not answered within `request_timeout`, its body included, gets 408; a handler that
+/// panics answers 500, and the server goes on serving.
 pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
+    let faults = InjectFaultsLayer(service.faults.clone());
     let api = Router::new()
         .route("/v1/runs", get(list_runs).post(create_run))
         .route("/v1/runs/{id}", get(get_run))
@@ -93,6 +96,9 @@ pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
                 )
             },
         ))
+        // The last layer is the outermost: the guard holds everything inside it.
+        .layer(faults)
+        .layer(http_guard())
         .with_state(service)
 }
 
@@ -316,6 +322,8 @@ async fn run_metrics(
         "iteration": run.iteration,
         "policy_version": run.policy_version,
         "best_version": run.best_version,
+        "failures": run.failures,
+        "failed_reason": run.failed_reason,
         "cursor": cursor,
         "iterations": iterations,
         "live": {

@@ -7,6 +7,7 @@ pub mod grpc;
 pub mod http;
 mod listener;
 mod over_limit;
+mod panics;
 pub mod rewards;
 
 use std::net::SocketAddr;
@@ -19,12 +20,14 @@ use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
+use tower::layer::util::{Identity, Stack};
 
 use crate::clock::{Clock, SystemClock};
 use crate::proto as pb;
 use crate::service::auth::Tokens;
+use crate::service::faults::Faults;
 use crate::service::metrics::Metrics;
-use crate::service::{RunTasks, Service, ServiceParts};
+use crate::service::{RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS};
 use crate::store::{Durability, Store};
 use over_limit::OverLimitStatus;
 
@@ -78,6 +81,11 @@ pub struct ServeOptions {
     pub header_read_timeout: Duration,
     /// PEM certificates the webhook experts trust besides the built-in roots (a private CA).
     pub webhook_ca_file: Option<PathBuf>,
+    /// Panics of a run's fits in a row after which the run is failed.
+    pub max_fit_panics: u32,
+    /// A hook that tests inject panics with; none otherwise (no flag or setting sets it).
+    #[doc(hidden)]
+    pub faults: Faults,
 }
 
 impl ServeOptions {
@@ -97,6 +105,8 @@ impl ServeOptions {
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
             webhook_ca_file: None,
+            max_fit_panics: DEFAULT_MAX_FIT_PANICS,
+            faults: Faults::default(),
         }
     }
 }
@@ -222,6 +232,8 @@ async fn start_core(
         clock,
         tokens: options.tokens.clone(),
         tasks: run_tasks(experts),
+        max_fit_panics: options.max_fit_panics,
+        faults: options.faults.clone(),
     })
     .await
 }
@@ -236,14 +248,21 @@ async fn mark_serving(health: &tonic_health::server::HealthReporter) {
     health.set_serving::<RewardsServer<grpc::Grpc>>().await;
 }
 
+/// The gRPC router with its layers: the panic guard outermost, the fault hook inside it.
+type GrpcRouter = tonic::transport::server::Router<
+    Stack<panics::InjectFaultsLayer, Stack<panics::GrpcGuard, Identity>>,
+>;
+
 /// The gRPC services: health, reflection, and the four of `proto/apprentice/v1`, each with
-/// the message limit of [`MAX_MESSAGE_BYTES`] (a request over it is RESOURCE_EXHAUSTED).
+/// the message limit of [`MAX_MESSAGE_BYTES`] (a request over it is RESOURCE_EXHAUSTED); a
+/// call whose handler panics gets INTERNAL.
 fn grpc_routes(
     service: Arc<Service>,
     health: tonic_health::pb::health_server::HealthServer<
         impl tonic_health::pb::health_server::Health,
     >,
-) -> anyhow::Result<tonic::transport::server::Router> {
+) -> anyhow::Result<GrpcRouter> {
+    let faults = panics::InjectFaultsLayer(service.faults.clone());
     let grpc = grpc::Grpc::new(service);
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
@@ -252,6 +271,9 @@ fn grpc_routes(
         .context("building gRPC reflection")?;
     Ok(tonic::transport::Server::builder()
         .tcp_nodelay(true)
+        // The first layer is the outermost: the guard also holds what the fault hook does.
+        .layer(panics::grpc_guard())
+        .layer(faults)
         .add_service(health)
         .add_service(reflection)
         .add_service(OverLimitStatus(

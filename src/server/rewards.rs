@@ -219,7 +219,7 @@ impl pb::rewards_server::Rewards for Grpc {
         let mut states = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
         let shutdown = self.service.shutdown.clone();
-        tokio::spawn(async move {
+        super::panics::spawn_stream(tx.clone(), async move {
             // From 0: the current version first; else every version after the one given.
             let mut sent = request.after_version;
             let mut current_first = request.after_version == 0;
@@ -255,7 +255,10 @@ impl pb::rewards_server::Rewards for Grpc {
                     }
                     sent = version;
                 }
-                if states.borrow_and_update().status == crate::domain::RunStatus::Completed {
+                if states.borrow_and_update().status.is_finished() {
+                    if let Some(failed) = super::grpc::failed_status(&run) {
+                        let _ = tx.send(Err(failed)).await;
+                    }
                     return;
                 }
                 tokio::select! {

@@ -21,6 +21,8 @@
 //! | `apprentice_fit_duration_seconds` | histogram | `run` | time to refit the learner |
 //! | `apprentice_iteration_score` | gauge | `run`, `measure` (`mean_return`, `falls_per_lap`, `laps`) | evaluation of the newest evaluated version (the one fit after the latest evaluated iteration) |
 //! | `apprentice_dataset_size` | gauge | `run` | labeled steps in the aggregated dataset at the last fit |
+//! | `apprentice_fit_failures_total` | counter | `run`, `cause` (`panic`, `error`) | failed attempts at a fit (its evaluation and reward and RL players included), each retried with backoff |
+//! | `apprentice_run_failed` | gauge | `run` | 1 once the run is failed (its fits panicked too many times in a row) |
 //!
 //! No label is unbounded within a run: `apprentice_iteration_score` has no `iteration` label
 //! (one series per run and measure, overwritten after each evaluated fit); the score of every
@@ -41,6 +43,8 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::metrics::MetricType;
 use prometheus_client::registry::{Metric, Registry};
+
+use crate::domain::FailureCause;
 
 /// The `Content-Type` of [`Metrics::render`]'s output (OpenMetrics text 1.0.0).
 pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
@@ -110,6 +114,14 @@ label_values!(
 );
 
 label_values!(
+    /// Why an attempt at a fit failed.
+    FailureCauseLabel {
+        Panic => "panic",
+        Error => "error",
+    }
+);
+
+label_values!(
     /// What an evaluation measured.
     Measure {
         MeanReturn => "mean_return",
@@ -133,6 +145,12 @@ struct BatchLabels {
 struct WebhookLabels {
     run: String,
     outcome: WebhookOutcome,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct FailureLabels {
+    run: String,
+    cause: FailureCauseLabel,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
@@ -196,10 +214,17 @@ pub struct Metrics {
     sessions_connected: Gauge,
     policy_version: PerRun<Gauge>,
     iteration: PerRun<Gauge>,
+    fits: FitMetrics,
+    registry: Registry,
+}
+
+/// The metrics of the trainers' fits, registered after the others.
+struct FitMetrics {
     fit_duration: FitHistograms,
     iteration_score: Family<ScoreLabels, Score>,
     dataset_size: PerRun<Gauge>,
-    registry: Registry,
+    fit_failures: Family<FailureLabels, Counter>,
+    run_failed: PerRun<Gauge>,
 }
 
 impl Default for Metrics {
@@ -266,25 +291,45 @@ impl Default for Metrics {
                 "Iteration being collected.",
                 Family::default(),
             ),
+            fits: FitMetrics::register(&mut r),
+            registry: r,
+        }
+    }
+}
+
+impl FitMetrics {
+    fn register(r: &mut Registry) -> Self {
+        FitMetrics {
             fit_duration: register(
-                &mut r,
+                r,
                 "apprentice_fit_duration_seconds",
                 "Time to refit the learner on the aggregated dataset.",
                 Family::new_with_constructor(fit_histogram as fn() -> Histogram),
             ),
             iteration_score: register(
-                &mut r,
+                r,
                 "apprentice_iteration_score",
                 "Evaluation (beta = 0) of the newest evaluated policy version.",
                 Family::default(),
             ),
             dataset_size: register(
-                &mut r,
+                r,
                 "apprentice_dataset_size",
                 "Labeled steps in the aggregated dataset at the last fit.",
                 Family::default(),
             ),
-            registry: r,
+            fit_failures: register(
+                r,
+                "apprentice_fit_failures_total",
+                "Failed attempts at a fit, by cause (panic, error); each is retried with backoff.",
+                Family::default(),
+            ),
+            run_failed: register(
+                r,
+                "apprentice_run_failed",
+                "1 once a run is failed: its fits panicked too many times in a row.",
+                Family::default(),
+            ),
         }
     }
 }
@@ -360,12 +405,32 @@ impl Metrics {
     }
 
     pub fn fit(&self, run_id: &str, seconds: f64, dataset_size: u64) {
-        self.dataset_size
+        self.fits
+            .dataset_size
             .get_or_create(&run(run_id))
             .set(gauge_value(dataset_size));
-        self.fit_duration
+        self.fits
+            .fit_duration
             .get_or_create(&run(run_id))
             .observe(seconds);
+    }
+
+    /// A failed attempt at one of the run's fits.
+    pub fn fit_failed(&self, run_id: &str, cause: FailureCause) {
+        let cause = match cause {
+            FailureCause::Panic => FailureCauseLabel::Panic,
+            FailureCause::Error => FailureCauseLabel::Error,
+        };
+        let labels = FailureLabels {
+            run: run_id.to_string(),
+            cause,
+        };
+        self.fits.fit_failures.get_or_create(&labels).inc();
+    }
+
+    /// The run is failed.
+    pub fn run_failed(&self, run_id: &str) {
+        self.fits.run_failed.get_or_create(&run(run_id)).set(1);
     }
 
     /// The evaluation of the run's newest evaluated version; `measure` is `"mean_return"`,
@@ -376,7 +441,7 @@ impl Metrics {
                 run: run_id.to_string(),
                 measure,
             };
-            self.iteration_score.get_or_create(&labels).set(value);
+            self.fits.iteration_score.get_or_create(&labels).set(value);
         }
     }
 
@@ -556,13 +621,16 @@ mod tests {
         m.iteration_score("r", "mean_return", -13.5);
         m.iteration_score("r", "falls_per_lap", 0.25);
         m.iteration_score("r", "laps", 2.0);
+        m.fit_failed("r", FailureCause::Panic);
+        m.fit_failed("r", FailureCause::Error);
+        m.run_failed("r");
         m
     }
 
     #[test]
     fn every_documented_metric_is_rendered_with_its_type_and_labels() {
         let table = documented();
-        assert_eq!(table.len(), 13, "the doc table lists every metric");
+        assert_eq!(table.len(), 15, "the doc table lists every metric");
         let text = one_of_each().render();
         let rendered = samples(&text);
         for doc in &table {
@@ -797,6 +865,13 @@ mod tests {
         }
         for v in Measure::ALL {
             assert_eq!(Measure::parse(v.as_str()), Some(*v));
+        }
+        for v in FailureCauseLabel::ALL {
+            assert_eq!(FailureCauseLabel::parse(v.as_str()), Some(*v));
+        }
+        // The label says what the domain's cause says.
+        for cause in [FailureCause::Panic, FailureCause::Error] {
+            assert!(FailureCauseLabel::parse(cause.as_str()).is_some());
         }
     }
 

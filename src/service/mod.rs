@@ -11,6 +11,8 @@
 //! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
 //! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
 //! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
+//! | [`compute`] | the blocking pool the trainer's heavy work runs on; a panic there comes back as an error |
+//! | [`faults`] | the hook tests inject panics with (no-op unless a test installs one) |
 //! | [`auth`] | bearer tokens and roles |
 //! | [`metrics`] | the Prometheus registry |
 //!
@@ -18,6 +20,8 @@
 //! webhook expert) are handed to it by whoever starts the server, as [`RunTasks`].
 
 pub mod auth;
+pub mod compute;
+pub mod faults;
 pub mod ingest;
 pub mod metrics;
 pub mod queue;
@@ -34,12 +38,14 @@ use tokio_util::sync::CancellationToken;
 
 use crate::clock::Clock;
 use crate::domain::error::clip;
-use crate::domain::ApiError;
+use crate::domain::{ApiError, RunStatus};
 use crate::store::Store;
 use auth::Tokens;
+use faults::Faults;
 use metrics::Metrics;
 use supervisor::Supervisor;
 
+pub use compute::Panicked;
 pub use ingest::{BatchReceipt, DEFAULT_MAX_BATCH_STEPS};
 pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState};
 pub use sessions::Session;
@@ -55,7 +61,15 @@ pub struct ServiceParts {
     pub tokens: Tokens,
     /// The background tasks of each unfinished run.
     pub tasks: RunTasks,
+    /// Panics of a run's fits in a row after which the run is failed.
+    pub max_fit_panics: u32,
+    /// The hook tests inject faults with; none outside tests.
+    pub faults: Faults,
 }
+
+/// Panics of a run's fits in a row after which the run is failed, unless
+/// `--max-fit-panics` says otherwise.
+pub const DEFAULT_MAX_FIT_PANICS: u32 = 5;
 
 pub struct Service {
     pub store: Store,
@@ -66,6 +80,10 @@ pub struct Service {
     pub metrics: Arc<Metrics>,
     pub max_batch_steps: u32,
     pub shutdown: CancellationToken,
+    /// Panics of a run's fits in a row after which the run is failed (K ≥ 1).
+    pub max_fit_panics: u32,
+    /// The hook tests inject faults with; none outside tests.
+    pub faults: Faults,
     /// Starts each run's background tasks and tracks them, so shutdown can wait for them.
     pub supervisor: Supervisor,
     runs: RwLock<HashMap<String, Arc<RunHandle>>>,
@@ -85,6 +103,8 @@ impl Service {
             metrics: parts.metrics,
             max_batch_steps: parts.max_batch_steps,
             shutdown: parts.shutdown,
+            max_fit_panics: parts.max_fit_panics.max(1),
+            faults: parts.faults,
             supervisor: Supervisor::new(parts.tasks),
             runs: RwLock::new(HashMap::new()),
             creating: tokio::sync::Mutex::new(()),
@@ -102,6 +122,9 @@ impl Service {
         let state = handle.state();
         self.metrics
             .run_progress(&handle.id, state.iteration, state.policy_version);
+        if state.status == RunStatus::Failed {
+            self.metrics.run_failed(&handle.id);
+        }
         self.runs
             .write()
             .unwrap_or_else(|p| p.into_inner())

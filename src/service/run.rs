@@ -8,7 +8,9 @@ use std::sync::{Arc, Mutex, RwLock};
 use tokio::sync::{watch, Notify};
 
 use crate::clock::now_ms;
-use crate::domain::{Action, ApiError, IterationSummary, Run, RunSpec, RunStatus, Transition};
+use crate::domain::{
+    Action, ApiError, Failure, Failures, IterationSummary, Run, RunSpec, RunStatus, Transition,
+};
 use crate::irl::Discriminator;
 use crate::learn::model::Policy;
 use crate::store::{IterationStats, PolicyMeta};
@@ -62,6 +64,10 @@ pub struct RunHandle {
     ingest_log: Mutex<VecDeque<(i64, u64)>>,
     /// The expert and offline datasets as `SampleResets` draws from them, until one changes.
     pub(crate) reset_pools: Mutex<Option<Arc<ResetPools>>>,
+    /// The trainer's failed attempts since the server started.
+    failures: Mutex<Failures>,
+    /// Why the run failed, once it has.
+    failed_reason: Mutex<Option<String>>,
 }
 
 /// A run's uploaded transitions, the pools reset states are drawn from.
@@ -85,6 +91,8 @@ pub struct RunParts {
     pub newest: PublishedPolicy,
     /// Every version of the learned reward, version 0 first.
     pub discriminators: Vec<Arc<Discriminator>>,
+    /// Why the run failed, if it did (its status is then failed).
+    pub failed_reason: Option<String>,
 }
 
 /// A committed labeled step handed to an online learner without a trip through the store.
@@ -113,6 +121,8 @@ impl RunHandle {
             append_lock: tokio::sync::Mutex::new(()),
             ingest_log: Mutex::new(VecDeque::new()),
             reset_pools: Mutex::new(None),
+            failures: Mutex::new(Failures::default()),
+            failed_reason: Mutex::new(parts.failed_reason),
             discriminators: RwLock::new(parts.discriminators),
             discriminator_watch: watch::Sender::new(newest_discriminator),
         }
@@ -162,7 +172,7 @@ impl RunHandle {
     /// [`collecting`](Self::collecting) for a state read before, so an ack's version and its
     /// `collecting` describe the same iteration.
     pub fn collecting_in(&self, state: RunState) -> bool {
-        if state.status == RunStatus::Completed {
+        if state.status.is_finished() {
             return false;
         }
         let counts = self.iteration_counts(state.iteration);
@@ -180,7 +190,7 @@ impl RunHandle {
     /// them labeled (skipped requests are never labeled: give such runs a deadline).
     pub fn ready_to_fit(&self, now_ms: i64) -> bool {
         let state = self.state();
-        if state.status == RunStatus::Completed {
+        if state.status.is_finished() {
             return false;
         }
         let counts = self.iteration_counts(state.iteration);
@@ -234,8 +244,42 @@ impl RunHandle {
         self.state.send_modify(|s| s.status = status);
     }
 
-    /// Installs a newly published version and moves the live state on.
+    /// The trainer's failed attempts so far.
+    pub fn failures(&self) -> Failures {
+        self.failures
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// Counts a failed attempt in; returns the failures with it.
+    pub(crate) fn record_failure(&self, failure: Failure) -> Failures {
+        let mut failures = self.failures.lock().unwrap_or_else(|p| p.into_inner());
+        failures.record(failure);
+        failures.clone()
+    }
+
+    /// Why the run failed, if it did.
+    pub fn failed_reason(&self) -> Option<String> {
+        self.failed_reason
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// Marks the run failed (the store has recorded it); watchers see the status.
+    pub(crate) fn mark_failed(&self, reason: String) {
+        *self.failed_reason.lock().unwrap_or_else(|p| p.into_inner()) = Some(reason);
+        self.set_status(RunStatus::Failed);
+    }
+
+    /// Installs a newly published version and moves the live state on; the failures in a
+    /// row, if any, are over.
     pub(crate) fn publish(&self, published: PublishedPolicy, next: RunState) {
+        self.failures
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .recovered();
         self.history
             .lock()
             .unwrap_or_else(|p| p.into_inner())
@@ -343,6 +387,8 @@ impl RunHandle {
             iterations,
             best_version: state.best_version,
             created_at_ms: self.created_at_ms,
+            failures: self.failures(),
+            failed_reason: self.failed_reason(),
         }
     }
 

@@ -8,6 +8,7 @@ use super::run::{PublishedPolicy, RunHandle, RunParts, RunState};
 use super::Service;
 use crate::clock::now_ms;
 use crate::domain::error::clip;
+use crate::domain::failure::clip_message;
 use crate::domain::{ApiError, Evaluation, FieldError, LearnerSpec, Run, RunSpec, RunStatus};
 use crate::irl::Discriminator;
 use crate::learn::cnn::{Cnn, CnnConfig};
@@ -95,6 +96,7 @@ impl Service {
                 policy: initial,
             },
             discriminators: vec![Arc::new(discriminator)],
+            failed_reason: None,
         }));
         tracing::info!(run = %handle.id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");
         let run = handle.snapshot();
@@ -117,9 +119,11 @@ impl Service {
                     row.policy_version
                 )
             })?;
-        // A fit that was interrupted left the status at collecting; the trainer redoes it.
+        // A fit that was interrupted left the status at collecting; the trainer redoes it. A
+        // failed run stays failed: its fits panicked before, and would again.
         let status = match row.status {
             RunStatus::Completed => RunStatus::Completed,
+            RunStatus::Failed => RunStatus::Failed,
             RunStatus::Collecting | RunStatus::Fitting => RunStatus::Collecting,
         };
         let state = RunState {
@@ -142,7 +146,19 @@ impl Service {
             history,
             newest: PublishedPolicy { meta, policy },
             discriminators,
+            failed_reason: row.failed_reason,
         }))
+    }
+
+    /// Marks `run` failed with `reason`, in the store and then in memory; its trainer stops,
+    /// its data and versions stay readable, and a restart leaves it failed.
+    pub async fn fail_run(&self, run: &RunHandle, reason: &str) -> anyhow::Result<()> {
+        let reason = clip_message(reason);
+        self.store.fail_run(run.key, &reason).await?;
+        self.metrics.run_failed(&run.id);
+        tracing::error!(run = %run.id, reason = %reason, "run failed");
+        run.mark_failed(reason);
+        Ok(())
     }
 
     /// A stored version of a run with its weights; `version` 0 is the newest.

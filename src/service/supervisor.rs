@@ -14,7 +14,7 @@ use tokio_util::task::TaskTracker;
 
 use super::run::RunHandle;
 use super::Service;
-use crate::domain::{ExpertKind, RunStatus};
+use crate::domain::ExpertKind;
 
 /// One background task of one run, until the run completes or the service shuts down. A
 /// closure, so the layer above can hand its tasks what the core does not know of (the
@@ -46,9 +46,10 @@ impl Supervisor {
         }
     }
 
-    /// Starts the background tasks of `run`, if it is unfinished.
+    /// Starts the background tasks of `run`, if it is unfinished (neither completed nor
+    /// failed).
     pub fn start(&self, service: &Arc<Service>, run: &Arc<RunHandle>) {
-        if run.state().status == RunStatus::Completed {
+        if run.state().status.is_finished() {
             return;
         }
         if run.spec.labeling.expert == ExpertKind::Webhook {

@@ -19,6 +19,8 @@ pub struct RunRow {
     pub policy_version: u32,
     pub status: RunStatus,
     pub best_version: u32,
+    /// Why the run failed, if it did.
+    pub failed_reason: Option<String>,
 }
 
 /// Steps, labels and episodes collected under one iteration's policy.
@@ -78,13 +80,26 @@ impl Store {
             policy_version: 1,
             status: RunStatus::Collecting,
             best_version: 0,
+            failed_reason: None,
         })
+    }
+
+    /// Marks a run failed with its reason; it keeps its iteration, versions and data.
+    #[tracing::instrument(skip(self, reason))]
+    pub async fn fail_run(&self, run_key: i64, reason: &str) -> Result<(), StoreError> {
+        sqlx::query("UPDATE runs SET status = ?, failed_reason = ? WHERE key = ?")
+            .bind(RunStatus::Failed.as_str())
+            .bind(reason)
+            .bind(run_key)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
     }
 
     /// Every run, oldest first.
     pub async fn load_runs(&self) -> Result<Vec<RunRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version FROM runs ORDER BY key",
+            "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs ORDER BY key",
         )
         .fetch_all(&self.reader)
         .await?;
@@ -103,6 +118,7 @@ impl Store {
                     status: RunStatus::parse(&status)
                         .ok_or_else(|| StoreError::Corrupt(format!("run status {status:?}")))?,
                     best_version: row.try_get("best_version")?,
+                    failed_reason: row.try_get("failed_reason")?,
                 })
             })
             .collect()

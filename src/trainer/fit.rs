@@ -19,6 +19,7 @@ use crate::learn::bootstrap::{bootstrap_weight, step_key};
 use crate::learn::linear::{continuous_target, fit_linear, Sample};
 use crate::learn::model::{Part, Policy, Structure};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
+use crate::service::faults::Work;
 use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::decode_action;
 use crate::store::queue::NewLabels;
@@ -59,7 +60,7 @@ pub(super) async fn fit_iteration(
         fit_policy(service, run, feature_map, learner, state).await?
     };
     let fit_seconds = started.elapsed().as_secs_f64();
-    let evaluation = evaluate_version(&run.spec, &policy).await?;
+    let evaluation = evaluate_version(service, run, &policy).await?;
     let candidate = Candidate {
         policy,
         dataset_size,
@@ -97,15 +98,22 @@ async fn fit_policy(
     if spec.algorithm == Algorithm::Dart {
         let samples = read_samples(service, run, Scope::Iteration(state.iteration)).await?;
         let (fitted_policy, scale) = (policy.clone(), spec.options.dart_noise_scale);
-        policy.expert_noise =
-            tokio::task::spawn_blocking(move || fit_expert_noise(&fitted_policy, &samples, scale))
-                .await??;
+        policy.expert_noise = service
+            .compute(&run.id, Work::Fit, move || {
+                fit_expert_noise(&fitted_policy, &samples, scale)
+            })
+            .await?;
     }
     Ok((policy, dataset_size, fitted))
 }
 
 /// The version's score on β = 0 episodes of the run's built-in simulator, if it has one.
-async fn evaluate_version(spec: &RunSpec, policy: &Policy) -> anyhow::Result<Option<Evaluation>> {
+async fn evaluate_version(
+    service: &Service,
+    run: &RunHandle,
+    policy: &Policy,
+) -> anyhow::Result<Option<Evaluation>> {
+    let spec = &run.spec;
     let Some(env_spec) = spec.environment.clone() else {
         return Ok(None);
     };
@@ -114,11 +122,12 @@ async fn evaluate_version(spec: &RunSpec, policy: &Policy) -> anyhow::Result<Opt
         return Ok(None);
     }
     let (policy, seed) = (policy.clone(), spec.seed);
-    let evaluation = tokio::task::spawn_blocking(move || -> anyhow::Result<Evaluation> {
-        let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
-        Ok(evaluate(env.as_mut(), &policy, seed, episodes))
-    })
-    .await??;
+    let evaluation = service
+        .compute(&run.id, Work::Evaluation, move || {
+            let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+            Ok(evaluate(env.as_mut(), &policy, seed, episodes))
+        })
+        .await?;
     Ok(Some(evaluation))
 }
 
@@ -274,7 +283,8 @@ async fn fit_members(
                 .store
                 .new_labels(run.key, *through_step, *through_label)
                 .await?;
-            fit_ridge_members(spec, feature_map, members.clone(), *lambda, new).await
+            let members = members.clone();
+            fit_ridge_members(service, run, feature_map, members, *lambda, new).await
         }
         (
             Learner::Online {
@@ -296,7 +306,7 @@ async fn fit_members(
         (Learner::Refit, _) => {
             let samples = read_samples(service, run, fit_scope(spec, state)).await?;
             let newest = run.newest_policy();
-            fit_linear_members(spec, feature_map, samples, &newest.policy).await
+            fit_linear_members(service, run, feature_map, samples, &newest.policy).await
         }
         _ => anyhow::bail!("the learner state does not match the run's learner"),
     }
@@ -304,17 +314,19 @@ async fn fit_members(
 
 /// Incremental ridge: the new labels folded into each member's statistics, then solved.
 async fn fit_ridge_members(
-    spec: &RunSpec,
+    service: &Service,
+    run: &RunHandle,
     feature_map: &FeatureMap,
     members: Vec<RidgeStats>,
     lambda: f64,
     new: NewLabels,
 ) -> anyhow::Result<Fitted> {
+    let spec = &run.spec;
     let (map, space, seed) = (feature_map.clone(), spec.action_space.clone(), spec.seed);
     let (through_step, through_label, dataset_size) =
         (new.through_step, new.through_label, new.dataset_size);
-    let (members, parts) =
-        tokio::task::spawn_blocking(move || -> anyhow::Result<(Vec<RidgeStats>, Vec<Part>)> {
+    let (members, parts) = service
+        .compute(&run.id, Work::Fit, move || {
             let k = members.len();
             let mut folded = Vec::with_capacity(k);
             let mut parts = Vec::with_capacity(k);
@@ -331,7 +343,7 @@ async fn fit_ridge_members(
             }
             Ok((folded, parts))
         })
-        .await??;
+        .await?;
     Ok(Fitted {
         members: parts,
         dataset_size,
@@ -378,11 +390,13 @@ fn fit_online(
 /// Linear members refit on the samples, member k on its bootstrap resample, each warm-started
 /// from the previous version's member k where it has one.
 async fn fit_linear_members(
-    spec: &RunSpec,
+    service: &Service,
+    run: &RunHandle,
     feature_map: &FeatureMap,
     samples: Vec<Sample>,
     previous: &Policy,
 ) -> anyhow::Result<Fitted> {
+    let spec = &run.spec;
     let dataset_size = samples.len() as u64;
     let k = spec.ensemble_size() as usize;
     let warm: Vec<Option<DMatrix<f64>>> = (0..k)
@@ -394,26 +408,27 @@ async fn fit_linear_members(
         })
         .collect();
     let (spec, map) = (spec.clone(), feature_map.clone());
-    let members = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<Part>> {
-        (0..k)
-            .map(|member| {
-                let weights: Vec<f64> = samples
-                    .iter()
-                    .map(|s| bootstrap_weight(spec.seed, member, k, step_key(&s.observation)))
-                    .collect();
-                fit_linear(
-                    &spec.learner,
-                    &spec.action_space,
-                    &samples,
-                    &weights,
-                    &map,
-                    warm[member].as_ref(),
-                )
-                .map(Part::Linear)
-            })
-            .collect()
-    })
-    .await??;
+    let members = service
+        .compute(&run.id, Work::Fit, move || {
+            (0..k)
+                .map(|member| {
+                    let weights: Vec<f64> = samples
+                        .iter()
+                        .map(|s| bootstrap_weight(spec.seed, member, k, step_key(&s.observation)))
+                        .collect();
+                    fit_linear(
+                        &spec.learner,
+                        &spec.action_space,
+                        &samples,
+                        &weights,
+                        &map,
+                        warm[member].as_ref(),
+                    )
+                    .map(Part::Linear)
+                })
+                .collect::<anyhow::Result<Vec<Part>>>()
+        })
+        .await?;
     Ok(Fitted {
         members,
         dataset_size,

@@ -22,6 +22,7 @@ use crate::irl::psdp_mc::{psdp_monte_carlo, McConfig, ResetPoint};
 use crate::irl::reward::StepReport;
 use crate::irl::{mean_features, Discriminator};
 use crate::learn::model::{Part, Policy};
+use crate::service::faults::Work;
 use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
 
 /// A learner visit of this iteration: (t, observation, simulator state).
@@ -46,10 +47,11 @@ pub(super) async fn fit_from_datasets(
         data.extend(offline);
         let n = data.len() as u64;
         let spec = spec.clone();
-        let policy = tokio::task::spawn_blocking(move || {
-            behaviour_cloning(&spec, &data, &vec![1.0; data.len()])
-        })
-        .await??;
+        let policy = service
+            .compute(&run.id, Work::Fit, move || {
+                behaviour_cloning(&spec, &data, &vec![1.0; data.len()])
+            })
+            .await?;
         return Ok((policy, n));
     }
     let learner = service
@@ -78,7 +80,15 @@ pub(super) async fn fit_from_datasets(
         }
         None => {
             let resets = reset_points(spec, &expert, &offline, &learner);
-            rl_response(spec, state.iteration, &newest, &discriminator, resets).await?
+            rl_response(
+                service,
+                run,
+                state.iteration,
+                &newest,
+                &discriminator,
+                resets,
+            )
+            .await?
         }
     };
     Ok((policy, expert.len() as u64))
@@ -142,7 +152,8 @@ async fn reward_step(
         }
         Some(net) => {
             let (net, report, penalty) =
-                train_mlp_reward(net.clone(), spec, state.iteration, expert, learner).await?;
+                train_mlp_reward(service, run, net.clone(), state.iteration, expert, learner)
+                    .await?;
             (Some(net), report, Some(penalty))
         }
     };
@@ -172,20 +183,23 @@ async fn reward_step(
 /// The MLP reward class's step: the discriminator f trained on the IPM loss with its gradient
 /// penalty, r = −f. Returns the network, the step's report and the mean penalty.
 async fn train_mlp_reward(
+    service: &Service,
+    run: &RunHandle,
     mut net: MlpDiscriminator,
-    spec: &RunSpec,
     iteration: u32,
     expert: &[Transition],
     learner: &[Visit],
 ) -> anyhow::Result<(MlpDiscriminator, StepReport, f64)> {
+    let spec = &run.spec;
     let expert_states: Vec<Vec<f32>> = expert.iter().map(|t| t.observation.clone()).collect();
     let learner_states: Vec<Vec<f32>> = learner.iter().map(|(_, o, _)| o.clone()).collect();
     let (iterations, seed) = (spec.iterations, spec.seed ^ u64::from(iteration));
-    let (net, trained) = tokio::task::spawn_blocking(move || {
-        let trained = net.train(&expert_states, &learner_states, iteration, iterations, seed);
-        (net, trained)
-    })
-    .await?;
+    let (net, trained) = service
+        .compute(&run.id, Work::RewardPlayer, move || {
+            let trained = net.train(&expert_states, &learner_states, iteration, iterations, seed);
+            Ok((net, trained))
+        })
+        .await?;
     let trained = trained?;
     // r = −f: the expert's and the learner's mean rewards, and the gap between.
     let report = StepReport {
@@ -256,12 +270,14 @@ fn reset_points(
 /// policy where there is no built-in simulator (clients then run their own RL with `Reward`
 /// and `SampleResets`).
 async fn rl_response(
-    spec: &RunSpec,
+    service: &Service,
+    run: &RunHandle,
     iteration: u32,
     newest: &PublishedPolicy,
     discriminator: &Arc<Discriminator>,
     resets: Vec<ResetPoint>,
 ) -> anyhow::Result<Policy> {
+    let spec = &run.spec;
     let Some(env_spec) = spec.environment.clone() else {
         return Ok(newest.policy.clone());
     };
@@ -276,33 +292,35 @@ async fn rl_response(
             spec.seed ^ u64::from(iteration).wrapping_mul(0x9E37_79B9),
             spec.action_space.clone(),
         );
-        return tokio::task::spawn_blocking(move || {
-            let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
-            let reward = |o: &[f32]| discriminator.reward_of(o);
-            let (policy, rounds) = ppo(env.as_mut(), &reward, &resets, warm, &config, seed)?;
-            if let (Some(first), Some(last)) = (rounds.first(), rounds.last()) {
-                tracing::info!(
-                    iteration,
-                    rounds = rounds.len(),
-                    first_reward = first.mean_reward,
-                    last_reward = last.mean_reward,
-                    clip_fraction = last.clip_fraction,
-                    "PPO on the learned reward"
-                );
-            }
-            Ok(Policy::single(Part::Beta(policy), space))
-        })
-        .await?;
+        return service
+            .compute(&run.id, Work::RlPlayer, move || {
+                let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+                let reward = |o: &[f32]| discriminator.reward_of(o);
+                let (policy, rounds) = ppo(env.as_mut(), &reward, &resets, warm, &config, seed)?;
+                if let (Some(first), Some(last)) = (rounds.first(), rounds.last()) {
+                    tracing::info!(
+                        iteration,
+                        rounds = rounds.len(),
+                        first_reward = first.mean_reward,
+                        last_reward = last.mean_reward,
+                        clip_fraction = last.clip_fraction,
+                        "PPO on the learned reward"
+                    );
+                }
+                Ok(Policy::single(Part::Beta(policy), space))
+            })
+            .await;
     }
     let config = McConfig {
         steps_per_part: spec.irl.psdp_steps_per_part,
         seed: spec.seed,
         ..McConfig::default()
     };
-    tokio::task::spawn_blocking(move || {
-        let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
-        let reward = |o: &[f32]| discriminator.reward_of(o);
-        psdp_monte_carlo(env.as_mut(), &reward, &resets, &previous, &config)
-    })
-    .await?
+    service
+        .compute(&run.id, Work::RlPlayer, move || {
+            let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
+            let reward = |o: &[f32]| discriminator.reward_of(o);
+            psdp_monte_carlo(env.as_mut(), &reward, &resets, &previous, &config)
+        })
+        .await
 }

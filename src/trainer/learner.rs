@@ -11,6 +11,7 @@ use crate::learn::model::Part;
 use crate::learn::online::OnlineLogistic;
 use crate::learn::ridge::{ensemble_from_bytes, ensemble_to_bytes};
 use crate::learn::{FeatureMap, RidgeStats};
+use crate::service::faults::Work;
 use crate::service::{OnlineSample, RunHandle, Service};
 use crate::store::{FitState, Scope};
 
@@ -246,8 +247,11 @@ pub(super) fn fold_online(
     Ok(())
 }
 
-/// Takes the online inbox and folds it into the learner, off the async threads.
+/// Takes the online inbox and folds it into the learner, off the async threads. Should the
+/// fold panic, the learner is left as [`Learner::Refit`], which no online run fits with: the
+/// trainer is started again, from the state saved in the store.
 pub(super) async fn drain_inbox(
+    service: &Service,
     run: &RunHandle,
     feature_map: &FeatureMap,
     learner: &mut Learner,
@@ -261,11 +265,12 @@ pub(super) async fn drain_inbox(
     }
     let mut moved = std::mem::replace(learner, Learner::Refit);
     let map = feature_map.clone();
-    let (back, result) = tokio::task::spawn_blocking(move || {
-        let result = fold_online(&mut moved, &map, &samples);
-        (moved, result)
-    })
-    .await?;
+    let (back, result) = service
+        .compute(&run.id, Work::Fit, move || {
+            let result = fold_online(&mut moved, &map, &samples);
+            Ok((moved, result))
+        })
+        .await?;
     *learner = back;
     result
 }

@@ -31,11 +31,13 @@
 //! | file | what lives there |
 //! | --- | --- |
 //! | `mod.rs` | the task of one run: wait for data, fit when the quota is in, retry a failed fit |
+//! | [`failure`] | a failed or panicking fit: recorded on the run, retried with backoff, the run failed after K panics in a row |
 //! | [`learner`] | the learner's state between fits, restored after a restart |
 //! | [`fit`] | one fit: read D, fit the members, assemble, score, publish |
 //! | [`neural`] | the MLP and CNN fits, streaming D in pages |
 //! | [`irl`] | MM, FILTER, GUITAR and the BC baselines, from the uploaded datasets |
 
+mod failure;
 mod fit;
 mod irl;
 mod learner;
@@ -45,33 +47,29 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::domain::RunStatus;
+use crate::service::faults::Work;
 use crate::service::{RunHandle, Service};
+use failure::{after_failure, caught, is_panic};
 use learner::{drain_inbox, restore_learner, run_feature_map};
 
 /// Steps read from SQLite per page while folding new data into a fit.
 const PAGE: u32 = 8192;
 
-/// Backoff between attempts at a fit that failed (a full disk, a locked file).
-const RETRY_START: Duration = Duration::from_secs(1);
-const RETRY_MAX: Duration = Duration::from_secs(60);
-
-/// The trainer of `run`, until the run completes or the service shuts down. A trainer that
-/// cannot even start (the saved state unreadable for a moment) tries again, so a run is never
-/// left waiting for a fit that will not come.
+/// The trainer of `run`, until the run completes or fails, or the service shuts down. A
+/// trainer that fails outside a fit (its saved state unreadable for a moment) or panics
+/// anywhere is started again from the store after a backoff, so a run is never left waiting
+/// for a fit that will not come.
 pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>) {
-    let mut retry = RETRY_START;
     loop {
-        match train(service.clone(), run.clone()).await {
-            Ok(()) => return,
-            Err(err) => {
-                tracing::error!(run = %run.id, error = format!("{err:#}"), retry_in = ?retry, "trainer failed")
-            }
+        let Err(err) = caught(Work::Trainer, train(service.clone(), run.clone())).await else {
+            return;
+        };
+        if after_failure(&service, &run, run.state().iteration, &err)
+            .await
+            .is_break()
+        {
+            return;
         }
-        tokio::select! {
-            _ = tokio::time::sleep(retry) => {}
-            _ = service.shutdown.cancelled() => return,
-        }
-        retry = (retry * 2).min(RETRY_MAX);
     }
 }
 
@@ -80,27 +78,29 @@ pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>) {
 async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()> {
     let feature_map = run_feature_map(&run)?;
     let mut learner = restore_learner(&service, &run, &feature_map).await?;
-    let mut retry = RETRY_START;
     loop {
         let state = run.state();
-        if state.status == RunStatus::Completed || service.shutdown.is_cancelled() {
+        if state.status.is_finished() || service.shutdown.is_cancelled() {
             return Ok(());
         }
-        drain_inbox(&run, &feature_map, &mut learner).await?;
+        drain_inbox(&service, &run, &feature_map, &mut learner).await?;
         if run.ready_to_fit(service.clock.now_ms()) {
-            drain_inbox(&run, &feature_map, &mut learner).await?;
-            match fit::fit_iteration(&service, &run, &feature_map, &mut learner, state).await {
-                Ok(()) => retry = RETRY_START,
-                Err(err) => {
-                    // Nothing of a failed fit was published; the iteration is fit again, so
-                    // workers waiting for the next version are not left waiting forever.
-                    tracing::error!(run = %run.id, iteration = state.iteration, error = format!("{err:#}"), retry_in = ?retry, "fit failed");
-                    run.set_status(RunStatus::Collecting);
-                    tokio::select! {
-                        _ = tokio::time::sleep(retry) => {}
-                        _ = service.shutdown.cancelled() => return Ok(()),
-                    }
-                    retry = (retry * 2).min(RETRY_MAX);
+            drain_inbox(&service, &run, &feature_map, &mut learner).await?;
+            let fitted = fit::fit_iteration(&service, &run, &feature_map, &mut learner, state);
+            if let Err(err) = caught(Work::Fit, fitted).await {
+                // Nothing of a failed fit was published; the iteration is fit again, so
+                // workers waiting for the next version are not left waiting forever.
+                run.set_status(RunStatus::Collecting);
+                if is_panic(&err) {
+                    // The panic may have left the learner half-updated: the supervisor
+                    // records it and starts the trainer again from the store.
+                    return Err(err);
+                }
+                if after_failure(&service, &run, state.iteration, &err)
+                    .await
+                    .is_break()
+                {
+                    return Ok(());
                 }
             }
             continue;

@@ -19,6 +19,7 @@ use crate::learn::cnn::{Cnn, CnnConfig};
 use crate::learn::mlp::{InputStats, Mlp};
 use crate::learn::model::Part;
 use crate::learn::neural::{adam_config, train_page, Net, NetTrainer, Page, PageTargets};
+use crate::service::faults::Work;
 use crate::service::{RunHandle, RunState, Service};
 use crate::store::{LabeledRow, Scope};
 
@@ -182,8 +183,8 @@ impl NeuralFit<'_> {
                 ^ (u64::from(epoch) << 20)
                 ^ page_index;
             page_index += 1;
-            members =
-                tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<(Net, NetTrainer)>> {
+            members = service
+                .compute(&run.id, Work::Fit, move || {
                     let (page, keys) = decode_page(&rows, &spec)?;
                     let mut rng = ChaCha8Rng::seed_from_u64(seed);
                     for (member, (net, trainer)) in members.iter_mut().enumerate() {
@@ -203,7 +204,7 @@ impl NeuralFit<'_> {
                     }
                     Ok(members)
                 })
-                .await??;
+                .await?;
         }
         Ok(members)
     }

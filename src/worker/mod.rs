@@ -245,6 +245,12 @@ impl Session {
         let name = format!("{}-{index}", options.name);
         let opened = open_with_retry(&mut rollouts, &options.run_id, &name).await?;
         let run = opened.run.context("the server sent no run")?;
+        anyhow::ensure!(
+            run.status != pb::RunStatus::Failed as i32,
+            "run {} failed: {}",
+            options.run_id,
+            run.failed_reason
+        );
         let spec = RunSpec::try_from(run.spec.context("the server sent no run spec")?)
             .map_err(|e| anyhow::anyhow!("the server's run spec is malformed: {e}"))?;
         let (env_spec, env) = simulator(options, &spec)?;

@@ -17,6 +17,7 @@ mod http_limits;
 mod labeling;
 mod lifecycle;
 mod metrics_api;
+mod panics;
 #[cfg(unix)]
 mod process;
 mod rewards;

@@ -13,7 +13,8 @@ mod spec;
 pub use policy::policy_to_proto;
 
 use crate::domain::{
-    Action, ActionSpace, Evaluation, FieldError, IterationSummary, Run, RunStatus, Step,
+    Action, ActionSpace, Evaluation, FailureCause, Failures, FieldError, IterationSummary, Run,
+    RunStatus, Step,
 };
 use crate::proto as pb;
 
@@ -94,6 +95,25 @@ pub fn status_to_proto(status: RunStatus) -> pb::RunStatus {
         RunStatus::Collecting => pb::RunStatus::Collecting,
         RunStatus::Fitting => pb::RunStatus::Fitting,
         RunStatus::Completed => pb::RunStatus::Completed,
+        RunStatus::Failed => pb::RunStatus::Failed,
+    }
+}
+
+fn failures_to_proto(f: &Failures) -> pb::RunFailures {
+    pb::RunFailures {
+        total: f.total,
+        in_a_row: f.in_a_row,
+        panics_in_a_row: f.panics_in_a_row,
+        last: f.last.as_ref().map(|last| pb::FitFailure {
+            iteration: last.iteration,
+            cause: match last.cause {
+                FailureCause::Panic => pb::FailureCause::Panic,
+                FailureCause::Error => pb::FailureCause::Error,
+            } as i32,
+            message: last.message.clone(),
+            at_ms: last.at_ms,
+            retry_at_ms: last.retry_at_ms.unwrap_or(0),
+        }),
     }
 }
 
@@ -135,6 +155,8 @@ pub fn run_to_proto(run: &Run) -> pb::Run {
         iterations: run.iterations.iter().map(iteration_to_proto).collect(),
         best_version: run.best_version,
         created_at_ms: run.created_at_ms,
+        failures: Some(failures_to_proto(&run.failures)),
+        failed_reason: run.failed_reason.clone().unwrap_or_default(),
     }
 }
 
