@@ -26,6 +26,7 @@ use crate::learn::linear::{continuous_target, fit_linear, Sample};
 use crate::learn::minibatch_logistic::{MinibatchConfig, MinibatchLogistic};
 use crate::learn::model::{Part, Policy, Structure};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
+use crate::service::faults::Work;
 use crate::service::{RunHandle, RunState, Service};
 use crate::store::{LabeledRow, Scope};
 
@@ -125,13 +126,15 @@ impl LinearFit<'_> {
             Ok(())
         })
         .await?;
-        let solved = tokio::task::spawn_blocking(move || {
-            members
-                .iter()
-                .map(|stats| stats.solve(lambda))
-                .collect::<Result<Vec<_>, _>>()
-        })
-        .await??;
+        let solved = self
+            .service
+            .compute(&self.run.id, Work::Fit, move || {
+                Ok(members
+                    .iter()
+                    .map(|stats| stats.solve(lambda))
+                    .collect::<Result<Vec<_>, _>>()?)
+            })
+            .await?;
         solved.into_iter().map(|w| self.part(w)).collect()
     }
 
@@ -141,26 +144,29 @@ impl LinearFit<'_> {
         let warm = self.warm_starts();
         let (spec, map) = (self.run.spec.clone(), self.feature_map.clone());
         let k = spec.ensemble_size() as usize;
-        tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<Part>> {
-            (0..k)
-                .map(|member| {
-                    let weights: Vec<f64> = samples
-                        .iter()
-                        .map(|s| bootstrap_weight(spec.seed, member, k, step_key(&s.observation)))
-                        .collect();
-                    fit_linear(
-                        &spec.learner,
-                        &spec.action_space,
-                        &samples,
-                        &weights,
-                        &map,
-                        warm[member].as_ref(),
-                    )
-                    .map(Part::Linear)
-                })
-                .collect()
-        })
-        .await?
+        self.service
+            .compute(&self.run.id, Work::Fit, move || {
+                (0..k)
+                    .map(|member| {
+                        let weights: Vec<f64> = samples
+                            .iter()
+                            .map(|s| {
+                                bootstrap_weight(spec.seed, member, k, step_key(&s.observation))
+                            })
+                            .collect();
+                        fit_linear(
+                            &spec.learner,
+                            &spec.action_space,
+                            &samples,
+                            &weights,
+                            &map,
+                            warm[member].as_ref(),
+                        )
+                        .map(Part::Linear)
+                    })
+                    .collect::<anyhow::Result<Vec<Part>>>()
+            })
+            .await
     }
 
     /// Large data: minibatch Adam over pages, [`STREAM_EPOCHS`] passes.
@@ -329,14 +335,13 @@ where
     while let Some(last) = rows.last() {
         let after = last.id;
         let task_fold = Arc::clone(&fold);
-        let task = tokio::task::spawn_blocking(move || {
-            let result = task_fold(&mut state, &rows);
-            (state, result)
+        let task = fit.service.compute(&fit.run.id, Work::Fit, move || {
+            task_fold(&mut state, &rows)?;
+            Ok(state)
         });
-        let next = store.labeled_steps_after(run_key, scope, after, PAGE).await;
-        let (back, result) = task.await?;
-        state = back;
-        result?;
+        let (folded, next) =
+            tokio::join!(task, store.labeled_steps_after(run_key, scope, after, PAGE));
+        state = folded?;
         rows = next?;
     }
     Ok(state)
