@@ -17,8 +17,8 @@ use std::time::Duration;
 use anyhow::Context;
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
+use tonic::transport::server::TcpIncoming;
 
 use crate::clock::{Clock, SystemClock};
 use crate::proto as pb;
@@ -164,7 +164,10 @@ pub async fn start_with_clock(
     let (health, health_service) = tonic_health::server::health_reporter();
     mark_serving(&health).await;
     let grpc_server = grpc_routes(service.clone(), health_service)?.serve_with_incoming_shutdown(
-        TcpListenerStream::new(grpc_listener),
+        // tonic applies its builder's `tcp_nodelay` only to listeners it binds itself: set on
+        // each accepted connection here, or every reply made of more than one write (an ack, a
+        // session) waits ~40 ms for the client's delayed ACK.
+        TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
         shutdown.clone().cancelled_owned(),
     );
     let http_server = listener::serve(

@@ -550,3 +550,27 @@ async fn watching_from_version_zero_sends_the_current_version_and_act_serves_dis
     assert_status(&status, Code::NotFound, "version");
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn replies_are_not_held_back_waiting_for_the_clients_delayed_ack() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, continuous_spec(DIM, 1000, 1)).await;
+    // A reply is several writes (headers, message, trailers). Without TCP_NODELAY on the
+    // server's socket, each waited for the client's delayed ACK: 40 ms or more per call, on
+    // every ack of a step batch.
+    let mut took = Vec::new();
+    for _ in 0..21 {
+        let started = std::time::Instant::now();
+        get_run(&app, &run.id).await;
+        took.push(started.elapsed());
+    }
+    took.sort();
+    let median = took[took.len() / 2];
+    assert!(
+        median < std::time::Duration::from_millis(30),
+        "a GetRun took {median:?} (median of {})",
+        took.len()
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
