@@ -90,6 +90,50 @@ pub fn clip(value: &str) -> String {
     format!("{prefix:?}… ({} bytes)", value.len())
 }
 
+/// A parser's message about a client's value (serde's repeat a wrong string or an unknown
+/// variant whole, between `"` or `` ` ``), with each quoted value past [`ECHO_CHARS`]
+/// characters cut to a prefix with its length, and every control character escaped.
+pub fn clip_quoted(message: &str) -> String {
+    fn push_escaped(out: &mut String, c: char) {
+        if c.is_control() {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    let mut out = String::new();
+    let mut chars = message.chars();
+    while let Some(c) = chars.next() {
+        push_escaped(&mut out, c);
+        if c != '"' && c != '`' {
+            continue;
+        }
+        // The quoted value up to its closing quote; in a "…" value a backslash escapes the
+        // character after it.
+        let (mut value, mut closed) = (String::new(), false);
+        while let Some(d) = chars.next() {
+            if d == c {
+                closed = true;
+                break;
+            }
+            value.push(d);
+            if d == '\\' && c == '"' {
+                value.extend(chars.next());
+            }
+        }
+        for d in value.chars().take(ECHO_CHARS) {
+            push_escaped(&mut out, d);
+        }
+        if value.chars().count() > ECHO_CHARS {
+            out.push_str(&format!("… ({} bytes)", value.len()));
+        }
+        if closed {
+            out.push(c);
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -112,5 +156,35 @@ mod tests {
         let echoed = clip(&long);
         assert!(echoed.len() < 100, "{echoed}");
         assert!(echoed.ends_with("… (1000000 bytes)"), "{echoed}");
+    }
+
+    #[test]
+    fn a_parser_message_repeats_a_short_prefix_of_each_quoted_value() {
+        let short = "unknown variant `dagger2`, expected `bc` or `dagger` at line 1 column 9";
+        assert_eq!(clip_quoted(short), short);
+        let long = format!(
+            "invalid type: string \"{}\", expected u32 at line 1 column 9",
+            "x".repeat(100_000)
+        );
+        let clipped = clip_quoted(&long);
+        assert!(clipped.len() < 200, "{clipped}");
+        assert!(
+            clipped.starts_with(&format!(
+                "invalid type: string \"{}… (100000 bytes)\"",
+                "x".repeat(64)
+            )),
+            "{clipped}"
+        );
+        assert!(
+            clipped.ends_with(", expected u32 at line 1 column 9"),
+            "{clipped}"
+        );
+        let escaped = clip_quoted("unknown variant `a\u{1b}[31m\r\nb`, expected `c`");
+        assert_eq!(
+            escaped,
+            "unknown variant `a\\u{1b}[31m\\r\\nb`, expected `c`"
+        );
+        // An unclosed quote is cut all the same.
+        assert!(clip_quoted(&format!("`{}", "y".repeat(1000))).len() < 100);
     }
 }

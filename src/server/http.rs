@@ -35,6 +35,7 @@ use serde::Deserialize;
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 
+use crate::domain::error::clip_quoted;
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
 use crate::service::auth::{Permission, Role};
@@ -149,7 +150,11 @@ impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for JsonBody<T> {
             Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
                 Err(StatusCode::PAYLOAD_TOO_LARGE.into_response())
             }
-            Err(e) => Err(ApiError::from(FieldError::new("body", e.body_text())).into_response()),
+            // serde repeats a wrong value whole: clipped, so a 2 MiB string is not sent back.
+            Err(e) => Err(
+                ApiError::from(FieldError::new("body", clip_quoted(&e.body_text())))
+                    .into_response(),
+            ),
         }
     }
 }

@@ -260,6 +260,19 @@ impl Service {
             return Err(FieldError::new("lease_id", "is required").into());
         }
         check_name("lease_id", &end.lease_id, MAX_ID_CHARS)?;
+        // A lease holds at most MAX_LEASE_REQUESTS requests, so a longer list names requests
+        // it cannot hold; bounding it also keeps the query under SQLite's limit of bound
+        // values (32766), past which it failed as an internal error.
+        if end.request_ids.len() > MAX_LEASE_REQUESTS as usize {
+            return Err(FieldError::new(
+                "request_ids",
+                format!(
+                    "names {} requests; a lease holds at most {MAX_LEASE_REQUESTS}",
+                    end.request_ids.len()
+                ),
+            )
+            .into());
+        }
         self.store
             .end_lease(run.key, &end.lease_id, &end.request_ids, skip)
             .await

@@ -273,3 +273,57 @@ async fn quotas_and_evaluations_a_run_could_never_meet_are_refused() {
     }
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn a_json_body_error_repeats_a_short_prefix_of_the_wrong_value() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    // serde's message quotes the wrong value; a megabyte of it is not sent back.
+    let response = http()
+        .post(format!("{}/v1/runs", app.server.http_url()))
+        .json(&serde_json::json!({"name": "n", "observation_dim": "x".repeat(1 << 20)}))
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(response.status(), reqwest::StatusCode::BAD_REQUEST);
+    let body: serde_json::Value = response.json().await.expect("json");
+    let error = body["error"].as_str().expect("an error");
+    assert!(error.len() < 300, "{error}");
+    assert!(
+        error.contains(&format!("\"{}… (1048576 bytes)\"", "x".repeat(64))),
+        "{error}"
+    );
+    assert!(error.contains("expected u32"), "{error}");
+    assert_eq!(body["field"], "body", "{body}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn a_release_or_skip_names_at_most_the_requests_a_lease_holds() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, continuous_spec(2, 10, 2)).await;
+    let base = app.server.http_url();
+    // 40,000 ids were past SQLite's limit on bound values: the query failed with a 500.
+    for (route, ids, status) in [
+        ("release", 1000, reqwest::StatusCode::OK),
+        ("release", 1001, reqwest::StatusCode::BAD_REQUEST),
+        ("skip", 40_000, reqwest::StatusCode::BAD_REQUEST),
+    ] {
+        let request_ids: Vec<i64> = (1..=ids).collect();
+        let response = http()
+            .post(format!("{base}/v1/runs/{}/queue/{route}", run.id))
+            .json(&serde_json::json!({"lease_id": "lease-none", "request_ids": request_ids}))
+            .send()
+            .await
+            .expect("request");
+        assert_eq!(response.status(), status, "{route} of {ids} ids");
+        let body: serde_json::Value = response.json().await.expect("json");
+        if status == reqwest::StatusCode::OK {
+            assert_eq!(body["released"], 0, "{body}");
+        } else {
+            assert_eq!(body["field"], "request_ids", "{body}");
+        }
+    }
+    app.server.shutdown().await.expect("clean shutdown");
+}

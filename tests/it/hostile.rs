@@ -74,8 +74,8 @@ async fn raw_client(app: &TestApp) -> tonic::client::Grpc<apprentice::worker::Au
     grpc
 }
 
-/// A unary call with `bytes` as the request message.
-async fn raw_unary<U: Message + Default + Send + 'static>(
+/// A unary call with `bytes` as the request message (also used by `fuzz`).
+pub(crate) async fn raw_unary<U: Message + Default + Send + 'static>(
     app: &TestApp,
     path: &'static str,
     bytes: Vec<u8>,
@@ -92,8 +92,9 @@ async fn raw_unary<U: Message + Default + Send + 'static>(
 }
 
 /// A client-streaming or bidirectional call with `frames` as the request messages; returns
-/// the replies up to and including the status that ended the stream, if any.
-async fn raw_stream<U: Message + Default + Send + 'static>(
+/// the replies up to and including the status that ended the stream, if any (also used by
+/// `fuzz`).
+pub(crate) async fn raw_stream<U: Message + Default + Send + 'static>(
     app: &TestApp,
     path: &'static str,
     frames: Vec<Vec<u8>>,

@@ -12,6 +12,8 @@ mod auth;
 mod bad_input;
 mod demo;
 mod deploy;
+mod fuzz;
+mod fuzz_server;
 mod hostile;
 mod http_limits;
 mod labeling;
