@@ -1,9 +1,11 @@
-//! `apprentice bench ingest` (and `bench fit` in [`fit`], `bench act` in [`act`]): how many steps per second the server commits when K workers
+//! `apprentice bench ingest` (and `bench fit` in [`fit`], `bench act` in [`act`], `bench scale`
+//! in [`scale`]): how many steps per second the server commits when K workers
 //! stream over loopback gRPC, against inserting the same rows straight into SQLite through the
 //! store, measured in the same run.
 
 pub mod act;
 pub mod fit;
+pub mod scale;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -52,6 +54,9 @@ pub enum BenchCommand {
     /// Latency of `Act` with 1, 16, 256 and 1,024 observations per call, next to a gRPC health
     /// check on the same channel.
     Act(act::ActArgs),
+    /// Peak memory and fit time of a logistic and a ridge run grown through gRPC to N labeled
+    /// steps, iteration by iteration, with the server in a child process.
+    Scale(scale::ScaleArgs),
 }
 
 fn bench_spec(obs_dim: u32) -> RunSpec {
@@ -127,6 +132,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
             return tokio::task::spawn_blocking(move || fit::run(args)).await?
         }
         BenchCommand::Act(args) => return act::run(args).await,
+        BenchCommand::Scale(args) => return scale::run(args).await,
     };
     anyhow::ensure!(
         args.workers > 0 && args.batch > 0 && args.steps > 0,

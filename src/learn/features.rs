@@ -115,7 +115,7 @@ impl From<FeatureMap> for FeatureMapRepr {
 /// let the processor overlap them (and use its vector lanes), which makes random Fourier
 /// features, dominated by these dot products, about twice as fast to compute. The result
 /// differs from an in-order sum only by rounding.
-fn dot(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     const LANES: usize = 8;
     // -0.0 is the identity of addition (0.0 + -0.0 would turn a negative zero positive).
     let mut partial = [-0.0f64; LANES];

@@ -53,9 +53,11 @@ pub struct MinibatchConfig {
 /// Softmax weights W (classes × d) and Adam's state, trained page by page.
 #[derive(Debug, Clone)]
 pub struct MinibatchLogistic {
-    weights: DMatrix<f64>,
-    first_moment: DMatrix<f64>,
-    second_moment: DMatrix<f64>,
+    classes: usize,
+    /// W row-major, class a's weights wₐ at [a·d, (a + 1)·d), as the hot loop reads them.
+    weights: Vec<f64>,
+    first_moment: Vec<f64>,
+    second_moment: Vec<f64>,
     steps: u64,
     config: MinibatchConfig,
     /// Adam's first step size, set from the first page's features.
@@ -87,25 +89,26 @@ impl MinibatchLogistic {
         if !start.iter().all(|v| v.is_finite()) {
             return Err(LearnError::NonFinite("the starting weights"));
         }
-        let (rows, cols) = start.shape();
+        let (classes, cols) = start.shape();
+        let weights: Vec<f64> = start.transpose().as_slice().to_vec();
         Ok(MinibatchLogistic {
-            weights: start,
-            first_moment: DMatrix::zeros(rows, cols),
-            second_moment: DMatrix::zeros(rows, cols),
+            classes,
+            first_moment: vec![0.0; classes * cols],
+            second_moment: vec![0.0; classes * cols],
+            weights,
             steps: 0,
             config,
             learning_rate: None,
         })
     }
 
-    /// W, classes × d.
-    pub fn weights(&self) -> &DMatrix<f64> {
-        &self.weights
+    fn dim(&self) -> usize {
+        self.weights.len() / self.classes.max(1)
     }
 
-    /// Consumes the fit, returning W.
-    pub fn into_weights(self) -> DMatrix<f64> {
-        self.weights
+    /// W, classes × d.
+    pub fn weights(&self) -> DMatrix<f64> {
+        DMatrix::from_row_slice(self.classes, self.dim(), &self.weights)
     }
 
     /// One pass over a page: `phis` holds one row of d features per sample (row-major),
@@ -121,7 +124,7 @@ impl MinibatchLogistic {
         weights: &[f64],
         rng: &mut R,
     ) -> Result<(), LearnError> {
-        let (classes, d) = self.weights.shape();
+        let (classes, d) = (self.classes, self.dim());
         check_page(phis, labels, weights, classes, d)?;
         if self.learning_rate.is_none() && !labels.is_empty() {
             let mean_l1 = phis.iter().map(|v| v.abs()).sum::<f64>() / labels.len() as f64;
@@ -129,7 +132,7 @@ impl MinibatchLogistic {
         }
         let mut order: Vec<usize> = (0..labels.len()).filter(|&i| weights[i] > 0.0).collect();
         order.shuffle(rng);
-        let mut gradient = DMatrix::zeros(classes, d);
+        let mut gradient = vec![0.0; classes * d];
         for batch in order.chunks(self.config.batch_size) {
             self.batch_gradient(phis, labels, weights, batch, &mut gradient);
             self.adam_step(&gradient);
@@ -137,45 +140,38 @@ impl MinibatchLogistic {
         Ok(())
     }
 
-    /// ∇f_B(W) into `gradient`.
+    /// ∇f_B(W) into `gradient` (row-major like W).
     fn batch_gradient(
         &self,
         phis: &[f64],
         labels: &[u32],
         weights: &[f64],
         batch: &[usize],
-        gradient: &mut DMatrix<f64>,
+        gradient: &mut [f64],
     ) {
-        let (classes, d) = self.weights.shape();
-        gradient.copy_from(&self.weights);
-        *gradient *= self.config.l2;
+        let d = self.dim();
+        for (g, w) in gradient.iter_mut().zip(&self.weights) {
+            *g = self.config.l2 * w;
+        }
         let scale = 1.0 / batch.len() as f64;
-        let mut z = vec![0.0; classes];
+        let mut z = vec![0.0; self.classes];
         for &i in batch {
             let phi = &phis[i * d..(i + 1) * d];
-            for (k, zk) in z.iter_mut().enumerate() {
-                *zk = self
-                    .weights
-                    .row(k)
-                    .iter()
-                    .zip(phi)
-                    .map(|(w, x)| w * x)
-                    .sum();
+            for (zk, w) in z.iter_mut().zip(self.weights.chunks_exact(d)) {
+                *zk = super::features::dot(w, phi);
             }
             let max = z.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            let total: f64 = z
-                .iter_mut()
-                .map(|zk| {
-                    *zk = (*zk - max).exp();
-                    *zk
-                })
-                .sum();
+            let mut total = 0.0;
+            for zk in z.iter_mut() {
+                *zk = (*zk - max).exp();
+                total += *zk;
+            }
             let label = labels[i] as usize;
-            for (k, &e) in z.iter().enumerate() {
+            for (k, (&e, row)) in z.iter().zip(gradient.chunks_exact_mut(d)).enumerate() {
                 let target = if k == label { 1.0 } else { 0.0 };
                 let residual = scale * weights[i] * (e / total - target);
                 if residual != 0.0 {
-                    for (g, x) in gradient.row_mut(k).iter_mut().zip(phi) {
+                    for (g, x) in row.iter_mut().zip(phi) {
                         *g += residual * x;
                     }
                 }
@@ -184,7 +180,7 @@ impl MinibatchLogistic {
     }
 
     /// W ← W − ηₜ m̂ / (√v̂ + ε), ηₜ decaying linearly over the planned steps.
-    fn adam_step(&mut self, gradient: &DMatrix<f64>) {
+    fn adam_step(&mut self, gradient: &[f64]) {
         self.steps += 1;
         let t = self.steps as f64;
         let progress = (t / self.config.planned_steps.max(1) as f64).min(1.0);
@@ -195,7 +191,7 @@ impl MinibatchLogistic {
             .weights
             .iter_mut()
             .zip(self.first_moment.iter_mut())
-            .zip(self.second_moment.iter_mut().zip(gradient.iter()))
+            .zip(self.second_moment.iter_mut().zip(gradient))
         {
             *m = BETA1 * *m + (1.0 - BETA1) * g;
             *v = BETA2 * *v + (1.0 - BETA2) * g * g;
@@ -359,7 +355,7 @@ mod tests {
                 log_loss(w, &held_out, &held_labels),
             )
         };
-        (score(&exact), score(fit.weights()))
+        (score(&exact), score(&fit.weights()))
     }
 
     #[test]
@@ -387,7 +383,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         fit.train_page(&phis, &labels, &vec![0.0; labels.len()], &mut rng)
             .expect("page");
-        assert_eq!(fit.weights(), &DMatrix::zeros(3, 3));
+        assert_eq!(fit.weights(), DMatrix::zeros(3, 3));
     }
 
     #[test]

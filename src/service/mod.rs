@@ -90,7 +90,7 @@ pub struct Service {
     /// Held while a run is created, so that a look-up by name and the creation it decides on
     /// are one step ([`Service::create_run_if_absent`]).
     creating: tokio::sync::Mutex<()>,
-    sessions: RwLock<HashMap<String, Arc<Session>>>,
+    sessions: sessions::SessionCache,
 }
 
 impl Service {
@@ -108,7 +108,7 @@ impl Service {
             supervisor: Supervisor::new(parts.tasks),
             runs: RwLock::new(HashMap::new()),
             creating: tokio::sync::Mutex::new(()),
-            sessions: RwLock::new(HashMap::new()),
+            sessions: sessions::SessionCache::new(sessions::SESSION_CACHE_CAPACITY),
         });
         for row in service.store.load_runs().await? {
             let handle = service.load_run(row).await?;

@@ -2,7 +2,9 @@
 //! restart. The session's last committed sequence, kept in the store, tells a resuming worker
 //! which batches it may drop.
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, RwLock};
 
 use super::run::RunHandle;
 use super::Service;
@@ -10,6 +12,10 @@ use crate::clock::now_ms;
 use crate::domain::error::{check_name, clip};
 use crate::domain::limits::MAX_WORKER_CHARS;
 use crate::domain::{ApiError, FieldError};
+
+/// Sessions kept in memory at most; past that the least recently used is dropped from the
+/// cache (not from the store: its worker's next call reads it back with one query).
+pub const SESSION_CACHE_CAPACITY: usize = 4096;
 
 /// A session as the ingest path needs it.
 pub struct Session {
@@ -67,11 +73,7 @@ impl Service {
     }
 
     fn cached_session(&self, id: &str) -> Option<Arc<Session>> {
-        self.sessions
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .get(id)
-            .cloned()
+        self.sessions.get(id)
     }
 
     async fn session_row(&self, id: &str) -> Result<crate::store::SessionRow, ApiError> {
@@ -98,10 +100,98 @@ impl Service {
             id: id.clone(),
             run,
         });
-        self.sessions
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .insert(id, session.clone());
+        self.sessions.insert(id, session.clone());
         session
+    }
+}
+
+/// The session cache.
+pub(crate) type SessionCache = LruCache<Arc<Session>>;
+
+/// Values by id, at most `capacity` of them, the least recently used evicted first, so the
+/// cache does not grow with the number of sessions ever opened.
+pub(crate) struct LruCache<V> {
+    capacity: usize,
+    /// A clock of uses: each get or insert takes the next tick.
+    tick: AtomicU64,
+    entries: RwLock<HashMap<String, CacheEntry<V>>>,
+}
+
+struct CacheEntry<V> {
+    value: V,
+    last_used: AtomicU64,
+}
+
+impl<V: Clone> LruCache<V> {
+    pub(crate) fn new(capacity: usize) -> Self {
+        LruCache {
+            capacity: capacity.max(1),
+            tick: AtomicU64::new(0),
+            entries: RwLock::new(HashMap::new()),
+        }
+    }
+
+    fn next_tick(&self) -> u64 {
+        self.tick.fetch_add(1, Ordering::Relaxed)
+    }
+
+    /// The cached value, marked as just used.
+    pub(crate) fn get(&self, id: &str) -> Option<V> {
+        let entries = self.entries.read().unwrap_or_else(|p| p.into_inner());
+        let entry = entries.get(id)?;
+        entry.last_used.store(self.next_tick(), Ordering::Relaxed);
+        Some(entry.value.clone())
+    }
+
+    /// Caches `value` under `id`; when full, first drops the least recently used entry (a scan
+    /// of the cache, paid only when a session is opened or read back).
+    pub(crate) fn insert(&self, id: String, value: V) {
+        let mut entries = self.entries.write().unwrap_or_else(|p| p.into_inner());
+        if entries.len() >= self.capacity && !entries.contains_key(&id) {
+            let oldest = entries
+                .iter()
+                .min_by_key(|(_, e)| e.last_used.load(Ordering::Relaxed))
+                .map(|(id, _)| id.clone());
+            if let Some(oldest) = oldest {
+                entries.remove(&oldest);
+            }
+        }
+        let last_used = AtomicU64::new(self.next_tick());
+        entries.insert(id, CacheEntry { value, last_used });
+    }
+
+    #[cfg(test)]
+    fn len(&self) -> usize {
+        self.entries.read().unwrap_or_else(|p| p.into_inner()).len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cache_keeps_at_most_its_capacity_and_drops_the_least_recently_used() {
+        let cache = LruCache::new(3);
+        for (id, v) in [("a", 1), ("b", 2), ("c", 3)] {
+            cache.insert(id.into(), v);
+        }
+        // "a" is used again, so "b" is now the least recently used.
+        assert_eq!(cache.get("a"), Some(1));
+        cache.insert("d".into(), 4);
+        assert_eq!(cache.len(), 3);
+        assert_eq!(cache.get("b"), None);
+        assert_eq!(
+            (cache.get("a"), cache.get("c"), cache.get("d")),
+            (Some(1), Some(3), Some(4))
+        );
+        // Replacing a cached id evicts nothing.
+        cache.insert("c".into(), 30);
+        assert_eq!(cache.len(), 3);
+        assert_eq!(cache.get("c"), Some(30));
+        for k in 0..1000 {
+            cache.insert(format!("s{k}"), k);
+        }
+        assert_eq!(cache.len(), 3);
     }
 }

@@ -214,7 +214,7 @@ impl LinearFit<'_> {
         }
         pass.members
             .into_iter()
-            .map(|m| self.part(m.into_weights()))
+            .map(|m| self.part(m.weights()))
             .collect()
     }
 
