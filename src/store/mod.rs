@@ -92,6 +92,13 @@ pub struct Store {
     dataset_rows_read: Arc<AtomicU64>,
 }
 
+/// SQLite's page cache per connection (a negative `cache_size` is KiB). The cache is memory
+/// that fills as the database grows, up to this bound, so it is kept small: the writer's holds
+/// the b-tree pages that inserts touch (32 MiB); each of the 4 readers', which mostly scan D
+/// once per fit and find the file in the operating system's cache, 8 MiB. 64 MiB in all.
+const WRITER_CACHE_KIB: &str = "-32768";
+const READER_CACHE_KIB: &str = "-8192";
+
 impl Store {
     /// Opens (creating if needed) `data_dir/apprentice.sqlite` and runs the migrations.
     pub async fn open(data_dir: &Path, durability: Durability) -> anyhow::Result<Self> {
@@ -108,7 +115,7 @@ impl Store {
             })
             .busy_timeout(Duration::from_secs(10))
             .foreign_keys(true)
-            .pragma("cache_size", "-65536")
+            .pragma("cache_size", WRITER_CACHE_KIB)
             .pragma("temp_store", "memory");
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
@@ -123,7 +130,11 @@ impl Store {
             .context("running the database migrations")?;
         let reader = SqlitePoolOptions::new()
             .max_connections(4)
-            .connect_with(options.read_only(true))
+            .connect_with(
+                options
+                    .read_only(true)
+                    .pragma("cache_size", READER_CACHE_KIB),
+            )
             .await
             .with_context(|| format!("opening {} for reading", path.display()))?;
         Ok(Store {

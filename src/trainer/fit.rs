@@ -6,7 +6,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::learner::{Learner, OnlineState};
-use super::PAGE;
 use crate::algo::assemble::assemble;
 use crate::algo::dagger::best_version;
 use crate::algo::dart::fit_expert_noise;
@@ -14,7 +13,7 @@ use crate::algo::evaluate::evaluate;
 use crate::clock::now_ms;
 use crate::domain::{ActionSpace, Algorithm, Evaluation, LearnerSpec, RunSpec, RunStatus};
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
-use crate::learn::linear::{continuous_target, Sample};
+use crate::learn::linear::continuous_target;
 use crate::learn::model::{Part, Policy};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
 use crate::service::faults::Work;
@@ -94,7 +93,8 @@ async fn fit_policy(
         members,
     )?;
     if spec.algorithm == Algorithm::Dart {
-        let samples = read_samples(service, run, Scope::Iteration(state.iteration)).await?;
+        let samples =
+            super::pages::read_samples(service, run, Scope::Iteration(state.iteration)).await?;
         let (fitted_policy, scale) = (policy.clone(), spec.options.dart_noise_scale);
         policy.expert_noise = service
             .compute(&run.id, Work::Fit, move || {
@@ -225,29 +225,6 @@ fn report(service: &Service, run: &RunHandle, next: &RunState, meta: &PolicyMeta
     );
 }
 
-/// Every labeled step of `scope`, read page by page and decoded.
-pub(super) async fn read_samples(
-    service: &Service,
-    run: &RunHandle,
-    scope: Scope,
-) -> anyhow::Result<Vec<Sample>> {
-    let (dim, space) = (run.spec.observation_dim as usize, &run.spec.action_space);
-    let mut samples = Vec::new();
-    let mut through = 0;
-    loop {
-        let page = service
-            .store
-            .labeled_steps_after(run.key, scope, through, PAGE)
-            .await?;
-        let Some(last) = page.last() else { break };
-        through = last.id;
-        for row in &page {
-            samples.push(row.decode(dim, space)?);
-        }
-    }
-    Ok(samples)
-}
-
 /// The data iteration `state.iteration`'s fit reads.
 pub(super) fn fit_scope(spec: &RunSpec, state: RunState) -> Scope {
     if spec.algorithm.fits_on_own_iteration() {
@@ -302,7 +279,7 @@ async fn fit_members(
             })
         }
         (Learner::Refit, _) => {
-            super::linear::LinearFit {
+            let (members, dataset_size) = super::linear::LinearFit {
                 service,
                 run,
                 feature_map,
@@ -310,7 +287,12 @@ async fn fit_members(
                 state,
             }
             .fit()
-            .await
+            .await?;
+            Ok(Fitted {
+                members,
+                dataset_size,
+                learner: None,
+            })
         }
         _ => anyhow::bail!("the learner state does not match the run's learner"),
     }

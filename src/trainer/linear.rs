@@ -17,8 +17,7 @@ use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::fit::{read_samples, Fitted};
-use super::PAGE;
+use super::pages::{fold_pages, read_samples};
 use crate::domain::{Action, LearnerSpec, LogisticConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
@@ -54,8 +53,8 @@ pub(super) struct LinearFit<'a> {
 }
 
 impl LinearFit<'_> {
-    /// Linear members refit on the fit's data, member k on its bootstrap resample.
-    pub(super) async fn fit(&self) -> anyhow::Result<Fitted> {
+    /// Linear members refit on the fit's data, member k on its bootstrap resample, and |D|.
+    pub(super) async fn fit(&self) -> anyhow::Result<(Vec<Part>, u64)> {
         let spec = &self.run.spec;
         let n = self
             .service
@@ -71,11 +70,7 @@ impl LinearFit<'_> {
             }
             _ => self.in_memory().await?,
         };
-        Ok(Fitted {
-            members,
-            dataset_size: n,
-            learner: None,
-        })
+        Ok((members, n))
     }
 
     /// The previous version's member k, the warm start of member k where it has one.
@@ -111,20 +106,26 @@ impl LinearFit<'_> {
         let k = spec.ensemble_size() as usize;
         let members = vec![RidgeStats::new(map.dim(), spec.action_space.outputs()); k];
         let fold_map = map.clone();
-        let members = fold_pages(self, members, move |members, rows| {
-            let mut phi = vec![0.0; fold_map.dim()];
-            for row in rows {
-                let sample = row.decode(fold_map.input_dim(), &spec.action_space)?;
-                fold_map.apply_into(&sample.observation, &mut phi);
-                let target = continuous_target(&sample.label, sample.id)?;
-                let key = step_key(&sample.observation);
-                for (member, stats) in members.iter_mut().enumerate() {
-                    let w = bootstrap_weight(spec.seed, member, k, key);
-                    stats.add_weighted(&phi, &target, w);
+        let members = fold_pages(
+            self.service,
+            self.run,
+            self.scope,
+            members,
+            move |members, rows| {
+                let mut phi = vec![0.0; fold_map.dim()];
+                for row in rows {
+                    let sample = row.decode(fold_map.input_dim(), &spec.action_space)?;
+                    fold_map.apply_into(&sample.observation, &mut phi);
+                    let target = continuous_target(&sample.label, sample.id)?;
+                    let key = step_key(&sample.observation);
+                    for (member, stats) in members.iter_mut().enumerate() {
+                        let w = bootstrap_weight(spec.seed, member, k, key);
+                        stats.add_weighted(&phi, &target, w);
+                    }
                 }
-            }
-            Ok(())
-        })
+                Ok(())
+            },
+        )
         .await?;
         let solved = self
             .service
@@ -207,9 +208,13 @@ impl LinearFit<'_> {
             pass.page = 0;
             let (spec, map, iteration) =
                 (spec.clone(), self.feature_map.clone(), self.state.iteration);
-            pass = fold_pages(self, pass, move |pass, rows| {
-                pass.train_page(rows, &spec, &map, iteration)
-            })
+            pass = fold_pages(
+                self.service,
+                self.run,
+                self.scope,
+                pass,
+                move |pass, rows| pass.train_page(rows, &spec, &map, iteration),
+            )
             .await?;
         }
         pass.members
@@ -222,19 +227,25 @@ impl LinearFit<'_> {
     async fn class_counts(&self) -> anyhow::Result<Vec<u64>> {
         let space = self.run.spec.action_space.clone();
         let counts = vec![0u64; space.outputs()];
-        fold_pages(self, counts, move |counts, rows| {
-            for row in rows {
-                let label = crate::store::codec::decode_action(&row.expert_label, &space)
-                    .with_context(|| format!("step {} has a malformed label", row.id))?;
-                let Action::Discrete(label) = label else {
-                    anyhow::bail!("step {} has a continuous label in a discrete run", row.id);
-                };
-                *counts.get_mut(label as usize).with_context(|| {
-                    format!("step {} has label {label} out of range", row.id)
-                })? += 1;
-            }
-            Ok(())
-        })
+        fold_pages(
+            self.service,
+            self.run,
+            self.scope,
+            counts,
+            move |counts, rows| {
+                for row in rows {
+                    let label = crate::store::codec::decode_action(&row.expert_label, &space)
+                        .with_context(|| format!("step {} has a malformed label", row.id))?;
+                    let Action::Discrete(label) = label else {
+                        anyhow::bail!("step {} has a continuous label in a discrete run", row.id);
+                    };
+                    *counts.get_mut(label as usize).with_context(|| {
+                        format!("step {} has label {label} out of range", row.id)
+                    })? += 1;
+                }
+                Ok(())
+            },
+        )
         .await
     }
 }
@@ -318,31 +329,4 @@ fn page_features(map: &FeatureMap, samples: &[Sample]) -> Vec<f64> {
         }
     });
     phis
-}
-
-/// Feeds the labeled rows of the fit's scope to `fold`, one page of [`PAGE`] rows at a time in
-/// id order, off the async threads, reading the next page while the current one is folded.
-/// The state moves into each blocking task and back.
-async fn fold_pages<S, F>(fit: &LinearFit<'_>, mut state: S, fold: F) -> anyhow::Result<S>
-where
-    S: Send + 'static,
-    F: Fn(&mut S, &[LabeledRow]) -> anyhow::Result<()> + Send + Sync + 'static,
-{
-    let store = &fit.service.store;
-    let (run_key, scope) = (fit.run.key, fit.scope);
-    let fold = Arc::new(fold);
-    let mut rows = store.labeled_steps_after(run_key, scope, 0, PAGE).await?;
-    while let Some(last) = rows.last() {
-        let after = last.id;
-        let task_fold = Arc::clone(&fold);
-        let task = fit.service.compute(&fit.run.id, Work::Fit, move || {
-            task_fold(&mut state, &rows)?;
-            Ok(state)
-        });
-        let (folded, next) =
-            tokio::join!(task, store.labeled_steps_after(run_key, scope, after, PAGE));
-        state = folded?;
-        rows = next?;
-    }
-    Ok(state)
 }

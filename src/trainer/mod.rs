@@ -43,6 +43,7 @@ mod irl;
 mod learner;
 mod linear;
 mod neural;
+mod pages;
 
 use std::sync::Arc;
 use std::time::Duration;
