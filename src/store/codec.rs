@@ -1,5 +1,6 @@
 //! How observations and actions are packed into SQLite BLOBs: little-endian f32 values, or for
-//! a discrete action a single little-endian u32. The run's action space says which.
+//! a discrete action a single little-endian u32. The run's action space says which. The
+//! numbers of a random Fourier map (`feature_maps`) are little-endian f64 values.
 
 use anyhow::Context;
 
@@ -23,6 +24,27 @@ pub fn decode_f32s(bytes: &[u8]) -> Option<Vec<f32>> {
         bytes
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+    )
+}
+
+pub fn encode_f64s(values: &[f64]) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(values.len() * 8);
+    for v in values {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    bytes
+}
+
+/// Reads back [`encode_f64s`]; `None` when the length is not a multiple of 8.
+pub fn decode_f64s(bytes: &[u8]) -> Option<Vec<f64>> {
+    if bytes.len() % 8 != 0 {
+        return None;
+    }
+    Some(
+        bytes
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("chunks of exactly 8 bytes")))
             .collect(),
     )
 }

@@ -16,6 +16,7 @@
 //! | `sessions.rs` | worker sessions and their cursors |
 //! | `steps.rs` | the batch commit of steps ([`Store::append_batch`]) and the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
+//! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
 //! | `queue.rs` | the labeling queue: leases, label submissions, the trainer's read of new labels |
 //! | `datasets.rs` | uploaded datasets and discriminator (learned reward) versions |
 //! | `codec.rs` | the byte encodings of observations and actions |
@@ -24,6 +25,7 @@
 pub mod codec;
 pub mod datasets;
 mod error;
+mod policy_bytes;
 pub mod queue;
 mod runs;
 mod sessions;

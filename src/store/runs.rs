@@ -4,6 +4,7 @@
 
 use sqlx::Row;
 
+use super::versions::{insert_version, VersionRow};
 use super::{Store, StoreError};
 use crate::domain::{RunSpec, RunStatus};
 use crate::learn::model::Policy;
@@ -48,8 +49,6 @@ impl Store {
     ) -> Result<RunRow, StoreError> {
         let spec_json =
             serde_json::to_string(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
-        let policy_json = serde_json::to_string(initial_policy)
-            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
         let mut tx = self.writer.begin().await?;
         let key: i64 = sqlx::query_scalar(
             "INSERT INTO runs (id, name, spec, created_at_ms) VALUES (?, ?, ?, ?) RETURNING key",
@@ -60,15 +59,20 @@ impl Store {
         .bind(created_at_ms)
         .fetch_one(&mut *tx)
         .await?;
-        sqlx::query(
-            "INSERT INTO policies (run_key, version, created_at_ms, trained_after_iteration, beta, dataset_size, fit_seconds, policy)
-             VALUES (?, 1, ?, 0, ?, 0, 0, ?)",
+        insert_version(
+            &mut tx,
+            VersionRow {
+                run_key: key,
+                version: 1,
+                created_at_ms,
+                trained_after_iteration: 0,
+                beta: spec.beta(1),
+                dataset_size: 0,
+                fit_seconds: 0.0,
+                policy: initial_policy,
+                evaluation: None,
+            },
         )
-        .bind(key)
-        .bind(created_at_ms)
-        .bind(spec.beta(1))
-        .bind(policy_json)
-        .execute(&mut *tx)
         .await?;
         tx.commit().await?;
         Ok(RunRow {

@@ -25,6 +25,7 @@ mod process;
 mod rewards;
 mod rollouts;
 mod scale;
+mod stored_policies;
 mod web;
 mod webhook;
 mod webhook_https;

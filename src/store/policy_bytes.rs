@@ -1,0 +1,652 @@
+//! The stored form of a policy version: a compact little-endian binary encoding, whose random
+//! Fourier maps are kept once per run in the `feature_maps` table (`versions.rs`) and named by
+//! key from every version and part that uses them. A run with D = 512 features on 32 inputs
+//! stores its 128 KiB Ω once, not once per version and ensemble member.
+//!
+//! Why a form of our own and not the protobuf encoding of the wire's `Policy` (`types.proto`):
+//!
+//! - the wire message spells out every part's feature map, so a five-member ensemble carries
+//!   Ω five times, and a single linear policy carries its weights twice (in `parts` and in the
+//!   top-level fields clients evaluate); the stored form has to name a shared Ω instead, and
+//!   the wire has no field for that;
+//! - the generated types and prost live above the store (`proto`, see `docs/ARCHITECTURE.md`),
+//!   and the trainer publishes versions without any transport.
+//!
+//! The bytes hold exactly what the learners' types hold, so a version reads back equal (`==`)
+//! to what was published: f64 weights as f64, the networks' f32 weights as f32. Reading runs the
+//! same checks as building (`Policy::new`, `LinearPolicy::new`, `Dense::from_row_major`, …) and
+//! checks every count against the bytes left before allocating, so damaged bytes come back as
+//! an error, never as a panic or an inconsistent policy.
+//!
+//! Layout (integers and floats little-endian; `[T]` is a u32 count followed by that many T):
+//!
+//! ```text
+//! policy    = format: u8 (= 1) · maps: [i64] · space · structure · noise · parts: [part]
+//! space     = 0 · low: [f32] · high: [f32]                  continuous
+//!           | 1 · n: u32                                    discrete
+//! structure = 0 (single) | 1 (ensemble) | 2 · weights: [f64] (mixture)
+//!           | 3 · steps_per_part: u32 (per timestep)
+//! noise     = 0 (none) | 1 · covariance: [f64] (Gaussian) | 2 · probability: f64 (random action)
+//! part      = 0 · linear | 1 · mlp | 2 · cnn | 3 · beta
+//! linear    = input_dim: u32 · map: u32 · rows: u32 · cols: u32 · rows × cols f64, column-major
+//!             (map 0: the identity; map j ≥ 1: the random Fourier map keyed maps[j − 1])
+//! mlp       = layers: [dense] · input_mean: [f32] · input_scale: [f32]
+//! cnn       = height · width · extra · channels ×2 · kernels ×2 · strides ×2 · dense: u32
+//!             · conv ×2 · hidden · output: dense · extra_mean: [f32] · extra_scale: [f32]
+//! beta      = mlp · low: [f32] · high: [f32]
+//! dense     = outputs: u32 · inputs: u32 · weights: [f32], row-major · bias: [f32]
+//! ```
+
+use nalgebra::DMatrix;
+use sha2::{Digest, Sha256};
+
+use crate::domain::{ActionSpace, FeatureMapSpec};
+use crate::learn::beta::BetaPolicy;
+use crate::learn::cnn::{Cnn, CnnConfig};
+use crate::learn::mlp::{Dense, Mlp};
+use crate::learn::model::{ExpertNoise, Part, Policy, Structure};
+use crate::learn::{FeatureMap, LinearPolicy};
+
+/// The first byte of every stored policy; a later layout takes the next number.
+const FORMAT: u8 = 1;
+
+/// The distinct random Fourier maps of a policy's linear parts, in order of first use: the
+/// maps `feature_maps` must hold before [`encode`] can name them.
+pub fn shared_maps(policy: &Policy) -> Vec<&FeatureMap> {
+    let mut maps: Vec<&FeatureMap> = Vec::new();
+    for part in &policy.parts {
+        if let Part::Linear(p) = part {
+            let map = &p.feature_map;
+            if map.random_fourier_parts().is_some() && !maps.contains(&map) {
+                maps.push(map);
+            }
+        }
+    }
+    maps
+}
+
+/// SHA-256 of a random Fourier map's numbers (n, s, Ω, b), with Ω and b given as their
+/// little-endian bytes: the same map gets the same digest, so a run stores it once.
+pub fn map_digest(input_dim: usize, scale: f64, omega: &[u8], phase: &[u8]) -> Vec<u8> {
+    let mut hash = Sha256::new();
+    hash.update((input_dim as u64).to_le_bytes());
+    hash.update(scale.to_le_bytes());
+    hash.update((omega.len() as u64).to_le_bytes());
+    hash.update(omega);
+    hash.update(phase);
+    hash.finalize().to_vec()
+}
+
+/// The bytes of `policy`; `keys[j]` is the stored key of `shared_maps(policy)[j]`.
+pub fn encode(policy: &Policy, keys: &[i64]) -> Vec<u8> {
+    let maps = shared_maps(policy);
+    debug_assert_eq!(maps.len(), keys.len(), "one key per shared map");
+    let mut out = Writer::default();
+    out.u8(FORMAT);
+    out.len(keys.len());
+    for &key in keys {
+        out.bytes(&key.to_le_bytes());
+    }
+    write_space(&mut out, &policy.action_space);
+    write_structure(&mut out, &policy.structure);
+    match &policy.expert_noise {
+        None => out.u8(0),
+        Some(ExpertNoise::Gaussian { covariance }) => {
+            out.u8(1);
+            out.f64s(covariance);
+        }
+        Some(ExpertNoise::RandomAction { probability }) => {
+            out.u8(2);
+            out.bytes(&probability.to_le_bytes());
+        }
+    }
+    out.len(policy.parts.len());
+    for part in &policy.parts {
+        write_part(&mut out, part, &maps);
+    }
+    out.0
+}
+
+/// The keys of the feature maps that stored `bytes` name, in the order [`decode`] wants the
+/// maps.
+pub fn map_keys(bytes: &[u8]) -> Result<Vec<i64>, String> {
+    let mut input = Reader { bytes };
+    read_keys(&mut input)
+}
+
+/// Reads back [`encode`]; `maps[j]` is the map keyed by `map_keys(bytes)[j]`.
+pub fn decode(bytes: &[u8], maps: &[FeatureMap]) -> Result<Policy, String> {
+    let mut input = Reader { bytes };
+    let keys = read_keys(&mut input)?;
+    if keys.len() != maps.len() {
+        return Err(format!(
+            "names {} feature maps, {} given",
+            keys.len(),
+            maps.len()
+        ));
+    }
+    let space = read_space(&mut input)?;
+    let structure = read_structure(&mut input)?;
+    let expert_noise = match input.u8()? {
+        0 => None,
+        1 => Some(ExpertNoise::Gaussian {
+            covariance: input.f64s()?,
+        }),
+        2 => Some(ExpertNoise::RandomAction {
+            probability: input.f64()?,
+        }),
+        tag => return Err(format!("unknown expert noise {tag}")),
+    };
+    let count = input.count(1)?;
+    let mut parts = Vec::with_capacity(count);
+    for j in 0..count {
+        let part = read_part(&mut input, &space, maps).map_err(|e| format!("part {j}: {e}"))?;
+        parts.push(part);
+    }
+    input.finish()?;
+    Policy::new(structure, parts, space, expert_noise).map_err(|e| e.to_string())
+}
+
+fn write_space(out: &mut Writer, space: &ActionSpace) {
+    match space {
+        ActionSpace::Continuous { low, high } => {
+            out.u8(0);
+            out.f32s(low);
+            out.f32s(high);
+        }
+        ActionSpace::Discrete { n } => {
+            out.u8(1);
+            out.u32(*n);
+        }
+    }
+}
+
+fn write_structure(out: &mut Writer, structure: &Structure) {
+    match structure {
+        Structure::Single => out.u8(0),
+        Structure::Ensemble => out.u8(1),
+        Structure::Mixture { weights } => {
+            out.u8(2);
+            out.f64s(weights);
+        }
+        Structure::PerTimestep { steps_per_part } => {
+            out.u8(3);
+            out.u32(*steps_per_part);
+        }
+    }
+}
+
+fn write_part(out: &mut Writer, part: &Part, maps: &[&FeatureMap]) {
+    match part {
+        Part::Linear(p) => {
+            out.u8(0);
+            out.len(p.feature_map.input_dim());
+            // The identity is 0; a random Fourier map is always among the shared maps.
+            let map = maps
+                .iter()
+                .position(|m| **m == p.feature_map)
+                .map_or(0, |j| j + 1);
+            out.len(map);
+            out.len(p.weights.nrows());
+            out.len(p.weights.ncols());
+            for w in p.weights.as_slice() {
+                out.bytes(&w.to_le_bytes());
+            }
+        }
+        Part::Mlp(m) => {
+            out.u8(1);
+            write_mlp(out, m);
+        }
+        Part::Cnn(c) => {
+            out.u8(2);
+            let config = c.config();
+            for value in [config.height, config.width, config.extra]
+                .into_iter()
+                .chain(config.channels)
+                .chain(config.kernels)
+                .chain(config.strides)
+                .chain([config.dense])
+            {
+                out.len(value);
+            }
+            for layer in c.conv_layers() {
+                write_dense(out, layer);
+            }
+            write_dense(out, c.hidden_layer());
+            write_dense(out, c.output_layer());
+            out.f32s(c.extra_mean());
+            out.f32s(c.extra_scale());
+        }
+        Part::Beta(b) => {
+            out.u8(3);
+            write_mlp(out, b.network());
+            out.f32s(b.low());
+            out.f32s(b.high());
+        }
+    }
+}
+
+fn write_mlp(out: &mut Writer, mlp: &Mlp) {
+    out.len(mlp.layers().len());
+    for layer in mlp.layers() {
+        write_dense(out, layer);
+    }
+    out.f32s(mlp.input_mean());
+    out.f32s(mlp.input_scale());
+}
+
+fn write_dense(out: &mut Writer, layer: &Dense) {
+    out.len(layer.outputs());
+    out.len(layer.inputs());
+    out.f32s(&layer.weights_row_major());
+    out.f32s(layer.bias().as_slice());
+}
+
+fn read_keys(input: &mut Reader) -> Result<Vec<i64>, String> {
+    match input.u8()? {
+        FORMAT => {}
+        other => return Err(format!("unknown policy format {other}")),
+    }
+    let count = input.count(8)?;
+    (0..count).map(|_| input.i64()).collect()
+}
+
+fn read_space(input: &mut Reader) -> Result<ActionSpace, String> {
+    match input.u8()? {
+        0 => Ok(ActionSpace::Continuous {
+            low: input.f32s()?,
+            high: input.f32s()?,
+        }),
+        1 => Ok(ActionSpace::Discrete { n: input.u32()? }),
+        tag => Err(format!("unknown action space {tag}")),
+    }
+}
+
+fn read_structure(input: &mut Reader) -> Result<Structure, String> {
+    match input.u8()? {
+        0 => Ok(Structure::Single),
+        1 => Ok(Structure::Ensemble),
+        2 => Ok(Structure::Mixture {
+            weights: input.f64s()?,
+        }),
+        3 => Ok(Structure::PerTimestep {
+            steps_per_part: input.u32()?,
+        }),
+        tag => Err(format!("unknown structure {tag}")),
+    }
+}
+
+fn read_part(input: &mut Reader, space: &ActionSpace, maps: &[FeatureMap]) -> Result<Part, String> {
+    match input.u8()? {
+        0 => read_linear(input, space, maps).map(Part::Linear),
+        1 => read_mlp(input).map(Part::Mlp),
+        2 => read_cnn(input).map(|c| Part::Cnn(Box::new(c))),
+        3 => {
+            let network = read_mlp(input)?;
+            let low = input.f32s()?;
+            let high = input.f32s()?;
+            BetaPolicy::from_parts(network, low, high)
+                .map(Part::Beta)
+                .map_err(|e| e.to_string())
+        }
+        tag => Err(format!("unknown part kind {tag}")),
+    }
+}
+
+fn read_linear(
+    input: &mut Reader,
+    space: &ActionSpace,
+    maps: &[FeatureMap],
+) -> Result<LinearPolicy, String> {
+    let input_dim = input.usize()?;
+    let feature_map = match input.usize()? {
+        0 => FeatureMap::new(&FeatureMapSpec::Identity, input_dim).map_err(|e| e.to_string())?,
+        j => maps
+            .get(j - 1)
+            .cloned()
+            .ok_or_else(|| format!("names feature map {j} of {}", maps.len()))?,
+    };
+    if feature_map.input_dim() != input_dim {
+        return Err(format!(
+            "reads {input_dim} inputs, its feature map {}",
+            feature_map.input_dim()
+        ));
+    }
+    let rows = input.usize()?;
+    let cols = input.usize()?;
+    let values = rows
+        .checked_mul(cols)
+        .ok_or_else(|| format!("{rows} x {cols} weights overflow"))?;
+    let weights = input.f64s_exact(values)?;
+    LinearPolicy::new(
+        feature_map,
+        DMatrix::from_vec(rows, cols, weights),
+        space.clone(),
+    )
+    .map_err(|e| e.to_string())
+}
+
+fn read_mlp(input: &mut Reader) -> Result<Mlp, String> {
+    // A dense layer takes at least 16 bytes (its four counts).
+    let count = input.count(16)?;
+    let layers = (0..count)
+        .map(|_| read_dense(input))
+        .collect::<Result<Vec<_>, _>>()?;
+    let input_mean = input.f32s()?;
+    let input_scale = input.f32s()?;
+    Mlp::from_layers(layers, input_mean, input_scale).map_err(|e| e.to_string())
+}
+
+fn read_cnn(input: &mut Reader) -> Result<Cnn, String> {
+    let mut numbers = [0usize; 10];
+    for n in &mut numbers {
+        *n = input.usize()?;
+    }
+    let [height, width, extra, c0, c1, k0, k1, s0, s1, dense] = numbers;
+    let config = CnnConfig {
+        height,
+        width,
+        extra,
+        channels: [c0, c1],
+        kernels: [k0, k1],
+        strides: [s0, s1],
+        dense,
+    };
+    let conv = [read_dense(input)?, read_dense(input)?];
+    let hidden = read_dense(input)?;
+    let output = read_dense(input)?;
+    let extra_mean = input.f32s()?;
+    let extra_scale = input.f32s()?;
+    Cnn::from_parts(config, conv, hidden, output, extra_mean, extra_scale)
+        .map_err(|e| e.to_string())
+}
+
+fn read_dense(input: &mut Reader) -> Result<Dense, String> {
+    let outputs = input.usize()?;
+    let inputs = input.usize()?;
+    let weights = input.f32s()?;
+    let bias = input.f32s()?;
+    Dense::from_row_major(outputs, inputs, &weights, &bias).map_err(|e| e.to_string())
+}
+
+/// The bytes being written.
+#[derive(Default)]
+struct Writer(Vec<u8>);
+
+impl Writer {
+    fn bytes(&mut self, bytes: &[u8]) {
+        self.0.extend_from_slice(bytes);
+    }
+
+    fn u8(&mut self, value: u8) {
+        self.0.push(value);
+    }
+
+    fn u32(&mut self, value: u32) {
+        self.bytes(&value.to_le_bytes());
+    }
+
+    /// A count or a dimension, as u32.
+    fn len(&mut self, value: usize) {
+        self.u32(
+            u32::try_from(value)
+                .expect("under 2^32: the learners' size limits keep every count far below"),
+        );
+    }
+
+    fn f32s(&mut self, values: &[f32]) {
+        self.len(values.len());
+        for v in values {
+            self.bytes(&v.to_le_bytes());
+        }
+    }
+
+    fn f64s(&mut self, values: &[f64]) {
+        self.len(values.len());
+        for v in values {
+            self.bytes(&v.to_le_bytes());
+        }
+    }
+}
+
+/// The bytes not read yet.
+struct Reader<'a> {
+    bytes: &'a [u8],
+}
+
+impl<'a> Reader<'a> {
+    fn take<const N: usize>(&mut self) -> Result<[u8; N], String> {
+        let Some((head, rest)) = self.bytes.split_first_chunk::<N>() else {
+            return Err(format!("ends after {} more bytes", self.bytes.len()));
+        };
+        self.bytes = rest;
+        Ok(*head)
+    }
+
+    fn u8(&mut self) -> Result<u8, String> {
+        Ok(u8::from_le_bytes(self.take()?))
+    }
+
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(self.take()?))
+    }
+
+    fn usize(&mut self) -> Result<usize, String> {
+        Ok(self.u32()? as usize)
+    }
+
+    fn i64(&mut self) -> Result<i64, String> {
+        Ok(i64::from_le_bytes(self.take()?))
+    }
+
+    fn f64(&mut self) -> Result<f64, String> {
+        Ok(f64::from_le_bytes(self.take()?))
+    }
+
+    /// A count of items taking at least `width` bytes each, refused when the bytes left cannot
+    /// hold them, so a damaged count never asks for a huge allocation.
+    fn count(&mut self, width: usize) -> Result<usize, String> {
+        let n = self.usize()?;
+        if n.saturating_mul(width) > self.bytes.len() {
+            return Err(format!(
+                "counts {n} items of {width} bytes with {} bytes left",
+                self.bytes.len()
+            ));
+        }
+        Ok(n)
+    }
+
+    fn f32s(&mut self) -> Result<Vec<f32>, String> {
+        let n = self.count(4)?;
+        (0..n)
+            .map(|_| Ok(f32::from_le_bytes(self.take()?)))
+            .collect()
+    }
+
+    fn f64s(&mut self) -> Result<Vec<f64>, String> {
+        let n = self.count(8)?;
+        self.f64s_exact(n)
+    }
+
+    /// `n` f64 values with no count in front.
+    fn f64s_exact(&mut self, n: usize) -> Result<Vec<f64>, String> {
+        if n.saturating_mul(8) > self.bytes.len() {
+            return Err(format!(
+                "wants {n} f64 values with {} bytes left",
+                self.bytes.len()
+            ));
+        }
+        (0..n).map(|_| self.f64()).collect()
+    }
+
+    fn finish(self) -> Result<(), String> {
+        match self.bytes.len() {
+            0 => Ok(()),
+            extra => Err(format!("{extra} bytes after the policy")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rff(features: usize, input_dim: usize, seed: u64) -> FeatureMap {
+        let spec = FeatureMapSpec::RandomFourier {
+            features,
+            bandwidth: 0.7,
+            seed,
+        };
+        FeatureMap::new(&spec, input_dim).expect("a valid map")
+    }
+
+    /// A linear part on `map` with weights that differ in every entry.
+    fn linear(map: &FeatureMap, space: &ActionSpace, salt: f64) -> Part {
+        let weights = DMatrix::from_fn(space.outputs(), map.dim(), |r, c| {
+            ((r * 31 + c * 7) as f64 * 0.37 + salt).sin()
+        });
+        Part::Linear(LinearPolicy::new(map.clone(), weights, space.clone()).expect("valid"))
+    }
+
+    fn round_trip(policy: &Policy) -> Vec<u8> {
+        let maps: Vec<FeatureMap> = shared_maps(policy).into_iter().cloned().collect();
+        let keys: Vec<i64> = (0..maps.len() as i64).map(|j| 40 + 3 * j).collect();
+        let bytes = encode(policy, &keys);
+        assert_eq!(map_keys(&bytes).expect("the keys"), keys);
+        assert_eq!(&decode(&bytes, &maps).expect("reads back"), policy);
+        bytes
+    }
+
+    fn boxed(k: usize) -> ActionSpace {
+        ActionSpace::Continuous {
+            low: vec![-1.5; k],
+            high: vec![2.0; k],
+        }
+    }
+
+    fn policies() -> Vec<Policy> {
+        let discrete = ActionSpace::Discrete { n: 3 };
+        let identity = FeatureMap::new(&FeatureMapSpec::Identity, 4).expect("valid");
+        let (a, b) = (rff(16, 4, 1), rff(8, 4, 2));
+        let mut mlp = Mlp::new(4, &[5, 3], 2, 9).expect("valid");
+        mlp.set_normalisation(vec![0.5, -1.0, 0.0, 2.0], vec![1.0, 0.25, 3.0, 0.5])
+            .expect("valid");
+        let cnn_config = CnnConfig {
+            height: 9,
+            width: 8,
+            extra: 2,
+            channels: [2, 3],
+            kernels: [3, 2],
+            strides: [2, 1],
+            dense: 4,
+        };
+        let cnn = Cnn::new(cnn_config, 3, 5).expect("valid");
+        let beta = BetaPolicy::new(4, 6, vec![-1.5, -1.5], vec![2.0, 2.0], 3).expect("valid");
+        vec![
+            Policy::new(
+                Structure::Single,
+                vec![linear(&identity, &boxed(2), 0.1)],
+                boxed(2),
+                Some(ExpertNoise::Gaussian {
+                    covariance: vec![0.3, 0.1, 0.1, 0.2],
+                }),
+            )
+            .expect("valid"),
+            Policy::new(
+                Structure::Ensemble,
+                (0..3).map(|j| linear(&a, &discrete, j as f64)).collect(),
+                discrete.clone(),
+                Some(ExpertNoise::RandomAction { probability: 0.15 }),
+            )
+            .expect("valid"),
+            Policy::new(
+                Structure::Mixture {
+                    weights: vec![0.2, 0.3, 0.5],
+                },
+                vec![
+                    linear(&a, &discrete, 0.0),
+                    linear(&b, &discrete, 1.0),
+                    linear(&identity, &discrete, 2.0),
+                ],
+                discrete.clone(),
+                None,
+            )
+            .expect("valid"),
+            Policy::new(
+                Structure::PerTimestep { steps_per_part: 4 },
+                vec![Part::Mlp(mlp.clone()), Part::Mlp(mlp)],
+                boxed(2),
+                None,
+            )
+            .expect("valid"),
+            Policy::single(Part::Cnn(Box::new(cnn)), discrete),
+            Policy::single(Part::Beta(beta), boxed(2)),
+        ]
+    }
+
+    #[test]
+    fn every_structure_and_part_kind_reads_back_equal() {
+        let policies = policies();
+        for policy in &policies {
+            round_trip(policy);
+        }
+        // The ensemble names its one map once, the mixture its two distinct maps.
+        assert_eq!(shared_maps(&policies[1]).len(), 1);
+        assert_eq!(shared_maps(&policies[2]).len(), 2);
+        assert_eq!(shared_maps(&policies[0]).len(), 0);
+    }
+
+    #[test]
+    fn a_random_fourier_part_stores_its_weights_and_no_omega() {
+        // Logistic regression on 32 inputs with D = 512: 4 classes × 545 features, five members.
+        let map = rff(512, 32, 7);
+        let space = ActionSpace::Discrete { n: 4 };
+        let members = (0..5).map(|j| linear(&map, &space, j as f64)).collect();
+        let policy = Policy::new(Structure::Ensemble, members, space, None).expect("valid");
+        let bytes = round_trip(&policy);
+        let weights = 5 * 4 * 545 * 8;
+        assert!(
+            bytes.len() >= weights && bytes.len() < weights + 128,
+            "{} bytes for {weights} bytes of weights",
+            bytes.len()
+        );
+        let json = serde_json::to_string(&policy).expect("serializable").len();
+        assert!(
+            json > 20 * bytes.len(),
+            "JSON {json} bytes, binary {}",
+            bytes.len()
+        );
+        // One member alone: its weights, and Ω (stored once per run) no longer in every version.
+        let single = Policy::single(policy.parts[0].clone(), policy.action_space.clone());
+        let bytes = round_trip(&single).len();
+        let json = serde_json::to_string(&single).expect("serializable").len();
+        assert!(bytes < 4 * 545 * 8 + 64, "{bytes} bytes");
+        eprintln!("logistic 4 x 545 on RFF 512 x 32: JSON {json} bytes, binary {bytes} bytes");
+    }
+
+    #[test]
+    fn damaged_bytes_are_an_error_never_a_panic() {
+        for policy in policies() {
+            let maps: Vec<FeatureMap> = shared_maps(&policy).into_iter().cloned().collect();
+            let keys: Vec<i64> = (1..=maps.len() as i64).collect();
+            let bytes = encode(&policy, &keys);
+            for end in 0..bytes.len() {
+                assert!(decode(&bytes[..end], &maps).is_err(), "cut at {end}");
+            }
+            let mut longer = bytes.clone();
+            longer.push(0);
+            assert!(decode(&longer, &maps).is_err(), "a byte after the end");
+            if !maps.is_empty() {
+                assert!(decode(&bytes, &maps[1..]).is_err(), "a map missing");
+            }
+            // Every byte flipped in turn (a sample of positions for the big ones): whatever it
+            // becomes, reading returns.
+            let step = (bytes.len() / 2000).max(1);
+            for at in (0..bytes.len()).step_by(step) {
+                let mut damaged = bytes.clone();
+                damaged[at] ^= 0xA5;
+                let _ = decode(&damaged, &maps);
+            }
+        }
+    }
+}
