@@ -96,10 +96,11 @@ pub struct Store {
 
 /// SQLite's page cache per connection (a negative `cache_size` is KiB). The cache is memory
 /// that fills as the database grows, up to this bound, so it is kept small: the writer's holds
-/// the b-tree pages that inserts touch (32 MiB); each of the 4 readers', which mostly scan D
-/// once per fit and find the file in the operating system's cache, 8 MiB. 64 MiB in all.
-const WRITER_CACHE_KIB: &str = "-32768";
-const READER_CACHE_KIB: &str = "-8192";
+/// the b-tree pages that inserts touch, which are few since steps are appended (16 MiB); each
+/// of the 4 readers', which mostly scan D once per fit and find the file in the operating
+/// system's cache, 2 MiB. 24 MiB in all.
+const WRITER_CACHE_KIB: &str = "-16384";
+const READER_CACHE_KIB: &str = "-2048";
 
 impl Store {
     /// Opens (creating if needed) `data_dir/apprentice.sqlite` and runs the migrations.

@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::learner::{Learner, OnlineState};
+use super::PAGE;
 use crate::algo::assemble::assemble;
 use crate::algo::dagger::best_version;
 use crate::algo::dart::fit_expert_noise;
@@ -19,7 +20,8 @@ use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
 use crate::service::faults::Work;
 use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::decode_action;
-use crate::store::queue::NewLabels;
+use crate::store::queue::{LateLabel, NewLabelsSnapshot};
+use crate::store::LabeledRow;
 use crate::store::{NewVersion, PolicyMeta, Scope};
 
 /// The fitted members, |D| they saw, and the learner state to keep if the version is
@@ -298,36 +300,50 @@ async fn fit_members(
     }
 }
 
-/// Incremental ridge: the new labels folded into each member's statistics, then solved.
+/// Incremental ridge: the new labels folded into each member's statistics, page by page,
+/// then solved.
 async fn fit_ridge_members(
     service: &Service,
     run: &RunHandle,
     feature_map: &FeatureMap,
-    members: Vec<RidgeStats>,
+    mut members: Vec<RidgeStats>,
     lambda: f64,
-    new: NewLabels,
+    mut new: NewLabelsSnapshot,
 ) -> anyhow::Result<Fitted> {
     let spec = &run.spec;
-    let (map, space, seed) = (feature_map.clone(), spec.action_space.clone(), spec.seed);
     let (through_step, through_label, dataset_size) =
         (new.through_step, new.through_label, new.dataset_size);
+    loop {
+        let rows = new.next_steps(PAGE).await?;
+        if rows.is_empty() {
+            break;
+        }
+        let (map, space, seed) = (feature_map.clone(), spec.action_space.clone(), spec.seed);
+        members = service
+            .compute(&run.id, Work::Fit, move || {
+                fold_steps(&mut members, &map, &space, &rows, seed)?;
+                Ok(members)
+            })
+            .await?;
+    }
+    let late = new.late_labels().await?;
+    new.finish().await?;
+    let (map, space, seed) = (feature_map.clone(), spec.action_space.clone(), spec.seed);
     let (members, parts) = service
         .compute(&run.id, Work::Fit, move || {
-            let k = members.len();
-            let mut folded = Vec::with_capacity(k);
-            let mut parts = Vec::with_capacity(k);
-            for (member, stats) in members.into_iter().enumerate() {
-                let weight = |key| bootstrap_weight(seed, member, k, key);
-                let stats = fold_ridge(stats, &map, &space, &new, weight)?;
-                let weights = stats.solve(lambda)?;
-                parts.push(Part::Linear(LinearPolicy::new(
-                    map.clone(),
-                    weights,
-                    space.clone(),
-                )?));
-                folded.push(stats);
-            }
-            Ok((folded, parts))
+            fold_late(&mut members, &map, &space, &late, seed)?;
+            let parts = members
+                .iter()
+                .map(|stats| {
+                    let weights = stats.solve(lambda)?;
+                    Ok(Part::Linear(LinearPolicy::new(
+                        map.clone(),
+                        weights,
+                        space.clone(),
+                    )?))
+                })
+                .collect::<anyhow::Result<Vec<Part>>>()?;
+            Ok((members, parts))
         })
         .await?;
     Ok(Fitted {
@@ -373,37 +389,57 @@ fn fit_online(
     })
 }
 
-/// Folds new data into ridge statistics: ΦᵀΦ += w φφᵀ, ΦᵀY += w φyᵀ for each newly labeled
-/// step (w its bootstrap weight); for a label that replaces one already folded in, the old
-/// sample is taken out first.
-fn fold_ridge(
-    mut stats: RidgeStats,
+/// Folds newly labeled steps into each member's ridge statistics: ΦᵀΦ += w φφᵀ, ΦᵀY += w φyᵀ
+/// (w the step's bootstrap weight in that member).
+fn fold_steps(
+    members: &mut [RidgeStats],
     map: &FeatureMap,
     space: &ActionSpace,
-    new: &NewLabels,
-    weight: impl Fn(u64) -> f64,
-) -> anyhow::Result<RidgeStats> {
+    rows: &[LabeledRow],
+    seed: u64,
+) -> anyhow::Result<()> {
+    let k = members.len();
     let mut phi = vec![0.0; map.dim()];
-    for row in &new.steps {
+    for row in rows {
         let sample = row.decode(map.input_dim(), space)?;
         map.apply_into(&sample.observation, &mut phi);
-        stats.add_weighted(
-            &phi,
-            &continuous_target(&sample.label, sample.id)?,
-            weight(step_key(&sample.observation)),
-        );
+        let target = continuous_target(&sample.label, sample.id)?;
+        let key = step_key(&sample.observation);
+        for (member, stats) in members.iter_mut().enumerate() {
+            stats.add_weighted(&phi, &target, bootstrap_weight(seed, member, k, key));
+        }
     }
-    for late in &new.late {
+    Ok(())
+}
+
+/// Folds labels that arrived for steps already folded in: the old sample is taken out first
+/// when the label replaces one.
+fn fold_late(
+    members: &mut [RidgeStats],
+    map: &FeatureMap,
+    space: &ActionSpace,
+    late: &[LateLabel],
+    seed: u64,
+) -> anyhow::Result<()> {
+    let k = members.len();
+    let mut phi = vec![0.0; map.dim()];
+    for late in late {
         let sample = late.decode(map.input_dim(), space)?;
         map.apply_into(&sample.observation, &mut phi);
-        let w = weight(step_key(&sample.observation));
-        if let Some(previous) = &late.previous_label {
-            let previous = decode_action(previous, space).ok_or_else(|| {
+        let key = step_key(&sample.observation);
+        let previous = match &late.previous_label {
+            Some(previous) => Some(decode_action(previous, space).ok_or_else(|| {
                 anyhow::anyhow!("label {} replaces a malformed label", late.label_id)
-            })?;
-            stats.add_weighted(&phi, &continuous_target(&previous, late.step_id)?, -w);
+            })?),
+            None => None,
+        };
+        for (member, stats) in members.iter_mut().enumerate() {
+            let w = bootstrap_weight(seed, member, k, key);
+            if let Some(previous) = &previous {
+                stats.add_weighted(&phi, &continuous_target(previous, late.step_id)?, -w);
+            }
+            stats.add_weighted(&phi, &continuous_target(&sample.label, late.step_id)?, w);
         }
-        stats.add_weighted(&phi, &continuous_target(&sample.label, late.step_id)?, w);
     }
-    Ok(stats)
+    Ok(())
 }
