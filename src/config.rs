@@ -13,7 +13,8 @@ use crate::server::{
     ServeOptions, DEFAULT_HEADER_READ_TIMEOUT, DEFAULT_REQUEST_TIMEOUT, DEFAULT_SHUTDOWN_GRACE,
 };
 use crate::service::auth::Tokens;
-use crate::service::{DEFAULT_MAX_BATCH_STEPS, DEFAULT_MAX_FIT_PANICS};
+use crate::service::compute::MAX_COMPUTE_THREADS;
+use crate::service::{default_compute_threads, DEFAULT_MAX_BATCH_STEPS, DEFAULT_MAX_FIT_PANICS};
 use crate::store::Durability;
 
 pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
@@ -27,7 +28,7 @@ const MAX_TIMEOUT: Duration = Duration::from_secs(3600);
 pub struct ServeArgs {
     /// A TOML file with any of: grpc_addr, http_addr, data_dir, durability, max_batch_steps,
     /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, max_fit_panics,
-    /// tokens. Access tokens
+    /// compute_threads, tokens. Access tokens
     /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin);
     /// without any the server is open.
     #[arg(long, env = "APPRENTICE_CONFIG")]
@@ -66,6 +67,11 @@ pub struct ServeArgs {
     /// retried with backoff until then) [default: 5].
     #[arg(long, env = "APPRENTICE_MAX_FIT_PANICS")]
     pub max_fit_panics: Option<u32>,
+    /// Jobs of CPU-heavy work (fits, evaluations, RL, big Act/Reward/SampleResets calls) run
+    /// at once; background fits take at most one fewer, so requests always find a thread
+    /// [default: the number of cores].
+    #[arg(long, env = "APPRENTICE_COMPUTE_THREADS")]
+    pub compute_threads: Option<usize>,
     /// Access tokens as `role:token` entries separated by commas (roles: worker, labeler,
     /// admin). Only from the environment or the config file, never a flag: other users of the
     /// machine can read command lines.
@@ -86,6 +92,7 @@ pub struct FileConfig {
     pub request_timeout_seconds: Option<u64>,
     pub webhook_ca_file: Option<PathBuf>,
     pub max_fit_panics: Option<u32>,
+    pub compute_threads: Option<usize>,
     /// `["admin:…", "worker:…", "labeler:…"]`
     pub tokens: Option<Vec<String>>,
 }
@@ -141,6 +148,7 @@ impl ServeArgs {
             (1..=1000).contains(&max_fit_panics),
             "max_fit_panics must be in 1..=1000, not {max_fit_panics}"
         );
+        let compute_threads = self.compute_threads(&file)?;
         let tokens_env = self
             .tokens_env
             .clone()
@@ -174,8 +182,23 @@ impl ServeArgs {
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
             webhook_ca_file: self.webhook_ca_file.clone().or(file.webhook_ca_file),
             max_fit_panics,
+            compute_threads,
             faults: Default::default(),
         })
+    }
+
+    /// The compute pool's size: the flag or the environment, else the file, else one thread
+    /// per core.
+    fn compute_threads(&self, file: &FileConfig) -> anyhow::Result<usize> {
+        let threads = self
+            .compute_threads
+            .or(file.compute_threads)
+            .unwrap_or_else(default_compute_threads);
+        anyhow::ensure!(
+            (1..=MAX_COMPUTE_THREADS).contains(&threads),
+            "compute_threads must be in 1..={MAX_COMPUTE_THREADS}, not {threads}"
+        );
+        Ok(threads)
     }
 }
 
@@ -192,7 +215,8 @@ mod tests {
             &path,
             "grpc_addr = \"0.0.0.0:6000\"\nhttp_addr = \"0.0.0.0:6001\"\nmax_batch_steps = 512\n\
              shutdown_grace_seconds = 20\nrequest_timeout_seconds = 90\n\
-             webhook_ca_file = \"/etc/apprentice/expert-ca.pem\"\nmax_fit_panics = 3\n",
+             webhook_ca_file = \"/etc/apprentice/expert-ca.pem\"\nmax_fit_panics = 3\n\
+             compute_threads = 6\n",
         )
         .expect("write config");
         let args = ServeArgs {
@@ -206,6 +230,7 @@ mod tests {
             request_timeout_seconds: None,
             webhook_ca_file: None,
             max_fit_panics: None,
+            compute_threads: None,
             tokens_env: Some("admin:0123456789abcdef".into()),
         };
         let options = args.resolve().expect("resolves");
@@ -218,10 +243,18 @@ mod tests {
         assert_eq!(options.request_timeout, Duration::from_secs(90));
         assert_eq!(options.header_read_timeout, DEFAULT_HEADER_READ_TIMEOUT);
         assert_eq!(options.max_fit_panics, 3);
+        assert_eq!(options.compute_threads, 6);
         assert_eq!(
             options.webhook_ca_file.as_deref(),
             Some(Path::new("/etc/apprentice/expert-ca.pem"))
         );
+
+        let none = ServeArgs {
+            compute_threads: Some(0),
+            ..args.clone()
+        };
+        let err = none.resolve().expect_err("a pool needs a thread");
+        assert!(format!("{err:#}").contains("compute_threads"), "{err:#}");
 
         std::fs::write(&path, "grpc_adr = \"0.0.0.0:6000\"\n").expect("write config");
         let err = args.resolve().expect_err("a typo is an error");

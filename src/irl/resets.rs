@@ -2,7 +2,8 @@
 //! states μ, FILTER to the expert's states ρ_E, GUITAR to the mixture ρ_mix of expert and
 //! offline states. Clients whose simulator can be set to a state draw resets with
 //! `SampleResets`; for one that cannot, the BC roll-in substitute clones the distribution and
-//! rolls the clone in from a start state.
+//! rolls the clone in from a start state. The server holds the states it draws from in
+//! [`Reservoir`]s, so that datasets of any size take bounded memory.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -80,15 +81,9 @@ pub fn simulator_starts(env: &mut dyn Env, n: u32, seed: u64) -> Vec<ResetState>
         .collect()
 }
 
-/// `n` start states drawn uniformly from the `t = 0` transitions of the data, for runs with
-/// no built-in simulator; `None` when there are none.
-pub fn data_starts(
-    expert: &[Transition],
-    offline: &[Transition],
-    n: u32,
-    seed: u64,
-) -> Option<Vec<ResetState>> {
-    let starts: Vec<&Transition> = expert.iter().chain(offline).filter(|t| t.t == 0).collect();
+/// `n` start states drawn uniformly from `starts`, the `t = 0` transitions of the data, for
+/// runs with no built-in simulator; `None` when there are none.
+pub fn data_starts(starts: &[Transition], n: u32, seed: u64) -> Option<Vec<ResetState>> {
     if starts.is_empty() {
         return None;
     }
@@ -96,12 +91,59 @@ pub fn data_starts(
     Some(
         (0..n)
             .map(|_| {
-                let mut state = ResetState::of(starts[rng.random_range(0..starts.len())], None);
+                let mut state = ResetState::of(&starts[rng.random_range(0..starts.len())], None);
                 state.t = 0;
                 state
             })
             .collect(),
     )
+}
+
+/// A uniform random sample of at most `capacity` items of a stream seen once, in bounded
+/// memory (Vitter's algorithm R): the first `capacity` items are kept; item i > capacity
+/// (counting from 1) replaces a uniformly chosen kept one with probability capacity / i, so
+/// after n items each of them is kept with probability capacity / n. Seeded: the same stream
+/// gives the same sample. A stream no longer than `capacity` is kept whole, in its order.
+#[derive(Debug, Clone)]
+pub struct Reservoir<T> {
+    items: Vec<T>,
+    capacity: usize,
+    seen: u64,
+    rng: ChaCha8Rng,
+}
+
+impl<T> Reservoir<T> {
+    pub fn new(capacity: usize, seed: u64) -> Self {
+        Reservoir {
+            items: Vec::new(),
+            capacity: capacity.max(1),
+            seen: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// Shows the sample the stream's next item.
+    pub fn offer(&mut self, item: T) {
+        self.seen += 1;
+        if self.items.len() < self.capacity {
+            self.items.push(item);
+            return;
+        }
+        let slot = self.rng.random_range(0..self.seen);
+        if let Some(kept) = self.items.get_mut(slot as usize) {
+            *kept = item;
+        }
+    }
+
+    /// How many items the stream had.
+    pub fn seen(&self) -> u64 {
+        self.seen
+    }
+
+    /// The sample.
+    pub fn into_items(self) -> Vec<T> {
+        self.items
+    }
 }
 
 /// Sample weights that make behaviour cloning on the pooled `expert ++ offline` transitions
@@ -151,4 +193,52 @@ pub fn roll_in(env: &mut dyn Env, policy: &Policy, n: u32, seed: u64) -> Vec<Res
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_reservoir_keeps_a_short_stream_whole_and_in_order() {
+        let mut reservoir = Reservoir::new(10, 1);
+        (0..7).for_each(|i| reservoir.offer(i));
+        assert_eq!(reservoir.seen(), 7);
+        assert_eq!(reservoir.into_items(), (0..7).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn a_reservoir_holds_its_capacity_and_samples_the_whole_stream_evenly() {
+        // 100 streams of 10,000 items into 1,000 slots: every item is kept with probability
+        // 1/10, so each tenth of the stream fills about 100 of the slots.
+        let mut per_tenth = [0u32; 10];
+        for seed in 0..100 {
+            let mut reservoir = Reservoir::new(1000, seed);
+            (0..10_000u32).for_each(|i| reservoir.offer(i));
+            let items = reservoir.into_items();
+            assert_eq!(items.len(), 1000);
+            let mut distinct = items.clone();
+            distinct.sort_unstable();
+            distinct.dedup();
+            assert_eq!(distinct.len(), 1000, "an item is kept at most once");
+            for i in items {
+                per_tenth[(i / 1000) as usize] += 1;
+            }
+        }
+        // 10,000 expected per tenth, standard deviation about 95.
+        for (tenth, &n) in per_tenth.iter().enumerate() {
+            assert!((9_600..=10_400).contains(&n), "tenth {tenth}: {n}");
+        }
+    }
+
+    #[test]
+    fn a_reservoir_is_seeded() {
+        let sample = |seed| {
+            let mut reservoir = Reservoir::new(50, seed);
+            (0..5_000).for_each(|i| reservoir.offer(i));
+            reservoir.into_items()
+        };
+        assert_eq!(sample(3), sample(3));
+        assert_ne!(sample(3), sample(4));
+    }
 }

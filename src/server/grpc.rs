@@ -16,14 +16,37 @@ use super::panics::spawn_stream;
 use crate::domain::{ApiError, FieldError, RunSpec, RunStatus};
 use crate::proto as pb;
 use crate::service::auth::Permission;
-use crate::service::{BatchReceipt, RunHandle, Service};
+use crate::service::faults::Work;
+use crate::service::{BatchReceipt, PublishedPolicy, RunHandle, RunState, Service};
 
 /// The most states one `Act` call may ask about.
 const MAX_ACT_STATES: usize = 65_536;
 
 /// `Act` calls with at most this many states are evaluated on the calling task: tens of
-/// microseconds of work, less than a hand-off to the blocking pool.
+/// microseconds of work, less than a hand-off to the compute pool.
 const INLINE_ACT_STATES: usize = 8;
+
+/// Policies of at most this many numbers are encoded on the calling task; bigger ones (a
+/// wide ensemble, a network) on the compute pool.
+pub(crate) const INLINE_POLICY_NUMBERS: usize = 16_384;
+
+/// A published policy as its wire message, encoded on the compute pool when it is big.
+pub(crate) async fn encode_policy(
+    service: &Service,
+    run_id: &str,
+    published: Arc<PublishedPolicy>,
+) -> Result<pb::Policy, Status> {
+    if published.policy.numbers() <= INLINE_POLICY_NUMBERS {
+        return Ok(policy_to_proto(run_id, &published));
+    }
+    let id = run_id.to_string();
+    service
+        .compute(run_id, Work::Encoding, move || {
+            Ok(policy_to_proto(&id, &published))
+        })
+        .await
+        .map_err(|e| Status::internal(format!("encoding the policy failed: {e}")))
+}
 
 pub(crate) type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
@@ -235,6 +258,32 @@ async fn commit_batch(service: &Service, batch: pb::StepBatch) -> Result<pb::Bat
     Ok(ack(&receipt))
 }
 
+/// The update `WatchPolicy` sends for the newest version. The version, its β and its weights
+/// all come from one published policy, so an update never pairs one version's number with
+/// another's weights.
+async fn policy_update(
+    service: &Service,
+    run: &RunHandle,
+    state: RunState,
+    request: &pb::WatchPolicyRequest,
+) -> Result<pb::PolicyUpdate, Status> {
+    let published = run.newest_policy();
+    let version = published.meta.version;
+    let policy = if request.include_weights {
+        Some(encode_policy(service, &run.id, published).await?)
+    } else {
+        None
+    };
+    Ok(pb::PolicyUpdate {
+        version,
+        beta: run.spec.beta(version),
+        iteration: version.min(run.spec.iterations),
+        status: status_to_proto(state.status) as i32,
+        policy,
+        best_version: state.best_version,
+    })
+}
+
 #[tonic::async_trait]
 impl pb::policies_server::Policies for Grpc {
     async fn get_policy(
@@ -257,7 +306,7 @@ impl pb::policies_server::Policies for Grpc {
         Ok(Response::new(pb::GetPolicyResponse {
             version: published.meta.version,
             unchanged: false,
-            policy: Some(policy_to_proto(&run.id, &published)),
+            policy: Some(encode_policy(&self.service, &run.id, published).await?),
             best_version: state.best_version,
         }))
     }
@@ -275,26 +324,20 @@ impl pb::policies_server::Policies for Grpc {
         let run = self.service.run(&request.run_id)?;
         let mut changes = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
-        let shutdown = self.service.shutdown.clone();
+        let (service, shutdown) = (self.service.clone(), self.service.shutdown.clone());
         spawn_stream(tx.clone(), async move {
             let mut sent = request.after_version;
             loop {
                 let state = *changes.borrow_and_update();
                 if state.policy_version > sent {
-                    // The version, its β and its weights all come from one published policy,
-                    // so an update never pairs one version's number with another's weights.
-                    let published = run.newest_policy();
-                    let version = published.meta.version;
-                    let update = pb::PolicyUpdate {
-                        version,
-                        beta: run.spec.beta(version),
-                        iteration: version.min(run.spec.iterations),
-                        status: status_to_proto(state.status) as i32,
-                        policy: request
-                            .include_weights
-                            .then(|| policy_to_proto(&run.id, &published)),
-                        best_version: state.best_version,
+                    let update = match policy_update(&service, &run, state, &request).await {
+                        Ok(update) => update,
+                        Err(status) => {
+                            let _ = tx.send(Err(status)).await;
+                            return;
+                        }
                     };
+                    let version = update.version;
                     if tx.send(Ok(update)).await.is_err() {
                         return;
                     }
@@ -369,11 +412,12 @@ impl pb::policies_server::Policies for Grpc {
                 .collect::<Vec<_>>()
         };
         // A few states cost less than the hop to another thread; many states are numeric work
-        // that goes off the async threads serving ingest.
+        // for the compute pool, off the async threads serving ingest.
         let actions = if count <= INLINE_ACT_STATES {
             evaluate()
         } else {
-            tokio::task::spawn_blocking(evaluate)
+            self.service
+                .compute(&run.id, Work::Act, move || Ok(evaluate()))
                 .await
                 .map_err(|e| Status::internal(format!("acting failed: {e}")))?
         };

@@ -38,8 +38,10 @@ use tower_http::timeout::TimeoutLayer;
 use crate::domain::error::clip_quoted;
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
+use crate::server::grpc::INLINE_POLICY_NUMBERS;
 use crate::server::panics::{http_guard, InjectFaultsLayer};
 use crate::service::auth::{Permission, Role};
+use crate::service::faults::Work;
 use crate::service::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::service::Service;
 use crate::store::queue::{QueueStats, RequestRow};
@@ -372,7 +374,18 @@ async fn get_policy(
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
     let run = service.run(&id)?;
     let published = service.policy(&run, query.version).await?;
-    Ok(Json(policy_json(&policy_to_proto(&run.id, &published))))
+    let inline = published.policy.numbers() <= INLINE_POLICY_NUMBERS;
+    let encode = move || serde_json::to_vec(&policy_json(&policy_to_proto(&id, &published)));
+    // A big policy's JSON is built on the compute pool, off the threads serving requests.
+    let body = if inline {
+        encode().map_err(|e| ApiError::Internal(e.into()))?
+    } else {
+        service
+            .compute(&run.id, Work::Encoding, move || Ok(encode()?))
+            .await
+            .map_err(ApiError::Internal)?
+    };
+    Ok(([(header::CONTENT_TYPE, "application/json")], body))
 }
 
 /// The `Policy` message of `types.proto` as JSON: the same row-major weights and concrete

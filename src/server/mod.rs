@@ -27,7 +27,9 @@ use crate::proto as pb;
 use crate::service::auth::Tokens;
 use crate::service::faults::Faults;
 use crate::service::metrics::Metrics;
-use crate::service::{RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS};
+use crate::service::{
+    default_compute_threads, RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS,
+};
 use crate::store::{Durability, Store};
 use over_limit::OverLimitStatus;
 
@@ -101,6 +103,8 @@ pub struct ServeOptions {
     pub webhook_ca_file: Option<PathBuf>,
     /// Panics of a run's fits in a row after which the run is failed.
     pub max_fit_panics: u32,
+    /// Jobs of CPU-heavy work (fits, evaluations, big `Act` calls, …) run at once.
+    pub compute_threads: usize,
     /// A hook that tests inject panics with; none otherwise (no flag or setting sets it).
     #[doc(hidden)]
     pub faults: Faults,
@@ -124,6 +128,7 @@ impl ServeOptions {
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
             webhook_ca_file: None,
             max_fit_panics: DEFAULT_MAX_FIT_PANICS,
+            compute_threads: default_compute_threads(),
             faults: Faults::default(),
         }
     }
@@ -257,6 +262,7 @@ async fn start_core(
         tasks: run_tasks(experts),
         max_fit_panics: options.max_fit_panics,
         faults: options.faults.clone(),
+        compute_threads: options.compute_threads,
     })
     .await
 }

@@ -189,9 +189,10 @@ impl pb::rewards_server::Rewards for Grpc {
                     .map_err(|e| invalid(e.within(&format!("actions[{i}]"))))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let (version, rewards) =
-            self.service
-                .rewards(&run, &request.observations, &actions, request.version)?;
+        let (version, rewards) = self
+            .service
+            .rewards(&run, request.observations, &actions, request.version)
+            .await?;
         Ok(Response::new(pb::RewardResponse { version, rewards }))
     }
 

@@ -10,7 +10,8 @@
 use std::fmt;
 use std::sync::Arc;
 
-/// A piece of a run's background work on the blocking pool.
+/// A piece of CPU-heavy work on the compute pool: a run's background work, or work a client
+/// waits on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Work {
     /// Fitting the learner (or its ensemble, or DART's noise) on D.
@@ -23,6 +24,16 @@ pub enum Work {
     RlPlayer,
     /// The trainer itself, outside any one piece: restoring its state, its schedule.
     Trainer,
+    /// `Act` over many states.
+    Act,
+    /// `Reward` over many states.
+    Reward,
+    /// `SampleResets`: draws, start states, the BC roll-in.
+    Resets,
+    /// The learner's uncertainty about the unlabeled steps of a batch at ingest.
+    Uncertainty,
+    /// A big policy turned into its wire or JSON form.
+    Encoding,
 }
 
 impl Work {
@@ -33,6 +44,11 @@ impl Work {
             Work::RewardPlayer => "reward player",
             Work::RlPlayer => "RL player",
             Work::Trainer => "trainer",
+            Work::Act => "act",
+            Work::Reward => "reward",
+            Work::Resets => "reset sampling",
+            Work::Uncertainty => "uncertainty scoring",
+            Work::Encoding => "policy encoding",
         }
     }
 }

@@ -2,13 +2,18 @@
 //! nothing of it stored; then the run's counters move, the online learner's inbox fills, and
 //! the trainer and the webhook expert are woken. An ack is sent only after the commit.
 
+use super::faults::Work;
 use super::run::{OnlineSample, RunHandle, RunState};
 use super::sessions::Session;
 use super::Service;
 use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
-use crate::learn::model::ActContext;
+use crate::learn::model::{ActContext, Policy};
 use crate::store::AppendOutcome;
+
+/// Batches with at most this many steps to score for the labeling queue are scored on the
+/// calling task; bigger ones on the compute pool.
+const INLINE_SCORED_STEPS: usize = 8;
 
 /// The largest batch accepted by default.
 pub const DEFAULT_MAX_BATCH_STEPS: u32 = 4096;
@@ -135,7 +140,7 @@ impl Service {
             }
             return Err(err.into());
         }
-        let uncertainty = self.uncertainty(run, steps);
+        let uncertainty = self.uncertainty(run, steps).await?;
         // Labels the workers give count against the budget as they arrive; labels from the
         // queue are held to it when they are handed out.
         let label_budget = if run.spec.labeling.labels_arrive_later() {
@@ -160,30 +165,51 @@ impl Service {
 
     /// For unlabeled steps of a discrete run: 1 − (p₁ − p₂), the margin between the current
     /// learner's two likeliest actions, turned into "how unsure": the queue's
-    /// most-uncertain-first order. Empty when nothing would use it.
-    fn uncertainty(&self, run: &RunHandle, steps: &[Step]) -> Vec<Option<f64>> {
-        if run.spec.labeling.order != crate::domain::QueueOrder::MostUncertainFirst
-            || steps.iter().all(|s| s.expert_label.is_some())
-        {
-            return Vec::new();
+    /// most-uncertain-first order. Empty when nothing would use it. A batch of more than a
+    /// few such steps is scored on the compute pool.
+    async fn uncertainty(
+        &self,
+        run: &RunHandle,
+        steps: &[Step],
+    ) -> Result<Vec<Option<f64>>, ApiError> {
+        if run.spec.labeling.order != crate::domain::QueueOrder::MostUncertainFirst {
+            return Ok(Vec::new());
+        }
+        let unlabeled = steps.iter().filter(|s| s.expert_label.is_none()).count();
+        if unlabeled == 0 {
+            return Ok(Vec::new());
         }
         let newest = run.newest_policy();
-        steps
+        if unlabeled <= INLINE_SCORED_STEPS {
+            let wanted = steps.iter().map(|s| {
+                s.expert_label
+                    .is_none()
+                    .then_some((s.t, s.observation.as_slice()))
+            });
+            return Ok(wanted
+                .map(|w| w.and_then(|(t, o)| uncertainty_of(&newest.policy, t, o)))
+                .collect());
+        }
+        // The steps stay with the caller; their observations are copied for the job.
+        let wanted: Vec<Option<(u32, Vec<f32>)>> = steps
             .iter()
-            .map(|step| {
-                if step.expert_label.is_some() {
-                    return None;
-                }
-                let context = ActContext {
-                    t: step.t,
-                    draw: 0.0,
-                };
-                let p = newest.policy.probabilities(&step.observation, context)?;
-                let mut sorted: Vec<f64> = p.iter().copied().collect();
-                sorted.sort_by(|a, b| b.total_cmp(a));
-                Some(1.0 - (sorted[0] - sorted.get(1).copied().unwrap_or(0.0)))
+            .map(|s| {
+                s.expert_label
+                    .is_none()
+                    .then(|| (s.t, s.observation.clone()))
             })
-            .collect()
+            .collect();
+        self.compute(&run.id, Work::Uncertainty, move || {
+            Ok(wanted
+                .iter()
+                .map(|w| {
+                    w.as_ref()
+                        .and_then(|(t, o)| uncertainty_of(&newest.policy, *t, o))
+                })
+                .collect())
+        })
+        .await
+        .map_err(ApiError::Internal)
     }
 
     fn receipt(
@@ -202,4 +228,13 @@ impl Service {
             collecting: run.collecting_in(state),
         }
     }
+}
+
+/// 1 − (p₁ − p₂) for the step at `t` with `observation`: how unsure the policy is between
+/// its two likeliest actions; `None` where it gives no probabilities (continuous actions).
+fn uncertainty_of(policy: &Policy, t: u32, observation: &[f32]) -> Option<f64> {
+    let p = policy.probabilities(observation, ActContext { t, draw: 0.0 })?;
+    let mut sorted: Vec<f64> = p.iter().copied().collect();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    Some(1.0 - (sorted[0] - sorted.get(1).copied().unwrap_or(0.0)))
 }

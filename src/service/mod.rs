@@ -11,7 +11,7 @@
 //! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
 //! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
 //! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
-//! | [`compute`] | the blocking pool the trainer's heavy work runs on; a panic there comes back as an error |
+//! | [`compute`] | the compute pool every CPU-heavy job runs on, bounded, with a lane kept for requests; a panic there comes back as an error |
 //! | [`faults`] | the hook tests inject panics with (no-op unless a test installs one) |
 //! | [`auth`] | bearer tokens and roles |
 //! | [`metrics`] | the Prometheus registry |
@@ -45,7 +45,7 @@ use faults::Faults;
 use metrics::Metrics;
 use supervisor::Supervisor;
 
-pub use compute::Panicked;
+pub use compute::{default_compute_threads, ComputePool, Panicked};
 pub use ingest::{BatchReceipt, DEFAULT_MAX_BATCH_STEPS};
 pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState};
 pub use sessions::Session;
@@ -65,6 +65,8 @@ pub struct ServiceParts {
     pub max_fit_panics: u32,
     /// The hook tests inject faults with; none outside tests.
     pub faults: Faults,
+    /// Jobs the compute pool runs at once.
+    pub compute_threads: usize,
 }
 
 /// Panics of a run's fits in a row after which the run is failed, unless
@@ -86,6 +88,8 @@ pub struct Service {
     pub faults: Faults,
     /// Starts each run's background tasks and tracks them, so shutdown can wait for them.
     pub supervisor: Supervisor,
+    /// The bounded pool CPU-heavy work runs on ([`Service::compute`]).
+    pub pool: ComputePool,
     runs: RwLock<HashMap<String, Arc<RunHandle>>>,
     /// Held while a run is created, so that a look-up by name and the creation it decides on
     /// are one step ([`Service::create_run_if_absent`]).
@@ -106,6 +110,7 @@ impl Service {
             max_fit_panics: parts.max_fit_panics.max(1),
             faults: parts.faults,
             supervisor: Supervisor::new(parts.tasks),
+            pool: ComputePool::new(parts.compute_threads),
             runs: RwLock::new(HashMap::new()),
             creating: tokio::sync::Mutex::new(()),
             sessions: RwLock::new(HashMap::new()),

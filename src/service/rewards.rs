@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use super::faults::Work;
 use super::run::{ResetPools, RunHandle};
 use super::Service;
 use crate::algo::bc::behaviour_cloning;
@@ -11,7 +12,7 @@ use crate::clock::now_ms;
 use crate::domain::dataset::{validate_name, MAX_DATASET_TRANSITIONS};
 use crate::domain::error::clip;
 use crate::domain::{Action, ApiError, DatasetInfo, DatasetKind, FieldError, RunSpec, Transition};
-use crate::irl::resets::{self, ResetDistribution, ResetState};
+use crate::irl::resets::{self, Reservoir, ResetDistribution, ResetState};
 use crate::irl::reward::StepReport;
 use crate::irl::{Discriminator, StoredState};
 use crate::store::datasets::StoredDiscriminator;
@@ -20,6 +21,19 @@ use crate::store::Store;
 /// The most states one `Reward` or `SampleResets` call may ask about.
 pub const MAX_STATES: usize = 65_536;
 pub const MAX_RESETS: u32 = 10_000;
+
+/// `Reward` calls of at most this many states are scored on the calling task; more go to the
+/// compute pool.
+const INLINE_REWARD_STATES: usize = 64;
+
+/// The most transitions each of a run's reset pools holds in memory (its expert states, its
+/// offline states, the start states of both): datasets larger than this are sampled into
+/// the pool, uniformly and seeded. A pool of 32-dimensional observations with no simulator
+/// state then takes some 15 MiB, whatever the datasets' size.
+pub const MAX_POOL_TRANSITIONS: usize = 65_536;
+
+/// Dataset rows read from SQLite per page while a pool is filled.
+const POOL_PAGE: u32 = 4096;
 
 /// A `SampleResets` call.
 #[derive(Debug, Clone)]
@@ -71,33 +85,75 @@ pub async fn load_discriminators(
 }
 
 impl Service {
-    /// The run's expert and offline transitions, read once and kept until a dataset is
-    /// uploaded or deleted.
+    /// The run's reset pools, read from the store once and kept until a dataset is uploaded
+    /// or deleted.
     async fn reset_pools(&self, run: &RunHandle) -> Result<Arc<ResetPools>, ApiError> {
-        if let Some(pools) = run
-            .reset_pools
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
-        {
-            return Ok(pools);
+        let mut cached = run.reset_pools.lock().await;
+        if let Some(pools) = cached.as_ref() {
+            return Ok(pools.clone());
         }
-        let space = &run.spec.action_space;
-        let expert = self
-            .store
-            .dataset_transitions(run.key, DatasetKind::Expert, space)
-            .await?;
-        let offline = self
-            .store
-            .dataset_transitions(run.key, DatasetKind::Offline, space)
-            .await?;
-        let pools = Arc::new(ResetPools { expert, offline });
-        *run.reset_pools.lock().unwrap_or_else(|p| p.into_inner()) = Some(pools.clone());
+        let pools = Arc::new(self.read_reset_pools(run).await?);
+        *cached = Some(pools.clone());
         Ok(pools)
     }
 
-    fn forget_pools(run: &RunHandle) {
-        *run.reset_pools.lock().unwrap_or_else(|p| p.into_inner()) = None;
+    /// Reads the run's datasets page by page into reservoirs of at most
+    /// [`MAX_POOL_TRANSITIONS`] each: the expert transitions, the offline ones, and the start
+    /// states of both. Each reservoir is seeded from the run's seed, so the same datasets give
+    /// the same pools, after a restart too.
+    async fn read_reset_pools(&self, run: &RunHandle) -> Result<ResetPools, ApiError> {
+        // Each reservoir draws from a stream of its own: the run's seed mixed with a tag.
+        let seed = run.spec.seed;
+        let mut starts = Reservoir::new(MAX_POOL_TRANSITIONS, seed ^ 0x5354_4152_5453);
+        let expert = self
+            .read_pool(run, DatasetKind::Expert, seed ^ 0x4558, &mut starts)
+            .await?;
+        let offline = self
+            .read_pool(run, DatasetKind::Offline, seed ^ 0x4f46, &mut starts)
+            .await?;
+        Ok(ResetPools {
+            expert_total: expert.seen(),
+            offline_total: offline.seen(),
+            expert: expert.into_items(),
+            offline: offline.into_items(),
+            starts: starts.into_items(),
+        })
+    }
+
+    /// The run's datasets of `kind` through a reservoir seeded with `seed`, their start
+    /// states offered to `starts` as well.
+    async fn read_pool(
+        &self,
+        run: &RunHandle,
+        kind: DatasetKind,
+        seed: u64,
+        starts: &mut Reservoir<Transition>,
+    ) -> Result<Reservoir<Transition>, ApiError> {
+        let mut pool = Reservoir::new(MAX_POOL_TRANSITIONS, seed);
+        for dataset in self.store.dataset_keys(run.key, kind).await? {
+            let mut after = 0;
+            loop {
+                let page = self
+                    .store
+                    .dataset_page(dataset, &run.spec.action_space, after, POOL_PAGE)
+                    .await?;
+                let Some(&(last, _)) = page.last() else { break };
+                after = last;
+                for (_, transition) in page {
+                    if transition.t == 0 {
+                        starts.offer(transition.clone());
+                    }
+                    pool.offer(transition);
+                }
+            }
+        }
+        Ok(pool)
+    }
+
+    /// Drops the run's reset pools after a dataset changed; a pool being read is dropped as
+    /// soon as it is in.
+    async fn forget_pools(run: &RunHandle) {
+        *run.reset_pools.lock().await = None;
     }
 
     /// Validates and stores a dataset; nothing is stored if any transition is bad.
@@ -133,7 +189,7 @@ impl Service {
             .store
             .create_dataset(run.key, name, kind, &transitions, now_ms())
             .await?;
-        Self::forget_pools(run);
+        Self::forget_pools(run).await;
         tracing::info!(run = %run.id, dataset = name, kind = kind.as_str(), transitions = info.transitions, "stored dataset");
         run.wake.notify_one();
         Ok(info)
@@ -147,24 +203,24 @@ impl Service {
     }
 
     pub async fn delete_dataset(&self, run: &RunHandle, name: &str) -> Result<u64, ApiError> {
-        Self::forget_pools(run);
-        self.store
-            .delete_dataset(run.key, name)
-            .await?
-            .ok_or_else(|| {
-                ApiError::NotFound(format!(
-                    "name: run {} has no dataset {}",
-                    run.id,
-                    clip(name)
-                ))
-            })
+        let deleted = self.store.delete_dataset(run.key, name).await?;
+        // After the delete, so no pool read before it is kept.
+        Self::forget_pools(run).await;
+        deleted.ok_or_else(|| {
+            ApiError::NotFound(format!(
+                "name: run {} has no dataset {}",
+                run.id,
+                clip(name)
+            ))
+        })
     }
 
-    /// Rewards r(s) = w · φ(s) of row-major `observations` under a discriminator version.
-    pub fn rewards(
+    /// Rewards r(s) = w · φ(s) of row-major `observations` under a discriminator version;
+    /// many states are scored on the compute pool.
+    pub async fn rewards(
         &self,
         run: &RunHandle,
-        observations: &[f32],
+        observations: Vec<f32>,
         actions: &[Action],
         version: u32,
     ) -> Result<(u32, Vec<f64>), ApiError> {
@@ -208,14 +264,24 @@ impl Service {
             }
         }
         let discriminator = run.discriminator(version)?;
-        let rewards = observations
-            .chunks_exact(dim)
-            .map(|o| discriminator.reward_of(o))
-            .collect();
-        Ok((discriminator.version, rewards))
+        let version = discriminator.version;
+        let score = move || -> Vec<f64> {
+            observations
+                .chunks_exact(dim)
+                .map(|o| discriminator.reward_of(o))
+                .collect()
+        };
+        let rewards = if count <= INLINE_REWARD_STATES {
+            score()
+        } else {
+            self.compute(&run.id, Work::Reward, move || Ok(score()))
+                .await
+                .map_err(ApiError::Internal)?
+        };
+        Ok((version, rewards))
     }
 
-    /// Draws reset states from one of the run's distributions.
+    /// Draws reset states from one of the run's distributions, on the compute pool.
     pub async fn sample_resets(
         &self,
         run: &RunHandle,
@@ -234,126 +300,44 @@ impl Service {
             }
         }
         let pools = self.reset_pools(run).await?;
-        let (expert, offline) = (pools.expert.as_slice(), pools.offline.as_slice());
-        let pooled_share = if expert.is_empty() && offline.is_empty() {
-            0.0
-        } else {
-            expert.len() as f64 / (expert.len() + offline.len()) as f64
-        };
-        let weight = match request.distribution {
-            ResetDistribution::Expert => 1.0,
-            ResetDistribution::Start => 0.0,
-            ResetDistribution::Mixture => request
-                .expert_weight
-                .or(run.spec.irl.expert_weight)
-                .unwrap_or(pooled_share),
-        };
-        let needs = |pool: &[Transition], what: &str| -> Result<(), ApiError> {
-            if pool.is_empty() {
-                Err(FieldError::new(
-                    "distribution",
-                    format!("the run has no {what} dataset to draw from; upload one first"),
-                )
-                .into())
-            } else {
-                Ok(())
-            }
-        };
-        if request.distribution == ResetDistribution::Start {
-            return self
-                .start_states(run, request, expert, offline)
-                .map(|s| (s, 0.0));
-        }
-        if weight > 0.0 {
-            needs(expert, "expert")?;
-        }
-        if weight < 1.0 {
-            needs(offline, "offline")?;
-        }
-        if request.roll_in {
-            return self
-                .roll_in(run, request, expert, offline, weight)
-                .await
-                .map(|s| (s, weight));
-        }
-        let states = resets::draw_mixture(expert, offline, weight, request.n, request.seed);
-        Ok((states, weight))
-    }
-
-    fn start_states(
-        &self,
-        run: &RunHandle,
-        request: &ResetRequest,
-        expert: &[Transition],
-        offline: &[Transition],
-    ) -> Result<Vec<ResetState>, ApiError> {
-        if let Some(env_spec) = &run.spec.environment {
-            let mut env =
-                crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
-            return Ok(resets::simulator_starts(
-                env.as_mut(),
-                request.n,
-                request.seed,
-            ));
-        }
-        resets::data_starts(expert, offline, request.n, request.seed).ok_or_else(|| {
-            FieldError::new(
-                "distribution",
-                "the run has no built-in environment and no t = 0 transitions to draw start states from",
-            )
-            .into()
-        })
-    }
-
-    /// The BC roll-in substitute: behaviour cloning on the distribution (each pool weighted
-    /// by its share of it), rolled in on the run's built-in simulator.
-    async fn roll_in(
-        &self,
-        run: &RunHandle,
-        request: &ResetRequest,
-        expert: &[Transition],
-        offline: &[Transition],
-        weight: f64,
-    ) -> Result<Vec<ResetState>, ApiError> {
-        let env_spec = run.spec.environment.clone().ok_or_else(|| {
-            FieldError::new("roll_in", "rolling in needs the run's built-in environment")
-        })?;
-        let (pool, weights): (Vec<Transition>, Vec<f64>) = match request.distribution {
-            ResetDistribution::Expert => (expert.to_vec(), vec![1.0; expert.len()]),
-            _ => (
-                expert.iter().chain(offline).cloned().collect(),
-                resets::mixture_weights(expert.len(), offline.len(), weight),
-            ),
-        };
-        let (spec, n, seed) = (run.spec.clone(), request.n, request.seed);
-        tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<ResetState>> {
-            let policy = behaviour_cloning(&spec, &pool, &weights)?;
-            let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
-            Ok(resets::roll_in(env.as_mut(), &policy, n, seed))
+        let (spec, request) = (run.spec.clone(), request.clone());
+        self.compute(&run.id, Work::Resets, move || {
+            Ok(draw_resets(&spec, &pools, &request))
         })
         .await
-        .map_err(|e| ApiError::Internal(e.into()))?
-        .map_err(ApiError::Internal)
+        .map_err(ApiError::Internal)?
     }
-
     /// Stores a new discriminator version and hands it to readers and watchers.
     pub(crate) async fn publish_discriminator(
         &self,
         run: &RunHandle,
         discriminator: Discriminator,
     ) -> anyhow::Result<()> {
+        let (state, report) = (
+            StoredState {
+                reward: discriminator.reward.clone(),
+                mlp: discriminator.mlp.clone(),
+                penalty: discriminator.penalty,
+            },
+            discriminator.report,
+        );
+        // An MLP discriminator's JSON is big enough to write off the async threads.
+        let (state, report) = self
+            .compute(&run.id, Work::RewardPlayer, move || {
+                Ok((
+                    serde_json::to_string(&state)?,
+                    serde_json::to_string(&report)?,
+                ))
+            })
+            .await?;
         self.store
             .save_discriminator(
                 run.key,
                 &StoredDiscriminator {
                     version: discriminator.version,
                     iteration: discriminator.iteration,
-                    state: serde_json::to_string(&StoredState {
-                        reward: discriminator.reward.clone(),
-                        mlp: discriminator.mlp.clone(),
-                        penalty: discriminator.penalty,
-                    })?,
-                    report: serde_json::to_string(&discriminator.report)?,
+                    state,
+                    report,
                     created_at_ms: discriminator.created_at_ms,
                 },
             )
@@ -361,4 +345,107 @@ impl Service {
         run.install_discriminator(discriminator);
         Ok(())
     }
+}
+
+/// The states of a `SampleResets` call drawn from the run's pools, and the expert weight of
+/// the mixture they were drawn with.
+fn draw_resets(
+    spec: &RunSpec,
+    pools: &ResetPools,
+    request: &ResetRequest,
+) -> Result<(Vec<ResetState>, f64), ApiError> {
+    let (expert, offline) = (pools.expert.as_slice(), pools.offline.as_slice());
+    let total = pools.expert_total + pools.offline_total;
+    let pooled_share = if total == 0 {
+        0.0
+    } else {
+        pools.expert_total as f64 / total as f64
+    };
+    let weight = match request.distribution {
+        ResetDistribution::Expert => 1.0,
+        ResetDistribution::Start => 0.0,
+        ResetDistribution::Mixture => request
+            .expert_weight
+            .or(spec.irl.expert_weight)
+            .unwrap_or(pooled_share),
+    };
+    let needs = |pool: &[Transition], what: &str| -> Result<(), ApiError> {
+        if pool.is_empty() {
+            Err(FieldError::new(
+                "distribution",
+                format!("the run has no {what} dataset to draw from; upload one first"),
+            )
+            .into())
+        } else {
+            Ok(())
+        }
+    };
+    if request.distribution == ResetDistribution::Start {
+        return start_states(spec, request, &pools.starts).map(|s| (s, 0.0));
+    }
+    if weight > 0.0 {
+        needs(expert, "expert")?;
+    }
+    if weight < 1.0 {
+        needs(offline, "offline")?;
+    }
+    if request.roll_in {
+        return roll_in(spec, request, expert, offline, weight).map(|s| (s, weight));
+    }
+    let states = resets::draw_mixture(expert, offline, weight, request.n, request.seed);
+    Ok((states, weight))
+}
+
+/// Start states: of the run's built-in simulator, else the data's `t = 0` transitions.
+fn start_states(
+    spec: &RunSpec,
+    request: &ResetRequest,
+    starts: &[Transition],
+) -> Result<Vec<ResetState>, ApiError> {
+    if let Some(env_spec) = &spec.environment {
+        let mut env =
+            crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
+        return Ok(resets::simulator_starts(
+            env.as_mut(),
+            request.n,
+            request.seed,
+        ));
+    }
+    resets::data_starts(starts, request.n, request.seed).ok_or_else(|| {
+        FieldError::new(
+            "distribution",
+            "the run has no built-in environment and no t = 0 transitions to draw start states from",
+        )
+        .into()
+    })
+}
+
+/// The BC roll-in substitute: behaviour cloning on the distribution (each pool weighted by
+/// its share of it), rolled in on the run's built-in simulator.
+fn roll_in(
+    spec: &RunSpec,
+    request: &ResetRequest,
+    expert: &[Transition],
+    offline: &[Transition],
+    weight: f64,
+) -> Result<Vec<ResetState>, ApiError> {
+    let env_spec = spec.environment.as_ref().ok_or_else(|| {
+        FieldError::new("roll_in", "rolling in needs the run's built-in environment")
+    })?;
+    let (pool, weights): (Vec<Transition>, Vec<f64>) = match request.distribution {
+        ResetDistribution::Expert => (expert.to_vec(), vec![1.0; expert.len()]),
+        _ => (
+            expert.iter().chain(offline).cloned().collect(),
+            resets::mixture_weights(expert.len(), offline.len(), weight),
+        ),
+    };
+    let policy = behaviour_cloning(spec, &pool, &weights).map_err(ApiError::Internal)?;
+    let mut env =
+        crate::envs::make(env_spec).map_err(|m| ApiError::Internal(anyhow::anyhow!(m)))?;
+    Ok(resets::roll_in(
+        env.as_mut(),
+        &policy,
+        request.n,
+        request.seed,
+    ))
 }

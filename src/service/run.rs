@@ -62,18 +62,33 @@ pub struct RunHandle {
     /// (time ms, steps committed so far) after each batch of the last minute, for the
     /// ingest rate.
     ingest_log: Mutex<VecDeque<(i64, u64)>>,
-    /// The expert and offline datasets as `SampleResets` draws from them, until one changes.
-    pub(crate) reset_pools: Mutex<Option<Arc<ResetPools>>>,
+    /// The expert and offline datasets as `SampleResets` draws from them, until one changes;
+    /// held while they are read, so concurrent calls read them once.
+    pub(crate) reset_pools: tokio::sync::Mutex<Option<Arc<ResetPools>>>,
     /// The trainer's failed attempts since the server started.
     failures: Mutex<Failures>,
     /// Why the run failed, once it has.
     failed_reason: Mutex<Option<String>>,
 }
 
-/// A run's uploaded transitions, the pools reset states are drawn from.
+/// A run's uploaded transitions as reset states are drawn from them: each pool a seeded
+/// uniform sample of at most [`MAX_POOL_TRANSITIONS`](super::rewards::MAX_POOL_TRANSITIONS)
+/// transitions, the whole of its datasets in upload order when they hold no more.
 pub struct ResetPools {
     pub expert: Vec<Transition>,
     pub offline: Vec<Transition>,
+    /// The start states (t = 0) of both kinds, expert first.
+    pub starts: Vec<Transition>,
+    /// How many transitions the expert and the offline datasets hold.
+    pub expert_total: u64,
+    pub offline_total: u64,
+}
+
+impl ResetPools {
+    /// Transitions held in memory, at most 3 × `MAX_POOL_TRANSITIONS`.
+    pub fn held(&self) -> usize {
+        self.expert.len() + self.offline.len() + self.starts.len()
+    }
 }
 
 /// What a [`RunHandle`] starts from: a run just created, or one loaded from the store.
@@ -120,7 +135,7 @@ impl RunHandle {
             online_inbox: Mutex::new(Vec::new()),
             append_lock: tokio::sync::Mutex::new(()),
             ingest_log: Mutex::new(VecDeque::new()),
-            reset_pools: Mutex::new(None),
+            reset_pools: tokio::sync::Mutex::new(None),
             failures: Mutex::new(Failures::default()),
             failed_reason: Mutex::new(parts.failed_reason),
             discriminators: RwLock::new(parts.discriminators),
@@ -390,6 +405,15 @@ impl RunHandle {
             failures: self.failures(),
             failed_reason: self.failed_reason(),
         }
+    }
+
+    /// The reset pools `SampleResets` holds for the run, if it holds them now (and is not
+    /// reading them).
+    pub fn cached_reset_pools(&self) -> Option<Arc<ResetPools>> {
+        self.reset_pools
+            .try_lock()
+            .ok()
+            .and_then(|pools| pools.clone())
     }
 
     pub fn newest_discriminator(&self) -> Arc<Discriminator> {

@@ -32,6 +32,25 @@ fn info(row: &sqlx::sqlite::SqliteRow) -> Result<DatasetInfo, StoreError> {
     })
 }
 
+/// A stored transition, decoded.
+fn transition(
+    row: &sqlx::sqlite::SqliteRow,
+    space: &ActionSpace,
+) -> Result<Transition, StoreError> {
+    let observation: Vec<u8> = row.try_get("observation")?;
+    let action: Vec<u8> = row.try_get("action")?;
+    let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
+    Ok(Transition {
+        episode: row.try_get::<i64, _>("episode")? as u64,
+        t: row.try_get::<i64, _>("t")? as u32,
+        observation: decode_f32s(&observation)
+            .ok_or_else(|| StoreError::Corrupt("a dataset observation".into()))?,
+        action: decode_action(&action, space)
+            .ok_or_else(|| StoreError::Corrupt("a dataset action".into()))?,
+        simulator_state: state.as_deref().and_then(decode_f32s).unwrap_or_default(),
+    })
+}
+
 impl Store {
     /// Stores a dataset and all its transitions in one transaction; a name the run already
     /// uses is refused.
@@ -151,21 +170,44 @@ impl Store {
         .bind(kind.as_str())
         .fetch_all(&self.reader)
         .await?;
+        rows.iter().map(|row| transition(row, space)).collect()
+    }
+
+    /// The keys of the run's datasets of `kind`, in upload order.
+    pub async fn dataset_keys(
+        &self,
+        run_key: i64,
+        kind: DatasetKind,
+    ) -> Result<Vec<i64>, StoreError> {
+        Ok(sqlx::query_scalar(
+            "SELECT key FROM datasets WHERE run_key = ? AND kind = ? ORDER BY key",
+        )
+        .bind(run_key)
+        .bind(kind.as_str())
+        .fetch_all(&self.reader)
+        .await?)
+    }
+
+    /// Up to `limit` transitions of dataset `dataset_key` after its row `after` (0: from the
+    /// first), in upload order, each with its row id: one page of a dataset read in pages.
+    pub async fn dataset_page(
+        &self,
+        dataset_key: i64,
+        space: &ActionSpace,
+        after: i64,
+        limit: u32,
+    ) -> Result<Vec<(i64, Transition)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT id, episode, t, observation, action, simulator_state FROM dataset_rows
+             WHERE dataset_key = ? AND id > ? ORDER BY id LIMIT ?",
+        )
+        .bind(dataset_key)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.reader)
+        .await?;
         rows.iter()
-            .map(|row| {
-                let observation: Vec<u8> = row.try_get("observation")?;
-                let action: Vec<u8> = row.try_get("action")?;
-                let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
-                Ok(Transition {
-                    episode: row.try_get::<i64, _>("episode")? as u64,
-                    t: row.try_get::<i64, _>("t")? as u32,
-                    observation: decode_f32s(&observation)
-                        .ok_or_else(|| StoreError::Corrupt("a dataset observation".into()))?,
-                    action: decode_action(&action, space)
-                        .ok_or_else(|| StoreError::Corrupt("a dataset action".into()))?,
-                    simulator_state: state.as_deref().and_then(decode_f32s).unwrap_or_default(),
-                })
-            })
+            .map(|row| Ok((row.try_get("id")?, transition(row, space)?)))
             .collect()
     }
 

@@ -1,5 +1,5 @@
 //! What the trainer does when an attempt at a fit fails. A panic anywhere in it — in the fit,
-//! the evaluation, the reward or RL player on the blocking pool, or in the trainer's own code —
+//! the evaluation, the reward or RL player on the compute pool, or in the trainer's own code —
 //! is caught and becomes an error ([`Panicked`]) with the panic's message. The failure is
 //! recorded on the run (`GetRun`, the metrics API and the dashboard show it, and
 //! `apprentice_fit_failures_total` counts it), and the fit is tried again after a backoff of

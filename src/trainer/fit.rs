@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::learner::{Learner, OnlineState};
-use super::PAGE;
+use super::{read_samples, Fitted};
 use crate::algo::assemble::assemble;
 use crate::algo::dagger::best_version;
 use crate::algo::dart::fit_expert_noise;
@@ -14,22 +14,14 @@ use crate::algo::evaluate::evaluate;
 use crate::clock::now_ms;
 use crate::domain::{ActionSpace, Algorithm, Evaluation, LearnerSpec, RunSpec, RunStatus};
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
-use crate::learn::linear::{continuous_target, Sample};
+use crate::learn::linear::continuous_target;
 use crate::learn::model::{Part, Policy};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
 use crate::service::faults::Work;
 use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::decode_action;
 use crate::store::queue::NewLabels;
-use crate::store::{NewVersion, PolicyMeta, Scope};
-
-/// The fitted members, |D| they saw, and the learner state to keep if the version is
-/// published.
-pub(super) struct Fitted {
-    pub members: Vec<Part>,
-    pub dataset_size: u64,
-    pub learner: Option<Learner>,
-}
+use crate::store::{FitState, NewVersion, PolicyMeta, Scope};
 
 /// A version ready to publish.
 struct Candidate {
@@ -147,6 +139,7 @@ async fn publish(
         evaluation,
     } = candidate;
     let version = state.policy_version + 1;
+    let (learner, fit_state) = saved_state(service, run, learner).await?;
     let mut evaluated = Service::evaluated_versions(run);
     if let Some(e) = evaluation {
         evaluated.push((version, e));
@@ -193,7 +186,7 @@ async fn publish(
             fit_seconds,
             policy: &policy,
             evaluation,
-            fit_state: learner.as_ref().and_then(Learner::saved),
+            fit_state,
             next_iteration: next.iteration,
             status: next.status,
             best_version: best,
@@ -202,6 +195,24 @@ async fn publish(
     report(service, run, &next, &meta);
     run.publish(PublishedPolicy { meta, policy }, next);
     Ok(learner)
+}
+
+/// The learner's state as it is saved with the version (the ridge statistics are d² numbers
+/// per member), written on the compute pool by the trainer; the learner comes back with it.
+async fn saved_state(
+    service: &Service,
+    run: &RunHandle,
+    learner: Option<Learner>,
+) -> anyhow::Result<(Option<Learner>, Option<FitState>)> {
+    if learner.is_none() {
+        return Ok((None, None));
+    }
+    service
+        .compute(&run.id, Work::Trainer, move || {
+            let saved = learner.as_ref().and_then(Learner::saved);
+            Ok((learner, saved))
+        })
+        .await
 }
 
 /// The metrics and the log line of a published version.
@@ -223,29 +234,6 @@ fn report(service: &Service, run: &RunHandle, next: &RunState, meta: &PolicyMeta
         best_version = next.best_version,
         "published policy version"
     );
-}
-
-/// Every labeled step of `scope`, read page by page and decoded.
-pub(super) async fn read_samples(
-    service: &Service,
-    run: &RunHandle,
-    scope: Scope,
-) -> anyhow::Result<Vec<Sample>> {
-    let (dim, space) = (run.spec.observation_dim as usize, &run.spec.action_space);
-    let mut samples = Vec::new();
-    let mut through = 0;
-    loop {
-        let page = service
-            .store
-            .labeled_steps_after(run.key, scope, through, PAGE)
-            .await?;
-        let Some(last) = page.last() else { break };
-        through = last.id;
-        for row in &page {
-            samples.push(row.decode(dim, space)?);
-        }
-    }
-    Ok(samples)
 }
 
 /// The data iteration `state.iteration`'s fit reads.
@@ -290,7 +278,15 @@ async fn fit_members(
                 through_step,
             },
             _,
-        ) => fit_online(spec, feature_map, online, *through_step),
+        ) => {
+            let (spec, map, online) = (spec.clone(), feature_map.clone(), online.clone());
+            let through_step = *through_step;
+            service
+                .compute(&run.id, Work::Fit, move || {
+                    fit_online(&spec, &map, online, through_step)
+                })
+                .await
+        }
         (Learner::Refit, LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config)) => {
             let (members, dataset_size) =
                 super::neural::fit_neural(service, run, config, fit_scope(spec, state), state)
@@ -359,20 +355,21 @@ async fn fit_ridge_members(
     })
 }
 
-/// Online mode: the learner as the inbox left it, published as it is.
+/// Online mode: the learner as the inbox left it, published as it is (ridge's weights solved
+/// from its statistics).
 fn fit_online(
     spec: &RunSpec,
     feature_map: &FeatureMap,
-    online: &OnlineState,
+    online: OnlineState,
     through_step: i64,
 ) -> anyhow::Result<Fitted> {
-    let weights = match (online, &spec.learner) {
+    let weights = match (&online, &spec.learner) {
         (OnlineState::Ridge(stats), LearnerSpec::Ridge { lambda }) => stats.solve(*lambda)?,
         (OnlineState::Logistic(ogd), _) => ogd.weights.clone(),
         _ => anyhow::bail!("the online state does not match the run's learner"),
     };
     // |D| as folded in: the steps the statistics (or gradient steps) have seen.
-    let dataset_size = match online {
+    let dataset_size = match &online {
         OnlineState::Ridge(stats) => stats.count(),
         OnlineState::Logistic(ogd) => ogd.n,
     };
@@ -385,7 +382,7 @@ fn fit_online(
         members: vec![part],
         dataset_size,
         learner: Some(Learner::Online {
-            state: online.clone(),
+            state: online,
             through_step,
         }),
     })

@@ -34,6 +34,14 @@ struct Datasets {
     offline: Vec<Transition>,
 }
 
+/// What the reward and RL players read, shared with their jobs on the compute pool: the
+/// uploaded data and the learner's visits of this iteration.
+struct PlayerData {
+    expert: Vec<Transition>,
+    offline: Vec<Transition>,
+    learner: Vec<Visit>,
+}
+
 /// Fits the version of a dataset algorithm; returns it and the number of expert transitions.
 pub(super) async fn fit_from_datasets(
     service: &Service,
@@ -63,7 +71,13 @@ pub(super) async fn fit_from_datasets(
         "iteration {} has no rollouts",
         state.iteration
     );
-    let discriminator = reward_step(service, run, state, &expert, &learner).await?;
+    let n = expert.len() as u64;
+    let data = Arc::new(PlayerData {
+        expert,
+        offline,
+        learner,
+    });
+    let discriminator = reward_step(service, run, state, &data).await?;
     let newest = run.newest_policy();
     let tabular = spec
         .environment
@@ -72,26 +86,20 @@ pub(super) async fn fit_from_datasets(
         .filter(|_| spec.irl.rl == RlSolver::Auto);
     let policy = match tabular {
         Some((model, horizon)) => {
-            let support = reset_support(spec, model.as_ref(), horizon, &expert, &offline, &learner);
-            let previous =
-                TabularPolicy::from_policy(&newest.policy, model.as_ref(), horizon as usize);
-            let reward = |s: usize| discriminator.reward_of(&model.observation_of(s));
-            psdp(model.as_ref(), reward, &support, &previous).to_policy(model.as_ref())?
+            let (spec, previous) = (spec.clone(), newest.policy.clone());
+            service
+                .compute(&run.id, Work::RlPlayer, move || {
+                    let model = model.as_ref();
+                    let support = reset_support(&spec, model, horizon, &data);
+                    let previous = TabularPolicy::from_policy(&previous, model, horizon as usize);
+                    let reward = |s: usize| discriminator.reward_of(&model.observation_of(s));
+                    psdp(model, reward, &support, &previous).to_policy(model)
+                })
+                .await?
         }
-        None => {
-            let resets = reset_points(spec, &expert, &offline, &learner);
-            rl_response(
-                service,
-                run,
-                state.iteration,
-                &newest,
-                &discriminator,
-                resets,
-            )
-            .await?
-        }
+        None => rl_response(service, run, state.iteration, &newest, &discriminator, data).await?,
     };
-    Ok((policy, expert.len() as u64))
+    Ok((policy, n))
 }
 
 /// The expert dataset, and the offline one where the algorithm reads it; an error names what
@@ -134,27 +142,32 @@ async fn reward_step(
     service: &Service,
     run: &RunHandle,
     state: RunState,
-    expert: &[Transition],
-    learner: &[Visit],
+    data: &Arc<PlayerData>,
 ) -> anyhow::Result<Arc<Discriminator>> {
     let previous = run.newest_discriminator();
     if previous.iteration == state.iteration && previous.version > 0 {
         return Ok(previous);
     }
     let spec = &run.spec;
-    let mut reward = previous.reward.clone();
-    let (mlp, report, penalty) = match &previous.mlp {
+    let (reward, mlp, report, penalty) = match &previous.mlp {
         None => {
+            let (mut reward, data) = (previous.reward.clone(), data.clone());
             let dim = spec.observation_dim as usize;
-            let expert_mean = mean_features(expert.iter().map(|t| t.observation.as_slice()), dim);
-            let learner_mean = mean_features(learner.iter().map(|(_, o, _)| o.as_slice()), dim);
-            (None, reward.step(&expert_mean, &learner_mean), None)
+            service
+                .compute(&run.id, Work::RewardPlayer, move || {
+                    let expert = data.expert.iter().map(|t| t.observation.as_slice());
+                    let learner = data.learner.iter().map(|(_, o, _)| o.as_slice());
+                    let (expert_mean, learner_mean) =
+                        (mean_features(expert, dim), mean_features(learner, dim));
+                    let report = reward.step(&expert_mean, &learner_mean);
+                    Ok((reward, None, report, None))
+                })
+                .await?
         }
         Some(net) => {
             let (net, report, penalty) =
-                train_mlp_reward(service, run, net.clone(), state.iteration, expert, learner)
-                    .await?;
-            (Some(net), report, Some(penalty))
+                train_mlp_reward(service, run, net.clone(), state.iteration, data).await?;
+            (previous.reward.clone(), Some(net), report, Some(penalty))
         }
     };
     let next = Discriminator {
@@ -187,16 +200,19 @@ async fn train_mlp_reward(
     run: &RunHandle,
     mut net: MlpDiscriminator,
     iteration: u32,
-    expert: &[Transition],
-    learner: &[Visit],
+    data: &Arc<PlayerData>,
 ) -> anyhow::Result<(MlpDiscriminator, StepReport, f64)> {
     let spec = &run.spec;
-    let expert_states: Vec<Vec<f32>> = expert.iter().map(|t| t.observation.clone()).collect();
-    let learner_states: Vec<Vec<f32>> = learner.iter().map(|(_, o, _)| o.clone()).collect();
-    let (iterations, seed) = (spec.iterations, spec.seed ^ u64::from(iteration));
+    let (iterations, seed, data) = (
+        spec.iterations,
+        spec.seed ^ u64::from(iteration),
+        data.clone(),
+    );
     let (net, trained) = service
         .compute(&run.id, Work::RewardPlayer, move || {
-            let trained = net.train(&expert_states, &learner_states, iteration, iterations, seed);
+            let expert: Vec<Vec<f32>> = data.expert.iter().map(|t| t.observation.clone()).collect();
+            let learner: Vec<Vec<f32>> = data.learner.iter().map(|(_, o, _)| o.clone()).collect();
+            let trained = net.train(&expert, &learner, iteration, iterations, seed);
             Ok((net, trained))
         })
         .await?;
@@ -217,9 +233,7 @@ fn reset_support(
     spec: &RunSpec,
     model: &dyn crate::envs::tabular::Tabular,
     horizon: u32,
-    expert: &[Transition],
-    offline: &[Transition],
-    learner: &[Visit],
+    data: &PlayerData,
 ) -> Vec<Vec<bool>> {
     let mut support = vec![vec![false; model.states()]; horizon as usize];
     let mut mark = |t: u32, observation: &[f32]| {
@@ -228,11 +242,12 @@ fn reset_support(
         }
     };
     match spec.algorithm {
-        Algorithm::Mm => learner.iter().for_each(|(t, o, _)| mark(*t, o)),
-        Algorithm::Filter => expert.iter().for_each(|t| mark(t.t, &t.observation)),
-        _ => expert
+        Algorithm::Mm => data.learner.iter().for_each(|(t, o, _)| mark(*t, o)),
+        Algorithm::Filter => data.expert.iter().for_each(|t| mark(t.t, &t.observation)),
+        _ => data
+            .expert
             .iter()
-            .chain(offline)
+            .chain(&data.offline)
             .for_each(|t| mark(t.t, &t.observation)),
     }
     support
@@ -240,19 +255,15 @@ fn reset_support(
 
 /// Where the RL player's rollouts may start: MM the learner's own visits, FILTER the expert's
 /// states, GUITAR the expert's and the offline data's.
-fn reset_points(
-    spec: &RunSpec,
-    expert: &[Transition],
-    offline: &[Transition],
-    learner: &[Visit],
-) -> Vec<ResetPoint> {
+fn reset_points(spec: &RunSpec, data: &PlayerData) -> Vec<ResetPoint> {
     let point = |t: &Transition| ResetPoint {
         t: t.t,
         observation: t.observation.clone(),
         simulator_state: t.simulator_state.clone(),
     };
     match spec.algorithm {
-        Algorithm::Mm => learner
+        Algorithm::Mm => data
+            .learner
             .iter()
             .map(|(t, o, s)| ResetPoint {
                 t: *t,
@@ -260,8 +271,8 @@ fn reset_points(
                 simulator_state: s.clone(),
             })
             .collect(),
-        Algorithm::Filter => expert.iter().map(point).collect(),
-        _ => expert.iter().chain(offline).map(point).collect(),
+        Algorithm::Filter => data.expert.iter().map(point).collect(),
+        _ => data.expert.iter().chain(&data.offline).map(point).collect(),
     }
 }
 
@@ -275,12 +286,14 @@ async fn rl_response(
     iteration: u32,
     newest: &PublishedPolicy,
     discriminator: &Arc<Discriminator>,
-    resets: Vec<ResetPoint>,
+    data: Arc<PlayerData>,
 ) -> anyhow::Result<Policy> {
     let spec = &run.spec;
     let Some(env_spec) = spec.environment.clone() else {
         return Ok(newest.policy.clone());
     };
+    let reset_spec = spec.clone();
+    let resets = move || reset_points(&reset_spec, &data);
     let (previous, discriminator) = (newest.policy.clone(), discriminator.clone());
     if let ActionSpace::Continuous { .. } = &spec.action_space {
         let warm = match previous.parts.as_slice() {
@@ -296,6 +309,7 @@ async fn rl_response(
             .compute(&run.id, Work::RlPlayer, move || {
                 let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
                 let reward = |o: &[f32]| discriminator.reward_of(o);
+                let resets = resets();
                 let (policy, rounds) = ppo(env.as_mut(), &reward, &resets, warm, &config, seed)?;
                 if let (Some(first), Some(last)) = (rounds.first(), rounds.last()) {
                     tracing::info!(
@@ -320,7 +334,7 @@ async fn rl_response(
         .compute(&run.id, Work::RlPlayer, move || {
             let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
             let reward = |o: &[f32]| discriminator.reward_of(o);
-            psdp_monte_carlo(env.as_mut(), &reward, &resets, &previous, &config)
+            psdp_monte_carlo(env.as_mut(), &reward, &resets(), &previous, &config)
         })
         .await
 }

@@ -81,18 +81,35 @@ pub(super) fn run_feature_map(run: &RunHandle) -> anyhow::Result<FeatureMap> {
     }
 }
 
-/// Reads the learner state saved with the newest version, or starts a fresh one.
+/// Reads the learner state saved with the newest version, or starts a fresh one; an online
+/// learner then folds in what was committed after its state was saved.
 pub(super) async fn restore_learner(
     service: &Service,
     run: &RunHandle,
     feature_map: &FeatureMap,
 ) -> anyhow::Result<Learner> {
-    let spec = &run.spec;
     let saved = service.store.fit_state(run.key).await?;
-    if spec.online {
-        let mut learner = restore_online(spec, feature_map, saved)?;
+    let (spec, map) = (run.spec.clone(), feature_map.clone());
+    // Saved ridge statistics are d² numbers per member: decoded on the compute pool.
+    let mut learner = service
+        .compute(&run.id, Work::Trainer, move || {
+            saved_learner(&spec, &map, saved)
+        })
+        .await?;
+    if run.spec.online {
         replay_committed(service, run, feature_map, &mut learner).await?;
-        return Ok(learner);
+    }
+    Ok(learner)
+}
+
+/// The learner that `saved` (the state saved with the newest version, if any) describes.
+fn saved_learner(
+    spec: &RunSpec,
+    feature_map: &FeatureMap,
+    saved: Option<FitState>,
+) -> anyhow::Result<Learner> {
+    if spec.online {
+        return restore_online(spec, feature_map, saved);
     }
     let incremental_ridge = matches!(spec.learner, LearnerSpec::Ridge { .. })
         && !spec.algorithm.fits_on_own_iteration()
@@ -181,8 +198,9 @@ fn restore_online(
     })
 }
 
-/// Folds in, once, the steps acknowledged after the saved state but before a restart; in
-/// steady state nothing is read back.
+/// Folds in, once, the steps acknowledged after the saved state but before a restart, page
+/// by page on the compute pool; in steady state nothing is read back. Should a page fail,
+/// the learner is left as [`Learner::Refit`] and the trainer starts again from the store.
 async fn replay_committed(
     service: &Service,
     run: &RunHandle,
@@ -200,18 +218,25 @@ async fn replay_committed(
             .await?;
         let Some(last) = page.last() else { break };
         after = last.id;
-        let samples = page
-            .iter()
-            .map(|row| {
-                let sample = row.decode(feature_map.input_dim(), &run.spec.action_space)?;
-                Ok(OnlineSample {
-                    step_id: sample.id,
-                    observation: sample.observation,
-                    label: sample.label,
-                })
+        let mut moved = std::mem::replace(learner, Learner::Refit);
+        let (map, space) = (feature_map.clone(), run.spec.action_space.clone());
+        *learner = service
+            .compute(&run.id, Work::Trainer, move || {
+                let samples = page
+                    .iter()
+                    .map(|row| {
+                        let sample = row.decode(map.input_dim(), &space)?;
+                        Ok(OnlineSample {
+                            step_id: sample.id,
+                            observation: sample.observation,
+                            label: sample.label,
+                        })
+                    })
+                    .collect::<anyhow::Result<Vec<_>>>()?;
+                fold_online(&mut moved, &map, &samples)?;
+                Ok(moved)
             })
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        fold_online(learner, feature_map, &samples)?;
+            .await?;
     }
     Ok(())
 }

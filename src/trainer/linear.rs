@@ -17,8 +17,7 @@ use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::fit::{read_samples, Fitted};
-use super::PAGE;
+use super::{read_samples, Fitted, PAGE};
 use crate::domain::{Action, LearnerSpec, LogisticConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
 use crate::learn::bootstrap::{bootstrap_weight, step_key};

@@ -2,7 +2,7 @@
 //! quota of labeled steps is committed.
 //!
 //! One task per unfinished run. It sleeps until the ingest path wakes it, checks the quota, and
-//! then fits on the aggregated dataset of all iterations (numeric work on the blocking pool),
+//! then fits on the aggregated dataset of all iterations (numeric work on the compute pool),
 //! scores the new version with β = 0 episodes of the run's built-in simulator, and publishes
 //! version i + 1 with its score and the learner's state in one transaction. Workers see the
 //! new version in their next ack or through `WatchPolicy`.
@@ -30,7 +30,7 @@
 //!
 //! | file | what lives there |
 //! | --- | --- |
-//! | `mod.rs` | the task of one run: wait for data, fit when the quota is in, retry a failed fit |
+//! | `mod.rs` | the task of one run: wait for data, fit when the quota is in, retry a failed fit; what the fits share (their result, D read in pages) |
 //! | [`failure`] | a failed or panicking fit: recorded on the run, retried with backoff, the run failed after K panics in a row |
 //! | [`learner`] | the learner's state between fits, restored after a restart |
 //! | [`fit`] | one fit: read D, fit the members, assemble, score, publish |
@@ -48,13 +48,47 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::domain::RunStatus;
+use crate::learn::linear::Sample;
+use crate::learn::model::Part;
 use crate::service::faults::Work;
 use crate::service::{RunHandle, Service};
+use crate::store::Scope;
 use failure::{after_failure, caught, is_panic};
-use learner::{drain_inbox, restore_learner, run_feature_map};
+use learner::{drain_inbox, restore_learner, run_feature_map, Learner};
 
 /// Steps read from SQLite per page while folding new data into a fit.
 const PAGE: u32 = 8192;
+
+/// The fitted members, |D| they saw, and the learner state to keep if the version is
+/// published.
+struct Fitted {
+    members: Vec<Part>,
+    dataset_size: u64,
+    learner: Option<Learner>,
+}
+
+/// Every labeled step of `scope`, read page by page and decoded.
+async fn read_samples(
+    service: &Service,
+    run: &RunHandle,
+    scope: Scope,
+) -> anyhow::Result<Vec<Sample>> {
+    let (dim, space) = (run.spec.observation_dim as usize, &run.spec.action_space);
+    let mut samples = Vec::new();
+    let mut through = 0;
+    loop {
+        let page = service
+            .store
+            .labeled_steps_after(run.key, scope, through, PAGE)
+            .await?;
+        let Some(last) = page.last() else { break };
+        through = last.id;
+        for row in &page {
+            samples.push(row.decode(dim, space)?);
+        }
+    }
+    Ok(samples)
+}
 
 /// The trainer of `run`, until the run completes or fails, or the service shuts down. A
 /// trainer that fails outside a fit (its saved state unreadable for a moment) or panics

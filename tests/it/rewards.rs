@@ -2,7 +2,7 @@
 //! reward, reset sampling, the server's own RL player, and a client that runs its own RL.
 
 use crate::common::*;
-use apprentice::domain::{Action, Algorithm, DatasetKind, EnvSpec, RunSpec};
+use apprentice::domain::{Action, Algorithm, DatasetKind, EnvSpec, RunSpec, Transition};
 use apprentice::envs::maze::{Maze, CELLS};
 use apprentice::envs::tabular::Tabular;
 use apprentice::envs::Env;
@@ -774,5 +774,115 @@ async fn guitar_with_ppo_learns_to_drive_the_track_from_the_learned_reward() {
     let (first, last) = (scores[0], scores[scores.len() - 1]);
     assert!(last.0 > 350.0 && last.0 > first.0, "{scores:?}");
     assert!(last.1 < 0.5, "falls per lap: {scores:?}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn reset_pools_over_datasets_larger_than_their_cap_hold_the_cap_and_sample_all_of_them() {
+    use apprentice::service::rewards::MAX_POOL_TRANSITIONS;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, continuous_spec(2, 10, 1)).await;
+    // Transition i of the expert's 100,000 (in two datasets) is at observation (i, 0), step
+    // t = i mod 100 of its episode; the 1,000 offline ones are at (−1 − i, 0).
+    let n = 100_000u32;
+    let transition = |i: u32, x: f32| Transition {
+        episode: u64::from(i / 100),
+        t: i % 100,
+        observation: vec![x, 0.0],
+        action: Action::Continuous(vec![0.0, 0.5]),
+        simulator_state: Vec::new(),
+    };
+    let expert: Vec<Transition> = (0..n).map(|i| transition(i, i as f32)).collect();
+    let offline: Vec<Transition> = (0..1000).map(|i| transition(i, -1.0 - i as f32)).collect();
+    let mut client = rewards(&app);
+    let (first, second) = expert.split_at(60_000);
+    for (name, kind, part) in [
+        ("expert-a", DatasetKind::Expert, first),
+        ("expert-b", DatasetKind::Expert, second),
+        ("offline", DatasetKind::Offline, &offline[..]),
+    ] {
+        upload(&mut client, &run.id, name, kind, part)
+            .await
+            .expect("the dataset uploads");
+    }
+    let sample = |distribution: pb::ResetDistribution, seed: u64| {
+        let mut client = rewards(&app);
+        let run_id = run.id.clone();
+        async move {
+            client
+                .sample_resets(pb::SampleResetsRequest {
+                    run_id,
+                    n: 10_000,
+                    distribution: distribution as i32,
+                    expert_weight: None,
+                    seed,
+                    roll_in: false,
+                })
+                .await
+                .expect("sampled")
+                .into_inner()
+        }
+    };
+
+    let drawn = sample(pb::ResetDistribution::Expert, 5).await;
+    let indices: Vec<u32> = drawn
+        .states
+        .iter()
+        .map(|s| {
+            let i = s.observation[0] as u32;
+            assert_eq!(s.observation[0], i as f32, "a state of the dataset");
+            assert_eq!(s.t, i % 100, "with its own time step");
+            i
+        })
+        .collect();
+    // The draws come from all of both datasets, evenly: each tenth of the 100,000 gives
+    // about a tenth of them.
+    let mut per_tenth = [0u32; 10];
+    indices
+        .iter()
+        .for_each(|&i| per_tenth[(i / 10_000) as usize] += 1);
+    assert!(
+        per_tenth.iter().all(|&k| (850..=1150).contains(&k)),
+        "{per_tenth:?}"
+    );
+    // 10,000 draws from a pool of 65,536 repeat a state some 700 times.
+    let mut distinct = indices.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    assert!(distinct.len() > 9_000, "{}", distinct.len());
+    // Seeded: the same seed draws the same states.
+    assert_eq!(
+        sample(pb::ResetDistribution::Expert, 5).await.states,
+        drawn.states
+    );
+
+    // The pooled share counts every transition stored, not only those held.
+    let mixture = sample(pb::ResetDistribution::Mixture, 6).await;
+    assert_eq!(mixture.expert_weight, f64::from(n) / f64::from(n + 1000));
+    // The 1,010 start states (t = 0: 1,000 of the expert, 10 offline) are all held.
+    let starts = sample(pb::ResetDistribution::Start, 7).await;
+    assert!(starts
+        .states
+        .iter()
+        .all(|s| s.t == 0 && (s.observation[0] < 0.0 || s.observation[0] as u32 % 100 == 0)));
+
+    let handle = app.server.service.run(&run.id).expect("the run");
+    let pools = handle.cached_reset_pools().expect("the pools are held");
+    assert_eq!(pools.expert.len(), MAX_POOL_TRANSITIONS);
+    assert_eq!(pools.expert_total, u64::from(n));
+    assert_eq!((pools.offline.len(), pools.starts.len()), (1000, 1010));
+    assert!(pools.held() <= 3 * MAX_POOL_TRANSITIONS);
+    // A new dataset drops the pools; the next call reads them again.
+    upload(
+        &mut client,
+        &run.id,
+        "expert-c",
+        DatasetKind::Expert,
+        &expert[..10],
+    )
+    .await
+    .expect("the dataset uploads");
+    assert!(handle.cached_reset_pools().is_none());
     app.server.shutdown().await.expect("clean shutdown");
 }
