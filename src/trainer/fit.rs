@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::learner::{Learner, OnlineState};
-use super::PAGE;
+use super::{Fitted, PAGE};
 use crate::algo::assemble::assemble;
 use crate::algo::dagger::best_version;
 use crate::algo::dart::fit_expert_noise;
@@ -22,15 +22,7 @@ use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::decode_action;
 use crate::store::queue::{LateLabel, NewLabelsSnapshot};
 use crate::store::LabeledRow;
-use crate::store::{NewVersion, PolicyMeta, Scope};
-
-/// The fitted members, |D| they saw, and the learner state to keep if the version is
-/// published.
-pub(super) struct Fitted {
-    pub members: Vec<Part>,
-    pub dataset_size: u64,
-    pub learner: Option<Learner>,
-}
+use crate::store::{FitState, NewVersion, PolicyMeta, Scope};
 
 /// A version ready to publish.
 struct Candidate {
@@ -149,6 +141,7 @@ async fn publish(
         evaluation,
     } = candidate;
     let version = state.policy_version + 1;
+    let (learner, fit_state) = saved_state(service, run, learner).await?;
     let mut evaluated = Service::evaluated_versions(run);
     if let Some(e) = evaluation {
         evaluated.push((version, e));
@@ -195,7 +188,7 @@ async fn publish(
             fit_seconds,
             policy: &policy,
             evaluation,
-            fit_state: learner.as_ref().and_then(Learner::saved),
+            fit_state,
             next_iteration: next.iteration,
             status: next.status,
             best_version: best,
@@ -204,6 +197,24 @@ async fn publish(
     report(service, run, &next, &meta);
     run.publish(PublishedPolicy { meta, policy }, next);
     Ok(learner)
+}
+
+/// The learner's state as it is saved with the version (the ridge statistics are d² numbers
+/// per member), written on the compute pool by the trainer; the learner comes back with it.
+async fn saved_state(
+    service: &Service,
+    run: &RunHandle,
+    learner: Option<Learner>,
+) -> anyhow::Result<(Option<Learner>, Option<FitState>)> {
+    if learner.is_none() {
+        return Ok((None, None));
+    }
+    service
+        .compute(&run.id, Work::Trainer, move || {
+            let saved = learner.as_ref().and_then(Learner::saved);
+            Ok((learner, saved))
+        })
+        .await
 }
 
 /// The metrics and the log line of a published version.
@@ -269,7 +280,15 @@ async fn fit_members(
                 through_step,
             },
             _,
-        ) => fit_online(spec, feature_map, online, *through_step),
+        ) => {
+            let (spec, map, online) = (spec.clone(), feature_map.clone(), online.clone());
+            let through_step = *through_step;
+            service
+                .compute(&run.id, Work::Fit, move || {
+                    fit_online(&spec, &map, online, through_step)
+                })
+                .await
+        }
         (Learner::Refit, LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config)) => {
             let (members, dataset_size) =
                 super::neural::fit_neural(service, run, config, fit_scope(spec, state), state)
@@ -357,20 +376,21 @@ async fn fit_ridge_members(
     })
 }
 
-/// Online mode: the learner as the inbox left it, published as it is.
+/// Online mode: the learner as the inbox left it, published as it is (ridge's weights solved
+/// from its statistics).
 fn fit_online(
     spec: &RunSpec,
     feature_map: &FeatureMap,
-    online: &OnlineState,
+    online: OnlineState,
     through_step: i64,
 ) -> anyhow::Result<Fitted> {
-    let weights = match (online, &spec.learner) {
+    let weights = match (&online, &spec.learner) {
         (OnlineState::Ridge(stats), LearnerSpec::Ridge { lambda }) => stats.solve(*lambda)?,
         (OnlineState::Logistic(ogd), _) => ogd.weights.clone(),
         _ => anyhow::bail!("the online state does not match the run's learner"),
     };
     // |D| as folded in: the steps the statistics (or gradient steps) have seen.
-    let dataset_size = match online {
+    let dataset_size = match &online {
         OnlineState::Ridge(stats) => stats.count(),
         OnlineState::Logistic(ogd) => ogd.n,
     };
@@ -383,7 +403,7 @@ fn fit_online(
         members: vec![part],
         dataset_size,
         learner: Some(Learner::Online {
-            state: online.clone(),
+            state: online,
             through_step,
         }),
     })
