@@ -121,7 +121,9 @@ async fn a_panicking_fit_is_recorded_and_retried_with_backoff_until_the_run_reco
     assert_eq!(update.version, 2);
     let recovered = get_run(&app, &run.id).await;
     assert_eq!(recovered.status, pb::RunStatus::Collecting as i32);
-    assert_eq!(fits.load(Ordering::SeqCst), 3, "two panics, then the fit");
+    // Two panicked attempts, then the fit, whose pieces (one per page of D and the solve)
+    // each pass the fault point.
+    assert!(fits.load(Ordering::SeqCst) >= 3, "two panics, then the fit");
     let failures = recovered.failures.expect("failures");
     assert_eq!(
         (failures.total, failures.in_a_row, failures.panics_in_a_row),
