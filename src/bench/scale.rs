@@ -173,7 +173,7 @@ async fn grow(
         "{:>9} {:>10} {:>9} {:>11} {:>12} {:>10} {:>9}",
         "iteration", "|D|", "fit s", "ingest s", "steps/s", "peak MiB", "db MiB"
     );
-    let mut uplinks = open_uplinks(channel, &run.id).await?;
+    let mut uplinks = super::open_uplinks(channel.clone(), &run.id, WORKERS).await?;
     let mut version = 1;
     for iteration in 1..=args.iterations {
         reset_peak(served.child.id());
@@ -229,27 +229,6 @@ fn scale_spec(args: &ScaleArgs, kind: ScaleRuns, per_iteration: u64) -> anyhow::
         spec.name = "bench-scale-ridge".into();
     }
     Ok(spec)
-}
-
-async fn open_uplinks(channel: &AuthChannel, run_id: &str) -> anyhow::Result<Vec<Uplink>> {
-    let mut uplinks = Vec::new();
-    for w in 0..WORKERS {
-        let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20);
-        let opened = rollouts
-            .open_session(pb::OpenSessionRequest {
-                run_id: run_id.to_string(),
-                worker: format!("bench-scale-{w}"),
-                session_id: String::new(),
-            })
-            .await?
-            .into_inner();
-        let mut uplink = Uplink::new(rollouts, run_id.to_string(), opened.session_id);
-        uplink.connect().await?;
-        uplinks.push(uplink);
-    }
-    Ok(uplinks)
 }
 
 /// The iteration's steps, split over the uplinks and streamed at once; each worker makes its

@@ -17,7 +17,8 @@
 //! | `steps.rs` | the batch commit of steps ([`Store::append_batch`]) and the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
-//! | `queue.rs` | the labeling queue: leases, label submissions, the trainer's read of new labels |
+//! | `queue.rs` | the labeling queue: leases, label submissions |
+//! | `new_labels.rs` | the trainer's read of new labels since its last fit, page by page in one snapshot |
 //! | `datasets.rs` | uploaded datasets and discriminator (learned reward) versions |
 //! | `codec.rs` | the byte encodings of observations and actions |
 //! | `error.rs` | [`StoreError`] and how the core reports it |
@@ -25,6 +26,7 @@
 pub mod codec;
 pub mod datasets;
 mod error;
+pub mod new_labels;
 mod policy_bytes;
 pub mod queue;
 mod runs;

@@ -20,7 +20,8 @@ use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
 use crate::service::faults::Work;
 use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
 use crate::store::codec::decode_action;
-use crate::store::queue::{LateLabel, NewLabelsSnapshot};
+use crate::store::new_labels::NewLabelsSnapshot;
+use crate::store::queue::LateLabel;
 use crate::store::LabeledRow;
 use crate::store::{FitState, NewVersion, PolicyMeta, Scope};
 
