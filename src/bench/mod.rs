@@ -74,7 +74,7 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         // Never met, so no fit competes with ingestion.
         quota: Quota {
             episodes: 0,
-            steps: u32::MAX,
+            steps: crate::domain::limits::MAX_QUOTA_STEPS,
         },
         iterations: 1,
         seed: 0,

@@ -351,3 +351,48 @@ fn the_deployment_commands_check_health_create_a_run_once_and_find_it_by_name() 
     let (ok, _) = cli(&served, &["health"], "");
     assert!(!ok);
 }
+
+/// Runs `apprentice bench ARGS` as a user would, returning what it printed; the test fails if
+/// the benchmark fails.
+fn bench(args: &[&str]) -> String {
+    let output = Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        .arg("bench")
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("the binary runs");
+    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+    assert!(
+        output.status.success(),
+        "bench {args:?} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    stdout
+}
+
+#[test]
+fn the_benchmarks_run_end_to_end_at_a_small_size() {
+    // The figures are the benchmarks' business; this checks that each still runs and reports.
+    let ingest = bench(&["ingest", "--workers", "2", "--steps", "2000"]);
+    assert!(ingest.contains("gRPC / direct"), "{ingest}");
+    let act = bench(&["act", "--calls", "5"]);
+    assert!(act.contains("Act(1024)"), "{act}");
+    let scale = bench(&[
+        "scale",
+        "--steps",
+        "20000",
+        "--iterations",
+        "2",
+        "--features",
+        "64",
+    ]);
+    assert!(
+        scale.contains("bench-scale-logistic") && scale.contains("bench-scale-ridge"),
+        "{scale}"
+    );
+    let iterations = scale
+        .lines()
+        .filter(|l| l.trim_start().starts_with("2 ") && l.contains("20000"))
+        .count();
+    assert_eq!(iterations, 2, "both runs reach |D| = 20000:\n{scale}");
+}
