@@ -1,11 +1,13 @@
 //! `apprentice bench ingest` (and `bench fit` in [`fit`], `bench act` in [`act`], `bench scale`
 //! in [`scale`]): how many steps per second the server commits when K workers
 //! stream over loopback gRPC, against inserting the same rows straight into SQLite through the
-//! store, measured in the same run.
+//! store and through plain prepared SQLite inserts (the [`sqlite3`] baseline), measured in the
+//! same run.
 
 pub mod act;
 pub mod fit;
 pub mod scale;
+mod sqlite3;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -151,8 +153,10 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     let grpc_seconds = over_grpc(&args, &data, total, &grpc_dir).await?;
     let direct_dir = temp_dir("direct");
     let direct_seconds = straight_into_sqlite(&args, &data, total, &direct_dir).await?;
-    print_rates(&args, total, grpc_seconds, direct_seconds);
-    for dir in [grpc_dir, direct_dir] {
+    let plain_dir = temp_dir("plain");
+    let plain_seconds = sqlite3::plain_sqlite(&args, data, total, &plain_dir).await?;
+    print_rates(&args, total, [grpc_seconds, direct_seconds, plain_seconds]);
+    for dir in [grpc_dir, direct_dir, plain_dir] {
         let _ = std::fs::remove_dir_all(dir);
     }
     Ok(())
@@ -313,22 +317,33 @@ async fn straight_into_sqlite(
     Ok(direct_seconds)
 }
 
-fn print_rates(args: &IngestArgs, total: f64, grpc_seconds: f64, direct_seconds: f64) {
-    let grpc_rate = total / grpc_seconds;
-    let direct_rate = total / direct_seconds;
+fn print_rates(args: &IngestArgs, total: f64, [grpc, direct, plain]: [f64; 3]) {
+    let rate = |seconds: f64| total / seconds;
     println!();
     println!("path                      steps      seconds   steps/s");
     println!(
         "gRPC, {:>2} workers      {:>9}   {:>8.3}   {:>9.0}",
-        args.workers, total, grpc_seconds, grpc_rate
+        args.workers,
+        total,
+        grpc,
+        rate(grpc)
     );
     println!(
         "SQLite direct (store)   {:>9}   {:>8.3}   {:>9.0}",
-        total, direct_seconds, direct_rate
+        total,
+        direct,
+        rate(direct)
+    );
+    println!(
+        "plain SQLite inserts    {:>9}   {:>8.3}   {:>9.0}",
+        total,
+        plain,
+        rate(plain)
     );
     println!();
     println!(
-        "gRPC / direct = {:.2}   (targets: >= 100000 steps/s and >= 0.50 of direct)",
-        grpc_rate / direct_rate
+        "gRPC / direct = {:.2}   gRPC / plain = {:.2}   (targets: >= 200000 steps/s with 8 workers, >= 1.0 of plain)",
+        rate(grpc) / rate(direct),
+        rate(grpc) / rate(plain)
     );
 }
