@@ -139,17 +139,7 @@ fn checked_weights(
             found: labels.len(),
         });
     }
-    if let Some((index, &label)) = labels
-        .iter()
-        .enumerate()
-        .find(|&(_, &l)| l as usize >= classes)
-    {
-        return Err(LearnError::LabelOutOfRange {
-            index,
-            label,
-            classes,
-        });
-    }
+    check_labels(labels, classes)?;
     let raw_weights: Vec<f64> = match weights {
         None => vec![1.0; n],
         Some(ws) => {
@@ -160,13 +150,7 @@ fn checked_weights(
                     found: ws.len(),
                 });
             }
-            if let Some((index, &weight)) = ws
-                .iter()
-                .enumerate()
-                .find(|&(_, &w)| !(w.is_finite() && w >= 0.0))
-            {
-                return Err(LearnError::InvalidWeight { index, weight });
-            }
+            check_sample_weights(ws)?;
             ws.to_vec()
         }
     };
@@ -178,6 +162,34 @@ fn checked_weights(
         return Err(LearnError::NonFinite("the feature matrix"));
     }
     Ok(raw_weights.iter().map(|x| x / total).collect())
+}
+
+/// Every label names one of the `classes`.
+pub(super) fn check_labels(labels: &[u32], classes: usize) -> Result<(), LearnError> {
+    match labels
+        .iter()
+        .enumerate()
+        .find(|&(_, &l)| l as usize >= classes)
+    {
+        Some((index, &label)) => Err(LearnError::LabelOutOfRange {
+            index,
+            label,
+            classes,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Every sample weight is finite and not negative.
+pub(super) fn check_sample_weights(weights: &[f64]) -> Result<(), LearnError> {
+    match weights
+        .iter()
+        .enumerate()
+        .find(|&(_, &w)| !(w.is_finite() && w >= 0.0))
+    {
+        Some((index, &weight)) => Err(LearnError::InvalidWeight { index, weight }),
+        None => Ok(()),
+    }
 }
 
 /// The weights L-BFGS starts from: the warm start when its shape fits, else zeros.

@@ -25,6 +25,7 @@ use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
 use rand::Rng;
 
+use super::logistic::{check_labels, check_sample_weights};
 use super::LearnError;
 
 /// Adam's decay rates and the guard against division by zero.
@@ -222,24 +223,8 @@ fn check_page(
             found: weights.len(),
         });
     }
-    if let Some((index, &label)) = labels
-        .iter()
-        .enumerate()
-        .find(|&(_, &l)| l as usize >= classes)
-    {
-        return Err(LearnError::LabelOutOfRange {
-            index,
-            label,
-            classes,
-        });
-    }
-    if let Some((index, &weight)) = weights
-        .iter()
-        .enumerate()
-        .find(|&(_, &w)| !(w.is_finite() && w >= 0.0))
-    {
-        return Err(LearnError::InvalidWeight { index, weight });
-    }
+    check_labels(labels, classes)?;
+    check_sample_weights(weights)?;
     if !phis.iter().all(|v| v.is_finite()) {
         return Err(LearnError::NonFinite("the feature rows"));
     }
