@@ -24,13 +24,13 @@ use crate::learn::{FeatureMap, LinearPolicy};
 use crate::proto as pb;
 use crate::server::convert::step_to_proto;
 use crate::server::{self, ServeOptions};
-use crate::store::{Durability, Store};
+use crate::store::{Durability, NewBatch, Store};
 use crate::worker::uplink::Uplink;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct IngestArgs {
     /// Concurrent workers streaming steps.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     pub workers: usize,
     /// Steps in all (split over the workers).
     #[arg(long, default_value_t = 400_000)]
@@ -291,22 +291,40 @@ async fn straight_into_sqlite(
                 .await?,
         );
     }
+    // The batches are made before the clock starts; each session commits its own in order,
+    // all sessions at once, as the server's streams do.
+    let batches: Vec<(i64, Vec<Vec<Step>>)> = sessions
+        .iter()
+        .zip(data)
+        .map(|(session, steps)| {
+            let batches = steps.chunks(args.batch).map(<[Step]>::to_vec).collect();
+            (session.key, batches)
+        })
+        .collect();
     let started = Instant::now();
-    for (session, steps) in sessions.iter().zip(data) {
-        for (k, batch) in steps.chunks(args.batch).enumerate() {
-            store
-                .append_batch(
-                    row.key,
-                    session.key,
-                    k as u64 + 1,
-                    BatchDigest::of(batch),
-                    batch,
-                    &[],
-                    None,
-                    0,
-                )
-                .await?;
-        }
+    let mut tasks = tokio::task::JoinSet::new();
+    for (session_key, batches) in batches {
+        let (store, run_key) = (store.clone(), row.key);
+        tasks.spawn(async move {
+            for (k, steps) in batches.into_iter().enumerate() {
+                store
+                    .append_batch(NewBatch {
+                        run_key,
+                        session_key,
+                        sequence: k as u64 + 1,
+                        digest: BatchDigest::of(&steps),
+                        steps,
+                        uncertainty: Vec::new(),
+                        label_budget: None,
+                        now_ms: 0,
+                    })
+                    .await?;
+            }
+            Ok::<_, crate::store::StoreError>(())
+        });
+    }
+    while let Some(joined) = tasks.join_next().await {
+        joined.context("a bench session panicked")??;
     }
     let direct_seconds = started.elapsed().as_secs_f64();
     anyhow::ensure!(

@@ -9,7 +9,7 @@ use super::Service;
 use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
-use crate::store::AppendOutcome;
+use crate::store::{AppendOutcome, NewBatch};
 
 /// Batches with at most this many steps to score for the labeling queue are scored on the
 /// calling task; bigger ones on the compute pool.
@@ -44,20 +44,19 @@ impl Service {
         } else {
             None
         };
-        let result = self.validate_and_append(session, sequence, &steps).await;
+        let result = self.validate_and_append(session, sequence, steps).await;
         match result {
             Ok(AppendOutcome::Committed {
-                steps: n,
+                steps,
                 by_iteration,
                 last_step_id,
-                capped,
             }) => {
+                let n = steps.len() as u32;
                 if run.spec.online {
                     // Handed over before the counters move, so a trainer that sees the quota
                     // met finds every counted step in its inbox.
-                    let stored = capped.unwrap_or(steps);
-                    let first_id = last_step_id - stored.len() as i64 + 1;
-                    let samples = stored.into_iter().enumerate().filter_map(|(k, step)| {
+                    let first_id = last_step_id - steps.len() as i64 + 1;
+                    let samples = steps.into_iter().enumerate().filter_map(|(k, step)| {
                         step.expert_label.map(|label| OnlineSample {
                             step_id: first_id + k as i64,
                             observation: step.observation,
@@ -116,7 +115,7 @@ impl Service {
         &self,
         session: &Session,
         sequence: u64,
-        steps: &[Step],
+        steps: Vec<Step>,
     ) -> Result<AppendOutcome, ApiError> {
         if sequence == 0 || sequence > i64::MAX as u64 {
             return Err(FieldError::new(
@@ -126,11 +125,11 @@ impl Service {
             .into());
         }
         let run = &session.run;
-        if let Err(err) = self.validate_batch(run, steps) {
+        if let Err(err) = self.validate_batch(run, &steps) {
             // A resend of a batch committed before is acked as such even if it no longer
             // passes (a smaller max_batch_steps after a restart): it was valid when stored.
             // Checked only on failure, so the hot path pays nothing for it.
-            let digest = BatchDigest::of(steps);
+            let digest = BatchDigest::of(&steps);
             if self
                 .store
                 .is_resend_of_committed(session.key, sequence, digest)
@@ -140,7 +139,7 @@ impl Service {
             }
             return Err(err.into());
         }
-        let uncertainty = self.uncertainty(run, steps).await?;
+        let uncertainty = self.uncertainty(run, &steps).await?;
         // Labels the workers give count against the budget as they arrive; labels from the
         // queue are held to it when they are handed out.
         let label_budget = if run.spec.labeling.labels_arrive_later() {
@@ -149,16 +148,16 @@ impl Service {
             run.spec.labeling.budget_per_iteration
         };
         self.store
-            .append_batch(
-                run.key,
-                session.key,
+            .append_batch(NewBatch {
+                run_key: run.key,
+                session_key: session.key,
                 sequence,
-                BatchDigest::of(steps),
+                digest: BatchDigest::of(&steps),
                 steps,
-                &uncertainty,
+                uncertainty,
                 label_budget,
-                self.clock.now_ms(),
-            )
+                now_ms: self.clock.now_ms(),
+            })
             .await
             .map_err(ApiError::from)
     }

@@ -16,6 +16,9 @@ pub enum StoreError {
     /// Something with that name exists already.
     #[error("{0}")]
     Exists(String),
+    /// The store closed (or its committer stopped) before the batch was answered.
+    #[error("the store is closed")]
+    Closed,
 }
 
 /// Store errors as the core reports them: order violations are the caller's fault, a name
@@ -31,6 +34,7 @@ impl From<StoreError> for ApiError {
             StoreError::Sql(e) => ApiError::Internal(e.into()),
             StoreError::Corrupt(message) => ApiError::Internal(anyhow::anyhow!(message)),
             StoreError::Exists(message) => ApiError::AlreadyExists(message),
+            StoreError::Closed => ApiError::Unavailable,
         }
     }
 }

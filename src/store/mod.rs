@@ -2,9 +2,10 @@
 //!
 //! One file in the data folder, in WAL mode. All writes go through a pool of exactly one
 //! connection, so writers queue in the pool instead of fighting over SQLite's lock; reads use a
-//! separate pool and see committed data only. A batch of steps is one transaction: its
-//! duplicate check, its order check against the session's last step, the rows, the session
-//! cursor and the iteration counters commit together or not at all.
+//! separate pool and see committed data only. Batches of steps are group-committed: the batches
+//! of all sessions that wait while the writer is busy share one transaction, and each batch's
+//! duplicate check, order check against its session's last step, rows, session cursor and
+//! iteration counters commit together or not at all.
 //!
 //! Every query has one home, by what it is about; each file adds its methods to [`Store`] in
 //! an `impl Store` block and its row types are re-exported here:
@@ -14,7 +15,8 @@
 //! | `mod.rs` | [`Store`]: opening (pragmas, the single-writer and the reader pools), closing, [`Durability`] |
 //! | `runs.rs` | runs and their per-iteration counters |
 //! | `sessions.rs` | worker sessions and their cursors |
-//! | `steps.rs` | the batch commit of steps ([`Store::append_batch`]) and the fits' reads of labeled steps |
+//! | `commit.rs` | the group commit of step batches ([`Store::append_batch`]): the committer task, its fixed statement shapes |
+//! | `steps.rs` | the session cursor checks of a batch, and the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
 //! | `queue.rs` | the labeling queue: leases, label submissions |
@@ -24,6 +26,7 @@
 //! | `error.rs` | [`StoreError`] and how the core reports it |
 
 pub mod codec;
+mod commit;
 pub mod datasets;
 mod error;
 pub mod new_labels;
@@ -34,6 +37,7 @@ mod sessions;
 mod steps;
 mod versions;
 
+pub use commit::NewBatch;
 pub use error::StoreError;
 pub use runs::{IterationStats, RunRow};
 pub use sessions::SessionRow;
@@ -92,6 +96,8 @@ pub struct Store {
     writer: SqlitePool,
     reader: SqlitePool,
     path: PathBuf,
+    /// Where ingest's batches queue for the group commit on the writer.
+    committer: commit::Committer,
     /// Labeled rows read back for fits since the store was opened (online mode reads none).
     dataset_rows_read: Arc<AtomicU64>,
 }
@@ -143,6 +149,7 @@ impl Store {
             .await
             .with_context(|| format!("opening {} for reading", path.display()))?;
         Ok(Store {
+            committer: commit::Committer::start(writer.clone()),
             writer,
             reader,
             path,

@@ -15,6 +15,7 @@ mod demo;
 mod deploy;
 mod fuzz;
 mod fuzz_server;
+mod group_commit;
 mod hostile;
 mod http_limits;
 mod labeling;

@@ -1,0 +1,771 @@
+//! Group commit: the batches of every session that queue while the writer is busy are
+//! committed together in one transaction, and each is acked only after that commit.
+//!
+//! One task, the committer, owns the ingest side of the single writer connection. It takes
+//! the first waiting batch and every batch queued behind it, up to [`GROUP_ROWS`] rows, and
+//! commits them in one `BEGIN IMMEDIATE` transaction:
+//!
+//! 1. **Checks, before anything is written.** In arrival order, each batch is checked
+//!    against its session's cursor as the group's earlier batches left it: a resend (acked
+//!    as a duplicate, or refused when its digest differs), a gap in the sequence, steps that
+//!    go back. Its labels are capped to the iteration's budget, counting the labels the
+//!    earlier batches bring. A batch refused here leaves the group as if it had not come.
+//! 2. **Rows.** The accepted batches' rows go in, with a labeling request for each unlabeled
+//!    step of the dataset, through a fixed set of statement shapes ([`SHAPES`]), so the
+//!    prepared statements are reused whatever the batch lengths.
+//! 3. **Bookkeeping.** One cursor update per session, one digest per batch, one counter
+//!    update per (run, iteration).
+//! 4. **COMMIT**, then every batch gets its answer.
+//!
+//! If anything in 2 to 4 fails, nothing of the group is stored, and the accepted batches are
+//! committed again one transaction each, so a batch that cannot be stored fails alone. Each
+//! batch thus stays atomic on its own: all of its rows, its cursor and its counters, or none.
+
+use std::collections::HashMap;
+use std::sync::OnceLock;
+
+use futures_util::FutureExt;
+use sqlx::sqlite::SqliteArguments;
+use sqlx::{Arguments, Row, SqliteConnection, SqlitePool};
+use tokio::sync::{mpsc, oneshot};
+
+use super::steps::{check_resend, is_resend, AppendOutcome};
+use super::{codec, IterationStats, StoreError};
+use crate::domain::step::{check_order, BatchDigest};
+use crate::domain::Step;
+
+/// A group takes batches until it holds this many rows (a batch is never split).
+const GROUP_ROWS: usize = 8192;
+
+/// Batches waiting for the committer; a sender waits while the queue is full.
+const QUEUE_DEPTH: usize = 1024;
+
+/// The row counts of the INSERT statements: a run of rows goes in as the largest shapes
+/// that fit, greedily. 1,024 rows of 17 parameters stay below SQLite's 32,766.
+const SHAPES: [usize; 6] = [1024, 256, 64, 16, 4, 1];
+
+/// The columns of a step's row, and of a labeling request's.
+const STEP_COLUMNS: usize = 17;
+const REQUEST_COLUMNS: usize = 5;
+
+/// A session's batch, as the service hands it to the store.
+#[derive(Debug)]
+pub struct NewBatch {
+    pub run_key: i64,
+    pub session_key: i64,
+    pub sequence: u64,
+    pub digest: BatchDigest,
+    pub steps: Vec<Step>,
+    /// The learner's uncertainty about step i of the batch, where known (may be shorter).
+    pub uncertainty: Vec<Option<f64>>,
+    /// At most this many labeled steps per iteration: labels past it are taken off.
+    pub label_budget: Option<u32>,
+    pub now_ms: i64,
+}
+
+/// A batch waiting for the committer, with its rows' blobs.
+struct Pending {
+    entry: Entry,
+    answer: oneshot::Sender<Result<AppendOutcome, StoreError>>,
+}
+
+/// A batch and the encoded blobs of its steps, in order.
+struct Entry {
+    batch: NewBatch,
+    blobs: Vec<Blobs>,
+}
+
+impl Entry {
+    fn new(batch: NewBatch) -> Self {
+        let blobs = batch.steps.iter().map(Blobs::of).collect();
+        Entry { batch, blobs }
+    }
+}
+
+/// A step's byte columns, encoded on the caller's task before the batch queues, so that the
+/// committer only moves them into its statements.
+#[derive(Default)]
+struct Blobs {
+    observation: Vec<u8>,
+    executed_action: Vec<u8>,
+    learner_action: Option<Vec<u8>>,
+    expert_label: Option<Vec<u8>>,
+    simulator_state: Option<Vec<u8>>,
+}
+
+impl Blobs {
+    fn of(step: &Step) -> Self {
+        Blobs {
+            observation: codec::encode_f32s(&step.observation),
+            executed_action: codec::encode_action(&step.executed_action),
+            learner_action: step.learner_action.as_ref().map(codec::encode_action),
+            expert_label: step.expert_label.as_ref().map(codec::encode_action),
+            simulator_state: (!step.simulator_state.is_empty())
+                .then(|| codec::encode_f32s(&step.simulator_state)),
+        }
+    }
+}
+
+/// The handle the store keeps: where batches queue for the committer.
+#[derive(Clone)]
+pub(super) struct Committer {
+    queue: mpsc::Sender<Pending>,
+}
+
+impl Committer {
+    /// Starts the committer task on the current runtime, writing through `writer`.
+    pub(super) fn start(writer: SqlitePool) -> Self {
+        let (queue, waiting) = mpsc::channel(QUEUE_DEPTH);
+        tokio::spawn(run(writer, waiting));
+        Committer { queue }
+    }
+
+    /// Queues `batch` and waits until its group committed (or it was refused).
+    pub(super) async fn commit(&self, batch: NewBatch) -> Result<AppendOutcome, StoreError> {
+        let (answer, answered) = oneshot::channel();
+        let entry = Entry::new(batch);
+        self.queue
+            .send(Pending { entry, answer })
+            .await
+            .map_err(|_| StoreError::Closed)?;
+        // A committer that stopped before answering (a panic) may or may not have committed
+        // the batch: the worker resends it, and a resend of a committed batch is acked as one.
+        answered.await.map_err(|_| StoreError::Closed)?
+    }
+}
+
+async fn run(writer: SqlitePool, mut waiting: mpsc::Receiver<Pending>) {
+    while let Some(first) = waiting.recv().await {
+        let mut rows = first.entry.batch.steps.len();
+        let mut group = vec![first];
+        while rows < GROUP_ROWS {
+            match waiting.try_recv() {
+                Ok(next) => {
+                    rows += next.entry.batch.steps.len();
+                    group.push(next);
+                }
+                Err(_) => break,
+            }
+        }
+        // A panic loses this group's answers (their senders are dropped: the callers get
+        // `Closed` and resend), not the committer.
+        if std::panic::AssertUnwindSafe(commit_group(&writer, group))
+            .catch_unwind()
+            .await
+            .is_err()
+        {
+            tracing::error!("the group commit panicked; its batches were answered with an error");
+        }
+    }
+}
+
+/// Commits `group` in one transaction (or, when that fails, each batch in its own) and
+/// answers every batch.
+async fn commit_group(writer: &SqlitePool, group: Vec<Pending>) {
+    let (mut entries, answers): (Vec<Entry>, Vec<_>) =
+        group.into_iter().map(|p| (p.entry, p.answer)).unzip();
+    match write(writer, &mut entries).await {
+        Ok(outcomes) => {
+            for (answer, outcome) in answers.into_iter().zip(outcomes) {
+                let _ = answer.send(outcome);
+            }
+        }
+        Err(err) if entries.len() == 1 => {
+            let _ = answers.into_iter().next().map(|a| a.send(Err(err)));
+        }
+        Err(err) => {
+            tracing::warn!(error = %err, batches = entries.len(), "a group commit failed; committing its batches one by one");
+            for (answer, entry) in answers.into_iter().zip(entries) {
+                // The failed try moved blobs into its statements: encoded again.
+                let mut alone = vec![Entry::new(entry.batch)];
+                let outcome = match write(writer, &mut alone).await {
+                    Ok(mut outcomes) => outcomes.pop().unwrap_or(Err(StoreError::Closed)),
+                    Err(err) => Err(err),
+                };
+                let _ = answer.send(outcome);
+            }
+        }
+    }
+}
+
+/// A session's cursor as the group's batches move it.
+struct Cursor {
+    last_sequence: i64,
+    last: Option<(u64, u32)>,
+    /// Steps the group's accepted batches add; `moved` once one was accepted.
+    added_steps: u64,
+    moved: bool,
+}
+
+/// What the checks decided for a batch.
+enum Decision {
+    Accept {
+        /// Steps whose label the budget takes off (empty: none).
+        capped: Vec<bool>,
+        by_iteration: Vec<IterationStats>,
+    },
+    Duplicate,
+    Refuse(StoreError),
+}
+
+/// One transaction for all of `batches`: `Ok` with an answer per batch (refusals included)
+/// once committed; `Err` when nothing of it was stored. The steps of an accepted batch come
+/// back in its answer, as stored.
+async fn write(
+    writer: &SqlitePool,
+    entries: &mut [Entry],
+) -> Result<Vec<Result<AppendOutcome, StoreError>>, StoreError> {
+    let mut tx = writer.begin_with("BEGIN IMMEDIATE").await?;
+    let (decisions, cursors) = decide(&mut tx, entries).await?;
+    let last_ids = insert_rows(&mut tx, entries, &decisions).await?;
+    write_bookkeeping(&mut tx, entries, &decisions, &cursors).await?;
+    tx.commit().await?;
+    Ok(entries
+        .iter_mut()
+        .zip(decisions)
+        .zip(last_ids)
+        .map(|((entry, decision), last_step_id)| match decision {
+            Decision::Accept {
+                capped,
+                by_iteration,
+            } => {
+                let mut steps = std::mem::take(&mut entry.batch.steps);
+                for (step, _) in steps.iter_mut().zip(&capped).filter(|(_, &c)| c) {
+                    step.expert_label = None;
+                    step.aggregate = false;
+                }
+                Ok(AppendOutcome::Committed {
+                    steps,
+                    by_iteration,
+                    last_step_id,
+                })
+            }
+            Decision::Duplicate => Ok(AppendOutcome::Duplicate),
+            Decision::Refuse(err) => Err(err),
+        })
+        .collect())
+}
+
+/// Step 1: every batch checked in arrival order against the cursors and counters as the
+/// earlier batches of the group leave them. Only database errors end the group.
+async fn decide(
+    conn: &mut SqliteConnection,
+    entries: &[Entry],
+) -> Result<(Vec<Decision>, HashMap<i64, Cursor>), StoreError> {
+    let mut cursors = read_cursors(conn, entries).await?;
+    let mut digests: HashMap<(i64, u64), BatchDigest> = HashMap::new();
+    let mut labels = LabelCount::default();
+    let mut decisions = Vec::with_capacity(entries.len());
+    for Entry { batch, .. } in entries {
+        let Some(cursor) = cursors.get_mut(&batch.session_key) else {
+            decisions.push(Decision::Refuse(StoreError::UnknownSession(
+                batch.session_key,
+            )));
+            continue;
+        };
+        match is_resend(batch.sequence, cursor.last_sequence) {
+            Err(err) => {
+                decisions.push(Decision::Refuse(err));
+                continue;
+            }
+            Ok(true) => {
+                let checked = match digests.get(&(batch.session_key, batch.sequence)) {
+                    Some(stored) if *stored != batch.digest => {
+                        Err(super::steps::resend_differs(batch.sequence))
+                    }
+                    Some(_) => Ok(()),
+                    None => {
+                        check_resend(conn, batch.session_key, batch.sequence, batch.digest).await
+                    }
+                };
+                decisions.push(match checked {
+                    Ok(()) => Decision::Duplicate,
+                    Err(err @ StoreError::Order(_)) => Decision::Refuse(err),
+                    Err(err) => return Err(err),
+                });
+                continue;
+            }
+            Ok(false) => {}
+        }
+        if let Err(err) = check_order(&batch.steps, cursor.last) {
+            decisions.push(Decision::Refuse(err.into()));
+            continue;
+        }
+        let capped = match batch.label_budget {
+            Some(budget) if batch.steps.iter().any(|s| s.expert_label.is_some()) => {
+                labels
+                    .cap(conn, batch.run_key, &batch.steps, budget)
+                    .await?
+            }
+            _ => Vec::new(),
+        };
+        let by_iteration = count_by_iteration(&batch.steps, &capped);
+        labels.add(batch.run_key, &by_iteration);
+        cursor.last_sequence = batch.sequence as i64;
+        if let Some(step) = batch.steps.last() {
+            cursor.last = Some((step.episode, step.t));
+        }
+        cursor.added_steps += batch.steps.len() as u64;
+        cursor.moved = true;
+        digests.insert((batch.session_key, batch.sequence), batch.digest);
+        decisions.push(Decision::Accept {
+            capped,
+            by_iteration,
+        });
+    }
+    Ok((decisions, cursors))
+}
+
+/// The cursors of the group's sessions, in one statement; a session not found is absent.
+async fn read_cursors(
+    conn: &mut SqliteConnection,
+    entries: &[Entry],
+) -> Result<HashMap<i64, Cursor>, StoreError> {
+    let mut keys: Vec<i64> = entries.iter().map(|e| e.batch.session_key).collect();
+    keys.sort_unstable();
+    keys.dedup();
+    let rows = sqlx::query(
+        "SELECT key, last_sequence, last_episode, last_t FROM sessions
+         WHERE key IN (SELECT value FROM json_each(?))",
+    )
+    .bind(json(&keys)?)
+    .fetch_all(&mut *conn)
+    .await?;
+    let mut cursors = HashMap::with_capacity(rows.len());
+    for row in rows {
+        let episode: Option<i64> = row.try_get("last_episode")?;
+        let t: Option<i64> = row.try_get("last_t")?;
+        cursors.insert(
+            row.try_get("key")?,
+            Cursor {
+                last_sequence: row.try_get("last_sequence")?,
+                last: episode.zip(t).map(|(e, t)| (e as u64, t as u32)),
+                added_steps: 0,
+                moved: false,
+            },
+        );
+    }
+    Ok(cursors)
+}
+
+/// `values` as a JSON array: how a statement of fixed shape takes a list.
+fn json(values: &impl serde::Serialize) -> Result<String, StoreError> {
+    serde_json::to_string(values).map_err(|e| StoreError::Corrupt(e.to_string()))
+}
+
+/// The labeled steps each (run, iteration) holds: read from the counters once per group,
+/// plus what the group's accepted batches add.
+#[derive(Default)]
+struct LabelCount {
+    /// As the counters stored before the group say.
+    stored: HashMap<(i64, u32), u64>,
+    /// Added by the group's accepted batches.
+    added: HashMap<(i64, u32), u64>,
+}
+
+impl LabelCount {
+    async fn held(
+        &mut self,
+        conn: &mut SqliteConnection,
+        run_key: i64,
+        iteration: u32,
+    ) -> Result<u64, StoreError> {
+        let added = self.added.get(&(run_key, iteration)).copied().unwrap_or(0);
+        if let Some(&stored) = self.stored.get(&(run_key, iteration)) {
+            return Ok(stored + added);
+        }
+        let stored: Option<i64> = sqlx::query_scalar(
+            "SELECT labeled_steps FROM iteration_stats WHERE run_key = ? AND iteration = ?",
+        )
+        .bind(run_key)
+        .bind(iteration)
+        .fetch_optional(&mut *conn)
+        .await?;
+        let stored = stored.unwrap_or(0) as u64;
+        self.stored.insert((run_key, iteration), stored);
+        Ok(stored + added)
+    }
+
+    /// Which labels of `steps` the iteration's `budget` takes off, in order.
+    async fn cap(
+        &mut self,
+        conn: &mut SqliteConnection,
+        run_key: i64,
+        steps: &[Step],
+        budget: u32,
+    ) -> Result<Vec<bool>, StoreError> {
+        // Counted here as the batch goes, then handed back so that `add` counts the batch
+        // once, whichever way it is accepted.
+        let mut taken: HashMap<u32, u64> = HashMap::new();
+        let mut capped = Vec::with_capacity(steps.len());
+        for step in steps {
+            let over = match step.expert_label {
+                Some(_) => {
+                    let held = self.held(conn, run_key, step.policy_version).await?;
+                    let taken = taken.entry(step.policy_version).or_default();
+                    let over = held + *taken >= u64::from(budget);
+                    *taken += u64::from(!over);
+                    over
+                }
+                None => false,
+            };
+            capped.push(over);
+        }
+        Ok(capped)
+    }
+
+    /// Counts an accepted batch's labels toward the budgets of later batches in the group.
+    fn add(&mut self, run_key: i64, by_iteration: &[IterationStats]) {
+        for stats in by_iteration {
+            *self.added.entry((run_key, stats.iteration)).or_default() += stats.labeled_steps;
+        }
+    }
+}
+
+/// Per-iteration counters of a batch, with the `capped` steps' labels taken off.
+fn count_by_iteration(steps: &[Step], capped: &[bool]) -> Vec<IterationStats> {
+    let mut counts: Vec<IterationStats> = Vec::new();
+    for (k, step) in steps.iter().enumerate() {
+        let capped = capped.get(k).copied().unwrap_or(false);
+        let index = match counts
+            .iter()
+            .position(|c| c.iteration == step.policy_version)
+        {
+            Some(index) => index,
+            None => {
+                counts.push(IterationStats {
+                    iteration: step.policy_version,
+                    ..Default::default()
+                });
+                counts.len() - 1
+            }
+        };
+        let entry = &mut counts[index];
+        entry.steps += 1;
+        entry.labeled_steps += u64::from(step.expert_label.is_some() && !capped);
+        entry.episodes += u64::from(step.done);
+        entry.aggregated += u64::from(step.aggregate && !capped);
+        entry.takeovers += u64::from(step.takeover);
+    }
+    counts
+}
+
+/// A row to insert: batch `batch`, step `step`.
+#[derive(Clone, Copy)]
+struct RowRef {
+    batch: usize,
+    step: usize,
+}
+
+/// Step 2: the rows of the accepted batches, in order, in statements of the fixed shapes,
+/// and the labeling requests of their unlabeled dataset steps. Returns each batch's last row
+/// id (0 for none).
+async fn insert_rows(
+    conn: &mut SqliteConnection,
+    entries: &mut [Entry],
+    decisions: &[Decision],
+) -> Result<Vec<i64>, StoreError> {
+    let mut rows: Vec<RowRef> = Vec::new();
+    for (b, (entry, decision)) in entries.iter().zip(decisions).enumerate() {
+        if matches!(decision, Decision::Accept { .. }) {
+            rows.extend((0..entry.batch.steps.len()).map(|step| RowRef { batch: b, step }));
+        }
+    }
+    let capped = |row: RowRef| match &decisions[row.batch] {
+        Decision::Accept { capped, .. } => capped.get(row.step).copied().unwrap_or(false),
+        _ => false,
+    };
+    let mut last_ids = vec![0i64; entries.len()];
+    let mut requests: Vec<(i64, RowRef)> = Vec::new();
+    let mut done = 0;
+    for shape in shapes_of(rows.len()) {
+        let chunk = &rows[done..done + shape];
+        let mut values = SqliteArguments::default();
+        values.reserve(STEP_COLUMNS * shape, 0);
+        for &row in chunk {
+            let entry = &mut entries[row.batch];
+            let (batch, blobs) = (&entry.batch, &mut entry.blobs[row.step]);
+            let step = &batch.steps[row.step];
+            let capped = capped(row);
+            bind_step(&mut values, batch, step, std::mem::take(blobs), capped)?;
+        }
+        let last = sqlx::query_with(steps_sql(shape), values)
+            .execute(&mut *conn)
+            .await?
+            .last_insert_rowid();
+        // One writer and an INTEGER PRIMARY KEY: a statement's rows take consecutive ids.
+        let first = last - shape as i64 + 1;
+        for (k, &row) in chunk.iter().enumerate() {
+            let id = first + k as i64;
+            last_ids[row.batch] = id;
+            let step = &entries[row.batch].batch.steps[row.step];
+            if step.expert_label.is_none() && step.aggregate {
+                requests.push((id, row));
+            }
+        }
+        done += shape;
+    }
+    let mut done = 0;
+    for shape in shapes_of(requests.len()) {
+        let mut values = SqliteArguments::default();
+        values.reserve(REQUEST_COLUMNS * shape, 0);
+        for &(id, row) in &requests[done..done + shape] {
+            let batch = &entries[row.batch].batch;
+            add(&mut values, id)?;
+            add(&mut values, batch.run_key)?;
+            add(&mut values, batch.steps[row.step].policy_version)?;
+            add(&mut values, batch.now_ms)?;
+            add(
+                &mut values,
+                batch.uncertainty.get(row.step).copied().flatten(),
+            )?;
+        }
+        sqlx::query_with(requests_sql(shape), values)
+            .execute(&mut *conn)
+            .await?;
+        done += shape;
+    }
+    Ok(last_ids)
+}
+
+/// The 17 values of a step's row, in the column order of [`steps_sql`].
+fn bind_step(
+    values: &mut SqliteArguments<'static>,
+    batch: &NewBatch,
+    step: &Step,
+    blobs: Blobs,
+    capped: bool,
+) -> Result<(), StoreError> {
+    add(values, batch.run_key)?;
+    add(values, batch.session_key)?;
+    add(values, step.policy_version)?;
+    add(values, step.episode as i64)?;
+    add(values, step.t)?;
+    add(values, blobs.observation)?;
+    add(values, blobs.executed_action)?;
+    add(values, blobs.learner_action)?;
+    add(values, blobs.expert_label.filter(|_| !capped))?;
+    add(values, step.reward)?;
+    add(values, step.done)?;
+    add(values, step.policy_version)?;
+    add(values, step.beta)?;
+    add(values, step.expert_executed)?;
+    add(values, blobs.simulator_state)?;
+    add(values, step.aggregate && !capped)?;
+    add(values, step.takeover)?;
+    Ok(())
+}
+
+fn add<'q, T>(values: &mut SqliteArguments<'q>, value: T) -> Result<(), StoreError>
+where
+    T: sqlx::Encode<'q, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite> + 'q,
+{
+    values
+        .add(value)
+        .map_err(|e| StoreError::Sql(sqlx::Error::Encode(e)))
+}
+
+/// Step 3: each moved session's cursor, each accepted batch's digest, and the counters of
+/// each (run, iteration) the group touched: a statement each, over a JSON array.
+async fn write_bookkeeping(
+    conn: &mut SqliteConnection,
+    entries: &[Entry],
+    decisions: &[Decision],
+    cursors: &HashMap<i64, Cursor>,
+) -> Result<(), StoreError> {
+    let mut digests: Vec<(i64, i64, String)> = Vec::new();
+    let mut counters: Vec<(i64, IterationStats)> = Vec::new();
+    for (entry, decision) in entries.iter().zip(decisions) {
+        let Decision::Accept { by_iteration, .. } = decision else {
+            continue;
+        };
+        let batch = &entry.batch;
+        digests.push((
+            batch.session_key,
+            batch.sequence as i64,
+            hex(&batch.digest.0),
+        ));
+        for stats in by_iteration {
+            let same = |(run_key, total): &&mut (i64, IterationStats)| {
+                *run_key == batch.run_key && total.iteration == stats.iteration
+            };
+            match counters.iter_mut().find(same) {
+                Some((_, total)) => {
+                    total.steps += stats.steps;
+                    total.labeled_steps += stats.labeled_steps;
+                    total.episodes += stats.episodes;
+                    total.aggregated += stats.aggregated;
+                    total.takeovers += stats.takeovers;
+                }
+                None => counters.push((batch.run_key, *stats)),
+            }
+        }
+    }
+    if digests.is_empty() {
+        return Ok(());
+    }
+    let moved: Vec<CursorRow> = cursors
+        .iter()
+        .filter(|(_, c)| c.moved)
+        .map(|(&key, c)| {
+            let (episode, t) = c.last.unzip();
+            (key, c.last_sequence, episode, t, c.added_steps)
+        })
+        .collect();
+    sqlx::query(
+        "UPDATE sessions SET last_sequence = c.sequence, last_episode = c.episode,
+           last_t = c.t, steps = steps + c.added
+         FROM (SELECT json_extract(value, '$[0]') AS key, json_extract(value, '$[1]') AS sequence,
+                 json_extract(value, '$[2]') AS episode, json_extract(value, '$[3]') AS t,
+                 json_extract(value, '$[4]') AS added
+               FROM json_each(?)) AS c
+         WHERE sessions.key = c.key",
+    )
+    .bind(json(&moved)?)
+    .execute(&mut *conn)
+    .await?;
+    sqlx::query(
+        "INSERT INTO batch_digests (session_key, sequence, digest)
+         SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'),
+                unhex(json_extract(value, '$[2]'))
+         FROM json_each(?)",
+    )
+    .bind(json(&digests)?)
+    .execute(&mut *conn)
+    .await?;
+    let counters: Vec<(i64, u32, u64, u64, u64, u64, u64)> = counters
+        .into_iter()
+        .map(|(run_key, s)| {
+            let IterationStats {
+                iteration,
+                steps,
+                labeled_steps,
+                episodes,
+                aggregated,
+                takeovers,
+            } = s;
+            (
+                run_key,
+                iteration,
+                steps,
+                labeled_steps,
+                episodes,
+                aggregated,
+                takeovers,
+            )
+        })
+        .collect();
+    sqlx::query(
+        "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
+         SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]'),
+                json_extract(value, '$[3]'), json_extract(value, '$[4]'), json_extract(value, '$[5]'),
+                json_extract(value, '$[6]')
+         FROM json_each(?) WHERE true
+         ON CONFLICT (run_key, iteration) DO UPDATE SET
+           steps = steps + excluded.steps,
+           labeled_steps = labeled_steps + excluded.labeled_steps,
+           episodes = episodes + excluded.episodes,
+           aggregated = aggregated + excluded.aggregated,
+           takeovers = takeovers + excluded.takeovers",
+    )
+    .bind(json(&counters)?)
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
+}
+
+/// A session's cursor as the UPDATE reads it: key, sequence, episode, t, steps added.
+type CursorRow = (i64, i64, Option<u64>, Option<u32>, u64);
+
+/// Lowercase hex, as SQLite's `unhex` reads it.
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The statement shapes that hold `rows` rows: the largest first, greedily.
+fn shapes_of(mut rows: usize) -> Vec<usize> {
+    let mut shapes = Vec::new();
+    for shape in SHAPES {
+        while rows >= shape {
+            shapes.push(shape);
+            rows -= shape;
+        }
+    }
+    shapes
+}
+
+/// The multi-row INSERT of `rows` steps (17 parameters a row), built once per shape.
+fn steps_sql(rows: usize) -> &'static str {
+    static SQL: OnceLock<Vec<String>> = OnceLock::new();
+    shaped(
+        &SQL,
+        rows,
+        || {
+            "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation, \
+         executed_action, learner_action, expert_label, reward, done, policy_version, beta, \
+         expert_executed, simulator_state, aggregated, takeover) VALUES "
+                .to_string()
+        },
+        STEP_COLUMNS,
+    )
+}
+
+/// The multi-row INSERT of `rows` labeling requests (5 parameters a row).
+fn requests_sql(rows: usize) -> &'static str {
+    static SQL: OnceLock<Vec<String>> = OnceLock::new();
+    shaped(
+        &SQL,
+        rows,
+        || {
+            "INSERT INTO label_requests (step_id, run_key, iteration, created_at_ms, uncertainty) VALUES "
+            .to_string()
+        },
+        REQUEST_COLUMNS,
+    )
+}
+
+fn shaped(
+    cache: &'static OnceLock<Vec<String>>,
+    rows: usize,
+    head: impl Fn() -> String,
+    columns: usize,
+) -> &'static str {
+    let all = cache.get_or_init(|| {
+        SHAPES
+            .iter()
+            .map(|&rows| {
+                let tuple = format!("({})", vec!["?"; columns].join(", "));
+                head() + &vec![tuple; rows].join(", ")
+            })
+            .collect()
+    });
+    let index = SHAPES
+        .iter()
+        .position(|&s| s == rows)
+        .expect("rows is one of SHAPES");
+    &all[index]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_row_count_is_covered_by_the_shapes_exactly() {
+        for rows in 0..3000 {
+            let shapes = shapes_of(rows);
+            assert_eq!(shapes.iter().sum::<usize>(), rows);
+            assert!(shapes.windows(2).all(|w| w[0] >= w[1]));
+        }
+        assert_eq!(shapes_of(2048), vec![1024, 1024]);
+        assert_eq!(shapes_of(300), vec![256, 16, 16, 4, 4, 4]);
+    }
+
+    #[test]
+    fn a_shape_has_as_many_placeholders_as_its_rows_need() {
+        for shape in SHAPES {
+            assert_eq!(steps_sql(shape).matches('?').count(), 17 * shape);
+            assert_eq!(requests_sql(shape).matches('?').count(), 5 * shape);
+        }
+    }
+}
