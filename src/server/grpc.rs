@@ -4,7 +4,9 @@
 use std::pin::Pin;
 use std::sync::Arc;
 
-use futures_util::Stream;
+use futures_util::future::BoxFuture;
+use futures_util::stream::FuturesOrdered;
+use futures_util::{Stream, StreamExt};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
@@ -17,7 +19,7 @@ use crate::domain::{ApiError, FieldError, RunSpec, RunStatus};
 use crate::proto as pb;
 use crate::service::auth::Permission;
 use crate::service::faults::Work;
-use crate::service::{BatchReceipt, PublishedPolicy, RunHandle, RunState, Service};
+use crate::service::{BatchReceipt, PublishedPolicy, QueuedBatch, RunHandle, RunState, Service};
 
 /// The most states one `Act` call may ask about.
 const MAX_ACT_STATES: usize = 65_536;
@@ -192,31 +194,69 @@ impl pb::rollouts_server::Rollouts for Grpc {
 
     type StreamStepsStream = BoxStream<pb::BatchAck>;
 
-    /// Commits batches in the order they arrive and acks each after its commit. The first bad
-    /// batch, or a message that is not one, ends the stream with its status; nothing of that
-    /// batch is stored.
+    /// Commits batches in the order they arrive and acks each after its commit, in order.
+    /// Up to [`STREAM_PIPELINE`] batches of a stream are in the group commit at once: the
+    /// next is read and validated while the ones before commit. The first bad batch, or a
+    /// message that is not one, ends the stream with its status once the batches before it
+    /// are answered; nothing of that batch is stored.
     async fn stream_steps(
         &self,
         request: Request<Streaming<pb::StepBatch>>,
     ) -> Result<Response<Self::StreamStepsStream>, Status> {
         self.authorize(&request, Permission::Rollout)?;
-        let mut inbound = request.into_inner();
+        let inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(32);
         let service = self.service.clone();
         service.metrics.session_connected(1.0);
         spawn_stream(tx.clone(), async move {
             let _connected = Connected(service.clone());
-            loop {
-                let next = tokio::select! {
-                    next = inbound.message() => next,
-                    _ = service.shutdown.cancelled() => {
-                        let _ = tx.send(Err(Status::unavailable("the server is shutting down; reconnect and resend unacknowledged batches"))).await;
-                        return;
+            serve_step_stream(&service, inbound, &tx).await;
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}
+
+/// A stream's batches in the group commit at once, at most.
+const STREAM_PIPELINE: usize = 4;
+
+type Answer<'a> = BoxFuture<'a, Result<pb::BatchAck, Status>>;
+
+/// Reads batches, queues each for the group commit, and sends the answers in order; returns
+/// when the stream ends (the client's end, a bad batch, shutdown) with every queued batch
+/// answered.
+async fn serve_step_stream(
+    service: &Service,
+    mut inbound: Streaming<pb::StepBatch>,
+    tx: &mpsc::Sender<Result<pb::BatchAck, Status>>,
+) {
+    let mut answers: FuturesOrdered<Answer<'_>> = FuturesOrdered::new();
+    let mut reading = true;
+    // Set at shutdown: sent after the answers of the batches already queued.
+    let mut closing: Option<Status> = None;
+    while reading || !answers.is_empty() {
+        tokio::select! {
+            biased;
+            Some(answer) = answers.next(), if !answers.is_empty() => {
+                let failed = answer.is_err();
+                if tx.send(answer).await.is_err() || failed {
+                    return;
+                }
+            }
+            _ = service.shutdown.cancelled(), if closing.is_none() && reading => {
+                reading = false;
+                closing = Some(Status::unavailable(
+                    "the server is shutting down; reconnect and resend unacknowledged batches",
+                ));
+            }
+            next = inbound.message(), if reading && answers.len() < STREAM_PIPELINE => {
+                match next {
+                    Ok(Some(batch)) => {
+                        let answer = queue_batch(service, batch).await;
+                        // After a bad batch nothing more is read: its status ends the stream.
+                        reading = !matches!(answer, Queued::Refused(_));
+                        answers.push_back(answer.into_answer(service));
                     }
-                };
-                let batch = match next {
-                    Ok(Some(batch)) => batch,
-                    Ok(None) => return,
+                    Ok(None) => reading = false,
                     Err(status) => {
                         // A message that could not be read (over the size limit, or not a
                         // StepBatch) ends the stream with its status, so the client knows the
@@ -224,23 +264,45 @@ impl pb::rollouts_server::Rollouts for Grpc {
                         // the send then fails, harmlessly.
                         let status = pb::codec::over_limit(status);
                         tracing::debug!(%status, "step stream ended by a message that could not be read");
-                        let _ = tx.send(Err(status)).await;
-                        return;
+                        reading = false;
+                        answers.push_back(Box::pin(std::future::ready(Err(status))));
                     }
-                };
-                let result = commit_batch(&service, batch).await;
-                let failed = result.is_err();
-                if tx.send(result).await.is_err() || failed {
-                    return;
                 }
             }
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        }
+    }
+    if let Some(status) = closing {
+        let _ = tx.send(Err(status)).await;
     }
 }
 
-async fn commit_batch(service: &Service, batch: pb::StepBatch) -> Result<pb::BatchAck, Status> {
-    let session = service.session(&batch.session_id).await?;
+/// A batch as the stream queued it.
+enum Queued {
+    /// In the group commit: its answer comes when it commits.
+    Committing(QueuedBatch),
+    /// Answered already: an online run's batch, committed on its own, in order.
+    Answered(Result<pb::BatchAck, Status>),
+    Refused(Status),
+}
+
+impl Queued {
+    fn into_answer(self, service: &Service) -> Answer<'_> {
+        match self {
+            Queued::Committing(queued) => Box::pin(async move {
+                let receipt = service.batch_committed(queued).await?;
+                Ok(ack(&receipt))
+            }),
+            Queued::Answered(answer) => Box::pin(std::future::ready(answer)),
+            Queued::Refused(status) => Box::pin(std::future::ready(Err(status))),
+        }
+    }
+}
+
+async fn queue_batch(service: &Service, batch: pb::StepBatch) -> Queued {
+    let session = match service.session(&batch.session_id).await {
+        Ok(session) => session,
+        Err(err) => return Queued::Refused(err.into()),
+    };
     let space = &session.run.spec.action_space;
     let mut steps = Vec::with_capacity(batch.steps.len());
     for (i, step) in batch.steps.into_iter().enumerate() {
@@ -248,14 +310,25 @@ async fn commit_batch(service: &Service, batch: pb::StepBatch) -> Result<pb::Bat
             Ok(step) => steps.push(step),
             Err(err) => {
                 service.metrics.batch_rejected(&session.run.id);
-                return Err(invalid(err.within(&format!("steps[{i}]"))));
+                return Queued::Refused(invalid(err.within(&format!("steps[{i}]"))));
             }
         }
     }
-    let receipt = service
-        .append_batch(&session, batch.sequence, steps)
-        .await?;
-    Ok(ack(&receipt))
+    if session.run.spec.online {
+        let answer = service
+            .append_batch(&session, batch.sequence, steps)
+            .await
+            .map(|receipt| ack(&receipt))
+            .map_err(Status::from);
+        return match answer {
+            Err(status) => Queued::Refused(status),
+            answer => Queued::Answered(answer),
+        };
+    }
+    match service.queue_batch(&session, batch.sequence, steps).await {
+        Ok(queued) => Queued::Committing(queued),
+        Err(err) => Queued::Refused(err.into()),
+    }
 }
 
 /// The update `WatchPolicy` sends for the newest version. The version, its β and its weights

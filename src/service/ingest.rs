@@ -2,6 +2,8 @@
 //! nothing of it stored; then the run's counters move, the online learner's inbox fills, and
 //! the trainer and the webhook expert are woken. An ack is sent only after the commit.
 
+use std::sync::Arc;
+
 use super::faults::Work;
 use super::run::{OnlineSample, RunHandle, RunState};
 use super::sessions::Session;
@@ -9,7 +11,7 @@ use super::Service;
 use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
-use crate::store::{AppendOutcome, NewBatch};
+use crate::store::{self, AppendOutcome, NewBatch};
 
 /// Batches with at most this many steps to score for the labeling queue are scored on the
 /// calling task; bigger ones on the compute pool.
@@ -28,10 +30,23 @@ pub struct BatchReceipt {
     pub collecting: bool,
 }
 
+/// A batch validated and queued for the group commit (or answered already, as a resend):
+/// [`Service::batch_committed`] waits for its commit and gives the receipt.
+pub struct QueuedBatch {
+    run: Arc<RunHandle>,
+    sequence: u64,
+    queued: Queued,
+}
+
+enum Queued {
+    InStore(store::QueuedBatch),
+    /// A resend of a committed batch that no longer passes validation: acked as a duplicate.
+    Resend,
+}
+
 impl Service {
     /// Validates a batch against its run and commits it in one transaction, or stores
     /// nothing of it. A sequence at or below the session's last is a resend and stores nothing.
-    #[tracing::instrument(skip(self, session, steps), fields(run = %session.run.id, session = %session.id, steps = steps.len()))]
     pub async fn append_batch(
         &self,
         session: &Session,
@@ -39,13 +54,52 @@ impl Service {
         steps: Vec<Step>,
     ) -> Result<BatchReceipt, ApiError> {
         let run = &session.run;
+        // An online run's inbox takes its steps in commit order: one batch at a time.
         let _in_order = if run.spec.online {
             Some(run.append_lock.lock().await)
         } else {
             None
         };
-        let result = self.validate_and_append(session, sequence, steps).await;
-        match result {
+        let queued = self.queue_batch(session, sequence, steps).await?;
+        self.batch_committed(queued).await
+    }
+
+    /// The first half of [`Service::append_batch`]: validates the batch and queues it for the
+    /// group commit. A session's batches queued one after the other are committed in that
+    /// order, so its stream validates the next batch while the one before commits. Not for
+    /// online runs, whose batches go through `append_batch` one at a time.
+    #[tracing::instrument(skip(self, session, steps), fields(run = %session.run.id, session = %session.id, steps = steps.len()))]
+    pub async fn queue_batch(
+        &self,
+        session: &Session,
+        sequence: u64,
+        steps: Vec<Step>,
+    ) -> Result<QueuedBatch, ApiError> {
+        let run = session.run.clone();
+        match self.validate_and_queue(session, sequence, steps).await {
+            Ok(queued) => Ok(QueuedBatch {
+                run,
+                sequence,
+                queued,
+            }),
+            Err(err) => Err(self.rejected(&run, err)),
+        }
+    }
+
+    /// The second half of [`Service::append_batch`]: waits for the batch's commit, then moves
+    /// the run's counters, fills the online learner's inbox and wakes the trainer and the
+    /// labeling queue.
+    pub async fn batch_committed(&self, queued: QueuedBatch) -> Result<BatchReceipt, ApiError> {
+        let QueuedBatch {
+            run,
+            sequence,
+            queued,
+        } = queued;
+        let outcome = match queued {
+            Queued::InStore(queued) => queued.outcome().await,
+            Queued::Resend => Ok(AppendOutcome::Duplicate),
+        };
+        match outcome.map_err(ApiError::from) {
             Ok(AppendOutcome::Committed {
                 steps,
                 by_iteration,
@@ -78,18 +132,20 @@ impl Service {
                 if labeled < u64::from(n) {
                     run.queue_wake.notify_one();
                 }
-                Ok(self.receipt(run, sequence, n, false))
+                Ok(self.receipt(&run, sequence, n, false))
             }
             Ok(AppendOutcome::Duplicate) => {
                 self.metrics.batch_duplicate(&run.id);
-                Ok(self.receipt(run, sequence, 0, true))
+                Ok(self.receipt(&run, sequence, 0, true))
             }
-            Err(err) => {
-                self.metrics.batch_rejected(&run.id);
-                tracing::warn!(error = %err, "rejected batch");
-                Err(err)
-            }
+            Err(err) => Err(self.rejected(&run, err)),
         }
+    }
+
+    fn rejected(&self, run: &RunHandle, err: ApiError) -> ApiError {
+        self.metrics.batch_rejected(&run.id);
+        tracing::warn!(run = %run.id, error = %err, "rejected batch");
+        err
     }
 
     fn validate_batch(&self, run: &RunHandle, steps: &[Step]) -> Result<(), FieldError> {
@@ -111,12 +167,12 @@ impl Service {
         Ok(())
     }
 
-    async fn validate_and_append(
+    async fn validate_and_queue(
         &self,
         session: &Session,
         sequence: u64,
         steps: Vec<Step>,
-    ) -> Result<AppendOutcome, ApiError> {
+    ) -> Result<Queued, ApiError> {
         if sequence == 0 || sequence > i64::MAX as u64 {
             return Err(FieldError::new(
                 "sequence",
@@ -135,7 +191,7 @@ impl Service {
                 .is_resend_of_committed(session.key, sequence, digest)
                 .await?
             {
-                return Ok(AppendOutcome::Duplicate);
+                return Ok(Queued::Resend);
             }
             return Err(err.into());
         }
@@ -147,8 +203,9 @@ impl Service {
         } else {
             run.spec.labeling.budget_per_iteration
         };
-        self.store
-            .append_batch(NewBatch {
+        let queued = self
+            .store
+            .queue_batch(NewBatch {
                 run_key: run.key,
                 session_key: session.key,
                 sequence,
@@ -158,8 +215,8 @@ impl Service {
                 label_budget,
                 now_ms: self.clock.now_ms(),
             })
-            .await
-            .map_err(ApiError::from)
+            .await?;
+        Ok(Queued::InStore(queued))
     }
 
     /// For unlabeled steps of a discrete run: 1 − (p₁ − p₂), the margin between the current

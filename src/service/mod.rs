@@ -46,7 +46,7 @@ use metrics::Metrics;
 use supervisor::Supervisor;
 
 pub use compute::{default_compute_threads, ComputePool, Panicked};
-pub use ingest::{BatchReceipt, DEFAULT_MAX_BATCH_STEPS};
+pub use ingest::{BatchReceipt, QueuedBatch, DEFAULT_MAX_BATCH_STEPS};
 pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState};
 pub use sessions::Session;
 pub use supervisor::{RunTask, RunTasks};

@@ -120,17 +120,30 @@ impl Committer {
         Committer { queue }
     }
 
-    /// Queues `batch` and waits until its group committed (or it was refused).
-    pub(super) async fn commit(&self, batch: NewBatch) -> Result<AppendOutcome, StoreError> {
+    /// Queues `batch` for the next group; the answer comes once its group committed (or the
+    /// batch was refused). Batches queued one after the other by one caller are decided in
+    /// that order.
+    pub(super) async fn queue(&self, batch: NewBatch) -> Result<QueuedBatch, StoreError> {
         let (answer, answered) = oneshot::channel();
         let entry = Entry::new(batch);
         self.queue
             .send(Pending { entry, answer })
             .await
             .map_err(|_| StoreError::Closed)?;
+        Ok(QueuedBatch(answered))
+    }
+}
+
+/// A batch in the committer's queue: [`QueuedBatch::outcome`] waits for its answer.
+#[derive(Debug)]
+pub struct QueuedBatch(oneshot::Receiver<Result<AppendOutcome, StoreError>>);
+
+impl QueuedBatch {
+    /// What committing the batch did, once its group committed.
+    pub async fn outcome(self) -> Result<AppendOutcome, StoreError> {
         // A committer that stopped before answering (a panic) may or may not have committed
         // the batch: the worker resends it, and a resend of a committed batch is acked as one.
-        answered.await.map_err(|_| StoreError::Closed)?
+        self.0.await.map_err(|_| StoreError::Closed)?
     }
 }
 

@@ -37,7 +37,7 @@ mod sessions;
 mod steps;
 mod versions;
 
-pub use commit::NewBatch;
+pub use commit::{NewBatch, QueuedBatch};
 pub use error::StoreError;
 pub use runs::{IterationStats, RunRow};
 pub use sessions::SessionRow;

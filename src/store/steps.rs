@@ -3,7 +3,7 @@
 
 use sqlx::{Row, SqliteConnection};
 
-use super::commit::NewBatch;
+use super::commit::{NewBatch, QueuedBatch};
 use super::{codec, IterationStats, Store, StoreError};
 use crate::domain::step::BatchDigest;
 use crate::domain::{ActionSpace, FieldError, Step};
@@ -76,7 +76,15 @@ impl Store {
     /// With a label budget, an iteration aggregates at most that many labeled steps: a
     /// labeled step beyond it is stored without its label and outside the dataset.
     pub async fn append_batch(&self, batch: NewBatch) -> Result<AppendOutcome, StoreError> {
-        self.committer.commit(batch).await
+        self.queue_batch(batch).await?.outcome().await
+    }
+
+    /// [`Store::append_batch`] in two halves: queues the batch and returns at once; its
+    /// answer comes from [`QueuedBatch::outcome`]. A caller that queues its batches one after
+    /// the other has them decided in that order, so a session can have its next batch queued
+    /// while the one before commits.
+    pub async fn queue_batch(&self, batch: NewBatch) -> Result<QueuedBatch, StoreError> {
+        self.committer.queue(batch).await
     }
 
     /// Whether `sequence` is a resend of a batch the session committed, with the same steps
