@@ -169,47 +169,52 @@ impl BatchDigest {
     /// Stable across versions and platforms: it is stored with the batch.
     pub fn of(steps: &[Step]) -> Self {
         use sha2::{Digest, Sha256};
+        // The bytes of a step are gathered first and hashed in one update a step: the same
+        // stream as one update a field, without the per-call cost.
+        let mut bytes: Vec<u8> = Vec::with_capacity(256);
         let mut hash = Sha256::new();
         hash.update((steps.len() as u64).to_le_bytes());
         for step in steps {
-            hash.update(step.episode.to_le_bytes());
-            hash.update(step.t.to_le_bytes());
-            floats(&mut hash, &step.observation);
-            action(&mut hash, Some(&step.executed_action));
-            action(&mut hash, step.learner_action.as_ref());
-            action(&mut hash, step.expert_label.as_ref());
-            hash.update(step.reward.to_le_bytes());
-            hash.update(step.policy_version.to_le_bytes());
-            hash.update(step.beta.to_le_bytes());
-            hash.update([
+            bytes.clear();
+            bytes.extend_from_slice(&step.episode.to_le_bytes());
+            bytes.extend_from_slice(&step.t.to_le_bytes());
+            floats(&mut bytes, &step.observation);
+            action(&mut bytes, Some(&step.executed_action));
+            action(&mut bytes, step.learner_action.as_ref());
+            action(&mut bytes, step.expert_label.as_ref());
+            bytes.extend_from_slice(&step.reward.to_le_bytes());
+            bytes.extend_from_slice(&step.policy_version.to_le_bytes());
+            bytes.extend_from_slice(&step.beta.to_le_bytes());
+            bytes.extend_from_slice(&[
                 u8::from(step.done),
                 u8::from(step.expert_executed),
                 u8::from(step.aggregate),
                 u8::from(step.takeover),
             ]);
-            floats(&mut hash, &step.simulator_state);
+            floats(&mut bytes, &step.simulator_state);
+            hash.update(&bytes);
         }
         let full = hash.finalize();
         let mut digest = [0u8; 16];
         digest.copy_from_slice(&full[..16]);
         return Self(digest);
 
-        fn floats(hash: &mut Sha256, values: &[f32]) {
-            hash.update((values.len() as u64).to_le_bytes());
+        fn floats(bytes: &mut Vec<u8>, values: &[f32]) {
+            bytes.extend_from_slice(&(values.len() as u64).to_le_bytes());
             for v in values {
-                hash.update(v.to_le_bytes());
+                bytes.extend_from_slice(&v.to_le_bytes());
             }
         }
-        fn action(hash: &mut Sha256, action: Option<&Action>) {
+        fn action(bytes: &mut Vec<u8>, action: Option<&Action>) {
             match action {
-                None => hash.update([0]),
+                None => bytes.push(0),
                 Some(Action::Discrete(a)) => {
-                    hash.update([1]);
-                    hash.update(a.to_le_bytes());
+                    bytes.push(1);
+                    bytes.extend_from_slice(&a.to_le_bytes());
                 }
                 Some(Action::Continuous(values)) => {
-                    hash.update([2]);
-                    floats(hash, values);
+                    bytes.push(2);
+                    floats(bytes, values);
                 }
             }
         }
@@ -237,6 +242,23 @@ mod tests {
             aggregate: true,
             takeover: false,
         }
+    }
+
+    /// Digests are stored with their batches, so the bytes they hash never change: a resend
+    /// after an upgrade must still match the digest of its first send.
+    #[test]
+    fn a_batch_digest_is_the_same_in_every_version() {
+        let mut batch = vec![step(0), step(1), step(2)];
+        batch[1].executed_action = Action::Continuous(vec![0.25, -2.0]);
+        batch[1].learner_action = None;
+        batch[2].simulator_state = vec![3.0, 4.5];
+        batch[2].done = true;
+        let hex: String = BatchDigest::of(&batch)
+            .0
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(hex, "cba4e6d3c71d6321e4134e0e479315a9");
     }
 
     #[test]
