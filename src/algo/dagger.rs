@@ -9,7 +9,7 @@
 //!   Sample T-step trajectories using πᵢ.          worker: episodes of the built-in simulator
 //!   Get dataset Dᵢ = {(s, π*(s))} of visited      worker: `expert_label` on every step;
 //!     states by πᵢ and actions given by expert.   store: rows tagged with iteration i
-//!   Aggregate datasets: D ← D ∪ Dᵢ.               store::append_batch, one transaction a batch
+//!   Aggregate datasets: D ← D ∪ Dᵢ.               store::append_batch, each batch all or nothing
 //!   Train classifier π̂ᵢ₊₁ on D.                   trainer: when [`Quota::is_met`] for iteration i
 //! end for
 //! Return best π̂ᵢ on validation.                  [`best_version`] over the evaluations

@@ -1,5 +1,5 @@
-//! Ingest: a batch of steps validated against its run and committed in one transaction, or
-//! nothing of it stored; then the run's counters move, the online learner's inbox fills, and
+//! Ingest: a batch of steps validated against its run and group-committed (its transaction
+//! may hold other sessions' batches too), or nothing of it stored; then the run's counters move, the online learner's inbox fills, and
 //! the trainer and the webhook expert are woken. An ack is sent only after the commit.
 
 use std::sync::Arc;
@@ -45,8 +45,7 @@ enum Queued {
 }
 
 impl Service {
-    /// Validates a batch against its run and commits it in one transaction, or stores
-    /// nothing of it. A sequence at or below the session's last is a resend and stores nothing.
+    /// Validates a batch against its run and commits it whole, or stores nothing of it. A sequence at or below the session's last is a resend and stores nothing.
     pub async fn append_batch(
         &self,
         session: &Session,

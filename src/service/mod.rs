@@ -7,7 +7,7 @@
 //! | [`run`] | [`RunHandle`], a run's live state, counters, newest policy and reward versions |
 //! | [`runs`] | creating a run with π̂₁, loading runs at start-up, reading stored versions |
 //! | [`sessions`] | workers' sessions, opened and resumed |
-//! | [`ingest`] | a batch of steps validated, committed in one transaction, acked |
+//! | [`ingest`] | a batch of steps validated, group-committed, acked |
 //! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
 //! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
 //! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
