@@ -54,6 +54,7 @@ pub fn summarize(reports: &[EpisodeReport]) -> Evaluation {
         falls_per_lap: falls / laps.max(LAPS_FLOOR),
         laps: laps / n,
         mean_steps: reports.iter().map(|r| f64::from(r.steps)).sum::<f64>() / n,
+        ..Default::default()
     }
 }
 

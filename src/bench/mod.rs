@@ -87,6 +87,7 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         ensemble: 0,
         online: false,
         irl: Default::default(),
+        validation: Default::default(),
     }
 }
 

@@ -122,6 +122,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         ensemble: 0,
         online: false,
         irl: Default::default(),
+        validation: Default::default(),
     })
 }
 
@@ -368,7 +369,7 @@ fn print_best_versions(finished: &[(Run, &str)]) {
             .iter()
             .find(|s| s.policy_version == run.best_version);
         if let Some(best) = best {
-            let e = best.evaluation.unwrap_or_default();
+            let e = best.evaluation.clone().unwrap_or_default();
             println!(
                 "{label}: best version on validation is {} (after iteration {}): {:.2} falls per lap, {:.2} laps",
                 run.best_version, best.iteration, e.falls_per_lap, e.laps
@@ -378,11 +379,11 @@ fn print_best_versions(finished: &[(Run, &str)]) {
 }
 
 fn falls(s: &crate::domain::IterationSummary) -> f64 {
-    s.evaluation.map_or(f64::NAN, |e| e.falls_per_lap)
+    s.evaluation.as_ref().map_or(f64::NAN, |e| e.falls_per_lap)
 }
 
 fn laps(s: &crate::domain::IterationSummary) -> f64 {
-    s.evaluation.map_or(f64::NAN, |e| e.laps)
+    s.evaluation.as_ref().map_or(f64::NAN, |e| e.laps)
 }
 
 fn print_table(finished: &[(Run, &str)], expert_falls: f64, expert_laps: f64) {
@@ -415,7 +416,7 @@ fn csv(finished: &[(Run, &str)]) -> String {
     let mut out = String::from("algorithm,iteration,policy_version,dataset_size,falls_per_lap,laps,mean_return,fit_seconds\n");
     for (run, label) in finished {
         for s in &run.iterations {
-            let e = s.evaluation.unwrap_or_default();
+            let e = s.evaluation.clone().unwrap_or_default();
             out.push_str(&format!(
                 "{label},{},{},{},{:.4},{:.4},{:.3},{:.6}\n",
                 s.iteration,

@@ -14,6 +14,11 @@ pub const MAX_POLICY_NUMBERS: usize = 1 << 22;
 /// per version, so that scoring a version stays a matter of seconds.
 pub const MAX_HORIZON: u32 = 100_000;
 pub const MAX_EVALUATION_STEPS: u64 = 2_000_000;
+/// The most evaluation episodes a version may be scored on, and the most one report carries.
+pub const MAX_EVALUATION_EPISODES: u32 = 1000;
+/// The most named metrics one reported evaluation episode may carry, and the longest name.
+pub const MAX_EPISODE_METRICS: usize = 32;
+pub const MAX_METRIC_NAME_CHARS: usize = 64;
 /// The most random Fourier features a run may ask for.
 pub const MAX_RANDOM_FEATURES: usize = 4096;
 

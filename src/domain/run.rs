@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::algorithm::{Algorithm, AlgorithmOptions};
 use super::beta::BetaSchedule;
 use super::env::{EnvSpec, SimulatorShape};
+use super::evaluation::{Evaluation, EvaluationSource, Validation};
 use super::failure::Failures;
 use super::irl::{IrlOptions, RewardClass};
 use super::labeling::Labeling;
@@ -72,18 +73,36 @@ pub struct RunSpec {
     /// The reward player of MM, FILTER and GUITAR.
     #[serde(default)]
     pub irl: IrlOptions,
+    /// Where validation scores come from and which score picks the best version.
+    #[serde(default)]
+    pub validation: Validation,
 }
 
 impl RunSpec {
-    /// β = 0 episodes that score each new version: as set, else
-    /// [`DEFAULT_EVALUATION_EPISODES`] where the server has the simulator and none where the
-    /// simulator is the user's own.
+    /// N, the β = 0 episodes that score each new version (run by the server or reported by
+    /// workers): as set, else [`DEFAULT_EVALUATION_EPISODES`] where the server has the
+    /// simulator and none where the simulator is the user's own.
     pub fn evaluation_episodes(&self) -> u32 {
         match (self.evaluation_episodes, &self.environment) {
             (Some(episodes), _) => episodes,
             (None, Some(_)) => DEFAULT_EVALUATION_EPISODES,
             (None, None) => 0,
         }
+    }
+
+    /// Who runs the evaluation episodes: as the validation says, else the server where it has
+    /// the simulator (a built-in environment) and the workers where it does not.
+    pub fn evaluation_source(&self) -> EvaluationSource {
+        match (self.validation.source, &self.environment) {
+            (Some(source), _) => source,
+            (None, Some(_)) => EvaluationSource::Server,
+            (None, None) => EvaluationSource::Workers,
+        }
+    }
+
+    /// Whether the server scores each version itself, on the built-in environment.
+    pub fn server_evaluates(&self) -> bool {
+        self.evaluation_source() == EvaluationSource::Server && self.environment.is_some()
     }
 
     /// βᵢ as executed by workers, the probability that a step executes the expert:
@@ -176,6 +195,7 @@ impl RunSpec {
             ensemble: 0,
             online: false,
             irl: IrlOptions::default(),
+            validation: Validation::default(),
         }
     }
 
@@ -241,16 +261,6 @@ impl RunStatus {
             RunStatus::Collecting | RunStatus::Fitting => false,
         }
     }
-}
-
-/// How a version drove in evaluation episodes with β = 0.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-pub struct Evaluation {
-    pub episodes: u32,
-    pub mean_return: f64,
-    pub falls_per_lap: f64,
-    pub laps: f64,
-    pub mean_steps: f64,
 }
 
 /// One finished iteration and the version fit at its end.

@@ -10,12 +10,13 @@
 use super::algorithm::Algorithm;
 use super::env::SimulatorShape;
 use super::error::{check_name, FieldError};
+use super::evaluation::{EvaluationSource, EVALUATION_FIELDS};
 use super::irl::RewardClass;
 use super::learner::{FeatureMapSpec, LearnerSpec, NeuralConfig};
 use super::limits::{
-    MAX_ENSEMBLE, MAX_EVALUATION_STEPS, MAX_HORIZON, MAX_ITERATIONS, MAX_OBSERVATION_DIM,
-    MAX_POLICY_NUMBERS, MAX_QUOTA_EPISODES, MAX_QUOTA_STEPS, MAX_RANDOM_FEATURES,
-    MAX_RIDGE_FEATURES, MAX_RUN_NAME_CHARS,
+    MAX_ENSEMBLE, MAX_EVALUATION_EPISODES, MAX_EVALUATION_STEPS, MAX_HORIZON, MAX_ITERATIONS,
+    MAX_OBSERVATION_DIM, MAX_POLICY_NUMBERS, MAX_QUOTA_EPISODES, MAX_QUOTA_STEPS,
+    MAX_RANDOM_FEATURES, MAX_RIDGE_FEATURES, MAX_RUN_NAME_CHARS,
 };
 use super::run::{Quota, RunSpec};
 use super::space::ActionSpace;
@@ -48,21 +49,7 @@ impl RunSpec {
             ));
         }
         self.validate_quota()?;
-        match self.evaluation_episodes {
-            Some(episodes) if episodes > 1000 => {
-                return Err(FieldError::new(
-                    "evaluation_episodes",
-                    format!("{episodes} is more than 1000"),
-                ))
-            }
-            Some(episodes) if episodes > 0 && self.environment.is_none() => {
-                return Err(FieldError::new(
-                    "evaluation_episodes",
-                    "needs a built-in environment: the server scores a version by rolling it out there, and a simulator of your own is not one it can run",
-                ))
-            }
-            _ => {}
-        }
+        self.validate_validation()?;
         if let Some(horizon) = self.environment.as_ref().and_then(|e| e.horizon) {
             if horizon == 0 || horizon > MAX_HORIZON {
                 return Err(FieldError::new(
@@ -72,6 +59,41 @@ impl RunSpec {
             }
         }
         Ok(())
+    }
+
+    /// The evaluation episodes and the validation: the server evaluates only on a built-in
+    /// environment, and only the metrics its evaluation has.
+    fn validate_validation(&self) -> Result<(), FieldError> {
+        if let Some(episodes) = self.evaluation_episodes {
+            if episodes > MAX_EVALUATION_EPISODES {
+                return Err(FieldError::new(
+                    "evaluation_episodes",
+                    format!("{episodes} is more than {MAX_EVALUATION_EPISODES}"),
+                ));
+            }
+        }
+        self.validation
+            .validate()
+            .map_err(|e| e.within("validation"))?;
+        if self.evaluation_source() != EvaluationSource::Server {
+            return Ok(());
+        }
+        if self.environment.is_none() {
+            return Err(FieldError::new(
+                "validation.source",
+                "the server scores a version by rolling it out in a built-in environment, and a simulator of your own is not one it can run: leave the source unset or choose workers, and report evaluations with Rollouts.ReportEvaluation",
+            ));
+        }
+        match self.validation.metric.as_deref() {
+            Some(metric) if !EVALUATION_FIELDS.contains(&metric) => Err(FieldError::new(
+                "validation.metric",
+                format!(
+                    "the server's own evaluation measures the return and {}; {metric:?} is a metric workers would report (choose the workers as the source)",
+                    EVALUATION_FIELDS.join(", ")
+                ),
+            )),
+            _ => Ok(()),
+        }
     }
 
     /// An iteration's quota: something to wait for, and not more than a run could collect.
@@ -113,7 +135,7 @@ impl RunSpec {
         }
         let horizon = simulator.horizon;
         let evaluation_steps = u64::from(self.evaluation_episodes()) * u64::from(horizon);
-        if evaluation_steps > MAX_EVALUATION_STEPS {
+        if self.server_evaluates() && evaluation_steps > MAX_EVALUATION_STEPS {
             return Err(FieldError::new(
                 "evaluation_episodes",
                 format!(

@@ -183,7 +183,7 @@ fn final_return(o: &Outcome) -> f64 {
     o.run
         .iterations
         .last()
-        .and_then(|s| s.evaluation)
+        .and_then(|s| s.evaluation.as_ref())
         .map_or(f64::NAN, |e| e.mean_return)
 }
 

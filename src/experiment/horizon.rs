@@ -82,7 +82,7 @@ fn costs(outcomes: &[Outcome]) -> anyhow::Result<(String, Costs)> {
             o.trial.group,
             o.trial.seed,
             o.trial.horizon,
-            last.and_then(|s| s.evaluation)
+            last.and_then(|s| s.evaluation.as_ref())
                 .map_or(f64::NAN, |e| e.falls_per_lap),
             last.map_or(0, |s| s.dataset_size)
         ));

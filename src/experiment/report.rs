@@ -98,7 +98,7 @@ pub(super) fn raw_csv(outcomes: &[Outcome]) -> String {
     );
     for o in outcomes {
         for s in &o.run.iterations {
-            let e = s.evaluation.unwrap_or_default();
+            let e = s.evaluation.clone().unwrap_or_default();
             out.push_str(&format!(
                 "{},{},{},{},{:.4},{},{},{},{},{:.4},{:.4},{:.3},{:.6}\n",
                 o.trial.group,
@@ -183,12 +183,15 @@ pub(super) fn curve_table_with(curves: &[Curve], what: &str, show_data: bool) ->
 
 /// An iteration's evaluated falls per lap (NaN when it was not evaluated).
 pub(super) fn falls_per_lap(s: &IterationSummary) -> f64 {
-    s.evaluation.map_or(f64::NAN, |e| e.falls_per_lap)
+    s.evaluation.as_ref().map_or(f64::NAN, |e| e.falls_per_lap)
 }
 
 /// An iteration's evaluated mean return (NaN when it was not evaluated).
 pub(super) fn mean_return(s: &IterationSummary) -> f64 {
-    s.evaluation.map(|e| e.mean_return).unwrap_or(f64::NAN)
+    s.evaluation
+        .as_ref()
+        .map(|e| e.mean_return)
+        .unwrap_or(f64::NAN)
 }
 
 /// The report of a comparison along iterations: the raw CSV, a table of falls per lap and one

@@ -10,7 +10,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{
-    action_to_proto, policy_to_proto, run_to_proto, status_to_proto, step_from_proto,
+    action_to_proto, evaluation_episode_from_proto, evaluation_to_proto, policy_to_proto,
+    run_to_proto, status_to_proto, step_from_proto,
 };
 use super::panics::spawn_stream;
 use crate::domain::{ApiError, FieldError, RunSpec, RunStatus};
@@ -236,6 +237,32 @@ impl pb::rollouts_server::Rollouts for Grpc {
             }
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn report_evaluation(
+        &self,
+        request: Request<pb::ReportEvaluationRequest>,
+    ) -> Result<Response<pb::ReportEvaluationResponse>, Status> {
+        self.authorize(&request, Permission::Rollout)?;
+        let request = request.into_inner();
+        let session = self.service.session(&request.session_id).await?;
+        let episodes = request
+            .episodes
+            .into_iter()
+            .map(evaluation_episode_from_proto)
+            .collect();
+        let receipt = self
+            .service
+            .report_evaluation(&session, request.policy_version, episodes)
+            .await?;
+        Ok(Response::new(pb::ReportEvaluationResponse {
+            stored: receipt.stored,
+            duplicates: receipt.duplicates,
+            surplus: receipt.surplus,
+            evaluation: receipt.evaluation.as_ref().map(evaluation_to_proto),
+            episodes_wanted: receipt.wanted,
+            best_version: receipt.best_version,
+        }))
     }
 }
 

@@ -273,9 +273,16 @@ struct SinceQuery {
     since: u32,
 }
 
+/// Iterations at or before a poll's `since` sent again where workers report the evaluations,
+/// which may arrive after the iteration: the newest this many.
+const RECENT_EVALUATIONS_RESENT: usize = 16;
+
 /// A run's numbers for dashboards that poll: the iterations finished after `since` (their
 /// scores, data, fits and versions), and the live state — counts, ingest rate, the labeling
-/// queue and the learned reward. Pass the returned `cursor` as the next `since`.
+/// queue and the learned reward. Pass the returned `cursor` as the next `since`. Where the
+/// workers report the evaluations, an iteration's evaluation may come after the iteration: the
+/// newest [`RECENT_EVALUATIONS_RESENT`] iterations at or before `since` are sent again, so a
+/// poller replaces its rows by iteration.
 async fn run_metrics(
     State(service): State<Arc<Service>>,
     _auth: Auth<ReadNeed>,
@@ -290,10 +297,19 @@ async fn run_metrics(
         .read()
         .unwrap_or_else(|p| p.into_inner())
         .clone();
-    let iterations: Vec<serde_json::Value> = run
+    let reported = run.spec.evaluation_source() == crate::domain::EvaluationSource::Workers
+        && run.spec.evaluation_episodes() > 0;
+    let mut resent: Vec<&crate::domain::IterationSummary> = run
         .iterations
         .iter()
-        .filter(|s| s.iteration > query.since)
+        .filter(|s| reported && s.iteration <= query.since)
+        .rev()
+        .take(RECENT_EVALUATIONS_RESENT)
+        .collect();
+    resent.reverse();
+    let iterations: Vec<serde_json::Value> = resent
+        .into_iter()
+        .chain(run.iterations.iter().filter(|s| s.iteration > query.since))
         .map(|s| {
             let gap = discriminators
                 .iter()
@@ -329,6 +345,12 @@ async fn run_metrics(
         "iteration": run.iteration,
         "policy_version": run.policy_version,
         "best_version": run.best_version,
+        "validation": {
+            "source": run.spec.evaluation_source(),
+            "metric": run.spec.validation.metric_name(),
+            "goal": run.spec.validation.goal,
+            "episodes": run.spec.evaluation_episodes(),
+        },
         "failures": run.failures,
         "failed_reason": run.failed_reason,
         "cursor": cursor,
@@ -471,12 +493,19 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
         .clone()
         .and_then(|space| action_space_from_proto(Some(space)).ok());
     let evaluation = policy.evaluation.as_ref().map(|e| {
+        let source = match crate::proto::EvaluationSource::try_from(e.source) {
+            Ok(crate::proto::EvaluationSource::Workers) => "workers",
+            _ => "server",
+        };
         serde_json::json!({
             "episodes": e.episodes,
             "mean_return": e.mean_return,
             "falls_per_lap": e.falls_per_lap,
             "laps": e.laps,
             "mean_steps": e.mean_steps,
+            "metrics": e.metrics.iter().collect::<std::collections::BTreeMap<_, _>>(),
+            "source": source,
+            "score": e.score,
         })
     });
     serde_json::json!({

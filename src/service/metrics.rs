@@ -19,7 +19,7 @@
 //! | `apprentice_policy_version` | gauge | `run` | newest published version |
 //! | `apprentice_iteration` | gauge | `run` | iteration being collected |
 //! | `apprentice_fit_duration_seconds` | histogram | `run` | time to refit the learner |
-//! | `apprentice_iteration_score` | gauge | `run`, `measure` (`mean_return`, `falls_per_lap`, `laps`) | evaluation of the newest evaluated version (the one fit after the latest evaluated iteration) |
+//! | `apprentice_iteration_score` | gauge | `run`, `measure` (`mean_return`, `falls_per_lap`, `laps`) | evaluation of the newest evaluated version (the one fit after the latest evaluated iteration), the server's or reported by workers |
 //! | `apprentice_dataset_size` | gauge | `run` | labeled steps in the aggregated dataset at the last fit |
 //! | `apprentice_fit_failures_total` | counter | `run`, `cause` (`panic`, `error`) | failed attempts at a fit (its evaluation and reward and RL players included), each retried with backoff |
 //! | `apprentice_run_failed` | gauge | `run` | 1 once the run is failed (its fits panicked too many times in a row) |
@@ -431,6 +431,14 @@ impl Metrics {
     /// The run is failed.
     pub fn run_failed(&self, run_id: &str) {
         self.fits.run_failed.get_or_create(&run(run_id)).set(1);
+    }
+
+    /// The scores of `evaluation`, the run's newest evaluated version's (the server's or
+    /// reported by workers).
+    pub fn evaluation_scores(&self, run_id: &str, evaluation: &crate::domain::Evaluation) {
+        self.iteration_score(run_id, "mean_return", evaluation.mean_return);
+        self.iteration_score(run_id, "falls_per_lap", evaluation.falls_per_lap);
+        self.iteration_score(run_id, "laps", evaluation.laps);
     }
 
     /// The evaluation of the run's newest evaluated version; `measure` is `"mean_return"`,

@@ -8,6 +8,7 @@
 //! | [`runs`] | creating a run with π̂₁, loading runs at start-up, reading stored versions |
 //! | [`sessions`] | workers' sessions, opened and resumed |
 //! | [`ingest`] | a batch of steps validated, committed in one transaction, acked |
+//! | [`evaluations`] | evaluation episodes workers report, stored once each, ranked into the best version |
 //! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
 //! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
 //! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
@@ -21,6 +22,7 @@
 
 pub mod auth;
 pub mod compute;
+pub mod evaluations;
 pub mod faults;
 pub mod ingest;
 pub mod metrics;
@@ -46,6 +48,7 @@ use metrics::Metrics;
 use supervisor::Supervisor;
 
 pub use compute::{default_compute_threads, ComputePool, Panicked};
+pub use evaluations::EvaluationReceipt;
 pub use ingest::{BatchReceipt, DEFAULT_MAX_BATCH_STEPS};
 pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState};
 pub use sessions::Session;

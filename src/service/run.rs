@@ -55,6 +55,9 @@ pub struct RunHandle {
     /// Online mode: held across a batch's commit and its hand-over to the inbox, so samples
     /// reach the learner in step-id order.
     pub(crate) append_lock: tokio::sync::Mutex<()>,
+    /// Held while the best version is decided and written: by a fit publishing a version and
+    /// by a reported evaluation, so neither decides on the other's stale history.
+    pub(crate) evaluation_lock: tokio::sync::Mutex<()>,
     /// Inverse RL: every version of the learned reward, oldest (version 0) first.
     pub(crate) discriminators: RwLock<Vec<Arc<Discriminator>>>,
     /// The newest discriminator version, for watchers.
@@ -134,6 +137,7 @@ impl RunHandle {
             queue_wake: Notify::new(),
             online_inbox: Mutex::new(Vec::new()),
             append_lock: tokio::sync::Mutex::new(()),
+            evaluation_lock: tokio::sync::Mutex::new(()),
             ingest_log: Mutex::new(VecDeque::new()),
             reset_pools: tokio::sync::Mutex::new(None),
             failures: Mutex::new(Failures::default()),
@@ -303,6 +307,36 @@ impl RunHandle {
         self.state.send_replace(next);
     }
 
+    /// A version's evaluation changed (workers reported episodes of it; the store has it):
+    /// its history entry and, if it is the newest, the newest policy's facts take it, and the
+    /// best version moves to `best_version`.
+    pub(crate) fn record_evaluation(
+        &self,
+        version: u32,
+        evaluation: crate::domain::Evaluation,
+        best_version: u32,
+    ) {
+        {
+            let mut history = self.history.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some(meta) = history.iter_mut().find(|m| m.version == version) {
+                meta.evaluation = Some(evaluation.clone());
+            }
+        }
+        {
+            let mut newest = self.newest.write().unwrap_or_else(|p| p.into_inner());
+            if newest.meta.version == version {
+                let mut published = PublishedPolicy::clone(&newest);
+                published.meta.evaluation = Some(evaluation);
+                *newest = Arc::new(published);
+            }
+        }
+        self.state.send_if_modified(|s| {
+            let changed = s.best_version != best_version;
+            s.best_version = best_version;
+            changed
+        });
+    }
+
     /// Steps committed per second over the last `window_ms`.
     pub fn ingest_rate(&self, now: i64, window_ms: i64) -> f64 {
         let log = self.ingest_log.lock().unwrap_or_else(|p| p.into_inner());
@@ -384,7 +418,7 @@ impl RunHandle {
                     dataset_size: meta.dataset_size,
                     policy_version: meta.version,
                     fit_seconds: meta.fit_seconds,
-                    evaluation: meta.evaluation,
+                    evaluation: meta.evaluation.clone(),
                     takeovers: c.takeovers,
                 }
             })

@@ -107,8 +107,11 @@ impl Service {
     /// A stored run as it was at the last commit: its counters, versions and rewards.
     pub(super) async fn load_run(&self, row: RunRow) -> anyhow::Result<RunHandle> {
         let counts = self.store.iteration_stats(row.key).await?;
-        let history = self.store.policy_metas(row.key).await?;
-        let (meta, policy) = self
+        let mut history = self.store.policy_metas(row.key).await?;
+        history
+            .iter_mut()
+            .for_each(|meta| fill_score(meta, &row.spec));
+        let (mut meta, policy) = self
             .store
             .policy(row.key, row.policy_version)
             .await?
@@ -119,6 +122,7 @@ impl Service {
                     row.policy_version
                 )
             })?;
+        fill_score(&mut meta, &row.spec);
         // A fit that was interrupted left the status at collecting; the trainer redoes it. A
         // failed run stays failed: its fits panicked before, and would again.
         let status = match row.status {
@@ -171,12 +175,13 @@ impl Service {
         if version == 0 || version == newest.meta.version {
             return Ok(newest);
         }
-        let (meta, policy) = self.store.policy(run.key, version).await?.ok_or_else(|| {
+        let (mut meta, policy) = self.store.policy(run.key, version).await?.ok_or_else(|| {
             ApiError::NotFound(format!(
                 "version: run {} has no policy version {version} (newest is {})",
                 run.id, newest.meta.version
             ))
         })?;
+        fill_score(&mut meta, &run.spec);
         Ok(Arc::new(PublishedPolicy { meta, policy }))
     }
 
@@ -184,8 +189,17 @@ impl Service {
     pub fn evaluated_versions(run: &RunHandle) -> Vec<(u32, Evaluation)> {
         run.history()
             .iter()
-            .filter_map(|m| m.evaluation.map(|e| (m.version, e)))
+            .filter_map(|m| m.evaluation.clone().map(|e| (m.version, e)))
             .collect()
+    }
+}
+
+/// The validation score of a stored evaluation written before evaluations carried one.
+fn fill_score(meta: &mut PolicyMeta, spec: &RunSpec) {
+    if let Some(evaluation) = &mut meta.evaluation {
+        if evaluation.score.is_none() {
+            evaluation.score = spec.validation.score(evaluation);
+        }
     }
 }
 

@@ -16,6 +16,7 @@
 //! | `sessions.rs` | worker sessions and their cursors |
 //! | `steps.rs` | the batch commit of steps ([`Store::append_batch`]) and the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
+//! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
 //! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
 //! | `queue.rs` | the labeling queue: leases, label submissions |
 //! | `new_labels.rs` | the trainer's read of new labels since its last fit, page by page in one snapshot |
@@ -26,6 +27,7 @@
 pub mod codec;
 pub mod datasets;
 mod error;
+mod evaluations;
 pub mod new_labels;
 mod policy_bytes;
 pub mod queue;
@@ -35,6 +37,7 @@ mod steps;
 mod versions;
 
 pub use error::StoreError;
+pub use evaluations::{NewEvaluationReport, StoredEvaluation};
 pub use runs::{IterationStats, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{AppendOutcome, LabeledRow, Scope};

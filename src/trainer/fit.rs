@@ -107,7 +107,9 @@ async fn evaluate_version(
     policy: &Policy,
 ) -> anyhow::Result<Option<Evaluation>> {
     let spec = &run.spec;
-    let Some(env_spec) = spec.environment.clone() else {
+    // Runs whose workers report their evaluations (`Service::report_evaluation`) get them
+    // after the version is published.
+    let Some(env_spec) = spec.environment.clone().filter(|_| spec.server_evaluates()) else {
         return Ok(None);
     };
     let episodes = spec.evaluation_episodes();
@@ -115,12 +117,13 @@ async fn evaluate_version(
         return Ok(None);
     }
     let (policy, seed) = (policy.clone(), spec.seed);
-    let evaluation = service
+    let mut evaluation = service
         .compute(&run.id, Work::Evaluation, move || {
             let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
             Ok(evaluate(env.as_mut(), &policy, seed, episodes))
         })
         .await?;
+    evaluation.score = spec.validation.score(&evaluation);
     Ok(Some(evaluation))
 }
 
@@ -143,13 +146,16 @@ async fn publish(
     } = candidate;
     let version = state.policy_version + 1;
     let (learner, fit_state) = saved_state(service, run, learner).await?;
+    // Held until the version is installed, so a reported evaluation ranks with it.
+    let _ranking = run.evaluation_lock.lock().await;
     let mut evaluated = Service::evaluated_versions(run);
-    if let Some(e) = evaluation {
-        evaluated.push((version, e));
+    if let Some(e) = &evaluation {
+        evaluated.push((version, e.clone()));
     }
-    // Without a simulator to validate on, the newest version (trained on the most data) is
-    // reported as the best.
-    let best = best_version(&evaluated).unwrap_or(version);
+    // While no version is evaluated (no simulator to validate on, no reports yet), the newest
+    // version (trained on the most data) is reported as the best.
+    let best =
+        best_version(&evaluated, &spec.validation, spec.evaluation_episodes()).unwrap_or(version);
     let completed = state.iteration >= spec.iterations;
     // A completed run stays at its last iteration; only a running one moves on.
     let next_iteration = if completed {
@@ -175,7 +181,7 @@ async fn publish(
         beta: state.beta,
         dataset_size,
         fit_seconds,
-        evaluation,
+        evaluation: evaluation.clone(),
     };
     service
         .store
@@ -223,17 +229,15 @@ fn report(service: &Service, run: &RunHandle, next: &RunState, meta: &PolicyMeta
     let metrics = &service.metrics;
     metrics.fit(&run.id, meta.fit_seconds, meta.dataset_size);
     metrics.run_progress(&run.id, next.iteration, meta.version);
-    if let Some(e) = meta.evaluation {
-        metrics.iteration_score(&run.id, "mean_return", e.mean_return);
-        metrics.iteration_score(&run.id, "falls_per_lap", e.falls_per_lap);
-        metrics.iteration_score(&run.id, "laps", e.laps);
+    if let Some(e) = &meta.evaluation {
+        metrics.evaluation_scores(&run.id, e);
     }
     tracing::info!(
         version = meta.version,
         dataset_size = meta.dataset_size,
         fit_seconds = meta.fit_seconds,
-        falls_per_lap = meta.evaluation.map(|e| e.falls_per_lap),
-        mean_return = meta.evaluation.map(|e| e.mean_return),
+        falls_per_lap = meta.evaluation.as_ref().map(|e| e.falls_per_lap),
+        mean_return = meta.evaluation.as_ref().map(|e| e.mean_return),
         best_version = next.best_version,
         "published policy version"
     );

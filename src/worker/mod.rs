@@ -8,6 +8,12 @@
 //! through the [`uplink::Uplink`], which survives reconnects. When an ack names a newer policy
 //! version the worker fetches it and starts a fresh episode under it; when the iteration's
 //! quota is met it waits on `WatchPolicy` for the next version; it stops when the run completes.
+//!
+//! For a run whose validation comes from the workers (`validation.source = workers` on a
+//! built-in environment), the first worker of a `run_workers` call also scores each new
+//! version: before it collects under a version (and once more after the run completes, for
+//! the last one) it runs the spec's `evaluation_episodes` β = 0 episodes on the evaluation
+//! seeds the server itself would use and reports them with `Rollouts.ReportEvaluation`.
 
 pub mod uplink;
 
@@ -25,8 +31,9 @@ use tonic::transport::{Channel, Endpoint};
 
 use rand::Rng;
 
+use crate::algo::evaluate::{evaluation_seed, run_episode};
 use crate::algo::rollout::{Gate, Signals};
-use crate::domain::{Algorithm, EnvSpec, RunSpec};
+use crate::domain::{Algorithm, EnvSpec, EvaluationSource, RunSpec};
 use crate::envs::Env;
 use crate::learn::model::{ActContext, Policy};
 use crate::proto as pb;
@@ -194,6 +201,7 @@ async fn worker(
     let mut session = Session::open(index, &options, channel, stats).await?;
     let mut episode: u64 = 0;
     while !session.acting.completed {
+        session.evaluate_new_version().await?;
         if !session.acting.collecting {
             wait_for_next_version(&mut session.policies, &session.run_id, &mut session.acting)
                 .await?;
@@ -202,6 +210,7 @@ async fn worker(
         episode += 1;
         session.run_episode(episode).await?;
     }
+    session.evaluate_new_version().await?;
     session.close(episode);
     Ok(())
 }
@@ -217,8 +226,12 @@ struct Session {
     spec: RunSpec,
     env: Box<dyn Env>,
     policies: PoliciesClient<AuthChannel>,
+    /// For evaluation reports (the uplink holds its own for the steps).
+    rollouts: RolloutsClient<AuthChannel>,
     uplink: Uplink,
     acting: Acting,
+    /// The newest version this worker has evaluated and reported (0: none).
+    evaluated: u32,
     rng: ChaCha8Rng,
     /// Whether labels come from people or an expert service rather than the local expert.
     labels_later: bool,
@@ -261,7 +274,11 @@ impl Session {
             collecting: true,
             completed: run.status == pb::RunStatus::Completed as i32,
         };
-        let mut uplink = Uplink::new(rollouts, options.run_id.clone(), opened.session_id.clone());
+        let mut uplink = Uplink::new(
+            rollouts.clone(),
+            options.run_id.clone(),
+            opened.session_id.clone(),
+        );
         uplink.connect().await?;
         let rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (0xA5A5_0000 + index as u64));
         let labels_later = spec.labeling.labels_arrive_later();
@@ -276,8 +293,10 @@ impl Session {
             spec,
             env,
             policies,
+            rollouts,
             uplink,
             acting,
+            evaluated: 0,
             rng,
             labels_later,
             gate,
@@ -341,6 +360,71 @@ impl Session {
             self.acting.policy =
                 fetch_policy(&mut self.policies, &self.run_id, self.acting.version).await?;
         }
+        Ok(())
+    }
+
+    /// Scores the acting version with the spec's evaluation episodes and reports them, if the
+    /// run's validation comes from the workers, this is the first worker, and the version is a
+    /// fitted one not yet reported.
+    async fn evaluate_new_version(&mut self) -> anyhow::Result<()> {
+        let wanted = self.spec.evaluation_episodes();
+        let version = self.acting.version;
+        if self.index != 0
+            || self.spec.evaluation_source() != EvaluationSource::Workers
+            || wanted == 0
+            || version < 2
+            || self.evaluated >= version
+        {
+            return Ok(());
+        }
+        let episodes: Vec<pb::EvaluationEpisode> = (0..wanted)
+            .map(|k| {
+                let seed = evaluation_seed(self.spec.seed, k);
+                let report = run_episode(self.env.as_mut(), &self.acting.policy, seed);
+                pb::EvaluationEpisode {
+                    seed,
+                    total_return: report.total_return,
+                    steps: report.steps,
+                    metrics: [
+                        ("falls_per_lap".to_string(), report.falls_per_lap()),
+                        ("laps".to_string(), report.laps),
+                    ]
+                    .into(),
+                }
+            })
+            .collect();
+        let request = pb::ReportEvaluationRequest {
+            session_id: self.uplink.session_id.clone(),
+            policy_version: version,
+            episodes,
+        };
+        let mut delay = Duration::from_millis(100);
+        let mut attempt = 0;
+        let response = loop {
+            attempt += 1;
+            match self.rollouts.report_evaluation(request.clone()).await {
+                Ok(response) => break response.into_inner(),
+                Err(status) if uplink::is_retryable(&status) && attempt < 40 => {
+                    tracing::warn!(%status, "reporting the evaluation of version {version} failed; retrying");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(Duration::from_secs(5));
+                }
+                Err(status) => {
+                    return Err(anyhow::anyhow!(
+                        "reporting the evaluation of version {version}: {status}"
+                    ))
+                }
+            }
+        };
+        self.evaluated = version;
+        tracing::info!(
+            worker = %self.name,
+            version,
+            stored = response.stored,
+            mean_return = response.evaluation.as_ref().map(|e| e.mean_return),
+            best_version = response.best_version,
+            "evaluation reported"
+        );
         Ok(())
     }
 

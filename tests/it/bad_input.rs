@@ -58,7 +58,7 @@ fn enum_fields_of_run_spec() -> BTreeSet<String> {
 #[tokio::test]
 async fn every_enum_of_a_run_spec_refuses_a_value_it_does_not_know() {
     type Set = fn(&mut pb::RunSpec, i32);
-    let setters: [(&str, Set); 5] = [
+    let setters: [(&str, Set); 7] = [
         ("algorithm", |s, v| s.algorithm = v),
         ("irl.reward_update", |s, v| {
             s.irl.get_or_insert_with(Default::default).reward_update = v
@@ -71,6 +71,12 @@ async fn every_enum_of_a_run_spec_refuses_a_value_it_does_not_know() {
         }),
         ("labeling.order", |s, v| {
             s.labeling.get_or_insert_with(Default::default).order = v
+        }),
+        ("validation.source", |s, v| {
+            s.validation.get_or_insert_with(Default::default).source = v
+        }),
+        ("validation.goal", |s, v| {
+            s.validation.get_or_insert_with(Default::default).goal = v
         }),
     ];
     // A new enum field in the spec must join this test.
@@ -239,7 +245,7 @@ async fn quotas_and_evaluations_a_run_could_never_meet_are_refused() {
     let app = spawn_app_in(dir.path(), 4096).await;
     let mut runs = app.runs();
     type Set = fn(&mut pb::RunSpec);
-    let cases: [(&str, Set); 4] = [
+    let cases: [(&str, Set); 7] = [
         // What a client that writes −1 into the unsigned field sends.
         ("spec.quota.steps:", |s| {
             s.quota.get_or_insert_with(Default::default).steps = u32::MAX
@@ -252,10 +258,35 @@ async fn quotas_and_evaluations_a_run_could_never_meet_are_refused() {
                 .get_or_insert_with(Default::default)
                 .budget_per_iteration = Some(u32::MAX)
         }),
-        // The server cannot roll a policy out in a simulator it does not have.
         ("spec.evaluation_episodes:", |s| {
+            s.evaluation_episodes = Some(1001)
+        }),
+        // The server cannot roll a policy out in a simulator it does not have.
+        ("spec.validation.source:", |s| {
             s.environment = None;
             s.evaluation_episodes = Some(5);
+            s.validation = Some(pb::Validation {
+                source: pb::ValidationSource::Server as i32,
+                ..Default::default()
+            });
+        }),
+        ("spec.validation.metric:", |s| {
+            s.validation = Some(pb::Validation {
+                metric: "crashes; DROP TABLE".into(),
+                ..Default::default()
+            });
+        }),
+        // The server's own evaluation has no metrics of the user's.
+        ("spec.validation.metric:", |s| {
+            s.environment = Some(pb::Environment {
+                name: "reach".into(),
+                ..Default::default()
+            });
+            s.observation_dim = 2;
+            s.validation = Some(pb::Validation {
+                metric: "crashes".into(),
+                ..Default::default()
+            });
         }),
     ];
     for (field, set) in cases {

@@ -793,7 +793,7 @@ pub(crate) fn wrong_specs() -> impl Strategy<Value = (&'static str, pb::RunSpec)
                 ("feature_map.bandwidth", spec)
             })
             .boxed(),
-        prop_oneof![1u32..=1000, 1001..=u32::MAX]
+        (1001u32..=u32::MAX)
             .prop_map(|n| {
                 (
                     "evaluation_episodes",

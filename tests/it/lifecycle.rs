@@ -452,7 +452,7 @@ async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
         .iterations
         .iter()
         .find(|s| s.policy_version == finished.best_version)
-        .and_then(|s| s.evaluation)
+        .and_then(|s| s.evaluation.clone())
         .expect("the best version was evaluated");
     assert!(
         best.mean_return >= 195.0,

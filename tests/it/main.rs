@@ -13,6 +13,7 @@ mod bad_input;
 mod compute;
 mod demo;
 mod deploy;
+mod evaluations;
 mod fuzz;
 mod fuzz_server;
 mod hostile;

@@ -326,3 +326,88 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
     browser.close().await.expect("the session ends");
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn the_dashboard_shows_evaluations_workers_report_after_the_iteration_is_drawn() {
+    if !browser_tests_enabled(
+        "the_dashboard_shows_evaluations_workers_report_after_the_iteration_is_drawn",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let mut spec = continuous_spec(3, 30, 2);
+    spec.evaluation_episodes = Some(2);
+    spec.validation = Some(pb::Validation {
+        metric: "crashes".into(),
+        goal: pb::ValidationGoal::Minimize as i32,
+        ..Default::default()
+    });
+    let run = create_run(&app, spec).await;
+    let session = open_session(&app, &run.id).await;
+    let acks = stream(
+        &app,
+        vec![batch(&session.session_id, 1, steps(1, 0, 30, 3, 1))],
+    )
+    .await;
+    assert!(acks[0].is_ok());
+    wait_for_version(&app, &run.id, 1).await;
+
+    let driver = Driver::start().await;
+    let profile = tempfile::tempdir().expect("profile dir");
+    let browser = driver.session(profile.path()).await;
+    let page = format!(
+        "{}/dashboard#run={}&token={ADMIN_TOKEN}",
+        app.server.http_url(),
+        run.id
+    );
+    browser.goto(&page).await.expect("the dashboard opens");
+    let evaluated = "#versions tr td:nth-child(10)";
+    assert_eq!(wait_for_text(&browser, evaluated, "").await, "0/2");
+    assert_eq!(
+        text(&browser, "#validation").await,
+        "crashes (min), 2 ep. by workers"
+    );
+
+    // The worker's report arrives after the row was drawn; the next poll brings it.
+    let episode = |seed, crashes| pb::EvaluationEpisode {
+        seed,
+        total_return: 3.0,
+        steps: 30,
+        metrics: [("crashes".to_string(), crashes)].into(),
+    };
+    app.rollouts()
+        .report_evaluation(pb::ReportEvaluationRequest {
+            session_id: session.session_id.clone(),
+            policy_version: 2,
+            episodes: vec![episode(1, 1.0), episode(2, 2.0)],
+        })
+        .await
+        .expect("the report is taken");
+    assert_eq!(
+        wait_for_text(&browser, evaluated, "0/2").await,
+        "2/2 workers"
+    );
+    assert_eq!(
+        text(&browser, "#versions tr td:nth-child(9)").await,
+        "1.500"
+    );
+    assert_eq!(
+        text(&browser, "#versions tr td:nth-child(11)").await,
+        "crashes 1.50"
+    );
+    let points = browser
+        .execute(
+            "return document.querySelectorAll('#chart-score circle').length",
+            Vec::new(),
+        )
+        .await
+        .expect("the script runs");
+    assert_eq!(points.as_u64(), Some(1));
+    assert_eq!(
+        text(&browser, "#versions tr.best td:nth-child(2)").await,
+        "2"
+    );
+    browser.close().await.expect("the session ends");
+    app.server.shutdown().await.expect("clean shutdown");
+}

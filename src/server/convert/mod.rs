@@ -13,8 +13,8 @@ mod spec;
 pub use policy::policy_to_proto;
 
 use crate::domain::{
-    Action, ActionSpace, Evaluation, FailureCause, Failures, FieldError, IterationSummary, Run,
-    RunStatus, Step,
+    Action, ActionSpace, Evaluation, EvaluationEpisode, EvaluationSource, FailureCause, Failures,
+    FieldError, IterationSummary, Run, RunStatus, Step,
 };
 use crate::proto as pb;
 
@@ -124,6 +124,22 @@ pub fn evaluation_to_proto(e: &Evaluation) -> pb::Evaluation {
         falls_per_lap: e.falls_per_lap,
         laps: e.laps,
         mean_steps: e.mean_steps,
+        metrics: e.metrics.iter().map(|(k, v)| (k.clone(), *v)).collect(),
+        source: match e.source {
+            EvaluationSource::Server => pb::EvaluationSource::Server,
+            EvaluationSource::Workers => pb::EvaluationSource::Workers,
+        } as i32,
+        score: e.score,
+    }
+}
+
+/// A reported evaluation episode, checked by `domain::evaluation::validate_report` later.
+pub fn evaluation_episode_from_proto(e: pb::EvaluationEpisode) -> EvaluationEpisode {
+    EvaluationEpisode {
+        seed: e.seed,
+        total_return: e.total_return,
+        steps: e.steps,
+        metrics: e.metrics.into_iter().collect(),
     }
 }
 

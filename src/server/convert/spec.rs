@@ -6,9 +6,10 @@
 use super::{action_space_from_proto, action_space_to_proto, enum_field, missing};
 use crate::domain::learner::DEFAULT_RIDGE_LAMBDA;
 use crate::domain::{
-    ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, EnvSpec, ExpertKind, FeatureMapSpec,
-    FieldError, IrlOptions, Labeling, LearnerSpec, LogisticConfig, NeuralConfig, PpoConfig,
-    QueueOrder, Quota, RewardClass, RewardUpdate, RlSolver, RunSpec, WebhookSpec,
+    ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, EnvSpec, EvaluationSource, ExpertKind,
+    FeatureMapSpec, FieldError, IrlOptions, Labeling, LearnerSpec, LogisticConfig, NeuralConfig,
+    PpoConfig, QueueOrder, Quota, RewardClass, RewardUpdate, RlSolver, RunSpec, Validation,
+    ValidationGoal, WebhookSpec,
 };
 use crate::proto as pb;
 
@@ -52,6 +53,8 @@ impl TryFrom<pb::RunSpec> for RunSpec {
             ensemble: spec.ensemble,
             online: spec.online,
             irl,
+            validation: validation_from_proto(spec.validation.unwrap_or_default())
+                .map_err(|e| e.within("validation"))?,
         })
     }
 }
@@ -84,7 +87,40 @@ impl From<&RunSpec> for pb::RunSpec {
             ensemble: spec.ensemble,
             online: spec.online,
             irl: Some(irl_to_proto(&spec.irl)),
+            validation: Some(validation_to_proto(&spec.validation)),
         }
+    }
+}
+
+fn validation_from_proto(v: pb::Validation) -> Result<Validation, FieldError> {
+    let source = match enum_field::<pb::ValidationSource>(v.source, "source")? {
+        pb::ValidationSource::Unspecified => None,
+        pb::ValidationSource::Server => Some(EvaluationSource::Server),
+        pb::ValidationSource::Workers => Some(EvaluationSource::Workers),
+    };
+    let goal = match enum_field::<pb::ValidationGoal>(v.goal, "goal")? {
+        pb::ValidationGoal::Unspecified | pb::ValidationGoal::Maximize => ValidationGoal::Maximize,
+        pb::ValidationGoal::Minimize => ValidationGoal::Minimize,
+    };
+    Ok(Validation {
+        source,
+        metric: (!v.metric.is_empty()).then_some(v.metric),
+        goal,
+    })
+}
+
+fn validation_to_proto(v: &Validation) -> pb::Validation {
+    pb::Validation {
+        source: match v.source {
+            None => pb::ValidationSource::Unspecified,
+            Some(EvaluationSource::Server) => pb::ValidationSource::Server,
+            Some(EvaluationSource::Workers) => pb::ValidationSource::Workers,
+        } as i32,
+        metric: v.metric.clone().unwrap_or_default(),
+        goal: match v.goal {
+            ValidationGoal::Maximize => pb::ValidationGoal::Maximize,
+            ValidationGoal::Minimize => pb::ValidationGoal::Minimize,
+        } as i32,
     }
 }
 

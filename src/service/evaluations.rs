@@ -1,0 +1,133 @@
+//! Evaluations that workers report: β = 0 episodes of a version in the worker's own simulator,
+//! checked, stored, summarised into the version's evaluation, and ranked into the run's best
+//! version, the "return the best π̂ᵢ on validation" of runs the server cannot evaluate.
+//!
+//! Resends: an episode is named by (version, seed). A report of a seed the version already
+//! has is a duplicate and is not stored again, whichever session sends it, so a worker that
+//! reconnects (or several workers that share the default seeds) may send a report twice. The
+//! first `evaluation_episodes` distinct episodes of a version count; later ones are surplus
+//! and not stored. A report is checked whole before anything is written, and written in one
+//! transaction.
+
+use super::sessions::Session;
+use super::Service;
+use crate::algo::dagger::best_version;
+use crate::clock::now_ms;
+use crate::domain::evaluation::{summarize_reported, validate_report};
+use crate::domain::{ApiError, Evaluation, EvaluationEpisode, FieldError};
+use crate::store::{NewEvaluationReport, StoredEvaluation};
+
+/// What a report did, and where the version and the run stand after it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvaluationReceipt {
+    pub stored: u32,
+    pub duplicates: u32,
+    pub surplus: u32,
+    pub evaluation: Option<Evaluation>,
+    /// The run's evaluation_episodes.
+    pub wanted: u32,
+    pub best_version: u32,
+}
+
+impl Service {
+    /// Stores evaluation episodes of `version` reported on `session`, updates the version's
+    /// evaluation and the run's best version; refuses the whole report when any of it is bad.
+    #[tracing::instrument(skip(self, session, episodes), fields(run = %session.run.id, session = %session.id, episodes = episodes.len()))]
+    pub async fn report_evaluation(
+        &self,
+        session: &Session,
+        version: u32,
+        episodes: Vec<EvaluationEpisode>,
+    ) -> Result<EvaluationReceipt, ApiError> {
+        let run = &session.run;
+        let spec = &run.spec;
+        if spec.server_evaluates() {
+            return Err(ApiError::FailedPrecondition(format!(
+                "run {} is evaluated by the server on its built-in environment {:?}; workers report evaluations only for runs whose validation.source is workers",
+                run.id,
+                spec.environment.as_ref().map_or("", |e| e.name.as_str())
+            )));
+        }
+        let wanted = spec.evaluation_episodes();
+        if wanted == 0 {
+            return Err(ApiError::FailedPrecondition(format!(
+                "run {}'s spec asks for no evaluation episodes; create it with evaluation_episodes set to score its versions",
+                run.id
+            )));
+        }
+        let newest = run.state().policy_version;
+        if version < 2 || version > newest {
+            let why = if version == 1 {
+                "is the initial policy, fitted on nothing".to_string()
+            } else {
+                format!("is no version of run {} (it has 1 to {newest})", run.id)
+            };
+            return Err(FieldError::new(
+                "policy_version",
+                format!("{version} {why}; report versions 2 to {newest}"),
+            )
+            .into());
+        }
+        validate_report(&episodes, &spec.validation)?;
+
+        let _ranking = run.evaluation_lock.lock().await;
+        // Read under the lock: a fit may have published a version since.
+        let newest = run.state().policy_version;
+        let history = Self::evaluated_versions(run);
+        let validation = spec.validation.clone();
+        let summarize = |stored: &[EvaluationEpisode]| summarize_reported(stored, &validation);
+        let rank = |evaluation: &Evaluation| {
+            let mut evaluated: Vec<(u32, Evaluation)> =
+                history.into_iter().filter(|(v, _)| *v != version).collect();
+            evaluated.push((version, evaluation.clone()));
+            evaluated.sort_by_key(|(v, _)| *v);
+            best_version(&evaluated, &spec.validation, wanted).unwrap_or(newest)
+        };
+        let StoredEvaluation {
+            stored,
+            duplicates,
+            surplus,
+            evaluation,
+            best_version,
+        } = self
+            .store
+            .record_evaluation(
+                NewEvaluationReport {
+                    run_key: run.key,
+                    version,
+                    session_key: session.key,
+                    episodes: &episodes,
+                    wanted,
+                    reported_at_ms: now_ms(),
+                },
+                summarize,
+                rank,
+            )
+            .await?;
+        if stored > 0 {
+            if let Some(evaluation) = &evaluation {
+                run.record_evaluation(version, evaluation.clone(), best_version);
+                let newest_evaluated = Self::evaluated_versions(run).last().map(|(v, _)| *v);
+                if newest_evaluated == Some(version) {
+                    self.metrics.evaluation_scores(&run.id, evaluation);
+                }
+            }
+        }
+        tracing::info!(
+            version,
+            stored,
+            duplicates,
+            surplus,
+            best_version,
+            "evaluation reported"
+        );
+        Ok(EvaluationReceipt {
+            stored,
+            duplicates,
+            surplus,
+            evaluation,
+            wanted,
+            best_version,
+        })
+    }
+}

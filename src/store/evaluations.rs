@@ -1,0 +1,165 @@
+//! Evaluation episodes reported by workers, and the version's summary kept with them: the rows,
+//! the version's `evaluation` and the run's best version are written in one transaction.
+
+use std::collections::BTreeMap;
+
+use sqlx::{Row, SqliteConnection};
+
+use super::{Store, StoreError};
+use crate::domain::{Evaluation, EvaluationEpisode};
+
+/// A report to store: the episodes of one version, from one session.
+pub struct NewEvaluationReport<'a> {
+    pub run_key: i64,
+    pub version: u32,
+    pub session_key: i64,
+    pub episodes: &'a [EvaluationEpisode],
+    /// The run's evaluation_episodes: no more are stored per version.
+    pub wanted: u32,
+    pub reported_at_ms: i64,
+}
+
+/// What a report did, and the version's evaluation and the run's best version after it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredEvaluation {
+    pub stored: u32,
+    pub duplicates: u32,
+    pub surplus: u32,
+    /// Over the version's stored episodes; `None` while it has none.
+    pub evaluation: Option<Evaluation>,
+    pub best_version: u32,
+}
+
+impl Store {
+    /// Stores a version's reported episodes: each new seed while the version has fewer than
+    /// `wanted`; a stored seed is a duplicate, one past `wanted` surplus. When anything was
+    /// stored, `summarize` makes the version's evaluation from all of its stored episodes and
+    /// `rank` says the run's best version with it; both are written in the same transaction.
+    pub async fn record_evaluation(
+        &self,
+        report: NewEvaluationReport<'_>,
+        summarize: impl FnOnce(&[EvaluationEpisode]) -> Evaluation,
+        rank: impl FnOnce(&Evaluation) -> u32,
+    ) -> Result<StoredEvaluation, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let run_key = report.run_key;
+        let mut count: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM evaluation_episodes WHERE run_key = ? AND version = ?",
+        )
+        .bind(run_key)
+        .bind(report.version)
+        .fetch_one(&mut *tx)
+        .await?;
+        let (mut stored, mut duplicates, mut surplus) = (0, 0, 0);
+        for episode in report.episodes {
+            let seed = episode.seed as i64;
+            let known: Option<i64> = sqlx::query_scalar(
+                "SELECT 1 FROM evaluation_episodes WHERE run_key = ? AND version = ? AND seed = ?",
+            )
+            .bind(run_key)
+            .bind(report.version)
+            .bind(seed)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if known.is_some() {
+                duplicates += 1;
+                continue;
+            }
+            if count >= i64::from(report.wanted) {
+                surplus += 1;
+                continue;
+            }
+            let metrics = serde_json::to_string(&episode.metrics)
+                .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+            sqlx::query(
+                "INSERT INTO evaluation_episodes (run_key, version, seed, session_key, total_return, steps, metrics, reported_at_ms)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(run_key)
+            .bind(report.version)
+            .bind(seed)
+            .bind(report.session_key)
+            .bind(episode.total_return)
+            .bind(episode.steps)
+            .bind(metrics)
+            .bind(report.reported_at_ms)
+            .execute(&mut *tx)
+            .await?;
+            count += 1;
+            stored += 1;
+        }
+        let episodes = version_episodes(&mut tx, run_key, report.version).await?;
+        let evaluation = (!episodes.is_empty()).then(|| summarize(&episodes));
+        let best_version = if stored > 0 {
+            let evaluation = evaluation
+                .as_ref()
+                .ok_or_else(|| StoreError::Corrupt("stored episodes vanished".into()))?;
+            let best = rank(evaluation);
+            let json = serde_json::to_string(evaluation)
+                .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+            sqlx::query("UPDATE policies SET evaluation = ? WHERE run_key = ? AND version = ?")
+                .bind(json)
+                .bind(run_key)
+                .bind(report.version)
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query("UPDATE runs SET best_version = ? WHERE key = ?")
+                .bind(best)
+                .bind(run_key)
+                .execute(&mut *tx)
+                .await?;
+            best
+        } else {
+            sqlx::query_scalar("SELECT best_version FROM runs WHERE key = ?")
+                .bind(run_key)
+                .fetch_one(&mut *tx)
+                .await?
+        };
+        tx.commit().await?;
+        Ok(StoredEvaluation {
+            stored,
+            duplicates,
+            surplus,
+            evaluation,
+            best_version,
+        })
+    }
+
+    /// The episodes stored for a version, in seed order.
+    pub async fn evaluation_episodes(
+        &self,
+        run_key: i64,
+        version: u32,
+    ) -> Result<Vec<EvaluationEpisode>, StoreError> {
+        let mut conn = self.reader.acquire().await?;
+        version_episodes(&mut conn, run_key, version).await
+    }
+}
+
+async fn version_episodes(
+    conn: &mut SqliteConnection,
+    run_key: i64,
+    version: u32,
+) -> Result<Vec<EvaluationEpisode>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT seed, total_return, steps, metrics FROM evaluation_episodes
+         WHERE run_key = ? AND version = ? ORDER BY seed",
+    )
+    .bind(run_key)
+    .bind(version)
+    .fetch_all(&mut *conn)
+    .await?;
+    rows.into_iter()
+        .map(|row| {
+            let metrics: String = row.try_get("metrics")?;
+            let metrics: BTreeMap<String, f64> = serde_json::from_str(&metrics)
+                .map_err(|e| StoreError::Corrupt(format!("evaluation metrics: {e}")))?;
+            Ok(EvaluationEpisode {
+                seed: row.try_get::<i64, _>("seed")? as u64,
+                total_return: row.try_get("total_return")?,
+                steps: row.try_get("steps")?,
+                metrics,
+            })
+        })
+        .collect()
+}
