@@ -8,7 +8,7 @@
 """
 
 from ._proto import types_pb2 as types
-from .client import Client, PolicyUpdate, Transition
+from .client import Client, EvaluationEpisode, PolicyUpdate, Transition
 from .errors import (
     ApprenticeError,
     Conflict,
@@ -22,7 +22,7 @@ from .errors import (
 from .policy import ActionSpace, BetaPart, LocalPolicy
 from .server import LocalServer
 from .spec import run_spec
-from .worker import EpisodeRecord, Gate, Worker, WorkerStats
+from .worker import EpisodeRecord, EvaluationRecord, Gate, Worker, WorkerStats
 
 __version__ = "0.1.0"
 
@@ -38,6 +38,8 @@ __all__ = [
     "LocalServer",
     "PolicyUpdate",
     "Transition",
+    "EvaluationEpisode",
+    "EvaluationRecord",
     "run_spec",
     "types",
     "ApprenticeError",

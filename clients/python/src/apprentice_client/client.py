@@ -38,7 +38,7 @@ from .errors import ApprenticeError, from_rpc_error
 from .policy import LocalPolicy
 from .spec import run_spec
 
-__all__ = ["Client", "Transition", "PolicyUpdate", "DATASET_KINDS", "RESET_DISTRIBUTIONS"]
+__all__ = ["Client", "Transition", "PolicyUpdate", "EvaluationEpisode", "DATASET_KINDS", "RESET_DISTRIBUTIONS"]
 
 #: The server's message size limit (``MAX_MESSAGE_BYTES``), used for both directions.
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
@@ -89,6 +89,34 @@ class PolicyUpdate:
     @property
     def completed(self) -> bool:
         return self.status == pb.RUN_STATUS_COMPLETED
+
+
+@dataclass
+class EvaluationEpisode:
+    """One evaluation episode of a policy version, as :meth:`Client.report_evaluation` sends
+    it: the seed the simulator was reset with (it names the episode within its version), the
+    sum of the rewards, the steps, and named measures of your own (e.g. ``crashes``,
+    ``success``: names of ``A-Z a-z 0-9 _ . -`` starting with a letter or ``_``)."""
+
+    seed: int
+    total_return: float
+    steps: int
+    metrics: Mapping[str, float] = field(default_factory=dict)
+
+
+def _episode_proto(
+    episode: EvaluationEpisode | Mapping[str, Any] | rollouts_pb2.EvaluationEpisode,
+) -> rollouts_pb2.EvaluationEpisode:
+    if isinstance(episode, rollouts_pb2.EvaluationEpisode):
+        return episode
+    if isinstance(episode, Mapping):
+        episode = EvaluationEpisode(**episode)
+    return rollouts_pb2.EvaluationEpisode(
+        seed=int(episode.seed) % (1 << 64),
+        total_return=float(episode.total_return),
+        steps=int(episode.steps),
+        metrics={str(k): float(v) for k, v in episode.metrics.items()},
+    )
 
 
 def to_action(action: ActionLike) -> pb.Action:
@@ -285,6 +313,23 @@ class Client:
         """Opens a rollout session (or resumes ``session_id`` after a reconnect)."""
         request = rollouts_pb2.OpenSessionRequest(run_id=run_id, worker=worker, session_id=session_id)
         return self._call("Rollouts.OpenSession", self.rollouts.OpenSession, request)
+
+    def report_evaluation(
+        self,
+        session_id: str,
+        version: int,
+        episodes: Iterable[EvaluationEpisode | Mapping[str, Any] | rollouts_pb2.EvaluationEpisode],
+    ) -> rollouts_pb2.ReportEvaluationResponse:
+        """Reports evaluation episodes of policy ``version`` (``Rollouts.ReportEvaluation``):
+        the learner alone (beta = 0) in your simulator, one :class:`EvaluationEpisode` (or a
+        dict with its keys) per episode. The server counts the first ``evaluation_episodes``
+        distinct seeds of each version, and a seed it already has is a duplicate, so resending
+        a report is harmless. Returns how many episodes were stored, duplicates and surplus,
+        the version's evaluation so far and the run's best version."""
+        request = rollouts_pb2.ReportEvaluationRequest(
+            session_id=session_id, policy_version=version, episodes=[_episode_proto(e) for e in episodes]
+        )
+        return self._call("Rollouts.ReportEvaluation", self.rollouts.ReportEvaluation, request)
 
     # -- datasets, rewards, resets (GUITAR, FILTER, MM) ------------------------------------
 

@@ -70,6 +70,7 @@ _TOP_KEYS = {
     "ensemble",
     "online",
     "irl",
+    "validation",
 }
 
 
@@ -288,6 +289,22 @@ def _irl(irl: Mapping[str, Any]) -> pb.IrlOptions:
     return out
 
 
+def _validation(validation: Mapping[str, Any]) -> pb.Validation:
+    """``{"source": "workers", "metric": "crashes", "goal": "minimize"}``; every key optional
+    (the source by default: the server with a built-in environment, the workers without)."""
+    _check_keys("validation", validation, {"source", "metric", "goal"})
+    sources = {"server": pb.VALIDATION_SOURCE_SERVER, "workers": pb.VALIDATION_SOURCE_WORKERS}
+    goals = {"maximize": pb.VALIDATION_GOAL_MAXIMIZE, "minimize": pb.VALIDATION_GOAL_MINIMIZE}
+    source = pb.VALIDATION_SOURCE_UNSPECIFIED
+    if validation.get("source") is not None:
+        source = _choice("validation.source", validation, "source", "", sources)
+    return pb.Validation(
+        source=source,
+        metric=str(validation.get("metric") or ""),
+        goal=_choice("validation.goal", validation, "goal", "maximize", goals),
+    )
+
+
 _PPO_COUNTS = ("updates", "steps_per_update", "segment", "epochs", "minibatch", "hidden")
 _PPO_REALS = ("clip", "learning_rate", "gamma", "gae_lambda", "value_coefficient", "entropy_coefficient")
 
@@ -361,4 +378,6 @@ def run_spec(spec: Mapping[str, Any] | pb.RunSpec) -> pb.RunSpec:
         out.options.CopyFrom(_options(spec["options"]))
     if spec.get("irl") is not None:
         out.irl.CopyFrom(_irl(spec["irl"]))
+    if spec.get("validation") is not None:
+        out.validation.CopyFrom(_validation(spec["validation"]))
     return out

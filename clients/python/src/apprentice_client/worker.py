@@ -20,6 +20,13 @@ built-in simulators:
 
 Every episode ends committed (the worker waits for its acks), so the server's quota counts
 whole episodes.
+
+For runs whose validation comes from the workers (a simulator of your own: the server cannot
+run it), the worker also scores each new policy version: before it collects under a version
+(and once more when the run completes, for the last one) it runs ``evaluation_episodes``
+episodes with the learner alone (beta = 0) on fixed seeds, and reports their returns, steps
+and your named metrics with ``Rollouts.ReportEvaluation``. The server picks the run's best
+version from those reports.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Collection, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -39,11 +46,11 @@ import numpy as np
 
 from ._proto import policies_pb2, rollouts_pb2
 from ._proto import types_pb2 as pb
-from .client import Client
+from .client import Client, EvaluationEpisode
 from .errors import RETRYABLE_CODES, ApprenticeError, from_rpc_error
 from .policy import LocalPolicy
 
-__all__ = ["Worker", "WorkerStats", "EpisodeRecord", "Gate", "Decision", "Uplink"]
+__all__ = ["Worker", "WorkerStats", "EpisodeRecord", "EvaluationRecord", "Gate", "Decision", "Uplink"]
 
 #: Steps per batch by default (as the Rust worker).
 DEFAULT_BATCH_STEPS = 256
@@ -376,6 +383,24 @@ class EpisodeRecord:
 
 
 @dataclass
+class EvaluationRecord:
+    """One evaluation episode the worker ran: the learner alone (beta = 0)."""
+
+    #: The policy version it evaluated and the seed the environment was reset with.
+    version: int
+    seed: int
+    total_return: float = 0.0
+    steps: int = 0
+    #: How it ended: by the environment (``terminated`` / ``truncated``) or at the horizon.
+    terminated: bool = False
+    truncated: bool = False
+    #: The ``info`` of every step, for ``evaluation_metrics`` to read.
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    #: What ``evaluation_metrics`` returned (the metrics reported with the episode).
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
 class WorkerStats:
     """What a :meth:`Worker.run` did."""
 
@@ -389,6 +414,10 @@ class WorkerStats:
     #: Every episode, in order.
     records: list[EpisodeRecord] = field(default_factory=list)
     completed: bool = False
+    #: Every evaluation episode, in order.
+    evaluations: list[EvaluationRecord] = field(default_factory=list)
+    #: The server's answer to each version's report, by version.
+    reports: dict[int, rollouts_pb2.ReportEvaluationResponse] = field(default_factory=dict)
 
     def mean_return_by_version(self) -> dict[int, float]:
         """The mean total reward of the finished episodes under each version."""
@@ -408,6 +437,13 @@ class _Acting:
     policy: LocalPolicy
     collecting: bool = True
     completed: bool = False
+
+
+def evaluation_seed(run_seed: int, episode: int) -> int:
+    """The seed of evaluation episode ``episode`` (0-based), the one the server uses for its
+    own evaluations (``src/algo/evaluate.rs``): the same for every version, and far from the
+    seeds of training rollouts."""
+    return (run_seed * 0x9E3779B97F4A7C15 + 0xE7A1_0000_0000 + episode) % (1 << 64)
 
 
 def _episode_seed(seed: int, index: int, episode: int) -> int:
@@ -441,6 +477,22 @@ class Worker:
             or unbounded.
         on_episode: called with each :class:`EpisodeRecord` as it ends.
         verbose: print a line per episode.
+        evaluation_episodes: evaluation episodes (beta = 0, the learner alone) to run for each
+            new policy version and report, for runs whose validation comes from the workers.
+            ``None`` (the default): the run's own ``evaluation_episodes`` when the workers
+            evaluate it, none when the server does; ``0``: never. The server counts a
+            version's first ``evaluation_episodes`` (of its spec) distinct seeds; a worker
+            skips a version whose evaluation is already complete.
+        evaluation_seeds: the seeds of a version's evaluation episodes: a sequence (its first
+            ``evaluation_episodes``), or ``seed(k) -> int`` for episode ``k``. By default the
+            server's own evaluation seeds (:func:`evaluation_seed`), the same for every version
+            and every worker, so versions are compared on the same starts and workers that
+            report the same episode store it once.
+        evaluation_metrics: ``evaluation_metrics(env, record) -> {name: value}``: named
+            measures of an evaluation episode (e.g. ``crashes``, ``success``), called when it
+            ends with the environment in its final state and the :class:`EvaluationRecord`
+            (its return, steps, and every step's ``info``). A run may rank its versions by
+            one of them (``validation.metric``).
     """
 
     def __init__(
@@ -458,6 +510,9 @@ class Worker:
         horizon: int | None = None,
         on_episode: Callable[[EpisodeRecord], None] | None = None,
         verbose: bool = False,
+        evaluation_episodes: int | None = None,
+        evaluation_seeds: Sequence[int] | Callable[[int], int] | None = None,
+        evaluation_metrics: Callable[[Any, EvaluationRecord], Mapping[str, float]] | None = None,
     ) -> None:
         self.client = client
         self.run_id = run_id
@@ -472,8 +527,15 @@ class Worker:
         self.horizon = horizon if horizon is not None else getattr(spec, "max_episode_steps", None)
         self.on_episode = on_episode
         self.verbose = verbose
+        if evaluation_episodes is not None and evaluation_episodes < 0:
+            raise ValueError(f"evaluation_episodes: {evaluation_episodes} is below 0")
+        self.evaluation_episodes = evaluation_episodes
+        self.evaluation_seeds = evaluation_seeds
+        self.evaluation_metrics = evaluation_metrics
         self.stats = WorkerStats()
         self._stop = threading.Event()
+        # Versions this worker has evaluated (or found evaluated by others).
+        self._evaluated: set[int] = set()
 
     def stop(self) -> None:
         """Asks :meth:`run` to return after the current episode (from another thread)."""
@@ -580,6 +642,99 @@ class Worker:
             return pb.Action(index=action)
         return pb.Action(values=action.tolist())
 
+    # -- evaluation -----------------------------------------------------------------------
+
+    def _evaluations_per_version(self, run: pb.Run) -> tuple[int, int]:
+        """(episodes this worker runs per version, episodes the server counts per version)."""
+        spec = run.spec
+        has_env = spec.HasField("environment") and bool(spec.environment.name)
+        source = spec.validation.source
+        server_evaluates = source == pb.VALIDATION_SOURCE_SERVER or (
+            source == pb.VALIDATION_SOURCE_UNSPECIFIED and has_env
+        )
+        # Unset: 5 with a built-in environment, none without (as the server reads it).
+        default = 5 if has_env else 0
+        counted = spec.evaluation_episodes if spec.HasField("evaluation_episodes") else default
+        if self.evaluation_episodes is None:
+            return (0 if server_evaluates else counted), counted
+        if self.evaluation_episodes == 0:
+            return 0, counted
+        if server_evaluates:
+            raise ValueError(
+                f"run {self.run_id} is evaluated by the server on its built-in environment; "
+                "workers report evaluations only where its validation.source is workers"
+            )
+        if counted == 0:
+            raise ValueError(
+                f"run {self.run_id}'s spec counts no evaluation episodes; create it with "
+                "evaluation_episodes set to score its versions"
+            )
+        return self.evaluation_episodes, counted
+
+    def _evaluation_seeds(self, run_seed: int, n: int) -> list[int]:
+        seeds = self.evaluation_seeds
+        if seeds is None:
+            return [evaluation_seed(run_seed, k) for k in range(n)]
+        if callable(seeds):
+            return [int(seeds(k)) for k in range(n)]
+        chosen = [int(s) for s in list(seeds)[:n]]
+        if len(chosen) < n:
+            raise ValueError(f"evaluation_seeds: {len(chosen)} seeds for {n} evaluation episodes")
+        return chosen
+
+    def _evaluation_episode(self, policy: LocalPolicy, seed: int, dim: int) -> EvaluationRecord:
+        """One episode of the learner alone from ``reset(seed=seed)``."""
+        record = EvaluationRecord(version=policy.version, seed=seed)
+        rng = np.random.default_rng(seed)
+        obs, _ = self.env.reset(seed=seed)
+        observation = self._observation(obs, dim)
+        for t in itertools.count():
+            if self.horizon is not None and t >= self.horizon:
+                break
+            action = policy.act(observation, t=t, draw=float(rng.random()))
+            next_obs, reward, terminated, truncated, info = self.env.step(self._env_action(action))
+            record.steps += 1
+            record.total_return += float(reward)
+            record.infos.append(dict(info) if isinstance(info, Mapping) else {})
+            if terminated or truncated:
+                record.terminated, record.truncated = bool(terminated), bool(truncated)
+                break
+            observation = self._observation(next_obs, dim)
+        if self.evaluation_metrics is not None:
+            record.metrics = {str(k): float(v) for k, v in self.evaluation_metrics(self.env, record).items()}
+        return record
+
+    def _evaluate(self, acting: _Acting, run: pb.Run, session_id: str, n: int, counted: int) -> None:
+        """Runs and reports the acting version's evaluation episodes, once per version."""
+        version = acting.version
+        if n == 0 or version < 2 or version in self._evaluated:
+            return
+        self._evaluated.add(version)
+        current = self._retrying("get run", lambda: self.client.get_run(self.run_id))
+        done = next((s.evaluation.episodes for s in current.iterations if s.policy_version == version), 0)
+        if done >= counted:
+            return
+        if acting.policy.version != version:
+            acting.policy = self._fetch(version)
+        records = [
+            self._evaluation_episode(acting.policy, seed, run.spec.observation_dim)
+            for seed in self._evaluation_seeds(run.spec.seed, n)
+        ]
+        episodes = [EvaluationEpisode(r.seed, r.total_return, max(1, r.steps), r.metrics) for r in records]
+        response = self._retrying(
+            f"report the evaluation of version {version}",
+            lambda: self.client.report_evaluation(session_id, version, episodes),
+        )
+        self.stats.evaluations.extend(records)
+        self.stats.reports[version] = response
+        if self.verbose:
+            mean = float(np.mean([r.total_return for r in records]))
+            print(
+                f"[{self.name}] evaluated version {version}: mean return {mean:.1f} over {n} episodes; "
+                f"best version {response.best_version}",
+                flush=True,
+            )
+
     # -- the loop -------------------------------------------------------------------------
 
     def run(self, max_episodes: int | None = None) -> WorkerStats:
@@ -618,8 +773,14 @@ class Worker:
         gate_version = acting.version
         episode = 0
         stats = self.stats
+        evaluations, counted = self._evaluations_per_version(run)
         try:
-            while not acting.completed and not self._stop.is_set():
+            while not self._stop.is_set():
+                # Each new version is scored before it collects (and the last one when the run
+                # completes).
+                self._evaluate(acting, run, uplink.session_id, evaluations, counted)
+                if acting.completed:
+                    break
                 if max_episodes is not None and stats.episodes >= max_episodes:
                     break
                 if not acting.collecting:
