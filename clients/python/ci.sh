@@ -30,6 +30,7 @@ PINS=(
     "grpcio==1.86.0"
     "protobuf==7.37.0"
     "numpy==2.4.6"
+    # Its optional gymnasium extra, which the tests and the examples use.
     "gymnasium==1.4.0"
     "cloudpickle==3.1.3"
     "farama-notifications==0.0.6"

@@ -1,6 +1,7 @@
 """Python client for apprentice: interactive imitation learning (DAgger) as a service.
 
-- :class:`Client`: runs, policies, remote ``Act``, datasets, the GUITAR reward and resets.
+- :class:`Client`: runs, policies, remote ``Act``, datasets, the GUITAR reward and resets;
+  :class:`AsyncClient` (``apprentice_client.aio``) is the same over ``grpc.aio``.
 - :class:`Worker`: rolls out a run's beta-mixture in any gymnasium environment with your
   expert, streams the labeled steps, follows the policy versions until the run completes.
 - :class:`LocalPolicy`: evaluates a published policy version with numpy.
@@ -8,6 +9,7 @@
 """
 
 from ._proto import types_pb2 as types
+from .aio import AsyncClient
 from .client import Client, EvaluationEpisode, PolicyUpdate, Transition
 from .errors import (
     ApprenticeError,
@@ -28,6 +30,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Client",
+    "AsyncClient",
     "Worker",
     "WorkerStats",
     "EpisodeRecord",

@@ -130,6 +130,75 @@ def to_action(action: ActionLike) -> pb.Action:
     return pb.Action(values=arr.astype(np.float32).ravel().tolist())
 
 
+def _actions_array(response: policies_pb2.ActResponse) -> np.ndarray:
+    """An ``Act`` response's actions: (batch,) int64 indices or (batch, k) float32 values."""
+    actions = list(response.actions)
+    if actions and not actions[0].values:
+        return np.asarray([a.index for a in actions], dtype=np.int64)
+    if not actions:
+        return np.zeros(0)
+    return np.asarray([list(a.values) for a in actions], dtype=np.float32)
+
+
+def _channel_options() -> list[tuple[str, int]]:
+    return [
+        ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        # Redial a restarted server promptly (gRPC's default first backoff is 1 s).
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.min_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", 5000),
+    ]
+
+
+def dataset_chunks(
+    run_id: str,
+    name: str,
+    kind: str,
+    transitions: Iterable[Transition | Mapping[str, Any]],
+    chunk_size: int = 1024,
+) -> Iterator[rewards_pb2.DatasetChunk]:
+    """The ``DatasetChunk`` messages of ``UploadDataset``: the first names the dataset and its
+    kind, each holds up to ``chunk_size`` transitions. Raises ``ValueError`` for a kind that is
+    neither ``"expert"`` nor ``"offline"`` at once, before any chunk is made."""
+    if kind not in DATASET_KINDS:
+        raise ValueError(f"kind: {kind!r} is not one of {', '.join(DATASET_KINDS)}")
+
+    def proto(t: Transition | Mapping[str, Any]) -> rewards_pb2.Transition:
+        if isinstance(t, Mapping):
+            t = Transition(**t)
+        return rewards_pb2.Transition(
+            episode=int(t.episode),
+            t=int(t.t),
+            observation=np.asarray(t.observation, dtype=np.float32).ravel().tolist(),
+            action=to_action(t.action),
+            simulator_state=np.asarray(t.simulator_state, dtype=np.float32).ravel().tolist(),
+        )
+
+    def chunks() -> Iterator[rewards_pb2.DatasetChunk]:
+        first = True
+        batch: list[rewards_pb2.Transition] = []
+        for t in transitions:
+            batch.append(proto(t))
+            if len(batch) >= chunk_size:
+                yield rewards_pb2.DatasetChunk(
+                    run_id=run_id,
+                    name=name if first else "",
+                    kind=DATASET_KINDS[kind] if first else rewards_pb2.DATASET_KIND_UNSPECIFIED,
+                    transitions=batch,
+                )
+                first, batch = False, []
+        if batch or first:
+            yield rewards_pb2.DatasetChunk(
+                run_id=run_id,
+                name=name if first else "",
+                kind=DATASET_KINDS[kind] if first else rewards_pb2.DATASET_KIND_UNSPECIFIED,
+                transitions=batch,
+            )
+
+    return chunks()
+
+
 def _observations_flat(observations: Observations) -> list[float]:
     flat: list[float] = np.asarray(observations, dtype=np.float32).ravel().tolist()
     return flat
@@ -164,14 +233,7 @@ class Client:
         self.address = _address(address)
         self.token = token
         self.timeout = timeout
-        options = [
-            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-            # Redial a restarted server promptly (gRPC's default first backoff is 1 s).
-            ("grpc.initial_reconnect_backoff_ms", 100),
-            ("grpc.min_reconnect_backoff_ms", 100),
-            ("grpc.max_reconnect_backoff_ms", 5000),
-        ]
+        options = _channel_options()
         if credentials is None:
             self.channel = grpc.insecure_channel(self.address, options=options)
         else:
@@ -297,13 +359,7 @@ class Client:
         request = policies_pb2.ActRequest(
             run_id=run_id, version=version, observations=_observations_flat(observations), t=t, draw=draw
         )
-        response = self._call("Policies.Act", self.policies.Act, request)
-        actions = list(response.actions)
-        if actions and not actions[0].values:
-            return np.asarray([a.index for a in actions], dtype=np.int64)
-        if not actions:
-            return np.zeros(0)
-        return np.asarray([list(a.values) for a in actions], dtype=np.float32)
+        return _actions_array(self._call("Policies.Act", self.policies.Act, request))
 
     # -- sessions (used by the Worker) ----------------------------------------------------
 
@@ -344,43 +400,9 @@ class Client:
         """Streams a dataset of ``kind`` ``"expert"`` or ``"offline"`` into a run (admin
         token); stored in one transaction when the stream ends. ``transitions`` are
         :class:`Transition` objects or dicts with the same keys."""
-        if kind not in DATASET_KINDS:
-            raise ValueError(f"kind: {kind!r} is not one of {', '.join(DATASET_KINDS)}")
-
-        def proto(t: Transition | Mapping[str, Any]) -> rewards_pb2.Transition:
-            if isinstance(t, Mapping):
-                t = Transition(**t)
-            return rewards_pb2.Transition(
-                episode=int(t.episode),
-                t=int(t.t),
-                observation=np.asarray(t.observation, dtype=np.float32).ravel().tolist(),
-                action=to_action(t.action),
-                simulator_state=np.asarray(t.simulator_state, dtype=np.float32).ravel().tolist(),
-            )
-
-        def chunks() -> Iterator[rewards_pb2.DatasetChunk]:
-            first = True
-            batch: list[rewards_pb2.Transition] = []
-            for t in transitions:
-                batch.append(proto(t))
-                if len(batch) >= chunk_size:
-                    yield rewards_pb2.DatasetChunk(
-                        run_id=run_id,
-                        name=name if first else "",
-                        kind=DATASET_KINDS[kind] if first else rewards_pb2.DATASET_KIND_UNSPECIFIED,
-                        transitions=batch,
-                    )
-                    first, batch = False, []
-            if batch or first:
-                yield rewards_pb2.DatasetChunk(
-                    run_id=run_id,
-                    name=name if first else "",
-                    kind=DATASET_KINDS[kind] if first else rewards_pb2.DATASET_KIND_UNSPECIFIED,
-                    transitions=batch,
-                )
-
+        chunks = dataset_chunks(run_id, name, kind, transitions, chunk_size)
         try:
-            return self.rewards.UploadDataset(chunks(), metadata=self._call_metadata, timeout=self.timeout)
+            return self.rewards.UploadDataset(chunks, metadata=self._call_metadata, timeout=self.timeout)
         except grpc.RpcError as error:
             raise from_rpc_error(error, "Rewards.UploadDataset") from None
 

@@ -380,6 +380,8 @@ class EpisodeRecord:
     aggregated_steps: int
     #: Whether the episode ended by itself (done) rather than being cut at a version change.
     finished: bool
+    #: The seed the environment was reset with (``None``: unseeded).
+    seed: int | None = None
 
 
 @dataclass
@@ -462,9 +464,8 @@ class Worker:
             flatten to the run's ``observation_dim`` values and whose actions match the run's
             action space.
         expert: ``expert(observation) -> action``: an int for discrete runs, a sequence of
-            floats for continuous ones. Asked for the steps it executes or labels only.
-            ``None`` for runs whose labels come from elsewhere (human or webhook labeling,
-            inverse RL).
+            floats for continuous ones. ``None`` for runs whose labels come from elsewhere
+            (human or webhook labeling, inverse RL). See *The expert's calling convention*.
         simulator_state: ``simulator_state(env) -> sequence of floats``, the privileged state
             sent with steps that others label (human/webhook experts) and with inverse-RL
             rollouts (for resets). Optional.
@@ -493,6 +494,32 @@ class Worker:
             ends with the environment in its final state and the :class:`EvaluationRecord`
             (its return, steps, and every step's ``info``). A run may rank its versions by
             one of them (``validation.metric``).
+        seeds: the seeds of the training episodes: a sequence (episode ``k``, counted from 1,
+            resets with ``seeds[(k - 1) % len(seeds)]``) or ``seed(k) -> int | None`` (``None``
+            resets unseeded, continuing the environment's own generator). By default the Rust
+            worker's seeds, from the run's seed and ``index``.
+
+    The expert's calling convention:
+
+    - At step ``t`` the worker holds ``observation``, the one ``reset`` or the previous
+      ``step`` returned. It asks the learner first, then the run's rollout rule (the beta coin,
+      or the :class:`Gate`), then the expert, with ``expert(observation)``, and only then calls
+      ``env.step`` with the action that executes. So the expert is always called *before*
+      ``env.step``, with the environment still in the state ``observation`` shows.
+    - The expert is asked only where its answer is used: when its action executes, and when
+      the step is aggregated into D and labeled here (every step of BC and DAgger, whoever
+      acts: DAgger labels the states the learner visits; HG-DAgger's takeover steps;
+      query-efficient's asked steps; Forward Training's block). It is never asked in
+      evaluation episodes, nor where labels come from people or a webhook.
+    - A privileged expert (a planner that reads the simulator's true state rather than the
+      observation) reads the environment object you passed, which it closes over:
+      ``Worker(client, run_id, env, lambda obs: planner(env.unwrapped.state))``. Since it is
+      called before ``env.step``, what it reads is the state of this step. The observation it
+      gets is the flattened one the learner sees (after your wrappers); the learner never
+      sees what the expert reads.
+    - Its answer is checked against the action space (an index in range, or ``k`` values),
+      and DART's executed action is the expert's with the fitted noise added (the label stays
+      the clean action).
     """
 
     def __init__(
@@ -513,6 +540,7 @@ class Worker:
         evaluation_episodes: int | None = None,
         evaluation_seeds: Sequence[int] | Callable[[int], int] | None = None,
         evaluation_metrics: Callable[[Any, EvaluationRecord], Mapping[str, float]] | None = None,
+        seeds: Sequence[int | None] | Callable[[int], int | None] | None = None,
     ) -> None:
         self.client = client
         self.run_id = run_id
@@ -532,6 +560,9 @@ class Worker:
         self.evaluation_episodes = evaluation_episodes
         self.evaluation_seeds = evaluation_seeds
         self.evaluation_metrics = evaluation_metrics
+        if seeds is not None and not callable(seeds) and len(seeds) == 0:
+            raise ValueError("seeds: an empty sequence; give at least one seed, or None for the default")
+        self.seeds = seeds
         self.stats = WorkerStats()
         self._stop = threading.Event()
         # Versions this worker has evaluated (or found evaluated by others).
@@ -641,6 +672,14 @@ class Worker:
         if isinstance(action, int):
             return pb.Action(index=action)
         return pb.Action(values=action.tolist())
+
+    def _training_seed(self, run_seed: int, episode: int) -> int | None:
+        """The seed training episode ``episode`` (from 1) is reset with."""
+        seeds = self.seeds
+        if seeds is None:
+            return _episode_seed(run_seed, self.index, episode)
+        seed = seeds(episode) if callable(seeds) else seeds[(episode - 1) % len(seeds)]
+        return None if seed is None else int(seed)
 
     # -- evaluation -----------------------------------------------------------------------
 
@@ -787,7 +826,8 @@ class Worker:
                     self._wait_for_next_version(acting)
                     continue
                 episode += 1
-                obs, _ = self.env.reset(seed=_episode_seed(spec.seed, self.index, episode))
+                seed = self._training_seed(spec.seed, episode)
+                obs, _ = self.env.reset(seed=seed)
                 observation = self._observation(obs, dim)
                 version_at_start = acting.version
                 if not stats.versions or stats.versions[-1] != acting.version:
@@ -797,7 +837,7 @@ class Worker:
                     gate_version = acting.version
                 gate.start_episode()
                 batch: list[rollouts_pb2.Step] = []
-                record = EpisodeRecord(episode, acting.version, acting.beta, 0, 0.0, 0, 0, False)
+                record = EpisodeRecord(episode, acting.version, acting.beta, 0, 0.0, 0, 0, False, seed)
                 for t in itertools.count():
                     if self.horizon is not None and t >= self.horizon:
                         break
