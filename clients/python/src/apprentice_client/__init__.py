@@ -3,7 +3,8 @@
 - :class:`Client`: runs, policies, remote ``Act``, datasets, the GUITAR reward and resets;
   :class:`AsyncClient` (``apprentice_client.aio``) is the same over ``grpc.aio``.
 - :class:`Worker`: rolls out a run's beta-mixture in any gymnasium environment with your
-  expert, streams the labeled steps, follows the policy versions until the run completes.
+  expert, streams the labeled steps, follows the policy versions until the run completes;
+  :class:`VectorWorker` does it over a gymnasium vector environment.
 - :class:`LocalPolicy`: evaluates a published policy version with numpy.
 - :class:`LocalServer`: starts an ``apprentice serve`` process on loopback ports.
 """
@@ -24,6 +25,7 @@ from .errors import (
 from .policy import ActionSpace, BetaPart, LocalPolicy
 from .server import LocalServer
 from .spec import run_spec
+from .vector import VectorWorker
 from .worker import EpisodeRecord, EvaluationRecord, Gate, Worker, WorkerStats
 
 __version__ = "0.1.0"
@@ -32,6 +34,7 @@ __all__ = [
     "Client",
     "AsyncClient",
     "Worker",
+    "VectorWorker",
     "WorkerStats",
     "EpisodeRecord",
     "Gate",

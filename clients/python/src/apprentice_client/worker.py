@@ -382,6 +382,9 @@ class EpisodeRecord:
     finished: bool
     #: The seed the environment was reset with (``None``: unseeded).
     seed: int | None = None
+    #: The sub-environment it ran in (a :class:`~apprentice_client.VectorWorker`'s lane; 0
+    #: for the single worker).
+    env_index: int = 0
 
 
 @dataclass
@@ -400,6 +403,8 @@ class EvaluationRecord:
     infos: list[dict[str, Any]] = field(default_factory=list)
     #: What ``evaluation_metrics`` returned (the metrics reported with the episode).
     metrics: dict[str, float] = field(default_factory=dict)
+    #: The sub-environment it ran in (a :class:`~apprentice_client.VectorWorker`'s lane).
+    env_index: int = 0
 
 
 @dataclass
@@ -439,6 +444,42 @@ class _Acting:
     policy: LocalPolicy
     collecting: bool = True
     completed: bool = False
+
+
+@dataclass
+class _Choice:
+    """What a step does: the learner's proposal, the rollout rule's decision, the action that
+    executes, the expert's label (if the step is labeled here) and the privileged state."""
+
+    learner_action: int | np.ndarray
+    decision: Decision
+    executed: int | np.ndarray
+    label: int | np.ndarray | None
+    simulator_state: list[float]
+
+    def message(
+        self, episode: int, t: int, observation: np.ndarray, reward: float, done: bool, acting: _Acting
+    ) -> rollouts_pb2.Step:
+        """The step as it is streamed; ``observation`` is the one it was taken in."""
+        step = rollouts_pb2.Step(
+            episode=episode,
+            t=t,
+            observation=observation.tolist(),
+            executed_action=Worker._action_proto(self.executed),
+            learner_action=Worker._action_proto(self.learner_action),
+            reward=reward,
+            done=done,
+            policy_version=acting.version,
+            beta=acting.beta,
+            expert_executed=self.decision.expert_executes,
+            simulator_state=self.simulator_state,
+            takeover=self.decision.takeover,
+        )
+        if self.label is not None:
+            step.expert_label.CopyFrom(Worker._action_proto(self.label))
+        if not self.decision.aggregate:
+            step.aggregate = False
+        return step
 
 
 def evaluation_seed(run_seed: int, episode: int) -> int:
@@ -743,6 +784,10 @@ class Worker:
             record.metrics = {str(k): float(v) for k, v in self.evaluation_metrics(self.env, record).items()}
         return record
 
+    def _evaluation_records(self, policy: LocalPolicy, seeds: Sequence[int], dim: int) -> list[EvaluationRecord]:
+        """One evaluation episode per seed, one after the other."""
+        return [self._evaluation_episode(policy, seed, dim) for seed in seeds]
+
     def _evaluate(self, acting: _Acting, run: pb.Run, session_id: str, n: int, counted: int) -> None:
         """Runs and reports the acting version's evaluation episodes, once per version."""
         version = acting.version
@@ -755,10 +800,8 @@ class Worker:
             return
         if acting.policy.version != version:
             acting.policy = self._fetch(version)
-        records = [
-            self._evaluation_episode(acting.policy, seed, run.spec.observation_dim)
-            for seed in self._evaluation_seeds(run.spec.seed, n)
-        ]
+        seeds = self._evaluation_seeds(run.spec.seed, n)
+        records = self._evaluation_records(acting.policy, seeds, run.spec.observation_dim)
         episodes = [EvaluationEpisode(r.seed, r.total_return, max(1, r.steps), r.metrics) for r in records]
         response = self._retrying(
             f"report the evaluation of version {version}",
@@ -773,6 +816,48 @@ class Worker:
                 f"best version {response.best_version}",
                 flush=True,
             )
+
+    # -- one step ---------------------------------------------------------------------------
+
+    def _choose(
+        self,
+        spec: pb.RunSpec,
+        acting: _Acting,
+        gate: Gate,
+        rng: np.random.Generator,
+        observation: np.ndarray,
+        t: int,
+        *,
+        expert: Callable[[np.ndarray], Any] | None,
+        would_intervene: Callable[[], bool],
+        simulator_state: Callable[[], Sequence[float]] | None,
+    ) -> _Choice:
+        """Step ``t``'s choices in ``observation``: the learner's proposal, the rollout rule's
+        decision, the expert's action where it is used (before the step, see the class docs),
+        what executes, the label and the privileged state sent with the step."""
+        space = spec.action_space
+        labels_later = spec.labeling.expert in (pb.EXPERT_KIND_HUMAN, pb.EXPERT_KIND_WEBHOOK)
+        learner_action = acting.policy.act(observation, t=t, draw=float(rng.random()))
+        decision = gate.decide(t, rng, would_intervene, functools.partial(acting.policy.disagreement, observation))
+        needs_expert = decision.expert_executes or (decision.aggregate and not labels_later)
+        expert_action = (
+            self._to_action(expert(observation), space, "expert") if needs_expert and expert is not None else None
+        )
+        if decision.expert_executes:
+            if expert_action is None:
+                raise ValueError("the gate gave the expert control, but the worker has no expert")
+            executed = expert_action
+            if spec.algorithm == pb.ALGORITHM_DART:
+                executed = self._to_action(acting.policy.perturb_expert(expert_action, rng), space, "noise")
+        else:
+            executed = learner_action
+        label = None
+        state: list[float] = []
+        if decision.aggregate and not labels_later:
+            label = expert_action
+        elif ((decision.aggregate and labels_later) or spec.algorithm in _INVERSE_RL) and simulator_state is not None:
+            state = np.asarray(simulator_state(), dtype=np.float32).ravel().tolist()
+        return _Choice(learner_action, decision, executed, label, state)
 
     # -- the loop -------------------------------------------------------------------------
 
@@ -790,10 +875,8 @@ class Worker:
         )
         run = opened.run
         spec = run.spec
-        space = spec.action_space
         dim = spec.observation_dim
         labels_later = spec.labeling.expert in (pb.EXPERT_KIND_HUMAN, pb.EXPERT_KIND_WEBHOOK)
-        irl = spec.algorithm in _INVERSE_RL
         if self.expert is None and not (labels_later or spec.algorithm in _FROM_DATASETS):
             raise ValueError(f"run {self.run_id}'s workers label every step: pass an expert(observation) -> action")
         if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None:
@@ -841,56 +924,25 @@ class Worker:
                 for t in itertools.count():
                     if self.horizon is not None and t >= self.horizon:
                         break
-                    draw = float(rng.random())
-                    learner_action = acting.policy.act(observation, t=t, draw=draw)
-                    decision = gate.decide(
-                        t,
+                    choice = self._choose(
+                        spec,
+                        acting,
+                        gate,
                         rng,
-                        functools.partial(self._would_intervene, observation),
-                        functools.partial(acting.policy.disagreement, observation),
+                        observation,
+                        t,
+                        expert=self.expert,
+                        would_intervene=functools.partial(self._would_intervene, observation),
+                        simulator_state=None
+                        if self.simulator_state is None
+                        else functools.partial(self.simulator_state, self.env),
                     )
-                    needs_expert = decision.expert_executes or (decision.aggregate and not labels_later)
-                    expert_action = (
-                        self._to_action(self.expert(observation), space, "expert")
-                        if needs_expert and self.expert is not None
-                        else None
-                    )
-                    if decision.expert_executes:
-                        if expert_action is None:
-                            raise ValueError("the gate gave the expert control, but the worker has no expert")
-                        executed = expert_action
-                        if spec.algorithm == pb.ALGORITHM_DART:
-                            executed = self._to_action(acting.policy.perturb_expert(expert_action, rng), space, "noise")
-                    else:
-                        executed = learner_action
-                    label = None
-                    simulator_state: Sequence[float] = []
-                    if decision.aggregate and not labels_later:
-                        label = expert_action
-                    elif ((decision.aggregate and labels_later) or irl) and self.simulator_state is not None:
-                        simulator_state = np.asarray(self.simulator_state(self.env), dtype=np.float32).ravel().tolist()
-                    next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(executed))
+                    decision = choice.decision
+                    next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(choice.executed))
                     done = bool(
                         terminated or truncated or (self.horizon is not None and t + 1 >= self.horizon) or decision.last
                     )
-                    step = rollouts_pb2.Step(
-                        episode=episode,
-                        t=t,
-                        observation=observation.tolist(),
-                        executed_action=self._action_proto(executed),
-                        learner_action=self._action_proto(learner_action),
-                        reward=float(reward),
-                        done=done,
-                        policy_version=acting.version,
-                        beta=acting.beta,
-                        expert_executed=decision.expert_executes,
-                        simulator_state=simulator_state,
-                        takeover=decision.takeover,
-                    )
-                    if label is not None:
-                        step.expert_label.CopyFrom(self._action_proto(label))
-                    if not decision.aggregate:
-                        step.aggregate = False
+                    step = choice.message(episode, t, observation, float(reward), done, acting)
                     batch.append(step)
                     record.steps += 1
                     record.total_reward += float(reward)
