@@ -18,6 +18,7 @@
 //! | `commit.rs` | the group commit of step batches ([`Store::append_batch`]): the committer task, its fixed statement shapes |
 //! | `steps.rs` | the session cursor checks of a batch, and the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
+//! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
 //! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
 //! | `queue.rs` | the labeling queue: leases, label submissions |
 //! | `new_labels.rs` | the trainer's read of new labels since its last fit, page by page in one snapshot |
@@ -29,6 +30,7 @@ pub mod codec;
 mod commit;
 pub mod datasets;
 mod error;
+mod evaluations;
 pub mod new_labels;
 mod policy_bytes;
 pub mod queue;
@@ -39,6 +41,7 @@ mod versions;
 
 pub use commit::{NewBatch, QueuedBatch};
 pub use error::StoreError;
+pub use evaluations::{NewEvaluationReport, StoredEvaluation};
 pub use runs::{IterationStats, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{AppendOutcome, LabeledRow, Scope};

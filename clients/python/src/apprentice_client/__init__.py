@@ -1,14 +1,17 @@
 """Python client for apprentice: interactive imitation learning (DAgger) as a service.
 
-- :class:`Client`: runs, policies, remote ``Act``, datasets, the GUITAR reward and resets.
+- :class:`Client`: runs, policies, remote ``Act``, datasets, the GUITAR reward and resets;
+  :class:`AsyncClient` (``apprentice_client.aio``) is the same over ``grpc.aio``.
 - :class:`Worker`: rolls out a run's beta-mixture in any gymnasium environment with your
-  expert, streams the labeled steps, follows the policy versions until the run completes.
+  expert, streams the labeled steps, follows the policy versions until the run completes;
+  :class:`VectorWorker` does it over a gymnasium vector environment.
 - :class:`LocalPolicy`: evaluates a published policy version with numpy.
 - :class:`LocalServer`: starts an ``apprentice serve`` process on loopback ports.
 """
 
 from ._proto import types_pb2 as types
-from .client import Client, PolicyUpdate, Transition
+from .aio import AsyncClient
+from .client import Client, EvaluationEpisode, PolicyUpdate, Transition
 from .errors import (
     ApprenticeError,
     Conflict,
@@ -22,13 +25,16 @@ from .errors import (
 from .policy import ActionSpace, BetaPart, LocalPolicy
 from .server import LocalServer
 from .spec import run_spec
-from .worker import EpisodeRecord, Gate, Worker, WorkerStats
+from .vector import VectorWorker
+from .worker import EpisodeRecord, EvaluationRecord, Gate, Worker, WorkerStats
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Client",
+    "AsyncClient",
     "Worker",
+    "VectorWorker",
     "WorkerStats",
     "EpisodeRecord",
     "Gate",
@@ -38,6 +44,8 @@ __all__ = [
     "LocalServer",
     "PolicyUpdate",
     "Transition",
+    "EvaluationEpisode",
+    "EvaluationRecord",
     "run_spec",
     "types",
     "ApprenticeError",

@@ -20,6 +20,13 @@ built-in simulators:
 
 Every episode ends committed (the worker waits for its acks), so the server's quota counts
 whole episodes.
+
+For runs whose validation comes from the workers (a simulator of your own: the server cannot
+run it), the worker also scores each new policy version: before it collects under a version
+(and once more when the run completes, for the last one) it runs ``evaluation_episodes``
+episodes with the learner alone (beta = 0) on fixed seeds, and reports their returns, steps
+and your named metrics with ``Rollouts.ReportEvaluation``. The server picks the run's best
+version from those reports.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Collection, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -39,11 +46,11 @@ import numpy as np
 
 from ._proto import policies_pb2, rollouts_pb2
 from ._proto import types_pb2 as pb
-from .client import Client
+from .client import Client, EvaluationEpisode
 from .errors import RETRYABLE_CODES, ApprenticeError, from_rpc_error
 from .policy import LocalPolicy
 
-__all__ = ["Worker", "WorkerStats", "EpisodeRecord", "Gate", "Decision", "Uplink"]
+__all__ = ["Worker", "WorkerStats", "EpisodeRecord", "EvaluationRecord", "Gate", "Decision", "Uplink"]
 
 #: Steps per batch by default (as the Rust worker).
 DEFAULT_BATCH_STEPS = 256
@@ -373,6 +380,31 @@ class EpisodeRecord:
     aggregated_steps: int
     #: Whether the episode ended by itself (done) rather than being cut at a version change.
     finished: bool
+    #: The seed the environment was reset with (``None``: unseeded).
+    seed: int | None = None
+    #: The sub-environment it ran in (a :class:`~apprentice_client.VectorWorker`'s lane; 0
+    #: for the single worker).
+    env_index: int = 0
+
+
+@dataclass
+class EvaluationRecord:
+    """One evaluation episode the worker ran: the learner alone (beta = 0)."""
+
+    #: The policy version it evaluated and the seed the environment was reset with.
+    version: int
+    seed: int
+    total_return: float = 0.0
+    steps: int = 0
+    #: How it ended: by the environment (``terminated`` / ``truncated``) or at the horizon.
+    terminated: bool = False
+    truncated: bool = False
+    #: The ``info`` of every step, for ``evaluation_metrics`` to read.
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    #: What ``evaluation_metrics`` returned (the metrics reported with the episode).
+    metrics: dict[str, float] = field(default_factory=dict)
+    #: The sub-environment it ran in (a :class:`~apprentice_client.VectorWorker`'s lane).
+    env_index: int = 0
 
 
 @dataclass
@@ -389,6 +421,10 @@ class WorkerStats:
     #: Every episode, in order.
     records: list[EpisodeRecord] = field(default_factory=list)
     completed: bool = False
+    #: Every evaluation episode, in order.
+    evaluations: list[EvaluationRecord] = field(default_factory=list)
+    #: The server's answer to each version's report, by version.
+    reports: dict[int, rollouts_pb2.ReportEvaluationResponse] = field(default_factory=dict)
 
     def mean_return_by_version(self) -> dict[int, float]:
         """The mean total reward of the finished episodes under each version."""
@@ -410,6 +446,49 @@ class _Acting:
     completed: bool = False
 
 
+@dataclass
+class _Choice:
+    """What a step does: the learner's proposal, the rollout rule's decision, the action that
+    executes, the expert's label (if the step is labeled here) and the privileged state."""
+
+    learner_action: int | np.ndarray
+    decision: Decision
+    executed: int | np.ndarray
+    label: int | np.ndarray | None
+    simulator_state: list[float]
+
+    def message(
+        self, episode: int, t: int, observation: np.ndarray, reward: float, done: bool, acting: _Acting
+    ) -> rollouts_pb2.Step:
+        """The step as it is streamed; ``observation`` is the one it was taken in."""
+        step = rollouts_pb2.Step(
+            episode=episode,
+            t=t,
+            observation=observation.tolist(),
+            executed_action=Worker._action_proto(self.executed),
+            learner_action=Worker._action_proto(self.learner_action),
+            reward=reward,
+            done=done,
+            policy_version=acting.version,
+            beta=acting.beta,
+            expert_executed=self.decision.expert_executes,
+            simulator_state=self.simulator_state,
+            takeover=self.decision.takeover,
+        )
+        if self.label is not None:
+            step.expert_label.CopyFrom(Worker._action_proto(self.label))
+        if not self.decision.aggregate:
+            step.aggregate = False
+        return step
+
+
+def evaluation_seed(run_seed: int, episode: int) -> int:
+    """The seed of evaluation episode ``episode`` (0-based), the one the server uses for its
+    own evaluations (``src/algo/evaluate.rs``): the same for every version, and far from the
+    seeds of training rollouts."""
+    return (run_seed * 0x9E3779B97F4A7C15 + 0xE7A1_0000_0000 + episode) % (1 << 64)
+
+
 def _episode_seed(seed: int, index: int, episode: int) -> int:
     """The Rust worker's episode seeds: seed * 0x2545F4914F6CDD1D + (index << 40) + episode."""
     return (seed * 0x2545F4914F6CDD1D + (index << 40) + episode) % (1 << 64)
@@ -426,9 +505,8 @@ class Worker:
             flatten to the run's ``observation_dim`` values and whose actions match the run's
             action space.
         expert: ``expert(observation) -> action``: an int for discrete runs, a sequence of
-            floats for continuous ones. Asked for the steps it executes or labels only.
-            ``None`` for runs whose labels come from elsewhere (human or webhook labeling,
-            inverse RL).
+            floats for continuous ones. ``None`` for runs whose labels come from elsewhere
+            (human or webhook labeling, inverse RL). See *The expert's calling convention*.
         simulator_state: ``simulator_state(env) -> sequence of floats``, the privileged state
             sent with steps that others label (human/webhook experts) and with inverse-RL
             rollouts (for resets). Optional.
@@ -441,6 +519,48 @@ class Worker:
             or unbounded.
         on_episode: called with each :class:`EpisodeRecord` as it ends.
         verbose: print a line per episode.
+        evaluation_episodes: evaluation episodes (beta = 0, the learner alone) to run for each
+            new policy version and report, for runs whose validation comes from the workers.
+            ``None`` (the default): the run's own ``evaluation_episodes`` when the workers
+            evaluate it, none when the server does; ``0``: never. The server counts a
+            version's first ``evaluation_episodes`` (of its spec) distinct seeds; a worker
+            skips a version whose evaluation is already complete.
+        evaluation_seeds: the seeds of a version's evaluation episodes: a sequence (its first
+            ``evaluation_episodes``), or ``seed(k) -> int`` for episode ``k``. By default the
+            server's own evaluation seeds (:func:`evaluation_seed`), the same for every version
+            and every worker, so versions are compared on the same starts and workers that
+            report the same episode store it once.
+        evaluation_metrics: ``evaluation_metrics(env, record) -> {name: value}``: named
+            measures of an evaluation episode (e.g. ``crashes``, ``success``), called when it
+            ends with the environment in its final state and the :class:`EvaluationRecord`
+            (its return, steps, and every step's ``info``). A run may rank its versions by
+            one of them (``validation.metric``).
+        seeds: the seeds of the training episodes: a sequence (episode ``k``, counted from 1,
+            resets with ``seeds[(k - 1) % len(seeds)]``) or ``seed(k) -> int | None`` (``None``
+            resets unseeded, continuing the environment's own generator). By default the Rust
+            worker's seeds, from the run's seed and ``index``.
+
+    The expert's calling convention:
+
+    - At step ``t`` the worker holds ``observation``, the one ``reset`` or the previous
+      ``step`` returned. It asks the learner first, then the run's rollout rule (the beta coin,
+      or the :class:`Gate`), then the expert, with ``expert(observation)``, and only then calls
+      ``env.step`` with the action that executes. So the expert is always called *before*
+      ``env.step``, with the environment still in the state ``observation`` shows.
+    - The expert is asked only where its answer is used: when its action executes, and when
+      the step is aggregated into D and labeled here (every step of BC and DAgger, whoever
+      acts: DAgger labels the states the learner visits; HG-DAgger's takeover steps;
+      query-efficient's asked steps; Forward Training's block). It is never asked in
+      evaluation episodes, nor where labels come from people or a webhook.
+    - A privileged expert (a planner that reads the simulator's true state rather than the
+      observation) reads the environment object you passed, which it closes over:
+      ``Worker(client, run_id, env, lambda obs: planner(env.unwrapped.state))``. Since it is
+      called before ``env.step``, what it reads is the state of this step. The observation it
+      gets is the flattened one the learner sees (after your wrappers); the learner never
+      sees what the expert reads.
+    - Its answer is checked against the action space (an index in range, or ``k`` values),
+      and DART's executed action is the expert's with the fitted noise added (the label stays
+      the clean action).
     """
 
     def __init__(
@@ -458,6 +578,10 @@ class Worker:
         horizon: int | None = None,
         on_episode: Callable[[EpisodeRecord], None] | None = None,
         verbose: bool = False,
+        evaluation_episodes: int | None = None,
+        evaluation_seeds: Sequence[int] | Callable[[int], int] | None = None,
+        evaluation_metrics: Callable[[Any, EvaluationRecord], Mapping[str, float]] | None = None,
+        seeds: Sequence[int | None] | Callable[[int], int | None] | None = None,
     ) -> None:
         self.client = client
         self.run_id = run_id
@@ -472,8 +596,18 @@ class Worker:
         self.horizon = horizon if horizon is not None else getattr(spec, "max_episode_steps", None)
         self.on_episode = on_episode
         self.verbose = verbose
+        if evaluation_episodes is not None and evaluation_episodes < 0:
+            raise ValueError(f"evaluation_episodes: {evaluation_episodes} is below 0")
+        self.evaluation_episodes = evaluation_episodes
+        self.evaluation_seeds = evaluation_seeds
+        self.evaluation_metrics = evaluation_metrics
+        if seeds is not None and not callable(seeds) and len(seeds) == 0:
+            raise ValueError("seeds: an empty sequence; give at least one seed, or None for the default")
+        self.seeds = seeds
         self.stats = WorkerStats()
         self._stop = threading.Event()
+        # Versions this worker has evaluated (or found evaluated by others).
+        self._evaluated: set[int] = set()
 
     def stop(self) -> None:
         """Asks :meth:`run` to return after the current episode (from another thread)."""
@@ -580,6 +714,151 @@ class Worker:
             return pb.Action(index=action)
         return pb.Action(values=action.tolist())
 
+    def _training_seed(self, run_seed: int, episode: int) -> int | None:
+        """The seed training episode ``episode`` (from 1) is reset with."""
+        seeds = self.seeds
+        if seeds is None:
+            return _episode_seed(run_seed, self.index, episode)
+        seed = seeds(episode) if callable(seeds) else seeds[(episode - 1) % len(seeds)]
+        return None if seed is None else int(seed)
+
+    # -- evaluation -----------------------------------------------------------------------
+
+    def _evaluations_per_version(self, run: pb.Run) -> tuple[int, int]:
+        """(episodes this worker runs per version, episodes the server counts per version)."""
+        spec = run.spec
+        has_env = spec.HasField("environment") and bool(spec.environment.name)
+        source = spec.validation.source
+        server_evaluates = source == pb.VALIDATION_SOURCE_SERVER or (
+            source == pb.VALIDATION_SOURCE_UNSPECIFIED and has_env
+        )
+        # Unset: 5 with a built-in environment, none without (as the server reads it).
+        default = 5 if has_env else 0
+        counted = spec.evaluation_episodes if spec.HasField("evaluation_episodes") else default
+        if self.evaluation_episodes is None:
+            return (0 if server_evaluates else counted), counted
+        if self.evaluation_episodes == 0:
+            return 0, counted
+        if server_evaluates:
+            raise ValueError(
+                f"run {self.run_id} is evaluated by the server on its built-in environment; "
+                "workers report evaluations only where its validation.source is workers"
+            )
+        if counted == 0:
+            raise ValueError(
+                f"run {self.run_id}'s spec counts no evaluation episodes; create it with "
+                "evaluation_episodes set to score its versions"
+            )
+        return self.evaluation_episodes, counted
+
+    def _evaluation_seeds(self, run_seed: int, n: int) -> list[int]:
+        seeds = self.evaluation_seeds
+        if seeds is None:
+            return [evaluation_seed(run_seed, k) for k in range(n)]
+        if callable(seeds):
+            return [int(seeds(k)) for k in range(n)]
+        chosen = [int(s) for s in list(seeds)[:n]]
+        if len(chosen) < n:
+            raise ValueError(f"evaluation_seeds: {len(chosen)} seeds for {n} evaluation episodes")
+        return chosen
+
+    def _evaluation_episode(self, policy: LocalPolicy, seed: int, dim: int) -> EvaluationRecord:
+        """One episode of the learner alone from ``reset(seed=seed)``."""
+        record = EvaluationRecord(version=policy.version, seed=seed)
+        rng = np.random.default_rng(seed)
+        obs, _ = self.env.reset(seed=seed)
+        observation = self._observation(obs, dim)
+        for t in itertools.count():
+            if self.horizon is not None and t >= self.horizon:
+                break
+            action = policy.act(observation, t=t, draw=float(rng.random()))
+            next_obs, reward, terminated, truncated, info = self.env.step(self._env_action(action))
+            record.steps += 1
+            record.total_return += float(reward)
+            record.infos.append(dict(info) if isinstance(info, Mapping) else {})
+            if terminated or truncated:
+                record.terminated, record.truncated = bool(terminated), bool(truncated)
+                break
+            observation = self._observation(next_obs, dim)
+        if self.evaluation_metrics is not None:
+            record.metrics = {str(k): float(v) for k, v in self.evaluation_metrics(self.env, record).items()}
+        return record
+
+    def _evaluation_records(self, policy: LocalPolicy, seeds: Sequence[int], dim: int) -> list[EvaluationRecord]:
+        """One evaluation episode per seed, one after the other."""
+        return [self._evaluation_episode(policy, seed, dim) for seed in seeds]
+
+    def _evaluate(self, acting: _Acting, run: pb.Run, session_id: str, n: int, counted: int) -> None:
+        """Runs and reports the acting version's evaluation episodes, once per version."""
+        version = acting.version
+        if n == 0 or version < 2 or version in self._evaluated:
+            return
+        self._evaluated.add(version)
+        current = self._retrying("get run", lambda: self.client.get_run(self.run_id))
+        done = next((s.evaluation.episodes for s in current.iterations if s.policy_version == version), 0)
+        if done >= counted:
+            return
+        if acting.policy.version != version:
+            acting.policy = self._fetch(version)
+        seeds = self._evaluation_seeds(run.spec.seed, n)
+        records = self._evaluation_records(acting.policy, seeds, run.spec.observation_dim)
+        episodes = [EvaluationEpisode(r.seed, r.total_return, max(1, r.steps), r.metrics) for r in records]
+        response = self._retrying(
+            f"report the evaluation of version {version}",
+            lambda: self.client.report_evaluation(session_id, version, episodes),
+        )
+        self.stats.evaluations.extend(records)
+        self.stats.reports[version] = response
+        if self.verbose:
+            mean = float(np.mean([r.total_return for r in records]))
+            print(
+                f"[{self.name}] evaluated version {version}: mean return {mean:.1f} over {n} episodes; "
+                f"best version {response.best_version}",
+                flush=True,
+            )
+
+    # -- one step ---------------------------------------------------------------------------
+
+    def _choose(
+        self,
+        spec: pb.RunSpec,
+        acting: _Acting,
+        gate: Gate,
+        rng: np.random.Generator,
+        observation: np.ndarray,
+        t: int,
+        *,
+        expert: Callable[[np.ndarray], Any] | None,
+        would_intervene: Callable[[], bool],
+        simulator_state: Callable[[], Sequence[float]] | None,
+    ) -> _Choice:
+        """Step ``t``'s choices in ``observation``: the learner's proposal, the rollout rule's
+        decision, the expert's action where it is used (before the step, see the class docs),
+        what executes, the label and the privileged state sent with the step."""
+        space = spec.action_space
+        labels_later = spec.labeling.expert in (pb.EXPERT_KIND_HUMAN, pb.EXPERT_KIND_WEBHOOK)
+        learner_action = acting.policy.act(observation, t=t, draw=float(rng.random()))
+        decision = gate.decide(t, rng, would_intervene, functools.partial(acting.policy.disagreement, observation))
+        needs_expert = decision.expert_executes or (decision.aggregate and not labels_later)
+        expert_action = (
+            self._to_action(expert(observation), space, "expert") if needs_expert and expert is not None else None
+        )
+        if decision.expert_executes:
+            if expert_action is None:
+                raise ValueError("the gate gave the expert control, but the worker has no expert")
+            executed = expert_action
+            if spec.algorithm == pb.ALGORITHM_DART:
+                executed = self._to_action(acting.policy.perturb_expert(expert_action, rng), space, "noise")
+        else:
+            executed = learner_action
+        label = None
+        state: list[float] = []
+        if decision.aggregate and not labels_later:
+            label = expert_action
+        elif ((decision.aggregate and labels_later) or spec.algorithm in _INVERSE_RL) and simulator_state is not None:
+            state = np.asarray(simulator_state(), dtype=np.float32).ravel().tolist()
+        return _Choice(learner_action, decision, executed, label, state)
+
     # -- the loop -------------------------------------------------------------------------
 
     def run(self, max_episodes: int | None = None) -> WorkerStats:
@@ -596,10 +875,8 @@ class Worker:
         )
         run = opened.run
         spec = run.spec
-        space = spec.action_space
         dim = spec.observation_dim
         labels_later = spec.labeling.expert in (pb.EXPERT_KIND_HUMAN, pb.EXPERT_KIND_WEBHOOK)
-        irl = spec.algorithm in _INVERSE_RL
         if self.expert is None and not (labels_later or spec.algorithm in _FROM_DATASETS):
             raise ValueError(f"run {self.run_id}'s workers label every step: pass an expert(observation) -> action")
         if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None:
@@ -618,15 +895,22 @@ class Worker:
         gate_version = acting.version
         episode = 0
         stats = self.stats
+        evaluations, counted = self._evaluations_per_version(run)
         try:
-            while not acting.completed and not self._stop.is_set():
+            while not self._stop.is_set():
+                # Each new version is scored before it collects (and the last one when the run
+                # completes).
+                self._evaluate(acting, run, uplink.session_id, evaluations, counted)
+                if acting.completed:
+                    break
                 if max_episodes is not None and stats.episodes >= max_episodes:
                     break
                 if not acting.collecting:
                     self._wait_for_next_version(acting)
                     continue
                 episode += 1
-                obs, _ = self.env.reset(seed=_episode_seed(spec.seed, self.index, episode))
+                seed = self._training_seed(spec.seed, episode)
+                obs, _ = self.env.reset(seed=seed)
                 observation = self._observation(obs, dim)
                 version_at_start = acting.version
                 if not stats.versions or stats.versions[-1] != acting.version:
@@ -636,60 +920,29 @@ class Worker:
                     gate_version = acting.version
                 gate.start_episode()
                 batch: list[rollouts_pb2.Step] = []
-                record = EpisodeRecord(episode, acting.version, acting.beta, 0, 0.0, 0, 0, False)
+                record = EpisodeRecord(episode, acting.version, acting.beta, 0, 0.0, 0, 0, False, seed)
                 for t in itertools.count():
                     if self.horizon is not None and t >= self.horizon:
                         break
-                    draw = float(rng.random())
-                    learner_action = acting.policy.act(observation, t=t, draw=draw)
-                    decision = gate.decide(
-                        t,
+                    choice = self._choose(
+                        spec,
+                        acting,
+                        gate,
                         rng,
-                        functools.partial(self._would_intervene, observation),
-                        functools.partial(acting.policy.disagreement, observation),
+                        observation,
+                        t,
+                        expert=self.expert,
+                        would_intervene=functools.partial(self._would_intervene, observation),
+                        simulator_state=None
+                        if self.simulator_state is None
+                        else functools.partial(self.simulator_state, self.env),
                     )
-                    needs_expert = decision.expert_executes or (decision.aggregate and not labels_later)
-                    expert_action = (
-                        self._to_action(self.expert(observation), space, "expert")
-                        if needs_expert and self.expert is not None
-                        else None
-                    )
-                    if decision.expert_executes:
-                        if expert_action is None:
-                            raise ValueError("the gate gave the expert control, but the worker has no expert")
-                        executed = expert_action
-                        if spec.algorithm == pb.ALGORITHM_DART:
-                            executed = self._to_action(acting.policy.perturb_expert(expert_action, rng), space, "noise")
-                    else:
-                        executed = learner_action
-                    label = None
-                    simulator_state: Sequence[float] = []
-                    if decision.aggregate and not labels_later:
-                        label = expert_action
-                    elif ((decision.aggregate and labels_later) or irl) and self.simulator_state is not None:
-                        simulator_state = np.asarray(self.simulator_state(self.env), dtype=np.float32).ravel().tolist()
-                    next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(executed))
+                    decision = choice.decision
+                    next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(choice.executed))
                     done = bool(
                         terminated or truncated or (self.horizon is not None and t + 1 >= self.horizon) or decision.last
                     )
-                    step = rollouts_pb2.Step(
-                        episode=episode,
-                        t=t,
-                        observation=observation.tolist(),
-                        executed_action=self._action_proto(executed),
-                        learner_action=self._action_proto(learner_action),
-                        reward=float(reward),
-                        done=done,
-                        policy_version=acting.version,
-                        beta=acting.beta,
-                        expert_executed=decision.expert_executes,
-                        simulator_state=simulator_state,
-                        takeover=decision.takeover,
-                    )
-                    if label is not None:
-                        step.expert_label.CopyFrom(self._action_proto(label))
-                    if not decision.aggregate:
-                        step.aggregate = False
+                    step = choice.message(episode, t, observation, float(reward), done, acting)
                     batch.append(step)
                     record.steps += 1
                     record.total_reward += float(reward)
