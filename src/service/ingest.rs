@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use super::committer::Committing;
 use super::faults::Work;
 use super::run::{OnlineSample, RunHandle, RunState};
 use super::sessions::Session;
@@ -11,7 +12,7 @@ use super::Service;
 use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
-use crate::store::{self, AppendOutcome, NewBatch};
+use crate::store::{AppendOutcome, NewBatch};
 
 /// Batches with at most this many steps to score for the labeling queue are scored on the
 /// calling task; bigger ones on the compute pool.
@@ -39,7 +40,7 @@ pub struct QueuedBatch {
 }
 
 enum Queued {
-    InStore(store::QueuedBatch),
+    InStore(Committing),
     /// A resend of a committed batch that no longer passes validation: acked as a duplicate.
     Resend,
 }
@@ -194,7 +195,7 @@ impl Service {
             }
             return Err(err.into());
         }
-        let uncertainty = self.uncertainty(run, &steps).await?;
+        let (steps, uncertainty) = self.uncertainty(run, steps).await?;
         // Labels the workers give count against the budget as they arrive; labels from the
         // queue are held to it when they are handed out.
         let label_budget = if run.spec.labeling.labels_arrive_later() {
@@ -203,8 +204,8 @@ impl Service {
             run.spec.labeling.budget_per_iteration
         };
         let queued = self
-            .store
-            .queue_batch(NewBatch {
+            .committer
+            .queue(NewBatch {
                 run_key: run.key,
                 session_key: session.key,
                 sequence,
@@ -225,43 +226,35 @@ impl Service {
     async fn uncertainty(
         &self,
         run: &RunHandle,
-        steps: &[Step],
-    ) -> Result<Vec<Option<f64>>, ApiError> {
+        steps: Vec<Step>,
+    ) -> Result<(Vec<Step>, Vec<Option<f64>>), ApiError> {
         if run.spec.labeling.order != crate::domain::QueueOrder::MostUncertainFirst {
-            return Ok(Vec::new());
+            return Ok((steps, Vec::new()));
         }
         let unlabeled = steps.iter().filter(|s| s.expert_label.is_none()).count();
         if unlabeled == 0 {
-            return Ok(Vec::new());
+            return Ok((steps, Vec::new()));
         }
         let newest = run.newest_policy();
-        if unlabeled <= INLINE_SCORED_STEPS {
-            let wanted = steps.iter().map(|s| {
-                s.expert_label
-                    .is_none()
-                    .then_some((s.t, s.observation.as_slice()))
-            });
-            return Ok(wanted
-                .map(|w| w.and_then(|(t, o)| uncertainty_of(&newest.policy, t, o)))
-                .collect());
-        }
-        // The steps stay with the caller; their observations are copied for the job.
-        let wanted: Vec<Option<(u32, Vec<f32>)>> = steps
-            .iter()
-            .map(|s| {
-                s.expert_label
-                    .is_none()
-                    .then(|| (s.t, s.observation.clone()))
-            })
-            .collect();
-        self.compute(&run.id, Work::Uncertainty, move || {
-            Ok(wanted
+        let score = move |steps: &[Step]| -> Vec<Option<f64>> {
+            steps
                 .iter()
-                .map(|w| {
-                    w.as_ref()
-                        .and_then(|(t, o)| uncertainty_of(&newest.policy, *t, o))
+                .map(|s| {
+                    s.expert_label
+                        .is_none()
+                        .then(|| uncertainty_of(&newest.policy, s.t, &s.observation))
+                        .flatten()
                 })
-                .collect())
+                .collect()
+        };
+        if unlabeled <= INLINE_SCORED_STEPS {
+            let scores = score(&steps);
+            return Ok((steps, scores));
+        }
+        // The steps go to the job and come back with their scores: nothing is copied.
+        self.compute(&run.id, Work::Uncertainty, move || {
+            let scores = score(&steps);
+            Ok((steps, scores))
         })
         .await
         .map_err(ApiError::Internal)

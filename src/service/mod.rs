@@ -8,6 +8,7 @@
 //! | [`runs`] | creating a run with π̂₁, loading runs at start-up, reading stored versions |
 //! | [`sessions`] | workers' sessions, opened and resumed |
 //! | [`ingest`] | a batch of steps validated, group-committed, acked |
+//! | [`committer`] | the group committer: the batches waiting while a group commits form the next |
 //! | [`evaluations`] | evaluation episodes workers report, stored once each, ranked into the best version |
 //! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
 //! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
@@ -21,6 +22,7 @@
 //! webhook expert) are handed to it by whoever starts the server, as [`RunTasks`].
 
 pub mod auth;
+mod committer;
 pub mod compute;
 pub mod evaluations;
 pub mod faults;
@@ -98,12 +100,15 @@ pub struct Service {
     /// are one step ([`Service::create_run_if_absent`]).
     creating: tokio::sync::Mutex<()>,
     sessions: sessions::SessionCache,
+    /// Where ingest's batches wait for the group commit.
+    committer: committer::GroupCommitter,
 }
 
 impl Service {
     /// Loads every run from the store and starts the background tasks of each unfinished one.
     pub async fn start(parts: ServiceParts) -> anyhow::Result<Arc<Self>> {
         let service = Arc::new(Service {
+            committer: committer::GroupCommitter::start(parts.store.clone()),
             store: parts.store,
             clock: parts.clock,
             tokens: parts.tokens,

@@ -1,21 +1,19 @@
-//! Group commit: the batches of every session that queue while the writer is busy are
-//! committed together in one transaction, and each is acked only after that commit.
+//! Group commit: several sessions' step batches committed in one transaction, each acked
+//! only after it. Which batches form a group is the caller's choice (the service's committer
+//! takes every batch that queued while the previous group was committing);
+//! [`Store::commit_batches`] commits one group:
 //!
-//! One task, the committer, owns the ingest side of the single writer connection. It takes
-//! the first waiting batch and every batch queued behind it, up to [`GROUP_ROWS`] rows, and
-//! commits them in one `BEGIN IMMEDIATE` transaction:
-//!
-//! 1. **Checks, before anything is written.** In arrival order, each batch is checked
-//!    against its session's cursor as the group's earlier batches left it: a resend (acked
-//!    as a duplicate, or refused when its digest differs), a gap in the sequence, steps that
-//!    go back. Its labels are capped to the iteration's budget, counting the labels the
-//!    earlier batches bring. A batch refused here leaves the group as if it had not come.
+//! 1. **Checks, before anything is written.** In order, each batch is checked against its
+//!    session's cursor as the group's earlier batches left it: a resend (acked as a
+//!    duplicate, or refused when its digest differs), a gap in the sequence, steps that go
+//!    back. Its labels are capped to the iteration's budget, counting the labels the earlier
+//!    batches bring. A batch refused here leaves the group as if it had not come.
 //! 2. **Rows.** The accepted batches' rows go in, with a labeling request for each unlabeled
 //!    step of the dataset, through a fixed set of statement shapes ([`SHAPES`]), so the
 //!    prepared statements are reused whatever the batch lengths.
-//! 3. **Bookkeeping.** One cursor update per session, one digest per batch, one counter
-//!    update per (run, iteration).
-//! 4. **COMMIT**, then every batch gets its answer.
+//! 3. **Bookkeeping**, a statement each over a JSON array: the sessions' cursors, the
+//!    batches' digests, the counters of each (run, iteration).
+//! 4. **COMMIT** (`BEGIN IMMEDIATE` opened it), then every batch gets its answer.
 //!
 //! If anything in 2 to 4 fails, nothing of the group is stored, and the accepted batches are
 //! committed again one transaction each, so a batch that cannot be stored fails alone. Each
@@ -24,21 +22,12 @@
 use std::collections::HashMap;
 use std::sync::OnceLock;
 
-use futures_util::FutureExt;
 use sqlx::sqlite::SqliteArguments;
 use sqlx::{Arguments, Row, SqliteConnection, SqlitePool};
-use tokio::sync::{mpsc, oneshot};
 
-use super::steps::{check_resend, is_resend, AppendOutcome};
-use super::{codec, IterationStats, StoreError};
+use super::{codec, IterationStats, Store, StoreError};
 use crate::domain::step::{check_order, BatchDigest};
-use crate::domain::Step;
-
-/// A group takes batches until it holds this many rows (a batch is never split).
-const GROUP_ROWS: usize = 8192;
-
-/// Batches waiting for the committer; a sender waits while the queue is full.
-const QUEUE_DEPTH: usize = 1024;
+use crate::domain::{FieldError, Step};
 
 /// The row counts of the INSERT statements: a run of rows goes in as the largest shapes
 /// that fit, greedily. 1,024 rows of 17 parameters stay below SQLite's 32,766.
@@ -63,27 +52,48 @@ pub struct NewBatch {
     pub now_ms: i64,
 }
 
-/// A batch waiting for the committer, with its rows' blobs.
-struct Pending {
-    entry: Entry,
-    answer: oneshot::Sender<Result<AppendOutcome, StoreError>>,
+/// What committing a batch did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum AppendOutcome {
+    /// Stored: the batch's `steps` as stored (labels beyond a budget taken off), which
+    /// added `by_iteration` to the per-iteration counters.
+    Committed {
+        steps: Vec<Step>,
+        by_iteration: Vec<IterationStats>,
+        /// The id of the batch's last row; its rows have the ids up to it, in order (0 when
+        /// the batch had none).
+        last_step_id: i64,
+    },
+    /// The session had committed this sequence before, with the same steps as far as its
+    /// digest tells; nothing was written.
+    Duplicate,
 }
 
-/// A batch and the encoded blobs of its steps, in order.
-struct Entry {
+/// A batch with the blobs of its steps encoded, in order: made on the caller's task (e.g.
+/// a session's stream) before the batch waits for its group, so that the group's commit only
+/// moves them into its statements.
+pub struct EncodedBatch {
     batch: NewBatch,
     blobs: Vec<Blobs>,
 }
 
-impl Entry {
-    fn new(batch: NewBatch) -> Self {
+impl EncodedBatch {
+    pub fn new(batch: NewBatch) -> Self {
         let blobs = batch.steps.iter().map(Blobs::of).collect();
-        Entry { batch, blobs }
+        EncodedBatch { batch, blobs }
+    }
+
+    /// The steps it holds.
+    pub fn len(&self) -> usize {
+        self.batch.steps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.batch.steps.is_empty()
     }
 }
 
-/// A step's byte columns, encoded on the caller's task before the batch queues, so that the
-/// committer only moves them into its statements.
+/// A step's byte columns, as its row stores them.
 #[derive(Default)]
 struct Blobs {
     observation: Vec<u8>,
@@ -106,98 +116,67 @@ impl Blobs {
     }
 }
 
-/// The handle the store keeps: where batches queue for the committer.
-#[derive(Clone)]
-pub(super) struct Committer {
-    queue: mpsc::Sender<Pending>,
-}
-
-impl Committer {
-    /// Starts the committer task on the current runtime, writing through `writer`.
-    pub(super) fn start(writer: SqlitePool) -> Self {
-        let (queue, waiting) = mpsc::channel(QUEUE_DEPTH);
-        tokio::spawn(run(writer, waiting));
-        Committer { queue }
+impl Store {
+    /// Commits one batch of a session, or nothing of it: a group of one
+    /// ([`Store::commit_batches`]).
+    ///
+    /// A `sequence` at or below the session's last committed one is a resend: nothing is
+    /// written and [`AppendOutcome::Duplicate`] says so, or an order error when the batch
+    /// committed under that sequence had another digest. Otherwise the steps must move forward
+    /// from the session's last step ([`check_order`]); the rows, the session's cursor and the
+    /// per-iteration counters (iteration = the policy version a step acted under) are written
+    /// together. Steps of the dataset without an expert label also get a labeling request,
+    /// with the learner's uncertainty about the step when known. With a label budget, an
+    /// iteration aggregates at most that many labeled steps: a labeled step beyond it is
+    /// stored without its label and outside the dataset.
+    pub async fn append_batch(&self, batch: NewBatch) -> Result<AppendOutcome, StoreError> {
+        let mut answers = self.commit_batches(vec![EncodedBatch::new(batch)]).await;
+        answers.pop().unwrap_or(Err(StoreError::Closed))
     }
 
-    /// Queues `batch` for the next group; the answer comes once its group committed (or the
-    /// batch was refused). Batches queued one after the other by one caller are decided in
-    /// that order.
-    pub(super) async fn queue(&self, batch: NewBatch) -> Result<QueuedBatch, StoreError> {
-        let (answer, answered) = oneshot::channel();
-        let entry = Entry::new(batch);
-        self.queue
-            .send(Pending { entry, answer })
-            .await
-            .map_err(|_| StoreError::Closed)?;
-        Ok(QueuedBatch(answered))
+    /// Commits `group` in one transaction, or, when that fails, each batch in its own; an
+    /// answer per batch, in order, each as [`Store::append_batch`] would give it alone.
+    pub async fn commit_batches(
+        &self,
+        mut group: Vec<EncodedBatch>,
+    ) -> Vec<Result<AppendOutcome, StoreError>> {
+        let failed = match write(&self.writer, &mut group).await {
+            Ok(answers) => return answers,
+            Err(err) if group.len() == 1 => return vec![Err(err)],
+            Err(err) => err,
+        };
+        tracing::warn!(error = %failed, batches = group.len(), "a group commit failed; committing its batches one by one");
+        let mut answers = Vec::with_capacity(group.len());
+        for encoded in group {
+            // The failed try moved blobs into its statements: encoded again.
+            let mut alone = vec![EncodedBatch::new(encoded.batch)];
+            answers.push(match write(&self.writer, &mut alone).await {
+                Ok(mut answer) => answer.pop().unwrap_or(Err(StoreError::Closed)),
+                Err(err) => Err(err),
+            });
+        }
+        answers
     }
-}
 
-/// A batch in the committer's queue: [`QueuedBatch::outcome`] waits for its answer.
-#[derive(Debug)]
-pub struct QueuedBatch(oneshot::Receiver<Result<AppendOutcome, StoreError>>);
-
-impl QueuedBatch {
-    /// What committing the batch did, once its group committed.
-    pub async fn outcome(self) -> Result<AppendOutcome, StoreError> {
-        // A committer that stopped before answering (a panic) may or may not have committed
-        // the batch: the worker resends it, and a resend of a committed batch is acked as one.
-        self.0.await.map_err(|_| StoreError::Closed)?
-    }
-}
-
-async fn run(writer: SqlitePool, mut waiting: mpsc::Receiver<Pending>) {
-    while let Some(first) = waiting.recv().await {
-        let mut rows = first.entry.batch.steps.len();
-        let mut group = vec![first];
-        while rows < GROUP_ROWS {
-            match waiting.try_recv() {
-                Ok(next) => {
-                    rows += next.entry.batch.steps.len();
-                    group.push(next);
-                }
-                Err(_) => break,
-            }
+    /// Whether `sequence` is a resend of a batch the session committed, with the same steps
+    /// as far as its digest tells (an order error when they differ).
+    pub async fn is_resend_of_committed(
+        &self,
+        session_key: i64,
+        sequence: u64,
+        digest: BatchDigest,
+    ) -> Result<bool, StoreError> {
+        let mut conn = self.reader.acquire().await?;
+        let last: Option<i64> =
+            sqlx::query_scalar("SELECT last_sequence FROM sessions WHERE key = ?")
+                .bind(session_key)
+                .fetch_optional(&mut *conn)
+                .await?;
+        if sequence > last.unwrap_or(0) as u64 {
+            return Ok(false);
         }
-        // A panic loses this group's answers (their senders are dropped: the callers get
-        // `Closed` and resend), not the committer.
-        if std::panic::AssertUnwindSafe(commit_group(&writer, group))
-            .catch_unwind()
-            .await
-            .is_err()
-        {
-            tracing::error!("the group commit panicked; its batches were answered with an error");
-        }
-    }
-}
-
-/// Commits `group` in one transaction (or, when that fails, each batch in its own) and
-/// answers every batch.
-async fn commit_group(writer: &SqlitePool, group: Vec<Pending>) {
-    let (mut entries, answers): (Vec<Entry>, Vec<_>) =
-        group.into_iter().map(|p| (p.entry, p.answer)).unzip();
-    match write(writer, &mut entries).await {
-        Ok(outcomes) => {
-            for (answer, outcome) in answers.into_iter().zip(outcomes) {
-                let _ = answer.send(outcome);
-            }
-        }
-        Err(err) if entries.len() == 1 => {
-            let _ = answers.into_iter().next().map(|a| a.send(Err(err)));
-        }
-        Err(err) => {
-            tracing::warn!(error = %err, batches = entries.len(), "a group commit failed; committing its batches one by one");
-            for (answer, entry) in answers.into_iter().zip(entries) {
-                // The failed try moved blobs into its statements: encoded again.
-                let mut alone = vec![Entry::new(entry.batch)];
-                let outcome = match write(writer, &mut alone).await {
-                    Ok(mut outcomes) => outcomes.pop().unwrap_or(Err(StoreError::Closed)),
-                    Err(err) => Err(err),
-                };
-                let _ = answer.send(outcome);
-            }
-        }
+        check_resend(&mut conn, session_key, sequence, digest).await?;
+        Ok(true)
     }
 }
 
@@ -226,7 +205,7 @@ enum Decision {
 /// back in its answer, as stored.
 async fn write(
     writer: &SqlitePool,
-    entries: &mut [Entry],
+    entries: &mut [EncodedBatch],
 ) -> Result<Vec<Result<AppendOutcome, StoreError>>, StoreError> {
     let mut tx = writer.begin_with("BEGIN IMMEDIATE").await?;
     let (decisions, cursors) = decide(&mut tx, entries).await?;
@@ -263,13 +242,13 @@ async fn write(
 /// earlier batches of the group leave them. Only database errors end the group.
 async fn decide(
     conn: &mut SqliteConnection,
-    entries: &[Entry],
+    entries: &[EncodedBatch],
 ) -> Result<(Vec<Decision>, HashMap<i64, Cursor>), StoreError> {
     let mut cursors = read_cursors(conn, entries).await?;
     let mut digests: HashMap<(i64, u64), BatchDigest> = HashMap::new();
     let mut labels = LabelCount::default();
     let mut decisions = Vec::with_capacity(entries.len());
-    for Entry { batch, .. } in entries {
+    for EncodedBatch { batch, .. } in entries {
         let Some(cursor) = cursors.get_mut(&batch.session_key) else {
             decisions.push(Decision::Refuse(StoreError::UnknownSession(
                 batch.session_key,
@@ -283,9 +262,7 @@ async fn decide(
             }
             Ok(true) => {
                 let checked = match digests.get(&(batch.session_key, batch.sequence)) {
-                    Some(stored) if *stored != batch.digest => {
-                        Err(super::steps::resend_differs(batch.sequence))
-                    }
+                    Some(stored) if *stored != batch.digest => Err(resend_differs(batch.sequence)),
                     Some(_) => Ok(()),
                     None => {
                         check_resend(conn, batch.session_key, batch.sequence, batch.digest).await
@@ -332,7 +309,7 @@ async fn decide(
 /// The cursors of the group's sessions, in one statement; a session not found is absent.
 async fn read_cursors(
     conn: &mut SqliteConnection,
-    entries: &[Entry],
+    entries: &[EncodedBatch],
 ) -> Result<HashMap<i64, Cursor>, StoreError> {
     let mut keys: Vec<i64> = entries.iter().map(|e| e.batch.session_key).collect();
     keys.sort_unstable();
@@ -475,7 +452,7 @@ struct RowRef {
 /// id (0 for none).
 async fn insert_rows(
     conn: &mut SqliteConnection,
-    entries: &mut [Entry],
+    entries: &mut [EncodedBatch],
     decisions: &[Decision],
 ) -> Result<Vec<i64>, StoreError> {
     let mut rows: Vec<RowRef> = Vec::new();
@@ -582,7 +559,7 @@ where
 /// each (run, iteration) the group touched: a statement each, over a JSON array.
 async fn write_bookkeeping(
     conn: &mut SqliteConnection,
-    entries: &[Entry],
+    entries: &[EncodedBatch],
     decisions: &[Decision],
     cursors: &HashMap<i64, Cursor>,
 ) -> Result<(), StoreError> {
@@ -757,6 +734,55 @@ fn shaped(
         .position(|&s| s == rows)
         .expect("rows is one of SHAPES");
     &all[index]
+}
+
+/// Whether `sequence` was committed before (a resend); a gap after the session's
+/// `last_sequence` is an order error.
+fn is_resend(sequence: u64, last_sequence: i64) -> Result<bool, StoreError> {
+    if sequence <= last_sequence as u64 {
+        return Ok(true);
+    }
+    let expected = last_sequence as u64 + 1;
+    if sequence != expected {
+        return Err(StoreError::Order(FieldError::new(
+            "sequence",
+            format!(
+                "is {sequence}, expected {expected}: a session numbers its batches 1, 2, 3, ... without gaps"
+            ),
+        )));
+    }
+    Ok(false)
+}
+
+/// Refuses a resend whose steps differ from those committed under its sequence; a batch
+/// without a stored digest (committed before digests were kept) passes.
+async fn check_resend(
+    conn: &mut SqliteConnection,
+    session_key: i64,
+    sequence: u64,
+    digest: BatchDigest,
+) -> Result<(), StoreError> {
+    let stored: Option<Vec<u8>> = sqlx::query_scalar(
+        "SELECT digest FROM batch_digests WHERE session_key = ? AND sequence = ?",
+    )
+    .bind(session_key)
+    .bind(sequence as i64)
+    .fetch_optional(&mut *conn)
+    .await?;
+    match stored {
+        Some(stored) if stored[..] != digest.0[..] => Err(resend_differs(sequence)),
+        _ => Ok(()),
+    }
+}
+
+/// The order error of a resend whose steps differ from those committed under `sequence`.
+fn resend_differs(sequence: u64) -> StoreError {
+    StoreError::Order(FieldError::new(
+        "sequence",
+        format!(
+            "batch {sequence} was committed before with other steps; a resend carries the same steps, new steps take the next sequence"
+        ),
+    ))
 }
 
 #[cfg(test)]

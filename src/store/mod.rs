@@ -15,8 +15,8 @@
 //! | `mod.rs` | [`Store`]: opening (pragmas, the single-writer and the reader pools), closing, [`Durability`] |
 //! | `runs.rs` | runs and their per-iteration counters |
 //! | `sessions.rs` | worker sessions and their cursors |
-//! | `commit.rs` | the group commit of step batches ([`Store::append_batch`]): the committer task, its fixed statement shapes |
-//! | `steps.rs` | the session cursor checks of a batch, and the fits' reads of labeled steps |
+//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]): checks, rows in fixed statement shapes, bookkeeping |
+//! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
 //! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
@@ -39,12 +39,12 @@ mod sessions;
 mod steps;
 mod versions;
 
-pub use commit::{NewBatch, QueuedBatch};
+pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
 pub use error::StoreError;
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
 pub use runs::{IterationStats, RunRow};
 pub use sessions::SessionRow;
-pub use steps::{AppendOutcome, LabeledRow, Scope};
+pub use steps::{LabeledRow, Scope};
 pub use versions::{FitState, NewVersion, PolicyMeta};
 
 use std::path::{Path, PathBuf};
@@ -99,8 +99,6 @@ pub struct Store {
     writer: SqlitePool,
     reader: SqlitePool,
     path: PathBuf,
-    /// Where ingest's batches queue for the group commit on the writer.
-    committer: commit::Committer,
     /// Labeled rows read back for fits since the store was opened (online mode reads none).
     dataset_rows_read: Arc<AtomicU64>,
 }
@@ -152,7 +150,6 @@ impl Store {
             .await
             .with_context(|| format!("opening {} for reading", path.display()))?;
         Ok(Store {
-            committer: commit::Committer::start(writer.clone()),
             writer,
             reader,
             path,

@@ -1,6 +1,6 @@
-//! The group commit of step batches, through the store on a real SQLite file: many sessions
-//! appending at once are committed in shared transactions, and each batch still behaves as if
-//! it had been committed alone. Its rows, cursor and counters are all there or none, a label
+//! The group commit of step batches, through the store on a real SQLite file: a group of many
+//! sessions' batches is committed in one transaction, and each batch still behaves as if it
+//! had been committed alone. Its rows, cursor and counters are all there or none, a label
 //! budget holds exactly across the batches of one transaction, and a refused batch takes
 //! nothing of the others with it.
 
@@ -14,7 +14,7 @@ use apprentice::domain::{Action, RunSpec, Step};
 use apprentice::learn::model::Policy;
 use apprentice::learn::{FeatureMap, LinearPolicy};
 use apprentice::proto as pb;
-use apprentice::store::{AppendOutcome, Durability, NewBatch, Store, StoreError};
+use apprentice::store::{AppendOutcome, Durability, EncodedBatch, NewBatch, Store, StoreError};
 
 /// A store in `dir` with one continuous run of `spec` and `sessions` sessions of it.
 async fn store_with_sessions(
@@ -86,50 +86,57 @@ async fn db(store: &Store) -> sqlx::SqlitePool {
         .unwrap()
 }
 
-/// 16 sessions append 12 batches each, all at once: every row is stored once, a batch's rows
-/// have consecutive ids ending at the id its answer names, and each session's cursor and
-/// the run's counters add up.
+fn encoded(batches: Vec<NewBatch>) -> Vec<EncodedBatch> {
+    batches.into_iter().map(EncodedBatch::new).collect()
+}
+
+/// The batch's steps and its last id, from a committed answer.
+fn committed(answer: Result<AppendOutcome, StoreError>) -> (Vec<Step>, i64) {
+    match answer {
+        Ok(AppendOutcome::Committed {
+            steps,
+            last_step_id,
+            ..
+        }) => (steps, last_step_id),
+        other => panic!("expected a commit, got {other:?}"),
+    }
+}
+
+/// Two groups of 16 sessions' batches, three batches a session in each, interleaved (a
+/// session's second batch of a group follows its first within the same transaction): every
+/// row is stored once, a batch's rows have consecutive ids ending at the id its answer names,
+/// unlabeled steps get their requests, and each session's cursor and the counters add up.
 #[tokio::test]
-async fn concurrent_sessions_store_every_batch_once_with_its_ids_and_counters() {
+async fn a_group_of_many_sessions_batches_stores_each_once_with_its_ids_and_counters() {
     let dir = tempfile::tempdir().unwrap();
     let (store, run_key, sessions) =
         store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 16).await;
-    let mut tasks = tokio::task::JoinSet::new();
-    for (s, &session_key) in sessions.iter().enumerate() {
-        let store = store.clone();
-        tasks.spawn(async move {
-            let mut answers = Vec::new();
-            for k in 0..12u32 {
-                let n = 1 + (k * 7 + s as u32) % 40;
-                let from = (0..k).map(|j| 1 + (j * 7 + s as u32) % 40).sum();
-                let outcome = store
-                    .append_batch(batch(
-                        session_key,
-                        run_key,
-                        u64::from(k) + 1,
-                        steps(s, from, n, k % 3 == 0),
-                    ))
-                    .await
-                    .unwrap();
-                answers.push((n, outcome));
-            }
-            (s, answers)
-        });
-    }
     let pool = db(&store).await;
+    let mut next_t = vec![0u32; sessions.len()];
     let mut total = 0u64;
     let mut ids_seen = HashSet::new();
-    while let Some(joined) = tasks.join_next().await {
-        let (s, answers) = joined.unwrap();
-        for (n, outcome) in answers {
-            let AppendOutcome::Committed {
-                steps,
-                last_step_id,
-                ..
-            } = outcome
-            else {
-                panic!("session {s}: a first send was answered as a duplicate");
-            };
+    for group in 0..2u64 {
+        let mut batches = Vec::new();
+        let mut made = Vec::new();
+        for k in 0..3u64 {
+            for (s, &session_key) in sessions.iter().enumerate() {
+                let n = 1 + ((group * 3 + k) as u32 * 7 + s as u32) % 40;
+                let sequence = group * 3 + k + 1;
+                let unlabeled = (s + k as usize) % 3 == 0;
+                batches.push(batch(
+                    session_key,
+                    run_key,
+                    sequence,
+                    steps(s, next_t[s], n, unlabeled),
+                ));
+                made.push((s, n));
+                next_t[s] += n;
+            }
+        }
+        let answers = store.commit_batches(encoded(batches)).await;
+        assert_eq!(answers.len(), made.len());
+        for ((s, n), answer) in made.into_iter().zip(answers) {
+            let (steps, last_step_id) = committed(answer);
             assert_eq!(steps.len() as u32, n);
             total += u64::from(n);
             for (k, step) in steps.iter().enumerate() {
@@ -161,62 +168,74 @@ async fn concurrent_sessions_store_every_batch_once_with_its_ids_and_counters() 
             .unwrap();
     assert!(unlabeled > 0);
     assert_eq!(requests, unlabeled, "every unlabeled step has its request");
-    let orphans: i64 = sqlx::query_scalar(
+    let misplaced: i64 = sqlx::query_scalar(
         "SELECT COUNT(*) FROM label_requests r JOIN steps s ON s.id = r.step_id
          WHERE s.expert_label IS NOT NULL",
     )
     .fetch_one(&pool)
     .await
     .unwrap();
-    assert_eq!(orphans, 0, "requests point at the unlabeled steps");
-    for &session_key in &sessions {
+    assert_eq!(misplaced, 0, "requests point at the unlabeled steps");
+    for (s, &session_key) in sessions.iter().enumerate() {
         let row = store.session_by_key(session_key).await.unwrap().unwrap();
-        assert_eq!(row.last_sequence, 12);
+        assert_eq!(row.last_sequence, 6);
+        let steps: i64 = sqlx::query_scalar("SELECT steps FROM sessions WHERE key = ?")
+            .bind(session_key)
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        assert_eq!(steps as u32, next_t[s], "session {s}'s step count");
     }
-    let per_session: Vec<i64> = sqlx::query_scalar("SELECT steps FROM sessions ORDER BY key")
-        .fetch_all(&pool)
-        .await
-        .unwrap();
-    assert_eq!(per_session.iter().sum::<i64>() as u64, total);
+    // A session's next batch after the groups continues from where its last one ended.
+    let gap = store
+        .append_batch(batch(
+            sessions[0],
+            run_key,
+            7,
+            steps(0, next_t[0] - 1, 1, false),
+        ))
+        .await;
+    assert!(matches!(gap, Err(StoreError::Order(_))), "{gap:?}");
 }
 
-/// A budget of 100 labels an iteration, and 8 sessions sending 60 labeled steps each at once:
-/// exactly 100 labels are aggregated, whichever batches shared a transaction, and the steps
-/// past the budget are stored without their label and outside the dataset.
+/// A budget of 100 labels an iteration, and 8 sessions sending 60 labeled steps each in two
+/// groups: exactly 100 labels are aggregated, counted across the batches of one transaction
+/// and across groups, and the steps past the budget are stored without their label and
+/// outside the dataset.
 #[tokio::test]
 async fn a_label_budget_holds_exactly_across_the_batches_of_a_group() {
     let dir = tempfile::tempdir().unwrap();
     let (store, run_key, sessions) =
         store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 8).await;
-    let mut tasks = tokio::task::JoinSet::new();
-    for (s, &session_key) in sessions.iter().enumerate() {
-        let store = store.clone();
-        tasks.spawn(async move {
-            let mut kept = 0;
-            for k in 0..6u32 {
+    let mut kept = 0;
+    for group in 0..2u32 {
+        let mut batches = Vec::new();
+        for k in 0..3u32 {
+            for (s, &session_key) in sessions.iter().enumerate() {
+                let index = group * 3 + k;
                 let mut next = batch(
                     session_key,
                     run_key,
-                    u64::from(k) + 1,
-                    steps(s, k * 10, 10, false),
+                    u64::from(index) + 1,
+                    steps(s, index * 10, 10, false),
                 );
                 next.label_budget = Some(100);
-                match store.append_batch(next).await.unwrap() {
-                    AppendOutcome::Committed { steps, .. } => {
-                        kept += steps.iter().filter(|s| s.expert_label.is_some()).count();
-                        assert!(steps
-                            .iter()
-                            .all(|s| s.expert_label.is_some() == s.aggregate));
-                    }
-                    AppendOutcome::Duplicate => panic!("a first send answered as a duplicate"),
-                }
+                batches.push(next);
             }
-            kept
-        });
-    }
-    let mut kept = 0;
-    while let Some(joined) = tasks.join_next().await {
-        kept += joined.unwrap();
+        }
+        for answer in store.commit_batches(encoded(batches)).await {
+            let (steps, _) = committed(answer);
+            kept += steps.iter().filter(|s| s.expert_label.is_some()).count();
+            assert!(steps
+                .iter()
+                .all(|s| s.expert_label.is_some() == s.aggregate));
+        }
+        if group == 0 {
+            assert_eq!(
+                kept, 100,
+                "the first group of 240 labeled steps fills the budget"
+            );
+        }
     }
     assert_eq!(kept, 100, "the answers keep exactly the budget's labels");
     let stats = store.iteration_stats(run_key).await.unwrap();
@@ -233,84 +252,123 @@ async fn a_label_budget_holds_exactly_across_the_batches_of_a_group() {
     assert_eq!(store.count_steps(run_key).await.unwrap(), 480);
 }
 
-/// While other sessions stream, one session skips a sequence, one resends a committed batch
-/// with other steps, and one resends the same batch twice at once. The refused batches store
-/// nothing and say why; the resend is answered as a duplicate; everyone else's steps are in.
+/// One group holds good batches and bad ones: a skipped sequence, a resend of a committed
+/// batch with other steps, the same new batch twice, a batch of a session that does not
+/// exist. Each bad one is answered on its own (refused, or the second copy as a duplicate),
+/// stores nothing, and takes nothing of the good ones with it.
 #[tokio::test]
 async fn a_refused_batch_takes_nothing_of_the_others_in_its_group() {
     let dir = tempfile::tempdir().unwrap();
     let (store, run_key, sessions) =
-        store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 6).await;
-    let (gap, changed, twice) = (sessions[0], sessions[1], sessions[2]);
-    for &key in &[gap, changed, twice] {
-        let first = batch(key, run_key, 1, steps(0, 0, 5, false));
-        store.append_batch(first).await.unwrap();
+        store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 5).await;
+    for &key in &sessions[..3] {
+        store
+            .append_batch(batch(key, run_key, 1, steps(0, 0, 5, false)))
+            .await
+            .unwrap();
     }
-    let mut tasks = tokio::task::JoinSet::new();
-    for (s, &session_key) in sessions.iter().enumerate().skip(3) {
-        let store = store.clone();
-        tasks.spawn(async move {
-            for k in 0..10u32 {
-                let next = batch(
-                    session_key,
-                    run_key,
-                    u64::from(k) + 1,
-                    steps(s, k * 20, 20, false),
-                );
-                store.append_batch(next).await.unwrap();
-            }
-            Ok::<_, StoreError>(None)
-        });
-    }
-    let spawn_one = |tasks: &mut tokio::task::JoinSet<_>, next: NewBatch| {
-        let store = store.clone();
-        tasks.spawn(async move { store.append_batch(next).await.map(Some) });
+    let group = vec![
+        batch(sessions[3], run_key, 1, steps(3, 0, 20, false)),
+        batch(sessions[0], run_key, 3, steps(0, 5, 5, false)),
+        batch(sessions[1], run_key, 1, steps(9, 0, 5, false)),
+        batch(sessions[2], run_key, 2, steps(0, 5, 5, false)),
+        batch(sessions[2], run_key, 2, steps(0, 5, 5, false)),
+        batch(sessions[2], run_key, 2, steps(7, 5, 5, false)),
+        batch(987_654, run_key, 1, steps(0, 0, 5, false)),
+        batch(sessions[4], run_key, 1, steps(4, 0, 20, false)),
+        batch(sessions[3], run_key, 2, steps(3, 20, 20, false)),
+    ];
+    let answers = store.commit_batches(encoded(group)).await;
+    let order_error = |answer: &Result<AppendOutcome, StoreError>| match answer {
+        Err(StoreError::Order(field)) => field.to_string(),
+        other => panic!("expected an order error, got {other:?}"),
     };
-    spawn_one(&mut tasks, batch(gap, run_key, 3, steps(0, 5, 5, false)));
-    spawn_one(
-        &mut tasks,
-        batch(changed, run_key, 1, steps(9, 0, 5, false)),
+    assert_eq!(committed(answers[0].clone_ok()).0.len(), 20);
+    assert!(
+        order_error(&answers[1]).contains("expected 2"),
+        "{:?}",
+        answers[1]
     );
-    spawn_one(&mut tasks, batch(twice, run_key, 1, steps(0, 0, 5, false)));
-    spawn_one(&mut tasks, batch(twice, run_key, 1, steps(0, 0, 5, false)));
-    let mut refused = Vec::new();
-    let mut duplicates = 0;
-    while let Some(joined) = tasks.join_next().await {
-        match joined.unwrap() {
-            Err(StoreError::Order(field)) => refused.push(field.to_string()),
-            Err(other) => panic!("unexpected error {other}"),
-            Ok(Some(AppendOutcome::Duplicate)) => duplicates += 1,
-            Ok(Some(AppendOutcome::Committed { .. })) => panic!("a bad batch was committed"),
-            Ok(None) => {}
+    assert!(order_error(&answers[2]).contains("committed before with other steps"));
+    assert_eq!(committed(answers[3].clone_ok()).0.len(), 5);
+    assert!(
+        matches!(answers[4], Ok(AppendOutcome::Duplicate)),
+        "{:?}",
+        answers[4]
+    );
+    assert!(order_error(&answers[5]).contains("committed before with other steps"));
+    assert!(
+        matches!(answers[6], Err(StoreError::UnknownSession(987_654))),
+        "{:?}",
+        answers[6]
+    );
+    assert_eq!(committed(answers[7].clone_ok()).0.len(), 20);
+    assert_eq!(committed(answers[8].clone_ok()).0.len(), 20);
+    assert_eq!(store.count_steps(run_key).await.unwrap(), 3 * 5 + 5 + 60);
+    let sequences: Vec<u64> = {
+        let mut v = Vec::new();
+        for &key in &sessions {
+            v.push(
+                store
+                    .session_by_key(key)
+                    .await
+                    .unwrap()
+                    .unwrap()
+                    .last_sequence,
+            );
+        }
+        v
+    };
+    assert_eq!(sequences, vec![1, 1, 2, 2, 1]);
+    let stats = store.iteration_stats(run_key).await.unwrap();
+    assert_eq!(stats.iter().map(|s| s.steps).sum::<u64>(), 80);
+}
+
+/// A batch that passes the checks but cannot be stored (here: it names a run that does not
+/// exist, which the rows' foreign key refuses) fails the group's transaction. The group is
+/// then committed batch by batch: that batch fails alone, and the others are stored.
+#[tokio::test]
+async fn a_batch_the_database_refuses_fails_alone_and_the_rest_of_its_group_commits() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, run_key, sessions) =
+        store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 3).await;
+    let group = vec![
+        batch(sessions[0], run_key, 1, steps(0, 0, 30, true)),
+        batch(sessions[1], run_key + 1_000, 1, steps(1, 0, 30, false)),
+        batch(sessions[2], run_key, 1, steps(2, 0, 30, false)),
+    ];
+    let answers = store.commit_batches(encoded(group)).await;
+    assert_eq!(committed(answers[0].clone_ok()).0.len(), 30);
+    assert!(
+        matches!(answers[1], Err(StoreError::Sql(_))),
+        "{:?}",
+        answers[1]
+    );
+    assert_eq!(committed(answers[2].clone_ok()).0.len(), 30);
+    assert_eq!(store.count_steps(run_key).await.unwrap(), 60);
+    let pool = db(&store).await;
+    let requests: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM label_requests")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    assert_eq!(
+        requests, 30,
+        "the unlabeled batch's requests were stored with it"
+    );
+    let cursor = store.session_by_key(sessions[1]).await.unwrap().unwrap();
+    assert_eq!(cursor.last_sequence, 0, "the refused batch moved nothing");
+}
+
+/// Answers are not `Clone` (a database error is not); tests look at the committed ones.
+trait CloneOk {
+    fn clone_ok(&self) -> Result<AppendOutcome, StoreError>;
+}
+
+impl CloneOk for Result<AppendOutcome, StoreError> {
+    fn clone_ok(&self) -> Result<AppendOutcome, StoreError> {
+        match self {
+            Ok(outcome) => Ok(outcome.clone()),
+            Err(err) => Err(StoreError::Corrupt(err.to_string())),
         }
     }
-    refused.sort();
-    assert_eq!(refused.len(), 2, "{refused:?}");
-    assert!(
-        refused
-            .iter()
-            .any(|e| e.contains("sequence") && e.contains("expected 2")),
-        "{refused:?}"
-    );
-    assert!(
-        refused
-            .iter()
-            .any(|e| e.contains("committed before with other steps")),
-        "{refused:?}"
-    );
-    assert_eq!(duplicates, 2);
-    assert_eq!(store.count_steps(run_key).await.unwrap(), 3 * 5 + 3 * 200);
-    for &key in &[gap, changed, twice] {
-        assert_eq!(
-            store
-                .session_by_key(key)
-                .await
-                .unwrap()
-                .unwrap()
-                .last_sequence,
-            1
-        );
-    }
-    let stats = store.iteration_stats(run_key).await.unwrap();
-    assert_eq!(stats.iter().map(|s| s.steps).sum::<u64>(), 615);
 }
