@@ -71,7 +71,7 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         },
         algorithm: Algorithm::Dagger,
         beta: BetaSchedule::FirstThenZero,
-        learner: LearnerSpec::Ridge { lambda: 1.0 },
+        learner: LearnerSpec::ridge(1.0),
         feature_map: FeatureMapSpec::Identity,
         // Never met, so no fit competes with ingestion.
         quota: Quota {

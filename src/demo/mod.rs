@@ -93,9 +93,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
             Algorithm::Bc => BetaSchedule::Constant { beta: 1.0 },
             _ => BetaSchedule::FirstThenZero,
         },
-        learner: LearnerSpec::Ridge {
-            lambda: args.lambda,
-        },
+        learner: LearnerSpec::ridge(args.lambda),
         feature_map: FeatureMapSpec::Identity,
         quota: Quota {
             episodes: args.episodes_per_iteration,

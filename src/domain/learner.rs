@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 #[cfg(doc)]
-use super::limits::MAX_RANDOM_FEATURES;
+use super::limits::{MAX_POLYNOMIAL_INPUTS, MAX_RANDOM_FEATURES};
 
 /// The ridge penalty λ used when a client does not choose one.
 ///
@@ -19,7 +19,8 @@ pub const DEFAULT_RIDGE_LAMBDA: f64 = 1.0;
 /// Serialized with a `kind` tag, e.g. `{"kind":"ridge","lambda":1.0}` or
 /// `{"kind":"logistic","l2":0.001,"epochs":200,"learning_rate":1.0,"seed":0}`. Missing fields
 /// take their defaults: `lambda` = [`DEFAULT_RIDGE_LAMBDA`] (1.0) and the fields of
-/// [`LogisticConfig::default`].
+/// [`LogisticConfig::default`]; `standardize` unset takes the run's default
+/// ([`RunSpec::default_standardize`](super::RunSpec::default_standardize)).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum LearnerSpec {
@@ -29,6 +30,10 @@ pub enum LearnerSpec {
         /// Penalty λ of `(ΦᵀΦ + λI)⁻¹ΦᵀY`; must be finite and above zero.
         #[serde(default = "default_ridge_lambda")]
         lambda: f64,
+        /// Standardise each observation value by a mean and scale fitted on D before the
+        /// feature map; `None` (unset) takes the run's default.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        standardize: Option<bool>,
     },
     /// Multinomial logistic regression; the natural choice for discrete actions.
     Logistic(LogisticConfig),
@@ -47,6 +52,7 @@ impl Default for LearnerSpec {
     fn default() -> Self {
         LearnerSpec::Ridge {
             lambda: DEFAULT_RIDGE_LAMBDA,
+            standardize: None,
         }
     }
 }
@@ -57,12 +63,39 @@ impl LearnerSpec {
         matches!(self, LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_))
     }
 
+    /// Ridge with penalty `lambda` and the run's default standardisation.
+    pub fn ridge(lambda: f64) -> Self {
+        LearnerSpec::Ridge {
+            lambda,
+            standardize: None,
+        }
+    }
+
+    /// The linear learners' `standardize` as the spec says it (`None`: unset, or a network,
+    /// which normalises its inputs itself).
+    pub fn standardize(&self) -> Option<bool> {
+        match self {
+            LearnerSpec::Ridge { standardize, .. } => *standardize,
+            LearnerSpec::Logistic(config) => config.standardize,
+            LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_) => None,
+        }
+    }
+
+    /// Sets the linear learners' `standardize`; networks have none and are left as they are.
+    pub fn set_standardize(&mut self, value: Option<bool>) {
+        match self {
+            LearnerSpec::Ridge { standardize, .. } => *standardize = value,
+            LearnerSpec::Logistic(config) => config.standardize = value,
+            LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_) => {}
+        }
+    }
+
     /// Checks the numbers in the spec up front, so a bad choice is refused when a run is created
     /// rather than at its first refit. Whether the learner suits the action space is
     /// [`RunSpec::validate`](super::RunSpec::validate)'s to say.
     pub fn validate(&self) -> Result<(), String> {
         match self {
-            LearnerSpec::Ridge { lambda } => check_lambda(*lambda),
+            LearnerSpec::Ridge { lambda, .. } => check_lambda(*lambda),
             LearnerSpec::Logistic(config) => config.validate(),
             LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config) => config.validate(),
         }
@@ -83,7 +116,8 @@ fn check_lambda(lambda: f64) -> Result<(), String> {
 /// Settings of multinomial logistic regression (`learn::logistic::fit_logistic`).
 ///
 /// Serialized as a plain object; missing fields take their default values:
-/// `l2` = 1e-3, `epochs` = 200, `learning_rate` = 1.0, `seed` = 0, `class_weighted` = false.
+/// `l2` = 1e-3, `epochs` = 200, `learning_rate` = 1.0, `seed` = 0, `class_weighted` = false,
+/// `standardize` unset (the run's default).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct LogisticConfig {
@@ -108,6 +142,10 @@ pub struct LogisticConfig {
     /// Weigh each sample by the inverse frequency of its class in the data (w_c = N / (C·n_c)),
     /// so that rare actions count as much as common ones; default false.
     pub class_weighted: bool,
+    /// Standardise each observation value by a mean and scale fitted on D before the feature
+    /// map; `None` (unset) takes the run's default.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub standardize: Option<bool>,
 }
 
 impl Default for LogisticConfig {
@@ -118,6 +156,7 @@ impl Default for LogisticConfig {
             learning_rate: 1.0,
             seed: 0,
             class_weighted: false,
+            standardize: None,
         }
     }
 }
@@ -211,8 +250,9 @@ impl NeuralConfig {
 
 /// What feature map a run wants, as the client writes it.
 ///
-/// Serialized with a `kind` tag: `{"kind":"identity"}` or
-/// `{"kind":"random_fourier","features":256,"bandwidth":1.0,"seed":7}`.
+/// Serialized with a `kind` tag: `{"kind":"identity"}`,
+/// `{"kind":"random_fourier","features":256,"bandwidth":1.0,"seed":7}` or
+/// `{"kind":"polynomial","degree":2}` (`degree` may be left out).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum FeatureMapSpec {
@@ -230,6 +270,38 @@ pub enum FeatureMapSpec {
         /// Seed of the ChaCha8 generator that draws the frequencies and phases.
         seed: u64,
     },
+    /// φ(x) = [x, 1, x₁x₁, x₁x₂, …, x₁xₙ, x₂x₂, …, xₙxₙ]: every product xᵢxⱼ with i ≤ j, for
+    /// observations of at most [`MAX_POLYNOMIAL_INPUTS`] values.
+    Polynomial {
+        /// The degree; only 2 is offered.
+        #[serde(default = "default_polynomial_degree")]
+        degree: u32,
+    },
+}
+
+/// The one polynomial degree offered.
+pub const POLYNOMIAL_DEGREE: u32 = 2;
+
+fn default_polynomial_degree() -> u32 {
+    POLYNOMIAL_DEGREE
+}
+
+impl FeatureMapSpec {
+    /// The length of φ(x) for observations of `input_dim` values: n + 1 for the identity,
+    /// n + 1 + D for random Fourier features, n + 1 + n(n + 1)/2 for the polynomial.
+    pub fn dim(&self, input_dim: usize) -> usize {
+        let extra = match *self {
+            FeatureMapSpec::Identity => 0,
+            FeatureMapSpec::RandomFourier { features, .. } => features,
+            FeatureMapSpec::Polynomial { .. } => polynomial_terms(input_dim),
+        };
+        input_dim.saturating_add(1).saturating_add(extra)
+    }
+}
+
+/// n(n + 1)/2, the products xᵢxⱼ (i ≤ j) of a degree-2 polynomial map on n inputs.
+pub fn polynomial_terms(input_dim: usize) -> usize {
+    input_dim.saturating_mul(input_dim.saturating_add(1)) / 2
 }
 
 #[cfg(test)]
@@ -239,7 +311,15 @@ mod tests {
     #[test]
     fn learner_spec_serde_uses_kind_tag_and_defaults() {
         let ridge: LearnerSpec = serde_json::from_str(r#"{"kind":"ridge"}"#).expect("valid json");
-        assert_eq!(ridge, LearnerSpec::Ridge { lambda: 1.0 });
+        assert_eq!(ridge, LearnerSpec::ridge(1.0));
+        let text = serde_json::to_string(&ridge).expect("serializable");
+        assert_eq!(
+            text, r#"{"kind":"ridge","lambda":1.0}"#,
+            "unset stays unset"
+        );
+        let on: LearnerSpec =
+            serde_json::from_str(r#"{"kind":"ridge","standardize":true}"#).expect("valid json");
+        assert_eq!(on.standardize(), Some(true));
         let logistic: LearnerSpec =
             serde_json::from_str(r#"{"kind":"logistic","l2":0.5}"#).expect("valid json");
         assert_eq!(
@@ -253,12 +333,29 @@ mod tests {
         assert!(text.contains(r#""kind":"logistic""#));
         let back: LearnerSpec = serde_json::from_str(&text).expect("round trip");
         assert_eq!(back, logistic);
+        let off: LearnerSpec =
+            serde_json::from_str(r#"{"kind":"logistic","standardize":false}"#).expect("valid json");
+        assert_eq!(off.standardize(), Some(false));
+    }
+
+    #[test]
+    fn polynomial_spec_serde_and_dimension() {
+        let spec: FeatureMapSpec =
+            serde_json::from_str(r#"{"kind":"polynomial"}"#).expect("valid json");
+        assert_eq!(spec, FeatureMapSpec::Polynomial { degree: 2 });
+        assert_eq!(
+            serde_json::to_string(&spec).expect("serializable"),
+            r#"{"kind":"polynomial","degree":2}"#
+        );
+        // n + 1 + n(n + 1)/2.
+        assert_eq!(spec.dim(3), 3 + 1 + 6);
+        assert_eq!(FeatureMapSpec::Identity.dim(3), 4);
     }
 
     #[test]
     fn learner_spec_validate_rejects_bad_numbers() {
         assert!(LearnerSpec::default().validate().is_ok());
-        assert!(LearnerSpec::Ridge { lambda: 0.0 }.validate().is_err());
+        assert!(LearnerSpec::ridge(0.0).validate().is_err());
         let bad = LearnerSpec::Logistic(LogisticConfig {
             learning_rate: -1.0,
             ..LogisticConfig::default()

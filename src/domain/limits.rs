@@ -16,6 +16,9 @@ pub const MAX_HORIZON: u32 = 100_000;
 pub const MAX_EVALUATION_STEPS: u64 = 2_000_000;
 /// The most random Fourier features a run may ask for.
 pub const MAX_RANDOM_FEATURES: usize = 4096;
+/// The widest observation a degree-2 polynomial map takes: 256 inputs give 32,896 products.
+/// (A ridge learner's d × d statistics allow far fewer: 89 inputs.)
+pub const MAX_POLYNOMIAL_INPUTS: usize = 256;
 
 /// Ensemble members of a query-efficient run that does not say.
 pub const DEFAULT_QUERY_ENSEMBLE: u32 = 5;

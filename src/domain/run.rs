@@ -118,6 +118,34 @@ impl RunSpec {
         }
     }
 
+    /// What `standardize` means when a new run leaves it unset: on for the linear learners
+    /// over random Fourier or polynomial features (both read raw magnitudes: a bandwidth, a
+    /// product), off over the identity (a linear map of x is a linear map of standardised x)
+    /// and off where nothing is fitted on D before the learner sees a step (online mode) or
+    /// the fit is not on the run's labeled steps (the algorithms of uploaded datasets).
+    pub fn default_standardize(&self) -> bool {
+        !self.learner.is_neural()
+            && !self.online
+            && !self.algorithm.uses_datasets()
+            && self.feature_map != FeatureMapSpec::Identity
+    }
+
+    /// Whether the linear learner standardises the observations. A spec stored before the
+    /// option existed has it unset and did not standardise, so unset reads as off here; a new
+    /// run has it written out by [`RunSpec::resolve_defaults`] when it is created.
+    pub fn standardizes(&self) -> bool {
+        self.learner.standardize().unwrap_or(false)
+    }
+
+    /// Writes out the defaults that must not change under a stored run: `standardize` (see
+    /// [`RunSpec::default_standardize`]). The service calls this once, when it creates a run.
+    pub fn resolve_defaults(&mut self) {
+        if self.learner.standardize().is_none() && !self.learner.is_neural() {
+            let default = self.default_standardize();
+            self.learner.set_standardize(Some(default));
+        }
+    }
+
     /// Members of the learner's ensemble: 1 unless the spec asks for more (the
     /// query-efficient variant defaults to [`DEFAULT_QUERY_ENSEMBLE`]).
     pub fn ensemble_size(&self) -> u32 {

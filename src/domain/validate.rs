@@ -11,11 +11,13 @@ use super::algorithm::Algorithm;
 use super::env::SimulatorShape;
 use super::error::{check_name, FieldError};
 use super::irl::RewardClass;
-use super::learner::{FeatureMapSpec, LearnerSpec, NeuralConfig};
+use super::learner::{
+    polynomial_terms, FeatureMapSpec, LearnerSpec, NeuralConfig, POLYNOMIAL_DEGREE,
+};
 use super::limits::{
     MAX_ENSEMBLE, MAX_EVALUATION_STEPS, MAX_HORIZON, MAX_ITERATIONS, MAX_OBSERVATION_DIM,
-    MAX_POLICY_NUMBERS, MAX_QUOTA_EPISODES, MAX_QUOTA_STEPS, MAX_RANDOM_FEATURES,
-    MAX_RIDGE_FEATURES, MAX_RUN_NAME_CHARS,
+    MAX_POLICY_NUMBERS, MAX_POLYNOMIAL_INPUTS, MAX_QUOTA_EPISODES, MAX_QUOTA_STEPS,
+    MAX_RANDOM_FEATURES, MAX_RIDGE_FEATURES, MAX_RUN_NAME_CHARS,
 };
 use super::run::{Quota, RunSpec};
 use super::space::ActionSpace;
@@ -150,7 +152,7 @@ impl RunSpec {
     /// The learner's numbers, and whether it suits the action space.
     fn validate_learner(&self) -> Result<(), FieldError> {
         match (&self.learner, &self.action_space) {
-            (LearnerSpec::Ridge { lambda }, ActionSpace::Continuous { .. }) => {
+            (LearnerSpec::Ridge { lambda, .. }, ActionSpace::Continuous { .. }) => {
                 if !(lambda.is_finite() && *lambda > 0.0) {
                     return Err(FieldError::new(
                         "learner.lambda",
@@ -186,6 +188,23 @@ impl RunSpec {
             }
             (LearnerSpec::Mlp(config) | LearnerSpec::Cnn(config), _) => {
                 self.validate_network(config)?;
+            }
+        }
+        if self.learner.standardize() == Some(true) {
+            if self.online {
+                return Err(FieldError::new(
+                    "learner.standardize",
+                    "online mode folds each step into the learner as it arrives, before there is a D to fit a mean and scale on; leave standardize unset or false",
+                ));
+            }
+            if self.algorithm.uses_datasets() {
+                return Err(FieldError::new(
+                    "learner.standardize",
+                    format!(
+                        "{} fits its learners on uploaded datasets over the identity features; leave standardize unset or false",
+                        self.algorithm.as_str()
+                    ),
+                ));
             }
         }
         Ok(())
@@ -235,45 +254,75 @@ impl RunSpec {
         }
     }
 
-    /// The random Fourier features, and the size of the linear policy over the features.
+    /// The random Fourier or polynomial features, and the size of the linear policy over the
+    /// features.
     fn validate_feature_map(&self) -> Result<(), FieldError> {
-        if let FeatureMapSpec::RandomFourier {
-            features,
-            bandwidth,
-            ..
-        } = self.feature_map
-        {
-            if features == 0 || features > MAX_RANDOM_FEATURES {
-                return Err(FieldError::new(
-                    "feature_map.features",
-                    format!("{features} is not in 1..={MAX_RANDOM_FEATURES}"),
-                ));
+        let input = self.observation_dim as usize;
+        match self.feature_map {
+            FeatureMapSpec::Identity => {}
+            FeatureMapSpec::RandomFourier {
+                features,
+                bandwidth,
+                ..
+            } => {
+                if features == 0 || features > MAX_RANDOM_FEATURES {
+                    return Err(FieldError::new(
+                        "feature_map.features",
+                        format!("{features} is not in 1..={MAX_RANDOM_FEATURES}"),
+                    ));
+                }
+                if !(bandwidth.is_finite() && bandwidth > 0.0) {
+                    return Err(FieldError::new(
+                        "feature_map.bandwidth",
+                        format!("{bandwidth} must be a positive finite number"),
+                    ));
+                }
             }
-            if !(bandwidth.is_finite() && bandwidth > 0.0) {
-                return Err(FieldError::new(
-                    "feature_map.bandwidth",
-                    format!("{bandwidth} must be a positive finite number"),
-                ));
+            FeatureMapSpec::Polynomial { degree } => {
+                if degree != POLYNOMIAL_DEGREE {
+                    return Err(FieldError::new(
+                        "feature_map.degree",
+                        format!("{degree} is not offered; the polynomial map has degree {POLYNOMIAL_DEGREE}"),
+                    ));
+                }
+                if input > MAX_POLYNOMIAL_INPUTS {
+                    return Err(FieldError::new(
+                        "feature_map",
+                        format!(
+                            "a degree-2 polynomial map on observation_dim {input} would make {} products; it takes at most {MAX_POLYNOMIAL_INPUTS} inputs ({} products): use random_fourier features for wider observations",
+                            polynomial_terms(input),
+                            polynomial_terms(MAX_POLYNOMIAL_INPUTS)
+                        ),
+                    ));
+                }
             }
         }
-        let input = self.observation_dim as usize;
-        let features = match self.feature_map {
-            FeatureMapSpec::Identity => input + 1,
-            FeatureMapSpec::RandomFourier { features, .. } => input + 1 + features,
-        };
+        let features = self.feature_map.dim(input);
         if matches!(self.learner, LearnerSpec::Ridge { .. }) && features > MAX_RIDGE_FEATURES {
+            let hint = match self.feature_map {
+                FeatureMapSpec::Polynomial { .. } => {
+                    " (a polynomial map on n inputs gives n + 1 + n(n + 1)/2 features: at most 89 inputs)"
+                }
+                _ => "",
+            };
             return Err(FieldError::new(
                 "observation_dim",
                 format!(
-                    "gives {features} features; ridge regression keeps a d x d matrix and allows at most {MAX_RIDGE_FEATURES}"
+                    "gives {features} features; ridge regression keeps a d x d matrix and allows at most {MAX_RIDGE_FEATURES}{hint}"
                 ),
             ));
         }
         let omega = match self.feature_map {
-            FeatureMapSpec::Identity => 0,
+            FeatureMapSpec::Identity | FeatureMapSpec::Polynomial { .. } => 0,
             FeatureMapSpec::RandomFourier { features, .. } => features * input,
         };
-        let numbers = self.action_space.outputs() * features + omega;
+        // The standardisation's mean and scale: two numbers per input.
+        let standardizes = self
+            .learner
+            .standardize()
+            .unwrap_or_else(|| self.default_standardize());
+        let standardization = if standardizes { 2 * input } else { 0 };
+        let numbers = self.action_space.outputs() * features + omega + standardization;
         if numbers > MAX_POLICY_NUMBERS {
             return Err(FieldError::new(
                 "feature_map",

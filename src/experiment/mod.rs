@@ -196,7 +196,7 @@ fn base_spec(
 ) -> anyhow::Result<RunSpec> {
     let mut spec = crate::envs::run_spec(track(seed, horizon), algorithm)?;
     spec.name = format!("experiment-{}-{seed}", algorithm.as_str());
-    spec.learner = LearnerSpec::Ridge { lambda: 0.01 };
+    spec.learner = LearnerSpec::ridge(0.01);
     spec.seed = seed;
     spec.quota.episodes = args.episodes;
     spec.evaluation_episodes = Some(args.evaluation_episodes);

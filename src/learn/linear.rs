@@ -35,7 +35,7 @@ pub fn fit_linear(
     warm: Option<&DMatrix<f64>>,
 ) -> anyhow::Result<LinearPolicy> {
     match learner {
-        LearnerSpec::Ridge { lambda } => {
+        LearnerSpec::Ridge { lambda, .. } => {
             let mut stats = RidgeStats::new(map.dim(), space.outputs());
             let mut phi = vec![0.0; map.dim()];
             for (sample, &w) in samples.iter().zip(weights) {
@@ -137,6 +137,66 @@ fn fit_discrete(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::FeatureMapSpec;
+    use crate::learn::features::Standardization;
+    use crate::learn::mlp::InputStats;
+
+    /// Held-out mean squared error of ridge on random Fourier features of badly scaled
+    /// observations (one input in the thousands, one in thousandths) of a smooth expert,
+    /// without and with the standardisation fitted on the training data.
+    #[test]
+    fn standardisation_lets_random_fourier_features_see_badly_scaled_inputs() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let space = ActionSpace::Continuous {
+            low: vec![-2.0],
+            high: vec![2.0],
+        };
+        let mut draw = |id: i64| {
+            let (u, v): (f32, f32) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let label = (2.0 * u).sin() * (2.0 * v).cos();
+            Sample {
+                id,
+                observation: vec![1000.0 * u + 500.0, 0.001 * v],
+                label: Action::Continuous(vec![label]),
+            }
+        };
+        let train: Vec<Sample> = (0..800).map(&mut draw).collect();
+        let test: Vec<Sample> = (0..200).map(&mut draw).collect();
+        let spec = FeatureMapSpec::RandomFourier {
+            features: 200,
+            bandwidth: 1.0,
+            seed: 1,
+        };
+        let plain = FeatureMap::new(&spec, 2).expect("valid");
+        let mut stats = InputStats::new(2);
+        for sample in &train {
+            stats.add(&sample.observation).expect("finite");
+        }
+        let standardised = plain
+            .with_standardization(Standardization::fit(&stats))
+            .expect("fits");
+        let learner = LearnerSpec::ridge(1e-3);
+        let mse = |map: &FeatureMap| {
+            let policy = fit_linear(&learner, &space, &train, &[1.0; 800], map, None).expect("fit");
+            test.iter()
+                .map(|s| {
+                    let Action::Continuous(want) = &s.label else {
+                        unreachable!()
+                    };
+                    let got = policy.scores(&s.observation)[0];
+                    (got - f64::from(want[0])).powi(2)
+                })
+                .sum::<f64>()
+                / test.len() as f64
+        };
+        let (without, with) = (mse(&plain), mse(&standardised));
+        assert!(with < 0.01, "standardised: held-out MSE {with}");
+        assert!(
+            without > 10.0 * with,
+            "raw {without} vs standardised {with}"
+        );
+    }
 
     #[test]
     fn class_weights_even_out_a_rare_action() {

@@ -542,6 +542,17 @@ impl InputStats {
         self.count
     }
 
+    /// The per-feature mean and population standard deviation √(Σ(x − mean)²/n), in f64;
+    /// `None` with no observations.
+    pub fn mean_and_deviation(&self) -> Option<(Vec<f64>, Vec<f64>)> {
+        if self.count == 0 {
+            return None;
+        }
+        let n = self.count as f64;
+        let deviation = self.m2.iter().map(|&m2| (m2 / n).sqrt()).collect();
+        Some((self.mean.clone(), deviation))
+    }
+
     /// `(mean, scale)` for [`Mlp::set_normalisation`]: the per-feature mean, and
     /// scale = 1 / max(σ, 1e-3) with σ the population standard deviation (so constant features
     /// are not blown up). With no observations: mean 0, scale 1.

@@ -392,7 +392,7 @@ async fn get_policy(
 /// feature map, so an HTTP client evaluates it exactly as a gRPC one does.
 fn feature_map_json(map: &crate::proto::FeatureMap) -> serde_json::Value {
     use crate::proto::feature_map::Kind;
-    match &map.kind {
+    let mut json = match &map.kind {
         Some(Kind::RandomFourier(rff)) => serde_json::json!({
             "kind": "random_fourier",
             "input_dim": map.input_dim,
@@ -401,8 +401,19 @@ fn feature_map_json(map: &crate::proto::FeatureMap) -> serde_json::Value {
             "phase": rff.phase,
             "scale": rff.scale,
         }),
+        Some(Kind::Polynomial(p)) => serde_json::json!({
+            "kind": "polynomial",
+            "input_dim": map.input_dim,
+            "degree": p.degree,
+        }),
         _ => serde_json::json!({"kind": "identity", "input_dim": map.input_dim}),
+    };
+    // The input standardisation, only where the map has one.
+    if !map.input_mean.is_empty() {
+        json["input_mean"] = serde_json::json!(map.input_mean);
+        json["input_scale"] = serde_json::json!(map.input_scale);
     }
+    json
 }
 
 fn dense_json(layer: &crate::proto::DenseLayer) -> serde_json::Value {

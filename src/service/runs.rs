@@ -20,7 +20,8 @@ use crate::store::{PolicyMeta, RunRow};
 impl Service {
     /// Validates and stores a new run with its initial policy π̂₁ (all-zero weights), and
     /// starts its trainer.
-    pub async fn create_run(self: &Arc<Self>, spec: RunSpec) -> Result<Run, ApiError> {
+    pub async fn create_run(self: &Arc<Self>, mut spec: RunSpec) -> Result<Run, ApiError> {
+        spec.resolve_defaults();
         crate::envs::validate_spec(&spec)?;
         let _one_at_a_time = self.creating.lock().await;
         self.create_checked_run(spec).await
@@ -34,8 +35,9 @@ impl Service {
     /// created; concurrent calls with one name create it once.
     pub async fn create_run_if_absent(
         self: &Arc<Self>,
-        spec: RunSpec,
+        mut spec: RunSpec,
     ) -> Result<(Run, bool), ApiError> {
+        spec.resolve_defaults();
         crate::envs::validate_spec(&spec)?;
         let _one_at_a_time = self.creating.lock().await;
         match self.run_named(&spec.name) {

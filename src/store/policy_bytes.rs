@@ -21,34 +21,49 @@
 //! Layout (integers and floats little-endian; `[T]` is a u32 count followed by that many T):
 //!
 //! ```text
-//! policy    = format: u8 (= 1) · maps: [i64] · space · structure · noise · parts: [part]
+//! policy    = format: u8 (= 2) · maps: [i64] · space · structure · noise · parts: [part]
 //! space     = 0 · low: [f32] · high: [f32]                  continuous
 //!           | 1 · n: u32                                    discrete
 //! structure = 0 (single) | 1 (ensemble) | 2 · weights: [f64] (mixture)
 //!           | 3 · steps_per_part: u32 (per timestep)
 //! noise     = 0 (none) | 1 · covariance: [f64] (Gaussian) | 2 · probability: f64 (random action)
 //! part      = 0 · linear | 1 · mlp | 2 · cnn | 3 · beta
-//! linear    = input_dim: u32 · map: u32 · rows: u32 · cols: u32 · rows × cols f64, column-major
-//!             (map 0: the identity; map j ≥ 1: the random Fourier map keyed maps[j − 1])
+//! linear    = input_dim: u32 · map: u32 · basis: u8 · mean: [f64] · scale: [f64]
+//!             · rows: u32 · cols: u32 · rows × cols f64, column-major
+//!             (map 0: no shared map, basis 0 the identity, basis 2 the degree-2 polynomial;
+//!             map j ≥ 1: the random Fourier map keyed maps[j − 1], basis 0; mean and scale:
+//!             the input standardisation, both empty for none)
 //! mlp       = layers: [dense] · input_mean: [f32] · input_scale: [f32]
 //! cnn       = height · width · extra · channels ×2 · kernels ×2 · strides ×2 · dense: u32
 //!             · conv ×2 · hidden · output: dense · extra_mean: [f32] · extra_scale: [f32]
 //! beta      = mlp · low: [f32] · high: [f32]
 //! dense     = outputs: u32 · inputs: u32 · weights: [f32], row-major · bias: [f32]
 //! ```
+//!
+//! Format 1, written before input standardisation and the polynomial map, is read as well: its
+//! `linear` has no basis, mean or scale (`input_dim · map · rows · cols · weights`).
 
 use nalgebra::DMatrix;
 use sha2::{Digest, Sha256};
 
+use crate::domain::learner::POLYNOMIAL_DEGREE;
 use crate::domain::{ActionSpace, FeatureMapSpec};
 use crate::learn::beta::BetaPolicy;
 use crate::learn::cnn::{Cnn, CnnConfig};
+use crate::learn::features::Standardization;
 use crate::learn::mlp::{Dense, Mlp};
 use crate::learn::model::{ExpertNoise, Part, Policy, Structure};
 use crate::learn::{FeatureMap, LinearPolicy};
 
 /// The first byte of every stored policy; a later layout takes the next number.
-const FORMAT: u8 = 1;
+const FORMAT: u8 = 2;
+
+/// The layout before input standardisation and the polynomial map, still read.
+const FORMAT_1: u8 = 1;
+
+/// A linear part's basis byte for the degree-2 polynomial map (0: the identity, or the shared
+/// random Fourier map the part names).
+const POLYNOMIAL_BASIS: u8 = 2;
 
 /// The distinct random Fourier maps of a policy's linear parts, in order of first use: the
 /// maps `feature_maps` must hold before [`encode`] can name them.
@@ -57,7 +72,8 @@ pub fn shared_maps(policy: &Policy) -> Vec<&FeatureMap> {
     for part in &policy.parts {
         if let Part::Linear(p) = part {
             let map = &p.feature_map;
-            if map.random_fourier_parts().is_some() && !maps.contains(&map) {
+            // Parts that differ only in their standardisation share one stored Ω.
+            if map.random_fourier_parts().is_some() && !maps.iter().any(|m| m.same_basis(map)) {
                 maps.push(map);
             }
         }
@@ -117,7 +133,7 @@ pub fn map_keys(bytes: &[u8]) -> Result<Vec<i64>, String> {
 /// Reads back [`encode`]; `maps[j]` is the map keyed by `map_keys(bytes)[j]`.
 pub fn decode(bytes: &[u8], maps: &[FeatureMap]) -> Result<Policy, String> {
     let mut input = Reader { bytes };
-    let keys = read_keys(&mut input)?;
+    let (format, keys) = read_header(&mut input)?;
     if keys.len() != maps.len() {
         return Err(format!(
             "names {} feature maps, {} given",
@@ -140,7 +156,8 @@ pub fn decode(bytes: &[u8], maps: &[FeatureMap]) -> Result<Policy, String> {
     let count = input.count(1)?;
     let mut parts = Vec::with_capacity(count);
     for j in 0..count {
-        let part = read_part(&mut input, &space, maps).map_err(|e| format!("part {j}: {e}"))?;
+        let part =
+            read_part(&mut input, format, &space, maps).map_err(|e| format!("part {j}: {e}"))?;
         parts.push(part);
     }
     input.finish()?;
@@ -180,13 +197,29 @@ fn write_part(out: &mut Writer, part: &Part, maps: &[&FeatureMap]) {
     match part {
         Part::Linear(p) => {
             out.u8(0);
-            out.len(p.feature_map.input_dim());
-            // The identity is 0; a random Fourier map is always among the shared maps.
+            let feature_map = &p.feature_map;
+            out.len(feature_map.input_dim());
+            // No shared map is 0; a random Fourier map is always among the shared maps.
             let map = maps
                 .iter()
-                .position(|m| **m == p.feature_map)
+                .position(|m| m.same_basis(feature_map))
                 .map_or(0, |j| j + 1);
             out.len(map);
+            out.u8(if feature_map.is_polynomial() {
+                POLYNOMIAL_BASIS
+            } else {
+                0
+            });
+            match feature_map.standardization() {
+                Some(s) => {
+                    out.f64s(s.mean());
+                    out.f64s(s.scale());
+                }
+                None => {
+                    out.f64s(&[]);
+                    out.f64s(&[]);
+                }
+            }
             out.len(p.weights.nrows());
             out.len(p.weights.ncols());
             for w in p.weights.as_slice() {
@@ -243,12 +276,18 @@ fn write_dense(out: &mut Writer, layer: &Dense) {
 }
 
 fn read_keys(input: &mut Reader) -> Result<Vec<i64>, String> {
-    match input.u8()? {
-        FORMAT => {}
+    read_header(input).map(|(_, keys)| keys)
+}
+
+/// The format byte and the keys of the shared maps.
+fn read_header(input: &mut Reader) -> Result<(u8, Vec<i64>), String> {
+    let format = match input.u8()? {
+        format @ (FORMAT | FORMAT_1) => format,
         other => return Err(format!("unknown policy format {other}")),
-    }
+    };
     let count = input.count(8)?;
-    (0..count).map(|_| input.i64()).collect()
+    let keys = (0..count).map(|_| input.i64()).collect::<Result<_, _>>()?;
+    Ok((format, keys))
 }
 
 fn read_space(input: &mut Reader) -> Result<ActionSpace, String> {
@@ -276,9 +315,14 @@ fn read_structure(input: &mut Reader) -> Result<Structure, String> {
     }
 }
 
-fn read_part(input: &mut Reader, space: &ActionSpace, maps: &[FeatureMap]) -> Result<Part, String> {
+fn read_part(
+    input: &mut Reader,
+    format: u8,
+    space: &ActionSpace,
+    maps: &[FeatureMap],
+) -> Result<Part, String> {
     match input.u8()? {
-        0 => read_linear(input, space, maps).map(Part::Linear),
+        0 => read_linear(input, format, space, maps).map(Part::Linear),
         1 => read_mlp(input).map(Part::Mlp),
         2 => read_cnn(input).map(|c| Part::Cnn(Box::new(c))),
         3 => {
@@ -295,16 +339,33 @@ fn read_part(input: &mut Reader, space: &ActionSpace, maps: &[FeatureMap]) -> Re
 
 fn read_linear(
     input: &mut Reader,
+    format: u8,
     space: &ActionSpace,
     maps: &[FeatureMap],
 ) -> Result<LinearPolicy, String> {
     let input_dim = input.usize()?;
-    let feature_map = match input.usize()? {
-        0 => FeatureMap::new(&FeatureMapSpec::Identity, input_dim).map_err(|e| e.to_string())?,
-        j => maps
+    let map = input.usize()?;
+    let (basis, mean, scale) = if format == FORMAT_1 {
+        (0, Vec::new(), Vec::new())
+    } else {
+        (input.u8()?, input.f64s()?, input.f64s()?)
+    };
+    let feature_map = match (map, basis) {
+        (0, 0) => {
+            FeatureMap::new(&FeatureMapSpec::Identity, input_dim).map_err(|e| e.to_string())?
+        }
+        (0, POLYNOMIAL_BASIS) => FeatureMap::new(
+            &FeatureMapSpec::Polynomial {
+                degree: POLYNOMIAL_DEGREE,
+            },
+            input_dim,
+        )
+        .map_err(|e| e.to_string())?,
+        (j, 0) if j > 0 => maps
             .get(j - 1)
             .cloned()
             .ok_or_else(|| format!("names feature map {j} of {}", maps.len()))?,
+        (j, basis) => return Err(format!("names feature map {j} with basis {basis}")),
     };
     if feature_map.input_dim() != input_dim {
         return Err(format!(
@@ -312,6 +373,13 @@ fn read_linear(
             feature_map.input_dim()
         ));
     }
+    let standardization = match (mean.is_empty(), scale.is_empty()) {
+        (true, true) => None,
+        _ => Some(Standardization::new(mean, scale).map_err(|e| e.to_string())?),
+    };
+    let feature_map = feature_map
+        .with_standardization(standardization)
+        .map_err(|e| e.to_string())?;
     let rows = input.usize()?;
     let cols = input.usize()?;
     let values = rows
@@ -542,7 +610,39 @@ mod tests {
         };
         let cnn = Cnn::new(cnn_config, 3, 5).expect("valid");
         let beta = BetaPolicy::new(4, 6, vec![-1.5, -1.5], vec![2.0, 2.0], 3).expect("valid");
+        let standardization = |salt: f64| {
+            Some(
+                Standardization::new(
+                    vec![0.5 + salt, -1.0, 0.0, 2.0],
+                    vec![1.0, 0.25, 3.0 + salt, 0.5],
+                )
+                .expect("valid"),
+            )
+        };
+        let polynomial = FeatureMap::new(&FeatureMapSpec::Polynomial { degree: 2 }, 4)
+            .and_then(|m| m.with_standardization(standardization(0.0)))
+            .expect("valid");
+        let (a1, a2) = (
+            a.with_standardization(standardization(1.0)).expect("valid"),
+            a.with_standardization(standardization(2.0)).expect("valid"),
+        );
         vec![
+            // SMILe's parts: one Ω under two standardisations, a polynomial and a plain map.
+            Policy::new(
+                Structure::Mixture {
+                    weights: vec![0.25, 0.25, 0.25, 0.25],
+                },
+                vec![
+                    linear(&a1, &discrete, 0.0),
+                    linear(&a2, &discrete, 1.0),
+                    linear(&polynomial, &discrete, 2.0),
+                    linear(&a, &discrete, 3.0),
+                ],
+                discrete.clone(),
+                None,
+            )
+            .expect("valid"),
+            Policy::single(linear(&polynomial, &boxed(2), 0.3), boxed(2)),
             Policy::new(
                 Structure::Single,
                 vec![linear(&identity, &boxed(2), 0.1)],
@@ -590,10 +690,57 @@ mod tests {
         for policy in &policies {
             round_trip(policy);
         }
-        // The ensemble names its one map once, the mixture its two distinct maps.
-        assert_eq!(shared_maps(&policies[1]).len(), 1);
-        assert_eq!(shared_maps(&policies[2]).len(), 2);
-        assert_eq!(shared_maps(&policies[0]).len(), 0);
+        // The ensemble names its one map once, the mixture its two distinct maps, and the
+        // standardised mixture its one Ω once.
+        assert_eq!(shared_maps(&policies[3]).len(), 1);
+        assert_eq!(shared_maps(&policies[4]).len(), 2);
+        assert_eq!(shared_maps(&policies[2]).len(), 0);
+        assert_eq!(shared_maps(&policies[0]).len(), 1);
+        assert_eq!(shared_maps(&policies[1]).len(), 0);
+    }
+
+    /// A version written in format 1 (before standardisation and the polynomial map) reads back
+    /// as the identity and random Fourier policy it was.
+    #[test]
+    fn format_1_still_reads() {
+        let map = rff(3, 2, 8);
+        let mut bytes = vec![FORMAT_1];
+        let push_u32 = |bytes: &mut Vec<u8>, v: u32| bytes.extend_from_slice(&v.to_le_bytes());
+        push_u32(&mut bytes, 1); // one shared map
+        bytes.extend_from_slice(&17i64.to_le_bytes());
+        bytes.push(1); // discrete
+        push_u32(&mut bytes, 2);
+        bytes.push(1); // ensemble
+        bytes.push(0); // no noise
+        push_u32(&mut bytes, 2); // two parts
+        let weights = |dim: usize| DMatrix::from_fn(2, dim, |r, c| (r * 10 + c) as f64 * 0.5);
+        for (j, dim) in [(0u32, 3usize), (1, 6)] {
+            bytes.push(0); // linear
+            push_u32(&mut bytes, 2);
+            push_u32(&mut bytes, j);
+            push_u32(&mut bytes, 2);
+            push_u32(&mut bytes, dim as u32);
+            for w in weights(dim).as_slice() {
+                bytes.extend_from_slice(&w.to_le_bytes());
+            }
+        }
+        assert_eq!(map_keys(&bytes).expect("keys"), vec![17]);
+        let policy = decode(&bytes, std::slice::from_ref(&map)).expect("format 1 reads");
+        let space = ActionSpace::Discrete { n: 2 };
+        let identity = FeatureMap::new(&FeatureMapSpec::Identity, 2).expect("valid");
+        let expected = Policy::new(
+            Structure::Ensemble,
+            vec![
+                Part::Linear(LinearPolicy::new(identity, weights(3), space.clone()).expect("ok")),
+                Part::Linear(LinearPolicy::new(map, weights(6), space.clone()).expect("ok")),
+            ],
+            space,
+            None,
+        )
+        .expect("valid");
+        assert_eq!(policy, expected);
+        // Written again, it is format 2 and reads back equal.
+        round_trip(&policy);
     }
 
     #[test]
@@ -606,7 +753,8 @@ mod tests {
         let bytes = round_trip(&policy);
         let weights = 5 * 4 * 545 * 8;
         assert!(
-            bytes.len() >= weights && bytes.len() < weights + 128,
+            // Per member 25 bytes of shape and basis; the rest is the header.
+            bytes.len() >= weights && bytes.len() < weights + 192,
             "{} bytes for {weights} bytes of weights",
             bytes.len()
         );
@@ -620,7 +768,7 @@ mod tests {
         let single = Policy::single(policy.parts[0].clone(), policy.action_space.clone());
         let bytes = round_trip(&single).len();
         let json = serde_json::to_string(&single).expect("serializable").len();
-        assert!(bytes < 4 * 545 * 8 + 64, "{bytes} bytes");
+        assert!(bytes < 4 * 545 * 8 + 80, "{bytes} bytes");
         eprintln!("logistic 4 x 545 on RFF 512 x 32: JSON {json} bytes, binary {bytes} bytes");
     }
 

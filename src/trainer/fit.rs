@@ -257,6 +257,16 @@ async fn fit_members(
     state: RunState,
 ) -> anyhow::Result<Fitted> {
     let spec = &run.spec;
+    // The run's map with the input standardisation this fit keeps or fits.
+    let learning = super::standardize::learning_map(
+        service,
+        run,
+        feature_map,
+        learner,
+        fit_scope(spec, state),
+    )
+    .await?;
+    let feature_map = &learning;
     match (learner, &spec.learner) {
         (
             Learner::Ridge {
@@ -264,7 +274,7 @@ async fn fit_members(
                 through_step,
                 through_label,
             },
-            LearnerSpec::Ridge { lambda },
+            LearnerSpec::Ridge { lambda, .. },
         ) => {
             // One snapshot: the labeled steps the statistics have not seen, and the labels
             // that arrived (or were overridden) for steps they had already passed over.
@@ -386,7 +396,7 @@ fn fit_online(
     through_step: i64,
 ) -> anyhow::Result<Fitted> {
     let weights = match (&online, &spec.learner) {
-        (OnlineState::Ridge(stats), LearnerSpec::Ridge { lambda }) => stats.solve(*lambda)?,
+        (OnlineState::Ridge(stats), LearnerSpec::Ridge { lambda, .. }) => stats.solve(*lambda)?,
         (OnlineState::Logistic(ogd), _) => ogd.weights.clone(),
         _ => anyhow::bail!("the online state does not match the run's learner"),
     };

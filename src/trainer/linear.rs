@@ -62,7 +62,7 @@ impl LinearFit<'_> {
             .count_labeled(self.run.key, self.scope)
             .await?;
         let members = match &spec.learner {
-            LearnerSpec::Ridge { lambda } => self.ridge(*lambda).await?,
+            LearnerSpec::Ridge { lambda, .. } => self.ridge(*lambda).await?,
             LearnerSpec::Logistic(config)
                 if n.saturating_mul(self.feature_map.dim() as u64) > IN_MEMORY_FEATURE_VALUES =>
             {

@@ -35,6 +35,7 @@
 //! | [`learner`] | the learner's state between fits, restored after a restart |
 //! | [`fit`] | one fit: read D, fit the members, assemble, score, publish |
 //! | [`neural`] | the MLP and CNN fits, streaming D in pages |
+//! | [`standardize`] | the linear learners' input standardisation: fitted on D when a part starts fresh, kept after |
 //! | [`irl`] | MM, FILTER, GUITAR and the BC baselines, from the uploaded datasets |
 
 mod failure;
@@ -44,6 +45,7 @@ mod learner;
 mod linear;
 mod neural;
 mod pages;
+mod standardize;
 
 use std::sync::Arc;
 use std::time::Duration;

@@ -24,7 +24,7 @@ fn track(horizon: u32) -> EnvSpec {
 fn spec(algorithm: Algorithm, horizon: u32, iterations: u32) -> RunSpec {
     let mut spec =
         apprentice::envs::run_spec(track(horizon), algorithm).expect("a built-in environment");
-    spec.learner = LearnerSpec::Ridge { lambda: 0.01 };
+    spec.learner = LearnerSpec::ridge(0.01);
     spec.quota.episodes = 2;
     spec.iterations = iterations;
     spec.evaluation_episodes = Some(1);

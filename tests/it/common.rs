@@ -132,6 +132,7 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
         learner: Some(pb::Learner {
             kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
                 lambda: Some(1e-6),
+                standardize: None,
             })),
         }),
         feature_map: None,

@@ -730,6 +730,7 @@ pub(crate) fn wrong_specs() -> impl Strategy<Value = (&'static str, pb::RunSpec)
                     s.learner = Some(pb::Learner {
                         kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
                             lambda: Some(lambda),
+                            standardize: None,
                         })),
                     })
                 });
@@ -1047,7 +1048,10 @@ pub(crate) fn valid_specs() -> impl Strategy<Value = pb::RunSpec> {
                     s.seed = seed;
                     s.quota = Some(pb::Quota { episodes, steps });
                     s.learner = Some(pb::Learner {
-                        kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner { lambda })),
+                        kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
+                            lambda,
+                            standardize: None,
+                        })),
                     });
                     s.irl.get_or_insert_with(Default::default).expert_weight = w;
                     // The query-efficient algorithm measures disagreement between members.

@@ -130,6 +130,7 @@ fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
         learner: Some(pb::Learner {
             kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
                 lambda: Some(0.01),
+                standardize: None,
             })),
         }),
         feature_map: None,

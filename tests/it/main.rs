@@ -26,6 +26,7 @@ mod process;
 mod rewards;
 mod rollouts;
 mod scale;
+mod standardize;
 mod stored_policies;
 mod web;
 mod webhook;

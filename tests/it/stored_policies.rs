@@ -315,12 +315,17 @@ async fn a_random_fourier_matrix_is_stored_once_per_run() {
     let members = newest.parts.len() as i64;
     assert_eq!(members, 5);
     // Every version reads back whole, each part with the full Ω; it stores only its weights
-    // (4 × 545 f64 per part) and a few bytes of framing.
+    // (4 × 545 f64 per part), its input standardisation (a mean and a scale per input, from
+    // the first fit on) and a few bytes of framing.
     let mut weights = 0;
     for version in 1..=4 {
         let policy = Policy::try_from(get_version(&app, &run.id, version).await).expect("valid");
-        assert_eq!(linear_map(&policy), linear_map(&newest));
-        weights += policy.parts.len() as i64 * 4 * 545 * 8;
+        assert!(linear_map(&policy).same_basis(&linear_map(&newest)));
+        let standardised = linear_map(&policy).standardization().is_some();
+        assert_eq!(standardised, version > 1, "version {version}");
+        weights += policy.parts.len() as i64
+            * (4 * 545 + 2 * i64::from(DIM) * i64::from(standardised))
+            * 8;
     }
     assert!(
         policy_bytes <= weights + versions * 256,

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from apprentice_client import Client, LocalPolicy, LocalServer
+from apprentice_client.policy import LinearPart
 from conftest import ADMIN_TOKEN, cartpole_expert, pendulum_expert
 from helpers import BrightSide, bright_side_expert, http_policy, run_to_completion
 
@@ -58,6 +59,56 @@ CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
         "single",
         "linear",
     ),
+    # Input standardisation (on by default over random Fourier and polynomial features, asked
+    # for over the identity), the polynomial map, and random Fourier features without it.
+    "discrete-linear-identity-standardised": (
+        "cartpole",
+        {"learner": {"kind": "logistic", "standardize": True}},
+        "single",
+        "linear",
+    ),
+    "discrete-linear-polynomial": (
+        "cartpole",
+        {"learner": {"kind": "logistic"}, "feature_map": {"kind": "polynomial"}},
+        "single",
+        "linear",
+    ),
+    "continuous-linear-polynomial": (
+        "pendulum",
+        {"learner": {"kind": "ridge", "lambda": 0.1}, "feature_map": {"kind": "polynomial"}},
+        "single",
+        "linear",
+    ),
+    "continuous-linear-rff-raw": (
+        "pendulum",
+        {"learner": {"kind": "ridge", "lambda": 0.1, "standardize": False}, "feature_map": RFF},
+        "single",
+        "linear",
+    ),
+    "discrete-ensemble-rff": (
+        "badly-scaled-cartpole",
+        {"learner": {"kind": "logistic"}, "feature_map": RFF, "ensemble": 3},
+        "ensemble",
+        "linear",
+    ),
+    "discrete-mixture-rff": (
+        "badly-scaled-cartpole",
+        {"algorithm": "smile", "learner": {"kind": "logistic"}, "feature_map": RFF, "iterations": 3},
+        "mixture",
+        "linear",
+    ),
+    "continuous-per-timestep-polynomial": (
+        "pendulum",
+        {
+            "algorithm": "forward",
+            "learner": {"kind": "ridge"},
+            "feature_map": {"kind": "polynomial"},
+            "iterations": 3,
+            "options": {"forward_steps_per_part": 20},
+        },
+        "per_timestep",
+        "linear",
+    ),
     "discrete-cnn": (
         "bright-side",
         {"learner": {"kind": "cnn", "epochs": 3, "image_height": 11, "image_width": 11}},
@@ -67,9 +118,29 @@ CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
 }
 
 
+# CartPole's observation in badly matched units: the cart position in millimetres off an
+# offset, the angle in thousandths of a radian.
+BAD_SCALE = np.array([1000.0, 1.0, 0.001, 1.0], dtype=np.float32)
+BAD_OFFSET = np.array([500.0, 0.0, 0.0, 0.0], dtype=np.float32)
+
+
+def badly_scaled_cartpole() -> gym.Env[Any, Any]:
+    return gym.wrappers.TransformObservation(
+        gym.make("CartPole-v1"),
+        lambda o: (o * BAD_SCALE + BAD_OFFSET).astype(np.float32),
+        gym.spaces.Box(-np.inf, np.inf, (4,), np.float32),
+    )
+
+
+def badly_scaled_cartpole_expert(observation: np.ndarray) -> int:
+    return cartpole_expert((np.asarray(observation) - BAD_OFFSET) / BAD_SCALE)
+
+
 def environment(name: str) -> tuple[gym.Env[Any, Any], Callable[[np.ndarray], Any], dict[str, Any]]:
     if name == "cartpole":
         return gym.make("CartPole-v1"), cartpole_expert, CARTPOLE
+    if name == "badly-scaled-cartpole":
+        return badly_scaled_cartpole(), badly_scaled_cartpole_expert, CARTPOLE
     if name == "pendulum":
         return gym.make("Pendulum-v1"), pendulum_expert, PENDULUM
     env = BrightSide()
@@ -84,6 +155,9 @@ def probe_states(name: str, rng: np.random.Generator, n: int = 200) -> np.ndarra
     """States spread over (and beyond) what the rollouts visit."""
     if name == "cartpole":
         return (rng.standard_normal((n, 4)) * [1.0, 1.5, 0.2, 1.5]).astype(np.float32)
+    if name == "badly-scaled-cartpole":
+        raw = rng.standard_normal((n, 4)) * [1.0, 1.5, 0.2, 1.5]
+        return (raw * BAD_SCALE + BAD_OFFSET).astype(np.float32)
     if name == "pendulum":
         angle = rng.uniform(-np.pi, np.pi, n)
         return np.stack([np.cos(angle), np.sin(angle), rng.uniform(-8, 8, n)], axis=1).astype(np.float32)
@@ -131,6 +205,24 @@ def test_local_inference_equals_remote_act(
     # The HTTP JSON of the same version evaluates the same.
     from_json = LocalPolicy.from_json(http_policy(server, ADMIN_TOKEN, run.id))
     assert np.array_equal(from_json.act_batch(states, t=25, draw=0.35), policy.act_batch(states, t=25, draw=0.35))
+
+    # Linear parts standardise exactly when the run does, with numbers fitted on its data.
+    if part_kind == "linear":
+        learner = admin.get_run(run.id).spec.learner
+        standardizes = learner.ridge.standardize if learner.HasField("ridge") else learner.logistic.standardize
+        for part in policy.parts:
+            assert isinstance(part, LinearPart)
+            fm = part.feature_map
+            assert (fm.input_mean is not None) is standardizes, case
+            if fm.input_mean is not None and fm.input_scale is not None:
+                assert fm.input_mean.shape == fm.input_scale.shape == (policy.input_dim,)
+                assert np.all(fm.input_scale > 0) and not np.all(fm.input_scale == 1.0)
+        if structure == "mixture" and standardizes:
+            # Each part is fitted fresh on its own iteration's data, with its own numbers.
+            means = {
+                tuple(np.asarray(p.feature_map.input_mean).tolist()) for p in policy.parts if isinstance(p, LinearPart)
+            }
+            assert len(means) == len(policy.parts)
 
 
 def test_the_initial_policy_acts_like_the_server(admin: Client, worker_client: Client) -> None:

@@ -98,6 +98,26 @@ SPECS: list[dict[str, Any]] = [
         },
     },
     {
+        "name": "spec-polynomial-standardised",
+        "observation_dim": 3,
+        "action_space": {"continuous": {"low": [-1], "high": [1]}},
+        "algorithm": "dagger",
+        "learner": {"kind": "ridge", "lambda": 0.5, "standardize": True},
+        "feature_map": {"kind": "polynomial", "degree": 2},
+        "quota": {"episodes": 1},
+        "iterations": 2,
+    },
+    {
+        "name": "spec-rff-raw",
+        "observation_dim": 4,
+        "action_space": {"discrete": {"n": 3}},
+        "algorithm": "dagger",
+        "learner": {"kind": "logistic", "standardize": False},
+        "feature_map": {"kind": "random_fourier", "features": 8, "bandwidth": 1.0, "seed": 2},
+        "quota": {"episodes": 1},
+        "iterations": 2,
+    },
+    {
         "name": "spec-smile-defaults",
         "observation_dim": 2,
         "action_space": {"discrete": {"n": 2}},
@@ -122,6 +142,38 @@ def test_a_dict_creates_the_same_run_as_the_http_api(spec: dict[str, Any], serve
         over_http = json.load(response)["id"]
     over_grpc = admin.create_run(spec).id
     assert admin.get_run(over_grpc).spec == admin.get_run(over_http).spec
+
+
+@pytest.mark.parametrize(
+    "feature_map, learner, expected",
+    [
+        # Unset: on over random Fourier and polynomial features, off over the identity.
+        ({"kind": "random_fourier", "features": 8, "bandwidth": 1.0}, {"kind": "logistic"}, True),
+        ({"kind": "polynomial"}, {"kind": "logistic"}, True),
+        ({"kind": "identity"}, {"kind": "logistic"}, False),
+        ({"kind": "identity"}, {"kind": "logistic", "standardize": True}, True),
+        ({"kind": "polynomial"}, {"kind": "logistic", "standardize": False}, False),
+    ],
+)
+def test_the_run_says_whether_it_standardises(
+    feature_map: dict[str, Any], learner: dict[str, Any], expected: bool, admin: Client
+) -> None:
+    run = admin.create_run(
+        {
+            "name": "standardize-default",
+            "observation_dim": 3,
+            "action_space": {"discrete": {"n": 2}},
+            "algorithm": "dagger",
+            "learner": learner,
+            "feature_map": feature_map,
+            "quota": {"episodes": 1},
+            "iterations": 1,
+        }
+    )
+    stored = admin.get_run(run.id).spec.learner.logistic
+    assert stored.HasField("standardize") and stored.standardize is expected
+    if feature_map["kind"] == "polynomial":
+        assert admin.get_run(run.id).spec.feature_map.polynomial.degree == 2
 
 
 def test_protobufs_own_json_mapping_is_accepted() -> None:

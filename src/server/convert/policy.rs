@@ -5,9 +5,11 @@
 use super::{
     action_space_from_proto, action_space_to_proto, enum_field, evaluation_to_proto, missing,
 };
+use crate::domain::learner::POLYNOMIAL_DEGREE;
 use crate::domain::{ActionSpace, FeatureMapSpec, FieldError};
 use crate::learn::beta::BetaPolicy;
 use crate::learn::cnn::{Cnn, CnnConfig};
+use crate::learn::features::Standardization;
 use crate::learn::mlp::{Dense, Mlp};
 use crate::learn::model::{ExpertNoise, Part, Policy, Structure};
 use crate::learn::{FeatureMap, LinearPolicy};
@@ -16,6 +18,9 @@ use crate::service::PublishedPolicy;
 
 fn feature_map_to_proto(map: &FeatureMap) -> pb::FeatureMap {
     let kind = match map.random_fourier_parts() {
+        None if map.is_polynomial() => pb::feature_map::Kind::Polynomial(pb::PolynomialFeatures {
+            degree: POLYNOMIAL_DEGREE,
+        }),
         None => pb::feature_map::Kind::Identity(pb::IdentityFeatures {}),
         Some((omega, phase, scale)) => {
             pb::feature_map::Kind::RandomFourier(pb::RandomFourierFeatures {
@@ -26,9 +31,15 @@ fn feature_map_to_proto(map: &FeatureMap) -> pb::FeatureMap {
             })
         }
     };
+    let (input_mean, input_scale) = match map.standardization() {
+        Some(s) => (s.mean().to_vec(), s.scale().to_vec()),
+        None => (Vec::new(), Vec::new()),
+    };
     pb::FeatureMap {
         input_dim: map.input_dim() as u32,
         kind: Some(kind),
+        input_mean,
+        input_scale,
     }
 }
 
@@ -227,16 +238,37 @@ fn linear_part_from_proto(
 ) -> Result<LinearPolicy, FieldError> {
     let map = part.feature_map.ok_or_else(|| missing("feature_map"))?;
     let input_dim = map.input_dim as usize;
+    let invalid = |e: crate::learn::LearnError| FieldError::new("feature_map", e.to_string());
     let feature_map = match map.kind {
         Some(pb::feature_map::Kind::RandomFourier(r)) => {
             FeatureMap::from_random_fourier_parts(input_dim, r.omega, r.phase, r.scale)
-                .map_err(|e| FieldError::new("feature_map", e.to_string()))?
+                .map_err(invalid)?
         }
+        Some(pb::feature_map::Kind::Polynomial(p)) => FeatureMap::new(
+            &FeatureMapSpec::Polynomial {
+                degree: if p.degree == 0 {
+                    POLYNOMIAL_DEGREE
+                } else {
+                    p.degree
+                },
+            },
+            input_dim,
+        )
+        .map_err(invalid)?,
         Some(pb::feature_map::Kind::Identity(_)) | None => {
-            FeatureMap::new(&FeatureMapSpec::Identity, input_dim)
-                .map_err(|e| FieldError::new("feature_map", e.to_string()))?
+            FeatureMap::new(&FeatureMapSpec::Identity, input_dim).map_err(invalid)?
         }
     };
+    let standardization = match (map.input_mean.is_empty(), map.input_scale.is_empty()) {
+        (true, true) => None,
+        _ => Some(
+            Standardization::new(map.input_mean, map.input_scale)
+                .map_err(|e| FieldError::new("feature_map.input_scale", e.to_string()))?,
+        ),
+    };
+    let feature_map = feature_map
+        .with_standardization(standardization)
+        .map_err(|e| FieldError::new("feature_map.input_mean", e.to_string()))?;
     let (rows, cols) = (part.outputs as usize, part.features as usize);
     if rows.checked_mul(cols) != Some(part.weights.len()) {
         return Err(FieldError::new(

@@ -4,7 +4,7 @@
 //! Whether the spec as a whole makes sense is `RunSpec::validate`'s to say, not this file's.
 
 use super::{action_space_from_proto, action_space_to_proto, enum_field, missing};
-use crate::domain::learner::DEFAULT_RIDGE_LAMBDA;
+use crate::domain::learner::{DEFAULT_RIDGE_LAMBDA, POLYNOMIAL_DEGREE};
 use crate::domain::{
     ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, EnvSpec, ExpertKind, FeatureMapSpec,
     FieldError, IrlOptions, Labeling, LearnerSpec, LogisticConfig, NeuralConfig, PpoConfig,
@@ -162,6 +162,7 @@ fn learner_from_proto(
     match learner.and_then(|l| l.kind) {
         Some(pb::learner::Kind::Ridge(r)) => LearnerSpec::Ridge {
             lambda: r.lambda.unwrap_or(DEFAULT_RIDGE_LAMBDA),
+            standardize: r.standardize,
         },
         Some(pb::learner::Kind::Logistic(l)) => {
             let default = LogisticConfig::default();
@@ -179,6 +180,7 @@ fn learner_from_proto(
                 },
                 seed,
                 class_weighted: l.class_weighted,
+                standardize: l.standardize,
             })
         }
         Some(pb::learner::Kind::Mlp(n)) => LearnerSpec::Mlp(neural_from_proto(n)),
@@ -192,14 +194,19 @@ fn learner_from_proto(
 
 fn learner_to_proto(learner: &LearnerSpec) -> pb::Learner {
     let kind = match learner {
-        LearnerSpec::Ridge { lambda } => pb::learner::Kind::Ridge(pb::RidgeLearner {
+        LearnerSpec::Ridge {
+            lambda,
+            standardize,
+        } => pb::learner::Kind::Ridge(pb::RidgeLearner {
             lambda: Some(*lambda),
+            standardize: *standardize,
         }),
         LearnerSpec::Logistic(c) => pb::learner::Kind::Logistic(pb::LogisticLearner {
             l2: Some(c.l2),
             epochs: c.epochs as u32,
             learning_rate: c.learning_rate,
             class_weighted: c.class_weighted,
+            standardize: c.standardize,
         }),
         LearnerSpec::Mlp(n) => pb::learner::Kind::Mlp(neural_to_proto(n)),
         LearnerSpec::Cnn(n) => pb::learner::Kind::Cnn(neural_to_proto(n)),
@@ -251,6 +258,13 @@ fn feature_map_from_proto(map: Option<pb::FeatureMapSpec>) -> FeatureMapSpec {
             bandwidth: r.bandwidth,
             seed: r.seed,
         },
+        Some(pb::feature_map_spec::Kind::Polynomial(p)) => FeatureMapSpec::Polynomial {
+            degree: if p.degree == 0 {
+                POLYNOMIAL_DEGREE
+            } else {
+                p.degree
+            },
+        },
         Some(pb::feature_map_spec::Kind::Identity(_)) | None => FeatureMapSpec::Identity,
     }
 }
@@ -267,6 +281,9 @@ fn feature_map_to_proto(map: &FeatureMapSpec) -> pb::FeatureMapSpec {
             bandwidth,
             seed,
         }),
+        FeatureMapSpec::Polynomial { degree } => {
+            pb::feature_map_spec::Kind::Polynomial(pb::PolynomialSpec { degree })
+        }
     };
     pb::FeatureMapSpec { kind: Some(kind) }
 }

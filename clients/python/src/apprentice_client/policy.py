@@ -5,8 +5,10 @@ A :class:`LocalPolicy` is built from the ``apprentice.v1.Policy`` message
 of ``GET /v1/runs/{id}/policy`` (:meth:`LocalPolicy.from_json`). It computes what the server's
 ``Policies.Act`` computes (``src/learn/model.rs``):
 
-- parts: linear (``scores = W phi(x)``, phi the identity ``[x, 1]`` or random Fourier features
-  ``[x, 1, s cos(omega x + b)]``, all in float64), MLP (``(x - mean) * scale`` then dense layers
+- parts: linear (``scores = W phi(x)``, phi the identity ``[z, 1]``, random Fourier features
+  ``[z, 1, s cos(omega z + b)]`` or the degree-2 polynomial ``[z, 1, z_i z_j for i <= j]``, with z
+  the observation or its standardisation ``(x - input_mean) * input_scale``, all in float64),
+  MLP (``(x - mean) * scale`` then dense layers
   with ReLU between them, in float32) and CNN (two valid convolutions over the image, then two
   dense layers), and Beta (PPO's network, acting with each Beta's mean mapped onto the box);
 - structures: single, ensemble (continuous: the mean of the members' clipped actions; discrete:
@@ -189,47 +191,87 @@ class ActionSpace:
         return pb.ActionSpace(continuous=pb.ContinuousSpace(low=low.tolist(), high=high.tolist()))
 
 
+def _standardization(
+    n: int, mean: ArrayLike | None, scale: ArrayLike | None
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The input standardisation as float64 arrays of n values, or ``(None, None)`` for none."""
+    mean_a = np.asarray(mean if mean is not None else [], dtype=np.float64)
+    scale_a = np.asarray(scale if scale is not None else [], dtype=np.float64)
+    if mean_a.size == 0 and scale_a.size == 0:
+        return None, None
+    if mean_a.shape != (n,) or scale_a.shape != (n,):
+        raise ValueError(
+            f"feature_map: input_mean has {mean_a.size} values and input_scale {scale_a.size}, the map has {n} inputs"
+        )
+    return mean_a, scale_a
+
+
 @dataclass(frozen=True)
 class FeatureMap:
-    """phi(x) = [x_1 .. x_n, 1] (identity) or, with ``omega`` (D x n), ``phase`` (D) and
-    ``scale``, [x_1 .. x_n, 1, s cos(omega_1 . x + b_1), ..., s cos(omega_D . x + b_D)]."""
+    """phi(x) = [z_1 .. z_n, 1] (identity); with ``omega`` (D x n), ``phase`` (D) and
+    ``scale``, [z_1 .. z_n, 1, s cos(omega_1 . z + b_1), ..., s cos(omega_D . z + b_D)]; or with
+    ``polynomial``, [z_1 .. z_n, 1, z_1 z_1, z_1 z_2, ..., z_1 z_n, z_2 z_2, ..., z_n z_n].
+
+    z is the observation in float64, or with ``input_mean`` and ``input_scale`` (the input
+    standardisation fitted on the run's data) z = (x - input_mean) * input_scale."""
 
     input_dim: int
     omega: np.ndarray | None = None
     phase: np.ndarray | None = None
     scale: float = 0.0
+    polynomial: bool = False
+    input_mean: np.ndarray | None = None
+    input_scale: np.ndarray | None = None
 
     @property
     def dim(self) -> int:
-        """The length of phi(x): n + 1, plus D random features."""
-        return self.input_dim + 1 + (0 if self.phase is None else len(self.phase))
+        """The length of phi(x): n + 1, plus D random features or n(n + 1)/2 products."""
+        n = self.input_dim
+        if self.polynomial:
+            return n + 1 + n * (n + 1) // 2
+        return n + 1 + (0 if self.phase is None else len(self.phase))
 
     @classmethod
     def from_proto(cls, fm: pb.FeatureMap) -> FeatureMap:
         n = int(fm.input_dim)
-        if fm.WhichOneof("kind") == "random_fourier":
+        mean, scale = _standardization(n, fm.input_mean, fm.input_scale)
+        kind = fm.WhichOneof("kind")
+        if kind == "random_fourier":
             rff = fm.random_fourier
             omega = np.asarray(rff.omega, dtype=np.float64)
             phase = np.asarray(rff.phase, dtype=np.float64)
-            return cls(n, omega.reshape(len(phase), n), phase, float(rff.scale))
-        return cls(n)
+            return cls(n, omega.reshape(len(phase), n), phase, float(rff.scale), input_mean=mean, input_scale=scale)
+        return cls(n, polynomial=kind == "polynomial", input_mean=mean, input_scale=scale)
 
     @classmethod
     def from_json(cls, fm: Mapping[str, Any]) -> FeatureMap:
         n = int(fm["input_dim"])
-        if fm.get("kind") == "random_fourier":
+        mean, scale = _standardization(n, fm.get("input_mean"), fm.get("input_scale"))
+        kind = fm.get("kind")
+        if kind == "random_fourier":
             phase = np.asarray(fm["phase"], dtype=np.float64)
             omega = np.asarray(fm["omega"], dtype=np.float64).reshape(len(phase), n)
-            return cls(n, omega, phase, float(fm["scale"]))
-        return cls(n)
+            return cls(n, omega, phase, float(fm["scale"]), input_mean=mean, input_scale=scale)
+        return cls(n, polynomial=kind == "polynomial", input_mean=mean, input_scale=scale)
+
+    def standardize(self, x: np.ndarray) -> np.ndarray:
+        """z of a (batch, n) float32 array, float64: (x - input_mean) * input_scale, or x."""
+        z = x.astype(np.float64)
+        if self.input_mean is not None and self.input_scale is not None:
+            z = (z - self.input_mean[None, :]) * self.input_scale[None, :]
+        return z
 
     def apply(self, x: np.ndarray) -> np.ndarray:
         """phi of a (batch, n) float32 array, as (batch, dim) float64."""
-        x64 = x.astype(np.float64)
-        parts = [x64, np.ones((x.shape[0], 1))]
+        z = self.standardize(x)
+        parts = [z, np.ones((x.shape[0], 1))]
         if self.omega is not None and self.phase is not None:
-            dots = _lane_dots(self.omega, x64)
+            dots = _lane_dots(self.omega, z)
             parts.append(self.scale * _libm_cos(dots + self.phase[None, :]))
+        elif self.polynomial:
+            # Row-major i <= j: z_1 z_1, z_1 z_2, ..., z_n z_n, as the server orders them.
+            rows, cols = np.triu_indices(self.input_dim)
+            parts.append(z[:, rows] * z[:, cols])
         return np.concatenate(parts, axis=1)
 
 

@@ -150,8 +150,8 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
         "learner",
         learner,
         {
-            "ridge": {"lambda"},
-            "logistic": {"l2", "epochs", "learning_rate", "seed", "class_weighted"},
+            "ridge": {"lambda", "standardize"},
+            "logistic": {"l2", "epochs", "learning_rate", "seed", "class_weighted", "standardize"},
             "mlp": _NEURAL_KEYS,
             "cnn": _NEURAL_KEYS,
         },
@@ -160,6 +160,8 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
         ridge = pb.RidgeLearner()
         if "lambda" in learner:
             setattr(ridge, "lambda", float(learner["lambda"]))
+        if learner.get("standardize") is not None:
+            ridge.standardize = bool(learner["standardize"])
         return pb.Learner(ridge=ridge)
     if kind == "logistic":
         logistic = pb.LogisticLearner(
@@ -169,6 +171,8 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
         )
         if learner.get("l2") is not None:
             logistic.l2 = float(learner["l2"])
+        if learner.get("standardize") is not None:
+            logistic.standardize = bool(learner["standardize"])
         return pb.Learner(logistic=logistic)
     neural = pb.NeuralLearner(
         hidden=[int(h) for h in learner.get("hidden", [])],
@@ -186,8 +190,10 @@ def _feature_map(feature_map: Mapping[str, Any]) -> pb.FeatureMapSpec:
     kind = _kind(
         "feature_map",
         feature_map,
-        {"identity": set(), "random_fourier": {"features", "bandwidth", "seed"}},
+        {"identity": set(), "random_fourier": {"features", "bandwidth", "seed"}, "polynomial": {"degree"}},
     )
+    if kind == "polynomial":
+        return pb.FeatureMapSpec(polynomial=pb.PolynomialSpec(degree=int(feature_map.get("degree", 2))))
     if kind == "random_fourier":
         return pb.FeatureMapSpec(
             random_fourier=pb.RandomFourierSpec(
