@@ -13,7 +13,7 @@
 //! `{"run_id": "...", "requests": [{"request_id": 7, "observation": [...], "learner_action": {...},
 //! "simulator_state": [...]}]}`;
 //! the answer is `{"labels": [{"request_id": 7, "action": {"continuous": [...]}}]}` (or
-//! `{"discrete": 2}`). Answers for requests not asked about are refused; requests left out
+//! `{"discrete": 2}`, or `{"multi_discrete": [2, 0]}`). Answers for requests not asked about are refused; requests left out
 //! of the answer return to the queue.
 //!
 //! The URL may be `http://` or `https://`. TLS is rustls with the Mozilla roots built in; a

@@ -19,7 +19,9 @@ pub fn behaviour_cloning(
     let learner = if spec.learner.is_neural() {
         match spec.action_space {
             ActionSpace::Continuous { .. } => LearnerSpec::default(),
-            ActionSpace::Discrete { .. } => LearnerSpec::Logistic(Default::default()),
+            ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => {
+                LearnerSpec::Logistic(Default::default())
+            }
         }
     } else {
         spec.learner.clone()

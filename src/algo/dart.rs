@@ -9,8 +9,9 @@ use crate::learn::model::{ActContext, ExpertNoise, Policy};
 
 /// The noise of the next rollouts, fitted to the new learner's error on the iteration's
 /// labeled samples: Σ = scale · mean (π̂(s) − π*(s))(π̂(s) − π*(s))ᵀ for continuous actions;
-/// for discrete ones the probability of a random action is scale · the error rate. `None`
-/// without samples.
+/// for discrete ones the probability of a random action is scale · the error rate (for
+/// multi-discrete ones, of a random index per component: scale · the components' mean error
+/// rate). `None` without samples.
 pub fn fit_expert_noise(
     policy: &Policy,
     samples: &[Sample],
@@ -55,6 +56,23 @@ pub fn fit_expert_noise(
                 .filter(|s| policy.act(&s.observation, context) != s.label)
                 .count();
             let probability = (scale * wrong as f64 / samples.len() as f64).clamp(0.0, 1.0);
+            Ok(Some(ExpertNoise::RandomAction { probability }))
+        }
+        ActionSpace::MultiDiscrete { nvec } => {
+            let mut wrong = 0usize;
+            for sample in samples {
+                let (Action::MultiDiscrete(a), Action::MultiDiscrete(y)) =
+                    (policy.act(&sample.observation, context), &sample.label)
+                else {
+                    anyhow::bail!(
+                        "step {} has a label of another kind in a multi-discrete run",
+                        sample.id
+                    );
+                };
+                wrong += a.iter().zip(y).filter(|(a, y)| a != y).count();
+            }
+            let rate = wrong as f64 / (samples.len() * nvec.len()) as f64;
+            let probability = (scale * rate).clamp(0.0, 1.0);
             Ok(Some(ExpertNoise::RandomAction { probability }))
         }
     }

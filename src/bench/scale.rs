@@ -289,6 +289,12 @@ fn synthetic(
             let quadrant = u32::from(observation[0] > 0.0) * 2 + u32::from(observation[1] > 0.0);
             Action::Discrete(quadrant % n)
         }
+        ActionSpace::MultiDiscrete { nvec } => Action::MultiDiscrete(
+            nvec.iter()
+                .zip(&observation)
+                .map(|(&n, &x)| u32::from(x > 0.0) % n)
+                .collect(),
+        ),
         ActionSpace::Continuous { .. } => {
             let s: f32 = observation.iter().take(4).sum();
             Action::Continuous(vec![

@@ -176,7 +176,9 @@ impl RunSpec {
         let action_space = simulator.action_space.clone();
         let learner = match action_space {
             ActionSpace::Continuous { .. } => LearnerSpec::default(),
-            ActionSpace::Discrete { .. } => LearnerSpec::Logistic(LogisticConfig::default()),
+            ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => {
+                LearnerSpec::Logistic(LogisticConfig::default())
+            }
         };
         let options = AlgorithmOptions::default();
         let iterations = match algorithm {

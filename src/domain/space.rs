@@ -14,23 +14,54 @@ pub enum ActionSpace {
     Continuous { low: Vec<f32>, high: Vec<f32> },
     /// One of `n` discrete actions, `0..n`.
     Discrete { n: u32 },
+    /// gymnasium's `MultiDiscrete`: one index per component, component k in `0..nvec[k]`.
+    MultiDiscrete { nvec: Vec<u32> },
 }
 
-/// One action: a point of a continuous space or an index of a discrete one.
+/// One action: a point of a continuous space, an index of a discrete one, or one index per
+/// component of a multi-discrete one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Action {
     Continuous(Vec<f32>),
     Discrete(u32),
+    MultiDiscrete(Vec<u32>),
 }
 
 impl ActionSpace {
     /// Number of outputs a policy needs: the dimension for continuous spaces, the number of
-    /// classes for discrete ones.
+    /// classes for discrete ones, and for multi-discrete ones Σ nvec (one score per action of
+    /// each component, component after component).
     pub fn outputs(&self) -> usize {
         match self {
             ActionSpace::Continuous { low, .. } => low.len(),
             ActionSpace::Discrete { n } => *n as usize,
+            ActionSpace::MultiDiscrete { nvec } => nvec.iter().map(|&n| n as usize).sum(),
+        }
+    }
+
+    /// The softmax blocks of a categorical space's scores: `[n]` for a discrete space, `nvec`
+    /// for a multi-discrete one (one block per component, in order); `None` for a continuous
+    /// space.
+    pub fn blocks(&self) -> Option<Vec<usize>> {
+        match self {
+            ActionSpace::Continuous { .. } => None,
+            ActionSpace::Discrete { n } => Some(vec![*n as usize]),
+            ActionSpace::MultiDiscrete { nvec } => Some(nvec.iter().map(|&n| n as usize).collect()),
+        }
+    }
+
+    /// Whether actions are chosen among classes (discrete or multi-discrete).
+    pub fn is_categorical(&self) -> bool {
+        !matches!(self, ActionSpace::Continuous { .. })
+    }
+
+    /// The kind in words, for errors.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ActionSpace::Continuous { .. } => "continuous",
+            ActionSpace::Discrete { .. } => "discrete",
+            ActionSpace::MultiDiscrete { .. } => "multi-discrete",
         }
     }
 
@@ -68,12 +99,38 @@ impl ActionSpace {
                     Ok(())
                 }
             }
-            (ActionSpace::Continuous { .. }, Action::Discrete(_)) => {
-                Err("is a discrete index but the action space is continuous".into())
+            (ActionSpace::MultiDiscrete { nvec }, Action::MultiDiscrete(indices)) => {
+                if indices.len() != nvec.len() {
+                    return Err(format!(
+                        "has {} indices, the action space has {} components",
+                        indices.len(),
+                        nvec.len()
+                    ));
+                }
+                for (k, (&index, &n)) in indices.iter().zip(nvec).enumerate() {
+                    if index >= n {
+                        return Err(format!(
+                            "component {k} is {index}, not below its {n} actions"
+                        ));
+                    }
+                }
+                Ok(())
             }
-            (ActionSpace::Discrete { .. }, Action::Continuous(_)) => {
-                Err("is a continuous vector but the action space is discrete".into())
-            }
+            (space, action) => Err(format!(
+                "is {} but the action space is {}",
+                action.kind(),
+                space.kind()
+            )),
+        }
+    }
+
+    /// An action's indices as one index per categorical block: `[index]` for a discrete action,
+    /// the indices of a multi-discrete one; `None` for a continuous action.
+    pub fn block_indices(action: &Action) -> Option<Vec<u32>> {
+        match action {
+            Action::Continuous(_) => None,
+            Action::Discrete(index) => Some(vec![*index]),
+            Action::MultiDiscrete(indices) => Some(indices.clone()),
         }
     }
 
@@ -84,5 +141,54 @@ impl ActionSpace {
                 *v = v.clamp(low[k], high[k]);
             }
         }
+    }
+}
+
+impl Action {
+    /// The kind in words, for errors.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Action::Continuous(_) => "a continuous vector",
+            Action::Discrete(_) => "a discrete index",
+            Action::MultiDiscrete(_) => "a multi-discrete vector of indices",
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn multi_discrete_actions_are_checked_per_component() {
+        let space = ActionSpace::MultiDiscrete {
+            nvec: vec![3, 2, 4],
+        };
+        assert_eq!(space.outputs(), 9);
+        assert_eq!(space.blocks(), Some(vec![3, 2, 4]));
+        assert!(space.check(&Action::MultiDiscrete(vec![2, 1, 3])).is_ok());
+        let err = space
+            .check(&Action::MultiDiscrete(vec![2, 2, 0]))
+            .expect_err("component 1 has 2 actions");
+        assert_eq!(err, "component 1 is 2, not below its 2 actions");
+        let err = space
+            .check(&Action::MultiDiscrete(vec![0, 0]))
+            .expect_err("one component short");
+        assert!(
+            err.contains("2 indices") && err.contains("3 components"),
+            "{err}"
+        );
+        let err = space
+            .check(&Action::Discrete(1))
+            .expect_err("a discrete index");
+        assert!(err.contains("multi-discrete"), "{err}");
+        assert!(ActionSpace::Discrete { n: 2 }
+            .check(&Action::MultiDiscrete(vec![0]))
+            .is_err());
+        // serde: {"multi_discrete": {"nvec": [...]}} and {"multi_discrete": [...]}.
+        let text = serde_json::to_string(&space).expect("serializable");
+        assert_eq!(text, r#"{"multi_discrete":{"nvec":[3,2,4]}}"#);
+        let action: Action = serde_json::from_str(r#"{"multi_discrete":[1,0,2]}"#).expect("json");
+        assert_eq!(action, Action::MultiDiscrete(vec![1, 0, 2]));
     }
 }

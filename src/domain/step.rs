@@ -211,6 +211,13 @@ impl BatchDigest {
                     hash.update([2]);
                     floats(hash, values);
                 }
+                Some(Action::MultiDiscrete(indices)) => {
+                    hash.update([3]);
+                    hash.update((indices.len() as u64).to_le_bytes());
+                    for index in indices {
+                        hash.update(index.to_le_bytes());
+                    }
+                }
             }
         }
     }

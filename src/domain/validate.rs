@@ -160,7 +160,10 @@ impl RunSpec {
                     ));
                 }
             }
-            (LearnerSpec::Logistic(config), ActionSpace::Discrete { .. }) => {
+            (
+                LearnerSpec::Logistic(config),
+                ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. },
+            ) => {
                 if !(config.l2.is_finite() && config.l2 >= 0.0) {
                     return Err(FieldError::new("learner.l2", "must be finite and >= 0"));
                 }
@@ -174,10 +177,16 @@ impl RunSpec {
                     return Err(FieldError::new("learner.epochs", "must be in 1..=100000"));
                 }
             }
-            (LearnerSpec::Ridge { .. }, ActionSpace::Discrete { .. }) => {
+            (
+                LearnerSpec::Ridge { .. },
+                ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. },
+            ) => {
                 return Err(FieldError::new(
                     "learner",
-                    "ridge regression needs a continuous action space; use logistic for discrete actions",
+                    format!(
+                        "ridge regression needs a continuous action space; use logistic for {} actions",
+                        self.action_space.kind()
+                    ),
                 ))
             }
             (LearnerSpec::Logistic(_), ActionSpace::Continuous { .. }) => {
@@ -359,6 +368,16 @@ impl RunSpec {
             ));
         }
         self.validate_irl_networks()?;
+        if self.algorithm.is_irl() && matches!(self.action_space, ActionSpace::MultiDiscrete { .. })
+        {
+            return Err(FieldError::new(
+                "algorithm",
+                format!(
+                    "{}'s RL player acts in discrete or continuous spaces, not multi-discrete ones",
+                    self.algorithm.as_str()
+                ),
+            ));
+        }
         if self.algorithm.uses_datasets() {
             if ensemble > 1 || self.online {
                 return Err(FieldError::new(
@@ -455,6 +474,12 @@ impl RunSpec {
                 "DART fits its noise on the iteration's stored steps; online mode never reads them",
             ));
         }
+        if matches!(self.action_space, ActionSpace::MultiDiscrete { .. }) {
+            return Err(FieldError::new(
+                "online",
+                "online mode's logistic learner keeps one softmax; a multi-discrete run fits one per component on D: leave online off",
+            ));
+        }
         Ok(())
     }
 }
@@ -484,6 +509,30 @@ fn validate_action_space(space: &ActionSpace) -> Result<(), FieldError> {
         ActionSpace::Discrete { n } => {
             if *n < 2 || *n > 65_536 {
                 return Err(FieldError::new("n", format!("{n} is not in 2..=65536")));
+            }
+            Ok(())
+        }
+        ActionSpace::MultiDiscrete { nvec } => {
+            if nvec.is_empty() || nvec.len() > 1024 {
+                return Err(FieldError::new(
+                    "nvec",
+                    format!("has {} components; set 1 to 1024", nvec.len()),
+                ));
+            }
+            for (k, &n) in nvec.iter().enumerate() {
+                if n == 0 || n > 65_536 {
+                    return Err(FieldError::new(
+                        format!("nvec[{k}]"),
+                        format!("component {k} has {n} actions, not 1 to 65536"),
+                    ));
+                }
+            }
+            let total: u64 = nvec.iter().map(|&n| u64::from(n)).sum();
+            if total > 65_536 {
+                return Err(FieldError::new(
+                    "nvec",
+                    format!("the components have {total} actions in all, more than 65536"),
+                ));
             }
             Ok(())
         }

@@ -141,7 +141,7 @@ impl Env for Chain {
     fn step(&mut self, action: &Action) -> Transition {
         let a = match action {
             Action::Discrete(a) => (*a as usize).min(1),
-            Action::Continuous(_) => 0,
+            Action::Continuous(_) | Action::MultiDiscrete(_) => 0,
         };
         self.state = self.next(self.state, a);
         let reward = self.reward(self.state);

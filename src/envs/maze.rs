@@ -230,7 +230,7 @@ impl Env for Maze {
     fn step(&mut self, action: &Action) -> Transition {
         let a = match action {
             Action::Discrete(a) => (*a as usize).min(ACTIONS - 1),
-            Action::Continuous(_) => 0,
+            Action::Continuous(_) | Action::MultiDiscrete(_) => 0,
         };
         self.cell = self.next(self.cell, a);
         let reward = self.reward(self.cell);

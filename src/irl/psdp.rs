@@ -47,7 +47,8 @@ impl TabularPolicy {
                             crate::domain::Action::Discrete(a) => {
                                 (a as usize).min(model.actions() - 1)
                             }
-                            crate::domain::Action::Continuous(_) => 0,
+                            crate::domain::Action::Continuous(_)
+                            | crate::domain::Action::MultiDiscrete(_) => 0,
                         }
                     })
                     .collect()

@@ -278,6 +278,18 @@ pub enum Targets<'a> {
         /// every sample equally.
         class_weights: Option<&'a [f32]>,
     },
+    /// A multi-discrete action: one class per component, the outputs one block of
+    /// `blocks[k]` scores per component, in order; trained with the sum over components of
+    /// each block's softmax cross-entropy.
+    MultiClasses {
+        /// The number of classes of each component; they sum to the number of outputs.
+        blocks: &'a [usize],
+        /// Row-major, one row of `blocks.len()` classes per sample.
+        labels: &'a [u32],
+        /// One weight per output (each block's class weights side by side); `None` weighs
+        /// every sample equally.
+        class_weights: Option<&'a [f32]>,
+    },
 }
 
 impl Targets<'_> {
@@ -286,6 +298,9 @@ impl Targets<'_> {
         match self {
             Targets::Continuous(y) => y.nrows(),
             Targets::Classes { labels, .. } => labels.len(),
+            Targets::MultiClasses { blocks, labels, .. } => {
+                labels.len().checked_div(blocks.len()).unwrap_or(0)
+            }
         }
     }
 
@@ -305,6 +320,21 @@ impl Targets<'_> {
                 labels: rows.iter().map(|&r| labels[r]).collect(),
                 class_weights: class_weights.map(<[f32]>::to_vec),
             },
+            Targets::MultiClasses {
+                blocks,
+                labels,
+                class_weights,
+            } => {
+                let k = blocks.len();
+                OwnedTargets::MultiClasses {
+                    blocks: blocks.to_vec(),
+                    labels: rows
+                        .iter()
+                        .flat_map(|&r| labels[r * k..(r + 1) * k].iter().copied())
+                        .collect(),
+                    class_weights: class_weights.map(<[f32]>::to_vec),
+                }
+            }
         }
     }
 }
@@ -314,6 +344,11 @@ impl Targets<'_> {
 pub(super) enum OwnedTargets {
     Continuous(DMatrix<f32>),
     Classes {
+        labels: Vec<u32>,
+        class_weights: Option<Vec<f32>>,
+    },
+    MultiClasses {
+        blocks: Vec<usize>,
         labels: Vec<u32>,
         class_weights: Option<Vec<f32>>,
     },
@@ -330,6 +365,15 @@ impl OwnedTargets {
                 labels,
                 class_weights: class_weights.as_deref(),
             },
+            OwnedTargets::MultiClasses {
+                blocks,
+                labels,
+                class_weights,
+            } => Targets::MultiClasses {
+                blocks,
+                labels,
+                class_weights: class_weights.as_deref(),
+            },
         }
     }
 }
@@ -342,6 +386,8 @@ impl OwnedTargets {
 ///   (1 without class weights), L = Σ_b w_b·(−log p_b(l_b)) / W where W = Σ_b w_b, gradient
 ///   w_b·(p_b − e_{l_b}) / W. If every sample of the batch has weight 0, the loss and gradient
 ///   are 0. The softmax is computed stably (the row maximum is subtracted first).
+/// - [`Targets::MultiClasses`]: the sum over components of that loss on each component's
+///   block of outputs, and each block's gradient in its columns.
 ///
 /// Fails if the batch is empty, if the targets do not match the outputs in shape, if a label is
 /// out of range, if a class weight is negative or not finite, or if the outputs are not finite.
@@ -369,7 +415,60 @@ pub fn loss_and_gradient(
             labels,
             class_weights,
         } => cross_entropy(outputs, labels, class_weights),
+        Targets::MultiClasses {
+            blocks,
+            labels,
+            class_weights,
+        } => block_cross_entropy(outputs, blocks, labels, class_weights),
     }
+}
+
+/// Σₖ of the cross-entropy of each component's block of outputs, and its gradient.
+fn block_cross_entropy(
+    outputs: &DMatrix<f32>,
+    blocks: &[usize],
+    labels: &[u32],
+    class_weights: Option<&[f32]>,
+) -> Result<(f32, DMatrix<f32>), NnError> {
+    let (batch, width) = outputs.shape();
+    let total: usize = blocks.iter().sum();
+    if total != width {
+        return Err(NnError::ShapeMismatch {
+            what: "network outputs (the components' classes in all)",
+            expected: total,
+            found: width,
+        });
+    }
+    if labels.len() != batch * blocks.len() {
+        return Err(NnError::ShapeMismatch {
+            what: "multi-discrete labels (one per component and sample)",
+            expected: batch * blocks.len(),
+            found: labels.len(),
+        });
+    }
+    if let Some(w) = class_weights {
+        if w.len() != width {
+            return Err(NnError::ShapeMismatch {
+                what: "number of class weights (one per network output)",
+                expected: width,
+                found: w.len(),
+            });
+        }
+    }
+    let k = blocks.len();
+    let mut loss = 0.0f32;
+    let mut grad = DMatrix::zeros(batch, width);
+    let mut start = 0;
+    for (component, &classes) in blocks.iter().enumerate() {
+        let block = outputs.columns(start, classes).into_owned();
+        let block_labels: Vec<u32> = (0..batch).map(|b| labels[b * k + component]).collect();
+        let weights = class_weights.map(|w| &w[start..start + classes]);
+        let (block_loss, block_grad) = cross_entropy(&block, &block_labels, weights)?;
+        loss += block_loss;
+        grad.columns_mut(start, classes).copy_from(&block_grad);
+        start += classes;
+    }
+    Ok((loss, grad))
 }
 
 /// ½ mean ‖z_b − y_b‖² and its gradient (z − y)/B.
@@ -673,6 +772,55 @@ mod tests {
         ] {
             assert!(matches!(bad.validate(), Err(NnError::InvalidConfig(_))));
         }
+    }
+
+    #[test]
+    fn multi_class_loss_is_the_sum_of_each_components_cross_entropy() {
+        // Two samples, components of 3 and 2 classes.
+        let out =
+            DMatrix::from_row_slice(2, 5, &[0.1, 0.5, -0.2, 1.0, 0.0, 0.3, -1.0, 0.2, 0.0, 2.0]);
+        let labels = [2u32, 0, 0, 1];
+        let weights = [1.0f32, 2.0, 0.5, 1.5, 1.0];
+        let (loss, grad) = loss_and_gradient(
+            &out,
+            &Targets::MultiClasses {
+                blocks: &[3, 2],
+                labels: &labels,
+                class_weights: Some(&weights),
+            },
+        )
+        .unwrap();
+        let first = out.columns(0, 3).into_owned();
+        let second = out.columns(3, 2).into_owned();
+        let (l0, g0) = cross_entropy(&first, &[2, 0], Some(&weights[..3])).unwrap();
+        let (l1, g1) = cross_entropy(&second, &[0, 1], Some(&weights[3..])).unwrap();
+        assert!((loss - (l0 + l1)).abs() < 1e-6);
+        assert_eq!(grad.columns(0, 3).into_owned(), g0);
+        assert_eq!(grad.columns(3, 2).into_owned(), g1);
+        // A label past its component's classes is refused.
+        assert!(loss_and_gradient(
+            &out,
+            &Targets::MultiClasses {
+                blocks: &[3, 2],
+                labels: &[0, 2, 0, 0],
+                class_weights: None,
+            },
+        )
+        .is_err());
+        // Selecting rows keeps each sample's components together.
+        let t = Targets::MultiClasses {
+            blocks: &[3, 2],
+            labels: &labels,
+            class_weights: None,
+        };
+        assert_eq!(
+            t.select(&[1]),
+            OwnedTargets::MultiClasses {
+                blocks: vec![3, 2],
+                labels: vec![0, 1],
+                class_weights: None
+            }
+        );
     }
 
     #[test]

@@ -55,12 +55,7 @@ pub fn fit_linear(
                 return Ok(LinearPolicy::initial(map.clone(), space.clone()));
             }
             let warm = warm.filter(|w| w.shape() == (space.outputs(), map.dim()));
-            let weights = if config.class_weighted {
-                class_weighted(samples, weights, space)?
-            } else {
-                weights.to_vec()
-            };
-            fit_discrete(samples, &weights, map, space, config, warm)
+            fit_discrete(samples, weights, map, space, config, warm)
         }
         LearnerSpec::Mlp(_) | LearnerSpec::Cnn(_) => {
             anyhow::bail!("neural learners are trained on minibatches, not fit as a linear part")
@@ -72,12 +67,22 @@ pub fn fit_linear(
 pub fn continuous_target(label: &Action, id: i64) -> anyhow::Result<Vec<f64>> {
     match label {
         Action::Continuous(values) => Ok(values.iter().map(|&v| f64::from(v)).collect()),
-        Action::Discrete(_) => anyhow::bail!("step {id} has a discrete label in a continuous run"),
+        other => anyhow::bail!("step {id} has {} label in a continuous run", other.kind()),
     }
 }
 
+/// A categorical label as one class per block of the space (one for a discrete space, one per
+/// component for a multi-discrete one), checked to be in range.
+pub fn block_labels(label: &Action, space: &ActionSpace, id: i64) -> anyhow::Result<Vec<u32>> {
+    space
+        .check(label)
+        .map_err(|e| anyhow::anyhow!("step {id}'s label {e}"))?;
+    ActionSpace::block_indices(label)
+        .with_context(|| format!("step {id} has a continuous label in a {} run", space.kind()))
+}
+
 /// Sample weights times the inverse frequency of each sample's class, w_c = N / (C·n_c) over
-/// the C classes present.
+/// the C classes present (a discrete space's one block).
 pub fn class_weighted(
     samples: &[Sample],
     weights: &[f64],
@@ -87,11 +92,20 @@ pub fn class_weighted(
         .iter()
         .map(|sample| match sample.label {
             Action::Discrete(label) => Ok(label as usize),
-            Action::Continuous(_) => anyhow::bail!("step {} has no discrete label", sample.id),
+            _ => anyhow::bail!("step {} has no discrete label", sample.id),
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let mut counts = vec![0u64; space.outputs()];
-    for &label in &labels {
+    block_class_weighted(&labels, weights, space.outputs())
+}
+
+/// `weights` times the inverse frequency of each label among `classes` classes.
+fn block_class_weighted(
+    labels: &[usize],
+    weights: &[f64],
+    classes: usize,
+) -> anyhow::Result<Vec<f64>> {
+    let mut counts = vec![0u64; classes];
+    for &label in labels {
         *counts
             .get_mut(label)
             .with_context(|| format!("label {label} is out of range"))? += 1;
@@ -104,7 +118,10 @@ pub fn class_weighted(
         .collect())
 }
 
-/// Multinomial logistic regression on the samples, sample i counted `weights[i]` times.
+/// Multinomial logistic regression on the samples, sample i counted `weights[i]` times: one
+/// softmax per block of the space (a discrete space's one, a multi-discrete space's one per
+/// component), each fit on its own labels over the same features, its weight rows stacked in
+/// block order.
 fn fit_discrete(
     samples: &[Sample],
     weights: &[f64],
@@ -113,25 +130,43 @@ fn fit_discrete(
     config: &LogisticConfig,
     warm: Option<&DMatrix<f64>>,
 ) -> anyhow::Result<LinearPolicy> {
+    let blocks = space
+        .blocks()
+        .context("logistic regression needs a categorical action space")?;
     let d = map.dim();
     let mut phis = DMatrix::zeros(samples.len(), d);
     let mut labels = Vec::with_capacity(samples.len());
     let mut phi = vec![0.0; d];
     for (i, sample) in samples.iter().enumerate() {
-        let Action::Discrete(label) = sample.label else {
-            anyhow::bail!(
-                "step {} has a continuous label in a discrete run",
-                sample.id
-            );
-        };
+        labels.push(block_labels(&sample.label, space, sample.id)?);
         map.apply_into(&sample.observation, &mut phi);
         for (j, v) in phi.iter().enumerate() {
             phis[(i, j)] = *v;
         }
-        labels.push(label);
     }
-    let weights = fit_logistic(&phis, &labels, space.outputs(), Some(weights), config, warm)?;
-    Ok(LinearPolicy::new(map.clone(), weights, space.clone())?)
+    let mut stacked = DMatrix::zeros(space.outputs(), d);
+    let mut row = 0;
+    for (k, &classes) in blocks.iter().enumerate() {
+        let block: Vec<u32> = labels.iter().map(|l| l[k]).collect();
+        let block_weights = if config.class_weighted {
+            let indices: Vec<usize> = block.iter().map(|&l| l as usize).collect();
+            block_class_weighted(&indices, weights, classes)?
+        } else {
+            weights.to_vec()
+        };
+        let block_warm = warm.map(|w| w.rows(row, classes).into_owned());
+        let fitted = fit_logistic(
+            &phis,
+            &block,
+            classes,
+            Some(&block_weights),
+            config,
+            block_warm.as_ref(),
+        )?;
+        stacked.rows_mut(row, classes).copy_from(&fitted);
+        row += classes;
+    }
+    Ok(LinearPolicy::new(map.clone(), stacked, space.clone())?)
 }
 
 #[cfg(test)]
@@ -195,6 +230,55 @@ mod tests {
         assert!(
             without > 10.0 * with,
             "raw {without} vs standardised {with}"
+        );
+    }
+
+    /// One softmax per component: each component's labels follow their own rule of the
+    /// observation, and the fit recovers both.
+    #[test]
+    fn multi_discrete_logistic_regression_fits_each_component() {
+        let space = ActionSpace::MultiDiscrete { nvec: vec![3, 2] };
+        let samples: Vec<Sample> = (0..300)
+            .map(|i| {
+                let x = (i % 30) as f32 / 15.0 - 1.0;
+                let y = ((i * 7) % 20) as f32 / 10.0 - 1.0;
+                let first = if x < -0.33 {
+                    0
+                } else if x < 0.33 {
+                    1
+                } else {
+                    2
+                };
+                Sample {
+                    id: i,
+                    observation: vec![x, y],
+                    label: Action::MultiDiscrete(vec![first, u32::from(y > 0.0)]),
+                }
+            })
+            .collect();
+        let map = FeatureMap::new(&FeatureMapSpec::Identity, 2).expect("valid");
+        let learner = LearnerSpec::Logistic(LogisticConfig {
+            class_weighted: true,
+            ..LogisticConfig::default()
+        });
+        let policy = fit_linear(&learner, &space, &samples, &[1.0; 300], &map, None).expect("fits");
+        assert_eq!(policy.weights.shape(), (5, 3));
+        let right = samples
+            .iter()
+            .filter(|s| policy.act(&s.observation) == s.label)
+            .count();
+        assert!(right >= 285, "{right} of 300 right");
+        let p = policy.probabilities(&[0.9, 0.9]).expect("categorical");
+        assert!((p.rows(0, 3).sum() - 1.0).abs() < 1e-9 && (p.rows(3, 2).sum() - 1.0).abs() < 1e-9);
+        // A label of the wrong shape names the step.
+        let mut bad = samples[..3].to_vec();
+        bad[1].label = Action::MultiDiscrete(vec![1, 2]);
+        let err = fit_linear(&learner, &space, &bad, &[1.0; 3], &map, None)
+            .expect_err("component 1 out of range")
+            .to_string();
+        assert!(
+            err.contains("step 1") && err.contains("component 1"),
+            "{err}"
         );
     }
 

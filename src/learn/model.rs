@@ -18,7 +18,7 @@ use super::beta::BetaPolicy;
 use super::cnn::Cnn;
 use super::mlp::Mlp;
 use super::policy::LinearPolicy;
-use super::scores::{action_from_scores, softmax};
+use super::scores::{action_from_scores, block_softmax};
 use super::LearnError;
 use crate::domain::space::{Action, ActionSpace};
 
@@ -111,7 +111,8 @@ pub enum Structure {
 pub enum ExpertNoise {
     /// Continuous actions: add ε ~ N(0, Σ), Σ row-major k × k, then clip to the bounds.
     Gaussian { covariance: Vec<f64> },
-    /// Discrete actions: with this probability execute a uniformly random action instead.
+    /// Discrete actions: with this probability execute a uniformly random action instead;
+    /// multi-discrete actions: each component independently, with this probability.
     RandomAction { probability: f64 },
 }
 
@@ -148,6 +149,23 @@ impl ExpertNoise {
                 Action::Discrete(_),
                 ActionSpace::Discrete { n },
             ) if rng.random::<f64>() < *probability => Action::Discrete(rng.random_range(0..*n)),
+            (
+                ExpertNoise::RandomAction { probability },
+                Action::MultiDiscrete(indices),
+                ActionSpace::MultiDiscrete { nvec },
+            ) => Action::MultiDiscrete(
+                indices
+                    .iter()
+                    .zip(nvec)
+                    .map(|(&index, &n)| {
+                        if rng.random::<f64>() < *probability {
+                            rng.random_range(0..n)
+                        } else {
+                            index
+                        }
+                    })
+                    .collect(),
+            ),
             _ => action.clone(),
         }
     }
@@ -277,7 +295,7 @@ impl Policy {
                     .collect();
                 action_from_scores(&DVector::from_vec(mean), &self.action_space)
             }
-            ActionSpace::Discrete { .. } => {
+            ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => {
                 let p = self
                     .probabilities(obs, ActContext::default())
                     .unwrap_or_else(|| DVector::zeros(self.action_space.outputs()));
@@ -301,16 +319,20 @@ impl Policy {
                             s.max(f64::from(lo)).min(f64::from(hi))
                         })
                         .collect(),
-                    ActionSpace::Discrete { .. } => softmax(&scores).iter().copied().collect(),
+                    ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => {
+                        block_softmax(&scores, &self.action_space)
+                            .map_or_else(Vec::new, |p| p.iter().copied().collect())
+                    }
                 }
             })
             .collect()
     }
 
-    /// Discrete policies: p(a | x), averaged over an ensemble's members or a mixture's parts
+    /// Categorical policies: p(a | x) (for a multi-discrete space, each component's
+    /// probabilities side by side), averaged over an ensemble's members or a mixture's parts
     /// (by weight); the acting part's for the rest. `None` for continuous policies.
     pub fn probabilities(&self, obs: &[f32], context: ActContext) -> Option<DVector<f64>> {
-        if !matches!(self.action_space, ActionSpace::Discrete { .. }) {
+        if !self.action_space.is_categorical() {
             return None;
         }
         let weighted: Vec<(f64, &Part)> = match &self.structure {
@@ -323,7 +345,7 @@ impl Policy {
         };
         let mut total = DVector::zeros(self.action_space.outputs());
         for (w, part) in weighted {
-            total += softmax(&part.scores(obs)) * w;
+            total += block_softmax(&part.scores(obs), &self.action_space)? * w;
         }
         Some(total)
     }
@@ -349,7 +371,9 @@ impl Policy {
                     }
                 })
                 .collect(),
-            ActionSpace::Discrete { n } => vec![1.0; *n as usize],
+            ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => {
+                vec![1.0; self.action_space.outputs()]
+            }
         };
         let n = members.len() as f64;
         (0..scale.len())
@@ -449,7 +473,10 @@ fn check_noise(
                 found: covariance.len(),
             })
         }
-        (Some(ExpertNoise::Gaussian { .. }), ActionSpace::Discrete { .. })
+        (
+            Some(ExpertNoise::Gaussian { .. }),
+            ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. },
+        )
         | (Some(ExpertNoise::RandomAction { .. }), ActionSpace::Continuous { .. }) => {
             return Err(LearnError::InvalidConfig(
                 "the expert noise does not match the action space".into(),

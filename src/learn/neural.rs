@@ -81,6 +81,12 @@ pub struct Page {
 pub enum PageTargets {
     Continuous(DMatrix<f32>),
     Classes(Vec<u32>),
+    /// Multi-discrete labels: `blocks[k]` classes in component k, one row of `blocks.len()`
+    /// labels per step, row-major.
+    MultiClasses {
+        blocks: Vec<usize>,
+        labels: Vec<u32>,
+    },
 }
 
 impl Page {
@@ -126,6 +132,22 @@ pub fn train_page(
                     net,
                     &x,
                     Targets::Classes {
+                        labels: &labels,
+                        class_weights,
+                    },
+                )?
+            }
+            PageTargets::MultiClasses { blocks, labels } => {
+                let k = blocks.len();
+                let labels: Vec<u32> = batch
+                    .iter()
+                    .flat_map(|&i| labels[i * k..(i + 1) * k].iter().copied())
+                    .collect();
+                trainer.train_batch(
+                    net,
+                    &x,
+                    Targets::MultiClasses {
+                        blocks,
                         labels: &labels,
                         class_weights,
                     },

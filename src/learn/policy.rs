@@ -75,6 +75,20 @@ fn check_action_space(space: &ActionSpace) -> Result<(), LearnError> {
                 Ok(())
             }
         }
+        ActionSpace::MultiDiscrete { nvec } => {
+            if nvec.is_empty() {
+                return Err(LearnError::InvalidConfig(
+                    "the multi-discrete action space has no components; a policy needs at least 1"
+                        .into(),
+                ));
+            }
+            match nvec.iter().position(|&n| n == 0) {
+                Some(k) => Err(LearnError::InvalidConfig(format!(
+                    "component {k} of the multi-discrete action space has 0 actions; each needs at least 1"
+                ))),
+                None => Ok(()),
+            }
+        }
     }
 }
 
@@ -146,15 +160,13 @@ impl LinearPolicy {
         super::scores::action_from_scores(&self.scores(obs), &self.action_space)
     }
 
-    /// Probabilities for discrete policies (softmax of the scores); None for continuous. (for uncertainty later)
+    /// Probabilities for categorical policies (the softmax of the scores, of each component's
+    /// block for a multi-discrete space); None for continuous.
     ///
     /// pₐ = exp(sₐ − max s) / Σ_b exp(s_b − max s), with s = W φ(obs). For a policy fit by
     /// [`fit_logistic`](super::fit_logistic) these are the model's p(a|x).
     pub fn probabilities(&self, obs: &[f32]) -> Option<DVector<f64>> {
-        match self.action_space {
-            ActionSpace::Continuous { .. } => None,
-            ActionSpace::Discrete { .. } => Some(super::scores::softmax(&self.scores(obs))),
-        }
+        super::scores::block_softmax(&self.scores(obs), &self.action_space)
     }
 }
 

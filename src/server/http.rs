@@ -195,7 +195,7 @@ async fn create_run(
 }
 
 /// `{"name": …, "kind": "expert" | "offline", "transitions": [{"episode", "t", "observation",
-/// "action": {"discrete": 2} | {"continuous": […]}, "simulator_state"}]}`.
+/// "action": {"discrete": 2} | {"continuous": […]} | {"multi_discrete": [1, 0]}, "simulator_state"}]}`.
 #[derive(Deserialize)]
 struct DatasetUpload {
     name: String,

@@ -53,6 +53,7 @@ pub fn encode_action(action: &Action) -> Vec<u8> {
     match action {
         Action::Continuous(values) => encode_f32s(values),
         Action::Discrete(index) => index.to_le_bytes().to_vec(),
+        Action::MultiDiscrete(indices) => indices.iter().flat_map(|i| i.to_le_bytes()).collect(),
     }
 }
 
@@ -66,6 +67,17 @@ pub fn decode_action(bytes: &[u8], space: &ActionSpace) -> Option<Action> {
         ActionSpace::Discrete { .. } => {
             let raw: [u8; 4] = bytes.try_into().ok()?;
             Some(Action::Discrete(u32::from_le_bytes(raw)))
+        }
+        ActionSpace::MultiDiscrete { nvec } => {
+            if bytes.len() != 4 * nvec.len() {
+                return None;
+            }
+            Some(Action::MultiDiscrete(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ))
         }
     }
 }
@@ -106,6 +118,11 @@ mod tests {
             decode_action(&encode_action(&action), &continuous),
             Some(action)
         );
+        let multi = ActionSpace::MultiDiscrete { nvec: vec![3, 2] };
+        let action = Action::MultiDiscrete(vec![2, 1]);
+        assert_eq!(encode_action(&action).len(), 8);
+        assert_eq!(decode_action(&encode_action(&action), &multi), Some(action));
+        assert_eq!(decode_action(&[0; 4], &multi), None, "one component short");
         let discrete = ActionSpace::Discrete { n: 3 };
         assert_eq!(
             decode_action(&encode_action(&Action::Discrete(2)), &discrete),

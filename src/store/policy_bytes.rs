@@ -24,6 +24,7 @@
 //! policy    = format: u8 (= 2) · maps: [i64] · space · structure · noise · parts: [part]
 //! space     = 0 · low: [f32] · high: [f32]                  continuous
 //!           | 1 · n: u32                                    discrete
+//!           | 2 · nvec: [u32]                               multi-discrete
 //! structure = 0 (single) | 1 (ensemble) | 2 · weights: [f64] (mixture)
 //!           | 3 · steps_per_part: u32 (per timestep)
 //! noise     = 0 (none) | 1 · covariance: [f64] (Gaussian) | 2 · probability: f64 (random action)
@@ -175,6 +176,13 @@ fn write_space(out: &mut Writer, space: &ActionSpace) {
             out.u8(1);
             out.u32(*n);
         }
+        ActionSpace::MultiDiscrete { nvec } => {
+            out.u8(2);
+            out.len(nvec.len());
+            for &n in nvec {
+                out.u32(n);
+            }
+        }
     }
 }
 
@@ -297,6 +305,13 @@ fn read_space(input: &mut Reader) -> Result<ActionSpace, String> {
             high: input.f32s()?,
         }),
         1 => Ok(ActionSpace::Discrete { n: input.u32()? }),
+        2 => {
+            let count = input.count(4)?;
+            let nvec = (0..count)
+                .map(|_| input.u32())
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(ActionSpace::MultiDiscrete { nvec })
+        }
         tag => Err(format!("unknown action space {tag}")),
     }
 }
@@ -594,6 +609,9 @@ mod tests {
 
     fn policies() -> Vec<Policy> {
         let discrete = ActionSpace::Discrete { n: 3 };
+        let multi = ActionSpace::MultiDiscrete {
+            nvec: vec![3, 2, 4],
+        };
         let identity = FeatureMap::new(&FeatureMapSpec::Identity, 4).expect("valid");
         let (a, b) = (rff(16, 4, 1), rff(8, 4, 2));
         let mut mlp = Mlp::new(4, &[5, 3], 2, 9).expect("valid");
@@ -644,6 +662,13 @@ mod tests {
             .expect("valid"),
             Policy::single(linear(&polynomial, &boxed(2), 0.3), boxed(2)),
             Policy::new(
+                Structure::Ensemble,
+                (0..2).map(|j| linear(&a1, &multi, j as f64)).collect(),
+                multi.clone(),
+                Some(ExpertNoise::RandomAction { probability: 0.1 }),
+            )
+            .expect("valid"),
+            Policy::new(
                 Structure::Single,
                 vec![linear(&identity, &boxed(2), 0.1)],
                 boxed(2),
@@ -692,9 +717,9 @@ mod tests {
         }
         // The ensemble names its one map once, the mixture its two distinct maps, and the
         // standardised mixture its one Ω once.
-        assert_eq!(shared_maps(&policies[3]).len(), 1);
-        assert_eq!(shared_maps(&policies[4]).len(), 2);
-        assert_eq!(shared_maps(&policies[2]).len(), 0);
+        assert_eq!(shared_maps(&policies[4]).len(), 1);
+        assert_eq!(shared_maps(&policies[5]).len(), 2);
+        assert_eq!(shared_maps(&policies[3]).len(), 0);
         assert_eq!(shared_maps(&policies[0]).len(), 1);
         assert_eq!(shared_maps(&policies[1]).len(), 0);
     }

@@ -18,10 +18,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::pages::{fold_pages, read_samples};
-use crate::domain::{Action, LearnerSpec, LogisticConfig, RunSpec};
+use crate::domain::{LearnerSpec, LogisticConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
-use crate::learn::linear::{continuous_target, fit_linear, Sample};
+use crate::learn::linear::{block_labels, continuous_target, fit_linear, Sample};
 use crate::learn::minibatch_logistic::{MinibatchConfig, MinibatchLogistic};
 use crate::learn::model::{Part, Policy, Structure};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
@@ -170,15 +170,26 @@ impl LinearFit<'_> {
             .await
     }
 
-    /// Large data: minibatch Adam over pages, [`STREAM_EPOCHS`] passes.
+    /// Large data: minibatch Adam over pages, [`STREAM_EPOCHS`] passes; one softmax per block
+    /// of the space (a multi-discrete space's components), each member's blocks stacked.
     async fn streamed_logistic(
         &self,
         config: &LogisticConfig,
         n: u64,
     ) -> anyhow::Result<Vec<Part>> {
         let spec = &self.run.spec;
+        let blocks = spec
+            .action_space
+            .blocks()
+            .context("logistic regression needs a categorical action space")?;
         let class_weights = if config.class_weighted {
-            Some(inverse_frequency_weights(&self.class_counts().await?))
+            Some(
+                self.class_counts()
+                    .await?
+                    .iter()
+                    .map(|counts| inverse_frequency_weights(counts))
+                    .collect(),
+            )
         } else {
             None
         };
@@ -188,13 +199,23 @@ impl LinearFit<'_> {
             batch_size: STREAM_BATCH,
             planned_steps: u64::from(STREAM_EPOCHS) * n.div_ceil(STREAM_BATCH as u64),
         };
-        let shape = (spec.action_space.outputs(), self.feature_map.dim());
+        let d = self.feature_map.dim();
         let members = self
             .warm_starts()
             .into_iter()
             .map(|warm| {
-                let start = warm.unwrap_or_else(|| DMatrix::zeros(shape.0, shape.1));
-                MinibatchLogistic::new(start, minibatch)
+                let mut row = 0;
+                blocks
+                    .iter()
+                    .map(|&classes| {
+                        let start = warm.as_ref().map_or_else(
+                            || DMatrix::zeros(classes, d),
+                            |w| w.rows(row, classes).into_owned(),
+                        );
+                        row += classes;
+                        MinibatchLogistic::new(start, minibatch)
+                    })
+                    .collect::<Result<Vec<_>, _>>()
             })
             .collect::<Result<Vec<_>, _>>()?;
         let mut pass = StreamPass {
@@ -217,16 +238,29 @@ impl LinearFit<'_> {
             )
             .await?;
         }
+        let outputs = spec.action_space.outputs();
         pass.members
             .into_iter()
-            .map(|m| self.part(m.weights()))
+            .map(|member| {
+                let mut stacked = DMatrix::zeros(outputs, d);
+                let mut row = 0;
+                for fit in member {
+                    let w = fit.weights();
+                    stacked.rows_mut(row, w.nrows()).copy_from(&w);
+                    row += w.nrows();
+                }
+                self.part(stacked)
+            })
             .collect()
     }
 
-    /// Samples per class in the fit's data, for inverse-frequency weights.
-    async fn class_counts(&self) -> anyhow::Result<Vec<u64>> {
+    /// Samples per class of each block in the fit's data, for inverse-frequency weights.
+    async fn class_counts(&self) -> anyhow::Result<Vec<Vec<u64>>> {
         let space = self.run.spec.action_space.clone();
-        let counts = vec![0u64; space.outputs()];
+        let blocks = space
+            .blocks()
+            .context("class weights need a categorical action space")?;
+        let counts: Vec<Vec<u64>> = blocks.iter().map(|&n| vec![0u64; n]).collect();
         fold_pages(
             self.service,
             self.run,
@@ -236,12 +270,12 @@ impl LinearFit<'_> {
                 for row in rows {
                     let label = crate::store::codec::decode_action(&row.expert_label, &space)
                         .with_context(|| format!("step {} has a malformed label", row.id))?;
-                    let Action::Discrete(label) = label else {
-                        anyhow::bail!("step {} has a continuous label in a discrete run", row.id);
-                    };
-                    *counts.get_mut(label as usize).with_context(|| {
-                        format!("step {} has label {label} out of range", row.id)
-                    })? += 1;
+                    for (block, label) in block_labels(&label, &space, row.id)?
+                        .into_iter()
+                        .enumerate()
+                    {
+                        counts[block][label as usize] += 1;
+                    }
                 }
                 Ok(())
             },
@@ -250,17 +284,17 @@ impl LinearFit<'_> {
     }
 }
 
-/// The state of a streamed logistic fit between pages.
+/// The state of a streamed logistic fit between pages: each member's fit of each block.
 struct StreamPass {
-    members: Vec<MinibatchLogistic>,
-    class_weights: Option<Vec<f32>>,
+    members: Vec<Vec<MinibatchLogistic>>,
+    class_weights: Option<Vec<Vec<f32>>>,
     epoch: u32,
     page: u64,
 }
 
 impl StreamPass {
     /// One page: its features computed once (on all cores), then every member's Adam steps
-    /// on its bootstrap copies of the rows.
+    /// on its bootstrap copies of the rows, block by block.
     fn train_page(
         &mut self,
         rows: &[LabeledRow],
@@ -274,36 +308,36 @@ impl StreamPass {
             .collect::<anyhow::Result<Vec<Sample>>>()?;
         let labels = samples
             .iter()
-            .map(|s| match s.label {
-                Action::Discrete(label) => Ok(label),
-                Action::Continuous(_) => {
-                    anyhow::bail!("step {} has a continuous label in a discrete run", s.id)
-                }
-            })
-            .collect::<anyhow::Result<Vec<u32>>>()?;
+            .map(|s| block_labels(&s.label, &spec.action_space, s.id))
+            .collect::<anyhow::Result<Vec<Vec<u32>>>>()?;
         let phis = page_features(map, &samples);
         let keys: Vec<u64> = samples.iter().map(|s| step_key(&s.observation)).collect();
         let k = self.members.len();
-        for (member, fit) in self.members.iter_mut().enumerate() {
-            let weights: Vec<f64> = keys
-                .iter()
-                .zip(&labels)
-                .map(|(&key, &label)| {
-                    let class = self
-                        .class_weights
-                        .as_ref()
-                        .map_or(1.0, |c| f64::from(c[label as usize]));
-                    bootstrap_weight(spec.seed, member, k, key) * class
-                })
-                .collect();
-            let mut rng = ChaCha8Rng::seed_from_u64(
-                spec.seed
-                    ^ (u64::from(iteration) << 40)
-                    ^ (u64::from(self.epoch) << 32)
-                    ^ (self.page << 8)
-                    ^ member as u64,
-            );
-            fit.train_page(&phis, &labels, &weights, &mut rng)?;
+        for (member, fits) in self.members.iter_mut().enumerate() {
+            for (block, fit) in fits.iter_mut().enumerate() {
+                let block_labels: Vec<u32> = labels.iter().map(|l| l[block]).collect();
+                let weights: Vec<f64> = keys
+                    .iter()
+                    .zip(&block_labels)
+                    .map(|(&key, &label)| {
+                        let class = self
+                            .class_weights
+                            .as_ref()
+                            .map_or(1.0, |c| f64::from(c[block][label as usize]));
+                        bootstrap_weight(spec.seed, member, k, key) * class
+                    })
+                    .collect();
+                // Block 0 draws as a discrete run always did.
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    spec.seed
+                        ^ (u64::from(iteration) << 40)
+                        ^ (u64::from(self.epoch) << 32)
+                        ^ (self.page << 8)
+                        ^ member as u64
+                        ^ ((block as u64) << 56),
+                );
+                fit.train_page(&phis, &block_labels, &weights, &mut rng)?;
+            }
         }
         self.page += 1;
         Ok(())

@@ -6,7 +6,6 @@
 
 use std::sync::Arc;
 
-use anyhow::Context;
 use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -26,7 +25,8 @@ use crate::store::{LabeledRow, Scope};
 /// What one streaming pass over the fit's data measured.
 struct DataStats {
     inputs: InputStats,
-    /// Samples per class (discrete actions).
+    /// Samples per class (discrete actions; per output, block after block, for multi-discrete
+    /// ones).
     counts: Vec<u64>,
     n: u64,
 }
@@ -57,9 +57,20 @@ pub(super) async fn fit_neural(
     };
     let stats = fit.data_stats().await?;
     let mut members = fit.starting_members(&stats)?;
-    let class_weights = (config.class_weighted
-        && matches!(run.spec.action_space, ActionSpace::Discrete { .. }))
-    .then(|| inverse_frequency_weights(&stats.counts));
+    // Inverse-frequency weights within each block of classes (a multi-discrete space's
+    // components), side by side.
+    let class_weights = match run.spec.action_space.blocks() {
+        Some(blocks) if config.class_weighted => {
+            let mut weights = Vec::with_capacity(stats.counts.len());
+            let mut start = 0;
+            for n in blocks {
+                weights.extend(inverse_frequency_weights(&stats.counts[start..start + n]));
+                start += n;
+            }
+            Some(weights)
+        }
+        _ => None,
+    };
     if stats.n > 0 {
         for epoch in 0..config.epochs {
             members = fit.train_epoch(epoch, members, &class_weights).await?;
@@ -97,10 +108,19 @@ impl NeuralFit<'_> {
             for row in &page {
                 let sample = row.decode(dim, &spec.action_space)?;
                 stats.inputs.add(&sample.observation)?;
-                if let Action::Discrete(label) = sample.label {
-                    *stats.counts.get_mut(label as usize).with_context(|| {
-                        format!("step {} has label {label} out of range", row.id)
-                    })? += 1;
+                if let (Some(labels), Some(blocks)) = (
+                    ActionSpace::block_indices(&sample.label),
+                    spec.action_space.blocks(),
+                ) {
+                    // Counted per output: block k's classes follow block k − 1's.
+                    let mut start = 0;
+                    for (label, n) in labels.into_iter().zip(blocks) {
+                        if label as usize >= n {
+                            anyhow::bail!("step {} has label {label} out of range", row.id);
+                        }
+                        stats.counts[start + label as usize] += 1;
+                        start += n;
+                    }
                 }
                 stats.n += 1;
             }
@@ -219,7 +239,7 @@ fn decode_page(rows: &[LabeledRow], spec: &RunSpec) -> anyhow::Result<(Page, Vec
     let mut classes = Vec::new();
     let continuous_rows = match space {
         ActionSpace::Continuous { .. } => rows.len(),
-        ActionSpace::Discrete { .. } => 0,
+        ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => 0,
     };
     let mut continuous = DMatrix::<f32>::zeros(continuous_rows, space.outputs());
     let mut keys = Vec::with_capacity(rows.len());
@@ -236,11 +256,16 @@ fn decode_page(rows: &[LabeledRow], spec: &RunSpec) -> anyhow::Result<(Page, Vec
                 }
             }
             Action::Discrete(label) => classes.push(label),
+            Action::MultiDiscrete(labels) => classes.extend(labels),
         }
     }
     let targets = match space {
         ActionSpace::Continuous { .. } => PageTargets::Continuous(continuous),
         ActionSpace::Discrete { .. } => PageTargets::Classes(classes),
+        ActionSpace::MultiDiscrete { nvec } => PageTargets::MultiClasses {
+            blocks: nvec.iter().map(|&n| n as usize).collect(),
+            labels: classes,
+        },
     };
     Ok((Page { x, targets }, keys))
 }

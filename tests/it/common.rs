@@ -162,7 +162,7 @@ pub fn discrete_spec(observation_dim: u32, n: u32) -> pb::RunSpec {
 pub fn continuous(values: &[f32]) -> pb::Action {
     pb::Action {
         values: values.to_vec(),
-        index: 0,
+        ..Default::default()
     }
 }
 

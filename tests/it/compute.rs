@@ -53,6 +53,7 @@ fn heavy_batches(session_id: &str) -> Vec<pb::StepBatch> {
             let label = pb::Action {
                 values: Vec::new(),
                 index: u32::from(observation[0] > 0.0) + u32::from(observation[1] > 0.5),
+                ..Default::default()
             };
             let mut s = step(0, k, observation, 1);
             s.executed_action = Some(label.clone());

@@ -138,7 +138,11 @@ pub(crate) fn wire_action(space: &ActionSpace, wrong: bool) -> BoxedStrategy<pb:
             );
             // A continuous action's index is not read: any value goes.
             (values, any::<u32>())
-                .prop_map(|(values, index)| pb::Action { values, index })
+                .prop_map(|(values, index)| pb::Action {
+                    values,
+                    index,
+                    ..Default::default()
+                })
                 .boxed()
         }
         ActionSpace::Discrete { n } => {
@@ -153,7 +157,25 @@ pub(crate) fn wire_action(space: &ActionSpace, wrong: bool) -> BoxedStrategy<pb:
                 vec(wire_f32(-1.0, 1.0), 1..3).boxed(),
             );
             (values, index)
-                .prop_map(|(values, index)| pb::Action { values, index })
+                .prop_map(|(values, index)| pb::Action {
+                    values,
+                    index,
+                    ..Default::default()
+                })
+                .boxed()
+        }
+        ActionSpace::MultiDiscrete { nvec } => {
+            let good: Vec<BoxedStrategy<u32>> = nvec.iter().map(|&n| (0..n).boxed()).collect();
+            let indices = mostly(
+                wrong,
+                good.boxed(),
+                vec(any::<u32>(), 0..=nvec.len() + 1).boxed(),
+            );
+            indices
+                .prop_map(|indices| pb::Action {
+                    indices,
+                    ..Default::default()
+                })
                 .boxed()
         }
     }
@@ -327,6 +349,11 @@ pub(crate) fn action_ok(action: &pb::Action, space: &ActionSpace) -> bool {
                     .all(|(v, (l, h))| v.is_finite() && l <= v && v <= h)
         }
         ActionSpace::Discrete { n } => action.values.is_empty() && action.index < *n,
+        ActionSpace::MultiDiscrete { nvec } => {
+            action.values.is_empty()
+                && action.indices.len() == nvec.len()
+                && action.indices.iter().zip(nvec).all(|(i, n)| i < n)
+        }
     }
 }
 

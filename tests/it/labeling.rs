@@ -677,6 +677,7 @@ async fn most_uncertain_first_offers_the_states_nearest_the_learners_decision_bo
     let discrete = |index| pb::Action {
         values: vec![],
         index,
+        ..Default::default()
     };
     let step_at = |t: u32, x: f32, version: u32| pb::Step {
         episode: 1,

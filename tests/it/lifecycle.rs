@@ -359,6 +359,7 @@ async fn the_http_api_creates_lists_and_reports_runs() {
         let action = pb::Action {
             values: vec![],
             index: 1,
+            ..Default::default()
         };
         s.executed_action = Some(action.clone());
         s.learner_action = Some(action.clone());

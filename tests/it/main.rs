@@ -20,6 +20,7 @@ mod http_limits;
 mod labeling;
 mod lifecycle;
 mod metrics_api;
+mod multi_discrete;
 mod panics;
 #[cfg(unix)]
 mod process;

@@ -329,6 +329,7 @@ async fn discrete_indices_unknown_runs_and_unknown_sessions_are_refused() {
     let discrete = |index| pb::Action {
         values: vec![],
         index,
+        ..Default::default()
     };
     let mut bad_index = steps(1, 0, 2, DIM, 1);
     for s in &mut bad_index {

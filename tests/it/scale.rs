@@ -53,6 +53,7 @@ async fn a_logistic_fit_too_large_to_hold_streams_its_data_and_learns_the_expert
                     let label = pb::Action {
                         values: Vec::new(),
                         index: expert(&obs),
+                        ..Default::default()
                     };
                     let mut s = step(u64::from(b), i, obs, 1);
                     s.executed_action = Some(label.clone());

@@ -186,6 +186,7 @@ async fn logistic_regression_over_the_identity_standardises_when_asked() {
             let label = pb::Action {
                 values: Vec::new(),
                 index: u32::from(s.observation[0] > 500.0),
+                ..Default::default()
             };
             s.expert_label = Some(label.clone());
             s.executed_action = Some(label.clone());

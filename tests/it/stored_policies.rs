@@ -54,6 +54,7 @@ fn discrete_steps(episode: u64, t0: u32, n: u32, dim: u32, version: u32) -> Vec<
             let action = pb::Action {
                 values: Vec::new(),
                 index: label,
+                ..Default::default()
             };
             pb::Step {
                 episode,

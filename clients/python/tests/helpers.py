@@ -77,6 +77,40 @@ def bright_side_expert(observation: np.ndarray) -> int:
     return int(image[:, side // 2 + 1 :].mean() > image[:, : side // 2].mean())
 
 
+class TwoKnobs(gym.Env[np.ndarray, np.ndarray]):
+    """A point drawn in [-1, 1]^2 each step and a ``MultiDiscrete([3, 2])`` action: knob 0 by
+    which third the first value lies in, knob 1 by the sign of the second; reward 1 per knob
+    set as the expert sets it. For multi-discrete action spaces."""
+
+    nvec = (3, 2)
+    metadata: dict[str, Any] = {}  # noqa: RUF012 (gym.Env declares it an instance attribute)
+
+    def __init__(self, horizon: int = 50) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.MultiDiscrete(list(self.nvec))
+        self.horizon = horizon
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self.t = 0
+        self.obs = self.np_random.uniform(-1.0, 1.0, 2).astype(np.float32)
+        return self.obs, {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self.t += 1
+        reward = float(np.sum(np.asarray(action) == two_knobs_expert(self.obs)))
+        self.obs = self.np_random.uniform(-1.0, 1.0, 2).astype(np.float32)
+        return self.obs, reward, False, self.t >= self.horizon, {}
+
+
+def two_knobs_expert(observation: np.ndarray) -> np.ndarray:
+    x, y = (float(v) for v in observation)
+    first = 0 if x < -1 / 3 else (1 if x < 1 / 3 else 2)
+    return np.array([first, int(y > 0.0)], dtype=np.int64)
+
+
 class Reach(gym.Env[np.ndarray, np.ndarray]):
     """The server's built-in ``reach`` as a gymnasium environment: a point in [-1, 1]^2 starts
     near (-0.6, -0.6), each action in [-1, 1]^2 moves it by 0.1 * action, each step pays minus

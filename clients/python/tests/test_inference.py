@@ -10,13 +10,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from apprentice_client import Client, LocalPolicy, LocalServer
+from apprentice_client import Client, LocalPolicy, LocalServer, Worker
 from apprentice_client.policy import LinearPart
 from conftest import ADMIN_TOKEN, cartpole_expert, pendulum_expert
-from helpers import BrightSide, bright_side_expert, http_policy, run_to_completion
+from helpers import BrightSide, TwoKnobs, bright_side_expert, http_policy, run_to_completion, two_knobs_expert
 
 CARTPOLE = {"observation_dim": 4, "action_space": {"discrete": {"n": 2}}}
 PENDULUM = {"observation_dim": 3, "action_space": {"continuous": {"low": [-2.0], "high": [2.0]}}}
+TWO_KNOBS = {"observation_dim": 2, "action_space": {"multi_discrete": {"nvec": [3, 2]}}}
 RFF = {"kind": "random_fourier", "features": 32, "bandwidth": 1.5, "seed": 7}
 SMALL_MLP = {"kind": "mlp", "hidden": [16, 16], "epochs": 5}
 
@@ -109,6 +110,21 @@ CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
         "per_timestep",
         "linear",
     ),
+    # Multi-discrete actions (gymnasium's MultiDiscrete): one softmax per component.
+    "multi-discrete-linear": ("two-knobs", {"learner": {"kind": "logistic"}}, "single", "linear"),
+    "multi-discrete-linear-rff-ensemble": (
+        "two-knobs",
+        {"learner": {"kind": "logistic"}, "feature_map": RFF, "ensemble": 3},
+        "ensemble",
+        "linear",
+    ),
+    "multi-discrete-mixture": (
+        "two-knobs",
+        {"algorithm": "smile", "learner": {"kind": "logistic"}, "iterations": 3},
+        "mixture",
+        "linear",
+    ),
+    "multi-discrete-mlp": ("two-knobs", {"learner": SMALL_MLP}, "single", "mlp"),
     "discrete-cnn": (
         "bright-side",
         {"learner": {"kind": "cnn", "epochs": 3, "image_height": 11, "image_width": 11}},
@@ -141,6 +157,8 @@ def environment(name: str) -> tuple[gym.Env[Any, Any], Callable[[np.ndarray], An
         return gym.make("CartPole-v1"), cartpole_expert, CARTPOLE
     if name == "badly-scaled-cartpole":
         return badly_scaled_cartpole(), badly_scaled_cartpole_expert, CARTPOLE
+    if name == "two-knobs":
+        return TwoKnobs(), two_knobs_expert, TWO_KNOBS
     if name == "pendulum":
         return gym.make("Pendulum-v1"), pendulum_expert, PENDULUM
     env = BrightSide()
@@ -155,6 +173,8 @@ def probe_states(name: str, rng: np.random.Generator, n: int = 200) -> np.ndarra
     """States spread over (and beyond) what the rollouts visit."""
     if name == "cartpole":
         return (rng.standard_normal((n, 4)) * [1.0, 1.5, 0.2, 1.5]).astype(np.float32)
+    if name == "two-knobs":
+        return rng.uniform(-1.2, 1.2, (n, 2)).astype(np.float32)
     if name == "badly-scaled-cartpole":
         raw = rng.standard_normal((n, 4)) * [1.0, 1.5, 0.2, 1.5]
         return (raw * BAD_SCALE + BAD_OFFSET).astype(np.float32)
@@ -259,3 +279,35 @@ def test_random_fourier_dot_products_are_summed_as_the_server_documents(inputs: 
                 rest += float(omega[k, j]) * float(x[b, j])
             expected += rest
             assert _lane_dots(omega, x)[b, k] == expected
+
+
+def test_a_multi_discrete_learner_follows_the_expert_and_the_worker_names_a_bad_component(
+    admin: Client, worker_client: Client
+) -> None:
+    spec = {
+        "name": "two-knobs",
+        "algorithm": "dagger",
+        "quota": {"episodes": 4},
+        "iterations": 2,
+        "seed": 5,
+        "learner": {"kind": "logistic"},
+        **TWO_KNOBS,
+    }
+    run, _ = run_to_completion(admin, worker_client, spec, TwoKnobs(), two_knobs_expert)
+    policy = worker_client.get_policy(run.id)
+    assert policy.action_space.nvec == (3, 2)
+    states = probe_states("two-knobs", np.random.default_rng(2))
+    expert = np.stack([two_knobs_expert(s) for s in states])
+    actions = policy.act_batch(states)
+    assert actions.shape == (len(states), 2) and actions.dtype == np.int64
+    assert np.mean(np.all(actions == expert, axis=1)) > 0.9
+    action = policy.act(states[0])
+    assert isinstance(action, np.ndarray) and action.tolist() == actions[0].tolist()
+    p = policy.probabilities(states[:3])
+    assert np.allclose(p[:, :3].sum(axis=1), 1.0) and np.allclose(p[:, 3:].sum(axis=1), 1.0)
+
+    # An expert that sets knob 1 to 2 (of 2) is stopped before anything is sent.
+    second = admin.create_run({**spec, "name": "two-knobs-bad"})
+    with pytest.raises(ValueError, match="component 1"):
+        Worker(worker_client, second.id, TwoKnobs(), lambda obs: np.array([0, 2])).run(max_episodes=1)
+    assert admin.get_run(second.id).steps == 0

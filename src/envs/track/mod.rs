@@ -244,7 +244,7 @@ impl Env for TrackEnv {
                 f64::from(v.first().copied().unwrap_or(0.0)).clamp(-1.0, 1.0),
                 f64::from(v.get(1).copied().unwrap_or(0.0)).clamp(0.0, 1.0),
             ),
-            Action::Discrete(_) => (0.0, 0.0),
+            Action::Discrete(_) | Action::MultiDiscrete(_) => (0.0, 0.0),
         };
         let c = &self.config;
         let command = c.min_speed + throttle * (c.max_speed - c.min_speed);

@@ -42,7 +42,13 @@ pub fn action_space_from_proto(space: Option<pb::ActionSpace>) -> Result<ActionS
             high: c.high,
         }),
         Some(pb::action_space::Kind::Discrete(d)) => Ok(ActionSpace::Discrete { n: d.n }),
-        None => Err(FieldError::new("", "set continuous or discrete")),
+        Some(pb::action_space::Kind::MultiDiscrete(m)) => {
+            Ok(ActionSpace::MultiDiscrete { nvec: m.nvec })
+        }
+        None => Err(FieldError::new(
+            "",
+            "set continuous, discrete or multi_discrete",
+        )),
     }
 }
 
@@ -57,14 +63,27 @@ pub fn action_space_to_proto(space: &ActionSpace) -> pb::ActionSpace {
         ActionSpace::Discrete { n } => {
             pb::action_space::Kind::Discrete(pb::DiscreteSpace { n: *n })
         }
+        ActionSpace::MultiDiscrete { nvec } => {
+            pb::action_space::Kind::MultiDiscrete(pb::MultiDiscreteSpace { nvec: nvec.clone() })
+        }
     };
     pb::ActionSpace { kind: Some(kind) }
 }
 
-/// An action read the way the run's space says: `values` for continuous, `index` for discrete.
+/// An action read the way the run's space says: `values` for continuous, `index` for discrete,
+/// `indices` for multi-discrete.
 pub fn action_from_proto(action: &pb::Action, space: &ActionSpace) -> Result<Action, FieldError> {
     match space {
         ActionSpace::Continuous { .. } => Ok(Action::Continuous(action.values.clone())),
+        ActionSpace::MultiDiscrete { .. } => {
+            if !action.values.is_empty() {
+                return Err(FieldError::new(
+                    "values",
+                    "must be empty for a multi-discrete action space; put the action in indices",
+                ));
+            }
+            Ok(Action::MultiDiscrete(action.indices.clone()))
+        }
         ActionSpace::Discrete { .. } => {
             if !action.values.is_empty() {
                 return Err(FieldError::new(
@@ -81,11 +100,15 @@ pub fn action_to_proto(action: &Action) -> pb::Action {
     match action {
         Action::Continuous(values) => pb::Action {
             values: values.clone(),
-            index: 0,
+            ..Default::default()
         },
         Action::Discrete(index) => pb::Action {
-            values: Vec::new(),
             index: *index,
+            ..Default::default()
+        },
+        Action::MultiDiscrete(indices) => pb::Action {
+            indices: indices.clone(),
+            ..Default::default()
         },
     }
 }

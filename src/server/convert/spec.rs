@@ -187,7 +187,9 @@ fn learner_from_proto(
         Some(pb::learner::Kind::Cnn(n)) => LearnerSpec::Cnn(neural_from_proto(n)),
         None => match action_space {
             ActionSpace::Continuous { .. } => LearnerSpec::default(),
-            ActionSpace::Discrete { .. } => LearnerSpec::Logistic(LogisticConfig::default()),
+            ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => {
+                LearnerSpec::Logistic(LogisticConfig::default())
+            }
         },
     }
 }

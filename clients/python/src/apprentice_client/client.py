@@ -93,7 +93,8 @@ class PolicyUpdate:
 
 def to_action(action: ActionLike) -> pb.Action:
     """An ``Action`` message: an integer (Python or numpy) is a discrete index; a float, a
-    sequence or an array holds the values of a continuous action."""
+    sequence or an array holds the values of a continuous action. A multi-discrete action is
+    passed as ``Action(indices=[...])``."""
     if isinstance(action, pb.Action):
         return action
     arr = np.asarray(action)
@@ -262,15 +263,18 @@ class Client:
         """The server's actions for a batch of states (``Policies.Act``).
 
         ``observations`` is one state or a (batch, observation_dim) array. Returns (batch,)
-        int64 action indices for a discrete run, (batch, k) float32 values for a continuous
-        one. ``t`` is the step within the episode (Forward Training), ``draw`` a uniform number
-        in [0, 1) that picks a mixture's part (SMILe).
+        int64 action indices for a discrete run, (batch, components) int64 indices for a
+        multi-discrete one, (batch, k) float32 values for a continuous one. ``t`` is the step
+        within the episode (Forward Training), ``draw`` a uniform number in [0, 1) that picks a
+        mixture's part (SMILe).
         """
         request = policies_pb2.ActRequest(
             run_id=run_id, version=version, observations=_observations_flat(observations), t=t, draw=draw
         )
         response = self._call("Policies.Act", self.policies.Act, request)
         actions = list(response.actions)
+        if actions and actions[0].indices:
+            return np.asarray([list(a.indices) for a in actions], dtype=np.int64)
         if actions and not actions[0].values:
             return np.asarray([a.index for a in actions], dtype=np.int64)
         if not actions:

@@ -15,7 +15,9 @@ of ``GET /v1/runs/{id}/policy`` (:meth:`LocalPolicy.from_json`). It computes wha
   the argmax of their mean softmax probabilities), mixture (SMILe: part j acts when the draw
   falls in its share of [0, 1)), per-timestep (Forward Training: part ``t // steps_per_part``);
 - actions: continuous scores are rounded to float32 and clipped to ``[low, high]`` (a NaN score
-  becomes ``low``); a discrete action is the index of the largest score, the lowest on ties.
+  becomes ``low``); a discrete action is the index of the largest score, the lowest on ties; a
+  multi-discrete action takes that index within each component's block of ``nvec[k]`` scores
+  (and its probabilities are each block's softmax).
 
 Sums run in the order the server runs them (a dense layer adds ``W[:, 0] x[0]``, then
 ``W[:, 1] x[1]``, ... to the bias), and ``cos`` and ``exp`` are the C library's, so linear and
@@ -43,6 +45,7 @@ __all__ = [
     "CnnPart",
     "LocalPolicy",
     "action_from_scores",
+    "block_softmax",
     "softmax",
 ]
 
@@ -135,21 +138,40 @@ def _libm_cos(values: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ActionSpace:
-    """A run's actions: ``n`` discrete ones, or a box ``[low, high]`` per dimension."""
+    """A run's actions: ``n`` discrete ones, a box ``[low, high]`` per dimension, or gymnasium's
+    ``MultiDiscrete``: one index per component, component k in ``0 .. nvec[k] - 1``."""
 
     discrete_n: int | None = None
     low: np.ndarray | None = None
     high: np.ndarray | None = None
+    nvec: tuple[int, ...] | None = None
 
     @property
     def is_discrete(self) -> bool:
         return self.discrete_n is not None
 
     @property
-    def outputs(self) -> int:
-        """Scores per state: n for discrete spaces, the dimension for continuous ones."""
+    def is_multi_discrete(self) -> bool:
+        return self.nvec is not None
+
+    @property
+    def is_categorical(self) -> bool:
+        """Discrete or multi-discrete: actions chosen among classes, by softmax."""
+        return self.is_discrete or self.is_multi_discrete
+
+    @property
+    def blocks(self) -> tuple[int, ...]:
+        """The softmax blocks of the scores: ``(n,)``, or ``nvec``; empty for a box."""
         if self.discrete_n is not None:
-            return int(self.discrete_n)
+            return (int(self.discrete_n),)
+        return self.nvec or ()
+
+    @property
+    def outputs(self) -> int:
+        """Scores per state: n for discrete spaces, sum(nvec) for multi-discrete ones (one block
+        per component, in order), the dimension for continuous ones."""
+        if self.is_categorical:
+            return sum(self.blocks)
         return len(self.bounds[0])
 
     @property
@@ -168,13 +190,19 @@ class ActionSpace:
         return cls(low=np.asarray(low, dtype=np.float32), high=np.asarray(high, dtype=np.float32))
 
     @classmethod
+    def multi_discrete(cls, nvec: Sequence[int] | np.ndarray) -> ActionSpace:
+        return cls(nvec=tuple(int(n) for n in np.asarray(nvec).ravel()))
+
+    @classmethod
     def from_proto(cls, space: pb.ActionSpace) -> ActionSpace:
         kind = space.WhichOneof("kind")
         if kind == "discrete":
             return cls.discrete(space.discrete.n)
         if kind == "continuous":
             return cls.continuous(space.continuous.low, space.continuous.high)
-        raise ValueError("action_space: set continuous or discrete")
+        if kind == "multi_discrete":
+            return cls.multi_discrete(space.multi_discrete.nvec)
+        raise ValueError("action_space: set continuous, discrete or multi_discrete")
 
     @classmethod
     def from_json(cls, space: Mapping[str, Any]) -> ActionSpace:
@@ -182,11 +210,15 @@ class ActionSpace:
             return cls.discrete(space["discrete"]["n"])
         if "continuous" in space:
             return cls.continuous(space["continuous"]["low"], space["continuous"]["high"])
-        raise ValueError("action_space: set continuous or discrete")
+        if "multi_discrete" in space:
+            return cls.multi_discrete(space["multi_discrete"]["nvec"])
+        raise ValueError("action_space: set continuous, discrete or multi_discrete")
 
     def to_proto(self) -> pb.ActionSpace:
         if self.is_discrete:
             return pb.ActionSpace(discrete=pb.DiscreteSpace(n=self.outputs))
+        if self.nvec is not None:
+            return pb.ActionSpace(multi_discrete=pb.MultiDiscreteSpace(nvec=list(self.nvec)))
         low, high = self.bounds
         return pb.ActionSpace(continuous=pb.ContinuousSpace(low=low.tolist(), high=high.tolist()))
 
@@ -456,13 +488,20 @@ def softmax(scores: np.ndarray) -> np.ndarray:
     return p / total
 
 
-def action_from_scores(scores: np.ndarray, space: ActionSpace) -> np.ndarray:
-    """Continuous: float32(score) clipped to [low, high] (NaN becomes low), (batch, k) float32.
-    Discrete: the index of the largest score, the lowest on ties, (batch,) int64."""
-    if not space.is_discrete:
-        low, high = space.bounds
-        clipped: np.ndarray = np.fmin(np.fmax(scores.astype(np.float32), low), high)
-        return clipped
+def block_softmax(scores: np.ndarray, space: ActionSpace) -> np.ndarray:
+    """The softmax of each block of a categorical space's scores (one block for a discrete
+    space, one per component for a multi-discrete one), side by side, (batch, outputs)."""
+    out = np.empty_like(scores, dtype=np.float64)
+    start = 0
+    for n in space.blocks:
+        out[:, start : start + n] = softmax(scores[:, start : start + n])
+        start += n
+    return out
+
+
+def _argmax(scores: np.ndarray) -> np.ndarray:
+    """The index of the largest score per row, the lowest on ties; a NaN best is replaced by
+    every next index (as the server does)."""
     best = np.zeros(scores.shape[0], dtype=np.int64)
     best_score = scores[:, 0].copy()
     for k in range(1, scores.shape[1]):
@@ -471,6 +510,24 @@ def action_from_scores(scores: np.ndarray, space: ActionSpace) -> np.ndarray:
         best = np.where(take, k, best)
         best_score = np.where(take, s, best_score)
     return best
+
+
+def action_from_scores(scores: np.ndarray, space: ActionSpace) -> np.ndarray:
+    """Continuous: float32(score) clipped to [low, high] (NaN becomes low), (batch, k) float32.
+    Discrete: the index of the largest score, the lowest on ties, (batch,) int64.
+    Multi-discrete: the same within each component's block, (batch, components) int64."""
+    if space.nvec is not None:
+        columns = []
+        start = 0
+        for n in space.nvec:
+            columns.append(_argmax(scores[:, start : start + n]))
+            start += n
+        return np.stack(columns, axis=1)
+    if not space.is_discrete:
+        low, high = space.bounds
+        clipped: np.ndarray = np.fmin(np.fmax(scores.astype(np.float32), low), high)
+        return clipped
+    return _argmax(scores)
 
 
 def _mlp_from_proto(p: pb.MlpPart) -> MlpPart:
@@ -716,13 +773,13 @@ class LocalPolicy:
 
     def member_actions(self, observations: ArrayLike) -> np.ndarray:
         """Each part's action as numbers, (parts, batch, outputs): clipped continuous actions
-        (float64), or discrete softmax probabilities."""
+        (float64), or softmax probabilities (of each component, for multi-discrete spaces)."""
         x = self._observations(observations)
         members = []
         for part in self.parts:
             s = part.scores(x)
-            if self.action_space.is_discrete:
-                members.append(softmax(s))
+            if self.action_space.is_categorical:
+                members.append(block_softmax(s, self.action_space))
             else:
                 low, high = self.action_space.bounds
                 lo, hi = low.astype(np.float64), high.astype(np.float64)
@@ -731,9 +788,10 @@ class LocalPolicy:
 
     def probabilities(self, observations: ArrayLike, t: int = 0, draw: float = 0.0) -> np.ndarray:
         """Discrete policies: p(a | x), (batch, n), averaged over an ensemble's members or a
-        mixture's parts (by weight); the acting part's for the others."""
-        if not self.action_space.is_discrete:
-            raise ValueError("probabilities are for discrete action spaces")
+        mixture's parts (by weight); the acting part's for the others. Multi-discrete policies:
+        each component's probabilities side by side, (batch, sum(nvec))."""
+        if not self.action_space.is_categorical:
+            raise ValueError("probabilities are for discrete and multi-discrete action spaces")
         x = self._observations(observations)
         if self.structure == "ensemble":
             w = 1.0 / len(self.parts)
@@ -746,25 +804,26 @@ class LocalPolicy:
             weighted = [(1.0, acting)]
         total = np.zeros((x.shape[0], self.action_space.outputs))
         for w, part in weighted:
-            total = total + softmax(part.scores(x)) * w
+            total = total + block_softmax(part.scores(x), self.action_space) * w
         return total
 
     def act_batch(self, observations: ArrayLike, t: int = 0, draw: float = 0.0) -> np.ndarray:
         """Actions for a (batch, n) array of observations at step ``t`` under ``draw`` in
-        [0, 1): (batch,) int64 for discrete spaces, (batch, k) float32 for continuous ones."""
+        [0, 1): (batch,) int64 for discrete spaces, (batch, components) int64 for multi-discrete
+        ones, (batch, k) float32 for continuous ones."""
         x = self._observations(observations)
         part = self.acting_part(t, draw)
         if part is not None:
             return action_from_scores(part.scores(x), self.action_space)
-        if self.action_space.is_discrete:
+        if self.action_space.is_categorical:
             return action_from_scores(self.probabilities(x), self.action_space)
         members = self.member_actions(x)
         mean = np.add.accumulate(members, axis=0)[-1] / len(self.parts)
         return action_from_scores(mean, self.action_space)
 
     def act(self, observation: ArrayLike, t: int = 0, draw: float = 0.0) -> int | np.ndarray:
-        """The action in one state: an ``int`` for discrete spaces, a float32 array for
-        continuous ones."""
+        """The action in one state: an ``int`` for discrete spaces, an int64 array of one index
+        per component for multi-discrete ones, a float32 array for continuous ones."""
         actions = self.act_batch(np.asarray(observation, dtype=np.float32).reshape(1, -1), t, draw)
         return int(actions[0]) if self.action_space.is_discrete else actions[0]
 
@@ -777,7 +836,7 @@ class LocalPolicy:
         if self.structure != "ensemble" or len(self.parts) < 2:
             return 0.0
         members = self.member_actions(np.asarray(observation, dtype=np.float32).reshape(1, -1))[:, 0, :]
-        if self.action_space.is_discrete:
+        if self.action_space.is_categorical:
             scale = np.ones(members.shape[1])
         else:
             low, high = self.action_space.bounds
@@ -790,9 +849,16 @@ class LocalPolicy:
     def perturb_expert(self, action: int | np.ndarray, rng: np.random.Generator) -> int | np.ndarray:
         """DART: the expert's action with this version's noise (Gaussian with covariance
         ``expert_noise``, clipped; or, discrete, a uniformly random action with probability
-        ``expert_noise[0]``). Unchanged when the version carries no noise."""
+        ``expert_noise[0]``; multi-discrete, each component independently so). Unchanged when
+        the version carries no noise."""
         if self.expert_noise.size == 0:
             return action
+        if self.action_space.nvec is not None:
+            indices: np.ndarray = np.array(action, dtype=np.int64)
+            for k, n in enumerate(self.action_space.nvec):
+                if rng.random() < float(self.expert_noise[0]):
+                    indices[k] = int(rng.integers(0, n))
+            return indices
         if self.action_space.is_discrete:
             if rng.random() < float(self.expert_noise[0]):
                 return int(rng.integers(0, self.action_space.outputs))

@@ -96,13 +96,17 @@ def _kind(where: str, given: Mapping[str, Any], kinds: Mapping[str, set[str]]) -
 
 
 def action_space(space: Mapping[str, Any] | pb.ActionSpace) -> pb.ActionSpace:
-    """An ``ActionSpace`` from ``{"discrete": {"n": 2}}`` or ``{"continuous": {"low": [...],
-    "high": [...]}}`` (or a message, returned as is)."""
+    """An ``ActionSpace`` from ``{"discrete": {"n": 2}}``, ``{"continuous": {"low": [...],
+    "high": [...]}}`` or ``{"multi_discrete": {"nvec": [3, 2]}}`` (or a message, returned as is)."""
     if isinstance(space, pb.ActionSpace):
         return space
-    _check_keys("action_space", space, {"discrete", "continuous"})
+    _check_keys("action_space", space, {"discrete", "continuous", "multi_discrete"})
     if len(space) != 1:
-        raise ValueError("action_space: set exactly one of discrete or continuous")
+        raise ValueError("action_space: set exactly one of discrete, continuous or multi_discrete")
+    if "multi_discrete" in space:
+        m = space["multi_discrete"]
+        _check_keys("action_space.multi_discrete", m, {"nvec"})
+        return pb.ActionSpace(multi_discrete=pb.MultiDiscreteSpace(nvec=[int(n) for n in m["nvec"]]))
     if "discrete" in space:
         d = space["discrete"]
         _check_keys("action_space.discrete", d, {"n"})

@@ -557,6 +557,15 @@ class Worker:
         return x
 
     def _to_action(self, action: Any, space: pb.ActionSpace, who: str) -> int | np.ndarray:
+        if space.WhichOneof("kind") == "multi_discrete":
+            nvec = list(space.multi_discrete.nvec)
+            indices = np.asarray(action).astype(np.int64).ravel()
+            if indices.size != len(nvec):
+                raise ValueError(f"the {who}'s action has {indices.size} indices, the run's action space {len(nvec)}")
+            for k, (index, n) in enumerate(zip(indices.tolist(), nvec, strict=True)):
+                if not 0 <= index < n:
+                    raise ValueError(f"the {who} chose {index} for component {k}, outside 0..{n - 1}")
+            return indices
         if space.WhichOneof("kind") == "discrete":
             index = int(np.asarray(action).item())
             if not 0 <= index < space.discrete.n:
@@ -578,6 +587,9 @@ class Worker:
     def _action_proto(action: int | np.ndarray) -> pb.Action:
         if isinstance(action, int):
             return pb.Action(index=action)
+        if action.dtype.kind in "iu":
+            # A multi-discrete action (`_to_action` gives continuous values as float32).
+            return pb.Action(indices=action.tolist())
         return pb.Action(values=action.tolist())
 
     # -- the loop -------------------------------------------------------------------------
