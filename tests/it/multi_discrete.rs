@@ -217,3 +217,91 @@ async fn the_mlp_learns_one_softmax_head_per_component() {
     )
     .await;
 }
+
+#[tokio::test]
+async fn people_label_multi_discrete_requests_over_http() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let mut human = spec(None, 120);
+    human.labeling = Some(pb::Labeling {
+        expert: pb::ExpertKind::Human as i32,
+        // The uncertainty that orders the queue is computed from the components' softmaxes.
+        order: pb::QueueOrder::MostUncertainFirst as i32,
+        ..Default::default()
+    });
+    let run = create_run(&app, human).await;
+    let session = open_session(&app, &run.id).await;
+    let unlabeled: Vec<pb::Step> = labeled(120)
+        .into_iter()
+        .map(|mut s| {
+            s.expert_label = None;
+            s
+        })
+        .collect();
+    let replies = stream(&app, vec![batch(&session.session_id, 1, unlabeled)]).await;
+    assert!(replies[0].is_ok(), "{:?}", replies[0]);
+
+    let client = http();
+    let post = |path: String, body: serde_json::Value| {
+        let client = client.clone();
+        let url = format!("{base}{path}");
+        async move {
+            let response = client.post(url).json(&body).send().await.expect("request");
+            let status = response.status();
+            let body: serde_json::Value = response.json().await.unwrap_or_default();
+            (status, body)
+        }
+    };
+    let (status, lease) = post(
+        format!("/v1/runs/{}/queue/lease", run.id),
+        serde_json::json!({"labeler": "ann", "max": 120, "ttl_seconds": 300}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{lease}");
+    let requests = lease["requests"].as_array().expect("requests").clone();
+    assert_eq!(requests.len(), 120);
+    assert_eq!(
+        requests[0]["learner_action"],
+        serde_json::json!({"multi_discrete": [0, 0]})
+    );
+    let label = |r: &serde_json::Value| {
+        let x: Vec<f32> = r["observation"]
+            .as_array()
+            .expect("observation")
+            .iter()
+            .map(|v| v.as_f64().expect("number") as f32)
+            .collect();
+        serde_json::json!({"request_id": r["request_id"], "action": {"multi_discrete": expert(&x)}})
+    };
+    // A label with a component out of range is refused, naming it; nothing is stored.
+    let mut labels: Vec<serde_json::Value> = requests.iter().map(label).collect();
+    labels[3]["action"] = serde_json::json!({"multi_discrete": [3, 0]});
+    let (status, body) = post(
+        format!("/v1/runs/{}/labels", run.id),
+        serde_json::json!({"labeler": "ann", "lease_id": lease["lease_id"], "labels": labels}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::BAD_REQUEST, "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .expect("message")
+            .contains("component 0 is 3, not below its 3 actions"),
+        "{body}"
+    );
+    let labels: Vec<serde_json::Value> = requests.iter().map(label).collect();
+    let (status, body) = post(
+        format!("/v1/runs/{}/labels", run.id),
+        serde_json::json!({"labeler": "ann", "lease_id": lease["lease_id"], "labels": labels}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{body}");
+    assert_eq!(body["accepted"], 120);
+    let v2 = wait_for_version(&app, &run.id, 1).await;
+    assert_eq!(v2.policy.expect("weights").dataset_size, 120);
+    let acted = act_newest(&app, &run.id, &[0.7, -0.5, -0.7, 0.5]).await;
+    let actions: Vec<Vec<u32>> = acted.actions.iter().map(|a| a.indices.clone()).collect();
+    assert_eq!(actions, vec![vec![2, 0], vec![0, 1]]);
+    app.server.shutdown().await.expect("clean shutdown");
+}
