@@ -251,6 +251,100 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
 }
 
 #[tokio::test]
+async fn a_person_labels_a_multi_discrete_request_with_one_choice_per_component() {
+    if !browser_tests_enabled(
+        "a_person_labels_a_multi_discrete_request_with_one_choice_per_component",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let mut spec = continuous_spec(2, 1000, 1);
+    spec.name = "web-multi-discrete".into();
+    spec.action_space = Some(pb::ActionSpace {
+        kind: Some(pb::action_space::Kind::MultiDiscrete(
+            pb::MultiDiscreteSpace { nvec: vec![3, 2] },
+        )),
+    });
+    spec.learner = None;
+    spec.labeling = Some(pb::Labeling {
+        expert: pb::ExpertKind::Human as i32,
+        ..Default::default()
+    });
+    let run = create_run(&app, spec).await;
+    let proposed = pb::Action {
+        indices: vec![0, 0],
+        ..Default::default()
+    };
+    let step = pb::Step {
+        episode: 1,
+        observation: vec![0.25, -0.5],
+        executed_action: Some(proposed.clone()),
+        learner_action: Some(proposed),
+        policy_version: 1,
+        beta: 1.0,
+        expert_executed: true,
+        ..Default::default()
+    };
+    let session = open_session(&app, &run.id).await;
+    assert!(stream(&app, vec![batch(&session.session_id, 1, vec![step])]).await[0].is_ok());
+
+    let driver = Driver::start().await;
+    let profile = tempfile::tempdir().expect("profile dir");
+    let browser = driver.session(profile.path()).await;
+    let page = format!(
+        "{}/label#run={}&token={LABELER_TOKEN}&labeler=web-person",
+        app.server.http_url(),
+        run.id
+    );
+    browser.goto(&page).await.expect("the labeling page opens");
+    wait_for_text(&browser, "#request", "–").await;
+    assert_eq!(text(&browser, "#proposal").await, "actions 0, 0");
+    for (component, value) in [("action-0", "2"), ("action-1", "1")] {
+        browser
+            .find(Locator::Id(component))
+            .await
+            .expect("one choice per component")
+            .select_by_value(value)
+            .await
+            .expect("the choice is made");
+    }
+    browser
+        .find(Locator::Id("submit"))
+        .await
+        .expect("the submit button")
+        .click()
+        .await
+        .expect("submitted");
+    let done = wait_for_text(&browser, "#mine", "0").await;
+    assert_eq!(done, "1", "the page counted the label");
+    browser.close().await.expect("the session ends");
+
+    let key = app.server.service.run(&run.id).expect("run").key;
+    let url = format!(
+        "sqlite://{}?mode=ro",
+        app.server.service.store.path().display()
+    );
+    let pool = sqlx::SqlitePool::connect(&url)
+        .await
+        .expect("open read-only");
+    let label: Vec<u8> = sqlx::query_scalar(
+        "SELECT expert_label FROM steps WHERE run_key = ? AND expert_label IS NOT NULL",
+    )
+    .bind(key)
+    .fetch_one(&pool)
+    .await
+    .expect("the stored label");
+    let space = apprentice::domain::ActionSpace::MultiDiscrete { nvec: vec![3, 2] };
+    assert_eq!(
+        apprentice::store::codec::decode_action(&label, &space),
+        Some(apprentice::domain::Action::MultiDiscrete(vec![2, 1]))
+    );
+    pool.close().await;
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
 async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
     if !browser_tests_enabled("the_dashboard_draws_a_runs_iterations_and_marks_the_best_version") {
         return;
