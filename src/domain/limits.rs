@@ -21,6 +21,9 @@ pub const MAX_EPISODE_METRICS: usize = 32;
 pub const MAX_METRIC_NAME_CHARS: usize = 64;
 /// The most random Fourier features a run may ask for.
 pub const MAX_RANDOM_FEATURES: usize = 4096;
+/// The widest observation a degree-2 polynomial map takes: 256 inputs give 32,896 products.
+/// (A ridge learner's d × d statistics allow far fewer: 89 inputs.)
+pub const MAX_POLYNOMIAL_INPUTS: usize = 256;
 
 /// Ensemble members of a query-efficient run that does not say.
 pub const DEFAULT_QUERY_ENSEMBLE: u32 = 5;

@@ -216,6 +216,13 @@ impl BatchDigest {
                     bytes.push(2);
                     floats(bytes, values);
                 }
+                Some(Action::MultiDiscrete(indices)) => {
+                    bytes.push(3);
+                    bytes.extend_from_slice(&(indices.len() as u64).to_le_bytes());
+                    for index in indices {
+                        bytes.extend_from_slice(&index.to_le_bytes());
+                    }
+                }
             }
         }
     }

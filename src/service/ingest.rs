@@ -279,10 +279,22 @@ impl Service {
 }
 
 /// 1 − (p₁ − p₂) for the step at `t` with `observation`: how unsure the policy is between
-/// its two likeliest actions; `None` where it gives no probabilities (continuous actions).
+/// its two likeliest actions, and for a multi-discrete space the most of that over its
+/// components; `None` where it gives no probabilities (continuous actions).
 fn uncertainty_of(policy: &Policy, t: u32, observation: &[f32]) -> Option<f64> {
     let p = policy.probabilities(observation, ActContext { t, draw: 0.0 })?;
-    let mut sorted: Vec<f64> = p.iter().copied().collect();
-    sorted.sort_by(|a, b| b.total_cmp(a));
-    Some(1.0 - (sorted[0] - sorted.get(1).copied().unwrap_or(0.0)))
+    let blocks = policy.action_space.blocks()?;
+    let mut most: Option<f64> = None;
+    let mut start = 0;
+    for n in blocks {
+        let mut block: Vec<f64> = p.iter().skip(start).take(n).copied().collect();
+        start += n;
+        block.sort_by(|a, b| b.total_cmp(a));
+        let Some(&first) = block.first() else {
+            continue;
+        };
+        let unsure = 1.0 - (first - block.get(1).copied().unwrap_or(0.0));
+        most = Some(most.map_or(unsure, |m: f64| m.max(unsure)));
+    }
+    most
 }

@@ -132,6 +132,7 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
         learner: Some(pb::Learner {
             kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
                 lambda: Some(1e-6),
+                standardize: None,
             })),
         }),
         feature_map: None,
@@ -161,7 +162,7 @@ pub fn discrete_spec(observation_dim: u32, n: u32) -> pb::RunSpec {
 pub fn continuous(values: &[f32]) -> pb::Action {
     pb::Action {
         values: values.to_vec(),
-        index: 0,
+        ..Default::default()
     }
 }
 

@@ -130,6 +130,7 @@ fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
         learner: Some(pb::Learner {
             kind: Some(pb::learner::Kind::Ridge(pb::RidgeLearner {
                 lambda: Some(0.01),
+                standardize: None,
             })),
         }),
         feature_map: None,
@@ -358,6 +359,7 @@ async fn the_http_api_creates_lists_and_reports_runs() {
         let action = pb::Action {
             values: vec![],
             index: 1,
+            ..Default::default()
         };
         s.executed_action = Some(action.clone());
         s.learner_action = Some(action.clone());

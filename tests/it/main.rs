@@ -22,12 +22,14 @@ mod http_limits;
 mod labeling;
 mod lifecycle;
 mod metrics_api;
+mod multi_discrete;
 mod panics;
 #[cfg(unix)]
 mod process;
 mod rewards;
 mod rollouts;
 mod scale;
+mod standardize;
 mod stored_policies;
 mod web;
 mod webhook;

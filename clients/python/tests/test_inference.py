@@ -10,12 +10,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from apprentice_client import Client, LocalPolicy, LocalServer
+from apprentice_client import Client, LocalPolicy, LocalServer, Worker
+from apprentice_client.policy import LinearPart
 from conftest import ADMIN_TOKEN, cartpole_expert, pendulum_expert
-from helpers import BrightSide, bright_side_expert, http_policy, run_to_completion
+from helpers import BrightSide, TwoKnobs, bright_side_expert, http_policy, run_to_completion, two_knobs_expert
 
 CARTPOLE = {"observation_dim": 4, "action_space": {"discrete": {"n": 2}}}
 PENDULUM = {"observation_dim": 3, "action_space": {"continuous": {"low": [-2.0], "high": [2.0]}}}
+TWO_KNOBS = {"observation_dim": 2, "action_space": {"multi_discrete": {"nvec": [3, 2]}}}
 RFF = {"kind": "random_fourier", "features": 32, "bandwidth": 1.5, "seed": 7}
 SMALL_MLP = {"kind": "mlp", "hidden": [16, 16], "epochs": 5}
 
@@ -58,6 +60,71 @@ CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
         "single",
         "linear",
     ),
+    # Input standardisation (on by default over random Fourier and polynomial features, asked
+    # for over the identity), the polynomial map, and random Fourier features without it.
+    "discrete-linear-identity-standardised": (
+        "cartpole",
+        {"learner": {"kind": "logistic", "standardize": True}},
+        "single",
+        "linear",
+    ),
+    "discrete-linear-polynomial": (
+        "cartpole",
+        {"learner": {"kind": "logistic"}, "feature_map": {"kind": "polynomial"}},
+        "single",
+        "linear",
+    ),
+    "continuous-linear-polynomial": (
+        "pendulum",
+        {"learner": {"kind": "ridge", "lambda": 0.1}, "feature_map": {"kind": "polynomial"}},
+        "single",
+        "linear",
+    ),
+    "continuous-linear-rff-raw": (
+        "pendulum",
+        {"learner": {"kind": "ridge", "lambda": 0.1, "standardize": False}, "feature_map": RFF},
+        "single",
+        "linear",
+    ),
+    "discrete-ensemble-rff": (
+        "badly-scaled-cartpole",
+        {"learner": {"kind": "logistic"}, "feature_map": RFF, "ensemble": 3},
+        "ensemble",
+        "linear",
+    ),
+    "discrete-mixture-rff": (
+        "badly-scaled-cartpole",
+        {"algorithm": "smile", "learner": {"kind": "logistic"}, "feature_map": RFF, "iterations": 3},
+        "mixture",
+        "linear",
+    ),
+    "continuous-per-timestep-polynomial": (
+        "pendulum",
+        {
+            "algorithm": "forward",
+            "learner": {"kind": "ridge"},
+            "feature_map": {"kind": "polynomial"},
+            "iterations": 3,
+            "options": {"forward_steps_per_part": 20},
+        },
+        "per_timestep",
+        "linear",
+    ),
+    # Multi-discrete actions (gymnasium's MultiDiscrete): one softmax per component.
+    "multi-discrete-linear": ("two-knobs", {"learner": {"kind": "logistic"}}, "single", "linear"),
+    "multi-discrete-linear-rff-ensemble": (
+        "two-knobs",
+        {"learner": {"kind": "logistic"}, "feature_map": RFF, "ensemble": 3},
+        "ensemble",
+        "linear",
+    ),
+    "multi-discrete-mixture": (
+        "two-knobs",
+        {"algorithm": "smile", "learner": {"kind": "logistic"}, "iterations": 3},
+        "mixture",
+        "linear",
+    ),
+    "multi-discrete-mlp": ("two-knobs", {"learner": SMALL_MLP}, "single", "mlp"),
     "discrete-cnn": (
         "bright-side",
         {"learner": {"kind": "cnn", "epochs": 3, "image_height": 11, "image_width": 11}},
@@ -67,9 +134,31 @@ CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
 }
 
 
+# CartPole's observation in badly matched units: the cart position in millimetres off an
+# offset, the angle in thousandths of a radian.
+BAD_SCALE = np.array([1000.0, 1.0, 0.001, 1.0], dtype=np.float32)
+BAD_OFFSET = np.array([500.0, 0.0, 0.0, 0.0], dtype=np.float32)
+
+
+def badly_scaled_cartpole() -> gym.Env[Any, Any]:
+    return gym.wrappers.TransformObservation(
+        gym.make("CartPole-v1"),
+        lambda o: (o * BAD_SCALE + BAD_OFFSET).astype(np.float32),
+        gym.spaces.Box(-np.inf, np.inf, (4,), np.float32),
+    )
+
+
+def badly_scaled_cartpole_expert(observation: np.ndarray) -> int:
+    return cartpole_expert((np.asarray(observation) - BAD_OFFSET) / BAD_SCALE)
+
+
 def environment(name: str) -> tuple[gym.Env[Any, Any], Callable[[np.ndarray], Any], dict[str, Any]]:
     if name == "cartpole":
         return gym.make("CartPole-v1"), cartpole_expert, CARTPOLE
+    if name == "badly-scaled-cartpole":
+        return badly_scaled_cartpole(), badly_scaled_cartpole_expert, CARTPOLE
+    if name == "two-knobs":
+        return TwoKnobs(), two_knobs_expert, TWO_KNOBS
     if name == "pendulum":
         return gym.make("Pendulum-v1"), pendulum_expert, PENDULUM
     env = BrightSide()
@@ -84,6 +173,11 @@ def probe_states(name: str, rng: np.random.Generator, n: int = 200) -> np.ndarra
     """States spread over (and beyond) what the rollouts visit."""
     if name == "cartpole":
         return (rng.standard_normal((n, 4)) * [1.0, 1.5, 0.2, 1.5]).astype(np.float32)
+    if name == "two-knobs":
+        return rng.uniform(-1.2, 1.2, (n, 2)).astype(np.float32)
+    if name == "badly-scaled-cartpole":
+        raw = rng.standard_normal((n, 4)) * [1.0, 1.5, 0.2, 1.5]
+        return (raw * BAD_SCALE + BAD_OFFSET).astype(np.float32)
     if name == "pendulum":
         angle = rng.uniform(-np.pi, np.pi, n)
         return np.stack([np.cos(angle), np.sin(angle), rng.uniform(-8, 8, n)], axis=1).astype(np.float32)
@@ -132,6 +226,24 @@ def test_local_inference_equals_remote_act(
     from_json = LocalPolicy.from_json(http_policy(server, ADMIN_TOKEN, run.id))
     assert np.array_equal(from_json.act_batch(states, t=25, draw=0.35), policy.act_batch(states, t=25, draw=0.35))
 
+    # Linear parts standardise exactly when the run does, with numbers fitted on its data.
+    if part_kind == "linear":
+        learner = admin.get_run(run.id).spec.learner
+        standardizes = learner.ridge.standardize if learner.HasField("ridge") else learner.logistic.standardize
+        for part in policy.parts:
+            assert isinstance(part, LinearPart)
+            fm = part.feature_map
+            assert (fm.input_mean is not None) is standardizes, case
+            if fm.input_mean is not None and fm.input_scale is not None:
+                assert fm.input_mean.shape == fm.input_scale.shape == (policy.input_dim,)
+                assert np.all(fm.input_scale > 0) and not np.all(fm.input_scale == 1.0)
+        if structure == "mixture" and standardizes:
+            # Each part is fitted fresh on its own iteration's data, with its own numbers.
+            means = {
+                tuple(np.asarray(p.feature_map.input_mean).tolist()) for p in policy.parts if isinstance(p, LinearPart)
+            }
+            assert len(means) == len(policy.parts)
+
 
 def test_the_initial_policy_acts_like_the_server(admin: Client, worker_client: Client) -> None:
     """Version 1, before any data: all weights zero (action 0, or the clipped 0)."""
@@ -167,3 +279,35 @@ def test_random_fourier_dot_products_are_summed_as_the_server_documents(inputs: 
                 rest += float(omega[k, j]) * float(x[b, j])
             expected += rest
             assert _lane_dots(omega, x)[b, k] == expected
+
+
+def test_a_multi_discrete_learner_follows_the_expert_and_the_worker_names_a_bad_component(
+    admin: Client, worker_client: Client
+) -> None:
+    spec = {
+        "name": "two-knobs",
+        "algorithm": "dagger",
+        "quota": {"episodes": 4},
+        "iterations": 2,
+        "seed": 5,
+        "learner": {"kind": "logistic"},
+        **TWO_KNOBS,
+    }
+    run, _ = run_to_completion(admin, worker_client, spec, TwoKnobs(), two_knobs_expert)
+    policy = worker_client.get_policy(run.id)
+    assert policy.action_space.nvec == (3, 2)
+    states = probe_states("two-knobs", np.random.default_rng(2))
+    expert = np.stack([two_knobs_expert(s) for s in states])
+    actions = policy.act_batch(states)
+    assert actions.shape == (len(states), 2) and actions.dtype == np.int64
+    assert np.mean(np.all(actions == expert, axis=1)) > 0.9
+    action = policy.act(states[0])
+    assert isinstance(action, np.ndarray) and action.tolist() == actions[0].tolist()
+    p = policy.probabilities(states[:3])
+    assert np.allclose(p[:, :3].sum(axis=1), 1.0) and np.allclose(p[:, 3:].sum(axis=1), 1.0)
+
+    # An expert that sets knob 1 to 2 (of 2) is stopped before anything is sent.
+    second = admin.create_run({**spec, "name": "two-knobs-bad"})
+    with pytest.raises(ValueError, match="component 1"):
+        Worker(worker_client, second.id, TwoKnobs(), lambda obs: np.array([0, 2])).run(max_episodes=1)
+    assert admin.get_run(second.id).steps == 0

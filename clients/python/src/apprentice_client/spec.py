@@ -97,13 +97,17 @@ def _kind(where: str, given: Mapping[str, Any], kinds: Mapping[str, set[str]]) -
 
 
 def action_space(space: Mapping[str, Any] | pb.ActionSpace) -> pb.ActionSpace:
-    """An ``ActionSpace`` from ``{"discrete": {"n": 2}}`` or ``{"continuous": {"low": [...],
-    "high": [...]}}`` (or a message, returned as is)."""
+    """An ``ActionSpace`` from ``{"discrete": {"n": 2}}``, ``{"continuous": {"low": [...],
+    "high": [...]}}`` or ``{"multi_discrete": {"nvec": [3, 2]}}`` (or a message, returned as is)."""
     if isinstance(space, pb.ActionSpace):
         return space
-    _check_keys("action_space", space, {"discrete", "continuous"})
+    _check_keys("action_space", space, {"discrete", "continuous", "multi_discrete"})
     if len(space) != 1:
-        raise ValueError("action_space: set exactly one of discrete or continuous")
+        raise ValueError("action_space: set exactly one of discrete, continuous or multi_discrete")
+    if "multi_discrete" in space:
+        m = space["multi_discrete"]
+        _check_keys("action_space.multi_discrete", m, {"nvec"})
+        return pb.ActionSpace(multi_discrete=pb.MultiDiscreteSpace(nvec=[int(n) for n in m["nvec"]]))
     if "discrete" in space:
         d = space["discrete"]
         _check_keys("action_space.discrete", d, {"n"})
@@ -151,8 +155,8 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
         "learner",
         learner,
         {
-            "ridge": {"lambda"},
-            "logistic": {"l2", "epochs", "learning_rate", "seed", "class_weighted"},
+            "ridge": {"lambda", "standardize"},
+            "logistic": {"l2", "epochs", "learning_rate", "seed", "class_weighted", "standardize"},
             "mlp": _NEURAL_KEYS,
             "cnn": _NEURAL_KEYS,
         },
@@ -161,6 +165,8 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
         ridge = pb.RidgeLearner()
         if "lambda" in learner:
             setattr(ridge, "lambda", float(learner["lambda"]))
+        if learner.get("standardize") is not None:
+            ridge.standardize = bool(learner["standardize"])
         return pb.Learner(ridge=ridge)
     if kind == "logistic":
         logistic = pb.LogisticLearner(
@@ -170,6 +176,8 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
         )
         if learner.get("l2") is not None:
             logistic.l2 = float(learner["l2"])
+        if learner.get("standardize") is not None:
+            logistic.standardize = bool(learner["standardize"])
         return pb.Learner(logistic=logistic)
     neural = pb.NeuralLearner(
         hidden=[int(h) for h in learner.get("hidden", [])],
@@ -187,8 +195,10 @@ def _feature_map(feature_map: Mapping[str, Any]) -> pb.FeatureMapSpec:
     kind = _kind(
         "feature_map",
         feature_map,
-        {"identity": set(), "random_fourier": {"features", "bandwidth", "seed"}},
+        {"identity": set(), "random_fourier": {"features", "bandwidth", "seed"}, "polynomial": {"degree"}},
     )
+    if kind == "polynomial":
+        return pb.FeatureMapSpec(polynomial=pb.PolynomialSpec(degree=int(feature_map.get("degree", 2))))
     if kind == "random_fourier":
         return pb.FeatureMapSpec(
             random_fourier=pb.RandomFourierSpec(
