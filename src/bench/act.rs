@@ -171,6 +171,7 @@ async fn time_act(
             observations: observations.clone(),
             t: 0,
             draw: 0.0,
+            observation_bytes: Vec::new(),
         };
         let started = Instant::now();
         let reply = policies.act(request).await?.into_inner();

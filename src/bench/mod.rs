@@ -115,6 +115,7 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
                 simulator_state: Vec::new(),
                 aggregate: true,
                 takeover: false,
+                observation_bytes: false,
             }
         })
         .collect()

@@ -312,6 +312,7 @@ fn synthetic(
         simulator_state: Vec::new(),
         aggregate: true,
         takeover: false,
+        observation_bytes: false,
     }
 }
 

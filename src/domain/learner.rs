@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::error::FieldError;
+
 #[cfg(doc)]
 use super::limits::MAX_RANDOM_FEATURES;
 
@@ -160,7 +162,53 @@ pub struct NeuralConfig {
     /// values after it are extra features (for `track`'s image option, the speed).
     pub image_height: usize,
     pub image_width: usize,
+    /// CNN: channels of one frame, last (gymnasium's H × W × C); 0 means 1 (grayscale).
+    pub image_channels: usize,
+    /// CNN: frames the worker stacks, oldest first (gymnasium's `FrameStackObservation`), so
+    /// the image is k × H × W × C values; 0 means 1 (no stack).
+    pub frame_stack: usize,
+    /// CNN: the convolutions in order; empty means [`DEFAULT_CNN_CONV`].
+    pub conv: Vec<ConvLayerSpec>,
+    /// CNN: widths of the hidden dense layers after the convolutions; empty means [64].
+    pub dense: Vec<usize>,
 }
+
+/// One valid (unpadded) convolution of the CNN learner: `filters` square kernels of side
+/// `kernel`, moved `stride` pixels at a time along both axes, then ReLU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ConvLayerSpec {
+    pub filters: usize,
+    pub kernel: usize,
+    pub stride: usize,
+}
+
+/// The CNN's convolutions when a spec names none: 8 filters 5×5 stride 2, then 16 filters 3×3
+/// stride 2 (the network every run had before the layers could be chosen).
+pub const DEFAULT_CNN_CONV: [ConvLayerSpec; 2] = [
+    ConvLayerSpec {
+        filters: 8,
+        kernel: 5,
+        stride: 2,
+    },
+    ConvLayerSpec {
+        filters: 16,
+        kernel: 3,
+        stride: 2,
+    },
+];
+
+/// The CNN's hidden dense widths when a spec names none.
+pub const DEFAULT_CNN_DENSE: [usize; 1] = [64];
+
+/// Limits of a CNN spec: convolutions, filters, kernel side, stride, dense layers, channels and
+/// frames.
+pub const MAX_CNN_CONV_LAYERS: usize = 6;
+pub const MAX_CNN_FILTERS: usize = 512;
+pub const MAX_CNN_KERNEL: usize = 16;
+pub const MAX_CNN_STRIDE: usize = 8;
+pub const MAX_CNN_DENSE_LAYERS: usize = 4;
+pub const MAX_IMAGE_CHANNELS: usize = 64;
+pub const MAX_FRAME_STACK: usize = 16;
 
 impl Default for NeuralConfig {
     fn default() -> Self {
@@ -172,6 +220,10 @@ impl Default for NeuralConfig {
             class_weighted: false,
             image_height: 0,
             image_width: 0,
+            image_channels: 0,
+            frame_stack: 0,
+            conv: Vec::new(),
+            dense: Vec::new(),
         }
     }
 }
@@ -196,16 +248,105 @@ impl NeuralConfig {
         Ok(())
     }
 
-    /// The CNN's image: `image_height` × `image_width` pixels at the start of an observation
-    /// of `observation_dim` values (the rest are extra features). Returns the pixel count.
-    pub fn image_pixels(&self, observation_dim: usize) -> Result<usize, String> {
-        let pixels = self.image_height.saturating_mul(self.image_width);
-        if pixels == 0 || pixels > observation_dim {
-            return Err(format!(
-                "image_height x image_width = {pixels} pixels must be between 1 and observation_dim {observation_dim}"
+    /// Channels of one image frame (C ≥ 1).
+    pub fn channels(&self) -> usize {
+        self.image_channels.max(1)
+    }
+
+    /// Frames in the stack (k ≥ 1).
+    pub fn frames(&self) -> usize {
+        self.frame_stack.max(1)
+    }
+
+    /// The CNN's convolutions, the defaults when the spec names none.
+    pub fn conv_layers(&self) -> Vec<ConvLayerSpec> {
+        if self.conv.is_empty() {
+            DEFAULT_CNN_CONV.to_vec()
+        } else {
+            self.conv.clone()
+        }
+    }
+
+    /// The CNN's hidden dense widths, the defaults when the spec names none.
+    pub fn dense_widths(&self) -> Vec<usize> {
+        if self.dense.is_empty() {
+            DEFAULT_CNN_DENSE.to_vec()
+        } else {
+            self.dense.clone()
+        }
+    }
+
+    /// The CNN's image: k × `image_height` × `image_width` × C values at the start of an
+    /// observation of `observation_dim` values (the rest are extra features); checks the image
+    /// settings and the layers' limits. Returns the image's value count. Errors name the field
+    /// under `learner.` (`learner.conv[1].kernel`).
+    pub fn image_values(&self, observation_dim: usize) -> Result<usize, FieldError> {
+        let field =
+            |name: &str, message: String| FieldError::new(format!("learner.{name}"), message);
+        let limits = [
+            ("image_channels", self.image_channels, MAX_IMAGE_CHANNELS),
+            ("frame_stack", self.frame_stack, MAX_FRAME_STACK),
+        ];
+        for (name, value, max) in limits {
+            if value > max {
+                return Err(field(name, format!("is {value}; at most {max}")));
+            }
+        }
+        if self.conv.len() > MAX_CNN_CONV_LAYERS {
+            return Err(field(
+                "conv",
+                format!(
+                    "has {} layers; at most {MAX_CNN_CONV_LAYERS}",
+                    self.conv.len()
+                ),
             ));
         }
-        Ok(pixels)
+        for (i, layer) in self.conv.iter().enumerate() {
+            let checks = [
+                ("filters", layer.filters, MAX_CNN_FILTERS),
+                ("kernel", layer.kernel, MAX_CNN_KERNEL),
+                ("stride", layer.stride, MAX_CNN_STRIDE),
+            ];
+            for (name, value, max) in checks {
+                if value == 0 || value > max {
+                    return Err(field(
+                        &format!("conv[{i}].{name}"),
+                        format!("is {value}; it must be in 1..={max}"),
+                    ));
+                }
+            }
+        }
+        if self.dense.len() > MAX_CNN_DENSE_LAYERS {
+            return Err(field(
+                "dense",
+                format!(
+                    "has {} layers; at most {MAX_CNN_DENSE_LAYERS}",
+                    self.dense.len()
+                ),
+            ));
+        }
+        if let Some(i) = self.dense.iter().position(|&d| d == 0 || d > 4096) {
+            return Err(field(
+                &format!("dense[{i}]"),
+                format!("is {}; it must be in 1..=4096", self.dense[i]),
+            ));
+        }
+        let values = [self.image_width, self.channels(), self.frames()]
+            .iter()
+            .fold(self.image_height, |n, &m| n.saturating_mul(m));
+        if values == 0 || values > observation_dim {
+            return Err(field(
+                "image_height",
+                format!(
+                    "frame_stack x image_height x image_width x image_channels = {} x {} x {} x {} = {values} values must be between 1 and observation_dim {observation_dim}",
+                    self.frames(),
+                    self.image_height,
+                    self.image_width,
+                    self.channels()
+                ),
+            ));
+        }
+        Ok(values)
     }
 }
 

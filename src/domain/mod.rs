@@ -31,7 +31,7 @@ pub use evaluation::{Evaluation, EvaluationEpisode, EvaluationSource, Validation
 pub use failure::{Failure, FailureCause, Failures};
 pub use irl::{IrlOptions, PpoConfig, RewardClass, RewardUpdate, RlSolver};
 pub use labeling::{ExpertKind, Labeling, QueueOrder, WebhookSpec};
-pub use learner::{FeatureMapSpec, LearnerSpec, LogisticConfig, NeuralConfig};
+pub use learner::{ConvLayerSpec, FeatureMapSpec, LearnerSpec, LogisticConfig, NeuralConfig};
 pub use run::{IterationSummary, Quota, Run, RunSpec, RunStatus};
 pub use space::{Action, ActionSpace};
-pub use step::Step;
+pub use step::{observation_from_bytes, observation_to_bytes, Step};

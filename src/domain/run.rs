@@ -79,6 +79,26 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
+    /// For a CNN learner, what the observation holds, for errors about its size:
+    /// ` (a 2 x 96 x 96 x 3 image, frame_stack x height x width x channels, then 1 extra values)`;
+    /// empty for other learners.
+    pub fn image_hint(&self) -> String {
+        match &self.learner {
+            LearnerSpec::Cnn(n) => {
+                let image = n.frames() * n.image_height * n.image_width * n.channels();
+                format!(
+                    " (a {} x {} x {} x {} image, frame_stack x height x width x channels, then {} extra values)",
+                    n.frames(),
+                    n.image_height,
+                    n.image_width,
+                    n.channels(),
+                    (self.observation_dim as usize).saturating_sub(image)
+                )
+            }
+            _ => String::new(),
+        }
+    }
+
     /// N, the β = 0 episodes that score each new version (run by the server or reported by
     /// workers): as set, else [`DEFAULT_EVALUATION_EPISODES`] where the server has the
     /// simulator and none where the simulator is the user's own.

@@ -26,6 +26,25 @@ pub struct Step {
     pub aggregate: bool,
     /// Control passed from the learner to the expert at this step.
     pub takeover: bool,
+    /// The observation came as uint8 pixels (`observation_bytes`): every value is b / 255
+    /// ([`observation_from_bytes`]), and the step is stored as bytes.
+    pub observation_bytes: bool,
+}
+
+/// What a uint8 observation value means: b / 255, so pixels read in [0, 1] as the CNN expects.
+/// Learners, `Act` and the stored rows all read bytes through this one function (and the
+/// Python client's local inference computes the same float32 division).
+pub fn observation_from_bytes(bytes: &[u8]) -> Vec<f32> {
+    bytes.iter().map(|&b| f32::from(b) / 255.0).collect()
+}
+
+/// The bytes of an observation read by [`observation_from_bytes`]: round(v · 255), which
+/// gives back each byte exactly.
+pub fn observation_to_bytes(values: &[f32]) -> Vec<u8> {
+    values
+        .iter()
+        .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
+        .collect()
 }
 
 /// The most values a step's simulator state may hold.
@@ -48,12 +67,18 @@ impl Step {
             ));
         }
         if self.observation.len() != spec.observation_dim as usize {
+            let (field, unit) = if self.observation_bytes {
+                ("observation_bytes", "bytes")
+            } else {
+                ("observation", "values")
+            };
             return Err(FieldError::new(
-                "observation",
+                field,
                 format!(
-                    "has {} values, the run's observation_dim is {}",
+                    "has {} {unit}, the run's observation_dim is {}{}",
                     self.observation.len(),
-                    spec.observation_dim
+                    spec.observation_dim,
+                    spec.image_hint()
                 ),
             ));
         }
@@ -241,6 +266,7 @@ mod tests {
             simulator_state: Vec::new(),
             aggregate: true,
             takeover: false,
+            observation_bytes: false,
         }
     }
 

@@ -234,9 +234,8 @@ impl RunSpec {
             // The convolutions' geometry is checked when the network is built (the service
             // builds π̂₁ before storing a run).
             LearnerSpec::Cnn(config) => config
-                .image_pixels(self.observation_dim as usize)
-                .map(|_| ())
-                .map_err(|m| FieldError::new("learner.image_height", m)),
+                .image_values(self.observation_dim as usize)
+                .map(|_| ()),
             LearnerSpec::Mlp(config) => {
                 let mut sizes = vec![self.observation_dim as usize];
                 sizes.extend(&config.hidden);

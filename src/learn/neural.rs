@@ -194,6 +194,7 @@ mod tests {
         };
         let cnn = CnnConfig::for_learner(&config, 48 * 48 + 1).expect("valid");
         assert_eq!((cnn.height, cnn.width, cnn.extra), (48, 48, 1));
+        assert_eq!(cnn.image_channels, 1);
         assert!(CnnConfig::for_learner(&config, 100).is_err());
         assert!(NeuralConfig {
             epochs: 0,

@@ -16,7 +16,7 @@ use super::convert::{
     run_to_proto, status_to_proto, step_from_proto,
 };
 use super::panics::spawn_stream;
-use crate::domain::{ApiError, FieldError, RunSpec, RunStatus};
+use crate::domain::{observation_from_bytes, ApiError, FieldError, RunSpec, RunStatus};
 use crate::proto as pb;
 use crate::service::auth::Permission;
 use crate::service::faults::Work;
@@ -467,22 +467,34 @@ impl pb::policies_server::Policies for Grpc {
         request: Request<pb::ActRequest>,
     ) -> Result<Response<pb::ActResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
-        let request = request.into_inner();
+        let mut request = request.into_inner();
         let run = self.service.run(&request.run_id)?;
         let dim = run.spec.observation_dim as usize;
+        let (field, unit) = if request.observation_bytes.is_empty() {
+            ("observations", "values")
+        } else if request.observations.is_empty() {
+            request.observations = observation_from_bytes(&request.observation_bytes);
+            ("observation_bytes", "bytes")
+        } else {
+            return Err(invalid(FieldError::new(
+                "observation_bytes",
+                "is set together with observations; send the observations one way",
+            )));
+        };
         if request.observations.len() % dim != 0 {
             return Err(invalid(FieldError::new(
-                "observations",
+                field,
                 format!(
-                    "has {} values, not a multiple of observation_dim {dim}",
-                    request.observations.len()
+                    "has {} {unit}, not a multiple of observation_dim {dim}{}",
+                    request.observations.len(),
+                    run.spec.image_hint()
                 ),
             )));
         }
         let count = request.observations.len() / dim;
         if count > MAX_ACT_STATES {
             return Err(invalid(FieldError::new(
-                "observations",
+                field,
                 format!("holds {count} states, more than the limit of {MAX_ACT_STATES}"),
             )));
         }

@@ -478,6 +478,9 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
                 "output": p.output.as_ref().map(dense_json),
                 "extra_mean": p.extra_mean,
                 "extra_scale": p.extra_scale,
+                "channels": p.channels.max(1),
+                "frames": p.frames.max(1),
+                "more_hidden": p.more_hidden.iter().map(dense_json).collect::<Vec<_>>(),
             }),
             None => serde_json::Value::Null,
         })

@@ -17,7 +17,7 @@ use crate::domain::labeling::{
 };
 use crate::domain::limits::MAX_ID_CHARS;
 use crate::domain::{Action, ApiError, FieldError};
-use crate::store::codec::{decode_action, decode_f32s, encode_action};
+use crate::store::codec::{decode_action, decode_f32s, decode_observation, encode_action};
 use crate::store::queue::{LabelItem, NewLease, QueueStats, RequestRow, SubmitError};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -146,7 +146,7 @@ impl Service {
                     t: row.t,
                     created_at_ms: row.created_at_ms,
                     uncertainty: row.uncertainty,
-                    observation: decode_f32s(&row.observation).ok_or_else(|| {
+                    observation: decode_observation(&row.observation).ok_or_else(|| {
                         ApiError::Internal(anyhow::anyhow!(
                             "step {} has a malformed observation",
                             row.step_id

@@ -214,8 +214,7 @@ fn initial_policy(spec: &RunSpec) -> Result<Policy, ApiError> {
                 .map_err(|e| FieldError::new("learner", e.to_string()))?,
         ),
         LearnerSpec::Cnn(config) => {
-            let architecture = CnnConfig::for_learner(config, input)
-                .map_err(|m| FieldError::new("learner.image_height", m))?;
+            let architecture = CnnConfig::for_learner(config, input)?;
             Part::Cnn(Box::new(
                 Cnn::new(architecture, outputs, spec.seed)
                     .map_err(|e| FieldError::new("learner", e.to_string()))?,

@@ -1,11 +1,44 @@
 //! How observations and actions are packed into SQLite BLOBs: little-endian f32 values, or for
 //! a discrete action a single little-endian u32. The run's action space says which. The
 //! numbers of a random Fourier map (`feature_maps`) are little-endian f64 values.
+//!
+//! A step's observation blob is one of two encodings, told apart by its first four bytes:
+//!
+//! ```text
+//! f32 row = observation_dim little-endian f32 values          (every value finite)
+//! u8 row  = U8_OBSERVATION (4 bytes, an f32 NaN) · observation_dim bytes, each read as b / 255
+//! ```
+//!
+//! Ingest refuses non-finite observations, so no f32 row starts with a NaN and rows stored
+//! before the u8 encoding existed read as before.
 
 use anyhow::Context;
 
-use crate::domain::{Action, ActionSpace};
+use crate::domain::{observation_from_bytes, observation_to_bytes, Action, ActionSpace};
 use crate::learn::linear::Sample;
+
+/// The marker that opens a u8 observation row: the bytes of a quiet NaN (0x7FC0_5538).
+const U8_OBSERVATION: [u8; 4] = 0x7FC0_5538u32.to_le_bytes();
+
+/// A step's observation as a u8 row (pixels sent as `observation_bytes`) or an f32 row.
+pub fn encode_observation(values: &[f32], as_bytes: bool) -> Vec<u8> {
+    if !as_bytes {
+        return encode_f32s(values);
+    }
+    let mut row = Vec::with_capacity(4 + values.len());
+    row.extend_from_slice(&U8_OBSERVATION);
+    row.extend(observation_to_bytes(values));
+    row
+}
+
+/// Reads back [`encode_observation`] of either encoding; `None` when an f32 row's length is
+/// not a multiple of 4.
+pub fn decode_observation(bytes: &[u8]) -> Option<Vec<f32>> {
+    match bytes.strip_prefix(&U8_OBSERVATION) {
+        Some(pixels) => Some(observation_from_bytes(pixels)),
+        None => decode_f32s(bytes),
+    }
+}
 
 pub fn encode_f32s(values: &[f32]) -> Vec<u8> {
     let mut bytes = Vec::with_capacity(values.len() * 4);
@@ -79,7 +112,7 @@ pub fn decode_sample(
     input_dim: usize,
     space: &ActionSpace,
 ) -> anyhow::Result<Sample> {
-    let observation = decode_f32s(observation)
+    let observation = decode_observation(observation)
         .filter(|o| o.len() == input_dim)
         .with_context(|| format!("step {id} has a malformed observation"))?;
     let label = decode_action(label, space)
@@ -112,5 +145,23 @@ mod tests {
             Some(Action::Discrete(2))
         );
         assert_eq!(decode_action(&[1, 2, 3], &continuous), None);
+    }
+
+    #[test]
+    fn observations_round_trip_as_f32_and_as_bytes() {
+        let pixels: Vec<f32> = [0u8, 1, 128, 254, 255]
+            .iter()
+            .map(|&b| f32::from(b) / 255.0)
+            .collect();
+        let row = encode_observation(&pixels, true);
+        assert_eq!(row.len(), 4 + 5);
+        assert_eq!(&row[4..], &[0, 1, 128, 254, 255]);
+        assert_eq!(decode_observation(&row), Some(pixels.clone()));
+        // An f32 row (the only kind before bytes) reads as before, whatever its values.
+        let floats = vec![0.25f32, -3.5, 1e9];
+        let row = encode_observation(&floats, false);
+        assert_eq!(row, encode_f32s(&floats));
+        assert_eq!(decode_observation(&row), Some(floats));
+        assert_eq!(decode_observation(&[1, 2, 3]), None);
     }
 }

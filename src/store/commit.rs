@@ -96,7 +96,7 @@ struct Blobs {
 impl Blobs {
     fn of(step: &Step) -> Self {
         Blobs {
-            observation: codec::encode_f32s(&step.observation),
+            observation: codec::encode_observation(&step.observation, step.observation_bytes),
             executed_action: codec::encode_action(&step.executed_action),
             learner_action: step.learner_action.as_ref().map(codec::encode_action),
             expert_label: step.expert_label.as_ref().map(codec::encode_action),

@@ -232,7 +232,7 @@ impl Store {
                 let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
                 Ok((
                     row.try_get::<i64, _>("t")? as u32,
-                    decode_f32s(&observation)
+                    super::codec::decode_observation(&observation)
                         .ok_or_else(|| StoreError::Corrupt("a step observation".into()))?,
                     state.as_deref().and_then(decode_f32s).unwrap_or_default(),
                 ))

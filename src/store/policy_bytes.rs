@@ -27,12 +27,17 @@
 //! structure = 0 (single) | 1 (ensemble) | 2 · weights: [f64] (mixture)
 //!           | 3 · steps_per_part: u32 (per timestep)
 //! noise     = 0 (none) | 1 · covariance: [f64] (Gaussian) | 2 · probability: f64 (random action)
-//! part      = 0 · linear | 1 · mlp | 2 · cnn | 3 · beta
+//! part      = 0 · linear | 1 · mlp | 2 · cnn | 3 · beta | 4 · cnn layers
 //! linear    = input_dim: u32 · map: u32 · rows: u32 · cols: u32 · rows × cols f64, column-major
 //!             (map 0: the identity; map j ≥ 1: the random Fourier map keyed maps[j − 1])
 //! mlp       = layers: [dense] · input_mean: [f32] · input_scale: [f32]
 //! cnn       = height · width · extra · channels ×2 · kernels ×2 · strides ×2 · dense: u32
 //!             · conv ×2 · hidden · output: dense · extra_mean: [f32] · extra_scale: [f32]
+//!             (the fixed network: one channel, no stack, two convolutions, one dense layer)
+//! cnn layers = height · width · image_channels · frames · extra · channels: [u32]
+//!             · kernels: [u32] · strides: [u32] · dense: [u32] · conv ×n · hidden ×m
+//!             · output: dense · extra_mean: [f32] · extra_scale: [f32]
+//!             (any other network; the fixed one keeps writing part 2)
 //! beta      = mlp · low: [f32] · high: [f32]
 //! dense     = outputs: u32 · inputs: u32 · weights: [f32], row-major · bias: [f32]
 //! ```
@@ -197,26 +202,7 @@ fn write_part(out: &mut Writer, part: &Part, maps: &[&FeatureMap]) {
             out.u8(1);
             write_mlp(out, m);
         }
-        Part::Cnn(c) => {
-            out.u8(2);
-            let config = c.config();
-            for value in [config.height, config.width, config.extra]
-                .into_iter()
-                .chain(config.channels)
-                .chain(config.kernels)
-                .chain(config.strides)
-                .chain([config.dense])
-            {
-                out.len(value);
-            }
-            for layer in c.conv_layers() {
-                write_dense(out, layer);
-            }
-            write_dense(out, c.hidden_layer());
-            write_dense(out, c.output_layer());
-            out.f32s(c.extra_mean());
-            out.f32s(c.extra_scale());
-        }
+        Part::Cnn(c) => write_cnn(out, c),
         Part::Beta(b) => {
             out.u8(3);
             write_mlp(out, b.network());
@@ -224,6 +210,54 @@ fn write_part(out: &mut Writer, part: &Part, maps: &[&FeatureMap]) {
             out.f32s(b.high());
         }
     }
+}
+
+/// A CNN as part 2 when it is the fixed network (so its bytes are what they always were),
+/// else as part 4.
+fn write_cnn(out: &mut Writer, c: &Cnn) {
+    let config = c.config();
+    let fixed = config.image_channels == 1
+        && config.frames == 1
+        && config.channels.len() == 2
+        && config.dense.len() == 1;
+    if fixed {
+        out.u8(2);
+        for value in [config.height, config.width, config.extra]
+            .into_iter()
+            .chain(config.channels.iter().copied())
+            .chain(config.kernels.iter().copied())
+            .chain(config.strides.iter().copied())
+            .chain(config.dense.iter().copied())
+        {
+            out.len(value);
+        }
+    } else {
+        out.u8(4);
+        for value in [
+            config.height,
+            config.width,
+            config.image_channels,
+            config.frames,
+            config.extra,
+        ] {
+            out.len(value);
+        }
+        for list in [
+            &config.channels,
+            &config.kernels,
+            &config.strides,
+            &config.dense,
+        ] {
+            out.len(list.len());
+            list.iter().for_each(|&v| out.len(v));
+        }
+    }
+    for layer in c.conv_layers().iter().chain(c.hidden_layers()) {
+        write_dense(out, layer);
+    }
+    write_dense(out, c.output_layer());
+    out.f32s(c.extra_mean());
+    out.f32s(c.extra_scale());
 }
 
 fn write_mlp(out: &mut Writer, mlp: &Mlp) {
@@ -281,6 +315,7 @@ fn read_part(input: &mut Reader, space: &ActionSpace, maps: &[FeatureMap]) -> Re
         0 => read_linear(input, space, maps).map(Part::Linear),
         1 => read_mlp(input).map(Part::Mlp),
         2 => read_cnn(input).map(|c| Part::Cnn(Box::new(c))),
+        4 => read_cnn_layers(input).map(|c| Part::Cnn(Box::new(c))),
         3 => {
             let network = read_mlp(input)?;
             let low = input.f32s()?;
@@ -347,13 +382,49 @@ fn read_cnn(input: &mut Reader) -> Result<Cnn, String> {
         height,
         width,
         extra,
-        channels: [c0, c1],
-        kernels: [k0, k1],
-        strides: [s0, s1],
+        channels: vec![c0, c1],
+        kernels: vec![k0, k1],
+        strides: vec![s0, s1],
+        dense: vec![dense],
+        ..CnnConfig::default()
+    };
+    read_cnn_weights(input, config)
+}
+
+fn read_cnn_layers(input: &mut Reader) -> Result<Cnn, String> {
+    let mut numbers = [0usize; 5];
+    for n in &mut numbers {
+        *n = input.usize()?;
+    }
+    let [height, width, image_channels, frames, extra] = numbers;
+    let mut lists: [Vec<usize>; 4] = Default::default();
+    for list in &mut lists {
+        let n = input.count(4)?;
+        *list = (0..n).map(|_| input.usize()).collect::<Result<_, _>>()?;
+    }
+    let [channels, kernels, strides, dense] = lists;
+    let config = CnnConfig {
+        height,
+        width,
+        image_channels,
+        frames,
+        extra,
+        channels,
+        kernels,
+        strides,
         dense,
     };
-    let conv = [read_dense(input)?, read_dense(input)?];
-    let hidden = read_dense(input)?;
+    read_cnn_weights(input, config)
+}
+
+/// The layers and extra normalisation of a CNN of `config`, checked by `Cnn::from_parts`.
+fn read_cnn_weights(input: &mut Reader, config: CnnConfig) -> Result<Cnn, String> {
+    let conv = (0..config.channels.len())
+        .map(|_| read_dense(input))
+        .collect::<Result<Vec<_>, _>>()?;
+    let hidden = (0..config.dense.len())
+        .map(|_| read_dense(input))
+        .collect::<Result<Vec<_>, _>>()?;
     let output = read_dense(input)?;
     let extra_mean = input.f32s()?;
     let extra_scale = input.f32s()?;
@@ -535,12 +606,25 @@ mod tests {
             height: 9,
             width: 8,
             extra: 2,
-            channels: [2, 3],
-            kernels: [3, 2],
-            strides: [2, 1],
-            dense: 4,
+            channels: vec![2, 3],
+            kernels: vec![3, 2],
+            strides: vec![2, 1],
+            dense: vec![4],
+            ..CnnConfig::default()
         };
         let cnn = Cnn::new(cnn_config, 3, 5).expect("valid");
+        let stacked_rgb = CnnConfig {
+            height: 7,
+            width: 6,
+            image_channels: 3,
+            frames: 2,
+            extra: 1,
+            channels: vec![3, 4, 2],
+            kernels: vec![3, 2, 2],
+            strides: vec![1, 1, 2],
+            dense: vec![5, 4],
+        };
+        let stacked_rgb = Cnn::new(stacked_rgb, 2, 6).expect("valid");
         let beta = BetaPolicy::new(4, 6, vec![-1.5, -1.5], vec![2.0, 2.0], 3).expect("valid");
         vec![
             Policy::new(
@@ -580,6 +664,7 @@ mod tests {
             )
             .expect("valid"),
             Policy::single(Part::Cnn(Box::new(cnn)), discrete),
+            Policy::single(Part::Cnn(Box::new(stacked_rgb)), boxed(2)),
             Policy::single(Part::Beta(beta), boxed(2)),
         ]
     }

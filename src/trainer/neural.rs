@@ -133,8 +133,7 @@ impl NeuralFit<'_> {
                         ^ (u64::from(state.iteration) << 32)
                         ^ (member as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
                     if let LearnerSpec::Cnn(_) = &spec.learner {
-                        let architecture =
-                            CnnConfig::for_learner(config, dim).map_err(anyhow::Error::msg)?;
+                        let architecture = CnnConfig::for_learner(config, dim)?;
                         let extra = architecture.extra;
                         let mut cnn = Cnn::new(architecture, outputs, seed)?;
                         cnn.set_extra_normalisation(

@@ -512,6 +512,7 @@ impl RolloutStep {
             simulator_state: self.simulator_state,
             aggregate: (!self.decision.aggregate).then_some(false),
             takeover: self.decision.takeover,
+            observation_bytes: Vec::new(),
         }
     }
 }

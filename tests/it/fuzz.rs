@@ -251,6 +251,7 @@ pub(crate) fn wire_step(space: &ActionSpace, wrong: bool) -> BoxedStrategy<pb::S
                 simulator_state,
                 aggregate,
                 takeover,
+                observation_bytes: Vec::new(),
             },
         )
         .boxed()

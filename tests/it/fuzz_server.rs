@@ -378,6 +378,7 @@ fn wire_request(method: Method, run_id: &str, session_id: &str) -> BoxedStrategy
                     observations,
                     t,
                     draw,
+                    observation_bytes: Vec::new(),
                 }
                 .encode_to_vec()
             })

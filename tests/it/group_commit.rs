@@ -61,6 +61,7 @@ fn steps(session: usize, from: u32, n: u32, unlabeled: bool) -> Vec<Step> {
                 simulator_state: Vec::new(),
                 aggregate: true,
                 takeover: false,
+                observation_bytes: false,
             }
         })
         .collect()

@@ -13,8 +13,9 @@ mod spec;
 pub use policy::policy_to_proto;
 
 use crate::domain::{
-    Action, ActionSpace, Evaluation, EvaluationEpisode, EvaluationSource, FailureCause, Failures,
-    FieldError, IterationSummary, Run, RunStatus, Step,
+    observation_from_bytes, observation_to_bytes, Action, ActionSpace, Evaluation,
+    EvaluationEpisode, EvaluationSource, FailureCause, Failures, FieldError, IterationSummary, Run,
+    RunStatus, Step,
 };
 use crate::proto as pb;
 
@@ -178,6 +179,18 @@ pub fn run_to_proto(run: &Run) -> pb::Run {
 
 /// A step as the run's spec reads it; field errors name the field inside the step.
 pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, FieldError> {
+    let observation_bytes = !step.observation_bytes.is_empty();
+    if observation_bytes && !step.observation.is_empty() {
+        return Err(FieldError::new(
+            "observation_bytes",
+            "is set together with observation; send the observation one way",
+        ));
+    }
+    let observation = if observation_bytes {
+        observation_from_bytes(&step.observation_bytes)
+    } else {
+        step.observation
+    };
     let executed = step
         .executed_action
         .ok_or_else(|| missing("executed_action"))?;
@@ -197,7 +210,7 @@ pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, Fiel
             .as_ref()
             .map(|a| read(a, "expert_label"))
             .transpose()?,
-        observation: step.observation,
+        observation,
         reward: step.reward,
         done: step.done,
         policy_version: step.policy_version,
@@ -206,6 +219,7 @@ pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, Fiel
         simulator_state: step.simulator_state,
         aggregate: step.aggregate.unwrap_or(true),
         takeover: step.takeover,
+        observation_bytes,
     })
 }
 
@@ -213,7 +227,16 @@ pub fn step_to_proto(step: &Step) -> pb::Step {
     pb::Step {
         episode: step.episode,
         t: step.t,
-        observation: step.observation.clone(),
+        observation: if step.observation_bytes {
+            Vec::new()
+        } else {
+            step.observation.clone()
+        },
+        observation_bytes: if step.observation_bytes {
+            observation_to_bytes(&step.observation)
+        } else {
+            Vec::new()
+        },
         executed_action: Some(action_to_proto(&step.executed_action)),
         learner_action: step.learner_action.as_ref().map(action_to_proto),
         expert_label: step.expert_label.as_ref().map(action_to_proto),

@@ -79,6 +79,10 @@ fn part_to_proto(part: &Part) -> pb::PolicyPart {
         }),
         Part::Cnn(c) => {
             let config = c.config();
+            let (first, more) = c
+                .hidden_layers()
+                .split_first()
+                .expect("a CNN has at least one dense layer");
             pb::policy_part::Kind::Cnn(pb::CnnPart {
                 height: config.height as u32,
                 width: config.width as u32,
@@ -86,10 +90,13 @@ fn part_to_proto(part: &Part) -> pb::PolicyPart {
                 kernels: config.kernels.iter().map(|&k| k as u32).collect(),
                 strides: config.strides.iter().map(|&s| s as u32).collect(),
                 conv: c.conv_layers().iter().map(dense_to_proto).collect(),
-                hidden: Some(dense_to_proto(c.hidden_layer())),
+                hidden: Some(dense_to_proto(first)),
                 output: Some(dense_to_proto(c.output_layer())),
                 extra_mean: c.extra_mean().to_vec(),
                 extra_scale: c.extra_scale().to_vec(),
+                channels: config.image_channels as u32,
+                frames: config.frames as u32,
+                more_hidden: more.iter().map(dense_to_proto).collect(),
             })
         }
     };
@@ -145,32 +152,43 @@ fn mlp_from_proto(part: pb::MlpPart) -> Result<Mlp, FieldError> {
 }
 
 fn cnn_from_proto(part: pb::CnnPart) -> Result<Cnn, FieldError> {
-    let pair = |values: &[u32], field: &str| -> Result<[usize; 2], FieldError> {
-        match values {
-            [a, b] => Ok([*a as usize, *b as usize]),
-            _ => Err(FieldError::new(
+    let layers = part.conv.len();
+    for (field, values) in [("kernels", &part.kernels), ("strides", &part.strides)] {
+        if values.len() != layers {
+            return Err(FieldError::new(
                 field,
-                "must have 2 values, one per convolution",
-            )),
+                format!(
+                    "has {} values; it needs one per convolution ({layers})",
+                    values.len()
+                ),
+            ));
         }
-    };
-    let mut conv = part.conv.into_iter();
-    let first = dense_from_proto(conv.next(), "conv[0]")?;
-    let second = dense_from_proto(conv.next(), "conv[1]")?;
-    let hidden = dense_from_proto(part.hidden, "hidden")?;
+    }
+    let conv = part
+        .conv
+        .into_iter()
+        .enumerate()
+        .map(|(i, layer)| dense_from_proto(Some(layer), &format!("conv[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut hidden = vec![dense_from_proto(part.hidden, "hidden")?];
+    for (i, layer) in part.more_hidden.into_iter().enumerate() {
+        hidden.push(dense_from_proto(Some(layer), &format!("more_hidden[{i}]"))?);
+    }
     let output = dense_from_proto(part.output, "output")?;
     let config = CnnConfig {
         height: part.height as usize,
         width: part.width as usize,
+        image_channels: part.channels.max(1) as usize,
+        frames: part.frames.max(1) as usize,
         extra: part.extra as usize,
-        channels: [first.outputs(), second.outputs()],
-        kernels: pair(&part.kernels, "kernels")?,
-        strides: pair(&part.strides, "strides")?,
-        dense: hidden.outputs(),
+        channels: conv.iter().map(Dense::outputs).collect(),
+        kernels: part.kernels.iter().map(|&k| k as usize).collect(),
+        strides: part.strides.iter().map(|&s| s as usize).collect(),
+        dense: hidden.iter().map(Dense::outputs).collect(),
     };
     Cnn::from_parts(
         config,
-        [first, second],
+        conv,
         hidden,
         output,
         part.extra_mean,

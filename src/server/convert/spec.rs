@@ -6,10 +6,10 @@
 use super::{action_space_from_proto, action_space_to_proto, enum_field, missing};
 use crate::domain::learner::DEFAULT_RIDGE_LAMBDA;
 use crate::domain::{
-    ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, EnvSpec, EvaluationSource, ExpertKind,
-    FeatureMapSpec, FieldError, IrlOptions, Labeling, LearnerSpec, LogisticConfig, NeuralConfig,
-    PpoConfig, QueueOrder, Quota, RewardClass, RewardUpdate, RlSolver, RunSpec, Validation,
-    ValidationGoal, WebhookSpec,
+    ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, ConvLayerSpec, EnvSpec,
+    EvaluationSource, ExpertKind, FeatureMapSpec, FieldError, IrlOptions, Labeling, LearnerSpec,
+    LogisticConfig, NeuralConfig, PpoConfig, QueueOrder, Quota, RewardClass, RewardUpdate,
+    RlSolver, RunSpec, Validation, ValidationGoal, WebhookSpec,
 };
 use crate::proto as pb;
 
@@ -265,6 +265,18 @@ fn neural_from_proto(n: pb::NeuralLearner) -> NeuralConfig {
         class_weighted: n.class_weighted,
         image_height: n.image_height as usize,
         image_width: n.image_width as usize,
+        image_channels: n.image_channels as usize,
+        frame_stack: n.frame_stack as usize,
+        conv: n
+            .conv
+            .iter()
+            .map(|c| ConvLayerSpec {
+                filters: c.filters as usize,
+                kernel: c.kernel as usize,
+                stride: c.stride as usize,
+            })
+            .collect(),
+        dense: n.dense.iter().map(|&d| d as usize).collect(),
     }
 }
 
@@ -277,6 +289,18 @@ fn neural_to_proto(n: &NeuralConfig) -> pb::NeuralLearner {
         class_weighted: n.class_weighted,
         image_height: n.image_height as u32,
         image_width: n.image_width as u32,
+        image_channels: n.image_channels as u32,
+        frame_stack: n.frame_stack as u32,
+        conv: n
+            .conv
+            .iter()
+            .map(|c| pb::ConvLayer {
+                filters: c.filters as u32,
+                kernel: c.kernel as u32,
+                stride: c.stride as u32,
+            })
+            .collect(),
+        dense: n.dense.iter().map(|&d| d as u32).collect(),
     }
 }
 
