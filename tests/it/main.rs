@@ -23,6 +23,7 @@ mod labeling;
 mod lifecycle;
 mod metrics_api;
 mod panics;
+mod pixels;
 #[cfg(unix)]
 mod process;
 mod rewards;

@@ -50,6 +50,7 @@ from .client import (
     _address,
     _channel_options,
     _episode_proto,
+    _act_request,
     _observations_flat,
     dataset_chunks,
     to_action,
@@ -185,9 +186,7 @@ class AsyncClient:
         self, run_id: str, observations: Observations, *, version: int = 0, t: int = 0, draw: float = 0.0
     ) -> np.ndarray:
         """The server's actions for a batch of states; see :meth:`Client.act`."""
-        request = policies_pb2.ActRequest(
-            run_id=run_id, version=version, observations=_observations_flat(observations), t=t, draw=draw
-        )
+        request = _act_request(run_id, observations, version, t, draw)
         return _actions_array(await self._call("Policies.Act", self.policies.Act, request))
 
     # -- rollouts -------------------------------------------------------------------------

@@ -204,6 +204,19 @@ def _observations_flat(observations: Observations) -> list[float]:
     return flat
 
 
+def _act_request(
+    run_id: str, observations: Observations, version: int, t: int, draw: float
+) -> policies_pb2.ActRequest:
+    """An ``ActRequest``; a uint8 array (pixels) travels as ``observation_bytes``, which the
+    server reads as ``b / 255``, as local inference does."""
+    x = np.asarray(observations)
+    if x.dtype == np.uint8:
+        return policies_pb2.ActRequest(run_id=run_id, version=version, observation_bytes=x.tobytes(), t=t, draw=draw)
+    return policies_pb2.ActRequest(
+        run_id=run_id, version=version, observations=_observations_flat(observations), t=t, draw=draw
+    )
+
+
 def _address(address: str) -> str:
     for scheme in ("http://", "https://", "grpc://"):
         if address.startswith(scheme):
@@ -351,14 +364,13 @@ class Client:
     ) -> np.ndarray:
         """The server's actions for a batch of states (``Policies.Act``).
 
-        ``observations`` is one state or a (batch, observation_dim) array. Returns (batch,)
+        ``observations`` is one state or a (batch, observation_dim) array; a uint8 array
+        travels as bytes and reads as ``b / 255``. Returns (batch,)
         int64 action indices for a discrete run, (batch, k) float32 values for a continuous
         one. ``t`` is the step within the episode (Forward Training), ``draw`` a uniform number
         in [0, 1) that picks a mixture's part (SMILe).
         """
-        request = policies_pb2.ActRequest(
-            run_id=run_id, version=version, observations=_observations_flat(observations), t=t, draw=draw
-        )
+        request = _act_request(run_id, observations, version, t, draw)
         return _actions_array(self._call("Policies.Act", self.policies.Act, request))
 
     # -- sessions (used by the Worker) ----------------------------------------------------

@@ -7,11 +7,13 @@ of ``GET /v1/runs/{id}/policy`` (:meth:`LocalPolicy.from_json`). It computes wha
 
 - parts: linear (``scores = W phi(x)``, phi the identity ``[x, 1]`` or random Fourier features
   ``[x, 1, s cos(omega x + b)]``, all in float64), MLP (``(x - mean) * scale`` then dense layers
-  with ReLU between them, in float32) and CNN (two valid convolutions over the image, then two
-  dense layers), and Beta (PPO's network, acting with each Beta's mean mapped onto the box);
+  with ReLU between them, in float32) and CNN (valid convolutions over a frames x height x
+  width x channels image, then dense layers), and Beta (PPO's network, acting with each Beta's mean mapped onto the box);
 - structures: single, ensemble (continuous: the mean of the members' clipped actions; discrete:
   the argmax of their mean softmax probabilities), mixture (SMILe: part j acts when the draw
   falls in its share of [0, 1)), per-timestep (Forward Training: part ``t // steps_per_part``);
+- observations: uint8 arrays (pixels) read as ``b / 255`` in float32, as the server reads
+  ``observation_bytes``; anything else is cast to float32;
 - actions: continuous scores are rounded to float32 and clipped to ``[low, high]`` (a NaN score
   becomes ``low``); a discrete action is the index of the largest score, the lowest on ties.
 
@@ -39,6 +41,7 @@ __all__ = [
     "MlpPart",
     "BetaPart",
     "CnnPart",
+    "as_float32",
     "LocalPolicy",
     "action_from_scores",
     "softmax",
@@ -310,24 +313,35 @@ class MlpPart:
 
 @dataclass(frozen=True)
 class CnnPart:
-    """The CNN of ``NeuralLearner``: two valid convolutions with ReLU over the image
-    (``height`` x ``width``, one channel, row-major), the flattened feature maps (channel, row,
-    column) followed by the normalised extra features, a ReLU dense layer and the outputs."""
+    """The CNN of ``NeuralLearner``: valid convolutions with ReLU over the image, the flattened
+    feature maps (channel, row, column) followed by the normalised extra features, ReLU dense
+    layers and the outputs.
+
+    The image is ``frames`` x ``height`` x ``width`` x ``channels`` values, channels last as
+    gymnasium gives them and the worker's stacked frames oldest first (gymnasium's
+    ``FrameStackObservation``); channel ``c`` of frame ``f`` is the network's input channel
+    ``f * channels + c``."""
 
     height: int
     width: int
     extra: int
-    kernels: tuple[int, int]
-    strides: tuple[int, int]
-    conv: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-    hidden: tuple[np.ndarray, np.ndarray]
+    kernels: tuple[int, ...]
+    strides: tuple[int, ...]
+    conv: tuple[tuple[np.ndarray, np.ndarray], ...]
+    hidden: tuple[tuple[np.ndarray, np.ndarray], ...]
     output: tuple[np.ndarray, np.ndarray]
     extra_mean: np.ndarray
     extra_scale: np.ndarray
+    channels: int = 1
+    frames: int = 1
+
+    @property
+    def image_len(self) -> int:
+        return self.frames * self.height * self.width * self.channels
 
     @property
     def input_dim(self) -> int:
-        return self.height * self.width + self.extra
+        return self.image_len + self.extra
 
     @property
     def outputs(self) -> int:
@@ -354,14 +368,20 @@ class CnnPart:
         finite = np.isfinite(x).all(axis=1)
         x = x.astype(np.float32)
         batch = x.shape[0]
-        pixels = self.height * self.width
-        a = x[:, :pixels].reshape(batch, 1, self.height, self.width)
+        image = self.image_len
+        a = (
+            x[:, :image]
+            .reshape(batch, self.frames, self.height, self.width, self.channels)
+            .transpose(0, 1, 4, 2, 3)
+            .reshape(batch, self.frames * self.channels, self.height, self.width)
+        )
         for (w, b), k, s in zip(self.conv, self.kernels, self.strides, strict=True):
             a = self._convolve(a, w, b, k, s)
-        extras = (x[:, pixels:] - self.extra_mean) * self.extra_scale
-        dense_in = np.concatenate([a.reshape(batch, -1), extras], axis=1)
-        hidden = _relu(_sequential_matvec(self.hidden[0], dense_in, self.hidden[1]))
-        out = _sequential_matvec(self.output[0], hidden, self.output[1]).astype(np.float64)
+        extras = (x[:, image:] - self.extra_mean) * self.extra_scale
+        h = np.concatenate([a.reshape(batch, -1), extras], axis=1)
+        for w, b in self.hidden:
+            h = _relu(_sequential_matvec(w, h, b))
+        out = _sequential_matvec(self.output[0], h, self.output[1]).astype(np.float64)
         out[~finite] = np.nan
         return out
 
@@ -404,6 +424,16 @@ class BetaPart:
 
 
 Part: TypeAlias = LinearPart | MlpPart | CnnPart | BetaPart
+
+
+def as_float32(observations: ArrayLike) -> np.ndarray:
+    """Observations as the server reads them: uint8 values (pixels, sent as
+    ``observation_bytes``) are ``b / 255`` in float32, anything else is cast to float32."""
+    x = np.asarray(observations)
+    if x.dtype == np.uint8:
+        scaled: np.ndarray = x.astype(np.float32) / np.float32(255.0)
+        return scaled
+    return x.astype(np.float32)
 
 
 def softmax(scores: np.ndarray) -> np.ndarray:
@@ -469,13 +499,15 @@ def _part_from_proto(part: pb.PolicyPart) -> Part:
             cnn.height,
             cnn.width,
             cnn.extra,
-            (int(cnn.kernels[0]), int(cnn.kernels[1])),
-            (int(cnn.strides[0]), int(cnn.strides[1])),
-            (_dense_from_proto(cnn.conv[0]), _dense_from_proto(cnn.conv[1])),
-            _dense_from_proto(cnn.hidden),
+            tuple(int(k) for k in cnn.kernels),
+            tuple(int(s) for s in cnn.strides),
+            tuple(_dense_from_proto(c) for c in cnn.conv),
+            tuple(_dense_from_proto(d) for d in [cnn.hidden, *cnn.more_hidden]),
             _dense_from_proto(cnn.output),
             np.asarray(cnn.extra_mean, dtype=np.float32),
             np.asarray(cnn.extra_scale, dtype=np.float32),
+            max(1, int(cnn.channels)),
+            max(1, int(cnn.frames)),
         )
     raise ValueError("parts: a part sets none of linear, mlp, cnn, beta")
 
@@ -495,18 +527,19 @@ def _part_from_json(part: Mapping[str, Any]) -> Part:
             np.asarray(part["high"], dtype=np.float32),
         )
     if kind == "cnn":
-        kernels, strides, conv = part["kernels"], part["strides"], part["conv"]
         return CnnPart(
             int(part["height"]),
             int(part["width"]),
             int(part["extra"]),
-            (int(kernels[0]), int(kernels[1])),
-            (int(strides[0]), int(strides[1])),
-            (_dense_from_json(conv[0]), _dense_from_json(conv[1])),
-            _dense_from_json(part["hidden"]),
+            tuple(int(k) for k in part["kernels"]),
+            tuple(int(s) for s in part["strides"]),
+            tuple(_dense_from_json(c) for c in part["conv"]),
+            tuple(_dense_from_json(d) for d in [part["hidden"], *part.get("more_hidden", [])]),
             _dense_from_json(part["output"]),
             np.asarray(part["extra_mean"], dtype=np.float32),
             np.asarray(part["extra_scale"], dtype=np.float32),
+            int(part.get("channels", 1)),
+            int(part.get("frames", 1)),
         )
     raise ValueError(f"parts: unknown part kind {kind!r}")
 
@@ -639,7 +672,7 @@ class LocalPolicy:
         return self.parts[0].input_dim
 
     def _observations(self, observations: ArrayLike) -> np.ndarray:
-        x = np.asarray(observations, dtype=np.float32)
+        x = as_float32(observations)
         if x.ndim == 1:
             x = x[None, :]
         if x.ndim != 2 or x.shape[1] != self.input_dim:
@@ -723,7 +756,7 @@ class LocalPolicy:
     def act(self, observation: ArrayLike, t: int = 0, draw: float = 0.0) -> int | np.ndarray:
         """The action in one state: an ``int`` for discrete spaces, a float32 array for
         continuous ones."""
-        actions = self.act_batch(np.asarray(observation, dtype=np.float32).reshape(1, -1), t, draw)
+        actions = self.act_batch(as_float32(observation).reshape(1, -1), t, draw)
         return int(actions[0]) if self.action_space.is_discrete else actions[0]
 
     __call__ = act
@@ -734,7 +767,7 @@ class LocalPolicy:
         probability vectors). 0 for a policy that is not an ensemble."""
         if self.structure != "ensemble" or len(self.parts) < 2:
             return 0.0
-        members = self.member_actions(np.asarray(observation, dtype=np.float32).reshape(1, -1))[:, 0, :]
+        members = self.member_actions(as_float32(observation).reshape(1, -1))[:, 0, :]
         if self.action_space.is_discrete:
             scale = np.ones(members.shape[1])
         else:

@@ -143,7 +143,18 @@ _NEURAL_KEYS = {
     "class_weighted",
     "image_height",
     "image_width",
+    "image_channels",
+    "frame_stack",
+    "conv",
+    "dense",
 }
+
+
+def _conv_layer(i: int, layer: Mapping[str, Any]) -> pb.ConvLayer:
+    _check_keys(f"learner.conv[{i}]", layer, {"filters", "kernel", "stride"})
+    return pb.ConvLayer(
+        filters=int(layer.get("filters", 0)), kernel=int(layer.get("kernel", 0)), stride=int(layer.get("stride", 0))
+    )
 
 
 def _learner(learner: Mapping[str, Any]) -> pb.Learner:
@@ -179,6 +190,10 @@ def _learner(learner: Mapping[str, Any]) -> pb.Learner:
         class_weighted=bool(learner.get("class_weighted", False)),
         image_height=int(learner.get("image_height", 0)),
         image_width=int(learner.get("image_width", 0)),
+        image_channels=int(learner.get("image_channels", 0)),
+        frame_stack=int(learner.get("frame_stack", 0)),
+        conv=[_conv_layer(i, c) for i, c in enumerate(learner.get("conv", []))],
+        dense=[int(d) for d in learner.get("dense", [])],
     )
     return pb.Learner(mlp=neural) if kind == "mlp" else pb.Learner(cnn=neural)
 

@@ -464,7 +464,6 @@ class _Choice:
         step = rollouts_pb2.Step(
             episode=episode,
             t=t,
-            observation=observation.tolist(),
             executed_action=Worker._action_proto(self.executed),
             learner_action=Worker._action_proto(self.learner_action),
             reward=reward,
@@ -475,6 +474,11 @@ class _Choice:
             simulator_state=self.simulator_state,
             takeover=self.decision.takeover,
         )
+        # Pixels (a uint8 observation) travel as bytes: a quarter of the floats' size.
+        if observation.dtype == np.uint8:
+            step.observation_bytes = observation.tobytes()
+        else:
+            step.observation.extend(observation.tolist())
         if self.label is not None:
             step.expert_label.CopyFrom(Worker._action_proto(self.label))
         if not self.decision.aggregate:
@@ -682,7 +686,12 @@ class Worker:
             acting.completed = ack.run_completed
 
     def _observation(self, obs: Any, dim: int) -> np.ndarray:
-        x = np.asarray(obs, dtype=np.float32).ravel()
+        """The observation flattened: uint8 as it is (pixels of a uint8 ``Box``, sent as
+        bytes and read as ``b / 255`` by the server and by local inference), anything else as
+        float32. A frame stack (gymnasium's ``FrameStackObservation``) flattens oldest frame
+        first, the layout the CNN reads."""
+        raw = np.asarray(obs)
+        x = raw.ravel() if raw.dtype == np.uint8 else raw.astype(np.float32).ravel()
         if x.size != dim:
             raise ValueError(
                 f"the environment's observation has {x.size} values, but run {self.run_id} "
