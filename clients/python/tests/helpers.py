@@ -77,6 +77,65 @@ def bright_side_expert(observation: np.ndarray) -> int:
     return int(image[:, side // 2 + 1 :].mean() > image[:, : side // 2].mean())
 
 
+class RedOrBlue(gym.Env[np.ndarray, np.int64]):
+    """An 8 x 8 RGB image as gymnasium renders pixels (a uint8 ``Box`` of shape (H, W, 3),
+    channels last): a dim noisy background and one bright 3 x 3 square, red or blue. Stack two
+    with ``FrameStackObservation``; :func:`newest_is_red_expert` acts 1 when the newest
+    frame's square is red, so the older frame is a distractor. For the CNN on pixels."""
+
+    side = 8
+    metadata: dict[str, Any] = {}  # noqa: RUF012 (gym.Env declares it an instance attribute)
+
+    def __init__(self, horizon: int = 40) -> None:
+        self.observation_space: gym.spaces.Box = gym.spaces.Box(0, 255, (self.side, self.side, 3), np.uint8)
+        self.action_space = gym.spaces.Discrete(2)
+        self.horizon = horizon
+
+    def _observe(self) -> np.ndarray:
+        image = self.np_random.integers(0, 40, (self.side, self.side, 3), dtype=np.uint8)
+        top, left = self.np_random.integers(0, self.side - 2, 2)
+        channel = 0 if self.np_random.random() < 0.5 else 2
+        image[top : top + 3, left : left + 3, channel] = 255
+        return image
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self.t = 0
+        return self._observe(), {}
+
+    def step(self, action: np.int64) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self.t += 1
+        return self._observe(), 0.0, False, self.t >= self.horizon, {}
+
+
+def red_or_blue_stack(frames: int = 2) -> gym.Env[Any, Any]:
+    """:class:`RedOrBlue` with gymnasium's own frame stack: (frames, H, W, 3) uint8, oldest first."""
+    return gym.wrappers.FrameStackObservation(RedOrBlue(), frames)
+
+
+def newest_is_red_expert(observation: np.ndarray) -> int:
+    """1 when the newest frame's square is red (the flattened stack, as the worker passes it)."""
+    side = RedOrBlue.side
+    newest = np.asarray(observation).reshape(-1, side, side, 3)[-1].astype(np.int64)
+    return int(newest[:, :, 0].max() > newest[:, :, 2].max())
+
+
+PIXEL_CNN = {
+    "kind": "cnn",
+    "epochs": 30,
+    "batch_size": 32,
+    "learning_rate": 3e-3,
+    "image_height": RedOrBlue.side,
+    "image_width": RedOrBlue.side,
+    "image_channels": 3,
+    "frame_stack": 2,
+    "conv": [{"filters": 6, "kernel": 3, "stride": 1}, {"filters": 8, "kernel": 3, "stride": 2}],
+    "dense": [16, 8],
+}
+
+
 class Reach(gym.Env[np.ndarray, np.ndarray]):
     """The server's built-in ``reach`` as a gymnasium environment: a point in [-1, 1]^2 starts
     near (-0.6, -0.6), each action in [-1, 1]^2 moves it by 0.1 * action, each step pays minus

@@ -12,7 +12,15 @@ import pytest
 
 from apprentice_client import Client, LocalPolicy, LocalServer
 from conftest import ADMIN_TOKEN, cartpole_expert, pendulum_expert
-from helpers import BrightSide, bright_side_expert, http_policy, run_to_completion
+from helpers import (
+    PIXEL_CNN,
+    BrightSide,
+    bright_side_expert,
+    http_policy,
+    newest_is_red_expert,
+    red_or_blue_stack,
+    run_to_completion,
+)
 
 CARTPOLE = {"observation_dim": 4, "action_space": {"discrete": {"n": 2}}}
 PENDULUM = {"observation_dim": 3, "action_space": {"continuous": {"low": [-2.0], "high": [2.0]}}}
@@ -64,6 +72,9 @@ CASES: dict[str, tuple[str, dict[str, Any], str, str]] = {
         "single",
         "cnn",
     ),
+    # uint8 RGB frames stacked twice (sent as bytes, read as b / 255), chosen layers, two
+    # dense layers; the probes are uint8 too, so Act gets observation_bytes.
+    "discrete-cnn-rgb-stack-uint8": ("red-or-blue", {"learner": PIXEL_CNN}, "single", "cnn"),
 }
 
 
@@ -72,6 +83,9 @@ def environment(name: str) -> tuple[gym.Env[Any, Any], Callable[[np.ndarray], An
         return gym.make("CartPole-v1"), cartpole_expert, CARTPOLE
     if name == "pendulum":
         return gym.make("Pendulum-v1"), pendulum_expert, PENDULUM
+    if name == "red-or-blue":
+        stacked = red_or_blue_stack()
+        return stacked, newest_is_red_expert, {"observation_dim": 2 * 8 * 8 * 3, "action_space": {"discrete": {"n": 2}}}
     env = BrightSide()
     return (
         env,
@@ -87,6 +101,9 @@ def probe_states(name: str, rng: np.random.Generator, n: int = 200) -> np.ndarra
     if name == "pendulum":
         angle = rng.uniform(-np.pi, np.pi, n)
         return np.stack([np.cos(angle), np.sin(angle), rng.uniform(-8, 8, n)], axis=1).astype(np.float32)
+    if name == "red-or-blue":
+        env = red_or_blue_stack()
+        return np.stack([env.reset(seed=int(s))[0].ravel() for s in rng.integers(0, 1 << 30, n)])
     return np.stack([BrightSide().reset(seed=int(s))[0] for s in rng.integers(0, 1 << 30, n)])
 
 

@@ -204,9 +204,7 @@ def _observations_flat(observations: Observations) -> list[float]:
     return flat
 
 
-def _act_request(
-    run_id: str, observations: Observations, version: int, t: int, draw: float
-) -> policies_pb2.ActRequest:
+def _act_request(run_id: str, observations: Observations, version: int, t: int, draw: float) -> policies_pb2.ActRequest:
     """An ``ActRequest``; a uint8 array (pixels) travels as ``observation_bytes``, which the
     server reads as ``b / 255``, as local inference does."""
     x = np.asarray(observations)

@@ -8,7 +8,8 @@ of ``GET /v1/runs/{id}/policy`` (:meth:`LocalPolicy.from_json`). It computes wha
 - parts: linear (``scores = W phi(x)``, phi the identity ``[x, 1]`` or random Fourier features
   ``[x, 1, s cos(omega x + b)]``, all in float64), MLP (``(x - mean) * scale`` then dense layers
   with ReLU between them, in float32) and CNN (valid convolutions over a frames x height x
-  width x channels image, then dense layers), and Beta (PPO's network, acting with each Beta's mean mapped onto the box);
+  width x channels image, then dense layers), and Beta (PPO's network, acting with each
+  Beta's mean mapped onto the box);
 - structures: single, ensemble (continuous: the mean of the members' clipped actions; discrete:
   the argmax of their mean softmax probabilities), mixture (SMILe: part j acts when the draw
   falls in its share of [0, 1)), per-timestep (Forward Training: part ``t // steps_per_part``);
