@@ -50,3 +50,21 @@ def test_a_uint8_frame_stack_env_is_sent_as_bytes_and_learned(
     assert np.allclose(floats * 255.0, states)
     assert np.array_equal(worker_client.act(run.id, floats), remote)
     assert np.mean(remote == labels) >= 0.9, f"agreement with the expert {np.mean(remote == labels)}"
+
+
+def test_the_cnn_settings_convert_to_the_proto_and_bad_keys_name_the_layer() -> None:
+    from apprentice_client.spec import run_spec
+
+    base = {"name": "s", "algorithm": "dagger", "observation_dim": DIM, "action_space": {"discrete": {"n": 2}}}
+    spec = run_spec({**base, "learner": PIXEL_CNN})
+    cnn = spec.learner.cnn
+    assert (cnn.image_height, cnn.image_width, cnn.image_channels, cnn.frame_stack) == (8, 8, 3, 2)
+    assert [(c.filters, c.kernel, c.stride) for c in cnn.conv] == [(6, 3, 1), (8, 3, 2)]
+    assert list(cnn.dense) == [16, 8]
+    bad = {**PIXEL_CNN, "conv": [{"filters": 4, "kernel": 3, "strides": 1}]}
+    try:
+        run_spec({**base, "learner": bad})
+    except ValueError as error:
+        assert "learner.conv[0]" in str(error) and "strides" in str(error)
+    else:
+        raise AssertionError("an unknown key of a layer is refused")
