@@ -341,3 +341,70 @@ async fn wrong_sizes_and_layers_are_refused_naming_the_field_and_write_nothing()
     );
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn the_cnn_settings_travel_as_json_over_http_and_bad_ones_name_the_field() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let spec = |conv: serde_json::Value| {
+        serde_json::json!({
+            "name": "pixels-http",
+            "observation_dim": DIM,
+            "action_space": {"discrete": {"n": 2}},
+            "algorithm": "dagger",
+            "learner": {
+                "kind": "cnn",
+                "image_height": SIDE,
+                "image_width": SIDE,
+                "image_channels": CHANNELS,
+                "frame_stack": FRAMES,
+                "conv": conv,
+                "dense": [16, 8]
+            },
+            "quota": {"steps": 100},
+            "iterations": 1,
+            "seed": 11
+        })
+    };
+    let created = http()
+        .post(format!("{base}/v1/runs"))
+        .json(&spec(
+            serde_json::json!([{"filters": 4, "kernel": 3, "stride": 2}]),
+        ))
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(created.status(), reqwest::StatusCode::CREATED);
+    let run: serde_json::Value = created.json().await.expect("json");
+    let id = run["id"].as_str().expect("an id");
+    assert_eq!(run["spec"]["learner"]["conv"][0]["kernel"], 3);
+    // The same settings over gRPC, and in the initial policy's network.
+    let grpc = get_run(&app, id).await.spec.expect("spec");
+    let Some(pb::learner::Kind::Cnn(n)) = grpc.learner.and_then(|l| l.kind) else {
+        panic!("a CNN learner")
+    };
+    assert_eq!(
+        (n.image_channels, n.frame_stack, n.dense),
+        (3, 2, vec![16, 8])
+    );
+    let Some(pb::policy_part::Kind::Cnn(part)) =
+        newest_policy(&app, id).await.parts[0].kind.clone()
+    else {
+        panic!("a CNN part")
+    };
+    assert_eq!((part.conv.len(), part.more_hidden.len()), (1, 1));
+
+    let refused = http()
+        .post(format!("{base}/v1/runs"))
+        .json(&spec(
+            serde_json::json!([{"filters": 4, "kernel": 17, "stride": 2}]),
+        ))
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(refused.status(), reqwest::StatusCode::BAD_REQUEST);
+    let body = refused.text().await.expect("body");
+    assert!(body.contains("learner.conv[0].kernel"), "{body}");
+    app.server.shutdown().await.expect("clean shutdown");
+}
