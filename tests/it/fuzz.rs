@@ -11,7 +11,9 @@
 use apprentice::domain::dataset::validate_name;
 use apprentice::domain::error::check_name;
 use apprentice::domain::step::check_order;
-use apprentice::domain::{ActionSpace, FieldError, RunSpec, Step, Transition};
+use apprentice::domain::{
+    observation_from_bytes, ActionSpace, FieldError, RunSpec, Step, Transition,
+};
 use apprentice::proto as pb;
 use apprentice::server::convert::{action_from_proto, step_from_proto};
 use proptest::collection::vec;
@@ -254,7 +256,36 @@ pub(crate) fn wire_step(space: &ActionSpace, wrong: bool) -> BoxedStrategy<pb::S
                 observation_bytes: Vec::new(),
             },
         )
+        .prop_flat_map(move |step| {
+            (Just(step), wire_pixels(wrong)).prop_map(|(mut step, pixels)| {
+                if let Some((bytes, keep_floats)) = pixels {
+                    if !keep_floats {
+                        step.observation.clear();
+                    }
+                    step.observation_bytes = bytes;
+                }
+                step
+            })
+        })
         .boxed()
+}
+
+/// Whether a step sends its observation as uint8 bytes instead: mostly not; else DIM bytes in
+/// place of the floats, or with `wrong` any length, or bytes and floats both.
+fn wire_pixels(wrong: bool) -> BoxedStrategy<Option<(Vec<u8>, bool)>> {
+    let dim = DIM as usize;
+    let right = vec(any::<u8>(), dim).prop_map(|b| Some((b, false)));
+    if wrong {
+        prop_oneof![
+            4 => Just(None),
+            1 => right,
+            1 => vec(any::<u8>(), 0..=dim + 2).prop_map(|b| Some((b, false))),
+            1 => vec(any::<u8>(), 1..=dim).prop_map(|b| Some((b, true))),
+        ]
+        .boxed()
+    } else {
+        prop_oneof![3 => Just(None), 1 => right].boxed()
+    }
 }
 
 /// A transition of a dataset of a run of `space`, as [`wire_step`] makes steps.
@@ -263,7 +294,11 @@ pub(crate) fn wire_transition(space: &ActionSpace, wrong: bool) -> BoxedStrategy
         .prop_map(|s| pb::Transition {
             episode: s.episode,
             t: s.t,
-            observation: s.observation,
+            observation: if s.observation_bytes.is_empty() {
+                s.observation
+            } else {
+                observation_from_bytes(&s.observation_bytes)
+            },
             action: s.executed_action,
             simulator_state: s.simulator_state,
         })
@@ -342,8 +377,11 @@ pub(crate) fn step_ok(step: &pb::Step, space: &ActionSpace, version: u32) -> boo
         Some(label) => step.aggregate != Some(false) && action_ok(label, space),
     };
     step.episode <= i64::MAX as u64
-        && step.observation.len() == DIM as usize
-        && finite(&step.observation)
+        && if step.observation_bytes.is_empty() {
+            step.observation.len() == DIM as usize && finite(&step.observation)
+        } else {
+            step.observation.is_empty() && step.observation_bytes.len() == DIM as usize
+        }
         && step
             .executed_action
             .as_ref()
@@ -427,9 +465,10 @@ pub(crate) fn judge_spec(spec: pb::RunSpec) -> Result<RunSpec, FieldError> {
 }
 
 /// The fields of a step, the first part of every field path a step's refusal names.
-const STEP_FIELDS: [&str; 9] = [
+const STEP_FIELDS: [&str; 10] = [
     "episode",
     "observation",
+    "observation_bytes",
     "executed_action",
     "learner_action",
     "expert_label",
