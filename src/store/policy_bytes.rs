@@ -682,6 +682,36 @@ mod tests {
     }
 
     #[test]
+    fn the_fixed_cnn_keeps_its_bytes_and_a_layered_one_takes_part_4() {
+        // format · no maps · space · single · no noise · one part: its tag after 16 bytes for
+        // a discrete space, 36 for a box of two dimensions (two [f32] of 2).
+        let policies = policies();
+        assert_eq!(
+            encode(&policies[4], &[])[16],
+            2,
+            "the fixed network is written as before"
+        );
+        assert_eq!(encode(&policies[5], &[])[36], 4);
+        // The fixed network's part, as the writer before chosen layers wrote it.
+        let Part::Cnn(c) = &policies[4].parts[0] else {
+            panic!("a CNN")
+        };
+        let mut old = vec![2u8];
+        for v in [9u32, 8, 2, 2, 3, 3, 2, 2, 1, 4] {
+            old.extend_from_slice(&v.to_le_bytes());
+        }
+        let mut layers = Writer::default();
+        for layer in c.conv_layers().iter().chain(c.hidden_layers()) {
+            write_dense(&mut layers, layer);
+        }
+        write_dense(&mut layers, c.output_layer());
+        layers.f32s(c.extra_mean());
+        layers.f32s(c.extra_scale());
+        old.extend_from_slice(&layers.0);
+        assert_eq!(&encode(&policies[4], &[])[16..], &old[..]);
+    }
+
+    #[test]
     fn a_random_fourier_part_stores_its_weights_and_no_omega() {
         // Logistic regression on 32 inputs with D = 512: 4 classes × 545 features, five members.
         let map = rff(512, 32, 7);
