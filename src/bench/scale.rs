@@ -318,6 +318,7 @@ fn synthetic(
         simulator_state: Vec::new(),
         aggregate: true,
         takeover: false,
+        observation_bytes: false,
     }
 }
 
