@@ -64,11 +64,16 @@ def test_dagger_over_a_vector_env_learns_under_every_autoreset_mode(
     admin: Client, worker_client: Client, mode: str, autoreset: str
 ) -> None:
     run = admin.create_run(_spec(f"python-vector-{mode}-{autoreset}"))
+    vector_kwargs: dict[str, Any] = {"autoreset_mode": gym.vector.AutoresetMode(autoreset)}
+    if mode == "async":
+        # Sub-processes started by spawn, not fork: this process has live gRPC channels, and
+        # a fork copies their threads' locks in whatever state they are.
+        vector_kwargs["context"] = "spawn"
     venv = gym.make_vec(
         "CartPole-v1",
         num_envs=3,
         vectorization_mode=mode,
-        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode(autoreset)},
+        vector_kwargs=vector_kwargs,
         max_episode_steps=200,
     )
     try:

@@ -10,6 +10,10 @@ per step. When a lane's episode ends, that lane alone is reset, with the next se
 ``reset(seed=..., options={"reset_mask": ...})``, so any autoreset mode works, and the seeds
 are yours); when a new version is out or the iteration has its data, every lane's episode is
 cut, everything sent is waited for, and the next round starts under the new version.
+
+Start an ``AsyncVectorEnv``'s processes with ``context="spawn"`` (or ``"forkserver"``) once a
+:class:`~apprentice_client.Client` exists: a fork copies the gRPC threads' locks in whatever
+state they are in at that moment.
 """
 
 from __future__ import annotations
