@@ -2,10 +2,11 @@
 //!
 //! One file in the data folder, in WAL mode. All writes go through a pool of exactly one
 //! connection, so writers queue in the pool instead of fighting over SQLite's lock; reads use a
-//! separate pool and see committed data only. Batches of steps are group-committed: the batches
-//! of all sessions that wait while the writer is busy share one transaction, and each batch's
-//! duplicate check, order check against its session's last step, rows, session cursor and
-//! iteration counters commit together or not at all.
+//! separate pool and see committed data only. Batches of steps are committed in groups the
+//! caller forms (the service's committer: the batches that waited while the last group
+//! committed) in one transaction each, and each batch's duplicate check, order check against
+//! its session's last step, rows, session cursor and iteration counters commit together or not
+//! at all.
 //!
 //! Every query has one home, by what it is about; each file adds its methods to [`Store`] in
 //! an `impl Store` block and its row types are re-exported here:
