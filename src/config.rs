@@ -184,6 +184,7 @@ impl ServeArgs {
             max_fit_panics,
             compute_threads,
             faults: Default::default(),
+            bounds: Default::default(),
         })
     }
 

@@ -10,21 +10,37 @@ use crate::learn::linear::{fit_linear, Sample};
 use crate::learn::model::Policy;
 use crate::learn::FeatureMap;
 
-/// Behaviour cloning with transition i counted `weights[i]` times.
-pub fn behaviour_cloning(
-    spec: &RunSpec,
-    transitions: &[Transition],
-    weights: &[f64],
-) -> anyhow::Result<Policy> {
-    let learner = if spec.learner.is_neural() {
+/// The learner that clones for `spec`: its own when linear, else the linear learner of its
+/// action space.
+pub fn bc_learner(spec: &RunSpec) -> LearnerSpec {
+    if spec.learner.is_neural() {
         match spec.action_space {
             ActionSpace::Continuous { .. } => LearnerSpec::default(),
             ActionSpace::Discrete { .. } => LearnerSpec::Logistic(Default::default()),
         }
     } else {
         spec.learner.clone()
-    };
-    let map = FeatureMap::new(&FeatureMapSpec::Identity, spec.observation_dim as usize)?;
+    }
+}
+
+/// The features that clone: the observation itself.
+pub fn bc_feature_map(spec: &RunSpec) -> anyhow::Result<FeatureMap> {
+    Ok(FeatureMap::new(
+        &FeatureMapSpec::Identity,
+        spec.observation_dim as usize,
+    )?)
+}
+
+/// Behaviour cloning with transition i counted `weights[i]` times, on transitions held in
+/// memory (the roll-in's clone of a reset pool; the baselines read their datasets in pages
+/// through the trainer's linear refit, with the same learner and features).
+pub fn behaviour_cloning(
+    spec: &RunSpec,
+    transitions: &[Transition],
+    weights: &[f64],
+) -> anyhow::Result<Policy> {
+    let learner = bc_learner(spec);
+    let map = bc_feature_map(spec)?;
     let samples: Vec<Sample> = transitions
         .iter()
         .enumerate()

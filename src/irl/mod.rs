@@ -95,16 +95,66 @@ impl Discriminator {
 
 /// The mean feature vector μ̂ = mean φ(s) of a set of observations of dimension `dim`.
 pub fn mean_features<'a>(observations: impl Iterator<Item = &'a [f32]>, dim: usize) -> Vec<f64> {
-    let mut sum = vec![0.0; dim];
-    let mut n = 0usize;
-    for o in observations {
-        for (s, &x) in sum.iter_mut().zip(o) {
+    let mut sum = FeatureSum::new(dim);
+    observations.for_each(|o| sum.add(o));
+    sum.mean()
+}
+
+/// The running sum behind [`mean_features`], for observations read a page at a time: the
+/// mean of a stream is exact (the same sums in the same order) whatever its length, in `dim`
+/// numbers of memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureSum {
+    sum: Vec<f64>,
+    n: u64,
+}
+
+impl FeatureSum {
+    pub fn new(dim: usize) -> Self {
+        FeatureSum {
+            sum: vec![0.0; dim],
+            n: 0,
+        }
+    }
+
+    pub fn add(&mut self, observation: &[f32]) {
+        for (s, &x) in self.sum.iter_mut().zip(observation) {
             *s += f64::from(x);
         }
-        n += 1;
+        self.n += 1;
     }
-    if n > 0 {
-        sum.iter_mut().for_each(|s| *s /= n as f64);
+
+    /// How many observations were added.
+    pub fn count(&self) -> u64 {
+        self.n
     }
-    sum
+
+    /// μ̂; zeros when nothing was added.
+    pub fn mean(mut self) -> Vec<f64> {
+        if self.n > 0 {
+            let n = self.n as f64;
+            self.sum.iter_mut().for_each(|s| *s /= n);
+        }
+        self.sum
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_running_mean_is_the_mean_of_the_whole_set_bit_for_bit() {
+        let observations: Vec<Vec<f32>> = (0..1000)
+            .map(|i| vec![(i as f32 * 0.37).sin(), 1e-3 * i as f32, -2.5])
+            .collect();
+        let whole = mean_features(observations.iter().map(Vec::as_slice), 3);
+        let mut paged = FeatureSum::new(3);
+        for page in observations.chunks(64) {
+            page.iter().for_each(|o| paged.add(o));
+        }
+        assert_eq!(paged.count(), 1000);
+        assert_eq!(paged.mean(), whole);
+        assert_eq!(FeatureSum::new(2).mean(), vec![0.0, 0.0]);
+    }
 }

@@ -124,14 +124,20 @@ impl<T> Reservoir<T> {
 
     /// Shows the sample the stream's next item.
     pub fn offer(&mut self, item: T) {
+        self.offer_with(|| item);
+    }
+
+    /// Shows the sample the stream's next item, made by `make` only if it is kept (most of
+    /// a long stream is not): the same draws, and so the same sample, as [`Reservoir::offer`].
+    pub fn offer_with(&mut self, make: impl FnOnce() -> T) {
         self.seen += 1;
         if self.items.len() < self.capacity {
-            self.items.push(item);
+            self.items.push(make());
             return;
         }
         let slot = self.rng.random_range(0..self.seen);
         if let Some(kept) = self.items.get_mut(slot as usize) {
-            *kept = item;
+            *kept = make();
         }
     }
 
@@ -240,5 +246,16 @@ mod tests {
         };
         assert_eq!(sample(3), sample(3));
         assert_ne!(sample(3), sample(4));
+        // Items made only when kept are the same sample.
+        let mut made = 0;
+        let mut lazy = Reservoir::new(50, 3);
+        (0..5_000).for_each(|i| {
+            lazy.offer_with(|| {
+                made += 1;
+                i
+            })
+        });
+        assert_eq!(lazy.into_items(), sample(3));
+        assert!(made < 1_000, "{made} of 5,000 made");
     }
 }

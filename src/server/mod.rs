@@ -28,7 +28,7 @@ use crate::service::auth::Tokens;
 use crate::service::faults::Faults;
 use crate::service::metrics::Metrics;
 use crate::service::{
-    default_compute_threads, RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS,
+    default_compute_threads, MemoryBounds, RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS,
 };
 use crate::store::{Durability, Store};
 use over_limit::OverLimitStatus;
@@ -108,6 +108,10 @@ pub struct ServeOptions {
     /// A hook that tests inject panics with; none otherwise (no flag or setting sets it).
     #[doc(hidden)]
     pub faults: Faults,
+    /// How much data the fits hold in memory: the defaults, unless a test lowers them to
+    /// reach the large-data paths with small data (no flag or setting sets them).
+    #[doc(hidden)]
+    pub bounds: MemoryBounds,
 }
 
 impl ServeOptions {
@@ -130,6 +134,7 @@ impl ServeOptions {
             max_fit_panics: DEFAULT_MAX_FIT_PANICS,
             compute_threads: default_compute_threads(),
             faults: Faults::default(),
+            bounds: MemoryBounds::default(),
         }
     }
 }
@@ -263,6 +268,7 @@ async fn start_core(
         max_fit_panics: options.max_fit_panics,
         faults: options.faults.clone(),
         compute_threads: options.compute_threads,
+        bounds: options.bounds,
     })
     .await
 }

@@ -67,6 +67,37 @@ pub struct ServiceParts {
     pub faults: Faults,
     /// Jobs the compute pool runs at once.
     pub compute_threads: usize,
+    /// How much of D and of the uploaded datasets a fit holds at once.
+    pub bounds: MemoryBounds,
+}
+
+/// The largest feature matrix (N × d values, 64 MiB of f64) a logistic fit holds by default;
+/// larger data streams.
+pub const IN_MEMORY_FEATURE_VALUES: u64 = 1 << 23;
+
+/// How much data the fits hold in memory, whatever the size of D and of the uploaded
+/// datasets. The defaults are the server's; only code that embeds the server sets others (a
+/// test that reaches the large-data paths with small data), as no flag or setting does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryBounds {
+    /// The largest feature matrix (N × d values) a logistic fit builds and solves exactly
+    /// (L-BFGS); on more data it streams pages through minibatch Adam. DAgger and its
+    /// relatives on D, and the BC baselines on the uploaded datasets.
+    pub in_memory_feature_values: u64,
+    /// The most transitions of uploaded data (or of an iteration's rollouts) held for random
+    /// access, as a seeded uniform sample read page by page: each `SampleResets` pool, and
+    /// the reward and RL players' samples of the inverse-RL fits (the MLP discriminator's
+    /// states, the Monte-Carlo PSDP and PPO resets). Data no larger is held whole, in order.
+    pub dataset_sample: usize,
+}
+
+impl Default for MemoryBounds {
+    fn default() -> Self {
+        MemoryBounds {
+            in_memory_feature_values: IN_MEMORY_FEATURE_VALUES,
+            dataset_sample: rewards::MAX_POOL_TRANSITIONS,
+        }
+    }
 }
 
 /// Panics of a run's fits in a row after which the run is failed, unless
@@ -90,6 +121,8 @@ pub struct Service {
     pub supervisor: Supervisor,
     /// The bounded pool CPU-heavy work runs on ([`Service::compute`]).
     pub pool: ComputePool,
+    /// How much data the fits hold in memory.
+    pub bounds: MemoryBounds,
     runs: RwLock<HashMap<String, Arc<RunHandle>>>,
     /// Held while a run is created, so that a look-up by name and the creation it decides on
     /// are one step ([`Service::create_run_if_absent`]).
@@ -111,6 +144,10 @@ impl Service {
             faults: parts.faults,
             supervisor: Supervisor::new(parts.tasks),
             pool: ComputePool::new(parts.compute_threads),
+            bounds: MemoryBounds {
+                dataset_sample: parts.bounds.dataset_sample.max(1),
+                ..parts.bounds
+            },
             runs: RwLock::new(HashMap::new()),
             creating: tokio::sync::Mutex::new(()),
             sessions: sessions::SessionCache::new(sessions::SESSION_CACHE_CAPACITY),

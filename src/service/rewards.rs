@@ -29,7 +29,9 @@ const INLINE_REWARD_STATES: usize = 64;
 /// The most transitions each of a run's reset pools holds in memory (its expert states, its
 /// offline states, the start states of both): datasets larger than this are sampled into
 /// the pool, uniformly and seeded. A pool of 32-dimensional observations with no simulator
-/// state then takes some 15 MiB, whatever the datasets' size.
+/// state then takes some 15 MiB, whatever the datasets' size. The reward and RL players of
+/// the inverse-RL fits sample the data they need random access to with the same cap
+/// (`trainer::players`).
 pub const MAX_POOL_TRANSITIONS: usize = 65_536;
 
 /// Dataset rows read from SQLite per page while a pool is filled.
@@ -98,13 +100,14 @@ impl Service {
     }
 
     /// Reads the run's datasets page by page into reservoirs of at most
-    /// [`MAX_POOL_TRANSITIONS`] each: the expert transitions, the offline ones, and the start
+    /// [`MemoryBounds::dataset_sample`](super::MemoryBounds) ([`MAX_POOL_TRANSITIONS`] unless
+    /// a test says otherwise) each: the expert transitions, the offline ones, and the start
     /// states of both. Each reservoir is seeded from the run's seed, so the same datasets give
     /// the same pools, after a restart too.
     async fn read_reset_pools(&self, run: &RunHandle) -> Result<ResetPools, ApiError> {
         // Each reservoir draws from a stream of its own: the run's seed mixed with a tag.
         let seed = run.spec.seed;
-        let mut starts = Reservoir::new(MAX_POOL_TRANSITIONS, seed ^ 0x5354_4152_5453);
+        let mut starts = Reservoir::new(self.bounds.dataset_sample, seed ^ 0x5354_4152_5453);
         let expert = self
             .read_pool(run, DatasetKind::Expert, seed ^ 0x4558, &mut starts)
             .await?;
@@ -129,22 +132,18 @@ impl Service {
         seed: u64,
         starts: &mut Reservoir<Transition>,
     ) -> Result<Reservoir<Transition>, ApiError> {
-        let mut pool = Reservoir::new(MAX_POOL_TRANSITIONS, seed);
-        for dataset in self.store.dataset_keys(run.key, kind).await? {
-            let mut after = 0;
-            loop {
-                let page = self
-                    .store
-                    .dataset_page(dataset, &run.spec.action_space, after, POOL_PAGE)
-                    .await?;
-                let Some(&(last, _)) = page.last() else { break };
-                after = last;
-                for (_, transition) in page {
-                    if transition.t == 0 {
-                        starts.offer(transition.clone());
-                    }
-                    pool.offer(transition);
+        let mut pool = Reservoir::new(self.bounds.dataset_sample, seed);
+        let mut pages = self
+            .store
+            .select_datasets(run.key, kind)
+            .await?
+            .pages(&run.spec.action_space, POOL_PAGE);
+        while let Some(page) = pages.next_page(&self.store).await? {
+            for (_, transition) in page {
+                if transition.t == 0 {
+                    starts.offer(transition.clone());
                 }
+                pool.offer(transition);
             }
         }
         Ok(pool)

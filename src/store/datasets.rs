@@ -20,6 +20,82 @@ pub struct StoredDiscriminator {
     pub created_at_ms: i64,
 }
 
+/// Some of a run's datasets: their keys in upload order and the transitions they hold.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DatasetSelection {
+    pub keys: Vec<i64>,
+    pub transitions: u64,
+}
+
+impl DatasetSelection {
+    /// These datasets, then `other`'s.
+    pub fn extend(&mut self, other: DatasetSelection) {
+        self.keys.extend(other.keys);
+        self.transitions += other.transitions;
+    }
+
+    /// A reader of their transitions, `limit` at a time, one dataset after the other.
+    pub fn pages(&self, space: &ActionSpace, limit: u32) -> DatasetPages {
+        DatasetPages {
+            keys: self.keys.clone(),
+            next: 0,
+            after: 0,
+            limit: limit.max(1),
+            space: space.clone(),
+        }
+    }
+}
+
+/// The transitions of some datasets read a page at a time, in upload order: how every
+/// reader of uploaded data (the reset pools of `SampleResets`, the inverse-RL fits and the
+/// BC baselines) goes through them, so that none holds a dataset whole.
+#[derive(Debug, Clone)]
+pub struct DatasetPages {
+    keys: Vec<i64>,
+    /// The dataset being read, as an index into `keys`.
+    next: usize,
+    /// The last row of it read.
+    after: i64,
+    limit: u32,
+    space: ActionSpace,
+}
+
+impl DatasetPages {
+    /// The next page, each transition with its row id; `None` once every dataset is read. A
+    /// dataset deleted meanwhile reads as empty.
+    pub async fn next_page(
+        &mut self,
+        store: &Store,
+    ) -> Result<Option<Vec<(i64, Transition)>>, StoreError> {
+        while let Some(&dataset) = self.keys.get(self.next) {
+            let page = store
+                .dataset_page(dataset, &self.space, self.after, self.limit)
+                .await?;
+            match page.last() {
+                Some(&(last, _)) => {
+                    self.after = last;
+                    return Ok(Some(page));
+                }
+                None => {
+                    self.next += 1;
+                    self.after = 0;
+                }
+            }
+        }
+        Ok(None)
+    }
+}
+
+/// A step of the learner's rollouts as the reward and RL players read it: its time step,
+/// observation and simulator state (empty when none was sent).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateRow {
+    pub id: i64,
+    pub t: u32,
+    pub observation: Vec<f32>,
+    pub simulator_state: Vec<f32>,
+}
+
 fn info(row: &sqlx::sqlite::SqliteRow) -> Result<DatasetInfo, StoreError> {
     let kind: String = row.try_get("kind")?;
     Ok(DatasetInfo {
@@ -154,38 +230,24 @@ impl Store {
         Ok(Some(transitions as u64))
     }
 
-    /// Every transition of the run's datasets of `kind`, in upload order.
-    pub async fn dataset_transitions(
+    /// The run's datasets of `kind`, in upload order, and how many transitions they hold:
+    /// what a reader then goes through page by page ([`DatasetSelection::pages`]).
+    pub async fn select_datasets(
         &self,
         run_key: i64,
         kind: DatasetKind,
-        space: &ActionSpace,
-    ) -> Result<Vec<Transition>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT r.episode, r.t, r.observation, r.action, r.simulator_state
-             FROM dataset_rows r JOIN datasets d ON d.key = r.dataset_key
-             WHERE d.run_key = ? AND d.kind = ? ORDER BY r.id",
+    ) -> Result<DatasetSelection, StoreError> {
+        let rows: Vec<(i64, i64)> = sqlx::query_as(
+            "SELECT key, transitions FROM datasets WHERE run_key = ? AND kind = ? ORDER BY key",
         )
         .bind(run_key)
         .bind(kind.as_str())
         .fetch_all(&self.reader)
         .await?;
-        rows.iter().map(|row| transition(row, space)).collect()
-    }
-
-    /// The keys of the run's datasets of `kind`, in upload order.
-    pub async fn dataset_keys(
-        &self,
-        run_key: i64,
-        kind: DatasetKind,
-    ) -> Result<Vec<i64>, StoreError> {
-        Ok(sqlx::query_scalar(
-            "SELECT key FROM datasets WHERE run_key = ? AND kind = ? ORDER BY key",
-        )
-        .bind(run_key)
-        .bind(kind.as_str())
-        .fetch_all(&self.reader)
-        .await?)
+        Ok(DatasetSelection {
+            keys: rows.iter().map(|&(key, _)| key).collect(),
+            transitions: rows.iter().map(|&(_, n)| n.max(0) as u64).sum(),
+        })
     }
 
     /// Up to `limit` transitions of dataset `dataset_key` after its row `after` (0: from the
@@ -211,31 +273,37 @@ impl Store {
             .collect()
     }
 
-    /// The time step, observation and simulator state (empty when none was sent) of every
-    /// step collected under `iteration`'s policy, labeled or not: the learner's side of the
-    /// reward's loss, and MM's resets.
-    pub async fn iteration_states(
+    /// Up to `limit` of the steps collected under `iteration`'s policy (labeled or not) after
+    /// step `after` (0: from the first), in id order: the learner's side of the reward's loss,
+    /// and MM's resets, read in pages.
+    pub async fn iteration_states_after(
         &self,
         run_key: i64,
         iteration: u32,
-    ) -> Result<Vec<(u32, Vec<f32>, Vec<f32>)>, StoreError> {
+        after: i64,
+        limit: u32,
+    ) -> Result<Vec<StateRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT t, observation, simulator_state FROM steps WHERE run_key = ? AND iteration = ? ORDER BY id",
+            "SELECT id, t, observation, simulator_state FROM steps
+             WHERE run_key = ? AND id > ? AND iteration = ? ORDER BY id LIMIT ?",
         )
         .bind(run_key)
+        .bind(after)
         .bind(iteration)
+        .bind(limit)
         .fetch_all(&self.reader)
         .await?;
         rows.iter()
             .map(|row| {
                 let observation: Vec<u8> = row.try_get("observation")?;
                 let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
-                Ok((
-                    row.try_get::<i64, _>("t")? as u32,
-                    decode_f32s(&observation)
+                Ok(StateRow {
+                    id: row.try_get("id")?,
+                    t: row.try_get::<i64, _>("t")? as u32,
+                    observation: decode_f32s(&observation)
                         .ok_or_else(|| StoreError::Corrupt("a step observation".into()))?,
-                    state.as_deref().and_then(decode_f32s).unwrap_or_default(),
-                ))
+                    simulator_state: state.as_deref().and_then(decode_f32s).unwrap_or_default(),
+                })
             })
             .collect()
     }

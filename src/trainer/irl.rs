@@ -9,37 +9,45 @@
 //! built-in environments, Monte-Carlo PSDP or PPO on the other built-ins; on a simulator of
 //! the user's own the policy is left to the client's own RL (the version republishes the
 //! previous policy).
+//!
+//! No fit holds a dataset whole. The BC baselines go through the linear refit of DAgger
+//! ([`Refit`]) over the datasets' pages: ridge sums ΦᵀΦ and ΦᵀY page by page, logistic
+//! regression is exact while the feature matrix fits its bound and streams minibatch Adam
+//! past it. The players read what they need in one pass over the pages ([`players`]).
+//!
+//! [`players`]: super::players
 
 use std::sync::Arc;
 
-use crate::algo::bc::behaviour_cloning;
+use super::linear::Refit;
+use super::pages::Rows;
+use super::players::{gather, Gathered, Needs, ResetNeed, Support};
+use crate::algo::bc::{bc_feature_map, bc_learner};
 use crate::clock::now_ms;
-use crate::domain::{ActionSpace, Algorithm, DatasetKind, RlSolver, RunSpec, Transition};
+use crate::domain::{ActionSpace, Algorithm, DatasetKind, RlSolver};
 use crate::irl::discriminator::MlpDiscriminator;
 use crate::irl::ppo::ppo;
 use crate::irl::psdp::{psdp, TabularPolicy};
 use crate::irl::psdp_mc::{psdp_monte_carlo, McConfig, ResetPoint};
 use crate::irl::reward::StepReport;
-use crate::irl::{mean_features, Discriminator};
+use crate::irl::Discriminator;
 use crate::learn::model::{Part, Policy};
 use crate::service::faults::Work;
 use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
+use crate::store::datasets::DatasetSelection;
 
-/// A learner visit of this iteration: (t, observation, simulator state).
-type Visit = (u32, Vec<f32>, Vec<f32>);
-
-/// The uploaded data a fit reads.
+/// The uploaded data a fit reads: which datasets, and how many transitions they hold.
 struct Datasets {
-    expert: Vec<Transition>,
-    offline: Vec<Transition>,
+    expert: DatasetSelection,
+    offline: DatasetSelection,
 }
 
-/// What the reward and RL players read, shared with their jobs on the compute pool: the
-/// uploaded data and the learner's visits of this iteration.
-struct PlayerData {
-    expert: Vec<Transition>,
-    offline: Vec<Transition>,
-    learner: Vec<Visit>,
+/// What the reward player reads: the mean features, or the MLP's samples of states.
+struct RewardData {
+    expert_mean: Vec<f64>,
+    learner_mean: Vec<f64>,
+    expert_states: Vec<Vec<f32>>,
+    learner_states: Vec<Vec<f32>>,
 }
 
 /// Fits the version of a dataset algorithm; returns it and the number of expert transitions.
@@ -49,70 +57,89 @@ pub(super) async fn fit_from_datasets(
     state: RunState,
 ) -> anyhow::Result<(Policy, u64)> {
     let spec = &run.spec;
-    let Datasets { expert, offline } = load_datasets(service, run).await?;
+    let Datasets { expert, offline } = select_datasets(service, run).await?;
     if matches!(spec.algorithm, Algorithm::BcExpert | Algorithm::BcMixed) {
-        let mut data = expert;
-        data.extend(offline);
-        let n = data.len() as u64;
-        let spec = spec.clone();
-        let policy = service
-            .compute(&run.id, Work::Fit, move || {
-                behaviour_cloning(&spec, &data, &vec![1.0; data.len()])
-            })
-            .await?;
-        return Ok((policy, n));
+        return behaviour_cloning(service, run, state, expert, offline).await;
     }
-    let learner = service
-        .store
-        .iteration_states(run.key, state.iteration)
-        .await?;
-    anyhow::ensure!(
-        !learner.is_empty(),
-        "iteration {} has no rollouts",
-        state.iteration
-    );
-    let n = expert.len() as u64;
-    let data = Arc::new(PlayerData {
-        expert,
-        offline,
-        learner,
-    });
-    let discriminator = reward_step(service, run, state, &data).await?;
-    let newest = run.newest_policy();
+    let n = expert.transitions;
+    let previous = run.newest_discriminator();
+    let step_taken = previous.iteration == state.iteration && previous.version > 0;
     let tabular = spec
         .environment
         .as_ref()
         .and_then(crate::envs::tabular_model)
         .filter(|_| spec.irl.rl == RlSolver::Auto);
-    let policy = match tabular {
-        Some((model, horizon)) => {
-            let (spec, previous) = (spec.clone(), newest.policy.clone());
+    let resets = match (tabular, &spec.environment) {
+        (Some((model, horizon)), _) => ResetNeed::Support { model, horizon },
+        (None, Some(_)) => ResetNeed::Points,
+        (None, None) => ResetNeed::Nothing,
+    };
+    let needs = Needs {
+        states: previous.mlp.is_some() && !step_taken,
+        resets,
+    };
+    let Gathered {
+        expert_mean,
+        learner_mean,
+        expert_states,
+        learner_states,
+        resets,
+        support,
+        learner_seen,
+    } = gather(service, run, state.iteration, &expert, &offline, needs).await?;
+    anyhow::ensure!(
+        learner_seen > 0,
+        "iteration {} has no rollouts",
+        state.iteration
+    );
+    let reward_data = RewardData {
+        expert_mean,
+        learner_mean,
+        expert_states,
+        learner_states,
+    };
+    let discriminator = reward_step(service, run, state, reward_data).await?;
+    let newest = run.newest_policy();
+    let policy = match support {
+        Some(Support {
+            model,
+            marks: support,
+        }) => {
+            let (horizon, previous) = (support.len(), newest.policy.clone());
             service
                 .compute(&run.id, Work::RlPlayer, move || {
                     let model = model.as_ref();
-                    let support = reset_support(&spec, model, horizon, &data);
-                    let previous = TabularPolicy::from_policy(&previous, model, horizon as usize);
+                    let previous = TabularPolicy::from_policy(&previous, model, horizon);
                     let reward = |s: usize| discriminator.reward_of(&model.observation_of(s));
                     psdp(model, reward, &support, &previous).to_policy(model)
                 })
                 .await?
         }
-        None => rl_response(service, run, state.iteration, &newest, &discriminator, data).await?,
+        None => {
+            rl_response(
+                service,
+                run,
+                state.iteration,
+                &newest,
+                &discriminator,
+                resets,
+            )
+            .await?
+        }
     };
     Ok((policy, n))
 }
 
-/// The expert dataset, and the offline one where the algorithm reads it; an error names what
-/// is missing.
-async fn load_datasets(service: &Service, run: &RunHandle) -> anyhow::Result<Datasets> {
+/// The expert datasets, and the offline ones where the algorithm reads them; an error names
+/// what is missing.
+async fn select_datasets(service: &Service, run: &RunHandle) -> anyhow::Result<Datasets> {
     let spec = &run.spec;
-    let space = &spec.action_space;
     let expert = service
         .store
-        .dataset_transitions(run.key, DatasetKind::Expert, space)
+        .select_datasets(run.key, DatasetKind::Expert)
         .await?;
     anyhow::ensure!(
-        !expert.is_empty(),
+        expert.transitions > 0,
         "run {} has no expert dataset: upload one (Rewards.UploadDataset or POST /v1/runs/{}/datasets) before its first fit",
         run.id,
         run.id
@@ -121,18 +148,52 @@ async fn load_datasets(service: &Service, run: &RunHandle) -> anyhow::Result<Dat
     let offline = if needs_offline {
         service
             .store
-            .dataset_transitions(run.key, DatasetKind::Offline, space)
+            .select_datasets(run.key, DatasetKind::Offline)
             .await?
     } else {
-        Vec::new()
+        DatasetSelection::default()
     };
     anyhow::ensure!(
-        !needs_offline || !offline.is_empty(),
+        !needs_offline || offline.transitions > 0,
         "run {} ({}) needs an offline dataset as well",
         run.id,
         spec.algorithm.as_str()
     );
     Ok(Datasets { expert, offline })
+}
+
+/// BC(π_E) and BC(π_E + π_B): the linear learner of the run (ridge or logistic regression on
+/// the observation itself) fit on the expert transitions, and the offline ones, read page by
+/// page; returns the policy and the transitions it saw.
+async fn behaviour_cloning(
+    service: &Service,
+    run: &RunHandle,
+    state: RunState,
+    mut data: DatasetSelection,
+    offline: DatasetSelection,
+) -> anyhow::Result<(Policy, u64)> {
+    data.extend(offline);
+    let n = data.transitions;
+    let (learner, map) = (bc_learner(&run.spec), bc_feature_map(&run.spec)?);
+    let members = Refit {
+        service,
+        run,
+        feature_map: &map,
+        learner: &learner,
+        rows: Rows::Datasets(data),
+        n,
+        members: 1,
+        // The exact fit starts from nothing each time, as the baselines always have; only a
+        // streamed one carries on from the previous version.
+        warm_exact: false,
+        iteration: state.iteration,
+    }
+    .fit()
+    .await?;
+    match members.into_iter().next() {
+        Some(Part::Linear(linear)) => Ok((Policy::linear(linear), n)),
+        _ => anyhow::bail!("behaviour cloning gave no linear part"),
+    }
 }
 
 /// The reward player: one no-regret step against this iteration's learner, published as
@@ -142,23 +203,18 @@ async fn reward_step(
     service: &Service,
     run: &RunHandle,
     state: RunState,
-    data: &Arc<PlayerData>,
+    data: RewardData,
 ) -> anyhow::Result<Arc<Discriminator>> {
     let previous = run.newest_discriminator();
     if previous.iteration == state.iteration && previous.version > 0 {
         return Ok(previous);
     }
-    let spec = &run.spec;
     let (reward, mlp, report, penalty) = match &previous.mlp {
         None => {
-            let (mut reward, data) = (previous.reward.clone(), data.clone());
-            let dim = spec.observation_dim as usize;
+            let mut reward = previous.reward.clone();
+            let (expert_mean, learner_mean) = (data.expert_mean, data.learner_mean);
             service
                 .compute(&run.id, Work::RewardPlayer, move || {
-                    let expert = data.expert.iter().map(|t| t.observation.as_slice());
-                    let learner = data.learner.iter().map(|(_, o, _)| o.as_slice());
-                    let (expert_mean, learner_mean) =
-                        (mean_features(expert, dim), mean_features(learner, dim));
                     let report = reward.step(&expert_mean, &learner_mean);
                     Ok((reward, None, report, None))
                 })
@@ -194,24 +250,19 @@ async fn reward_step(
 }
 
 /// The MLP reward class's step: the discriminator f trained on the IPM loss with its gradient
-/// penalty, r = −f. Returns the network, the step's report and the mean penalty.
+/// penalty, r = −f, from the samples of the expert's and the learner's states. Returns the
+/// network, the step's report and the mean penalty.
 async fn train_mlp_reward(
     service: &Service,
     run: &RunHandle,
     mut net: MlpDiscriminator,
     iteration: u32,
-    data: &Arc<PlayerData>,
+    data: RewardData,
 ) -> anyhow::Result<(MlpDiscriminator, StepReport, f64)> {
-    let spec = &run.spec;
-    let (iterations, seed, data) = (
-        spec.iterations,
-        spec.seed ^ u64::from(iteration),
-        data.clone(),
-    );
+    let (iterations, seed) = (run.spec.iterations, run.spec.seed ^ u64::from(iteration));
+    let (expert, learner) = (data.expert_states, data.learner_states);
     let (net, trained) = service
         .compute(&run.id, Work::RewardPlayer, move || {
-            let expert: Vec<Vec<f32>> = data.expert.iter().map(|t| t.observation.clone()).collect();
-            let learner: Vec<Vec<f32>> = data.learner.iter().map(|(_, o, _)| o.clone()).collect();
             let trained = net.train(&expert, &learner, iteration, iterations, seed);
             Ok((net, trained))
         })
@@ -228,72 +279,22 @@ async fn train_mlp_reward(
     Ok((net, report, trained.penalty))
 }
 
-/// Exact PSDP's reset support per timestep: the states of the mode's reset distribution.
-fn reset_support(
-    spec: &RunSpec,
-    model: &dyn crate::envs::tabular::Tabular,
-    horizon: u32,
-    data: &PlayerData,
-) -> Vec<Vec<bool>> {
-    let mut support = vec![vec![false; model.states()]; horizon as usize];
-    let mut mark = |t: u32, observation: &[f32]| {
-        if let (Some(row), Some(s)) = (support.get_mut(t as usize), model.state_of(observation)) {
-            row[s] = true;
-        }
-    };
-    match spec.algorithm {
-        Algorithm::Mm => data.learner.iter().for_each(|(t, o, _)| mark(*t, o)),
-        Algorithm::Filter => data.expert.iter().for_each(|t| mark(t.t, &t.observation)),
-        _ => data
-            .expert
-            .iter()
-            .chain(&data.offline)
-            .for_each(|t| mark(t.t, &t.observation)),
-    }
-    support
-}
-
-/// Where the RL player's rollouts may start: MM the learner's own visits, FILTER the expert's
-/// states, GUITAR the expert's and the offline data's.
-fn reset_points(spec: &RunSpec, data: &PlayerData) -> Vec<ResetPoint> {
-    let point = |t: &Transition| ResetPoint {
-        t: t.t,
-        observation: t.observation.clone(),
-        simulator_state: t.simulator_state.clone(),
-    };
-    match spec.algorithm {
-        Algorithm::Mm => data
-            .learner
-            .iter()
-            .map(|(t, o, s)| ResetPoint {
-                t: *t,
-                observation: o.clone(),
-                simulator_state: s.clone(),
-            })
-            .collect(),
-        Algorithm::Filter => data.expert.iter().map(point).collect(),
-        _ => data.expert.iter().chain(&data.offline).map(point).collect(),
-    }
-}
-
-/// The RL player's answer to the new reward on a built-in simulator, from the mode's reset
-/// states: Monte-Carlo PSDP with discrete actions, PPO with continuous ones; the previous
-/// policy where there is no built-in simulator (clients then run their own RL with `Reward`
-/// and `SampleResets`).
+/// The RL player's answer to the new reward on a built-in simulator, from `resets` (a sample
+/// of the mode's reset states): Monte-Carlo PSDP with discrete actions, PPO with continuous
+/// ones; the previous policy where there is no built-in simulator (clients then run their own
+/// RL with `Reward` and `SampleResets`).
 async fn rl_response(
     service: &Service,
     run: &RunHandle,
     iteration: u32,
     newest: &PublishedPolicy,
     discriminator: &Arc<Discriminator>,
-    data: Arc<PlayerData>,
+    resets: Vec<ResetPoint>,
 ) -> anyhow::Result<Policy> {
     let spec = &run.spec;
     let Some(env_spec) = spec.environment.clone() else {
         return Ok(newest.policy.clone());
     };
-    let reset_spec = spec.clone();
-    let resets = move || reset_points(&reset_spec, &data);
     let (previous, discriminator) = (newest.policy.clone(), discriminator.clone());
     if let ActionSpace::Continuous { .. } = &spec.action_space {
         let warm = match previous.parts.as_slice() {
@@ -309,7 +310,6 @@ async fn rl_response(
             .compute(&run.id, Work::RlPlayer, move || {
                 let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
                 let reward = |o: &[f32]| discriminator.reward_of(o);
-                let resets = resets();
                 let (policy, rounds) = ppo(env.as_mut(), &reward, &resets, warm, &config, seed)?;
                 if let (Some(first), Some(last)) = (rounds.first(), rounds.last()) {
                     tracing::info!(
@@ -334,7 +334,7 @@ async fn rl_response(
         .compute(&run.id, Work::RlPlayer, move || {
             let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
             let reward = |o: &[f32]| discriminator.reward_of(o);
-            psdp_monte_carlo(env.as_mut(), &reward, &resets(), &previous, &config)
+            psdp_monte_carlo(env.as_mut(), &reward, &resets, &previous, &config)
         })
         .await
 }

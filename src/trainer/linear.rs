@@ -1,14 +1,16 @@
-//! Linear members refit from the stored rows (every algorithm whose learner keeps no
-//! statistics between fits), in memory bounded whatever |D| is.
+//! Linear members refit from stored rows, in memory bounded whatever their number: every
+//! algorithm whose learner keeps no statistics between fits (on D), and the BC baselines (on
+//! the uploaded datasets, with identity features).
 //!
-//! - Ridge streams D page by page into ΦᵀWΦ and ΦᵀWY, one pair per ensemble member, and
-//!   solves; memory is d² per member.
+//! - Ridge streams the rows page by page into ΦᵀWΦ and ΦᵀWY, one pair per ensemble member,
+//!   and solves; memory is d² per member.
 //! - Logistic regression is fit exactly (L-BFGS on the full objective, see
 //!   [`fit_logistic`](crate::learn::fit_logistic)) while the N × d feature matrix fits
-//!   [`IN_MEMORY_FEATURE_VALUES`]; past that, by [`STREAM_EPOCHS`] epochs of minibatch Adam over
-//!   pages ([`MinibatchLogistic`]), warm-started from the previous version. Each epoch reads D
-//!   once from SQLite and computes every row's features once, on all cores; memory is two
-//!   pages of rows and one page of features.
+//!   [`MemoryBounds::in_memory_feature_values`](crate::service::MemoryBounds) (8 M values,
+//!   64 MiB); past that, by [`STREAM_EPOCHS`] epochs of minibatch Adam over pages
+//!   ([`MinibatchLogistic`]), warm-started from the previous version. Each epoch reads the
+//!   rows once from SQLite and computes every row's features once, on all cores; memory is
+//!   two pages of rows and one page of features.
 
 use std::sync::Arc;
 
@@ -17,7 +19,7 @@ use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::pages::{fold_pages, read_samples};
+use super::pages::{fold_samples, read_samples, Rows};
 use crate::domain::{Action, LearnerSpec, LogisticConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
@@ -27,11 +29,7 @@ use crate::learn::model::{Part, Policy, Structure};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
 use crate::service::faults::Work;
 use crate::service::{RunHandle, RunState, Service};
-use crate::store::{LabeledRow, Scope};
-
-/// The largest feature matrix (N × d values, 64 MiB of f64) a logistic fit holds; larger data
-/// streams.
-pub const IN_MEMORY_FEATURE_VALUES: u64 = 1 << 23;
+use crate::store::Scope;
 
 /// Passes over D of a streamed logistic fit.
 pub const STREAM_EPOCHS: u32 = 2;
@@ -61,16 +59,52 @@ impl LinearFit<'_> {
             .store
             .count_labeled(self.run.key, self.scope)
             .await?;
-        let members = match &spec.learner {
-            LearnerSpec::Ridge { lambda } => self.ridge(*lambda).await?,
-            LearnerSpec::Logistic(config)
-                if n.saturating_mul(self.feature_map.dim() as u64) > IN_MEMORY_FEATURE_VALUES =>
-            {
-                self.streamed_logistic(config, n).await?
-            }
-            _ => self.in_memory().await?,
-        };
+        let members = Refit {
+            service: self.service,
+            run: self.run,
+            feature_map: self.feature_map,
+            learner: &spec.learner,
+            rows: Rows::Labeled(self.scope),
+            n,
+            members: spec.ensemble_size() as usize,
+            warm_exact: true,
+            iteration: self.state.iteration,
+        }
+        .fit()
+        .await?;
         Ok((members, n))
+    }
+}
+
+/// One refit of `members` linear parts with `learner` on `rows` (`n` of them), member k on
+/// its bootstrap resample (all of the rows when there is one member): what DAgger's refits
+/// and the BC baselines' fits on the uploaded datasets share.
+pub(super) struct Refit<'a> {
+    pub service: &'a Service,
+    pub run: &'a RunHandle,
+    pub feature_map: &'a FeatureMap,
+    pub learner: &'a LearnerSpec,
+    pub rows: Rows,
+    pub n: u64,
+    pub members: usize,
+    /// Whether the exact logistic fit starts from the previous version's weights too (a
+    /// streamed fit always does where their shape fits).
+    pub warm_exact: bool,
+    pub iteration: u32,
+}
+
+impl Refit<'_> {
+    pub(super) async fn fit(&self) -> anyhow::Result<Vec<Part>> {
+        let limit = self.service.bounds.in_memory_feature_values;
+        match self.learner {
+            LearnerSpec::Ridge { lambda } => self.ridge(*lambda).await,
+            LearnerSpec::Logistic(config)
+                if self.n.saturating_mul(self.feature_map.dim() as u64) > limit =>
+            {
+                self.streamed_logistic(config).await
+            }
+            _ => self.in_memory().await,
+        }
     }
 
     /// The previous version's member k, the warm start of member k where it has one.
@@ -79,7 +113,7 @@ impl LinearFit<'_> {
         let newest = self.run.newest_policy();
         let previous: &Policy = &newest.policy;
         let shape = (spec.action_space.outputs(), self.feature_map.dim());
-        (0..spec.ensemble_size() as usize)
+        (0..self.members)
             .map(|j| match (&previous.structure, previous.parts.get(j)) {
                 (Structure::Single | Structure::Ensemble, Some(Part::Linear(p)))
                     if p.weights.shape() == shape =>
@@ -103,18 +137,17 @@ impl LinearFit<'_> {
     async fn ridge(&self, lambda: f64) -> anyhow::Result<Vec<Part>> {
         let spec = self.run.spec.clone();
         let map = self.feature_map.clone();
-        let k = spec.ensemble_size() as usize;
+        let k = self.members;
         let members = vec![RidgeStats::new(map.dim(), spec.action_space.outputs()); k];
         let fold_map = map.clone();
-        let members = fold_pages(
+        let members = fold_samples(
             self.service,
             self.run,
-            self.scope,
+            &self.rows,
             members,
-            move |members, rows| {
+            move |members, samples| {
                 let mut phi = vec![0.0; fold_map.dim()];
-                for row in rows {
-                    let sample = row.decode(fold_map.input_dim(), &spec.action_space)?;
+                for sample in samples {
                     fold_map.apply_into(&sample.observation, &mut phi);
                     let target = continuous_target(&sample.label, sample.id)?;
                     let key = step_key(&sample.observation);
@@ -141,10 +174,18 @@ impl LinearFit<'_> {
 
     /// Small data: the samples read whole and each member fit exactly.
     async fn in_memory(&self) -> anyhow::Result<Vec<Part>> {
-        let samples = read_samples(self.service, self.run, self.scope).await?;
-        let warm = self.warm_starts();
-        let (spec, map) = (self.run.spec.clone(), self.feature_map.clone());
-        let k = spec.ensemble_size() as usize;
+        let samples = read_samples(self.service, self.run, self.rows.clone()).await?;
+        let warm = if self.warm_exact {
+            self.warm_starts()
+        } else {
+            vec![None; self.members]
+        };
+        let (spec, map, learner) = (
+            self.run.spec.clone(),
+            self.feature_map.clone(),
+            self.learner.clone(),
+        );
+        let k = self.members;
         self.service
             .compute(&self.run.id, Work::Fit, move || {
                 (0..k)
@@ -156,7 +197,7 @@ impl LinearFit<'_> {
                             })
                             .collect();
                         fit_linear(
-                            &spec.learner,
+                            &learner,
                             &spec.action_space,
                             &samples,
                             &weights,
@@ -171,11 +212,7 @@ impl LinearFit<'_> {
     }
 
     /// Large data: minibatch Adam over pages, [`STREAM_EPOCHS`] passes.
-    async fn streamed_logistic(
-        &self,
-        config: &LogisticConfig,
-        n: u64,
-    ) -> anyhow::Result<Vec<Part>> {
+    async fn streamed_logistic(&self, config: &LogisticConfig) -> anyhow::Result<Vec<Part>> {
         let spec = &self.run.spec;
         let class_weights = if config.class_weighted {
             Some(inverse_frequency_weights(&self.class_counts().await?))
@@ -186,7 +223,7 @@ impl LinearFit<'_> {
             score_step: STREAM_SCORE_STEP,
             l2: config.l2,
             batch_size: STREAM_BATCH,
-            planned_steps: u64::from(STREAM_EPOCHS) * n.div_ceil(STREAM_BATCH as u64),
+            planned_steps: u64::from(STREAM_EPOCHS) * self.n.div_ceil(STREAM_BATCH as u64),
         };
         let shape = (spec.action_space.outputs(), self.feature_map.dim());
         let members = self
@@ -206,14 +243,13 @@ impl LinearFit<'_> {
         for epoch in 0..STREAM_EPOCHS {
             pass.epoch = epoch;
             pass.page = 0;
-            let (spec, map, iteration) =
-                (spec.clone(), self.feature_map.clone(), self.state.iteration);
-            pass = fold_pages(
+            let (spec, map, iteration) = (spec.clone(), self.feature_map.clone(), self.iteration);
+            pass = fold_samples(
                 self.service,
                 self.run,
-                self.scope,
+                &self.rows,
                 pass,
-                move |pass, rows| pass.train_page(rows, &spec, &map, iteration),
+                move |pass, samples| pass.train_page(samples, &spec, &map, iteration),
             )
             .await?;
         }
@@ -225,22 +261,22 @@ impl LinearFit<'_> {
 
     /// Samples per class in the fit's data, for inverse-frequency weights.
     async fn class_counts(&self) -> anyhow::Result<Vec<u64>> {
-        let space = self.run.spec.action_space.clone();
-        let counts = vec![0u64; space.outputs()];
-        fold_pages(
+        let counts = vec![0u64; self.run.spec.action_space.outputs()];
+        fold_samples(
             self.service,
             self.run,
-            self.scope,
+            &self.rows,
             counts,
-            move |counts, rows| {
-                for row in rows {
-                    let label = crate::store::codec::decode_action(&row.expert_label, &space)
-                        .with_context(|| format!("step {} has a malformed label", row.id))?;
-                    let Action::Discrete(label) = label else {
-                        anyhow::bail!("step {} has a continuous label in a discrete run", row.id);
+            move |counts, samples| {
+                for sample in samples {
+                    let Action::Discrete(label) = sample.label else {
+                        anyhow::bail!(
+                            "step {} has a continuous label in a discrete run",
+                            sample.id
+                        );
                     };
                     *counts.get_mut(label as usize).with_context(|| {
-                        format!("step {} has label {label} out of range", row.id)
+                        format!("step {} has label {label} out of range", sample.id)
                     })? += 1;
                 }
                 Ok(())
@@ -263,15 +299,11 @@ impl StreamPass {
     /// on its bootstrap copies of the rows.
     fn train_page(
         &mut self,
-        rows: &[LabeledRow],
+        samples: &[Sample],
         spec: &RunSpec,
         map: &FeatureMap,
         iteration: u32,
     ) -> anyhow::Result<()> {
-        let samples = rows
-            .iter()
-            .map(|row| row.decode(map.input_dim(), &spec.action_space))
-            .collect::<anyhow::Result<Vec<Sample>>>()?;
         let labels = samples
             .iter()
             .map(|s| match s.label {
@@ -281,7 +313,7 @@ impl StreamPass {
                 }
             })
             .collect::<anyhow::Result<Vec<u32>>>()?;
-        let phis = page_features(map, &samples);
+        let phis = page_features(map, samples);
         let keys: Vec<u64> = samples.iter().map(|s| step_key(&s.observation)).collect();
         let k = self.members.len();
         for (member, fit) in self.members.iter_mut().enumerate() {

@@ -36,6 +36,8 @@
 //! | [`fit`] | one fit: read D, fit the members, assemble, score, publish |
 //! | [`neural`] | the MLP and CNN fits, streaming D in pages |
 //! | [`irl`] | MM, FILTER, GUITAR and the BC baselines, from the uploaded datasets |
+//! | [`players`] | what the inverse-RL reward and RL players read of the datasets and rollouts, in one paged pass: exact sums, bounded samples |
+//! | [`pages`] | reading a fit's rows page by page: D's labeled steps, the uploaded datasets, an iteration's rollouts |
 
 mod failure;
 mod fit;
@@ -44,6 +46,7 @@ mod learner;
 mod linear;
 mod neural;
 mod pages;
+mod players;
 
 use std::sync::Arc;
 use std::time::Duration;

@@ -1,65 +1,187 @@
-//! Reading a fit's data: the labeled steps of a scope, page by page in id order, so that no
-//! fit holds more of D than it chooses to.
+//! Reading a fit's data page by page, so that no fit holds more of it than it chooses to:
+//! the labeled steps of a scope of D in id order, the transitions of uploaded datasets in
+//! upload order, or the steps an iteration's policy collected.
 
 use std::sync::Arc;
 
 use super::PAGE;
+use crate::domain::{ActionSpace, Transition};
 use crate::learn::linear::Sample;
 use crate::service::faults::Work;
 use crate::service::{RunHandle, Service};
-use crate::store::{LabeledRow, Scope};
+use crate::store::datasets::{DatasetPages, DatasetSelection, StateRow};
+use crate::store::{LabeledRow, Scope, Store};
 
-/// Every labeled step of `scope`, read page by page and decoded.
+/// Where a fit's rows come from.
+#[derive(Debug, Clone)]
+pub(super) enum Rows {
+    /// The labeled steps of a scope of D.
+    Labeled(Scope),
+    /// The transitions of uploaded datasets, each labeled with its action.
+    Datasets(DatasetSelection),
+    /// Every step collected under an iteration's policy, labeled or not.
+    Visits(u32),
+}
+
+impl From<Scope> for Rows {
+    fn from(scope: Scope) -> Self {
+        Rows::Labeled(scope)
+    }
+}
+
+/// One page of [`Rows`].
+pub(super) enum Page {
+    Labeled(Vec<LabeledRow>),
+    Transitions(Vec<(i64, Transition)>),
+    Visits(Vec<StateRow>),
+}
+
+impl Page {
+    /// The page as a learner's samples, read as the run's observation dimension and action
+    /// space say; an error for visits, which carry no labels.
+    pub(super) fn into_samples(
+        self,
+        input_dim: usize,
+        space: &ActionSpace,
+    ) -> anyhow::Result<Vec<Sample>> {
+        match self {
+            Page::Labeled(rows) => rows
+                .iter()
+                .map(|row| row.decode(input_dim, space))
+                .collect(),
+            Page::Transitions(rows) => rows
+                .into_iter()
+                .map(|(id, t)| {
+                    anyhow::ensure!(
+                        t.observation.len() == input_dim,
+                        "dataset row {id} has {} observation values, not {input_dim}",
+                        t.observation.len()
+                    );
+                    Ok(Sample {
+                        id,
+                        observation: t.observation,
+                        label: t.action,
+                    })
+                })
+                .collect(),
+            Page::Visits(_) => anyhow::bail!("the learner's visits carry no labels to fit on"),
+        }
+    }
+}
+
+/// Where a read of [`Rows`] has got to.
+enum Cursor {
+    Labeled { scope: Scope, after: i64 },
+    Datasets(DatasetPages),
+    Visits { iteration: u32, after: i64 },
+}
+
+impl Cursor {
+    fn new(rows: &Rows, space: &ActionSpace) -> Self {
+        match rows {
+            Rows::Labeled(scope) => Cursor::Labeled {
+                scope: *scope,
+                after: 0,
+            },
+            Rows::Datasets(selection) => Cursor::Datasets(selection.pages(space, PAGE)),
+            Rows::Visits(iteration) => Cursor::Visits {
+                iteration: *iteration,
+                after: 0,
+            },
+        }
+    }
+
+    /// The next page of at most [`PAGE`] rows; `None` after the last.
+    async fn next(&mut self, store: &Store, run_key: i64) -> anyhow::Result<Option<Page>> {
+        Ok(match self {
+            Cursor::Labeled { scope, after } => {
+                let page = store
+                    .labeled_steps_after(run_key, *scope, *after, PAGE)
+                    .await?;
+                page.last().map(|last| last.id).map(|last| {
+                    *after = last;
+                    Page::Labeled(page)
+                })
+            }
+            Cursor::Datasets(pages) => pages.next_page(store).await?.map(Page::Transitions),
+            Cursor::Visits { iteration, after } => {
+                let page = store
+                    .iteration_states_after(run_key, *iteration, *after, PAGE)
+                    .await?;
+                page.last().map(|last| last.id).map(|last| {
+                    *after = last;
+                    Page::Visits(page)
+                })
+            }
+        })
+    }
+}
+
+/// Every row of `rows`, read page by page and decoded: for data that a fit has chosen to
+/// hold whole.
 pub(super) async fn read_samples(
     service: &Service,
     run: &RunHandle,
-    scope: Scope,
+    rows: impl Into<Rows>,
 ) -> anyhow::Result<Vec<Sample>> {
     let (dim, space) = (run.spec.observation_dim as usize, &run.spec.action_space);
+    let mut cursor = Cursor::new(&rows.into(), space);
     let mut samples = Vec::new();
-    let mut through = 0;
-    loop {
-        let page = service
-            .store
-            .labeled_steps_after(run.key, scope, through, PAGE)
-            .await?;
-        let Some(last) = page.last() else { break };
-        through = last.id;
-        for row in &page {
-            samples.push(row.decode(dim, space)?);
-        }
+    while let Some(page) = cursor.next(&service.store, run.key).await? {
+        samples.extend(page.into_samples(dim, space)?);
     }
     Ok(samples)
 }
 
-/// Feeds the labeled rows of `scope` to `fold`, one page of [`PAGE`] rows at a time in
-/// id order, off the async threads, reading the next page while the current one is folded.
-/// The state moves into each blocking task and back.
+/// Feeds `rows` to `fold`, one page of [`PAGE`] rows at a time in order, off the async
+/// threads, reading the next page while the current one is folded. The state moves into each
+/// blocking task and back.
 pub(super) async fn fold_pages<S, F>(
     service: &Service,
     run: &RunHandle,
-    scope: Scope,
+    rows: &Rows,
     mut state: S,
     fold: F,
 ) -> anyhow::Result<S>
 where
     S: Send + 'static,
-    F: Fn(&mut S, &[LabeledRow]) -> anyhow::Result<()> + Send + Sync + 'static,
+    F: Fn(&mut S, Page) -> anyhow::Result<()> + Send + Sync + 'static,
 {
     let (store, run_key) = (&service.store, run.key);
     let fold = Arc::new(fold);
-    let mut rows = store.labeled_steps_after(run_key, scope, 0, PAGE).await?;
-    while let Some(last) = rows.last() {
-        let after = last.id;
+    let mut cursor = Cursor::new(rows, &run.spec.action_space);
+    let mut page = cursor.next(store, run_key).await?;
+    while let Some(rows) = page {
         let task_fold = Arc::clone(&fold);
         let task = service.compute(&run.id, Work::Fit, move || {
-            task_fold(&mut state, &rows)?;
+            task_fold(&mut state, rows)?;
             Ok(state)
         });
-        let (folded, next) =
-            tokio::join!(task, store.labeled_steps_after(run_key, scope, after, PAGE));
+        let (folded, next) = tokio::join!(task, cursor.next(store, run_key));
         state = folded?;
-        rows = next?;
+        page = next?;
     }
     Ok(state)
+}
+
+/// [`fold_pages`] over the rows decoded as samples (on the compute pool).
+pub(super) async fn fold_samples<S, F>(
+    service: &Service,
+    run: &RunHandle,
+    rows: &Rows,
+    state: S,
+    fold: F,
+) -> anyhow::Result<S>
+where
+    S: Send + 'static,
+    F: Fn(&mut S, &[Sample]) -> anyhow::Result<()> + Send + Sync + 'static,
+{
+    let (dim, space) = (
+        run.spec.observation_dim as usize,
+        run.spec.action_space.clone(),
+    );
+    fold_pages(service, run, rows, state, move |state, page| {
+        fold(state, &page.into_samples(dim, &space)?)
+    })
+    .await
 }

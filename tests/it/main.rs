@@ -10,6 +10,7 @@ mod algorithms;
 mod architecture;
 mod auth;
 mod bad_input;
+mod bounded_irl;
 mod compute;
 mod demo;
 mod deploy;
