@@ -111,7 +111,10 @@ async fn bc_on_datasets_past_the_exact_fits_bound_streams_and_clones_as_well_as_
     assert_eq!(finished.status, pb::RunStatus::Completed as i32);
     let whole: Vec<_> = datasets.iter().flat_map(|(_, _, t)| t.clone()).collect();
     let in_memory = behaviour_cloning(&spec, &whole, &vec![1.0; whole.len()]).expect("fits");
-    assert_eq!(exact.parts, in_memory.parts, "the paged exact fit is the whole fit");
+    assert_eq!(
+        exact.parts, in_memory.parts,
+        "the paged exact fit is the whole fit"
+    );
     app.server.shutdown().await.expect("clean shutdown");
 
     // With a bound of 10,000 feature values (the defaults stream past 8 M) the same fit
@@ -129,7 +132,10 @@ async fn bc_on_datasets_past_the_exact_fits_bound_streams_and_clones_as_well_as_
     .await;
     let (finished, streamed) = fit_on(&app, &spec, &datasets).await;
     assert_eq!(finished.status, pb::RunStatus::Completed as i32);
-    assert_ne!(streamed.parts, exact.parts, "the streamed fit is another fit");
+    assert_ne!(
+        streamed.parts, exact.parts,
+        "the streamed fit is another fit"
+    );
     let (exact_share, streamed_share) = (
         agreement(&exact, &datasets),
         agreement(&streamed, &datasets),
@@ -160,7 +166,9 @@ async fn guitar_on_datasets_larger_than_the_players_sample_still_finds_the_way_r
     for (_, kind, transitions) in &datasets {
         assert!(transitions.len() > 300, "{kind:?} is past the cap");
     }
-    assert!(datasets.iter().any(|(_, kind, _)| *kind == DatasetKind::Offline));
+    assert!(datasets
+        .iter()
+        .any(|(_, kind, _)| *kind == DatasetKind::Offline));
 
     let mut mlp = spec_on("maze", Algorithm::Guitar, 2);
     mlp.irl.reward_class = RewardClass::Mlp;
