@@ -245,7 +245,7 @@ async fn get_discriminator(
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
     let run = service.run(&id)?;
-    let d = run.discriminator(query.version)?;
+    let d = service.discriminator(&run, query.version).await?;
     Ok(Json(serde_json::json!({
         "run_id": run.id,
         "version": d.version,
@@ -285,19 +285,15 @@ async fn run_metrics(
     let Query(query) = query.map_err(|e| FieldError::new("since", e.body_text()))?;
     let handle = service.run(&id)?;
     let run = handle.snapshot();
-    let discriminators = handle
-        .discriminators
-        .read()
-        .unwrap_or_else(|p| p.into_inner())
-        .clone();
+    let reports = handle.reward_reports();
     let iterations: Vec<serde_json::Value> = run
         .iterations
         .iter()
         .filter(|s| s.iteration > query.since)
         .map(|s| {
-            let gap = discriminators
+            let gap = reports
                 .iter()
-                .find(|d| d.version > 0 && d.iteration == s.iteration)
+                .find(|d| d.iteration == s.iteration)
                 .and_then(|d| d.report.map(|r| r.ipm_gap));
             serde_json::json!({
                 "iteration": s.iteration,

@@ -203,7 +203,7 @@ impl pb::rewards_server::Rewards for Grpc {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
         let run = self.service.run(&request.run_id)?;
-        let d = run.discriminator(request.version)?;
+        let d = self.service.discriminator(&run, request.version).await?;
         Ok(Response::new(discriminator_to_proto(&run.id, &d)))
     }
 
@@ -219,7 +219,7 @@ impl pb::rewards_server::Rewards for Grpc {
         let mut changes = run.subscribe_discriminator();
         let mut states = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
-        let shutdown = self.service.shutdown.clone();
+        let (shutdown, service) = (self.service.shutdown.clone(), self.service.clone());
         super::panics::spawn_stream(tx.clone(), async move {
             // From 0: the current version first; else every version after the one given.
             let mut sent = request.after_version;
@@ -236,14 +236,9 @@ impl pb::rewards_server::Rewards for Grpc {
                     let found = if version == 0 {
                         // Version 0 is the zero reward, which `discriminator(0)` (the newest)
                         // would not give once a step was taken.
-                        run.discriminators
-                            .read()
-                            .unwrap_or_else(|p| p.into_inner())
-                            .first()
-                            .cloned()
-                            .ok_or_else(|| ApiError::NotFound("version 0".into()))
+                        Ok(run.initial_discriminator())
                     } else {
-                        run.discriminator(version)
+                        service.discriminator(&run, version).await
                     };
                     if let Ok(d) = found {
                         if tx

@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use super::faults::Work;
-use super::run::{ResetPools, RunHandle};
+use super::run::{ResetPools, RewardReport, RewardVersions, RunHandle};
 use super::Service;
 use crate::algo::bc::behaviour_cloning;
 use crate::clock::now_ms;
@@ -48,42 +48,69 @@ pub struct ResetRequest {
     pub roll_in: bool,
 }
 
-/// The stored versions of a run's reward, with version 0 first.
+/// A stored version of a run's reward, parsed.
+fn parse_discriminator(stored: &StoredDiscriminator) -> anyhow::Result<Discriminator> {
+    let state = serde_json::from_str::<StoredState>(&stored.state)?;
+    let report = serde_json::from_str::<Option<StepReport>>(&stored.report)?;
+    Ok(Discriminator {
+        version: stored.version,
+        iteration: stored.iteration,
+        reward: state.reward,
+        mlp: state.mlp,
+        report,
+        penalty: state.penalty,
+        created_at_ms: stored.created_at_ms,
+    })
+}
+
+/// The versions of a run's reward as the run holds them: version 0, the newest stored one
+/// that can be read, and what every readable version measured. A version that cannot be read
+/// back is skipped, so one bad row cannot keep the server from starting.
 pub async fn load_discriminators(
     store: &Store,
     run_key: i64,
     spec: &RunSpec,
     created_at_ms: i64,
-) -> anyhow::Result<Vec<Arc<Discriminator>>> {
-    let mut versions = vec![Arc::new(Discriminator::initial(
+) -> anyhow::Result<RewardVersions> {
+    let initial = Discriminator::initial(
         spec.observation_dim as usize,
         &spec.irl_options_in_use(),
         created_at_ms,
-    ))];
-    for stored in store.discriminators(run_key).await? {
-        // A version that cannot be read back is skipped, so one bad row cannot keep the
-        // server from starting.
-        let parsed = serde_json::from_str::<StoredState>(&stored.state).and_then(|state| {
-            serde_json::from_str::<Option<StepReport>>(&stored.report).map(|report| (state, report))
-        });
-        let (state, report) = match parsed {
-            Ok(parsed) => parsed,
+    );
+    let mut reports = Vec::new();
+    for stored in store.discriminator_reports(run_key).await? {
+        match serde_json::from_str::<Option<StepReport>>(&stored.report) {
+            Ok(report) => reports.push(RewardReport {
+                version: stored.version,
+                iteration: stored.iteration,
+                report,
+            }),
             Err(err) => {
                 tracing::error!(run_key, version = stored.version, error = %err, "skipping an unreadable discriminator version");
-                continue;
             }
-        };
-        versions.push(Arc::new(Discriminator {
-            version: stored.version,
-            iteration: stored.iteration,
-            reward: state.reward,
-            mlp: state.mlp,
-            report,
-            penalty: state.penalty,
-            created_at_ms: stored.created_at_ms,
-        }));
+        }
     }
-    Ok(versions)
+    // The newest version whose reward reads back too.
+    let mut newest = None;
+    while let Some(last) = reports.last() {
+        let version = last.version;
+        let parsed = store
+            .discriminator(run_key, version)
+            .await?
+            .map(|stored| parse_discriminator(&stored));
+        match parsed {
+            Some(Ok(discriminator)) => {
+                newest = Some(discriminator);
+                break;
+            }
+            Some(Err(err)) => {
+                tracing::error!(run_key, version, error = %err, "skipping an unreadable discriminator version");
+            }
+            None => {}
+        }
+        reports.pop();
+    }
+    Ok(RewardVersions::new(initial, newest, reports))
 }
 
 impl Service {
@@ -262,7 +289,7 @@ impl Service {
                     .map_err(|m| FieldError::new(format!("actions[{i}]"), m))?;
             }
         }
-        let discriminator = run.discriminator(version)?;
+        let discriminator = self.discriminator(run, version).await?;
         let version = discriminator.version;
         let score = move || -> Vec<f64> {
             observations
@@ -278,6 +305,47 @@ impl Service {
                 .map_err(ApiError::Internal)?
         };
         Ok((version, rewards))
+    }
+
+    /// A version of the run's reward; 0 asks for the newest. The newest and version 0 are
+    /// held in memory; an older one is read back from the store (and parsed on the compute
+    /// pool: an MLP's JSON can be megabytes), then kept among the few read last.
+    pub async fn discriminator(
+        &self,
+        run: &RunHandle,
+        version: u32,
+    ) -> Result<Arc<Discriminator>, ApiError> {
+        if let Some(held) = run.held_discriminator(version) {
+            return Ok(held);
+        }
+        let newest = run.newest_discriminator().version;
+        let not_found = || {
+            ApiError::NotFound(format!(
+                "version: run {} has no discriminator version {version} (newest is {newest})",
+                run.id
+            ))
+        };
+        if version > newest {
+            return Err(not_found());
+        }
+        let Some(stored) = self.store.discriminator(run.key, version).await? else {
+            return Err(not_found());
+        };
+        let parsed = self
+            .compute(&run.id, Work::Encoding, move || {
+                Ok(parse_discriminator(&stored))
+            })
+            .await
+            .map_err(ApiError::Internal)?;
+        let discriminator = match parsed {
+            Ok(discriminator) => Arc::new(discriminator),
+            Err(err) => {
+                tracing::error!(run = %run.id, version, error = %err, "an unreadable discriminator version");
+                return Err(not_found());
+            }
+        };
+        run.remember_discriminator(discriminator.clone());
+        Ok(discriminator)
     }
 
     /// Draws reset states from one of the run's distributions, on the compute pool.

@@ -9,8 +9,9 @@ use tokio::sync::{watch, Notify};
 
 use crate::clock::now_ms;
 use crate::domain::{
-    Action, ApiError, Failure, Failures, IterationSummary, Run, RunSpec, RunStatus, Transition,
+    Action, Failure, Failures, IterationSummary, Run, RunSpec, RunStatus, Transition,
 };
+use crate::irl::reward::StepReport;
 use crate::irl::Discriminator;
 use crate::learn::model::Policy;
 use crate::store::{IterationStats, PolicyMeta};
@@ -55,8 +56,9 @@ pub struct RunHandle {
     /// Online mode: held across a batch's commit and its hand-over to the inbox, so samples
     /// reach the learner in step-id order.
     pub(crate) append_lock: tokio::sync::Mutex<()>,
-    /// Inverse RL: every version of the learned reward, oldest (version 0) first.
-    pub(crate) discriminators: RwLock<Vec<Arc<Discriminator>>>,
+    /// Inverse RL: the versions of the learned reward, the newest one (and version 0) with
+    /// their weights.
+    pub(crate) discriminators: RwLock<RewardVersions>,
     /// The newest discriminator version, for watchers.
     pub(crate) discriminator_watch: watch::Sender<u32>,
     /// (time ms, steps committed so far) after each batch of the last minute, for the
@@ -91,6 +93,58 @@ impl ResetPools {
     }
 }
 
+/// Older reward versions read back from the store that a run keeps, the most recently asked
+/// for: a client that asks for the same old version again and again reads it once.
+const RECENT_DISCRIMINATORS: usize = 4;
+
+/// What one version of the learned reward measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RewardReport {
+    pub version: u32,
+    pub iteration: u32,
+    pub report: Option<StepReport>,
+}
+
+/// The versions of a run's learned reward as the run holds them: version 0 and the newest
+/// with their weights, a few others read back lately, and what every version measured. The
+/// weights of older versions (an MLP discriminator's can be megabytes) stay in the store, so
+/// that what a run holds does not grow with its versions beyond a few numbers each.
+#[derive(Debug, Clone)]
+pub struct RewardVersions {
+    initial: Arc<Discriminator>,
+    newest: Arc<Discriminator>,
+    /// Every version after 0, oldest first.
+    reports: Vec<RewardReport>,
+    recent: VecDeque<Arc<Discriminator>>,
+}
+
+impl RewardVersions {
+    /// Version 0 (the zero reward), the newest stored version if any, and what each stored
+    /// version measured.
+    pub fn new(
+        initial: Discriminator,
+        newest: Option<Discriminator>,
+        reports: Vec<RewardReport>,
+    ) -> Self {
+        let initial = Arc::new(initial);
+        RewardVersions {
+            newest: newest.map_or_else(|| initial.clone(), Arc::new),
+            initial,
+            reports,
+            recent: VecDeque::new(),
+        }
+    }
+
+    /// The version held in memory, if it is.
+    fn held(&self, version: u32) -> Option<Arc<Discriminator>> {
+        [&self.newest, &self.initial]
+            .into_iter()
+            .chain(&self.recent)
+            .find(|d| d.version == version)
+            .cloned()
+    }
+}
+
 /// What a [`RunHandle`] starts from: a run just created, or one loaded from the store.
 pub struct RunParts {
     pub key: i64,
@@ -104,8 +158,8 @@ pub struct RunParts {
     pub history: Vec<PolicyMeta>,
     /// The newest version with its weights.
     pub newest: PublishedPolicy,
-    /// Every version of the learned reward, version 0 first.
-    pub discriminators: Vec<Arc<Discriminator>>,
+    /// The versions of the learned reward.
+    pub discriminators: RewardVersions,
     /// Why the run failed, if it did (its status is then failed).
     pub failed_reason: Option<String>,
 }
@@ -120,7 +174,7 @@ pub struct OnlineSample {
 
 impl RunHandle {
     pub fn new(parts: RunParts) -> Self {
-        let newest_discriminator = parts.discriminators.last().map_or(0, |d| d.version);
+        let newest_discriminator = parts.discriminators.newest.version;
         RunHandle {
             key: parts.key,
             id: parts.id,
@@ -417,39 +471,58 @@ impl RunHandle {
     }
 
     pub fn newest_discriminator(&self) -> Arc<Discriminator> {
-        let versions = self
-            .discriminators
+        self.discriminators
             .read()
-            .unwrap_or_else(|p| p.into_inner());
-        versions.last().cloned().unwrap_or_else(|| {
-            Arc::new(Discriminator::initial(
-                self.spec.observation_dim as usize,
-                &self.spec.irl_options_in_use(),
-                self.created_at_ms,
-            ))
-        })
+            .unwrap_or_else(|p| p.into_inner())
+            .newest
+            .clone()
     }
 
-    /// A version of the reward; 0 asks for the newest.
-    pub fn discriminator(&self, version: u32) -> Result<Arc<Discriminator>, ApiError> {
-        if version == 0 {
-            return Ok(self.newest_discriminator());
-        }
+    /// Version 0, the zero reward.
+    pub fn initial_discriminator(&self) -> Arc<Discriminator> {
+        self.discriminators
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .initial
+            .clone()
+    }
+
+    /// A version of the reward that the run holds in memory (0 asks for the newest); `None`
+    /// for one that only the store may have ([`Service::discriminator`](super::Service)
+    /// reads it).
+    pub fn held_discriminator(&self, version: u32) -> Option<Arc<Discriminator>> {
         let versions = self
             .discriminators
             .read()
             .unwrap_or_else(|p| p.into_inner());
-        versions
-            .iter()
-            .find(|d| d.version == version)
-            .cloned()
-            .ok_or_else(|| {
-                ApiError::NotFound(format!(
-                    "version: run {} has no discriminator version {version} (newest is {})",
-                    self.id,
-                    versions.last().map_or(0, |d| d.version)
-                ))
-            })
+        if version == 0 {
+            return Some(versions.newest.clone());
+        }
+        versions.held(version)
+    }
+
+    /// Keeps an older version read back from the store among the few held.
+    pub(crate) fn remember_discriminator(&self, discriminator: Arc<Discriminator>) {
+        let mut versions = self
+            .discriminators
+            .write()
+            .unwrap_or_else(|p| p.into_inner());
+        if versions.held(discriminator.version).is_some() {
+            return;
+        }
+        if versions.recent.len() == RECENT_DISCRIMINATORS {
+            versions.recent.pop_front();
+        }
+        versions.recent.push_back(discriminator);
+    }
+
+    /// What every version after 0 measured, oldest first.
+    pub fn reward_reports(&self) -> Vec<RewardReport> {
+        self.discriminators
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .reports
+            .clone()
     }
 
     pub fn subscribe_discriminator(&self) -> watch::Receiver<u32> {
@@ -458,10 +531,18 @@ impl RunHandle {
 
     pub(crate) fn install_discriminator(&self, discriminator: Discriminator) {
         let version = discriminator.version;
-        self.discriminators
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .push(Arc::new(discriminator));
+        {
+            let mut versions = self
+                .discriminators
+                .write()
+                .unwrap_or_else(|p| p.into_inner());
+            versions.reports.push(RewardReport {
+                version,
+                iteration: discriminator.iteration,
+                report: discriminator.report,
+            });
+            versions.newest = Arc::new(discriminator);
+        }
         self.discriminator_watch.send_replace(version);
     }
 }

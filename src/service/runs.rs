@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use super::rewards::load_discriminators;
-use super::run::{PublishedPolicy, RunHandle, RunParts, RunState};
+use super::run::{PublishedPolicy, RewardVersions, RunHandle, RunParts, RunState};
 use super::Service;
 use crate::clock::now_ms;
 use crate::domain::error::clip;
@@ -95,7 +95,7 @@ impl Service {
                 meta,
                 policy: initial,
             },
-            discriminators: vec![Arc::new(discriminator)],
+            discriminators: RewardVersions::new(discriminator, None, Vec::new()),
             failed_reason: None,
         }));
         tracing::info!(run = %handle.id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");

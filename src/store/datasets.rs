@@ -10,6 +10,14 @@ use crate::domain::{ActionSpace, DatasetInfo, DatasetKind, Transition};
 /// Rows per multi-row INSERT (7 values each, well under SQLite's variable limit).
 const ROWS_PER_INSERT: usize = 1000;
 
+/// What a stored discriminator version measured, as JSON, with its version and iteration.
+#[derive(Debug, Clone)]
+pub struct StoredReport {
+    pub version: u32,
+    pub iteration: u32,
+    pub report: String,
+}
+
 /// A stored discriminator version, as JSON.
 #[derive(Debug, Clone)]
 pub struct StoredDiscriminator {
@@ -328,13 +336,14 @@ impl Store {
         Ok(())
     }
 
-    /// Every stored discriminator version of a run, oldest first.
-    pub async fn discriminators(
+    /// What every stored discriminator version of a run measured, oldest first: its version,
+    /// iteration and report, without the reward itself.
+    pub async fn discriminator_reports(
         &self,
         run_key: i64,
-    ) -> Result<Vec<StoredDiscriminator>, StoreError> {
+    ) -> Result<Vec<StoredReport>, StoreError> {
         let rows = sqlx::query(
-            "SELECT version, iteration, state, report, created_at_ms FROM discriminators
+            "SELECT version, iteration, report FROM discriminators
              WHERE run_key = ? ORDER BY version",
         )
         .bind(run_key)
@@ -342,14 +351,39 @@ impl Store {
         .await?;
         rows.iter()
             .map(|row| {
-                Ok(StoredDiscriminator {
+                Ok(StoredReport {
                     version: row.try_get::<i64, _>("version")? as u32,
                     iteration: row.try_get::<i64, _>("iteration")? as u32,
-                    state: row.try_get("state")?,
                     report: row.try_get("report")?,
-                    created_at_ms: row.try_get("created_at_ms")?,
                 })
             })
             .collect()
     }
+
+    /// One stored discriminator version of a run; `None` when it has none of that number.
+    pub async fn discriminator(
+        &self,
+        run_key: i64,
+        version: u32,
+    ) -> Result<Option<StoredDiscriminator>, StoreError> {
+        let row = sqlx::query(
+            "SELECT version, iteration, state, report, created_at_ms FROM discriminators
+             WHERE run_key = ? AND version = ?",
+        )
+        .bind(run_key)
+        .bind(version)
+        .fetch_optional(&self.reader)
+        .await?;
+        row.as_ref().map(stored_discriminator).transpose()
+    }
+}
+
+fn stored_discriminator(row: &sqlx::sqlite::SqliteRow) -> Result<StoredDiscriminator, StoreError> {
+    Ok(StoredDiscriminator {
+        version: row.try_get::<i64, _>("version")? as u32,
+        iteration: row.try_get::<i64, _>("iteration")? as u32,
+        state: row.try_get("state")?,
+        report: row.try_get("report")?,
+        created_at_ms: row.try_get("created_at_ms")?,
+    })
 }

@@ -12,17 +12,19 @@
 //!   points that Monte-Carlo PSDP and PPO restore the simulator to.
 //!
 //! Data no larger than the cap is kept whole and in order, so that a fit on it is the same as
-//! on the data read whole. Past the cap the players see a uniform sample: the discriminator's
-//! minibatches are drawn from 65,536 of the states instead of all of them (its training
-//! distribution is the same; its reported E_expert[r] and E_learner[r] are estimates over the
-//! sample, with a standard error of about σ_r/256), and the RL player's resets come from
-//! 65,536 of the reset distribution's states (Monte-Carlo PSDP tries at most 200 per block,
-//! PPO one per rollout segment, so either draws from the sample much as from the data; what
-//! is lost is the states of a rare timestep or region, which the sample holds in proportion,
-//! 65,536 × their share). Each iteration
-//! draws a fresh sample (its seed mixes the run's seed and the iteration), so over the run
-//! the players see more of the data than one sample holds, and a run is reproduced exactly
-//! from its seed.
+//! on the data read whole. Past the cap the players see a uniform sample:
+//!
+//! - the discriminator's minibatches are drawn from 65,536 of the states instead of all of
+//!   them: the same distribution, but its reported E_expert[r] and E_learner[r] are estimates
+//!   over the sample, with a standard error of about σ_r/256;
+//! - the RL player's resets come from 65,536 of the reset distribution's states (Monte-Carlo
+//!   PSDP tries at most 200 per block, PPO one per rollout segment), so a timestep or region
+//!   holding a share p of the distribution has about 65,536·p states to reset to rather than
+//!   N·p.
+//!
+//! Each iteration draws a fresh sample (its seed mixes the run's seed and the iteration), so
+//! over the run the players see more of the data than one sample holds, and a run is
+//! reproduced exactly from its seed.
 
 use super::pages::{fold_pages, Page, Rows};
 use crate::domain::Algorithm;

@@ -46,9 +46,8 @@ fn spec_on(env: &str, algorithm: Algorithm, iterations: u32) -> RunSpec {
     spec
 }
 
-/// Creates a run of `spec`, uploads `datasets` to it and drives it to completion; returns the
-/// finished run and its newest policy as the server holds it.
-async fn fit_on(app: &TestApp, spec: &RunSpec, datasets: &Datasets) -> (pb::Run, Policy) {
+/// Creates a run of `spec` with `datasets` uploaded to it.
+async fn with_datasets(app: &TestApp, spec: &RunSpec, datasets: &Datasets) -> pb::Run {
     let run = create_run(app, pb::RunSpec::from(spec)).await;
     let mut client = pb::rewards_client::RewardsClient::new(app.channel.clone());
     for (name, kind, transitions) in datasets {
@@ -56,9 +55,15 @@ async fn fit_on(app: &TestApp, spec: &RunSpec, datasets: &Datasets) -> (pb::Run,
             .await
             .expect("the dataset uploads");
     }
+    run
+}
+
+/// Drives a run to completion; returns the finished run and its newest policy as the server
+/// holds it.
+async fn drive(app: &TestApp, run_id: &str) -> (pb::Run, Policy) {
     let finished = drive_to_completion(
         app,
-        &run.id,
+        run_id,
         1,
         "bounded-irl",
         std::time::Duration::from_secs(300),
@@ -67,12 +72,18 @@ async fn fit_on(app: &TestApp, spec: &RunSpec, datasets: &Datasets) -> (pb::Run,
     let policy = app
         .server
         .service
-        .run(&run.id)
+        .run(run_id)
         .expect("the run")
         .newest_policy()
         .policy
         .clone();
     (finished, policy)
+}
+
+/// Creates a run of `spec`, uploads `datasets` to it and drives it to completion.
+async fn fit_on(app: &TestApp, spec: &RunSpec, datasets: &Datasets) -> (pb::Run, Policy) {
+    let run = with_datasets(app, spec, datasets).await;
+    drive(app, &run.id).await
 }
 
 fn final_return(run: &pb::Run) -> f64 {
@@ -186,5 +197,90 @@ async fn guitar_on_datasets_larger_than_the_players_sample_still_finds_the_way_r
     // The samples are seeded: the same run again fits the same policy.
     let (_, again) = fit_on(&app, &monte_carlo, &datasets).await;
     assert_eq!(again.parts, policy.parts);
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test]
+async fn a_run_holds_a_few_reward_versions_and_reads_the_others_back_from_the_store() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = with_datasets(
+        &app,
+        &spec_on("maze", Algorithm::Guitar, 8),
+        &maze_datasets(1),
+    )
+    .await;
+    let mut watch = pb::rewards_client::RewardsClient::new(app.channel.clone())
+        .watch_discriminator(pb::WatchDiscriminatorRequest {
+            run_id: run.id.clone(),
+            after_version: 0,
+        })
+        .await
+        .expect("watch")
+        .into_inner();
+    drive(&app, &run.id).await;
+    // The watcher gets every version in order, those it fell behind on read from the store.
+    let mut watched = Vec::new();
+    while let Some(d) = watch.message().await.expect("stream") {
+        watched.push(d);
+    }
+    assert_eq!(
+        watched.iter().map(|d| d.version).collect::<Vec<_>>(),
+        (0..=8).collect::<Vec<_>>()
+    );
+    let gaps: serde_json::Value = http()
+        .get(format!(
+            "{}/v1/runs/{}/metrics",
+            app.server.http_url(),
+            run.id
+        ))
+        .send()
+        .await
+        .expect("metrics")
+        .json()
+        .await
+        .expect("json");
+    let handle = app.server.service.run(&run.id).expect("the run");
+    for version in (1..=8u32).rev() {
+        let d = pb::rewards_client::RewardsClient::new(app.channel.clone())
+            .get_discriminator(pb::GetDiscriminatorRequest {
+                run_id: run.id.clone(),
+                version,
+            })
+            .await
+            .expect("a stored version")
+            .into_inner();
+        assert_eq!((d.version, d.iteration), (version, version));
+        assert_eq!(d, watched[version as usize]);
+        assert!((d.loss - (d.expert_value - d.learner_value)).abs() < 1e-9);
+        // What the run holds of each version (its report) agrees with the stored reward.
+        let gap = gaps["iterations"]
+            .as_array()
+            .expect("iterations")
+            .iter()
+            .find(|s| s["iteration"] == version)
+            .and_then(|s| s["ipm_gap"].as_f64());
+        assert_eq!(gap, Some(d.ipm_gap), "iteration {version}");
+        assert_ne!(d.weights, watched[version as usize - 1].weights);
+    }
+    // Of the eight, the run holds the newest and the few read last.
+    let held = (1..=8)
+        .filter(|&v| handle.held_discriminator(v).is_some())
+        .count();
+    assert!(held <= 5, "{held} versions held");
+    assert!(handle.held_discriminator(8).is_some() && handle.held_discriminator(1).is_some());
+    let status = pb::rewards_client::RewardsClient::new(app.channel.clone())
+        .get_discriminator(pb::GetDiscriminatorRequest {
+            run_id: run.id.clone(),
+            version: 9,
+        })
+        .await
+        .expect_err("no version 9");
+    assert_eq!(status.code(), tonic::Code::NotFound);
+    assert!(
+        status.message().contains("(newest is 8)"),
+        "{}",
+        status.message()
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }
