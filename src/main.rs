@@ -163,6 +163,7 @@ fn cancel_on_signal(token: CancellationToken) {
 }
 
 fn main() -> anyhow::Result<()> {
+    fix_malloc_thresholds();
     let cli = Cli::parse();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -173,6 +174,47 @@ fn main() -> anyhow::Result<()> {
     runtime.shutdown_timeout(std::time::Duration::from_secs(5));
     result
 }
+
+/// Fixes glibc malloc's mmap and trim thresholds at their defaults (128 KiB), before any
+/// thread exists, unless the environment sets malloc's tunables itself.
+///
+/// glibc raises its mmap threshold to the size of each large block freed (up to 32 MiB) and the
+/// trim threshold to twice that, so after a few pages of a fit every arena keeps up to 64 MiB
+/// of freed memory instead of giving it back. Measured with `bench scale --steps 600000`, the
+/// memory in use stayed at 35 MiB while the arenas' grew from 64 to 104 MiB, and the server's
+/// peak from 94 MiB at 60,000 steps to 162 MiB at 600,000; with the thresholds fixed it went
+/// from 91 to 104 MiB. Blocks of 128 KiB and more are then mapped and unmapped each time, a
+/// few per page of 8,192 rows.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn fix_malloc_thresholds() {
+    use std::ffi::c_int;
+    extern "C" {
+        fn mallopt(param: c_int, value: c_int) -> c_int;
+    }
+    // <malloc.h>
+    const M_TRIM_THRESHOLD: c_int = -1;
+    const M_MMAP_THRESHOLD: c_int = -3;
+    const DEFAULT_THRESHOLD: c_int = 128 * 1024;
+    let tuned = [
+        "GLIBC_TUNABLES",
+        "MALLOC_MMAP_THRESHOLD_",
+        "MALLOC_TRIM_THRESHOLD_",
+    ]
+    .iter()
+    .any(|name| std::env::var_os(name).is_some());
+    if tuned {
+        return;
+    }
+    // SAFETY: mallopt only sets two of malloc's parameters (it takes malloc's own locks); it
+    // is called with constants glibc documents, before the runtime starts any thread.
+    unsafe {
+        mallopt(M_MMAP_THRESHOLD, DEFAULT_THRESHOLD);
+        mallopt(M_TRIM_THRESHOLD, DEFAULT_THRESHOLD);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn fix_malloc_thresholds() {}
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
