@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use super::faults::Work;
-use super::run::{ResetPools, RunHandle};
+use super::run::{ResetPools, RewardReport, RewardVersions, RunHandle};
 use super::Service;
 use crate::algo::bc::behaviour_cloning;
 use crate::clock::now_ms;
@@ -29,7 +29,9 @@ const INLINE_REWARD_STATES: usize = 64;
 /// The most transitions each of a run's reset pools holds in memory (its expert states, its
 /// offline states, the start states of both): datasets larger than this are sampled into
 /// the pool, uniformly and seeded. A pool of 32-dimensional observations with no simulator
-/// state then takes some 15 MiB, whatever the datasets' size.
+/// state then takes some 15 MiB, whatever the datasets' size. The reward and RL players of
+/// the inverse-RL fits sample the data they need random access to with the same cap
+/// (`trainer::players`).
 pub const MAX_POOL_TRANSITIONS: usize = 65_536;
 
 /// Dataset rows read from SQLite per page while a pool is filled.
@@ -46,42 +48,69 @@ pub struct ResetRequest {
     pub roll_in: bool,
 }
 
-/// The stored versions of a run's reward, with version 0 first.
+/// A stored version of a run's reward, parsed.
+fn parse_discriminator(stored: &StoredDiscriminator) -> anyhow::Result<Discriminator> {
+    let state = serde_json::from_str::<StoredState>(&stored.state)?;
+    let report = serde_json::from_str::<Option<StepReport>>(&stored.report)?;
+    Ok(Discriminator {
+        version: stored.version,
+        iteration: stored.iteration,
+        reward: state.reward,
+        mlp: state.mlp,
+        report,
+        penalty: state.penalty,
+        created_at_ms: stored.created_at_ms,
+    })
+}
+
+/// The versions of a run's reward as the run holds them: version 0, the newest stored one
+/// that can be read, and what every readable version measured. A version that cannot be read
+/// back is skipped, so one bad row cannot keep the server from starting.
 pub async fn load_discriminators(
     store: &Store,
     run_key: i64,
     spec: &RunSpec,
     created_at_ms: i64,
-) -> anyhow::Result<Vec<Arc<Discriminator>>> {
-    let mut versions = vec![Arc::new(Discriminator::initial(
+) -> anyhow::Result<RewardVersions> {
+    let initial = Discriminator::initial(
         spec.observation_dim as usize,
         &spec.irl_options_in_use(),
         created_at_ms,
-    ))];
-    for stored in store.discriminators(run_key).await? {
-        // A version that cannot be read back is skipped, so one bad row cannot keep the
-        // server from starting.
-        let parsed = serde_json::from_str::<StoredState>(&stored.state).and_then(|state| {
-            serde_json::from_str::<Option<StepReport>>(&stored.report).map(|report| (state, report))
-        });
-        let (state, report) = match parsed {
-            Ok(parsed) => parsed,
+    );
+    let mut reports = Vec::new();
+    for stored in store.discriminator_reports(run_key).await? {
+        match serde_json::from_str::<Option<StepReport>>(&stored.report) {
+            Ok(report) => reports.push(RewardReport {
+                version: stored.version,
+                iteration: stored.iteration,
+                report,
+            }),
             Err(err) => {
                 tracing::error!(run_key, version = stored.version, error = %err, "skipping an unreadable discriminator version");
-                continue;
             }
-        };
-        versions.push(Arc::new(Discriminator {
-            version: stored.version,
-            iteration: stored.iteration,
-            reward: state.reward,
-            mlp: state.mlp,
-            report,
-            penalty: state.penalty,
-            created_at_ms: stored.created_at_ms,
-        }));
+        }
     }
-    Ok(versions)
+    // The newest version whose reward reads back too.
+    let mut newest = None;
+    while let Some(last) = reports.last() {
+        let version = last.version;
+        let parsed = store
+            .discriminator(run_key, version)
+            .await?
+            .map(|stored| parse_discriminator(&stored));
+        match parsed {
+            Some(Ok(discriminator)) => {
+                newest = Some(discriminator);
+                break;
+            }
+            Some(Err(err)) => {
+                tracing::error!(run_key, version, error = %err, "skipping an unreadable discriminator version");
+            }
+            None => {}
+        }
+        reports.pop();
+    }
+    Ok(RewardVersions::new(initial, newest, reports))
 }
 
 impl Service {
@@ -98,13 +127,14 @@ impl Service {
     }
 
     /// Reads the run's datasets page by page into reservoirs of at most
-    /// [`MAX_POOL_TRANSITIONS`] each: the expert transitions, the offline ones, and the start
+    /// [`MemoryBounds::dataset_sample`](super::MemoryBounds) ([`MAX_POOL_TRANSITIONS`] unless
+    /// a test says otherwise) each: the expert transitions, the offline ones, and the start
     /// states of both. Each reservoir is seeded from the run's seed, so the same datasets give
     /// the same pools, after a restart too.
     async fn read_reset_pools(&self, run: &RunHandle) -> Result<ResetPools, ApiError> {
         // Each reservoir draws from a stream of its own: the run's seed mixed with a tag.
         let seed = run.spec.seed;
-        let mut starts = Reservoir::new(MAX_POOL_TRANSITIONS, seed ^ 0x5354_4152_5453);
+        let mut starts = Reservoir::new(self.bounds.dataset_sample, seed ^ 0x5354_4152_5453);
         let expert = self
             .read_pool(run, DatasetKind::Expert, seed ^ 0x4558, &mut starts)
             .await?;
@@ -129,22 +159,18 @@ impl Service {
         seed: u64,
         starts: &mut Reservoir<Transition>,
     ) -> Result<Reservoir<Transition>, ApiError> {
-        let mut pool = Reservoir::new(MAX_POOL_TRANSITIONS, seed);
-        for dataset in self.store.dataset_keys(run.key, kind).await? {
-            let mut after = 0;
-            loop {
-                let page = self
-                    .store
-                    .dataset_page(dataset, &run.spec.action_space, after, POOL_PAGE)
-                    .await?;
-                let Some(&(last, _)) = page.last() else { break };
-                after = last;
-                for (_, transition) in page {
-                    if transition.t == 0 {
-                        starts.offer(transition.clone());
-                    }
-                    pool.offer(transition);
+        let mut pool = Reservoir::new(self.bounds.dataset_sample, seed);
+        let mut pages = self
+            .store
+            .select_datasets(run.key, kind)
+            .await?
+            .pages(&run.spec.action_space, POOL_PAGE);
+        while let Some(page) = pages.next_page(&self.store).await? {
+            for (_, transition) in page {
+                if transition.t == 0 {
+                    starts.offer(transition.clone());
                 }
+                pool.offer(transition);
             }
         }
         Ok(pool)
@@ -263,7 +289,7 @@ impl Service {
                     .map_err(|m| FieldError::new(format!("actions[{i}]"), m))?;
             }
         }
-        let discriminator = run.discriminator(version)?;
+        let discriminator = self.discriminator(run, version).await?;
         let version = discriminator.version;
         let score = move || -> Vec<f64> {
             observations
@@ -279,6 +305,47 @@ impl Service {
                 .map_err(ApiError::Internal)?
         };
         Ok((version, rewards))
+    }
+
+    /// A version of the run's reward; 0 asks for the newest. The newest and version 0 are
+    /// held in memory; an older one is read back from the store (and parsed on the compute
+    /// pool: an MLP's JSON can be megabytes), then kept among the few read last.
+    pub async fn discriminator(
+        &self,
+        run: &RunHandle,
+        version: u32,
+    ) -> Result<Arc<Discriminator>, ApiError> {
+        if let Some(held) = run.held_discriminator(version) {
+            return Ok(held);
+        }
+        let newest = run.newest_discriminator().version;
+        let not_found = || {
+            ApiError::NotFound(format!(
+                "version: run {} has no discriminator version {version} (newest is {newest})",
+                run.id
+            ))
+        };
+        if version > newest {
+            return Err(not_found());
+        }
+        let Some(stored) = self.store.discriminator(run.key, version).await? else {
+            return Err(not_found());
+        };
+        let parsed = self
+            .compute(&run.id, Work::Encoding, move || {
+                Ok(parse_discriminator(&stored))
+            })
+            .await
+            .map_err(ApiError::Internal)?;
+        let discriminator = match parsed {
+            Ok(discriminator) => Arc::new(discriminator),
+            Err(err) => {
+                tracing::error!(run = %run.id, version, error = %err, "an unreadable discriminator version");
+                return Err(not_found());
+            }
+        };
+        run.remember_discriminator(discriminator.clone());
+        Ok(discriminator)
     }
 
     /// Draws reset states from one of the run's distributions, on the compute pool.

@@ -37,6 +37,8 @@
 //! | [`neural`] | the MLP and CNN fits, streaming D in pages |
 //! | [`standardize`] | the linear learners' input standardisation: fitted on D when a part starts fresh, kept after |
 //! | [`irl`] | MM, FILTER, GUITAR and the BC baselines, from the uploaded datasets |
+//! | [`players`] | what the inverse-RL reward and RL players read of the datasets and rollouts, in one paged pass: exact sums, bounded samples |
+//! | [`pages`] | reading a fit's rows page by page: D's labeled steps, the uploaded datasets, an iteration's rollouts |
 
 mod failure;
 mod fit;
@@ -45,6 +47,7 @@ mod learner;
 mod linear;
 mod neural;
 mod pages;
+mod players;
 mod standardize;
 
 use std::sync::Arc;

@@ -14,7 +14,7 @@
 use std::sync::Arc;
 
 use super::learner::Learner;
-use super::pages::fold_pages;
+use super::pages::{fold_samples, Rows};
 use crate::learn::features::Standardization;
 use crate::learn::mlp::InputStats;
 use crate::learn::model::Part;
@@ -59,18 +59,14 @@ async fn fit_standardization(
     run: &Arc<RunHandle>,
     scope: Scope,
 ) -> anyhow::Result<Option<Standardization>> {
-    let (dim, space) = (
-        run.spec.observation_dim as usize,
-        run.spec.action_space.clone(),
-    );
-    let stats = fold_pages(
+    let dim = run.spec.observation_dim as usize;
+    let stats = fold_samples(
         service,
         run,
-        scope,
+        &Rows::Labeled(scope),
         InputStats::new(dim),
-        move |stats, rows| {
-            for row in rows {
-                let sample = row.decode(dim, &space)?;
+        move |stats, samples| {
+            for sample in samples {
                 stats.add(&sample.observation)?;
             }
             Ok(())
