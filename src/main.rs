@@ -91,7 +91,10 @@ enum Command {
 
 #[derive(clap::Args)]
 struct WorkerArgs {
-    /// The server's gRPC URL.
+    /// The server's gRPC URL, or several replicas' as a comma list
+    /// (`http://10.0.0.5:50051,http://10.0.0.6:50051`, or gRPC's `ipv4:10.0.0.5:50051,10.0.0.6:50051`):
+    /// calls go to one at a time, and move to the next when it stops answering; sessions resume
+    /// there.
     #[arg(
         long,
         env = "APPRENTICE_SERVER",

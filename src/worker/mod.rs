@@ -15,6 +15,7 @@
 //! the last one) it runs the spec's `evaluation_episodes` β = 0 episodes on the evaluation
 //! seeds the server itself would use and reports them with `Rollouts.ReportEvaluation`.
 
+pub mod servers;
 pub mod uplink;
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -27,7 +28,6 @@ use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
 
 use rand::Rng;
 
@@ -41,6 +41,7 @@ use crate::proto::policies_client::PoliciesClient;
 use crate::proto::rollouts_client::RolloutsClient;
 use crate::server::convert::action_to_proto;
 use crate::server::MAX_MESSAGE_BYTES;
+use servers::Failover;
 use uplink::Uplink;
 
 /// Steps per batch by default: a few hundred keeps both the per-batch overhead and the loss
@@ -90,16 +91,13 @@ impl tonic::service::Interceptor for BearerToken {
 }
 
 /// A channel that presents the caller's token.
-pub type AuthChannel = InterceptedService<Channel, BearerToken>;
+pub type AuthChannel = InterceptedService<Failover, BearerToken>;
 
 /// Connects lazily (the channel dials on first use and redials after a drop), presenting
-/// `token` as a bearer token when one is given.
-pub fn channel(server: &str, token: Option<&str>) -> anyhow::Result<AuthChannel> {
-    let inner = Endpoint::from_shared(server.to_string())
-        .with_context(|| format!("{server:?} is not a valid server URL"))?
-        .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true)
-        .connect_lazy();
+/// `token` as a bearer token when one is given. `servers` is one address or several, tried
+/// one at a time and failed over (see [`servers`]).
+pub fn channel(servers: &str, token: Option<&str>) -> anyhow::Result<AuthChannel> {
+    let inner = Failover::connect_lazy(servers)?;
     let header = token
         .map(|t| {
             format!("Bearer {t}")

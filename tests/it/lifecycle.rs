@@ -115,7 +115,7 @@ async fn a_restarted_server_continues_the_run_where_it_stopped() {
     app.server.shutdown().await.expect("clean shutdown");
 }
 
-fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
+pub(crate) fn track_spec(algorithm: pb::Algorithm, iterations: u32) -> pb::RunSpec {
     pb::RunSpec {
         name: "track-test".into(),
         observation_dim: 10,

@@ -15,6 +15,7 @@ mod compute;
 mod demo;
 mod deploy;
 mod evaluations;
+mod failover;
 mod fuzz;
 mod fuzz_server;
 mod group_commit;

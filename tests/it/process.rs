@@ -11,24 +11,34 @@ use apprentice::proto as pb;
 
 const DIM: u32 = 3;
 
-struct Served {
-    child: Child,
-    grpc_url: String,
-    http_url: String,
+pub(crate) struct Served {
+    pub child: Child,
+    pub grpc_url: String,
+    pub http_url: String,
 }
 
 /// Starts `apprentice serve` on ports the OS picks and reads the addresses it announces.
-fn serve(data_dir: &Path) -> Served {
+pub(crate) fn serve(data_dir: &Path) -> Served {
     serve_with(data_dir, &[], &[])
 }
 
 /// [`serve`] with more flags and environment variables.
 fn serve_with(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Served {
+    serve_at(data_dir, "127.0.0.1:0", flags, env)
+}
+
+/// [`serve_with`] with gRPC on `grpc_addr`.
+pub(crate) fn serve_at(
+    data_dir: &Path,
+    grpc_addr: &str,
+    flags: &[&str],
+    env: &[(&str, &str)],
+) -> Served {
     let mut child = Command::new(env!("CARGO_BIN_EXE_apprentice"))
         .args([
             "serve",
             "--grpc-addr",
-            "127.0.0.1:0",
+            grpc_addr,
             "--http-addr",
             "127.0.0.1:0",
             "--data-dir",
@@ -63,7 +73,7 @@ fn serve_with(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Served {
     }
 }
 
-fn signal(child: &Child, name: &str) {
+pub(crate) fn signal(child: &Child, name: &str) {
     let status = Command::new("kill")
         .args([format!("-{name}"), child.id().to_string()])
         .status()
@@ -71,7 +81,7 @@ fn signal(child: &Child, name: &str) {
     assert!(status.success());
 }
 
-async fn client(
+pub(crate) async fn client(
     url: &str,
 ) -> (
     pb::runs_client::RunsClient<apprentice::worker::AuthChannel>,
@@ -139,7 +149,7 @@ async fn stored_steps(url: &str, run_id: &str) -> u64 {
 
 /// Polls for the exit without blocking the runtime, whose tasks still drive our client
 /// connections (they must see the server's GOAWAY for it to finish draining).
-async fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
+pub(crate) async fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
     for _ in 0..600 {
         if let Some(status) = child.try_wait().expect("wait") {
             return status;
