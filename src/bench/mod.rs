@@ -88,6 +88,7 @@ fn bench_spec(obs_dim: u32) -> RunSpec {
         online: false,
         irl: Default::default(),
         validation: Default::default(),
+        action_names: Vec::new(),
     }
 }
 
@@ -116,6 +117,7 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
                 aggregate: true,
                 takeover: false,
                 observation_bytes: false,
+        frame: None,
             }
         })
         .collect()

@@ -319,6 +319,7 @@ fn synthetic(
         aggregate: true,
         takeover: false,
         observation_bytes: false,
+        frame: None,
     }
 }
 

@@ -121,6 +121,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         online: false,
         irl: Default::default(),
         validation: Default::default(),
+        action_names: Vec::new(),
     })
 }
 

@@ -30,4 +30,6 @@ pub struct SimulatorShape {
     pub action_space: ActionSpace,
     /// Steps per episode.
     pub horizon: u32,
+    /// The actions' names for the labeling page (empty when the simulator gives none).
+    pub action_names: Vec<String>,
 }

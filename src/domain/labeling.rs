@@ -70,6 +70,14 @@ pub struct Labeling {
     /// unasked). An iteration then fits once its budget is labeled.
     #[serde(default)]
     pub budget_per_iteration: Option<u32>,
+    /// The workers have an expert that can act (drive) in real time, although the labels come
+    /// from the queue. Without it (or a built-in environment, whose expert the built-in worker
+    /// drives with) a `human` run must let the learner act: see `RunSpec::validate`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub local_expert: bool,
+    /// Frames kept per run, the newest by step [default: [`DEFAULT_KEEP_FRAMES`]].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keep_frames: Option<u32>,
 }
 
 impl Labeling {
@@ -123,6 +131,14 @@ impl Labeling {
                 ));
             }
         }
+        if let Some(keep) = self.keep_frames {
+            if keep == 0 || keep > MAX_KEEP_FRAMES {
+                return Err(FieldError::new(
+                    "keep_frames",
+                    format!("{keep} is not in 1..={MAX_KEEP_FRAMES}"),
+                ));
+            }
+        }
         if let Some(deadline) = self.fit_deadline_seconds {
             if deadline == 0 || deadline > MAX_FIT_DEADLINE_SECONDS {
                 return Err(FieldError::new(
@@ -132,6 +148,11 @@ impl Labeling {
             }
         }
         Ok(())
+    }
+
+    /// How many frames of the run the store keeps (the newest by step).
+    pub fn frames_kept(&self) -> u32 {
+        self.keep_frames.unwrap_or(DEFAULT_KEEP_FRAMES)
     }
 
     /// True when steps arrive without labels and wait in the queue.
@@ -146,6 +167,10 @@ impl Labeling {
             .map(|s| iteration_started_ms + i64::from(s) * 1000)
     }
 }
+
+/// Frames kept per run when the spec does not say, and the most it may ask for.
+pub const DEFAULT_KEEP_FRAMES: u32 = 4096;
+pub const MAX_KEEP_FRAMES: u32 = 1_000_000;
 
 /// The longest lease a labeler may take, and the default.
 pub const MAX_LEASE_SECONDS: u32 = 24 * 3600;

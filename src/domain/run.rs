@@ -76,6 +76,10 @@ pub struct RunSpec {
     /// Where validation scores come from and which score picks the best version.
     #[serde(default)]
     pub validation: Validation,
+    /// The actions' names, for the people who label: one per discrete action, per choice of
+    /// each multi-discrete component in order, or per continuous dimension (empty: none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_names: Vec<String>,
 }
 
 impl RunSpec {
@@ -246,6 +250,7 @@ impl RunSpec {
             online: false,
             irl: IrlOptions::default(),
             validation: Validation::default(),
+            action_names: simulator.action_names.clone(),
         }
     }
 

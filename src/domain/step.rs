@@ -2,6 +2,7 @@
 
 use super::error::FieldError;
 use super::run::RunSpec;
+use super::frame::Frame;
 use super::space::Action;
 
 /// A step of a rollout of the β-mixture. `expert_label` is π*(s), the expert's action in the
@@ -29,6 +30,9 @@ pub struct Step {
     /// The observation came as uint8 pixels (`observation_bytes`): every value is b / 255
     /// ([`observation_from_bytes`]), and the step is stored as bytes.
     pub observation_bytes: bool,
+    /// A picture of the state for the people who label it (checked by [`Frame::parse`]);
+    /// stored beside the label requests, not in the step's row.
+    pub frame: Option<Frame>,
 }
 
 /// What a uint8 observation value means: b / 255, so pixels read in [0, 1] as the CNN expects.
@@ -114,6 +118,12 @@ impl Step {
             return Err(FieldError::new(
                 "beta",
                 format!("{} is not a probability in [0, 1]", self.beta),
+            ));
+        }
+        if self.frame.is_some() && !spec.labeling.labels_arrive_later() {
+            return Err(FieldError::new(
+                "frame",
+                "this run's workers label every step; frames are for runs labeled through the queue (labeling.expert human or webhook)",
             ));
         }
         if self.policy_version == 0 || self.policy_version > current_version {
@@ -274,6 +284,7 @@ mod tests {
             aggregate: true,
             takeover: false,
             observation_bytes: false,
+            frame: None,
         }
     }
 

@@ -12,6 +12,7 @@ use super::env::SimulatorShape;
 use super::error::{check_name, FieldError};
 use super::evaluation::{EvaluationSource, EVALUATION_FIELDS};
 use super::irl::RewardClass;
+use super::labeling::ExpertKind;
 use super::learner::{
     polynomial_terms, FeatureMapSpec, LearnerSpec, NeuralConfig, POLYNOMIAL_DEGREE,
 };
@@ -44,6 +45,7 @@ impl RunSpec {
         self.options.validate().map_err(|e| e.within("options"))?;
         self.irl.validate().map_err(|e| e.within("irl"))?;
         self.validate_algorithm()?;
+        self.validate_people()?;
         if self.iterations == 0 || self.iterations > MAX_ITERATIONS {
             return Err(FieldError::new(
                 "iterations",
@@ -502,6 +504,65 @@ impl RunSpec {
             ));
         }
         Ok(())
+    }
+}
+
+/// The longest name of an action.
+pub const MAX_ACTION_NAME_CHARS: usize = 64;
+
+impl RunSpec {
+    /// What a run labeled by people needs: the action names fit the action space, and the
+    /// rollouts never give the expert control when the workers have no expert that can act
+    /// (a person answering through the queue cannot drive in real time).
+    fn validate_people(&self) -> Result<(), FieldError> {
+        if !self.action_names.is_empty() {
+            let (expected, per) = match &self.action_space {
+                ActionSpace::Discrete { n } => (*n as usize, "action"),
+                ActionSpace::MultiDiscrete { nvec } => (
+                    nvec.iter().map(|&n| n as usize).sum(),
+                    "choice of every component",
+                ),
+                ActionSpace::Continuous { low, .. } => (low.len(), "dimension"),
+            };
+            if self.action_names.len() != expected {
+                return Err(FieldError::new(
+                    "action_names",
+                    format!(
+                        "has {} names; the action space needs one per {per}: {expected}",
+                        self.action_names.len()
+                    ),
+                ));
+            }
+            for (k, name) in self.action_names.iter().enumerate() {
+                check_name(&format!("action_names[{k}]"), name, MAX_ACTION_NAME_CHARS)?;
+            }
+        }
+        let drives = self.labeling.local_expert || self.environment.is_some();
+        if self.labeling.expert != ExpertKind::Human || drives {
+            return Ok(());
+        }
+        let remedy = "a person answering through the queue cannot drive; set labeling.local_expert if the workers have an expert that can act";
+        match self.algorithm {
+            Algorithm::Dagger | Algorithm::Smile if self.beta.beta(1) > 0.0 => {
+                Err(FieldError::new(
+                    "beta",
+                    format!(
+                        "beta_1 = {} lets the expert act in iteration 1 of a human run; give a schedule where the learner acts (constant 0), or {remedy}",
+                        self.beta.beta(1)
+                    ),
+                ))
+            }
+            Algorithm::Bc | Algorithm::Forward | Algorithm::QueryEfficient | Algorithm::Dart => {
+                Err(FieldError::new(
+                    "algorithm",
+                    format!(
+                        "{} lets the expert act whatever beta says; in a human run {remedy}",
+                        self.algorithm.as_str()
+                    ),
+                ))
+            }
+            _ => Ok(()),
+        }
     }
 }
 

@@ -194,6 +194,44 @@ impl Env for CartPole {
             laps: 0.0,
         }
     }
+
+    fn action_names(&self) -> Vec<String> {
+        vec!["push left".into(), "push right".into()]
+    }
+
+    /// The cart (a blue box on the rail) and its pole (brown, leaning by θ) seen from the
+    /// side, gymnasium's picture at a quarter of its size: 150 x 100 pixels, the rail ±2.4 m.
+    fn render(&self) -> Option<(u32, u32, Vec<u8>)> {
+        const W: usize = 150;
+        const H: usize = 100;
+        let mut rgb = vec![255u8; W * H * 3];
+        let mut paint = |x: i64, y: i64, colour: [u8; 3]| {
+            if (0..W as i64).contains(&x) && (0..H as i64).contains(&y) {
+                let k = (y as usize * W + x as usize) * 3;
+                rgb[k..k + 3].copy_from_slice(&colour);
+            }
+        };
+        let scale = W as f64 / (2.0 * X_LIMIT);
+        let rail = 70i64;
+        for x in 0..W as i64 {
+            paint(x, rail, [0, 0, 0]);
+        }
+        let cart = (self.state[0] * scale + W as f64 / 2.0) as i64;
+        for dx in -10..=10 {
+            for dy in -6..=0 {
+                paint(cart + dx, rail + dy, [0, 114, 178]);
+            }
+        }
+        let length = 2.0 * HALF_LENGTH * scale;
+        let theta = self.state[2];
+        for k in 0..=(length as i64) {
+            let (px, py) = (k as f64 * theta.sin(), k as f64 * theta.cos());
+            for w in -1..=1 {
+                paint(cart + px as i64 + w, rail - 6 - py as i64, [202, 152, 101]);
+            }
+        }
+        Some((W as u32, H as u32, rgb))
+    }
 }
 
 #[cfg(test)]

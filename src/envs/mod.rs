@@ -85,6 +85,16 @@ pub trait Env: Send {
     }
     /// Measures of the current episode so far.
     fn report(&self) -> EpisodeReport;
+    /// The actions' names as a person labeling reads them (see `RunSpec::action_names`);
+    /// empty when there are none better than the indices.
+    fn action_names(&self) -> Vec<String> {
+        Vec::new()
+    }
+    /// A picture of the current state for the people who label it: `(width, height, RGB
+    /// bytes row-major)`; `None` when the simulator draws nothing.
+    fn render(&self) -> Option<(u32, u32, Vec<u8>)> {
+        None
+    }
 }
 
 /// Names [`make`] knows.
@@ -145,6 +155,7 @@ pub fn shape(spec: &EnvSpec) -> Result<SimulatorShape, String> {
         observation_dim: env.observation_dim(),
         action_space: env.action_space(),
         horizon: env.horizon(),
+        action_names: env.action_names(),
     })
 }
 

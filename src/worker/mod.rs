@@ -17,6 +17,7 @@
 
 pub mod uplink;
 
+use crate::domain::frame::{encode_png, MediaType};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -484,6 +485,8 @@ struct RolloutStep {
     expert_label: Option<crate::domain::Action>,
     /// The simulator's state when the step waits for an expert elsewhere.
     simulator_state: Vec<f32>,
+    /// The simulator's picture of the state (PNG) when a person or a service labels it.
+    frame: Option<pb::Frame>,
 }
 
 impl RolloutStep {
@@ -513,6 +516,7 @@ impl RolloutStep {
             aggregate: (!self.decision.aggregate).then_some(false),
             takeover: self.decision.takeover,
             observation_bytes: Vec::new(),
+            frame: self.frame,
         }
     }
 }
@@ -575,12 +579,22 @@ fn rollout_step(
         (false, _) if spec.algorithm.is_irl() => (None, env.simulator_state()),
         (false, _) => (None, Vec::new()),
     };
+    // Drawn before the step is taken, like the observation it shows.
+    let frame = (labels_later && decision.aggregate)
+        .then(|| env.render())
+        .flatten()
+        .and_then(|(width, height, rgb)| encode_png(width, height, 3, &rgb))
+        .map(|data| pb::Frame {
+            data,
+            media_type: MediaType::Png.as_str().into(),
+        });
     RolloutStep {
         learner_action,
         decision,
         executed,
         expert_label,
         simulator_state,
+        frame,
     }
 }
 

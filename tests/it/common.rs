@@ -149,6 +149,14 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
     }
 }
 
+/// β = 0 in every iteration: the schedule of a run people label without a driving expert
+/// (`CreateRun` refuses a `human` run whose β₁ > 0 unless `labeling.local_expert`).
+pub fn learner_acts() -> pb::BetaSchedule {
+    pb::BetaSchedule {
+        kind: Some(pb::beta_schedule::Kind::Constant(pb::ConstantBeta { beta: 0.0 })),
+    }
+}
+
 pub fn discrete_spec(observation_dim: u32, n: u32) -> pb::RunSpec {
     let mut spec = continuous_spec(observation_dim, 10, 1);
     spec.name = "test-discrete".into();

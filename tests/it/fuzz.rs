@@ -276,6 +276,7 @@ pub(crate) fn wire_step(space: &ActionSpace, wrong: bool) -> BoxedStrategy<pb::S
                 aggregate,
                 takeover,
                 observation_bytes: Vec::new(),
+                frame: None,
             },
         )
         .prop_flat_map(move |step| {

@@ -1119,6 +1119,7 @@ fn random_and_wrong_json_bodies_get_a_4xx_and_store_nothing() {
             expert: pb::ExpertKind::Human as i32,
             ..Default::default()
         });
+        spec.beta = Some(learner_acts());
         let run = create_run(&fx.app, spec).await;
         let session = open_session(&fx.app, &run.id).await;
         let mut unlabeled = steps(1, 0, 6, DIM, 1);

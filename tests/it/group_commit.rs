@@ -62,6 +62,7 @@ fn steps(session: usize, from: u32, n: u32, unlabeled: bool) -> Vec<Step> {
                 aggregate: true,
                 takeover: false,
                 observation_bytes: false,
+                frame: None,
             }
         })
         .collect()

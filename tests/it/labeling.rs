@@ -21,7 +21,10 @@ fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
         fit_deadline_seconds: None,
         budget_per_iteration: None,
         webhook: None,
+        ..Default::default()
     });
+    // The learner acts: a person answering through the queue cannot drive.
+    spec.beta = Some(learner_acts());
     spec
 }
 
@@ -672,7 +675,9 @@ async fn most_uncertain_first_offers_the_states_nearest_the_learners_decision_bo
         fit_deadline_seconds: None,
         webhook: None,
         budget_per_iteration: None,
+        ..Default::default()
     });
+    spec.beta = Some(learner_acts());
     let run = create_run(&app, spec).await;
     let discrete = |index| pb::Action {
         values: vec![],

@@ -24,6 +24,7 @@ mod lifecycle;
 mod metrics_api;
 mod multi_discrete;
 mod panics;
+mod people;
 mod pixels;
 #[cfg(unix)]
 mod process;

@@ -230,6 +230,7 @@ async fn people_label_multi_discrete_requests_over_http() {
         order: pb::QueueOrder::MostUncertainFirst as i32,
         ..Default::default()
     });
+    human.beta = Some(learner_acts());
     let run = create_run(&app, human).await;
     let session = open_session(&app, &run.id).await;
     let unlabeled: Vec<pb::Step> = labeled(120)

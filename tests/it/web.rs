@@ -164,6 +164,7 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
         fit_deadline_seconds: None,
         webhook: None,
         budget_per_iteration: None,
+        ..Default::default()
     });
     let run = create_run(&app, spec).await;
 
@@ -271,6 +272,7 @@ async fn a_person_labels_a_multi_discrete_request_with_one_choice_per_component(
         expert: pb::ExpertKind::Human as i32,
         ..Default::default()
     });
+    spec.beta = Some(learner_acts());
     let run = create_run(&app, spec).await;
     let proposed = pb::Action {
         indices: vec![0, 0],

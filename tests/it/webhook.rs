@@ -75,6 +75,7 @@ pub(crate) fn webhook_spec(url: &str, quota: u32) -> pb::RunSpec {
             batch: 16,
             timeout_ms: 2000,
         }),
+        ..Default::default()
     });
     spec
 }

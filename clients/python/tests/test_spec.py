@@ -33,6 +33,8 @@ SPECS: list[dict[str, Any]] = [
             "order": "oldest_first",
             "budget_per_iteration": 50,
             "fit_deadline_seconds": 30,
+            # beta_1 = 1: the workers' own expert drives while people label.
+            "local_expert": True,
         },
     },
     {

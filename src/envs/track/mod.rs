@@ -214,6 +214,10 @@ impl Env for TrackEnv {
         }
     }
 
+    fn action_names(&self) -> Vec<String> {
+        vec!["steer".into(), "throttle".into()]
+    }
+
     fn horizon(&self) -> u32 {
         self.horizon
     }

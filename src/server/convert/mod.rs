@@ -13,6 +13,7 @@ mod spec;
 pub use policy::policy_to_proto;
 
 use crate::domain::{
+    Frame,
     observation_from_bytes, observation_to_bytes, Action, ActionSpace, Evaluation,
     EvaluationEpisode, EvaluationSource, FailureCause, Failures, FieldError, IterationSummary, Run,
     RunStatus, Step,
@@ -243,6 +244,10 @@ pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, Fiel
         aggregate: step.aggregate.unwrap_or(true),
         takeover: step.takeover,
         observation_bytes,
+        frame: step
+            .frame
+            .map(|f| Frame::parse(f.data, &f.media_type))
+            .transpose()?,
     })
 }
 
@@ -271,5 +276,9 @@ pub fn step_to_proto(step: &Step) -> pb::Step {
         simulator_state: step.simulator_state.clone(),
         aggregate: (!step.aggregate).then_some(false),
         takeover: step.takeover,
+        frame: step.frame.as_ref().map(|f| pb::Frame {
+            data: f.data.clone(),
+            media_type: f.media_type.as_str().into(),
+        }),
     }
 }

@@ -55,6 +55,7 @@ impl TryFrom<pb::RunSpec> for RunSpec {
             irl,
             validation: validation_from_proto(spec.validation.unwrap_or_default())
                 .map_err(|e| e.within("validation"))?,
+            action_names: spec.action_names,
         })
     }
 }
@@ -88,6 +89,7 @@ impl From<&RunSpec> for pb::RunSpec {
             online: spec.online,
             irl: Some(irl_to_proto(&spec.irl)),
             validation: Some(validation_to_proto(&spec.validation)),
+            action_names: spec.action_names.clone(),
         }
     }
 }
@@ -483,6 +485,8 @@ fn labeling_from_proto(labeling: pb::Labeling) -> Result<Labeling, FieldError> {
         order,
         budget_per_iteration: labeling.budget_per_iteration,
         fit_deadline_seconds: labeling.fit_deadline_seconds,
+        local_expert: labeling.local_expert,
+        keep_frames: labeling.keep_frames,
         webhook: labeling.webhook.map(|hook| WebhookSpec {
             url: hook.url,
             batch: if hook.batch == 0 { 64 } else { hook.batch },
@@ -508,6 +512,8 @@ fn labeling_to_proto(labeling: &Labeling) -> pb::Labeling {
         } as i32,
         budget_per_iteration: labeling.budget_per_iteration,
         fit_deadline_seconds: labeling.fit_deadline_seconds,
+        local_expert: labeling.local_expert,
+        keep_frames: labeling.keep_frames,
         webhook: labeling.webhook.as_ref().map(|hook| pb::Webhook {
             url: hook.url.clone(),
             batch: hook.batch,

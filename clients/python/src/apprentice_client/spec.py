@@ -53,6 +53,7 @@ ALGORITHMS = {
 }
 
 _TOP_KEYS = {
+    "action_names",
     "name",
     "observation_dim",
     "action_space",
@@ -229,7 +230,7 @@ def _labeling(labeling: Mapping[str, Any]) -> pb.Labeling:
     _check_keys(
         "labeling",
         labeling,
-        {"expert", "order", "fit_deadline_seconds", "webhook", "budget_per_iteration"},
+        {"expert", "order", "fit_deadline_seconds", "webhook", "budget_per_iteration", "local_expert", "keep_frames"},
     )
     experts = {
         "worker": pb.EXPERT_KIND_WORKER,
@@ -248,6 +249,9 @@ def _labeling(labeling: Mapping[str, Any]) -> pb.Labeling:
         out.fit_deadline_seconds = int(labeling["fit_deadline_seconds"])
     if labeling.get("budget_per_iteration") is not None:
         out.budget_per_iteration = int(labeling["budget_per_iteration"])
+    out.local_expert = bool(labeling.get("local_expert", False))
+    if labeling.get("keep_frames") is not None:
+        out.keep_frames = int(labeling["keep_frames"])
     if labeling.get("webhook") is not None:
         hook = labeling["webhook"]
         _check_keys("labeling.webhook", hook, {"url", "batch", "timeout_ms"})
@@ -405,4 +409,5 @@ def run_spec(spec: Mapping[str, Any] | pb.RunSpec) -> pb.RunSpec:
         out.irl.CopyFrom(_irl(spec["irl"]))
     if spec.get("validation") is not None:
         out.validation.CopyFrom(_validation(spec["validation"]))
+    out.action_names.extend(str(name) for name in spec.get("action_names") or [])
     return out
