@@ -117,7 +117,7 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
                 aggregate: true,
                 takeover: false,
                 observation_bytes: false,
-        frame: None,
+                frame: None,
             }
         })
         .collect()

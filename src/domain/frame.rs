@@ -229,7 +229,9 @@ mod tests {
         assert_eq!(err.field, "frame.data");
         assert!(err.message.contains("limit of 1048576"), "{}", err.message);
         assert_eq!(
-            Frame::parse(b"GIF89a".to_vec(), "").expect_err("unknown").field,
+            Frame::parse(b"GIF89a".to_vec(), "")
+                .expect_err("unknown")
+                .field,
             "frame.data"
         );
     }

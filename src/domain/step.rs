@@ -1,8 +1,8 @@
 //! One step of a rollout, as a worker reports it, checked against its run.
 
 use super::error::FieldError;
-use super::run::RunSpec;
 use super::frame::Frame;
+use super::run::RunSpec;
 use super::space::Action;
 
 /// A step of a rollout of the β-mixture. `expert_label` is π*(s), the expert's action in the

@@ -14,6 +14,8 @@
 //! | GET | `/v1/runs/{id}/queue?state=&after=&limit=` | a page of the queue |
 //! | GET | `/v1/runs/{id}/queue/stats` | depth, oldest waiting request, labels per labeler |
 //! | GET | `/v1/runs/{id}/scene` | what a drawing of the run's built-in simulator needs |
+//! | GET | `/v1/runs/{id}/frames/{step_id}[/context]` | a step's frame, and its episode's frames before it (`frames_http.rs`) |
+//! | GET | `/v1/runs/{id}/labels/disagreements` | states labeled more than once (`frames_http.rs`) |
 //! | GET | `/label` | the labeling page (its API calls carry the labeler's token) |
 //! | GET | `/metrics` | Prometheus metrics, OpenMetrics text format (no token needed) |
 //! | GET | `/healthz` | 200 "ok" while serving |
@@ -76,7 +78,8 @@ pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
         .route("/label", get(label_page))
         .route("/dashboard", get(dashboard_page))
         .route("/metrics", get(metrics))
-        .route("/healthz", get(|| async { "ok" }));
+        .route("/healthz", get(|| async { "ok" }))
+        .merge(crate::server::frames_http::routes());
     let datasets = Router::new().route(
         "/v1/runs/{id}/datasets",
         get(list_datasets).post(upload_dataset),

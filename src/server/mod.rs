@@ -3,6 +3,7 @@
 
 pub mod convert;
 mod error;
+mod frames_http;
 pub mod grpc;
 pub mod http;
 mod listener;

@@ -35,6 +35,8 @@ pub struct BatchReceipt {
 /// [`Service::batch_committed`] waits for its commit and gives the receipt.
 pub struct QueuedBatch {
     run: Arc<RunHandle>,
+    /// The session's key, for the frames its steps brought.
+    session_key: i64,
     sequence: u64,
     queued: Queued,
 }
@@ -79,6 +81,7 @@ impl Service {
         match self.validate_and_queue(session, sequence, steps).await {
             Ok(queued) => Ok(QueuedBatch {
                 run,
+                session_key: session.key,
                 sequence,
                 queued,
             }),
@@ -92,6 +95,7 @@ impl Service {
     pub async fn batch_committed(&self, queued: QueuedBatch) -> Result<BatchReceipt, ApiError> {
         let QueuedBatch {
             run,
+            session_key,
             sequence,
             queued,
         } = queued;
@@ -101,11 +105,14 @@ impl Service {
         };
         match outcome.map_err(ApiError::from) {
             Ok(AppendOutcome::Committed {
-                steps,
+                mut steps,
                 by_iteration,
                 last_step_id,
             }) => {
                 let n = steps.len() as u32;
+                // The frames go in after their batch, beside the label requests (store/frames.rs).
+                let frames = take_frames(&mut steps, last_step_id);
+                self.store_frames(&run, session_key, frames).await;
                 if run.spec.online {
                     // Handed over before the counters move, so a trainer that sees the quota
                     // met finds every counted step in its inbox.
@@ -281,6 +288,26 @@ impl Service {
 /// 1 − (p₁ − p₂) for the step at `t` with `observation`: how unsure the policy is between
 /// its two likeliest actions, and for a multi-discrete space the most of that over its
 /// components; `None` where it gives no probabilities (continuous actions).
+/// The frames of a committed batch's steps, with the ids the steps were stored under.
+fn take_frames(steps: &mut [Step], last_step_id: i64) -> Vec<crate::store::frames::NewFrame> {
+    let first_id = last_step_id - steps.len() as i64 + 1;
+    steps
+        .iter_mut()
+        .enumerate()
+        .filter_map(|(k, step)| {
+            step.frame
+                .take()
+                .map(|frame| crate::store::frames::NewFrame {
+                    step_id: first_id + k as i64,
+                    episode: step.episode as i64,
+                    t: step.t,
+                    media_type: frame.media_type.as_str(),
+                    data: frame.data,
+                })
+        })
+        .collect()
+}
+
 fn uncertainty_of(policy: &Policy, t: u32, observation: &[f32]) -> Option<f64> {
     let p = policy.probabilities(observation, ActContext { t, draw: 0.0 })?;
     let blocks = policy.action_space.blocks()?;

@@ -26,6 +26,7 @@ mod committer;
 pub mod compute;
 pub mod evaluations;
 pub mod faults;
+pub mod frames;
 pub mod ingest;
 pub mod metrics;
 pub mod queue;

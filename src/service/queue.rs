@@ -18,6 +18,7 @@ use crate::domain::labeling::{
 use crate::domain::limits::MAX_ID_CHARS;
 use crate::domain::{Action, ApiError, FieldError};
 use crate::store::codec::{decode_action, decode_f32s, decode_observation, encode_action};
+use crate::store::frames::FrameRef;
 use crate::store::queue::{LabelItem, NewLease, QueueStats, RequestRow, SubmitError};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -46,6 +47,11 @@ pub struct LabelRequest {
     /// The simulator's privileged state, when the worker sent one.
     #[serde(default)]
     pub simulator_state: Vec<f32>,
+    /// The frames of the request's episode up to it, oldest first (the request's own last,
+    /// when it has one): GET `/v1/runs/{id}/frames/{step_id}` for each. Empty when the run's
+    /// steps come without pictures.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub frames: Vec<FrameRef>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -159,9 +165,18 @@ impl Service {
                         .simulator_state
                         .and_then(|bytes| decode_f32s(&bytes))
                         .unwrap_or_default(),
+                    frames: Vec::new(),
                 })
             })
             .collect::<Result<Vec<_>, ApiError>>()?;
+        let mut requests = requests;
+        let ids: Vec<i64> = requests.iter().map(|r| r.request_id).collect();
+        for (request, frames) in requests
+            .iter_mut()
+            .zip(self.lease_frames(&run, &ids).await?)
+        {
+            request.frames = frames;
+        }
         tracing::info!(run = %run.id, labeler = %request.labeler, lease = %lease_id, requests = requests.len(), "leased");
         Ok(Lease {
             lease_id,

@@ -22,6 +22,8 @@
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
 //! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
 //! | `queue.rs` | the labeling queue: leases, label submissions |
+//! | `frames.rs` | pictures of the states people label, the newest per run kept, and a request's episode context |
+//! | `label_history.rs` | labels per person since a time, and the states labeled more than once |
 //! | `new_labels.rs` | the trainer's read of new labels since its last fit, page by page in one snapshot |
 //! | `datasets.rs` | uploaded datasets and discriminator (learned reward) versions |
 //! | `codec.rs` | the byte encodings of observations and actions |
@@ -32,6 +34,8 @@ mod commit;
 pub mod datasets;
 mod error;
 mod evaluations;
+pub mod frames;
+pub mod label_history;
 pub mod new_labels;
 mod policy_bytes;
 pub mod queue;

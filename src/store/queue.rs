@@ -118,6 +118,8 @@ pub struct QueueStats {
     pub oldest_waiting_age_ms: Option<i64>,
     /// Labels given over the API, by labeler.
     pub labels_by_labeler: Vec<(String, u64)>,
+    /// Labels given in the last hour, by labeler: each person's labels per hour now.
+    pub labels_last_hour_by_labeler: Vec<(String, u64)>,
 }
 
 /// A label given after the trainer had passed over its step.
@@ -309,7 +311,9 @@ impl Store {
         .fetch_all(&self.reader)
         .await?;
         let oldest: Option<i64> = row.try_get("oldest")?;
+        let last_hour = self.labels_since(run_key, now_ms - 3_600_000).await?;
         Ok(QueueStats {
+            labels_last_hour_by_labeler: last_hour,
             pending: row.try_get::<i64, _>("pending")? as u64,
             leased: row.try_get::<i64, _>("leased")? as u64,
             labeled: row.try_get::<i64, _>("labeled")? as u64,

@@ -153,7 +153,9 @@ pub fn continuous_spec(observation_dim: u32, quota_steps: u32, iterations: u32) 
 /// (`CreateRun` refuses a `human` run whose β₁ > 0 unless `labeling.local_expert`).
 pub fn learner_acts() -> pb::BetaSchedule {
     pb::BetaSchedule {
-        kind: Some(pb::beta_schedule::Kind::Constant(pb::ConstantBeta { beta: 0.0 })),
+        kind: Some(pb::beta_schedule::Kind::Constant(pb::ConstantBeta {
+            beta: 0.0,
+        })),
     }
 }
 

@@ -42,7 +42,10 @@ async fn a_human_run_whose_expert_would_drive_is_refused_naming_beta() {
     bc.beta = Some(learner_acts());
     let status = refused(&app, bc).await;
     assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
-    assert!(status.message().starts_with("spec.algorithm:"), "{status:?}");
+    assert!(
+        status.message().starts_with("spec.algorithm:"),
+        "{status:?}"
+    );
 
     // An exponential schedule has β₁ = p⁰ = 1 too.
     let mut exponential = human(continuous_spec(3, 10, 2));
@@ -98,9 +101,9 @@ async fn action_names_must_fit_the_action_space() {
     let status = refused(&app, spec.clone()).await;
     assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
     assert!(
-        status
-            .message()
-            .starts_with("spec.action_names: has 2 names; the action space needs one per action: 4"),
+        status.message().starts_with(
+            "spec.action_names: has 2 names; the action space needs one per action: 4"
+        ),
         "{status:?}"
     );
     spec.action_names = vec!["noop".into(), "fire".into(), "left".into(), "\n".into()];

@@ -26,7 +26,7 @@ const STARTED: &str = "ChromeDriver was started successfully on port ";
 /// Whether the browser tests run: only with `APPRENTICE_BROWSER_TESTS=1`, and then Chromium and
 /// chromedriver must be installed (the test fails at once if not). Otherwise the test says so on
 /// stderr (past the test harness's capture, so `cargo test` shows it) and passes.
-fn browser_tests_enabled(test: &str) -> bool {
+pub(crate) fn browser_tests_enabled(test: &str) -> bool {
     if std::env::var(ENABLE).as_deref() == Ok("1") {
         assert!(
             std::path::Path::new(CHROMEDRIVER).exists() && std::path::Path::new(CHROMIUM).exists(),
@@ -44,13 +44,13 @@ fn browser_tests_enabled(test: &str) -> bool {
 }
 
 /// chromedriver on a port it picks itself (`--port=0`) and reports on stdout; killed on drop.
-struct Driver {
+pub(crate) struct Driver {
     _child: Child,
     url: String,
 }
 
 impl Driver {
-    async fn start() -> Driver {
+    pub(crate) async fn start() -> Driver {
         let mut child = Command::new(CHROMEDRIVER)
             .arg("--port=0")
             .stdin(Stdio::null())
@@ -85,7 +85,7 @@ impl Driver {
     }
 
     /// A new headless Chromium session with its own profile in `profile`.
-    async fn session(&self, profile: &std::path::Path) -> Client {
+    pub(crate) async fn session(&self, profile: &std::path::Path) -> Client {
         let capabilities = json!({
             "browserName": "chrome",
             "goog:chromeOptions": {"binary": CHROMIUM, "args": [
@@ -107,7 +107,7 @@ impl Driver {
 }
 
 /// The text of the element `css`, or empty while it is missing (or replaced under the lookup).
-async fn text(browser: &Client, css: &str) -> String {
+pub(crate) async fn text(browser: &Client, css: &str) -> String {
     let found = match browser.find(Locator::Css(css)).await {
         Ok(element) => element.text().await,
         Err(e) => Err(e),
@@ -120,7 +120,7 @@ async fn text(browser: &Client, css: &str) -> String {
 }
 
 /// Presses and releases each key in turn on the keyboard.
-async fn press(browser: &Client, keys: &[Key]) {
+pub(crate) async fn press(browser: &Client, keys: &[Key]) {
     let actions = keys
         .iter()
         .fold(KeyActions::new("keyboard".into()), |actions, &key| {
@@ -132,7 +132,7 @@ async fn press(browser: &Client, keys: &[Key]) {
 }
 
 /// Waits (for an observable change, with a guard) until `css` shows text other than `not`.
-async fn wait_for_text(browser: &Client, css: &str, not: &str) -> String {
+pub(crate) async fn wait_for_text(browser: &Client, css: &str, not: &str) -> String {
     for _ in 0..300 {
         let shown = text(browser, css).await;
         if !shown.is_empty() && shown != not && shown != "–" {

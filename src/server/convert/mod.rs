@@ -13,10 +13,9 @@ mod spec;
 pub use policy::policy_to_proto;
 
 use crate::domain::{
-    Frame,
     observation_from_bytes, observation_to_bytes, Action, ActionSpace, Evaluation,
-    EvaluationEpisode, EvaluationSource, FailureCause, Failures, FieldError, IterationSummary, Run,
-    RunStatus, Step,
+    EvaluationEpisode, EvaluationSource, FailureCause, Failures, FieldError, Frame,
+    IterationSummary, Run, RunStatus, Step,
 };
 use crate::proto as pb;
 

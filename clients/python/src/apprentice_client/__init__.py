@@ -22,6 +22,7 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
+from .frames import action_names, encode_png
 from .policy import ActionSpace, BetaPart, LocalPolicy
 from .server import LocalServer
 from .spec import run_spec
@@ -47,6 +48,8 @@ __all__ = [
     "EvaluationEpisode",
     "EvaluationRecord",
     "run_spec",
+    "action_names",
+    "encode_png",
     "types",
     "ApprenticeError",
     "InvalidArgument",

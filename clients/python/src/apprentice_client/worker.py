@@ -48,6 +48,7 @@ from ._proto import policies_pb2, rollouts_pb2
 from ._proto import types_pb2 as pb
 from .client import Client, EvaluationEpisode
 from .errors import RETRYABLE_CODES, ApprenticeError, from_rpc_error
+from .frames import render_frame
 from .policy import LocalPolicy
 
 __all__ = ["Worker", "WorkerStats", "EpisodeRecord", "EvaluationRecord", "Gate", "Decision", "Uplink"]
@@ -456,6 +457,7 @@ class _Choice:
     executed: int | np.ndarray
     label: int | np.ndarray | None
     simulator_state: list[float]
+    frame: rollouts_pb2.Frame | None = None
 
     def message(
         self, episode: int, t: int, observation: np.ndarray, reward: float, done: bool, acting: _Acting
@@ -483,6 +485,8 @@ class _Choice:
             step.expert_label.CopyFrom(Worker._action_proto(self.label))
         if not self.decision.aggregate:
             step.aggregate = False
+        if self.frame is not None:
+            step.frame.CopyFrom(self.frame)
         return step
 
 
@@ -543,6 +547,11 @@ class Worker:
             resets with ``seeds[(k - 1) % len(seeds)]``) or ``seed(k) -> int | None`` (``None``
             resets unseeded, continuing the environment's own generator). By default the Rust
             worker's seeds, from the run's seed and ``index``.
+        frames: send a picture with every step that waits for a label (human or webhook
+            runs): ``env.render()``, which must give an rgb_array (make the environment with
+            ``render_mode="rgb_array"``), encoded once as PNG. The labeling page shows it with
+            the frames before it in the episode. Pixel runs (a CNN learner) need none: the
+            page is shown their image observations.
 
     The expert's calling convention:
 
@@ -586,6 +595,7 @@ class Worker:
         evaluation_seeds: Sequence[int] | Callable[[int], int] | None = None,
         evaluation_metrics: Callable[[Any, EvaluationRecord], Mapping[str, float]] | None = None,
         seeds: Sequence[int | None] | Callable[[int], int | None] | None = None,
+        frames: bool = False,
     ) -> None:
         self.client = client
         self.run_id = run_id
@@ -608,6 +618,7 @@ class Worker:
         if seeds is not None and not callable(seeds) and len(seeds) == 0:
             raise ValueError("seeds: an empty sequence; give at least one seed, or None for the default")
         self.seeds = seeds
+        self.frames = frames
         self.stats = WorkerStats()
         self._stop = threading.Event()
         # Versions this worker has evaluated (or found evaluated by others).
@@ -878,7 +889,9 @@ class Worker:
             label = expert_action
         elif ((decision.aggregate and labels_later) or spec.algorithm in _INVERSE_RL) and simulator_state is not None:
             state = np.asarray(simulator_state(), dtype=np.float32).ravel().tolist()
-        return _Choice(learner_action, decision, executed, label, state)
+        # Rendered before env.step, like the observation: the picture of the state to label.
+        frame = render_frame(self.env) if self.frames and labels_later and decision.aggregate else None
+        return _Choice(learner_action, decision, executed, label, state, frame)
 
     # -- the loop -------------------------------------------------------------------------
 
@@ -902,6 +915,8 @@ class Worker:
             raise ValueError(f"run {self.run_id}'s workers label every step: pass an expert(observation) -> action")
         if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None:
             raise ValueError("HG-DAgger's expert takes over by its own rule: pass intervene(observation) -> bool")
+        if self.frames and not labels_later:
+            raise ValueError(f"frames=True: run {self.run_id}'s workers label every step; frames are for human or webhook runs")
         batch_steps = max(1, min(self.batch_steps, opened.max_batch_steps or self.batch_steps))
         acting = _Acting(
             version=opened.policy_version,
