@@ -301,7 +301,7 @@ async fn a_person_labels_a_multi_discrete_request_with_one_choice_per_component(
     );
     browser.goto(&page).await.expect("the labeling page opens");
     wait_for_text(&browser, "#request", "–").await;
-    assert_eq!(text(&browser, "#proposal").await, "actions 0, 0");
+    assert_eq!(text(&browser, "#proposal").await, "action 0, action 0");
     for (component, value) in [("action-0", "2"), ("action-1", "1")] {
         browser
             .find(Locator::Id(component))

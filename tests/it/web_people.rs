@@ -168,6 +168,11 @@ async fn a_person_labels_twenty_cartpole_frames_by_number_keys_and_corrects_one(
         let ts: Vec<u64> = frames.iter().map(|f| f.1).collect();
         assert_eq!(ts, (t.saturating_sub(4)..=t).collect::<Vec<_>>(), "request {request}");
         assert_eq!(frames.last().map(|f| (f.0, f.2)), Some((request, true)));
+        if let (6, Ok(path)) = (k, std::env::var("APPRENTICE_SCREENSHOT")) {
+            // The README's picture of the page: `APPRENTICE_SCREENSHOT=docs/labeling-page.png`.
+            let shot = browser.screenshot().await.expect("a screenshot");
+            std::fs::write(&path, shot).expect("the screenshot is written");
+        }
         let key = if k % 3 == 0 { '1' } else { '0' };
         given.push((request, u32::from(key == '1')));
         type_keys(&browser, &key.to_string()).await;

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from typing import Any
 
 import gymnasium as gym
 
@@ -37,12 +38,16 @@ def main() -> None:
 
     env = gym.make(args.env, render_mode="rgb_array")
     space = env.action_space
+    action_space: dict[str, Any]
+    learner: dict[str, Any]
     if isinstance(space, gym.spaces.Discrete):
         action_space = {"discrete": {"n": int(space.n)}}
         learner = {"kind": "logistic"}
-    else:
+    elif isinstance(space, gym.spaces.Box):
         action_space = {"continuous": {"low": space.low.tolist(), "high": space.high.tolist()}}
         learner = {"kind": "ridge", "lambda": 1.0}
+    else:
+        raise SystemExit(f"{args.env}: a Discrete or Box action space is needed, not {space}")
     observation_dim = int(gym.spaces.flatdim(env.observation_space))
     with Client(args.address, token=args.token) as client:
         run = client.create_run(

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from apprentice_client import Client, InvalidArgument, LocalServer, Worker, action_names, encode_png
-
 from conftest import LABELER_TOKEN
 
 

@@ -100,7 +100,7 @@ def action_names(env: Any) -> list[str]:
     if callable(meanings):
         try:
             return [str(m) for m in meanings()]
-        except Exception:  # noqa: BLE001 - an environment's own helper may fail; names are optional
+        except Exception:
             pass
     spec = getattr(env, "spec", None)
     env_id = getattr(spec, "id", "") or ""

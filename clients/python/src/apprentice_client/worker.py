@@ -916,7 +916,9 @@ class Worker:
         if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None:
             raise ValueError("HG-DAgger's expert takes over by its own rule: pass intervene(observation) -> bool")
         if self.frames and not labels_later:
-            raise ValueError(f"frames=True: run {self.run_id}'s workers label every step; frames are for human or webhook runs")
+            raise ValueError(
+                f"frames=True: run {self.run_id}'s workers label every step; frames are for human or webhook runs"
+            )
         batch_steps = max(1, min(self.batch_steps, opened.max_batch_steps or self.batch_steps))
         acting = _Acting(
             version=opened.policy_version,
