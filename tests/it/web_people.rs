@@ -97,11 +97,17 @@ async fn wait_until(browser: &Client, css: &str, expected: &str) {
         }
         tokio::time::sleep(Duration::from_millis(25)).await;
     }
-    panic!("{css} never showed {expected:?}; it shows {:?}", text(browser, css).await);
+    panic!(
+        "{css} never showed {expected:?}; it shows {:?}",
+        text(browser, css).await
+    );
 }
 
 async fn script(browser: &Client, js: &str) -> Value {
-    browser.execute(js, Vec::new()).await.expect("the script runs")
+    browser
+        .execute(js, Vec::new())
+        .await
+        .expect("the script runs")
 }
 
 /// The strip's frames once it shows `count`: (step id, t, shown as the current one).
@@ -121,7 +127,13 @@ async fn strip(browser: &Client, count: usize) -> Vec<(i64, u64, bool)> {
     panic!("the strip never showed {count} frames");
 }
 
-async fn open(driver: &Driver, profile: &std::path::Path, app: &TestApp, run: &str, who: &str) -> Client {
+async fn open(
+    driver: &Driver,
+    profile: &std::path::Path,
+    app: &TestApp,
+    run: &str,
+    who: &str,
+) -> Client {
     let browser = driver.session(profile).await;
     let page = format!(
         "{}/label#run={run}&token={LABELER_TOKEN}&labeler={who}",
@@ -136,19 +148,28 @@ async fn database(app: &TestApp) -> sqlx::SqlitePool {
         "sqlite://{}?mode=ro",
         app.server.service.store.path().display()
     );
-    sqlx::SqlitePool::connect(&url).await.expect("open read-only")
+    sqlx::SqlitePool::connect(&url)
+        .await
+        .expect("open read-only")
 }
 
 #[tokio::test]
 async fn a_person_labels_twenty_cartpole_frames_by_number_keys_and_corrects_one() {
-    if !browser_tests_enabled("a_person_labels_twenty_cartpole_frames_by_number_keys_and_corrects_one") {
+    if !browser_tests_enabled(
+        "a_person_labels_twenty_cartpole_frames_by_number_keys_and_corrects_one",
+    ) {
         return;
     }
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
     let run = cartpole_run(&app, "cartpole-people").await;
     let session = open_session(&app, &run.id).await;
-    assert!(stream(&app, vec![batch(&session.session_id, 1, cartpole_steps(2, 12))]).await[0].is_ok());
+    assert!(stream(
+        &app,
+        vec![batch(&session.session_id, 1, cartpole_steps(2, 12))]
+    )
+    .await[0]
+        .is_ok());
 
     let driver = Driver::start().await;
     let profile = tempfile::tempdir().expect("profile dir");
@@ -159,14 +180,21 @@ async fn a_person_labels_twenty_cartpole_frames_by_number_keys_and_corrects_one(
         shown = wait_for_text(&browser, "#request", &shown).await;
         if k == 0 {
             let buttons = text(&browser, "#action .choices").await;
-            assert!(buttons.contains("0 · push left") && buttons.contains("1 · push right"), "{buttons}");
+            assert!(
+                buttons.contains("0 · push left") && buttons.contains("1 · push right"),
+                "{buttons}"
+            );
         }
         let request: i64 = shown.parse().expect("a request id");
         let t: u64 = text(&browser, "#t").await.parse().expect("t");
         // The strip: the frames of this request's episode up to it, the newest 4 before it.
         let frames = strip(&browser, t.min(4) as usize + 1).await;
         let ts: Vec<u64> = frames.iter().map(|f| f.1).collect();
-        assert_eq!(ts, (t.saturating_sub(4)..=t).collect::<Vec<_>>(), "request {request}");
+        assert_eq!(
+            ts,
+            (t.saturating_sub(4)..=t).collect::<Vec<_>>(),
+            "request {request}"
+        );
         assert_eq!(frames.last().map(|f| (f.0, f.2)), Some((request, true)));
         if let (6, Ok(path)) = (k, std::env::var("APPRENTICE_SCREENSHOT")) {
             // The README's picture of the page: `APPRENTICE_SCREENSHOT=docs/labeling-page.png`.
@@ -207,7 +235,10 @@ async fn a_person_labels_twenty_cartpole_frames_by_number_keys_and_corrects_one(
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert_eq!(corrected, 2, "the correction is an override kept in the history");
+    assert_eq!(
+        corrected, 2,
+        "the correction is an override kept in the history"
+    );
     let space = ActionSpace::Discrete { n: 2 };
     for (request, label) in &given {
         let (who, stored): (String, Vec<u8>) = sqlx::query_as(
@@ -241,10 +272,18 @@ async fn two_people_in_two_browsers_share_one_queue_without_overlap() {
     let app = spawn_app_in(dir.path(), 4096).await;
     let run = cartpole_run(&app, "cartpole-two-people").await;
     let session = open_session(&app, &run.id).await;
-    assert!(stream(&app, vec![batch(&session.session_id, 1, cartpole_steps(1, 16))]).await[0].is_ok());
+    assert!(stream(
+        &app,
+        vec![batch(&session.session_id, 1, cartpole_steps(1, 16))]
+    )
+    .await[0]
+        .is_ok());
 
     let driver = Driver::start().await;
-    let (one, two) = (tempfile::tempdir().expect("dir"), tempfile::tempdir().expect("dir"));
+    let (one, two) = (
+        tempfile::tempdir().expect("dir"),
+        tempfile::tempdir().expect("dir"),
+    );
     let people = [
         ("ann", open(&driver, one.path(), &app, &run.id, "ann").await),
         ("bob", open(&driver, two.path(), &app, &run.id, "bob").await),
@@ -257,7 +296,11 @@ async fn two_people_in_two_browsers_share_one_queue_without_overlap() {
         for (k, (_, browser)) in people.iter().enumerate() {
             let shown = text(browser, "#request").await;
             let visible = script(browser, "return !document.getElementById('main').hidden").await;
-            if visible == Value::Bool(true) && !shown.is_empty() && shown != "–" && seen[k].insert(shown) {
+            if visible == Value::Bool(true)
+                && !shown.is_empty()
+                && shown != "–"
+                && seen[k].insert(shown)
+            {
                 type_keys(browser, "1").await;
             }
         }
@@ -267,7 +310,11 @@ async fn two_people_in_two_browsers_share_one_queue_without_overlap() {
     assert_eq!(seen[0].len() + seen[1].len(), 16, "{seen:?}");
     let stats: Value = loop {
         let stats: Value = http()
-            .get(format!("{}/v1/runs/{}/queue/stats", app.server.http_url(), run.id))
+            .get(format!(
+                "{}/v1/runs/{}/queue/stats",
+                app.server.http_url(),
+                run.id
+            ))
             .send()
             .await
             .expect("stats")
@@ -279,10 +326,14 @@ async fn two_people_in_two_browsers_share_one_queue_without_overlap() {
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     };
-    let by: Vec<(String, u64)> = serde_json::from_value(stats["labels_by_labeler"].clone()).expect("pairs");
+    let by: Vec<(String, u64)> =
+        serde_json::from_value(stats["labels_by_labeler"].clone()).expect("pairs");
     assert_eq!(
         by,
-        [("ann".to_string(), seen[0].len() as u64), ("bob".to_string(), seen[1].len() as u64)]
+        [
+            ("ann".to_string(), seen[0].len() as u64),
+            ("bob".to_string(), seen[1].len() as u64)
+        ]
     );
     for (_, browser) in people {
         browser.close().await.expect("the session ends");
@@ -296,7 +347,9 @@ async fn two_people_in_two_browsers_share_one_queue_without_overlap() {
 /// A benchmark: it asserts only that every label was stored.
 #[tokio::test]
 async fn labels_per_minute_of_a_fast_person() {
-    if std::env::var("APPRENTICE_BENCH").as_deref() != Ok("1") || !browser_tests_enabled("labels_per_minute_of_a_fast_person") {
+    if std::env::var("APPRENTICE_BENCH").as_deref() != Ok("1")
+        || !browser_tests_enabled("labels_per_minute_of_a_fast_person")
+    {
         return;
     }
     const N: usize = 120;
@@ -304,7 +357,16 @@ async fn labels_per_minute_of_a_fast_person() {
     let app = spawn_app_in(dir.path(), 4096).await;
     let run = cartpole_run(&app, "cartpole-bench").await;
     let session = open_session(&app, &run.id).await;
-    assert!(stream(&app, vec![batch(&session.session_id, 1, cartpole_steps(4, N as u32 / 4))]).await[0].is_ok());
+    assert!(stream(
+        &app,
+        vec![batch(
+            &session.session_id,
+            1,
+            cartpole_steps(4, N as u32 / 4)
+        )]
+    )
+    .await[0]
+        .is_ok());
     let driver = Driver::start().await;
     let profile = tempfile::tempdir().expect("profile dir");
     let browser = open(&driver, profile.path(), &app, &run.id, "fast").await;
