@@ -48,10 +48,10 @@ from .client import (
     Transition,
     _act_request,
     _actions_array,
-    _address,
     _channel_options,
     _episode_proto,
     _observations_flat,
+    _target,
     dataset_chunks,
     to_action,
 )
@@ -68,7 +68,8 @@ class AsyncClient:
     """A connection to an apprentice server's gRPC API for asyncio programs.
 
     Args:
-        address: ``host:port`` of the gRPC API (``http://host:port`` is accepted too).
+        address: ``host:port`` of the gRPC API (``http://host:port`` is accepted too), or
+            several replicas' (a comma list or a sequence; see ``Client``).
         token: a bearer token of the admin, worker or labeler role, or ``None``.
         credentials: ``grpc.ChannelCredentials`` for TLS; plaintext when ``None``.
         timeout: default deadline in seconds of unary calls (``None``: no deadline).
@@ -76,19 +77,19 @@ class AsyncClient:
 
     def __init__(
         self,
-        address: str,
+        address: str | Sequence[str],
         token: str | None = None,
         *,
         credentials: grpc.ChannelCredentials | None = None,
         timeout: float | None = 60.0,
     ) -> None:
-        self.address = _address(address)
+        self.address = _target(address)
         self.token = token
         self.timeout = timeout
         if credentials is None:
-            self.channel = grpc.aio.insecure_channel(self.address, options=_channel_options())
+            self.channel = grpc.aio.insecure_channel(self.address, options=_channel_options(self.address))
         else:
-            self.channel = grpc.aio.secure_channel(self.address, credentials, options=_channel_options())
+            self.channel = grpc.aio.secure_channel(self.address, credentials, options=_channel_options(self.address))
         self.runs = runs_pb2_grpc.RunsStub(self.channel)
         self.rollouts = rollouts_pb2_grpc.RolloutsStub(self.channel)
         self.policies = policies_pb2_grpc.PoliciesStub(self.channel)

@@ -144,8 +144,8 @@ def _actions_array(response: policies_pb2.ActResponse) -> np.ndarray:
     return np.asarray([list(a.values) for a in actions], dtype=np.float32)
 
 
-def _channel_options() -> list[tuple[str, int]]:
-    return [
+def _channel_options(target: str) -> list[tuple[str, int | str]]:
+    options: list[tuple[str, int | str]] = [
         ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
         ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
         # Redial a restarted server promptly (gRPC's default first backoff is 1 s).
@@ -153,6 +153,12 @@ def _channel_options() -> list[tuple[str, int]]:
         ("grpc.min_reconnect_backoff_ms", 100),
         ("grpc.max_reconnect_backoff_ms", 5000),
     ]
+    scheme, _, addresses = target.partition(":")
+    if scheme in ("ipv4", "ipv6") and "," in addresses:
+        # gRPC's default :authority is the target's whole path, which a comma makes invalid
+        # HTTP/2: the first replica's address stands for the service instead.
+        options.append(("grpc.default_authority", addresses.split(",")[0]))
+    return options
 
 
 def dataset_chunks(
@@ -226,11 +232,68 @@ def _address(address: str) -> str:
     return address
 
 
+def _target(address: str | Sequence[str]) -> str:
+    """The gRPC target of one server address or several replicas' (a comma list or a
+    sequence of ``host:port``, schemes allowed). Several become gRPC's static list
+    (``ipv4:a:p,b:p``, or ``ipv6:``), which the channel's ``pick_first`` policy uses one at a
+    time, moving to the next when one stops answering; host names are resolved to their first
+    IPv4 address here, once. A target already in gRPC's ``ipv4:``/``ipv6:``/``dns:``/``unix:``
+    form is kept as it is."""
+    if isinstance(address, str):
+        if address.startswith(("ipv4:", "ipv6:", "dns:", "unix:")):
+            return address
+        parts = [_address(a.strip()) for a in address.split(",")]
+    else:
+        parts = [_address(str(a).strip()) for a in address]
+    if not parts or any(not p for p in parts):
+        raise ValueError(f"the server address list {address!r} has an empty address")
+    if len(parts) == 1:
+        return parts[0]
+    families = {_family(p) for p in parts}
+    if families == {"ipv6"}:
+        return "ipv6:" + ",".join(parts)
+    return "ipv4:" + ",".join(_ipv4(p) for p in parts)
+
+
+def _split_host_port(address: str) -> tuple[str, str]:
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise ValueError(f"the server address {address!r} is not host:port")
+    return host, port
+
+
+def _family(address: str) -> str:
+    host, _ = _split_host_port(address)
+    return "ipv6" if host.startswith("[") else "ipv4"
+
+
+def _ipv4(address: str) -> str:
+    """``address`` with its host as an IPv4 literal (a name resolved once)."""
+    import ipaddress
+    import socket
+
+    host, port = _split_host_port(address)
+    if host.startswith("["):
+        raise ValueError(f"the server list mixes IPv6 ({address!r}) with IPv4 addresses or names")
+    try:
+        ipaddress.IPv4Address(host)
+        return address
+    except ValueError:
+        pass
+    try:
+        resolved = socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise ValueError(f"the server address {address!r} does not resolve: {err}") from err
+    return f"{resolved[0][4][0]}:{port}"
+
+
 class Client:
     """A connection to an apprentice server's gRPC API.
 
     Args:
-        address: ``host:port`` of the gRPC API (``http://host:port`` is accepted too).
+        address: ``host:port`` of the gRPC API (``http://host:port`` is accepted too), or
+            several replicas' as a comma list or a sequence: calls go to one at a time and move
+            to the next when it stops answering, and a ``Worker`` resumes its session there.
         token: a bearer token of the admin, worker or labeler role, or ``None`` for a server
             without access control.
         credentials: ``grpc.ChannelCredentials`` for TLS; plaintext when ``None``.
@@ -239,16 +302,16 @@ class Client:
 
     def __init__(
         self,
-        address: str,
+        address: str | Sequence[str],
         token: str | None = None,
         *,
         credentials: grpc.ChannelCredentials | None = None,
         timeout: float | None = 60.0,
     ) -> None:
-        self.address = _address(address)
+        self.address = _target(address)
         self.token = token
         self.timeout = timeout
-        options = _channel_options()
+        options = _channel_options(self.address)
         if credentials is None:
             self.channel = grpc.insecure_channel(self.address, options=options)
         else:
