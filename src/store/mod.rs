@@ -141,7 +141,9 @@ impl Store {
             .connect_with(options.clone())
             .await
             .with_context(|| format!("opening {}", path.display()))?;
-        sqlx::migrate!("./migrations")
+        let migrator = sqlx::migrate!("./migrations");
+        refuse_newer_schema(&writer, &migrator, &path).await?;
+        migrator
             .run(&writer)
             .await
             .context("running the database migrations")?;
@@ -186,5 +188,36 @@ impl Store {
         }
         self.reader.close().await;
         self.writer.close().await;
+    }
+}
+
+/// Refuses a database whose schema a newer apprentice wrote (a migration this binary does not
+/// have), before anything is changed in it: this binary would misread or corrupt it.
+async fn refuse_newer_schema(
+    writer: &SqlitePool,
+    migrator: &sqlx::migrate::Migrator,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let migrated: bool = sqlx::query_scalar(
+        "SELECT EXISTS (SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = '_sqlx_migrations')",
+    )
+    .fetch_one(writer)
+    .await?;
+    if !migrated {
+        return Ok(());
+    }
+    let newest: Option<i64> =
+        sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations WHERE success")
+            .fetch_one(writer)
+            .await?;
+    let known = migrator.iter().map(|m| m.version).max().unwrap_or(0);
+    match newest {
+        Some(newest) if newest > known => anyhow::bail!(
+            "the database {} has schema version {newest}, newer than this apprentice knows \
+             (its newest is {known}): a newer release wrote it. Run that release or a newer \
+             one on it; this one leaves it untouched",
+            path.display()
+        ),
+        _ => Ok(()),
     }
 }

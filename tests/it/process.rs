@@ -406,3 +406,34 @@ fn the_benchmarks_run_end_to_end_at_a_small_size() {
         .count();
     assert_eq!(iterations, 2, "both runs reach |D| = 20000:\n{scale}");
 }
+
+#[tokio::test]
+async fn a_database_from_a_newer_release_is_refused_and_left_untouched() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut served = serve(dir.path());
+    signal(&served.child, "TERM");
+    assert!(wait_exit(&mut served.child).await.success());
+    // A newer release's migration, as sqlx records it.
+    let path = dir.path().join("apprentice.sqlite");
+    let db = rusqlite::Connection::open(&path).expect("open");
+    db.execute(
+        "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
+         VALUES (99990101000000, 'from the future', 1, x'00', 0)",
+        [],
+    )
+    .expect("insert");
+    drop(db);
+    let before = std::fs::read(&path).expect("read");
+
+    let stderr = serve_refused(dir.path(), &[], &[]);
+    assert!(
+        stderr.contains("schema version 99990101000000")
+            && stderr.contains("newer than this apprentice knows"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read(&path).expect("read"),
+        before,
+        "nothing was changed"
+    );
+}
