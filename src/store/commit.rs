@@ -18,12 +18,17 @@
 //! If anything in 2 to 4 fails, nothing of the group is stored, and the accepted batches are
 //! committed again one transaction each, so a batch that cannot be stored fails alone. Each
 //! batch thus stays atomic on its own: all of its rows, its cursor and its counters, or none.
+//!
+//! All of it runs on the store's writer thread (`writer_thread.rs`), on its rusqlite
+//! connection, while the group holds the sqlx writer pool's connection as the gate that keeps
+//! every other write out; the statements are prepared once and their values bound from the
+//! batches in place.
 
 use std::collections::HashMap;
 use std::sync::OnceLock;
 
-use sqlx::sqlite::SqliteArguments;
-use sqlx::{Arguments, Row, SqliteConnection, SqlitePool};
+use rusqlite::types::ToSql;
+use rusqlite::{Connection, OptionalExtension, Statement, TransactionBehavior};
 
 use super::{codec, IterationStats, Store, StoreError};
 use crate::domain::step::{check_order, BatchDigest};
@@ -94,7 +99,6 @@ impl EncodedBatch {
 }
 
 /// A step's byte columns, as its row stores them.
-#[derive(Default)]
 struct Blobs {
     observation: Vec<u8>,
     executed_action: Vec<u8>,
@@ -136,26 +140,34 @@ impl Store {
 
     /// Commits `group` in one transaction, or, when that fails, each batch in its own; an
     /// answer per batch, in order, each as [`Store::append_batch`] would give it alone.
+    ///
+    /// The group is committed on the writer thread while it holds the sqlx writer pool's
+    /// connection, so that no other write runs meanwhile (`writer_thread.rs`). When that
+    /// connection cannot be had (the store closing) or the thread is stopped, every batch is
+    /// answered [`StoreError::Closed`].
     pub async fn commit_batches(
         &self,
-        mut group: Vec<EncodedBatch>,
+        group: Vec<EncodedBatch>,
     ) -> Vec<Result<AppendOutcome, StoreError>> {
-        let failed = match write(&self.writer, &mut group).await {
-            Ok(answers) => return answers,
-            Err(err) if group.len() == 1 => return vec![Err(err)],
-            Err(err) => err,
+        let batches = group.len();
+        let closed = || (0..batches).map(|_| Err(StoreError::Closed)).collect();
+        let gate = match self.writer.acquire().await {
+            Ok(gate) => gate,
+            Err(err) => {
+                tracing::warn!(error = %err, batches, "no writer connection for a group commit");
+                return closed();
+            }
         };
-        tracing::warn!(error = %failed, batches = group.len(), "a group commit failed; committing its batches one by one");
-        let mut answers = Vec::with_capacity(group.len());
-        for encoded in group {
-            // The failed try moved blobs into its statements: encoded again.
-            let mut alone = vec![EncodedBatch::new(encoded.batch)];
-            answers.push(match write(&self.writer, &mut alone).await {
-                Ok(mut answer) => answer.pop().unwrap_or(Err(StoreError::Closed)),
-                Err(err) => Err(err),
-            });
-        }
-        answers
+        let committed = self
+            .writer_thread
+            .run(move |conn| {
+                let answers = commit_group(conn, group);
+                // The transactions have ended: other writes may go on.
+                drop(gate);
+                answers
+            })
+            .await;
+        committed.unwrap_or_else(|_| closed())
     }
 
     /// Whether `sequence` is a resend of a batch the session committed, with the same steps
@@ -175,7 +187,12 @@ impl Store {
         if sequence > last.unwrap_or(0) as u64 {
             return Ok(false);
         }
-        check_resend(&mut conn, session_key, sequence, digest).await?;
+        let stored: Option<Vec<u8>> = sqlx::query_scalar(STORED_DIGEST)
+            .bind(session_key)
+            .bind(sequence as i64)
+            .fetch_optional(&mut *conn)
+            .await?;
+        same_digest(stored, sequence, digest)?;
         Ok(true)
     }
 }
@@ -200,18 +217,36 @@ enum Decision {
     Refuse(StoreError),
 }
 
+/// An answer to a batch.
+type Answer = Result<AppendOutcome, StoreError>;
+
+/// On the writer thread: `group` in one transaction, or, when that fails, each batch in one
+/// of its own.
+fn commit_group(conn: &mut Connection, mut group: Vec<EncodedBatch>) -> Vec<Answer> {
+    let failed = match write(conn, &mut group) {
+        Ok(answers) => return answers,
+        Err(err) if group.len() == 1 => return vec![Err(err)],
+        Err(err) => err,
+    };
+    tracing::warn!(error = %failed, batches = group.len(), "a group commit failed; committing its batches one by one");
+    group
+        .chunks_mut(1)
+        .map(|alone| match write(conn, alone) {
+            Ok(mut answer) => answer.pop().unwrap_or(Err(StoreError::Closed)),
+            Err(err) => Err(err),
+        })
+        .collect()
+}
+
 /// One transaction for all of `batches`: `Ok` with an answer per batch (refusals included)
-/// once committed; `Err` when nothing of it was stored. The steps of an accepted batch come
-/// back in its answer, as stored.
-async fn write(
-    writer: &SqlitePool,
-    entries: &mut [EncodedBatch],
-) -> Result<Vec<Result<AppendOutcome, StoreError>>, StoreError> {
-    let mut tx = writer.begin_with("BEGIN IMMEDIATE").await?;
-    let (decisions, cursors) = decide(&mut tx, entries).await?;
-    let last_ids = insert_rows(&mut tx, entries, &decisions).await?;
-    write_bookkeeping(&mut tx, entries, &decisions, &cursors).await?;
-    tx.commit().await?;
+/// once committed; `Err` when nothing of it was stored (the transaction rolls back as it is
+/// dropped). The steps of an accepted batch come back in its answer, as stored.
+fn write(conn: &mut Connection, entries: &mut [EncodedBatch]) -> Result<Vec<Answer>, StoreError> {
+    let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+    let (decisions, cursors) = decide(&tx, entries)?;
+    let last_ids = insert_rows(&tx, entries, &decisions)?;
+    write_bookkeeping(&tx, entries, &decisions, &cursors)?;
+    tx.commit()?;
     Ok(entries
         .iter_mut()
         .zip(decisions)
@@ -240,11 +275,11 @@ async fn write(
 
 /// Step 1: every batch checked in arrival order against the cursors and counters as the
 /// earlier batches of the group leave them. Only database errors end the group.
-async fn decide(
-    conn: &mut SqliteConnection,
+fn decide(
+    conn: &Connection,
     entries: &[EncodedBatch],
 ) -> Result<(Vec<Decision>, HashMap<i64, Cursor>), StoreError> {
-    let mut cursors = read_cursors(conn, entries).await?;
+    let mut cursors = read_cursors(conn, entries)?;
     let mut digests: HashMap<(i64, u64), BatchDigest> = HashMap::new();
     let mut labels = LabelCount::default();
     let mut decisions = Vec::with_capacity(entries.len());
@@ -264,9 +299,7 @@ async fn decide(
                 let checked = match digests.get(&(batch.session_key, batch.sequence)) {
                     Some(stored) if *stored != batch.digest => Err(resend_differs(batch.sequence)),
                     Some(_) => Ok(()),
-                    None => {
-                        check_resend(conn, batch.session_key, batch.sequence, batch.digest).await
-                    }
+                    None => check_resend(conn, batch.session_key, batch.sequence, batch.digest),
                 };
                 decisions.push(match checked {
                     Ok(()) => Decision::Duplicate,
@@ -283,9 +316,7 @@ async fn decide(
         }
         let capped = match batch.label_budget {
             Some(budget) if batch.steps.iter().any(|s| s.expert_label.is_some()) => {
-                labels
-                    .cap(conn, batch.run_key, &batch.steps, budget)
-                    .await?
+                labels.cap(conn, batch.run_key, &batch.steps, budget)?
             }
             _ => Vec::new(),
         };
@@ -307,28 +338,26 @@ async fn decide(
 }
 
 /// The cursors of the group's sessions, in one statement; a session not found is absent.
-async fn read_cursors(
-    conn: &mut SqliteConnection,
+fn read_cursors(
+    conn: &Connection,
     entries: &[EncodedBatch],
 ) -> Result<HashMap<i64, Cursor>, StoreError> {
     let mut keys: Vec<i64> = entries.iter().map(|e| e.batch.session_key).collect();
     keys.sort_unstable();
     keys.dedup();
-    let rows = sqlx::query(
+    let mut select = conn.prepare_cached(
         "SELECT key, last_sequence, last_episode, last_t FROM sessions
          WHERE key IN (SELECT value FROM json_each(?))",
-    )
-    .bind(json(&keys)?)
-    .fetch_all(&mut *conn)
-    .await?;
-    let mut cursors = HashMap::with_capacity(rows.len());
-    for row in rows {
-        let episode: Option<i64> = row.try_get("last_episode")?;
-        let t: Option<i64> = row.try_get("last_t")?;
+    )?;
+    let mut cursors = HashMap::with_capacity(keys.len());
+    let mut rows = select.query([json(&keys)?])?;
+    while let Some(row) = rows.next()? {
+        let episode: Option<i64> = row.get("last_episode")?;
+        let t: Option<i64> = row.get("last_t")?;
         cursors.insert(
-            row.try_get("key")?,
+            row.get("key")?,
             Cursor {
-                last_sequence: row.try_get("last_sequence")?,
+                last_sequence: row.get("last_sequence")?,
                 last: episode.zip(t).map(|(e, t)| (e as u64, t as u32)),
                 added_steps: 0,
                 moved: false,
@@ -354,32 +383,26 @@ struct LabelCount {
 }
 
 impl LabelCount {
-    async fn held(
-        &mut self,
-        conn: &mut SqliteConnection,
-        run_key: i64,
-        iteration: u32,
-    ) -> Result<u64, StoreError> {
+    fn held(&mut self, conn: &Connection, run_key: i64, iteration: u32) -> Result<u64, StoreError> {
         let added = self.added.get(&(run_key, iteration)).copied().unwrap_or(0);
         if let Some(&stored) = self.stored.get(&(run_key, iteration)) {
             return Ok(stored + added);
         }
-        let stored: Option<i64> = sqlx::query_scalar(
-            "SELECT labeled_steps FROM iteration_stats WHERE run_key = ? AND iteration = ?",
-        )
-        .bind(run_key)
-        .bind(iteration)
-        .fetch_optional(&mut *conn)
-        .await?;
+        let stored: Option<i64> = conn
+            .prepare_cached(
+                "SELECT labeled_steps FROM iteration_stats WHERE run_key = ? AND iteration = ?",
+            )?
+            .query_row((run_key, iteration), |row| row.get(0))
+            .optional()?;
         let stored = stored.unwrap_or(0) as u64;
         self.stored.insert((run_key, iteration), stored);
         Ok(stored + added)
     }
 
     /// Which labels of `steps` the iteration's `budget` takes off, in order.
-    async fn cap(
+    fn cap(
         &mut self,
-        conn: &mut SqliteConnection,
+        conn: &Connection,
         run_key: i64,
         steps: &[Step],
         budget: u32,
@@ -391,7 +414,7 @@ impl LabelCount {
         for step in steps {
             let over = match step.expert_label {
                 Some(_) => {
-                    let held = self.held(conn, run_key, step.policy_version).await?;
+                    let held = self.held(conn, run_key, step.policy_version)?;
                     let taken = taken.entry(step.policy_version).or_default();
                     let over = held + *taken >= u64::from(budget);
                     *taken += u64::from(!over);
@@ -450,9 +473,9 @@ struct RowRef {
 /// Step 2: the rows of the accepted batches, in order, in statements of the fixed shapes,
 /// and the labeling requests of their unlabeled dataset steps. Returns each batch's last row
 /// id (0 for none).
-async fn insert_rows(
-    conn: &mut SqliteConnection,
-    entries: &mut [EncodedBatch],
+fn insert_rows(
+    conn: &Connection,
+    entries: &[EncodedBatch],
     decisions: &[Decision],
 ) -> Result<Vec<i64>, StoreError> {
     let mut rows: Vec<RowRef> = Vec::new();
@@ -468,97 +491,96 @@ async fn insert_rows(
     let mut last_ids = vec![0i64; entries.len()];
     let mut requests: Vec<(i64, RowRef)> = Vec::new();
     let mut done = 0;
-    for shape in shapes_of(rows.len()) {
-        let chunk = &rows[done..done + shape];
-        let mut values = SqliteArguments::default();
-        values.reserve(STEP_COLUMNS * shape, 0);
-        for &row in chunk {
-            let entry = &mut entries[row.batch];
-            let (batch, blobs) = (&entry.batch, &mut entry.blobs[row.step]);
-            let step = &batch.steps[row.step];
-            let capped = capped(row);
-            bind_step(&mut values, batch, step, std::mem::take(blobs), capped)?;
-        }
-        let last = sqlx::query_with(steps_sql(shape), values)
-            .execute(&mut *conn)
-            .await?
-            .last_insert_rowid();
-        // One writer and an INTEGER PRIMARY KEY: a statement's rows take consecutive ids.
-        let first = last - shape as i64 + 1;
-        for (k, &row) in chunk.iter().enumerate() {
-            let id = first + k as i64;
-            last_ids[row.batch] = id;
-            let step = &entries[row.batch].batch.steps[row.step];
-            if step.expert_label.is_none() && step.aggregate {
-                requests.push((id, row));
+    for (shape, times) in runs_of(&shapes_of(rows.len())) {
+        let mut insert = conn.prepare_cached(steps_sql(shape))?;
+        for _ in 0..times {
+            let chunk = &rows[done..done + shape];
+            for (k, &row) in chunk.iter().enumerate() {
+                let entry = &entries[row.batch];
+                let blobs = &entry.blobs[row.step];
+                bind_step(&mut insert, k, &entry.batch, row.step, blobs, capped(row))?;
             }
+            insert.raw_execute()?;
+            // One writer and an INTEGER PRIMARY KEY: a statement's rows take consecutive ids.
+            let first = conn.last_insert_rowid() - shape as i64 + 1;
+            for (k, &row) in chunk.iter().enumerate() {
+                let id = first + k as i64;
+                last_ids[row.batch] = id;
+                let step = &entries[row.batch].batch.steps[row.step];
+                if step.expert_label.is_none() && step.aggregate {
+                    requests.push((id, row));
+                }
+            }
+            done += shape;
         }
-        done += shape;
     }
     let mut done = 0;
-    for shape in shapes_of(requests.len()) {
-        let mut values = SqliteArguments::default();
-        values.reserve(REQUEST_COLUMNS * shape, 0);
-        for &(id, row) in &requests[done..done + shape] {
-            let batch = &entries[row.batch].batch;
-            add(&mut values, id)?;
-            add(&mut values, batch.run_key)?;
-            add(&mut values, batch.steps[row.step].policy_version)?;
-            add(&mut values, batch.now_ms)?;
-            add(
-                &mut values,
-                batch.uncertainty.get(row.step).copied().flatten(),
-            )?;
+    for (shape, times) in runs_of(&shapes_of(requests.len())) {
+        let mut insert = conn.prepare_cached(requests_sql(shape))?;
+        for _ in 0..times {
+            for (k, &(id, row)) in requests[done..done + shape].iter().enumerate() {
+                let batch = &entries[row.batch].batch;
+                let values: [&dyn ToSql; REQUEST_COLUMNS] = [
+                    &id,
+                    &batch.run_key,
+                    &batch.steps[row.step].policy_version,
+                    &batch.now_ms,
+                    &batch.uncertainty.get(row.step).copied().flatten(),
+                ];
+                bind(&mut insert, k * REQUEST_COLUMNS, &values)?;
+            }
+            insert.raw_execute()?;
+            done += shape;
         }
-        sqlx::query_with(requests_sql(shape), values)
-            .execute(&mut *conn)
-            .await?;
-        done += shape;
     }
     Ok(last_ids)
 }
 
-/// The 17 values of a step's row, in the column order of [`steps_sql`].
+/// The 17 values of row `k` of an INSERT of steps, in the column order of [`steps_sql`]: the
+/// blobs bound from where they are, not copied.
 fn bind_step(
-    values: &mut SqliteArguments<'static>,
+    insert: &mut Statement<'_>,
+    k: usize,
     batch: &NewBatch,
-    step: &Step,
-    blobs: Blobs,
+    step: usize,
+    blobs: &Blobs,
     capped: bool,
-) -> Result<(), StoreError> {
-    add(values, batch.run_key)?;
-    add(values, batch.session_key)?;
-    add(values, step.policy_version)?;
-    add(values, step.episode as i64)?;
-    add(values, step.t)?;
-    add(values, blobs.observation)?;
-    add(values, blobs.executed_action)?;
-    add(values, blobs.learner_action)?;
-    add(values, blobs.expert_label.filter(|_| !capped))?;
-    add(values, step.reward)?;
-    add(values, step.done)?;
-    add(values, step.policy_version)?;
-    add(values, step.beta)?;
-    add(values, step.expert_executed)?;
-    add(values, blobs.simulator_state)?;
-    add(values, step.aggregate && !capped)?;
-    add(values, step.takeover)?;
-    Ok(())
+) -> rusqlite::Result<()> {
+    let step = &batch.steps[step];
+    let values: [&dyn ToSql; STEP_COLUMNS] = [
+        &batch.run_key,
+        &batch.session_key,
+        &step.policy_version,
+        &(step.episode as i64),
+        &step.t,
+        &blobs.observation,
+        &blobs.executed_action,
+        &blobs.learner_action.as_deref(),
+        &blobs.expert_label.as_deref().filter(|_| !capped),
+        &step.reward,
+        &step.done,
+        &step.policy_version,
+        &step.beta,
+        &step.expert_executed,
+        &blobs.simulator_state.as_deref(),
+        &(step.aggregate && !capped),
+        &step.takeover,
+    ];
+    bind(insert, k * STEP_COLUMNS, &values)
 }
 
-fn add<'q, T>(values: &mut SqliteArguments<'q>, value: T) -> Result<(), StoreError>
-where
-    T: sqlx::Encode<'q, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite> + 'q,
-{
-    values
-        .add(value)
-        .map_err(|e| StoreError::Sql(sqlx::Error::Encode(e)))
+/// Binds `values` to the statement's parameters `offset + 1, offset + 2, ...`.
+fn bind(insert: &mut Statement<'_>, offset: usize, values: &[&dyn ToSql]) -> rusqlite::Result<()> {
+    for (k, value) in values.iter().enumerate() {
+        insert.raw_bind_parameter(offset + k + 1, value)?;
+    }
+    Ok(())
 }
 
 /// Step 3: each moved session's cursor, each accepted batch's digest, and the counters of
 /// each (run, iteration) the group touched: a statement each, over a JSON array.
-async fn write_bookkeeping(
-    conn: &mut SqliteConnection,
+fn write_bookkeeping(
+    conn: &Connection,
     entries: &[EncodedBatch],
     decisions: &[Decision],
     cursors: &HashMap<i64, Cursor>,
@@ -602,7 +624,7 @@ async fn write_bookkeeping(
             (key, c.last_sequence, episode, t, c.added_steps)
         })
         .collect();
-    sqlx::query(
+    conn.prepare_cached(
         "UPDATE sessions SET last_sequence = c.sequence, last_episode = c.episode,
            last_t = c.t, steps = steps + c.added
          FROM (SELECT json_extract(value, '$[0]') AS key, json_extract(value, '$[1]') AS sequence,
@@ -610,19 +632,15 @@ async fn write_bookkeeping(
                  json_extract(value, '$[4]') AS added
                FROM json_each(?)) AS c
          WHERE sessions.key = c.key",
-    )
-    .bind(json(&moved)?)
-    .execute(&mut *conn)
-    .await?;
-    sqlx::query(
+    )?
+    .execute([json(&moved)?])?;
+    conn.prepare_cached(
         "INSERT INTO batch_digests (session_key, sequence, digest)
          SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'),
                 unhex(json_extract(value, '$[2]'))
          FROM json_each(?)",
-    )
-    .bind(json(&digests)?)
-    .execute(&mut *conn)
-    .await?;
+    )?
+    .execute([json(&digests)?])?;
     let counters: Vec<(i64, u32, u64, u64, u64, u64, u64)> = counters
         .into_iter()
         .map(|(run_key, s)| {
@@ -645,7 +663,7 @@ async fn write_bookkeeping(
             )
         })
         .collect();
-    sqlx::query(
+    conn.prepare_cached(
         "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
          SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]'),
                 json_extract(value, '$[3]'), json_extract(value, '$[4]'), json_extract(value, '$[5]'),
@@ -657,10 +675,8 @@ async fn write_bookkeeping(
            episodes = episodes + excluded.episodes,
            aggregated = aggregated + excluded.aggregated,
            takeovers = takeovers + excluded.takeovers",
-    )
-    .bind(json(&counters)?)
-    .execute(&mut *conn)
-    .await?;
+    )?
+    .execute([json(&counters)?])?;
     Ok(())
 }
 
@@ -682,6 +698,14 @@ fn shapes_of(mut rows: usize) -> Vec<usize> {
         }
     }
     shapes
+}
+
+/// `shapes` as (shape, how many times in a row): one statement prepared per run.
+fn runs_of(shapes: &[usize]) -> Vec<(usize, usize)> {
+    shapes
+        .chunk_by(|a, b| a == b)
+        .map(|same| (same[0], same.len()))
+        .collect()
 }
 
 /// The multi-row INSERT of `rows` steps (17 parameters a row), built once per shape.
@@ -754,21 +778,32 @@ fn is_resend(sequence: u64, last_sequence: i64) -> Result<bool, StoreError> {
     Ok(false)
 }
 
+/// Where a batch's digest is kept.
+const STORED_DIGEST: &str =
+    "SELECT digest FROM batch_digests WHERE session_key = ? AND sequence = ?";
+
 /// Refuses a resend whose steps differ from those committed under its sequence; a batch
 /// without a stored digest (committed before digests were kept) passes.
-async fn check_resend(
-    conn: &mut SqliteConnection,
+fn check_resend(
+    conn: &Connection,
     session_key: i64,
     sequence: u64,
     digest: BatchDigest,
 ) -> Result<(), StoreError> {
-    let stored: Option<Vec<u8>> = sqlx::query_scalar(
-        "SELECT digest FROM batch_digests WHERE session_key = ? AND sequence = ?",
-    )
-    .bind(session_key)
-    .bind(sequence as i64)
-    .fetch_optional(&mut *conn)
-    .await?;
+    let stored: Option<Vec<u8>> = conn
+        .prepare_cached(STORED_DIGEST)?
+        .query_row((session_key, sequence as i64), |row| row.get(0))
+        .optional()?;
+    same_digest(stored, sequence, digest)
+}
+
+/// A resend with the `stored` digest (if one was kept) of its sequence: the same steps, or an
+/// order error.
+fn same_digest(
+    stored: Option<Vec<u8>>,
+    sequence: u64,
+    digest: BatchDigest,
+) -> Result<(), StoreError> {
     match stored {
         Some(stored) if stored[..] != digest.0[..] => Err(resend_differs(sequence)),
         _ => Ok(()),
@@ -798,6 +833,12 @@ mod tests {
         }
         assert_eq!(shapes_of(2048), vec![1024, 1024]);
         assert_eq!(shapes_of(300), vec![256, 16, 16, 4, 4, 4]);
+    }
+
+    #[test]
+    fn runs_of_counts_each_shape_in_a_row() {
+        assert_eq!(runs_of(&shapes_of(2048 + 300)), vec![(1024, 2), (256, 1), (16, 2), (4, 3)]);
+        assert!(runs_of(&[]).is_empty());
     }
 
     #[test]

@@ -10,15 +10,38 @@ pub enum StoreError {
     #[error("no session {0}")]
     UnknownSession(i64),
     #[error("database: {0}")]
-    Sql(#[from] sqlx::Error),
+    Sql(#[from] SqlError),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
     /// Something with that name exists already.
     #[error("{0}")]
     Exists(String),
-    /// The store closed (or its committer stopped) before the batch was answered.
+    /// The store closed (or its committer or writer thread stopped) before the batch was
+    /// answered; the batch may or may not be committed, and a resend says which.
     #[error("the store is closed")]
     Closed,
+}
+
+/// A database error, from either of the store's two drivers: sqlx (the reads and every write
+/// but the group commit) or rusqlite (the group commit's writer thread, `writer_thread.rs`).
+#[derive(Debug, thiserror::Error)]
+pub enum SqlError {
+    #[error(transparent)]
+    Sqlx(#[from] sqlx::Error),
+    #[error(transparent)]
+    Sqlite(#[from] rusqlite::Error),
+}
+
+impl From<sqlx::Error> for StoreError {
+    fn from(err: sqlx::Error) -> Self {
+        StoreError::Sql(err.into())
+    }
+}
+
+impl From<rusqlite::Error> for StoreError {
+    fn from(err: rusqlite::Error) -> Self {
+        StoreError::Sql(err.into())
+    }
 }
 
 /// Store errors as the core reports them: order violations are the caller's fault, a name

@@ -39,9 +39,10 @@ mod runs;
 mod sessions;
 mod steps;
 mod versions;
+mod writer_thread;
 
 pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
-pub use error::StoreError;
+pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
 pub use runs::{IterationStats, RunRow};
 pub use sessions::SessionRow;
@@ -57,6 +58,8 @@ use std::time::Duration;
 use anyhow::Context;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;
+
+use writer_thread::WriterThread;
 
 /// The database file inside the data folder.
 pub const DATABASE_FILE: &str = "apprentice.sqlite";
@@ -97,8 +100,12 @@ impl FromStr for Durability {
 
 #[derive(Clone)]
 pub struct Store {
+    /// Every write but the group commit's, one connection: writers queue here. It is also
+    /// the group commit's gate (`writer_thread.rs`).
     writer: SqlitePool,
     reader: SqlitePool,
+    /// The group commit's own connection and thread.
+    writer_thread: Arc<WriterThread>,
     path: PathBuf,
     /// Labeled rows read back for fits since the store was opened (online mode reads none).
     dataset_rows_read: Arc<AtomicU64>,
@@ -111,6 +118,9 @@ pub struct Store {
 /// system's cache, 2 MiB. 24 MiB in all.
 const WRITER_CACHE_KIB: &str = "-16384";
 const READER_CACHE_KIB: &str = "-2048";
+
+/// How long a connection waits for SQLite's lock before it reports the database busy.
+const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 
 impl Store {
     /// Opens (creating if needed) `data_dir/apprentice.sqlite` and runs the migrations.
@@ -126,7 +136,7 @@ impl Store {
                 Durability::Normal => SqliteSynchronous::Normal,
                 Durability::Full => SqliteSynchronous::Full,
             })
-            .busy_timeout(Duration::from_secs(10))
+            .busy_timeout(BUSY_TIMEOUT)
             .foreign_keys(true)
             .pragma("cache_size", WRITER_CACHE_KIB)
             .pragma("temp_store", "memory");
@@ -150,9 +160,15 @@ impl Store {
             )
             .await
             .with_context(|| format!("opening {} for reading", path.display()))?;
+        let group_writer =
+            writer_thread::open_connection(&path, durability, BUSY_TIMEOUT, WRITER_CACHE_KIB)
+                .with_context(|| format!("opening {} for the group commit", path.display()))?;
+        let writer_thread =
+            WriterThread::start(group_writer).context("starting the writer thread")?;
         Ok(Store {
             writer,
             reader,
+            writer_thread: Arc::new(writer_thread),
             path,
             dataset_rows_read: Arc::new(AtomicU64::new(0)),
         })
@@ -172,8 +188,10 @@ impl Store {
             .fetch_add(n as u64, Ordering::Relaxed);
     }
 
-    /// Flushes the WAL into the main file and closes every connection.
+    /// Stops the writer thread (after the groups it was given), flushes the WAL into the main
+    /// file and closes every connection.
     pub async fn close(&self) {
+        self.writer_thread.stop().await;
         if let Err(err) = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
             .execute(&self.writer)
             .await

@@ -79,7 +79,7 @@ pub enum SubmitError {
 
 impl From<sqlx::Error> for SubmitError {
     fn from(err: sqlx::Error) -> Self {
-        SubmitError::Store(StoreError::Sql(err))
+        SubmitError::Store(err.into())
     }
 }
 
