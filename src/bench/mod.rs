@@ -238,7 +238,7 @@ async fn open_uplinks(
             })
             .await?
             .into_inner();
-        let mut uplink = Uplink::new(rollouts, run_id.to_string(), opened.session_id);
+        let mut uplink = Uplink::new(channel.clone(), run_id.to_string(), opened.session_id);
         uplink.connect().await?;
         uplinks.push(uplink);
     }

@@ -3,12 +3,18 @@
 //! INVALID_ARGUMENT. tonic's prost codec says INTERNAL, which tells the sender that the
 //! receiver failed rather than that the message was wrong.
 //!
+//! The decoder reads a message from one contiguous [`bytes::Bytes`] taken out of tonic's buffer
+//! (no copy): prost then reads each value off a plain slice, where through tonic's `DecodeBuf`
+//! every value read was a call into `BytesMut`'s bookkeeping. A `StepBatch` of 256 steps is
+//! thousands of such reads.
+//!
 //! A message over the size limit never reaches the codec: tonic's framing refuses it from its
 //! length prefix, with OUT_OF_RANGE; [`over_limit`] gives it gRPC's code for a message larger
 //! than the configured maximum, RESOURCE_EXHAUSTED.
 
 use std::marker::PhantomData;
 
+use prost::bytes::Buf;
 use prost::Message;
 use tonic::codec::{Codec, DecodeBuf, Decoder};
 use tonic::{Code, Status};
@@ -63,7 +69,8 @@ impl<U: Message + Default> Decoder for WireDecoder<U> {
     type Error = Status;
 
     fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
-        U::decode(buf)
+        let message = buf.copy_to_bytes(buf.remaining());
+        U::decode(message)
             .map(Some)
             .map_err(|err| not_a_valid::<U>(&err.to_string()))
     }

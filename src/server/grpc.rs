@@ -243,8 +243,10 @@ impl pb::rollouts_server::Rollouts for Grpc {
     }
 }
 
-/// A stream's batches in the group commit at once, at most.
-const STREAM_PIPELINE: usize = 4;
+/// A stream's batches in the group commit at once, at most: the uplink's window
+/// (`worker/uplink.rs`), so that while one group commits, a worker's next batches are read,
+/// checked and queued for the group after it, and the writer never waits for them.
+const STREAM_PIPELINE: usize = 8;
 
 type Answer<'a> = BoxFuture<'a, Result<pb::BatchAck, Status>>;
 

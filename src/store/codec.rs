@@ -12,6 +12,8 @@
 //! Ingest refuses non-finite observations, so no f32 row starts with a NaN and rows stored
 //! before the u8 encoding existed read as before.
 
+use std::borrow::Cow;
+
 use anyhow::Context;
 
 use crate::domain::{observation_from_bytes, observation_to_bytes, Action, ActionSpace};
@@ -37,6 +39,28 @@ pub fn decode_observation(bytes: &[u8]) -> Option<Vec<f32>> {
     match bytes.strip_prefix(&U8_OBSERVATION) {
         Some(pixels) => Some(observation_from_bytes(pixels)),
         None => decode_f32s(bytes),
+    }
+}
+
+/// [`encode_f32s`] without the copy where it can: on a little-endian machine the values'
+/// own memory is already that encoding, and is lent as it is.
+pub fn f32_bytes(values: &[f32]) -> Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        Cow::Borrowed(bytemuck::cast_slice(values))
+    } else {
+        Cow::Owned(encode_f32s(values))
+    }
+}
+
+/// [`encode_action`] without the copy where it can, as [`f32_bytes`].
+pub fn action_bytes(action: &Action) -> Cow<'_, [u8]> {
+    if !cfg!(target_endian = "little") {
+        return Cow::Owned(encode_action(action));
+    }
+    match action {
+        Action::Continuous(values) => Cow::Borrowed(bytemuck::cast_slice(values)),
+        Action::Discrete(index) => Cow::Borrowed(bytemuck::bytes_of(index)),
+        Action::MultiDiscrete(indices) => Cow::Borrowed(bytemuck::cast_slice(indices)),
     }
 }
 
@@ -162,6 +186,24 @@ mod tests {
             Some(Action::Discrete(2))
         );
         assert_eq!(decode_action(&[1, 2, 3], &continuous), None);
+    }
+
+    #[test]
+    fn the_lent_bytes_are_the_encoded_ones() {
+        let values = [0.25f32, -3.5, 1e9, f32::MIN_POSITIVE];
+        assert_eq!(&*f32_bytes(&values), &encode_f32s(&values)[..]);
+        assert!(f32_bytes(&[]).is_empty());
+        for action in [
+            Action::Continuous(vec![-0.25, 0.75]),
+            Action::Discrete(0x0102_0304),
+            Action::MultiDiscrete(vec![2, 1, 70_000]),
+        ] {
+            assert_eq!(
+                &*action_bytes(&action),
+                &encode_action(&action)[..],
+                "{action:?}"
+            );
+        }
     }
 
     #[test]

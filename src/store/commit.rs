@@ -20,10 +20,10 @@
 //! batch thus stays atomic on its own: all of its rows, its cursor and its counters, or none.
 //!
 //! All of it runs on the store's writer thread (`writer_thread.rs`), on its rusqlite
-//! connection, while the group holds the sqlx writer pool's connection as the gate that keeps
-//! every other write out; the statements are prepared once and their values bound from the
-//! batches in place.
+//! connection, during the write turn that keeps every other write out (`turn.rs`); the
+//! statements are prepared once and their values bound from the batches where they are.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::sync::OnceLock;
 
@@ -74,18 +74,28 @@ pub enum AppendOutcome {
     Duplicate,
 }
 
-/// A batch with the blobs of its steps encoded, in order: made on the caller's task (e.g.
-/// a session's stream) before the batch waits for its group, so that the group's commit only
-/// moves them into its statements.
+/// A batch ready for its group: the rows of its pixel observations (`observation_bytes`)
+/// encoded on the caller's task (e.g. a session's stream) before the batch waits. Every other
+/// byte column (f32 observations, actions, simulator states) is bound straight from the
+/// step's own values ([`codec::f32_bytes`]), so a batch of f32 steps needs no encoding at all.
 pub struct EncodedBatch {
     batch: NewBatch,
-    blobs: Vec<Blobs>,
+    /// Step i's u8 observation row, where it has one; empty when no step has.
+    pixel_rows: Vec<Option<Vec<u8>>>,
 }
 
 impl EncodedBatch {
     pub fn new(batch: NewBatch) -> Self {
-        let blobs = batch.steps.iter().map(Blobs::of).collect();
-        EncodedBatch { batch, blobs }
+        let pixel_rows = if batch.steps.iter().any(|s| s.observation_bytes) {
+            let row = |s: &Step| {
+                s.observation_bytes
+                    .then(|| codec::encode_observation(&s.observation, true))
+            };
+            batch.steps.iter().map(row).collect()
+        } else {
+            Vec::new()
+        };
+        EncodedBatch { batch, pixel_rows }
     }
 
     /// The steps it holds.
@@ -96,26 +106,12 @@ impl EncodedBatch {
     pub fn is_empty(&self) -> bool {
         self.batch.steps.is_empty()
     }
-}
 
-/// A step's byte columns, as its row stores them.
-struct Blobs {
-    observation: Vec<u8>,
-    executed_action: Vec<u8>,
-    learner_action: Option<Vec<u8>>,
-    expert_label: Option<Vec<u8>>,
-    simulator_state: Option<Vec<u8>>,
-}
-
-impl Blobs {
-    fn of(step: &Step) -> Self {
-        Blobs {
-            observation: codec::encode_observation(&step.observation, step.observation_bytes),
-            executed_action: codec::encode_action(&step.executed_action),
-            learner_action: step.learner_action.as_ref().map(codec::encode_action),
-            expert_label: step.expert_label.as_ref().map(codec::encode_action),
-            simulator_state: (!step.simulator_state.is_empty())
-                .then(|| codec::encode_f32s(&step.simulator_state)),
+    /// Step `k`'s observation column: its u8 row, or its f32 values as bytes.
+    fn observation(&self, k: usize) -> Cow<'_, [u8]> {
+        match self.pixel_rows.get(k).and_then(Option::as_deref) {
+            Some(row) => Cow::Borrowed(row),
+            None => codec::f32_bytes(&self.batch.steps[k].observation),
         }
     }
 }
@@ -141,33 +137,32 @@ impl Store {
     /// Commits `group` in one transaction, or, when that fails, each batch in its own; an
     /// answer per batch, in order, each as [`Store::append_batch`] would give it alone.
     ///
-    /// The group is committed on the writer thread while it holds the sqlx writer pool's
-    /// connection, so that no other write runs meanwhile (`writer_thread.rs`). When that
-    /// connection cannot be had (the store closing) or the thread is stopped, every batch is
-    /// answered [`StoreError::Closed`].
+    /// The group is committed on the writer thread, during the write turn that keeps every
+    /// other write out meanwhile (`turn.rs`). When the thread is stopped (the store closed),
+    /// every batch is answered [`StoreError::Closed`].
     pub async fn commit_batches(
         &self,
         group: Vec<EncodedBatch>,
     ) -> Vec<Result<AppendOutcome, StoreError>> {
         let batches = group.len();
-        let closed = || (0..batches).map(|_| Err(StoreError::Closed)).collect();
-        let gate = match self.writer.acquire().await {
-            Ok(gate) => gate,
-            Err(err) => {
-                tracing::warn!(error = %err, batches, "no writer connection for a group commit");
-                return closed();
-            }
-        };
+        let writers = self.writer.clone();
         let committed = self
             .writer_thread
             .run(move |conn| {
-                let answers = commit_group(conn, group);
+                let mut group = group;
+                let turn = writers.blocking_turn();
+                let answers = commit_group(conn, &mut group);
                 // The transactions have ended: other writes may go on.
-                drop(gate);
-                answers
+                drop(turn);
+                // What is left of the group (refused batches, pixel rows) is freed by the
+                // caller, off the writer thread.
+                (answers, group)
             })
             .await;
-        committed.unwrap_or_else(|_| closed())
+        match committed {
+            Ok((answers, _freed_here)) => answers,
+            Err(_) => (0..batches).map(|_| Err(StoreError::Closed)).collect(),
+        }
     }
 
     /// Whether `sequence` is a resend of a batch the session committed, with the same steps
@@ -222,8 +217,8 @@ type Answer = Result<AppendOutcome, StoreError>;
 
 /// On the writer thread: `group` in one transaction, or, when that fails, each batch in one
 /// of its own.
-fn commit_group(conn: &mut Connection, mut group: Vec<EncodedBatch>) -> Vec<Answer> {
-    let failed = match write(conn, &mut group) {
+fn commit_group(conn: &mut Connection, group: &mut [EncodedBatch]) -> Vec<Answer> {
+    let failed = match write(conn, group) {
         Ok(answers) => return answers,
         Err(err) if group.len() == 1 => return vec![Err(err)],
         Err(err) => err,
@@ -496,9 +491,7 @@ fn insert_rows(
         for _ in 0..times {
             let chunk = &rows[done..done + shape];
             for (k, &row) in chunk.iter().enumerate() {
-                let entry = &entries[row.batch];
-                let blobs = &entry.blobs[row.step];
-                bind_step(&mut insert, k, &entry.batch, row.step, blobs, capped(row))?;
+                bind_step(&mut insert, k, &entries[row.batch], row.step, capped(row))?;
             }
             insert.raw_execute()?;
             // One writer and an INTEGER PRIMARY KEY: a statement's rows take consecutive ids.
@@ -537,32 +530,42 @@ fn insert_rows(
 }
 
 /// The 17 values of row `k` of an INSERT of steps, in the column order of [`steps_sql`]: the
-/// blobs bound from where they are, not copied.
+/// byte columns lent from the steps, not copied.
 fn bind_step(
     insert: &mut Statement<'_>,
     k: usize,
-    batch: &NewBatch,
+    entry: &EncodedBatch,
     step: usize,
-    blobs: &Blobs,
     capped: bool,
 ) -> rusqlite::Result<()> {
+    let batch = &entry.batch;
+    let observation = entry.observation(step);
     let step = &batch.steps[step];
+    let executed_action = codec::action_bytes(&step.executed_action);
+    let learner_action = step.learner_action.as_ref().map(codec::action_bytes);
+    let expert_label = step
+        .expert_label
+        .as_ref()
+        .filter(|_| !capped)
+        .map(codec::action_bytes);
+    let simulator_state =
+        (!step.simulator_state.is_empty()).then(|| codec::f32_bytes(&step.simulator_state));
     let values: [&dyn ToSql; STEP_COLUMNS] = [
         &batch.run_key,
         &batch.session_key,
         &step.policy_version,
         &(step.episode as i64),
         &step.t,
-        &blobs.observation,
-        &blobs.executed_action,
-        &blobs.learner_action.as_deref(),
-        &blobs.expert_label.as_deref().filter(|_| !capped),
+        &observation,
+        &executed_action,
+        &learner_action,
+        &expert_label,
         &step.reward,
         &step.done,
         &step.policy_version,
         &step.beta,
         &step.expert_executed,
-        &blobs.simulator_state.as_deref(),
+        &simulator_state,
         &(step.aggregate && !capped),
         &step.takeover,
     ];
@@ -837,7 +840,10 @@ mod tests {
 
     #[test]
     fn runs_of_counts_each_shape_in_a_row() {
-        assert_eq!(runs_of(&shapes_of(2048 + 300)), vec![(1024, 2), (256, 1), (16, 2), (4, 3)]);
+        assert_eq!(
+            runs_of(&shapes_of(2048 + 300)),
+            vec![(1024, 2), (256, 1), (16, 2), (4, 3)]
+        );
         assert!(runs_of(&[]).is_empty());
     }
 

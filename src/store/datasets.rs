@@ -255,7 +255,7 @@ impl Store {
         .bind(&stored.state)
         .bind(&stored.report)
         .bind(stored.created_at_ms)
-        .execute(&self.writer)
+        .execute(&mut *self.writer.acquire().await?)
         .await?;
         Ok(())
     }

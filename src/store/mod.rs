@@ -38,6 +38,7 @@ pub mod queue;
 mod runs;
 mod sessions;
 mod steps;
+mod turn;
 mod versions;
 mod writer_thread;
 
@@ -59,6 +60,7 @@ use anyhow::Context;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;
 
+use turn::Writers;
 use writer_thread::WriterThread;
 
 /// The database file inside the data folder.
@@ -100,9 +102,9 @@ impl FromStr for Durability {
 
 #[derive(Clone)]
 pub struct Store {
-    /// Every write but the group commit's, one connection: writers queue here. It is also
-    /// the group commit's gate (`writer_thread.rs`).
-    writer: SqlitePool,
+    /// Every write but the group commit's: one connection, reached during the write turn the
+    /// group commit takes too (`turn.rs`).
+    writer: Writers,
     reader: SqlitePool,
     /// The group commit's own connection and thread.
     writer_thread: Arc<WriterThread>,
@@ -140,9 +142,12 @@ impl Store {
             .foreign_keys(true)
             .pragma("cache_size", WRITER_CACHE_KIB)
             .pragma("temp_store", "memory");
+        // No ping before each use (sqlx's default): the connection is to a local file and
+        // cannot go away, and every group commit acquires it as its gate.
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
             .min_connections(1)
+            .test_before_acquire(false)
             .acquire_timeout(Duration::from_secs(60))
             .connect_with(options.clone())
             .await
@@ -166,7 +171,7 @@ impl Store {
         let writer_thread =
             WriterThread::start(group_writer).context("starting the writer thread")?;
         Ok(Store {
-            writer,
+            writer: Writers::new(writer),
             reader,
             writer_thread: Arc::new(writer_thread),
             path,
@@ -192,10 +197,14 @@ impl Store {
     /// file and closes every connection.
     pub async fn close(&self) {
         self.writer_thread.stop().await;
-        if let Err(err) = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
-            .execute(&self.writer)
-            .await
-        {
+        let checkpoint = match self.writer.acquire().await {
+            Ok(mut conn) => sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
+                .execute(&mut *conn)
+                .await
+                .map(drop),
+            Err(err) => Err(err),
+        };
+        if let Err(err) = checkpoint {
             tracing::warn!(error = %err, "checkpoint at shutdown failed");
         }
         self.reader.close().await;

@@ -236,7 +236,11 @@ impl Store {
             }
             update.push(")");
         }
-        Ok(update.build().execute(&self.writer).await?.rows_affected())
+        Ok(update
+            .build()
+            .execute(&mut *self.writer.acquire().await?)
+            .await?
+            .rows_affected())
     }
 
     /// A page of a run's requests in id order after `after`, optionally in one effective

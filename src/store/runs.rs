@@ -95,7 +95,7 @@ impl Store {
             .bind(RunStatus::Failed.as_str())
             .bind(reason)
             .bind(run_key)
-            .execute(&self.writer)
+            .execute(&mut *self.writer.acquire().await?)
             .await?;
         Ok(())
     }

@@ -31,7 +31,7 @@ impl Store {
         .bind(run_key)
         .bind(worker)
         .bind(opened_at_ms)
-        .fetch_one(&self.writer)
+        .fetch_one(&mut *self.writer.acquire().await?)
         .await?;
         Ok(SessionRow {
             key,
@@ -45,7 +45,7 @@ impl Store {
     pub async fn session_by_key(&self, key: i64) -> Result<Option<SessionRow>, StoreError> {
         let row = sqlx::query(SESSION_BY_KEY)
             .bind(key)
-            .fetch_optional(&self.writer)
+            .fetch_optional(&mut *self.writer.acquire().await?)
             .await?;
         row.as_ref().map(session_row).transpose()
     }

@@ -8,16 +8,9 @@
 //! connection lives: prepared once and kept (`prepare_cached`), each value bound straight from
 //! the batch it belongs to, one channel message and one answer per group.
 //!
-//! **The gate: one writer at a time.** The store's other writes still go through sqlx's writer
-//! pool of exactly one connection, and several open DEFERRED transactions that read, then write.
-//! Two connections writing at once would make one wait for SQLite's lock (the busy timeout)
-//! or, when a deferred transaction read before the other connection committed, fail at once
-//! with `SQLITE_BUSY_SNAPSHOT`. So while this thread commits a group, the group holds that pool's
-//! only connection (the gate, `Store::commit_batches` acquires it): sqlx writes and group
-//! commits take turns, as when every write went through the pool. The gate travels inside the
-//! job and is let go here, once the transaction has ended, so a caller that stops waiting
-//! cannot open it early. sqlx hands a connection back to its pool on a task, which is why the
-//! thread runs inside the runtime's context (the store's opener's runtime).
+//! **One writer at a time.** The store's other writes go through sqlx's writer pool; a group
+//! commit takes the same write turn they take (`turn.rs`) before its `BEGIN IMMEDIATE` and
+//! lets go of it once its transactions have ended, so the two never write at once.
 //!
 //! **Panics.** A job that panics is answered [`StoreError::Closed`] (its answer is dropped, and
 //! the worker resends: a resend of a batch that did commit is acked as a duplicate); its open
@@ -83,16 +76,12 @@ pub(super) fn open_connection(
 }
 
 impl WriterThread {
-    /// Starts the thread that owns `conn`, in the current runtime's context.
+    /// Starts the thread that owns `conn`.
     pub(super) fn start(conn: Connection) -> std::io::Result<Self> {
         let (jobs, queue) = mpsc::channel::<Job>();
-        let runtime = tokio::runtime::Handle::current();
         let thread = std::thread::Builder::new()
             .name("apprentice-writer".into())
-            .spawn(move || {
-                let _runtime = runtime.enter();
-                serve(conn, queue);
-            })?;
+            .spawn(move || serve(conn, queue))?;
         Ok(WriterThread {
             jobs: Mutex::new(Some(jobs)),
             thread: Mutex::new(Some(thread)),
@@ -145,7 +134,9 @@ impl WriterThread {
 fn serve(mut conn: Connection, queue: mpsc::Receiver<Job>) {
     for job in queue {
         if std::panic::catch_unwind(AssertUnwindSafe(|| job(&mut conn))).is_err() {
-            tracing::error!("a job of the writer thread panicked; its caller is told the store is closed");
+            tracing::error!(
+                "a job of the writer thread panicked; its caller is told the store is closed"
+            );
             recover(&conn);
         }
     }
@@ -172,13 +163,8 @@ mod tests {
             .unwrap()
             .execute_batch("PRAGMA journal_mode = WAL; CREATE TABLE t (x INTEGER);")
             .unwrap();
-        let conn = open_connection(
-            &path,
-            Durability::Normal,
-            Duration::from_secs(1),
-            "-1024",
-        )
-        .unwrap();
+        let conn =
+            open_connection(&path, Durability::Normal, Duration::from_secs(1), "-1024").unwrap();
         WriterThread::start(conn).unwrap()
     }
 

@@ -254,7 +254,7 @@ impl Session {
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let mut policies =
-            PoliciesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
+            PoliciesClient::new(channel.clone()).max_decoding_message_size(MAX_MESSAGE_BYTES);
         let name = format!("{}-{index}", options.name);
         let opened = open_with_retry(&mut rollouts, &options.run_id, &name).await?;
         let run = opened.run.context("the server sent no run")?;
@@ -274,11 +274,7 @@ impl Session {
             collecting: true,
             completed: run.status == pb::RunStatus::Completed as i32,
         };
-        let mut uplink = Uplink::new(
-            rollouts.clone(),
-            options.run_id.clone(),
-            opened.session_id.clone(),
-        );
+        let mut uplink = Uplink::new(channel, options.run_id.clone(), opened.session_id.clone());
         uplink.connect().await?;
         let rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (0xA5A5_0000 + index as u64));
         let labels_later = spec.labeling.labels_arrive_later();

@@ -8,17 +8,26 @@
 //! below the session's last as a resend, so a batch whose ack was lost is not stored twice.
 
 use std::collections::VecDeque;
+use std::sync::Arc;
 use std::time::Duration;
 
 use futures_util::FutureExt;
+use prost::bytes::{Buf, BufMut};
+use prost::encoding::{DecodeContext, WireType};
+use prost::DecodeError;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::codegen::http::uri::PathAndQuery;
 use tonic::{Code, Status, Streaming};
 
+use super::AuthChannel;
 use crate::proto as pb;
+use crate::proto::codec::WireCodec;
 use crate::proto::rollouts_client::RolloutsClient;
+use crate::server::MAX_MESSAGE_BYTES;
 
-/// Batches sent ahead of their acks.
+/// Batches sent ahead of their acks (the server's stream takes as many into its pipeline,
+/// `STREAM_PIPELINE` in `server/grpc.rs`).
 const WINDOW: usize = 8;
 const BACKOFF_START: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
@@ -38,26 +47,64 @@ pub fn is_retryable(status: &Status) -> bool {
     )
 }
 
+/// A batch as `unacked` keeps it and the stream sends it: one copy, shared. It encodes as the
+/// `StepBatch` it holds (the server reads a `StepBatch`); it is never decoded.
+#[derive(Debug, Clone, Default)]
+struct Shared(Arc<pb::StepBatch>);
+
+impl prost::Message for Shared {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        self.0.encode_raw(buf)
+    }
+
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        Arc::make_mut(&mut self.0).merge_field(tag, wire_type, buf, ctx)
+    }
+
+    fn encoded_len(&self) -> usize {
+        self.0.encoded_len()
+    }
+
+    fn clear(&mut self) {
+        Arc::make_mut(&mut self.0).clear()
+    }
+}
+
+/// The generated client's `StreamSteps`.
+const STREAM_STEPS: &str = "/apprentice.v1.Rollouts/StreamSteps";
+
 pub struct Uplink {
-    client: RolloutsClient<super::AuthChannel>,
+    client: RolloutsClient<AuthChannel>,
+    /// `StreamSteps` with [`Shared`] batches.
+    streaming: tonic::client::Grpc<AuthChannel>,
     run_id: String,
     pub session_id: String,
     next_sequence: u64,
-    unacked: VecDeque<pb::StepBatch>,
-    stream: Option<(mpsc::Sender<pb::StepBatch>, Streaming<pb::BatchAck>)>,
+    unacked: VecDeque<Shared>,
+    stream: Option<(mpsc::Sender<Shared>, Streaming<pb::BatchAck>)>,
     /// Batches resent after reconnects (for reports and tests).
     pub resent: u64,
     pub reconnects: u64,
 }
 
 impl Uplink {
-    pub fn new(
-        client: RolloutsClient<super::AuthChannel>,
-        run_id: String,
-        session_id: String,
-    ) -> Self {
+    /// The uplink of session `session_id` of `run_id`, over `channel`.
+    pub fn new(channel: AuthChannel, run_id: String, session_id: String) -> Self {
+        let client = RolloutsClient::new(channel.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let streaming = tonic::client::Grpc::new(channel)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
         Uplink {
             client,
+            streaming,
             run_id,
             session_id,
             next_sequence: 1,
@@ -71,11 +118,11 @@ impl Uplink {
     /// Queues a batch, sends it, and returns the acks that arrived while keeping at most
     /// `WINDOW` batches in flight.
     pub async fn send(&mut self, steps: Vec<pb::Step>) -> Result<Vec<pb::BatchAck>, Status> {
-        let batch = pb::StepBatch {
+        let batch = Shared(Arc::new(pb::StepBatch {
             session_id: self.session_id.clone(),
             sequence: self.next_sequence,
             steps,
-        };
+        }));
         self.next_sequence += 1;
         self.unacked.push_back(batch.clone());
         let mut acks = Vec::new();
@@ -111,7 +158,7 @@ impl Uplink {
         while self
             .unacked
             .front()
-            .is_some_and(|b| b.sequence <= ack.sequence)
+            .is_some_and(|b| b.0.sequence <= ack.sequence)
         {
             self.unacked.pop_front();
         }
@@ -126,7 +173,7 @@ impl Uplink {
         Ok(acks)
     }
 
-    async fn transmit(&mut self, batch: pb::StepBatch) -> Result<(), ()> {
+    async fn transmit(&mut self, batch: Shared) -> Result<(), ()> {
         let Some((tx, _)) = &self.stream else {
             return Err(());
         };
@@ -160,7 +207,19 @@ impl Uplink {
     /// Opens the stream for the first time.
     pub async fn connect(&mut self) -> Result<(), Status> {
         let (tx, rx) = mpsc::channel(WINDOW * 2);
-        let response = self.client.stream_steps(ReceiverStream::new(rx)).await?;
+        self.streaming
+            .ready()
+            .await
+            .map_err(|e| Status::unavailable(format!("the channel is not ready: {e}")))?;
+        let codec: WireCodec<Shared, pb::BatchAck> = WireCodec::default();
+        let response = self
+            .streaming
+            .streaming(
+                tonic::Request::new(ReceiverStream::new(rx)),
+                PathAndQuery::from_static(STREAM_STEPS),
+                codec,
+            )
+            .await?;
         self.stream = Some((tx, response.into_inner()));
         Ok(())
     }
@@ -198,7 +257,7 @@ impl Uplink {
         while self
             .unacked
             .front()
-            .is_some_and(|b| b.sequence <= opened.last_sequence)
+            .is_some_and(|b| b.0.sequence <= opened.last_sequence)
         {
             self.unacked.pop_front();
         }

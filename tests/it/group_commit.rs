@@ -10,10 +10,12 @@ use sqlx::Row;
 
 use crate::common::*;
 use apprentice::domain::step::BatchDigest;
+use apprentice::domain::QueueOrder;
 use apprentice::domain::{Action, RunSpec, Step};
 use apprentice::learn::model::Policy;
 use apprentice::learn::{FeatureMap, LinearPolicy};
 use apprentice::proto as pb;
+use apprentice::store::queue::{LabelItem, NewLease};
 use apprentice::store::{AppendOutcome, Durability, EncodedBatch, NewBatch, Store, StoreError};
 
 /// A store in `dir` with one continuous run of `spec` and `sessions` sessions of it.
@@ -358,6 +360,87 @@ async fn a_batch_the_database_refuses_fails_alone_and_the_rest_of_its_group_comm
     );
     let cursor = store.session_by_key(sessions[1]).await.unwrap().unwrap();
     assert_eq!(cursor.last_sequence, 0, "the refused batch moved nothing");
+}
+
+/// Labels leased and submitted through the store's other writer (sqlx, whose submission
+/// reads the lease before it writes) while groups of unlabeled batches commit on the writer
+/// thread: every lease and every submission goes through, none turned away with a busy
+/// database, and every label lands on its step.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn labels_submitted_while_groups_commit_are_never_turned_away_busy() {
+    const GROUPS: u64 = 40;
+    const STEPS: u32 = 50;
+    let dir = tempfile::tempdir().unwrap();
+    let (store, run_key, sessions) =
+        store_with_sessions(dir.path(), continuous_spec(3, 1_000_000, 1), 4).await;
+    let ingest = {
+        let (store, sessions) = (store.clone(), sessions.clone());
+        tokio::spawn(async move {
+            for g in 0..GROUPS {
+                let batches = sessions
+                    .iter()
+                    .enumerate()
+                    .map(|(s, &key)| {
+                        batch(key, run_key, g + 1, steps(s, g as u32 * STEPS, STEPS, true))
+                    })
+                    .collect();
+                for answer in store.commit_batches(encoded(batches)).await {
+                    committed(answer);
+                }
+            }
+        })
+    };
+    let label = apprentice::store::codec::encode_action(&Action::Continuous(vec![0.5, 0.5]));
+    let (mut labeled, mut submissions) = (0u64, 0u32);
+    for round in 0.. {
+        let ingest_done = ingest.is_finished();
+        let lease_id = format!("lease-{round}");
+        let lease = NewLease {
+            lease_id: &lease_id,
+            labeler: "labeler",
+            max: 64,
+            now_ms: 0,
+            expires_at_ms: i64::MAX,
+            order: QueueOrder::OldestFirst,
+            budget_per_iteration: None,
+        };
+        let leased = store
+            .lease(run_key, &lease)
+            .await
+            .expect("a lease while groups commit");
+        if leased.is_empty() {
+            if ingest_done {
+                break;
+            }
+            tokio::task::yield_now().await;
+            continue;
+        }
+        let items: Vec<LabelItem> = leased
+            .iter()
+            .map(|r| LabelItem {
+                step_id: r.step_id,
+                label: label.clone(),
+                allow_override: false,
+            })
+            .collect();
+        let outcome = store
+            .submit_labels(run_key, Some(&lease_id), "labeler", &items, 0)
+            .await
+            .expect("a submission while groups commit");
+        labeled += u64::from(outcome.accepted);
+        submissions += 1;
+    }
+    ingest.await.unwrap();
+    let total = GROUPS * sessions.len() as u64 * u64::from(STEPS);
+    assert_eq!(labeled, total, "every step was leased and labeled once");
+    assert!(submissions > 1, "the labels came in several submissions");
+    let pool = db(&store).await;
+    let stored: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM steps WHERE expert_label IS NOT NULL")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+    assert_eq!(stored as u64, total);
 }
 
 /// Answers are not `Clone` (a database error is not); tests look at the committed ones.

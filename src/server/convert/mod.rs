@@ -74,8 +74,13 @@ pub fn action_space_to_proto(space: &ActionSpace) -> pb::ActionSpace {
 /// An action read the way the run's space says: `values` for continuous, `index` for discrete,
 /// `indices` for multi-discrete.
 pub fn action_from_proto(action: &pb::Action, space: &ActionSpace) -> Result<Action, FieldError> {
+    take_action(action.clone(), space)
+}
+
+/// [`action_from_proto`] for an action the caller gives away: its values are moved, not copied.
+fn take_action(action: pb::Action, space: &ActionSpace) -> Result<Action, FieldError> {
     match space {
-        ActionSpace::Continuous { .. } => Ok(Action::Continuous(action.values.clone())),
+        ActionSpace::Continuous { .. } => Ok(Action::Continuous(action.values)),
         ActionSpace::MultiDiscrete { .. } => {
             if !action.values.is_empty() {
                 return Err(FieldError::new(
@@ -83,7 +88,7 @@ pub fn action_from_proto(action: &pb::Action, space: &ActionSpace) -> Result<Act
                     "must be empty for a multi-discrete action space; put the action in indices",
                 ));
             }
-            Ok(Action::MultiDiscrete(action.indices.clone()))
+            Ok(Action::MultiDiscrete(action.indices))
         }
         ActionSpace::Discrete { .. } => {
             if !action.values.is_empty() {
@@ -217,20 +222,18 @@ pub fn step_from_proto(step: pb::Step, space: &ActionSpace) -> Result<Step, Fiel
     let executed = step
         .executed_action
         .ok_or_else(|| missing("executed_action"))?;
-    let read =
-        |a: &pb::Action, field: &str| action_from_proto(a, space).map_err(|e| e.within(field));
+    // The actions' values are moved out of the message, not copied.
+    let read = |a: pb::Action, field: &str| take_action(a, space).map_err(|e| e.within(field));
     Ok(Step {
         episode: step.episode,
         t: step.t,
-        executed_action: read(&executed, "executed_action")?,
+        executed_action: read(executed, "executed_action")?,
         learner_action: step
             .learner_action
-            .as_ref()
             .map(|a| read(a, "learner_action"))
             .transpose()?,
         expert_label: step
             .expert_label
-            .as_ref()
             .map(|a| read(a, "expert_label"))
             .transpose()?,
         observation,
