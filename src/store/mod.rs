@@ -1,22 +1,28 @@
 //! The SQLite store: the only module that writes SQL.
 //!
-//! One file in the data folder, in WAL mode. All writes go through a pool of exactly one
-//! connection, so writers queue in the pool instead of fighting over SQLite's lock; reads use a
-//! separate pool and see committed data only. Batches of steps are committed in groups the
-//! caller forms (the service's committer: the batches that waited while the last group
-//! committed) in one transaction each, and each batch's duplicate check, order check against
-//! its session's last step, rows, session cursor and iteration counters commit together or not
-//! at all.
+//! One file in the data folder, in WAL mode, and one writer at a time. Writes take two paths:
+//! batches of steps go to the writer thread (`writer_thread.rs`), which owns a rusqlite
+//! connection of its own and commits them with statements prepared once and values bound in
+//! place; every other write goes through a sqlx pool of exactly one connection. Both take the
+//! same fair write turn first (`turn.rs`), so they queue instead of fighting over SQLite's lock
+//! (a DEFERRED transaction that read before the other path committed could not write at all).
+//! Reads use a separate pool and see committed data only. Batches of steps are committed in
+//! groups the caller forms (the service's committer: the batches that waited while the last
+//! group committed) in one transaction each, and each batch's duplicate check, order check
+//! against its session's last step, rows, session cursor and iteration counters commit
+//! together or not at all.
 //!
 //! Every query has one home, by what it is about; each file adds its methods to [`Store`] in
 //! an `impl Store` block and its row types are re-exported here:
 //!
 //! | file | what |
 //! |---|---|
-//! | `mod.rs` | [`Store`]: opening (pragmas, the single-writer and the reader pools), closing, [`Durability`] |
+//! | `mod.rs` | [`Store`]: opening (pragmas, the writer pool, the writer thread and the reader pool), closing, [`Durability`] |
+//! | `turn.rs` | the write turn both write paths take, and the sqlx writer pool behind it |
+//! | `writer_thread.rs` | the group commit's thread and its rusqlite connection: jobs, panics, stopping |
 //! | `runs.rs` | runs and their per-iteration counters |
 //! | `sessions.rs` | worker sessions and their cursors |
-//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]): checks, rows in fixed statement shapes, bookkeeping |
+//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]), on the writer thread: checks, rows in fixed statement shapes, bookkeeping |
 //! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
@@ -25,7 +31,7 @@
 //! | `new_labels.rs` | the trainer's read of new labels since its last fit, page by page in one snapshot |
 //! | `datasets.rs` | uploaded datasets and discriminator (learned reward) versions |
 //! | `codec.rs` | the byte encodings of observations and actions |
-//! | `error.rs` | [`StoreError`] and how the core reports it |
+//! | `error.rs` | [`StoreError`] (with [`SqlError`], either driver's) and how the core reports it |
 
 pub mod codec;
 mod commit;

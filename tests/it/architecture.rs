@@ -41,6 +41,8 @@ const PROGRAMS: u8 = 10;
 /// External crates and the modules allowed to name them.
 const CRATE_HOMES: &[(&str, &[&str])] = &[
     ("sqlx", &["store"]),
+    // The group commit's writer thread; and the plain-SQLite baseline of `bench ingest`.
+    ("rusqlite", &["store", "bench"]),
     (
         "tonic",
         &["proto", "server", "worker", "ops", "bench", "main"],
@@ -51,6 +53,9 @@ const CRATE_HOMES: &[(&str, &[&str])] = &[
     (
         "tokio",
         &[
+            // The store: only tokio's sync primitives (the writer thread's answers, the write
+            // turn) and the wait for its thread to end.
+            "store",
             "service",
             "trainer",
             "webhook",
