@@ -145,12 +145,12 @@ impl Store {
         group: Vec<EncodedBatch>,
     ) -> Vec<Result<AppendOutcome, StoreError>> {
         let batches = group.len();
-        let writers = self.writer.clone();
+        let turn = self.writer.turn();
         let committed = self
             .writer_thread
             .run(move |conn| {
                 let mut group = group;
-                let turn = writers.blocking_turn();
+                let turn = turn.blocking();
                 let answers = commit_group(conn, &mut group);
                 // The transactions have ended: other writes may go on.
                 drop(turn);

@@ -30,6 +30,17 @@ pub(super) struct Writers {
     turn: Arc<Mutex<()>>,
 }
 
+/// The write turn without the pool: what a group commit takes to the writer thread.
+pub(super) struct Turn(Arc<Mutex<()>>);
+
+impl Turn {
+    /// Blocks the calling thread until every write that came before has let go. Not for
+    /// async code.
+    pub(super) fn blocking(self) -> OwnedMutexGuard<()> {
+        self.0.blocking_lock_owned()
+    }
+}
+
 /// The writer connection, during the holder's turn.
 pub(super) struct WriteConn {
     conn: PoolConnection<Sqlite>,
@@ -65,10 +76,9 @@ impl Writers {
         Ok(WriteTx { tx, _turn: turn })
     }
 
-    /// The turn, for the writer thread: blocks it until every write that came before has
-    /// let go. Not for async code.
-    pub(super) fn blocking_turn(&self) -> OwnedMutexGuard<()> {
-        self.turn.clone().blocking_lock_owned()
+    /// The turn alone, for the writer thread's jobs.
+    pub(super) fn turn(&self) -> Turn {
+        Turn(self.turn.clone())
     }
 
     /// Closes the pool (the store is closing).

@@ -271,3 +271,32 @@ impl Uplink {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_stream_is_the_services_stream_steps() {
+        let service = crate::proto::rollouts_server::SERVICE_NAME;
+        assert_eq!(STREAM_STEPS, format!("/{service}/StreamSteps"));
+    }
+
+    #[test]
+    fn a_shared_batch_encodes_as_the_batch_it_holds() {
+        let batch = pb::StepBatch {
+            session_id: "s".into(),
+            sequence: 7,
+            steps: vec![pb::Step {
+                t: 3,
+                observation: vec![0.5, -1.0],
+                ..Default::default()
+            }],
+        };
+        let shared = Shared(Arc::new(batch.clone()));
+        assert_eq!(
+            prost::Message::encode_to_vec(&shared),
+            prost::Message::encode_to_vec(&batch)
+        );
+    }
+}
