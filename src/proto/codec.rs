@@ -3,7 +3,7 @@
 //! INVALID_ARGUMENT. tonic's prost codec says INTERNAL, which tells the sender that the
 //! receiver failed rather than that the message was wrong.
 //!
-//! The decoder reads a message from one contiguous [`bytes::Bytes`] taken out of tonic's buffer
+//! The decoder reads a message from one contiguous [`prost::bytes::Bytes`] taken out of tonic's buffer
 //! (no copy): prost then reads each value off a plain slice, where through tonic's `DecodeBuf`
 //! every value read was a call into `BytesMut`'s bookkeeping. A `StepBatch` of 256 steps is
 //! thousands of such reads.

@@ -22,7 +22,8 @@
 //! | `writer_thread.rs` | the group commit's thread and its rusqlite connection: jobs, panics, stopping |
 //! | `runs.rs` | runs and their per-iteration counters |
 //! | `sessions.rs` | worker sessions and their cursors |
-//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]), on the writer thread: checks, rows in fixed statement shapes, bookkeeping |
+//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]), on the writer thread: checks, bookkeeping |
+//! | `commit/rows.rs` | the group's rows and labeling requests, in multi-row INSERTs of fixed shapes |
 //! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
