@@ -1,22 +1,29 @@
 //! The SQLite store: the only module that writes SQL.
 //!
-//! One file in the data folder, in WAL mode. All writes go through a pool of exactly one
-//! connection, so writers queue in the pool instead of fighting over SQLite's lock; reads use a
-//! separate pool and see committed data only. Batches of steps are committed in groups the
-//! caller forms (the service's committer: the batches that waited while the last group
-//! committed) in one transaction each, and each batch's duplicate check, order check against
-//! its session's last step, rows, session cursor and iteration counters commit together or not
-//! at all.
+//! One file in the data folder, in WAL mode, and one writer at a time. Writes take two paths:
+//! batches of steps go to the writer thread (`writer_thread.rs`), which owns a rusqlite
+//! connection of its own and commits them with statements prepared once and values bound in
+//! place; every other write goes through a sqlx pool of exactly one connection. Both take the
+//! same fair write turn first (`turn.rs`), so they queue instead of fighting over SQLite's lock
+//! (a DEFERRED transaction that read before the other path committed could not write at all).
+//! Reads use a separate pool and see committed data only. Batches of steps are committed in
+//! groups the caller forms (the service's committer: the batches that waited while the last
+//! group committed) in one transaction each, and each batch's duplicate check, order check
+//! against its session's last step, rows, session cursor and iteration counters commit
+//! together or not at all.
 //!
 //! Every query has one home, by what it is about; each file adds its methods to [`Store`] in
 //! an `impl Store` block and its row types are re-exported here:
 //!
 //! | file | what |
 //! |---|---|
-//! | `mod.rs` | [`Store`]: opening (pragmas, the single-writer and the reader pools), closing, [`Durability`] |
+//! | `mod.rs` | [`Store`]: opening (pragmas, the writer pool, the writer thread and the reader pool), closing, [`Durability`] |
+//! | `turn.rs` | the write turn both write paths take, and the sqlx writer pool behind it |
+//! | `writer_thread.rs` | the group commit's thread and its rusqlite connection: jobs, panics, stopping |
 //! | `runs.rs` | runs and their per-iteration counters |
 //! | `sessions.rs` | worker sessions and their cursors |
-//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]): checks, rows in fixed statement shapes, bookkeeping |
+//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]), on the writer thread: checks, bookkeeping |
+//! | `commit/rows.rs` | the group's rows and labeling requests, in multi-row INSERTs of fixed shapes |
 //! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
@@ -27,7 +34,7 @@
 //! | `new_labels.rs` | the trainer's read of new labels since its last fit, page by page in one snapshot |
 //! | `datasets.rs` | uploaded datasets and discriminator (learned reward) versions |
 //! | `codec.rs` | the byte encodings of observations and actions |
-//! | `error.rs` | [`StoreError`] and how the core reports it |
+//! | `error.rs` | [`StoreError`] (with [`SqlError`], either driver's) and how the core reports it |
 
 pub mod codec;
 mod commit;
@@ -42,10 +49,12 @@ pub mod queue;
 mod runs;
 mod sessions;
 mod steps;
+mod turn;
 mod versions;
+mod writer_thread;
 
 pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
-pub use error::StoreError;
+pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
 pub use runs::{IterationStats, RunRow};
 pub use sessions::SessionRow;
@@ -61,6 +70,9 @@ use std::time::Duration;
 use anyhow::Context;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;
+
+use turn::Writers;
+use writer_thread::WriterThread;
 
 /// The database file inside the data folder.
 pub const DATABASE_FILE: &str = "apprentice.sqlite";
@@ -101,8 +113,12 @@ impl FromStr for Durability {
 
 #[derive(Clone)]
 pub struct Store {
-    writer: SqlitePool,
+    /// Every write but the group commit's: one connection, reached during the write turn the
+    /// group commit takes too (`turn.rs`).
+    writer: Writers,
     reader: SqlitePool,
+    /// The group commit's own connection and thread.
+    writer_thread: Arc<WriterThread>,
     path: PathBuf,
     /// Labeled rows read back for fits since the store was opened (online mode reads none).
     dataset_rows_read: Arc<AtomicU64>,
@@ -115,6 +131,9 @@ pub struct Store {
 /// system's cache, 2 MiB. 24 MiB in all.
 const WRITER_CACHE_KIB: &str = "-16384";
 const READER_CACHE_KIB: &str = "-2048";
+
+/// How long a connection waits for SQLite's lock before it reports the database busy.
+const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 
 impl Store {
     /// Opens (creating if needed) `data_dir/apprentice.sqlite` and runs the migrations.
@@ -130,13 +149,16 @@ impl Store {
                 Durability::Normal => SqliteSynchronous::Normal,
                 Durability::Full => SqliteSynchronous::Full,
             })
-            .busy_timeout(Duration::from_secs(10))
+            .busy_timeout(BUSY_TIMEOUT)
             .foreign_keys(true)
             .pragma("cache_size", WRITER_CACHE_KIB)
             .pragma("temp_store", "memory");
+        // No ping before each use (sqlx's default): the connection is to a local file and
+        // cannot go away, and every group commit acquires it as its gate.
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
             .min_connections(1)
+            .test_before_acquire(false)
             .acquire_timeout(Duration::from_secs(60))
             .connect_with(options.clone())
             .await
@@ -156,9 +178,15 @@ impl Store {
             )
             .await
             .with_context(|| format!("opening {} for reading", path.display()))?;
+        let group_writer =
+            writer_thread::open_connection(&path, durability, BUSY_TIMEOUT, WRITER_CACHE_KIB)
+                .with_context(|| format!("opening {} for the group commit", path.display()))?;
+        let writer_thread =
+            WriterThread::start(group_writer).context("starting the writer thread")?;
         Ok(Store {
-            writer,
+            writer: Writers::new(writer),
             reader,
+            writer_thread: Arc::new(writer_thread),
             path,
             dataset_rows_read: Arc::new(AtomicU64::new(0)),
         })
@@ -178,12 +206,18 @@ impl Store {
             .fetch_add(n as u64, Ordering::Relaxed);
     }
 
-    /// Flushes the WAL into the main file and closes every connection.
+    /// Stops the writer thread (after the groups it was given), flushes the WAL into the main
+    /// file and closes every connection.
     pub async fn close(&self) {
-        if let Err(err) = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
-            .execute(&self.writer)
-            .await
-        {
+        self.writer_thread.stop().await;
+        let checkpoint = match self.writer.acquire().await {
+            Ok(mut conn) => sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
+                .execute(&mut *conn)
+                .await
+                .map(drop),
+            Err(err) => Err(err),
+        };
+        if let Err(err) = checkpoint {
             tracing::warn!(error = %err, "checkpoint at shutdown failed");
         }
         self.reader.close().await;

@@ -79,7 +79,7 @@ pub enum SubmitError {
 
 impl From<sqlx::Error> for SubmitError {
     fn from(err: sqlx::Error) -> Self {
-        SubmitError::Store(StoreError::Sql(err))
+        SubmitError::Store(err.into())
     }
 }
 
@@ -238,7 +238,11 @@ impl Store {
             }
             update.push(")");
         }
-        Ok(update.build().execute(&self.writer).await?.rows_affected())
+        Ok(update
+            .build()
+            .execute(&mut *self.writer.acquire().await?)
+            .await?
+            .rows_affected())
     }
 
     /// A page of a run's requests in id order after `after`, optionally in one effective
