@@ -383,3 +383,18 @@ pub async fn act_newest(app: &TestApp, run_id: &str, observations: &[f32]) -> pb
         .expect("act")
         .into_inner()
 }
+
+/// The run's labeling queue statistics, from the HTTP API without a token.
+pub async fn queue_stats(app: &TestApp, run_id: &str) -> serde_json::Value {
+    http()
+        .get(format!(
+            "{}/v1/runs/{run_id}/queue/stats",
+            app.server.http_url()
+        ))
+        .send()
+        .await
+        .expect("stats")
+        .json()
+        .await
+        .expect("json")
+}

@@ -228,18 +228,7 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
     );
     browser.close().await.expect("the session ends");
 
-    let stats: Value = http()
-        .get(format!(
-            "{}/v1/runs/{}/queue/stats",
-            app.server.http_url(),
-            run.id
-        ))
-        .send()
-        .await
-        .expect("stats")
-        .json()
-        .await
-        .expect("json");
+    let stats = queue_stats(&app, &run.id).await;
     assert_eq!(stats["labeled"], 3, "{stats}");
     assert_eq!(stats["labels_by_labeler"], json!([["web-person", 3]]));
     let distinct: std::collections::HashSet<&String> = labeled.iter().collect();

@@ -309,18 +309,7 @@ async fn two_people_in_two_browsers_share_one_queue_without_overlap() {
     assert!(seen[0].is_disjoint(&seen[1]), "{seen:?}");
     assert_eq!(seen[0].len() + seen[1].len(), 16, "{seen:?}");
     let stats: Value = loop {
-        let stats: Value = http()
-            .get(format!(
-                "{}/v1/runs/{}/queue/stats",
-                app.server.http_url(),
-                run.id
-            ))
-            .send()
-            .await
-            .expect("stats")
-            .json()
-            .await
-            .expect("json");
+        let stats = queue_stats(&app, &run.id).await;
         if stats["labeled"] == 16 {
             break stats;
         }
