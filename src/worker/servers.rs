@@ -81,21 +81,6 @@ impl Failover {
             current: Arc::new(AtomicUsize::new(0)),
         })
     }
-
-    /// The address calls go to now.
-    pub fn current(&self) -> &str {
-        &self.servers[self.current.load(Ordering::Relaxed) % self.servers.len()].0
-    }
-
-    /// How many addresses there are.
-    pub fn len(&self) -> usize {
-        self.servers.len()
-    }
-
-    /// Whether there are none (never: a list is refused when empty).
-    pub fn is_empty(&self) -> bool {
-        self.servers.is_empty()
-    }
 }
 
 impl Service<http::Request<Body>> for Failover {

@@ -16,6 +16,8 @@ server's message) when it fails.
 
 from __future__ import annotations
 
+import ipaddress
+import socket
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeAlias, TypeVar
@@ -269,9 +271,6 @@ def _family(address: str) -> str:
 
 def _ipv4(address: str) -> str:
     """``address`` with its host as an IPv4 literal (a name resolved once)."""
-    import ipaddress
-    import socket
-
     host, port = _split_host_port(address)
     if host.startswith("["):
         raise ValueError(f"the server list mixes IPv6 ({address!r}) with IPv4 addresses or names")
