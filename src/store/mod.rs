@@ -163,7 +163,7 @@ impl Store {
             .connect_with(options.clone())
             .await
             .with_context(|| format!("opening {}", path.display()))?;
-        let migrator = sqlx::migrate!("./migrations");
+        let migrator = sqlx::migrate!("./migrations/sqlite");
         refuse_newer_schema(&writer, &migrator, &path).await?;
         migrator
             .run(&writer)
