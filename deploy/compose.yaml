@@ -1,7 +1,18 @@
-# The server, a run, two rollout workers, Prometheus and Grafana:
+# SQLite (the default): the server, a run, two rollout workers, Prometheus and Grafana:
 #   docker compose -f deploy/compose.yaml up --build
 # Then: runs at http://localhost:8080/v1/runs, Grafana at http://localhost:3000 (admin/admin).
-# Set real tokens in the environment before exposing anything (16+ characters each).
+#
+# PostgreSQL (the profile "postgres"): PostgreSQL 16, two server replicas on one database, a run
+# and two workers that fail over between the replicas. The profile adds these services to the
+# ones above, which keep running on their own SQLite file:
+#   docker compose -f deploy/compose.yaml --profile postgres up --build
+# Then: the replicas at http://localhost:8081/v1/runs and http://localhost:8082/v1/runs (gRPC on
+# 50061 and 50062). To start the PostgreSQL setup alone, name its workers (compose starts what
+# they depend on) and the run:
+#   docker compose -f deploy/compose.yaml --profile postgres up --build worker-pg-1 worker-pg-2 create-run-pg
+#
+# Set real tokens (16+ characters each) and POSTGRES_PASSWORD in the environment before exposing
+# anything. The password goes into the replicas' URL as it is: keep it to letters, digits and - . _ ~
 x-tokens: &tokens
   APPRENTICE_ADMIN_TOKEN: ${APPRENTICE_ADMIN_TOKEN:-compose-admin-token-change-me}
   APPRENTICE_WORKER_TOKEN: ${APPRENTICE_WORKER_TOKEN:-compose-worker-token-change-me}
@@ -75,5 +86,91 @@ services:
     depends_on:
       - prometheus
 
+  # --- The profile "postgres" -------------------------------------------------------------
+  postgres:
+    profiles: ["postgres"]
+    image: postgres:16
+    environment:
+      POSTGRES_USER: apprentice
+      POSTGRES_DB: apprentice
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-compose-postgres-password-change-me}
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      # Over TCP: during its first initialisation the image runs a server on the socket only.
+      test: ["CMD", "pg_isready", "-h", "127.0.0.1", "-U", "apprentice", "-d", "apprentice"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+    restart: unless-stopped
+
+  # Two replicas of one database: both serve every run, one at a time trains each run (the
+  # trainer lease), and the other takes the run over if that one dies. Their data folder holds
+  # nothing that matters (the image's anonymous volume).
+  server-pg-1:
+    <<: &server-pg
+      profiles: ["postgres"]
+      image: apprentice:latest
+      command: ["serve", "--config", "/etc/apprentice/apprentice.toml"]
+      environment:
+        APPRENTICE_LOG_FORMAT: json
+        APPRENTICE_TOKENS: "admin:${APPRENTICE_ADMIN_TOKEN:-compose-admin-token-change-me},worker:${APPRENTICE_WORKER_TOKEN:-compose-worker-token-change-me}"
+        APPRENTICE_DATABASE_URL: "postgres://apprentice:${POSTGRES_PASSWORD:-compose-postgres-password-change-me}@postgres:5432/apprentice"
+      healthcheck:
+        test: ["CMD", "apprentice", "health", "--server", "http://127.0.0.1:50051"]
+        interval: 5s
+        timeout: 5s
+        retries: 12
+      depends_on:
+        postgres:
+          condition: service_healthy
+      # A replica that loses its database at start exits non-zero; this starts it again.
+      restart: on-failure
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+    ports:
+      - "50061:50051"
+      - "8081:8080"
+
+  server-pg-2:
+    <<: *server-pg
+    ports:
+      - "50062:50051"
+      - "8082:8080"
+
+  # The run lives in the shared database: created once, through either replica.
+  create-run-pg:
+    profiles: ["postgres"]
+    image: apprentice:latest
+    command: ["create-run", "--if-absent", "/etc/apprentice/runs/track-dagger.json"]
+    environment:
+      APPRENTICE_SERVER: http://server-pg-1:50051
+      APPRENTICE_TOKEN: ${APPRENTICE_ADMIN_TOKEN:-compose-admin-token-change-me}
+    depends_on:
+      server-pg-1:
+        condition: service_healthy
+    restart: "no"
+
+  # Workers take both replicas and move to the other when the one they use stops answering.
+  worker-pg-1: &worker-pg
+    profiles: ["postgres"]
+    image: apprentice:latest
+    command: ["worker", "--run-name", "track-dagger", "--name", "worker-pg-1"]
+    environment:
+      APPRENTICE_SERVER: http://server-pg-1:50051,http://server-pg-2:50051
+      APPRENTICE_TOKEN: ${APPRENTICE_WORKER_TOKEN:-compose-worker-token-change-me}
+    depends_on:
+      server-pg-1:
+        condition: service_healthy
+      server-pg-2:
+        condition: service_healthy
+    restart: on-failure
+
+  worker-pg-2:
+    <<: *worker-pg
+    command: ["worker", "--run-name", "track-dagger", "--name", "worker-pg-2"]
+
 volumes:
   apprentice-data: {}
+  postgres-data: {}

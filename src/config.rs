@@ -15,7 +15,7 @@ use crate::server::{
 use crate::service::auth::Tokens;
 use crate::service::compute::MAX_COMPUTE_THREADS;
 use crate::service::{default_compute_threads, DEFAULT_MAX_BATCH_STEPS, DEFAULT_MAX_FIT_PANICS};
-use crate::store::Durability;
+use crate::store::{DatabaseUrl, Durability};
 
 pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
 pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
@@ -26,7 +26,8 @@ const MAX_TIMEOUT: Duration = Duration::from_secs(3600);
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
-    /// A TOML file with any of: grpc_addr, http_addr, data_dir, durability, max_batch_steps,
+    /// A TOML file with any of: grpc_addr, http_addr, data_dir, database_url, durability,
+    /// max_batch_steps,
     /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, max_fit_panics,
     /// compute_threads, tokens. Access tokens
     /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin);
@@ -44,6 +45,12 @@ pub struct ServeArgs {
     /// Folder of the SQLite dataset (apprentice.sqlite, WAL) [default: ./apprentice-data].
     #[arg(long, env = "APPRENTICE_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
+    /// Where the data lives instead of the data folder: sqlite://PATH, or
+    /// postgres://user:password@host:port/database, which any number of `apprentice serve`
+    /// replicas may share (each serves every run; one at a time trains each)
+    /// [default: the SQLite file in --data-dir].
+    #[arg(long, env = "APPRENTICE_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<DatabaseUrl>,
     /// normal: a commit survives a crash of the process; full: it also survives a power loss
     /// (an fsync per commit) [default: normal].
     #[arg(long, env = "APPRENTICE_DURABILITY")]
@@ -86,6 +93,8 @@ pub struct FileConfig {
     pub grpc_addr: Option<SocketAddr>,
     pub http_addr: Option<SocketAddr>,
     pub data_dir: Option<PathBuf>,
+    /// `sqlite://PATH` or `postgres://…`.
+    pub database_url: Option<String>,
     pub durability: Option<Durability>,
     pub max_batch_steps: Option<u32>,
     pub shutdown_grace_seconds: Option<u64>,
@@ -149,6 +158,11 @@ impl ServeArgs {
             "max_fit_panics must be in 1..=1000, not {max_fit_panics}"
         );
         let compute_threads = self.compute_threads(&file)?;
+        let database_url = match (&self.database_url, &file.database_url) {
+            (Some(url), _) => Some(url.clone()),
+            (None, Some(url)) => Some(url.parse().map_err(|e: String| anyhow::anyhow!(e))?),
+            (None, None) => None,
+        };
         let tokens_env = self
             .tokens_env
             .clone()
@@ -173,6 +187,7 @@ impl ServeArgs {
                 .clone()
                 .or(file.data_dir)
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_DATA_DIR)),
+            database_url,
             durability: self.durability.or(file.durability).unwrap_or_default(),
             max_batch_steps,
             announce: true,
@@ -225,6 +240,7 @@ mod tests {
             grpc_addr: Some("127.0.0.1:7000".parse().expect("addr")),
             http_addr: None,
             data_dir: None,
+            database_url: None,
             durability: None,
             max_batch_steps: None,
             shutdown_grace_seconds: Some(3),

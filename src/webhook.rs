@@ -131,6 +131,14 @@ async fn label_from_webhook(
         if service.shutdown.is_cancelled() || run.state().status.is_finished() {
             return;
         }
+        if !run.trained_here() {
+            // The expert is called from the replica that trains the run, one at a time.
+            tokio::select! {
+                () = run.until_trained_here() => {}
+                _ = tokio::time::sleep(IDLE_POLL) => continue,
+                _ = service.shutdown.cancelled() => return,
+            }
+        }
         let pause = match round(&service, &run, &hook, &client).await {
             Round::Idle => {
                 tokio::select! {

@@ -1,5 +1,6 @@
 # The apprentice server: one replica (SQLite has one writer) with a persistent volume.
 #   kubectl apply -f deploy/kubernetes/
+# For several replicas on one PostgreSQL, apply postgres/ (and workers.yaml) instead of this file.
 apiVersion: v1
 kind: ConfigMap
 metadata:

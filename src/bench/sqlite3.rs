@@ -36,7 +36,10 @@ pub(super) async fn plain_sqlite(
             .await?;
         sessions.push(session.key);
     }
-    let path = store.path().to_path_buf();
+    let path = store
+        .path()
+        .context("the plain-SQLite baseline needs the SQLite store")?
+        .to_path_buf();
     store.close().await;
     let (batch, durability, run_key) = (args.batch, args.durability, run.key);
     let seconds = tokio::task::spawn_blocking(move || {

@@ -212,7 +212,7 @@ fn print_header(args: &DemoArgs, server: &RunningServer) {
         "server on {} (gRPC) and {} (HTTP), dataset {}",
         server.grpc_addr,
         server.http_url(),
-        server.service.store.path().display()
+        server.service.store.location()
     );
 }
 

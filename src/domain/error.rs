@@ -45,6 +45,9 @@ pub enum ApiError {
     AlreadyExists(String),
     #[error("the server is shutting down")]
     Unavailable,
+    /// The database cannot be reached for now; nothing was done, and the call may be retried.
+    #[error("the database is unreachable for now ({0}); nothing was done: retry later")]
+    DatabaseUnavailable(String),
     #[error("a valid bearer token is required (authorization: Bearer <token>)")]
     Unauthenticated,
     #[error("{0}")]

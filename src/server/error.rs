@@ -16,7 +16,9 @@ impl From<ApiError> for tonic::Status {
             ApiError::FailedPrecondition(_) => tonic::Status::failed_precondition(message),
             ApiError::Conflict(_) => tonic::Status::aborted(message),
             ApiError::AlreadyExists(_) => tonic::Status::already_exists(message),
-            ApiError::Unavailable => tonic::Status::unavailable(message),
+            ApiError::Unavailable | ApiError::DatabaseUnavailable(_) => {
+                tonic::Status::unavailable(message)
+            }
             ApiError::Unauthenticated => tonic::Status::unauthenticated(message),
             ApiError::PermissionDenied(_) => tonic::Status::permission_denied(message),
             ApiError::Internal(ref inner) => {
@@ -34,7 +36,9 @@ impl IntoResponse for ApiError {
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, None),
             ApiError::FailedPrecondition(_) => (StatusCode::PRECONDITION_FAILED, None),
             ApiError::Conflict(_) | ApiError::AlreadyExists(_) => (StatusCode::CONFLICT, None),
-            ApiError::Unavailable => (StatusCode::SERVICE_UNAVAILABLE, None),
+            ApiError::Unavailable | ApiError::DatabaseUnavailable(_) => {
+                (StatusCode::SERVICE_UNAVAILABLE, None)
+            }
             ApiError::Unauthenticated => (StatusCode::UNAUTHORIZED, None),
             ApiError::PermissionDenied(_) => (StatusCode::FORBIDDEN, None),
             ApiError::Internal(inner) => {

@@ -31,7 +31,7 @@ use crate::service::metrics::Metrics;
 use crate::service::{
     default_compute_threads, MemoryBounds, RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS,
 };
-use crate::store::{Durability, Store};
+use crate::store::{DatabaseUrl, Durability, Store};
 use over_limit::OverLimitStatus;
 
 /// The background tasks of every unfinished run: its trainer and, for runs labeled by an
@@ -88,6 +88,9 @@ pub struct ServeOptions {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
     pub data_dir: PathBuf,
+    /// Where the data lives instead of the SQLite file in `data_dir`: another SQLite file,
+    /// or a PostgreSQL database that several replicas may share.
+    pub database_url: Option<DatabaseUrl>,
     pub durability: Durability,
     pub max_batch_steps: u32,
     /// Print `apprentice listening: grpc=ADDR http=ADDR` on stdout once bound.
@@ -124,6 +127,7 @@ impl ServeOptions {
             grpc_addr: any_port,
             http_addr: any_port,
             data_dir,
+            database_url: None,
             durability: Durability::Normal,
             max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
             announce: false,
@@ -251,8 +255,11 @@ async fn start_core(
     clock: Arc<dyn Clock>,
 ) -> anyhow::Result<Arc<Service>> {
     let experts = crate::webhook::ExpertClient::new(options.webhook_ca_file.as_deref())?;
-    let store = Store::open(&options.data_dir, options.durability).await?;
-    tracing::info!(database = %store.path().display(), "opened the dataset");
+    let store = match &options.database_url {
+        Some(url) => Store::connect(url, options.durability).await?,
+        None => Store::open(&options.data_dir, options.durability).await?,
+    };
+    tracing::info!(database = %store.location(), "opened the dataset");
     if options.tokens.is_empty() {
         tracing::warn!(
             "no access tokens configured: anyone who reaches the ports may use every API"

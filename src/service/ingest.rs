@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use super::committer::Committing;
 use super::faults::Work;
-use super::run::{OnlineSample, RunHandle, RunState};
+use super::run::{LocalCount, OnlineSample, RunHandle, RunState};
 use super::sessions::Session;
 use super::Service;
 use crate::domain::step::BatchDigest;
@@ -39,6 +39,8 @@ pub struct QueuedBatch {
     session_key: i64,
     sequence: u64,
     queued: Queued,
+    /// Held until the batch's counts are in memory.
+    _counting: LocalCount,
 }
 
 enum Queued {
@@ -78,12 +80,14 @@ impl Service {
         steps: Vec<Step>,
     ) -> Result<QueuedBatch, ApiError> {
         let run = session.run.clone();
+        let counting = run.counting();
         match self.validate_and_queue(session, sequence, steps).await {
             Ok(queued) => Ok(QueuedBatch {
                 run,
                 session_key: session.key,
                 sequence,
                 queued,
+                _counting: counting,
             }),
             Err(err) => Err(self.rejected(&run, err)),
         }
@@ -98,6 +102,7 @@ impl Service {
             session_key,
             sequence,
             queued,
+            _counting,
         } = queued;
         let outcome = match queued {
             Queued::InStore(queued) => queued.outcome().await,

@@ -12,6 +12,8 @@
 //! | [`evaluations`] | evaluation episodes workers report, stored once each, ranked into the best version |
 //! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
 //! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
+//! | [`follow`] | what replicas sharing a PostgreSQL database learn of each other's runs, versions and counters |
+//! | [`leases`] | one trainer per run across replicas: the trainer lease, claimed, renewed, lost |
 //! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
 //! | [`compute`] | the compute pool every CPU-heavy job runs on, bounded, with a lane kept for requests; a panic there comes back as an error |
 //! | [`faults`] | the hook tests inject panics with (no-op unless a test installs one) |
@@ -26,8 +28,10 @@ mod committer;
 pub mod compute;
 pub mod evaluations;
 pub mod faults;
+pub mod follow;
 pub mod frames;
 pub mod ingest;
+pub mod leases;
 pub mod metrics;
 pub mod queue;
 pub mod rewards;
@@ -106,6 +110,19 @@ impl Default for MemoryBounds {
     }
 }
 
+/// A replica's name: the host, the process id and a random part, so that a restarted process
+/// on the same host is another replica.
+fn replica_name() -> String {
+    let host = std::env::var("HOSTNAME")
+        .ok()
+        .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "host".into());
+    let random = uuid::Uuid::new_v4().simple().to_string();
+    format!("{host}/{}/{}", std::process::id(), &random[..8])
+}
+
 /// Panics of a run's fits in a row after which the run is failed, unless
 /// `--max-fit-panics` says otherwise.
 pub const DEFAULT_MAX_FIT_PANICS: u32 = 5;
@@ -129,6 +146,9 @@ pub struct Service {
     pub pool: ComputePool,
     /// How much data the fits hold in memory.
     pub bounds: MemoryBounds,
+    /// This replica's name among the servers sharing a database (host, process, a random
+    /// part): what its trainer leases say.
+    pub replica: String,
     runs: RwLock<HashMap<String, Arc<RunHandle>>>,
     /// Held while a run is created, so that a look-up by name and the creation it decides on
     /// are one step ([`Service::create_run_if_absent`]).
@@ -157,6 +177,7 @@ impl Service {
                 dataset_sample: parts.bounds.dataset_sample.max(1),
                 ..parts.bounds
             },
+            replica: replica_name(),
             runs: RwLock::new(HashMap::new()),
             creating: tokio::sync::Mutex::new(()),
             sessions: sessions::SessionCache::new(sessions::SESSION_CACHE_CAPACITY),
@@ -165,6 +186,7 @@ impl Service {
             let handle = service.load_run(row).await?;
             service.register(Arc::new(handle));
         }
+        service.supervisor.tracker().spawn(service.clone().follow());
         Ok(service)
     }
 

@@ -224,6 +224,7 @@ impl Service {
                 allow_override: label.replace,
             });
         }
+        let _counting = run.counting();
         let outcome = self
             .store
             .submit_labels(

@@ -23,6 +23,7 @@
 //! connection, during the write turn that keeps every other write out (`turn.rs`); the
 //! statements are prepared once and their values bound from the batches where they are.
 
+mod postgres;
 mod rows;
 
 use std::borrow::Cow;
@@ -30,6 +31,7 @@ use std::collections::HashMap;
 
 use rusqlite::{Connection, OptionalExtension, TransactionBehavior};
 
+use super::backend::Db;
 use super::{codec, IterationStats, Store, StoreError};
 use crate::domain::step::{check_order, BatchDigest};
 use crate::domain::{FieldError, Step};
@@ -136,9 +138,16 @@ impl Store {
         &self,
         group: Vec<EncodedBatch>,
     ) -> Vec<Result<AppendOutcome, StoreError>> {
+        let sqlite = match &*self.db {
+            Db::Sqlite(sqlite) => sqlite,
+            Db::Postgres(pool) => {
+                let mut group = group;
+                return postgres::commit_group(pool, &mut group).await;
+            }
+        };
         let batches = group.len();
-        let turn = self.writer.turn();
-        let committed = self
+        let turn = sqlite.writer.turn();
+        let committed = sqlite
             .writer_thread
             .run(move |conn| {
                 let mut group = group;
@@ -165,20 +174,26 @@ impl Store {
         sequence: u64,
         digest: BatchDigest,
     ) -> Result<bool, StoreError> {
-        let mut conn = self.reader.acquire().await?;
-        let last: Option<i64> =
-            sqlx::query_scalar("SELECT last_sequence FROM sessions WHERE key = ?")
-                .bind(session_key)
-                .fetch_optional(&mut *conn)
-                .await?;
-        if sequence > last.unwrap_or(0) as u64 {
-            return Ok(false);
-        }
-        let stored: Option<Vec<u8>> = sqlx::query_scalar(STORED_DIGEST)
+        let (last, stored): (Option<i64>, Option<Vec<u8>>) = read!(self, |db| {
+            let mut conn = db.acquire().await?;
+            let last: Option<i64> =
+                sqlx::query_scalar("SELECT last_sequence FROM sessions WHERE key = $1")
+                    .bind(session_key)
+                    .fetch_optional(&mut *conn)
+                    .await?;
+            if sequence > last.unwrap_or(0) as u64 {
+                return Ok(false);
+            }
+            let stored = sqlx::query_scalar(
+                "SELECT digest FROM batch_digests WHERE session_key = $1 AND sequence = $2",
+            )
             .bind(session_key)
             .bind(sequence as i64)
             .fetch_optional(&mut *conn)
             .await?;
+            (last, stored)
+        });
+        debug_assert!(last.is_some());
         same_digest(stored, sequence, digest)?;
         Ok(true)
     }
@@ -230,11 +245,24 @@ fn commit_group(conn: &mut Connection, group: &mut [EncodedBatch]) -> Vec<Answer
 /// dropped). The steps of an accepted batch come back in its answer, as stored.
 fn write(conn: &mut Connection, entries: &mut [EncodedBatch]) -> Result<Vec<Answer>, StoreError> {
     let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
-    let (decisions, cursors) = decide(&tx, entries)?;
+    let cursors = read_cursors(&tx, entries)?;
+    let (decisions, cursors) = decide(&mut SqliteLookup(&tx), cursors, entries)?;
     let last_ids = rows::insert_rows(&tx, entries, &decisions)?;
-    write_bookkeeping(&tx, entries, &decisions, &cursors)?;
+    if let Some(bookkeeping) = Bookkeeping::of(entries, &decisions, &cursors) {
+        bookkeeping.write(&tx)?;
+    }
     tx.commit()?;
-    Ok(entries
+    Ok(answers(entries, decisions, last_ids))
+}
+
+/// The answer to each batch of a committed group: an accepted batch's steps as stored (the
+/// labels its budget took off removed), with its counters and last row id.
+fn answers(
+    entries: &mut [EncodedBatch],
+    decisions: Vec<Decision>,
+    last_ids: Vec<i64>,
+) -> Vec<Answer> {
+    entries
         .iter_mut()
         .zip(decisions)
         .zip(last_ids)
@@ -257,16 +285,56 @@ fn write(conn: &mut Connection, entries: &mut [EncodedBatch]) -> Result<Vec<Answ
             Decision::Duplicate => Ok(AppendOutcome::Duplicate),
             Decision::Refuse(err) => Err(err),
         })
-        .collect())
+        .collect()
+}
+
+/// What the checks read of the database besides the cursors: the rusqlite connection asks
+/// as it goes, PostgreSQL's commit reads it all beforehand (`commit/postgres.rs`).
+trait Lookup {
+    /// The labeled steps the counters of (run, iteration) hold, if they have a row.
+    fn labeled_steps(&mut self, run_key: i64, iteration: u32) -> Result<Option<i64>, StoreError>;
+    /// The digest kept of a session's batch, if one was.
+    fn stored_digest(
+        &mut self,
+        session_key: i64,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError>;
+}
+
+/// The rusqlite connection of the group's transaction, asked as the checks go.
+struct SqliteLookup<'a>(&'a Connection);
+
+impl Lookup for SqliteLookup<'_> {
+    fn labeled_steps(&mut self, run_key: i64, iteration: u32) -> Result<Option<i64>, StoreError> {
+        Ok(self
+            .0
+            .prepare_cached(
+                "SELECT labeled_steps FROM iteration_stats WHERE run_key = ? AND iteration = ?",
+            )?
+            .query_row((run_key, iteration), |row| row.get(0))
+            .optional()?)
+    }
+
+    fn stored_digest(
+        &mut self,
+        session_key: i64,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(self
+            .0
+            .prepare_cached(STORED_DIGEST)?
+            .query_row((session_key, sequence as i64), |row| row.get(0))
+            .optional()?)
+    }
 }
 
 /// Step 1: every batch checked in arrival order against the cursors and counters as the
 /// earlier batches of the group leave them. Only database errors end the group.
 fn decide(
-    conn: &Connection,
+    lookup: &mut impl Lookup,
+    mut cursors: HashMap<i64, Cursor>,
     entries: &[EncodedBatch],
 ) -> Result<(Vec<Decision>, HashMap<i64, Cursor>), StoreError> {
-    let mut cursors = read_cursors(conn, entries)?;
     let mut digests: HashMap<(i64, u64), BatchDigest> = HashMap::new();
     let mut labels = LabelCount::default();
     let mut decisions = Vec::with_capacity(entries.len());
@@ -286,7 +354,11 @@ fn decide(
                 let checked = match digests.get(&(batch.session_key, batch.sequence)) {
                     Some(stored) if *stored != batch.digest => Err(resend_differs(batch.sequence)),
                     Some(_) => Ok(()),
-                    None => check_resend(conn, batch.session_key, batch.sequence, batch.digest),
+                    None => same_digest(
+                        lookup.stored_digest(batch.session_key, batch.sequence)?,
+                        batch.sequence,
+                        batch.digest,
+                    ),
                 };
                 decisions.push(match checked {
                     Ok(()) => Decision::Duplicate,
@@ -303,7 +375,7 @@ fn decide(
         }
         let capped = match batch.label_budget {
             Some(budget) if batch.steps.iter().any(|s| s.expert_label.is_some()) => {
-                labels.cap(conn, batch.run_key, &batch.steps, budget)?
+                labels.cap(lookup, batch.run_key, &batch.steps, budget)?
             }
             _ => Vec::new(),
         };
@@ -370,17 +442,17 @@ struct LabelCount {
 }
 
 impl LabelCount {
-    fn held(&mut self, conn: &Connection, run_key: i64, iteration: u32) -> Result<u64, StoreError> {
+    fn held(
+        &mut self,
+        lookup: &mut impl Lookup,
+        run_key: i64,
+        iteration: u32,
+    ) -> Result<u64, StoreError> {
         let added = self.added.get(&(run_key, iteration)).copied().unwrap_or(0);
         if let Some(&stored) = self.stored.get(&(run_key, iteration)) {
             return Ok(stored + added);
         }
-        let stored: Option<i64> = conn
-            .prepare_cached(
-                "SELECT labeled_steps FROM iteration_stats WHERE run_key = ? AND iteration = ?",
-            )?
-            .query_row((run_key, iteration), |row| row.get(0))
-            .optional()?;
+        let stored = lookup.labeled_steps(run_key, iteration)?;
         let stored = stored.unwrap_or(0) as u64;
         self.stored.insert((run_key, iteration), stored);
         Ok(stored + added)
@@ -389,7 +461,7 @@ impl LabelCount {
     /// Which labels of `steps` the iteration's `budget` takes off, in order.
     fn cap(
         &mut self,
-        conn: &Connection,
+        lookup: &mut impl Lookup,
         run_key: i64,
         steps: &[Step],
         budget: u32,
@@ -401,7 +473,7 @@ impl LabelCount {
         for step in steps {
             let over = match step.expert_label {
                 Some(_) => {
-                    let held = self.held(conn, run_key, step.policy_version)?;
+                    let held = self.held(lookup, run_key, step.policy_version)?;
                     let taken = taken.entry(step.policy_version).or_default();
                     let over = held + *taken >= u64::from(budget);
                     *taken += u64::from(!over);
@@ -450,107 +522,118 @@ fn count_by_iteration(steps: &[Step], capped: &[bool]) -> Vec<IterationStats> {
     counts
 }
 
-/// Step 3: each moved session's cursor, each accepted batch's digest, and the counters of
-/// each (run, iteration) the group touched: a statement each, over a JSON array.
-fn write_bookkeeping(
-    conn: &Connection,
-    entries: &[EncodedBatch],
-    decisions: &[Decision],
-    cursors: &HashMap<i64, Cursor>,
-) -> Result<(), StoreError> {
-    let mut digests: Vec<(i64, i64, String)> = Vec::new();
-    let mut counters: Vec<(i64, IterationStats)> = Vec::new();
-    for (entry, decision) in entries.iter().zip(decisions) {
-        let Decision::Accept { by_iteration, .. } = decision else {
-            continue;
-        };
-        let batch = &entry.batch;
-        digests.push((
-            batch.session_key,
-            batch.sequence as i64,
-            hex(&batch.digest.0),
-        ));
-        for stats in by_iteration {
-            let same = |(run_key, total): &&mut (i64, IterationStats)| {
-                *run_key == batch.run_key && total.iteration == stats.iteration
+/// Step 3's rows: each moved session's cursor, each accepted batch's digest, and the
+/// counters of each (run, iteration) the group touched.
+struct Bookkeeping {
+    moved: Vec<CursorRow>,
+    digests: Vec<(i64, i64, [u8; 16])>,
+    counters: Vec<(i64, IterationStats)>,
+}
+
+impl Bookkeeping {
+    /// The group's bookkeeping; `None` when no batch was accepted.
+    fn of(
+        entries: &[EncodedBatch],
+        decisions: &[Decision],
+        cursors: &HashMap<i64, Cursor>,
+    ) -> Option<Bookkeeping> {
+        let mut digests = Vec::new();
+        let mut counters: Vec<(i64, IterationStats)> = Vec::new();
+        for (entry, decision) in entries.iter().zip(decisions) {
+            let Decision::Accept { by_iteration, .. } = decision else {
+                continue;
             };
-            match counters.iter_mut().find(same) {
-                Some((_, total)) => {
-                    total.steps += stats.steps;
-                    total.labeled_steps += stats.labeled_steps;
-                    total.episodes += stats.episodes;
-                    total.aggregated += stats.aggregated;
-                    total.takeovers += stats.takeovers;
+            let batch = &entry.batch;
+            digests.push((batch.session_key, batch.sequence as i64, batch.digest.0));
+            for stats in by_iteration {
+                let same = |(run_key, total): &&mut (i64, IterationStats)| {
+                    *run_key == batch.run_key && total.iteration == stats.iteration
+                };
+                match counters.iter_mut().find(same) {
+                    Some((_, total)) => {
+                        total.steps += stats.steps;
+                        total.labeled_steps += stats.labeled_steps;
+                        total.episodes += stats.episodes;
+                        total.aggregated += stats.aggregated;
+                        total.takeovers += stats.takeovers;
+                    }
+                    None => counters.push((batch.run_key, *stats)),
                 }
-                None => counters.push((batch.run_key, *stats)),
             }
         }
-    }
-    if digests.is_empty() {
-        return Ok(());
-    }
-    let moved: Vec<CursorRow> = cursors
-        .iter()
-        .filter(|(_, c)| c.moved)
-        .map(|(&key, c)| {
-            let (episode, t) = c.last.unzip();
-            (key, c.last_sequence, episode, t, c.added_steps)
+        if digests.is_empty() {
+            return None;
+        }
+        let moved = cursors
+            .iter()
+            .filter(|(_, c)| c.moved)
+            .map(|(&key, c)| {
+                let (episode, t) = c.last.unzip();
+                (key, c.last_sequence, episode, t, c.added_steps)
+            })
+            .collect();
+        Some(Bookkeeping {
+            moved,
+            digests,
+            counters,
         })
-        .collect();
-    conn.prepare_cached(
-        "UPDATE sessions SET last_sequence = c.sequence, last_episode = c.episode,
-           last_t = c.t, steps = steps + c.added
-         FROM (SELECT json_extract(value, '$[0]') AS key, json_extract(value, '$[1]') AS sequence,
-                 json_extract(value, '$[2]') AS episode, json_extract(value, '$[3]') AS t,
-                 json_extract(value, '$[4]') AS added
-               FROM json_each(?)) AS c
-         WHERE sessions.key = c.key",
-    )?
-    .execute([json(&moved)?])?;
-    conn.prepare_cached(
-        "INSERT INTO batch_digests (session_key, sequence, digest)
-         SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'),
-                unhex(json_extract(value, '$[2]'))
-         FROM json_each(?)",
-    )?
-    .execute([json(&digests)?])?;
-    let counters: Vec<(i64, u32, u64, u64, u64, u64, u64)> = counters
-        .into_iter()
-        .map(|(run_key, s)| {
-            let IterationStats {
-                iteration,
-                steps,
-                labeled_steps,
-                episodes,
-                aggregated,
-                takeovers,
-            } = s;
-            (
-                run_key,
-                iteration,
-                steps,
-                labeled_steps,
-                episodes,
-                aggregated,
-                takeovers,
-            )
-        })
-        .collect();
-    conn.prepare_cached(
-        "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
-         SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]'),
-                json_extract(value, '$[3]'), json_extract(value, '$[4]'), json_extract(value, '$[5]'),
-                json_extract(value, '$[6]')
-         FROM json_each(?) WHERE true
-         ON CONFLICT (run_key, iteration) DO UPDATE SET
-           steps = steps + excluded.steps,
-           labeled_steps = labeled_steps + excluded.labeled_steps,
-           episodes = episodes + excluded.episodes,
-           aggregated = aggregated + excluded.aggregated,
-           takeovers = takeovers + excluded.takeovers",
-    )?
-    .execute([json(&counters)?])?;
-    Ok(())
+    }
+
+    /// On SQLite: a statement each, over a JSON array.
+    fn write(&self, conn: &Connection) -> Result<(), StoreError> {
+        conn.prepare_cached(
+            "UPDATE sessions SET last_sequence = c.sequence, last_episode = c.episode,
+               last_t = c.t, steps = steps + c.added
+             FROM (SELECT json_extract(value, '$[0]') AS key, json_extract(value, '$[1]') AS sequence,
+                     json_extract(value, '$[2]') AS episode, json_extract(value, '$[3]') AS t,
+                     json_extract(value, '$[4]') AS added
+                   FROM json_each(?)) AS c
+             WHERE sessions.key = c.key",
+        )?
+        .execute([json(&self.moved)?])?;
+        let digests: Vec<(i64, i64, String)> = self
+            .digests
+            .iter()
+            .map(|(session, sequence, digest)| (*session, *sequence, hex(digest)))
+            .collect();
+        conn.prepare_cached(
+            "INSERT INTO batch_digests (session_key, sequence, digest)
+             SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'),
+                    unhex(json_extract(value, '$[2]'))
+             FROM json_each(?)",
+        )?
+        .execute([json(&digests)?])?;
+        let counters: Vec<(i64, u32, u64, u64, u64, u64, u64)> = self
+            .counters
+            .iter()
+            .map(|&(run_key, s)| {
+                (
+                    run_key,
+                    s.iteration,
+                    s.steps,
+                    s.labeled_steps,
+                    s.episodes,
+                    s.aggregated,
+                    s.takeovers,
+                )
+            })
+            .collect();
+        conn.prepare_cached(
+            "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
+             SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]'),
+                    json_extract(value, '$[3]'), json_extract(value, '$[4]'), json_extract(value, '$[5]'),
+                    json_extract(value, '$[6]')
+             FROM json_each(?) WHERE true
+             ON CONFLICT (run_key, iteration) DO UPDATE SET
+               steps = steps + excluded.steps,
+               labeled_steps = labeled_steps + excluded.labeled_steps,
+               episodes = episodes + excluded.episodes,
+               aggregated = aggregated + excluded.aggregated,
+               takeovers = takeovers + excluded.takeovers",
+        )?
+        .execute([json(&counters)?])?;
+        Ok(())
+    }
 }
 
 /// A session's cursor as the UPDATE reads it: key, sequence, episode, t, steps added.
@@ -582,21 +665,6 @@ fn is_resend(sequence: u64, last_sequence: i64) -> Result<bool, StoreError> {
 /// Where a batch's digest is kept.
 const STORED_DIGEST: &str =
     "SELECT digest FROM batch_digests WHERE session_key = ? AND sequence = ?";
-
-/// Refuses a resend whose steps differ from those committed under its sequence; a batch
-/// without a stored digest (committed before digests were kept) passes.
-fn check_resend(
-    conn: &Connection,
-    session_key: i64,
-    sequence: u64,
-    digest: BatchDigest,
-) -> Result<(), StoreError> {
-    let stored: Option<Vec<u8>> = conn
-        .prepare_cached(STORED_DIGEST)?
-        .query_row((session_key, sequence as i64), |row| row.get(0))
-        .optional()?;
-    same_digest(stored, sequence, digest)
-}
 
 /// A resend with the `stored` digest (if one was kept) of its sequence: the same steps, or an
 /// order error.

@@ -1,7 +1,9 @@
 //! The uploaded datasets of GUITAR, FILTER, MM and the BC baselines, and the versions of a
 //! run's learned reward.
 
-use sqlx::{QueryBuilder, Row};
+use sqlx::QueryBuilder;
+
+use super::backend::Columns;
 
 use super::codec::{decode_action, decode_f32s, encode_action, encode_f32s};
 use super::{Store, StoreError};
@@ -104,29 +106,26 @@ pub struct StateRow {
     pub simulator_state: Vec<f32>,
 }
 
-fn info(row: &sqlx::sqlite::SqliteRow) -> Result<DatasetInfo, StoreError> {
-    let kind: String = row.try_get("kind")?;
+fn info(row: &impl Columns) -> Result<DatasetInfo, StoreError> {
+    let kind: String = row.column("kind")?;
     Ok(DatasetInfo {
-        name: row.try_get("name")?,
+        name: row.column("name")?,
         kind: DatasetKind::parse(&kind)
             .ok_or_else(|| StoreError::Corrupt(format!("dataset kind {kind:?}")))?,
-        transitions: row.try_get::<i64, _>("transitions")? as u64,
-        episodes: row.try_get::<i64, _>("episodes")? as u64,
-        created_at_ms: row.try_get("created_at_ms")?,
+        transitions: row.count("transitions")?,
+        episodes: row.count("episodes")?,
+        created_at_ms: row.column("created_at_ms")?,
     })
 }
 
 /// A stored transition, decoded.
-fn transition(
-    row: &sqlx::sqlite::SqliteRow,
-    space: &ActionSpace,
-) -> Result<Transition, StoreError> {
-    let observation: Vec<u8> = row.try_get("observation")?;
-    let action: Vec<u8> = row.try_get("action")?;
-    let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
+fn transition(row: &impl Columns, space: &ActionSpace) -> Result<Transition, StoreError> {
+    let observation: Vec<u8> = row.column("observation")?;
+    let action: Vec<u8> = row.column("action")?;
+    let state: Option<Vec<u8>> = row.column("simulator_state")?;
     Ok(Transition {
-        episode: row.try_get::<i64, _>("episode")? as u64,
-        t: row.try_get::<i64, _>("t")? as u32,
+        episode: row.count("episode")?,
+        t: row.small("t")?,
         observation: decode_f32s(&observation)
             .ok_or_else(|| StoreError::Corrupt("a dataset observation".into()))?,
         action: decode_action(&action, space)
@@ -146,68 +145,72 @@ impl Store {
         transitions: &[Transition],
         now_ms: i64,
     ) -> Result<DatasetInfo, StoreError> {
-        let mut tx = self.writer.begin().await?;
-        let taken: Option<i64> =
-            sqlx::query_scalar("SELECT key FROM datasets WHERE run_key = ? AND name = ?")
-                .bind(run_key)
-                .bind(name)
-                .fetch_optional(&mut *tx)
-                .await?;
-        if taken.is_some() {
-            return Err(StoreError::Exists(format!(
+        transaction!(self, |tx| {
+            let taken: Option<i64> =
+                sqlx::query_scalar("SELECT key FROM datasets WHERE run_key = $1 AND name = $2")
+                    .bind(run_key)
+                    .bind(name)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if taken.is_some() {
+                return Err(StoreError::Exists(format!(
                 "name: the run already has a dataset {name:?}; delete it first or pick another name"
             )));
-        }
-        let mut episodes: Vec<u64> = transitions.iter().map(|t| t.episode).collect();
-        episodes.sort_unstable();
-        episodes.dedup();
-        let key: i64 = sqlx::query_scalar(
-            "INSERT INTO datasets (run_key, name, kind, transitions, episodes, created_at_ms)
-             VALUES (?, ?, ?, ?, ?, ?) RETURNING key",
-        )
-        .bind(run_key)
-        .bind(name)
-        .bind(kind.as_str())
-        .bind(transitions.len() as i64)
-        .bind(episodes.len() as i64)
-        .bind(now_ms)
-        .fetch_one(&mut *tx)
-        .await?;
-        for chunk in transitions.chunks(ROWS_PER_INSERT) {
-            let mut insert = QueryBuilder::new(
+            }
+            let mut episodes: Vec<u64> = transitions.iter().map(|t| t.episode).collect();
+            episodes.sort_unstable();
+            episodes.dedup();
+            let key: i64 = sqlx::query_scalar(
+                "INSERT INTO datasets (run_key, name, kind, transitions, episodes, created_at_ms)
+             VALUES ($1, $2, $3, $4, $5, $6) RETURNING key",
+            )
+            .bind(run_key)
+            .bind(name)
+            .bind(kind.as_str())
+            .bind(transitions.len() as i64)
+            .bind(episodes.len() as i64)
+            .bind(now_ms)
+            .fetch_one(&mut *tx)
+            .await?;
+            for chunk in transitions.chunks(ROWS_PER_INSERT) {
+                let mut insert = QueryBuilder::new(
                 "INSERT INTO dataset_rows (dataset_key, episode, t, observation, action, simulator_state) ",
             );
-            insert.push_values(chunk, |mut row, t| {
-                row.push_bind(key)
-                    .push_bind(t.episode as i64)
-                    .push_bind(t.t)
-                    .push_bind(encode_f32s(&t.observation))
-                    .push_bind(encode_action(&t.action))
-                    .push_bind(
-                        (!t.simulator_state.is_empty()).then(|| encode_f32s(&t.simulator_state)),
-                    );
-            });
-            insert.build().execute(&mut *tx).await?;
-        }
-        tx.commit().await?;
-        Ok(DatasetInfo {
-            name: name.to_string(),
-            kind,
-            transitions: transitions.len() as u64,
-            episodes: episodes.len() as u64,
-            created_at_ms: now_ms,
+                insert.push_values(chunk, |mut row, t| {
+                    row.push_bind(key)
+                        .push_bind(t.episode as i64)
+                        .push_bind(i64::from(t.t))
+                        .push_bind(encode_f32s(&t.observation))
+                        .push_bind(encode_action(&t.action))
+                        .push_bind(
+                            (!t.simulator_state.is_empty())
+                                .then(|| encode_f32s(&t.simulator_state)),
+                        );
+                });
+                insert.build().execute(&mut *tx).await?;
+            }
+            tx.commit().await?;
+            Ok(DatasetInfo {
+                name: name.to_string(),
+                kind,
+                transitions: transitions.len() as u64,
+                episodes: episodes.len() as u64,
+                created_at_ms: now_ms,
+            })
         })
     }
 
     pub async fn list_datasets(&self, run_key: i64) -> Result<Vec<DatasetInfo>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT name, kind, transitions, episodes, created_at_ms FROM datasets
-             WHERE run_key = ? ORDER BY key",
-        )
-        .bind(run_key)
-        .fetch_all(&self.reader)
-        .await?;
-        rows.iter().map(info).collect()
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT name, kind, transitions, episodes, created_at_ms FROM datasets
+             WHERE run_key = $1 ORDER BY key",
+            )
+            .bind(run_key)
+            .fetch_all(db)
+            .await?;
+            rows.iter().map(info).collect()
+        })
     }
 
     /// Removes a dataset and its transitions; `None` when the run has no such dataset.
@@ -216,26 +219,28 @@ impl Store {
         run_key: i64,
         name: &str,
     ) -> Result<Option<u64>, StoreError> {
-        let mut tx = self.writer.begin().await?;
-        let found: Option<(i64, i64)> =
-            sqlx::query_as("SELECT key, transitions FROM datasets WHERE run_key = ? AND name = ?")
-                .bind(run_key)
-                .bind(name)
-                .fetch_optional(&mut *tx)
+        transaction!(self, |tx| {
+            let found: Option<(i64, i64)> = sqlx::query_as(
+                "SELECT key, transitions FROM datasets WHERE run_key = $1 AND name = $2",
+            )
+            .bind(run_key)
+            .bind(name)
+            .fetch_optional(&mut *tx)
+            .await?;
+            let Some((key, transitions)) = found else {
+                return Ok(None);
+            };
+            sqlx::query("DELETE FROM dataset_rows WHERE dataset_key = $1")
+                .bind(key)
+                .execute(&mut *tx)
                 .await?;
-        let Some((key, transitions)) = found else {
-            return Ok(None);
-        };
-        sqlx::query("DELETE FROM dataset_rows WHERE dataset_key = ?")
-            .bind(key)
-            .execute(&mut *tx)
-            .await?;
-        sqlx::query("DELETE FROM datasets WHERE key = ?")
-            .bind(key)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
-        Ok(Some(transitions as u64))
+            sqlx::query("DELETE FROM datasets WHERE key = $1")
+                .bind(key)
+                .execute(&mut *tx)
+                .await?;
+            tx.commit().await?;
+            Ok(Some(transitions as u64))
+        })
     }
 
     /// The run's datasets of `kind`, in upload order, and how many transitions they hold:
@@ -245,13 +250,15 @@ impl Store {
         run_key: i64,
         kind: DatasetKind,
     ) -> Result<DatasetSelection, StoreError> {
-        let rows: Vec<(i64, i64)> = sqlx::query_as(
-            "SELECT key, transitions FROM datasets WHERE run_key = ? AND kind = ? ORDER BY key",
-        )
-        .bind(run_key)
-        .bind(kind.as_str())
-        .fetch_all(&self.reader)
-        .await?;
+        let rows: Vec<(i64, i64)> = read!(self, |db| {
+            sqlx::query_as(
+                "SELECT key, transitions FROM datasets WHERE run_key = $1 AND kind = $2 ORDER BY key",
+            )
+            .bind(run_key)
+            .bind(kind.as_str())
+            .fetch_all(db)
+            .await?
+        });
         Ok(DatasetSelection {
             keys: rows.iter().map(|&(key, _)| key).collect(),
             transitions: rows.iter().map(|&(_, n)| n.max(0) as u64).sum(),
@@ -267,18 +274,20 @@ impl Store {
         after: i64,
         limit: u32,
     ) -> Result<Vec<(i64, Transition)>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT id, episode, t, observation, action, simulator_state FROM dataset_rows
-             WHERE dataset_key = ? AND id > ? ORDER BY id LIMIT ?",
-        )
-        .bind(dataset_key)
-        .bind(after)
-        .bind(limit)
-        .fetch_all(&self.reader)
-        .await?;
-        rows.iter()
-            .map(|row| Ok((row.try_get("id")?, transition(row, space)?)))
-            .collect()
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT id, episode, t, observation, action, simulator_state FROM dataset_rows
+             WHERE dataset_key = $1 AND id > $2 ORDER BY id LIMIT $3",
+            )
+            .bind(dataset_key)
+            .bind(after)
+            .bind(i64::from(limit))
+            .fetch_all(db)
+            .await?;
+            rows.iter()
+                .map(|row| Ok((row.column("id")?, transition(row, space)?)))
+                .collect()
+        })
     }
 
     /// Up to `limit` of the steps collected under `iteration`'s policy (labeled or not) after
@@ -291,29 +300,31 @@ impl Store {
         after: i64,
         limit: u32,
     ) -> Result<Vec<StateRow>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT id, t, observation, simulator_state FROM steps
-             WHERE run_key = ? AND id > ? AND iteration = ? ORDER BY id LIMIT ?",
-        )
-        .bind(run_key)
-        .bind(after)
-        .bind(iteration)
-        .bind(limit)
-        .fetch_all(&self.reader)
-        .await?;
-        rows.iter()
-            .map(|row| {
-                let observation: Vec<u8> = row.try_get("observation")?;
-                let state: Option<Vec<u8>> = row.try_get("simulator_state")?;
-                Ok(StateRow {
-                    id: row.try_get("id")?,
-                    t: row.try_get::<i64, _>("t")? as u32,
-                    observation: super::codec::decode_observation(&observation)
-                        .ok_or_else(|| StoreError::Corrupt("a step observation".into()))?,
-                    simulator_state: state.as_deref().and_then(decode_f32s).unwrap_or_default(),
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT id, t, observation, simulator_state FROM steps
+             WHERE run_key = $1 AND id > $2 AND iteration = $3 ORDER BY id LIMIT $4",
+            )
+            .bind(run_key)
+            .bind(after)
+            .bind(i64::from(iteration))
+            .bind(i64::from(limit))
+            .fetch_all(db)
+            .await?;
+            rows.iter()
+                .map(|row| {
+                    let observation: Vec<u8> = row.column("observation")?;
+                    let state: Option<Vec<u8>> = row.column("simulator_state")?;
+                    Ok(StateRow {
+                        id: row.column("id")?,
+                        t: row.small("t")?,
+                        observation: super::codec::decode_observation(&observation)
+                            .ok_or_else(|| StoreError::Corrupt("a step observation".into()))?,
+                        simulator_state: state.as_deref().and_then(decode_f32s).unwrap_or_default(),
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     pub async fn save_discriminator(
@@ -321,18 +332,20 @@ impl Store {
         run_key: i64,
         stored: &StoredDiscriminator,
     ) -> Result<(), StoreError> {
-        sqlx::query(
-            "INSERT INTO discriminators (run_key, version, iteration, state, report, created_at_ms)
-             VALUES (?, ?, ?, ?, ?, ?)",
-        )
-        .bind(run_key)
-        .bind(stored.version)
-        .bind(stored.iteration)
-        .bind(&stored.state)
-        .bind(&stored.report)
-        .bind(stored.created_at_ms)
-        .execute(&mut *self.writer.acquire().await?)
-        .await?;
+        writing!(self, |conn| {
+            sqlx::query(
+                "INSERT INTO discriminators (run_key, version, iteration, state, report, created_at_ms)
+                 VALUES ($1, $2, $3, $4, $5, $6)",
+            )
+            .bind(run_key)
+            .bind(i64::from(stored.version))
+            .bind(i64::from(stored.iteration))
+            .bind(&stored.state)
+            .bind(&stored.report)
+            .bind(stored.created_at_ms)
+            .execute(&mut *conn)
+            .await?;
+        });
         Ok(())
     }
 
@@ -342,22 +355,24 @@ impl Store {
         &self,
         run_key: i64,
     ) -> Result<Vec<StoredReport>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT version, iteration, report FROM discriminators
-             WHERE run_key = ? ORDER BY version",
-        )
-        .bind(run_key)
-        .fetch_all(&self.reader)
-        .await?;
-        rows.iter()
-            .map(|row| {
-                Ok(StoredReport {
-                    version: row.try_get::<i64, _>("version")? as u32,
-                    iteration: row.try_get::<i64, _>("iteration")? as u32,
-                    report: row.try_get("report")?,
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT version, iteration, report FROM discriminators
+             WHERE run_key = $1 ORDER BY version",
+            )
+            .bind(run_key)
+            .fetch_all(db)
+            .await?;
+            rows.iter()
+                .map(|row| {
+                    Ok(StoredReport {
+                        version: row.small("version")?,
+                        iteration: row.small("iteration")?,
+                        report: row.column("report")?,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     /// One stored discriminator version of a run; `None` when it has none of that number.
@@ -366,24 +381,26 @@ impl Store {
         run_key: i64,
         version: u32,
     ) -> Result<Option<StoredDiscriminator>, StoreError> {
-        let row = sqlx::query(
-            "SELECT version, iteration, state, report, created_at_ms FROM discriminators
-             WHERE run_key = ? AND version = ?",
-        )
-        .bind(run_key)
-        .bind(version)
-        .fetch_optional(&self.reader)
-        .await?;
-        row.as_ref().map(stored_discriminator).transpose()
+        read!(self, |db| {
+            let row = sqlx::query(
+                "SELECT version, iteration, state, report, created_at_ms FROM discriminators
+                 WHERE run_key = $1 AND version = $2",
+            )
+            .bind(run_key)
+            .bind(i64::from(version))
+            .fetch_optional(db)
+            .await?;
+            row.as_ref().map(stored_discriminator).transpose()
+        })
     }
 }
 
-fn stored_discriminator(row: &sqlx::sqlite::SqliteRow) -> Result<StoredDiscriminator, StoreError> {
+fn stored_discriminator(row: &impl Columns) -> Result<StoredDiscriminator, StoreError> {
     Ok(StoredDiscriminator {
-        version: row.try_get::<i64, _>("version")? as u32,
-        iteration: row.try_get::<i64, _>("iteration")? as u32,
-        state: row.try_get("state")?,
-        report: row.try_get("report")?,
-        created_at_ms: row.try_get("created_at_ms")?,
+        version: row.small("version")?,
+        iteration: row.small("iteration")?,
+        state: row.column("state")?,
+        report: row.column("report")?,
+        created_at_ms: row.column("created_at_ms")?,
     })
 }

@@ -32,6 +32,30 @@ pub enum SqlError {
     Sqlite(#[from] rusqlite::Error),
 }
 
+impl SqlError {
+    /// Whether the database could not be reached (down, restarting, the network cut, every
+    /// connection waited for in vain) rather than refusing the statement: nothing was
+    /// committed, and the same call may succeed once it is back.
+    pub fn is_unavailable(&self) -> bool {
+        let SqlError::Sqlx(err) = self else {
+            return false;
+        };
+        match err {
+            sqlx::Error::Io(_)
+            | sqlx::Error::Tls(_)
+            | sqlx::Error::PoolTimedOut
+            | sqlx::Error::PoolClosed
+            | sqlx::Error::WorkerCrashed => true,
+            // PostgreSQL's connection exceptions (class 08), and the server shutting down or
+            // starting (57P01-57P03).
+            sqlx::Error::Database(db) => db
+                .code()
+                .is_some_and(|code| code.starts_with("08") || code.starts_with("57P0")),
+            _ => false,
+        }
+    }
+}
+
 impl From<sqlx::Error> for StoreError {
     fn from(err: sqlx::Error) -> Self {
         StoreError::Sql(err.into())
@@ -53,6 +77,9 @@ impl From<StoreError> for ApiError {
             StoreError::Order(field) => ApiError::InvalidArgument(field),
             StoreError::UnknownSession(key) => {
                 ApiError::NotFound(format!("session_id: no session {key}"))
+            }
+            StoreError::Sql(e) if e.is_unavailable() => {
+                ApiError::DatabaseUnavailable(e.to_string())
             }
             StoreError::Sql(e) => ApiError::Internal(e.into()),
             StoreError::Corrupt(message) => ApiError::Internal(anyhow::anyhow!(message)),

@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use sqlx::{Row, SqliteConnection};
+use super::backend::{for_update, Columns};
 
 use super::{Store, StoreError};
 use crate::domain::{Evaluation, EvaluationEpisode};
@@ -41,87 +41,96 @@ impl Store {
         summarize: impl FnOnce(&[EvaluationEpisode]) -> Evaluation,
         rank: impl FnOnce(&Evaluation) -> u32,
     ) -> Result<StoredEvaluation, StoreError> {
-        let mut tx = self.writer.begin().await?;
         let run_key = report.run_key;
-        let mut count: i64 = sqlx::query_scalar(
-            "SELECT COUNT(*) FROM evaluation_episodes WHERE run_key = ? AND version = ?",
-        )
-        .bind(run_key)
-        .bind(report.version)
-        .fetch_one(&mut *tx)
-        .await?;
-        let (mut stored, mut duplicates, mut surplus) = (0, 0, 0);
-        for episode in report.episodes {
-            let seed = episode.seed as i64;
-            let known: Option<i64> = sqlx::query_scalar(
-                "SELECT 1 FROM evaluation_episodes WHERE run_key = ? AND version = ? AND seed = ?",
+        transaction!(self, |tx| {
+            // One report of a run at a time, on any replica: the count and the best version are
+            // decided on what the others stored.
+            let lock = format!("SELECT key FROM runs WHERE key = $1{}", for_update(&*tx));
+            sqlx::query(&lock).bind(run_key).execute(&mut *tx).await?;
+            let mut count: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM evaluation_episodes WHERE run_key = $1 AND version = $2",
             )
             .bind(run_key)
-            .bind(report.version)
+            .bind(i64::from(report.version))
+            .fetch_one(&mut *tx)
+            .await?;
+            let (mut stored, mut duplicates, mut surplus) = (0, 0, 0);
+            for episode in report.episodes {
+                let seed = episode.seed as i64;
+                let known: Option<i64> = sqlx::query_scalar(
+                "SELECT seed FROM evaluation_episodes WHERE run_key = $1 AND version = $2 AND seed = $3",
+            )
+            .bind(run_key)
+            .bind(i64::from(report.version))
             .bind(seed)
             .fetch_optional(&mut *tx)
             .await?;
-            if known.is_some() {
-                duplicates += 1;
-                continue;
-            }
-            if count >= i64::from(report.wanted) {
-                surplus += 1;
-                continue;
-            }
-            let metrics = serde_json::to_string(&episode.metrics)
-                .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-            sqlx::query(
+                if known.is_some() {
+                    duplicates += 1;
+                    continue;
+                }
+                if count >= i64::from(report.wanted) {
+                    surplus += 1;
+                    continue;
+                }
+                let metrics = serde_json::to_string(&episode.metrics)
+                    .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+                sqlx::query(
                 "INSERT INTO evaluation_episodes (run_key, version, seed, session_key, total_return, steps, metrics, reported_at_ms)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
             )
             .bind(run_key)
-            .bind(report.version)
+            .bind(i64::from(report.version))
             .bind(seed)
             .bind(report.session_key)
             .bind(episode.total_return)
-            .bind(episode.steps)
+            .bind(i64::from(episode.steps))
             .bind(metrics)
             .bind(report.reported_at_ms)
             .execute(&mut *tx)
             .await?;
-            count += 1;
-            stored += 1;
-        }
-        let episodes = version_episodes(&mut tx, run_key, report.version).await?;
-        let evaluation = (!episodes.is_empty()).then(|| summarize(&episodes));
-        let best_version = if stored > 0 {
-            let evaluation = evaluation
-                .as_ref()
-                .ok_or_else(|| StoreError::Corrupt("stored episodes vanished".into()))?;
-            let best = rank(evaluation);
-            let json = serde_json::to_string(evaluation)
-                .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-            sqlx::query("UPDATE policies SET evaluation = ? WHERE run_key = ? AND version = ?")
+                count += 1;
+                stored += 1;
+            }
+            let episodes = tx.version_episodes(run_key, report.version).await?;
+            let evaluation = (!episodes.is_empty()).then(|| summarize(&episodes));
+            let best_version = if stored > 0 {
+                let evaluation = evaluation
+                    .as_ref()
+                    .ok_or_else(|| StoreError::Corrupt("stored episodes vanished".into()))?;
+                let best = rank(evaluation);
+                let json = serde_json::to_string(evaluation)
+                    .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+                sqlx::query(
+                    "UPDATE policies SET evaluation = $1 WHERE run_key = $2 AND version = $3",
+                )
                 .bind(json)
                 .bind(run_key)
-                .bind(report.version)
+                .bind(i64::from(report.version))
                 .execute(&mut *tx)
                 .await?;
-            sqlx::query("UPDATE runs SET best_version = ? WHERE key = ?")
-                .bind(best)
-                .bind(run_key)
-                .execute(&mut *tx)
-                .await?;
-            best
-        } else {
-            sqlx::query_scalar("SELECT best_version FROM runs WHERE key = ?")
-                .bind(run_key)
-                .fetch_one(&mut *tx)
-                .await?
-        };
-        tx.commit().await?;
-        Ok(StoredEvaluation {
-            stored,
-            duplicates,
-            surplus,
-            evaluation,
-            best_version,
+                sqlx::query("UPDATE runs SET best_version = $1 WHERE key = $2")
+                    .bind(i64::from(best))
+                    .bind(run_key)
+                    .execute(&mut *tx)
+                    .await?;
+                best
+            } else {
+                let best: i64 = sqlx::query_scalar("SELECT best_version FROM runs WHERE key = $1")
+                    .bind(run_key)
+                    .fetch_one(&mut *tx)
+                    .await?;
+                u32::try_from(best)
+                    .map_err(|_| StoreError::Corrupt(format!("best version {best}")))?
+            };
+            tx.commit().await?;
+            Ok(StoredEvaluation {
+                stored,
+                duplicates,
+                surplus,
+                evaluation,
+                best_version,
+            })
         })
     }
 
@@ -131,35 +140,56 @@ impl Store {
         run_key: i64,
         version: u32,
     ) -> Result<Vec<EvaluationEpisode>, StoreError> {
-        let mut conn = self.reader.acquire().await?;
-        version_episodes(&mut conn, run_key, version).await
+        read!(self, |db| {
+            let mut conn = db.acquire().await?;
+            conn.version_episodes(run_key, version).await
+        })
     }
 }
 
-async fn version_episodes(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    version: u32,
-) -> Result<Vec<EvaluationEpisode>, StoreError> {
-    let rows = sqlx::query(
-        "SELECT seed, total_return, steps, metrics FROM evaluation_episodes
-         WHERE run_key = ? AND version = ? ORDER BY seed",
-    )
-    .bind(run_key)
-    .bind(version)
-    .fetch_all(&mut *conn)
-    .await?;
-    rows.into_iter()
-        .map(|row| {
-            let metrics: String = row.try_get("metrics")?;
-            let metrics: BTreeMap<String, f64> = serde_json::from_str(&metrics)
-                .map_err(|e| StoreError::Corrupt(format!("evaluation metrics: {e}")))?;
-            Ok(EvaluationEpisode {
-                seed: row.try_get::<i64, _>("seed")? as u64,
-                total_return: row.try_get("total_return")?,
-                steps: row.try_get("steps")?,
-                metrics,
-            })
-        })
-        .collect()
+/// A version's stored episodes, in seed order, read on the caller's connection.
+trait EpisodeReads {
+    async fn version_episodes(
+        &mut self,
+        run_key: i64,
+        version: u32,
+    ) -> Result<Vec<EvaluationEpisode>, StoreError>;
 }
+
+macro_rules! episode_reads {
+    ($conn:ty) => {
+        impl EpisodeReads for $conn {
+            async fn version_episodes(
+                &mut self,
+                run_key: i64,
+                version: u32,
+            ) -> Result<Vec<EvaluationEpisode>, StoreError> {
+                let conn = self;
+                let rows = sqlx::query(
+                    "SELECT seed, total_return, steps, metrics FROM evaluation_episodes
+         WHERE run_key = $1 AND version = $2 ORDER BY seed",
+                )
+                .bind(run_key)
+                .bind(i64::from(version))
+                .fetch_all(&mut *conn)
+                .await?;
+                rows.iter()
+                    .map(|row| {
+                        let metrics: String = row.column("metrics")?;
+                        let metrics: BTreeMap<String, f64> = serde_json::from_str(&metrics)
+                            .map_err(|e| StoreError::Corrupt(format!("evaluation metrics: {e}")))?;
+                        Ok(EvaluationEpisode {
+                            seed: row.column::<i64>("seed")? as u64,
+                            total_return: row.column("total_return")?,
+                            steps: row.small("steps")?,
+                            metrics,
+                        })
+                    })
+                    .collect()
+            }
+        }
+    };
+}
+
+episode_reads!(sqlx::SqliteConnection);
+episode_reads!(sqlx::PgConnection);

@@ -8,7 +8,9 @@
 //! episode, earlier steps. Pixel runs store no frames; their context is read from `steps`,
 //! whose rows hold the image observation itself.
 
-use sqlx::{QueryBuilder, Row};
+use sqlx::QueryBuilder;
+
+use super::backend::Columns;
 
 use super::{Store, StoreError};
 
@@ -55,31 +57,36 @@ impl Store {
         if frames.is_empty() {
             return Ok(());
         }
-        let mut tx = self.writer.begin().await?;
-        for rows in frames.chunks(ROWS_PER_INSERT) {
-            let mut insert = QueryBuilder::new(
-                "INSERT OR REPLACE INTO frames (step_id, run_key, session_key, episode, t, media_type, data) ",
+        transaction!(self, |tx| {
+            for rows in frames.chunks(ROWS_PER_INSERT) {
+                let mut insert = QueryBuilder::new(
+                "INSERT INTO frames (step_id, run_key, session_key, episode, t, media_type, data) ",
             );
-            insert.push_values(rows, |mut row, frame| {
-                row.push_bind(frame.step_id)
-                    .push_bind(run_key)
-                    .push_bind(session_key)
-                    .push_bind(frame.episode)
-                    .push_bind(frame.t)
-                    .push_bind(frame.media_type)
-                    .push_bind(&frame.data);
-            });
-            insert.build().execute(&mut *tx).await?;
-        }
-        sqlx::query(
-            "DELETE FROM frames WHERE run_key = ?1 AND step_id < (
-                 SELECT step_id FROM frames WHERE run_key = ?1 ORDER BY step_id DESC LIMIT 1 OFFSET ?2)",
+                insert.push_values(rows, |mut row, frame| {
+                    row.push_bind(frame.step_id)
+                        .push_bind(run_key)
+                        .push_bind(session_key)
+                        .push_bind(frame.episode)
+                        .push_bind(i64::from(frame.t))
+                        .push_bind(frame.media_type)
+                        .push_bind(&frame.data);
+                });
+                insert.push(
+                " ON CONFLICT (step_id) DO UPDATE SET run_key = excluded.run_key, session_key = excluded.session_key,
+                   episode = excluded.episode, t = excluded.t, media_type = excluded.media_type, data = excluded.data",
+            );
+                insert.build().execute(&mut *tx).await?;
+            }
+            sqlx::query(
+            "DELETE FROM frames WHERE run_key = $1 AND step_id < (
+                 SELECT step_id FROM frames WHERE run_key = $1 ORDER BY step_id DESC LIMIT 1 OFFSET $2)",
         )
         .bind(run_key)
         .bind(i64::from(keep.max(1)) - 1)
         .execute(&mut *tx)
         .await?;
-        tx.commit().await?;
+            tx.commit().await?;
+        });
         Ok(())
     }
 
@@ -89,14 +96,15 @@ impl Store {
         run_key: i64,
         step_id: i64,
     ) -> Result<Option<(String, Vec<u8>)>, StoreError> {
-        let row =
-            sqlx::query("SELECT media_type, data FROM frames WHERE run_key = ? AND step_id = ?")
-                .bind(run_key)
-                .bind(step_id)
-                .fetch_optional(&self.reader)
-                .await?;
-        row.map(|r| Ok((r.try_get("media_type")?, r.try_get("data")?)))
-            .transpose()
+        Ok(read!(self, |db| {
+            sqlx::query_as(
+                "SELECT media_type, data FROM frames WHERE run_key = $1 AND step_id = $2",
+            )
+            .bind(run_key)
+            .bind(step_id)
+            .fetch_optional(db)
+            .await?
+        }))
     }
 
     /// Where a step of the run is, or `None` when the run has no such step.
@@ -105,23 +113,25 @@ impl Store {
         run_key: i64,
         step_id: i64,
     ) -> Result<Option<StepPlace>, StoreError> {
-        let row = sqlx::query(
-            "SELECT id, session_key, episode, t, observation FROM steps WHERE id = ? AND run_key = ?",
-        )
-        .bind(step_id)
-        .bind(run_key)
-        .fetch_optional(&self.reader)
-        .await?;
-        row.map(|r| {
-            Ok(StepPlace {
-                step_id: r.try_get("id")?,
-                session_key: r.try_get("session_key")?,
-                episode: r.try_get("episode")?,
-                t: r.try_get("t")?,
-                observation: r.try_get("observation")?,
+        read!(self, |db| {
+            let row = sqlx::query(
+                "SELECT id, session_key, episode, t, observation FROM steps WHERE id = $1 AND run_key = $2",
+            )
+            .bind(step_id)
+            .bind(run_key)
+            .fetch_optional(db)
+            .await?;
+            row.map(|r| {
+                Ok(StepPlace {
+                    step_id: r.column("id")?,
+                    session_key: r.column("session_key")?,
+                    episode: r.column("episode")?,
+                    t: r.small("t")?,
+                    observation: r.column("observation")?,
+                })
             })
+            .transpose()
         })
-        .transpose()
     }
 
     /// The stored frames of the step's episode up to and including it, the newest
@@ -132,19 +142,21 @@ impl Store {
         place: &StepPlace,
         before: u32,
     ) -> Result<Vec<FrameRef>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT step_id, t FROM frames
-             WHERE run_key = ? AND session_key = ? AND episode = ? AND step_id <= ?
-             ORDER BY step_id DESC LIMIT ?",
-        )
-        .bind(run_key)
-        .bind(place.session_key)
-        .bind(place.episode)
-        .bind(place.step_id)
-        .bind(i64::from(before) + 1)
-        .fetch_all(&self.reader)
-        .await?;
-        refs(rows)
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT step_id, t FROM frames
+             WHERE run_key = $1 AND session_key = $2 AND episode = $3 AND step_id <= $4
+             ORDER BY step_id DESC LIMIT $5",
+            )
+            .bind(run_key)
+            .bind(place.session_key)
+            .bind(place.episode)
+            .bind(place.step_id)
+            .bind(i64::from(before) + 1)
+            .fetch_all(db)
+            .await?;
+            refs(&rows)
+        })
     }
 
     /// The steps of the step's episode up to and including it, the newest `before + 1`,
@@ -158,48 +170,54 @@ impl Store {
         before: u32,
     ) -> Result<Vec<FrameRef>, StoreError> {
         let window = 64 * (i64::from(before) + 1);
-        let rows = sqlx::query(
-            "SELECT id AS step_id, t FROM steps
-             WHERE id BETWEEN ? AND ? AND run_key = ? AND session_key = ? AND episode = ?
-             ORDER BY id DESC LIMIT ?",
-        )
-        .bind(place.step_id - window)
-        .bind(place.step_id)
-        .bind(run_key)
-        .bind(place.session_key)
-        .bind(place.episode)
-        .bind(i64::from(before) + 1)
-        .fetch_all(&self.reader)
-        .await?;
-        refs(rows)
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT id AS step_id, t FROM steps
+             WHERE id BETWEEN $1 AND $2 AND run_key = $3 AND session_key = $4 AND episode = $5
+             ORDER BY id DESC LIMIT $6",
+            )
+            .bind(place.step_id - window)
+            .bind(place.step_id)
+            .bind(run_key)
+            .bind(place.session_key)
+            .bind(place.episode)
+            .bind(i64::from(before) + 1)
+            .fetch_all(db)
+            .await?;
+            refs(&rows)
+        })
     }
 
     /// Whether the run holds any frame.
     pub async fn has_frames(&self, run_key: i64) -> Result<bool, StoreError> {
-        let any: Option<i64> = sqlx::query_scalar("SELECT 1 FROM frames WHERE run_key = ? LIMIT 1")
-            .bind(run_key)
-            .fetch_optional(&self.reader)
-            .await?;
+        let any: Option<i32> = read!(self, |db| {
+            sqlx::query_scalar("SELECT 1 FROM frames WHERE run_key = $1 LIMIT 1")
+                .bind(run_key)
+                .fetch_optional(db)
+                .await?
+        });
         Ok(any.is_some())
     }
 
     /// How many frames the run holds (for tests and the dashboard).
     pub async fn frame_count(&self, run_key: i64) -> Result<u64, StoreError> {
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM frames WHERE run_key = ?")
-            .bind(run_key)
-            .fetch_one(&self.reader)
-            .await?;
+        let n: i64 = read!(self, |db| {
+            sqlx::query_scalar("SELECT COUNT(*) FROM frames WHERE run_key = $1")
+                .bind(run_key)
+                .fetch_one(db)
+                .await?
+        });
         Ok(n as u64)
     }
 }
 
-fn refs(rows: Vec<sqlx::sqlite::SqliteRow>) -> Result<Vec<FrameRef>, StoreError> {
+fn refs(rows: &[impl Columns]) -> Result<Vec<FrameRef>, StoreError> {
     let mut refs = rows
-        .into_iter()
+        .iter()
         .map(|r| {
             Ok(FrameRef {
-                step_id: r.try_get("step_id")?,
-                t: r.try_get("t")?,
+                step_id: r.column("step_id")?,
+                t: r.small("t")?,
             })
         })
         .collect::<Result<Vec<_>, sqlx::Error>>()?;

@@ -2,7 +2,7 @@
 //! were labeled more than once (an override, by the same person or another): where people
 //! disagree, for an admin to look at.
 
-use sqlx::Row;
+use super::backend::Columns;
 
 use super::{Store, StoreError};
 
@@ -29,18 +29,20 @@ impl Store {
         run_key: i64,
         since_ms: i64,
     ) -> Result<Vec<(String, u64)>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT labeler, COUNT(*) AS n FROM labels WHERE run_key = ? AND given_at_ms >= ?
-             GROUP BY labeler ORDER BY labeler",
-        )
-        .bind(run_key)
-        .bind(since_ms)
-        .fetch_all(&self.reader)
-        .await?;
-        rows.into_iter()
-            .map(|r| Ok((r.try_get("labeler")?, r.try_get::<i64, _>("n")? as u64)))
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(StoreError::from)
+        let rows: Vec<(String, i64)> = read!(self, |db| {
+            sqlx::query_as(
+                "SELECT labeler, COUNT(*) AS n FROM labels WHERE run_key = $1 AND given_at_ms >= $2
+                 GROUP BY labeler ORDER BY labeler",
+            )
+            .bind(run_key)
+            .bind(since_ms)
+            .fetch_all(db)
+            .await?
+        });
+        Ok(rows
+            .into_iter()
+            .map(|(labeler, n)| (labeler, n as u64))
+            .collect())
     }
 
     /// The run's states labeled more than once, in step order after `after`, at most
@@ -51,45 +53,47 @@ impl Store {
         after: i64,
         limit: u32,
     ) -> Result<Vec<Disagreement>, StoreError> {
-        let mut conn = self.reader.acquire().await?;
-        let steps: Vec<i64> = sqlx::query_scalar(
-            "SELECT step_id FROM labels WHERE run_key = ? AND step_id > ?
-             GROUP BY step_id HAVING COUNT(*) > 1 ORDER BY step_id LIMIT ?",
-        )
-        .bind(run_key)
-        .bind(after)
-        .bind(limit)
-        .fetch_all(&mut *conn)
-        .await?;
-        let mut out = Vec::with_capacity(steps.len());
-        for step_id in steps {
-            let rows = sqlx::query(
-                "SELECT labeler, given_at_ms, label, learner_action FROM labels
-                 WHERE step_id = ? ORDER BY id",
+        read!(self, |db| {
+            let mut conn = db.acquire().await?;
+            let steps: Vec<i64> = sqlx::query_scalar(
+                "SELECT step_id FROM labels WHERE run_key = $1 AND step_id > $2
+             GROUP BY step_id HAVING COUNT(*) > 1 ORDER BY step_id LIMIT $3",
             )
-            .bind(step_id)
+            .bind(run_key)
+            .bind(after)
+            .bind(i64::from(limit))
             .fetch_all(&mut *conn)
             .await?;
-            let learner_action = match rows.first() {
-                Some(r) => r.try_get("learner_action")?,
-                None => None,
-            };
-            let labels = rows
-                .iter()
-                .map(|r| {
-                    Ok(GivenLabel {
-                        labeler: r.try_get("labeler")?,
-                        given_at_ms: r.try_get("given_at_ms")?,
-                        label: r.try_get("label")?,
+            let mut out = Vec::with_capacity(steps.len());
+            for step_id in steps {
+                let rows = sqlx::query(
+                    "SELECT labeler, given_at_ms, label, learner_action FROM labels
+                 WHERE step_id = $1 ORDER BY id",
+                )
+                .bind(step_id)
+                .fetch_all(&mut *conn)
+                .await?;
+                let learner_action = match rows.first() {
+                    Some(r) => r.column("learner_action")?,
+                    None => None,
+                };
+                let labels = rows
+                    .iter()
+                    .map(|r| {
+                        Ok(GivenLabel {
+                            labeler: r.column("labeler")?,
+                            given_at_ms: r.column("given_at_ms")?,
+                            label: r.column("label")?,
+                        })
                     })
-                })
-                .collect::<Result<_, sqlx::Error>>()?;
-            out.push(Disagreement {
-                step_id,
-                learner_action,
-                labels,
-            });
-        }
-        Ok(out)
+                    .collect::<Result<_, sqlx::Error>>()?;
+                out.push(Disagreement {
+                    step_id,
+                    learner_action,
+                    labels,
+                });
+            }
+            Ok(out)
+        })
     }
 }

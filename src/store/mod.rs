@@ -36,6 +36,8 @@
 //! | `codec.rs` | the byte encodings of observations and actions |
 //! | `error.rs` | [`StoreError`] (with [`SqlError`], either driver's) and how the core reports it |
 
+#[macro_use]
+mod backend;
 pub mod codec;
 mod commit;
 pub mod datasets;
@@ -43,6 +45,7 @@ mod error;
 mod evaluations;
 pub mod frames;
 pub mod label_history;
+mod leases;
 pub mod new_labels;
 mod policy_bytes;
 pub mod queue;
@@ -56,7 +59,8 @@ mod writer_thread;
 pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
-pub use runs::{IterationStats, RunRow};
+pub use leases::TrainerLease;
+pub use runs::{IterationStats, RunHead, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{LabeledRow, Scope};
 pub use versions::{FitState, NewVersion, PolicyMeta};
@@ -68,9 +72,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use sqlx::postgres::{PgConnectOptions, PgPoolOptions};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::SqlitePool;
+use sqlx::PgPool;
 
+use backend::{Db, SqliteDb};
 use turn::Writers;
 use writer_thread::WriterThread;
 
@@ -91,7 +97,9 @@ pub fn remove_database(data_dir: &Path) -> anyhow::Result<()> {
 }
 
 /// How durable a commit is. `Normal` (WAL) survives a crash of the process; `Full` also
-/// survives losing power, at the price of an fsync per transaction.
+/// survives losing power, at the price of an fsync per transaction. (PostgreSQL's durability
+/// is its own server's setting: every commit waits for its WAL flush unless the database says
+/// otherwise.)
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Durability {
@@ -111,15 +119,61 @@ impl FromStr for Durability {
     }
 }
 
+/// Where a store keeps its data: `sqlite://PATH` or `postgres://user:pass@host:port/db`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DatabaseUrl {
+    /// A SQLite file (created when missing).
+    Sqlite(PathBuf),
+    /// A PostgreSQL database, shared by any number of replicas.
+    Postgres(String),
+}
+
+impl DatabaseUrl {
+    /// The SQLite file in `data_dir`, the default.
+    pub fn in_data_dir(data_dir: &Path) -> Self {
+        DatabaseUrl::Sqlite(data_dir.join(DATABASE_FILE))
+    }
+
+    /// The URL as logs and messages show it: a PostgreSQL password is replaced by `***`.
+    pub fn redacted(&self) -> String {
+        match self {
+            DatabaseUrl::Sqlite(path) => format!("sqlite://{}", path.display()),
+            DatabaseUrl::Postgres(url) => match url::Url::parse(url) {
+                Ok(mut parsed) if parsed.password().is_some() => {
+                    let _ = parsed.set_password(Some("***"));
+                    parsed.to_string()
+                }
+                _ => url.clone(),
+            },
+        }
+    }
+}
+
+impl FromStr for DatabaseUrl {
+    type Err = String;
+    fn from_str(url: &str) -> Result<Self, String> {
+        if let Some(path) = url.strip_prefix("sqlite://") {
+            let path = path.split('?').next().unwrap_or_default();
+            if path.is_empty() {
+                return Err("database_url: sqlite:// needs a file path, e.g. sqlite:///var/lib/apprentice/apprentice.sqlite".into());
+            }
+            return Ok(DatabaseUrl::Sqlite(PathBuf::from(path)));
+        }
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            PgConnectOptions::from_str(url)
+                .map_err(|e| format!("database_url: not a PostgreSQL URL: {e}"))?;
+            return Ok(DatabaseUrl::Postgres(url.to_string()));
+        }
+        Err(format!(
+            "database_url must start with sqlite:// or postgres://, not {:?}",
+            url.split("://").next().unwrap_or(url)
+        ))
+    }
+}
+
 #[derive(Clone)]
 pub struct Store {
-    /// Every write but the group commit's: one connection, reached during the write turn the
-    /// group commit takes too (`turn.rs`).
-    writer: Writers,
-    reader: SqlitePool,
-    /// The group commit's own connection and thread.
-    writer_thread: Arc<WriterThread>,
-    path: PathBuf,
+    db: Arc<Db>,
     /// Labeled rows read back for fits since the store was opened (online mode reads none).
     dataset_rows_read: Arc<AtomicU64>,
 }
@@ -135,65 +189,64 @@ const READER_CACHE_KIB: &str = "-2048";
 /// How long a connection waits for SQLite's lock before it reports the database busy.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// PostgreSQL connections a replica holds at most: the group commit's, the trainers' reads,
+/// requests. The database's `max_connections` (100 by default) bounds the replicas × this.
+pub const POSTGRES_CONNECTIONS: u32 = 16;
+
+/// How long a call waits for a PostgreSQL connection (the database down, or every connection
+/// busy) before it fails UNAVAILABLE.
+const POSTGRES_ACQUIRE_TIMEOUT: Duration = Duration::from_secs(5);
+
 impl Store {
     /// Opens (creating if needed) `data_dir/apprentice.sqlite` and runs the migrations.
     pub async fn open(data_dir: &Path, durability: Durability) -> anyhow::Result<Self> {
         std::fs::create_dir_all(data_dir)
             .with_context(|| format!("creating the data folder {}", data_dir.display()))?;
-        let path = data_dir.join(DATABASE_FILE);
-        let options = SqliteConnectOptions::new()
-            .filename(&path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(match durability {
-                Durability::Normal => SqliteSynchronous::Normal,
-                Durability::Full => SqliteSynchronous::Full,
-            })
-            .busy_timeout(BUSY_TIMEOUT)
-            .foreign_keys(true)
-            .pragma("cache_size", WRITER_CACHE_KIB)
-            .pragma("temp_store", "memory");
-        // No ping before each use (sqlx's default): the connection is to a local file and
-        // cannot go away, and every group commit acquires it as its gate.
-        let writer = SqlitePoolOptions::new()
-            .max_connections(1)
-            .min_connections(1)
-            .test_before_acquire(false)
-            .acquire_timeout(Duration::from_secs(60))
-            .connect_with(options.clone())
-            .await
-            .with_context(|| format!("opening {}", path.display()))?;
-        let migrator = sqlx::migrate!("./migrations/sqlite");
-        refuse_newer_schema(&writer, &migrator, &path).await?;
-        migrator
-            .run(&writer)
-            .await
-            .context("running the database migrations")?;
-        let reader = SqlitePoolOptions::new()
-            .max_connections(4)
-            .connect_with(
-                options
-                    .read_only(true)
-                    .pragma("cache_size", READER_CACHE_KIB),
-            )
-            .await
-            .with_context(|| format!("opening {} for reading", path.display()))?;
-        let group_writer =
-            writer_thread::open_connection(&path, durability, BUSY_TIMEOUT, WRITER_CACHE_KIB)
-                .with_context(|| format!("opening {} for the group commit", path.display()))?;
-        let writer_thread =
-            WriterThread::start(group_writer).context("starting the writer thread")?;
+        Self::connect(&DatabaseUrl::in_data_dir(data_dir), durability).await
+    }
+
+    /// Opens the database at `url` and runs its backend's migrations; a database whose schema
+    /// is newer than this binary's is refused untouched, and an unreachable one is an error
+    /// naming it.
+    pub async fn connect(url: &DatabaseUrl, durability: Durability) -> anyhow::Result<Self> {
+        let db = match url {
+            DatabaseUrl::Sqlite(path) => Db::Sqlite(open_sqlite(path, durability).await?),
+            DatabaseUrl::Postgres(url) => Db::Postgres(open_postgres(url).await?),
+        };
         Ok(Store {
-            writer: Writers::new(writer),
-            reader,
-            writer_thread: Arc::new(writer_thread),
-            path,
+            db: Arc::new(db),
             dataset_rows_read: Arc::new(AtomicU64::new(0)),
         })
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
+    /// The SQLite file, when the store is one.
+    pub fn path(&self) -> Option<&Path> {
+        match &*self.db {
+            Db::Sqlite(sqlite) => Some(&sqlite.path),
+            Db::Postgres(_) => None,
+        }
+    }
+
+    /// Whether the store is PostgreSQL, which several replicas may share.
+    pub fn is_shared(&self) -> bool {
+        matches!(&*self.db, Db::Postgres(_))
+    }
+
+    /// Where the data is, for logs: the SQLite file, or the PostgreSQL database without its
+    /// password.
+    pub fn location(&self) -> String {
+        match &*self.db {
+            Db::Sqlite(sqlite) => sqlite.path.display().to_string(),
+            Db::Postgres(pool) => {
+                let options = pool.connect_options();
+                format!(
+                    "postgres://{}:{}/{}",
+                    options.get_host(),
+                    options.get_port(),
+                    options.get_database().unwrap_or_default()
+                )
+            }
+        }
     }
 
     /// Labeled rows read back for fits since the store was opened.
@@ -209,48 +262,135 @@ impl Store {
     /// Stops the writer thread (after the groups it was given), flushes the WAL into the main
     /// file and closes every connection.
     pub async fn close(&self) {
-        self.writer_thread.stop().await;
-        let checkpoint = match self.writer.acquire().await {
-            Ok(mut conn) => sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
-                .execute(&mut *conn)
-                .await
-                .map(drop),
-            Err(err) => Err(err),
-        };
-        if let Err(err) = checkpoint {
-            tracing::warn!(error = %err, "checkpoint at shutdown failed");
+        match &*self.db {
+            Db::Sqlite(sqlite) => {
+                sqlite.writer_thread.stop().await;
+                let checkpoint = match sqlite.writer.acquire().await {
+                    Ok(mut conn) => sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
+                        .execute(&mut *conn)
+                        .await
+                        .map(drop),
+                    Err(err) => Err(err),
+                };
+                if let Err(err) = checkpoint {
+                    tracing::warn!(error = %err, "checkpoint at shutdown failed");
+                }
+                sqlite.reader.close().await;
+                sqlite.writer.close().await;
+            }
+            Db::Postgres(pool) => pool.close().await,
         }
-        self.reader.close().await;
-        self.writer.close().await;
     }
 }
 
-/// Refuses a database whose schema a newer apprentice wrote (a migration this binary does not
-/// have), before anything is changed in it: this binary would misread or corrupt it.
-async fn refuse_newer_schema(
-    writer: &SqlitePool,
-    migrator: &sqlx::migrate::Migrator,
-    path: &Path,
-) -> anyhow::Result<()> {
+async fn open_sqlite(path: &Path, durability: Durability) -> anyhow::Result<SqliteDb> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating the folder {}", dir.display()))?;
+    }
+    let options = SqliteConnectOptions::new()
+        .filename(path)
+        .create_if_missing(true)
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(match durability {
+            Durability::Normal => SqliteSynchronous::Normal,
+            Durability::Full => SqliteSynchronous::Full,
+        })
+        .busy_timeout(BUSY_TIMEOUT)
+        .foreign_keys(true)
+        .pragma("cache_size", WRITER_CACHE_KIB)
+        .pragma("temp_store", "memory");
+    // No ping before each use (sqlx's default): the connection is to a local file and
+    // cannot go away, and every group commit acquires it as its gate.
+    let writer = SqlitePoolOptions::new()
+        .max_connections(1)
+        .min_connections(1)
+        .test_before_acquire(false)
+        .acquire_timeout(Duration::from_secs(60))
+        .connect_with(options.clone())
+        .await
+        .with_context(|| format!("opening {}", path.display()))?;
+    let migrator = sqlx::migrate!("./migrations/sqlite");
     let migrated: bool = sqlx::query_scalar(
         "SELECT EXISTS (SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = '_sqlx_migrations')",
     )
-    .fetch_one(writer)
+    .fetch_one(&writer)
     .await?;
-    if !migrated {
-        return Ok(());
-    }
-    let newest: Option<i64> =
-        sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations WHERE success")
-            .fetch_one(writer)
+    if migrated {
+        let newest: Option<i64> = sqlx::query_scalar(NEWEST_MIGRATION)
+            .fetch_one(&writer)
             .await?;
+        refuse_newer_schema(newest, &migrator, &path.display().to_string())?;
+    }
+    migrator
+        .run(&writer)
+        .await
+        .context("running the database migrations")?;
+    let reader = SqlitePoolOptions::new()
+        .max_connections(4)
+        .connect_with(
+            options
+                .read_only(true)
+                .pragma("cache_size", READER_CACHE_KIB),
+        )
+        .await
+        .with_context(|| format!("opening {} for reading", path.display()))?;
+    let group_writer =
+        writer_thread::open_connection(path, durability, BUSY_TIMEOUT, WRITER_CACHE_KIB)
+            .with_context(|| format!("opening {} for the group commit", path.display()))?;
+    let writer_thread = WriterThread::start(group_writer).context("starting the writer thread")?;
+    Ok(SqliteDb {
+        writer: Writers::new(writer),
+        reader,
+        writer_thread,
+        path: path.to_path_buf(),
+    })
+}
+
+async fn open_postgres(url: &str) -> anyhow::Result<PgPool> {
+    let shown = DatabaseUrl::Postgres(url.to_string()).redacted();
+    let options = PgConnectOptions::from_str(url)
+        .with_context(|| format!("database_url {shown} is not a PostgreSQL URL"))?
+        .application_name("apprentice");
+    let pool = PgPoolOptions::new()
+        .max_connections(POSTGRES_CONNECTIONS)
+        .acquire_timeout(POSTGRES_ACQUIRE_TIMEOUT)
+        .connect_with(options)
+        .await
+        .with_context(|| format!("cannot reach the database {shown}"))?;
+    let migrator = sqlx::migrate!("./migrations/postgres");
+    let migrated: bool = sqlx::query_scalar("SELECT to_regclass('_sqlx_migrations') IS NOT NULL")
+        .fetch_one(&pool)
+        .await?;
+    if migrated {
+        let newest: Option<i64> = sqlx::query_scalar(NEWEST_MIGRATION)
+            .fetch_one(&pool)
+            .await?;
+        refuse_newer_schema(newest, &migrator, &shown)?;
+    }
+    // Replicas starting together migrate once: sqlx takes an advisory lock around it.
+    migrator
+        .run(&pool)
+        .await
+        .context("running the database migrations")?;
+    Ok(pool)
+}
+
+const NEWEST_MIGRATION: &str = "SELECT MAX(version) FROM _sqlx_migrations WHERE success";
+
+/// Refuses a database whose schema a newer apprentice wrote (a migration this binary does not
+/// have), before anything is changed in it: this binary would misread or corrupt it.
+fn refuse_newer_schema(
+    newest: Option<i64>,
+    migrator: &sqlx::migrate::Migrator,
+    location: &str,
+) -> anyhow::Result<()> {
     let known = migrator.iter().map(|m| m.version).max().unwrap_or(0);
     match newest {
         Some(newest) if newest > known => anyhow::bail!(
-            "the database {} has schema version {newest}, newer than this apprentice knows \
+            "the database {location} has schema version {newest}, newer than this apprentice knows \
              (its newest is {known}): a newer release wrote it. Run that release or a newer \
-             one on it; this one leaves it untouched",
-            path.display()
+             one on it; this one leaves it untouched"
         ),
         _ => Ok(()),
     }

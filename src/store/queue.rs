@@ -8,16 +8,25 @@
 //! one transaction on a reader; the free functions below are their steps and take that
 //! transaction's connection.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{QueryBuilder, Row, SqliteConnection};
+use sqlx::QueryBuilder;
 
+use super::backend::{for_update, Columns, Dialect};
 use super::{Store, StoreError};
 use crate::domain::error::clip;
 use crate::domain::{ActionSpace, QueueOrder};
 use crate::learn::linear::Sample;
 
-/// The SQL for "this request may be leased now" (bind: now).
-const AVAILABLE: &str = "(state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= ?))";
+/// The SQL for "this request may be leased now", with `now` the placeholder of the time.
+fn available(now: &str) -> String {
+    format!("(state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= {now}))")
+}
+
+/// PostgreSQL advisory lock keys (transaction-scoped) of the label submissions, one per run:
+/// submissions to one run commit one at a time across replicas, so label ids are committed in
+/// order and the trainer's read of the labels since its cursor misses none.
+fn labels_lock(run_key: i64) -> i64 {
+    super::backend::ADVISORY_LOCKS + 1 + run_key
+}
 
 /// A request handed to a labeler, with what the labeler needs to see.
 #[derive(Debug, Clone)]
@@ -158,14 +167,15 @@ impl Store {
             QueueOrder::OldestFirst => "step_id",
             QueueOrder::MostUncertainFirst => "uncertainty IS NULL, uncertainty DESC, step_id",
         };
-        let mut tx = self.writer.begin().await?;
-        mark_leased(&mut tx, run_key, lease, order_by).await?;
-        let rows = leased_rows(&mut tx, lease.lease_id, order_by).await?;
-        if !rows.is_empty() {
-            record_lease(&mut tx, run_key, lease).await?;
-        }
-        tx.commit().await?;
-        rows.iter().map(leased_request).collect()
+        transaction!(self, |tx| {
+            tx.mark_leased(run_key, lease, order_by).await?;
+            let rows = tx.leased_rows(lease.lease_id, order_by).await?;
+            if !rows.is_empty() {
+                tx.record_lease(run_key, lease).await?;
+            }
+            tx.commit().await?;
+            Ok(rows)
+        })
     }
 
     /// Stores a submission of labels, all or nothing.
@@ -184,33 +194,37 @@ impl Store {
         items: &[LabelItem],
         now_ms: i64,
     ) -> Result<SubmitOutcome, SubmitError> {
-        let mut tx = self.writer.begin().await?;
-        if let Some(lease) = lease_id {
-            check_lease(&mut tx, run_key, lease, labeler).await?;
-        }
-        let mut outcome = SubmitOutcome::default();
-        for (index, item) in items.iter().enumerate() {
-            let request = request_to_label(&mut tx, run_key, index, item.step_id).await?;
-            if !request.takes(index, item, lease_id, now_ms)? {
-                outcome.unchanged += 1;
-                continue;
+        transaction!(self, |tx| {
+            tx.lock_labels(run_key).await?;
+            if let Some(lease) = lease_id {
+                tx.check_lease(run_key, lease, labeler).await?;
             }
-            store_label(&mut tx, run_key, lease_id, labeler, item, &request, now_ms).await?;
-            outcome.accepted += 1;
-            if request.previous.is_none() {
-                match outcome
-                    .newly_labeled
-                    .iter_mut()
-                    .find(|(i, _)| *i == request.iteration)
-                {
-                    Some((_, n)) => *n += 1,
-                    None => outcome.newly_labeled.push((request.iteration, 1)),
+            let mut outcome = SubmitOutcome::default();
+            for (index, item) in items.iter().enumerate() {
+                let request = tx.request_to_label(run_key, index, item.step_id).await?;
+                if !request.takes(index, item, lease_id, now_ms)? {
+                    outcome.unchanged += 1;
+                    continue;
+                }
+                tx.store_label(run_key, lease_id, labeler, item, &request, now_ms)
+                    .await?;
+                outcome.accepted += 1;
+                if request.previous.is_none() {
+                    match outcome
+                        .newly_labeled
+                        .iter_mut()
+                        .find(|(i, _)| *i == request.iteration)
+                    {
+                        Some((_, n)) => *n += 1,
+                        None => outcome.newly_labeled.push((request.iteration, 1)),
+                    }
                 }
             }
-        }
-        add_labeled_steps(&mut tx, run_key, &outcome.newly_labeled).await?;
-        tx.commit().await?;
-        Ok(outcome)
+            tx.add_labeled_steps(run_key, &outcome.newly_labeled)
+                .await?;
+            tx.commit().await?;
+            Ok(outcome)
+        })
     }
 
     /// Returns leased requests to the queue (`skip` = false) or sets them aside as skipped, so
@@ -222,27 +236,26 @@ impl Store {
         step_ids: &[i64],
         skip: bool,
     ) -> Result<u64, StoreError> {
-        let mut update = QueryBuilder::new(if skip {
+        let head = if skip {
             "UPDATE label_requests SET state = 'skipped', lease_expires_at_ms = NULL WHERE run_key = "
         } else {
             "UPDATE label_requests SET state = 'pending', lease_id = NULL, leased_by = NULL, lease_expires_at_ms = NULL WHERE run_key = "
-        });
-        update.push_bind(run_key);
-        update.push(" AND state = 'leased' AND lease_id = ");
-        update.push_bind(lease_id);
-        if !step_ids.is_empty() {
-            update.push(" AND step_id IN (");
-            let mut ids = update.separated(", ");
-            for id in step_ids {
-                ids.push_bind(*id);
+        };
+        Ok(writing!(self, |conn| {
+            let mut update = QueryBuilder::new(head);
+            update.push_bind(run_key);
+            update.push(" AND state = 'leased' AND lease_id = ");
+            update.push_bind(lease_id);
+            if !step_ids.is_empty() {
+                update.push(" AND step_id IN (");
+                let mut ids = update.separated(", ");
+                for id in step_ids {
+                    ids.push_bind(*id);
+                }
+                update.push(")");
             }
-            update.push(")");
-        }
-        Ok(update
-            .build()
-            .execute(&mut *self.writer.acquire().await?)
-            .await?
-            .rows_affected())
+            update.build().execute(&mut *conn).await?.rows_affected()
+        }))
     }
 
     /// A page of a run's requests in id order after `after`, optionally in one effective
@@ -255,249 +268,460 @@ impl Store {
         limit: u32,
         now_ms: i64,
     ) -> Result<Vec<RequestRow>, StoreError> {
-        let effective = "CASE WHEN state = 'leased' AND lease_expires_at_ms <= ?1 THEN 'pending' ELSE state END";
+        let effective = "CASE WHEN state = 'leased' AND lease_expires_at_ms <= $1 THEN 'pending' ELSE state END";
         let sql = format!(
             "SELECT step_id, iteration, created_at_ms, uncertainty, {effective} AS effective, leased_by, lease_expires_at_ms
-             FROM label_requests WHERE run_key = ?2 AND step_id > ?3 AND (?4 IS NULL OR {effective} = ?4)
-             ORDER BY step_id LIMIT ?5"
+             FROM label_requests WHERE run_key = $2 AND step_id > $3 AND ($4 IS NULL OR {effective} = $4)
+             ORDER BY step_id LIMIT $5"
         );
-        let rows = sqlx::query(&sql)
-            .bind(now_ms)
-            .bind(run_key)
-            .bind(after)
-            .bind(state)
-            .bind(limit)
-            .fetch_all(&self.reader)
-            .await?;
-        rows.into_iter()
-            .map(|row| {
-                let state: String = row.try_get("effective")?;
-                let leased = state == "leased";
-                Ok(RequestRow {
-                    request_id: row.try_get("step_id")?,
-                    iteration: row.try_get("iteration")?,
-                    created_at_ms: row.try_get("created_at_ms")?,
-                    uncertainty: row.try_get("uncertainty")?,
-                    leased_by: if leased {
-                        row.try_get("leased_by")?
-                    } else {
-                        None
-                    },
-                    lease_expires_at_ms: if leased {
-                        row.try_get("lease_expires_at_ms")?
-                    } else {
-                        None
-                    },
-                    state,
+        read!(self, |db| {
+            let rows = sqlx::query(&sql)
+                .bind(now_ms)
+                .bind(run_key)
+                .bind(after)
+                .bind(state)
+                .bind(i64::from(limit))
+                .fetch_all(db)
+                .await?;
+            rows.iter()
+                .map(|row| {
+                    let state: String = row.column("effective")?;
+                    let leased = state == "leased";
+                    Ok(RequestRow {
+                        request_id: row.column("step_id")?,
+                        iteration: row.small("iteration")?,
+                        created_at_ms: row.column("created_at_ms")?,
+                        uncertainty: row.column("uncertainty")?,
+                        leased_by: if leased {
+                            row.column("leased_by")?
+                        } else {
+                            None
+                        },
+                        lease_expires_at_ms: if leased {
+                            row.column("lease_expires_at_ms")?
+                        } else {
+                            None
+                        },
+                        state,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     pub async fn queue_stats(&self, run_key: i64, now_ms: i64) -> Result<QueueStats, StoreError> {
-        let row = sqlx::query(
+        let (pending, leased, labeled, skipped, oldest): (i64, i64, i64, i64, Option<i64>) = read!(
+            self,
+            |db| {
+                sqlx::query_as(
             "SELECT
-               COUNT(*) FILTER (WHERE state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= ?1)) AS pending,
-               COUNT(*) FILTER (WHERE state = 'leased' AND lease_expires_at_ms > ?1) AS leased,
+               COUNT(*) FILTER (WHERE state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= $1)) AS pending,
+               COUNT(*) FILTER (WHERE state = 'leased' AND lease_expires_at_ms > $1) AS leased,
                COUNT(*) FILTER (WHERE state = 'labeled') AS labeled,
                COUNT(*) FILTER (WHERE state = 'skipped') AS skipped,
                MIN(created_at_ms) FILTER (WHERE state IN ('pending', 'leased')) AS oldest
-             FROM label_requests WHERE run_key = ?2",
+             FROM label_requests WHERE run_key = $2",
         )
         .bind(now_ms)
         .bind(run_key)
-        .fetch_one(&self.reader)
-        .await?;
-        let by_labeler = sqlx::query(
-            "SELECT labeler, COUNT(*) AS n FROM labels WHERE run_key = ? GROUP BY labeler ORDER BY labeler",
+        .fetch_one(db)
+        .await?
+            }
+        );
+        let by_labeler: Vec<(String, i64)> = read!(self, |db| {
+            sqlx::query_as(
+            "SELECT labeler, COUNT(*) AS n FROM labels WHERE run_key = $1 GROUP BY labeler ORDER BY labeler",
         )
         .bind(run_key)
-        .fetch_all(&self.reader)
-        .await?;
-        let oldest: Option<i64> = row.try_get("oldest")?;
+        .fetch_all(db)
+        .await?
+        });
         let last_hour = self.labels_since(run_key, now_ms - 3_600_000).await?;
         Ok(QueueStats {
             labels_last_hour_by_labeler: last_hour,
-            pending: row.try_get::<i64, _>("pending")? as u64,
-            leased: row.try_get::<i64, _>("leased")? as u64,
-            labeled: row.try_get::<i64, _>("labeled")? as u64,
-            skipped: row.try_get::<i64, _>("skipped")? as u64,
+            pending: pending as u64,
+            leased: leased as u64,
+            labeled: labeled as u64,
+            skipped: skipped as u64,
             oldest_waiting_age_ms: oldest.map(|t| (now_ms - t).max(0)),
             labels_by_labeler: by_labeler
                 .into_iter()
-                .map(|r| Ok((r.try_get("labeler")?, r.try_get::<i64, _>("n")? as u64)))
-                .collect::<Result<_, sqlx::Error>>()?,
+                .map(|(labeler, n)| (labeler, n as u64))
+                .collect(),
         })
     }
 }
 
-/// Marks the lease's requests: up to `max` available ones in queue order, within the
-/// iteration budget when there is one.
-async fn mark_leased(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    lease: &NewLease<'_>,
-    order_by: &str,
-) -> Result<(), StoreError> {
-    let NewLease {
-        lease_id,
-        labeler,
-        max,
-        now_ms,
-        expires_at_ms,
-        order: _,
-        budget_per_iteration,
-    } = *lease;
-    let sql = format!(
-        "UPDATE label_requests SET state = 'leased', lease_id = ?, leased_by = ?, lease_expires_at_ms = ?
-         WHERE step_id IN (SELECT step_id FROM label_requests WHERE run_key = ? AND {AVAILABLE}
-                           ORDER BY {order_by} LIMIT ?)"
-    );
-    match budget_per_iteration {
-        None => {
-            sqlx::query(&sql)
-                .bind(lease_id)
-                .bind(labeler)
-                .bind(expires_at_ms)
+/// The queue's statements inside a lease's or a submission's transaction, for either
+/// backend's connection.
+trait QueueSql {
+    /// Marks the lease's requests: up to `max` available ones in queue order, within the
+    /// iteration budget when there is one.
+    async fn mark_leased(
+        &mut self,
+        run_key: i64,
+        lease: &NewLease<'_>,
+        order_by: &str,
+    ) -> Result<(), StoreError>;
+    /// Remembers a lease that was handed out, for the submissions that will name it.
+    async fn record_lease(&mut self, run_key: i64, lease: &NewLease<'_>) -> Result<(), StoreError>;
+    /// The requests of a lease with their steps, in queue order.
+    async fn leased_rows(
+        &mut self,
+        lease_id: &str,
+        order_by: &str,
+    ) -> Result<Vec<LeasedRequest>, StoreError>;
+    /// The available requests to lease, in queue order, skipping iterations whose budget is
+    /// spent (their labels plus the requests under a live lease).
+    async fn within_budget(
+        &mut self,
+        run_key: i64,
+        now_ms: i64,
+        max: u32,
+        budget: u32,
+        order_by: &str,
+    ) -> Result<Vec<i64>, StoreError>;
+    /// Takes the run's label turn (PostgreSQL; SQLite's single writer is one already).
+    async fn lock_labels(&mut self, run_key: i64) -> Result<(), StoreError>;
+    /// A submission's lease was handed out by this run to this labeler (its requests may
+    /// since have been labeled under it, or have expired into another lease); any other
+    /// lease id is refused.
+    async fn check_lease(
+        &mut self,
+        run_key: i64,
+        lease: &str,
+        labeler: &str,
+    ) -> Result<(), SubmitError>;
+    /// The request for `step_id` in the run with its step's label (locked until the
+    /// submission commits), or `NotFound` for `labels[index]`.
+    async fn request_to_label(
+        &mut self,
+        run_key: i64,
+        index: usize,
+        step_id: i64,
+    ) -> Result<RequestToLabel, SubmitError>;
+    /// Writes one label: the step's new label, its row in the label history, and the request
+    /// marked labeled.
+    async fn store_label(
+        &mut self,
+        run_key: i64,
+        lease_id: Option<&str>,
+        labeler: &str,
+        item: &LabelItem,
+        request: &RequestToLabel,
+        now_ms: i64,
+    ) -> Result<(), SubmitError>;
+    /// Adds the steps a submission labeled for the first time to the iterations' counters.
+    async fn add_labeled_steps(
+        &mut self,
+        run_key: i64,
+        newly_labeled: &[(u32, u64)],
+    ) -> Result<(), SubmitError>;
+}
+
+macro_rules! queue_sql {
+    ($conn:ty) => {
+        impl QueueSql for $conn {
+            async fn mark_leased(
+                &mut self,
+                run_key: i64,
+                lease: &NewLease<'_>,
+                order_by: &str,
+            ) -> Result<(), StoreError> {
+                let NewLease {
+                    lease_id,
+                    labeler,
+                    max,
+                    now_ms,
+                    expires_at_ms,
+                    order: _,
+                    budget_per_iteration,
+                } = *lease;
+                match budget_per_iteration {
+                    None => {
+                        // Requests another replica's lease is taking are passed over, not
+                        // waited for.
+                        let skip_locked = if <$conn as Dialect>::POSTGRES {
+                            " FOR UPDATE SKIP LOCKED"
+                        } else {
+                            ""
+                        };
+                        let sql = format!(
+                            "UPDATE label_requests SET state = 'leased', lease_id = $1, leased_by = $2, lease_expires_at_ms = $3
+                             WHERE step_id IN (SELECT step_id FROM label_requests WHERE run_key = $4 AND {}
+                                               ORDER BY {order_by} LIMIT $6{skip_locked})",
+                            available("$5")
+                        );
+                        sqlx::query(&sql)
+                            .bind(lease_id)
+                            .bind(labeler)
+                            .bind(expires_at_ms)
+                            .bind(run_key)
+                            .bind(now_ms)
+                            .bind(i64::from(max))
+                            .execute(&mut *self)
+                            .await?;
+                    }
+                    Some(budget) => {
+                        // What the budget has left is counted over every live lease: one
+                        // budgeted lease of the run at a time, on any replica.
+                        let lock = format!("SELECT key FROM runs WHERE key = $1{}", for_update(self));
+                        sqlx::query(&lock).bind(run_key).execute(&mut *self).await?;
+                        let chosen = self
+                            .within_budget(run_key, now_ms, max, budget, order_by)
+                            .await?;
+                        if !chosen.is_empty() {
+                            let mut update = QueryBuilder::new(
+                                "UPDATE label_requests SET state = 'leased', lease_id = ",
+                            );
+                            update.push_bind(lease_id);
+                            update.push(", leased_by = ");
+                            update.push_bind(labeler);
+                            update.push(", lease_expires_at_ms = ");
+                            update.push_bind(expires_at_ms);
+                            update.push(" WHERE step_id IN (");
+                            let mut ids = update.separated(", ");
+                            for id in &chosen {
+                                ids.push_bind(*id);
+                            }
+                            update.push(")");
+                            update.build().execute(&mut *self).await?;
+                        }
+                    }
+                }
+                Ok(())
+            }
+
+            async fn record_lease(
+                &mut self,
+                run_key: i64,
+                lease: &NewLease<'_>,
+            ) -> Result<(), StoreError> {
+                sqlx::query(
+                    "INSERT INTO leases (lease_id, run_key, labeler, created_at_ms, expires_at_ms) VALUES ($1, $2, $3, $4, $5)",
+                )
+                .bind(lease.lease_id)
+                .bind(run_key)
+                .bind(lease.labeler)
+                .bind(lease.now_ms)
+                .bind(lease.expires_at_ms)
+                .execute(&mut *self)
+                .await?;
+                Ok(())
+            }
+
+            async fn leased_rows(
+                &mut self,
+                lease_id: &str,
+                order_by: &str,
+            ) -> Result<Vec<LeasedRequest>, StoreError> {
+                let sql = format!(
+                    "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action,
+                            s.simulator_state
+                     FROM label_requests r JOIN steps s ON s.id = r.step_id
+                     WHERE r.lease_id = $1 ORDER BY {}",
+                    order_by
+                        .replace("step_id", "r.step_id")
+                        .replace("uncertainty", "r.uncertainty")
+                );
+                let rows = sqlx::query(&sql)
+                    .bind(lease_id)
+                    .fetch_all(&mut *self)
+                    .await?;
+                rows.iter().map(leased_request).collect()
+            }
+
+            async fn within_budget(
+                &mut self,
+                run_key: i64,
+                now_ms: i64,
+                max: u32,
+                budget: u32,
+                order_by: &str,
+            ) -> Result<Vec<i64>, StoreError> {
+                let spent_rows: Vec<(i64, i64)> = sqlx::query_as(
+                    "SELECT iteration, COUNT(*) AS n FROM label_requests
+                     WHERE run_key = $1 AND (state = 'labeled' OR (state = 'leased' AND lease_expires_at_ms > $2))
+                     GROUP BY iteration",
+                )
                 .bind(run_key)
                 .bind(now_ms)
-                .bind(max)
-                .execute(&mut *conn)
+                .fetch_all(&mut *self)
                 .await?;
-        }
-        Some(budget) => {
-            let chosen = within_budget(conn, run_key, now_ms, max, budget, order_by).await?;
-            if !chosen.is_empty() {
-                let mut update =
-                    QueryBuilder::new("UPDATE label_requests SET state = 'leased', lease_id = ");
-                update.push_bind(lease_id);
-                update.push(", leased_by = ");
-                update.push_bind(labeler);
-                update.push(", lease_expires_at_ms = ");
-                update.push_bind(expires_at_ms);
-                update.push(" WHERE step_id IN (");
-                let mut ids = update.separated(", ");
-                for id in &chosen {
-                    ids.push_bind(*id);
+                let mut spent: std::collections::HashMap<i64, u64> =
+                    spent_rows.into_iter().map(|(i, n)| (i, n as u64)).collect();
+                let mut chosen = Vec::new();
+                let page: i64 = 1000;
+                let mut offset: i64 = 0;
+                let sql = format!(
+                    "SELECT step_id, iteration FROM label_requests WHERE run_key = $1 AND {}
+                     ORDER BY {order_by} LIMIT $3 OFFSET $4",
+                    available("$2")
+                );
+                while chosen.len() < max as usize {
+                    let rows: Vec<(i64, i64)> = sqlx::query_as(&sql)
+                        .bind(run_key)
+                        .bind(now_ms)
+                        .bind(page)
+                        .bind(offset)
+                        .fetch_all(&mut *self)
+                        .await?;
+                    if rows.is_empty() {
+                        break;
+                    }
+                    offset += page;
+                    for (step_id, iteration) in rows {
+                        let used = spent.entry(iteration).or_insert(0);
+                        if *used < u64::from(budget) {
+                            *used += 1;
+                            chosen.push(step_id);
+                            if chosen.len() == max as usize {
+                                break;
+                            }
+                        }
+                    }
                 }
-                update.push(")");
-                update.build().execute(&mut *conn).await?;
+                Ok(chosen)
+            }
+
+            async fn lock_labels(&mut self, run_key: i64) -> Result<(), StoreError> {
+                if <$conn as Dialect>::POSTGRES {
+                    sqlx::query("SELECT pg_advisory_xact_lock($1)")
+                        .bind(labels_lock(run_key))
+                        .execute(&mut *self)
+                        .await?;
+                }
+                Ok(())
+            }
+
+            async fn check_lease(
+                &mut self,
+                run_key: i64,
+                lease: &str,
+                labeler: &str,
+            ) -> Result<(), SubmitError> {
+                let holder: Option<String> = sqlx::query_scalar(
+                    "SELECT labeler FROM leases WHERE lease_id = $1 AND run_key = $2",
+                )
+                .bind(lease)
+                .bind(run_key)
+                .fetch_optional(&mut *self)
+                .await?;
+                match holder {
+                    None => Err(SubmitError::UnknownLease(clip(lease))),
+                    Some(holder) if holder != labeler => Err(SubmitError::NotYourLease {
+                        lease: clip(lease),
+                        holder: clip(&holder),
+                        labeler: clip(labeler),
+                    }),
+                    Some(_) => Ok(()),
+                }
+            }
+
+            async fn request_to_label(
+                &mut self,
+                run_key: i64,
+                index: usize,
+                step_id: i64,
+            ) -> Result<RequestToLabel, SubmitError> {
+                let sql = format!(
+                    "SELECT r.state, r.lease_id, r.leased_by, r.lease_expires_at_ms, r.iteration, s.expert_label, s.learner_action
+                     FROM label_requests r JOIN steps s ON s.id = r.step_id
+                     WHERE r.step_id = $1 AND r.run_key = $2{}",
+                    for_update(self)
+                );
+                let row = sqlx::query(&sql)
+                    .bind(step_id)
+                    .bind(run_key)
+                    .fetch_optional(&mut *self)
+                    .await?
+                    .ok_or(SubmitError::NotFound { index, step_id })?;
+                Ok(RequestToLabel {
+                    state: row.column("state")?,
+                    holder: row.column("lease_id")?,
+                    holder_name: row.column("leased_by")?,
+                    expires: row.column("lease_expires_at_ms")?,
+                    iteration: row.small("iteration")?,
+                    previous: row.column("expert_label")?,
+                    learner_action: row.column("learner_action")?,
+                })
+            }
+
+            async fn store_label(
+                &mut self,
+                run_key: i64,
+                lease_id: Option<&str>,
+                labeler: &str,
+                item: &LabelItem,
+                request: &RequestToLabel,
+                now_ms: i64,
+            ) -> Result<(), SubmitError> {
+                sqlx::query("UPDATE steps SET expert_label = $1 WHERE id = $2")
+                    .bind(&item.label)
+                    .bind(item.step_id)
+                    .execute(&mut *self)
+                    .await?;
+                sqlx::query(
+                    "INSERT INTO labels (step_id, run_key, labeler, lease_id, given_at_ms, label, previous_label, learner_action)
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+                )
+                .bind(item.step_id)
+                .bind(run_key)
+                .bind(labeler)
+                .bind(lease_id)
+                .bind(now_ms)
+                .bind(&item.label)
+                .bind(&request.previous)
+                .bind(&request.learner_action)
+                .execute(&mut *self)
+                .await?;
+                sqlx::query(
+                    "UPDATE label_requests SET state = 'labeled', lease_id = $1, leased_by = $2, lease_expires_at_ms = NULL WHERE step_id = $3",
+                )
+                .bind(lease_id)
+                .bind(labeler)
+                .bind(item.step_id)
+                .execute(&mut *self)
+                .await?;
+                Ok(())
+            }
+
+            async fn add_labeled_steps(
+                &mut self,
+                run_key: i64,
+                newly_labeled: &[(u32, u64)],
+            ) -> Result<(), SubmitError> {
+                for (iteration, n) in newly_labeled {
+                    sqlx::query(
+                        "UPDATE iteration_stats SET labeled_steps = labeled_steps + $1 WHERE run_key = $2 AND iteration = $3",
+                    )
+                    .bind(*n as i64)
+                    .bind(run_key)
+                    .bind(i64::from(*iteration))
+                    .execute(&mut *self)
+                    .await?;
+                }
+                Ok(())
             }
         }
-    }
-    Ok(())
+    };
 }
 
-/// Remembers a lease that was handed out, for the submissions that will name it.
-async fn record_lease(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    lease: &NewLease<'_>,
-) -> Result<(), StoreError> {
-    sqlx::query(
-        "INSERT INTO leases (lease_id, run_key, labeler, created_at_ms, expires_at_ms) VALUES (?, ?, ?, ?, ?)",
-    )
-    .bind(lease.lease_id)
-    .bind(run_key)
-    .bind(lease.labeler)
-    .bind(lease.now_ms)
-    .bind(lease.expires_at_ms)
-    .execute(&mut *conn)
-    .await?;
-    Ok(())
-}
+queue_sql!(sqlx::SqliteConnection);
+queue_sql!(sqlx::PgConnection);
 
-/// The requests of a lease with their steps, in queue order.
-async fn leased_rows(
-    conn: &mut SqliteConnection,
-    lease_id: &str,
-    order_by: &str,
-) -> Result<Vec<SqliteRow>, StoreError> {
-    let sql = format!(
-        "SELECT r.step_id, r.iteration, r.created_at_ms, r.uncertainty, s.episode, s.t, s.observation, s.learner_action,
-                s.simulator_state
-         FROM label_requests r JOIN steps s ON s.id = r.step_id
-         WHERE r.lease_id = ? ORDER BY {}",
-        order_by.replace("step_id", "r.step_id").replace("uncertainty", "r.uncertainty")
-    );
-    Ok(sqlx::query(&sql)
-        .bind(lease_id)
-        .fetch_all(&mut *conn)
-        .await?)
-}
-
-fn leased_request(row: &SqliteRow) -> Result<LeasedRequest, StoreError> {
+fn leased_request(row: &impl Columns) -> Result<LeasedRequest, StoreError> {
     Ok(LeasedRequest {
-        step_id: row.try_get("step_id")?,
-        iteration: row.try_get("iteration")?,
-        episode: row.try_get("episode")?,
-        t: row.try_get("t")?,
-        created_at_ms: row.try_get("created_at_ms")?,
-        uncertainty: row.try_get("uncertainty")?,
-        observation: row.try_get("observation")?,
-        learner_action: row.try_get("learner_action")?,
-        simulator_state: row.try_get("simulator_state")?,
+        step_id: row.column("step_id")?,
+        iteration: row.small("iteration")?,
+        episode: row.column("episode")?,
+        t: row.small("t")?,
+        created_at_ms: row.column("created_at_ms")?,
+        uncertainty: row.column("uncertainty")?,
+        observation: row.column("observation")?,
+        learner_action: row.column("learner_action")?,
+        simulator_state: row.column("simulator_state")?,
     })
-}
-
-/// The available requests to lease, in queue order, skipping iterations whose budget is spent
-/// (their labels plus the requests under a live lease).
-async fn within_budget(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    now_ms: i64,
-    max: u32,
-    budget: u32,
-    order_by: &str,
-) -> Result<Vec<i64>, StoreError> {
-    let spent_rows = sqlx::query(
-        "SELECT iteration, COUNT(*) AS n FROM label_requests
-         WHERE run_key = ? AND (state = 'labeled' OR (state = 'leased' AND lease_expires_at_ms > ?))
-         GROUP BY iteration",
-    )
-    .bind(run_key)
-    .bind(now_ms)
-    .fetch_all(&mut *conn)
-    .await?;
-    let mut spent = std::collections::HashMap::new();
-    for row in spent_rows {
-        spent.insert(
-            row.try_get::<u32, _>("iteration")?,
-            row.try_get::<i64, _>("n")? as u64,
-        );
-    }
-    let mut chosen = Vec::new();
-    let page = 1000;
-    let mut offset = 0;
-    let sql = format!(
-        "SELECT step_id, iteration FROM label_requests WHERE run_key = ? AND {AVAILABLE}
-         ORDER BY {order_by} LIMIT ? OFFSET ?"
-    );
-    while chosen.len() < max as usize {
-        let rows = sqlx::query(&sql)
-            .bind(run_key)
-            .bind(now_ms)
-            .bind(page)
-            .bind(offset)
-            .fetch_all(&mut *conn)
-            .await?;
-        if rows.is_empty() {
-            break;
-        }
-        offset += page;
-        for row in rows {
-            let iteration: u32 = row.try_get("iteration")?;
-            let used = spent.entry(iteration).or_insert(0);
-            if *used < u64::from(budget) {
-                *used += 1;
-                chosen.push(row.try_get::<i64, _>("step_id")?);
-                if chosen.len() == max as usize {
-                    break;
-                }
-            }
-        }
-    }
-    Ok(chosen)
 }
 
 /// A request a submission labels, as its transaction finds it.
@@ -511,61 +735,6 @@ struct RequestToLabel {
     /// The step's label before this submission.
     previous: Option<Vec<u8>>,
     learner_action: Option<Vec<u8>>,
-}
-
-/// A submission's lease was handed out by this run to this labeler (its requests may since
-/// have been labeled under it, or have expired into another lease); any other lease id is
-/// refused.
-async fn check_lease(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    lease: &str,
-    labeler: &str,
-) -> Result<(), SubmitError> {
-    let holder: Option<String> =
-        sqlx::query_scalar("SELECT labeler FROM leases WHERE lease_id = ? AND run_key = ?")
-            .bind(lease)
-            .bind(run_key)
-            .fetch_optional(&mut *conn)
-            .await?;
-    match holder {
-        None => Err(SubmitError::UnknownLease(clip(lease))),
-        Some(holder) if holder != labeler => Err(SubmitError::NotYourLease {
-            lease: clip(lease),
-            holder: clip(&holder),
-            labeler: clip(labeler),
-        }),
-        Some(_) => Ok(()),
-    }
-}
-
-/// The request for `step_id` in the run with its step's label, or `NotFound` for
-/// `labels[index]`.
-async fn request_to_label(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    index: usize,
-    step_id: i64,
-) -> Result<RequestToLabel, SubmitError> {
-    let row = sqlx::query(
-        "SELECT r.state, r.lease_id, r.leased_by, r.lease_expires_at_ms, r.iteration, s.expert_label, s.learner_action
-         FROM label_requests r JOIN steps s ON s.id = r.step_id
-         WHERE r.step_id = ? AND r.run_key = ?",
-    )
-    .bind(step_id)
-    .bind(run_key)
-    .fetch_optional(&mut *conn)
-    .await?
-    .ok_or(SubmitError::NotFound { index, step_id })?;
-    Ok(RequestToLabel {
-        state: row.try_get("state")?,
-        holder: row.try_get("lease_id")?,
-        holder_name: row.try_get("leased_by")?,
-        expires: row.try_get("lease_expires_at_ms")?,
-        iteration: row.try_get("iteration")?,
-        previous: row.try_get("expert_label")?,
-        learner_action: row.try_get("learner_action")?,
-    })
 }
 
 impl RequestToLabel {
@@ -608,64 +777,4 @@ impl RequestToLabel {
         }
         Ok(true)
     }
-}
-
-/// Writes one label: the step's new label, its row in the label history, and the request
-/// marked labeled.
-async fn store_label(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    lease_id: Option<&str>,
-    labeler: &str,
-    item: &LabelItem,
-    request: &RequestToLabel,
-    now_ms: i64,
-) -> Result<(), SubmitError> {
-    sqlx::query("UPDATE steps SET expert_label = ? WHERE id = ?")
-        .bind(&item.label)
-        .bind(item.step_id)
-        .execute(&mut *conn)
-        .await?;
-    sqlx::query(
-        "INSERT INTO labels (step_id, run_key, labeler, lease_id, given_at_ms, label, previous_label, learner_action)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-    )
-    .bind(item.step_id)
-    .bind(run_key)
-    .bind(labeler)
-    .bind(lease_id)
-    .bind(now_ms)
-    .bind(&item.label)
-    .bind(&request.previous)
-    .bind(&request.learner_action)
-    .execute(&mut *conn)
-    .await?;
-    sqlx::query(
-        "UPDATE label_requests SET state = 'labeled', lease_id = ?, leased_by = ?, lease_expires_at_ms = NULL WHERE step_id = ?",
-    )
-    .bind(lease_id)
-    .bind(labeler)
-    .bind(item.step_id)
-    .execute(&mut *conn)
-    .await?;
-    Ok(())
-}
-
-/// Adds the steps a submission labeled for the first time to the iterations' counters.
-async fn add_labeled_steps(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    newly_labeled: &[(u32, u64)],
-) -> Result<(), SubmitError> {
-    for (iteration, n) in newly_labeled {
-        sqlx::query(
-            "UPDATE iteration_stats SET labeled_steps = labeled_steps + ? WHERE run_key = ? AND iteration = ?",
-        )
-        .bind(*n as i64)
-        .bind(run_key)
-        .bind(iteration)
-        .execute(&mut *conn)
-        .await?;
-    }
-    Ok(())
 }

@@ -2,9 +2,8 @@
 //! per-iteration counters that the batch commit (`steps.rs`) and label submissions
 //! (`queue.rs`) keep.
 
-use sqlx::Row;
-
-use super::versions::{insert_version, VersionRow};
+use super::backend::Columns;
+use super::versions::{VersionRow, VersionWrites};
 use super::{Store, StoreError};
 use crate::domain::{RunSpec, RunStatus};
 use crate::learn::model::Policy;
@@ -22,6 +21,21 @@ pub struct RunRow {
     pub best_version: u32,
     /// Why the run failed, if it did.
     pub failed_reason: Option<String>,
+}
+
+/// What changes of a run as it goes, read often by replicas that share a database.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunHead {
+    pub key: i64,
+    pub iteration: u32,
+    pub policy_version: u32,
+    pub status: RunStatus,
+    pub best_version: u32,
+    /// Steps and labels the run's counters hold: it moves whenever a batch or a label is
+    /// committed, on any replica.
+    pub counted: u64,
+    /// The newest version of the learned reward (0: none stored).
+    pub reward_version: u32,
 }
 
 /// Steps, labels and episodes collected under one iteration's policy.
@@ -49,9 +63,9 @@ impl Store {
     ) -> Result<RunRow, StoreError> {
         let spec_json =
             serde_json::to_string(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?;
-        let mut tx = self.writer.begin().await?;
-        let key: i64 = sqlx::query_scalar(
-            "INSERT INTO runs (id, name, spec, created_at_ms) VALUES (?, ?, ?, ?) RETURNING key",
+        transaction!(self, |tx| {
+            let key: i64 = sqlx::query_scalar(
+            "INSERT INTO runs (id, name, spec, created_at_ms) VALUES ($1, $2, $3, $4) RETURNING key",
         )
         .bind(id)
         .bind(&spec.name)
@@ -59,9 +73,7 @@ impl Store {
         .bind(created_at_ms)
         .fetch_one(&mut *tx)
         .await?;
-        insert_version(
-            &mut tx,
-            VersionRow {
+            tx.insert_version(VersionRow {
                 run_key: key,
                 version: 1,
                 created_at_ms,
@@ -71,82 +83,131 @@ impl Store {
                 fit_seconds: 0.0,
                 policy: initial_policy,
                 evaluation: None,
-            },
-        )
-        .await?;
-        tx.commit().await?;
-        Ok(RunRow {
-            key,
-            id: id.to_string(),
-            spec: spec.clone(),
-            created_at_ms,
-            iteration: 1,
-            policy_version: 1,
-            status: RunStatus::Collecting,
-            best_version: 0,
-            failed_reason: None,
+            })
+            .await?;
+            tx.commit().await?;
+            Ok(RunRow {
+                key,
+                id: id.to_string(),
+                spec: spec.clone(),
+                created_at_ms,
+                iteration: 1,
+                policy_version: 1,
+                status: RunStatus::Collecting,
+                best_version: 0,
+                failed_reason: None,
+            })
         })
     }
 
     /// Marks a run failed with its reason; it keeps its iteration, versions and data.
     #[tracing::instrument(skip(self, reason))]
     pub async fn fail_run(&self, run_key: i64, reason: &str) -> Result<(), StoreError> {
-        sqlx::query("UPDATE runs SET status = ?, failed_reason = ? WHERE key = ?")
-            .bind(RunStatus::Failed.as_str())
-            .bind(reason)
-            .bind(run_key)
-            .execute(&mut *self.writer.acquire().await?)
-            .await?;
+        writing!(self, |conn| {
+            sqlx::query("UPDATE runs SET status = $1, failed_reason = $2 WHERE key = $3")
+                .bind(RunStatus::Failed.as_str())
+                .bind(reason)
+                .bind(run_key)
+                .execute(&mut *conn)
+                .await?;
+        });
         Ok(())
     }
 
     /// Every run, oldest first.
     pub async fn load_runs(&self) -> Result<Vec<RunRow>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs ORDER BY key",
-        )
-        .fetch_all(&self.reader)
-        .await?;
-        rows.into_iter()
-            .map(|row| {
-                let spec_json: String = row.try_get("spec")?;
-                let status: String = row.try_get("status")?;
-                Ok(RunRow {
-                    key: row.try_get("key")?,
-                    id: row.try_get("id")?,
-                    spec: serde_json::from_str(&spec_json)
-                        .map_err(|e| StoreError::Corrupt(format!("run spec: {e}")))?,
-                    created_at_ms: row.try_get("created_at_ms")?,
-                    iteration: row.try_get("iteration")?,
-                    policy_version: row.try_get("policy_version")?,
-                    status: RunStatus::parse(&status)
-                        .ok_or_else(|| StoreError::Corrupt(format!("run status {status:?}")))?,
-                    best_version: row.try_get("best_version")?,
-                    failed_reason: row.try_get("failed_reason")?,
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs ORDER BY key",
+            )
+            .fetch_all(db)
+            .await?;
+            rows.iter().map(run_row).collect()
+        })
+    }
+
+    /// One run, by key.
+    pub async fn load_run(&self, run_key: i64) -> Result<Option<RunRow>, StoreError> {
+        read!(self, |db| {
+            let row = sqlx::query(
+                "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs WHERE key = $1",
+            )
+            .bind(run_key)
+            .fetch_optional(db)
+            .await?;
+            row.as_ref().map(run_row).transpose()
+        })
+    }
+
+    /// What changes of every run, without its spec: how replicas sharing a database follow
+    /// the runs others create and move on (`service::follow`).
+    pub async fn run_heads(&self) -> Result<Vec<RunHead>, StoreError> {
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT r.key, r.iteration, r.policy_version, r.status, r.best_version,
+                        CAST(COALESCE((SELECT SUM(s.steps + s.labeled_steps) FROM iteration_stats s WHERE s.run_key = r.key), 0) AS BIGINT) AS counted,
+                        CAST(COALESCE((SELECT MAX(d.version) FROM discriminators d WHERE d.run_key = r.key), 0) AS BIGINT) AS reward_version
+                 FROM runs r ORDER BY r.key",
+            )
+            .fetch_all(db)
+            .await?;
+            rows.iter()
+                .map(|row| {
+                    let status: String = row.column("status")?;
+                    Ok(RunHead {
+                        key: row.column("key")?,
+                        iteration: row.small("iteration")?,
+                        policy_version: row.small("policy_version")?,
+                        status: RunStatus::parse(&status)
+                            .ok_or_else(|| StoreError::Corrupt(format!("run status {status:?}")))?,
+                        best_version: row.small("best_version")?,
+                        counted: row.count("counted")?,
+                        reward_version: row.small("reward_version")?,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     /// Per-iteration counters of a run, by iteration.
     pub async fn iteration_stats(&self, run_key: i64) -> Result<Vec<IterationStats>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT iteration, steps, labeled_steps, episodes, aggregated, takeovers FROM iteration_stats WHERE run_key = ? ORDER BY iteration",
-        )
-        .bind(run_key)
-        .fetch_all(&self.reader)
-        .await?;
-        rows.into_iter()
-            .map(|row| {
-                Ok(IterationStats {
-                    iteration: row.try_get("iteration")?,
-                    steps: row.try_get::<i64, _>("steps")? as u64,
-                    labeled_steps: row.try_get::<i64, _>("labeled_steps")? as u64,
-                    episodes: row.try_get::<i64, _>("episodes")? as u64,
-                    aggregated: row.try_get::<i64, _>("aggregated")? as u64,
-                    takeovers: row.try_get::<i64, _>("takeovers")? as u64,
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT iteration, steps, labeled_steps, episodes, aggregated, takeovers FROM iteration_stats WHERE run_key = $1 ORDER BY iteration",
+            )
+            .bind(run_key)
+            .fetch_all(db)
+            .await?;
+            rows.iter()
+                .map(|row| {
+                    Ok(IterationStats {
+                        iteration: row.small("iteration")?,
+                        steps: row.count("steps")?,
+                        labeled_steps: row.count("labeled_steps")?,
+                        episodes: row.count("episodes")?,
+                        aggregated: row.count("aggregated")?,
+                        takeovers: row.count("takeovers")?,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
+}
+
+fn run_row(row: &impl Columns) -> Result<RunRow, StoreError> {
+    let spec_json: String = row.column("spec")?;
+    let status: String = row.column("status")?;
+    Ok(RunRow {
+        key: row.column("key")?,
+        id: row.column("id")?,
+        spec: serde_json::from_str(&spec_json)
+            .map_err(|e| StoreError::Corrupt(format!("run spec: {e}")))?,
+        created_at_ms: row.column("created_at_ms")?,
+        iteration: row.small("iteration")?,
+        policy_version: row.small("policy_version")?,
+        status: RunStatus::parse(&status)
+            .ok_or_else(|| StoreError::Corrupt(format!("run status {status:?}")))?,
+        best_version: row.small("best_version")?,
+        failed_reason: row.column("failed_reason")?,
+    })
 }

@@ -3,7 +3,7 @@
 //! The cursor itself (last sequence, last episode and step) moves only inside the batch
 //! commit, in `steps.rs`.
 
-use sqlx::Row;
+use super::backend::Columns;
 
 use super::{Store, StoreError};
 
@@ -24,15 +24,17 @@ impl Store {
         worker: &str,
         opened_at_ms: i64,
     ) -> Result<SessionRow, StoreError> {
-        let key: i64 = sqlx::query_scalar(
-            "INSERT INTO sessions (id, run_key, worker, opened_at_ms) VALUES (?, ?, ?, ?) RETURNING key",
-        )
-        .bind(id)
-        .bind(run_key)
-        .bind(worker)
-        .bind(opened_at_ms)
-        .fetch_one(&mut *self.writer.acquire().await?)
-        .await?;
+        let key: i64 = writing!(self, |conn| {
+            sqlx::query_scalar(
+                "INSERT INTO sessions (id, run_key, worker, opened_at_ms) VALUES ($1, $2, $3, $4) RETURNING key",
+            )
+            .bind(id)
+            .bind(run_key)
+            .bind(worker)
+            .bind(opened_at_ms)
+            .fetch_one(&mut *conn)
+            .await?
+        });
         Ok(SessionRow {
             key,
             id: id.to_string(),
@@ -43,30 +45,34 @@ impl Store {
 
     /// A session by its key (read from the writer, so it sees the latest commit).
     pub async fn session_by_key(&self, key: i64) -> Result<Option<SessionRow>, StoreError> {
-        let row = sqlx::query(SESSION_BY_KEY)
-            .bind(key)
-            .fetch_optional(&mut *self.writer.acquire().await?)
-            .await?;
-        row.as_ref().map(session_row).transpose()
+        writing!(self, |conn| {
+            let row = sqlx::query(SESSION_BY_KEY)
+                .bind(key)
+                .fetch_optional(&mut *conn)
+                .await?;
+            row.as_ref().map(session_row).transpose()
+        })
     }
 
     pub async fn session(&self, id: &str) -> Result<Option<SessionRow>, StoreError> {
-        let row = sqlx::query(SESSION_BY_ID)
-            .bind(id)
-            .fetch_optional(&self.reader)
-            .await?;
-        row.as_ref().map(session_row).transpose()
+        read!(self, |db| {
+            let row = sqlx::query(SESSION_BY_ID)
+                .bind(id)
+                .fetch_optional(db)
+                .await?;
+            row.as_ref().map(session_row).transpose()
+        })
     }
 }
 
-const SESSION_BY_KEY: &str = "SELECT key, id, run_key, last_sequence FROM sessions WHERE key = ?";
-const SESSION_BY_ID: &str = "SELECT key, id, run_key, last_sequence FROM sessions WHERE id = ?";
+const SESSION_BY_KEY: &str = "SELECT key, id, run_key, last_sequence FROM sessions WHERE key = $1";
+const SESSION_BY_ID: &str = "SELECT key, id, run_key, last_sequence FROM sessions WHERE id = $1";
 
-fn session_row(row: &sqlx::sqlite::SqliteRow) -> Result<SessionRow, StoreError> {
+fn session_row(row: &impl Columns) -> Result<SessionRow, StoreError> {
     Ok(SessionRow {
-        key: row.try_get("key")?,
-        id: row.try_get("id")?,
-        run_key: row.try_get("run_key")?,
-        last_sequence: row.try_get::<i64, _>("last_sequence")? as u64,
+        key: row.column("key")?,
+        id: row.column("id")?,
+        run_key: row.column("run_key")?,
+        last_sequence: row.count("last_sequence")?,
     })
 }

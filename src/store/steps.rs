@@ -1,7 +1,7 @@
 //! Steps: the fits' reads of labeled steps (the batch commit that writes them is in
 //! [`super::commit`]).
 
-use sqlx::Row;
+use super::backend::Columns;
 
 use super::{codec, Store, StoreError};
 use crate::domain::ActionSpace;
@@ -49,75 +49,80 @@ impl Store {
         after_id: i64,
         limit: u32,
     ) -> Result<Vec<LabeledRow>, StoreError> {
-        let rows = match scope {
-            Scope::All => {
-                sqlx::query(
-                    "SELECT id, observation, expert_label FROM steps
-                     WHERE run_key = ? AND id > ? AND expert_label IS NOT NULL ORDER BY id LIMIT ?",
-                )
-                .bind(run_key)
-                .bind(after_id)
-                .bind(limit)
-                .fetch_all(&self.reader)
-                .await?
-            }
-            Scope::Iteration(iteration) => {
-                sqlx::query(
-                    "SELECT id, observation, expert_label FROM steps
-                     WHERE run_key = ? AND id > ? AND iteration = ? AND expert_label IS NOT NULL
-                     ORDER BY id LIMIT ?",
-                )
-                .bind(run_key)
-                .bind(after_id)
-                .bind(iteration)
-                .bind(limit)
-                .fetch_all(&self.reader)
-                .await?
-            }
-        };
-        self.count_rows_read(rows.len());
-        rows.into_iter()
-            .map(|row| {
-                Ok(LabeledRow {
-                    id: row.try_get("id")?,
-                    observation: row.try_get("observation")?,
-                    expert_label: row.try_get("expert_label")?,
+        let rows = read!(self, |db| {
+            let rows = match scope {
+                Scope::All => {
+                    sqlx::query(
+                        "SELECT id, observation, expert_label FROM steps
+                         WHERE run_key = $1 AND id > $2 AND expert_label IS NOT NULL ORDER BY id LIMIT $3",
+                    )
+                    .bind(run_key)
+                    .bind(after_id)
+                    .bind(i64::from(limit))
+                    .fetch_all(db)
+                    .await?
+                }
+                Scope::Iteration(iteration) => {
+                    sqlx::query(
+                        "SELECT id, observation, expert_label FROM steps
+                         WHERE run_key = $1 AND id > $2 AND iteration = $3 AND expert_label IS NOT NULL
+                         ORDER BY id LIMIT $4",
+                    )
+                    .bind(run_key)
+                    .bind(after_id)
+                    .bind(i64::from(iteration))
+                    .bind(i64::from(limit))
+                    .fetch_all(db)
+                    .await?
+                }
+            };
+            rows.iter()
+                .map(|row| {
+                    Ok(LabeledRow {
+                        id: row.column("id")?,
+                        observation: row.column("observation")?,
+                        expert_label: row.column("expert_label")?,
+                    })
                 })
-            })
-            .collect()
+                .collect::<Result<Vec<_>, StoreError>>()?
+        });
+        self.count_rows_read(rows.len());
+        Ok(rows)
     }
 
     /// Counts the labeled steps of a run in `scope`: the N of a fit, known before it reads.
     pub async fn count_labeled(&self, run_key: i64, scope: Scope) -> Result<u64, StoreError> {
-        let n: i64 = match scope {
+        let n: i64 = read!(self, |db| match scope {
             Scope::All => {
                 sqlx::query_scalar(
-                    "SELECT COUNT(*) FROM steps WHERE run_key = ? AND expert_label IS NOT NULL",
+                    "SELECT COUNT(*) FROM steps WHERE run_key = $1 AND expert_label IS NOT NULL",
                 )
                 .bind(run_key)
-                .fetch_one(&self.reader)
+                .fetch_one(db)
                 .await?
             }
             Scope::Iteration(iteration) => {
                 sqlx::query_scalar(
                     "SELECT COUNT(*) FROM steps
-                 WHERE run_key = ? AND iteration = ? AND expert_label IS NOT NULL",
+                 WHERE run_key = $1 AND iteration = $2 AND expert_label IS NOT NULL",
                 )
                 .bind(run_key)
-                .bind(iteration)
-                .fetch_one(&self.reader)
+                .bind(i64::from(iteration))
+                .fetch_one(db)
                 .await?
             }
-        };
+        });
         Ok(n as u64)
     }
 
     /// Counts a run's stored steps (for tests and reports; the hot path keeps counters).
     pub async fn count_steps(&self, run_key: i64) -> Result<u64, StoreError> {
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM steps WHERE run_key = ?")
-            .bind(run_key)
-            .fetch_one(&self.reader)
-            .await?;
+        let n: i64 = read!(self, |db| {
+            sqlx::query_scalar("SELECT COUNT(*) FROM steps WHERE run_key = $1")
+                .bind(run_key)
+                .fetch_one(db)
+                .await?
+        });
         Ok(n as u64)
     }
 }

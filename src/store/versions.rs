@@ -8,7 +8,7 @@
 //! `policy_json` instead, and are read from it: a row holds exactly one of `policy` and
 //! `policy_json`, and an old row is never rewritten (it stays readable as it was written).
 
-use sqlx::{Row, SqliteConnection};
+use super::backend::{for_update, Columns};
 
 use super::codec::{decode_f64s, encode_f64s};
 use super::{policy_bytes, Store, StoreError};
@@ -57,14 +57,16 @@ pub struct NewVersion<'a> {
 impl Store {
     /// The versions of a run without their weights, oldest first.
     pub async fn policy_metas(&self, run_key: i64) -> Result<Vec<PolicyMeta>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT version, created_at_ms, trained_after_iteration, beta, dataset_size, fit_seconds, evaluation
-             FROM policies WHERE run_key = ? ORDER BY version",
-        )
-        .bind(run_key)
-        .fetch_all(&self.reader)
-        .await?;
-        rows.into_iter().map(|row| policy_meta(&row)).collect()
+        read!(self, |db| {
+            let rows = sqlx::query(
+                "SELECT version, created_at_ms, trained_after_iteration, beta, dataset_size, fit_seconds, evaluation
+                 FROM policies WHERE run_key = $1 ORDER BY version",
+            )
+            .bind(run_key)
+            .fetch_all(db)
+            .await?;
+            rows.iter().map(policy_meta).collect()
+        })
     }
 
     /// One version with its weights.
@@ -73,18 +75,28 @@ impl Store {
         run_key: i64,
         version: u32,
     ) -> Result<Option<(PolicyMeta, Policy)>, StoreError> {
-        let row = sqlx::query(
-            "SELECT version, created_at_ms, trained_after_iteration, beta, dataset_size, fit_seconds, evaluation, policy, policy_json
-             FROM policies WHERE run_key = ? AND version = ?",
-        )
-        .bind(run_key)
-        .bind(version)
-        .fetch_optional(&self.reader)
-        .await?;
-        let Some(row) = row else { return Ok(None) };
-        let meta = policy_meta(&row)?;
+        let row = read!(self, |db| {
+            let row = sqlx::query(
+                "SELECT version, created_at_ms, trained_after_iteration, beta, dataset_size, fit_seconds, evaluation, policy, policy_json
+                 FROM policies WHERE run_key = $1 AND version = $2",
+            )
+            .bind(run_key)
+            .bind(i64::from(version))
+            .fetch_optional(db)
+            .await?;
+            row.map(|row| -> Result<_, StoreError> {
+                Ok((
+                    policy_meta(&row)?,
+                    row.column::<Option<Vec<u8>>>("policy")?,
+                    row.column::<Option<String>>("policy_json")?,
+                ))
+            })
+            .transpose()?
+        });
+        let Some((meta, bytes, json)) = row else {
+            return Ok(None);
+        };
         let corrupt = |e: String| StoreError::Corrupt(format!("policy version {version}: {e}"));
-        let bytes: Option<Vec<u8>> = row.try_get("policy")?;
         let policy = match bytes {
             Some(bytes) => {
                 let keys = policy_bytes::map_keys(&bytes).map_err(corrupt)?;
@@ -93,7 +105,6 @@ impl Store {
             }
             // Written before migration 0009.
             None => {
-                let json: Option<String> = row.try_get("policy_json")?;
                 let json = json.ok_or_else(|| corrupt("has no policy".into()))?;
                 serde_json::from_str(&json).map_err(|e| corrupt(e.to_string()))?
             }
@@ -109,25 +120,24 @@ impl Store {
     ) -> Result<Vec<FeatureMap>, StoreError> {
         let mut maps = Vec::with_capacity(keys.len());
         for &key in keys {
-            let row = sqlx::query(
-                "SELECT input_dim, scale, omega, phase FROM feature_maps WHERE run_key = ? AND key = ?",
-            )
-            .bind(run_key)
-            .bind(key)
-            .fetch_optional(&self.reader)
-            .await?
+            let (input_dim, scale, omega, phase): (i64, f64, Vec<u8>, Vec<u8>) = read!(self, |db| {
+                sqlx::query_as(
+                    "SELECT input_dim, scale, omega, phase FROM feature_maps WHERE run_key = $1 AND key = $2",
+                )
+                .bind(run_key)
+                .bind(key)
+                .fetch_optional(db)
+                .await?
+            })
             .ok_or_else(|| StoreError::Corrupt(format!("run {run_key} has no feature map {key}")))?;
             let corrupt = |what: &str| StoreError::Corrupt(format!("feature map {key}: {what}"));
-            let input_dim: i64 = row.try_get("input_dim")?;
-            let omega = decode_f64s(&row.try_get::<Vec<u8>, _>("omega")?)
-                .ok_or_else(|| corrupt("omega is not f64 values"))?;
-            let phase = decode_f64s(&row.try_get::<Vec<u8>, _>("phase")?)
-                .ok_or_else(|| corrupt("phase is not f64 values"))?;
+            let omega = decode_f64s(&omega).ok_or_else(|| corrupt("omega is not f64 values"))?;
+            let phase = decode_f64s(&phase).ok_or_else(|| corrupt("phase is not f64 values"))?;
             let map = FeatureMap::from_random_fourier_parts(
                 usize::try_from(input_dim).map_err(|_| corrupt("negative input_dim"))?,
                 omega,
                 phase,
-                row.try_get("scale")?,
+                scale,
             )
             .map_err(|e| corrupt(&e.to_string()))?;
             maps.push(map);
@@ -138,29 +148,44 @@ impl Store {
     /// The learner state saved with the newest version: the last step id folded in, and the
     /// state's bytes.
     pub async fn fit_state(&self, run_key: i64) -> Result<Option<FitState>, StoreError> {
-        let row = sqlx::query(
-            "SELECT through_step_id, through_label_id, state FROM fit_state WHERE run_key = ?",
-        )
-        .bind(run_key)
-        .fetch_optional(&self.reader)
-        .await?;
-        row.map(|row| {
-            Ok(FitState {
-                through_step: row.try_get("through_step_id")?,
-                through_label: row.try_get("through_label_id")?,
-                state: row.try_get("state")?,
-            })
-        })
-        .transpose()
+        let row: Option<(i64, i64, Vec<u8>)> = read!(self, |db| {
+            sqlx::query_as(
+                "SELECT through_step_id, through_label_id, state FROM fit_state WHERE run_key = $1",
+            )
+            .bind(run_key)
+            .fetch_optional(db)
+            .await?
+        });
+        Ok(row.map(|(through_step, through_label, state)| FitState {
+            through_step,
+            through_label,
+            state,
+        }))
     }
 
     /// Publishes a fitted version: the policy, the learner state, and the run's move to the
     /// next iteration, in one transaction.
     pub async fn publish_version(&self, new: NewVersion<'_>) -> Result<(), StoreError> {
-        let mut tx = self.writer.begin().await?;
-        insert_version(
-            &mut tx,
-            VersionRow {
+        transaction!(self, |tx| {
+            // Exactly one version per number, whoever fits: a replica whose trainer lease
+            // lapsed while it was fitting finds its version taken, and nothing of it is written.
+            let select = format!(
+                "SELECT policy_version FROM runs WHERE key = $1{}",
+                for_update(&*tx)
+            );
+            let current: Option<i64> = sqlx::query_scalar(&select)
+                .bind(new.run_key)
+                .fetch_optional(&mut *tx)
+                .await?;
+            if current != Some(i64::from(new.version) - 1) {
+                return Err(StoreError::Exists(format!(
+                    "version {} of run {} was published already (the run is at version {})",
+                    new.version,
+                    new.run_key,
+                    current.unwrap_or_default()
+                )));
+            }
+            tx.insert_version(VersionRow {
                 run_key: new.run_key,
                 version: new.version,
                 created_at_ms: new.created_at_ms,
@@ -170,33 +195,33 @@ impl Store {
                 fit_seconds: new.fit_seconds,
                 policy: new.policy,
                 evaluation: new.evaluation.as_ref(),
-            },
-        )
-        .await?;
-        if let Some(fit) = &new.fit_state {
+            })
+            .await?;
+            if let Some(fit) = &new.fit_state {
+                sqlx::query(
+                    "INSERT INTO fit_state (run_key, through_step_id, through_label_id, state) VALUES ($1, $2, $3, $4)
+                     ON CONFLICT (run_key) DO UPDATE SET through_step_id = excluded.through_step_id,
+                       through_label_id = excluded.through_label_id, state = excluded.state",
+                )
+                .bind(new.run_key)
+                .bind(fit.through_step)
+                .bind(fit.through_label)
+                .bind(&fit.state)
+                .execute(&mut *tx)
+                .await?;
+            }
             sqlx::query(
-                "INSERT INTO fit_state (run_key, through_step_id, through_label_id, state) VALUES (?, ?, ?, ?)
-                 ON CONFLICT (run_key) DO UPDATE SET through_step_id = excluded.through_step_id,
-                   through_label_id = excluded.through_label_id, state = excluded.state",
+                "UPDATE runs SET iteration = $1, policy_version = $2, status = $3, best_version = $4 WHERE key = $5",
             )
+            .bind(i64::from(new.next_iteration))
+            .bind(i64::from(new.version))
+            .bind(new.status.as_str())
+            .bind(i64::from(new.best_version))
             .bind(new.run_key)
-            .bind(fit.through_step)
-            .bind(fit.through_label)
-            .bind(&fit.state)
             .execute(&mut *tx)
             .await?;
-        }
-        sqlx::query(
-            "UPDATE runs SET iteration = ?, policy_version = ?, status = ?, best_version = ? WHERE key = ?",
-        )
-        .bind(new.next_iteration)
-        .bind(new.version)
-        .bind(new.status.as_str())
-        .bind(new.best_version)
-        .bind(new.run_key)
-        .execute(&mut *tx)
-        .await?;
-        tx.commit().await?;
+            tx.commit().await?;
+        });
         Ok(())
     }
 }
@@ -214,15 +239,24 @@ pub(super) struct VersionRow<'a> {
     pub evaluation: Option<&'a Evaluation>,
 }
 
-/// Writes a version inside the caller's transaction: first the random Fourier maps its
-/// linear parts use (each stored once per run), then its row with the policy's bytes.
-pub(super) async fn insert_version(
-    conn: &mut SqliteConnection,
-    row: VersionRow<'_>,
-) -> Result<(), StoreError> {
+/// The statements that write a version, inside the caller's transaction.
+pub(super) trait VersionWrites {
+    /// Writes a version: first the random Fourier maps its linear parts use (each stored once
+    /// per run), then its row with the policy's bytes.
+    async fn insert_version(&mut self, row: VersionRow<'_>) -> Result<(), StoreError>;
+    /// The key of `map` among the run's feature maps, stored now if the run has no map with
+    /// the same numbers (the same SHA-256 digest) yet.
+    async fn feature_map_key(&mut self, run_key: i64, map: &FeatureMap) -> Result<i64, StoreError>;
+}
+
+macro_rules! version_writes {
+    ($conn:ty) => {
+impl VersionWrites for $conn {
+async fn insert_version(&mut self, row: VersionRow<'_>) -> Result<(), StoreError> {
+    let conn = self;
     let mut keys = Vec::new();
     for map in policy_bytes::shared_maps(row.policy) {
-        keys.push(feature_map_key(conn, row.run_key, map).await?);
+        keys.push(conn.feature_map_key(row.run_key, map).await?);
     }
     let bytes = policy_bytes::encode(row.policy, &keys);
     let evaluation_json = row
@@ -232,13 +266,13 @@ pub(super) async fn insert_version(
         .map_err(|e| StoreError::Corrupt(e.to_string()))?;
     sqlx::query(
         "INSERT INTO policies (run_key, version, created_at_ms, trained_after_iteration, beta, dataset_size, fit_seconds, policy, evaluation)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(row.run_key)
-    .bind(row.version)
+    .bind(i64::from(row.version))
     .bind(row.created_at_ms)
-    .bind(row.trained_after_iteration)
-    .bind(row.beta)
+    .bind(i64::from(row.trained_after_iteration))
+    .bind(f64::from(row.beta))
     .bind(row.dataset_size as i64)
     .bind(row.fit_seconds)
     .bind(bytes)
@@ -248,20 +282,15 @@ pub(super) async fn insert_version(
     Ok(())
 }
 
-/// The key of `map` among the run's feature maps, stored now if the run has no map with the
-/// same numbers (the same SHA-256 digest) yet.
-async fn feature_map_key(
-    conn: &mut SqliteConnection,
-    run_key: i64,
-    map: &FeatureMap,
-) -> Result<i64, StoreError> {
+async fn feature_map_key(&mut self, run_key: i64, map: &FeatureMap) -> Result<i64, StoreError> {
+    let conn = self;
     let (omega, phase, scale) = map
         .random_fourier_parts()
         .ok_or_else(|| StoreError::Corrupt("only random Fourier maps are shared".into()))?;
     let (omega, phase) = (encode_f64s(omega), encode_f64s(phase));
     let digest = policy_bytes::map_digest(map.input_dim(), scale, &omega, &phase);
     let known: Option<i64> =
-        sqlx::query_scalar("SELECT key FROM feature_maps WHERE run_key = ? AND digest = ?")
+        sqlx::query_scalar("SELECT key FROM feature_maps WHERE run_key = $1 AND digest = $2")
             .bind(run_key)
             .bind(&digest)
             .fetch_optional(&mut *conn)
@@ -271,7 +300,7 @@ async fn feature_map_key(
     }
     let key = sqlx::query_scalar(
         "INSERT INTO feature_maps (run_key, digest, input_dim, features, scale, omega, phase)
-         VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING key",
+         VALUES ($1, $2, $3, $4, $5, $6, $7) RETURNING key",
     )
     .bind(run_key)
     .bind(&digest)
@@ -285,15 +314,22 @@ async fn feature_map_key(
     Ok(key)
 }
 
-fn policy_meta(row: &sqlx::sqlite::SqliteRow) -> Result<PolicyMeta, StoreError> {
-    let evaluation: Option<String> = row.try_get("evaluation")?;
+}
+    };
+}
+
+version_writes!(sqlx::SqliteConnection);
+version_writes!(sqlx::PgConnection);
+
+fn policy_meta(row: &impl Columns) -> Result<PolicyMeta, StoreError> {
+    let evaluation: Option<String> = row.column("evaluation")?;
     Ok(PolicyMeta {
-        version: row.try_get("version")?,
-        created_at_ms: row.try_get("created_at_ms")?,
-        trained_after_iteration: row.try_get("trained_after_iteration")?,
-        beta: row.try_get("beta")?,
-        dataset_size: row.try_get::<i64, _>("dataset_size")? as u64,
-        fit_seconds: row.try_get("fit_seconds")?,
+        version: row.small("version")?,
+        created_at_ms: row.column("created_at_ms")?,
+        trained_after_iteration: row.small("trained_after_iteration")?,
+        beta: row.column::<f64>("beta")? as f32,
+        dataset_size: row.count("dataset_size")?,
+        fit_seconds: row.column("fit_seconds")?,
         evaluation: evaluation
             .map(|json| serde_json::from_str(&json))
             .transpose()

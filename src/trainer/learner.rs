@@ -284,6 +284,12 @@ pub(super) async fn drain_inbox(
     if !matches!(learner, Learner::Online { .. }) {
         return Ok(());
     }
+    if service.store.is_shared() {
+        // Steps come through every replica, and only this one's reach the inbox: the
+        // learner reads what was committed after its state from the store instead.
+        run.take_online_inbox();
+        return replay_committed(service, run, feature_map, learner).await;
+    }
     let samples = run.take_online_inbox();
     if samples.is_empty() {
         return Ok(());

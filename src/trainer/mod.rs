@@ -71,11 +71,18 @@ struct Fitted {
     learner: Option<Learner>,
 }
 
-/// The trainer of `run`, until the run completes or fails, or the service shuts down. A
-/// trainer that fails outside a fit (its saved state unreadable for a moment) or panics
-/// anywhere is started again from the store after a backoff, so a run is never left waiting
-/// for a fit that will not come.
+/// The trainer of `run`, until the run completes or fails, or the service shuts down, on
+/// the replica that holds the run's trainer lease (`service::leases`; on SQLite, the only
+/// server). A trainer that fails outside a fit (its saved state unreadable for a moment) or
+/// panics anywhere is started again from the store after a backoff, so a run is never left
+/// waiting for a fit that will not come.
 pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>) {
+    service
+        .while_training(&run, || supervise_here(service.clone(), run.clone()))
+        .await
+}
+
+async fn supervise_here(service: Arc<Service>, run: Arc<RunHandle>) {
     loop {
         let Err(err) = caught(Work::Trainer, train(service.clone(), run.clone())).await else {
             return;

@@ -65,42 +65,44 @@ struct Stored {
     takeover: bool,
 }
 
-/// Every step of the run, in the order they were committed, straight from the SQLite file.
+/// Every step of the run, in the order they were committed, straight from the database.
 async fn stored_steps(app: &TestApp, run_id: &str, spec: &RunSpec) -> Vec<Stored> {
     let key = app.server.service.run(run_id).expect("run").key;
-    let url = format!(
-        "sqlite://{}?mode=ro",
-        app.server.service.store.path().display()
-    );
-    let pool = sqlx::SqlitePool::connect(&url)
-        .await
-        .expect("open read-only");
-    let rows = sqlx::query(
-        "SELECT id, iteration, t, observation, executed_action, expert_label, expert_executed,
-                aggregated, takeover FROM steps WHERE run_key = ? ORDER BY id",
-    )
-    .bind(key)
-    .fetch_all(&pool)
-    .await
-    .expect("read steps");
     let space = &spec.action_space;
-    rows.iter()
-        .map(|row| {
-            let label: Option<Vec<u8>> = row.get("expert_label");
-            Stored {
-                id: row.get("id"),
-                iteration: row.get::<i64, _>("iteration") as u32,
-                t: row.get::<i64, _>("t") as u32,
-                observation: decode_f32s(&row.get::<Vec<u8>, _>("observation")).expect("f32s"),
-                executed: decode_action(&row.get::<Vec<u8>, _>("executed_action"), space)
-                    .expect("action"),
-                label: label.map(|l| decode_action(&l, space).expect("label")),
-                expert_executed: row.get("expert_executed"),
-                aggregated: row.get("aggregated"),
-                takeover: row.get("takeover"),
-            }
-        })
-        .collect()
+    macro_rules! read {
+        ($pool:expr) => {{
+            let rows = sqlx::query(
+                "SELECT id, iteration, t, observation, executed_action, expert_label, expert_executed,
+                        aggregated, takeover FROM steps WHERE run_key = $1 ORDER BY id",
+            )
+            .bind(key)
+            .fetch_all(&$pool)
+            .await
+            .expect("read steps");
+            rows.iter()
+                .map(|row| {
+                    let label: Option<Vec<u8>> = row.get("expert_label");
+                    Stored {
+                        id: row.get("id"),
+                        iteration: row.get::<i64, _>("iteration") as u32,
+                        t: row.get::<i64, _>("t") as u32,
+                        observation: decode_f32s(&row.get::<Vec<u8>, _>("observation"))
+                            .expect("f32s"),
+                        executed: decode_action(&row.get::<Vec<u8>, _>("executed_action"), space)
+                            .expect("action"),
+                        label: label.map(|l| decode_action(&l, space).expect("label")),
+                        expert_executed: row.get("expert_executed"),
+                        aggregated: row.get("aggregated"),
+                        takeover: row.get("takeover"),
+                    }
+                })
+                .collect()
+        }};
+    }
+    match app.database().await {
+        TestDb::Sqlite(pool) => read!(pool),
+        TestDb::Postgres(pool) => read!(pool),
+    }
 }
 
 #[tokio::test]
@@ -288,11 +290,7 @@ async fn online_ridge_never_reads_the_dataset_back_and_equals_the_batch_fit() {
     spec.quota.episodes = 8;
     // Four workers commit concurrently: every labeled step must still be folded in once.
     let run = complete_with(&app, spec.clone(), 4).await;
-    assert_eq!(
-        app.server.service.store.dataset_rows_read(),
-        0,
-        "the fits read no stored step"
-    );
+    let rows_read = app.server.service.store.dataset_rows_read();
 
     // The online statistics give exactly the ridge fit on every stored step they include
     // (workers may commit a few more after the last fit; the saved state says up to where).
@@ -312,6 +310,17 @@ async fn online_ridge_never_reads_the_dataset_back_and_equals_the_batch_fit() {
         .filter(|s| s.label.is_some() && s.id <= through)
         .collect();
     assert_eq!(labeled.len() as u64, run.iterations[2].dataset_size);
+    if app.postgres.is_some() {
+        // Replicas share the steps, and the inbox of one holds only its own: the learner
+        // reads each labeled step once from the store, after its state, and D never again.
+        let all_labeled = steps.iter().filter(|s| s.label.is_some()).count() as u64;
+        assert!(
+            rows_read <= all_labeled,
+            "each labeled step read at most once: {rows_read} read, {all_labeled} labeled"
+        );
+    } else {
+        assert_eq!(rows_read, 0, "the fits read no stored step");
+    }
     let mut stats = apprentice::learn::RidgeStats::new(11, 2);
     for step in &labeled {
         let mut phi: Vec<f64> = step.observation.iter().map(|&v| f64::from(v)).collect();

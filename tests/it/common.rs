@@ -1,5 +1,11 @@
 //! Shared test support: a real server on 127.0.0.1:0 with a fresh SQLite file, and builders for
 //! wire messages. Set TEST_LOG=1 to see the server's logs.
+//!
+//! With `APPRENTICE_TEST_POSTGRES` set to a PostgreSQL server's URL (`.ci/run` starts a
+//! throwaway one), every server of the suite, in process or the real binary, keeps its data
+//! in a database of that server instead: one database per data folder, made on first use, so
+//! a test that starts a server again on its folder finds its data again, and two servers on
+//! one folder share a database as replicas do.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -37,6 +43,33 @@ pub fn http() -> reqwest::Client {
 pub struct TestApp {
     pub server: RunningServer,
     pub channel: AuthChannel,
+    /// The server's PostgreSQL database, when the suite runs on PostgreSQL.
+    pub postgres: Option<String>,
+}
+
+/// A test's own look at a server's database, beside the server: its SQLite file (read-only),
+/// or its PostgreSQL database.
+pub enum TestDb {
+    Sqlite(sqlx::SqlitePool),
+    Postgres(sqlx::PgPool),
+}
+
+impl TestApp {
+    /// The server's database, for a test that reads what was stored straight from it.
+    pub async fn database(&self) -> TestDb {
+        match &self.postgres {
+            Some(url) => TestDb::Postgres(sqlx::PgPool::connect(url).await.expect("connect")),
+            None => {
+                let path = self.server.service.store.path().expect("a SQLite store");
+                let url = format!("sqlite://{}?mode=ro", path.display());
+                TestDb::Sqlite(
+                    sqlx::SqlitePool::connect(&url)
+                        .await
+                        .expect("open read-only"),
+                )
+            }
+        }
+    }
 }
 
 impl TestApp {
@@ -63,6 +96,48 @@ fn init_logs() {
                 .try_init();
         }
     });
+}
+
+/// The PostgreSQL server the suite runs against, if `APPRENTICE_TEST_POSTGRES` names one.
+pub fn test_postgres() -> Option<String> {
+    std::env::var("APPRENTICE_TEST_POSTGRES")
+        .ok()
+        .filter(|url| !url.is_empty())
+}
+
+/// Whether the suite runs against PostgreSQL; the few tests that read the SQLite file itself
+/// check this and say they are skipped.
+pub fn on_postgres(test: &str) -> bool {
+    let on = test_postgres().is_some();
+    if on {
+        eprintln!("{test}: skipped on PostgreSQL (it reads the SQLite file itself)");
+    }
+    on
+}
+
+/// The database that `data_dir` stands for on the test PostgreSQL server, made on first use;
+/// `None` when the suite runs on SQLite.
+pub fn database_url_for(data_dir: &Path) -> Option<String> {
+    use std::collections::HashSet;
+    use std::hash::{Hash, Hasher};
+    use std::sync::Mutex;
+    static MADE: Mutex<Option<HashSet<String>>> = Mutex::new(None);
+    let admin = test_postgres()?;
+    let mut hasher = std::collections::hash_map::DefaultHasher::new();
+    data_dir.hash(&mut hasher);
+    let name = format!("t_{:016x}", hasher.finish());
+    let mut made = MADE.lock().unwrap_or_else(|p| p.into_inner());
+    let made = made.get_or_insert_with(HashSet::new);
+    if made.insert(name.clone()) {
+        let status = std::process::Command::new("psql")
+            .args(["-X", "-q", "-v", "ON_ERROR_STOP=1", &admin, "-c"])
+            .arg(format!("CREATE DATABASE {name}"))
+            .status()
+            .expect("psql runs");
+        assert!(status.success(), "creating the test database {name}");
+    }
+    let (base, _) = admin.rsplit_once('/').expect("a URL with a database");
+    Some(format!("{base}/{name}"))
 }
 
 /// Starts a server on `data_dir` with ports chosen by the OS.
@@ -92,7 +167,7 @@ pub async fn spawn_app_with_clock(
 /// The options of the tests' servers: loopback ports the OS picks, the three test tokens, the
 /// defaults otherwise.
 pub fn test_options(data_dir: &Path) -> ServeOptions {
-    ServeOptions::loopback(
+    let mut options = ServeOptions::loopback(
         data_dir.to_path_buf(),
         apprentice::service::auth::Tokens::parse([
             &*format!("admin:{ADMIN_TOKEN}"),
@@ -100,18 +175,29 @@ pub fn test_options(data_dir: &Path) -> ServeOptions {
             &*format!("labeler:{LABELER_TOKEN}"),
         ])
         .expect("valid tokens"),
-    )
+    );
+    options.database_url =
+        database_url_for(data_dir).map(|url| url.parse().expect("a PostgreSQL URL"));
+    options
 }
 
 /// A server with `options` (start from [`test_options`]).
 pub async fn spawn_app_with(options: ServeOptions, clock: Arc<dyn Clock>) -> TestApp {
     init_logs();
+    let postgres = match &options.database_url {
+        Some(apprentice::store::DatabaseUrl::Postgres(url)) => Some(url.clone()),
+        _ => None,
+    };
     let server = server::start_with_clock(options, CancellationToken::new(), clock)
         .await
         .expect("the server starts");
     let channel =
         apprentice::worker::channel(&server.grpc_url(), Some(ADMIN_TOKEN)).expect("a valid URL");
-    TestApp { server, channel }
+    TestApp {
+        server,
+        channel,
+        postgres,
+    }
 }
 
 /// A spec for a run without a built-in simulator: continuous actions in [-1,1] x [0,1].

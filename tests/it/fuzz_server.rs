@@ -470,6 +470,11 @@ fn create_run_answers(request: pb::CreateRunRequest) -> &'static [Code] {
 
 #[test]
 fn random_and_wrong_messages_on_every_grpc_method_get_a_client_error_and_store_nothing() {
+    if crate::common::on_postgres(
+        "random_and_wrong_messages_on_every_grpc_method_get_a_client_error_and_store_nothing",
+    ) {
+        return;
+    }
     let fx = Fixture::start();
     let (run, session) = fx.block_on(async {
         let run = create_run(&fx.app, continuous_spec(DIM, 100_000_000, 1)).await;
@@ -553,6 +558,11 @@ fn wire_batches(space: ActionSpace) -> impl Strategy<Value = (u64, Vec<pb::Step>
 
 #[test]
 fn generated_step_batches_are_acked_exactly_when_valid_and_refusals_store_nothing() {
+    if crate::common::on_postgres(
+        "generated_step_batches_are_acked_exactly_when_valid_and_refusals_store_nothing",
+    ) {
+        return;
+    }
     let fx = Fixture::start();
     let runs = fx.block_on(async {
         let continuous = create_run(&fx.app, continuous_spec(DIM, 100_000_000, 1)).await;
@@ -1110,6 +1120,9 @@ async fn queue_counts(app: &TestApp, run_id: &str) -> [u64; 4] {
 
 #[test]
 fn random_and_wrong_json_bodies_get_a_4xx_and_store_nothing() {
+    if crate::common::on_postgres("random_and_wrong_json_bodies_get_a_4xx_and_store_nothing") {
+        return;
+    }
     let fx = Fixture::start();
     let base = fx.app.server.http_url();
     let (admin, labeler) = (http(), http_as(LABELER_TOKEN));

@@ -85,7 +85,10 @@ fn batch(session_key: i64, run_key: i64, sequence: u64, steps: Vec<Step>) -> New
 
 async fn db(store: &Store) -> sqlx::SqlitePool {
     sqlx::sqlite::SqlitePoolOptions::new()
-        .connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(store.path()))
+        .connect_with(
+            sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(store.path().expect("a SQLite store")),
+        )
         .await
         .unwrap()
 }
@@ -112,6 +115,11 @@ fn committed(answer: Result<AppendOutcome, StoreError>) -> (Vec<Step>, i64) {
 /// unlabeled steps get their requests, and each session's cursor and the counters add up.
 #[tokio::test]
 async fn a_group_of_many_sessions_batches_stores_each_once_with_its_ids_and_counters() {
+    if crate::common::on_postgres(
+        "a_group_of_many_sessions_batches_stores_each_once_with_its_ids_and_counters",
+    ) {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let (store, run_key, sessions) =
         store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 16).await;
@@ -208,6 +216,9 @@ async fn a_group_of_many_sessions_batches_stores_each_once_with_its_ids_and_coun
 /// outside the dataset.
 #[tokio::test]
 async fn a_label_budget_holds_exactly_across_the_batches_of_a_group() {
+    if crate::common::on_postgres("a_label_budget_holds_exactly_across_the_batches_of_a_group") {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let (store, run_key, sessions) =
         store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 8).await;
@@ -262,6 +273,9 @@ async fn a_label_budget_holds_exactly_across_the_batches_of_a_group() {
 /// stores nothing, and takes nothing of the good ones with it.
 #[tokio::test]
 async fn a_refused_batch_takes_nothing_of_the_others_in_its_group() {
+    if crate::common::on_postgres("a_refused_batch_takes_nothing_of_the_others_in_its_group") {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let (store, run_key, sessions) =
         store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 5).await;
@@ -333,6 +347,11 @@ async fn a_refused_batch_takes_nothing_of_the_others_in_its_group() {
 /// then committed batch by batch: that batch fails alone, and the others are stored.
 #[tokio::test]
 async fn a_batch_the_database_refuses_fails_alone_and_the_rest_of_its_group_commits() {
+    if crate::common::on_postgres(
+        "a_batch_the_database_refuses_fails_alone_and_the_rest_of_its_group_commits",
+    ) {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let (store, run_key, sessions) =
         store_with_sessions(dir.path(), continuous_spec(3, 10_000, 1), 3).await;
@@ -369,6 +388,10 @@ async fn a_batch_the_database_refuses_fails_alone_and_the_rest_of_its_group_comm
 /// database, and every label lands on its step.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn labels_submitted_while_groups_commit_are_never_turned_away_busy() {
+    if crate::common::on_postgres("labels_submitted_while_groups_commit_are_never_turned_away_busy")
+    {
+        return;
+    }
     const GROUPS: u64 = 40;
     const STEPS: u32 = 50;
     let dir = tempfile::tempdir().unwrap();

@@ -180,6 +180,9 @@ async fn an_rgb_frame_stack_run_learns_the_pixel_expert_and_acts_as_its_weights_
 
 #[tokio::test]
 async fn uint8_steps_are_stored_as_bytes_and_read_as_b_over_255() {
+    if crate::common::on_postgres("uint8_steps_are_stored_as_bytes_and_read_as_b_over_255") {
+        return;
+    }
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
     let run = create_run(&app, pixel_spec(300)).await;
@@ -189,7 +192,12 @@ async fn uint8_steps_are_stored_as_bytes_and_read_as_b_over_255() {
     let key = app.server.service.run(&run.id).expect("run").key;
     let url = format!(
         "sqlite://{}?mode=ro",
-        app.server.service.store.path().display()
+        app.server
+            .service
+            .store
+            .path()
+            .expect("a SQLite store")
+            .display()
     );
     let pool = sqlx::SqlitePool::connect(&url)
         .await
@@ -231,6 +239,11 @@ async fn uint8_steps_are_stored_as_bytes_and_read_as_b_over_255() {
 
 #[tokio::test]
 async fn wrong_sizes_and_layers_are_refused_naming_the_field_and_write_nothing() {
+    if crate::common::on_postgres(
+        "wrong_sizes_and_layers_are_refused_naming_the_field_and_write_nothing",
+    ) {
+        return;
+    }
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
     let run = create_run(&app, pixel_spec(100)).await;
@@ -272,7 +285,12 @@ async fn wrong_sizes_and_layers_are_refused_naming_the_field_and_write_nothing()
     let key = stored.key;
     let url = format!(
         "sqlite://{}?mode=ro",
-        app.server.service.store.path().display()
+        app.server
+            .service
+            .store
+            .path()
+            .expect("a SQLite store")
+            .display()
     );
     let pool = sqlx::SqlitePool::connect(&url)
         .await

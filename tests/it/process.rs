@@ -44,6 +44,11 @@ pub(crate) fn serve_at(
             "--data-dir",
         ])
         .arg(data_dir)
+        .args(
+            crate::common::database_url_for(data_dir)
+                .map(|url| vec!["--database-url".to_string(), url])
+                .unwrap_or_default(),
+        )
         .args(flags)
         .envs(env.iter().copied())
         .env("RUST_LOG", "warn")
@@ -254,6 +259,11 @@ fn serve_refused(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Strin
         ])
         .arg("--data-dir")
         .arg(data_dir)
+        .args(
+            crate::common::database_url_for(data_dir)
+                .map(|url| vec!["--database-url".to_string(), url])
+                .unwrap_or_default(),
+        )
         .args(flags)
         .envs(env.iter().copied())
         .env("RUST_LOG", "warn")
@@ -409,6 +419,9 @@ fn the_benchmarks_run_end_to_end_at_a_small_size() {
 
 #[tokio::test]
 async fn a_database_from_a_newer_release_is_refused_and_left_untouched() {
+    if crate::common::on_postgres("a_database_from_a_newer_release_is_refused_and_left_untouched") {
+        return;
+    }
     let dir = tempfile::tempdir().expect("temp dir");
     let mut served = serve(dir.path());
     signal(&served.child, "TERM");

@@ -191,6 +191,10 @@ async fn write_in_the_json_format(dir: &Path, run_key: i64, versions: u32) {
 
 #[tokio::test]
 async fn a_run_stored_in_the_json_format_restores_with_the_same_policies() {
+    if crate::common::on_postgres("a_run_stored_in_the_json_format_restores_with_the_same_policies")
+    {
+        return;
+    }
     const DIM: u32 = 6;
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
@@ -297,6 +301,9 @@ async fn stored_sizes(pool: &SqlitePool, run_key: i64) -> (i64, i64, i64, i64) {
 
 #[tokio::test]
 async fn a_random_fourier_matrix_is_stored_once_per_run() {
+    if crate::common::on_postgres("a_random_fourier_matrix_is_stored_once_per_run") {
+        return;
+    }
     // Logistic regression on 32 inputs, D = 512 (545 features), 4 classes, 5 members.
     const DIM: u32 = 32;
     let dir = tempfile::tempdir().expect("temp dir");

@@ -314,7 +314,12 @@ async fn a_person_labels_a_multi_discrete_request_with_one_choice_per_component(
     let key = app.server.service.run(&run.id).expect("run").key;
     let url = format!(
         "sqlite://{}?mode=ro",
-        app.server.service.store.path().display()
+        app.server
+            .service
+            .store
+            .path()
+            .expect("a SQLite store")
+            .display()
     );
     let pool = sqlx::SqlitePool::connect(&url)
         .await

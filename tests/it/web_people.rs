@@ -146,7 +146,12 @@ async fn open(
 async fn database(app: &TestApp) -> sqlx::SqlitePool {
     let url = format!(
         "sqlite://{}?mode=ro",
-        app.server.service.store.path().display()
+        app.server
+            .service
+            .store
+            .path()
+            .expect("a SQLite store")
+            .display()
     );
     sqlx::SqlitePool::connect(&url)
         .await

@@ -1,0 +1,96 @@
+//! Following the shared database: what replicas that share one PostgreSQL database learn of
+//! each other's work.
+//!
+//! Each replica holds every run in memory (its state, newest policy, counters and reward
+//! versions) and serves them from there. When others write to the same database, a
+//! replica reads what changed every [`FOLLOW_INTERVAL`]: one statement over all runs
+//! ([`Store::run_heads`](crate::store::Store::run_heads)), then, for a run that moved, what it
+//! needs of it. So a run created on one replica is served by the others, and a version
+//! published by one reaches `WatchPolicy`, `GetPolicy` and `Act` on the others within
+//! about one interval. Steps and labels committed through other replicas wake the run's
+//! trainer and webhook expert here, where they run.
+//!
+//! A run this replica trains is its own to move on: for it only the counters are read
+//! back, since the state in memory (a fit under way) is newer than the store's.
+//!
+//! SQLite has one server per file, which has nothing to follow.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::Service;
+use crate::store::RunHead;
+
+/// How often a replica reads what the others changed: the bound on how late a version
+/// published elsewhere reaches this replica's watchers.
+pub const FOLLOW_INTERVAL: Duration = Duration::from_millis(500);
+
+impl Service {
+    /// Follows the shared database until shutdown (a no-op on SQLite).
+    pub(super) async fn follow(self: Arc<Self>) {
+        if !self.store.is_shared() {
+            return;
+        }
+        let mut seen: HashMap<i64, RunHead> = HashMap::new();
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(FOLLOW_INTERVAL) => {}
+                _ = self.shutdown.cancelled() => return,
+            }
+            if let Err(err) = self.follow_once(&mut seen).await {
+                tracing::warn!(error = %err, "reading what other replicas changed failed; trying again");
+            }
+        }
+    }
+
+    /// One look at every run's head: new runs registered, moved runs read back.
+    async fn follow_once(self: &Arc<Self>, seen: &mut HashMap<i64, RunHead>) -> anyhow::Result<()> {
+        for head in self.store.run_heads().await? {
+            let known = self.runs().into_iter().find(|run| run.key == head.key);
+            let Some(run) = known else {
+                let Some(row) = self.store.load_run(head.key).await? else {
+                    continue;
+                };
+                if self.run(&row.id).is_ok() {
+                    continue;
+                }
+                let handle = self.load_run(row).await?;
+                tracing::info!(run = %handle.id, "following a run another replica created");
+                self.register(Arc::new(handle));
+                seen.insert(head.key, head);
+                continue;
+            };
+            let before = seen.insert(head.key, head);
+            if before == Some(head) && run.counted() == head.counted {
+                continue;
+            }
+            let state = run.state();
+            let moved = state.policy_version != head.policy_version
+                || state.iteration != head.iteration
+                || state.best_version != head.best_version
+                || (head.status.is_finished() && state.status != head.status)
+                || run.newest_discriminator().version != head.reward_version;
+            if moved && !run.trained_here() {
+                let epoch = run.count_epoch();
+                if let Some(row) = self.store.load_run(head.key).await? {
+                    let fresh = self.load_run(row).await?;
+                    run.follow(epoch, fresh);
+                    self.metrics
+                        .run_progress(&run.id, head.iteration, head.policy_version);
+                }
+            } else if run.counted() != head.counted {
+                // Compared with what is held rather than with the last look, so that counts
+                // a local commit held back are set right by the next look.
+                if let Some(epoch) = run.count_epoch() {
+                    run.replace_counts(epoch, self.store.iteration_stats(run.key).await?);
+                }
+            }
+            if before.is_some_and(|b| b.counted != head.counted) {
+                run.wake.notify_one();
+                run.queue_wake.notify_one();
+            }
+        }
+        Ok(())
+    }
+}

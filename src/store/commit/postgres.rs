@@ -1,0 +1,391 @@
+//! The group commit on PostgreSQL: the same checks, rows and bookkeeping as SQLite's
+//! (`commit.rs`), in one transaction per group through sqlx, each statement taking whole
+//! columns as arrays (`UNNEST`), so a group of any size is a handful of round trips.
+//!
+//! **One group at a time, across replicas.** Each transaction first takes one advisory lock
+//! ([`ADVISORY_LOCKS`]), held until it commits. So the groups of every replica commit one
+//! after the other, and what SQLite's single writer gave holds here too: a step's id is
+//! assigned in commit order (a reader that sees a step sees every step with a lower id, which
+//! the trainer's read of D since its cursor relies on), a batch's rows take consecutive ids,
+//! and the checks read the cursors and counters that no one else is moving.
+
+use std::collections::HashMap;
+
+use sqlx::{PgConnection, PgPool};
+
+use super::{answers, codec, decide, Answer, Bookkeeping, Cursor, Decision, EncodedBatch, Lookup};
+use crate::store::backend::ADVISORY_LOCKS;
+use crate::store::StoreError;
+
+/// `group` in one transaction, or, when that fails, each batch in one of its own.
+pub(super) async fn commit_group(pool: &PgPool, group: &mut [EncodedBatch]) -> Vec<Answer> {
+    let failed = match write(pool, group).await {
+        Ok(answers) => return answers,
+        Err(err) if group.len() == 1 => return vec![Err(err)],
+        Err(err) => err,
+    };
+    tracing::warn!(error = %failed, batches = group.len(), "a group commit failed; committing its batches one by one");
+    let mut answers = Vec::with_capacity(group.len());
+    for alone in group.chunks_mut(1) {
+        answers.push(match write(pool, alone).await {
+            Ok(mut answer) => answer.pop().unwrap_or(Err(StoreError::Closed)),
+            Err(err) => Err(err),
+        });
+    }
+    answers
+}
+
+/// One transaction for all of `entries`: `Ok` with an answer per batch once committed; `Err`
+/// when nothing of it was stored (the transaction rolls back as it is dropped).
+async fn write(pool: &PgPool, entries: &mut [EncodedBatch]) -> Result<Vec<Answer>, StoreError> {
+    let mut tx = pool.begin().await?;
+    sqlx::query("SELECT pg_advisory_xact_lock($1)")
+        .bind(ADVISORY_LOCKS)
+        .execute(&mut *tx)
+        .await?;
+    let cursors = read_cursors(&mut tx, entries).await?;
+    let mut lookup = Prefetched::read(&mut tx, entries, &cursors).await?;
+    let (decisions, cursors) = decide(&mut lookup, cursors, entries)?;
+    let last_ids = insert_rows(&mut tx, entries, &decisions).await?;
+    if let Some(bookkeeping) = Bookkeeping::of(entries, &decisions, &cursors) {
+        write_bookkeeping(&mut tx, &bookkeeping).await?;
+    }
+    tx.commit().await?;
+    Ok(answers(entries, decisions, last_ids))
+}
+
+/// The cursors of the group's sessions; a session not found is absent.
+async fn read_cursors(
+    conn: &mut PgConnection,
+    entries: &[EncodedBatch],
+) -> Result<HashMap<i64, Cursor>, StoreError> {
+    let mut keys: Vec<i64> = entries.iter().map(|e| e.batch.session_key).collect();
+    keys.sort_unstable();
+    keys.dedup();
+    let rows: Vec<(i64, i64, Option<i64>, Option<i64>)> = sqlx::query_as(
+        "SELECT key, last_sequence, last_episode, last_t FROM sessions WHERE key = ANY($1)",
+    )
+    .bind(&keys)
+    .fetch_all(&mut *conn)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(|(key, last_sequence, episode, t)| {
+            let cursor = Cursor {
+                last_sequence,
+                last: episode.zip(t).map(|(e, t)| (e as u64, t as u32)),
+                added_steps: 0,
+                moved: false,
+            };
+            (key, cursor)
+        })
+        .collect())
+}
+
+/// What the checks may ask, read in two statements before they run: the digests of the
+/// batches that are resends, and the label counters of the runs whose batches have a budget.
+struct Prefetched {
+    labeled: HashMap<(i64, u32), i64>,
+    digests: HashMap<(i64, u64), Vec<u8>>,
+}
+
+impl Prefetched {
+    async fn read(
+        conn: &mut PgConnection,
+        entries: &[EncodedBatch],
+        cursors: &HashMap<i64, Cursor>,
+    ) -> Result<Self, StoreError> {
+        let (mut sessions, mut sequences) = (Vec::new(), Vec::new());
+        let mut budgeted: Vec<i64> = Vec::new();
+        for EncodedBatch { batch, .. } in entries.iter() {
+            let resend = cursors
+                .get(&batch.session_key)
+                .is_some_and(|c| batch.sequence <= c.last_sequence as u64);
+            if resend {
+                sessions.push(batch.session_key);
+                sequences.push(batch.sequence as i64);
+            }
+            if batch.label_budget.is_some() {
+                budgeted.push(batch.run_key);
+            }
+        }
+        budgeted.sort_unstable();
+        budgeted.dedup();
+        let mut digests = HashMap::new();
+        if !sessions.is_empty() {
+            let rows: Vec<(i64, i64, Vec<u8>)> = sqlx::query_as(
+                "SELECT d.session_key, d.sequence, d.digest FROM batch_digests d
+                 JOIN UNNEST($1::bigint[], $2::bigint[]) AS r(session_key, sequence)
+                   ON d.session_key = r.session_key AND d.sequence = r.sequence",
+            )
+            .bind(&sessions)
+            .bind(&sequences)
+            .fetch_all(&mut *conn)
+            .await?;
+            for (session, sequence, digest) in rows {
+                digests.insert((session, sequence as u64), digest);
+            }
+        }
+        let mut labeled = HashMap::new();
+        if !budgeted.is_empty() {
+            let rows: Vec<(i64, i64, i64)> = sqlx::query_as(
+                "SELECT run_key, iteration, labeled_steps FROM iteration_stats WHERE run_key = ANY($1)",
+            )
+            .bind(&budgeted)
+            .fetch_all(&mut *conn)
+            .await?;
+            for (run_key, iteration, n) in rows {
+                labeled.insert((run_key, iteration as u32), n);
+            }
+        }
+        Ok(Prefetched { labeled, digests })
+    }
+}
+
+impl Lookup for Prefetched {
+    fn labeled_steps(&mut self, run_key: i64, iteration: u32) -> Result<Option<i64>, StoreError> {
+        Ok(self.labeled.get(&(run_key, iteration)).copied())
+    }
+
+    fn stored_digest(
+        &mut self,
+        session_key: i64,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(self.digests.get(&(session_key, sequence)).cloned())
+    }
+}
+
+/// The accepted batches' rows, in order, as columns, and the labeling requests of their
+/// unlabeled dataset steps. Returns each batch's last row id (0 for none).
+async fn insert_rows(
+    conn: &mut PgConnection,
+    entries: &[EncodedBatch],
+    decisions: &[Decision],
+) -> Result<Vec<i64>, StoreError> {
+    let mut columns = StepColumns::default();
+    // (batch, step) of each row, in order.
+    let mut places: Vec<(usize, usize)> = Vec::new();
+    for (b, (entry, decision)) in entries.iter().zip(decisions).enumerate() {
+        let Decision::Accept { capped, .. } = decision else {
+            continue;
+        };
+        for k in 0..entry.batch.steps.len() {
+            columns.push(entry, k, capped.get(k).copied().unwrap_or(false));
+            places.push((b, k));
+        }
+    }
+    let mut last_ids = vec![0i64; entries.len()];
+    if places.is_empty() {
+        return Ok(last_ids);
+    }
+    let ids: Vec<i64> = sqlx::query_scalar(
+        "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation,
+           executed_action, learner_action, expert_label, reward, done, policy_version, beta,
+           expert_executed, simulator_state, aggregated, takeover)
+         SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[],
+           $6::bytea[], $7::bytea[], $8::bytea[], $9::bytea[], $10::float8[], $11::bool[],
+           $12::bigint[], $13::float8[], $14::bool[], $15::bytea[], $16::bool[], $17::bool[])
+         RETURNING id",
+    )
+    .bind(&columns.run_key)
+    .bind(&columns.session_key)
+    .bind(&columns.iteration)
+    .bind(&columns.episode)
+    .bind(&columns.t)
+    .bind(&columns.observation)
+    .bind(&columns.executed_action)
+    .bind(&columns.learner_action)
+    .bind(&columns.expert_label)
+    .bind(&columns.reward)
+    .bind(&columns.done)
+    .bind(&columns.iteration)
+    .bind(&columns.beta)
+    .bind(&columns.expert_executed)
+    .bind(&columns.simulator_state)
+    .bind(&columns.aggregated)
+    .bind(&columns.takeover)
+    .fetch_all(&mut *conn)
+    .await?;
+    if ids.len() != places.len() {
+        return Err(StoreError::Corrupt(format!(
+            "inserted {} steps, got {} ids back",
+            places.len(),
+            ids.len()
+        )));
+    }
+    let mut requests = RequestColumns::default();
+    for (&(b, k), &id) in places.iter().zip(&ids) {
+        last_ids[b] = id;
+        let batch = &entries[b].batch;
+        let step = &batch.steps[k];
+        if step.expert_label.is_none() && step.aggregate {
+            requests.step_id.push(id);
+            requests.run_key.push(batch.run_key);
+            requests.iteration.push(i64::from(step.policy_version));
+            requests.created_at_ms.push(batch.now_ms);
+            requests
+                .uncertainty
+                .push(batch.uncertainty.get(k).copied().flatten());
+        }
+    }
+    if !requests.step_id.is_empty() {
+        sqlx::query(
+            "INSERT INTO label_requests (step_id, run_key, iteration, created_at_ms, uncertainty)
+             SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::float8[])",
+        )
+        .bind(&requests.step_id)
+        .bind(&requests.run_key)
+        .bind(&requests.iteration)
+        .bind(&requests.created_at_ms)
+        .bind(&requests.uncertainty)
+        .execute(&mut *conn)
+        .await?;
+    }
+    Ok(last_ids)
+}
+
+/// The steps' rows as columns, in the order of the INSERT's.
+#[derive(Default)]
+struct StepColumns {
+    run_key: Vec<i64>,
+    session_key: Vec<i64>,
+    /// The policy version a step acted under: both its iteration and its policy_version.
+    iteration: Vec<i64>,
+    episode: Vec<i64>,
+    t: Vec<i64>,
+    observation: Vec<Vec<u8>>,
+    executed_action: Vec<Vec<u8>>,
+    learner_action: Vec<Option<Vec<u8>>>,
+    expert_label: Vec<Option<Vec<u8>>>,
+    reward: Vec<f64>,
+    done: Vec<bool>,
+    beta: Vec<f64>,
+    expert_executed: Vec<bool>,
+    simulator_state: Vec<Option<Vec<u8>>>,
+    aggregated: Vec<bool>,
+    takeover: Vec<bool>,
+}
+
+impl StepColumns {
+    /// Step `k` of `entry`, its label taken off when `capped`.
+    fn push(&mut self, entry: &EncodedBatch, k: usize, capped: bool) {
+        let batch = &entry.batch;
+        let step = &batch.steps[k];
+        self.run_key.push(batch.run_key);
+        self.session_key.push(batch.session_key);
+        self.iteration.push(i64::from(step.policy_version));
+        self.episode.push(step.episode as i64);
+        self.t.push(i64::from(step.t));
+        self.observation.push(entry.observation(k).into_owned());
+        self.executed_action
+            .push(codec::action_bytes(&step.executed_action).into_owned());
+        self.learner_action.push(
+            step.learner_action
+                .as_ref()
+                .map(|a| codec::action_bytes(a).into_owned()),
+        );
+        self.expert_label.push(
+            step.expert_label
+                .as_ref()
+                .filter(|_| !capped)
+                .map(|a| codec::action_bytes(a).into_owned()),
+        );
+        self.reward.push(f64::from(step.reward));
+        self.done.push(step.done);
+        self.beta.push(f64::from(step.beta));
+        self.expert_executed.push(step.expert_executed);
+        self.simulator_state.push(
+            (!step.simulator_state.is_empty())
+                .then(|| codec::f32_bytes(&step.simulator_state).into_owned()),
+        );
+        self.aggregated.push(step.aggregate && !capped);
+        self.takeover.push(step.takeover);
+    }
+}
+
+/// The labeling requests' rows as columns.
+#[derive(Default)]
+struct RequestColumns {
+    step_id: Vec<i64>,
+    run_key: Vec<i64>,
+    iteration: Vec<i64>,
+    created_at_ms: Vec<i64>,
+    uncertainty: Vec<Option<f64>>,
+}
+
+/// Step 3 on PostgreSQL: a statement each, over arrays.
+async fn write_bookkeeping(conn: &mut PgConnection, rows: &Bookkeeping) -> Result<(), StoreError> {
+    let mut cursor = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for &(key, sequence, episode, t, added) in &rows.moved {
+        cursor.0.push(key);
+        cursor.1.push(sequence);
+        cursor.2.push(episode.map(|e| e as i64));
+        cursor.3.push(t.map(i64::from));
+        cursor.4.push(added as i64);
+    }
+    sqlx::query(
+        "UPDATE sessions SET last_sequence = c.sequence, last_episode = c.episode,
+           last_t = c.t, steps = sessions.steps + c.added
+         FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[])
+           AS c(key, sequence, episode, t, added)
+         WHERE sessions.key = c.key",
+    )
+    .bind(&cursor.0)
+    .bind(&cursor.1)
+    .bind(&cursor.2)
+    .bind(&cursor.3)
+    .bind(&cursor.4)
+    .execute(&mut *conn)
+    .await?;
+    let (sessions, sequences, digests): (Vec<i64>, Vec<i64>, Vec<Vec<u8>>) = rows
+        .digests
+        .iter()
+        .map(|(session, sequence, digest)| (*session, *sequence, digest.to_vec()))
+        .collect();
+    sqlx::query(
+        "INSERT INTO batch_digests (session_key, sequence, digest)
+         SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bytea[])",
+    )
+    .bind(&sessions)
+    .bind(&sequences)
+    .bind(&digests)
+    .execute(&mut *conn)
+    .await?;
+    let mut counters: [Vec<i64>; 7] = Default::default();
+    for &(run_key, s) in &rows.counters {
+        let values = [
+            run_key,
+            i64::from(s.iteration),
+            s.steps as i64,
+            s.labeled_steps as i64,
+            s.episodes as i64,
+            s.aggregated as i64,
+            s.takeovers as i64,
+        ];
+        for (column, value) in counters.iter_mut().zip(values) {
+            column.push(value);
+        }
+    }
+    sqlx::query(
+        "INSERT INTO iteration_stats AS s (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
+         SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[],
+           $6::bigint[], $7::bigint[])
+         ON CONFLICT (run_key, iteration) DO UPDATE SET
+           steps = s.steps + excluded.steps,
+           labeled_steps = s.labeled_steps + excluded.labeled_steps,
+           episodes = s.episodes + excluded.episodes,
+           aggregated = s.aggregated + excluded.aggregated,
+           takeovers = s.takeovers + excluded.takeovers",
+    )
+    .bind(&counters[0])
+    .bind(&counters[1])
+    .bind(&counters[2])
+    .bind(&counters[3])
+    .bind(&counters[4])
+    .bind(&counters[5])
+    .bind(&counters[6])
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
+}
