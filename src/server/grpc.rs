@@ -114,7 +114,7 @@ impl pb::runs_server::Runs for Grpc {
         request: Request<pb::GetRunRequest>,
     ) -> Result<Response<pb::Run>, Status> {
         self.authorize(&request, Permission::Read)?;
-        let run = self.service.run(&request.into_inner().run_id)?;
+        let run = self.service.find_run(&request.into_inner().run_id).await?;
         Ok(Response::new(run_to_proto(&run.snapshot())))
     }
 
@@ -394,7 +394,7 @@ impl pb::policies_server::Policies for Grpc {
     ) -> Result<Response<pb::GetPolicyResponse>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let state = run.state();
         if request.version == 0 && request.known_version == state.policy_version {
             return Ok(Response::new(pb::GetPolicyResponse {
@@ -423,7 +423,7 @@ impl pb::policies_server::Policies for Grpc {
     ) -> Result<Response<Self::WatchPolicyStream>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let mut changes = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
         let (service, shutdown) = (self.service.clone(), self.service.shutdown.clone());
@@ -470,7 +470,7 @@ impl pb::policies_server::Policies for Grpc {
     ) -> Result<Response<pb::ActResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
         let mut request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let dim = run.spec.observation_dim as usize;
         let (field, unit) = if request.observation_bytes.is_empty() {
             ("observations", "values")

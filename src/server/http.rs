@@ -212,7 +212,7 @@ async fn upload_dataset(
     Path(id): Path<String>,
     JsonBody(upload): JsonBody<DatasetUpload>,
 ) -> Result<(StatusCode, Json<crate::domain::DatasetInfo>), ApiError> {
-    let run = service.run(&id)?;
+    let run = service.find_run(&id).await?;
     let info = service
         .upload_dataset(&run, &upload.name, upload.kind, upload.transitions)
         .await?;
@@ -224,7 +224,7 @@ async fn list_datasets(
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Vec<crate::domain::DatasetInfo>>, ApiError> {
-    let run = service.run(&id)?;
+    let run = service.find_run(&id).await?;
     Ok(Json(service.list_datasets(&run).await?))
 }
 
@@ -233,7 +233,7 @@ async fn delete_dataset(
     _auth: Auth<AdministerNeed>,
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let run = service.run(&id)?;
+    let run = service.find_run(&id).await?;
     let transitions = service.delete_dataset(&run, &name).await?;
     Ok(Json(
         serde_json::json!({ "deleted": name, "transitions": transitions }),
@@ -247,7 +247,7 @@ async fn get_discriminator(
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
-    let run = service.run(&id)?;
+    let run = service.find_run(&id).await?;
     let d = service.discriminator(&run, query.version).await?;
     Ok(Json(serde_json::json!({
         "run_id": run.id,
@@ -293,7 +293,7 @@ async fn run_metrics(
     query: Result<Query<SinceQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("since", e.body_text()))?;
-    let handle = service.run(&id)?;
+    let handle = service.find_run(&id).await?;
     let run = handle.snapshot();
     let reports = handle.reward_reports();
     let reported = run.spec.evaluation_source() == crate::domain::EvaluationSource::Workers
@@ -377,7 +377,7 @@ async fn get_run(
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Run>, ApiError> {
-    Ok(Json(service.run(&id)?.snapshot()))
+    Ok(Json(service.find_run(&id).await?.snapshot()))
 }
 
 #[derive(Deserialize)]
@@ -393,7 +393,7 @@ async fn get_policy(
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
-    let run = service.run(&id)?;
+    let run = service.find_run(&id).await?;
     let published = service.policy(&run, query.version).await?;
     let inline = published.policy.numbers() <= INLINE_POLICY_NUMBERS;
     let encode = move || serde_json::to_vec(&policy_json(&policy_to_proto(&id, &published)));
@@ -675,7 +675,7 @@ async fn scene(
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let run = service.run(&id)?;
+    let run = service.find_run(&id).await?;
     let env_spec = run.spec.environment.as_ref().ok_or_else(|| {
         ApiError::NotFound(format!("run {id} has no built-in environment to draw"))
     })?;

@@ -96,7 +96,7 @@ impl pb::rewards_server::Rewards for Grpc {
                             "set DATASET_KIND_EXPERT or DATASET_KIND_OFFLINE in the first chunk",
                         ))),
                     };
-                run = Some(self.service.run(&chunk.run_id)?);
+                run = Some(self.service.find_run(&chunk.run_id).await?);
                 header = Some((chunk.run_id.clone(), chunk.name.clone(), kind));
             }
             let handle = run.as_ref().ok_or_else(|| Status::internal("no run"))?;
@@ -155,7 +155,7 @@ impl pb::rewards_server::Rewards for Grpc {
         request: Request<pb::ListDatasetsRequest>,
     ) -> Result<Response<pb::ListDatasetsResponse>, Status> {
         self.authorize(&request, Permission::Read)?;
-        let run = self.service.run(&request.get_ref().run_id)?;
+        let run = self.service.find_run(&request.get_ref().run_id).await?;
         let datasets = self.service.list_datasets(&run).await?;
         Ok(Response::new(pb::ListDatasetsResponse {
             datasets: datasets.iter().map(info_to_proto).collect(),
@@ -168,7 +168,7 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
         self.authorize(&request, Permission::Administer)?;
         let request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let transitions = self.service.delete_dataset(&run, &request.name).await?;
         Ok(Response::new(pb::DeleteDatasetResponse { transitions }))
     }
@@ -179,7 +179,7 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::RewardResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
         let request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let actions = request
             .actions
             .iter()
@@ -202,7 +202,7 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::Discriminator>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let d = self.service.discriminator(&run, request.version).await?;
         Ok(Response::new(discriminator_to_proto(&run.id, &d)))
     }
@@ -215,7 +215,7 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<Self::WatchDiscriminatorStream>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let mut changes = run.subscribe_discriminator();
         let mut states = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
@@ -277,7 +277,7 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::SampleResetsResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
         let request = request.into_inner();
-        let run = self.service.run(&request.run_id)?;
+        let run = self.service.find_run(&request.run_id).await?;
         let distribution = match pb::ResetDistribution::try_from(request.distribution) {
             Ok(pb::ResetDistribution::Start) => ResetDistribution::Start,
             Ok(pb::ResetDistribution::Expert) => ResetDistribution::Expert,

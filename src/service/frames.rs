@@ -99,7 +99,7 @@ impl Service {
         run_id: &str,
         step_id: i64,
     ) -> Result<(MediaType, Vec<u8>), ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         if let Some((media_type, data)) = self.store.frame(run.key, step_id).await? {
             let media_type = MediaType::parse(&media_type).ok_or_else(|| {
                 ApiError::Internal(anyhow::anyhow!(
@@ -140,7 +140,7 @@ impl Service {
         step_id: i64,
         before: Option<u32>,
     ) -> Result<FrameContext, ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         let before = before.unwrap_or(DEFAULT_CONTEXT_FRAMES);
         if before > MAX_CONTEXT_FRAMES {
             return Err(FieldError::new(
@@ -201,7 +201,7 @@ impl Service {
         after: i64,
         limit: u32,
     ) -> Result<Vec<DisagreementView>, ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         if limit == 0 || limit > 1000 {
             return Err(FieldError::new("limit", format!("{limit} is not in 1..=1000")).into());
         }

@@ -156,12 +156,15 @@ pub struct Service {
     sessions: sessions::SessionCache,
     /// Where ingest's batches wait for the group commit.
     committer: committer::GroupCommitter,
+    /// The service itself, for a look-up that registers a run another replica created.
+    me: std::sync::Weak<Service>,
 }
 
 impl Service {
     /// Loads every run from the store and starts the background tasks of each unfinished one.
     pub async fn start(parts: ServiceParts) -> anyhow::Result<Arc<Self>> {
-        let service = Arc::new(Service {
+        let service = Arc::new_cyclic(|me| Service {
+            me: me.clone(),
             committer: committer::GroupCommitter::start(parts.store.clone()),
             store: parts.store,
             clock: parts.clock,
@@ -212,6 +215,32 @@ impl Service {
             .get(id)
             .cloned()
             .ok_or_else(|| ApiError::NotFound(format!("run_id: no run {}", clip(id))))
+    }
+
+    /// The run `id`, also when another replica sharing the database created it a moment ago
+    /// and this one has not followed it yet (`follow.rs`): it is read from the store then.
+    /// Every transport's look-up by id goes through here.
+    pub async fn find_run(&self, id: &str) -> Result<Arc<RunHandle>, ApiError> {
+        let missing = match self.run(id) {
+            Ok(run) => return Ok(run),
+            Err(missing) => missing,
+        };
+        let Some(service) = self.me.upgrade().filter(|s| s.store.is_shared()) else {
+            return Err(missing);
+        };
+        let _one_at_a_time = self.creating.lock().await;
+        if let Ok(run) = self.run(id) {
+            return Ok(run);
+        }
+        let Some(row) = self.store.load_run_by_id(id).await? else {
+            return Err(missing);
+        };
+        let handle =
+            Arc::new(self.load_run(row).await.map_err(|e| {
+                ApiError::Internal(e.context("loading a run another replica created"))
+            })?);
+        service.register(handle.clone());
+        Ok(handle)
     }
 
     pub fn runs(&self) -> Vec<Arc<RunHandle>> {

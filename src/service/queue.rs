@@ -105,7 +105,7 @@ impl Service {
         run_id: &str,
         request: LeaseRequest,
     ) -> Result<Lease, ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         check_labeler(&request.labeler)?;
         let max = request.max.unwrap_or(DEFAULT_LEASE_REQUESTS);
         if max == 0 || max > MAX_LEASE_REQUESTS {
@@ -194,7 +194,7 @@ impl Service {
         submission: Submission,
         caller: Role,
     ) -> Result<SubmissionReceipt, ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         check_labeler(&submission.labeler)?;
         if let Some(lease) = &submission.lease_id {
             check_name("lease_id", lease, MAX_ID_CHARS)?;
@@ -271,7 +271,7 @@ impl Service {
         end: EndLease,
         skip: bool,
     ) -> Result<u64, ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         if end.lease_id.is_empty() {
             return Err(FieldError::new("lease_id", "is required").into());
         }
@@ -303,7 +303,7 @@ impl Service {
         after: i64,
         limit: u32,
     ) -> Result<Vec<RequestRow>, ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         if let Some(state) = state {
             if !["pending", "leased", "labeled", "skipped"].contains(&state) {
                 return Err(FieldError::new(
@@ -326,7 +326,7 @@ impl Service {
     }
 
     pub async fn queue_stats(&self, run_id: &str) -> Result<QueueStats, ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         self.store
             .queue_stats(run.key, self.clock.now_ms())
             .await

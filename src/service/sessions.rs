@@ -33,7 +33,7 @@ impl Service {
         worker: &str,
         resume: Option<&str>,
     ) -> Result<(Arc<Session>, u64), ApiError> {
-        let run = self.run(run_id)?;
+        let run = self.find_run(run_id).await?;
         if !worker.is_empty() {
             // Optional: a resuming worker may leave it out.
             check_name("worker", worker, MAX_WORKER_CHARS)?;

@@ -139,6 +139,19 @@ impl Store {
         })
     }
 
+    /// One run, by id.
+    pub async fn load_run_by_id(&self, id: &str) -> Result<Option<RunRow>, StoreError> {
+        read!(self, |db| {
+            let row = sqlx::query(
+                "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs WHERE id = $1",
+            )
+            .bind(id)
+            .fetch_optional(db)
+            .await?;
+            row.as_ref().map(run_row).transpose()
+        })
+    }
+
     /// What changes of every run, without its spec: how replicas sharing a database follow
     /// the runs others create and move on (`service::follow`).
     pub async fn run_heads(&self) -> Result<Vec<RunHead>, StoreError> {

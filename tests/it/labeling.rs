@@ -12,7 +12,7 @@ use serde_json::{json, Value};
 
 const DIM: u32 = 3;
 
-fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
+pub(crate) fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
     let mut spec = continuous_spec(DIM, quota_steps, iterations);
     spec.name = "human-labels".into();
     spec.labeling = Some(pb::Labeling {
@@ -29,7 +29,7 @@ fn human_spec(quota_steps: u32, iterations: u32) -> pb::RunSpec {
 }
 
 /// Steps as a worker without an expert sends them.
-fn unlabeled(episode: u64, t0: u32, n: u32) -> Vec<pb::Step> {
+pub(crate) fn unlabeled(episode: u64, t0: u32, n: u32) -> Vec<pb::Step> {
     steps(episode, t0, n, DIM, 1)
         .into_iter()
         .map(|mut s| {
@@ -66,7 +66,7 @@ async fn get(base: &str, path: &str) -> Value {
         .expect("json")
 }
 
-async fn lease(base: &str, run: &str, labeler: &str, max: u32, ttl: u32) -> Value {
+pub(crate) async fn lease(base: &str, run: &str, labeler: &str, max: u32, ttl: u32) -> Value {
     let (status, body) = post(
         base,
         &format!("/v1/runs/{run}/queue/lease"),
@@ -77,7 +77,7 @@ async fn lease(base: &str, run: &str, labeler: &str, max: u32, ttl: u32) -> Valu
     body
 }
 
-fn request_ids(lease: &Value) -> Vec<i64> {
+pub(crate) fn request_ids(lease: &Value) -> Vec<i64> {
     lease["requests"]
         .as_array()
         .expect("requests")

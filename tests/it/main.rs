@@ -12,6 +12,7 @@ mod auth;
 mod bad_input;
 mod bounded_irl;
 mod compute;
+mod database_faults;
 mod demo;
 mod deploy;
 mod evaluations;
@@ -31,6 +32,7 @@ mod people;
 mod pixels;
 #[cfg(unix)]
 mod process;
+mod replicas;
 mod rewards;
 mod rollouts;
 mod scale;
