@@ -24,7 +24,7 @@ use crate::learn::{FeatureMap, LinearPolicy};
 use crate::proto as pb;
 use crate::server::convert::step_to_proto;
 use crate::server::{self, ServeOptions};
-use crate::store::{Durability, NewBatch, Store};
+use crate::store::{DatabaseUrl, Durability, NewBatch, Store};
 use crate::worker::uplink::Uplink;
 
 #[derive(Debug, Clone, clap::Args)]
@@ -44,6 +44,12 @@ pub struct IngestArgs {
     /// Commit durability of both measurements.
     #[arg(long, default_value = "normal")]
     pub durability: Durability,
+    /// Also measure gRPC ingest into this PostgreSQL server, through 1 and through 2 server
+    /// replicas sharing one database: a fresh database is created on it for each measurement
+    /// and dropped after (the user needs CREATEDB), e.g.
+    /// postgres://postgres@127.0.0.1:5432/postgres.
+    #[arg(long, env = "APPRENTICE_BENCH_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<DatabaseUrl>,
 }
 
 #[derive(Debug, clap::Subcommand)]
@@ -149,48 +155,172 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         "bench ingest: {} workers x {} steps, batches of {}, observation dimension {}, durability {:?}",
         args.workers, per_worker, args.batch, args.obs_dim, args.durability
     );
-    let data: Vec<Vec<Step>> = (0..args.workers)
+    let mut data: Vec<Vec<Step>> = (0..args.workers)
         .map(|w| synthetic_steps(w, per_worker, args.obs_dim))
         .collect();
     let total = (per_worker * args.workers) as f64;
     let grpc_dir = temp_dir("grpc");
-    let grpc_seconds = over_grpc(&args, &data, total, &grpc_dir).await?;
+    let grpc_seconds = over_grpc(&args, &data, total, &grpc_dir, &[]).await?;
     let direct_dir = temp_dir("direct");
     let direct_seconds = straight_into_sqlite(&args, &data, total, &direct_dir).await?;
     let plain_dir = temp_dir("plain");
-    let plain_seconds = sqlite3::plain_sqlite(&args, data, total, &plain_dir).await?;
+    // The PostgreSQL measurements after it stream the same steps again.
+    let plain_data = match args.database_url {
+        Some(_) => data.clone(),
+        None => std::mem::take(&mut data),
+    };
+    let plain_seconds = sqlite3::plain_sqlite(&args, plain_data, total, &plain_dir).await?;
     print_rates(&args, total, [grpc_seconds, direct_seconds, plain_seconds]);
     for dir in [grpc_dir, direct_dir, plain_dir] {
         let _ = std::fs::remove_dir_all(dir);
     }
+    match &args.database_url {
+        Some(DatabaseUrl::Postgres(url)) => {
+            postgres_rates(&args, &data, total, url, grpc_seconds).await
+        }
+        Some(DatabaseUrl::Sqlite(_)) => {
+            anyhow::bail!(
+                "--database-url: the SQLite figures are measured anyway; give a postgres:// URL"
+            )
+        }
+        None => Ok(()),
+    }
+}
+
+/// gRPC ingest into PostgreSQL through 1 and 2 replicas, each on a database of its own made
+/// for it on `url`'s server, beside the SQLite figure of the same run.
+async fn postgres_rates(
+    args: &IngestArgs,
+    data: &[Vec<Step>],
+    total: f64,
+    url: &str,
+    sqlite_seconds: f64,
+) -> anyhow::Result<()> {
+    let mut rows = Vec::new();
+    for replicas in [1usize, 2] {
+        let database = ScratchDatabase::create(url, replicas).await?;
+        let dir = temp_dir("postgres");
+        let servers = vec![database.url.clone(); replicas];
+        let measured = over_grpc(args, data, total, &dir, &servers).await;
+        let _ = std::fs::remove_dir_all(dir);
+        database.drop().await?;
+        rows.push((replicas, measured?));
+    }
+    let rate = |seconds: f64| total / seconds;
+    println!();
+    println!("path                                  steps      seconds   steps/s");
+    println!(
+        "gRPC -> SQLite                    {:>9}   {:>8.3}   {:>9.0}",
+        total,
+        sqlite_seconds,
+        rate(sqlite_seconds)
+    );
+    for (replicas, seconds) in &rows {
+        println!(
+            "gRPC -> PostgreSQL, {replicas} replica{}     {:>9}   {:>8.3}   {:>9.0}",
+            if *replicas == 1 { " " } else { "s" },
+            total,
+            seconds,
+            rate(*seconds)
+        );
+    }
+    println!();
+    println!(
+        "The replicas run in this process, each with its own pool, committer and ports; the \
+         workers are split between them. PostgreSQL commits one group at a time across \
+         replicas (an advisory lock keeps step ids in commit order), so a second replica adds \
+         group commits, not parallel writes."
+    );
     Ok(())
 }
 
-/// The first measurement, over gRPC: a real server on loopback (its database in `dir`), K
-/// sessions streaming concurrently; the seconds until every step is committed.
+/// A database made for one measurement on a PostgreSQL server, dropped after it.
+struct ScratchDatabase {
+    admin: sqlx::PgPool,
+    name: String,
+    url: DatabaseUrl,
+}
+
+impl ScratchDatabase {
+    async fn create(url: &str, replicas: usize) -> anyhow::Result<Self> {
+        let shown = DatabaseUrl::Postgres(url.to_string()).redacted();
+        let admin = sqlx::PgPool::connect(url)
+            .await
+            .with_context(|| format!("connecting to {shown}"))?;
+        let name = format!(
+            "apprentice_bench_{}_{}_{replicas}",
+            std::process::id(),
+            crate::clock::now_ms()
+        );
+        sqlx::query(&format!("CREATE DATABASE {name}"))
+            .execute(&admin)
+            .await
+            .with_context(|| format!("creating a scratch database on {shown} (needs CREATEDB)"))?;
+        let mut parsed = url::Url::parse(url).context("a PostgreSQL URL")?;
+        parsed.set_path(&name);
+        Ok(ScratchDatabase {
+            admin,
+            name,
+            url: DatabaseUrl::Postgres(parsed.to_string()),
+        })
+    }
+
+    async fn drop(self) -> anyhow::Result<()> {
+        sqlx::query(&format!(
+            "DROP DATABASE IF EXISTS {} WITH (FORCE)",
+            self.name
+        ))
+        .execute(&self.admin)
+        .await
+        .with_context(|| format!("dropping the scratch database {}", self.name))?;
+        self.admin.close().await;
+        Ok(())
+    }
+}
+
+/// The first measurement, over gRPC: a real server on loopback (its database in `dir`), or
+/// one replica per entry of `databases` (each of them the same PostgreSQL database), K
+/// sessions streaming concurrently, split over the replicas; the seconds until every step is
+/// committed.
 async fn over_grpc(
     args: &IngestArgs,
     data: &[Vec<Step>],
     total: f64,
     dir: &Path,
+    databases: &[DatabaseUrl],
 ) -> anyhow::Result<f64> {
     let shutdown = CancellationToken::new();
     let (tokens, generated) = crate::service::auth::Tokens::generate();
     let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
-    let server = server::start(
-        ServeOptions {
-            durability: args.durability,
-            max_batch_steps: args
-                .batch
-                .max(crate::service::DEFAULT_MAX_BATCH_STEPS as usize)
-                as u32,
-            ..ServeOptions::loopback(dir.to_path_buf(), tokens)
-        },
-        shutdown,
-    )
-    .await?;
+    let mut servers = Vec::new();
+    let databases: Vec<Option<DatabaseUrl>> = if databases.is_empty() {
+        vec![None]
+    } else {
+        databases.iter().cloned().map(Some).collect()
+    };
+    for database_url in databases {
+        servers.push(
+            server::start(
+                ServeOptions {
+                    durability: args.durability,
+                    database_url,
+                    max_batch_steps: args
+                        .batch
+                        .max(crate::service::DEFAULT_MAX_BATCH_STEPS as usize)
+                        as u32,
+                    ..ServeOptions::loopback(dir.to_path_buf(), tokens.clone())
+                },
+                shutdown.clone(),
+            )
+            .await?,
+        );
+    }
+    let server = &servers[0];
     let admin = crate::worker::channel(&server.grpc_url(), Some(&admin_token))?;
-    let channel = crate::worker::channel(&server.grpc_url(), Some(&worker_token))?;
+    let channels = servers
+        .iter()
+        .map(|s| crate::worker::channel(&s.grpc_url(), Some(&worker_token)))
+        .collect::<Result<Vec<_>, _>>()?;
     let run = pb::runs_client::RunsClient::new(admin)
         .create_run(pb::CreateRunRequest {
             spec: Some(pb::RunSpec::from(&bench_spec(args.obs_dim))),
@@ -198,7 +328,7 @@ async fn over_grpc(
         })
         .await?
         .into_inner();
-    let uplinks = open_uplinks(channel, &run.id, args.workers).await?;
+    let uplinks = open_uplinks(&channels, &run.id, args.workers).await?;
     let encoded: Vec<Vec<Vec<pb::Step>>> = data
         .iter()
         .map(|steps| {
@@ -217,18 +347,22 @@ async fn over_grpc(
         committed as f64 == total,
         "committed {committed} of {total} steps"
     );
-    server.shutdown().await?;
+    for server in servers {
+        server.shutdown().await?;
+    }
     Ok(grpc_seconds)
 }
 
-/// A connected uplink per worker, each on its own session of `run_id`.
+/// A connected uplink per worker, each on its own session of `run_id`, worker w on
+/// `channels[w % n]`.
 async fn open_uplinks(
-    channel: crate::worker::AuthChannel,
+    channels: &[crate::worker::AuthChannel],
     run_id: &str,
     workers: usize,
 ) -> anyhow::Result<Vec<Uplink>> {
     let mut uplinks = Vec::new();
     for w in 0..workers {
+        let channel = &channels[w % channels.len()];
         let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20);

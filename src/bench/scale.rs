@@ -173,7 +173,7 @@ async fn grow(
         "{:>9} {:>10} {:>9} {:>11} {:>12} {:>10} {:>9}",
         "iteration", "|D|", "fit s", "ingest s", "steps/s", "peak MiB", "db MiB"
     );
-    let mut uplinks = super::open_uplinks(channel.clone(), &run.id, WORKERS).await?;
+    let mut uplinks = super::open_uplinks(std::slice::from_ref(channel), &run.id, WORKERS).await?;
     let mut version = 1;
     for iteration in 1..=args.iterations {
         reset_peak(served.child.id());
