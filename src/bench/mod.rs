@@ -24,6 +24,7 @@ use crate::learn::{FeatureMap, LinearPolicy};
 use crate::proto as pb;
 use crate::server::convert::step_to_proto;
 use crate::server::{self, ServeOptions};
+use crate::store::admin::ScratchDatabase;
 use crate::store::{DatabaseUrl, Durability, NewBatch, Store};
 use crate::worker::uplink::Uplink;
 
@@ -198,7 +199,12 @@ async fn postgres_rates(
 ) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for replicas in [1usize, 2] {
-        let database = ScratchDatabase::create(url, replicas).await?;
+        let name = format!(
+            "apprentice_bench_{}_{}_{replicas}",
+            std::process::id(),
+            crate::clock::now_ms()
+        );
+        let database = ScratchDatabase::create(url, &name).await?;
         let dir = temp_dir("postgres");
         let servers = vec![database.url.clone(); replicas];
         let measured = over_grpc(args, data, total, &dir, &servers).await;
@@ -232,50 +238,6 @@ async fn postgres_rates(
          group commits, not parallel writes."
     );
     Ok(())
-}
-
-/// A database made for one measurement on a PostgreSQL server, dropped after it.
-struct ScratchDatabase {
-    admin: sqlx::PgPool,
-    name: String,
-    url: DatabaseUrl,
-}
-
-impl ScratchDatabase {
-    async fn create(url: &str, replicas: usize) -> anyhow::Result<Self> {
-        let shown = DatabaseUrl::Postgres(url.to_string()).redacted();
-        let admin = sqlx::PgPool::connect(url)
-            .await
-            .with_context(|| format!("connecting to {shown}"))?;
-        let name = format!(
-            "apprentice_bench_{}_{}_{replicas}",
-            std::process::id(),
-            crate::clock::now_ms()
-        );
-        sqlx::query(&format!("CREATE DATABASE {name}"))
-            .execute(&admin)
-            .await
-            .with_context(|| format!("creating a scratch database on {shown} (needs CREATEDB)"))?;
-        let mut parsed = url::Url::parse(url).context("a PostgreSQL URL")?;
-        parsed.set_path(&name);
-        Ok(ScratchDatabase {
-            admin,
-            name,
-            url: DatabaseUrl::Postgres(parsed.to_string()),
-        })
-    }
-
-    async fn drop(self) -> anyhow::Result<()> {
-        sqlx::query(&format!(
-            "DROP DATABASE IF EXISTS {} WITH (FORCE)",
-            self.name
-        ))
-        .execute(&self.admin)
-        .await
-        .with_context(|| format!("dropping the scratch database {}", self.name))?;
-        self.admin.close().await;
-        Ok(())
-    }
 }
 
 /// The first measurement, over gRPC: a real server on loopback (its database in `dir`), or

@@ -67,9 +67,41 @@ pub(crate) fn for_update<C: Dialect>(_conn: &C) -> &'static str {
 
 /// Where apprentice's PostgreSQL advisory lock keys start (the store's locks are
 /// transaction-scoped, by key): far from small numbers another application sharing the
-/// database might pick. The group commit takes this key, a run's label submissions this + 1
-/// + the run's key.
+/// database might pick. The group commit takes this key; a run's locks ([`RunLock`]) the keys
+/// above it.
 pub(crate) const ADVISORY_LOCKS: i64 = 0x6170_7072_0000_0000;
+
+/// What a run's advisory lock serialises across replicas, for writes that read what the
+/// others wrote (SQLite's single writer serialises them already).
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum RunLock {
+    /// Label submissions: label ids committed in order, so the trainer's read of the labels
+    /// since its cursor misses none.
+    Labels = 1,
+    /// Frames: each write keeps the run's newest frames counting every other write's.
+    Frames = 2,
+}
+
+/// Takes a run's lock until the transaction ends (PostgreSQL; nothing on SQLite).
+pub(crate) trait RunLocks {
+    async fn lock_run(&mut self, lock: RunLock, run_key: i64) -> Result<(), sqlx::Error>;
+}
+
+impl RunLocks for SqliteConnection {
+    async fn lock_run(&mut self, _lock: RunLock, _run_key: i64) -> Result<(), sqlx::Error> {
+        Ok(())
+    }
+}
+
+impl RunLocks for PgConnection {
+    async fn lock_run(&mut self, lock: RunLock, run_key: i64) -> Result<(), sqlx::Error> {
+        sqlx::query("SELECT pg_advisory_xact_lock($1)")
+            .bind(ADVISORY_LOCKS + 4 * run_key + lock as i64)
+            .execute(&mut *self)
+            .await?;
+        Ok(())
+    }
+}
 
 /// A type both drivers decode (and bind): `i64`, `f64`, `bool`, `String`, `Vec<u8>`, and
 /// options of them.

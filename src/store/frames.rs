@@ -10,7 +10,7 @@
 
 use sqlx::QueryBuilder;
 
-use super::backend::Columns;
+use super::backend::{Columns, RunLock, RunLocks};
 
 use super::{Store, StoreError};
 
@@ -58,6 +58,7 @@ impl Store {
             return Ok(());
         }
         transaction!(self, |tx| {
+            tx.lock_run(RunLock::Frames, run_key).await?;
             for rows in frames.chunks(ROWS_PER_INSERT) {
                 let mut insert = QueryBuilder::new(
                 "INSERT INTO frames (step_id, run_key, session_key, episode, t, media_type, data) ",

@@ -1,6 +1,12 @@
-//! The SQLite store: the only module that writes SQL.
+//! The store: the only module that writes SQL, on SQLite (the embedded default) or on
+//! PostgreSQL (several server replicas sharing one database).
 //!
-//! One file in the data folder, in WAL mode, and one writer at a time. Writes take two paths:
+//! Both backends take the same queries (`backend.rs` says how one body serves both drivers)
+//! and keep the same guarantees: steps enter in one transaction per batch, an ack means
+//! committed, step ids are assigned in commit order. What follows is SQLite's; PostgreSQL's
+//! group commit is `commit/postgres.rs`, and its pool serves every other read and write.
+//!
+//! SQLite: one file in the data folder, in WAL mode, and one writer at a time. Writes take two paths:
 //! batches of steps go to the writer thread (`writer_thread.rs`), which owns a rusqlite
 //! connection of its own and commits them with statements prepared once and values bound in
 //! place; every other write goes through a sqlx pool of exactly one connection. Both take the
@@ -17,13 +23,16 @@
 //!
 //! | file | what |
 //! |---|---|
-//! | `mod.rs` | [`Store`]: opening (pragmas, the writer pool, the writer thread and the reader pool), closing, [`Durability`] |
+//! | `mod.rs` | [`Store`]: opening either backend ([`DatabaseUrl`]; SQLite's pragmas, writer pool, writer thread and reader pool; PostgreSQL's pool), migrations and the newer-schema guard, closing, [`Durability`] |
+//! | `backend.rs` | the two backends, and the macros that expand one query body for each driver; [`Columns`](backend::Columns) reads rows of either |
 //! | `turn.rs` | the write turn both write paths take, and the sqlx writer pool behind it |
 //! | `writer_thread.rs` | the group commit's thread and its rusqlite connection: jobs, panics, stopping |
-//! | `runs.rs` | runs and their per-iteration counters |
+//! | `runs.rs` | runs, their per-iteration counters, and the heads replicas follow |
 //! | `sessions.rs` | worker sessions and their cursors |
 //! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]), on the writer thread: checks, bookkeeping |
 //! | `commit/rows.rs` | the group's rows and labeling requests, in multi-row INSERTs of fixed shapes |
+//! | `commit/postgres.rs` | the group commit on PostgreSQL: the same checks, columns as arrays (`UNNEST`), one group at a time across replicas |
+//! | `leases.rs` | trainer leases: which replica trains each run, claimed and renewed in the database |
 //! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
@@ -33,9 +42,11 @@
 //! | `label_history.rs` | labels per person since a time, and the states labeled more than once |
 //! | `new_labels.rs` | the trainer's read of new labels since its last fit, page by page in one snapshot |
 //! | `datasets.rs` | uploaded datasets and discriminator (learned reward) versions |
+//! | `admin.rs` | scratch databases made and dropped on a PostgreSQL server (the benchmarks) |
 //! | `codec.rs` | the byte encodings of observations and actions |
 //! | `error.rs` | [`StoreError`] (with [`SqlError`], either driver's) and how the core reports it |
 
+pub mod admin;
 #[macro_use]
 mod backend;
 pub mod codec;

@@ -10,7 +10,7 @@
 
 use sqlx::QueryBuilder;
 
-use super::backend::{for_update, Columns, Dialect};
+use super::backend::{for_update, Columns, Dialect, RunLock, RunLocks};
 use super::{Store, StoreError};
 use crate::domain::error::clip;
 use crate::domain::{ActionSpace, QueueOrder};
@@ -19,13 +19,6 @@ use crate::learn::linear::Sample;
 /// The SQL for "this request may be leased now", with `now` the placeholder of the time.
 fn available(now: &str) -> String {
     format!("(state = 'pending' OR (state = 'leased' AND lease_expires_at_ms <= {now}))")
-}
-
-/// PostgreSQL advisory lock keys (transaction-scoped) of the label submissions, one per run:
-/// submissions to one run commit one at a time across replicas, so label ids are committed in
-/// order and the trainer's read of the labels since its cursor misses none.
-fn labels_lock(run_key: i64) -> i64 {
-    super::backend::ADVISORY_LOCKS + 1 + run_key
 }
 
 /// A request handed to a labeler, with what the labeler needs to see.
@@ -195,7 +188,7 @@ impl Store {
         now_ms: i64,
     ) -> Result<SubmitOutcome, SubmitError> {
         transaction!(self, |tx| {
-            tx.lock_labels(run_key).await?;
+            tx.lock_run(RunLock::Labels, run_key).await?;
             if let Some(lease) = lease_id {
                 tx.check_lease(run_key, lease, labeler).await?;
             }
@@ -381,8 +374,6 @@ trait QueueSql {
         budget: u32,
         order_by: &str,
     ) -> Result<Vec<i64>, StoreError>;
-    /// Takes the run's label turn (PostgreSQL; SQLite's single writer is one already).
-    async fn lock_labels(&mut self, run_key: i64) -> Result<(), StoreError>;
     /// A submission's lease was handed out by this run to this labeler (its requests may
     /// since have been labeled under it, or have expired into another lease); any other
     /// lease id is refused.
@@ -582,16 +573,6 @@ macro_rules! queue_sql {
                     }
                 }
                 Ok(chosen)
-            }
-
-            async fn lock_labels(&mut self, run_key: i64) -> Result<(), StoreError> {
-                if <$conn as Dialect>::POSTGRES {
-                    sqlx::query("SELECT pg_advisory_xact_lock($1)")
-                        .bind(labels_lock(run_key))
-                        .execute(&mut *self)
-                        .await?;
-                }
-                Ok(())
             }
 
             async fn check_lease(
