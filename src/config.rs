@@ -276,6 +276,50 @@ mod tests {
         std::fs::write(&path, "grpc_adr = \"0.0.0.0:6000\"\n").expect("write config");
         let err = args.resolve().expect_err("a typo is an error");
         assert!(format!("{err:#}").contains("grpc_adr"), "{err:#}");
+
+        // The store: the file's database_url, a flag's over it, a bad one named.
+        std::fs::write(
+            &path,
+            "database_url = \"postgres://apprentice:pw@db:5432/apprentice\"\n",
+        )
+        .expect("write config");
+        let options = args.resolve().expect("resolves");
+        assert_eq!(
+            options.database_url,
+            Some(DatabaseUrl::Postgres(
+                "postgres://apprentice:pw@db:5432/apprentice".into()
+            ))
+        );
+        let flagged = ServeArgs {
+            database_url: Some(
+                "sqlite:///var/lib/apprentice/other.sqlite"
+                    .parse()
+                    .expect("url"),
+            ),
+            ..args.clone()
+        };
+        assert_eq!(
+            flagged.resolve().expect("resolves").database_url,
+            Some(DatabaseUrl::Sqlite(PathBuf::from(
+                "/var/lib/apprentice/other.sqlite"
+            )))
+        );
+        std::fs::write(&path, "database_url = \"mysql://db/apprentice\"\n").expect("write config");
+        let err = args.resolve().expect_err("neither backend");
+        assert!(format!("{err:#}").contains("database_url"), "{err:#}");
         let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
+    fn a_database_url_shows_without_its_password() {
+        let url: DatabaseUrl = "postgres://apprentice:s3cret@db:5432/apprentice"
+            .parse()
+            .expect("a URL");
+        assert_eq!(
+            url.redacted(),
+            "postgres://apprentice:***@db:5432/apprentice"
+        );
+        assert!("sqlite://".parse::<DatabaseUrl>().is_err());
+        assert!("postgresql://db/apprentice".parse::<DatabaseUrl>().is_ok());
     }
 }

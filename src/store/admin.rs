@@ -18,7 +18,8 @@ impl ScratchDatabase {
     pub async fn create(server_url: &str, name: &str) -> anyhow::Result<Self> {
         let shown = DatabaseUrl::Postgres(server_url.to_string()).redacted();
         anyhow::ensure!(
-            name.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_'),
+            name.chars()
+                .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_'),
             "a scratch database name is lowercase letters, digits and _, not {name:?}"
         );
         let admin = sqlx::PgPool::connect(server_url)
@@ -39,10 +40,13 @@ impl ScratchDatabase {
 
     /// Drops it, closing whatever is still connected to it.
     pub async fn drop(self) -> anyhow::Result<()> {
-        sqlx::query(&format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.name))
-            .execute(&self.admin)
-            .await
-            .with_context(|| format!("dropping the scratch database {}", self.name))?;
+        sqlx::query(&format!(
+            "DROP DATABASE IF EXISTS {} WITH (FORCE)",
+            self.name
+        ))
+        .execute(&self.admin)
+        .await
+        .with_context(|| format!("dropping the scratch database {}", self.name))?;
         self.admin.close().await;
         Ok(())
     }

@@ -171,7 +171,16 @@ impl Store {
             .bind(episodes.len() as i64)
             .bind(now_ms)
             .fetch_one(&mut *tx)
-            .await?;
+            .await
+            .map_err(|err| match &err {
+                // Another replica stored a dataset of that name since the check above.
+                sqlx::Error::Database(db) if db.is_unique_violation() => {
+                    StoreError::Exists(format!(
+                        "name: the run already has a dataset {name:?}; delete it first or pick another name"
+                    ))
+                }
+                _ => err.into(),
+            })?;
             for chunk in transitions.chunks(ROWS_PER_INSERT) {
                 let mut insert = QueryBuilder::new(
                 "INSERT INTO dataset_rows (dataset_key, episode, t, observation, action, simulator_state) ",

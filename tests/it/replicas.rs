@@ -372,6 +372,10 @@ async fn watchers_on_another_replica_see_each_new_version() {
             "version {} reached the other replica's watcher {late_ms} ms after it was published",
             policy.version
         );
+        eprintln!(
+            "version {} reached the other replica's watcher {late_ms} ms after it was published",
+            policy.version
+        );
         seen = policy.version;
     }
     workers
