@@ -43,16 +43,38 @@ pub(crate) fn browser_tests_enabled(test: &str) -> bool {
     false
 }
 
-/// chromedriver on a port it picks itself (`--port=0`) and reports on stdout; killed on drop.
+/// A TCP port nothing listens on now (the OS's pick, let go at once).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|listener| listener.local_addr())
+        .map(|address| address.port())
+        .expect("a free port")
+}
+
+/// chromedriver on a free port, which it reports on stdout once it listens; killed on drop.
 pub(crate) struct Driver {
     _child: Child,
     url: String,
 }
 
 impl Driver {
+    /// Starts chromedriver on a port found free, and on another if it cannot take that one
+    /// (another process took it meanwhile; `--port=0` is no better: chromedriver then
+    /// sometimes reports "IPv4 port not available" and exits).
     pub(crate) async fn start() -> Driver {
+        let mut printed = Vec::new();
+        for _ in 0..5 {
+            match Self::start_on(free_port()).await {
+                Ok(driver) => return driver,
+                Err(seen) => printed.push(seen),
+            }
+        }
+        panic!("chromedriver did not report its port (\"{STARTED}N.\") in 5 tries; it printed {printed:?}")
+    }
+
+    async fn start_on(port: u16) -> Result<Driver, Vec<String>> {
         let mut child = Command::new(CHROMEDRIVER)
-            .arg("--port=0")
+            .arg(format!("--port={port}"))
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
@@ -61,8 +83,8 @@ impl Driver {
             .unwrap_or_else(|e| panic!("{CHROMEDRIVER} does not start: {e}"));
         let mut lines = BufReader::new(child.stdout.take().expect("piped stdout")).lines();
         let mut seen = Vec::new();
-        let port = tokio::time::timeout(Duration::from_secs(30), async {
-            while let Some(line) = lines.next_line().await.expect("chromedriver's stdout") {
+        let reported = tokio::time::timeout(Duration::from_secs(30), async {
+            while let Ok(Some(line)) = lines.next_line().await {
                 if let Some(rest) = line.strip_prefix(STARTED) {
                     return rest.trim_end_matches('.').parse::<u16>().ok();
                 }
@@ -72,16 +94,16 @@ impl Driver {
         })
         .await
         .ok()
-        .flatten()
-        .unwrap_or_else(|| {
-            panic!("chromedriver did not report its port (\"{STARTED}N.\") within 30 s; it printed {seen:?}")
-        });
+        .flatten();
+        let Some(port) = reported else {
+            return Err(seen);
+        };
         // chromedriver keeps logging to stdout: drain it so it never blocks on a full pipe.
         tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
-        Driver {
+        Ok(Driver {
             _child: child,
             url: format!("http://127.0.0.1:{port}"),
-        }
+        })
     }
 
     /// A new headless Chromium session with its own profile in `profile`.
