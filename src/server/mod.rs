@@ -206,6 +206,30 @@ pub async fn start_with_clock(
 
     let (health, health_service) = tonic_health::server::health_reporter();
     mark_serving(&health).await;
+    // A replica whose shared database is out of reach says so, so that a load balancer's
+    // readiness check sends new connections elsewhere until it is back.
+    let mut reachable = service.database_reachable.subscribe();
+    let reporter = health.clone();
+    let watching = shutdown.clone();
+    tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                changed = reachable.changed() => if changed.is_err() { return },
+                _ = watching.cancelled() => return,
+            }
+            let up = *reachable.borrow_and_update();
+            let overall = if up {
+                mark_serving(&reporter).await;
+                tonic_health::ServingStatus::Serving
+            } else {
+                mark_not_serving(&reporter).await;
+                tonic_health::ServingStatus::NotServing
+            };
+            // The server as a whole (service ""), which `apprentice health` and Kubernetes'
+            // gRPC probes ask.
+            reporter.set_service_status("", overall).await;
+        }
+    });
     // Accepted sockets get TCP_NODELAY here: with `serve_with_incoming` tonic ignores the
     // builder's `tcp_nodelay`, and Nagle's algorithm meeting the client's delayed ACK holds
     // every reply that spans more than one segment (an `Act` of 64 observations, a policy) for
@@ -289,6 +313,16 @@ async fn mark_serving(health: &tonic_health::server::HealthReporter) {
     health.set_serving::<RunsServer<grpc::Grpc>>().await;
     health.set_serving::<PoliciesServer<grpc::Grpc>>().await;
     health.set_serving::<RewardsServer<grpc::Grpc>>().await;
+}
+
+/// Marks the four services not serving (their database is out of reach).
+async fn mark_not_serving(health: &tonic_health::server::HealthReporter) {
+    use pb::{policies_server::PoliciesServer, rewards_server::RewardsServer};
+    use pb::{rollouts_server::RolloutsServer, runs_server::RunsServer};
+    health.set_not_serving::<RolloutsServer<grpc::Grpc>>().await;
+    health.set_not_serving::<RunsServer<grpc::Grpc>>().await;
+    health.set_not_serving::<PoliciesServer<grpc::Grpc>>().await;
+    health.set_not_serving::<RewardsServer<grpc::Grpc>>().await;
 }
 
 /// The gRPC router with its layers: the panic guard outermost, the fault hook inside it.

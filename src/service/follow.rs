@@ -20,7 +20,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::Service;
-use crate::store::RunHead;
+use crate::store::{RunHead, StoreError};
 
 /// How often a replica reads what the others changed: the bound on how late a version
 /// published elsewhere reaches this replica's watchers.
@@ -38,9 +38,27 @@ impl Service {
                 _ = tokio::time::sleep(FOLLOW_INTERVAL) => {}
                 _ = self.shutdown.cancelled() => return,
             }
-            if let Err(err) = self.follow_once(&mut seen).await {
-                tracing::warn!(error = %err, "reading what other replicas changed failed; trying again");
-            }
+            let reachable = match self.follow_once(&mut seen).await {
+                Ok(()) => true,
+                Err(err) => {
+                    tracing::warn!(error = %err, "reading what other replicas changed failed; trying again");
+                    !err.chain().any(|cause| {
+                        cause.downcast_ref::<StoreError>().is_some_and(
+                            |e| matches!(e, StoreError::Sql(sql) if sql.is_unavailable()),
+                        )
+                    })
+                }
+            };
+            self.database_reachable.send_if_modified(|was| {
+                let changed = *was != reachable;
+                if changed && reachable {
+                    tracing::info!("the database answers again");
+                } else if changed {
+                    tracing::error!("the database is unreachable; calls that need it fail UNAVAILABLE until it is back");
+                }
+                *was = reachable;
+                changed
+            });
         }
     }
 

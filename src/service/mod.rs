@@ -158,6 +158,9 @@ pub struct Service {
     committer: committer::GroupCommitter,
     /// The service itself, for a look-up that registers a run another replica created.
     me: std::sync::Weak<Service>,
+    /// Whether the shared database answered the last look at it (`follow.rs`); always true on
+    /// SQLite. The server's gRPC health says NOT_SERVING while it is false.
+    pub database_reachable: tokio::sync::watch::Sender<bool>,
 }
 
 impl Service {
@@ -165,6 +168,7 @@ impl Service {
     pub async fn start(parts: ServiceParts) -> anyhow::Result<Arc<Self>> {
         let service = Arc::new_cyclic(|me| Service {
             me: me.clone(),
+            database_reachable: tokio::sync::watch::Sender::new(true),
             committer: committer::GroupCommitter::start(parts.store.clone()),
             store: parts.store,
             clock: parts.clock,

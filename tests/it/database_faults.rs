@@ -104,6 +104,33 @@ impl Drop for OwnPostgres {
     }
 }
 
+/// Waits until the server's overall gRPC health is `status` (the follower looks every 0.5 s).
+async fn wait_for_health(
+    app: &TestApp,
+    status: tonic_health::pb::health_check_response::ServingStatus,
+) {
+    let mut health = tonic_health::pb::health_client::HealthClient::new(app.channel.clone());
+    let start = Instant::now();
+    loop {
+        let reply = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            })
+            .await
+            .expect("health answers without the database")
+            .into_inner();
+        if reply.status == status as i32 {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "health {status:?} within 30 s; it is {}",
+            reply.status
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 #[tokio::test]
 async fn a_database_lost_while_serving_fails_calls_unavailable_and_the_server_recovers() {
     if test_postgres().is_none() {
@@ -144,7 +171,20 @@ async fn a_database_lost_while_serving_fails_calls_unavailable_and_the_server_re
         .expect("an answer");
     assert_eq!(lease.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE);
 
+    // The replica says it is not serving, so that a load balancer sends new connections
+    // elsewhere, as long as the database is away.
+    wait_for_health(
+        &app,
+        tonic_health::pb::health_check_response::ServingStatus::NotServing,
+    )
+    .await;
+
     postgres.script("resume");
+    wait_for_health(
+        &app,
+        tonic_health::pb::health_check_response::ServingStatus::Serving,
+    )
+    .await;
     // The same batch again: its sequence was never committed, so it is acked now, once.
     let start = Instant::now();
     let ack = loop {
