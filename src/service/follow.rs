@@ -79,7 +79,7 @@ impl Service {
                 seen.insert(head.key, head);
                 continue;
             };
-            let before = seen.insert(head.key, head);
+            let before = seen.get(&head.key).copied();
             if before == Some(head) && run.counted() == head.counted {
                 continue;
             }
@@ -108,6 +108,8 @@ impl Service {
                 run.wake.notify_one();
                 run.queue_wake.notify_one();
             }
+            // Only now: a look that failed half way is done again at the next.
+            seen.insert(head.key, head);
         }
         Ok(())
     }

@@ -210,6 +210,9 @@ async fn worker(
         session.run_episode(episode).await?;
     }
     session.evaluate_new_version().await?;
+    // The batches still in flight are acked before the worker stops, so every step it
+    // counted is committed (the server takes steps of a completed run too).
+    session.uplink.flush().await?;
     session.close(episode);
     Ok(())
 }

@@ -86,7 +86,7 @@ impl TestApp {
 
 /// With TEST_LOG set, installs the process's one tracing subscriber, the first time a server
 /// starts (every test of the crate shares the process, and the subscriber is global).
-fn init_logs() {
+pub fn init_logs() {
     static LOGS: std::sync::Once = std::sync::Once::new();
     LOGS.call_once(|| {
         if std::env::var_os("TEST_LOG").is_some() {

@@ -116,6 +116,7 @@ async fn a_worker_fails_over_to_a_live_replica_and_every_acked_step_is_stored_on
     if !replicas_enabled("a_worker_fails_over_to_a_live_replica") {
         return;
     }
+    init_logs();
     let dir = tempfile::tempdir().expect("temp dir");
     let mut first = serve(dir.path());
     let second = serve(dir.path());
