@@ -17,6 +17,16 @@ pub(crate) struct Served {
     pub http_url: String,
 }
 
+/// A test that fails before it stops its server leaves no process behind.
+impl Drop for Served {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 /// Starts `apprentice serve` on ports the OS picks and reads the addresses it announces.
 pub(crate) fn serve(data_dir: &Path) -> Served {
     serve_with(data_dir, &[], &[])
