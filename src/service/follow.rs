@@ -64,9 +64,10 @@ impl Service {
 
     /// One look at every run's head: new runs registered, moved runs read back.
     async fn follow_once(self: &Arc<Self>, seen: &mut HashMap<i64, RunHead>) -> anyhow::Result<()> {
+        let held: HashMap<i64, Arc<super::RunHandle>> =
+            self.runs().into_iter().map(|run| (run.key, run)).collect();
         for head in self.store.run_heads().await? {
-            let known = self.runs().into_iter().find(|run| run.key == head.key);
-            let Some(run) = known else {
+            let Some(run) = held.get(&head.key).cloned() else {
                 let Some(row) = self.store.load_run(head.key).await? else {
                     continue;
                 };

@@ -174,7 +174,7 @@ impl Store {
         sequence: u64,
         digest: BatchDigest,
     ) -> Result<bool, StoreError> {
-        let (last, stored): (Option<i64>, Option<Vec<u8>>) = read!(self, |db| {
+        let stored: Option<Vec<u8>> = read!(self, |db| {
             let mut conn = db.acquire().await?;
             let last: Option<i64> =
                 sqlx::query_scalar("SELECT last_sequence FROM sessions WHERE key = $1")
@@ -191,9 +191,8 @@ impl Store {
             .bind(sequence as i64)
             .fetch_optional(&mut *conn)
             .await?;
-            (last, stored)
+            stored
         });
-        debug_assert!(last.is_some());
         same_digest(stored, sequence, digest)?;
         Ok(true)
     }
