@@ -14,16 +14,6 @@ use std::time::Duration;
 use super::backend::Db;
 use super::{Store, StoreError};
 
-/// A run's trainer lease as the database holds it.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct TrainerLease {
-    pub run_key: i64,
-    /// The replica that holds it.
-    pub holder: String,
-    /// How long it stays held without a renewal; negative once it ran out.
-    pub expires_in_ms: i64,
-}
-
 impl Store {
     /// Claims or renews the trainer lease of `run_key` for `holder` for `ttl`: true when
     /// `holder` holds it now, false when another replica's lease is still live.
@@ -69,27 +59,5 @@ impl Store {
                 .await?;
         }
         Ok(())
-    }
-
-    /// Every trainer lease, by run (none on SQLite).
-    pub async fn trainer_leases(&self) -> Result<Vec<TrainerLease>, StoreError> {
-        let Db::Postgres(pool) = &*self.db else {
-            return Ok(Vec::new());
-        };
-        let rows: Vec<(i64, String, i64)> = sqlx::query_as(
-            "SELECT run_key, holder,
-                    CAST(EXTRACT(EPOCH FROM (expires_at - now())) * 1000 AS BIGINT) AS expires_in_ms
-             FROM trainer_leases ORDER BY run_key",
-        )
-        .fetch_all(pool)
-        .await?;
-        Ok(rows
-            .into_iter()
-            .map(|(run_key, holder, expires_in_ms)| TrainerLease {
-                run_key,
-                holder,
-                expires_in_ms,
-            })
-            .collect())
     }
 }

@@ -70,7 +70,6 @@ mod writer_thread;
 pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
-pub use leases::TrainerLease;
 pub use runs::{IterationStats, RunHead, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{LabeledRow, Scope};

@@ -117,11 +117,9 @@ impl Store {
     /// Every run, oldest first.
     pub async fn load_runs(&self) -> Result<Vec<RunRow>, StoreError> {
         read!(self, |db| {
-            let rows = sqlx::query(
-                "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs ORDER BY key",
-            )
-            .fetch_all(db)
-            .await?;
+            let rows = sqlx::query(&format!("SELECT {RUN_COLUMNS} FROM runs ORDER BY key"))
+                .fetch_all(db)
+                .await?;
             rows.iter().map(run_row).collect()
         })
     }
@@ -129,12 +127,10 @@ impl Store {
     /// One run, by key.
     pub async fn load_run(&self, run_key: i64) -> Result<Option<RunRow>, StoreError> {
         read!(self, |db| {
-            let row = sqlx::query(
-                "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs WHERE key = $1",
-            )
-            .bind(run_key)
-            .fetch_optional(db)
-            .await?;
+            let row = sqlx::query(&format!("SELECT {RUN_COLUMNS} FROM runs WHERE key = $1"))
+                .bind(run_key)
+                .fetch_optional(db)
+                .await?;
             row.as_ref().map(run_row).transpose()
         })
     }
@@ -142,12 +138,10 @@ impl Store {
     /// One run, by id.
     pub async fn load_run_by_id(&self, id: &str) -> Result<Option<RunRow>, StoreError> {
         read!(self, |db| {
-            let row = sqlx::query(
-                "SELECT key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason FROM runs WHERE id = $1",
-            )
-            .bind(id)
-            .fetch_optional(db)
-            .await?;
+            let row = sqlx::query(&format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = $1"))
+                .bind(id)
+                .fetch_optional(db)
+                .await?;
             row.as_ref().map(run_row).transpose()
         })
     }
@@ -206,6 +200,10 @@ impl Store {
         })
     }
 }
+
+/// The columns [`run_row`] reads.
+const RUN_COLUMNS: &str =
+    "key, id, spec, created_at_ms, iteration, policy_version, status, best_version, failed_reason";
 
 fn run_row(row: &impl Columns) -> Result<RunRow, StoreError> {
     let spec_json: String = row.column("spec")?;
