@@ -81,7 +81,10 @@ impl Service {
                 continue;
             };
             let before = seen.get(&head.key).copied();
-            if before == Some(head) && run.counted() == head.counted {
+            // Counters that differ from what this replica holds moved through another one:
+            // this replica's own commits are counted (and woke its tasks) as they commit.
+            let counted_elsewhere = run.counted() != head.counted;
+            if before == Some(head) && !counted_elsewhere {
                 continue;
             }
             let state = run.state();
@@ -98,14 +101,14 @@ impl Service {
                     self.metrics
                         .run_progress(&run.id, head.iteration, head.policy_version);
                 }
-            } else if run.counted() != head.counted {
+            } else if counted_elsewhere {
                 // Compared with what is held rather than with the last look, so that counts
                 // a local commit held back are set right by the next look.
                 if let Some(epoch) = run.count_epoch() {
                     run.replace_counts(epoch, self.store.iteration_stats(run.key).await?);
                 }
             }
-            if before.is_some_and(|b| b.counted != head.counted) {
+            if before.is_some() && counted_elsewhere {
                 run.wake.notify_one();
                 run.queue_wake.notify_one();
             }
