@@ -15,7 +15,7 @@ use crate::server::{
 use crate::service::auth::Tokens;
 use crate::service::compute::MAX_COMPUTE_THREADS;
 use crate::service::{default_compute_threads, DEFAULT_MAX_BATCH_STEPS, DEFAULT_MAX_FIT_PANICS};
-use crate::store::{DatabaseUrl, Durability};
+use crate::service::{DatabaseUrl, Durability};
 
 pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
 pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";

@@ -30,8 +30,8 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use crate::domain::{Action, WebhookSpec};
-use crate::service::queue::{EndLease, LabelRequest, LeaseRequest, Submission, SubmittedLabel};
-use crate::service::{RunHandle, Service};
+use crate::service::labeling::{EndLease, LabelRequest, LeaseRequest, Submission, SubmittedLabel};
+use crate::service::{Core, Labeling, RunHandle, Service};
 
 /// Consecutive failures that open the circuit breaker.
 pub const BREAKER_THRESHOLD: u32 = 5;
@@ -101,8 +101,24 @@ impl ExpertClient {
     }
 }
 
+/// The parts of the core the webhook expert works with: the labeling queue it leases from
+/// and submits to, and the shutdown signal and metrics (`core`).
+pub struct Components {
+    pub core: Arc<Core>,
+    pub labeling: Arc<Labeling>,
+}
+
+impl Components {
+    pub fn of(service: &Service) -> Arc<Self> {
+        Arc::new(Components {
+            core: service.core.clone(),
+            labeling: service.labeling.clone(),
+        })
+    }
+}
+
 /// The webhook expert of `run`, until the run completes or the service shuts down.
-pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>, client: ExpertClient) {
+pub async fn supervise(service: Arc<Components>, run: Arc<RunHandle>, client: ExpertClient) {
     let Some(hook) = run.spec.labeling.webhook.clone() else {
         tracing::error!(run = %run.id, "a webhook run without a webhook; no labels will come");
         return;
@@ -119,7 +135,7 @@ enum Round {
 }
 
 async fn label_from_webhook(
-    service: Arc<Service>,
+    service: Arc<Components>,
     run: Arc<RunHandle>,
     hook: WebhookSpec,
     client: reqwest::Client,
@@ -128,7 +144,7 @@ async fn label_from_webhook(
     let mut backoff = BACKOFF_START;
     let mut cool_down = COOL_DOWN_START;
     loop {
-        if service.shutdown.is_cancelled() || run.state().status.is_finished() {
+        if service.core.shutdown.is_cancelled() || run.state().status.is_finished() {
             return;
         }
         if !run.trained_here() {
@@ -136,7 +152,7 @@ async fn label_from_webhook(
             tokio::select! {
                 () = run.until_trained_here() => {}
                 _ = tokio::time::sleep(IDLE_POLL) => continue,
-                _ = service.shutdown.cancelled() => return,
+                _ = service.core.shutdown.cancelled() => return,
             }
         }
         let pause = match round(&service, &run, &hook, &client).await {
@@ -144,7 +160,7 @@ async fn label_from_webhook(
                 tokio::select! {
                     _ = run.queue_wake.notified() => {}
                     _ = tokio::time::sleep(IDLE_POLL) => {}
-                    _ = service.shutdown.cancelled() => return,
+                    _ = service.core.shutdown.cancelled() => return,
                 }
                 continue;
             }
@@ -155,14 +171,14 @@ async fn label_from_webhook(
                 failures = 0;
                 backoff = BACKOFF_START;
                 cool_down = COOL_DOWN_START;
-                service.metrics.webhook_breaker(&run.id, false);
+                service.core.metrics.webhook_breaker(&run.id, false);
                 continue;
             }
             Round::Failed(reason) => {
                 failures += 1;
-                service.metrics.webhook_call(&run.id, "failed");
+                service.core.metrics.webhook_call(&run.id, "failed");
                 if failures >= BREAKER_THRESHOLD {
-                    service.metrics.webhook_breaker(&run.id, true);
+                    service.core.metrics.webhook_breaker(&run.id, true);
                     tracing::warn!(run = %run.id, failures, %reason, cool_down = ?cool_down, "expert service failing; circuit open, requests stay queued");
                     let pause = cool_down;
                     cool_down = (cool_down * 2).min(COOL_DOWN_MAX);
@@ -177,7 +193,7 @@ async fn label_from_webhook(
         };
         tokio::select! {
             _ = tokio::time::sleep(pause) => {}
-            _ = service.shutdown.cancelled() => return,
+            _ = service.core.shutdown.cancelled() => return,
         }
     }
 }
@@ -185,13 +201,14 @@ async fn label_from_webhook(
 /// Leases a batch, asks the expert, submits its answers; on any failure the lease is released
 /// so that the requests are offered again.
 async fn round(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     hook: &WebhookSpec,
     client: &reqwest::Client,
 ) -> Round {
     let ttl = hook.timeout_ms / 1000 + LEASE_MARGIN_SECONDS;
     let lease = match service
+        .labeling
         .lease_labels(
             &run.id,
             LeaseRequest {
@@ -215,11 +232,12 @@ async fn round(
                 labels,
             };
             match service
+                .labeling
                 .submit_labels(&run.id, submission, crate::service::auth::Role::Labeler)
                 .await
             {
                 Ok(_) => {
-                    service.metrics.webhook_call(&run.id, "answered");
+                    service.core.metrics.webhook_call(&run.id, "answered");
                     Round::Answered
                 }
                 Err(err) => Round::Failed(format!("the answer was refused: {err}")),
@@ -232,7 +250,7 @@ async fn round(
         lease_id: lease.lease_id,
         request_ids: Vec::new(),
     };
-    if let Err(err) = service.end_lease(&run.id, release, false).await {
+    if let Err(err) = service.labeling.end_lease(&run.id, release, false).await {
         tracing::warn!(run = %run.id, error = %err, "releasing a webhook lease failed; it will expire");
     }
     result

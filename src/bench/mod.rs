@@ -303,8 +303,8 @@ async fn over_grpc(
     let started = Instant::now();
     stream(uplinks, encoded).await?;
     let grpc_seconds = started.elapsed().as_secs_f64();
-    let handle = server.service.run(&run.id)?;
-    let committed = server.service.store.count_steps(handle.key).await?;
+    let handle = server.service.runs.run(&run.id)?;
+    let committed = server.service.aggregate.count_steps(&handle).await?;
     anyhow::ensure!(
         committed as f64 == total,
         "committed {committed} of {total} steps"

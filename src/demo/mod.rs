@@ -169,7 +169,7 @@ async fn follow(
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    crate::store::remove_database(&args.data_dir)?;
+    crate::service::remove_database(&args.data_dir)?;
     let shutdown = CancellationToken::new();
     // The demo runs with access control on, as a deployment should: an admin token creates
     // the runs, a worker token streams the rollouts.
@@ -192,7 +192,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     let mut finished: Vec<(Run, &str)> = Vec::new();
     for (run_id, label) in &created {
-        finished.push((server.service.run(run_id)?.snapshot(), label));
+        finished.push((server.service.runs.run(run_id)?.snapshot(), label));
     }
     let expert = evaluate_the_expert(&args, &finished)?;
     print_table(&finished, expert.falls_per_lap, expert.laps);
@@ -212,7 +212,7 @@ fn print_header(args: &DemoArgs, server: &RunningServer) {
         "server on {} (gRPC) and {} (HTTP), dataset {}",
         server.grpc_addr,
         server.http_url(),
-        server.service.store.location()
+        server.service.runs.database_location()
     );
 }
 

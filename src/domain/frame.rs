@@ -2,7 +2,7 @@
 //! with a step (`Step.frame`), checked by their signature, and the PNG encoder that serves a
 //! pixel run's own image observation as a frame.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::error::FieldError;
 
@@ -235,4 +235,11 @@ mod tests {
             "frame.data"
         );
     }
+}
+
+/// One frame of a context, by its step.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FrameRef {
+    pub step_id: i64,
+    pub t: u32,
 }

@@ -290,7 +290,7 @@ struct Loopback {
 
 /// Runs every trial to completion on one server, `args.parallel` at a time.
 async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result<Vec<Outcome>> {
-    crate::store::remove_database(&args.data_dir)?;
+    crate::service::remove_database(&args.data_dir)?;
     let shutdown = CancellationToken::new();
     let (tokens, generated) = crate::service::auth::Tokens::generate();
     let server = server::start(
@@ -318,7 +318,7 @@ async fn run_trials(args: &ExperimentArgs, trials: Vec<Trial>) -> anyhow::Result
     finished.sort_by_key(|(index, _, _)| *index);
     let mut outcomes = Vec::with_capacity(finished.len());
     for (_, trial, run_id) in finished {
-        let handle = server.service.run(&run_id)?;
+        let handle = server.service.runs.run(&run_id)?;
         let run = handle.snapshot();
         let policy = handle.newest_policy().policy.clone();
         outcomes.push(Outcome { trial, run, policy });

@@ -20,7 +20,7 @@ use serde::Deserialize;
 use crate::domain::error::clip;
 use crate::domain::{ApiError, FieldError};
 use crate::service::auth::Permission;
-use crate::service::frames::{DisagreementView, FrameContext};
+use crate::service::labeling::frames::{DisagreementView, FrameContext};
 use crate::service::Service;
 
 pub fn routes() -> Router<Arc<Service>> {
@@ -36,7 +36,7 @@ fn allow(service: &Service, headers: &HeaderMap, permission: Permission) -> Resu
     let header = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
-    service.tokens.role(header, permission)?;
+    service.core.tokens.role(header, permission)?;
     Ok(())
 }
 
@@ -56,7 +56,7 @@ async fn frame(
     Path((id, step)): Path<(String, String)>,
 ) -> Result<impl IntoResponse, ApiError> {
     allow(&service, &headers, Permission::Label)?;
-    let (media_type, data) = service.frame(&id, step_id(&step)?).await?;
+    let (media_type, data) = service.labeling.frame(&id, step_id(&step)?).await?;
     Ok((
         [
             (header::CONTENT_TYPE, media_type.as_str()),
@@ -82,6 +82,7 @@ async fn context(
     let Query(query) = query.map_err(|e| FieldError::new("before", e.body_text()))?;
     Ok(Json(
         service
+            .labeling
             .frame_context(&id, step_id(&step)?, query.before)
             .await?,
     ))
@@ -108,6 +109,9 @@ async fn disagreements(
     allow(&service, &headers, Permission::Administer)?;
     let Query(query) = query.map_err(|e| FieldError::new("query", e.body_text()))?;
     Ok(Json(
-        service.disagreements(&id, query.after, query.limit).await?,
+        service
+            .labeling
+            .disagreements(&id, query.after, query.limit)
+            .await?,
     ))
 }

@@ -20,7 +20,7 @@ use crate::domain::{observation_from_bytes, ApiError, FieldError, RunSpec, RunSt
 use crate::proto as pb;
 use crate::service::auth::Permission;
 use crate::service::faults::Work;
-use crate::service::{BatchReceipt, PublishedPolicy, QueuedBatch, RunHandle, RunState, Service};
+use crate::service::{BatchReceipt, PublishedPolicy, RunHandle, RunState, Service};
 
 /// The most states one `Act` call may ask about.
 const MAX_ACT_STATES: usize = 65_536;
@@ -44,6 +44,7 @@ pub(crate) async fn encode_policy(
     }
     let id = run_id.to_string();
     service
+        .core
         .compute(run_id, Work::Encoding, move || {
             Ok(policy_to_proto(&id, &published))
         })
@@ -73,7 +74,7 @@ impl Grpc {
             .metadata()
             .get("authorization")
             .and_then(|v| v.to_str().ok());
-        Ok(self.service.tokens.authorize(header, needed)?)
+        Ok(self.service.core.tokens.authorize(header, needed)?)
     }
 }
 
@@ -95,11 +96,12 @@ impl pb::runs_server::Runs for Grpc {
         let spec = RunSpec::try_from(spec).map_err(|e| invalid(e.within("spec")))?;
         let created = if request.if_absent {
             self.service
+                .runs
                 .create_run_if_absent(spec)
                 .await
                 .map(|(run, _)| run)
         } else {
-            self.service.create_run(spec).await
+            self.service.runs.create_run(spec).await
         };
         // Field paths name the spec inside the request, as the message nests it.
         let run = created.map_err(|err| match err {
@@ -114,7 +116,11 @@ impl pb::runs_server::Runs for Grpc {
         request: Request<pb::GetRunRequest>,
     ) -> Result<Response<pb::Run>, Status> {
         self.authorize(&request, Permission::Read)?;
-        let run = self.service.find_run(&request.into_inner().run_id).await?;
+        let run = self
+            .service
+            .runs
+            .find_run(&request.into_inner().run_id)
+            .await?;
         Ok(Response::new(run_to_proto(&run.snapshot())))
     }
 
@@ -125,6 +131,7 @@ impl pb::runs_server::Runs for Grpc {
         self.authorize(&request, Permission::Read)?;
         let runs = self
             .service
+            .runs
             .runs()
             .iter()
             .map(|r| run_to_proto(&r.snapshot()))
@@ -158,7 +165,7 @@ struct Connected(Arc<Service>);
 
 impl Drop for Connected {
     fn drop(&mut self) {
-        self.0.metrics.session_connected(-1.0);
+        self.0.core.metrics.session_connected(-1.0);
     }
 }
 
@@ -178,6 +185,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
         };
         let (session, last_sequence) = self
             .service
+            .ingest
             .open_session(&request.run_id, worker, resume)
             .await?;
         let state = session.run.state();
@@ -189,7 +197,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
             beta: state.beta,
             iteration: state.iteration,
             last_sequence,
-            max_batch_steps: self.service.max_batch_steps,
+            max_batch_steps: self.service.ingest.max_batch_steps(),
         }))
     }
 
@@ -208,7 +216,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
         let inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(32);
         let service = self.service.clone();
-        service.metrics.session_connected(1.0);
+        service.core.metrics.session_connected(1.0);
         spawn_stream(tx.clone(), async move {
             let _connected = Connected(service.clone());
             serve_step_stream(&service, inbound, &tx).await;
@@ -222,7 +230,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
     ) -> Result<Response<pb::ReportEvaluationResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
         let request = request.into_inner();
-        let session = self.service.session(&request.session_id).await?;
+        let session = self.service.ingest.session(&request.session_id).await?;
         let episodes = request
             .episodes
             .into_iter()
@@ -230,6 +238,7 @@ impl pb::rollouts_server::Rollouts for Grpc {
             .collect();
         let receipt = self
             .service
+            .evaluations
             .report_evaluation(&session, request.policy_version, episodes)
             .await?;
         Ok(Response::new(pb::ReportEvaluationResponse {
@@ -271,7 +280,7 @@ async fn serve_step_stream(
                     return;
                 }
             }
-            _ = service.shutdown.cancelled(), if closing.is_none() && reading => {
+            _ = service.core.shutdown.cancelled(), if closing.is_none() && reading => {
                 reading = false;
                 closing = Some(Status::unavailable(
                     "the server is shutting down; reconnect and resend unacknowledged batches",
@@ -279,12 +288,15 @@ async fn serve_step_stream(
             }
             next = inbound.message(), if reading && answers.len() < STREAM_PIPELINE => {
                 match next {
-                    Ok(Some(batch)) => {
-                        let answer = queue_batch(service, batch).await;
-                        // After a bad batch nothing more is read: its status ends the stream.
-                        reading = !matches!(answer, Queued::Refused(_));
-                        answers.push_back(answer.into_answer(service));
-                    }
+                    Ok(Some(batch)) => match queue_batch(service, batch).await {
+                        Ok(answer) => answers.push_back(answer),
+                        Err(status) => {
+                            // After a bad batch nothing more is read: its status ends the
+                            // stream, after the answers of the batches before it.
+                            reading = false;
+                            answers.push_back(Box::pin(std::future::ready(Err(status))));
+                        }
+                    },
                     Ok(None) => reading = false,
                     Err(status) => {
                         // A message that could not be read (over the size limit, or not a
@@ -305,59 +317,37 @@ async fn serve_step_stream(
     }
 }
 
-/// A batch as the stream queued it.
-enum Queued {
-    /// In the group commit: its answer comes when it commits.
-    Committing(QueuedBatch),
-    /// Answered already: an online run's batch, committed on its own, in order.
-    Answered(Result<pb::BatchAck, Status>),
-    Refused(Status),
-}
-
-impl Queued {
-    fn into_answer(self, service: &Service) -> Answer<'_> {
-        match self {
-            Queued::Committing(queued) => Box::pin(async move {
-                let receipt = service.batch_committed(queued).await?;
-                Ok(ack(&receipt))
-            }),
-            Queued::Answered(answer) => Box::pin(std::future::ready(answer)),
-            Queued::Refused(status) => Box::pin(std::future::ready(Err(status))),
-        }
-    }
-}
-
-async fn queue_batch(service: &Service, batch: pb::StepBatch) -> Queued {
-    let session = match service.session(&batch.session_id).await {
-        Ok(session) => session,
-        Err(err) => return Queued::Refused(err.into()),
-    };
+/// Decodes a batch and queues it for the group commit; the answer is the future of its ack
+/// (an online run's batch is committed on its own, in order, and answered at once). A batch
+/// refused before it was queued is the stream's last.
+async fn queue_batch(service: &Service, batch: pb::StepBatch) -> Result<Answer<'_>, Status> {
+    let session = service.ingest.session(&batch.session_id).await?;
     let space = &session.run.spec.action_space;
     let mut steps = Vec::with_capacity(batch.steps.len());
     for (i, step) in batch.steps.into_iter().enumerate() {
         match step_from_proto(step, space) {
             Ok(step) => steps.push(step),
             Err(err) => {
-                service.metrics.batch_rejected(&session.run.id);
-                return Queued::Refused(invalid(err.within(&format!("steps[{i}]"))));
+                service.core.metrics.batch_rejected(&session.run.id);
+                return Err(invalid(err.within(&format!("steps[{i}]"))));
             }
         }
     }
     if session.run.spec.online {
-        let answer = service
+        let receipt = service
+            .ingest
             .append_batch(&session, batch.sequence, steps)
-            .await
-            .map(|receipt| ack(&receipt))
-            .map_err(Status::from);
-        return match answer {
-            Err(status) => Queued::Refused(status),
-            answer => Queued::Answered(answer),
-        };
+            .await?;
+        return Ok(Box::pin(std::future::ready(Ok(ack(&receipt)))));
     }
-    match service.queue_batch(&session, batch.sequence, steps).await {
-        Ok(queued) => Queued::Committing(queued),
-        Err(err) => Queued::Refused(err.into()),
-    }
+    let queued = service
+        .ingest
+        .queue_batch(&session, batch.sequence, steps)
+        .await?;
+    Ok(Box::pin(async move {
+        let receipt = service.ingest.batch_committed(queued).await?;
+        Ok(ack(&receipt))
+    }))
 }
 
 /// The update `WatchPolicy` sends for the newest version. The version, its β and its weights
@@ -394,7 +384,7 @@ impl pb::policies_server::Policies for Grpc {
     ) -> Result<Response<pb::GetPolicyResponse>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
         let state = run.state();
         if request.version == 0 && request.known_version == state.policy_version {
             return Ok(Response::new(pb::GetPolicyResponse {
@@ -404,7 +394,7 @@ impl pb::policies_server::Policies for Grpc {
                 best_version: state.best_version,
             }));
         }
-        let published = self.service.policy(&run, request.version).await?;
+        let published = self.service.policies.policy(&run, request.version).await?;
         Ok(Response::new(pb::GetPolicyResponse {
             version: published.meta.version,
             unchanged: false,
@@ -423,10 +413,10 @@ impl pb::policies_server::Policies for Grpc {
     ) -> Result<Response<Self::WatchPolicyStream>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
         let mut changes = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
-        let (service, shutdown) = (self.service.clone(), self.service.shutdown.clone());
+        let (service, shutdown) = (self.service.clone(), self.service.core.shutdown.clone());
         spawn_stream(tx.clone(), async move {
             let mut sent = request.after_version;
             loop {
@@ -470,7 +460,7 @@ impl pb::policies_server::Policies for Grpc {
     ) -> Result<Response<pb::ActResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
         let mut request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
         let dim = run.spec.observation_dim as usize;
         let (field, unit) = if request.observation_bytes.is_empty() {
             ("observations", "values")
@@ -516,7 +506,7 @@ impl pb::policies_server::Policies for Grpc {
             t: request.t,
             draw: request.draw,
         };
-        let published = self.service.policy(&run, request.version).await?;
+        let published = self.service.policies.policy(&run, request.version).await?;
         let version = published.meta.version;
         let evaluate = move || {
             request
@@ -531,6 +521,7 @@ impl pb::policies_server::Policies for Grpc {
             evaluate()
         } else {
             self.service
+                .core
                 .compute(&run.id, Work::Act, move || Ok(evaluate()))
                 .await
                 .map_err(|e| Status::internal(format!("acting failed: {e}")))?

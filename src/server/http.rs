@@ -38,15 +38,14 @@ use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 
 use crate::domain::error::clip_quoted;
-use crate::domain::{ApiError, FieldError, Run, RunSpec};
+use crate::domain::{ApiError, FieldError, QueueEntry, QueueStats, Run, RunSpec};
 use crate::server::convert::{action_space_from_proto, policy_to_proto};
 use crate::server::grpc::INLINE_POLICY_NUMBERS;
 use crate::server::panics::{http_guard, InjectFaultsLayer};
 use crate::service::auth::{Permission, Role};
 use crate::service::faults::Work;
-use crate::service::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
+use crate::service::labeling::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
 use crate::service::Service;
-use crate::store::queue::{QueueStats, RequestRow};
 
 /// The largest body of any route but dataset uploads: a run spec, a lease request, a label
 /// submission (1000 labels of a 100-dimensional action fit in well under a MiB).
@@ -60,7 +59,7 @@ pub const MAX_DATASET_BYTES: usize = 256 << 20;
 /// request not answered within `request_timeout`, its body included, gets 408; a handler that
 /// panics answers 500, and the server goes on serving.
 pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
-    let faults = InjectFaultsLayer(service.faults.clone());
+    let faults = InjectFaultsLayer(service.core.faults.clone());
     let api = Router::new()
         .route("/v1/runs", get(list_runs).post(create_run))
         .route("/v1/runs/{id}", get(get_run))
@@ -185,7 +184,7 @@ async fn create_run(
 ) -> Result<(StatusCode, Json<Run>), ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("if_absent", e.body_text()))?;
     if query.if_absent {
-        let (run, created) = service.create_run_if_absent(spec).await?;
+        let (run, created) = service.runs.create_run_if_absent(spec).await?;
         let status = if created {
             StatusCode::CREATED
         } else {
@@ -193,7 +192,7 @@ async fn create_run(
         };
         return Ok((status, Json(run)));
     }
-    let run = service.create_run(spec).await?;
+    let run = service.runs.create_run(spec).await?;
     Ok((StatusCode::CREATED, Json(run)))
 }
 
@@ -212,8 +211,9 @@ async fn upload_dataset(
     Path(id): Path<String>,
     JsonBody(upload): JsonBody<DatasetUpload>,
 ) -> Result<(StatusCode, Json<crate::domain::DatasetInfo>), ApiError> {
-    let run = service.find_run(&id).await?;
+    let run = service.runs.find_run(&id).await?;
     let info = service
+        .rewards
         .upload_dataset(&run, &upload.name, upload.kind, upload.transitions)
         .await?;
     Ok((StatusCode::CREATED, Json(info)))
@@ -224,8 +224,8 @@ async fn list_datasets(
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Vec<crate::domain::DatasetInfo>>, ApiError> {
-    let run = service.find_run(&id).await?;
-    Ok(Json(service.list_datasets(&run).await?))
+    let run = service.runs.find_run(&id).await?;
+    Ok(Json(service.rewards.list_datasets(&run).await?))
 }
 
 async fn delete_dataset(
@@ -233,8 +233,8 @@ async fn delete_dataset(
     _auth: Auth<AdministerNeed>,
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let run = service.find_run(&id).await?;
-    let transitions = service.delete_dataset(&run, &name).await?;
+    let run = service.runs.find_run(&id).await?;
+    let transitions = service.rewards.delete_dataset(&run, &name).await?;
     Ok(Json(
         serde_json::json!({ "deleted": name, "transitions": transitions }),
     ))
@@ -247,8 +247,8 @@ async fn get_discriminator(
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
-    let run = service.find_run(&id).await?;
-    let d = service.discriminator(&run, query.version).await?;
+    let run = service.runs.find_run(&id).await?;
+    let d = service.rewards.discriminator(&run, query.version).await?;
     Ok(Json(serde_json::json!({
         "run_id": run.id,
         "version": d.version,
@@ -293,7 +293,7 @@ async fn run_metrics(
     query: Result<Query<SinceQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("since", e.body_text()))?;
-    let handle = service.find_run(&id).await?;
+    let handle = service.runs.find_run(&id).await?;
     let run = handle.snapshot();
     let reports = handle.reward_reports();
     let reported = run.spec.evaluation_source() == crate::domain::EvaluationSource::Workers
@@ -336,7 +336,7 @@ async fn run_metrics(
         .max()
         .unwrap_or(0)
         .max(query.since);
-    let queue = service.queue_stats(&id).await?;
+    let queue = service.labeling.queue_stats(&id).await?;
     let newest = handle.newest_discriminator();
     Ok(Json(serde_json::json!({
         "run_id": run.id,
@@ -369,7 +369,7 @@ async fn run_metrics(
 }
 
 async fn list_runs(State(service): State<Arc<Service>>, _auth: Auth<ReadNeed>) -> Json<Vec<Run>> {
-    Json(service.runs().iter().map(|r| r.snapshot()).collect())
+    Json(service.runs.runs().iter().map(|r| r.snapshot()).collect())
 }
 
 async fn get_run(
@@ -377,7 +377,7 @@ async fn get_run(
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Run>, ApiError> {
-    Ok(Json(service.find_run(&id).await?.snapshot()))
+    Ok(Json(service.runs.find_run(&id).await?.snapshot()))
 }
 
 #[derive(Deserialize)]
@@ -393,8 +393,8 @@ async fn get_policy(
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
-    let run = service.find_run(&id).await?;
-    let published = service.policy(&run, query.version).await?;
+    let run = service.runs.find_run(&id).await?;
+    let published = service.policies.policy(&run, query.version).await?;
     let inline = published.policy.numbers() <= INLINE_POLICY_NUMBERS;
     let encode = move || serde_json::to_vec(&policy_json(&policy_to_proto(&id, &published)));
     // A big policy's JSON is built on the compute pool, off the threads serving requests.
@@ -402,6 +402,7 @@ async fn get_policy(
         encode().map_err(|e| ApiError::Internal(e.into()))?
     } else {
         service
+            .core
             .compute(&run.id, Work::Encoding, move || Ok(encode()?))
             .await
             .map_err(ApiError::Internal)?
@@ -544,7 +545,7 @@ fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
 async fn metrics(State(service): State<Arc<Service>>) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, crate::service::metrics::CONTENT_TYPE)],
-        service.metrics.render(),
+        service.core.metrics.render(),
     )
 }
 
@@ -554,7 +555,7 @@ async fn lease(
     Path(id): Path<String>,
     JsonBody(request): JsonBody<LeaseRequest>,
 ) -> Result<Json<Lease>, ApiError> {
-    Ok(Json(service.lease_labels(&id, request).await?))
+    Ok(Json(service.labeling.lease_labels(&id, request).await?))
 }
 
 async fn submit_labels(
@@ -564,7 +565,10 @@ async fn submit_labels(
     JsonBody(submission): JsonBody<Submission>,
 ) -> Result<Json<SubmissionReceipt>, ApiError> {
     Ok(Json(
-        service.submit_labels(&id, submission, auth.role).await?,
+        service
+            .labeling
+            .submit_labels(&id, submission, auth.role)
+            .await?,
     ))
 }
 
@@ -574,7 +578,7 @@ async fn release(
     Path(id): Path<String>,
     JsonBody(end): JsonBody<EndLease>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let released = service.end_lease(&id, end, false).await?;
+    let released = service.labeling.end_lease(&id, end, false).await?;
     Ok(Json(serde_json::json!({ "released": released })))
 }
 
@@ -584,7 +588,7 @@ async fn skip(
     Path(id): Path<String>,
     JsonBody(end): JsonBody<EndLease>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let skipped = service.end_lease(&id, end, true).await?;
+    let skipped = service.labeling.end_lease(&id, end, true).await?;
     Ok(Json(serde_json::json!({ "skipped": skipped })))
 }
 
@@ -606,9 +610,10 @@ async fn list_queue(
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     query: Result<Query<QueueQuery>, QueryRejection>,
-) -> Result<Json<Vec<RequestRow>>, ApiError> {
+) -> Result<Json<Vec<QueueEntry>>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("query", e.body_text()))?;
     let page = service
+        .labeling
         .queue(&id, query.state.as_deref(), query.after, query.limit)
         .await?;
     Ok(Json(page))
@@ -619,7 +624,7 @@ async fn queue_stats(
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<QueueStats>, ApiError> {
-    Ok(Json(service.queue_stats(&id).await?))
+    Ok(Json(service.labeling.queue_stats(&id).await?))
 }
 
 /// A handler argument that admits the request only with a token allowing `P`.
@@ -661,7 +666,7 @@ impl<P: Need + Send> FromRequestParts<Arc<Service>> for Auth<P> {
             .headers
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok());
-        let role = service.tokens.role(header, P::PERMISSION)?;
+        let role = service.core.tokens.role(header, P::PERMISSION)?;
         Ok(Auth {
             role,
             need: PhantomData,
@@ -675,17 +680,8 @@ async fn scene(
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let run = service.find_run(&id).await?;
-    let env_spec = run.spec.environment.as_ref().ok_or_else(|| {
-        ApiError::NotFound(format!("run {id} has no built-in environment to draw"))
-    })?;
-    let env = crate::envs::make(env_spec).map_err(|e| ApiError::Internal(anyhow::anyhow!(e)))?;
-    env.scene().map(Json).ok_or_else(|| {
-        ApiError::NotFound(format!(
-            "the {} environment has nothing to draw",
-            env_spec.name
-        ))
-    })
+    let run = service.runs.find_run(&id).await?;
+    Ok(Json(service.runs.scene(&run).await?))
 }
 
 /// The labeling page: one file with its script and styles, embedded in the binary. It asks

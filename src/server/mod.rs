@@ -31,16 +31,20 @@ use crate::service::metrics::Metrics;
 use crate::service::{
     default_compute_threads, MemoryBounds, RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS,
 };
-use crate::store::{DatabaseUrl, Durability, Store};
+use crate::service::{Database, DatabaseUrl, Durability};
 use over_limit::OverLimitStatus;
 
 /// The background tasks of every unfinished run: its trainer and, for runs labeled by an
 /// expert service, its webhook expert, which calls through `experts`.
 fn run_tasks(experts: crate::webhook::ExpertClient) -> RunTasks {
     RunTasks {
-        trainer: Arc::new(|service, run| Box::pin(crate::trainer::supervise(service, run))),
+        trainer: Arc::new(|service, run| {
+            let trainer = crate::trainer::Components::of(&service);
+            Box::pin(crate::trainer::supervise(trainer, run))
+        }),
         webhook_expert: Arc::new(move |service, run| {
-            Box::pin(crate::webhook::supervise(service, run, experts.clone()))
+            let expert = crate::webhook::Components::of(&service);
+            Box::pin(crate::webhook::supervise(expert, run, experts.clone()))
         }),
     }
 }
@@ -208,7 +212,7 @@ pub async fn start_with_clock(
     mark_serving(&health).await;
     // A replica whose shared database is out of reach says so, so that a load balancer's
     // readiness check sends new connections elsewhere until it is back.
-    let mut reachable = service.database_reachable.subscribe();
+    let mut reachable = service.core.database_reachable.subscribe();
     let reporter = health.clone();
     let watching = shutdown.clone();
     tokio::spawn(async move {
@@ -271,7 +275,7 @@ pub async fn start_with_clock(
     })
 }
 
-/// Opens the store and starts the core with every run's background tasks, their webhook
+/// Starts the core on its database with every run's background tasks, their webhook
 /// experts calling through a client that trusts `webhook_ca_file`.
 async fn start_core(
     options: &ServeOptions,
@@ -279,18 +283,18 @@ async fn start_core(
     clock: Arc<dyn Clock>,
 ) -> anyhow::Result<Arc<Service>> {
     let experts = crate::webhook::ExpertClient::new(options.webhook_ca_file.as_deref())?;
-    let store = match &options.database_url {
-        Some(url) => Store::connect(url, options.durability).await?,
-        None => Store::open(&options.data_dir, options.durability).await?,
+    let database = match &options.database_url {
+        Some(url) => Database::Url(url.clone()),
+        None => Database::Folder(options.data_dir.clone()),
     };
-    tracing::info!(database = %store.location(), "opened the dataset");
     if options.tokens.is_empty() {
         tracing::warn!(
             "no access tokens configured: anyone who reaches the ports may use every API"
         );
     }
     Service::start(ServiceParts {
-        store,
+        database,
+        durability: options.durability,
         metrics: Arc::new(Metrics::default()),
         max_batch_steps: options.max_batch_steps,
         shutdown: shutdown.clone(),
@@ -339,7 +343,7 @@ fn grpc_routes(
         impl tonic_health::pb::health_server::Health,
     >,
 ) -> anyhow::Result<GrpcRouter> {
-    let faults = panics::InjectFaultsLayer(service.faults.clone());
+    let faults = panics::InjectFaultsLayer(service.core.faults.clone());
     let grpc = grpc::Grpc::new(service);
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
@@ -419,7 +423,7 @@ async fn serve_then_drain(
     health
         .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
         .await;
-    let tasks = service.supervisor.tracker();
+    let tasks = service.runs.tasks();
     tasks.close();
     if tokio::time::timeout(DRAIN_TIMEOUT, tasks.wait())
         .await
@@ -427,7 +431,7 @@ async fn serve_then_drain(
     {
         tracing::warn!("background fits did not finish within {DRAIN_TIMEOUT:?}; their iterations will refit at the next start");
     }
-    service.store.close().await;
+    service.close().await;
     tracing::info!("stopped");
     Ok(())
 }

@@ -96,7 +96,7 @@ impl pb::rewards_server::Rewards for Grpc {
                             "set DATASET_KIND_EXPERT or DATASET_KIND_OFFLINE in the first chunk",
                         ))),
                     };
-                run = Some(self.service.find_run(&chunk.run_id).await?);
+                run = Some(self.service.runs.find_run(&chunk.run_id).await?);
                 header = Some((chunk.run_id.clone(), chunk.name.clone(), kind));
             }
             let handle = run.as_ref().ok_or_else(|| Status::internal("no run"))?;
@@ -145,6 +145,7 @@ impl pb::rewards_server::Rewards for Grpc {
         };
         let info = self
             .service
+            .rewards
             .upload_dataset(&run, &name, kind, transitions)
             .await?;
         Ok(Response::new(info_to_proto(&info)))
@@ -155,8 +156,12 @@ impl pb::rewards_server::Rewards for Grpc {
         request: Request<pb::ListDatasetsRequest>,
     ) -> Result<Response<pb::ListDatasetsResponse>, Status> {
         self.authorize(&request, Permission::Read)?;
-        let run = self.service.find_run(&request.get_ref().run_id).await?;
-        let datasets = self.service.list_datasets(&run).await?;
+        let run = self
+            .service
+            .runs
+            .find_run(&request.get_ref().run_id)
+            .await?;
+        let datasets = self.service.rewards.list_datasets(&run).await?;
         Ok(Response::new(pb::ListDatasetsResponse {
             datasets: datasets.iter().map(info_to_proto).collect(),
         }))
@@ -168,8 +173,12 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
         self.authorize(&request, Permission::Administer)?;
         let request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
-        let transitions = self.service.delete_dataset(&run, &request.name).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
+        let transitions = self
+            .service
+            .rewards
+            .delete_dataset(&run, &request.name)
+            .await?;
         Ok(Response::new(pb::DeleteDatasetResponse { transitions }))
     }
 
@@ -179,7 +188,7 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::RewardResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
         let request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
         let actions = request
             .actions
             .iter()
@@ -191,6 +200,7 @@ impl pb::rewards_server::Rewards for Grpc {
             .collect::<Result<Vec<_>, _>>()?;
         let (version, rewards) = self
             .service
+            .rewards
             .rewards(&run, request.observations, &actions, request.version)
             .await?;
         Ok(Response::new(pb::RewardResponse { version, rewards }))
@@ -202,8 +212,12 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::Discriminator>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
-        let d = self.service.discriminator(&run, request.version).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
+        let d = self
+            .service
+            .rewards
+            .discriminator(&run, request.version)
+            .await?;
         Ok(Response::new(discriminator_to_proto(&run.id, &d)))
     }
 
@@ -215,11 +229,11 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<Self::WatchDiscriminatorStream>, Status> {
         self.authorize(&request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
         let mut changes = run.subscribe_discriminator();
         let mut states = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
-        let (shutdown, service) = (self.service.shutdown.clone(), self.service.clone());
+        let (shutdown, service) = (self.service.core.shutdown.clone(), self.service.clone());
         super::panics::spawn_stream(tx.clone(), async move {
             // From 0: the current version first; else every version after the one given.
             let mut sent = request.after_version;
@@ -238,7 +252,7 @@ impl pb::rewards_server::Rewards for Grpc {
                         // would not give once a step was taken.
                         Ok(run.initial_discriminator())
                     } else {
-                        service.discriminator(&run, version).await
+                        service.rewards.discriminator(&run, version).await
                     };
                     if let Ok(d) = found {
                         if tx
@@ -277,7 +291,7 @@ impl pb::rewards_server::Rewards for Grpc {
     ) -> Result<Response<pb::SampleResetsResponse>, Status> {
         self.authorize(&request, Permission::Rollout)?;
         let request = request.into_inner();
-        let run = self.service.find_run(&request.run_id).await?;
+        let run = self.service.runs.find_run(&request.run_id).await?;
         let distribution = match pb::ResetDistribution::try_from(request.distribution) {
             Ok(pb::ResetDistribution::Start) => ResetDistribution::Start,
             Ok(pb::ResetDistribution::Expert) => ResetDistribution::Expert,
@@ -291,6 +305,7 @@ impl pb::rewards_server::Rewards for Grpc {
         };
         let (states, expert_weight) = self
             .service
+            .rewards
             .sample_resets(
                 &run,
                 &ResetRequest {

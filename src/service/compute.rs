@@ -32,8 +32,7 @@ use std::sync::Arc;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio::task::JoinError;
 
-use super::faults::{FaultPoint, Work};
-use super::Service;
+use super::faults::Work;
 
 /// The most threads the pool may be given.
 pub const MAX_COMPUTE_THREADS: usize = 1024;
@@ -58,9 +57,12 @@ impl Lane {
             Work::Fit | Work::Evaluation | Work::RewardPlayer | Work::RlPlayer | Work::Trainer => {
                 Lane::Background
             }
-            Work::Act | Work::Reward | Work::Resets | Work::Uncertainty | Work::Encoding => {
-                Lane::Request
-            }
+            Work::Act
+            | Work::Reward
+            | Work::Resets
+            | Work::Uncertainty
+            | Work::Encoding
+            | Work::Scene => Lane::Request,
         }
     }
 }
@@ -158,38 +160,6 @@ impl fmt::Display for Panicked {
 }
 
 impl std::error::Error for Panicked {}
-
-impl Service {
-    /// Runs `job`, a piece of run `run`'s `work`, on the compute pool and returns its result;
-    /// a panic in it is returned as a [`Panicked`] error.
-    pub async fn compute<T: Send + 'static>(
-        &self,
-        run: &str,
-        work: Work,
-        job: impl FnOnce() -> anyhow::Result<T> + Send + 'static,
-    ) -> anyhow::Result<T> {
-        let (faults, run) = (self.faults.clone(), run.to_string());
-        let joined = self
-            .pool
-            .run(Lane::of(work), move || {
-                faults.at(FaultPoint::Work { run: &run, work });
-                job()
-            })
-            .await;
-        match joined {
-            Ok(result) => result,
-            Err(join) => match join.try_into_panic() {
-                Ok(payload) => Err(Panicked {
-                    work,
-                    message: panic_message(payload.as_ref()),
-                }
-                .into()),
-                // Cancelled: the runtime is shutting down under it.
-                Err(join) => Err(join.into()),
-            },
-        }
-    }
-}
 
 /// What a panic said: its payload when that is text (`panic!("…")` makes a `&str` or a
 /// `String`), otherwise a placeholder.

@@ -8,14 +8,19 @@
 //! first `evaluation_episodes` distinct episodes of a version count; later ones are surplus
 //! and not stored. A report is checked whole before anything is written, and written in one
 //! transaction.
+//!
+//! The component owns the `evaluation_episodes` table; a version's evaluation and the run's
+//! best version are written with them.
 
-use super::sessions::Session;
-use super::Service;
+use std::sync::Arc;
+
+use super::core::Core;
+use super::ingest::Session;
 use crate::algo::dagger::best_version;
 use crate::clock::now_ms;
 use crate::domain::evaluation::{summarize_reported, validate_report};
 use crate::domain::{ApiError, Evaluation, EvaluationEpisode, FieldError};
-use crate::store::{NewEvaluationReport, StoredEvaluation};
+use crate::store::{NewEvaluationReport, Store, StoredEvaluation};
 
 /// What a report did, and where the version and the run stand after it.
 #[derive(Debug, Clone, PartialEq)]
@@ -29,7 +34,17 @@ pub struct EvaluationReceipt {
     pub best_version: u32,
 }
 
-impl Service {
+/// Evaluations workers report, and the best version they rank.
+pub struct Evaluations {
+    core: Arc<Core>,
+    store: Store,
+}
+
+impl Evaluations {
+    pub(super) fn new(core: Arc<Core>, store: Store) -> Self {
+        Evaluations { core, store }
+    }
+
     /// Stores evaluation episodes of `version` reported on `session`, updates the version's
     /// evaluation and the run's best version; refuses the whole report when any of it is bad.
     #[tracing::instrument(skip(self, session, episodes), fields(run = %session.run.id, session = %session.id, episodes = episodes.len()))]
@@ -73,7 +88,7 @@ impl Service {
         let _ranking = run.evaluation_lock.lock().await;
         // Read under the lock: a fit may have published a version since.
         let newest = run.state().policy_version;
-        let history = Self::evaluated_versions(run);
+        let history = run.evaluated_versions();
         let validation = spec.validation.clone();
         let summarize = |stored: &[EvaluationEpisode]| summarize_reported(stored, &validation);
         let rank = |evaluation: &Evaluation| {
@@ -107,9 +122,9 @@ impl Service {
         if stored > 0 {
             if let Some(evaluation) = &evaluation {
                 run.record_evaluation(version, evaluation.clone(), best_version);
-                let newest_evaluated = Self::evaluated_versions(run).last().map(|(v, _)| *v);
+                let newest_evaluated = run.evaluated_versions().last().map(|(v, _)| *v);
                 if newest_evaluated == Some(version) {
-                    self.metrics.evaluation_scores(&run.id, evaluation);
+                    self.core.metrics.evaluation_scores(&run.id, evaluation);
                 }
             }
         }

@@ -34,6 +34,8 @@ pub enum Work {
     Uncertainty,
     /// A big policy turned into its wire or JSON form.
     Encoding,
+    /// A built-in simulator built to say what a drawing of it needs.
+    Scene,
 }
 
 impl Work {
@@ -49,6 +51,7 @@ impl Work {
             Work::Resets => "reset sampling",
             Work::Uncertainty => "uncertainty scoring",
             Work::Encoding => "policy encoding",
+            Work::Scene => "scene",
         }
     }
 }

@@ -1,69 +1,77 @@
-//! The service core that both transports call. gRPC and HTTP handlers decode, call one method
-//! here and encode; the trainer and the webhook expert run against it in the background.
+//! The service core that both transports call: a composition of components, each owning
+//! its part of the store behind a private field and exposing the operations the transports
+//! and the background tasks call. gRPC and HTTP handlers decode, call one component and
+//! encode; the trainer and the webhook expert run against the components in the background.
 //!
-//! | file | what lives there |
-//! | --- | --- |
-//! | `mod.rs` | [`Service`]: the registry of runs and what every part shares (store, clock, metrics, shutdown) |
-//! | [`run`] | [`RunHandle`], a run's live state, counters, newest policy and reward versions |
-//! | [`runs`] | creating a run with π̂₁, loading runs at start-up, reading stored versions |
-//! | [`sessions`] | workers' sessions, opened and resumed |
-//! | [`ingest`] | a batch of steps validated, group-committed, acked |
-//! | [`committer`] | the group committer: the batches waiting while a group commits form the next |
-//! | [`evaluations`] | evaluation episodes workers report, stored once each, ranked into the best version |
-//! | [`queue`] | the labeling queue: leases, label submissions, releases, skips |
-//! | [`rewards`] | datasets, the learned reward, its versions and reset states (inverse RL) |
-//! | [`follow`] | what replicas sharing a PostgreSQL database learn of each other's runs, versions and counters |
-//! | [`leases`] | one trainer per run across replicas: the trainer lease, claimed, renewed, lost |
-//! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
-//! | [`compute`] | the compute pool every CPU-heavy job runs on, bounded, with a lane kept for requests; a panic there comes back as an error |
-//! | [`faults`] | the hook tests inject panics with (no-op unless a test installs one) |
-//! | [`auth`] | bearer tokens and roles |
-//! | [`metrics`] | the Prometheus registry |
+//! | component | owns (tables) | what it does |
+//! | --- | --- | --- |
+//! | [`runs::Runs`] | `runs`, `trainer_leases` | the registry of runs: created with π̂₁, loaded at start-up, failed; followed across replicas ([`runs::follow`]); one trainer per run ([`runs::leases`]); their background tasks ([`runs::supervisor`]) |
+//! | [`ingest::Ingest`] | `sessions`, `steps`, the counters | workers' sessions ([`ingest::sessions`]), a batch validated, group-committed ([`ingest::committer`]), acked; the aggregated dataset D read in pages |
+//! | [`aggregate::Aggregate`] | (reads `steps`, `labels`) | D as the fits read it, page by page |
+//! | [`labeling::Labeling`] | `label_requests`, `labels`, `frames` | the labeling queue: leases, submissions, releases, skips; frames and label history ([`labeling::frames`]) |
+//! | [`policies::Policies`] | `policy_versions`, `feature_maps`, `fit_states` | stored versions read, a fitted version published (written, then its watchers woken) |
+//! | [`evaluations::Evaluations`] | `evaluation_episodes` | episodes workers report, ranked into the best version |
+//! | [`rewards::Rewards`] | `datasets`, `transitions`, `discriminators` | datasets, the learned reward, its versions and reset states (inverse RL) |
+//!
+//! What they share is in [`core::Core`] (clock, tokens, metrics, shutdown, the compute pool);
+//! what a run holds in memory is one [`RunHandle`] ([`run`]). [`auth`], [`metrics`],
+//! [`compute`] and [`faults`] are the shared parts' own files.
 //!
 //! The core imports nothing above it: the background tasks it supervises (the trainer, the
 //! webhook expert) are handed to it by whoever starts the server, as [`RunTasks`].
 
+pub mod aggregate;
 pub mod auth;
-mod committer;
 pub mod compute;
+pub mod core;
 pub mod evaluations;
 pub mod faults;
-pub mod follow;
-pub mod frames;
 pub mod ingest;
-pub mod leases;
+pub mod labeling;
 pub mod metrics;
-pub mod queue;
+pub mod policies;
 pub mod rewards;
 pub mod run;
 pub mod runs;
-pub mod sessions;
-pub mod supervisor;
 
-use std::collections::HashMap;
-use std::sync::{Arc, RwLock};
+use std::sync::Arc;
 
 use tokio_util::sync::CancellationToken;
 
 use crate::clock::Clock;
-use crate::domain::error::clip;
-use crate::domain::{ApiError, RunStatus};
 use crate::store::Store;
+
+pub use crate::store::{remove_database, DatabaseUrl, Durability};
 use auth::Tokens;
 use faults::Faults;
 use metrics::Metrics;
-use supervisor::Supervisor;
 
+pub use self::core::Core;
+pub use aggregate::Aggregate;
 pub use compute::{default_compute_threads, ComputePool, Panicked};
-pub use evaluations::EvaluationReceipt;
-pub use ingest::{BatchReceipt, QueuedBatch, DEFAULT_MAX_BATCH_STEPS};
+pub use evaluations::{EvaluationReceipt, Evaluations};
+pub use ingest::{BatchReceipt, Ingest, QueuedBatch, Session, DEFAULT_MAX_BATCH_STEPS};
+pub use labeling::Labeling;
+pub use policies::Policies;
+pub use rewards::Rewards;
 pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState};
-pub use sessions::Session;
-pub use supervisor::{RunTask, RunTasks};
+pub use runs::supervisor::{RunTask, RunTasks};
+pub use runs::Runs;
+
+/// Where the core keeps its data.
+#[derive(Debug, Clone)]
+pub enum Database {
+    /// The embedded default: the SQLite file in this folder.
+    Folder(std::path::PathBuf),
+    /// `sqlite://PATH` or a PostgreSQL server shared by replicas.
+    Url(DatabaseUrl),
+}
 
 /// What the core is made of, as the server assembles it.
 pub struct ServiceParts {
-    pub store: Store,
+    pub database: Database,
+    /// How hard commits reach the disk (SQLite).
+    pub durability: Durability,
     pub metrics: Arc<Metrics>,
     pub max_batch_steps: u32,
     pub shutdown: CancellationToken,
@@ -127,135 +135,67 @@ fn replica_name() -> String {
 /// `--max-fit-panics` says otherwise.
 pub const DEFAULT_MAX_FIT_PANICS: u32 = 5;
 
+/// The core: its components, and what they share.
 pub struct Service {
-    pub store: Store,
-    /// The time leases are measured by.
-    pub clock: Arc<dyn Clock>,
-    /// Who may call what.
-    pub tokens: Tokens,
-    pub metrics: Arc<Metrics>,
-    pub max_batch_steps: u32,
-    pub shutdown: CancellationToken,
-    /// Panics of a run's fits in a row after which the run is failed (K ≥ 1).
-    pub max_fit_panics: u32,
-    /// The hook tests inject faults with; none outside tests.
-    pub faults: Faults,
-    /// Starts each run's background tasks and tracks them, so shutdown can wait for them.
-    pub supervisor: Supervisor,
-    /// The bounded pool CPU-heavy work runs on ([`Service::compute`]).
-    pub pool: ComputePool,
-    /// How much data the fits hold in memory.
-    pub bounds: MemoryBounds,
-    /// This replica's name among the servers sharing a database (host, process, a random
-    /// part): what its trainer leases say.
-    pub replica: String,
-    runs: RwLock<HashMap<String, Arc<RunHandle>>>,
-    /// Held while a run is created, so that a look-up by name and the creation it decides on
-    /// are one step ([`Service::create_run_if_absent`]).
-    creating: tokio::sync::Mutex<()>,
-    sessions: sessions::SessionCache,
-    /// Where ingest's batches wait for the group commit.
-    committer: committer::GroupCommitter,
-    /// The service itself, for a look-up that registers a run another replica created.
-    me: std::sync::Weak<Service>,
-    /// Whether the shared database answered the last look at it (`follow.rs`); always true on
-    /// SQLite. The server's gRPC health says NOT_SERVING while it is false.
-    pub database_reachable: tokio::sync::watch::Sender<bool>,
+    pub core: Arc<Core>,
+    pub runs: Arc<Runs>,
+    pub ingest: Arc<Ingest>,
+    /// D as the fits read it.
+    pub aggregate: Arc<Aggregate>,
+    pub labeling: Arc<Labeling>,
+    pub policies: Arc<Policies>,
+    pub evaluations: Arc<Evaluations>,
+    pub rewards: Arc<Rewards>,
 }
 
 impl Service {
-    /// Loads every run from the store and starts the background tasks of each unfinished one.
+    /// Builds the components over one store, loads every run and starts the background tasks
+    /// of each unfinished one.
     pub async fn start(parts: ServiceParts) -> anyhow::Result<Arc<Self>> {
-        let service = Arc::new_cyclic(|me| Service {
-            me: me.clone(),
-            database_reachable: tokio::sync::watch::Sender::new(true),
-            committer: committer::GroupCommitter::start(parts.store.clone()),
-            store: parts.store,
+        let core = Arc::new(Core {
             clock: parts.clock,
             tokens: parts.tokens,
             metrics: parts.metrics,
-            max_batch_steps: parts.max_batch_steps,
             shutdown: parts.shutdown,
             max_fit_panics: parts.max_fit_panics.max(1),
             faults: parts.faults,
-            supervisor: Supervisor::new(parts.tasks),
             pool: ComputePool::new(parts.compute_threads),
             bounds: MemoryBounds {
                 dataset_sample: parts.bounds.dataset_sample.max(1),
                 ..parts.bounds
             },
             replica: replica_name(),
-            runs: RwLock::new(HashMap::new()),
-            creating: tokio::sync::Mutex::new(()),
-            sessions: sessions::SessionCache::new(sessions::SESSION_CACHE_CAPACITY),
+            database_reachable: tokio::sync::watch::Sender::new(true),
         });
-        for row in service.store.load_runs().await? {
-            let handle = service.load_run(row).await?;
-            service.register(Arc::new(handle));
-        }
-        service.supervisor.tracker().spawn(service.clone().follow());
+        let store = match &parts.database {
+            Database::Url(url) => Store::connect(url, parts.durability).await?,
+            Database::Folder(dir) => Store::open(dir, parts.durability).await?,
+        };
+        tracing::info!(database = %store.location(), "opened the dataset");
+        let runs = Arc::new(Runs::new(core.clone(), store.clone(), parts.tasks));
+        let labeling = Arc::new(Labeling::new(core.clone(), store.clone(), runs.clone()));
+        let service = Arc::new(Service {
+            ingest: Arc::new(Ingest::new(
+                core.clone(),
+                store.clone(),
+                runs.clone(),
+                labeling.clone(),
+                parts.max_batch_steps,
+            )),
+            aggregate: Arc::new(Aggregate::new(store.clone())),
+            labeling,
+            policies: Arc::new(Policies::new(core.clone(), store.clone())),
+            evaluations: Arc::new(Evaluations::new(core.clone(), store.clone())),
+            rewards: Arc::new(Rewards::new(core.clone(), store)),
+            runs,
+            core,
+        });
+        service.runs.start(&service).await?;
         Ok(service)
     }
 
-    /// Adds a run to the registry and starts its background tasks.
-    fn register(self: &Arc<Self>, handle: Arc<RunHandle>) {
-        let state = handle.state();
-        self.metrics
-            .run_progress(&handle.id, state.iteration, state.policy_version);
-        if state.status == RunStatus::Failed {
-            self.metrics.run_failed(&handle.id);
-        }
-        self.runs
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .insert(handle.id.clone(), handle.clone());
-        self.supervisor.start(self, &handle);
-    }
-
-    pub fn run(&self, id: &str) -> Result<Arc<RunHandle>, ApiError> {
-        self.runs
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .get(id)
-            .cloned()
-            .ok_or_else(|| ApiError::NotFound(format!("run_id: no run {}", clip(id))))
-    }
-
-    /// The run `id`, also when another replica sharing the database created it a moment ago
-    /// and this one has not followed it yet (`follow.rs`): it is read from the store then.
-    /// Every transport's look-up by id goes through here.
-    pub async fn find_run(&self, id: &str) -> Result<Arc<RunHandle>, ApiError> {
-        let missing = match self.run(id) {
-            Ok(run) => return Ok(run),
-            Err(missing) => missing,
-        };
-        let Some(service) = self.me.upgrade().filter(|s| s.store.is_shared()) else {
-            return Err(missing);
-        };
-        let _one_at_a_time = self.creating.lock().await;
-        if let Ok(run) = self.run(id) {
-            return Ok(run);
-        }
-        let Some(row) = self.store.load_run_by_id(id).await? else {
-            return Err(missing);
-        };
-        let handle =
-            Arc::new(self.load_run(row).await.map_err(|e| {
-                ApiError::Internal(e.context("loading a run another replica created"))
-            })?);
-        service.register(handle.clone());
-        Ok(handle)
-    }
-
-    pub fn runs(&self) -> Vec<Arc<RunHandle>> {
-        let mut runs: Vec<_> = self
-            .runs
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .values()
-            .cloned()
-            .collect();
-        runs.sort_by_key(|r| r.key);
-        runs
+    /// Closes the store's connections, after the background tasks have stopped.
+    pub async fn close(&self) {
+        self.runs.close_store().await;
     }
 }

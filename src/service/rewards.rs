@@ -1,12 +1,16 @@
 //! The service side of inverse RL: uploaded datasets, the learned reward and its versions,
 //! and reset states, shared by the gRPC `Rewards` service and the HTTP API. The maths is in
 //! `irl` (the reward, the reset distributions) and `algo::bc` (the roll-in's clone).
+//!
+//! The component owns the `datasets`, `dataset_rows` and `discriminators` tables; the
+//! inverse-RL fits read the datasets through it ([`Rewards::select_datasets`],
+//! [`Rewards::dataset_pages`]).
 
 use std::sync::Arc;
 
+use super::core::Core;
 use super::faults::Work;
 use super::run::{ResetPools, RewardReport, RewardVersions, RunHandle};
-use super::Service;
 use crate::algo::bc::behaviour_cloning;
 use crate::clock::now_ms;
 use crate::domain::dataset::{validate_name, MAX_DATASET_TRANSITIONS};
@@ -16,7 +20,9 @@ use crate::irl::resets::{self, Reservoir, ResetDistribution, ResetState};
 use crate::irl::reward::StepReport;
 use crate::irl::{Discriminator, StoredState};
 use crate::store::datasets::StoredDiscriminator;
-use crate::store::Store;
+use crate::store::{Store, StoreError};
+
+pub use crate::store::datasets::{DatasetPages, DatasetSelection};
 
 /// The most states one `Reward` or `SampleResets` call may ask about.
 pub const MAX_STATES: usize = 65_536;
@@ -113,7 +119,17 @@ pub async fn load_discriminators(
     Ok(RewardVersions::new(initial, newest, reports))
 }
 
-impl Service {
+/// Datasets, the learned reward and reset states.
+pub struct Rewards {
+    core: Arc<Core>,
+    store: Store,
+}
+
+impl Rewards {
+    pub(super) fn new(core: Arc<Core>, store: Store) -> Self {
+        Rewards { core, store }
+    }
+
     /// The run's reset pools, read from the store once and kept until a dataset is uploaded
     /// or deleted.
     async fn reset_pools(&self, run: &RunHandle) -> Result<Arc<ResetPools>, ApiError> {
@@ -134,7 +150,7 @@ impl Service {
     async fn read_reset_pools(&self, run: &RunHandle) -> Result<ResetPools, ApiError> {
         // Each reservoir draws from a stream of its own: the run's seed mixed with a tag.
         let seed = run.spec.seed;
-        let mut starts = Reservoir::new(self.bounds.dataset_sample, seed ^ 0x5354_4152_5453);
+        let mut starts = Reservoir::new(self.core.bounds.dataset_sample, seed ^ 0x5354_4152_5453);
         let expert = self
             .read_pool(run, DatasetKind::Expert, seed ^ 0x4558, &mut starts)
             .await?;
@@ -159,7 +175,7 @@ impl Service {
         seed: u64,
         starts: &mut Reservoir<Transition>,
     ) -> Result<Reservoir<Transition>, ApiError> {
-        let mut pool = Reservoir::new(self.bounds.dataset_sample, seed);
+        let mut pool = Reservoir::new(self.core.bounds.dataset_sample, seed);
         let mut pages = self
             .store
             .select_datasets(run.key, kind)
@@ -300,7 +316,8 @@ impl Service {
         let rewards = if count <= INLINE_REWARD_STATES {
             score()
         } else {
-            self.compute(&run.id, Work::Reward, move || Ok(score()))
+            self.core
+                .compute(&run.id, Work::Reward, move || Ok(score()))
                 .await
                 .map_err(ApiError::Internal)?
         };
@@ -332,6 +349,7 @@ impl Service {
             return Err(not_found());
         };
         let parsed = self
+            .core
             .compute(&run.id, Work::Encoding, move || {
                 Ok(parse_discriminator(&stored))
             })
@@ -368,12 +386,30 @@ impl Service {
         }
         let pools = self.reset_pools(run).await?;
         let (spec, request) = (run.spec.clone(), request.clone());
-        self.compute(&run.id, Work::Resets, move || {
-            Ok(draw_resets(&spec, &pools, &request))
-        })
-        .await
-        .map_err(ApiError::Internal)?
+        self.core
+            .compute(&run.id, Work::Resets, move || {
+                Ok(draw_resets(&spec, &pools, &request))
+            })
+            .await
+            .map_err(ApiError::Internal)?
     }
+    /// The run's uploaded datasets of `kind`, for a fit to read page by page.
+    pub async fn select_datasets(
+        &self,
+        run: &RunHandle,
+        kind: DatasetKind,
+    ) -> Result<DatasetSelection, StoreError> {
+        self.store.select_datasets(run.key, kind).await
+    }
+
+    /// The next page of `pages`; `None` once every selected dataset is read.
+    pub async fn dataset_page(
+        &self,
+        pages: &mut DatasetPages,
+    ) -> Result<Option<Vec<(i64, Transition)>>, StoreError> {
+        pages.next_page(&self.store).await
+    }
+
     /// Stores a new discriminator version and hands it to readers and watchers.
     pub(crate) async fn publish_discriminator(
         &self,
@@ -390,6 +426,7 @@ impl Service {
         );
         // An MLP discriminator's JSON is big enough to write off the async threads.
         let (state, report) = self
+            .core
             .compute(&run.id, Work::RewardPlayer, move || {
                 Ok((
                     serde_json::to_string(&state)?,

@@ -9,12 +9,12 @@ use tokio::sync::{watch, Notify};
 
 use crate::clock::now_ms;
 use crate::domain::{
-    Action, Failure, Failures, IterationSummary, Run, RunSpec, RunStatus, Transition,
+    Action, Evaluation, Failure, Failures, IterationSummary, Run, RunSpec, RunStatus, Transition,
 };
+use crate::domain::{IterationStats, PolicyMeta};
 use crate::irl::reward::StepReport;
 use crate::irl::Discriminator;
 use crate::learn::model::Policy;
-use crate::store::{IterationStats, PolicyMeta};
 
 /// What workers need to know about a run, changing once per iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -258,6 +258,14 @@ impl RunHandle {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone()
+    }
+
+    /// Scores of evaluated versions, oldest first, for picking the best.
+    pub fn evaluated_versions(&self) -> Vec<(u32, Evaluation)> {
+        self.history()
+            .iter()
+            .filter_map(|m| m.evaluation.clone().map(|e| (m.version, e)))
+            .collect()
     }
 
     /// True while the current iteration still needs rollouts. With the workers' expert that

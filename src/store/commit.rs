@@ -32,8 +32,9 @@ use std::collections::HashMap;
 use rusqlite::{Connection, OptionalExtension, TransactionBehavior};
 
 use super::backend::Db;
-use super::{codec, IterationStats, Store, StoreError};
+use super::{codec, Store, StoreError};
 use crate::domain::step::{check_order, BatchDigest};
+use crate::domain::IterationStats;
 use crate::domain::{FieldError, Step};
 
 /// A session's batch, as the service hands it to the store.

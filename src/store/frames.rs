@@ -8,6 +8,7 @@
 //! episode, earlier steps. Pixel runs store no frames; their context is read from `steps`,
 //! whose rows hold the image observation itself.
 
+use crate::domain::frame::FrameRef;
 use sqlx::QueryBuilder;
 
 use super::backend::{Columns, RunLock, RunLocks};
@@ -35,13 +36,6 @@ pub struct StepPlace {
     pub episode: i64,
     pub t: u32,
     pub observation: Vec<u8>,
-}
-
-/// One frame of a context, by its step.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct FrameRef {
-    pub step_id: i64,
-    pub t: u32,
 }
 
 impl Store {

@@ -70,10 +70,10 @@ mod writer_thread;
 pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
-pub use runs::{IterationStats, RunHead, RunRow};
+pub use runs::{RunHead, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{LabeledRow, Scope};
-pub use versions::{FitState, NewVersion, PolicyMeta};
+pub use versions::{FitState, NewVersion};
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;

@@ -13,7 +13,7 @@ use sqlx::QueryBuilder;
 use super::backend::{for_update, Columns, Dialect, RunLock, RunLocks};
 use super::{Store, StoreError};
 use crate::domain::error::clip;
-use crate::domain::{ActionSpace, QueueOrder};
+use crate::domain::{Action, ActionSpace, QueueEntry, QueueOrder, QueueStats};
 use crate::learn::linear::Sample;
 
 /// The SQL for "this request may be leased now", with `now` the placeholder of the time.
@@ -96,34 +96,6 @@ pub struct SubmitOutcome {
     pub newly_labeled: Vec<(u32, u64)>,
 }
 
-/// A request as listings show it.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct RequestRow {
-    pub request_id: i64,
-    pub iteration: u32,
-    pub created_at_ms: i64,
-    pub uncertainty: Option<f64>,
-    /// pending, leased, labeled or skipped (an expired lease shows as pending).
-    pub state: String,
-    pub leased_by: Option<String>,
-    pub lease_expires_at_ms: Option<i64>,
-}
-
-/// Counts of a run's queue.
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct QueueStats {
-    pub pending: u64,
-    pub leased: u64,
-    pub labeled: u64,
-    pub skipped: u64,
-    /// Age of the oldest request still waiting (pending or leased), in milliseconds.
-    pub oldest_waiting_age_ms: Option<i64>,
-    /// Labels given over the API, by labeler.
-    pub labels_by_labeler: Vec<(String, u64)>,
-    /// Labels given in the last hour, by labeler: each person's labels per hour now.
-    pub labels_last_hour_by_labeler: Vec<(String, u64)>,
-}
-
 /// A label given after the trainer had passed over its step.
 #[derive(Debug, Clone)]
 pub struct LateLabel {
@@ -136,6 +108,18 @@ pub struct LateLabel {
 }
 
 impl LateLabel {
+    /// The label the step held before, decoded; an error when it is malformed.
+    pub fn previous(&self, space: &ActionSpace) -> anyhow::Result<Option<Action>> {
+        self.previous_label
+            .as_ref()
+            .map(|bytes| {
+                super::codec::decode_action(bytes, space).ok_or_else(|| {
+                    anyhow::anyhow!("label {} replaces a malformed label", self.label_id)
+                })
+            })
+            .transpose()
+    }
+
     /// The step with its new label as a learner's sample.
     pub fn decode(&self, input_dim: usize, space: &ActionSpace) -> anyhow::Result<Sample> {
         super::codec::decode_sample(
@@ -260,7 +244,7 @@ impl Store {
         after: i64,
         limit: u32,
         now_ms: i64,
-    ) -> Result<Vec<RequestRow>, StoreError> {
+    ) -> Result<Vec<QueueEntry>, StoreError> {
         let effective = "CASE WHEN state = 'leased' AND lease_expires_at_ms <= $1 THEN 'pending' ELSE state END";
         let sql = format!(
             "SELECT step_id, iteration, created_at_ms, uncertainty, {effective} AS effective, leased_by, lease_expires_at_ms
@@ -280,7 +264,7 @@ impl Store {
                 .map(|row| {
                     let state: String = row.column("effective")?;
                     let leased = state == "leased";
-                    Ok(RequestRow {
+                    Ok(QueueEntry {
                         request_id: row.column("step_id")?,
                         iteration: row.small("iteration")?,
                         created_at_ms: row.column("created_at_ms")?,

@@ -5,7 +5,7 @@
 use super::backend::Columns;
 use super::versions::{VersionRow, VersionWrites};
 use super::{Store, StoreError};
-use crate::domain::{RunSpec, RunStatus};
+use crate::domain::{IterationStats, RunSpec, RunStatus};
 use crate::learn::model::Policy;
 
 /// A run's row.
@@ -36,19 +36,6 @@ pub struct RunHead {
     pub counted: u64,
     /// The newest version of the learned reward (0: none stored).
     pub reward_version: u32,
-}
-
-/// Steps, labels and episodes collected under one iteration's policy.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct IterationStats {
-    pub iteration: u32,
-    pub steps: u64,
-    pub labeled_steps: u64,
-    pub episodes: u64,
-    /// Steps that belong in the aggregated dataset (labeled, or waiting for a label).
-    pub aggregated: u64,
-    /// Times control passed from the learner to the expert.
-    pub takeovers: u64,
 }
 
 impl Store {

@@ -12,21 +12,9 @@ use super::backend::{for_update, Columns};
 
 use super::codec::{decode_f64s, encode_f64s};
 use super::{policy_bytes, Store, StoreError};
-use crate::domain::{Evaluation, RunStatus};
+use crate::domain::{Evaluation, PolicyMeta, RunStatus};
 use crate::learn::model::Policy;
 use crate::learn::FeatureMap;
-
-/// A version's facts without its weights.
-#[derive(Debug, Clone)]
-pub struct PolicyMeta {
-    pub version: u32,
-    pub created_at_ms: i64,
-    pub trained_after_iteration: u32,
-    pub beta: f32,
-    pub dataset_size: u64,
-    pub fit_seconds: f64,
-    pub evaluation: Option<Evaluation>,
-}
 
 /// The learner's saved state: its bytes and the step and label ids folded into it.
 #[derive(Debug, Clone)]

@@ -16,12 +16,13 @@ use std::time::Duration;
 
 use futures_util::FutureExt;
 
+use super::Components;
 use crate::clock::now_ms;
 use crate::domain::failure::clip_message;
 use crate::domain::{Failure, FailureCause};
 use crate::service::compute::panic_message;
 use crate::service::faults::Work;
-use crate::service::{Panicked, RunHandle, Service};
+use crate::service::{Panicked, RunHandle};
 
 /// The backoff after the first failure in a row, doubled after each further one.
 const RETRY_START: Duration = Duration::from_secs(1);
@@ -61,7 +62,7 @@ fn backoff(in_a_row: u32) -> Duration {
 /// next one. Breaks when the trainer is to stop: the run is failed (the panics in a row reached
 /// the server's limit), or the server is shutting down.
 pub(super) async fn after_failure(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     iteration: u32,
     err: &anyhow::Error,
@@ -74,7 +75,7 @@ pub(super) async fn after_failure(
     let message = clip_message(&format!("{err:#}"));
     let before = run.failures();
     let panics = before.panics_in_a_row + u32::from(cause == FailureCause::Panic);
-    let gives_up = panics >= service.max_fit_panics;
+    let gives_up = panics >= service.core.max_fit_panics;
     let retry = backoff(before.in_a_row.saturating_add(1));
     let at_ms = now_ms();
     let failures = run.record_failure(Failure {
@@ -84,7 +85,7 @@ pub(super) async fn after_failure(
         at_ms,
         retry_at_ms: (!gives_up).then(|| at_ms + retry.as_millis() as i64),
     });
-    service.metrics.fit_failed(&run.id, cause);
+    service.core.metrics.fit_failed(&run.id, cause);
     tracing::error!(
         run = %run.id,
         iteration,
@@ -98,9 +99,9 @@ pub(super) async fn after_failure(
     if gives_up {
         let reason = format!(
             "{panics} panics in a row (the limit is {}); the last, in iteration {iteration}: {message}",
-            service.max_fit_panics
+            service.core.max_fit_panics
         );
-        match service.fail_run(run, &reason).await {
+        match service.runs.fail_run(run, &reason).await {
             Ok(()) => return ControlFlow::Break(()),
             // The run stays unfinished; the next attempt fails it if it panics again.
             Err(store) => {
@@ -110,7 +111,7 @@ pub(super) async fn after_failure(
     }
     tokio::select! {
         _ = tokio::time::sleep(retry) => ControlFlow::Continue(()),
-        _ = service.shutdown.cancelled() => ControlFlow::Break(()),
+        _ = service.core.shutdown.cancelled() => ControlFlow::Break(()),
     }
 }
 

@@ -6,24 +6,20 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::learner::{Learner, OnlineState};
+use super::Components;
 use super::{Fitted, PAGE};
 use crate::algo::assemble::assemble;
-use crate::algo::dagger::best_version;
 use crate::algo::dart::fit_expert_noise;
 use crate::algo::evaluate::evaluate;
-use crate::clock::now_ms;
 use crate::domain::{ActionSpace, Algorithm, Evaluation, LearnerSpec, RunSpec, RunStatus};
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
 use crate::learn::linear::continuous_target;
 use crate::learn::model::{Part, Policy};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
+use crate::service::aggregate::{LabeledRow, LateLabel, NewLabelsSnapshot, Scope};
 use crate::service::faults::Work;
-use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
-use crate::store::codec::decode_action;
-use crate::store::new_labels::NewLabelsSnapshot;
-use crate::store::queue::LateLabel;
-use crate::store::LabeledRow;
-use crate::store::{FitState, NewVersion, PolicyMeta, Scope};
+use crate::service::policies::{FitState, FittedVersion};
+use crate::service::{RunHandle, RunState};
 
 /// A version ready to publish.
 struct Candidate {
@@ -37,7 +33,7 @@ struct Candidate {
 /// Fits π̂ᵢ₊₁ on the data the algorithm reads and publishes it.
 #[tracing::instrument(skip_all, fields(run = %run.id, iteration = state.iteration))]
 pub(super) async fn fit_iteration(
-    service: &Service,
+    service: &Components,
     run: &Arc<RunHandle>,
     feature_map: &FeatureMap,
     learner: &mut Learner,
@@ -68,7 +64,7 @@ pub(super) async fn fit_iteration(
 
 /// The run's learner fitted and assembled into the next policy (with DART's noise).
 async fn fit_policy(
-    service: &Service,
+    service: &Components,
     run: &Arc<RunHandle>,
     feature_map: &FeatureMap,
     learner: &Learner,
@@ -92,6 +88,7 @@ async fn fit_policy(
             super::pages::read_samples(service, run, Scope::Iteration(state.iteration)).await?;
         let (fitted_policy, scale) = (policy.clone(), spec.options.dart_noise_scale);
         policy.expert_noise = service
+            .core
             .compute(&run.id, Work::Fit, move || {
                 fit_expert_noise(&fitted_policy, &samples, scale)
             })
@@ -102,12 +99,12 @@ async fn fit_policy(
 
 /// The version's score on β = 0 episodes of the run's built-in simulator, if it has one.
 async fn evaluate_version(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     policy: &Policy,
 ) -> anyhow::Result<Option<Evaluation>> {
     let spec = &run.spec;
-    // Runs whose workers report their evaluations (`Service::report_evaluation`) get them
+    // Runs whose workers report their evaluations (`Evaluations::report_evaluation`) get them
     // after the version is published.
     let Some(env_spec) = spec.environment.clone().filter(|_| spec.server_evaluates()) else {
         return Ok(None);
@@ -118,6 +115,7 @@ async fn evaluate_version(
     }
     let (policy, seed) = (policy.clone(), spec.seed);
     let mut evaluation = service
+        .core
         .compute(&run.id, Work::Evaluation, move || {
             let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
             Ok(evaluate(env.as_mut(), &policy, seed, episodes))
@@ -131,12 +129,11 @@ async fn evaluate_version(
 /// iteration (or completes it) and hands the version to readers and watchers. Returns the
 /// learner state to keep.
 async fn publish(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     state: RunState,
     candidate: Candidate,
 ) -> anyhow::Result<Option<Learner>> {
-    let spec = &run.spec;
     let Candidate {
         policy,
         dataset_size,
@@ -144,72 +141,28 @@ async fn publish(
         fit_seconds,
         evaluation,
     } = candidate;
-    let version = state.policy_version + 1;
     let (learner, fit_state) = saved_state(service, run, learner).await?;
-    // Held until the version is installed, so a reported evaluation ranks with it.
-    let _ranking = run.evaluation_lock.lock().await;
-    let mut evaluated = Service::evaluated_versions(run);
-    if let Some(e) = &evaluation {
-        evaluated.push((version, e.clone()));
-    }
-    // While no version is evaluated (no simulator to validate on, no reports yet), the newest
-    // version (trained on the most data) is reported as the best.
-    let best =
-        best_version(&evaluated, &spec.validation, spec.evaluation_episodes()).unwrap_or(version);
-    let completed = state.iteration >= spec.iterations;
-    // A completed run stays at its last iteration; only a running one moves on.
-    let next_iteration = if completed {
-        state.iteration
-    } else {
-        state.iteration + 1
-    };
-    let next = RunState {
-        iteration: next_iteration,
-        policy_version: version,
-        beta: spec.beta(next_iteration),
-        status: if completed {
-            RunStatus::Completed
-        } else {
-            RunStatus::Collecting
-        },
-        best_version: best,
-    };
-    let meta = PolicyMeta {
-        version,
-        created_at_ms: now_ms(),
-        trained_after_iteration: state.iteration,
-        beta: state.beta,
-        dataset_size,
-        fit_seconds,
-        evaluation: evaluation.clone(),
-    };
     service
-        .store
-        .publish_version(NewVersion {
-            run_key: run.key,
-            version,
-            created_at_ms: meta.created_at_ms,
-            trained_after_iteration: state.iteration,
-            beta: state.beta,
-            dataset_size,
-            fit_seconds,
-            policy: &policy,
-            evaluation,
-            fit_state,
-            next_iteration: next.iteration,
-            status: next.status,
-            best_version: best,
-        })
+        .policies
+        .publish(
+            run,
+            state,
+            FittedVersion {
+                policy,
+                dataset_size,
+                fit_seconds,
+                evaluation,
+                fit_state,
+            },
+        )
         .await?;
-    report(service, run, &next, &meta);
-    run.publish(PublishedPolicy { meta, policy }, next);
     Ok(learner)
 }
 
 /// The learner's state as it is saved with the version (the ridge statistics are d² numbers
 /// per member), written on the compute pool by the trainer; the learner comes back with it.
 async fn saved_state(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     learner: Option<Learner>,
 ) -> anyhow::Result<(Option<Learner>, Option<FitState>)> {
@@ -217,30 +170,12 @@ async fn saved_state(
         return Ok((None, None));
     }
     service
+        .core
         .compute(&run.id, Work::Trainer, move || {
             let saved = learner.as_ref().and_then(Learner::saved);
             Ok((learner, saved))
         })
         .await
-}
-
-/// The metrics and the log line of a published version.
-fn report(service: &Service, run: &RunHandle, next: &RunState, meta: &PolicyMeta) {
-    let metrics = &service.metrics;
-    metrics.fit(&run.id, meta.fit_seconds, meta.dataset_size);
-    metrics.run_progress(&run.id, next.iteration, meta.version);
-    if let Some(e) = &meta.evaluation {
-        metrics.evaluation_scores(&run.id, e);
-    }
-    tracing::info!(
-        version = meta.version,
-        dataset_size = meta.dataset_size,
-        fit_seconds = meta.fit_seconds,
-        falls_per_lap = meta.evaluation.as_ref().map(|e| e.falls_per_lap),
-        mean_return = meta.evaluation.as_ref().map(|e| e.mean_return),
-        best_version = next.best_version,
-        "published policy version"
-    );
 }
 
 /// The data iteration `state.iteration`'s fit reads.
@@ -254,7 +189,7 @@ pub(super) fn fit_scope(spec: &RunSpec, state: RunState) -> Scope {
 
 /// Fits the iteration's learner(s) on the data its algorithm reads.
 async fn fit_members(
-    service: &Service,
+    service: &Components,
     run: &Arc<RunHandle>,
     feature_map: &FeatureMap,
     learner: &Learner,
@@ -283,8 +218,8 @@ async fn fit_members(
             // One snapshot: the labeled steps the statistics have not seen, and the labels
             // that arrived (or were overridden) for steps they had already passed over.
             let new = service
-                .store
-                .new_labels(run.key, *through_step, *through_label)
+                .aggregate
+                .new_labels(run, *through_step, *through_label)
                 .await?;
             let members = members.clone();
             fit_ridge_members(service, run, feature_map, members, *lambda, new).await
@@ -299,6 +234,7 @@ async fn fit_members(
             let (spec, map, online) = (spec.clone(), feature_map.clone(), online.clone());
             let through_step = *through_step;
             service
+                .core
                 .compute(&run.id, Work::Fit, move || {
                     fit_online(&spec, &map, online, through_step)
                 })
@@ -337,7 +273,7 @@ async fn fit_members(
 /// Incremental ridge: the new labels folded into each member's statistics, page by page,
 /// then solved.
 async fn fit_ridge_members(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     feature_map: &FeatureMap,
     mut members: Vec<RidgeStats>,
@@ -354,6 +290,7 @@ async fn fit_ridge_members(
         }
         let (map, space, seed) = (feature_map.clone(), spec.action_space.clone(), spec.seed);
         members = service
+            .core
             .compute(&run.id, Work::Fit, move || {
                 fold_steps(&mut members, &map, &space, &rows, seed)?;
                 Ok(members)
@@ -364,6 +301,7 @@ async fn fit_ridge_members(
     new.finish().await?;
     let (map, space, seed) = (feature_map.clone(), spec.action_space.clone(), spec.seed);
     let (members, parts) = service
+        .core
         .compute(&run.id, Work::Fit, move || {
             fold_late(&mut members, &map, &space, &late, seed)?;
             let parts = members
@@ -462,12 +400,7 @@ fn fold_late(
         let sample = late.decode(map.input_dim(), space)?;
         map.apply_into(&sample.observation, &mut phi);
         let key = step_key(&sample.observation);
-        let previous = match &late.previous_label {
-            Some(previous) => Some(decode_action(previous, space).ok_or_else(|| {
-                anyhow::anyhow!("label {} replaces a malformed label", late.label_id)
-            })?),
-            None => None,
-        };
+        let previous = late.previous(space)?;
         for (member, stats) in members.iter_mut().enumerate() {
             let w = bootstrap_weight(seed, member, k, key);
             if let Some(previous) = &previous {

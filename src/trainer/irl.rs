@@ -22,6 +22,7 @@ use std::sync::Arc;
 use super::linear::Refit;
 use super::pages::Rows;
 use super::players::{gather, Gathered, Needs, ResetNeed, Support};
+use super::Components;
 use crate::algo::bc::{bc_feature_map, bc_learner};
 use crate::clock::now_ms;
 use crate::domain::{ActionSpace, Algorithm, DatasetKind, RlSolver};
@@ -33,8 +34,8 @@ use crate::irl::reward::StepReport;
 use crate::irl::Discriminator;
 use crate::learn::model::{Part, Policy};
 use crate::service::faults::Work;
-use crate::service::{PublishedPolicy, RunHandle, RunState, Service};
-use crate::store::datasets::DatasetSelection;
+use crate::service::rewards::DatasetSelection;
+use crate::service::{PublishedPolicy, RunHandle, RunState};
 
 /// The uploaded data a fit reads: which datasets, and how many transitions they hold.
 struct Datasets {
@@ -52,7 +53,7 @@ struct RewardData {
 
 /// Fits the version of a dataset algorithm; returns it and the number of expert transitions.
 pub(super) async fn fit_from_datasets(
-    service: &Service,
+    service: &Components,
     run: &Arc<RunHandle>,
     state: RunState,
 ) -> anyhow::Result<(Policy, u64)> {
@@ -107,6 +108,7 @@ pub(super) async fn fit_from_datasets(
         }) => {
             let (horizon, previous) = (support.len(), newest.policy.clone());
             service
+                .core
                 .compute(&run.id, Work::RlPlayer, move || {
                     let model = model.as_ref();
                     let previous = TabularPolicy::from_policy(&previous, model, horizon);
@@ -132,11 +134,11 @@ pub(super) async fn fit_from_datasets(
 
 /// The expert datasets, and the offline ones where the algorithm reads them; an error names
 /// what is missing.
-async fn select_datasets(service: &Service, run: &RunHandle) -> anyhow::Result<Datasets> {
+async fn select_datasets(service: &Components, run: &RunHandle) -> anyhow::Result<Datasets> {
     let spec = &run.spec;
     let expert = service
-        .store
-        .select_datasets(run.key, DatasetKind::Expert)
+        .rewards
+        .select_datasets(run, DatasetKind::Expert)
         .await?;
     anyhow::ensure!(
         expert.transitions > 0,
@@ -147,8 +149,8 @@ async fn select_datasets(service: &Service, run: &RunHandle) -> anyhow::Result<D
     let needs_offline = matches!(spec.algorithm, Algorithm::Guitar | Algorithm::BcMixed);
     let offline = if needs_offline {
         service
-            .store
-            .select_datasets(run.key, DatasetKind::Offline)
+            .rewards
+            .select_datasets(run, DatasetKind::Offline)
             .await?
     } else {
         DatasetSelection::default()
@@ -166,7 +168,7 @@ async fn select_datasets(service: &Service, run: &RunHandle) -> anyhow::Result<D
 /// the observation itself) fit on the expert transitions, and the offline ones, read page by
 /// page; returns the policy and the transitions it saw.
 async fn behaviour_cloning(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     state: RunState,
     mut data: DatasetSelection,
@@ -200,7 +202,7 @@ async fn behaviour_cloning(
 /// the next discriminator version, unless an interrupted fit of the same iteration already
 /// took it.
 async fn reward_step(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     state: RunState,
     data: RewardData,
@@ -214,6 +216,7 @@ async fn reward_step(
             let mut reward = previous.reward.clone();
             let (expert_mean, learner_mean) = (data.expert_mean, data.learner_mean);
             service
+                .core
                 .compute(&run.id, Work::RewardPlayer, move || {
                     let report = reward.step(&expert_mean, &learner_mean);
                     Ok((reward, None, report, None))
@@ -245,7 +248,10 @@ async fn reward_step(
         next.reward.is_finite() && report.loss.is_finite(),
         "the reward step gave non-finite numbers (are the observations finite and of a sane scale?)"
     );
-    service.publish_discriminator(run, next.clone()).await?;
+    service
+        .rewards
+        .publish_discriminator(run, next.clone())
+        .await?;
     Ok(Arc::new(next))
 }
 
@@ -253,7 +259,7 @@ async fn reward_step(
 /// penalty, r = −f, from the samples of the expert's and the learner's states. Returns the
 /// network, the step's report and the mean penalty.
 async fn train_mlp_reward(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     mut net: MlpDiscriminator,
     iteration: u32,
@@ -262,6 +268,7 @@ async fn train_mlp_reward(
     let (iterations, seed) = (run.spec.iterations, run.spec.seed ^ u64::from(iteration));
     let (expert, learner) = (data.expert_states, data.learner_states);
     let (net, trained) = service
+        .core
         .compute(&run.id, Work::RewardPlayer, move || {
             let trained = net.train(&expert, &learner, iteration, iterations, seed);
             Ok((net, trained))
@@ -284,7 +291,7 @@ async fn train_mlp_reward(
 /// ones; the previous policy where there is no built-in simulator (clients then run their own
 /// RL with `Reward` and `SampleResets`).
 async fn rl_response(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     iteration: u32,
     newest: &PublishedPolicy,
@@ -307,6 +314,7 @@ async fn rl_response(
             spec.action_space.clone(),
         );
         return service
+            .core
             .compute(&run.id, Work::RlPlayer, move || {
                 let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
                 let reward = |o: &[f32]| discriminator.reward_of(o);
@@ -331,6 +339,7 @@ async fn rl_response(
         ..McConfig::default()
     };
     service
+        .core
         .compute(&run.id, Work::RlPlayer, move || {
             let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
             let reward = |o: &[f32]| discriminator.reward_of(o);

@@ -4,6 +4,7 @@
 
 use anyhow::Context;
 
+use super::Components;
 use super::PAGE;
 use crate::domain::{Action, LearnerSpec, RunSpec};
 use crate::learn::linear::continuous_target;
@@ -11,9 +12,10 @@ use crate::learn::model::Part;
 use crate::learn::online::OnlineLogistic;
 use crate::learn::ridge::{ensemble_from_bytes, ensemble_to_bytes};
 use crate::learn::{FeatureMap, RidgeStats};
+use crate::service::aggregate::Scope;
 use crate::service::faults::Work;
-use crate::service::{OnlineSample, RunHandle, Service};
-use crate::store::{FitState, Scope};
+use crate::service::policies::FitState;
+use crate::service::{OnlineSample, RunHandle};
 
 /// The learner's state between fits.
 pub(super) enum Learner {
@@ -84,14 +86,15 @@ pub(super) fn run_feature_map(run: &RunHandle) -> anyhow::Result<FeatureMap> {
 /// Reads the learner state saved with the newest version, or starts a fresh one; an online
 /// learner then folds in what was committed after its state was saved.
 pub(super) async fn restore_learner(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     feature_map: &FeatureMap,
 ) -> anyhow::Result<Learner> {
-    let saved = service.store.fit_state(run.key).await?;
+    let saved = service.policies.fit_state(run).await?;
     let (spec, map) = (run.spec.clone(), feature_map.clone());
     // Saved ridge statistics are d² numbers per member: decoded on the compute pool.
     let mut learner = service
+        .core
         .compute(&run.id, Work::Trainer, move || {
             saved_learner(&spec, &map, saved)
         })
@@ -202,7 +205,7 @@ fn restore_online(
 /// by page on the compute pool; in steady state nothing is read back. Should a page fail,
 /// the learner is left as [`Learner::Refit`] and the trainer starts again from the store.
 async fn replay_committed(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     feature_map: &FeatureMap,
     learner: &mut Learner,
@@ -213,14 +216,15 @@ async fn replay_committed(
     };
     loop {
         let page = service
-            .store
-            .labeled_steps_after(run.key, Scope::All, after, PAGE)
+            .aggregate
+            .labeled_steps_after(run, Scope::All, after, PAGE)
             .await?;
         let Some(last) = page.last() else { break };
         after = last.id;
         let mut moved = std::mem::replace(learner, Learner::Refit);
         let (map, space) = (feature_map.clone(), run.spec.action_space.clone());
         *learner = service
+            .core
             .compute(&run.id, Work::Trainer, move || {
                 let samples = page
                     .iter()
@@ -276,7 +280,7 @@ pub(super) fn fold_online(
 /// fold panic, the learner is left as [`Learner::Refit`], which no online run fits with: the
 /// trainer is started again, from the state saved in the store.
 pub(super) async fn drain_inbox(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     feature_map: &FeatureMap,
     learner: &mut Learner,
@@ -284,7 +288,7 @@ pub(super) async fn drain_inbox(
     if !matches!(learner, Learner::Online { .. }) {
         return Ok(());
     }
-    if service.store.is_shared() {
+    if service.runs.shared_database() {
         // Steps come through every replica, and only this one's reach the inbox: the
         // learner reads what was committed after its state from the store instead.
         run.take_online_inbox();
@@ -297,6 +301,7 @@ pub(super) async fn drain_inbox(
     let mut moved = std::mem::replace(learner, Learner::Refit);
     let map = feature_map.clone();
     let (back, result) = service
+        .core
         .compute(&run.id, Work::Fit, move || {
             let result = fold_online(&mut moved, &map, &samples);
             Ok((moved, result))

@@ -20,6 +20,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::pages::{fold_samples, read_samples, Rows};
+use super::Components;
 use crate::domain::{LearnerSpec, LogisticConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
 use crate::learn::bootstrap::{bootstrap_weight, step_key};
@@ -27,9 +28,9 @@ use crate::learn::linear::{block_labels, continuous_target, fit_linear, Sample};
 use crate::learn::minibatch_logistic::{MinibatchConfig, MinibatchLogistic};
 use crate::learn::model::{Part, Policy, Structure};
 use crate::learn::{FeatureMap, LinearPolicy, RidgeStats};
+use crate::service::aggregate::Scope;
 use crate::service::faults::Work;
-use crate::service::{RunHandle, RunState, Service};
-use crate::store::Scope;
+use crate::service::{RunHandle, RunState};
 
 /// Passes over D of a streamed logistic fit.
 pub const STREAM_EPOCHS: u32 = 2;
@@ -43,7 +44,7 @@ pub const STREAM_SCORE_STEP: f64 = 1.0;
 
 /// One refit of a run's linear members on the labeled steps of `scope`.
 pub(super) struct LinearFit<'a> {
-    pub service: &'a Service,
+    pub service: &'a Components,
     pub run: &'a Arc<RunHandle>,
     pub feature_map: &'a FeatureMap,
     pub scope: Scope,
@@ -56,8 +57,8 @@ impl LinearFit<'_> {
         let spec = &self.run.spec;
         let n = self
             .service
-            .store
-            .count_labeled(self.run.key, self.scope)
+            .aggregate
+            .count_labeled(self.run, self.scope)
             .await?;
         let members = Refit {
             service: self.service,
@@ -80,7 +81,7 @@ impl LinearFit<'_> {
 /// its bootstrap resample (all of the rows when there is one member): what DAgger's refits
 /// and the BC baselines' fits on the uploaded datasets share.
 pub(super) struct Refit<'a> {
-    pub service: &'a Service,
+    pub service: &'a Components,
     pub run: &'a RunHandle,
     pub feature_map: &'a FeatureMap,
     pub learner: &'a LearnerSpec,
@@ -95,7 +96,7 @@ pub(super) struct Refit<'a> {
 
 impl Refit<'_> {
     pub(super) async fn fit(&self) -> anyhow::Result<Vec<Part>> {
-        let limit = self.service.bounds.in_memory_feature_values;
+        let limit = self.service.core.bounds.in_memory_feature_values;
         match self.learner {
             LearnerSpec::Ridge { lambda, .. } => self.ridge(*lambda).await,
             LearnerSpec::Logistic(config)
@@ -162,6 +163,7 @@ impl Refit<'_> {
         .await?;
         let solved = self
             .service
+            .core
             .compute(&self.run.id, Work::Fit, move || {
                 Ok(members
                     .iter()
@@ -187,6 +189,7 @@ impl Refit<'_> {
         );
         let k = self.members;
         self.service
+            .core
             .compute(&self.run.id, Work::Fit, move || {
                 (0..k)
                     .map(|member| {

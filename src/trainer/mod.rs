@@ -56,7 +56,7 @@ use std::time::Duration;
 use crate::domain::RunStatus;
 use crate::learn::model::Part;
 use crate::service::faults::Work;
-use crate::service::{RunHandle, Service};
+use crate::service::{Aggregate, Core, Policies, Rewards, RunHandle, Runs, Service};
 use failure::{after_failure, caught, is_panic};
 use learner::{drain_inbox, restore_learner, run_feature_map, Learner};
 
@@ -71,18 +71,44 @@ struct Fitted {
     learner: Option<Learner>,
 }
 
+/// The parts of the core a run's trainer works with: its lease and the run's fate (`runs`),
+/// D (`aggregate`), the uploaded datasets and the learned reward (`rewards`), its saved state
+/// and the versions it publishes (`policies`), and the clock, metrics and compute pool
+/// (`core`). It holds no ingest, labeling or evaluation component: it never writes a step, a
+/// label or an episode.
+pub struct Components {
+    pub core: Arc<Core>,
+    pub runs: Arc<Runs>,
+    pub aggregate: Arc<Aggregate>,
+    pub policies: Arc<Policies>,
+    pub rewards: Arc<Rewards>,
+}
+
+impl Components {
+    pub fn of(service: &Service) -> Arc<Self> {
+        Arc::new(Components {
+            core: service.core.clone(),
+            runs: service.runs.clone(),
+            aggregate: service.aggregate.clone(),
+            policies: service.policies.clone(),
+            rewards: service.rewards.clone(),
+        })
+    }
+}
+
 /// The trainer of `run`, until the run completes or fails, or the service shuts down, on
 /// the replica that holds the run's trainer lease (`service::leases`; on SQLite, the only
 /// server). A trainer that fails outside a fit (its saved state unreadable for a moment) or
 /// panics anywhere is started again from the store after a backoff, so a run is never left
 /// waiting for a fit that will not come.
-pub async fn supervise(service: Arc<Service>, run: Arc<RunHandle>) {
+pub async fn supervise(service: Arc<Components>, run: Arc<RunHandle>) {
     service
+        .runs
         .while_training(&run, || supervise_here(service.clone(), run.clone()))
         .await
 }
 
-async fn supervise_here(service: Arc<Service>, run: Arc<RunHandle>) {
+async fn supervise_here(service: Arc<Components>, run: Arc<RunHandle>) {
     loop {
         let Err(err) = caught(Work::Trainer, train(service.clone(), run.clone())).await else {
             return;
@@ -98,16 +124,16 @@ async fn supervise_here(service: Arc<Service>, run: Arc<RunHandle>) {
 
 /// Sleeps until the ingest path wakes it (or the fit deadline passes), and fits whenever the
 /// current iteration is ready.
-async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()> {
+async fn train(service: Arc<Components>, run: Arc<RunHandle>) -> anyhow::Result<()> {
     let feature_map = run_feature_map(&run)?;
     let mut learner = restore_learner(&service, &run, &feature_map).await?;
     loop {
         let state = run.state();
-        if state.status.is_finished() || service.shutdown.is_cancelled() {
+        if state.status.is_finished() || service.core.shutdown.is_cancelled() {
             return Ok(());
         }
         drain_inbox(&service, &run, &feature_map, &mut learner).await?;
-        if run.ready_to_fit(service.clock.now_ms()) {
+        if run.ready_to_fit(service.core.clock.now_ms()) {
             drain_inbox(&service, &run, &feature_map, &mut learner).await?;
             let fitted = fit::fit_iteration(&service, &run, &feature_map, &mut learner, state);
             if let Err(err) = caught(Work::Fit, fitted).await {
@@ -132,13 +158,13 @@ async fn train(service: Arc<Service>, run: Arc<RunHandle>) -> anyhow::Result<()>
         let until_deadline = run
             .fit_deadline_ms()
             .map(|deadline| {
-                Duration::from_millis((deadline - service.clock.now_ms()).max(0) as u64 + 1)
+                Duration::from_millis((deadline - service.core.clock.now_ms()).max(0) as u64 + 1)
             })
             .unwrap_or(Duration::from_secs(3600));
         tokio::select! {
             _ = run.wake.notified() => {}
             _ = tokio::time::sleep(until_deadline) => {}
-            _ = service.shutdown.cancelled() => return Ok(()),
+            _ = service.core.shutdown.cancelled() => return Ok(()),
         }
     }
 }

@@ -10,6 +10,7 @@ use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::Components;
 use super::PAGE;
 use crate::domain::{Action, ActionSpace, LearnerSpec, NeuralConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
@@ -18,9 +19,9 @@ use crate::learn::cnn::{Cnn, CnnConfig};
 use crate::learn::mlp::{InputStats, Mlp};
 use crate::learn::model::Part;
 use crate::learn::neural::{adam_config, train_page, Net, NetTrainer, Page, PageTargets};
+use crate::service::aggregate::{LabeledRow, Scope};
 use crate::service::faults::Work;
-use crate::service::{RunHandle, RunState, Service};
-use crate::store::{LabeledRow, Scope};
+use crate::service::{RunHandle, RunState};
 
 /// What one streaming pass over the fit's data measured.
 struct DataStats {
@@ -33,7 +34,7 @@ struct DataStats {
 
 /// One fit of a run's networks: what it reads and for which iteration.
 struct NeuralFit<'a> {
-    service: &'a Service,
+    service: &'a Components,
     run: &'a RunHandle,
     config: &'a NeuralConfig,
     scope: Scope,
@@ -42,7 +43,7 @@ struct NeuralFit<'a> {
 
 /// Neural members trained on the fit's data; returns them and |D| they saw.
 pub(super) async fn fit_neural(
-    service: &Service,
+    service: &Components,
     run: &Arc<RunHandle>,
     config: &NeuralConfig,
     scope: Scope,
@@ -100,8 +101,8 @@ impl NeuralFit<'_> {
         let mut after = 0;
         loop {
             let page = service
-                .store
-                .labeled_steps_after(run.key, scope, after, PAGE)
+                .aggregate
+                .labeled_steps_after(run, scope, after, PAGE)
                 .await?;
             let Some(last) = page.last() else { break };
             after = last.id;
@@ -190,8 +191,8 @@ impl NeuralFit<'_> {
         let mut page_index = 0u64;
         loop {
             let rows = service
-                .store
-                .labeled_steps_after(run.key, scope, after, PAGE)
+                .aggregate
+                .labeled_steps_after(run, scope, after, PAGE)
                 .await?;
             let Some(last) = rows.last() else { break };
             after = last.id;
@@ -203,6 +204,7 @@ impl NeuralFit<'_> {
                 ^ page_index;
             page_index += 1;
             members = service
+                .core
                 .compute(&run.id, Work::Fit, move || {
                     let (page, keys) = decode_page(&rows, &spec)?;
                     let mut rng = ChaCha8Rng::seed_from_u64(seed);

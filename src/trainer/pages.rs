@@ -4,13 +4,14 @@
 
 use std::sync::Arc;
 
+use super::Components;
 use super::PAGE;
 use crate::domain::{ActionSpace, Transition};
 use crate::learn::linear::Sample;
+use crate::service::aggregate::{LabeledRow, Scope, StateRow};
 use crate::service::faults::Work;
-use crate::service::{RunHandle, Service};
-use crate::store::datasets::{DatasetPages, DatasetSelection, StateRow};
-use crate::store::{LabeledRow, Scope, Store};
+use crate::service::rewards::{DatasetPages, DatasetSelection};
+use crate::service::RunHandle;
 
 /// Where a fit's rows come from.
 #[derive(Debug, Clone)]
@@ -92,21 +93,31 @@ impl Cursor {
     }
 
     /// The next page of at most [`PAGE`] rows; `None` after the last.
-    async fn next(&mut self, store: &Store, run_key: i64) -> anyhow::Result<Option<Page>> {
+    async fn next(
+        &mut self,
+        service: &Components,
+        run: &RunHandle,
+    ) -> anyhow::Result<Option<Page>> {
         Ok(match self {
             Cursor::Labeled { scope, after } => {
-                let page = store
-                    .labeled_steps_after(run_key, *scope, *after, PAGE)
+                let page = service
+                    .aggregate
+                    .labeled_steps_after(run, *scope, *after, PAGE)
                     .await?;
                 page.last().map(|last| last.id).map(|last| {
                     *after = last;
                     Page::Labeled(page)
                 })
             }
-            Cursor::Datasets(pages) => pages.next_page(store).await?.map(Page::Transitions),
+            Cursor::Datasets(pages) => service
+                .rewards
+                .dataset_page(pages)
+                .await?
+                .map(Page::Transitions),
             Cursor::Visits { iteration, after } => {
-                let page = store
-                    .iteration_states_after(run_key, *iteration, *after, PAGE)
+                let page = service
+                    .aggregate
+                    .visits_after(run, *iteration, *after, PAGE)
                     .await?;
                 page.last().map(|last| last.id).map(|last| {
                     *after = last;
@@ -120,14 +131,14 @@ impl Cursor {
 /// Every row of `rows`, read page by page and decoded: for data that a fit has chosen to
 /// hold whole.
 pub(super) async fn read_samples(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     rows: impl Into<Rows>,
 ) -> anyhow::Result<Vec<Sample>> {
     let (dim, space) = (run.spec.observation_dim as usize, &run.spec.action_space);
     let mut cursor = Cursor::new(&rows.into(), space);
     let mut samples = Vec::new();
-    while let Some(page) = cursor.next(&service.store, run.key).await? {
+    while let Some(page) = cursor.next(service, run).await? {
         samples.extend(page.into_samples(dim, space)?);
     }
     Ok(samples)
@@ -137,7 +148,7 @@ pub(super) async fn read_samples(
 /// threads, reading the next page while the current one is folded. The state moves into each
 /// blocking task and back.
 pub(super) async fn fold_pages<S, F>(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     rows: &Rows,
     mut state: S,
@@ -147,17 +158,16 @@ where
     S: Send + 'static,
     F: Fn(&mut S, Page) -> anyhow::Result<()> + Send + Sync + 'static,
 {
-    let (store, run_key) = (&service.store, run.key);
     let fold = Arc::new(fold);
     let mut cursor = Cursor::new(rows, &run.spec.action_space);
-    let mut page = cursor.next(store, run_key).await?;
+    let mut page = cursor.next(service, run).await?;
     while let Some(rows) = page {
         let task_fold = Arc::clone(&fold);
-        let task = service.compute(&run.id, Work::Fit, move || {
+        let task = service.core.compute(&run.id, Work::Fit, move || {
             task_fold(&mut state, rows)?;
             Ok(state)
         });
-        let (folded, next) = tokio::join!(task, cursor.next(store, run_key));
+        let (folded, next) = tokio::join!(task, cursor.next(service, run));
         state = folded?;
         page = next?;
     }
@@ -166,7 +176,7 @@ where
 
 /// [`fold_pages`] over the rows decoded as samples (on the compute pool).
 pub(super) async fn fold_samples<S, F>(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     rows: &Rows,
     state: S,

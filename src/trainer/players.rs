@@ -27,13 +27,14 @@
 //! reproduced exactly from its seed.
 
 use super::pages::{fold_pages, Page, Rows};
+use super::Components;
 use crate::domain::Algorithm;
 use crate::envs::tabular::Tabular;
 use crate::irl::psdp_mc::ResetPoint;
 use crate::irl::resets::Reservoir;
 use crate::irl::FeatureSum;
-use crate::service::{RunHandle, Service};
-use crate::store::datasets::DatasetSelection;
+use crate::service::rewards::DatasetSelection;
+use crate::service::RunHandle;
 
 /// What the players need of the data in this iteration.
 pub(super) struct Needs {
@@ -166,7 +167,7 @@ impl Gather {
 /// Reads what the players of iteration `iteration` need: the expert's datasets, the offline
 /// ones where GUITAR resets to them, and the iteration's rollouts, page by page.
 pub(super) async fn gather(
-    service: &Service,
+    service: &Components,
     run: &RunHandle,
     iteration: u32,
     expert: &DatasetSelection,
@@ -175,7 +176,7 @@ pub(super) async fn gather(
 ) -> anyhow::Result<Gathered> {
     let spec = &run.spec;
     let dim = spec.observation_dim as usize;
-    let cap = service.bounds.dataset_sample;
+    let cap = service.core.bounds.dataset_sample;
     // Each sample draws from a stream of its own: the run's seed, the iteration, a tag.
     let seed = spec.seed ^ u64::from(iteration).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     let (points, support) = match needs.resets {

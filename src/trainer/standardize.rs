@@ -15,17 +15,18 @@ use std::sync::Arc;
 
 use super::learner::Learner;
 use super::pages::{fold_samples, Rows};
+use super::Components;
 use crate::learn::features::Standardization;
 use crate::learn::mlp::InputStats;
 use crate::learn::model::Part;
 use crate::learn::FeatureMap;
-use crate::service::{RunHandle, Service};
-use crate::store::Scope;
+use crate::service::aggregate::Scope;
+use crate::service::RunHandle;
 
 /// The feature map this fit learns on: the run's map with the standardisation it keeps or
 /// fits now (none where the run does not standardise).
 pub(super) async fn learning_map(
-    service: &Service,
+    service: &Components,
     run: &Arc<RunHandle>,
     run_map: &FeatureMap,
     learner: &Learner,
@@ -55,7 +56,7 @@ pub(super) async fn learning_map(
 
 /// μ and c of the observations of `scope`, one streaming pass (`None` when it has none).
 async fn fit_standardization(
-    service: &Service,
+    service: &Components,
     run: &Arc<RunHandle>,
     scope: Scope,
 ) -> anyhow::Result<Option<Standardization>> {

@@ -67,7 +67,7 @@ struct Stored {
 
 /// Every step of the run, in the order they were committed, straight from the database.
 async fn stored_steps(app: &TestApp, run_id: &str, spec: &RunSpec) -> Vec<Stored> {
-    let key = app.server.service.run(run_id).expect("run").key;
+    let key = app.server.service.runs.run(run_id).expect("run").key;
     let space = &spec.action_space;
     macro_rules! read {
         ($pool:expr) => {{
@@ -290,16 +290,16 @@ async fn online_ridge_never_reads_the_dataset_back_and_equals_the_batch_fit() {
     spec.quota.episodes = 8;
     // Four workers commit concurrently: every labeled step must still be folded in once.
     let run = complete_with(&app, spec.clone(), 4).await;
-    let rows_read = app.server.service.store.dataset_rows_read();
+    let rows_read = app.server.service.aggregate.rows_read();
 
     // The online statistics give exactly the ridge fit on every stored step they include
     // (workers may commit a few more after the last fit; the saved state says up to where).
-    let key = app.server.service.run(&run.id).expect("run").key;
+    let handle = app.server.service.runs.run(&run.id).expect("run");
     let through = app
         .server
         .service
-        .store
-        .fit_state(key)
+        .policies
+        .fit_state(&handle)
         .await
         .expect("fit state")
         .expect("saved with the last version")
@@ -359,7 +359,7 @@ async fn online_logistic_learns_from_steps_as_they_arrive() {
     // No fit reads D back: at most the trainer's start replays, once, steps committed before
     // it was running (a refit would read D at every one of the 3 fits).
     let labeled: u64 = run.iterations.iter().map(|s| s.labeled_steps).sum();
-    let read = app.server.service.store.dataset_rows_read();
+    let read = app.server.service.aggregate.rows_read();
     assert!(read <= labeled, "{read} rows read back, D has {labeled}");
     let returns: Vec<f64> = run
         .iterations
@@ -438,7 +438,7 @@ async fn an_mlp_ensemble_is_fit_on_streamed_minibatches_and_served_as_weights() 
     spec.ensemble = 2;
     let run = complete(&app, spec).await;
     assert_eq!(run.iterations.len(), 2);
-    assert!(app.server.service.store.dataset_rows_read() > 0);
+    assert!(app.server.service.aggregate.rows_read() > 0);
 
     let first = app
         .policies()

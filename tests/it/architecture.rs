@@ -492,3 +492,93 @@ fn the_check_sees_imports_and_ignores_comments_and_tests() {
         vec![vec!["a.rs".to_string(), "b.rs".to_string()]]
     );
 }
+
+/// The modules that may name the store: the core's components, which own its tables; the
+/// core's composition (`service/mod.rs`), which opens it and names its settings; and the
+/// benchmarks, which measure the store itself beside plain SQLite.
+const STORE_DOORS: &[&str] = &[
+    "service",
+    "service::runs",
+    "service::ingest",
+    "service::aggregate",
+    "service::labeling",
+    "service::policies",
+    "service::evaluations",
+    "service::rewards",
+    "bench",
+];
+
+/// Whether `module` (`service::ingest::sessions`) is one of `doors` or inside one of them
+/// other than the bare `service` (which admits only its own `mod.rs`).
+fn opens_a_door(module: &[String], doors: &[&str]) -> bool {
+    let path = module.join("::");
+    doors
+        .iter()
+        .any(|door| path == *door || (*door != "service" && path.starts_with(&format!("{door}::"))))
+}
+
+/// Every use of `crate::store` from a module outside `doors`.
+fn store_reached_outside(sources: &[Source], doors: &[&str]) -> Vec<String> {
+    let mut violations: Vec<String> = sources
+        .iter()
+        .filter(|source| source.module.first().is_some_and(|home| home != "store"))
+        .filter(|source| !opens_a_door(&source.module, doors))
+        .flat_map(|source| {
+            crate_paths(source)
+                .into_iter()
+                .filter(|path| path.first().is_some_and(|target| target == "store"))
+                .map(|path| format!("src/{} uses {}", source.file, path.join("::")))
+        })
+        .collect();
+    violations.sort();
+    violations.dedup();
+    violations
+}
+
+#[test]
+fn the_store_is_reached_only_through_the_components_that_own_its_tables() {
+    let sources = sources();
+    let violations = store_reached_outside(&sources, STORE_DOORS);
+    assert!(
+        violations.is_empty(),
+        "the store reached around the core's components:\n{}",
+        violations.join("\n")
+    );
+    // The rule can fail: a transport or a trainer file naming the store is caught, and a
+    // component's child file is not.
+    let fake = |file: &str, module: &[&str], code: &str| Source {
+        file: file.into(),
+        module: module.iter().map(|m| m.to_string()).collect(),
+        code: strip(code),
+    };
+    let planted = [
+        fake(
+            "trainer/fit.rs",
+            &["trainer", "fit"],
+            "use crate::store::NewVersion;\n",
+        ),
+        fake(
+            "server/http.rs",
+            &["server", "http"],
+            "fn f(s: &crate::store::Store) {}\n",
+        ),
+        fake(
+            "service/run.rs",
+            &["service", "run"],
+            "use crate::store::IterationStats;\n",
+        ),
+        fake(
+            "service/ingest/sessions.rs",
+            &["service", "ingest", "sessions"],
+            "use crate::store::SessionRow;\n",
+        ),
+    ];
+    assert_eq!(
+        store_reached_outside(&planted, STORE_DOORS),
+        vec![
+            "src/server/http.rs uses store::Store".to_string(),
+            "src/service/run.rs uses store::IterationStats".to_string(),
+            "src/trainer/fit.rs uses store::NewVersion".to_string(),
+        ]
+    );
+}

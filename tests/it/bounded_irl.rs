@@ -72,6 +72,7 @@ async fn drive(app: &TestApp, run_id: &str) -> (pb::Run, Policy) {
     let policy = app
         .server
         .service
+        .runs
         .run(run_id)
         .expect("the run")
         .newest_policy()
@@ -240,7 +241,7 @@ async fn a_run_holds_a_few_reward_versions_and_reads_the_others_back_from_the_st
         .json()
         .await
         .expect("json");
-    let handle = app.server.service.run(&run.id).expect("the run");
+    let handle = app.server.service.runs.run(&run.id).expect("the run");
     for version in (1..=8u32).rev() {
         let d = pb::rewards_client::RewardsClient::new(app.channel.clone())
             .get_discriminator(pb::GetDiscriminatorRequest {

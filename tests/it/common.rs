@@ -60,7 +60,12 @@ impl TestApp {
         match &self.postgres {
             Some(url) => TestDb::Postgres(sqlx::PgPool::connect(url).await.expect("connect")),
             None => {
-                let path = self.server.service.store.path().expect("a SQLite store");
+                let path = self
+                    .server
+                    .service
+                    .runs
+                    .database_path()
+                    .expect("a SQLite store");
                 let url = format!("sqlite://{}?mode=ro", path.display());
                 TestDb::Sqlite(
                     sqlx::SqlitePool::connect(&url)

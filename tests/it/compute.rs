@@ -82,7 +82,7 @@ struct Worst {
 async fn eight_runs_fitting_at_once_leave_health_act_and_ingest_answering() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
-    let threads = app.server.service.pool.threads();
+    let threads = app.server.service.core.pool.threads();
     let mut heavy = Vec::new();
     for k in 0..RUNS {
         let run = create_run(&app, heavy_spec(k)).await;

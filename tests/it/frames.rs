@@ -202,12 +202,12 @@ async fn a_run_keeps_its_newest_frames_and_refuses_frames_its_workers_label() {
     )
     .await;
     assert!(acks.iter().all(|a| a.is_ok()), "{acks:?}");
-    let key = app.server.service.run(&run.id).expect("run").key;
+    let handle = app.server.service.runs.run(&run.id).expect("run");
     assert_eq!(
         app.server
             .service
-            .store
-            .frame_count(key)
+            .labeling
+            .frame_count(&handle)
             .await
             .expect("count"),
         4

@@ -1112,6 +1112,7 @@ async fn queue_counts(app: &TestApp, run_id: &str) -> [u64; 4] {
     let stats = app
         .server
         .service
+        .labeling
         .queue_stats(run_id)
         .await
         .expect("the queue's counts");

@@ -130,11 +130,11 @@ fn garbage() -> Vec<u8> {
 }
 
 async fn stored_steps(app: &TestApp, run_id: &str) -> u64 {
-    let handle = app.server.service.run(run_id).expect("run");
+    let handle = app.server.service.runs.run(run_id).expect("run");
     app.server
         .service
-        .store
-        .count_steps(handle.key)
+        .aggregate
+        .count_steps(&handle)
         .await
         .expect("count")
 }
@@ -239,7 +239,7 @@ async fn a_client_that_drops_its_step_stream_ends_it_quietly_and_can_resume() {
 
     let closed = "\napprentice_sessions_connected 0\n";
     tokio::time::timeout(Duration::from_secs(10), async {
-        while !app.server.service.metrics.render().contains(closed) {
+        while !app.server.service.core.metrics.render().contains(closed) {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     })

@@ -74,12 +74,12 @@ async fn a_restarted_server_continues_the_run_where_it_stopped() {
     assert_eq!(v3.policy.expect("weights").dataset_size, 80);
     // The ridge statistics were saved with version 2 and resumed from there: the 40 steps
     // folded before the restart are in them once, not twice.
-    let handle = app.server.service.run(&run.id).expect("run");
+    let handle = app.server.service.runs.run(&run.id).expect("run");
     let saved = app
         .server
         .service
-        .store
-        .fit_state(handle.key)
+        .policies
+        .fit_state(&handle)
         .await
         .expect("read")
         .expect("saved with version 3");
@@ -204,12 +204,12 @@ async fn built_in_workers_drive_a_run_to_completion_through_a_server_restart() {
     }
     assert!(finished.best_version >= 2);
     // Every step the workers sent was committed exactly once.
-    let handle = app.server.service.run(&run.id).expect("run");
+    let handle = app.server.service.runs.run(&run.id).expect("run");
     let stored = app
         .server
         .service
-        .store
-        .count_steps(handle.key)
+        .aggregate
+        .count_steps(&handle)
         .await
         .expect("count");
     assert_eq!(stored, stats.steps.load(Ordering::Relaxed));

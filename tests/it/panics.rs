@@ -198,6 +198,7 @@ async fn a_run_whose_evaluation_keeps_panicking_is_failed_with_the_reason_for_go
     assert_eq!(
         app.server
             .service
+            .core
             .metrics
             .value("apprentice_run_failed", &[("run", &run.id)]),
         1.0

@@ -189,13 +189,13 @@ async fn uint8_steps_are_stored_as_bytes_and_read_as_b_over_255() {
     train(&app, &run.id, 300, true, 2).await;
 
     // The step rows hold a 4-byte marker and one byte a value, not four.
-    let key = app.server.service.run(&run.id).expect("run").key;
+    let key = app.server.service.runs.run(&run.id).expect("run").key;
     let url = format!(
         "sqlite://{}?mode=ro",
         app.server
             .service
-            .store
-            .path()
+            .runs
+            .database_path()
             .expect("a SQLite store")
             .display()
     );
@@ -281,14 +281,14 @@ async fn wrong_sizes_and_layers_are_refused_naming_the_field_and_write_nothing()
         status.message()
     );
     // Nothing of either batch was stored.
-    let stored = app.server.service.run(&run.id).expect("run");
+    let stored = app.server.service.runs.run(&run.id).expect("run");
     let key = stored.key;
     let url = format!(
         "sqlite://{}?mode=ro",
         app.server
             .service
-            .store
-            .path()
+            .runs
+            .database_path()
             .expect("a SQLite store")
             .display()
     );

@@ -406,10 +406,11 @@ async fn two_replicas_racing_to_publish_one_version_publish_it_once() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
     let run = create_run(&app, continuous_spec(3, 1_000_000, 100)).await;
-    let handle = app.server.service.run(&run.id).expect("run");
+    let handle = app.server.service.runs.run(&run.id).expect("run");
     let policy = app
         .server
         .service
+        .policies
         .policy(&handle, 1)
         .await
         .expect("version 1")

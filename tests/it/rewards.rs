@@ -383,7 +383,7 @@ async fn guitar_finds_the_way_round_that_filter_and_mm_miss() {
         assert_eq!(answer.rewards, [d.weights[goal], d.weights[maze.start()]]);
     }
     // Bad reward requests name their field; unknown versions are not found.
-    let run_id = app.server.service.runs()[0].id.clone();
+    let run_id = app.server.service.runs.runs()[0].id.clone();
     let ask = |observations: Vec<f32>, actions: Vec<pb::Action>, version: u32| {
         let mut client = rewards(&app);
         let run_id = run_id.clone();
@@ -867,7 +867,7 @@ async fn reset_pools_over_datasets_larger_than_their_cap_hold_the_cap_and_sample
         .iter()
         .all(|s| s.t == 0 && (s.observation[0] < 0.0 || s.observation[0] as u32 % 100 == 0)));
 
-    let handle = app.server.service.run(&run.id).expect("the run");
+    let handle = app.server.service.runs.run(&run.id).expect("the run");
     let pools = handle.cached_reset_pools().expect("the pools are held");
     assert_eq!(pools.expert.len(), MAX_POOL_TRANSITIONS);
     assert_eq!(pools.expert_total, u64::from(n));

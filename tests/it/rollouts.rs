@@ -118,12 +118,12 @@ async fn a_resent_batch_is_acknowledged_and_stored_once() {
     assert_eq!(acks[1].committed_steps, 20);
 
     assert_eq!(get_run(&app, &run.id).await.steps, 40);
-    let handle = app.server.service.run(&run.id).expect("run");
+    let handle = app.server.service.runs.run(&run.id).expect("run");
     assert_eq!(
         app.server
             .service
-            .store
-            .count_steps(handle.key)
+            .aggregate
+            .count_steps(&handle)
             .await
             .expect("count"),
         40
@@ -181,12 +181,12 @@ async fn rejected(app: &TestApp, run_id: &str, steps: Vec<pb::Step>) -> tonic::S
         before,
         "nothing of a rejected batch is stored"
     );
-    let handle = app.server.service.run(run_id).expect("run");
+    let handle = app.server.service.runs.run(run_id).expect("run");
     assert_eq!(
         app.server
             .service
-            .store
-            .count_steps(handle.key)
+            .aggregate
+            .count_steps(&handle)
             .await
             .expect("count"),
         before,
@@ -491,12 +491,12 @@ async fn batches_larger_than_one_insert_statement_commit_whole_or_not_at_all() {
     )
     .await;
     assert_eq!(replies[0].as_ref().expect("acked").committed_steps, 2500);
-    let handle = app.server.service.run(&run.id).expect("run");
+    let handle = app.server.service.runs.run(&run.id).expect("run");
     assert_eq!(
         app.server
             .service
-            .store
-            .count_steps(handle.key)
+            .aggregate
+            .count_steps(&handle)
             .await
             .expect("count"),
         2500

@@ -66,12 +66,12 @@ async fn a_logistic_fit_too_large_to_hold_streams_its_data_and_learns_the_expert
         })
         .collect();
     assert!(stream(&app, batches).await.iter().all(Result::is_ok));
-    let read_before = app.server.service.store.dataset_rows_read();
+    let read_before = app.server.service.aggregate.rows_read();
     let update = wait_for_version(&app, &run.id, 1).await;
     let policy = update.policy.expect("the update carries the policy");
     assert_eq!(policy.dataset_size, u64::from(n));
     // The streamed fit reads D once per epoch; the exact fit would read it once.
-    let read = app.server.service.store.dataset_rows_read() - read_before;
+    let read = app.server.service.aggregate.rows_read() - read_before;
     assert!(read >= 2 * u64::from(n), "rows read by the fit: {read}");
 
     let probes: Vec<Vec<f32>> = (0..500).map(|k| observation(1_000_003 + k * 7)).collect();

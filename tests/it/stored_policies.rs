@@ -215,7 +215,7 @@ async fn a_run_stored_in_the_json_format_restores_with_the_same_policies() {
         let policy = get_version(&app, &run.id, version).await;
         before.push((policy, act(&app, &run.id, version, &probe).await));
     }
-    let run_key = app.server.service.run(&run.id).expect("run").key;
+    let run_key = app.server.service.runs.run(&run.id).expect("run").key;
     app.server.shutdown().await.expect("clean shutdown");
 
     write_in_the_json_format(dir.path(), run_key, 3).await;
@@ -313,7 +313,7 @@ async fn a_random_fourier_matrix_is_stored_once_per_run() {
     for sequence in 1..=3 {
         fit_once(&app, &run.id, &session.session_id, sequence, DIM).await;
     }
-    let run_key = app.server.service.run(&run.id).expect("run").key;
+    let run_key = app.server.service.runs.run(&run.id).expect("run").key;
     let pool = database(dir.path()).await;
     let (versions, policy_bytes, maps, omega_bytes) = stored_sizes(&pool, run_key).await;
     assert_eq!(versions, 4);

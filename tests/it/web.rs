@@ -333,13 +333,13 @@ async fn a_person_labels_a_multi_discrete_request_with_one_choice_per_component(
     assert_eq!(done, "1", "the page counted the label");
     browser.close().await.expect("the session ends");
 
-    let key = app.server.service.run(&run.id).expect("run").key;
+    let key = app.server.service.runs.run(&run.id).expect("run").key;
     let url = format!(
         "sqlite://{}?mode=ro",
         app.server
             .service
-            .store
-            .path()
+            .runs
+            .database_path()
             .expect("a SQLite store")
             .display()
     );

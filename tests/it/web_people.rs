@@ -148,8 +148,8 @@ async fn database(app: &TestApp) -> sqlx::SqlitePool {
         "sqlite://{}?mode=ro",
         app.server
             .service
-            .store
-            .path()
+            .runs
+            .database_path()
             .expect("a SQLite store")
             .display()
     );
@@ -227,7 +227,7 @@ async fn a_person_labels_twenty_cartpole_frames_by_number_keys_and_corrects_one(
     type_keys(&browser, if label == 1 { "0" } else { "1" }).await;
 
     let pool = database(&app).await;
-    let key = app.server.service.run(&run.id).expect("run").key;
+    let key = app.server.service.runs.run(&run.id).expect("run").key;
     let mut corrected = 0;
     for _ in 0..300 {
         corrected = sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM labels WHERE step_id = ?")

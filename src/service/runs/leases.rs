@@ -20,7 +20,8 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 
-use super::{RunHandle, Service};
+use super::Runs;
+use crate::service::RunHandle;
 
 /// How long a lease holds without a renewal.
 pub const TRAINER_LEASE_TTL: Duration = Duration::from_secs(10);
@@ -31,12 +32,12 @@ pub const RENEW_INTERVAL: Duration = Duration::from_millis(3300);
 /// How often a replica that does not hold a run's lease tries to take it.
 pub const CLAIM_INTERVAL: Duration = Duration::from_secs(2);
 
-impl Service {
+impl Runs {
     /// Runs `work` for `run` while this replica holds the run's trainer lease, from the
     /// moment it takes the lease; when the lease is lost, `work` is dropped and the lease
     /// claimed again. Returns once `work` returns (the run finished, or shutdown), giving the
     /// lease up so another replica need not wait for it to run out.
-    pub async fn while_training<F, W>(self: &Arc<Self>, run: &Arc<RunHandle>, work: W)
+    pub async fn while_training<F, W>(&self, run: &Arc<RunHandle>, work: W)
     where
         W: Fn() -> F,
         F: Future<Output = ()>,
@@ -51,7 +52,7 @@ impl Service {
             if !self.claim_until_held(run).await {
                 return;
             }
-            tracing::info!(run = %run.id, replica = %self.replica, "took the trainer lease");
+            tracing::info!(run = %run.id, replica = %self.core.replica, "took the trainer lease");
             // What the previous holder published, before fitting on top of it.
             if let Err(err) = self.catch_up(run).await {
                 tracing::warn!(run = %run.id, error = %err, "reading the run back failed; training on what this replica holds");
@@ -66,7 +67,7 @@ impl Service {
                 None => {
                     if let Err(err) = self
                         .store
-                        .release_trainer_lease(run.key, &self.replica)
+                        .release_trainer_lease(run.key, &self.core.replica)
                         .await
                     {
                         tracing::warn!(run = %run.id, error = %err, "giving the trainer lease up failed; it runs out by itself");
@@ -74,7 +75,7 @@ impl Service {
                     return;
                 }
                 Some(reason) => {
-                    tracing::warn!(run = %run.id, replica = %self.replica, reason, "lost the trainer lease; training stopped here");
+                    tracing::warn!(run = %run.id, replica = %self.core.replica, reason, "lost the trainer lease; training stopped here");
                 }
             }
         }
@@ -84,12 +85,12 @@ impl Service {
     /// down (false).
     async fn claim_until_held(&self, run: &RunHandle) -> bool {
         loop {
-            if self.shutdown.is_cancelled() || run.state().status.is_finished() {
+            if self.core.shutdown.is_cancelled() || run.state().status.is_finished() {
                 return false;
             }
             match self
                 .store
-                .claim_trainer_lease(run.key, &self.replica, TRAINER_LEASE_TTL)
+                .claim_trainer_lease(run.key, &self.core.replica, TRAINER_LEASE_TTL)
                 .await
             {
                 Ok(true) => return true,
@@ -100,7 +101,7 @@ impl Service {
             }
             tokio::select! {
                 _ = tokio::time::sleep(CLAIM_INTERVAL) => {}
-                _ = self.shutdown.cancelled() => return false,
+                _ = self.core.shutdown.cancelled() => return false,
             }
         }
     }
@@ -114,7 +115,7 @@ impl Service {
             let asked = Instant::now();
             match self
                 .store
-                .claim_trainer_lease(run.key, &self.replica, TRAINER_LEASE_TTL)
+                .claim_trainer_lease(run.key, &self.core.replica, TRAINER_LEASE_TTL)
                 .await
             {
                 Ok(true) => held_until = asked + TRAINER_LEASE_TTL,

@@ -8,12 +8,13 @@
 
 use serde::Serialize;
 
-use super::run::RunHandle;
-use super::Service;
+use super::Labeling;
+use crate::domain::frame::FrameRef;
 use crate::domain::frame::{encode_png, DEFAULT_CONTEXT_FRAMES, MAX_CONTEXT_FRAMES};
 use crate::domain::{observation_to_bytes, Action, ApiError, FieldError, LearnerSpec, MediaType};
+use crate::service::run::RunHandle;
 use crate::store::codec::{decode_action, decode_observation};
-use crate::store::frames::{FrameRef, NewFrame, StepPlace};
+use crate::store::frames::{NewFrame, StepPlace};
 
 /// A request's frame and the frames of its episode before it.
 #[derive(Debug, Clone, Serialize)]
@@ -60,7 +61,12 @@ fn pixel_layout(run: &RunHandle) -> Option<(usize, usize, usize, usize)> {
     }
 }
 
-impl Service {
+impl Labeling {
+    /// How many frames `run` has kept.
+    pub async fn frame_count(&self, run: &RunHandle) -> Result<u64, ApiError> {
+        Ok(self.store.frame_count(run.key).await?)
+    }
+
     /// Stores the frames a committed batch brought (its steps have the ids up to
     /// `last_step_id`, in order). A failure is logged, not returned: the batch is committed,
     /// and a frame is context for a person, not data the learner needs.
@@ -99,7 +105,7 @@ impl Service {
         run_id: &str,
         step_id: i64,
     ) -> Result<(MediaType, Vec<u8>), ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         if let Some((media_type, data)) = self.store.frame(run.key, step_id).await? {
             let media_type = MediaType::parse(&media_type).ok_or_else(|| {
                 ApiError::Internal(anyhow::anyhow!(
@@ -140,7 +146,7 @@ impl Service {
         step_id: i64,
         before: Option<u32>,
     ) -> Result<FrameContext, ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         let before = before.unwrap_or(DEFAULT_CONTEXT_FRAMES);
         if before > MAX_CONTEXT_FRAMES {
             return Err(FieldError::new(
@@ -201,7 +207,7 @@ impl Service {
         after: i64,
         limit: u32,
     ) -> Result<Vec<DisagreementView>, ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         if limit == 0 || limit > 1000 {
             return Err(FieldError::new("limit", format!("{limit} is not in 1..=1000")).into());
         }

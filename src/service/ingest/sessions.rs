@@ -2,16 +2,17 @@
 //! restart. The session's last committed sequence, kept in the store, tells a resuming worker
 //! which batches it may drop.
 
-use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, RwLock};
+use std::num::NonZeroUsize;
+use std::sync::{Arc, Mutex};
 
-use super::run::RunHandle;
-use super::Service;
+use lru::LruCache;
+
+use super::Ingest;
 use crate::clock::now_ms;
 use crate::domain::error::{check_name, clip};
 use crate::domain::limits::MAX_WORKER_CHARS;
 use crate::domain::{ApiError, FieldError};
+use crate::service::run::RunHandle;
 
 /// Sessions kept in memory at most; past that the least recently used is dropped from the
 /// cache (not from the store: its worker's next call reads it back with one query).
@@ -24,7 +25,7 @@ pub struct Session {
     pub run: Arc<RunHandle>,
 }
 
-impl Service {
+impl Ingest {
     /// Opens a session on a run, or resumes `resume` (its last committed sequence tells the
     /// worker which batches it may drop).
     pub async fn open_session(
@@ -33,7 +34,7 @@ impl Service {
         worker: &str,
         resume: Option<&str>,
     ) -> Result<(Arc<Session>, u64), ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         if !worker.is_empty() {
             // Optional: a resuming worker may leave it out.
             check_name("worker", worker, MAX_WORKER_CHARS)?;
@@ -84,13 +85,9 @@ impl Service {
     }
 
     fn session_from_row(&self, row: crate::store::SessionRow) -> Result<Arc<Session>, ApiError> {
-        let run = self
-            .runs()
-            .into_iter()
-            .find(|r| r.key == row.run_key)
-            .ok_or_else(|| {
-                ApiError::NotFound(format!("session_id: session {:?} has no run", row.id))
-            })?;
+        let run = self.runs.run_by_key(row.run_key).ok_or_else(|| {
+            ApiError::NotFound(format!("session_id: session {:?} has no run", row.id))
+        })?;
         Ok(self.cache_session(row.key, row.id, run))
     }
 
@@ -105,64 +102,37 @@ impl Service {
     }
 }
 
-/// The session cache.
-pub(crate) type SessionCache = LruCache<Arc<Session>>;
+/// The sessions kept in memory: at most `capacity`, the least recently used dropped first,
+/// so the cache does not grow with the number of sessions ever opened. (Generic only so the
+/// test below can cache plain numbers.)
+pub(super) struct SessionCache<V = Arc<Session>>(Mutex<LruCache<String, V>>);
 
-/// Values by id, at most `capacity` of them, the least recently used evicted first, so the
-/// cache does not grow with the number of sessions ever opened.
-pub(crate) struct LruCache<V> {
-    capacity: usize,
-    /// A clock of uses: each get or insert takes the next tick.
-    tick: AtomicU64,
-    entries: RwLock<HashMap<String, CacheEntry<V>>>,
-}
-
-struct CacheEntry<V> {
-    value: V,
-    last_used: AtomicU64,
-}
-
-impl<V: Clone> LruCache<V> {
-    pub(crate) fn new(capacity: usize) -> Self {
-        LruCache {
-            capacity: capacity.max(1),
-            tick: AtomicU64::new(0),
-            entries: RwLock::new(HashMap::new()),
-        }
-    }
-
-    fn next_tick(&self) -> u64 {
-        self.tick.fetch_add(1, Ordering::Relaxed)
+impl<V: Clone> SessionCache<V> {
+    pub(super) fn new(capacity: usize) -> Self {
+        let capacity = NonZeroUsize::new(capacity).unwrap_or(NonZeroUsize::MIN);
+        SessionCache(Mutex::new(LruCache::new(capacity)))
     }
 
     /// The cached value, marked as just used.
-    pub(crate) fn get(&self, id: &str) -> Option<V> {
-        let entries = self.entries.read().unwrap_or_else(|p| p.into_inner());
-        let entry = entries.get(id)?;
-        entry.last_used.store(self.next_tick(), Ordering::Relaxed);
-        Some(entry.value.clone())
+    fn get(&self, id: &str) -> Option<V> {
+        self.0
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(id)
+            .cloned()
     }
 
-    /// Caches `value` under `id`; when full, first drops the least recently used entry (a scan
-    /// of the cache, paid only when a session is opened or read back).
-    pub(crate) fn insert(&self, id: String, value: V) {
-        let mut entries = self.entries.write().unwrap_or_else(|p| p.into_inner());
-        if entries.len() >= self.capacity && !entries.contains_key(&id) {
-            let oldest = entries
-                .iter()
-                .min_by_key(|(_, e)| e.last_used.load(Ordering::Relaxed))
-                .map(|(id, _)| id.clone());
-            if let Some(oldest) = oldest {
-                entries.remove(&oldest);
-            }
-        }
-        let last_used = AtomicU64::new(self.next_tick());
-        entries.insert(id, CacheEntry { value, last_used });
+    /// Caches `value`; when full, the least recently used entry is dropped.
+    fn insert(&self, id: String, value: V) {
+        self.0
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .put(id, value);
     }
 
     #[cfg(test)]
     fn len(&self) -> usize {
-        self.entries.read().unwrap_or_else(|p| p.into_inner()).len()
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 }
 
@@ -172,7 +142,7 @@ mod tests {
 
     #[test]
     fn the_cache_keeps_at_most_its_capacity_and_drops_the_least_recently_used() {
-        let cache = LruCache::new(3);
+        let cache = SessionCache::new(3);
         for (id, v) in [("a", 1), ("b", 2), ("c", 3)] {
             cache.insert(id.into(), v);
         }

@@ -2,24 +2,36 @@
 //! skips, listings and counts. Steps stored without an expert label wait here until a labeler
 //! (a person over HTTP, or the webhook expert) labels them; each label moves the quota of
 //! its iteration, and the trainer fits once the quota of labeled steps is in.
+//!
+//! The component owns the `label_requests`, `labels`, `leases` and `frames` tables.
+//!
+//! | file | what lives there |
+//! | --- | --- |
+//! | `mod.rs` | [`Labeling`]: leases, submissions, releases, skips, listings and counts |
+//! | [`frames`] | the frames people see beside a request, and the states labeled more than once |
+
+pub mod frames;
 
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
 use super::auth::Role;
+use super::core::Core;
 use super::run::RunHandle;
-use super::Service;
+use super::runs::Runs;
 use crate::domain::error::{check_name, clip};
+use crate::domain::frame::FrameRef;
 use crate::domain::labeling::{
     check_labeler, DEFAULT_LEASE_REQUESTS, DEFAULT_LEASE_SECONDS, MAX_LEASE_REQUESTS,
     MAX_LEASE_SECONDS,
 };
 use crate::domain::limits::MAX_ID_CHARS;
 use crate::domain::{Action, ApiError, FieldError};
+use crate::domain::{QueueEntry, QueueStats};
 use crate::store::codec::{decode_action, decode_f32s, decode_observation, encode_action};
-use crate::store::frames::FrameRef;
-use crate::store::queue::{LabelItem, NewLease, QueueStats, RequestRow, SubmitError};
+use crate::store::queue::{LabelItem, NewLease, SubmitError};
+use crate::store::Store;
 
 #[derive(Debug, Clone, Deserialize)]
 pub struct LeaseRequest {
@@ -98,14 +110,25 @@ pub struct EndLease {
 /// The most labels one submission may carry.
 pub const MAX_SUBMISSION: usize = 10_000;
 
-impl Service {
+/// The labeling queue and what people see of it.
+pub struct Labeling {
+    core: Arc<Core>,
+    store: Store,
+    runs: Arc<Runs>,
+}
+
+impl Labeling {
+    pub(super) fn new(core: Arc<Core>, store: Store, runs: Arc<Runs>) -> Self {
+        Labeling { core, store, runs }
+    }
+
     /// Leases requests of a run to a labeler for a while.
     pub async fn lease_labels(
         &self,
         run_id: &str,
         request: LeaseRequest,
     ) -> Result<Lease, ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         check_labeler(&request.labeler)?;
         let max = request.max.unwrap_or(DEFAULT_LEASE_REQUESTS);
         if max == 0 || max > MAX_LEASE_REQUESTS {
@@ -123,7 +146,7 @@ impl Service {
             )
             .into());
         }
-        let now = self.clock.now_ms();
+        let now = self.core.clock.now_ms();
         let expires_at_ms = now + i64::from(ttl) * 1000;
         let lease_id = format!("lease-{}", uuid::Uuid::new_v4().simple());
         let rows = self
@@ -194,7 +217,7 @@ impl Service {
         submission: Submission,
         caller: Role,
     ) -> Result<SubmissionReceipt, ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         check_labeler(&submission.labeler)?;
         if let Some(lease) = &submission.lease_id {
             check_name("lease_id", lease, MAX_ID_CHARS)?;
@@ -232,7 +255,7 @@ impl Service {
                 submission.lease_id.as_deref(),
                 &submission.labeler,
                 &items,
-                self.clock.now_ms(),
+                self.core.clock.now_ms(),
             )
             .await
             .map_err(|err| match err {
@@ -257,7 +280,7 @@ impl Service {
         }
         run.record_labels(newly_labeled);
         let labeled: u64 = newly_labeled.iter().map(|(_, n)| n).sum();
-        self.metrics.labels_submitted(&run.id, labeled);
+        self.core.metrics.labels_submitted(&run.id, labeled);
         let current = run.state().iteration;
         if newly_labeled.iter().any(|(i, _)| *i == current) {
             run.wake.notify_one();
@@ -271,7 +294,7 @@ impl Service {
         end: EndLease,
         skip: bool,
     ) -> Result<u64, ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         if end.lease_id.is_empty() {
             return Err(FieldError::new("lease_id", "is required").into());
         }
@@ -302,8 +325,8 @@ impl Service {
         state: Option<&str>,
         after: i64,
         limit: u32,
-    ) -> Result<Vec<RequestRow>, ApiError> {
-        let run = self.find_run(run_id).await?;
+    ) -> Result<Vec<QueueEntry>, ApiError> {
+        let run = self.runs.find_run(run_id).await?;
         if let Some(state) = state {
             if !["pending", "leased", "labeled", "skipped"].contains(&state) {
                 return Err(FieldError::new(
@@ -320,15 +343,15 @@ impl Service {
             return Err(FieldError::new("limit", "must be in 1..=10000").into());
         }
         self.store
-            .list_requests(run.key, state, after, limit, self.clock.now_ms())
+            .list_requests(run.key, state, after, limit, self.core.clock.now_ms())
             .await
             .map_err(ApiError::from)
     }
 
     pub async fn queue_stats(&self, run_id: &str) -> Result<QueueStats, ApiError> {
-        let run = self.find_run(run_id).await?;
+        let run = self.runs.find_run(run_id).await?;
         self.store
-            .queue_stats(run.key, self.clock.now_ms())
+            .queue_stats(run.key, self.core.clock.now_ms())
             .await
             .map_err(ApiError::from)
     }

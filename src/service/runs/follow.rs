@@ -19,16 +19,21 @@ use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
-use super::Service;
+use super::Runs;
+use crate::service::RunHandle;
 use crate::store::{RunHead, StoreError};
 
 /// How often a replica reads what the others changed: the bound on how late a version
 /// published elsewhere reaches this replica's watchers.
 pub const FOLLOW_INTERVAL: Duration = Duration::from_millis(500);
 
-impl Service {
-    /// Follows the shared database until shutdown (a no-op on SQLite).
-    pub(super) async fn follow(self: Arc<Self>) {
+/// Follows the shared database until shutdown (a no-op on SQLite).
+pub(super) async fn follow(runs: Arc<Runs>) {
+    runs.follow().await
+}
+
+impl Runs {
+    async fn follow(&self) {
         if !self.store.is_shared() {
             return;
         }
@@ -36,7 +41,7 @@ impl Service {
         loop {
             tokio::select! {
                 _ = tokio::time::sleep(FOLLOW_INTERVAL) => {}
-                _ = self.shutdown.cancelled() => return,
+                _ = self.core.shutdown.cancelled() => return,
             }
             let reachable = match self.follow_once(&mut seen).await {
                 Ok(()) => true,
@@ -49,7 +54,7 @@ impl Service {
                     })
                 }
             };
-            self.database_reachable.send_if_modified(|was| {
+            self.core.database_reachable.send_if_modified(|was| {
                 let changed = *was != reachable;
                 if changed && reachable {
                     tracing::info!("the database answers again");
@@ -63,8 +68,8 @@ impl Service {
     }
 
     /// One look at every run's head: new runs registered, moved runs read back.
-    async fn follow_once(self: &Arc<Self>, seen: &mut HashMap<i64, RunHead>) -> anyhow::Result<()> {
-        let held: HashMap<i64, Arc<super::RunHandle>> =
+    async fn follow_once(&self, seen: &mut HashMap<i64, RunHead>) -> anyhow::Result<()> {
+        let held: HashMap<i64, Arc<RunHandle>> =
             self.runs().into_iter().map(|run| (run.key, run)).collect();
         for head in self.store.run_heads().await? {
             let Some(run) = held.get(&head.key).cloned() else {
@@ -98,7 +103,8 @@ impl Service {
                 if let Some(row) = self.store.load_run(head.key).await? {
                     let fresh = self.load_run(row).await?;
                     run.follow(epoch, fresh);
-                    self.metrics
+                    self.core
+                        .metrics
                         .run_progress(&run.id, head.iteration, head.policy_version);
                 }
             } else if counted_elsewhere {

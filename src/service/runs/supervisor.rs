@@ -8,13 +8,13 @@
 
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock, Weak};
 
 use tokio_util::task::TaskTracker;
 
-use super::run::RunHandle;
-use super::Service;
 use crate::domain::ExpertKind;
+use crate::service::run::RunHandle;
+use crate::service::Service;
 
 /// One background task of one run, until the run completes or the service shuts down. A
 /// closure, so the layer above can hand its tasks what the core does not know of (the
@@ -34,6 +34,9 @@ pub struct RunTasks {
 
 pub struct Supervisor {
     tasks: RunTasks,
+    /// What the tasks are handed: the core they run against, set once it is assembled. Weak,
+    /// since the core holds the supervisor.
+    service: OnceLock<Weak<Service>>,
     /// Every task started, so shutdown waits for them.
     tracker: TaskTracker,
 }
@@ -42,16 +45,28 @@ impl Supervisor {
     pub fn new(tasks: RunTasks) -> Self {
         Supervisor {
             tasks,
+            service: OnceLock::new(),
             tracker: TaskTracker::new(),
         }
     }
 
+    /// Hands the tasks started from now on `service`.
+    pub fn serve(&self, service: &Arc<Service>) {
+        // Set once, by `Service::start`; a second call would hand the same core.
+        let _ = self.service.set(Arc::downgrade(service));
+    }
+
     /// Starts the background tasks of `run`, if it is unfinished (neither completed nor
     /// failed).
-    pub fn start(&self, service: &Arc<Service>, run: &Arc<RunHandle>) {
+    pub fn start(&self, run: &Arc<RunHandle>) {
         if run.state().status.is_finished() {
             return;
         }
+        // None only while the core is being dropped: no task is started for it then.
+        let Some(service) = self.service.get().and_then(Weak::upgrade) else {
+            return;
+        };
+        let service = &service;
         if run.spec.labeling.expert == ExpertKind::Webhook {
             self.tracker
                 .spawn((self.tasks.webhook_expert)(service.clone(), run.clone()));

@@ -1,18 +1,36 @@
 //! Ingest: a batch of steps validated against its run and group-committed (its transaction
-//! may hold other sessions' batches too), or nothing of it stored; then the run's counters move, the online learner's inbox fills, and
-//! the trainer and the webhook expert are woken. An ack is sent only after the commit.
+//! may hold other sessions' batches too), or nothing of it stored; then the run's counters
+//! move, the online learner's inbox fills, and the trainer and the webhook expert are woken.
+//! An ack is sent only after the commit.
+//!
+//! The component owns the `sessions`, `steps`, `iteration_stats` and `batch_digests` tables
+//! (the aggregated dataset D as it is written; fits read it through
+//! [`Aggregate`](super::aggregate::Aggregate)).
+//!
+//! | file | what lives there |
+//! | --- | --- |
+//! | `mod.rs` | [`Ingest`]: a batch validated, queued, committed, acked |
+//! | [`sessions`] | workers' sessions, opened and resumed, and the cache of them |
+//! | [`committer`] | the group committer: the batches waiting while a group commits form the next |
+
+mod committer;
+pub mod sessions;
 
 use std::sync::Arc;
 
-use super::committer::Committing;
+use super::core::Core;
 use super::faults::Work;
+use super::labeling::Labeling;
 use super::run::{LocalCount, OnlineSample, RunHandle, RunState};
-use super::sessions::Session;
-use super::Service;
+use super::runs::Runs;
 use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
-use crate::store::{AppendOutcome, NewBatch};
+use crate::store::{AppendOutcome, NewBatch, Store};
+use committer::{Committing, GroupCommitter};
+use sessions::SessionCache;
+
+pub use sessions::Session;
 
 /// Batches with at most this many steps to score for the labeling queue are scored on the
 /// calling task; bigger ones on the compute pool.
@@ -32,24 +50,57 @@ pub struct BatchReceipt {
 }
 
 /// A batch validated and queued for the group commit (or answered already, as a resend):
-/// [`Service::batch_committed`] waits for its commit and gives the receipt.
+/// [`Ingest::batch_committed`] waits for its commit and gives the receipt.
 pub struct QueuedBatch {
     run: Arc<RunHandle>,
     /// The session's key, for the frames its steps brought.
     session_key: i64,
     sequence: u64,
-    queued: Queued,
+    /// The batch's place in the group commit; `None` for a resend of a committed batch that
+    /// no longer passes validation, acked as a duplicate.
+    commit: Option<Committing>,
     /// Held until the batch's counts are in memory.
     _counting: LocalCount,
 }
 
-enum Queued {
-    InStore(Committing),
-    /// A resend of a committed batch that no longer passes validation: acked as a duplicate.
-    Resend,
+/// Sessions, batches and the group commit: the write side of the aggregated dataset.
+pub struct Ingest {
+    core: Arc<Core>,
+    store: Store,
+    runs: Arc<Runs>,
+    /// Where the frames that steps bring are kept, beside their label requests.
+    labeling: Arc<Labeling>,
+    /// The largest batch accepted.
+    max_batch_steps: u32,
+    sessions: SessionCache,
+    /// Where batches wait for the group commit.
+    committer: GroupCommitter,
 }
 
-impl Service {
+impl Ingest {
+    pub(super) fn new(
+        core: Arc<Core>,
+        store: Store,
+        runs: Arc<Runs>,
+        labeling: Arc<Labeling>,
+        max_batch_steps: u32,
+    ) -> Self {
+        Ingest {
+            committer: GroupCommitter::start(store.clone()),
+            sessions: SessionCache::new(sessions::SESSION_CACHE_CAPACITY),
+            core,
+            store,
+            runs,
+            labeling,
+            max_batch_steps,
+        }
+    }
+
+    /// The largest batch this server accepts, which sessions tell their workers.
+    pub fn max_batch_steps(&self) -> u32 {
+        self.max_batch_steps
+    }
+
     /// Validates a batch against its run and commits it whole, or stores nothing of it. A sequence at or below the session's last is a resend and stores nothing.
     pub async fn append_batch(
         &self,
@@ -68,7 +119,7 @@ impl Service {
         self.batch_committed(queued).await
     }
 
-    /// The first half of [`Service::append_batch`]: validates the batch and queues it for the
+    /// The first half of [`Ingest::append_batch`]: validates the batch and queues it for the
     /// group commit. A session's batches queued one after the other are committed in that
     /// order, so its stream validates the next batch while the one before commits. Not for
     /// online runs, whose batches go through `append_batch` one at a time.
@@ -82,18 +133,18 @@ impl Service {
         let run = session.run.clone();
         let counting = run.counting();
         match self.validate_and_queue(session, sequence, steps).await {
-            Ok(queued) => Ok(QueuedBatch {
+            Ok(commit) => Ok(QueuedBatch {
                 run,
                 session_key: session.key,
                 sequence,
-                queued,
+                commit,
                 _counting: counting,
             }),
             Err(err) => Err(self.rejected(&run, err)),
         }
     }
 
-    /// The second half of [`Service::append_batch`]: waits for the batch's commit, then moves
+    /// The second half of [`Ingest::append_batch`]: waits for the batch's commit, then moves
     /// the run's counters, fills the online learner's inbox and wakes the trainer and the
     /// labeling queue.
     pub async fn batch_committed(&self, queued: QueuedBatch) -> Result<BatchReceipt, ApiError> {
@@ -101,12 +152,12 @@ impl Service {
             run,
             session_key,
             sequence,
-            queued,
+            commit,
             _counting,
         } = queued;
-        let outcome = match queued {
-            Queued::InStore(queued) => queued.outcome().await,
-            Queued::Resend => Ok(AppendOutcome::Duplicate),
+        let outcome = match commit {
+            Some(commit) => commit.outcome().await,
+            None => Ok(AppendOutcome::Duplicate),
         };
         match outcome.map_err(ApiError::from) {
             Ok(AppendOutcome::Committed {
@@ -117,7 +168,7 @@ impl Service {
                 let n = steps.len() as u32;
                 // The frames go in after their batch, beside the label requests (store/frames.rs).
                 let frames = take_frames(&mut steps, last_step_id);
-                self.store_frames(&run, session_key, frames).await;
+                self.labeling.store_frames(&run, session_key, frames).await;
                 if run.spec.online {
                     // Handed over before the counters move, so a trainer that sees the quota
                     // met finds every counted step in its inbox.
@@ -136,7 +187,9 @@ impl Service {
                 }
                 run.record_batch(&by_iteration);
                 let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
-                self.metrics.batch_committed(&run.id, u64::from(n), labeled);
+                self.core
+                    .metrics
+                    .batch_committed(&run.id, u64::from(n), labeled);
                 let current = run.state().iteration;
                 if by_iteration.iter().any(|c| c.iteration == current) {
                     run.wake.notify_one();
@@ -147,7 +200,7 @@ impl Service {
                 Ok(self.receipt(&run, sequence, n, false))
             }
             Ok(AppendOutcome::Duplicate) => {
-                self.metrics.batch_duplicate(&run.id);
+                self.core.metrics.batch_duplicate(&run.id);
                 Ok(self.receipt(&run, sequence, 0, true))
             }
             Err(err) => Err(self.rejected(&run, err)),
@@ -155,7 +208,7 @@ impl Service {
     }
 
     fn rejected(&self, run: &RunHandle, err: ApiError) -> ApiError {
-        self.metrics.batch_rejected(&run.id);
+        self.core.metrics.batch_rejected(&run.id);
         tracing::warn!(run = %run.id, error = %err, "rejected batch");
         err
     }
@@ -184,7 +237,7 @@ impl Service {
         session: &Session,
         sequence: u64,
         steps: Vec<Step>,
-    ) -> Result<Queued, ApiError> {
+    ) -> Result<Option<Committing>, ApiError> {
         if sequence == 0 || sequence > i64::MAX as u64 {
             return Err(FieldError::new(
                 "sequence",
@@ -203,7 +256,7 @@ impl Service {
                 .is_resend_of_committed(session.key, sequence, digest)
                 .await?
             {
-                return Ok(Queued::Resend);
+                return Ok(None);
             }
             return Err(err.into());
         }
@@ -225,10 +278,10 @@ impl Service {
                 steps,
                 uncertainty,
                 label_budget,
-                now_ms: self.clock.now_ms(),
+                now_ms: self.core.clock.now_ms(),
             })
             .await?;
-        Ok(Queued::InStore(queued))
+        Ok(Some(queued))
     }
 
     /// For unlabeled steps of a discrete run: 1 − (p₁ − p₂), the margin between the current
@@ -264,12 +317,13 @@ impl Service {
             return Ok((steps, scores));
         }
         // The steps go to the job and come back with their scores: nothing is copied.
-        self.compute(&run.id, Work::Uncertainty, move || {
-            let scores = score(&steps);
-            Ok((steps, scores))
-        })
-        .await
-        .map_err(ApiError::Internal)
+        self.core
+            .compute(&run.id, Work::Uncertainty, move || {
+                let scores = score(&steps);
+                Ok((steps, scores))
+            })
+            .await
+            .map_err(ApiError::Internal)
     }
 
     fn receipt(
@@ -290,9 +344,6 @@ impl Service {
     }
 }
 
-/// 1 − (p₁ − p₂) for the step at `t` with `observation`: how unsure the policy is between
-/// its two likeliest actions, and for a multi-discrete space the most of that over its
-/// components; `None` where it gives no probabilities (continuous actions).
 /// The frames of a committed batch's steps, with the ids the steps were stored under.
 fn take_frames(steps: &mut [Step], last_step_id: i64) -> Vec<crate::store::frames::NewFrame> {
     let first_id = last_step_id - steps.len() as i64 + 1;
@@ -313,6 +364,9 @@ fn take_frames(steps: &mut [Step], last_step_id: i64) -> Vec<crate::store::frame
         .collect()
 }
 
+/// 1 − (p₁ − p₂) for the step at `t` with `observation`: how unsure the policy is between
+/// its two likeliest actions, and for a multi-discrete space the most of that over its
+/// components; `None` where it gives no probabilities (continuous actions).
 fn uncertainty_of(policy: &Policy, t: u32, observation: &[f32]) -> Option<f64> {
     let p = policy.probabilities(observation, ActContext { t, draw: 0.0 })?;
     let blocks = policy.action_space.blocks()?;
