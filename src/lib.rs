@@ -9,6 +9,10 @@
 //! store and learners), `server` (gRPC and HTTP transports), `worker` (the rollout client),
 //! `demo`, `experiment`, `bench` and `report` (what the command line runs for people).
 
+// No module of the library needs `unsafe`: the only call that does (glibc's `mallopt`) is
+// the binary's (src/main.rs).
+#![forbid(unsafe_code)]
+
 pub mod algo;
 pub mod bench;
 pub mod clock;

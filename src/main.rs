@@ -1,6 +1,10 @@
 //! The `apprentice` command line: serve, worker, demo, experiment, bench, health, create-run.
 
-use std::sync::Arc;
+// The library forbids `unsafe_code`; the binary denies it, so that the one function that calls
+// glibc's `mallopt` (`fix_malloc_thresholds`) can allow it for itself.
+#![deny(unsafe_code)]
+
+use std::sync::{Arc, OnceLock};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -135,6 +139,12 @@ fn init_tracing(format: LogFormat, default_level: &str) {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
     }
+    for parameter in MALLOPT_REFUSED.get().into_iter().flatten() {
+        tracing::warn!(
+            parameter,
+            "glibc malloc refused mallopt({parameter}, 128 KiB); that threshold stays adaptive, so freed memory may be kept longer"
+        );
+    }
 }
 
 /// Cancels `token` on SIGINT or SIGTERM.
@@ -166,7 +176,7 @@ fn cancel_on_signal(token: CancellationToken) {
 }
 
 fn main() -> anyhow::Result<()> {
-    fix_malloc_thresholds();
+    let _ = MALLOPT_REFUSED.set(fix_malloc_thresholds());
     let cli = Cli::parse();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -179,7 +189,8 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// Fixes glibc malloc's mmap and trim thresholds at their defaults (128 KiB), before any
-/// thread exists, unless the environment sets malloc's tunables itself.
+/// thread exists, unless the environment sets malloc's tunables itself. Returns the names of
+/// the parameters malloc refused (logged once tracing is up, by [`init_tracing`]).
 ///
 /// glibc raises its mmap threshold to the size of each large block freed (up to 32 MiB) and the
 /// trim threshold to twice that, so after a few pages of a fit every arena keeps up to 64 MiB
@@ -188,16 +199,13 @@ fn main() -> anyhow::Result<()> {
 /// peak from 94 MiB at 60,000 steps to 162 MiB at 600,000; with the thresholds fixed it went
 /// from 91 to 104 MiB. Blocks of 128 KiB and more are then mapped and unmapped each time, a
 /// few per page of 8,192 rows.
+///
+/// The crate's only `unsafe`: the binary denies `unsafe_code` (the library forbids it), and
+/// this one function allows it, for the FFI call (`forbid` could not be lifted here).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn fix_malloc_thresholds() {
-    use std::ffi::c_int;
-    extern "C" {
-        fn mallopt(param: c_int, value: c_int) -> c_int;
-    }
-    // <malloc.h>
-    const M_TRIM_THRESHOLD: c_int = -1;
-    const M_MMAP_THRESHOLD: c_int = -3;
-    const DEFAULT_THRESHOLD: c_int = 128 * 1024;
+#[allow(unsafe_code)]
+fn fix_malloc_thresholds() -> Vec<&'static str> {
+    const DEFAULT_THRESHOLD: libc::c_int = 128 * 1024;
     let tuned = [
         "GLIBC_TUNABLES",
         "MALLOC_MMAP_THRESHOLD_",
@@ -206,18 +214,32 @@ fn fix_malloc_thresholds() {
     .iter()
     .any(|name| std::env::var_os(name).is_some());
     if tuned {
-        return;
+        return Vec::new();
     }
-    // SAFETY: mallopt only sets two of malloc's parameters (it takes malloc's own locks); it
-    // is called with constants glibc documents, before the runtime starts any thread.
-    unsafe {
-        mallopt(M_MMAP_THRESHOLD, DEFAULT_THRESHOLD);
-        mallopt(M_TRIM_THRESHOLD, DEFAULT_THRESHOLD);
-    }
+    let parameters = [
+        ("M_MMAP_THRESHOLD", libc::M_MMAP_THRESHOLD),
+        ("M_TRIM_THRESHOLD", libc::M_TRIM_THRESHOLD),
+    ];
+    parameters
+        .into_iter()
+        .filter(|&(_, parameter)| {
+            // SAFETY: mallopt only sets one of malloc's parameters (it takes malloc's own
+            // locks); it is called with constants glibc documents, before the runtime starts
+            // any thread. It returns 1 on success and 0 on error.
+            unsafe { libc::mallopt(parameter, DEFAULT_THRESHOLD) != 1 }
+        })
+        .map(|(name, _)| name)
+        .collect()
 }
 
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn fix_malloc_thresholds() {}
+fn fix_malloc_thresholds() -> Vec<&'static str> {
+    Vec::new()
+}
+
+/// The malloc parameters [`fix_malloc_thresholds`] could not set, for [`init_tracing`] to warn
+/// about (nothing logs before tracing is set up).
+static MALLOPT_REFUSED: OnceLock<Vec<&'static str>> = OnceLock::new();
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {

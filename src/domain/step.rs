@@ -297,12 +297,10 @@ mod tests {
         batch[1].learner_action = None;
         batch[2].simulator_state = vec![3.0, 4.5];
         batch[2].done = true;
-        let hex: String = BatchDigest::of(&batch)
-            .0
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
-        assert_eq!(hex, "cba4e6d3c71d6321e4134e0e479315a9");
+        assert_eq!(
+            hex::encode(BatchDigest::of(&batch).0),
+            "cba4e6d3c71d6321e4134e0e479315a9"
+        );
     }
 
     #[test]

@@ -593,7 +593,8 @@ impl Bookkeeping {
         let digests: Vec<(i64, i64, String)> = self
             .digests
             .iter()
-            .map(|(session, sequence, digest)| (*session, *sequence, hex(digest)))
+            // Lowercase hex, as SQLite's `unhex` reads it.
+            .map(|(session, sequence, digest)| (*session, *sequence, hex::encode(digest)))
             .collect();
         conn.prepare_cached(
             "INSERT INTO batch_digests (session_key, sequence, digest)
@@ -637,11 +638,6 @@ impl Bookkeeping {
 
 /// A session's cursor as the UPDATE reads it: key, sequence, episode, t, steps added.
 type CursorRow = (i64, i64, Option<u64>, Option<u32>, u64);
-
-/// Lowercase hex, as SQLite's `unhex` reads it.
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
 
 /// Whether `sequence` was committed before (a resend); a gap after the session's
 /// `last_sequence` is an order error.
