@@ -160,7 +160,7 @@ impl ServeArgs {
         let compute_threads = self.compute_threads(&file)?;
         let database_url = match (&self.database_url, &file.database_url) {
             (Some(url), _) => Some(url.clone()),
-            (None, Some(url)) => Some(url.parse().map_err(|e: String| anyhow::anyhow!(e))?),
+            (None, Some(url)) => Some(url.parse::<DatabaseUrl>()?),
             (None, None) => None,
         };
         let tokens_env = self

@@ -97,9 +97,7 @@ impl IrlOptions {
                 ));
             }
         }
-        self.ppo
-            .validate()
-            .map_err(|(field, why)| FieldError::new(format!("ppo.{field}"), why))
+        self.ppo.validate().map_err(|e| e.within("ppo"))
     }
 }
 
@@ -147,8 +145,9 @@ impl Default for PpoConfig {
 }
 
 impl PpoConfig {
-    /// Names the first setting that cannot work.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+    /// Names the first setting that cannot work (`updates`, `clip`, …: the field under the
+    /// PPO settings).
+    pub fn validate(&self) -> Result<(), FieldError> {
         // Upper bounds keep one run's settings from exhausting the server's memory or time.
         let counts = [
             ("updates", self.updates, 1_000),
@@ -160,18 +159,27 @@ impl PpoConfig {
         ];
         for (field, value, most) in counts {
             if !(1..=most).contains(&value) {
-                return Err((field, format!("{value} is not in 1..={most}")));
+                return Err(FieldError::new(
+                    field,
+                    format!("{value} is not in 1..={most}"),
+                ));
             }
         }
         if !(self.clip > 0.0 && self.clip < 1.0) {
-            return Err(("clip", format!("{} is not in (0, 1)", self.clip)));
+            return Err(FieldError::new(
+                "clip",
+                format!("{} is not in (0, 1)", self.clip),
+            ));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err(("learning_rate", "must be a positive finite number".into()));
+            return Err(FieldError::new(
+                "learning_rate",
+                "must be a positive finite number",
+            ));
         }
         for (field, value) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
             if !(0.0..=1.0).contains(&value) {
-                return Err((field, format!("{value} is not in [0, 1]")));
+                return Err(FieldError::new(field, format!("{value} is not in [0, 1]")));
             }
         }
         for (field, value) in [
@@ -179,7 +187,7 @@ impl PpoConfig {
             ("entropy_coefficient", self.entropy_coefficient),
         ] {
             if !(value.is_finite() && value >= 0.0) {
-                return Err((field, "must be a finite number, 0 or more".into()));
+                return Err(FieldError::new(field, "must be a finite number, 0 or more"));
             }
         }
         Ok(())

@@ -95,7 +95,7 @@ impl LearnerSpec {
     /// Checks the numbers in the spec up front, so a bad choice is refused when a run is created
     /// rather than at its first refit. Whether the learner suits the action space is
     /// [`RunSpec::validate`](super::RunSpec::validate)'s to say.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), LearnerError> {
         match self {
             LearnerSpec::Ridge { lambda, .. } => check_lambda(*lambda),
             LearnerSpec::Logistic(config) => config.validate(),
@@ -105,13 +105,54 @@ impl LearnerSpec {
 }
 
 /// λ must be finite and above zero, or (ΦᵀΦ + λI) may not be invertible.
-fn check_lambda(lambda: f64) -> Result<(), String> {
+fn check_lambda(lambda: f64) -> Result<(), LearnerError> {
     if lambda.is_finite() && lambda > 0.0 {
         Ok(())
     } else {
-        Err(format!(
-            "ridge lambda is {lambda}; it must be a finite number above zero"
-        ))
+        Err(LearnerError::Lambda(lambda))
+    }
+}
+
+/// A learner setting that cannot work ([`LearnerSpec::validate`]); each variant holds the value
+/// and [`field`](LearnerError::field) names the setting.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LearnerError {
+    /// Ridge's λ is zero, negative or not finite, so (ΦᵀΦ + λI) may not be invertible.
+    #[error("ridge lambda is {0}; it must be a finite number above zero")]
+    Lambda(f64),
+    /// Logistic regression's l2 is negative or not finite.
+    #[error("logistic l2 is {0}; it must be a finite number, zero or above")]
+    LogisticL2(f64),
+    /// Logistic regression's first step length is zero, negative or not finite.
+    #[error("logistic learning_rate is {0}; it must be a finite number above zero")]
+    LogisticLearningRate(f64),
+    /// A network's hidden widths: more than 8 layers, or a layer of 0 or more than 4096 units.
+    #[error("hidden {0:?}: at most 8 layers of 1 to 4096 units")]
+    Hidden(Vec<usize>),
+    /// A network's epochs per fit outside 1..=1000.
+    #[error("epochs is {0}; it must be in 1..=1000")]
+    Epochs(u32),
+    /// A network's minibatch size outside 1..=65536.
+    #[error("batch_size is {0}; it must be in 1..=65536")]
+    BatchSize(usize),
+    /// A network's Adam learning rate is zero, negative or not finite.
+    #[error("learning_rate is {0}; it must be a positive finite number")]
+    LearningRate(f32),
+}
+
+impl LearnerError {
+    /// The setting at fault, as the spec's learner names it.
+    pub fn field(&self) -> &'static str {
+        match self {
+            LearnerError::Lambda(_) => "lambda",
+            LearnerError::LogisticL2(_) => "l2",
+            LearnerError::LogisticLearningRate(_) | LearnerError::LearningRate(_) => {
+                "learning_rate"
+            }
+            LearnerError::Hidden(_) => "hidden",
+            LearnerError::Epochs(_) => "epochs",
+            LearnerError::BatchSize(_) => "batch_size",
+        }
     }
 }
 
@@ -165,18 +206,12 @@ impl Default for LogisticConfig {
 
 impl LogisticConfig {
     /// Checks that `l2` is finite and ≥ 0 and `learning_rate` is finite and > 0.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), LearnerError> {
         if !(self.l2.is_finite() && self.l2 >= 0.0) {
-            return Err(format!(
-                "logistic l2 is {}; it must be a finite number, zero or above",
-                self.l2
-            ));
+            return Err(LearnerError::LogisticL2(self.l2));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err(format!(
-                "logistic learning_rate is {}; it must be a finite number above zero",
-                self.learning_rate
-            ));
+            return Err(LearnerError::LogisticLearningRate(self.learning_rate));
         }
         Ok(())
     }
@@ -268,21 +303,19 @@ impl Default for NeuralConfig {
 }
 
 impl NeuralConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the hidden widths, epochs, minibatch size and learning rate.
+    pub fn validate(&self) -> Result<(), LearnerError> {
         if self.hidden.len() > 8 || self.hidden.iter().any(|&h| h == 0 || h > 4096) {
-            return Err(format!(
-                "hidden {:?}: at most 8 layers of 1 to 4096 units",
-                self.hidden
-            ));
+            return Err(LearnerError::Hidden(self.hidden.clone()));
         }
         if self.epochs == 0 || self.epochs > 1000 {
-            return Err("epochs must be in 1..=1000".into());
+            return Err(LearnerError::Epochs(self.epochs));
         }
         if self.batch_size == 0 || self.batch_size > 65_536 {
-            return Err("batch_size must be in 1..=65536".into());
+            return Err(LearnerError::BatchSize(self.batch_size));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err("learning_rate must be a positive finite number".into());
+            return Err(LearnerError::LearningRate(self.learning_rate));
         }
         Ok(())
     }
@@ -496,11 +529,21 @@ mod tests {
     #[test]
     fn learner_spec_validate_rejects_bad_numbers() {
         assert!(LearnerSpec::default().validate().is_ok());
-        assert!(LearnerSpec::ridge(0.0).validate().is_err());
+        assert_eq!(
+            LearnerSpec::ridge(0.0).validate(),
+            Err(LearnerError::Lambda(0.0))
+        );
         let bad = LearnerSpec::Logistic(LogisticConfig {
             learning_rate: -1.0,
             ..LogisticConfig::default()
         });
-        assert!(bad.validate().is_err());
+        let err = bad.validate().expect_err("a negative step");
+        assert_eq!(err, LearnerError::LogisticLearningRate(-1.0));
+        assert_eq!(err.field(), "learning_rate");
+        let bad = LearnerSpec::Mlp(NeuralConfig {
+            epochs: 0,
+            ..NeuralConfig::default()
+        });
+        assert_eq!(bad.validate(), Err(LearnerError::Epochs(0)));
     }
 }

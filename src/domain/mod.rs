@@ -33,7 +33,9 @@ pub use failure::{Failure, FailureCause, Failures};
 pub use frame::{Frame, MediaType};
 pub use irl::{IrlOptions, PpoConfig, RewardClass, RewardUpdate, RlSolver};
 pub use labeling::{ExpertKind, Labeling, QueueOrder, WebhookSpec};
-pub use learner::{ConvLayerSpec, FeatureMapSpec, LearnerSpec, LogisticConfig, NeuralConfig};
+pub use learner::{
+    ConvLayerSpec, FeatureMapSpec, LearnerError, LearnerSpec, LogisticConfig, NeuralConfig,
+};
 pub use run::{IterationSummary, Quota, Run, RunSpec, RunStatus};
-pub use space::{Action, ActionSpace};
+pub use space::{Action, ActionError, ActionSpace};
 pub use step::{observation_from_bytes, observation_to_bytes, Step};

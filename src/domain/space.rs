@@ -66,61 +66,64 @@ impl ActionSpace {
     }
 
     /// Checks that `action` belongs to this space: same kind, right dimension, finite values
-    /// inside the bounds, or an index below `n`. The error says what is wrong in words.
-    pub fn check(&self, action: &Action) -> Result<(), String> {
+    /// inside the bounds, or an index below `n`. The error says what is wrong in words; its
+    /// variant says which rule the action broke.
+    pub fn check(&self, action: &Action) -> Result<(), ActionError> {
         match (self, action) {
             (ActionSpace::Continuous { low, high }, Action::Continuous(values)) => {
                 if values.len() != low.len() {
-                    return Err(format!(
-                        "has {} values, the action space has {} dimensions",
-                        values.len(),
-                        low.len()
-                    ));
+                    return Err(ActionError::Dimensions {
+                        found: values.len(),
+                        expected: low.len(),
+                    });
                 }
                 for (k, &v) in values.iter().enumerate() {
                     if !v.is_finite() {
-                        return Err(format!("value {k} is {v}, not a finite number"));
+                        return Err(ActionError::NotFinite { index: k, value: v });
                     }
                     if v < low[k] || v > high[k] {
-                        return Err(format!(
-                            "value {k} is {v}, outside the bounds [{}, {}]",
-                            low[k], high[k]
-                        ));
+                        return Err(ActionError::OutOfBounds {
+                            index: k,
+                            value: v,
+                            low: low[k],
+                            high: high[k],
+                        });
                     }
                 }
                 Ok(())
             }
             (ActionSpace::Discrete { n }, Action::Discrete(index)) => {
                 if *index >= *n {
-                    Err(format!(
-                        "index {index} is not below the {n} discrete actions"
-                    ))
+                    Err(ActionError::IndexOutOfRange {
+                        index: *index,
+                        n: *n,
+                    })
                 } else {
                     Ok(())
                 }
             }
             (ActionSpace::MultiDiscrete { nvec }, Action::MultiDiscrete(indices)) => {
                 if indices.len() != nvec.len() {
-                    return Err(format!(
-                        "has {} indices, the action space has {} components",
-                        indices.len(),
-                        nvec.len()
-                    ));
+                    return Err(ActionError::Components {
+                        found: indices.len(),
+                        expected: nvec.len(),
+                    });
                 }
                 for (k, (&index, &n)) in indices.iter().zip(nvec).enumerate() {
                     if index >= n {
-                        return Err(format!(
-                            "component {k} is {index}, not below its {n} actions"
-                        ));
+                        return Err(ActionError::ComponentOutOfRange {
+                            component: k,
+                            index,
+                            n,
+                        });
                     }
                 }
                 Ok(())
             }
-            (space, action) => Err(format!(
-                "is {} but the action space is {}",
-                action.kind(),
-                space.kind()
-            )),
+            (space, action) => Err(ActionError::Kind {
+                action: action.kind(),
+                space: space.kind(),
+            }),
         }
     }
 
@@ -141,6 +144,53 @@ impl ActionSpace {
                 *v = v.clamp(low[k], high[k]);
             }
         }
+    }
+}
+
+/// Why an action is not in a space ([`ActionSpace::check`]). Its text reads after the field
+/// that holds the action (`executed_action: value 1 is 2.5, outside the bounds [-1, 1]`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ActionError {
+    /// The action is of another kind than the space (a discrete index in a continuous space).
+    #[error("is {action} but the action space is {space}")]
+    Kind {
+        action: &'static str,
+        space: &'static str,
+    },
+    /// A continuous action with more or fewer values than the space's dimensions.
+    #[error("has {found} values, the action space has {expected} dimensions")]
+    Dimensions { found: usize, expected: usize },
+    /// A continuous action's value `index` is NaN or infinite.
+    #[error("value {index} is {value}, not a finite number")]
+    NotFinite { index: usize, value: f32 },
+    /// A continuous action's value `index` is outside `[low, high]`.
+    #[error("value {index} is {value}, outside the bounds [{low}, {high}]")]
+    OutOfBounds {
+        index: usize,
+        value: f32,
+        low: f32,
+        high: f32,
+    },
+    /// A discrete index not below the space's `n` actions.
+    #[error("index {index} is not below the {n} discrete actions")]
+    IndexOutOfRange { index: u32, n: u32 },
+    /// A multi-discrete action with more or fewer indices than the space's components.
+    #[error("has {found} indices, the action space has {expected} components")]
+    Components { found: usize, expected: usize },
+    /// A multi-discrete action's `component` is not below that component's `n` actions.
+    #[error("component {component} is {index}, not below its {n} actions")]
+    ComponentOutOfRange {
+        component: usize,
+        index: u32,
+        n: u32,
+    },
+}
+
+/// The message, for a caller that builds a [`FieldError`](super::FieldError) from it
+/// (`FieldError::new("labels[3].action", err)`).
+impl From<ActionError> for String {
+    fn from(err: ActionError) -> String {
+        err.to_string()
     }
 }
 
@@ -170,18 +220,27 @@ mod tests {
         let err = space
             .check(&Action::MultiDiscrete(vec![2, 2, 0]))
             .expect_err("component 1 has 2 actions");
-        assert_eq!(err, "component 1 is 2, not below its 2 actions");
+        assert_eq!(
+            err,
+            ActionError::ComponentOutOfRange {
+                component: 1,
+                index: 2,
+                n: 2
+            }
+        );
+        assert_eq!(err.to_string(), "component 1 is 2, not below its 2 actions");
         let err = space
             .check(&Action::MultiDiscrete(vec![0, 0]))
             .expect_err("one component short");
-        assert!(
-            err.contains("2 indices") && err.contains("3 components"),
-            "{err}"
+        assert_eq!(
+            err.to_string(),
+            "has 2 indices, the action space has 3 components"
         );
         let err = space
             .check(&Action::Discrete(1))
             .expect_err("a discrete index");
-        assert!(err.contains("multi-discrete"), "{err}");
+        assert!(matches!(err, ActionError::Kind { .. }), "{err}");
+        assert!(err.to_string().contains("multi-discrete"), "{err}");
         assert!(ActionSpace::Discrete { n: 2 }
             .check(&Action::MultiDiscrete(vec![0]))
             .is_err());

@@ -247,7 +247,7 @@ impl RunSpec {
     fn validate_network(&self, config: &NeuralConfig) -> Result<(), FieldError> {
         config
             .validate()
-            .map_err(|m| FieldError::new("learner", m))?;
+            .map_err(|e| FieldError::new("learner", e.to_string()))?;
         if self.feature_map != FeatureMapSpec::Identity {
             return Err(FieldError::new(
                 "feature_map",

@@ -5,7 +5,7 @@
 //! learner that cannot copy it is broken. The learner sees the full 4-D state
 //! `[x, ẋ, θ, θ̇]`; there is nothing privileged here except that the expert is perfect.
 
-use super::{mix_seed, Env, EpisodeReport, Transition};
+use super::{mix_seed, Env, EpisodeReport, StateError, Transition};
 use crate::domain::space::{Action, ActionSpace};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -172,10 +172,8 @@ impl Env for CartPole {
         self.state.iter().map(|&v| v as f32).collect()
     }
 
-    fn restore(&mut self, state: &[f32]) -> Result<(), String> {
-        if state.len() != 4 || !state.iter().all(|v| v.is_finite()) {
-            return Err("a cartpole state has 4 finite values (x, x_dot, theta, theta_dot)".into());
-        }
+    fn restore(&mut self, state: &[f32]) -> Result<(), StateError> {
+        super::finite_state(state, "cartpole", "x, x_dot, theta, theta_dot", 4)?;
         for (k, v) in state.iter().enumerate() {
             self.state[k] = f64::from(*v);
         }

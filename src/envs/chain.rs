@@ -16,7 +16,7 @@
 //! behaviour policy's states (GUITAR) does.
 
 use super::tabular::{Tabular, World};
-use super::{Env, EpisodeReport, Transition};
+use super::{Env, EpisodeReport, StateError, Transition};
 use crate::domain::space::{Action, ActionSpace};
 
 /// The length L of each chain.
@@ -167,7 +167,7 @@ impl Env for Chain {
         vec![self.state as f32]
     }
 
-    fn restore(&mut self, state: &[f32]) -> Result<(), String> {
+    fn restore(&mut self, state: &[f32]) -> Result<(), StateError> {
         self.state = super::index_state(state, STATES, "chain")?;
         Ok(())
     }

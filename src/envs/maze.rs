@@ -22,7 +22,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::tabular::{Tabular, World};
-use super::{mix_seed, Env, EpisodeReport, Transition};
+use super::{mix_seed, Env, EpisodeReport, StateError, Transition};
 use crate::domain::space::{Action, ActionSpace};
 
 pub const WIDTH: usize = 7;
@@ -261,7 +261,7 @@ impl Env for Maze {
         vec![self.cell as f32]
     }
 
-    fn restore(&mut self, state: &[f32]) -> Result<(), String> {
+    fn restore(&mut self, state: &[f32]) -> Result<(), StateError> {
         self.cell = super::index_state(state, CELLS, "maze")?;
         Ok(())
     }

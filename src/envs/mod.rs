@@ -77,7 +77,7 @@ pub trait Env: Send {
     fn simulator_state(&self) -> Vec<f32>;
     /// Puts the simulator into a state read from [`simulator_state`](Env::simulator_state),
     /// so that [`expert_action`](Env::expert_action) labels it. Errors on a malformed state.
-    fn restore(&mut self, state: &[f32]) -> Result<(), String>;
+    fn restore(&mut self, state: &[f32]) -> Result<(), StateError>;
     /// What a drawing of the world needs besides the simulator state (for the track: its
     /// edges and the car's sensor rays); `None` when the simulator has nothing to draw.
     fn scene(&self) -> Option<serde_json::Value> {
@@ -100,21 +100,99 @@ pub trait Env: Send {
 /// Names [`make`] knows.
 pub const KNOWN_ENVS: [&str; 6] = ["track", "cartpole", "maze", "maze-open", "chain", "reach"];
 
+/// Why [`make`] cannot build the simulator a spec names; [`field`](EnvError::field) is the
+/// run spec's field at fault.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EnvError {
+    /// A horizon of 0 steps: an episode must have a last step.
+    #[error("horizon must be at least 1 step")]
+    ZeroHorizon,
+    /// An image observation asked of a simulator other than the track.
+    #[error("only the track has an image observation, not {0:?}")]
+    ImageNotOnTrack(String),
+    /// The track's image side outside 16..=128 pixels.
+    #[error("image side {0} is not in 16..=128 pixels")]
+    ImageSide(u32),
+    /// No built-in simulator has the name.
+    #[error("unknown environment {0:?}; known environments: {known}", known = KNOWN_ENVS.join(", "))]
+    Unknown(String),
+}
+
+impl EnvError {
+    /// The run spec's field the error is about (`environment.name`, …).
+    pub fn field(&self) -> &'static str {
+        match self {
+            EnvError::ZeroHorizon => "environment.horizon",
+            EnvError::ImageNotOnTrack(_) | EnvError::ImageSide(_) => "environment.image",
+            EnvError::Unknown(_) => "environment.name",
+        }
+    }
+}
+
+/// A simulator state [`Env::restore`] cannot take. `env` is the simulator's name and `layout`
+/// its state's values in order (`x, y, heading, speed`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StateError {
+    /// Not as many values as the simulator's state has.
+    #[error("a {env} state has {expected} values ({layout}), not {found}")]
+    Length {
+        env: &'static str,
+        layout: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    /// A value is NaN or infinite.
+    #[error("a {env} state's values ({layout}) must be finite")]
+    NotFinite {
+        env: &'static str,
+        layout: &'static str,
+    },
+    /// A value outside the range the simulator's state lives in.
+    #[error("a {env} state's values ({layout}) are each in [{low}, {high}]")]
+    OutOfRange {
+        env: &'static str,
+        layout: &'static str,
+        low: f32,
+        high: f32,
+    },
+    /// A tabular simulator's state is not one whole index below its `n` states.
+    #[error("a {env} state is one index below {n}")]
+    NotAnIndex { env: &'static str, n: usize },
+}
+
+/// A continuous simulator state of `layout`'s `expected` finite values, checked.
+pub(crate) fn finite_state(
+    state: &[f32],
+    env: &'static str,
+    layout: &'static str,
+    expected: usize,
+) -> Result<(), StateError> {
+    if state.len() != expected {
+        return Err(StateError::Length {
+            env,
+            layout,
+            expected,
+            found: state.len(),
+        });
+    }
+    if !state.iter().all(|v| v.is_finite()) {
+        return Err(StateError::NotFinite { env, layout });
+    }
+    Ok(())
+}
+
 /// Builds the simulator `spec` names; an unknown name is an error that lists the known ones,
 /// and a horizon of 0 steps is an error too (an episode must have a last step).
-pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
+pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, EnvError> {
     if spec.horizon == Some(0) {
-        return Err("horizon must be at least 1 step".into());
+        return Err(EnvError::ZeroHorizon);
     }
     if let Some(side) = spec.image {
         if spec.name != "track" {
-            return Err(format!(
-                "only the track has an image observation, not {:?}",
-                spec.name
-            ));
+            return Err(EnvError::ImageNotOnTrack(spec.name.clone()));
         }
         if !(16..=128).contains(&side) {
-            return Err(format!("image side {side} is not in 16..=128 pixels"));
+            return Err(EnvError::ImageSide(side));
         }
         return Ok(Box::new(track::TrackEnv::with_image(
             spec.seed,
@@ -129,10 +207,7 @@ pub fn make(spec: &EnvSpec) -> Result<Box<dyn Env>, String> {
         "maze-open" => Ok(Box::new(maze::Maze::open(spec.seed, spec.horizon))),
         "chain" => Ok(Box::new(chain::Chain::new(spec.horizon))),
         "reach" => Ok(Box::new(reach::Reach::new(spec.seed, spec.horizon))),
-        other => Err(format!(
-            "unknown environment {other:?}; known environments: {}",
-            KNOWN_ENVS.join(", ")
-        )),
+        other => Err(EnvError::Unknown(other.to_string())),
     }
 }
 
@@ -149,7 +224,7 @@ pub fn tabular_model(spec: &EnvSpec) -> Option<(Box<dyn tabular::Tabular + Send>
 }
 
 /// What the simulator `spec` names says about itself: its observations, actions and horizon.
-pub fn shape(spec: &EnvSpec) -> Result<SimulatorShape, String> {
+pub fn shape(spec: &EnvSpec) -> Result<SimulatorShape, EnvError> {
     let env = make(spec)?;
     Ok(SimulatorShape {
         observation_dim: env.observation_dim(),
@@ -162,7 +237,7 @@ pub fn shape(spec: &EnvSpec) -> Result<SimulatorShape, String> {
 /// A spec with the defaults a first run wants for the built-in simulator `environment`
 /// ([`RunSpec::for_simulator`]).
 pub fn run_spec(environment: EnvSpec, algorithm: Algorithm) -> anyhow::Result<RunSpec> {
-    let simulator = shape(&environment).map_err(anyhow::Error::msg)?;
+    let simulator = shape(&environment)?;
     Ok(RunSpec::for_simulator(environment, &simulator, algorithm))
 }
 
@@ -172,7 +247,7 @@ pub fn validate_spec(spec: &RunSpec) -> Result<(), FieldError> {
     spec.validate()?;
     if let Some(environment) = &spec.environment {
         let simulator =
-            shape(environment).map_err(|message| FieldError::new("environment.name", message))?;
+            shape(environment).map_err(|e| FieldError::new(e.field(), e.to_string()))?;
         spec.validate_simulator(&simulator)?;
     }
     Ok(())
@@ -198,12 +273,12 @@ pub(crate) fn one_hot_index(observation: &[f32], n: usize) -> Option<usize> {
 }
 
 /// A tabular simulator state: one whole index below `n`.
-pub(crate) fn index_state(state: &[f32], n: usize, what: &str) -> Result<usize, String> {
+pub(crate) fn index_state(state: &[f32], n: usize, env: &'static str) -> Result<usize, StateError> {
     match state {
         [s] if s.is_finite() && *s >= 0.0 && (*s as usize) < n && s.fract() == 0.0 => {
             Ok(*s as usize)
         }
-        _ => Err(format!("a {what} state is one index below {n}")),
+        _ => Err(StateError::NotAnIndex { env, n }),
     }
 }
 
@@ -232,8 +307,21 @@ mod tests {
             image: None,
         };
         let err = make(&spec).err().expect("unknown name must fail");
-        assert!(err.contains("mountaincar"), "{err}");
-        assert!(err.contains("track") && err.contains("cartpole"), "{err}");
+        assert_eq!(err, EnvError::Unknown("mountaincar".into()));
+        assert_eq!(err.field(), "environment.name");
+        let text = err.to_string();
+        assert!(text.contains("mountaincar"), "{text}");
+        assert!(
+            text.contains("track") && text.contains("cartpole"),
+            "{text}"
+        );
+        let image = EnvSpec {
+            name: "cartpole".into(),
+            image: Some(32),
+            ..spec
+        };
+        let err = make(&image).err().expect("no image but the track's");
+        assert_eq!(err.field(), "environment.image");
     }
 
     #[test]

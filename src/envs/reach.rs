@@ -9,7 +9,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{Env, EpisodeReport, Transition};
+use super::{Env, EpisodeReport, StateError, Transition};
 use crate::domain::space::{Action, ActionSpace};
 
 pub const GOAL: [f64; 2] = [0.8, 0.8];
@@ -119,14 +119,19 @@ impl Env for Reach {
         self.observation()
     }
 
-    fn restore(&mut self, state: &[f32]) -> Result<(), String> {
-        match state {
-            [x, y] if [x, y].iter().all(|v| v.is_finite() && v.abs() <= 1.0) => {
-                self.position = [f64::from(*x), f64::from(*y)];
-                Ok(())
-            }
-            _ => Err("a reach state is the point's two coordinates, each in [-1, 1]".into()),
+    fn restore(&mut self, state: &[f32]) -> Result<(), StateError> {
+        const LAYOUT: &str = "the point's x, y";
+        super::finite_state(state, "reach", LAYOUT, 2)?;
+        if state.iter().any(|v| v.abs() > 1.0) {
+            return Err(StateError::OutOfRange {
+                env: "reach",
+                layout: LAYOUT,
+                low: -1.0,
+                high: 1.0,
+            });
         }
+        self.position = [f64::from(state[0]), f64::from(state[1])];
+        Ok(())
     }
 
     fn report(&self) -> EpisodeReport {

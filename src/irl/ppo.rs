@@ -68,9 +68,7 @@ pub fn ppo(
     config: &PpoConfig,
     seed: u64,
 ) -> anyhow::Result<(BetaPolicy, Vec<Round>)> {
-    config
-        .validate()
-        .map_err(|(field, why)| anyhow::anyhow!("ppo.{field} {why}"))?;
+    config.validate().map_err(|e| e.within("ppo"))?;
     let ActionSpace::Continuous { low, high } = env.action_space() else {
         anyhow::bail!("PPO's Beta policy needs a continuous action space");
     };

@@ -103,7 +103,9 @@ pub fn fit_logistic(
     config: &LogisticConfig,
     warm_start: Option<&DMatrix<f64>>,
 ) -> Result<DMatrix<f64>, LearnError> {
-    config.validate().map_err(LearnError::InvalidConfig)?;
+    config
+        .validate()
+        .map_err(|e| LearnError::InvalidConfig(e.to_string()))?;
     let normalized_weights = checked_weights(phis, labels, classes, weights)?;
     let start = starting_point(warm_start, classes, phis.ncols())?;
     let objective = Objective {

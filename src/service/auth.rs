@@ -87,28 +87,38 @@ impl fmt::Debug for Tokens {
     }
 }
 
+/// Why a `role:token` entry is refused ([`Tokens::parse`]); `entry` is its index in the list.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TokenError {
+    /// No `:` between the role and the token.
+    #[error("token {entry}: write it as role:token (role is worker, labeler or admin)")]
+    Format { entry: usize },
+    /// The role is none of worker, labeler and admin.
+    #[error("token {entry}: role {role:?} is not worker, labeler or admin")]
+    Role { entry: usize, role: String },
+    /// The token is shorter than 16 characters.
+    #[error("token {entry} ({}): use at least 16 characters", role.as_str())]
+    TooShort { entry: usize, role: Role },
+}
+
 impl Tokens {
     /// Parses `role:token` entries. Tokens must be at least 16 characters.
-    pub fn parse<'a>(entries: impl IntoIterator<Item = &'a str>) -> Result<Tokens, String> {
+    pub fn parse<'a>(entries: impl IntoIterator<Item = &'a str>) -> Result<Tokens, TokenError> {
         let mut tokens = Tokens::default();
-        for (k, entry) in entries.into_iter().enumerate() {
-            let entry = entry.trim();
-            if entry.is_empty() {
+        for (entry, text) in entries.into_iter().enumerate() {
+            let text = text.trim();
+            if text.is_empty() {
                 continue;
             }
-            let Some((role, token)) = entry.split_once(':') else {
-                return Err(format!(
-                    "token {k}: write it as role:token (role is worker, labeler or admin)"
-                ));
+            let Some((role, token)) = text.split_once(':') else {
+                return Err(TokenError::Format { entry });
             };
-            let role = Role::parse(role.trim()).ok_or_else(|| {
-                format!("token {k}: role {role:?} is not worker, labeler or admin")
+            let role = Role::parse(role.trim()).ok_or_else(|| TokenError::Role {
+                entry,
+                role: role.to_string(),
             })?;
             if token.len() < 16 {
-                return Err(format!(
-                    "token {k} ({}): use at least 16 characters",
-                    role.as_str()
-                ));
+                return Err(TokenError::TooShort { entry, role });
             }
             tokens.entries.push((token.as_bytes().to_vec(), role));
         }

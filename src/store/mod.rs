@@ -118,13 +118,18 @@ pub enum Durability {
     Full,
 }
 
+/// A durability that is neither `normal` nor `full`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("durability must be normal or full, not {0:?}")]
+pub struct DurabilityError(pub String);
+
 impl FromStr for Durability {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = DurabilityError;
+    fn from_str(s: &str) -> Result<Self, DurabilityError> {
         match s {
             "normal" => Ok(Durability::Normal),
             "full" => Ok(Durability::Full),
-            other => Err(format!("durability must be normal or full, not {other:?}")),
+            other => Err(DurabilityError(other.to_string())),
         }
     }
 }
@@ -159,24 +164,36 @@ impl DatabaseUrl {
     }
 }
 
+/// A `database_url` that names no database the store can open ([`DatabaseUrl`]'s `FromStr`).
+#[derive(Debug, thiserror::Error)]
+pub enum DatabaseUrlError {
+    /// `sqlite://` with nothing after it.
+    #[error("database_url: sqlite:// needs a file path, e.g. sqlite:///var/lib/apprentice/apprentice.sqlite")]
+    NoSqlitePath,
+    /// A `postgres://` URL that sqlx cannot read.
+    #[error("database_url: not a PostgreSQL URL: {0}")]
+    NotPostgres(#[source] sqlx::Error),
+    /// Another scheme (the one given, or the whole text when it has none).
+    #[error("database_url must start with sqlite:// or postgres://, not {0:?}")]
+    Scheme(String),
+}
+
 impl FromStr for DatabaseUrl {
-    type Err = String;
-    fn from_str(url: &str) -> Result<Self, String> {
+    type Err = DatabaseUrlError;
+    fn from_str(url: &str) -> Result<Self, DatabaseUrlError> {
         if let Some(path) = url.strip_prefix("sqlite://") {
             let path = path.split('?').next().unwrap_or_default();
             if path.is_empty() {
-                return Err("database_url: sqlite:// needs a file path, e.g. sqlite:///var/lib/apprentice/apprentice.sqlite".into());
+                return Err(DatabaseUrlError::NoSqlitePath);
             }
             return Ok(DatabaseUrl::Sqlite(PathBuf::from(path)));
         }
         if url.starts_with("postgres://") || url.starts_with("postgresql://") {
-            PgConnectOptions::from_str(url)
-                .map_err(|e| format!("database_url: not a PostgreSQL URL: {e}"))?;
+            PgConnectOptions::from_str(url).map_err(DatabaseUrlError::NotPostgres)?;
             return Ok(DatabaseUrl::Postgres(url.to_string()));
         }
-        Err(format!(
-            "database_url must start with sqlite:// or postgres://, not {:?}",
-            url.split("://").next().unwrap_or(url)
+        Err(DatabaseUrlError::Scheme(
+            url.split("://").next().unwrap_or(url).to_string(),
         ))
     }
 }

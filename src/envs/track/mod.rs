@@ -38,7 +38,7 @@ use geometry::{dot2, sub, wrap_angle};
 pub use geometry::{Projection, Track};
 use render::ViewConfig;
 
-use super::{mix_seed, Env, EpisodeReport, Transition};
+use super::{mix_seed, Env, EpisodeReport, StateError, Transition};
 use crate::domain::space::{Action, ActionSpace};
 
 /// The race-track simulator: track, car, sensors, expert and episode bookkeeping.
@@ -338,20 +338,12 @@ impl Env for TrackEnv {
         ]
     }
 
-    fn restore(&mut self, state: &[f32]) -> Result<(), String> {
-        let [x, y, heading, speed] = state else {
-            return Err(format!(
-                "a track state has 4 values (x, y, heading, speed), not {}",
-                state.len()
-            ));
-        };
-        if !state.iter().all(|v| v.is_finite()) {
-            return Err("a track state must be finite".into());
-        }
-        self.x = f64::from(*x);
-        self.y = f64::from(*y);
-        self.heading = f64::from(*heading);
-        self.speed = f64::from(*speed);
+    fn restore(&mut self, state: &[f32]) -> Result<(), StateError> {
+        super::finite_state(state, "track", "x, y, heading, speed", 4)?;
+        self.x = f64::from(state[0]);
+        self.y = f64::from(state[1]);
+        self.heading = f64::from(state[2]);
+        self.speed = f64::from(state[3]);
         // No hint survives a restore: search the whole centre line.
         self.proj = self.track.project([self.x, self.y], 0, self.track.len());
         Ok(())
