@@ -401,7 +401,14 @@ pub async fn assert_acts_like(
     why: &str,
 ) {
     let acted = act_newest(app, run_id, probe).await;
-    for (got, want) in acted.actions[0].values.iter().zip(expert(probe)) {
+    let want = expert(probe);
+    assert_eq!(
+        acted.actions[0].values.len(),
+        want.len(),
+        "{why}: acted {:?}, expected {want:?}",
+        acted.actions[0].values
+    );
+    for (got, want) in acted.actions[0].values.iter().zip(want) {
         assert!(
             (got - want).abs() < 1e-3,
             "{why}: acted {got}, expected {want}"

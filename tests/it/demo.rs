@@ -75,7 +75,14 @@ async fn the_demo_runs_with_labels_from_a_webhook_and_from_a_simulated_person() 
         let table = run_and_read(expert).await;
         // The expert outside the worker labels from the simulator state the worker sent, so
         // the runs see the same labels and land on the same numbers.
-        for (a, b) in rows(&worker, "DAgger").iter().zip(rows(&table, "DAgger")) {
+        let (ours, theirs) = (rows(&worker, "DAgger"), rows(&table, "DAgger"));
+        assert!(!ours.is_empty(), "the worker's table has DAgger rows");
+        assert_eq!(
+            ours.len(),
+            theirs.len(),
+            "{expert:?}: DAgger iterations {ours:?} vs {theirs:?}"
+        );
+        for (a, b) in ours.iter().zip(theirs) {
             assert_eq!(a.1, b.1, "{expert:?}: dataset sizes");
             assert!(
                 (a.2 - b.2).abs() < 0.5,

@@ -226,17 +226,36 @@ async fn sigterm_with_a_stuck_client_exits_after_the_shutdown_grace() {
         &["--request-timeout-seconds", "600"],
         &[("APPRENTICE_SHUTDOWN_GRACE_SECONDS", "1")],
     );
-    // A POST that declares 5,000 bytes and sends 9, and no more.
+    // A POST that declares 5,000 bytes and sends 9, and no more. It asks to be told when the
+    // server reads its body (`expect: 100-continue`): the `100 Continue` is the event that the
+    // request is in flight, in the handler, so the signal below cannot come before the server
+    // has the connection (a fixed wait could, on a loaded machine).
     let addr = served.http_url.trim_start_matches("http://").to_string();
     let mut stuck = tokio::net::TcpStream::connect(&addr)
         .await
         .expect("connect");
-    let request = format!(
+    let head = format!(
         "POST /v1/runs HTTP/1.1\r\nhost: localhost\r\nauthorization: Bearer {ADMIN_TOKEN}\r\n\
-         content-type: application/json\r\ncontent-length: 5000\r\n\r\n{{\"name\": "
+         content-type: application/json\r\ncontent-length: 5000\r\nexpect: 100-continue\r\n\r\n"
     );
-    stuck.write_all(request.as_bytes()).await.expect("write");
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    stuck.write_all(head.as_bytes()).await.expect("write");
+    let mut interim = Vec::new();
+    tokio::time::timeout(Duration::from_secs(30), async {
+        let mut buf = [0u8; 64];
+        while !interim.ends_with(b"\r\n\r\n") {
+            let read = stuck.read(&mut buf).await.expect("read");
+            assert!(read > 0, "closed before 100 Continue: {interim:?}");
+            interim.extend_from_slice(&buf[..read]);
+        }
+    })
+    .await
+    .expect("the server reads the request's body within 30 s");
+    assert!(
+        interim.starts_with(b"HTTP/1.1 100 Continue"),
+        "{:?}",
+        String::from_utf8_lossy(&interim)
+    );
+    stuck.write_all(b"{\"name\": ").await.expect("write");
     let started = std::time::Instant::now();
     signal(&served.child, "TERM");
     let status = wait_exit(&mut served.child).await;

@@ -52,6 +52,12 @@ async fn a_dagger_iteration_turns_committed_labels_into_a_new_policy_version() {
     let acted = act_newest(&app, &run.id, &probe).await;
     assert_eq!(acted.version, 2);
     let expected = linear_expert(&probe);
+    assert_eq!(
+        acted.actions[0].values.len(),
+        expected.len(),
+        "act gave {:?}, the expert {expected:?}",
+        acted.actions[0].values
+    );
     for (got, want) in acted.actions[0].values.iter().zip(expected) {
         assert!(
             (got - want).abs() < 1e-3,

@@ -258,7 +258,14 @@ async fn a_polynomial_map_fits_a_quadratic_expert() {
     assert_eq!(map.input_mean.len(), DIM as usize);
     for probe in [[0.3f32, -0.5, 0.2], [-0.7, 0.6, -0.4], [0.1, 0.1, 0.7]] {
         let acted = act_newest(&app, &run.id, &probe).await;
-        for (got, want) in acted.actions[0].values.iter().zip(quadratic_expert(&probe)) {
+        let expected = quadratic_expert(&probe);
+        assert_eq!(
+            acted.actions[0].values.len(),
+            expected.len(),
+            "{probe:?}: acted {:?}, the expert {expected:?}",
+            acted.actions[0].values
+        );
+        for (got, want) in acted.actions[0].values.iter().zip(expected) {
             assert!((got - want).abs() < 1e-3, "{probe:?}: {got} vs {want}");
         }
     }
