@@ -168,20 +168,11 @@ fn zlib_stored(data: &[u8]) -> Vec<u8> {
     out
 }
 
-/// CRC-32 (ISO 3309, the one PNG chunks carry), bit by bit.
+/// CRC-32 (ISO 3309, the one PNG chunks carry; ISO-HDLC in the crc crate's catalogue), by
+/// a table built at compile time.
 fn crc32(data: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &byte in data {
-        crc ^= u32::from(byte);
-        for _ in 0..8 {
-            crc = if crc & 1 == 1 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
-        }
-    }
-    !crc
+    const CRC_32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    CRC_32.checksum(data)
 }
 
 #[cfg(test)]
