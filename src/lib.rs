@@ -5,11 +5,13 @@
 //! refits in the background and publishes policy versions.
 //!
 //! Rooms: `domain` (checked plain types), `learn` and `algo` (pure computation), `envs`
-//! (built-in simulators), `store` (the only SQL), `service` and `trainer` (the core joining
+//! (built-in simulators), `artifact` (a published policy as data: stored, wire and JSON forms),
+//! `store` (the only SQL), `service` and `trainer` (the core joining
 //! store and learners), `server` (gRPC and HTTP transports), `worker` (the rollout client),
 //! `demo`, `experiment`, `bench` and `report` (what the command line runs for people).
 
 pub mod algo;
+pub mod artifact;
 pub mod bench;
 pub mod clock;
 pub mod config;

@@ -1,5 +1,6 @@
 //! The store's one error type, and how the service core reports each kind to its callers.
 
+use crate::artifact::ArtifactError;
 use crate::domain::{ApiError, FieldError};
 
 #[derive(Debug, thiserror::Error)]
@@ -13,6 +14,9 @@ pub enum StoreError {
     Sql(#[from] SqlError),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    /// A stored policy version's bytes do not read (`artifact::stored`).
+    #[error("stored data is corrupt: policy version {version}: {source}")]
+    CorruptPolicy { version: u32, source: ArtifactError },
     /// Something with that name exists already.
     #[error("{0}")]
     Exists(String),
@@ -83,6 +87,7 @@ impl From<StoreError> for ApiError {
             }
             StoreError::Sql(e) => ApiError::Internal(e.into()),
             StoreError::Corrupt(message) => ApiError::Internal(anyhow::anyhow!(message)),
+            e @ StoreError::CorruptPolicy { .. } => ApiError::Internal(e.into()),
             StoreError::Exists(message) => ApiError::AlreadyExists(message),
             StoreError::Closed => ApiError::Unavailable,
         }

@@ -36,7 +36,6 @@
 //! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
-//! | `policy_bytes.rs` | the stored binary form of a policy, naming its random Fourier maps stored once per run |
 //! | `queue.rs` | the labeling queue: leases, label submissions |
 //! | `frames.rs` | pictures of the states people label, the newest per run kept, and a request's episode context |
 //! | `label_history.rs` | labels per person since a time, and the states labeled more than once |
@@ -58,7 +57,6 @@ pub mod frames;
 pub mod label_history;
 mod leases;
 pub mod new_labels;
-mod policy_bytes;
 pub mod queue;
 mod runs;
 mod sessions;

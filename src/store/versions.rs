@@ -2,16 +2,16 @@
 //! fit resumes from, and publishing a fitted version together with the run's move to the next
 //! iteration.
 //!
-//! A version's weights are stored in the binary form of [`policy_bytes`](super::policy_bytes),
-//! and each random Fourier map once per run in `feature_maps`, named by key from the versions
-//! that use it. Versions written before migration 0009 hold the policy as JSON in
+//! A version's weights are stored in the binary form of [`artifact::stored`], and each random
+//! Fourier map once per run in `feature_maps`, named by key from the versions that use it. Versions written before migration 0009 hold the policy as JSON in
 //! `policy_json` instead, and are read from it: a row holds exactly one of `policy` and
 //! `policy_json`, and an old row is never rewritten (it stays readable as it was written).
 
 use super::backend::{for_update, Columns};
 
 use super::codec::{decode_f64s, encode_f64s};
-use super::{policy_bytes, Store, StoreError};
+use super::{Store, StoreError};
+use crate::artifact::stored;
 use crate::domain::{Evaluation, RunStatus};
 use crate::learn::model::Policy;
 use crate::learn::FeatureMap;
@@ -97,11 +97,12 @@ impl Store {
             return Ok(None);
         };
         let corrupt = |e: String| StoreError::Corrupt(format!("policy version {version}: {e}"));
+        let unreadable = |source| StoreError::CorruptPolicy { version, source };
         let policy = match bytes {
             Some(bytes) => {
-                let keys = policy_bytes::map_keys(&bytes).map_err(corrupt)?;
+                let keys = stored::map_keys(&bytes).map_err(unreadable)?;
                 let maps = self.feature_maps(run_key, &keys).await?;
-                policy_bytes::decode(&bytes, &maps).map_err(corrupt)?
+                stored::decode(&bytes, &maps).map_err(unreadable)?
             }
             // Written before migration 0009.
             None => {
@@ -255,10 +256,10 @@ impl VersionWrites for $conn {
 async fn insert_version(&mut self, row: VersionRow<'_>) -> Result<(), StoreError> {
     let conn = self;
     let mut keys = Vec::new();
-    for map in policy_bytes::shared_maps(row.policy) {
+    for map in stored::shared_maps(row.policy) {
         keys.push(conn.feature_map_key(row.run_key, map).await?);
     }
-    let bytes = policy_bytes::encode(row.policy, &keys);
+    let bytes = stored::encode(row.policy, &keys);
     let evaluation_json = row
         .evaluation
         .map(serde_json::to_string)
@@ -288,7 +289,7 @@ async fn feature_map_key(&mut self, run_key: i64, map: &FeatureMap) -> Result<i6
         .random_fourier_parts()
         .ok_or_else(|| StoreError::Corrupt("only random Fourier maps are shared".into()))?;
     let (omega, phase) = (encode_f64s(omega), encode_f64s(phase));
-    let digest = policy_bytes::map_digest(map.input_dim(), scale, &omega, &phase);
+    let digest = stored::map_digest(map.input_dim(), scale, &omega, &phase);
     let known: Option<i64> =
         sqlx::query_scalar("SELECT key FROM feature_maps WHERE run_key = $1 AND digest = $2")
             .bind(run_key)

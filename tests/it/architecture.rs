@@ -18,6 +18,7 @@ const LAYERS: &[(&str, u8, &str)] = &[
     ("learn", 2, "learners (pure)"),
     ("envs", 2, "built-in simulators (pure)"),
     ("algo", 3, "the algorithms' rules (pure)"),
+    ("artifact", 3, "a policy's stored, wire and JSON forms"),
     ("irl", 4, "reward and RL players (pure)"),
     ("store", 5, "the only SQL"),
     ("service", 6, "the core"),
@@ -41,6 +42,8 @@ const PROGRAMS: u8 = 10;
 /// External crates and the modules allowed to name them.
 const CRATE_HOMES: &[(&str, &[&str])] = &[
     ("sqlx", &["store"]),
+    // The stored form of a policy version: one owner of its layout.
+    ("postcard", &["artifact"]),
     // The group commit's writer thread; and the plain-SQLite baseline of `bench ingest`.
     ("rusqlite", &["store", "bench"]),
     (
