@@ -37,15 +37,15 @@ use serde::Deserialize;
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 
+use crate::artifact::{json, WirePolicy};
 use crate::domain::error::clip_quoted;
 use crate::domain::{ApiError, FieldError, Run, RunSpec};
-use crate::server::convert::{action_space_from_proto, policy_to_proto};
 use crate::server::grpc::INLINE_POLICY_NUMBERS;
 use crate::server::panics::{http_guard, InjectFaultsLayer};
 use crate::service::auth::{Permission, Role};
 use crate::service::faults::Work;
 use crate::service::queue::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
-use crate::service::Service;
+use crate::service::{PublishedPolicy, Service};
 use crate::store::queue::{QueueStats, RequestRow};
 
 /// The largest body of any route but dataset uploads: a run spec, a lease request, a label
@@ -396,7 +396,7 @@ async fn get_policy(
     let run = service.find_run(&id).await?;
     let published = service.policy(&run, query.version).await?;
     let inline = published.policy.numbers() <= INLINE_POLICY_NUMBERS;
-    let encode = move || serde_json::to_vec(&policy_json(&policy_to_proto(&id, &published)));
+    let encode = move || policy_json_bytes(&id, &published);
     // A big policy's JSON is built on the compute pool, off the threads serving requests.
     let body = if inline {
         encode().map_err(|e| ApiError::Internal(e.into()))?
@@ -409,136 +409,19 @@ async fn get_policy(
     Ok(([(header::CONTENT_TYPE, "application/json")], body))
 }
 
-/// The `Policy` message of `types.proto` as JSON: the same row-major weights and concrete
-/// feature map, so an HTTP client evaluates it exactly as a gRPC one does.
-fn feature_map_json(map: &crate::proto::FeatureMap) -> serde_json::Value {
-    use crate::proto::feature_map::Kind;
-    let mut json = match &map.kind {
-        Some(Kind::RandomFourier(rff)) => serde_json::json!({
-            "kind": "random_fourier",
-            "input_dim": map.input_dim,
-            "features": rff.features,
-            "omega": rff.omega,
-            "phase": rff.phase,
-            "scale": rff.scale,
-        }),
-        Some(Kind::Polynomial(p)) => serde_json::json!({
-            "kind": "polynomial",
-            "input_dim": map.input_dim,
-            "degree": p.degree,
-        }),
-        _ => serde_json::json!({"kind": "identity", "input_dim": map.input_dim}),
+/// The `Policy` message of `types.proto` as JSON (`artifact::json`): the same row-major weights
+/// and concrete feature maps, so an HTTP client evaluates it exactly as a gRPC one does.
+fn policy_json_bytes(run_id: &str, published: &PublishedPolicy) -> serde_json::Result<Vec<u8>> {
+    let meta = &published.meta;
+    let facts = json::VersionFacts {
+        run_id,
+        version: meta.version,
+        trained_after_iteration: meta.trained_after_iteration,
+        dataset_size: meta.dataset_size,
+        created_at_ms: meta.created_at_ms,
+        evaluation: meta.evaluation.as_ref(),
     };
-    // The input standardisation, only where the map has one.
-    if !map.input_mean.is_empty() {
-        json["input_mean"] = serde_json::json!(map.input_mean);
-        json["input_scale"] = serde_json::json!(map.input_scale);
-    }
-    json
-}
-
-fn dense_json(layer: &crate::proto::DenseLayer) -> serde_json::Value {
-    serde_json::json!({
-        "inputs": layer.inputs,
-        "outputs": layer.outputs,
-        "weights": layer.weights,
-        "bias": layer.bias,
-    })
-}
-
-fn mlp_json(p: &crate::proto::MlpPart) -> serde_json::Value {
-    serde_json::json!({
-        "kind": "mlp",
-        "layers": p.layers.iter().map(dense_json).collect::<Vec<_>>(),
-        "input_mean": p.input_mean,
-        "input_scale": p.input_scale,
-    })
-}
-
-fn policy_json(policy: &crate::proto::Policy) -> serde_json::Value {
-    use crate::proto::policy_part::Kind as PartKind;
-    let feature_map = policy.feature_map.as_ref().map(feature_map_json);
-    let parts: Vec<serde_json::Value> = policy
-        .parts
-        .iter()
-        .map(|part| match &part.kind {
-            Some(PartKind::Linear(p)) => serde_json::json!({
-                "kind": "linear",
-                "feature_map": p.feature_map.as_ref().map(feature_map_json),
-                "outputs": p.outputs,
-                "features": p.features,
-                "weights": p.weights,
-            }),
-            Some(PartKind::Mlp(p)) => mlp_json(p),
-            Some(PartKind::Beta(p)) => serde_json::json!({
-                "kind": "beta",
-                "network": p.network.as_ref().map(mlp_json),
-                "low": p.low,
-                "high": p.high,
-            }),
-            Some(PartKind::Cnn(p)) => serde_json::json!({
-                "kind": "cnn",
-                "height": p.height,
-                "width": p.width,
-                "extra": p.extra,
-                "kernels": p.kernels,
-                "strides": p.strides,
-                "conv": p.conv.iter().map(dense_json).collect::<Vec<_>>(),
-                "hidden": p.hidden.as_ref().map(dense_json),
-                "output": p.output.as_ref().map(dense_json),
-                "extra_mean": p.extra_mean,
-                "extra_scale": p.extra_scale,
-                "channels": p.channels.max(1),
-                "frames": p.frames.max(1),
-                "more_hidden": p.more_hidden.iter().map(dense_json).collect::<Vec<_>>(),
-            }),
-            None => serde_json::Value::Null,
-        })
-        .collect();
-    let structure = match crate::proto::PolicyStructure::try_from(policy.structure) {
-        Ok(crate::proto::PolicyStructure::Ensemble) => "ensemble",
-        Ok(crate::proto::PolicyStructure::Mixture) => "mixture",
-        Ok(crate::proto::PolicyStructure::PerTimestep) => "per_timestep",
-        _ => "single",
-    };
-    let action_space = policy
-        .action_space
-        .clone()
-        .and_then(|space| action_space_from_proto(Some(space)).ok());
-    let evaluation = policy.evaluation.as_ref().map(|e| {
-        let source = match crate::proto::EvaluationSource::try_from(e.source) {
-            Ok(crate::proto::EvaluationSource::Workers) => "workers",
-            _ => "server",
-        };
-        serde_json::json!({
-            "episodes": e.episodes,
-            "mean_return": e.mean_return,
-            "falls_per_lap": e.falls_per_lap,
-            "laps": e.laps,
-            "mean_steps": e.mean_steps,
-            "metrics": e.metrics.iter().collect::<std::collections::BTreeMap<_, _>>(),
-            "source": source,
-            "score": e.score,
-        })
-    });
-    serde_json::json!({
-        "run_id": policy.run_id,
-        "version": policy.version,
-        "trained_after_iteration": policy.trained_after_iteration,
-        "dataset_size": policy.dataset_size,
-        "created_at_ms": policy.created_at_ms,
-        "feature_map": feature_map,
-        "outputs": policy.outputs,
-        "features": policy.features,
-        "weights": policy.weights,
-        "action_space": action_space,
-        "evaluation": evaluation,
-        "structure": structure,
-        "parts": parts,
-        "mixture_weights": policy.mixture_weights,
-        "steps_per_part": policy.steps_per_part,
-        "expert_noise": policy.expert_noise,
-    })
+    json::to_vec(facts, &WirePolicy::from(&published.policy))
 }
 
 async fn metrics(State(service): State<Arc<Service>>) -> impl IntoResponse {
