@@ -183,11 +183,35 @@ impl<R> PartArtifact<R> {
             PartArtifact::Linear(p) => p.into_linear(space, random_fourier).map(Part::Linear),
             PartArtifact::Mlp(m) => Mlp::try_from(m).map(Part::Mlp),
             PartArtifact::Cnn(c) => Cnn::try_from(c).map(|c| Part::Cnn(Box::new(c))),
-            PartArtifact::Beta(b) => {
-                let network = Mlp::try_from(b.network).map_err(|e| e.within("network"))?;
-                Ok(Part::Beta(BetaPolicy::from_parts(network, b.low, b.high)?))
-            }
+            PartArtifact::Beta(b) => BetaPolicy::try_from(b).map(Part::Beta),
         }
+    }
+}
+
+impl TryFrom<BetaArtifact> for BetaPolicy {
+    type Error = ArtifactError;
+
+    /// The bounds checked first, each error naming its bound, then the network, then the two
+    /// together (`BetaPolicy::from_parts`).
+    fn try_from(beta: BetaArtifact) -> Result<Self, ArtifactError> {
+        if beta.low.is_empty() {
+            return Err(ArtifactError::Missing.within("low"));
+        }
+        if beta.high.len() != beta.low.len() {
+            return Err(ArtifactError::BadCount {
+                found: beta.high.len(),
+                expected: beta.low.len(),
+                what: "one per low",
+            }
+            .within("high"));
+        }
+        let ordered = |(lo, hi): (&f32, &f32)| lo.is_finite() && hi.is_finite() && lo < hi;
+        if let Some(j) = beta.low.iter().zip(&beta.high).position(|b| !ordered(b)) {
+            return Err(ArtifactError::Bounds.within(&format!("high[{j}]")));
+        }
+        let network = Mlp::try_from(beta.network).map_err(|e| e.within("network"))?;
+        BetaPolicy::from_parts(network, beta.low, beta.high)
+            .map_err(|e| ArtifactError::from(e).within("network.layers"))
     }
 }
 

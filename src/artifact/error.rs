@@ -43,6 +43,9 @@ pub enum ArtifactError {
         expected: usize,
         what: &'static str,
     },
+    /// A box's bound is not finite, or not above its low bound.
+    #[error("the bounds must be finite with low < high")]
+    Bounds,
     /// A linear learner's check refused the numbers (a feature map, the weights, the policy).
     #[error(transparent)]
     Invalid(#[from] LearnError),

@@ -418,6 +418,15 @@ fn errors_say_what_is_wrong_and_where() {
         matches!(err.cause(), ArtifactError::InvalidNetwork(_)),
         "{err}"
     );
+    // A Beta part's bounds out of order: the bound named.
+    let mut wire = WirePolicy::from(&policies()[9]);
+    let PartArtifact::Beta(beta) = &mut wire.parts[0] else {
+        panic!("a Beta part")
+    };
+    beta.high[1] = -2.0;
+    let err = Policy::try_from(wire).expect_err("high below low");
+    assert_eq!(err.field(), "parts[0].high[1]");
+    assert_eq!(err.cause(), &ArtifactError::Bounds);
 }
 
 /// The JSON of every kind of part and map: the wire's field names, a `kind` beside each part's
