@@ -69,10 +69,19 @@ impl Runs {
 
     /// One look at every run's head: new runs registered, moved runs read back.
     async fn follow_once(&self, seen: &mut HashMap<i64, RunHead>) -> anyhow::Result<()> {
-        let held: HashMap<i64, Arc<RunHandle>> =
-            self.runs().into_iter().map(|run| (run.key, run)).collect();
+        // Each run with where its local commits stood before the heads are read: a head read
+        // before a local commit finished may lack it while the run's counters in memory
+        // already hold it, which is no sign of another replica's commits.
+        let held: HashMap<i64, (Arc<RunHandle>, Option<u64>)> = self
+            .runs()
+            .into_iter()
+            .map(|run| {
+                let epoch = run.count_epoch();
+                (run.key, (run, epoch))
+            })
+            .collect();
         for head in self.store.run_heads().await? {
-            let Some(run) = held.get(&head.key).cloned() else {
+            let Some((run, epoch_before)) = held.get(&head.key).cloned() else {
                 let Some(row) = self.store.load_run(head.key).await? else {
                     continue;
                 };
@@ -87,8 +96,11 @@ impl Runs {
             };
             let before = seen.get(&head.key).copied();
             // Counters that differ from what this replica holds moved through another one:
-            // this replica's own commits are counted (and woke its tasks) as they commit.
-            let counted_elsewhere = run.counted() != head.counted;
+            // this replica's own commits are counted (and woke its tasks) as they commit. Only
+            // when no local commit was under way or came since the heads were read; else the
+            // next look decides.
+            let settled = epoch_before.is_some() && run.count_epoch() == epoch_before;
+            let counted_elsewhere = settled && run.counted() != head.counted;
             if before == Some(head) && !counted_elsewhere {
                 continue;
             }
