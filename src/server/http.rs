@@ -86,7 +86,7 @@ pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
     with_body_limit(api, MAX_BODY_BYTES)
         .merge(with_body_limit(datasets, MAX_DATASET_BYTES))
         .fallback(|| async {
-            ApiError::NotFound("no such path; see the API table in README.md".into())
+            ApiError::NotFound("no such path; see the API table in docs/api.md".into())
         })
         .layer(TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,
