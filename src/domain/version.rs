@@ -15,6 +15,21 @@ pub struct PolicyMeta {
     pub evaluation: Option<Evaluation>,
 }
 
+impl PolicyMeta {
+    /// Version 1, π̂₁: fitted on nothing, created with its run.
+    pub fn initial(beta: f32, created_at_ms: i64) -> Self {
+        PolicyMeta {
+            version: 1,
+            created_at_ms,
+            trained_after_iteration: 0,
+            beta,
+            dataset_size: 0,
+            fit_seconds: 0.0,
+            evaluation: None,
+        }
+    }
+}
+
 /// Steps, labels and episodes collected under one iteration's policy.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct IterationStats {

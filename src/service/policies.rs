@@ -116,19 +116,13 @@ impl Policies {
             beta: state.beta,
             dataset_size,
             fit_seconds,
-            evaluation: evaluation.clone(),
+            evaluation,
         };
         self.store
             .publish_version(NewVersion {
                 run_key: run.key,
-                version,
-                created_at_ms: meta.created_at_ms,
-                trained_after_iteration: state.iteration,
-                beta: state.beta,
-                dataset_size,
-                fit_seconds,
+                meta: &meta,
                 policy: &policy,
-                evaluation,
                 fit_state,
                 next_iteration: next.iteration,
                 status: next.status,

@@ -5,7 +5,7 @@
 use super::backend::Columns;
 use super::versions::{VersionRow, VersionWrites};
 use super::{Store, StoreError};
-use crate::domain::{IterationStats, RunSpec, RunStatus};
+use crate::domain::{IterationStats, PolicyMeta, RunSpec, RunStatus};
 use crate::learn::model::Policy;
 
 /// A run's row.
@@ -62,14 +62,8 @@ impl Store {
         .await?;
             tx.insert_version(VersionRow {
                 run_key: key,
-                version: 1,
-                created_at_ms,
-                trained_after_iteration: 0,
-                beta: spec.beta(1),
-                dataset_size: 0,
-                fit_seconds: 0.0,
+                meta: &PolicyMeta::initial(spec.beta(1), created_at_ms),
                 policy: initial_policy,
-                evaluation: None,
             })
             .await?;
             tx.commit().await?;

@@ -12,7 +12,7 @@ use super::backend::{for_update, Columns};
 use super::codec::{decode_f64s, encode_f64s};
 use super::{Store, StoreError};
 use crate::artifact::stored;
-use crate::domain::{Evaluation, PolicyMeta, RunStatus};
+use crate::domain::{PolicyMeta, RunStatus};
 use crate::learn::model::Policy;
 use crate::learn::FeatureMap;
 
@@ -27,14 +27,10 @@ pub struct FitState {
 /// A new version with everything that is written with it.
 pub struct NewVersion<'a> {
     pub run_key: i64,
-    pub version: u32,
-    pub created_at_ms: i64,
-    pub trained_after_iteration: u32,
-    pub beta: f32,
-    pub dataset_size: u64,
-    pub fit_seconds: f64,
+    /// The version's facts: its number, when, after which iteration, on how much data, its
+    /// evaluation.
+    pub meta: &'a PolicyMeta,
     pub policy: &'a Policy,
-    pub evaluation: Option<Evaluation>,
     /// The learner's running state and the cursors folded into it.
     pub fit_state: Option<FitState>,
     pub next_iteration: u32,
@@ -166,24 +162,18 @@ impl Store {
                 .bind(new.run_key)
                 .fetch_optional(&mut *tx)
                 .await?;
-            if current != Some(i64::from(new.version) - 1) {
+            if current != Some(i64::from(new.meta.version) - 1) {
                 return Err(StoreError::Exists(format!(
                     "version {} of run {} was published already (the run is at version {})",
-                    new.version,
+                    new.meta.version,
                     new.run_key,
                     current.unwrap_or_default()
                 )));
             }
             tx.insert_version(VersionRow {
                 run_key: new.run_key,
-                version: new.version,
-                created_at_ms: new.created_at_ms,
-                trained_after_iteration: new.trained_after_iteration,
-                beta: new.beta,
-                dataset_size: new.dataset_size,
-                fit_seconds: new.fit_seconds,
+                meta: new.meta,
                 policy: new.policy,
-                evaluation: new.evaluation.as_ref(),
             })
             .await?;
             if let Some(fit) = &new.fit_state {
@@ -203,7 +193,7 @@ impl Store {
                 "UPDATE runs SET iteration = $1, policy_version = $2, status = $3, best_version = $4 WHERE key = $5",
             )
             .bind(i64::from(new.next_iteration))
-            .bind(i64::from(new.version))
+            .bind(i64::from(new.meta.version))
             .bind(new.status.as_str())
             .bind(i64::from(new.best_version))
             .bind(new.run_key)
@@ -218,14 +208,8 @@ impl Store {
 /// A version's row, as creating a run (version 1) and publishing a fit write it.
 pub(super) struct VersionRow<'a> {
     pub run_key: i64,
-    pub version: u32,
-    pub created_at_ms: i64,
-    pub trained_after_iteration: u32,
-    pub beta: f32,
-    pub dataset_size: u64,
-    pub fit_seconds: f64,
+    pub meta: &'a PolicyMeta,
     pub policy: &'a Policy,
-    pub evaluation: Option<&'a Evaluation>,
 }
 
 /// The statements that write a version, inside the caller's transaction.
@@ -249,7 +233,9 @@ async fn insert_version(&mut self, row: VersionRow<'_>) -> Result<(), StoreError
     }
     let bytes = stored::encode(row.policy, &keys);
     let evaluation_json = row
+        .meta
         .evaluation
+        .as_ref()
         .map(serde_json::to_string)
         .transpose()
         .map_err(|e| StoreError::Corrupt(e.to_string()))?;
@@ -258,12 +244,12 @@ async fn insert_version(&mut self, row: VersionRow<'_>) -> Result<(), StoreError
          VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(row.run_key)
-    .bind(i64::from(row.version))
-    .bind(row.created_at_ms)
-    .bind(i64::from(row.trained_after_iteration))
-    .bind(f64::from(row.beta))
-    .bind(row.dataset_size as i64)
-    .bind(row.fit_seconds)
+    .bind(i64::from(row.meta.version))
+    .bind(row.meta.created_at_ms)
+    .bind(i64::from(row.meta.trained_after_iteration))
+    .bind(f64::from(row.meta.beta))
+    .bind(row.meta.dataset_size as i64)
+    .bind(row.meta.fit_seconds)
     .bind(bytes)
     .bind(evaluation_json)
     .execute(&mut *conn)

@@ -437,14 +437,16 @@ async fn two_replicas_racing_to_publish_one_version_publish_it_once() {
                 store
                     .publish_version(NewVersion {
                         run_key,
-                        version,
-                        created_at_ms: 0,
-                        trained_after_iteration: version - 1,
-                        beta: 0.0,
-                        dataset_size: 0,
-                        fit_seconds: 0.0,
+                        meta: &apprentice::domain::PolicyMeta {
+                            version,
+                            created_at_ms: 0,
+                            trained_after_iteration: version - 1,
+                            beta: 0.0,
+                            dataset_size: 0,
+                            fit_seconds: 0.0,
+                            evaluation: None,
+                        },
                         policy: &policy,
-                        evaluation: None,
                         fit_state: None,
                         next_iteration: version,
                         status: apprentice::domain::RunStatus::Collecting,

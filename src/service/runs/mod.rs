@@ -245,15 +245,7 @@ impl Runs {
             status: RunStatus::Collecting,
             best_version: 0,
         };
-        let meta = PolicyMeta {
-            version: 1,
-            created_at_ms: created,
-            trained_after_iteration: 0,
-            beta: spec.beta(1),
-            dataset_size: 0,
-            fit_seconds: 0.0,
-            evaluation: None,
-        };
+        let meta = PolicyMeta::initial(spec.beta(1), created);
         let discriminator = Discriminator::initial(
             spec.observation_dim as usize,
             &spec.irl_options_in_use(),
