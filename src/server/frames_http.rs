@@ -7,8 +7,6 @@
 //! | GET | `/v1/runs/{id}/frames/{step_id}/context?before=4` | the frames of the step's episode up to it (at most `before` earlier ones, 0 to 16) |
 //! | GET | `/v1/runs/{id}/labels/disagreements?after=&limit=` | states labeled more than once, every label with who gave it (admin) |
 
-use std::sync::Arc;
-
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap};
@@ -17,13 +15,13 @@ use axum::routing::get;
 use axum::{Json, Router};
 use serde::Deserialize;
 
+use super::http_state::Api;
 use crate::domain::error::clip;
 use crate::domain::{ApiError, FieldError};
 use crate::service::auth::Permission;
 use crate::service::labeling::frames::{DisagreementView, FrameContext};
-use crate::service::Service;
 
-pub fn routes() -> Router<Arc<Service>> {
+pub fn routes() -> Router<Api> {
     Router::new()
         .route("/v1/runs/{id}/frames/{step_id}", get(frame))
         .route("/v1/runs/{id}/frames/{step_id}/context", get(context))
@@ -32,11 +30,11 @@ pub fn routes() -> Router<Arc<Service>> {
 
 /// Admits the request only with a token allowing `permission` (as `http::Auth` does; these
 /// routes sit beside that file, which merges them).
-fn allow(service: &Service, headers: &HeaderMap, permission: Permission) -> Result<(), ApiError> {
+fn allow(api: &Api, headers: &HeaderMap, permission: Permission) -> Result<(), ApiError> {
     let header = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
-    service.core.tokens.role(header, permission)?;
+    api.core.tokens.role(header, permission)?;
     Ok(())
 }
 
@@ -51,12 +49,12 @@ fn step_id(raw: &str) -> Result<i64, ApiError> {
 }
 
 async fn frame(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     headers: HeaderMap,
     Path((id, step)): Path<(String, String)>,
 ) -> Result<impl IntoResponse, ApiError> {
-    allow(&service, &headers, Permission::Label)?;
-    let (media_type, data) = service.labeling.frame(&id, step_id(&step)?).await?;
+    allow(&api, &headers, Permission::Label)?;
+    let (media_type, data) = api.labeling.frame(&id, step_id(&step)?).await?;
     Ok((
         [
             (header::CONTENT_TYPE, media_type.as_str()),
@@ -73,16 +71,15 @@ struct ContextQuery {
 }
 
 async fn context(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     headers: HeaderMap,
     Path((id, step)): Path<(String, String)>,
     query: Result<Query<ContextQuery>, QueryRejection>,
 ) -> Result<Json<FrameContext>, ApiError> {
-    allow(&service, &headers, Permission::Label)?;
+    allow(&api, &headers, Permission::Label)?;
     let Query(query) = query.map_err(|e| FieldError::new("before", e.body_text()))?;
     Ok(Json(
-        service
-            .labeling
+        api.labeling
             .frame_context(&id, step_id(&step)?, query.before)
             .await?,
     ))
@@ -101,16 +98,15 @@ fn default_limit() -> u32 {
 }
 
 async fn disagreements(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     headers: HeaderMap,
     Path(id): Path<String>,
     query: Result<Query<PageQuery>, QueryRejection>,
 ) -> Result<Json<Vec<DisagreementView>>, ApiError> {
-    allow(&service, &headers, Permission::Administer)?;
+    allow(&api, &headers, Permission::Administer)?;
     let Query(query) = query.map_err(|e| FieldError::new("query", e.body_text()))?;
     Ok(Json(
-        service
-            .labeling
+        api.labeling
             .disagreements(&id, query.after, query.limit)
             .await?,
     ))

@@ -21,7 +21,6 @@
 //! | GET | `/healthz` | 200 "ok" while serving |
 
 use std::marker::PhantomData;
-use std::sync::Arc;
 use std::time::Duration;
 
 use axum::extract::rejection::QueryRejection;
@@ -37,6 +36,7 @@ use serde::Deserialize;
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 
+use super::http_state::Api;
 use crate::artifact::{json, WirePolicy};
 use crate::domain::error::clip_quoted;
 use crate::domain::{ApiError, FieldError, QueueEntry, QueueStats, Run, RunSpec};
@@ -58,8 +58,9 @@ pub const MAX_DATASET_BYTES: usize = 256 << 20;
 /// `Content-Length` says so) or as soon as the bytes read pass the limit (a chunked body); a
 /// request not answered within `request_timeout`, its body included, gets 408; a handler that
 /// panics answers 500, and the server goes on serving.
-pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
-    let faults = InjectFaultsLayer(service.core.faults.clone());
+pub fn router(service: &Service, request_timeout: Duration) -> Router {
+    let state = Api::of(service);
+    let faults = InjectFaultsLayer(state.core.faults.clone());
     let api = Router::new()
         .route("/v1/runs", get(list_runs).post(create_run))
         .route("/v1/runs/{id}", get(get_run))
@@ -104,13 +105,13 @@ pub fn router(service: Arc<Service>, request_timeout: Duration) -> Router {
         // The last layer is the outermost: the guard holds everything inside it.
         .layer(faults)
         .layer(http_guard())
-        .with_state(service)
+        .with_state(state)
 }
 
 /// `routes` with bodies of at most `limit` bytes: tower-http refuses a `Content-Length` over it
 /// before a byte of the body is read and cuts a longer body as it streams in; axum's own limit
 /// for extractors is raised to the same (it would otherwise hold every body to 2 MiB).
-fn with_body_limit(routes: Router<Arc<Service>>, limit: usize) -> Router<Arc<Service>> {
+fn with_body_limit(routes: Router<Api>, limit: usize) -> Router<Api> {
     routes
         .layer(DefaultBodyLimit::max(limit))
         .layer(RequestBodyLimitLayer::new(limit))
@@ -177,14 +178,14 @@ struct CreateRunQuery {
 }
 
 async fn create_run(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<AdministerNeed>,
     query: Result<Query<CreateRunQuery>, QueryRejection>,
     JsonBody(spec): JsonBody<RunSpec>,
 ) -> Result<(StatusCode, Json<Run>), ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("if_absent", e.body_text()))?;
     if query.if_absent {
-        let (run, created) = service.runs.create_run_if_absent(spec).await?;
+        let (run, created) = api.runs.create_run_if_absent(spec).await?;
         let status = if created {
             StatusCode::CREATED
         } else {
@@ -192,7 +193,7 @@ async fn create_run(
         };
         return Ok((status, Json(run)));
     }
-    let run = service.runs.create_run(spec).await?;
+    let run = api.runs.create_run(spec).await?;
     Ok((StatusCode::CREATED, Json(run)))
 }
 
@@ -206,13 +207,13 @@ struct DatasetUpload {
 }
 
 async fn upload_dataset(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<AdministerNeed>,
     Path(id): Path<String>,
     JsonBody(upload): JsonBody<DatasetUpload>,
 ) -> Result<(StatusCode, Json<crate::domain::DatasetInfo>), ApiError> {
-    let run = service.runs.find_run(&id).await?;
-    let info = service
+    let run = api.runs.find_run(&id).await?;
+    let info = api
         .rewards
         .upload_dataset(&run, &upload.name, upload.kind, upload.transitions)
         .await?;
@@ -220,35 +221,35 @@ async fn upload_dataset(
 }
 
 async fn list_datasets(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Vec<crate::domain::DatasetInfo>>, ApiError> {
-    let run = service.runs.find_run(&id).await?;
-    Ok(Json(service.rewards.list_datasets(&run).await?))
+    let run = api.runs.find_run(&id).await?;
+    Ok(Json(api.rewards.list_datasets(&run).await?))
 }
 
 async fn delete_dataset(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<AdministerNeed>,
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let run = service.runs.find_run(&id).await?;
-    let transitions = service.rewards.delete_dataset(&run, &name).await?;
+    let run = api.runs.find_run(&id).await?;
+    let transitions = api.rewards.delete_dataset(&run, &name).await?;
     Ok(Json(
         serde_json::json!({ "deleted": name, "transitions": transitions }),
     ))
 }
 
 async fn get_discriminator(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
-    let run = service.runs.find_run(&id).await?;
-    let d = service.rewards.discriminator(&run, query.version).await?;
+    let run = api.runs.find_run(&id).await?;
+    let d = api.rewards.discriminator(&run, query.version).await?;
     Ok(Json(serde_json::json!({
         "run_id": run.id,
         "version": d.version,
@@ -287,13 +288,13 @@ const RECENT_EVALUATIONS_RESENT: usize = 16;
 /// newest [`RECENT_EVALUATIONS_RESENT`] iterations at or before `since` are sent again, so a
 /// poller replaces its rows by iteration.
 async fn run_metrics(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
     query: Result<Query<SinceQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("since", e.body_text()))?;
-    let handle = service.runs.find_run(&id).await?;
+    let handle = api.runs.find_run(&id).await?;
     let run = handle.snapshot();
     let reports = handle.reward_reports();
     let reported = run.spec.evaluation_source() == crate::domain::EvaluationSource::Workers
@@ -336,7 +337,7 @@ async fn run_metrics(
         .max()
         .unwrap_or(0)
         .max(query.since);
-    let queue = service.labeling.queue_stats(&id).await?;
+    let queue = api.labeling.queue_stats(&id).await?;
     let newest = handle.newest_discriminator();
     Ok(Json(serde_json::json!({
         "run_id": run.id,
@@ -368,16 +369,16 @@ async fn run_metrics(
     })))
 }
 
-async fn list_runs(State(service): State<Arc<Service>>, _auth: Auth<ReadNeed>) -> Json<Vec<Run>> {
-    Json(service.runs.runs().iter().map(|r| r.snapshot()).collect())
+async fn list_runs(State(api): State<Api>, _auth: Auth<ReadNeed>) -> Json<Vec<Run>> {
+    Json(api.runs.runs().iter().map(|r| r.snapshot()).collect())
 }
 
 async fn get_run(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Run>, ApiError> {
-    Ok(Json(service.runs.find_run(&id).await?.snapshot()))
+    Ok(Json(api.runs.find_run(&id).await?.snapshot()))
 }
 
 #[derive(Deserialize)]
@@ -387,22 +388,21 @@ struct PolicyQuery {
 }
 
 async fn get_policy(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
-    let run = service.runs.find_run(&id).await?;
-    let published = service.policies.policy(&run, query.version).await?;
+    let run = api.runs.find_run(&id).await?;
+    let published = api.policies.policy(&run, query.version).await?;
     let inline = published.policy.numbers() <= INLINE_POLICY_NUMBERS;
     let encode = move || policy_json_bytes(&id, &published);
     // A big policy's JSON is built on the compute pool, off the threads serving requests.
     let body = if inline {
         encode().map_err(|e| ApiError::Internal(e.into()))?
     } else {
-        service
-            .core
+        api.core
             .compute(&run.id, Work::Encoding, move || Ok(encode()?))
             .await
             .map_err(ApiError::Internal)?
@@ -425,53 +425,52 @@ fn policy_json_bytes(run_id: &str, published: &PublishedPolicy) -> serde_json::R
     json::to_vec(facts, &WirePolicy::from(&published.policy))
 }
 
-async fn metrics(State(service): State<Arc<Service>>) -> impl IntoResponse {
+async fn metrics(State(api): State<Api>) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, crate::service::metrics::CONTENT_TYPE)],
-        service.core.metrics.render(),
+        api.core.metrics.render(),
     )
 }
 
 async fn lease(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     JsonBody(request): JsonBody<LeaseRequest>,
 ) -> Result<Json<Lease>, ApiError> {
-    Ok(Json(service.labeling.lease_labels(&id, request).await?))
+    Ok(Json(api.labeling.lease_labels(&id, request).await?))
 }
 
 async fn submit_labels(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     JsonBody(submission): JsonBody<Submission>,
 ) -> Result<Json<SubmissionReceipt>, ApiError> {
     Ok(Json(
-        service
-            .labeling
+        api.labeling
             .submit_labels(&id, submission, auth.role)
             .await?,
     ))
 }
 
 async fn release(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     JsonBody(end): JsonBody<EndLease>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let released = service.labeling.end_lease(&id, end, false).await?;
+    let released = api.labeling.end_lease(&id, end, false).await?;
     Ok(Json(serde_json::json!({ "released": released })))
 }
 
 async fn skip(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     JsonBody(end): JsonBody<EndLease>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let skipped = service.labeling.end_lease(&id, end, true).await?;
+    let skipped = api.labeling.end_lease(&id, end, true).await?;
     Ok(Json(serde_json::json!({ "skipped": skipped })))
 }
 
@@ -489,13 +488,13 @@ fn default_page() -> u32 {
 }
 
 async fn list_queue(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
     query: Result<Query<QueueQuery>, QueryRejection>,
 ) -> Result<Json<Vec<QueueEntry>>, ApiError> {
     let Query(query) = query.map_err(|e| FieldError::new("query", e.body_text()))?;
-    let page = service
+    let page = api
         .labeling
         .queue(&id, query.state.as_deref(), query.after, query.limit)
         .await?;
@@ -503,11 +502,11 @@ async fn list_queue(
 }
 
 async fn queue_stats(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<LabelNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<QueueStats>, ApiError> {
-    Ok(Json(service.labeling.queue_stats(&id).await?))
+    Ok(Json(api.labeling.queue_stats(&id).await?))
 }
 
 /// A handler argument that admits the request only with a token allowing `P`.
@@ -538,18 +537,15 @@ impl Need for AdministerNeed {
     const PERMISSION: Permission = Permission::Administer;
 }
 
-impl<P: Need + Send> FromRequestParts<Arc<Service>> for Auth<P> {
+impl<P: Need + Send> FromRequestParts<Api> for Auth<P> {
     type Rejection = ApiError;
 
-    async fn from_request_parts(
-        parts: &mut Parts,
-        service: &Arc<Service>,
-    ) -> Result<Self, ApiError> {
+    async fn from_request_parts(parts: &mut Parts, api: &Api) -> Result<Self, ApiError> {
         let header = parts
             .headers
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok());
-        let role = service.core.tokens.role(header, P::PERMISSION)?;
+        let role = api.core.tokens.role(header, P::PERMISSION)?;
         Ok(Auth {
             role,
             need: PhantomData,
@@ -559,12 +555,12 @@ impl<P: Need + Send> FromRequestParts<Arc<Service>> for Auth<P> {
 
 /// The run's built-in simulator's scene, for drawings (404 when it has none).
 async fn scene(
-    State(service): State<Arc<Service>>,
+    State(api): State<Api>,
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let run = service.runs.find_run(&id).await?;
-    Ok(Json(service.runs.scene(&run).await?))
+    let run = api.runs.find_run(&id).await?;
+    Ok(Json(api.runs.scene(&run).await?))
 }
 
 /// The labeling page: one file with its script and styles, embedded in the binary. It asks

@@ -1,15 +1,20 @@
-//! The transports: gRPC (tonic) and HTTP JSON (axum), both thin layers over
-//! [`crate::service::Service`], and the function that serves them until shutdown.
+//! The transports: gRPC (tonic) and HTTP JSON (axum), thin layers over the service's
+//! components (each gRPC service, and the HTTP state, holds only the ones it calls), and the
+//! function that starts the [`crate::service::Service`] and serves them until shutdown.
 
 pub mod convert;
 mod error;
 mod frames_http;
-pub mod grpc;
+mod grpc;
 pub mod http;
+mod http_state;
 mod listener;
 mod over_limit;
 mod panics;
-pub mod rewards;
+mod policies_grpc;
+mod rewards_grpc;
+mod rollouts_grpc;
+mod runs_grpc;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -33,6 +38,10 @@ use crate::service::{
 };
 use crate::service::{Database, DatabaseUrl, Durability};
 use over_limit::OverLimitStatus;
+use policies_grpc::PoliciesApi;
+use rewards_grpc::RewardsApi;
+use rollouts_grpc::RolloutsApi;
+use runs_grpc::RunsApi;
 
 /// The background tasks of every unfinished run: its trainer and, for runs labeled by an
 /// expert service, its webhook expert, which calls through `experts`.
@@ -241,11 +250,11 @@ pub async fn start_with_clock(
     let grpc_incoming = TcpIncoming::from(grpc_listener)
         .with_nodelay(Some(true))
         .with_keepalive(Some(GRPC_TCP_KEEPALIVE));
-    let grpc_server = grpc_routes(service.clone(), health_service)?
+    let grpc_server = grpc_routes(&service, health_service)?
         .serve_with_incoming_shutdown(grpc_incoming, shutdown.clone().cancelled_owned());
     let http_server = listener::serve(
         http_listener,
-        http::router(service.clone(), options.request_timeout),
+        http::router(&service, options.request_timeout),
         options.header_read_timeout,
         shutdown.clone(),
     );
@@ -313,20 +322,24 @@ async fn start_core(
 async fn mark_serving(health: &tonic_health::server::HealthReporter) {
     use pb::{policies_server::PoliciesServer, rewards_server::RewardsServer};
     use pb::{rollouts_server::RolloutsServer, runs_server::RunsServer};
-    health.set_serving::<RolloutsServer<grpc::Grpc>>().await;
-    health.set_serving::<RunsServer<grpc::Grpc>>().await;
-    health.set_serving::<PoliciesServer<grpc::Grpc>>().await;
-    health.set_serving::<RewardsServer<grpc::Grpc>>().await;
+    health.set_serving::<RolloutsServer<RolloutsApi>>().await;
+    health.set_serving::<RunsServer<RunsApi>>().await;
+    health.set_serving::<PoliciesServer<PoliciesApi>>().await;
+    health.set_serving::<RewardsServer<RewardsApi>>().await;
 }
 
 /// Marks the four services not serving (their database is out of reach).
 async fn mark_not_serving(health: &tonic_health::server::HealthReporter) {
     use pb::{policies_server::PoliciesServer, rewards_server::RewardsServer};
     use pb::{rollouts_server::RolloutsServer, runs_server::RunsServer};
-    health.set_not_serving::<RolloutsServer<grpc::Grpc>>().await;
-    health.set_not_serving::<RunsServer<grpc::Grpc>>().await;
-    health.set_not_serving::<PoliciesServer<grpc::Grpc>>().await;
-    health.set_not_serving::<RewardsServer<grpc::Grpc>>().await;
+    health
+        .set_not_serving::<RolloutsServer<RolloutsApi>>()
+        .await;
+    health.set_not_serving::<RunsServer<RunsApi>>().await;
+    health
+        .set_not_serving::<PoliciesServer<PoliciesApi>>()
+        .await;
+    health.set_not_serving::<RewardsServer<RewardsApi>>().await;
 }
 
 /// The gRPC router with its layers: the panic guard outermost, the fault hook inside it.
@@ -338,13 +351,12 @@ type GrpcRouter = tonic::transport::server::Router<
 /// the message limit of [`MAX_MESSAGE_BYTES`] (a request over it is RESOURCE_EXHAUSTED); a
 /// call whose handler panics gets INTERNAL.
 fn grpc_routes(
-    service: Arc<Service>,
+    service: &Service,
     health: tonic_health::pb::health_server::HealthServer<
         impl tonic_health::pb::health_server::Health,
     >,
 ) -> anyhow::Result<GrpcRouter> {
     let faults = panics::InjectFaultsLayer(service.core.faults.clone());
-    let grpc = grpc::Grpc::new(service);
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -362,22 +374,22 @@ fn grpc_routes(
         .add_service(health)
         .add_service(reflection)
         .add_service(OverLimitStatus(
-            pb::runs_server::RunsServer::new(grpc.clone())
+            pb::runs_server::RunsServer::new(RunsApi::of(service))
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         ))
         .add_service(OverLimitStatus(
-            pb::rollouts_server::RolloutsServer::new(grpc.clone())
+            pb::rollouts_server::RolloutsServer::new(RolloutsApi::of(service))
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         ))
         .add_service(OverLimitStatus(
-            pb::policies_server::PoliciesServer::new(grpc.clone())
+            pb::policies_server::PoliciesServer::new(PoliciesApi::of(service))
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         ))
         .add_service(OverLimitStatus(
-            pb::rewards_server::RewardsServer::new(grpc)
+            pb::rewards_server::RewardsServer::new(RewardsApi::of(service))
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )))
@@ -421,7 +433,7 @@ async fn serve_then_drain(
     drop(servers);
     // Workers that check health stop opening streams here.
     health
-        .set_not_serving::<pb::rollouts_server::RolloutsServer<grpc::Grpc>>()
+        .set_not_serving::<pb::rollouts_server::RolloutsServer<RolloutsApi>>()
         .await;
     let tasks = service.runs.tasks();
     tasks.close();

@@ -27,7 +27,7 @@ use crate::proto::rollouts_client::RolloutsClient;
 use crate::server::MAX_MESSAGE_BYTES;
 
 /// Batches sent ahead of their acks (the server's stream takes as many into its pipeline,
-/// `STREAM_PIPELINE` in `server/grpc.rs`).
+/// `STREAM_PIPELINE` in `server/rollouts_grpc.rs`).
 const WINDOW: usize = 8;
 const BACKOFF_START: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);

@@ -1,21 +1,20 @@
 //! The gRPC `Rewards` service: datasets, the learned reward and reset states.
 
+use std::sync::Arc;
+
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::action_from_proto;
-use super::grpc::{BoxStream, Grpc};
-use crate::domain::{ApiError, DatasetInfo, DatasetKind, FieldError, Transition};
+use super::grpc::{authorize, failed_status, invalid, BoxStream};
+use crate::domain::{DatasetInfo, DatasetKind, FieldError, Transition};
 use crate::irl::resets::ResetDistribution;
 use crate::irl::Discriminator;
 use crate::proto as pb;
 use crate::service::auth::Permission;
 use crate::service::rewards::ResetRequest;
-
-fn invalid(err: FieldError) -> Status {
-    ApiError::InvalidArgument(err).into()
-}
+use crate::service::{Core, Rewards, Runs, Service};
 
 fn kind_to_proto(kind: DatasetKind) -> pb::DatasetKind {
     match kind {
@@ -72,13 +71,31 @@ pub fn discriminator_to_proto(run_id: &str, d: &Discriminator) -> pb::Discrimina
     }
 }
 
+/// `Rewards` over the runs (to find one) and the rewards component.
+#[derive(Clone)]
+pub struct RewardsApi {
+    core: Arc<Core>,
+    runs: Arc<Runs>,
+    rewards: Arc<Rewards>,
+}
+
+impl RewardsApi {
+    pub fn of(service: &Service) -> Self {
+        RewardsApi {
+            core: service.core.clone(),
+            runs: service.runs.clone(),
+            rewards: service.rewards.clone(),
+        }
+    }
+}
+
 #[tonic::async_trait]
-impl pb::rewards_server::Rewards for Grpc {
+impl pb::rewards_server::Rewards for RewardsApi {
     async fn upload_dataset(
         &self,
         request: Request<Streaming<pb::DatasetChunk>>,
     ) -> Result<Response<pb::DatasetInfo>, Status> {
-        self.authorize(&request, Permission::Administer)?;
+        authorize(&self.core.tokens, &request, Permission::Administer)?;
         let mut chunks = request.into_inner();
         let mut header: Option<(String, String, DatasetKind)> = None;
         let mut transitions = Vec::new();
@@ -96,7 +113,7 @@ impl pb::rewards_server::Rewards for Grpc {
                             "set DATASET_KIND_EXPERT or DATASET_KIND_OFFLINE in the first chunk",
                         ))),
                     };
-                run = Some(self.service.runs.find_run(&chunk.run_id).await?);
+                run = Some(self.runs.find_run(&chunk.run_id).await?);
                 header = Some((chunk.run_id.clone(), chunk.name.clone(), kind));
             }
             let handle = run.as_ref().ok_or_else(|| Status::internal("no run"))?;
@@ -144,7 +161,6 @@ impl pb::rewards_server::Rewards for Grpc {
             )));
         };
         let info = self
-            .service
             .rewards
             .upload_dataset(&run, &name, kind, transitions)
             .await?;
@@ -155,13 +171,9 @@ impl pb::rewards_server::Rewards for Grpc {
         &self,
         request: Request<pb::ListDatasetsRequest>,
     ) -> Result<Response<pb::ListDatasetsResponse>, Status> {
-        self.authorize(&request, Permission::Read)?;
-        let run = self
-            .service
-            .runs
-            .find_run(&request.get_ref().run_id)
-            .await?;
-        let datasets = self.service.rewards.list_datasets(&run).await?;
+        authorize(&self.core.tokens, &request, Permission::Read)?;
+        let run = self.runs.find_run(&request.get_ref().run_id).await?;
+        let datasets = self.rewards.list_datasets(&run).await?;
         Ok(Response::new(pb::ListDatasetsResponse {
             datasets: datasets.iter().map(info_to_proto).collect(),
         }))
@@ -171,14 +183,10 @@ impl pb::rewards_server::Rewards for Grpc {
         &self,
         request: Request<pb::DeleteDatasetRequest>,
     ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
-        self.authorize(&request, Permission::Administer)?;
+        authorize(&self.core.tokens, &request, Permission::Administer)?;
         let request = request.into_inner();
-        let run = self.service.runs.find_run(&request.run_id).await?;
-        let transitions = self
-            .service
-            .rewards
-            .delete_dataset(&run, &request.name)
-            .await?;
+        let run = self.runs.find_run(&request.run_id).await?;
+        let transitions = self.rewards.delete_dataset(&run, &request.name).await?;
         Ok(Response::new(pb::DeleteDatasetResponse { transitions }))
     }
 
@@ -186,9 +194,9 @@ impl pb::rewards_server::Rewards for Grpc {
         &self,
         request: Request<pb::RewardRequest>,
     ) -> Result<Response<pb::RewardResponse>, Status> {
-        self.authorize(&request, Permission::Rollout)?;
+        authorize(&self.core.tokens, &request, Permission::Rollout)?;
         let request = request.into_inner();
-        let run = self.service.runs.find_run(&request.run_id).await?;
+        let run = self.runs.find_run(&request.run_id).await?;
         let actions = request
             .actions
             .iter()
@@ -199,7 +207,6 @@ impl pb::rewards_server::Rewards for Grpc {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let (version, rewards) = self
-            .service
             .rewards
             .rewards(&run, request.observations, &actions, request.version)
             .await?;
@@ -210,14 +217,10 @@ impl pb::rewards_server::Rewards for Grpc {
         &self,
         request: Request<pb::GetDiscriminatorRequest>,
     ) -> Result<Response<pb::Discriminator>, Status> {
-        self.authorize(&request, Permission::Read)?;
+        authorize(&self.core.tokens, &request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.runs.find_run(&request.run_id).await?;
-        let d = self
-            .service
-            .rewards
-            .discriminator(&run, request.version)
-            .await?;
+        let run = self.runs.find_run(&request.run_id).await?;
+        let d = self.rewards.discriminator(&run, request.version).await?;
         Ok(Response::new(discriminator_to_proto(&run.id, &d)))
     }
 
@@ -227,13 +230,13 @@ impl pb::rewards_server::Rewards for Grpc {
         &self,
         request: Request<pb::WatchDiscriminatorRequest>,
     ) -> Result<Response<Self::WatchDiscriminatorStream>, Status> {
-        self.authorize(&request, Permission::Read)?;
+        authorize(&self.core.tokens, &request, Permission::Read)?;
         let request = request.into_inner();
-        let run = self.service.runs.find_run(&request.run_id).await?;
+        let run = self.runs.find_run(&request.run_id).await?;
         let mut changes = run.subscribe_discriminator();
         let mut states = run.subscribe();
         let (tx, rx) = mpsc::channel(8);
-        let (shutdown, service) = (self.service.core.shutdown.clone(), self.service.clone());
+        let (shutdown, rewards) = (self.core.shutdown.clone(), self.rewards.clone());
         super::panics::spawn_stream(tx.clone(), async move {
             // From 0: the current version first; else every version after the one given.
             let mut sent = request.after_version;
@@ -252,7 +255,7 @@ impl pb::rewards_server::Rewards for Grpc {
                         // would not give once a step was taken.
                         Ok(run.initial_discriminator())
                     } else {
-                        service.rewards.discriminator(&run, version).await
+                        rewards.discriminator(&run, version).await
                     };
                     if let Ok(d) = found {
                         if tx
@@ -266,7 +269,7 @@ impl pb::rewards_server::Rewards for Grpc {
                     sent = version;
                 }
                 if states.borrow_and_update().status.is_finished() {
-                    if let Some(failed) = super::grpc::failed_status(&run) {
+                    if let Some(failed) = failed_status(&run) {
                         let _ = tx.send(Err(failed)).await;
                     }
                     return;
@@ -289,9 +292,9 @@ impl pb::rewards_server::Rewards for Grpc {
         &self,
         request: Request<pb::SampleResetsRequest>,
     ) -> Result<Response<pb::SampleResetsResponse>, Status> {
-        self.authorize(&request, Permission::Rollout)?;
+        authorize(&self.core.tokens, &request, Permission::Rollout)?;
         let request = request.into_inner();
-        let run = self.service.runs.find_run(&request.run_id).await?;
+        let run = self.runs.find_run(&request.run_id).await?;
         let distribution = match pb::ResetDistribution::try_from(request.distribution) {
             Ok(pb::ResetDistribution::Start) => ResetDistribution::Start,
             Ok(pb::ResetDistribution::Expert) => ResetDistribution::Expert,
@@ -304,7 +307,6 @@ impl pb::rewards_server::Rewards for Grpc {
             }
         };
         let (states, expert_weight) = self
-            .service
             .rewards
             .sample_resets(
                 &run,
