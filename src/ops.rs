@@ -43,7 +43,9 @@ pub async fn create_run(
 ) -> anyhow::Result<String> {
     let text = std::fs::read_to_string(spec_file)
         .with_context(|| format!("reading {}", spec_file.display()))?;
-    let spec: RunSpec = serde_json::from_str(&text)
+    let value: serde_json::Value = crate::domain::strict_json::from_slice(text.as_bytes())
+        .with_context(|| format!("{} is not JSON", spec_file.display()))?;
+    let spec = RunSpec::from_json(value)
         .with_context(|| format!("{} is not a run spec", spec_file.display()))?;
     let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
     let run = runs

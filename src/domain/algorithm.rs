@@ -92,7 +92,7 @@ impl Algorithm {
 
 /// The parameters of the algorithms that have any.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct AlgorithmOptions {
     /// SMILe's α in (0, 1]: πᵢ = (1 − α)πᵢ₋₁ + α π̂ᵢ.
     pub smile_alpha: f64,

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::error::FieldError;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum BetaSchedule {
     /// βᵢ = β for every iteration. β = 1 is behaviour cloning's data collection.
     Constant { beta: f32 },

@@ -36,6 +36,7 @@ impl DatasetKind {
 
 /// One step of a demonstration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Transition {
     pub episode: u64,
     pub t: u32,

@@ -7,6 +7,7 @@ use super::space::ActionSpace;
 
 /// Which simulator to build, as a run's configuration names it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EnvSpec {
     /// `"track"`, `"cartpole"` or `"maze"`.
     pub name: String,

@@ -68,6 +68,7 @@ pub const EVALUATION_FIELDS: [&str; 3] = ["falls_per_lap", "laps", "mean_steps"]
 
 /// Where a run's validation scores come from and which score ranks the versions.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 pub struct Validation {
     /// `None`: the server with a built-in environment, the workers without one.
     #[serde(default)]
@@ -144,6 +145,7 @@ pub fn check_metric_name(field: &str, name: &str) -> Result<(), FieldError> {
 
 /// One evaluation episode as a worker reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EvaluationEpisode {
     /// Names the episode within its version (the seed it was reset with).
     pub seed: u64,

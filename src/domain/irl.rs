@@ -19,7 +19,7 @@ pub enum RewardUpdate {
 
 /// The reward player's settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct IrlOptions {
     pub reward_update: RewardUpdate,
     /// B, the ℓ1 radius of the linear reward class.
@@ -103,7 +103,7 @@ impl IrlOptions {
 
 /// PPO's settings (the defaults follow the paper's CarRacing experiment where it gives them).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
     /// Collect-then-optimise rounds per call.
     pub updates: u32,

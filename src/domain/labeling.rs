@@ -20,6 +20,7 @@ pub enum ExpertKind {
 
 /// How the server calls an HTTP expert.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct WebhookSpec {
     /// Where the server POSTs `{"run_id", "requests": [{"request_id", "observation",
     /// "learner_action"}]}`; the answer is `{"labels": [{"request_id", "action"}]}`.
@@ -54,6 +55,7 @@ pub enum QueueOrder {
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 pub struct Labeling {
     #[serde(default)]
     pub expert: ExpertKind,

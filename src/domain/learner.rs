@@ -24,7 +24,7 @@ pub const DEFAULT_RIDGE_LAMBDA: f64 = 1.0;
 /// [`LogisticConfig::default`]; `standardize` unset takes the run's default
 /// ([`RunSpec::default_standardize`](super::RunSpec::default_standardize)).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum LearnerSpec {
     /// Ridge regression on the features, refit from sufficient statistics; the natural choice
     /// for continuous actions (and usable for discrete ones as one-hot regression).
@@ -47,6 +47,19 @@ pub enum LearnerSpec {
 
 fn default_ridge_lambda() -> f64 {
     DEFAULT_RIDGE_LAMBDA
+}
+
+impl LearnerSpec {
+    /// The learner a run gets when its spec names none, on every transport: ridge regression
+    /// for continuous actions, logistic regression for discrete and multi-discrete ones.
+    pub fn natural_for(space: &super::ActionSpace) -> Self {
+        match space {
+            super::ActionSpace::Continuous { .. } => LearnerSpec::default(),
+            super::ActionSpace::Discrete { .. } | super::ActionSpace::MultiDiscrete { .. } => {
+                LearnerSpec::Logistic(LogisticConfig::default())
+            }
+        }
+    }
 }
 
 impl Default for LearnerSpec {
@@ -162,7 +175,7 @@ impl LearnerError {
 /// `l2` = 1e-3, `epochs` = 200, `learning_rate` = 1.0, `seed` = 0, `class_weighted` = false,
 /// `standardize` unset (the run's default).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LogisticConfig {
     /// Strength of the (l2/2)‖W‖² penalty on every weight, bias included; finite and ≥ 0.
     /// Keeps the weights finite on separable data (which DAgger datasets often are) and the
@@ -221,7 +234,7 @@ impl LogisticConfig {
 /// the defaults: hidden [256, 256], 10 epochs per fit, minibatches of 64, learning rate 1e-3,
 /// no class weighting.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct NeuralConfig {
     /// MLP hidden layer widths (ReLU); the CNN's layers are fixed (see `learn::cnn`).
     pub hidden: Vec<usize>,
@@ -250,6 +263,7 @@ pub struct NeuralConfig {
 /// One valid (unpadded) convolution of the CNN learner: `filters` square kernels of side
 /// `kernel`, moved `stride` pixels at a time along both axes, then ReLU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ConvLayerSpec {
     pub filters: usize,
     pub kernel: usize,
@@ -428,7 +442,7 @@ impl NeuralConfig {
 /// `{"kind":"random_fourier","features":256,"bandwidth":1.0,"seed":7}` or
 /// `{"kind":"polynomial","degree":2}` (`degree` may be left out).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum FeatureMapSpec {
     /// φ(x) = [x, 1].
     #[default]

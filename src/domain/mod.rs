@@ -22,6 +22,7 @@ pub mod queue;
 pub mod run;
 pub mod space;
 pub mod step;
+pub mod strict_json;
 mod validate;
 pub mod version;
 

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::algorithm::{Algorithm, AlgorithmOptions};
 use super::beta::BetaSchedule;
 use super::env::{EnvSpec, SimulatorShape};
+use super::error::FieldError;
 use super::evaluation::{Evaluation, EvaluationSource, Validation};
 use super::failure::Failures;
 use super::irl::{IrlOptions, RewardClass};
@@ -16,6 +17,7 @@ use super::space::ActionSpace;
 
 /// When an iteration has collected enough. Every non-zero bound must be met.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 pub struct Quota {
     /// Completed episodes (a step with `done` ends one).
     #[serde(default)]
@@ -36,6 +38,7 @@ pub const DEFAULT_EVALUATION_EPISODES: u32 = 5;
 
 /// Everything that defines a run. Created once; the server never changes it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RunSpec {
     pub name: String,
     pub observation_dim: u32,
@@ -83,6 +86,25 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
+    /// A spec as a client writes it in JSON (the HTTP API's body, a spec file), read strictly:
+    /// an unknown field is refused with the one meant, a missing one named. A spec that names
+    /// no learner gets [`LearnerSpec::natural_for`] its action space, as over gRPC.
+    pub fn from_json(mut value: serde_json::Value) -> Result<RunSpec, FieldError> {
+        if let Some(object) = value.as_object_mut() {
+            if !object.contains_key("learner") {
+                let space = object
+                    .get("action_space")
+                    .and_then(|space| serde_json::from_value::<ActionSpace>(space.clone()).ok());
+                if let Some(space) = space {
+                    let learner = serde_json::to_value(LearnerSpec::natural_for(&space))
+                        .map_err(|e| FieldError::new("learner", e.to_string()))?;
+                    object.insert("learner".into(), learner);
+                }
+            }
+        }
+        super::strict_json::from_value(value)
+    }
+
     /// For a CNN learner, what the observation holds, for errors about its size:
     /// ` (a 2 x 96 x 96 x 3 image, frame_stack x height x width x channels, then 1 extra values)`;
     /// empty for other learners.

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 /// The set of actions a run's policy may emit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum ActionSpace {
     /// A vector of `low.len()` reals, dimension `k` inside `[low[k], high[k]]`.
     Continuous { low: Vec<f32>, high: Vec<f32> },

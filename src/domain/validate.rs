@@ -28,7 +28,15 @@ impl RunSpec {
     /// Checks the spec as a whole; the error names the offending field.
     pub fn validate(&self) -> Result<(), FieldError> {
         check_name("name", &self.name, MAX_RUN_NAME_CHARS)?;
-        if self.observation_dim == 0 || self.observation_dim > MAX_OBSERVATION_DIM {
+        if self.observation_dim == 0 {
+            return Err(FieldError::new(
+                "observation_dim",
+                format!(
+                    "is missing (or 0): the number of values in one observation, in 1..={MAX_OBSERVATION_DIM}"
+                ),
+            ));
+        }
+        if self.observation_dim > MAX_OBSERVATION_DIM {
             return Err(FieldError::new(
                 "observation_dim",
                 format!(
@@ -46,7 +54,14 @@ impl RunSpec {
         self.irl.validate().map_err(|e| e.within("irl"))?;
         self.validate_algorithm()?;
         self.validate_people()?;
-        if self.iterations == 0 || self.iterations > MAX_ITERATIONS {
+        if self.iterations == 0 {
+            // Over gRPC a field left out reads 0.
+            return Err(FieldError::new(
+                "iterations",
+                format!("is missing (or 0): N, the number of fits, in 1..={MAX_ITERATIONS}"),
+            ));
+        }
+        if self.iterations > MAX_ITERATIONS {
             return Err(FieldError::new(
                 "iterations",
                 format!("{} is not in 1..={MAX_ITERATIONS}", self.iterations),

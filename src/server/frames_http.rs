@@ -15,7 +15,7 @@ use axum::routing::get;
 use axum::{Json, Router};
 use serde::Deserialize;
 
-use super::http_state::Api;
+use super::http_state::{query_error, Api};
 use crate::domain::error::clip;
 use crate::domain::{ApiError, FieldError};
 use crate::service::auth::Permission;
@@ -66,6 +66,7 @@ async fn frame(
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct ContextQuery {
     before: Option<u32>,
 }
@@ -77,7 +78,7 @@ async fn context(
     query: Result<Query<ContextQuery>, QueryRejection>,
 ) -> Result<Json<FrameContext>, ApiError> {
     allow(&api, &headers, Permission::Label)?;
-    let Query(query) = query.map_err(|e| FieldError::new("before", e.body_text()))?;
+    let Query(query) = query.map_err(|e| query_error(e, "before"))?;
     Ok(Json(
         api.labeling
             .frame_context(&id, step_id(&step)?, query.before)
@@ -86,6 +87,7 @@ async fn context(
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct PageQuery {
     #[serde(default)]
     after: i64,
@@ -104,7 +106,7 @@ async fn disagreements(
     query: Result<Query<PageQuery>, QueryRejection>,
 ) -> Result<Json<Vec<DisagreementView>>, ApiError> {
     allow(&api, &headers, Permission::Administer)?;
-    let Query(query) = query.map_err(|e| FieldError::new("query", e.body_text()))?;
+    let Query(query) = query.map_err(|e| query_error(e, "query"))?;
     Ok(Json(
         api.labeling
             .disagreements(&id, query.after, query.limit)

@@ -23,6 +23,7 @@
 use std::marker::PhantomData;
 use std::time::Duration;
 
+use axum::body::Bytes;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Query, Request, State};
 use axum::http::request::Parts;
@@ -36,9 +37,9 @@ use serde::Deserialize;
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 
-use super::http_state::Api;
+use super::http_state::{query_error, Api};
 use crate::artifact::{json, WirePolicy};
-use crate::domain::error::clip_quoted;
+use crate::domain::strict_json;
 use crate::domain::{ApiError, FieldError, QueueEntry, QueueStats, Run, RunSpec};
 use crate::server::grpc::INLINE_POLICY_NUMBERS;
 use crate::server::panics::{http_guard, InjectFaultsLayer};
@@ -147,30 +148,54 @@ fn plain_error_as_json(response: Response, status: StatusCode, message: String) 
     json
 }
 
-/// A JSON body of type `T`, or the error that says why not: 413 (as plain status, turned into
-/// JSON with the route's limit by [`with_body_limit`]) past the limit, otherwise a 400 that
-/// says what is wrong with it.
+/// A JSON body of type `T`, read strictly ([`strict_json`]), or the error that says why not:
+/// 415 without a JSON content type, 413 (as plain status, turned into JSON with the route's
+/// limit by [`with_body_limit`]) past the limit, otherwise a 400 naming the field in the body
+/// (an unknown one with the field it most likely meant).
 struct JsonBody<T>(T);
 
 impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for JsonBody<T> {
     type Rejection = Response;
 
     async fn from_request(request: Request, state: &S) -> Result<Self, Response> {
-        match Json::<T>::from_request(request, state).await {
-            Ok(Json(value)) => Ok(JsonBody(value)),
-            Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
-                Err(StatusCode::PAYLOAD_TOO_LARGE.into_response())
-            }
-            // serde repeats a wrong value whole: clipped, so a 2 MiB string is not sent back.
-            Err(e) => Err(
-                ApiError::from(FieldError::new("body", clip_quoted(&e.body_text())))
-                    .into_response(),
-            ),
+        let is_json = request
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .map(|v| {
+                v.split(';')
+                    .next()
+                    .unwrap_or("")
+                    .trim()
+                    .to_ascii_lowercase()
+            })
+            .is_some_and(|v| {
+                v == "application/json" || (v.starts_with("application/") && v.ends_with("+json"))
+            });
+        if !is_json {
+            let body = serde_json::json!({
+                "error": "send the body as JSON, with content-type: application/json",
+                "field": null,
+            });
+            return Err((StatusCode::UNSUPPORTED_MEDIA_TYPE, Json(body)).into_response());
         }
+        let bytes = match Bytes::from_request(request, state).await {
+            Ok(bytes) => bytes,
+            Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+                return Err(StatusCode::PAYLOAD_TOO_LARGE.into_response())
+            }
+            Err(e) => {
+                return Err(ApiError::from(FieldError::new("body", e.body_text())).into_response())
+            }
+        };
+        strict_json::from_slice(&bytes)
+            .map(JsonBody)
+            .map_err(|e| ApiError::from(e).into_response())
     }
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct CreateRunQuery {
     /// `?if_absent=true`: the run of that name if there is one (200), else a new one (201).
     #[serde(default)]
@@ -181,9 +206,10 @@ async fn create_run(
     State(api): State<Api>,
     _auth: Auth<AdministerNeed>,
     query: Result<Query<CreateRunQuery>, QueryRejection>,
-    JsonBody(spec): JsonBody<RunSpec>,
+    JsonBody(spec): JsonBody<serde_json::Value>,
 ) -> Result<(StatusCode, Json<Run>), ApiError> {
-    let Query(query) = query.map_err(|e| FieldError::new("if_absent", e.body_text()))?;
+    let Query(query) = query.map_err(|e| query_error(e, "if_absent"))?;
+    let spec = RunSpec::from_json(spec)?;
     if query.if_absent {
         let (run, created) = api.runs.create_run_if_absent(spec).await?;
         let status = if created {
@@ -200,6 +226,7 @@ async fn create_run(
 /// `{"name": …, "kind": "expert" | "offline", "transitions": [{"episode", "t", "observation",
 /// "action": {"discrete": 2} | {"continuous": […]} | {"multi_discrete": [1, 0]}, "simulator_state"}]}`.
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct DatasetUpload {
     name: String,
     kind: crate::domain::DatasetKind,
@@ -247,7 +274,7 @@ async fn get_discriminator(
     Path(id): Path<String>,
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
+    let Query(query) = query.map_err(|e| query_error(e, "version"))?;
     let run = api.runs.find_run(&id).await?;
     let d = api.rewards.discriminator(&run, query.version).await?;
     Ok(Json(serde_json::json!({
@@ -271,6 +298,7 @@ async fn get_discriminator(
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct SinceQuery {
     /// Iterations above this one (the previous response's `cursor`).
     #[serde(default)]
@@ -293,7 +321,7 @@ async fn run_metrics(
     Path(id): Path<String>,
     query: Result<Query<SinceQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let Query(query) = query.map_err(|e| FieldError::new("since", e.body_text()))?;
+    let Query(query) = query.map_err(|e| query_error(e, "since"))?;
     let handle = api.runs.find_run(&id).await?;
     let run = handle.snapshot();
     let reports = handle.reward_reports();
@@ -382,6 +410,7 @@ async fn get_run(
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct PolicyQuery {
     #[serde(default)]
     version: u32,
@@ -393,7 +422,7 @@ async fn get_policy(
     Path(id): Path<String>,
     query: Result<Query<PolicyQuery>, QueryRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
-    let Query(query) = query.map_err(|e| FieldError::new("version", e.body_text()))?;
+    let Query(query) = query.map_err(|e| query_error(e, "version"))?;
     let run = api.runs.find_run(&id).await?;
     let published = api.policies.policy(&run, query.version).await?;
     let inline = published.policy.numbers() <= INLINE_POLICY_NUMBERS;
@@ -475,6 +504,7 @@ async fn skip(
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct QueueQuery {
     state: Option<String>,
     #[serde(default)]
@@ -493,7 +523,7 @@ async fn list_queue(
     Path(id): Path<String>,
     query: Result<Query<QueueQuery>, QueryRejection>,
 ) -> Result<Json<Vec<QueueEntry>>, ApiError> {
-    let Query(query) = query.map_err(|e| FieldError::new("query", e.body_text()))?;
+    let Query(query) = query.map_err(|e| query_error(e, "query"))?;
     let page = api
         .labeling
         .queue(&id, query.state.as_deref(), query.after, query.limit)

@@ -1,7 +1,11 @@
-//! The HTTP API's state: the components its handlers call.
+//! What the HTTP routes share: the components their handlers call, and how a query string
+//! that cannot be read is reported.
 
 use std::sync::Arc;
 
+use axum::extract::rejection::QueryRejection;
+
+use crate::domain::{strict_json, FieldError};
 use crate::service::{Core, Labeling, Policies, Rewards, Runs, Service};
 
 /// What the handlers call: the components the HTTP API reaches and nothing else (steps
@@ -24,5 +28,24 @@ impl Api {
             policies: service.policies.clone(),
             rewards: service.rewards.clone(),
         }
+    }
+}
+
+/// A query string that could not be read: an unknown or missing parameter named (with the one
+/// meant), any other fault reported against `field`, the parameter whose value it reads.
+pub(crate) fn query_error(rejection: QueryRejection, field: &str) -> FieldError {
+    let text = rejection.body_text();
+    let message = text
+        .strip_prefix("Failed to deserialize query string: ")
+        .unwrap_or(&text);
+    // axum puts the parameter's name first where it knows it: `verison: unknown field …`.
+    let (at, what) = match message.split_once(": ") {
+        Some((at, what)) if !at.contains(' ') => (at, what),
+        _ => ("", message),
+    };
+    if what.starts_with("unknown field ") || what.starts_with("missing field ") {
+        strict_json::from_message(at, what)
+    } else {
+        FieldError::new(if at.is_empty() { field } else { at }, what)
     }
 }

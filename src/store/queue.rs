@@ -739,6 +739,15 @@ impl RequestToLabel {
                     self.expires.unwrap_or_default()
                 ),
             });
+        } else if let Some(lease) = lease_id.filter(|&l| self.holder.as_deref() != Some(l)) {
+            // Leases are how labelers share the queue: under one, only its requests.
+            return Err(SubmitError::Conflict {
+                index,
+                message: format!(
+                    "request {} is not in lease {lease}; lease it first (or submit as an admin without a lease)",
+                    item.step_id
+                ),
+            });
         }
         Ok(true)
     }

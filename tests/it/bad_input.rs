@@ -325,7 +325,7 @@ async fn a_json_body_error_repeats_a_short_prefix_of_the_wrong_value() {
         "{error}"
     );
     assert!(error.contains("expected u32"), "{error}");
-    assert_eq!(body["field"], "body", "{body}");
+    assert_eq!(body["field"], "observation_dim", "{body}");
     app.server.shutdown().await.expect("clean shutdown");
 }
 
@@ -356,5 +356,150 @@ async fn a_release_or_skip_names_at_most_the_requests_a_lease_holds() {
             assert_eq!(body["field"], "request_ids", "{body}");
         }
     }
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+/// Sends `spec` to `POST /v1/runs`; the status and the JSON answer.
+async fn post_spec(
+    app: &TestApp,
+    spec: &serde_json::Value,
+) -> (reqwest::StatusCode, serde_json::Value) {
+    let response = http()
+        .post(format!("{}/v1/runs", app.server.http_url()))
+        .json(spec)
+        .send()
+        .await
+        .expect("request");
+    let status = response.status();
+    (status, response.json().await.expect("a JSON answer"))
+}
+
+#[tokio::test]
+async fn the_http_api_refuses_what_it_does_not_understand_and_names_the_field_meant() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let spec = serde_json::json!({
+        "name": "strict",
+        "observation_dim": 2,
+        "action_space": {"discrete": {"n": 3}},
+        "algorithm": "dagger",
+        "quota": {"steps": 10},
+        "iterations": 2,
+    });
+    let with = |key: &str, value: serde_json::Value| {
+        let mut spec = spec.clone();
+        spec[key] = value;
+        spec
+    };
+    let without = |key: &str| {
+        let mut spec = spec.clone();
+        spec.as_object_mut().expect("an object").remove(key);
+        spec
+    };
+    let mut renamed = without("iterations");
+    renamed["iteratons"] = serde_json::json!(2);
+    let cases = [
+        (
+            with("bta", serde_json::json!({"kind": "constant", "beta": 0.5})),
+            "bta",
+            "unknown field; did you mean beta?",
+        ),
+        (
+            with("evaluation_episode", serde_json::json!(5)),
+            "evaluation_episode",
+            "unknown field; did you mean evaluation_episodes?",
+        ),
+        (
+            with(
+                "learner",
+                serde_json::json!({"kind": "ridge", "lamda": 3.0}),
+            ),
+            "learner.lamda",
+            "unknown field; did you mean lambda?",
+        ),
+        (
+            with("quota", serde_json::json!({"step": 10})),
+            "quota.step",
+            "unknown field; did you mean steps?",
+        ),
+        (
+            with(
+                "labeling",
+                serde_json::json!({"order": "oldest_first", "expirt": "people"}),
+            ),
+            "labeling.expirt",
+            "unknown field; did you mean expert?",
+        ),
+        (
+            with("validation", serde_json::json!({"source": "workrs"})),
+            "validation.source",
+            "`workrs`: unknown variant; did you mean workers?",
+        ),
+        (
+            renamed,
+            "iteratons",
+            "unknown field; did you mean iterations?",
+        ),
+        (without("observation_dim"), "observation_dim", "is missing"),
+        (without("quota"), "quota", "is missing"),
+    ];
+    for (body, field, message) in cases {
+        let (status, answer) = post_spec(&app, &body).await;
+        assert_eq!(status, reqwest::StatusCode::BAD_REQUEST, "{body}: {answer}");
+        assert_eq!(answer["field"], field, "{body}: {answer}");
+        assert_eq!(
+            answer["error"],
+            format!("{field}: {message}"),
+            "{body}: {answer}"
+        );
+    }
+    let runs = http()
+        .get(format!("{}/v1/runs", app.server.http_url()))
+        .send()
+        .await
+        .expect("request");
+    let runs: serde_json::Value = runs.json().await.expect("json");
+    assert_eq!(runs, serde_json::json!([]), "nothing refused was created");
+
+    // Left out, the learner is the one gRPC and Python give: logistic for discrete actions.
+    let (status, run) = post_spec(&app, &spec).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{run}");
+    assert_eq!(run["spec"]["learner"]["kind"], "logistic", "{run}");
+
+    // Query strings too, and a syntax error names the field being read.
+    let id = run["id"].as_str().expect("an id");
+    let response = http()
+        .get(format!(
+            "{}/v1/runs/{id}/policy?verison=1",
+            app.server.http_url()
+        ))
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(response.status(), reqwest::StatusCode::BAD_REQUEST);
+    let answer: serde_json::Value = response.json().await.expect("json");
+    assert_eq!(answer["field"], "verison", "{answer}");
+    assert!(
+        answer["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("did you mean version?")),
+        "{answer}"
+    );
+    let response = http()
+        .post(format!("{}/v1/runs", app.server.http_url()))
+        .header("content-type", "application/json")
+        .body(r#"{"name": "n", "quota": {"steps": }}"#)
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(response.status(), reqwest::StatusCode::BAD_REQUEST);
+    let answer: serde_json::Value = response.json().await.expect("json");
+    assert_eq!(answer["field"], "quota.steps", "{answer}");
+    assert!(
+        answer["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("not well formed") && e.contains("column 34")),
+        "{answer}"
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }

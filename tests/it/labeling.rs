@@ -442,9 +442,32 @@ async fn bad_label_requests_name_the_field() {
     let app = spawn_app_in(dir.path(), 4096).await;
     let base = app.server.http_url();
     let run = create_run(&app, human_spec(100, 1)).await;
-    stream_unlabeled(&app, &run.id, 3).await;
+    stream_unlabeled(&app, &run.id, 4).await;
     let held = lease(&base, &run.id, "alice", 3, 300).await;
     let id = request_ids(&held)[0];
+
+    // Under a lease, only that lease's requests: the fourth is pending, in no lease.
+    let pending = get(&base, &format!("/v1/runs/{}/queue?state=pending", run.id)).await;
+    let outside = pending[0]["request_id"]
+        .as_i64()
+        .expect("a pending request");
+    assert!(!request_ids(&held).contains(&outside));
+    let (status, body) = submit(
+        &base,
+        &run.id,
+        json!({"labeler": "alice", "lease_id": held["lease_id"],
+               "labels": [{"request_id": id, "action": {"continuous": [0.0, 0.5]}},
+                          {"request_id": outside, "action": {"continuous": [0.0, 0.5]}}]}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::CONFLICT, "{body}");
+    assert_eq!(body["field"], "labels[1].request_id", "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("is not in lease")),
+        "{body}"
+    );
 
     let (status, body) = submit(
         &base,
@@ -465,6 +488,37 @@ async fn bad_label_requests_name_the_field() {
         .as_str()
         .expect("message")
         .contains("labels[0].request_id"));
+    // A bare number where the action's object belongs, and a typo of a key, name their place.
+    let (status, body) = submit(
+        &base,
+        &run.id,
+        json!({"labeler": "alice", "lease_id": held["lease_id"],
+               "labels": [{"request_id": id, "action": 2}]}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::BAD_REQUEST);
+    assert_eq!(body["field"], "labels[0].action", "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("invalid type: integer `2`")),
+        "{body}"
+    );
+    let (status, body) = submit(
+        &base,
+        &run.id,
+        json!({"labeler": "alice", "lease": held["lease_id"],
+               "labels": [{"request_id": id, "action": {"continuous": [0.0, 0.5]}}]}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::BAD_REQUEST);
+    assert_eq!(body["field"], "lease", "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .is_some_and(|e| e.ends_with("did you mean lease_id?")),
+        "{body}"
+    );
     let (status, body) = post(
         &base,
         &format!("/v1/runs/{}/queue/lease", run.id),

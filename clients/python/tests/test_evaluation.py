@@ -137,5 +137,7 @@ def test_a_validation_dict_becomes_the_message_and_a_wrong_choice_names_its_key(
     assert run_spec(_spec("v", validation={})).validation.source == pb.VALIDATION_SOURCE_UNSPECIFIED
     with pytest.raises(ValueError, match=r"validation\.goal"):
         run_spec(_spec("v", validation={"goal": "lowest"}))
-    with pytest.raises(ValueError, match=r"validation: unknown key"):
+    with pytest.raises(ValueError, match=r"validation\.direction: unknown key"):
         run_spec(_spec("v", validation={"metric": "x", "direction": "up"}))
+    with pytest.raises(ValueError, match=r"spec\.evaluation_episode: unknown key; did you mean evaluation_episodes\?"):
+        run_spec({**_spec("v"), "evaluation_episode": 5})

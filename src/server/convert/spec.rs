@@ -223,12 +223,7 @@ fn learner_from_proto(
         }
         Some(pb::learner::Kind::Mlp(n)) => LearnerSpec::Mlp(neural_from_proto(n)),
         Some(pb::learner::Kind::Cnn(n)) => LearnerSpec::Cnn(neural_from_proto(n)),
-        None => match action_space {
-            ActionSpace::Continuous { .. } => LearnerSpec::default(),
-            ActionSpace::Discrete { .. } | ActionSpace::MultiDiscrete { .. } => {
-                LearnerSpec::Logistic(LogisticConfig::default())
-            }
-        },
+        None => LearnerSpec::natural_for(action_space),
     }
 }
 

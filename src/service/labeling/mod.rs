@@ -34,6 +34,7 @@ use crate::store::queue::{LabelItem, NewLease, SubmitError};
 use crate::store::Store;
 
 #[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LeaseRequest {
     pub labeler: String,
     /// How many requests at most [default: 10, at most 1000].
@@ -75,6 +76,7 @@ pub struct Lease {
 }
 
 #[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Submission {
     pub labeler: String,
     /// The lease the labels answer, handed out to `labeler` by this run. Only an admin may
@@ -85,6 +87,7 @@ pub struct Submission {
 }
 
 #[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SubmittedLabel {
     pub request_id: i64,
     pub action: Action,
@@ -100,6 +103,7 @@ pub struct SubmissionReceipt {
 }
 
 #[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EndLease {
     pub lease_id: String,
     /// Which requests of the lease; empty means all of them.

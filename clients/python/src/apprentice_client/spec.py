@@ -25,6 +25,7 @@ naming them.
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
@@ -76,9 +77,14 @@ _TOP_KEYS = {
 
 
 def _check_keys(where: str, given: Mapping[str, Any], allowed: set[str]) -> None:
+    """Refuses a key ``allowed`` lacks, as the server does: ``spec.bta: unknown key; did you
+    mean beta?`` (or the keys allowed, when none is close)."""
     unknown = sorted(set(given) - allowed)
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {', '.join(unknown)}; expected some of {', '.join(sorted(allowed))}")
+        key = unknown[0]
+        meant = difflib.get_close_matches(str(key), sorted(allowed), n=1, cutoff=0.75)
+        hint = f"did you mean {meant[0]}?" if meant else f"expected some of {', '.join(sorted(allowed))}"
+        raise ValueError(f"{where}.{key}: unknown key; {hint}")
 
 
 def _choice(field: str, given: Mapping[str, Any], key: str, default: str, choices: Mapping[str, _Value]) -> _Value:
