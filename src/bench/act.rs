@@ -13,7 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
 
-use super::temp_dir;
+use super::setup::{bench_spec, temp_dir};
 use crate::domain::{
     ActionSpace, Algorithm, BetaSchedule, FeatureMapSpec, LearnerSpec, LogisticConfig, Quota,
     RunSpec,
@@ -113,7 +113,7 @@ pub async fn run(args: ActArgs) -> anyhow::Result<()> {
 /// A discrete logistic run, never collecting enough to fit: `Act` answers with its initial
 /// policy, which costs what any policy of that shape costs.
 fn act_spec(args: &ActArgs) -> RunSpec {
-    let mut spec = super::bench_spec(args.obs_dim);
+    let mut spec = bench_spec(args.obs_dim);
     spec.name = "bench-act".into();
     spec.action_space = ActionSpace::Discrete { n: args.actions };
     spec.algorithm = Algorithm::Dagger;

@@ -7,9 +7,10 @@
 pub mod act;
 pub mod fit;
 pub mod scale;
+mod setup;
 mod sqlite3;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -18,8 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
 
 use crate::domain::step::BatchDigest;
-use crate::domain::{Action, ActionSpace, Algorithm, BetaSchedule, Quota, RunSpec, Step};
-use crate::domain::{FeatureMapSpec, LearnerSpec};
+use crate::domain::{Action, Step};
 use crate::learn::{FeatureMap, LinearPolicy};
 use crate::proto as pb;
 use crate::server::convert::step_to_proto;
@@ -27,6 +27,7 @@ use crate::server::{self, ServeOptions};
 use crate::store::admin::ScratchDatabase;
 use crate::store::{DatabaseUrl, Durability, NewBatch, Store};
 use crate::worker::uplink::Uplink;
+use setup::{bench_spec, open_uplinks, temp_dir};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct IngestArgs {
@@ -68,37 +69,6 @@ pub enum BenchCommand {
     Scale(scale::ScaleArgs),
 }
 
-fn bench_spec(obs_dim: u32) -> RunSpec {
-    RunSpec {
-        name: "bench-ingest".into(),
-        observation_dim: obs_dim,
-        action_space: ActionSpace::Continuous {
-            low: vec![-1.0, 0.0],
-            high: vec![1.0, 1.0],
-        },
-        algorithm: Algorithm::Dagger,
-        beta: BetaSchedule::FirstThenZero,
-        learner: LearnerSpec::ridge(1.0),
-        feature_map: FeatureMapSpec::Identity,
-        // Never met, so no fit competes with ingestion.
-        quota: Quota {
-            episodes: 0,
-            steps: crate::domain::limits::MAX_QUOTA_STEPS,
-        },
-        iterations: 1,
-        seed: 0,
-        environment: None,
-        evaluation_episodes: Some(0),
-        labeling: Default::default(),
-        options: Default::default(),
-        ensemble: 0,
-        online: false,
-        irl: Default::default(),
-        validation: Default::default(),
-        action_names: Vec::new(),
-    }
-}
-
 /// Synthetic labeled steps: episodes of 500 steps, seeded.
 fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
     let mut rng = ChaCha8Rng::seed_from_u64(worker as u64);
@@ -128,14 +98,6 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
             }
         })
         .collect()
-}
-
-fn temp_dir(tag: &str) -> PathBuf {
-    std::env::temp_dir().join(format!(
-        "apprentice-bench-{tag}-{}-{}",
-        std::process::id(),
-        crate::clock::now_ms()
-    ))
 }
 
 pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
@@ -170,7 +132,15 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         Some(_) => data.clone(),
         None => std::mem::take(&mut data),
     };
-    let plain_seconds = sqlite3::plain_sqlite(&args, plain_data, total, &plain_dir).await?;
+    let plain_seconds = sqlite3::plain_sqlite(
+        args.durability,
+        args.obs_dim,
+        args.batch,
+        plain_data,
+        total,
+        &plain_dir,
+    )
+    .await?;
     print_rates(&args, total, [grpc_seconds, direct_seconds, plain_seconds]);
     for dir in [grpc_dir, direct_dir, plain_dir] {
         let _ = std::fs::remove_dir_all(dir);
@@ -313,34 +283,6 @@ async fn over_grpc(
         server.shutdown().await?;
     }
     Ok(grpc_seconds)
-}
-
-/// A connected uplink per worker, each on its own session of `run_id`, worker w on
-/// `channels[w % n]`.
-async fn open_uplinks(
-    channels: &[crate::worker::AuthChannel],
-    run_id: &str,
-    workers: usize,
-) -> anyhow::Result<Vec<Uplink>> {
-    let mut uplinks = Vec::new();
-    for w in 0..workers {
-        let channel = &channels[w % channels.len()];
-        let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20);
-        let opened = rollouts
-            .open_session(pb::OpenSessionRequest {
-                run_id: run_id.to_string(),
-                worker: format!("bench-{w}"),
-                session_id: String::new(),
-            })
-            .await?
-            .into_inner();
-        let mut uplink = Uplink::new(channel.clone(), run_id.to_string(), opened.session_id);
-        uplink.connect().await?;
-        uplinks.push(uplink);
-    }
-    Ok(uplinks)
 }
 
 /// Every uplink sends its batches and flushes, all at the same time.

@@ -14,7 +14,7 @@ use anyhow::Context;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::temp_dir;
+use super::setup::{bench_spec, open_uplinks, temp_dir};
 use crate::domain::{
     Action, ActionSpace, Algorithm, BetaSchedule, FeatureMapSpec, LearnerSpec, LogisticConfig,
     Quota, RunSpec, Step,
@@ -173,7 +173,7 @@ async fn grow(
         "{:>9} {:>10} {:>9} {:>11} {:>12} {:>10} {:>9}",
         "iteration", "|D|", "fit s", "ingest s", "steps/s", "peak MiB", "db MiB"
     );
-    let mut uplinks = super::open_uplinks(std::slice::from_ref(channel), &run.id, WORKERS).await?;
+    let mut uplinks = open_uplinks(std::slice::from_ref(channel), &run.id, WORKERS).await?;
     let mut version = 1;
     for iteration in 1..=args.iterations {
         reset_peak(served.child.id());
@@ -208,7 +208,7 @@ async fn grow(
 }
 
 fn scale_spec(args: &ScaleArgs, kind: ScaleRuns, per_iteration: u64) -> anyhow::Result<RunSpec> {
-    let mut spec = super::bench_spec(args.obs_dim);
+    let mut spec = bench_spec(args.obs_dim);
     spec.algorithm = Algorithm::Dagger;
     spec.beta = BetaSchedule::FirstThenZero;
     spec.iterations = args.iterations;

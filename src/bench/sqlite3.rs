@@ -8,24 +8,26 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::{bench_spec, IngestArgs};
+use super::setup::bench_spec;
 use crate::domain::Step;
 use crate::learn::{FeatureMap, LinearPolicy};
 use crate::store::codec::{encode_action, encode_f32s};
 use crate::store::{Durability, Store};
 
-/// The seconds the plain inserts of `data` (one worker's steps per entry) took, into a fresh
-/// database in `dir`.
+/// The seconds the plain inserts of `data` (one worker's steps per entry, of `obs_dim`
+/// observations, in transactions of `batch` steps) took, into a fresh database in `dir`.
 pub(super) async fn plain_sqlite(
-    args: &IngestArgs,
+    durability: Durability,
+    obs_dim: u32,
+    batch: usize,
     data: Vec<Vec<Step>>,
     total: f64,
     dir: &Path,
 ) -> anyhow::Result<f64> {
     // The schema, a run and its sessions, made by the store; then the store lets go of the file.
-    let store = Store::open(dir, args.durability).await?;
-    let spec = bench_spec(args.obs_dim);
-    let map = FeatureMap::new(&spec.feature_map, args.obs_dim as usize)?;
+    let store = Store::open(dir, durability).await?;
+    let spec = bench_spec(obs_dim);
+    let map = FeatureMap::new(&spec.feature_map, obs_dim as usize)?;
     let policy =
         crate::learn::model::Policy::linear(LinearPolicy::initial(map, spec.action_space.clone()));
     let run = store.create_run("bench-plain", &spec, 0, &policy).await?;
@@ -41,12 +43,12 @@ pub(super) async fn plain_sqlite(
         .context("the plain-SQLite baseline needs the SQLite store")?
         .to_path_buf();
     store.close().await;
-    let (batch, durability, run_key) = (args.batch, args.durability, run.key);
+    let run_key = run.key;
     let seconds = tokio::task::spawn_blocking(move || {
         insert_rows(&path, durability, run_key, &sessions, &data, batch)
     })
     .await??;
-    let stored = Store::open(dir, args.durability).await?;
+    let stored = Store::open(dir, durability).await?;
     let count = stored.count_steps(run_key).await?;
     stored.close().await;
     anyhow::ensure!(

@@ -5,7 +5,8 @@
 use crate::domain::Algorithm;
 
 use super::report::{falls_per_lap, iteration_report, Report};
-use super::{base_spec, ExperimentArgs, Outcome, Trial};
+use super::trial::{base_spec, Outcome, Trial};
+use super::ExperimentArgs;
 
 /// One seed's trials: DAgger, SMILe, BC, and Forward Training with ten parts of the lap.
 pub(super) fn trials(args: &ExperimentArgs, seed: u64) -> anyhow::Result<Vec<Trial>> {

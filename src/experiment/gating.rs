@@ -9,7 +9,8 @@ use super::report::{
     curve_plot, curve_table, falls_per_lap, groups, iteration_curves, mean_return, mean_std,
     raw_csv, Report,
 };
-use super::{base_spec, ExperimentArgs, Outcome, Trial};
+use super::trial::{base_spec, Outcome, Trial};
+use super::ExperimentArgs;
 
 /// One seed's trials: DAgger, HG-DAgger, and the query-efficient variant asking about a tenth
 /// of the steps, at most 400 labels an iteration.

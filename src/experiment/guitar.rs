@@ -16,7 +16,7 @@ use crate::envs::tabular::World;
 use crate::report::plot::{Plot, Series, PALETTE};
 
 use super::report::{groups, mean_std, raw_csv, Report};
-use super::{Datasets, Outcome, Trial};
+use super::trial::{Datasets, Outcome, Trial};
 
 /// One seed's trials: every algorithm on the blocked path, and on the open maze with 1, 3, 10
 /// and 30 offline episodes.

@@ -13,7 +13,8 @@ use crate::learn::model::{ActContext, Policy};
 use crate::report::plot::{Plot, Series, PALETTE};
 
 use super::report::{mean_std, Report};
-use super::{base_spec, ExperimentArgs, Outcome, Trial};
+use super::trial::{base_spec, Outcome, Trial};
+use super::ExperimentArgs;
 
 /// The horizons T compared.
 const HORIZONS: [u32; 5] = [50, 100, 200, 400, 800];

@@ -16,15 +16,16 @@
 //! - `ppo.rs`: the same algorithms with PPO as the RL player on the continuous `reach` and on
 //!   `track`, with the perturbed-expert recordings.
 //!
-//! This file holds what they share: the command's arguments, the `Trial` a comparison is
-//! made of, the trial runner (one loopback server, `--parallel` runs at a time, each driven by
-//! `apprentice worker` code) and [`upload`]; `report.rs` holds the shared tables, curves, CSV
-//! and plots.
+//! This file runs them: the trial runner (one loopback server, `--parallel` runs at a time,
+//! each driven by `apprentice worker` code) and [`upload`]. What they share has files of its
+//! own: `args.rs` the command's arguments, `trial.rs` the `Trial` a comparison is made of and
+//! what a finished one leaves, `report.rs` the shared tables, curves, CSV and plots.
 //!
 //! Every trial is one run created over gRPC; the numbers are the server's own evaluations
 //! (β = 0 episodes of each version), except the horizon experiment's cost, which rolls out the
 //! final published policy here.
 
+mod args;
 mod beta;
 mod falls;
 mod gating;
@@ -32,8 +33,8 @@ mod guitar;
 mod horizon;
 mod ppo;
 mod report;
+mod trial;
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -41,48 +42,18 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use tokio_util::sync::CancellationToken;
 
-use crate::domain::{Algorithm, DatasetKind, EnvSpec, LearnerSpec, Run, RunSpec, Transition};
-use crate::learn::model::Policy;
+use crate::domain::{DatasetKind, Transition};
 use crate::proto as pb;
 use crate::server::{self, ServeOptions};
 use crate::worker::{self, WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
+use trial::{Outcome, Trial};
 
+pub use args::{ExperimentArgs, ExperimentName};
 pub use guitar::{finite_data_datasets, maze_datasets};
 pub use ppo::record_expert;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum ExperimentName {
-    /// Falls per lap against training data: DAgger, SMILe, BC, Forward Training.
-    Falls,
-    /// Total cost against horizon T for BC and DAgger, with log-log slopes.
-    Horizon,
-    /// DAgger with several β schedules.
-    Beta,
-    /// Return against labels asked: DAgger, HG-DAgger, query-efficient DAgger.
-    Gating,
-    /// MM, FILTER, GUITAR, BC(πE), BC(πE+πB) on the blocked-path maze and the finite-data
-    /// open maze (GUITAR paper, Figures 3 and 2).
-    Guitar,
-    /// MM, FILTER, GUITAR (with PPO as the RL player) and the BC baselines on the continuous
-    /// `reach` simulator.
-    Ppo,
-    /// All six, one after another.
-    All,
-}
-
+// Each experiment's own file makes its trials and its report.
 impl ExperimentName {
-    fn as_str(self) -> &'static str {
-        match self {
-            ExperimentName::Falls => "falls",
-            ExperimentName::Horizon => "horizon",
-            ExperimentName::Beta => "beta",
-            ExperimentName::Gating => "gating",
-            ExperimentName::Guitar => "guitar",
-            ExperimentName::Ppo => "ppo",
-            ExperimentName::All => "all",
-        }
-    }
-
     /// The experiment's trials for one seed.
     fn trials(self, args: &ExperimentArgs, seed: u64) -> anyhow::Result<Vec<Trial>> {
         match self {
@@ -108,102 +79,6 @@ impl ExperimentName {
             ExperimentName::All => unreachable!("split above"),
         })
     }
-}
-
-#[derive(Debug, Clone, clap::Args)]
-pub struct ExperimentArgs {
-    /// Which comparison to run.
-    #[arg(value_enum)]
-    pub name: ExperimentName,
-    /// Seeds per algorithm; seed s drives both the track's shape and the run.
-    #[arg(long, default_value_t = 3)]
-    pub seeds: u32,
-    /// Iterations per run (Forward Training always learns 10 parts).
-    #[arg(long, default_value_t = 10)]
-    pub iterations: u32,
-    /// Episodes rolled out per iteration.
-    #[arg(long, default_value_t = 3)]
-    pub episodes: u32,
-    /// Evaluation episodes (β = 0) per version.
-    #[arg(long, default_value_t = 5)]
-    pub evaluation_episodes: u32,
-    /// Runs collected at the same time.
-    #[arg(long, default_value_t = 2)]
-    pub parallel: usize,
-    /// Folder for the SQLite file (replaced at every start).
-    #[arg(long, default_value = "experiment-data")]
-    pub data_dir: PathBuf,
-    /// Folder for CSV, SVG and markdown results.
-    #[arg(long, default_value = "experiments")]
-    pub out: PathBuf,
-}
-
-/// Datasets uploaded to a run before its workers start: name, kind and transitions.
-type Datasets = Vec<(String, DatasetKind, Vec<Transition>)>;
-
-/// One run of a comparison.
-#[derive(Debug, Clone)]
-struct Trial {
-    /// The curve it belongs to ("DAgger", "β = 0.5", ...).
-    group: String,
-    seed: u64,
-    /// The horizon experiment's T; 0 elsewhere.
-    horizon: u32,
-    spec: RunSpec,
-    /// Datasets uploaded before the workers start (inverse RL and its BC baselines).
-    datasets: Datasets,
-    /// The finite-expert-data setting's number of offline episodes.
-    offline_episodes: Option<u64>,
-}
-
-impl Trial {
-    /// A trial of `spec` in `group` with no datasets to upload.
-    fn new(group: &str, seed: u64, horizon: u32, spec: RunSpec) -> Trial {
-        Trial {
-            group: group.to_string(),
-            seed,
-            horizon,
-            spec,
-            datasets: Vec::new(),
-            offline_episodes: None,
-        }
-    }
-}
-
-/// A finished trial: its run as the server reports it, and its final policy.
-#[derive(Clone)]
-struct Outcome {
-    trial: Trial,
-    run: Run,
-    policy: Policy,
-}
-
-fn track(seed: u64, horizon: Option<u32>) -> EnvSpec {
-    EnvSpec {
-        name: "track".into(),
-        seed,
-        horizon,
-        image: None,
-    }
-}
-
-/// The shared settings of the track's trials: ridge (λ = 0.01) on the track's rays and speed.
-fn base_spec(
-    args: &ExperimentArgs,
-    algorithm: Algorithm,
-    seed: u64,
-    horizon: Option<u32>,
-) -> anyhow::Result<RunSpec> {
-    let mut spec = crate::envs::run_spec(track(seed, horizon), algorithm)?;
-    spec.name = format!("experiment-{}-{seed}", algorithm.as_str());
-    spec.learner = LearnerSpec::ridge(0.01);
-    spec.seed = seed;
-    spec.quota.episodes = args.episodes;
-    spec.evaluation_episodes = Some(args.evaluation_episodes);
-    if algorithm != Algorithm::Forward {
-        spec.iterations = args.iterations;
-    }
-    Ok(spec)
 }
 
 /// Every trial of an experiment, seed by seed.
@@ -429,6 +304,8 @@ pub async fn upload(
 
 #[cfg(test)]
 mod tests {
+    use std::path::PathBuf;
+
     use super::*;
 
     #[test]

@@ -13,7 +13,8 @@ use crate::report::plot::{Plot, Series, PALETTE};
 use super::report::{
     curve_table_with, falls_per_lap, iteration_curves, mean_return, raw_csv, Curve, Report,
 };
-use super::{Datasets, ExperimentArgs, Outcome, Trial};
+use super::trial::{Datasets, Outcome, Trial};
+use super::ExperimentArgs;
 
 /// One seed's trials: every algorithm on `reach` and on `track`, each with 10 expert
 /// demonstrations and 10 episodes of the expert perturbed by noise 0.3.

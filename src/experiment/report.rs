@@ -5,7 +5,7 @@
 use crate::domain::{IterationSummary, Run};
 use crate::report::plot::{Plot, Series, PALETTE};
 
-use super::Outcome;
+use super::trial::Outcome;
 
 /// An experiment's results: `NAME.csv`, `NAME.md` and one `NAME{suffix}.svg` per plot.
 pub(super) struct Report {

@@ -7,10 +7,10 @@ use std::sync::Arc;
 use tokio_util::sync::CancellationToken;
 
 use super::auth::Tokens;
+use super::bounds::MemoryBounds;
 use super::compute::{panic_message, ComputePool, Lane, Panicked};
 use super::faults::{FaultPoint, Faults, Work};
 use super::metrics::Metrics;
-use super::MemoryBounds;
 use crate::clock::Clock;
 
 pub struct Core {

@@ -15,13 +15,14 @@
 //!
 //! What they share is in [`core::Core`] (clock, tokens, metrics, shutdown, the compute pool);
 //! what a run holds in memory is one [`RunHandle`] ([`run`]). [`auth`], [`metrics`],
-//! [`compute`] and [`faults`] are the shared parts' own files.
+//! [`compute`], [`faults`] and [`bounds`] are the shared parts' own files.
 //!
 //! The core imports nothing above it: the background tasks it supervises (the trainer, the
 //! webhook expert) are handed to it by whoever starts the server, as [`RunTasks`].
 
 pub mod aggregate;
 pub mod auth;
+pub mod bounds;
 pub mod compute;
 pub mod core;
 pub mod evaluations;
@@ -48,6 +49,7 @@ use metrics::Metrics;
 
 pub use self::core::Core;
 pub use aggregate::Aggregate;
+pub use bounds::{MemoryBounds, IN_MEMORY_FEATURE_VALUES};
 pub use compute::{default_compute_threads, ComputePool, Panicked};
 pub use evaluations::{EvaluationReceipt, Evaluations};
 pub use ingest::{BatchReceipt, Ingest, QueuedBatch, Session, DEFAULT_MAX_BATCH_STEPS};
@@ -87,35 +89,6 @@ pub struct ServiceParts {
     pub compute_threads: usize,
     /// How much of D and of the uploaded datasets a fit holds at once.
     pub bounds: MemoryBounds,
-}
-
-/// The largest feature matrix (N × d values, 64 MiB of f64) a logistic fit holds by default;
-/// larger data streams.
-pub const IN_MEMORY_FEATURE_VALUES: u64 = 1 << 23;
-
-/// How much data the fits hold in memory, whatever the size of D and of the uploaded
-/// datasets. The defaults are the server's; only code that embeds the server sets others (a
-/// test that reaches the large-data paths with small data), as no flag or setting does.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct MemoryBounds {
-    /// The largest feature matrix (N × d values) a logistic fit builds and solves exactly
-    /// (L-BFGS); on more data it streams pages through minibatch Adam. DAgger and its
-    /// relatives on D, and the BC baselines on the uploaded datasets.
-    pub in_memory_feature_values: u64,
-    /// The most transitions of uploaded data (or of an iteration's rollouts) held for random
-    /// access, as a seeded uniform sample read page by page: each `SampleResets` pool, and
-    /// the reward and RL players' samples of the inverse-RL fits (the MLP discriminator's
-    /// states, the Monte-Carlo PSDP and PPO resets). Data no larger is held whole, in order.
-    pub dataset_sample: usize,
-}
-
-impl Default for MemoryBounds {
-    fn default() -> Self {
-        MemoryBounds {
-            in_memory_feature_values: IN_MEMORY_FEATURE_VALUES,
-            dataset_sample: rewards::MAX_POOL_TRANSITIONS,
-        }
-    }
 }
 
 /// A replica's name: the host, the process id and a random part, so that a restarted process

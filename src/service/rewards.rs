@@ -22,6 +22,7 @@ use crate::irl::{Discriminator, StoredState};
 use crate::store::datasets::StoredDiscriminator;
 use crate::store::{Store, StoreError};
 
+pub use super::bounds::MAX_POOL_TRANSITIONS;
 pub use crate::store::datasets::{DatasetPages, DatasetSelection};
 
 /// The most states one `Reward` or `SampleResets` call may ask about.
@@ -31,14 +32,6 @@ pub const MAX_RESETS: u32 = 10_000;
 /// `Reward` calls of at most this many states are scored on the calling task; more go to the
 /// compute pool.
 const INLINE_REWARD_STATES: usize = 64;
-
-/// The most transitions each of a run's reset pools holds in memory (its expert states, its
-/// offline states, the start states of both): datasets larger than this are sampled into
-/// the pool, uniformly and seeded. A pool of 32-dimensional observations with no simulator
-/// state then takes some 15 MiB, whatever the datasets' size. The reward and RL players of
-/// the inverse-RL fits sample the data they need random access to with the same cap
-/// (`trainer::players`).
-pub const MAX_POOL_TRANSITIONS: usize = 65_536;
 
 /// Dataset rows read from SQLite per page while a pool is filled.
 const POOL_PAGE: u32 = 4096;

@@ -23,14 +23,18 @@
 //!
 //! | file | what |
 //! |---|---|
-//! | `mod.rs` | [`Store`]: opening either backend ([`DatabaseUrl`]; SQLite's pragmas, writer pool, writer thread and reader pool; PostgreSQL's pool), migrations and the newer-schema guard, closing, [`Durability`] |
+//! | `mod.rs` | [`Store`]: opening either backend ([`DatabaseUrl`]; SQLite's pragmas, writer pool, writer thread and reader pool; PostgreSQL's pool), migrations and the newer-schema guard, closing |
+//! | `durability.rs` | [`Durability`]: how hard a commit reaches the disk, by name |
 //! | `backend.rs` | the two backends, and the macros that expand one query body for each driver; [`Columns`](backend::Columns) reads rows of either |
 //! | `turn.rs` | the write turn both write paths take, and the sqlx writer pool behind it |
 //! | `writer_thread.rs` | the group commit's thread and its rusqlite connection: jobs, panics, stopping |
 //! | `runs.rs` | runs, their per-iteration counters, and the heads replicas follow |
 //! | `sessions.rs` | worker sessions and their cursors |
-//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]), on the writer thread: checks, bookkeeping |
+//! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]); SQLite's, on the writer thread |
+//! | `commit/batch.rs` | a batch as the core hands it, encoded for its group, and its answer |
+//! | `commit/checks.rs` | the checks of each batch before anything is written, on either backend |
 //! | `commit/rows.rs` | the group's rows and labeling requests, in multi-row INSERTs of fixed shapes |
+//! | `commit/bookkeeping.rs` | the group's cursors, digests and counters, gathered for either backend |
 //! | `commit/postgres.rs` | the group commit on PostgreSQL: the same checks, columns as arrays (`UNNEST`), one group at a time across replicas |
 //! | `leases.rs` | trainer leases: which replica trains each run, claimed and renewed in the database |
 //! | `steps.rs` | the fits' reads of labeled steps |
@@ -51,6 +55,7 @@ mod backend;
 pub mod codec;
 mod commit;
 pub mod datasets;
+mod durability;
 mod error;
 mod evaluations;
 pub mod frames;
@@ -66,6 +71,7 @@ mod versions;
 mod writer_thread;
 
 pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
+pub use durability::{Durability, DurabilityError};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
 pub use runs::{RunHead, RunRow};
@@ -102,34 +108,6 @@ pub fn remove_database(data_dir: &Path) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// How durable a commit is. `Normal` (WAL) survives a crash of the process; `Full` also
-/// survives losing power, at the price of an fsync per transaction. (PostgreSQL's durability
-/// is its own server's setting: every commit waits for its WAL flush unless the database says
-/// otherwise.)
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Durability {
-    #[default]
-    Normal,
-    Full,
-}
-
-/// A durability that is neither `normal` nor `full`.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("durability must be normal or full, not {0:?}")]
-pub struct DurabilityError(pub String);
-
-impl FromStr for Durability {
-    type Err = DurabilityError;
-    fn from_str(s: &str) -> Result<Self, DurabilityError> {
-        match s {
-            "normal" => Ok(Durability::Normal),
-            "full" => Ok(Durability::Full),
-            other => Err(DurabilityError(other.to_string())),
-        }
-    }
 }
 
 /// Where a store keeps its data: `sqlite://PATH` or `postgres://user:pass@host:port/db`.

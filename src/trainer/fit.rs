@@ -6,8 +6,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::learner::{Learner, OnlineState};
+use super::pages::PAGE;
 use super::Components;
-use super::{Fitted, PAGE};
 use crate::algo::assemble::assemble;
 use crate::algo::dart::fit_expert_noise;
 use crate::algo::evaluate::evaluate;
@@ -20,6 +20,14 @@ use crate::service::aggregate::{LabeledRow, LateLabel, NewLabelsSnapshot, Scope}
 use crate::service::faults::Work;
 use crate::service::policies::{FitState, FittedVersion};
 use crate::service::{RunHandle, RunState};
+
+/// The fitted members, |D| they saw, and the learner state to keep if the version is
+/// published.
+struct Fitted {
+    members: Vec<Part>,
+    dataset_size: u64,
+    learner: Option<Learner>,
+}
 
 /// A version ready to publish.
 struct Candidate {

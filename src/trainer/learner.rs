@@ -4,8 +4,8 @@
 
 use anyhow::Context;
 
+use super::pages::PAGE;
 use super::Components;
-use super::PAGE;
 use crate::domain::{Action, LearnerSpec, RunSpec};
 use crate::learn::linear::continuous_target;
 use crate::learn::model::Part;

@@ -30,7 +30,8 @@
 //!
 //! | file | what lives there |
 //! | --- | --- |
-//! | `mod.rs` | the task of one run: wait for data, fit when the quota is in, retry a failed fit; what the fits share (their result, D read in pages) |
+//! | `mod.rs` | the task of one run: wait for data, fit when the quota is in, retry a failed fit |
+//! | `components.rs` | [`Components`]: the parts of the core a run's trainer works with |
 //! | [`failure`] | a failed or panicking fit: recorded on the run, retried with backoff, the run failed after K panics in a row |
 //! | [`learner`] | the learner's state between fits, restored after a restart |
 //! | [`fit`] | one fit: read D, fit the members, assemble, score, publish |
@@ -38,8 +39,9 @@
 //! | [`standardize`] | the linear learners' input standardisation: fitted on D when a part starts fresh, kept after |
 //! | [`irl`] | MM, FILTER, GUITAR and the BC baselines, from the uploaded datasets |
 //! | [`players`] | what the inverse-RL reward and RL players read of the datasets and rollouts, in one paged pass: exact sums, bounded samples |
-//! | [`pages`] | reading a fit's rows page by page: D's labeled steps, the uploaded datasets, an iteration's rollouts |
+//! | [`pages`] | reading a fit's rows page by page (the page's size too): D's labeled steps, the uploaded datasets, an iteration's rollouts |
 
+mod components;
 mod failure;
 mod fit;
 mod irl;
@@ -54,47 +56,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::domain::RunStatus;
-use crate::learn::model::Part;
 use crate::service::faults::Work;
-use crate::service::{Aggregate, Core, Policies, Rewards, RunHandle, Runs, Service};
+use crate::service::RunHandle;
 use failure::{after_failure, caught, is_panic};
-use learner::{drain_inbox, restore_learner, run_feature_map, Learner};
+use learner::{drain_inbox, restore_learner, run_feature_map};
 
-/// Steps read from SQLite per page while folding new data into a fit.
-const PAGE: u32 = 8192;
-
-/// The fitted members, |D| they saw, and the learner state to keep if the version is
-/// published.
-struct Fitted {
-    members: Vec<Part>,
-    dataset_size: u64,
-    learner: Option<Learner>,
-}
-
-/// The parts of the core a run's trainer works with: its lease and the run's fate (`runs`),
-/// D (`aggregate`), the uploaded datasets and the learned reward (`rewards`), its saved state
-/// and the versions it publishes (`policies`), and the clock, metrics and compute pool
-/// (`core`). It holds no ingest, labeling or evaluation component: it never writes a step, a
-/// label or an episode.
-pub struct Components {
-    pub core: Arc<Core>,
-    pub runs: Arc<Runs>,
-    pub aggregate: Arc<Aggregate>,
-    pub policies: Arc<Policies>,
-    pub rewards: Arc<Rewards>,
-}
-
-impl Components {
-    pub fn of(service: &Service) -> Arc<Self> {
-        Arc::new(Components {
-            core: service.core.clone(),
-            runs: service.runs.clone(),
-            aggregate: service.aggregate.clone(),
-            policies: service.policies.clone(),
-            rewards: service.rewards.clone(),
-        })
-    }
-}
+pub use components::Components;
 
 /// The trainer of `run`, until the run completes or fails, or the service shuts down, on
 /// the replica that holds the run's trainer lease (`service::leases`; on SQLite, the only

@@ -10,8 +10,8 @@ use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::pages::PAGE;
 use super::Components;
-use super::PAGE;
 use crate::domain::{Action, ActionSpace, LearnerSpec, NeuralConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
 use crate::learn::bootstrap::{bootstrap_weight, step_key};

@@ -5,13 +5,15 @@
 use std::sync::Arc;
 
 use super::Components;
-use super::PAGE;
 use crate::domain::{ActionSpace, Transition};
 use crate::learn::linear::Sample;
 use crate::service::aggregate::{LabeledRow, Scope, StateRow};
 use crate::service::faults::Work;
 use crate::service::rewards::{DatasetPages, DatasetSelection};
 use crate::service::RunHandle;
+
+/// Steps read from SQLite per page while folding new data into a fit.
+pub(super) const PAGE: u32 = 8192;
 
 /// Where a fit's rows come from.
 #[derive(Debug, Clone)]

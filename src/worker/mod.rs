@@ -15,6 +15,7 @@
 //! the last one) it runs the spec's `evaluation_episodes` β = 0 episodes on the evaluation
 //! seeds the server itself would use and reports them with `Rollouts.ReportEvaluation`.
 
+mod connect;
 pub mod servers;
 pub mod uplink;
 
@@ -27,8 +28,6 @@ use anyhow::Context;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
-use tonic::metadata::{Ascii, MetadataValue};
-use tonic::service::interceptor::InterceptedService;
 
 use rand::Rng;
 
@@ -42,8 +41,9 @@ use crate::proto::policies_client::PoliciesClient;
 use crate::proto::rollouts_client::RolloutsClient;
 use crate::server::convert::action_to_proto;
 use crate::server::MAX_MESSAGE_BYTES;
-use servers::Failover;
 use uplink::Uplink;
+
+pub use connect::{channel, AuthChannel, BearerToken};
 
 /// Steps per batch by default: a few hundred keeps both the per-batch overhead and the loss
 /// window small.
@@ -71,42 +71,6 @@ pub struct WorkerStats {
     pub episodes: AtomicU64,
     pub resent_batches: AtomicU64,
     pub reconnects: AtomicU64,
-}
-
-/// Adds `authorization: Bearer <token>` to every call when a token is set.
-#[derive(Clone)]
-pub struct BearerToken(Option<MetadataValue<Ascii>>);
-
-impl tonic::service::Interceptor for BearerToken {
-    fn call(
-        &mut self,
-        mut request: tonic::Request<()>,
-    ) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(value) = &self.0 {
-            request
-                .metadata_mut()
-                .insert("authorization", value.clone());
-        }
-        Ok(request)
-    }
-}
-
-/// A channel that presents the caller's token.
-pub type AuthChannel = InterceptedService<Failover, BearerToken>;
-
-/// Connects lazily (the channel dials on first use and redials after a drop), presenting
-/// `token` as a bearer token when one is given. `servers` is one address or several, tried
-/// one at a time and failed over (see [`servers`]).
-pub fn channel(servers: &str, token: Option<&str>) -> anyhow::Result<AuthChannel> {
-    let inner = Failover::connect_lazy(servers)?;
-    let header = token
-        .map(|t| {
-            format!("Bearer {t}")
-                .parse::<MetadataValue<Ascii>>()
-                .context("the token has characters a header cannot carry")
-        })
-        .transpose()?;
-    Ok(InterceptedService::new(inner, BearerToken(header)))
 }
 
 /// Runs `options.workers` workers until the run completes or `shutdown` fires.

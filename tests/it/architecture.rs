@@ -559,14 +559,6 @@ impl Files {
             .rev()
             .find_map(|k| self.files.get(&path[..k]))
     }
-
-    fn module_of(&self, file: &str) -> &[String] {
-        self.files
-            .iter()
-            .find(|(_, f)| *f == file)
-            .map(|(m, _)| m.as_slice())
-            .expect("a known file")
-    }
 }
 
 /// Imports that point up the layer table (or to a module the table lacks, which panics).
@@ -602,10 +594,12 @@ fn floor_violations(sources: &[Source]) -> Vec<String> {
     violations
 }
 
-/// The edges between files: a file names an item another file holds. A file naming what its
-/// own folder's face (an ancestor `mod.rs`, or `x.rs` for the folder `x/`) holds itself is
-/// not an edge: the face declares its children and may hold what they share, and a child may
-/// use it. An item a face re-exports from a sibling is that sibling's: the edge goes there.
+/// The edges between files: a file names an item another file holds. A child naming what its
+/// own folder's face (an ancestor `mod.rs`, or `x.rs` for the folder `x/`) defines is an edge
+/// like any other, so a face that declares children, holds what they share and uses one of
+/// them makes a circle: what the children share belongs in a sibling file of theirs, which the
+/// face re-exports. An item a face re-exports from a sibling is that sibling's: the edge goes
+/// there.
 fn file_edges(sources: &[Source]) -> BTreeMap<String, BTreeSet<String>> {
     let files = Files::new(sources);
     let mut edges: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
@@ -618,8 +612,7 @@ fn file_edges(sources: &[Source]) -> BTreeMap<String, BTreeSet<String>> {
             let Some(target) = files.resolve(&named.path) else {
                 continue;
             };
-            let is_ancestor = source.module.starts_with(files.module_of(target));
-            if *target != source.file && !is_ancestor {
+            if *target != source.file {
                 edges
                     .entry(source.file.clone())
                     .or_default()
@@ -962,16 +955,13 @@ fn each_rule_reports_a_violation() {
 fn circles_through_a_folder_face_are_found() {
     // The face re-exports its children's items; each child names the other's through it
     // (`super::Renamed` is b's, `super::Thing` a's): a circle, which reading both as uses of
-    // the face would hide. What the face holds itself (`Shared`) a child may use.
+    // the face would hide.
     let sources = [
         Source::new(
             "store/mod.rs",
-            "mod a;\nmod b;\npub use a::Thing;\npub use b::{Other as Renamed};\npub struct Shared;\nfn g() { a::helper(); }\n",
+            "mod a;\nmod b;\npub use a::Thing;\npub use b::{Other as Renamed};\nfn g() { a::helper(); }\n",
         ),
-        Source::new(
-            "store/a.rs",
-            "use super::Renamed;\nuse super::Shared;\npub struct Thing;\n",
-        ),
+        Source::new("store/a.rs", "use super::Renamed;\npub struct Thing;\n"),
         Source::new(
             "store/b.rs",
             "pub struct Other;\nfn f() { super::Thing::new(); }\n",
@@ -986,12 +976,73 @@ fn circles_through_a_folder_face_are_found() {
     assert_eq!(
         edges.get("store/a.rs"),
         Some(&BTreeSet::from(["store/b.rs".to_string()])),
-        "a child using the face's own item is no edge: {edges:?}"
+        "a re-exported item is its own file's: {edges:?}"
     );
     assert_eq!(
         circles(&edges),
         vec![vec!["store/a.rs".to_string(), "store/b.rs".to_string()]]
     );
+}
+
+#[test]
+fn a_child_using_what_its_face_defines_is_an_edge() {
+    // The face `envs/mod.rs` defines `Held` and uses its child a, which names `Held`: a
+    // circle. c names `Held` too, but the face uses nothing of c: an edge, no circle. What the
+    // face re-exports from the sibling `shared` (`Moved`) is the sibling's, so b's use of it
+    // is an edge to `shared.rs`, not to the face. The same holds for a face `x.rs` of the
+    // folder `x/` (`store/commit.rs`, whose child `rows` names its `Decision`).
+    let sources = [
+        Source::new(
+            "envs/mod.rs",
+            "mod a;\nmod b;\nmod c;\nmod shared;\npub use shared::Moved;\npub struct Held;\nfn make() { a::build(); }\n",
+        ),
+        Source::new("envs/a.rs", "use super::Held;\npub fn build() {}\n"),
+        Source::new("envs/b.rs", "use super::Moved;\n"),
+        Source::new("envs/c.rs", "fn f(_: super::Held) {}\n"),
+        Source::new("envs/shared.rs", "pub struct Moved;\n"),
+        Source::new(
+            "store/commit.rs",
+            "mod rows;\npub struct Decision;\nfn write() { rows::insert(); }\n",
+        ),
+        Source::new(
+            "store/commit/rows.rs",
+            "use super::Decision;\npub fn insert() {}\n",
+        ),
+    ];
+    let edges = file_edges(&sources);
+    let targets = |file: &str| {
+        edges
+            .get(file)
+            .map(|t| t.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    assert_eq!(
+        targets("envs/a.rs"),
+        Some(vec!["envs/mod.rs"]),
+        "a child naming what its face defines is an edge: {edges:?}"
+    );
+    assert_eq!(targets("envs/c.rs"), Some(vec!["envs/mod.rs"]), "{edges:?}");
+    assert_eq!(
+        targets("envs/b.rs"),
+        Some(vec!["envs/shared.rs"]),
+        "an item the face re-exports from a sibling is the sibling's: {edges:?}"
+    );
+    assert_eq!(targets("envs/mod.rs"), Some(vec!["envs/a.rs"]), "{edges:?}");
+    assert_eq!(
+        targets("store/commit/rows.rs"),
+        Some(vec!["store/commit.rs"]),
+        "{edges:?}"
+    );
+    let found: BTreeSet<Vec<String>> = circles(&edges).into_iter().collect();
+    let expected: BTreeSet<Vec<String>> = [
+        vec!["envs/a.rs".to_string(), "envs/mod.rs".to_string()],
+        vec![
+            "store/commit.rs".to_string(),
+            "store/commit/rows.rs".to_string(),
+        ],
+    ]
+    .into_iter()
+    .collect();
+    assert_eq!(found, expected);
 }
 
 #[test]
@@ -1012,6 +1063,8 @@ fn the_checks_read_the_real_tree() {
     for (from, to) in [
         ("learn/cnn/mod.rs", "learn/cnn/config.rs"),
         ("envs/mod.rs", "envs/track/mod.rs"),
+        // `super::Env`, re-exported by the face from the sibling that holds it.
+        ("envs/cartpole.rs", "envs/env.rs"),
         // `crate::domain::ActionSpace`, re-exported by the domain's face.
         ("learn/linear.rs", "domain/space.rs"),
     ] {

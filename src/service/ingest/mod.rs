@@ -10,9 +10,11 @@
 //! | file | what lives there |
 //! | --- | --- |
 //! | `mod.rs` | [`Ingest`]: a batch validated, queued, committed, acked |
-//! | [`sessions`] | workers' sessions, opened and resumed, and the cache of them |
+//! | [`sessions`] | workers' sessions, opened and resumed |
+//! | `cache.rs` | the sessions held in memory ([`Session`]), the least recently used dropped past a bound |
 //! | [`committer`] | the group committer: the batches waiting while a group commits form the next |
 
+mod cache;
 mod committer;
 pub mod sessions;
 
@@ -27,10 +29,10 @@ use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
 use crate::store::{AppendOutcome, NewBatch, Store};
+use cache::{SessionCache, SESSION_CACHE_CAPACITY};
 use committer::{Committing, GroupCommitter};
-use sessions::SessionCache;
 
-pub use sessions::Session;
+pub use cache::Session;
 
 /// Batches with at most this many steps to score for the labeling queue are scored on the
 /// calling task; bigger ones on the compute pool.
@@ -87,7 +89,7 @@ impl Ingest {
     ) -> Self {
         Ingest {
             committer: GroupCommitter::start(store.clone()),
-            sessions: SessionCache::new(sessions::SESSION_CACHE_CAPACITY),
+            sessions: SessionCache::new(SESSION_CACHE_CAPACITY),
             core,
             store,
             runs,

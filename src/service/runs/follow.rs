@@ -27,13 +27,9 @@ use crate::store::{RunHead, StoreError};
 /// published elsewhere reaches this replica's watchers.
 pub const FOLLOW_INTERVAL: Duration = Duration::from_millis(500);
 
-/// Follows the shared database until shutdown (a no-op on SQLite).
-pub(super) async fn follow(runs: Arc<Runs>) {
-    runs.follow().await
-}
-
 impl Runs {
-    async fn follow(&self) {
+    /// Follows the shared database until shutdown (a no-op on SQLite).
+    pub(super) async fn follow(self: Arc<Self>) {
         if !self.store.is_shared() {
             return;
         }

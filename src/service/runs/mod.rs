@@ -67,9 +67,10 @@ impl Runs {
             let handle = self.load_run(row).await?;
             self.register(Arc::new(handle));
         }
+        // Following what the other replicas change, with a shared database (`follow.rs`).
         self.supervisor
             .tracker()
-            .spawn(follow::follow(service.runs.clone()));
+            .spawn(service.runs.clone().follow());
         Ok(())
     }
 

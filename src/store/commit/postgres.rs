@@ -13,9 +13,11 @@ use std::collections::HashMap;
 
 use sqlx::{PgConnection, PgPool};
 
-use super::{answers, codec, decide, Answer, Bookkeeping, Cursor, Decision, EncodedBatch, Lookup};
+use super::batch::EncodedBatch;
+use super::bookkeeping::Bookkeeping;
+use super::checks::{answers, decide, Answer, Cursor, Decision, Lookup};
 use crate::store::backend::ADVISORY_LOCKS;
-use crate::store::StoreError;
+use crate::store::{codec, StoreError};
 
 /// `group` in one transaction, or, when that fails, each batch in one of its own.
 pub(super) async fn commit_group(pool: &PgPool, group: &mut [EncodedBatch]) -> Vec<Answer> {

@@ -9,7 +9,9 @@ use std::sync::OnceLock;
 use rusqlite::types::ToSql;
 use rusqlite::{Connection, Statement};
 
-use super::{codec, Decision, EncodedBatch, StoreError};
+use super::batch::EncodedBatch;
+use super::checks::Decision;
+use crate::store::{codec, StoreError};
 
 /// The row counts of the INSERT statements: a run of rows goes in as the largest shapes
 /// that fit, greedily. 1,024 rows of 17 parameters stay below SQLite's 32,766.

@@ -1,0 +1,79 @@
+//! What the benchmarks set up alike: the run they measure with, a scratch folder each, and
+//! uplinks on sessions of a run.
+
+use std::path::PathBuf;
+
+use crate::domain::{ActionSpace, Algorithm, BetaSchedule, Quota, RunSpec};
+use crate::domain::{FeatureMapSpec, LearnerSpec};
+use crate::proto as pb;
+use crate::worker::uplink::Uplink;
+
+/// The run spec the benchmarks start from: two continuous actions, ridge regression on the
+/// raw observations, and a quota never met, so no fit competes with what is measured.
+pub(super) fn bench_spec(obs_dim: u32) -> RunSpec {
+    RunSpec {
+        name: "bench-ingest".into(),
+        observation_dim: obs_dim,
+        action_space: ActionSpace::Continuous {
+            low: vec![-1.0, 0.0],
+            high: vec![1.0, 1.0],
+        },
+        algorithm: Algorithm::Dagger,
+        beta: BetaSchedule::FirstThenZero,
+        learner: LearnerSpec::ridge(1.0),
+        feature_map: FeatureMapSpec::Identity,
+        // Never met, so no fit competes with ingestion.
+        quota: Quota {
+            episodes: 0,
+            steps: crate::domain::limits::MAX_QUOTA_STEPS,
+        },
+        iterations: 1,
+        seed: 0,
+        environment: None,
+        evaluation_episodes: Some(0),
+        labeling: Default::default(),
+        options: Default::default(),
+        ensemble: 0,
+        online: false,
+        irl: Default::default(),
+        validation: Default::default(),
+        action_names: Vec::new(),
+    }
+}
+
+/// A fresh folder under the system's temporary one, named for the benchmark and the process.
+pub(super) fn temp_dir(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!(
+        "apprentice-bench-{tag}-{}-{}",
+        std::process::id(),
+        crate::clock::now_ms()
+    ))
+}
+
+/// A connected uplink per worker, each on its own session of `run_id`, worker w on
+/// `channels[w % n]`.
+pub(super) async fn open_uplinks(
+    channels: &[crate::worker::AuthChannel],
+    run_id: &str,
+    workers: usize,
+) -> anyhow::Result<Vec<Uplink>> {
+    let mut uplinks = Vec::new();
+    for w in 0..workers {
+        let channel = &channels[w % channels.len()];
+        let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        let opened = rollouts
+            .open_session(pb::OpenSessionRequest {
+                run_id: run_id.to_string(),
+                worker: format!("bench-{w}"),
+                session_id: String::new(),
+            })
+            .await?
+            .into_inner();
+        let mut uplink = Uplink::new(channel.clone(), run_id.to_string(), opened.session_id);
+        uplink.connect().await?;
+        uplinks.push(uplink);
+    }
+    Ok(uplinks)
+}
