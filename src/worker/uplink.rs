@@ -6,6 +6,8 @@
 //! `OpenSession(session_id)` — whose `last_sequence` says which batches did commit — drops
 //! those, and resends the rest in order on a new stream. The server treats a sequence at or
 //! below the session's last as a resend, so a batch whose ack was lost is not stored twice.
+//! The batches a resume drops get no ack (theirs were lost with the old stream), so whatever
+//! waits for acks looks again after each reconnect at what is still unacked.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -130,7 +132,7 @@ impl Uplink {
             self.reconnect().await?;
         }
         while self.unacked.len() > WINDOW {
-            acks.push(self.next_ack().await?);
+            acks.extend(self.next_ack().await?);
         }
         // Acks that have already arrived are taken now, so the worker hears promptly that a
         // new version is out or that the iteration's quota is met.
@@ -168,7 +170,7 @@ impl Uplink {
     pub async fn flush(&mut self) -> Result<Vec<pb::BatchAck>, Status> {
         let mut acks = Vec::new();
         while !self.unacked.is_empty() {
-            acks.push(self.next_ack().await?);
+            acks.extend(self.next_ack().await?);
         }
         Ok(acks)
     }
@@ -180,32 +182,47 @@ impl Uplink {
         tx.send(batch).await.map_err(|_| ())
     }
 
-    async fn next_ack(&mut self) -> Result<pb::BatchAck, Status> {
-        loop {
-            let received = match &mut self.stream {
-                Some((_, acks)) => acks.message().await,
-                None => Err(Status::unavailable("not connected")),
-            };
-            match received {
-                Ok(Some(ack)) => {
-                    self.settle(&ack);
-                    return Ok(ack);
-                }
-                Ok(None) => {
-                    tracing::warn!(session = %self.session_id, "step stream closed by the server; reconnecting");
-                    self.reconnect().await?;
-                }
-                Err(status) if is_retryable(&status) => {
-                    tracing::warn!(session = %self.session_id, %status, "step stream broke; reconnecting");
-                    self.reconnect().await?;
-                }
-                Err(status) => return Err(status),
+    /// Waits for the next ack; `None` when the stream broke instead and the uplink
+    /// reconnected. The resume may have settled every batch in flight (the server committed
+    /// them, and their acks went down with the old stream), and then no ack is coming at all:
+    /// the caller looks again at what is unacked rather than wait on the new stream.
+    async fn next_ack(&mut self) -> Result<Option<pb::BatchAck>, Status> {
+        let received = match &mut self.stream {
+            Some((_, acks)) => acks.message().await,
+            None => Err(Status::unavailable("not connected")),
+        };
+        match received {
+            Ok(Some(ack)) => {
+                self.settle(&ack);
+                return Ok(Some(ack));
             }
+            Ok(None) => {
+                tracing::warn!(session = %self.session_id, "step stream closed by the server; reconnecting");
+            }
+            Err(status) if is_retryable(&status) => {
+                tracing::warn!(session = %self.session_id, %status, "step stream broke; reconnecting");
+            }
+            Err(status) => return Err(status),
+        }
+        self.reconnect().await?;
+        Ok(None)
+    }
+
+    /// Opens the stream for the first time. A server that is gone by now (killed after it
+    /// opened the session) is failed over like a broken stream: the session is in the
+    /// database, and the next server resumes it.
+    pub async fn connect(&mut self) -> Result<(), Status> {
+        match self.open_stream().await {
+            Err(status) if is_retryable(&status) => {
+                tracing::warn!(session = %self.session_id, %status, "the step stream did not open; reconnecting");
+                self.reconnect().await
+            }
+            opened => opened,
         }
     }
 
-    /// Opens the stream for the first time.
-    pub async fn connect(&mut self) -> Result<(), Status> {
+    /// A new `StreamSteps` stream, with nothing sent on it yet.
+    async fn open_stream(&mut self) -> Result<(), Status> {
         let (tx, rx) = mpsc::channel(WINDOW * 2);
         self.streaming
             .ready()
@@ -261,7 +278,7 @@ impl Uplink {
         {
             self.unacked.pop_front();
         }
-        self.connect().await?;
+        self.open_stream().await?;
         for batch in self.unacked.clone() {
             self.resent += 1;
             if self.transmit(batch).await.is_err() {
