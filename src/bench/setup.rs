@@ -38,6 +38,7 @@ pub(super) fn bench_spec(obs_dim: u32) -> RunSpec {
         irl: Default::default(),
         validation: Default::default(),
         action_names: Vec::new(),
+        observation_names: Vec::new(),
     }
 }
 

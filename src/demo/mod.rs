@@ -122,6 +122,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         irl: Default::default(),
         validation: Default::default(),
         action_names: Vec::new(),
+        observation_names: Vec::new(),
     })
 }
 

@@ -83,6 +83,9 @@ pub struct RunSpec {
     /// each multi-discrete component in order, or per continuous dimension (empty: none).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub action_names: Vec<String>,
+    /// The observation's values' names, for the people who label: one per value, or none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub observation_names: Vec<String>,
 }
 
 impl RunSpec {
@@ -273,6 +276,7 @@ impl RunSpec {
             irl: IrlOptions::default(),
             validation: Validation::default(),
             action_names: simulator.action_names.clone(),
+            observation_names: Vec::new(),
         }
     }
 

@@ -552,6 +552,25 @@ impl RunSpec {
                 check_name(&format!("action_names[{k}]"), name, MAX_ACTION_NAME_CHARS)?;
             }
         }
+        if !self.observation_names.is_empty() {
+            if self.observation_names.len() != self.observation_dim as usize {
+                return Err(FieldError::new(
+                    "observation_names",
+                    format!(
+                        "has {} names; give one per observation value ({}), or none",
+                        self.observation_names.len(),
+                        self.observation_dim
+                    ),
+                ));
+            }
+            for (k, name) in self.observation_names.iter().enumerate() {
+                check_name(
+                    &format!("observation_names[{k}]"),
+                    name,
+                    MAX_ACTION_NAME_CHARS,
+                )?;
+            }
+        }
         let drives = self.labeling.local_expert || self.environment.is_some();
         if self.labeling.expert != ExpertKind::Human || drives {
             return Ok(());

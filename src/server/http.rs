@@ -11,6 +11,7 @@
 //! | POST | `/v1/runs/{id}/labels` | submit labels, all or none; 409 if a request is leased to someone else |
 //! | POST | `/v1/runs/{id}/queue/release` | return a lease's requests to the queue |
 //! | POST | `/v1/runs/{id}/queue/skip` | set a lease's requests aside; they are not offered again |
+//! | POST | `/v1/runs/{id}/queue/renew` | hold a lease's live requests `ttl_seconds` longer |
 //! | GET | `/v1/runs/{id}/queue?state=&after=&limit=` | a page of the queue |
 //! | GET | `/v1/runs/{id}/queue/stats` | depth, oldest waiting request, labels per labeler |
 //! | GET | `/v1/runs/{id}/scene` | what a drawing of the run's built-in simulator needs |
@@ -45,7 +46,9 @@ use crate::server::grpc::INLINE_POLICY_NUMBERS;
 use crate::server::panics::{http_guard, InjectFaultsLayer};
 use crate::service::auth::{Permission, Role};
 use crate::service::faults::Work;
-use crate::service::labeling::{EndLease, Lease, LeaseRequest, Submission, SubmissionReceipt};
+use crate::service::labeling::{
+    EndLease, Lease, LeaseRequest, RenewLease, Renewed, Submission, SubmissionReceipt,
+};
 use crate::service::{PublishedPolicy, Service};
 
 /// The largest body of any route but dataset uploads: a run spec, a lease request, a label
@@ -71,6 +74,7 @@ pub fn router(service: &Service, request_timeout: Duration) -> Router {
         .route("/v1/runs/{id}/queue/lease", post(lease))
         .route("/v1/runs/{id}/queue/release", post(release))
         .route("/v1/runs/{id}/queue/skip", post(skip))
+        .route("/v1/runs/{id}/queue/renew", post(renew))
         .route("/v1/runs/{id}/labels", post(submit_labels))
         .route("/v1/runs/{id}/scene", get(scene))
         .route("/v1/runs/{id}/datasets/{name}", delete(delete_dataset))
@@ -501,6 +505,15 @@ async fn skip(
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let skipped = api.labeling.end_lease(&id, end, true).await?;
     Ok(Json(serde_json::json!({ "skipped": skipped })))
+}
+
+async fn renew(
+    State(api): State<Api>,
+    _auth: Auth<LabelNeed>,
+    Path(id): Path<String>,
+    JsonBody(renew): JsonBody<RenewLease>,
+) -> Result<Json<Renewed>, ApiError> {
+    Ok(Json(api.labeling.renew_lease(&id, renew).await?))
 }
 
 #[derive(Deserialize)]

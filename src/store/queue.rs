@@ -235,6 +235,30 @@ impl Store {
         }))
     }
 
+    /// Extends a lease to `expires_at_ms`: the requests it still holds (leased to it and not
+    /// yet expired) stay its own; the number renewed.
+    pub async fn renew_lease(
+        &self,
+        run_key: i64,
+        lease_id: &str,
+        now_ms: i64,
+        expires_at_ms: i64,
+    ) -> Result<u64, StoreError> {
+        Ok(writing!(self, |conn| {
+            sqlx::query(
+                "UPDATE label_requests SET lease_expires_at_ms = $1
+                 WHERE run_key = $2 AND state = 'leased' AND lease_id = $3 AND lease_expires_at_ms > $4",
+            )
+            .bind(expires_at_ms)
+            .bind(run_key)
+            .bind(lease_id)
+            .bind(now_ms)
+            .execute(&mut *conn)
+            .await?
+            .rows_affected()
+        }))
+    }
+
     /// A page of a run's requests in id order after `after`, optionally in one effective
     /// state.
     pub async fn list_requests(

@@ -801,3 +801,40 @@ async fn most_uncertain_first_offers_the_states_nearest_the_learners_decision_bo
     );
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+#[tokio::test]
+async fn a_renewed_lease_keeps_its_requests_past_its_first_ttl() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let base = app.server.http_url();
+    let run = create_run(&app, human_spec(100, 1)).await;
+    stream_unlabeled(&app, &run.id, 3).await;
+    let held = lease(&base, &run.id, "alice", 2, 1).await;
+    let renew = |ttl: u32| {
+        let (base, run, lease) = (base.clone(), run.id.clone(), held["lease_id"].clone());
+        async move {
+            post(
+                &base,
+                &format!("/v1/runs/{run}/queue/renew"),
+                json!({"lease_id": lease, "ttl_seconds": ttl}),
+            )
+            .await
+        }
+    };
+    let (status, body) = renew(300).await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{body}");
+    assert_eq!(body["renewed"], 2, "{body}");
+    // Past the first TTL of 1 s the requests are still Alice's: Bob gets only the third.
+    tokio::time::sleep(std::time::Duration::from_millis(1200)).await;
+    let bob = lease(&base, &run.id, "bob", 10, 300).await;
+    assert_eq!(request_ids(&bob).len(), 1, "{bob}");
+    let (status, body) = post(
+        &base,
+        &format!("/v1/runs/{}/queue/renew", run.id),
+        json!({"lease_id": held["lease_id"], "ttl_seconds": 0}),
+    )
+    .await;
+    assert_eq!(status, reqwest::StatusCode::BAD_REQUEST, "{body}");
+    assert_eq!(body["field"], "ttl_seconds", "{body}");
+    app.server.shutdown().await.expect("clean shutdown");
+}

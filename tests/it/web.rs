@@ -188,6 +188,10 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
         budget_per_iteration: None,
         ..Default::default()
     });
+    spec.observation_names = (0..9)
+        .map(|k| format!("ray {k}"))
+        .chain(["speed".to_string()])
+        .collect();
     let run = create_run(&app, spec).await;
 
     // Three real states of the track, with the car's pose for the drawing.
@@ -235,8 +239,41 @@ async fn a_person_labels_requests_through_the_page_by_keyboard() {
 
     let mut shown = String::from("–");
     let mut labeled = Vec::new();
-    for _ in 0..3 {
+    for k in 0..3 {
         shown = wait_for_text(&browser, "#request", &shown).await;
+        if k == 0 {
+            // The values are named as the spec names them, and the page's lease is short.
+            let names = browser
+                .execute(
+                    "return [...document.querySelectorAll('#observation th')].map(th => th.textContent)",
+                    Vec::new(),
+                )
+                .await
+                .expect("the observation table");
+            assert_eq!(names[0], "ray 0", "{names}");
+            assert_eq!(names[9], "speed", "{names}");
+            let leased = http_as(LABELER_TOKEN)
+                .get(format!(
+                    "{}/v1/runs/{}/queue?state=leased",
+                    app.server.http_url(),
+                    run.id
+                ))
+                .send()
+                .await
+                .expect("the queue")
+                .json::<serde_json::Value>()
+                .await
+                .expect("json");
+            let expires = leased[0]["lease_expires_at_ms"].as_i64().expect("a lease");
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .expect("after 1970")
+                .as_millis() as i64;
+            assert!(
+                expires - now <= 61_000,
+                "the page leases for a minute: {leased}"
+            );
+        }
         labeled.push(shown.clone());
         // Steer right twice (the learner proposed 0), then submit: all by keyboard.
         press(&browser, &[Key::Right, Key::Right, Key::Enter]).await;

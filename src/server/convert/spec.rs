@@ -56,6 +56,7 @@ impl TryFrom<pb::RunSpec> for RunSpec {
             validation: validation_from_proto(spec.validation.unwrap_or_default())
                 .map_err(|e| e.within("validation"))?,
             action_names: spec.action_names,
+            observation_names: spec.observation_names,
         })
     }
 }
@@ -90,6 +91,7 @@ impl From<&RunSpec> for pb::RunSpec {
             irl: Some(irl_to_proto(&spec.irl)),
             validation: Some(validation_to_proto(&spec.validation)),
             action_names: spec.action_names.clone(),
+            observation_names: spec.observation_names.clone(),
         }
     }
 }

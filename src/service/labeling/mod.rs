@@ -111,6 +111,24 @@ pub struct EndLease {
     pub request_ids: Vec<i64>,
 }
 
+/// A lease to hold longer: a page open in front of a person renews its short lease while it is
+/// open, so the requests of a page that was closed go back to the queue within a TTL.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenewLease {
+    pub lease_id: String,
+    /// How long from now the lease holds [default: 300 s, at most a day].
+    #[serde(default)]
+    pub ttl_seconds: Option<u32>,
+}
+
+/// What a renewal did: the requests the lease still holds, and until when.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
+pub struct Renewed {
+    pub renewed: u64,
+    pub expires_at_ms: i64,
+}
+
 /// The most labels one submission may carry.
 pub const MAX_SUBMISSION: usize = 10_000;
 
@@ -320,6 +338,34 @@ impl Labeling {
             .end_lease(run.key, &end.lease_id, &end.request_ids, skip)
             .await
             .map_err(ApiError::from)
+    }
+
+    /// Holds a lease's live requests for `ttl_seconds` more; the ones it lost (expired and
+    /// leased again, labeled, released) are not taken back.
+    pub async fn renew_lease(&self, run_id: &str, renew: RenewLease) -> Result<Renewed, ApiError> {
+        let run = self.runs.find_run(run_id).await?;
+        if renew.lease_id.is_empty() {
+            return Err(FieldError::new("lease_id", "is required").into());
+        }
+        check_name("lease_id", &renew.lease_id, MAX_ID_CHARS)?;
+        let ttl = renew.ttl_seconds.unwrap_or(DEFAULT_LEASE_SECONDS);
+        if ttl == 0 || ttl > MAX_LEASE_SECONDS {
+            return Err(FieldError::new(
+                "ttl_seconds",
+                format!("{ttl} is not in 1..={MAX_LEASE_SECONDS}"),
+            )
+            .into());
+        }
+        let now = self.core.clock.now_ms();
+        let expires_at_ms = now + i64::from(ttl) * 1000;
+        let renewed = self
+            .store
+            .renew_lease(run.key, &renew.lease_id, now, expires_at_ms)
+            .await?;
+        Ok(Renewed {
+            renewed,
+            expires_at_ms,
+        })
     }
 
     /// A page of the queue, optionally of one state (pending, leased, labeled, skipped).

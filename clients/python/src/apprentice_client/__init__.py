@@ -22,7 +22,7 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
-from .frames import action_names, encode_png
+from .frames import action_names, encode_png, observation_names
 from .policy import ActionSpace, BetaPart, LocalPolicy
 from .server import LocalServer
 from .spec import run_spec
@@ -49,6 +49,7 @@ __all__ = [
     "EvaluationRecord",
     "run_spec",
     "action_names",
+    "observation_names",
     "encode_png",
     "types",
     "ApprenticeError",

@@ -8,7 +8,8 @@ library: no imaging package needed). The server keeps the newest frames of each 
 it in its episode.
 
 :func:`action_names` gives the names the page puts on its buttons and sliders, for the
-``action_names`` of a run spec.
+``action_names`` of a run spec; :func:`observation_names` the names of the observation's
+values it shows beside them, for ``observation_names``.
 """
 
 from __future__ import annotations
@@ -112,5 +113,32 @@ def action_names(env: Any) -> list[str]:
     if n is not None and len(names) == int(n):
         return list(names)
     if n is None and shape is not None and len(shape) == 1 and len(names) == int(shape[0]):
+        return list(names)
+    return []
+
+
+#: The observation's values of gymnasium's own environments, as their documentation names them.
+_KNOWN_OBSERVATIONS: dict[str, list[str]] = {
+    "CartPole": ["cart position", "cart velocity", "pole angle", "pole angular velocity"],
+    "Acrobot": ["cos θ1", "sin θ1", "cos θ2", "sin θ2", "θ1 velocity", "θ2 velocity"],
+    "MountainCar": ["position", "velocity"],
+    "MountainCarContinuous": ["position", "velocity"],
+    "Pendulum": ["cos θ", "sin θ", "angular velocity"],
+    "LunarLander": ["x", "y", "x velocity", "y velocity", "angle", "angular velocity", "left leg contact", "right leg contact"],
+    "LunarLanderContinuous": ["x", "y", "x velocity", "y velocity", "angle", "angular velocity", "left leg contact", "right leg contact"],
+}
+
+
+def observation_names(env: Any) -> list[str]:
+    """The names of ``env``'s observation values as a person labeling reads them, or ``[]``
+    when none are known: the documented ones of gymnasium's own environments by id
+    (``CartPole-v1``: cart position, cart velocity, pole angle, pole angular velocity), when
+    their count matches the observation space."""
+    spec = getattr(env, "spec", None)
+    env_id = getattr(spec, "id", "") or ""
+    base = env_id.split("/")[-1].split("-v")[0]
+    names = _KNOWN_OBSERVATIONS.get(base, [])
+    shape = getattr(getattr(env, "observation_space", None), "shape", None)
+    if shape is not None and len(shape) == 1 and len(names) == int(shape[0]):
         return list(names)
     return []

@@ -55,6 +55,7 @@ ALGORITHMS = {
 
 _TOP_KEYS = {
     "action_names",
+    "observation_names",
     "name",
     "observation_dim",
     "action_space",
@@ -416,4 +417,5 @@ def run_spec(spec: Mapping[str, Any] | pb.RunSpec) -> pb.RunSpec:
     if spec.get("validation") is not None:
         out.validation.CopyFrom(_validation(spec["validation"]))
     out.action_names.extend(str(name) for name in spec.get("action_names") or [])
+    out.observation_names.extend(str(name) for name in spec.get("observation_names") or [])
     return out
