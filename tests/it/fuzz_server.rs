@@ -1102,8 +1102,10 @@ impl Post {
     fn creates_a_run(&self) -> bool {
         self.route == Route::Runs
             && !self.as_labeler
-            && serde_json::from_slice::<RunSpec>(&self.body)
-                .is_ok_and(|spec| apprentice::envs::validate_spec(&spec).is_ok())
+            && serde_json::from_slice::<Value>(&self.body)
+                .ok()
+                .and_then(|body| RunSpec::from_json(body).ok())
+                .is_some_and(|spec| apprentice::envs::validate_spec(&spec).is_ok())
     }
 }
 
