@@ -38,7 +38,8 @@ def test_the_quick_start_runs_and_dagger_beats_bc_on_the_same_budget(server: Loc
     assert set(returns) == {"bc", "dagger"}, done.stdout
     assert int(returns["dagger"]) > int(returns["bc"]), done.stdout
     # The README shows what the runs print: the same seeds, the same numbers.
-    shown = re.search(r"<!-- snippet: quick-start[^>]*-->\s*```python\n.*?```.*?```\n(.*?)```", README.read_text(), re.S)
+    output = r"<!-- snippet: quick-start[^>]*-->\s*```python\n.*?```.*?```\n(.*?)```"
+    shown = re.search(output, README.read_text(), re.S)
     assert shown, "the README lost the quick start's output"
     assert done.stdout == shown.group(1), done.stdout
 

@@ -117,6 +117,8 @@ def action_names(env: Any) -> list[str]:
     return []
 
 
+_LANDER = ["x", "y", "x velocity", "y velocity", "angle", "angular velocity", "left leg contact", "right leg contact"]
+
 #: The observation's values of gymnasium's own environments, as their documentation names them.
 _KNOWN_OBSERVATIONS: dict[str, list[str]] = {
     "CartPole": ["cart position", "cart velocity", "pole angle", "pole angular velocity"],
@@ -124,8 +126,8 @@ _KNOWN_OBSERVATIONS: dict[str, list[str]] = {
     "MountainCar": ["position", "velocity"],
     "MountainCarContinuous": ["position", "velocity"],
     "Pendulum": ["cos θ", "sin θ", "angular velocity"],
-    "LunarLander": ["x", "y", "x velocity", "y velocity", "angle", "angular velocity", "left leg contact", "right leg contact"],
-    "LunarLanderContinuous": ["x", "y", "x velocity", "y velocity", "angle", "angular velocity", "left leg contact", "right leg contact"],
+    "LunarLander": _LANDER,
+    "LunarLanderContinuous": _LANDER,
 }
 
 
