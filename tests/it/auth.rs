@@ -27,7 +27,7 @@ async fn grpc_calls_need_a_token_of_the_right_role() {
         .expect_err("no token");
     assert_eq!(status.code(), Code::Unauthenticated);
     let status = runs_as(Some("not-a-token-of-ours"))
-        .list_runs(pb::ListRunsRequest {})
+        .list_runs(pb::ListRunsRequest::default())
         .await
         .expect_err("wrong token");
     assert_eq!(status.code(), Code::Unauthenticated);

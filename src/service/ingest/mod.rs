@@ -188,6 +188,8 @@ impl Ingest {
                         .extend(samples);
                 }
                 run.record_batch(&by_iteration);
+                // The store wrote the same time down with the session's cursor.
+                run.saw_worker(self.core.clock.now_ms());
                 let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
                 self.core
                     .metrics
