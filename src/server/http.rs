@@ -387,6 +387,7 @@ async fn run_metrics(
         "failures": run.failures,
         "failed_reason": run.failed_reason,
         "archived": run.archived,
+        "created_at_ms": run.created_at_ms,
         "last_worker_seen_ms": run.last_worker_seen_ms,
         // The server's clock, which `last_worker_seen_ms` is measured by.
         "now_ms": api.core.clock.now_ms(),

@@ -391,7 +391,7 @@ async fn the_last_worker_seen_moves_with_sessions_and_batches_and_survives_a_res
     app.server.shutdown().await.expect("clean shutdown");
     let app = spawn_app_in(dir.path(), 4096).await;
     let restored = get_run(&app, &run.id).await.last_worker_seen_ms;
-    assert!(opened < restored && restored <= committed, "{opened} < {restored} <= {committed}");
+    assert_eq!(restored, committed, "written with the batch's cursor");
     app.server.shutdown().await.expect("clean shutdown");
 }
 
