@@ -116,7 +116,11 @@ pub async fn list_runs(
 }
 
 /// Cancels run `run_id` (admin); returns the run as it is now.
-pub async fn cancel_run(server: &str, token: Option<&str>, run_id: &str) -> anyhow::Result<pb::Run> {
+pub async fn cancel_run(
+    server: &str,
+    token: Option<&str>,
+    run_id: &str,
+) -> anyhow::Result<pb::Run> {
     let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
     Ok(runs
         .cancel_run(pb::CancelRunRequest {
@@ -194,7 +198,15 @@ fn ago(now_ms: i64, then_ms: i64) -> String {
 /// `runs` as a table: id, name, status, iteration, steps, when a worker was last seen
 /// (`stale` after five minutes without one on a collecting run), whether archived.
 pub fn runs_table(runs: &[pb::Run], now_ms: i64) -> String {
-    let header = ["ID", "NAME", "STATUS", "ITERATION", "STEPS", "LAST WORKER", "ARCHIVED"];
+    let header = [
+        "ID",
+        "NAME",
+        "STATUS",
+        "ITERATION",
+        "STEPS",
+        "LAST WORKER",
+        "ARCHIVED",
+    ];
     let rows: Vec<[String; 7]> = runs
         .iter()
         .map(|run| {
@@ -210,15 +222,19 @@ pub fn runs_table(runs: &[pb::Run], now_ms: i64) -> String {
             } else {
                 run.created_at_ms
             };
-            let stale = run.status == pb::RunStatus::Collecting as i32
-                && now_ms - since > STALE_WORKER_MS;
+            let stale =
+                run.status == pb::RunStatus::Collecting as i32 && now_ms - since > STALE_WORKER_MS;
             [
                 run.id.clone(),
                 spec.map_or_else(String::new, |s| s.name.clone()),
                 status.to_string(),
                 format!("{}/{iterations}", run.iteration),
                 run.steps.to_string(),
-                if stale { format!("{seen} (stale)") } else { seen },
+                if stale {
+                    format!("{seen} (stale)")
+                } else {
+                    seen
+                },
                 if run.archived { "yes" } else { "" }.to_string(),
             ]
         })
@@ -238,7 +254,10 @@ pub fn runs_table(runs: &[pb::Run], now_ms: i64) -> String {
         padded.join("  ").trim_end().to_string()
     };
     let mut out = vec![line(header.to_vec())];
-    out.extend(rows.iter().map(|row| line(row.iter().map(String::as_str).collect())));
+    out.extend(
+        rows.iter()
+            .map(|row| line(row.iter().map(String::as_str).collect())),
+    );
     out.join("\n")
 }
 
@@ -275,11 +294,25 @@ mod tests {
         let lines: Vec<&str> = table.lines().collect();
         assert_eq!(lines.len(), 4, "{table}");
         assert!(lines[0].starts_with("ID     NAME"), "{table}");
-        assert!(lines[1].contains("collecting") && lines[1].contains("10s ago"), "{table}");
+        assert!(
+            lines[1].contains("collecting") && lines[1].contains("10s ago"),
+            "{table}"
+        );
         assert!(!lines[1].contains("stale"), "{table}");
         assert!(lines[2].contains("10m ago (stale)"), "{table}");
-        assert!(lines[3].contains("cancelled") && lines[3].contains("never") && lines[3].ends_with("yes"), "{table}");
+        assert!(
+            lines[3].contains("cancelled")
+                && lines[3].contains("never")
+                && lines[3].ends_with("yes"),
+            "{table}"
+        );
         let status_at = lines[0].find("STATUS").expect("a STATUS column");
-        assert!(lines.iter().skip(1).all(|l| l[status_at..].starts_with(|c: char| c.is_ascii_lowercase())), "{table}");
+        assert!(
+            lines
+                .iter()
+                .skip(1)
+                .all(|l| l[status_at..].starts_with(|c: char| c.is_ascii_lowercase())),
+            "{table}"
+        );
     }
 }

@@ -163,7 +163,10 @@ impl Store {
                 .bind(new.run_key)
                 .fetch_optional(&mut *tx)
                 .await?;
-            if let Some((_, status)) = found.as_ref().filter(|(_, s)| s == RunStatus::Cancelled.as_str()) {
+            if let Some((_, status)) = found
+                .as_ref()
+                .filter(|(_, s)| s == RunStatus::Cancelled.as_str())
+            {
                 return Err(StoreError::Exists(format!(
                     "run {} is {status}: version {} is not published",
                     new.run_key, new.meta.version

@@ -87,8 +87,14 @@ async fn a_cancelled_run_stops_its_trainer_and_watchers_tells_its_workers_and_ke
     let app = spawn_app_in(dir.path(), 4096).await;
     let run = create_run(&app, continuous_spec(DIM, 40, 5)).await;
     let session = open_session(&app, &run.id).await;
-    let acks = stream(&app, vec![batch(&session.session_id, 1, steps(1, 0, 20, DIM, 1))]).await;
-    assert!(acks[0].as_ref().is_ok_and(|a| a.collecting && !a.run_cancelled));
+    let acks = stream(
+        &app,
+        vec![batch(&session.session_id, 1, steps(1, 0, 20, DIM, 1))],
+    )
+    .await;
+    assert!(acks[0]
+        .as_ref()
+        .is_ok_and(|a| a.collecting && !a.run_cancelled));
     let mut watch = app
         .policies()
         .watch_policy(pb::WatchPolicyRequest {
@@ -108,33 +114,62 @@ async fn a_cancelled_run_stops_its_trainer_and_watchers_tells_its_workers_and_ke
     assert!(matches!(ended, Ok(None)), "ends OK: {ended:?}");
     // A batch in flight is still stored, and its ack tells the worker to stop. It meets the
     // iteration's quota, but no version follows: the trainer stopped.
-    let acks = stream(&app, vec![batch(&session.session_id, 2, steps(1, 20, 30, DIM, 1))]).await;
+    let acks = stream(
+        &app,
+        vec![batch(&session.session_id, 2, steps(1, 20, 30, DIM, 1))],
+    )
+    .await;
     let ack = acks[0].as_ref().expect("committed");
-    assert!(ack.run_cancelled && !ack.collecting && !ack.run_completed, "{ack:?}");
+    assert!(
+        ack.run_cancelled && !ack.collecting && !ack.run_completed,
+        "{ack:?}"
+    );
     assert_eq!(ack.committed_steps, 30);
     tokio::time::sleep(Duration::from_millis(500)).await;
     let now = get_run(&app, &run.id).await;
-    assert_eq!((now.policy_version, now.steps), (1, 50), "no fit; the data stays");
+    assert_eq!(
+        (now.policy_version, now.steps),
+        (1, 50),
+        "no fit; the data stays"
+    );
     // Again: the same answer. Over HTTP, the status reads "cancelled".
-    assert_eq!(cancel(&app, &run.id).await.expect("again").status, cancelled.status);
+    assert_eq!(
+        cancel(&app, &run.id).await.expect("again").status,
+        cancelled.status
+    );
     let base = app.server.http_url();
     let (code, body) = send(http().post(format!("{base}/v1/runs/{}/cancel", run.id))).await;
-    assert_eq!((code, body["status"].as_str()), (200, Some("cancelled")), "{body}");
+    assert_eq!(
+        (code, body["status"].as_str()),
+        (200, Some("cancelled")),
+        "{body}"
+    );
 
     // A restart leaves it cancelled, with its trainer stopped.
     app.server.shutdown().await.expect("clean shutdown");
     let app = spawn_app_in(dir.path(), 4096).await;
     let again = get_run(&app, &run.id).await;
-    assert_eq!((again.status, again.steps), (pb::RunStatus::Cancelled as i32, 50));
+    assert_eq!(
+        (again.status, again.steps),
+        (pb::RunStatus::Cancelled as i32, 50)
+    );
 
     // A completed run cannot be cancelled.
     let done = create_run(&app, continuous_spec(DIM, 10, 1)).await;
     let session = open_session(&app, &done.id).await;
-    stream(&app, vec![batch(&session.session_id, 1, steps(1, 0, 10, DIM, 1))]).await;
+    stream(
+        &app,
+        vec![batch(&session.session_id, 1, steps(1, 0, 10, DIM, 1))],
+    )
+    .await;
     wait_for_version(&app, &done.id, 1).await;
     let status = cancel(&app, &done.id).await.expect_err("completed");
     assert_eq!(status.code(), Code::FailedPrecondition);
-    assert!(status.message().contains("completed"), "{}", status.message());
+    assert!(
+        status.message().contains("completed"),
+        "{}",
+        status.message()
+    );
     let base = app.server.http_url();
     let (code, body) = send(http().post(format!("{base}/v1/runs/{}/cancel", done.id))).await;
     assert_eq!(code, 412, "{body}");
@@ -145,7 +180,11 @@ async fn a_cancelled_run_stops_its_trainer_and_watchers_tells_its_workers_and_ke
 async fn built_in_workers_return_when_their_run_is_cancelled() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
-    let run = create_run(&app, crate::lifecycle::track_spec(pb::Algorithm::Dagger, 50)).await;
+    let run = create_run(
+        &app,
+        crate::lifecycle::track_spec(pb::Algorithm::Dagger, 50),
+    )
+    .await;
     let options = WorkerOptions {
         server: app.server.grpc_url(),
         run_id: run.id.clone(),
@@ -216,10 +255,14 @@ async fn labeled_by_people(app: &TestApp) -> pb::Run {
     let base = app.server.http_url();
     let lease = crate::labeling::lease(&base, &run.id, "ann", 2, 60).await;
     let ids = crate::labeling::request_ids(&lease);
-    let (code, body) = send(http().post(format!("{base}/v1/runs/{}/labels", run.id)).json(&json!({
-        "labeler": "ann", "lease_id": lease["lease_id"],
-        "labels": [{"request_id": ids[0], "action": {"continuous": [0.1, 0.2]}}],
-    })))
+    let (code, body) = send(
+        http()
+            .post(format!("{base}/v1/runs/{}/labels", run.id))
+            .json(&json!({
+                "labeler": "ann", "lease_id": lease["lease_id"],
+                "labels": [{"request_id": ids[0], "action": {"continuous": [0.1, 0.2]}}],
+            })),
+    )
     .await;
     assert_eq!(code, 200, "{body}");
     run
@@ -232,7 +275,11 @@ async fn completed_with_everything(app: &TestApp) -> pb::Run {
     spec.evaluation_episodes = Some(1);
     let run = create_run(app, spec).await;
     let session = open_session(app, &run.id).await;
-    stream(app, vec![batch(&session.session_id, 1, steps(1, 0, 10, DIM, 1))]).await;
+    stream(
+        app,
+        vec![batch(&session.session_id, 1, steps(1, 0, 10, DIM, 1))],
+    )
+    .await;
     wait_for_version(app, &run.id, 1).await;
     app.rollouts()
         .report_evaluation(pb::ReportEvaluationRequest {
@@ -266,13 +313,21 @@ async fn a_deleted_run_leaves_no_row_in_any_table_and_others_keep_theirs() {
     let sqlite = test_postgres().is_none();
     // A run that stays, with rows of its own in the same tables.
     let kept = completed_with_everything(&app).await;
-    let before = if sqlite { table_counts(&app).await } else { BTreeMap::new() };
+    let before = if sqlite {
+        table_counts(&app).await
+    } else {
+        BTreeMap::new()
+    };
 
     let done = completed_with_everything(&app).await;
     let human = labeled_by_people(&app).await;
     if sqlite {
         let grown = table_counts(&app).await;
-        let empty: Vec<&String> = grown.iter().filter(|(_, n)| **n == 0).map(|(t, _)| t).collect();
+        let empty: Vec<&String> = grown
+            .iter()
+            .filter(|(_, n)| **n == 0)
+            .map(|(t, _)| t)
+            .collect();
         // Every table gets rows from these runs but the trainer leases (PostgreSQL's), feature
         // maps (random Fourier features) and reward versions (inverse RL).
         assert_eq!(empty, ["discriminators", "feature_maps"], "{grown:?}");
@@ -297,12 +352,22 @@ async fn a_deleted_run_leaves_no_row_in_any_table_and_others_keep_theirs() {
         let (code, _) = send(http().get(format!("{base}/v1/runs/{id}"))).await;
         assert_eq!(code, 404);
     }
-    assert_eq!(listed(&app, true).await, [kept.id.clone()]);
+    assert_eq!(listed(&app, true).await, vec![kept.id.clone()]);
     if sqlite {
-        assert_eq!(table_counts(&app).await, before, "only the kept run's rows are left");
+        assert_eq!(
+            table_counts(&app).await,
+            before,
+            "only the kept run's rows are left"
+        );
     }
     // Deleted twice: not found.
-    assert_eq!(delete(&app, &done.id, false).await.expect_err("again").code(), Code::NotFound);
+    assert_eq!(
+        delete(&app, &done.id, false)
+            .await
+            .expect_err("again")
+            .code(),
+        Code::NotFound
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }
 
@@ -313,7 +378,7 @@ async fn archived_runs_are_hidden_from_the_lists_unless_asked_for_and_bad_input_
     let a = create_run(&app, continuous_spec(DIM, 10, 1)).await;
     let b = create_run(&app, continuous_spec(DIM, 10, 1)).await;
     assert!(archive(&app, &a.id, true).await.archived);
-    assert_eq!(listed(&app, false).await, [b.id.clone()]);
+    assert_eq!(listed(&app, false).await, vec![b.id.clone()]);
     assert_eq!(listed(&app, true).await, [a.id.clone(), b.id.clone()]);
     let base = app.server.http_url();
     let ids = |body: &Value| -> Vec<String> {
@@ -324,7 +389,7 @@ async fn archived_runs_are_hidden_from_the_lists_unless_asked_for_and_bad_input_
             .collect()
     };
     let (_, body) = send(http().get(format!("{base}/v1/runs"))).await;
-    assert_eq!(ids(&body), [b.id.clone()]);
+    assert_eq!(ids(&body), vec![b.id.clone()]);
     let (_, body) = send(http().get(format!("{base}/v1/runs?include_archived=true"))).await;
     assert_eq!(ids(&body), [a.id.clone(), b.id.clone()]);
     assert_eq!(body[0]["archived"], true);
@@ -334,39 +399,73 @@ async fn archived_runs_are_hidden_from_the_lists_unless_asked_for_and_bad_input_
             .json(&json!({"archived": false})),
     )
     .await;
-    assert_eq!((code, body["archived"].as_bool()), (200, Some(false)), "{body}");
+    assert_eq!(
+        (code, body["archived"].as_bool()),
+        (200, Some(false)),
+        "{body}"
+    );
     assert_eq!(listed(&app, false).await.len(), 2);
     // A restart keeps the flag.
     archive(&app, &b.id, true).await;
     app.server.shutdown().await.expect("clean shutdown");
     let app = spawn_app_in(dir.path(), 4096).await;
-    assert_eq!(listed(&app, false).await, [a.id.clone()]);
+    assert_eq!(listed(&app, false).await, vec![a.id.clone()]);
 
     // Bad input, named by its field.
     let base = app.server.http_url();
     let archive_url = format!("{base}/v1/runs/{}/archive", a.id);
     let (code, body) = send(http().post(&archive_url).json(&json!({"archivd": true}))).await;
     assert_eq!(code, 400, "{body}");
-    assert!(body["error"].as_str().is_some_and(|e| e.contains("archivd") && e.contains("archived")), "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("archivd") && e.contains("archived")),
+        "{body}"
+    );
     let (code, body) = send(http().post(&archive_url).json(&json!({}))).await;
-    assert_eq!((code, body["field"].as_str()), (400, Some("archived")), "{body}");
+    assert_eq!(
+        (code, body["field"].as_str()),
+        (400, Some("archived")),
+        "{body}"
+    );
     let (code, body) = send(http().post(&archive_url).json(&json!({"archived": "yes"}))).await;
-    assert_eq!((code, body["field"].as_str()), (400, Some("archived")), "{body}");
+    assert_eq!(
+        (code, body["field"].as_str()),
+        (400, Some("archived")),
+        "{body}"
+    );
     let (code, body) = send(http().get(format!("{base}/v1/runs?include_archive=true"))).await;
     assert_eq!(code, 400, "{body}");
-    assert!(body["error"].as_str().is_some_and(|e| e.contains("include_archived")), "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("include_archived")),
+        "{body}"
+    );
     let (code, body) = send(http().delete(format!("{base}/v1/runs/{}?force=maybe", a.id))).await;
-    assert_eq!((code, body["field"].as_str()), (400, Some("force")), "{body}");
+    assert_eq!(
+        (code, body["field"].as_str()),
+        (400, Some("force")),
+        "{body}"
+    );
     for (method, path) in [
         (reqwest::Method::POST, "/v1/runs/run-nope/cancel"),
         (reqwest::Method::DELETE, "/v1/runs/run-nope"),
     ] {
         let (code, body) = send(http().request(method, format!("{base}{path}"))).await;
-        assert_eq!((code, body["field"].as_str()), (404, Some("run_id")), "{path}: {body}");
+        assert_eq!(
+            (code, body["field"].as_str()),
+            (404, Some("run_id")),
+            "{path}: {body}"
+        );
     }
     let status = cancel(&app, "run-nope").await.expect_err("unknown");
     assert_eq!(status.code(), Code::NotFound);
-    assert!(status.message().starts_with("run_id: "), "{}", status.message());
+    assert!(
+        status.message().starts_with("run_id: "),
+        "{}",
+        status.message()
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }
 
@@ -380,14 +479,28 @@ async fn the_last_worker_seen_moves_with_sessions_and_batches_and_survives_a_res
     let opened = get_run(&app, &run.id).await.last_worker_seen_ms;
     assert!(opened > 0);
     tokio::time::sleep(Duration::from_millis(20)).await;
-    stream(&app, vec![batch(&session.session_id, 1, steps(1, 0, 5, DIM, 1))]).await;
+    stream(
+        &app,
+        vec![batch(&session.session_id, 1, steps(1, 0, 5, DIM, 1))],
+    )
+    .await;
     let committed = get_run(&app, &run.id).await.last_worker_seen_ms;
     assert!(committed > opened, "{committed} after {opened}");
     let (_, body) = send(http().get(format!("{}/v1/runs/{}", app.server.http_url(), run.id))).await;
     assert_eq!(body["last_worker_seen_ms"].as_i64(), Some(committed));
-    let (_, metrics) = send(http().get(format!("{}/v1/runs/{}/metrics", app.server.http_url(), run.id))).await;
+    let (_, metrics) = send(http().get(format!(
+        "{}/v1/runs/{}/metrics",
+        app.server.http_url(),
+        run.id
+    )))
+    .await;
     assert_eq!(metrics["last_worker_seen_ms"].as_i64(), Some(committed));
-    assert!(metrics["now_ms"].as_i64().is_some_and(|now| now >= committed), "{metrics}");
+    assert!(
+        metrics["now_ms"]
+            .as_i64()
+            .is_some_and(|now| now >= committed),
+        "{metrics}"
+    );
     app.server.shutdown().await.expect("clean shutdown");
     let app = spawn_app_in(dir.path(), 4096).await;
     let restored = get_run(&app, &run.id).await.last_worker_seen_ms;
@@ -406,7 +519,11 @@ async fn another_replica_sees_a_run_cancelled_archived_and_deleted() {
     let two = spawn_app_in(dir.path(), 4096).await;
     let run = create_run(&one, continuous_spec(DIM, 100, 3)).await;
     let session = open_session(&one, &run.id).await;
-    stream(&one, vec![batch(&session.session_id, 1, steps(1, 0, 5, DIM, 1))]).await;
+    stream(
+        &one,
+        vec![batch(&session.session_id, 1, steps(1, 0, 5, DIM, 1))],
+    )
+    .await;
     let seen = get_run(&one, &run.id).await.last_worker_seen_ms;
     eventually("the other replica sees the worker", || async {
         get_run(&two, &run.id).await.last_worker_seen_ms == seen
@@ -427,16 +544,22 @@ async fn another_replica_sees_a_run_cancelled_archived_and_deleted() {
         .await
         .expect("the other replica's watch ends");
     assert!(matches!(ended, Ok(None)), "{ended:?}");
-    assert_eq!(get_run(&two, &run.id).await.status, pb::RunStatus::Cancelled as i32);
+    assert_eq!(
+        get_run(&two, &run.id).await.status,
+        pb::RunStatus::Cancelled as i32
+    );
     archive(&two, &run.id, true).await;
-    eventually("the archived run leaves the other replica's list", || async {
-        listed(&one, false).await.is_empty()
-    })
+    eventually(
+        "the archived run leaves the other replica's list",
+        || async { listed(&one, false).await.is_empty() },
+    )
     .await;
     delete(&two, &run.id, false).await.expect("delete");
     eventually("the deleted run is gone from the other replica", || async {
         one.runs()
-            .get_run(pb::GetRunRequest { run_id: run.id.clone() })
+            .get_run(pb::GetRunRequest {
+                run_id: run.id.clone(),
+            })
             .await
             .is_err_and(|s| s.code() == Code::NotFound)
     })
@@ -470,8 +593,16 @@ async fn the_runs_command_lists_cancels_archives_and_deletes() {
     let (ok, table, _) = cli(&app, &["runs", "list"], LABELER_TOKEN).await;
     assert!(ok, "{table}");
     let lines: Vec<&str> = table.lines().collect();
-    assert!(lines[0].starts_with("ID") && lines[0].contains("LAST WORKER"), "{table}");
-    assert!(lines[1].starts_with(&run.id) && lines[1].contains("collecting") && lines[1].contains("never"), "{table}");
+    assert!(
+        lines[0].starts_with("ID") && lines[0].contains("LAST WORKER"),
+        "{table}"
+    );
+    assert!(
+        lines[1].starts_with(&run.id)
+            && lines[1].contains("collecting")
+            && lines[1].contains("never"),
+        "{table}"
+    );
 
     let (ok, _, said) = cli(&app, &["runs", "cancel", &run.id], WORKER_TOKEN).await;
     assert!(!ok && said.contains("may not"), "{said}");
@@ -480,15 +611,25 @@ async fn the_runs_command_lists_cancels_archives_and_deletes() {
     let (ok, said, _) = cli(&app, &["runs", "archive", &run.id], ADMIN_TOKEN).await;
     assert!(ok, "{said}");
     let (_, table, _) = cli(&app, &["runs", "list"], ADMIN_TOKEN).await;
-    assert_eq!(table.lines().count(), 1, "archived runs are hidden: {table}");
+    assert_eq!(
+        table.lines().count(),
+        1,
+        "archived runs are hidden: {table}"
+    );
     let (_, table, _) = cli(&app, &["runs", "list", "--all"], ADMIN_TOKEN).await;
-    assert!(table.contains("cancelled") && table.contains("yes"), "{table}");
+    assert!(
+        table.contains("cancelled") && table.contains("yes"),
+        "{table}"
+    );
     let (ok, said, _) = cli(&app, &["runs", "delete", &run.id], ADMIN_TOKEN).await;
     assert!(ok && said.contains("deleted"), "{said}");
     let (ok, _, said) = cli(&app, &["runs", "delete", &run.id], ADMIN_TOKEN).await;
     assert!(!ok && said.contains("no run"), "{said}");
 
     let (ok, help, _) = cli(&app, &["runs", "delete", "--help"], "").await;
-    assert!(ok && help.contains("--force") && help.contains("cannot be undone"), "{help}");
+    assert!(
+        ok && help.contains("--force") && help.contains("cannot be undone"),
+        "{help}"
+    );
     app.server.shutdown().await.expect("clean shutdown");
 }

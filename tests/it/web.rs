@@ -568,13 +568,25 @@ async fn the_dashboard_flags_a_run_without_workers_and_cancels_archives_and_dele
                 .click()
                 .await
                 .expect("click");
-            browser.accept_alert().await.expect("the confirmation is asked and accepted");
+            browser
+                .accept_alert()
+                .await
+                .expect("the confirmation is asked and accepted");
         }
     };
     click("cancel-run").await;
-    assert_eq!(wait_for_text(&browser, "#status", "collecting").await, "cancelled");
-    assert!(!text(&browser, "#runs").await.contains("no worker"), "a cancelled run is not stale");
-    assert_eq!(get_run(&app, &run.id).await.status, pb::RunStatus::Cancelled as i32);
+    assert_eq!(
+        wait_for_text(&browser, "#status", "collecting").await,
+        "cancelled"
+    );
+    assert!(
+        !text(&browser, "#runs").await.contains("no worker"),
+        "a cancelled run is not stale"
+    );
+    assert_eq!(
+        get_run(&app, &run.id).await.status,
+        pb::RunStatus::Cancelled as i32
+    );
 
     click("archive-run").await;
     assert_eq!(
@@ -582,7 +594,10 @@ async fn the_dashboard_flags_a_run_without_workers_and_cancels_archives_and_dele
         "cancelled (archived)"
     );
     assert!(get_run(&app, &run.id).await.archived);
-    assert!(!text(&browser, "#runs").await.contains("(cancelled"), "hidden from the list");
+    assert!(
+        !text(&browser, "#runs").await.contains("(cancelled"),
+        "hidden from the list"
+    );
 
     click("delete-run").await;
     let said = wait_for_text(&browser, "#action-result", "").await;

@@ -137,7 +137,10 @@ impl Ingest {
         let run = session.run.clone();
         let counting = run.counting();
         let seen_ms = self.core.clock.now_ms();
-        match self.validate_and_queue(session, sequence, steps, seen_ms).await {
+        match self
+            .validate_and_queue(session, sequence, steps, seen_ms)
+            .await
+        {
             Ok(commit) => Ok(QueuedBatch {
                 run,
                 session_key: session.key,
