@@ -464,13 +464,14 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
                 .unwrap_or(0)
         }
     };
+    // The status is drawn before the versions table: wait for the table's best row.
+    assert_eq!(
+        wait_for_text(&browser, "#versions tr.best td:nth-child(2)", "").await,
+        finished.best_version.to_string()
+    );
     assert_eq!(count("#versions tr").await, 3);
     assert_eq!(count("#chart-falls circle").await, 3);
     assert_eq!(count("#chart-data circle").await, 3);
-    assert_eq!(
-        text(&browser, "#versions tr.best td:nth-child(2)").await,
-        finished.best_version.to_string()
-    );
     assert_eq!(text(&browser, "#steps").await, finished.steps.to_string());
     browser.close().await.expect("the session ends");
     app.server.shutdown().await.expect("clean shutdown");
