@@ -35,7 +35,6 @@ mod process;
 mod replicas;
 mod rewards;
 mod rollouts;
-mod run_lifecycle;
 mod scale;
 mod standardize;
 mod stored_policies;

@@ -42,38 +42,23 @@ impl Ingest {
                 )
                 .into());
             }
-            // Seen in memory only: the session's next committed batch writes it down.
-            run.saw_worker(self.core.clock.now_ms());
             return Ok((session, last_sequence));
         }
         let id = format!("ses-{}", uuid::Uuid::new_v4().simple());
-        let seen = self.core.clock.now_ms();
         let row = self
             .store
-            .open_session(run.key, &id, worker, now_ms(), seen)
+            .open_session(run.key, &id, worker, now_ms())
             .await?;
-        run.saw_worker(seen);
         Ok((self.cache_session(row.key, id, run), 0))
     }
 
-    /// Finds a session, also one opened before a restart; a session of a deleted run is
-    /// NOT_FOUND, naming the run.
+    /// Finds a session, also one opened before a restart.
     pub async fn session(&self, id: &str) -> Result<Arc<Session>, ApiError> {
-        let session = match self.cached_session(id) {
-            Some(session) => session,
-            None => {
-                let row = self.session_row(id).await?;
-                self.session_from_row(row)?
-            }
-        };
-        if session.run.deleted() {
-            return Err(ApiError::NotFound(format!(
-                "run_id: run {} of session {} was deleted",
-                session.run.id,
-                clip(id)
-            )));
+        if let Some(session) = self.cached_session(id) {
+            return Ok(session);
         }
-        Ok(session)
+        let row = self.session_row(id).await?;
+        self.session_from_row(row)
     }
 
     fn cached_session(&self, id: &str) -> Option<Arc<Session>> {
