@@ -116,15 +116,10 @@ pub fn from_message(at: &str, message: &str) -> FieldError {
     if let Some(rest) = message.strip_prefix("unknown variant ") {
         let words = quoted(rest);
         if let Some((given, known)) = words.split_first() {
-            let what = if rest.contains("expected one of") || known.len() == 1 {
-                "kind"
-            } else {
-                "variant"
-            };
             let where_ = if at.is_empty() { "body" } else { at };
             return FieldError::new(
                 where_,
-                format!("`{given}`: {}", unknown(what, given, known)),
+                format!("`{given}`: {}", unknown("variant", given, known)),
             );
         }
     }

@@ -139,6 +139,27 @@ pub struct Labeling {
     runs: Arc<Runs>,
 }
 
+/// When a lease taken or renewed at `now_ms` for `ttl_seconds` (default
+/// [`DEFAULT_LEASE_SECONDS`], at most [`MAX_LEASE_SECONDS`]) ends.
+fn lease_expiry(ttl_seconds: Option<u32>, now_ms: i64) -> Result<i64, FieldError> {
+    let ttl = ttl_seconds.unwrap_or(DEFAULT_LEASE_SECONDS);
+    if ttl == 0 || ttl > MAX_LEASE_SECONDS {
+        return Err(FieldError::new(
+            "ttl_seconds",
+            format!("{ttl} is not in 1..={MAX_LEASE_SECONDS}"),
+        ));
+    }
+    Ok(now_ms + i64::from(ttl) * 1000)
+}
+
+/// A lease id as a request names one: given, and a name the store may hold.
+fn check_lease_id(lease_id: &str) -> Result<(), FieldError> {
+    if lease_id.is_empty() {
+        return Err(FieldError::new("lease_id", "is required"));
+    }
+    check_name("lease_id", lease_id, MAX_ID_CHARS)
+}
+
 impl Labeling {
     pub(super) fn new(core: Arc<Core>, store: Store, runs: Arc<Runs>) -> Self {
         Labeling { core, store, runs }
@@ -160,16 +181,8 @@ impl Labeling {
             )
             .into());
         }
-        let ttl = request.ttl_seconds.unwrap_or(DEFAULT_LEASE_SECONDS);
-        if ttl == 0 || ttl > MAX_LEASE_SECONDS {
-            return Err(FieldError::new(
-                "ttl_seconds",
-                format!("{ttl} is not in 1..={MAX_LEASE_SECONDS}"),
-            )
-            .into());
-        }
         let now = self.core.clock.now_ms();
-        let expires_at_ms = now + i64::from(ttl) * 1000;
+        let expires_at_ms = lease_expiry(request.ttl_seconds, now)?;
         let lease_id = format!("lease-{}", uuid::Uuid::new_v4().simple());
         let rows = self
             .store
@@ -317,10 +330,7 @@ impl Labeling {
         skip: bool,
     ) -> Result<u64, ApiError> {
         let run = self.runs.find_run(run_id).await?;
-        if end.lease_id.is_empty() {
-            return Err(FieldError::new("lease_id", "is required").into());
-        }
-        check_name("lease_id", &end.lease_id, MAX_ID_CHARS)?;
+        check_lease_id(&end.lease_id)?;
         // A lease holds at most MAX_LEASE_REQUESTS requests, so a longer list names requests
         // it cannot hold; bounding it also keeps the query under SQLite's limit of bound
         // values (32766), past which it failed as an internal error.
@@ -344,20 +354,9 @@ impl Labeling {
     /// leased again, labeled, released) are not taken back.
     pub async fn renew_lease(&self, run_id: &str, renew: RenewLease) -> Result<Renewed, ApiError> {
         let run = self.runs.find_run(run_id).await?;
-        if renew.lease_id.is_empty() {
-            return Err(FieldError::new("lease_id", "is required").into());
-        }
-        check_name("lease_id", &renew.lease_id, MAX_ID_CHARS)?;
-        let ttl = renew.ttl_seconds.unwrap_or(DEFAULT_LEASE_SECONDS);
-        if ttl == 0 || ttl > MAX_LEASE_SECONDS {
-            return Err(FieldError::new(
-                "ttl_seconds",
-                format!("{ttl} is not in 1..={MAX_LEASE_SECONDS}"),
-            )
-            .into());
-        }
+        check_lease_id(&renew.lease_id)?;
         let now = self.core.clock.now_ms();
-        let expires_at_ms = now + i64::from(ttl) * 1000;
+        let expires_at_ms = lease_expiry(renew.ttl_seconds, now)?;
         let renewed = self
             .store
             .renew_lease(run.key, &renew.lease_id, now, expires_at_ms)
