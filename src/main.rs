@@ -1,4 +1,5 @@
-//! The `apprentice` command line: serve, worker, demo, experiment, bench, health, create-run.
+//! The `apprentice` command line: serve, worker, demo, experiment, bench, health, create-run,
+//! runs.
 
 // The library forbids `unsafe_code`; the binary denies it, so that the one function that calls
 // glibc's `mallopt` (`fix_malloc_thresholds`) can allow it for itself.
@@ -90,6 +91,60 @@ enum Command {
             default_value = "http://127.0.0.1:50051"
         )]
         server: String,
+    },
+    /// List, cancel, archive and delete runs. Every command but `list` needs an admin token
+    /// in APPRENTICE_TOKEN when the server has access control (`list` takes any token).
+    Runs(RunsArgs),
+}
+
+#[derive(clap::Args)]
+struct RunsArgs {
+    /// The server's gRPC URL.
+    #[arg(
+        long,
+        global = true,
+        env = "APPRENTICE_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    server: String,
+    #[command(subcommand)]
+    command: RunsCommand,
+}
+
+#[derive(Subcommand)]
+enum RunsCommand {
+    /// Print the runs as a table: id, name, status, iteration, steps, when a worker was last
+    /// seen, archived. A collecting run with no worker seen for five minutes says `(stale)`.
+    List {
+        /// Also the archived runs.
+        #[arg(long)]
+        all: bool,
+    },
+    /// Stop a run that is still running: its status becomes `cancelled`, its trainer stops,
+    /// its workers are told in their acks and return, and its data and versions stay.
+    /// Cancelling a completed or failed run is an error; a cancelled one is left as it is.
+    Cancel {
+        /// The run's id (`run-…`).
+        run: String,
+    },
+    /// Remove a finished run (completed, failed or cancelled) with all its data: steps,
+    /// labels, frames, versions, evaluations, datasets. It cannot be undone. A running run is
+    /// refused unless --force, which cancels it first.
+    Delete {
+        /// The run's id (`run-…`).
+        run: String,
+        /// Cancel the run first if it is still running.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Hide a run from `runs list`, the dashboard and ListRuns (they show it with --all /
+    /// include_archived); --undo brings it back. The run itself is untouched.
+    Archive {
+        /// The run's id (`run-…`).
+        run: String,
+        /// Clear the flag instead.
+        #[arg(long)]
+        undo: bool,
     },
 }
 
@@ -276,6 +331,10 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_tracing(cli.log_format, "warn");
             apprentice::experiment::run(args).await
         }
+        Command::Runs(args) => {
+            init_tracing(cli.log_format, "warn");
+            runs(args).await
+        }
         Command::Bench(command) => {
             init_tracing(cli.log_format, "warn");
             apprentice::bench::run(command).await
@@ -329,6 +388,34 @@ async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
         load(&stats.resent_batches),
         load(&stats.reconnects)
     );
+    Ok(())
+}
+
+/// `apprentice runs …`: one call to the server, its answer printed.
+async fn runs(args: RunsArgs) -> anyhow::Result<()> {
+    let token = token_from_env();
+    let (server, token) = (args.server.as_str(), token.as_deref());
+    match args.command {
+        RunsCommand::List { all } => {
+            let runs = apprentice::ops::list_runs(server, token, all).await?;
+            println!(
+                "{}",
+                apprentice::ops::runs_table(&runs, apprentice::clock::now_ms())
+            );
+        }
+        RunsCommand::Cancel { run } => {
+            apprentice::ops::cancel_run(server, token, &run).await?;
+            println!("cancelled {run}");
+        }
+        RunsCommand::Delete { run, force } => {
+            let steps = apprentice::ops::delete_run(server, token, &run, force).await?;
+            println!("deleted {run} ({steps} steps)");
+        }
+        RunsCommand::Archive { run, undo } => {
+            apprentice::ops::archive_run(server, token, &run, !undo).await?;
+            println!("{} {run}", if undo { "unarchived" } else { "archived" });
+        }
+    }
     Ok(())
 }
 

@@ -117,13 +117,17 @@ impl Components {
     }
 }
 
-/// The webhook expert of `run`, until the run completes or the service shuts down.
+/// The webhook expert of `run`, until the run finishes (completed, failed, cancelled) or the
+/// service shuts down; a call under way when the run is cancelled is dropped.
 pub async fn supervise(service: Arc<Components>, run: Arc<RunHandle>, client: ExpertClient) {
     let Some(hook) = run.spec.labeling.webhook.clone() else {
         tracing::error!(run = %run.id, "a webhook run without a webhook; no labels will come");
         return;
     };
-    label_from_webhook(service, run, hook, client.0).await
+    tokio::select! {
+        () = label_from_webhook(service, run.clone(), hook, client.0) => {}
+        () = run.until_finished() => {}
+    }
 }
 
 /// What one round of leasing and calling did.

@@ -329,7 +329,7 @@ async fn straight_into_sqlite(
     for w in 0..args.workers {
         sessions.push(
             store
-                .open_session(row.key, &format!("direct-{w}"), "bench", 0)
+                .open_session(row.key, &format!("direct-{w}"), "bench", 0, 0)
                 .await?,
         );
     }

@@ -34,7 +34,7 @@ pub(super) async fn plain_sqlite(
     let mut sessions = Vec::new();
     for w in 0..data.len() {
         let session = store
-            .open_session(run.key, &format!("plain-{w}"), "bench", 0)
+            .open_session(run.key, &format!("plain-{w}"), "bench", 0, 0)
             .await?;
         sessions.push(session.key);
     }

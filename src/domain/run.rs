@@ -313,6 +313,9 @@ pub enum RunStatus {
     /// Its fits panicked too many times in a row; the run has no trainer any more and its
     /// `failed_reason` says why. Its data and versions stay readable.
     Failed,
+    /// An admin stopped it (`Runs.CancelRun`): no trainer, no version follows, workers are
+    /// told to stop. Its data and versions stay readable.
+    Cancelled,
 }
 
 impl RunStatus {
@@ -322,6 +325,7 @@ impl RunStatus {
             RunStatus::Fitting => "fitting",
             RunStatus::Completed => "completed",
             RunStatus::Failed => "failed",
+            RunStatus::Cancelled => "cancelled",
         }
     }
 
@@ -331,14 +335,15 @@ impl RunStatus {
             "fitting" => Some(RunStatus::Fitting),
             "completed" => Some(RunStatus::Completed),
             "failed" => Some(RunStatus::Failed),
+            "cancelled" => Some(RunStatus::Cancelled),
             _ => None,
         }
     }
 
-    /// No version will follow: the run completed, or it failed.
+    /// No version will follow: the run completed, failed or was cancelled.
     pub fn is_finished(self) -> bool {
         match self {
-            RunStatus::Completed | RunStatus::Failed => true,
+            RunStatus::Completed | RunStatus::Failed | RunStatus::Cancelled => true,
             RunStatus::Collecting | RunStatus::Fitting => false,
         }
     }
@@ -384,4 +389,11 @@ pub struct Run {
     /// Why the run failed, when its status is [`RunStatus::Failed`].
     #[serde(default)]
     pub failed_reason: Option<String>,
+    /// Left out of the lists of runs unless they are asked for (`Runs.ArchiveRun`).
+    #[serde(default)]
+    pub archived: bool,
+    /// When a worker last opened a session or had a batch committed (ms, the server's clock);
+    /// `None` before any has.
+    #[serde(default)]
+    pub last_worker_seen_ms: Option<i64>,
 }

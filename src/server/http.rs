@@ -4,8 +4,11 @@
 //! | method | path | what |
 //! | --- | --- | --- |
 //! | POST | `/v1/runs` | create a run from a RunSpec; 201 with the run |
-//! | GET | `/v1/runs` | every run |
+//! | GET | `/v1/runs?include_archived=true` | every run (archived ones only when asked for) |
 //! | GET | `/v1/runs/{id}` | one run with its iterations and scores |
+//! | POST | `/v1/runs/{id}/cancel` | admin: stop a running run; its data stays |
+//! | POST | `/v1/runs/{id}/archive` | admin: `{"archived": true}` hides a run from the lists, `false` brings it back |
+//! | DELETE | `/v1/runs/{id}?force=true` | admin: remove a finished run and all its rows (`force` cancels a running one first) |
 //! | GET | `/v1/runs/{id}/policy?version=N` | a policy version with its weights (newest by default) |
 //! | POST | `/v1/runs/{id}/queue/lease` | lease up to `max` requests for `ttl_seconds` to `labeler` |
 //! | POST | `/v1/runs/{id}/labels` | submit labels, all or none; 409 if a request is leased to someone else |
@@ -67,7 +70,9 @@ pub fn router(service: &Service, request_timeout: Duration) -> Router {
     let faults = InjectFaultsLayer(state.core.faults.clone());
     let api = Router::new()
         .route("/v1/runs", get(list_runs).post(create_run))
-        .route("/v1/runs/{id}", get(get_run))
+        .route("/v1/runs/{id}", get(get_run).delete(delete_run))
+        .route("/v1/runs/{id}/cancel", post(cancel_run))
+        .route("/v1/runs/{id}/archive", post(archive_run))
         .route("/v1/runs/{id}/policy", get(get_policy))
         .route("/v1/runs/{id}/queue", get(list_queue))
         .route("/v1/runs/{id}/queue/stats", get(queue_stats))
@@ -385,6 +390,11 @@ async fn run_metrics(
         },
         "failures": run.failures,
         "failed_reason": run.failed_reason,
+        "archived": run.archived,
+        "created_at_ms": run.created_at_ms,
+        "last_worker_seen_ms": run.last_worker_seen_ms,
+        // The server's clock, which `last_worker_seen_ms` is measured by.
+        "now_ms": api.core.clock.now_ms(),
         "cursor": cursor,
         "iterations": iterations,
         "live": {
@@ -401,8 +411,73 @@ async fn run_metrics(
     })))
 }
 
-async fn list_runs(State(api): State<Api>, _auth: Auth<ReadNeed>) -> Json<Vec<Run>> {
-    Json(api.runs.runs().iter().map(|r| r.snapshot()).collect())
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ListRunsQuery {
+    /// `?include_archived=true`: the archived runs too.
+    #[serde(default)]
+    include_archived: bool,
+}
+
+async fn list_runs(
+    State(api): State<Api>,
+    _auth: Auth<ReadNeed>,
+    query: Result<Query<ListRunsQuery>, QueryRejection>,
+) -> Result<Json<Vec<Run>>, ApiError> {
+    let Query(query) = query.map_err(|e| query_error(e, "include_archived"))?;
+    Ok(Json(
+        api.runs
+            .listed(query.include_archived)
+            .iter()
+            .map(|r| r.snapshot())
+            .collect(),
+    ))
+}
+
+/// Stops a running run (`Runs.CancelRun`); 200 with the run, 412 when it finished already.
+async fn cancel_run(
+    State(api): State<Api>,
+    _auth: Auth<AdministerNeed>,
+    Path(id): Path<String>,
+) -> Result<Json<Run>, ApiError> {
+    Ok(Json(api.runs.cancel_run(&id).await?))
+}
+
+/// `{"archived": true | false}`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ArchiveBody {
+    archived: bool,
+}
+
+async fn archive_run(
+    State(api): State<Api>,
+    _auth: Auth<AdministerNeed>,
+    Path(id): Path<String>,
+    JsonBody(body): JsonBody<ArchiveBody>,
+) -> Result<Json<Run>, ApiError> {
+    Ok(Json(api.runs.archive_run(&id, body.archived).await?))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DeleteRunQuery {
+    /// `?force=true`: cancel a running run first instead of refusing.
+    #[serde(default)]
+    force: bool,
+}
+
+/// Removes a finished run and every row keyed by it (`Runs.DeleteRun`): 200 with
+/// `{"deleted": id, "steps": n}`, 412 for a running run without `force`.
+async fn delete_run(
+    State(api): State<Api>,
+    _auth: Auth<AdministerNeed>,
+    Path(id): Path<String>,
+    query: Result<Query<DeleteRunQuery>, QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let Query(query) = query.map_err(|e| query_error(e, "force"))?;
+    let steps = api.runs.delete_run(&id, query.force).await?;
+    Ok(Json(serde_json::json!({ "deleted": id, "steps": steps })))
 }
 
 async fn get_run(

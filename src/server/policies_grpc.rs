@@ -96,7 +96,8 @@ impl pb::policies_server::Policies for PoliciesApi {
     type WatchPolicyStream = BoxStream<pb::PolicyUpdate>;
 
     /// Sends an update whenever a new version is published (and the current one first when
-    /// `after_version` is older); ends after the run completes or at shutdown.
+    /// `after_version` is older); ends after the run completes or is cancelled (OK), fails
+    /// (FAILED_PRECONDITION with the reason), or at shutdown.
     async fn watch_policy(
         &self,
         request: Request<pb::WatchPolicyRequest>,

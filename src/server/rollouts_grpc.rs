@@ -48,6 +48,7 @@ fn ack(receipt: &BatchReceipt) -> pb::BatchAck {
         iteration: receipt.state.iteration,
         collecting: receipt.collecting,
         run_completed: receipt.state.status == RunStatus::Completed,
+        run_cancelled: receipt.state.status == RunStatus::Cancelled,
     }
 }
 

@@ -1,4 +1,4 @@
-//! The gRPC `Runs` service: create, get and list runs.
+//! The gRPC `Runs` service: create, get and list runs; cancel, archive and delete them.
 
 use std::sync::Arc;
 
@@ -69,12 +69,48 @@ impl pb::runs_server::Runs for RunsApi {
         request: Request<pb::ListRunsRequest>,
     ) -> Result<Response<pb::ListRunsResponse>, Status> {
         authorize(&self.core.tokens, &request, Permission::Read)?;
+        let include_archived = request.into_inner().include_archived;
         let runs = self
             .runs
-            .runs()
+            .listed(include_archived)
             .iter()
             .map(|r| run_to_proto(&r.snapshot()))
             .collect();
         Ok(Response::new(pb::ListRunsResponse { runs }))
+    }
+
+    async fn cancel_run(
+        &self,
+        request: Request<pb::CancelRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        authorize(&self.core.tokens, &request, Permission::Administer)?;
+        let run = self.runs.cancel_run(&request.into_inner().run_id).await?;
+        Ok(Response::new(run_to_proto(&run)))
+    }
+
+    async fn delete_run(
+        &self,
+        request: Request<pb::DeleteRunRequest>,
+    ) -> Result<Response<pb::DeleteRunResponse>, Status> {
+        authorize(&self.core.tokens, &request, Permission::Administer)?;
+        let request = request.into_inner();
+        let steps = self.runs.delete_run(&request.run_id, request.force).await?;
+        Ok(Response::new(pb::DeleteRunResponse {
+            run_id: request.run_id,
+            steps,
+        }))
+    }
+
+    async fn archive_run(
+        &self,
+        request: Request<pb::ArchiveRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        authorize(&self.core.tokens, &request, Permission::Administer)?;
+        let request = request.into_inner();
+        let run = self
+            .runs
+            .archive_run(&request.run_id, request.archived)
+            .await?;
+        Ok(Response::new(run_to_proto(&run)))
     }
 }

@@ -3,6 +3,7 @@
 //! transports read it.
 
 use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 
 use tokio::sync::{watch, Notify};
@@ -81,6 +82,14 @@ pub struct RunHandle {
     /// with each such commit: the counters read back from the store replace those in memory
     /// only when no local commit came between (`service::follow`).
     local_counts: Mutex<(u32, u64)>,
+    /// Hidden from the lists of runs unless they are asked for.
+    archived: AtomicBool,
+    /// When a worker last opened a session or had a batch committed (the core's clock; 0:
+    /// never). Kept in memory as it moves; the store has it with each session's cursor.
+    last_worker_seen_ms: AtomicI64,
+    /// The run was deleted: the handles still held (a session in the cache, a stream) find
+    /// it gone.
+    deleted: AtomicBool,
 }
 
 /// Held by a commit of this replica (a batch, a submission of labels) from before it commits
@@ -188,6 +197,9 @@ pub struct RunParts {
     pub discriminators: RewardVersions,
     /// Why the run failed, if it did (its status is then failed).
     pub failed_reason: Option<String>,
+    pub archived: bool,
+    /// When a worker was last seen (0: never).
+    pub last_worker_seen_ms: i64,
 }
 
 /// A committed labeled step handed to an online learner without a trip through the store.
@@ -223,6 +235,9 @@ impl RunHandle {
             discriminator_watch: watch::Sender::new(newest_discriminator),
             trainer_here: watch::Sender::new(false),
             local_counts: Mutex::new((0, 0)),
+            archived: AtomicBool::new(parts.archived),
+            last_worker_seen_ms: AtomicI64::new(parts.last_worker_seen_ms),
+            deleted: AtomicBool::new(false),
         }
     }
 
@@ -346,8 +361,67 @@ impl RunHandle {
         std::mem::take(&mut *self.online_inbox.lock().unwrap_or_else(|p| p.into_inner()))
     }
 
+    /// Moves an unfinished run's status; a finished run (completed, failed, cancelled) keeps
+    /// its own, so a fit that ends after the run was cancelled leaves it cancelled.
     pub(crate) fn set_status(&self, status: RunStatus) {
-        self.state.send_modify(|s| s.status = status);
+        self.state.send_if_modified(|s| {
+            if s.status.is_finished() || s.status == status {
+                return false;
+            }
+            s.status = status;
+            true
+        });
+    }
+
+    /// Marks the run cancelled (the store has recorded it): watchers see the status, and the
+    /// trainer and the webhook expert are woken to stop.
+    pub(crate) fn mark_cancelled(&self) {
+        self.state.send_if_modified(|s| {
+            let changed = s.status != RunStatus::Cancelled;
+            s.status = RunStatus::Cancelled;
+            changed
+        });
+        self.wake.notify_one();
+        self.queue_wake.notify_one();
+    }
+
+    /// Waits until the run is finished (completed, failed or cancelled).
+    pub async fn until_finished(&self) {
+        let mut state = self.state.subscribe();
+        // The sender lives as long as the run: this waits, or returns once it is finished.
+        let _ = state.wait_for(|s| s.status.is_finished()).await;
+    }
+
+    pub fn archived(&self) -> bool {
+        self.archived.load(Ordering::Relaxed)
+    }
+
+    pub(crate) fn set_archived(&self, archived: bool) {
+        self.archived.store(archived, Ordering::Relaxed);
+    }
+
+    /// A worker was seen at `at_ms` (a session opened, a batch committed).
+    pub(crate) fn saw_worker(&self, at_ms: i64) {
+        self.last_worker_seen_ms.fetch_max(at_ms, Ordering::Relaxed);
+    }
+
+    /// When a worker was last seen, if one was.
+    pub fn last_worker_seen_ms(&self) -> Option<i64> {
+        Some(self.last_worker_seen_ms.load(Ordering::Relaxed)).filter(|&ms| ms > 0)
+    }
+
+    /// Whether the run was deleted (its handle may still be held a moment).
+    pub fn deleted(&self) -> bool {
+        self.deleted.load(Ordering::Relaxed)
+    }
+
+    /// Marks the run deleted (the store has removed it): a run deleted while it ran (on
+    /// another replica, or forced) is cancelled here too, so its tasks and watchers stop.
+    pub(crate) fn mark_deleted(&self) {
+        self.deleted.store(true, Ordering::Relaxed);
+        if !self.state().status.is_finished() {
+            self.mark_cancelled();
+        }
     }
 
     /// The trainer's failed attempts so far.
@@ -373,8 +447,12 @@ impl RunHandle {
             .clone()
     }
 
-    /// Marks the run failed (the store has recorded it); watchers see the status.
+    /// Marks the run failed (the store has recorded it); watchers see the status. A run
+    /// cancelled meanwhile stays cancelled.
     pub(crate) fn mark_failed(&self, reason: String) {
+        if self.state().status == RunStatus::Cancelled {
+            return;
+        }
         *self.failed_reason.lock().unwrap_or_else(|p| p.into_inner()) = Some(reason);
         self.set_status(RunStatus::Failed);
     }
@@ -391,7 +469,14 @@ impl RunHandle {
             .unwrap_or_else(|p| p.into_inner())
             .push(published.meta.clone());
         *self.newest.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(published);
-        self.state.send_replace(next);
+        // A run cancelled while its version was written stays cancelled.
+        self.state.send_modify(|s| {
+            let cancelled = s.status == RunStatus::Cancelled;
+            *s = next;
+            if cancelled {
+                s.status = RunStatus::Cancelled;
+            }
+        });
     }
 
     /// A version's evaluation changed (workers reported episodes of it; the store has it):
@@ -525,6 +610,8 @@ impl RunHandle {
             created_at_ms: self.created_at_ms,
             failures: self.failures(),
             failed_reason: self.failed_reason(),
+            archived: self.archived(),
+            last_worker_seen_ms: self.last_worker_seen_ms(),
         }
     }
 
@@ -659,6 +746,8 @@ impl RunHandle {
     pub(crate) fn follow(&self, epoch: Option<u64>, fresh: RunHandle) {
         *self.history.lock().unwrap_or_else(|p| p.into_inner()) = fresh.history();
         *self.failed_reason.lock().unwrap_or_else(|p| p.into_inner()) = fresh.failed_reason();
+        self.set_archived(fresh.archived());
+        self.saw_worker(fresh.last_worker_seen_ms.load(Ordering::Relaxed));
         if let Some(epoch) = epoch {
             self.replace_counts(
                 epoch,

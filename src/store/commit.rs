@@ -233,14 +233,14 @@ fn json(values: &impl serde::Serialize) -> Result<String, StoreError> {
 fn write_bookkeeping(conn: &Connection, rows: &Bookkeeping) -> Result<(), StoreError> {
     conn.prepare_cached(
         "UPDATE sessions SET last_sequence = c.sequence, last_episode = c.episode,
-           last_t = c.t, steps = steps + c.added
+           last_t = c.t, steps = steps + c.added, last_seen_ms = ?2
          FROM (SELECT json_extract(value, '$[0]') AS key, json_extract(value, '$[1]') AS sequence,
                  json_extract(value, '$[2]') AS episode, json_extract(value, '$[3]') AS t,
                  json_extract(value, '$[4]') AS added
-               FROM json_each(?)) AS c
+               FROM json_each(?1)) AS c
          WHERE sessions.key = c.key",
     )?
-    .execute([json(&rows.moved)?])?;
+    .execute((json(&rows.moved)?, rows.seen_ms))?;
     let digests: Vec<(i64, i64, String)> = rows
         .digests
         .iter()

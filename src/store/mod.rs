@@ -28,7 +28,7 @@
 //! | `backend.rs` | the two backends, and the macros that expand one query body for each driver; [`Columns`](backend::Columns) reads rows of either |
 //! | `turn.rs` | the write turn both write paths take, and the sqlx writer pool behind it |
 //! | `writer_thread.rs` | the group commit's thread and its rusqlite connection: jobs, panics, stopping |
-//! | `runs.rs` | runs, their per-iteration counters, and the heads replicas follow |
+//! | `runs.rs` | runs, their per-iteration counters, the heads replicas follow, and a run cancelled, archived or deleted with every row keyed by it |
 //! | `sessions.rs` | worker sessions and their cursors |
 //! | `commit.rs` | the group commit of step batches ([`Store::commit_batches`]); SQLite's, on the writer thread |
 //! | `commit/batch.rs` | a batch as the core hands it, encoded for its group, and its answer |
@@ -74,7 +74,7 @@ pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
 pub use durability::{Durability, DurabilityError};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
-pub use runs::{RunHead, RunRow};
+pub use runs::{Cancelled, Deleted, RunHead, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{LabeledRow, Scope};
 pub use versions::{FitState, NewVersion};

@@ -23,15 +23,17 @@ impl Store {
         id: &str,
         worker: &str,
         opened_at_ms: i64,
+        seen_ms: i64,
     ) -> Result<SessionRow, StoreError> {
         let key: i64 = writing!(self, |conn| {
             sqlx::query_scalar(
-                "INSERT INTO sessions (id, run_key, worker, opened_at_ms) VALUES ($1, $2, $3, $4) RETURNING key",
+                "INSERT INTO sessions (id, run_key, worker, opened_at_ms, last_seen_ms) VALUES ($1, $2, $3, $4, $5) RETURNING key",
             )
             .bind(id)
             .bind(run_key)
             .bind(worker)
             .bind(opened_at_ms)
+            .bind(seen_ms)
             .fetch_one(&mut *conn)
             .await?
         });

@@ -154,14 +154,25 @@ impl Store {
         transaction!(self, |tx| {
             // Exactly one version per number, whoever fits: a replica whose trainer lease
             // lapsed while it was fitting finds its version taken, and nothing of it is written.
+            // A run cancelled while it was fitting takes no version either.
             let select = format!(
-                "SELECT policy_version FROM runs WHERE key = $1{}",
+                "SELECT policy_version, status FROM runs WHERE key = $1{}",
                 for_update(&*tx)
             );
-            let current: Option<i64> = sqlx::query_scalar(&select)
+            let found: Option<(i64, String)> = sqlx::query_as(&select)
                 .bind(new.run_key)
                 .fetch_optional(&mut *tx)
                 .await?;
+            if let Some((_, status)) = found
+                .as_ref()
+                .filter(|(_, s)| s == RunStatus::Cancelled.as_str())
+            {
+                return Err(StoreError::Exists(format!(
+                    "run {} is {status}: version {} is not published",
+                    new.run_key, new.meta.version
+                )));
+            }
+            let current = found.map(|(version, _)| version);
             if current != Some(i64::from(new.meta.version) - 1) {
                 return Err(StoreError::Exists(format!(
                     "version {} of run {} was published already (the run is at version {})",

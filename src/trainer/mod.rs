@@ -63,15 +63,24 @@ use learner::{drain_inbox, restore_learner, run_feature_map};
 
 pub use components::Components;
 
-/// The trainer of `run`, until the run completes or fails, or the service shuts down, on
-/// the replica that holds the run's trainer lease (`service::leases`; on SQLite, the only
-/// server). A trainer that fails outside a fit (its saved state unreadable for a moment) or
-/// panics anywhere is started again from the store after a backoff, so a run is never left
-/// waiting for a fit that will not come.
+/// The trainer of `run`, until the run completes, fails or is cancelled, or the service
+/// shuts down, on the replica that holds the run's trainer lease (`service::leases`; on
+/// SQLite, the only server). A trainer that fails outside a fit (its saved state unreadable
+/// for a moment) or panics anywhere is started again from the store after a backoff, so a run
+/// is never left waiting for a fit that will not come. A cancelled run's trainer stops at
+/// once, a fit under way dropped (the store refuses its version anyway).
 pub async fn supervise(service: Arc<Components>, run: Arc<RunHandle>) {
     service
         .runs
-        .while_training(&run, || supervise_here(service.clone(), run.clone()))
+        .while_training(&run, || {
+            let (service, run) = (service.clone(), run.clone());
+            async move {
+                tokio::select! {
+                    () = supervise_here(service, run.clone()) => {}
+                    () = run.until_finished() => {}
+                }
+            }
+        })
         .await
 }
 

@@ -113,6 +113,8 @@ struct Acting {
     policy: Policy,
     collecting: bool,
     completed: bool,
+    /// An admin cancelled the run: the worker stops.
+    cancelled: bool,
 }
 
 /// Fetches a version's weights, retrying with backoff while the server is restarting.
@@ -163,7 +165,7 @@ async fn worker(
 ) -> anyhow::Result<()> {
     let mut session = Session::open(index, &options, channel, stats).await?;
     let mut episode: u64 = 0;
-    while !session.acting.completed {
+    while !session.acting.completed && !session.acting.cancelled {
         session.evaluate_new_version().await?;
         if !session.acting.collecting {
             wait_for_next_version(&mut session.policies, &session.run_id, &mut session.acting)
@@ -173,7 +175,9 @@ async fn worker(
         episode += 1;
         session.run_episode(episode).await?;
     }
-    session.evaluate_new_version().await?;
+    if !session.acting.cancelled {
+        session.evaluate_new_version().await?;
+    }
     // The batches still in flight are acked before the worker stops, so every step it
     // counted is committed (the server takes steps of a completed run too).
     session.uplink.flush().await?;
@@ -239,6 +243,7 @@ impl Session {
             policy: fetch_policy(&mut policies, &options.run_id, opened.policy_version).await?,
             collecting: true,
             completed: run.status == pb::RunStatus::Completed as i32,
+            cancelled: run.status == pb::RunStatus::Cancelled as i32,
         };
         let mut uplink = Uplink::new(channel, options.run_id.clone(), opened.session_id.clone());
         uplink.connect().await?;
@@ -407,7 +412,12 @@ impl Session {
         self.stats
             .reconnects
             .fetch_add(self.uplink.reconnects, Ordering::Relaxed);
-        tracing::info!(worker = %self.name, episodes, "run completed; worker stopping");
+        let why = if self.acting.cancelled {
+            "run cancelled"
+        } else {
+            "run completed"
+        };
+        tracing::info!(worker = %self.name, episodes, "{why}; worker stopping");
     }
 }
 
@@ -567,6 +577,7 @@ fn observe_acks(acks: &[pb::BatchAck], acting: &mut Acting) {
         }
         acting.collecting = ack.collecting;
         acting.completed = ack.run_completed;
+        acting.cancelled = ack.run_cancelled;
     }
 }
 
@@ -606,7 +617,8 @@ async fn wait_for_next_version(
                 return Ok(());
             }
             Ok(None) => {
-                // The stream ends without an update only when the run is complete.
+                // The stream ends without an update only when the run is complete (or
+                // cancelled, which stops the worker alike).
                 acting.completed = true;
                 return Ok(());
             }

@@ -27,7 +27,7 @@ async fn grpc_calls_need_a_token_of_the_right_role() {
         .expect_err("no token");
     assert_eq!(status.code(), Code::Unauthenticated);
     let status = runs_as(Some("not-a-token-of-ours"))
-        .list_runs(pb::ListRunsRequest {})
+        .list_runs(pb::ListRunsRequest::default())
         .await
         .expect_err("wrong token");
     assert_eq!(status.code(), Code::Unauthenticated);
@@ -187,5 +187,106 @@ async fn http_calls_need_a_token_of_the_right_role() {
             "{open} needs no token"
         );
     }
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+/// The lifecycle calls on both transports under each credential: none and a wrong token are
+/// UNAUTHENTICATED / 401, a worker's or a labeler's PERMISSION_DENIED / 403, and only the
+/// admin cancels, archives and deletes; every role lists, archived runs included.
+#[tokio::test]
+async fn cancelling_archiving_and_deleting_runs_need_an_admin_token() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let url = app.server.grpc_url();
+    let base = app.server.http_url();
+    let run = create_run(&app, continuous_spec(3, 10, 1)).await;
+    let id = run.id.as_str();
+    let runs_as =
+        |token: Option<&str>| pb::runs_client::RunsClient::new(channel(&url, token).expect("url"));
+    let refused = [
+        (None, Code::Unauthenticated, 401),
+        (Some("wrong-token-wrong-token"), Code::Unauthenticated, 401),
+        (Some(WORKER_TOKEN), Code::PermissionDenied, 403),
+        (Some(LABELER_TOKEN), Code::PermissionDenied, 403),
+    ];
+    for (token, code, http_code) in refused {
+        let mut runs = runs_as(token);
+        let cancel = pb::CancelRunRequest { run_id: id.into() };
+        let archive = pb::ArchiveRunRequest {
+            run_id: id.into(),
+            archived: true,
+        };
+        let delete = pb::DeleteRunRequest {
+            run_id: id.into(),
+            force: true,
+        };
+        let codes = [
+            runs.cancel_run(cancel).await.map(drop),
+            runs.archive_run(archive).await.map(drop),
+            runs.delete_run(delete).await.map(drop),
+        ]
+        .map(|r| r.expect_err("refused").code());
+        assert_eq!(codes, [code; 3], "{token:?}");
+        let client = match token {
+            Some(token) => http_as(token),
+            None => reqwest::Client::new(),
+        };
+        let requests = [
+            client.post(format!("{base}/v1/runs/{id}/cancel")),
+            client
+                .post(format!("{base}/v1/runs/{id}/archive"))
+                .json(&serde_json::json!({"archived": true})),
+            client.delete(format!("{base}/v1/runs/{id}?force=true")),
+        ];
+        for request in requests {
+            let response = request.send().await.expect("request");
+            assert_eq!(response.status().as_u16(), http_code, "{token:?}");
+        }
+    }
+    // Nothing of it happened.
+    let now = get_run(&app, id).await;
+    assert_eq!(
+        (now.status, now.archived),
+        (pb::RunStatus::Collecting as i32, false)
+    );
+    // Every role reads the lists, archived runs included when asked.
+    for token in [WORKER_TOKEN, LABELER_TOKEN, ADMIN_TOKEN] {
+        runs_as(Some(token))
+            .list_runs(pb::ListRunsRequest {
+                include_archived: true,
+            })
+            .await
+            .expect("lists");
+        let response = http_as(token)
+            .get(format!("{base}/v1/runs?include_archived=true"))
+            .send()
+            .await
+            .expect("get");
+        assert_eq!(response.status().as_u16(), 200);
+    }
+    // The admin does all three.
+    let mut admin = runs_as(Some(ADMIN_TOKEN));
+    let archived = admin
+        .archive_run(pb::ArchiveRunRequest {
+            run_id: id.into(),
+            archived: true,
+        })
+        .await
+        .expect("archives")
+        .into_inner();
+    assert!(archived.archived);
+    let response = http()
+        .post(format!("{base}/v1/runs/{id}/cancel"))
+        .send()
+        .await
+        .expect("cancel");
+    assert_eq!(response.status().as_u16(), 200);
+    admin
+        .delete_run(pb::DeleteRunRequest {
+            run_id: id.into(),
+            force: false,
+        })
+        .await
+        .expect("deletes a cancelled run");
     app.server.shutdown().await.expect("clean shutdown");
 }

@@ -106,7 +106,7 @@ async fn every_enum_of_a_run_spec_refuses_a_value_it_does_not_know() {
         }
     }
     let listed = runs
-        .list_runs(pb::ListRunsRequest {})
+        .list_runs(pb::ListRunsRequest::default())
         .await
         .expect("listing works")
         .into_inner();

@@ -32,7 +32,7 @@ async fn store_with_sessions(
     let mut keys = Vec::new();
     for s in 0..sessions {
         let session = store
-            .open_session(run.key, &format!("session-{s}"), "test", 0)
+            .open_session(run.key, &format!("session-{s}"), "test", 0, 0)
             .await
             .unwrap();
         keys.push(session.key);

@@ -297,7 +297,7 @@ async fn malformed_create_run_requests_are_invalid_argument_and_create_nothing()
 
     let runs = app
         .runs()
-        .list_runs(pb::ListRunsRequest {})
+        .list_runs(pb::ListRunsRequest::default())
         .await
         .expect("list")
         .into_inner()
@@ -330,7 +330,7 @@ async fn a_unary_request_over_the_size_limit_is_resource_exhausted() {
     assert_code(&status, Code::ResourceExhausted, "too large");
     let runs = app
         .runs()
-        .list_runs(pb::ListRunsRequest {})
+        .list_runs(pb::ListRunsRequest::default())
         .await
         .expect("list")
         .into_inner()

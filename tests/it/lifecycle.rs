@@ -488,7 +488,7 @@ async fn a_run_created_if_absent_is_created_once_and_found_by_the_newest_of_its_
     let listed = |app: &TestApp| {
         let mut runs = app.runs();
         async move {
-            runs.list_runs(pb::ListRunsRequest {})
+            runs.list_runs(pb::ListRunsRequest::default())
                 .await
                 .expect("list")
                 .into_inner()

@@ -35,6 +35,7 @@ mod process;
 mod replicas;
 mod rewards;
 mod rollouts;
+mod run_lifecycle;
 mod scale;
 mod standardize;
 mod stored_policies;

@@ -287,7 +287,11 @@ async fn a_panicking_http_handler_answers_500_and_the_server_keeps_serving() {
         .expect("an answer");
     assert_eq!(health.status(), reqwest::StatusCode::OK);
     // gRPC, on its own listener, never noticed.
-    assert!(app.runs().list_runs(pb::ListRunsRequest {}).await.is_ok());
+    assert!(app
+        .runs()
+        .list_runs(pb::ListRunsRequest::default())
+        .await
+        .is_ok());
     app.server.shutdown().await.expect("clean shutdown");
 }
 

@@ -444,7 +444,7 @@ async fn bad_run_specs_and_act_requests_name_the_field() {
     );
     let runs = app
         .runs()
-        .list_runs(pb::ListRunsRequest {})
+        .list_runs(pb::ListRunsRequest::default())
         .await
         .expect("list")
         .into_inner()

@@ -561,3 +561,98 @@ async fn the_dashboard_shows_evaluations_workers_report_after_the_iteration_is_d
     browser.close().await.expect("the session ends");
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+/// The dashboard's lifecycle: a collecting run no worker was seen on for over five minutes
+/// (by the server's clock, moved by hand) is flagged, in the list and on its card; the
+/// buttons cancel, archive and delete it, each after a confirmation.
+#[tokio::test]
+async fn the_dashboard_flags_a_run_without_workers_and_cancels_archives_and_deletes_it() {
+    if !browser_tests_enabled(
+        "the_dashboard_flags_a_run_without_workers_and_cancels_archives_and_deletes_it",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("temp dir");
+    let clock = std::sync::Arc::new(apprentice::clock::ManualClock::new(
+        apprentice::clock::now_ms(),
+    ));
+    let app = spawn_app_with_clock(dir.path(), 4096, "127.0.0.1:0", clock.clone()).await;
+    let run = create_run(&app, continuous_spec(3, 100, 2)).await;
+    open_session(&app, &run.id).await;
+    clock.advance(6 * 60 * 1000);
+
+    let driver = Driver::start().await;
+    let profile = tempfile::tempdir().expect("profile dir");
+    let browser = driver.session(profile.path()).await;
+    let page = format!(
+        "{}/dashboard#run={}&token={ADMIN_TOKEN}",
+        app.server.http_url(),
+        run.id
+    );
+    browser.goto(&page).await.expect("the dashboard opens");
+    assert_eq!(wait_for_text(&browser, "#status", "–").await, "collecting");
+    let seen = wait_for_text(&browser, "#last-worker", "–").await;
+    assert!(seen.contains("no worker for 5 min"), "{seen}");
+    assert!(text(&browser, "#runs").await.contains("no worker"));
+
+    // Each button asks first; accepted, it acts.
+    let click = |id: &'static str| {
+        let browser = &browser;
+        async move {
+            browser
+                .find(Locator::Id(id))
+                .await
+                .expect("the button")
+                .click()
+                .await
+                .expect("click");
+            browser
+                .accept_alert()
+                .await
+                .expect("the confirmation is asked and accepted");
+        }
+    };
+    click("cancel-run").await;
+    assert_eq!(
+        wait_for_text(&browser, "#status", "collecting").await,
+        "cancelled"
+    );
+    assert!(
+        !text(&browser, "#runs").await.contains("no worker"),
+        "a cancelled run is not stale"
+    );
+    assert_eq!(
+        get_run(&app, &run.id).await.status,
+        pb::RunStatus::Cancelled as i32
+    );
+
+    click("archive-run").await;
+    assert_eq!(
+        wait_for_text(&browser, "#status", "cancelled").await,
+        "cancelled (archived)"
+    );
+    assert!(get_run(&app, &run.id).await.archived);
+    assert!(
+        !text(&browser, "#runs").await.contains("(cancelled"),
+        "hidden from the list"
+    );
+
+    click("delete-run").await;
+    let said = wait_for_text(&browser, "#action-result", "").await;
+    let said = if said.contains("archived") {
+        wait_for_text(&browser, "#action-result", &said).await
+    } else {
+        said
+    };
+    assert!(said.starts_with(&format!("deleted {}", run.id)), "{said}");
+    let status = app
+        .runs()
+        .get_run(pb::GetRunRequest {
+            run_id: run.id.clone(),
+        })
+        .await
+        .expect_err("deleted");
+    assert_eq!(status.code(), tonic::Code::NotFound);
+    browser.close().await.expect("the session ends");
+    app.server.shutdown().await.expect("clean shutdown");
+}

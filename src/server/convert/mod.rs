@@ -125,6 +125,7 @@ pub fn status_to_proto(status: RunStatus) -> pb::RunStatus {
         RunStatus::Fitting => pb::RunStatus::Fitting,
         RunStatus::Completed => pb::RunStatus::Completed,
         RunStatus::Failed => pb::RunStatus::Failed,
+        RunStatus::Cancelled => pb::RunStatus::Cancelled,
     }
 }
 
@@ -202,6 +203,8 @@ pub fn run_to_proto(run: &Run) -> pb::Run {
         created_at_ms: run.created_at_ms,
         failures: Some(failures_to_proto(&run.failures)),
         failed_reason: run.failed_reason.clone().unwrap_or_default(),
+        archived: run.archived,
+        last_worker_seen_ms: run.last_worker_seen_ms.unwrap_or(0),
     }
 }
 

@@ -61,6 +61,8 @@ pub struct QueuedBatch {
     /// The batch's place in the group commit; `None` for a resend of a committed batch that
     /// no longer passes validation, acked as a duplicate.
     commit: Option<Committing>,
+    /// When it was queued (the core's clock): the time its commit says the worker was seen.
+    seen_ms: i64,
     /// Held until the batch's counts are in memory.
     _counting: LocalCount,
 }
@@ -134,12 +136,17 @@ impl Ingest {
     ) -> Result<QueuedBatch, ApiError> {
         let run = session.run.clone();
         let counting = run.counting();
-        match self.validate_and_queue(session, sequence, steps).await {
+        let seen_ms = self.core.clock.now_ms();
+        match self
+            .validate_and_queue(session, sequence, steps, seen_ms)
+            .await
+        {
             Ok(commit) => Ok(QueuedBatch {
                 run,
                 session_key: session.key,
                 sequence,
                 commit,
+                seen_ms,
                 _counting: counting,
             }),
             Err(err) => Err(self.rejected(&run, err)),
@@ -155,6 +162,7 @@ impl Ingest {
             session_key,
             sequence,
             commit,
+            seen_ms,
             _counting,
         } = queued;
         let outcome = match commit {
@@ -188,6 +196,8 @@ impl Ingest {
                         .extend(samples);
                 }
                 run.record_batch(&by_iteration);
+                // The store wrote the same time down with the session's cursor.
+                run.saw_worker(seen_ms);
                 let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
                 self.core
                     .metrics
@@ -239,6 +249,7 @@ impl Ingest {
         session: &Session,
         sequence: u64,
         steps: Vec<Step>,
+        now_ms: i64,
     ) -> Result<Option<Committing>, ApiError> {
         if sequence == 0 || sequence > i64::MAX as u64 {
             return Err(FieldError::new(
@@ -280,7 +291,7 @@ impl Ingest {
                 steps,
                 uncertainty,
                 label_budget,
-                now_ms: self.core.clock.now_ms(),
+                now_ms,
             })
             .await?;
         Ok(Some(queued))

@@ -42,23 +42,38 @@ impl Ingest {
                 )
                 .into());
             }
+            // Seen in memory only: the session's next committed batch writes it down.
+            run.saw_worker(self.core.clock.now_ms());
             return Ok((session, last_sequence));
         }
         let id = format!("ses-{}", uuid::Uuid::new_v4().simple());
+        let seen = self.core.clock.now_ms();
         let row = self
             .store
-            .open_session(run.key, &id, worker, now_ms())
+            .open_session(run.key, &id, worker, now_ms(), seen)
             .await?;
+        run.saw_worker(seen);
         Ok((self.cache_session(row.key, id, run), 0))
     }
 
-    /// Finds a session, also one opened before a restart.
+    /// Finds a session, also one opened before a restart; a session of a deleted run is
+    /// NOT_FOUND, naming the run.
     pub async fn session(&self, id: &str) -> Result<Arc<Session>, ApiError> {
-        if let Some(session) = self.cached_session(id) {
-            return Ok(session);
+        let session = match self.cached_session(id) {
+            Some(session) => session,
+            None => {
+                let row = self.session_row(id).await?;
+                self.session_from_row(row)?
+            }
+        };
+        if session.run.deleted() {
+            return Err(ApiError::NotFound(format!(
+                "run_id: run {} of session {} was deleted",
+                session.run.id,
+                clip(id)
+            )));
         }
-        let row = self.session_row(id).await?;
-        self.session_from_row(row)
+        Ok(session)
     }
 
     fn cached_session(&self, id: &str) -> Option<Arc<Session>> {

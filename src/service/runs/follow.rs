@@ -11,7 +11,9 @@
 //! trainer and webhook expert here, where they run.
 //!
 //! A run this replica trains is its own to move on: for it only the counters are read
-//! back, since the state in memory (a fit under way) is newer than the store's.
+//! back, since the state in memory (a fit under way) is newer than the store's; a cancellation
+//! made elsewhere reaches it too. A run another replica deleted is forgotten here, and the
+//! archived flag and the last worker seen are taken from every head.
 //!
 //! SQLite has one server per file, which has nothing to follow.
 
@@ -20,6 +22,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::Runs;
+use crate::domain::RunStatus;
 use crate::service::RunHandle;
 use crate::store::{RunHead, StoreError};
 
@@ -63,7 +66,8 @@ impl Runs {
         }
     }
 
-    /// One look at every run's head: new runs registered, moved runs read back.
+    /// One look at every run's head: new runs registered, moved runs read back, deleted runs
+    /// forgotten.
     async fn follow_once(&self, seen: &mut HashMap<i64, RunHead>) -> anyhow::Result<()> {
         // Each run with where its local commits stood before the heads are read: a head read
         // before a local commit finished may lack it while the run's counters in memory
@@ -76,7 +80,17 @@ impl Runs {
                 (run.key, (run, epoch))
             })
             .collect();
-        for head in self.store.run_heads().await? {
+        let heads = self.store.run_heads().await?;
+        // A run held here that the database no longer has was deleted by another replica
+        // (after this snapshot of the held runs was taken: a run is registered only once its
+        // row is committed).
+        let stored: std::collections::HashSet<i64> = heads.iter().map(|head| head.key).collect();
+        for (run, _) in held.values().filter(|(run, _)| !stored.contains(&run.key)) {
+            tracing::info!(run = %run.id, "following a run another replica deleted");
+            self.forget(run);
+            seen.remove(&run.key);
+        }
+        for head in heads {
             let Some((run, epoch_before)) = held.get(&head.key).cloned() else {
                 let Some(row) = self.store.load_run(head.key).await? else {
                     continue;
@@ -90,6 +104,12 @@ impl Runs {
                 seen.insert(head.key, head);
                 continue;
             };
+            run.set_archived(head.archived);
+            run.saw_worker(head.last_worker_seen_ms);
+            if head.status == RunStatus::Cancelled && run.state().status != RunStatus::Cancelled {
+                // Cancelled elsewhere: its tasks stop here too, the trainer's among them.
+                run.mark_cancelled();
+            }
             let before = seen.get(&head.key).copied();
             // Counters that differ from what this replica holds moved through another one:
             // this replica's own commits are counted (and woke its tasks) as they commit. Only

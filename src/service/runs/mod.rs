@@ -1,12 +1,15 @@
 //! Runs and their lifecycle: the registry of the runs this server holds, each created from a
 //! checked spec with its initial policy π̂₁, loaded back from the store at start-up (or when
-//! another replica created it), and failed. The component owns the `runs` table and, through
-//! [`leases`], `trainer_leases`; a run's versions and rewards are read back with the
-//! policies' and rewards' own readers ([`load_versions`], [`load_discriminators`]).
+//! another replica created it), failed, cancelled, archived and deleted. The component owns
+//! the `runs` table and, through [`leases`], `trainer_leases`; a run's versions and rewards
+//! are read back with the policies' and rewards' own readers ([`load_versions`],
+//! [`load_discriminators`]). Deleting a run is the one operation that reaches past its own
+//! tables: a run's rows in every table live and die with it, so its removal is one store
+//! transaction over all of them (`Store::delete_run`).
 //!
 //! | file | what lives there |
 //! | --- | --- |
-//! | `mod.rs` | [`Runs`]: create, look up, load, fail |
+//! | `mod.rs` | [`Runs`]: create, look up, load, fail, cancel, archive, delete |
 //! | [`follow`] | what replicas sharing a PostgreSQL database learn of each other's runs, versions and counters |
 //! | [`leases`] | one trainer per run across replicas: the trainer lease, claimed, renewed, lost |
 //! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
@@ -32,7 +35,7 @@ use crate::learn::cnn::{Cnn, CnnConfig};
 use crate::learn::mlp::Mlp;
 use crate::learn::model::{Part, Policy};
 use crate::learn::{FeatureMap, LinearPolicy};
-use crate::store::{RunRow, Store};
+use crate::store::{Cancelled, Deleted, RunRow, Store};
 use supervisor::{RunTasks, Supervisor};
 
 /// The runs this server holds, and the door to their part of the store.
@@ -183,6 +186,14 @@ impl Runs {
             .cloned()
     }
 
+    /// The runs as `ListRuns` lists them: every run with `include_archived`, else those not
+    /// archived; oldest first.
+    pub fn listed(&self, include_archived: bool) -> Vec<Arc<RunHandle>> {
+        let mut runs = self.runs();
+        runs.retain(|run| include_archived || !run.archived());
+        runs
+    }
+
     pub fn runs(&self) -> Vec<Arc<RunHandle>> {
         let mut runs: Vec<_> = self
             .runs
@@ -266,6 +277,8 @@ impl Runs {
             },
             discriminators: RewardVersions::new(discriminator, None, Vec::new()),
             failed_reason: None,
+            archived: false,
+            last_worker_seen_ms: 0,
         }));
         tracing::info!(run = %handle.id, name = %handle.spec.name, algorithm = handle.spec.algorithm.as_str(), "created run");
         let run = handle.snapshot();
@@ -278,10 +291,12 @@ impl Runs {
         let counts = self.store.iteration_stats(row.key).await?;
         let (history, newest) = load_versions(&self.store, &row).await?;
         // A fit that was interrupted left the status at collecting; the trainer redoes it. A
-        // failed run stays failed: its fits panicked before, and would again.
+        // failed run stays failed: its fits panicked before, and would again. A cancelled run
+        // stays cancelled.
         let status = match row.status {
             RunStatus::Completed => RunStatus::Completed,
             RunStatus::Failed => RunStatus::Failed,
+            RunStatus::Cancelled => RunStatus::Cancelled,
             RunStatus::Collecting | RunStatus::Fitting => RunStatus::Collecting,
         };
         let state = RunState {
@@ -305,6 +320,8 @@ impl Runs {
             newest,
             discriminators,
             failed_reason: row.failed_reason,
+            archived: row.archived,
+            last_worker_seen_ms: row.last_worker_seen_ms,
         }))
     }
 
@@ -318,6 +335,104 @@ impl Runs {
         run.mark_failed(reason);
         Ok(())
     }
+
+    /// Cancels the run `id` (an admin's `CancelRun`): the store records it, then the run's
+    /// trainer and webhook expert stop, its workers' next acks say `run_cancelled` and its
+    /// `WatchPolicy` streams end. Its data and versions stay. A run cancelled already is
+    /// answered as it is; a completed or failed one is FAILED_PRECONDITION.
+    pub async fn cancel_run(&self, id: &str) -> Result<Run, ApiError> {
+        let run = self.find_run(id).await?;
+        self.cancel(&run).await?;
+        Ok(run.snapshot())
+    }
+
+    async fn cancel(&self, run: &RunHandle) -> Result<(), ApiError> {
+        let status = run.state().status;
+        if status == RunStatus::Cancelled {
+            return Ok(());
+        }
+        if status.is_finished() {
+            return Err(not_running(run, status));
+        }
+        match self.store.cancel_run(run.key).await? {
+            Cancelled::Now | Cancelled::Finished(RunStatus::Cancelled) => {}
+            Cancelled::Finished(status) => return Err(not_running(run, status)),
+            Cancelled::Missing => return Err(gone(run)),
+        }
+        tracing::info!(run = %run.id, "run cancelled");
+        run.mark_cancelled();
+        Ok(())
+    }
+
+    /// Sets or clears the run's `archived` flag (an admin's `ArchiveRun`).
+    pub async fn archive_run(&self, id: &str, archived: bool) -> Result<Run, ApiError> {
+        let run = self.find_run(id).await?;
+        if !self.store.set_archived(run.key, archived).await? {
+            return Err(gone(&run));
+        }
+        run.set_archived(archived);
+        tracing::info!(run = %run.id, archived, "run archived");
+        Ok(run.snapshot())
+    }
+
+    /// Deletes the run `id` and every row keyed by it, in one transaction (an admin's
+    /// `DeleteRun`). Only a finished run is deleted; `force` cancels a running one first.
+    /// Returns the steps removed with it. The run is gone from this replica at once, and from
+    /// the others when they next follow the database (`follow.rs`).
+    pub async fn delete_run(&self, id: &str, force: bool) -> Result<u64, ApiError> {
+        let run = self.find_run(id).await?;
+        if force {
+            self.cancel(&run).await?;
+        }
+        let status = run.state().status;
+        if !status.is_finished() {
+            return Err(ApiError::FailedPrecondition(format!(
+                "run {} is {}: cancel it first, or delete it with force",
+                run.id,
+                status.as_str()
+            )));
+        }
+        let steps = match self.store.delete_run(run.key).await? {
+            Deleted::Removed { steps } => steps,
+            Deleted::Missing => {
+                self.forget(&run);
+                return Err(gone(&run));
+            }
+            Deleted::Running(status) => {
+                return Err(ApiError::FailedPrecondition(format!(
+                    "run {} is {} in the database (another replica moved it): cancel it first, or delete it with force",
+                    run.id,
+                    status.as_str()
+                )))
+            }
+        };
+        self.forget(&run);
+        tracing::info!(run = %run.id, steps, "run deleted");
+        Ok(steps)
+    }
+
+    /// Takes a deleted run out of the registry; what still holds its handle finds it deleted.
+    fn forget(&self, run: &RunHandle) {
+        self.runs
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&run.id);
+        run.mark_deleted();
+    }
+}
+
+/// FAILED_PRECONDITION: `run` finished with `status` and cannot be stopped.
+fn not_running(run: &RunHandle, status: RunStatus) -> ApiError {
+    ApiError::FailedPrecondition(format!(
+        "run {} is {} already: only a run still running can be cancelled",
+        run.id,
+        status.as_str()
+    ))
+}
+
+/// NOT_FOUND: `run` was deleted (by another replica) after it was looked up.
+fn gone(run: &RunHandle) -> ApiError {
+    ApiError::NotFound(format!("run_id: run {} was deleted", run.id))
 }
 
 /// π̂₁, "any policy in Π": all-zero weights for the linear learners, a seeded fresh network

@@ -14,6 +14,8 @@ pub(super) struct Bookkeeping {
     pub(super) moved: Vec<CursorRow>,
     pub(super) digests: Vec<(i64, i64, [u8; 16])>,
     pub(super) counters: Vec<(i64, IterationStats)>,
+    /// When the group's newest accepted batch arrived: the moved sessions' `last_seen_ms`.
+    pub(super) seen_ms: i64,
 }
 
 impl Bookkeeping {
@@ -25,11 +27,13 @@ impl Bookkeeping {
     ) -> Option<Bookkeeping> {
         let mut digests = Vec::new();
         let mut counters: Vec<(i64, IterationStats)> = Vec::new();
+        let mut seen_ms = 0;
         for (entry, decision) in entries.iter().zip(decisions) {
             let Decision::Accept { by_iteration, .. } = decision else {
                 continue;
             };
             let batch = &entry.batch;
+            seen_ms = seen_ms.max(batch.now_ms);
             digests.push((batch.session_key, batch.sequence as i64, batch.digest.0));
             for stats in by_iteration {
                 let same = |(run_key, total): &&mut (i64, IterationStats)| {
@@ -62,6 +66,7 @@ impl Bookkeeping {
             moved,
             digests,
             counters,
+            seen_ms,
         })
     }
 }

@@ -328,7 +328,7 @@ async fn write_bookkeeping(conn: &mut PgConnection, rows: &Bookkeeping) -> Resul
     }
     sqlx::query(
         "UPDATE sessions SET last_sequence = c.sequence, last_episode = c.episode,
-           last_t = c.t, steps = sessions.steps + c.added
+           last_t = c.t, steps = sessions.steps + c.added, last_seen_ms = $6
          FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[])
            AS c(key, sequence, episode, t, added)
          WHERE sessions.key = c.key",
@@ -338,6 +338,7 @@ async fn write_bookkeeping(conn: &mut PgConnection, rows: &Bookkeeping) -> Resul
     .bind(&cursor.2)
     .bind(&cursor.3)
     .bind(&cursor.4)
+    .bind(rows.seen_ms)
     .execute(&mut *conn)
     .await?;
     let (sessions, sequences, digests): (Vec<i64>, Vec<i64>, Vec<Vec<u8>>) = rows

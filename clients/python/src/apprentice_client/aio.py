@@ -142,9 +142,26 @@ class AsyncClient:
     async def get_run(self, run_id: str) -> pb.Run:
         return await self._call("Runs.GetRun", self.runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))
 
-    async def list_runs(self) -> list[pb.Run]:
-        response = await self._call("Runs.ListRuns", self.runs.ListRuns, runs_pb2.ListRunsRequest())
+    async def list_runs(self, *, include_archived: bool = False) -> list[pb.Run]:
+        """Every run, oldest first; the archived ones only with ``include_archived``."""
+        request = runs_pb2.ListRunsRequest(include_archived=include_archived)
+        response = await self._call("Runs.ListRuns", self.runs.ListRuns, request)
         return list(response.runs)
+
+    async def cancel_run(self, run_id: str) -> pb.Run:
+        """Stops a running run (admin token); see :meth:`Client.cancel_run`."""
+        return await self._call("Runs.CancelRun", self.runs.CancelRun, runs_pb2.CancelRunRequest(run_id=run_id))
+
+    async def delete_run(self, run_id: str, *, force: bool = False) -> int:
+        """Removes a finished run and returns its steps removed; see :meth:`Client.delete_run`."""
+        request = runs_pb2.DeleteRunRequest(run_id=run_id, force=force)
+        response = await self._call("Runs.DeleteRun", self.runs.DeleteRun, request)
+        return int(response.steps)
+
+    async def archive_run(self, run_id: str, archived: bool = True) -> pb.Run:
+        """Hides a run from :meth:`list_runs` (or brings it back); see :meth:`Client.archive_run`."""
+        request = runs_pb2.ArchiveRunRequest(run_id=run_id, archived=archived)
+        return await self._call("Runs.ArchiveRun", self.runs.ArchiveRun, request)
 
     # -- policies -------------------------------------------------------------------------
 

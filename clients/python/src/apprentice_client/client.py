@@ -92,6 +92,10 @@ class PolicyUpdate:
     def completed(self) -> bool:
         return self.status == pb.RUN_STATUS_COMPLETED
 
+    @property
+    def cancelled(self) -> bool:
+        return self.status == pb.RUN_STATUS_CANCELLED
+
 
 @dataclass
 class EvaluationEpisode:
@@ -381,8 +385,30 @@ class Client:
         """The run: status, iteration, counts, per-iteration summaries, best version."""
         return self._call("Runs.GetRun", self.runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))
 
-    def list_runs(self) -> list[pb.Run]:
-        return list(self._call("Runs.ListRuns", self.runs.ListRuns, runs_pb2.ListRunsRequest()).runs)
+    def list_runs(self, *, include_archived: bool = False) -> list[pb.Run]:
+        """Every run, oldest first; the archived ones only with ``include_archived``."""
+        request = runs_pb2.ListRunsRequest(include_archived=include_archived)
+        return list(self._call("Runs.ListRuns", self.runs.ListRuns, request).runs)
+
+    def cancel_run(self, run_id: str) -> pb.Run:
+        """Stops a running run (admin token): its status becomes ``RUN_STATUS_CANCELLED``,
+        its trainer stops, its workers' :meth:`Worker.run` return, and its data stays. A run
+        cancelled already is returned as it is; a completed or failed one raises
+        :class:`FailedPrecondition`."""
+        return self._call("Runs.CancelRun", self.runs.CancelRun, runs_pb2.CancelRunRequest(run_id=run_id))
+
+    def delete_run(self, run_id: str, *, force: bool = False) -> int:
+        """Removes a finished run with every row of it (admin token) and returns the steps
+        removed. A running run raises :class:`FailedPrecondition` unless ``force``, which
+        cancels it first."""
+        request = runs_pb2.DeleteRunRequest(run_id=run_id, force=force)
+        return int(self._call("Runs.DeleteRun", self.runs.DeleteRun, request).steps)
+
+    def archive_run(self, run_id: str, archived: bool = True) -> pb.Run:
+        """Hides a run from :meth:`list_runs` (admin token); ``archived=False`` brings it
+        back."""
+        request = runs_pb2.ArchiveRunRequest(run_id=run_id, archived=archived)
+        return self._call("Runs.ArchiveRun", self.runs.ArchiveRun, request)
 
     # -- policies -------------------------------------------------------------------------
 
@@ -403,7 +429,7 @@ class Client:
         self, run_id: str, after_version: int = 0, include_weights: bool = True, timeout: float | None = None
     ) -> Iterator[PolicyUpdate]:
         """Yields each new version after ``after_version`` (0: the current one first); ends
-        after the run completes. ``timeout`` bounds the whole stream."""
+        after the run completes or is cancelled. ``timeout`` bounds the whole stream."""
         request = policies_pb2.WatchPolicyRequest(
             run_id=run_id, after_version=after_version, include_weights=include_weights
         )

@@ -306,6 +306,7 @@ class VectorWorker(Worker):
             beta=opened[0].beta,
             policy=self._fetch(opened[0].policy_version),
             completed=run.status == pb.RUN_STATUS_COMPLETED,
+            cancelled=run.status == pb.RUN_STATUS_CANCELLED,
         )
         lanes = []
         for i, o in enumerate(opened):
@@ -318,6 +319,8 @@ class VectorWorker(Worker):
         expert = self.vector_expert
         try:
             while not self._stop.is_set():
+                if acting.cancelled:
+                    break
                 self._evaluate(acting, run, lanes[0].uplink.session_id, evaluations, counted)
                 if acting.completed:
                     break
@@ -413,6 +416,7 @@ class VectorWorker(Worker):
                 stats.reconnects += lane.uplink.reconnects
                 lane.uplink.close()
         stats.completed = acting.completed
+        stats.cancelled = acting.cancelled
         return stats
 
 

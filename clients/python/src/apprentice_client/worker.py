@@ -422,6 +422,8 @@ class WorkerStats:
     #: Every episode, in order.
     records: list[EpisodeRecord] = field(default_factory=list)
     completed: bool = False
+    #: An admin cancelled the run (``Client.cancel_run``); the worker stopped.
+    cancelled: bool = False
     #: Every evaluation episode, in order.
     evaluations: list[EvaluationRecord] = field(default_factory=list)
     #: The server's answer to each version's report, by version.
@@ -445,6 +447,7 @@ class _Acting:
     policy: LocalPolicy
     collecting: bool = True
     completed: bool = False
+    cancelled: bool = False
 
 
 @dataclass
@@ -675,8 +678,11 @@ class Worker:
                         raise ApprenticeError(grpc.StatusCode.INTERNAL, "the update carried no weights")
                     acting.policy = LocalPolicy.from_proto(update.policy)
                     return
-                # The stream ends without an update only when the run is complete.
-                acting.completed = True
+                # The stream ends without an update only when the run is finished: complete,
+                # or cancelled.
+                run = self._retrying("get run", lambda: self.client.get_run(self.run_id))
+                acting.cancelled = run.status == pb.RUN_STATUS_CANCELLED
+                acting.completed = not acting.cancelled
                 return
             except grpc.RpcError as error:
                 if not _retryable(error):
@@ -695,6 +701,7 @@ class Worker:
                 acting.beta = ack.beta
             acting.collecting = ack.collecting
             acting.completed = ack.run_completed
+            acting.cancelled = ack.run_cancelled
 
     def _observation(self, obs: Any, dim: int) -> np.ndarray:
         """The observation flattened: uint8 as it is (pixels of a uint8 ``Box``, sent as
@@ -896,7 +903,8 @@ class Worker:
     # -- the loop -------------------------------------------------------------------------
 
     def run(self, max_episodes: int | None = None) -> WorkerStats:
-        """Collects until the run completes (or ``max_episodes`` episodes, or :meth:`stop`).
+        """Collects until the run completes or is cancelled (or ``max_episodes`` episodes, or
+        :meth:`stop`); ``stats.completed`` and ``stats.cancelled`` say which.
 
         Returns the :class:`WorkerStats`. Raises :class:`~apprentice_client.ApprenticeError`
         when the server refuses the data (the message names the field) or stays unreachable.
@@ -925,6 +933,7 @@ class Worker:
             beta=opened.beta,
             policy=self._fetch(opened.policy_version),
             completed=run.status == pb.RUN_STATUS_COMPLETED,
+            cancelled=run.status == pb.RUN_STATUS_CANCELLED,
         )
         uplink = Uplink(self.client, self.run_id, opened.session_id)
         uplink.connect()
@@ -936,6 +945,8 @@ class Worker:
         evaluations, counted = self._evaluations_per_version(run)
         try:
             while not self._stop.is_set():
+                if acting.cancelled:
+                    break
                 # Each new version is scored before it collects (and the last one when the run
                 # completes).
                 self._evaluate(acting, run, uplink.session_id, evaluations, counted)
@@ -1023,4 +1034,5 @@ class Worker:
             stats.reconnects += uplink.reconnects
             uplink.close()
         stats.completed = acting.completed
+        stats.cancelled = acting.cancelled
         return stats
