@@ -746,7 +746,6 @@ impl RunHandle {
     pub(crate) fn follow(&self, epoch: Option<u64>, fresh: RunHandle) {
         *self.history.lock().unwrap_or_else(|p| p.into_inner()) = fresh.history();
         *self.failed_reason.lock().unwrap_or_else(|p| p.into_inner()) = fresh.failed_reason();
-        self.set_archived(fresh.archived());
         self.saw_worker(fresh.last_worker_seen_ms.load(Ordering::Relaxed));
         if let Some(epoch) = epoch {
             self.replace_counts(

@@ -7,7 +7,8 @@
 //! which steps are aggregated. Steps go to the server in batches
 //! through the [`uplink::Uplink`], which survives reconnects. When an ack names a newer policy
 //! version the worker fetches it and starts a fresh episode under it; when the iteration's
-//! quota is met it waits on `WatchPolicy` for the next version; it stops when the run completes.
+//! quota is met it waits on `WatchPolicy` for the next version; it stops when the run completes
+//! or is cancelled (`BatchAck.run_cancelled`, or `WatchPolicy` ending).
 //!
 //! For a run whose validation comes from the workers (`validation.source = workers` on a
 //! built-in environment), the first worker of a `run_workers` call also scores each new

@@ -231,7 +231,11 @@ async fn a_run_stored_in_the_json_format_restores_with_the_same_policies() {
         .expect("the session resumes")
         .into_inner();
     assert_eq!(resumed.policy_version, 3);
-    assert_eq!(get_run(&app, &run.id).await, before_run);
+    let mut after_run = get_run(&app, &run.id).await;
+    assert!(after_run.last_worker_seen_ms >= before_run.last_worker_seen_ms);
+    // The resumed session is a worker seen just now.
+    after_run.last_worker_seen_ms = before_run.last_worker_seen_ms;
+    assert_eq!(after_run, before_run);
     for (version, (policy, actions)) in (1..).zip(&before) {
         assert_eq!(&get_version(&app, &run.id, version).await, policy);
         assert_eq!(&act(&app, &run.id, version, &probe).await, actions);

@@ -104,13 +104,17 @@ impl Runs {
                 seen.insert(head.key, head);
                 continue;
             };
-            run.set_archived(head.archived);
+            let before = seen.get(&head.key).copied();
+            // Archived or brought back in the database since the last look (a head read before
+            // a change made here must not undo it).
+            if before.is_some_and(|b| b.archived != head.archived) {
+                run.set_archived(head.archived);
+            }
             run.saw_worker(head.last_worker_seen_ms);
             if head.status == RunStatus::Cancelled && run.state().status != RunStatus::Cancelled {
                 // Cancelled elsewhere: its tasks stop here too, the trainer's among them.
                 run.mark_cancelled();
             }
-            let before = seen.get(&head.key).copied();
             // Counters that differ from what this replica holds moved through another one:
             // this replica's own commits are counted (and woke its tasks) as they commit. Only
             // when no local commit was under way or came since the heads were read; else the

@@ -16,7 +16,8 @@ built-in simulators:
    the server had not committed (nothing lost, nothing stored twice);
 4. when an ack names a newer policy version it fetches it and starts a fresh episode under
    it; when the ack says the iteration's quota is met it waits on ``Policies.WatchPolicy``
-   for the next version; it stops when the run completes.
+   for the next version; it stops when the run completes, or when an ack says
+   ``run_cancelled`` (an admin cancelled the run; ``WatchPolicy`` ends then too).
 
 Every episode ends committed (the worker waits for its acks), so the server's quota counts
 whole episodes.
