@@ -130,7 +130,12 @@ impl Runs {
                 || state.best_version != head.best_version
                 || (head.status.is_finished() && state.status != head.status)
                 || run.newest_discriminator().version != head.reward_version;
-            if moved && !run.trained_here() {
+            // A version newer than the one this replica trains from was published elsewhere:
+            // the replica that held the trainer lease before committed it after this one took
+            // the lease over (and read the run back). Training on would only fit that version
+            // again, refused each time as published already; the run is read back instead.
+            let behind = head.policy_version > state.policy_version;
+            if moved && (!run.trained_here() || behind) {
                 let epoch = run.count_epoch();
                 if let Some(row) = self.store.load_run(head.key).await? {
                     let fresh = self.load_run(row).await?;
