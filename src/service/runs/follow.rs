@@ -104,13 +104,17 @@ impl Runs {
                 seen.insert(head.key, head);
                 continue;
             };
-            run.set_archived(head.archived);
+            let before = seen.get(&head.key).copied();
+            // Archived or brought back in the database since the last look (a head read before
+            // a change made here must not undo it).
+            if before.is_some_and(|b| b.archived != head.archived) {
+                run.set_archived(head.archived);
+            }
             run.saw_worker(head.last_worker_seen_ms);
             if head.status == RunStatus::Cancelled && run.state().status != RunStatus::Cancelled {
                 // Cancelled elsewhere: its tasks stop here too, the trainer's among them.
                 run.mark_cancelled();
             }
-            let before = seen.get(&head.key).copied();
             // Counters that differ from what this replica holds moved through another one:
             // this replica's own commits are counted (and woke its tasks) as they commit. Only
             // when no local commit was under way or came since the heads were read; else the
@@ -126,7 +130,12 @@ impl Runs {
                 || state.best_version != head.best_version
                 || (head.status.is_finished() && state.status != head.status)
                 || run.newest_discriminator().version != head.reward_version;
-            if moved && !run.trained_here() {
+            // A version newer than the one this replica trains from was published elsewhere:
+            // the replica that held the trainer lease before committed it after this one took
+            // the lease over (and read the run back). Training on would only fit that version
+            // again, refused each time as published already; the run is read back instead.
+            let behind = head.policy_version > state.policy_version;
+            if moved && (!run.trained_here() || behind) {
                 let epoch = run.count_epoch();
                 if let Some(row) = self.store.load_run(head.key).await? {
                     let fresh = self.load_run(row).await?;
