@@ -82,8 +82,10 @@ pub struct RunHandle {
     /// with each such commit: the counters read back from the store replace those in memory
     /// only when no local commit came between (`service::follow`).
     local_counts: Mutex<(u32, u64)>,
-    /// Hidden from the lists of runs unless they are asked for.
-    archived: AtomicBool,
+    /// Hidden from the lists of runs unless they are asked for; with a number that moves with
+    /// each change made here, so that a head read before such a change cannot undo it
+    /// (`service::follow`).
+    archived: Mutex<(bool, u64)>,
     /// When a worker last opened a session or had a batch committed (the core's clock; 0:
     /// never). Kept in memory as it moves; the store has it with each session's cursor.
     last_worker_seen_ms: AtomicI64,
@@ -235,7 +237,7 @@ impl RunHandle {
             discriminator_watch: watch::Sender::new(newest_discriminator),
             trainer_here: watch::Sender::new(false),
             local_counts: Mutex::new((0, 0)),
-            archived: AtomicBool::new(parts.archived),
+            archived: Mutex::new((parts.archived, 0)),
             last_worker_seen_ms: AtomicI64::new(parts.last_worker_seen_ms),
             deleted: AtomicBool::new(false),
         }
@@ -393,11 +395,27 @@ impl RunHandle {
     }
 
     pub fn archived(&self) -> bool {
-        self.archived.load(Ordering::Relaxed)
+        self.archived.lock().unwrap_or_else(|p| p.into_inner()).0
     }
 
+    /// Archived or brought back here (an `ArchiveRun` this replica committed).
     pub(crate) fn set_archived(&self, archived: bool) {
-        self.archived.store(archived, Ordering::Relaxed);
+        let mut flag = self.archived.lock().unwrap_or_else(|p| p.into_inner());
+        *flag = (archived, flag.1 + 1);
+    }
+
+    /// Where the changes made here stand, before a head is read from the store.
+    pub(crate) fn archive_epoch(&self) -> u64 {
+        self.archived.lock().unwrap_or_else(|p| p.into_inner()).1
+    }
+
+    /// The flag as a head read after [`archive_epoch`](Self::archive_epoch) said `epoch`
+    /// holds it: taken only if no change was made here since (which the head may lack).
+    pub(crate) fn follow_archived(&self, epoch: u64, archived: bool) {
+        let mut flag = self.archived.lock().unwrap_or_else(|p| p.into_inner());
+        if flag.1 == epoch {
+            flag.0 = archived;
+        }
     }
 
     /// A worker was seen at `at_ms` (a session opened, a batch committed).

@@ -72,12 +72,14 @@ impl Runs {
         // Each run with where its local commits stood before the heads are read: a head read
         // before a local commit finished may lack it while the run's counters in memory
         // already hold it, which is no sign of another replica's commits.
-        let held: HashMap<i64, (Arc<RunHandle>, Option<u64>)> = self
+        // So too the archived flag: a head read before an archive made here lacks it.
+        let held: HashMap<i64, (Arc<RunHandle>, Option<u64>, u64)> = self
             .runs()
             .into_iter()
             .map(|run| {
                 let epoch = run.count_epoch();
-                (run.key, (run, epoch))
+                let archive_epoch = run.archive_epoch();
+                (run.key, (run, epoch, archive_epoch))
             })
             .collect();
         let heads = self.store.run_heads().await?;
@@ -85,13 +87,13 @@ impl Runs {
         // (after this snapshot of the held runs was taken: a run is registered only once its
         // row is committed).
         let stored: std::collections::HashSet<i64> = heads.iter().map(|head| head.key).collect();
-        for (run, _) in held.values().filter(|(run, _)| !stored.contains(&run.key)) {
+        for (run, ..) in held.values().filter(|(run, ..)| !stored.contains(&run.key)) {
             tracing::info!(run = %run.id, "following a run another replica deleted");
             self.forget(run);
             seen.remove(&run.key);
         }
         for head in heads {
-            let Some((run, epoch_before)) = held.get(&head.key).cloned() else {
+            let Some((run, epoch_before, archive_epoch)) = held.get(&head.key).cloned() else {
                 let Some(row) = self.store.load_run(head.key).await? else {
                     continue;
                 };
@@ -105,11 +107,9 @@ impl Runs {
                 continue;
             };
             let before = seen.get(&head.key).copied();
-            // Archived or brought back in the database since the last look (a head read before
-            // a change made here must not undo it).
-            if before.is_some_and(|b| b.archived != head.archived) {
-                run.set_archived(head.archived);
-            }
+            // Archived or brought back in the database, here or elsewhere (a head read before a
+            // change made here does not undo it).
+            run.follow_archived(archive_epoch, head.archived);
             run.saw_worker(head.last_worker_seen_ms);
             if head.status == RunStatus::Cancelled && run.state().status != RunStatus::Cancelled {
                 // Cancelled elsewhere: its tasks stop here too, the trainer's among them.
