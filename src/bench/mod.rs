@@ -358,6 +358,7 @@ async fn straight_into_sqlite(
                         steps,
                         uncertainty: Vec::new(),
                         label_budget: None,
+                        cut: None,
                         now_ms: 0,
                     })
                     .await?;

@@ -355,6 +355,12 @@ pub struct IterationSummary {
     /// Times control passed from the learner to the expert.
     #[serde(default)]
     pub takeovers: u64,
+    /// Whole episodes the iteration aggregated.
+    #[serde(default)]
+    pub episodes: u64,
+    /// Steps stored beyond the iteration's quota: kept, outside D, never labeled.
+    #[serde(default)]
+    pub surplus_steps: u64,
 }
 
 /// A run as clients see it.

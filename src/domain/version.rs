@@ -41,4 +41,39 @@ pub struct IterationStats {
     pub aggregated: u64,
     /// Times control passed from the learner to the expert.
     pub takeovers: u64,
+    /// Steps stored beyond the iteration's quota: kept, outside D, never labeled.
+    pub surplus: u64,
+    /// Under an episode quota: episodes begun, and ended (done, or set aside unfinished); the
+    /// difference is the episodes under way.
+    pub episodes_started: u64,
+    pub episodes_ended: u64,
+    /// Under an episode quota: the iteration has its whole episodes (and its labeled steps).
+    pub closed: bool,
+}
+
+impl IterationStats {
+    /// Episodes under way in the iteration (episode quotas only).
+    pub fn episodes_open(&self) -> u64 {
+        self.episodes_started.saturating_sub(self.episodes_ended)
+    }
+
+    /// Adds the counts of `delta`, a batch's or a group's.
+    pub fn add(&mut self, delta: &IterationStats) {
+        self.steps += delta.steps;
+        self.labeled_steps += delta.labeled_steps;
+        self.episodes += delta.episodes;
+        self.aggregated += delta.aggregated;
+        self.takeovers += delta.takeovers;
+        self.surplus += delta.surplus;
+        self.episodes_started += delta.episodes_started;
+        self.episodes_ended += delta.episodes_ended;
+        self.closed |= delta.closed;
+    }
+
+    /// Takes off the labeled and aggregated steps of `set_aside`: rows committed before that
+    /// left D when their episode was set aside.
+    pub fn remove(&mut self, set_aside: &IterationStats) {
+        self.labeled_steps = self.labeled_steps.saturating_sub(set_aside.labeled_steps);
+        self.aggregated = self.aggregated.saturating_sub(set_aside.aggregated);
+    }
 }

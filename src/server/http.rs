@@ -349,6 +349,8 @@ async fn run_metrics(
                 "steps": s.steps,
                 "labeled_steps": s.labeled_steps,
                 "takeovers": s.takeovers,
+                "episodes": s.episodes,
+                "surplus_steps": s.surplus_steps,
                 "dataset_size": s.dataset_size,
                 "policy_version": s.policy_version,
                 "fit_seconds": s.fit_seconds,

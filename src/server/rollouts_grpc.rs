@@ -18,7 +18,7 @@ use super::panics::spawn_stream;
 use crate::domain::RunStatus;
 use crate::proto as pb;
 use crate::service::auth::Permission;
-use crate::service::{BatchReceipt, Core, Evaluations, Ingest, Service};
+use crate::service::{BatchReceipt, Core, Evaluations, Ingest, Service, Wants};
 
 /// `Rollouts` over ingest (sessions and the committer) and evaluations.
 #[derive(Clone)]
@@ -48,6 +48,14 @@ fn ack(receipt: &BatchReceipt) -> pb::BatchAck {
         iteration: receipt.state.iteration,
         collecting: receipt.collecting,
         run_completed: receipt.state.status == RunStatus::Completed,
+        wants: Some(wants_to_proto(receipt.wants)),
+    }
+}
+
+fn wants_to_proto(wants: Wants) -> pb::IterationWants {
+    pb::IterationWants {
+        steps: wants.steps,
+        episodes: wants.episodes,
     }
 }
 
@@ -88,6 +96,7 @@ impl pb::rollouts_server::Rollouts for RolloutsApi {
             iteration: state.iteration,
             last_sequence,
             max_batch_steps: self.ingest.max_batch_steps(),
+            wants: Some(wants_to_proto(session.run.wants_in(state))),
         }))
     }
 

@@ -36,6 +36,26 @@ impl Aggregate {
             .await
     }
 
+    /// The first step id whose place in D may still change: under an episode quota, the
+    /// first row of the earliest episode under way (it may yet be set aside).
+    pub async fn settled_before(&self, run: &RunHandle) -> Result<i64, StoreError> {
+        self.store.settled_before(run.key).await
+    }
+
+    /// Labeled steps of `run` with id in `(after_id, before_id)`, in id order, at most
+    /// `limit`.
+    pub async fn labeled_steps_between(
+        &self,
+        run: &RunHandle,
+        after_id: i64,
+        before_id: i64,
+        limit: u32,
+    ) -> Result<Vec<LabeledRow>, StoreError> {
+        self.store
+            .labeled_steps_between(run.key, after_id, before_id, limit)
+            .await
+    }
+
     /// How many labeled steps `scope` of D holds.
     pub async fn count_labeled(&self, run: &RunHandle, scope: Scope) -> Result<u64, StoreError> {
         self.store.count_labeled(run.key, scope).await

@@ -56,7 +56,7 @@ pub use ingest::{BatchReceipt, Ingest, QueuedBatch, Session, DEFAULT_MAX_BATCH_S
 pub use labeling::Labeling;
 pub use policies::Policies;
 pub use rewards::Rewards;
-pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState};
+pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState, Wants};
 pub use runs::supervisor::{RunTask, RunTasks};
 pub use runs::Runs;
 

@@ -11,7 +11,7 @@ use crate::clock::now_ms;
 use crate::domain::{
     Action, Evaluation, Failure, Failures, IterationSummary, Run, RunSpec, RunStatus, Transition,
 };
-use crate::domain::{IterationStats, PolicyMeta};
+use crate::domain::{IterationStats, PolicyMeta, Step};
 use crate::irl::reward::StepReport;
 use crate::irl::Discriminator;
 use crate::learn::model::Policy;
@@ -26,6 +26,16 @@ pub struct RunState {
     pub beta: f32,
     pub status: RunStatus,
     pub best_version: u32,
+}
+
+/// What the iteration being collected still takes into D, as a session hears it (in
+/// `OpenSession` and every ack): a worker rolls out no more than that.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Wants {
+    /// Steps that count toward the step quota; `None`: the quota has no step bound.
+    pub steps: Option<u64>,
+    /// Whole episodes beyond those done and under way; `None`: no episode bound.
+    pub episodes: Option<u64>,
 }
 
 /// A published version with its weights.
@@ -53,6 +63,10 @@ pub struct RunHandle {
     pub(crate) queue_wake: Notify,
     /// Online mode: labeled steps committed but not yet folded into the learner.
     pub(crate) online_inbox: Mutex<Vec<OnlineSample>>,
+    /// Online mode under an episode quota: the labeled steps held back from the learner
+    /// (an episode left unfinished, or under way when its iteration closes, is set aside by
+    /// the commit and never reaches it).
+    online_held: Mutex<OnlineHeld>,
     /// Online mode: held across a batch's commit and its hand-over to the inbox, so samples
     /// reach the learner in step-id order.
     pub(crate) append_lock: tokio::sync::Mutex<()>,
@@ -190,6 +204,22 @@ pub struct RunParts {
     pub failed_reason: Option<String>,
 }
 
+/// Online mode under an episode quota: each session's episode under way, and the labeled
+/// steps of ended episodes that wait for an earlier episode still under way, by step id.
+#[derive(Debug, Default)]
+struct OnlineHeld {
+    open: HashMap<i64, OnlineEpisode>,
+    ended: std::collections::BTreeMap<i64, OnlineSample>,
+}
+
+/// Online mode: a session's episode under way, (episode, iteration), from its first row on.
+#[derive(Debug)]
+struct OnlineEpisode {
+    key: (u64, u32),
+    first_id: i64,
+    samples: Vec<OnlineSample>,
+}
+
 /// A committed labeled step handed to an online learner without a trip through the store.
 #[derive(Debug, Clone)]
 pub struct OnlineSample {
@@ -213,6 +243,7 @@ impl RunHandle {
             wake: Notify::new(),
             queue_wake: Notify::new(),
             online_inbox: Mutex::new(Vec::new()),
+            online_held: Mutex::new(OnlineHeld::default()),
             append_lock: tokio::sync::Mutex::new(()),
             evaluation_lock: tokio::sync::Mutex::new(()),
             ingest_log: Mutex::new(VecDeque::new()),
@@ -282,12 +313,55 @@ impl RunHandle {
             return false;
         }
         let counts = self.iteration_counts(state.iteration);
+        !self.quota_met(&counts)
+    }
+
+    /// Whether an iteration's counts meet the quota as the commit cuts it: the steps that
+    /// count (labeled ones, or for runs whose labels come later the steps of D) and the
+    /// episodes; under an episode quota, once its episodes are whole and the commit closed it.
+    fn quota_met(&self, counts: &IterationStats) -> bool {
+        let quota = self.spec.labeled_quota();
         let collected = if self.spec.labeling.labels_arrive_later() {
             counts.aggregated
         } else {
             counts.labeled_steps
         };
-        !self.spec.labeled_quota().is_met(collected, counts.episodes)
+        let met = quota.is_met(collected, counts.episodes);
+        if quota.episodes > 0 {
+            // Counts from before exact quotas have no close: their quota alone says.
+            met && (counts.closed || counts.episodes_started == 0)
+        } else {
+            met
+        }
+    }
+
+    /// What iteration `state.iteration` still takes into D: the steps its quota counts and
+    /// the episodes it needs beyond those done and those under way (zero once it has them or
+    /// the run is finished); `None` for a bound the quota does not set.
+    pub fn wants_in(&self, state: RunState) -> Wants {
+        let quota = self.spec.labeled_quota();
+        let counts = self.iteration_counts(state.iteration);
+        let collecting = self.collecting_in(state);
+        let collected = if self.spec.labeling.labels_arrive_later() {
+            counts.aggregated
+        } else {
+            counts.labeled_steps
+        };
+        let steps = (quota.steps > 0).then(|| {
+            if collecting {
+                u64::from(quota.steps).saturating_sub(collected)
+            } else {
+                0
+            }
+        });
+        let episodes = (quota.episodes > 0).then(|| {
+            if collecting {
+                u64::from(quota.episodes).saturating_sub(counts.episodes + counts.episodes_open())
+            } else {
+                0
+            }
+        });
+        Wants { steps, episodes }
     }
 
     /// True when it is time to fit: the current iteration's quota of labeled steps is in (for
@@ -309,9 +383,7 @@ impl RunHandle {
             };
             !self.collecting_in(state) && counts.labeled_steps >= wanted
         } else {
-            self.spec
-                .labeled_quota()
-                .is_met(counts.labeled_steps, counts.episodes)
+            self.quota_met(&counts)
         };
         if labels_in {
             return true;
@@ -339,6 +411,91 @@ impl RunHandle {
                 })
                 .labeled_steps += n;
         }
+    }
+
+    /// Adds a committed batch's per-iteration counts (as the store counted them) and takes
+    /// off what it set aside of the rows committed before.
+    pub(crate) fn record_commit(
+        &self,
+        by_iteration: &[IterationStats],
+        set_aside: &[IterationStats],
+    ) {
+        self.record_batch(by_iteration);
+        let mut counts = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        for removed in set_aside {
+            if let Some(c) = counts.get_mut(&removed.iteration) {
+                c.remove(removed);
+            }
+        }
+    }
+
+    /// Online mode: a committed batch's labeled steps (of session `session_key`, its first
+    /// row `first_id`) handed to the learner's inbox, in step order. Under an episode quota
+    /// an episode's steps wait until it ends whole, and the learner is handed the steps of
+    /// ended episodes up to the first step of the earliest one still under way, so that it
+    /// still takes them in id order (its cursor). `closed`: the iterations the batch closed,
+    /// whose episodes still under way were set aside. (After a restart the learner replays D
+    /// from the store, with whatever episodes were under way then.)
+    pub(crate) fn hand_over_online(
+        &self,
+        session_key: i64,
+        steps: Vec<Step>,
+        first_id: i64,
+        closed: &[u32],
+    ) {
+        let mut inbox = self.online_inbox.lock().unwrap_or_else(|p| p.into_inner());
+        let samples = steps.into_iter().enumerate().map(|(k, step)| {
+            let id = first_id + k as i64;
+            let key = (step.episode, step.policy_version);
+            let done = step.done;
+            let sample = step.expert_label.map(|label| OnlineSample {
+                step_id: id,
+                observation: step.observation,
+                label,
+            });
+            (id, key, done, sample)
+        });
+        if self.spec.labeled_quota().episodes == 0 {
+            inbox.extend(samples.filter_map(|(.., sample)| sample));
+            return;
+        }
+        let mut held = self.online_held.lock().unwrap_or_else(|p| p.into_inner());
+        for (id, key, done, sample) in samples {
+            let episode = held
+                .open
+                .entry(session_key)
+                .or_insert_with(|| OnlineEpisode {
+                    key,
+                    first_id: id,
+                    samples: Vec::new(),
+                });
+            if episode.key != key {
+                // The episode before was left unfinished: set aside.
+                *episode = OnlineEpisode {
+                    key,
+                    first_id: id,
+                    samples: Vec::new(),
+                };
+            }
+            episode.samples.extend(sample);
+            if done {
+                if let Some(ended) = held.open.remove(&session_key) {
+                    held.ended
+                        .extend(ended.samples.into_iter().map(|s| (s.step_id, s)));
+                }
+            }
+        }
+        held.open
+            .retain(|_, episode| !closed.contains(&episode.key.1));
+        let watermark = held
+            .open
+            .values()
+            .map(|e| e.first_id)
+            .min()
+            .unwrap_or(i64::MAX);
+        let later = held.ended.split_off(&watermark);
+        let ready = std::mem::replace(&mut held.ended, later);
+        inbox.extend(ready.into_values());
     }
 
     /// Online mode: the committed labeled steps not yet folded into the learner, taken.
@@ -472,11 +629,7 @@ impl RunHandle {
                 iteration: delta.iteration,
                 ..Default::default()
             });
-            c.steps += delta.steps;
-            c.labeled_steps += delta.labeled_steps;
-            c.episodes += delta.episodes;
-            c.aggregated += delta.aggregated;
-            c.takeovers += delta.takeovers;
+            c.add(delta);
         }
     }
 
@@ -507,6 +660,8 @@ impl RunHandle {
                     fit_seconds: meta.fit_seconds,
                     evaluation: meta.evaluation.clone(),
                     takeovers: c.takeovers,
+                    episodes: c.episodes,
+                    surplus_steps: c.surplus,
                 }
             })
             .collect();
@@ -621,7 +776,7 @@ impl RunHandle {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .values()
-            .map(|c| c.steps + c.labeled_steps)
+            .map(|c| c.steps + c.labeled_steps + c.surplus)
             .sum()
     }
 

@@ -6,13 +6,16 @@
 //! 1. **Checks, before anything is written.** In order, each batch is checked against its
 //!    session's cursor as the group's earlier batches left it: a resend (acked as a
 //!    duplicate, or refused when its digest differs), a gap in the sequence, steps that go
-//!    back. Its labels are capped to the iteration's budget, counting the labels the earlier
-//!    batches bring. A batch refused here leaves the group as if it had not come.
+//!    back. A batch refused here leaves the group as if it had not come. Each step of an
+//!    accepted one is cut at its iteration's quota and label budget, counting what the
+//!    earlier batches bring: past them it is surplus (stored, outside D). Under an episode
+//!    quota, an episode left unfinished, or under way elsewhere when the iteration closes, is
+//!    set aside; its rows committed before leave D now, in this transaction.
 //! 2. **Rows.** The accepted batches' rows go in, with a labeling request for each unlabeled
 //!    step of the dataset, through a fixed set of statement shapes (`commit/rows.rs`), so the
 //!    prepared statements are reused whatever the batch lengths.
 //! 3. **Bookkeeping**, a statement each over a JSON array: the sessions' cursors, the
-//!    batches' digests, the counters of each (run, iteration).
+//!    batches' digests, the counters of each (run, iteration), the episodes under way.
 //! 4. **COMMIT** (`BEGIN IMMEDIATE` opened it), then every batch gets its answer.
 //!
 //! If anything in 2 to 4 fails, nothing of the group is stored, and the accepted batches are
@@ -41,10 +44,11 @@ use rusqlite::{Connection, OptionalExtension, TransactionBehavior};
 use super::backend::Db;
 use super::{Store, StoreError};
 use crate::domain::step::BatchDigest;
+use crate::domain::IterationStats;
 use bookkeeping::Bookkeeping;
-use checks::{answers, decide, same_digest, Answer, Cursor, Lookup};
+use checks::{answers, decide, same_digest, Answer, Cursor, Lookup, OpenEpisode, SetAside};
 
-pub use batch::{AppendOutcome, EncodedBatch, NewBatch};
+pub use batch::{AppendOutcome, Cut, EncodedBatch, NewBatch};
 
 impl Store {
     /// Commits one batch of a session, or nothing of it: a group of one
@@ -56,9 +60,9 @@ impl Store {
     /// from the session's last step ([`check_order`](crate::domain::step::check_order)); the rows, the session's cursor and the
     /// per-iteration counters (iteration = the policy version a step acted under) are written
     /// together. Steps of the dataset without an expert label also get a labeling request,
-    /// with the learner's uncertainty about the step when known. With a label budget, an
-    /// iteration aggregates at most that many labeled steps: a labeled step beyond it is
-    /// stored without its label and outside the dataset.
+    /// with the learner's uncertainty about the step when known. With a cut (the run's quota)
+    /// or a label budget, an iteration aggregates no more than they allow: a step beyond them
+    /// is surplus, stored with its label kept aside and outside the dataset.
     pub async fn append_batch(&self, batch: NewBatch) -> Result<AppendOutcome, StoreError> {
         let mut answers = self.commit_batches(vec![EncodedBatch::new(batch)]).await;
         answers.pop().unwrap_or(Err(StoreError::Closed))
@@ -158,27 +162,113 @@ fn commit_group(conn: &mut Connection, group: &mut [EncodedBatch]) -> Vec<Answer
 fn write(conn: &mut Connection, entries: &mut [EncodedBatch]) -> Result<Vec<Answer>, StoreError> {
     let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
     let cursors = read_cursors(&tx, entries)?;
-    let (decisions, cursors) = decide(&mut SqliteLookup(&tx), cursors, entries)?;
-    let last_ids = rows::insert_rows(&tx, entries, &decisions)?;
-    if let Some(bookkeeping) = Bookkeeping::of(entries, &decisions, &cursors) {
+    let decided = decide(&mut SqliteLookup(&tx), cursors, entries)?;
+    // Before the group's rows go in, so only rows committed before are set aside here.
+    let removed = decided
+        .set_aside
+        .iter()
+        .map(|aside| set_aside(&tx, aside))
+        .collect::<Result<Vec<_>, _>>()?;
+    let last_ids = rows::insert_rows(&tx, entries, &decided.decisions)?;
+    if let Some(bookkeeping) = Bookkeeping::of(entries, &decided, &removed, &last_ids) {
         write_bookkeeping(&tx, &bookkeeping)?;
     }
     tx.commit()?;
-    Ok(answers(entries, decisions, last_ids))
+    Ok(answers(entries, decided, &removed, last_ids))
 }
+
+/// The rows of an episode committed before that leave D: marked surplus, their labels kept
+/// aside, their label requests gone. Returns what they held.
+fn set_aside(conn: &Connection, aside: &SetAside) -> Result<IterationStats, StoreError> {
+    let params = (
+        aside.from_id,
+        aside.run_key,
+        aside.session_key,
+        aside.episode as i64,
+        aside.iteration,
+    );
+    let (rows, labeled, aggregated): (i64, i64, i64) = conn
+        .prepare_cached(&format!(
+            "SELECT COUNT(*), COALESCE(SUM(expert_label IS NOT NULL), 0), COALESCE(SUM(aggregated), 0)
+             FROM steps WHERE {EPISODE_ROWS}"
+        ))?
+        .query_row(params, |row| Ok((row.get(0)?, row.get(1)?, row.get(2)?)))?;
+    conn.prepare_cached(&format!(
+        "DELETE FROM label_requests WHERE step_id IN (SELECT id FROM steps WHERE {EPISODE_ROWS})"
+    ))?
+    .execute(params)?;
+    conn.prepare_cached(&format!(
+        "UPDATE steps SET surplus = 1, surplus_label = expert_label, expert_label = NULL,
+           aggregated = 0 WHERE {EPISODE_ROWS}"
+    ))?
+    .execute(params)?;
+    Ok(IterationStats {
+        iteration: aside.iteration,
+        steps: rows as u64,
+        labeled_steps: labeled as u64,
+        aggregated: aggregated as u64,
+        surplus: rows as u64,
+        ..Default::default()
+    })
+}
+
+/// The rows of an episode still in D, from its first: `(from_id, run, session, episode,
+/// iteration)`.
+const EPISODE_ROWS: &str = "id >= ?1 AND run_key = ?2 AND session_key = ?3 AND episode = ?4
+    AND iteration = ?5 AND surplus = 0";
 
 /// The rusqlite connection of the group's transaction, asked as the checks go.
 struct SqliteLookup<'a>(&'a Connection);
 
 impl Lookup for SqliteLookup<'_> {
-    fn labeled_steps(&mut self, run_key: i64, iteration: u32) -> Result<Option<i64>, StoreError> {
+    fn counters(
+        &mut self,
+        run_key: i64,
+        iteration: u32,
+    ) -> Result<Option<IterationStats>, StoreError> {
         Ok(self
             .0
             .prepare_cached(
-                "SELECT labeled_steps FROM iteration_stats WHERE run_key = ? AND iteration = ?",
+                "SELECT labeled_steps, aggregated, episodes, closed FROM iteration_stats
+                 WHERE run_key = ? AND iteration = ?",
             )?
-            .query_row((run_key, iteration), |row| row.get(0))
+            .query_row((run_key, iteration), |row| {
+                Ok(IterationStats {
+                    iteration,
+                    labeled_steps: row.get::<_, i64>(0)? as u64,
+                    aggregated: row.get::<_, i64>(1)? as u64,
+                    episodes: row.get::<_, i64>(2)? as u64,
+                    closed: row.get(3)?,
+                    ..Default::default()
+                })
+            })
             .optional()?)
+    }
+
+    fn open_episodes(
+        &mut self,
+        run_key: i64,
+        iteration: u32,
+    ) -> Result<Vec<(i64, OpenEpisode)>, StoreError> {
+        let mut select = self.0.prepare_cached(
+            "SELECT session_key, episode, first_step_id, counted FROM open_episodes
+             WHERE run_key = ? AND iteration = ?",
+        )?;
+        let rows = select.query_map((run_key, iteration), |row| {
+            Ok((
+                row.get::<_, i64>(0)?,
+                OpenEpisode {
+                    run_key,
+                    iteration,
+                    episode: row.get::<_, i64>(1)? as u64,
+                    first_step_id: Some(row.get(2)?),
+                    first_row: (0, 0),
+                    counted: row.get::<_, i64>(3)? as u64,
+                    rows: Vec::new(),
+                },
+            ))
+        })?;
+        Ok(rows.collect::<Result<Vec<_>, _>>()?)
     }
 
     fn stored_digest(
@@ -203,14 +293,29 @@ fn read_cursors(
     keys.sort_unstable();
     keys.dedup();
     let mut select = conn.prepare_cached(
-        "SELECT key, last_sequence, last_episode, last_t FROM sessions
-         WHERE key IN (SELECT value FROM json_each(?))",
+        "SELECT s.key, s.last_sequence, s.last_episode, s.last_t, o.run_key AS open_run,
+                o.iteration AS open_iteration, o.episode AS open_episode, o.first_step_id, o.counted
+         FROM sessions s LEFT JOIN open_episodes o ON o.session_key = s.key
+         WHERE s.key IN (SELECT value FROM json_each(?))",
     )?;
     let mut cursors = HashMap::with_capacity(keys.len());
     let mut rows = select.query([json(&keys)?])?;
     while let Some(row) = rows.next()? {
         let episode: Option<i64> = row.get("last_episode")?;
         let t: Option<i64> = row.get("last_t")?;
+        let open_run: Option<i64> = row.get("open_run")?;
+        let open = match open_run {
+            Some(run_key) => Some(OpenEpisode {
+                run_key,
+                iteration: row.get("open_iteration")?,
+                episode: row.get::<_, i64>("open_episode")? as u64,
+                first_step_id: Some(row.get("first_step_id")?),
+                first_row: (0, 0),
+                counted: row.get::<_, i64>("counted")? as u64,
+                rows: Vec::new(),
+            }),
+            None => None,
+        };
         cursors.insert(
             row.get("key")?,
             Cursor {
@@ -218,6 +323,8 @@ fn read_cursors(
                 last: episode.zip(t).map(|(e, t)| (e as u64, t as u32)),
                 added_steps: 0,
                 moved: false,
+                open,
+                open_changed: false,
             },
         );
     }
@@ -254,35 +361,77 @@ fn write_bookkeeping(conn: &Connection, rows: &Bookkeeping) -> Result<(), StoreE
          FROM json_each(?)",
     )?
     .execute([json(&digests)?])?;
-    let counters: Vec<(i64, u32, u64, u64, u64, u64, u64)> = rows
+    let counters: Vec<[i64; 11]> = rows
         .counters
         .iter()
-        .map(|&(run_key, s)| {
-            (
-                run_key,
-                s.iteration,
-                s.steps,
-                s.labeled_steps,
-                s.episodes,
-                s.aggregated,
-                s.takeovers,
-            )
+        .map(|c| {
+            [
+                c.run_key,
+                i64::from(c.iteration),
+                c.steps,
+                c.labeled_steps,
+                c.episodes,
+                c.aggregated,
+                c.takeovers,
+                c.surplus,
+                c.episodes_started,
+                c.episodes_ended,
+                i64::from(c.closed),
+            ]
         })
         .collect();
     conn.prepare_cached(
-        "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
+        "INSERT INTO iteration_stats (run_key, iteration, steps, labeled_steps, episodes, aggregated,
+           takeovers, surplus, episodes_started, episodes_ended, closed)
          SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]'),
                 json_extract(value, '$[3]'), json_extract(value, '$[4]'), json_extract(value, '$[5]'),
-                json_extract(value, '$[6]')
+                json_extract(value, '$[6]'), json_extract(value, '$[7]'), json_extract(value, '$[8]'),
+                json_extract(value, '$[9]'), json_extract(value, '$[10]')
          FROM json_each(?) WHERE true
          ON CONFLICT (run_key, iteration) DO UPDATE SET
            steps = steps + excluded.steps,
            labeled_steps = labeled_steps + excluded.labeled_steps,
            episodes = episodes + excluded.episodes,
            aggregated = aggregated + excluded.aggregated,
-           takeovers = takeovers + excluded.takeovers",
+           takeovers = takeovers + excluded.takeovers,
+           surplus = surplus + excluded.surplus,
+           episodes_started = episodes_started + excluded.episodes_started,
+           episodes_ended = episodes_ended + excluded.episodes_ended,
+           closed = MAX(closed, excluded.closed)",
     )?
     .execute([json(&counters)?])?;
+    if !rows.open_ended.is_empty() {
+        conn.prepare_cached(
+            "DELETE FROM open_episodes WHERE session_key IN (SELECT value FROM json_each(?))",
+        )?
+        .execute([json(&rows.open_ended)?])?;
+    }
+    if !rows.open_written.is_empty() {
+        let open: Vec<[i64; 6]> = rows
+            .open_written
+            .iter()
+            .map(|o| {
+                [
+                    o.session_key,
+                    o.run_key,
+                    i64::from(o.iteration),
+                    o.episode as i64,
+                    o.first_step_id,
+                    o.counted as i64,
+                ]
+            })
+            .collect();
+        conn.prepare_cached(
+            "INSERT INTO open_episodes (session_key, run_key, iteration, episode, first_step_id, counted)
+             SELECT json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]'),
+                    json_extract(value, '$[3]'), json_extract(value, '$[4]'), json_extract(value, '$[5]')
+             FROM json_each(?) WHERE true
+             ON CONFLICT (session_key) DO UPDATE SET run_key = excluded.run_key,
+               iteration = excluded.iteration, episode = excluded.episode,
+               first_step_id = excluded.first_step_id, counted = excluded.counted",
+        )?
+        .execute([json(&open)?])?;
+    }
     Ok(())
 }
 

@@ -70,7 +70,7 @@ mod turn;
 mod versions;
 mod writer_thread;
 
-pub use commit::{AppendOutcome, EncodedBatch, NewBatch};
+pub use commit::{AppendOutcome, Cut, EncodedBatch, NewBatch};
 pub use durability::{Durability, DurabilityError};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};

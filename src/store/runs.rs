@@ -133,7 +133,7 @@ impl Store {
         read!(self, |db| {
             let rows = sqlx::query(
                 "SELECT r.key, r.iteration, r.policy_version, r.status, r.best_version,
-                        CAST(COALESCE((SELECT SUM(s.steps + s.labeled_steps) FROM iteration_stats s WHERE s.run_key = r.key), 0) AS BIGINT) AS counted,
+                        CAST(COALESCE((SELECT SUM(s.steps + s.labeled_steps + s.surplus) FROM iteration_stats s WHERE s.run_key = r.key), 0) AS BIGINT) AS counted,
                         CAST(COALESCE((SELECT MAX(d.version) FROM discriminators d WHERE d.run_key = r.key), 0) AS BIGINT) AS reward_version
                  FROM runs r ORDER BY r.key",
             )
@@ -161,7 +161,9 @@ impl Store {
     pub async fn iteration_stats(&self, run_key: i64) -> Result<Vec<IterationStats>, StoreError> {
         read!(self, |db| {
             let rows = sqlx::query(
-                "SELECT iteration, steps, labeled_steps, episodes, aggregated, takeovers FROM iteration_stats WHERE run_key = $1 ORDER BY iteration",
+                "SELECT iteration, steps, labeled_steps, episodes, aggregated, takeovers, surplus,
+                        episodes_started, episodes_ended, closed
+                 FROM iteration_stats WHERE run_key = $1 ORDER BY iteration",
             )
             .bind(run_key)
             .fetch_all(db)
@@ -175,6 +177,10 @@ impl Store {
                         episodes: row.count("episodes")?,
                         aggregated: row.count("aggregated")?,
                         takeovers: row.count("takeovers")?,
+                        surplus: row.count("surplus")?,
+                        episodes_started: row.count("episodes_started")?,
+                        episodes_ended: row.count("episodes_ended")?,
+                        closed: row.column("closed")?,
                     })
                 })
                 .collect()

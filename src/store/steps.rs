@@ -90,6 +90,56 @@ impl Store {
         Ok(rows)
     }
 
+    /// The first step id of a run whose place in D is not settled yet: the first row of the
+    /// earliest episode under way under an episode quota (the commit may still set it aside),
+    /// else one past the newest step. Rows below it stay where they are.
+    pub async fn settled_before(&self, run_key: i64) -> Result<i64, StoreError> {
+        Ok(read!(self, |db| {
+            sqlx::query_scalar(
+                "SELECT COALESCE((SELECT MIN(first_step_id) FROM open_episodes WHERE run_key = $1),
+                                 (SELECT MAX(id) FROM steps WHERE run_key = $1) + 1, 1)",
+            )
+            .bind(run_key)
+            .fetch_one(db)
+            .await?
+        }))
+    }
+
+    /// Labeled steps of a run with id in `(after_id, before_id)`, in id order, at most
+    /// `limit`.
+    pub async fn labeled_steps_between(
+        &self,
+        run_key: i64,
+        after_id: i64,
+        before_id: i64,
+        limit: u32,
+    ) -> Result<Vec<LabeledRow>, StoreError> {
+        let rows = read!(self, |db| {
+            sqlx::query(
+                "SELECT id, observation, expert_label FROM steps
+                 WHERE run_key = $1 AND id > $2 AND id < $3 AND expert_label IS NOT NULL
+                 ORDER BY id LIMIT $4",
+            )
+            .bind(run_key)
+            .bind(after_id)
+            .bind(before_id)
+            .bind(i64::from(limit))
+            .fetch_all(db)
+            .await?
+            .iter()
+            .map(|row| {
+                Ok(LabeledRow {
+                    id: row.column("id")?,
+                    observation: row.column("observation")?,
+                    expert_label: row.column("expert_label")?,
+                })
+            })
+            .collect::<Result<Vec<_>, StoreError>>()?
+        });
+        self.count_rows_read(rows.len());
+        Ok(rows)
+    }
+
     /// Counts the labeled steps of a run in `scope`: the N of a fit, known before it reads.
     pub async fn count_labeled(&self, run_key: i64, scope: Scope) -> Result<u64, StoreError> {
         let n: i64 = read!(self, |db| match scope {

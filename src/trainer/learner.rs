@@ -12,7 +12,6 @@ use crate::learn::model::Part;
 use crate::learn::online::OnlineLogistic;
 use crate::learn::ridge::{ensemble_from_bytes, ensemble_to_bytes};
 use crate::learn::{FeatureMap, RidgeStats};
-use crate::service::aggregate::Scope;
 use crate::service::faults::Work;
 use crate::service::policies::FitState;
 use crate::service::{OnlineSample, RunHandle};
@@ -214,10 +213,17 @@ async fn replay_committed(
         Learner::Online { through_step, .. } => *through_step,
         _ => return Ok(()),
     };
+    // Under an episode quota, the steps of episodes still under way wait: the commit may
+    // set them aside yet, and the learner cannot take a step back out.
+    let until = if run.spec.labeled_quota().episodes > 0 {
+        service.aggregate.settled_before(run).await?
+    } else {
+        i64::MAX
+    };
     loop {
         let page = service
             .aggregate
-            .labeled_steps_after(run, Scope::All, after, PAGE)
+            .labeled_steps_between(run, after, until, PAGE)
             .await?;
         let Some(last) = page.last() else { break };
         after = last.id;

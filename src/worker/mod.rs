@@ -9,6 +9,13 @@
 //! version the worker fetches it and starts a fresh episode under it; when the iteration's
 //! quota is met it waits on `WatchPolicy` for the next version; it stops when the run completes.
 //!
+//! It rolls out no more than the iteration still takes ([`Credit`], from `wants` in the
+//! session and every ack, less what it has sent since): under a step quota it sends its last
+//! batch the moment the steps wanted are out, mid-episode; under an episode quota it starts an
+//! episode only while more are wanted than are finished or under way anywhere, and otherwise
+//! waits for the next version, for at most [`STALL`] (a worker that died mid-episode must not
+//! hold the others back forever).
+//!
 //! For a run whose validation comes from the workers (`validation.source = workers` on a
 //! built-in environment), the first worker of a `run_workers` call also scores each new
 //! version: before it collects under a version (and once more after the run completes, for
@@ -48,6 +55,52 @@ pub use connect::{channel, AuthChannel, BearerToken};
 /// Steps per batch by default: a few hundred keeps both the per-batch overhead and the loss
 /// window small.
 pub const DEFAULT_BATCH_STEPS: usize = 256;
+
+/// How long a worker told that no more episodes are wanted (those under way elsewhere are
+/// enough) waits for the next version before it rolls one out anyway.
+pub const STALL: Duration = Duration::from_secs(10);
+
+/// What the iteration still takes from this worker, as far as it knows: the server's `wants`
+/// of the last ack less the steps sent since. `None`: no such bound.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Credit {
+    steps: Option<i64>,
+    episodes: Option<i64>,
+}
+
+impl Credit {
+    /// The whole quota, for an iteration nothing is known of yet.
+    fn full(spec: &RunSpec) -> Credit {
+        let quota = spec.labeled_quota();
+        Credit {
+            steps: (quota.steps > 0).then_some(i64::from(quota.steps)),
+            episodes: (quota.episodes > 0).then_some(i64::from(quota.episodes)),
+        }
+    }
+
+    /// The server's `wants`, less `in_flight` steps that count and it has not committed.
+    fn of(wants: &pb::IterationWants, in_flight: u64) -> Credit {
+        Credit {
+            steps: wants.steps.map(|w| w as i64 - in_flight as i64),
+            episodes: wants.episodes.map(|e| e as i64),
+        }
+    }
+
+    /// Whether a new episode is wanted (a hint: others may take it first).
+    fn episode_wanted(&self) -> bool {
+        match (self.steps, self.episodes) {
+            (_, Some(e)) if e > 0 => true,
+            (Some(s), _) => s > 0,
+            (None, Some(_)) => false,
+            (None, None) => true,
+        }
+    }
+
+    /// Under a step quota alone: the steps wanted are out, so the worker stops mid-episode.
+    fn steps_spent(&self) -> bool {
+        self.episodes.is_none() && self.steps.is_some_and(|s| s <= 0)
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct WorkerOptions {
@@ -113,6 +166,7 @@ struct Acting {
     policy: Policy,
     collecting: bool,
     completed: bool,
+    credit: Credit,
 }
 
 /// Fetches a version's weights, retrying with backoff while the server is restarting.
@@ -168,7 +222,22 @@ async fn worker(
         if !session.acting.collecting {
             wait_for_next_version(&mut session.policies, &session.run_id, &mut session.acting)
                 .await?;
+            session.acting.credit = Credit::full(&session.spec);
             continue;
+        }
+        if !session.acting.credit.episode_wanted() {
+            // The episodes under way elsewhere are enough: wait for the next version, for a
+            // while; then roll out anyway (the commit keeps whatever is not wanted aside).
+            let waited = tokio::time::timeout(
+                STALL,
+                wait_for_next_version(&mut session.policies, &session.run_id, &mut session.acting),
+            )
+            .await;
+            if let Ok(waited) = waited {
+                waited?;
+                session.acting.credit = Credit::full(&session.spec);
+                continue;
+            }
         }
         episode += 1;
         session.run_episode(episode).await?;
@@ -239,6 +308,10 @@ impl Session {
             policy: fetch_policy(&mut policies, &options.run_id, opened.policy_version).await?,
             collecting: true,
             completed: run.status == pb::RunStatus::Completed as i32,
+            credit: opened
+                .wants
+                .as_ref()
+                .map_or_else(|| Credit::full(&spec), |w| Credit::of(w, 0)),
         };
         let mut uplink = Uplink::new(channel, options.run_id.clone(), opened.session_id.clone());
         uplink.connect().await?;
@@ -298,16 +371,27 @@ impl Session {
             let transition = self.env.step(&step.executed);
             let done = transition.done || t + 1 == horizon || step.decision.last;
             let seen = std::mem::replace(&mut observation, transition.observation);
-            batch.push(step.into_message(episode, t, seen, transition.reward, done, &self.acting));
-            if batch.len() >= self.batch_steps || done {
+            let message =
+                step.into_message(episode, t, seen, transition.reward, done, &self.acting);
+            if counts(&message, self.labels_later) {
+                if let Some(steps) = self.acting.credit.steps.as_mut() {
+                    *steps -= 1;
+                }
+            }
+            batch.push(message);
+            let spent = self.acting.credit.steps_spent();
+            if batch.len() >= self.batch_steps || done || spent {
                 self.send(std::mem::take(&mut batch)).await?;
             }
             if done {
                 break;
             }
-            if self.acting.version != version_at_start || !self.acting.collecting {
-                // A new version is out, or the iteration has its data: this episode's
-                // remaining steps would belong to no iteration's rollouts.
+            if self.acting.version != version_at_start
+                || !self.acting.collecting
+                || self.acting.credit.steps_spent()
+            {
+                // A new version is out, the iteration has its data, or the steps it still
+                // wants are sent: this episode's remaining steps would be surplus.
                 break;
             }
         }
@@ -316,7 +400,7 @@ impl Session {
         }
         // Every episode ends committed, so the server's quota sees whole episodes.
         let acks = self.uplink.flush().await?;
-        observe_acks(&acks, &mut self.acting);
+        self.observe(&acks);
         self.stats.episodes.fetch_add(1, Ordering::Relaxed);
         if self.acting.version != version_at_start {
             self.acting.policy =
@@ -395,8 +479,18 @@ impl Session {
         let n = batch.len() as u64;
         let acks = self.uplink.send(batch).await?;
         self.stats.steps.fetch_add(n, Ordering::Relaxed);
-        observe_acks(&acks, &mut self.acting);
+        self.observe(&acks);
         Ok(())
+    }
+
+    /// Takes in what the acks say, the credit less the steps still in flight.
+    fn observe(&mut self, acks: &[pb::BatchAck]) {
+        observe_acks(acks, &mut self.acting);
+        if let Some(wants) = acks.last().and_then(|ack| ack.wants.as_ref()) {
+            let labels_later = self.labels_later;
+            let in_flight = self.uplink.unacked_steps(|s| counts(s, labels_later));
+            self.acting.credit = Credit::of(wants, in_flight);
+        }
     }
 
     /// Adds the uplink's counters to the shared stats once the run is complete.
@@ -556,6 +650,16 @@ fn rollout_step(
         expert_label,
         simulator_state,
         frame,
+    }
+}
+
+/// Whether a step counts toward the step quota, if it joins D: a labeled step where the
+/// workers label, a step of D where labels come later.
+fn counts(step: &pb::Step, labels_later: bool) -> bool {
+    if labels_later {
+        step.aggregate != Some(false)
+    } else {
+        step.expert_label.is_some()
     }
 }
 

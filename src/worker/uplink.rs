@@ -166,6 +166,16 @@ impl Uplink {
         }
     }
 
+    /// The steps of the batches still unacknowledged that `counts` picks: those the server
+    /// has not (as far as this uplink knows) committed yet.
+    pub fn unacked_steps(&self, counts: impl Fn(&pb::Step) -> bool) -> u64 {
+        self.unacked
+            .iter()
+            .flat_map(|b| &b.0.steps)
+            .filter(|s| counts(s))
+            .count() as u64
+    }
+
     /// Waits until every sent batch is acknowledged.
     pub async fn flush(&mut self) -> Result<Vec<pb::BatchAck>, Status> {
         let mut acks = Vec::new();

@@ -79,6 +79,7 @@ fn batch(session_key: i64, run_key: i64, sequence: u64, steps: Vec<Step>) -> New
         steps,
         uncertainty: Vec::new(),
         label_budget: None,
+        cut: None,
         now_ms: 0,
     }
 }

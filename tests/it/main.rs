@@ -11,6 +11,7 @@ mod architecture;
 mod auth;
 mod bad_input;
 mod bounded_irl;
+mod budgets;
 mod compute;
 mod database_faults;
 mod demo;

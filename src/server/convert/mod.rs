@@ -183,6 +183,8 @@ fn iteration_to_proto(s: &IterationSummary) -> pb::IterationSummary {
         fit_seconds: s.fit_seconds,
         evaluation: s.evaluation.as_ref().map(evaluation_to_proto),
         takeovers: s.takeovers,
+        episodes: s.episodes,
+        surplus_steps: s.surplus_steps,
     }
 }
 

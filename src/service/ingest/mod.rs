@@ -23,12 +23,12 @@ use std::sync::Arc;
 use super::core::Core;
 use super::faults::Work;
 use super::labeling::Labeling;
-use super::run::{LocalCount, OnlineSample, RunHandle, RunState};
+use super::run::{LocalCount, RunHandle, RunState, Wants};
 use super::runs::Runs;
 use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
-use crate::store::{AppendOutcome, NewBatch, Store};
+use crate::store::{AppendOutcome, Cut, NewBatch, Store};
 use cache::{SessionCache, SESSION_CACHE_CAPACITY};
 use committer::{Committing, GroupCommitter};
 
@@ -49,6 +49,8 @@ pub struct BatchReceipt {
     pub duplicate: bool,
     pub state: RunState,
     pub collecting: bool,
+    /// What the iteration still takes into D, as of this receipt.
+    pub wants: Wants,
 }
 
 /// A batch validated and queued for the group commit (or answered already, as a resend):
@@ -165,6 +167,7 @@ impl Ingest {
             Ok(AppendOutcome::Committed {
                 mut steps,
                 by_iteration,
+                set_aside,
                 last_step_id,
             }) => {
                 let n = steps.len() as u32;
@@ -175,19 +178,14 @@ impl Ingest {
                     // Handed over before the counters move, so a trainer that sees the quota
                     // met finds every counted step in its inbox.
                     let first_id = last_step_id - steps.len() as i64 + 1;
-                    let samples = steps.into_iter().enumerate().filter_map(|(k, step)| {
-                        step.expert_label.map(|label| OnlineSample {
-                            step_id: first_id + k as i64,
-                            observation: step.observation,
-                            label,
-                        })
-                    });
-                    run.online_inbox
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .extend(samples);
+                    let closed: Vec<u32> = by_iteration
+                        .iter()
+                        .filter(|c| c.closed)
+                        .map(|c| c.iteration)
+                        .collect();
+                    run.hand_over_online(session_key, steps, first_id, &closed);
                 }
-                run.record_batch(&by_iteration);
+                run.record_commit(&by_iteration, &set_aside);
                 let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
                 self.core
                     .metrics
@@ -280,6 +278,7 @@ impl Ingest {
                 steps,
                 uncertainty,
                 label_budget,
+                cut: Some(cut_of(&run.spec)),
                 now_ms: self.core.clock.now_ms(),
             })
             .await?;
@@ -342,7 +341,19 @@ impl Ingest {
             duplicate,
             state,
             collecting: run.collecting_in(state),
+            wants: run.wants_in(state),
         }
+    }
+}
+
+/// Where the commit cuts a run's iterations: at its quota (the labeled steps held to its label
+/// budget), counting labeled steps, or for runs whose labels come later the steps of D.
+fn cut_of(spec: &crate::domain::RunSpec) -> Cut {
+    let quota = spec.labeled_quota();
+    Cut {
+        steps: quota.steps,
+        episodes: quota.episodes,
+        counts_labels: !spec.labeling.labels_arrive_later(),
     }
 }
 

@@ -18,19 +18,53 @@ pub struct NewBatch {
     pub steps: Vec<Step>,
     /// The learner's uncertainty about step i of the batch, where known (may be shorter).
     pub uncertainty: Vec<Option<f64>>,
-    /// At most this many labeled steps per iteration: labels past it are taken off.
+    /// At most this many labeled steps per iteration: steps labeled past it are surplus.
     pub label_budget: Option<u32>,
+    /// Where the run's iterations are cut; `None`: never (the steps all join D).
+    pub cut: Option<Cut>,
     pub now_ms: i64,
+}
+
+/// An iteration's quota as the group commit cuts it: the steps that still arrive for an
+/// iteration that has what its quota asks are surplus (stored, marked, outside D, with no
+/// label request).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Cut {
+    /// Steps of D per iteration that count toward the quota (0: no step bound): exactly this
+    /// many when the run has no episode bound.
+    pub steps: u32,
+    /// Whole episodes per iteration (0: no episode bound). An episode joins D whole or not at
+    /// all: one still under way when the iteration closes, or one its session leaves
+    /// unfinished, is set aside as surplus.
+    pub episodes: u32,
+    /// What counts toward `steps`: labeled steps (the workers label), or steps of D waiting
+    /// for a label (labels come later, from people or an expert service).
+    pub counts_labels: bool,
+}
+
+impl Cut {
+    /// Whether `step`, if it joins D, counts toward the step bound.
+    pub(super) fn counts(&self, step: &Step) -> bool {
+        if self.counts_labels {
+            step.expert_label.is_some()
+        } else {
+            step.aggregate
+        }
+    }
 }
 
 /// What committing a batch did.
 #[derive(Debug, Clone, PartialEq)]
 pub enum AppendOutcome {
-    /// Stored: the batch's `steps` as stored (labels beyond a budget taken off), which
-    /// added `by_iteration` to the per-iteration counters.
+    /// Stored: the batch's `steps` as stored (a surplus step without its label and outside
+    /// D), which added `by_iteration` to the per-iteration counters and took `set_aside` off
+    /// them (the labeled and aggregated steps of rows committed before that this batch set
+    /// aside: an episode left unfinished, or under way elsewhere when it closed its
+    /// iteration).
     Committed {
         steps: Vec<Step>,
         by_iteration: Vec<IterationStats>,
+        set_aside: Vec<IterationStats>,
         /// The id of the batch's last row; its rows have the ids up to it, in order (0 when
         /// the batch had none).
         last_step_id: i64,

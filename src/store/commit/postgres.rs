@@ -15,7 +15,8 @@ use sqlx::{PgConnection, PgPool};
 
 use super::batch::EncodedBatch;
 use super::bookkeeping::Bookkeeping;
-use super::checks::{answers, decide, Answer, Cursor, Decision, Lookup};
+use super::checks::{answers, decide, Answer, Cursor, Decision, Lookup, OpenEpisode, SetAside};
+use crate::domain::IterationStats;
 use crate::store::backend::ADVISORY_LOCKS;
 use crate::store::{codec, StoreError};
 
@@ -47,14 +48,68 @@ async fn write(pool: &PgPool, entries: &mut [EncodedBatch]) -> Result<Vec<Answer
         .await?;
     let cursors = read_cursors(&mut tx, entries).await?;
     let mut lookup = Prefetched::read(&mut tx, entries, &cursors).await?;
-    let (decisions, cursors) = decide(&mut lookup, cursors, entries)?;
-    let last_ids = insert_rows(&mut tx, entries, &decisions).await?;
-    if let Some(bookkeeping) = Bookkeeping::of(entries, &decisions, &cursors) {
+    let decided = decide(&mut lookup, cursors, entries)?;
+    // Before the group's rows go in, so only rows committed before are set aside here.
+    let mut removed = Vec::with_capacity(decided.set_aside.len());
+    for aside in &decided.set_aside {
+        removed.push(set_aside(&mut tx, aside).await?);
+    }
+    let last_ids = insert_rows(&mut tx, entries, &decided.decisions).await?;
+    if let Some(bookkeeping) = Bookkeeping::of(entries, &decided, &removed, &last_ids) {
         write_bookkeeping(&mut tx, &bookkeeping).await?;
     }
     tx.commit().await?;
-    Ok(answers(entries, decisions, last_ids))
+    Ok(answers(entries, decided, &removed, last_ids))
 }
+
+/// The rows of an episode committed before that leave D: marked surplus, their labels kept
+/// aside, their label requests gone. Returns what they held.
+async fn set_aside(
+    conn: &mut PgConnection,
+    aside: &SetAside,
+) -> Result<IterationStats, StoreError> {
+    macro_rules! bound {
+        ($query:expr) => {
+            $query
+                .bind(aside.from_id)
+                .bind(aside.run_key)
+                .bind(aside.session_key)
+                .bind(aside.episode as i64)
+                .bind(i64::from(aside.iteration))
+        };
+    }
+    let (rows, labeled, aggregated): (i64, i64, i64) = bound!(sqlx::query_as(&format!(
+        "SELECT COUNT(*), COALESCE(SUM(CASE WHEN expert_label IS NOT NULL THEN 1 ELSE 0 END), 0),
+                COALESCE(SUM(CASE WHEN aggregated THEN 1 ELSE 0 END), 0)
+         FROM steps WHERE {EPISODE_ROWS}"
+    )))
+    .fetch_one(&mut *conn)
+    .await?;
+    bound!(sqlx::query(&format!(
+        "DELETE FROM label_requests WHERE step_id IN (SELECT id FROM steps WHERE {EPISODE_ROWS})"
+    )))
+    .execute(&mut *conn)
+    .await?;
+    bound!(sqlx::query(&format!(
+        "UPDATE steps SET surplus = true, surplus_label = expert_label, expert_label = NULL,
+           aggregated = false WHERE {EPISODE_ROWS}"
+    )))
+    .execute(&mut *conn)
+    .await?;
+    Ok(IterationStats {
+        iteration: aside.iteration,
+        steps: rows as u64,
+        labeled_steps: labeled as u64,
+        aggregated: aggregated as u64,
+        surplus: rows as u64,
+        ..Default::default()
+    })
+}
+
+/// The rows of an episode still in D, from its first: `(from_id, run, session, episode,
+/// iteration)`.
+const EPISODE_ROWS: &str = "id >= $1 AND run_key = $2 AND session_key = $3 AND episode = $4
+    AND iteration = $5 AND NOT surplus";
 
 /// The cursors of the group's sessions; a session not found is absent.
 async fn read_cursors(
@@ -64,30 +119,64 @@ async fn read_cursors(
     let mut keys: Vec<i64> = entries.iter().map(|e| e.batch.session_key).collect();
     keys.sort_unstable();
     keys.dedup();
-    let rows: Vec<(i64, i64, Option<i64>, Option<i64>)> = sqlx::query_as(
-        "SELECT key, last_sequence, last_episode, last_t FROM sessions WHERE key = ANY($1)",
+    type Row = (
+        i64,
+        i64,
+        Option<i64>,
+        Option<i64>,
+        Option<i64>,
+        Option<i64>,
+        Option<i64>,
+        Option<i64>,
+        Option<i64>,
+    );
+    let rows: Vec<Row> = sqlx::query_as(
+        "SELECT s.key, s.last_sequence, s.last_episode, s.last_t, o.run_key, o.iteration,
+                o.episode, o.first_step_id, o.counted
+         FROM sessions s LEFT JOIN open_episodes o ON o.session_key = s.key
+         WHERE s.key = ANY($1)",
     )
     .bind(&keys)
     .fetch_all(&mut *conn)
     .await?;
     Ok(rows
         .into_iter()
-        .map(|(key, last_sequence, episode, t)| {
-            let cursor = Cursor {
-                last_sequence,
-                last: episode.zip(t).map(|(e, t)| (e as u64, t as u32)),
-                added_steps: 0,
-                moved: false,
-            };
-            (key, cursor)
-        })
+        .map(
+            |(key, last_sequence, episode, t, run_key, iteration, open_episode, first, counted)| {
+                let open = match (run_key, iteration, open_episode, first, counted) {
+                    (Some(run_key), Some(iteration), Some(episode), Some(first), Some(counted)) => {
+                        Some(OpenEpisode {
+                            run_key,
+                            iteration: iteration as u32,
+                            episode: episode as u64,
+                            first_step_id: Some(first),
+                            first_row: (0, 0),
+                            counted: counted as u64,
+                            rows: Vec::new(),
+                        })
+                    }
+                    _ => None,
+                };
+                let cursor = Cursor {
+                    last_sequence,
+                    last: episode.zip(t).map(|(e, t)| (e as u64, t as u32)),
+                    added_steps: 0,
+                    moved: false,
+                    open,
+                    open_changed: false,
+                };
+                (key, cursor)
+            },
+        )
         .collect())
 }
 
-/// What the checks may ask, read in two statements before they run: the digests of the
-/// batches that are resends, and the label counters of the runs whose batches have a budget.
+/// What the checks may ask, read in a few statements before they run: the digests of the
+/// batches that are resends, the counters of the runs whose batches are cut (or have a
+/// budget), and the episodes under way of the runs with an episode quota.
 struct Prefetched {
-    labeled: HashMap<(i64, u32), i64>,
+    counters: HashMap<(i64, u32), IterationStats>,
+    open: HashMap<(i64, u32), Vec<(i64, OpenEpisode)>>,
     digests: HashMap<(i64, u64), Vec<u8>>,
 }
 
@@ -99,6 +188,7 @@ impl Prefetched {
     ) -> Result<Self, StoreError> {
         let (mut sessions, mut sequences) = (Vec::new(), Vec::new());
         let mut budgeted: Vec<i64> = Vec::new();
+        let mut whole: Vec<i64> = Vec::new();
         for EncodedBatch { batch, .. } in entries.iter() {
             let resend = cursors
                 .get(&batch.session_key)
@@ -107,12 +197,17 @@ impl Prefetched {
                 sessions.push(batch.session_key);
                 sequences.push(batch.sequence as i64);
             }
-            if batch.label_budget.is_some() {
+            if batch.label_budget.is_some() || batch.cut.is_some() {
                 budgeted.push(batch.run_key);
+            }
+            if batch.cut.is_some_and(|c| c.episodes > 0) {
+                whole.push(batch.run_key);
             }
         }
         budgeted.sort_unstable();
         budgeted.dedup();
+        whole.sort_unstable();
+        whole.dedup();
         let mut digests = HashMap::new();
         if !sessions.is_empty() {
             let rows: Vec<(i64, i64, Vec<u8>)> = sqlx::query_as(
@@ -128,25 +223,80 @@ impl Prefetched {
                 digests.insert((session, sequence as u64), digest);
             }
         }
-        let mut labeled = HashMap::new();
+        let mut counters = HashMap::new();
         if !budgeted.is_empty() {
-            let rows: Vec<(i64, i64, i64)> = sqlx::query_as(
-                "SELECT run_key, iteration, labeled_steps FROM iteration_stats WHERE run_key = ANY($1)",
+            let rows: Vec<(i64, i64, i64, i64, i64, bool)> = sqlx::query_as(
+                "SELECT run_key, iteration, labeled_steps, aggregated, episodes, closed
+                 FROM iteration_stats WHERE run_key = ANY($1)",
             )
             .bind(&budgeted)
             .fetch_all(&mut *conn)
             .await?;
-            for (run_key, iteration, n) in rows {
-                labeled.insert((run_key, iteration as u32), n);
+            for (run_key, iteration, labeled, aggregated, episodes, closed) in rows {
+                let iteration = iteration as u32;
+                let stats = IterationStats {
+                    iteration,
+                    labeled_steps: labeled as u64,
+                    aggregated: aggregated as u64,
+                    episodes: episodes as u64,
+                    closed,
+                    ..Default::default()
+                };
+                counters.insert((run_key, iteration), stats);
             }
         }
-        Ok(Prefetched { labeled, digests })
+        let mut open: HashMap<(i64, u32), Vec<(i64, OpenEpisode)>> = HashMap::new();
+        if !whole.is_empty() {
+            let rows: Vec<(i64, i64, i64, i64, i64, i64)> = sqlx::query_as(
+                "SELECT session_key, run_key, iteration, episode, first_step_id, counted
+                 FROM open_episodes WHERE run_key = ANY($1)",
+            )
+            .bind(&whole)
+            .fetch_all(&mut *conn)
+            .await?;
+            for (session_key, run_key, iteration, episode, first, counted) in rows {
+                let iteration = iteration as u32;
+                open.entry((run_key, iteration)).or_default().push((
+                    session_key,
+                    OpenEpisode {
+                        run_key,
+                        iteration,
+                        episode: episode as u64,
+                        first_step_id: Some(first),
+                        first_row: (0, 0),
+                        counted: counted as u64,
+                        rows: Vec::new(),
+                    },
+                ));
+            }
+        }
+        Ok(Prefetched {
+            counters,
+            open,
+            digests,
+        })
     }
 }
 
 impl Lookup for Prefetched {
-    fn labeled_steps(&mut self, run_key: i64, iteration: u32) -> Result<Option<i64>, StoreError> {
-        Ok(self.labeled.get(&(run_key, iteration)).copied())
+    fn counters(
+        &mut self,
+        run_key: i64,
+        iteration: u32,
+    ) -> Result<Option<IterationStats>, StoreError> {
+        Ok(self.counters.get(&(run_key, iteration)).copied())
+    }
+
+    fn open_episodes(
+        &mut self,
+        run_key: i64,
+        iteration: u32,
+    ) -> Result<Vec<(i64, OpenEpisode)>, StoreError> {
+        Ok(self
+            .open
+            .get(&(run_key, iteration))
+            .cloned()
+            .unwrap_or_default())
     }
 
     fn stored_digest(
@@ -169,11 +319,11 @@ async fn insert_rows(
     // (batch, step) of each row, in order.
     let mut places: Vec<(usize, usize)> = Vec::new();
     for (b, (entry, decision)) in entries.iter().zip(decisions).enumerate() {
-        let Decision::Accept { capped, .. } = decision else {
+        let Decision::Accept { surplus, .. } = decision else {
             continue;
         };
         for k in 0..entry.batch.steps.len() {
-            columns.push(entry, k, capped.get(k).copied().unwrap_or(false));
+            columns.push(entry, k, surplus.get(k).copied().unwrap_or(false));
             places.push((b, k));
         }
     }
@@ -184,10 +334,11 @@ async fn insert_rows(
     let ids: Vec<i64> = sqlx::query_scalar(
         "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation,
            executed_action, learner_action, expert_label, reward, done, policy_version, beta,
-           expert_executed, simulator_state, aggregated, takeover)
+           expert_executed, simulator_state, aggregated, takeover, surplus, surplus_label)
          SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[],
            $6::bytea[], $7::bytea[], $8::bytea[], $9::bytea[], $10::float8[], $11::bool[],
-           $12::bigint[], $13::float8[], $14::bool[], $15::bytea[], $16::bool[], $17::bool[])
+           $12::bigint[], $13::float8[], $14::bool[], $15::bytea[], $16::bool[], $17::bool[],
+           $18::bool[], $19::bytea[])
          RETURNING id",
     )
     .bind(&columns.run_key)
@@ -207,6 +358,8 @@ async fn insert_rows(
     .bind(&columns.simulator_state)
     .bind(&columns.aggregated)
     .bind(&columns.takeover)
+    .bind(&columns.surplus)
+    .bind(&columns.surplus_label)
     .fetch_all(&mut *conn)
     .await?;
     if ids.len() != places.len() {
@@ -217,11 +370,11 @@ async fn insert_rows(
         )));
     }
     let mut requests = RequestColumns::default();
-    for (&(b, k), &id) in places.iter().zip(&ids) {
+    for (row, (&(b, k), &id)) in places.iter().zip(&ids).enumerate() {
         last_ids[b] = id;
         let batch = &entries[b].batch;
         let step = &batch.steps[k];
-        if step.expert_label.is_none() && step.aggregate {
+        if step.expert_label.is_none() && step.aggregate && !columns.surplus[row] {
             requests.step_id.push(id);
             requests.run_key.push(batch.run_key);
             requests.iteration.push(i64::from(step.policy_version));
@@ -267,11 +420,13 @@ struct StepColumns {
     simulator_state: Vec<Option<Vec<u8>>>,
     aggregated: Vec<bool>,
     takeover: Vec<bool>,
+    surplus: Vec<bool>,
+    surplus_label: Vec<Option<Vec<u8>>>,
 }
 
 impl StepColumns {
-    /// Step `k` of `entry`, its label taken off when `capped`.
-    fn push(&mut self, entry: &EncodedBatch, k: usize, capped: bool) {
+    /// Step `k` of `entry`, its label kept aside when it is `surplus`.
+    fn push(&mut self, entry: &EncodedBatch, k: usize, surplus: bool) {
         let batch = &entry.batch;
         let step = &batch.steps[k];
         self.run_key.push(batch.run_key);
@@ -287,12 +442,18 @@ impl StepColumns {
                 .as_ref()
                 .map(|a| codec::action_bytes(a).into_owned()),
         );
-        self.expert_label.push(
-            step.expert_label
-                .as_ref()
-                .filter(|_| !capped)
-                .map(|a| codec::action_bytes(a).into_owned()),
-        );
+        let label = step
+            .expert_label
+            .as_ref()
+            .map(|a| codec::action_bytes(a).into_owned());
+        let (expert_label, surplus_label) = if surplus {
+            (None, label)
+        } else {
+            (label, None)
+        };
+        self.expert_label.push(expert_label);
+        self.surplus_label.push(surplus_label);
+        self.surplus.push(surplus);
         self.reward.push(f64::from(step.reward));
         self.done.push(step.done);
         self.beta.push(f64::from(step.beta));
@@ -301,7 +462,7 @@ impl StepColumns {
             (!step.simulator_state.is_empty())
                 .then(|| codec::f32_bytes(&step.simulator_state).into_owned()),
         );
-        self.aggregated.push(step.aggregate && !capped);
+        self.aggregated.push(step.aggregate && !surplus);
         self.takeover.push(step.takeover);
     }
 }
@@ -354,40 +515,79 @@ async fn write_bookkeeping(conn: &mut PgConnection, rows: &Bookkeeping) -> Resul
     .bind(&digests)
     .execute(&mut *conn)
     .await?;
-    let mut counters: [Vec<i64>; 7] = Default::default();
-    for &(run_key, s) in &rows.counters {
+    let mut counters: [Vec<i64>; 10] = Default::default();
+    let mut closed: Vec<bool> = Vec::new();
+    for c in &rows.counters {
         let values = [
-            run_key,
-            i64::from(s.iteration),
-            s.steps as i64,
-            s.labeled_steps as i64,
-            s.episodes as i64,
-            s.aggregated as i64,
-            s.takeovers as i64,
+            c.run_key,
+            i64::from(c.iteration),
+            c.steps,
+            c.labeled_steps,
+            c.episodes,
+            c.aggregated,
+            c.takeovers,
+            c.surplus,
+            c.episodes_started,
+            c.episodes_ended,
         ];
         for (column, value) in counters.iter_mut().zip(values) {
             column.push(value);
         }
+        closed.push(c.closed);
     }
-    sqlx::query(
-        "INSERT INTO iteration_stats AS s (run_key, iteration, steps, labeled_steps, episodes, aggregated, takeovers)
+    let mut insert = sqlx::query(
+        "INSERT INTO iteration_stats AS s (run_key, iteration, steps, labeled_steps, episodes, aggregated,
+           takeovers, surplus, episodes_started, episodes_ended, closed)
          SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[],
-           $6::bigint[], $7::bigint[])
+           $6::bigint[], $7::bigint[], $8::bigint[], $9::bigint[], $10::bigint[], $11::bool[])
          ON CONFLICT (run_key, iteration) DO UPDATE SET
            steps = s.steps + excluded.steps,
            labeled_steps = s.labeled_steps + excluded.labeled_steps,
            episodes = s.episodes + excluded.episodes,
            aggregated = s.aggregated + excluded.aggregated,
-           takeovers = s.takeovers + excluded.takeovers",
-    )
-    .bind(&counters[0])
-    .bind(&counters[1])
-    .bind(&counters[2])
-    .bind(&counters[3])
-    .bind(&counters[4])
-    .bind(&counters[5])
-    .bind(&counters[6])
-    .execute(&mut *conn)
-    .await?;
+           takeovers = s.takeovers + excluded.takeovers,
+           surplus = s.surplus + excluded.surplus,
+           episodes_started = s.episodes_started + excluded.episodes_started,
+           episodes_ended = s.episodes_ended + excluded.episodes_ended,
+           closed = s.closed OR excluded.closed",
+    );
+    for column in &counters {
+        insert = insert.bind(column);
+    }
+    insert.bind(&closed).execute(&mut *conn).await?;
+    if !rows.open_ended.is_empty() {
+        sqlx::query("DELETE FROM open_episodes WHERE session_key = ANY($1)")
+            .bind(&rows.open_ended)
+            .execute(&mut *conn)
+            .await?;
+    }
+    if !rows.open_written.is_empty() {
+        let mut open: [Vec<i64>; 6] = Default::default();
+        for o in &rows.open_written {
+            let values = [
+                o.session_key,
+                o.run_key,
+                i64::from(o.iteration),
+                o.episode as i64,
+                o.first_step_id,
+                o.counted as i64,
+            ];
+            for (column, value) in open.iter_mut().zip(values) {
+                column.push(value);
+            }
+        }
+        let mut upsert = sqlx::query(
+            "INSERT INTO open_episodes (session_key, run_key, iteration, episode, first_step_id, counted)
+             SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[],
+               $6::bigint[])
+             ON CONFLICT (session_key) DO UPDATE SET run_key = excluded.run_key,
+               iteration = excluded.iteration, episode = excluded.episode,
+               first_step_id = excluded.first_step_id, counted = excluded.counted",
+        );
+        for column in &open {
+            upsert = upsert.bind(column);
+        }
+        upsert.execute(&mut *conn).await?;
+    }
     Ok(())
 }

@@ -1,5 +1,6 @@
-//! Step 2 of the group commit (`commit.rs`): the accepted batches' rows, and the labeling
-//! requests of their unlabeled dataset steps, in multi-row INSERTs of a few fixed shapes
+//! Step 2 of the group commit (`commit.rs`): the accepted batches' rows (a surplus step's
+//! label kept aside, in `surplus_label`), and the labeling requests of their unlabeled steps
+//! of D, in multi-row INSERTs of a few fixed shapes
 //! ([`SHAPES`]), so the prepared statements are reused whatever the batch lengths. Each
 //! statement is prepared once per run of the same shape and its values bound from the batches
 //! where they are.
@@ -14,11 +15,11 @@ use super::checks::Decision;
 use crate::store::{codec, StoreError};
 
 /// The row counts of the INSERT statements: a run of rows goes in as the largest shapes
-/// that fit, greedily. 1,024 rows of 17 parameters stay below SQLite's 32,766.
+/// that fit, greedily. 1,024 rows of 19 parameters stay below SQLite's 32,766.
 const SHAPES: [usize; 6] = [1024, 256, 64, 16, 4, 1];
 
 /// The columns of a step's row, and of a labeling request's.
-const STEP_COLUMNS: usize = 17;
+const STEP_COLUMNS: usize = 19;
 const REQUEST_COLUMNS: usize = 5;
 
 /// A row to insert: batch `batch`, step `step`.
@@ -42,8 +43,8 @@ pub(super) fn insert_rows(
             rows.extend((0..entry.batch.steps.len()).map(|step| RowRef { batch: b, step }));
         }
     }
-    let capped = |row: RowRef| match &decisions[row.batch] {
-        Decision::Accept { capped, .. } => capped.get(row.step).copied().unwrap_or(false),
+    let surplus = |row: RowRef| match &decisions[row.batch] {
+        Decision::Accept { surplus, .. } => surplus.get(row.step).copied().unwrap_or(false),
         _ => false,
     };
     let mut last_ids = vec![0i64; entries.len()];
@@ -54,7 +55,7 @@ pub(super) fn insert_rows(
         for _ in 0..times {
             let chunk = &rows[done..done + shape];
             for (k, &row) in chunk.iter().enumerate() {
-                bind_step(&mut insert, k, &entries[row.batch], row.step, capped(row))?;
+                bind_step(&mut insert, k, &entries[row.batch], row.step, surplus(row))?;
             }
             insert.raw_execute()?;
             // One writer and an INTEGER PRIMARY KEY: a statement's rows take consecutive ids.
@@ -63,7 +64,7 @@ pub(super) fn insert_rows(
                 let id = first + k as i64;
                 last_ids[row.batch] = id;
                 let step = &entries[row.batch].batch.steps[row.step];
-                if step.expert_label.is_none() && step.aggregate {
+                if step.expert_label.is_none() && step.aggregate && !surplus(row) {
                     requests.push((id, row));
                 }
             }
@@ -92,25 +93,27 @@ pub(super) fn insert_rows(
     Ok(last_ids)
 }
 
-/// The 17 values of row `k` of an INSERT of steps, in the column order of [`steps_sql`]: the
-/// byte columns lent from the steps, not copied.
+/// The 19 values of row `k` of an INSERT of steps, in the column order of [`steps_sql`]: the
+/// byte columns lent from the steps, not copied. A surplus step's label goes to
+/// `surplus_label`, so that D (`expert_label IS NOT NULL`) leaves it out.
 fn bind_step(
     insert: &mut Statement<'_>,
     k: usize,
     entry: &EncodedBatch,
     step: usize,
-    capped: bool,
+    surplus: bool,
 ) -> rusqlite::Result<()> {
     let batch = &entry.batch;
     let observation = entry.observation(step);
     let step = &batch.steps[step];
     let executed_action = codec::action_bytes(&step.executed_action);
     let learner_action = step.learner_action.as_ref().map(codec::action_bytes);
-    let expert_label = step
-        .expert_label
-        .as_ref()
-        .filter(|_| !capped)
-        .map(codec::action_bytes);
+    let label = step.expert_label.as_ref().map(codec::action_bytes);
+    let (expert_label, surplus_label) = if surplus {
+        (None, label)
+    } else {
+        (label, None)
+    };
     let simulator_state =
         (!step.simulator_state.is_empty()).then(|| codec::f32_bytes(&step.simulator_state));
     let values: [&dyn ToSql; STEP_COLUMNS] = [
@@ -129,8 +132,10 @@ fn bind_step(
         &step.beta,
         &step.expert_executed,
         &simulator_state,
-        &(step.aggregate && !capped),
+        &(step.aggregate && !surplus),
         &step.takeover,
+        &surplus,
+        &surplus_label,
     ];
     bind(insert, k * STEP_COLUMNS, &values)
 }
@@ -163,7 +168,7 @@ fn runs_of(shapes: &[usize]) -> Vec<(usize, usize)> {
         .collect()
 }
 
-/// The multi-row INSERT of `rows` steps (17 parameters a row), built once per shape.
+/// The multi-row INSERT of `rows` steps (19 parameters a row), built once per shape.
 fn steps_sql(rows: usize) -> &'static str {
     static SQL: OnceLock<Vec<String>> = OnceLock::new();
     shaped(
@@ -172,7 +177,7 @@ fn steps_sql(rows: usize) -> &'static str {
         || {
             "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation, \
          executed_action, learner_action, expert_label, reward, done, policy_version, beta, \
-         expert_executed, simulator_state, aggregated, takeover) VALUES "
+         expert_executed, simulator_state, aggregated, takeover, surplus, surplus_label) VALUES "
                 .to_string()
         },
         STEP_COLUMNS,
@@ -242,7 +247,7 @@ mod tests {
     #[test]
     fn a_shape_has_as_many_placeholders_as_its_rows_need() {
         for shape in SHAPES {
-            assert_eq!(steps_sql(shape).matches('?').count(), 17 * shape);
+            assert_eq!(steps_sql(shape).matches('?').count(), 19 * shape);
             assert_eq!(requests_sql(shape).matches('?').count(), 5 * shape);
         }
     }

@@ -5,6 +5,8 @@
 - :class:`Worker`: rolls out a run's beta-mixture in any gymnasium environment with your
   expert, streams the labeled steps, follows the policy versions until the run completes;
   :class:`VectorWorker` does it over a gymnasium vector environment.
+- :func:`compare`: runs several specs (BC against DAgger) on one simulator and expert with
+  the same label budget and returns their curves side by side.
 - :class:`LocalPolicy`: evaluates a published policy version with numpy.
 - :class:`LocalServer`: starts an ``apprentice serve`` process on loopback ports.
 """
@@ -12,6 +14,7 @@
 from ._proto import types_pb2 as types
 from .aio import AsyncClient
 from .client import Client, EvaluationEpisode, PolicyUpdate, Transition
+from .compare import Comparison, Curve, CurvePoint, compare
 from .errors import (
     ApprenticeError,
     Conflict,
@@ -48,6 +51,10 @@ __all__ = [
     "EvaluationEpisode",
     "EvaluationRecord",
     "run_spec",
+    "compare",
+    "Comparison",
+    "Curve",
+    "CurvePoint",
     "action_names",
     "encode_png",
     "types",

@@ -11,6 +11,11 @@ per step. When a lane's episode ends, that lane alone is reset, with the next se
 are yours); when a new version is out or the iteration has its data, every lane's episode is
 cut, everything sent is waited for, and the next round starts under the new version.
 
+The lanes share what the iteration still wants (``wants``, less what every lane has sent
+since): under a step quota the round ends the moment the steps wanted are out; under an
+episode quota a lane starts an episode only while more are wanted, and otherwise idles (its
+sub-environment steps along unrecorded, the expert never asked) until the round ends.
+
 Start an ``AsyncVectorEnv``'s processes with ``context="spawn"`` (or ``"forkserver"``) once a
 :class:`~apprentice_client.Client` exists: a fork copies the gRPC threads' locks in whatever
 state they are in at that moment.
@@ -33,6 +38,7 @@ from .policy import LocalPolicy
 from .worker import (
     _FROM_DATASETS,
     DEFAULT_BATCH_STEPS,
+    STALL,
     EpisodeRecord,
     EvaluationRecord,
     Gate,
@@ -40,6 +46,8 @@ from .worker import (
     Worker,
     WorkerStats,
     _Acting,
+    _Choice,
+    _Credit,
 )
 
 __all__ = ["VectorWorker"]
@@ -81,6 +89,9 @@ class _Lane:
     t: int = 0
     observation: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
     batch: list[rollouts_pb2.Step] = field(default_factory=list)
+    #: The steps of ``batch`` that count toward the quota.
+    counted: int = 0
+    #: The episode under way; ``None`` while the lane idles.
     record: EpisodeRecord | None = None
 
 
@@ -240,6 +251,20 @@ class VectorWorker(Worker):
 
     # -- the loop ---------------------------------------------------------------------------
 
+    def _begin(self, lane: _Lane, acting: _Acting, spec: pb.RunSpec) -> int | None:
+        """Begins a lane's next episode, counted against the episodes wanted; returns its seed."""
+        if acting.credit.episodes is not None:
+            acting.credit.episodes -= 1
+        return self._start_episode(lane, acting, spec)
+
+    @staticmethod
+    def _idle(lane: _Lane) -> None:
+        """The lane rolls out nothing until the round ends (its sub-environment is reset
+        unseeded and stepped along)."""
+        lane.record = None
+        lane.t = 0
+        return None
+
     def _start_episode(self, lane: _Lane, acting: _Acting, spec: pb.RunSpec) -> int | None:
         """Begins a lane's next episode under the acting version; returns its seed."""
         self._episodes_started += 1
@@ -254,12 +279,28 @@ class VectorWorker(Worker):
         lane.record = EpisodeRecord(lane.episode, acting.version, acting.beta, 0, 0.0, 0, 0, False, seed, lane.index)
         return seed
 
-    def _send(self, lane: _Lane, acting: _Acting) -> None:
+    def _send(self, lane: _Lane, acting: _Acting, lanes: list[_Lane]) -> None:
         if lane.batch:
             self.stats.steps += len(lane.batch)
             self.stats.batches += 1
-            self._observe(lane.uplink.send(lane.batch), acting)
-            lane.batch = []
+            acks = lane.uplink.send(lane.batch, lane.counted)
+            lane.batch, lane.counted = [], 0
+            self._observe_lanes(acks, acting, lanes)
+
+    def _observe_lanes(self, acks: list[rollouts_pb2.BatchAck], acting: _Acting, lanes: list[_Lane]) -> None:
+        """Takes in a lane's acks: the credit less what every lane has in flight or unsent."""
+        in_flight = sum(lane.uplink.unacked_counted() + lane.counted for lane in lanes)
+        self._observe(acks, acting, in_flight)
+
+    @staticmethod
+    def _lanes_wanted(acting: _Acting, n: int) -> int:
+        """How many lanes start an episode at a round's start."""
+        credit = acting.credit
+        if credit.episodes is None:
+            return n
+        if credit.episodes > 0:
+            return min(n, credit.episodes)
+        return 1 if credit.episode_wanted() else 0
 
     def _end_episode(self, lane: _Lane, finished: bool) -> None:
         record = lane.record
@@ -306,6 +347,7 @@ class VectorWorker(Worker):
             beta=opened[0].beta,
             policy=self._fetch(opened[0].policy_version),
             completed=run.status == pb.RUN_STATUS_COMPLETED,
+            credit=_Credit.of(opened[0].wants, 0) if opened[0].HasField("wants") else _Credit.full(spec),
         )
         lanes = []
         for i, o in enumerate(opened):
@@ -324,21 +366,34 @@ class VectorWorker(Worker):
                 if max_episodes is not None and stats.episodes >= max_episodes:
                     break
                 if not acting.collecting:
-                    self._wait_for_next_version(acting)
+                    self._wait_for_next_version(acting, spec)
                     continue
+                starting = self._lanes_wanted(acting, n)
+                if starting == 0:
+                    if self._wait_for_next_version(acting, spec, STALL):
+                        continue
+                    # The episodes under way elsewhere did not end the iteration: roll out anyway.
+                    starting = 1
                 version_at_start = acting.version
                 if not stats.versions or stats.versions[-1] != acting.version:
                     stats.versions.append(acting.version)
                 obs = self._reset(
-                    [self._start_episode(lane, acting, spec) for lane in lanes], np.ones(n, dtype=np.bool_)
+                    [self._begin(lane, acting, spec) if lane.index < starting else self._idle(lane) for lane in lanes],
+                    np.ones(n, dtype=np.bool_),
                 )
                 while True:
-                    choices = []
+                    choices: list[_Choice | None] = []
+                    executed: list[int | np.ndarray] = []
                     for lane in lanes:
                         i = lane.index
                         lane.observation = self._observation(obs[i], dim)
-                        choices.append(
-                            self._choose(
+                        if lane.record is None or acting.credit.steps_spent():
+                            # Idle (or the steps wanted are out): stepped along, unrecorded,
+                            # the expert never asked.
+                            choices.append(None)
+                            executed.append(acting.policy.act(lane.observation, t=lane.t))
+                            continue
+                        choice = self._choose(
                                 spec,
                                 acting,
                                 lane.gate,
@@ -350,15 +405,20 @@ class VectorWorker(Worker):
                                 simulator_state=None
                                 if self.vector_simulator_state is None
                                 else functools.partial(self.vector_simulator_state, self.env, i),
-                            )
                         )
-                    next_obs, rewards, terminations, truncations, _ = self.env.step(
-                        self._env_actions([c.executed for c in choices])
-                    )
+                        if choice.decision.aggregate if labels_later else choice.label is not None:
+                            lane.counted += 1
+                            acting.credit.spend(1)
+                        choices.append(choice)
+                        executed.append(choice.executed)
+                    next_obs, rewards, terminations, truncations, _ = self.env.step(self._env_actions(executed))
                     reset = np.zeros(n, dtype=np.bool_)
-                    for lane, choice in zip(lanes, choices, strict=True):
+                    for lane, maybe in zip(lanes, choices, strict=True):
                         i, record = lane.index, lane.record
-                        assert record is not None
+                        if maybe is None or record is None:
+                            lane.t += 1
+                            continue
+                        choice = maybe
                         decision = choice.decision
                         done = bool(
                             terminations[i]
@@ -375,25 +435,35 @@ class VectorWorker(Worker):
                         record.aggregated_steps += int(decision.aggregate)
                         lane.t += 1
                         if len(lane.batch) >= batch_steps or done:
-                            self._send(lane, acting)
+                            self._send(lane, acting, lanes)
                         if done:
                             # Every episode ends committed, as the single worker's: the acks
                             # say at once when the iteration has its data.
-                            self._observe(lane.uplink.flush(), acting)
+                            self._observe_lanes(lane.uplink.flush(), acting, lanes)
                             self._end_episode(lane, finished=True)
                             reset[i] = True
                     out_of_round = (
                         acting.version != version_at_start
                         or not acting.collecting
+                        or acting.credit.steps_spent()
+                        or all(lane.record is None and not reset[lane.index] for lane in lanes)
                         or self._stop.is_set()
                         or (max_episodes is not None and stats.episodes >= max_episodes)
                     )
                     if out_of_round:
                         break
                     if reset.any():
-                        seeds = [
-                            self._start_episode(lane, acting, spec) if reset[lane.index] else None for lane in lanes
-                        ]
+                        seeds: list[int | None] = []
+                        for lane in lanes:
+                            if not reset[lane.index]:
+                                seeds.append(None)
+                            elif acting.credit.episodes is None or acting.credit.episodes > 0:
+                                seeds.append(self._begin(lane, acting, spec))
+                            else:
+                                # No more episodes wanted: the lane idles until the round ends.
+                                seeds.append(self._idle(lane))
+                        if all(lane.record is None for lane in lanes):
+                            break
                         obs = self._reset(seeds, reset)
                     else:
                         obs = next_obs
@@ -401,10 +471,10 @@ class VectorWorker(Worker):
                 # steps would belong to no iteration's rollouts) and everything sent is waited
                 # for, so the server's quota sees whole episodes.
                 for lane in lanes:
-                    self._send(lane, acting)
+                    self._send(lane, acting, lanes)
                     self._end_episode(lane, finished=False)
                 for lane in lanes:
-                    self._observe(lane.uplink.flush(), acting)
+                    self._observe_lanes(lane.uplink.flush(), acting, lanes)
                 if acting.version != version_at_start and not acting.completed:
                     acting.policy = self._fetch(acting.version)
         finally:

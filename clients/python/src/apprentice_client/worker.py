@@ -21,6 +21,14 @@ built-in simulators:
 Every episode ends committed (the worker waits for its acks), so the server's quota counts
 whole episodes.
 
+The server cuts every iteration exactly at its quota (what arrives past it is stored as
+surplus, outside D, never labeled), and tells each session what the iteration still wants
+(``wants`` in the session and every ack). The worker rolls out no more: under a step quota it
+sends its last batch the moment the steps wanted are out, mid-episode; under an episode quota
+it starts an episode only while more are wanted than are finished or under way anywhere, and
+otherwise waits for the next version, for at most :data:`STALL` seconds (a worker that died
+mid-episode must not hold the others back).
+
 For runs whose validation comes from the workers (a simulator of your own: the server cannot
 run it), the worker also scores each new policy version: before it collects under a version
 (and once more when the run completes, for the last one) it runs ``evaluation_episodes``
@@ -61,6 +69,9 @@ BACKOFF_START = 0.1
 BACKOFF_MAX = 5.0
 #: Reconnect attempts before giving up on a dead server.
 MAX_RECONNECTS = 40
+#: Seconds a worker told that no more episodes are wanted (those under way elsewhere are
+#: enough) waits for the next version before it rolls one out anyway (as the Rust worker).
+STALL = 10.0
 
 Expert = Callable[[np.ndarray], Any]
 _T = TypeVar("_T")
@@ -261,6 +272,8 @@ class Uplink:
         self.session_id = session_id
         self.next_sequence = 1
         self.unacked: deque[rollouts_pb2.StepBatch] = deque()
+        #: The steps of each unacknowledged batch (by sequence) that count toward the quota.
+        self.counted: dict[int, int] = {}
         self.stream: _Stream | None = None
         #: Batches resent after reconnects, and reconnects (for reports and tests).
         self.resent = 0
@@ -276,12 +289,17 @@ class Uplink:
             self.stream.close()
             self.stream = None
 
-    def send(self, steps: Sequence[rollouts_pb2.Step]) -> list[rollouts_pb2.BatchAck]:
-        """Queues a batch, sends it, and returns the acks that arrived, keeping at most
-        :data:`WINDOW` batches in flight."""
+    def unacked_counted(self) -> int:
+        """The steps of the batches still unacknowledged that count toward the quota."""
+        return sum(self.counted.values())
+
+    def send(self, steps: Sequence[rollouts_pb2.Step], counted: int = 0) -> list[rollouts_pb2.BatchAck]:
+        """Queues a batch (``counted`` of its steps count toward the quota), sends it, and
+        returns the acks that arrived, keeping at most :data:`WINDOW` batches in flight."""
         batch = rollouts_pb2.StepBatch(session_id=self.session_id, sequence=self.next_sequence, steps=steps)
         self.next_sequence += 1
         self.unacked.append(batch)
+        self.counted[batch.sequence] = counted
         if self.stream is None:
             self._reconnect()
         else:
@@ -309,8 +327,12 @@ class Uplink:
         return acks
 
     def _settle(self, ack: rollouts_pb2.BatchAck) -> None:
-        while self.unacked and self.unacked[0].sequence <= ack.sequence:
-            self.unacked.popleft()
+        self._forget(ack.sequence)
+
+    def _forget(self, sequence: int) -> None:
+        """Drops every batch up to ``sequence``: committed."""
+        while self.unacked and self.unacked[0].sequence <= sequence:
+            self.counted.pop(self.unacked.popleft().sequence, None)
 
     def _handle(self, item: Any) -> rollouts_pb2.BatchAck | None:
         """An ack (settled and returned), or the end of the stream (reconnects, or raises a
@@ -352,8 +374,7 @@ class Uplink:
 
     def _resume(self) -> None:
         opened = self.client.open_session(self.run_id, worker="", session_id=self.session_id)
-        while self.unacked and self.unacked[0].sequence <= opened.last_sequence:
-            self.unacked.popleft()
+        self._forget(opened.last_sequence)
         stream = self.connect()
         for batch in list(self.unacked):
             self.resent += 1
@@ -437,14 +458,58 @@ class WorkerStats:
 
 
 @dataclass
+class _Credit:
+    """What the iteration still takes from this worker, as far as it knows: the server's
+    ``wants`` of the last ack less the steps sent since. ``None``: no such bound."""
+
+    steps: int | None = None
+    episodes: int | None = None
+
+    @staticmethod
+    def full(spec: pb.RunSpec) -> _Credit:
+        """The whole quota, for an iteration nothing is known of yet."""
+        steps = spec.quota.steps
+        if spec.labeling.HasField("budget_per_iteration"):
+            steps = min(steps, spec.labeling.budget_per_iteration)
+        episodes = spec.quota.episodes
+        return _Credit(steps or None, episodes or None)
+
+    @staticmethod
+    def of(wants: rollouts_pb2.IterationWants, in_flight: int) -> _Credit:
+        """The server's ``wants``, less ``in_flight`` steps that count and are not committed."""
+        return _Credit(
+            wants.steps - in_flight if wants.HasField("steps") else None,
+            wants.episodes if wants.HasField("episodes") else None,
+        )
+
+    def episode_wanted(self) -> bool:
+        """Whether a new episode is wanted (a hint: others may take it first)."""
+        if self.episodes is not None and self.episodes > 0:
+            return True
+        if self.steps is not None:
+            return self.steps > 0
+        return self.episodes is None
+
+    def steps_spent(self) -> bool:
+        """Under a step quota alone: the steps wanted are out, so the worker stops mid-episode."""
+        return self.episodes is None and self.steps is not None and self.steps <= 0
+
+    def spend(self, counted: int) -> None:
+        if self.steps is not None:
+            self.steps -= counted
+
+
+@dataclass
 class _Acting:
-    """What the worker acts with: a version of the learner and its beta."""
+    """What the worker acts with: a version of the learner and its beta, and what the
+    iteration still wants."""
 
     version: int
     beta: float
     policy: LocalPolicy
     collecting: bool = True
     completed: bool = False
+    credit: _Credit = field(default_factory=_Credit)
 
 
 @dataclass
@@ -657,14 +722,19 @@ class Worker:
     def _fetch(self, version: int) -> LocalPolicy:
         return self._retrying(f"policy {version}", lambda: self.client.get_policy(self.run_id, version))
 
-    def _wait_for_next_version(self, acting: _Acting) -> None:
-        """Blocks on ``WatchPolicy`` until a version newer than the one acting is published."""
+    def _wait_for_next_version(self, acting: _Acting, spec: pb.RunSpec, timeout: float | None = None) -> bool:
+        """Blocks on ``WatchPolicy`` until a version newer than the one acting is published (or
+        for at most ``timeout`` seconds); whether one was."""
         delay = BACKOFF_START
+        deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             request = policies_pb2.WatchPolicyRequest(
                 run_id=self.run_id, after_version=acting.version, include_weights=True
             )
-            stream = self.client.policies.WatchPolicy(request, metadata=self.client._call_metadata)
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                return False
+            stream = self.client.policies.WatchPolicy(request, metadata=self.client._call_metadata, timeout=left)
             try:
                 for update in stream:
                     acting.completed = update.status == pb.RUN_STATUS_COMPLETED
@@ -674,11 +744,14 @@ class Worker:
                     if not update.HasField("policy"):
                         raise ApprenticeError(grpc.StatusCode.INTERNAL, "the update carried no weights")
                     acting.policy = LocalPolicy.from_proto(update.policy)
-                    return
+                    acting.credit = _Credit.full(spec)
+                    return True
                 # The stream ends without an update only when the run is complete.
                 acting.completed = True
-                return
+                return True
             except grpc.RpcError as error:
+                if deadline is not None and error.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
+                    return False
                 if not _retryable(error):
                     raise from_rpc_error(error, "Policies.WatchPolicy") from None
                 time.sleep(delay)
@@ -687,7 +760,8 @@ class Worker:
                 stream.cancel()
 
     @staticmethod
-    def _observe(acks: Sequence[rollouts_pb2.BatchAck], acting: _Acting) -> None:
+    def _observe(acks: Sequence[rollouts_pb2.BatchAck], acting: _Acting, in_flight: int = 0) -> None:
+        """Takes in what the last ack says; ``in_flight``: the steps sent since that count."""
         if acks:
             ack = acks[-1]
             if ack.policy_version > acting.version:
@@ -695,6 +769,16 @@ class Worker:
                 acting.beta = ack.beta
             acting.collecting = ack.collecting
             acting.completed = ack.run_completed
+            if ack.HasField("wants"):
+                acting.credit = _Credit.of(ack.wants, in_flight)
+
+    @staticmethod
+    def _counts(step: rollouts_pb2.Step, labels_later: bool) -> bool:
+        """Whether a step counts toward the step quota if it joins D: a labeled step where the
+        workers label, a step of D where labels come later."""
+        if labels_later:
+            return not step.HasField("aggregate") or step.aggregate
+        return step.HasField("expert_label")
 
     def _observation(self, obs: Any, dim: int) -> np.ndarray:
         """The observation flattened: uint8 as it is (pixels of a uint8 ``Box``, sent as
@@ -925,6 +1009,7 @@ class Worker:
             beta=opened.beta,
             policy=self._fetch(opened.policy_version),
             completed=run.status == pb.RUN_STATUS_COMPLETED,
+            credit=_Credit.of(opened.wants, 0) if opened.HasField("wants") else _Credit.full(spec),
         )
         uplink = Uplink(self.client, self.run_id, opened.session_id)
         uplink.connect()
@@ -944,7 +1029,11 @@ class Worker:
                 if max_episodes is not None and stats.episodes >= max_episodes:
                     break
                 if not acting.collecting:
-                    self._wait_for_next_version(acting)
+                    self._wait_for_next_version(acting, spec)
+                    continue
+                if not acting.credit.episode_wanted() and self._wait_for_next_version(acting, spec, STALL):
+                    # The episodes under way elsewhere were enough; after STALL seconds
+                    # without a version the worker rolls out anyway.
                     continue
                 episode += 1
                 seed = self._training_seed(spec.seed, episode)
@@ -958,6 +1047,7 @@ class Worker:
                     gate_version = acting.version
                 gate.start_episode()
                 batch: list[rollouts_pb2.Step] = []
+                counted = 0
                 record = EpisodeRecord(episode, acting.version, acting.beta, 0, 0.0, 0, 0, False, seed)
                 for t in itertools.count():
                     if self.horizon is not None and t >= self.horizon:
@@ -982,28 +1072,32 @@ class Worker:
                     )
                     step = choice.message(episode, t, observation, float(reward), done, acting)
                     batch.append(step)
+                    if self._counts(step, labels_later):
+                        counted += 1
+                        acting.credit.spend(1)
                     record.steps += 1
                     record.total_reward += float(reward)
                     record.expert_steps += int(decision.expert_executes)
                     record.aggregated_steps += int(decision.aggregate)
                     if not done:
                         observation = self._observation(next_obs, dim)
-                    if len(batch) >= batch_steps or done:
+                    if len(batch) >= batch_steps or done or acting.credit.steps_spent():
                         stats.steps += len(batch)
                         stats.batches += 1
-                        self._observe(uplink.send(batch), acting)
-                        batch = []
+                        acks = uplink.send(batch, counted)
+                        self._observe(acks, acting, uplink.unacked_counted())
+                        batch, counted = [], 0
                     if done:
                         record.finished = True
                         break
-                    if acting.version != version_at_start or not acting.collecting:
-                        # A new version is out, or the iteration has its data: this episode's
-                        # remaining steps would belong to no iteration's rollouts.
+                    if acting.version != version_at_start or not acting.collecting or acting.credit.steps_spent():
+                        # A new version is out, the iteration has its data, or the steps it
+                        # still wants are sent: this episode's remaining steps would be surplus.
                         break
                 if batch:
                     stats.steps += len(batch)
                     stats.batches += 1
-                    self._observe(uplink.send(batch), acting)
+                    self._observe(uplink.send(batch, counted), acting, uplink.unacked_counted())
                 # Every episode ends committed, so the server's quota sees whole episodes.
                 self._observe(uplink.flush(), acting)
                 stats.episodes += 1
