@@ -24,7 +24,10 @@ SPEC: dict[str, Any] = {
 def test_bc_and_dagger_get_the_same_labels_each_iteration(admin: Client, worker_client: Client) -> None:
     comparison = compare(
         admin,
-        {"bc": {**SPEC, "name": "budget-bc", "algorithm": "bc"}, "dagger": {**SPEC, "name": "budget-dagger"}},
+        {
+            "bc": {**SPEC, "name": "budget-bc", "algorithm": "bc"},
+            "dagger": {**SPEC, "name": "budget-dagger", "algorithm": "dagger"},
+        },
         lambda: gym.make("CartPole-v1"),
         cartpole_expert,
         quota={"steps": 300},
@@ -38,7 +41,7 @@ def test_bc_and_dagger_get_the_same_labels_each_iteration(admin: Client, worker_
         assert [p.labeled_steps for p in curve.points] == [300, 300, 300], curve
         assert [p.labels for p in curve.points] == [300, 600, 900], curve
         assert all(p.mean_return is not None and p.best_return is not None for p in curve.points), curve
-        best = [p.best_return for p in curve.points]
+        best = [p.best_return or 0.0 for p in curve.points]
         assert best == sorted(best), "the best return so far never goes down"
         run = admin.get_run(curve.run_id)
         # Nothing rolled out past the quota: the worker sent exactly what was wanted.

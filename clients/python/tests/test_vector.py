@@ -114,11 +114,15 @@ def test_the_lanes_take_the_users_seeds_and_a_privileged_expert_reads_its_sub_en
     assert stats.completed
     assert mismatches == []
     # The expert balances both poles for the 30 steps, so the lanes end their episodes
-    # together; the k-th episode started takes seeds[(k - 1) % 3], lane 0 first. The quota of
-    # 5 episodes is met by the third pair.
-    assert [(r.env_index, r.seed) for r in stats.records] == [(0, 50), (1, 51), (0, 52), (1, 50), (0, 51), (1, 52)]
+    # together; the k-th episode started takes seeds[(k - 1) % 3], lane 0 first. After the
+    # second pair the iteration wants one more of its 5 episodes: lane 0 rolls it out, and
+    # lane 1, reset unseeded, idles rather than start a sixth the commit would set aside.
+    assert [(r.env_index, r.seed) for r in stats.records] == [(0, 50), (1, 51), (0, 52), (1, 50), (0, 51)]
     recorded = [venv.envs[i].seeds for i in range(2)]  # type: ignore[attr-defined]
-    assert recorded == [[50, 52, 51], [51, 50, 52]]
+    assert recorded[0] == [50, 52, 51]
+    # (An idle lane's sub-environment steps along with the others, autoreset unseeded.)
+    assert recorded[1][:2] == [51, 50] and set(recorded[1][2:]) == {None}
+    assert admin.get_run(run.id).iterations[0].surplus_steps == 0
 
 
 def test_vector_evaluation_episodes_score_a_version_as_one_environment_would(

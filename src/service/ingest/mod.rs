@@ -3,9 +3,11 @@
 //! move, the online learner's inbox fills, and the trainer and the webhook expert are woken.
 //! An ack is sent only after the commit.
 //!
-//! The component owns the `sessions`, `steps`, `iteration_stats` and `batch_digests` tables
-//! (the aggregated dataset D as it is written; fits read it through
-//! [`Aggregate`](super::aggregate::Aggregate)).
+//! The component owns the `sessions`, `steps`, `iteration_stats`, `batch_digests` and
+//! `open_episodes` tables (the aggregated dataset D as it is written; fits read it through
+//! [`Aggregate`](super::aggregate::Aggregate)). The commit cuts each iteration exactly at the
+//! run's quota ([`Cut`]): what arrives past it is stored as surplus, outside D, and every
+//! receipt says what the iteration still [`Wants`].
 //!
 //! | file | what lives there |
 //! | --- | --- |
@@ -357,22 +359,23 @@ fn cut_of(spec: &crate::domain::RunSpec) -> Cut {
     }
 }
 
-/// The frames of a committed batch's steps, with the ids the steps were stored under.
+/// The frames of a committed batch's steps of D (a surplus step waits for no label), with the
+/// ids the steps were stored under.
 fn take_frames(steps: &mut [Step], last_step_id: i64) -> Vec<crate::store::frames::NewFrame> {
     let first_id = last_step_id - steps.len() as i64 + 1;
     steps
         .iter_mut()
         .enumerate()
         .filter_map(|(k, step)| {
-            step.frame
-                .take()
-                .map(|frame| crate::store::frames::NewFrame {
+            step.frame.take().filter(|_| step.aggregate).map(|frame| {
+                crate::store::frames::NewFrame {
                     step_id: first_id + k as i64,
                     episode: step.episode as i64,
                     t: step.t,
                     media_type: frame.media_type.as_str(),
                     data: frame.data,
-                })
+                }
+            })
         })
         .collect()
 }

@@ -126,9 +126,9 @@ class Comparison:
         return "\n".join(lines)
 
 
-def _named(specs: Mapping[str, Mapping[str, Any] | pb.RunSpec] | Sequence[Mapping[str, Any] | pb.RunSpec]) -> list[
-    tuple[str, pb.RunSpec]
-]:
+def _named(
+    specs: Mapping[str, Mapping[str, Any] | pb.RunSpec] | Sequence[Mapping[str, Any] | pb.RunSpec],
+) -> list[tuple[str, pb.RunSpec]]:
     if isinstance(specs, Mapping):
         return [(str(name), run_spec(spec)) for name, spec in specs.items()]
     named = []

@@ -394,17 +394,17 @@ class VectorWorker(Worker):
                             executed.append(acting.policy.act(lane.observation, t=lane.t))
                             continue
                         choice = self._choose(
-                                spec,
-                                acting,
-                                lane.gate,
-                                rng,
-                                lane.observation,
-                                lane.t,
-                                expert=None if expert is None else functools.partial(_call_lane, expert, i),
-                                would_intervene=functools.partial(self._would_intervene_in, lane.observation, i),
-                                simulator_state=None
-                                if self.vector_simulator_state is None
-                                else functools.partial(self.vector_simulator_state, self.env, i),
+                            spec,
+                            acting,
+                            lane.gate,
+                            rng,
+                            lane.observation,
+                            lane.t,
+                            expert=None if expert is None else functools.partial(_call_lane, expert, i),
+                            would_intervene=functools.partial(self._would_intervene_in, lane.observation, i),
+                            simulator_state=None
+                            if self.vector_simulator_state is None
+                            else functools.partial(self.vector_simulator_state, self.env, i),
                         )
                         if choice.decision.aggregate if labels_later else choice.label is not None:
                             lane.counted += 1

@@ -1047,7 +1047,7 @@ class Worker:
                     gate_version = acting.version
                 gate.start_episode()
                 batch: list[rollouts_pb2.Step] = []
-                counted = 0
+                batch_counted = 0
                 record = EpisodeRecord(episode, acting.version, acting.beta, 0, 0.0, 0, 0, False, seed)
                 for t in itertools.count():
                     if self.horizon is not None and t >= self.horizon:
@@ -1073,7 +1073,7 @@ class Worker:
                     step = choice.message(episode, t, observation, float(reward), done, acting)
                     batch.append(step)
                     if self._counts(step, labels_later):
-                        counted += 1
+                        batch_counted += 1
                         acting.credit.spend(1)
                     record.steps += 1
                     record.total_reward += float(reward)
@@ -1084,9 +1084,9 @@ class Worker:
                     if len(batch) >= batch_steps or done or acting.credit.steps_spent():
                         stats.steps += len(batch)
                         stats.batches += 1
-                        acks = uplink.send(batch, counted)
+                        acks = uplink.send(batch, batch_counted)
                         self._observe(acks, acting, uplink.unacked_counted())
-                        batch, counted = [], 0
+                        batch, batch_counted = [], 0
                     if done:
                         record.finished = True
                         break
@@ -1097,7 +1097,7 @@ class Worker:
                 if batch:
                     stats.steps += len(batch)
                     stats.batches += 1
-                    self._observe(uplink.send(batch, counted), acting, uplink.unacked_counted())
+                    self._observe(uplink.send(batch, batch_counted), acting, uplink.unacked_counted())
                 # Every episode ends committed, so the server's quota sees whole episodes.
                 self._observe(uplink.flush(), acting)
                 stats.episodes += 1
