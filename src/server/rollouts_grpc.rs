@@ -18,7 +18,7 @@ use super::panics::spawn_stream;
 use crate::domain::RunStatus;
 use crate::proto as pb;
 use crate::service::auth::Permission;
-use crate::service::{BatchReceipt, Core, Evaluations, Ingest, Service};
+use crate::service::{BatchReceipt, Core, Evaluations, Ingest, Service, Wants};
 
 /// `Rollouts` over ingest (sessions and the committer) and evaluations.
 #[derive(Clone)]
@@ -49,6 +49,14 @@ fn ack(receipt: &BatchReceipt) -> pb::BatchAck {
         collecting: receipt.collecting,
         run_completed: receipt.state.status == RunStatus::Completed,
         run_cancelled: receipt.state.status == RunStatus::Cancelled,
+        wants: Some(wants_to_proto(receipt.wants)),
+    }
+}
+
+fn wants_to_proto(wants: Wants) -> pb::IterationWants {
+    pb::IterationWants {
+        steps: wants.steps,
+        episodes: wants.episodes,
     }
 }
 
@@ -89,6 +97,7 @@ impl pb::rollouts_server::Rollouts for RolloutsApi {
             iteration: state.iteration,
             last_sequence,
             max_batch_steps: self.ingest.max_batch_steps(),
+            wants: Some(wants_to_proto(session.run.wants_in(state))),
         }))
     }
 

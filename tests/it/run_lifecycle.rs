@@ -239,6 +239,11 @@ async fn table_counts(app: &TestApp) -> BTreeMap<String, i64> {
 async fn labeled_by_people(app: &TestApp) -> pb::Run {
     let mut spec = crate::labeling::human_spec(1000, 1);
     spec.name = "to-delete-human".into();
+    // An episode quota, so that the episode under way has its `open_episodes` row.
+    spec.quota = Some(pb::Quota {
+        episodes: 5,
+        steps: 0,
+    });
     let run = create_run(app, spec).await;
     let session = open_session(app, &run.id).await;
     let framed: Vec<pb::Step> = crate::labeling::unlabeled(1, 0, 4)

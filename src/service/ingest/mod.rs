@@ -3,9 +3,11 @@
 //! move, the online learner's inbox fills, and the trainer and the webhook expert are woken.
 //! An ack is sent only after the commit.
 //!
-//! The component owns the `sessions`, `steps`, `iteration_stats` and `batch_digests` tables
-//! (the aggregated dataset D as it is written; fits read it through
-//! [`Aggregate`](super::aggregate::Aggregate)).
+//! The component owns the `sessions`, `steps`, `iteration_stats`, `batch_digests` and
+//! `open_episodes` tables (the aggregated dataset D as it is written; fits read it through
+//! [`Aggregate`](super::aggregate::Aggregate)). The commit cuts each iteration exactly at the
+//! run's quota ([`Cut`]): what arrives past it is stored as surplus, outside D, and every
+//! receipt says what the iteration still [`Wants`].
 //!
 //! | file | what lives there |
 //! | --- | --- |
@@ -23,12 +25,12 @@ use std::sync::Arc;
 use super::core::Core;
 use super::faults::Work;
 use super::labeling::Labeling;
-use super::run::{LocalCount, OnlineSample, RunHandle, RunState};
+use super::run::{LocalCount, RunHandle, RunState, Wants};
 use super::runs::Runs;
 use crate::domain::step::BatchDigest;
 use crate::domain::{ApiError, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
-use crate::store::{AppendOutcome, NewBatch, Store};
+use crate::store::{AppendOutcome, Cut, NewBatch, Store};
 use cache::{SessionCache, SESSION_CACHE_CAPACITY};
 use committer::{Committing, GroupCommitter};
 
@@ -49,6 +51,8 @@ pub struct BatchReceipt {
     pub duplicate: bool,
     pub state: RunState,
     pub collecting: bool,
+    /// What the iteration still takes into D, as of this receipt.
+    pub wants: Wants,
 }
 
 /// A batch validated and queued for the group commit (or answered already, as a resend):
@@ -173,6 +177,7 @@ impl Ingest {
             Ok(AppendOutcome::Committed {
                 mut steps,
                 by_iteration,
+                set_aside,
                 last_step_id,
             }) => {
                 let n = steps.len() as u32;
@@ -183,19 +188,14 @@ impl Ingest {
                     // Handed over before the counters move, so a trainer that sees the quota
                     // met finds every counted step in its inbox.
                     let first_id = last_step_id - steps.len() as i64 + 1;
-                    let samples = steps.into_iter().enumerate().filter_map(|(k, step)| {
-                        step.expert_label.map(|label| OnlineSample {
-                            step_id: first_id + k as i64,
-                            observation: step.observation,
-                            label,
-                        })
-                    });
-                    run.online_inbox
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .extend(samples);
+                    let closed: Vec<u32> = by_iteration
+                        .iter()
+                        .filter(|c| c.closed)
+                        .map(|c| c.iteration)
+                        .collect();
+                    run.hand_over_online(session_key, steps, first_id, &closed);
                 }
-                run.record_batch(&by_iteration);
+                run.record_commit(&by_iteration, &set_aside);
                 // The store wrote the same time down with the session's cursor.
                 run.saw_worker(seen_ms);
                 let labeled: u64 = by_iteration.iter().map(|c| c.labeled_steps).sum();
@@ -291,6 +291,7 @@ impl Ingest {
                 steps,
                 uncertainty,
                 label_budget,
+                cut: Some(cut_of(&run.spec)),
                 now_ms,
             })
             .await?;
@@ -353,26 +354,39 @@ impl Ingest {
             duplicate,
             state,
             collecting: run.collecting_in(state),
+            wants: run.wants_in(state),
         }
     }
 }
 
-/// The frames of a committed batch's steps, with the ids the steps were stored under.
+/// Where the commit cuts a run's iterations: at its quota (the labeled steps held to its label
+/// budget), counting labeled steps, or for runs whose labels come later the steps of D.
+fn cut_of(spec: &crate::domain::RunSpec) -> Cut {
+    let quota = spec.labeled_quota();
+    Cut {
+        steps: quota.steps,
+        episodes: quota.episodes,
+        counts_labels: !spec.labeling.labels_arrive_later(),
+    }
+}
+
+/// The frames of a committed batch's steps of D (a surplus step waits for no label), with the
+/// ids the steps were stored under.
 fn take_frames(steps: &mut [Step], last_step_id: i64) -> Vec<crate::store::frames::NewFrame> {
     let first_id = last_step_id - steps.len() as i64 + 1;
     steps
         .iter_mut()
         .enumerate()
         .filter_map(|(k, step)| {
-            step.frame
-                .take()
-                .map(|frame| crate::store::frames::NewFrame {
+            step.frame.take().filter(|_| step.aggregate).map(|frame| {
+                crate::store::frames::NewFrame {
                     step_id: first_id + k as i64,
                     episode: step.episode as i64,
                     t: step.t,
                     media_type: frame.media_type.as_str(),
                     data: frame.data,
-                })
+                }
+            })
         })
         .collect()
 }
