@@ -64,7 +64,7 @@ enum Command {
     #[command(subcommand)]
     Bench(apprentice::bench::BenchCommand),
     /// Check the server's gRPC health (grpc.health.v1): exit 0 when it is serving, 1 when not.
-    /// For container health checks.
+    /// For container health checks, and (with --wait) for scripts that start a server.
     Health {
         /// The server's gRPC URL.
         #[arg(
@@ -73,6 +73,10 @@ enum Command {
             default_value = "http://127.0.0.1:50051"
         )]
         server: String,
+        /// Wait up to this many seconds for the server to be serving (asking every 200 ms)
+        /// before saying it is not: for a script that has just started one.
+        #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
+        wait: f64,
     },
     /// Create a run from a spec file (the JSON of POST /v1/runs) and print its id. Needs an
     /// admin token in APPRENTICE_TOKEN when the server has access control.
@@ -314,7 +318,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_tracing(cli.log_format, "warn");
             apprentice::demo::run(args).await
         }
-        Command::Health { server } => health(&server).await,
+        Command::Health { server, wait } => health(&server, wait).await,
         Command::CreateRun {
             spec,
             if_absent,
@@ -420,8 +424,18 @@ async fn runs(args: RunsArgs) -> anyhow::Result<()> {
 }
 
 /// `apprentice health`: prints whether the server is serving; exits 1 when it is not.
-async fn health(server: &str) -> anyhow::Result<()> {
-    match apprentice::ops::health(server).await {
+async fn health(server: &str, wait_seconds: f64) -> anyhow::Result<()> {
+    if !wait_seconds.is_finite() || wait_seconds < 0.0 {
+        anyhow::bail!("--wait: {wait_seconds} is not a number of seconds (0 or more)");
+    }
+    let deadline =
+        tokio::time::Instant::now() + std::time::Duration::from_secs_f64(wait_seconds.min(86_400.0));
+    let mut answer = apprentice::ops::health(server).await;
+    while !matches!(answer, Ok(true)) && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+        answer = apprentice::ops::health(server).await;
+    }
+    match answer {
         Ok(true) => {
             println!("serving");
             Ok(())
