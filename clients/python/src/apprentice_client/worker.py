@@ -1093,7 +1093,11 @@ class Worker:
                     record.aggregated_steps += int(decision.aggregate)
                     if not done:
                         observation = self._observation(next_obs, dim)
-                    if len(batch) >= batch_steps or done or acting.credit.steps_spent():
+                    # Under an episode quota an episode's first step goes at once: the server
+                    # counts the episode under way, and the other workers' acks say so before
+                    # they start one the iteration no longer wants.
+                    announce = t == 0 and acting.credit.episodes is not None
+                    if len(batch) >= batch_steps or done or acting.credit.steps_spent() or announce:
                         stats.steps += len(batch)
                         stats.batches += 1
                         acks = uplink.send(batch, batch_counted)
