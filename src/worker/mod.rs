@@ -386,11 +386,7 @@ impl Session {
             }
             batch.push(message);
             let spent = self.acting.credit.steps_spent();
-            // Under an episode quota an episode's first step goes at once: the server counts
-            // the episode under way, and the other workers' acks say so before they start one
-            // the iteration no longer wants.
-            let announce = t == 0 && self.acting.credit.episodes.is_some();
-            if batch.len() >= self.batch_steps || done || spent || announce {
+            if batch.len() >= self.batch_steps || done || spent {
                 self.send(std::mem::take(&mut batch)).await?;
             }
             if done {

@@ -437,10 +437,7 @@ class VectorWorker(Worker):
                         record.expert_steps += int(decision.expert_executes)
                         record.aggregated_steps += int(decision.aggregate)
                         lane.t += 1
-                        # An episode's first step goes at once under an episode quota (as the
-                        # single worker's): the other lanes' and workers' acks count it.
-                        announce = lane.t == 1 and acting.credit.episodes is not None
-                        if len(lane.batch) >= batch_steps or done or announce:
+                        if len(lane.batch) >= batch_steps or done:
                             self._send(lane, acting, lanes)
                         if done:
                             # Every episode ends committed, as the single worker's: the acks

@@ -1093,11 +1093,7 @@ class Worker:
                     record.aggregated_steps += int(decision.aggregate)
                     if not done:
                         observation = self._observation(next_obs, dim)
-                    # Under an episode quota an episode's first step goes at once: the server
-                    # counts the episode under way, and the other workers' acks say so before
-                    # they start one the iteration no longer wants.
-                    announce = t == 0 and acting.credit.episodes is not None
-                    if len(batch) >= batch_steps or done or acting.credit.steps_spent() or announce:
+                    if len(batch) >= batch_steps or done or acting.credit.steps_spent():
                         stats.steps += len(batch)
                         stats.batches += 1
                         acks = uplink.send(batch, batch_counted)
