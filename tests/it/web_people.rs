@@ -34,8 +34,9 @@ async fn cartpole_run(app: &TestApp, name: &str) -> pb::Run {
     create_run(app, pb::RunSpec::from(&spec)).await
 }
 
-/// `episodes` CartPole episodes of `steps` steps each, driven by its expert, every step with
-/// the frame the simulator draws and the learner's proposal "push left".
+/// `episodes` CartPole episodes of `steps` steps each (each ended there: the spec's episode
+/// quota takes only whole episodes), driven by its expert, every step with the frame the
+/// simulator draws and the learner's proposal "push left".
 fn cartpole_steps(episodes: u64, steps: u32) -> Vec<pb::Step> {
     let mut env = apprentice::envs::make(&EnvSpec {
         name: "cartpole".into(),
@@ -67,6 +68,7 @@ fn cartpole_steps(episodes: u64, steps: u32) -> Vec<pb::Step> {
                 policy_version: 1,
                 beta: 1.0,
                 expert_executed: true,
+                done: t + 1 == steps,
                 frame: Some(pb::Frame {
                     data: encode_png(width, height, 3, &rgb).expect("encodes"),
                     media_type: "image/png".into(),
