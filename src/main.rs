@@ -428,8 +428,8 @@ async fn health(server: &str, wait_seconds: f64) -> anyhow::Result<()> {
     if !wait_seconds.is_finite() || wait_seconds < 0.0 {
         anyhow::bail!("--wait: {wait_seconds} is not a number of seconds (0 or more)");
     }
-    let deadline =
-        tokio::time::Instant::now() + std::time::Duration::from_secs_f64(wait_seconds.min(86_400.0));
+    let deadline = tokio::time::Instant::now()
+        + std::time::Duration::from_secs_f64(wait_seconds.min(86_400.0));
     let mut answer = apprentice::ops::health(server).await;
     while !matches!(answer, Ok(true)) && tokio::time::Instant::now() < deadline {
         tokio::time::sleep(std::time::Duration::from_millis(200)).await;

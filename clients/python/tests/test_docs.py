@@ -22,7 +22,11 @@ import pytest
 
 from conftest import REPO
 
-MARKER = re.compile(r"<!-- walkthrough: (?P<name>[\w-]+)(?: after (?P<after>[\w-]+))?(?: \([^)]*\))? -->\n```sh\n(?P<body>.*?)```", re.S)
+MARKER = re.compile(
+    r"<!-- walkthrough: (?P<name>[\w-]+)(?: after (?P<after>[\w-]+))?(?: \([^)]*\))? -->\n"
+    r"```sh\n(?P<body>.*?)```",
+    re.S,
+)
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 
 
@@ -66,7 +70,9 @@ def shows(shown: object, printed: object) -> bool:
         pattern = ".*".join(re.escape(part) for part in shown.split("…"))
         return isinstance(printed, str) and re.fullmatch(pattern, printed, re.S) is not None
     if isinstance(shown, dict):
-        return isinstance(printed, dict) and shown.keys() == printed.keys() and all(shows(v, printed[k]) for k, v in shown.items())
+        if not isinstance(printed, dict) or shown.keys() != printed.keys():
+            return False
+        return all(shows(value, printed[key]) for key, value in shown.items())
     if isinstance(shown, list):
         if shown == ["…"]:
             return isinstance(printed, list)
