@@ -51,7 +51,7 @@ def script(name: str, found: dict[str, tuple[str | None, list[str], str]]) -> st
     return before + "".join(blocks)
 
 
-def expected_outputs(blocks: list[str]) -> list[dict]:
+def expected_outputs(blocks: list[str]) -> list[dict[str, object]]:
     """The JSON objects the ``# → {...}`` comments show."""
     shown = []
     for line in "".join(blocks).splitlines():
