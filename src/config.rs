@@ -10,7 +10,8 @@ use anyhow::Context;
 use serde::Deserialize;
 
 use crate::server::{
-    ServeOptions, DEFAULT_HEADER_READ_TIMEOUT, DEFAULT_REQUEST_TIMEOUT, DEFAULT_SHUTDOWN_GRACE,
+    ServeOptions, TlsFiles, TokenSource, DEFAULT_HEADER_READ_TIMEOUT, DEFAULT_REQUEST_TIMEOUT,
+    DEFAULT_SHUTDOWN_GRACE,
 };
 use crate::service::auth::Tokens;
 use crate::service::compute::MAX_COMPUTE_THREADS;
@@ -29,9 +30,10 @@ pub struct ServeArgs {
     /// A TOML file with any of: grpc_addr, http_addr, data_dir, database_url, durability,
     /// max_batch_steps,
     /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, max_fit_panics,
-    /// compute_threads, tokens. Access tokens
-    /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin);
-    /// without any the server is open.
+    /// compute_threads, tls_cert, tls_key, tls_client_ca, tokens, tokens_file. Access tokens
+    /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin;
+    /// an entry may be role:sha256:HEX, the token's SHA-256) and --tokens-file; without any
+    /// the server is open. SIGHUP reloads the tokens and the TLS certificate.
     #[arg(long, env = "APPRENTICE_CONFIG")]
     pub config: Option<PathBuf>,
     /// Address of the gRPC API (rollouts, runs, policies, health, reflection)
@@ -79,6 +81,23 @@ pub struct ServeArgs {
     /// [default: the number of cores].
     #[arg(long, env = "APPRENTICE_COMPUTE_THREADS")]
     pub compute_threads: Option<usize>,
+    /// A file of access tokens, one `role:token` or `role:sha256:HEX` a line (`#` starts a
+    /// comment), added to the others; read again when it changes and on SIGHUP, so a removed
+    /// token stops working at once.
+    #[arg(long, env = "APPRENTICE_TOKENS_FILE")]
+    pub tokens_file: Option<PathBuf>,
+    /// Serve gRPC and HTTP over TLS (1.2 and 1.3) with this PEM certificate chain, the
+    /// server's own first; needs --tls-key. The files are read again when they change and on
+    /// SIGHUP (open connections are kept).
+    #[arg(long, env = "APPRENTICE_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// The PEM private key of --tls-cert; a key that is not the certificate's stops the start.
+    #[arg(long, env = "APPRENTICE_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// Accept only clients presenting a certificate issued by a CA in this PEM file (mutual
+    /// TLS); tokens still decide what each may do. Needs --tls-cert.
+    #[arg(long, env = "APPRENTICE_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
     /// Access tokens as `role:token` entries separated by commas (roles: worker, labeler,
     /// admin). Only from the environment or the config file, never a flag: other users of the
     /// machine can read command lines.
@@ -102,8 +121,12 @@ pub struct FileConfig {
     pub webhook_ca_file: Option<PathBuf>,
     pub max_fit_panics: Option<u32>,
     pub compute_threads: Option<usize>,
-    /// `["admin:…", "worker:…", "labeler:…"]`
+    pub tls_cert: Option<PathBuf>,
+    pub tls_key: Option<PathBuf>,
+    pub tls_client_ca: Option<PathBuf>,
+    /// `["admin:…", "worker:…", "labeler:sha256:…"]`
     pub tokens: Option<Vec<String>>,
+    pub tokens_file: Option<PathBuf>,
 }
 
 impl FileConfig {
@@ -167,12 +190,9 @@ impl ServeArgs {
             .tokens_env
             .clone()
             .or_else(|| std::env::var("APPRENTICE_TOKENS").ok());
-        let tokens = match (&tokens_env, &file.tokens) {
-            (Some(env), _) => Tokens::parse(env.split(',')),
-            (None, Some(list)) => Tokens::parse(list.iter().map(String::as_str)),
-            (None, None) => Ok(Tokens::default()),
-        }
-        .map_err(|e| anyhow::anyhow!("access tokens: {e}"))?;
+        let tokens_file = self.tokens_file.clone().or(file.tokens_file.clone());
+        let (tokens, token_source) = self.token_source(tokens_env, tokens_file)?;
+        let tls = self.tls(&file)?;
         Ok(ServeOptions {
             grpc_addr: self
                 .grpc_addr
@@ -192,6 +212,8 @@ impl ServeArgs {
             max_batch_steps,
             announce: true,
             tokens,
+            token_source: Some(token_source),
+            tls,
             shutdown_grace,
             request_timeout,
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
@@ -201,6 +223,48 @@ impl ServeArgs {
             faults: Default::default(),
             bounds: Default::default(),
         })
+    }
+
+    /// The tokens, and where they are read again at each reload: the environment's (fixed for
+    /// the process's life) or else the config file's, and the tokens file's besides.
+    fn token_source(
+        &self,
+        env: Option<String>,
+        tokens_file: Option<PathBuf>,
+    ) -> anyhow::Result<(Tokens, TokenSource)> {
+        let config = self.config.clone();
+        let files: Vec<PathBuf> = tokens_file
+            .iter()
+            .cloned()
+            .chain(config.iter().filter(|_| env.is_none()).cloned())
+            .collect();
+        let load = move || read_tokens(env.as_deref(), config.as_deref(), tokens_file.as_deref());
+        let tokens = load()?;
+        Ok((tokens, TokenSource::new(files, load)))
+    }
+
+    /// The TLS files: flags and environment over the file; a certificate without its key, or
+    /// a client CA without TLS, is an error.
+    fn tls(&self, file: &FileConfig) -> anyhow::Result<Option<TlsFiles>> {
+        let cert = self.tls_cert.clone().or(file.tls_cert.clone());
+        let key = self.tls_key.clone().or(file.tls_key.clone());
+        let client_ca = self.tls_client_ca.clone().or(file.tls_client_ca.clone());
+        match (cert, key) {
+            (Some(cert), Some(key)) => Ok(Some(TlsFiles {
+                cert,
+                key,
+                client_ca,
+            })),
+            (None, None) => {
+                anyhow::ensure!(
+                    client_ca.is_none(),
+                    "tls_client_ca needs TLS: give tls_cert and tls_key too"
+                );
+                Ok(None)
+            }
+            (Some(_), None) => anyhow::bail!("tls_cert needs tls_key, the certificate's key"),
+            (None, Some(_)) => anyhow::bail!("tls_key needs tls_cert, the key's certificate"),
+        }
     }
 
     /// The compute pool's size: the flag or the environment, else the file, else one thread
@@ -216,6 +280,36 @@ impl ServeArgs {
         );
         Ok(threads)
     }
+}
+
+/// The tokens of `APPRENTICE_TOKENS` (`env`), or else of the config file, and those of the
+/// tokens file; an error names where a bad entry is.
+fn read_tokens(
+    env: Option<&str>,
+    config: Option<&Path>,
+    tokens_file: Option<&Path>,
+) -> anyhow::Result<Tokens> {
+    let base = match (env, config) {
+        (Some(env), _) => Tokens::parse(env.split(','))
+            .map_err(|e| anyhow::anyhow!("access tokens in APPRENTICE_TOKENS: {e}"))?,
+        (None, Some(path)) => match FileConfig::load(path)?.tokens {
+            Some(list) => Tokens::parse(list.iter().map(String::as_str))
+                .map_err(|e| anyhow::anyhow!("access tokens in {}: {e}", path.display()))?,
+            None => Tokens::default(),
+        },
+        (None, None) => Tokens::default(),
+    };
+    let Some(path) = tokens_file else {
+        return Ok(base);
+    };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading the tokens file {}", path.display()))?;
+    let listed = Tokens::parse(
+        text.lines()
+            .map(|line| line.split('#').next().unwrap_or_default()),
+    )
+    .map_err(|e| anyhow::anyhow!("the tokens file {}: {e}", path.display()))?;
+    Ok(Tokens::union([&base, &listed]))
 }
 
 #[cfg(test)]
@@ -248,6 +342,10 @@ mod tests {
             webhook_ca_file: None,
             max_fit_panics: None,
             compute_threads: None,
+            tokens_file: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
             tokens_env: Some("admin:0123456789abcdef".into()),
         };
         let options = args.resolve().expect("resolves");

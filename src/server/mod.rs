@@ -12,9 +12,14 @@ mod listener;
 mod over_limit;
 mod panics;
 mod policies_grpc;
+mod reload;
 mod rewards_grpc;
 mod rollouts_grpc;
 mod runs_grpc;
+mod tls;
+
+pub use reload::{Reloader, TokenSource};
+pub use tls::TlsFiles;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -22,6 +27,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use futures_util::future::BoxFuture;
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
@@ -42,6 +48,7 @@ use policies_grpc::PoliciesApi;
 use rewards_grpc::RewardsApi;
 use rollouts_grpc::RolloutsApi;
 use runs_grpc::RunsApi;
+use tls::ServerTls;
 
 /// The background tasks of every unfinished run: its trainer and, for runs labeled by an
 /// expert service, its webhook expert, which calls through `experts`.
@@ -110,6 +117,10 @@ pub struct ServeOptions {
     pub announce: bool,
     /// Bearer tokens and their roles; none configured means an open server.
     pub tokens: Tokens,
+    /// Where the tokens are read again on a reload (SIGHUP, a changed file); none keeps them.
+    pub token_source: Option<TokenSource>,
+    /// Serve both listeners over TLS with these files; none serves plaintext.
+    pub tls: Option<TlsFiles>,
     /// How long shutdown waits for clients' calls before it closes their connections.
     pub shutdown_grace: Duration,
     /// How long an HTTP request may take, from its headers to its response (408 past it).
@@ -145,6 +156,8 @@ impl ServeOptions {
             max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
             announce: false,
             tokens,
+            token_source: None,
+            tls: None,
             shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
@@ -163,17 +176,31 @@ pub struct RunningServer {
     pub http_addr: SocketAddr,
     pub service: Arc<Service>,
     shutdown: CancellationToken,
+    reloader: Reloader,
     handle: JoinHandle<anyhow::Result<()>>,
 }
 
 impl RunningServer {
-    /// The gRPC endpoint as a URL, e.g. `http://127.0.0.1:50051`.
+    /// The gRPC endpoint as a URL, e.g. `http://127.0.0.1:50051` (`https://` with TLS).
     pub fn grpc_url(&self) -> String {
-        format!("http://{}", self.grpc_addr)
+        format!("{}://{}", self.scheme(), self.grpc_addr)
     }
 
     pub fn http_url(&self) -> String {
-        format!("http://{}", self.http_addr)
+        format!("{}://{}", self.scheme(), self.http_addr)
+    }
+
+    fn scheme(&self) -> &'static str {
+        if self.reloader.tls.is_some() {
+            "https"
+        } else {
+            "http"
+        }
+    }
+
+    /// What reloads the server's certificate and tokens (SIGHUP calls its `reload`).
+    pub fn reloader(&self) -> Reloader {
+        self.reloader.clone()
     }
 
     /// A token that stops the server when cancelled.
@@ -207,6 +234,8 @@ pub async fn start_with_clock(
     shutdown: CancellationToken,
     clock: Arc<dyn Clock>,
 ) -> anyhow::Result<RunningServer> {
+    let tls = options.tls.as_ref().map(ServerTls::load).transpose()?;
+    warn_of_plaintext_tokens(&options);
     let service = start_core(&options, &shutdown, clock).await?;
     let grpc_listener = TcpListener::bind(options.grpc_addr)
         .await
@@ -250,15 +279,35 @@ pub async fn start_with_clock(
     let grpc_incoming = TcpIncoming::from(grpc_listener)
         .with_nodelay(Some(true))
         .with_keepalive(Some(GRPC_TCP_KEEPALIVE));
-    let grpc_server = grpc_routes(&service, health_service)?
-        .serve_with_incoming_shutdown(grpc_incoming, shutdown.clone().cancelled_owned());
+    let grpc_routes = grpc_routes(&service, health_service)?;
+    let stopped = shutdown.clone().cancelled_owned();
+    let grpc_server: BoxFuture<'static, Result<(), tonic::transport::Error>> = match &tls {
+        None => Box::pin(grpc_routes.serve_with_incoming_shutdown(grpc_incoming, stopped)),
+        Some(tls) => {
+            // The handshake is bounded as HTTP's headers are.
+            let incoming = listener::tls_incoming(
+                Box::pin(grpc_incoming),
+                tls.clone(),
+                options.header_read_timeout,
+                shutdown.clone(),
+            );
+            Box::pin(grpc_routes.serve_with_incoming_shutdown(incoming, stopped))
+        }
+    };
     let http_server = listener::serve(
         http_listener,
         http::router(&service, options.request_timeout),
+        tls.clone(),
         options.header_read_timeout,
         shutdown.clone(),
     );
-    tracing::info!(%grpc_addr, %http_addr, "serving");
+    let reloader = Reloader {
+        tls: tls.clone(),
+        tokens: service.core.tokens.clone(),
+        token_source: options.token_source.clone(),
+    };
+    tokio::spawn(reloader.clone().watch(shutdown.clone()));
+    tracing::info!(%grpc_addr, %http_addr, tls = tls.is_some(), "serving");
     if options.announce {
         // One plain line on stdout for scripts and supervisors that start us on port 0.
         println!("apprentice listening: grpc={grpc_addr} http={http_addr}");
@@ -280,8 +329,25 @@ pub async fn start_with_clock(
         http_addr,
         service,
         shutdown,
+        reloader,
         handle,
     })
+}
+
+/// Warns when tokens are configured but would cross the network in clear: no TLS, and a
+/// listener on an address other than loopback.
+fn warn_of_plaintext_tokens(options: &ServeOptions) {
+    let exposed = [options.grpc_addr, options.http_addr]
+        .into_iter()
+        .filter(|addr| !addr.ip().is_loopback())
+        .map(|addr| addr.to_string())
+        .collect::<Vec<_>>();
+    if options.tls.is_none() && !options.tokens.is_empty() && !exposed.is_empty() {
+        tracing::warn!(
+            addresses = %exposed.join(", "),
+            "access tokens are configured but TLS is not (--tls-cert, --tls-key): they cross the network in clear unless a proxy in front terminates TLS"
+        );
+    }
 }
 
 /// Starts the core on its database with every run's background tasks, their webhook

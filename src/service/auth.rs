@@ -6,14 +6,22 @@
 //! | `labeler` | lease and submit labels, read the queue, read runs and policies |
 //! | `admin` | everything, including creating runs |
 //!
-//! Tokens come from the config file (`tokens = ["admin:…", "worker:…"]`) or the environment
-//! (`APPRENTICE_TOKENS="admin:…,worker:…"`), never from the command line, where other users of
-//! the machine could read them. They are compared in constant time (`subtle`) and never logged. With no
-//! token configured the server is open, and says so at start. Health checks, reflection,
-//! `/healthz` and `/metrics` need no token.
+//! Tokens come from the config file (`tokens = ["admin:…", "worker:…"]`), a tokens file
+//! (`--tokens-file`, one entry a line) or the environment (`APPRENTICE_TOKENS="admin:…,worker:…"`),
+//! never from the command line, where other users of the machine could read them. A role may
+//! have several tokens (one per worker pool, an old and a new one while clients move over). An
+//! entry is the token itself (`role:TOKEN`) or its SHA-256 in hex (`role:sha256:HEX`), so that
+//! a config file or a Secret need hold no usable token. Only the digests are kept: a presented
+//! token is hashed and compared with every configured digest in constant time (`subtle`), and
+//! none is ever logged. The set is one shared handle ([`Tokens::replace`]): a reload (SIGHUP, a
+//! changed tokens file) takes effect at the next call, so a removed token stops working at
+//! once. With no token configured the server is open, and says so at start. Health checks,
+//! reflection, `/healthz` and `/metrics` need no token.
 
 use std::fmt;
+use std::sync::{Arc, RwLock};
 
+use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
 use crate::domain::ApiError;
@@ -74,16 +82,25 @@ pub struct Generated {
     pub labeler: String,
 }
 
-/// The configured tokens. `Debug` shows the roles only.
+/// The SHA-256 of a token: all that is kept of it.
+type TokenDigest = [u8; 32];
+
+fn digest(token: &[u8]) -> TokenDigest {
+    Sha256::digest(token).into()
+}
+
+/// The configured tokens, as one handle that every clone shares: [`Tokens::replace`] changes
+/// the set for all of them. `Debug` shows the roles only.
 #[derive(Clone, Default)]
 pub struct Tokens {
-    entries: Vec<(Vec<u8>, Role)>,
+    entries: Arc<RwLock<Arc<[(TokenDigest, Role)]>>>,
 }
 
 impl fmt::Debug for Tokens {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let roles: Vec<&str> = self.entries.iter().map(|(_, r)| r.as_str()).collect();
-        write!(f, "Tokens({} configured: {roles:?})", self.entries.len())
+        let entries = self.snapshot();
+        let roles: Vec<&str> = entries.iter().map(|(_, r)| r.as_str()).collect();
+        write!(f, "Tokens({} configured: {roles:?})", entries.len())
     }
 }
 
@@ -99,12 +116,17 @@ pub enum TokenError {
     /// The token is shorter than 16 characters.
     #[error("token {entry} ({}): use at least 16 characters", role.as_str())]
     TooShort { entry: usize, role: Role },
+    /// `role:sha256:…` whose digest is not 64 hex digits.
+    #[error("token {entry} ({}): write a hashed token as sha256: and the 64 hex digits of its SHA-256", role.as_str())]
+    Digest { entry: usize, role: Role },
 }
 
 impl Tokens {
-    /// Parses `role:token` entries. Tokens must be at least 16 characters.
+    /// Parses `role:token` and `role:sha256:HEX` entries. Tokens must be at least 16
+    /// characters; a hashed one is the SHA-256 of the token as 64 hex digits (`printf %s TOKEN
+    /// | sha256sum`).
     pub fn parse<'a>(entries: impl IntoIterator<Item = &'a str>) -> Result<Tokens, TokenError> {
-        let mut tokens = Tokens::default();
+        let mut parsed = Vec::new();
         for (entry, text) in entries.into_iter().enumerate() {
             let text = text.trim();
             if text.is_empty() {
@@ -117,12 +139,60 @@ impl Tokens {
                 entry,
                 role: role.to_string(),
             })?;
-            if token.len() < 16 {
-                return Err(TokenError::TooShort { entry, role });
-            }
-            tokens.entries.push((token.as_bytes().to_vec(), role));
+            let token = token.trim();
+            let digest = match token.strip_prefix("sha256:") {
+                Some(hex_digest) => {
+                    let mut digest = [0u8; 32];
+                    hex::decode_to_slice(hex_digest, &mut digest)
+                        .map_err(|_| TokenError::Digest { entry, role })?;
+                    digest
+                }
+                None if token.len() < 16 => return Err(TokenError::TooShort { entry, role }),
+                None => self::digest(token.as_bytes()),
+            };
+            parsed.push((digest, role));
         }
-        Ok(tokens)
+        Ok(Tokens::of(parsed))
+    }
+
+    fn of(entries: Vec<(TokenDigest, Role)>) -> Tokens {
+        Tokens {
+            entries: Arc::new(RwLock::new(entries.into())),
+        }
+    }
+
+    /// The entries as they are now; a reload replaces the set, never changes this one.
+    fn snapshot(&self) -> Arc<[(TokenDigest, Role)]> {
+        // A panic while the lock is held cannot leave a half-written set: the set is replaced
+        // whole, so a poisoned lock still holds a whole one.
+        self.entries
+            .read()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .clone()
+    }
+
+    /// Puts `other`'s entries in place of these, for every clone of this handle: calls from
+    /// now on are checked against the new set (a reload of the tokens).
+    pub fn replace(&self, other: &Tokens) {
+        let entries = other.snapshot();
+        *self
+            .entries
+            .write()
+            .unwrap_or_else(|poisoned| poisoned.into_inner()) = entries;
+    }
+
+    /// The entries of every set in `sets`, in one new set.
+    pub fn union<'a>(sets: impl IntoIterator<Item = &'a Tokens>) -> Tokens {
+        Tokens::of(
+            sets.into_iter()
+                .flat_map(|set| set.snapshot().to_vec())
+                .collect(),
+        )
+    }
+
+    /// How many entries the set holds.
+    pub fn len(&self) -> usize {
+        self.snapshot().len()
     }
 
     /// Fresh random tokens, one per role, for a server and its clients in one process (the
@@ -134,18 +204,16 @@ impl Tokens {
             worker: fresh(),
             labeler: fresh(),
         };
-        let tokens = Tokens {
-            entries: vec![
-                (generated.admin.as_bytes().to_vec(), Role::Admin),
-                (generated.worker.as_bytes().to_vec(), Role::Worker),
-                (generated.labeler.as_bytes().to_vec(), Role::Labeler),
-            ],
-        };
+        let tokens = Tokens::of(vec![
+            (digest(generated.admin.as_bytes()), Role::Admin),
+            (digest(generated.worker.as_bytes()), Role::Worker),
+            (digest(generated.labeler.as_bytes()), Role::Labeler),
+        ]);
         (tokens, generated)
     }
 
     pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
+        self.snapshot().is_empty()
     }
 
     /// Checks an `authorization` header value against what the call needs.
@@ -156,7 +224,8 @@ impl Tokens {
     /// The role of the token in `header`, if it allows `needed`. With no token configured the
     /// server is open and every caller is an admin.
     pub fn role(&self, header: Option<&str>, needed: Permission) -> Result<Role, ApiError> {
-        if self.entries.is_empty() {
+        let entries = self.snapshot();
+        if entries.is_empty() {
             return Ok(Role::Admin);
         }
         let presented = header
@@ -167,10 +236,11 @@ impl Tokens {
             .ok_or(ApiError::Unauthenticated)?
             .trim()
             .as_bytes();
+        let presented = digest(presented);
         // Every entry is compared, so the time taken does not tell which one matched.
         let mut role = None;
-        for (token, r) in &self.entries {
-            if bool::from(token.as_slice().ct_eq(presented)) {
+        for (token, r) in entries.iter() {
+            if bool::from(token.ct_eq(&presented)) {
                 role = Some(*r);
             }
         }
@@ -234,6 +304,40 @@ mod tests {
             !format!("{tokens:?}").contains("aaaa"),
             "Debug never shows a token"
         );
+    }
+
+    #[test]
+    fn hashed_tokens_several_per_role_and_a_reload() {
+        let worker_digest = hex::encode(Sha256::digest(b"first-worker-token"));
+        let tokens = Tokens::parse([
+            &*format!("worker:sha256:{worker_digest}"),
+            "worker:second-worker-token",
+            "admin:aaaaaaaaaaaaaaaa",
+        ])
+        .expect("valid");
+        let check = |tokens: &Tokens, token: &str| {
+            tokens.role(Some(&format!("Bearer {token}")), Permission::Read)
+        };
+        assert!(matches!(check(&tokens, "first-worker-token"), Ok(Role::Worker)));
+        assert!(matches!(check(&tokens, "second-worker-token"), Ok(Role::Worker)));
+        // The digest itself is no token.
+        assert!(check(&tokens, &worker_digest).is_err());
+        assert!(check(&tokens, &format!("sha256:{worker_digest}")).is_err());
+
+        // A clone is the same handle: a reload reaches every holder at once.
+        let held = tokens.clone();
+        tokens.replace(&Tokens::parse(["worker:second-worker-token"]).expect("valid"));
+        assert_eq!(held.len(), 1);
+        assert!(matches!(
+            check(&held, "first-worker-token"),
+            Err(ApiError::Unauthenticated)
+        ));
+        assert!(matches!(check(&held, "second-worker-token"), Ok(Role::Worker)));
+
+        assert!(matches!(
+            Tokens::parse(["admin:sha256:abcd"]),
+            Err(TokenError::Digest { entry: 0, .. })
+        ));
     }
 
     #[test]
