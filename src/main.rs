@@ -14,7 +14,7 @@ use tracing_subscriber::EnvFilter;
 
 use apprentice::config::ServeArgs;
 use apprentice::domain::EnvSpec;
-use apprentice::worker::{WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
+use apprentice::worker::{ClientTls, WorkerOptions, WorkerStats, DEFAULT_BATCH_STEPS};
 
 /// Interactive imitation learning as a service.
 ///
@@ -45,7 +45,8 @@ enum LogFormat {
 #[derive(Subcommand)]
 enum Command {
     /// Run the server: gRPC (rollouts, runs, policies, health, reflection) and HTTP (JSON API,
-    /// /metrics). Stops cleanly on SIGINT or SIGTERM.
+    /// /metrics), over TLS with --tls-cert and --tls-key. Stops cleanly on SIGINT or SIGTERM;
+    /// SIGHUP reloads the TLS certificate and the access tokens.
     Serve(ServeArgs),
     /// Run K rollout workers for a run on a built-in simulator. A server with access control
     /// wants a worker token in APPRENTICE_TOKEN.
@@ -73,6 +74,8 @@ enum Command {
             default_value = "http://127.0.0.1:50051"
         )]
         server: String,
+        #[command(flatten)]
+        tls: ClientTls,
     },
     /// Create a run from a spec file (the JSON of POST /v1/runs) and print its id. Needs an
     /// admin token in APPRENTICE_TOKEN when the server has access control.
@@ -91,10 +94,37 @@ enum Command {
             default_value = "http://127.0.0.1:50051"
         )]
         server: String,
+        #[command(flatten)]
+        tls: ClientTls,
     },
     /// List, cancel, archive and delete runs. Every command but `list` needs an admin token
     /// in APPRENTICE_TOKEN when the server has access control (`list` takes any token).
     Runs(RunsArgs),
+    /// TLS files for a deployment without a CA of its own.
+    #[command(subcommand)]
+    Tls(TlsCommand),
+}
+
+#[derive(Subcommand)]
+enum TlsCommand {
+    /// Make a private CA and a server certificate it issues: writes ca.pem (for the clients'
+    /// --ca-file), cert.pem and key.pem (for serve's --tls-cert and --tls-key) and, with
+    /// --client, client.pem and client-key.pem (for --client-cert and --client-key, trusted by
+    /// serve --tls-client-ca ca.pem). The CA's key is not kept.
+    SelfSigned {
+        /// The folder to write them in (made if missing).
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// A name or IP address the server is reached by; repeat for several.
+        #[arg(long = "host", required = true)]
+        hosts: Vec<String>,
+        /// Days the certificates are valid.
+        #[arg(long, default_value_t = 365)]
+        days: u32,
+        /// Also issue a client certificate.
+        #[arg(long)]
+        client: bool,
+    },
 }
 
 #[derive(clap::Args)]
@@ -107,6 +137,8 @@ struct RunsArgs {
         default_value = "http://127.0.0.1:50051"
     )]
     server: String,
+    #[command(flatten)]
+    tls: ClientTls,
     #[command(subcommand)]
     command: RunsCommand,
 }
@@ -178,6 +210,8 @@ struct WorkerArgs {
     /// Name prefix reported to the server.
     #[arg(long, default_value = "worker")]
     name: String,
+    #[command(flatten)]
+    tls: ClientTls,
 }
 
 /// The worker's bearer token, from the environment only (command lines are visible to other
@@ -228,6 +262,27 @@ fn cancel_on_signal(token: CancellationToken) {
         tracing::info!("shutdown requested: draining");
         token.cancel();
     });
+}
+
+/// Reloads the server's TLS certificate and access tokens on every SIGHUP.
+fn reload_on_hangup(reloader: apprentice::server::Reloader) {
+    #[cfg(unix)]
+    tokio::spawn(async move {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut hangups = match signal(SignalKind::hangup()) {
+            Ok(hangups) => hangups,
+            Err(err) => {
+                tracing::error!(error = %err, "cannot listen for SIGHUP; the files are still watched");
+                return;
+            }
+        };
+        while hangups.recv().await.is_some() {
+            tracing::info!("SIGHUP: reloading the TLS certificate and the access tokens");
+            reloader.reload();
+        }
+    });
+    #[cfg(not(unix))]
+    drop(reloader);
 }
 
 fn main() -> anyhow::Result<()> {
@@ -304,6 +359,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             let shutdown = CancellationToken::new();
             cancel_on_signal(shutdown.clone());
             let server = apprentice::server::start(options, shutdown).await?;
+            reload_on_hangup(server.reloader());
             server.wait().await
         }
         Command::Worker(args) => {
@@ -314,16 +370,28 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_tracing(cli.log_format, "warn");
             apprentice::demo::run(args).await
         }
-        Command::Health { server } => health(&server).await,
+        Command::Health { server, tls } => health(&server, &tls).await,
+        Command::Tls(TlsCommand::SelfSigned {
+            out,
+            hosts,
+            days,
+            client,
+        }) => {
+            for file in apprentice::ops::self_signed::write(&out, &hosts, days, client)? {
+                println!("{}", file.display());
+            }
+            Ok(())
+        }
         Command::CreateRun {
             spec,
             if_absent,
             server,
+            tls,
         } => {
             init_tracing(cli.log_format, "warn");
             let token = token_from_env();
-            let id =
-                apprentice::ops::create_run(&server, token.as_deref(), &spec, if_absent).await?;
+            let id = apprentice::ops::create_run(&server, token.as_deref(), &tls, &spec, if_absent)
+                .await?;
             println!("{id}");
             Ok(())
         }
@@ -358,7 +426,7 @@ async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     let run_id = match (args.run, args.run_name) {
         (Some(id), _) => id,
         (None, Some(name)) => {
-            apprentice::ops::wait_for_run(&args.server, token.as_deref(), &name).await?
+            apprentice::ops::wait_for_run(&args.server, token.as_deref(), &args.tls, &name).await?
         }
         (None, None) => anyhow::bail!("give --run or --run-name"),
     };
@@ -375,6 +443,7 @@ async fn worker(args: WorkerArgs) -> anyhow::Result<()> {
         batch_steps: args.batch_steps.max(1),
         name: args.name,
         token,
+        tls: args.tls.clone(),
     };
     let stats = Arc::new(WorkerStats::default());
     apprentice::worker::run_workers(options, shutdown, stats.clone())
@@ -397,22 +466,22 @@ async fn runs(args: RunsArgs) -> anyhow::Result<()> {
     let (server, token) = (args.server.as_str(), token.as_deref());
     match args.command {
         RunsCommand::List { all } => {
-            let runs = apprentice::ops::list_runs(server, token, all).await?;
+            let runs = apprentice::ops::list_runs(server, token, &args.tls, all).await?;
             println!(
                 "{}",
                 apprentice::ops::runs_table(&runs, apprentice::clock::now_ms())
             );
         }
         RunsCommand::Cancel { run } => {
-            apprentice::ops::cancel_run(server, token, &run).await?;
+            apprentice::ops::cancel_run(server, token, &args.tls, &run).await?;
             println!("cancelled {run}");
         }
         RunsCommand::Delete { run, force } => {
-            let steps = apprentice::ops::delete_run(server, token, &run, force).await?;
+            let steps = apprentice::ops::delete_run(server, token, &args.tls, &run, force).await?;
             println!("deleted {run} ({steps} steps)");
         }
         RunsCommand::Archive { run, undo } => {
-            apprentice::ops::archive_run(server, token, &run, !undo).await?;
+            apprentice::ops::archive_run(server, token, &args.tls, &run, !undo).await?;
             println!("{} {run}", if undo { "unarchived" } else { "archived" });
         }
     }
@@ -420,8 +489,8 @@ async fn runs(args: RunsArgs) -> anyhow::Result<()> {
 }
 
 /// `apprentice health`: prints whether the server is serving; exits 1 when it is not.
-async fn health(server: &str) -> anyhow::Result<()> {
-    match apprentice::ops::health(server).await {
+async fn health(server: &str, tls: &ClientTls) -> anyhow::Result<()> {
+    match apprentice::ops::health(server, tls).await {
         Ok(true) => {
             println!("serving");
             Ok(())

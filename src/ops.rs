@@ -1,6 +1,9 @@
 //! Commands for deployments: a gRPC health probe for container health checks, creating a run
 //! from a spec file once, finding a run by name for workers that start before it exists, and
-//! `apprentice runs`: listing runs as a table, cancelling, archiving and deleting them.
+//! `apprentice runs`: listing runs as a table, cancelling, archiving and deleting them; and
+//! `apprentice tls self-signed` ([`self_signed`]).
+
+pub mod self_signed;
 
 use std::path::Path;
 use std::time::Duration;
@@ -9,18 +12,29 @@ use anyhow::Context;
 
 use crate::domain::RunSpec;
 use crate::proto as pb;
-use crate::worker::channel;
+use crate::worker::{explain_tls, tls_channel, ClientTls};
 
 /// Asks the server's `grpc.health.v1` service whether it is serving; `Ok(true)` when it is.
-pub async fn health(server: &str) -> anyhow::Result<bool> {
+/// An `https://` server is asked over TLS with `tls`.
+pub async fn health(server: &str, tls: &ClientTls) -> anyhow::Result<bool> {
     let endpoint = tonic::transport::Endpoint::from_shared(server.to_string())
         .with_context(|| format!("{server:?} is not a valid server URL"))?
         .connect_timeout(Duration::from_secs(3))
         .timeout(Duration::from_secs(3));
+    let endpoint = if server.starts_with("https://") {
+        endpoint
+            .tls_config(tls.config()?)
+            .with_context(|| format!("TLS for {server}"))?
+    } else {
+        endpoint
+    };
     let channel = endpoint
         .connect()
         .await
-        .with_context(|| format!("connecting to {server}"))?;
+        .map_err(|err| match explain_tls(&err) {
+            Some(reason) => anyhow::anyhow!("connecting to {server}: {reason}"),
+            None => anyhow::Error::new(err).context(format!("connecting to {server}")),
+        })?;
     let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
     let reply = client
         .check(tonic_health::pb::HealthCheckRequest {
@@ -39,6 +53,7 @@ pub async fn health(server: &str) -> anyhow::Result<bool> {
 pub async fn create_run(
     server: &str,
     token: Option<&str>,
+    tls: &ClientTls,
     spec_file: &Path,
     if_absent: bool,
 ) -> anyhow::Result<String> {
@@ -48,7 +63,7 @@ pub async fn create_run(
         .with_context(|| format!("{} is not JSON", spec_file.display()))?;
     let spec = RunSpec::from_json(value)
         .with_context(|| format!("{} is not a run spec", spec_file.display()))?;
-    let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
+    let mut runs = pb::runs_client::RunsClient::new(tls_channel(server, token, tls)?);
     let run = runs
         .create_run(pb::CreateRunRequest {
             spec: Some(pb::RunSpec::from(&spec)),
@@ -83,8 +98,13 @@ async fn find_run(
 
 /// Waits until a run named `name` exists (workers may start before whoever creates it) and
 /// returns its id.
-pub async fn wait_for_run(server: &str, token: Option<&str>, name: &str) -> anyhow::Result<String> {
-    let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
+pub async fn wait_for_run(
+    server: &str,
+    token: Option<&str>,
+    tls: &ClientTls,
+    name: &str,
+) -> anyhow::Result<String> {
+    let mut runs = pb::runs_client::RunsClient::new(tls_channel(server, token, tls)?);
     let mut announced = false;
     loop {
         match find_run(&mut runs, name).await {
@@ -104,9 +124,10 @@ pub async fn wait_for_run(server: &str, token: Option<&str>, name: &str) -> anyh
 pub async fn list_runs(
     server: &str,
     token: Option<&str>,
+    tls: &ClientTls,
     include_archived: bool,
 ) -> anyhow::Result<Vec<pb::Run>> {
-    let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
+    let mut runs = pb::runs_client::RunsClient::new(tls_channel(server, token, tls)?);
     Ok(runs
         .list_runs(pb::ListRunsRequest { include_archived })
         .await
@@ -119,9 +140,10 @@ pub async fn list_runs(
 pub async fn cancel_run(
     server: &str,
     token: Option<&str>,
+    tls: &ClientTls,
     run_id: &str,
 ) -> anyhow::Result<pb::Run> {
-    let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
+    let mut runs = pb::runs_client::RunsClient::new(tls_channel(server, token, tls)?);
     Ok(runs
         .cancel_run(pb::CancelRunRequest {
             run_id: run_id.to_string(),
@@ -136,10 +158,11 @@ pub async fn cancel_run(
 pub async fn delete_run(
     server: &str,
     token: Option<&str>,
+    tls: &ClientTls,
     run_id: &str,
     force: bool,
 ) -> anyhow::Result<u64> {
-    let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
+    let mut runs = pb::runs_client::RunsClient::new(tls_channel(server, token, tls)?);
     Ok(runs
         .delete_run(pb::DeleteRunRequest {
             run_id: run_id.to_string(),
@@ -155,10 +178,11 @@ pub async fn delete_run(
 pub async fn archive_run(
     server: &str,
     token: Option<&str>,
+    tls: &ClientTls,
     run_id: &str,
     archived: bool,
 ) -> anyhow::Result<pb::Run> {
-    let mut runs = pb::runs_client::RunsClient::new(channel(server, token)?);
+    let mut runs = pb::runs_client::RunsClient::new(tls_channel(server, token, tls)?);
     Ok(runs
         .archive_run(pb::ArchiveRunRequest {
             run_id: run_id.to_string(),

@@ -304,6 +304,7 @@ async fn collect(
             batch_steps: DEFAULT_BATCH_STEPS,
             name: format!("demo-{}", label.to_lowercase()),
             token: Some(generated.worker.clone()),
+            tls: Default::default(),
         };
         if args.expert == DemoExpert::HumanSim {
             let person = experts::simulated_person(

@@ -254,6 +254,7 @@ async fn run_trial(
         batch_steps: DEFAULT_BATCH_STEPS,
         name: format!("experiment-{index}"),
         token: Some(worker_token),
+        tls: Default::default(),
     };
     worker::run_workers(options, shutdown, Arc::new(WorkerStats::default())).await?;
     bar.inc(1);

@@ -115,15 +115,16 @@ impl ServerTls {
                 let mut roots = RootCertStore::empty();
                 for certificate in read_certificates(path, "TLS client CA file")? {
                     roots.add(certificate).with_context(|| {
-                        format!("the TLS client CA file {} holds a certificate rustls refuses", path.display())
+                        format!(
+                            "the TLS client CA file {} holds a certificate rustls refuses",
+                            path.display()
+                        )
                     })?;
                 }
                 Some(
                     WebPkiClientVerifier::builder_with_provider(Arc::new(roots), provider.clone())
                         .build()
-                        .with_context(|| {
-                            format!("the TLS client CA file {}", path.display())
-                        })?,
+                        .with_context(|| format!("the TLS client CA file {}", path.display()))?,
                 )
             }
             None => None,
@@ -191,7 +192,11 @@ impl ServerTls {
                 None
             }
             Err(_) => {
-                tracing::debug!(?listener, ?timeout, "a TLS handshake did not finish in time");
+                tracing::debug!(
+                    ?listener,
+                    ?timeout,
+                    "a TLS handshake did not finish in time"
+                );
                 None
             }
         }
@@ -218,12 +223,21 @@ fn load_certified_key(
     provider: &CryptoProvider,
 ) -> anyhow::Result<CertifiedKey> {
     let chain = read_certificates(cert, "TLS certificate file")?;
-    let private_key = PrivateKeyDer::from_pem_file(key)
-        .with_context(|| format!("reading the TLS key file {} (a PEM private key)", key.display()))?;
+    let private_key = PrivateKeyDer::from_pem_file(key).with_context(|| {
+        format!(
+            "reading the TLS key file {} (a PEM private key)",
+            key.display()
+        )
+    })?;
     let signing_key = provider
         .key_provider
         .load_private_key(private_key)
-        .with_context(|| format!("the TLS key file {} holds a key rustls cannot use", key.display()))?;
+        .with_context(|| {
+            format!(
+                "the TLS key file {} holds a key rustls cannot use",
+                key.display()
+            )
+        })?;
     let certified = CertifiedKey::new(chain, signing_key);
     certified.keys_match().with_context(|| {
         format!(

@@ -85,6 +85,9 @@ pub struct Generated {
 /// The SHA-256 of a token: all that is kept of it.
 type TokenDigest = [u8; 32];
 
+/// A set of tokens as the checks read it: replaced whole, never changed in place.
+type Entries = Arc<[(TokenDigest, Role)]>;
+
 fn digest(token: &[u8]) -> TokenDigest {
     Sha256::digest(token).into()
 }
@@ -93,7 +96,7 @@ fn digest(token: &[u8]) -> TokenDigest {
 /// the set for all of them. `Debug` shows the roles only.
 #[derive(Clone, Default)]
 pub struct Tokens {
-    entries: Arc<RwLock<Arc<[(TokenDigest, Role)]>>>,
+    entries: Arc<RwLock<Entries>>,
 }
 
 impl fmt::Debug for Tokens {
@@ -162,7 +165,7 @@ impl Tokens {
     }
 
     /// The entries as they are now; a reload replaces the set, never changes this one.
-    fn snapshot(&self) -> Arc<[(TokenDigest, Role)]> {
+    fn snapshot(&self) -> Entries {
         // A panic while the lock is held cannot leave a half-written set: the set is replaced
         // whole, so a poisoned lock still holds a whole one.
         self.entries
@@ -318,8 +321,14 @@ mod tests {
         let check = |tokens: &Tokens, token: &str| {
             tokens.role(Some(&format!("Bearer {token}")), Permission::Read)
         };
-        assert!(matches!(check(&tokens, "first-worker-token"), Ok(Role::Worker)));
-        assert!(matches!(check(&tokens, "second-worker-token"), Ok(Role::Worker)));
+        assert!(matches!(
+            check(&tokens, "first-worker-token"),
+            Ok(Role::Worker)
+        ));
+        assert!(matches!(
+            check(&tokens, "second-worker-token"),
+            Ok(Role::Worker)
+        ));
         // The digest itself is no token.
         assert!(check(&tokens, &worker_digest).is_err());
         assert!(check(&tokens, &format!("sha256:{worker_digest}")).is_err());
@@ -332,7 +341,10 @@ mod tests {
             check(&held, "first-worker-token"),
             Err(ApiError::Unauthenticated)
         ));
-        assert!(matches!(check(&held, "second-worker-token"), Ok(Role::Worker)));
+        assert!(matches!(
+            check(&held, "second-worker-token"),
+            Ok(Role::Worker)
+        ));
 
         assert!(matches!(
             Tokens::parse(["admin:sha256:abcd"]),

@@ -18,6 +18,7 @@
 
 mod connect;
 pub mod servers;
+mod tls;
 pub mod uplink;
 
 use crate::domain::frame::{encode_png, MediaType};
@@ -44,7 +45,8 @@ use crate::server::convert::action_to_proto;
 use crate::server::MAX_MESSAGE_BYTES;
 use uplink::Uplink;
 
-pub use connect::{channel, AuthChannel, BearerToken};
+pub use connect::{channel, tls_channel, AuthChannel, BearerToken};
+pub use tls::{explain as explain_tls, ClientTls};
 
 /// Steps per batch by default: a few hundred keeps both the per-batch overhead and the loss
 /// window small.
@@ -63,6 +65,8 @@ pub struct WorkerOptions {
     pub name: String,
     /// The bearer token of a worker (or admin) role, when the server requires one.
     pub token: Option<String>,
+    /// The CA file and client certificate for `https://` servers.
+    pub tls: ClientTls,
 }
 
 /// Counters shared by the workers of one `run_workers` call.
@@ -80,7 +84,7 @@ pub async fn run_workers(
     shutdown: CancellationToken,
     stats: Arc<WorkerStats>,
 ) -> anyhow::Result<()> {
-    let channel = channel(&options.server, options.token.as_deref())?;
+    let channel = tls_channel(&options.server, options.token.as_deref(), &options.tls)?;
     let mut tasks = tokio::task::JoinSet::new();
     for index in 0..options.workers.max(1) {
         let (options, channel, shutdown, stats) = (

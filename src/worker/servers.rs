@@ -12,6 +12,9 @@
 //! session there (the session's cursor is in the database, so batches that committed are not
 //! sent again and no acked step is lost). A call that reached a server and got a gRPC status
 //! back, an error or not, leaves the current address as it is.
+//!
+//! An `https://` address is dialled over TLS ([`ClientTls`]); a handshake that fails fails the
+//! call with UNAVAILABLE and a message that says why ([`super::tls::explain`]).
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -24,6 +27,8 @@ use tonic::body::Body;
 use tonic::codegen::http;
 use tonic::transport::{Channel, Endpoint};
 use tower::{Service, ServiceExt};
+
+use super::tls::{explain, ClientTls};
 
 /// The addresses of `servers`, each as a URL (`http://` added where no scheme is given), in
 /// the order given; an error naming the address that is not one.
@@ -63,17 +68,23 @@ pub struct Failover {
 }
 
 impl Failover {
-    /// A channel per address of `servers` (see [`parse_servers`]); none dials before its
-    /// first call.
-    pub fn connect_lazy(servers: &str) -> anyhow::Result<Self> {
+    /// A channel per address of `servers` (see [`parse_servers`]), the `https://` ones over
+    /// TLS with `tls`; none dials before its first call.
+    pub fn connect_lazy(servers: &str, tls: &ClientTls) -> anyhow::Result<Self> {
         let servers = parse_servers(servers)?
             .into_iter()
             .map(|url| {
-                let channel = Endpoint::from_shared(url.clone())?
+                let endpoint = Endpoint::from_shared(url.clone())?
                     .connect_timeout(Duration::from_secs(5))
-                    .tcp_nodelay(true)
-                    .connect_lazy();
-                Ok((url, channel))
+                    .tcp_nodelay(true);
+                let endpoint = if url.starts_with("https://") {
+                    endpoint
+                        .tls_config(tls.config()?)
+                        .with_context(|| format!("TLS for {url}"))?
+                } else {
+                    endpoint
+                };
+                Ok((url, endpoint.connect_lazy()))
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
         Ok(Failover {
@@ -85,7 +96,8 @@ impl Failover {
 
 impl Service<http::Request<Body>> for Failover {
     type Response = http::Response<Body>;
-    type Error = tonic::transport::Error;
+    /// A transport error, or the UNAVAILABLE status that says why a TLS handshake failed.
+    type Error = tower::BoxError;
     type Future = BoxFuture<'static, Result<Self::Response, Self::Error>>;
 
     /// Always ready: the chosen channel's own readiness is awaited in the call, since which
@@ -117,7 +129,12 @@ impl Service<http::Request<Body>> for Failover {
                     }
                 }
             }
-            answered
+            answered.map_err(|err| match explain(&err) {
+                Some(reason) => {
+                    tonic::Status::unavailable(format!("connecting to {url}: {reason}")).into()
+                }
+                None => err.into(),
+            })
         })
     }
 }

@@ -438,6 +438,7 @@ pub async fn drive_to_completion(
         batch_steps: 64,
         name: name.into(),
         token: Some(WORKER_TOKEN.into()),
+        tls: Default::default(),
     };
     tokio::time::timeout(
         guard,

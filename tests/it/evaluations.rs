@@ -510,6 +510,7 @@ async fn the_built_in_worker_reports_what_the_server_would_have_measured() {
                 batch_steps: 64,
                 name: "evaluations-test".into(),
                 token: Some(WORKER_TOKEN.into()),
+                tls: Default::default(),
             },
             tokio_util::sync::CancellationToken::new(),
             Arc::new(WorkerStats::default()),

@@ -55,6 +55,7 @@ async fn workers_fail_over_to_the_next_address_when_their_server_is_killed() {
         batch_steps: 20,
         name: "failover".into(),
         token: Some(WORKER_TOKEN.into()),
+        tls: Default::default(),
     };
     let workers = tokio::spawn(worker::run_workers(
         options,

@@ -168,6 +168,7 @@ async fn built_in_workers_drive_a_run_to_completion_through_a_server_restart() {
         batch_steps: 50,
         name: "test".into(),
         token: Some(WORKER_TOKEN.into()),
+        tls: Default::default(),
     };
     let workers = tokio::spawn(worker::run_workers(
         options,
@@ -443,6 +444,7 @@ async fn dagger_with_logistic_regression_learns_to_balance_cartpole() {
         batch_steps: 128,
         name: "cartpole".into(),
         token: Some(WORKER_TOKEN.into()),
+        tls: Default::default(),
     };
     let stats = Arc::new(WorkerStats::default());
     worker::run_workers(options, CancellationToken::new(), stats)

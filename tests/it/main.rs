@@ -39,6 +39,7 @@ mod run_lifecycle;
 mod scale;
 mod standardize;
 mod stored_policies;
+mod tls;
 mod web;
 mod web_people;
 mod webhook;

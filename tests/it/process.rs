@@ -33,7 +33,7 @@ pub(crate) fn serve(data_dir: &Path) -> Served {
 }
 
 /// [`serve`] with more flags and environment variables.
-fn serve_with(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Served {
+pub(crate) fn serve_with(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Served {
     serve_at(data_dir, "127.0.0.1:0", flags, env)
 }
 

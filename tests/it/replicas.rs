@@ -103,6 +103,7 @@ fn workers_at(servers: String, run_id: &str, workers: usize) -> WorkerOptions {
         batch_steps: 20,
         name: "replicas".into(),
         token: Some(WORKER_TOKEN.into()),
+        tls: Default::default(),
     }
 }
 

@@ -193,6 +193,7 @@ async fn built_in_workers_return_when_their_run_is_cancelled() {
         batch_steps: 20,
         name: "cancelled".into(),
         token: Some(WORKER_TOKEN.into()),
+        tls: Default::default(),
     };
     let stats = Arc::new(WorkerStats::default());
     let workers = tokio::spawn(worker::run_workers(

@@ -429,6 +429,7 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
             batch_steps: 64,
             name: "dashboard-test".into(),
             token: Some(WORKER_TOKEN.into()),
+            tls: Default::default(),
         },
         tokio_util::sync::CancellationToken::new(),
         std::sync::Arc::new(WorkerStats::default()),

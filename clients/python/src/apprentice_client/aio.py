@@ -21,6 +21,7 @@ to the event loop it was created in (``grpc.aio``'s rule): create it inside a co
 
 from __future__ import annotations
 
+import os
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any, TypeVar
 
@@ -51,6 +52,7 @@ from .client import (
     _channel_options,
     _episode_proto,
     _observations_flat,
+    _credentials,
     _target,
     dataset_chunks,
     to_action,
@@ -71,7 +73,9 @@ class AsyncClient:
         address: ``host:port`` of the gRPC API (``http://host:port`` is accepted too), or
             several replicas' (a comma list or a sequence; see ``Client``).
         token: a bearer token of the admin, worker or labeler role, or ``None``.
-        credentials: ``grpc.ChannelCredentials`` for TLS; plaintext when ``None``.
+        credentials: ``grpc.ChannelCredentials`` for TLS; plaintext when ``None`` and the
+            address is not ``https://``.
+        ca_file, client_cert, client_key: PEM files for TLS, as ``Client`` takes them.
         timeout: default deadline in seconds of unary calls (``None``: no deadline).
     """
 
@@ -81,8 +85,12 @@ class AsyncClient:
         token: str | None = None,
         *,
         credentials: grpc.ChannelCredentials | None = None,
+        ca_file: str | os.PathLike[str] | None = None,
+        client_cert: str | os.PathLike[str] | None = None,
+        client_key: str | os.PathLike[str] | None = None,
         timeout: float | None = 60.0,
     ) -> None:
+        credentials = _credentials(address, credentials, ca_file, client_cert, client_key)
         self.address = _target(address)
         self.token = token
         self.timeout = timeout

@@ -17,9 +17,11 @@ server's message) when it fails.
 from __future__ import annotations
 
 import ipaddress
+import os
 import socket
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TypeAlias, TypeVar
 
 import grpc
@@ -238,6 +240,36 @@ def _address(address: str) -> str:
     return address
 
 
+def _credentials(
+    address: str | Sequence[str],
+    credentials: grpc.ChannelCredentials | None,
+    ca_file: str | os.PathLike[str] | None,
+    client_cert: str | os.PathLike[str] | None,
+    client_key: str | os.PathLike[str] | None,
+) -> grpc.ChannelCredentials | None:
+    """The channel's TLS credentials: ``credentials`` as given, or made from the PEM files
+    (``grpc.ssl_channel_credentials``) when one is given or an address is ``https://``; with no
+    ``ca_file`` the system's roots are trusted. ``None``: plaintext."""
+    files = (ca_file, client_cert, client_key)
+    if credentials is not None:
+        if any(f is not None for f in files):
+            raise ValueError("give credentials= or ca_file=/client_cert=/client_key=, not both")
+        return credentials
+    if (client_cert is None) != (client_key is None):
+        raise ValueError("client_cert= and client_key= go together")
+    addresses = [address] if isinstance(address, str) else list(address)
+    https = any(str(a).strip().startswith("https://") for a in addresses)
+    if not https and all(f is None for f in files):
+        return None
+
+    def read(path: str | os.PathLike[str] | None) -> bytes | None:
+        return Path(path).read_bytes() if path is not None else None
+
+    return grpc.ssl_channel_credentials(
+        root_certificates=read(ca_file), private_key=read(client_key), certificate_chain=read(client_cert)
+    )
+
+
 def _target(address: str | Sequence[str]) -> str:
     """The gRPC target of one server address or several replicas' (a comma list or a
     sequence of ``host:port``, schemes allowed). Several become gRPC's static list
@@ -299,7 +331,12 @@ class Client:
             to the next when it stops answering, and a ``Worker`` resumes its session there.
         token: a bearer token of the admin, worker or labeler role, or ``None`` for a server
             without access control.
-        credentials: ``grpc.ChannelCredentials`` for TLS; plaintext when ``None``.
+        credentials: ``grpc.ChannelCredentials`` for TLS; plaintext when ``None`` and the
+            address is not ``https://``.
+        ca_file: a PEM file of the CAs the server's certificate is checked against (a private
+            CA; ``LocalServer(tls=True).ca_file``) instead of the system's roots; implies TLS.
+        client_cert, client_key: a PEM client certificate and its key, for a server that asks
+            for one (``serve --tls-client-ca``).
         timeout: default deadline in seconds of unary calls (``None``: no deadline).
     """
 
@@ -309,8 +346,12 @@ class Client:
         token: str | None = None,
         *,
         credentials: grpc.ChannelCredentials | None = None,
+        ca_file: str | os.PathLike[str] | None = None,
+        client_cert: str | os.PathLike[str] | None = None,
+        client_key: str | os.PathLike[str] | None = None,
         timeout: float | None = 60.0,
     ) -> None:
+        credentials = _credentials(address, credentials, ca_file, client_cert, client_key)
         self.address = _target(address)
         self.token = token
         self.timeout = timeout
