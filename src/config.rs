@@ -409,6 +409,76 @@ mod tests {
     }
 
     #[test]
+    fn tls_files_and_a_tokens_file_come_from_the_config_file() {
+        let dir =
+            std::env::temp_dir().join(format!("apprentice-tls-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let (config, tokens) = (dir.join("apprentice.toml"), dir.join("tokens"));
+        std::fs::write(
+            &tokens,
+            format!(
+                "# one a line\nworker:wwwwwwwwwwwwwwww\nlabeler:sha256:{}  # hashed\n",
+                "ab".repeat(32)
+            ),
+        )
+        .expect("write tokens");
+        std::fs::write(
+            &config,
+            format!(
+                "tls_cert = \"/etc/apprentice/tls/tls.crt\"\ntls_key = \"/etc/apprentice/tls/tls.key\"\n\
+                 tokens = [\"admin:aaaaaaaaaaaaaaaa\"]\ntokens_file = {:?}\n",
+                tokens.display().to_string()
+            ),
+        )
+        .expect("write config");
+        let args = ServeArgs {
+            config: Some(config.clone()),
+            grpc_addr: None,
+            http_addr: None,
+            data_dir: None,
+            database_url: None,
+            durability: None,
+            max_batch_steps: None,
+            shutdown_grace_seconds: None,
+            request_timeout_seconds: None,
+            webhook_ca_file: None,
+            max_fit_panics: None,
+            compute_threads: Some(1),
+            tokens_file: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            tokens_env: Some(String::new()),
+        };
+        // An empty APPRENTICE_TOKENS still stands for the environment: the file's tokens list
+        // is not read, the tokens file is.
+        let options = args.resolve().expect("resolves");
+        assert_eq!(options.tokens.len(), 2);
+        let options = ServeArgs {
+            tokens_env: None,
+            ..args.clone()
+        };
+        let options = if std::env::var_os("APPRENTICE_TOKENS").is_none() {
+            options.resolve().expect("resolves")
+        } else {
+            return;
+        };
+        assert_eq!(
+            options.tokens.len(),
+            3,
+            "the file's admin and the tokens file's two"
+        );
+        let tls = options.tls.expect("TLS from the file");
+        assert_eq!(tls.cert, PathBuf::from("/etc/apprentice/tls/tls.crt"));
+        assert_eq!(tls.client_ca, None);
+
+        std::fs::write(&config, "tls_cert = \"/etc/apprentice/tls/tls.crt\"\n").expect("write");
+        let err = args.resolve().expect_err("a certificate without its key");
+        assert!(format!("{err:#}").contains("tls_key"), "{err:#}");
+        let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
     fn a_database_url_shows_without_its_password() {
         let url: DatabaseUrl = "postgres://apprentice:s3cret@db:5432/apprentice"
             .parse()

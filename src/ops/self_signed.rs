@@ -33,8 +33,13 @@ pub fn issue(hosts: &[String], days: u32, client: bool) -> anyhow::Result<Issued
     let until = now + Duration::from_secs(u64::from(days) * 86_400);
     let mut ca = CertificateParams::new(Vec::<String>::new()).context("the CA's parameters")?;
     ca.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
-    ca.distinguished_name
-        .push(DnType::CommonName, "apprentice self-signed CA");
+    // A name of its own: clients pick the CA of a certificate by its issuer's name, so two
+    // CAs of one name would take each other's certificates for forgeries.
+    let serial = uuid::Uuid::new_v4().simple().to_string();
+    ca.distinguished_name.push(
+        DnType::CommonName,
+        format!("apprentice self-signed CA {}", &serial[..12]),
+    );
     ca.not_before = now.into();
     ca.not_after = until.into();
     let ca = CertifiedIssuer::self_signed(ca, KeyPair::generate().context("the CA's key")?)

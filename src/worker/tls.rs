@@ -136,6 +136,9 @@ fn describe(err: &rustls::Error) -> String {
         E::InvalidCertificate(Cert::NotValidForName | Cert::NotValidForNameContext { .. }) => {
             "the server's certificate is for another host name than the address dialled"
         }
+        E::InvalidCertificate(Cert::BadSignature) => {
+            "the server's certificate is not signed by the trusted CA's key (another CA of the same name?)"
+        }
         E::InvalidCertificate(_) => "the server's certificate was refused",
         E::AlertReceived(alert) => return describe_alert(&format!("{alert:?}")),
         E::InvalidMessage(_) => {

@@ -277,7 +277,7 @@ async fn sigterm_with_a_stuck_client_exits_after_the_shutdown_grace() {
 
 /// Runs `apprentice serve` with `flags` and `env`, which must stop it from starting; returns
 /// what it wrote on stderr.
-fn serve_refused(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> String {
+pub(crate) fn serve_refused(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> String {
     let output = Command::new(env!("CARGO_BIN_EXE_apprentice"))
         .args([
             "serve",

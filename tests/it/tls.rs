@@ -461,3 +461,83 @@ fn sha2_hex(token: &str) -> String {
     use sha2::Digest;
     hex::encode(sha2::Sha256::digest(token.as_bytes()))
 }
+
+/// Through the binary: `tls self-signed` writes the files, `serve` takes them from the
+/// environment, `health` reaches it over TLS with `--ca-file` (and says why without), a key of
+/// another certificate stops the start naming the file, and `serve --help` tells the options.
+#[cfg(unix)]
+#[test]
+fn the_binary_serves_tls_with_files_from_tls_self_signed() {
+    use crate::process::{serve_refused, serve_with};
+    use std::process::Command;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let apprentice = env!("CARGO_BIN_EXE_apprentice");
+    for (out, host) in [("tls", "127.0.0.1"), ("other", "localhost")] {
+        let made = Command::new(apprentice)
+            .args(["tls", "self-signed", "--host", host, "--client", "--out"])
+            .arg(dir.path().join(out))
+            .output()
+            .expect("the binary runs");
+        assert!(made.status.success(), "{made:?}");
+    }
+    let file = |out: &str, name: &str| {
+        let path = dir.path().join(out).join(name);
+        assert!(path.is_file(), "{} is written", path.display());
+        path.to_str().expect("a UTF-8 path").to_string()
+    };
+    let served = serve_with(
+        &dir.path().join("data"),
+        &[],
+        &[
+            ("APPRENTICE_TLS_CERT", &file("tls", "cert.pem")),
+            ("APPRENTICE_TLS_KEY", &file("tls", "key.pem")),
+        ],
+    );
+    let server = served.grpc_url.replace("http://", "https://");
+    let health = |ca_file: Option<&str>| {
+        let mut command = Command::new(apprentice);
+        command.args(["health", "--server", &server]);
+        if let Some(ca_file) = ca_file {
+            command.args(["--ca-file", ca_file]);
+        }
+        command.output().expect("the binary runs")
+    };
+    let answered = health(Some(&file("tls", "ca.pem")));
+    assert!(answered.status.success(), "{answered:?}");
+    assert_eq!(String::from_utf8_lossy(&answered.stdout).trim(), "serving");
+    let refused = health(Some(&file("other", "ca.pem")));
+    assert!(!refused.status.success());
+    let said = String::from_utf8_lossy(&refused.stderr);
+    assert!(said.contains("not issued by a trusted CA"), "{said}");
+
+    let said = serve_refused(
+        &dir.path().join("data2"),
+        &[
+            "--tls-cert",
+            &file("tls", "cert.pem"),
+            "--tls-key",
+            &file("other", "key.pem"),
+        ],
+        &[],
+    );
+    assert!(
+        said.contains(&file("other", "key.pem")) && said.contains("is not the key"),
+        "{said}"
+    );
+
+    let help = Command::new(apprentice)
+        .args(["serve", "--help"])
+        .output()
+        .expect("the binary runs");
+    let help = String::from_utf8_lossy(&help.stdout);
+    for option in [
+        "--tls-cert",
+        "APPRENTICE_TLS_CERT",
+        "--tls-key",
+        "--tls-client-ca",
+        "--tokens-file",
+        "SIGHUP",
+    ] {
+        assert!(help.contains(option), "{option} is not in serve --help");
+    }
+}
