@@ -9,6 +9,15 @@ The server gets a fresh data folder (a temporary one unless ``data_dir`` is give
 loopback ports for gRPC and HTTP, and the tokens in ``APPRENTICE_TOKENS``; :meth:`start` waits
 until ``/healthz`` answers and the gRPC port accepts connections, :meth:`stop` sends SIGTERM
 (the server drains and exits 0) and kills it if it does not exit in time.
+
+With ``tls=True`` it serves both APIs over TLS, with a CA and certificates the binary makes
+(``apprentice tls self-signed``) in ``data_dir/tls``; clients trust ``server.ca_file``::
+
+    with LocalServer(binary, tokens=TOKENS, tls=True) as server:
+        client = Client(server.grpc_url, token="AAA", ca_file=server.ca_file)
+
+``client_ca=True`` also asks every client for a certificate of that CA (``server.client_cert``
+and ``server.client_key``).
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ import os
 import shutil
 import signal
 import socket
+import ssl
 import subprocess
 import tempfile
 import time
@@ -46,6 +56,9 @@ class LocalServer:
         data_dir: the SQLite folder; a temporary one (removed by :meth:`stop`) when ``None``.
         log_path: where the server's stdout and stderr go (``data_dir/server.log`` by default).
         startup_timeout: seconds to wait for the server to answer.
+        tls: serve over TLS with a certificate of a CA made for it (``ca_file``).
+        client_ca: with ``tls``, accept only clients presenting a certificate of that CA
+            (``client_cert``, ``client_key``).
     """
 
     def __init__(
@@ -55,7 +68,11 @@ class LocalServer:
         data_dir: str | Path | None = None,
         log_path: str | Path | None = None,
         startup_timeout: float = 30.0,
+        tls: bool = False,
+        client_ca: bool = False,
     ) -> None:
+        if client_ca and not tls:
+            raise ValueError("client_ca=True needs tls=True")
         self.binary = Path(binary)
         if not self.binary.is_file():
             raise FileNotFoundError(
@@ -69,6 +86,14 @@ class LocalServer:
         self.grpc_port = free_port()
         self.http_port = free_port()
         self.process: subprocess.Popen[bytes] | None = None
+        self.tls = tls
+        self.client_ca = client_ca
+        tls_dir = self.data_dir / "tls"
+        #: The CA the server's certificate is issued by (``None`` without TLS).
+        self.ca_file: Path | None = tls_dir / "ca.pem" if tls else None
+        #: A client certificate of that CA and its key, for ``client_ca=True``.
+        self.client_cert: Path | None = tls_dir / "client.pem" if tls else None
+        self.client_key: Path | None = tls_dir / "client-key.pem" if tls else None
 
     @property
     def grpc_address(self) -> str:
@@ -76,9 +101,31 @@ class LocalServer:
         return f"127.0.0.1:{self.grpc_port}"
 
     @property
+    def grpc_url(self) -> str:
+        """``http://127.0.0.1:PORT`` of the gRPC API, ``https://`` with TLS."""
+        return f"{'https' if self.tls else 'http'}://{self.grpc_address}"
+
+    @property
     def http_url(self) -> str:
-        """``http://127.0.0.1:PORT`` of the HTTP API."""
-        return f"http://127.0.0.1:{self.http_port}"
+        """``http://127.0.0.1:PORT`` of the HTTP API, ``https://`` with TLS."""
+        return f"{'https' if self.tls else 'http'}://127.0.0.1:{self.http_port}"
+
+    def _tls_flags(self) -> list[str]:
+        """Makes the TLS files (once) and returns serve's flags for them."""
+        if not self.tls:
+            return []
+        tls_dir = self.data_dir / "tls"
+        if not (tls_dir / "cert.pem").is_file():
+            hosts = ["--host", "127.0.0.1", "--host", "localhost"]
+            subprocess.run(
+                [str(self.binary), "tls", "self-signed", "--out", str(tls_dir), *hosts, "--client"],
+                check=True,
+                capture_output=True,
+            )
+        flags = ["--tls-cert", str(tls_dir / "cert.pem"), "--tls-key", str(tls_dir / "key.pem")]
+        if self.client_ca:
+            flags += ["--tls-client-ca", str(tls_dir / "ca.pem")]
+        return flags
 
     def start(self) -> LocalServer:
         """Starts the process and waits until it serves (raises ``RuntimeError`` with the end
@@ -93,6 +140,7 @@ class LocalServer:
         # Errors without anyhow's backtrace, so the first lines of the log say what went wrong.
         env.setdefault("RUST_LIB_BACKTRACE", "0")
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        tls_flags = self._tls_flags()
         with open(self.log_path, "ab") as log:
             self.process = subprocess.Popen(
                 [
@@ -104,6 +152,7 @@ class LocalServer:
                     self.grpc_address,
                     "--http-addr",
                     f"127.0.0.1:{self.http_port}",
+                    *tls_flags,
                 ],
                 stdout=log,
                 stderr=subprocess.STDOUT,
@@ -124,8 +173,13 @@ class LocalServer:
         raise RuntimeError(message)
 
     def _healthy(self) -> bool:
+        context = None
+        if self.tls:
+            context = ssl.create_default_context(cafile=str(self.ca_file))
+            if self.client_ca:
+                context.load_cert_chain(str(self.client_cert), str(self.client_key))
         try:
-            with urllib.request.urlopen(f"{self.http_url}/healthz", timeout=1) as response:
+            with urllib.request.urlopen(f"{self.http_url}/healthz", timeout=1, context=context) as response:
                 if response.status != 200:
                     return False
         except (urllib.error.URLError, ConnectionError, OSError):
