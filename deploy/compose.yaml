@@ -171,6 +171,76 @@ services:
     <<: *worker-pg
     command: ["worker", "--run-name", "track-dagger", "--name", "worker-pg-2"]
 
+  # TLS (the profile "tls"): a server over TLS with a certificate of a CA made once by a one-shot
+  # container (`apprentice tls self-signed --if-absent`), a run and a worker that trust that CA:
+  #   docker compose -f deploy/compose.yaml --profile tls up --build server-tls worker-tls create-run-tls
+  # Then: https://localhost:8443/v1/runs (curl --cacert: `docker compose cp tls-certs:/var/lib/apprentice/tls/ca.pem .`),
+  # gRPC on 50443.
+  tls-certs:
+    profiles: ["tls"]
+    image: apprentice:latest
+    # The volume is mounted where the image's user owns the folder, so the files are its.
+    command: ["tls", "self-signed", "--if-absent", "--out", "/var/lib/apprentice/tls", "--host", "server-tls", "--host", "localhost", "--host", "127.0.0.1"]
+    volumes:
+      - apprentice-tls:/var/lib/apprentice
+    restart: "no"
+
+  server-tls:
+    profiles: ["tls"]
+    image: apprentice:latest
+    command: ["serve", "--config", "/etc/apprentice/apprentice.toml"]
+    environment:
+      APPRENTICE_LOG_FORMAT: json
+      APPRENTICE_TOKENS: "admin:${APPRENTICE_ADMIN_TOKEN:-compose-admin-token-change-me},worker:${APPRENTICE_WORKER_TOKEN:-compose-worker-token-change-me}"
+      APPRENTICE_TLS_CERT: /etc/apprentice-tls/tls/cert.pem
+      APPRENTICE_TLS_KEY: /etc/apprentice-tls/tls/key.pem
+    ports:
+      - "50443:50051"
+      - "8443:8080"
+    volumes:
+      - apprentice-tls-data:/var/lib/apprentice
+      - apprentice-tls:/etc/apprentice-tls:ro
+    depends_on:
+      tls-certs:
+        condition: service_completed_successfully
+    healthcheck:
+      test: ["CMD", "apprentice", "health", "--server", "https://127.0.0.1:50051", "--ca-file", "/etc/apprentice-tls/tls/ca.pem"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+
+  create-run-tls:
+    profiles: ["tls"]
+    image: apprentice:latest
+    command: ["create-run", "--if-absent", "/etc/apprentice/runs/track-dagger.json"]
+    environment:
+      APPRENTICE_SERVER: https://server-tls:50051
+      APPRENTICE_CA_FILE: /etc/apprentice-tls/tls/ca.pem
+      APPRENTICE_TOKEN: ${APPRENTICE_ADMIN_TOKEN:-compose-admin-token-change-me}
+    volumes:
+      - apprentice-tls:/etc/apprentice-tls:ro
+    depends_on:
+      server-tls:
+        condition: service_healthy
+    restart: "no"
+
+  worker-tls:
+    profiles: ["tls"]
+    image: apprentice:latest
+    command: ["worker", "--run-name", "track-dagger", "--name", "worker-tls"]
+    environment:
+      APPRENTICE_SERVER: https://server-tls:50051
+      APPRENTICE_CA_FILE: /etc/apprentice-tls/tls/ca.pem
+      APPRENTICE_TOKEN: ${APPRENTICE_WORKER_TOKEN:-compose-worker-token-change-me}
+    volumes:
+      - apprentice-tls:/etc/apprentice-tls:ro
+    depends_on:
+      server-tls:
+        condition: service_healthy
+    restart: on-failure
+
 volumes:
   apprentice-data: {}
   postgres-data: {}
+  apprentice-tls: {}
+  apprentice-tls-data: {}

@@ -124,6 +124,10 @@ enum TlsCommand {
         /// Also issue a client certificate.
         #[arg(long)]
         client: bool,
+        /// Leave the folder as it is when it already holds a cert.pem (a one-shot container
+        /// started again keeps the CA its clients trust).
+        #[arg(long)]
+        if_absent: bool,
     },
 }
 
@@ -376,7 +380,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             hosts,
             days,
             client,
+            if_absent,
         }) => {
+            if if_absent && out.join("cert.pem").is_file() {
+                eprintln!("{} already holds cert.pem; left as it is", out.display());
+                return Ok(());
+            }
             for file in apprentice::ops::self_signed::write(&out, &hosts, days, client)? {
                 println!("{}", file.display());
             }

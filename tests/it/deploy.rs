@@ -233,3 +233,109 @@ fn the_grafana_dashboard_asks_only_for_metrics_the_server_exports() {
     }
     assert!(names >= 10);
 }
+
+#[test]
+fn the_tls_overlay_mounts_the_secret_and_probes_over_tls() {
+    let dir = deploy().join("kubernetes/tls");
+    let kustomization = &yaml_documents(&dir.join("kustomization.yaml"))[0];
+    let listed = |key: &str| -> Vec<String> {
+        kustomization[key]
+            .as_sequence()
+            .expect(key)
+            .iter()
+            .map(|entry| {
+                entry
+                    .as_str()
+                    .or(entry["path"].as_str())
+                    .expect("a path")
+                    .to_string()
+            })
+            .collect()
+    };
+    for file in listed("resources").into_iter().chain(listed("patches")) {
+        assert!(dir.join(&file).is_file(), "{file} is not there");
+    }
+
+    // The server's patch: the Secret's files in the variables `serve` reads, and a readiness
+    // probe that asks grpc.health.v1 over TLS (the kubelet's gRPC probe speaks plaintext).
+    let server = &yaml_documents(&dir.join("server-tls.yaml"))[0];
+    let pod = &server["spec"]["template"]["spec"];
+    let container = &pod["containers"][0];
+    let env: Vec<(&str, &str)> = container["env"]
+        .as_sequence()
+        .expect("env")
+        .iter()
+        .filter_map(|v| Some((v["name"].as_str()?, v["value"].as_str()?)))
+        .collect();
+    let mount = container["volumeMounts"][0]["mountPath"]
+        .as_str()
+        .expect("the Secret's mount");
+    for (name, file) in [
+        ("APPRENTICE_TLS_CERT", "tls.crt"),
+        ("APPRENTICE_TLS_KEY", "tls.key"),
+    ] {
+        assert!(
+            env.contains(&(name, &*format!("{mount}/{file}"))),
+            "{env:?}"
+        );
+    }
+    assert_eq!(
+        pod["volumes"][0]["secret"]["secretName"].as_str(),
+        Some("apprentice-tls")
+    );
+    let probe: Vec<&str> = container["readinessProbe"]["exec"]["command"]
+        .as_sequence()
+        .expect("an exec probe")
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert_eq!(
+        probe,
+        [
+            "apprentice",
+            "health",
+            "--server",
+            "https://127.0.0.1:50051",
+            "--ca-file",
+            &*format!("{mount}/ca.crt")
+        ]
+    );
+    assert!(container["readinessProbe"]["grpc"].is_null());
+    assert_eq!(
+        container["livenessProbe"]["httpGet"]["scheme"].as_str(),
+        Some("HTTPS")
+    );
+
+    // The certificate is for the address the probe dials, into the Secret the pod mounts.
+    let certificates = yaml_documents(&dir.join("certificate.yaml"));
+    let server_certificate = certificates
+        .iter()
+        .find(|m| m["spec"]["secretName"].as_str() == Some("apprentice-tls"))
+        .expect("the server's Certificate");
+    assert_eq!(
+        server_certificate["spec"]["ipAddresses"][0].as_str(),
+        Some("127.0.0.1")
+    );
+
+    // The workers dial https:// and trust the CA.
+    for manifest in yaml_documents(&dir.join("workers-tls.yaml")) {
+        let container = &manifest["spec"]["template"]["spec"]["containers"][0];
+        let env = container["env"].as_sequence().expect("env");
+        let value = |name: &str| {
+            env.iter()
+                .find(|v| v["name"].as_str() == Some(name))
+                .and_then(|v| v["value"].as_str())
+        };
+        assert_eq!(value("APPRENTICE_SERVER"), Some("https://apprentice:50051"));
+        assert!(value("APPRENTICE_CA_FILE").is_some_and(|f| f.ends_with("/ca.crt")));
+    }
+
+    // Compose's TLS profile: the one-shot container makes the files the server serves with.
+    let compose = &yaml_documents(&deploy().join("compose.yaml"))[0];
+    let certs = &compose["services"]["tls-certs"]["command"];
+    assert_eq!(certs[0].as_str(), Some("tls"));
+    let server = &compose["services"]["server-tls"]["environment"];
+    assert!(server["APPRENTICE_TLS_CERT"]
+        .as_str()
+        .is_some_and(|f| f.ends_with("cert.pem")));
+}
