@@ -30,8 +30,8 @@ use super::tls::{Listener, ServerTls};
 const ACCEPT_BACKOFF: Duration = Duration::from_secs(1);
 
 /// Accepts connections on `listener` and serves `router` on each until `shutdown`, then waits
-/// for the open connections to finish their requests and close.
-/// With `tls`, every connection speaks TLS.
+/// for the open connections to finish their requests and close. With `tls`, every connection
+/// speaks TLS.
 pub async fn serve(
     listener: TcpListener,
     router: Router,
@@ -44,18 +44,13 @@ pub async fn serve(
         tokio::select! {
             accepted = listener.accept() => match accepted {
                 Ok((stream, _peer)) => {
-                    let (router, tls, shutdown) = (router.clone(), tls.clone(), shutdown.clone());
-                    connections.spawn(async move {
-                        let _ = stream.set_nodelay(true);
-                        match tls {
-                            None => serve_connection(stream, router, header_read_timeout, shutdown).await,
-                            Some(tls) => {
-                                if let Some(stream) = tls.accept(Listener::Http, stream, header_read_timeout).await {
-                                    serve_connection(stream, router, header_read_timeout, shutdown).await;
-                                }
-                            }
-                        }
-                    });
+                    connections.spawn(serve_accepted(
+                        stream,
+                        router.clone(),
+                        tls.clone(),
+                        header_read_timeout,
+                        shutdown.clone(),
+                    ));
                 }
                 Err(err) if is_connection_error(&err) => {}
                 Err(err) => {
@@ -81,6 +76,27 @@ pub(super) fn is_connection_error(err: &std::io::Error) -> bool {
         err.kind(),
         ConnectionRefused | ConnectionAborted | ConnectionReset
     )
+}
+
+/// Serves one accepted connection, after its TLS handshake when `tls` is given (a handshake
+/// that fails or outlasts the header timeout closes it).
+async fn serve_accepted(
+    stream: TcpStream,
+    router: Router,
+    tls: Option<ServerTls>,
+    header_read_timeout: Duration,
+    shutdown: CancellationToken,
+) {
+    let _ = stream.set_nodelay(true);
+    let Some(tls) = tls else {
+        return serve_connection(stream, router, header_read_timeout, shutdown).await;
+    };
+    if let Some(stream) = tls
+        .accept(Listener::Http, stream, header_read_timeout)
+        .await
+    {
+        serve_connection(stream, router, header_read_timeout, shutdown).await;
+    }
 }
 
 /// Serves one connection (HTTP/1.1, or HTTP/2 with prior knowledge or by ALPN) until the
@@ -132,7 +148,8 @@ pub fn tls_incoming(
                     Some(Ok(stream)) => {
                         let (tls, ready) = (tls.clone(), ready.clone());
                         handshakes.spawn(async move {
-                            if let Some(stream) = tls.accept(Listener::Grpc, stream, handshake_timeout).await {
+                            let accepted = tls.accept(Listener::Grpc, stream, handshake_timeout);
+                            if let Some(stream) = accepted.await {
                                 let _ = ready.send(Ok(stream)).await;
                             }
                         });
