@@ -17,14 +17,24 @@ use tonic::transport::{Certificate, ClientTlsConfig, Identity};
 pub struct ClientTls {
     /// A PEM file of the CA certificates an https:// server's certificate is checked against
     /// (a private CA, a self-signed certificate) instead of the built-in Mozilla roots.
-    #[arg(long, env = "APPRENTICE_CA_FILE")]
+    #[arg(long, env = "APPRENTICE_CA_FILE", global = true)]
     pub ca_file: Option<PathBuf>,
     /// A PEM client certificate to present to a server that asks for one (its
     /// --tls-client-ca); needs --client-key.
-    #[arg(long, env = "APPRENTICE_CLIENT_CERT", requires = "client_key")]
+    #[arg(
+        long,
+        env = "APPRENTICE_CLIENT_CERT",
+        requires = "client_key",
+        global = true
+    )]
     pub client_cert: Option<PathBuf>,
     /// The PEM private key of --client-cert.
-    #[arg(long, env = "APPRENTICE_CLIENT_KEY", requires = "client_cert")]
+    #[arg(
+        long,
+        env = "APPRENTICE_CLIENT_KEY",
+        requires = "client_cert",
+        global = true
+    )]
     pub client_key: Option<PathBuf>,
 }
 
