@@ -214,6 +214,7 @@ impl ServeArgs {
             tokens,
             token_source: Some(token_source),
             tls,
+            reload_poll: crate::server::RELOAD_POLL,
             shutdown_grace,
             request_timeout,
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,

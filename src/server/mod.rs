@@ -18,7 +18,7 @@ mod rollouts_grpc;
 mod runs_grpc;
 mod tls;
 
-pub use reload::{Reloader, TokenSource};
+pub use reload::{Reloader, TokenSource, POLL as RELOAD_POLL};
 pub use tls::TlsFiles;
 
 use std::net::SocketAddr;
@@ -121,6 +121,10 @@ pub struct ServeOptions {
     pub token_source: Option<TokenSource>,
     /// Serve both listeners over TLS with these files; none serves plaintext.
     pub tls: Option<TlsFiles>,
+    /// How often the TLS and token files are looked at for changes: [`reload::POLL`], unless
+    /// a test shortens it (no flag or setting sets it).
+    #[doc(hidden)]
+    pub reload_poll: Duration,
     /// How long shutdown waits for clients' calls before it closes their connections.
     pub shutdown_grace: Duration,
     /// How long an HTTP request may take, from its headers to its response (408 past it).
@@ -158,6 +162,7 @@ impl ServeOptions {
             tokens,
             token_source: None,
             tls: None,
+            reload_poll: reload::POLL,
             shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
             header_read_timeout: DEFAULT_HEADER_READ_TIMEOUT,
@@ -306,7 +311,11 @@ pub async fn start_with_clock(
         tokens: service.core.tokens.clone(),
         token_source: options.token_source.clone(),
     };
-    tokio::spawn(reloader.clone().watch(shutdown.clone()));
+    tokio::spawn(
+        reloader
+            .clone()
+            .watch(options.reload_poll, shutdown.clone()),
+    );
     tracing::info!(%grpc_addr, %http_addr, tls = tls.is_some(), "serving");
     if options.announce {
         // One plain line on stdout for scripts and supervisors that start us on port 0.

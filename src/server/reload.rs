@@ -103,16 +103,16 @@ impl Reloader {
         (tls, tokens)
     }
 
-    /// Looks at the files every [`POLL`] until `shutdown`, reloading the certificate when its
+    /// Looks at the files every `poll` until `shutdown`, reloading the certificate when its
     /// file or its key's changed, and the tokens when one of theirs did.
-    pub(super) async fn watch(self, shutdown: CancellationToken) {
+    pub(super) async fn watch(self, poll: Duration, shutdown: CancellationToken) {
         let (tls_files, token_files) = self.watched();
         if tls_files.is_empty() && token_files.is_empty() {
             return;
         }
         let mut tls_seen = modified(&tls_files);
         let mut tokens_seen = modified(&token_files);
-        let mut ticks = tokio::time::interval(POLL);
+        let mut ticks = tokio::time::interval(poll);
         ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
             tokio::select! {

@@ -541,3 +541,58 @@ fn the_binary_serves_tls_with_files_from_tls_self_signed() {
         assert!(help.contains(option), "{option} is not in serve --help");
     }
 }
+
+/// Unasked: a tokens file and a certificate that change on disk are read again (every 50 ms
+/// here, every 5 s by default), and the change holds for the next call and connection.
+#[tokio::test]
+async fn changed_files_are_picked_up_without_a_signal() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let (old_ca, new_ca) = (Ca::new(dir.path(), "old"), Ca::new(dir.path(), "new"));
+    let (cert, key) = old_ca.issue(dir.path(), "server", &["127.0.0.1"], false);
+    let tokens_file = dir.path().join("tokens");
+    let (old, new) = ("old-worker-token-00001", "new-worker-token-00001");
+    std::fs::write(&tokens_file, format!("worker:{old}\n")).expect("write");
+    let read = tokens_file.clone();
+    let source = apprentice::server::TokenSource::new(vec![tokens_file.clone()], move || {
+        let text = std::fs::read_to_string(&read)?;
+        Ok(apprentice::service::auth::Tokens::parse(text.lines())?)
+    });
+    let options = ServeOptions {
+        tls: Some(TlsFiles {
+            cert: cert.clone(),
+            key: key.clone(),
+            client_ca: None,
+        }),
+        tokens: apprentice::service::auth::Tokens::parse([&*format!("worker:{old}")])
+            .expect("valid"),
+        token_source: Some(source),
+        reload_poll: Duration::from_millis(50),
+        ..test_options(&dir.path().join("data"))
+    };
+    let app = spawn_app_with(options, Arc::new(SystemClock)).await;
+    let url = app.server.grpc_url();
+    let (trust_old, trust_new) = (trusting(&old_ca, None), trusting(&new_ca, None));
+    assert!(list_runs(&url, old, &trust_old).await.is_ok());
+
+    std::fs::write(&tokens_file, format!("worker:{new}\n")).expect("write");
+    let (rotated_cert, rotated_key) = new_ca.issue(dir.path(), "rotated", &["127.0.0.1"], false);
+    std::fs::copy(&rotated_cert, &cert).expect("copy");
+    std::fs::copy(&rotated_key, &key).expect("copy");
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while list_runs(&url, new, &trust_new).await.is_err() {
+        assert!(
+            Instant::now() < deadline,
+            "the new files were never picked up"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let status = list_runs(&url, old, &trust_new)
+        .await
+        .expect_err("the removed token");
+    assert_eq!(status.code(), Code::Unauthenticated);
+    assert!(
+        list_runs(&url, new, &trust_old).await.is_err(),
+        "the old CA's certificate is gone"
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
