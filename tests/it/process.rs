@@ -33,7 +33,7 @@ pub(crate) fn serve(data_dir: &Path) -> Served {
 }
 
 /// [`serve`] with more flags and environment variables.
-fn serve_with(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Served {
+pub(crate) fn serve_with(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> Served {
     serve_at(data_dir, "127.0.0.1:0", flags, env)
 }
 
@@ -277,7 +277,7 @@ async fn sigterm_with_a_stuck_client_exits_after_the_shutdown_grace() {
 
 /// Runs `apprentice serve` with `flags` and `env`, which must stop it from starting; returns
 /// what it wrote on stderr.
-fn serve_refused(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> String {
+pub(crate) fn serve_refused(data_dir: &Path, flags: &[&str], env: &[(&str, &str)]) -> String {
     let output = Command::new(env!("CARGO_BIN_EXE_apprentice"))
         .args([
             "serve",
