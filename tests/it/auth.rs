@@ -3,7 +3,7 @@
 
 use crate::common::*;
 use apprentice::proto as pb;
-use apprentice::worker::channel;
+use apprentice::worker::{channel, AuthChannel};
 use tonic::Code;
 
 #[tokio::test]
@@ -11,11 +11,16 @@ async fn grpc_calls_need_a_token_of_the_right_role() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
     let url = app.server.grpc_url();
-    let runs_as =
-        |token: Option<&str>| pb::runs_client::RunsClient::new(channel(&url, token).expect("url"));
-    let rollouts_as = |token: Option<&str>| {
-        pb::rollouts_client::RolloutsClient::new(channel(&url, token).expect("url"))
-    };
+    grpc_roles(&app, |token| channel(&url, token).expect("url")).await;
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+/// The gRPC side of the roles on `app`, through channels `channel_as(token)` makes (plaintext,
+/// or TLS in `tls.rs`).
+pub(crate) async fn grpc_roles(app: &TestApp, channel_as: impl Fn(Option<&str>) -> AuthChannel) {
+    let runs_as = |token: Option<&str>| pb::runs_client::RunsClient::new(channel_as(token));
+    let rollouts_as =
+        |token: Option<&str>| pb::rollouts_client::RolloutsClient::new(channel_as(token));
     let create = || pb::CreateRunRequest {
         spec: Some(continuous_spec(3, 10, 1)),
         if_absent: false,
@@ -78,35 +83,44 @@ async fn grpc_calls_need_a_token_of_the_right_role() {
         5
     );
     assert_eq!(
-        get_run(&app, &run.id).await.steps,
+        get_run(app, &run.id).await.steps,
         5,
         "only the authorised batch is stored"
     );
 
     // Health and reflection stay open for probes.
-    let mut health =
-        tonic_health::pb::health_client::HealthClient::new(channel(&url, None).expect("url"));
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel_as(None));
     health
         .check(tonic_health::pb::HealthCheckRequest {
             service: String::new(),
         })
         .await
         .expect("health needs no token");
-    app.server.shutdown().await.expect("clean shutdown");
 }
 
 #[tokio::test]
 async fn http_calls_need_a_token_of_the_right_role() {
     let dir = tempfile::tempdir().expect("temp dir");
     let app = spawn_app_in(dir.path(), 4096).await;
+    http_roles(&app, |token| match token {
+        Some(token) => http_as(token),
+        None => reqwest::Client::new(),
+    })
+    .await;
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+/// The HTTP side of the roles on `app`, through clients `client_as(token)` makes.
+pub(crate) async fn http_roles(app: &TestApp, client_as: impl Fn(Option<&str>) -> reqwest::Client) {
     let base = app.server.http_url();
+    let http_as = |token: &str| client_as(Some(token));
     let spec = serde_json::json!({
         "name": "auth", "observation_dim": 3,
         "action_space": {"continuous": {"low": [-1, 0], "high": [1, 1]}},
         "algorithm": "dagger", "learner": {"kind": "ridge", "lambda": 1.0},
         "quota": {"steps": 10}, "iterations": 1
     });
-    let anonymous = reqwest::Client::new();
+    let anonymous = client_as(None);
     let response = anonymous
         .post(format!("{base}/v1/runs"))
         .json(&spec)
@@ -187,7 +201,6 @@ async fn http_calls_need_a_token_of_the_right_role() {
             "{open} needs no token"
         );
     }
-    app.server.shutdown().await.expect("clean shutdown");
 }
 
 /// The lifecycle calls on both transports under each credential: none and a wrong token are

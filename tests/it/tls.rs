@@ -258,6 +258,40 @@ async fn grpc_and_http_speak_tls_and_refuse_plaintext_and_certificates_not_trust
     app.server.shutdown().await.expect("clean shutdown");
 }
 
+/// The roles of `auth.rs`, call for call, over TLS: no token or a wrong one refused, a token of
+/// the wrong role forbidden, each role doing its work, health and the open routes open.
+#[tokio::test]
+async fn the_roles_hold_over_tls_as_in_plaintext() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let ca = Ca::new(dir.path(), "roles");
+    let server_files = ca.issue(dir.path(), "server", &["127.0.0.1"], false);
+    let mut app = tls_app(&dir.path().join("data"), server_files, None).await;
+    let url = app.server.grpc_url();
+    let tls = trusting(&ca, None);
+    app.channel = tls_channel(&url, Some(ADMIN_TOKEN), &tls).expect("a valid URL");
+    crate::auth::grpc_roles(&app, |token| {
+        tls_channel(&url, token, &tls).expect("a valid URL")
+    })
+    .await;
+    let ca_pem = std::fs::read(&ca.file).expect("the CA file");
+    crate::auth::http_roles(&app, |token| {
+        let mut headers = reqwest::header::HeaderMap::new();
+        if let Some(token) = token {
+            headers.insert(
+                reqwest::header::AUTHORIZATION,
+                format!("Bearer {token}").parse().expect("a header"),
+            );
+        }
+        reqwest::Client::builder()
+            .add_root_certificate(reqwest::Certificate::from_pem(&ca_pem).expect("a CA"))
+            .default_headers(headers)
+            .build()
+            .expect("a client")
+    })
+    .await;
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
 #[tokio::test]
 async fn a_key_that_is_not_the_certificates_or_a_missing_file_stops_the_start() {
     let dir = tempfile::tempdir().expect("temp dir");
