@@ -1,7 +1,7 @@
 //! Scoring a policy version: episodes of a built-in simulator driven by the learner alone
 //! (β = 0), the validation that "return the best π̂ᵢ on validation" ranks by.
 
-use crate::domain::Evaluation;
+use crate::domain::{Evaluation, ScoreInterval, Validation};
 use crate::envs::{Env, EpisodeReport, LAPS_FLOOR};
 use rand::{Rng, SeedableRng};
 
@@ -36,12 +36,43 @@ pub fn run_episode(env: &mut dyn Env, policy: &Policy, episode_seed: u64) -> Epi
 }
 
 /// Mean return and steps per episode; falls per lap pooled over all episodes
-/// (Σ falls / Σ laps), the SuperTuxKart measure.
-pub fn evaluate(env: &mut dyn Env, policy: &Policy, run_seed: u64, episodes: u32) -> Evaluation {
+/// (Σ falls / Σ laps), the SuperTuxKart measure; `validation`'s score, and each episode's
+/// with their [`ScoreInterval`]. Episode k is reset with [`evaluation_seed`]`(run_seed, k)`,
+/// so evaluating a version on more episodes repeats the first ones exactly.
+pub fn evaluate(
+    env: &mut dyn Env,
+    policy: &Policy,
+    run_seed: u64,
+    episodes: u32,
+    validation: &Validation,
+) -> Evaluation {
     let reports: Vec<EpisodeReport> = (0..episodes)
         .map(|k| run_episode(env, policy, evaluation_seed(run_seed, k)))
         .collect();
-    summarize(&reports)
+    let mut evaluation = summarize(&reports);
+    evaluation.score = validation.score(&evaluation);
+    evaluation.scores = reports
+        .iter()
+        .map(|r| episode_score(validation, r))
+        .collect::<Option<Vec<f64>>>()
+        .unwrap_or_default();
+    evaluation.interval = ScoreInterval::of(&evaluation.scores);
+    evaluation
+}
+
+/// One episode's validated score: its return, or the named field of the evaluation
+/// (`falls_per_lap` is the episode's own falls over its laps, so the interval of a track
+/// run's score is over episodes' rates, while its score pools them). `None` for a metric the
+/// server's episodes do not measure.
+pub fn episode_score(validation: &Validation, report: &EpisodeReport) -> Option<f64> {
+    match validation.metric.as_deref() {
+        None => Some(report.total_return),
+        Some("falls_per_lap") => Some(f64::from(report.falls) / report.laps.max(LAPS_FLOOR)),
+        Some("laps") => Some(report.laps),
+        Some("mean_steps") => Some(f64::from(report.steps)),
+        Some(_) => None,
+    }
+    .filter(|s| s.is_finite())
 }
 
 pub fn summarize(reports: &[EpisodeReport]) -> Evaluation {

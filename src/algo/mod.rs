@@ -10,6 +10,7 @@
 //! | [`dart`] | DART's noise fitted to the learner's error |
 //! | [`bc`] | behaviour cloning on uploaded data (the GUITAR paper's BC baselines) |
 //! | [`evaluate`] | β = 0 episodes that score a version |
+//! | [`race`] | the race that picks the best version among those within noise (paired episodes, a budget) |
 //!
 //! The β schedules themselves are spec data (`domain::beta`).
 
@@ -18,4 +19,5 @@ pub mod bc;
 pub mod dagger;
 pub mod dart;
 pub mod evaluate;
+pub mod race;
 pub mod rollout;

@@ -5,13 +5,17 @@
 //! user's own it cannot, so workers run the episodes and report them
 //! (`Rollouts.ReportEvaluation`): per episode its seed, return, steps and named metrics. A
 //! version's reported evaluation is the mean over the first `evaluation_episodes` distinct
-//! episodes (by seed) that arrived for it; it is ranked once it has all of them.
+//! episodes (by seed) that arrived for it; it is ranked once it has all of them. Every
+//! evaluation of two episodes or more carries the [`ScoreInterval`] of its validated score,
+//! and a race (`algo::race`) may ask for more episodes of the versions it cannot yet tell
+//! apart, up to [`Validation::max_episodes`] each.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
 use super::error::FieldError;
+use super::interval::ScoreInterval;
 use super::limits::{MAX_EPISODE_METRICS, MAX_EVALUATION_EPISODES, MAX_METRIC_NAME_CHARS};
 
 /// Who ran a version's evaluation episodes.
@@ -52,6 +56,16 @@ pub struct Evaluation {
     /// The score under the run's [`Validation`], for readers (ranking recomputes it).
     #[serde(default)]
     pub score: Option<f64>,
+    /// The validated score of each episode summarised: count, mean, standard deviation and
+    /// its 95 % interval. `None` with fewer than two episodes (and for evaluations stored
+    /// before intervals were kept).
+    #[serde(default)]
+    pub interval: Option<ScoreInterval>,
+    /// The server's evaluations: each episode's validated score, episode k's (reset with the
+    /// k-th evaluation seed) at k, what a race pairs with the other versions' episodes.
+    /// Empty for reported evaluations, whose episodes are stored one per row.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scores: Vec<f64>,
 }
 
 /// Whether the validation score is to be maximised or minimised.
@@ -79,9 +93,46 @@ pub struct Validation {
     pub metric: Option<String>,
     #[serde(default)]
     pub goal: ValidationGoal,
+    /// The most episodes a version is evaluated on when the race for the best version asks
+    /// for more; `None`: eight times `evaluation_episodes`.
+    #[serde(default)]
+    pub max_episodes: Option<u32>,
+    /// The episodes beyond `evaluation_episodes` the race may ask for over the whole run;
+    /// `None`: four times `evaluation_episodes` per iteration (at most five times the plain
+    /// evaluation's episodes in all).
+    #[serde(default)]
+    pub race_episodes: Option<u32>,
 }
 
 impl Validation {
+    /// The per-version cap of a run that evaluates `wanted` episodes of each version.
+    pub fn max_episodes(&self, wanted: u32) -> u32 {
+        self.max_episodes
+            .unwrap_or(wanted.saturating_mul(8))
+            .clamp(wanted, MAX_EVALUATION_EPISODES.max(wanted))
+    }
+
+    /// The run's extra episodes of a run of `iterations` that evaluates `wanted` per version.
+    pub fn race_episodes(&self, wanted: u32, iterations: u32) -> u32 {
+        self.race_episodes
+            .unwrap_or(wanted.saturating_mul(4).saturating_mul(iterations))
+    }
+
+    /// One reported episode's validated score: its return, or the named metric (a reported
+    /// metric of that name first; `mean_steps` is the episode's steps). `None` when the
+    /// episode lacks it.
+    pub fn episode_score(&self, episode: &EvaluationEpisode) -> Option<f64> {
+        match self.metric.as_deref() {
+            None => Some(episode.total_return),
+            Some(name) => episode
+                .metrics
+                .get(name)
+                .copied()
+                .or((name == "mean_steps").then_some(f64::from(episode.steps))),
+        }
+        .filter(|v| v.is_finite())
+    }
+
     /// The score of `evaluation`: the mean return, or the named metric (a reported metric of
     /// that name first, then the evaluation's field). `None` when the evaluation lacks it or
     /// it is not a finite number.
@@ -116,6 +167,14 @@ impl Validation {
         if let Some(metric) = &self.metric {
             check_metric_name("metric", metric)?;
         }
+        if let Some(episodes) = self.max_episodes {
+            if episodes > MAX_EVALUATION_EPISODES {
+                return Err(FieldError::new(
+                    "max_episodes",
+                    format!("{episodes} is more than {MAX_EVALUATION_EPISODES}"),
+                ));
+            }
+        }
         Ok(())
     }
 }
@@ -141,6 +200,14 @@ pub fn check_metric_name(field: &str, name: &str) -> Result<(), FieldError> {
         ));
     }
     Ok(())
+}
+
+/// Episodes of a version the race for the best version asks workers to run and report: the
+/// version's contenders all get the same seeds.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EvaluationRequest {
+    pub version: u32,
+    pub seeds: Vec<u64>,
 }
 
 /// One evaluation episode as a worker reports it.
@@ -264,8 +331,15 @@ pub fn summarize_reported(episodes: &[EvaluationEpisode], validation: &Validatio
         metrics,
         source: EvaluationSource::Workers,
         score: None,
+        interval: None,
+        scores: Vec::new(),
     };
     evaluation.score = validation.score(&evaluation);
+    let scores: Vec<f64> = episodes
+        .iter()
+        .filter_map(|e| validation.episode_score(e))
+        .collect();
+    evaluation.interval = ScoreInterval::of(&scores);
     evaluation
 }
 
@@ -302,6 +376,14 @@ mod tests {
         assert_eq!(e.metrics["crashes"], 2.0);
         assert_eq!(e.laps, 2.0, "a laps metric fills the field");
         assert_eq!(e.score, Some(2.0));
+        // Crashes 1 and 3: s = √2, and 2 ± 12.7062 · √2 / √2.
+        let interval = e.interval.expect("two episodes");
+        assert_eq!((interval.episodes, interval.mean), (2, 2.0));
+        assert!((interval.std - 2f64.sqrt()).abs() < 1e-12);
+        assert!(
+            (interval.low - (2.0 - 12.7062)).abs() < 1e-9,
+            "{interval:?}"
+        );
         assert_eq!(e.source, EvaluationSource::Workers);
         assert!(validation.better(1.0, 2.0));
     }

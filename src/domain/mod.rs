@@ -14,6 +14,7 @@ pub mod error;
 pub mod evaluation;
 pub mod failure;
 pub mod frame;
+pub mod interval;
 pub mod irl;
 pub mod labeling;
 pub mod learner;
@@ -31,9 +32,12 @@ pub use beta::BetaSchedule;
 pub use dataset::{DatasetInfo, DatasetKind, Transition};
 pub use env::{EnvSpec, SimulatorShape};
 pub use error::{ApiError, FieldError};
-pub use evaluation::{Evaluation, EvaluationEpisode, EvaluationSource, Validation, ValidationGoal};
+pub use evaluation::{
+    Evaluation, EvaluationEpisode, EvaluationRequest, EvaluationSource, Validation, ValidationGoal,
+};
 pub use failure::{Failure, FailureCause, Failures};
 pub use frame::{Frame, MediaType};
+pub use interval::ScoreInterval;
 pub use irl::{IrlOptions, PpoConfig, RewardClass, RewardUpdate, RlSolver};
 pub use labeling::{ExpertKind, Labeling, QueueOrder, WebhookSpec};
 pub use learner::{

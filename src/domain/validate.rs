@@ -94,6 +94,17 @@ impl RunSpec {
         self.validation
             .validate()
             .map_err(|e| e.within("validation"))?;
+        if let Some(most) = self.validation.max_episodes {
+            let wanted = self.evaluation_episodes();
+            if most < wanted {
+                return Err(FieldError::new(
+                    "validation.max_episodes",
+                    format!(
+                        "{most} is fewer than the {wanted} evaluation_episodes every version gets"
+                    ),
+                ));
+            }
+        }
         if self.evaluation_source() != EvaluationSource::Server {
             return Ok(());
         }

@@ -11,7 +11,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{
-    evaluation_episode_from_proto, evaluation_to_proto, run_to_proto, step_from_proto,
+    evaluation_episode_from_proto, evaluation_request_to_proto, evaluation_to_proto, run_to_proto,
+    step_from_proto,
 };
 use super::grpc::{authorize, invalid, BoxStream};
 use super::panics::spawn_stream;
@@ -50,6 +51,11 @@ fn ack(receipt: &BatchReceipt) -> pb::BatchAck {
         run_completed: receipt.state.status == RunStatus::Completed,
         run_cancelled: receipt.state.status == RunStatus::Cancelled,
         wants: Some(wants_to_proto(receipt.wants)),
+        evaluation_requests: receipt
+            .evaluation_requests
+            .iter()
+            .map(evaluation_request_to_proto)
+            .collect(),
     }
 }
 
@@ -98,6 +104,12 @@ impl pb::rollouts_server::Rollouts for RolloutsApi {
             last_sequence,
             max_batch_steps: self.ingest.max_batch_steps(),
             wants: Some(wants_to_proto(session.run.wants_in(state))),
+            evaluation_requests: session
+                .run
+                .evaluation_requests()
+                .iter()
+                .map(evaluation_request_to_proto)
+                .collect(),
         }))
     }
 
@@ -147,6 +159,11 @@ impl pb::rollouts_server::Rollouts for RolloutsApi {
             evaluation: receipt.evaluation.as_ref().map(evaluation_to_proto),
             episodes_wanted: receipt.wanted,
             best_version: receipt.best_version,
+            evaluation_requests: receipt
+                .requests
+                .iter()
+                .map(evaluation_request_to_proto)
+                .collect(),
         }))
     }
 }

@@ -20,6 +20,7 @@
 //! | `apprentice_iteration` | gauge | `run` | iteration being collected |
 //! | `apprentice_fit_duration_seconds` | histogram | `run` | time to refit the learner |
 //! | `apprentice_iteration_score` | gauge | `run`, `measure` (`mean_return`, `falls_per_lap`, `laps`) | evaluation of the newest evaluated version (the one fit after the latest evaluated iteration), the server's or reported by workers |
+//! | `apprentice_validation_score` | gauge | `run`, `version` (`newest`, `best`), `bound` (`mean`, `low`, `high`) | the validated score of the newest evaluated version and of the best version: the mean of its episodes' scores and its 95 % interval |
 //! | `apprentice_dataset_size` | gauge | `run` | labeled steps in the aggregated dataset at the last fit |
 //! | `apprentice_fit_failures_total` | counter | `run`, `cause` (`panic`, `error`) | failed attempts at a fit (its evaluation and reward and RL players included), each retried with backoff |
 //! | `apprentice_run_failed` | gauge | `run` | 1 once the run is failed (its fits panicked too many times in a row) |
@@ -122,6 +123,23 @@ label_values!(
 );
 
 label_values!(
+    /// Which version's validated score.
+    ScoredVersion {
+        Newest => "newest",
+        Best => "best",
+    }
+);
+
+label_values!(
+    /// A point of a validated score's interval.
+    Bound {
+        Mean => "mean",
+        Low => "low",
+        High => "high",
+    }
+);
+
+label_values!(
     /// What an evaluation measured.
     Measure {
         MeanReturn => "mean_return",
@@ -157,6 +175,13 @@ struct FailureLabels {
 struct ScoreLabels {
     run: String,
     measure: Measure,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct ValidationLabels {
+    run: String,
+    version: ScoredVersion,
+    bound: Bound,
 }
 
 fn run(run: &str) -> RunLabels {
@@ -222,6 +247,7 @@ pub struct Metrics {
 struct FitMetrics {
     fit_duration: FitHistograms,
     iteration_score: Family<ScoreLabels, Score>,
+    validation_score: Family<ValidationLabels, Score>,
     dataset_size: PerRun<Gauge>,
     fit_failures: Family<FailureLabels, Counter>,
     run_failed: PerRun<Gauge>,
@@ -310,6 +336,12 @@ impl FitMetrics {
                 r,
                 "apprentice_iteration_score",
                 "Evaluation (beta = 0) of the newest evaluated policy version.",
+                Family::default(),
+            ),
+            validation_score: register(
+                r,
+                "apprentice_validation_score",
+                "Validated score (mean, 95 % interval) of the newest evaluated and of the best version.",
                 Family::default(),
             ),
             dataset_size: register(
@@ -439,6 +471,43 @@ impl Metrics {
         self.iteration_score(run_id, "mean_return", evaluation.mean_return);
         self.iteration_score(run_id, "falls_per_lap", evaluation.falls_per_lap);
         self.iteration_score(run_id, "laps", evaluation.laps);
+    }
+
+    /// The validated scores of the run's newest evaluated version and of its best version
+    /// (each left as it was when `None`): the mean and the 95 % interval's bounds, or the
+    /// score alone for an evaluation of one episode.
+    pub fn validation_scores(
+        &self,
+        run_id: &str,
+        newest: Option<&crate::domain::Evaluation>,
+        best: Option<&crate::domain::Evaluation>,
+    ) {
+        for (version, evaluation) in [(ScoredVersion::Newest, newest), (ScoredVersion::Best, best)]
+        {
+            let Some(evaluation) = evaluation else {
+                continue;
+            };
+            let bounds = match &evaluation.interval {
+                Some(i) => vec![
+                    (Bound::Mean, i.mean),
+                    (Bound::Low, i.low),
+                    (Bound::High, i.high),
+                ],
+                None => evaluation
+                    .score
+                    .map(|s| (Bound::Mean, s))
+                    .into_iter()
+                    .collect(),
+            };
+            for (bound, value) in bounds {
+                let labels = ValidationLabels {
+                    run: run_id.to_string(),
+                    version,
+                    bound,
+                };
+                self.fits.validation_score.get_or_create(&labels).set(value);
+            }
+        }
     }
 
     /// The evaluation of the run's newest evaluated version; `measure` is `"mean_return"`,
@@ -629,6 +698,11 @@ mod tests {
         m.iteration_score("r", "mean_return", -13.5);
         m.iteration_score("r", "falls_per_lap", 0.25);
         m.iteration_score("r", "laps", 2.0);
+        let scored = crate::domain::Evaluation {
+            interval: crate::domain::ScoreInterval::of(&[1.0, 2.0, 4.0]),
+            ..Default::default()
+        };
+        m.validation_scores("r", Some(&scored), Some(&scored));
         m.fit_failed("r", FailureCause::Panic);
         m.fit_failed("r", FailureCause::Error);
         m.run_failed("r");
@@ -638,7 +712,7 @@ mod tests {
     #[test]
     fn every_documented_metric_is_rendered_with_its_type_and_labels() {
         let table = documented();
-        assert_eq!(table.len(), 15, "the doc table lists every metric");
+        assert_eq!(table.len(), 16, "the doc table lists every metric");
         let text = one_of_each().render();
         let rendered = samples(&text);
         for doc in &table {
@@ -864,6 +938,39 @@ mod tests {
     }
 
     #[test]
+    fn validation_scores_show_the_newest_and_the_best_versions_intervals() {
+        let m = Metrics::default();
+        let evaluated = |scores: &[f64]| crate::domain::Evaluation {
+            interval: crate::domain::ScoreInterval::of(scores),
+            ..Default::default()
+        };
+        // Newest: 11 ± 4.3027 / √3; best: 20 exactly.
+        m.validation_scores(
+            "r",
+            Some(&evaluated(&[10.0, 12.0, 11.0])),
+            Some(&evaluated(&[20.0, 20.0])),
+        );
+        let read = |version: &str, bound: &str| {
+            m.value(
+                "apprentice_validation_score",
+                &[("run", "r"), ("version", version), ("bound", bound)],
+            )
+        };
+        assert_eq!(read("newest", "mean"), 11.0);
+        assert!((read("newest", "low") - (11.0 - 2.484_166)).abs() < 1e-5);
+        assert!((read("newest", "high") - (11.0 + 2.484_166)).abs() < 1e-5);
+        assert_eq!((read("best", "low"), read("best", "high")), (20.0, 20.0));
+        // One episode: the score alone moves, the bounds stay.
+        let single = crate::domain::Evaluation {
+            score: Some(30.0),
+            ..Default::default()
+        };
+        m.validation_scores("r", None, Some(&single));
+        assert_eq!((read("best", "mean"), read("best", "high")), (30.0, 20.0));
+        assert_eq!(read("newest", "mean"), 11.0);
+    }
+
+    #[test]
     fn closed_label_values_round_trip() {
         for v in BatchOutcome::ALL {
             assert_eq!(BatchOutcome::parse(v.as_str()), Some(*v));
@@ -876,6 +983,12 @@ mod tests {
         }
         for v in FailureCauseLabel::ALL {
             assert_eq!(FailureCauseLabel::parse(v.as_str()), Some(*v));
+        }
+        for v in ScoredVersion::ALL {
+            assert_eq!(ScoredVersion::parse(v.as_str()), Some(*v));
+        }
+        for v in Bound::ALL {
+            assert_eq!(Bound::parse(v.as_str()), Some(*v));
         }
         // The label says what the domain's cause says.
         for cause in [FailureCause::Panic, FailureCause::Error] {

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use super::core::Core;
 use super::run::{PublishedPolicy, RunHandle, RunState};
-use crate::algo::dagger::best_version;
+use crate::algo::race::race_evaluated;
 use crate::domain::{ApiError, Evaluation, PolicyMeta, RunSpec, RunStatus};
 use crate::learn::model::Policy;
 use crate::store::{NewVersion, RunRow, Store, StoreError};
@@ -28,6 +28,9 @@ pub struct FittedVersion {
     pub fit_seconds: f64,
     /// Its score on the server's own β = 0 episodes, where the server evaluates.
     pub evaluation: Option<Evaluation>,
+    /// Earlier versions the race for the best version evaluated on more episodes, with their
+    /// new evaluations (written with this version).
+    pub reevaluated: Vec<(u32, Evaluation)>,
     /// The learner's state to resume from, saved with the version.
     pub fit_state: Option<FitState>,
 }
@@ -78,19 +81,35 @@ impl Policies {
             dataset_size,
             fit_seconds,
             evaluation,
+            reevaluated,
             fit_state,
         } = fitted;
         let version = state.policy_version + 1;
         // Held until the version is installed, so a reported evaluation ranks with it.
         let _ranking = run.evaluation_lock.lock().await;
         let mut evaluated = run.evaluated_versions();
+        for (v, e) in &reevaluated {
+            if let Some(entry) = evaluated.iter_mut().find(|(old, _)| old == v) {
+                entry.1 = e.clone();
+            }
+        }
         if let Some(e) = &evaluation {
             evaluated.push((version, e.clone()));
         }
-        // While no version is evaluated (no simulator to validate on, no reports yet), the
+        // The server's evaluations were raced by the trainer; workers' reports are raced as
+        // they arrive (`Evaluations`), and a new version, not yet reported, changes no race.
+        // While no version is ranked (no simulator to validate on, no reports yet), the
         // newest version (trained on the most data) is reported as the best.
-        let best = best_version(&evaluated, &spec.validation, spec.evaluation_episodes())
-            .unwrap_or(version);
+        let ranked = if spec.server_evaluates() {
+            race_evaluated(spec, &evaluated).best
+        } else {
+            let wanted = spec.evaluation_episodes().max(1);
+            evaluated
+                .iter()
+                .any(|(_, e)| e.episodes >= wanted)
+                .then(|| run.state().best_version)
+        };
+        let best = ranked.unwrap_or(version);
         let completed = state.iteration >= spec.iterations;
         // A completed run stays at its last iteration; only a running one moves on.
         let next_iteration = if completed {
@@ -127,10 +146,19 @@ impl Policies {
                 next_iteration: next.iteration,
                 status: next.status,
                 best_version: best,
+                reevaluated: &reevaluated,
             })
             .await?;
+        for (v, e) in reevaluated {
+            run.record_evaluation(v, e, best);
+        }
         self.report(run, &next, &meta);
         run.publish(PublishedPolicy { meta, policy }, next);
+        let best_evaluation = evaluated.iter().find(|(v, _)| *v == best).map(|(_, e)| e);
+        let newest_evaluated = evaluated.last().map(|(_, e)| e);
+        self.core
+            .metrics
+            .validation_scores(&run.id, newest_evaluated, best_evaluation);
         Ok(())
     }
 

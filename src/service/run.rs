@@ -12,7 +12,7 @@ use crate::clock::now_ms;
 use crate::domain::{
     Action, Evaluation, Failure, Failures, IterationSummary, Run, RunSpec, RunStatus, Transition,
 };
-use crate::domain::{IterationStats, PolicyMeta, Step};
+use crate::domain::{EvaluationRequest, IterationStats, PolicyMeta, Step};
 use crate::irl::reward::StepReport;
 use crate::irl::Discriminator;
 use crate::learn::model::Policy;
@@ -74,6 +74,9 @@ pub struct RunHandle {
     /// Held while the best version is decided and written: by a fit publishing a version and
     /// by a reported evaluation, so neither decides on the other's stale history.
     pub(crate) evaluation_lock: tokio::sync::Mutex<()>,
+    /// Workers' evaluations: the episodes the race for the best version asks for next, as
+    /// the last stored report left it (empty once it is settled).
+    evaluation_requests: Mutex<Vec<EvaluationRequest>>,
     /// Inverse RL: the versions of the learned reward, the newest one (and version 0) with
     /// their weights.
     pub(crate) discriminators: RwLock<RewardVersions>,
@@ -260,6 +263,7 @@ impl RunHandle {
             online_held: Mutex::new(OnlineHeld::default()),
             append_lock: tokio::sync::Mutex::new(()),
             evaluation_lock: tokio::sync::Mutex::new(()),
+            evaluation_requests: Mutex::new(Vec::new()),
             ingest_log: Mutex::new(VecDeque::new()),
             reset_pools: tokio::sync::Mutex::new(None),
             failures: Mutex::new(Failures::default()),
@@ -314,6 +318,22 @@ impl RunHandle {
             .iter()
             .filter_map(|m| m.evaluation.clone().map(|e| (m.version, e)))
             .collect()
+    }
+
+    /// The evaluation episodes the race for the best version asks workers for.
+    pub fn evaluation_requests(&self) -> Vec<EvaluationRequest> {
+        self.evaluation_requests
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// The race moved: these are the episodes it asks for now.
+    pub(crate) fn request_evaluations(&self, requests: Vec<EvaluationRequest>) {
+        *self
+            .evaluation_requests
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = requests;
     }
 
     /// True while the current iteration still needs rollouts. With the workers' expert that

@@ -1,7 +1,7 @@
 //! Evaluation episodes reported by workers, and the version's summary kept with them: the rows,
 //! the version's `evaluation` and the run's best version are written in one transaction.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
 
 use super::backend::{for_update, Columns};
 
@@ -14,8 +14,12 @@ pub struct NewEvaluationReport<'a> {
     pub version: u32,
     pub session_key: i64,
     pub episodes: &'a [EvaluationEpisode],
-    /// The run's evaluation_episodes: no more are stored per version.
+    /// The run's evaluation_episodes: any seeds are stored per version up to these.
     pub wanted: u32,
+    /// Beyond `wanted`, only these seeds (those a race may ask for) are stored, up to
+    /// `max_episodes` per version.
+    pub race_seeds: &'a HashSet<u64>,
+    pub max_episodes: u32,
     pub reported_at_ms: i64,
 }
 
@@ -32,14 +36,15 @@ pub struct StoredEvaluation {
 
 impl Store {
     /// Stores a version's reported episodes: each new seed while the version has fewer than
-    /// `wanted`; a stored seed is a duplicate, one past `wanted` surplus. When anything was
-    /// stored, `summarize` makes the version's evaluation from all of its stored episodes and
-    /// `rank` says the run's best version with it; both are written in the same transaction.
+    /// `wanted`, then each new race seed while it has fewer than `max_episodes`; a stored
+    /// seed is a duplicate, any other surplus. When anything was stored, `summarize` makes the
+    /// version's evaluation from all of its stored episodes and `rank` says the run's best
+    /// version from every version's stored episodes; both are written in the same transaction.
     pub async fn record_evaluation(
         &self,
         report: NewEvaluationReport<'_>,
         summarize: impl FnOnce(&[EvaluationEpisode]) -> Evaluation,
-        rank: impl FnOnce(&Evaluation) -> u32,
+        rank: impl FnOnce(&BTreeMap<u32, Vec<EvaluationEpisode>>) -> u32,
     ) -> Result<StoredEvaluation, StoreError> {
         let run_key = report.run_key;
         transaction!(self, |tx| {
@@ -69,7 +74,10 @@ impl Store {
                     duplicates += 1;
                     continue;
                 }
-                if count >= i64::from(report.wanted) {
+                let counted = count < i64::from(report.wanted);
+                let raced = count < i64::from(report.max_episodes)
+                    && report.race_seeds.contains(&episode.seed);
+                if !counted && !raced {
                     surplus += 1;
                     continue;
                 }
@@ -98,7 +106,8 @@ impl Store {
                 let evaluation = evaluation
                     .as_ref()
                     .ok_or_else(|| StoreError::Corrupt("stored episodes vanished".into()))?;
-                let best = rank(evaluation);
+                let all = tx.run_episodes(run_key).await?;
+                let best = rank(&all);
                 let json = serde_json::to_string(evaluation)
                     .map_err(|e| StoreError::Corrupt(e.to_string()))?;
                 sqlx::query(
@@ -147,13 +156,32 @@ impl Store {
     }
 }
 
-/// A version's stored episodes, in seed order, read on the caller's connection.
+/// A version's stored episodes, in seed order, and every version's, read on the caller's
+/// connection.
 trait EpisodeReads {
     async fn version_episodes(
         &mut self,
         run_key: i64,
         version: u32,
     ) -> Result<Vec<EvaluationEpisode>, StoreError>;
+
+    async fn run_episodes(
+        &mut self,
+        run_key: i64,
+    ) -> Result<BTreeMap<u32, Vec<EvaluationEpisode>>, StoreError>;
+}
+
+/// An `evaluation_episodes` row as an episode.
+fn episode_row(row: &impl Columns) -> Result<EvaluationEpisode, StoreError> {
+    let metrics: String = row.column("metrics")?;
+    let metrics: BTreeMap<String, f64> = serde_json::from_str(&metrics)
+        .map_err(|e| StoreError::Corrupt(format!("evaluation metrics: {e}")))?;
+    Ok(EvaluationEpisode {
+        seed: row.column::<i64>("seed")? as u64,
+        total_return: row.column("total_return")?,
+        steps: row.small("steps")?,
+        metrics,
+    })
 }
 
 macro_rules! episode_reads {
@@ -173,19 +201,27 @@ macro_rules! episode_reads {
                 .bind(i64::from(version))
                 .fetch_all(&mut *conn)
                 .await?;
-                rows.iter()
-                    .map(|row| {
-                        let metrics: String = row.column("metrics")?;
-                        let metrics: BTreeMap<String, f64> = serde_json::from_str(&metrics)
-                            .map_err(|e| StoreError::Corrupt(format!("evaluation metrics: {e}")))?;
-                        Ok(EvaluationEpisode {
-                            seed: row.column::<i64>("seed")? as u64,
-                            total_return: row.column("total_return")?,
-                            steps: row.small("steps")?,
-                            metrics,
-                        })
-                    })
-                    .collect()
+                rows.iter().map(episode_row).collect()
+            }
+
+            async fn run_episodes(
+                &mut self,
+                run_key: i64,
+            ) -> Result<BTreeMap<u32, Vec<EvaluationEpisode>>, StoreError> {
+                let conn = self;
+                let rows = sqlx::query(
+                    "SELECT version, seed, total_return, steps, metrics FROM evaluation_episodes
+         WHERE run_key = $1 ORDER BY version, seed",
+                )
+                .bind(run_key)
+                .fetch_all(&mut *conn)
+                .await?;
+                let mut episodes: BTreeMap<u32, Vec<EvaluationEpisode>> = BTreeMap::new();
+                for row in &rows {
+                    let version: u32 = row.small("version")?;
+                    episodes.entry(version).or_default().push(episode_row(row)?);
+                }
+                Ok(episodes)
             }
         }
     };

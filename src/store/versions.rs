@@ -12,7 +12,7 @@ use super::backend::{for_update, Columns};
 use super::codec::{decode_f64s, encode_f64s};
 use super::{Store, StoreError};
 use crate::artifact::stored;
-use crate::domain::{PolicyMeta, RunStatus};
+use crate::domain::{Evaluation, PolicyMeta, RunStatus};
 use crate::learn::model::Policy;
 use crate::learn::FeatureMap;
 
@@ -36,6 +36,9 @@ pub struct NewVersion<'a> {
     pub next_iteration: u32,
     pub status: RunStatus,
     pub best_version: u32,
+    /// Earlier versions evaluated on more episodes for the race to the best version: their
+    /// new evaluations, written with the version.
+    pub reevaluated: &'a [(u32, Evaluation)],
 }
 
 impl Store {
@@ -197,6 +200,18 @@ impl Store {
                 .bind(fit.through_step)
                 .bind(fit.through_label)
                 .bind(&fit.state)
+                .execute(&mut *tx)
+                .await?;
+            }
+            for (version, evaluation) in new.reevaluated {
+                let json = serde_json::to_string(evaluation)
+                    .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+                sqlx::query(
+                    "UPDATE policies SET evaluation = $1 WHERE run_key = $2 AND version = $3",
+                )
+                .bind(json)
+                .bind(new.run_key)
+                .bind(i64::from(*version))
                 .execute(&mut *tx)
                 .await?;
             }

@@ -36,6 +36,8 @@ struct Candidate {
     learner: Option<Learner>,
     fit_seconds: f64,
     evaluation: Option<Evaluation>,
+    /// Earlier versions the race for the best version evaluated again.
+    reevaluated: Vec<(u32, Evaluation)>,
 }
 
 /// Fits π̂ᵢ₊₁ on the data the algorithm reads and publishes it.
@@ -56,13 +58,21 @@ pub(super) async fn fit_iteration(
         fit_policy(service, run, feature_map, learner, state).await?
     };
     let fit_seconds = started.elapsed().as_secs_f64();
-    let evaluation = evaluate_version(service, run, &policy).await?;
+    let mut evaluation = evaluate_version(service, run, &policy).await?;
+    let reevaluated = match &mut evaluation {
+        Some(scored) => {
+            let version = state.policy_version + 1;
+            super::race::race_versions(service, run, version, &policy, scored).await?
+        }
+        None => Vec::new(),
+    };
     let candidate = Candidate {
         policy,
         dataset_size,
         learner: fitted_learner,
         fit_seconds,
         evaluation,
+        reevaluated,
     };
     if let Some(next_learner) = publish(service, run, state, candidate).await? {
         *learner = next_learner;
@@ -121,15 +131,14 @@ async fn evaluate_version(
     if episodes == 0 {
         return Ok(None);
     }
-    let (policy, seed) = (policy.clone(), spec.seed);
-    let mut evaluation = service
+    let (policy, seed, validation) = (policy.clone(), spec.seed, spec.validation.clone());
+    let evaluation = service
         .core
         .compute(&run.id, Work::Evaluation, move || {
             let mut env = crate::envs::make(&env_spec).map_err(anyhow::Error::msg)?;
-            Ok(evaluate(env.as_mut(), &policy, seed, episodes))
+            Ok(evaluate(env.as_mut(), &policy, seed, episodes, &validation))
         })
         .await?;
-    evaluation.score = spec.validation.score(&evaluation);
     Ok(Some(evaluation))
 }
 
@@ -148,6 +157,7 @@ async fn publish(
         learner,
         fit_seconds,
         evaluation,
+        reevaluated,
     } = candidate;
     let (learner, fit_state) = saved_state(service, run, learner).await?;
     service
@@ -160,6 +170,7 @@ async fn publish(
                 dataset_size,
                 fit_seconds,
                 evaluation,
+                reevaluated,
                 fit_state,
             },
         )

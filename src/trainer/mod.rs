@@ -35,6 +35,7 @@
 //! | [`failure`] | a failed or panicking fit: recorded on the run, retried with backoff, the run failed after K panics in a row |
 //! | [`learner`] | the learner's state between fits, restored after a restart |
 //! | [`fit`] | one fit: read D, fit the members, assemble, score, publish |
+//! | [`race`] | the race for the best version: versions within noise of each other evaluated on more of the same seeds |
 //! | [`neural`] | the MLP and CNN fits, streaming D in pages |
 //! | [`standardize`] | the linear learners' input standardisation: fitted on D when a part starts fresh, kept after |
 //! | [`irl`] | MM, FILTER, GUITAR and the BC baselines, from the uploaded datasets |
@@ -50,6 +51,7 @@ mod linear;
 mod neural;
 mod pages;
 mod players;
+mod race;
 mod standardize;
 
 use std::sync::Arc;

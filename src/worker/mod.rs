@@ -21,7 +21,9 @@
 //! built-in environment), the first worker of a `run_workers` call also scores each new
 //! version: before it collects under a version (and once more after the run completes, for
 //! the last one) it runs the spec's `evaluation_episodes` β = 0 episodes on the evaluation
-//! seeds the server itself would use and reports them with `Rollouts.ReportEvaluation`.
+//! seeds the server itself would use and reports them with `Rollouts.ReportEvaluation`, and
+//! then the episodes the race for the best version asks for (`evaluation_requests` in the
+//! report's answer and the acks), so its best version is the one the server would choose.
 
 mod connect;
 pub mod servers;
@@ -272,6 +274,8 @@ struct Session {
     acting: Acting,
     /// The newest version this worker has evaluated and reported (0: none).
     evaluated: u32,
+    /// The episodes the race for the best version asked for in the latest ack.
+    requested: Vec<pb::EvaluationRequest>,
     rng: ChaCha8Rng,
     /// Whether labels come from people or an expert service rather than the local expert.
     labels_later: bool,
@@ -338,6 +342,7 @@ impl Session {
             uplink,
             acting,
             evaluated: 0,
+            requested: opened.evaluation_requests.clone(),
             rng,
             labels_later,
             gate,
@@ -417,22 +422,57 @@ impl Session {
 
     /// Scores the acting version with the spec's evaluation episodes and reports them, if the
     /// run's validation comes from the workers, this is the first worker, and the version is a
-    /// fitted one not yet reported.
+    /// fitted one not yet reported; then runs the episodes the race for the best version asks
+    /// for (in the report's answer, or in the acks since), until it asks for none.
     async fn evaluate_new_version(&mut self) -> anyhow::Result<()> {
         let wanted = self.spec.evaluation_episodes();
         let version = self.acting.version;
         if self.index != 0
             || self.spec.evaluation_source() != EvaluationSource::Workers
             || wanted == 0
-            || version < 2
-            || self.evaluated >= version
         {
             return Ok(());
         }
-        let episodes: Vec<pb::EvaluationEpisode> = (0..wanted)
-            .map(|k| {
-                let seed = evaluation_seed(self.spec.seed, k);
-                let report = run_episode(self.env.as_mut(), &self.acting.policy, seed);
+        let mut requests = std::mem::take(&mut self.requested);
+        if version >= 2 && self.evaluated < version {
+            let seeds: Vec<u64> = (0..wanted)
+                .map(|k| evaluation_seed(self.spec.seed, k))
+                .collect();
+            let policy = self.acting.policy.clone();
+            let response = self.report_evaluation(version, &policy, &seeds).await?;
+            self.evaluated = version;
+            requests = response.evaluation_requests;
+        }
+        // Each answer says what the race asks for now; a report that stored nothing would
+        // leave the race where it was.
+        while let Some(request) = requests.first().cloned() {
+            let policy = if request.policy_version == self.acting.version {
+                self.acting.policy.clone()
+            } else {
+                fetch_policy(&mut self.policies, &self.run_id, request.policy_version).await?
+            };
+            let response = self
+                .report_evaluation(request.policy_version, &policy, &request.seeds)
+                .await?;
+            if response.stored == 0 {
+                break;
+            }
+            requests = response.evaluation_requests;
+        }
+        Ok(())
+    }
+
+    /// Runs `policy` alone from each of `seeds` and reports the episodes as `version`'s.
+    async fn report_evaluation(
+        &mut self,
+        version: u32,
+        policy: &Policy,
+        seeds: &[u64],
+    ) -> anyhow::Result<pb::ReportEvaluationResponse> {
+        let episodes: Vec<pb::EvaluationEpisode> = seeds
+            .iter()
+            .map(|&seed| {
+                let report = run_episode(self.env.as_mut(), policy, seed);
                 pb::EvaluationEpisode {
                     seed,
                     total_return: report.total_return,
@@ -468,16 +508,17 @@ impl Session {
                 }
             }
         };
-        self.evaluated = version;
         tracing::info!(
             worker = %self.name,
             version,
+            episodes = seeds.len(),
             stored = response.stored,
             mean_return = response.evaluation.as_ref().map(|e| e.mean_return),
             best_version = response.best_version,
+            requests = response.evaluation_requests.len(),
             "evaluation reported"
         );
-        Ok(())
+        Ok(response)
     }
 
     /// Sends a batch, counts its steps and takes in what the acks say.
@@ -492,6 +533,9 @@ impl Session {
     /// Takes in what the acks say, the credit less the steps still in flight.
     fn observe(&mut self, acks: &[pb::BatchAck]) {
         observe_acks(acks, &mut self.acting);
+        if let Some(ack) = acks.last() {
+            self.requested = ack.evaluation_requests.clone();
+        }
         if let Some(wants) = acks.last().and_then(|ack| ack.wants.as_ref()) {
             let labels_later = self.labels_later;
             let in_flight = self.uplink.unacked_steps(|s| counts(s, labels_later));

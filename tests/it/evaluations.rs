@@ -244,6 +244,7 @@ async fn a_named_metric_to_minimise_ranks_versions_and_every_episode_must_carry_
         source: pb::ValidationSource::Workers as i32,
         metric: "crashes".into(),
         goal: pb::ValidationGoal::Minimize as i32,
+        ..Default::default()
     };
     let run = create_run(&app, reported_spec(2, 2, Some(fewest_crashes))).await;
     let session = open_session(&app, &run.id).await;
@@ -528,7 +529,15 @@ async fn the_built_in_worker_reports_what_the_server_would_have_measured() {
         );
         assert_eq!(s.source, pb::EvaluationSource::Server as i32);
         assert_eq!(w.source, pb::EvaluationSource::Workers as i32);
-        assert_eq!(w.episodes, 2);
+        // The race for the best version asked both for the same further episodes.
+        assert!(w.episodes >= 2);
+        assert_eq!(w.episodes, s.episodes, "server {s:?}, worker {w:?}");
+        let (si, wi) = (
+            s.interval.expect("the server's interval"),
+            w.interval.expect("the worker's interval"),
+        );
+        assert_eq!(si.episodes, wi.episodes);
+        assert!((si.low - wi.low).abs() < 1e-9 && (si.high - wi.high).abs() < 1e-9);
         assert!(
             (s.mean_return - w.mean_return).abs() < 1e-9,
             "server {s:?}, worker {w:?}"

@@ -451,6 +451,7 @@ async fn two_replicas_racing_to_publish_one_version_publish_it_once() {
                         next_iteration: version,
                         status: apprentice::domain::RunStatus::Collecting,
                         best_version: 0,
+                        reevaluated: &[],
                     })
                     .await
             }

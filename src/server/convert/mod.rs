@@ -14,8 +14,8 @@ pub use policy::policy_to_proto;
 
 use crate::domain::{
     observation_from_bytes, observation_to_bytes, Action, ActionSpace, Evaluation,
-    EvaluationEpisode, EvaluationSource, FailureCause, Failures, FieldError, Frame,
-    IterationSummary, Run, RunStatus, Step,
+    EvaluationEpisode, EvaluationRequest, EvaluationSource, FailureCause, Failures, FieldError,
+    Frame, IterationSummary, Run, RunStatus, Step,
 };
 use crate::proto as pb;
 
@@ -160,6 +160,20 @@ pub fn evaluation_to_proto(e: &Evaluation) -> pb::Evaluation {
             EvaluationSource::Workers => pb::EvaluationSource::Workers,
         } as i32,
         score: e.score,
+        interval: e.interval.as_ref().map(|i| pb::ScoreInterval {
+            episodes: i.episodes,
+            mean: i.mean,
+            std: i.std,
+            low: i.low,
+            high: i.high,
+        }),
+    }
+}
+
+pub fn evaluation_request_to_proto(r: &EvaluationRequest) -> pb::EvaluationRequest {
+    pb::EvaluationRequest {
+        policy_version: r.version,
+        seeds: r.seeds.clone(),
     }
 }
 

@@ -110,6 +110,8 @@ fn validation_from_proto(v: pb::Validation) -> Result<Validation, FieldError> {
         source,
         metric: (!v.metric.is_empty()).then_some(v.metric),
         goal,
+        max_episodes: v.max_episodes,
+        race_episodes: v.race_episodes,
     })
 }
 
@@ -121,6 +123,8 @@ fn validation_to_proto(v: &Validation) -> pb::Validation {
             Some(EvaluationSource::Workers) => pb::ValidationSource::Workers,
         } as i32,
         metric: v.metric.clone().unwrap_or_default(),
+        max_episodes: v.max_episodes,
+        race_episodes: v.race_episodes,
         goal: match v.goal {
             ValidationGoal::Maximize => pb::ValidationGoal::Maximize,
             ValidationGoal::Minimize => pb::ValidationGoal::Minimize,

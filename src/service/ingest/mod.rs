@@ -28,7 +28,7 @@ use super::labeling::Labeling;
 use super::run::{LocalCount, RunHandle, RunState, Wants};
 use super::runs::Runs;
 use crate::domain::step::BatchDigest;
-use crate::domain::{ApiError, FieldError, Step};
+use crate::domain::{ApiError, EvaluationRequest, FieldError, Step};
 use crate::learn::model::{ActContext, Policy};
 use crate::store::{AppendOutcome, Cut, NewBatch, Store};
 use cache::{SessionCache, SESSION_CACHE_CAPACITY};
@@ -44,7 +44,7 @@ const INLINE_SCORED_STEPS: usize = 8;
 pub const DEFAULT_MAX_BATCH_STEPS: u32 = 4096;
 
 /// What a committed (or resent) batch tells the worker.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct BatchReceipt {
     pub sequence: u64,
     pub committed_steps: u32,
@@ -53,6 +53,8 @@ pub struct BatchReceipt {
     pub collecting: bool,
     /// What the iteration still takes into D, as of this receipt.
     pub wants: Wants,
+    /// The evaluation episodes the race for the best version asks workers for.
+    pub evaluation_requests: Vec<EvaluationRequest>,
 }
 
 /// A batch validated and queued for the group commit (or answered already, as a resend):
@@ -355,6 +357,7 @@ impl Ingest {
             state,
             collecting: run.collecting_in(state),
             wants: run.wants_in(state),
+            evaluation_requests: run.evaluation_requests(),
         }
     }
 }
