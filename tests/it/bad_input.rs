@@ -245,7 +245,7 @@ async fn quotas_and_evaluations_a_run_could_never_meet_are_refused() {
     let app = spawn_app_in(dir.path(), 4096).await;
     let mut runs = app.runs();
     type Set = fn(&mut pb::RunSpec);
-    let cases: [(&str, Set); 7] = [
+    let cases: [(&str, Set); 9] = [
         // What a client that writes −1 into the unsigned field sends.
         ("spec.quota.steps:", |s| {
             s.quota.get_or_insert_with(Default::default).steps = u32::MAX
@@ -273,6 +273,21 @@ async fn quotas_and_evaluations_a_run_could_never_meet_are_refused() {
         ("spec.validation.metric:", |s| {
             s.validation = Some(pb::Validation {
                 metric: "crashes; DROP TABLE".into(),
+                ..Default::default()
+            });
+        }),
+        // The race's cap is below what every version gets anyway.
+        ("spec.validation.max_episodes:", |s| {
+            s.evaluation_episodes = Some(5);
+            s.validation = Some(pb::Validation {
+                max_episodes: Some(4),
+                ..Default::default()
+            });
+        }),
+        ("spec.validation.max_episodes:", |s| {
+            s.evaluation_episodes = Some(5);
+            s.validation = Some(pb::Validation {
+                max_episodes: Some(1001),
                 ..Default::default()
             });
         }),

@@ -1,12 +1,14 @@
 //! Validation that workers report (`Rollouts.ReportEvaluation`) for simulators of the user's
 //! own: reported episodes fill the iterations' evaluations, the best version follows them (an
 //! older version that scores better stays the best; a named metric may be minimised), resends
-//! are stored once, hostile reports are refused whole, everything survives a restart, and the
-//! built-in worker reports what the server itself would have measured.
+//! are stored once, hostile reports are refused whole, everything survives a restart, the
+//! race for the best version asks workers for paired episodes until a lucky version is found
+//! out, and the built-in worker reports what the server itself would have measured.
 
 use std::sync::Arc;
 
 use crate::common::*;
+use apprentice::algo::evaluate::evaluation_seed;
 use apprentice::domain::{Algorithm, EnvSpec};
 use apprentice::proto as pb;
 use apprentice::worker::{self, WorkerOptions, WorkerStats};
@@ -481,6 +483,150 @@ async fn hostile_reports_are_refused_naming_the_field_and_store_nothing() {
 /// The built-in worker, on a run whose validation comes from the workers, reports the same
 /// episodes the server would have run itself: the same seeds, the same policy, the same
 /// numbers, and so the same best version.
+/// Episodes of `scores` on the run's evaluation seeds `first`, `first + 1`, ...
+fn on_seeds(run_seed: u64, first: u32, scores: &[f64]) -> Vec<pb::EvaluationEpisode> {
+    (first..)
+        .zip(scores)
+        .map(|(k, &r)| episode(evaluation_seed(run_seed, k), r, &[]))
+        .collect()
+}
+
+fn requested(answer: &pb::ReportEvaluationResponse) -> Vec<(u32, Vec<u64>)> {
+    answer
+        .evaluation_requests
+        .iter()
+        .map(|r| (r.policy_version, r.seeds.clone()))
+        .collect()
+}
+
+#[tokio::test]
+async fn the_race_asks_for_paired_episodes_until_the_lucky_version_is_found_out() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, reported_spec(2, 3, None)).await;
+    let seed = run.spec.as_ref().expect("spec").seed;
+    let seeds = |range: std::ops::Range<u32>| -> Vec<u64> {
+        range.map(|k| evaluation_seed(seed, k)).collect()
+    };
+    let session = open_session(&app, &run.id).await;
+    let sid = session.session_id.as_str();
+    collect_iteration(&app, &run.id, sid, 1).await;
+    // Version 2 draws three good starts: 12.5 on average.
+    let answer = report(&app, sid, 2, on_seeds(seed, 0, &[12.0, 13.0, 12.5]))
+        .await
+        .expect("taken");
+    assert_eq!(answer.best_version, 2);
+    assert!(answer.evaluation_requests.is_empty(), "no one to race");
+    let interval = answer
+        .evaluation
+        .and_then(|e| e.interval)
+        .expect("an interval");
+    // 12.5 ± 4.3027 · 0.5 / √3
+    assert_eq!(
+        (interval.episodes, interval.mean, interval.std),
+        (3, 12.5, 0.5)
+    );
+    assert!(
+        (interval.low - (12.5 - 1.242_083)).abs() < 1e-5,
+        "{interval:?}"
+    );
+
+    collect_iteration(&app, &run.id, sid, 2).await;
+    // Version 3: 12.1, less than version 2 by noise only (the differences straddle 0).
+    let answer = report(&app, sid, 3, on_seeds(seed, 0, &[11.0, 13.2, 12.1]))
+        .await
+        .expect("taken");
+    assert_eq!(
+        answer.best_version, 2,
+        "the leader stands while the race runs"
+    );
+    assert_eq!(requested(&answer), vec![(2, seeds(3..6)), (3, seeds(3..6))]);
+    // Every worker reads the requests in its session and its acks too.
+    let reopened = open_session(&app, &run.id).await;
+    assert_eq!(reopened.evaluation_requests.len(), 2);
+
+    // A seed nobody asked for, past the 3 counted, is surplus; the asked ones are stored.
+    let answer = report(&app, sid, 2, vec![episode(999, 50.0, &[])])
+        .await
+        .expect("taken");
+    assert_eq!((answer.stored, answer.surplus), (0, 1));
+    let answer = report(&app, sid, 2, on_seeds(seed, 3, &[9.0, 10.0, 9.5]))
+        .await
+        .expect("taken");
+    assert_eq!(answer.stored, 3);
+    assert_eq!(
+        answer.best_version, 3,
+        "version 3 leads on the common seeds"
+    );
+    assert_eq!(requested(&answer), vec![(3, seeds(3..6))]);
+    let answer = report(&app, sid, 3, on_seeds(seed, 3, &[12.0, 13.0, 12.5]))
+        .await
+        .expect("taken");
+    // Six paired differences, mean 1.3: still within noise; three more seeds each.
+    assert_eq!(requested(&answer), vec![(3, seeds(6..9)), (2, seeds(6..9))]);
+    report(&app, sid, 2, on_seeds(seed, 6, &[9.0, 9.5, 10.0]))
+        .await
+        .expect("taken");
+    let answer = report(&app, sid, 3, on_seeds(seed, 6, &[12.5, 12.0, 13.0]))
+        .await
+        .expect("taken");
+    // Nine differences, mean 1.87 ± 1.28: version 3 is better, and the race is settled.
+    assert!(answer.evaluation_requests.is_empty(), "{answer:?}");
+    assert_eq!(answer.best_version, 3);
+
+    let finished = get_run(&app, &run.id).await;
+    assert_eq!(finished.best_version, 3);
+    let lucky = evaluation_of(&finished, 2).expect("evaluated");
+    assert_eq!(lucky.episodes, 9);
+    let interval = lucky.interval.expect("an interval");
+    assert!((interval.mean - 94.5 / 9.0).abs() < 1e-9, "{interval:?}");
+    assert!(interval.low < interval.mean && interval.mean < interval.high);
+    // The HTTP JSON and the metrics API carry the same interval.
+    let url = format!("{}/v1/runs/{}", app.server.http_url(), run.id);
+    let json: serde_json::Value = http()
+        .get(&url)
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json");
+    let first = &json["iterations"][0]["evaluation"]["interval"];
+    assert_eq!(first["episodes"], 9);
+    assert_eq!(first["high"], interval.high);
+    let metrics: serde_json::Value = http()
+        .get(format!("{url}/metrics"))
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json");
+    assert_eq!(
+        metrics["iterations"][1]["evaluation"]["interval"]["episodes"],
+        9
+    );
+    let prometheus = http()
+        .get(format!("{}/metrics", app.server.http_url()))
+        .send()
+        .await
+        .expect("get")
+        .text()
+        .await
+        .expect("text");
+    let best = evaluation_of(&finished, 3)
+        .and_then(|e| e.interval)
+        .expect("best");
+    assert!(
+        prometheus.contains(&format!(
+            "apprentice_validation_score{{run=\"{}\",version=\"best\",bound=\"low\"}} {}",
+            run.id, best.low
+        )),
+        "{prometheus}"
+    );
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
 #[tokio::test]
 async fn the_built_in_worker_reports_what_the_server_would_have_measured() {
     let dir = tempfile::tempdir().expect("temp dir");
