@@ -54,16 +54,27 @@ def test_reported_validation_returns_an_older_version_when_later_ones_are_worse(
     assert stats.completed
     assert sorted(stats.reports) == [2, 3, 4, 5], "every fitted version, the last one included"
     assert [r.seed for r in stats.evaluations[:3]] == [evaluation_seed(3, k) for k in range(3)]
-    assert [r.version for r in stats.evaluations] == [v for v in (2, 3, 4, 5) for _ in range(3)]
+    # Each version's own three episodes come first; a race for the best version asks for more
+    # of the versions within noise of the leader, on the next evaluation seeds, the same for
+    # each of them.
+    firsts = [r.version for r in stats.evaluations if r.seed == evaluation_seed(3, 0)]
+    assert firsts == [2, 3, 4, 5]
+    seeds = {v: [r.seed for r in stats.evaluations if r.version == v] for v in (2, 3, 4, 5)}
+    for version, ran in seeds.items():
+        assert ran == [evaluation_seed(3, k) for k in range(len(ran))], version
 
     finished = admin.get_run(run.id)
     evaluations = _evaluations(finished)
     assert sorted(evaluations) == [2, 3, 4, 5]
     for version, e in evaluations.items():
         assert e.source == pb.EVALUATION_SOURCE_WORKERS
-        assert e.episodes == 3
         mine = [r.total_return for r in stats.evaluations if r.version == version]
+        assert e.episodes == len(mine) >= 3
         assert e.mean_return == pytest.approx(np.mean(mine))
+        # The score's 95 % interval: Student's t on the episodes' sample deviation.
+        assert e.interval.episodes == len(mine)
+        assert e.interval.std == pytest.approx(np.std(mine, ddof=1))
+        assert e.interval.low <= e.mean_return <= e.interval.high
     returns = {v: e.mean_return for v, e in evaluations.items()}
     # Behaviour cloning on the good labels balances a while; the saboteur's versions fall soon.
     assert returns[2] >= 100, returns
@@ -103,8 +114,12 @@ def test_the_best_version_may_minimise_a_metric_read_from_the_environment(admin:
         evaluation_metrics=angle,
     ).run()
     assert stats.completed
-    assert {r.seed for r in stats.evaluations} == set(seeds)
-    assert len(angles) == len(stats.evaluations) == 12
+    # Its own episodes on its seeds; a race's on the seeds the server names (the run's).
+    own = [r for r in stats.evaluations if r.seed in seeds]
+    assert [r.seed for r in own] == seeds * 4
+    raced = {r.seed for r in stats.evaluations} - set(seeds)
+    assert raced <= {evaluation_seed(3, k) for k in range(24)}
+    assert len(angles) == len(stats.evaluations) >= 12
 
     finished = admin.get_run(run.id)
     scores = {v: e.metrics["mean_abs_angle"] for v, e in _evaluations(finished).items()}
@@ -113,7 +128,10 @@ def test_the_best_version_may_minimise_a_metric_read_from_the_environment(admin:
         assert e.score == pytest.approx(e.metrics["mean_abs_angle"])
         assert "fell" in e.metrics
     lowest = min(scores.values())
-    assert finished.best_version == min(v for v, s in scores.items() if s == lowest), scores
+    leader = min(v for v, s in scores.items() if s == lowest)
+    # The lowest mean wins outright, or a newer version within its noise does (the race's
+    # tie-break at its budget).
+    assert finished.best_version >= leader, scores
 
 
 def test_a_run_that_counts_no_evaluation_episodes_takes_no_reports(admin: Client, worker_client: Client) -> None:

@@ -349,6 +349,7 @@ class VectorWorker(Worker):
             completed=run.status == pb.RUN_STATUS_COMPLETED,
             cancelled=run.status == pb.RUN_STATUS_CANCELLED,
             credit=_Credit.of(opened[0].wants, 0) if opened[0].HasField("wants") else _Credit.full(spec),
+            requests=list(opened[0].evaluation_requests),
         )
         lanes = []
         for i, o in enumerate(opened):

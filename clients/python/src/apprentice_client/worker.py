@@ -35,7 +35,9 @@ run it), the worker also scores each new policy version: before it collects unde
 (and once more when the run completes, for the last one) it runs ``evaluation_episodes``
 episodes with the learner alone (beta = 0) on fixed seeds, and reports their returns, steps
 and your named metrics with ``Rollouts.ReportEvaluation``. The server picks the run's best
-version from those reports.
+version from those reports by a race: where versions are within noise of the best one it
+asks for more episodes of them on given seeds (``evaluation_requests`` in the report's answer
+and in the acks), which the worker runs and reports between iterations, as it does its own.
 """
 
 from __future__ import annotations
@@ -514,6 +516,8 @@ class _Acting:
     completed: bool = False
     cancelled: bool = False
     credit: _Credit = field(default_factory=_Credit)
+    #: The episodes the race for the best version asks for, as the last ack said.
+    requests: list[rollouts_pb2.EvaluationRequest] = field(default_factory=list)
 
 
 @dataclass
@@ -601,7 +605,9 @@ class Worker:
             ``None`` (the default): the run's own ``evaluation_episodes`` when the workers
             evaluate it, none when the server does; ``0``: never. The server counts a
             version's first ``evaluation_episodes`` (of its spec) distinct seeds; a worker
-            skips a version whose evaluation is already complete.
+            skips a version whose evaluation is already complete. The episodes the server's
+            race for the best version asks for are run on the seeds it names, whatever
+            ``evaluation_seeds`` says.
         evaluation_seeds: the seeds of a version's evaluation episodes: a sequence (its first
             ``evaluation_episodes``), or ``seed(k) -> int`` for episode ``k``. By default the
             server's own evaluation seeds (:func:`evaluation_seed`), the same for every version
@@ -777,6 +783,7 @@ class Worker:
             acting.collecting = ack.collecting
             acting.completed = ack.run_completed
             acting.cancelled = ack.run_cancelled
+            acting.requests = list(ack.evaluation_requests)
             if ack.HasField("wants"):
                 acting.credit = _Credit.of(ack.wants, in_flight)
 
@@ -913,15 +920,52 @@ class Worker:
         return [self._evaluation_episode(policy, seed, dim) for seed in seeds]
 
     def _evaluate(self, acting: _Acting, run: pb.Run, session_id: str, n: int, counted: int) -> None:
-        """Runs and reports the acting version's evaluation episodes, once per version."""
-        version = acting.version
-        if n == 0 or version < 2 or version in self._evaluated:
+        """Runs and reports the acting version's evaluation episodes, once per version; then the
+        episodes the race for the best version asks for (in the report's answer, or in the acks
+        since), until it asks for none."""
+        if n == 0:
             return
+        requests, acting.requests = acting.requests, []
+        response = self._evaluate_version(acting, run, session_id, n, counted)
+        if response is not None:
+            requests = list(response.evaluation_requests)
+        while requests:
+            request = requests[0]
+            version = request.policy_version
+            policy = acting.policy if acting.policy.version == version else self._fetch(version)
+            records = self._evaluation_records(policy, [int(s) for s in request.seeds], run.spec.observation_dim)
+            episodes = [EvaluationEpisode(r.seed, r.total_return, max(1, r.steps), r.metrics) for r in records]
+            answer = self._retrying(
+                f"report the evaluation of version {version}",
+                functools.partial(self.client.report_evaluation, session_id, version, episodes),
+            )
+            self.stats.evaluations.extend(records)
+            self.stats.reports[version] = answer
+            if self.verbose:
+                print(
+                    f"[{self.name}] raced version {version} on {len(records)} more episodes; "
+                    f"best version {answer.best_version}",
+                    flush=True,
+                )
+            # A report that stored nothing (another worker ran the same seeds) leaves the race
+            # where it was: what it asks for next comes with the acks.
+            if answer.stored == 0:
+                break
+            requests = list(answer.evaluation_requests)
+
+    def _evaluate_version(
+        self, acting: _Acting, run: pb.Run, session_id: str, n: int, counted: int
+    ) -> rollouts_pb2.ReportEvaluationResponse | None:
+        """The acting version's own evaluation episodes, run and reported once per version
+        (``None`` when there was nothing to report)."""
+        version = acting.version
+        if version < 2 or version in self._evaluated:
+            return None
         self._evaluated.add(version)
         current = self._retrying("get run", lambda: self.client.get_run(self.run_id))
         done = next((s.evaluation.episodes for s in current.iterations if s.policy_version == version), 0)
         if done >= counted:
-            return
+            return None
         if acting.policy.version != version:
             acting.policy = self._fetch(version)
         seeds = self._evaluation_seeds(run.spec.seed, n)
@@ -940,6 +984,7 @@ class Worker:
                 f"best version {response.best_version}",
                 flush=True,
             )
+        return response
 
     # -- one step ---------------------------------------------------------------------------
 
@@ -1020,6 +1065,7 @@ class Worker:
             completed=run.status == pb.RUN_STATUS_COMPLETED,
             cancelled=run.status == pb.RUN_STATUS_CANCELLED,
             credit=_Credit.of(opened.wants, 0) if opened.HasField("wants") else _Credit.full(spec),
+            requests=list(opened.evaluation_requests),
         )
         uplink = Uplink(self.client, self.run_id, opened.session_id)
         uplink.connect()
