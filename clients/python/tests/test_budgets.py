@@ -43,6 +43,9 @@ def test_bc_and_dagger_get_the_same_labels_each_iteration(admin: Client, worker_
         assert all(p.mean_return is not None and p.best_return is not None for p in curve.points), curve
         best = [p.best_return or 0.0 for p in curve.points]
         assert best == sorted(best), "the best return so far never goes down"
+        for p in curve.points:
+            assert p.low is not None and p.high is not None, p
+            assert p.low <= (p.mean_return or 0.0) <= p.high, p
         run = admin.get_run(curve.run_id)
         # Nothing rolled out past the quota: the worker sent exactly what was wanted.
         assert [s.surplus_steps for s in run.iterations] == [0, 0, 0]
@@ -52,3 +55,4 @@ def test_bc_and_dagger_get_the_same_labels_each_iteration(admin: Client, worker_
     assert rows[-1]["bc_labels"] == rows[-1]["dagger_labels"] == 900
     assert len(comparison.rows()) == 6
     assert "dagger_best_return" in comparison.table().splitlines()[0]
+    assert "dagger_best_low" in comparison.table().splitlines()[0]

@@ -50,6 +50,13 @@ class CurvePoint:
     #: evaluation episodes), and the best of the run's versions so far; ``None`` unscored.
     mean_return: float | None
     best_return: float | None
+    #: The 95 % interval (Student's t) of the version's validated score, the mean return
+    #: unless the spec's validation names another metric, and of the best version's so far;
+    #: ``None`` with fewer than two episodes.
+    low: float | None = None
+    high: float | None = None
+    best_low: float | None = None
+    best_high: float | None = None
 
 
 @dataclass
@@ -76,7 +83,8 @@ class Comparison:
 
     def rows(self) -> list[dict[str, Any]]:
         """One row per (run, iteration): ``name``, ``run_id``, ``algorithm``, ``iteration``,
-        ``labeled_steps``, ``labels``, ``episodes``, ``mean_return``, ``best_return``."""
+        ``labeled_steps``, ``labels``, ``episodes``, ``mean_return``, ``best_return``, and
+        the intervals ``low``, ``high``, ``best_low``, ``best_high``."""
         return [
             {
                 "name": curve.name,
@@ -88,14 +96,19 @@ class Comparison:
                 "episodes": p.episodes,
                 "mean_return": p.mean_return,
                 "best_return": p.best_return,
+                "low": p.low,
+                "high": p.high,
+                "best_low": p.best_low,
+                "best_high": p.best_high,
             }
             for curve in self.curves
             for p in curve.points
         ]
 
     def side_by_side(self) -> list[dict[str, Any]]:
-        """One row per iteration: ``iteration``, then each run's ``{name}_labels`` and
-        ``{name}_best_return``."""
+        """One row per iteration: ``iteration``, then each run's ``{name}_labels``,
+        ``{name}_best_return`` and that score's 95 % interval, ``{name}_best_low`` and
+        ``{name}_best_high``."""
         depth = max((len(c.points) for c in self.curves), default=0)
         table = []
         for k in range(depth):
@@ -104,6 +117,8 @@ class Comparison:
                 point = curve.points[k] if k < len(curve.points) else None
                 row[f"{curve.name}_labels"] = None if point is None else point.labels
                 row[f"{curve.name}_best_return"] = None if point is None else point.best_return
+                row[f"{curve.name}_best_low"] = None if point is None else point.best_low
+                row[f"{curve.name}_best_high"] = None if point is None else point.best_high
             table.append(row)
         return table
 
@@ -225,11 +240,15 @@ def compare(
         algorithm = pb.Algorithm.Name(proto.algorithm).removeprefix("ALGORITHM_").lower()
         curve = Curve(name, run.id, algorithm, stats=stats)
         best: float | None = None
+        best_interval: tuple[float | None, float | None] = (None, None)
         for summary in finished.iterations:
             scored = summary.HasField("evaluation") and summary.evaluation.episodes > 0
             mean = float(summary.evaluation.mean_return) if scored else None
-            if mean is not None:
-                best = mean if best is None else max(best, mean)
+            bounded = scored and summary.evaluation.HasField("interval")
+            interval = summary.evaluation.interval
+            low, high = (float(interval.low), float(interval.high)) if bounded else (None, None)
+            if mean is not None and (best is None or mean > best):
+                best, best_interval = mean, (low, high)
             curve.points.append(
                 CurvePoint(
                     iteration=int(summary.iteration),
@@ -238,6 +257,10 @@ def compare(
                     episodes=int(summary.episodes),
                     mean_return=mean,
                     best_return=best,
+                    low=low,
+                    high=high,
+                    best_low=best_interval[0],
+                    best_high=best_interval[1],
                 )
             )
         curves.append(curve)
