@@ -21,7 +21,7 @@ use tokio_util::sync::CancellationToken;
 use crate::algo::evaluate::evaluate_expert;
 use crate::domain::EnvSpec;
 use crate::domain::{
-    Algorithm, BetaSchedule, ExpertKind, Labeling, Quota, Run, RunSpec, WebhookSpec,
+    Algorithm, BetaSchedule, ExpertKind, Labeling, Quota, Run, RunSpec, Validation, WebhookSpec,
 };
 use crate::domain::{FeatureMapSpec, LearnerSpec};
 use crate::proto as pb;
@@ -120,7 +120,12 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         ensemble: 0,
         online: false,
         irl: Default::default(),
-        validation: Default::default(),
+        // Every version on the same evaluation episodes, no race for the best one: the curves
+        // of BC and DAgger compare point by point.
+        validation: Validation {
+            race_episodes: Some(0),
+            ..Default::default()
+        },
         action_names: Vec::new(),
         observation_names: Vec::new(),
     })

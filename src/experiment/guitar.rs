@@ -54,6 +54,8 @@ pub(super) fn trials(seed: u64) -> anyhow::Result<Vec<Trial>> {
             spec.quota.episodes = 2;
             // The open maze starts anywhere: score each version from 20 starts.
             spec.evaluation_episodes = Some(if offline_episodes.is_some() { 20 } else { 1 });
+            // The curves compare point by point: no race re-evaluates a version.
+            spec.validation.race_episodes = Some(0);
             spec.iterations = if algorithm.is_irl() { 5 } else { 1 };
             out.push(Trial {
                 datasets: datasets.clone(),

@@ -51,6 +51,8 @@ pub(super) fn trials(args: &ExperimentArgs, seed: u64) -> anyhow::Result<Vec<Tri
             spec.seed = seed;
             spec.quota.episodes = 2;
             spec.evaluation_episodes = Some(args.evaluation_episodes);
+            // The curves compare point by point: no race re-evaluates a version.
+            spec.validation.race_episodes = Some(0);
             spec.iterations = if algorithm.is_irl() { 4 } else { 1 };
             out.push(Trial {
                 datasets: datasets.clone(),

@@ -68,6 +68,9 @@ pub(super) fn base_spec(
     spec.seed = seed;
     spec.quota.episodes = args.episodes;
     spec.evaluation_episodes = Some(args.evaluation_episodes);
+    // Every version on the same evaluation episodes (no race for the best one), so the
+    // curves compare point by point.
+    spec.validation.race_episodes = Some(0);
     if algorithm != Algorithm::Forward {
         spec.iterations = args.iterations;
     }
