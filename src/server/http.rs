@@ -389,6 +389,13 @@ async fn run_metrics(
             "metric": run.spec.validation.metric_name(),
             "goal": run.spec.validation.goal,
             "episodes": run.spec.evaluation_episodes(),
+            // The race for the best version: episodes per version at most, and beyond
+            // `episodes` over the run.
+            "max_episodes": run.spec.validation.max_episodes(run.spec.evaluation_episodes()),
+            "race_episodes": run
+                .spec
+                .validation
+                .race_episodes(run.spec.evaluation_episodes(), run.spec.iterations),
         },
         "failures": run.failures,
         "failed_reason": run.failed_reason,
