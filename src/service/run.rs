@@ -968,9 +968,14 @@ impl RunHandle {
         };
         self.discriminator_watch
             .send_if_modified(|v| std::mem::replace(v, reward_version) != reward_version);
-        let state = fresh.state();
-        self.state
-            .send_if_modified(|s| std::mem::replace(s, state) != state);
+        let mut state = fresh.state();
+        self.state.send_if_modified(|s| {
+            // A cancellation is for good: a row read before it was committed does not undo it.
+            if s.status == RunStatus::Cancelled {
+                state.status = RunStatus::Cancelled;
+            }
+            std::mem::replace(s, state) != state
+        });
     }
 
     pub(crate) fn install_discriminator(&self, discriminator: Discriminator) {
