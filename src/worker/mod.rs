@@ -26,6 +26,7 @@
 //! report's answer and the acks), so its best version is the one the server would choose.
 
 mod connect;
+mod credit;
 pub mod servers;
 mod tls;
 pub mod uplink;
@@ -52,6 +53,7 @@ use crate::proto::policies_client::PoliciesClient;
 use crate::proto::rollouts_client::RolloutsClient;
 use crate::server::convert::action_to_proto;
 use crate::server::MAX_MESSAGE_BYTES;
+use credit::Credit;
 use uplink::Uplink;
 
 pub use connect::{channel, tls_channel, AuthChannel, BearerToken};
@@ -64,48 +66,6 @@ pub const DEFAULT_BATCH_STEPS: usize = 256;
 /// How long a worker told that no more episodes are wanted (those under way elsewhere are
 /// enough) waits for the next version before it rolls one out anyway.
 pub const STALL: Duration = Duration::from_secs(10);
-
-/// What the iteration still takes from this worker, as far as it knows: the server's `wants`
-/// of the last ack less the steps sent since. `None`: no such bound.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-struct Credit {
-    steps: Option<i64>,
-    episodes: Option<i64>,
-}
-
-impl Credit {
-    /// The whole quota, for an iteration nothing is known of yet.
-    fn full(spec: &RunSpec) -> Credit {
-        let quota = spec.labeled_quota();
-        Credit {
-            steps: (quota.steps > 0).then_some(i64::from(quota.steps)),
-            episodes: (quota.episodes > 0).then_some(i64::from(quota.episodes)),
-        }
-    }
-
-    /// The server's `wants`, less `in_flight` steps that count and it has not committed.
-    fn of(wants: &pb::IterationWants, in_flight: u64) -> Credit {
-        Credit {
-            steps: wants.steps.map(|w| w as i64 - in_flight as i64),
-            episodes: wants.episodes.map(|e| e as i64),
-        }
-    }
-
-    /// Whether a new episode is wanted (a hint: others may take it first).
-    fn episode_wanted(&self) -> bool {
-        match (self.steps, self.episodes) {
-            (_, Some(e)) if e > 0 => true,
-            (Some(s), _) => s > 0,
-            (None, Some(_)) => false,
-            (None, None) => true,
-        }
-    }
-
-    /// Under a step quota alone: the steps wanted are out, so the worker stops mid-episode.
-    fn steps_spent(&self) -> bool {
-        self.episodes.is_none() && self.steps.is_some_and(|s| s <= 0)
-    }
-}
 
 #[derive(Debug, Clone)]
 pub struct WorkerOptions {
