@@ -16,7 +16,7 @@ use crate::server::{
 use crate::service::auth::Tokens;
 use crate::service::compute::MAX_COMPUTE_THREADS;
 use crate::service::{default_compute_threads, DEFAULT_MAX_BATCH_STEPS, DEFAULT_MAX_FIT_PANICS};
-use crate::service::{DatabaseUrl, Durability};
+use crate::service::{DatabaseTimeouts, DatabaseUrl, Durability};
 
 pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
 pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
@@ -25,10 +25,10 @@ pub const DEFAULT_DATA_DIR: &str = "apprentice-data";
 /// The longest shutdown grace and request timeout accepted: an hour.
 const MAX_TIMEOUT: Duration = Duration::from_secs(3600);
 
-#[derive(Debug, Clone, clap::Args)]
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct ServeArgs {
-    /// A TOML file with any of: grpc_addr, http_addr, data_dir, database_url, durability,
-    /// max_batch_steps,
+    /// A TOML file with any of: grpc_addr, http_addr, data_dir, database_url,
+    /// database_timeout_seconds, a [database_timeouts] table, durability, max_batch_steps,
     /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, max_fit_panics,
     /// compute_threads, tls_cert, tls_key, tls_client_ca, tokens, tokens_file. Access tokens
     /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin;
@@ -53,6 +53,13 @@ pub struct ServeArgs {
     /// [default: the SQLite file in --data-dir].
     #[arg(long, env = "APPRENTICE_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<DatabaseUrl>,
+    /// PostgreSQL: every call to the database answers within this many seconds, its wait for a
+    /// connection included, or fails UNAVAILABLE; PostgreSQL's own timeouts on each connection
+    /// (lock, idle transaction, keepalives) derive from it, so that what a replica cut off
+    /// leaves open is ended within seconds. The config file's [database_timeouts] table sets
+    /// each apart [default: 5].
+    #[arg(long, env = "APPRENTICE_DATABASE_TIMEOUT_SECONDS")]
+    pub database_timeout_seconds: Option<f64>,
     /// normal: a commit survives a crash of the process; full: it also survives a power loss
     /// (an fsync per commit) [default: normal].
     #[arg(long, env = "APPRENTICE_DURABILITY")]
@@ -114,6 +121,10 @@ pub struct FileConfig {
     pub data_dir: Option<PathBuf>,
     /// `sqlite://PATH` or `postgres://…`.
     pub database_url: Option<String>,
+    pub database_timeout_seconds: Option<f64>,
+    /// Each of PostgreSQL's bounds apart (`store/deadline.rs`), over what
+    /// `database_timeout_seconds` derives.
+    pub database_timeouts: Option<TimeoutsTable>,
     pub durability: Option<Durability>,
     pub max_batch_steps: Option<u32>,
     pub shutdown_grace_seconds: Option<u64>,
@@ -127,6 +138,21 @@ pub struct FileConfig {
     /// `["admin:…", "worker:…", "labeler:sha256:…"]`
     pub tokens: Option<Vec<String>>,
     pub tokens_file: Option<PathBuf>,
+}
+
+/// The config file's `[database_timeouts]`: seconds, each optional.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimeoutsTable {
+    pub call_seconds: Option<f64>,
+    pub bulk_seconds: Option<f64>,
+    pub statement_seconds: Option<f64>,
+    pub lock_seconds: Option<f64>,
+    pub idle_in_transaction_seconds: Option<f64>,
+    pub keepalives_idle_seconds: Option<f64>,
+    pub keepalives_interval_seconds: Option<f64>,
+    pub keepalives_count: Option<u32>,
+    pub tcp_user_timeout_seconds: Option<f64>,
 }
 
 impl FileConfig {
@@ -186,6 +212,7 @@ impl ServeArgs {
             (None, Some(url)) => Some(url.parse::<DatabaseUrl>()?),
             (None, None) => None,
         };
+        let database_timeouts = self.database_timeouts(&file)?;
         let tokens_env = self
             .tokens_env
             .clone()
@@ -209,6 +236,7 @@ impl ServeArgs {
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_DATA_DIR)),
             database_url,
             durability: self.durability.or(file.durability).unwrap_or_default(),
+            database_timeouts,
             max_batch_steps,
             announce: true,
             tokens,
@@ -224,6 +252,67 @@ impl ServeArgs {
             faults: Default::default(),
             bounds: Default::default(),
         })
+    }
+
+    /// The PostgreSQL deadlines: each from the file's `[database_timeouts]`, else derived from
+    /// the flag's or file's `database_timeout_seconds`, else the defaults.
+    fn database_timeouts(&self, file: &FileConfig) -> anyhow::Result<DatabaseTimeouts> {
+        let seconds = |name: &str, value: f64| -> anyhow::Result<Duration> {
+            anyhow::ensure!(
+                value.is_finite() && (0.1..=86_400.0).contains(&value),
+                "{name} must be between 0.1 and 86400 seconds, not {value}"
+            );
+            Ok(Duration::from_secs_f64(value))
+        };
+        let mut timeouts = match self
+            .database_timeout_seconds
+            .or(file.database_timeout_seconds)
+        {
+            Some(call) => DatabaseTimeouts::from_call(seconds("database_timeout_seconds", call)?),
+            None => DatabaseTimeouts::default(),
+        };
+        if let Some(table) = &file.database_timeouts {
+            let fields = [
+                ("call_seconds", table.call_seconds, &mut timeouts.call),
+                ("bulk_seconds", table.bulk_seconds, &mut timeouts.bulk),
+                (
+                    "statement_seconds",
+                    table.statement_seconds,
+                    &mut timeouts.statement,
+                ),
+                ("lock_seconds", table.lock_seconds, &mut timeouts.lock),
+                (
+                    "idle_in_transaction_seconds",
+                    table.idle_in_transaction_seconds,
+                    &mut timeouts.idle_in_transaction,
+                ),
+                (
+                    "keepalives_idle_seconds",
+                    table.keepalives_idle_seconds,
+                    &mut timeouts.keepalives_idle,
+                ),
+                (
+                    "keepalives_interval_seconds",
+                    table.keepalives_interval_seconds,
+                    &mut timeouts.keepalives_interval,
+                ),
+                (
+                    "tcp_user_timeout_seconds",
+                    table.tcp_user_timeout_seconds,
+                    &mut timeouts.tcp_user_timeout,
+                ),
+            ];
+            for (name, value, field) in fields {
+                if let Some(value) = value {
+                    *field = seconds(&format!("database_timeouts.{name}"), value)?;
+                }
+            }
+            if let Some(count) = table.keepalives_count {
+                timeouts.keepalives_count = count;
+            }
+        }
+        timeouts.check().map_err(anyhow::Error::msg)?;
+        Ok(timeouts)
     }
 
     /// The tokens, and where they are read again at each reload: the environment's (fixed for
@@ -336,6 +425,7 @@ mod tests {
             http_addr: None,
             data_dir: None,
             database_url: None,
+            database_timeout_seconds: None,
             durability: None,
             max_batch_steps: None,
             shutdown_grace_seconds: Some(3),
@@ -410,6 +500,55 @@ mod tests {
     }
 
     #[test]
+    fn database_timeouts_derive_from_one_bound_and_each_can_be_set_apart() {
+        let dir = std::env::temp_dir().join(format!("apprentice-timeouts-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("apprentice.toml");
+        let args = ServeArgs {
+            config: Some(path.clone()),
+            ..ServeArgs::default()
+        };
+        std::fs::write(&path, "database_timeout_seconds = 10\n").expect("write config");
+        let timeouts = args.resolve().expect("resolves").database_timeouts;
+        assert_eq!(
+            timeouts,
+            DatabaseTimeouts::from_call(Duration::from_secs(10))
+        );
+        assert_eq!(timeouts.lock, Duration::from_secs(8));
+
+        std::fs::write(
+            &path,
+            "database_timeout_seconds = 10\n[database_timeouts]\nlock_seconds = 2.5\nkeepalives_count = 6\n",
+        )
+        .expect("write config");
+        let timeouts = args.resolve().expect("resolves").database_timeouts;
+        assert_eq!(timeouts.lock, Duration::from_millis(2500));
+        assert_eq!(timeouts.keepalives_count, 6);
+        assert_eq!(timeouts.call, Duration::from_secs(10));
+        // The flag's bound over the file's.
+        let flagged = ServeArgs {
+            database_timeout_seconds: Some(3.0),
+            ..args.clone()
+        };
+        assert_eq!(
+            flagged.resolve().expect("resolves").database_timeouts.call,
+            Duration::from_secs(3)
+        );
+
+        // A typo and a bound that cannot hold are named.
+        std::fs::write(&path, "[database_timeouts]\nlock_secs = 2\n").expect("write config");
+        let err = format!("{:#}", args.resolve().expect_err("unknown key"));
+        assert!(err.contains("lock_secs"), "{err}");
+        std::fs::write(&path, "[database_timeouts]\nbulk_seconds = 1\n").expect("write config");
+        let err = format!("{:#}", args.resolve().expect_err("bulk below call"));
+        assert!(err.contains("bulk_seconds"), "{err}");
+        std::fs::write(&path, "database_timeout_seconds = 0\n").expect("write config");
+        let err = format!("{:#}", args.resolve().expect_err("zero"));
+        assert!(err.contains("database_timeout_seconds"), "{err}");
+        let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
     fn tls_files_and_a_tokens_file_come_from_the_config_file() {
         let dir =
             std::env::temp_dir().join(format!("apprentice-tls-config-{}", std::process::id()));
@@ -438,6 +577,7 @@ mod tests {
             http_addr: None,
             data_dir: None,
             database_url: None,
+            database_timeout_seconds: None,
             durability: None,
             max_batch_steps: None,
             shutdown_grace_seconds: None,

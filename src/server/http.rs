@@ -331,6 +331,7 @@ async fn run_metrics(
     query: Result<Query<SinceQuery>, QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let Query(query) = query.map_err(|e| query_error(e, "since"))?;
+    api.runs.ensure_current()?;
     let handle = api.runs.find_run(&id).await?;
     let run = handle.snapshot();
     let reports = handle.reward_reports();
@@ -434,6 +435,7 @@ async fn list_runs(
     query: Result<Query<ListRunsQuery>, QueryRejection>,
 ) -> Result<Json<Vec<Run>>, ApiError> {
     let Query(query) = query.map_err(|e| query_error(e, "include_archived"))?;
+    api.runs.ensure_current()?;
     Ok(Json(
         api.runs
             .listed(query.include_archived)
@@ -494,6 +496,7 @@ async fn get_run(
     _auth: Auth<ReadNeed>,
     Path(id): Path<String>,
 ) -> Result<Json<Run>, ApiError> {
+    api.runs.ensure_current()?;
     Ok(Json(api.runs.find_run(&id).await?.snapshot()))
 }
 

@@ -42,7 +42,7 @@ use crate::service::metrics::Metrics;
 use crate::service::{
     default_compute_threads, MemoryBounds, RunTasks, Service, ServiceParts, DEFAULT_MAX_FIT_PANICS,
 };
-use crate::service::{Database, DatabaseUrl, Durability};
+use crate::service::{Database, DatabaseTimeouts, DatabaseUrl, Durability};
 use over_limit::OverLimitStatus;
 use policies_grpc::PoliciesApi;
 use rewards_grpc::RewardsApi;
@@ -112,6 +112,8 @@ pub struct ServeOptions {
     /// or a PostgreSQL database that several replicas may share.
     pub database_url: Option<DatabaseUrl>,
     pub durability: Durability,
+    /// The deadlines on every PostgreSQL call and connection (`store/deadline.rs`).
+    pub database_timeouts: DatabaseTimeouts,
     pub max_batch_steps: u32,
     /// Print `apprentice listening: grpc=ADDR http=ADDR` on stdout once bound.
     pub announce: bool,
@@ -157,6 +159,7 @@ impl ServeOptions {
             data_dir,
             database_url: None,
             durability: Durability::Normal,
+            database_timeouts: DatabaseTimeouts::default(),
             max_batch_steps: crate::service::DEFAULT_MAX_BATCH_STEPS,
             announce: false,
             tokens,
@@ -255,7 +258,7 @@ pub async fn start_with_clock(
     mark_serving(&health).await;
     // A replica whose shared database is out of reach says so, so that a load balancer's
     // readiness check sends new connections elsewhere until it is back.
-    let mut reachable = service.core.database_reachable.subscribe();
+    let mut reachable = service.core.database_reachable.clone();
     let reporter = health.clone();
     let watching = shutdown.clone();
     tokio::spawn(async move {
@@ -379,6 +382,7 @@ async fn start_core(
     Service::start(ServiceParts {
         database,
         durability: options.durability,
+        database_timeouts: options.database_timeouts,
         metrics: Arc::new(Metrics::default()),
         max_batch_steps: options.max_batch_steps,
         shutdown: shutdown.clone(),

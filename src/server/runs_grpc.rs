@@ -60,6 +60,7 @@ impl pb::runs_server::Runs for RunsApi {
         request: Request<pb::GetRunRequest>,
     ) -> Result<Response<pb::Run>, Status> {
         authorize(&self.core.tokens, &request, Permission::Read)?;
+        self.runs.ensure_current()?;
         let run = self.runs.find_run(&request.into_inner().run_id).await?;
         Ok(Response::new(run_to_proto(&run.snapshot())))
     }
@@ -69,6 +70,7 @@ impl pb::runs_server::Runs for RunsApi {
         request: Request<pb::ListRunsRequest>,
     ) -> Result<Response<pb::ListRunsResponse>, Status> {
         authorize(&self.core.tokens, &request, Permission::Read)?;
+        self.runs.ensure_current()?;
         let include_archived = request.into_inner().include_archived;
         let runs = self
             .runs

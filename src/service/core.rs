@@ -32,9 +32,10 @@ pub struct Core {
     /// This replica's name among the servers sharing a database (host, process, a random
     /// part): what its trainer leases say.
     pub replica: String,
-    /// Whether the shared database answered the last look at it (`runs/follow.rs`); always
-    /// true on SQLite. The server's gRPC health says NOT_SERVING while it is false.
-    pub database_reachable: tokio::sync::watch::Sender<bool>,
+    /// Whether the shared database answered the last call that needed it, or failed or
+    /// stalled past its deadline (`store/deadline.rs`); always true on SQLite. The server's
+    /// gRPC health says NOT_SERVING while it is false, and reads served from memory refuse.
+    pub database_reachable: tokio::sync::watch::Receiver<bool>,
 }
 
 impl Core {

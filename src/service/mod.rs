@@ -42,7 +42,7 @@ use tokio_util::sync::CancellationToken;
 use crate::clock::Clock;
 use crate::store::Store;
 
-pub use crate::store::{remove_database, DatabaseUrl, Durability};
+pub use crate::store::{remove_database, DatabaseTimeouts, DatabaseUrl, Durability};
 use auth::Tokens;
 use faults::Faults;
 use metrics::Metrics;
@@ -74,6 +74,8 @@ pub struct ServiceParts {
     pub database: Database,
     /// How hard commits reach the disk (SQLite).
     pub durability: Durability,
+    /// The deadlines on every PostgreSQL call and connection.
+    pub database_timeouts: DatabaseTimeouts,
     pub metrics: Arc<Metrics>,
     pub max_batch_steps: u32,
     pub shutdown: CancellationToken,
@@ -125,6 +127,13 @@ impl Service {
     /// Builds the components over one store, loads every run and starts the background tasks
     /// of each unfinished one.
     pub async fn start(parts: ServiceParts) -> anyhow::Result<Arc<Self>> {
+        let store = match &parts.database {
+            Database::Url(url) => {
+                Store::connect_with(url, parts.durability, parts.database_timeouts).await?
+            }
+            Database::Folder(dir) => Store::open(dir, parts.durability).await?,
+        };
+        tracing::info!(database = %store.location(), "opened the dataset");
         let core = Arc::new(Core {
             clock: parts.clock,
             tokens: parts.tokens,
@@ -138,13 +147,8 @@ impl Service {
                 ..parts.bounds
             },
             replica: replica_name(),
-            database_reachable: tokio::sync::watch::Sender::new(true),
+            database_reachable: store.database_reachable(),
         });
-        let store = match &parts.database {
-            Database::Url(url) => Store::connect(url, parts.durability).await?,
-            Database::Folder(dir) => Store::open(dir, parts.durability).await?,
-        };
-        tracing::info!(database = %store.location(), "opened the dataset");
         let runs = Arc::new(Runs::new(core.clone(), store.clone(), parts.tasks));
         let labeling = Arc::new(Labeling::new(core.clone(), store.clone(), runs.clone()));
         let service = Arc::new(Service {

@@ -21,6 +21,7 @@ use std::path::PathBuf;
 
 use sqlx::{PgConnection, PgPool, Postgres, Sqlite, SqliteConnection, SqlitePool};
 
+pub(crate) use super::deadline::CallKind;
 use super::turn::Writers;
 use super::writer_thread::WriterThread;
 
@@ -158,25 +159,46 @@ impl Columns for sqlx::postgres::PgRow {
 }
 
 /// `$body` with `$db` the backend's read pool (SQLite's readers see committed data only).
+///
+/// On PostgreSQL each of these macros runs its body under a deadline (`deadline.rs`: the
+/// call's, 5 s by default, its wait for a connection included), and the health follows
+/// what it found. Before the closure:
+///
+/// - nothing: the body's value is the macro's, and a `?` inside it returns a
+///   [`StoreError`](crate::store::StoreError) from the macro;
+/// - `result`: the body is the method's whole answer, a `Result` of any error that a
+///   `StoreError` converts into, and its `return`s answer for the method as they read;
+/// - `bulk` (or `bulk result`): the same under the bulk deadline, for a page of D, a dataset
+///   or a whole run.
 macro_rules! read {
-    ($store:expr, |$db:ident| $body:expr) => {
+    ($store:expr, |$db:ident| $body:expr) => { read!(@ $store, Call, value, |$db| $body) };
+    ($store:expr, result, |$db:ident| $body:expr) => { read!(@ $store, Call, result, |$db| $body) };
+    ($store:expr, bulk, |$db:ident| $body:expr) => { read!(@ $store, Bulk, value, |$db| $body) };
+    ($store:expr, bulk result, |$db:ident| $body:expr) => { read!(@ $store, Bulk, result, |$db| $body) };
+    (@ $store:expr, $kind:ident, $flavour:ident, |$db:ident| $body:expr) => {
         match &*$store.db {
             $crate::store::backend::Db::Sqlite(sqlite) => {
                 let $db = &sqlite.reader;
                 $body
             }
             $crate::store::backend::Db::Postgres(pool) => {
-                let $db = pool;
-                $body
+                $crate::store::backend::bounded!($store, $kind, $flavour, {
+                    let $db = pool;
+                    $body
+                })
             }
         }
     };
 }
 
 /// `$body` with `$conn` a connection that may write: SQLite's single writer during the write
-/// turn, or one of PostgreSQL's pool. (`?` inside turns driver errors into the caller's.)
+/// turn, or one of PostgreSQL's pool. (`?` inside turns driver errors into the caller's;
+/// `result` and `bulk` as for [`read!`].)
 macro_rules! writing {
-    ($store:expr, |$conn:ident| $body:expr) => {
+    ($store:expr, |$conn:ident| $body:expr) => { writing!(@ $store, Call, value, |$conn| $body) };
+    ($store:expr, result, |$conn:ident| $body:expr) => { writing!(@ $store, Call, result, |$conn| $body) };
+    ($store:expr, bulk, |$conn:ident| $body:expr) => { writing!(@ $store, Bulk, value, |$conn| $body) };
+    (@ $store:expr, $kind:ident, $flavour:ident, |$conn:ident| $body:expr) => {
         match &*$store.db {
             $crate::store::backend::Db::Sqlite(sqlite) => {
                 let mut held = sqlite.writer.acquire().await?;
@@ -184,9 +206,14 @@ macro_rules! writing {
                 $body
             }
             $crate::store::backend::Db::Postgres(pool) => {
-                let mut held = pool.acquire().await?;
-                let $conn: &mut sqlx::PgConnection = &mut held;
-                $body
+                $crate::store::backend::bounded!($store, $kind, $flavour, {
+                    let mut held = pool
+                        .acquire()
+                        .await
+                        .map_err($crate::store::StoreError::from)?;
+                    let $conn: &mut sqlx::PgConnection = &mut held;
+                    $body
+                })
             }
         }
     };
@@ -196,17 +223,45 @@ macro_rules! writing {
 /// back). SQLite's is DEFERRED on the single writer during the write turn, so no other write
 /// comes between its reads and its writes; PostgreSQL's is READ COMMITTED, and the bodies lock
 /// the rows they read to write (`FOR UPDATE`) where another replica could write them too.
+/// (`result` and `bulk` as for [`read!`].)
 macro_rules! transaction {
-    ($store:expr, |$tx:ident| $body:expr) => {
+    ($store:expr, |$tx:ident| $body:expr) => { transaction!(@ $store, Call, value, |$tx| $body) };
+    ($store:expr, result, |$tx:ident| $body:expr) => { transaction!(@ $store, Call, result, |$tx| $body) };
+    ($store:expr, bulk, |$tx:ident| $body:expr) => { transaction!(@ $store, Bulk, value, |$tx| $body) };
+    ($store:expr, bulk result, |$tx:ident| $body:expr) => { transaction!(@ $store, Bulk, result, |$tx| $body) };
+    (@ $store:expr, $kind:ident, $flavour:ident, |$tx:ident| $body:expr) => {
         match &*$store.db {
             $crate::store::backend::Db::Sqlite(sqlite) => {
                 let mut $tx = sqlite.writer.begin().await?;
                 $body
             }
             $crate::store::backend::Db::Postgres(pool) => {
-                let mut $tx = pool.begin().await?;
-                $body
+                $crate::store::backend::bounded!($store, $kind, $flavour, {
+                    let mut $tx = pool
+                        .begin()
+                        .await
+                        .map_err($crate::store::StoreError::from)?;
+                    $body
+                })
             }
         }
     };
 }
+
+/// The PostgreSQL arm of the macros above: `$body` under the `$kind` deadline, its value
+/// (`value`: `?` on the outcome) or its whole `Result` (`result`).
+macro_rules! bounded {
+    ($store:expr, $kind:ident, value, $body:block) => {
+        $store
+            .bounded($crate::store::backend::CallKind::$kind, async {
+                Ok::<_, $crate::store::StoreError>($body)
+            })
+            .await?
+    };
+    ($store:expr, $kind:ident, result, $body:block) => {
+        $store
+            .bounded_result($crate::store::backend::CallKind::$kind, async { $body })
+            .await
+    };
+}
+pub(crate) use bounded;

@@ -82,7 +82,7 @@ impl Store {
             Db::Sqlite(sqlite) => sqlite,
             Db::Postgres(pool) => {
                 let mut group = group;
-                return postgres::commit_group(pool, &mut group).await;
+                return postgres::commit_group(self, pool, &mut group).await;
             }
         };
         let batches = group.len();
@@ -114,7 +114,7 @@ impl Store {
         sequence: u64,
         digest: BatchDigest,
     ) -> Result<bool, StoreError> {
-        let stored: Option<Vec<u8>> = read!(self, |db| {
+        read!(self, result, |db| {
             let mut conn = db.acquire().await?;
             let last: Option<i64> =
                 sqlx::query_scalar("SELECT last_sequence FROM sessions WHERE key = $1")
@@ -131,10 +131,9 @@ impl Store {
             .bind(sequence as i64)
             .fetch_optional(&mut *conn)
             .await?;
-            stored
-        });
-        same_digest(stored, sequence, digest)?;
-        Ok(true)
+            same_digest(stored, sequence, digest)?;
+            Ok(true)
+        })
     }
 }
 

@@ -145,7 +145,7 @@ impl Store {
         transitions: &[Transition],
         now_ms: i64,
     ) -> Result<DatasetInfo, StoreError> {
-        transaction!(self, |tx| {
+        transaction!(self, bulk, |tx| {
             let taken: Option<i64> =
                 sqlx::query_scalar("SELECT key FROM datasets WHERE run_key = $1 AND name = $2")
                     .bind(run_key)
@@ -228,7 +228,7 @@ impl Store {
         run_key: i64,
         name: &str,
     ) -> Result<Option<u64>, StoreError> {
-        transaction!(self, |tx| {
+        transaction!(self, bulk result, |tx| {
             let found: Option<(i64, i64)> = sqlx::query_as(
                 "SELECT key, transitions FROM datasets WHERE run_key = $1 AND name = $2",
             )
@@ -283,7 +283,7 @@ impl Store {
         after: i64,
         limit: u32,
     ) -> Result<Vec<(i64, Transition)>, StoreError> {
-        read!(self, |db| {
+        read!(self, bulk, |db| {
             let rows = sqlx::query(
                 "SELECT id, episode, t, observation, action, simulator_state FROM dataset_rows
              WHERE dataset_key = $1 AND id > $2 ORDER BY id LIMIT $3",

@@ -24,6 +24,50 @@ pub enum StoreError {
     /// answered; the batch may or may not be committed, and a resend says which.
     #[error("the store is closed")]
     Closed,
+    /// A call to the shared database found no answer within its deadline
+    /// ([`DatabaseTimeouts`](super::DatabaseTimeouts)): nothing of it was committed, or a
+    /// resend says so.
+    #[error("database: no answer within {} s", .0.as_secs_f64())]
+    Deadline(std::time::Duration),
+    /// One error that answers several calls: every batch of a group commit that failed
+    /// because the database did not answer.
+    #[error("{0}")]
+    Shared(std::sync::Arc<StoreError>),
+}
+
+/// An error a store call may answer with that can be, or hold, a [`StoreError`]: what the
+/// deadlines (`deadline.rs`) need to know of it.
+pub(crate) trait StoreFailure {
+    fn store_error(&self) -> Option<&StoreError>;
+}
+
+impl StoreFailure for StoreError {
+    fn store_error(&self) -> Option<&StoreError> {
+        Some(self)
+    }
+}
+
+impl StoreError {
+    /// Whether the database could not be reached or did not answer in time: the call may
+    /// succeed later, and the replica is not serving meanwhile.
+    pub fn is_database_away(&self) -> bool {
+        match self {
+            StoreError::Deadline(_) => true,
+            StoreError::Sql(sql) => sql.is_unavailable(),
+            StoreError::Shared(err) => err.is_database_away(),
+            _ => false,
+        }
+    }
+
+    /// Whether the call may succeed if made again unchanged: the database away, or a lock
+    /// or statement it gave up waiting for (another replica holding it).
+    pub fn is_retryable(&self) -> bool {
+        match self {
+            StoreError::Sql(sql) => sql.is_unavailable() || sql.is_timed_out(),
+            StoreError::Shared(err) => err.is_retryable(),
+            other => other.is_database_away(),
+        }
+    }
 }
 
 /// A database error, from either of the store's two drivers: sqlx (the reads and every write
@@ -52,11 +96,24 @@ impl SqlError {
             | sqlx::Error::WorkerCrashed => true,
             // PostgreSQL's connection exceptions (class 08), and the server shutting down or
             // starting (57P01-57P03).
-            sqlx::Error::Database(db) => db
-                .code()
-                .is_some_and(|code| code.starts_with("08") || code.starts_with("57P0")),
+            // A transaction this replica left idle past `idle_in_transaction_session_timeout`
+            // (25P03): the database ended it, as it would one of a replica it lost.
+            sqlx::Error::Database(db) => db.code().is_some_and(|code| {
+                code.starts_with("08") || code.starts_with("57P0") || code == "25P03"
+            }),
             _ => false,
         }
+    }
+
+    /// Whether PostgreSQL gave up a statement on its own bounds: a lock not had within
+    /// `lock_timeout` (55P03) or a statement past `statement_timeout` (57014). Nothing was
+    /// committed; the same call may succeed once the lock's holder is gone.
+    pub fn is_timed_out(&self) -> bool {
+        let SqlError::Sqlx(sqlx::Error::Database(db)) = self else {
+            return false;
+        };
+        db.code()
+            .is_some_and(|code| code == "55P03" || code == "57014")
     }
 }
 
@@ -82,9 +139,14 @@ impl From<StoreError> for ApiError {
             StoreError::UnknownSession(key) => {
                 ApiError::NotFound(format!("session_id: no session {key}"))
             }
-            StoreError::Sql(e) if e.is_unavailable() => {
+            StoreError::Sql(e) if e.is_unavailable() || e.is_timed_out() => {
                 ApiError::DatabaseUnavailable(e.to_string())
             }
+            e @ StoreError::Deadline(_) => ApiError::DatabaseUnavailable(e.to_string()),
+            StoreError::Shared(e) if e.is_retryable() => {
+                ApiError::DatabaseUnavailable(e.to_string())
+            }
+            StoreError::Shared(e) => ApiError::Internal(anyhow::anyhow!(e.to_string())),
             StoreError::Sql(e) => ApiError::Internal(e.into()),
             StoreError::Corrupt(message) => ApiError::Internal(anyhow::anyhow!(message)),
             e @ StoreError::CorruptPolicy { .. } => ApiError::Internal(e.into()),

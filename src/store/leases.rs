@@ -11,7 +11,7 @@
 
 use std::time::Duration;
 
-use super::backend::Db;
+use super::backend::{CallKind, Db};
 use super::{Store, StoreError};
 
 impl Store {
@@ -26,7 +26,7 @@ impl Store {
         let Db::Postgres(pool) = &*self.db else {
             return Ok(true);
         };
-        let held: Option<String> = sqlx::query_scalar(
+        let claim = sqlx::query_scalar(
             "INSERT INTO trainer_leases (run_key, holder, expires_at, acquired_at)
              VALUES ($1, $2, now() + $3 * interval '1 millisecond', now())
              ON CONFLICT (run_key) DO UPDATE SET
@@ -40,8 +40,10 @@ impl Store {
         .bind(run_key)
         .bind(holder)
         .bind(ttl.as_millis() as i64)
-        .fetch_optional(pool)
-        .await?;
+        .fetch_optional(pool);
+        let held: Option<String> = self
+            .bounded(CallKind::Call, async { Ok(claim.await?) })
+            .await?;
         Ok(held.is_some())
     }
 
@@ -52,10 +54,12 @@ impl Store {
         holder: &str,
     ) -> Result<(), StoreError> {
         if let Db::Postgres(pool) = &*self.db {
-            sqlx::query("DELETE FROM trainer_leases WHERE run_key = $1 AND holder = $2")
-                .bind(run_key)
-                .bind(holder)
-                .execute(pool)
+            let release =
+                sqlx::query("DELETE FROM trainer_leases WHERE run_key = $1 AND holder = $2")
+                    .bind(run_key)
+                    .bind(holder)
+                    .execute(pool);
+            self.bounded(CallKind::Call, async { Ok(release.await?) })
                 .await?;
         }
         Ok(())

@@ -55,6 +55,7 @@ mod backend;
 pub mod codec;
 mod commit;
 pub mod datasets;
+mod deadline;
 mod durability;
 mod error;
 mod evaluations;
@@ -71,6 +72,7 @@ mod versions;
 mod writer_thread;
 
 pub use commit::{AppendOutcome, Cut, EncodedBatch, NewBatch};
+pub use deadline::DatabaseTimeouts;
 pub use durability::{Durability, DurabilityError};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
@@ -179,6 +181,14 @@ pub struct Store {
     db: Arc<Db>,
     /// Labeled rows read back for fits since the store was opened (online mode reads none).
     dataset_rows_read: Arc<AtomicU64>,
+    /// PostgreSQL's deadlines, and whether its calls find it answering (`deadline.rs`);
+    /// SQLite's calls run without either.
+    shared: Arc<SharedDatabase>,
+}
+
+struct SharedDatabase {
+    timeouts: DatabaseTimeouts,
+    health: deadline::DatabaseHealth,
 }
 
 /// SQLite's page cache per connection (a negative `cache_size` is KiB). The cache is memory
@@ -196,10 +206,6 @@ const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 /// requests. The database's `max_connections` (100 by default) bounds the replicas × this.
 pub const POSTGRES_CONNECTIONS: u32 = 16;
 
-/// How long a call waits for a PostgreSQL connection (the database down, or every connection
-/// busy) before it fails UNAVAILABLE.
-const POSTGRES_ACQUIRE_TIMEOUT: Duration = Duration::from_secs(5);
-
 impl Store {
     /// Opens (creating if needed) `data_dir/apprentice.sqlite` and runs the migrations.
     pub async fn open(data_dir: &Path, durability: Durability) -> anyhow::Result<Self> {
@@ -212,14 +218,85 @@ impl Store {
     /// is newer than this binary's is refused untouched, and an unreachable one is an error
     /// naming it.
     pub async fn connect(url: &DatabaseUrl, durability: Durability) -> anyhow::Result<Self> {
+        Self::connect_with(url, durability, DatabaseTimeouts::default()).await
+    }
+
+    /// [`Store::connect`], with `timeouts` on every PostgreSQL call and connection (SQLite
+    /// has no use for them).
+    pub async fn connect_with(
+        url: &DatabaseUrl,
+        durability: Durability,
+        timeouts: DatabaseTimeouts,
+    ) -> anyhow::Result<Self> {
+        timeouts.check().map_err(anyhow::Error::msg)?;
         let db = match url {
             DatabaseUrl::Sqlite(path) => Db::Sqlite(open_sqlite(path, durability).await?),
-            DatabaseUrl::Postgres(url) => Db::Postgres(open_postgres(url).await?),
+            DatabaseUrl::Postgres(url) => Db::Postgres(open_postgres(url, &timeouts).await?),
         };
         Ok(Store {
             db: Arc::new(db),
             dataset_rows_read: Arc::new(AtomicU64::new(0)),
+            shared: Arc::new(SharedDatabase {
+                timeouts,
+                health: deadline::DatabaseHealth::new(),
+            }),
         })
+    }
+
+    /// Follows whether the database answers this replica: `false` from the first call that
+    /// found it away or past its deadline until the next that succeeds. Always `true` on
+    /// SQLite.
+    pub fn database_reachable(&self) -> tokio::sync::watch::Receiver<bool> {
+        self.shared.health.subscribe()
+    }
+
+    /// Whether the last call to the shared database found it answering (`true` on SQLite).
+    pub fn is_database_reachable(&self) -> bool {
+        self.shared.health.is_reachable()
+    }
+
+    /// A PostgreSQL call under its deadline, its outcome followed by the health.
+    pub(crate) async fn bounded<T>(
+        &self,
+        kind: deadline::CallKind,
+        call: impl std::future::Future<Output = Result<T, StoreError>>,
+    ) -> Result<T, StoreError> {
+        let limit = match kind {
+            deadline::CallKind::Call => self.shared.timeouts.call,
+            deadline::CallKind::Bulk => self.shared.timeouts.bulk,
+        };
+        let outcome = deadline::within(limit, call).await;
+        self.shared.health.observe(&outcome);
+        outcome
+    }
+
+    /// [`Store::bounded`] for a call that answers with an error of its own (a refusal the
+    /// store explains), which a [`StoreError`] converts into.
+    pub(crate) async fn bounded_result<T, E>(
+        &self,
+        kind: deadline::CallKind,
+        call: impl std::future::Future<Output = Result<T, E>>,
+    ) -> Result<T, E>
+    where
+        E: From<StoreError> + error::StoreFailure,
+    {
+        let limit = match kind {
+            deadline::CallKind::Call => self.shared.timeouts.call,
+            deadline::CallKind::Bulk => self.shared.timeouts.bulk,
+        };
+        let outcome = match tokio::time::timeout(limit, call).await {
+            Ok(outcome) => outcome,
+            Err(_) => Err(E::from(StoreError::Deadline(limit))),
+        };
+        match &outcome {
+            Ok(_) => self.shared.health.observe(&Ok::<(), StoreError>(())),
+            Err(err) => {
+                if let Some(err) = err.store_error() {
+                    self.shared.health.observe_error(err);
+                }
+            }
+        }
+        outcome
     }
 
     /// The SQLite file, when the store is one.
@@ -350,14 +427,18 @@ async fn open_sqlite(path: &Path, durability: Durability) -> anyhow::Result<Sqli
     })
 }
 
-async fn open_postgres(url: &str) -> anyhow::Result<PgPool> {
+async fn open_postgres(url: &str, timeouts: &DatabaseTimeouts) -> anyhow::Result<PgPool> {
     let shown = DatabaseUrl::Postgres(url.to_string()).redacted();
+    // Each connection asks PostgreSQL to end what it leaves open (`deadline.rs`).
     let options = PgConnectOptions::from_str(url)
         .with_context(|| format!("database_url {shown} is not a PostgreSQL URL"))?
-        .application_name("apprentice");
+        .application_name("apprentice")
+        .options(deadline::session_options(timeouts));
+    // A call waits for a connection (the database down, or every connection busy) no longer
+    // than its own deadline.
     let pool = PgPoolOptions::new()
         .max_connections(POSTGRES_CONNECTIONS)
-        .acquire_timeout(POSTGRES_ACQUIRE_TIMEOUT)
+        .acquire_timeout(timeouts.call)
         .connect_with(options)
         .await
         .with_context(|| format!("cannot reach the database {shown}"))?;
@@ -371,11 +452,22 @@ async fn open_postgres(url: &str) -> anyhow::Result<PgPool> {
             .await?;
         refuse_newer_schema(newest, &migrator, &shown)?;
     }
-    // Replicas starting together migrate once: sqlx takes an advisory lock around it.
+    // Replicas starting together migrate once: sqlx takes an advisory lock around it. On a
+    // connection of its own without the call's bounds: a migration may rewrite a large table,
+    // and a replica starting beside one that migrates waits for its lock; the connection is
+    // closed after, so its settings reach no other call.
+    let mut migrating = pool.acquire().await?;
+    sqlx::query("SET statement_timeout = 0")
+        .execute(&mut *migrating)
+        .await?;
+    sqlx::query("SET lock_timeout = 0")
+        .execute(&mut *migrating)
+        .await?;
     migrator
-        .run(&pool)
+        .run(&mut *migrating)
         .await
         .context("running the database migrations")?;
+    migrating.close().await?;
     Ok(pool)
 }
 

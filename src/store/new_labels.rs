@@ -4,7 +4,7 @@
 
 use sqlx::{Postgres, Sqlite, Transaction};
 
-use super::backend::{Columns, Db};
+use super::backend::{CallKind, Columns, Db};
 
 use super::queue::LateLabel;
 use super::{Store, StoreError};
@@ -26,13 +26,24 @@ impl Store {
                 (SnapshotTx::Sqlite(tx), cursors)
             }
             Db::Postgres(pool) => {
-                let mut tx = pool.begin().await?;
-                // Every page of the read sees the data as of its first statement.
-                sqlx::query("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ, READ ONLY")
-                    .execute(&mut *tx)
-                    .await?;
-                let cursors = tx.snapshot_cursors(run_key).await?;
-                (SnapshotTx::Postgres(tx), cursors)
+                self.bounded(CallKind::Bulk, async {
+                    let mut tx = pool.begin().await?;
+                    // Every page of the read sees the data as of its first statement.
+                    sqlx::query("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ, READ ONLY")
+                        .execute(&mut *tx)
+                        .await?;
+                    // The fit folds each page in before it reads the next, waiting for a
+                    // compute thread meanwhile, so the transaction may idle longer than a
+                    // connection's idle_in_transaction_session_timeout: it is read only and
+                    // locks nothing a writer needs, and a replica lost while holding it is
+                    // found by the backend's TCP keepalives (`deadline.rs`).
+                    sqlx::query("SET LOCAL idle_in_transaction_session_timeout = 0")
+                        .execute(&mut *tx)
+                        .await?;
+                    let cursors = tx.snapshot_cursors(run_key).await?;
+                    Ok((SnapshotTx::Postgres(tx), cursors))
+                })
+                .await?
             }
         };
         Ok(NewLabelsSnapshot {
@@ -83,7 +94,11 @@ impl NewLabelsSnapshot {
                     .await?
             }
             SnapshotTx::Postgres(tx) => {
-                tx.labeled_steps_between(self.run_key, between, limit)
+                self.store
+                    .bounded(
+                        CallKind::Bulk,
+                        tx.labeled_steps_between(self.run_key, between, limit),
+                    )
                     .await?
             }
         };
@@ -101,7 +116,12 @@ impl NewLabelsSnapshot {
         match &mut self.tx {
             SnapshotTx::Sqlite(tx) => tx.late_labels(self.run_key, between, self.after_step).await,
             SnapshotTx::Postgres(tx) => {
-                tx.late_labels(self.run_key, between, self.after_step).await
+                self.store
+                    .bounded(
+                        CallKind::Bulk,
+                        tx.late_labels(self.run_key, between, self.after_step),
+                    )
+                    .await
             }
         }
     }
@@ -110,7 +130,11 @@ impl NewLabelsSnapshot {
     pub async fn finish(self) -> Result<(), StoreError> {
         match self.tx {
             SnapshotTx::Sqlite(tx) => tx.commit().await?,
-            SnapshotTx::Postgres(tx) => tx.commit().await?,
+            SnapshotTx::Postgres(tx) => {
+                self.store
+                    .bounded(CallKind::Call, async { Ok(tx.commit().await?) })
+                    .await?
+            }
         }
         Ok(())
     }

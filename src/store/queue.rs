@@ -79,6 +79,15 @@ pub enum SubmitError {
     Store(#[from] StoreError),
 }
 
+impl super::error::StoreFailure for SubmitError {
+    fn store_error(&self) -> Option<&StoreError> {
+        match self {
+            SubmitError::Store(err) => Some(err),
+            _ => None,
+        }
+    }
+}
+
 impl From<sqlx::Error> for SubmitError {
     fn from(err: sqlx::Error) -> Self {
         SubmitError::Store(err.into())
@@ -171,7 +180,7 @@ impl Store {
         items: &[LabelItem],
         now_ms: i64,
     ) -> Result<SubmitOutcome, SubmitError> {
-        transaction!(self, |tx| {
+        transaction!(self, result, |tx| {
             tx.lock_run(RunLock::Labels, run_key).await?;
             if let Some(lease) = lease_id {
                 tx.check_lease(run_key, lease, labeler).await?;

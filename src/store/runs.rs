@@ -135,7 +135,7 @@ impl Store {
     /// it cancelled and is refused (`publish_version`).
     #[tracing::instrument(skip(self))]
     pub async fn cancel_run(&self, run_key: i64) -> Result<Cancelled, StoreError> {
-        writing!(self, |conn| {
+        writing!(self, result, |conn| {
             let cancelled = sqlx::query(
                 "UPDATE runs SET status = $1 WHERE key = $2 AND status NOT IN ($3, $4, $1)",
             )
@@ -187,7 +187,7 @@ impl Store {
     #[tracing::instrument(skip(self))]
     pub async fn delete_run(&self, run_key: i64) -> Result<Deleted, StoreError> {
         let shared = self.is_shared();
-        transaction!(self, |tx| {
+        transaction!(self, bulk result, |tx| {
             if shared {
                 sqlx::query("SELECT pg_advisory_xact_lock($1)")
                     .bind(super::backend::ADVISORY_LOCKS)

@@ -49,7 +49,7 @@ impl Store {
         after_id: i64,
         limit: u32,
     ) -> Result<Vec<LabeledRow>, StoreError> {
-        let rows = read!(self, |db| {
+        let rows = read!(self, bulk, |db| {
             let rows = match scope {
                 Scope::All => {
                     sqlx::query(
@@ -114,7 +114,7 @@ impl Store {
         before_id: i64,
         limit: u32,
     ) -> Result<Vec<LabeledRow>, StoreError> {
-        let rows = read!(self, |db| {
+        let rows = read!(self, bulk, |db| {
             sqlx::query(
                 "SELECT id, observation, expert_label FROM steps
                  WHERE run_key = $1 AND id > $2 AND id < $3 AND expert_label IS NOT NULL

@@ -13,6 +13,7 @@ mod bad_input;
 mod bounded_irl;
 mod budgets;
 mod compute;
+mod cut_off;
 mod database_faults;
 mod demo;
 mod deploy;

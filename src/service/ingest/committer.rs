@@ -3,6 +3,8 @@
 //! has the store commit them in one transaction ([`Store::commit_batches`]). Under load the
 //! groups grow by themselves; a lone batch commits at once, with no wait added.
 
+use std::sync::Arc;
+
 use futures_util::FutureExt;
 use tokio::sync::{mpsc, oneshot};
 
@@ -59,6 +61,18 @@ impl Committing {
     }
 }
 
+/// The error a group's batches were all refused with when it was the database not answering.
+fn database_away(outcomes: &[Result<AppendOutcome, StoreError>]) -> Option<Arc<StoreError>> {
+    let mut away = None;
+    for outcome in outcomes {
+        match outcome {
+            Err(StoreError::Shared(err)) if err.is_database_away() => away = Some(err.clone()),
+            _ => return None,
+        }
+    }
+    away
+}
+
 async fn run(store: Store, mut waiting: mpsc::Receiver<Pending>) {
     while let Some(first) = waiting.recv().await {
         let mut rows = first.batch.len();
@@ -81,8 +95,22 @@ async fn run(store: Store, mut waiting: mpsc::Receiver<Pending>) {
             .await;
         match committed {
             Ok(outcomes) => {
+                let away = database_away(&outcomes);
                 for (answer, outcome) in answers.into_iter().zip(outcomes) {
                     let _ = answer.send(outcome);
+                }
+                // The batches that queued while this group waited for a database that did
+                // not answer are answered the same at once, rather than each waiting its turn
+                // for as long again: their workers resend them.
+                if let Some(away) = away {
+                    let mut answered = 0;
+                    while let Ok(queued) = waiting.try_recv() {
+                        let _ = queued.answer.send(Err(StoreError::Shared(away.clone())));
+                        answered += 1;
+                    }
+                    if answered > 0 {
+                        tracing::warn!(batches = answered, "the batches queued behind a group the database did not answer were answered UNAVAILABLE");
+                    }
                 }
             }
             Err(_) => {

@@ -24,7 +24,7 @@ use std::time::Duration;
 use super::Runs;
 use crate::domain::RunStatus;
 use crate::service::RunHandle;
-use crate::store::{RunHead, StoreError};
+use crate::store::RunHead;
 
 /// How often a replica reads what the others changed: the bound on how late a version
 /// published elsewhere reaches this replica's watchers.
@@ -42,27 +42,11 @@ impl Runs {
                 _ = tokio::time::sleep(FOLLOW_INTERVAL) => {}
                 _ = self.core.shutdown.cancelled() => return,
             }
-            let reachable = match self.follow_once(&mut seen).await {
-                Ok(()) => true,
-                Err(err) => {
-                    tracing::warn!(error = %err, "reading what other replicas changed failed; trying again");
-                    !err.chain().any(|cause| {
-                        cause.downcast_ref::<StoreError>().is_some_and(
-                            |e| matches!(e, StoreError::Sql(sql) if sql.is_unavailable()),
-                        )
-                    })
-                }
-            };
-            self.core.database_reachable.send_if_modified(|was| {
-                let changed = *was != reachable;
-                if changed && reachable {
-                    tracing::info!("the database answers again");
-                } else if changed {
-                    tracing::error!("the database is unreachable; calls that need it fail UNAVAILABLE until it is back");
-                }
-                *was = reachable;
-                changed
-            });
+            // A failure that was the database not answering is followed by the store's
+            // health (the replica says NOT_SERVING), as every call's is.
+            if let Err(err) = self.follow_once(&mut seen).await {
+                tracing::warn!(error = %err, "reading what other replicas changed failed; trying again");
+            }
         }
     }
 

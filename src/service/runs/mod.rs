@@ -186,6 +186,20 @@ impl Runs {
             .cloned()
     }
 
+    /// Refuses to answer from memory what the shared database may have moved on from: while
+    /// this replica cannot reach it (`store/deadline.rs`), `GetRun`, `ListRuns` and the
+    /// metrics API fail UNAVAILABLE, so a client asks another replica rather than read a
+    /// stale version or count. `GetPolicy`, `WatchPolicy` and `Act` keep serving the newest
+    /// version this replica holds: a robot keeps acting.
+    pub fn ensure_current(&self) -> Result<(), ApiError> {
+        if self.store.is_shared() && !*self.core.database_reachable.borrow() {
+            return Err(ApiError::DatabaseUnavailable(
+                "this replica cannot reach the database now, so what it holds of the runs may be stale; retry, or ask another replica".into(),
+            ));
+        }
+        Ok(())
+    }
+
     /// The runs as `ListRuns` lists them: every run with `include_archived`, else those not
     /// archived; oldest first.
     pub fn listed(&self, include_archived: bool) -> Vec<Arc<RunHandle>> {

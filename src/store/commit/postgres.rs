@@ -17,23 +17,42 @@ use super::batch::EncodedBatch;
 use super::bookkeeping::Bookkeeping;
 use super::checks::{answers, decide, Answer, Cursor, Decision, Lookup, OpenEpisode, SetAside};
 use crate::domain::IterationStats;
+use crate::store::backend::CallKind;
 use crate::store::backend::ADVISORY_LOCKS;
-use crate::store::{codec, StoreError};
+use crate::store::{codec, Store, StoreError};
 
-/// `group` in one transaction, or, when that fails, each batch in one of its own.
-pub(super) async fn commit_group(pool: &PgPool, group: &mut [EncodedBatch]) -> Vec<Answer> {
-    let failed = match write(pool, group).await {
+/// `group` in one transaction, or, when that fails for one of its batches, each batch in one
+/// of its own. A group that failed because the database is away, or did not answer within
+/// the call's deadline, or gave up waiting for the lock, is answered at once, every batch
+/// with the same error (UNAVAILABLE: the worker resends, and the digest keeps it
+/// exactly-once): trying its batches one by one would only wait as long again for each.
+pub(super) async fn commit_group(
+    store: &Store,
+    pool: &PgPool,
+    group: &mut [EncodedBatch],
+) -> Vec<Answer> {
+    let failed = match store.bounded(CallKind::Call, write(pool, group)).await {
         Ok(answers) => return answers,
+        Err(err) if err.is_retryable() => {
+            tracing::warn!(error = %err, batches = group.len(), "a group commit failed: the database did not answer; every batch of it is answered UNAVAILABLE");
+            let shared = std::sync::Arc::new(err);
+            return group
+                .iter()
+                .map(|_| Err(StoreError::Shared(shared.clone())))
+                .collect();
+        }
         Err(err) if group.len() == 1 => return vec![Err(err)],
         Err(err) => err,
     };
     tracing::warn!(error = %failed, batches = group.len(), "a group commit failed; committing its batches one by one");
     let mut answers = Vec::with_capacity(group.len());
     for alone in group.chunks_mut(1) {
-        answers.push(match write(pool, alone).await {
-            Ok(mut answer) => answer.pop().unwrap_or(Err(StoreError::Closed)),
-            Err(err) => Err(err),
-        });
+        answers.push(
+            match store.bounded(CallKind::Call, write(pool, alone)).await {
+                Ok(mut answer) => answer.pop().unwrap_or(Err(StoreError::Closed)),
+                Err(err) => Err(err),
+            },
+        );
     }
     answers
 }
