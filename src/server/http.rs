@@ -21,6 +21,7 @@
 //! | GET | `/v1/runs/{id}/frames/{step_id}[/context]` | a step's frame, and its episode's frames before it (`frames_http.rs`) |
 //! | GET | `/v1/runs/{id}/labels/disagreements` | states labeled more than once (`frames_http.rs`) |
 //! | GET | `/label` | the labeling page (its API calls carry the labeler's token) |
+//! | GET | `/dashboard` | the dashboard and its vendored charting library (`dashboard.rs`) |
 //! | GET | `/metrics` | Prometheus metrics, OpenMetrics text format (no token needed) |
 //! | GET | `/healthz` | 200 "ok" while serving |
 
@@ -86,10 +87,10 @@ pub fn router(service: &Service, request_timeout: Duration) -> Router {
         .route("/v1/runs/{id}/discriminator", get(get_discriminator))
         .route("/v1/runs/{id}/metrics", get(run_metrics))
         .route("/label", get(label_page))
-        .route("/dashboard", get(dashboard_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
-        .merge(crate::server::frames_http::routes());
+        .merge(crate::server::frames_http::routes())
+        .merge(crate::server::dashboard::routes());
     let datasets = Router::new().route(
         "/v1/runs/{id}/datasets",
         get(list_datasets).post(upload_dataset),
@@ -693,14 +694,6 @@ async fn scene(
 /// The labeling page: one file with its script and styles, embedded in the binary. It asks
 /// for its run, token and name (or reads them from the URL fragment) and talks to the same
 /// HTTP API as any other labeler.
-/// The dashboard: one embedded file that draws the runs from the JSON API.
-async fn dashboard_page() -> impl IntoResponse {
-    (
-        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
-        include_str!("dashboard.html"),
-    )
-}
-
 async fn label_page() -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "text/html; charset=utf-8")],

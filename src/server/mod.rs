@@ -3,6 +3,7 @@
 //! function that starts the [`crate::service::Service`] and serves them until shutdown.
 
 pub mod convert;
+mod dashboard;
 mod error;
 mod frames_http;
 mod grpc;

@@ -165,6 +165,63 @@ pub(crate) async fn wait_for_text(browser: &Client, css: &str, not: &str) -> Str
     panic!("{css} never changed from {not:?}");
 }
 
+/// How many elements `css` matches.
+pub(crate) async fn count(browser: &Client, css: &str) -> u64 {
+    let script = format!("return document.querySelectorAll({css:?}).length");
+    browser
+        .execute(&script, Vec::new())
+        .await
+        .expect("the script runs")
+        .as_u64()
+        .unwrap_or(0)
+}
+
+/// What the dashboard handed uPlot for the chart `id` (`window.apprenticeCharts[id]`:
+/// `{title, labels, data, log}`), null while it draws none.
+async fn chart_data(browser: &Client, id: &str) -> Value {
+    let script = format!("return (window.apprenticeCharts || {{}})[{id:?}] || null");
+    browser
+        .execute(&script, Vec::new())
+        .await
+        .expect("the script runs")
+}
+
+/// The chart `id` once the page has drawn it.
+async fn plotted(browser: &Client, id: &str) -> Value {
+    wait_for_points(browser, id, 1, 1).await
+}
+
+/// A JSON array of numbers as f64 (a null is NaN, so it equals nothing).
+fn numbers(values: &Value) -> Vec<f64> {
+    values
+        .as_array()
+        .unwrap_or_else(|| panic!("an array: {values}"))
+        .iter()
+        .map(|v| v.as_f64().unwrap_or(f64::NAN))
+        .collect()
+}
+
+/// The points (non-null values) of `chart["data"][series]`.
+fn points(chart: &Value, series: usize) -> usize {
+    chart["data"][series]
+        .as_array()
+        .map_or(0, |values| values.iter().filter(|v| !v.is_null()).count())
+}
+
+/// Waits (for the page's next polls, with a guard) until the chart `id`'s series `series` has
+/// `want` points.
+async fn wait_for_points(browser: &Client, id: &str, series: usize, want: usize) -> Value {
+    let mut seen = Value::Null;
+    for _ in 0..300 {
+        seen = chart_data(browser, id).await;
+        if points(&seen, series) == want {
+            return seen;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("chart {id} never had {want} points in series {series}: {seen}");
+}
+
 #[tokio::test]
 async fn a_person_labels_requests_through_the_page_by_keyboard() {
     if !browser_tests_enabled("a_person_labels_requests_through_the_page_by_keyboard") {
@@ -453,26 +510,23 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
         finished.best_version.to_string()
     );
     // One table row and one chart point per iteration; the best version's row is marked.
-    let count = |css: &str| {
-        let script = format!("return document.querySelectorAll({css:?}).length");
-        let browser = &browser;
-        async move {
-            browser
-                .execute(&script, Vec::new())
-                .await
-                .expect("the script runs")
-                .as_u64()
-                .unwrap_or(0)
-        }
-    };
     // The status is drawn before the versions table: wait for the table's best row.
     assert_eq!(
         wait_for_text(&browser, "#versions tr.best td:nth-child(2)", "").await,
         finished.best_version.to_string()
     );
-    assert_eq!(count("#versions tr").await, 3);
-    assert_eq!(count("#chart-falls circle").await, 3);
-    assert_eq!(count("#chart-data circle").await, 3);
+    assert_eq!(count(&browser, "#versions tr").await, 3);
+    // The track counts laps: its falls-per-lap panel is drawn, one point per iteration.
+    let falls = plotted(&browser, "chart-falls").await;
+    assert_eq!(numbers(&falls["data"][0]), [1.0, 2.0, 3.0], "{falls}");
+    assert_eq!(points(&falls, 1), 3, "{falls}");
+    let data = plotted(&browser, "chart-data").await;
+    let sizes: Vec<f64> = finished
+        .iterations
+        .iter()
+        .map(|s| s.dataset_size as f64)
+        .collect();
+    assert_eq!(numbers(&data["data"][1]), sizes, "{data}");
     assert_eq!(text(&browser, "#steps").await, finished.steps.to_string());
     browser.close().await.expect("the session ends");
     app.server.shutdown().await.expect("clean shutdown");
@@ -547,14 +601,8 @@ async fn the_dashboard_shows_evaluations_workers_report_after_the_iteration_is_d
         text(&browser, "#versions tr td:nth-child(11)").await,
         "crashes 1.50"
     );
-    let points = browser
-        .execute(
-            "return document.querySelectorAll('#chart-score circle').length",
-            Vec::new(),
-        )
-        .await
-        .expect("the script runs");
-    assert_eq!(points.as_u64(), Some(1));
+    let score = wait_for_points(&browser, "chart-score", 1, 1).await;
+    assert_eq!(numbers(&score["data"][1]), [1.5], "{score}");
     assert_eq!(
         text(&browser, "#versions tr.best td:nth-child(2)").await,
         "2"
@@ -595,6 +643,8 @@ async fn the_dashboard_flags_a_run_without_workers_and_cancels_archives_and_dele
     let seen = wait_for_text(&browser, "#last-worker", "–").await;
     assert!(seen.contains("no worker for 5 min"), "{seen}");
     assert!(text(&browser, "#runs").await.contains("no worker"));
+    let listed = format!("#runs tr[data-run={:?}]", run.id);
+    assert_eq!(count(&browser, &listed).await, 1, "the run is listed");
 
     // Each button asks first; accepted, it acts.
     let click = |id: &'static str| {
@@ -633,9 +683,11 @@ async fn the_dashboard_flags_a_run_without_workers_and_cancels_archives_and_dele
         "cancelled (archived)"
     );
     assert!(get_run(&app, &run.id).await.archived);
-    assert!(
-        !text(&browser, "#runs").await.contains("(cancelled"),
-        "hidden from the list"
+    assert_eq!(
+        count(&browser, &listed).await,
+        0,
+        "hidden from the list: {}",
+        text(&browser, "#runs").await
     );
 
     click("delete-run").await;
@@ -654,6 +706,226 @@ async fn the_dashboard_flags_a_run_without_workers_and_cancels_archives_and_dele
         .await
         .expect_err("deleted");
     assert_eq!(status.code(), tonic::Code::NotFound);
+    browser.close().await.expect("the session ends");
+    app.server.shutdown().await.expect("clean shutdown");
+}
+
+/// Two runs of the user's own simulator with negative returns, reported by workers on two
+/// episodes each: the run view plots each validated score with its 95 % interval as a band and
+/// no falls-per-lap or IPM-gap panel (the runs have neither); the runs table filters by status
+/// and shows the best version's interval; ticking both runs and comparing puts them in the URL
+/// and plots their scores against the labels used (|D|) and against iterations, as the
+/// metrics API has them, to the last bit.
+#[tokio::test]
+async fn the_dashboard_plots_negative_scores_with_bands_and_compares_two_runs() {
+    if !browser_tests_enabled(
+        "the_dashboard_plots_negative_scores_with_bands_and_compares_two_runs",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let episode = |seed, total_return| pb::EvaluationEpisode {
+        seed,
+        total_return,
+        steps: 20,
+        metrics: Default::default(),
+    };
+    // Run a: 30 steps an iteration, 3 iterations (still collecting after two);
+    // run b: 20 steps an iteration, 2 iterations (completed), so |D| differs between them.
+    let plans = [
+        ("compare-a", 30, 3, [[-3.0, -5.0], [-1.0, -2.0]]),
+        ("compare-b", 20, 2, [[-10.0, -6.0], [-4.0, 0.5]]),
+    ];
+    let mut ids = Vec::new();
+    for (name, quota, iterations, returns) in plans {
+        let mut spec = continuous_spec(3, quota, iterations);
+        spec.name = name.into();
+        spec.evaluation_episodes = Some(2);
+        let run = create_run(&app, spec).await;
+        let session = open_session(&app, &run.id).await;
+        for (k, [first, second]) in returns.into_iter().enumerate() {
+            let iteration = k as u32 + 1;
+            let sent = steps(u64::from(iteration), 0, quota, 3, iteration);
+            let acks = stream(
+                &app,
+                vec![batch(&session.session_id, u64::from(iteration), sent)],
+            )
+            .await;
+            assert!(acks[0].is_ok(), "{:?}", acks[0]);
+            let version = wait_for_version(&app, &run.id, iteration).await.version;
+            app.rollouts()
+                .report_evaluation(pb::ReportEvaluationRequest {
+                    session_id: session.session_id.clone(),
+                    policy_version: version,
+                    episodes: vec![episode(1, first), episode(2, second)],
+                })
+                .await
+                .expect("the report is taken");
+        }
+        ids.push(run.id);
+    }
+    // The runs as the metrics API has them: (|D|, iteration, score, low, high) per iteration.
+    let mut expected = Vec::new();
+    for id in &ids {
+        let run: Value = http_as(ADMIN_TOKEN)
+            .get(format!("{}/v1/runs/{id}", app.server.http_url()))
+            .send()
+            .await
+            .expect("the run")
+            .json()
+            .await
+            .expect("json");
+        let rows: Vec<[f64; 5]> = run["iterations"]
+            .as_array()
+            .expect("iterations")
+            .iter()
+            .map(|s| {
+                let e = &s["evaluation"];
+                let number = |v: &Value| v.as_f64().unwrap_or_else(|| panic!("a number: {run}"));
+                [
+                    number(&s["dataset_size"]),
+                    number(&s["iteration"]),
+                    number(&e["score"]),
+                    number(&e["interval"]["low"]),
+                    number(&e["interval"]["high"]),
+                ]
+            })
+            .collect();
+        assert_eq!(rows.len(), 2, "{run}");
+        assert!(rows.iter().all(|r| r[2] < 0.0), "negative scores: {rows:?}");
+        expected.push(rows);
+    }
+    assert_eq!(expected[0][1][2], -1.5);
+    assert_eq!(expected[1][0][2], -8.0);
+
+    let driver = Driver::start().await;
+    let profile = tempfile::tempdir().expect("profile dir");
+    let browser = driver.session(profile.path()).await;
+    let page = format!(
+        "{}/dashboard#run={}&token={ADMIN_TOKEN}",
+        app.server.http_url(),
+        ids[0]
+    );
+    browser.goto(&page).await.expect("the dashboard opens");
+
+    // The run view: the validated score, its band's low and high edges, by iteration.
+    let score = wait_for_points(&browser, "chart-score", 1, 2).await;
+    for (series, k) in [(0, 1), (1, 2), (2, 3), (3, 4)] {
+        let want: Vec<f64> = expected[0].iter().map(|r| r[k]).collect();
+        assert_eq!(numbers(&score["data"][series]), want, "{score}");
+    }
+    for absent in ["chart-falls", "chart-ipm"] {
+        assert_eq!(chart_data(&browser, absent).await, Value::Null, "{absent}");
+        assert_eq!(
+            count(&browser, &format!("#{absent}:not([hidden])")).await,
+            0
+        );
+    }
+    assert_eq!(count(&browser, "#ipm-card[hidden]").await, 1);
+
+    // The runs table: one completed run under the filter, its best version with its interval.
+    assert_eq!(count(&browser, "#runs tr").await, 2);
+    browser
+        .find(Locator::Id("status-filter"))
+        .await
+        .expect("the filter")
+        .select_by_value("completed")
+        .await
+        .expect("filtered");
+    assert_eq!(count(&browser, "#runs tr").await, 1);
+    let row = format!("#runs tr[data-run={:?}]", ids[1]);
+    let b = get_run(&app, &ids[1]).await;
+    assert_eq!(
+        text(&browser, &format!("{row} td:nth-child(6)")).await,
+        b.best_version.to_string()
+    );
+    let best = text(&browser, &format!("{row} td:nth-child(7)")).await;
+    let mean = if b.best_version == 3 {
+        "-1.75 [-"
+    } else {
+        "-8 [-"
+    };
+    assert!(best.starts_with(mean), "{best}");
+    browser
+        .find(Locator::Id("status-filter"))
+        .await
+        .expect("the filter")
+        .select_by_value("")
+        .await
+        .expect("unfiltered");
+
+    // Tick both runs and compare: the URL carries them, and both curves are drawn.
+    for id in &ids {
+        let css = format!("#runs tr[data-run={id:?}] input.pick");
+        // The table is drawn again on every poll: a box replaced under the click is found again.
+        for attempt in 0.. {
+            let clicked = match browser.find(Locator::Css(&css)).await {
+                Ok(element) => element.click().await.map(|_| ()),
+                Err(e) => Err(e),
+            };
+            match clicked {
+                Ok(()) => break,
+                Err(e) if attempt < 5 => eprintln!("ticking {id} again: {e}"),
+                Err(e) => panic!("{id}'s box: {e}"),
+            }
+        }
+    }
+    browser
+        .find(Locator::Id("compare-button"))
+        .await
+        .expect("the compare button")
+        .click()
+        .await
+        .expect("compared");
+    let hash = browser
+        .execute("return location.hash", Vec::new())
+        .await
+        .expect("the script runs");
+    let hash = hash.as_str().expect("a string");
+    assert!(
+        hash.contains(&format!("compare={},{}", ids[0], ids[1])) && hash.contains("token="),
+        "{hash}"
+    );
+    for (chart, x) in [("chart-compare-labels", 0), ("chart-compare-iterations", 1)] {
+        let mut drawn = wait_for_points(&browser, chart, 1, 2).await;
+        for _ in 0..100 {
+            if drawn["labels"].as_array().map_or(0, Vec::len) == 7 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            drawn = chart_data(&browser, chart).await;
+        }
+        let labels = drawn["labels"].as_array().expect("labels");
+        let xs = drawn["data"][0].as_array().expect("x values");
+        for (id, rows) in ids.iter().zip(&expected) {
+            let at = labels
+                .iter()
+                .position(|l| l.as_str() == Some(id))
+                .unwrap_or_else(|| panic!("{id} is in the legend: {drawn}"));
+            // Each point of the run: its x, its score and its band, where its x is.
+            let mut plotted = Vec::new();
+            for (j, xv) in xs.iter().enumerate() {
+                if !drawn["data"][at][j].is_null() {
+                    plotted.push([
+                        xv.as_f64().expect("x"),
+                        drawn["data"][at][j].as_f64().expect("score"),
+                        drawn["data"][at + 1][j].as_f64().expect("low"),
+                        drawn["data"][at + 2][j].as_f64().expect("high"),
+                    ]);
+                }
+            }
+            let want: Vec<[f64; 4]> = rows.iter().map(|r| [r[x], r[2], r[3], r[4]]).collect();
+            assert_eq!(plotted, want, "{chart}, run {id}: {drawn}");
+        }
+    }
+    // Against the labels used, the runs' |D| (30, 60 and 20, 40) make one x axis of four.
+    let labels = chart_data(&browser, "chart-compare-labels").await;
+    assert_eq!(
+        numbers(&labels["data"][0]),
+        [20.0, 30.0, 40.0, 60.0],
+        "{labels}"
+    );
     browser.close().await.expect("the session ends");
     app.server.shutdown().await.expect("clean shutdown");
 }
