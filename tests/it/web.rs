@@ -186,11 +186,6 @@ async fn chart_data(browser: &Client, id: &str) -> Value {
         .expect("the script runs")
 }
 
-/// The chart `id` once the page has drawn it.
-async fn plotted(browser: &Client, id: &str) -> Value {
-    wait_for_points(browser, id, 1, 1).await
-}
-
 /// A JSON array of numbers as f64 (a null is NaN, so it equals nothing).
 fn numbers(values: &Value) -> Vec<f64> {
     values
@@ -517,10 +512,9 @@ async fn the_dashboard_draws_a_runs_iterations_and_marks_the_best_version() {
     );
     assert_eq!(count(&browser, "#versions tr").await, 3);
     // The track counts laps: its falls-per-lap panel is drawn, one point per iteration.
-    let falls = plotted(&browser, "chart-falls").await;
+    let falls = wait_for_points(&browser, "chart-falls", 1, 3).await;
     assert_eq!(numbers(&falls["data"][0]), [1.0, 2.0, 3.0], "{falls}");
-    assert_eq!(points(&falls, 1), 3, "{falls}");
-    let data = plotted(&browser, "chart-data").await;
+    let data = wait_for_points(&browser, "chart-data", 1, 3).await;
     let sizes: Vec<f64> = finished
         .iterations
         .iter()
@@ -830,7 +824,7 @@ async fn the_dashboard_plots_negative_scores_with_bands_and_compares_two_runs() 
         .find(Locator::Id("status-filter"))
         .await
         .expect("the filter")
-        .select_by_value("completed")
+        .select_by_label("completed")
         .await
         .expect("filtered");
     assert_eq!(count(&browser, "#runs tr").await, 1);
@@ -851,7 +845,7 @@ async fn the_dashboard_plots_negative_scores_with_bands_and_compares_two_runs() 
         .find(Locator::Id("status-filter"))
         .await
         .expect("the filter")
-        .select_by_value("")
+        .select_by_label("all")
         .await
         .expect("unfiltered");
 
