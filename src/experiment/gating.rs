@@ -7,7 +7,7 @@ use crate::domain::{Algorithm, Labeling, Run};
 
 use super::report::{
     curve_plot, curve_table, falls_per_lap, groups, iteration_curves, mean_return, mean_std,
-    raw_csv, Report,
+    over_seeds, raw_csv, Report,
 };
 use super::trial::{base_spec, Outcome, Trial};
 use super::ExperimentArgs;
@@ -75,7 +75,7 @@ pub(super) fn report(outcomes: &[Outcome]) -> Report {
 
 /// Markdown: per algorithm, what it asked for over all iterations and where it ended.
 fn totals_table(outcomes: &[Outcome]) -> String {
-    let mut md = String::from("\nWhat each algorithm asked for, totals over all iterations (mean over seeds):\n\n| algorithm | steps rolled out | labels asked | fraction asked | labels saved vs DAgger | takeovers | final falls/lap | final return |\n|---|---|---|---|---|---|---|---|\n");
+    let mut md = String::from("\nWhat each algorithm asked for, totals over all iterations (mean over seeds; the final return with its 95 % confidence interval over seeds, Student's t):\n\n| algorithm | steps rolled out | labels asked | fraction asked | labels saved vs DAgger | takeovers | final falls/lap | final return |\n|---|---|---|---|---|---|---|---|\n");
     let dagger_labels = mean_of(outcomes, "DAgger", |r| r.labeled_steps as f64);
     for group in groups(outcomes) {
         let steps = mean_of(outcomes, &group, |r| r.steps as f64);
@@ -91,11 +91,11 @@ fn totals_table(outcomes: &[Outcome]) -> String {
             .filter(|o| o.trial.group == group)
             .map(|o| o.run.iterations.last().map_or(f64::NAN, mean_return))
             .collect();
-        let (final_return, final_std) = mean_std(&finals);
         md.push_str(&format!(
-            "| {group} | {steps:.0} | {labels:.0} | {:.3} | {:.0} | {takeovers:.1} | {final_falls:.2} | {final_return:.1} ± {final_std:.1} |\n",
+            "| {group} | {steps:.0} | {labels:.0} | {:.3} | {:.0} | {takeovers:.1} | {final_falls:.2} | {} |\n",
             labels / steps.max(1.0),
             dagger_labels - labels,
+            over_seeds(&finals, 1),
         ));
     }
     md

@@ -15,7 +15,7 @@ use crate::domain::{Action, Algorithm, DatasetKind, EnvSpec, Transition};
 use crate::envs::tabular::World;
 use crate::report::plot::{Plot, Series, PALETTE};
 
-use super::report::{groups, mean_std, raw_csv, Report};
+use super::report::{groups, mean_std, over_seeds, raw_csv, Report, OVER_SEEDS};
 use super::trial::{Datasets, Outcome, Trial};
 
 /// One seed's trials: every algorithm on the blocked path, and on the open maze with 1, 3, 10
@@ -229,15 +229,15 @@ pub(super) fn report(outcomes: &[Outcome]) -> Report {
 /// Markdown, Figure 3: per algorithm, its final return on the blocked path and how many seeds
 /// found the goal.
 fn blocked_table(blocked: &[&Outcome], group_names: &[String]) -> String {
-    let mut md = String::from(
-        "**Blocked path** (Figure 3): true return on the maze whose expert route is closed to the learner (the way round pays at most 11), mean ± std over seeds:\n\n| algorithm | final return | solved (return > 0) |\n|---|---|---|\n",
+    let mut md = format!(
+        "**Blocked path** (Figure 3): true return on the maze whose expert route is closed to the learner (the way round pays at most 11), {OVER_SEEDS}:\n\n| algorithm | final return | solved (return > 0) |\n|---|---|---|\n",
     );
     for group in group_names {
         let finals = final_returns(blocked, group);
         let solved = finals.iter().filter(|&&r| r > 0.0).count();
-        let (mean, std) = mean_std(&finals);
         md.push_str(&format!(
-            "| {group} | {mean:.2} ± {std:.2} | {solved} of {} |\n",
+            "| {group} | {} | {solved} of {} |\n",
+            over_seeds(&finals, 2),
             finals.len()
         ));
     }
@@ -281,8 +281,9 @@ fn finite_data_table(finite: &[&Outcome], group_names: &[String]) -> (String, Ve
         let (expert_cover, mix_cover) = reset_coverage(&at);
         md.push_str(&format!("| {m} | {expert_cover:.2} | {mix_cover:.2} |"));
         for (k, group) in group_names.iter().enumerate() {
-            let (mean, std) = mean_std(&final_returns(&at, group));
-            md.push_str(&format!(" {mean:.2} ± {std:.2} |"));
+            let finals = final_returns(&at, group);
+            let mean = mean_std(&finals).0;
+            md.push_str(&format!(" {} |", over_seeds(&finals, 2)));
             // FILTER, MM and BC(πE) reset to (or learn from) the expert data alone.
             let x = if matches!(group.as_str(), "GUITAR" | "BC(πE+πB)") {
                 mix_cover

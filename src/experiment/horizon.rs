@@ -12,7 +12,7 @@ use crate::domain::{Action, Algorithm, EnvSpec};
 use crate::learn::model::{ActContext, Policy};
 use crate::report::plot::{Plot, Series, PALETTE};
 
-use super::report::{mean_std, Report};
+use super::report::{mean_std, over_seeds, Report, OVER_SEEDS};
 use super::trial::{base_spec, Outcome, Trial};
 use super::ExperimentArgs;
 
@@ -104,9 +104,9 @@ fn at_horizon(costs: &[(u32, f64)], h: u32) -> Vec<f64> {
         .collect()
 }
 
-/// Markdown: one row per horizon, per group the cost's mean ± std over seeds.
+/// Markdown: one row per horizon, per group the cost's mean over seeds with its interval.
 fn cost_table(horizons: &[u32], by_group: &Costs) -> String {
-    let mut md = String::from("Total cost over T steps of the final policy driving alone (steps where it acts differently from the expert), mean ± std over seeds:\n\n| T |");
+    let mut md = format!("Total cost over T steps of the final policy driving alone (steps where it acts differently from the expert), {OVER_SEEDS}:\n\n| T |");
     for (group, _) in by_group {
         md.push_str(&format!(" {group} |"));
     }
@@ -114,8 +114,7 @@ fn cost_table(horizons: &[u32], by_group: &Costs) -> String {
     for &h in horizons {
         md.push_str(&format!("| {h} |"));
         for (_, costs) in by_group {
-            let (mean, std) = mean_std(&at_horizon(costs, h));
-            md.push_str(&format!(" {mean:.1} ± {std:.1} |"));
+            md.push_str(&format!(" {} |", over_seeds(&at_horizon(costs, h), 1)));
         }
         md.push('\n');
     }

@@ -116,7 +116,7 @@ pub fn record_expert(
 pub(super) fn report(outcomes: &[Outcome]) -> Report {
     let (reach, track) = (on(outcomes, "reach"), on(outcomes, "track"));
     let mut md = String::from(
-        "PPO answers the learned reward for MM, FILTER and GUITAR; BC fits once. Mean ± std over seeds.\n\n**reach**: true return of the policy published after each outer iteration (standing still scores about −79, the expert about −13).\n\n",
+        "PPO answers the learned reward for MM, FILTER and GUITAR; BC fits once. Each cell: the mean over seeds [its 95 % confidence interval, Student's t].\n\n**reach**: true return of the policy published after each outer iteration (standing still scores about −79, the expert about −13).\n\n",
     );
     let reach_returns = iteration_curves(&reach, mean_return);
     md.push_str(&curve_table_with(&reach_returns, "mean true return", false));

@@ -1,8 +1,8 @@
 //! What the experiments' reports share: the [`Report`] an experiment writes (CSV, markdown,
-//! SVG plots), mean ± standard deviation over seeds, per-iteration curves of a metric with
-//! their markdown tables and plots, and the raw per-iteration CSV.
+//! SVG plots), the mean over seeds with its 95 % interval, per-iteration curves of a metric
+//! with their markdown tables and plots, and the raw per-iteration CSV.
 
-use crate::domain::{IterationSummary, Run};
+use crate::domain::{IterationSummary, Run, ScoreInterval};
 use crate::report::plot::{Plot, Series, PALETTE};
 
 use super::trial::Outcome;
@@ -29,6 +29,29 @@ pub(super) fn mean_std(values: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
+/// The mean of `values` over seeds with its 95 % confidence interval (Student's t, as a
+/// version's evaluation carries it: [`ScoreInterval`]), `"12.30 [10.10, 14.50]"`, to
+/// `decimals` places. Values that are not finite (an iteration not evaluated) are left out;
+/// with one value left there is no interval, only the value; with none, `"–"`.
+pub(super) fn over_seeds(values: &[f64], decimals: usize) -> String {
+    let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    match (finite.as_slice(), ScoreInterval::of(&finite)) {
+        ([], _) => "–".into(),
+        (_, Some(i)) => format!(
+            "{:.d$} [{:.d$}, {:.d$}]",
+            i.mean,
+            i.low,
+            i.high,
+            d = decimals
+        ),
+        ([only, ..], None) => format!("{only:.decimals$}"),
+    }
+}
+
+/// What [`over_seeds`] prints, for a table's caption.
+pub(super) const OVER_SEEDS: &str =
+    "mean over seeds [95 % confidence interval of the mean, Student's t]";
+
 /// The groups in the order the trials named them.
 pub(super) fn groups(outcomes: &[Outcome]) -> Vec<String> {
     let mut groups: Vec<String> = Vec::new();
@@ -40,17 +63,18 @@ pub(super) fn groups(outcomes: &[Outcome]) -> Vec<String> {
     groups
 }
 
-/// One iteration of a curve: the seeds' mean training data, and mean ± std of a metric.
+/// One iteration of a curve: the seeds' mean training data, and the seeds' values of a
+/// metric with their mean.
 pub(super) struct Point {
     pub(super) data: f64,
     pub(super) mean: f64,
-    pub(super) std: f64,
+    pub(super) values: Vec<f64>,
 }
 
 /// A group's points, one per iteration.
 pub(super) type Curve = (String, Vec<Point>);
 
-/// Per group and iteration, the seeds' mean training data and mean ± std of `metric`.
+/// Per group and iteration, the seeds' mean training data and their values of `metric`.
 pub(super) fn iteration_curves(
     outcomes: &[Outcome],
     metric: impl Fn(&IterationSummary) -> f64,
@@ -78,11 +102,10 @@ pub(super) fn iteration_curves(
                         })
                         .collect();
                     let values: Vec<f64> = runs.iter().map(|r| metric(&r.iterations[k])).collect();
-                    let (mean, std) = mean_std(&values);
                     Point {
                         data: mean_std(&data).0,
-                        mean,
-                        std,
+                        mean: mean_std(&values).0,
+                        values,
                     }
                 })
                 .collect();
@@ -94,13 +117,19 @@ pub(super) fn iteration_curves(
 /// One row per trial and iteration: the iteration's counts and its evaluation.
 pub(super) fn raw_csv(outcomes: &[Outcome]) -> String {
     let mut out = String::from(
-        "group,seed,horizon,iteration,beta,steps,labeled_steps,takeovers,dataset_size,falls_per_lap,laps,mean_return,fit_seconds\n",
+        "group,seed,horizon,iteration,beta,steps,labeled_steps,takeovers,dataset_size,falls_per_lap,laps,mean_return,episodes,return_low,return_high,fit_seconds\n",
     );
     for o in outcomes {
         for s in &o.run.iterations {
             let e = s.evaluation.clone().unwrap_or_default();
+            // The evaluation's own 95 % interval over its episodes (empty under two episodes).
+            let (low, high) = e
+                .interval
+                .map_or((String::new(), String::new()), |i| {
+                    (format!("{:.3}", i.low), format!("{:.3}", i.high))
+                });
             out.push_str(&format!(
-                "{},{},{},{},{:.4},{},{},{},{},{:.4},{:.4},{:.3},{:.6}\n",
+                "{},{},{},{},{:.4},{},{},{},{},{:.4},{:.4},{:.3},{},{},{},{:.6}\n",
                 o.trial.group,
                 o.trial.seed,
                 o.trial.horizon,
@@ -113,6 +142,9 @@ pub(super) fn raw_csv(outcomes: &[Outcome]) -> String {
                 e.falls_per_lap,
                 e.laps,
                 e.mean_return,
+                e.episodes,
+                low,
+                high,
                 s.fit_seconds
             ));
         }
@@ -139,7 +171,7 @@ pub(super) fn curve_plot(curves: &[Curve], title: &str, x_label: &str, y_label: 
     }
 }
 
-/// Markdown: one row per iteration, per group "mean ± std (data)".
+/// Markdown: one row per iteration, per group "mean [interval] (data)".
 pub(super) fn curve_table(curves: &[Curve], what: &str) -> String {
     curve_table_with(curves, what, true)
 }
@@ -161,9 +193,9 @@ pub(super) fn curve_table_with(curves: &[Curve], what: &str, show_data: bool) ->
         for (_, curve) in curves {
             match curve.get(k) {
                 Some(p) if show_data => {
-                    md.push_str(&format!(" {:.2} ± {:.2} ({:.0}) |", p.mean, p.std, p.data))
+                    md.push_str(&format!(" {} ({:.0}) |", over_seeds(&p.values, 2), p.data))
                 }
-                Some(p) => md.push_str(&format!(" {:.2} ± {:.2} |", p.mean, p.std)),
+                Some(p) => md.push_str(&format!(" {} |", over_seeds(&p.values, 2))),
                 None => md.push_str(" |"),
             }
         }
@@ -171,11 +203,11 @@ pub(super) fn curve_table_with(curves: &[Curve], what: &str, show_data: bool) ->
     }
     if show_data {
         md.push_str(&format!(
-            "\nEach cell: {what}, mean ± standard deviation over seeds, with the mean number of training data (expert labels collected so far) in parentheses.\n"
+            "\nEach cell: {what}, {OVER_SEEDS}, with the mean number of training data (expert labels collected so far) in parentheses.\n"
         ));
     } else {
         md.push_str(&format!(
-            "\nEach cell: {what}, mean ± standard deviation over seeds.\n"
+            "\nEach cell: {what}, {OVER_SEEDS}.\n"
         ));
     }
     md
