@@ -23,6 +23,7 @@ pub mod demo;
 pub mod domain;
 pub mod envs;
 pub mod experiment;
+pub mod export;
 pub mod irl;
 pub mod learn;
 pub mod ops;

@@ -1,5 +1,5 @@
 //! The `apprentice` command line: serve, worker, demo, experiment, bench, health, create-run,
-//! runs.
+//! runs, export, import.
 
 // The library forbids `unsafe_code`; the binary denies it, so that the one function that calls
 // glibc's `mallopt` (`fix_malloc_thresholds`) can allow it for itself.
@@ -107,6 +107,28 @@ enum Command {
     /// TLS files for a deployment without a CA of its own.
     #[command(subcommand)]
     Tls(TlsCommand),
+    /// Take what a run learned out in the field's formats.
+    #[command(subcommand)]
+    Export(ExportCommand),
+    /// Bring data recorded elsewhere into a run.
+    #[command(subcommand)]
+    Import(ImportCommand),
+}
+
+#[derive(Subcommand)]
+enum ExportCommand {
+    /// Write a run's aggregated dataset D as a LeRobotDataset (v3) folder: meta/info.json,
+    /// meta/stats.json, meta/tasks.parquet, meta/episodes/… and data/chunk-000/file-000.parquet
+    /// (docs/datasets.md). Written beside --out under a hidden name and renamed when complete.
+    Dataset(apprentice::ops::dataset::ExportDatasetArgs),
+}
+
+#[derive(Subcommand)]
+enum ImportCommand {
+    /// Upload a LeRobotDataset's frames (observation.state, action, episode_index,
+    /// frame_index) as an expert or offline dataset of a run, for BC, GUITAR, FILTER and MM.
+    /// Needs an admin token in APPRENTICE_TOKEN when the server has access control.
+    Dataset(apprentice::ops::dataset::ImportDatasetArgs),
 }
 
 #[derive(Subcommand)]
@@ -419,6 +441,34 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(command) => {
             init_tracing(cli.log_format, "warn");
             apprentice::bench::run(command).await
+        }
+        Command::Export(ExportCommand::Dataset(args)) => {
+            init_tracing(cli.log_format, "warn");
+            let token = token_from_env();
+            let written = apprentice::ops::dataset::export_dataset(&args, token.as_deref()).await?;
+            println!(
+                "wrote {} ({} episodes, {} frames, {} files, {} bytes)",
+                args.out.display(),
+                written.episodes,
+                written.frames,
+                written.files,
+                written.bytes
+            );
+            Ok(())
+        }
+        Command::Import(ImportCommand::Dataset(args)) => {
+            init_tracing(cli.log_format, "warn");
+            let token = token_from_env();
+            let imported = apprentice::ops::dataset::import_dataset(&args, token.as_deref()).await?;
+            println!(
+                "imported {} into {} ({} transitions, {} episodes; {} unlabeled rows left out)",
+                imported.name,
+                args.run,
+                imported.transitions,
+                imported.episodes,
+                imported.unlabeled_rows
+            );
+            Ok(())
         }
     }
 }

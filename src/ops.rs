@@ -1,8 +1,10 @@
 //! Commands for deployments: a gRPC health probe for container health checks, creating a run
 //! from a spec file once, finding a run by name for workers that start before it exists, and
 //! `apprentice runs`: listing runs as a table, cancelling, archiving and deleting them; and
-//! `apprentice tls self-signed` ([`self_signed`]).
+//! `apprentice tls self-signed` ([`self_signed`]); `apprentice export dataset` and `import
+//! dataset` ([`dataset`]).
 
+pub mod dataset;
 pub mod self_signed;
 
 use std::path::Path;

@@ -17,6 +17,7 @@
 //! | POST | `/v1/runs/{id}/queue/renew` | hold a lease's live requests `ttl_seconds` longer |
 //! | GET | `/v1/runs/{id}/queue?state=&after=&limit=` | a page of the queue |
 //! | GET | `/v1/runs/{id}/queue/stats` | depth, oldest waiting request, labels per labeler |
+//! | GET | `/v1/runs/{id}/dataset.tar?fps=N` | D as a LeRobotDataset folder in one tar stream (`dataset_http.rs`) |
 //! | GET | `/v1/runs/{id}/scene` | what a drawing of the run's built-in simulator needs |
 //! | GET | `/v1/runs/{id}/frames/{step_id}[/context]` | a step's frame, and its episode's frames before it (`frames_http.rs`) |
 //! | GET | `/v1/runs/{id}/labels/disagreements` | states labeled more than once (`frames_http.rs`) |
@@ -89,7 +90,8 @@ pub fn router(service: &Service, request_timeout: Duration) -> Router {
         .route("/dashboard", get(dashboard_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
-        .merge(crate::server::frames_http::routes());
+        .merge(crate::server::frames_http::routes())
+        .merge(crate::server::dataset_http::routes(service));
     let datasets = Router::new().route(
         "/v1/runs/{id}/datasets",
         get(list_datasets).post(upload_dataset),

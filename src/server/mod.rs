@@ -3,6 +3,8 @@
 //! function that starts the [`crate::service::Service`] and serves them until shutdown.
 
 pub mod convert;
+mod dataset_http;
+mod datasets_grpc;
 mod error;
 mod frames_http;
 mod grpc;
@@ -467,6 +469,13 @@ fn grpc_routes(
             pb::rewards_server::RewardsServer::new(RewardsApi::of(service))
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        ))
+        .add_service(OverLimitStatus(
+            pb::datasets_server::DatasetsServer::new(
+                datasets_grpc::DatasetsApi::of(service),
+            )
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )))
 }
 

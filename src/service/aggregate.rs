@@ -4,11 +4,13 @@
 //! orders the learners need: labeled steps of a scope in id order, the labels that arrived
 //! since a learner's state (one snapshot), and the states an iteration's policy visited.
 
+use crate::export::lerobot::ExportStep;
 use crate::store::{Store, StoreError};
 
 use super::run::RunHandle;
 
 pub use crate::store::datasets::StateRow;
+pub use crate::store::export::EpisodeSpan;
 pub use crate::store::new_labels::NewLabelsSnapshot;
 pub use crate::store::queue::LateLabel;
 pub use crate::store::{LabeledRow, Scope};
@@ -96,6 +98,26 @@ impl Aggregate {
     ) -> Result<Vec<StateRow>, StoreError> {
         self.store
             .iteration_states_after(run.key, iteration, after, limit)
+            .await
+    }
+
+    /// The episodes of `run`'s D (surplus steps left out), in the order they began: what an
+    /// export reads them by, one episode whole after the other.
+    pub async fn episode_spans(&self, run: &RunHandle) -> Result<Vec<EpisodeSpan>, StoreError> {
+        self.store.episode_spans(run.key).await
+    }
+
+    /// The steps of episode `span` of `run` with id above `after_id`, in id order, at most
+    /// `limit`, as an export writes them.
+    pub async fn episode_steps(
+        &self,
+        run: &RunHandle,
+        span: &EpisodeSpan,
+        after_id: i64,
+        limit: u32,
+    ) -> Result<Vec<(i64, ExportStep)>, StoreError> {
+        self.store
+            .episode_steps(run.key, span, &run.spec.action_space, after_id, limit)
             .await
     }
 }

@@ -62,7 +62,8 @@ impl Lane {
             | Work::Resets
             | Work::Uncertainty
             | Work::Encoding
-            | Work::Scene => Lane::Request,
+            | Work::Scene
+            | Work::Export => Lane::Request,
         }
     }
 }

@@ -36,6 +36,8 @@ pub enum Work {
     Encoding,
     /// A built-in simulator built to say what a drawing of it needs.
     Scene,
+    /// A page of D written into a LeRobotDataset's files.
+    Export,
 }
 
 impl Work {
@@ -52,6 +54,7 @@ impl Work {
             Work::Uncertainty => "uncertainty scoring",
             Work::Encoding => "policy encoding",
             Work::Scene => "scene",
+            Work::Export => "dataset export",
         }
     }
 }

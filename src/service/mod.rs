@@ -26,6 +26,7 @@ pub mod bounds;
 pub mod compute;
 pub mod core;
 pub mod evaluations;
+pub mod export;
 pub mod faults;
 pub mod ingest;
 pub mod labeling;

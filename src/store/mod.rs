@@ -55,6 +55,7 @@ mod backend;
 pub mod codec;
 mod commit;
 pub mod datasets;
+pub mod export;
 mod durability;
 mod error;
 mod evaluations;
