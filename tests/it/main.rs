@@ -25,6 +25,7 @@ mod group_commit;
 mod hostile;
 mod http_limits;
 mod labeling;
+mod lerobot;
 mod lifecycle;
 mod metrics_api;
 mod multi_discrete;

@@ -347,8 +347,8 @@ mod tests {
         let mut json = base();
         // Two stacked 8 x 6 RGB frames and one extra value (a speed).
         json["observation_dim"] = json!(2 * 8 * 6 * 3 + 1);
-        json["learner"] = json!({"cnn": {"image_height": 8, "image_width": 6,
-            "image_channels": 3, "frame_stack": 2}});
+        json["learner"] = json!({"kind": "cnn", "image_height": 8, "image_width": 6,
+            "image_channels": 3, "frame_stack": 2});
         let layout = Layout::for_run(&spec(json), None);
         let image = layout.feature("observation.image").expect("an image column");
         assert_eq!((image.dtype, image.shape.clone()), (Dtype::Image, vec![8, 6, 3]));

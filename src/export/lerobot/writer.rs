@@ -684,3 +684,178 @@ fn episode_batch(
     debug_assert!(columns.iter().all(|c| c.len() == rows.len()));
     RecordBatch::try_new(schema, columns).context("assembling the episodes' rows")
 }
+
+#[cfg(test)]
+mod tests {
+    use std::fs::File;
+
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::Int64Type;
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    use serde_json::Value;
+
+    use super::*;
+    use crate::domain::RunSpec;
+    use crate::export::lerobot::LeRobotReader;
+
+    fn spec(json: Value) -> RunSpec {
+        RunSpec::from_json(json).expect("a valid spec")
+    }
+
+    fn step(observation: Vec<f32>, k: usize) -> ExportStep {
+        ExportStep {
+            observation,
+            action: Action::Discrete((k % 3) as u32),
+            executed_action: Action::Discrete(0),
+            labeled: true,
+            reward: 1.0,
+            done: false,
+            beta: 0.5,
+            policy_version: 2,
+            iteration: 2,
+        }
+    }
+
+    /// Writes `episodes` (their lengths) with `observation(k)` as each step's observation;
+    /// returns the files.
+    fn write(
+        layout: Layout,
+        episodes: &[usize],
+        observation: impl Fn(usize) -> Vec<f32>,
+    ) -> Vec<DatasetFile> {
+        let mut writer = LeRobotWriter::new(layout);
+        let mut files = Vec::new();
+        let mut k = 0;
+        for &length in episodes {
+            files.extend(writer.begin_episode(length as u64).expect("begin"));
+            for _ in 0..length {
+                writer.push(&step(observation(k), k)).expect("a step");
+                k += 1;
+            }
+            files.extend(writer.end_episode().expect("end"));
+        }
+        files.extend(writer.finish().expect("finish"));
+        files
+    }
+
+    /// A reader of the parquet file `bytes` (through a file: the crate's readers take one).
+    fn read(bytes: &[u8]) -> parquet::arrow::arrow_reader::ParquetRecordBatchReader {
+        let mut file = tempfile::tempfile().expect("a file");
+        std::io::Write::write_all(&mut file, bytes).expect("written");
+        ParquetRecordBatchReaderBuilder::try_new(file)
+            .expect("parquet")
+            .build()
+            .expect("a reader")
+    }
+
+    fn int_column(bytes: &[u8], column: &str) -> Vec<i64> {
+        read(bytes)
+            .flat_map(|batch| {
+                let batch = batch.expect("a batch");
+                let values = batch.column_by_name(column).expect(column).clone();
+                values.as_primitive::<Int64Type>().values().to_vec()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn large_datasets_take_more_files_and_read_back_whole() {
+        let spec = spec(serde_json::json!({
+            "name": "cartpole-bc", "observation_dim": 4,
+            "action_space": {"discrete": {"n": 3}}, "algorithm": "dagger",
+            "quota": {"steps": 100}, "iterations": 2,
+        }));
+        let mut layout = Layout::for_run(&spec, None);
+        // Small files: about two episodes of 300 frames each.
+        layout.data_file_bytes = 16 << 10;
+        let observation = |k: usize| (0..4).map(|j| (k * 4 + j) as f32 * 0.01).collect();
+        let lengths = [300, 250, 400, 300, 350, 200];
+        let files = write(layout, &lengths, observation);
+        let data: Vec<&DatasetFile> = files
+            .iter()
+            .filter(|f| f.path.starts_with("data/"))
+            .collect();
+        assert!(data.len() >= 3, "{:?}", files.iter().map(|f| &f.path).collect::<Vec<_>>());
+        assert_eq!(data[1].path, "data/chunk-000/file-001.parquet");
+        assert_eq!(files.last().map(|f| f.path.as_str()), Some("meta/info.json"));
+        // Every episode lies in one file, and the episodes' rows say where.
+        let episodes = files
+            .iter()
+            .find(|f| f.path == "meta/episodes/chunk-000/file-000.parquet")
+            .expect("the episodes' file");
+        let from = int_column(&episodes.bytes, "dataset_from_index");
+        let to = int_column(&episodes.bytes, "dataset_to_index");
+        let file_index = int_column(&episodes.bytes, "data/file_index");
+        let mut start = 0;
+        for (e, &length) in lengths.iter().enumerate() {
+            assert_eq!((from[e], to[e]), (start, start + length as i64));
+            start += length as i64;
+            let rows = int_column(&data[file_index[e] as usize].bytes, "episode_index");
+            assert_eq!(rows.iter().filter(|&&i| i == e as i64).count(), length);
+        }
+        // Read back as transitions: every frame, in order.
+        let root = tempfile::tempdir().expect("tempdir");
+        for file in &files {
+            let path = root.path().join(&file.path);
+            std::fs::create_dir_all(path.parent().expect("a parent")).expect("folders");
+            std::fs::write(&path, &file.bytes).expect("a file");
+        }
+        let mut reader = LeRobotReader::open(root.path(), &spec).expect("a dataset");
+        let mut transitions = Vec::new();
+        while let Some(batch) = reader.next_batch().expect("a batch") {
+            transitions.extend(batch);
+        }
+        assert_eq!(transitions.len(), lengths.iter().sum::<usize>());
+        for (k, t) in transitions.iter().enumerate() {
+            assert_eq!(t.observation, observation(k));
+            assert_eq!(t.action, Action::Discrete((k % 3) as u32));
+        }
+        assert_eq!((transitions[300].episode, transitions[300].t), (1, 0));
+        let info: Value =
+            serde_json::from_slice(&files.last().expect("info").bytes).expect("JSON");
+        assert_eq!(info["total_frames"], 1800);
+        assert!(File::open(root.path().join("meta/tasks.parquet")).is_ok());
+    }
+
+    #[test]
+    fn a_pixel_run_stores_pngs_and_per_channel_stats() {
+        let spec = spec(serde_json::json!({
+            "name": "track-pixels", "observation_dim": 2 * 4 * 5 * 3 + 1,
+            "action_space": {"discrete": {"n": 3}}, "algorithm": "dagger",
+            "learner": {"kind": "cnn", "image_height": 4, "image_width": 5, "image_channels": 3,
+                "frame_stack": 2},
+            "quota": {"steps": 100}, "iterations": 2,
+        }));
+        let layout = Layout::for_run(&spec, Some(20));
+        // Old frame black, newest frame: red 1.0, green 0.2, blue 0; then the speed.
+        let observation = |_k: usize| {
+            let mut o = vec![0.0; 60];
+            o.extend((0..20).flat_map(|_| [1.0, 51.0 / 255.0, 0.0]));
+            o.push(0.7);
+            o
+        };
+        let files = write(layout, &[3], observation);
+        let stats = files.iter().find(|f| f.path == "meta/stats.json").expect("stats");
+        let stats: Value = serde_json::from_slice(&stats.bytes).expect("JSON");
+        let mean = &stats["observation.image"]["mean"];
+        for (c, want) in [1.0, 0.2, 0.0].iter().enumerate() {
+            let got = mean[c][0][0].as_f64().expect("(3, 1, 1) numbers");
+            assert!((got - want).abs() < 1e-12, "channel {c}: {got}");
+        }
+        assert_eq!(stats["observation.state"]["max"][0].as_f64().map(|v| v as f32), Some(0.7));
+        let data = files
+            .iter()
+            .find(|f| f.path.starts_with("data/"))
+            .expect("data");
+        for batch in read(&data.bytes) {
+            let batch = batch.expect("a batch");
+            let images = batch.column_by_name("observation.image").expect("images");
+            let pngs = images.as_struct().column_by_name("bytes").expect("bytes");
+            let png = pngs.as_binary::<i32>().value(0);
+            assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
+            let timestamps = batch.column_by_name("timestamp").expect("timestamps");
+            let timestamps = timestamps.as_primitive::<arrow_array::types::Float32Type>();
+            assert_eq!(timestamps.values().to_vec(), vec![0.0, 0.05, 0.1]);
+        }
+    }
+}
