@@ -55,7 +55,10 @@ PINS=(
     "librt==0.17.0"
     "ast-serialize==0.13.1"
     "types-grpcio==1.85.0.20261028"
-    # Tests.
+    # Tests. pyarrow reads the LeRobotDataset that `apprentice export dataset` writes
+    # (tests/test_datasets.py) and writes one for `import dataset`: a ~45 MB wheel, no other
+    # dependency (lerobot itself would bring torch, over 800 MB).
+    "pyarrow==26.0.1"
     "pytest==9.2.0"
     "iniconfig==2.3.1"
     "pygments==2.21.0"

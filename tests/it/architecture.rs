@@ -23,6 +23,7 @@ const LAYERS: &[(&str, u8, &str)] = &[
     ("envs", 2, "built-in simulators (pure)"),
     ("algo", 3, "the algorithms' rules (pure)"),
     ("artifact", 3, "a policy's stored, wire and JSON forms"),
+    ("export", 3, "D in the field's formats (LeRobotDataset)"),
     ("irl", 4, "reward and RL players (pure)"),
     ("store", 5, "the only SQL"),
     ("service", 6, "the core"),
@@ -48,6 +49,10 @@ const CRATE_HOMES: &[(&str, &[&str])] = &[
     ("sqlx", &["store"]),
     // The stored form of a policy version: one owner of its layout.
     ("postcard", &["artifact"]),
+    // LeRobotDataset's parquet files: one owner of the format.
+    ("parquet", &["export"]),
+    ("arrow_array", &["export"]),
+    ("arrow_schema", &["export"]),
     // The group commit's writer thread; and the plain-SQLite baseline of `bench ingest`.
     ("rusqlite", &["store", "bench"]),
     (
