@@ -459,7 +459,8 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Import(ImportCommand::Dataset(args)) => {
             init_tracing(cli.log_format, "warn");
             let token = token_from_env();
-            let imported = apprentice::ops::dataset::import_dataset(&args, token.as_deref()).await?;
+            let imported =
+                apprentice::ops::dataset::import_dataset(&args, token.as_deref()).await?;
             println!(
                 "imported {} into {} ({} transitions, {} episodes; {} unlabeled rows left out)",
                 imported.name,

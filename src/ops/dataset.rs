@@ -170,13 +170,8 @@ pub async fn export_dataset(
         std::fs::remove_dir(&args.out)
             .with_context(|| format!("--out: replacing the empty {}", args.out.display()))?;
     }
-    std::fs::rename(&partial, &args.out).with_context(|| {
-        format!(
-            "renaming {} to {}",
-            partial.display(),
-            args.out.display()
-        )
-    })?;
+    std::fs::rename(&partial, &args.out)
+        .with_context(|| format!("renaming {} to {}", partial.display(), args.out.display()))?;
     Ok(written)
 }
 
@@ -336,7 +331,11 @@ pub async fn import_dataset(
                     .collect();
                 let chunk = pb::DatasetChunk {
                     run_id: run_id.clone(),
-                    name: if first { chunk_name.clone() } else { String::new() },
+                    name: if first {
+                        chunk_name.clone()
+                    } else {
+                        String::new()
+                    },
                     kind: kind as i32,
                     transitions,
                 };

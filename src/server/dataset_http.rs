@@ -34,7 +34,9 @@ pub fn routes(service: &Service) -> Router<Api> {
     let exports = DatasetExports::of(service);
     Router::new().route(
         "/v1/runs/{id}/dataset.tar",
-        get(move |state, headers, path, query| download(exports.clone(), state, headers, path, query)),
+        get(move |state, headers, path, query| {
+            download(exports.clone(), state, headers, path, query)
+        }),
     )
 }
 

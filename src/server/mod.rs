@@ -471,11 +471,9 @@ fn grpc_routes(
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         ))
         .add_service(OverLimitStatus(
-            pb::datasets_server::DatasetsServer::new(
-                datasets_grpc::DatasetsApi::of(service),
-            )
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            pb::datasets_server::DatasetsServer::new(datasets_grpc::DatasetsApi::of(service))
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )))
 }
 

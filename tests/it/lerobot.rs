@@ -110,14 +110,21 @@ async fn export_then_import_gives_the_same_transitions() {
         assert!(files.contains_key(path), "{path} in {:?}", files.keys());
     }
     assert_eq!(files.len(), 5, "{:?}", files.keys());
-    let info: serde_json::Value =
-        serde_json::from_slice(&files["meta/info.json"]).expect("JSON");
+    let info: serde_json::Value = serde_json::from_slice(&files["meta/info.json"]).expect("JSON");
     assert_eq!(info["codebase_version"], "v3.0");
-    assert_eq!((info["total_episodes"].as_u64(), info["total_frames"].as_u64()), (Some(3), Some(28)));
+    assert_eq!(
+        (
+            info["total_episodes"].as_u64(),
+            info["total_frames"].as_u64()
+        ),
+        (Some(3), Some(28))
+    );
     assert_eq!(info["fps"], 10);
-    assert_eq!(info["features"]["observation.state"]["shape"], serde_json::json!([3]));
-    let stats: serde_json::Value =
-        serde_json::from_slice(&files["meta/stats.json"]).expect("JSON");
+    assert_eq!(
+        info["features"]["observation.state"]["shape"],
+        serde_json::json!([3])
+    );
+    let stats: serde_json::Value = serde_json::from_slice(&files["meta/stats.json"]).expect("JSON");
     assert_eq!(stats["labeled"]["count"], serde_json::json!([28]));
     // 5 of the 28 steps are unlabeled (the 4th and 9th of each episode, where there is one).
     let unlabeled = episodes.iter().flatten().filter(|(_, l)| !l).count();
@@ -182,7 +189,12 @@ async fn export_then_import_gives_the_same_transitions() {
                 .filter(|(_, (_, labeled))| *labeled)
                 .map(move |(t, (step, _))| {
                     let label = step.expert_label.as_ref().expect("a label");
-                    (e as u64, t as u32, step.observation.clone(), label.values.clone())
+                    (
+                        e as u64,
+                        t as u32,
+                        step.observation.clone(),
+                        label.values.clone(),
+                    )
                 })
         })
         .collect();
@@ -199,7 +211,10 @@ async fn the_tar_download_holds_the_files_of_the_export() {
         .await
         .expect("the export");
     let response = http()
-        .get(format!("{}/v1/runs/{run}/dataset.tar", app.server.http_url()))
+        .get(format!(
+            "{}/v1/runs/{run}/dataset.tar",
+            app.server.http_url()
+        ))
         .send()
         .await
         .expect("a response");
@@ -268,7 +283,12 @@ async fn bad_exports_and_imports_are_refused_and_leave_nothing() {
         .await
         .expect_err("not empty");
     assert!(format!("{err:#}").contains("--out"), "{err:#}");
-    assert_eq!(std::fs::read_to_string(full.join("notes.txt")).ok().as_deref(), Some("mine"));
+    assert_eq!(
+        std::fs::read_to_string(full.join("notes.txt"))
+            .ok()
+            .as_deref(),
+        Some("mine")
+    );
 
     // An import whose observations do not fit the run names the column; nothing is stored.
     let good = dir.path().join("good");
@@ -287,7 +307,10 @@ async fn bad_exports_and_imports_are_refused_and_leave_nothing() {
         .await
         .expect_err("3 values, not 4");
     let message = format!("{err:#}");
-    assert!(message.contains("observation.state: 3 values a frame"), "{message}");
+    assert!(
+        message.contains("observation.state: 3 values a frame"),
+        "{message}"
+    );
     let mut rewards = pb::rewards_client::RewardsClient::new(app.channel.clone());
     let listed = rewards
         .list_datasets(pb::ListDatasetsRequest {
@@ -303,5 +326,8 @@ async fn bad_exports_and_imports_are_refused_and_leave_nothing() {
     let err = import_dataset(&import(&run, &plain), Some(ADMIN_TOKEN))
         .await
         .expect_err("no data/");
-    assert!(format!("{err:#}").contains("not a LeRobotDataset folder"), "{err:#}");
+    assert!(
+        format!("{err:#}").contains("not a LeRobotDataset folder"),
+        "{err:#}"
+    );
 }

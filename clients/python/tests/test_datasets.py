@@ -118,6 +118,7 @@ def write_lerobot_dataset(root: Path, states: np.ndarray, actions: list[int], le
     lists, int64 indices, and a column apprentice does not know."""
     episode = np.repeat(np.arange(len(lengths)), lengths)
     frame = np.concatenate([np.arange(n) for n in lengths])
+    effort = pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(2 * len(actions)), pa.float32()), 2)
     table = pa.table(
         {
             "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(states.ravel(), pa.float32()), 4),
@@ -127,7 +128,7 @@ def write_lerobot_dataset(root: Path, states: np.ndarray, actions: list[int], le
             "episode_index": pa.array(episode, pa.int64()),
             "index": pa.array(np.arange(len(actions)), pa.int64()),
             "task_index": pa.array(np.zeros(len(actions), dtype=np.int64)),
-            "observation.effort": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(2 * len(actions)), pa.float32()), 2),
+            "observation.effort": effort,
         }
     )
     (root / "data" / "chunk-000").mkdir(parents=True)

@@ -318,7 +318,10 @@ mod tests {
                 "task_index"
             ]
         );
-        assert_eq!(layout.feature("observation.state").map(|f| f.width()), Some(4));
+        assert_eq!(
+            layout.feature("observation.state").map(|f| f.width()),
+            Some(4)
+        );
         assert_eq!(layout.feature("action").map(|f| f.width()), Some(2));
         assert_eq!(layout.fps, DEFAULT_FPS);
         let info = layout.info_json(3, 30);
@@ -339,7 +342,10 @@ mod tests {
         assert_eq!(Layout::for_run(&spec, Some(25)).fps, 25);
         let action = Layout::for_run(&spec, None);
         let action = action.feature("action").expect("an action column");
-        assert_eq!((action.dtype, action.shape.clone()), (Dtype::Int64, vec![1]));
+        assert_eq!(
+            (action.dtype, action.shape.clone()),
+            (Dtype::Int64, vec![1])
+        );
     }
 
     #[test]
@@ -350,9 +356,17 @@ mod tests {
         json["learner"] = json!({"kind": "cnn", "image_height": 8, "image_width": 6,
             "image_channels": 3, "frame_stack": 2});
         let layout = Layout::for_run(&spec(json), None);
-        let image = layout.feature("observation.image").expect("an image column");
-        assert_eq!((image.dtype, image.shape.clone()), (Dtype::Image, vec![8, 6, 3]));
-        assert_eq!(layout.feature("observation.state").map(|f| f.width()), Some(1));
+        let image = layout
+            .feature("observation.image")
+            .expect("an image column");
+        assert_eq!(
+            (image.dtype, image.shape.clone()),
+            (Dtype::Image, vec![8, 6, 3])
+        );
+        assert_eq!(
+            layout.feature("observation.state").map(|f| f.width()),
+            Some(1)
+        );
         assert_eq!(layout.image.map(|i| i.newest_frame()), Some(8 * 6 * 3));
     }
 }

@@ -152,10 +152,7 @@ impl LeRobotReader {
                         schema.fields().iter().map(|f| f.name().as_str()).collect();
                     return Err(column_error(
                         column,
-                        format!(
-                            "{name} has no such column (it has {})",
-                            columns.join(", ")
-                        ),
+                        format!("{name} has no such column (it has {})", columns.join(", ")),
                     ));
                 }
             }
@@ -217,7 +214,12 @@ impl LeRobotReader {
             .column_by_name(LABELED)
             .map(|c| rows(c, LABELED))
             .transpose()?;
-        check_width(&observations, OBSERVATION, observation_dim, "observation_dim")?;
+        check_width(
+            &observations,
+            OBSERVATION,
+            observation_dim,
+            "observation_dim",
+        )?;
         let action_width = match &self.spec.action_space {
             ActionSpace::Continuous { low, .. } => low.len(),
             ActionSpace::Discrete { .. } => 1,
@@ -333,12 +335,7 @@ fn numbers(array: &ArrayRef, column: &str) -> Result<Vec<f64>, DatasetReadError>
             .iter()
             .map(|b| f64::from(u8::from(b.unwrap_or(false))))
             .collect(),
-        other => {
-            return Err(column_error(
-                column,
-                format!("holds {other}, not numbers"),
-            ))
-        }
+        other => return Err(column_error(column, format!("holds {other}, not numbers"))),
     })
 }
 
@@ -377,7 +374,10 @@ fn rows(array: &ArrayRef, column: &str) -> Result<Rows, DatasetReadError> {
             if array.null_count() > 0 {
                 return Err(column_error(column, "has empty (null) rows"));
             }
-            let width = offsets.get(1).zip(offsets.first()).map_or(0, |(b, a)| b - a);
+            let width = offsets
+                .get(1)
+                .zip(offsets.first())
+                .map_or(0, |(b, a)| b - a);
             if offsets.windows(2).any(|w| w[1] - w[0] != width) {
                 return Err(column_error(
                     column,
@@ -398,7 +398,9 @@ fn action_of(values: &[f64], space: &ActionSpace) -> Result<Action, String> {
         if v >= 0.0 && v.fract() == 0.0 && v <= u32::MAX as f64 {
             Ok(v as u32)
         } else {
-            Err(format!("{v} is not an action index (a whole number, 0 or more)"))
+            Err(format!(
+                "{v} is not an action index (a whole number, 0 or more)"
+            ))
         }
     };
     Ok(match space {
@@ -406,11 +408,8 @@ fn action_of(values: &[f64], space: &ActionSpace) -> Result<Action, String> {
             Action::Continuous(values.iter().map(|&v| v as f32).collect())
         }
         ActionSpace::Discrete { .. } => Action::Discrete(index(values[0])?),
-        ActionSpace::MultiDiscrete { .. } => Action::MultiDiscrete(
-            values
-                .iter()
-                .map(|&v| index(v))
-                .collect::<Result<_, _>>()?,
-        ),
+        ActionSpace::MultiDiscrete { .. } => {
+            Action::MultiDiscrete(values.iter().map(|&v| index(v)).collect::<Result<_, _>>()?)
+        }
     })
 }

@@ -15,8 +15,8 @@ use std::sync::Arc;
 use anyhow::{bail, Context};
 use arrow_array::builder::{Float64Builder, Int64Builder, ListBuilder, StringBuilder};
 use arrow_array::{
-    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array,
-    RecordBatch, StringArray, StructArray,
+    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+    StringArray, StructArray,
 };
 use arrow_schema::{DataType, Field, Fields, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
@@ -629,7 +629,9 @@ fn episode_batch(
     at: (u32, u32),
 ) -> anyhow::Result<RecordBatch> {
     let ints = |f: &dyn Fn(&EpisodeRow) -> u64| -> ArrayRef {
-        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| f(r) as i64)))
+        Arc::new(Int64Array::from_iter_values(
+            rows.iter().map(|r| f(r) as i64),
+        ))
     };
     let mut tasks = ListBuilder::new(StringBuilder::new());
     for _ in rows {
@@ -649,7 +651,10 @@ fn episode_batch(
         let image = feature.dtype == Dtype::Image;
         for key in STAT_KEYS {
             let values = |r: &EpisodeRow| -> Vec<f64> {
-                r.stats[k].values(key).map(<[f64]>::to_vec).unwrap_or_default()
+                r.stats[k]
+                    .values(key)
+                    .map(<[f64]>::to_vec)
+                    .unwrap_or_default()
             };
             if image {
                 let mut list =
@@ -775,9 +780,16 @@ mod tests {
             .iter()
             .filter(|f| f.path.starts_with("data/"))
             .collect();
-        assert!(data.len() >= 3, "{:?}", files.iter().map(|f| &f.path).collect::<Vec<_>>());
+        assert!(
+            data.len() >= 3,
+            "{:?}",
+            files.iter().map(|f| &f.path).collect::<Vec<_>>()
+        );
         assert_eq!(data[1].path, "data/chunk-000/file-001.parquet");
-        assert_eq!(files.last().map(|f| f.path.as_str()), Some("meta/info.json"));
+        assert_eq!(
+            files.last().map(|f| f.path.as_str()),
+            Some("meta/info.json")
+        );
         // Every episode lies in one file, and the episodes' rows say where.
         let episodes = files
             .iter()
@@ -811,8 +823,7 @@ mod tests {
             assert_eq!(t.action, Action::Discrete((k % 3) as u32));
         }
         assert_eq!((transitions[300].episode, transitions[300].t), (1, 0));
-        let info: Value =
-            serde_json::from_slice(&files.last().expect("info").bytes).expect("JSON");
+        let info: Value = serde_json::from_slice(&files.last().expect("info").bytes).expect("JSON");
         assert_eq!(info["total_frames"], 1800);
         assert!(File::open(root.path().join("meta/tasks.parquet")).is_ok());
     }
@@ -835,14 +846,22 @@ mod tests {
             o
         };
         let files = write(layout, &[3], observation);
-        let stats = files.iter().find(|f| f.path == "meta/stats.json").expect("stats");
+        let stats = files
+            .iter()
+            .find(|f| f.path == "meta/stats.json")
+            .expect("stats");
         let stats: Value = serde_json::from_slice(&stats.bytes).expect("JSON");
         let mean = &stats["observation.image"]["mean"];
         for (c, want) in [1.0, 0.2, 0.0].iter().enumerate() {
             let got = mean[c][0][0].as_f64().expect("(3, 1, 1) numbers");
             assert!((got - want).abs() < 1e-12, "channel {c}: {got}");
         }
-        assert_eq!(stats["observation.state"]["max"][0].as_f64().map(|v| v as f32), Some(0.7));
+        assert_eq!(
+            stats["observation.state"]["max"][0]
+                .as_f64()
+                .map(|v| v as f32),
+            Some(0.7)
+        );
         let data = files
             .iter()
             .find(|f| f.path.starts_with("data/"))
