@@ -10,19 +10,18 @@
 //! An export is written into a hidden folder beside `--out` (`.NAME.partial-…`) and renamed
 //! to `--out` only once the server has sent every file, `meta/info.json` last: an export cut
 //! short leaves no folder that looks complete. An import reads the folder a batch at a time
-//! and streams it; a row that does not fit the run stops it and cancels the upload, so the
-//! server stores nothing.
+//! and streams it; a row that does not fit the run stops it and cancels the upload (the
+//! stream is never ended, the call is dropped), so the server stores nothing.
 
 use std::io::Write;
 use std::path::{Component, Path, PathBuf};
 
 use anyhow::{bail, Context};
 use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 
 use crate::domain::dataset::validate_name;
 use crate::domain::{RunSpec, Transition};
-use crate::export::lerobot::reader::LeRobotReader;
+use crate::export::lerobot::reader::{DatasetReadError, LeRobotReader};
 use crate::proto as pb;
 use crate::server::convert::action_to_proto;
 use crate::worker::{tls_channel, ClientTls};
@@ -228,6 +227,28 @@ async fn receive(
     Ok(written)
 }
 
+/// What the reader hands the upload: a chunk, or that the folder was read to its end.
+enum Feed {
+    Chunk(pb::DatasetChunk),
+    Done,
+}
+
+/// The upload's chunks. The stream ends (and the server stores the dataset) only after
+/// [`Feed::Done`]: when the reader stops without it (a row that does not fit, a file that
+/// does not read), the stream stays open until the call is dropped, which cancels it, so the
+/// server stores nothing of the folder.
+fn upload_stream(
+    rx: mpsc::Receiver<Feed>,
+) -> impl futures_util::Stream<Item = pb::DatasetChunk> + Send + 'static {
+    futures_util::stream::unfold(rx, |mut rx| async move {
+        match rx.recv().await {
+            Some(Feed::Chunk(chunk)) => Some((chunk, rx)),
+            Some(Feed::Done) => None,
+            None => std::future::pending().await,
+        }
+    })
+}
+
 /// What an import stored.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Imported {
@@ -305,23 +326,12 @@ pub async fn import_dataset(
         ImportKind::Expert => pb::DatasetKind::Expert,
         ImportKind::Offline => pb::DatasetKind::Offline,
     };
-    let (tx, rx) = mpsc::channel::<pb::DatasetChunk>(4);
+    let (tx, rx) = mpsc::channel::<Feed>(4);
     let per_chunk = chunk_transitions(&spec);
     let (run_id, chunk_name) = (args.run.clone(), name.clone());
-    // The reader hands the sender back with its answer: the upload is cancelled (not ended)
-    // when the folder turns out not to fit, so the server never stores part of it.
-    let reading = tokio::task::spawn_blocking(move || {
+    let reading = tokio::task::spawn_blocking(move || -> Result<u64, DatasetReadError> {
         let mut first = true;
-        let mut answer = Ok(0u64);
-        'read: loop {
-            let batch = match reader.next_batch() {
-                Ok(Some(batch)) => batch,
-                Ok(None) => break,
-                Err(err) => {
-                    answer = Err(err);
-                    break;
-                }
-            };
+        while let Some(batch) = reader.next_batch()? {
             let mut batch = batch.into_iter().peekable();
             while batch.peek().is_some() {
                 let transitions: Vec<_> = batch
@@ -340,20 +350,22 @@ pub async fn import_dataset(
                     transitions,
                 };
                 first = false;
-                if tx.blocking_send(chunk).is_err() {
-                    break 'read;
+                if tx.blocking_send(Feed::Chunk(chunk)).is_err() {
+                    // The call is over (the server refused it): its answer says why.
+                    return Ok(reader.unlabeled_rows);
                 }
             }
         }
-        (answer.map(|_| reader.unlabeled_rows), tx)
+        let _ = tx.blocking_send(Feed::Done);
+        Ok(reader.unlabeled_rows)
     });
     let mut rewards = pb::rewards_client::RewardsClient::new(channel)
         .max_encoding_message_size(crate::server::MAX_MESSAGE_BYTES);
-    let upload = rewards.upload_dataset(ReceiverStream::new(rx));
-    tokio::pin!(upload);
-    tokio::pin!(reading);
-    let (read, tx) = tokio::select! {
-        read = &mut reading => read.context("reading the dataset")?,
+    // Boxed, so that dropping it drops the call itself, which resets the stream.
+    let mut upload = Box::pin(rewards.upload_dataset(upload_stream(rx)));
+    let mut reading = reading;
+    let read = tokio::select! {
+        read = &mut reading => read,
         answer = &mut upload => match answer {
             // The server answered before the folder was read: a refusal.
             Err(status) => bail!("importing into {}: {}", args.run, status.message()),
@@ -361,15 +373,13 @@ pub async fn import_dataset(
         },
     };
     let unlabeled_rows = match read {
-        Ok(unlabeled) => unlabeled,
-        Err(err) => {
-            // Cancels the upload, then ends the stream.
-            drop(upload);
-            drop(tx);
-            bail!("{}: {err}; nothing was imported", args.dir.display());
-        }
+        Ok(Ok(unlabeled)) => unlabeled,
+        Ok(Err(err)) => bail!("{}: {err}; nothing was imported", args.dir.display()),
+        Err(join) => bail!(
+            "reading {}: {join}; nothing was imported",
+            args.dir.display()
+        ),
     };
-    drop(tx);
     let info = upload
         .await
         .map_err(|status| anyhow::anyhow!("importing into {}: {}", args.run, status.message()))?

@@ -331,3 +331,69 @@ async fn bad_exports_and_imports_are_refused_and_leave_nothing() {
         "{err:#}"
     );
 }
+
+#[tokio::test]
+async fn a_bad_row_past_the_first_chunks_stores_nothing() {
+    use apprentice::domain::{Action, RunSpec};
+    use apprentice::export::lerobot::{ExportStep, Layout, LeRobotWriter};
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    let run = create_run(&app, continuous_spec(DIM, 10_000, 1)).await;
+    // 6,000 frames of one episode, written as an export writes them; frame 5,000's action is
+    // outside the run's bounds, so the import has streamed several chunks when it meets it.
+    let spec = RunSpec::try_from(continuous_spec(DIM, 10_000, 1)).expect("a spec");
+    let mut writer = LeRobotWriter::new(Layout::for_run(&spec, None));
+    let mut files = writer.begin_episode(6000).expect("begin");
+    for k in 0..6000 {
+        let action = if k == 5000 {
+            vec![5.0, 0.5]
+        } else {
+            vec![0.1, 0.5]
+        };
+        writer
+            .push(&ExportStep {
+                observation: vec![k as f32 * 1e-3; DIM as usize],
+                action: Action::Continuous(action.clone()),
+                executed_action: Action::Continuous(action),
+                labeled: true,
+                reward: 0.0,
+                done: k == 5999,
+                beta: 1.0,
+                policy_version: 1,
+                iteration: 1,
+            })
+            .expect("a step");
+    }
+    files.extend(writer.end_episode().expect("end"));
+    files.extend(writer.finish().expect("finish"));
+    let root = dir.path().join("recorded");
+    for file in files {
+        let path = root.join(&file.path);
+        std::fs::create_dir_all(path.parent().expect("a parent")).expect("folders");
+        std::fs::write(path, file.bytes).expect("a file");
+    }
+    let err = import_dataset(
+        &ImportDatasetArgs {
+            run: run.id.clone(),
+            kind: ImportKind::Expert,
+            name: None,
+            dir: root,
+            server: server(&app),
+        },
+        Some(ADMIN_TOKEN),
+    )
+    .await
+    .expect_err("an action out of bounds");
+    let message = format!("{err:#}");
+    assert!(message.contains("row 5000: action"), "{message}");
+    let mut rewards = pb::rewards_client::RewardsClient::new(app.channel.clone());
+    let listed = rewards
+        .list_datasets(pb::ListDatasetsRequest {
+            run_id: run.id.clone(),
+        })
+        .await
+        .expect("the list")
+        .into_inner();
+    assert!(listed.datasets.is_empty(), "{listed:?}");
+}
