@@ -4,6 +4,8 @@
 
 pub mod convert;
 mod dashboard;
+mod dataset_http;
+mod datasets_grpc;
 mod error;
 mod frames_http;
 mod grpc;
@@ -470,6 +472,11 @@ fn grpc_routes(
         ))
         .add_service(OverLimitStatus(
             pb::rewards_server::RewardsServer::new(RewardsApi::of(service))
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        ))
+        .add_service(OverLimitStatus(
+            pb::datasets_server::DatasetsServer::new(datasets_grpc::DatasetsApi::of(service))
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )))

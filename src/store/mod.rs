@@ -59,6 +59,7 @@ mod deadline;
 mod durability;
 mod error;
 mod evaluations;
+pub mod export;
 pub mod frames;
 pub mod label_history;
 mod leases;
