@@ -123,11 +123,9 @@ pub(super) fn raw_csv(outcomes: &[Outcome]) -> String {
         for s in &o.run.iterations {
             let e = s.evaluation.clone().unwrap_or_default();
             // The evaluation's own 95 % interval over its episodes (empty under two episodes).
-            let (low, high) = e
-                .interval
-                .map_or((String::new(), String::new()), |i| {
-                    (format!("{:.3}", i.low), format!("{:.3}", i.high))
-                });
+            let (low, high) = e.interval.map_or((String::new(), String::new()), |i| {
+                (format!("{:.3}", i.low), format!("{:.3}", i.high))
+            });
             out.push_str(&format!(
                 "{},{},{},{},{:.4},{},{},{},{},{:.4},{:.4},{:.3},{},{},{},{:.6}\n",
                 o.trial.group,
@@ -206,9 +204,7 @@ pub(super) fn curve_table_with(curves: &[Curve], what: &str, show_data: bool) ->
             "\nEach cell: {what}, {OVER_SEEDS}, with the mean number of training data (expert labels collected so far) in parentheses.\n"
         ));
     } else {
-        md.push_str(&format!(
-            "\nEach cell: {what}, {OVER_SEEDS}.\n"
-        ));
+        md.push_str(&format!("\nEach cell: {what}, {OVER_SEEDS}.\n"));
     }
     md
 }

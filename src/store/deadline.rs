@@ -249,11 +249,15 @@ mod tests {
 
     #[test]
     fn bounds_that_cannot_hold_are_refused_by_name() {
-        let mut t = DatabaseTimeouts::default();
-        t.lock = Duration::ZERO;
+        let t = DatabaseTimeouts {
+            lock: Duration::ZERO,
+            ..Default::default()
+        };
         assert!(t.check().unwrap_err().contains("lock_seconds"));
-        let mut t = DatabaseTimeouts::default();
-        t.bulk = Duration::from_secs(1);
+        let t = DatabaseTimeouts {
+            bulk: Duration::from_secs(1),
+            ..Default::default()
+        };
         assert!(t.check().unwrap_err().contains("bulk_seconds"));
     }
 
