@@ -9,6 +9,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .filter_map(|entry| entry.ok().map(|e| e.path()))
         .filter(|path| path.extension().is_some_and(|ext| ext == "proto"))
         .collect();
+    // The folder too: a proto file added to it (a new service) must rebuild the code.
+    println!("cargo:rerun-if-changed=proto/apprentice/v1");
     for proto in &protos {
         println!("cargo:rerun-if-changed={}", proto.display());
     }
