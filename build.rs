@@ -1,6 +1,10 @@
 //! Compiles the wire contract in `proto/apprentice/v1/` with protox, a pure-Rust protobuf
 //! compiler, so a fresh machine needs no `protoc`. The descriptor set is also written out for
 //! gRPC reflection.
+//!
+//! `proto/onnx/onnx.proto` (ONNX's own file, unchanged) is compiled apart, into plain prost
+//! messages with no services and outside the reflection set: it is the file format
+//! `export::onnx` writes, not part of our wire contract.
 
 use std::path::PathBuf;
 
@@ -26,5 +30,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .file_descriptor_set_path(&descriptor_path)
         .skip_protoc_run()
         .compile_fds(descriptors)?;
+
+    let onnx = "proto/onnx/onnx.proto";
+    println!("cargo:rerun-if-changed={onnx}");
+    prost_build::Config::new()
+        .skip_protoc_run()
+        .compile_fds(protox::compile([onnx], ["proto/onnx"])?)?;
     Ok(())
 }

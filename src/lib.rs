@@ -7,7 +7,8 @@
 //! Rooms: `domain` (checked plain types), `learn` and `algo` (pure computation), `envs`
 //! (built-in simulators), `artifact` (a published policy as data: stored, wire and JSON forms),
 //! `store` (the only SQL), `service` and `trainer` (the core joining
-//! store and learners), `server` (gRPC and HTTP transports), `worker` (the rollout client),
+//! store and learners), `export` (a policy as ONNX), `server` (gRPC and HTTP transports),
+//! `worker` (the rollout client),
 //! `demo`, `experiment`, `bench` and `report` (what the command line runs for people).
 
 // No module of the library needs `unsafe`: the only call that does (glibc's `mallopt`) is
@@ -23,6 +24,7 @@ pub mod demo;
 pub mod domain;
 pub mod envs;
 pub mod experiment;
+pub mod export;
 pub mod irl;
 pub mod learn;
 pub mod ops;

@@ -107,6 +107,9 @@ enum Command {
     /// TLS files for a deployment without a CA of its own.
     #[command(subcommand)]
     Tls(TlsCommand),
+    /// What a run has learned, in the field's formats: `export policy` writes a version as ONNX.
+    #[command(subcommand)]
+    Export(apprentice::ops::export::ExportCommand),
 }
 
 #[derive(Subcommand)]
@@ -415,6 +418,10 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Runs(args) => {
             init_tracing(cli.log_format, "warn");
             runs(args).await
+        }
+        Command::Export(command) => {
+            init_tracing(cli.log_format, "warn");
+            apprentice::ops::export::run(command).await
         }
         Command::Bench(command) => {
             init_tracing(cli.log_format, "warn");

@@ -1,8 +1,9 @@
 //! Commands for deployments: a gRPC health probe for container health checks, creating a run
 //! from a spec file once, finding a run by name for workers that start before it exists, and
-//! `apprentice runs`: listing runs as a table, cancelling, archiving and deleting them; and
-//! `apprentice tls self-signed` ([`self_signed`]).
+//! `apprentice runs`: listing runs as a table, cancelling, archiving and deleting them;
+//! `apprentice tls self-signed` ([`self_signed`]); and `apprentice export` ([`export`]).
 
+pub mod export;
 pub mod self_signed;
 
 use std::path::Path;

@@ -55,7 +55,10 @@ PINS=(
     "librt==0.17.0"
     "ast-serialize==0.13.1"
     "types-grpcio==1.85.0.20261028"
-    # Tests.
+    # Tests. onnxruntime runs the exported ONNX policies (tests/test_onnx.py); flatbuffers is
+    # its one dependency the pins above do not hold.
+    "onnxruntime==1.31.1"
+    "flatbuffers==26.12.11"
     "pytest==9.2.0"
     "iniconfig==2.3.1"
     "pygments==2.21.0"

@@ -10,6 +10,7 @@
 //! | POST | `/v1/runs/{id}/archive` | admin: `{"archived": true}` hides a run from the lists, `false` brings it back |
 //! | DELETE | `/v1/runs/{id}?force=true` | admin: remove a finished run and all its rows (`force` cancels a running one first) |
 //! | GET | `/v1/runs/{id}/policy?version=N` | a policy version with its weights (newest by default) |
+//! | GET | `/v1/runs/{id}/policy.onnx?version=N` | the version as an ONNX model (`policy_onnx.rs`) |
 //! | POST | `/v1/runs/{id}/queue/lease` | lease up to `max` requests for `ttl_seconds` to `labeler` |
 //! | POST | `/v1/runs/{id}/labels` | submit labels, all or none; 409 if a request is leased to someone else |
 //! | POST | `/v1/runs/{id}/queue/release` | return a lease's requests to the queue |
@@ -89,7 +90,8 @@ pub fn router(service: &Service, request_timeout: Duration) -> Router {
         .route("/dashboard", get(dashboard_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
-        .merge(crate::server::frames_http::routes());
+        .merge(crate::server::frames_http::routes())
+        .merge(crate::server::policy_onnx::routes());
     let datasets = Router::new().route(
         "/v1/runs/{id}/datasets",
         get(list_datasets).post(upload_dataset),

@@ -12,6 +12,7 @@ mod listener;
 mod over_limit;
 mod panics;
 mod policies_grpc;
+mod policy_onnx;
 mod reload;
 mod rewards_grpc;
 mod rollouts_grpc;

@@ -218,4 +218,23 @@ impl pb::policies_server::Policies for PoliciesApi {
         };
         Ok(Response::new(pb::ActResponse { version, actions }))
     }
+
+    async fn get_policy_onnx(
+        &self,
+        request: Request<pb::GetPolicyOnnxRequest>,
+    ) -> Result<Response<pb::GetPolicyOnnxResponse>, Status> {
+        authorize(&self.core.tokens, &request, Permission::Read)?;
+        let request = request.into_inner();
+        let input = super::policy_onnx::observation_from_proto(request.observation)?;
+        let (version, model) = super::policy_onnx::export(
+            &self.core,
+            &self.runs,
+            &self.policies,
+            &request.run_id,
+            request.version,
+            input,
+        )
+        .await?;
+        Ok(Response::new(pb::GetPolicyOnnxResponse { version, model }))
+    }
 }

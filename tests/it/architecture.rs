@@ -28,6 +28,7 @@ const LAYERS: &[(&str, u8, &str)] = &[
     ("service", 6, "the core"),
     ("trainer", 7, "background fits"),
     ("webhook", 7, "the webhook expert"),
+    ("export", 7, "what is learned, in the field's formats"),
     ("proto", 8, "generated wire types"),
     ("server", 9, "gRPC and HTTP transports"),
     ("report", 10, "programs"),
@@ -54,7 +55,8 @@ const CRATE_HOMES: &[(&str, &[&str])] = &[
         "tonic",
         &["proto", "server", "worker", "ops", "bench", "main"],
     ),
-    ("prost", &["proto", "server", "worker"]),
+    // The wire; and the ONNX file format, whose messages `export::onnx` writes.
+    ("prost", &["proto", "server", "worker", "export"]),
     ("axum", &["server", "demo"]),
     ("reqwest", &["webhook", "demo", "bench", "main"]),
     (

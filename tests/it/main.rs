@@ -28,6 +28,7 @@ mod labeling;
 mod lifecycle;
 mod metrics_api;
 mod multi_discrete;
+mod onnx;
 mod panics;
 mod people;
 mod pixels;

@@ -466,6 +466,39 @@ class Client:
         response = self.get_policy_message(run_id, version=version)
         return LocalPolicy.from_proto(response.policy)
 
+    def policy_onnx(self, run_id: str, version: int = 0, observation: str | None = None) -> bytes:
+        """A version as an ONNX model (``Policies.GetPolicyOnnx``, 0: the newest): the bytes of a
+        ``.onnx`` file, for ``onnxruntime.InferenceSession(model)``. It computes what ``act``
+        computes, from the raw observations (input ``observation``; Forward Training adds
+        ``t``, SMILe ``draw``) to the action (output ``action``, and ``probabilities`` for
+        discrete actions); docs/deploying.md has the table. ``observation`` is the input's type,
+        ``"float32"`` or ``"uint8"`` (read as ``b / 255``); ``None`` takes uint8 for a CNN whose
+        observation is all image and float32 otherwise."""
+        kinds = {
+            None: policies_pb2.ONNX_OBSERVATION_UNSPECIFIED,
+            "float32": policies_pb2.ONNX_OBSERVATION_FLOAT32,
+            "uint8": policies_pb2.ONNX_OBSERVATION_UINT8,
+        }
+        if observation not in kinds:
+            raise ValueError(f"observation: {observation!r} is not an input type; use 'float32' or 'uint8'")
+        request = policies_pb2.GetPolicyOnnxRequest(run_id=run_id, version=version, observation=kinds[observation])
+        return self._call("Policies.GetPolicyOnnx", self.policies.GetPolicyOnnx, request).model
+
+    def save_policy_onnx(
+        self, run_id: str, path: str | os.PathLike[str], version: int = 0, observation: str | None = None
+    ) -> Path:
+        """Writes :meth:`policy_onnx` to ``path`` (under a temporary name first, renamed at the
+        end, so an interrupted export leaves no file that looks complete) and returns the path."""
+        target = Path(path)
+        model = self.policy_onnx(run_id, version=version, observation=observation)
+        partial = target.with_name(f".{target.name}.partial-{os.getpid()}")
+        try:
+            partial.write_bytes(model)
+            os.replace(partial, target)
+        finally:
+            partial.unlink(missing_ok=True)
+        return target
+
     def watch_policy(
         self, run_id: str, after_version: int = 0, include_weights: bool = True, timeout: float | None = None
     ) -> Iterator[PolicyUpdate]:
