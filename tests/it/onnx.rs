@@ -14,8 +14,8 @@ const STATES: usize = 1000;
 async fn trained_run(app: &TestApp) -> String {
     let mut spec = continuous_spec(3, 200, 1);
     spec.name = "onnx".into();
-    spec.feature_map = Some(pb::FeatureMap {
-        kind: Some(pb::feature_map::Kind::RandomFourier(pb::RandomFourierFeatures {
+    spec.feature_map = Some(pb::FeatureMapSpec {
+        kind: Some(pb::feature_map_spec::Kind::RandomFourier(pb::RandomFourierSpec {
             features: 32,
             bandwidth: 1.5,
             seed: 3,
@@ -24,7 +24,7 @@ async fn trained_run(app: &TestApp) -> String {
     let run = create_run(app, spec).await;
     let session = open_session(app, &run.id).await;
     let batches = (0..4)
-        .map(|b| batch(&session.session_id, b, steps(b, b as u32 * 50, 50, 3, 1)))
+        .map(|b| batch(&session.session_id, b + 1, steps(b, b as u32 * 50, 50, 3, 1)))
         .collect();
     for ack in stream(app, batches).await {
         ack.expect("the batch is acked");
@@ -118,32 +118,39 @@ async fn the_served_onnx_model_acts_as_act_does_and_the_cli_writes_the_same() {
         .into_inner();
     assert_eq!((grpc.version, &grpc.model), (2, &model));
     let out = dir.path().join("policy.onnx");
+    // The binary is a client of this process's server: it runs beside the runtime, not on it.
     let cli = |extra: &[&str]| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        let mut command = tokio::process::Command::new(env!("CARGO_BIN_EXE_apprentice"));
+        command
             .args(["export", "policy", "--run", &run_id, "--out"])
             .arg(&out)
             .args(extra)
             .env("APPRENTICE_SERVER", app.server.grpc_url())
             .env("APPRENTICE_TOKEN", WORKER_TOKEN)
             .env("RUST_LOG", "warn")
-            .output()
-            .expect("the binary runs")
+            .kill_on_drop(true);
+        async move {
+            tokio::time::timeout(std::time::Duration::from_secs(60), command.output())
+                .await
+                .expect("the command ends within a minute")
+                .expect("the binary runs")
+        }
     };
-    let written = cli(&[]);
+    let written = cli(&[]).await;
     assert!(written.status.success(), "{written:?}");
     assert_eq!(std::fs::read(&out).expect("the file"), model);
-    let again = cli(&["--version", "1"]);
+    let again = cli(&["--version", "1"]).await;
     assert!(!again.status.success());
     assert!(
         String::from_utf8_lossy(&again.stderr).contains("already exists; pass --force"),
         "{again:?}"
     );
-    let initial = cli(&["--version", "1", "--force"]);
+    let initial = cli(&["--version", "1", "--force"]).await;
     assert!(initial.status.success(), "{initial:?}");
     // Version 1 is π̂₁: all weights zero, so clip(0) in every state.
     let zeros = run_onnx(&std::fs::read(&out).expect("the file"), &observations[..30]);
     assert_eq!(zeros, vec![0.0; 20]);
-    let missing = cli(&["--version", "9", "--force"]);
+    let missing = cli(&["--version", "9", "--force"]).await;
     assert!(!missing.status.success());
     assert!(
         String::from_utf8_lossy(&missing.stderr).contains("no policy version 9"),
@@ -166,18 +173,19 @@ async fn a_version_or_run_that_is_not_there_and_a_bad_input_type_are_named() {
     let error = |response: reqwest::Response| async move {
         let status = response.status().as_u16();
         let body: serde_json::Value = response.json().await.expect("a JSON error");
-        (status, body["field"].clone(), body["error"].to_string())
+        let message = body["error"].as_str().unwrap_or_default().to_string();
+        (status, body["field"].clone(), message)
     };
     let (status, field, message) =
         error(onnx_over_http(&app, &format!("{}/policy.onnx?version=4", run.id)).await).await;
-    assert_eq!((status, field.as_str()), (404, None), "{message}");
+    assert_eq!((status, field.as_str()), (404, Some("version")), "{message}");
     assert!(
         message.contains("version: run") && message.contains("has no policy version 4 (newest is 1)"),
         "{message}"
     );
-    let (status, _, message) = error(onnx_over_http(&app, "run-nope/policy.onnx").await).await;
-    assert_eq!(status, 404);
-    assert!(message.contains("run_id") && message.contains("run-nope"), "{message}");
+    let (status, field, message) = error(onnx_over_http(&app, "run-nope/policy.onnx").await).await;
+    assert_eq!((status, field.as_str()), (404, Some("run_id")), "{message}");
+    assert!(message.contains("no run \"run-nope\""), "{message}");
     let (status, field, message) = error(
         onnx_over_http(&app, &format!("{}/policy.onnx?observation=float64", run.id)).await,
     )
