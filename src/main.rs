@@ -1,5 +1,5 @@
 //! The `apprentice` command line: serve, worker, demo, experiment, bench, health, create-run,
-//! runs.
+//! runs, export.
 
 // The library forbids `unsafe_code`; the binary denies it, so that the one function that calls
 // glibc's `mallopt` (`fix_malloc_thresholds`) can allow it for itself.

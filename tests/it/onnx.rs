@@ -15,16 +15,24 @@ async fn trained_run(app: &TestApp) -> String {
     let mut spec = continuous_spec(3, 200, 1);
     spec.name = "onnx".into();
     spec.feature_map = Some(pb::FeatureMapSpec {
-        kind: Some(pb::feature_map_spec::Kind::RandomFourier(pb::RandomFourierSpec {
-            features: 32,
-            bandwidth: 1.5,
-            seed: 3,
-        })),
+        kind: Some(pb::feature_map_spec::Kind::RandomFourier(
+            pb::RandomFourierSpec {
+                features: 32,
+                bandwidth: 1.5,
+                seed: 3,
+            },
+        )),
     });
     let run = create_run(app, spec).await;
     let session = open_session(app, &run.id).await;
     let batches = (0..4)
-        .map(|b| batch(&session.session_id, b + 1, steps(b, b as u32 * 50, 50, 3, 1)))
+        .map(|b| {
+            batch(
+                &session.session_id,
+                b + 1,
+                steps(b, b as u32 * 50, 50, 3, 1),
+            )
+        })
         .collect();
     for ack in stream(app, batches).await {
         ack.expect("the batch is acked");
@@ -65,10 +73,7 @@ fn run_onnx(model: &[u8], observations: &[f32]) -> Vec<f32> {
 
 async fn onnx_over_http(app: &TestApp, query: &str) -> reqwest::Response {
     http()
-        .get(format!(
-            "{}/v1/runs/{query}",
-            app.server.http_url()
-        ))
+        .get(format!("{}/v1/runs/{query}", app.server.http_url()))
         .send()
         .await
         .expect("the server answers")
@@ -178,19 +183,27 @@ async fn a_version_or_run_that_is_not_there_and_a_bad_input_type_are_named() {
     };
     let (status, field, message) =
         error(onnx_over_http(&app, &format!("{}/policy.onnx?version=4", run.id)).await).await;
-    assert_eq!((status, field.as_str()), (404, Some("version")), "{message}");
+    assert_eq!(
+        (status, field.as_str()),
+        (404, Some("version")),
+        "{message}"
+    );
     assert!(
-        message.contains("version: run") && message.contains("has no policy version 4 (newest is 1)"),
+        message.contains("version: run")
+            && message.contains("has no policy version 4 (newest is 1)"),
         "{message}"
     );
     let (status, field, message) = error(onnx_over_http(&app, "run-nope/policy.onnx").await).await;
     assert_eq!((status, field.as_str()), (404, Some("run_id")), "{message}");
     assert!(message.contains("no run \"run-nope\""), "{message}");
-    let (status, field, message) = error(
-        onnx_over_http(&app, &format!("{}/policy.onnx?observation=float64", run.id)).await,
-    )
-    .await;
-    assert_eq!((status, field.as_str()), (400, Some("observation")), "{message}");
+    let (status, field, message) =
+        error(onnx_over_http(&app, &format!("{}/policy.onnx?observation=float64", run.id)).await)
+            .await;
+    assert_eq!(
+        (status, field.as_str()),
+        (400, Some("observation")),
+        "{message}"
+    );
     let unauthenticated = reqwest::Client::new()
         .get(format!(
             "{}/v1/runs/{}/policy.onnx",

@@ -192,7 +192,10 @@ impl Graph {
             initializer: self.initializers,
             doc_string: Some(doc),
             input: inputs.iter().map(|(v, dims)| value_info(v, dims)).collect(),
-            output: outputs.iter().map(|(v, dims)| value_info(v, dims)).collect(),
+            output: outputs
+                .iter()
+                .map(|(v, dims)| value_info(v, dims))
+                .collect(),
             ..Default::default()
         }
     }

@@ -172,7 +172,10 @@ pub fn policy_model(policy: &Policy, input: ObservationInput, facts: ModelFacts)
     let metadata = [
         ("apprentice.run_id", facts.run_id.to_string()),
         ("apprentice.version", facts.version.to_string()),
-        ("apprentice.structure", structure_name(&policy.structure).into()),
+        (
+            "apprentice.structure",
+            structure_name(&policy.structure).into(),
+        ),
         (
             "apprentice.action_space",
             serde_json::to_string(&policy.action_space)

@@ -92,7 +92,12 @@ fn linear(g: &mut Graph, x64: &Value, policy: &LinearPolicy) -> Value {
             .flat_map(|i| (i..n).map(move |j| (i * n + j) as i64))
             .collect();
         let upper = g.ints("upper_triangle", &upper);
-        features.push(g.op("Gather", &[&flat, &upper], vec![int("axis", 1)], Elem::Double));
+        features.push(g.op(
+            "Gather",
+            &[&flat, &upper],
+            vec![int("axis", 1)],
+            Elem::Double,
+        ));
     }
     let phi = g.concat(&features);
     let w = &policy.weights;
@@ -133,7 +138,11 @@ fn normalise(g: &mut Graph, x: &Value, mean: &[f32], scale: &[f32]) -> Value {
 }
 
 /// Dense layers in order, ReLU between them and none after the last.
-fn dense_stack<'a>(g: &mut Graph, input: Value, layers: impl IntoIterator<Item = &'a Dense>) -> Value {
+fn dense_stack<'a>(
+    g: &mut Graph,
+    input: Value,
+    layers: impl IntoIterator<Item = &'a Dense>,
+) -> Value {
     let layers: Vec<&Dense> = layers.into_iter().collect();
     let mut a = input;
     for (i, layer) in layers.iter().enumerate() {

@@ -50,10 +50,8 @@ pub fn build(g: &mut Graph, policy: &Policy, x: &mut Observation, chooser: Choos
         ActionSpace::Continuous { low, high } => {
             let action = match policy.structure {
                 Structure::Ensemble => {
-                    let members: Vec<Value> = scores
-                        .iter()
-                        .map(|s| clip_f64(g, s, low, high))
-                        .collect();
+                    let members: Vec<Value> =
+                        scores.iter().map(|s| clip_f64(g, s, low, high)).collect();
                     let mut sum = members[0].clone();
                     for m in &members[1..] {
                         sum = g.op("Add", &[&sum, m], Vec::new(), Elem::Double);

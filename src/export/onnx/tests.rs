@@ -30,7 +30,13 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
 
 /// A linear part on `spec` over `n` inputs, standardised with a made-up mean and scale when
 /// `standardize`, with seeded weights of a few units.
-fn linear(spec: &FeatureMapSpec, n: usize, space: &ActionSpace, standardize: bool, seed: u64) -> Part {
+fn linear(
+    spec: &FeatureMapSpec,
+    n: usize,
+    space: &ActionSpace,
+    standardize: bool,
+    seed: u64,
+) -> Part {
     let mut r = rng(seed);
     let mut map = FeatureMap::new(spec, n).expect("a valid map");
     if standardize {
@@ -159,7 +165,11 @@ fn check(policy: &Policy, values: &[f32], bytes: Option<&[u8]>) -> f64 {
                 let got = outputs[0].to_array_view::<f32>().expect("float32 actions");
                 for (k, &w) in v.iter().enumerate() {
                     let diff = f64::from((got[[s, k]] - w).abs());
-                    assert!(diff <= 1e-5, "state {s}, dimension {k}: {} against {w}", got[[s, k]]);
+                    assert!(
+                        diff <= 1e-5,
+                        "state {s}, dimension {k}: {} against {w}",
+                        got[[s, k]]
+                    );
                     worst = worst.max(diff);
                 }
             }
@@ -177,14 +187,23 @@ fn check(policy: &Policy, values: &[f32], bytes: Option<&[u8]>) -> f64 {
             }
         }
         if let Some(p) = policy.probabilities(obs, *context) {
-            let got = outputs[1].to_array_view::<f32>().expect("float32 probabilities");
+            let got = outputs[1]
+                .to_array_view::<f32>()
+                .expect("float32 probabilities");
             for (k, &w) in p.iter().enumerate() {
                 let diff = (f64::from(got[[s, k]]) - w).abs();
-                assert!(diff <= 1e-6, "state {s}, probability {k}: {} against {w}", got[[s, k]]);
+                assert!(
+                    diff <= 1e-6,
+                    "state {s}, probability {k}: {} against {w}",
+                    got[[s, k]]
+                );
             }
         }
     }
-    assert_eq!(outputs.len(), 1 + usize::from(policy.action_space.is_categorical()));
+    assert_eq!(
+        outputs.len(),
+        1 + usize::from(policy.action_space.is_categorical())
+    );
     if policy.action_space.is_categorical() {
         assert_eq!(discrete_checked, STATES);
     }
@@ -232,7 +251,9 @@ fn ridge_over_identity_rff_and_polynomial_features_acts_as_in_process() {
 #[test]
 fn logistic_and_multi_discrete_heads_take_the_same_argmax() {
     let discrete = ActionSpace::Discrete { n: 4 };
-    let multi = ActionSpace::MultiDiscrete { nvec: vec![3, 2, 4] };
+    let multi = ActionSpace::MultiDiscrete {
+        nvec: vec![3, 2, 4],
+    };
     for (spec, space) in [
         (FeatureMapSpec::Identity, discrete.clone()),
         (rff(32), discrete.clone()),
@@ -270,7 +291,11 @@ fn ensembles_average_their_members_as_in_process() {
 
 #[test]
 fn smile_mixtures_and_forward_training_choose_the_acting_part_from_their_inputs() {
-    for space in [box2(), ActionSpace::Discrete { n: 3 }, ActionSpace::MultiDiscrete { nvec: vec![2, 2] }] {
+    for space in [
+        box2(),
+        ActionSpace::Discrete { n: 3 },
+        ActionSpace::MultiDiscrete { nvec: vec![2, 2] },
+    ] {
         let parts = |seed: u64| -> Vec<Part> {
             (0..3)
                 .map(|j| linear(&FeatureMapSpec::Identity, 3, &space, j == 1, seed + j))
@@ -315,7 +340,11 @@ fn smile_mixtures_and_forward_training_choose_the_acting_part_from_their_inputs(
 
 #[test]
 fn mlps_act_as_in_process_to_float32_rounding() {
-    for space in [box2(), ActionSpace::Discrete { n: 5 }, ActionSpace::MultiDiscrete { nvec: vec![3, 3] }] {
+    for space in [
+        box2(),
+        ActionSpace::Discrete { n: 5 },
+        ActionSpace::MultiDiscrete { nvec: vec![3, 3] },
+    ] {
         let policy = single(Part::Mlp(mlp(7, space.outputs(), 11)), space);
         let values = observations(7, 1.0, 8);
         assert_varied(&policy, &values, &format!("{:?}", policy.structure));
@@ -344,7 +373,10 @@ fn cnns_read_channels_frame_stacks_extras_and_uint8_pixels() {
     let values = observations(policy.input_dim(), 0.5, 9);
     assert_varied(&policy, &values, &format!("{:?}", policy.structure));
     check(&policy, &values, None);
-    assert_eq!(ObservationInput::natural_for(&policy), ObservationInput::Float32);
+    assert_eq!(
+        ObservationInput::natural_for(&policy),
+        ObservationInput::Float32
+    );
 
     // A grayscale image alone, as uint8 pixels, with a continuous action.
     let gray = CnnConfig {
@@ -359,7 +391,10 @@ fn cnns_read_channels_frame_stacks_extras_and_uint8_pixels() {
     let space = box2();
     let cnn = Cnn::new(gray, 2, 13).expect("a valid network");
     let policy = single(Part::Cnn(Box::new(cnn)), space);
-    assert_eq!(ObservationInput::natural_for(&policy), ObservationInput::Uint8);
+    assert_eq!(
+        ObservationInput::natural_for(&policy),
+        ObservationInput::Uint8
+    );
     let (bytes, values) = pixels(policy.input_dim(), 10);
     assert_varied(&policy, &values, &format!("{:?}", policy.structure));
     check(&policy, &values, Some(&bytes));
@@ -385,7 +420,10 @@ fn ppo_beta_policies_act_with_each_betas_mean_on_the_box() {
                 .any(|&h| h > 30.0)
         })
         .count();
-    assert!(heads_above > 10, "{heads_above} states have a head above 30");
+    assert!(
+        heads_above > 10,
+        "{heads_above} states have a head above 30"
+    );
     assert_varied(&policy, &values, &format!("{:?}", policy.structure));
     check(&policy, &values, None);
 }
@@ -428,7 +466,12 @@ fn the_signature_and_metadata_say_what_the_graph_takes_and_returns() {
     let meta: Vec<(String, String)> = model
         .metadata_props
         .iter()
-        .map(|e| (e.key.clone().unwrap_or_default(), e.value.clone().unwrap_or_default()))
+        .map(|e| {
+            (
+                e.key.clone().unwrap_or_default(),
+                e.value.clone().unwrap_or_default(),
+            )
+        })
         .collect();
     assert!(meta.contains(&("apprentice.run_id".into(), "run-abc".into())));
     assert!(meta.contains(&("apprentice.version".into(), "7".into())));

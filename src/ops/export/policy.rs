@@ -53,8 +53,8 @@ pub async fn run(args: &PolicyArgs) -> anyhow::Result<()> {
     }
     let token = std::env::var(TOKEN_ENV).ok().filter(|t| !t.is_empty());
     let channel = tls_channel(&args.server, token.as_deref(), &args.tls)?;
-    let mut policies =
-        pb::policies_client::PoliciesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
+    let mut policies = pb::policies_client::PoliciesClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES);
     let observation = match args.observation.as_deref() {
         None => pb::OnnxObservation::Unspecified,
         Some("uint8") => pb::OnnxObservation::Uint8,
@@ -68,11 +68,7 @@ pub async fn run(args: &PolicyArgs) -> anyhow::Result<()> {
         })
         .await
         .map_err(|status| {
-            anyhow::anyhow!(
-                "exporting run {}'s policy: {}",
-                args.run,
-                status.message()
-            )
+            anyhow::anyhow!("exporting run {}'s policy: {}", args.run, status.message())
         })?
         .into_inner();
     write_whole(&args.out, &response.model)?;
