@@ -107,20 +107,13 @@ enum Command {
     /// TLS files for a deployment without a CA of its own.
     #[command(subcommand)]
     Tls(TlsCommand),
-    /// Take what a run learned out in the field's formats.
+    /// What a run has learned, in the field's formats: `export policy` writes a version as
+    /// ONNX, `export dataset` its D as a LeRobotDataset.
     #[command(subcommand)]
-    Export(ExportCommand),
+    Export(apprentice::ops::export::ExportCommand),
     /// Bring data recorded elsewhere into a run.
     #[command(subcommand)]
     Import(ImportCommand),
-}
-
-#[derive(Subcommand)]
-enum ExportCommand {
-    /// Write a run's aggregated dataset D as a LeRobotDataset (v3) folder: meta/info.json,
-    /// meta/stats.json, meta/tasks.parquet, meta/episodes/… and data/chunk-000/file-000.parquet
-    /// (docs/datasets.md). Written beside --out under a hidden name and renamed when complete.
-    Dataset(apprentice::ops::dataset::ExportDatasetArgs),
 }
 
 #[derive(Subcommand)]
@@ -438,23 +431,13 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_tracing(cli.log_format, "warn");
             runs(args).await
         }
+        Command::Export(command) => {
+            init_tracing(cli.log_format, "warn");
+            apprentice::ops::export::run(command).await
+        }
         Command::Bench(command) => {
             init_tracing(cli.log_format, "warn");
             apprentice::bench::run(command).await
-        }
-        Command::Export(ExportCommand::Dataset(args)) => {
-            init_tracing(cli.log_format, "warn");
-            let token = token_from_env();
-            let written = apprentice::ops::dataset::export_dataset(&args, token.as_deref()).await?;
-            println!(
-                "wrote {} ({} episodes, {} frames, {} files, {} bytes)",
-                args.out.display(),
-                written.episodes,
-                written.frames,
-                written.files,
-                written.bytes
-            );
-            Ok(())
         }
         Command::Import(ImportCommand::Dataset(args)) => {
             init_tracing(cli.log_format, "warn");

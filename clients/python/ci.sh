@@ -59,6 +59,10 @@ PINS=(
     # (tests/test_datasets.py) and writes one for `import dataset`: a ~45 MB wheel, no other
     # dependency (lerobot itself would bring torch, over 800 MB).
     "pyarrow==26.0.1"
+    # Tests. onnxruntime runs the exported ONNX policies (tests/test_onnx.py); flatbuffers is
+    # its one dependency the pins above do not hold.
+    "onnxruntime==1.31.1"
+    "flatbuffers==26.12.11"
     "pytest==9.2.0"
     "iniconfig==2.3.1"
     "pygments==2.21.0"

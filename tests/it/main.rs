@@ -30,6 +30,7 @@ mod lerobot;
 mod lifecycle;
 mod metrics_api;
 mod multi_discrete;
+mod onnx;
 mod panics;
 mod people;
 mod pixels;
