@@ -762,7 +762,14 @@ async fn open_with_retry(
             .await
         {
             Ok(response) => return Ok(response.into_inner()),
-            Err(status) if status.code() == tonic::Code::Unavailable && attempt < 30 => {
+            // Unavailable, or the connection lost mid-call (a server killed as it answered:
+            // Unknown "transport error", or Cancelled): the next try may reach another address.
+            Err(status)
+                if matches!(
+                    status.code(),
+                    tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
+                ) && attempt < 30 =>
+            {
                 tracing::warn!(%status, "server unavailable; retrying");
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
