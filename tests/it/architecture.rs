@@ -23,7 +23,7 @@ const LAYERS: &[(&str, u8, &str)] = &[
     ("envs", 2, "built-in simulators (pure)"),
     ("algo", 3, "the algorithms' rules (pure)"),
     ("artifact", 3, "a policy's stored, wire and JSON forms"),
-    ("export", 3, "what is learned, in the field's formats (ONNX, LeRobotDataset)"),
+    ("export", 3, "what leaves in the field's formats"),
     ("irl", 4, "reward and RL players (pure)"),
     ("store", 5, "the only SQL"),
     ("service", 6, "the core"),
