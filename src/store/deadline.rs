@@ -220,13 +220,23 @@ impl DatabaseHealth {
 /// `call` within `limit`: its outcome, or [`StoreError::Deadline`] once `limit` passed (the
 /// call is dropped: its transaction, if any, is rolled back by PostgreSQL when the connection
 /// closes).
-pub(crate) async fn within<T>(
+pub(crate) async fn within<T, E: From<StoreError>>(
     limit: Duration,
-    call: impl Future<Output = Result<T, StoreError>>,
-) -> Result<T, StoreError> {
+    call: impl Future<Output = Result<T, E>>,
+) -> Result<T, E> {
     match tokio::time::timeout(limit, call).await {
         Ok(outcome) => outcome,
-        Err(_) => Err(StoreError::Deadline(limit)),
+        Err(_) => Err(E::from(StoreError::Deadline(limit))),
+    }
+}
+
+impl DatabaseTimeouts {
+    /// The deadline of a call of `kind`.
+    pub(crate) fn of(&self, kind: CallKind) -> Duration {
+        match kind {
+            CallKind::Call => self.call,
+            CallKind::Bulk => self.bulk,
+        }
     }
 }
 
@@ -264,9 +274,9 @@ mod tests {
     #[tokio::test]
     async fn a_call_past_its_deadline_fails_as_the_database_away() {
         let health = DatabaseHealth::new();
-        let stalled = within(Duration::from_millis(50), async {
+        let stalled: Result<(), StoreError> = within(Duration::from_millis(50), async {
             tokio::time::sleep(Duration::from_secs(60)).await;
-            Ok::<_, StoreError>(())
+            Ok(())
         })
         .await;
         assert!(matches!(stalled, Err(StoreError::Deadline(_))));

@@ -262,11 +262,7 @@ impl Store {
         kind: deadline::CallKind,
         call: impl std::future::Future<Output = Result<T, StoreError>>,
     ) -> Result<T, StoreError> {
-        let limit = match kind {
-            deadline::CallKind::Call => self.shared.timeouts.call,
-            deadline::CallKind::Bulk => self.shared.timeouts.bulk,
-        };
-        let outcome = deadline::within(limit, call).await;
+        let outcome = deadline::within(self.shared.timeouts.of(kind), call).await;
         self.shared.health.observe(&outcome);
         outcome
     }
@@ -281,14 +277,7 @@ impl Store {
     where
         E: From<StoreError> + error::StoreFailure,
     {
-        let limit = match kind {
-            deadline::CallKind::Call => self.shared.timeouts.call,
-            deadline::CallKind::Bulk => self.shared.timeouts.bulk,
-        };
-        let outcome = match tokio::time::timeout(limit, call).await {
-            Ok(outcome) => outcome,
-            Err(_) => Err(E::from(StoreError::Deadline(limit))),
-        };
+        let outcome = deadline::within(self.shared.timeouts.of(kind), call).await;
         match &outcome {
             Ok(_) => self.shared.health.observe(&Ok::<(), StoreError>(())),
             Err(err) => {
