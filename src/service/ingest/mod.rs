@@ -261,6 +261,12 @@ impl Ingest {
             .into());
         }
         let run = &session.run;
+        // Steps of a version this replica has not seen yet: published by another replica (the
+        // one a failed-over worker came from) and not yet followed here.
+        let newest_acted = steps.iter().map(|s| s.policy_version).max().unwrap_or(0);
+        if newest_acted > run.state().policy_version {
+            self.runs.read_back_if_behind(run).await?;
+        }
         if let Err(err) = self.validate_batch(run, &steps) {
             // A resend of a batch committed before is acked as such even if it no longer
             // passes (a smaller max_batch_steps after a restart): it was valid when stored.

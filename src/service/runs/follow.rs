@@ -22,7 +22,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::Runs;
-use crate::domain::RunStatus;
+use crate::domain::{ApiError, RunStatus};
 use crate::service::RunHandle;
 use crate::store::RunHead;
 
@@ -48,6 +48,29 @@ impl Runs {
                 tracing::warn!(error = %err, "reading what other replicas changed failed; trying again");
             }
         }
+    }
+
+    /// Reads `run` back from the shared database now, if the database holds a newer policy
+    /// version than this replica does: a worker that failed over from the replica that
+    /// published it may send steps of that version before the next look of [`Runs::follow`]
+    /// brought it here. A no-op on SQLite, and when the store holds nothing newer.
+    pub(crate) async fn read_back_if_behind(&self, run: &RunHandle) -> Result<(), ApiError> {
+        if !self.store.is_shared() {
+            return Ok(());
+        }
+        let epoch = run.count_epoch();
+        let Some(row) = self.store.load_run(run.key).await? else {
+            return Ok(());
+        };
+        if row.policy_version <= run.state().policy_version {
+            return Ok(());
+        }
+        let fresh = self.load_run(row).await.map_err(|e| {
+            ApiError::Internal(e.context("reading back a run another replica moved on"))
+        })?;
+        tracing::info!(run = %run.id, version = fresh.state().policy_version, "caught up with a version another replica published");
+        run.follow(epoch, fresh);
+        Ok(())
     }
 
     /// One look at every run's head: new runs registered, moved runs read back, deleted runs
