@@ -26,7 +26,7 @@ use crate::server::convert::step_to_proto;
 use crate::server::{self, ServeOptions};
 use crate::store::admin::ScratchDatabase;
 use crate::store::{DatabaseUrl, Durability, NewBatch, Store};
-use crate::worker::uplink::Uplink;
+use crate::worker::uplink::{Uplink, WINDOW};
 use setup::{bench_spec, open_uplinks, temp_dir};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -43,12 +43,17 @@ pub struct IngestArgs {
     /// Observation dimension.
     #[arg(long, default_value_t = 32)]
     pub obs_dim: u32,
+    /// Send each observation as uint8 pixels (`observation_bytes`, stored a byte a value), as a
+    /// camera's frames are: e.g. `--pixels --obs-dim 13824` for 48 × 48 RGB frames stacked
+    /// twice.
+    #[arg(long)]
+    pub pixels: bool,
     /// Commit durability of both measurements.
     #[arg(long, default_value = "normal")]
     pub durability: Durability,
-    /// Also measure gRPC ingest into this PostgreSQL server, through 1 and through 2 server
-    /// replicas sharing one database: a fresh database is created on it for each measurement
-    /// and dropped after (the user needs CREATEDB), e.g.
+    /// Also measure gRPC ingest into this PostgreSQL server, through 1 server replica on one
+    /// run and through 2 replicas sharing one database, on a run each: a fresh database is
+    /// created on it for each measurement and dropped after (the user needs CREATEDB), e.g.
     /// postgres://postgres@127.0.0.1:5432/postgres.
     #[arg(long, env = "APPRENTICE_BENCH_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<DatabaseUrl>,
@@ -69,9 +74,19 @@ pub enum BenchCommand {
     Scale(scale::ScaleArgs),
 }
 
-/// Synthetic labeled steps: episodes of 500 steps, seeded.
-fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
+/// Synthetic labeled steps: episodes of 500 steps, seeded; with `pixels`, observations of
+/// uint8 values (b / 255).
+fn synthetic_steps(worker: usize, n: usize, obs_dim: u32, pixels: bool) -> Vec<Step> {
     let mut rng = ChaCha8Rng::seed_from_u64(worker as u64);
+    let observation = |rng: &mut ChaCha8Rng| -> Vec<f32> {
+        if pixels {
+            (0..obs_dim)
+                .map(|_| f32::from(rng.random::<u8>()) / 255.0)
+                .collect()
+        } else {
+            (0..obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect()
+        }
+    };
     (0..n)
         .map(|i| {
             let action = Action::Continuous(vec![
@@ -81,7 +96,7 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
             Step {
                 episode: (i / 500) as u64 + 1,
                 t: (i % 500) as u32,
-                observation: (0..obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                observation: observation(&mut rng),
                 executed_action: action.clone(),
                 learner_action: Some(action.clone()),
                 expert_label: Some(action),
@@ -93,7 +108,7 @@ fn synthetic_steps(worker: usize, n: usize, obs_dim: u32) -> Vec<Step> {
                 simulator_state: Vec::new(),
                 aggregate: true,
                 takeover: false,
-                observation_bytes: false,
+                observation_bytes: pixels,
                 frame: None,
             }
         })
@@ -119,11 +134,12 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         args.workers, per_worker, args.batch, args.obs_dim, args.durability
     );
     let mut data: Vec<Vec<Step>> = (0..args.workers)
-        .map(|w| synthetic_steps(w, per_worker, args.obs_dim))
+        .map(|w| synthetic_steps(w, per_worker, args.obs_dim, args.pixels))
         .collect();
     let total = (per_worker * args.workers) as f64;
     let grpc_dir = temp_dir("grpc");
-    let grpc_seconds = over_grpc(&args, &data, total, &grpc_dir, &[]).await?;
+    let over_sqlite = over_grpc(&args, &data, total, &grpc_dir, &[]).await?;
+    let grpc_seconds = over_sqlite.seconds;
     let direct_dir = temp_dir("direct");
     let direct_seconds = straight_into_sqlite(&args, &data, total, &direct_dir).await?;
     let plain_dir = temp_dir("plain");
@@ -147,7 +163,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     }
     match &args.database_url {
         Some(DatabaseUrl::Postgres(url)) => {
-            postgres_rates(&args, &data, total, url, grpc_seconds).await
+            postgres_rates(&args, &data, total, url, &over_sqlite).await
         }
         Some(DatabaseUrl::Sqlite(_)) => {
             anyhow::bail!(
@@ -158,15 +174,17 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     }
 }
 
-/// gRPC ingest into PostgreSQL through 1 and 2 replicas, each on a database of its own made
-/// for it on `url`'s server, beside the SQLite figure of the same run.
+/// gRPC ingest into PostgreSQL through 1 replica on one run and 2 replicas on a run each,
+/// each on a database of its own made for it on `url`'s server, beside the SQLite figure of
+/// the same run.
 async fn postgres_rates(
     args: &IngestArgs,
     data: &[Vec<Step>],
     total: f64,
     url: &str,
-    sqlite_seconds: f64,
+    sqlite: &Measured,
 ) -> anyhow::Result<()> {
+    let sqlite_seconds = sqlite.seconds;
     let mut rows = Vec::new();
     for replicas in [1usize, 2] {
         let name = format!(
@@ -184,43 +202,91 @@ async fn postgres_rates(
     }
     let rate = |seconds: f64| total / seconds;
     println!();
-    println!("path                                  steps      seconds   steps/s");
     println!(
-        "gRPC -> SQLite                    {:>9}   {:>8.3}   {:>9.0}",
+        "path                                   steps    seconds    steps/s  x SQLite   ack p50   ack p99   CPU us/step: PostgreSQL  this process"
+    );
+    println!(
+        "gRPC -> SQLite                     {:>9}   {:>8.3}   {:>8.0}      1.00",
         total,
         sqlite_seconds,
         rate(sqlite_seconds)
     );
-    for (replicas, seconds) in &rows {
+    for (replicas, m) in &rows {
+        let per_step =
+            |cpu: Option<f64>| cpu.map_or("n/a".to_string(), |s| format!("{:.1}", s * 1e6 / total));
         println!(
-            "gRPC -> PostgreSQL, {replicas} replica{}     {:>9}   {:>8.3}   {:>9.0}",
+            "gRPC -> PostgreSQL, {replicas} replica{} {} {:>9}   {:>8.3}   {:>8.0}      {:.2}  {:>6.1}ms  {:>6.1}ms   {:>23}  {:>12}",
             if *replicas == 1 { " " } else { "s" },
+            if *replicas == 1 { "on 1 run " } else { "on 2 runs" },
             total,
-            seconds,
-            rate(*seconds)
+            m.seconds,
+            rate(m.seconds),
+            sqlite_seconds / m.seconds,
+            m.ack_ms(0.50),
+            m.ack_ms(0.99),
+            per_step(m.postgres_cpu),
+            per_step(Some(m.process_cpu)),
         );
     }
+    let megabytes = |m: &Measured| m.bytes_per_step * 1e6 / (1 << 20) as f64;
+    println!();
+    println!(
+        "database size per million steps ({} {} an observation): SQLite {:.0} MiB, PostgreSQL {:.0} MiB",
+        args.obs_dim,
+        if args.pixels { "uint8 pixels" } else { "f32 values" },
+        megabytes(sqlite),
+        megabytes(&rows[0].1)
+    );
     println!();
     println!(
         "The replicas run in this process, each with its own pool, committer and ports; the \
-         workers are split between them. PostgreSQL commits one group at a time across \
-         replicas (an advisory lock keeps step ids in commit order), so a second replica adds \
-         group commits, not parallel writes."
+         workers are split between them, and with 2 replicas each replica's workers stream to \
+         a run of their own. A run's group commits are serialised across replicas (its advisory \
+         lock keeps its step ids in commit order); groups of different runs commit side by side. \
+         ack: from a batch's send to its ack, with {WINDOW} batches in flight per worker. CPU: \
+         PostgreSQL's processes on this machine (n/a when the server runs elsewhere), and this \
+         process (the replicas and the workers) per committed step."
     );
     Ok(())
 }
 
+/// What one gRPC measurement saw.
+struct Measured {
+    seconds: f64,
+    /// Each batch's time from its send to its ack.
+    acks: Vec<std::time::Duration>,
+    /// CPU seconds PostgreSQL's processes on this machine spent meanwhile.
+    postgres_cpu: Option<f64>,
+    /// CPU seconds this process spent meanwhile.
+    process_cpu: f64,
+    /// The database's size per step stored: PostgreSQL's `steps` with its indexes and TOAST,
+    /// or the SQLite file with its WAL.
+    bytes_per_step: f64,
+}
+
+impl Measured {
+    /// The `q` quantile of the ack latencies, in milliseconds.
+    fn ack_ms(&self, q: f64) -> f64 {
+        let mut acks = self.acks.clone();
+        acks.sort_unstable();
+        let Some(last) = acks.len().checked_sub(1) else {
+            return 0.0;
+        };
+        acks[((last as f64) * q).round() as usize].as_secs_f64() * 1e3
+    }
+}
+
 /// The first measurement, over gRPC: a real server on loopback (its database in `dir`), or
-/// one replica per entry of `databases` (each of them the same PostgreSQL database), K
-/// sessions streaming concurrently, split over the replicas; the seconds until every step is
-/// committed.
+/// one replica per entry of `databases` (each of them the same PostgreSQL database) with a run
+/// each, K sessions streaming concurrently, split over the replicas; the seconds until every
+/// step is committed, each batch's ack latency and the CPU spent.
 async fn over_grpc(
     args: &IngestArgs,
     data: &[Vec<Step>],
     total: f64,
     dir: &Path,
     databases: &[DatabaseUrl],
-) -> anyhow::Result<f64> {
+) -> anyhow::Result<Measured> {
     let shutdown = CancellationToken::new();
     let (tokens, generated) = crate::service::auth::Tokens::generate();
     let (admin_token, worker_token) = (generated.admin.clone(), generated.worker.clone());
@@ -230,6 +296,10 @@ async fn over_grpc(
     } else {
         databases.iter().cloned().map(Some).collect()
     };
+    let postgres_url = databases.iter().find_map(|d| match d {
+        Some(DatabaseUrl::Postgres(url)) => Some(url.clone()),
+        _ => None,
+    });
     for database_url in databases {
         servers.push(
             server::start(
@@ -253,14 +323,19 @@ async fn over_grpc(
         .iter()
         .map(|s| crate::worker::channel(&s.grpc_url(), Some(&worker_token)))
         .collect::<Result<Vec<_>, _>>()?;
-    let run = pb::runs_client::RunsClient::new(admin)
-        .create_run(pb::CreateRunRequest {
-            spec: Some(pb::RunSpec::from(&bench_spec(args.obs_dim))),
-            if_absent: false,
-        })
-        .await?
-        .into_inner();
-    let uplinks = open_uplinks(&channels, &run.id, args.workers).await?;
+    // With replicas, a run per replica: groups of different runs commit side by side.
+    let mut run_ids = Vec::new();
+    for _ in 0..servers.len() {
+        let run = pb::runs_client::RunsClient::new(admin.clone())
+            .create_run(pb::CreateRunRequest {
+                spec: Some(pb::RunSpec::from(&bench_spec(args.obs_dim))),
+                if_absent: false,
+            })
+            .await?
+            .into_inner();
+        run_ids.push(run.id);
+    }
+    let uplinks = open_uplinks(&channels, &run_ids, args.workers).await?;
     let encoded: Vec<Vec<Vec<pb::Step>>> = data
         .iter()
         .map(|steps| {
@@ -270,11 +345,19 @@ async fn over_grpc(
                 .collect()
         })
         .collect();
+    let (postgres_before, process_before) = (postgres_cpu_seconds(), process_cpu_seconds());
     let started = Instant::now();
-    stream(uplinks, encoded).await?;
-    let grpc_seconds = started.elapsed().as_secs_f64();
-    let handle = server.service.runs.run(&run.id)?;
-    let committed = server.service.aggregate.count_steps(&handle).await?;
+    let acks = stream(uplinks, encoded).await?;
+    let seconds = started.elapsed().as_secs_f64();
+    let postgres_cpu = postgres_cpu_seconds()
+        .zip(postgres_before)
+        .map(|(after, before)| after - before);
+    let process_cpu = process_cpu_seconds() - process_before;
+    let mut committed = 0;
+    for run_id in &run_ids {
+        let handle = server.service.runs.run(run_id)?;
+        committed += server.service.aggregate.count_steps(&handle).await?;
+    }
     anyhow::ensure!(
         committed as f64 == total,
         "committed {committed} of {total} steps"
@@ -282,25 +365,116 @@ async fn over_grpc(
     for server in servers {
         server.shutdown().await?;
     }
-    Ok(grpc_seconds)
+    let stored_bytes = match postgres_url {
+        Some(url) => {
+            let pool = sqlx::PgPool::connect(&url).await?;
+            let bytes: i64 = sqlx::query_scalar("SELECT pg_total_relation_size('steps')")
+                .fetch_one(&pool)
+                .await?;
+            pool.close().await;
+            bytes as f64
+        }
+        None => ["", "-wal"]
+            .iter()
+            .filter_map(|suffix| {
+                std::fs::metadata(dir.join(format!("{}{suffix}", crate::store::DATABASE_FILE))).ok()
+            })
+            .map(|m| m.len() as f64)
+            .sum(),
+    };
+    Ok(Measured {
+        seconds,
+        acks,
+        postgres_cpu,
+        process_cpu,
+        bytes_per_step: stored_bytes / total,
+    })
 }
 
-/// Every uplink sends its batches and flushes, all at the same time.
-async fn stream(uplinks: Vec<Uplink>, encoded: Vec<Vec<Vec<pb::Step>>>) -> anyhow::Result<()> {
+/// CPU seconds (user and system) the PostgreSQL processes on this machine have spent, those
+/// that ended included (their parent's children's times): `None` when there are none.
+fn postgres_cpu_seconds() -> Option<f64> {
+    let mut ticks = 0u64;
+    let mut found = false;
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(stat) = std::fs::read_to_string(entry.path().join("stat")) else {
+            continue;
+        };
+        if let Some((comm, fields)) = stat_fields(&stat) {
+            if comm == "postgres" {
+                found = true;
+                // utime, stime, cutime, cstime: fields 14 to 17 of proc(5), 11 to 14 after the state.
+                ticks += fields.iter().skip(10).take(4).sum::<u64>();
+            }
+        }
+    }
+    found.then(|| ticks as f64 / clock_ticks())
+}
+
+/// CPU seconds (user and system) this process has spent.
+fn process_cpu_seconds() -> f64 {
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|stat| stat_fields(&stat).map(|(_, f)| f.iter().skip(10).take(2).sum::<u64>()))
+        .map_or(0.0, |ticks| ticks as f64 / clock_ticks())
+}
+
+/// A `/proc/PID/stat` line's command name and the numeric fields after it (state skipped).
+fn stat_fields(stat: &str) -> Option<(&str, Vec<u64>)> {
+    let open = stat.find('(')?;
+    let close = stat.rfind(')')?;
+    let comm = &stat[open + 1..close];
+    let fields = stat[close + 1..]
+        .split_whitespace()
+        .skip(1)
+        .map(|f| f.parse().unwrap_or(0))
+        .collect();
+    Some((comm, fields))
+}
+
+/// The unit of `/proc`'s CPU times: USER_HZ, 100 on every architecture Linux exports it for.
+fn clock_ticks() -> f64 {
+    100.0
+}
+
+/// Every uplink sends its batches and flushes, all at the same time; returns each batch's
+/// time from its send to its ack.
+async fn stream(
+    uplinks: Vec<Uplink>,
+    encoded: Vec<Vec<Vec<pb::Step>>>,
+) -> anyhow::Result<Vec<std::time::Duration>> {
     let mut tasks = tokio::task::JoinSet::new();
     for (mut uplink, batches) in uplinks.into_iter().zip(encoded) {
         tasks.spawn(async move {
-            for batch in batches {
-                uplink.send(batch).await?;
+            // The uplink numbers its batches 1, 2, …; an ack settles its sequence and all
+            // before it.
+            let mut sent = std::collections::VecDeque::new();
+            let mut latencies = Vec::with_capacity(batches.len());
+            let mut settle =
+                |acks: Vec<pb::BatchAck>, sent: &mut std::collections::VecDeque<(u64, Instant)>| {
+                    for ack in acks {
+                        while sent.front().is_some_and(|&(s, _)| s <= ack.sequence) {
+                            if let Some((_, at)) = sent.pop_front() {
+                                latencies.push(at.elapsed());
+                            }
+                        }
+                    }
+                };
+            for (k, batch) in batches.into_iter().enumerate() {
+                sent.push_back((k as u64 + 1, Instant::now()));
+                let acks = uplink.send(batch).await?;
+                settle(acks, &mut sent);
             }
-            uplink.flush().await?;
-            Ok::<_, tonic::Status>(())
+            let acks = uplink.flush().await?;
+            settle(acks, &mut sent);
+            Ok::<_, tonic::Status>(latencies)
         });
     }
+    let mut latencies = Vec::new();
     while let Some(joined) = tasks.join_next().await {
-        joined.context("a bench worker panicked")??;
+        latencies.extend(joined.context("a bench worker panicked")??);
     }
-    Ok(())
+    Ok(latencies)
 }
 
 /// The second measurement, straight into SQLite: the same rows through the store (its

@@ -173,7 +173,12 @@ async fn grow(
         "{:>9} {:>10} {:>9} {:>11} {:>12} {:>10} {:>9}",
         "iteration", "|D|", "fit s", "ingest s", "steps/s", "peak MiB", "db MiB"
     );
-    let mut uplinks = open_uplinks(std::slice::from_ref(channel), &run.id, WORKERS).await?;
+    let mut uplinks = open_uplinks(
+        std::slice::from_ref(channel),
+        std::slice::from_ref(&run.id),
+        WORKERS,
+    )
+    .await?;
     let mut version = 1;
     for iteration in 1..=args.iterations {
         reset_peak(served.child.id());

@@ -55,12 +55,13 @@ pub(super) fn temp_dir(tag: &str) -> PathBuf {
 /// `channels[w % n]`.
 pub(super) async fn open_uplinks(
     channels: &[crate::worker::AuthChannel],
-    run_id: &str,
+    run_ids: &[String],
     workers: usize,
 ) -> anyhow::Result<Vec<Uplink>> {
     let mut uplinks = Vec::new();
     for w in 0..workers {
         let channel = &channels[w % channels.len()];
+        let run_id = &run_ids[w % run_ids.len()];
         let mut rollouts = pb::rollouts_client::RolloutsClient::new(channel.clone())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20);

@@ -11,7 +11,7 @@ use anyhow::Context;
 use super::setup::bench_spec;
 use crate::domain::Step;
 use crate::learn::{FeatureMap, LinearPolicy};
-use crate::store::codec::{encode_action, encode_f32s};
+use crate::store::codec::{encode_action, encode_f32s, encode_observation};
 use crate::store::{Durability, Store};
 
 /// The seconds the plain inserts of `data` (one worker's steps per entry, of `obs_dim`
@@ -93,7 +93,7 @@ fn insert_rows(
                         step.policy_version,
                         step.episode as i64,
                         step.t,
-                        encode_f32s(&step.observation),
+                        encode_observation(&step.observation, step.observation_bytes),
                         encode_action(&step.executed_action),
                         step.learner_action.as_ref().map(encode_action),
                         step.expert_label.as_ref().map(encode_action),

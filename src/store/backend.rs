@@ -68,8 +68,7 @@ pub(crate) fn for_update<C: Dialect>(_conn: &C) -> &'static str {
 
 /// Where apprentice's PostgreSQL advisory lock keys start (the store's locks are
 /// transaction-scoped, by key): far from small numbers another application sharing the
-/// database might pick. The group commit takes this key; a run's locks ([`RunLock`]) the keys
-/// above it.
+/// database might pick. A run's locks ([`RunLock`]) take the keys above it.
 pub(crate) const ADVISORY_LOCKS: i64 = 0x6170_7072_0000_0000;
 
 /// What a run's advisory lock serialises across replicas, for writes that read what the
@@ -81,6 +80,17 @@ pub(crate) enum RunLock {
     Labels = 1,
     /// Frames: each write keeps the run's newest frames counting every other write's.
     Frames = 2,
+    /// Steps: the run's group commits one after the other, so its step ids are committed in
+    /// order (the trainer's read of D since its cursor misses none), and the checks read the
+    /// run's cursors, counters and open episodes while no other replica moves them.
+    Steps = 3,
+}
+
+impl RunLock {
+    /// The advisory lock key of `run_key`'s lock of this kind.
+    pub(crate) fn key(self, run_key: i64) -> i64 {
+        ADVISORY_LOCKS + 4 * run_key + self as i64
+    }
 }
 
 /// Takes a run's lock until the transaction ends (PostgreSQL; nothing on SQLite).
@@ -97,7 +107,7 @@ impl RunLocks for SqliteConnection {
 impl RunLocks for PgConnection {
     async fn lock_run(&mut self, lock: RunLock, run_key: i64) -> Result<(), sqlx::Error> {
         sqlx::query("SELECT pg_advisory_xact_lock($1)")
-            .bind(ADVISORY_LOCKS + 4 * run_key + lock as i64)
+            .bind(lock.key(run_key))
             .execute(&mut *self)
             .await?;
         Ok(())

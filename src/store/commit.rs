@@ -34,7 +34,10 @@
 mod batch;
 mod bookkeeping;
 mod checks;
+mod copy;
 mod postgres;
+
+pub(crate) use postgres::STAGING_TABLE;
 mod rows;
 
 use std::collections::HashMap;

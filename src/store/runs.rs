@@ -182,7 +182,7 @@ impl Store {
     /// the evaluations, the datasets with their rows, the reward versions, the trainer lease.
     /// A run still running in the store, or missing, is left as it is.
     ///
-    /// On PostgreSQL it takes the group commit's lock first, so no batch of the run commits
+    /// On PostgreSQL it takes the run's group-commit lock first, so no batch of the run commits
     /// in the middle; a batch of the run's sessions that comes after finds its session gone.
     #[tracing::instrument(skip(self))]
     pub async fn delete_run(&self, run_key: i64) -> Result<Deleted, StoreError> {
@@ -190,7 +190,7 @@ impl Store {
         transaction!(self, bulk result, |tx| {
             if shared {
                 sqlx::query("SELECT pg_advisory_xact_lock($1)")
-                    .bind(super::backend::ADVISORY_LOCKS)
+                    .bind(super::backend::RunLock::Steps.key(run_key))
                     .execute(&mut *tx)
                     .await?;
             }

@@ -30,7 +30,7 @@ use crate::server::MAX_MESSAGE_BYTES;
 
 /// Batches sent ahead of their acks (the server's stream takes as many into its pipeline,
 /// `STREAM_PIPELINE` in `server/rollouts_grpc.rs`).
-const WINDOW: usize = 8;
+pub const WINDOW: usize = 8;
 const BACKOFF_START: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
 /// Reconnect attempts before giving up on a dead server.

@@ -1,13 +1,26 @@
 //! The group commit on PostgreSQL: the same checks, rows and bookkeeping as SQLite's
-//! (`commit.rs`), in one transaction per group through sqlx, each statement taking whole
-//! columns as arrays (`UNNEST`), so a group of any size is a handful of round trips.
+//! (`commit.rs`), in one transaction per group through sqlx. The steps go in by one binary
+//! `COPY` ([`copy`](super::copy)) into a temporary staging table, before any lock is taken,
+//! then into `steps` by one `INSERT … SELECT` under the runs' locks; the other statements take
+//! whole columns as arrays (`UNNEST`), so a group of any size is a handful of round trips.
 //!
-//! **One group at a time, across replicas.** Each transaction first takes one advisory lock
-//! ([`ADVISORY_LOCKS`]), held until it commits. So the groups of every replica commit one
-//! after the other, and what SQLite's single writer gave holds here too: a step's id is
-//! assigned in commit order (a reader that sees a step sees every step with a lower id, which
-//! the trainer's read of D since its cursor relies on), a batch's rows take consecutive ids,
-//! and the checks read the cursors and counters that no one else is moving.
+//! **One group at a time per run, across replicas.** Each transaction first takes the
+//! advisory lock of every run it writes ([`RunLock::Steps`], in key order, so two groups never
+//! wait on each other crosswise), held until it commits. Groups of different runs commit side
+//! by side, on one replica's committers or several replicas'. Within a run, what SQLite's
+//! single writer gave holds here too:
+//! - a step's id is assigned in commit order: a reader that sees a step of the run sees every
+//!   step of the run with a lower id, which the trainer's read of D since its cursor relies on;
+//! - the checks read the run's sessions' cursors, its counters and open episodes while no one
+//!   else moves them.
+//!
+//! **Step ids come in blocks** ([`reserve_step_ids`]): one short statement of its own, outside
+//! the group's transaction, moves the `step_ids` counter past the group's rows, so a group's
+//! rows take consecutive ids (a batch's frames and the online learner's inbox count on it)
+//! and the counter's row is locked for that statement only, not until the group commits.
+//! The block is drawn after the runs' locks are taken, so within a run blocks are drawn in
+//! commit order. A group that rolls back leaves its block unused: ids have gaps, as a
+//! sequence's do.
 
 use std::collections::HashMap;
 
@@ -16,9 +29,9 @@ use sqlx::{PgConnection, PgPool};
 use super::batch::EncodedBatch;
 use super::bookkeeping::Bookkeeping;
 use super::checks::{answers, decide, Answer, Cursor, Decision, Lookup, OpenEpisode, SetAside};
+use super::copy::BinaryRows;
 use crate::domain::IterationStats;
-use crate::store::backend::CallKind;
-use crate::store::backend::ADVISORY_LOCKS;
+use crate::store::backend::{CallKind, RunLock};
 use crate::store::{codec, Store, StoreError};
 
 /// `group` in one transaction, or, when that fails for one of its batches, each batch in one
@@ -61,8 +74,17 @@ pub(super) async fn commit_group(
 /// when nothing of it was stored (the transaction rolls back as it is dropped).
 async fn write(pool: &PgPool, entries: &mut [EncodedBatch]) -> Result<Vec<Answer>, StoreError> {
     let mut tx = pool.begin().await?;
-    sqlx::query("SELECT pg_advisory_xact_lock($1)")
-        .bind(ADVISORY_LOCKS)
+    // Staged before any lock is taken: a COPY waits on the client for its rows, and a backend
+    // waiting so is neither idle in transaction nor cancelled by a statement timeout, so a
+    // replica cut off in the middle of it must hold nothing another replica waits for.
+    stage_rows(&mut tx, entries).await?;
+    let mut runs: Vec<i64> = entries.iter().map(|e| e.batch.run_key).collect();
+    runs.sort_unstable();
+    runs.dedup();
+    let keys: Vec<i64> = runs.iter().map(|&run| RunLock::Steps.key(run)).collect();
+    // UNNEST keeps the array's order: the locks are taken in key order.
+    sqlx::query("SELECT pg_advisory_xact_lock(k) FROM UNNEST($1::bigint[]) AS k")
+        .bind(&keys)
         .execute(&mut *tx)
         .await?;
     let cursors = read_cursors(&mut tx, entries).await?;
@@ -73,7 +95,7 @@ async fn write(pool: &PgPool, entries: &mut [EncodedBatch]) -> Result<Vec<Answer
     for aside in &decided.set_aside {
         removed.push(set_aside(&mut tx, aside).await?);
     }
-    let last_ids = insert_rows(&mut tx, entries, &decided.decisions).await?;
+    let last_ids = insert_rows(pool, &mut tx, entries, &decided.decisions).await?;
     if let Some(bookkeeping) = Bookkeeping::of(entries, &decided, &removed, &last_ids) {
         write_bookkeeping(&mut tx, &bookkeeping).await?;
     }
@@ -327,81 +349,178 @@ impl Lookup for Prefetched {
     }
 }
 
-/// The accepted batches' rows, in order, as columns, and the labeling requests of their
-/// unlabeled dataset steps. Returns each batch's last row id (0 for none).
+/// The group's steps as they came, one row each, numbered `ord` from 1 in the group's order:
+/// a temporary table each connection makes when it opens ([`STAGING_TABLE`]), emptied when
+/// its transaction ends.
+const COPY_STAGED: &str = "COPY step_staging (ord, run_key, session_key, policy_version,
+    episode, t, observation, executed_action, learner_action, expert_label, reward, done, beta,
+    expert_executed, simulator_state, aggregate, takeover) FROM STDIN (FORMAT binary)";
+const STAGED_FIELDS: u16 = 17;
+
+/// The staging table, made by each PostgreSQL connection of the pool as it opens.
+pub(crate) const STAGING_TABLE: &str = "CREATE TEMPORARY TABLE step_staging (
+    ord BIGINT NOT NULL, run_key BIGINT NOT NULL, session_key BIGINT NOT NULL,
+    policy_version BIGINT NOT NULL, episode BIGINT NOT NULL, t BIGINT NOT NULL,
+    observation BYTEA NOT NULL, executed_action BYTEA NOT NULL, learner_action BYTEA,
+    expert_label BYTEA, reward DOUBLE PRECISION NOT NULL, done BOOLEAN NOT NULL,
+    beta DOUBLE PRECISION NOT NULL, expert_executed BOOLEAN NOT NULL, simulator_state BYTEA,
+    aggregate BOOLEAN NOT NULL, takeover BOOLEAN NOT NULL) ON COMMIT DELETE ROWS";
+
+/// Every step of the group into the staging table, by one binary `COPY`.
+async fn stage_rows(conn: &mut PgConnection, entries: &[EncodedBatch]) -> Result<(), StoreError> {
+    let n: usize = entries.iter().map(EncodedBatch::len).sum();
+    if n == 0 {
+        return Ok(());
+    }
+    // A guess at the stream's size, so it is seldom grown: each field's length word, the
+    // numbers and flags, and the f32 columns at four bytes a value.
+    let bytes: usize = entries
+        .iter()
+        .flat_map(|e| &e.batch.steps)
+        .map(|s| 160 + 4 * (s.observation.len() + s.simulator_state.len()))
+        .sum();
+    let mut rows = BinaryRows::new(STAGED_FIELDS, bytes);
+    let mut ord = 0i64;
+    for entry in entries {
+        for k in 0..entry.len() {
+            ord += 1;
+            stage_step(&mut rows, entry, k, ord);
+        }
+    }
+    let staged = rows.rows() as u64;
+    let mut copy = conn.copy_in_raw(COPY_STAGED).await?;
+    copy.send(rows.finish()).await?;
+    let copied = copy.finish().await?;
+    if copied != staged {
+        return Err(StoreError::Corrupt(format!(
+            "staged {copied} of {staged} steps"
+        )));
+    }
+    Ok(())
+}
+
+/// Step `k` of `entry` as staged row `ord`.
+fn stage_step(rows: &mut BinaryRows, entry: &EncodedBatch, k: usize, ord: i64) {
+    let batch = &entry.batch;
+    let step = &batch.steps[k];
+    rows.row();
+    rows.bigint(ord);
+    rows.bigint(batch.run_key);
+    rows.bigint(batch.session_key);
+    rows.bigint(i64::from(step.policy_version));
+    rows.bigint(step.episode as i64);
+    rows.bigint(i64::from(step.t));
+    rows.bytea(&entry.observation(k));
+    rows.bytea(&codec::action_bytes(&step.executed_action));
+    rows.bytea_or_null(
+        step.learner_action
+            .as_ref()
+            .map(codec::action_bytes)
+            .as_deref(),
+    );
+    rows.bytea_or_null(
+        step.expert_label
+            .as_ref()
+            .map(codec::action_bytes)
+            .as_deref(),
+    );
+    rows.double(f64::from(step.reward));
+    rows.boolean(step.done);
+    rows.double(f64::from(step.beta));
+    rows.boolean(step.expert_executed);
+    rows.bytea_or_null(
+        (!step.simulator_state.is_empty())
+            .then(|| codec::f32_bytes(&step.simulator_state))
+            .as_deref(),
+    );
+    rows.boolean(step.aggregate);
+    rows.boolean(step.takeover);
+}
+
+/// Reserves `n` consecutive step ids and returns the first. A statement of its own on another
+/// connection, committed at once: the counter's row lock lasts only as long as it does.
+async fn reserve_step_ids(pool: &PgPool, n: usize) -> Result<i64, StoreError> {
+    let first: Option<i64> =
+        sqlx::query_scalar("UPDATE step_ids SET next_id = next_id + $1 RETURNING next_id - $1")
+            .bind(n as i64)
+            .fetch_optional(pool)
+            .await?;
+    first.ok_or_else(|| StoreError::Corrupt("the step_ids counter has no row".into()))
+}
+
+/// The accepted batches' rows, in order, from the staging table, with ids of a block reserved
+/// for them (a surplus step without its label, kept aside, and outside D), and the labeling
+/// requests of their unlabeled dataset steps. Returns each batch's last row id (0 for none).
 async fn insert_rows(
+    pool: &PgPool,
     conn: &mut PgConnection,
     entries: &[EncodedBatch],
     decisions: &[Decision],
 ) -> Result<Vec<i64>, StoreError> {
-    let mut columns = StepColumns::default();
-    // (batch, step) of each row, in order.
-    let mut places: Vec<(usize, usize)> = Vec::new();
-    for (b, (entry, decision)) in entries.iter().zip(decisions).enumerate() {
-        let Decision::Accept { surplus, .. } = decision else {
-            continue;
-        };
-        for k in 0..entry.batch.steps.len() {
-            columns.push(entry, k, surplus.get(k).copied().unwrap_or(false));
-            places.push((b, k));
-        }
-    }
     let mut last_ids = vec![0i64; entries.len()];
-    if places.is_empty() {
+    let n: usize = entries
+        .iter()
+        .zip(decisions)
+        .filter(|(_, decision)| matches!(decision, Decision::Accept { .. }))
+        .map(|(entry, _)| entry.len())
+        .sum();
+    if n == 0 {
         return Ok(last_ids);
     }
-    let ids: Vec<i64> = sqlx::query_scalar(
-        "INSERT INTO steps (run_key, session_key, iteration, episode, t, observation,
+    let first_id = reserve_step_ids(pool, n).await?;
+    // By staged row (`ord` − 1): its id, none for a refused batch's; whether it is surplus.
+    let staged: usize = entries.iter().map(EncodedBatch::len).sum();
+    let mut ids: Vec<Option<i64>> = Vec::with_capacity(staged);
+    let mut surplus_rows: Vec<bool> = Vec::with_capacity(staged);
+    let mut requests = RequestColumns::default();
+    let mut id = first_id;
+    for (b, (entry, decision)) in entries.iter().zip(decisions).enumerate() {
+        let batch = &entry.batch;
+        let Decision::Accept { surplus, .. } = decision else {
+            ids.extend(std::iter::repeat_n(None, entry.len()));
+            surplus_rows.extend(std::iter::repeat_n(false, entry.len()));
+            continue;
+        };
+        for (k, step) in batch.steps.iter().enumerate() {
+            let surplus = surplus.get(k).copied().unwrap_or(false);
+            ids.push(Some(id));
+            surplus_rows.push(surplus);
+            if step.expert_label.is_none() && step.aggregate && !surplus {
+                requests.step_id.push(id);
+                requests.run_key.push(batch.run_key);
+                requests.iteration.push(i64::from(step.policy_version));
+                requests.created_at_ms.push(batch.now_ms);
+                requests
+                    .uncertainty
+                    .push(batch.uncertainty.get(k).copied().flatten());
+            }
+            id += 1;
+        }
+        last_ids[b] = id - 1;
+    }
+    // A subscript of an array parameter is a constant-time look-up, so the statement stays
+    // one pass over the staged rows, whatever plan the table's missing statistics suggest.
+    let inserted = sqlx::query(
+        "INSERT INTO steps (id, run_key, session_key, iteration, episode, t, observation,
            executed_action, learner_action, expert_label, reward, done, policy_version, beta,
            expert_executed, simulator_state, aggregated, takeover, surplus, surplus_label)
-         SELECT * FROM UNNEST($1::bigint[], $2::bigint[], $3::bigint[], $4::bigint[], $5::bigint[],
-           $6::bytea[], $7::bytea[], $8::bytea[], $9::bytea[], $10::float8[], $11::bool[],
-           $12::bigint[], $13::float8[], $14::bool[], $15::bytea[], $16::bool[], $17::bool[],
-           $18::bool[], $19::bytea[])
-         RETURNING id",
+         SELECT ($1::bigint[])[s.ord], s.run_key, s.session_key, s.policy_version, s.episode,
+           s.t, s.observation, s.executed_action, s.learner_action,
+           CASE WHEN ($2::bool[])[s.ord] THEN NULL ELSE s.expert_label END, s.reward, s.done,
+           s.policy_version, s.beta, s.expert_executed, s.simulator_state,
+           s.aggregate AND NOT ($2::bool[])[s.ord], s.takeover, ($2::bool[])[s.ord],
+           CASE WHEN ($2::bool[])[s.ord] THEN s.expert_label END
+         FROM step_staging s WHERE ($1::bigint[])[s.ord] IS NOT NULL",
     )
-    .bind(&columns.run_key)
-    .bind(&columns.session_key)
-    .bind(&columns.iteration)
-    .bind(&columns.episode)
-    .bind(&columns.t)
-    .bind(&columns.observation)
-    .bind(&columns.executed_action)
-    .bind(&columns.learner_action)
-    .bind(&columns.expert_label)
-    .bind(&columns.reward)
-    .bind(&columns.done)
-    .bind(&columns.iteration)
-    .bind(&columns.beta)
-    .bind(&columns.expert_executed)
-    .bind(&columns.simulator_state)
-    .bind(&columns.aggregated)
-    .bind(&columns.takeover)
-    .bind(&columns.surplus)
-    .bind(&columns.surplus_label)
-    .fetch_all(&mut *conn)
-    .await?;
-    if ids.len() != places.len() {
+    .bind(&ids)
+    .bind(&surplus_rows)
+    .execute(&mut *conn)
+    .await?
+    .rows_affected();
+    if inserted != n as u64 {
         return Err(StoreError::Corrupt(format!(
-            "inserted {} steps, got {} ids back",
-            places.len(),
-            ids.len()
+            "inserted {inserted} of {n} steps"
         )));
-    }
-    let mut requests = RequestColumns::default();
-    for (row, (&(b, k), &id)) in places.iter().zip(&ids).enumerate() {
-        last_ids[b] = id;
-        let batch = &entries[b].batch;
-        let step = &batch.steps[k];
-        if step.expert_label.is_none() && step.aggregate && !columns.surplus[row] {
-            requests.step_id.push(id);
-            requests.run_key.push(batch.run_key);
-            requests.iteration.push(i64::from(step.policy_version));
-            requests.created_at_ms.push(batch.now_ms);
-            requests
-                .uncertainty
-                .push(batch.uncertainty.get(k).copied().flatten());
-        }
     }
     if !requests.step_id.is_empty() {
         sqlx::query(
@@ -417,73 +536,6 @@ async fn insert_rows(
         .await?;
     }
     Ok(last_ids)
-}
-
-/// The steps' rows as columns, in the order of the INSERT's.
-#[derive(Default)]
-struct StepColumns {
-    run_key: Vec<i64>,
-    session_key: Vec<i64>,
-    /// The policy version a step acted under: both its iteration and its policy_version.
-    iteration: Vec<i64>,
-    episode: Vec<i64>,
-    t: Vec<i64>,
-    observation: Vec<Vec<u8>>,
-    executed_action: Vec<Vec<u8>>,
-    learner_action: Vec<Option<Vec<u8>>>,
-    expert_label: Vec<Option<Vec<u8>>>,
-    reward: Vec<f64>,
-    done: Vec<bool>,
-    beta: Vec<f64>,
-    expert_executed: Vec<bool>,
-    simulator_state: Vec<Option<Vec<u8>>>,
-    aggregated: Vec<bool>,
-    takeover: Vec<bool>,
-    surplus: Vec<bool>,
-    surplus_label: Vec<Option<Vec<u8>>>,
-}
-
-impl StepColumns {
-    /// Step `k` of `entry`, its label kept aside when it is `surplus`.
-    fn push(&mut self, entry: &EncodedBatch, k: usize, surplus: bool) {
-        let batch = &entry.batch;
-        let step = &batch.steps[k];
-        self.run_key.push(batch.run_key);
-        self.session_key.push(batch.session_key);
-        self.iteration.push(i64::from(step.policy_version));
-        self.episode.push(step.episode as i64);
-        self.t.push(i64::from(step.t));
-        self.observation.push(entry.observation(k).into_owned());
-        self.executed_action
-            .push(codec::action_bytes(&step.executed_action).into_owned());
-        self.learner_action.push(
-            step.learner_action
-                .as_ref()
-                .map(|a| codec::action_bytes(a).into_owned()),
-        );
-        let label = step
-            .expert_label
-            .as_ref()
-            .map(|a| codec::action_bytes(a).into_owned());
-        let (expert_label, surplus_label) = if surplus {
-            (None, label)
-        } else {
-            (label, None)
-        };
-        self.expert_label.push(expert_label);
-        self.surplus_label.push(surplus_label);
-        self.surplus.push(surplus);
-        self.reward.push(f64::from(step.reward));
-        self.done.push(step.done);
-        self.beta.push(f64::from(step.beta));
-        self.expert_executed.push(step.expert_executed);
-        self.simulator_state.push(
-            (!step.simulator_state.is_empty())
-                .then(|| codec::f32_bytes(&step.simulator_state).into_owned()),
-        );
-        self.aggregated.push(step.aggregate && !surplus);
-        self.takeover.push(step.takeover);
-    }
 }
 
 /// The labeling requests' rows as columns.
