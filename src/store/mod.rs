@@ -36,7 +36,7 @@
 //! | `commit/rows.rs` | the group's rows and labeling requests, in multi-row INSERTs of fixed shapes |
 //! | `commit/bookkeeping.rs` | the group's cursors, digests and counters, gathered for either backend |
 //! | `commit/postgres.rs` | the group commit on PostgreSQL: the same checks, columns as arrays (`UNNEST`), one group at a time across replicas |
-//! | `leases.rs` | trainer leases: which replica trains each run, claimed and renewed in the database |
+//! | `leases.rs` | trainer leases: which replica trains each run, claimed within the replica's fair share and renewed in the database; the replicas' heartbeats |
 //! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
@@ -77,6 +77,7 @@ pub use deadline::DatabaseTimeouts;
 pub use durability::{Durability, DurabilityError};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
+pub use leases::Claim;
 pub use runs::{Cancelled, Deleted, RunHead, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{LabeledRow, Scope};
