@@ -18,6 +18,7 @@
 //! | `apprentice_sessions_connected` | gauge | | open `StreamSteps` streams |
 //! | `apprentice_policy_version` | gauge | `run` | newest published version |
 //! | `apprentice_iteration` | gauge | `run` | iteration being collected |
+//! | `apprentice_trainer_lease` | gauge | `run`, `replica` | 1 while this replica (its name) trains the run, 0 after |
 //! | `apprentice_fit_duration_seconds` | histogram | `run` | time to refit the learner |
 //! | `apprentice_iteration_score` | gauge | `run`, `measure` (`mean_return`, `falls_per_lap`, `laps`) | evaluation of the newest evaluated version (the one fit after the latest evaluated iteration), the server's or reported by workers |
 //! | `apprentice_validation_score` | gauge | `run`, `version` (`newest`, `best`), `bound` (`mean`, `low`, `high`) | the validated score of the newest evaluated version and of the best version: the mean of its episodes' scores and its 95 % interval |
@@ -154,6 +155,12 @@ struct RunLabels {
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
+struct TrainerLabels {
+    run: String,
+    replica: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash, EncodeLabelSet)]
 struct BatchLabels {
     run: String,
     outcome: BatchOutcome,
@@ -239,6 +246,7 @@ pub struct Metrics {
     sessions_connected: Gauge,
     policy_version: PerRun<Gauge>,
     iteration: PerRun<Gauge>,
+    trainer_lease: Family<TrainerLabels, Gauge>,
     fits: FitMetrics,
     registry: Registry,
 }
@@ -315,6 +323,12 @@ impl Default for Metrics {
                 &mut r,
                 "apprentice_iteration",
                 "Iteration being collected.",
+                Family::default(),
+            ),
+            trainer_lease: register(
+                &mut r,
+                "apprentice_trainer_lease",
+                "1 while this replica trains the run (holds its trainer lease).",
                 Family::default(),
             ),
             fits: FitMetrics::register(&mut r),
@@ -434,6 +448,17 @@ impl Metrics {
         self.policy_version
             .get_or_create(&run(run_id))
             .set(i64::from(version));
+    }
+
+    /// Whether `replica` (this one) trains the run now.
+    pub fn trainer_lease(&self, run_id: &str, replica: &str, held: bool) {
+        let labels = TrainerLabels {
+            run: run_id.to_string(),
+            replica: replica.to_string(),
+        };
+        self.trainer_lease
+            .get_or_create(&labels)
+            .set(i64::from(held));
     }
 
     pub fn fit(&self, run_id: &str, seconds: f64, dataset_size: u64) {

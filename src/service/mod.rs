@@ -5,7 +5,7 @@
 //!
 //! | component | owns (tables) | what it does |
 //! | --- | --- | --- |
-//! | [`runs::Runs`] | `runs`, `trainer_leases` | the registry of runs: created with π̂₁, loaded at start-up, failed, cancelled, archived, deleted with every row keyed by them; followed across replicas ([`runs::follow`]); one trainer per run ([`runs::leases`]); their background tasks ([`runs::supervisor`]) |
+//! | [`runs::Runs`] | `runs`, `trainer_leases`, `replicas` | the registry of runs: created with π̂₁, loaded at start-up, failed, cancelled, archived, deleted with every row keyed by them; followed across replicas ([`runs::follow`]); one trainer per run ([`runs::leases`]); their background tasks ([`runs::supervisor`]) |
 //! | [`ingest::Ingest`] | `sessions`, `steps`, the counters | workers' sessions ([`ingest::sessions`]), a batch validated, group-committed ([`ingest::committer`]), acked; the aggregated dataset D read in pages |
 //! | [`aggregate::Aggregate`] | (reads `steps`, `labels`) | D as the fits read it, page by page |
 //! | [`labeling::Labeling`] | `label_requests`, `labels`, `frames` | the labeling queue: leases, submissions, releases, skips; frames and label history ([`labeling::frames`]) |

@@ -91,6 +91,7 @@ fn one_of_each() -> Metrics {
     m.webhook_breaker("r", true);
     m.session_connected(1.0);
     m.run_progress("r", 1, 1);
+    m.trainer_lease("r", "host/1/abcd", true);
     m.fit("r", 0.1, 1);
     m.iteration_score("r", "mean_return", -13.5);
     m.iteration_score("r", "falls_per_lap", 0.25);
@@ -109,7 +110,7 @@ fn one_of_each() -> Metrics {
 #[test]
 fn every_documented_metric_is_rendered_with_its_type_and_labels() {
     let table = documented();
-    assert_eq!(table.len(), 16, "the doc table lists every metric");
+    assert_eq!(table.len(), 17, "the doc table lists every metric");
     let text = one_of_each().render();
     let rendered = samples(&text);
     for doc in &table {

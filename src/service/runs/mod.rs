@@ -1,8 +1,8 @@
 //! Runs and their lifecycle: the registry of the runs this server holds, each created from a
 //! checked spec with its initial policy π̂₁, loaded back from the store at start-up (or when
 //! another replica created it), failed, cancelled, archived and deleted. The component owns
-//! the `runs` table and, through [`leases`], `trainer_leases`; a run's versions and rewards
-//! are read back with the policies' and rewards' own readers ([`load_versions`],
+//! the `runs` table and, through [`leases`], `trainer_leases` and `replicas`; a run's versions
+//! and rewards are read back with the policies' and rewards' own readers ([`load_versions`],
 //! [`load_discriminators`]). Deleting a run is the one operation that reaches past its own
 //! tables: a run's rows in every table live and die with it, so its removal is one store
 //! transaction over all of them (`Store::delete_run`).
@@ -11,7 +11,7 @@
 //! | --- | --- |
 //! | `mod.rs` | [`Runs`]: create, look up, load, fail, cancel, archive, delete |
 //! | [`follow`] | what replicas sharing a PostgreSQL database learn of each other's runs, versions and counters |
-//! | [`leases`] | one trainer per run across replicas: the trainer lease, claimed, renewed, lost |
+//! | [`leases`] | one trainer per run across replicas: the trainer lease, claimed within a fair share of the live replicas', renewed, lost, given up to a replica that joined; the heartbeat |
 //! | [`supervisor`] | which background tasks each unfinished run has, tracked for shutdown |
 
 pub mod follow;
@@ -49,6 +49,21 @@ pub struct Runs {
     creating: tokio::sync::Mutex<()>,
     /// Starts each run's background tasks and tracks them, so shutdown can wait for them.
     supervisor: Supervisor,
+    /// The live replicas and the leases held here, for the fair share of trainers
+    /// ([`leases`]).
+    spread: Spread,
+}
+
+/// This replica's part of the spread of trainers ([`leases`]): the live replicas it last
+/// counted, the leases it holds, and the turn its claims take one at a time.
+#[derive(Default)]
+struct Spread {
+    /// R, as the last heartbeat counted it (0 before the first).
+    replicas: std::sync::atomic::AtomicUsize,
+    /// Trainer leases this replica holds now.
+    held: std::sync::atomic::AtomicUsize,
+    /// Held across a fair claim, so two runs' claims cannot both pass the share.
+    claiming: tokio::sync::Mutex<()>,
 }
 
 impl Runs {
@@ -59,6 +74,7 @@ impl Runs {
             runs: RwLock::new(HashMap::new()),
             creating: tokio::sync::Mutex::new(()),
             supervisor: Supervisor::new(tasks),
+            spread: Spread::default(),
         }
     }
 
@@ -66,6 +82,14 @@ impl Runs {
     /// (handed `service`) and, with a shared database, starts following the other replicas.
     pub(super) async fn start(&self, service: &Arc<Service>) -> anyhow::Result<()> {
         self.supervisor.serve(service);
+        if self.store.is_shared() {
+            // Counted among the live replicas before the first claim, so that the replicas
+            // already there leave this one its share.
+            self.beat().await;
+            self.supervisor
+                .tracker()
+                .spawn(service.runs.clone().heartbeat());
+        }
         for row in self.store.load_runs().await? {
             let handle = self.load_run(row).await?;
             self.register(Arc::new(handle));
