@@ -25,7 +25,8 @@
 //! | GET | `/label` | the labeling page (its API calls carry the labeler's token) |
 //! | GET | `/dashboard` | the dashboard and its vendored charting library (`dashboard.rs`) |
 //! | GET | `/metrics` | Prometheus metrics, OpenMetrics text format (no token needed) |
-//! | GET | `/healthz` | 200 "ok" while serving |
+//! | GET | `/healthz` | 200 "ok" while the process serves (also while it starts) |
+//! | GET | `/readyz` | 200 "ready" while the database answers; 503 while it does not, and while the server starts (`starting.rs`) |
 
 use std::marker::PhantomData;
 use std::time::Duration;
@@ -71,6 +72,7 @@ pub const MAX_DATASET_BYTES: usize = 256 << 20;
 pub fn router(service: &Service, request_timeout: Duration) -> Router {
     let state = Api::of(service);
     let faults = InjectFaultsLayer(state.core.faults.clone());
+    let reachable = service.core.database_reachable.clone();
     let api = Router::new()
         .route("/v1/runs", get(list_runs).post(create_run))
         .route("/v1/runs/{id}", get(get_run).delete(delete_run))
@@ -91,6 +93,7 @@ pub fn router(service: &Service, request_timeout: Duration) -> Router {
         .route("/label", get(label_page))
         .route("/metrics", get(metrics))
         .route("/healthz", get(|| async { "ok" }))
+        .route("/readyz", get(move || ready(reachable.clone())))
         .merge(crate::server::frames_http::routes())
         .merge(crate::server::dashboard::routes())
         .merge(crate::server::dataset_http::routes(service))
@@ -329,6 +332,19 @@ const RECENT_EVALUATIONS_RESENT: usize = 16;
 /// workers report the evaluations, an iteration's evaluation may come after the iteration: the
 /// newest [`RECENT_EVALUATIONS_RESENT`] iterations at or before `since` are sent again, so a
 /// poller replaces its rows by iteration.
+/// Readiness: 200 while the database answers, 503 while it does not (gRPC health says
+/// NOT_SERVING then too).
+async fn ready(reachable: tokio::sync::watch::Receiver<bool>) -> (StatusCode, &'static str) {
+    if *reachable.borrow() {
+        (StatusCode::OK, "ready")
+    } else {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            "the database does not answer",
+        )
+    }
+}
+
 async fn run_metrics(
     State(api): State<Api>,
     _auth: Auth<ReadNeed>,
@@ -383,6 +399,7 @@ async fn run_metrics(
         .unwrap_or(0)
         .max(query.since);
     let queue = api.labeling.queue_stats(&id).await?;
+    let trained_by = api.runs.trainer_of(&handle).await;
     let newest = handle.newest_discriminator();
     Ok(Json(serde_json::json!({
         "run_id": run.id,
@@ -408,6 +425,8 @@ async fn run_metrics(
         "archived": run.archived,
         "created_at_ms": run.created_at_ms,
         "last_worker_seen_ms": run.last_worker_seen_ms,
+        // The replica that holds the run's trainer lease (null while none does).
+        "trained_by": trained_by,
         // The server's clock, which `last_worker_seen_ms` is measured by.
         "now_ms": api.core.clock.now_ms(),
         "cursor": cursor,
