@@ -20,6 +20,7 @@ mod reload;
 mod rewards_grpc;
 mod rollouts_grpc;
 mod runs_grpc;
+mod starting;
 mod tls;
 
 pub use reload::{Reloader, TokenSource, POLL as RELOAD_POLL};
@@ -232,7 +233,8 @@ impl RunningServer {
     }
 }
 
-/// Binds both listeners, opens the store, loads the runs and serves until `shutdown`.
+/// Binds both listeners (answering NOT_SERVING until the core is up), opens the store, loads
+/// the runs and serves until `shutdown`.
 pub async fn start(
     options: ServeOptions,
     shutdown: CancellationToken,
@@ -248,7 +250,6 @@ pub async fn start_with_clock(
 ) -> anyhow::Result<RunningServer> {
     let tls = options.tls.as_ref().map(ServerTls::load).transpose()?;
     warn_of_plaintext_tokens(&options);
-    let service = start_core(&options, &shutdown, clock).await?;
     let grpc_listener = TcpListener::bind(options.grpc_addr)
         .await
         .with_context(|| format!("binding the gRPC address {}", options.grpc_addr))?;
@@ -257,6 +258,25 @@ pub async fn start_with_clock(
         .with_context(|| format!("binding the HTTP address {}", options.http_addr))?;
     let grpc_addr = grpc_listener.local_addr()?;
     let http_addr = http_listener.local_addr()?;
+    // Probes get NOT_SERVING while the core starts: the schema may be migrated by another
+    // replica meanwhile (`starting.rs`).
+    let (grpc_listener, grpc_starting) = starting::twin(grpc_listener)?;
+    let (http_listener, http_starting) = starting::twin(http_listener)?;
+    let (starting_health, starting_health_service) = tonic_health::server::health_reporter();
+    mark_not_serving(&starting_health).await;
+    starting_health
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    let started = starting::answer_while_starting(
+        grpc_starting,
+        http_starting,
+        starting_health_service,
+        tls.clone(),
+        options.header_read_timeout,
+    );
+    let service = start_core(&options, &shutdown, clock).await;
+    started.cancel();
+    let service = service?;
 
     let (health, health_service) = tonic_health::server::health_reporter();
     mark_serving(&health).await;
