@@ -473,3 +473,294 @@ async fn two_replicas_racing_to_publish_one_version_publish_it_once() {
     other.close().await;
     app.server.shutdown().await.expect("clean shutdown");
 }
+
+/// How many live trainer leases each replica holds, by its process id.
+async fn leases_held(db: &sqlx::PgPool) -> std::collections::BTreeMap<u32, usize> {
+    let holders: Vec<String> =
+        sqlx::query_scalar("SELECT holder FROM trainer_leases WHERE expires_at > now()")
+            .fetch_all(db)
+            .await
+            .expect("read the leases");
+    let mut held = std::collections::BTreeMap::new();
+    for holder in holders {
+        let pid = holder
+            .split('/')
+            .nth(1)
+            .and_then(|pid| pid.parse().ok())
+            .expect("a replica name has its process id");
+        *held.entry(pid).or_default() += 1;
+    }
+    held
+}
+
+/// The runs a replica's `/metrics` says it trains (`apprentice_trainer_lease … 1`).
+async fn trained_per_metrics(replica: &Served) -> usize {
+    let text = http()
+        .get(format!("{}/metrics", replica.http_url))
+        .send()
+        .await
+        .expect("metrics answer")
+        .text()
+        .await
+        .expect("metrics text");
+    text.lines()
+        .filter(|line| line.starts_with("apprentice_trainer_lease{") && line.ends_with(" 1"))
+        .count()
+}
+
+#[tokio::test]
+async fn four_runs_spread_two_and_two_over_two_replicas_and_follow_them_as_one_leaves_and_comes_back(
+) {
+    if !replicas_enabled("four_runs_spread_two_and_two") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("temp dir");
+    let first = serve(dir.path());
+    let mut second = serve(dir.path());
+    let mut runs = Vec::new();
+    for k in 0..4 {
+        let mut spec = track_spec(pb::Algorithm::Dagger, 3);
+        spec.name = format!("spread-{k}");
+        runs.push(create(&first.grpc_url, spec).await);
+    }
+    let db = shared_database(dir.path()).await;
+    let two_and_two = |a: u32, b: u32| {
+        let db = db.clone();
+        move || {
+            let db = db.clone();
+            async move {
+                let held = leases_held(&db).await;
+                (held.get(&a) == Some(&2) && held.get(&b) == Some(&2)).then_some(())
+            }
+        }
+    };
+    let created = Instant::now();
+    within(
+        Duration::from_secs(30),
+        "two runs trained on each replica",
+        two_and_two(first.child.id(), second.child.id()),
+    )
+    .await;
+    eprintln!(
+        "4 runs spread 2 and 2 over 2 replicas {:.1} s after they were created",
+        created.elapsed().as_secs_f64()
+    );
+    // Each replica's metrics name the runs it trains, and the run's view names the replica.
+    for replica in [&first, &second] {
+        within(Duration::from_secs(5), "2 runs in the metrics", || async {
+            (trained_per_metrics(replica).await == 2).then_some(())
+        })
+        .await;
+    }
+    let key = run_key(&db, &runs[0].id).await;
+    let holder = lease_holder(&db, key).await.expect("a holder");
+    let view: serde_json::Value = http()
+        .get(format!(
+            "{}/v1/runs/{}/metrics",
+            second.http_url, runs[0].id
+        ))
+        .send()
+        .await
+        .expect("run metrics answer")
+        .json()
+        .await
+        .expect("JSON");
+    let trained_by = view["trained_by"]
+        .as_str()
+        .expect("trained_by names a replica");
+    assert_eq!(
+        trained_by.split('/').nth(1),
+        Some(holder.to_string().as_str()),
+        "{trained_by}"
+    );
+
+    // One replica dies: the survivor takes its runs within TTL + claim interval (12 s) of its
+    // last renewal, which was at most a renewal interval before the kill.
+    signal(&second.child, "KILL");
+    let killed_at = Instant::now();
+    assert!(!wait_exit(&mut second.child).await.success());
+    within(
+        Duration::from_secs(30),
+        "the survivor trains the four runs",
+        || {
+            let db = db.clone();
+            let survivor = first.child.id();
+            async move { (leases_held(&db).await.get(&survivor) == Some(&4)).then_some(()) }
+        },
+    )
+    .await;
+    let took = killed_at.elapsed();
+    eprintln!(
+        "the survivor trained all 4 runs {:.1} s after the other replica was killed",
+        took.as_secs_f64()
+    );
+    assert!(
+        took < Duration::from_secs(15),
+        "takeover within 12 s of the last renewal (and some slack): {took:?}"
+    );
+    within(Duration::from_secs(5), "4 runs in the metrics", || async {
+        (trained_per_metrics(&first).await == 4).then_some(())
+    })
+    .await;
+
+    // It comes back: the survivor hands two runs over between fits.
+    let back = serve(dir.path());
+    let restarted = Instant::now();
+    within(
+        Duration::from_secs(30),
+        "two and two again after the restart",
+        two_and_two(first.child.id(), back.child.id()),
+    )
+    .await;
+    eprintln!(
+        "the spread was 2 and 2 again {:.1} s after the replica restarted",
+        restarted.elapsed().as_secs_f64()
+    );
+    stop(first).await;
+    stop(back).await;
+}
+
+/// The advisory lock sqlx's migrator takes on a PostgreSQL database (sqlx-postgres's
+/// `generate_lock_id`: CRC-32 of the database's name, times a constant).
+fn migration_lock_id(database: &str) -> i64 {
+    let mut crc = !0u32;
+    for byte in database.bytes() {
+        crc ^= u32::from(byte);
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    0x3d32_ad9e * i64::from(!crc)
+}
+
+/// The overall gRPC health of the server at `addr`, or `None` while it does not answer.
+async fn health_at(addr: &str) -> Option<i32> {
+    let channel = apprentice::worker::channel(&format!("http://{addr}"), None).ok()?;
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let reply = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .ok()?;
+    Some(reply.into_inner().status)
+}
+
+#[tokio::test]
+async fn three_replicas_started_at_once_on_an_empty_database_say_not_serving_until_it_is_migrated()
+{
+    if !replicas_enabled("three_replicas_started_at_once") {
+        return;
+    }
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let dir = tempfile::tempdir().expect("temp dir");
+    // The test plays the replica that migrates: it holds the migrator's lock on the empty
+    // database while the three start.
+    let db = shared_database(dir.path()).await;
+    let name: String = sqlx::query_scalar("SELECT current_database()")
+        .fetch_one(&db)
+        .await
+        .expect("the database's name");
+    let mut migrator = db.acquire().await.expect("a connection");
+    sqlx::query("SELECT pg_advisory_lock($1)")
+        .bind(migration_lock_id(&name))
+        .execute(&mut *migrator)
+        .await
+        .expect("the migration lock");
+    let addrs: Vec<String> = (0..3)
+        .map(|_| {
+            let socket = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+            socket.local_addr().expect("its address").to_string()
+        })
+        .collect();
+    let starting: Vec<_> = addrs
+        .iter()
+        .map(|addr| {
+            let (dir, addr) = (dir.path().to_path_buf(), addr.clone());
+            std::thread::spawn(move || crate::process::serve_at(&dir, &addr, &[], &[]))
+        })
+        .collect();
+    // Each answers, NOT_SERVING, while the schema is being migrated; and stays so.
+    for addr in &addrs {
+        within(
+            Duration::from_secs(30),
+            "NOT_SERVING while migrating",
+            || {
+                let addr = addr.clone();
+                async move {
+                    (health_at(&addr).await == Some(ServingStatus::NotServing as i32)).then_some(())
+                }
+            },
+        )
+        .await;
+    }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    for addr in &addrs {
+        assert_eq!(
+            health_at(addr).await,
+            Some(ServingStatus::NotServing as i32),
+            "{addr} waits for the migration"
+        );
+    }
+    let tables: Option<String> = sqlx::query_scalar("SELECT to_regclass('runs')::text")
+        .fetch_one(&db)
+        .await
+        .expect("read the catalog");
+    assert_eq!(tables, None, "no replica migrated under the lock");
+
+    // The migration done (here: the lock given back, one of the three migrates), all serve.
+    sqlx::query("SELECT pg_advisory_unlock($1)")
+        .bind(migration_lock_id(&name))
+        .execute(&mut *migrator)
+        .await
+        .expect("unlock");
+    drop(migrator);
+    let released = Instant::now();
+    let replicas: Vec<Served> = starting
+        .into_iter()
+        .map(|thread| thread.join().expect("the replica started"))
+        .collect();
+    for addr in &addrs {
+        within(Duration::from_secs(30), "SERVING once migrated", || {
+            let addr = addr.clone();
+            async move {
+                (health_at(&addr).await == Some(ServingStatus::Serving as i32)).then_some(())
+            }
+        })
+        .await;
+    }
+    eprintln!(
+        "3 replicas serving {:.1} s after the migration lock was given back",
+        released.elapsed().as_secs_f64()
+    );
+    // The schema migrated once, and the replicas share it.
+    let migrations: Vec<(i64, bool)> =
+        sqlx::query_as("SELECT version, success FROM _sqlx_migrations ORDER BY version")
+            .fetch_all(&db)
+            .await
+            .expect("the migrations");
+    let files = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/migrations/postgres"))
+        .expect("the migrations folder")
+        .count();
+    assert_eq!(migrations.len(), files, "{migrations:?}");
+    assert!(migrations.iter().all(|(_, ok)| *ok), "{migrations:?}");
+    let run = create(&replicas[0].grpc_url, track_spec(pb::Algorithm::Dagger, 3)).await;
+    for replica in &replicas[1..] {
+        within(Duration::from_secs(10), "the run on every replica", || {
+            let url = replica.grpc_url.clone();
+            let id = run.id.clone();
+            async move {
+                let (mut runs, _) = client(&url).await;
+                runs.get_run(pb::GetRunRequest { run_id: id }).await.ok()
+            }
+        })
+        .await;
+    }
+    for replica in replicas {
+        stop(replica).await;
+    }
+}
