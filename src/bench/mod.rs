@@ -74,6 +74,19 @@ pub enum BenchCommand {
     Scale(scale::ScaleArgs),
 }
 
+/// The run the ingest benchmark streams into: [`bench_spec`], with a small MLP for pixels
+/// (ridge keeps a d × d matrix, and allows no frame's worth of values).
+fn ingest_spec(args: &IngestArgs) -> crate::domain::RunSpec {
+    let mut spec = bench_spec(args.obs_dim);
+    if args.pixels {
+        spec.learner = crate::domain::LearnerSpec::Mlp(crate::domain::NeuralConfig {
+            hidden: vec![16],
+            ..Default::default()
+        });
+    }
+    spec
+}
+
 /// Synthetic labeled steps: episodes of 500 steps, seeded; with `pixels`, observations of
 /// uint8 values (b / 255).
 fn synthetic_steps(worker: usize, n: usize, obs_dim: u32, pixels: bool) -> Vec<Step> {
@@ -328,7 +341,7 @@ async fn over_grpc(
     for _ in 0..servers.len() {
         let run = pb::runs_client::RunsClient::new(admin.clone())
             .create_run(pb::CreateRunRequest {
-                spec: Some(pb::RunSpec::from(&bench_spec(args.obs_dim))),
+                spec: Some(pb::RunSpec::from(&ingest_spec(args))),
                 if_absent: false,
             })
             .await?
@@ -486,7 +499,7 @@ async fn straight_into_sqlite(
     dir: &Path,
 ) -> anyhow::Result<f64> {
     let store = Store::open(dir, args.durability).await?;
-    let spec = bench_spec(args.obs_dim);
+    let spec = ingest_spec(args);
     let map = FeatureMap::new(&spec.feature_map, args.obs_dim as usize)?;
     let row = store
         .create_run(

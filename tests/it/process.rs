@@ -424,6 +424,23 @@ fn the_benchmarks_run_end_to_end_at_a_small_size() {
     // The figures are the benchmarks' business; this checks that each still runs and reports.
     let ingest = bench(&["ingest", "--workers", "2", "--steps", "2000"]);
     assert!(ingest.contains("gRPC / direct"), "{ingest}");
+    if let Some(url) = test_postgres() {
+        // On scratch databases of the test's server: one replica, then two on a run each.
+        let ingest = bench(&[
+            "ingest",
+            "--workers",
+            "2",
+            "--steps",
+            "2000",
+            "--database-url",
+            &url,
+        ]);
+        assert!(
+            ingest.contains("PostgreSQL, 2 replicas on 2 runs")
+                && ingest.contains("database size per million steps"),
+            "{ingest}"
+        );
+    }
     let act = bench(&["act", "--calls", "5"]);
     assert!(act.contains("Act(1024)"), "{act}");
     let scale = bench(&[
