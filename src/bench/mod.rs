@@ -379,14 +379,7 @@ async fn over_grpc(
         server.shutdown().await?;
     }
     let stored_bytes = match postgres_url {
-        Some(url) => {
-            let pool = sqlx::PgPool::connect(&url).await?;
-            let bytes: i64 = sqlx::query_scalar("SELECT pg_total_relation_size('steps')")
-                .fetch_one(&pool)
-                .await?;
-            pool.close().await;
-            bytes as f64
-        }
+        Some(url) => crate::store::admin::steps_table_bytes(&url).await? as f64,
         None => ["", "-wal"]
             .iter()
             .filter_map(|suffix| {

@@ -51,3 +51,19 @@ impl ScratchDatabase {
         Ok(())
     }
 }
+
+/// The bytes the `steps` table of the PostgreSQL database at `url` takes, its indexes and
+/// TOAST included (`pg_total_relation_size`).
+pub async fn steps_table_bytes(url: &str) -> anyhow::Result<i64> {
+    let pool = sqlx::PgPool::connect(url).await.with_context(|| {
+        format!(
+            "connecting to {}",
+            DatabaseUrl::Postgres(url.into()).redacted()
+        )
+    })?;
+    let bytes: i64 = sqlx::query_scalar("SELECT pg_total_relation_size('steps')")
+        .fetch_one(&pool)
+        .await?;
+    pool.close().await;
+    Ok(bytes)
+}

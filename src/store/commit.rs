@@ -37,7 +37,7 @@ mod checks;
 mod copy;
 mod postgres;
 
-pub(crate) use postgres::STAGING_TABLE;
+pub(crate) use copy::STAGING_TABLE;
 mod rows;
 
 use std::collections::HashMap;

@@ -334,9 +334,14 @@ async fn a_deleted_run_leaves_no_row_in_any_table_and_others_keep_theirs() {
             .filter(|(_, n)| **n == 0)
             .map(|(t, _)| t)
             .collect();
-        // Every table gets rows from these runs but the trainer leases (PostgreSQL's), feature
-        // maps (random Fourier features) and reward versions (inverse RL).
-        assert_eq!(empty, ["discriminators", "feature_maps"], "{grown:?}");
+        // Every table gets rows from these runs but the trainer leases and the replicas'
+        // heartbeats (PostgreSQL's), feature maps (random Fourier features) and reward
+        // versions (inverse RL).
+        assert_eq!(
+            empty,
+            ["discriminators", "feature_maps", "replicas"],
+            "{grown:?}"
+        );
     }
     // A running run is refused without force, and nothing of it goes.
     let status = delete(&app, &human.id, false).await.expect_err("running");

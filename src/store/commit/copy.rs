@@ -7,6 +7,16 @@
 //! send format (network byte order: `bigint` 8 bytes, `double precision` an IEEE 754 double,
 //! `boolean` one byte, `bytea` its bytes as they are); then a 16-bit −1.
 
+/// The table the PostgreSQL group commit stages its steps in (`postgres.rs`), made by each
+/// connection of the pool as it opens: temporary, so each connection has its own.
+pub(crate) const STAGING_TABLE: &str = "CREATE TEMPORARY TABLE step_staging (
+    ord BIGINT NOT NULL, run_key BIGINT NOT NULL, session_key BIGINT NOT NULL,
+    policy_version BIGINT NOT NULL, episode BIGINT NOT NULL, t BIGINT NOT NULL,
+    observation BYTEA NOT NULL, executed_action BYTEA NOT NULL, learner_action BYTEA,
+    expert_label BYTEA, reward DOUBLE PRECISION NOT NULL, done BOOLEAN NOT NULL,
+    beta DOUBLE PRECISION NOT NULL, expert_executed BOOLEAN NOT NULL, simulator_state BYTEA,
+    aggregate BOOLEAN NOT NULL, takeover BOOLEAN NOT NULL) ON COMMIT DELETE ROWS";
+
 /// The signature every binary `COPY` stream opens with.
 const SIGNATURE: &[u8; 11] = b"PGCOPY\n\xff\r\n\0";
 

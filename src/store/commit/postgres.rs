@@ -350,21 +350,12 @@ impl Lookup for Prefetched {
 }
 
 /// The group's steps as they came, one row each, numbered `ord` from 1 in the group's order:
-/// a temporary table each connection makes when it opens ([`STAGING_TABLE`]), emptied when
+/// a temporary table each connection makes when it opens ([`STAGING_TABLE`](super::copy::STAGING_TABLE)), emptied when
 /// its transaction ends.
 const COPY_STAGED: &str = "COPY step_staging (ord, run_key, session_key, policy_version,
     episode, t, observation, executed_action, learner_action, expert_label, reward, done, beta,
     expert_executed, simulator_state, aggregate, takeover) FROM STDIN (FORMAT binary)";
 const STAGED_FIELDS: u16 = 17;
-
-/// The staging table, made by each PostgreSQL connection of the pool as it opens.
-pub(crate) const STAGING_TABLE: &str = "CREATE TEMPORARY TABLE step_staging (
-    ord BIGINT NOT NULL, run_key BIGINT NOT NULL, session_key BIGINT NOT NULL,
-    policy_version BIGINT NOT NULL, episode BIGINT NOT NULL, t BIGINT NOT NULL,
-    observation BYTEA NOT NULL, executed_action BYTEA NOT NULL, learner_action BYTEA,
-    expert_label BYTEA, reward DOUBLE PRECISION NOT NULL, done BOOLEAN NOT NULL,
-    beta DOUBLE PRECISION NOT NULL, expert_executed BOOLEAN NOT NULL, simulator_state BYTEA,
-    aggregate BOOLEAN NOT NULL, takeover BOOLEAN NOT NULL) ON COMMIT DELETE ROWS";
 
 /// Every step of the group into the staging table, by one binary `COPY`.
 async fn stage_rows(conn: &mut PgConnection, entries: &[EncodedBatch]) -> Result<(), StoreError> {
