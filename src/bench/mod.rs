@@ -414,7 +414,7 @@ fn postgres_cpu_seconds() -> Option<f64> {
             }
         }
     }
-    found.then(|| ticks as f64 / clock_ticks())
+    found.then(|| ticks as f64 / USER_HZ)
 }
 
 /// CPU seconds (user and system) this process has spent.
@@ -422,7 +422,7 @@ fn process_cpu_seconds() -> f64 {
     std::fs::read_to_string("/proc/self/stat")
         .ok()
         .and_then(|stat| stat_fields(&stat).map(|(_, f)| f.iter().skip(10).take(2).sum::<u64>()))
-        .map_or(0.0, |ticks| ticks as f64 / clock_ticks())
+        .map_or(0.0, |ticks| ticks as f64 / USER_HZ)
 }
 
 /// A `/proc/PID/stat` line's command name and the numeric fields after it (state skipped).
@@ -439,9 +439,7 @@ fn stat_fields(stat: &str) -> Option<(&str, Vec<u64>)> {
 }
 
 /// The unit of `/proc`'s CPU times: USER_HZ, 100 on every architecture Linux exports it for.
-fn clock_ticks() -> f64 {
-    100.0
-}
+const USER_HZ: f64 = 100.0;
 
 /// Every uplink sends its batches and flushes, all at the same time; returns each batch's
 /// time from its send to its ack.

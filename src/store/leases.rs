@@ -141,35 +141,16 @@ impl Store {
     }
 
     /// Claims or renews the trainer lease of `run_key` for `holder` for `ttl`: true when
-    /// `holder` holds it now, false when another replica's lease is still live.
+    /// `holder` holds it now, false when another replica's lease is still live. The fair
+    /// claim, forced: a renewal keeps what the holder has whatever its share.
     pub async fn claim_trainer_lease(
         &self,
         run_key: i64,
         holder: &str,
         ttl: Duration,
     ) -> Result<bool, StoreError> {
-        let Db::Postgres(pool) = &*self.db else {
-            return Ok(true);
-        };
-        let claim = sqlx::query_scalar(
-            "INSERT INTO trainer_leases (run_key, holder, expires_at, acquired_at)
-             VALUES ($1, $2, now() + $3 * interval '1 millisecond', now())
-             ON CONFLICT (run_key) DO UPDATE SET
-               holder = excluded.holder,
-               expires_at = excluded.expires_at,
-               acquired_at = CASE WHEN trainer_leases.holder = excluded.holder
-                                  THEN trainer_leases.acquired_at ELSE now() END
-             WHERE trainer_leases.holder = excluded.holder OR trainer_leases.expires_at < now()
-             RETURNING holder",
-        )
-        .bind(run_key)
-        .bind(holder)
-        .bind(ttl.as_millis() as i64)
-        .fetch_optional(pool);
-        let held: Option<String> = self
-            .bounded(CallKind::Call, async { Ok(claim.await?) })
-            .await?;
-        Ok(held.is_some())
+        let claim = self.claim_fair_trainer_lease(run_key, holder, ttl, 0, true);
+        Ok(claim.await? == Claim::Held)
     }
 
     /// Gives the lease up (the replica is stopping), so another takes the run over at once.

@@ -65,12 +65,10 @@ impl Runs {
         if row.policy_version <= run.state().policy_version {
             return Ok(());
         }
-        let fresh = self.load_run(row).await.map_err(|e| {
+        tracing::info!(run = %run.id, version = row.policy_version, "catching up with a version another replica published");
+        self.take_back(run, epoch, row).await.map_err(|e| {
             ApiError::Internal(e.context("reading back a run another replica moved on"))
-        })?;
-        tracing::info!(run = %run.id, version = fresh.state().policy_version, "caught up with a version another replica published");
-        run.follow(epoch, fresh);
-        Ok(())
+        })
     }
 
     /// One look at every run's head: new runs registered, moved runs read back, deleted runs

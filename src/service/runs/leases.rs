@@ -339,9 +339,21 @@ impl Runs {
     async fn catch_up(&self, run: &RunHandle) -> anyhow::Result<()> {
         let epoch = run.count_epoch();
         if let Some(row) = self.store.load_run(run.key).await? {
-            let fresh = self.load_run(row).await?;
-            run.follow(epoch, fresh);
+            self.take_back(run, epoch, row).await?;
         }
+        Ok(())
+    }
+
+    /// Takes `row`, the run as the store holds it, into `run` (its counters if `epoch`, read
+    /// before the row, says no local commit came between).
+    pub(super) async fn take_back(
+        &self,
+        run: &RunHandle,
+        epoch: Option<u64>,
+        row: crate::store::RunRow,
+    ) -> anyhow::Result<()> {
+        let fresh = self.load_run(row).await?;
+        run.follow(epoch, fresh);
         Ok(())
     }
 }
