@@ -1,7 +1,7 @@
 //! What a server answers while it starts: its ports are bound first, and until the core is up
 //! (the database reached, the schema migrated — or another replica's migration waited for —
 //! the runs loaded) they answer probes: gRPC health NOT_SERVING (the server and each
-//! service), HTTP `/healthz` 200 (the process is alive) and `/readyz` and every other path
+//! service) and every other method UNAVAILABLE (clients retry it), HTTP `/healthz` 200 (the process is alive) and `/readyz` and every other path
 //! 503. A load balancer sends nothing to a replica that is starting, and a probe gets an
 //! answer rather than a connection that hangs. Both listeners are twins of the ones the full
 //! server serves on (one socket), so nothing is refused at the hand-over.
@@ -46,7 +46,16 @@ pub(super) fn answer_while_starting(
 ) -> CancellationToken {
     let started = CancellationToken::new();
     let incoming = TcpIncoming::from(grpc).with_nodelay(Some(true));
-    let routes = tonic::transport::Server::builder().add_service(health);
+    // Every other method answers UNAVAILABLE, which clients retry (a worker reconnecting to a
+    // restarted server resends), where tonic's own fallback would say UNIMPLEMENTED.
+    let starting = axum::Router::new().fallback(|| async {
+        let (parts, ()) = tonic::Status::unavailable(STARTING.1)
+            .into_http::<()>()
+            .into_parts();
+        axum::http::Response::from_parts(parts, axum::body::Body::empty())
+    });
+    let routes = tonic::transport::Server::builder()
+        .add_routes(tonic::service::Routes::from(starting).add_service(health));
     let stop = started.clone().cancelled_owned();
     let grpc_server = match &tls {
         None => tokio::spawn(routes.serve_with_incoming_shutdown(incoming, stop)),

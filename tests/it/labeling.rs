@@ -668,10 +668,13 @@ async fn with_a_deadline_the_fit_uses_what_is_labeled_when_it_passes() {
     assert_eq!(status, reqwest::StatusCode::OK);
     let update = wait_for_version(&app, &run.id, 1).await;
     assert_eq!(update.version, 2);
-    assert_eq!(
-        update.policy.expect("weights").dataset_size,
-        6,
-        "fit on the 6 labels in"
+    // The deadline passed with 5 labels in and the 6th on its way: a trainer woken late by
+    // the 5th label's commit finds the deadline passed and fits on 5, one woken by the 6th
+    // fits on 6. Either is what was labeled when it passed; the 20 asked for are not waited for.
+    let fitted_on = update.policy.expect("weights").dataset_size;
+    assert!(
+        (5..=6).contains(&fitted_on),
+        "fit on the labels in at the deadline (5 or 6 of the 20 asked), not {fitted_on}"
     );
     app.server.shutdown().await.expect("clean shutdown");
 }

@@ -107,6 +107,38 @@ fn workers_at(servers: String, run_id: &str, workers: usize) -> WorkerOptions {
     }
 }
 
+/// What the database and the replicas' batch counters say of a run's sessions, for a failure
+/// message: each session's last sequence, the digests and steps it holds.
+async fn stored_per_session(db: &sqlx::PgPool, run_id: &str, replicas: &[&Served]) -> String {
+    let rows: Vec<(i64, i64, i64, i64)> = sqlx::query_as(
+        "SELECT s.key, s.last_sequence,
+                (SELECT COUNT(*) FROM batch_digests d WHERE d.session_key = s.key),
+                (SELECT COUNT(*) FROM steps t WHERE t.session_key = s.key)
+         FROM sessions s JOIN runs r ON r.key = s.run_key WHERE r.id = $1 ORDER BY s.key",
+    )
+    .bind(run_id)
+    .fetch_all(db)
+    .await
+    .expect("read the sessions");
+    let mut why = format!("sessions (key, last_sequence, digests, steps): {rows:?}");
+    for replica in replicas {
+        let text = http()
+            .get(format!("{}/metrics", replica.http_url))
+            .send()
+            .await
+            .expect("metrics answer")
+            .text()
+            .await
+            .expect("metrics text");
+        let batches: Vec<&str> = text
+            .lines()
+            .filter(|line| line.starts_with("apprentice_batches_total{"))
+            .collect();
+        why.push_str(&format!("; replica {}: {batches:?}", replica.child.id()));
+    }
+    why
+}
+
 async fn stop(mut served: Served) {
     signal(&served.child, "TERM");
     assert!(wait_exit(&mut served.child).await.success());
@@ -172,7 +204,14 @@ async fn a_worker_fails_over_to_a_live_replica_and_every_acked_step_is_stored_on
         .fetch_one(&db)
         .await
         .expect("count");
-    assert_eq!(stored as u64, stats.steps.load(Ordering::Relaxed));
+    if stored as u64 != stats.steps.load(Ordering::Relaxed) {
+        let why = stored_per_session(&db, &run.id, &[&second, &third]).await;
+        panic!(
+            "{stored} steps stored, {} acked ({} batches resent): {why}",
+            stats.steps.load(Ordering::Relaxed),
+            stats.resent_batches.load(Ordering::Relaxed)
+        );
+    }
     assert_eq!(finished.steps, stats.steps.load(Ordering::Relaxed));
     stop(second).await;
     stop(third).await;
@@ -705,6 +744,16 @@ async fn three_replicas_started_at_once_on_an_empty_database_say_not_serving_unt
             Some(ServingStatus::NotServing as i32),
             "{addr} waits for the migration"
         );
+        // A worker reconnecting meanwhile is told to retry, not that the method is missing.
+        let (mut runs, _) = client(&format!("http://{addr}")).await;
+        let starting = runs
+            .get_run(pb::GetRunRequest {
+                run_id: "run-any".into(),
+            })
+            .await
+            .expect_err("no run is served while starting");
+        assert_eq!(starting.code(), tonic::Code::Unavailable, "{starting:?}");
+        assert!(starting.message().contains("starting"), "{starting:?}");
     }
     let tables: Option<String> = sqlx::query_scalar("SELECT to_regclass('runs')::text")
         .fetch_one(&db)
