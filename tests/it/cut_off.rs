@@ -80,6 +80,12 @@ impl BlackHole {
         BlackHole { addr, state }
     }
 
+    /// Cuts now: every connection goes silent.
+    fn cut(&self) {
+        *self.state.cut_at.lock().expect("cut") = Some(Instant::now());
+        self.state.cut.store(true, Ordering::SeqCst);
+    }
+
     /// Cuts once the replica sends `pattern` (a statement's text).
     fn cut_on(&self, pattern: &str) {
         *self.state.cut_on.lock().expect("pattern") = Some(pattern.as_bytes().to_vec());
@@ -414,4 +420,124 @@ async fn a_replica_cut_off_from_its_database_answers_within_the_deadline_and_hol
     observer.close().await;
     cut.server.shutdown().await.expect("clean shutdown");
     healthy.server.shutdown().await.expect("clean shutdown");
+}
+
+/// Whether `app`'s `/metrics` says it trains `run_id` (`apprentice_trainer_lease{run=…} 1`),
+/// and under which replica name.
+async fn trains(app: &TestApp, run_id: &str) -> Option<String> {
+    let answer = http()
+        .get(format!("{}/metrics", app.server.http_url()))
+        .send()
+        .await
+        .expect("/metrics answers, also cut off from the database");
+    assert_eq!(answer.status(), reqwest::StatusCode::OK);
+    let text = answer.text().await.expect("the metrics' text");
+    let run = format!("run=\"{run_id}\"");
+    text.lines()
+        .filter(|line| line.starts_with("apprentice_trainer_lease{") && line.contains(&run))
+        .find(|line| line.ends_with(" 1"))
+        .and_then(|line| line.split("replica=\"").nth(1))
+        .and_then(|rest| rest.split('"').next())
+        .map(str::to_string)
+}
+
+/// The live holder of the run's trainer lease, as the database has it.
+async fn holder(pool: &sqlx::PgPool, run_id: &str) -> Option<String> {
+    sqlx::query_scalar(
+        "SELECT holder FROM trainer_leases
+         WHERE run_key = (SELECT key FROM runs WHERE id = $1) AND expires_at > now()",
+    )
+    .bind(run_id)
+    .fetch_optional(pool)
+    .await
+    .expect("read the lease")
+}
+
+/// The takeover bound of README's "Sizing" and leases.rs: a holder that loses its database
+/// stops before its lease (10 s) can run out, and another replica trains the run within the
+/// lease and one claim interval (2 s) of the holder's last renewal.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_lease_holder_cut_off_from_its_database_stops_within_its_lease_and_another_replica_takes_the_run(
+) {
+    const TTL: Duration = Duration::from_secs(10);
+    const CLAIM_INTERVAL: Duration = Duration::from_secs(2);
+    let dir = tempfile::tempdir().expect("temp dir");
+    let Some(url) = database_url_for(dir.path()) else {
+        eprintln!("a_lease_holder_cut_off: skipped: needs PostgreSQL (APPRENTICE_TEST_POSTGRES)");
+        return;
+    };
+    let observer = sqlx::PgPool::connect(&url)
+        .await
+        .expect("the test reaches PostgreSQL");
+    // A, through the proxy, starts alone and takes the run's lease.
+    let (upstream, _) = through(&url, "127.0.0.1:1".parse().expect("addr"));
+    let hole = BlackHole::start(upstream).await;
+    let mut options = test_options(&dir.path().join("a"));
+    options.database_url = Some(through(&url, hole.addr).1.parse().expect("a URL"));
+    let cut = spawn_app_with(options, Arc::new(apprentice::clock::SystemClock)).await;
+    let run = create_run(&cut, human_spec(1_000_000, 1)).await;
+    let started = Instant::now();
+    let name_of_a = loop {
+        if let Some(name) = trains(&cut, &run.id).await {
+            break name;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "A takes the lease"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(
+        holder(&observer, &run.id).await.as_deref(),
+        Some(&*name_of_a)
+    );
+    // B, on the database directly, joins: one run for two replicas, so A keeps it.
+    let mut options = test_options(&dir.path().join("b"));
+    options.database_url = Some(url.parse().expect("a URL"));
+    let other = spawn_app_with(options, Arc::new(apprentice::clock::SystemClock)).await;
+    tokio::time::sleep(CLAIM_INTERVAL * 2).await;
+    assert_eq!(
+        holder(&observer, &run.id).await.as_deref(),
+        Some(&*name_of_a)
+    );
+
+    hole.cut();
+    let cut_at = Instant::now();
+    let (mut stopped, mut taken) = (None, None);
+    while stopped.is_none() || taken.is_none() {
+        if stopped.is_none() && trains(&cut, &run.id).await.is_none() {
+            stopped = Some(cut_at.elapsed());
+        }
+        if taken.is_none() {
+            if let Some(name) = trains(&other, &run.id).await {
+                assert_ne!(name, name_of_a);
+                assert!(
+                    stopped.is_some(),
+                    "B trains the run only after A stopped ({:?} after the cut)",
+                    cut_at.elapsed()
+                );
+                taken = Some(cut_at.elapsed());
+            }
+        }
+        assert!(
+            cut_at.elapsed() < TTL + CLAIM_INTERVAL + Duration::from_secs(3),
+            "A stopped {stopped:?}, B took the run {taken:?} after the cut"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let (stopped, taken) = (stopped.unwrap_or_default(), taken.unwrap_or_default());
+    assert!(
+        stopped < TTL,
+        "A stopped {stopped:?} after the cut, within its lease"
+    );
+    eprintln!("lease holder cut off: it stopped {stopped:?} after the cut, the other replica trained the run {taken:?} after it");
+    let held_by_b = holder(&observer, &run.id).await;
+    assert!(
+        held_by_b.as_deref().is_some_and(|h| h != name_of_a),
+        "{held_by_b:?}"
+    );
+    hole.heal();
+    observer.close().await;
+    other.server.shutdown().await.expect("clean shutdown");
+    cut.server.shutdown().await.expect("clean shutdown");
 }
