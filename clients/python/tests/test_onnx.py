@@ -4,6 +4,7 @@ and the README's ONNX Runtime example runs as written."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import subprocess
@@ -14,8 +15,8 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from apprentice_client import Client, NotFound
-from conftest import cartpole_expert
+from apprentice_client import AsyncClient, Client, LocalServer, NotFound
+from conftest import WORKER_TOKEN, cartpole_expert
 from helpers import run_to_completion
 from test_inference import CARTPOLE, CASES, environment, probe_states
 
@@ -109,6 +110,26 @@ def test_the_model_file_names_no_missing_version_and_the_input_can_be_chosen(
         worker_client.policy_onnx(run.id, version=5)
     with pytest.raises(ValueError, match="observation"):
         worker_client.policy_onnx(run.id, observation="float16")
+
+
+def test_the_async_client_fetches_and_saves_the_same_model(
+    admin: Client, worker_client: Client, server: LocalServer, tmp_path: Path
+) -> None:
+    run = admin.create_run(
+        {"name": "onnx-async", "algorithm": "dagger", "quota": {"episodes": 1}, "iterations": 1, **CARTPOLE}
+    )
+
+    async def main() -> tuple[bytes, Path]:
+        async with AsyncClient(server.grpc_address, token=WORKER_TOKEN) as client:
+            with pytest.raises(NotFound, match="version"):
+                await client.policy_onnx(run.id, version=5)
+            model = await client.policy_onnx(run.id, observation="float32")
+            return model, await client.save_policy_onnx(run.id, tmp_path / "async.onnx")
+
+    model, path = asyncio.run(main())
+    assert model == worker_client.policy_onnx(run.id, observation="float32")
+    assert path.read_bytes() == worker_client.policy_onnx(run.id)
+    assert [p.name for p in tmp_path.iterdir()] == ["async.onnx"]
 
 
 def readme_example() -> str:

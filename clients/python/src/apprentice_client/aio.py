@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 import grpc
@@ -53,7 +54,9 @@ from .client import (
     _credentials,
     _episode_proto,
     _observations_flat,
+    _onnx_request,
     _target,
+    _write_whole,
     dataset_chunks,
     to_action,
 )
@@ -183,6 +186,19 @@ class AsyncClient:
         """A version's weights as a :class:`LocalPolicy` (0: the newest)."""
         response = await self.get_policy_message(run_id, version=version)
         return LocalPolicy.from_proto(response.policy)
+
+    async def policy_onnx(self, run_id: str, version: int = 0, observation: str | None = None) -> bytes:
+        """A version as an ONNX model's bytes (``Policies.GetPolicyOnnx``, 0: the newest); see
+        :meth:`Client.policy_onnx` for its inputs, outputs and ``observation``."""
+        request = _onnx_request(run_id, version, observation)
+        return (await self._call("Policies.GetPolicyOnnx", self.policies.GetPolicyOnnx, request)).model
+
+    async def save_policy_onnx(
+        self, run_id: str, path: str | os.PathLike[str], version: int = 0, observation: str | None = None
+    ) -> Path:
+        """Writes :meth:`policy_onnx` to ``path`` (a temporary name first, renamed at the end)
+        and returns the path."""
+        return _write_whole(Path(path), await self.policy_onnx(run_id, version=version, observation=observation))
 
     async def watch_policy(
         self, run_id: str, after_version: int = 0, include_weights: bool = True, timeout: float | None = None

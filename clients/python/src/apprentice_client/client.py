@@ -169,6 +169,31 @@ def _channel_options(target: str) -> list[tuple[str, int | str]]:
     return options
 
 
+def _onnx_request(run_id: str, version: int, observation: str | None) -> policies_pb2.GetPolicyOnnxRequest:
+    """The ``GetPolicyOnnx`` request for ``observation``, the input's type (``None``,
+    ``"float32"`` or ``"uint8"``)."""
+    kinds = {
+        None: policies_pb2.ONNX_OBSERVATION_UNSPECIFIED,
+        "float32": policies_pb2.ONNX_OBSERVATION_FLOAT32,
+        "uint8": policies_pb2.ONNX_OBSERVATION_UINT8,
+    }
+    if observation not in kinds:
+        raise ValueError(f"observation: {observation!r} is not an input type; use 'float32' or 'uint8'")
+    return policies_pb2.GetPolicyOnnxRequest(run_id=run_id, version=version, observation=kinds[observation])
+
+
+def _write_whole(target: Path, data: bytes) -> Path:
+    """Writes ``data`` to ``target`` under a temporary name first, renamed at the end, so an
+    interrupted write leaves no file that looks complete."""
+    partial = target.with_name(f".{target.name}.partial-{os.getpid()}")
+    try:
+        partial.write_bytes(data)
+        os.replace(partial, target)
+    finally:
+        partial.unlink(missing_ok=True)
+    return target
+
+
 def dataset_chunks(
     run_id: str,
     name: str,
@@ -474,14 +499,7 @@ class Client:
         discrete actions); docs/deploying.md has the table. ``observation`` is the input's type,
         ``"float32"`` or ``"uint8"`` (read as ``b / 255``); ``None`` takes uint8 for a CNN whose
         observation is all image and float32 otherwise."""
-        kinds = {
-            None: policies_pb2.ONNX_OBSERVATION_UNSPECIFIED,
-            "float32": policies_pb2.ONNX_OBSERVATION_FLOAT32,
-            "uint8": policies_pb2.ONNX_OBSERVATION_UINT8,
-        }
-        if observation not in kinds:
-            raise ValueError(f"observation: {observation!r} is not an input type; use 'float32' or 'uint8'")
-        request = policies_pb2.GetPolicyOnnxRequest(run_id=run_id, version=version, observation=kinds[observation])
+        request = _onnx_request(run_id, version, observation)
         return self._call("Policies.GetPolicyOnnx", self.policies.GetPolicyOnnx, request).model
 
     def save_policy_onnx(
@@ -489,15 +507,7 @@ class Client:
     ) -> Path:
         """Writes :meth:`policy_onnx` to ``path`` (under a temporary name first, renamed at the
         end, so an interrupted export leaves no file that looks complete) and returns the path."""
-        target = Path(path)
-        model = self.policy_onnx(run_id, version=version, observation=observation)
-        partial = target.with_name(f".{target.name}.partial-{os.getpid()}")
-        try:
-            partial.write_bytes(model)
-            os.replace(partial, target)
-        finally:
-            partial.unlink(missing_ok=True)
-        return target
+        return _write_whole(Path(path), self.policy_onnx(run_id, version=version, observation=observation))
 
     def watch_policy(
         self, run_id: str, after_version: int = 0, include_weights: bool = True, timeout: float | None = None

@@ -7,7 +7,8 @@
 
 The server gets a fresh data folder (a temporary one unless ``data_dir`` is given), free
 loopback ports for gRPC and HTTP, and the tokens in ``APPRENTICE_TOKENS``; :meth:`start` waits
-until ``/healthz`` answers and the gRPC port accepts connections, :meth:`stop` sends SIGTERM
+until ``/readyz`` answers 200 (the database reached, the runs loaded: a server that is still
+starting answers 503 there, and UNAVAILABLE on gRPC) and the gRPC port accepts connections, :meth:`stop` sends SIGTERM
 (the server drains and exits 0) and kills it if it does not exit in time.
 
 With ``tls=True`` it serves both APIs over TLS, with a CA and certificates the binary makes
@@ -179,7 +180,7 @@ class LocalServer:
             if self.client_ca:
                 context.load_cert_chain(str(self.client_cert), str(self.client_key))
         try:
-            with urllib.request.urlopen(f"{self.http_url}/healthz", timeout=1, context=context) as response:
+            with urllib.request.urlopen(f"{self.http_url}/readyz", timeout=1, context=context) as response:
                 if response.status != 200:
                     return False
         except (urllib.error.URLError, ConnectionError, OSError):
