@@ -37,7 +37,6 @@ mod checks;
 mod copy;
 mod postgres;
 
-pub(crate) use copy::STAGING_TABLE;
 mod rows;
 
 use std::collections::HashMap;

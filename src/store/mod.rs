@@ -430,13 +430,6 @@ async fn open_postgres(url: &str, timeouts: &DatabaseTimeouts) -> anyhow::Result
     let pool = PgPoolOptions::new()
         .max_connections(POSTGRES_CONNECTIONS)
         .acquire_timeout(timeouts.call)
-        // The group commit stages its steps in a temporary table of the connection's own.
-        .after_connect(|conn, _| {
-            Box::pin(async move {
-                sqlx::Executor::execute(conn, commit::STAGING_TABLE).await?;
-                Ok(())
-            })
-        })
         .connect_with(options)
         .await
         .with_context(|| format!("cannot reach the database {shown}"))?;

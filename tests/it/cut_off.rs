@@ -1,7 +1,8 @@
 //! A replica cut off from its PostgreSQL database by a silent partition (a proxy that
 //! forwards nothing either way, sockets left open: no reset, no close) answers its streams
 //! within the call deadline, says NOT_SERVING, refuses stale reads, and leaves no lock held
-//! for the healthy replicas: PostgreSQL ends the transaction it left open. After the heal
+//! for the healthy replicas: PostgreSQL ends the transaction it left open (or the healthy
+//! replica ends the backend of a COPY it left waiting for its rows). After the heal
 //! every acked step is stored once.
 
 use std::net::SocketAddr;
@@ -232,8 +233,9 @@ async fn a_replica_cut_off_from_its_database_answers_within_the_deadline_and_hol
     assert!(acked[0].is_ok(), "{acked:?}");
     let mut acked_steps = 200u64;
 
-    // A's first group commit: the proxy forwards its INSERT, then goes silent, so A's
-    // transaction stays open on PostgreSQL's side holding the group commit's advisory lock.
+    // A's first group commit: the proxy forwards its COPY of the steps, then goes silent, so
+    // A's backend waits for the COPY's rows holding the run's advisory lock (neither idle in
+    // transaction nor a statement PostgreSQL's timeouts end).
     let on_cut = open_session(&cut, &run.id).await;
     let others: Vec<_> = [
         open_session(&cut, &run.id).await,
@@ -242,7 +244,7 @@ async fn a_replica_cut_off_from_its_database_answers_within_the_deadline_and_hol
     .into_iter()
     .map(|s| s.session_id)
     .collect();
-    hole.cut_on("INSERT INTO steps");
+    hole.cut_on("COPY steps");
     let sent = Instant::now();
     let first = {
         let app_channel = cut.channel.clone();
@@ -289,8 +291,8 @@ async fn a_replica_cut_off_from_its_database_answers_within_the_deadline_and_hol
         })
         .collect();
 
-    // PostgreSQL holds A's lock only until its idle-in-transaction timeout ends the
-    // transaction: 3 s by default.
+    // A's lock is held until the healthy replica's group, waiting for it, finds A's COPY
+    // stalled on its client and ends A's backend: about a second.
     let ports = hole.upstream_ports();
     let (locks_at_cut, states) = held_by(&observer, &ports).await;
     assert!(

@@ -7,16 +7,6 @@
 //! send format (network byte order: `bigint` 8 bytes, `double precision` an IEEE 754 double,
 //! `boolean` one byte, `bytea` its bytes as they are); then a 16-bit −1.
 
-/// The table the PostgreSQL group commit stages its steps in (`postgres.rs`), made by each
-/// connection of the pool as it opens: temporary, so each connection has its own.
-pub(crate) const STAGING_TABLE: &str = "CREATE TEMPORARY TABLE step_staging (
-    ord BIGINT NOT NULL, run_key BIGINT NOT NULL, session_key BIGINT NOT NULL,
-    policy_version BIGINT NOT NULL, episode BIGINT NOT NULL, t BIGINT NOT NULL,
-    observation BYTEA NOT NULL, executed_action BYTEA NOT NULL, learner_action BYTEA,
-    expert_label BYTEA, reward DOUBLE PRECISION NOT NULL, done BOOLEAN NOT NULL,
-    beta DOUBLE PRECISION NOT NULL, expert_executed BOOLEAN NOT NULL, simulator_state BYTEA,
-    aggregate BOOLEAN NOT NULL, takeover BOOLEAN NOT NULL) ON COMMIT DELETE ROWS";
-
 /// The signature every binary `COPY` stream opens with.
 const SIGNATURE: &[u8; 11] = b"PGCOPY\n\xff\r\n\0";
 
@@ -27,7 +17,6 @@ pub(super) struct BinaryRows {
     fields: u16,
     /// Fields written of the row under way.
     written: u16,
-    rows: usize,
 }
 
 impl BinaryRows {
@@ -41,7 +30,6 @@ impl BinaryRows {
             buf,
             fields,
             written: fields,
-            rows: 0,
         }
     }
 
@@ -51,7 +39,6 @@ impl BinaryRows {
         self.buf
             .extend_from_slice(&(self.fields as i16).to_be_bytes());
         self.written = 0;
-        self.rows += 1;
     }
 
     fn field(&mut self, bytes: &[u8]) {
@@ -89,11 +76,6 @@ impl BinaryRows {
         }
     }
 
-    /// Rows written so far.
-    pub(super) fn rows(&self) -> usize {
-        self.rows
-    }
-
     /// The whole stream, its trailer written.
     pub(super) fn finish(mut self) -> Vec<u8> {
         debug_assert_eq!(self.written, self.fields, "the last row is missing fields");
@@ -114,7 +96,6 @@ mod tests {
         rows.boolean(true);
         rows.null();
         rows.bytea(b"ab");
-        assert_eq!(rows.rows(), 1);
         let bytes = rows.finish();
         let mut expected = b"PGCOPY\n\xff\r\n\0".to_vec();
         expected.extend_from_slice(&[0, 0, 0, 0, 0, 0, 0, 0]);

@@ -1,8 +1,7 @@
 //! The group commit on PostgreSQL: the same checks, rows and bookkeeping as SQLite's
-//! (`commit.rs`), in one transaction per group through sqlx. The steps go in by one binary
-//! `COPY` ([`copy`](super::copy)) into a temporary staging table, before any lock is taken,
-//! then into `steps` by one `INSERT … SELECT` under the runs' locks; the other statements take
-//! whole columns as arrays (`UNNEST`), so a group of any size is a handful of round trips.
+//! (`commit.rs`), in one transaction per group through sqlx. The steps go into `steps` by one
+//! binary `COPY` ([`copy`](super::copy)); the other statements take whole columns as arrays
+//! (`UNNEST`), so a group of any size is a handful of round trips.
 //!
 //! **One group at a time per run, across replicas.** Each transaction first takes the
 //! advisory lock of every run it writes ([`RunLock::Steps`], in key order, so two groups never
@@ -13,6 +12,14 @@
 //!   step of the run with a lower id, which the trainer's read of D since its cursor relies on;
 //! - the checks read the run's sessions' cursors, its counters and open episodes while no one
 //!   else moves them.
+//!
+//! **A `COPY` cut off holds its lock only until another group needs it.** A backend waiting
+//! for a `COPY`'s rows is neither idle in transaction nor cancelled by `statement_timeout`, so
+//! a replica cut off from the database in the middle of one would hold its runs' locks until
+//! TCP gives up (hours, where a partition is silent). A group that has waited
+//! [`STALLED_COPY`] for a run's lock therefore ends the holder's backend if it is a `COPY` of
+//! steps still waiting for its rows after that long ([`end_stalled_copies`]; a `COPY` of a
+//! whole group takes milliseconds), and its transaction rolls back: nothing of it was acked.
 //!
 //! **Step ids come in blocks** ([`reserve_step_ids`]): one short statement of its own, outside
 //! the group's transaction, moves the `step_ids` counter past the group's rows, so a group's
@@ -74,19 +81,11 @@ pub(super) async fn commit_group(
 /// when nothing of it was stored (the transaction rolls back as it is dropped).
 async fn write(pool: &PgPool, entries: &mut [EncodedBatch]) -> Result<Vec<Answer>, StoreError> {
     let mut tx = pool.begin().await?;
-    // Staged before any lock is taken: a COPY waits on the client for its rows, and a backend
-    // waiting so is neither idle in transaction nor cancelled by a statement timeout, so a
-    // replica cut off in the middle of it must hold nothing another replica waits for.
-    stage_rows(&mut tx, entries).await?;
     let mut runs: Vec<i64> = entries.iter().map(|e| e.batch.run_key).collect();
     runs.sort_unstable();
     runs.dedup();
     let keys: Vec<i64> = runs.iter().map(|&run| RunLock::Steps.key(run)).collect();
-    // UNNEST keeps the array's order: the locks are taken in key order.
-    sqlx::query("SELECT pg_advisory_xact_lock(k) FROM UNNEST($1::bigint[]) AS k")
-        .bind(&keys)
-        .execute(&mut *tx)
-        .await?;
+    lock_runs(pool, &mut tx, &keys).await?;
     let cursors = read_cursors(&mut tx, entries).await?;
     let mut lookup = Prefetched::read(&mut tx, entries, &cursors).await?;
     let decided = decide(&mut lookup, cursors, entries)?;
@@ -349,53 +348,70 @@ impl Lookup for Prefetched {
     }
 }
 
-/// The group's steps as they came, one row each, numbered `ord` from 1 in the group's order:
-/// a temporary table each connection makes when it opens ([`STAGING_TABLE`](super::copy::STAGING_TABLE)), emptied when
-/// its transaction ends.
-const COPY_STAGED: &str = "COPY step_staging (ord, run_key, session_key, policy_version,
-    episode, t, observation, executed_action, learner_action, expert_label, reward, done, beta,
-    expert_executed, simulator_state, aggregate, takeover) FROM STDIN (FORMAT binary)";
-const STAGED_FIELDS: u16 = 17;
+/// How long a group waits for a run's lock before it looks whether the holder is a `COPY`
+/// of steps stalled on its client, and how long such a `COPY` must have waited for its rows
+/// to be ended.
+const STALLED_COPY: std::time::Duration = std::time::Duration::from_secs(1);
 
-/// Every step of the group into the staging table, by one binary `COPY`.
-async fn stage_rows(conn: &mut PgConnection, entries: &[EncodedBatch]) -> Result<(), StoreError> {
-    let n: usize = entries.iter().map(EncodedBatch::len).sum();
-    if n == 0 {
-        return Ok(());
-    }
-    // A guess at the stream's size, so it is seldom grown: each field's length word, the
-    // numbers and flags, and the f32 columns at four bytes a value.
-    let bytes: usize = entries
-        .iter()
-        .flat_map(|e| &e.batch.steps)
-        .map(|s| 160 + 4 * (s.observation.len() + s.simulator_state.len()))
-        .sum();
-    let mut rows = BinaryRows::new(STAGED_FIELDS, bytes);
-    let mut ord = 0i64;
-    for entry in entries {
-        for k in 0..entry.len() {
-            ord += 1;
-            stage_step(&mut rows, entry, k, ord);
+/// Takes the advisory locks `keys` (in their order) until `conn`'s transaction ends. While it
+/// waits, every [`STALLED_COPY`] it ends the backends holding one of them that are stuck in a
+/// `COPY` of steps whose client stopped sending ([`end_stalled_copies`]).
+async fn lock_runs(pool: &PgPool, conn: &mut PgConnection, keys: &[i64]) -> Result<(), StoreError> {
+    // UNNEST keeps the array's order: the locks are taken in key order.
+    let locked = sqlx::query("SELECT pg_advisory_xact_lock(k) FROM UNNEST($1::bigint[]) AS k")
+        .bind(keys)
+        .execute(&mut *conn);
+    tokio::pin!(locked);
+    loop {
+        tokio::select! {
+            done = &mut locked => return done.map(|_| ()).map_err(StoreError::from),
+            _ = tokio::time::sleep(STALLED_COPY) => {
+                match end_stalled_copies(pool, keys).await {
+                    Ok(0) => {}
+                    Ok(ended) => tracing::warn!(ended, "ended the backends of group commits cut off in the middle of their COPY, which held the run's lock"),
+                    Err(err) => tracing::warn!(error = %err, "looking for group commits stalled in their COPY failed"),
+                }
+            }
         }
     }
-    let staged = rows.rows() as u64;
-    let mut copy = conn.copy_in_raw(COPY_STAGED).await?;
-    copy.send(rows.finish()).await?;
-    let copied = copy.finish().await?;
-    if copied != staged {
-        return Err(StoreError::Corrupt(format!(
-            "staged {copied} of {staged} steps"
-        )));
-    }
-    Ok(())
 }
 
-/// Step `k` of `entry` as staged row `ord`.
-fn stage_step(rows: &mut BinaryRows, entry: &EncodedBatch, k: usize, ord: i64) {
+/// Ends (`pg_terminate_backend`) each backend that holds one of the advisory locks `keys` while
+/// it waits, for longer than [`STALLED_COPY`], for the rows of its `COPY` into `steps`: a
+/// replica cut off from the database in the middle of a group commit. Its transaction rolls
+/// back and its locks are released; its batches were never acked, and their workers resend
+/// them. Returns how many were ended. Seeing another role's backends takes
+/// `pg_read_all_stats` and ending them `pg_signal_backend`; replicas share one role.
+async fn end_stalled_copies(pool: &PgPool, keys: &[i64]) -> Result<u64, StoreError> {
+    let ended: Vec<bool> = sqlx::query_scalar(
+        "SELECT pg_terminate_backend(a.pid)
+         FROM pg_locks l JOIN pg_stat_activity a ON a.pid = l.pid
+         WHERE l.locktype = 'advisory' AND l.granted AND l.objsubid = 1
+           AND ((l.classid::bigint << 32) | l.objid::bigint) = ANY($1)
+           AND a.state = 'active' AND a.wait_event = 'ClientRead'
+           AND a.query LIKE 'COPY steps %' AND a.query_start < now() - $2::interval",
+    )
+    .bind(keys)
+    .bind(format!("{} milliseconds", STALLED_COPY.as_millis()))
+    .fetch_all(pool)
+    .await?;
+    Ok(ended.into_iter().filter(|&e| e).count() as u64)
+}
+
+/// The `COPY` of a group's accepted steps into `steps`.
+const COPY_STEPS: &str = "COPY steps (id, run_key, session_key, iteration, episode, t,
+    observation, executed_action, learner_action, expert_label, reward, done, policy_version,
+    beta, expert_executed, simulator_state, aggregated, takeover, surplus, surplus_label)
+    FROM STDIN (FORMAT binary)";
+const STEP_FIELDS: u16 = 20;
+
+/// Step `k` of `entry` as the row of `id` (a surplus step's label kept aside, and outside D).
+fn step_row(rows: &mut BinaryRows, entry: &EncodedBatch, k: usize, id: i64, surplus: bool) {
     let batch = &entry.batch;
     let step = &batch.steps[k];
+    let label = step.expert_label.as_ref().map(codec::action_bytes);
     rows.row();
-    rows.bigint(ord);
+    rows.bigint(id);
     rows.bigint(batch.run_key);
     rows.bigint(batch.session_key);
     rows.bigint(i64::from(step.policy_version));
@@ -409,14 +425,10 @@ fn stage_step(rows: &mut BinaryRows, entry: &EncodedBatch, k: usize, ord: i64) {
             .map(codec::action_bytes)
             .as_deref(),
     );
-    rows.bytea_or_null(
-        step.expert_label
-            .as_ref()
-            .map(codec::action_bytes)
-            .as_deref(),
-    );
+    rows.bytea_or_null(if surplus { None } else { label.as_deref() });
     rows.double(f64::from(step.reward));
     rows.boolean(step.done);
+    rows.bigint(i64::from(step.policy_version));
     rows.double(f64::from(step.beta));
     rows.boolean(step.expert_executed);
     rows.bytea_or_null(
@@ -424,8 +436,10 @@ fn stage_step(rows: &mut BinaryRows, entry: &EncodedBatch, k: usize, ord: i64) {
             .then(|| codec::f32_bytes(&step.simulator_state))
             .as_deref(),
     );
-    rows.boolean(step.aggregate);
+    rows.boolean(step.aggregate && !surplus);
     rows.boolean(step.takeover);
+    rows.boolean(surplus);
+    rows.bytea_or_null(if surplus { label.as_deref() } else { None });
 }
 
 /// Reserves `n` consecutive step ids and returns the first. A statement of its own on another
@@ -439,8 +453,8 @@ async fn reserve_step_ids(pool: &PgPool, n: usize) -> Result<i64, StoreError> {
     first.ok_or_else(|| StoreError::Corrupt("the step_ids counter has no row".into()))
 }
 
-/// The accepted batches' rows, in order, from the staging table, with ids of a block reserved
-/// for them (a surplus step without its label, kept aside, and outside D), and the labeling
+/// The accepted batches' rows, in order, by one `COPY`, with ids of a block reserved for them
+/// (a surplus step without its label, kept aside, and outside D), and the labeling
 /// requests of their unlabeled dataset steps. Returns each batch's last row id (0 for none).
 async fn insert_rows(
     pool: &PgPool,
@@ -459,23 +473,24 @@ async fn insert_rows(
         return Ok(last_ids);
     }
     let first_id = reserve_step_ids(pool, n).await?;
-    // By staged row (`ord` − 1): its id, none for a refused batch's; whether it is surplus.
-    let staged: usize = entries.iter().map(EncodedBatch::len).sum();
-    let mut ids: Vec<Option<i64>> = Vec::with_capacity(staged);
-    let mut surplus_rows: Vec<bool> = Vec::with_capacity(staged);
+    // A guess at the stream's size, so it is seldom grown: each field's length word, the
+    // numbers and flags, and the f32 columns at four bytes a value.
+    let bytes: usize = entries
+        .iter()
+        .flat_map(|e| &e.batch.steps)
+        .map(|s| 200 + 4 * (s.observation.len() + s.simulator_state.len()))
+        .sum();
+    let mut rows = BinaryRows::new(STEP_FIELDS, bytes);
     let mut requests = RequestColumns::default();
     let mut id = first_id;
     for (b, (entry, decision)) in entries.iter().zip(decisions).enumerate() {
         let batch = &entry.batch;
         let Decision::Accept { surplus, .. } = decision else {
-            ids.extend(std::iter::repeat_n(None, entry.len()));
-            surplus_rows.extend(std::iter::repeat_n(false, entry.len()));
             continue;
         };
         for (k, step) in batch.steps.iter().enumerate() {
             let surplus = surplus.get(k).copied().unwrap_or(false);
-            ids.push(Some(id));
-            surplus_rows.push(surplus);
+            step_row(&mut rows, entry, k, id, surplus);
             if step.expert_label.is_none() && step.aggregate && !surplus {
                 requests.step_id.push(id);
                 requests.run_key.push(batch.run_key);
@@ -489,25 +504,9 @@ async fn insert_rows(
         }
         last_ids[b] = id - 1;
     }
-    // A subscript of an array parameter is a constant-time look-up, so the statement stays
-    // one pass over the staged rows, whatever plan the table's missing statistics suggest.
-    let inserted = sqlx::query(
-        "INSERT INTO steps (id, run_key, session_key, iteration, episode, t, observation,
-           executed_action, learner_action, expert_label, reward, done, policy_version, beta,
-           expert_executed, simulator_state, aggregated, takeover, surplus, surplus_label)
-         SELECT ($1::bigint[])[s.ord], s.run_key, s.session_key, s.policy_version, s.episode,
-           s.t, s.observation, s.executed_action, s.learner_action,
-           CASE WHEN ($2::bool[])[s.ord] THEN NULL ELSE s.expert_label END, s.reward, s.done,
-           s.policy_version, s.beta, s.expert_executed, s.simulator_state,
-           s.aggregate AND NOT ($2::bool[])[s.ord], s.takeover, ($2::bool[])[s.ord],
-           CASE WHEN ($2::bool[])[s.ord] THEN s.expert_label END
-         FROM step_staging s WHERE ($1::bigint[])[s.ord] IS NOT NULL",
-    )
-    .bind(&ids)
-    .bind(&surplus_rows)
-    .execute(&mut *conn)
-    .await?
-    .rows_affected();
+    let mut copy = conn.copy_in_raw(COPY_STEPS).await?;
+    copy.send(rows.finish()).await?;
+    let inserted = copy.finish().await?;
     if inserted != n as u64 {
         return Err(StoreError::Corrupt(format!(
             "inserted {inserted} of {n} steps"
