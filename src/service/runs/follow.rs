@@ -143,8 +143,7 @@ impl Runs {
             if moved && (!run.trained_here() || behind) {
                 let epoch = run.count_epoch();
                 if let Some(row) = self.store.load_run(head.key).await? {
-                    let fresh = self.load_run(row).await?;
-                    run.follow(epoch, fresh);
+                    self.take_back(&run, epoch, row).await?;
                     self.core
                         .metrics
                         .run_progress(&run.id, head.iteration, head.policy_version);
