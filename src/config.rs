@@ -30,7 +30,7 @@ pub struct ServeArgs {
     /// A TOML file with any of: grpc_addr, http_addr, data_dir, database_url,
     /// database_timeout_seconds, a [database_timeouts] table, durability, max_batch_steps,
     /// shutdown_grace_seconds, request_timeout_seconds, webhook_ca_file, max_fit_panics,
-    /// compute_threads, tls_cert, tls_key, tls_client_ca, tokens, tokens_file. Access tokens
+    /// compute_threads, fit_page_mib, tls_cert, tls_key, tls_client_ca, tokens, tokens_file. Access tokens
     /// otherwise come from APPRENTICE_TOKENS="role:token,..." (roles: worker, labeler, admin;
     /// an entry may be role:sha256:HEX, the token's SHA-256) and --tokens-file; without any
     /// the server is open. SIGHUP reloads the tokens and the TLS certificate.
@@ -88,6 +88,10 @@ pub struct ServeArgs {
     /// [default: the number of cores].
     #[arg(long, env = "APPRENTICE_COMPUTE_THREADS")]
     pub compute_threads: Option<usize>,
+    /// MiB one page of a neural (MLP, CNN) fit's data may take in memory; the fit reads D one
+    /// page at a time, the pages in a random order each epoch [default: 256].
+    #[arg(long, env = "APPRENTICE_FIT_PAGE_MIB")]
+    pub fit_page_mib: Option<u64>,
     /// A file of access tokens, one `role:token` or `role:sha256:HEX` a line (`#` starts a
     /// comment), added to the others; read again when it changes and on SIGHUP, so a removed
     /// token stops working at once.
@@ -132,6 +136,7 @@ pub struct FileConfig {
     pub webhook_ca_file: Option<PathBuf>,
     pub max_fit_panics: Option<u32>,
     pub compute_threads: Option<usize>,
+    pub fit_page_mib: Option<u64>,
     pub tls_cert: Option<PathBuf>,
     pub tls_key: Option<PathBuf>,
     pub tls_client_ca: Option<PathBuf>,
@@ -207,6 +212,14 @@ impl ServeArgs {
             "max_fit_panics must be in 1..=1000, not {max_fit_panics}"
         );
         let compute_threads = self.compute_threads(&file)?;
+        let mut bounds = crate::service::MemoryBounds::default();
+        if let Some(mib) = self.fit_page_mib.or(file.fit_page_mib) {
+            anyhow::ensure!(
+                (1..=65_536).contains(&mib),
+                "fit_page_mib must be in 1..=65536, not {mib}"
+            );
+            bounds.fit_page_bytes = mib << 20;
+        }
         let database_url = match (&self.database_url, &file.database_url) {
             (Some(url), _) => Some(url.clone()),
             (None, Some(url)) => Some(url.parse::<DatabaseUrl>()?),
@@ -250,7 +263,7 @@ impl ServeArgs {
             max_fit_panics,
             compute_threads,
             faults: Default::default(),
-            bounds: Default::default(),
+            bounds,
         })
     }
 
@@ -433,6 +446,7 @@ mod tests {
             webhook_ca_file: None,
             max_fit_panics: None,
             compute_threads: None,
+            fit_page_mib: None,
             tokens_file: None,
             tls_cert: None,
             tls_key: None,
@@ -461,6 +475,18 @@ mod tests {
         };
         let err = none.resolve().expect_err("a pool needs a thread");
         assert!(format!("{err:#}").contains("compute_threads"), "{err:#}");
+        let pages = ServeArgs {
+            fit_page_mib: Some(64),
+            ..args.clone()
+        };
+        assert_eq!(pages.resolve().unwrap().bounds.fit_page_bytes, 64 << 20);
+        let err = ServeArgs {
+            fit_page_mib: Some(0),
+            ..args.clone()
+        }
+        .resolve()
+        .expect_err("a page holds something");
+        assert!(format!("{err:#}").contains("fit_page_mib"), "{err:#}");
 
         std::fs::write(&path, "grpc_adr = \"0.0.0.0:6000\"\n").expect("write config");
         let err = args.resolve().expect_err("a typo is an error");
@@ -585,6 +611,7 @@ mod tests {
             webhook_ca_file: None,
             max_fit_panics: None,
             compute_threads: Some(1),
+            fit_page_mib: None,
             tokens_file: None,
             tls_cert: None,
             tls_key: None,

@@ -49,6 +49,14 @@ pub struct FitArgs {
     /// Skip the scikit-learn side.
     #[arg(long)]
     pub no_sklearn: bool,
+    /// Skip the ridge comparison.
+    #[arg(long)]
+    pub no_ridge: bool,
+    /// Skip the MLP epoch.
+    #[arg(long)]
+    pub no_mlp: bool,
+    #[command(flatten)]
+    pub cnn: super::fit_cnn::CnnArgs,
     /// The virtual environment for scikit-learn (created if missing).
     #[arg(long, default_value = "bench/.venv")]
     pub venv: PathBuf,
@@ -143,20 +151,21 @@ fn ridge_refit(x: &[f32], y: &[f32], d: usize, new_rows: usize, repeats: usize) 
     (median(times), build)
 }
 
-/// Seconds of one epoch of the 32 → 256 → 256 → 2 MLP, median of `repeats`.
-fn mlp_epoch(x: &[f32], y: &[f32], rows: usize, repeats: usize) -> anyhow::Result<f64> {
+/// Seconds and CPU seconds of one epoch of the 32 → 256 → 256 → 2 MLP, medians of `repeats`.
+fn mlp_epoch(x: &[f32], y: &[f32], rows: usize, repeats: usize) -> anyhow::Result<(f64, f64)> {
     let x = DMatrix::from_row_slice(rows, 32, x);
     let y = DMatrix::from_row_slice(rows, 2, y);
-    let mut times = Vec::new();
+    let (mut times, mut cpu) = (Vec::new(), Vec::new());
     for repeat in 0..repeats.max(1) {
         let mut mlp = Mlp::new(32, &[256, 256], 2, repeat as u64)?;
         let mut trainer = MlpTrainer::new(&mlp, AdamConfig::default());
         let mut rng = ChaCha8Rng::seed_from_u64(repeat as u64);
-        let started = Instant::now();
+        let (started, cpu_before) = (Instant::now(), super::process_cpu_seconds());
         trainer.train_epoch(&mut mlp, &x, Targets::Continuous(&y), 64, &mut rng)?;
         times.push(started.elapsed().as_secs_f64());
+        cpu.push(super::process_cpu_seconds() - cpu_before);
     }
-    Ok(median(times))
+    Ok((median(times), median(cpu)))
 }
 
 /// Runs the scikit-learn side; `None` (with the reason printed) when it cannot run here.
@@ -198,17 +207,109 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     anyhow::ensure!(!args.rows.is_empty(), "--rows needs at least one size");
     let data = args.out.join("data");
     std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;
-    println!("apprentice bench fit: ridge at d = {} for N in {:?} (+{} new rows per refit), MLP 2x256 epoch on {} rows", args.features, args.rows, args.new_rows, args.mlp_rows);
-    let ours = measure_ridge(&args, &data)?;
-    let epoch = measure_mlp(&args, &data)?;
-    let reference = if args.no_sklearn {
+    // Datasets of an earlier run would be timed again by the reference scripts.
+    for name in ["mlp.f32", "cnn.u8"] {
+        let _ = std::fs::remove_file(data.join(name));
+    }
+    println!("apprentice bench fit: ridge at d = {} for N in {:?} (+{} new rows per refit), MLP 2x256 epoch on {} rows, CNN {} on {} frames of {} x {} channels", args.features, args.rows, args.new_rows, args.mlp_rows, args.cnn.cnn_conv, args.cnn.cnn_rows, args.cnn.cnn_image, args.cnn.cnn_channels * args.cnn.cnn_stack);
+    let ours = if args.no_ridge {
+        Vec::new()
+    } else {
+        measure_ridge(&args, &data)?
+    };
+    let epoch = if args.no_mlp {
+        None
+    } else {
+        Some(measure_mlp(&args, &data)?)
+    };
+    let cnn = if args.cnn.no_cnn {
+        None
+    } else {
+        Some(measure_cnn(&args, &data)?)
+    };
+    let reference = if args.no_sklearn || args.no_ridge && args.no_mlp {
         None
     } else {
         sklearn(&args, &data)
     };
-    let md = markdown(&args, &ours, epoch, reference.as_ref());
+    let torch = if args.cnn.torch {
+        super::fit_cnn::torch(&args.cnn, &data, &args.out, args.repeats)
+    } else {
+        println!("PyTorch side not run (--torch runs it)");
+        None
+    };
+    let mut md = markdown(&args, &ours, epoch, reference.as_ref(), torch.as_ref());
+    if let Some(cnn) = &cnn {
+        md.push_str(&cnn_markdown(&args, cnn, torch.as_ref()));
+    }
     println!("\n{md}");
-    write_results(&args, &ours, epoch, reference, &md)
+    write_results(&args, &ours, epoch, reference, torch, cnn.as_ref(), &md)
+}
+
+/// The CNN's median timing at each `--threads`.
+type CnnTiming = Vec<(usize, super::fit_cnn::Timing)>;
+
+fn measure_cnn(args: &FitArgs, data: &Path) -> anyhow::Result<CnnTiming> {
+    use super::fit_cnn;
+    let config = fit_cnn::config(&args.cnn)?;
+    let (pixels, targets) = fit_cnn::data(&config, args.cnn.cnn_rows, args.cnn.cnn_outputs, 3);
+    fit_cnn::write_data(data, &args.cnn, &config, &pixels, &targets)?;
+    let mut timings = Vec::new();
+    for &threads in &args.cnn.threads {
+        let runs: Vec<super::fit_cnn::Timing> = (0..args.repeats.max(1))
+            .map(|_| {
+                fit_cnn::apprentice(
+                    &config,
+                    &pixels,
+                    &targets,
+                    args.cnn.cnn_outputs,
+                    args.cnn.cnn_epochs,
+                    threads,
+                )
+            })
+            .collect::<anyhow::Result<_>>()?;
+        let timing = super::fit_cnn::Timing {
+            wall: median(runs.iter().map(|r| r.wall).collect()),
+            cpu: median(runs.iter().map(|r| r.cpu).collect()),
+            loss: runs[0].loss,
+        };
+        println!(
+            "  CNN, {threads} thread(s): {:.0} samples/s, {:.0} samples/CPU-s (wall runs {:?}), last epoch's loss {:.5}",
+            timing.wall,
+            timing.cpu,
+            runs.iter().map(|r| r.wall.round()).collect::<Vec<_>>(),
+            timing.loss
+        );
+        timings.push((threads, timing));
+    }
+    Ok(timings)
+}
+
+fn cnn_markdown(args: &FitArgs, cnn: &CnnTiming, torch: Option<&serde_json::Value>) -> String {
+    let c = &args.cnn;
+    let theirs = torch.and_then(|t| t["cnn"]["samples_per_second"].as_f64());
+    let theirs_cpu = torch.and_then(|t| t["cnn"]["samples_per_cpu_second"].as_f64());
+    let version = torch
+        .and_then(|t| t["torch_version"].as_str().map(str::to_string))
+        .unwrap_or_else(|| "not run".into());
+    let mut md = format!(
+        "\nCNN {} then dense {:?} on {} frames of {} x {} channels x {} stacked (uint8), {} epochs, Adam, minibatches of 64, median of {} (PyTorch {version}, 1 thread):\n\n| apprentice threads | apprentice samples/s | PyTorch samples/s (1 thread) | apprentice / PyTorch | apprentice samples/CPU-s | PyTorch samples/CPU-s | apprentice / PyTorch, CPU time |\n|---|---|---|---|---|---|---|\n",
+        c.cnn_conv, c.cnn_dense, c.cnn_rows, c.cnn_image, c.cnn_channels, c.cnn_stack, c.cnn_epochs, args.repeats
+    );
+    let cell = |v: Option<f64>| v.map_or("-".into(), |t| format!("{t:.0}"));
+    let ratio = |ours: f64, v: Option<f64>| v.map_or("-".into(), |t| format!("{:.2}x", ours / t));
+    for &(threads, t) in cnn {
+        md.push_str(&format!(
+            "| {threads} | {:.0} | {} | {} | {:.0} | {} | {} |\n",
+            t.wall,
+            cell(theirs),
+            ratio(t.wall, theirs),
+            t.cpu,
+            cell(theirs_cpu),
+            ratio(t.cpu, theirs_cpu),
+        ));
+    }
+    md
 }
 
 /// A ridge measurement: N, the refit's seconds, the seconds to build the statistics of N.
@@ -232,7 +333,7 @@ fn measure_ridge(args: &FitArgs, data: &Path) -> anyhow::Result<Vec<RidgeTiming>
 
 /// Times the MLP epoch on `--mlp-rows` rows of a fixed nonlinear map, writing the dataset for
 /// scikit-learn.
-fn measure_mlp(args: &FitArgs, data: &Path) -> anyhow::Result<f64> {
+fn measure_mlp(args: &FitArgs, data: &Path) -> anyhow::Result<(f64, f64)> {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mlp_x: Vec<f32> = (0..args.mlp_rows * 32)
         .map(|_| rng.random_range(-1.0..1.0))
@@ -245,7 +346,7 @@ fn measure_mlp(args: &FitArgs, data: &Path) -> anyhow::Result<f64> {
         .collect();
     write_dataset(data, "mlp", &mlp_x, &mlp_y, 32, 2)?;
     let epoch = mlp_epoch(&mlp_x, &mlp_y, args.mlp_rows, args.repeats)?;
-    println!("  MLP epoch: {epoch:.3} s");
+    println!("  MLP epoch: {:.3} s ({:.3} CPU-s)", epoch.0, epoch.1);
     Ok(epoch)
 }
 
@@ -267,8 +368,9 @@ fn sklearn_mlp(reference: Option<&serde_json::Value>) -> Option<f64> {
 fn markdown(
     args: &FitArgs,
     ours: &[RidgeTiming],
-    epoch: f64,
+    epoch: Option<(f64, f64)>,
     reference: Option<&serde_json::Value>,
+    torch: Option<&serde_json::Value>,
 ) -> String {
     let version = reference
         .and_then(|r| r["sklearn_version"].as_str().map(str::to_string))
@@ -285,11 +387,23 @@ fn markdown(
             sk.map_or("-".into(), |s| format!("{:.1}x", s / refit))
         ));
     }
-    md.push_str(&format!(
-        "\nOne epoch of the 32-256-256-2 ReLU MLP, Adam, minibatches of 64, {} rows: apprentice {epoch:.3} s, scikit-learn `MLPRegressor.partial_fit` {}.\n",
-        args.mlp_rows,
-        sklearn_mlp(reference).map_or("not run".into(), |s| format!("{s:.3} s ({:.1}x)", s / epoch))
-    ));
+    if let Some((epoch, cpu)) = epoch {
+        let torch_cpu = torch.and_then(|t| t["mlp"]["cpu_seconds"].as_f64());
+        let torch = torch.and_then(|t| t["mlp"]["seconds"].as_f64());
+        md.push_str(&format!(
+            "\nOne epoch of the 32-256-256-2 ReLU MLP, Adam, minibatches of 64, {} rows: apprentice {epoch:.3} s, scikit-learn `MLPRegressor.partial_fit` {}, PyTorch (1 thread) {}.\n",
+            args.mlp_rows,
+            sklearn_mlp(reference).map_or("not run".into(), |s| format!("{s:.3} s ({:.1}x)", s / epoch)),
+            torch.map_or("not run".into(), |s| format!("{s:.3} s (apprentice / PyTorch {:.2}x)", s / epoch))
+        ));
+        md.push_str(&format!(
+            "In CPU seconds: apprentice {cpu:.3}, PyTorch {}.\n",
+            torch_cpu.map_or("not run".into(), |s| format!(
+                "{s:.3} (apprentice / PyTorch {:.2}x)",
+                s / cpu
+            ))
+        ));
+    }
     md
 }
 
@@ -297,8 +411,10 @@ fn markdown(
 fn write_results(
     args: &FitArgs,
     ours: &[RidgeTiming],
-    epoch: f64,
+    epoch: Option<(f64, f64)>,
     reference: Option<serde_json::Value>,
+    torch: Option<serde_json::Value>,
+    cnn: Option<&CnnTiming>,
     md: &str,
 ) -> anyhow::Result<()> {
     let json = serde_json::json!({
@@ -309,9 +425,15 @@ fn write_results(
             "sklearn_seconds": sklearn_ridge(reference.as_ref(), rows),
         })).collect::<Vec<_>>(),
         "mlp_rows": args.mlp_rows,
-        "mlp_epoch_seconds": epoch,
+        "mlp_epoch_seconds": epoch.map(|e| e.0),
+        "mlp_epoch_cpu_seconds": epoch.map(|e| e.1),
         "sklearn_mlp_epoch_seconds": sklearn_mlp(reference.as_ref()),
         "sklearn": reference,
+        "cnn": cnn.map(|c| c.iter().map(|&(threads, t)| serde_json::json!({
+            "threads": threads, "samples_per_second": t.wall, "samples_per_cpu_second": t.cpu,
+            "last_epoch_loss": t.loss,
+        })).collect::<Vec<_>>()),
+        "torch": torch,
     });
     std::fs::write(
         args.out.join("fit.json"),

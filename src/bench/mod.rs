@@ -6,6 +6,7 @@
 
 pub mod act;
 pub mod fit;
+pub mod fit_cnn;
 pub mod scale;
 mod setup;
 mod sqlite3;
@@ -63,9 +64,10 @@ pub struct IngestArgs {
 pub enum BenchCommand {
     /// Steps per second committed over gRPC vs straight into SQLite.
     Ingest(IngestArgs),
-    /// Ridge refit time against dataset size and MLP epoch time, against scikit-learn on the
-    /// same data (a Python virtual environment is created under bench/ on first use).
-    Fit(fit::FitArgs),
+    /// Ridge refit time against dataset size, MLP epoch time and CNN samples/s, against
+    /// scikit-learn (and, with --torch, PyTorch) on the same data (Python virtual environments
+    /// are created under bench/ on first use).
+    Fit(Box<fit::FitArgs>),
     /// Latency of `Act` with 1, 16, 256 and 1,024 observations per call, next to a gRPC health
     /// check on the same channel.
     Act(act::ActArgs),
@@ -132,7 +134,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     let args = match command {
         BenchCommand::Ingest(args) => args,
         BenchCommand::Fit(args) => {
-            return tokio::task::spawn_blocking(move || fit::run(args)).await?
+            return tokio::task::spawn_blocking(move || fit::run(*args)).await?
         }
         BenchCommand::Act(args) => return act::run(args).await,
         BenchCommand::Scale(args) => return scale::run(args).await,
@@ -418,7 +420,7 @@ fn postgres_cpu_seconds() -> Option<f64> {
 }
 
 /// CPU seconds (user and system) this process has spent.
-fn process_cpu_seconds() -> f64 {
+pub(crate) fn process_cpu_seconds() -> f64 {
     std::fs::read_to_string("/proc/self/stat")
         .ok()
         .and_then(|stat| stat_fields(&stat).map(|(_, f)| f.iter().skip(10).take(2).sum::<u64>()))

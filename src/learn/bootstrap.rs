@@ -7,8 +7,12 @@
 /// bytes (the bytes the store keeps), so the resample depends on the data alone, not on the
 /// row ids other runs' steps interleave with.
 pub fn step_key(observation: &[f32]) -> u64 {
+    step_key_of(observation.iter().copied())
+}
+
+/// [`step_key`] of the values `observation` yields, without collecting them.
+pub fn step_key_of(observation: impl Iterator<Item = f32>) -> u64 {
     observation
-        .iter()
         .flat_map(|v| v.to_le_bytes())
         .fold(0xCBF2_9CE4_8422_2325u64, |h, b| {
             (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3)

@@ -12,7 +12,7 @@ use rand::seq::SliceRandom;
 use rand::Rng;
 
 use super::adam::{AdamConfig, NnError, Targets};
-use super::cnn::{Cnn, CnnTrainer};
+use super::cnn::{Cnn, CnnTrainer, Images, Workspace};
 use super::mlp::{Mlp, MlpTrainer};
 use crate::domain::NeuralConfig;
 
@@ -34,14 +34,15 @@ pub enum Net {
 /// A network's Adam state.
 pub enum NetTrainer {
     Mlp(MlpTrainer),
-    Cnn(CnnTrainer),
+    /// The CNN's Adam state, and the buffers its minibatches reuse.
+    Cnn(CnnTrainer, Box<Workspace>),
 }
 
 impl Net {
     pub fn trainer(&self, config: AdamConfig) -> NetTrainer {
         match self {
             Net::Mlp(m) => NetTrainer::Mlp(MlpTrainer::new(m, config)),
-            Net::Cnn(c) => NetTrainer::Cnn(CnnTrainer::new(c, config)),
+            Net::Cnn(c) => NetTrainer::Cnn(CnnTrainer::new(c, config), Box::default()),
         }
     }
 
@@ -57,12 +58,15 @@ impl NetTrainer {
     fn train_batch(
         &mut self,
         net: &mut Net,
-        x: &DMatrix<f32>,
+        x: Batch,
         targets: Targets,
+        threads: usize,
     ) -> Result<f32, NnError> {
-        match (self, net) {
-            (NetTrainer::Mlp(t), Net::Mlp(m)) => t.train_batch(m, x, targets),
-            (NetTrainer::Cnn(t), Net::Cnn(c)) => t.train_batch(c, x, targets),
+        match (self, net, x) {
+            (NetTrainer::Mlp(t), Net::Mlp(m), Batch::Matrix(x)) => t.train_batch(m, &x, targets),
+            (NetTrainer::Cnn(t, workspace), Net::Cnn(c), Batch::Images(images)) => {
+                t.train_images_in(c, images, targets, workspace, threads)
+            }
             _ => Err(NnError::InvalidConfig(
                 "the trainer was built for another kind of network".into(),
             )),
@@ -70,12 +74,63 @@ impl NetTrainer {
     }
 }
 
+/// A minibatch as its network reads it.
+enum Batch<'a> {
+    Matrix(DMatrix<f32>),
+    Images(Images<'a>),
+}
+
 /// One page of the fit's data, decoded.
 pub struct Page {
-    /// Observations, one row per step.
-    pub x: DMatrix<f32>,
+    /// The observations, `dim` values each.
+    pub x: PageInputs,
     /// Continuous targets (rows × outputs) or class labels.
     pub targets: PageTargets,
+}
+
+/// A page's observations, one after another.
+pub enum PageInputs {
+    /// f32 values, `dim` per observation.
+    Values { values: Vec<f32>, dim: usize },
+    /// Observations sent as bytes (pixels), `dim` per observation, each read as b/255 only
+    /// when its minibatch is built.
+    Bytes { bytes: Vec<u8>, dim: usize },
+}
+
+impl PageInputs {
+    fn dim(&self) -> usize {
+        match self {
+            PageInputs::Values { dim, .. } | PageInputs::Bytes { dim, .. } => *dim,
+        }
+    }
+
+    fn len(&self) -> usize {
+        match self {
+            PageInputs::Values { values, dim } => values.len() / dim.max(&1),
+            PageInputs::Bytes { bytes, dim } => bytes.len() / dim.max(&1),
+        }
+    }
+
+    /// Bytes the observations take in memory.
+    pub fn memory(&self) -> usize {
+        match self {
+            PageInputs::Values { values, .. } => 4 * values.len(),
+            PageInputs::Bytes { bytes, .. } => bytes.len(),
+        }
+    }
+
+    /// The rows `rows` as a batch × dim matrix of values (bytes read as b/255).
+    fn matrix(&self, rows: &[usize]) -> DMatrix<f32> {
+        let dim = self.dim();
+        match self {
+            PageInputs::Values { values, .. } => {
+                DMatrix::from_fn(rows.len(), dim, |r, c| values[rows[r] * dim + c])
+            }
+            PageInputs::Bytes { bytes, .. } => DMatrix::from_fn(rows.len(), dim, |r, c| {
+                f32::from(bytes[rows[r] * dim + c]) / 255.0
+            }),
+        }
+    }
 }
 
 pub enum PageTargets {
@@ -91,7 +146,7 @@ pub enum PageTargets {
 
 impl Page {
     pub fn len(&self) -> usize {
-        self.x.nrows()
+        self.x.len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -99,9 +154,49 @@ impl Page {
     }
 }
 
+/// The buffers a CNN's minibatch is gathered into, kept from batch to batch.
+#[derive(Default)]
+struct Gathered {
+    values: Vec<f32>,
+    pixels: Vec<u8>,
+    extra: Vec<f32>,
+}
+
+impl Gathered {
+    /// The rows `rows` of `x` as the CNN's [`Images`]: bytes stay bytes (the image) and the
+    /// extra features after the image become values.
+    fn images<'a>(&'a mut self, x: &PageInputs, rows: &[usize], image: usize) -> Images<'a> {
+        match x {
+            PageInputs::Values { values, dim } => {
+                self.values.clear();
+                for &r in rows {
+                    self.values
+                        .extend_from_slice(&values[r * dim..(r + 1) * dim]);
+                }
+                Images::Values(&self.values)
+            }
+            PageInputs::Bytes { bytes, dim } => {
+                self.pixels.clear();
+                self.extra.clear();
+                for &r in rows {
+                    let row = &bytes[r * dim..(r + 1) * dim];
+                    self.pixels.extend_from_slice(&row[..image]);
+                    self.extra
+                        .extend(row[image..].iter().map(|&b| f32::from(b) / 255.0));
+                }
+                Images::Bytes {
+                    pixels: &self.pixels,
+                    extra: &self.extra,
+                }
+            }
+        }
+    }
+}
+
 /// Trains one member on one page: each row counted `copies[i]` times (its bootstrap weight,
-/// rounded), in a random order, `batch_size` rows per Adam step. Returns the summed loss
-/// and the number of minibatches.
+/// rounded), in a random order, `batch_size` rows per Adam step, a CNN's convolutions on
+/// `threads` threads. Returns the summed loss and the number of minibatches.
+#[allow(clippy::too_many_arguments)]
 pub fn train_page(
     net: &mut Net,
     trainer: &mut NetTrainer,
@@ -109,6 +204,7 @@ pub fn train_page(
     copies: &[u32],
     batch_size: usize,
     class_weights: Option<&[f32]>,
+    threads: usize,
     rng: &mut impl Rng,
 ) -> Result<(f64, usize), NnError> {
     let mut order: Vec<usize> = copies
@@ -119,23 +215,28 @@ pub fn train_page(
     order.shuffle(rng);
     let mut loss = 0.0;
     let mut batches = 0;
+    let image = match net {
+        Net::Cnn(c) => Some(c.config().image_len()),
+        Net::Mlp(_) => None,
+    };
+    let mut gathered = Gathered::default();
     for batch in order.chunks(batch_size.max(1)) {
-        let x = DMatrix::from_fn(batch.len(), page.x.ncols(), |r, c| page.x[(batch[r], c)]);
+        let x = match image {
+            Some(image) => Batch::Images(gathered.images(&page.x, batch, image)),
+            None => Batch::Matrix(page.x.matrix(batch)),
+        };
         let step_loss = match &page.targets {
             PageTargets::Continuous(y) => {
                 let y = DMatrix::from_fn(batch.len(), y.ncols(), |r, c| y[(batch[r], c)]);
-                trainer.train_batch(net, &x, Targets::Continuous(&y))?
+                trainer.train_batch(net, x, Targets::Continuous(&y), threads)?
             }
             PageTargets::Classes(labels) => {
                 let labels: Vec<u32> = batch.iter().map(|&i| labels[i]).collect();
-                trainer.train_batch(
-                    net,
-                    &x,
-                    Targets::Classes {
-                        labels: &labels,
-                        class_weights,
-                    },
-                )?
+                let targets = Targets::Classes {
+                    labels: &labels,
+                    class_weights,
+                };
+                trainer.train_batch(net, x, targets, threads)?
             }
             PageTargets::MultiClasses { blocks, labels } => {
                 let k = blocks.len();
@@ -143,15 +244,12 @@ pub fn train_page(
                     .iter()
                     .flat_map(|&i| labels[i * k..(i + 1) * k].iter().copied())
                     .collect();
-                trainer.train_batch(
-                    net,
-                    &x,
-                    Targets::MultiClasses {
-                        blocks,
-                        labels: &labels,
-                        class_weights,
-                    },
-                )?
+                let targets = Targets::MultiClasses {
+                    blocks,
+                    labels: &labels,
+                    class_weights,
+                };
+                trainer.train_batch(net, x, targets, threads)?
             }
         };
         loss += f64::from(step_loss);
@@ -180,7 +278,10 @@ mod tests {
             }
         });
         let page = Page {
-            x,
+            x: PageInputs::Values {
+                values: x.transpose().as_slice().to_vec(),
+                dim: 2,
+            },
             targets: PageTargets::Continuous(y),
         };
         let mut net = Net::Mlp(Mlp::new(2, &[32, 32], 2, 1).expect("sizes"));
@@ -190,20 +291,38 @@ mod tests {
         };
         let mut trainer = net.trainer(adam_config(&config));
         let copies = vec![1; n];
-        let (first, batches) =
-            train_page(&mut net, &mut trainer, &page, &copies, 32, None, &mut rng).expect("trains");
+        let (first, batches) = train_page(
+            &mut net,
+            &mut trainer,
+            &page,
+            &copies,
+            32,
+            None,
+            1,
+            &mut rng,
+        )
+        .expect("trains");
         assert_eq!(batches, 16);
         let mut last = first;
         for _ in 0..60 {
-            last = train_page(&mut net, &mut trainer, &page, &copies, 32, None, &mut rng)
-                .expect("trains")
-                .0;
+            last = train_page(
+                &mut net,
+                &mut trainer,
+                &page,
+                &copies,
+                32,
+                None,
+                1,
+                &mut rng,
+            )
+            .expect("trains")
+            .0;
         }
         assert!(last < first / 10.0, "loss {first} -> {last}");
         // Zero copies leave a row out: an empty resample trains nothing.
         let none = vec![0; n];
-        let (_, batches) =
-            train_page(&mut net, &mut trainer, &page, &none, 32, None, &mut rng).expect("trains");
+        let (_, batches) = train_page(&mut net, &mut trainer, &page, &none, 32, None, 1, &mut rng)
+            .expect("trains");
         assert_eq!(batches, 0);
     }
 

@@ -13,9 +13,14 @@ pub const IN_MEMORY_FEATURE_VALUES: u64 = 1 << 23;
 /// (`trainer::players`).
 pub const MAX_POOL_TRANSITIONS: usize = 65_536;
 
+/// The bytes a page of a neural fit's data may take in memory by default (`--fit-page-mib`):
+/// 256 MiB.
+pub const FIT_PAGE_BYTES: u64 = 256 << 20;
+
 /// How much data the fits hold in memory, whatever the size of D and of the uploaded
-/// datasets. The defaults are the server's; only code that embeds the server sets others (a
-/// test that reaches the large-data paths with small data), as no flag or setting does.
+/// datasets. The defaults are the server's; `--fit-page-mib` sets the neural fits' page, and
+/// code that embeds the server may set the others (a test that reaches the large-data paths
+/// with small data).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MemoryBounds {
     /// The largest feature matrix (N × d values) a logistic fit builds and solves exactly
@@ -27,6 +32,10 @@ pub struct MemoryBounds {
     /// the reward and RL players' samples of the inverse-RL fits (the MLP discriminator's
     /// states, the Monte-Carlo PSDP and PPO resets). Data no larger is held whole, in order.
     pub dataset_sample: usize,
+    /// The bytes one page of a neural fit's steps may take in memory, as stored and as
+    /// decoded (f32 values at most 4 per observation value, and each row's overhead); the fit
+    /// holds one page at a time.
+    pub fit_page_bytes: u64,
 }
 
 impl Default for MemoryBounds {
@@ -34,6 +43,7 @@ impl Default for MemoryBounds {
         MemoryBounds {
             in_memory_feature_values: IN_MEMORY_FEATURE_VALUES,
             dataset_sample: MAX_POOL_TRANSITIONS,
+            fit_page_bytes: FIT_PAGE_BYTES,
         }
     }
 }

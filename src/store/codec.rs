@@ -42,6 +42,11 @@ pub fn decode_observation(bytes: &[u8]) -> Option<Vec<f32>> {
     }
 }
 
+/// The bytes of a u8 observation row (each read as b/255); `None` for an f32 row.
+pub fn observation_bytes(bytes: &[u8]) -> Option<&[u8]> {
+    bytes.strip_prefix(&U8_OBSERVATION)
+}
+
 /// [`encode_f32s`] without the copy where it can: on a little-endian machine the values'
 /// own memory is already that encoding, and is lent as it is.
 pub fn f32_bytes(values: &[f32]) -> Cow<'_, [u8]> {

@@ -37,6 +37,17 @@ impl LabeledRow {
             space,
         )
     }
+
+    /// The observation's bytes when it was sent as bytes (pixels), each to be read as b/255.
+    pub fn observation_bytes(&self) -> Option<&[u8]> {
+        codec::observation_bytes(&self.observation)
+    }
+
+    /// The expert label alone, read as `space` says.
+    pub fn decode_label(&self, space: &ActionSpace) -> anyhow::Result<crate::domain::Action> {
+        codec::decode_action(&self.expert_label, space)
+            .ok_or_else(|| anyhow::anyhow!("step {} has a malformed expert label", self.id))
+    }
 }
 
 impl Store {

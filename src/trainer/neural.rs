@@ -1,6 +1,8 @@
-//! The neural learners' fit: Adam on minibatches that stream from the store one page of
-//! [`PAGE`] rows at a time (shuffled within the page), `epochs` passes per fit, so D is never
-//! loaded whole. Networks warm-start from the previous version's where the algorithm refits the
+//! The neural learners' fit: Adam on minibatches that stream from the store one page at a
+//! time, `epochs` passes per fit, so D is never loaded whole. A page holds as many rows as fit
+//! the byte budget (`--fit-page-mib`, [`page_rows`]); each epoch reads the pages in a random
+//! order (seeded) and shuffles the rows within each, so the network does not see D region by
+//! region. Pixels sent as bytes stay bytes in the page until a minibatch is built. Networks warm-start from the previous version's where the algorithm refits the
 //! same policy; new networks get the input normalisation of one streaming pass over the data,
 //! which also counts the classes for the inverse-frequency weights.
 
@@ -10,22 +12,26 @@ use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::pages::PAGE;
 use super::Components;
 use crate::domain::{Action, ActionSpace, LearnerSpec, NeuralConfig, RunSpec};
 use crate::learn::adam::inverse_frequency_weights;
-use crate::learn::bootstrap::{bootstrap_weight, step_key};
+use crate::learn::bootstrap::{bootstrap_weight, step_key, step_key_of};
 use crate::learn::cnn::{Cnn, CnnConfig};
 use crate::learn::mlp::{InputStats, Mlp};
 use crate::learn::model::Part;
-use crate::learn::neural::{adam_config, train_page, Net, NetTrainer, Page, PageTargets};
+use crate::learn::neural::{
+    adam_config, train_page, Net, NetTrainer, Page, PageInputs, PageTargets,
+};
 use crate::service::aggregate::{LabeledRow, Scope};
 use crate::service::faults::Work;
 use crate::service::{RunHandle, RunState};
+use rand::seq::SliceRandom;
 
 /// What one streaming pass over the fit's data measured.
 struct DataStats {
     inputs: InputStats,
+    /// The id after which each page starts, in id order (the first is 0).
+    starts: Vec<i64>,
     /// Samples per class (discrete actions; per output, block after block, for multi-discrete
     /// ones).
     counts: Vec<u64>,
@@ -74,7 +80,9 @@ pub(super) async fn fit_neural(
     };
     if stats.n > 0 {
         for epoch in 0..config.epochs {
-            members = fit.train_epoch(epoch, members, &class_weights).await?;
+            members = fit
+                .train_epoch(epoch, &stats.starts, members, &class_weights)
+                .await?;
         }
     }
     let parts = members
@@ -95,16 +103,19 @@ impl NeuralFit<'_> {
         let dim = spec.observation_dim as usize;
         let mut stats = DataStats {
             inputs: InputStats::new(dim),
+            starts: Vec::new(),
             counts: vec![0u64; spec.action_space.outputs()],
             n: 0,
         };
         let mut after = 0;
+        let rows = page_rows(spec, service.core.bounds.fit_page_bytes);
         loop {
             let page = service
                 .aggregate
-                .labeled_steps_after(run, scope, after, PAGE)
+                .labeled_steps_after(run, scope, after, rows)
                 .await?;
             let Some(last) = page.last() else { break };
+            stats.starts.push(after);
             after = last.id;
             for row in &page {
                 let sample = row.decode(dim, &spec.action_space)?;
@@ -175,11 +186,12 @@ impl NeuralFit<'_> {
         Ok(members)
     }
 
-    /// One pass over the data, page by page, every member trained on its bootstrap copies of
-    /// each page's rows.
+    /// One pass over the data, page by page in a random order, every member trained on its
+    /// bootstrap copies of each page's rows.
     async fn train_epoch(
         &self,
         epoch: u32,
+        starts: &[i64],
         mut members: Vec<(Net, NetTrainer)>,
         class_weights: &Option<Vec<f32>>,
     ) -> anyhow::Result<Vec<(Net, NetTrainer)>> {
@@ -187,22 +199,23 @@ impl NeuralFit<'_> {
         let spec = &run.spec;
         let config = self.config;
         let k = members.len();
-        let mut after = 0;
-        let mut page_index = 0u64;
-        loop {
+        let limit = page_rows(spec, service.core.bounds.fit_page_bytes);
+        let mut order: Vec<usize> = (0..starts.len()).collect();
+        let seed = spec.seed ^ (u64::from(state.iteration) << 40) ^ (u64::from(epoch) << 20);
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ 0x5041_4745));
+        for page_index in order {
             let rows = service
                 .aggregate
-                .labeled_steps_after(run, scope, after, PAGE)
+                .labeled_steps_after(run, scope, starts[page_index], limit)
                 .await?;
-            let Some(last) = rows.last() else { break };
-            after = last.id;
+            if rows.is_empty() {
+                continue;
+            }
             let (spec, batch, class_weights) =
                 (spec.clone(), config.batch_size, class_weights.clone());
-            let seed = spec.seed
-                ^ (u64::from(state.iteration) << 40)
-                ^ (u64::from(epoch) << 20)
-                ^ page_index;
-            page_index += 1;
+            // The fit's threads: the pool's, less the one kept for requests.
+            let threads = service.core.pool.threads().saturating_sub(1).max(1);
+            let seed = seed ^ page_index as u64;
             members = service
                 .core
                 .compute(&run.id, Work::Fit, move || {
@@ -220,6 +233,7 @@ impl NeuralFit<'_> {
                             &copies,
                             batch,
                             class_weights.as_deref(),
+                            threads,
                             &mut rng,
                         )?;
                     }
@@ -231,12 +245,26 @@ impl NeuralFit<'_> {
     }
 }
 
+/// Rows of a page of the run's steps within `budget` bytes: each row counted at its largest,
+/// an f32 observation stored and decoded (8 bytes a value), its label, and 128 bytes of
+/// allocations around them; at least 16 rows and at most 65,536 (small rows need no more to
+/// shuffle well, and a page's rows are read in one query).
+pub(super) fn page_rows(spec: &RunSpec, budget: u64) -> u32 {
+    let row = 8 * u64::from(spec.observation_dim) + 8 * spec.action_space.outputs() as u64 + 128;
+    (budget / row).clamp(16, 65_536) as u32
+}
+
 /// A page of stored rows as observations and targets for minibatch training, with each
-/// row's bootstrap key.
+/// row's bootstrap key. Rows that were all sent as bytes (pixels) stay bytes.
 fn decode_page(rows: &[LabeledRow], spec: &RunSpec) -> anyhow::Result<(Page, Vec<u64>)> {
     let dim = spec.observation_dim as usize;
     let space = &spec.action_space;
-    let mut x = DMatrix::<f32>::zeros(rows.len(), dim);
+    let as_bytes = !rows.is_empty()
+        && rows
+            .iter()
+            .all(|row| row.observation_bytes().is_some_and(|b| b.len() == dim));
+    let mut values = Vec::with_capacity(if as_bytes { 0 } else { rows.len() * dim });
+    let mut bytes = Vec::with_capacity(if as_bytes { rows.len() * dim } else { 0 });
     let mut classes = Vec::new();
     let continuous_rows = match space {
         ActionSpace::Continuous { .. } => rows.len(),
@@ -245,12 +273,20 @@ fn decode_page(rows: &[LabeledRow], spec: &RunSpec) -> anyhow::Result<(Page, Vec
     let mut continuous = DMatrix::<f32>::zeros(continuous_rows, space.outputs());
     let mut keys = Vec::with_capacity(rows.len());
     for (i, row) in rows.iter().enumerate() {
-        let sample = row.decode(dim, space)?;
-        keys.push(step_key(&sample.observation));
-        for (j, v) in sample.observation.iter().enumerate() {
-            x[(i, j)] = *v;
-        }
-        match sample.label {
+        let label = match row.observation_bytes().filter(|_| as_bytes) {
+            Some(pixels) => {
+                keys.push(step_key_of(pixels.iter().map(|&b| f32::from(b) / 255.0)));
+                bytes.extend_from_slice(pixels);
+                row.decode_label(space)?
+            }
+            None => {
+                let sample = row.decode(dim, space)?;
+                keys.push(step_key(&sample.observation));
+                values.extend_from_slice(&sample.observation);
+                sample.label
+            }
+        };
+        match label {
             Action::Continuous(values) => {
                 for (j, v) in values.iter().enumerate() {
                     continuous[(i, j)] = *v;
@@ -267,6 +303,11 @@ fn decode_page(rows: &[LabeledRow], spec: &RunSpec) -> anyhow::Result<(Page, Vec
             blocks: nvec.iter().map(|&n| n as usize).collect(),
             labels: classes,
         },
+    };
+    let x = if as_bytes {
+        PageInputs::Bytes { bytes, dim }
+    } else {
+        PageInputs::Values { values, dim }
     };
     Ok((Page { x, targets }, keys))
 }

@@ -7,10 +7,10 @@
 //! channels, channel f·C + c. A grayscale image without a stack (C = k = 1) is plain
 //! row-major H × W pixels, as before channels existed.
 
-use nalgebra::DMatrix;
 use serde::{Deserialize, Deserializer, Serialize};
 
 use super::super::adam::NnError;
+use super::Images;
 use crate::domain::limits::MAX_POLICY_NUMBERS;
 use crate::domain::{FieldError, NeuralConfig};
 
@@ -282,83 +282,58 @@ impl CnnConfig {
         Ok(geometry)
     }
 
-    /// The image columns of a column-major batch × input_dim matrix `data` (batch `b` rows),
-    /// as the first convolution's input: channel-major (ch, y, x, b) with ch = f·C + c, from
-    /// the observation's (f, y, x, c) order. One channel is already in that order.
-    pub(super) fn image_channel_major<'a>(
-        &self,
-        data: &'a [f32],
-        batch: usize,
-    ) -> std::borrow::Cow<'a, [f32]> {
-        let image = &data[..self.image_len() * batch];
-        let c_count = self.image_channels;
-        if c_count == 1 {
-            return std::borrow::Cow::Borrowed(image);
-        }
-        let plane = self.height * self.width;
-        let mut out = Vec::with_capacity(image.len());
-        for ch in 0..self.frames * c_count {
-            let (f, c) = (ch / c_count, ch % c_count);
-            for p in 0..plane {
-                let src = ((f * plane + p) * c_count + c) * batch;
-                out.extend_from_slice(&image[src..src + batch]);
+    /// Writes observation `b` of `images` as the first convolution's C × H × W input:
+    /// channel ch = f·C + c of frame f, from the observation's (f, y, x, c) order, bytes read
+    /// as b/255. `dst` holds [`CnnConfig::image_len`] values.
+    pub(super) fn decode(&self, images: Images, b: usize, dst: &mut [f32]) {
+        let (c_count, plane, image) = (
+            self.image_channels,
+            self.height * self.width,
+            self.image_len(),
+        );
+        match images {
+            Images::Values(values) => {
+                let src = &values[b * self.input_dim()..b * self.input_dim() + image];
+                spread(src, c_count, plane, dst, |v| v);
+            }
+            Images::Bytes { pixels, .. } => {
+                let src = &pixels[b * image..(b + 1) * image];
+                spread(src, c_count, plane, dst, |v| f32::from(v) / 255.0);
             }
         }
-        std::borrow::Cow::Owned(out)
+    }
+
+    /// The extra features of observation `b` of `images`.
+    pub(super) fn extra_of<'a>(&self, images: Images<'a>, b: usize) -> &'a [f32] {
+        match images {
+            Images::Values(values) => {
+                &values[b * self.input_dim() + self.image_len()..(b + 1) * self.input_dim()]
+            }
+            Images::Bytes { extra, .. } => &extra[b * self.extra..(b + 1) * self.extra],
+        }
     }
 }
 
-/// im2col for a minibatch of `batch` samples stored batch-fastest (see the module docs): row
-/// (oy·W_out + ox)·B + b, column (c·k + ky)·k + kx holds input (c, oy·s + ky, ox·s + kx, b).
-pub(super) fn im2col(input: &[f32], g: &ConvGeometry, batch: usize) -> DMatrix<f32> {
-    let rows = g.positions() * batch;
-    let mut cols = vec![0.0f32; rows * g.patch_len()];
-    let k = g.kernel;
-    for c in 0..g.in_channels {
-        for ky in 0..k {
-            for kx in 0..k {
-                let col = (c * k + ky) * k + kx;
-                let dst = &mut cols[col * rows..(col + 1) * rows];
-                for oy in 0..g.out_height {
-                    let y = oy * g.stride + ky;
-                    for ox in 0..g.out_width {
-                        let x = ox * g.stride + kx;
-                        let src = ((c * g.in_height + y) * g.in_width + x) * batch;
-                        let d = (oy * g.out_width + ox) * batch;
-                        dst[d..d + batch].copy_from_slice(&input[src..src + batch]);
-                    }
-                }
+/// Frames of `c_count` interleaved channels (pixel-major) to channel planes of `plane` pixels.
+fn spread<T: Copy>(
+    src: &[T],
+    c_count: usize,
+    plane: usize,
+    dst: &mut [f32],
+    read: impl Fn(T) -> f32,
+) {
+    if c_count == 1 {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d = read(v);
+        }
+        return;
+    }
+    for (f, frame) in src.chunks_exact(plane * c_count).enumerate() {
+        let planes = &mut dst[f * plane * c_count..(f + 1) * plane * c_count];
+        for (p, pixel) in frame.chunks_exact(c_count).enumerate() {
+            for (c, &v) in pixel.iter().enumerate() {
+                planes[c * plane + p] = read(v);
             }
         }
     }
-    DMatrix::from_vec(rows, g.patch_len(), cols)
-}
-
-/// col2im, the adjoint of [`im2col`]: adds every entry of the patch matrix back onto the input
-/// position it was copied from, giving the gradient with respect to the layer input.
-pub(super) fn col2im(cols: &DMatrix<f32>, g: &ConvGeometry, batch: usize) -> Vec<f32> {
-    let rows = g.positions() * batch;
-    let mut input = vec![0.0f32; g.input_len() * batch];
-    let k = g.kernel;
-    let data = cols.as_slice();
-    for c in 0..g.in_channels {
-        for ky in 0..k {
-            for kx in 0..k {
-                let col = (c * k + ky) * k + kx;
-                let src = &data[col * rows..(col + 1) * rows];
-                for oy in 0..g.out_height {
-                    let y = oy * g.stride + ky;
-                    for ox in 0..g.out_width {
-                        let x = ox * g.stride + kx;
-                        let dst = ((c * g.in_height + y) * g.in_width + x) * batch;
-                        let s = (oy * g.out_width + ox) * batch;
-                        for (d, v) in input[dst..dst + batch].iter_mut().zip(&src[s..s + batch]) {
-                            *d += v;
-                        }
-                    }
-                }
-            }
-        }
-    }
-    input
 }

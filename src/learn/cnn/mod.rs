@@ -31,6 +31,7 @@
 //! convolution and finite differences, and the channel layout against a direct reading.
 
 mod config;
+mod conv;
 #[cfg(test)]
 mod tests;
 
@@ -42,14 +43,11 @@ use serde::{Deserialize, Deserializer, Serialize};
 use super::adam::{loss_and_gradient, NnError, Targets, Trainable, Trainer};
 use super::mlp::{check_vector, relu_backward, relu_in_place, Dense};
 pub use config::CnnConfig;
-use config::{col2im, im2col};
+use config::ConvGeometry;
+use conv::TILE;
 
 /// Everything a forward pass computes that the backward pass needs.
 struct Pass {
-    /// im2col matrices of the convolutions.
-    cols: Vec<DMatrix<f32>>,
-    /// ReLU outputs of the convolutions, (positions·B) × channels.
-    conv_out: Vec<DMatrix<f32>>,
     /// Flattened features ⊕ normalised extras, B × (features + extra).
     dense_in: DMatrix<f32>,
     /// ReLU outputs of the hidden dense layers, B × dense[i].
@@ -322,17 +320,32 @@ impl Cnn {
     /// does not have [`Cnn::input_dim`] finite values.
     pub fn forward(&self, x: &[f32]) -> Result<Vec<f32>, NnError> {
         check_vector(x, self.input_dim(), "observation")?;
-        let x = DMatrix::from_row_slice(1, x.len(), x);
-        Ok(self.forward_pass(&x)?.output.as_slice().to_vec())
+        let mut workspace = Workspace::default();
+        Ok(self
+            .forward_pass(Images::Values(x), &mut workspace, 1)?
+            .output
+            .as_slice()
+            .to_vec())
     }
 
     /// The raw outputs for a batch of observations, one per row (batch × input_dim in, batch ×
     /// outputs out). Fails if the column count is wrong or a value is not finite.
     pub fn forward_batch(&self, x: &DMatrix<f32>) -> Result<DMatrix<f32>, NnError> {
-        Ok(self.forward_pass(x)?.output)
+        self.check_columns(x)?;
+        let rows = x.transpose();
+        let mut workspace = Workspace::default();
+        Ok(self
+            .forward_pass(Images::Values(rows.as_slice()), &mut workspace, 1)?
+            .output)
     }
 
-    fn forward_pass(&self, x: &DMatrix<f32>) -> Result<Pass, NnError> {
+    /// The raw outputs for a batch of observations given as [`Images`], on `threads` threads.
+    pub fn forward_images(&self, images: Images, threads: usize) -> Result<DMatrix<f32>, NnError> {
+        let mut workspace = Workspace::default();
+        Ok(self.forward_pass(images, &mut workspace, threads)?.output)
+    }
+
+    fn check_columns(&self, x: &DMatrix<f32>) -> Result<(), NnError> {
         if x.ncols() != self.input_dim() {
             return Err(NnError::ShapeMismatch {
                 what: "observation columns (image + extra features)",
@@ -340,45 +353,114 @@ impl Cnn {
                 found: x.ncols(),
             });
         }
-        if !x.iter().all(|v| v.is_finite()) {
+        Ok(())
+    }
+
+    /// The samples of `images`, after checking their shape and values.
+    fn batch_of(&self, images: Images) -> Result<usize, NnError> {
+        let (image, extra) = (self.config.image_len(), self.config.extra);
+        let (batch, values) = match images {
+            Images::Values(v) => (v.len() / self.input_dim(), v),
+            Images::Bytes { pixels, extra: e } => {
+                let batch = pixels.len() / image;
+                if batch * extra != e.len() {
+                    return Err(NnError::ShapeMismatch {
+                        what: "extra feature values (batch × extra)",
+                        expected: batch * extra,
+                        found: e.len(),
+                    });
+                }
+                (batch, e)
+            }
+        };
+        let whole = match images {
+            Images::Values(v) => v.len() == batch * self.input_dim(),
+            Images::Bytes { pixels, .. } => pixels.len() == batch * image,
+        };
+        if !whole {
+            return Err(NnError::ShapeMismatch {
+                what: "observation values (a whole number of observations)",
+                expected: (batch + 1) * self.input_dim(),
+                found: values.len(),
+            });
+        }
+        if !values.iter().all(|v| v.is_finite()) {
             return Err(NnError::NonFinite("observation batch"));
         }
-        let batch = x.nrows();
+        Ok(batch)
+    }
+
+    /// The forward pass; the convolutions' outputs are left in `ws.conv_out`.
+    fn forward_pass(
+        &self,
+        images: Images,
+        ws: &mut Workspace,
+        threads: usize,
+    ) -> Result<Pass, NnError> {
+        let batch = self.batch_of(images)?;
         if batch == 0 {
             return Ok(Pass {
-                cols: Vec::new(),
-                conv_out: Vec::new(),
                 dense_in: DMatrix::zeros(0, self.hidden[0].inputs()),
                 hidden: Vec::new(),
                 output: DMatrix::zeros(0, self.outputs()),
             });
         }
         let geometry = self.config.geometry()?;
-        let image = self.config.image_len();
-        let data = x.as_slice();
-
-        let mut cols = Vec::with_capacity(geometry.len());
-        let mut conv_out: Vec<DMatrix<f32>> = Vec::with_capacity(geometry.len());
-        let first = self.config.image_channel_major(data, batch);
-        for (layer, g) in self.conv.iter().zip(&geometry) {
-            let input = conv_out.last().map_or(&first[..], |o| o.as_slice());
-            let c = im2col(input, g, batch);
-            let mut out = layer.forward_batch(&c);
-            relu_in_place(out.as_mut_slice());
-            cols.push(c);
-            conv_out.push(out);
+        ws.prepare(&self.config, &geometry, batch, threads);
+        // Every value is written by the convolutions below (sgemm with β = 0).
+        let conv_out = &mut ws.conv_out;
+        // The convolutions, tile by tile: every layer's outputs of a tile's samples.
+        let mut tiles: Vec<(usize, Vec<&mut [f32]>)> = (0..batch.div_ceil(TILE))
+            .map(|t| (t, Vec::with_capacity(geometry.len())))
+            .collect();
+        for (out, g) in conv_out.iter_mut().zip(&geometry) {
+            for (tile, chunk) in tiles.iter_mut().zip(out.chunks_mut(TILE * g.output_len())) {
+                tile.1.push(chunk);
+            }
         }
+        conv::for_each(tiles, &mut ws.scratch, |s, (t, mut outs)| {
+            let samples = outs[0].len() / geometry[0].output_len();
+            for i in 0..samples {
+                self.config.decode(images, t * TILE + i, &mut s.input);
+                for (l, (layer, g)) in self.conv.iter().zip(&geometry).enumerate() {
+                    let (below, here) = outs.split_at_mut(l);
+                    let input = match below.last() {
+                        None => &s.input[..],
+                        Some(prev) => sample(prev, geometry[l - 1].output_len(), i),
+                    };
+                    let len = g.output_len();
+                    conv::forward(
+                        layer,
+                        g,
+                        input,
+                        &mut s.cols,
+                        &mut here[0][i * len..(i + 1) * len],
+                    );
+                }
+            }
+        });
 
-        // The last output read column-major is the B × features matrix; append the extras.
+        // The last outputs, sample after sample, are the B × features matrix row by row.
+        let features = geometry.last().map_or(0, ConvGeometry::output_len);
+        let width = features + self.config.extra;
         let last = conv_out.last().expect("a CNN has at least one convolution");
-        let features = last.len() / batch;
-        let mut dense = Vec::with_capacity((features + self.config.extra) * batch);
-        dense.extend_from_slice(last.as_slice());
-        for (e, (&m, &s)) in self.extra_mean.iter().zip(&self.extra_scale).enumerate() {
-            let column = &data[(image + e) * batch..(image + e + 1) * batch];
-            dense.extend(column.iter().map(|v| (v - m) * s));
+        let mut dense_in = DMatrix::zeros(batch, width);
+        for (b, row) in last.chunks_exact(features).enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                dense_in[(b, j)] = v;
+            }
         }
-        let dense_in = DMatrix::from_vec(batch, features + self.config.extra, dense);
+        for b in 0..batch {
+            let extra = self.config.extra_of(images, b);
+            for (e, ((&v, &m), &s)) in extra
+                .iter()
+                .zip(&self.extra_mean)
+                .zip(&self.extra_scale)
+                .enumerate()
+            {
+                dense_in[(b, features + e)] = (v - m) * s;
+            }
+        }
         let mut hidden: Vec<DMatrix<f32>> = Vec::with_capacity(self.hidden.len());
         for layer in &self.hidden {
             let mut h = layer.forward_batch(hidden.last().unwrap_or(&dense_in));
@@ -389,8 +471,6 @@ impl Cnn {
             .output
             .forward_batch(hidden.last().expect("a CNN has at least one dense layer"));
         Ok(Pass {
-            cols,
-            conv_out,
             dense_in,
             hidden,
             output,
@@ -398,21 +478,34 @@ impl Cnn {
     }
 
     /// The minibatch loss and its gradient with respect to every parameter tensor, in the order
-    /// conv₁ W, b, conv₂ W, b, …, dense₁ W, b, …, output W, b (each flattened column-major).
-    fn minibatch_gradients(
+    /// conv₁ W, b, conv₂ W, b, …, dense₁ W, b, …, output W, b (each flattened column-major),
+    /// the convolutions spread over `threads` threads (the result does not depend on how many).
+    pub fn loss_and_gradients_images(
         &self,
-        x: &DMatrix<f32>,
+        images: Images,
         targets: &Targets,
+        threads: usize,
     ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
-        let pass = self.forward_pass(x)?;
+        self.gradients_in(images, targets, &mut Workspace::default(), threads)
+    }
+
+    /// [`Cnn::loss_and_gradients_images`] with buffers kept from an earlier minibatch.
+    fn gradients_in(
+        &self,
+        images: Images,
+        targets: &Targets,
+        ws: &mut Workspace,
+        threads: usize,
+    ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
+        let pass = self.forward_pass(images, ws, threads)?;
         let (loss, dz) = loss_and_gradient(&pass.output, targets)?;
-        let batch = x.nrows();
+        let batch = pass.output.nrows();
         let geometry = self.config.geometry()?;
         // Gradients collected from the output back, reversed at the end.
         let mut grads: Vec<Vec<f32>> = Vec::with_capacity(2 * self.layers().len());
-        let mut push = |dw: DMatrix<f32>, db: nalgebra::DVector<f32>| {
-            grads.push(db.as_slice().to_vec());
-            grads.push(dw.as_slice().to_vec());
+        let mut push = |dw: Vec<f32>, db: Vec<f32>| {
+            grads.push(db);
+            grads.push(dw);
         };
 
         let last_hidden = pass
@@ -420,7 +513,7 @@ impl Cnn {
             .last()
             .expect("a CNN has at least one dense layer");
         let (dw, db, dh) = self.output.backward(last_hidden, &dz, true);
-        push(dw, db);
+        push(dw.as_slice().to_vec(), db.as_slice().to_vec());
         let mut dh = dh.unwrap_or_default();
         for l in (0..self.hidden.len()).rev() {
             relu_backward(dh.as_mut_slice(), pass.hidden[l].as_slice());
@@ -430,35 +523,196 @@ impl Cnn {
                 &pass.hidden[l - 1]
             };
             let (dw, db, d) = self.hidden[l].backward(input, &dh, true);
-            push(dw, db);
+            push(dw.as_slice().to_vec(), db.as_slice().to_vec());
             dh = d.unwrap_or_default();
         }
 
-        // The first `features` columns of ∂L/∂dense_in are ∂L/∂(last conv) in its own layout.
-        let last = pass
-            .conv_out
-            .last()
-            .expect("a CNN has at least one convolution");
-        let mut d =
-            DMatrix::from_column_slice(last.nrows(), last.ncols(), &dh.as_slice()[..last.len()]);
-        for i in (0..self.conv.len()).rev() {
-            relu_backward(d.as_mut_slice(), pass.conv_out[i].as_slice());
-            let (dw, db, dcols) = self.conv[i].backward(&pass.cols[i], &d, i > 0);
-            push(dw, db);
-            if i > 0 {
-                let below = &pass.conv_out[i - 1];
-                let dcols = dcols.unwrap_or_default();
-                let d_input = col2im(&dcols, &geometry[i], batch);
-                d = DMatrix::from_vec(below.nrows(), below.ncols(), d_input);
+        // ∂L/∂(last convolution's output), sample after sample, from the first `features`
+        // columns of ∂L/∂dense_in.
+        let features = geometry.last().map_or(0, ConvGeometry::output_len);
+        let d_last = &mut ws.d_last;
+        d_last.resize(batch * features, 0.0);
+        for (j, column) in dh.as_slice().chunks_exact(batch).take(features).enumerate() {
+            for (b, &v) in column.iter().enumerate() {
+                d_last[b * features + j] = v;
             }
+        }
+        let tiles = batch.div_ceil(TILE);
+        let mut partials: Vec<Vec<(Vec<f32>, Vec<f32>)>> = (0..tiles)
+            .map(|_| {
+                geometry
+                    .iter()
+                    .map(|g| {
+                        (
+                            vec![0.0; g.out_channels * g.patch_len()],
+                            vec![0.0; g.out_channels],
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        let items: Vec<_> = partials
+            .iter_mut()
+            .zip(d_last.chunks_mut(TILE * features))
+            .enumerate()
+            .collect();
+        let conv_out = &ws.conv_out;
+        conv::for_each(items, &mut ws.scratch, |s, (t, (partial, d_tile))| {
+            for (i, d_sample) in d_tile.chunks_exact_mut(features).enumerate() {
+                let b = t * TILE + i;
+                self.config.decode(images, b, &mut s.input);
+                s.d_above[..features].copy_from_slice(d_sample);
+                for l in (0..self.conv.len()).rev() {
+                    let g = &geometry[l];
+                    let input = if l == 0 {
+                        &s.input[..]
+                    } else {
+                        sample(&conv_out[l - 1], geometry[l - 1].output_len(), b)
+                    };
+                    let out = sample(&conv_out[l], g.output_len(), b);
+                    let (dw, db) = &mut partial[l];
+                    let d_input = (l > 0).then_some(&mut s.d_below[..g.input_len()]);
+                    conv::backward(
+                        &self.conv[l],
+                        g,
+                        input,
+                        out,
+                        &mut s.d_above[..g.output_len()],
+                        (dw, db),
+                        (&mut s.cols, &mut s.d_cols),
+                        d_input,
+                    );
+                    std::mem::swap(&mut s.d_above, &mut s.d_below);
+                }
+            }
+        });
+        for l in (0..self.conv.len()).rev() {
+            let mut dw = vec![0.0f32; partials[0][l].0.len()];
+            let mut db = vec![0.0f32; partials[0][l].1.len()];
+            for tile in &partials {
+                dw.iter_mut().zip(&tile[l].0).for_each(|(a, b)| *a += b);
+                db.iter_mut().zip(&tile[l].1).for_each(|(a, b)| *a += b);
+            }
+            push(dw, db);
         }
         grads.reverse();
         Ok((loss, grads))
     }
 }
 
+/// Sample `i` of a batch stored sample after sample, `len` values each.
+fn sample(values: &[f32], len: usize, i: usize) -> &[f32] {
+    &values[i * len..(i + 1) * len]
+}
+
+/// The buffers of a fit's minibatches, kept from one to the next (buffers of 128 KiB and more
+/// would otherwise be mapped and zeroed afresh each minibatch).
+#[derive(Default)]
+pub struct Workspace {
+    /// ReLU outputs of the convolutions, sample after sample, each channels × positions.
+    conv_out: Vec<Vec<f32>>,
+    /// ∂L/∂ of the last convolution's output, sample after sample.
+    d_last: Vec<f32>,
+    /// One per thread.
+    scratch: Vec<Scratch>,
+}
+
+impl Workspace {
+    fn prepare(
+        &mut self,
+        config: &CnnConfig,
+        geometry: &[ConvGeometry],
+        batch: usize,
+        threads: usize,
+    ) {
+        self.conv_out.resize_with(geometry.len(), Vec::new);
+        for (out, g) in self.conv_out.iter_mut().zip(geometry) {
+            out.resize(g.output_len() * batch, 0.0);
+        }
+        let fits = |s: &Scratch| s.input.len() == config.image_len();
+        if self.scratch.len() != threads.max(1) || !self.scratch.iter().all(fits) {
+            self.scratch = (0..threads.max(1))
+                .map(|_| Scratch::new(config, geometry))
+                .collect();
+        }
+    }
+}
+
+/// One thread's buffers for the convolutions of one sample at a time.
+struct Scratch {
+    /// The sample's image as the first convolution's C × H × W input.
+    input: Vec<f32>,
+    cols: Vec<f32>,
+    d_cols: Vec<f32>,
+    /// ∂L/∂ of the output of the layer being back-propagated, and of its input.
+    d_above: Vec<f32>,
+    d_below: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(config: &CnnConfig, geometry: &[ConvGeometry]) -> Self {
+        let cols = geometry
+            .iter()
+            .map(|g| g.patch_len() * g.positions())
+            .max()
+            .unwrap_or(0);
+        let largest = geometry
+            .iter()
+            .map(|g| g.input_len().max(g.output_len()))
+            .max()
+            .unwrap_or(0);
+        Scratch {
+            input: vec![0.0; config.image_len()],
+            cols: vec![0.0; cols],
+            d_cols: vec![0.0; cols],
+            d_above: vec![0.0; largest],
+            d_below: vec![0.0; largest],
+        }
+    }
+}
+
+/// A minibatch of observations as the CNN reads them.
+#[derive(Debug, Clone, Copy)]
+pub enum Images<'a> {
+    /// Observations of `input_dim` values each (the image, then the extra features), one after
+    /// another.
+    Values(&'a [f32]),
+    /// The images as bytes (`image_len` each, read as b/255), and the extra features, `extra`
+    /// values per observation, one observation after another: pixels stay bytes until the
+    /// convolution reads them.
+    Bytes { pixels: &'a [u8], extra: &'a [f32] },
+}
+
 /// Minibatch Adam training of a [`Cnn`].
 pub type CnnTrainer = Trainer<Cnn>;
+
+impl Trainer<Cnn> {
+    /// One Adam step on a minibatch of [`Images`], the convolutions on `threads` threads (the
+    /// step is the same on any number); returns the loss before the step. Fails, leaving `cnn`
+    /// unchanged, as [`Trainer::train_batch`] does.
+    pub fn train_images(
+        &mut self,
+        cnn: &mut Cnn,
+        images: Images,
+        targets: Targets,
+        threads: usize,
+    ) -> Result<f32, NnError> {
+        self.train_images_in(cnn, images, targets, &mut Workspace::default(), threads)
+    }
+
+    /// [`Trainer::train_images`] with buffers kept from an earlier minibatch of the same fit.
+    pub fn train_images_in(
+        &mut self,
+        cnn: &mut Cnn,
+        images: Images,
+        targets: Targets,
+        workspace: &mut Workspace,
+        threads: usize,
+    ) -> Result<f32, NnError> {
+        let (loss, grads) = cnn.gradients_in(images, &targets, workspace, threads)?;
+        self.apply(cnn, loss, grads)
+    }
+}
 
 impl Trainable for Cnn {
     fn param_sizes(&self) -> Vec<usize> {
@@ -477,6 +731,8 @@ impl Trainable for Cnn {
         x: &DMatrix<f32>,
         targets: &Targets,
     ) -> Result<(f32, Vec<Vec<f32>>), NnError> {
-        self.minibatch_gradients(x, targets)
+        self.check_columns(x)?;
+        let rows = x.transpose();
+        self.loss_and_gradients_images(Images::Values(rows.as_slice()), targets, 1)
     }
 }

@@ -1,6 +1,7 @@
 //! Unit tests of the CNN: shapes, the im2col layout, gradients, the channel layout, learning.
 
 use super::config::ConvGeometry;
+use super::conv::{col2im, im2col};
 use super::*;
 use crate::learn::adam::AdamConfig;
 use rand::Rng;
@@ -145,29 +146,30 @@ fn im2col_and_col2im_are_adjoint() {
         out_height: 3,
         out_width: 2,
     };
-    let batch = 3;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let u: Vec<f32> = (0..g.input_len() * batch).map(|_| rng.random()).collect();
-    let v = random_matrix(g.positions() * batch, g.patch_len(), &mut rng);
-    let lhs: f32 = im2col(&u, &g, batch).component_mul(&v).sum();
-    let rhs: f32 = u
-        .iter()
-        .zip(col2im(&v, &g, batch))
-        .map(|(a, b)| a * b)
-        .sum();
+    let u: Vec<f32> = (0..g.input_len()).map(|_| rng.random()).collect();
+    let v: Vec<f32> = (0..g.positions() * g.patch_len())
+        .map(|_| rng.random())
+        .collect();
+    let mut cols = vec![0.0; v.len()];
+    im2col(&u, &g, &mut cols);
+    let lhs: f32 = cols.iter().zip(&v).map(|(a, b)| a * b).sum();
+    let mut back = vec![1.0; u.len()];
+    col2im(&v, &g, &mut back);
+    let rhs: f32 = u.iter().zip(&back).map(|(a, b)| a * b).sum();
     assert!((lhs - rhs).abs() < 1e-3 * lhs.abs());
-    // One explicit entry: sample 1, output (1, 1), patch (c 1, ky 2, kx 0) is input
-    // (c 1, y 4, x 2).
-    let cols = im2col(&u, &g, batch);
-    let row = (g.out_width + 1) * batch + 1;
-    let col = 9 + 2 * 3;
-    assert_eq!(cols[(row, col)], u[((7 + 4) * 6 + 2) * batch + 1]);
+    // One explicit entry: output (1, 1), patch (c 1, ky 2, kx 0) is input (c 1, y 4, x 2).
+    let position = g.out_width + 1;
+    let row = 9 + 2 * 3;
+    assert_eq!(cols[row * g.positions() + position], u[(7 + 4) * 6 + 2]);
 }
 
 #[test]
 fn convolution_matches_direct_computation() {
     let (cnn, x) = tiny();
-    let pass = cnn.forward_pass(&x).unwrap();
+    let mut ws = Workspace::default();
+    cnn.forward_pass(Images::Values(x.transpose().as_slice()), &mut ws, 1)
+        .unwrap();
     // First filter of the first layer at output (1, 2) of sample 3, computed directly.
     let (f, oy, ox, b) = (1, 1, 2, 3);
     let w = cnn.conv[0].weights();
@@ -177,7 +179,8 @@ fn convolution_matches_direct_computation() {
             z += w[(f, ky * 3 + kx)] * x[(b, (oy * 2 + ky) * 8 + ox * 2 + kx)];
         }
     }
-    let got = pass.conv_out[0][((oy * 3 + ox) * 4 + b, f)];
+    // Sample after sample, filter after filter, positions row by row (4 × 3 outputs).
+    let got = ws.conv_out[0][(b * 2 + f) * 12 + oy * 3 + ox];
     assert!((got - z.max(0.0)).abs() < 1e-5, "{got} vs {z}");
 }
 
@@ -417,7 +420,9 @@ fn channels_last_frames_first_layout_feeds_the_right_input_channel() {
     assert_eq!(cnn.input_dim(), 2 * 7 * 6 * 3 + 1);
     let mut rng = ChaCha8Rng::seed_from_u64(12);
     let x = random_matrix(3, cnn.input_dim(), &mut rng);
-    let pass = cnn.forward_pass(&x).unwrap();
+    let mut ws = Workspace::default();
+    cnn.forward_pass(Images::Values(x.transpose().as_slice()), &mut ws, 1)
+        .unwrap();
     // Filter 2 of the first layer at output (oy 2, ox 1) of sample 1, read straight from the
     // observation: channel c of frame f at (y, x) is value ((f·7 + y)·6 + x)·3 + c.
     let (filter, oy, ox, b) = (2, 2, 1, 1);
@@ -433,7 +438,7 @@ fn channels_last_frames_first_layout_feeds_the_right_input_channel() {
             }
         }
     }
-    let got = pass.conv_out[0][((oy * 4 + ox) * 3 + b, filter)];
+    let got = ws.conv_out[0][(b * 3 + filter) * 20 + oy * 4 + ox];
     assert!((got - z.max(0.0)).abs() < 1e-5, "{got} vs {z}");
     // An RGB frame is all image: nothing is left over as "extra features".
     let rgb = image_learner(16, 16, 3, 1);
@@ -527,4 +532,53 @@ fn image_learner(
         frame_stack: frames,
         ..crate::domain::NeuralConfig::default()
     }
+}
+
+#[test]
+fn bytes_read_as_b_over_255_and_threads_give_the_same_bits() {
+    let cnn = stacked_rgb();
+    let mut rng = ChaCha8Rng::seed_from_u64(14);
+    // 19 samples: two whole tiles and a part.
+    let n = 19;
+    let image = cnn.config().image_len();
+    let pixels: Vec<u8> = (0..n * image).map(|_| rng.random()).collect();
+    let extra: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let x = DMatrix::from_fn(n, cnn.input_dim(), |r, c| {
+        if c < image {
+            f32::from(pixels[r * image + c]) / 255.0
+        } else {
+            extra[r]
+        }
+    });
+    let bytes = Images::Bytes {
+        pixels: &pixels,
+        extra: &extra,
+    };
+    let from_values = cnn.forward_batch(&x).unwrap();
+    let from_bytes = cnn.forward_images(bytes, 1).unwrap();
+    assert!((from_values - &from_bytes).abs().max() < 1e-5);
+    let y = random_matrix(n, 2, &mut rng);
+    let targets = Targets::Continuous(&y);
+    let one = cnn.loss_and_gradients_images(bytes, &targets, 1).unwrap();
+    for threads in [2, 3, 8] {
+        assert_eq!(cnn.forward_images(bytes, threads).unwrap(), from_bytes);
+        let many = cnn
+            .loss_and_gradients_images(bytes, &targets, threads)
+            .unwrap();
+        assert_eq!(many, one, "{threads} threads");
+    }
+    // A batch of bytes that is not a whole number of images, or extras that do not match.
+    let short = Images::Bytes {
+        pixels: &pixels[..image + 1],
+        extra: &extra[..1],
+    };
+    assert!(matches!(
+        cnn.forward_images(short, 1),
+        Err(NnError::ShapeMismatch { .. })
+    ));
+    let wrong = Images::Bytes {
+        pixels: &pixels[..image],
+        extra: &extra[..2],
+    };
+    assert!(cnn.forward_images(wrong, 1).is_err());
 }
