@@ -8,9 +8,12 @@
 //! - One epoch of the 2 × 256 ReLU MLP (Adam, minibatches of 64) on the same 50,000 rows,
 //!   against `MLPRegressor.partial_fit` (one epoch).
 //!
-//! The data is written under `--out` in the raw format `bench/fit_sklearn.py` reads; that
-//! script runs in a virtual environment that `bench/setup_venv.sh` creates on first use.
-//! Both sides run on one thread.
+//! - The CNN of a pixel run ([`super::fit_cnn`]): samples/s of the service's fit path on uint8
+//!   frames, and with `--torch` PyTorch's on the same data and network.
+//!
+//! The data is written under `--out` in the raw format `bench/fit_sklearn.py` and
+//! `bench/fit_torch.py` read; they run in virtual environments that `bench/setup_venv.sh` and
+//! `bench/setup_torch.sh` create on first use. The reference sides run on one thread.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -160,10 +163,10 @@ fn mlp_epoch(x: &[f32], y: &[f32], rows: usize, repeats: usize) -> anyhow::Resul
         let mut mlp = Mlp::new(32, &[256, 256], 2, repeat as u64)?;
         let mut trainer = MlpTrainer::new(&mlp, AdamConfig::default());
         let mut rng = ChaCha8Rng::seed_from_u64(repeat as u64);
-        let (started, cpu_before) = (Instant::now(), super::process_cpu_seconds());
+        let (started, cpu_before) = (Instant::now(), super::fit_cnn::process_cpu_seconds());
         trainer.train_epoch(&mut mlp, &x, Targets::Continuous(&y), 64, &mut rng)?;
         times.push(started.elapsed().as_secs_f64());
-        cpu.push(super::process_cpu_seconds() - cpu_before);
+        cpu.push(super::fit_cnn::process_cpu_seconds() - cpu_before);
     }
     Ok((median(times), median(cpu)))
 }

@@ -162,7 +162,7 @@ pub fn apprentice(
     let copies = vec![1u32; rows];
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let started = Instant::now();
-    let cpu = super::process_cpu_seconds();
+    let cpu = process_cpu_seconds();
     let mut last = 0.0;
     for _ in 0..epochs {
         let (loss, batches) = train_page(
@@ -178,13 +178,29 @@ pub fn apprentice(
         last = loss / batches.max(1) as f64;
     }
     let seconds = started.elapsed().as_secs_f64();
-    let cpu = super::process_cpu_seconds() - cpu;
+    let cpu = process_cpu_seconds() - cpu;
     let samples = (rows * epochs) as f64;
     Ok(Timing {
         wall: samples / seconds,
         cpu: samples / cpu.max(0.01),
         loss: last,
     })
+}
+
+/// CPU seconds (user and system) this process has spent: `/proc/self/stat`'s utime and stime,
+/// in USER_HZ (100) ticks; 0 where it cannot be read.
+pub fn process_cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    let after = stat.rfind(')').map_or("", |i| &stat[i + 1..]);
+    let ticks: u64 = after
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .map(|f| f.parse::<u64>().unwrap_or(0))
+        .sum();
+    ticks as f64 / 100.0
 }
 
 /// Writes the CNN's data for `bench/fit_torch.py`.
@@ -239,4 +255,62 @@ pub fn torch(args: &CnnArgs, data: &Path, out: &Path, repeats: usize) -> Option<
         return None;
     }
     serde_json::from_str(&std::fs::read_to_string(&file).ok()?).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        cnn: CnnArgs,
+    }
+
+    fn args(extra: &[&str]) -> CnnArgs {
+        let mut argv = vec!["bench"];
+        argv.extend_from_slice(extra);
+        Cli::parse_from(argv).cnn
+    }
+
+    #[test]
+    fn the_network_comes_from_the_flags_and_bad_ones_are_named() {
+        let c = config(&args(&[])).unwrap();
+        assert_eq!(
+            (c.height, c.width, c.image_channels, c.frames),
+            (48, 48, 3, 2)
+        );
+        assert_eq!(
+            (c.channels, c.kernels, c.strides),
+            (vec![16, 32], vec![5, 3], vec![2, 2])
+        );
+        let err = config(&args(&["--cnn-conv", "16x5"])).unwrap_err();
+        assert!(err.to_string().contains("--cnn-conv"), "{err}");
+        let err = config(&args(&["--cnn-image", "48"])).unwrap_err();
+        assert!(err.to_string().contains("--cnn-image"), "{err}");
+        assert!(
+            config(&args(&["--cnn-image", "4x4"])).is_err(),
+            "a 5×5 kernel does not fit"
+        );
+    }
+
+    #[test]
+    fn the_timed_fit_is_the_same_on_one_thread_and_two() {
+        let a = args(&[
+            "--cnn-image",
+            "16x12",
+            "--cnn-conv",
+            "4x3/2,6x3/1",
+            "--cnn-dense",
+            "8",
+        ]);
+        let c = config(&a).unwrap();
+        let (pixels, targets) = data(&c, 40, 3, 5);
+        assert_eq!(pixels.len(), 40 * 16 * 12 * 3 * 2);
+        let one = apprentice(&c, &pixels, &targets, 3, 2, 1).unwrap();
+        let two = apprentice(&c, &pixels, &targets, 3, 2, 2).unwrap();
+        assert!(one.loss.is_finite() && one.wall > 0.0);
+        assert_eq!(one.loss.to_bits(), two.loss.to_bits());
+    }
 }

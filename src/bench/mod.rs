@@ -420,7 +420,7 @@ fn postgres_cpu_seconds() -> Option<f64> {
 }
 
 /// CPU seconds (user and system) this process has spent.
-pub(crate) fn process_cpu_seconds() -> f64 {
+fn process_cpu_seconds() -> f64 {
     std::fs::read_to_string("/proc/self/stat")
         .ok()
         .and_then(|stat| stat_fields(&stat).map(|(_, f)| f.iter().skip(10).take(2).sum::<u64>()))

@@ -10,9 +10,20 @@
 use serde::{Deserialize, Deserializer, Serialize};
 
 use super::super::adam::NnError;
-use super::Images;
 use crate::domain::limits::MAX_POLICY_NUMBERS;
 use crate::domain::{FieldError, NeuralConfig};
+
+/// A minibatch of observations as the CNN reads them.
+#[derive(Debug, Clone, Copy)]
+pub enum Images<'a> {
+    /// Observations of `input_dim` values each (the image, then the extra features), one after
+    /// another.
+    Values(&'a [f32]),
+    /// The images as bytes (`image_len` each, read as b/255), and the extra features, `extra`
+    /// values per observation, one observation after another: pixels stay bytes until the
+    /// convolution reads them.
+    Bytes { pixels: &'a [u8], extra: &'a [f32] },
+}
 
 /// The largest image side accepted, to keep sizes far from overflow.
 const MAX_SIDE: usize = 4096;

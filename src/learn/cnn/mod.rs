@@ -42,8 +42,8 @@ use serde::{Deserialize, Deserializer, Serialize};
 
 use super::adam::{loss_and_gradient, NnError, Targets, Trainable, Trainer};
 use super::mlp::{check_vector, relu_backward, relu_in_place, Dense};
-pub use config::CnnConfig;
 use config::ConvGeometry;
+pub use config::{CnnConfig, Images};
 use conv::TILE;
 
 /// Everything a forward pass computes that the backward pass needs.
@@ -669,18 +669,6 @@ impl Scratch {
             d_below: vec![0.0; largest],
         }
     }
-}
-
-/// A minibatch of observations as the CNN reads them.
-#[derive(Debug, Clone, Copy)]
-pub enum Images<'a> {
-    /// Observations of `input_dim` values each (the image, then the extra features), one after
-    /// another.
-    Values(&'a [f32]),
-    /// The images as bytes (`image_len` each, read as b/255), and the extra features, `extra`
-    /// values per observation, one observation after another: pixels stay bytes until the
-    /// convolution reads them.
-    Bytes { pixels: &'a [u8], extra: &'a [f32] },
 }
 
 /// Minibatch Adam training of a [`Cnn`].
