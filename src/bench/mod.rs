@@ -6,6 +6,7 @@
 
 pub mod act;
 pub mod fit;
+pub mod live;
 pub mod scale;
 mod setup;
 mod sqlite3;
@@ -27,7 +28,7 @@ use crate::server::{self, ServeOptions};
 use crate::store::admin::ScratchDatabase;
 use crate::store::{DatabaseUrl, Durability, NewBatch, Store};
 use crate::worker::uplink::{Uplink, WINDOW};
-use setup::{bench_spec, open_uplinks, temp_dir};
+use setup::{bench_spec, cpu_seconds, open_uplinks, stat_fields, temp_dir, USER_HZ};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct IngestArgs {
@@ -69,6 +70,10 @@ pub enum BenchCommand {
     /// Latency of `Act` with 1, 16, 256 and 1,024 observations per call, next to a gRPC health
     /// check on the same channel.
     Act(act::ActArgs),
+    /// People driving live workers: key press to the worker executing it (p50, p99) with 4
+    /// live CartPole workers and 2 people, frame age at the console, and the server's CPU per
+    /// live worker, the server in a child process.
+    Live(live::LiveArgs),
     /// Peak memory and fit time of a logistic and a ridge run grown through gRPC to N labeled
     /// steps, iteration by iteration, with the server in a child process.
     Scale(scale::ScaleArgs),
@@ -136,6 +141,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         }
         BenchCommand::Act(args) => return act::run(args).await,
         BenchCommand::Scale(args) => return scale::run(args).await,
+        BenchCommand::Live(args) => return live::run(args).await,
     };
     anyhow::ensure!(
         args.workers > 0 && args.batch > 0 && args.steps > 0,
@@ -419,27 +425,8 @@ fn postgres_cpu_seconds() -> Option<f64> {
 
 /// CPU seconds (user and system) this process has spent.
 fn process_cpu_seconds() -> f64 {
-    std::fs::read_to_string("/proc/self/stat")
-        .ok()
-        .and_then(|stat| stat_fields(&stat).map(|(_, f)| f.iter().skip(10).take(2).sum::<u64>()))
-        .map_or(0.0, |ticks| ticks as f64 / USER_HZ)
+    cpu_seconds("self")
 }
-
-/// A `/proc/PID/stat` line's command name and the numeric fields after it (state skipped).
-fn stat_fields(stat: &str) -> Option<(&str, Vec<u64>)> {
-    let open = stat.find('(')?;
-    let close = stat.rfind(')')?;
-    let comm = &stat[open + 1..close];
-    let fields = stat[close + 1..]
-        .split_whitespace()
-        .skip(1)
-        .map(|f| f.parse().unwrap_or(0))
-        .collect();
-    Some((comm, fields))
-}
-
-/// The unit of `/proc`'s CPU times: USER_HZ, 100 on every architecture Linux exports it for.
-const USER_HZ: f64 = 100.0;
 
 /// Every uplink sends its batches and flushes, all at the same time; returns each batch's
 /// time from its send to its ack.

@@ -61,10 +61,11 @@ const WORKERS: usize = 2;
 /// Steps per synthetic episode.
 const EPISODE_STEPS: u64 = 500;
 
-/// The server under test: a child process and its addresses.
-struct Served {
-    child: Child,
-    grpc_url: String,
+/// The server under test: a child process and its addresses (`bench live` starts one too).
+pub(super) struct Served {
+    pub(super) child: Child,
+    pub(super) grpc_url: String,
+    pub(super) http_url: String,
     data_dir: PathBuf,
 }
 
@@ -87,7 +88,7 @@ pub async fn run(args: ScaleArgs) -> anyhow::Result<()> {
         "--batch must be 1 to 4096"
     );
     let admin_token = "bench-scale-admin";
-    let served = serve(admin_token)?;
+    let served = serve(&format!("admin:{admin_token}"), "scale")?;
     let channel = crate::worker::channel(&served.grpc_url, Some(admin_token))?;
     println!(
         "bench scale: {} labeled steps per run in {} iterations, observation dimension {}, server pid {}",
@@ -107,9 +108,10 @@ pub async fn run(args: ScaleArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Starts `apprentice serve` on ports the OS picks, its data in a fresh folder.
-fn serve(admin_token: &str) -> anyhow::Result<Served> {
-    let data_dir = temp_dir("scale");
+/// Starts `apprentice serve` on ports the OS picks with `tokens` (`APPRENTICE_TOKENS`), its
+/// data in a fresh folder named after `name`.
+pub(super) fn serve(tokens: &str, name: &str) -> anyhow::Result<Served> {
+    let data_dir = temp_dir(name);
     let mut child = Command::new(std::env::current_exe()?)
         .args([
             "serve",
@@ -121,7 +123,7 @@ fn serve(admin_token: &str) -> anyhow::Result<Served> {
         .arg("--data-dir")
         .arg(&data_dir)
         .env("RUST_LOG", "warn")
-        .env("APPRENTICE_TOKENS", format!("admin:{admin_token}"))
+        .env("APPRENTICE_TOKENS", tokens)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -135,8 +137,13 @@ fn serve(admin_token: &str) -> anyhow::Result<Served> {
         .split_whitespace()
         .find_map(|part| part.strip_prefix("grpc="))
         .with_context(|| format!("no grpc= address in {line:?}"))?;
+    let http = line
+        .split_whitespace()
+        .find_map(|part| part.strip_prefix("http="))
+        .with_context(|| format!("no http= address in {line:?}"))?;
     Ok(Served {
         grpc_url: format!("http://{grpc}"),
+        http_url: format!("http://{http}"),
         child,
         data_dir,
     })

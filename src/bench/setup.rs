@@ -39,6 +39,7 @@ pub(super) fn bench_spec(obs_dim: u32) -> RunSpec {
         validation: Default::default(),
         action_names: Vec::new(),
         observation_names: Vec::new(),
+        live: None,
     }
 }
 
@@ -79,3 +80,27 @@ pub(super) async fn open_uplinks(
     }
     Ok(uplinks)
 }
+
+/// CPU seconds (user and system) process `pid` ("self", or a number) has spent.
+pub(super) fn cpu_seconds(pid: &str) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|stat| stat_fields(&stat).map(|(_, f)| f.iter().skip(10).take(2).sum::<u64>()))
+        .map_or(0.0, |ticks| ticks as f64 / USER_HZ)
+}
+
+/// A `/proc/PID/stat` line's command name and the numeric fields after it (state skipped).
+pub(super) fn stat_fields(stat: &str) -> Option<(&str, Vec<u64>)> {
+    let open = stat.find('(')?;
+    let close = stat.rfind(')')?;
+    let comm = &stat[open + 1..close];
+    let fields = stat[close + 1..]
+        .split_whitespace()
+        .skip(1)
+        .map(|f| f.parse().unwrap_or(0))
+        .collect();
+    Some((comm, fields))
+}
+
+/// The unit of `/proc`'s CPU times: USER_HZ, 100 on every architecture Linux exports it for.
+pub(super) const USER_HZ: f64 = 100.0;

@@ -128,6 +128,7 @@ fn spec(args: &DemoArgs, algorithm: Algorithm, webhook: Option<&str>) -> anyhow:
         },
         action_names: Vec::new(),
         observation_names: Vec::new(),
+        live: None,
     })
 }
 

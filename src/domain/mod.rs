@@ -19,6 +19,7 @@ pub mod irl;
 pub mod labeling;
 pub mod learner;
 pub mod limits;
+pub mod live;
 pub mod queue;
 pub mod run;
 pub mod space;
@@ -43,6 +44,7 @@ pub use labeling::{ExpertKind, Labeling, QueueOrder, WebhookSpec};
 pub use learner::{
     ConvLayerSpec, FeatureMapSpec, LearnerError, LearnerSpec, LogisticConfig, NeuralConfig,
 };
+pub use live::{ControlLost, LateAction, LiveSpec};
 pub use queue::{QueueEntry, QueueStats};
 pub use run::{IterationSummary, Quota, Run, RunSpec, RunStatus};
 pub use space::{Action, ActionError, ActionSpace};

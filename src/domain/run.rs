@@ -13,6 +13,7 @@ use super::irl::{IrlOptions, RewardClass};
 use super::labeling::Labeling;
 use super::learner::{FeatureMapSpec, LearnerSpec, LogisticConfig};
 use super::limits::DEFAULT_QUERY_ENSEMBLE;
+use super::live::LiveSpec;
 use super::space::ActionSpace;
 
 /// When an iteration has collected enough. Every non-zero bound must be met.
@@ -86,6 +87,9 @@ pub struct RunSpec {
     /// The observation's values' names, for the people who label: one per value, or none.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub observation_names: Vec<String>,
+    /// People take over the run's workers live (HG-DAgger with a person for its gate).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live: Option<LiveSpec>,
 }
 
 impl RunSpec {
@@ -175,6 +179,8 @@ impl RunSpec {
             | Algorithm::BcMixed => 0.0,
             Algorithm::Dagger => self.beta.beta(i),
             Algorithm::Smile => (1.0 - self.options.smile_alpha).powi(i as i32 - 1) as f32,
+            // People take over a live run's learner from its first iteration on.
+            Algorithm::HgDagger if self.live.is_some() => 0.0,
             Algorithm::HgDagger | Algorithm::QueryEfficient => {
                 if i == 1 {
                     1.0
@@ -277,6 +283,7 @@ impl RunSpec {
             validation: Validation::default(),
             action_names: simulator.action_names.clone(),
             observation_names: Vec::new(),
+            live: None,
         }
     }
 

@@ -444,6 +444,24 @@ impl RunSpec {
                 ));
             }
         }
+        if let Some(live) = &self.live {
+            live.validate().map_err(|e| e.within("live"))?;
+            if self.algorithm != Algorithm::HgDagger {
+                return Err(FieldError::new(
+                    "live",
+                    format!(
+                        "people take over live workers as HG-DAgger's gate; set algorithm to hg_dagger (not {})",
+                        self.algorithm.as_str()
+                    ),
+                ));
+            }
+            if self.online {
+                return Err(FieldError::new(
+                    "live",
+                    "a live run is not online: the steps people drove are aggregated into D",
+                ));
+            }
+        }
         if self.algorithm == Algorithm::HgDagger && self.labeling.labels_arrive_later() {
             return Err(FieldError::new(
                 "labeling.expert",

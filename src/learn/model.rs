@@ -350,6 +350,30 @@ impl Policy {
         Some(total)
     }
 
+    /// How unsure the policy is in state `obs`, in [0, 1], as a live worker reports it: for a
+    /// categorical policy 1 − (p₁ − p₂), the margin between its two likeliest actions (the
+    /// most of that over a multi-discrete space's components); otherwise an ensemble's
+    /// [`Policy::disagreement`], at most 1; 0 for a single continuous policy.
+    pub fn uncertainty(&self, obs: &[f32], context: ActContext) -> f64 {
+        let Some(p) = self.probabilities(obs, context) else {
+            return self.disagreement(obs).clamp(0.0, 1.0);
+        };
+        let mut most: f64 = 0.0;
+        let mut start = 0;
+        for n in self.action_space.blocks().unwrap_or_default() {
+            let mut block: Vec<f64> = p.iter().skip(start).take(n).copied().collect();
+            start += n;
+            block.sort_by(|a, b| b.total_cmp(a));
+            let first = block.first().copied().unwrap_or(1.0);
+            most = most.max(1.0 - (first - block.get(1).copied().unwrap_or(0.0)));
+        }
+        if most.is_finite() {
+            most.clamp(0.0, 1.0)
+        } else {
+            1.0
+        }
+    }
+
     /// How much an ensemble's members disagree in state `obs`: the trace of the covariance of
     /// their actions (continuous, each dimension scaled by its range; discrete, of their
     /// probability vectors). 0 for a policy that is not an ensemble.

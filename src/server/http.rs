@@ -23,6 +23,7 @@
 //! | GET | `/v1/runs/{id}/frames/{step_id}[/context]` | a step's frame, and its episode's frames before it (`frames_http.rs`) |
 //! | GET | `/v1/runs/{id}/labels/disagreements` | states labeled more than once (`frames_http.rs`) |
 //! | GET | `/label` | the labeling page (its API calls carry the labeler's token) |
+//! | GET | `/live`, `/v1/runs/{id}/live/…` | the live console and its routes: take workers over, drive them, release them (`live_http.rs`) |
 //! | GET | `/dashboard` | the dashboard and its vendored charting library (`dashboard.rs`) |
 //! | GET | `/metrics` | Prometheus metrics, OpenMetrics text format (no token needed) |
 //! | GET | `/healthz` | 200 "ok" while the process serves (also while it starts) |
@@ -31,24 +32,21 @@
 use std::marker::PhantomData;
 use std::time::Duration;
 
-use axum::body::Bytes;
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Query, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequestParts, Path, Query, State};
 use axum::http::request::Parts;
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post};
 use axum::{Json, Router};
-use serde::de::DeserializeOwned;
 use serde::Deserialize;
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 
-use super::http_state::{query_error, Api};
+use super::http_state::{query_error, Api, JsonBody};
 use crate::artifact::{json, WirePolicy};
-use crate::domain::strict_json;
-use crate::domain::{ApiError, FieldError, QueueEntry, QueueStats, Run, RunSpec};
+use crate::domain::{ApiError, QueueEntry, QueueStats, Run, RunSpec};
 use crate::server::grpc::INLINE_POLICY_NUMBERS;
 use crate::server::panics::{http_guard, InjectFaultsLayer};
 use crate::service::auth::{Permission, Role};
@@ -95,6 +93,7 @@ pub fn router(service: &Service, request_timeout: Duration) -> Router {
         .route("/healthz", get(|| async { "ok" }))
         .route("/readyz", get(move || ready(reachable.clone())))
         .merge(crate::server::frames_http::routes())
+        .merge(crate::server::live_http::routes())
         .merge(crate::server::dashboard::routes())
         .merge(crate::server::dataset_http::routes(service))
         .merge(crate::server::policy_onnx::routes());
@@ -163,52 +162,6 @@ fn plain_error_as_json(response: Response, status: StatusCode, message: String) 
     json.headers_mut()
         .insert(header::CONNECTION, HeaderValue::from_static("close"));
     json
-}
-
-/// A JSON body of type `T`, read strictly ([`strict_json`]), or the error that says why not:
-/// 415 without a JSON content type, 413 (as plain status, turned into JSON with the route's
-/// limit by [`with_body_limit`]) past the limit, otherwise a 400 naming the field in the body
-/// (an unknown one with the field it most likely meant).
-struct JsonBody<T>(T);
-
-impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for JsonBody<T> {
-    type Rejection = Response;
-
-    async fn from_request(request: Request, state: &S) -> Result<Self, Response> {
-        let is_json = request
-            .headers()
-            .get(header::CONTENT_TYPE)
-            .and_then(|v| v.to_str().ok())
-            .map(|v| {
-                v.split(';')
-                    .next()
-                    .unwrap_or("")
-                    .trim()
-                    .to_ascii_lowercase()
-            })
-            .is_some_and(|v| {
-                v == "application/json" || (v.starts_with("application/") && v.ends_with("+json"))
-            });
-        if !is_json {
-            let body = serde_json::json!({
-                "error": "send the body as JSON, with content-type: application/json",
-                "field": null,
-            });
-            return Err((StatusCode::UNSUPPORTED_MEDIA_TYPE, Json(body)).into_response());
-        }
-        let bytes = match Bytes::from_request(request, state).await {
-            Ok(bytes) => bytes,
-            Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
-                return Err(StatusCode::PAYLOAD_TOO_LARGE.into_response())
-            }
-            Err(e) => {
-                return Err(ApiError::from(FieldError::new("body", e.body_text())).into_response())
-            }
-        };
-        strict_json::from_slice(&bytes)
-            .map(JsonBody)
-            .map_err(|e| ApiError::from(e).into_response())
-    }
 }
 
 #[derive(Deserialize)]

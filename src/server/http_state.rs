@@ -1,12 +1,18 @@
-//! What the HTTP routes share: the components their handlers call, and how a query string
-//! that cannot be read is reported.
+//! What the HTTP routes share: the components their handlers call, a JSON body read strictly
+//! ([`JsonBody`]), and how a query string that cannot be read is reported.
 
 use std::sync::Arc;
 
+use axum::body::Bytes;
 use axum::extract::rejection::QueryRejection;
+use axum::extract::{FromRequest, Request};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::de::DeserializeOwned;
 
-use crate::domain::{strict_json, FieldError};
-use crate::service::{Core, Labeling, Policies, Rewards, Runs, Service};
+use crate::domain::{strict_json, ApiError, FieldError};
+use crate::service::{Core, Labeling, Live, Policies, Rewards, Runs, Service};
 
 /// What the handlers call: the components the HTTP API reaches and nothing else (steps
 /// arrive over gRPC, so ingest is not among them).
@@ -17,6 +23,7 @@ pub(crate) struct Api {
     pub(crate) labeling: Arc<Labeling>,
     pub(crate) policies: Arc<Policies>,
     pub(crate) rewards: Arc<Rewards>,
+    pub(crate) live: Arc<Live>,
 }
 
 impl Api {
@@ -27,6 +34,7 @@ impl Api {
             labeling: service.labeling.clone(),
             policies: service.policies.clone(),
             rewards: service.rewards.clone(),
+            live: service.live.clone(),
         }
     }
 }
@@ -47,5 +55,51 @@ pub(crate) fn query_error(rejection: QueryRejection, field: &str) -> FieldError 
         strict_json::from_message(at, what)
     } else {
         FieldError::new(if at.is_empty() { field } else { at }, what)
+    }
+}
+
+/// A JSON body of type `T`, read strictly ([`strict_json`]), or the error that says why not:
+/// 415 without a JSON content type, 413 (as plain status, turned into JSON with the route's
+/// limit by [`with_body_limit`]) past the limit, otherwise a 400 naming the field in the body
+/// (an unknown one with the field it most likely meant).
+pub(crate) struct JsonBody<T>(pub(crate) T);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for JsonBody<T> {
+    type Rejection = Response;
+
+    async fn from_request(request: Request, state: &S) -> Result<Self, Response> {
+        let is_json = request
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .map(|v| {
+                v.split(';')
+                    .next()
+                    .unwrap_or("")
+                    .trim()
+                    .to_ascii_lowercase()
+            })
+            .is_some_and(|v| {
+                v == "application/json" || (v.starts_with("application/") && v.ends_with("+json"))
+            });
+        if !is_json {
+            let body = serde_json::json!({
+                "error": "send the body as JSON, with content-type: application/json",
+                "field": null,
+            });
+            return Err((StatusCode::UNSUPPORTED_MEDIA_TYPE, Json(body)).into_response());
+        }
+        let bytes = match Bytes::from_request(request, state).await {
+            Ok(bytes) => bytes,
+            Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+                return Err(StatusCode::PAYLOAD_TOO_LARGE.into_response())
+            }
+            Err(e) => {
+                return Err(ApiError::from(FieldError::new("body", e.body_text())).into_response())
+            }
+        };
+        strict_json::from_slice(&bytes)
+            .map(JsonBody)
+            .map_err(|e| ApiError::from(e).into_response())
     }
 }

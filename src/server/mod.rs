@@ -12,6 +12,8 @@ mod grpc;
 pub mod http;
 mod http_state;
 mod listener;
+mod live_grpc;
+mod live_http;
 mod over_limit;
 mod panics;
 mod policies_grpc;

@@ -19,7 +19,7 @@ use super::panics::spawn_stream;
 use crate::domain::RunStatus;
 use crate::proto as pb;
 use crate::service::auth::Permission;
-use crate::service::{BatchReceipt, Core, Evaluations, Ingest, Service, Wants};
+use crate::service::{BatchReceipt, Core, Evaluations, Ingest, Live, Service, Wants};
 
 /// `Rollouts` over ingest (sessions and the committer) and evaluations.
 #[derive(Clone)]
@@ -27,6 +27,7 @@ pub struct RolloutsApi {
     core: Arc<Core>,
     ingest: Arc<Ingest>,
     evaluations: Arc<Evaluations>,
+    live: Arc<Live>,
 }
 
 impl RolloutsApi {
@@ -35,6 +36,7 @@ impl RolloutsApi {
             core: service.core.clone(),
             ingest: service.ingest.clone(),
             evaluations: service.evaluations.clone(),
+            live: service.live.clone(),
         }
     }
 }
@@ -134,6 +136,24 @@ impl pb::rollouts_server::Rollouts for RolloutsApi {
             serve_step_stream(&api, inbound, &tx).await;
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    type LiveStream = BoxStream<pb::LiveControl>;
+
+    /// A live worker's control stream (`live_grpc.rs`).
+    async fn live(
+        &self,
+        request: Request<Streaming<pb::LiveUpdate>>,
+    ) -> Result<Response<Self::LiveStream>, Status> {
+        authorize(&self.core.tokens, &request, Permission::Rollout)?;
+        let stream = super::live_grpc::open(
+            self.core.clone(),
+            self.ingest.clone(),
+            self.live.clone(),
+            request.into_inner(),
+        )
+        .await?;
+        Ok(Response::new(stream))
     }
 
     async fn report_evaluation(
@@ -239,6 +259,17 @@ async fn serve_step_stream(
 async fn queue_batch(api: &RolloutsApi, batch: pb::StepBatch) -> Result<Answer<'_>, Status> {
     let session = api.ingest.session(&batch.session_id).await?;
     let space = &session.run.spec.action_space;
+    let live = session.run.spec.live.is_some();
+    // A live run's driven steps, (segment, episode, t, reward), and the batch's reward: the
+    // segments' ranges and the fleet's totals, recorded after the commit.
+    let driven: Vec<(u64, u64, u32, f32)> = batch
+        .steps
+        .iter()
+        .filter(|s| live && s.takeover_segment != 0)
+        .map(|s| (s.takeover_segment, s.episode, s.t, s.reward))
+        .collect();
+    let reward: f64 = batch.steps.iter().map(|s| f64::from(s.reward)).sum();
+    let n = batch.steps.len() as u64;
     let mut steps = Vec::with_capacity(batch.steps.len());
     for (i, step) in batch.steps.into_iter().enumerate() {
         match step_from_proto(step, space) {
@@ -262,6 +293,11 @@ async fn queue_batch(api: &RolloutsApi, batch: pb::StepBatch) -> Result<Answer<'
         .await?;
     Ok(Box::pin(async move {
         let receipt = api.ingest.batch_committed(queued).await?;
+        if live && !receipt.duplicate {
+            api.live
+                .steps_committed(&session, &driven, n, reward)
+                .await?;
+        }
         Ok(ack(&receipt))
     }))
 }

@@ -11,6 +11,7 @@
 //! | [`labeling::Labeling`] | `label_requests`, `labels`, `frames` | the labeling queue: leases, submissions, releases, skips; frames and label history ([`labeling::frames`]) |
 //! | [`policies::Policies`] | `policy_versions`, `feature_maps`, `fit_states` | stored versions read, a fitted version published (written, then its watchers woken) |
 //! | [`evaluations::Evaluations`] | `evaluation_episodes` | episodes workers report, ranked into the best version |
+//! | [`live::Live`] | `takeovers`, `live_totals` | live workers' control streams, the consoles of the people who take them over (one holder a worker), the help queue, takeover segments and the people's figures |
 //! | [`rewards::Rewards`] | `datasets`, `transitions`, `discriminators` | datasets, the learned reward, its versions and reset states (inverse RL) |
 //!
 //! What they share is in [`core::Core`] (clock, tokens, metrics, shutdown, the compute pool);
@@ -30,6 +31,7 @@ pub mod export;
 pub mod faults;
 pub mod ingest;
 pub mod labeling;
+pub mod live;
 pub mod metrics;
 pub mod policies;
 pub mod rewards;
@@ -55,6 +57,7 @@ pub use compute::{default_compute_threads, ComputePool, Panicked};
 pub use evaluations::{EvaluationReceipt, Evaluations};
 pub use ingest::{BatchReceipt, Ingest, QueuedBatch, Session, DEFAULT_MAX_BATCH_STEPS};
 pub use labeling::Labeling;
+pub use live::Live;
 pub use policies::Policies;
 pub use rewards::Rewards;
 pub use run::{OnlineSample, PublishedPolicy, RunHandle, RunState, Wants};
@@ -122,6 +125,8 @@ pub struct Service {
     pub policies: Arc<Policies>,
     pub evaluations: Arc<Evaluations>,
     pub rewards: Arc<Rewards>,
+    /// Live workers and the people who take them over.
+    pub live: Arc<Live>,
 }
 
 impl Service {
@@ -164,11 +169,16 @@ impl Service {
             labeling,
             policies: Arc::new(Policies::new(core.clone(), store.clone())),
             evaluations: Arc::new(Evaluations::new(core.clone(), store.clone())),
-            rewards: Arc::new(Rewards::new(core.clone(), store)),
+            rewards: Arc::new(Rewards::new(core.clone(), store.clone())),
+            live: Arc::new(Live::new(core.clone(), store, runs.clone())),
             runs,
             core,
         });
         service.runs.start(&service).await?;
+        let ended = service.live.end_left_open().await?;
+        if ended > 0 {
+            tracing::info!(ended, "takeovers a previous process left open ended");
+        }
         Ok(service)
     }
 

@@ -37,6 +37,7 @@
 //! | `commit/bookkeeping.rs` | the group's cursors, digests and counters, gathered for either backend |
 //! | `commit/postgres.rs` | the group commit on PostgreSQL: the same checks, columns as arrays (`UNNEST`), one group at a time across replicas |
 //! | `leases.rs` | trainer leases: which replica trains each run, claimed within the replica's fair share and renewed in the database; the replicas' heartbeats |
+//! | `live.rs` | takeover segments of live workers (who drove which worker, when, which steps) and each live run's fleet totals |
 //! | `steps.rs` | the fits' reads of labeled steps |
 //! | `versions.rs` | policy versions, publishing one, and the learner's saved fit state |
 //! | `evaluations.rs` | evaluation episodes workers report, with the version's summary and the run's best version |
@@ -63,6 +64,7 @@ pub mod export;
 pub mod frames;
 pub mod label_history;
 mod leases;
+mod live;
 pub mod new_labels;
 pub mod queue;
 mod runs;
@@ -78,6 +80,7 @@ pub use durability::{Durability, DurabilityError};
 pub use error::{SqlError, StoreError};
 pub use evaluations::{NewEvaluationReport, StoredEvaluation};
 pub use leases::Claim;
+pub use live::{Driven, TakeoverRow};
 pub use runs::{Cancelled, Deleted, RunHead, RunRow};
 pub use sessions::SessionRow;
 pub use steps::{LabeledRow, Scope};

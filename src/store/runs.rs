@@ -336,6 +336,8 @@ const RUN_COLUMNS: &str =
 /// run leaves none in any table).
 const DELETE_RUN: &[&str] = &[
     "DELETE FROM frames WHERE run_key = $1",
+    "DELETE FROM takeovers WHERE run_key = $1",
+    "DELETE FROM live_totals WHERE run_key = $1",
     "DELETE FROM labels WHERE run_key = $1",
     "DELETE FROM label_requests WHERE run_key = $1",
     "DELETE FROM leases WHERE run_key = $1",

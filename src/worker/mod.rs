@@ -25,8 +25,10 @@
 //! then the episodes the race for the best version asks for (`evaluation_requests` in the
 //! report's answer and the acks), so its best version is the one the server would choose.
 
+mod acting;
 mod connect;
 mod credit;
+pub mod live;
 pub mod servers;
 mod tls;
 pub mod uplink;
@@ -53,6 +55,7 @@ use crate::proto::policies_client::PoliciesClient;
 use crate::proto::rollouts_client::RolloutsClient;
 use crate::server::convert::action_to_proto;
 use crate::server::MAX_MESSAGE_BYTES;
+use acting::{fetch_policy, observe_acks, open_with_retry, wait_for_next_version, Acting};
 use credit::Credit;
 use uplink::Uplink;
 
@@ -126,56 +129,6 @@ pub async fn run_workers(
     first_error.map_or(Ok(()), Err)
 }
 
-/// What a worker acts with: a version of the learner and its β.
-struct Acting {
-    version: u32,
-    beta: f32,
-    policy: Policy,
-    collecting: bool,
-    completed: bool,
-    /// An admin cancelled the run: the worker stops.
-    cancelled: bool,
-    credit: Credit,
-}
-
-/// Fetches a version's weights, retrying with backoff while the server is restarting.
-async fn fetch_policy(
-    policies: &mut PoliciesClient<AuthChannel>,
-    run_id: &str,
-    version: u32,
-) -> anyhow::Result<Policy> {
-    let mut delay = Duration::from_millis(100);
-    let mut attempt = 0;
-    loop {
-        attempt += 1;
-        let request = pb::GetPolicyRequest {
-            run_id: run_id.to_string(),
-            known_version: 0,
-            version,
-        };
-        match policies.get_policy(request).await {
-            Ok(response) => {
-                let policy = response
-                    .into_inner()
-                    .policy
-                    .context("the server sent no policy")?;
-                return Policy::try_from(policy)
-                    .map_err(|e| anyhow::anyhow!("the server's policy is malformed: {e}"));
-            }
-            Err(status) if uplink::is_retryable(&status) && attempt < 40 => {
-                tracing::warn!(%status, "fetching policy version {version} failed; retrying");
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-            }
-            Err(status) => {
-                return Err(anyhow::anyhow!(
-                    "fetching policy version {version}: {status}"
-                ))
-            }
-        }
-    }
-}
-
 /// One worker: episodes under the newest version it knows of until the run completes, waiting
 /// for the next version whenever the iteration has its data.
 async fn worker(
@@ -209,7 +162,11 @@ async fn worker(
             }
         }
         episode += 1;
-        session.run_episode(episode).await?;
+        if session.live.is_some() {
+            session.run_live_episode(episode).await?;
+        } else {
+            session.run_episode(episode).await?;
+        }
     }
     if !session.acting.cancelled {
         session.evaluate_new_version().await?;
@@ -247,6 +204,8 @@ struct Session {
     /// The version the gate was made for.
     gate_version: u32,
     stats: Arc<WorkerStats>,
+    /// A live run's control stream: people take the worker over through it.
+    live: Option<live::LiveLink>,
 }
 
 impl Session {
@@ -287,6 +246,18 @@ impl Session {
                 .as_ref()
                 .map_or_else(|| Credit::full(&spec), |w| Credit::of(w, 0)),
         };
+        let live = match spec.live {
+            Some(_) => Some(
+                live::LiveLink::open(
+                    channel.clone(),
+                    opened.session_id.clone(),
+                    name.clone(),
+                    spec.action_space.clone(),
+                )
+                .await?,
+            ),
+            None => None,
+        };
         let mut uplink = Uplink::new(channel, options.run_id.clone(), opened.session_id.clone());
         uplink.connect().await?;
         let rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (0xA5A5_0000 + index as u64));
@@ -312,6 +283,7 @@ impl Session {
             gate,
             gate_version,
             stats,
+            live,
         })
     }
 
@@ -374,6 +346,116 @@ impl Session {
             self.send(batch).await?;
         }
         // Every episode ends committed, so the server's quota sees whole episodes.
+        let acks = self.uplink.flush().await?;
+        self.observe(&acks);
+        self.stats.episodes.fetch_add(1, Ordering::Relaxed);
+        if self.acting.version != version_at_start {
+            self.acting.policy =
+                fetch_policy(&mut self.policies, &self.run_id, self.acting.version).await?;
+        }
+        Ok(())
+    }
+
+    /// Rolls out one live episode at the run's frames per second: at each step the learner
+    /// proposes, [`live::LiveLink::decide`] says who acts (the learner, the person holding
+    /// the worker, or nobody for now), the frame goes up, and the step (when one is taken) is
+    /// streamed: the person's with their action as its label and the takeover's segment, the
+    /// learner's unaggregated, as HG-DAgger's are.
+    async fn run_live_episode(&mut self, episode: u64) -> anyhow::Result<()> {
+        let seed = self
+            .spec
+            .seed
+            .wrapping_mul(0x2545_F491_4F6C_DD1D)
+            .wrapping_add(((self.index as u64) << 40) + episode);
+        let mut observation = self.env.reset(seed);
+        let version_at_start = self.acting.version;
+        let Some(link) = self.live.as_mut() else {
+            return Ok(());
+        };
+        let mut ticks = tokio::time::interval(link.period());
+        ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        // Batches of a second's steps: a committed step is never lost, and a person's
+        // segment reaches the store within about a second.
+        let batch_steps = (link.period().as_secs_f64().recip().ceil() as usize).clamp(1, 64);
+        let mut batch = Vec::with_capacity(batch_steps);
+        let (horizon, mut t, mut episode_return) = (self.env.horizon(), 0, 0.0);
+        while t < horizon {
+            ticks.tick().await;
+            let context = ActContext {
+                t,
+                draw: self.rng.random(),
+            };
+            let learner_action = self.acting.policy.act(&observation, context);
+            let uncertainty = self.acting.policy.uncertainty(&observation, context);
+            let Some(link) = self.live.as_mut() else {
+                break;
+            };
+            let actor = link.decide(&learner_action, uncertainty);
+            let frame = self
+                .env
+                .render()
+                .and_then(|(w, h, rgb)| encode_png(w, h, 3, &rgb))
+                .map(|data| pb::Frame {
+                    data,
+                    media_type: MediaType::Png.as_str().into(),
+                });
+            link.send_frame(pb::LiveFrame {
+                episode,
+                t,
+                frame,
+                observation: observation.clone(),
+                learner_action: Some(action_to_proto(&learner_action)),
+                uncertainty: uncertainty as f32,
+                help: actor == live::Actor::Wait { help: true },
+                episode_return,
+                ..Default::default()
+            });
+            let (executed, label, segment, takeover) = match actor {
+                live::Actor::Wait { .. } => continue,
+                live::Actor::Learner => (learner_action.clone(), None, 0, false),
+                live::Actor::Person {
+                    segment,
+                    action,
+                    takeover,
+                } => (action.clone(), Some(action), segment, takeover),
+            };
+            let transition = self.env.step(&executed);
+            episode_return += f64::from(transition.reward);
+            let done = transition.done || t + 1 == horizon;
+            let seen = std::mem::replace(&mut observation, transition.observation);
+            if label.is_some() {
+                if let Some(steps) = self.acting.credit.steps.as_mut() {
+                    *steps = steps.saturating_sub(1);
+                }
+            }
+            batch.push(pb::Step {
+                episode,
+                t,
+                observation: seen,
+                executed_action: Some(action_to_proto(&executed)),
+                learner_action: Some(action_to_proto(&learner_action)),
+                aggregate: label.is_none().then_some(false),
+                expert_label: label.as_ref().map(action_to_proto),
+                reward: transition.reward,
+                done,
+                policy_version: self.acting.version,
+                beta: self.acting.beta,
+                expert_executed: segment != 0,
+                takeover,
+                takeover_segment: segment,
+                ..Default::default()
+            });
+            if batch.len() >= batch_steps || done {
+                self.send(std::mem::take(&mut batch)).await?;
+            }
+            t += 1;
+            if done || self.acting.version != version_at_start || !self.acting.collecting {
+                break;
+            }
+        }
+        if !batch.is_empty() {
+            self.send(batch).await?;
+        }
         let acks = self.uplink.flush().await?;
         self.observe(&acks);
         self.stats.episodes.fetch_add(1, Ordering::Relaxed);
@@ -591,6 +673,7 @@ impl RolloutStep {
             takeover: self.decision.takeover,
             observation_bytes: Vec::new(),
             frame: self.frame,
+            takeover_segment: 0,
         }
     }
 }
@@ -679,106 +762,5 @@ fn counts(step: &pb::Step, labels_later: bool) -> bool {
         step.aggregate != Some(false)
     } else {
         step.expert_label.is_some()
-    }
-}
-
-fn observe_acks(acks: &[pb::BatchAck], acting: &mut Acting) {
-    if let Some(ack) = acks.last() {
-        if ack.policy_version > acting.version {
-            acting.version = ack.policy_version;
-            acting.beta = ack.beta;
-        }
-        acting.collecting = ack.collecting;
-        acting.completed = ack.run_completed;
-        acting.cancelled = ack.run_cancelled;
-    }
-}
-
-/// Blocks on `WatchPolicy` until a version newer than the one acting is published.
-async fn wait_for_next_version(
-    policies: &mut PoliciesClient<AuthChannel>,
-    run_id: &str,
-    acting: &mut Acting,
-) -> anyhow::Result<()> {
-    let mut delay = Duration::from_millis(100);
-    loop {
-        let watched = policies
-            .watch_policy(pb::WatchPolicyRequest {
-                run_id: run_id.to_string(),
-                after_version: acting.version,
-                include_weights: true,
-            })
-            .await;
-        let mut stream = match watched {
-            Ok(response) => response.into_inner(),
-            Err(status) if uplink::is_retryable(&status) => {
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-                continue;
-            }
-            Err(status) => return Err(status.into()),
-        };
-        match stream.message().await {
-            Ok(Some(update)) => {
-                acting.completed = update.status == pb::RunStatus::Completed as i32;
-                acting.collecting = !acting.completed;
-                acting.version = update.version;
-                acting.beta = update.beta;
-                let policy = update.policy.context("the update carried no weights")?;
-                acting.policy = Policy::try_from(policy)
-                    .map_err(|e| anyhow::anyhow!("the server's policy is malformed: {e}"))?;
-                return Ok(());
-            }
-            Ok(None) => {
-                // The stream ends without an update only when the run is complete (or
-                // cancelled, which stops the worker alike).
-                acting.completed = true;
-                return Ok(());
-            }
-            Err(status) if uplink::is_retryable(&status) => {
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-            }
-            Err(status) => return Err(status.into()),
-        }
-    }
-}
-
-async fn open_with_retry(
-    rollouts: &mut RolloutsClient<AuthChannel>,
-    run_id: &str,
-    worker: &str,
-) -> anyhow::Result<pb::OpenSessionResponse> {
-    let mut delay = Duration::from_millis(100);
-    let mut attempt = 0;
-    loop {
-        attempt += 1;
-        match rollouts
-            .open_session(pb::OpenSessionRequest {
-                run_id: run_id.to_string(),
-                worker: worker.to_string(),
-                session_id: String::new(),
-            })
-            .await
-        {
-            Ok(response) => return Ok(response.into_inner()),
-            // Unavailable, or the connection lost mid-call (a server killed as it answered:
-            // Unknown "transport error", or Cancelled): the next try may reach another address.
-            Err(status)
-                if matches!(
-                    status.code(),
-                    tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
-                ) && attempt < 30 =>
-            {
-                tracing::warn!(%status, "server unavailable; retrying");
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-            }
-            Err(status) => {
-                return Err(anyhow::anyhow!(
-                    "opening a session on run {run_id}: {status}"
-                ))
-            }
-        }
     }
 }

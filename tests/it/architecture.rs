@@ -819,6 +819,7 @@ const STORE_DOORS: &[&str] = &[
     "service::policies",
     "service::evaluations",
     "service::rewards",
+    "service::live",
     "bench",
 ];
 

@@ -277,6 +277,7 @@ pub(crate) fn wire_step(space: &ActionSpace, wrong: bool) -> BoxedStrategy<pb::S
                 takeover,
                 observation_bytes: Vec::new(),
                 frame: None,
+                takeover_segment: 0,
             },
         )
         .prop_flat_map(move |step| {

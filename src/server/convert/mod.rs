@@ -11,6 +11,7 @@ mod policy;
 mod spec;
 
 pub use policy::policy_to_proto;
+pub use spec::{control_lost_to_proto, late_action_to_proto, live_to_proto};
 
 use crate::domain::{
     observation_from_bytes, observation_to_bytes, Action, ActionSpace, Evaluation,
@@ -297,6 +298,8 @@ pub fn step_to_proto(step: &Step) -> pb::Step {
         simulator_state: step.simulator_state.clone(),
         aggregate: (!step.aggregate).then_some(false),
         takeover: step.takeover,
+        // The segment lives beside the steps (`takeovers`), not in them.
+        takeover_segment: 0,
         frame: step.frame.as_ref().map(|f| pb::Frame {
             data: f.data.clone(),
             media_type: f.media_type.as_str().into(),

@@ -6,10 +6,10 @@
 use super::{action_space_from_proto, action_space_to_proto, enum_field, missing};
 use crate::domain::learner::{DEFAULT_RIDGE_LAMBDA, POLYNOMIAL_DEGREE};
 use crate::domain::{
-    ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, ConvLayerSpec, EnvSpec,
-    EvaluationSource, ExpertKind, FeatureMapSpec, FieldError, IrlOptions, Labeling, LearnerSpec,
-    LogisticConfig, NeuralConfig, PpoConfig, QueueOrder, Quota, RewardClass, RewardUpdate,
-    RlSolver, RunSpec, Validation, ValidationGoal, WebhookSpec,
+    ActionSpace, Algorithm, AlgorithmOptions, BetaSchedule, ControlLost, ConvLayerSpec, EnvSpec,
+    EvaluationSource, ExpertKind, FeatureMapSpec, FieldError, IrlOptions, Labeling, LateAction,
+    LearnerSpec, LiveSpec, LogisticConfig, NeuralConfig, PpoConfig, QueueOrder, Quota, RewardClass,
+    RewardUpdate, RlSolver, RunSpec, Validation, ValidationGoal, WebhookSpec,
 };
 use crate::proto as pb;
 
@@ -57,6 +57,11 @@ impl TryFrom<pb::RunSpec> for RunSpec {
                 .map_err(|e| e.within("validation"))?,
             action_names: spec.action_names,
             observation_names: spec.observation_names,
+            live: spec
+                .live
+                .map(live_from_proto)
+                .transpose()
+                .map_err(|e| e.within("live"))?,
         })
     }
 }
@@ -92,7 +97,55 @@ impl From<&RunSpec> for pb::RunSpec {
             validation: Some(validation_to_proto(&spec.validation)),
             action_names: spec.action_names.clone(),
             observation_names: spec.observation_names.clone(),
+            live: spec.live.as_ref().map(live_to_proto),
         }
+    }
+}
+
+/// A live spec as the client sent it; unknown enum values are refused naming their field
+/// (relative to `live`).
+fn live_from_proto(live: pb::LiveSpec) -> Result<LiveSpec, FieldError> {
+    let late_action = match enum_field::<pb::LateAction>(live.late_action, "late_action")? {
+        pb::LateAction::Unspecified | pb::LateAction::Hold => LateAction::Hold,
+        pb::LateAction::Pause => LateAction::Pause,
+    };
+    let control_lost = match enum_field::<pb::ControlLost>(live.control_lost, "control_lost")? {
+        pb::ControlLost::Unspecified | pb::ControlLost::Learner => ControlLost::Learner,
+        pb::ControlLost::Pause => ControlLost::Pause,
+    };
+    Ok(LiveSpec {
+        frames_per_second: live.frames_per_second,
+        late_action,
+        late_after_ms: live.late_after_ms,
+        control_lost,
+        help_uncertainty: live.help_uncertainty,
+        help_timeout_seconds: live.help_timeout_seconds,
+    })
+}
+
+/// A live spec with its defaults spelled out.
+pub fn live_to_proto(live: &LiveSpec) -> pb::LiveSpec {
+    pb::LiveSpec {
+        frames_per_second: Some(live.fps()),
+        late_action: late_action_to_proto(live.late_action) as i32,
+        late_after_ms: Some(live.late_after_ms()),
+        control_lost: control_lost_to_proto(live.control_lost) as i32,
+        help_uncertainty: live.help_uncertainty,
+        help_timeout_seconds: Some(live.help_timeout_seconds()),
+    }
+}
+
+pub fn late_action_to_proto(late: LateAction) -> pb::LateAction {
+    match late {
+        LateAction::Hold => pb::LateAction::Hold,
+        LateAction::Pause => pb::LateAction::Pause,
+    }
+}
+
+pub fn control_lost_to_proto(lost: ControlLost) -> pb::ControlLost {
+    match lost {
+        ControlLost::Learner => pb::ControlLost::Learner,
+        ControlLost::Pause => pb::ControlLost::Pause,
     }
 }
 

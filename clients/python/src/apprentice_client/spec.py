@@ -54,6 +54,7 @@ ALGORITHMS = {
 }
 
 _TOP_KEYS = {
+    "live",
     "action_names",
     "observation_names",
     "name",
@@ -359,6 +360,45 @@ def _ppo(ppo: Mapping[str, Any]) -> pb.PpoOptions:
     return out
 
 
+def _live(live: Mapping[str, Any]) -> pb.LiveSpec:
+    """``live``: ``{"frames_per_second", "late_action": "hold" | "pause", "late_after_ms",
+    "control_lost": "learner" | "pause", "help_uncertainty", "help_timeout_seconds"}``."""
+    _check_keys(
+        "live",
+        live,
+        {
+            "frames_per_second",
+            "late_action",
+            "late_after_ms",
+            "control_lost",
+            "help_uncertainty",
+            "help_timeout_seconds",
+        },
+    )
+    out = pb.LiveSpec(
+        late_action=_choice(
+            "live.late_action",
+            live,
+            "late_action",
+            "hold",
+            {"hold": pb.LATE_ACTION_HOLD, "pause": pb.LATE_ACTION_PAUSE},
+        ),
+        control_lost=_choice(
+            "live.control_lost",
+            live,
+            "control_lost",
+            "learner",
+            {"learner": pb.CONTROL_LOST_LEARNER, "pause": pb.CONTROL_LOST_PAUSE},
+        ),
+    )
+    for key in ("frames_per_second", "late_after_ms", "help_timeout_seconds"):
+        if live.get(key) is not None:
+            setattr(out, key, int(live[key]))
+    if live.get("help_uncertainty") is not None:
+        out.help_uncertainty = float(live["help_uncertainty"])
+    return out
+
+
 def run_spec(spec: Mapping[str, Any] | pb.RunSpec) -> pb.RunSpec:
     """The ``RunSpec`` message for a dict in the HTTP API's JSON form (or in protobuf's JSON
     mapping), or the message itself.
@@ -416,6 +456,8 @@ def run_spec(spec: Mapping[str, Any] | pb.RunSpec) -> pb.RunSpec:
         out.irl.CopyFrom(_irl(spec["irl"]))
     if spec.get("validation") is not None:
         out.validation.CopyFrom(_validation(spec["validation"]))
+    if spec.get("live") is not None:
+        out.live.CopyFrom(_live(spec["live"]))
     out.action_names.extend(str(name) for name in spec.get("action_names") or [])
     out.observation_names.extend(str(name) for name in spec.get("observation_names") or [])
     return out

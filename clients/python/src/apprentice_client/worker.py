@@ -60,6 +60,7 @@ from ._proto import types_pb2 as pb
 from .client import Client, EvaluationEpisode
 from .errors import RETRYABLE_CODES, ApprenticeError, from_rpc_error
 from .frames import render_frame
+from .live import HELP, LEARNER, WAIT, LiveLink, uncertainty
 from .policy import LocalPolicy
 
 __all__ = ["Worker", "WorkerStats", "EpisodeRecord", "EvaluationRecord", "Gate", "Decision", "Uplink"]
@@ -531,6 +532,8 @@ class _Choice:
     label: int | np.ndarray | None
     simulator_state: list[float]
     frame: rollouts_pb2.Frame | None = None
+    #: The takeover segment of the person who drove this step (live runs; 0: nobody).
+    segment: int = 0
 
     def message(
         self, episode: int, t: int, observation: np.ndarray, reward: float, done: bool, acting: _Acting
@@ -560,7 +563,18 @@ class _Choice:
             step.aggregate = False
         if self.frame is not None:
             step.frame.CopyFrom(self.frame)
+        step.takeover_segment = self.segment
         return step
+
+
+def _from_proto(space: pb.ActionSpace, action: pb.Action) -> int | np.ndarray:
+    """A person's action off the control stream, as the environment takes it."""
+    kind = space.WhichOneof("kind")
+    if kind == "discrete":
+        return int(action.index)
+    if kind == "multi_discrete":
+        return np.asarray(list(action.indices), dtype=np.int64)
+    return np.asarray(list(action.values), dtype=np.float32)
 
 
 def evaluation_seed(run_seed: int, episode: int) -> int:
@@ -626,7 +640,14 @@ class Worker:
             runs): ``env.render()``, which must give an rgb_array (make the environment with
             ``render_mode="rgb_array"``), encoded once as PNG. The labeling page shows it with
             the frames before it in the episode. Pixel runs (a CNN learner) need none: the
-            page is shown their image observations.
+            page is shown their image observations. On a live run, the picture sent with
+            each live frame to the ``/live`` console.
+        live: stream live (runs with a ``live`` spec; see :mod:`apprentice_client.live`): the
+            worker steps at the run's ``live.frames_per_second``, sends its newest frame, the
+            learner's proposal and uncertainty to the ``/live`` console, and obeys its control
+            stream: while a person holds it each step executes the person's newest action,
+            stored as its label with the takeover's segment; the learner's own steps are
+            stored unaggregated. No expert is needed (the person is the expert).
 
     The expert's calling convention:
 
@@ -671,6 +692,7 @@ class Worker:
         evaluation_metrics: Callable[[Any, EvaluationRecord], Mapping[str, float]] | None = None,
         seeds: Sequence[int | None] | Callable[[int], int | None] | None = None,
         frames: bool = False,
+        live: bool = False,
     ) -> None:
         self.client = client
         self.run_id = run_id
@@ -694,6 +716,8 @@ class Worker:
             raise ValueError("seeds: an empty sequence; give at least one seed, or None for the default")
         self.seeds = seeds
         self.frames = frames
+        self.live = live
+        self._next_tick = 0.0
         self.stats = WorkerStats()
         self._stop = threading.Event()
         # Versions this worker has evaluated (or found evaluated by others).
@@ -1030,6 +1054,51 @@ class Worker:
         frame = render_frame(self.env) if self.frames and labels_later and decision.aggregate else None
         return _Choice(learner_action, decision, executed, label, state, frame)
 
+    def _choose_live(
+        self,
+        link: LiveLink,
+        acting: _Acting,
+        rng: np.random.Generator,
+        observation: np.ndarray,
+        episode: int,
+        t: int,
+        record: EpisodeRecord,
+    ) -> _Choice | None:
+        """A live step's choices, at the run's rate: the learner proposes, :meth:`LiveLink.decide`
+        says who acts, the frame goes to the console; while the worker pauses (a late action
+        under pause, help asked for) it keeps sending frames and takes no step. ``None`` once
+        :meth:`stop` was called."""
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self._next_tick > now:
+                time.sleep(self._next_tick - now)
+            self._next_tick = max(self._next_tick + link.period, time.monotonic())
+            learner_action = acting.policy.act(observation, t=t, draw=float(rng.random()))
+            unsure = uncertainty(acting.policy, observation, t)
+            who = link.decide(unsure)
+            frame = rollouts_pb2.LiveFrame(
+                episode=episode,
+                t=t,
+                learner_action=self._action_proto(learner_action),
+                uncertainty=unsure,
+                help=who == HELP,
+                episode_return=record.total_reward,
+            )
+            if observation.dtype != np.uint8:
+                frame.observation.extend(observation[:1024].tolist())
+            if self.frames:
+                frame.frame.CopyFrom(render_frame(self.env))
+            link.send_frame(frame)
+            if who in (WAIT, HELP):
+                continue
+            if who == LEARNER:
+                return _Choice(learner_action, Decision(False, False, False, False), learner_action, None, [])
+            assert not isinstance(who, str)
+            return _Choice(
+                learner_action, Decision(True, True, who.takeover, False), who.action, who.action, [], None, who.segment
+            )
+        return None
+
     # -- the loop -------------------------------------------------------------------------
 
     def run(self, max_episodes: int | None = None) -> WorkerStats:
@@ -1049,11 +1118,16 @@ class Worker:
         spec = run.spec
         dim = spec.observation_dim
         labels_later = spec.labeling.expert in (pb.EXPERT_KIND_HUMAN, pb.EXPERT_KIND_WEBHOOK)
-        if self.expert is None and not (labels_later or spec.algorithm in _FROM_DATASETS):
+        if self.live != spec.HasField("live"):
+            raise ValueError(
+                f"live={self.live}: run {self.run_id} "
+                + ("has no live spec; create it with one" if self.live else "is live: pass live=True")
+            )
+        if self.expert is None and not (labels_later or spec.algorithm in _FROM_DATASETS or self.live):
             raise ValueError(f"run {self.run_id}'s workers label every step: pass an expert(observation) -> action")
-        if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None:
+        if spec.algorithm == pb.ALGORITHM_HG_DAGGER and self.intervene is None and not self.live:
             raise ValueError("HG-DAgger's expert takes over by its own rule: pass intervene(observation) -> bool")
-        if self.frames and not labels_later:
+        if self.frames and not labels_later and not self.live:
             raise ValueError(
                 f"frames=True: run {self.run_id}'s workers label every step; frames are for human or webhook runs"
             )
@@ -1069,6 +1143,11 @@ class Worker:
         )
         uplink = Uplink(self.client, self.run_id, opened.session_id)
         uplink.connect()
+        link = (
+            LiveLink(self.client, opened.session_id, self.name, functools.partial(_from_proto, spec.action_space))
+            if self.live
+            else None
+        )
         rng = np.random.default_rng(spec.seed ^ (0xA5A5_0000 + self.index))
         gate = Gate(spec, acting.version, acting.beta)
         gate_version = acting.version
@@ -1110,19 +1189,25 @@ class Worker:
                 for t in itertools.count():
                     if self.horizon is not None and t >= self.horizon:
                         break
-                    choice = self._choose(
-                        spec,
-                        acting,
-                        gate,
-                        rng,
-                        observation,
-                        t,
-                        expert=self.expert,
-                        would_intervene=functools.partial(self._would_intervene, observation),
-                        simulator_state=None
-                        if self.simulator_state is None
-                        else functools.partial(self.simulator_state, self.env),
-                    )
+                    if link is not None:
+                        live_choice = self._choose_live(link, acting, rng, observation, episode, t, record)
+                        if live_choice is None:
+                            break
+                        choice = live_choice
+                    else:
+                        choice = self._choose(
+                            spec,
+                            acting,
+                            gate,
+                            rng,
+                            observation,
+                            t,
+                            expert=self.expert,
+                            would_intervene=functools.partial(self._would_intervene, observation),
+                            simulator_state=None
+                            if self.simulator_state is None
+                            else functools.partial(self.simulator_state, self.env),
+                        )
                     decision = choice.decision
                     next_obs, reward, terminated, truncated, _ = self.env.step(self._env_action(choice.executed))
                     done = bool(
@@ -1174,6 +1259,8 @@ class Worker:
             stats.resent_batches += uplink.resent
             stats.reconnects += uplink.reconnects
             uplink.close()
+            if link is not None:
+                link.close()
         stats.completed = acting.completed
         stats.cancelled = acting.cancelled
         return stats
