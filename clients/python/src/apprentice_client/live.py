@@ -135,7 +135,9 @@ class LiveLink:
                 if s.late_action == pb.LATE_ACTION_PAUSE and time.monotonic() - at > s.late_after_ms / 1000:
                     return WAIT
                 self._segment = (segment, True)
-                self._executed = (sequence, time.time_ns() // 1000)
+                # When the action first executed: a held action executes again at every step.
+                if self._executed[0] != sequence:
+                    self._executed = (sequence, time.time_ns() // 1000)
                 return Person(segment, action, not started)
         if not s.HasField("help_uncertainty") or uncertainty <= s.help_uncertainty:
             self._help_since, self._help_expired = None, False
@@ -196,6 +198,7 @@ class LiveLink:
                 self._opened.set()
             elif kind == "taken_over":
                 self._segment, self._newest = (message.taken_over.segment, False), None
+                self._executed = (0, 0)
             elif kind == "action":
                 act = message.action
                 held = self._segment[0] if self._segment else 0

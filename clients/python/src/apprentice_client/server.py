@@ -179,7 +179,9 @@ class LocalServer:
             if self.client_ca:
                 context.load_cert_chain(str(self.client_cert), str(self.client_key))
         try:
-            with urllib.request.urlopen(f"{self.http_url}/healthz", timeout=1, context=context) as response:
+            # /readyz, not /healthz: the ports answer while the server starts (the runs loaded,
+            # the schema migrated), and gRPC calls made then find no service yet.
+            with urllib.request.urlopen(f"{self.http_url}/readyz", timeout=1, context=context) as response:
                 if response.status != 200:
                     return False
         except (urllib.error.URLError, ConnectionError, OSError):
