@@ -144,7 +144,10 @@ impl LiveLink {
                 return Actor::Wait { help: false };
             }
             control.segment = Some((segment, true));
-            control.executed = (sequence, now_us());
+            // When the action first executed: a held action executes again at every step.
+            if control.executed.0 != sequence {
+                control.executed = (sequence, now_us());
+            }
             return Actor::Person {
                 segment,
                 action,
@@ -272,6 +275,7 @@ async fn serve_once(
                 tracing::info!(labeler = %taken.labeler, segment = taken.segment, "a person took over");
                 c.segment = Some((taken.segment, false));
                 c.newest = None;
+                c.executed = (0, 0);
             }
             Some(C::Action(act)) => {
                 let current = c.segment.map(|s| s.0);

@@ -412,3 +412,90 @@ async fn a_person_takes_over_a_live_worker_and_drives_exactly_the_segment_stored
     drop(alice);
     stop.cancel();
 }
+
+#[tokio::test]
+async fn an_unsure_worker_asks_for_help_and_waits_until_a_person_takes_it_over() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let app = spawn_app_in(dir.path(), 4096).await;
+    // Every state is above a threshold of 0: the worker asks at once.
+    let run = create_run(&app, live_cartpole("live-help", 30, Some(0.0))).await;
+    let stop = start_workers(&app, &run.id, 1);
+    let mut view = live_workers(&app, &run.id, 1).await;
+    for _ in 0..200 {
+        if !view["help_queue"].as_array().is_none_or(|q| q.is_empty()) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+        view = live_workers(&app, &run.id, 1).await;
+    }
+    let worker = view["workers"][0]["worker"]
+        .as_str()
+        .expect("a worker")
+        .to_string();
+    assert_eq!(view["help_queue"], json!([worker]), "{view}");
+    // It pauses: no step is taken while it waits.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert!(live_steps(&app, &run.id).await.is_empty());
+    let carol = open_console(&app, &run.id, "carol").await;
+    let (status, _) = post(
+        &app,
+        &run.id,
+        "takeover",
+        json!({"console": carol.id, "worker": worker}),
+    )
+    .await;
+    assert_eq!(status, 200);
+    let (status, _) = post(
+        &app,
+        &run.id,
+        "act",
+        json!({"console": carol.id, "worker": worker, "action": {"discrete": 1}}),
+    )
+    .await;
+    assert_eq!(status, 200);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let (status, _) = post(
+        &app,
+        &run.id,
+        "release",
+        json!({"console": carol.id, "worker": worker}),
+    )
+    .await;
+    assert_eq!(status, 200);
+    let rows = takeovers_when(&app, &run.id, |rows| {
+        rows.len() == 1 && rows[0]["steps"].as_u64() > Some(0)
+    })
+    .await;
+    // The segment says how long the worker waited for help (at least the half second above).
+    assert!(
+        rows[0]["help_wait_ms"].as_i64().unwrap_or(0) >= 500,
+        "{:?}",
+        rows[0]
+    );
+    let stats: Value = http()
+        .get(format!(
+            "{}/v1/runs/{}/live/stats",
+            app.server.http_url(),
+            run.id
+        ))
+        .send()
+        .await
+        .expect("stats")
+        .json()
+        .await
+        .expect("json");
+    assert_eq!(
+        (
+            stats["takeovers"].as_u64(),
+            stats["people"][0]["labeler"].as_str()
+        ),
+        (Some(1), Some("carol")),
+        "{stats}"
+    );
+    assert!(
+        stats["human_seconds"].as_f64().unwrap_or(0.0) > 0.2,
+        "{stats}"
+    );
+    drop(carol);
+    stop.cancel();
+}
