@@ -58,7 +58,7 @@ fn enum_fields_of_run_spec() -> BTreeSet<String> {
 #[tokio::test]
 async fn every_enum_of_a_run_spec_refuses_a_value_it_does_not_know() {
     type Set = fn(&mut pb::RunSpec, i32);
-    let setters: [(&str, Set); 7] = [
+    let setters: [(&str, Set); 9] = [
         ("algorithm", |s, v| s.algorithm = v),
         ("irl.reward_update", |s, v| {
             s.irl.get_or_insert_with(Default::default).reward_update = v
@@ -77,6 +77,12 @@ async fn every_enum_of_a_run_spec_refuses_a_value_it_does_not_know() {
         }),
         ("validation.goal", |s, v| {
             s.validation.get_or_insert_with(Default::default).goal = v
+        }),
+        ("live.late_action", |s, v| {
+            s.live.get_or_insert_with(Default::default).late_action = v
+        }),
+        ("live.control_lost", |s, v| {
+            s.live.get_or_insert_with(Default::default).control_lost = v
         }),
     ];
     // A new enum field in the spec must join this test.
