@@ -335,11 +335,17 @@ async fn a_deleted_run_leaves_no_row_in_any_table_and_others_keep_theirs() {
             .map(|(t, _)| t)
             .collect();
         // Every table gets rows from these runs but the trainer leases and the replicas'
-        // heartbeats (PostgreSQL's), feature maps (random Fourier features) and reward
-        // versions (inverse RL).
+        // heartbeats (PostgreSQL's), feature maps (random Fourier features), reward
+        // versions (inverse RL) and live takeovers (a live run's people).
         assert_eq!(
             empty,
-            ["discriminators", "feature_maps", "replicas"],
+            [
+                "discriminators",
+                "feature_maps",
+                "live_totals",
+                "replicas",
+                "takeovers"
+            ],
             "{grown:?}"
         );
     }
