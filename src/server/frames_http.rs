@@ -15,7 +15,7 @@ use axum::routing::get;
 use axum::{Json, Router};
 use serde::Deserialize;
 
-use super::http_state::{query_error, Api};
+use super::http_state::{allow, query_error, Api};
 use crate::domain::error::clip;
 use crate::domain::{ApiError, FieldError};
 use crate::service::auth::Permission;
@@ -26,16 +26,6 @@ pub fn routes() -> Router<Api> {
         .route("/v1/runs/{id}/frames/{step_id}", get(frame))
         .route("/v1/runs/{id}/frames/{step_id}/context", get(context))
         .route("/v1/runs/{id}/labels/disagreements", get(disagreements))
-}
-
-/// Admits the request only with a token allowing `permission` (as `http::Auth` does; these
-/// routes sit beside that file, which merges them).
-fn allow(api: &Api, headers: &HeaderMap, permission: Permission) -> Result<(), ApiError> {
-    let header = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok());
-    api.core.tokens.role(header, permission)?;
-    Ok(())
 }
 
 fn step_id(raw: &str) -> Result<i64, ApiError> {

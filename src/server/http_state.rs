@@ -39,6 +39,20 @@ impl Api {
     }
 }
 
+/// Admits a request of the routes that sit beside `http.rs` (frames, live) only with a token
+/// allowing `permission`, as `http::Auth` does for its own.
+pub(crate) fn allow(
+    api: &Api,
+    headers: &axum::http::HeaderMap,
+    permission: crate::service::auth::Permission,
+) -> Result<(), ApiError> {
+    let header = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    api.core.tokens.role(header, permission)?;
+    Ok(())
+}
+
 /// A query string that could not be read: an unknown or missing parameter named (with the one
 /// meant), any other fault reported against `field`, the parameter whose value it reads.
 pub(crate) fn query_error(rejection: QueryRejection, field: &str) -> FieldError {

@@ -31,7 +31,7 @@ use base64::Engine;
 use serde::Deserialize;
 use serde_json::{json, Value};
 
-use super::http_state::{query_error, Api, JsonBody};
+use super::http_state::{allow, query_error, Api, JsonBody};
 use crate::domain::{Action, ApiError};
 use crate::service::auth::Permission;
 use crate::service::live::{Console, LiveView, WorkerView};
@@ -49,14 +49,6 @@ pub fn routes() -> Router<Api> {
         .route("/v1/runs/{id}/live/workers", get(workers))
         .route("/v1/runs/{id}/live/takeovers", get(takeovers))
         .route("/v1/runs/{id}/live/stats", get(stats))
-}
-
-fn allow(api: &Api, headers: &HeaderMap, permission: Permission) -> Result<(), ApiError> {
-    let header = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok());
-    api.core.tokens.role(header, permission)?;
-    Ok(())
 }
 
 async fn page() -> impl IntoResponse {

@@ -342,10 +342,20 @@ impl Session {
                 break;
             }
         }
+        self.end_episode(batch, version_at_start).await
+    }
+
+    /// Ends an episode: sends what is left of it and waits until every batch is committed, so
+    /// the server's quota sees whole episodes; takes in the acks, and fetches the version a
+    /// new one replaced `version_at_start` with.
+    async fn end_episode(
+        &mut self,
+        batch: Vec<pb::Step>,
+        version_at_start: u32,
+    ) -> anyhow::Result<()> {
         if !batch.is_empty() {
             self.send(batch).await?;
         }
-        // Every episode ends committed, so the server's quota sees whole episodes.
         let acks = self.uplink.flush().await?;
         self.observe(&acks);
         self.stats.episodes.fetch_add(1, Ordering::Relaxed);
@@ -453,17 +463,7 @@ impl Session {
                 break;
             }
         }
-        if !batch.is_empty() {
-            self.send(batch).await?;
-        }
-        let acks = self.uplink.flush().await?;
-        self.observe(&acks);
-        self.stats.episodes.fetch_add(1, Ordering::Relaxed);
-        if self.acting.version != version_at_start {
-            self.acting.policy =
-                fetch_policy(&mut self.policies, &self.run_id, self.acting.version).await?;
-        }
-        Ok(())
+        self.end_episode(batch, version_at_start).await
     }
 
     /// Scores the acting version with the spec's evaluation episodes and reports them, if the

@@ -122,14 +122,7 @@ async fn stored_per_session(db: &sqlx::PgPool, run_id: &str, replicas: &[&Served
     .expect("read the sessions");
     let mut why = format!("sessions (key, last_sequence, digests, steps): {rows:?}");
     for replica in replicas {
-        let text = http()
-            .get(format!("{}/metrics", replica.http_url))
-            .send()
-            .await
-            .expect("metrics answer")
-            .text()
-            .await
-            .expect("metrics text");
+        let text = metrics_text(replica).await;
         let batches: Vec<&str> = text
             .lines()
             .filter(|line| line.starts_with("apprentice_batches_total{"))
@@ -532,17 +525,23 @@ async fn leases_held(db: &sqlx::PgPool) -> std::collections::BTreeMap<u32, usize
     held
 }
 
-/// The runs a replica's `/metrics` says it trains (`apprentice_trainer_lease … 1`).
-async fn trained_per_metrics(replica: &Served) -> usize {
-    let text = http()
+/// A replica's `/metrics`.
+async fn metrics_text(replica: &Served) -> String {
+    http()
         .get(format!("{}/metrics", replica.http_url))
         .send()
         .await
         .expect("metrics answer")
         .text()
         .await
-        .expect("metrics text");
-    text.lines()
+        .expect("metrics text")
+}
+
+/// The runs a replica's `/metrics` says it trains (`apprentice_trainer_lease … 1`).
+async fn trained_per_metrics(replica: &Served) -> usize {
+    metrics_text(replica)
+        .await
+        .lines()
         .filter(|line| line.starts_with("apprentice_trainer_lease{") && line.ends_with(" 1"))
         .count()
 }
